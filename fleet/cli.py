@@ -1,0 +1,55 @@
+"""`fleet` console script: noun-verb subcommands (e.g. `fleet tasknet serve`).
+
+Only the module of the noun being run is imported, so each command pays only for what it uses.
+Exit codes: 0 ok, 1 runtime failure, 2 usage or bad input (argparse's own convention), and
+command-specific codes documented by each noun.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# noun -> (module defining register(parser), one-line help)
+NOUNS: dict[str, tuple[str, str]] = {
+    "sim": ("fleet.commands.sim", "render simulated door environments, export COCO"),
+    "tasknet": ("fleet.commands.tasknet", "train, evaluate and serve the built-in TaskNet"),
+    "router": ("fleet.commands.router", "run a Zenoh router on loopback"),
+    "r2snet": ("fleet.commands.r2snet", "pre-train and adapt R2SNet"),
+    "experiments": ("fleet.commands.experiments", "the paper's experiments on simulated environments"),
+    "registry": ("adapter_registry.cli", "query and manage the adapter registry"),
+    "orchestrator": ("fleet.commands.orchestrator", "run the onboarding orchestrator"),
+    "worker": ("fleet.commands.worker", "run an adaptation worker"),
+    "agent": ("fleet.commands.agent", "run a robot agent"),
+    "demo": ("fleet.commands.demo", "run the simulated fleet demo end to end"),
+}
+
+
+def build_parser(noun: str | None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="fleet", description="Fleet-scale adaptation orchestrator for robot door detection.")
+    sub = parser.add_subparsers(dest="noun", metavar="NOUN")
+    for name, (module, help_text) in NOUNS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        if name == noun:
+            importlib.import_module(module).register(p)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    noun = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(noun if noun in NOUNS else None)
+    args = parser.parse_args(argv)
+    func = getattr(args, "func", None)
+    if func is None:
+        (parser if args.noun is None else parser._subparsers._group_actions[0].choices[args.noun]).print_help()  # type: ignore[union-attr]
+        return 2
+    try:
+        return int(func(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

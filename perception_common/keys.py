@@ -1,0 +1,105 @@
+"""The fleet's Zenoh key space, in one place.
+
+Keys that concern one robot carry its id (so access control can later be per robot); none
+starts with ``@`` (reserved by Zenoh for its admin space). Robot and responder ids are
+restricted to ``[A-Za-z0-9_-]`` so they can never inject ``/``, ``*`` or ``$`` into a key.
+
+| key | kind | who declares it |
+|---|---|---|
+| fleet/tasknet/<responder>/proposals | queryable: encoded image + k -> proposals | cloud_tasknet responder |
+| fleet/presence/tasknet/<responder> | liveliness token | cloud_tasknet responder |
+| fleet/presence/robot/<robot> | liveliness token | robot agent |
+| fleet/presence/orchestrator | liveliness token | orchestrator |
+| fleet/robot/<robot>/onboard | queryable: upload begin / chunk / commit | orchestrator |
+| fleet/robot/<robot>/jobs | queryable: job status query | orchestrator |
+| fleet/robot/<robot>/job/status | publication: job status and progress | orchestrator, workers |
+| fleet/robot/<robot>/adapter/champion | publication: new champion announced | workers (after the gate) |
+| fleet/robot/<robot>/adapter/fetch | queryable: adapter bytes by chunk | orchestrator |
+| fleet/robot/<robot>/detections | publication: detections per frame | robot agent |
+| fleet/robot/<robot>/health | publication: agent health | robot agent |
+"""
+from __future__ import annotations
+
+import re
+
+ROOT = "fleet"
+_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+
+def check_id(value: str, what: str = "id") -> str:
+    if not isinstance(value, str) or not _ID.match(value):
+        raise ValueError(f"invalid {what} {value!r}: use 1-64 characters of A-Z a-z 0-9 _ -")
+    return value
+
+
+# TaskNet responders
+def tasknet_proposals(responder: str) -> str:
+    return f"{ROOT}/tasknet/{check_id(responder, 'responder id')}/proposals"
+
+
+def tasknet_presence(responder: str) -> str:
+    return f"{ROOT}/presence/tasknet/{check_id(responder, 'responder id')}"
+
+
+TASKNET_PRESENCE_PATTERN = f"{ROOT}/presence/tasknet/*"
+
+
+def responder_from_presence(key: str) -> str:
+    return key.rsplit("/", 1)[-1]
+
+
+# Robots
+def robot_presence(robot: str) -> str:
+    return f"{ROOT}/presence/robot/{check_id(robot, 'robot id')}"
+
+
+ROBOT_PRESENCE_PATTERN = f"{ROOT}/presence/robot/*"
+ORCHESTRATOR_PRESENCE = f"{ROOT}/presence/orchestrator"
+
+
+def _robot(robot: str, suffix: str) -> str:
+    return f"{ROOT}/robot/{check_id(robot, 'robot id')}/{suffix}"
+
+
+def onboard(robot: str) -> str:
+    return _robot(robot, "onboard")
+
+
+def jobs(robot: str) -> str:
+    return _robot(robot, "jobs")
+
+
+def job_status(robot: str) -> str:
+    return _robot(robot, "job/status")
+
+
+def adapter_champion(robot: str) -> str:
+    return _robot(robot, "adapter/champion")
+
+
+def adapter_fetch(robot: str) -> str:
+    return _robot(robot, "adapter/fetch")
+
+
+def detections(robot: str) -> str:
+    return _robot(robot, "detections")
+
+
+def health(robot: str) -> str:
+    return _robot(robot, "health")
+
+
+def robot_from_key(key: str) -> str:
+    """The robot id of any ``fleet/robot/<robot>/...`` or presence key."""
+    parts = key.split("/")
+    if len(parts) >= 3 and parts[0] == ROOT and parts[1] == "robot":
+        return check_id(parts[2], "robot id")
+    if len(parts) == 4 and parts[:3] == [ROOT, "presence", "robot"]:
+        return check_id(parts[3], "robot id")
+    raise ValueError(f"not a robot key: {key!r}")
+
+
+# Wildcards the orchestrator declares once for all robots.
+ALL_ONBOARD = f"{ROOT}/robot/*/onboard"
+ALL_JOBS = f"{ROOT}/robot/*/jobs"
+ALL_ADAPTER_FETCH = f"{ROOT}/robot/*/adapter/fetch"

@@ -1,0 +1,17 @@
+"""`fleet tasknet train|eval|serve`."""
+from __future__ import annotations
+
+import argparse
+
+
+def register(parser: argparse.ArgumentParser) -> None:
+    verbs = parser.add_subparsers(dest="verb", metavar="VERB")
+    # train / eval: fleet/tasknet_training.py (built-in TaskNet on the simulated general domain)
+    from fleet import tasknet_training
+
+    tasknet_training.register_train(verbs.add_parser("train", help="train the built-in TaskNet on the general domain"))
+    tasknet_training.register_eval(verbs.add_parser("eval", help="mAP of a TaskNet on general and target environments"))
+    # serve: cloud_tasknet/responder.py (the Zenoh queryable)
+    from cloud_tasknet import responder
+
+    responder.register_serve(verbs.add_parser("serve", help="serve TaskNet proposals over Zenoh"))

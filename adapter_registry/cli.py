@@ -1,0 +1,419 @@
+"""`fleet registry ...`: query and manage the adapter registry.
+
+Every command takes ``--db URL`` (default $FLEET_REGISTRY_URL, else sqlite:///.fleet/registry.db),
+``--artifacts DIR`` and ``--json`` (data on stdout as one JSON document, messages on stderr).
+Exit codes: 0 ok, 1 failure, 2 usage / bad input, 3 not found (robot, version, alias, job),
+4 corrupt or missing artifact, 5 conflict (e.g. nothing to roll back to).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any, Callable
+
+EXAMPLES = """examples:
+  fleet registry robots list --page 2 --page-size 100 --json
+  fleet registry versions list robot-7
+  fleet registry show robot-7            # the robot, its aliases and its champion
+  fleet registry show robot-7/3          # version 3
+  fleet registry show robot-7@champion --json
+  fleet registry promote robot-7/4 --reason "better mAP on held-out split"
+  fleet registry rollback robot-7 --reason "false positives in the corridor"
+  fleet registry history robot-7 --json
+  fleet registry diff robot-7/3 robot-7/4
+  fleet registry gc --keep-last 5 --dry-run
+"""
+
+
+def _common() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(add_help=False)
+    g = p.add_argument_group("registry options")
+    g.add_argument("--db", metavar="URL", default=None,
+                   help="registry database URL (sqlite:///PATH or postgresql://...); default $FLEET_REGISTRY_URL "
+                        "or sqlite:///.fleet/registry.db")
+    g.add_argument("--artifacts", metavar="DIR", default=None,
+                   help="artifact directory; default $FLEET_ARTIFACT_ROOT or artifacts/ beside the SQLite file")
+    g.add_argument("--json", action="store_true", help="print data as JSON on stdout (messages go to stderr)")
+    return p
+
+
+def _paging(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--page", type=int, default=1, help="1-based page number (default 1)")
+    p.add_argument("--page-size", type=int, default=50, help="items per page, 1..1000 (default 50)")
+
+
+def register(parser: argparse.ArgumentParser) -> None:
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.epilog = EXAMPLES
+    common = _common()
+    sub = parser.add_subparsers(dest="verb", metavar="VERB")
+
+    def verb(name: str, help_text: str, func: Callable[..., int], parent=sub) -> argparse.ArgumentParser:  # noqa: ANN001
+        p = parent.add_parser(name, help=help_text, description=help_text, parents=[common])
+        p.set_defaults(func=lambda args: _run(args, func))
+        return p
+
+    robots = sub.add_parser("robots", help="robots").add_subparsers(dest="robots_verb", metavar="VERB")
+    p = verb("list", "list robots (sorted by id)", _robots_list, robots)
+    p.add_argument("--environment", default=None, help="only robots in this environment")
+    _paging(p)
+
+    versions = sub.add_parser("versions", help="adapter versions").add_subparsers(dest="versions_verb", metavar="VERB")
+    p = verb("list", "list a robot's adapter versions, newest first", _versions_list, versions)
+    p.add_argument("robot")
+    _paging(p)
+
+    p = verb("show", "show a robot (ROBOT), a version (ROBOT/N) or an alias's version (ROBOT@ALIAS)", _show)
+    p.add_argument("ref")
+
+    p = verb("promote", "point an alias (default champion) at ROBOT/N (or at ROBOT@OTHER's version)", _promote)
+    p.add_argument("ref")
+    p.add_argument("--alias", default="champion")
+    p.add_argument("--reason", default="", help="why (kept in the alias history)")
+
+    p = verb("rollback", "move an alias (default champion) back to its previous version", _rollback)
+    p.add_argument("robot")
+    p.add_argument("--alias", default="champion")
+    p.add_argument("--reason", default="", help="why (kept in the alias history)")
+
+    p = verb("history", "alias history of a robot, oldest first", _history)
+    p.add_argument("robot")
+    p.add_argument("--alias", default=None, help="only this alias (default: all)")
+
+    p = verb("diff", "compare two versions' metrics and configs (B - A)", _diff)
+    p.add_argument("a")
+    p.add_argument("b")
+
+    p = verb("gc", "delete old versions (never an aliased one) and unreferenced artifacts", _gc)
+    p.add_argument("--keep-last", type=int, default=5, help="newest versions kept per robot (default 5)")
+    p.add_argument("--dry-run", action="store_true", help="only report what would be deleted")
+    p.add_argument("--artifact-grace", type=float, default=3600.0, metavar="SECONDS",
+                   help="keep unreferenced artifacts younger than this (default 3600)")
+
+    p = verb("verify", "read a version's artifact and check its sha256 (exit 4 if corrupt)", _verify)
+    p.add_argument("ref")
+    p.add_argument("--output", "-o", default=None, help="also write the verified artifact to this file")
+
+    p = verb("register", "register an adapter version from a safetensors file", _register)
+    p.add_argument("robot")
+    p.add_argument("artifact", help="safetensors file")
+    p.add_argument("--metrics", required=True, help="JSON object or @FILE: {tasknet: {...}, adapted: {...}}")
+    p.add_argument("--config", default="{}", help="JSON object or @FILE: the training config")
+    p.add_argument("--dataset-fingerprint", default=None)
+    p.add_argument("--parent", type=int, default=None, help="parent version number")
+    p.add_argument("--environment", default=None, help="create the robot in this environment if it is new")
+    p.add_argument("--promote", action="store_true", help="also make the new version champion")
+
+    jobs = sub.add_parser("jobs", help="adaptation jobs").add_subparsers(dest="jobs_verb", metavar="VERB")
+    p = verb("list", "list jobs, newest first", _jobs_list, jobs)
+    p.add_argument("--robot", default=None)
+    p.add_argument("--state", default=None, choices=["queued", "running", "succeeded", "failed", "cancelled"])
+    _paging(p)
+    p = verb("show", "show one job", _jobs_show, jobs)
+    p.add_argument("job_id", type=int)
+    p = verb("cancel", "cancel a queued or running job", _jobs_cancel, jobs)
+    p.add_argument("job_id", type=int)
+    p.add_argument("--reason", default="")
+
+    verb("migrate", "create or upgrade the registry schema to the newest migration", _migrate)
+
+
+# -- plumbing ---------------------------------------------------------------------------------
+def _run(args: argparse.Namespace, func: Callable[..., int]) -> int:
+    from sqlalchemy.exc import SQLAlchemyError
+
+    from adapter_registry.errors import EXIT_FAILURE, RegistryError
+
+    try:
+        from adapter_registry.sqlalchemy_store import open_store
+
+        store = open_store(args.db, args.artifacts)
+    except (RegistryError, SQLAlchemyError, ValueError, OSError) as exc:
+        return _error(args, exc, getattr(exc, "exit_code", EXIT_FAILURE))
+    try:
+        return func(store, args)
+    except RegistryError as exc:
+        return _error(args, exc, exc.exit_code)
+    except (SQLAlchemyError, OSError) as exc:
+        return _error(args, exc, EXIT_FAILURE)
+    finally:
+        store.close()
+
+
+def _error(args: argparse.Namespace, exc: BaseException, code: int) -> int:
+    msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    print(f"fleet registry: error: {msg}", file=sys.stderr)
+    if getattr(args, "json", False):
+        _emit({"error": {"type": type(exc).__name__, "message": msg, "exit_code": code}})
+    return code
+
+
+def _emit(data: Any) -> None:
+    json.dump(data, sys.stdout, indent=2, sort_keys=False, default=str)
+    sys.stdout.write("\n")
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr)
+
+
+def _table(rows: list[list[Any]], header: list[str]) -> None:
+    cells = [header] + [["-" if c is None else str(c) for c in r] for r in rows]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
+    for r in cells:
+        print("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip())
+
+
+def _json_arg(text: str, what: str) -> dict:
+    from adapter_registry.errors import InvalidInput
+
+    try:
+        raw = Path(text[1:]).read_text() if text.startswith("@") else text
+        value = json.loads(raw)
+    except (OSError, json.JSONDecodeError) as exc:
+        raise InvalidInput(f"--{what}: not a JSON object or readable @FILE ({exc})") from None
+    if not isinstance(value, dict):
+        raise InvalidInput(f"--{what}: must be a JSON object")
+    return value
+
+
+def _metric(v: Any, section: str, key: str = "map") -> str:
+    x = (v.metrics.get(section) or {}).get(key) if isinstance(v.metrics.get(section), dict) else None
+    return f"{x:.4f}" if isinstance(x, (int, float)) else "-"
+
+
+def _page_footer(page: Any, what: str) -> None:
+    _log(f"page {page.page}/{page.pages} ({page.total} {what})")
+
+
+def _print_version(v: Any) -> None:
+    d = v.to_dict()
+    for k in ("robot_id", "version", "aliases", "parent_version", "created", "dataset_fingerprint",
+              "artifact_sha256", "artifact_size", "artifact_uri"):
+        print(f"{k:20} {d[k] if d[k] not in (None, []) else '-'}")
+    for kind in ("tasknet", "r2snet"):
+        b = d[kind]
+        text = "-" if b is None else "{} {} (id {}, sha256 {})".format(b["name"], b["version"], b["id"], b["sha256"] or "-")
+        print(f"{kind:20} {text}")
+    print(f"{'metrics':20} {json.dumps(d['metrics'], sort_keys=True)}")
+    print(f"{'config':20} {json.dumps(d['config'], sort_keys=True)}")
+
+
+# -- verbs ------------------------------------------------------------------------------------
+def _robots_list(store: Any, args: argparse.Namespace) -> int:
+    page = store.list_robots(args.page, args.page_size, environment=args.environment)
+    if args.json:
+        _emit(page.to_dict())
+    else:
+        _table([[r.id, r.environment, r.last_version, json.dumps(r.tags, sort_keys=True), r.created.isoformat()]
+                for r in page.items], ["ROBOT", "ENVIRONMENT", "VERSIONS", "TAGS", "CREATED"])
+    _page_footer(page, "robots")
+    return 0
+
+
+def _versions_list(store: Any, args: argparse.Namespace) -> int:
+    page = store.list_versions(args.robot, args.page, args.page_size)
+    if args.json:
+        _emit(page.to_dict())
+    else:
+        _table([[v.version, ",".join(v.aliases) or None, v.parent_version, _metric(v, "tasknet"), _metric(v, "adapted"),
+                 v.artifact_sha256[:12], v.created.isoformat()] for v in page.items],
+               ["VERSION", "ALIASES", "PARENT", "TASKNET_MAP", "ADAPTED_MAP", "SHA256", "CREATED"])
+    _page_footer(page, "versions")
+    return 0
+
+
+def _show(store: Any, args: argparse.Namespace) -> int:
+    from adapter_registry.errors import UnknownAlias
+    from adapter_registry.store import parse_ref
+
+    if "/" in args.ref or "@" in args.ref:
+        v = store.resolve(args.ref)
+        _emit(v.to_dict()) if args.json else _print_version(v)
+        return 0
+    robot = store.get_robot(parse_ref(args.ref).robot_id)
+    aliases = store.list_aliases(robot.id)
+    try:
+        champion = store.get_alias(robot.id, "champion")
+    except UnknownAlias:
+        champion = None
+    versions = store.list_versions(robot.id, 1, 1)
+    if args.json:
+        _emit({"robot": robot.to_dict(), "aliases": aliases, "version_count": versions.total,
+               "latest_version": versions.items[0].version if versions.items else None,
+               "champion": champion.to_dict() if champion else None})
+        return 0
+    print(f"{'robot':20} {robot.id}")
+    print(f"{'environment':20} {robot.environment or '-'}")
+    print(f"{'tags':20} {json.dumps(robot.tags, sort_keys=True)}")
+    print(f"{'created':20} {robot.created.isoformat()}")
+    print(f"{'versions':20} {versions.total} stored, latest {versions.items[0].version if versions.items else '-'}")
+    print(f"{'aliases':20} {', '.join(f'{k}={v}' for k, v in aliases.items()) or '-'}")
+    if champion:
+        print(f"{'champion':20} {champion.ref}: adapted mAP {_metric(champion, 'adapted')}, "
+              f"TaskNet mAP {_metric(champion, 'tasknet')}")
+    return 0
+
+
+def _event_rows(events: list[Any]) -> list[list[Any]]:
+    return [[e.id, e.alias, e.action, e.from_version, e.to_version, e.created.isoformat(), e.reason or None]
+            for e in events]
+
+
+_EVENT_HEADER = ["ID", "ALIAS", "ACTION", "FROM", "TO", "WHEN", "REASON"]
+
+
+def _promote(store: Any, args: argparse.Namespace) -> int:
+    from adapter_registry.errors import InvalidInput
+    from adapter_registry.store import parse_ref
+
+    ref = parse_ref(args.ref)
+    if ref.version is None and ("@" not in args.ref):
+        raise InvalidInput("promote needs ROBOT/N (or ROBOT@ALIAS), not a bare robot id")
+    version = ref.version if ref.version is not None else store.resolve(args.ref).version
+    event = store.set_alias(ref.robot_id, args.alias, version, args.reason)
+    if args.json:
+        _emit(event.to_dict())
+    else:
+        _log(f"{ref.robot_id}@{args.alias}: {event.from_version or '-'} -> {event.to_version}")
+    return 0
+
+
+def _rollback(store: Any, args: argparse.Namespace) -> int:
+    event = store.rollback(args.robot, args.alias, args.reason)
+    if args.json:
+        _emit(event.to_dict())
+    else:
+        _log(f"{args.robot}@{args.alias}: rolled back {event.from_version} -> {event.to_version}")
+    return 0
+
+
+def _history(store: Any, args: argparse.Namespace) -> int:
+    events = store.alias_history(args.robot, args.alias)
+    if args.json:
+        _emit([e.to_dict() for e in events])
+    else:
+        _table(_event_rows(events), _EVENT_HEADER)
+    return 0
+
+
+def _diff(store: Any, args: argparse.Namespace) -> int:
+    d = store.diff(args.a, args.b)
+    if args.json:
+        _emit(d.to_dict())
+        return 0
+    print(f"A = {d.a}, B = {d.b}; same artifact: {d.same_artifact}; same base models: {d.same_base_models}")
+
+    def fmt(x: Any) -> str:
+        return f"{x:.4f}" if isinstance(x, float) else ("-" if x is None else str(x))
+
+    _table([[m.name, fmt(m.a), fmt(m.b), "-" if m.delta is None else f"{m.delta:+.4f}"] for m in d.metrics],
+           ["METRIC", "A", "B", "B-A"])
+    if d.config_changes:
+        print("config changes:")
+        _table([[k, json.dumps(a), json.dumps(b)] for k, (a, b) in d.config_changes.items()], ["KEY", "A", "B"])
+    return 0
+
+
+def _gc(store: Any, args: argparse.Namespace) -> int:
+    report = store.gc(keep_last=args.keep_last, dry_run=args.dry_run, artifact_grace_s=args.artifact_grace)
+    if args.json:
+        _emit(report.to_dict())
+    else:
+        verb = "would delete" if report.dry_run else "deleted"
+        _log(f"{verb} {len(report.deleted_versions)} versions; kept {report.kept_aliased} older versions that "
+             f"aliases or rollbacks need; {report.deleted_artifacts} artifacts ({report.freed_bytes} bytes) freed")
+        for ref in report.deleted_versions:
+            print(ref)
+    return 0
+
+
+def _verify(store: Any, args: argparse.Namespace) -> int:
+    v = store.resolve(args.ref)
+    data = store.read_artifact(v)  # raises ArtifactCorruptError -> exit 4
+    if args.output:
+        import os
+        import tempfile
+
+        out = Path(args.output)
+        fd, tmp = tempfile.mkstemp(dir=out.parent if str(out.parent) else ".", suffix=".part")
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, out)
+    result = {"ref": v.ref, "sha256": v.artifact_sha256, "size": len(data), "ok": True, "output": args.output}
+    _emit(result) if args.json else _log(f"{v.ref}: artifact {v.artifact_sha256} ok ({len(data)} bytes)")
+    return 0
+
+
+def _register(store: Any, args: argparse.Namespace) -> int:
+    from adapter_registry.errors import UnknownRobot
+
+    metrics, config = _json_arg(args.metrics, "metrics"), _json_arg(args.config, "config")
+    try:
+        store.get_robot(args.robot)
+    except UnknownRobot:
+        if args.environment is None:
+            raise
+        store.ensure_robot(args.robot, args.environment)
+    v = store.register_version(args.robot, args.artifact, metrics=metrics, config=config,
+                               dataset_fingerprint=args.dataset_fingerprint, parent_version=args.parent)
+    if args.promote:
+        store.set_alias(args.robot, "champion", v.version, "registered with --promote")
+        v = store.get_version(args.robot, v.version)
+    _emit(v.to_dict()) if args.json else _log(f"registered {v.ref} (artifact {v.artifact_sha256})")
+    return 0
+
+
+def _jobs_list(store: Any, args: argparse.Namespace) -> int:
+    page = store.list_jobs(args.robot, args.state, args.page, args.page_size)
+    if args.json:
+        _emit(page.to_dict())
+    else:
+        _table([[j.id, j.robot_id, j.state, j.attempts, f"{j.progress:.2f}", j.worker_id, j.message, j.error]
+                for j in page.items], ["JOB", "ROBOT", "STATE", "ATTEMPTS", "PROGRESS", "WORKER", "MESSAGE", "ERROR"])
+    _page_footer(page, "jobs")
+    return 0
+
+
+def _jobs_show(store: Any, args: argparse.Namespace) -> int:
+    j = store.get_job(args.job_id)
+    if args.json:
+        _emit(j.to_dict())
+    else:
+        for k, v in j.to_dict().items():
+            print(f"{k:14} {json.dumps(v) if isinstance(v, (dict, list)) else ('-' if v is None else v)}")
+    return 0
+
+
+def _jobs_cancel(store: Any, args: argparse.Namespace) -> int:
+    j = store.cancel_job(args.job_id, args.reason)
+    _emit(j.to_dict()) if args.json else _log(f"job {j.id}: {j.state}")
+    return 0
+
+
+def _migrate(store: Any, args: argparse.Namespace) -> int:
+    from adapter_registry import db
+
+    rev = db.current_revision(store.engine)  # open_store already upgraded to the newest revision
+    _emit({"revision": rev, "head": db.HEAD_REVISION, "url": store.engine.url.render_as_string(hide_password=True)}) \
+        if args.json else _log(f"registry schema at revision {rev}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m adapter_registry.cli ...` (same as `fleet registry ...`)."""
+    parser = argparse.ArgumentParser(prog="fleet registry")
+    register(parser)
+    args = parser.parse_args(argv)
+    if getattr(args, "func", None) is None:
+        parser.print_help()
+        return 2
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,147 @@
+"""SQLAlchemy 2.x ORM schema of the registry (the state at the newest Alembic migration; the
+migrations in ``migrations/versions`` build exactly this, a test checks they agree).
+
+Tables: robots, base_models, adapter_versions, aliases, alias_history, jobs. Timestamps are
+stored as naive UTC (the same on SQLite and PostgreSQL, so lease comparisons are plain
+comparisons) and come back timezone-aware.
+"""
+from __future__ import annotations
+
+from datetime import datetime, timezone
+from typing import Any
+
+from sqlalchemy import (JSON, BigInteger, DateTime, Float, ForeignKey, ForeignKeyConstraint, Index, Integer,
+                        MetaData, String, Text, UniqueConstraint, text)
+from sqlalchemy.dialects.postgresql import JSONB
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+from sqlalchemy.types import TypeDecorator
+
+# Stable constraint names, so migrations can refer to them on every backend.
+NAMING = {
+    "ix": "ix_%(table_name)s_%(column_0_N_name)s",
+    "uq": "uq_%(table_name)s_%(column_0_N_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_N_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+
+class UTCDateTime(TypeDecorator):
+    """Aware datetimes in, aware UTC datetimes out; stored as naive UTC."""
+
+    impl = DateTime
+    cache_ok = True
+
+    def process_bind_param(self, value: datetime | None, dialect: Any) -> datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            raise ValueError("naive datetime given to the registry; use timezone-aware UTC")
+        return value.astimezone(timezone.utc).replace(tzinfo=None)
+
+    def process_result_value(self, value: datetime | None, dialect: Any) -> datetime | None:
+        return None if value is None else value.replace(tzinfo=timezone.utc)
+
+
+# JSONB on PostgreSQL (binary, indexable), JSON text elsewhere.
+JSONType = JSON().with_variant(JSONB(), "postgresql")
+
+
+class Base(DeclarativeBase):
+    metadata = MetaData(naming_convention=NAMING)
+
+
+class RobotRow(Base):
+    __tablename__ = "robots"
+
+    id: Mapped[str] = mapped_column(String(128), primary_key=True)
+    environment: Mapped[str | None] = mapped_column(String(128), index=True)
+    tags: Mapped[dict] = mapped_column(JSONType, nullable=False)
+    created: Mapped[datetime] = mapped_column(UTCDateTime(), nullable=False)
+    # Version counter (migration 0002): incremented under the row's write lock, so concurrent
+    # registrations get distinct, increasing numbers, never reused even after gc.
+    last_version: Mapped[int] = mapped_column(Integer, nullable=False, server_default=text("0"))
+
+
+class BaseModelRow(Base):
+    __tablename__ = "base_models"
+    __table_args__ = (UniqueConstraint("kind", "name", "version"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    kind: Mapped[str] = mapped_column(String(32), nullable=False)
+    name: Mapped[str] = mapped_column(String(256), nullable=False)
+    version: Mapped[str] = mapped_column(String(128), nullable=False)
+    sha256: Mapped[str | None] = mapped_column(String(64))
+    created: Mapped[datetime] = mapped_column(UTCDateTime(), nullable=False)
+
+
+class AdapterVersionRow(Base):
+    __tablename__ = "adapter_versions"
+    __table_args__ = (UniqueConstraint("robot_id", "version"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    robot_id: Mapped[str] = mapped_column(String(128), ForeignKey("robots.id"), nullable=False)
+    version: Mapped[int] = mapped_column(Integer, nullable=False)
+    parent_version: Mapped[int | None] = mapped_column(Integer)
+    tasknet_id: Mapped[int | None] = mapped_column(Integer, ForeignKey("base_models.id"))
+    r2snet_id: Mapped[int | None] = mapped_column(Integer, ForeignKey("base_models.id"))
+    dataset_fingerprint: Mapped[str | None] = mapped_column(String(128))
+    config: Mapped[dict] = mapped_column(JSONType, nullable=False)
+    metrics: Mapped[dict] = mapped_column(JSONType, nullable=False)
+    artifact_sha256: Mapped[str] = mapped_column(String(64), nullable=False, index=True)
+    artifact_size: Mapped[int] = mapped_column(BigInteger, nullable=False)
+    artifact_uri: Mapped[str] = mapped_column(Text, nullable=False)
+    created: Mapped[datetime] = mapped_column(UTCDateTime(), nullable=False)
+
+
+class AliasRow(Base):
+    """Current alias -> version. The composite foreign key makes the database itself refuse to
+    delete a version an alias points at (gc relies on it as a second safety net)."""
+
+    __tablename__ = "aliases"
+    __table_args__ = (
+        ForeignKeyConstraint(["robot_id", "version"], ["adapter_versions.robot_id", "adapter_versions.version"],
+                             name="fk_aliases_robot_id_version_adapter_versions"),
+    )
+
+    robot_id: Mapped[str] = mapped_column(String(128), primary_key=True)
+    name: Mapped[str] = mapped_column(String(64), primary_key=True)
+    version: Mapped[int] = mapped_column(Integer, nullable=False)
+    updated: Mapped[datetime] = mapped_column(UTCDateTime(), nullable=False)
+
+
+class AliasHistoryRow(Base):
+    """Append-only: rows are only ever inserted."""
+
+    __tablename__ = "alias_history"
+    __table_args__ = (Index("ix_alias_history_robot_alias", "robot_id", "alias", "id"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    robot_id: Mapped[str] = mapped_column(String(128), ForeignKey("robots.id"), nullable=False)
+    alias: Mapped[str] = mapped_column(String(64), nullable=False)
+    from_version: Mapped[int | None] = mapped_column(Integer)
+    to_version: Mapped[int | None] = mapped_column(Integer)
+    action: Mapped[str] = mapped_column(String(16), nullable=False)
+    reason: Mapped[str] = mapped_column(Text, nullable=False)
+    created: Mapped[datetime] = mapped_column(UTCDateTime(), nullable=False)
+
+
+class JobRow(Base):
+    __tablename__ = "jobs"
+    # Migration 0002: the claim query filters on state and lease expiry.
+    __table_args__ = (Index("ix_jobs_state_lease_expiry", "state", "lease_expiry"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    robot_id: Mapped[str] = mapped_column(String(128), ForeignKey("robots.id"), nullable=False, index=True)
+    state: Mapped[str] = mapped_column(String(16), nullable=False)
+    payload: Mapped[dict] = mapped_column(JSONType, nullable=False)
+    result: Mapped[dict | None] = mapped_column(JSONType)
+    attempts: Mapped[int] = mapped_column(Integer, nullable=False)
+    max_attempts: Mapped[int] = mapped_column(Integer, nullable=False)
+    worker_id: Mapped[str | None] = mapped_column(String(128))
+    lease_expiry: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    progress: Mapped[float] = mapped_column(Float, nullable=False)
+    message: Mapped[str | None] = mapped_column(Text)
+    error: Mapped[str | None] = mapped_column(Text)
+    created: Mapped[datetime] = mapped_column(UTCDateTime(), nullable=False)
+    updated: Mapped[datetime] = mapped_column(UTCDateTime(), nullable=False)
+    finished: Mapped[datetime | None] = mapped_column(UTCDateTime())

@@ -1,0 +1,755 @@
+"""The registry store on SQLAlchemy: SQLite (default, one file) or PostgreSQL.
+
+Every public method runs in its own short transaction and returns plain dataclasses.
+
+Concurrency design
+- Write transactions go through ``_write``: on SQLite they start with BEGIN IMMEDIATE (the
+  write lock is taken first, waiting up to the busy timeout), on PostgreSQL they take row locks.
+  Transient lock errors are retried with jittered backoff, so callers never see
+  'database is locked'.
+- Version numbers: ``UPDATE robots SET last_version = last_version + 1 ... RETURNING`` inside
+  the registering transaction. The robot row is the lock (PostgreSQL row lock, SQLite's write
+  lock), so concurrent registrations for one robot get distinct increasing numbers; the
+  (robot_id, version) unique constraint backs this up.
+- Alias moves lock the robot row too, so the history's from -> to chain has no gaps.
+- Job claim: pick the oldest claimable job (``FOR UPDATE SKIP LOCKED`` on PostgreSQL) and take
+  it with a compare-and-set UPDATE whose WHERE repeats the claimability test; only one worker's
+  UPDATE can match.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import time
+from collections.abc import Callable, Iterable
+from datetime import datetime, timedelta, timezone
+from pathlib import Path
+from typing import Any, TypeVar
+
+from sqlalchemy import and_, delete, func, or_, select, update
+from sqlalchemy.exc import DBAPIError, IntegrityError, OperationalError
+from sqlalchemy.orm import Session, aliased
+
+from adapter_registry import db
+from adapter_registry.artifacts import ArtifactStore, LocalArtifactStore, check_safetensors
+from adapter_registry.entities import (BASE_MODEL_KINDS, CANCELLED, CHAMPION, FAILED, JOB_STATES, QUEUED, R2SNET,
+                                       RUNNING, SUCCEEDED, TASKNET, AdapterVersion, AliasEvent, BaseModel, GcReport,
+                                       Job, MetricDelta, Page, Robot, VersionDiff)
+from adapter_registry.errors import (ChecksumMismatch, InvalidInput, JobCancelled, JobStateError, LeaseLost,
+                                     NothingToRollback, UnknownAlias, UnknownBaseModel, UnknownJob, UnknownRobot,
+                                     UnknownVersion)
+from adapter_registry.models import (AdapterVersionRow, AliasHistoryRow, AliasRow, BaseModelRow, JobRow,
+                                     RobotRow)
+from adapter_registry.store import AdapterStore, check_alias, check_page, check_robot_id, parse_ref
+
+T = TypeVar("T")
+MAX_ARTIFACT_BYTES = 2 * 1024**3
+ARTIFACT_GRACE_S = 3600.0  # gc leaves unreferenced blobs younger than this (a registration may be mid-flight)
+_WRITE_ATTEMPTS = 10
+
+
+def _utcnow() -> datetime:
+    return datetime.now(timezone.utc)
+
+
+def _check_json(name: str, value: Any) -> Any:
+    """Plain JSON only (PostgreSQL's JSONB refuses NaN, and a registry must round-trip)."""
+    if not isinstance(value, dict):
+        raise InvalidInput(f"{name} must be a JSON object (dict), got {type(value).__name__}")
+    try:
+        return json.loads(json.dumps(value, allow_nan=False))
+    except (TypeError, ValueError) as exc:
+        raise InvalidInput(f"{name} is not plain JSON (finite numbers, strings, lists, dicts): {exc}") from None
+
+
+def _is_transient(exc: DBAPIError) -> bool:
+    msg = str(exc.orig).lower() if exc.orig is not None else str(exc).lower()
+    sqlstate = getattr(exc.orig, "sqlstate", None)
+    return ("database is locked" in msg or "database is busy" in msg or "deadlock" in msg
+            or sqlstate in ("40001", "40P01", "55P03"))
+
+
+class _Retry(Exception):
+    """Raised inside a write transaction to roll it back and run it again."""
+
+
+class SqlAlchemyAdapterStore(AdapterStore):
+    def __init__(self, url: str, artifact_store: ArtifactStore, *, clock: Callable[[], datetime] | None = None,
+                 sqlite_synchronous: str = "FULL", migrate: bool = True):
+        self.url = db.normalize_url(url)
+        self.engine = db.make_engine(self.url, synchronous=sqlite_synchronous)
+        self._write_engine = db.write_engine(self.engine)
+        self._pg = self.engine.dialect.name == "postgresql"
+        self.artifacts = artifact_store
+        self._now = clock or _utcnow
+        if migrate:
+            db.upgrade(self.engine)
+
+    def close(self) -> None:
+        self.engine.dispose()
+
+    # -- transactions --------------------------------------------------------------------------
+    def _read(self, fn: Callable[[Session], T]) -> T:
+        with Session(self.engine, expire_on_commit=False) as s, s.begin():
+            return fn(s)
+
+    def _write(self, fn: Callable[[Session], T], *, retry_integrity: bool = False) -> T:
+        delay = 0.005
+        for attempt in range(_WRITE_ATTEMPTS):
+            try:
+                with Session(self._write_engine, expire_on_commit=False) as s, s.begin():
+                    return fn(s)
+            except _Retry:
+                pass
+            except IntegrityError:
+                # A concurrent insert of the same key (e.g. two processes creating one robot).
+                if not retry_integrity or attempt == _WRITE_ATTEMPTS - 1:
+                    raise
+            except (OperationalError, DBAPIError) as exc:
+                if not _is_transient(exc) or attempt == _WRITE_ATTEMPTS - 1:
+                    raise
+            time.sleep(delay * random.uniform(0.5, 1.5))
+            delay = min(delay * 2, 0.5)
+        raise RuntimeError("write transaction kept conflicting")  # pragma: no cover - _Retry storm
+
+    def _lock_robot(self, s: Session, robot_id: str) -> RobotRow:
+        q = select(RobotRow).where(RobotRow.id == robot_id)
+        row = s.execute(q.with_for_update() if self._pg else q).scalar_one_or_none()
+        if row is None:
+            raise UnknownRobot(robot_id)
+        return row
+
+    @staticmethod
+    def _require_robot(s: Session, robot_id: str) -> None:
+        if s.execute(select(RobotRow.id).where(RobotRow.id == robot_id)).first() is None:
+            raise UnknownRobot(robot_id)
+
+    # -- conversions ---------------------------------------------------------------------------
+    @staticmethod
+    def _robot(r: RobotRow) -> Robot:
+        return Robot(r.id, r.environment, dict(r.tags or {}), r.created, r.last_version)
+
+    @staticmethod
+    def _base(b: BaseModelRow | None) -> BaseModel | None:
+        return None if b is None else BaseModel(b.id, b.kind, b.name, b.version, b.sha256, b.created)
+
+    def _version(self, v: AdapterVersionRow, tn: BaseModelRow | None, r2: BaseModelRow | None,
+                 aliases: Iterable[str] = ()) -> AdapterVersion:
+        return AdapterVersion(v.robot_id, v.version, v.parent_version, self._base(tn), self._base(r2),
+                              v.dataset_fingerprint, v.config, v.metrics, v.artifact_sha256, v.artifact_size,
+                              v.artifact_uri, v.created, tuple(sorted(aliases)))
+
+    @staticmethod
+    def _event(e: AliasHistoryRow) -> AliasEvent:
+        return AliasEvent(e.id, e.robot_id, e.alias, e.from_version, e.to_version, e.action, e.reason, e.created)
+
+    @staticmethod
+    def _job(j: JobRow) -> Job:
+        return Job(j.id, j.robot_id, j.state, j.payload, j.result, j.attempts, j.max_attempts, j.worker_id,
+                   j.lease_expiry, j.progress, j.message, j.error, j.created, j.updated, j.finished)
+
+    @staticmethod
+    def _versions_query():  # noqa: ANN205
+        tn, r2 = aliased(BaseModelRow), aliased(BaseModelRow)
+        q = (select(AdapterVersionRow, tn, r2)
+             .outerjoin(tn, tn.id == AdapterVersionRow.tasknet_id)
+             .outerjoin(r2, r2.id == AdapterVersionRow.r2snet_id))
+        return q
+
+    @staticmethod
+    def _aliases_of(s: Session, robot_id: str) -> dict[int, list[str]]:
+        out: dict[int, list[str]] = {}
+        for name, version in s.execute(select(AliasRow.name, AliasRow.version).where(AliasRow.robot_id == robot_id)):
+            out.setdefault(version, []).append(name)
+        return out
+
+    # -- robots and base models ----------------------------------------------------------------
+    def ensure_robot(self, robot_id: str, environment: str | None = None,
+                     tags: dict[str, str] | None = None) -> Robot:
+        check_robot_id(robot_id)
+        if tags is not None:
+            if not isinstance(tags, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in tags.items()):
+                raise InvalidInput("robot tags must be a dict of strings to strings")
+        if environment is not None and (not isinstance(environment, str) or len(environment) > 128):
+            raise InvalidInput("robot environment must be a string of at most 128 characters")
+
+        def txn(s: Session) -> Robot:
+            q = select(RobotRow).where(RobotRow.id == robot_id)
+            row = s.execute(q.with_for_update() if self._pg else q).scalar_one_or_none()
+            if row is None:
+                row = RobotRow(id=robot_id, environment=environment, tags=dict(tags or {}), created=self._now(),
+                               last_version=0)
+                s.add(row)
+                s.flush()
+            else:
+                if environment is not None:
+                    row.environment = environment
+                if tags is not None:
+                    row.tags = dict(tags)
+            return self._robot(row)
+
+        return self._write(txn, retry_integrity=True)
+
+    def get_robot(self, robot_id: str) -> Robot:
+        check_robot_id(robot_id)
+
+        def q(s: Session) -> Robot:
+            row = s.get(RobotRow, robot_id)
+            if row is None:
+                raise UnknownRobot(robot_id)
+            return self._robot(row)
+
+        return self._read(q)
+
+    def list_robots(self, page: int = 1, page_size: int = 50, environment: str | None = None) -> Page[Robot]:
+        check_page(page, page_size)
+
+        def q(s: Session) -> Page[Robot]:
+            where = [] if environment is None else [RobotRow.environment == environment]
+            total = s.execute(select(func.count()).select_from(RobotRow).where(*where)).scalar_one()
+            rows = s.execute(select(RobotRow).where(*where).order_by(RobotRow.id)
+                             .offset((page - 1) * page_size).limit(page_size)).scalars()
+            return Page([self._robot(r) for r in rows], page, page_size, total)
+
+        return self._read(q)
+
+    def ensure_base_model(self, kind: str, name: str, version: str, sha256: str | None = None) -> BaseModel:
+        if kind not in BASE_MODEL_KINDS:
+            raise InvalidInput(f"base model kind must be one of {', '.join(BASE_MODEL_KINDS)}, got {kind!r}")
+        if not name or not version:
+            raise InvalidInput("base model name and version must be non-empty")
+        if sha256 is not None and (len(sha256) != 64 or any(c not in "0123456789abcdef" for c in sha256)):
+            raise InvalidInput(f"base model checksum must be a lower-case sha256 hex digest, got {sha256!r}")
+
+        def txn(s: Session) -> BaseModel:
+            row = s.execute(select(BaseModelRow).where(BaseModelRow.kind == kind, BaseModelRow.name == name,
+                                                       BaseModelRow.version == str(version))).scalar_one_or_none()
+            if row is None:
+                row = BaseModelRow(kind=kind, name=name, version=str(version), sha256=sha256, created=self._now())
+                s.add(row)
+                s.flush()
+            elif sha256 is not None and row.sha256 is not None and row.sha256 != sha256:
+                raise ChecksumMismatch(f"{kind} {name} {version} was registered with sha256 {row.sha256}, not {sha256}")
+            elif sha256 is not None and row.sha256 is None:
+                row.sha256 = sha256
+            return self._base(row)  # type: ignore[return-value]
+
+        return self._write(txn, retry_integrity=True)
+
+    def get_base_model(self, base_model_id: int) -> BaseModel:
+        def q(s: Session) -> BaseModel:
+            row = s.get(BaseModelRow, base_model_id)
+            if row is None:
+                raise UnknownBaseModel(base_model_id)
+            return self._base(row)  # type: ignore[return-value]
+
+        return self._read(q)
+
+    # -- versions ------------------------------------------------------------------------------
+    def register_version(self, robot_id: str, artifact: bytes | str | os.PathLike[str], *,
+                         metrics: dict[str, Any], config: dict[str, Any] | None = None,
+                         dataset_fingerprint: str | None = None, tasknet_id: int | None = None,
+                         r2snet_id: int | None = None, parent_version: int | None = None) -> AdapterVersion:
+        check_robot_id(robot_id)
+        metrics = _check_json("metrics", metrics)
+        config = _check_json("config", config if config is not None else {})
+        if dataset_fingerprint is not None and (not isinstance(dataset_fingerprint, str) or len(dataset_fingerprint) > 128):
+            raise InvalidInput("dataset fingerprint must be a string of at most 128 characters")
+        if parent_version is not None and (not isinstance(parent_version, int) or parent_version < 1):
+            raise InvalidInput(f"parent version must be a positive integer, got {parent_version!r}")
+        data = self._artifact_bytes(artifact)
+        check_safetensors(data)
+        # Blob first: if the transaction below fails, an unreferenced blob is left for gc,
+        # never a version row without its weights.
+        info = self.artifacts.put(data)
+
+        def txn(s: Session) -> AdapterVersion:
+            table = RobotRow.__table__
+            n = s.execute(update(table).where(table.c.id == robot_id)
+                          .values(last_version=table.c.last_version + 1)
+                          .returning(table.c.last_version)).scalar_one_or_none()
+            if n is None:
+                raise UnknownRobot(robot_id)
+            if parent_version is not None and s.execute(
+                    select(AdapterVersionRow.id).where(AdapterVersionRow.robot_id == robot_id,
+                                                       AdapterVersionRow.version == parent_version)).first() is None:
+                raise UnknownVersion(robot_id, parent_version)
+            tn = self._base_of_kind(s, tasknet_id, TASKNET)
+            r2 = self._base_of_kind(s, r2snet_id, R2SNET)
+            row = AdapterVersionRow(robot_id=robot_id, version=n, parent_version=parent_version, tasknet_id=tasknet_id,
+                                    r2snet_id=r2snet_id, dataset_fingerprint=dataset_fingerprint, config=config,
+                                    metrics=metrics, artifact_sha256=info.sha256, artifact_size=info.size,
+                                    artifact_uri=info.uri, created=self._now())
+            s.add(row)
+            s.flush()
+            return self._version(row, tn, r2)
+
+        return self._write(txn)
+
+    @staticmethod
+    def _artifact_bytes(artifact: bytes | str | os.PathLike[str]) -> bytes:
+        if isinstance(artifact, (bytes, bytearray, memoryview)):
+            data = bytes(artifact)
+        elif isinstance(artifact, (str, os.PathLike)):
+            path = Path(artifact)
+            if not path.is_file():
+                raise InvalidInput(f"artifact file {path} does not exist")
+            if path.stat().st_size > MAX_ARTIFACT_BYTES:
+                raise InvalidInput(f"artifact file {path} is larger than {MAX_ARTIFACT_BYTES} bytes")
+            data = path.read_bytes()
+        else:
+            raise InvalidInput(f"artifact must be bytes or a file path, got {type(artifact).__name__}")
+        if len(data) > MAX_ARTIFACT_BYTES:
+            raise InvalidInput(f"artifact is larger than {MAX_ARTIFACT_BYTES} bytes")
+        return data
+
+    @staticmethod
+    def _base_of_kind(s: Session, base_id: int | None, kind: str) -> BaseModelRow | None:
+        if base_id is None:
+            return None
+        row = s.get(BaseModelRow, base_id)
+        if row is None:
+            raise UnknownBaseModel(base_id)
+        if row.kind != kind:
+            raise InvalidInput(f"base model {base_id} is a {row.kind}, not a {kind}")
+        return row
+
+    def get_version(self, robot_id: str, version: int) -> AdapterVersion:
+        check_robot_id(robot_id)
+
+        def q(s: Session) -> AdapterVersion:
+            row = s.execute(self._versions_query().where(AdapterVersionRow.robot_id == robot_id,
+                                                         AdapterVersionRow.version == version)).first()
+            if row is None:
+                self._require_robot(s, robot_id)
+                raise UnknownVersion(robot_id, version)
+            names = s.execute(select(AliasRow.name).where(AliasRow.robot_id == robot_id,
+                                                          AliasRow.version == version)).scalars()
+            return self._version(*row, names)
+
+        return self._read(q)
+
+    def get_alias(self, robot_id: str, alias: str = CHAMPION) -> AdapterVersion:
+        check_robot_id(robot_id)
+        check_alias(alias)
+
+        def q(s: Session) -> AdapterVersion:
+            row = s.execute(self._versions_query()
+                            .join(AliasRow, and_(AliasRow.robot_id == AdapterVersionRow.robot_id,
+                                                 AliasRow.version == AdapterVersionRow.version))
+                            .where(AliasRow.robot_id == robot_id, AliasRow.name == alias)).first()
+            if row is None:
+                self._require_robot(s, robot_id)
+                raise UnknownAlias(robot_id, alias)
+            names = s.execute(select(AliasRow.name).where(AliasRow.robot_id == robot_id,
+                                                          AliasRow.version == row[0].version)).scalars()
+            return self._version(*row, names)
+
+        return self._read(q)
+
+    def resolve(self, ref: str) -> AdapterVersion:
+        r = parse_ref(ref)
+        return self.get_version(r.robot_id, r.version) if r.version is not None else self.get_alias(r.robot_id, r.alias)  # type: ignore[arg-type]
+
+    def list_versions(self, robot_id: str, page: int = 1, page_size: int = 50) -> Page[AdapterVersion]:
+        check_robot_id(robot_id)
+        check_page(page, page_size)
+
+        def q(s: Session) -> Page[AdapterVersion]:
+            self._require_robot(s, robot_id)
+            total = s.execute(select(func.count()).select_from(AdapterVersionRow)
+                              .where(AdapterVersionRow.robot_id == robot_id)).scalar_one()
+            rows = s.execute(self._versions_query().where(AdapterVersionRow.robot_id == robot_id)
+                             .order_by(AdapterVersionRow.version.desc())
+                             .offset((page - 1) * page_size).limit(page_size)).all()
+            names = self._aliases_of(s, robot_id)
+            return Page([self._version(*r, names.get(r[0].version, ())) for r in rows], page, page_size, total)
+
+        return self._read(q)
+
+    def read_artifact(self, version: AdapterVersion | str) -> bytes:
+        v = self.resolve(version) if isinstance(version, str) else version
+        return self.artifacts.get(v.artifact_sha256)
+
+    def diff(self, a: str, b: str) -> VersionDiff:
+        va, vb = self.resolve(a), self.resolve(b)
+        fa, fb = _flatten(va.metrics), _flatten(vb.metrics)
+        metrics = []
+        for name in sorted(set(fa) | set(fb)):
+            x, y = fa.get(name), fb.get(name)
+            numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (x, y))
+            metrics.append(MetricDelta(name, x, y, (y - x) if numeric else None))  # type: ignore[operator]
+        ca, cb = _flatten(va.config), _flatten(vb.config)
+        changes = {k: (ca.get(k), cb.get(k)) for k in sorted(set(ca) | set(cb)) if ca.get(k) != cb.get(k)}
+        same_base = (va.tasknet, va.r2snet) == (vb.tasknet, vb.r2snet)
+        return VersionDiff(va.ref, vb.ref, metrics, changes, va.artifact_sha256 == vb.artifact_sha256, same_base)
+
+    # -- aliases -------------------------------------------------------------------------------
+    def _append_history(self, s: Session, robot_id: str, alias: str, from_v: int | None, to_v: int | None,
+                        action: str, reason: str) -> AliasEvent:
+        e = AliasHistoryRow(robot_id=robot_id, alias=alias, from_version=from_v, to_version=to_v, action=action,
+                            reason=reason or "", created=self._now())
+        s.add(e)
+        s.flush()
+        return self._event(e)
+
+    def _move_alias(self, s: Session, robot_id: str, alias: str, version: int, action: str,
+                    reason: str) -> AliasEvent:
+        if s.execute(select(AdapterVersionRow.id).where(AdapterVersionRow.robot_id == robot_id,
+                                                        AdapterVersionRow.version == version)).first() is None:
+            raise UnknownVersion(robot_id, version)
+        cur = s.get(AliasRow, (robot_id, alias))
+        from_v = cur.version if cur is not None else None
+        if cur is None:
+            s.add(AliasRow(robot_id=robot_id, name=alias, version=version, updated=self._now()))
+        else:
+            cur.version, cur.updated = version, self._now()
+        return self._append_history(s, robot_id, alias, from_v, version, action, reason)
+
+    def set_alias(self, robot_id: str, alias: str, version: int, reason: str = "") -> AliasEvent:
+        check_robot_id(robot_id)
+        check_alias(alias)
+        if not isinstance(version, int) or version < 1:
+            raise InvalidInput(f"version must be a positive integer, got {version!r}")
+
+        def txn(s: Session) -> AliasEvent:
+            self._lock_robot(s, robot_id)
+            cur = s.get(AliasRow, (robot_id, alias))
+            if cur is not None and cur.version == version:
+                # Already there: promoting twice is a no-op, not a second history entry.
+                last = s.execute(select(AliasHistoryRow).where(AliasHistoryRow.robot_id == robot_id,
+                                                                AliasHistoryRow.alias == alias)
+                                 .order_by(AliasHistoryRow.id.desc()).limit(1)).scalar_one()
+                return self._event(last)
+            return self._move_alias(s, robot_id, alias, version, "set", reason)
+
+        return self._write(txn)
+
+    def delete_alias(self, robot_id: str, alias: str, reason: str = "") -> AliasEvent:
+        check_robot_id(robot_id)
+        check_alias(alias)
+
+        def txn(s: Session) -> AliasEvent:
+            self._lock_robot(s, robot_id)
+            cur = s.get(AliasRow, (robot_id, alias))
+            if cur is None:
+                raise UnknownAlias(robot_id, alias)
+            from_v = cur.version
+            s.delete(cur)
+            return self._append_history(s, robot_id, alias, from_v, None, "delete", reason)
+
+        return self._write(txn)
+
+    def list_aliases(self, robot_id: str) -> dict[str, int]:
+        check_robot_id(robot_id)
+
+        def q(s: Session) -> dict[str, int]:
+            self._require_robot(s, robot_id)
+            return dict(s.execute(select(AliasRow.name, AliasRow.version).where(AliasRow.robot_id == robot_id)
+                                  .order_by(AliasRow.name)).tuples().all())
+
+        return self._read(q)
+
+    def alias_history(self, robot_id: str, alias: str | None = None) -> list[AliasEvent]:
+        check_robot_id(robot_id)
+        if alias is not None:
+            check_alias(alias)
+
+        def q(s: Session) -> list[AliasEvent]:
+            self._require_robot(s, robot_id)
+            where = [AliasHistoryRow.robot_id == robot_id] + ([] if alias is None else [AliasHistoryRow.alias == alias])
+            rows = s.execute(select(AliasHistoryRow).where(*where).order_by(AliasHistoryRow.id)).scalars()
+            return [self._event(e) for e in rows]
+
+        return self._read(q)
+
+    @staticmethod
+    def _champion_stack(events: Iterable[AliasHistoryRow]) -> list[int]:
+        """The alias's live versions, oldest first: a set pushes, a rollback pops back to its
+        target, a delete clears. The last entry is the current version."""
+        stack: list[int] = []
+        for e in events:
+            if e.action == "set":
+                stack.append(e.to_version)  # type: ignore[arg-type]
+            elif e.action == "rollback":
+                if stack:
+                    stack.pop()
+                while stack and stack[-1] != e.to_version:
+                    stack.pop()
+                if not stack:
+                    stack.append(e.to_version)  # type: ignore[arg-type]
+            elif e.action == "delete":
+                stack.clear()
+        return stack
+
+    @staticmethod
+    def _rollback_target(stack: list[int], existing: set[int]) -> int | None:
+        current = stack[-1] if stack else None
+        for v in reversed(stack[:-1]):
+            if v != current and v in existing:
+                return v
+        return None
+
+    def rollback(self, robot_id: str, alias: str = CHAMPION, reason: str = "") -> AliasEvent:
+        check_robot_id(robot_id)
+        check_alias(alias)
+
+        def txn(s: Session) -> AliasEvent:
+            self._lock_robot(s, robot_id)
+            if s.get(AliasRow, (robot_id, alias)) is None:
+                raise UnknownAlias(robot_id, alias)
+            events = s.execute(select(AliasHistoryRow).where(AliasHistoryRow.robot_id == robot_id,
+                                                             AliasHistoryRow.alias == alias)
+                               .order_by(AliasHistoryRow.id)).scalars().all()
+            existing = set(s.execute(select(AdapterVersionRow.version)
+                                     .where(AdapterVersionRow.robot_id == robot_id)).scalars())
+            target = self._rollback_target(self._champion_stack(events), existing)
+            if target is None:
+                raise NothingToRollback(robot_id, alias)
+            return self._move_alias(s, robot_id, alias, target, "rollback", reason or "rollback")
+
+        return self._write(txn)
+
+    # -- retention -----------------------------------------------------------------------------
+    def gc(self, keep_last: int = 5, dry_run: bool = False, artifact_grace_s: float = ARTIFACT_GRACE_S) -> GcReport:
+        if not isinstance(keep_last, int) or keep_last < 1:
+            raise InvalidInput(f"keep_last must be an integer >= 1, got {keep_last!r}")
+
+        def txn(s: Session) -> tuple[list[tuple[str, int]], int]:
+            rank = func.row_number().over(partition_by=AdapterVersionRow.robot_id,
+                                          order_by=AdapterVersionRow.version.desc()).label("rank")
+            ranked = select(AdapterVersionRow.id, AdapterVersionRow.robot_id, AdapterVersionRow.version,
+                            rank).subquery()
+            old = s.execute(select(ranked.c.id, ranked.c.robot_id, ranked.c.version)
+                            .where(ranked.c.rank > keep_last)).all()
+            if not old:
+                return [], 0
+            robots = sorted({r for _, r, _ in old})
+            protected: set[tuple[str, int]] = set(s.execute(select(AliasRow.robot_id, AliasRow.version)).tuples())
+            # A rollback must still find its target: keep each alias's previous live version.
+            existing: dict[str, set[int]] = {}
+            by_alias: dict[tuple[str, str], list[AliasHistoryRow]] = {}
+            for k in range(0, len(robots), 500):
+                chunk = robots[k:k + 500]
+                for r, v in s.execute(select(AdapterVersionRow.robot_id, AdapterVersionRow.version)
+                                      .where(AdapterVersionRow.robot_id.in_(chunk))):
+                    existing.setdefault(r, set()).add(v)
+                for e in s.execute(select(AliasHistoryRow).where(AliasHistoryRow.robot_id.in_(chunk))
+                                   .order_by(AliasHistoryRow.id)).scalars():
+                    by_alias.setdefault((e.robot_id, e.alias), []).append(e)
+            for (r, _), events in by_alias.items():
+                t = self._rollback_target(self._champion_stack(events), existing.get(r, set()))
+                if t is not None:
+                    protected.add((r, t))
+            doomed = [(i, r, v) for i, r, v in old if (r, v) not in protected]
+            kept = len(old) - len(doomed)
+            if doomed and not dry_run:
+                ids = [i for i, _, _ in doomed]
+                for k in range(0, len(ids), 500):
+                    # The NOT EXISTS repeats the alias guard inside the statement itself.
+                    s.execute(delete(AdapterVersionRow).where(
+                        AdapterVersionRow.id.in_(ids[k:k + 500]),
+                        ~select(AliasRow.name).where(AliasRow.robot_id == AdapterVersionRow.robot_id,
+                                                     AliasRow.version == AdapterVersionRow.version).exists()),
+                        execution_options={"synchronize_session": False})
+            return sorted((r, v) for _, r, v in doomed), kept
+
+        doomed, kept = (self._read if dry_run else self._write)(txn)
+        report = GcReport(keep_last, dry_run, [f"{r}/{v}" for r, v in doomed], kept)
+        if dry_run:
+            return report
+        referenced = self._read(lambda s: set(s.execute(select(AdapterVersionRow.artifact_sha256).distinct()).scalars()))
+        freed, n = 0, 0
+        for digest, _size, age in self.artifacts.iter_blobs():
+            if digest not in referenced and age >= artifact_grace_s:
+                freed += self.artifacts.delete(digest)
+                n += 1
+        return GcReport(keep_last, dry_run, report.deleted_versions, kept, n, freed)
+
+    # -- jobs ----------------------------------------------------------------------------------
+    def enqueue_job(self, robot_id: str, payload: dict[str, Any], max_attempts: int = 3) -> Job:
+        check_robot_id(robot_id)
+        payload = _check_json("payload", payload)
+        if not isinstance(max_attempts, int) or max_attempts < 1:
+            raise InvalidInput(f"max_attempts must be an integer >= 1, got {max_attempts!r}")
+
+        def txn(s: Session) -> Job:
+            self._require_robot(s, robot_id)
+            now = self._now()
+            j = JobRow(robot_id=robot_id, state=QUEUED, payload=payload, attempts=0, max_attempts=max_attempts,
+                       progress=0.0, created=now, updated=now)
+            s.add(j)
+            s.flush()
+            return self._job(j)
+
+        return self._write(txn)
+
+    def claim_job(self, worker_id: str, lease_seconds: float = 60.0) -> Job | None:
+        if not worker_id or not isinstance(worker_id, str) or len(worker_id) > 128:
+            raise InvalidInput("worker id must be a non-empty string of at most 128 characters")
+        if not lease_seconds > 0:
+            raise InvalidInput(f"lease must be positive, got {lease_seconds!r}")
+        t = JobRow.__table__
+
+        def txn(s: Session) -> Job | None:
+            now = self._now()
+            expired = and_(t.c.state == RUNNING, t.c.lease_expiry < now)
+            # Dead workers used up every attempt: fail the job instead of retrying forever.
+            s.execute(update(t).where(expired, t.c.attempts >= t.c.max_attempts).values(
+                state=FAILED, finished=now, updated=now, lease_expiry=None,
+                error=func.coalesce(t.c.error, "") + "lease expired on the last attempt (worker " +
+                func.coalesce(t.c.worker_id, "?") + " stopped sending heartbeats)"))
+            claimable = or_(t.c.state == QUEUED, and_(expired, t.c.attempts < t.c.max_attempts))
+            pick = select(t.c.id).where(claimable).order_by(t.c.id).limit(1)
+            job_id = s.execute(pick.with_for_update(skip_locked=True) if self._pg else pick).scalar()
+            if job_id is None:
+                return None
+            res = s.execute(update(t).where(t.c.id == job_id, claimable).values(
+                state=RUNNING, worker_id=worker_id, attempts=t.c.attempts + 1, updated=now,
+                lease_expiry=now + timedelta(seconds=lease_seconds)))
+            if res.rowcount != 1:
+                raise _Retry()  # another worker took it between our SELECT and UPDATE
+            return self._job(s.get(JobRow, job_id, populate_existing=True))  # type: ignore[arg-type]
+
+        return self._write(txn)
+
+    def _owned_job(self, s: Session, job_id: int, worker_id: str) -> JobRow:
+        j = s.get(JobRow, job_id, with_for_update=self._pg)
+        if j is None:
+            raise UnknownJob(job_id)
+        if j.state == CANCELLED:
+            raise JobCancelled(f"job {job_id} was cancelled")
+        if j.state != RUNNING or j.worker_id != worker_id:
+            raise LeaseLost(f"job {job_id} is {j.state} and held by {j.worker_id or 'nobody'}, not {worker_id}")
+        return j
+
+    def heartbeat(self, job_id: int, worker_id: str, progress: float | None = None,
+                  message: str | None = None, lease_seconds: float = 60.0) -> Job:
+        if progress is not None and not (isinstance(progress, (int, float)) and math.isfinite(progress)
+                                         and 0.0 <= progress <= 1.0):
+            raise InvalidInput(f"progress must be a number in [0, 1], got {progress!r}")
+
+        def txn(s: Session) -> Job:
+            j = self._owned_job(s, job_id, worker_id)
+            now = self._now()
+            j.lease_expiry, j.updated = now + timedelta(seconds=lease_seconds), now
+            if progress is not None:
+                j.progress = float(progress)
+            if message is not None:
+                j.message = message
+            return self._job(j)
+
+        return self._write(txn)
+
+    def complete_job(self, job_id: int, worker_id: str, result: dict[str, Any]) -> Job:
+        result = _check_json("result", result)
+
+        def txn(s: Session) -> Job:
+            j = self._owned_job(s, job_id, worker_id)
+            now = self._now()
+            j.state, j.result, j.progress, j.lease_expiry, j.updated, j.finished = SUCCEEDED, result, 1.0, None, now, now
+            return self._job(j)
+
+        return self._write(txn)
+
+    def fail_job(self, job_id: int, worker_id: str, error: str, retry: bool = False) -> Job:
+        """``retry=True`` re-queues the job while attempts remain (transient failures);
+        the default is a final failure (a deterministic error would fail again)."""
+
+        def txn(s: Session) -> Job:
+            j = self._owned_job(s, job_id, worker_id)
+            now = self._now()
+            j.error, j.updated, j.lease_expiry = str(error), now, None
+            if retry and j.attempts < j.max_attempts:
+                j.state, j.worker_id = QUEUED, None
+            else:
+                j.state, j.finished = FAILED, now
+            return self._job(j)
+
+        return self._write(txn)
+
+    def cancel_job(self, job_id: int, reason: str = "") -> Job:
+        def txn(s: Session) -> Job:
+            j = s.get(JobRow, job_id, with_for_update=self._pg)
+            if j is None:
+                raise UnknownJob(job_id)
+            if j.state in (SUCCEEDED, FAILED):
+                raise JobStateError(f"job {job_id} already {j.state}; it cannot be cancelled")
+            if j.state != CANCELLED:
+                now = self._now()
+                j.state, j.lease_expiry, j.updated, j.finished = CANCELLED, None, now, now
+                j.message = reason or "cancelled"
+            return self._job(j)
+
+        return self._write(txn)
+
+    def get_job(self, job_id: int) -> Job:
+        def q(s: Session) -> Job:
+            j = s.get(JobRow, job_id)
+            if j is None:
+                raise UnknownJob(job_id)
+            return self._job(j)
+
+        return self._read(q)
+
+    def list_jobs(self, robot_id: str | None = None, state: str | None = None,
+                  page: int = 1, page_size: int = 50) -> Page[Job]:
+        check_page(page, page_size)
+        if state is not None and state not in JOB_STATES:
+            raise InvalidInput(f"job state must be one of {', '.join(JOB_STATES)}, got {state!r}")
+
+        def q(s: Session) -> Page[Job]:
+            where = []
+            if robot_id is not None:
+                check_robot_id(robot_id)
+                self._require_robot(s, robot_id)
+                where.append(JobRow.robot_id == robot_id)
+            if state is not None:
+                where.append(JobRow.state == state)
+            total = s.execute(select(func.count()).select_from(JobRow).where(*where)).scalar_one()
+            rows = s.execute(select(JobRow).where(*where).order_by(JobRow.id.desc())
+                             .offset((page - 1) * page_size).limit(page_size)).scalars()
+            return Page([self._job(j) for j in rows], page, page_size, total)
+
+        return self._read(q)
+
+    # -- maintenance ---------------------------------------------------------------------------
+    def database_size_bytes(self) -> int:
+        return db.database_size_bytes(self.engine)
+
+
+def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def default_url() -> str:
+    return os.environ.get("FLEET_REGISTRY_URL") or db.DEFAULT_URL
+
+
+def default_artifact_root(url: str) -> Path:
+    env = os.environ.get("FLEET_ARTIFACT_ROOT")
+    if env:
+        return Path(env)
+    path = db.sqlite_path(url)
+    return path.parent / "artifacts" if path is not None else Path(".fleet/artifacts")
+
+
+def open_store(url: str | None = None, artifact_root: str | os.PathLike[str] | None = None, *,
+               artifact_store: ArtifactStore | None = None, **kwargs: Any) -> SqlAlchemyAdapterStore:
+    """Open (creating or upgrading the schema to the newest migration) the registry at ``url``
+    (default: $FLEET_REGISTRY_URL, else sqlite:///.fleet/registry.db) with artifacts under
+    ``artifact_root`` (default: $FLEET_ARTIFACT_ROOT, else ``artifacts/`` beside a SQLite file,
+    else .fleet/artifacts)."""
+    url = db.normalize_url(url or default_url())
+    if artifact_store is None:
+        artifact_store = LocalArtifactStore(artifact_root if artifact_root is not None else default_artifact_root(url))
+    return SqlAlchemyAdapterStore(url, artifact_store, **kwargs)

@@ -1,0 +1,97 @@
+"""Zenoh overhead of one TaskNet proposals query through the router, against in-process
+inference of the same frame (target: <= 1 ms median).
+
+Processes: a router (`fleet router`), a responder (`python -m cloud_tasknet`, 1 worker, no
+batching) and this process, which holds the same model and, for each repetition, times
+  (a) in-process: decode the JPEG + model.propose_topk([frame], k)      (what a robot with a
+      local TaskNet would pay)
+  (b) remote: TaskNetClient.propose(jpeg bytes, k) through the router    (round trip)
+one right after the other, so both see the same machine load. Figures:
+  overhead       = (b) - (a), paired per repetition, median and p99
+  transport only = (b) - the responder's own model time (reply.inference_ms), median and p99
+                   (independent of noise between the two processes)
+
+    .venv/bin/python benchmarks/bench_zenoh_overhead.py [--reps 300] [--k 100]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import _zenoh_procs as procs  # noqa: E402
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--reps", type=int, default=300)
+    ap.add_argument("--warmup", type=int, default=20)
+    ap.add_argument("--k", type=int, default=100)
+    ap.add_argument("--torch-threads", type=int, default=1, help="torch threads in both processes (they alternate, never overlap)")
+    args = ap.parse_args()
+
+    import cv2
+    import numpy as np
+    import torch
+
+    from cloud_tasknet.client import TaskNetClient, open_session
+    from cloud_tasknet.responder import load_model
+    from perception_common.zenoh_config import free_loopback_port
+
+    torch.set_num_threads(args.torch_threads)
+    weights, described = procs.weights_spec()
+    frame = procs.bench_frame(0)
+    data = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
+    model = load_model(weights)
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    router = procs.start_router(endpoint)
+    responder = None
+    session = None
+    try:
+        responder = procs.start_responder(endpoint, "bench", weights, "--workers", "1", "--max-batch", "1", "--torch-threads", str(args.torch_threads))
+        session = open_session(endpoint)
+        client = TaskNetClient(session, timeout_s=10)
+        client.wait_for_responders(1, 10)
+        local_ms, remote_ms, model_ms = [], [], []
+        for i in range(args.warmup + args.reps):
+            t0 = time.perf_counter()
+            img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+            local = model.propose_topk([img], args.k)[0]
+            t1 = time.perf_counter()
+            remote, meta = client.propose(data, args.k)
+            t2 = time.perf_counter()
+            if i >= args.warmup:
+                local_ms.append((t1 - t0) * 1000)
+                remote_ms.append((t2 - t1) * 1000)
+                model_ms.append(meta.inference_ms)
+        same = bool(np.allclose(local, remote, atol=1e-4))
+        client.close()
+    finally:
+        if session is not None:
+            session.close()
+        if responder is not None:
+            procs.stop(responder)
+        procs.stop(router)
+
+    local_a, remote_a, model_a = (np.asarray(v) for v in (local_ms, remote_ms, model_ms))
+    overhead = remote_a - local_a
+    transport = remote_a - model_a
+    p = procs.percentile
+    print(f"model: {described}; frame {frame.shape[1]}x{frame.shape[0]} JPEG {len(data)} bytes; k={args.k}; "
+          f"{args.reps} reps; torch threads {args.torch_threads}; CPU")
+    print(f"in-process decode+propose    median {p(local_ms, 50):7.2f} ms   p99 {p(local_ms, 99):7.2f} ms")
+    print(f"zenoh query round trip       median {p(remote_ms, 50):7.2f} ms   p99 {p(remote_ms, 99):7.2f} ms")
+    print(f"responder's model time       median {p(model_ms, 50):7.2f} ms   p99 {p(model_ms, 99):7.2f} ms")
+    print(f"overhead (rtt - in-process)  median {p(list(overhead), 50):7.2f} ms   p99 {p(list(overhead), 99):7.2f} ms   (paired)")
+    print(f"transport (rtt - model time) median {p(list(transport), 50):7.2f} ms   p99 {p(list(transport), 99):7.2f} ms")
+    print(f"remote proposals equal in-process ones: {same}")
+    print(f"target <= 1 ms median overhead: {'met' if np.median(overhead) <= 1.0 else 'NOT met'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

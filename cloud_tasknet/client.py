@@ -1,0 +1,287 @@
+"""The TaskNet client robots and the fleet use: find responders, ask one for proposals, retry
+another when one times out or is busy.
+
+    with connect("tcp/127.0.0.1:7447") as tasknet:          # opens and owns a session
+        proposals, meta = tasknet.propose(frame_bgr, k=100)  # float32 [n, 7], ProposalsMeta
+
+or, on a session the caller already has: ``TaskNetClient(session, timeout_s=2.0)``.
+
+Discovery: responders announce themselves with a liveliness token on
+``fleet/presence/tasknet/<id>``; a liveliness subscriber with ``history=True`` sees those that
+exist already and those that come and go (a killed process disappears within milliseconds).
+Each responder has its own key (zenoh-notes pitfall 10), so the client spreads requests
+round-robin and, when one does not answer in time or answers ``busy``/``internal``, puts it on
+a short cool-down and tries the next. Input errors (``bad_image``, ``bad_k``, ``too_large``...)
+are not retried: another responder would answer the same.
+
+Free of torch on purpose (robots may not carry it); cv2 only to encode ndarray frames.
+"""
+from __future__ import annotations
+
+import contextlib
+import itertools
+import threading
+import time
+import uuid
+from dataclasses import dataclass
+from typing import Any, Iterator
+
+import numpy as np
+
+from perception_common import keys, wire
+
+RETRYABLE = frozenset({"busy", "internal", "timeout", "no_reply", "bad_reply"})
+
+
+class TaskNetError(RuntimeError):
+    """A proposals request that failed. ``code``: the responder's ErrorReply code, or
+    ``timeout`` / ``no_reply`` / ``bad_reply`` / ``no_responder`` on the client side."""
+
+    def __init__(self, code: str, message: str, responder_id: str | None = None) -> None:
+        super().__init__(f"[{code}] {message}")
+        self.code = code
+        self.message = message
+        self.responder_id = responder_id
+
+
+class NoResponderError(TaskNetError):
+    """No TaskNet responder is announced on the network."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__("no_responder", message)
+
+
+@dataclass
+class ProposalsMeta:
+    responder_id: str
+    model_id: str
+    model_version: str
+    image_width: int
+    image_height: int
+    inference_ms: float  # the responder's model call (shared by batch_size requests)
+    round_trip_ms: float  # the client's whole query, encode excluded
+    request_id: str
+    batch_size: int
+    attempts: int  # 1 = the first responder asked answered
+
+
+class TaskNetClient:
+    """Thread-safe: several threads may call ``propose`` on one client."""
+
+    def __init__(
+        self,
+        session: Any,
+        timeout_s: float = 5.0,
+        client_id: str | None = None,
+        discovery_wait_s: float = 2.0,
+        cooldown_s: float = 2.0,
+        jpeg_quality: int = 95,
+        max_attempts: int | None = None,
+        image_format: str = "jpeg",
+    ) -> None:
+        import zenoh
+
+        if image_format not in ("jpeg", "png"):
+            raise ValueError(f"image_format must be 'jpeg' or 'png' (lossless), got {image_format!r}")
+        self.image_format = image_format
+        if client_id is not None:
+            keys.check_id(client_id, "client id")
+        self.session = session
+        self.timeout_s = float(timeout_s)
+        self.client_id = client_id
+        self.discovery_wait_s = float(discovery_wait_s)
+        self.cooldown_s = float(cooldown_s)
+        self.jpeg_quality = int(jpeg_quality)
+        self.max_attempts = max_attempts
+        self._lock = threading.Condition()
+        self._live: set[str] = set()
+        self._queriers: dict[str, Any] = {}
+        self._cooldown_until: dict[str, float] = {}
+        self._rr = itertools.count()
+        self._closed = False
+        self._sub = session.liveliness().declare_subscriber(
+            keys.TASKNET_PRESENCE_PATTERN, zenoh.handlers.Callback(self._on_presence), history=True
+        )
+
+    # -- discovery -------------------------------------------------------------------------
+    def _on_presence(self, sample: Any) -> None:
+        import zenoh
+
+        rid = keys.responder_from_presence(str(sample.key_expr))
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._live.add(rid)
+                self._cooldown_until.pop(rid, None)
+            else:
+                self._live.discard(rid)
+            self._lock.notify_all()
+
+    def responders(self) -> list[str]:
+        """Ids of the responders announced right now, sorted."""
+        with self._lock:
+            return sorted(self._live)
+
+    def wait_for_responders(self, n: int = 1, timeout_s: float | None = None) -> list[str]:
+        """Block until at least ``n`` responders are announced; NoResponderError after the timeout."""
+        timeout_s = self.discovery_wait_s if timeout_s is None else timeout_s
+        with self._lock:
+            if not self._lock.wait_for(lambda: len(self._live) >= n, timeout=timeout_s):
+                raise NoResponderError(f"{len(self._live)} TaskNet responder(s) announced after {timeout_s:.1f} s, wanted {n}")
+            return sorted(self._live)
+
+    def _candidates(self) -> list[str]:
+        """Live responders, round-robin, those cooling down last."""
+        with self._lock:
+            if not self._live and self.discovery_wait_s > 0:
+                self._lock.wait_for(lambda: bool(self._live), timeout=self.discovery_wait_s)
+            live = sorted(self._live)
+            if not live:
+                raise NoResponderError(f"no TaskNet responder announced on {keys.TASKNET_PRESENCE_PATTERN}")
+            start = next(self._rr) % len(live)
+            order = live[start:] + live[:start]
+            now = time.monotonic()
+            return [r for r in order if self._cooldown_until.get(r, 0) <= now] + [r for r in order if self._cooldown_until.get(r, 0) > now]
+
+    def _querier(self, rid: str) -> Any:
+        with self._lock:
+            q = self._queriers.get(rid)
+            if q is None:
+                q = self.session.declare_querier(keys.tasknet_proposals(rid), timeout=self.timeout_s)
+                self._queriers[rid] = q
+            return q
+
+    def _cool(self, rid: str) -> None:
+        with self._lock:
+            self._cooldown_until[rid] = time.monotonic() + self.cooldown_s
+
+    # -- requests --------------------------------------------------------------------------
+    def encode_image(self, image: np.ndarray | bytes | bytearray) -> bytes:
+        """BGR uint8 [H, W, 3] (or [H, W] gray) -> JPEG (or PNG, lossless, with
+        image_format="png") bytes; bytes pass through unchanged."""
+        if isinstance(image, (bytes, bytearray, memoryview)):
+            return bytes(image)
+        import cv2
+
+        arr = np.asarray(image)
+        if arr.dtype != np.uint8 or arr.ndim not in (2, 3) or (arr.ndim == 3 and arr.shape[2] != 3) or arr.size == 0:
+            raise ValueError(f"image must be BGR uint8 [H, W, 3], got {arr.dtype} {arr.shape}")
+        if self.image_format == "png":
+            ok, buf = cv2.imencode(".png", arr, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        else:
+            ok, buf = cv2.imencode(".jpg", arr, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+        if not ok:
+            raise ValueError(f"could not {self.image_format}-encode the image")
+        return buf.tobytes()
+
+    def propose(self, image: np.ndarray | bytes, k: int, timeout_s: float | None = None) -> tuple[np.ndarray, ProposalsMeta]:
+        """The k most confident proposals of one image from some live responder.
+
+        image: BGR uint8 [H, W, 3] or encoded JPEG/PNG bytes. Returns (float32 [n, 7] with
+        n = min(k, the model's proposals), ProposalsMeta). Raises NoResponderError if none is
+        announced, TaskNetError (``.code``) if the request is refused or every responder tried
+        failed."""
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+            raise ValueError(f"k must be a positive int, got {k!r}")
+        request_id = uuid.uuid4().hex[:16]
+        frame = wire.encode(wire.ProposalsRequest(image=self.encode_image(image), k=int(k), request_id=request_id, client_id=self.client_id))
+        candidates = self._candidates()
+        if self.max_attempts is not None:
+            candidates = candidates[: max(1, self.max_attempts)]
+        failures: list[str] = []
+        last_code = "no_reply"
+        for attempt, rid in enumerate(candidates, start=1):
+            t0 = time.perf_counter()
+            try:
+                result = self._ask(rid, frame, timeout_s)
+            except TaskNetError as e:
+                if e.code not in RETRYABLE:
+                    raise
+                failures.append(f"{rid}: {e}")
+                last_code = e.code
+                self._cool(rid)
+                continue
+            rtt = (time.perf_counter() - t0) * 1000.0
+            if result.request_id != request_id:
+                failures.append(f"{rid}: reply for request {result.request_id}, expected {request_id}")
+                last_code = "bad_reply"
+                continue
+            meta = ProposalsMeta(
+                responder_id=result.responder_id,
+                model_id=result.model_id,
+                model_version=result.model_version,
+                image_width=result.image_width,
+                image_height=result.image_height,
+                inference_ms=result.inference_ms,
+                round_trip_ms=rtt,
+                request_id=request_id,
+                batch_size=result.batch_size,
+                attempts=attempt,
+            )
+            return result.proposals, meta
+        raise TaskNetError(last_code, f"no responder answered ({len(candidates)} tried): " + "; ".join(failures))
+
+    def _ask(self, rid: str, frame: bytes, timeout_s: float | None) -> wire.ProposalsReply:
+        """One query to one responder -> its ProposalsReply, or TaskNetError."""
+        if timeout_s is None:
+            replies = self._querier(rid).get(payload=frame)
+        else:
+            replies = self.session.get(keys.tasknet_proposals(rid), payload=frame, timeout=float(timeout_s))
+        reply = next(iter(replies), None)
+        if reply is None:  # no queryable on the key (it just left): zero replies, no error
+            raise TaskNetError("no_reply", "no queryable answered", rid)
+        if reply.ok is not None:
+            try:
+                return wire.decode(reply.ok.payload.to_bytes(), expect=wire.ProposalsReply)
+            except wire.WireError as e:
+                raise TaskNetError("bad_reply", f"undecodable reply: {e}", rid) from None
+        payload = reply.err.payload.to_bytes()
+        try:
+            err = wire.decode(payload, expect=wire.ErrorReply)
+        except wire.WireError:
+            # Not ours: Zenoh's own error, i.e. the query timed out.
+            text = payload[:200].decode("utf-8", "replace")
+            code = "timeout" if "timeout" in text.lower() else "no_reply"
+            raise TaskNetError(code, f"{text} after {timeout_s or self.timeout_s:.1f} s", rid) from None
+        raise TaskNetError(err.code, err.message, rid)
+
+    # -- lifecycle -------------------------------------------------------------------------
+    def close(self) -> None:
+        """Undeclare the subscriber and queriers (the session stays the caller's)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            queriers = list(self._queriers.values())
+            self._queriers.clear()
+        for entity in [self._sub, *queriers]:
+            try:
+                entity.undeclare()
+            except Exception:
+                pass
+
+    def __enter__(self) -> "TaskNetClient":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def open_session(router_endpoint: str | None = None, connect_timeout_ms: int = 10_000) -> Any:
+    """A Zenoh client session to the fleet's router (loopback config from zenoh_config).
+    The caller must close it."""
+    import zenoh
+
+    from perception_common.zenoh_config import client_config
+
+    return zenoh.open(client_config(router_endpoint, connect_timeout_ms))
+
+
+@contextlib.contextmanager
+def connect(router_endpoint: str | None = None, connect_timeout_ms: int = 10_000, **client_kwargs: Any) -> Iterator[TaskNetClient]:
+    """A TaskNetClient on its own session, both closed on exit."""
+    session = open_session(router_endpoint, connect_timeout_ms)
+    try:
+        with TaskNetClient(session, **client_kwargs) as client:
+            yield client
+    finally:
+        session.close()

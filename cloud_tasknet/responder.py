@@ -1,0 +1,447 @@
+"""The TaskNet responder: a Zenoh queryable that answers ProposalsRequest frames with the
+model's k most confident raw proposals (`fleet tasknet serve`, `python -m cloud_tasknet`).
+
+Data flow::
+
+    zenoh callback thread      bounded queue         `workers` dispatcher threads
+    query -> read payload ---> (query, bytes, t) ---> drain up to max_batch within batch_window_ms
+             full? reply busy                         decode + validate each (errors answered now)
+                                                      one batched model.propose_topk(images, k_max)
+                                                      reply each query with its own top-k
+
+Why this shape (../shared/reference/zenoh-notes.md):
+- Callbacks of one queryable run one at a time (pitfall 2), so the callback only enqueues;
+  computing happens in a pool of dispatcher threads (torch releases the GIL).
+- A full queue must not stall the connection (pitfall 4): overload is answered at once with an
+  ErrorReply ``busy`` so the client can retry another responder.
+- One key per responder plus a liveliness token (pitfall 10): clients choose and retry. The
+  token is declared only once the queryable and the workers are ready (pitfall 7).
+- Micro-batching: concurrent queries that arrive within a few ms share one model call, which
+  raises aggregate throughput (benchmarks/bench_responder_throughput.py).
+
+Errors always travel as a wire ``ErrorReply`` in ``query.reply_err``; a successful answer is a
+``ProposalsReply`` in ``query.reply``. Nothing a client sends can stop the responder.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from perception_common import keys, wire
+
+log = logging.getLogger("cloud_tasknet.responder")
+
+
+@dataclass
+class ResponderConfig:
+    """Settings of one responder (file: JSON/TOML via perception_common.config.load_config)."""
+
+    responder_id: str = "tasknet-0"
+    router: str | None = None  # Zenoh router endpoint; None = $FLEET_ROUTER or tcp/127.0.0.1:7447
+    weights: str = "weights/tasknet_general.safetensors"
+    workers: int = 2  # dispatcher threads, each running its own batched model calls
+    max_batch: int = 8  # most requests in one model call (1 = no micro-batching)
+    batch_window_ms: float = 2.0  # how long a dispatcher waits to fill a batch after the first request
+    max_k: int = 1000  # k above this gets bad_k
+    max_image_bytes: int = 8 * 1024 * 1024  # encoded image bytes above this get too_large
+    max_image_pixels: int = 4096 * 4096  # decoded images above this get bad_image (decompression bombs)
+    queue_size: int = 64  # waiting requests above this get busy
+    max_queue_wait_ms: float = 10_000.0  # a request queued longer gets busy (its client has given up)
+    torch_threads: int | None = None  # torch.set_num_threads; None leaves torch's default
+    connect_timeout_ms: int = 10_000  # how long to wait for the router at start
+
+    def validate(self) -> None:
+        keys.check_id(self.responder_id, "responder id")
+        for name in ("workers", "max_batch", "max_k", "max_image_bytes", "max_image_pixels", "queue_size"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"ResponderConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.batch_window_ms < 0:
+            raise ValueError(f"ResponderConfig.batch_window_ms must be >= 0, got {self.batch_window_ms}")
+
+
+class ProposalModelLike(Protocol):
+    model_id: str
+    model_version: str
+
+    def propose(self, images: list[np.ndarray]) -> list[np.ndarray]: ...
+
+
+class _BadInput(Exception):
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+@dataclass
+class _Job:
+    query: Any
+    payload: bytes
+    received: float
+    request: wire.ProposalsRequest | None = None
+    image: np.ndarray | None = None
+
+
+_STOP = object()
+
+
+class ResponderStats:
+    """Counters of one responder (read them for health and benchmarks)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.served = 0
+        self.errors: dict[str, int] = {}
+        self.batches = 0
+        self.batched_requests = 0
+
+    def count_error(self, code: str) -> None:
+        with self._lock:
+            self.errors[code] = self.errors.get(code, 0) + 1
+
+    def count_batch(self, size: int) -> None:
+        with self._lock:
+            self.batches += 1
+            self.batched_requests += size
+            self.served += size
+
+    @property
+    def mean_batch(self) -> float:
+        return self.batched_requests / self.batches if self.batches else 0.0
+
+    def as_dict(self) -> dict:
+        with self._lock:
+            return {"served": self.served, "errors": dict(self.errors), "batches": self.batches, "mean_batch": self.mean_batch}
+
+
+class Responder:
+    """Serves one model on ``keys.tasknet_proposals(config.responder_id)`` over an open session.
+
+    ``start()`` declares the queryable, starts the dispatchers, then the liveliness token;
+    ``stop()`` withdraws the token, stops accepting, answers what is still queued with
+    ``busy`` and joins the threads. The session stays the caller's to close."""
+
+    def __init__(self, session: Any, model: ProposalModelLike, config: ResponderConfig) -> None:
+        config.validate()
+        self.session = session
+        self.model = model
+        self.config = config
+        self.key = keys.tasknet_proposals(config.responder_id)
+        self.stats = ResponderStats()
+        self._queue: queue.Queue = queue.Queue(maxsize=config.queue_size)
+        self._threads: list[threading.Thread] = []
+        self._queryable = None
+        self._token = None
+        self._accepting = False
+
+    # -- lifecycle -------------------------------------------------------------------------
+    def start(self) -> "Responder":
+        import zenoh
+
+        self._accepting = True
+        for i in range(self.config.workers):
+            t = threading.Thread(target=self._dispatch_loop, name=f"tasknet-dispatch-{i}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        self._queryable = self.session.declare_queryable(self.key, zenoh.handlers.Callback(self._on_query), complete=True)
+        self._token = self.session.liveliness().declare_token(keys.tasknet_presence(self.config.responder_id))
+        log.info("responder %s ready on %s (%d workers, batch <= %d)", self.config.responder_id, self.key, self.config.workers, self.config.max_batch)
+        return self
+
+    def stop(self) -> None:
+        self._accepting = False
+        for entity in (self._token, self._queryable):
+            if entity is not None:
+                try:
+                    entity.undeclare()
+                except Exception as e:  # the session may already be closed
+                    log.debug("undeclare failed: %s", e)
+        self._token = self._queryable = None
+        for _ in self._threads:
+            self._queue.put(_STOP)
+        for t in self._threads:
+            t.join(timeout=30)
+        self._threads.clear()
+        # Anything still queued (a racing callback) gets a clear answer, not a timeout.
+        while True:
+            try:
+                job = self._queue.get_nowait()
+            except queue.Empty:
+                break
+            if job is not _STOP:
+                self._reply_error(job, "busy", "responder shutting down; try another responder")
+
+    def __enter__(self) -> "Responder":
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop()
+
+    # -- zenoh side ------------------------------------------------------------------------
+    def _on_query(self, query: Any) -> None:
+        """Runs on Zenoh's callback thread: enqueue only, never compute (pitfall 2)."""
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            job = _Job(query, payload, time.perf_counter())
+            if not self._accepting:
+                self._reply_error(job, "busy", "responder shutting down; try another responder")
+                return
+            try:
+                self._queue.put_nowait(job)
+            except queue.Full:
+                self._reply_error(job, "busy", f"responder {self.config.responder_id} queue full ({self.config.queue_size} waiting)")
+        except Exception:  # never let one query break the callback thread
+            log.exception("query intake failed")
+
+    def _reply_error(self, job: _Job, code: str, message: str) -> None:
+        self.stats.count_error(code)
+        request_id = job.request.request_id if job.request is not None else None
+        try:
+            job.query.reply_err(wire.encode(wire.ErrorReply(code=code, message=message[:4000], request_id=request_id)))
+        except Exception as e:
+            log.warning("could not send error reply: %s", e)
+        finally:
+            _drop(job.query)
+
+    # -- dispatchers -----------------------------------------------------------------------
+    def _dispatch_loop(self) -> None:
+        while True:
+            first = self._queue.get()
+            if first is _STOP:
+                return
+            batch = [first]
+            stop_after = self._fill_batch(batch)
+            try:
+                self._serve_batch(batch)
+            except Exception as e:  # a bug or model failure: answer, keep serving
+                log.exception("batch of %d failed", len(batch))
+                for job in batch:
+                    if job.query is not None:
+                        self._reply_error(job, "internal", f"{type(e).__name__}: {e}")
+            if stop_after:
+                return
+
+    def _fill_batch(self, batch: list) -> bool:
+        """Drain up to max_batch - 1 more jobs, waiting at most batch_window_ms. True if a stop
+        sentinel was met (the dispatcher finishes this batch, then exits)."""
+        deadline = time.perf_counter() + self.config.batch_window_ms / 1000.0
+        while len(batch) < self.config.max_batch:
+            remaining = deadline - time.perf_counter()
+            try:
+                job = self._queue.get_nowait() if remaining <= 0 else self._queue.get(timeout=remaining)
+            except queue.Empty:
+                break
+            if job is _STOP:
+                return True
+            batch.append(job)
+        return False
+
+    def _serve_batch(self, batch: list[_Job]) -> None:
+        ready: list[_Job] = []
+        now = time.perf_counter()
+        for job in batch:
+            if (now - job.received) * 1000.0 > self.config.max_queue_wait_ms:
+                self._reply_error(job, "busy", f"request waited over {self.config.max_queue_wait_ms:.0f} ms in the queue")
+                job.query = None
+                continue
+            try:
+                self._prepare(job)
+                ready.append(job)
+            except _BadInput as e:
+                self._reply_error(job, e.code, str(e))
+                job.query = None
+        if not ready:
+            return
+        k_max = max(job.request.k for job in ready)  # type: ignore[union-attr]
+        t0 = time.perf_counter()
+        images = [job.image for job in ready]
+        if hasattr(self.model, "propose_topk"):
+            outputs = self.model.propose_topk(images, k_max)
+        else:
+            outputs = [p[:k_max] for p in self.model.propose(images)]
+        inference_ms = (time.perf_counter() - t0) * 1000.0
+        if len(outputs) != len(ready):
+            raise RuntimeError(f"model returned {len(outputs)} outputs for {len(ready)} images")
+        self.stats.count_batch(len(ready))
+        for job, props in zip(ready, outputs):
+            req = job.request
+            assert req is not None and job.image is not None
+            props = np.ascontiguousarray(np.asarray(props, dtype=np.float32)[: req.k])
+            h, w = job.image.shape[:2]
+            reply = wire.ProposalsReply(
+                proposals=props.reshape(-1, 7),
+                request_id=req.request_id,
+                model_id=str(self.model.model_id),
+                model_version=str(self.model.model_version),
+                image_width=int(w),
+                image_height=int(h),
+                inference_ms=inference_ms,
+                responder_id=self.config.responder_id,
+                batch_size=len(ready),
+            )
+            try:
+                job.query.reply(self.key, wire.encode(reply))
+            except Exception as e:
+                log.warning("reply to %s failed: %s", req.request_id, e)
+            finally:
+                _drop(job.query)
+                job.query = None
+
+    def _prepare(self, job: _Job) -> None:
+        """Frame -> validated request and decoded image, or _BadInput with a clear message."""
+        from perception_common.samples import decode_image
+
+        cfg = self.config
+        if len(job.payload) > cfg.max_image_bytes + wire.MAX_HEADER_BYTES + 16:
+            raise _BadInput("too_large", f"request of {len(job.payload)} bytes exceeds this responder's cap of {cfg.max_image_bytes} image bytes")
+        try:
+            req = wire.decode(job.payload, expect=wire.ProposalsRequest)
+        except wire.WireError as e:
+            raise _BadInput(e.code, f"bad request frame: {e}") from None
+        job.request = req
+        if not 1 <= req.k <= cfg.max_k:
+            raise _BadInput("bad_k", f"k must be in [1, {cfg.max_k}], got {req.k}")
+        if len(req.image) > cfg.max_image_bytes:
+            raise _BadInput("too_large", f"image of {len(req.image)} bytes exceeds this responder's cap of {cfg.max_image_bytes}")
+        w, h = _encoded_size(req.image)
+        if w is not None and w * h > cfg.max_image_pixels:
+            raise _BadInput("bad_image", f"image of {w}x{h} pixels exceeds this responder's cap of {cfg.max_image_pixels} pixels")
+        try:
+            image = decode_image(req.image, where="request image")
+        except Exception as e:
+            raise _BadInput("bad_image", str(e)) from None
+        if image.shape[0] * image.shape[1] > cfg.max_image_pixels:
+            raise _BadInput("bad_image", f"image of {image.shape[1]}x{image.shape[0]} pixels exceeds {cfg.max_image_pixels} pixels")
+        job.image = image
+
+
+def _encoded_size(data: bytes) -> tuple[int | None, int | None]:
+    """Width and height read from a PNG/JPEG header without decoding (guards decompression
+    bombs); (None, None) if the header is not recognised (decode_image then judges)."""
+    import struct
+
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24:
+        w, h = struct.unpack(">II", data[16:24])
+        return w, h
+    if data[:2] == b"\xff\xd8":
+        i = 2
+        while i + 9 < len(data):
+            if data[i] != 0xFF:
+                return None, None
+            marker = data[i + 1]
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+                i += 2
+                continue
+            (seg_len,) = struct.unpack(">H", data[i + 2 : i + 4])
+            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+                h, w = struct.unpack(">HH", data[i + 5 : i + 9])
+                return w, h
+            i += 2 + seg_len
+    return None, None
+
+
+def _drop(query: Any) -> None:
+    try:
+        query.drop()
+    except Exception:
+        pass
+
+
+# --------------------------------------------------------------------------------------------
+# Process entry points
+# --------------------------------------------------------------------------------------------
+def load_model(weights: str) -> ProposalModelLike:
+    """The TaskNet to serve. ``weights`` is a safetensors path, or ``random:<seed>`` for a
+    randomly initialised model (benchmarks and tests only: its proposals are meaningless)."""
+    from cloud_tasknet import inference
+
+    if weights.startswith("random"):
+        seed = int(weights.split(":", 1)[1]) if ":" in weights else 0
+        return inference.ProposalModel.random_init(seed=seed)
+    return inference.ProposalModel.from_weights(weights)
+
+
+def serve(config: ResponderConfig, stop: threading.Event | None = None, model: ProposalModelLike | None = None) -> int:
+    """Run a responder until ``stop`` is set or SIGINT/SIGTERM (main thread only). Exit code."""
+    import zenoh
+
+    from perception_common.zenoh_config import client_config
+
+    config.validate()
+    stop = stop or threading.Event()
+    if config.torch_threads:
+        import torch
+
+        torch.set_num_threads(int(config.torch_threads))
+    if model is None:
+        model = load_model(config.weights)
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, lambda *_: stop.set())
+    try:
+        with zenoh.open(client_config(config.router, config.connect_timeout_ms)) as session:
+            with Responder(session, model, config) as responder:
+                print(f"tasknet responder {config.responder_id} serving {model.model_id} {model.model_version} on {responder.key}", flush=True)
+                while not stop.wait(0.5):
+                    pass
+                print(f"tasknet responder {config.responder_id} stopping: {responder.stats.as_dict()}", flush=True)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 0
+
+
+def register_serve(parser: argparse.ArgumentParser) -> None:
+    """Arguments of `fleet tasknet serve` (also `python -m cloud_tasknet`)."""
+    parser.add_argument("--config", help="ResponderConfig file (.json or .toml); flags override it")
+    parser.add_argument("--weights", help="TaskNet safetensors (default weights/tasknet_general.safetensors; 'random:SEED' = untrained, for benchmarks)")
+    parser.add_argument("--responder-id", dest="responder_id", help="responder id in the key space (A-Z a-z 0-9 _ -)")
+    parser.add_argument("--router", help="Zenoh router endpoint (default $FLEET_ROUTER or tcp/127.0.0.1:7447)")
+    parser.add_argument("--workers", type=int, help="dispatcher threads")
+    parser.add_argument("--max-batch", dest="max_batch", type=int, help="most requests per model call (1 = no micro-batching)")
+    parser.add_argument("--batch-window-ms", dest="batch_window_ms", type=float, help="wait to fill a batch")
+    parser.add_argument("--max-k", dest="max_k", type=int, help="largest k served")
+    parser.add_argument("--max-image-bytes", dest="max_image_bytes", type=int, help="largest encoded image served")
+    parser.add_argument("--queue-size", dest="queue_size", type=int, help="waiting requests before 'busy'")
+    parser.add_argument("--torch-threads", dest="torch_threads", type=int, help="torch.set_num_threads")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    parser.set_defaults(func=_serve_command)
+
+
+def _serve_command(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from perception_common.config import load_config
+
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    names = ("weights", "responder_id", "router", "workers", "max_batch", "batch_window_ms", "max_k", "max_image_bytes", "queue_size", "torch_threads")
+    try:
+        config = load_config(ResponderConfig, args.config, {n: getattr(args, n) for n in names})
+        config.validate()
+    except (OSError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if not config.weights.startswith("random") and not Path(config.weights).is_file():
+        print(f"error: TaskNet weights not found: {config.weights} (train them with `fleet tasknet train`)", file=sys.stderr)
+        return 3
+    try:
+        return serve(config)
+    except Exception as e:  # e.g. no router: ZError "Unable to connect"
+        print(f"error: responder failed: {type(e).__name__}: {e}", file=sys.stderr)
+        return 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m cloud_tasknet", description="Serve TaskNet proposals over Zenoh.")
+    register_serve(parser)
+    args = parser.parse_args(argv)
+    return args.func(args)

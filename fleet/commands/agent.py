@@ -1,0 +1,173 @@
+"""`fleet agent --robot ID`: run a robot agent (robot_agent/agent.py).
+
+Frame sources (``--source``): ``sim`` (the simulated environment ``--environment``, built here
+from fleet.sim and passed in, since robot_agent never imports fleet), ``folder:PATH``,
+``video:PATH``, ``camera:INDEX``, or a bare path (a folder or a video file).
+``--onboard SAMPLES`` uploads labelled samples first: a COCO / Pascal VOC / YOLO folder, or
+``sim:N`` (N frames rendered from the environment with ``--onboard-seed``).
+
+Exit codes: 0 ok, 1 runtime failure (no router, orchestrator unreachable), 2 bad input
+(bad flags, samples refused by the orchestrator), 3 unknown environment or missing source.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+_BAD_INPUT_CODES = {"bad_request", "bad_robot", "bad_manifest", "bad_format", "too_large", "bad_chunk",
+                    "checksum", "bad_samples", "too_few_samples", "no_doors"}
+
+
+def register(parser: argparse.ArgumentParser) -> None:
+    from fleet.config_flags import add_config_flags
+    from robot_agent.agent import AgentConfig
+
+    add_config_flags(parser, AgentConfig, skip=("robot_id",))
+    parser.add_argument("--robot", dest="robot_id", help="robot id (A-Z a-z 0-9 _ -)")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    parser.set_defaults(func=_run)
+
+
+def build_source(config):
+    """The FrameSource for ``config.source``."""
+    from robot_agent.sources import FolderSource, SampleStream, VideoSource
+
+    spec = config.source
+    if spec == "sim":
+        from fleet.sim.environment import load_environment
+        from fleet.sim.render import render_frame
+
+        if not config.environment:
+            raise ValueError("--source sim needs --environment NAME")
+        env = load_environment(config.environment)
+        return SampleStream(lambda seed: render_frame(env, seed), limit=None, start=config.seed, fps=config.fps,
+                            name=f"sim:{config.environment}")
+    kind, _, rest = spec.partition(":")
+    if kind == "folder":
+        return FolderSource(rest, loop=False, fps=config.fps)
+    if kind == "video":
+        return VideoSource(rest)
+    if kind == "camera":
+        return VideoSource(int(rest or 0))
+    p = Path(spec)
+    if p.is_dir():
+        return FolderSource(p, fps=config.fps)
+    if p.is_file():
+        return VideoSource(str(p))
+    raise FileNotFoundError(f"frame source {spec!r}: not sim, folder:PATH, video:PATH, camera:N or an existing path")
+
+
+def onboarding_samples(config):
+    """``--onboard`` -> ('samples', list) or ('folder', path)."""
+    spec = config.onboard
+    if spec.startswith("sim:"):
+        from fleet.sim.dataset import render_samples
+
+        if not config.environment:
+            raise ValueError("--onboard sim:N needs --environment NAME")
+        return "samples", render_samples(config.environment, int(spec[4:]), config.onboard_seed)
+    return "folder", spec
+
+
+def wait_for_orchestrator(session, timeout_s: float) -> bool:
+    import time
+
+    from perception_common import keys
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if list(session.liveliness().get(keys.ORCHESTRATOR_PRESENCE, timeout=2.0)):
+            return True
+        time.sleep(0.3)
+    return False
+
+
+def _run(args: argparse.Namespace) -> int:
+    import logging
+    import signal
+    import threading
+
+    from fleet.config_flags import config_from_args
+    from robot_agent.agent import AgentConfig
+
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        config = config_from_args(AgentConfig, args)
+        if not config.robot_id:
+            raise ValueError("--robot ID is required")
+        from perception_common import keys
+
+        keys.check_id(config.robot_id, "robot id")
+    except (OSError, ValueError, TypeError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    try:
+        source = build_source(config)
+        onboard = onboarding_samples(config) if config.onboard else None
+    except (FileNotFoundError, LookupError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 3
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 3 if "environment" in str(e).lower() else 2
+    if config.torch_threads:
+        import torch
+
+        torch.set_num_threads(int(config.torch_threads))
+
+    import zenoh
+
+    from perception_common.zenoh_config import client_config
+    from robot_agent.agent import Agent
+    from robot_agent.onboarding import OnboardingClient, OnboardingError
+
+    stop = threading.Event()
+    previous = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        previous[sig] = signal.signal(sig, lambda *_: stop.set())
+    rc = 0
+    try:
+        with zenoh.open(client_config(config.router, config.connect_timeout_ms)) as session:
+            agent = Agent(config, session, source)
+            stopper = threading.Thread(target=lambda: (stop.wait(), agent.stop_event.set()), daemon=True)
+            stopper.start()
+            agent.start()
+            try:
+                if onboard is not None:
+                    if not wait_for_orchestrator(session, 30.0):
+                        print("error: no orchestrator on the network (fleet/presence/orchestrator); cannot onboard", file=sys.stderr)
+                        return 1
+                    client = OnboardingClient(session, config.robot_id)
+                    kind, what = onboard
+                    env = config.environment or None
+                    try:
+                        if kind == "samples":
+                            res = client.upload_samples(what, env)
+                        else:
+                            res = client.upload_folder(what, env, convert=config.onboard_convert)
+                    except OnboardingError as e:
+                        print(f"error: onboarding refused: {e}", file=sys.stderr)
+                        return 2 if e.code in _BAD_INPUT_CODES else 1
+                    agent.job_id = res.job_id
+                    agent._event("onboarded", job=res.job_id, samples=res.n_samples, bytes=res.bytes_sent,
+                                 upload_s=round(res.seconds, 3))
+                    print(f"agent {config.robot_id}: onboarded {res.n_samples} samples "
+                          f"({res.bytes_sent / 2**20:.1f} MiB in {res.seconds:.2f}s), job {res.job_id}", flush=True)
+                print(f"agent {config.robot_id}: running on {config.source}", flush=True)
+                rc = agent.run()
+            finally:
+                agent.stop()
+                if config.report:
+                    agent.write_report(config.report)
+                s = agent.summary()
+                print(f"agent {config.robot_id}: {s['frames']} frames, adapter v{s['adapter_version']}, "
+                      f"median {s['frame_ms_median']} ms/frame, rss {s['rss_mb']} MB", flush=True)
+    except Exception as e:
+        print(f"error: agent failed: {type(e).__name__}: {e}", file=sys.stderr)
+        return 1
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return rc

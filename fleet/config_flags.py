@@ -1,0 +1,80 @@
+"""Command-line flags generated from a config dataclass, so every field of OrchestratorConfig,
+WorkerConfig, AgentConfig and DemoConfig can be set from a file (``--config``) and overridden
+by a flag (``--field-name``), with flags winning (``perception_common.config.load_config``).
+
+Types: str / int / float take one value; bool fields get ``--x`` / ``--no-x``; dict and list
+fields take JSON text (e.g. ``--adaptation '{"epochs": 5}'``); ``X | None`` fields accept
+``none`` for None.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import typing
+from typing import Any
+
+
+def _base_type(hint: Any) -> type:
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    if args:
+        hint = args[0]
+    return typing.get_origin(hint) or hint
+
+
+def _parser_for(t: type):
+    if t in (dict, list):
+        def parse(text: str):
+            try:
+                value = json.loads(text)
+            except json.JSONDecodeError as e:
+                raise argparse.ArgumentTypeError(f"not JSON: {e}") from None
+            if not isinstance(value, t):
+                raise argparse.ArgumentTypeError(f"expected a JSON {t.__name__}")
+            return value
+        return parse
+
+    def parse_scalar(text: str):
+        if text.lower() in ("none", "null"):
+            return _NONE
+        return t(text)
+    return parse_scalar
+
+
+class _NoneValue:
+    """Marks an explicit ``none`` on the command line (argparse's None means 'not given')."""
+
+
+_NONE = _NoneValue()
+
+
+def add_config_flags(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = (),
+                     help_overrides: dict[str, str] | None = None) -> None:
+    parser.add_argument("--config", dest="config_file", help=f"{cls.__name__} file (.json or .toml); flags override it")
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        t = _base_type(hints[f.name])
+        flag = "--" + f.name.replace("_", "-")
+        default = f.default if f.default is not dataclasses.MISSING else (
+            f.default_factory() if f.default_factory is not dataclasses.MISSING else None)  # type: ignore[misc]
+        text = (help_overrides or {}).get(f.name, "") or f"(default {default!r})"
+        if t is bool:
+            parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=None, help=text)
+        else:
+            parser.add_argument(flag, dest=f.name, type=_parser_for(t), default=None, help=text)
+
+
+def config_from_args(cls: type, args: argparse.Namespace, extra: dict[str, Any] | None = None):
+    """Defaults <- --config file <- flags (<- ``extra``)."""
+    from perception_common.config import load_config
+
+    names = {f.name for f in dataclasses.fields(cls)}
+    overrides = {n: getattr(args, n) for n in names if getattr(args, n, None) is not None}
+    overrides.update({k: v for k, v in (extra or {}).items() if v is not None})
+    cfg = load_config(cls, getattr(args, "config_file", None), {k: v for k, v in overrides.items() if v is not _NONE})
+    for k, v in overrides.items():  # explicit "none" on the command line
+        if v is _NONE:
+            setattr(cfg, k, None)
+    return cfg

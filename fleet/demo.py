@@ -1,0 +1,285 @@
+"""`fleet demo`: the whole simulated fleet on loopback, end to end, in one command.
+
+1. starts (each `python -m fleet ...`, one process group, logs in ``out_dir/logs``): a Zenoh
+   router on a free port, a TaskNet responder, the orchestrator and ``workers`` adaptation
+   workers, sharing a fresh SQLite registry in ``out_dir``;
+2. starts ``robots`` robot agents (default 4, one per target environment), each onboarding
+   with ``onboard_samples`` frames rendered from its environment, then running its simulated
+   camera; the worker adapts each robot's R2SNet, the gate decides, the robot fetches and
+   hot-swaps its champion, then evaluates ``eval_frames`` frames it never uploaded with both
+   the TaskNet baseline and its adapter;
+3. prints progress (job status from Zenoh), then per robot: environment, adapter version,
+   TaskNet vs adapted mAP / TP / FP / BFD and the timings (``--json``: one JSON document on
+   stdout, progress on stderr), and writes ``out_dir/report/index.html``.
+
+Every process is stopped at the end, on error and on Ctrl-C (``fleet.supervisor``).
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import signal
+import sys
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+
+@dataclass
+class DemoConfig:
+    robots: int = 4
+    environments: list = field(default_factory=list)  # default: the target environments, cycled
+    onboard_samples: int = 60  # labelled frames each robot uploads
+    eval_frames: int = 40  # unseen frames each robot evaluates with its final adapter
+    tasknet_weights: str = "weights/tasknet_general.safetensors"
+    workers: int = 1
+    worker_torch_threads: int = 2
+    adaptation: dict = field(default_factory=dict)  # AdaptationConfig overrides for every job
+    gate_metric: str = "map"
+    min_samples: int = 10
+    k: int = 30
+    out_dir: str = "fleet-data/demo"
+    timeout_s: float = 900.0  # the whole demo; processes are stopped when it runs out
+    examples: int = 3  # example frames per robot in the report
+    report: bool = True
+    robot_prefix: str = "robot"
+
+
+def _log(msg: str, as_json: bool) -> None:
+    print(msg, file=sys.stderr if as_json else sys.stdout, flush=True)
+
+
+def _fresh(out: Path) -> None:
+    """The demo's own data only (registry, artifacts, uploads, caches, logs, report)."""
+    for name in ("registry.db", "registry.db-wal", "registry.db-shm"):
+        (out / name).unlink(missing_ok=True)
+    for name in ("artifacts", "uploads", "agents", "logs", "robots", "report"):
+        shutil.rmtree(out / name, ignore_errors=True)
+    out.mkdir(parents=True, exist_ok=True)
+
+
+def _wait_presence(session: Any, key: str, timeout_s: float, sup, watch: set[str]) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if list(session.liveliness().get(key, timeout=2.0)):
+            return
+        for c in sup.dead(watch):
+            raise RuntimeError(f"{c.name} exited with {c.proc.returncode}:\n{c.tail()}")
+        time.sleep(0.2)
+    raise TimeoutError(f"nothing announced {key} within {timeout_s:.0f}s")
+
+
+def robot_result(summary: dict, job: dict | None) -> dict:
+    """One robot's line of the demo's results, from its agent report and its final job status."""
+    m = summary.get("metrics") or {}
+    pick = lambda d: None if d is None else {k: d.get(k) for k in ("map", "map_full", "tp", "fp", "bfd")}  # noqa: E731
+    ev = {e["event"]: e for e in summary.get("events", [])}
+    t_onb = ev.get("onboarded", {}).get("t")
+    t_inst = ev.get("adapter_installed", {}).get("t")
+    return {
+        "robot_id": summary["robot_id"], "environment": summary.get("environment"),
+        "adapter_version": summary.get("adapter_version"),
+        "gate": None if job is None else job.get("outcome"),
+        "gate_reason": None if job is None else job.get("message"),
+        "eval_frames": m.get("frames", 0),
+        "tasknet": pick(m.get("tasknet")), "adapted": pick(m.get("adapted")),
+        "heldout_at_adaptation": None if job is None else job.get("metrics"),
+        "timings": {
+            "upload_s": ev.get("onboarded", {}).get("upload_s"),
+            "adaptation_s": None if job is None else job.get("seconds"),
+            "onboarding_to_champion_s": None if t_onb is None or t_inst is None else round(t_inst - t_onb + ev["onboarded"].get("upload_s", 0), 3),
+            "adapter_fetch_s": ev.get("adapter_ready", {}).get("fetch_s"),
+            "frame_ms_median": summary.get("frame_ms_median"),
+        },
+        "agent_rss_mb": summary.get("rss_mb"),
+        "frames": summary.get("frames"),
+        "examples": summary.get("examples", []),
+    }
+
+
+def print_table(results: dict) -> None:
+    print(f"\nfleet demo: {len(results['robots'])} robots in {results['wall_s']:.1f}s "
+          f"(router {results['router']})")
+    head = f"{'robot':10} {'environment':20} {'ver':>3} {'gate':8} | {'TaskNet mAP':>11} {'TP':>5} {'FP':>5} {'BFD':>5} | " \
+           f"{'adapted mAP':>11} {'TP':>5} {'FP':>5} {'BFD':>5} | {'frames':>6} {'adapt s':>7} {'onb->champ s':>12}"
+    print(head)
+    print("-" * len(head))
+    f = lambda d, k: "-" if not d or d.get(k) is None else f"{d[k]:.1f}"  # noqa: E731
+    for r in results["robots"]:
+        t, a, tm = r["tasknet"], r["adapted"], r["timings"]
+        print(f"{r['robot_id']:10} {str(r['environment']):20} {str(r['adapter_version'] or '-'):>3} {str(r['gate'] or '-'):8} | "
+              f"{f(t, 'map'):>11} {f(t, 'tp'):>5} {f(t, 'fp'):>5} {f(t, 'bfd'):>5} | "
+              f"{f(a, 'map'):>11} {f(a, 'tp'):>5} {f(a, 'fp'):>5} {f(a, 'bfd'):>5} | {r['eval_frames']:>6} "
+              f"{(tm['adaptation_s'] or 0):7.1f} {(tm['onboarding_to_champion_s'] or 0):12.1f}")
+    print("mAP: VOC AP@0.5 (x100) after NMS and the confidence threshold (TaskNet 0.75, R2SNet 0.5); "
+          "TP/FP/BFD: % of ground-truth doors; frames the robot never uploaded.")
+    if results.get("report"):
+        print(f"report: {results['report']}")
+
+
+def run_demo(config: DemoConfig, as_json: bool = False) -> int:
+    """Exit code: 0 every robot finished with results, 1 a failure, 2 bad configuration."""
+    import zenoh
+
+    from fleet.sim.environment import TARGET_ENVIRONMENTS, load_environment
+    from fleet.supervisor import Supervisor
+    from perception_common import keys, wire
+    from perception_common.zenoh_config import client_config, free_loopback_port
+
+    t_start = time.monotonic()
+    envs = list(config.environments) or list(TARGET_ENVIRONMENTS)
+    try:
+        for e in envs:
+            load_environment(e)
+    except Exception as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    weights = config.tasknet_weights
+    if not weights.startswith("random") and not Path(weights).is_file():
+        print(f"error: TaskNet weights not found: {weights} (train them with `fleet tasknet train`, "
+              f"or pass --tasknet-weights)", file=sys.stderr)
+        return 2
+    if config.robots < 1:
+        print("error: --robots must be >= 1", file=sys.stderr)
+        return 2
+    out = Path(config.out_dir).resolve()
+    _fresh(out)
+    registry = f"sqlite:///{out / 'registry.db'}"
+    router = f"tcp/127.0.0.1:{free_loopback_port()}"
+    common = ["--router", router]
+    store_args = ["--registry-url", registry, "--artifact-root", str(out / "artifacts")]
+    robots = [(f"{config.robot_prefix}{i + 1}", envs[i % len(envs)]) for i in range(config.robots)]
+    jobs: dict[str, dict] = {}
+    last_print: dict[str, float] = {}
+
+    # SIGTERM ends the demo like Ctrl-C does: through the finally-blocks below.
+    def _on_term(*_):
+        raise KeyboardInterrupt
+
+    prev_term = signal.signal(signal.SIGTERM, _on_term) if threading.current_thread() is threading.main_thread() else None
+    sup = Supervisor(out / "logs")
+    try:
+        with sup:
+            r = sup.start("router", ["router", "--listen", router])
+            sup.wait_for_line(r, "listening", 30)
+            _log(f"[{time.monotonic() - t_start:6.1f}s] router on {router}", as_json)
+            with zenoh.open(client_config(router)) as session:
+                def on_status(sample):
+                    try:
+                        st = wire.decode(sample.payload.to_bytes(), wire.JobStatus)
+                    except wire.WireError:
+                        return
+                    prev = jobs.get(st.robot_id, {})
+                    if prev.get("state") in ("succeeded", "failed") and st.state != prev.get("state") and st.job_id == prev.get("job_id"):
+                        return  # a late progress message after the end
+                    d = asdict(st)
+                    if st.state == "succeeded" and "seconds" not in d:
+                        d["seconds"] = None
+                    jobs[st.robot_id] = {**prev, **{k: v for k, v in d.items() if v is not None}}
+                    now = time.monotonic()
+                    if st.state != prev.get("state") or now - last_print.get(st.robot_id, 0) > 5:
+                        last_print[st.robot_id] = now
+                        extra = f" -> v{st.version} {st.outcome}" if st.state == "succeeded" else ""
+                        extra += f" error: {st.error}" if st.error else ""
+                        _log(f"[{now - t_start:6.1f}s] job {st.job_id} {st.robot_id}: {st.state} "
+                             f"{st.progress * 100:3.0f}% {st.message[:60]}{extra}", as_json)
+
+                sub = session.declare_subscriber("fleet/robot/*/job/status", on_status)
+                sup.start("tasknet", ["tasknet", "serve", *common, "--weights", weights, "--responder-id", "tasknet-0",
+                                      "--workers", "1", "--torch-threads", "1"])
+                orch_args = ["orchestrator", *common, *store_args, "--upload-root", str(out / "uploads"),
+                             "--min-samples", str(config.min_samples)]
+                if config.adaptation:
+                    orch_args += ["--adaptation", json.dumps(config.adaptation)]
+                sup.start("orchestrator", orch_args)
+                for w in range(config.workers):
+                    sup.start(f"worker{w + 1}", ["worker", *common, *store_args, "--worker-id", f"worker{w + 1}",
+                                                 "--torch-threads", str(config.worker_torch_threads),
+                                                 "--gate-metric", config.gate_metric])
+                infra = {"router", "tasknet", "orchestrator"} | {f"worker{w + 1}" for w in range(config.workers)}
+                _wait_presence(session, keys.TASKNET_PRESENCE_PATTERN, 120, sup, infra)
+                _wait_presence(session, keys.ORCHESTRATOR_PRESENCE, 60, sup, infra)
+                _log(f"[{time.monotonic() - t_start:6.1f}s] TaskNet responder, orchestrator and "
+                     f"{config.workers} worker(s) up", as_json)
+                agents = {}
+                for i, (rid, env) in enumerate(robots):
+                    agents[rid] = sup.start(rid, [
+                        "agent", "--robot", rid, *common, "--source", "sim", "--environment", env,
+                        "--seed", str(1_000_000 + 10_000 * i), "--onboard", f"sim:{config.onboard_samples}",
+                        "--onboard-seed", str(10_000 * i), "--frames", str(config.eval_frames),
+                        "--wait-champion-s", str(config.timeout_s), "--k", str(config.k),
+                        "--cache-dir", str(out / "agents"), "--report", str(out / "robots" / f"{rid}.json"),
+                        "--examples", str(config.examples)])
+                    _log(f"[{time.monotonic() - t_start:6.1f}s] {rid} started ({env})", as_json)
+                deadline = t_start + config.timeout_s
+                while any(c.proc.poll() is None for c in agents.values()):
+                    dead = sup.dead(infra)
+                    if dead:
+                        raise RuntimeError(f"{dead[0].name} exited with {dead[0].proc.returncode}:\n{dead[0].tail()}")
+                    if time.monotonic() > deadline:
+                        raise TimeoutError(f"demo did not finish within {config.timeout_s:.0f}s")
+                    time.sleep(0.5)
+                sub.undeclare()
+            failed = {rid: c for rid, c in agents.items() if c.proc.returncode != 0}
+            for rid, c in failed.items():
+                _log(f"{rid} exited with {c.proc.returncode}:\n{c.tail()}", as_json)
+    except KeyboardInterrupt:
+        print("\ninterrupted: stopping every demo process", file=sys.stderr)
+        return 130
+    except Exception as e:
+        print(f"error: demo failed: {type(e).__name__}: {e}\nlogs: {out / 'logs'}", file=sys.stderr)
+        return 1
+    finally:
+        if prev_term is not None:
+            signal.signal(signal.SIGTERM, prev_term)
+
+    results = {"wall_s": round(time.monotonic() - t_start, 2), "router": router, "config": asdict(config),
+               "robots": [], "logs": str(out / "logs"), "report": None}
+    for rid, env in robots:
+        path = out / "robots" / f"{rid}.json"
+        summary = json.loads(path.read_text()) if path.is_file() else {"robot_id": rid, "environment": env}
+        job = jobs.get(rid)
+        if job is not None and job.get("state") == "succeeded":
+            m = job.get("metrics") or {}
+            job = {**job, "seconds": job.get("seconds")}
+            job.setdefault("metrics", m)
+        results["robots"].append(robot_result(summary, job))
+    _fill_job_seconds(results, registry, str(out / "artifacts"))
+    if config.report:
+        from fleet.report import write_report
+
+        results["report"] = str(write_report(results, out / "report"))
+    if as_json:
+        print(json.dumps(results, indent=1, default=float))
+    else:
+        print_table(results)
+    ok = not failed and all(r["eval_frames"] for r in results["robots"])
+    return 0 if ok else 1
+
+
+def _fill_job_seconds(results: dict, registry_url: str, artifact_root: str) -> None:
+    """Adaptation seconds come from the job results stored in the registry."""
+    try:
+        from adapter_registry import open_store
+
+        store = open_store(registry_url, artifact_root)
+    except Exception:
+        return
+    try:
+        for r in results["robots"]:
+            jobs = store.list_jobs(robot_id=r["robot_id"], page_size=10).items
+            done = [j for j in jobs if j.state == "succeeded"]
+            if done:
+                res = done[0].result or {}
+                r["timings"]["adaptation_s"] = res.get("seconds")
+                r["timings"]["job_total_s"] = res.get("seconds_total")
+                r["gate"] = res.get("outcome", r["gate"])
+                r["gate_reason"] = res.get("reason", r["gate_reason"])
+                r["heldout_at_adaptation"] = res.get("metrics", r["heldout_at_adaptation"])
+            failed = [j for j in jobs if j.state == "failed"]
+            if failed and not done:
+                r["job_error"] = (failed[0].error or "")[:500]
+    finally:
+        store.close()

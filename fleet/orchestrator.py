@@ -1,0 +1,331 @@
+"""The orchestrator (`fleet orchestrator`): onboarding uploads in, adaptation jobs queued,
+job status out, adapters served to robots.
+
+Zenoh entities (keys in ``perception_common.keys``):
+
+| key | entity | what |
+|---|---|---|
+| fleet/robot/*/onboard | queryable | OnboardBegin / OnboardChunk / OnboardCommit / OnboardAbort (``fleet.uploads``) |
+| fleet/robot/*/jobs | queryable | JobStatusQuery -> JobList read from the registry |
+| fleet/robot/*/adapter/fetch | queryable | AdapterFetchRequest -> AdapterChunk (registry artifact, sha256-verified) |
+| fleet/robot/<robot>/job/status | publisher | JobStatus when a job is queued, and on every change seen in the registry |
+| fleet/presence/orchestrator | liveliness | declared once everything above is ready |
+
+Each queryable's callback runs on its own thread (one at a time per queryable, zenoh-notes
+pitfall 2); uploads, job queries and adapter fetches therefore never wait on each other.
+
+On a commit, the upload is checked and stored first (``UploadStore.commit``); only then is the
+robot registered and the job enqueued. If that fails, the stored upload is removed again, so a
+bad upload leaves nothing behind, neither on disk nor in the registry.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from perception_common import keys, wire
+from perception_common.zenoh_config import DEFAULT_ROUTER_ENDPOINT
+from fleet.uploads import UploadError, UploadStore
+from robot_agent.bundle import BundleError, Manifest
+
+log = logging.getLogger("fleet.orchestrator")
+
+
+@dataclass
+class OrchestratorConfig:
+    router: str = DEFAULT_ROUTER_ENDPOINT
+    registry_url: str = "sqlite:///fleet-data/registry.db"
+    artifact_root: str = "fleet-data/artifacts"
+    upload_root: str = "fleet-data/uploads"
+    max_upload_mb: float = 512.0  # total bytes of one upload
+    min_samples: int = 10  # fewer labelled samples are refused
+    max_open_uploads: int = 16
+    upload_idle_timeout_s: float = 300.0  # an upload with no chunk for this long is dropped
+    job_max_attempts: int = 3  # a job whose worker dies is retried until this many attempts
+    status_poll_s: float = 1.0  # how often the registry is read for job changes to publish
+    adaptation: dict = field(default_factory=dict)  # AdaptationConfig overrides put in each job
+    connect_timeout_ms: int = 10_000
+
+
+def open_registry(url: str, artifact_root: str):
+    from adapter_registry import open_store
+
+    return open_store(url, artifact_root)
+
+
+def job_status_message(job: Any) -> wire.JobStatus:
+    """A registry Job -> the JobStatus published for it."""
+    result = job.result or {}
+    return wire.JobStatus(
+        robot_id=job.robot_id, job_id=int(job.id), state=job.state, progress=float(job.progress or 0.0),
+        message=job.message or "", worker_id=job.worker_id, version=result.get("version"),
+        outcome=result.get("outcome"), metrics=result.get("metrics"), error=job.error, stamp=time.time())
+
+
+def _reply(query: Any, msg: Any) -> None:
+    query.reply(query.key_expr, wire.encode(msg))
+
+
+def _reply_err(query: Any, msg: Any) -> None:
+    query.reply_err(wire.encode(msg))
+
+
+def _payload(query: Any) -> bytes:
+    p = query.payload
+    return b"" if p is None else p.to_bytes()
+
+
+class Orchestrator:
+    def __init__(self, config: OrchestratorConfig, session: Any, store: Any | None = None):
+        self.config = config
+        self.session = session
+        self.store = store or open_registry(config.registry_url, config.artifact_root)
+        self.uploads = UploadStore(config.upload_root, int(config.max_upload_mb * 2**20), config.min_samples,
+                                   config.max_open_uploads, config.upload_idle_timeout_s)
+        self._entities: list[Any] = []
+        self._publishers: dict[str, Any] = {}
+        self._pub_lock = threading.Lock()
+        self._artifacts: OrderedDict[tuple[str, int], tuple[bytes, Any]] = OrderedDict()
+        self._art_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._seen: dict[int, tuple] = {}
+        self._poller: threading.Thread | None = None
+        self.stats = {"uploads_accepted": 0, "uploads_refused": 0, "chunks": 0, "adapter_chunks": 0}
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> "Orchestrator":
+        s = self.session
+        self._entities.append(s.declare_queryable(keys.ALL_ONBOARD, self._on_onboard))
+        self._entities.append(s.declare_queryable(keys.ALL_JOBS, self._on_jobs))
+        self._entities.append(s.declare_queryable(keys.ALL_ADAPTER_FETCH, self._on_fetch))
+        self._poller = threading.Thread(target=self._poll_jobs, name="job-status", daemon=True)
+        self._poller.start()
+        self._entities.append(s.liveliness().declare_token(keys.ORCHESTRATOR_PRESENCE))
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._poller is not None:
+            self._poller.join(timeout=5)
+        for e in reversed(self._entities):
+            try:
+                e.undeclare()
+            except Exception:  # already gone with the session
+                pass
+        self._entities.clear()
+        for p in self._publishers.values():
+            try:
+                p.undeclare()
+            except Exception:
+                pass
+        self._publishers.clear()
+        self.uploads.close()
+
+    def __enter__(self) -> "Orchestrator":
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------------ publishing
+    def publish_status(self, msg: wire.JobStatus) -> None:
+        key = keys.job_status(msg.robot_id)
+        with self._pub_lock:
+            pub = self._publishers.get(key)
+            if pub is None:
+                import zenoh
+
+                pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+                self._publishers[key] = pub
+        pub.put(wire.encode(msg))
+
+    def _poll_jobs(self) -> None:
+        """Publish every job change the registry shows (workers write progress there)."""
+        while not self._stop.wait(self.config.status_poll_s):
+            try:
+                jobs = self.store.list_jobs(page_size=200).items
+            except Exception as e:  # registry briefly locked or down: try again next tick
+                log.warning("job poll failed: %s", e)
+                continue
+            for job in jobs:
+                sig = (job.state, round(float(job.progress or 0), 3), job.message, job.error, job.attempts)
+                if self._seen.get(job.id) != sig:
+                    self._seen[job.id] = sig
+                    try:
+                        self.publish_status(job_status_message(job))
+                    except Exception as e:
+                        log.warning("status publish failed: %s", e)
+
+    # ------------------------------------------------------------------ onboarding
+    def _on_onboard(self, query: Any) -> None:
+        upload_id = None
+        try:
+            robot = keys.robot_from_key(str(query.key_expr))
+            msg = wire.decode(_payload(query), (wire.OnboardBegin, wire.OnboardChunk, wire.OnboardCommit, wire.OnboardAbort))
+            if msg.robot_id != robot:
+                raise UploadError("bad_request", f"message for robot {msg.robot_id!r} sent on {robot!r}'s key")
+            upload_id = getattr(msg, "upload_id", None)
+            if isinstance(msg, wire.OnboardBegin):
+                try:
+                    manifest = Manifest.from_json(json.dumps(msg.manifest))
+                except BundleError as e:
+                    raise UploadError("bad_manifest", str(e)) from None
+                if msg.environment:
+                    manifest.meta.setdefault("environment", msg.environment)
+                upload_id = self.uploads.begin(robot, manifest)
+                log.info("upload %s from %s: %d files, %.1f MiB", upload_id, robot, len(manifest.files), manifest.total_size / 2**20)
+                _reply(query, wire.UploadAck(upload_id, 0, manifest.n_chunks))
+            elif isinstance(msg, wire.OnboardChunk):
+                n = self.uploads.chunk(robot, msg.upload_id, msg.index, msg.data)
+                self.stats["chunks"] += 1
+                _reply(query, wire.UploadAck(msg.upload_id, n, self.uploads._get(robot, msg.upload_id).manifest.n_chunks))
+            elif isinstance(msg, wire.OnboardCommit):
+                _reply(query, self._commit(robot, msg.upload_id))
+            else:
+                self.uploads.abort(robot, msg.upload_id)
+                _reply(query, wire.UploadAck(msg.upload_id, 0, 0))
+        except UploadError as e:
+            self.stats["uploads_refused"] += e.code not in ("busy",)
+            log.warning("upload refused (%s): %s", e.code, e)
+            _reply_err(query, wire.UploadError(e.code, str(e), upload_id))
+        except wire.WireError as e:
+            _reply_err(query, wire.UploadError("bad_request", str(e), upload_id))
+        except ValueError as e:  # robot id in the key
+            _reply_err(query, wire.UploadError("bad_robot", str(e), upload_id))
+        except Exception as e:
+            log.exception("onboarding failed")
+            _reply_err(query, wire.UploadError("internal", f"{type(e).__name__}: {e}", upload_id))
+
+    def _commit(self, robot: str, upload_id: str) -> wire.OnboardAccepted:
+        acc = self.uploads.commit(robot, upload_id)  # raises UploadError; nothing kept then
+        try:
+            env = acc.meta.get("environment")
+            self.store.ensure_robot(robot, environment=env)
+            payload = {"upload": str(acc.folder.resolve()), "upload_id": upload_id, "n_samples": acc.n_samples,
+                       "environment": env, "adaptation": dict(self.config.adaptation)}
+            job = self.store.enqueue_job(robot, payload, max_attempts=self.config.job_max_attempts)
+        except Exception as e:
+            self.uploads.remove_accepted(acc)
+            raise UploadError("internal", f"could not register the upload: {type(e).__name__}: {e}") from None
+        self.stats["uploads_accepted"] += 1
+        log.info("upload %s from %s accepted: %d samples, job %s", upload_id, robot, acc.n_samples, job.id)
+        try:
+            self.publish_status(job_status_message(job))
+        except Exception as e:
+            log.warning("status publish failed: %s", e)
+        return wire.OnboardAccepted(robot, upload_id, int(job.id), acc.n_samples)
+
+    # ------------------------------------------------------------------ job queries
+    def _on_jobs(self, query: Any) -> None:
+        try:
+            robot = keys.robot_from_key(str(query.key_expr))
+            msg = wire.decode(_payload(query), wire.JobStatusQuery)
+            jobs = self.store.list_jobs(robot_id=robot, page_size=200).items
+            if msg.job_id is not None:
+                jobs = [j for j in jobs if j.id == msg.job_id]
+                if not jobs:
+                    _reply_err(query, wire.ErrorReply("not_found", f"robot {robot!r} has no job {msg.job_id}"))
+                    return
+            items = [_status_dict(job_status_message(j)) for j in jobs]
+            _reply(query, wire.JobList(robot, items))
+        except wire.WireError as e:
+            _reply_err(query, wire.ErrorReply(e.code, str(e)))
+        except Exception as e:
+            log.exception("job query failed")
+            _reply_err(query, wire.ErrorReply("internal", f"{type(e).__name__}: {e}"))
+
+    # ------------------------------------------------------------------ adapter fetch
+    def _artifact(self, robot: str, version: int) -> tuple[bytes, Any]:
+        key = (robot, version)
+        with self._art_lock:
+            if key in self._artifacts:
+                self._artifacts.move_to_end(key)
+                return self._artifacts[key]
+        ver = self.store.get_version(robot, version)
+        data = self.store.read_artifact(ver)  # verified against its sha256 by the registry
+        with self._art_lock:
+            self._artifacts[key] = (data, ver)
+            while len(self._artifacts) > 8:  # a few adapters in memory while robots fetch them
+                self._artifacts.popitem(last=False)
+        return data, ver
+
+    def _on_fetch(self, query: Any) -> None:
+        try:
+            robot = keys.robot_from_key(str(query.key_expr))
+            msg = wire.decode(_payload(query), wire.AdapterFetchRequest)
+            if msg.robot_id != robot:
+                raise wire.WireError(f"request for robot {msg.robot_id!r} sent on {robot!r}'s key")
+            version = msg.version
+            if version is None:
+                version = self._resolve(robot, msg.ref)
+                if version is None:
+                    _reply_err(query, wire.ErrorReply("not_found", f"robot {robot!r} has no adapter {msg.ref!r} yet"))
+                    return
+            data, ver = self._artifact(robot, int(version))
+            n = max(1, -(-len(data) // msg.chunk_size))
+            if msg.index >= n:
+                raise wire.WireError(f"chunk {msg.index} outside 0..{n - 1}")
+            part = data[msg.index * msg.chunk_size:(msg.index + 1) * msg.chunk_size]
+            self.stats["adapter_chunks"] += 1
+            _reply(query, wire.AdapterChunk(robot, int(version), ver.artifact_sha256, len(data), msg.index, n,
+                                            msg.chunk_size, ver.metrics if msg.index == 0 else None, part))
+        except wire.WireError as e:
+            _reply_err(query, wire.ErrorReply(e.code, str(e)))
+        except LookupError as e:  # registry NotFound family
+            _reply_err(query, wire.ErrorReply("not_found", str(e)))
+        except ValueError as e:
+            _reply_err(query, wire.ErrorReply("bad_request", str(e)))
+        except Exception as e:
+            log.exception("adapter fetch failed")
+            _reply_err(query, wire.ErrorReply("internal", f"{type(e).__name__}: {e}"))
+
+    def _resolve(self, robot: str, ref: str) -> int | None:
+        if ref.isdigit():
+            return int(ref)
+        try:
+            return int(self.store.resolve(f"{robot}@{ref}").version)
+        except LookupError:
+            return None
+
+
+def _status_dict(msg: wire.JobStatus) -> dict:
+    import dataclasses
+
+    return dataclasses.asdict(msg)
+
+
+def run(config: OrchestratorConfig, stop: threading.Event | None = None) -> int:
+    """Run until ``stop`` is set or SIGINT/SIGTERM (main thread). Exit code."""
+    import signal
+
+    import zenoh
+
+    from perception_common.zenoh_config import client_config
+
+    stop = stop or threading.Event()
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, lambda *_: stop.set())
+    Path(config.upload_root).mkdir(parents=True, exist_ok=True)
+    store = open_registry(config.registry_url, config.artifact_root)
+    try:
+        with zenoh.open(client_config(config.router, config.connect_timeout_ms)) as session:
+            with Orchestrator(config, session, store) as orch:
+                print(f"orchestrator ready: registry {config.registry_url}, uploads in {config.upload_root}", flush=True)
+                while not stop.wait(0.5):
+                    pass
+                print(f"orchestrator stopping: {orch.stats}", flush=True)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        close = getattr(store, "close", None)
+        if close:
+            close()
+    return 0

@@ -1,0 +1,119 @@
+"""Start and stop the fleet's processes (`python -m fleet ...`) for the demo, tests and
+benchmarks.
+
+Every child is started with ``subprocess.Popen`` (fork + exec, never a bare fork after
+``zenoh.open``: zenoh-notes pitfall 5) into one process group of its own, its output in a log
+file. ``stop_all`` sends SIGTERM to the whole group (each fleet process closes its Zenoh
+session and exits), waits, then SIGKILLs whatever is left. Use it as a context manager so the
+processes are stopped on error and on Ctrl-C too.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen
+    log: Path
+
+    def tail(self, n: int = 20) -> str:
+        try:
+            return "\n".join(self.log.read_text(errors="replace").splitlines()[-n:])
+        except OSError:
+            return ""
+
+
+class Supervisor:
+    def __init__(self, log_dir: str | Path, env: dict | None = None):
+        self.log_dir = Path(log_dir)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.children: list[Child] = []
+        self.pgid: int | None = None
+        self.env = dict(os.environ if env is None else env)
+        self.env["PYTHONPATH"] = str(ROOT) + os.pathsep + self.env.get("PYTHONPATH", "")
+        self.env.setdefault("PYTHONUNBUFFERED", "1")
+        # Each child gets few threads: the fleet shares a small machine.
+        self.env.setdefault("OMP_NUM_THREADS", "1")
+
+    def start(self, name: str, args: list[str], env: dict | None = None) -> Child:
+        """Start ``python -m fleet ARGS`` as ``name`` (log: log_dir/name.log)."""
+        log = self.log_dir / f"{name}.log"
+        f = open(log, "w")
+        try:
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "fleet", *args], cwd=ROOT, env={**self.env, **(env or {})},
+                stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                process_group=0 if self.pgid is None else self.pgid)
+        finally:
+            f.close()
+        if self.pgid is None:
+            self.pgid = proc.pid
+        child = Child(name, proc, log)
+        self.children.append(child)
+        return child
+
+    def wait_for_line(self, child: Child, text: str, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if text in child.log.read_text(errors="replace"):
+                return
+            if child.proc.poll() is not None:
+                raise RuntimeError(f"{child.name} exited with {child.proc.returncode}:\n{child.tail()}")
+            time.sleep(0.1)
+        raise TimeoutError(f"{child.name} did not print {text!r} within {timeout_s:.0f}s:\n{child.tail()}")
+
+    def dead(self, names: set[str] | None = None) -> list[Child]:
+        return [c for c in self.children if (names is None or c.name in names) and c.proc.poll() is not None]
+
+    def stop(self, child: Child, timeout_s: float = 15.0) -> int | None:
+        if child.proc.poll() is None:
+            child.proc.send_signal(signal.SIGTERM)
+            try:
+                child.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                child.proc.kill()
+                child.proc.wait(5)
+        return child.proc.returncode
+
+    def stop_all(self, timeout_s: float = 15.0) -> None:
+        """SIGTERM clients first, the router (the first child) last; then SIGKILL the group."""
+        for c in reversed(self.children[1:]):
+            if c.proc.poll() is None:
+                try:
+                    c.proc.send_signal(signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+        deadline = time.monotonic() + timeout_s
+        for c in self.children[1:]:
+            try:
+                c.proc.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+        if self.children:
+            self.stop(self.children[0], 5.0)
+        if self.pgid is not None:
+            try:
+                os.killpg(self.pgid, signal.SIGKILL)  # anything left in the group (or its children)
+            except (ProcessLookupError, PermissionError):
+                pass
+        for c in self.children:
+            try:
+                c.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                pass
+
+    def __enter__(self) -> "Supervisor":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop_all()

@@ -1,0 +1,174 @@
+"""The orchestrator's side of onboarding uploads, without Zenoh: open an upload from its
+manifest, write chunks, and on commit check everything and store the samples atomically.
+
+Layout under ``root`` (one folder per robot, one per accepted upload):
+
+    root/.staging/<upload_id>/stream      chunks written at their offsets while receiving
+    root/.staging/<upload_id>/files/...   the unpacked files, checked (sha256, samples)
+    root/<robot>/<upload_id>/annotations.json + images/   the accepted samples, always COCO
+
+A folder under ``root/<robot>/`` appears only by one ``os.replace`` of a complete, validated
+folder, so a worker never sees half an upload, and a rejected upload leaves nothing there.
+"""
+from __future__ import annotations
+
+import shutil
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from perception_common import keys
+from perception_common.sample_formats import FORMATS, read_samples
+from perception_common.samples import Sample, SampleError, write_coco
+from robot_agent.bundle import BundleError, Manifest, check_manifest, expected_chunk_length, unpack_stream
+
+
+class UploadError(ValueError):
+    """An upload refused; ``code`` is short and stable (for clients), the message is for people."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(message)
+        self.code = code
+
+
+@dataclass
+class _Open:
+    upload_id: str
+    robot: str
+    manifest: Manifest
+    folder: Path
+    received: set = field(default_factory=set)
+    touched: float = field(default_factory=time.monotonic)
+
+
+@dataclass
+class Accepted:
+    upload_id: str
+    robot: str
+    folder: Path  # root/<robot>/<upload_id>
+    n_samples: int
+    samples: list[Sample]
+    meta: dict
+
+
+class UploadStore:
+    def __init__(self, root: str | Path, max_upload_bytes: int, min_samples: int,
+                 max_open: int = 16, idle_timeout_s: float = 300.0):
+        self.root = Path(root)
+        self.max_upload_bytes = max_upload_bytes
+        self.min_samples = min_samples
+        self.max_open = max_open
+        self.idle_timeout_s = idle_timeout_s
+        self._open: dict[str, _Open] = {}
+        self._lock = threading.Lock()
+        (self.root / ".staging").mkdir(parents=True, exist_ok=True)
+
+    # -- protocol steps
+    def begin(self, robot: str, manifest: Manifest) -> str:
+        try:
+            keys.check_id(robot, "robot id")
+        except ValueError as e:
+            raise UploadError("bad_robot", str(e)) from None
+        if manifest.format not in FORMATS:
+            raise UploadError("bad_format", f"unknown sample format {manifest.format!r}; known: {', '.join(FORMATS)}")
+        try:
+            check_manifest(manifest, self.max_upload_bytes)
+        except BundleError as e:
+            code = "too_large" if "exceeds the limit" in str(e) else "bad_manifest"
+            raise UploadError(code, str(e)) from None
+        self.expire_idle()
+        with self._lock:
+            if len(self._open) >= self.max_open:
+                raise UploadError("busy", f"{len(self._open)} uploads already in progress; try again later")
+            upload_id = uuid.uuid4().hex[:16]
+            folder = self.root / ".staging" / upload_id
+            folder.mkdir(parents=True)
+            with open(folder / "stream", "wb") as f:
+                f.truncate(manifest.total_size)
+            self._open[upload_id] = _Open(upload_id, robot, manifest, folder)
+        return upload_id
+
+    def _get(self, robot: str, upload_id: str) -> _Open:
+        with self._lock:
+            up = self._open.get(upload_id)
+        if up is None or up.robot != robot:
+            raise UploadError("unknown_upload", f"no upload {upload_id!r} in progress for robot {robot!r} (expired or never begun)")
+        up.touched = time.monotonic()
+        return up
+
+    def chunk(self, robot: str, upload_id: str, index: int, data: bytes) -> int:
+        """Write one chunk; returns how many distinct chunks have arrived."""
+        up = self._get(robot, upload_id)
+        try:
+            want = expected_chunk_length(up.manifest, index)
+        except BundleError as e:
+            raise UploadError("bad_chunk", str(e)) from None
+        if len(data) != want:
+            raise UploadError("bad_chunk", f"chunk {index} has {len(data)} bytes, expected {want}")
+        with open(up.folder / "stream", "r+b") as f:
+            f.seek(index * up.manifest.chunk_size)
+            f.write(data)
+        up.received.add(index)
+        return len(up.received)
+
+    def commit(self, robot: str, upload_id: str) -> Accepted:
+        """Check the whole upload and store it; on any error nothing is kept."""
+        up = self._get(robot, upload_id)
+        try:
+            missing = sorted(set(range(up.manifest.n_chunks)) - up.received)
+            if missing:
+                raise UploadError("incomplete", f"{len(missing)} chunk(s) missing, first {missing[:5]}")
+            files = up.folder / "files"
+            try:
+                unpack_stream(up.manifest, up.folder / "stream", files)
+            except BundleError as e:
+                raise UploadError("checksum", str(e)) from None
+            try:
+                samples = read_samples(files, up.manifest.format, validate=True)
+            except SampleError as e:
+                raise UploadError("bad_samples", str(e).replace(str(files) + "/", "")) from None
+            if len(samples) < self.min_samples:
+                raise UploadError("too_few_samples", f"{len(samples)} sample(s) uploaded; at least {self.min_samples} are needed")
+            if sum(len(s.boxes) for s in samples) == 0:
+                raise UploadError("no_doors", "no sample has a door box: nothing to adapt to")
+            # Always store COCO, whatever was uploaded, so workers read one format.
+            out = up.folder / "coco"
+            for i, s in enumerate(samples):
+                s.image_id = f"{i:06d}"
+            write_coco(samples, out)
+            final = self.root / robot / upload_id
+            final.parent.mkdir(parents=True, exist_ok=True)
+            out.replace(final)
+            return Accepted(upload_id, robot, final, len(samples), samples, dict(up.manifest.meta))
+        finally:
+            self._discard(upload_id)
+
+    def abort(self, robot: str, upload_id: str) -> None:
+        self._get(robot, upload_id)
+        self._discard(upload_id)
+
+    def remove_accepted(self, acc: Accepted) -> None:
+        """Undo a commit whose registration failed (so nothing is left of a refused upload)."""
+        shutil.rmtree(acc.folder, ignore_errors=True)
+
+    # -- housekeeping
+    def _discard(self, upload_id: str) -> None:
+        with self._lock:
+            up = self._open.pop(upload_id, None)
+        if up is not None:
+            shutil.rmtree(up.folder, ignore_errors=True)
+
+    def expire_idle(self) -> None:
+        now = time.monotonic()
+        with self._lock:
+            stale = [u for u, up in self._open.items() if now - up.touched > self.idle_timeout_s]
+        for u in stale:
+            self._discard(u)
+
+    def close(self) -> None:
+        with self._lock:
+            ids = list(self._open)
+        for u in ids:
+            self._discard(u)

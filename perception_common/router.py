@@ -1,0 +1,47 @@
+"""A Zenoh router in a plain Python process (no zenohd binary exists on these machines).
+
+Every other fleet process is a Zenoh client of this router (zenoh-notes: two peers behind a
+router with gossip off exchange nothing). `fleet router` runs ``run_router`` until SIGINT or
+SIGTERM; tests and the demo may call ``open_router`` in-process.
+"""
+from __future__ import annotations
+
+import signal
+import threading
+from typing import Any
+
+from perception_common.zenoh_config import router_config, router_endpoint_from_env
+
+
+def open_router(listen_endpoint: str | None = None) -> Any:
+    """An open Zenoh session in router mode listening on ``listen_endpoint`` (default
+    $FLEET_ROUTER or tcp/127.0.0.1:7447). The caller must close it."""
+    import zenoh
+
+    return zenoh.open(router_config(listen_endpoint))
+
+
+def run_router(listen_endpoint: str | None = None, stop: threading.Event | None = None, ready: threading.Event | None = None) -> int:
+    """Route until ``stop`` is set or the process gets SIGINT/SIGTERM (signal handlers are
+    installed only from the main thread). Returns the exit code (0)."""
+    stop = stop or threading.Event()
+    endpoint = listen_endpoint or router_endpoint_from_env()
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, lambda *_: stop.set())
+    try:
+        session = open_router(endpoint)
+        try:
+            print(f"zenoh router listening on {endpoint} (zid {session.zid()})", flush=True)
+            if ready is not None:
+                ready.set()
+            while not stop.wait(0.5):
+                pass
+        finally:
+            session.close()
+        print("zenoh router stopped", flush=True)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 0

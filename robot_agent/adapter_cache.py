@@ -1,0 +1,111 @@
+"""The robot's adapter on disk (last good one) and in memory (hot swap between two frames).
+
+Disk layout under ``folder`` (one robot's cache):
+
+    adapter-v<version>-<sha8>.safetensors   the adapter bytes, as fetched and verified
+    current.json                            {"version", "sha256", "file", "robot", "meta"}
+
+``current.json`` is replaced atomically after the adapter file is complete, so a crash at any
+moment leaves either the old or the new adapter in force, never half of one; the file's sha256
+is checked again when it is loaded at start-up (a corrupt cache is ignored, not trusted).
+
+In memory, ``AdapterSlot`` holds the refiner the frame loop uses. A new adapter is fetched and
+loaded in a background thread and then *offered*; the frame loop calls ``for_frame()`` at the
+start of every frame, which swaps in the offered one. So a swap happens exactly between two
+frames, no frame waits for a download, and none is dropped.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+
+@dataclass
+class CachedAdapter:
+    version: int
+    sha256: str
+    data: bytes  # safetensors bytes
+    meta: dict = field(default_factory=dict)
+
+
+class AdapterCache:
+    def __init__(self, folder: str | Path):
+        self.folder = Path(folder)
+
+    def load(self) -> CachedAdapter | None:
+        """The last good adapter, or None when there is none or it fails its sha256."""
+        cur = self.folder / "current.json"
+        try:
+            info = json.loads(cur.read_text())
+            data = (self.folder / info["file"]).read_bytes()
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+        if hashlib.sha256(data).hexdigest() != info.get("sha256"):
+            return None
+        return CachedAdapter(int(info["version"]), info["sha256"], data, dict(info.get("meta") or {}))
+
+    def store(self, adapter: CachedAdapter) -> Path:
+        """Write ``adapter`` and make it current; older adapter files are removed afterwards."""
+        if hashlib.sha256(adapter.data).hexdigest() != adapter.sha256:
+            raise ValueError("adapter bytes do not match their sha256; not caching")
+        self.folder.mkdir(parents=True, exist_ok=True)
+        name = f"adapter-v{adapter.version}-{adapter.sha256[:8]}.safetensors"
+        tmp = self.folder / (name + ".tmp")
+        with open(tmp, "wb") as f:
+            f.write(adapter.data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.folder / name)
+        info = {"version": adapter.version, "sha256": adapter.sha256, "file": name, "meta": adapter.meta}
+        tmp_cur = self.folder / "current.json.tmp"
+        tmp_cur.write_text(json.dumps(info))
+        os.replace(tmp_cur, self.folder / "current.json")
+        for p in self.folder.glob("adapter-v*.safetensors"):
+            if p.name != name:
+                p.unlink(missing_ok=True)
+        return self.folder / name
+
+
+@dataclass
+class Installed:
+    version: int
+    sha256: str
+    refiner: Any  # whatever the agent refines with (robot_agent.refine's model wrapper)
+
+
+class AdapterSlot:
+    """The adapter in force, swapped only at frame boundaries (see module docstring)."""
+
+    def __init__(self, current: Installed | None = None):
+        self._current = current
+        self._offered: Installed | None = None
+        self._lock = threading.Lock()
+        self.swaps = 0
+
+    def offer(self, adapter: Installed) -> bool:
+        """Offer a loaded adapter; ignored (False) unless newer than the current/offered one."""
+        with self._lock:
+            newest = self._offered or self._current
+            if newest is not None and adapter.version <= newest.version:
+                return False
+            self._offered = adapter
+            return True
+
+    def for_frame(self) -> Installed | None:
+        """Called once at the start of each frame: the adapter to use for all of that frame."""
+        with self._lock:
+            if self._offered is not None:
+                self._current, self._offered = self._offered, None
+                self.swaps += 1
+            return self._current
+
+    @property
+    def version(self) -> int | None:
+        with self._lock:
+            newest = self._offered or self._current
+            return None if newest is None else newest.version

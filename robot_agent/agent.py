@@ -1,0 +1,467 @@
+"""The robot agent (`fleet agent --robot ID`): frames in, door detections out.
+
+Per frame::
+
+    source -> image --TaskNetClient.propose(image, k)--> proposals [k, 7]
+           adapter installed?  yes: R2SNet refine + NMS + conf >= r2snet_threshold   (mode "adapted")
+                               no:  TaskNet NMS + conf >= tasknet_threshold          (mode "tasknet")
+           -> Detections on keys.detections(robot)
+
+Around it:
+- presence: a liveliness token on keys.robot_presence(robot) while it runs;
+- adapters: on a ChampionAnnouncement (keys.adapter_champion(robot)), and once at start, a
+  background thread fetches the adapter in chunks from the orchestrator
+  (keys.adapter_fetch(robot)), verifies its sha256, loads it, stores it as the last good
+  adapter on disk (``AdapterCache``) and offers it to the ``AdapterSlot``; the frame loop
+  swaps it in between two frames, so no frame waits and none is lost;
+- start-up: the cached adapter is loaded first, so a robot restarts working with its last good
+  adapter even while the orchestrator is unreachable;
+- health on keys.health(robot) about once a second;
+- evaluation: when frames carry ground truth (the simulator), the agent also accumulates the
+  TaskNet baseline and the adapted detections of every frame since the last swap, so it can
+  report both metrics on frames it never uploaded (``summary()``).
+
+robot_agent never imports fleet: the frame source (e.g. the simulated stream) is passed in.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import queue
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from perception_common import keys, wire
+from perception_common.zenoh_config import DEFAULT_ROUTER_ENDPOINT
+from robot_agent.adapter_cache import AdapterCache, AdapterSlot, CachedAdapter, Installed
+from robot_agent.sources import Frame, FrameSource
+
+log = logging.getLogger("robot_agent.agent")
+
+
+@dataclass
+class AgentConfig:
+    robot_id: str = ""
+    router: str = DEFAULT_ROUTER_ENDPOINT
+    source: str = "sim"  # sim | folder:PATH | video:PATH | camera:INDEX (a bare path: folder or video)
+    environment: str = ""  # simulated environment (source sim, and the onboarding metadata)
+    seed: int = 100_000  # first simulated frame seed (keep it apart from the onboarding seeds)
+    frames: int | None = None  # stop after this many frames (None: until stopped / source ends)
+    fps: float | None = None  # pace of the source (None: as fast as processed)
+    k: int = 30  # TaskNet proposals per frame (the adapter was trained with this k)
+    cache_dir: str = "fleet-data/agents"  # last good adapter: <cache_dir>/<robot>/
+    tasknet_timeout_s: float = 5.0
+    tasknet_threshold: float = 0.75  # paper's rho_c for the TaskNet baseline
+    r2snet_threshold: float = 0.5  # paper's rho_c after refinement
+    nms_iou: float = 0.5
+    publish_detections: bool = True
+    health_interval_s: float = 1.0
+    onboard: str | None = None  # upload these samples first: a COCO/VOC/YOLO folder, or "sim:N"
+    onboard_seed: int = 0  # seed of "sim:N" onboarding samples
+    onboard_convert: bool = True  # convert VOC/YOLO to COCO here (False: the orchestrator does)
+    wait_champion_s: float = 0.0  # with frames set: wait up to this long for a champion, then stop after `frames` adapted frames
+    waiting_fps: float | None = 2.0  # pace while waiting for the first champion (leaves CPU to the worker)
+    report: str | None = None  # write summary() as JSON here at exit
+    examples: int = 0  # keep this many example frames (image + both detections) for the report
+    torch_threads: int | None = 1
+    connect_timeout_ms: int = 10_000
+
+
+# ------------------------------------------------------------------------ detection steps
+def tasknet_detections(proposals: np.ndarray, width: int, height: int, nms_iou: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """TaskNet baseline before the threshold: NMS over the raw proposals -> (xyxy, conf, label)."""
+    from perception_common.boxes import nms
+    from perception_common.metrics import detections_from_proposals
+
+    boxes, scores, labels = detections_from_proposals(proposals, width, height)
+    keep = nms(boxes, scores, nms_iou)
+    return boxes[keep], scores[keep], labels[keep]
+
+
+def threshold(det: tuple[np.ndarray, np.ndarray, np.ndarray], conf: float) -> np.ndarray:
+    """(boxes, scores, labels) -> float32 [n, 6] rows [x0, y0, x1, y1, score, label], score >= conf."""
+    boxes, scores, labels = det
+    m = scores >= conf
+    return np.concatenate([boxes[m], scores[m, None], labels[m, None].astype(np.float32)], axis=1).astype(np.float32).reshape(-1, 6)
+
+
+def default_refiner_loader(data: bytes, nms_iou: float = 0.5) -> Any:
+    """safetensors bytes -> an object with ``detect(image, proposals) -> (xyxy, conf, label)``
+    (R2SNet refinement + NMS, before the confidence threshold)."""
+    from robot_agent.refine import Refiner
+
+    return Refiner.from_bytes(data, nms_iou=nms_iou)
+
+
+def rss_mb() -> float:
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return 0.0
+
+
+class AdapterFetchError(RuntimeError):
+    def __init__(self, code: str, message: str):
+        super().__init__(f"{code}: {message}")
+        self.code = code
+
+
+def fetch_adapter(session: Any, robot_id: str, ref: str = "champion", chunk_size: int = 1 << 20,
+                  timeout_s: float = 10.0, retries: int = 3) -> CachedAdapter:
+    """Fetch an adapter from the orchestrator in chunks and verify its sha256.
+    Raises AdapterFetchError ('not_found', 'unreachable', 'checksum', ...)."""
+    key = keys.adapter_fetch(robot_id)
+
+    def ask(index: int, version: int | None) -> wire.AdapterChunk:
+        req = wire.encode(wire.AdapterFetchRequest(robot_id, ref, index, chunk_size, version))
+        last = "no reply"
+        for attempt in range(retries):
+            replies = list(session.get(key, payload=req, timeout=timeout_s))
+            if not replies:
+                last = f"no orchestrator answers on {key}"
+                time.sleep(0.2 * (attempt + 1))
+                continue
+            r = replies[0]
+            data = (r.ok or r.err).payload.to_bytes()
+            try:
+                msg = wire.decode(data, (wire.AdapterChunk, wire.ErrorReply))
+            except wire.WireError as e:
+                last = f"bad reply: {e}"
+                continue
+            if isinstance(msg, wire.ErrorReply):
+                if msg.code in ("busy", "internal"):
+                    last = f"{msg.code}: {msg.message}"
+                    continue
+                raise AdapterFetchError(msg.code, msg.message)
+            return msg
+        raise AdapterFetchError("unreachable", last)
+
+    first = ask(0, None)
+    parts = [first.data]
+    for i in range(1, first.n_chunks):
+        c = ask(i, first.version)
+        if c.version != first.version or c.sha256 != first.sha256:
+            raise AdapterFetchError("conflict", "adapter changed during the fetch")
+        parts.append(c.data)
+    data = b"".join(parts)
+    if len(data) != first.total_size or hashlib.sha256(data).hexdigest() != first.sha256:
+        raise AdapterFetchError("checksum", f"adapter v{first.version}: fetched bytes do not match sha256 {first.sha256[:12]}")
+    return CachedAdapter(first.version, first.sha256, data, {"metrics": first.metrics or {}})
+
+
+class _Eval:
+    """Both pipelines' detections on every frame with ground truth since the last swap."""
+
+    def __init__(self) -> None:
+        self.truth: list = []
+        self.tasknet: list = []
+        self.adapted: list = []
+
+    def reset(self) -> None:
+        self.truth, self.tasknet, self.adapted = [], [], []
+
+    def metrics(self, tasknet_conf: float, r2snet_conf: float) -> dict | None:
+        from perception_common.metrics import detection_metrics
+
+        if not self.truth:
+            return None
+        out = {"frames": len(self.truth),
+               "tasknet": detection_metrics(self.tasknet, self.truth, tasknet_conf, nms_iou=None)}
+        if self.adapted:
+            out["adapted"] = detection_metrics(self.adapted, self.truth, r2snet_conf, nms_iou=None)
+        return out
+
+
+class Agent:
+    def __init__(self, config: AgentConfig, session: Any, source: FrameSource, tasknet: Any | None = None,
+                 refiner_loader: Callable[[bytes], Any] | None = None):
+        self.config = config
+        self.robot_id = keys.check_id(config.robot_id, "robot id")
+        self.session = session
+        self.source = source
+        self._owns_tasknet = tasknet is None
+        if tasknet is None:
+            from cloud_tasknet.client import TaskNetClient
+
+            tasknet = TaskNetClient(session, timeout_s=config.tasknet_timeout_s, client_id=self.robot_id)
+        self.tasknet = tasknet
+        self.load_refiner = refiner_loader or (lambda data: default_refiner_loader(data, config.nms_iou))
+        self.cache = AdapterCache(Path(config.cache_dir) / self.robot_id)
+        self.slot = AdapterSlot()
+        self.eval = _Eval()
+        self.examples: list[dict] = []
+        self.stop_event = threading.Event()
+        self.job_done = threading.Event()  # our onboarding job ended without moving the champion
+        self.job_id: int | None = None  # set after onboarding, to follow its status
+        self.frames = 0
+        self.adapted_frames = 0
+        self.tasknet_failures = 0
+        self.fetch_errors: list[str] = []
+        self.events: list[dict] = []  # timeline: start, onboarded, champion announced/installed
+        self.t0 = time.monotonic()
+        self._fetch_q: queue.Queue = queue.Queue()
+        self._entities: list[Any] = []
+        self._threads: list[threading.Thread] = []
+        self._det_pub = None
+        self._health_pub = None
+        self._last_health = 0.0
+        self._fps_window: list[float] = []
+        self._frame_ms: list[float] = []
+        self._current: Installed | None = None
+
+    def _event(self, name: str, **extra: Any) -> None:
+        self.events.append({"event": name, "t": round(time.monotonic() - self.t0, 3), **extra})
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> "Agent":
+        import zenoh
+
+        self._event("start")
+        cached = self.cache.load()
+        if cached is not None:
+            try:
+                self.slot.offer(Installed(cached.version, cached.sha256, self.load_refiner(cached.data)))
+                self._event("cached_adapter", version=cached.version)
+                print(f"agent {self.robot_id}: loaded cached adapter v{cached.version}", flush=True)
+            except Exception as e:  # a cache that no longer loads is ignored, not fatal
+                log.warning("cached adapter unusable: %s", e)
+        s = self.session
+        self._det_pub = s.declare_publisher(keys.detections(self.robot_id))  # DROP: a slow viewer must not stall frames
+        self._health_pub = s.declare_publisher(keys.health(self.robot_id))
+        self._entities.append(s.declare_subscriber(keys.adapter_champion(self.robot_id), self._on_champion))
+        self._entities.append(s.declare_subscriber(keys.job_status(self.robot_id), self._on_job_status))
+        t = threading.Thread(target=self._fetch_loop, name="adapter-fetch", daemon=True)
+        t.start()
+        self._threads.append(t)
+        self._fetch_q.put(("champion", None))  # catch up on a champion announced while we were away
+        self._entities.append(s.liveliness().declare_token(keys.robot_presence(self.robot_id)))
+        return self
+
+    def stop(self) -> None:
+        self.stop_event.set()
+        self._fetch_q.put(None)
+        for t in self._threads:
+            t.join(timeout=15)
+        for e in reversed(self._entities):
+            try:
+                e.undeclare()
+            except Exception:
+                pass
+        self._entities.clear()
+        self._publish_health("stopped")
+        for p in (self._det_pub, self._health_pub):
+            try:
+                if p is not None:
+                    p.undeclare()
+            except Exception:
+                pass
+        self.source.close()
+        if self._owns_tasknet:
+            self.tasknet.close()
+
+    def __enter__(self) -> "Agent":
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------------ adapters
+    def _on_champion(self, sample: Any) -> None:
+        try:
+            ann = wire.decode(sample.payload.to_bytes(), wire.ChampionAnnouncement)
+        except wire.WireError as e:
+            log.warning("bad champion announcement: %s", e)
+            return
+        self._event("champion_announced", version=ann.version)
+        if ann.robot_id == self.robot_id:
+            self._fetch_q.put((str(ann.version), ann.sha256))
+
+    def _on_job_status(self, sample: Any) -> None:
+        try:
+            st = wire.decode(sample.payload.to_bytes(), wire.JobStatus)
+        except wire.WireError:
+            return
+        if self.job_id is not None and st.job_id == self.job_id and st.state in ("succeeded", "failed", "cancelled"):
+            self._event("job_" + st.state, job=st.job_id, outcome=st.outcome, version=st.version, error=st.error)
+            if st.state != "succeeded" or st.outcome != "champion":
+                self.job_done.set()
+
+    def _fetch_loop(self) -> None:
+        while True:
+            item = self._fetch_q.get()
+            if item is None or self.stop_event.is_set():
+                return
+            ref, sha = item
+            current = self.slot.version
+            if ref.isdigit() and current is not None and int(ref) <= current:
+                continue
+            try:
+                t = time.monotonic()
+                adapter = fetch_adapter(self.session, self.robot_id, ref)
+                if sha is not None and adapter.sha256 != sha:
+                    raise AdapterFetchError("checksum", "fetched adapter differs from the announced one")
+                if current is not None and adapter.version <= current:
+                    continue
+                refiner = self.load_refiner(adapter.data)
+                self.cache.store(adapter)  # the last good adapter survives a restart
+                if self.slot.offer(Installed(adapter.version, adapter.sha256, refiner)):
+                    self._event("adapter_ready", version=adapter.version, fetch_s=round(time.monotonic() - t, 3),
+                                bytes=len(adapter.data))
+                    print(f"agent {self.robot_id}: adapter v{adapter.version} fetched and verified "
+                          f"({len(adapter.data) / 2**20:.1f} MiB, {time.monotonic() - t:.2f}s)", flush=True)
+            except AdapterFetchError as e:
+                if e.code != "not_found":
+                    self.fetch_errors.append(str(e))
+                    log.warning("adapter fetch failed: %s", e)
+            except Exception as e:
+                self.fetch_errors.append(f"{type(e).__name__}: {e}")
+                log.warning("adapter load failed: %s", e)
+
+    # ------------------------------------------------------------------ frames
+    def process(self, frame: Frame) -> wire.Detections:
+        """One frame: proposals, refinement or baseline, publication."""
+        t = time.monotonic()
+        adapter = self.slot.for_frame()  # the only place a new adapter takes over
+        if adapter is not self._current:
+            self._current = adapter
+            self.eval.reset()
+            self.adapted_frames = 0
+            if adapter is not None:
+                self._event("adapter_installed", version=adapter.version, frame=frame.index)
+        h, w = frame.image.shape[:2]
+        mode, boxes = "none", np.zeros((0, 6), np.float32)
+        try:
+            proposals, _meta = self.tasknet.propose(frame.image, self.config.k)
+        except Exception as e:
+            self.tasknet_failures += 1
+            proposals = None
+            log.warning("frame %d: no TaskNet answer: %s", frame.index, e)
+        if proposals is not None:
+            base = tasknet_detections(proposals, w, h, self.config.nms_iou)
+            refined = None
+            if adapter is not None:
+                refined = adapter.refiner.detect(frame.image, proposals)
+                mode, boxes = "adapted", threshold(refined, self.config.r2snet_threshold)
+                self.adapted_frames += 1
+            else:
+                mode, boxes = "tasknet", threshold(base, self.config.tasknet_threshold)
+            if frame.truth is not None:
+                self.eval.truth.append(frame.truth)
+                self.eval.tasknet.append(base)
+                if refined is not None:
+                    self.eval.adapted.append(refined)
+                if adapter is not None and len(self.examples) < self.config.examples:
+                    self._keep_example(frame, base, refined, adapter.version)
+        dt = (time.monotonic() - t) * 1000
+        self._frame_ms.append(dt)
+        msg = wire.Detections(self.robot_id, frame.index, frame.source_id[:256], mode, w, h, dt,
+                              None if adapter is None else adapter.version, time.time(), boxes)
+        if self.config.publish_detections:
+            self._det_pub.put(wire.encode(msg))
+        self.frames += 1
+        now = time.monotonic()
+        self._fps_window = [x for x in self._fps_window if now - x < 5.0] + [now]
+        if now - self._last_health >= self.config.health_interval_s:
+            self._publish_health("running")
+        return msg
+
+    def _keep_example(self, frame: Frame, base, refined, version: int) -> None:
+        def rows(det, conf):
+            return threshold(det, conf).tolist() if det is not None else []
+
+        self.examples.append({"frame": frame.index, "source_id": frame.source_id, "image": frame.image,
+                              "truth": np.concatenate([frame.truth.boxes, frame.truth.labels[:, None]], 1).tolist(),
+                              "tasknet": rows(base, self.config.tasknet_threshold),
+                              "adapted": rows(refined, self.config.r2snet_threshold), "adapter_version": version})
+
+    def fps(self) -> float:
+        w = self._fps_window
+        return 0.0 if len(w) < 2 else (len(w) - 1) / max(w[-1] - w[0], 1e-6)
+
+    def _publish_health(self, state: str) -> None:
+        self._last_health = time.monotonic()
+        if self._health_pub is None:
+            return
+        msg = wire.Health(self.robot_id, state, self.frames, round(self.fps(), 2), self.slot.version,
+                          self.tasknet_failures, round(rss_mb(), 1),
+                          {"adapted_frames": self.adapted_frames, "fetch_errors": len(self.fetch_errors)}, time.time())
+        try:
+            self._health_pub.put(wire.encode(msg))
+        except Exception:
+            pass
+
+    def run(self) -> int:
+        """Process frames until the source ends, ``frames`` are done or stop() is called.
+
+        With ``wait_champion_s`` > 0 (the demo), frames are paced at ``waiting_fps`` until an
+        adapter is installed, the job ends without a new champion, or the wait runs out; only
+        then are ``frames`` counted (so they are all processed with the final adapter)."""
+        cfg = self.config
+        waiting = cfg.wait_champion_s > 0
+        deadline = time.monotonic() + cfg.wait_champion_s
+        counted = 0
+        for frame in self.source:
+            if self.stop_event.is_set():
+                break
+            t = time.monotonic()
+            before = self._current
+            self.process(frame)
+            if waiting:
+                if self._current is None and not self.job_done.is_set() and t < deadline:
+                    if cfg.waiting_fps:
+                        self.stop_event.wait(max(0.0, 1.0 / cfg.waiting_fps - (time.monotonic() - t)))
+                    continue
+                waiting = False
+                self._event("evaluating", adapter=None if self._current is None else self._current.version)
+                if self._current is None:  # no adapter: evaluate the baseline from here on
+                    self.eval.reset()
+                    continue
+            if self._current is not before:
+                counted = 0
+            counted += 1
+            if cfg.frames is not None and counted >= cfg.frames:
+                break
+        return 0
+
+    # ------------------------------------------------------------------ results
+    def summary(self) -> dict:
+        ft = np.asarray(self._frame_ms or [0.0])
+        return {
+            "robot_id": self.robot_id, "environment": self.config.environment or None,
+            "adapter_version": self.slot.version, "frames": self.frames, "adapted_frames": self.adapted_frames,
+            "tasknet_failures": self.tasknet_failures, "fetch_errors": self.fetch_errors[-5:],
+            "frame_ms_median": round(float(np.median(ft)), 2), "frame_ms_p95": round(float(np.percentile(ft, 95)), 2),
+            "rss_mb": round(rss_mb(), 1), "events": self.events,
+            "metrics": self.eval.metrics(self.config.tasknet_threshold, self.config.r2snet_threshold),
+        }
+
+    def write_report(self, path: str | Path) -> Path:
+        """summary() as JSON, and the example frames as PNG + JSON beside it."""
+        import cv2
+
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        out = self.summary()
+        ex_dir = path.parent / f"{path.stem}_examples"
+        examples = []
+        for i, ex in enumerate(self.examples):
+            ex_dir.mkdir(exist_ok=True)
+            img_path = ex_dir / f"{i:02d}.png"
+            cv2.imwrite(str(img_path), ex["image"])
+            examples.append({k: v for k, v in ex.items() if k != "image"} | {"image": str(img_path)})
+        out["examples"] = examples
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(out, indent=1, default=float))
+        os.replace(tmp, path)
+        return path

@@ -1,0 +1,134 @@
+"""The robot's upload client: sends its labelled samples to the orchestrator to onboard.
+
+Protocol on ``keys.onboard(robot)`` (queries, each answered by one reply):
+
+    OnboardBegin(manifest)            -> UploadAck(upload_id, received=0, n_chunks) | UploadError
+    OnboardChunk(upload_id, i, bytes) -> UploadAck(received)                        | UploadError
+    ...                                  (chunks of 1 MiB, far below Zenoh's message cap)
+    OnboardCommit(upload_id)          -> OnboardAccepted(job_id, n_samples)         | UploadError
+
+A chunk is retried on a timeout (writing it twice is harmless). Any UploadError ends the
+upload: ``OnboardingError`` carries its code and message.
+
+What can be uploaded: ``Sample`` objects (sent as COCO JSON + PNG images), or a COCO / Pascal
+VOC / YOLO folder, either converted here first (``convert=True``, the default: the orchestrator
+then receives COCO) or sent as is for the orchestrator to convert.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from perception_common import keys, wire
+from perception_common.sample_formats import detect_format, read_samples
+from perception_common.samples import Sample, coco_document
+from robot_agent.bundle import DEFAULT_CHUNK_SIZE, Manifest, bundle_from_files, bundle_from_folder, iter_chunks
+
+
+class OnboardingError(RuntimeError):
+    def __init__(self, code: str, message: str):
+        super().__init__(f"{code}: {message}")
+        self.code = code
+        self.message = message
+
+
+@dataclass
+class OnboardResult:
+    robot_id: str
+    upload_id: str
+    job_id: int
+    n_samples: int
+    bytes_sent: int
+    seconds: float
+
+
+def samples_bundle(samples: list[Sample], chunk_size: int = DEFAULT_CHUNK_SIZE, meta: dict | None = None,
+                   ext: str = ".png") -> tuple[Manifest, bytes]:
+    """Samples -> a COCO bundle (``annotations.json`` + ``images/NNNNNN.png``) in memory."""
+    import cv2
+
+    files, names = {}, []
+    for i, s in enumerate(samples):
+        name = f"images/{i:06d}{ext}"
+        ok, buf = cv2.imencode(ext, s.image)
+        if not ok:
+            raise ValueError(f"sample {i}: image could not be encoded")
+        files[name] = buf.tobytes()
+        names.append(name)
+    doc = coco_document(samples, names)
+    files = {"annotations.json": json.dumps(doc).encode(), **files}
+    return bundle_from_files(files, "coco", chunk_size, meta)
+
+
+def folder_bundle(folder: str | Path, convert: bool = True, chunk_size: int = DEFAULT_CHUNK_SIZE,
+                  meta: dict | None = None) -> tuple[Manifest, bytes]:
+    """A COCO / VOC / YOLO folder -> a bundle; converted to COCO here when ``convert``."""
+    fmt = detect_format(folder)
+    if convert and fmt != "coco":
+        return samples_bundle(read_samples(folder, fmt), chunk_size, meta)
+    return bundle_from_folder(folder, fmt, chunk_size, meta)
+
+
+class OnboardingClient:
+    def __init__(self, session, robot_id: str, timeout_s: float = 30.0, retries: int = 3):
+        self.session = session
+        self.robot_id = keys.check_id(robot_id, "robot id")
+        self.key = keys.onboard(robot_id)
+        self.timeout_s = timeout_s
+        self.retries = retries
+
+    def _ask(self, msg, retry: bool) -> object:
+        payload = wire.encode(msg)
+        last = "no reply"
+        for attempt in range(self.retries if retry else 1):
+            replies = list(self.session.get(self.key, payload=payload, timeout=self.timeout_s))
+            if not replies:
+                last = f"no orchestrator answers on {self.key} (is it running and connected?)"
+                time.sleep(0.5 * (attempt + 1))
+                continue
+            r = replies[0]
+            if r.ok is None:
+                last = f"query failed: {r.err.payload.to_bytes()[:200]!r}"
+                continue
+            out = wire.decode(r.ok.payload.to_bytes(), (wire.UploadAck, wire.UploadError, wire.OnboardAccepted, wire.ErrorReply))
+            if isinstance(out, wire.UploadError):
+                raise OnboardingError(out.code, out.message)
+            if isinstance(out, wire.ErrorReply):
+                raise OnboardingError(out.code, out.message)
+            return out
+        raise OnboardingError("unreachable", last)
+
+    def upload_bundle(self, manifest: Manifest, stream: bytes, environment: str | None = None,
+                      progress: Callable[[int, int], None] | None = None) -> OnboardResult:
+        t0 = time.monotonic()
+        ack = self._ask(wire.OnboardBegin(self.robot_id, json.loads(manifest.to_json()), environment), retry=False)
+        assert isinstance(ack, wire.UploadAck)
+        upload_id = ack.upload_id
+        try:
+            for i, data in iter_chunks(stream, manifest.chunk_size):
+                self._ask(wire.OnboardChunk(self.robot_id, upload_id, i, data), retry=True)
+                if progress:
+                    progress(i + 1, manifest.n_chunks)
+            done = self._ask(wire.OnboardCommit(self.robot_id, upload_id), retry=False)
+        except OnboardingError as e:
+            if e.code in ("unreachable",):
+                try:
+                    self._ask(wire.OnboardAbort(self.robot_id, upload_id), retry=False)
+                except OnboardingError:
+                    pass
+            raise
+        assert isinstance(done, wire.OnboardAccepted)
+        return OnboardResult(self.robot_id, upload_id, done.job_id, done.n_samples, len(stream), time.monotonic() - t0)
+
+    def upload_samples(self, samples: list[Sample], environment: str | None = None,
+                       chunk_size: int = DEFAULT_CHUNK_SIZE, progress=None) -> OnboardResult:
+        m, stream = samples_bundle(samples, chunk_size, {"environment": environment} if environment else None)
+        return self.upload_bundle(m, stream, environment, progress)
+
+    def upload_folder(self, folder: str | Path, environment: str | None = None, convert: bool = True,
+                      chunk_size: int = DEFAULT_CHUNK_SIZE, progress=None) -> OnboardResult:
+        m, stream = folder_bundle(folder, convert, chunk_size, {"environment": environment} if environment else None)
+        return self.upload_bundle(m, stream, environment, progress)

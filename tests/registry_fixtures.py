@@ -1,0 +1,138 @@
+"""Fixtures and helpers of the adapter-registry tests (imported by tests/test_registry*.py).
+
+Every registry test runs on SQLite (a file in tmp_path) and on PostgreSQL. The PostgreSQL
+variant needs FLEET_TEST_POSTGRES_URL (``.ci/run`` starts a local server and sets it; by hand:
+``export FLEET_TEST_POSTGRES_URL=$(.ci/postgres.sh start)``) and is skipped otherwise. Each
+PostgreSQL test gets its own schema (via the connection's search_path), dropped afterwards.
+
+The ``*_proc`` functions are the bodies of spawned child processes (multiprocessing 'spawn'
+imports them by module name, so they live here at module level).
+"""
+from __future__ import annotations
+
+import os
+import uuid
+from datetime import datetime, timedelta, timezone
+
+import numpy as np
+import pytest
+
+PG_ENV = "FLEET_TEST_POSTGRES_URL"
+BACKENDS = ["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)]
+
+
+def _pg_schema_url(base: str, schema: str) -> str:
+    from sqlalchemy.engine import make_url
+
+    from adapter_registry.db import normalize_url
+
+    u = make_url(normalize_url(base)).update_query_dict({"options": f"-csearch_path={schema}"})
+    return u.render_as_string(hide_password=False)
+
+
+@pytest.fixture(params=BACKENDS)
+def registry_url(request, tmp_path):
+    """A URL of an empty registry database: SQLite file or a fresh PostgreSQL schema."""
+    if request.param == "sqlite":
+        yield f"sqlite:///{tmp_path}/registry.db"
+        return
+    base = os.environ.get(PG_ENV)
+    if not base:
+        pytest.skip(f"{PG_ENV} not set (run .ci/run, or export {PG_ENV}=$(.ci/postgres.sh start))")
+    from sqlalchemy import create_engine, text
+
+    from adapter_registry.db import normalize_url
+
+    schema = f"t_{uuid.uuid4().hex[:16]}"
+    admin = create_engine(normalize_url(base))
+    with admin.begin() as conn:
+        conn.execute(text(f'CREATE SCHEMA "{schema}"'))
+    try:
+        yield _pg_schema_url(base, schema)
+    finally:
+        with admin.begin() as conn:
+            conn.execute(text(f'DROP SCHEMA "{schema}" CASCADE'))
+        admin.dispose()
+
+
+class FakeClock:
+    """A settable clock for lease tests (no sleeping)."""
+
+    def __init__(self) -> None:
+        self.now = datetime(2026, 1, 1, tzinfo=timezone.utc)
+
+    def __call__(self) -> datetime:
+        return self.now
+
+    def advance(self, seconds: float) -> None:
+        self.now += timedelta(seconds=seconds)
+
+
+@pytest.fixture
+def clock() -> FakeClock:
+    return FakeClock()
+
+
+@pytest.fixture
+def store(registry_url, tmp_path, clock):
+    from adapter_registry.sqlalchemy_store import open_store
+
+    s = open_store(registry_url, tmp_path / "artifacts", clock=clock)
+    try:
+        yield s
+    finally:
+        s.close()
+
+
+def make_artifact(seed: int, n: int = 16) -> bytes:
+    """A small, real safetensors file whose bytes depend on ``seed``."""
+    from safetensors.numpy import save
+
+    rng = np.random.default_rng(seed)
+    return save({"head.weight": rng.standard_normal((n, 4)).astype(np.float32),
+                 "head.bias": np.full((4,), seed, np.float32)}, metadata={"seed": str(seed)})
+
+
+def make_metrics(tasknet_map: float, adapted_map: float) -> dict:
+    def entry(m: float) -> dict:
+        return {"map": m, "map_full": m * 0.9, "tp": 10, "fp": 2, "bfd": 1}
+
+    return {"tasknet": entry(tasknet_map), "adapted": entry(adapted_map)}
+
+
+def register(store, robot_id: str, seed: int, adapted_map: float = 0.7, **kw):
+    return store.register_version(robot_id, make_artifact(seed), metrics=make_metrics(0.5, adapted_map),
+                                  config={"lr": 0.001, "epochs": seed}, dataset_fingerprint=f"fp-{seed}", **kw)
+
+
+# -- bodies of spawned processes ------------------------------------------------------------------
+def register_proc(url: str, artifact_root: str, robot_id: str, count: int, seed0: int, start_evt, out_q) -> None:
+    """Open the store (possibly racing other processes through the first migration), create
+    the robot (racing too), then register ``count`` versions; report the numbers obtained."""
+    from adapter_registry.sqlalchemy_store import open_store
+
+    try:
+        start_evt.wait(30)
+        with open_store(url, artifact_root) as s:
+            s.ensure_robot(robot_id, "race")
+            got = [register(s, robot_id, seed0 + i).version for i in range(count)]
+        out_q.put(("ok", got))
+    except BaseException as exc:  # report, so the parent's assertion shows the error
+        out_q.put(("error", f"{type(exc).__name__}: {exc}"))
+
+
+def claim_proc(url: str, artifact_root: str, worker_id: str, start_evt, out_q) -> None:
+    """Claim and complete jobs until none is left; report the job ids this worker ran."""
+    from adapter_registry.sqlalchemy_store import open_store
+
+    try:
+        start_evt.wait(30)
+        done = []
+        with open_store(url, artifact_root) as s:
+            while (job := s.claim_job(worker_id, lease_seconds=60)) is not None:
+                s.heartbeat(job.id, worker_id, progress=0.5, message="halfway")
+                s.complete_job(job.id, worker_id, {"worker": worker_id})
+                done.append(job.id)
+        out_q.put(("ok", done))
+    except BaseException as exc:
+        out_q.put(("error", f"{type(exc).__name__}: {exc}"))

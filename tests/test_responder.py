@@ -1,0 +1,433 @@
+"""TaskNet responder + client over a real Zenoh router on loopback.
+
+Unit tests use a small fake model (its proposals encode the image's mean colour, so a reply
+mixed up with another request's is detected); the end-to-end tests at the end serve the real
+``cloud_tasknet.inference.ProposalModel``.
+"""
+from __future__ import annotations
+
+import struct
+import threading
+import time
+import uuid
+
+import cv2
+import numpy as np
+import pytest
+
+from cloud_tasknet.client import NoResponderError, TaskNetClient, TaskNetError
+from cloud_tasknet.responder import Responder, ResponderConfig
+from perception_common import keys, wire
+
+
+# -- helpers ---------------------------------------------------------------------------------
+class FakeModel:
+    """propose(images) -> [N, 7] per image; row i = [mean_b, mean_g, mean_r, h/1000, conf_i, 0, 0]
+    with conf descending. Records the batch sizes it was called with."""
+
+    model_id = "fake-tasknet"
+    model_version = "0"
+
+    def __init__(self, n: int = 50, delay_s: float = 0.0, gate: threading.Event | None = None, fail: bool = False):
+        self.n, self.delay_s, self.gate, self.fail = n, delay_s, gate, fail
+        self.batches: list[int] = []
+
+    def propose(self, images):
+        self.batches.append(len(images))
+        if self.gate is not None:
+            self.gate.wait(30)
+        if self.delay_s:
+            time.sleep(self.delay_s)
+        if self.fail:
+            raise RuntimeError("model exploded")
+        out = []
+        for img in images:
+            m = img.reshape(-1, 3).mean(0) / 255.0
+            p = np.zeros((self.n, 7), np.float32)
+            p[:, 0:3] = m
+            p[:, 3] = img.shape[0] / 1000.0
+            p[:, 4] = np.linspace(1.0, 0.01, self.n)
+            out.append(p)
+        return out
+
+
+def synthetic_frame(seed: int, w: int = 320, h: int = 240) -> np.ndarray:
+    """A door-like drawing: a wall colour, a darker door rectangle with a handle."""
+    rng = np.random.default_rng(seed)
+    img = np.full((h, w, 3), rng.integers(60, 200, 3), np.uint8)
+    x0 = int(rng.integers(10, w - 90))
+    y0 = int(rng.integers(10, 60))
+    colour = tuple(int(c) for c in rng.integers(20, 120, 3))
+    cv2.rectangle(img, (x0, y0), (x0 + 70, h - 5), colour, -1)
+    cv2.circle(img, (x0 + 60, (y0 + h) // 2), 4, (200, 200, 200), -1)
+    return img
+
+
+def simulated_frame(seed: int) -> np.ndarray:
+    """A frame of the simulated door world when fleet.sim offers one, else a synthetic drawing."""
+    try:
+        from fleet.sim import render
+
+        frame = render.render_frame  # type: ignore[attr-defined]
+        from fleet.sim.environment import load_environment  # type: ignore[attr-defined]
+
+        img = frame(load_environment("general"), seed)
+        img = img[0] if isinstance(img, tuple) else getattr(img, "image", img)
+        if isinstance(img, np.ndarray) and img.dtype == np.uint8 and img.ndim == 3:
+            return img
+    except Exception:
+        pass
+    return synthetic_frame(seed)
+
+
+def jpeg(img: np.ndarray) -> bytes:
+    return cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
+
+
+def ask_raw(session, responder_id: str, payload: bytes, timeout: float = 5.0):
+    """One raw query -> decoded ProposalsReply or ErrorReply."""
+    replies = list(session.get(keys.tasknet_proposals(responder_id), payload=payload, timeout=timeout))
+    assert len(replies) == 1, f"expected one reply, got {len(replies)}"
+    r = replies[0]
+    data = r.ok.payload.to_bytes() if r.ok is not None else r.err.payload.to_bytes()
+    return wire.decode(data, expect=(wire.ProposalsReply, wire.ErrorReply))
+
+
+def request(img_bytes: bytes, k: int = 10) -> bytes:
+    return wire.encode(wire.ProposalsRequest(image=img_bytes, k=k, request_id=uuid.uuid4().hex[:12]))
+
+
+@pytest.fixture
+def serve(open_session):
+    """Factory: start a Responder with its own session -> (responder, session). Stopped after."""
+    started = []
+
+    def start(model, responder_id: str = "r0", **cfg):
+        session = open_session()
+        responder = Responder(session, model, ResponderConfig(responder_id=responder_id, **cfg)).start()
+        started.append(responder)
+        return responder, session
+
+    yield start
+    for r in started:
+        r.stop()
+
+
+@pytest.fixture
+def client(open_session):
+    c = TaskNetClient(open_session(), timeout_s=3.0, client_id="test-robot")
+    yield c
+    c.close()
+
+
+# -- proposals over Zenoh --------------------------------------------------------------------
+def test_proposals_over_router(serve, client) -> None:
+    model = FakeModel(n=50)
+    serve(model, "r0")
+    assert client.wait_for_responders(1, timeout_s=5) == ["r0"]
+    for seed in range(4):
+        img = simulated_frame(seed)
+        props, meta = client.propose(img, k=20)
+        assert props.dtype == np.float32 and props.shape == (20, 7)
+        decoded = cv2.imdecode(np.frombuffer(client.encode_image(img), np.uint8), cv2.IMREAD_COLOR)
+        assert np.allclose(props[0, :3], decoded.reshape(-1, 3).mean(0) / 255.0, atol=1e-4)
+        assert np.all(np.diff(props[:, 4]) <= 0), "sorted by conf descending"
+        assert (meta.responder_id, meta.model_id, meta.model_version) == ("r0", "fake-tasknet", "0")
+        assert (meta.image_width, meta.image_height) == (img.shape[1], img.shape[0])
+        assert meta.attempts == 1 and meta.round_trip_ms > 0
+    # encoded bytes are sent as they are; k above the model's proposals gives all of them
+    props, _ = client.propose(jpeg(simulated_frame(9)), k=500)
+    assert props.shape == (50, 7)
+
+
+def test_png_frames_are_lossless(serve, open_session) -> None:
+    serve(FakeModel(), "r0")
+    c = TaskNetClient(open_session(), timeout_s=3.0, image_format="png")
+    try:
+        img = synthetic_frame(5)
+        props, _ = c.propose(img, k=2)
+        assert np.allclose(props[0, :3], img.reshape(-1, 3).mean(0) / 255.0, atol=1e-6)
+    finally:
+        c.close()
+
+
+def test_no_responder(open_session) -> None:
+    c = TaskNetClient(open_session(), timeout_s=1.0, discovery_wait_s=0.2)
+    try:
+        with pytest.raises(NoResponderError):
+            c.propose(synthetic_frame(0), k=5)
+        with pytest.raises(ValueError, match="k must be"):
+            c.propose(synthetic_frame(0), k=0)
+        with pytest.raises(ValueError, match="BGR uint8"):
+            c.propose(np.zeros((10, 10, 3), np.float32), k=5)
+    finally:
+        c.close()
+
+
+def _png_with_header_size(w: int, h: int) -> bytes:
+    """A real PNG whose IHDR then claims w x h (a decompression-bomb header)."""
+    data = bytearray(cv2.imencode(".png", np.zeros((4, 4, 3), np.uint8))[1].tobytes())
+    data[16:24] = struct.pack(">II", w, h)
+    return bytes(data)
+
+
+def test_bad_requests_get_error_replies_and_responder_survives(serve, zenoh_session) -> None:
+    serve(FakeModel(), "r0", max_k=100, max_image_bytes=200_000, max_image_pixels=1000 * 1000)
+    time.sleep(0.2)  # let the queryable declaration reach the router (pitfall 7)
+    good = request(jpeg(synthetic_frame(1)), k=5)
+    rng = np.random.default_rng(0)
+    noise_png = cv2.imencode(".png", rng.integers(0, 256, (400, 400, 3), dtype=np.uint8))[1].tobytes()
+    assert len(noise_png) > 200_000
+    head = b'{"k":NaN,"request_id":"nan"}'
+    nan_header = struct.pack(">4sHHI", wire.MAGIC, 1, 10, len(head)) + head + struct.pack(">I", 3) + b"img"
+    cases = [
+        (b"", "bad_request"),
+        (bytes(rng.integers(0, 256, 300, dtype=np.uint8)), "bad_request"),
+        (good[:-10], "bad_request"),
+        (good[:20], "bad_request"),
+        (good + b"junk", "bad_request"),
+        (b"XXXX" + good[4:], "bad_request"),
+        (good[:4] + struct.pack(">H", 7) + good[6:], "unsupported_version"),
+        (wire.encode(wire.ErrorReply(code="busy", message="wrong type")), "unknown_type"),
+        (nan_header, "bad_request"),
+        (request(jpeg(synthetic_frame(1)), k=0), "bad_k"),
+        (request(jpeg(synthetic_frame(1)), k=-3), "bad_k"),
+        (request(jpeg(synthetic_frame(1)), k=10**30), "bad_k"),
+        (request(jpeg(synthetic_frame(1)), k=101), "bad_k"),
+        (request(b"definitely not an image"), "bad_image"),
+        (request(jpeg(synthetic_frame(1))[:200]), "bad_image"),
+        (request(b""), "bad_image"),
+        (request(_png_with_header_size(50_000, 50_000)), "bad_image"),
+        (request(noise_png), "too_large"),
+    ]
+    for payload, code in cases:
+        reply = ask_raw(zenoh_session, "r0", payload)
+        assert isinstance(reply, wire.ErrorReply), f"{code}: got {reply}"
+        assert reply.code == code, f"expected {code}, got {reply.code}: {reply.message}"
+        assert reply.message
+        ok = ask_raw(zenoh_session, "r0", good)
+        assert isinstance(ok, wire.ProposalsReply) and ok.proposals.shape == (5, 7)
+
+
+def test_model_failure_is_internal_error(serve, open_session) -> None:
+    model = FakeModel(fail=True)
+    serve(model, "r0")
+    time.sleep(0.2)
+    session = open_session()
+    reply = ask_raw(session, "r0", request(jpeg(synthetic_frame(0))))
+    assert isinstance(reply, wire.ErrorReply) and reply.code == "internal" and "model exploded" in reply.message
+    model.fail = False
+    assert isinstance(ask_raw(session, "r0", request(jpeg(synthetic_frame(0)))), wire.ProposalsReply)
+
+
+def test_overload_answers_busy(serve, open_session) -> None:
+    gate = threading.Event()
+    serve(FakeModel(gate=gate), "r0", workers=1, max_batch=1, queue_size=2)
+    time.sleep(0.2)
+    session = open_session()
+    results: list = []
+    lock = threading.Lock()
+
+    def one(i: int) -> None:
+        r = ask_raw(session, "r0", request(jpeg(synthetic_frame(i))), timeout=10)
+        with lock:
+            results.append(r)
+
+    threads = [threading.Thread(target=one, args=(i,)) for i in range(8)]
+    for t in threads:
+        t.start()
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline and sum(isinstance(r, wire.ErrorReply) for r in results) < 5:
+        time.sleep(0.02)
+    gate.set()
+    for t in threads:
+        t.join(15)
+    codes = [r.code if isinstance(r, wire.ErrorReply) else "ok" for r in results]
+    # at most 1 in the model + 2 queued are served, the rest are told at once that it is busy
+    # (one more may be refused if it arrives before the dispatcher took the first job)
+    assert len(codes) == 8 and set(codes) == {"ok", "busy"} and 2 <= codes.count("ok") <= 3, codes
+
+
+def test_micro_batching_keeps_replies_apart(serve, open_session) -> None:
+    model = FakeModel(delay_s=0.05)
+    serve(model, "r0", workers=1, max_batch=8, batch_window_ms=20)
+    clients = [TaskNetClient(open_session(), timeout_s=10) for _ in range(6)]
+    out: dict[int, tuple] = {}
+
+    def one(i: int) -> None:
+        img = synthetic_frame(100 + i)
+        props, meta = clients[i].propose(img, k=3)
+        dec = cv2.imdecode(np.frombuffer(clients[i].encode_image(img), np.uint8), cv2.IMREAD_COLOR)
+        out[i] = (props, meta, dec.reshape(-1, 3).mean(0) / 255.0)
+
+    try:
+        for c in clients:
+            c.wait_for_responders(1, 5)
+        for _ in range(2):
+            threads = [threading.Thread(target=one, args=(i,)) for i in range(6)]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join(20)
+            assert len(out) == 6
+            for props, meta, mean in out.values():
+                assert np.allclose(props[0, :3], mean, atol=1e-4), "a reply carried another request's proposals"
+            out.clear()
+    finally:
+        for c in clients:
+            c.close()
+    assert max(model.batches) > 1, f"no batch formed: {model.batches}"
+    assert sum(model.batches) == 12
+
+
+def test_client_retries_other_responder(serve, open_session) -> None:
+    gate = threading.Event()  # set only at the end: until then r-frozen stops answering
+    serve(FakeModel(gate=gate), "r-frozen", workers=1)
+    serve(FakeModel(), "r-ok")
+    c = TaskNetClient(open_session(), timeout_s=0.5, cooldown_s=30)
+    try:
+        assert c.wait_for_responders(2, 5) == ["r-frozen", "r-ok"]
+        answered = [c.propose(synthetic_frame(i), k=4)[1] for i in range(4)]
+        assert all(m.responder_id == "r-ok" for m in answered)
+        # r-frozen was tried once, timed out, and is now cooling down: the rest go straight to r-ok
+        assert sorted(m.attempts for m in answered) == [1, 1, 1, 2]
+    finally:
+        gate.set()
+        c.close()
+
+
+def test_killed_responder_disappears(serve, open_session) -> None:
+    _, session_a = serve(FakeModel(), "r-a")
+    serve(FakeModel(), "r-b")
+    c = TaskNetClient(open_session(), timeout_s=1.0)
+    try:
+        assert c.wait_for_responders(2, 5) == ["r-a", "r-b"]
+        session_a.close()  # as abrupt as it gets in-process: no graceful stop
+        deadline = time.monotonic() + 3
+        while time.monotonic() < deadline and c.responders() != ["r-b"]:
+            time.sleep(0.01)
+        assert c.responders() == ["r-b"]
+        metas = [c.propose(synthetic_frame(i), k=2)[1] for i in range(3)]
+        assert all(m.responder_id == "r-b" and m.attempts == 1 for m in metas)
+    finally:
+        c.close()
+
+
+def test_input_errors_are_not_retried(serve, open_session) -> None:
+    a, b = FakeModel(), FakeModel()
+    serve(a, "r-a")
+    serve(b, "r-b")
+    c = TaskNetClient(open_session(), timeout_s=2.0)
+    try:
+        c.wait_for_responders(2, 5)
+        with pytest.raises(TaskNetError) as e:
+            c.propose(b"not an image", k=3)
+        assert e.value.code == "bad_image" and e.value.responder_id in ("r-a", "r-b")
+        with pytest.raises(TaskNetError) as e:
+            c.propose(synthetic_frame(0), k=10_000)
+        assert e.value.code == "bad_k"
+        assert a.batches == [] and b.batches == []
+    finally:
+        c.close()
+
+
+def test_stop_withdraws_presence_and_answers_busy(serve, open_session) -> None:
+    gate = threading.Event()
+    responder, _ = serve(FakeModel(gate=gate), "r0", workers=1, max_batch=1)
+    session = open_session()
+    c = TaskNetClient(session, timeout_s=5.0)
+    try:
+        c.wait_for_responders(1, 5)
+        results = []
+        threads = [threading.Thread(target=lambda i=i: results.append(ask_raw(session, "r0", request(jpeg(synthetic_frame(i))), 10))) for i in range(3)]
+        for t in threads:
+            t.start()
+        time.sleep(0.3)
+        stopper = threading.Thread(target=responder.stop)
+        stopper.start()
+        time.sleep(0.2)
+        gate.set()
+        stopper.join(10)
+        for t in threads:
+            t.join(10)
+        codes = sorted(r.code if isinstance(r, wire.ErrorReply) else "ok" for r in results)
+        assert len(codes) == 3 and "ok" in codes and set(codes) <= {"ok", "busy"}, codes
+        deadline = time.monotonic() + 3
+        while time.monotonic() < deadline and c.responders():
+            time.sleep(0.01)
+        assert c.responders() == []
+    finally:
+        c.close()
+
+
+# -- the real TaskNet ------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def real_model():
+    """The real ProposalModel: trained weights when present, else random init (same code path)."""
+    from pathlib import Path
+
+    from cloud_tasknet.responder import load_model
+
+    trained = Path(__file__).resolve().parents[1] / "weights" / "tasknet_general.safetensors"
+    return load_model(str(trained) if trained.is_file() else "random:0")
+
+
+def test_real_model_end_to_end(serve, client, real_model) -> None:
+    serve(real_model, "real", max_batch=4)
+    client.wait_for_responders(1, 5)
+    frames = [simulated_frame(s) for s in range(3)]
+    for img in frames:
+        props, meta = client.propose(img, k=25)
+        decoded = cv2.imdecode(np.frombuffer(client.encode_image(img), np.uint8), cv2.IMREAD_COLOR)
+        local = real_model.propose_topk([decoded], 25)[0]
+        assert props.shape == local.shape == (25, 7) and props.dtype == np.float32
+        assert np.allclose(props, local, atol=1e-4), "remote proposals differ from in-process ones"
+        assert np.all(np.diff(props[:, 4]) <= 1e-6)
+        assert meta.model_id == str(real_model.model_id) and meta.model_version == str(real_model.model_version)
+
+
+def test_serve_cli_processes(router_process, open_session) -> None:
+    """`fleet router` and `python -m cloud_tasknet` as real processes: SIGKILL one responder,
+    the client fails over to the other; SIGTERM the other, it exits 0 and withdraws itself."""
+    import signal
+    import subprocess
+    import sys
+
+    import os
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""), PYTHONUNBUFFERED="1")
+    endpoint, router = router_process()
+    cmd = [sys.executable, "-m", "cloud_tasknet", "--router", endpoint, "--weights", "random:0", "--torch-threads", "1", "--responder-id"]
+    procs = {rid: subprocess.Popen(cmd + [rid], cwd=root, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for rid in ("sub-a", "sub-b")}
+    c = TaskNetClient(open_session(endpoint), timeout_s=5.0)
+    try:
+        assert c.wait_for_responders(2, 90) == ["sub-a", "sub-b"]
+        seen = {c.propose(synthetic_frame(i), k=10)[1].responder_id for i in range(4)}
+        assert seen == {"sub-a", "sub-b"}, "round-robin over both responders"
+        procs["sub-a"].send_signal(signal.SIGKILL)
+        procs["sub-a"].wait(10)
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and c.responders() != ["sub-b"]:
+            time.sleep(0.02)
+        assert c.responders() == ["sub-b"]
+        assert all(c.propose(synthetic_frame(i), k=10)[1].responder_id == "sub-b" for i in range(3))
+        procs["sub-b"].send_signal(signal.SIGTERM)
+        out, _ = procs["sub-b"].communicate(timeout=20)
+        assert procs["sub-b"].returncode == 0, out
+        assert "stopping" in out
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and c.responders():
+            time.sleep(0.02)
+        c.discovery_wait_s = 0.1
+        with pytest.raises(NoResponderError):
+            c.propose(synthetic_frame(0), k=10)
+        router.send_signal(signal.SIGTERM)
+        assert router.wait(10) == 0
+    finally:
+        c.close()
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+            p.communicate(timeout=10)

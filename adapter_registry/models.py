@@ -11,7 +11,7 @@ from datetime import datetime, timezone
 from typing import Any
 
 from sqlalchemy import (JSON, BigInteger, DateTime, Float, ForeignKey, ForeignKeyConstraint, Index, Integer,
-                        MetaData, String, Text, UniqueConstraint, text)
+                        MetaData, String, Text, UniqueConstraint)
 from sqlalchemy.dialects.postgresql import JSONB
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 from sqlalchemy.types import TypeDecorator
@@ -59,7 +59,7 @@ class RobotRow(Base):
     created: Mapped[datetime] = mapped_column(UTCDateTime(), nullable=False)
     # Version counter (migration 0002): incremented under the row's write lock, so concurrent
     # registrations get distinct, increasing numbers, never reused even after gc.
-    last_version: Mapped[int] = mapped_column(Integer, nullable=False, server_default=text("0"))
+    last_version: Mapped[int] = mapped_column(Integer, nullable=False, server_default="0")
 
 
 class BaseModelRow(Base):

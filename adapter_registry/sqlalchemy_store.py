@@ -448,7 +448,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
         def q(s: Session) -> dict[str, int]:
             self._require_robot(s, robot_id)
             return dict(s.execute(select(AliasRow.name, AliasRow.version).where(AliasRow.robot_id == robot_id)
-                                  .order_by(AliasRow.name)).tuples().all())
+                                  .order_by(AliasRow.name)).all())
 
         return self._read(q)
 
@@ -527,7 +527,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
             if not old:
                 return [], 0
             robots = sorted({r for _, r, _ in old})
-            protected: set[tuple[str, int]] = set(s.execute(select(AliasRow.robot_id, AliasRow.version)).tuples())
+            protected: set[tuple[str, int]] = {(r, v) for r, v in s.execute(select(AliasRow.robot_id, AliasRow.version))}
             # A rollback must still find its target: keep each alias's previous live version.
             existing: dict[str, set[int]] = {}
             by_alias: dict[tuple[str, str], list[AliasHistoryRow]] = {}

@@ -4,7 +4,8 @@ model's k most confident raw proposals (`fleet tasknet serve`, `python -m cloud_
 Data flow::
 
     zenoh callback thread      bounded queue         `workers` dispatcher threads
-    query -> read payload ---> (query, bytes, t) ---> drain up to max_batch within batch_window_ms
+    query -> read payload ---> (query, bytes, t) ---> take what is queued (up to max_batch), and
+                                                      under concurrency wait batch_window_ms for more
              full? reply busy                         decode + validate each (errors answered now)
                                                       one batched model.propose_topk(images, k_max)
                                                       reply each query with its own top-k
@@ -50,7 +51,7 @@ class ResponderConfig:
     weights: str = "weights/tasknet_general.safetensors"
     workers: int = 2  # dispatcher threads, each running its own batched model calls
     max_batch: int = 8  # most requests in one model call (1 = no micro-batching)
-    batch_window_ms: float = 2.0  # how long a dispatcher waits to fill a batch after the first request
+    batch_window_ms: float = 2.0  # wait to fill a batch, used only while requests arrive concurrently
     max_k: int = 1000  # k above this gets bad_k
     max_image_bytes: int = 8 * 1024 * 1024  # encoded image bytes above this get too_large
     max_image_pixels: int = 4096 * 4096  # decoded images above this get bad_image (decompression bombs)
@@ -91,6 +92,7 @@ class _Job:
 
 
 _STOP = object()
+MIN_IMAGE_SIDE = 8  # the TaskNet's own minimum (cloud_tasknet.inference.check_image)
 
 
 class ResponderStats:
@@ -141,6 +143,7 @@ class Responder:
         self._queryable = None
         self._token = None
         self._accepting = False
+        self._last_batch = 1  # size of the latest batch formed (drives the batching window)
 
     # -- lifecycle -------------------------------------------------------------------------
     def start(self) -> "Responder":
@@ -165,19 +168,31 @@ class Responder:
                 except Exception as e:  # the session may already be closed
                     log.debug("undeclare failed: %s", e)
         self._token = self._queryable = None
+        # What is still queued gets a clear answer now (not a timeout), which also makes room
+        # for the stop sentinels; the batches being computed finish and are answered.
+        self._drain_busy()
         for _ in self._threads:
-            self._queue.put(_STOP)
+            while True:
+                try:
+                    self._queue.put(_STOP, timeout=0.5)
+                    break
+                except queue.Full:  # a callback raced the undeclare
+                    self._drain_busy()
         for t in self._threads:
             t.join(timeout=30)
         self._threads.clear()
-        # Anything still queued (a racing callback) gets a clear answer, not a timeout.
+        self._drain_busy()
+
+    def _drain_busy(self) -> None:
         while True:
             try:
                 job = self._queue.get_nowait()
             except queue.Empty:
-                break
-            if job is not _STOP:
-                self._reply_error(job, "busy", "responder shutting down; try another responder")
+                return
+            if job is _STOP:  # keep sentinels for the dispatchers
+                self._queue.put_nowait(job)
+                return
+            self._reply_error(job, "busy", "responder shutting down; try another responder")
 
     def __enter__(self) -> "Responder":
         return self.start()
@@ -230,9 +245,14 @@ class Responder:
                 return
 
     def _fill_batch(self, batch: list) -> bool:
-        """Drain up to max_batch - 1 more jobs, waiting at most batch_window_ms. True if a stop
-        sentinel was met (the dispatcher finishes this batch, then exits)."""
-        deadline = time.perf_counter() + self.config.batch_window_ms / 1000.0
+        """Drain up to max_batch - 1 more jobs. True if a stop sentinel was met (the dispatcher
+        finishes this batch, then exits).
+
+        Jobs already queued are always taken. Waiting up to batch_window_ms for more happens
+        only when the previous batch held several requests (evidence of concurrent clients):
+        a lone client pays no batching delay, concurrent ones fill batches."""
+        window = self.config.batch_window_ms / 1000.0 if self._last_batch > 1 else 0.0
+        deadline = time.perf_counter() + window
         while len(batch) < self.config.max_batch:
             remaining = deadline - time.perf_counter()
             try:
@@ -240,8 +260,10 @@ class Responder:
             except queue.Empty:
                 break
             if job is _STOP:
+                self._last_batch = len(batch)
                 return True
             batch.append(job)
+        self._last_batch = len(batch)
         return False
 
     def _serve_batch(self, batch: list[_Job]) -> None:
@@ -260,16 +282,38 @@ class Responder:
                 job.query = None
         if not ready:
             return
-        k_max = max(job.request.k for job in ready)  # type: ignore[union-attr]
         t0 = time.perf_counter()
+        try:
+            outputs = self._run_model(ready)
+        except Exception as e:
+            if len(ready) == 1:
+                raise
+            # One bad input must not fail its batch-mates: answer each on its own.
+            log.warning("batch of %d failed (%s); retrying one by one", len(ready), e)
+            for job in ready:
+                try:
+                    t1 = time.perf_counter()
+                    self._serve_batch_outputs([job], self._run_model([job]), t1)
+                except Exception as e1:
+                    log.exception("request failed")
+                    self._reply_error(job, "internal", f"{type(e1).__name__}: {e1}")
+                    job.query = None
+            return
+        self._serve_batch_outputs(ready, outputs, t0)
+
+    def _run_model(self, ready: list[_Job]) -> list[np.ndarray]:
+        k_max = max(job.request.k for job in ready)  # type: ignore[union-attr]
         images = [job.image for job in ready]
         if hasattr(self.model, "propose_topk"):
             outputs = self.model.propose_topk(images, k_max)
         else:
             outputs = [p[:k_max] for p in self.model.propose(images)]
-        inference_ms = (time.perf_counter() - t0) * 1000.0
         if len(outputs) != len(ready):
             raise RuntimeError(f"model returned {len(outputs)} outputs for {len(ready)} images")
+        return outputs
+
+    def _serve_batch_outputs(self, ready: list[_Job], outputs: list[np.ndarray], t0: float) -> None:
+        inference_ms = (time.perf_counter() - t0) * 1000.0
         self.stats.count_batch(len(ready))
         for job, props in zip(ready, outputs):
             req = job.request
@@ -318,6 +362,8 @@ class Responder:
             image = decode_image(req.image, where="request image")
         except Exception as e:
             raise _BadInput("bad_image", str(e)) from None
+        if image.shape[0] < MIN_IMAGE_SIDE or image.shape[1] < MIN_IMAGE_SIDE:
+            raise _BadInput("bad_image", f"image of {image.shape[1]}x{image.shape[0]} pixels is smaller than {MIN_IMAGE_SIDE}x{MIN_IMAGE_SIDE}")
         if image.shape[0] * image.shape[1] > cfg.max_image_pixels:
             raise _BadInput("bad_image", f"image of {image.shape[1]}x{image.shape[0]} pixels exceeds {cfg.max_image_pixels} pixels")
         job.image = image
@@ -361,12 +407,17 @@ def _drop(query: Any) -> None:
 def load_model(weights: str) -> ProposalModelLike:
     """The TaskNet to serve. ``weights`` is a safetensors path, or ``random:<seed>`` for a
     randomly initialised model (benchmarks and tests only: its proposals are meaningless)."""
-    from cloud_tasknet import inference
+    from cloud_tasknet.inference import ProposalModel
 
     if weights.startswith("random"):
+        import torch
+
+        from cloud_tasknet.model import TaskNet
+
         seed = int(weights.split(":", 1)[1]) if ":" in weights else 0
-        return inference.ProposalModel.random_init(seed=seed)
-    return inference.ProposalModel.from_weights(weights)
+        torch.manual_seed(seed)
+        return ProposalModel(TaskNet(), model_id="tasknet-random-init", model_version=f"seed-{seed}")
+    return ProposalModel.from_weights(weights)
 
 
 def serve(config: ResponderConfig, stop: threading.Event | None = None, model: ProposalModelLike | None = None) -> int:
@@ -381,14 +432,15 @@ def serve(config: ResponderConfig, stop: threading.Event | None = None, model: P
         import torch
 
         torch.set_num_threads(int(config.torch_threads))
-    if model is None:
-        model = load_model(config.weights)
     previous = {}
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, lambda *_: stop.set())
     try:
+        # Connect first: no router fails in milliseconds, before paying for the model.
         with zenoh.open(client_config(config.router, config.connect_timeout_ms)) as session:
+            if model is None:
+                model = load_model(config.weights)
             with Responder(session, model, config) as responder:
                 print(f"tasknet responder {config.responder_id} serving {model.model_id} {model.model_version} on {responder.key}", flush=True)
                 while not stop.wait(0.5):
@@ -413,6 +465,7 @@ def register_serve(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-image-bytes", dest="max_image_bytes", type=int, help="largest encoded image served")
     parser.add_argument("--queue-size", dest="queue_size", type=int, help="waiting requests before 'busy'")
     parser.add_argument("--torch-threads", dest="torch_threads", type=int, help="torch.set_num_threads")
+    parser.add_argument("--connect-timeout-ms", dest="connect_timeout_ms", type=int, help="how long to wait for the router at start")
     parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
     parser.set_defaults(func=_serve_command)
 
@@ -423,7 +476,7 @@ def _serve_command(args: argparse.Namespace) -> int:
     from perception_common.config import load_config
 
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    names = ("weights", "responder_id", "router", "workers", "max_batch", "batch_window_ms", "max_k", "max_image_bytes", "queue_size", "torch_threads")
+    names = ("weights", "responder_id", "router", "workers", "max_batch", "batch_window_ms", "max_k", "max_image_bytes", "queue_size", "torch_threads", "connect_timeout_ms")
     try:
         config = load_config(ResponderConfig, args.config, {n: getattr(args, n) for n in names})
         config.validate()

@@ -262,9 +262,9 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
 def _fill_job_seconds(results: dict, registry_url: str, artifact_root: str) -> None:
     """Adaptation seconds come from the job results stored in the registry."""
     try:
-        from adapter_registry import open_store
+        from fleet.orchestrator import open_registry
 
-        store = open_store(registry_url, artifact_root)
+        store = open_registry(registry_url, artifact_root)
     except Exception:
         return
     try:

@@ -54,7 +54,10 @@ class OrchestratorConfig:
 
 
 def open_registry(url: str, artifact_root: str):
-    from adapter_registry import open_store
+    try:
+        from adapter_registry import open_store
+    except ImportError:
+        from adapter_registry.sqlalchemy_store import open_store
 
     return open_store(url, artifact_root)
 
@@ -164,6 +167,12 @@ class Orchestrator:
 
     # ------------------------------------------------------------------ onboarding
     def _on_onboard(self, query: Any) -> None:
+        # End the query as soon as it is answered: a reference kept elsewhere (e.g. by a
+        # logged exception's traceback) would otherwise hold the client until its timeout.
+        with query:
+            self.__on_onboard(query)
+
+    def __on_onboard(self, query: Any) -> None:
         upload_id = None
         try:
             robot = keys.robot_from_key(str(query.key_expr))
@@ -192,7 +201,7 @@ class Orchestrator:
                 _reply(query, wire.UploadAck(msg.upload_id, 0, 0))
         except UploadError as e:
             self.stats["uploads_refused"] += e.code not in ("busy",)
-            log.warning("upload refused (%s): %s", e.code, e)
+            log.warning("upload refused (%s): %s", e.code, str(e))
             _reply_err(query, wire.UploadError(e.code, str(e), upload_id))
         except wire.WireError as e:
             _reply_err(query, wire.UploadError("bad_request", str(e), upload_id))
@@ -223,6 +232,12 @@ class Orchestrator:
 
     # ------------------------------------------------------------------ job queries
     def _on_jobs(self, query: Any) -> None:
+        # End the query as soon as it is answered: a reference kept elsewhere (e.g. by a
+        # logged exception's traceback) would otherwise hold the client until its timeout.
+        with query:
+            self.__on_jobs(query)
+
+    def __on_jobs(self, query: Any) -> None:
         try:
             robot = keys.robot_from_key(str(query.key_expr))
             msg = wire.decode(_payload(query), wire.JobStatusQuery)
@@ -256,6 +271,12 @@ class Orchestrator:
         return data, ver
 
     def _on_fetch(self, query: Any) -> None:
+        # End the query as soon as it is answered: a reference kept elsewhere (e.g. by a
+        # logged exception's traceback) would otherwise hold the client until its timeout.
+        with query:
+            self.__on_fetch(query)
+
+    def __on_fetch(self, query: Any) -> None:
         try:
             robot = keys.robot_from_key(str(query.key_expr))
             msg = wire.decode(_payload(query), wire.AdapterFetchRequest)

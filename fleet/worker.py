@@ -19,7 +19,6 @@ Progress and state changes are also published at once on ``keys.job_status(robot
 """
 from __future__ import annotations
 
-import io
 import logging
 import os
 import socket
@@ -197,7 +196,13 @@ class Worker:
         hb.start()
         stopper = None
         if stop is not None:  # a worker asked to stop cancels its job (the lease then expires)
-            stopper = threading.Thread(target=lambda: (stop.wait(), hb.cancel.set()), daemon=True)
+            def watch() -> None:
+                while not hb.stop_event.wait(0.5):
+                    if stop.is_set():
+                        hb.cancel.set()
+                        return
+
+            stopper = threading.Thread(target=watch, daemon=True)
             stopper.start()
         t0 = time.monotonic()
         print(f"worker {self.worker_id}: job {job.id} for {job.robot_id} (attempt {job.attempts})", flush=True)

@@ -287,6 +287,21 @@ class Agent:
         if ann.robot_id == self.robot_id:
             self._fetch_q.put((str(ann.version), ann.sha256))
 
+    def follow_job(self, job_id: int) -> None:
+        """Wait (in ``run``) for this onboarding job: for an adapter newer than the current one,
+        or for the job to end without a new champion."""
+        self._baseline_version = self.slot.version
+        self.job_id = job_id
+
+    def _wait_over(self) -> bool:
+        if self.job_done.is_set():
+            return True
+        cur = self._current
+        if cur is None:
+            return False
+        base = getattr(self, "_baseline_version", None)
+        return base is None or cur.version > base
+
     def _on_job_status(self, sample: Any) -> None:
         try:
             st = wire.decode(sample.payload.to_bytes(), wire.JobStatus)
@@ -418,7 +433,7 @@ class Agent:
             before = self._current
             self.process(frame)
             if waiting:
-                if self._current is None and not self.job_done.is_set() and t < deadline:
+                if not self._wait_over() and t < deadline:
                     if cfg.waiting_fps:
                         self.stop_event.wait(max(0.0, 1.0 / cfg.waiting_fps - (time.monotonic() - t)))
                     continue

@@ -90,10 +90,12 @@ class OnboardingClient:
                 time.sleep(0.5 * (attempt + 1))
                 continue
             r = replies[0]
-            if r.ok is None:
-                last = f"query failed: {r.err.payload.to_bytes()[:200]!r}"
+            data = (r.ok if r.ok is not None else r.err).payload.to_bytes()
+            try:
+                out = wire.decode(data, (wire.UploadAck, wire.UploadError, wire.OnboardAccepted, wire.ErrorReply))
+            except wire.WireError:  # e.g. Zenoh's own "Timeout" error reply
+                last = f"query failed: {data[:200]!r}"
                 continue
-            out = wire.decode(r.ok.payload.to_bytes(), (wire.UploadAck, wire.UploadError, wire.OnboardAccepted, wire.ErrorReply))
             if isinstance(out, wire.UploadError):
                 raise OnboardingError(out.code, out.message)
             if isinstance(out, wire.ErrorReply):

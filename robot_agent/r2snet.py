@@ -345,6 +345,46 @@ def load_weights(path: str | Path, config: R2SNetConfig | None = None) -> R2SNet
     return model.eval()
 
 
+# ------------------------------------------------------------------------------- adapters
+ADAPTER_PREFIX = "adapter."  # non-weight entries of an adapter state dict (e.g. adapter.k)
+
+
+def default_pretrained_path() -> Path:
+    """weights/r2snet_pretrained.safetensors of this checkout (env R2SNET_PRETRAINED overrides)."""
+    import os
+
+    env = os.environ.get("R2SNET_PRETRAINED")
+    return Path(env) if env else Path(__file__).resolve().parent.parent / "weights" / "r2snet_pretrained.safetensors"
+
+
+def model_from_adapter_state(state: dict[str, torch.Tensor], base: "R2SNet | str | Path | None" = None) -> tuple["R2SNet", dict[str, float]]:
+    """An adapter state dict -> (R2SNet in eval mode, adapter settings such as {"k": 30}).
+
+    An adapter holds what adaptation changed: either the full model, or (BFNet frozen) only the
+    descriptor branches and heads, in which case BFNet comes from ``base`` (a model or a
+    weights path; default: the pre-trained weights of this checkout)."""
+    settings = {k[len(ADAPTER_PREFIX):]: float(v.reshape(-1)[0]) for k, v in state.items() if k.startswith(ADAPTER_PREFIX)}
+    weights = {k: v for k, v in state.items() if not k.startswith(ADAPTER_PREFIX)}
+    full = any(k.startswith("bfnet.") for k in weights)
+    if isinstance(base, R2SNet):
+        import copy
+
+        model = copy.deepcopy(base)
+    elif full and base is None:
+        model = R2SNet()
+    else:
+        model = load_weights(base if base is not None else default_pretrained_path())
+    own = model.state_dict()
+    unknown = sorted(set(weights) - set(own))
+    if unknown:
+        raise ValueError(f"adapter has keys that are not R2SNet weights: {unknown[:3]}")
+    bad = [k for k, v in weights.items() if tuple(v.shape) != tuple(own[k].shape)]
+    if bad:
+        raise ValueError(f"adapter tensors with the wrong shape: {bad[:3]}")
+    model.load_state_dict(weights, strict=False)
+    return model.eval(), settings
+
+
 if __name__ == "__main__":
     m = R2SNet()
     print(parameter_summary(m))

@@ -4,9 +4,7 @@ Every registry test runs on SQLite (a file in tmp_path) and on PostgreSQL. The P
 variant needs FLEET_TEST_POSTGRES_URL (``.ci/run`` starts a local server and sets it; by hand:
 ``export FLEET_TEST_POSTGRES_URL=$(.ci/postgres.sh start)``) and is skipped otherwise. Each
 PostgreSQL test gets its own schema (via the connection's search_path), dropped afterwards.
-
-The ``*_proc`` functions are the bodies of spawned child processes (multiprocessing 'spawn'
-imports them by module name, so they live here at module level).
+Bodies of spawned processes live in tests/registry_procs.py (light imports).
 """
 from __future__ import annotations
 
@@ -103,36 +101,3 @@ def make_metrics(tasknet_map: float, adapted_map: float) -> dict:
 def register(store, robot_id: str, seed: int, adapted_map: float = 0.7, **kw):
     return store.register_version(robot_id, make_artifact(seed), metrics=make_metrics(0.5, adapted_map),
                                   config={"lr": 0.001, "epochs": seed}, dataset_fingerprint=f"fp-{seed}", **kw)
-
-
-# -- bodies of spawned processes ------------------------------------------------------------------
-def register_proc(url: str, artifact_root: str, robot_id: str, count: int, seed0: int, start_evt, out_q) -> None:
-    """Open the store (possibly racing other processes through the first migration), create
-    the robot (racing too), then register ``count`` versions; report the numbers obtained."""
-    from adapter_registry.sqlalchemy_store import open_store
-
-    try:
-        start_evt.wait(30)
-        with open_store(url, artifact_root) as s:
-            s.ensure_robot(robot_id, "race")
-            got = [register(s, robot_id, seed0 + i).version for i in range(count)]
-        out_q.put(("ok", got))
-    except BaseException as exc:  # report, so the parent's assertion shows the error
-        out_q.put(("error", f"{type(exc).__name__}: {exc}"))
-
-
-def claim_proc(url: str, artifact_root: str, worker_id: str, start_evt, out_q) -> None:
-    """Claim and complete jobs until none is left; report the job ids this worker ran."""
-    from adapter_registry.sqlalchemy_store import open_store
-
-    try:
-        start_evt.wait(30)
-        done = []
-        with open_store(url, artifact_root) as s:
-            while (job := s.claim_job(worker_id, lease_seconds=60)) is not None:
-                s.heartbeat(job.id, worker_id, progress=0.5, message="halfway")
-                s.complete_job(job.id, worker_id, {"worker": worker_id})
-                done.append(job.id)
-        out_q.put(("ok", done))
-    except BaseException as exc:
-        out_q.put(("error", f"{type(exc).__name__}: {exc}"))

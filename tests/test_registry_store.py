@@ -2,6 +2,8 @@
 history, rollback, gc, diff, artifacts (corruption detected on read), jobs with leases."""
 from __future__ import annotations
 
+import hashlib
+
 import pytest
 from sqlalchemy import delete, text
 from sqlalchemy.exc import IntegrityError
@@ -187,11 +189,12 @@ def test_gc_never_deletes_aliased_versions_or_rollback_targets(store):
     store.set_alias("r1", "champion", 3)  # 2 becomes the rollback target
     store.set_alias("r1", "staging", 5)
     dry = store.gc(keep_last=2, dry_run=True)
-    assert dry.deleted_versions == ["r1/1", "r1/4", "r1/6", "r1/7", "r1/8"] and dry.kept_aliased == 3
+    assert dry.deleted_versions == ["r1/1", "r1/4", "r1/6", "r1/7", "r1/8", "r2/1"] and dry.kept_aliased == 3
     assert store.list_versions("r1").total == 10  # dry run deleted nothing
     report = store.gc(keep_last=2, artifact_grace_s=0)
     assert report.deleted_versions == dry.deleted_versions
-    assert report.deleted_artifacts == 5 and report.freed_bytes == sum(len(make_artifact(s)) for s in (1, 4, 6, 7, 8))
+    assert report.deleted_artifacts == 6
+    assert report.freed_bytes == sum(len(make_artifact(s)) for s in (1, 4, 6, 7, 8, 21))
     remaining = sorted(v.version for v in store.list_versions("r1").items)
     assert remaining == [2, 3, 5, 9, 10]
     assert store.list_versions("r2").total == 3 - 1
@@ -199,7 +202,7 @@ def test_gc_never_deletes_aliased_versions_or_rollback_targets(store):
     with pytest.raises(errors.UnknownVersion):
         store.get_version("r1", 1)
     with pytest.raises(errors.ArtifactMissingError):
-        store.artifacts.get(dry and __import__("hashlib").sha256(make_artifact(1)).hexdigest())
+        store.artifacts.get(hashlib.sha256(make_artifact(1)).hexdigest())
     assert store.read_artifact("r1/9") == make_artifact(9)
     # Version numbers are never reused after gc.
     assert register(store, "r1", 99).version == 11
@@ -211,12 +214,13 @@ def test_database_itself_refuses_to_delete_an_aliased_version(store):
     store.ensure_robot("r1")
     register(store, "r1", 1)
     store.set_alias("r1", "champion", 1)
-    with store.engine.connect() as conn:
-        if conn.dialect.name == "sqlite":
+    if store.engine.dialect.name == "sqlite":
+        with store.engine.connect() as conn:
             assert conn.execute(text("PRAGMA foreign_keys")).scalar() == 1
-        with pytest.raises(IntegrityError):
-            with conn.begin():
-                conn.execute(delete(AdapterVersionRow).where(AdapterVersionRow.robot_id == "r1"))
+    with pytest.raises(IntegrityError):
+        with store.engine.begin() as conn:
+            conn.execute(delete(AdapterVersionRow).where(AdapterVersionRow.robot_id == "r1"))
+    assert store.resolve("r1").version == 1
 
 
 def test_gc_keeps_a_blob_shared_by_a_surviving_version(store):
@@ -275,7 +279,7 @@ def test_local_artifact_store_writes_atomically(tmp_path):
 
 
 # -- jobs ----------------------------------------------------------------------------------------------------
-def test_job_lifecycle_claim_heartbeat_complete(store):
+def test_job_lifecycle_claim_heartbeat_complete(store, clock):
     store.ensure_robot("r1")
     with pytest.raises(errors.UnknownRobot):
         store.enqueue_job("ghost", {})
@@ -286,8 +290,10 @@ def test_job_lifecycle_claim_heartbeat_complete(store):
     assert (c.id, c.state, c.worker_id, c.attempts) == (j1.id, "running", "w1", 1)
     assert store.claim_job("w2").id == j2.id
     assert store.claim_job("w3") is None
-    hb = store.heartbeat(j1.id, "w1", progress=0.4, message="epoch 4/10")
-    assert (hb.progress, hb.message) == (0.4, "epoch 4/10") and hb.lease_expiry > c.lease_expiry or True
+    clock.advance(5)
+    hb = store.heartbeat(j1.id, "w1", progress=0.4, message="epoch 4/10", lease_seconds=30)
+    assert (hb.progress, hb.message) == (0.4, "epoch 4/10")
+    assert (hb.lease_expiry - c.lease_expiry).total_seconds() == pytest.approx(5)
     with pytest.raises(errors.LeaseLost):
         store.heartbeat(j1.id, "w2", progress=0.5)
     with pytest.raises(errors.InvalidInput):
@@ -310,7 +316,7 @@ def test_expired_lease_is_retried_by_another_worker_until_max_attempts(store, cl
     a = store.claim_job("worker-a", lease_seconds=10)
     assert store.claim_job("worker-b", lease_seconds=10) is None  # lease still valid
     clock.advance(5)
-    store.heartbeat(job.id, "worker-a", progress=0.2)  # extends the lease to t=15
+    store.heartbeat(job.id, "worker-a", progress=0.2, lease_seconds=10)  # extends the lease to t=15
     clock.advance(9)
     assert store.claim_job("worker-b", lease_seconds=10) is None
     clock.advance(2)  # worker-a died: its lease ran out at t=15

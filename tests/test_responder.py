@@ -220,6 +220,40 @@ def test_model_failure_is_internal_error(serve, open_session) -> None:
     assert isinstance(ask_raw(session, "r0", request(jpeg(synthetic_frame(0)))), wire.ProposalsReply)
 
 
+class PoisonModel(FakeModel):
+    """Fails any call that includes a 13-pixel-high image."""
+
+    def propose(self, images):
+        if any(img.shape[0] == 13 for img in images):
+            self.batches.append(len(images))
+            raise ValueError("poison image")
+        return super().propose(images)
+
+
+def test_poison_image_does_not_fail_batch_mates(serve, open_session) -> None:
+    model = PoisonModel(delay_s=0.03)
+    serve(model, "r0", workers=1, max_batch=8, batch_window_ms=30)
+    time.sleep(0.2)
+    session = open_session()
+    frames = [synthetic_frame(i, h=13 if i == 2 else 240) for i in range(5)]
+    results: dict[int, object] = {}
+    threads = [threading.Thread(target=lambda i=i: results.__setitem__(i, ask_raw(session, "r0", request(jpeg(frames[i])), 10))) for i in range(5)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(15)
+    assert isinstance(results[2], wire.ErrorReply) and results[2].code == "internal" and "poison" in results[2].message
+    assert all(isinstance(results[i], wire.ProposalsReply) for i in (0, 1, 3, 4)), results
+    assert max(model.batches) > 1, "the poison image should have shared a batch"
+
+
+def test_tiny_image_is_bad_image(serve, zenoh_session) -> None:
+    serve(FakeModel(), "r0")
+    time.sleep(0.2)
+    reply = ask_raw(zenoh_session, "r0", request(jpeg(np.zeros((4, 50, 3), np.uint8))))
+    assert isinstance(reply, wire.ErrorReply) and reply.code == "bad_image" and "smaller" in reply.message
+
+
 def test_overload_answers_busy(serve, open_session) -> None:
     gate = threading.Event()
     serve(FakeModel(gate=gate), "r0", workers=1, max_batch=1, queue_size=2)
@@ -431,3 +465,62 @@ def test_serve_cli_processes(router_process, open_session) -> None:
             if p.poll() is None:
                 p.kill()
             p.communicate(timeout=10)
+
+
+# -- configuration and command line ----------------------------------------------------------
+def _parse(argv):
+    import argparse
+
+    from cloud_tasknet.responder import register_serve
+
+    p = argparse.ArgumentParser()
+    register_serve(p)
+    return p.parse_args(argv)
+
+
+def test_config_file_and_flags(tmp_path) -> None:
+    from cloud_tasknet.responder import ResponderConfig
+    from perception_common.config import load_config
+
+    cfg_file = tmp_path / "responder.toml"
+    cfg_file.write_text('responder_id = "from-file"\nworkers = 3\nmax_batch = 4\n')
+    args = _parse(["--config", str(cfg_file), "--workers", "5", "--max-k", "50"])
+    names = ("responder_id", "workers", "max_batch", "max_k", "weights")
+    cfg = load_config(ResponderConfig, args.config, {n: getattr(args, n) for n in names})
+    assert (cfg.responder_id, cfg.workers, cfg.max_batch, cfg.max_k) == ("from-file", 5, 4, 50)
+    assert cfg.weights == ResponderConfig().weights
+
+
+@pytest.mark.parametrize(
+    "argv, rc, message",
+    [
+        (["--weights", "/nonexistent.safetensors"], 3, "weights not found"),
+        (["--weights", "random:0", "--responder-id", "bad/id"], 2, "invalid responder id"),
+        (["--weights", "random:0", "--workers", "0"], 2, "workers must be >= 1"),
+        (["--config", "/nonexistent.toml"], 2, "No such file"),
+    ],
+)
+def test_serve_command_refuses_bad_settings(argv, rc, message, capsys) -> None:
+    args = _parse(argv)
+    assert args.func(args) == rc
+    assert message in capsys.readouterr().err
+
+
+def test_serve_command_without_router(capsys) -> None:
+    from perception_common.zenoh_config import free_loopback_port
+
+    args = _parse(["--weights", "random:0", "--router", f"tcp/127.0.0.1:{free_loopback_port()}", "--connect-timeout-ms", "0"])
+    assert args.func(args) == 1
+    assert "responder failed" in capsys.readouterr().err
+
+
+def test_router_command_refuses_non_loopback_style_endpoint(capsys) -> None:
+    import argparse
+
+    from fleet.commands import router
+
+    p = argparse.ArgumentParser()
+    router.register(p)
+    args = p.parse_args(["--listen", "udp/0.0.0.0:7447"])
+    assert args.func(args) == 2
+    assert "explicit tcp" in capsys.readouterr().err

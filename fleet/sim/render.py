@@ -102,9 +102,10 @@ def _bank() -> dict[str, np.ndarray]:
         grain = np.sin((yy + warp) * 0.9) * 0.5 + np.sin((yy + warp * 0.5) * 0.23) * 0.5
         streak = cv2.resize(g.random((256, 16)).astype(np.float32), (256, 256))
         _BANK["wood"] = (0.35 * grain + 0.65 * (streak - 0.5) + 0 * xx).astype(np.float32)
-        lum = g.standard_normal((H + 97, W + 131, 1), dtype=np.float32)
-        # per-channel noise plus a shared luminance part (real sensors are correlated across channels)
-        _BANK["gauss"] = (g.standard_normal((H + 97, W + 131, 3), dtype=np.float32) + 0.5 * lum) / np.float32(1.118)
+        # sensor noise, flat: per-channel plus a shared luminance part (real sensors are
+        # correlated across channels); a frame takes a contiguous window at a random offset
+        lum = g.standard_normal((2 * H * W, 1), dtype=np.float32)
+        _BANK["gauss"] = ((g.standard_normal((2 * H * W, 3), dtype=np.float32) + 0.5 * lum) / np.float32(1.118)).reshape(-1)
     return _BANK
 
 
@@ -115,7 +116,7 @@ def _noise_crop(kind: str, w: int, h: int, rng: np.random.Generator, scale: floa
     x0 = int(rng.integers(0, 256 - cw + 1))
     y0 = int(rng.integers(0, 256 - cw + 1))
     crop = src[y0:y0 + cw, x0:x0 + cw]
-    if rng.random() < 0.5:
+    if kind != "wood" and rng.random() < 0.5:  # wood keeps its grain direction (horizontal lines)
         crop = crop.T
     return cv2.resize(crop, (w, h), interpolation=cv2.INTER_LINEAR)
 
@@ -132,37 +133,32 @@ def _to_u8(img: np.ndarray) -> np.ndarray:
 
 
 def surface_texture(kind: str, color: np.ndarray, w_m: float, h_m: float, rng: np.random.Generator) -> np.ndarray:
-    """Canvas uint8 [ch, cw, 3] of a wall / floor / ceiling texture of ``w_m`` x ``h_m`` metres."""
+    """Canvas uint8 [ch, cw, 3] of a wall / floor / ceiling texture of ``w_m`` x ``h_m`` metres.
+    Every texture is the colour times a brightness map (one float pass, then a saturating cast)."""
     cw, ch = _canvas(w_m, h_m)
-    base = np.empty((ch, cw, 3), np.float32)
-    base[:] = color
     if kind in ("plain", "stucco", "concrete", "carpet"):
         amp = {"plain": 0.04, "stucco": 0.12, "concrete": 0.22, "carpet": 0.18}[kind]
         n = _noise_crop("blotch" if kind == "concrete" else "smooth", cw, ch, rng, 1.0 + 2 * rng.random())
         if kind in ("stucco", "carpet"):
-            n = n + 0.6 * _noise_crop("fine", cw, ch, rng, 4.0 if kind == "carpet" else 1.5)
-        base *= (1.0 + amp * n)[..., None]
+            n += 0.6 * _noise_crop("fine", cw, ch, rng, 4.0 if kind == "carpet" else 1.5)
+        m = 1.0 + amp * n
     elif kind == "stripes":
         period = max(3, int(cw / max(1.0, w_m) * rng.uniform(0.08, 0.3)))
-        alt = _mix(color, color * rng.uniform(0.8, 0.93), 1.0)
-        cols = (np.arange(cw) // period) % 2 == 1
-        base[:, cols] = alt
-        base *= (1.0 + 0.04 * _noise_crop("smooth", cw, ch, rng))[..., None]
+        m = 1.0 + 0.04 * _noise_crop("smooth", cw, ch, rng)
+        m[:, (np.arange(cw) // period) % 2 == 1] *= rng.uniform(0.8, 0.93)
     elif kind == "wood":
-        n = _noise_crop("wood", cw, ch, rng, rng.uniform(0.5, 1.5))
-        if h_m > w_m * 1.5 or rng.random() < 0.5:
-            n = cv2.resize(_noise_crop("wood", ch, cw, rng).T.copy(), (cw, ch))
-        base *= (1.0 + 0.25 * n)[..., None]
+        # vertical grain and plank joints: wall panelling, floor boards running away from the camera
+        n = _noise_crop("wood", ch, cw, rng, rng.uniform(0.7, 1.5)).T.copy()
+        m = 1.0 + 0.25 * n
         plank = max(3, int(_PX_PER_M * rng.uniform(0.1, 0.25)))
-        base[:, ::plank] *= 0.78
-    elif kind == "tiles":
-        n = _noise_crop("smooth", cw, ch, rng)
-        base *= (1.0 + 0.06 * n)[..., None]
+        m[:, ::plank] *= 0.78
+    else:  # tiles
+        m = 1.0 + 0.06 * _noise_crop("smooth", cw, ch, rng)
         tile = max(4, int(_PX_PER_M * rng.uniform(0.3, 0.6)))
-        grout = color * rng.uniform(0.6, 0.85) if rng.random() < 0.7 else np.minimum(color * 1.3 + 0.1, 1)
-        base[::tile] = grout
-        base[:, ::tile] = grout
-    return _to_u8(base)
+        grout = rng.uniform(0.6, 0.85) if rng.random() < 0.7 else 1.3 + 0.1 / max(float(color.max()), 0.1)
+        m[::tile] = grout
+        m[:, ::tile] = grout
+    return cv2.convertScaleAbs(np.multiply.outer(m.astype(np.float32, copy=False), (np.asarray(color, np.float32) * 255)))
 
 
 # ------------------------------------------------------------------------------ camera
@@ -212,7 +208,9 @@ class Rect3D:
 
     def corners(self) -> np.ndarray:
         O, U, V = self.O, self.U, self.V
-        return np.stack([O, O + U, O + U + V, O + V])
+        c = np.empty((4, 3))
+        c[0], c[1], c[2], c[3] = O, O + U, O + U + V, O + V
+        return c
 
     def sub(self, a0: float, a1: float, b0: float, b1: float) -> "Rect3D":
         """Sub-rectangle in fractions of U (a) and V (b)."""
@@ -278,18 +276,29 @@ class Scene:
             m = mask.view(bool)
             np.copyto(self.ids[y0:y1, x0:x1], owner, where=m)
             if alpha >= 1.0:
+                if light is None and bw * bh < 1500:
+                    # small things (handles, far doors): one light value at their centre is enough
+                    cx, cy = (x0 + x1) // 2, (y0 + y1) // 2
+                    light = float(self._light(rect, cx, cy, cx + 1, cy + 1)[0, 0])
                 np.copyto(self.light[y0:y1, x0:x1], self._light(rect, x0, y0, x1, y1) if light is None else light, where=m)
         return True
 
     def _light(self, rect: Rect3D, x0, y0, x1, y1) -> np.ndarray:
         """Brightness from the depth of the plane through ``rect`` at each pixel of the box."""
-        nc = self.cam.R @ np.cross(rect.U, rect.V)
+        U, V = rect.U, rect.V
+        n = np.array([U[1] * V[2] - U[2] * V[1], U[2] * V[0] - U[0] * V[2], U[0] * V[1] - U[1] * V[0]])
+        nc = self.cam.R @ n
         dc = float(nc @ (self.cam.R @ (rect.O - self.cam.C)))
         # depth z of the plane along each pixel ray: z = dc / (nc . ray); light ~ 1 / (1 + (z/f)^2)
         # written as denom^2 / (denom^2 + (dc/f)^2) to stay finite at grazing angles
-        denom = float(nc[0]) * self.ru[:, x0:x1] + float(nc[1]) * self.rv[y0:y1] + float(nc[2])
+        # the light is smooth: evaluate it on every 4th pixel of large boxes and upsample
+        step = 4 if (x1 - x0) * (y1 - y0) > 4000 else 1
+        denom = float(nc[0]) * self.ru[:, x0:x1:step] + float(nc[1]) * self.rv[y0:y1:step] + float(nc[2])
         k = (dc / self.falloff) ** 2
-        return (self.ambient + (1 - self.ambient) * (d2 := denom * denom) / (d2 + k)).astype(np.float32, copy=False)
+        light = (self.ambient + (1 - self.ambient) * (d2 := denom * denom) / (d2 + k)).astype(np.float32, copy=False)
+        if step > 1:
+            light = cv2.resize(light, (x1 - x0, y1 - y0), interpolation=cv2.INTER_LINEAR)
+        return light
 
 
 # ------------------------------------------------------------------------------ walls of a layout
@@ -348,12 +357,11 @@ def door_leaf_texture(style: str, color: np.ndarray, w_m: float, h_m: float, glo
     cw, ch = _canvas(w_m, h_m, ppm=_PX_PER_M_DOOR)
     base = np.empty((ch, cw, 3), np.float32)
     base[:] = color
-    n = _noise_crop("wood" if style == "wood" else "smooth", cw, ch, rng, 1.0)
     if style == "wood":
-        n = cv2.resize(_noise_crop("wood", ch, cw, rng).T.copy(), (cw, ch))
+        n = _noise_crop("wood", ch, cw, rng, rng.uniform(0.8, 1.6)).T  # grain along the leaf's height
         base *= (1.0 + 0.3 * n)[..., None]
     else:
-        base *= (1.0 + 0.04 * n)[..., None]
+        base *= (1.0 + 0.04 * _noise_crop("smooth", cw, ch, rng))[..., None]
     shade_d = color * 0.72
     shade_l = np.minimum(color * 1.12 + 0.03, 1.0)
     px = lambda fx, fy: (int(fx * cw), int(fy * ch))  # noqa: E731
@@ -394,6 +402,11 @@ def door_leaf_texture(style: str, color: np.ndarray, w_m: float, h_m: float, glo
         band = np.exp(-((xs - c) / (0.12 * cw)) ** 2) * gloss
         ys = np.linspace(1.0, 0.4, ch, dtype=np.float32)
         base += (band[None, :] * ys[:, None])[..., None]
+    # the seam between leaf and frame
+    e = max(1, cw // 50)
+    base[:, :e] *= 0.6
+    base[:, -e:] *= 0.6
+    base[:e] *= 0.6
     # handle at 1.0 m: a lever of metal, a dark plate shadow
     hx = int((0.86 if handle_side else 0.14) * cw)
     hy = int((1.0 - 1.0 / h_m) * ch)
@@ -407,17 +420,20 @@ def door_leaf_texture(style: str, color: np.ndarray, w_m: float, h_m: float, glo
 
 
 def _interior(scene: Scene, d: _Draw, wall: Wall, s0: float, s1: float, hgt: float, opening: np.ndarray,
-              canvas_leaf: np.ndarray, hinge_left: bool, angle: float, owner: int, light_gain: float) -> None:
-    """Draw the room behind an open door (its floor, walls, ceiling, maybe furniture) and the leaf
-    swung ``angle`` degrees into it, masked to the ``opening`` (full-frame uint8 mask)."""
+              canvas_leaf: np.ndarray, hinge_left: bool, angle: float, owner: int, light_gain: float,
+              jamb_color: np.ndarray) -> None:
+    """Draw the room behind an open door (its floor, walls, ceiling, maybe furniture), the leaf
+    swung ``angle`` degrees into it and the jambs (the wall's thickness), masked to the
+    ``opening`` (full-frame uint8 mask)."""
     env, rng = d.env, d.rng
     tmp = np.zeros((H, W, 3), np.uint8)
     back = -wall.n
+    thick = d.u([0.1, 0.2])  # wall thickness: the jambs of the opening
     depth = d.u([2.0, 5.0])
     iw = (s1 - s0) + d.u([1.0, 4.0])
     c0 = s0 - d.u([0.2, 0.8]) * (iw - (s1 - s0))
     hc = wall.height
-    p0 = wall.p0 + wall.t * c0  # interior room's near-left corner at floor level
+    p0 = wall.p0 + wall.t * c0 + back * thick  # interior room's near-left corner at floor level
     wc = d.color(env.interior_colors)
     fc = d.color(env.floor_colors)
     # faces, far to near: back wall, side walls, floor, ceiling (convex room: order is safe)
@@ -445,11 +461,20 @@ def _interior(scene: Scene, d: _Draw, wall: Wall, s0: float, s1: float, hgt: flo
         hinge = wall.p0 + wall.t * s1
         direction = -wall.t * math.cos(th) + back * math.sin(th)
     wl = s1 - s0
-    leaf = Rect3D(hinge + [0, hgt, 0] + back * 0.02, direction * wl, [0, -hgt, 0])
+    leaf = Rect3D(hinge + [0, hgt, 0] + back * (thick + 0.02), direction * wl, [0, -hgt, 0])
     if not hinge_left:
         canvas_leaf = canvas_leaf[:, ::-1]
     # the leaf faces away from the interior light: slightly darker
     scene.draw(leaf, np.ascontiguousarray((canvas_leaf * 0.85).astype(np.uint8)), target=tmp)
+    # jambs and lintel (nearest, drawn last): side faces of the hole, shaded differently
+    top = [0, hgt, 0]
+    for s_edge, shade in ((s0, 0.8), (s1, 0.7)):
+        jamb = Rect3D(wall.p0 + wall.t * s_edge + top, back * thick, [0, -hgt, 0])
+        scene.draw(jamb, surface_texture("plain", jamb_color * shade, thick, hgt, rng), target=tmp)
+    lintel = Rect3D(wall.p0 + wall.t * s0 + top, wall.t * (s1 - s0), back * thick)
+    scene.draw(lintel, surface_texture("plain", jamb_color * 0.6, s1 - s0, thick, rng), target=tmp)
+    sill = Rect3D(wall.p0 + wall.t * s0 + back * thick, wall.t * (s1 - s0), -back * thick)
+    scene.draw(sill, surface_texture("plain", _mix(jamb_color, fc, 0.5) * 0.9, s1 - s0, thick, rng), target=tmp)
     m = opening.astype(bool)
     scene.img[m] = tmp[m]
     scene.ids[m] = owner
@@ -474,6 +499,11 @@ def _draw_door(scene: Scene, d: _Draw, wall: Wall, wall_color: np.ndarray, s0: f
     fcol = d.color(env.frame_colors) if rng.random() < 0.75 else dcol * rng.uniform(0.7, 1.0)
     fcol = _mix(wall_color, fcol, d.u(env.frame_contrast))
     fcan = surface_texture("plain", fcol, dw + 2 * fw, dh + fw, rng)
+    # casing relief: a dark outer edge (its shadow on the wall) and a lit bevel inside it
+    e = max(1, fcan.shape[1] // 40)
+    fcan[:, :e] = fcan[:, :e] // 2
+    fcan[:, -e:] = fcan[:, -e:] // 2
+    fcan[:e] = fcan[:e] // 2
     if not scene.draw(outer, fcan, owner=owner):
         wall.slots.pop()
         return None
@@ -490,7 +520,7 @@ def _draw_door(scene: Scene, d: _Draw, wall: Wall, wall_color: np.ndarray, s0: f
         p = scene.polygon(opening_rect)
         if p is not None:
             cv2.fillPoly(opening, [np.round(p * 16).astype(np.int32)], 1, shift=4)
-        _interior(scene, d, wall, s0, s1, dh, opening, leaf_can, hinge_left, angle, owner, d.u(env.interior_gain))
+        _interior(scene, d, wall, s0, s1, dh, opening, leaf_can, hinge_left, angle, owner, d.u(env.interior_gain), fcol)
     else:
         scene.draw(opening_rect, leaf_can, owner=owner)
     # threshold / floor shadow under the door
@@ -546,8 +576,8 @@ def _draw_distractor(scene: Scene, d: _Draw, wall: Wall, wall_color: np.ndarray,
         y0, prot = d.u([1.2, 1.6]) - h / 2 + 0.3, 0.0
     elif kind == "glass_partition":
         w, h, y0, prot = d.u([1.2, 3.5]), wall.height, 0.0, 0.0
-    else:  # panel: door-sized, flush, no handle, no frame (service hatch, elevator-like)
-        w, h, y0, prot = d.u([0.6, 1.1]), d.u([1.6, 2.1]), d.u([0.0, 0.15]), 0.0
+    else:  # panel: a flush rectangle off the floor (notice board, service hatch, wall panel)
+        w, h, y0, prot = d.u([0.5, 1.4]), d.u([0.8, 1.5]), d.u([0.35, 0.8]), 0.0
     s1 = s0 + w
     if not wall.free(s0, s1):
         return False
@@ -585,20 +615,25 @@ def _draw_distractor(scene: Scene, d: _Draw, wall: Wall, wall_color: np.ndarray,
         # translucent glass in the wall: the room behind shows through, tinted; mullions
         # every ~1 m make it look like a row of glass doors
         behind = d.color(env.interior_colors)
-        g = surface_texture("stucco", _mix(behind, np.array([0.8, 0.78, 0.7], np.float32), 0.5), w, h, rng).astype(np.float32)
+        glass = _mix(behind, np.array([0.85, 0.8, 0.72], np.float32), d.u([0.3, 0.6]))
+        g = surface_texture("stucco", glass, w, h, rng).astype(np.float32)
         ch, cw = g.shape[:2]
-        frame_c = np.array([0.35, 0.35, 0.35], np.float32) * 255 if rng.random() < 0.5 else np.array([220, 220, 220], np.float32)
+        # reflections: a few soft diagonal bright streaks
+        yy, xx = np.mgrid[0:ch, 0:cw].astype(np.float32)
+        phase = (xx + 0.6 * yy) / max(cw, 1) * d.u([6.0, 14.0]) + d.u([0, 6.3])
+        g *= (1.0 + 0.12 * np.sin(phase))[..., None]
+        frame_c = np.array([0.3, 0.3, 0.32], np.float32) * 255 if rng.random() < 0.5 else np.array([225, 225, 222], np.float32)
         step = max(4, int(cw / max(1, round(w / d.u([0.8, 1.3])))))
-        e = max(1, cw // 80)
+        e = max(2, cw // 60)
         for x in range(0, cw, step):
-            g[:, x:x + 2 * e] = frame_c
-        g[:, -2 * e:] = frame_c
-        g[:3 * e] = frame_c
-        g[-4 * e:] = frame_c
+            g[:, x:x + e] = frame_c
+        g[:, -e:] = frame_c
+        g[:2 * e] = frame_c
+        g[-3 * e:] = frame_c
         if rng.random() < 0.6:
-            yy = int(ch * (1 - 1.0 / h))
-            g[yy:yy + e] = frame_c
-        scene.draw(wall.rect(s0, s1, 0.0, h, 0.003), g.astype(np.uint8), alpha=d.u([0.7, 0.9]))
+            yy0 = int(ch * (1 - 1.0 / h))
+            g[yy0:yy0 + e] = frame_c
+        scene.draw(wall.rect(s0, s1, 0.0, h, 0.003), cv2.convertScaleAbs(g), alpha=d.u([0.8, 0.95]))
     else:
         col = _mix(d.color(env.door_colors), wall_color, rng.uniform(0.0, 0.5))
         scene.draw(wall.rect(s0, s1, y0, y0 + h, 0.003), surface_texture("plain", col, w, h, rng))
@@ -632,10 +667,15 @@ def _occluder(scene: Scene, d: _Draw) -> None:
         if rng.random() < 0.5:
             pts[:, 1] = H - pts[:, 1]
         cv2.fillConvexPoly(mask, pts.astype(np.int32), 1)
-    m = mask.astype(bool)
-    grad = np.linspace(0.8, 1.1, H, dtype=np.float32)[:, None, None]
-    tex = np.clip(col * grad * (1 + 0.1 * _noise_crop("smooth", W, H, rng))[..., None], 0, 1)
-    scene.img[m] = _to_u8(tex)[m]
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return
+    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+    m = mask.view(bool)
+    grad = np.linspace(0.8, 1.1, H, dtype=np.float32)[y0:y1, None]
+    shade = grad * (1 + 0.1 * _noise_crop("smooth", x1 - x0, y1 - y0, rng))
+    tex = cv2.convertScaleAbs(np.multiply.outer(shade, col * 255))
+    cv2.copyTo(tex, mask[y0:y1, x0:x1], scene.img[y0:y1, x0:x1])
     scene.ids[m] = 0
     scene.light[m] = scene.ambient + 0.2
 
@@ -678,7 +718,18 @@ def render_frame(env: Environment, seed: int) -> Sample:
             can[y + k:y + k + 1] = _to_u8(rail_col * 0.5)
         wall_cans[w.name] = can
     scene.draw(floor, surface_texture(d.pick(env.floor_textures), d.color(env.floor_colors), floor.U[0], -floor.V[2], rng))
-    scene.draw(ceil, surface_texture(d.pick(env.ceiling_textures), d.color(env.ceiling_colors), ceil.U[0], ceil.V[2], rng))
+    ceil_can = surface_texture(d.pick(env.ceiling_textures), d.color(env.ceiling_colors), ceil.U[0], ceil.V[2], rng)
+    if d.p(0.7):
+        # ceiling lights: bright panels every few metres along the depth
+        ch, cw = ceil_can.shape[:2]
+        ppm = ch / ceil.V[2]
+        spacing, pw, pl = d.u([2.2, 4.0]), d.u([0.3, 0.6]), d.u([0.6, 1.2])
+        x0 = int((ceil.U[0] / 2 - pw / 2 + d.u([-0.3, 0.3]) * ceil.U[0] / 2) * ppm)
+        z = d.u([0.5, 2.0])
+        while z < ceil.V[2] - pl:
+            ceil_can[int(z * ppm):int((z + pl) * ppm), max(0, x0):max(0, x0 + int(pw * ppm))] = 255
+            z += spacing
+    scene.draw(ceil, ceil_can)
     visible = []
     for w in walls:
         if scene.draw(w.rect(0, w.length, 0, w.height), wall_cans[w.name]):
@@ -748,16 +799,11 @@ def _slot_in_view(scene: Scene, wall: Wall, rng: np.random.Generator) -> float |
 
 
 def _noise_frame(rng: np.random.Generator) -> np.ndarray:
-    """[H, W, 3] float32 unit-variance-ish noise: a random crop / flip of the fixed bank."""
+    """[H, W, 3] float32 unit-variance noise: a window of the fixed bank at a random offset
+    (a view, no copy; ~230k offsets, so frames do not share a noise pattern in practice)."""
     bank = _bank()["gauss"]
-    y0 = int(rng.integers(0, bank.shape[0] - H + 1))
-    x0 = int(rng.integers(0, bank.shape[1] - W + 1))
-    crop = bank[y0:y0 + H, x0:x0 + W]
-    if rng.random() < 0.5:
-        crop = crop[::-1]
-    if rng.random() < 0.5:
-        crop = crop[:, ::-1]
-    return np.ascontiguousarray(crop[:, :, rng.permutation(3)])
+    o = int(rng.integers(0, bank.size - H * W * 3 + 1))
+    return bank[o:o + H * W * 3].reshape(H, W, 3)
 
 
 def _finish(scene: Scene, d: _Draw) -> np.ndarray:

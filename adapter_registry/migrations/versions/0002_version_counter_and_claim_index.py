@@ -22,8 +22,9 @@ depends_on = None
 
 
 def upgrade() -> None:
-    with op.batch_alter_table("robots") as batch:
-        batch.add_column(sa.Column("last_version", sa.Integer(), nullable=False, server_default=sa.text("0")))
+    # Plain ADD COLUMN (no batch table copy: on SQLite that would drop and recreate "robots",
+    # which the other tables' foreign keys forbid). A literal default keeps it in place.
+    op.add_column("robots", sa.Column("last_version", sa.Integer(), nullable=False, server_default="0"))
     op.execute(
         "UPDATE robots SET last_version = COALESCE("
         "(SELECT MAX(v.version) FROM adapter_versions v WHERE v.robot_id = robots.id), 0)"
@@ -33,5 +34,4 @@ def upgrade() -> None:
 
 def downgrade() -> None:
     op.drop_index("ix_jobs_state_lease_expiry", table_name="jobs")
-    with op.batch_alter_table("robots") as batch:
-        batch.drop_column("last_version")
+    op.drop_column("robots", "last_version")  # SQLite >= 3.35 drops a column in place

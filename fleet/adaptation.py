@@ -1,0 +1,268 @@
+"""Adaptation of the pre-trained R2SNet to one robot's labelled samples (what the fleet
+worker runs for an onboarding job).
+
+    adapt(samples, proposals_fn, config, progress, cancel) -> AdaptationResult
+
+1. Split the robot's samples (seeded) into a training share and a held-out share (25 %).
+2. Ask the TaskNet (``proposals_fn(images) -> list of [N, 7]``, a Zenoh client call in the
+   worker or an in-process ``ProposalModel``) for the raw proposals of every image.
+3. Train R2SNet with L_R2S starting from the pre-trained weights with a fresh Adam.
+   Default (``train_bfnet=False``): BFNet frozen, its feature maps IF cached once per image
+   (and once mirrored), only the descriptor MLPs and heads learn; the paper's recipe
+   (BFNet fine-tuned except stem and first stage, 60 epochs) is ``train_bfnet=True``.
+4. Evaluate the TaskNet baseline (top-k, NMS 0.5, conf >= 0.75) and the adapted R2SNet
+   (refine, NMS 0.5, conf >= 0.5) on the held-out share with ``perception_common.metrics``.
+
+The result's ``state_dict`` holds what changed (only the R2SNet MLPs and heads when BFNet is
+frozen, else the whole model) plus ``adapter.k``; ``robot_agent.refine.Refiner.from_state`` /
+``from_bytes`` rebuild a refiner from it (BFNet from the pre-trained weights).
+"""
+from __future__ import annotations
+
+import copy
+import json
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from perception_common.samples import Sample
+
+ProgressFn = Callable[[float, str], None]
+ProposalsFn = Callable[[list[np.ndarray]], list[np.ndarray]]
+
+
+class AdaptationCancelled(RuntimeError):
+    """The ``cancel`` event was set; nothing was produced."""
+
+
+@dataclass
+class AdaptationConfig:
+    k: int = 30  # proposals per image
+    holdout: float = 0.25  # share of the robot's samples held out for the metrics
+    split_seed: int = 0
+    epochs: int = 60
+    batch_size: int | None = None  # None: the reference's 8 below 120 training images, else 16
+    lr: float = 1e-3
+    flip: bool = True
+    heads: tuple[str, ...] = ("relabel", "rescore", "suppress")
+    rescore_loss: str = "l1"
+    suppress_rule: str = "paper"
+    train_bfnet: bool = False  # True: the paper's full recipe (slow on a CPU)
+    conf_threshold: float = 0.5  # R2SNet rho_c
+    confidence: str = "argmax"  # or "expected"
+    tasknet_conf_threshold: float = 0.75
+    nms_iou: float = 0.5
+    proposal_batch: int = 16  # images per proposals_fn call
+    seed: int = 0
+    threads: int | None = 2  # torch threads (None leaves torch's setting)
+
+    def __post_init__(self) -> None:
+        self.heads = tuple(self.heads)
+        if not 0.0 < self.holdout < 1.0:
+            raise ValueError(f"holdout must be in (0, 1), got {self.holdout}")
+        if self.k < 1 or self.epochs < 1:
+            raise ValueError("k and epochs must be >= 1")
+
+
+@dataclass
+class AdaptationResult:
+    state_dict: dict  # str -> torch.Tensor (safetensors-ready)
+    metrics: dict  # {"tasknet": {...}, "adapted": {...}, "n_train": .., "n_test": ..}
+    config: AdaptationConfig
+    seconds: float
+    history: list[float] = field(default_factory=list)  # mean training loss per epoch
+    timings: dict = field(default_factory=dict)  # seconds per phase
+
+
+def split_indices(n: int, holdout: float, seed: int) -> tuple[list[int], list[int]]:
+    """Seeded shuffle -> (train indices, held-out indices); at least one of each when n >= 2."""
+    perm = np.random.default_rng(seed).permutation(n).tolist()
+    n_test = int(round(n * holdout))
+    n_test = min(max(n_test, 1 if n >= 2 else 0), n - 1) if n >= 2 else 0
+    return sorted(perm[n_test:]), sorted(perm[:n_test])
+
+
+def collect_proposals(images: Sequence[np.ndarray], proposals_fn: ProposalsFn, batch: int = 16,
+                      progress: ProgressFn | None = None, cancel: threading.Event | None = None,
+                      span: tuple[float, float] = (0.0, 1.0)) -> list[np.ndarray]:
+    """proposals_fn over ``images`` in chunks, validating every answer."""
+    from robot_agent.refine import check_proposals
+
+    out: list[np.ndarray] = []
+    n = len(images)
+    for a in range(0, n, batch):
+        if cancel is not None and cancel.is_set():
+            raise AdaptationCancelled("cancelled while collecting proposals")
+        chunk = list(images[a:a + batch])
+        got = list(proposals_fn(chunk))
+        if len(got) != len(chunk):
+            raise ValueError(f"proposals_fn returned {len(got)} proposal sets for {len(chunk)} images")
+        out += [check_proposals(p, f"proposals of image {a + i}") for i, p in enumerate(got)]
+        if progress is not None:
+            progress(span[0] + (span[1] - span[0]) * min(n, a + batch) / max(n, 1), f"TaskNet proposals {min(n, a + batch)}/{n}")
+    return out
+
+
+def load_pretrained(pretrained: Any = None):
+    """An R2SNet from a model (copied), a path, or None (weights/r2snet_pretrained.safetensors)."""
+    from robot_agent.r2snet import R2SNet, default_pretrained_path, load_weights
+
+    if isinstance(pretrained, R2SNet):
+        return copy.deepcopy(pretrained)
+    path = Path(pretrained) if pretrained is not None else default_pretrained_path()
+    if not path.is_file():
+        raise FileNotFoundError(f"pre-trained R2SNet not found at {path}; run `fleet r2snet pretrain` first")
+    return load_weights(path)
+
+
+def adapter_state(model, config: AdaptationConfig) -> dict:
+    """What adaptation changed (+ ``adapter.k``): MLPs and heads, or everything."""
+    import torch
+
+    state = {k: v.detach().clone().contiguous() for k, v in model.state_dict().items()
+             if config.train_bfnet or not k.startswith("bfnet.")}
+    state = {k: v for k, v in state.items() if not k.startswith("bfnet.seg_head.")}
+    state["adapter.k"] = torch.tensor([config.k], dtype=torch.int64)
+    return state
+
+
+def evaluate_split(model, test, features, config: AdaptationConfig) -> dict:
+    """{"tasknet": metrics, "adapted": metrics} of one held-out R2SData (see module docstring)."""
+    from fleet.r2s_training import detections_from_outputs, predict_outputs
+    from perception_common.metrics import detection_metrics
+    from robot_agent.refine import RefineConfig, tasknet_baseline
+
+    base = [tasknet_baseline(p, s.width, s.height, config.k, config.nms_iou, 0.0) for p, s in zip(test.raw_proposals, test.samples)]
+    rcfg = RefineConfig(k=config.k, nms_iou=config.nms_iou, conf_threshold=0.0, confidence=config.confidence, heads=config.heads)
+    refined = detections_from_outputs(test, predict_outputs(model, test, features), rcfg)
+    as_tuples = lambda dets: [(d.boxes, d.scores, d.labels) for d in dets]  # noqa: E731
+    keep = ("map", "map_full", "tp", "fp", "bfd", "ap_closed", "ap_open", "n_gt", "n_images")
+    tn = detection_metrics(as_tuples(base), test.samples, config.tasknet_conf_threshold, nms_iou=None)
+    ad = detection_metrics(as_tuples(refined), test.samples, config.conf_threshold, nms_iou=None)
+    return {"tasknet": {k: tn[k] for k in keep}, "adapted": {k: ad[k] for k in keep}}
+
+
+def adapt_split(train_samples: Sequence[Sample], train_proposals: Sequence[np.ndarray],
+                test_samples: Sequence[Sample], test_proposals: Sequence[np.ndarray],
+                config: AdaptationConfig, progress: ProgressFn | None = None, cancel: threading.Event | None = None,
+                pretrained: Any = None, span: tuple[float, float] = (0.0, 1.0)) -> AdaptationResult:
+    """Adapt on a given train / test split whose proposals are already known (the experiments
+    use this directly; ``adapt`` splits and asks the TaskNet first)."""
+    import torch
+
+    from fleet.r2s_training import R2STrainConfig, TrainingCancelled, build_data, compute_features, train_r2snet
+
+    t0 = time.monotonic()
+    if config.threads is not None:
+        torch.set_num_threads(int(config.threads))
+    lo, hi = span
+
+    def prog(f: float, msg: str) -> None:
+        if progress is not None:
+            progress(lo + (hi - lo) * f, msg)
+
+    model = load_pretrained(pretrained)
+    timings: dict[str, float] = {}
+    try:
+        train = build_data(train_samples, train_proposals, config.k, model.config, suppress_rule=config.suppress_rule)
+        test = build_data(test_samples, test_proposals, config.k, model.config, suppress_rule=config.suppress_rule)
+        features = None
+        t = time.monotonic()
+        if not config.train_bfnet:
+            prog(0.0, "caching BFNet features")
+            f = compute_features(model.bfnet, train.images, cancel=cancel, progress=lambda x, m: prog(0.3 * x, m))
+            ff = compute_features(model.bfnet, train.images, flip=True, cancel=cancel) if config.flip else None
+            features = (f, ff)
+        timings["features"] = time.monotonic() - t
+        bs = config.batch_size or (8 if len(train) < 120 else 16)
+        tcfg = R2STrainConfig(epochs=config.epochs, batch_size=bs, lr=config.lr, flip=config.flip, heads=config.heads,
+                              rescore_loss=config.rescore_loss, train_bfnet=config.train_bfnet, seed=config.seed)
+        t = time.monotonic()
+        history = train_r2snet(model, train, tcfg, progress=lambda x, m: prog(0.3 + 0.6 * x, m), cancel=cancel, features=features)
+        timings["train"] = time.monotonic() - t
+        t = time.monotonic()
+        prog(0.9, "evaluating on the held-out share")
+        test_feats = compute_features(model.bfnet, test.images, cancel=cancel) if len(test) else None
+        metrics = evaluate_split(model, test, test_feats, config) if len(test) else {"tasknet": {}, "adapted": {}}
+        timings["evaluate"] = time.monotonic() - t
+    except TrainingCancelled as e:
+        raise AdaptationCancelled(str(e)) from None
+    metrics["n_train"], metrics["n_test"] = len(train), len(test)
+    prog(1.0, "done")
+    return AdaptationResult(adapter_state(model, config), metrics, config, time.monotonic() - t0, history, timings)
+
+
+def adapt(samples: list[Sample], proposals_fn: ProposalsFn, config: AdaptationConfig | None = None,
+          progress: ProgressFn | None = None, cancel: threading.Event | None = None,
+          pretrained: Any = None) -> AdaptationResult:
+    """Adapt R2SNet to ``samples`` (see the module docstring). ``pretrained``: an R2SNet, a
+    weights path, or None for weights/r2snet_pretrained.safetensors. Raises
+    AdaptationCancelled when ``cancel`` is set, ValueError on unusable input."""
+    from perception_common.samples import validate_sample
+
+    cfg = config or AdaptationConfig()
+    t0 = time.monotonic()
+    samples = list(samples)
+    if len(samples) < 2:
+        raise ValueError(f"adaptation needs at least 2 labelled samples, got {len(samples)}")
+    for i, s in enumerate(samples):
+        validate_sample(s, f"sample {i}")
+    train_idx, test_idx = split_indices(len(samples), cfg.holdout, cfg.split_seed)
+    if progress is not None:
+        progress(0.0, f"{len(train_idx)} training / {len(test_idx)} held-out samples")
+    proposals = collect_proposals([s.image for s in samples], proposals_fn, cfg.proposal_batch, progress, cancel, (0.0, 0.1))
+    t_props = time.monotonic() - t0
+    res = adapt_split([samples[i] for i in train_idx], [proposals[i] for i in train_idx],
+                      [samples[i] for i in test_idx], [proposals[i] for i in test_idx],
+                      cfg, progress, cancel, pretrained, span=(0.1, 1.0))
+    res.timings["proposals"] = t_props
+    res.seconds = time.monotonic() - t0
+    return res
+
+
+# ------------------------------------------------------------------------ adapter files
+def save_adapter(state_dict: dict, path: str | Path, metadata: dict | None = None) -> Path:
+    """Adapter state dict -> ``path`` (safetensors, metadata in the header and in a JSON file
+    beside it), written atomically."""
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = {str(k): (v if isinstance(v, str) else json.dumps(v, default=str)) for k, v in (metadata or {}).items()}
+    meta.setdefault("format", "r2snet-adapter-v1")
+    tmp = path.with_name(path.name + ".tmp")
+    save_file({k: v.detach().contiguous().cpu() for k, v in state_dict.items()}, str(tmp), metadata=meta)
+    tmp.replace(path)
+    side = path.with_suffix(".json")
+    tmp_json = side.with_name(side.name + ".tmp")
+    tmp_json.write_text(json.dumps(metadata or {}, indent=2, default=str))
+    tmp_json.replace(side)
+    return path
+
+
+def load_adapter(path: str | Path, pretrained: Any = None, **refine_overrides):
+    """Adapter file -> (``robot_agent.refine.Refiner``, metadata dict)."""
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+
+    from robot_agent.refine import Refiner
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"adapter not found: {path}")
+    with safe_open(str(path), framework="pt") as f:
+        meta = dict(f.metadata() or {})
+    base = pretrained if pretrained is not None else None
+    if base is not None and not hasattr(base, "bfnet"):
+        base = Path(base)
+    return Refiner.from_state(load_file(str(path)), base, **refine_overrides), meta
+
+
+def result_summary(res: AdaptationResult) -> dict:
+    """JSON-able summary of an AdaptationResult (no tensors)."""
+    return {"metrics": res.metrics, "config": asdict(res.config), "seconds": res.seconds, "timings": res.timings,
+            "history": res.history}

@@ -1,0 +1,150 @@
+"""The demo's HTML report: a results table, per-robot charts (TaskNet vs adapted mAP / TP / FP /
+BFD) and example frames with TaskNet+NMS boxes next to TaskNet+R2SNet+NMS boxes (like the
+paper's Fig. 2). Plain HTML with PNG images beside it; no network resources."""
+from __future__ import annotations
+
+import html
+import json
+from pathlib import Path
+
+import numpy as np
+
+from perception_common import CLASS_NAMES
+
+# BGR colours: closed doors red-ish, open doors green, ground truth thin white.
+_COLORS = {0: (60, 60, 230), 1: (60, 200, 60)}
+
+
+def draw_boxes(image: np.ndarray, rows: list, truth: list | None = None, title: str = "") -> np.ndarray:
+    """``rows``: [x0, y0, x1, y1, score, label]; ``truth``: [x0, y0, x1, y1, label]."""
+    import cv2
+
+    img = image.copy()
+    for t in truth or []:
+        x0, y0, x1, y1 = (int(round(v)) for v in t[:4])
+        cv2.rectangle(img, (x0, y0), (x1, y1), (255, 255, 255), 1, cv2.LINE_AA)
+    for r in rows:
+        x0, y0, x1, y1 = (int(round(v)) for v in r[:4])
+        color = _COLORS.get(int(r[5]), (200, 200, 0))
+        cv2.rectangle(img, (x0, y0), (x1, y1), color, 2, cv2.LINE_AA)
+        cv2.putText(img, f"{CLASS_NAMES[int(r[5])]} {r[4]:.2f}", (x0 + 2, max(10, y0 - 3)), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.35, color, 1, cv2.LINE_AA)
+    if title:
+        cv2.rectangle(img, (0, 0), (img.shape[1], 14), (0, 0, 0), -1)
+        cv2.putText(img, title, (3, 10), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
+    return img
+
+
+def side_by_side(example: dict) -> np.ndarray:
+    import cv2
+
+    image = cv2.imread(example["image"], cv2.IMREAD_COLOR)
+    if image is None:
+        raise FileNotFoundError(example["image"])
+    left = draw_boxes(image, example.get("tasknet", []), example.get("truth"), "TaskNet + NMS")
+    right = draw_boxes(image, example.get("adapted", []), example.get("truth"),
+                       f"TaskNet + R2SNet v{example.get('adapter_version')} + NMS")
+    gap = np.full((image.shape[0], 6, 3), 255, np.uint8)
+    return np.concatenate([left, gap, right], axis=1)
+
+
+def robot_chart(robot: dict, path: Path) -> Path | None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t, a = robot.get("tasknet"), robot.get("adapted")
+    if not t:
+        return None
+    names = ["map", "tp", "fp", "bfd"]
+    x = np.arange(len(names))
+    fig, ax = plt.subplots(figsize=(4.2, 2.6), dpi=100)
+    ax.bar(x - 0.2, [t.get(n) or 0 for n in names], 0.4, label="TaskNet + NMS", color="#999999")
+    if a:
+        ax.bar(x + 0.2, [a.get(n) or 0 for n in names], 0.4, label="+ R2SNet", color="#2b7bba")
+    ax.set_xticks(x, ["mAP", "TP %", "FP %", "BFD %"])
+    ax.set_title(f"{robot['robot_id']} ({robot.get('environment')})", fontsize=9)
+    ax.legend(fontsize=7)
+    ax.tick_params(labelsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def fleet_chart(results: dict, path: Path) -> Path | None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    robots = [r for r in results["robots"] if r.get("tasknet")]
+    if not robots:
+        return None
+    x = np.arange(len(robots))
+    fig, ax = plt.subplots(figsize=(1.4 * len(robots) + 2, 2.8), dpi=100)
+    ax.bar(x - 0.2, [r["tasknet"].get("map") or 0 for r in robots], 0.4, label="TaskNet + NMS", color="#999999")
+    ax.bar(x + 0.2, [(r.get("adapted") or {}).get("map") or 0 for r in robots], 0.4, label="+ R2SNet", color="#2b7bba")
+    ax.set_xticks(x, [f"{r['robot_id']}\n{r.get('environment')}" for r in robots], fontsize=7)
+    ax.set_ylabel("mAP (unseen frames)", fontsize=8)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def _fmt(d: dict | None, k: str) -> str:
+    return "-" if not d or d.get(k) is None else f"{d[k]:.1f}"
+
+
+def write_report(results: dict, folder: str | Path) -> Path:
+    """Write ``folder/index.html`` (+ PNGs, + results.json). Returns the HTML path."""
+    import cv2
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "results.json").write_text(json.dumps(results, indent=1, default=float))
+    parts = ["<!doctype html><html><head><meta charset='utf-8'><title>Fleet demo</title>",
+             "<style>body{font-family:sans-serif;margin:20px}table{border-collapse:collapse}"
+             "td,th{border:1px solid #ccc;padding:3px 7px;text-align:right}th{background:#eee}"
+             "img{margin:4px}</style></head><body>",
+             f"<h1>Fleet demo: {len(results['robots'])} robots, {results['wall_s']:.0f} s</h1>",
+             "<p>Metrics on frames each robot never uploaded: VOC mAP@0.5 after NMS and the confidence "
+             "threshold (TaskNet 0.75, R2SNet 0.5); TP / FP / BFD as % of ground-truth doors.</p>",
+             "<table><tr><th>robot</th><th>environment</th><th>adapter</th><th>gate</th><th>frames</th>"
+             "<th>TaskNet mAP</th><th>TP</th><th>FP</th><th>BFD</th><th>adapted mAP</th><th>TP</th><th>FP</th>"
+             "<th>BFD</th><th>adaptation s</th><th>onboarding to champion s</th></tr>"]
+    for r in results["robots"]:
+        t, a, tm = r.get("tasknet"), r.get("adapted"), r.get("timings", {})
+        parts.append(
+            f"<tr><td>{html.escape(r['robot_id'])}</td><td>{html.escape(str(r.get('environment')))}</td>"
+            f"<td>{r.get('adapter_version') or '-'}</td><td>{html.escape(str(r.get('gate') or '-'))}</td>"
+            f"<td>{r.get('eval_frames')}</td>"
+            + "".join(f"<td>{_fmt(t, k)}</td>" for k in ("map", "tp", "fp", "bfd"))
+            + "".join(f"<td>{_fmt(a, k)}</td>" for k in ("map", "tp", "fp", "bfd"))
+            + f"<td>{_fmt(tm, 'adaptation_s')}</td><td>{_fmt(tm, 'onboarding_to_champion_s')}</td></tr>")
+    parts.append("</table>")
+    chart = fleet_chart(results, folder / "fleet_map.png")
+    if chart:
+        parts.append(f"<h2>Fleet</h2><img src='{chart.name}'>")
+    for r in results["robots"]:
+        parts.append(f"<h2>{html.escape(r['robot_id'])} &mdash; {html.escape(str(r.get('environment')))}</h2>")
+        if r.get("gate_reason"):
+            parts.append(f"<p>gate: {html.escape(str(r['gate_reason']))}</p>")
+        c = robot_chart(r, folder / f"{r['robot_id']}_chart.png")
+        if c:
+            parts.append(f"<img src='{c.name}'><br>")
+        for i, ex in enumerate(r.get("examples", [])):
+            try:
+                img = side_by_side(ex)
+            except (FileNotFoundError, KeyError):
+                continue
+            name = f"{r['robot_id']}_example{i}.png"
+            cv2.imwrite(str(folder / name), img)
+            parts.append(f"<img src='{name}' title='frame {ex.get('frame')}'>")
+    parts.append("<p>White: ground truth. Red: closed door, green: open door (label, confidence).</p></body></html>")
+    path = folder / "index.html"
+    path.write_text("\n".join(parts))
+    return path

@@ -1,0 +1,203 @@
+"""Refinement at inference: TaskNet proposals [N, 7] + image -> door detections.
+
+R2SNet path (paper, Sec. III and the spec's "Inference"):
+    top-k proposals -> R2SNet heads -> relabel (argmax; background dropped), rescore
+    (argmax bin x 0.1, or optionally the expected value of the bins), suppress (background
+    dropped) -> class-agnostic NMS at IoU 0.5 on the new confidence -> confidence >= rho_c (0.5).
+TaskNet baseline: the same top-k raw proposals -> class-agnostic NMS 0.5 -> conf >= 0.75.
+
+Ablations: ``heads`` lists the heads in use. Without "relabel" a box keeps the TaskNet's label;
+without "rescore" it keeps the TaskNet's confidence; without "suppress" nothing is suppressed.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from perception_common.boxes import cxcywh_norm_to_xyxy, nms
+
+ALL_HEADS = ("relabel", "rescore", "suppress")
+
+
+@dataclass
+class RefineConfig:
+    k: int = 30  # proposals per image given to R2SNet (the k most confident)
+    nms_iou: float = 0.5
+    conf_threshold: float = 0.5  # rho_c for R2SNet (paper text; the reference evaluation used 0.38)
+    confidence: str = "argmax"  # "argmax": bin index x 0.1 (paper); "expected": sum_i p_i * 0.1 i
+    heads: tuple[str, ...] = ALL_HEADS
+
+    def __post_init__(self) -> None:
+        self.heads = tuple(self.heads)
+        if self.confidence not in ("argmax", "expected"):
+            raise ValueError(f"confidence must be 'argmax' or 'expected', got {self.confidence!r}")
+        bad = set(self.heads) - set(ALL_HEADS)
+        if bad or not self.heads:
+            raise ValueError(f"heads must be a non-empty subset of {ALL_HEADS}, got {self.heads}")
+        if self.k < 1:
+            raise ValueError("k must be >= 1")
+
+
+@dataclass
+class Detections:
+    """Detections of one image: pixel xyxy boxes [n, 4] float32, labels [n] int64 (0 closed,
+    1 open), scores [n] float32, sorted by score descending."""
+
+    boxes: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), np.float32))
+    labels: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    scores: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+
+    def __len__(self) -> int:
+        return int(len(self.scores))
+
+
+def check_proposals(proposals: np.ndarray, where: str = "proposals") -> np.ndarray:
+    """Validate and return float32 [N, 7]; ValueError with a clear message otherwise."""
+    p = np.asarray(proposals, dtype=np.float32)
+    if p.ndim != 2 or p.shape[1] != 7:
+        raise ValueError(f"{where}: expected [N, 7] rows [cx, cy, w, h, conf, p_closed, p_open], got shape {p.shape}")
+    if not np.isfinite(p).all():
+        raise ValueError(f"{where}: non-finite values (NaN or inf)")
+    return p
+
+
+def topk_proposals(proposals: np.ndarray, k: int) -> np.ndarray:
+    """The k most confident proposals [min(k, N), 7], confidence descending (stable)."""
+    p = check_proposals(proposals)
+    order = np.argsort(-p[:, 4], kind="stable")[:k]
+    return p[order]
+
+
+def pad_proposals(proposals: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Top-k proposals padded to exactly k rows -> (padded [k, 7], valid [k] bool).
+
+    Padding repeats the last real row (so the max-pooled global features are unchanged); with
+    no proposal at all it is a zero row. Padded rows are ignored by the losses and at inference."""
+    p = topk_proposals(proposals, k)
+    valid = np.zeros(k, dtype=bool)
+    valid[: len(p)] = True
+    if len(p) == k:
+        return p, valid
+    fill = p[-1:] if len(p) else np.zeros((1, 7), np.float32)
+    return np.concatenate([p, np.repeat(fill, k - len(p), axis=0)]).astype(np.float32), valid
+
+
+def _softmax(x: np.ndarray) -> np.ndarray:
+    e = np.exp(x - x.max(axis=-1, keepdims=True))
+    return e / e.sum(axis=-1, keepdims=True)
+
+
+def decode_heads(proposals: np.ndarray, outputs: dict[str, np.ndarray], config: RefineConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Per-proposal refined (label, confidence) of one image.
+
+    proposals [k, 7]; outputs: logits relabel [k, 3], rescore [k, 10], suppress [k, 2].
+    Returns labels [k] int64 (-1 = background / suppressed, else 0 closed / 1 open) and
+    confidences [k] float32."""
+    tasknet_label = np.argmax(proposals[:, 5:7], axis=1).astype(np.int64)
+    labels = tasknet_label.copy()
+    conf = proposals[:, 4].astype(np.float32).copy()
+    if "relabel" in config.heads:
+        labels = np.argmax(outputs["relabel"], axis=1).astype(np.int64) - 1  # 0 background -> -1
+    if "rescore" in config.heads:
+        logits = outputs["rescore"]
+        if config.confidence == "argmax":
+            conf = np.argmax(logits, axis=1).astype(np.float32) * 0.1
+        else:
+            conf = (_softmax(logits) * (np.arange(logits.shape[1], dtype=np.float32) * 0.1)).sum(axis=1).astype(np.float32)
+    if "suppress" in config.heads:
+        labels = np.where(np.argmax(outputs["suppress"], axis=1) == 0, -1, labels)
+    return labels, conf
+
+
+def postprocess(boxes_norm: np.ndarray, labels: np.ndarray, scores: np.ndarray, width: int, height: int,
+                nms_iou: float, conf_threshold: float) -> Detections:
+    """Drop labels < 0, class-agnostic NMS, then scores >= conf_threshold -> Detections (pixels)."""
+    keep = labels >= 0
+    boxes = cxcywh_norm_to_xyxy(boxes_norm[keep], width, height)
+    labels, scores = labels[keep], scores[keep].astype(np.float32)
+    idx = nms(boxes, scores, nms_iou)
+    idx = idx[scores[idx] >= conf_threshold - 1e-6]  # bins are multiples of 0.1: guard float error
+    return Detections(boxes[idx].astype(np.float32), labels[idx].astype(np.int64), scores[idx])
+
+
+def refine_outputs(proposals: np.ndarray, outputs: dict[str, np.ndarray], valid: np.ndarray,
+                   width: int, height: int, config: RefineConfig) -> Detections:
+    """R2SNet head outputs of one image (as numpy) -> Detections after NMS and threshold."""
+    labels, conf = decode_heads(proposals, outputs, config)
+    labels = np.where(valid, labels, -1)
+    return postprocess(proposals[:, :4], labels, conf, width, height, config.nms_iou, config.conf_threshold)
+
+
+def tasknet_baseline(proposals: np.ndarray, width: int, height: int, k: int = 30,
+                     nms_iou: float = 0.5, conf_threshold: float = 0.75) -> Detections:
+    """The paper's TaskNet post-processing: top-k raw proposals -> class-agnostic NMS 0.5 ->
+    confidence >= 0.75; the label is the argmax of the class scores."""
+    p = topk_proposals(proposals, k)
+    labels = np.argmax(p[:, 5:7], axis=1).astype(np.int64) if len(p) else np.zeros(0, np.int64)
+    return postprocess(p[:, :4], labels, p[:, 4], width, height, nms_iou, conf_threshold)
+
+
+class Refiner:
+    """Runs R2SNet on frames: ``refine(image, proposals) -> Detections``.
+
+    ``model`` is a ``robot_agent.r2snet.R2SNet`` (put in eval mode here)."""
+
+    def __init__(self, model, config: RefineConfig | None = None):
+        self.model = model.eval()
+        self.config = config or RefineConfig()
+
+    @classmethod
+    def from_state(cls, state: dict, base=None, **overrides) -> "Refiner":
+        """An adapter state dict (see ``robot_agent.r2snet.model_from_adapter_state``) -> Refiner;
+        the adapter's own ``k`` is used unless ``overrides`` sets it."""
+        from robot_agent.r2snet import model_from_adapter_state
+
+        model, settings = model_from_adapter_state(state, base)
+        if "k" in settings:
+            overrides.setdefault("k", int(settings["k"]))
+        return cls(model, RefineConfig(**overrides))
+
+    @classmethod
+    def from_bytes(cls, data: bytes, base=None, **overrides) -> "Refiner":
+        """safetensors bytes of an adapter -> Refiner (``nms_iou`` etc. as keyword overrides)."""
+        from safetensors.torch import load
+
+        try:
+            state = load(bytes(data))
+        except Exception as e:  # safetensors raises its own error types
+            raise ValueError(f"not a safetensors adapter ({len(data)} bytes): {e}") from None
+        return cls.from_state(state, base, **overrides)
+
+    def detect(self, image: np.ndarray, proposals: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Refinement + class-agnostic NMS without the confidence threshold (the caller
+        thresholds) -> (pixel xyxy [n, 4], conf [n], label [n])."""
+        d = self.refine_batch([image], [proposals], conf_threshold=0.0)[0]
+        return d.boxes, d.scores, d.labels
+
+    def refine(self, image: np.ndarray, proposals: np.ndarray) -> Detections:
+        return self.refine_batch([image], [proposals])[0]
+
+    def refine_batch(self, images: list[np.ndarray], proposals: list[np.ndarray],
+                     conf_threshold: float | None = None) -> list[Detections]:
+        """Batched ``refine``; ``conf_threshold`` overrides the config's (0 keeps all)."""
+        import dataclasses
+
+        import torch
+
+        from robot_agent.r2snet import preprocess
+
+        if len(images) != len(proposals):
+            raise ValueError(f"{len(images)} images but {len(proposals)} proposal sets")
+        if not images:
+            return []
+        padded, valids = zip(*(pad_proposals(p, self.config.k) for p in proposals))
+        with torch.inference_mode():
+            out = self.model(preprocess(list(images), self.model.config), torch.from_numpy(np.stack(padded)))
+            out = {name: t.numpy() for name, t in out.items()}
+        cfg = self.config if conf_threshold is None else dataclasses.replace(self.config, conf_threshold=conf_threshold)
+        dets = []
+        for i, img in enumerate(images):
+            per_image = {name: v[i] for name, v in out.items()}
+            dets.append(refine_outputs(padded[i], per_image, valids[i], img.shape[1], img.shape[0], cfg))
+        return dets

@@ -1,0 +1,48 @@
+"""Bodies of the processes the registry concurrency tests spawn. Kept light on purpose: a
+spawned child imports this module by name, so it imports only the registry (no pytest, no
+numpy) and writes its safetensors files by hand."""
+from __future__ import annotations
+
+import json
+import struct
+
+
+def tiny_safetensors(seed: int) -> bytes:
+    """A valid safetensors file: one float32 tensor [4] filled with ``seed``."""
+    header = {"w": {"dtype": "F32", "shape": [4], "data_offsets": [0, 16]}, "__metadata__": {"seed": str(seed)}}
+    raw = json.dumps(header).encode()
+    raw += b" " * (-len(raw) % 8)  # the format pads the header to 8 bytes
+    return struct.pack("<Q", len(raw)) + raw + struct.pack("<4f", *([float(seed)] * 4))
+
+
+def register_proc(url: str, artifact_root: str, robot_id: str, count: int, seed0: int, start_evt, out_q) -> None:
+    """Open the store (possibly racing other processes through the first migration), create
+    the robot (racing too), then register ``count`` versions; report the numbers obtained."""
+    try:
+        from adapter_registry.sqlalchemy_store import open_store
+
+        start_evt.wait(60)
+        with open_store(url, artifact_root) as s:
+            s.ensure_robot(robot_id, "race")
+            got = [s.register_version(robot_id, tiny_safetensors(seed0 + i), metrics={"adapted": {"map": 0.5}},
+                                      config={"seed": seed0 + i}).version for i in range(count)]
+        out_q.put(("ok", got))
+    except BaseException as exc:  # report, so the parent's assertion shows the error
+        out_q.put(("error", f"{type(exc).__name__}: {exc}"))
+
+
+def claim_proc(url: str, artifact_root: str, worker_id: str, start_evt, out_q) -> None:
+    """Claim and complete jobs until none is left; report (worker id, job ids it ran)."""
+    try:
+        from adapter_registry.sqlalchemy_store import open_store
+
+        start_evt.wait(60)
+        done = []
+        with open_store(url, artifact_root) as s:
+            while (job := s.claim_job(worker_id, lease_seconds=60)) is not None:
+                s.heartbeat(job.id, worker_id, progress=0.5, message="halfway")
+                s.complete_job(job.id, worker_id, {"worker": worker_id})
+                done.append(job.id)
+        out_q.put(("ok", (worker_id, done)))
+    except BaseException as exc:
+        out_q.put(("error", f"{type(exc).__name__}: {exc}"))

@@ -1,0 +1,198 @@
+"""R2SNet targets, losses, and a tiny pre-train + adaptation run (fast, synthetic data)."""
+from __future__ import annotations
+
+import math
+import threading
+
+import numpy as np
+import pytest
+import torch
+
+from fleet.adaptation import (AdaptationCancelled, AdaptationConfig, adapt, load_adapter, save_adapter,
+                              split_indices)
+from fleet.r2s_training import (R2STrainConfig, SegTrainConfig, build_data, compute_features, proposal_targets,
+                                r2s_losses, rescore_target, segmentation_target, train_bfnet_segmentation,
+                                train_r2snet)
+from perception_common.samples import Sample
+from robot_agent.r2snet import R2SNet, R2SNetConfig
+
+
+# ----------------------------------------------------------------------------- targets
+def test_rescore_target_gaussian_not_renormalised():
+    t = rescore_target(np.array([0.0, 0.55, 0.99, 1.0]))
+    assert t.shape == (4, 10)
+    peak = 1 / math.sqrt(2 * math.pi)
+    assert t[0, 0] == pytest.approx(peak) and t[1, 5] == pytest.approx(peak)
+    assert t[2, 9] == pytest.approx(peak) and t[3, 9] == pytest.approx(peak)  # IoU 1.0 clips to bin 9
+    assert t[1, 4] == pytest.approx(math.exp(-0.5) * peak) and t[1, 7] == pytest.approx(math.exp(-2) * peak)
+    assert t[1].sum() < 1.0  # not renormalised
+
+
+def test_proposal_targets_hand_built():
+    gt = np.array([[0.1, 0.1, 0.3, 0.5], [0.6, 0.2, 0.8, 0.9]], np.float32)  # xyxy normalised
+    labels = np.array([0, 1])
+    props = np.array([
+        [0.2, 0.3, 0.2, 0.4, 0.9, 1, 0],  # exactly GT 0 -> closed, IoU 1
+        [0.7, 0.55, 0.2, 0.7, 0.9, 1, 0],  # exactly GT 1 -> open (TaskNet said closed)
+        [0.25, 0.3, 0.2, 0.4, 0.9, 1, 0],  # shifted by a quarter width: IoU 0.6 -> closed, bin 6
+        [0.3, 0.3, 0.2, 0.4, 0.9, 1, 0],  # shifted by half: IoU 1/3 -> background, bin 3
+        [0.45, 0.8, 0.05, 0.1, 0.9, 1, 0],  # nowhere near -> background, IoU 0
+    ], np.float32)
+    t = proposal_targets(props, gt, labels)
+    assert t["relabel"].tolist() == [1, 2, 1, 0, 0]
+    assert t["suppress"].tolist() == [1, 1, 1, 0, 0]
+    np.testing.assert_allclose(t["iou"], [1, 1, 0.6, 1 / 3, 0], atol=1e-5)
+    assert np.argmax(t["rescore"], axis=1).tolist() == [9, 9, 6, 3, 0]
+    # the reference's "cover" rule: a small box inside a door is an object for suppression
+    inner = np.array([[0.2, 0.3, 0.05, 0.1, 0.5, 1, 0]], np.float32)
+    assert proposal_targets(inner, gt, labels)["suppress"].tolist() == [0]
+    assert proposal_targets(inner, gt, labels, suppress_rule="cover")["suppress"].tolist() == [1]
+    # no GT at all: everything is background
+    t = proposal_targets(props, np.zeros((0, 4)), np.zeros(0))
+    assert t["relabel"].tolist() == [0] * 5 and t["iou"].tolist() == [0] * 5
+
+
+def test_segmentation_target_cells():
+    seg = segmentation_target(np.array([[0.0, 0.5, 0.25, 1.0]]))  # left quarter, bottom half
+    assert seg.shape == (32, 32)
+    assert seg[16:, :8].all() and seg.sum() == 16 * 8  # rows are y, columns x
+    assert segmentation_target(np.zeros((0, 4))).sum() == 0
+
+
+def test_losses_values_and_masking():
+    k = 4
+    out = {"relabel": torch.zeros(1, k, 3), "rescore": torch.zeros(1, k, 10), "suppress": torch.zeros(1, k, 2)}
+    tgt = {"relabel": torch.tensor([[1, 0, 2, 0]]), "rescore": torch.from_numpy(rescore_target(np.array([0.9, 0, 0.5, 0])))[None],
+           "suppress": torch.tensor([[1, 0, 1, 0]])}
+    valid = torch.tensor([[True, True, True, False]])
+    parts = r2s_losses(out, tgt, valid)
+    assert parts["cls"].item() == pytest.approx(math.log(3), rel=1e-5)
+    assert parts["sup"].item() == pytest.approx(math.log(2), rel=1e-5)
+    l1 = np.abs(0.1 - rescore_target(np.array([0.9, 0, 0.5]))).sum(1).mean()
+    assert parts["res"].item() == pytest.approx(l1, rel=1e-5)
+    assert parts["total"].item() == pytest.approx(math.log(3) + math.log(2) + l1, rel=1e-5)
+    only = r2s_losses(out, tgt, valid, heads=("relabel",))
+    assert only["total"].item() == pytest.approx(math.log(3), rel=1e-5)
+
+
+# ---------------------------------------------------------------------- synthetic world
+SMALL = R2SNetConfig(image_size=(48, 64))
+
+
+def synthetic_samples(n: int, seed: int) -> list[Sample]:
+    """Grey frames with one bright 'door' (open: a dark inner panel) and a grey distractor."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        img = np.full((48, 64, 3), 90, np.uint8) + rng.integers(0, 20, (48, 64, 3), dtype=np.uint8)
+        x0, y0 = int(rng.integers(2, 40)), int(rng.integers(2, 14))
+        w, h = int(rng.integers(8, 20)), int(rng.integers(20, 32))
+        x1, y1 = min(x0 + w, 63), min(y0 + h, 47)
+        label = int(rng.integers(0, 2))
+        img[y0:y1, x0:x1] = 230
+        if label == 1:
+            img[y0 + 2:y1 - 2, x0 + 2:x1 - 2] = 20
+        out.append(Sample(img, np.array([[x0, y0, x1, y1]], np.float32), np.array([label]), f"s{i}"))
+    return out
+
+
+def fake_tasknet(samples_by_id: dict, seed: int = 0):
+    """A mock TaskNet: jittered GT boxes with the wrong label half of the time, plus clutter."""
+    rng = np.random.default_rng(seed)
+
+    def fn(images):
+        out = []
+        for img in images:
+            s = samples_by_id[img.tobytes()[:4096]]
+            rows = []
+            for b, lab in zip(s.boxes, s.labels):
+                for _ in range(6):
+                    j = rng.normal(0, 2.0, 4)
+                    x0, y0, x1, y1 = b + j
+                    conf = float(rng.uniform(0.3, 0.95))
+                    wrong = rng.random() < 0.5
+                    cls = 1 - lab if wrong else lab
+                    pc = [conf, 0.1] if cls == 0 else [0.1, conf]
+                    rows.append([(x0 + x1) / 128, (y0 + y1) / 96, (x1 - x0) / 64, (y1 - y0) / 48, conf, *pc])
+            for _ in range(10):
+                cx, cy = rng.uniform(0.1, 0.9, 2)
+                conf = float(rng.uniform(0.3, 0.9))
+                rows.append([cx, cy, 0.15, 0.4, conf, conf, 0.1])
+            p = np.asarray(rows, np.float32)
+            out.append(p[np.argsort(-p[:, 4])])
+        return out
+
+    return fn
+
+
+@pytest.fixture(scope="module")
+def tiny_world():
+    torch.manual_seed(0)
+    samples = synthetic_samples(24, 0)
+    by_id = {s.image.tobytes()[:4096]: s for s in samples}
+    return samples, fake_tasknet(by_id)
+
+
+@pytest.fixture(scope="module")
+def pretrained(tiny_world):
+    samples, fn = tiny_world
+    model = R2SNet(SMALL)
+    data = build_data(samples, fn([s.image for s in samples]), 16, model.config)
+    hist = train_bfnet_segmentation(model.bfnet, data, SegTrainConfig(epochs=3, batch_size=8))
+    assert hist[-1] < hist[0], f"L_seg did not go down: {hist}"
+    hist = train_r2snet(model, data, R2STrainConfig(epochs=4, batch_size=8))
+    assert hist[-1] < hist[0], f"L_R2S did not go down: {hist}"
+    return model
+
+
+def test_split_is_seeded_and_disjoint():
+    a, b = split_indices(240, 0.25, 0)
+    assert len(b) == 60 and len(a) == 180 and not set(a) & set(b)
+    assert split_indices(240, 0.25, 0) == (a, b) and split_indices(240, 0.25, 1) != (a, b)
+
+
+def test_adaptation_lowers_loss_and_changes_predictions(tiny_world, pretrained, tmp_path):
+    samples, fn = tiny_world
+    seen = []
+    cfg = AdaptationConfig(k=16, epochs=6, batch_size=8, threads=None)
+    res = adapt(samples, fn, cfg, progress=lambda f, m: seen.append(f), pretrained=pretrained)
+    assert res.history[-1] < res.history[0]
+    assert set(res.metrics) >= {"tasknet", "adapted", "n_train", "n_test"}
+    for side in ("tasknet", "adapted"):
+        assert set(res.metrics[side]) >= {"map", "map_full", "tp", "fp", "bfd"}
+    assert res.metrics["n_test"] == 6 and res.seconds > 0
+    assert seen and max(seen) == pytest.approx(1.0) and seen == sorted(seen)
+    assert not any(k.startswith("bfnet.") for k in res.state_dict)  # frozen BFNet: not in the adapter
+    # the adapter changes the predictions of the pre-trained model
+    x = torch.randn(2, 3, 48, 64)
+    p = torch.from_numpy(np.stack(fn([samples[0].image, samples[1].image]))[:, :16].copy())
+    path = save_adapter(res.state_dict, tmp_path / "a.safetensors", {"robot": "r1", "metrics": res.metrics})
+    refiner, meta = load_adapter(path, pretrained=pretrained)
+    assert refiner.config.k == 16 and meta["robot"] == "r1"
+    with torch.no_grad():
+        before = pretrained.eval()(x, p)["relabel"]
+        after = refiner.model(x, p)["relabel"]
+    assert not torch.allclose(before, after)
+    d = refiner.refine(samples[0].image, fn([samples[0].image])[0])
+    assert d.boxes.shape[1] == 4
+
+
+def test_adaptation_cancel_and_bad_input(tiny_world, pretrained):
+    samples, fn = tiny_world
+    cancel = threading.Event()
+    cancel.set()
+    with pytest.raises(AdaptationCancelled):
+        adapt(samples, fn, AdaptationConfig(k=16, epochs=1, threads=None), cancel=cancel, pretrained=pretrained)
+    with pytest.raises(ValueError):
+        adapt(samples[:1], fn, AdaptationConfig(k=16, epochs=1, threads=None), pretrained=pretrained)
+    with pytest.raises(ValueError):
+        adapt(samples, lambda imgs: [np.zeros((3, 5))] * len(imgs), AdaptationConfig(k=16, epochs=1, threads=None),
+              pretrained=pretrained)
+
+
+def test_flipped_features_are_mirrored_inputs(pretrained, tiny_world):
+    samples, fn = tiny_world
+    data = build_data(samples[:2], fn([s.image for s in samples[:2]]), 8, pretrained.config)
+    a = compute_features(pretrained.bfnet, data.images, flip=True)
+    b = compute_features(pretrained.bfnet, data.images.flip(2))
+    torch.testing.assert_close(a, b)

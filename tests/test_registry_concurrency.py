@@ -1,0 +1,103 @@
+"""Several processes at once (multiprocessing 'spawn'), on SQLite and PostgreSQL: version
+numbering under concurrent writers that also race through the first migration and the
+robot's creation, and atomic job claiming by two workers."""
+from __future__ import annotations
+
+import multiprocessing as mp
+
+import pytest
+
+try:
+    from registry_fixtures import register, registry_url  # noqa: F401
+    from registry_procs import claim_proc, register_proc, tiny_safetensors
+except ImportError:  # tests/ imported as a package
+    from tests.registry_fixtures import register, registry_url  # noqa: F401
+    from tests.registry_procs import claim_proc, register_proc, tiny_safetensors
+
+WRITERS, PER_WRITER = 3, 5
+
+
+def _run(target, args_list, timeout=150):
+    ctx = mp.get_context("spawn")
+    start, out = ctx.Event(), ctx.Queue()
+    procs = [ctx.Process(target=target, args=(*args, start, out)) for args in args_list]
+    for p in procs:
+        p.start()
+    start.set()  # release them together, after the (slow) spawn of each
+    try:
+        results = [out.get(timeout=timeout) for _ in procs]
+    finally:
+        for p in procs:
+            p.join(timeout=30)
+            if p.is_alive():
+                p.kill()
+    errors = [r for kind, r in results if kind != "ok"]
+    assert not errors, errors
+    return [r for _, r in results]
+
+
+def test_concurrent_writers_get_distinct_increasing_version_numbers(registry_url, tmp_path):
+    # The database is empty: the writers also race to create the schema and the robot.
+    art = str(tmp_path / "artifacts")
+    got = _run(register_proc, [(registry_url, art, "shared-robot", PER_WRITER, 100 * w) for w in range(WRITERS)])
+    numbers = [n for per_writer in got for n in per_writer]
+    assert sorted(numbers) == list(range(1, WRITERS * PER_WRITER + 1))  # no duplicates, no gaps
+    assert all(seq == sorted(seq) for seq in got)  # increasing within each writer
+    from adapter_registry.sqlalchemy_store import open_store
+
+    with open_store(registry_url, art) as s:
+        page = s.list_versions("shared-robot", page_size=100)
+        assert page.total == WRITERS * PER_WRITER
+        assert s.get_robot("shared-robot").last_version == WRITERS * PER_WRITER
+        for v in page.items:
+            assert s.read_artifact(v) == tiny_safetensors(v.config["seed"])  # every blob intact and its own
+
+
+def test_two_workers_never_claim_the_same_job(registry_url, tmp_path):
+    from adapter_registry.sqlalchemy_store import open_store
+
+    art = str(tmp_path / "artifacts")
+    with open_store(registry_url, art) as s:
+        s.ensure_robot("r1")
+        ids = [s.enqueue_job("r1", {"i": i}).id for i in range(24)]
+    done = _run(claim_proc, [(registry_url, art, "worker-a"), (registry_url, art, "worker-b")])
+    ran = [j for _, per_worker in done for j in per_worker]
+    assert sorted(ran) == sorted(ids)  # every job ran exactly once
+    with open_store(registry_url, art) as s:
+        jobs = s.list_jobs("r1", page_size=100).items
+        assert {j.state for j in jobs} == {"succeeded"} and {j.attempts for j in jobs} == {1}
+        for worker, mine in done:
+            assert all(s.get_job(j).result == {"worker": worker} for j in mine)
+
+
+@pytest.mark.parametrize("n", [2])
+def test_concurrent_alias_moves_keep_a_gapless_history(registry_url, tmp_path, n):
+    """Threads promoting concurrently: every history entry's from_version is the previous
+    entry's to_version (the robot row lock serializes alias moves)."""
+    import threading
+
+    from adapter_registry.sqlalchemy_store import open_store
+
+    with open_store(registry_url, str(tmp_path / "artifacts")) as s:
+        s.ensure_robot("r1")
+        for seed in range(1, 7):
+            register(s, "r1", seed)
+        errors: list[BaseException] = []
+
+        def promote(offset: int) -> None:
+            try:
+                for k in range(10):
+                    s.set_alias("r1", "champion", 1 + (offset + k) % 6, f"t{offset}")
+            except BaseException as exc:
+                errors.append(exc)
+
+        threads = [threading.Thread(target=promote, args=(i,)) for i in range(n * 2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert not errors, errors
+        hist = s.alias_history("r1", "champion")
+        assert hist[0].from_version is None
+        assert all(b.from_version == a.to_version for a, b in zip(hist, hist[1:]))
+        assert s.get_alias("r1").version == hist[-1].to_version

@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
 # Local PostgreSQL for the registry tests (Debian's `postgresql` package), on 127.0.0.1 only.
 #   .ci/postgres.sh start   -> prints a SQLAlchemy URL on stdout, exit 0; exit 1 if unavailable
+#   .ci/postgres.sh status  -> exit 0 if the server is running
 #   .ci/postgres.sh stop    -> stops the server if `start` started it
 # Idempotent: a server already running in the data directory is reused.
-# Settings: FLEET_PG_DIR (default /tmp/fleet-ci-postgres), FLEET_PG_PORT (default 54329).
+# Settings: FLEET_PG_DIR (default /tmp/fleet-ci-postgres), FLEET_PG_PORT (default 54329),
+# FLEET_PG_BIN (PostgreSQL's bin directory; default the newest /usr/lib/postgresql/*/bin).
 set -euo pipefail
 DIR=${FLEET_PG_DIR:-/tmp/fleet-ci-postgres}
 PORT=${FLEET_PG_PORT:-54329}
@@ -12,7 +14,7 @@ log() { echo "postgres.sh: $*" >&2; }
 
 find_bin() {
   local d
-  d=$(ls -d /usr/lib/postgresql/*/bin 2>/dev/null | sort -V | tail -n 1 || true)
+  d=${FLEET_PG_BIN:-$(ls -d /usr/lib/postgresql/*/bin 2>/dev/null | sort -V | tail -n 1 || true)}
   [ -n "$d" ] && [ -x "$d/initdb" ] && echo "$d"
 }
 
@@ -62,8 +64,15 @@ stop() {
   fi
 }
 
+status() {
+  local bin
+  bin=$(find_bin || true)
+  [ -n "$bin" ] && [ -f "$DIR/data/PG_VERSION" ] && as_owner "$bin/pg_ctl" -D "$DIR/data" status >/dev/null 2>&1
+}
+
 case "${1:-}" in
   start) start ;;
+  status) status ;;
   stop) stop ;;
-  *) echo "usage: $0 start|stop" >&2; exit 2 ;;
+  *) echo "usage: $0 start|status|stop" >&2; exit 2 ;;
 esac

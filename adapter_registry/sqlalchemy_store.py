@@ -28,9 +28,9 @@ from datetime import datetime, timedelta, timezone
 from pathlib import Path
 from typing import Any, TypeVar
 
-from sqlalchemy import and_, delete, func, or_, select, update
+from sqlalchemy import Connection, and_, bindparam, delete, func, or_, select, update
 from sqlalchemy.exc import DBAPIError, IntegrityError, OperationalError
-from sqlalchemy.orm import Session, aliased
+from sqlalchemy.orm import Session
 
 from adapter_registry import db
 from adapter_registry.artifacts import ArtifactStore, LocalArtifactStore, check_safetensors
@@ -45,6 +45,22 @@ from adapter_registry.models import (AdapterVersionRow, AliasHistoryRow, AliasRo
 from adapter_registry.store import AdapterStore, check_alias, check_page, check_robot_id, parse_ref
 
 T = TypeVar("T")
+
+# Hot read paths (champion lookup, get version, version pages) use Core statements built once:
+# building ORM queries per call costs more than SQLite takes to answer them.
+_AV, _AL, _BM = AdapterVersionRow.__table__, AliasRow.__table__, BaseModelRow.__table__
+_TN, _R2 = _BM.alias("tn"), _BM.alias("r2")
+_VERSION_COLS = ([*_AV.c] + [c.label(f"tn_{c.name}") for c in _TN.c] + [c.label(f"r2_{c.name}") for c in _R2.c])
+_VERSION_FROM = (_AV.outerjoin(_TN, _TN.c.id == _AV.c.tasknet_id).outerjoin(_R2, _R2.c.id == _AV.c.r2snet_id))
+_BY_VERSION = select(*_VERSION_COLS).select_from(_VERSION_FROM).where(
+    _AV.c.robot_id == bindparam("robot"), _AV.c.version == bindparam("version"))
+_BY_ALIAS = select(*_VERSION_COLS).select_from(
+    _AL.join(_AV, and_(_AV.c.robot_id == _AL.c.robot_id, _AV.c.version == _AL.c.version))
+    .outerjoin(_TN, _TN.c.id == _AV.c.tasknet_id).outerjoin(_R2, _R2.c.id == _AV.c.r2snet_id)).where(
+    _AL.c.robot_id == bindparam("robot"), _AL.c.name == bindparam("alias"))
+_ALIASES_OF_VERSION = select(_AL.c.name).where(_AL.c.robot_id == bindparam("robot"),
+                                               _AL.c.version == bindparam("version"))
+_ROBOT_EXISTS = select(RobotRow.__table__.c.id).where(RobotRow.__table__.c.id == bindparam("robot"))
 MAX_ARTIFACT_BYTES = 2 * 1024**3
 ARTIFACT_GRACE_S = 3600.0  # gc leaves unreferenced blobs younger than this (a registration may be mid-flight)
 _WRITE_ATTEMPTS = 10
@@ -95,6 +111,10 @@ class SqlAlchemyAdapterStore(AdapterStore):
         with Session(self.engine, expire_on_commit=False) as s, s.begin():
             return fn(s)
 
+    def _read_core(self, fn: Callable[[Connection], T]) -> T:
+        with self.engine.connect() as conn:
+            return fn(conn)
+
     def _write(self, fn: Callable[[Session], T], *, retry_integrity: bool = False) -> T:
         delay = 0.005
         for attempt in range(_WRITE_ATTEMPTS):
@@ -142,6 +162,18 @@ class SqlAlchemyAdapterStore(AdapterStore):
                               v.artifact_uri, v.created, tuple(sorted(aliases)))
 
     @staticmethod
+    def _version_from_mapping(m: Any, aliases: Iterable[str] = ()) -> AdapterVersion:
+        def base(p: str) -> BaseModel | None:
+            if m[f"{p}_id"] is None:
+                return None
+            return BaseModel(m[f"{p}_id"], m[f"{p}_kind"], m[f"{p}_name"], m[f"{p}_version"], m[f"{p}_sha256"],
+                             m[f"{p}_created"])
+
+        return AdapterVersion(m["robot_id"], m["version"], m["parent_version"], base("tn"), base("r2"),
+                              m["dataset_fingerprint"], m["config"], m["metrics"], m["artifact_sha256"],
+                              m["artifact_size"], m["artifact_uri"], m["created"], tuple(sorted(aliases)))
+
+    @staticmethod
     def _event(e: AliasHistoryRow) -> AliasEvent:
         return AliasEvent(e.id, e.robot_id, e.alias, e.from_version, e.to_version, e.action, e.reason, e.created)
 
@@ -149,21 +181,6 @@ class SqlAlchemyAdapterStore(AdapterStore):
     def _job(j: JobRow) -> Job:
         return Job(j.id, j.robot_id, j.state, j.payload, j.result, j.attempts, j.max_attempts, j.worker_id,
                    j.lease_expiry, j.progress, j.message, j.error, j.created, j.updated, j.finished)
-
-    @staticmethod
-    def _versions_query():  # noqa: ANN205
-        tn, r2 = aliased(BaseModelRow), aliased(BaseModelRow)
-        q = (select(AdapterVersionRow, tn, r2)
-             .outerjoin(tn, tn.id == AdapterVersionRow.tasknet_id)
-             .outerjoin(r2, r2.id == AdapterVersionRow.r2snet_id))
-        return q
-
-    @staticmethod
-    def _aliases_of(s: Session, robot_id: str) -> dict[int, list[str]]:
-        out: dict[int, list[str]] = {}
-        for name, version in s.execute(select(AliasRow.name, AliasRow.version).where(AliasRow.robot_id == robot_id)):
-            out.setdefault(version, []).append(name)
-        return out
 
     # -- robots and base models ----------------------------------------------------------------
     def ensure_robot(self, robot_id: str, environment: str | None = None,
@@ -319,35 +336,31 @@ class SqlAlchemyAdapterStore(AdapterStore):
     def get_version(self, robot_id: str, version: int) -> AdapterVersion:
         check_robot_id(robot_id)
 
-        def q(s: Session) -> AdapterVersion:
-            row = s.execute(self._versions_query().where(AdapterVersionRow.robot_id == robot_id,
-                                                         AdapterVersionRow.version == version)).first()
-            if row is None:
-                self._require_robot(s, robot_id)
+        def q(c: Connection) -> AdapterVersion:
+            m = c.execute(_BY_VERSION, {"robot": robot_id, "version": version}).mappings().first()
+            if m is None:
+                if c.execute(_ROBOT_EXISTS, {"robot": robot_id}).first() is None:
+                    raise UnknownRobot(robot_id)
                 raise UnknownVersion(robot_id, version)
-            names = s.execute(select(AliasRow.name).where(AliasRow.robot_id == robot_id,
-                                                          AliasRow.version == version)).scalars()
-            return self._version(*row, names)
+            names = c.execute(_ALIASES_OF_VERSION, {"robot": robot_id, "version": version}).scalars()
+            return self._version_from_mapping(m, names)
 
-        return self._read(q)
+        return self._read_core(q)
 
     def get_alias(self, robot_id: str, alias: str = CHAMPION) -> AdapterVersion:
         check_robot_id(robot_id)
         check_alias(alias)
 
-        def q(s: Session) -> AdapterVersion:
-            row = s.execute(self._versions_query()
-                            .join(AliasRow, and_(AliasRow.robot_id == AdapterVersionRow.robot_id,
-                                                 AliasRow.version == AdapterVersionRow.version))
-                            .where(AliasRow.robot_id == robot_id, AliasRow.name == alias)).first()
-            if row is None:
-                self._require_robot(s, robot_id)
+        def q(c: Connection) -> AdapterVersion:
+            m = c.execute(_BY_ALIAS, {"robot": robot_id, "alias": alias}).mappings().first()
+            if m is None:
+                if c.execute(_ROBOT_EXISTS, {"robot": robot_id}).first() is None:
+                    raise UnknownRobot(robot_id)
                 raise UnknownAlias(robot_id, alias)
-            names = s.execute(select(AliasRow.name).where(AliasRow.robot_id == robot_id,
-                                                          AliasRow.version == row[0].version)).scalars()
-            return self._version(*row, names)
+            names = c.execute(_ALIASES_OF_VERSION, {"robot": robot_id, "version": m["version"]}).scalars()
+            return self._version_from_mapping(m, names)
 
-        return self._read(q)
+        return self._read_core(q)
 
     def resolve(self, ref: str) -> AdapterVersion:
         r = parse_ref(ref)
@@ -357,17 +370,19 @@ class SqlAlchemyAdapterStore(AdapterStore):
         check_robot_id(robot_id)
         check_page(page, page_size)
 
-        def q(s: Session) -> Page[AdapterVersion]:
-            self._require_robot(s, robot_id)
-            total = s.execute(select(func.count()).select_from(AdapterVersionRow)
-                              .where(AdapterVersionRow.robot_id == robot_id)).scalar_one()
-            rows = s.execute(self._versions_query().where(AdapterVersionRow.robot_id == robot_id)
-                             .order_by(AdapterVersionRow.version.desc())
-                             .offset((page - 1) * page_size).limit(page_size)).all()
-            names = self._aliases_of(s, robot_id)
-            return Page([self._version(*r, names.get(r[0].version, ())) for r in rows], page, page_size, total)
+        def q(c: Connection) -> Page[AdapterVersion]:
+            if c.execute(_ROBOT_EXISTS, {"robot": robot_id}).first() is None:
+                raise UnknownRobot(robot_id)
+            total = c.execute(select(func.count()).select_from(_AV).where(_AV.c.robot_id == robot_id)).scalar_one()
+            rows = c.execute(select(*_VERSION_COLS).select_from(_VERSION_FROM).where(_AV.c.robot_id == robot_id)
+                             .order_by(_AV.c.version.desc()).offset((page - 1) * page_size).limit(page_size)).mappings()
+            names: dict[int, list[str]] = {}
+            for name, version in c.execute(select(_AL.c.name, _AL.c.version).where(_AL.c.robot_id == robot_id)):
+                names.setdefault(version, []).append(name)
+            return Page([self._version_from_mapping(m, names.get(m["version"], ())) for m in rows], page, page_size,
+                        total)
 
-        return self._read(q)
+        return self._read_core(q)
 
     def read_artifact(self, version: AdapterVersion | str) -> bytes:
         v = self.resolve(version) if isinstance(version, str) else version

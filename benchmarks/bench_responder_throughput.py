@@ -1,8 +1,8 @@
 """Aggregate throughput of one TaskNet responder with 1, 4 and 8 concurrent clients, with and
 without micro-batching.
 
-Processes: a router (`fleet router`), one responder (`python -m cloud_tasknet`) per setting,
-and this process running C client threads, each with its own Zenoh session and TaskNetClient,
+Processes: a router (`fleet router`), one responder (`python -m cloud_tasknet`) per setting
+(both up at once, cells interleaved over --rounds so load changes hit both alike), and this process running C client threads, each with its own Zenoh session and TaskNetClient,
 each sending the same pre-encoded JPEG frame back to back for --seconds. Figures: replies per
 second summed over the clients, median/p99 round trip, the responder's mean batch size.
 
@@ -10,7 +10,7 @@ Settings compared (same worker count, so only batching differs):
   no batching : --workers W --max-batch 1
   batching    : --workers W --max-batch 8 --batch-window-ms 2
 
-    .venv/bin/python benchmarks/bench_responder_throughput.py [--seconds 5] [--workers 2]
+    .venv/bin/python benchmarks/bench_responder_throughput.py [--seconds 4] [--rounds 2] [--workers 2]
 """
 from __future__ import annotations
 
@@ -27,11 +27,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import _zenoh_procs as procs  # noqa: E402
 
 
-def run_clients(endpoint: str, data: bytes, n_clients: int, seconds: float, k: int) -> dict:
+def run_clients(endpoint: str, responder_id: str, data: bytes, n_clients: int, seconds: float, k: int) -> dict:
     from cloud_tasknet.client import TaskNetClient, open_session
 
     sessions = [open_session(endpoint) for _ in range(n_clients)]
-    clients = [TaskNetClient(s, timeout_s=30) for s in sessions]
+    clients = [TaskNetClient(s, timeout_s=30, responder_ids=[responder_id]) for s in sessions]
     try:
         for c in clients:
             c.wait_for_responders(1, 10)
@@ -83,7 +83,8 @@ def run_clients(endpoint: str, data: bytes, n_clients: int, seconds: float, k: i
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seconds", type=float, default=5.0)
+    ap.add_argument("--seconds", type=float, default=4.0)
+    ap.add_argument("--rounds", type=int, default=2, help="repeat the interleaved cells")
     ap.add_argument("--clients", default="1,4,8")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--max-batch", type=int, default=8)
@@ -102,34 +103,45 @@ def main() -> int:
     data = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
     client_counts = [int(c) for c in args.clients.split(",")]
     settings = [
-        ("no batching", ["--workers", str(args.workers), "--max-batch", "1"]),
-        (f"batching <= {args.max_batch}", ["--workers", str(args.workers), "--max-batch", str(args.max_batch), "--batch-window-ms", "2"]),
+        ("no batching", "nobatch", ["--workers", str(args.workers), "--max-batch", "1"]),
+        (f"batching <= {args.max_batch}", "batch", ["--workers", str(args.workers), "--max-batch", str(args.max_batch), "--batch-window-ms", "2"]),
     ]
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     router = procs.start_router(endpoint)
+    responders = {}
     results = []
     try:
-        for name, flags in settings:
+        # Both responders run side by side (the idle one costs nothing) and the cells are
+        # interleaved, rounds times, so a change in machine load hits both settings alike.
+        for name, rid, flags in settings:
             if args.torch_threads:
                 flags = flags + ["--torch-threads", str(args.torch_threads)]
-            responder = procs.start_responder(endpoint, "bench", weights, *flags)
-            try:
-                for n in client_counts:
-                    r = run_clients(endpoint, data, n, args.seconds, args.k)
-                    results.append((name, n, r))
-                    print(f"  {name:16s} clients={n}: {r['fps']:7.1f} frames/s", flush=True)
-            finally:
-                out = procs.stop(responder)
-                m = re.search(r"stopping: (.*)", out)
-                print(f"  responder stats: {m.group(1) if m else out.strip()[-200:]}", flush=True)
+            responders[rid] = procs.start_responder(endpoint, rid, weights, *flags)
+        for rnd in range(args.rounds):
+            for n in client_counts:
+                for name, rid, _ in settings:
+                    r = run_clients(endpoint, rid, data, n, args.seconds, args.k)
+                    results.append((name, n, rnd, r))
+                    print(f"  round {rnd} {name:16s} clients={n}: {r['fps']:7.1f} frames/s", flush=True)
     finally:
+        for rid, proc in responders.items():
+            out = procs.stop(proc)
+            m = re.search(r"stopping: (.*)", out)
+            print(f"  responder {rid} stats: {m.group(1) if m else out.strip()[-200:]}", flush=True)
         procs.stop(router)
 
     print(f"\nmodel: {described}; frame {frame.shape[1]}x{frame.shape[0]} JPEG {len(data)} bytes; k={args.k}; "
-          f"{args.seconds:.0f} s per cell; responder workers {args.workers}; {os.cpu_count()} CPU cores shared with the clients and router")
-    print(f"{'setting':18s} {'clients':>7s} {'frames/s':>9s} {'rtt p50 ms':>11s} {'rtt p99 ms':>11s} {'mean batch':>11s} {'errors':>7s}")
-    for name, n, r in results:
-        print(f"{name:18s} {n:7d} {r['fps']:9.1f} {r['rtt50']:11.1f} {r['rtt99']:11.1f} {r['batch']:11.2f} {r['errors']:7d}")
+          f"{args.seconds:.0f} s per cell; responder workers {args.workers}; {os.cpu_count()} CPU cores shared with the clients and router; "
+          f"load average {os.getloadavg()[0]:.1f} at the end")
+    print(f"{'setting':18s} {'clients':>7s} {'round':>5s} {'frames/s':>9s} {'rtt p50 ms':>11s} {'rtt p99 ms':>11s} {'mean batch':>11s} {'errors':>7s}")
+    for name, n, rnd, r in sorted(results, key=lambda x: (x[0], x[1], x[2])):
+        print(f"{name:18s} {n:7d} {rnd:5d} {r['fps']:9.1f} {r['rtt50']:11.1f} {r['rtt99']:11.1f} {r['batch']:11.2f} {r['errors']:7d}")
+    print("\nmean frames/s over rounds:")
+    for n in client_counts:
+        cells = {name: [r["fps"] for nm, c, _, r in results if nm == name and c == n] for name, _, _ in settings}
+        means = {name: sum(v) / len(v) for name, v in cells.items()}
+        base, batched = means[settings[0][0]], means[settings[1][0]]
+        print(f"  clients={n}: no batching {base:6.1f}, batching {batched:6.1f}  (x{batched / base:.2f})")
     return 0
 
 

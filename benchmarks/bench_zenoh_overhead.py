@@ -8,14 +8,17 @@ batching) and this process, which holds the same model and, for each repetition,
   (b) remote: TaskNetClient.propose(jpeg bytes, k) through the router    (round trip)
 one right after the other, so both see the same machine load. Figures:
   overhead       = (b) - (a), paired per repetition, median and p99
-  transport only = (b) - the responder's own model time (reply.inference_ms), median and p99
-                   (independent of noise between the two processes)
+  transport      = (b) - the responder's own model time (reply.inference_ms): Zenoh + JPEG
+                   decode + queue hand-off in the responder
+  zenoh only     = (b) - the responder's intake-to-reply time (reply.server_ms): the router
+                   hops and the client's framing alone
 
     .venv/bin/python benchmarks/bench_zenoh_overhead.py [--reps 300] [--k 100]
 """
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -56,7 +59,7 @@ def main() -> int:
         session = open_session(endpoint)
         client = TaskNetClient(session, timeout_s=10)
         client.wait_for_responders(1, 10)
-        local_ms, remote_ms, model_ms = [], [], []
+        local_ms, remote_ms, model_ms, server_ms = [], [], [], []
         for i in range(args.warmup + args.reps):
             t0 = time.perf_counter()
             img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
@@ -68,6 +71,7 @@ def main() -> int:
                 local_ms.append((t1 - t0) * 1000)
                 remote_ms.append((t2 - t1) * 1000)
                 model_ms.append(meta.inference_ms)
+                server_ms.append(meta.server_ms)
         same = bool(np.allclose(local, remote, atol=1e-4))
         client.close()
     finally:
@@ -77,17 +81,20 @@ def main() -> int:
             procs.stop(responder)
         procs.stop(router)
 
-    local_a, remote_a, model_a = (np.asarray(v) for v in (local_ms, remote_ms, model_ms))
+    local_a, remote_a, model_a, server_a = (np.asarray(v) for v in (local_ms, remote_ms, model_ms, server_ms))
     overhead = remote_a - local_a
     transport = remote_a - model_a
+    wire_only = remote_a - server_a
     p = procs.percentile
     print(f"model: {described}; frame {frame.shape[1]}x{frame.shape[0]} JPEG {len(data)} bytes; k={args.k}; "
           f"{args.reps} reps; torch threads {args.torch_threads}; CPU")
+    print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the end (other work running skews every figure)")
     print(f"in-process decode+propose    median {p(local_ms, 50):7.2f} ms   p99 {p(local_ms, 99):7.2f} ms")
     print(f"zenoh query round trip       median {p(remote_ms, 50):7.2f} ms   p99 {p(remote_ms, 99):7.2f} ms")
     print(f"responder's model time       median {p(model_ms, 50):7.2f} ms   p99 {p(model_ms, 99):7.2f} ms")
     print(f"overhead (rtt - in-process)  median {p(list(overhead), 50):7.2f} ms   p99 {p(list(overhead), 99):7.2f} ms   (paired)")
     print(f"transport (rtt - model time) median {p(list(transport), 50):7.2f} ms   p99 {p(list(transport), 99):7.2f} ms")
+    print(f"zenoh only (rtt - responder intake-to-reply) median {p(list(wire_only), 50):5.2f} ms   p99 {p(list(wire_only), 99):5.2f} ms   (router hops, client framing)")
     print(f"remote proposals equal in-process ones: {same}")
     print(f"target <= 1 ms median overhead: {'met' if np.median(overhead) <= 1.0 else 'NOT met'}")
     return 0

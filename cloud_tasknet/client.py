@@ -62,6 +62,7 @@ class ProposalsMeta:
     round_trip_ms: float  # the client's whole query, encode excluded
     request_id: str
     batch_size: int
+    server_ms: float  # the responder's intake-to-reply time (queue + decode + model + encode)
     attempts: int  # 1 = the first responder asked answered
 
 
@@ -78,12 +79,15 @@ class TaskNetClient:
         jpeg_quality: int = 95,
         max_attempts: int | None = None,
         image_format: str = "jpeg",
+        responder_ids: list[str] | None = None,
     ) -> None:
         import zenoh
 
         if image_format not in ("jpeg", "png"):
             raise ValueError(f"image_format must be 'jpeg' or 'png' (lossless), got {image_format!r}")
         self.image_format = image_format
+        # Only these responders are used (None: any announced one), e.g. to pin a benchmark.
+        self.responder_ids = None if responder_ids is None else frozenset(keys.check_id(r, "responder id") for r in responder_ids)
         if client_id is not None:
             keys.check_id(client_id, "client id")
         self.session = session
@@ -108,6 +112,8 @@ class TaskNetClient:
         import zenoh
 
         rid = keys.responder_from_presence(str(sample.key_expr))
+        if self.responder_ids is not None and rid not in self.responder_ids:
+            return
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self._live.add(rid)
@@ -135,6 +141,14 @@ class TaskNetClient:
             if not self._live and self.discovery_wait_s > 0:
                 self._lock.wait_for(lambda: bool(self._live), timeout=self.discovery_wait_s)
             live = sorted(self._live)
+            gone = [r for r in self._queriers if r not in self._live]
+            stale = [self._queriers.pop(r) for r in gone]
+        for q in stale:  # responders that left: free their queriers
+            try:
+                q.undeclare()
+            except Exception:
+                pass
+        with self._lock:
             if not live:
                 raise NoResponderError(f"no TaskNet responder announced on {keys.TASKNET_PRESENCE_PATTERN}")
             start = next(self._rr) % len(live)
@@ -215,6 +229,7 @@ class TaskNetClient:
                 round_trip_ms=rtt,
                 request_id=request_id,
                 batch_size=result.batch_size,
+                server_ms=result.server_ms,
                 attempts=attempt,
             )
             return result.proposals, meta
@@ -222,11 +237,14 @@ class TaskNetClient:
 
     def _ask(self, rid: str, frame: bytes, timeout_s: float | None) -> wire.ProposalsReply:
         """One query to one responder -> its ProposalsReply, or TaskNetError."""
-        if timeout_s is None:
-            replies = self._querier(rid).get(payload=frame)
-        else:
-            replies = self.session.get(keys.tasknet_proposals(rid), payload=frame, timeout=float(timeout_s))
-        reply = next(iter(replies), None)
+        try:
+            if timeout_s is None:
+                replies = self._querier(rid).get(payload=frame)
+            else:
+                replies = self.session.get(keys.tasknet_proposals(rid), payload=frame, timeout=float(timeout_s))
+            reply = next(iter(replies), None)
+        except Exception as e:  # ZError: querier undeclared as its responder left, session closing
+            raise TaskNetError("no_reply", f"query failed: {e}", rid) from None
         if reply is None:  # no queryable on the key (it just left): zero replies, no error
             raise TaskNetError("no_reply", "no queryable answered", rid)
         if reply.ok is not None:

@@ -330,6 +330,7 @@ class Responder:
                 inference_ms=inference_ms,
                 responder_id=self.config.responder_id,
                 batch_size=len(ready),
+                server_ms=(time.perf_counter() - job.received) * 1000.0,
             )
             try:
                 job.query.reply(self.key, wire.encode(reply))

@@ -89,30 +89,44 @@ def prepare_samples(samples: Sequence[Sample], width: int, height: int) -> _Prep
 
 def augment(images: torch.Tensor, boxes: list, gen: torch.Generator, flip_prob: float, strength: float) -> tuple[torch.Tensor, list]:
     """uint8 [B, H, W, 3] -> float [B, 3, H, W] (BGR 0-255) with flips and photometric jitter;
-    ``boxes`` (xyxy input pixels per image) are flipped alike."""
-    x = images.permute(0, 3, 1, 2).float()
-    b, _, h, w = x.shape
-    flip = torch.rand(b, generator=gen) < flip_prob
-    if flip.any():
-        x[flip] = x[flip].flip(-1)
-        boxes = [torch.stack([w - bx[:, 2], bx[:, 1], w - bx[:, 0], bx[:, 3]], 1) if f else bx for bx, f in zip(boxes, flip.tolist())]
-    if strength > 0:
-        def u(lo, hi):
-            return (lo + (hi - lo) * torch.rand(b, 1, 1, 1, generator=gen))
+    ``boxes`` (xyxy input pixels per image) are flipped alike.
 
-        s = strength
-        x = x * u(1 - 0.35 * s, 1 + 0.35 * s)  # brightness
-        mean = x.mean(dim=(1, 2, 3), keepdim=True)
-        x = (x - mean) * u(1 - 0.35 * s, 1 + 0.35 * s) + mean  # contrast
-        gray = x.mean(dim=1, keepdim=True)
-        x = (x - gray) * u(1 - 0.5 * s, 1 + 0.4 * s) + gray  # saturation
-        x = x * (1 + 0.08 * s * (2 * torch.rand(b, 3, 1, 1, generator=gen) - 1))  # colour cast
-        x = x.clamp(0, 255)
-        gamma = torch.exp(0.25 * s * (2 * torch.rand(b, 1, 1, 1, generator=gen) - 1))
-        x = 255.0 * (x / 255.0) ** gamma
-        noise = 6.0 * s * torch.rand(b, 1, 1, 1, generator=gen)
-        x = (x + noise * torch.randn(x.shape, generator=gen)).clamp(0, 255)
-    return x, boxes
+    Done on uint8 with OpenCV, per image (cheap on 2 cores): brightness, contrast and gamma as
+    one 256-entry lookup table, saturation and colour cast as one 3x3 colour matrix, a flip;
+    sensor noise is added to about a third of the images."""
+    import cv2
+
+    b, h, w, _ = images.shape
+    flip = (torch.rand(b, generator=gen) < flip_prob).tolist()
+    r = torch.rand(b, 8, generator=gen).numpy().astype(np.float64)  # all random draws, one call
+    imgs = images.numpy()
+    out = np.empty_like(imgs)
+    s = float(strength)
+    v = np.arange(256, dtype=np.float64) / 255.0
+    for i in range(b):
+        img = imgs[i]
+        if s > 0:
+            gamma = math.exp(0.3 * s * (2 * r[i, 0] - 1))
+            contrast = 1 + 0.35 * s * (2 * r[i, 1] - 1)
+            bright = 1 + 0.35 * s * (2 * r[i, 2] - 1)
+            lut = np.clip(((v ** gamma - 0.5) * contrast + 0.5) * bright * 255.0, 0, 255).round().astype(np.uint8)
+            img = cv2.LUT(img, lut)
+            sat = 1 - 0.5 * s + 0.9 * s * r[i, 3]
+            cast = 1 + 0.08 * s * (2 * r[i, 4:7] - 1)
+            m = (sat * np.eye(3) + (1 - sat) / 3.0) * cast[:, None]  # blend with gray, then per-channel gain
+            img = cv2.transform(img, m)
+        if flip[i]:
+            img = cv2.flip(img, 1)
+        out[i] = img
+    x = torch.from_numpy(out).permute(0, 3, 1, 2).float()
+    if s > 0:
+        noisy = np.where(r[:, 7] < 0.33)[0]
+        for i in noisy.tolist():
+            sigma = 8.0 * s * float(torch.rand(1, generator=gen))
+            x[i].add_(torch.randn((3, h, w), generator=gen), alpha=sigma).clamp_(0, 255)
+    if any(flip):
+        boxes = [torch.stack([w - bx[:, 2], bx[:, 1], w - bx[:, 0], bx[:, 3]], 1) if f else bx for bx, f in zip(boxes, flip)]
+    return x.contiguous(), boxes
 
 
 # -------------------------------------------------------------------------- targets
@@ -161,7 +175,7 @@ def detection_loss(logits: torch.Tensor, deltas: torch.Tensor, cls_t: torch.Tens
     cls_loss = (ce[pos].sum() + ce[hard].sum()) / norm
     box_loss = F.smooth_l1_loss(deltas[pos], box_t[pos], beta=1.0 / 9, reduction="sum") / norm
     loss = cls_loss + box_weight * box_loss
-    return loss, {"cls": float(cls_loss), "box": float(box_loss), "pos": float(n_pos.float().mean())}
+    return loss, {"cls": float(cls_loss.detach()), "box": float(box_loss.detach()), "pos": float(n_pos.float().mean())}
 
 
 # ------------------------------------------------------------------------- training

@@ -34,6 +34,7 @@ class DemoConfig:
     onboard_samples: int = 60  # labelled frames each robot uploads
     eval_frames: int = 40  # unseen frames each robot evaluates with its final adapter
     tasknet_weights: str = "weights/tasknet_general.safetensors"
+    r2snet_weights: str = ""  # pre-trained R2SNet; "" = weights/r2snet_pretrained.safetensors ($R2SNET_PRETRAINED)
     workers: int = 1
     worker_torch_threads: int = 2
     adaptation: dict = field(default_factory=dict)  # AdaptationConfig overrides for every job
@@ -141,6 +142,13 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
         print(f"error: TaskNet weights not found: {weights} (train them with `fleet tasknet train`, "
               f"or pass --tasknet-weights)", file=sys.stderr)
         return 2
+    from robot_agent.r2snet import default_pretrained_path
+
+    r2s = Path(config.r2snet_weights) if config.r2snet_weights else default_pretrained_path()
+    if not r2s.is_file():
+        print(f"error: pre-trained R2SNet not found: {r2s} (run `fleet r2snet pretrain`, or pass --r2snet-weights)",
+              file=sys.stderr)
+        return 2
     if config.robots < 1:
         print("error: --robots must be >= 1", file=sys.stderr)
         return 2
@@ -159,7 +167,7 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
         raise KeyboardInterrupt
 
     prev_term = signal.signal(signal.SIGTERM, _on_term) if threading.current_thread() is threading.main_thread() else None
-    sup = Supervisor(out / "logs")
+    sup = Supervisor(out / "logs", env={**__import__("os").environ, "R2SNET_PRETRAINED": str(r2s.resolve())})
     try:
         with sup:
             r = sup.start("router", ["router", "--listen", router])
@@ -187,8 +195,9 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
                              f"{st.progress * 100:3.0f}% {st.message[:60]}{extra}", as_json)
 
                 sub = session.declare_subscriber("fleet/robot/*/job/status", on_status)
-                sup.start("tasknet", ["tasknet", "serve", *common, "--weights", weights, "--responder-id", "tasknet-0",
-                                      "--workers", "1", "--torch-threads", "1"])
+                # `python -m cloud_tasknet` is `fleet tasknet serve` without the training CLI's imports.
+                sup.start("tasknet", [*common, "--weights", weights, "--responder-id", "tasknet-0",
+                                      "--workers", "1", "--torch-threads", "1"], module="cloud_tasknet")
                 orch_args = ["orchestrator", *common, *store_args, "--upload-root", str(out / "uploads"),
                              "--min-samples", str(config.min_samples)]
                 if config.adaptation:

@@ -345,14 +345,14 @@ def train_bfnet_segmentation(bfnet: BFNet, data: R2SData, config: SegTrainConfig
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            total += float(loss) * len(idx)
+            total += loss.item() * len(idx)
             count += len(idx)
             step += 1
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(loss=f"{float(loss):.4f}")
             if progress is not None:
-                progress(step / (cfg.epochs * steps_per_epoch), f"BFNet epoch {epoch + 1}/{cfg.epochs} loss {float(loss):.4f}")
+                progress(step / (cfg.epochs * steps_per_epoch), f"BFNet epoch {epoch + 1}/{cfg.epochs} loss {loss.item():.4f}")
             if cfg.max_seconds is not None and time.monotonic() - t0 > cfg.max_seconds:
                 break
         history.append(total / max(count, 1))
@@ -446,14 +446,14 @@ def train_r2snet(model: R2SNet, data: R2SData, config: R2STrainConfig | None = N
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            total += float(loss) * len(idx)
+            total += loss.item() * len(idx)
             count += len(idx)
             step += 1
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(loss=f"{float(loss):.4f}")
             if progress is not None:
-                progress(step / total_steps, f"R2SNet epoch {epoch + 1}/{cfg.epochs} loss {float(loss):.4f}")
+                progress(step / total_steps, f"R2SNet epoch {epoch + 1}/{cfg.epochs} loss {loss.item():.4f}")
             if cfg.max_seconds is not None and time.monotonic() - t0 > cfg.max_seconds:
                 break
         history.append(total / max(count, 1))

@@ -11,8 +11,9 @@ job's payload names), may run at once:
    responder and retries another), then ``fleet.adaptation.adapt`` trains the adapter.
 4. The gate: the version is always registered (with its held-out metrics); the robot's
    ``champion`` alias moves to it only if its held-out mAP beats the TaskNet baseline and the
-   current champion (if any). A new champion is announced on
-   ``keys.adapter_champion(robot)``.
+   current champion (if any), the champion being re-evaluated on this job's held-out share
+   with the same proposals (its recorded figures are used only if it cannot be loaded). A new
+   champion is announced on ``keys.adapter_champion(robot)``.
 5. The job is completed with ``{version, outcome, metrics, seconds}``, or failed with the error.
 
 Progress and state changes are also published at once on ``keys.job_status(robot)``.
@@ -248,6 +249,7 @@ class Worker:
             for img in images:
                 props, _meta = self.tasknet.propose(img, int(k or k_max))
                 out.append(props)
+            self._proposals.extend(out)  # kept to evaluate the current champion on the same split
             return out
 
         return fn
@@ -273,6 +275,7 @@ class Worker:
 
         if hasattr(self.tasknet, "wait_for_responders"):
             self.tasknet.wait_for_responders(1, timeout_s=self.config.tasknet_wait_s)
+        self._proposals: list[np.ndarray] = []
         proposals_fn = self._proposals_fn(int(getattr(cfg, "k", 30)), progress)
         adapt = self._adapt_fn or adaptation.adapt
         res = adapt(samples, proposals_fn, cfg, progress, hb.cancel)
@@ -290,8 +293,12 @@ class Worker:
             job.robot_id, artifact, metrics=res.metrics, config=cfg_dict,
             dataset_fingerprint=payload.get("upload_id"),
             parent_version=None if champion is None else champion.version)
-        ok, reason = gate(res.metrics, None if champion is None else champion.metrics,
-                          self.config.gate_metric, self.config.gate_min_gain)
+        champion_metrics = None
+        if champion is not None:
+            champion_metrics = self._champion_on_heldout(champion, samples, cfg)
+            if champion_metrics is None:  # could not re-evaluate: use its own recorded figures
+                champion_metrics = champion.metrics
+        ok, reason = gate(res.metrics, champion_metrics, self.config.gate_metric, self.config.gate_min_gain)
         outcome = "kept"
         if ok:
             self.store.set_alias(job.robot_id, "champion", ver.version, reason=f"gate: {reason}")
@@ -300,7 +307,33 @@ class Worker:
                                             res.metrics, time.time())
             self._pub(keys.adapter_champion(job.robot_id)).put(wire.encode(ann))
         return {"version": ver.version, "outcome": outcome, "reason": reason, "metrics": res.metrics,
+                "champion_before": None if champion is None else champion.version,
+                "champion_metrics": champion_metrics,
                 "seconds": float(getattr(res, "seconds", 0.0)), "n_samples": len(samples), "worker_id": self.worker_id}
+
+
+    def _champion_on_heldout(self, champion: Any, samples: list, cfg: Any) -> dict | None:
+        """The current champion's metrics on THIS job's held-out share (same split as the
+        adaptation, same TaskNet proposals), so the gate compares like with like.
+        -> {"adapted": {...}} or None if it cannot be evaluated."""
+        try:
+            from fleet.adaptation import split_indices
+            from perception_common.metrics import detection_metrics
+            from robot_agent.refine import Refiner
+
+            if len(self._proposals) != len(samples):
+                return None
+            _, test_idx = split_indices(len(samples), cfg.holdout, cfg.split_seed)
+            if not test_idx:
+                return None
+            refiner = Refiner.from_bytes(self.store.read_artifact(champion), nms_iou=cfg.nms_iou)
+            preds = [refiner.detect(samples[i].image, self._proposals[i]) for i in test_idx]
+            m = detection_metrics(preds, [samples[i] for i in test_idx], cfg.conf_threshold, nms_iou=None)
+            keep = ("map", "map_full", "tp", "fp", "bfd")
+            return {"adapted": {k: m[k] for k in keep}, "version": champion.version, "evaluated_on": "this job's held-out share"}
+        except Exception as e:  # an old adapter that no longer loads, a corrupt artifact...
+            log.warning("could not evaluate champion v%s: %s", getattr(champion, "version", "?"), e)
+            return None
 
 
 def _jsonable(value: Any) -> Any:

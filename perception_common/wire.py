@@ -390,6 +390,7 @@ class ProposalsReply:
     inference_ms: float
     responder_id: str
     batch_size: int = 1  # how many requests shared the model call that answered this one
+    server_ms: float = 0.0  # intake to reply in the responder: queue wait + decode + model + encode
 
     def validate(self) -> None:
         p = self.proposals

@@ -51,6 +51,7 @@ class AgentConfig:
     robot_id: str = ""
     router: str = DEFAULT_ROUTER_ENDPOINT
     source: str = "sim"  # sim | folder:PATH | video:PATH | camera:INDEX (a bare path: folder or video)
+    loop: bool = False  # loop a folder source (benchmarks)
     environment: str = ""  # simulated environment (source sim, and the onboarding metadata)
     seed: int = 100_000  # first simulated frame seed (keep it apart from the onboarding seeds)
     frames: int | None = None  # stop after this many frames (None: until stopped / source ends)
@@ -426,6 +427,7 @@ class Agent:
         waiting = cfg.wait_champion_s > 0
         deadline = time.monotonic() + cfg.wait_champion_s
         counted = 0
+        t_run = time.monotonic()
         for frame in self.source:
             if self.stop_event.is_set():
                 break
@@ -447,6 +449,7 @@ class Agent:
             counted += 1
             if cfg.frames is not None and counted >= cfg.frames:
                 break
+        self.run_s = time.monotonic() - t_run
         return 0
 
     # ------------------------------------------------------------------ results
@@ -456,6 +459,7 @@ class Agent:
             "robot_id": self.robot_id, "environment": self.config.environment or None,
             "adapter_version": self.slot.version, "frames": self.frames, "adapted_frames": self.adapted_frames,
             "tasknet_failures": self.tasknet_failures, "fetch_errors": self.fetch_errors[-5:],
+            "run_s": round(getattr(self, "run_s", 0.0), 3),
             "frame_ms_median": round(float(np.median(ft)), 2), "frame_ms_p95": round(float(np.percentile(ft, 95)), 2),
             "rss_mb": round(rss_mb(), 1), "events": self.events,
             "metrics": self.eval.metrics(self.config.tasknet_threshold, self.config.r2snet_threshold),

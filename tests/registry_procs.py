@@ -4,7 +4,22 @@ numpy) and writes its safetensors files by hand."""
 from __future__ import annotations
 
 import json
+import os
 import struct
+import time
+
+
+def warm() -> int:
+    """Import the registry once per pool process (the slow part of a spawned child)."""
+    import adapter_registry.sqlalchemy_store  # noqa: F401
+
+    time.sleep(0.5)  # hold this process so the pool has to start the others too
+    return os.getpid()
+
+
+def _wait_until(start_at: float) -> None:
+    """Every task of one test starts at the same wall-clock moment, so they really overlap."""
+    time.sleep(max(0.0, start_at - time.time()))
 
 
 def tiny_safetensors(seed: int) -> bytes:
@@ -15,34 +30,29 @@ def tiny_safetensors(seed: int) -> bytes:
     return struct.pack("<Q", len(raw)) + raw + struct.pack("<4f", *([float(seed)] * 4))
 
 
-def register_proc(url: str, artifact_root: str, robot_id: str, count: int, seed0: int, start_evt, out_q) -> None:
+def register_proc(url: str, artifact_root: str, robot_id: str, count: int, seed0: int,
+                  start_at: float) -> tuple[int, list[int]]:
     """Open the store (possibly racing other processes through the first migration), create
-    the robot (racing too), then register ``count`` versions; report the numbers obtained."""
-    try:
-        from adapter_registry.sqlalchemy_store import open_store
+    the robot (racing too), then register ``count`` versions -> (pid, version numbers got)."""
+    from adapter_registry.sqlalchemy_store import open_store
 
-        start_evt.wait(60)
-        with open_store(url, artifact_root) as s:
-            s.ensure_robot(robot_id, "race")
-            got = [s.register_version(robot_id, tiny_safetensors(seed0 + i), metrics={"adapted": {"map": 0.5}},
-                                      config={"seed": seed0 + i}).version for i in range(count)]
-        out_q.put(("ok", got))
-    except BaseException as exc:  # report, so the parent's assertion shows the error
-        out_q.put(("error", f"{type(exc).__name__}: {exc}"))
+    _wait_until(start_at)
+    with open_store(url, artifact_root) as s:
+        s.ensure_robot(robot_id, "race")
+        got = [s.register_version(robot_id, tiny_safetensors(seed0 + i), metrics={"adapted": {"map": 0.5}},
+                                  config={"seed": seed0 + i}).version for i in range(count)]
+    return os.getpid(), got
 
 
-def claim_proc(url: str, artifact_root: str, worker_id: str, start_evt, out_q) -> None:
-    """Claim and complete jobs until none is left; report (worker id, job ids it ran)."""
-    try:
-        from adapter_registry.sqlalchemy_store import open_store
+def claim_proc(url: str, artifact_root: str, worker_id: str, start_at: float) -> tuple[int, str, list[int]]:
+    """Claim and complete jobs until none is left -> (pid, worker id, job ids it ran)."""
+    from adapter_registry.sqlalchemy_store import open_store
 
-        start_evt.wait(60)
-        done = []
-        with open_store(url, artifact_root) as s:
-            while (job := s.claim_job(worker_id, lease_seconds=60)) is not None:
-                s.heartbeat(job.id, worker_id, progress=0.5, message="halfway")
-                s.complete_job(job.id, worker_id, {"worker": worker_id})
-                done.append(job.id)
-        out_q.put(("ok", (worker_id, done)))
-    except BaseException as exc:
-        out_q.put(("error", f"{type(exc).__name__}: {exc}"))
+    _wait_until(start_at)
+    done = []
+    with open_store(url, artifact_root) as s:
+        while (job := s.claim_job(worker_id, lease_seconds=60)) is not None:
+            s.heartbeat(job.id, worker_id, progress=0.5, message="halfway")
+            s.complete_job(job.id, worker_id, {"worker": worker_id})
+            done.append(job.id)
+    return os.getpid(), worker_id, done

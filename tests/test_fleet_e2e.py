@@ -67,7 +67,7 @@ def test_small_fleet_end_to_end(tmp_path, router_endpoint, open_session, monkeyp
     from fleet.sim.dataset import render_samples
     from fleet.sim.environment import TARGET_ENVIRONMENTS
     from fleet.worker import Worker, WorkerConfig
-    from perception_common import keys
+    from perception_common import keys, wire
     from robot_agent.onboarding import OnboardingClient, OnboardingError
 
     monkeypatch.setenv("R2SNET_PRETRAINED", str(base_r2snet))
@@ -110,7 +110,10 @@ def test_small_fleet_end_to_end(tmp_path, router_endpoint, open_session, monkeyp
         assert e.value.code == "bad_samples" and "outside the 320x240 image" in e.value.message
         assert orch.store.list_robots().total == 0 and orch.store.list_jobs().total == 0
 
-        # --- r1 and r2 onboard together
+        # --- r1 and r2 onboard together (r1's published detections are recorded)
+        seen = []
+        det_sub = probe.declare_subscriber(keys.detections("r1"), lambda s: seen.append(
+            wire.decode(s.payload.to_bytes(), wire.Detections)))
         agents = {}
         threads = [threading.Thread(target=lambda r=r: agents.__setitem__(
             r, _robot(r, envs[r], uploads[r], evals[r], router_endpoint, open_session, cache))) for r in ("r1", "r2")]
@@ -137,6 +140,15 @@ def test_small_fleet_end_to_end(tmp_path, router_endpoint, open_session, monkeyp
             assert job.state == "succeeded" and job.result["outcome"] == "champion"
             assert job.result["metrics"]["adapted"]["map_full"] > job.result["metrics"]["tasknet"]["map_full"]
             assert (cache / rid / "current.json").is_file()
+
+        # every frame published, in order, TaskNet baseline until the swap, adapted after it
+        det_sub.undeclare()
+        idx = [d.frame_index for d in seen]
+        assert idx == list(range(len(idx))) and len(idx) == agents["r1"].frames
+        modes = [d.mode for d in seen]
+        swap = modes.index("adapted")
+        assert set(modes[:swap]) <= {"tasknet"} and set(modes[swap:]) == {"adapted"}
+        assert {d.adapter_version for d in seen[swap:]} == {1}
 
         # --- second onboarding of r1: version 2
         again = _robot("r1", envs["r1"], second, evals["r1"], router_endpoint, open_session, cache)

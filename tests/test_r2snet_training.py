@@ -76,7 +76,7 @@ def test_losses_values_and_masking():
 
 
 # ---------------------------------------------------------------------- synthetic world
-SMALL = R2SNetConfig(image_size=(48, 64))
+SMALL = R2SNetConfig(image_size=(48, 64), grid=16)  # a coarser grid keeps BFNet cheap here
 
 
 def synthetic_samples(n: int, seed: int) -> list[Sample]:
@@ -128,7 +128,7 @@ def fake_tasknet(samples_by_id: dict, seed: int = 0):
 @pytest.fixture(scope="module")
 def tiny_world():
     torch.manual_seed(0)
-    samples = synthetic_samples(24, 0)
+    samples = synthetic_samples(20, 0)
     by_id = {s.image.tobytes()[:4096]: s for s in samples}
     return samples, fake_tasknet(by_id)
 
@@ -138,9 +138,9 @@ def pretrained(tiny_world):
     samples, fn = tiny_world
     model = R2SNet(SMALL)
     data = build_data(samples, fn([s.image for s in samples]), 16, model.config)
-    hist = train_bfnet_segmentation(model.bfnet, data, SegTrainConfig(epochs=3, batch_size=8))
+    hist = train_bfnet_segmentation(model.bfnet, data, SegTrainConfig(epochs=3, batch_size=10))
     assert hist[-1] < hist[0], f"L_seg did not go down: {hist}"
-    hist = train_r2snet(model, data, R2STrainConfig(epochs=4, batch_size=8))
+    hist = train_r2snet(model, data, R2STrainConfig(epochs=4, batch_size=10))
     assert hist[-1] < hist[0], f"L_R2S did not go down: {hist}"
     return model
 
@@ -160,7 +160,7 @@ def test_adaptation_lowers_loss_and_changes_predictions(tiny_world, pretrained, 
     assert set(res.metrics) >= {"tasknet", "adapted", "n_train", "n_test"}
     for side in ("tasknet", "adapted"):
         assert set(res.metrics[side]) >= {"map", "map_full", "tp", "fp", "bfd"}
-    assert res.metrics["n_test"] == 6 and res.seconds > 0
+    assert res.metrics["n_test"] == 5 and res.seconds > 0
     assert seen and max(seen) == pytest.approx(1.0) and seen == sorted(seen)
     assert not any(k.startswith("bfnet.") for k in res.state_dict)  # frozen BFNet: not in the adapter
     # the adapter changes the predictions of the pre-trained model

@@ -1,5 +1,8 @@
 """`fleet registry` CLI: every query answers with --json (data alone on stdout), pagination,
-stable exit codes (0 ok, 2 bad input, 3 not found, 4 corrupt artifact, 5 conflict)."""
+stable exit codes (0 ok, 2 bad input, 3 not found, 4 corrupt artifact, 5 conflict).
+
+The CLI is a thin layer over the store (whose tests run on both backends): the detailed CLI
+tests use SQLite, and one end-to-end CLI flow runs on SQLite and PostgreSQL."""
 from __future__ import annotations
 
 import json
@@ -19,8 +22,7 @@ except ImportError:  # tests/ imported as a package
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture
-def cli(registry_url, tmp_path, capsys):
+def _filled_cli(registry_url, tmp_path, capsys):
     """Fill a registry, return run(*args) -> (exit code, parsed stdout JSON or text, stderr)."""
     from adapter_registry.sqlalchemy_store import open_store
 
@@ -42,6 +44,21 @@ def cli(registry_url, tmp_path, capsys):
 
     run.store_args = (registry_url, art)  # type: ignore[attr-defined]
     return run
+
+
+@pytest.fixture
+def cli(tmp_path, capsys):
+    return _filled_cli(f"sqlite:///{tmp_path}/cli.db", tmp_path, capsys)
+
+
+def test_cli_flow_on_both_backends(registry_url, tmp_path, capsys):
+    run = _filled_cli(registry_url, tmp_path, capsys)
+    assert run("show", "robot-0", "--json")[1]["champion"]["version"] == 2
+    assert run("promote", "robot-0/3", "--json")[1]["to_version"] == 3
+    assert run("rollback", "robot-0", "--json")[1]["to_version"] == 2
+    assert [e["action"] for e in run("history", "robot-0", "--json")[1]] == ["set", "set", "set", "rollback"]
+    assert run("robots", "list", "--page-size", "2", "--json")[1]["pages"] == 3
+    assert run("show", "robot-0/7", "--json")[0] == 3
 
 
 def test_robots_and_versions_lists_are_paged_json(cli):

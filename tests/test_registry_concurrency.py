@@ -4,42 +4,45 @@ robot's creation, and atomic job claiming by two workers."""
 from __future__ import annotations
 
 import multiprocessing as mp
+import time
+from concurrent.futures import ProcessPoolExecutor
 
 import pytest
 
 try:
     from registry_fixtures import register, registry_url  # noqa: F401
-    from registry_procs import claim_proc, register_proc, tiny_safetensors
+    from registry_procs import claim_proc, register_proc, tiny_safetensors, warm
 except ImportError:  # tests/ imported as a package
     from tests.registry_fixtures import register, registry_url  # noqa: F401
-    from tests.registry_procs import claim_proc, register_proc, tiny_safetensors
+    from tests.registry_procs import claim_proc, register_proc, tiny_safetensors, warm
 
 WRITERS, PER_WRITER = 3, 5
 
 
-def _run(target, args_list, timeout=150):
+@pytest.fixture(scope="module")
+def pool():
+    """Spawned worker processes shared by this module's tests: starting Python and importing
+    SQLAlchemy is the slow part of a child, so it is paid once, not per test."""
     ctx = mp.get_context("spawn")
-    start, out = ctx.Event(), ctx.Queue()
-    procs = [ctx.Process(target=target, args=(*args, start, out)) for args in args_list]
-    for p in procs:
-        p.start()
-    start.set()  # release them together, after the (slow) spawn of each
-    try:
-        results = [out.get(timeout=timeout) for _ in procs]
-    finally:
-        for p in procs:
-            p.join(timeout=30)
-            if p.is_alive():
-                p.kill()
-    errors = [r for kind, r in results if kind != "ok"]
-    assert not errors, errors
-    return [r for _, r in results]
+    with ProcessPoolExecutor(max_workers=WRITERS, mp_context=ctx) as ex:
+        pids = {f.result(timeout=120) for f in [ex.submit(warm) for _ in range(WRITERS)]}
+        assert len(pids) >= 2
+        yield ex
 
 
-def test_concurrent_writers_get_distinct_increasing_version_numbers(registry_url, tmp_path):
+def _together(pool, fn, args_list):
+    start_at = time.time() + 0.5
+    futures = [pool.submit(fn, *args, start_at) for args in args_list]
+    return [f.result(timeout=120) for f in futures]
+
+
+def test_concurrent_writers_get_distinct_increasing_version_numbers(pool, registry_url, tmp_path):
     # The database is empty: the writers also race to create the schema and the robot.
     art = str(tmp_path / "artifacts")
-    got = _run(register_proc, [(registry_url, art, "shared-robot", PER_WRITER, 100 * w) for w in range(WRITERS)])
+    results = _together(pool, register_proc, [(registry_url, art, "shared-robot", PER_WRITER, 100 * w)
+                                              for w in range(WRITERS)])
+    assert len({pid for pid, _ in results}) >= 2  # really several processes
+    got = [numbers for _, numbers in results]
     numbers = [n for per_writer in got for n in per_writer]
     assert sorted(numbers) == list(range(1, WRITERS * PER_WRITER + 1))  # no duplicates, no gaps
     assert all(seq == sorted(seq) for seq in got)  # increasing within each writer
@@ -53,14 +56,15 @@ def test_concurrent_writers_get_distinct_increasing_version_numbers(registry_url
             assert s.read_artifact(v) == tiny_safetensors(v.config["seed"])  # every blob intact and its own
 
 
-def test_two_workers_never_claim_the_same_job(registry_url, tmp_path):
+def test_two_workers_never_claim_the_same_job(pool, registry_url, tmp_path):
     from adapter_registry.sqlalchemy_store import open_store
 
     art = str(tmp_path / "artifacts")
     with open_store(registry_url, art) as s:
         s.ensure_robot("r1")
         ids = [s.enqueue_job("r1", {"i": i}).id for i in range(24)]
-    done = _run(claim_proc, [(registry_url, art, "worker-a"), (registry_url, art, "worker-b")])
+    results = _together(pool, claim_proc, [(registry_url, art, "worker-a"), (registry_url, art, "worker-b")])
+    done = [(worker, jobs) for _, worker, jobs in results]
     ran = [j for _, per_worker in done for j in per_worker]
     assert sorted(ran) == sorted(ids)  # every job ran exactly once
     with open_store(registry_url, art) as s:
@@ -70,8 +74,7 @@ def test_two_workers_never_claim_the_same_job(registry_url, tmp_path):
             assert all(s.get_job(j).result == {"worker": worker} for j in mine)
 
 
-@pytest.mark.parametrize("n", [2])
-def test_concurrent_alias_moves_keep_a_gapless_history(registry_url, tmp_path, n):
+def test_concurrent_alias_moves_keep_a_gapless_history(registry_url, tmp_path):
     """Threads promoting concurrently: every history entry's from_version is the previous
     entry's to_version (the robot row lock serializes alias moves)."""
     import threading
@@ -91,7 +94,7 @@ def test_concurrent_alias_moves_keep_a_gapless_history(registry_url, tmp_path, n
             except BaseException as exc:
                 errors.append(exc)
 
-        threads = [threading.Thread(target=promote, args=(i,)) for i in range(n * 2)]
+        threads = [threading.Thread(target=promote, args=(i,)) for i in range(4)]
         for t in threads:
             t.start()
         for t in threads:

@@ -347,6 +347,19 @@ def test_killed_responder_disappears(serve, open_session) -> None:
         c.close()
 
 
+def test_client_pinned_to_responders(serve, open_session) -> None:
+    serve(FakeModel(), "r-a")
+    serve(FakeModel(), "r-b")
+    c = TaskNetClient(open_session(), timeout_s=2.0, responder_ids=["r-b"])
+    try:
+        assert c.wait_for_responders(1, 5) == ["r-b"]
+        time.sleep(0.1)
+        assert c.responders() == ["r-b"]
+        assert {c.propose(synthetic_frame(i), k=2)[1].responder_id for i in range(3)} == {"r-b"}
+    finally:
+        c.close()
+
+
 def test_input_errors_are_not_retried(serve, open_session) -> None:
     a, b = FakeModel(), FakeModel()
     serve(a, "r-a")

@@ -51,7 +51,8 @@ def test_shapes_dtypes_and_valid_boxes(batch):
     # difficult follows the VOC-style rule: tiny or mostly hidden
     for s in batch:
         for box, diff, info in zip(s.boxes, s.difficult, s.meta["doors"]):
-            assert diff == (info["visible"] < 0.4 or box[3] - box[1] < 16)
+            if abs(info["visible"] - 0.4) > 1e-3:  # meta keeps 3 decimals
+                assert diff == (info["visible"] < 0.4 or box[3] - box[1] < 16)
 
 
 def test_box_matches_the_drawn_door():
@@ -185,3 +186,28 @@ def test_cli_render_preview_stats_and_bad_file(tmp_path, capsys):
     bad.write_text('{"name": "b", "camera_fov": [60, 700]}')
     assert main(["sim", "render", "--env", str(bad), "--n", "1", "--out", str(tmp_path / "d")]) == 2
     assert "camera_fov" in capsys.readouterr().err
+
+
+def test_shipped_json_files_match_presets():
+    """fleet/sim/environments/*.json are generated from fleet/sim/presets.py: they must not drift."""
+    from fleet.sim.presets import PRESETS, build
+
+    assert set(PRESETS) <= set(list_environments())
+    for name in PRESETS:
+        assert load_environment(name) == build(name), f"{name}.json differs from presets.py; run python -m fleet.sim.presets"
+
+
+@pytest.mark.parametrize("extreme", [
+    {"doors_per_frame": [0, 0, 0, 0, 1], "distractor_rate": 10.0, "occluder_prob": 1.0, "corridor_prob": 1.0},
+    {"doors_per_frame": [1, 0, 0, 0, 0], "distractor_rate": 0.0, "corridor_prob": 0.0, "camera_fov": [120.0, 120.0]},
+    {"camera_tilt": [-30.0, 30.0], "camera_roll": [-15.0, 15.0], "camera_yaw": [-80.0, 80.0], "camera_height": [0.2, 2.0],
+     "exposure": [0.05, 4.0], "noise_sigma": [60.0, 60.0], "jpeg_prob": 1.0, "jpeg_quality": [5, 5], "blur_prob": 1.0},
+])
+def test_extreme_environments_still_give_valid_frames(extreme):
+    env = Environment.from_dict({"name": "extreme", **extreme})
+    for seed in range(8):
+        s = render_frame(env, seed)
+        assert s.image.shape == (240, 320, 3)
+        validate_sample(s, f"extreme seed {seed}")
+    if extreme.get("doors_per_frame") == [1, 0, 0, 0, 0]:
+        assert len(s.boxes) == 0

@@ -44,15 +44,17 @@ def build_source(config):
         return SampleStream(lambda seed: render_frame(env, seed), limit=None, start=config.seed, fps=config.fps,
                             name=f"sim:{config.environment}")
     kind, _, rest = spec.partition(":")
+    if kind in ("folder", "video") and not Path(rest).exists():
+        raise FileNotFoundError(f"{rest}: no such {'folder of images' if kind == 'folder' else 'video file'}")
     if kind == "folder":
-        return FolderSource(rest, loop=False, fps=config.fps)
+        return FolderSource(rest, loop=config.loop, fps=config.fps)
     if kind == "video":
         return VideoSource(rest)
     if kind == "camera":
         return VideoSource(int(rest or 0))
     p = Path(spec)
     if p.is_dir():
-        return FolderSource(p, fps=config.fps)
+        return FolderSource(p, loop=config.loop, fps=config.fps)
     if p.is_file():
         return VideoSource(str(p))
     raise FileNotFoundError(f"frame source {spec!r}: not sim, folder:PATH, video:PATH, camera:N or an existing path")

@@ -82,7 +82,7 @@ PRESETS: dict[str, dict] = {
     # ------------------------------------------------------------------ targets
     "e1_dark_corridor": dict(
         description="Target: dimly lit corridor at night - strong light falloff, glossy dark metal/flush doors, dark rooms behind open doors, high sensor noise.",
-        seed=201, corridor_prob=0.95, corridor_width=[1.6, 2.2], corridor_length=[15.0, 35.0],
+        seed=201, corridor_prob=0.95, corridor_width=[1.8, 2.6], corridor_length=[10.0, 24.0],
         wall_colors=[hsv(20, 50, 0.05, 0.25, 0.45, 0.75)], wall_textures={"plain": 2, "concrete": 2},
         floor_colors=[hsv(0, 360, 0.0, 0.15, 0.2, 0.45)], floor_textures={"tiles": 2, "plain": 1},
         ceiling_colors=[hsv(0, 360, 0.0, 0.05, 0.5, 0.7)],
@@ -133,7 +133,7 @@ PRESETS: dict[str, dict] = {
         door_styles={"flush": 3, "glass": 2, "metal": 1.5},
         door_width=[0.9, 1.3], frame_colors=[hsv(0, 360, 0.0, 0.1, 0.4, 0.75)], frame_contrast=[0.4, 0.9],
         handrail_prob=0.75, interior_colors=[hsv(0, 360, 0.0, 0.1, 0.75, 0.95)], interior_gain=[1.0, 1.3],
-        exposure=[1.25, 1.6], ambient=[0.6, 0.85], haze=[0.08, 0.2], light_tint=[-0.06, 0.02],
+        exposure=[1.2, 1.5], ambient=[0.6, 0.85], haze=[0.06, 0.18], light_tint=[-0.06, 0.02],
         noise_sigma=[0.5, 3.0], distractor_rate=1.0,
         distractor_types={"window": 2, "panel": 2, "cabinet": 2, "picture": 0.5},
     ),

@@ -56,8 +56,9 @@ class _Draw:
 
     def pick(self, weights: dict) -> str:
         keys = list(weights)
-        w = np.asarray([weights[k] for k in keys], dtype=np.float64)
-        return keys[int(self.rng.choice(len(keys), p=w / w.sum()))]
+        cum = np.cumsum([float(weights[k]) for k in keys])
+        i = int(np.searchsorted(cum, self.rng.random() * cum[-1], side="right"))
+        return keys[min(i, len(keys) - 1)]
 
     def color(self, boxes: list) -> np.ndarray:
         """BGR float32 [3] in 0..1 from a list of HSV boxes."""
@@ -97,11 +98,10 @@ def _bank() -> dict[str, np.ndarray]:
         _BANK["blotch"] = smooth(256, 10) - 0.5
         # wood grain: stretched noise along x with wavy lines
         yy = np.arange(256, dtype=np.float32)[:, None]
-        xx = np.arange(256, dtype=np.float32)[None, :]
         warp = smooth(256, 5) * 18
         grain = np.sin((yy + warp) * 0.9) * 0.5 + np.sin((yy + warp * 0.5) * 0.23) * 0.5
         streak = cv2.resize(g.random((256, 16)).astype(np.float32), (256, 256))
-        _BANK["wood"] = (0.35 * grain + 0.65 * (streak - 0.5) + 0 * xx).astype(np.float32)
+        _BANK["wood"] = (0.35 * grain + 0.65 * (streak - 0.5)).astype(np.float32)
         # sensor noise, flat: per-channel plus a shared luminance part (real sensors are
         # correlated across channels); a frame takes a contiguous window at a random offset
         lum = g.standard_normal((2 * H * W, 1), dtype=np.float32)
@@ -158,7 +158,14 @@ def surface_texture(kind: str, color: np.ndarray, w_m: float, h_m: float, rng: n
         grout = rng.uniform(0.6, 0.85) if rng.random() < 0.7 else 1.3 + 0.1 / max(float(color.max()), 0.1)
         m[::tile] = grout
         m[:, ::tile] = grout
-    return cv2.convertScaleAbs(np.multiply.outer(m.astype(np.float32, copy=False), (np.asarray(color, np.float32) * 255)))
+    return _tint(m, color)
+
+
+def _tint(m: np.ndarray, color: np.ndarray) -> np.ndarray:
+    """Brightness map [h, w] float x BGR colour 0..1 -> uint8 [h, w, 3] (saturating; one
+    cv2 pass per channel is ~5x faster than a numpy broadcast)."""
+    m = m.astype(np.float32, copy=False)
+    return cv2.merge([cv2.convertScaleAbs(m, alpha=255.0 * float(c)) for c in color])
 
 
 # ------------------------------------------------------------------------------ camera
@@ -176,17 +183,18 @@ class Camera:
         self.C = np.asarray(pos, dtype=np.float64)
         self.f = (W / 2) / math.tan(math.radians(fov_deg) / 2)
         self.K = np.array([[self.f, 0, W / 2], [0, self.f, H / 2], [0, 0, 1.0]])
-        self.fwd = fwd
 
     def to_cam(self, pts: np.ndarray) -> np.ndarray:
         return (np.asarray(pts, np.float64) - self.C) @ self.R.T
 
     def project_cam(self, pc: np.ndarray) -> np.ndarray:
-        return np.stack([self.f * pc[:, 0] / pc[:, 2] + W / 2, self.f * pc[:, 1] / pc[:, 2] + H / 2], 1)
+        return (self.f * pc[:, :2]) / pc[:, 2:3] + np.array([W / 2, H / 2])
 
 
 def _clip_near(pc: np.ndarray) -> np.ndarray:
     """Sutherland-Hodgman clip of a convex polygon (camera coords [n, 3]) against z >= NEAR."""
+    if (pc[:, 2] >= NEAR).all():
+        return pc
     out = []
     n = len(pc)
     for i in range(n):
@@ -239,7 +247,7 @@ class Scene:
         return self.cam.project_cam(pc)
 
     def draw(self, rect: Rect3D, canvas: np.ndarray, owner: int = 0, light: float | None = None,
-             alpha: float = 1.0, target: np.ndarray | None = None, clip_mask: np.ndarray | None = None) -> bool:
+             alpha: float = 1.0, target: np.ndarray | None = None) -> bool:
         """Warp ``canvas`` onto ``rect`` (into ``target`` if given, else the frame, updating the id
         and light maps). ``light`` None: falloff from the plane's depth; else a constant.
         ``alpha`` < 1 blends (glass). Returns whether any pixel was drawn."""
@@ -261,8 +269,6 @@ class Scene:
         mask = np.zeros((bh, bw), np.uint8)
         pts = np.round((poly - [x0, y0]) * 16).astype(np.int32)
         cv2.fillPoly(mask, [pts], 1, lineType=cv2.LINE_8, shift=4)
-        if clip_mask is not None:
-            mask &= clip_mask[y0:y1, x0:x1]
         if not mask.any():
             return False
         dst = self.img if target is None else target
@@ -475,10 +481,10 @@ def _interior(scene: Scene, d: _Draw, wall: Wall, s0: float, s1: float, hgt: flo
     scene.draw(lintel, surface_texture("plain", jamb_color * 0.6, s1 - s0, thick, rng), target=tmp)
     sill = Rect3D(wall.p0 + wall.t * s0 + back * thick, wall.t * (s1 - s0), -back * thick)
     scene.draw(sill, surface_texture("plain", _mix(jamb_color, fc, 0.5) * 0.9, s1 - s0, thick, rng), target=tmp)
-    m = opening.astype(bool)
-    scene.img[m] = tmp[m]
-    scene.ids[m] = owner
-    scene.light[m] = light_gain
+    cv2.copyTo(tmp, opening, scene.img)
+    m = opening.view(bool)
+    np.copyto(scene.ids, owner, where=m)
+    np.copyto(scene.light, light_gain, where=m)
 
 
 def _draw_door(scene: Scene, d: _Draw, wall: Wall, wall_color: np.ndarray, s0: float, owner: int) -> dict | None:
@@ -674,7 +680,7 @@ def _occluder(scene: Scene, d: _Draw) -> None:
     m = mask.view(bool)
     grad = np.linspace(0.8, 1.1, H, dtype=np.float32)[y0:y1, None]
     shade = grad * (1 + 0.1 * _noise_crop("smooth", x1 - x0, y1 - y0, rng))
-    tex = cv2.convertScaleAbs(np.multiply.outer(shade, col * 255))
+    tex = _tint(shade, col)
     cv2.copyTo(tex, mask[y0:y1, x0:x1], scene.img[y0:y1, x0:x1])
     scene.ids[m] = 0
     scene.light[m] = scene.ambient + 0.2
@@ -736,7 +742,7 @@ def render_frame(env: Environment, seed: int) -> Sample:
             visible.append(w)
 
     # --- doors and distractors: slots on visible walls, each aimed into the view
-    n_doors = int(rng.choice(5, p=np.asarray(env.doors_per_frame) / sum(env.doors_per_frame)))
+    n_doors = int(d.pick(dict(enumerate(env.doors_per_frame))))
     n_dis = int(rng.poisson(env.distractor_rate))
     # doors first: furniture standing in front of a wall is drawn later and may hide a door
     items = ["door"] * n_doors + ["dis"] * n_dis
@@ -766,13 +772,15 @@ def render_frame(env: Environment, seed: int) -> Sample:
     # --- ground truth from the id map: visible extent, clipped to the image
     boxes, labels, difficult, kept = [], [], [], []
     for info in doors:
-        ys, xs = np.nonzero(scene.ids == info["owner"])
-        if len(xs) < 6:
+        own = (scene.ids == info["owner"]).view(np.uint8)
+        count = cv2.countNonZero(own)
+        if count < 6:
             continue
-        x0, x1, y0, y1 = float(xs.min()), float(xs.max() + 1), float(ys.min()), float(ys.max() + 1)
+        bx, by, bw, bh = cv2.boundingRect(own)
+        x0, y0, x1, y1 = float(bx), float(by), float(bx + bw), float(by + bh)
         if x1 - x0 < 2 or y1 - y0 < 3:
             continue
-        vis = min(1.0, len(xs) / max(info["full_area"], 1.0))
+        vis = min(1.0, count / max(info["full_area"], 1.0))
         boxes.append([x0, y0, x1, y1])
         labels.append(1 if info["open"] else 0)
         difficult.append(vis < DIFFICULT_VISIBLE or (y1 - y0) < DIFFICULT_HEIGHT)

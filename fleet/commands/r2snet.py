@@ -1,0 +1,108 @@
+"""`fleet r2snet pretrain|adapt|info`.
+
+- ``pretrain``: the leave-one-out pre-training pipeline (fleet/pretrain.py), resumable.
+- ``adapt``: adapt the pre-trained R2SNet to a labelled COCO folder with an in-process TaskNet
+  and write the adapter (safetensors + JSON with the held-out metrics).
+- ``info``: parameter counts of the model, or the metadata of a weights / adapter file.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def register(parser: argparse.ArgumentParser) -> None:
+    from fleet.adaptation import AdaptationConfig
+    from fleet.config_flags import add_config_flags
+    from fleet.pretrain import PretrainConfig
+
+    verbs = parser.add_subparsers(dest="verb", metavar="VERB")
+    p = verbs.add_parser("pretrain", help="leave-one-out TaskNets -> BFNet segmentation -> R2SNet (resumable)")
+    add_config_flags(p, PretrainConfig, skip=("segments", "image_size"))
+    p.add_argument("--segments", nargs="+", default=None, help="general segments (default: fleet.sim GENERAL_SEGMENTS)")
+    p.set_defaults(func=_pretrain)
+
+    a = verbs.add_parser("adapt", help="adapt R2SNet to a labelled COCO folder, write an adapter file")
+    a.add_argument("data", help="COCO folder (annotations.json + images) or JSON path")
+    a.add_argument("--tasknet", default="weights/tasknet_general.safetensors", help="TaskNet weights (in-process)")
+    a.add_argument("--pretrained", default=None, help="R2SNet weights (default weights/r2snet_pretrained.safetensors)")
+    a.add_argument("--out", required=True, help="adapter file to write (.safetensors; a .json lands beside it)")
+    add_config_flags(a, AdaptationConfig, skip=("heads",))
+    a.add_argument("--heads", nargs="+", default=None, choices=["relabel", "rescore", "suppress"])
+    a.set_defaults(func=_adapt)
+
+    i = verbs.add_parser("info", help="parameter counts, or the metadata of a weights file")
+    i.add_argument("path", nargs="?", help="an R2SNet weights or adapter file")
+    i.set_defaults(func=_info)
+
+
+def _pretrain(args: argparse.Namespace) -> int:
+    from fleet.config_flags import config_from_args
+    from fleet.pretrain import PretrainConfig, command_line, run_pretrain
+
+    try:
+        cfg = config_from_args(PretrainConfig, args, {"segments": tuple(args.segments) if args.segments else None})
+    except (ValueError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    try:
+        run_pretrain(cfg, command=command_line())
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def _adapt(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from cloud_tasknet.inference import ProposalModel
+    from fleet.adaptation import AdaptationConfig, adapt, result_summary, save_adapter
+    from fleet.config_flags import config_from_args
+    from perception_common.samples import SampleError, read_coco
+
+    try:
+        cfg = config_from_args(AdaptationConfig, args, {"heads": tuple(args.heads) if args.heads else None})
+        samples = read_coco(args.data)
+        if not Path(args.tasknet).is_file():
+            raise FileNotFoundError(f"TaskNet weights not found: {args.tasknet}")
+        tasknet = ProposalModel.from_weights(args.tasknet)
+    except (ValueError, OSError, SampleError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    from tqdm import tqdm
+
+    bar = tqdm(total=100, desc="adapt", unit="%")
+
+    def progress(f: float, msg: str) -> None:
+        bar.n = int(f * 100)
+        bar.set_postfix_str(msg[:60])
+        bar.refresh()
+
+    try:
+        res = adapt(samples, lambda imgs: tasknet.propose_topk(imgs, max(cfg.k, 100)), cfg, progress, pretrained=args.pretrained)
+    except (FileNotFoundError, ValueError) as e:
+        bar.close()
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    bar.close()
+    summary = result_summary(res)
+    save_adapter(res.state_dict, args.out, {"tasknet": args.tasknet, **summary})
+    print(json.dumps({"out": args.out, "seconds": round(res.seconds, 1), "metrics": res.metrics}, indent=2, default=str))
+    return 0
+
+
+def _info(args: argparse.Namespace) -> int:
+    from robot_agent.r2snet import R2SNet, parameter_summary, read_metadata
+
+    if args.path:
+        try:
+            meta = read_metadata(args.path)
+        except Exception as e:  # noqa: BLE001 - any unreadable file is a usage error here
+            print(f"error: {args.path}: {e}", file=sys.stderr)
+            return 2
+        print(json.dumps(meta, indent=2))
+        return 0
+    print(json.dumps(parameter_summary(R2SNet()), indent=2))
+    return 0

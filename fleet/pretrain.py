@@ -1,0 +1,267 @@
+"""R2SNet pre-training pipeline (`fleet r2snet pretrain`), the paper's Sec. IV-A on the
+simulated general domain.
+
+Stages (each writes its output atomically into the run directory and is skipped when that
+output exists, so an interrupted run resumes where it stopped):
+
+1. ``loo_<segment>``: for every general segment, a TaskNet trained on all the OTHER segments
+   (leave-one-out, a small time budget each) produces the raw proposals of the held-out
+   segment -> ``proposals_<segment>.npz`` (so R2SNet only learns from proposals on images the
+   TaskNet never saw).
+2. ``bfnet``: BFNet pre-trained on the low-resolution door segmentation (L_seg) of all general
+   images -> ``bfnet.safetensors``.
+3. ``r2snet``: R2SNet trained with L_R2S on the combined proposals at k = 30 -> ``r2snet.safetensors``.
+   CPU budget: BFNet is frozen in this pass and its feature maps cached (the paper trains the
+   whole model again; ``r2s_train_bfnet = true`` does that).
+4. export: the weights to ``--out`` with a JSON beside them (command, seed, config, CPU and
+   wall time of every stage).
+
+Deterministic for a given seed, except where a wall-clock budget stops a loop (the TaskNets'
+``tasknet_minutes``, and ``bfnet_max_minutes`` if it is reached).
+"""
+from __future__ import annotations
+
+import json
+import os
+import resource
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+
+@dataclass
+class PretrainConfig:
+    run_dir: str = "runs/r2snet_pretrain"
+    out: str = "weights/r2snet_pretrained.safetensors"
+    segments: tuple[str, ...] = ()  # empty: fleet.sim.environment.GENERAL_SEGMENTS
+    n_per_segment: int = 200  # general frames rendered per segment
+    seed: int = 0
+    workers: int = 2  # render processes
+    cache_dir: str | None = None  # sim render cache (None: the sim's default)
+    threads: int = 2
+    # leave-one-out TaskNets
+    tasknet_minutes: float = 3.0
+    tasknet_calibration_share: float = 0.1  # of the training segments' frames, for the confidence fit
+    proposals_top_k: int = 100  # proposals stored per image
+    # BFNet segmentation pre-training
+    bfnet_epochs: int = 3
+    bfnet_batch_size: int = 16
+    bfnet_lr: float = 1e-3
+    bfnet_max_minutes: float | None = 9.0
+    # R2SNet pre-training
+    k: int = 30
+    r2s_epochs: int = 60
+    r2s_batch_size: int = 16
+    r2s_lr: float = 1e-3
+    r2s_flip: bool = False  # mirrored features cost a second BFNet pass over every image
+    r2s_train_bfnet: bool = False
+    rescore_loss: str = "l1"
+    suppress_rule: str = "paper"
+    pooling: str = "mean"
+    image_size: tuple[int, int] = (240, 320)
+
+    def __post_init__(self) -> None:
+        self.segments = tuple(self.segments)
+        self.image_size = tuple(self.image_size)  # type: ignore[assignment]
+
+
+Log = Callable[[str], None]
+
+
+def _cpu_seconds() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    c = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime + c.ru_utime + c.ru_stime
+
+
+def _save_npz(path: Path, **arrays) -> None:
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def _save_json(path: Path, doc: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=2, default=str) + "\n")
+    os.replace(tmp, path)
+
+
+def save_proposals(path: Path, ids: list[str], proposals: list[np.ndarray]) -> None:
+    counts = np.asarray([len(p) for p in proposals], np.int64)
+    flat = np.concatenate(proposals).astype(np.float32) if proposals else np.zeros((0, 7), np.float32)
+    _save_npz(path, ids=np.asarray(json.dumps(ids)), counts=counts, proposals=flat)
+
+
+def load_proposals(path: Path) -> tuple[list[str], list[np.ndarray]]:
+    with np.load(path, allow_pickle=False) as z:
+        ids = json.loads(str(z["ids"]))
+        counts, flat = z["counts"], z["proposals"]
+    out, a = [], 0
+    for c in counts:
+        out.append(flat[a:a + int(c)])
+        a += int(c)
+    return ids, out
+
+
+class Stages:
+    """Records per-stage wall / CPU seconds in ``run_dir/stages.json`` (kept across resumes)."""
+
+    def __init__(self, run_dir: Path, log: Log):
+        self.path = run_dir / "stages.json"
+        self.log = log
+        self.doc = json.loads(self.path.read_text()) if self.path.exists() else {}
+
+    def done(self, name: str, output: Path) -> bool:
+        if output.exists():
+            self.log(f"[skip] {name}: {output} exists")
+            return True
+        return False
+
+    def record(self, name: str, wall: float, cpu: float, extra: dict | None = None) -> None:
+        self.doc[name] = {"wall_s": round(wall, 1), "cpu_s": round(cpu, 1), **(extra or {})}
+        _save_json(self.path, self.doc)
+        self.log(f"[done] {name}: {wall:.0f} s wall, {cpu:.0f} s CPU")
+
+
+def _train_loo_tasknet(train_samples, cfg: PretrainConfig, seed: int, log: Log):
+    """A TaskNet trained on ``train_samples`` within ``tasknet_minutes`` and calibrated on a
+    held-out share of them (as the general TaskNet is), via the project's TaskNet trainer."""
+    try:  # the fleet-level helper, when present, owns the TaskNet recipe
+        from fleet.tasknet_training import train_on_samples  # type: ignore[attr-defined]
+    except ImportError:
+        train_on_samples = None
+    if train_on_samples is not None:
+        return train_on_samples(train_samples, minutes=cfg.tasknet_minutes, seed=seed, threads=cfg.threads)
+    from cloud_tasknet.training import TaskNetTrainConfig, calibrate, train_tasknet
+
+    rng = np.random.default_rng(seed)
+    perm = rng.permutation(len(train_samples))
+    n_cal = max(20, int(len(train_samples) * cfg.tasknet_calibration_share))
+    cal = [train_samples[i] for i in perm[:n_cal]]
+    fit = [train_samples[i] for i in perm[n_cal:]]
+    model = train_tasknet(fit, TaskNetTrainConfig(minutes=cfg.tasknet_minutes, seed=seed, threads=cfg.threads), show_bar=True)
+    try:
+        info = calibrate(model, cal)
+        log(f"    calibration: scale {info['scale']:.2f} bias {info['bias']:.2f} ECE {info['ece_before']:.3f} -> {info['ece_after']:.3f}")
+    except ValueError as e:  # too few detections to fit: keep the raw confidences
+        log(f"    calibration skipped: {e}")
+    return model
+
+
+def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> dict:
+    """Run (or resume) the pipeline; returns the metadata written beside the weights."""
+    import torch
+
+    from fleet.r2s_training import (R2STrainConfig, SegTrainConfig, build_data, compute_features,
+                                    train_bfnet_segmentation, train_r2snet, tune_malloc)
+    from fleet.sim.dataset import general_samples
+    from fleet.sim.environment import GENERAL_SEGMENTS
+    from robot_agent.r2snet import R2SNet, R2SNetConfig, load_weights, parameter_summary, save_weights
+
+    tune_malloc()
+    torch.set_num_threads(cfg.threads)
+    run_dir = Path(cfg.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    stages = Stages(run_dir, log)
+    segments = tuple(cfg.segments) or tuple(GENERAL_SEGMENTS)
+    if len(segments) < 2:
+        raise ValueError("leave-one-out needs at least 2 general segments")
+    _save_json(run_dir / "config.json", asdict(cfg))
+    t_all = time.monotonic()
+
+    t, c = time.monotonic(), _cpu_seconds()
+    samples = general_samples(cfg.n_per_segment, cfg.seed, cfg.cache_dir, cfg.workers, segments)
+    by_seg = {seg: [s for s in samples if s.meta.get("segment") == seg] for seg in segments}
+    log(f"general domain: {len(samples)} frames in {len(segments)} segments ({time.monotonic() - t:.0f} s)")
+    if "render" not in stages.doc:
+        stages.record("render", time.monotonic() - t, _cpu_seconds() - c, {"n_images": len(samples)})
+
+    # 1. leave-one-out TaskNets -> proposals of each held-out segment
+    from cloud_tasknet.inference import ProposalModel
+    from cloud_tasknet.weights import save_tasknet
+    from perception_common.metrics import proposal_metrics
+
+    for i, seg in enumerate(segments):
+        out = run_dir / f"proposals_{seg}.npz"
+        if stages.done(f"loo_{seg}", out):
+            continue
+        t, c = time.monotonic(), _cpu_seconds()
+        train = [s for other in segments if other != seg for s in by_seg[other]]
+        log(f"[{i + 1}/{len(segments)}] TaskNet without {seg}: {len(train)} frames, {cfg.tasknet_minutes} min")
+        model = _train_loo_tasknet(train, cfg, cfg.seed + 1 + i, log)
+        save_tasknet(model, run_dir / f"tasknet_loo_{seg}.safetensors", {"model_id": f"tasknet-loo-{seg}", "held_out": seg})
+        pm = ProposalModel(model, top_k=cfg.proposals_top_k)
+        held = by_seg[seg]
+        props = pm.propose([s.image for s in held])
+        m = proposal_metrics(props, held)
+        log(f"    on held-out {seg}: mAP {m['map']:.1f} (conf >= 0.75), {m['map_full']:.1f} (full curve)")
+        save_proposals(out, [s.image_id for s in held], props)
+        stages.record(f"loo_{seg}", time.monotonic() - t, _cpu_seconds() - c,
+                      {"held_out_map": m["map"], "held_out_map_full": m["map_full"], "train_info": getattr(model, "train_info", {})})
+
+    proposals: list[np.ndarray] = []
+    ordered = []
+    for seg in segments:
+        ids, props = load_proposals(run_dir / f"proposals_{seg}.npz")
+        if ids != [s.image_id for s in by_seg[seg]]:
+            raise RuntimeError(f"{run_dir}/proposals_{seg}.npz does not match the rendered frames; delete the run dir")
+        proposals += props
+        ordered += by_seg[seg]
+    mcfg = R2SNetConfig(pooling=cfg.pooling, image_size=cfg.image_size)
+    data = build_data(ordered, proposals, cfg.k, mcfg, suppress_rule=cfg.suppress_rule)
+    log(f"R2SNet data: {len(data)} images, k={cfg.k}, {int(data.suppress.sum())} object / {int(data.valid.sum())} proposals")
+
+    # 2. BFNet segmentation pre-training
+    bf_path = run_dir / "bfnet.safetensors"
+    if not stages.done("bfnet", bf_path):
+        t, c = time.monotonic(), _cpu_seconds()
+        torch.manual_seed(cfg.seed)
+        model = R2SNet(mcfg)
+        max_s = None if cfg.bfnet_max_minutes is None else cfg.bfnet_max_minutes * 60
+        hist = train_bfnet_segmentation(model.bfnet, data, SegTrainConfig(epochs=cfg.bfnet_epochs, batch_size=cfg.bfnet_batch_size,
+                                                                            lr=cfg.bfnet_lr, seed=cfg.seed, max_seconds=max_s), show_bar=True)
+        log(f"    L_seg per epoch: {[round(h, 4) for h in hist]}")
+        save_weights(model, bf_path, {"stage": "bfnet"})
+        stages.record("bfnet", time.monotonic() - t, _cpu_seconds() - c, {"loss_per_epoch": hist})
+
+    # 3. R2SNet pre-training on the combined leave-one-out proposals
+    r2_path = run_dir / "r2snet.safetensors"
+    if not stages.done("r2snet", r2_path):
+        t, c = time.monotonic(), _cpu_seconds()
+        model = load_weights(bf_path)
+        tcfg = R2STrainConfig(epochs=cfg.r2s_epochs, batch_size=cfg.r2s_batch_size, lr=cfg.r2s_lr, flip=cfg.r2s_flip,
+                              rescore_loss=cfg.rescore_loss, train_bfnet=cfg.r2s_train_bfnet, seed=cfg.seed)
+        feats = None
+        if not cfg.r2s_train_bfnet:
+            log("    caching BFNet features")
+            f = compute_features(model.bfnet, data.images)
+            feats = (f, compute_features(model.bfnet, data.images, flip=True) if cfg.r2s_flip else None)
+        hist = train_r2snet(model, data, tcfg, features=feats, show_bar=True)
+        log(f"    L_R2S first / last epoch: {hist[0]:.4f} / {hist[-1]:.4f}")
+        save_weights(model, r2_path, {"stage": "r2snet"})
+        stages.record("r2snet", time.monotonic() - t, _cpu_seconds() - c, {"loss_first": hist[0], "loss_last": hist[-1],
+                                                                             "loss_per_epoch": hist})
+
+    # 4. export
+    model = load_weights(r2_path)
+    total_cpu = sum(v.get("cpu_s", 0) for v in stages.doc.values())
+    total_wall = sum(v.get("wall_s", 0) for v in stages.doc.values())
+    meta = {"command": command, "seed": cfg.seed, "config": asdict(cfg), "segments": list(segments),
+            "n_images": len(data), "parameters": parameter_summary(model), "stages": stages.doc,
+            "cpu_seconds": round(total_cpu, 1), "wall_seconds": round(total_wall, 1),
+            "machine": f"{os.cpu_count()} CPUs, torch {torch.__version__}, {torch.get_num_threads()} threads",
+            "finished_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    out = Path(cfg.out)
+    save_weights(model, out, {"command": command, "seed": cfg.seed, "cpu_seconds": total_cpu})
+    _save_json(out.with_suffix(".json"), meta)
+    log(f"wrote {out} and {out.with_suffix('.json')} ({total_wall / 60:.1f} min wall, {total_cpu / 60:.1f} min CPU in all stages; "
+        f"this invocation {time.monotonic() - t_all:.0f} s)")
+    return meta
+
+
+def command_line() -> str:
+    return " ".join([Path(sys.argv[0]).name] + sys.argv[1:]) if sys.argv else ""

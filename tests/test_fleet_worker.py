@@ -1,0 +1,108 @@
+"""The adaptation worker against a real SQLite registry: gate decisions, failures recorded,
+a dead worker's job retried after its lease. The adaptation itself is replaced by a stand-in
+here (unit test); test_fleet_e2e.py runs the real one."""
+from __future__ import annotations
+
+import threading
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from fleet.orchestrator import open_registry
+from fleet.worker import Worker, WorkerConfig, gate
+from perception_common.samples import Sample, write_coco
+
+
+def test_gate_rules():
+    m = lambda a, t: {"adapted": {"map": a}, "tasknet": {"map": t}}  # noqa: E731
+    assert gate(m(40, 30), None)[0]
+    ok, why = gate(m(30, 30), None)
+    assert not ok and "does not beat the TaskNet" in why
+    assert gate(m(40, 30), m(35, 30))[0]
+    ok, why = gate(m(40, 30), m(45, 30))
+    assert not ok and "champion" in why
+    assert not gate(m(40, 30), None, min_gain=15)[0]
+    assert not gate({"adapted": {}}, None)[0]
+    assert gate({"adapted": {"map_full": 5}, "tasknet": {"map_full": 1}}, None, metric="map_full")[0]
+
+
+class _FakeTaskNet:
+    def propose(self, image, k):
+        return np.zeros((0, 7), np.float32), None
+
+    def close(self):
+        pass
+
+
+def _fake_adapt(score):
+    def adapt(samples, proposals_fn, cfg, progress, cancel):
+        import torch
+
+        proposals_fn([s.image for s in samples[:2]])
+        progress(0.5, "half way")
+        if score is None:
+            raise ValueError("no doors could be learnt")
+        return SimpleNamespace(state_dict={"w": torch.ones(3)}, config={"epochs": cfg.epochs}, seconds=0.1,
+                               metrics={"tasknet": {"map": 10.0}, "adapted": {"map": float(score)}})
+    return adapt
+
+
+@pytest.fixture
+def store(tmp_path):
+    s = open_registry(f"sqlite:///{tmp_path / 'reg.db'}", str(tmp_path / "art"))
+    yield s
+    s.close()
+
+
+def _job(store, tmp_path, robot="r1"):
+    rng = np.random.default_rng(0)
+    samples = [Sample(rng.integers(0, 255, (40, 40, 3), dtype=np.uint8), [[2, 2, 20, 30]], [0]) for _ in range(4)]
+    folder = tmp_path / "up" / robot
+    write_coco(samples, folder)
+    store.ensure_robot(robot)
+    return store.enqueue_job(robot, {"upload": str(folder), "adaptation": {"epochs": 1}}, max_attempts=2)
+
+
+def _worker(store, session, score, wid="w1"):
+    cfg = WorkerConfig(worker_id=wid, lease_seconds=1.0, heartbeat_s=0.2, poll_s=0.1, max_jobs=1)
+    return Worker(cfg, session, store=store, tasknet=_FakeTaskNet(), adapt_fn=_fake_adapt(score))
+
+
+def test_gate_moves_champion_only_when_better(store, tmp_path, zenoh_session):
+    _job(store, tmp_path)
+    w = _worker(store, zenoh_session, 20.0)
+    w.run(threading.Event())
+    assert store.get_alias("r1", "champion").version == 1
+    _job(store, tmp_path)
+    w = _worker(store, zenoh_session, 15.0)  # beats TaskNet (10) but not the champion (20)
+    w.run(threading.Event())
+    assert store.get_alias("r1", "champion").version == 1
+    [j2, j1] = store.list_jobs("r1").items
+    assert j2.result["version"] == 2 and j2.result["outcome"] == "kept" and "champion" in j2.result["reason"]
+    assert j1.result["outcome"] == "champion"
+    assert store.read_artifact(store.get_version("r1", 2))[:8]  # the artifact is stored either way
+
+
+def test_failure_is_recorded(store, tmp_path, zenoh_session):
+    from adapter_registry.errors import NotFound
+
+    job = _job(store, tmp_path)
+    _worker(store, zenoh_session, None).run(threading.Event())
+    j = store.get_job(job.id)
+    assert j.state == "failed" and "no doors could be learnt" in j.error
+    with pytest.raises(NotFound):
+        store.get_alias("r1", "champion")
+
+
+def test_dead_workers_job_is_retried_after_its_lease(store, tmp_path, zenoh_session):
+    job = _job(store, tmp_path)
+    claimed = store.claim_job("dead-worker", lease_seconds=0.5)  # claims, then never heartbeats
+    assert claimed.id == job.id
+    assert store.claim_job("w2", lease_seconds=5) is None  # still leased
+    time.sleep(0.8)
+    _worker(store, zenoh_session, 30.0, wid="w2").run(threading.Event())
+    j = store.get_job(job.id)
+    assert j.state == "succeeded" and j.attempts == 2 and j.worker_id == "w2"
+    assert store.get_alias("r1", "champion").version == 1

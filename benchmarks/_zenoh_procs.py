@@ -70,16 +70,12 @@ def bench_frame(seed: int = 0) -> np.ndarray:
     import cv2
 
     try:
-        from fleet.sim import render
+        from fleet.sim.environment import list_environments, load_environment
+        from fleet.sim.render import render_frame
 
-        img = render.render_frame  # type: ignore[attr-defined]
-        from fleet.sim.environment import load_environment  # type: ignore[attr-defined]
-
-        out = img(load_environment("general"), seed)
-        out = out[0] if isinstance(out, tuple) else getattr(out, "image", out)
-        if isinstance(out, np.ndarray) and out.dtype == np.uint8:
-            return out
-    except Exception:
+        names = list_environments()
+        return render_frame(load_environment("house1" if "house1" in names else names[0]), seed).image
+    except ImportError:
         pass
     rng = np.random.default_rng(seed)
     img = np.full((240, 320, 3), rng.integers(60, 200, 3), np.uint8)

@@ -197,7 +197,10 @@ class TaskNetClient:
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
             raise ValueError(f"k must be a positive int, got {k!r}")
         request_id = uuid.uuid4().hex[:16]
-        frame = wire.encode(wire.ProposalsRequest(image=self.encode_image(image), k=int(k), request_id=request_id, client_id=self.client_id))
+        try:
+            frame = wire.encode(wire.ProposalsRequest(image=self.encode_image(image), k=int(k), request_id=request_id, client_id=self.client_id))
+        except wire.WireError as e:  # e.g. an image over one Zenoh message: it would vanish silently
+            raise TaskNetError(e.code, str(e)) from None
         candidates = self._candidates()
         if self.max_attempts is not None:
             candidates = candidates[: max(1, self.max_attempts)]

@@ -275,6 +275,29 @@ def _ema_update(ema: TaskNet, model: TaskNet, decay: float) -> None:
         e.copy_(m)  # BN running statistics follow the live model
 
 
+@torch.no_grad()
+def evaluate_loss(model: TaskNet, samples: Sequence[Sample], config: TaskNetTrainConfig | None = None, batch_size: int = 16) -> float:
+    """Mean detection loss of ``model`` (eval mode, no augmentation) on ``samples``."""
+    cfg = config or TaskNetTrainConfig()
+    mc = model.config
+    data = prepare_samples(samples, mc.input_width, mc.input_height)
+    was_training = model.training
+    model.eval()
+    total, count = 0.0, 0
+    for a in range(0, data.images.shape[0], batch_size):
+        imgs = data.images[a:a + batch_size]
+        x = imgs.permute(0, 3, 1, 2).float()
+        logits, deltas, anchors = model(x)
+        ts = [assign_targets(anchors, data.boxes[i], data.labels[i], data.difficult[i], cfg.pos_iou, cfg.neg_iou)
+              for i in range(a, a + imgs.shape[0])]
+        loss, _ = detection_loss(logits, deltas, torch.stack([t[0] for t in ts]), torch.stack([t[1] for t in ts]),
+                                 cfg.neg_ratio, cfg.min_neg, cfg.box_loss_weight)
+        total += float(loss) * imgs.shape[0]
+        count += imgs.shape[0]
+    model.train(was_training)
+    return total / max(count, 1)
+
+
 # ------------------------------------------------------------------------ calibration
 def _match_correct(boxes: np.ndarray, labels: np.ndarray, gt: Sample, iou_threshold: float = 0.5) -> np.ndarray:
     """Per detection (already in descending confidence): 1 = correct (TP in the paper's sense),

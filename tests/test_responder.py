@@ -64,20 +64,15 @@ def synthetic_frame(seed: int, w: int = 320, h: int = 240) -> np.ndarray:
 
 
 def simulated_frame(seed: int) -> np.ndarray:
-    """A frame of the simulated door world when fleet.sim offers one, else a synthetic drawing."""
+    """A 320x240 frame of the simulated door world (fleet.sim), or a synthetic drawing when
+    fleet.sim is not importable."""
     try:
-        from fleet.sim import render
-
-        frame = render.render_frame  # type: ignore[attr-defined]
-        from fleet.sim.environment import load_environment  # type: ignore[attr-defined]
-
-        img = frame(load_environment("general"), seed)
-        img = img[0] if isinstance(img, tuple) else getattr(img, "image", img)
-        if isinstance(img, np.ndarray) and img.dtype == np.uint8 and img.ndim == 3:
-            return img
-    except Exception:
-        pass
-    return synthetic_frame(seed)
+        from fleet.sim.environment import list_environments, load_environment
+        from fleet.sim.render import render_frame
+    except ImportError:
+        return synthetic_frame(seed)
+    names = list_environments()
+    return render_frame(load_environment("house1" if "house1" in names else names[0]), seed).image
 
 
 def jpeg(img: np.ndarray) -> bytes:
@@ -158,6 +153,9 @@ def test_no_responder(open_session) -> None:
             c.propose(synthetic_frame(0), k=5)
         with pytest.raises(ValueError, match="k must be"):
             c.propose(synthetic_frame(0), k=0)
+        with pytest.raises(TaskNetError, match="exceeds") as e:
+            c.propose(b"\x00" * (wire.MAX_BODY_BYTES + 1), k=5)
+        assert e.value.code == "too_large"
         with pytest.raises(ValueError, match="BGR uint8"):
             c.propose(np.zeros((10, 10, 3), np.float32), k=5)
     finally:

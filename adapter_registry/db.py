@@ -54,7 +54,8 @@ def make_engine(url: str, *, synchronous: str = "FULL", echo: bool = False) -> E
         _install_sqlite_hooks(engine, synchronous)
         return engine
     if u.get_backend_name() == "postgresql":
-        return create_engine(url, echo=echo, pool_pre_ping=True)
+        # No pre-ping (one more round trip per checkout); reads retry once on a dead connection.
+        return create_engine(url, echo=echo)
     raise ValueError(f"unsupported registry database {u.get_backend_name()!r}: use sqlite:/// or postgresql://")
 
 

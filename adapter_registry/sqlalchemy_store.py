@@ -49,8 +49,14 @@ T = TypeVar("T")
 # Hot read paths (champion lookup, get version, version pages) use Core statements built once:
 # building ORM queries per call costs more than SQLite takes to answer them.
 _AV, _AL, _BM = AdapterVersionRow.__table__, AliasRow.__table__, BaseModelRow.__table__
-_TN, _R2 = _BM.alias("tn"), _BM.alias("r2")
-_VERSION_COLS = ([*_AV.c] + [c.label(f"tn_{c.name}") for c in _TN.c] + [c.label(f"r2_{c.name}") for c in _R2.c])
+_TN, _R2, _AL2 = _BM.alias("tn"), _BM.alias("r2"), _AL.alias("al2")
+# The version's alias names ride along in the same statement (group_concat / string_agg), so a
+# lookup is one round trip.
+_ALIAS_NAMES = (select(func.aggregate_strings(_AL2.c.name, ","))
+                .where(_AL2.c.robot_id == _AV.c.robot_id, _AL2.c.version == _AV.c.version)
+                .scalar_subquery().label("alias_names"))
+_VERSION_COLS = ([*_AV.c] + [c.label(f"tn_{c.name}") for c in _TN.c] + [c.label(f"r2_{c.name}") for c in _R2.c]
+                 + [_ALIAS_NAMES])
 _VERSION_FROM = (_AV.outerjoin(_TN, _TN.c.id == _AV.c.tasknet_id).outerjoin(_R2, _R2.c.id == _AV.c.r2snet_id))
 _BY_VERSION = select(*_VERSION_COLS).select_from(_VERSION_FROM).where(
     _AV.c.robot_id == bindparam("robot"), _AV.c.version == bindparam("version"))
@@ -58,8 +64,6 @@ _BY_ALIAS = select(*_VERSION_COLS).select_from(
     _AL.join(_AV, and_(_AV.c.robot_id == _AL.c.robot_id, _AV.c.version == _AL.c.version))
     .outerjoin(_TN, _TN.c.id == _AV.c.tasknet_id).outerjoin(_R2, _R2.c.id == _AV.c.r2snet_id)).where(
     _AL.c.robot_id == bindparam("robot"), _AL.c.name == bindparam("alias"))
-_ALIASES_OF_VERSION = select(_AL.c.name).where(_AL.c.robot_id == bindparam("robot"),
-                                               _AL.c.version == bindparam("version"))
 _ROBOT_EXISTS = select(RobotRow.__table__.c.id).where(RobotRow.__table__.c.id == bindparam("robot"))
 MAX_ARTIFACT_BYTES = 2 * 1024**3
 ARTIFACT_GRACE_S = 3600.0  # gc leaves unreferenced blobs younger than this (a registration may be mid-flight)
@@ -98,6 +102,9 @@ class SqlAlchemyAdapterStore(AdapterStore):
         self.engine = db.make_engine(self.url, synchronous=sqlite_synchronous)
         self._write_engine = db.write_engine(self.engine)
         self._pg = self.engine.dialect.name == "postgresql"
+        # PostgreSQL reads run in autocommit: no BEGIN / ROLLBACK round trips around a lookup
+        # (each is one statement, consistent on its own). SQLite reads use deferred transactions.
+        self._read_engine = self.engine.execution_options(isolation_level="AUTOCOMMIT") if self._pg else self.engine
         self.artifacts = artifact_store
         self._now = clock or _utcnow
         if migrate:
@@ -108,12 +115,25 @@ class SqlAlchemyAdapterStore(AdapterStore):
 
     # -- transactions --------------------------------------------------------------------------
     def _read(self, fn: Callable[[Session], T]) -> T:
-        with Session(self.engine, expire_on_commit=False) as s, s.begin():
-            return fn(s)
+        for attempt in (0, 1):
+            try:
+                with Session(self._read_engine, expire_on_commit=False) as s, s.begin():
+                    return fn(s)
+            except DBAPIError as exc:
+                # A pooled connection died (server restart): the pool drops it; read once more.
+                if not exc.connection_invalidated or attempt:
+                    raise
+        raise AssertionError("unreachable")
 
     def _read_core(self, fn: Callable[[Connection], T]) -> T:
-        with self.engine.connect() as conn:
-            return fn(conn)
+        for attempt in (0, 1):
+            try:
+                with self._read_engine.connect() as conn:
+                    return fn(conn)
+            except DBAPIError as exc:
+                if not exc.connection_invalidated or attempt:
+                    raise
+        raise AssertionError("unreachable")
 
     def _write(self, fn: Callable[[Session], T], *, retry_integrity: bool = False) -> T:
         delay = 0.005
@@ -162,7 +182,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
                               v.artifact_uri, v.created, tuple(sorted(aliases)))
 
     @staticmethod
-    def _version_from_mapping(m: Any, aliases: Iterable[str] = ()) -> AdapterVersion:
+    def _version_from_mapping(m: Any) -> AdapterVersion:
         def base(p: str) -> BaseModel | None:
             if m[f"{p}_id"] is None:
                 return None
@@ -171,7 +191,8 @@ class SqlAlchemyAdapterStore(AdapterStore):
 
         return AdapterVersion(m["robot_id"], m["version"], m["parent_version"], base("tn"), base("r2"),
                               m["dataset_fingerprint"], m["config"], m["metrics"], m["artifact_sha256"],
-                              m["artifact_size"], m["artifact_uri"], m["created"], tuple(sorted(aliases)))
+                              m["artifact_size"], m["artifact_uri"], m["created"],
+                              tuple(sorted(m["alias_names"].split(","))) if m["alias_names"] else ())
 
     @staticmethod
     def _event(e: AliasHistoryRow) -> AliasEvent:
@@ -191,6 +212,16 @@ class SqlAlchemyAdapterStore(AdapterStore):
                 raise InvalidInput("robot tags must be a dict of strings to strings")
         if environment is not None and (not isinstance(environment, str) or len(environment) > 128):
             raise InvalidInput("robot environment must be a string of at most 128 characters")
+
+        # Read first: an orchestrator calls this for every onboarding message, and a robot that
+        # exists unchanged should not take the write lock.
+        def peek(s: Session) -> Robot | None:
+            row = s.get(RobotRow, robot_id)
+            return None if row is None else self._robot(row)
+
+        known = self._read(peek)
+        if known is not None and environment in (None, known.environment) and tags in (None, known.tags):
+            return known
 
         def txn(s: Session) -> Robot:
             q = select(RobotRow).where(RobotRow.id == robot_id)
@@ -342,8 +373,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
                 if c.execute(_ROBOT_EXISTS, {"robot": robot_id}).first() is None:
                     raise UnknownRobot(robot_id)
                 raise UnknownVersion(robot_id, version)
-            names = c.execute(_ALIASES_OF_VERSION, {"robot": robot_id, "version": version}).scalars()
-            return self._version_from_mapping(m, names)
+            return self._version_from_mapping(m)
 
         return self._read_core(q)
 
@@ -357,8 +387,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
                 if c.execute(_ROBOT_EXISTS, {"robot": robot_id}).first() is None:
                     raise UnknownRobot(robot_id)
                 raise UnknownAlias(robot_id, alias)
-            names = c.execute(_ALIASES_OF_VERSION, {"robot": robot_id, "version": m["version"]}).scalars()
-            return self._version_from_mapping(m, names)
+            return self._version_from_mapping(m)
 
         return self._read_core(q)
 
@@ -376,11 +405,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
             total = c.execute(select(func.count()).select_from(_AV).where(_AV.c.robot_id == robot_id)).scalar_one()
             rows = c.execute(select(*_VERSION_COLS).select_from(_VERSION_FROM).where(_AV.c.robot_id == robot_id)
                              .order_by(_AV.c.version.desc()).offset((page - 1) * page_size).limit(page_size)).mappings()
-            names: dict[int, list[str]] = {}
-            for name, version in c.execute(select(_AL.c.name, _AL.c.version).where(_AL.c.robot_id == robot_id)):
-                names.setdefault(version, []).append(name)
-            return Page([self._version_from_mapping(m, names.get(m["version"], ())) for m in rows], page, page_size,
-                        total)
+            return Page([self._version_from_mapping(m) for m in rows], page, page_size, total)
 
         return self._read_core(q)
 

@@ -238,6 +238,18 @@ class TaskNetClient:
             return result.proposals, meta
         raise TaskNetError(last_code, f"no responder answered ({len(candidates)} tried): " + "; ".join(failures))
 
+    def propose_many(self, images: list, k: int, parallel: int = 8) -> list[tuple[np.ndarray, ProposalsMeta]]:
+        """``propose`` for many images with up to ``parallel`` queries in flight (so the
+        responders' micro-batching and several responders serve them at once). Results in
+        input order; the first failure is raised after the others finish."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        if not images:
+            return []
+        with ThreadPoolExecutor(max_workers=max(1, min(int(parallel), len(images))), thread_name_prefix="tasknet-client") as pool:
+            futures = [pool.submit(self.propose, img, k) for img in images]
+            return [f.result() for f in futures]
+
     def _ask(self, rid: str, frame: bytes, timeout_s: float | None) -> wire.ProposalsReply:
         """One query to one responder -> its ProposalsReply, or TaskNetError."""
         try:

@@ -140,10 +140,10 @@ class TaskNet(nn.Module):
                 nn.init.zeros_(m.conv2[1].weight)
         nn.init.normal_(self.cls_out.weight, std=0.01)
         nn.init.normal_(self.box_out.weight, std=0.01)
-        # start with a ~1 % door prior so the first steps are not dominated by background loss
+        # background prior ~0.75: the hard-negative mining trains on about 3 negatives per positive
         with torch.no_grad():
             b = self.cls_out.bias.view(-1, NUM_OUTPUTS)
-            b[:, 0] = 4.6
+            b[:, 0] = 1.1
 
     def features(self, images: torch.Tensor) -> list[torch.Tensor]:
         """[B, 3, H, W] float BGR 0-255 -> [P3, P4, P5], each [B, F, h_i, w_i]."""

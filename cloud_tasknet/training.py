@@ -41,11 +41,12 @@ class TaskNetTrainConfig:
     """Settings of ``train_tasknet`` (loadable with ``perception_common.config.load_config``)."""
 
     minutes: float = 13.0  # wall-clock budget of the optimisation loop
+    cpu_minutes: float | None = None  # optional CPU-time budget (process time, all threads) reached first
     max_steps: int | None = None  # if set, train exactly this many steps (deterministic schedule)
     batch_size: int = 16
-    lr: float = 2e-3
+    lr: float = 3e-3
     weight_decay: float = 1e-4
-    warmup_steps: int = 150
+    warmup_steps: int = 100
     final_lr_fraction: float = 0.02
     seed: int = 0
     threads: int = 2
@@ -214,14 +215,19 @@ def train_tasknet(samples: Sequence[Sample], config: TaskNetTrainConfig | None =
 
         bar = tqdm(total=cfg.max_steps if cfg.max_steps else int(budget), unit="step" if cfg.max_steps else "s", desc="tasknet", leave=False)
     model.train()
-    step, seen, t0 = 0, 0, time.monotonic()
+    step, seen, t0, cpu0 = 0, 0, time.monotonic(), time.process_time()
     perm = torch.randperm(n, generator=gen)
     cursor = 0
     loss_avg = None
     last_tick = 0
     while True:
         elapsed = time.monotonic() - t0
-        frac = step / cfg.max_steps if cfg.max_steps else elapsed / max(budget, 1e-9)
+        if cfg.max_steps:
+            frac = step / cfg.max_steps
+        else:
+            frac = elapsed / max(budget, 1e-9)
+            if cfg.cpu_minutes:
+                frac = max(frac, (time.process_time() - cpu0) / (cfg.cpu_minutes * 60.0))
         if frac >= 1.0:
             break
         if cursor + bs > n:
@@ -245,7 +251,8 @@ def train_tasknet(samples: Sequence[Sample], config: TaskNetTrainConfig | None =
         _ema_update(ema, model, min(cfg.ema_decay, (1 + step) / (10 + step)))
         step += 1
         seen += bs
-        loss_avg = float(loss) if loss_avg is None else 0.98 * loss_avg + 0.02 * float(loss)
+        lv = float(loss.detach())
+        loss_avg = lv if loss_avg is None else 0.98 * loss_avg + 0.02 * lv
         if bar is not None:
             if cfg.max_steps:
                 bar.update(1)
@@ -261,6 +268,7 @@ def train_tasknet(samples: Sequence[Sample], config: TaskNetTrainConfig | None =
         bar.close()
     seconds = time.monotonic() - t0
     ema.train_info = {"steps": step, "images_seen": seen, "epochs": seen / n, "train_seconds": seconds,
+                      "train_cpu_seconds": time.process_time() - cpu0,
                       "images_per_second": seen / max(seconds, 1e-9), "final_loss": loss_avg, "n_train": n}
     if progress is not None:
         progress(1.0, f"done: {step} steps in {seconds:.0f} s")
@@ -351,17 +359,32 @@ def calibration_data(model: TaskNet, samples: Sequence[Sample], nms_iou: float =
     return np.concatenate(logits) if logits else np.zeros(0), np.concatenate(correct) if correct else np.zeros(0)
 
 
-def fit_platt(logit: np.ndarray, y: np.ndarray, iters: int = 50, l2: float = 1e-4) -> tuple[float, float]:
-    """Logistic regression y ~ sigmoid(a * logit + b) by Newton's method -> (a, b)."""
-    x = np.stack([logit, np.ones_like(logit)], 1)
+def fit_platt(logit: np.ndarray, y: np.ndarray, iters: int = 100, l2: float = 1e-6) -> tuple[float, float]:
+    """Logistic regression y ~ sigmoid(a * logit + b) -> (a, b): Newton's method with a
+    backtracking line search on the negative log-likelihood (plain Newton overshoots when
+    many predictions are saturated)."""
+    x = np.stack([np.asarray(logit, np.float64), np.ones(len(logit))], 1)
+    y = np.asarray(y, np.float64)
+
+    def nll(w):
+        z = x @ w
+        return float(np.sum(np.logaddexp(0.0, z) - y * z) + 0.5 * l2 * w @ w)
+
     w = np.array([1.0, 0.0])
+    f = nll(w)
     for _ in range(iters):
-        p = 1 / (1 + np.exp(-np.clip(x @ w, -30, 30)))
+        p = 1 / (1 + np.exp(-np.clip(x @ w, -50, 50)))
         grad = x.T @ (p - y) + l2 * w
-        hess = (x * (p * (1 - p))[:, None]).T @ x + l2 * np.eye(2)
+        hess = (x * (p * (1 - p))[:, None]).T @ x + (l2 + 1e-9) * np.eye(2)
         step = np.linalg.solve(hess, grad)
-        w = w - step
-        if np.abs(step).max() < 1e-8:
+        t = 1.0
+        while t > 1e-6:
+            f_new = nll(w - t * step)
+            if f_new <= f - 1e-4 * t * float(grad @ step):
+                break
+            t *= 0.5
+        w, f_old, f = w - t * step, f, f_new
+        if abs(f_old - f) < 1e-10 * max(1.0, abs(f)):
             break
     return float(w[0]), float(w[1])
 

@@ -48,10 +48,28 @@ class _NoneValue:
 _NONE = _NoneValue()
 
 
+def field_comments(cls: type) -> dict[str, str]:
+    """``name: type = default  # comment`` lines of a dataclass's source -> {name: comment}."""
+    import inspect
+    import re
+
+    try:
+        src = inspect.getsource(cls)
+    except (OSError, TypeError):
+        return {}
+    out = {}
+    for line in src.splitlines():
+        m = re.match(r"\s+(\w+)\s*:[^#]*#\s*(.+)$", line)
+        if m:
+            out[m.group(1)] = m.group(2).strip()
+    return out
+
+
 def add_config_flags(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = (),
                      help_overrides: dict[str, str] | None = None) -> None:
     parser.add_argument("--config", dest="config_file", help=f"{cls.__name__} file (.json or .toml); flags override it")
     hints = typing.get_type_hints(cls)
+    comments = field_comments(cls)
     for f in dataclasses.fields(cls):
         if f.name in skip:
             continue
@@ -59,7 +77,8 @@ def add_config_flags(parser: argparse.ArgumentParser, cls: type, skip: tuple[str
         flag = "--" + f.name.replace("_", "-")
         default = f.default if f.default is not dataclasses.MISSING else (
             f.default_factory() if f.default_factory is not dataclasses.MISSING else None)  # type: ignore[misc]
-        text = (help_overrides or {}).get(f.name, "") or f"(default {default!r})"
+        text = (help_overrides or {}).get(f.name) or comments.get(f.name, "")
+        text = f"{text} (default {default!r})".strip().replace("%", "%%")
         if t is bool:
             parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=None, help=text)
         else:

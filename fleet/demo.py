@@ -160,13 +160,19 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
     store_args = ["--registry-url", registry, "--artifact-root", str(out / "artifacts")]
     robots = [(f"{config.robot_prefix}{i + 1}", envs[i % len(envs)]) for i in range(config.robots)]
     jobs: dict[str, dict] = {}
+    phases: dict[str, float] = {}
     last_print: dict[str, float] = {}
 
     # SIGTERM ends the demo like Ctrl-C does: through the finally-blocks below.
     def _on_term(*_):
         raise KeyboardInterrupt
 
-    prev_term = signal.signal(signal.SIGTERM, _on_term) if threading.current_thread() is threading.main_thread() else None
+    prev = {}
+    if threading.current_thread() is threading.main_thread():
+        # SIGINT explicitly too: a demo started in the background of a script inherits SIGINT
+        # ignored, and Python then never raises KeyboardInterrupt on Ctrl-C / kill -INT.
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            prev[sig] = signal.signal(sig, _on_term)
     sup = Supervisor(out / "logs", env={**__import__("os").environ, "R2SNET_PRETRAINED": str(r2s.resolve())})
     try:
         with sup:
@@ -210,6 +216,7 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
                 infra = {"router", "tasknet", "orchestrator"} | {f"worker{w + 1}" for w in range(config.workers)}
                 _wait_presence(session, keys.TASKNET_PRESENCE_PATTERN, 120, sup, infra)
                 _wait_presence(session, keys.ORCHESTRATOR_PRESENCE, 60, sup, infra)
+                phases["infra_up_s"] = round(time.monotonic() - t_start, 2)
                 _log(f"[{time.monotonic() - t_start:6.1f}s] TaskNet responder, orchestrator and "
                      f"{config.workers} worker(s) up", as_json)
                 agents = {}
@@ -231,6 +238,7 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
                         raise TimeoutError(f"demo did not finish within {config.timeout_s:.0f}s")
                     time.sleep(0.5)
                 sub.undeclare()
+                phases["robots_done_s"] = round(time.monotonic() - t_start, 2)
             failed = {rid: c for rid, c in agents.items() if c.proc.returncode != 0}
             for rid, c in failed.items():
                 _log(f"{rid} exited with {c.proc.returncode}:\n{c.tail()}", as_json)
@@ -241,10 +249,11 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
         print(f"error: demo failed: {type(e).__name__}: {e}\nlogs: {out / 'logs'}", file=sys.stderr)
         return 1
     finally:
-        if prev_term is not None:
-            signal.signal(signal.SIGTERM, prev_term)
+        for sig, handler in prev.items():
+            signal.signal(sig, handler)
 
-    results = {"wall_s": round(time.monotonic() - t_start, 2), "router": router, "config": asdict(config),
+    phases["stopped_s"] = round(time.monotonic() - t_start, 2)
+    results = {"wall_s": round(time.monotonic() - t_start, 2), "phases": phases, "router": router, "config": asdict(config),
                "robots": [], "logs": str(out / "logs"), "report": None}
     for rid, env in robots:
         path = out / "robots" / f"{rid}.json"
@@ -260,6 +269,7 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
         from fleet.report import write_report
 
         results["report"] = str(write_report(results, out / "report"))
+    results["wall_s"] = round(time.monotonic() - t_start, 2)
     if as_json:
         print(json.dumps(results, indent=1, default=float))
     else:

@@ -38,20 +38,20 @@ class PretrainConfig:
     run_dir: str = "runs/r2snet_pretrain"
     out: str = "weights/r2snet_pretrained.safetensors"
     segments: tuple[str, ...] = ()  # empty: fleet.sim.environment.GENERAL_SEGMENTS
-    n_per_segment: int = 200  # general frames rendered per segment
-    seed: int = 0
+    n_per_segment: int = 300  # general frames per segment (LOO TaskNet training and R2SNet data alike)
+    seed: int = 0  # model initialisation, shuffling, TaskNet training seeds (seed + 1 + i)
     workers: int = 2  # render processes
     cache_dir: str | None = None  # sim render cache (None: the sim's default)
     threads: int = 2
     # leave-one-out TaskNets
     tasknet_minutes: float = 3.0
-    tasknet_calibration_share: float = 0.1  # of the training segments' frames, for the confidence fit
+    tasknet_calib_per_segment: int = 40  # held-out calibration frames per training segment
     proposals_top_k: int = 100  # proposals stored per image
     # BFNet segmentation pre-training
     bfnet_epochs: int = 3
     bfnet_batch_size: int = 16
     bfnet_lr: float = 1e-3
-    bfnet_max_minutes: float | None = 9.0
+    bfnet_max_minutes: float | None = 9.0  # wall-clock cap of the BFNet stage
     # R2SNet pre-training
     k: int = 30
     r2s_epochs: int = 60
@@ -59,6 +59,7 @@ class PretrainConfig:
     r2s_lr: float = 1e-3
     r2s_flip: bool = False  # mirrored features cost a second BFNet pass over every image
     r2s_train_bfnet: bool = False
+    r2s_max_minutes: float | None = 6.0  # wall-clock cap of the R2SNet training loop
     rescore_loss: str = "l1"
     suppress_rule: str = "paper"
     pooling: str = "mean"
@@ -127,29 +128,20 @@ class Stages:
         self.log(f"[done] {name}: {wall:.0f} s wall, {cpu:.0f} s CPU")
 
 
-def _train_loo_tasknet(train_samples, cfg: PretrainConfig, seed: int, log: Log):
-    """A TaskNet trained on ``train_samples`` within ``tasknet_minutes`` and calibrated on a
-    held-out share of them (as the general TaskNet is), via the project's TaskNet trainer."""
-    try:  # the fleet-level helper, when present, owns the TaskNet recipe
-        from fleet.tasknet_training import train_on_samples  # type: ignore[attr-defined]
-    except ImportError:
-        train_on_samples = None
-    if train_on_samples is not None:
-        return train_on_samples(train_samples, minutes=cfg.tasknet_minutes, seed=seed, threads=cfg.threads)
-    from cloud_tasknet.training import TaskNetTrainConfig, calibrate, train_tasknet
+def _train_loo_tasknet(segments: tuple[str, ...], cfg: PretrainConfig, seed: int, log: Log):
+    """A TaskNet trained on the general ``segments`` within ``tasknet_minutes`` and calibrated
+    on held-out frames of them, by the project's TaskNet recipe
+    (``fleet.tasknet_training.train_on_segments``) -> ``ProposalModel``."""
+    from fleet.tasknet_training import train_on_segments
 
-    rng = np.random.default_rng(seed)
-    perm = rng.permutation(len(train_samples))
-    n_cal = max(20, int(len(train_samples) * cfg.tasknet_calibration_share))
-    cal = [train_samples[i] for i in perm[:n_cal]]
-    fit = [train_samples[i] for i in perm[n_cal:]]
-    model = train_tasknet(fit, TaskNetTrainConfig(minutes=cfg.tasknet_minutes, seed=seed, threads=cfg.threads), show_bar=True)
-    try:
-        info = calibrate(model, cal)
-        log(f"    calibration: scale {info['scale']:.2f} bias {info['bias']:.2f} ECE {info['ece_before']:.3f} -> {info['ece_after']:.3f}")
-    except ValueError as e:  # too few detections to fit: keep the raw confidences
-        log(f"    calibration skipped: {e}")
-    return model
+    pm = train_on_segments(segments, minutes=cfg.tasknet_minutes, seed=seed, n_per_segment=cfg.n_per_segment,
+                           calib_per_segment=cfg.tasknet_calib_per_segment, threads=cfg.threads, cache_dir=cfg.cache_dir,
+                           workers=cfg.workers)
+    cal = pm.metadata.get("calibration") or {}
+    if cal:
+        log(f"    calibration: scale {cal.get('scale', float('nan')):.2f} bias {cal.get('bias', float('nan')):.2f} "
+            f"ECE {cal.get('ece_before', float('nan')):.3f} -> {cal.get('ece_after', float('nan')):.3f}")
+    return pm
 
 
 def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> dict:
@@ -174,14 +166,17 @@ def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> di
     t_all = time.monotonic()
 
     t, c = time.monotonic(), _cpu_seconds()
-    samples = general_samples(cfg.n_per_segment, cfg.seed, cfg.cache_dir, cfg.workers, segments)
+    from fleet.tasknet_training import TRAIN_SEED
+
+    # the held-out segment's frames are the TaskNet training frames of that segment (same seed,
+    # same render cache): frames the leave-one-out TaskNet never saw
+    samples = general_samples(cfg.n_per_segment, TRAIN_SEED, cfg.cache_dir, cfg.workers, segments)
     by_seg = {seg: [s for s in samples if s.meta.get("segment") == seg] for seg in segments}
     log(f"general domain: {len(samples)} frames in {len(segments)} segments ({time.monotonic() - t:.0f} s)")
     if "render" not in stages.doc:
         stages.record("render", time.monotonic() - t, _cpu_seconds() - c, {"n_images": len(samples)})
 
     # 1. leave-one-out TaskNets -> proposals of each held-out segment
-    from cloud_tasknet.inference import ProposalModel
     from cloud_tasknet.weights import save_tasknet
     from perception_common.metrics import proposal_metrics
 
@@ -190,18 +185,17 @@ def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> di
         if stages.done(f"loo_{seg}", out):
             continue
         t, c = time.monotonic(), _cpu_seconds()
-        train = [s for other in segments if other != seg for s in by_seg[other]]
-        log(f"[{i + 1}/{len(segments)}] TaskNet without {seg}: {len(train)} frames, {cfg.tasknet_minutes} min")
-        model = _train_loo_tasknet(train, cfg, cfg.seed + 1 + i, log)
-        save_tasknet(model, run_dir / f"tasknet_loo_{seg}.safetensors", {"model_id": f"tasknet-loo-{seg}", "held_out": seg})
-        pm = ProposalModel(model, top_k=cfg.proposals_top_k)
+        others = tuple(o for o in segments if o != seg)
+        log(f"[{i + 1}/{len(segments)}] TaskNet without {seg}: {len(others) * cfg.n_per_segment} frames, {cfg.tasknet_minutes} min")
+        pm = _train_loo_tasknet(others, cfg, cfg.seed + 1 + i, log)
+        save_tasknet(pm.model, run_dir / f"tasknet_loo_{seg}.safetensors", {"model_id": f"tasknet-loo-{seg}", "held_out": seg})
         held = by_seg[seg]
-        props = pm.propose([s.image for s in held])
+        props = pm.propose_topk([s.image for s in held], cfg.proposals_top_k)
         m = proposal_metrics(props, held)
         log(f"    on held-out {seg}: mAP {m['map']:.1f} (conf >= 0.75), {m['map_full']:.1f} (full curve)")
         save_proposals(out, [s.image_id for s in held], props)
         stages.record(f"loo_{seg}", time.monotonic() - t, _cpu_seconds() - c,
-                      {"held_out_map": m["map"], "held_out_map_full": m["map_full"], "train_info": getattr(model, "train_info", {})})
+                      {"held_out_map": m["map"], "held_out_map_full": m["map_full"], "train_info": pm.metadata.get("train", {})})
 
     proposals: list[np.ndarray] = []
     ordered = []
@@ -234,24 +228,25 @@ def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> di
         t, c = time.monotonic(), _cpu_seconds()
         model = load_weights(bf_path)
         tcfg = R2STrainConfig(epochs=cfg.r2s_epochs, batch_size=cfg.r2s_batch_size, lr=cfg.r2s_lr, flip=cfg.r2s_flip,
-                              rescore_loss=cfg.rescore_loss, train_bfnet=cfg.r2s_train_bfnet, seed=cfg.seed)
+                              rescore_loss=cfg.rescore_loss, train_bfnet=cfg.r2s_train_bfnet, seed=cfg.seed,
+                              max_seconds=None if cfg.r2s_max_minutes is None else cfg.r2s_max_minutes * 60)
         feats = None
         if not cfg.r2s_train_bfnet:
             log("    caching BFNet features")
             f = compute_features(model.bfnet, data.images)
             feats = (f, compute_features(model.bfnet, data.images, flip=True) if cfg.r2s_flip else None)
         hist = train_r2snet(model, data, tcfg, features=feats, show_bar=True)
-        log(f"    L_R2S first / last epoch: {hist[0]:.4f} / {hist[-1]:.4f}")
+        log(f"    L_R2S first / last epoch: {hist[0]:.4f} / {hist[-1]:.4f} ({len(hist)} epochs)")
         save_weights(model, r2_path, {"stage": "r2snet"})
         stages.record("r2snet", time.monotonic() - t, _cpu_seconds() - c, {"loss_first": hist[0], "loss_last": hist[-1],
-                                                                             "loss_per_epoch": hist})
+                                                                             "epochs_run": len(hist), "loss_per_epoch": hist})
 
     # 4. export
     model = load_weights(r2_path)
     total_cpu = sum(v.get("cpu_s", 0) for v in stages.doc.values())
     total_wall = sum(v.get("wall_s", 0) for v in stages.doc.values())
     meta = {"command": command, "seed": cfg.seed, "config": asdict(cfg), "segments": list(segments),
-            "n_images": len(data), "parameters": parameter_summary(model), "stages": stages.doc,
+            "n_images": len(data), "frames_seed": TRAIN_SEED, "parameters": parameter_summary(model), "stages": stages.doc,
             "cpu_seconds": round(total_cpu, 1), "wall_seconds": round(total_wall, 1),
             "machine": f"{os.cpu_count()} CPUs, torch {torch.__version__}, {torch.get_num_threads()} threads",
             "finished_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}

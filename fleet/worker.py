@@ -218,12 +218,16 @@ class Worker:
                 return None
             err = f"{type(e).__name__}: {e}"
             detail = traceback.format_exc(limit=6)
+            retry = stop is not None and stop.is_set()  # this worker is stopping: give the job back
+            if retry:
+                err = f"worker {self.worker_id} stopped during the job ({err}); queued again"
             print(f"worker {self.worker_id}: job {job.id} failed: {err}", flush=True)
             try:
-                self.store.fail_job(job.id, self.worker_id, f"{err}\n{detail}"[:8000])
+                self.store.fail_job(job.id, self.worker_id, f"{err}\n{detail}"[:8000], retry=retry)
             except Exception as e2:
                 log.warning("could not record the failure of job %s: %s", job.id, e2)
-            self._status(job, "failed", hb.progress, "failed", error=err[:8000])
+            self._status(job, "queued" if retry else "failed", hb.progress, "requeued" if retry else "failed",
+                         error=err[:8000])
             return None
         finally:
             hb.stop_event.set()

@@ -67,8 +67,8 @@ class AgentConfig:
     onboard: str | None = None  # upload these samples first: a COCO/VOC/YOLO folder, or "sim:N"
     onboard_seed: int = 0  # seed of "sim:N" onboarding samples
     onboard_convert: bool = True  # convert VOC/YOLO to COCO here (False: the orchestrator does)
-    wait_champion_s: float = 0.0  # with frames set: wait up to this long for a champion, then stop after `frames` adapted frames
-    waiting_fps: float | None = 2.0  # pace while waiting for the first champion (leaves CPU to the worker)
+    wait_champion_s: float = 0.0  # > 0: wait up to this long for the onboarding job's new adapter (or its end), then count `frames`
+    waiting_fps: float | None = 2.0  # pace while waiting for the adapter (leaves CPU to the worker)
     report: str | None = None  # write summary() as JSON here at exit
     examples: int = 0  # keep this many example frames (image + both detections) for the report
     torch_threads: int | None = 1

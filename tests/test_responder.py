@@ -146,6 +146,20 @@ def test_png_frames_are_lossless(serve, open_session) -> None:
         c.close()
 
 
+def test_propose_many_keeps_order_and_batches(serve, client) -> None:
+    model = FakeModel(delay_s=0.02)
+    serve(model, "r0", workers=1, max_batch=8)
+    client.wait_for_responders(1, 5)
+    frames = [synthetic_frame(200 + i) for i in range(12)]
+    results = client.propose_many(frames, k=3, parallel=6)
+    assert len(results) == 12
+    for img, (props, _) in zip(frames, results):
+        dec = cv2.imdecode(np.frombuffer(client.encode_image(img), np.uint8), cv2.IMREAD_COLOR)
+        assert np.allclose(props[0, :3], dec.reshape(-1, 3).mean(0) / 255.0, atol=1e-4)
+    assert max(model.batches) > 1
+    assert client.propose_many([], k=3) == []
+
+
 def test_no_responder(open_session) -> None:
     c = TaskNetClient(open_session(), timeout_s=1.0, discovery_wait_s=0.2)
     try:

@@ -1,0 +1,91 @@
+"""R2SNet inference speed: one frame through BFNet + R2SNet heads + decoding + NMS at k = 30
+and k = 100, on 2 CPU threads, and its ratio to the TaskNet's inference on the same frame.
+
+    .venv/bin/python benchmarks/bench_r2snet_inference.py [--weights W] [--tasknet T] [--repeats 30] [--threads 2]
+
+Prints median wall ms per frame and CPU ms per frame (CPU time is less sensitive to other load
+on a shared machine; with 2 threads it is up to 2x the wall time). Random weights give the
+same speed as trained ones; the frame is a simulated one if fleet.sim is available.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from anywhere without installing
+
+
+def timeit(fn, repeats: int) -> tuple[float, float]:
+    for _ in range(3):
+        fn()
+    walls, cpus = [], []
+    for _ in range(repeats):
+        w, c = time.perf_counter(), time.process_time()
+        fn()
+        walls.append((time.perf_counter() - w) * 1000)
+        cpus.append((time.process_time() - c) * 1000)
+    return statistics.median(walls), statistics.median(cpus)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--weights", default="weights/r2snet_pretrained.safetensors")
+    ap.add_argument("--tasknet", default="weights/tasknet_general.safetensors")
+    ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+
+    import numpy as np
+    import torch
+
+    from fleet.r2s_training import tune_malloc
+    from robot_agent.r2snet import R2SNet, load_weights, parameter_summary, preprocess
+    from robot_agent.refine import RefineConfig, Refiner, pad_proposals
+
+    tune_malloc()
+    torch.set_num_threads(args.threads)
+    try:
+        from fleet.sim.render import render_frame
+        from fleet.sim.environment import load_environment
+
+        image = render_frame(load_environment("e1_dark_corridor"), 0).image
+    except Exception:  # noqa: BLE001 - any frame will do
+        image = np.random.default_rng(0).integers(0, 255, (240, 320, 3), dtype=np.uint8)
+    model = load_weights(args.weights) if Path(args.weights).is_file() else R2SNet()
+    src = args.weights if Path(args.weights).is_file() else "random init"
+
+    from cloud_tasknet.inference import ProposalModel
+
+    if Path(args.tasknet).is_file():
+        tasknet, tsrc = ProposalModel.from_weights(args.tasknet, top_k=100), args.tasknet
+    else:
+        from cloud_tasknet.model import TaskNet
+
+        tasknet, tsrc = ProposalModel(TaskNet(), top_k=100), "random init"
+    proposals = tasknet.propose_topk([image], 100)[0]
+    print(f"R2SNet ({src}): {parameter_summary(model)['total'] / 1e6:.2f} M parameters; TaskNet ({tsrc}); "
+          f"frame {image.shape[1]}x{image.shape[0]}, {args.threads} threads, torch {torch.__version__}")
+    t_wall, t_cpu = timeit(lambda: tasknet.propose_topk([image], 100), args.repeats)
+    print(f"TaskNet proposals:                 {t_wall:7.1f} ms wall  {t_cpu:7.1f} ms CPU")
+    x = preprocess([image], model.config)
+    with torch.inference_mode():
+        bf_wall, bf_cpu = timeit(lambda: model.bfnet(x), args.repeats)
+        feats = model.bfnet(x)
+    print(f"BFNet only (IF 8x32x32):           {bf_wall:7.1f} ms wall  {bf_cpu:7.1f} ms CPU")
+    for k in (30, 100):
+        p, _ = pad_proposals(proposals, k)
+        pt = torch.from_numpy(p)[None]
+        with torch.inference_mode():
+            h_wall, h_cpu = timeit(lambda: model.forward_features(feats, pt), args.repeats)
+        r = Refiner(model, RefineConfig(k=k))
+        wall, cpu = timeit(lambda: r.refine(image, proposals), args.repeats)
+        print(f"k={k:<3} heads only:                  {h_wall:7.1f} ms wall  {h_cpu:7.1f} ms CPU")
+        print(f"k={k:<3} full refine (BFNet+R2SNet+NMS): {wall:7.1f} ms wall  {cpu:7.1f} ms CPU   "
+              f"= {wall / t_wall:.2f}x the TaskNet's wall time (target <= 20 ms at k=100)")
+
+
+if __name__ == "__main__":
+    main()

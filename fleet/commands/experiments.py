@@ -1,0 +1,49 @@
+"""`fleet experiments run`: the paper's Table I, Fig. 4 and head ablation on simulated target
+environments (fleet/experiments.py). Markdown tables, PNG plots and results.json land in
+``--out``; ``--json`` prints the same figures as one JSON document on stdout (progress goes
+to stderr)."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def register(parser: argparse.ArgumentParser) -> None:
+    from fleet.config_flags import add_config_flags
+    from fleet.experiments import ExperimentConfig
+
+    verbs = parser.add_subparsers(dest="verb", metavar="VERB")
+    p = verbs.add_parser("run", help="run the experiments, write tables and plots")
+    add_config_flags(p, ExperimentConfig, skip=("envs", "env_files", "fractions", "ks"))
+    p.add_argument("--envs", nargs="+", default=None, help="environment names or JSON files (default: the 4 target environments)")
+    p.add_argument("--env-file", dest="env_file", action="append", default=None, help="an environment JSON file (repeatable)")
+    p.add_argument("--fractions", nargs="+", type=float, default=None, help="data shares for Table I (default 0.25 0.5 0.75)")
+    p.add_argument("--ks", nargs="+", type=int, default=None, help="proposal counts for Fig. 4 (default 10 30 50 100)")
+    p.add_argument("--quick", action="store_true", help="fewer frames, epochs and settings (same structure)")
+    p.add_argument("--json", action="store_true", help="print the results as one JSON document on stdout")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from fleet.config_flags import config_from_args
+    from fleet.experiments import ExperimentConfig, quick_config, run_experiments, stderr_log
+
+    extra = {"envs": tuple(args.envs) if args.envs else None, "env_files": tuple(args.env_file) if args.env_file else None,
+             "fractions": tuple(args.fractions) if args.fractions else None, "ks": tuple(args.ks) if args.ks else None}
+    try:
+        cfg = config_from_args(ExperimentConfig, args, extra)
+        if args.quick:
+            cfg = quick_config(cfg)
+    except (ValueError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    log = stderr_log if args.json else print
+    try:
+        doc = run_experiments(cfg, log)
+    except (FileNotFoundError, ValueError) as e:  # missing weights, unknown or bad environment files
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(doc, indent=2, default=str))
+    return 0

@@ -1,0 +1,434 @@
+"""The paper's experiments on simulated target environments (`fleet experiments run`).
+
+Protocol (paper Sec. IV): per environment, a seeded 75 / 25 split; the 25 % test share is
+fixed, R2SNet is adapted from the pre-trained weights with 25, 50 or 75 % of the environment's
+data (nested subsets of the 75 % pool) and compared with the general TaskNet on the test share.
+
+- Table I: TaskNet vs R2S^30_{25, 50, 75}.
+- Fig. 4: R2S^k_75 for k in {10, 30, 50, 100} (with the TaskNet at the same k).
+- Head ablation at k = 100 (paper: 100), 75 %: relabel only, relabel + rescore, all three.
+- Second baseline: the TaskNet's head fine-tuned on the same 75 % (features frozen, cached).
+Every figure is reported with the paper's thresholds (``map``: TaskNet conf >= 0.75, R2SNet
+rho_c = 0.5, after class-agnostic NMS 0.5; TP / FP / BFD at the same thresholds) and over the
+full curve (``map_full``); R2S settings also report the continuous expected-value confidence
+(``expected``) as an alternative decoding of the same network.
+
+BFNet is frozen during these adaptations (as in ``fleet.adaptation``'s default), so its
+feature maps are computed once per environment and shared by all settings.
+
+Nothing here knows the named environments: an environment given only by a JSON file
+(``--env-file``) runs the same way.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+Log = Callable[[str], None]
+METRIC_KEYS = ("map", "map_full", "tp", "fp", "bfd")
+
+
+@dataclass
+class ExperimentConfig:
+    envs: tuple[str, ...] = ()  # environment names or JSON paths; empty: TARGET_ENVIRONMENTS
+    env_files: tuple[str, ...] = ()  # extra environments given as files
+    n_per_env: int = 400  # frames rendered per environment
+    test_share: float = 0.25
+    seed: int = 0
+    tasknet: str = "weights/tasknet_general.safetensors"
+    pretrained: str | None = None  # R2SNet weights (None: weights/r2snet_pretrained.safetensors)
+    fractions: tuple[float, ...] = (0.25, 0.5, 0.75)  # Table I data shares (of all the env's frames)
+    ks: tuple[int, ...] = (10, 30, 50, 100)  # Fig. 4
+    table_k: int = 30
+    ablation_k: int = 100
+    ablation: bool = True
+    epochs: int = 60
+    lr: float = 1e-3
+    head_finetune: bool = True
+    head_ft_epochs: int = 30
+    head_ft_lr: float = 1e-3
+    out: str = "runs/experiments"
+    cache_dir: str | None = None
+    workers: int = 2
+    threads: int = 2
+
+    def __post_init__(self) -> None:
+        self.envs, self.env_files = tuple(self.envs), tuple(self.env_files)
+        self.fractions = tuple(float(f) for f in self.fractions)
+        self.ks = tuple(int(k) for k in self.ks)
+        if not all(0 < f <= 1 - self.test_share + 1e-9 for f in self.fractions):
+            raise ValueError(f"fractions must be in (0, {1 - self.test_share}] (the rest is the test share)")
+
+
+def quick_config(cfg: ExperimentConfig) -> ExperimentConfig:
+    """A cheaper variant with the same structure: fewer frames, epochs and settings."""
+    return ExperimentConfig(**{**asdict(cfg), "n_per_env": min(cfg.n_per_env, 200), "fractions": (0.25, 0.75),
+                               "ks": (30, 100), "epochs": min(cfg.epochs, 30), "head_ft_epochs": min(cfg.head_ft_epochs, 15)})
+
+
+# ----------------------------------------------------------------- head fine-tuning baseline
+def finetune_tasknet_head(tasknet, samples, epochs: int = 30, lr: float = 1e-3, batch_size: int = 16, seed: int = 0,
+                          flip: bool = True):
+    """A copy of the TaskNet whose detection head (head convs, class and box outputs) is
+    fine-tuned on ``samples`` with the TaskNet's own loss; the backbone and FPN stay frozen,
+    their outputs cached once per image (and once mirrored). Calibration is kept."""
+    import torch
+
+    from cloud_tasknet.training import TaskNetTrainConfig, assign_targets, detection_loss, prepare_samples
+
+    model = copy.deepcopy(tasknet).eval()
+    tcfg = TaskNetTrainConfig()
+    mc = model.config
+    data = prepare_samples(samples, mc.input_width, mc.input_height)
+    w = mc.input_width
+
+    def feats_of(images_u8):
+        out = []
+        with torch.no_grad():
+            for a in range(0, len(images_u8), 32):
+                x = images_u8[a:a + 32].permute(0, 3, 1, 2).float()
+                out.append([f.clone() for f in model.features(x)])
+        return [torch.cat([o[i] for o in out]) for i in range(3)]
+
+    feats = feats_of(data.images)
+    feats_flip = feats_of(data.images.flip(2)) if flip else None
+    with torch.no_grad():
+        _, _, anchors = model(torch.zeros(1, 3, mc.input_height, w))
+
+    def targets(boxes_list, idx):
+        t = [assign_targets(anchors, b, data.labels[i], data.difficult[i], tcfg.pos_iou, tcfg.neg_iou) for b, i in zip(boxes_list, idx)]
+        return torch.stack([x[0] for x in t]), torch.stack([x[1] for x in t])
+
+    plain = targets(data.boxes, range(len(samples)))
+    mirrored = None
+    if flip:
+        fb = [torch.stack([w - b[:, 2], b[:, 1], w - b[:, 0], b[:, 3]], 1) if len(b) else b for b in data.boxes]
+        mirrored = targets(fb, range(len(samples)))
+    params = list(model.head.parameters()) + list(model.cls_out.parameters()) + list(model.box_out.parameters())
+    opt = torch.optim.Adam(params, lr=lr)
+    gen = torch.Generator().manual_seed(seed)
+    model.head.train()
+    n = len(samples)
+    for _ in range(epochs):
+        perm = torch.randperm(n, generator=gen)
+        for a in range(0, n, batch_size):
+            idx = perm[a:a + batch_size]
+            use_flip = flip and bool(torch.rand(1, generator=gen) < 0.5)
+            src, (ct, bt) = (feats_flip, mirrored) if use_flip else (feats, plain)
+            logits, deltas = [], []
+            for p in (src[0][idx], src[1][idx], src[2][idx]):
+                h = model.head(p)
+                logits.append(model.cls_out(h).permute(0, 2, 3, 1).reshape(len(idx), -1, 3))
+                deltas.append(model.box_out(h).permute(0, 2, 3, 1).reshape(len(idx), -1, 4))
+            loss, _ = detection_loss(torch.cat(logits, 1), torch.cat(deltas, 1), ct[idx], bt[idx],
+                                     tcfg.neg_ratio, tcfg.min_neg, tcfg.box_loss_weight)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+    return model.eval()
+
+
+# ------------------------------------------------------------------------- one environment
+def _metrics_of(dets, samples, threshold: float) -> dict:
+    from perception_common.metrics import detection_metrics
+
+    m = detection_metrics([(d.boxes, d.scores, d.labels) for d in dets], samples, threshold, nms_iou=None)
+    return {k: float(m[k]) for k in METRIC_KEYS}
+
+
+def _baseline_metrics(proposals, samples, k: int) -> dict:
+    from robot_agent.refine import tasknet_baseline
+
+    dets = [tasknet_baseline(p, s.width, s.height, k, 0.5, 0.0) for p, s in zip(proposals, samples)]
+    return _metrics_of(dets, samples, 0.75)
+
+
+def run_environment(env_name: str, cfg: ExperimentConfig, tasknet, pretrained, log: Log = print) -> dict:
+    """All settings on one environment -> {setting: metrics} (+ "info")."""
+    import torch
+
+    from fleet.adaptation import split_indices
+    from fleet.r2s_training import R2STrainConfig, build_data, compute_features, detections_from_outputs, predict_outputs, train_r2snet
+    from fleet.sim.dataset import load_or_render
+    from fleet.sim.environment import load_environment
+    from robot_agent.refine import RefineConfig
+
+    t_env = time.monotonic()
+    env = load_environment(env_name)
+    samples = load_or_render(env, cfg.n_per_env, cfg.seed, cfg.cache_dir, cfg.workers)
+    pool_idx, test_idx = split_indices(len(samples), cfg.test_share, cfg.seed)
+    order = np.random.default_rng(cfg.seed + 1).permutation(len(pool_idx))
+    pool_idx = [pool_idx[i] for i in order]  # nested subsets: 25 % is a prefix of 50 %, of 75 %
+    test = [samples[i] for i in test_idx]
+    kmax = max([*cfg.ks, cfg.table_k, cfg.ablation_k])
+    props = tasknet.propose_topk([s.image for s in samples], kmax)
+    log(f"  {env.name}: {len(samples)} frames, {len(pool_idx)} pool / {len(test)} test")
+
+    # BFNet is frozen: IF of every image once, mirrored IF of the pool images once
+    mcfg = pretrained.config
+    all_data = build_data(samples, props, 1, mcfg)
+    feats = compute_features(pretrained.bfnet, all_data.images)
+    feats_flip = torch.zeros_like(feats)
+    feats_flip[pool_idx] = compute_features(pretrained.bfnet, all_data.images[pool_idx], flip=True)
+    del all_data
+    test_props = [props[i] for i in test_idx]
+    test_feats = feats[test_idx]
+    results: dict[str, dict] = {}
+
+    settings = []  # (name, k, fraction, heads)
+    for f in cfg.fractions:
+        settings.append((f"r2s_k{cfg.table_k}_{int(round(f * 100))}", cfg.table_k, f, ("relabel", "rescore", "suppress")))
+    f_max = max(cfg.fractions)
+    for k in cfg.ks:
+        if k != cfg.table_k:
+            settings.append((f"r2s_k{k}_{int(round(f_max * 100))}", k, f_max, ("relabel", "rescore", "suppress")))
+    if cfg.ablation:
+        settings.append((f"ablation_relabel_k{cfg.ablation_k}", cfg.ablation_k, f_max, ("relabel",)))
+        settings.append((f"ablation_relabel_rescore_k{cfg.ablation_k}", cfg.ablation_k, f_max, ("relabel", "rescore")))
+        if cfg.ablation_k not in cfg.ks:
+            settings.append((f"r2s_k{cfg.ablation_k}_{int(round(f_max * 100))}", cfg.ablation_k, f_max, ("relabel", "rescore", "suppress")))
+
+    for k in sorted({cfg.table_k, *cfg.ks}):
+        results[f"tasknet_k{k}"] = _baseline_metrics(test_props, test, k)
+    for name, k, frac, heads in settings:
+        t = time.monotonic()
+        n_train = max(2, int(round(frac * len(samples))))
+        tr_idx = pool_idx[:min(n_train, len(pool_idx))]
+        train = build_data([samples[i] for i in tr_idx], [props[i] for i in tr_idx], k, mcfg)
+        test_data = build_data(test, test_props, k, mcfg)
+        model = copy.deepcopy(pretrained)
+        bs = 8 if len(train) < 120 else 16
+        tcfg = R2STrainConfig(epochs=cfg.epochs, batch_size=bs, lr=cfg.lr, heads=heads, seed=cfg.seed)
+        hist = train_r2snet(model, train, tcfg, features=(feats[tr_idx], feats_flip[tr_idx]))
+        outputs = predict_outputs(model, test_data, test_feats)
+        entry = {"k": k, "fraction": frac, "n_train": len(train), "heads": list(heads)}
+        entry.update(_metrics_of(detections_from_outputs(test_data, outputs, RefineConfig(k=k, conf_threshold=0.0, heads=heads)), test, 0.5))
+        if "rescore" in heads:
+            exp = _metrics_of(detections_from_outputs(test_data, outputs, RefineConfig(k=k, conf_threshold=0.0, heads=heads,
+                                                                                        confidence="expected")), test, 0.5)
+            entry["expected"] = exp
+        entry["train_loss"] = [round(hist[0], 4), round(hist[-1], 4)]
+        entry["seconds"] = round(time.monotonic() - t, 1)
+        results[name] = entry
+        log(f"    {name:<34} mAP {entry['map']:5.1f} (full {entry['map_full']:5.1f})  TP {entry['tp']:5.1f}  FP {entry['fp']:4.1f}"
+            f"  BFD {entry['bfd']:5.1f}   [{entry['seconds']:.0f} s]")
+    if cfg.head_finetune:
+        from cloud_tasknet.inference import ProposalModel
+
+        t = time.monotonic()
+        tr_idx = pool_idx[:min(int(round(f_max * len(samples))), len(pool_idx))]
+        ft = finetune_tasknet_head(tasknet.model, [samples[i] for i in tr_idx], cfg.head_ft_epochs, cfg.head_ft_lr, seed=cfg.seed)
+        ft_props = ProposalModel(ft, top_k=kmax).propose_topk([s.image for s in test], kmax)
+        entry = {"k": cfg.table_k, "fraction": f_max, "n_train": len(tr_idx)}
+        entry.update(_baseline_metrics(ft_props, test, cfg.table_k))
+        entry["seconds"] = round(time.monotonic() - t, 1)
+        results[f"head_ft_k{cfg.table_k}_{int(round(f_max * 100))}"] = entry
+        log(f"    {'head fine-tune':<34} mAP {entry['map']:5.1f} (full {entry['map_full']:5.1f})  TP {entry['tp']:5.1f}"
+            f"  FP {entry['fp']:4.1f}  BFD {entry['bfd']:5.1f}   [{entry['seconds']:.0f} s]")
+    for k in sorted({cfg.table_k, *cfg.ks}):
+        r = results[f"tasknet_k{k}"]
+        log(f"    {'tasknet_k' + str(k):<34} mAP {r['map']:5.1f} (full {r['map_full']:5.1f})  TP {r['tp']:5.1f}  FP {r['fp']:4.1f}  BFD {r['bfd']:5.1f}")
+    results["info"] = {"n_frames": len(samples), "n_test": len(test), "n_pool": len(pool_idx), "seconds": round(time.monotonic() - t_env, 1),
+                       "environment_file": str(getattr(env, "source", "") or env_name)}
+    return results
+
+
+# ---------------------------------------------------------------------------- reporting
+def mean_over_envs(per_env: dict[str, dict]) -> dict:
+    names = sorted({n for r in per_env.values() for n in r if n != "info"})
+    out = {}
+    for n in names:
+        rows = [r[n] for r in per_env.values() if n in r]
+        out[n] = {k: float(np.nanmean([row[k] for row in rows])) for k in METRIC_KEYS}
+        if all("expected" in row for row in rows):
+            out[n]["expected"] = {k: float(np.nanmean([row["expected"][k] for row in rows])) for k in METRIC_KEYS}
+    return out
+
+
+def _fmt(v: float) -> str:
+    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.1f}"
+
+
+def markdown_tables(doc: dict) -> str:
+    envs = list(doc["environments"])
+    cols = envs + ["mean"]
+    per = {**doc["environments"], "mean": doc["mean"]}
+    cfg = doc["config"]
+    lines = [f"# R2SNet experiments on simulated environments", "",
+             f"{cfg['n_per_env']} frames per environment, {int(cfg['test_share'] * 100)} % test share, {cfg['epochs']} epochs, "
+             f"seed {cfg['seed']}. `map`: paper thresholds (TaskNet conf >= 0.75, R2SNet rho_c = 0.5, after NMS 0.5); "
+             f"`full`: whole precision-recall curve. TP / FP / BFD in % of GT doors, at the paper thresholds.", ""]
+
+    def table(title: str, rows: list[tuple[str, str]]) -> None:
+        lines.append(f"## {title}")
+        lines.append("")
+        head = "| setting | " + " | ".join(f"{c} mAP / full / TP / FP / BFD" for c in cols) + " |"
+        lines.append(head)
+        lines.append("|---|" + "---|" * len(cols))
+        for label, key in rows:
+            cells = []
+            for c in cols:
+                r = per[c].get(key)
+                cells.append("n/a" if r is None else " / ".join(_fmt(r[m]) for m in METRIC_KEYS))
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        lines.append("")
+
+    tk = cfg["table_k"]
+    rows = [(f"TaskNet (k={tk})", f"tasknet_k{tk}")]
+    rows += [(f"R2S^{tk}_{int(round(f * 100))}", f"r2s_k{tk}_{int(round(f * 100))}") for f in cfg["fractions"]]
+    fmax = int(round(max(cfg["fractions"]) * 100))
+    ft = f"head_ft_k{tk}_{fmax}"
+    if ft in doc["mean"]:
+        rows.append((f"TaskNet head fine-tuned ({fmax} %)", ft))
+    table("Table I: amount of data", rows)
+    rows = []
+    for k in sorted(set(cfg["ks"]) | {tk}):
+        rows += [(f"TaskNet k={k}", f"tasknet_k{k}"), (f"R2S^{k}_{fmax}", f"r2s_k{k}_{fmax}")]
+    table("Fig. 4: number of proposals", rows)
+    if cfg["ablation"]:
+        ak = cfg["ablation_k"]
+        table(f"Head ablation (k={ak}, {fmax} %)", [("relabel", f"ablation_relabel_k{ak}"), ("relabel + rescore", f"ablation_relabel_rescore_k{ak}"),
+                                                    ("relabel + rescore + suppress", f"r2s_k{ak}_{fmax}")])
+    # the continuous-confidence decoding of the same networks
+    exp_rows = [k for k in doc["mean"] if "expected" in doc["mean"][k]]
+    if exp_rows:
+        lines.append("## Expected-value confidence (same networks, continuous confidence instead of argmax bin)")
+        lines.append("")
+        lines.append("| setting | mean mAP argmax / expected | mean full argmax / expected | BFD argmax / expected |")
+        lines.append("|---|---|---|---|")
+        for k in exp_rows:
+            m = doc["mean"][k]
+            lines.append(f"| {k} | {_fmt(m['map'])} / {_fmt(m['expected']['map'])} | {_fmt(m['map_full'])} / {_fmt(m['expected']['map_full'])} "
+                         f"| {_fmt(m['bfd'])} / {_fmt(m['expected']['bfd'])} |")
+        lines.append("")
+    s = doc.get("summary", {})
+    if s:
+        lines.append("## Summary")
+        lines.append("")
+        for k, v in s.items():
+            lines.append(f"- {k}: {v}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plots(doc: dict, out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cfg = doc["config"]
+    fmax = int(round(max(cfg["fractions"]) * 100))
+    ks = sorted(set(cfg["ks"]) | {cfg["table_k"]})
+    paths = []
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for name, r in {**doc["environments"], "mean": doc["mean"]}.items():
+        style = dict(lw=2.5, color="k") if name == "mean" else dict(lw=1)
+        for ax, key in zip(axes, ("map", "map_full")):
+            ax.plot(ks, [r.get(f"r2s_k{k}_{fmax}", {}).get(key, np.nan) for k in ks], marker="o", label=f"R2S {name}", **style)
+            ax.plot(ks, [r.get(f"tasknet_k{k}", {}).get(key, np.nan) for k in ks], ls="--", marker="x", label=f"TaskNet {name}", **style)
+    for ax, title in zip(axes, ("mAP (paper thresholds)", "mAP (full curve)")):
+        ax.set_xlabel("k (proposals)")
+        ax.set_title(title)
+        ax.set_xticks(ks)
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=6, ncol=2)
+    fig.suptitle(f"Fig. 4: R2S^k_{fmax} vs TaskNet")
+    fig.tight_layout()
+    p = out / "fig4_k.png"
+    fig.savefig(p, dpi=120)
+    plt.close(fig)
+    paths.append(p)
+
+    tk = cfg["table_k"]
+    envs = list(doc["environments"]) + ["mean"]
+    per = {**doc["environments"], "mean": doc["mean"]}
+    keys = [f"tasknet_k{tk}"] + [f"r2s_k{tk}_{int(round(f * 100))}" for f in cfg["fractions"]]
+    if f"head_ft_k{tk}_{fmax}" in doc["mean"]:
+        keys.append(f"head_ft_k{tk}_{fmax}")
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+    width = 0.8 / len(keys)
+    for ax, metric in zip(axes, ("map", "bfd")):
+        for j, key in enumerate(keys):
+            ax.bar(np.arange(len(envs)) + j * width, [per[e].get(key, {}).get(metric, np.nan) for e in envs], width, label=key)
+        ax.set_xticks(np.arange(len(envs)) + width * (len(keys) - 1) / 2)
+        ax.set_xticklabels(envs, rotation=20, fontsize=7)
+        ax.set_title({"map": "mAP (paper thresholds)", "bfd": "BFD % (lower is better)"}[metric])
+        ax.grid(alpha=0.3, axis="y")
+    axes[0].legend(fontsize=7)
+    fig.suptitle("Table I: TaskNet vs R2S with 25 / 50 / 75 % of the data")
+    fig.tight_layout()
+    p = out / "table1.png"
+    fig.savefig(p, dpi=120)
+    plt.close(fig)
+    paths.append(p)
+    return paths
+
+
+def summary(doc: dict) -> dict:
+    cfg = doc["config"]
+    tk = cfg["table_k"]
+    fmax = int(round(max(cfg["fractions"]) * 100))
+    main, base = f"r2s_k{tk}_{fmax}", f"tasknet_k{tk}"
+    m = doc["mean"]
+    if main not in m or base not in m:
+        return {}
+    per = doc["environments"]
+    better = [e for e, r in per.items() if r[main]["map"] > r[base]["map"]]
+    ratio = m[main]["map"] / m[base]["map"] if m[base]["map"] > 0 else float("inf")
+    return {
+        f"mean mAP {base} -> {main}": f"{m[base]['map']:.1f} -> {m[main]['map']:.1f} (x{ratio:.2f}; target >= 1.3)",
+        "mean full-curve mAP": f"{m[base]['map_full']:.1f} -> {m[main]['map_full']:.1f}",
+        "mean BFD": f"{m[base]['bfd']:.1f} -> {m[main]['bfd']:.1f} ({'lower' if m[main]['bfd'] < m[base]['bfd'] else 'NOT lower'})",
+        "environments where R2S beats the TaskNet (mAP)": f"{len(better)}/{len(per)} {better}",
+    }
+
+
+def run_experiments(cfg: ExperimentConfig, log: Log = print) -> dict:
+    import torch
+
+    from cloud_tasknet.inference import ProposalModel
+    from fleet.adaptation import load_pretrained
+    from fleet.r2s_training import tune_malloc
+    from fleet.sim.environment import TARGET_ENVIRONMENTS
+
+    tune_malloc()
+    torch.set_num_threads(cfg.threads)
+    t0 = time.monotonic()
+    envs = list(cfg.envs or (() if cfg.env_files else TARGET_ENVIRONMENTS)) + list(cfg.env_files)
+    if not Path(cfg.tasknet).is_file():
+        raise FileNotFoundError(f"TaskNet weights not found: {cfg.tasknet}")
+    tasknet = ProposalModel.from_weights(cfg.tasknet, top_k=max([*cfg.ks, cfg.table_k, cfg.ablation_k]))
+    pretrained = load_pretrained(cfg.pretrained)
+    log(f"experiments on {len(envs)} environments: {envs}")
+    per_env = {}
+    for name in envs:
+        res = run_environment(name, cfg, tasknet, pretrained, log)
+        per_env[Path(name).stem if name.endswith(".json") else name] = res
+    doc = {"config": asdict(cfg), "environments": per_env, "mean": mean_over_envs(per_env),
+           "tasknet": {"path": cfg.tasknet, "model_version": tasknet.model_version},
+           "pretrained": str(cfg.pretrained or "weights/r2snet_pretrained.safetensors"), "seconds": round(time.monotonic() - t0, 1)}
+    doc["summary"] = summary(doc)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / "results.json.tmp"
+    tmp.write_text(json.dumps(doc, indent=2, default=str))
+    tmp.replace(out / "results.json")
+    (out / "results.md").write_text(markdown_tables(doc))
+    doc["files"] = [str(out / "results.json"), str(out / "results.md")] + [str(p) for p in plots(doc, out)]
+    log(f"wrote {', '.join(doc['files'])} ({doc['seconds'] / 60:.1f} min)")
+    for k, v in doc["summary"].items():
+        log(f"  {k}: {v}")
+    return doc
+
+
+def stderr_log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)

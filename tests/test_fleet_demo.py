@@ -1,0 +1,49 @@
+"""`fleet demo --json` end to end in real processes (slow: about 2-4 minutes on 2 cores).
+
+Uses an untrained TaskNet (``random:0``) and a seeded untrained R2SNet base when the trained
+weights are absent, so the figures are meaningless but every path runs: processes, onboarding,
+adaptation, gate, fetch, evaluation, report, shutdown."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_demo_json(tmp_path):
+    import torch
+
+    from robot_agent.r2snet import R2SNet, default_pretrained_path, save_weights
+
+    tasknet = ROOT / "weights" / "tasknet_general.safetensors"
+    r2s = default_pretrained_path()
+    if not r2s.is_file():
+        torch.manual_seed(0)
+        r2s = tmp_path / "r2s_base.safetensors"
+        save_weights(R2SNet(), r2s)
+    cmd = [sys.executable, "-m", "fleet", "demo", "--robots", "2", "--onboard-samples", "12", "--eval-frames", "3",
+           "--tasknet-weights", str(tasknet) if tasknet.is_file() else "random:0", "--r2snet-weights", str(r2s),
+           "--adaptation", '{"epochs": 2, "flip": false}', "--min-samples", "8", "--out-dir", str(tmp_path / "demo"),
+           "--timeout-s", "500", "--json"]
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=580)
+    assert p.returncode == 0, p.stderr[-3000:]
+    res = json.loads(p.stdout)
+    assert len(res["robots"]) == 2 and res["wall_s"] > 0 and set(res["phases"]) >= {"infra_up_s", "robots_done_s"}
+    for r in res["robots"]:
+        assert r["environment"] and r["eval_frames"] == 3 and r["gate"] in ("champion", "kept")
+        assert {"map", "tp", "fp", "bfd"} <= set(r["tasknet"])
+        assert (r["adapted"] is not None) == (r["adapter_version"] is not None)
+        assert r["timings"]["adaptation_s"] > 0 and r["agent_rss_mb"] > 0
+    html = Path(res["report"])
+    assert html.is_file() and "TaskNet" in html.read_text()
+    assert not list((tmp_path / "demo" / "logs").glob("*.log")) == []
+    # every process it started is gone
+    ps = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
+    assert str(tmp_path / "demo") not in ps

@@ -2,3 +2,13 @@
 content-addressed artifact store, aliases with history, adaptation jobs with leases.
 
 Self-contained: imports no other package of this project."""
+
+__all__ = ["open_store", "SqlAlchemyAdapterStore"]
+
+
+def __getattr__(name: str):  # noqa: ANN202 - lazy, so `import adapter_registry.cli` stays light
+    if name in __all__:
+        from adapter_registry import sqlalchemy_store
+
+        return getattr(sqlalchemy_store, name)
+    raise AttributeError(f"module 'adapter_registry' has no attribute {name!r}")

@@ -17,6 +17,10 @@ class RegistryError(Exception):
     exit_code = EXIT_FAILURE
 
 
+class RegistryBusy(RegistryError):
+    """The database stayed write-locked longer than the busy timeout (30 s)."""
+
+
 class InvalidInput(RegistryError, ValueError):
     """A malformed reference, robot id, alias name, metrics object or artifact."""
 

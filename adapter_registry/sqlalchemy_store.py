@@ -38,8 +38,8 @@ from adapter_registry.entities import (BASE_MODEL_KINDS, CANCELLED, CHAMPION, FA
                                        RUNNING, SUCCEEDED, TASKNET, AdapterVersion, AliasEvent, BaseModel, GcReport,
                                        Job, MetricDelta, Page, Robot, VersionDiff)
 from adapter_registry.errors import (ChecksumMismatch, InvalidInput, JobCancelled, JobStateError, LeaseLost,
-                                     NothingToRollback, UnknownAlias, UnknownBaseModel, UnknownJob, UnknownRobot,
-                                     UnknownVersion)
+                                     NothingToRollback, RegistryBusy, UnknownAlias, UnknownBaseModel, UnknownJob,
+                                     UnknownRobot, UnknownVersion)
 from adapter_registry.models import (AdapterVersionRow, AliasHistoryRow, AliasRow, BaseModelRow, JobRow,
                                      RobotRow)
 from adapter_registry.store import AdapterStore, check_alias, check_page, check_robot_id, parse_ref
@@ -136,7 +136,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
         raise AssertionError("unreachable")
 
     def _write(self, fn: Callable[[Session], T], *, retry_integrity: bool = False) -> T:
-        delay = 0.005
+        delay, start = 0.005, time.monotonic()
         for attempt in range(_WRITE_ATTEMPTS):
             try:
                 with Session(self._write_engine, expire_on_commit=False) as s, s.begin():
@@ -148,8 +148,12 @@ class SqlAlchemyAdapterStore(AdapterStore):
                 if not retry_integrity or attempt == _WRITE_ATTEMPTS - 1:
                     raise
             except (OperationalError, DBAPIError) as exc:
-                if not _is_transient(exc) or attempt == _WRITE_ATTEMPTS - 1:
+                if not _is_transient(exc):
                     raise
+                # The busy timeout already waited; keep retrying only within that same budget.
+                if attempt == _WRITE_ATTEMPTS - 1 or time.monotonic() - start > db.SQLITE_BUSY_TIMEOUT_S:
+                    raise RegistryBusy(f"registry database stayed locked for {time.monotonic() - start:.0f} s "
+                                       "(another process holds a long write transaction)") from exc
             time.sleep(delay * random.uniform(0.5, 1.5))
             delay = min(delay * 2, 0.5)
         raise RuntimeError("write transaction kept conflicting")  # pragma: no cover - _Retry storm
@@ -393,7 +397,9 @@ class SqlAlchemyAdapterStore(AdapterStore):
 
     def resolve(self, ref: str) -> AdapterVersion:
         r = parse_ref(ref)
-        return self.get_version(r.robot_id, r.version) if r.version is not None else self.get_alias(r.robot_id, r.alias)  # type: ignore[arg-type]
+        if r.version is not None:
+            return self.get_version(r.robot_id, r.version)
+        return self.get_alias(r.robot_id, r.alias or CHAMPION)
 
     def list_versions(self, robot_id: str, page: int = 1, page_size: int = 50) -> Page[AdapterVersion]:
         check_robot_id(robot_id)
@@ -667,9 +673,11 @@ class SqlAlchemyAdapterStore(AdapterStore):
 
     def heartbeat(self, job_id: int, worker_id: str, progress: float | None = None,
                   message: str | None = None, lease_seconds: float = 60.0) -> Job:
-        if progress is not None and not (isinstance(progress, (int, float)) and math.isfinite(progress)
-                                         and 0.0 <= progress <= 1.0):
-            raise InvalidInput(f"progress must be a number in [0, 1], got {progress!r}")
+        if progress is not None:
+            if isinstance(progress, bool) or not isinstance(progress, (int, float)) or not math.isfinite(progress):
+                raise InvalidInput(f"progress must be a finite number in [0, 1], got {progress!r}")
+            # Clamp rather than refuse: a heartbeat that fails over 1.0000001 would let the lease lapse.
+            progress = min(1.0, max(0.0, float(progress)))
 
         def txn(s: Session) -> Job:
             j = self._owned_job(s, job_id, worker_id)

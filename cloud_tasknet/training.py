@@ -52,6 +52,8 @@ class TaskNetTrainConfig:
     threads: int = 2
     pos_iou: float = 0.5
     neg_iou: float = 0.4
+    cls_loss: str = "ohem"  # "ohem": cross-entropy on positives + hard negatives; "focal": softmax focal loss on all anchors
+    focal_gamma: float = 2.0
     neg_ratio: float = 3.0
     min_neg: int = 16
     box_loss_weight: float = 1.0
@@ -160,20 +162,28 @@ def assign_targets(anchors: torch.Tensor, boxes: torch.Tensor, labels: torch.Ten
 
 
 def detection_loss(logits: torch.Tensor, deltas: torch.Tensor, cls_t: torch.Tensor, box_t: torch.Tensor,
-                   neg_ratio: float, min_neg: int, box_weight: float) -> tuple[torch.Tensor, dict]:
+                   neg_ratio: float, min_neg: int, box_weight: float, cls_loss_kind: str = "ohem",
+                   focal_gamma: float = 2.0) -> tuple[torch.Tensor, dict]:
     """logits [B, N, 3], deltas [B, N, 4], targets [B, N] / [B, N, 4] -> (loss, parts).
-    Hard-negative mining: per image the ``max(neg_ratio * positives, min_neg)`` negatives with
-    the highest loss."""
+    "ohem": per image the ``max(neg_ratio * positives, min_neg)`` negatives with the highest
+    loss; "focal": every non-ignored anchor, weighted by (1 - p_target) ** gamma."""
     ce = F.cross_entropy(logits.reshape(-1, 3), cls_t.clamp(min=0).reshape(-1), reduction="none").view_as(cls_t)
     pos = cls_t > 0
     neg = cls_t == 0
     n_pos = pos.sum(1)  # [B]
-    n_neg = torch.maximum((n_pos.float() * neg_ratio).long(), torch.full_like(n_pos, min_neg))
-    neg_loss = torch.where(neg, ce.detach(), torch.full_like(ce, -1.0))
-    rank = neg_loss.argsort(1, descending=True).argsort(1)
-    hard = neg & (rank < n_neg[:, None])
     norm = n_pos.sum().clamp(min=1).float()
-    cls_loss = (ce[pos].sum() + ce[hard].sum()) / norm
+    if cls_loss_kind == "focal":
+        pt = torch.exp(-ce)
+        fl = (1 - pt) ** focal_gamma * ce
+        cls_loss = fl[pos | neg].sum() / norm
+    elif cls_loss_kind == "ohem":
+        n_neg = torch.maximum((n_pos.float() * neg_ratio).long(), torch.full_like(n_pos, min_neg))
+        neg_loss = torch.where(neg, ce.detach(), torch.full_like(ce, -1.0))
+        rank = neg_loss.argsort(1, descending=True).argsort(1)
+        hard = neg & (rank < n_neg[:, None])
+        cls_loss = (ce[pos].sum() + ce[hard].sum()) / norm
+    else:
+        raise ValueError(f"unknown cls_loss {cls_loss_kind!r}; known: ohem, focal")
     box_loss = F.smooth_l1_loss(deltas[pos], box_t[pos], beta=1.0 / 9, reduction="sum") / norm
     loss = cls_loss + box_weight * box_loss
     return loss, {"cls": float(cls_loss.detach()), "box": float(box_loss.detach()), "pos": float(n_pos.float().mean())}
@@ -195,6 +205,9 @@ def train_tasknet(samples: Sequence[Sample], config: TaskNetTrainConfig | None =
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     model = TaskNet(TaskNetConfig.from_dict(dict(cfg.model)))
+    if cfg.cls_loss == "focal":
+        with torch.no_grad():  # focal loss sees every anchor: start from a ~1 % door prior (RetinaNet)
+            model.cls_out.bias.view(-1, 3)[:, 0] = 5.3
     mcfg = model.config
     data = prepare_samples(samples, mcfg.input_width, mcfg.input_height)
     n = data.images.shape[0]
@@ -241,7 +254,8 @@ def train_tasknet(samples: Sequence[Sample], config: TaskNetTrainConfig | None =
         for g in opt.param_groups:
             g["lr"] = cfg.lr * _lr_factor(frac, step, cfg)
         logits, deltas, _ = model(x)
-        loss, parts = detection_loss(logits, deltas, cls_t, box_t, cfg.neg_ratio, cfg.min_neg, cfg.box_loss_weight)
+        loss, parts = detection_loss(logits, deltas, cls_t, box_t, cfg.neg_ratio, cfg.min_neg, cfg.box_loss_weight,
+                                     cfg.cls_loss, cfg.focal_gamma)
         if not torch.isfinite(loss):
             raise FloatingPointError(f"TaskNet training diverged at step {step} (loss {float(loss)}); lower the learning rate")
         opt.zero_grad(set_to_none=True)
@@ -299,7 +313,7 @@ def evaluate_loss(model: TaskNet, samples: Sequence[Sample], config: TaskNetTrai
         ts = [assign_targets(anchors, data.boxes[i], data.labels[i], data.difficult[i], cfg.pos_iou, cfg.neg_iou)
               for i in range(a, a + imgs.shape[0])]
         loss, _ = detection_loss(logits, deltas, torch.stack([t[0] for t in ts]), torch.stack([t[1] for t in ts]),
-                                 cfg.neg_ratio, cfg.min_neg, cfg.box_loss_weight)
+                                 cfg.neg_ratio, cfg.min_neg, cfg.box_loss_weight, cfg.cls_loss, cfg.focal_gamma)
         total += float(loss) * imgs.shape[0]
         count += imgs.shape[0]
     model.train(was_training)

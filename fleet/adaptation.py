@@ -58,7 +58,9 @@ class AdaptationConfig:
     nms_iou: float = 0.5
     proposal_batch: int = 16  # images per proposals_fn call
     seed: int = 0
-    threads: int | None = 2  # torch threads (None leaves torch's setting)
+    # torch intra-op threads (None leaves torch's setting). 1 by default: on the shared 2-core
+    # machines 2 threads measured 2-9x more CPU time per step under load (threads spin-waiting).
+    threads: int | None = 1
 
     def __post_init__(self) -> None:
         self.heads = tuple(self.heads)

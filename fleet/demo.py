@@ -37,13 +37,16 @@ class DemoConfig:
     r2snet_weights: str = ""  # pre-trained R2SNet; "" = weights/r2snet_pretrained.safetensors ($R2SNET_PRETRAINED)
     workers: int = 1
     worker_torch_threads: int = 2
-    adaptation: dict = field(default_factory=dict)  # AdaptationConfig overrides for every job
+    # AdaptationConfig overrides for every job; fewer epochs than the paper's 60 keep 4 robots
+    # adapted by one worker within the demo's 10-minute budget on 2 cores.
+    adaptation: dict = field(default_factory=lambda: {"epochs": 15})
     gate_metric: str = "map"
     min_samples: int = 10
     k: int = 30
     out_dir: str = "fleet-data/demo"
     timeout_s: float = 900.0  # the whole demo; processes are stopped when it runs out
     examples: int = 3  # example frames per robot in the report
+    waiting_fps: float = 0.5  # camera pace of a robot waiting for its adapter (CPU left to the worker)
     report: bool = True
     robot_prefix: str = "robot"
 
@@ -225,7 +228,8 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
                         "agent", "--robot", rid, *common, "--source", "sim", "--environment", env,
                         "--seed", str(1_000_000 + 10_000 * i), "--onboard", f"sim:{config.onboard_samples}",
                         "--onboard-seed", str(10_000 * i), "--frames", str(config.eval_frames),
-                        "--wait-champion-s", str(config.timeout_s), "--k", str(config.k),
+                        "--wait-champion-s", str(config.timeout_s), "--waiting-fps", str(config.waiting_fps),
+                        "--k", str(config.k),
                         "--cache-dir", str(out / "agents"), "--report", str(out / "robots" / f"{rid}.json"),
                         "--examples", str(config.examples)])
                     _log(f"[{time.monotonic() - t_start:6.1f}s] {rid} started ({env})", as_json)

@@ -58,7 +58,7 @@ class ExperimentConfig:
     out: str = "runs/experiments"
     cache_dir: str | None = None
     workers: int = 2
-    threads: int = 2
+    threads: int = 1  # torch threads; see AdaptationConfig.threads for why 1
 
     def __post_init__(self) -> None:
         self.envs, self.env_files = tuple(self.envs), tuple(self.env_files)

@@ -25,6 +25,7 @@ import logging
 import threading
 import time
 from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -97,6 +98,7 @@ class Orchestrator:
         self._artifacts: OrderedDict[tuple[str, int], tuple[bytes, Any]] = OrderedDict()
         self._art_lock = threading.Lock()
         self._stop = threading.Event()
+        self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="commit")
         self._seen: dict[int, tuple] = {}
         self._poller: threading.Thread | None = None
         self.stats = {"uploads_accepted": 0, "uploads_refused": 0, "chunks": 0, "adapter_chunks": 0}
@@ -122,6 +124,7 @@ class Orchestrator:
             except Exception:  # already gone with the session
                 pass
         self._entities.clear()
+        self._pool.shutdown(wait=True)
         for p in self._publishers.values():
             try:
                 p.undeclare()
@@ -167,19 +170,32 @@ class Orchestrator:
 
     # ------------------------------------------------------------------ onboarding
     def _on_onboard(self, query: Any) -> None:
+        # A commit checks every image (seconds for a large upload): it runs on the pool, so the
+        # chunks of other uploads are not held up behind it (callbacks of one queryable run one
+        # at a time, zenoh-notes pitfall 2).
+        try:
+            msg = wire.decode(_payload(query), (wire.OnboardBegin, wire.OnboardChunk, wire.OnboardCommit, wire.OnboardAbort))
+        except wire.WireError as e:
+            with query:
+                _reply_err(query, wire.UploadError("bad_request", str(e)))
+            return
+        if isinstance(msg, wire.OnboardCommit):
+            self._pool.submit(self._answer_onboard, query, msg)
+        else:
+            self._answer_onboard(query, msg)
+
+    def _answer_onboard(self, query: Any, msg: Any) -> None:
         # End the query as soon as it is answered: a reference kept elsewhere (e.g. by a
         # logged exception's traceback) would otherwise hold the client until its timeout.
         with query:
-            self.__on_onboard(query)
+            self._handle_onboard(query, msg)
 
-    def __on_onboard(self, query: Any) -> None:
-        upload_id = None
+    def _handle_onboard(self, query: Any, msg: Any) -> None:
+        upload_id = getattr(msg, "upload_id", None)
         try:
             robot = keys.robot_from_key(str(query.key_expr))
-            msg = wire.decode(_payload(query), (wire.OnboardBegin, wire.OnboardChunk, wire.OnboardCommit, wire.OnboardAbort))
             if msg.robot_id != robot:
                 raise UploadError("bad_request", f"message for robot {msg.robot_id!r} sent on {robot!r}'s key")
-            upload_id = getattr(msg, "upload_id", None)
             if isinstance(msg, wire.OnboardBegin):
                 try:
                     manifest = Manifest.from_json(json.dumps(msg.manifest))
@@ -191,9 +207,9 @@ class Orchestrator:
                 log.info("upload %s from %s: %d files, %.1f MiB", upload_id, robot, len(manifest.files), manifest.total_size / 2**20)
                 _reply(query, wire.UploadAck(upload_id, 0, manifest.n_chunks))
             elif isinstance(msg, wire.OnboardChunk):
-                n = self.uploads.chunk(robot, msg.upload_id, msg.index, msg.data)
+                received, n_chunks = self.uploads.chunk(robot, msg.upload_id, msg.index, msg.data)
                 self.stats["chunks"] += 1
-                _reply(query, wire.UploadAck(msg.upload_id, n, self.uploads._get(robot, msg.upload_id).manifest.n_chunks))
+                _reply(query, wire.UploadAck(msg.upload_id, received, n_chunks))
             elif isinstance(msg, wire.OnboardCommit):
                 _reply(query, self._commit(robot, msg.upload_id))
             else:
@@ -203,8 +219,6 @@ class Orchestrator:
             self.stats["uploads_refused"] += e.code not in ("busy",)
             log.warning("upload refused (%s): %s", e.code, str(e))
             _reply_err(query, wire.UploadError(e.code, str(e), upload_id))
-        except wire.WireError as e:
-            _reply_err(query, wire.UploadError("bad_request", str(e), upload_id))
         except ValueError as e:  # robot id in the key
             _reply_err(query, wire.UploadError("bad_robot", str(e), upload_id))
         except Exception as e:
@@ -235,9 +249,9 @@ class Orchestrator:
         # End the query as soon as it is answered: a reference kept elsewhere (e.g. by a
         # logged exception's traceback) would otherwise hold the client until its timeout.
         with query:
-            self.__on_jobs(query)
+            self._handle_jobs(query)
 
-    def __on_jobs(self, query: Any) -> None:
+    def _handle_jobs(self, query: Any) -> None:
         try:
             robot = keys.robot_from_key(str(query.key_expr))
             msg = wire.decode(_payload(query), wire.JobStatusQuery)
@@ -274,9 +288,9 @@ class Orchestrator:
         # End the query as soon as it is answered: a reference kept elsewhere (e.g. by a
         # logged exception's traceback) would otherwise hold the client until its timeout.
         with query:
-            self.__on_fetch(query)
+            self._handle_fetch(query)
 
-    def __on_fetch(self, query: Any) -> None:
+    def _handle_fetch(self, query: Any) -> None:
         try:
             robot = keys.robot_from_key(str(query.key_expr))
             msg = wire.decode(_payload(query), wire.AdapterFetchRequest)

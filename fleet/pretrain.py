@@ -38,11 +38,11 @@ class PretrainConfig:
     run_dir: str = "runs/r2snet_pretrain"
     out: str = "weights/r2snet_pretrained.safetensors"
     segments: tuple[str, ...] = ()  # empty: fleet.sim.environment.GENERAL_SEGMENTS
-    n_per_segment: int = 300  # general frames per segment (LOO TaskNet training and R2SNet data alike)
+    n_per_segment: int = 240  # general frames per segment (LOO TaskNet training and R2SNet data alike)
     seed: int = 0  # model initialisation, shuffling, TaskNet training seeds (seed + 1 + i)
     workers: int = 2  # render processes
     cache_dir: str | None = None  # sim render cache (None: the sim's default)
-    threads: int = 2
+    threads: int = 1  # torch threads; see AdaptationConfig.threads for why 1
     # leave-one-out TaskNets
     tasknet_minutes: float = 3.0
     tasknet_calib_per_segment: int = 40  # held-out calibration frames per training segment
@@ -51,7 +51,7 @@ class PretrainConfig:
     bfnet_epochs: int = 3
     bfnet_batch_size: int = 16
     bfnet_lr: float = 1e-3
-    bfnet_max_minutes: float | None = 9.0  # wall-clock cap of the BFNet stage
+    bfnet_max_minutes: float | None = 8.0  # wall-clock cap of the BFNet stage
     # R2SNet pre-training
     k: int = 30
     r2s_epochs: int = 60
@@ -59,7 +59,7 @@ class PretrainConfig:
     r2s_lr: float = 1e-3
     r2s_flip: bool = False  # mirrored features cost a second BFNet pass over every image
     r2s_train_bfnet: bool = False
-    r2s_max_minutes: float | None = 6.0  # wall-clock cap of the R2SNet training loop
+    r2s_max_minutes: float | None = 5.0  # wall-clock cap of the R2SNet training loop
     rescore_loss: str = "l1"
     suppress_rule: str = "paper"
     pooling: str = "mean"
@@ -259,4 +259,9 @@ def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> di
 
 
 def command_line() -> str:
-    return " ".join([Path(sys.argv[0]).name] + sys.argv[1:]) if sys.argv else ""
+    """The command as typed (``python -m fleet`` and the console script both read "fleet ...")."""
+    if not sys.argv:
+        return ""
+    prog = Path(sys.argv[0]).name
+    prog = "fleet" if prog in ("__main__.py", "fleet", "cli.py") else prog
+    return " ".join([prog] + sys.argv[1:])

@@ -310,6 +310,15 @@ class R2STrainConfig:
     max_seconds: float | None = None
 
 
+def make_adam(params, lr: float) -> torch.optim.Optimizer:
+    """Adam (fused kernel where this torch build has it: 4x cheaper steps on the CPU)."""
+    params = list(params)
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, TypeError, ValueError):
+        return torch.optim.Adam(params, lr=lr)
+
+
 def _batches(n: int, batch_size: int, gen: torch.Generator) -> list[torch.Tensor]:
     perm = torch.randperm(n, generator=gen)
     return [perm[a:a + batch_size] for a in range(0, n, batch_size)]
@@ -323,7 +332,7 @@ def train_bfnet_segmentation(bfnet: BFNet, data: R2SData, config: SegTrainConfig
     tune_malloc()
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
-    opt = torch.optim.Adam(bfnet.parameters(), lr=cfg.lr)
+    opt = make_adam(bfnet.parameters(), cfg.lr)
     bfnet.train()
     n = len(data)
     steps_per_epoch = math.ceil(n / cfg.batch_size)
@@ -350,7 +359,7 @@ def train_bfnet_segmentation(bfnet: BFNet, data: R2SData, config: SegTrainConfig
             step += 1
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(loss=f"{float(loss):.4f}")
+                bar.set_postfix(loss=f"{loss.item():.4f}")
             if progress is not None:
                 progress(step / (cfg.epochs * steps_per_epoch), f"BFNet epoch {epoch + 1}/{cfg.epochs} loss {loss.item():.4f}")
             if cfg.max_seconds is not None and time.monotonic() - t0 > cfg.max_seconds:
@@ -408,7 +417,7 @@ def train_r2snet(model: R2SNet, data: R2SData, config: R2STrainConfig | None = N
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     params = _set_trainable(model, cfg)
-    opt = torch.optim.Adam(params, lr=cfg.lr)
+    opt = make_adam(params, cfg.lr)
     n = len(data)
     feats = feats_flip = None
     if not cfg.train_bfnet:
@@ -451,7 +460,7 @@ def train_r2snet(model: R2SNet, data: R2SData, config: R2STrainConfig | None = N
             step += 1
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(loss=f"{float(loss):.4f}")
+                bar.set_postfix(loss=f"{loss.item():.4f}")
             if progress is not None:
                 progress(step / total_steps, f"R2SNet epoch {epoch + 1}/{cfg.epochs} loss {loss.item():.4f}")
             if cfg.max_seconds is not None and time.monotonic() - t0 > cfg.max_seconds:

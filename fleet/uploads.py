@@ -98,8 +98,8 @@ class UploadStore:
         up.touched = time.monotonic()
         return up
 
-    def chunk(self, robot: str, upload_id: str, index: int, data: bytes) -> int:
-        """Write one chunk; returns how many distinct chunks have arrived."""
+    def chunk(self, robot: str, upload_id: str, index: int, data: bytes) -> tuple[int, int]:
+        """Write one chunk -> (distinct chunks arrived, chunks expected)."""
         up = self._get(robot, upload_id)
         try:
             want = expected_chunk_length(up.manifest, index)
@@ -111,7 +111,7 @@ class UploadStore:
             f.seek(index * up.manifest.chunk_size)
             f.write(data)
         up.received.add(index)
-        return len(up.received)
+        return len(up.received), up.manifest.n_chunks
 
     def commit(self, robot: str, upload_id: str) -> Accepted:
         """Check the whole upload and store it; on any error nothing is kept."""

@@ -290,7 +290,7 @@ class Worker:
             champion = self.store.get_alias(job.robot_id, "champion")
         except NotFound:
             champion = None
-        meta = {"robot_id": job.robot_id, "job_id": job.id, "format": "r2snet-v1"}
+        meta = {"robot_id": job.robot_id, "job_id": job.id, "format": "r2snet-adapter-v1"}
         artifact = state_dict_bytes(res.state_dict, meta)
         cfg_dict = _jsonable(getattr(res, "config", None) or overrides)
         ver = self.store.register_version(

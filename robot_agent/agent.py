@@ -185,6 +185,8 @@ class _Eval:
 
 
 class Agent:
+    EVAL_MAX_FRAMES = 5000  # ground-truth frames kept for the metrics (memory stays bounded)
+
     def __init__(self, config: AgentConfig, session: Any, source: FrameSource, tasknet: Any | None = None,
                  refiner_loader: Callable[[bytes], Any] | None = None):
         self.config = config
@@ -372,7 +374,7 @@ class Agent:
                 self.adapted_frames += 1
             else:
                 mode, boxes = "tasknet", threshold(base, self.config.tasknet_threshold)
-            if frame.truth is not None:
+            if frame.truth is not None and len(self.eval.truth) < self.EVAL_MAX_FRAMES:
                 self.eval.truth.append(frame.truth)
                 self.eval.tasknet.append(base)
                 if refined is not None:

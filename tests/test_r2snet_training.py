@@ -205,3 +205,41 @@ def test_flipped_features_are_mirrored_inputs(pretrained, tiny_world):
     a = compute_features(pretrained.bfnet, data.images, flip=True)
     b = compute_features(pretrained.bfnet, data.images.flip(2))
     torch.testing.assert_close(a, b)
+
+
+def test_pretrain_pipeline_resumes(tmp_path, monkeypatch, tiny_world):
+    """The pipeline's stages write their outputs and are skipped when re-run (TaskNet training
+    and rendering replaced by the synthetic world: this checks the pipeline, not the TaskNet)."""
+    import fleet.pretrain as pretrain
+    import fleet.sim.dataset as sim_dataset
+    from cloud_tasknet.model import TaskNet
+
+    samples, fn = tiny_world
+    segs = ("segA", "segB")
+    for i, s in enumerate(samples):
+        s.meta["segment"] = segs[i % 2]
+    monkeypatch.setattr(sim_dataset, "general_samples", lambda n, seed, cache, workers, segments: list(samples))
+    calls = []
+
+    class FakeProposalModel:
+        model = TaskNet()
+        metadata = {"train": {"steps": 1}}
+
+        def propose_topk(self, images, k):
+            return fn(images)
+
+    def fake_train(segments, cfg, seed, log):
+        calls.append(segments)
+        return FakeProposalModel()
+
+    monkeypatch.setattr(pretrain, "_train_loo_tasknet", fake_train)
+    cfg = pretrain.PretrainConfig(run_dir=str(tmp_path / "run"), out=str(tmp_path / "w.safetensors"), segments=segs,
+                                  bfnet_epochs=1, bfnet_batch_size=10, r2s_epochs=2, r2s_batch_size=10, k=16,
+                                  image_size=(48, 64))
+    meta = pretrain.run_pretrain(cfg, command="fleet r2snet pretrain --test", log=lambda m: None)
+    assert calls == [("segB",), ("segA",)]  # leave-one-out: each TaskNet sees only the other segment
+    assert (tmp_path / "w.safetensors").is_file() and meta["command"] == "fleet r2snet pretrain --test"
+    assert set(meta["stages"]) >= {"loo_segA", "loo_segB", "bfnet", "r2snet"}
+    first = (tmp_path / "run" / "r2snet.safetensors").stat().st_mtime_ns
+    pretrain.run_pretrain(cfg, command="again", log=lambda m: None)
+    assert len(calls) == 2 and (tmp_path / "run" / "r2snet.safetensors").stat().st_mtime_ns == first

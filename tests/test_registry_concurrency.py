@@ -104,3 +104,45 @@ def test_concurrent_alias_moves_keep_a_gapless_history(registry_url, tmp_path):
         assert hist[0].from_version is None
         assert all(b.from_version == a.to_version for a, b in zip(hist, hist[1:]))
         assert s.get_alias("r1").version == hist[-1].to_version
+
+
+def test_sqlite_writer_waits_for_a_held_lock_instead_of_failing(tmp_path):
+    """Another process's long write transaction makes a registration wait (busy timeout,
+    BEGIN IMMEDIATE), never fail with 'database is locked'."""
+    import sqlite3
+    import threading
+
+    from adapter_registry.sqlalchemy_store import open_store
+
+    path = tmp_path / "r.db"
+    with open_store(f"sqlite:///{path}", tmp_path / "artifacts") as s:
+        with s.engine.connect() as conn:
+            assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+            assert conn.exec_driver_sql("PRAGMA busy_timeout").scalar() >= 10_000
+        s.ensure_robot("r1")
+        register(s, "r1", 1)
+        blocker = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
+        blocker.execute("BEGIN IMMEDIATE")
+        blocker.execute("UPDATE robots SET environment = 'held' WHERE id = 'r1'")
+        release = threading.Timer(1.0, lambda: blocker.execute("COMMIT"))
+        release.start()
+        t = time.monotonic()
+        v = register(s, "r1", 2)  # blocks until the other writer commits
+        waited = time.monotonic() - t
+        release.join()
+        blocker.close()
+        assert v.version == 2 and waited >= 0.8
+        assert s.resolve("r1/1").version == 1  # readers were never blocked either
+
+
+def test_lease_expires_in_real_time(registry_url, tmp_path):
+    from adapter_registry.sqlalchemy_store import open_store
+
+    with open_store(registry_url, tmp_path / "artifacts") as s:
+        s.ensure_robot("r1")
+        job = s.enqueue_job("r1", {})
+        assert s.claim_job("w1", lease_seconds=0.3).id == job.id
+        assert s.claim_job("w2", lease_seconds=0.3) is None
+        time.sleep(0.5)
+        again = s.claim_job("w2", lease_seconds=30)
+        assert (again.id, again.worker_id, again.attempts) == (job.id, "w2", 2)

@@ -10,9 +10,9 @@ from adapter_registry import db
 from adapter_registry.models import Base
 
 try:
-    from registry_fixtures import make_artifact, make_metrics, register, registry_url  # noqa: F401
+    from registry_fixtures import register, registry_url  # noqa: F401
 except ImportError:  # tests/ imported as a package
-    from tests.registry_fixtures import make_artifact, make_metrics, register, registry_url  # noqa: F401
+    from tests.registry_fixtures import register, registry_url  # noqa: F401
 
 TABLES = {"robots", "base_models", "adapter_versions", "aliases", "alias_history", "jobs", "alembic_version"}
 

@@ -266,6 +266,18 @@ def test_corrupt_artifact_is_detected_on_read(store):
     assert store.read_artifact("r1/1") == make_artifact(1)
 
 
+def test_interrupted_artifact_write_leaves_nothing(tmp_path, monkeypatch):
+    s = LocalArtifactStore(tmp_path / "a")
+
+    def crash(*_a, **_k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr("adapter_registry.artifacts.os.replace", crash)
+    with pytest.raises(OSError):
+        s.put(make_artifact(4))
+    assert list(s.iter_blobs()) == [] and list((tmp_path / "a" / "tmp").iterdir()) == []
+
+
 def test_local_artifact_store_writes_atomically(tmp_path):
     s = LocalArtifactStore(tmp_path / "a")
     info = s.put(make_artifact(3))
@@ -297,7 +309,8 @@ def test_job_lifecycle_claim_heartbeat_complete(store, clock):
     with pytest.raises(errors.LeaseLost):
         store.heartbeat(j1.id, "w2", progress=0.5)
     with pytest.raises(errors.InvalidInput):
-        store.heartbeat(j1.id, "w1", progress=1.5)
+        store.heartbeat(j1.id, "w1", progress=float("nan"))
+    assert store.heartbeat(j1.id, "w1", progress=1.0000001).progress == 1.0  # clamped, lease still extended
     done = store.complete_job(j1.id, "w1", {"version": 1})
     assert (done.state, done.result, done.progress, done.finished is not None) == ("succeeded", {"version": 1}, 1.0, True)
     with pytest.raises(errors.LeaseLost):

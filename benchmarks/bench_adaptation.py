@@ -1,0 +1,85 @@
+"""Adaptation time and gain: `fleet.adaptation.adapt` on one simulated target environment with
+240 training images at k = 30 (plus a 25 % held-out share), the fast default (BFNet frozen,
+IF cached) against the paper's full recipe (BFNet fine-tuned except stem and first stage).
+
+    .venv/bin/python benchmarks/bench_adaptation.py [--env e1_dark_corridor] [--n 320]
+        [--tasknet weights/tasknet_general.safetensors] [--pretrained weights/r2snet_pretrained.safetensors]
+        [--full-epochs 60] [--skip-full] [--threads 2] [--json]
+
+Prints wall seconds (target <= 180 s for the fast path on 2 cores), CPU seconds, the held-out
+mAP (paper thresholds and full curve) of the TaskNet and of each adapted R2SNet, and the ratio
+of the fast path's mAP gain to the full recipe's.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from anywhere without installing
+
+
+def cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--env", default="e1_dark_corridor")
+    ap.add_argument("--n", type=int, default=320, help="frames (75 %% train, 25 %% held out)")
+    ap.add_argument("--k", type=int, default=30)
+    ap.add_argument("--tasknet", default="weights/tasknet_general.safetensors")
+    ap.add_argument("--pretrained", default="weights/r2snet_pretrained.safetensors")
+    ap.add_argument("--epochs", type=int, default=60)
+    ap.add_argument("--full-epochs", type=int, default=60)
+    ap.add_argument("--skip-full", action="store_true")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+
+    from cloud_tasknet.inference import ProposalModel
+    from fleet.adaptation import AdaptationConfig, adapt
+    from fleet.r2s_training import tune_malloc
+    from fleet.sim.dataset import load_or_render
+
+    tune_malloc()
+    samples = load_or_render(args.env, args.n, args.seed, workers=2)
+    tasknet = ProposalModel.from_weights(args.tasknet, top_k=max(100, args.k), threads=args.threads)
+    fn = lambda imgs: tasknet.propose_topk(imgs, max(100, args.k))  # noqa: E731
+    runs = {}
+    variants = [("fast", AdaptationConfig(k=args.k, epochs=args.epochs, threads=args.threads, seed=args.seed))]
+    if not args.skip_full:
+        variants.append(("full", AdaptationConfig(k=args.k, epochs=args.full_epochs, train_bfnet=True, threads=args.threads, seed=args.seed)))
+    for name, cfg in variants:
+        c0, w0 = cpu_s(), time.perf_counter()
+        res = adapt(samples, fn, cfg, pretrained=args.pretrained)
+        wall, cpu = time.perf_counter() - w0, cpu_s() - c0
+        m = res.metrics
+        runs[name] = {"wall_s": round(wall, 1), "cpu_s": round(cpu, 1), "timings": {k: round(v, 1) for k, v in res.timings.items()},
+                      "epochs": cfg.epochs, "train_bfnet": cfg.train_bfnet, "n_train": m["n_train"], "n_test": m["n_test"],
+                      "tasknet": {k: round(m["tasknet"][k], 2) for k in ("map", "map_full", "tp", "fp", "bfd")},
+                      "adapted": {k: round(m["adapted"][k], 2) for k in ("map", "map_full", "tp", "fp", "bfd")}}
+        r = runs[name]
+        print(f"{name:>4}: {r['wall_s']:7.1f} s wall {r['cpu_s']:7.1f} s CPU  ({r['n_train']} train / {r['n_test']} held out, "
+              f"{cfg.epochs} epochs, train_bfnet={cfg.train_bfnet}) phases {r['timings']}", file=sys.stderr if args.json else sys.stdout)
+        print(f"      TaskNet mAP {r['tasknet']['map']:.1f} (full {r['tasknet']['map_full']:.1f}) BFD {r['tasknet']['bfd']:.1f}  ->  "
+              f"adapted mAP {r['adapted']['map']:.1f} (full {r['adapted']['map_full']:.1f}) BFD {r['adapted']['bfd']:.1f}",
+              file=sys.stderr if args.json else sys.stdout)
+    if "full" in runs:
+        for key in ("map", "map_full"):
+            g_fast = runs["fast"]["adapted"][key] - runs["fast"]["tasknet"][key]
+            g_full = runs["full"]["adapted"][key] - runs["full"]["tasknet"][key]
+            runs[f"gain_ratio_{key}"] = round(g_fast / g_full, 3) if g_full else None
+            print(f"gain ({key}): fast {g_fast:+.1f} vs full {g_full:+.1f} -> ratio {runs[f'gain_ratio_{key}']}; "
+                  f"time ratio fast/full {runs['fast']['wall_s'] / runs['full']['wall_s']:.3f}", file=sys.stderr if args.json else sys.stdout)
+    if args.json:
+        print(json.dumps({"env": args.env, "n": args.n, "k": args.k, "threads": args.threads, "runs": runs}, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -52,6 +52,31 @@ def start_responder(endpoint: str, responder_id: str, weights: str, *flags: str)
     return proc
 
 
+ECHO_SCRIPT = r"""
+import signal, sys, threading, zenoh
+from perception_common.zenoh_config import client_config
+endpoint, key, size = sys.argv[1], sys.argv[2], int(sys.argv[3])
+reply = bytes(size)
+stop = threading.Event()
+signal.signal(signal.SIGTERM, lambda *_: stop.set())
+with zenoh.open(client_config(endpoint)) as s:
+    def on_query(q):
+        q.reply(key, reply)
+        q.drop()
+    qa = s.declare_queryable(key, zenoh.handlers.Callback(on_query), complete=True)
+    print("serving", flush=True)
+    stop.wait()
+    qa.undeclare()
+"""
+
+
+def start_echo(endpoint: str, key: str, reply_bytes: int) -> subprocess.Popen:
+    """A bare Zenoh queryable answering ``reply_bytes`` zero bytes: the floor of a query."""
+    proc = subprocess.Popen([sys.executable, "-c", ECHO_SCRIPT, endpoint, key, str(reply_bytes)], cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    _wait_line(proc, "serving", 30)
+    return proc
+
+
 def stop(proc: subprocess.Popen) -> str:
     """SIGTERM, wait, return the remaining output (the responder prints its stats on exit)."""
     if proc.poll() is None:

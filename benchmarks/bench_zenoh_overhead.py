@@ -12,6 +12,8 @@ one right after the other, so both see the same machine load. Figures:
                    decode + queue hand-off in the responder
   zenoh only     = (b) - the responder's intake-to-reply time (reply.server_ms): the router
                    hops and the client's framing alone
+  floor          = a bare Zenoh queryable (another process, same router, same request and
+                   reply sizes): what Zenoh itself costs on this machine right now
 
     .venv/bin/python benchmarks/bench_zenoh_overhead.py [--reps 300] [--k 100]
 """
@@ -43,6 +45,7 @@ def main() -> int:
 
     from cloud_tasknet.client import TaskNetClient, open_session
     from cloud_tasknet.responder import load_model
+    from perception_common import wire
     from perception_common.zenoh_config import free_loopback_port
 
     torch.set_num_threads(args.torch_threads)
@@ -74,6 +77,27 @@ def main() -> int:
                 server_ms.append(meta.server_ms)
         same = bool(np.allclose(local, remote, atol=1e-4))
         client.close()
+        # The floor: a bare queryable in another process answering a reply of the same size
+        # through the same router, with no framing, decoding or worker hand-off.
+        reply_bytes = len(wire.encode(wire.ProposalsReply(proposals=remote, request_id="x" * 16, model_id=meta.model_id,
+                                                          model_version=meta.model_version, image_width=320, image_height=240,
+                                                          inference_ms=1.0, responder_id="bench")))
+        echo = procs.start_echo(endpoint, "bench/echo", reply_bytes)
+        echo_ms = []
+        try:
+            querier = session.declare_querier("bench/echo", timeout=10)
+            time.sleep(0.3)
+            req_frame = wire.encode(wire.ProposalsRequest(image=data, k=args.k, request_id="x" * 16))
+            for i in range(args.warmup + args.reps):
+                t0 = time.perf_counter()
+                replies = list(querier.get(payload=req_frame))
+                t1 = time.perf_counter()
+                assert replies and replies[0].ok is not None
+                if i >= args.warmup:
+                    echo_ms.append((t1 - t0) * 1000)
+            querier.undeclare()
+        finally:
+            procs.stop(echo)
     finally:
         if session is not None:
             session.close()
@@ -95,6 +119,7 @@ def main() -> int:
     print(f"overhead (rtt - in-process)  median {p(list(overhead), 50):7.2f} ms   p99 {p(list(overhead), 99):7.2f} ms   (paired)")
     print(f"transport (rtt - model time) median {p(list(transport), 50):7.2f} ms   p99 {p(list(transport), 99):7.2f} ms")
     print(f"zenoh only (rtt - responder intake-to-reply) median {p(list(wire_only), 50):5.2f} ms   p99 {p(list(wire_only), 99):5.2f} ms   (router hops, client framing)")
+    print(f"floor: bare zenoh query, same sizes, same router   median {p(echo_ms, 50):5.2f} ms   p99 {p(echo_ms, 99):5.2f} ms")
     print(f"remote proposals equal in-process ones: {same}")
     print(f"target <= 1 ms median overhead: {'met' if np.median(overhead) <= 1.0 else 'NOT met'}")
     return 0

@@ -16,8 +16,9 @@ from typing import Sequence
 
 import torch
 
-# Faster R-CNN's weights of the (dx, dy, dw, dh) coding: keep the regression targets ~unit scale.
-BOX_CODER_WEIGHTS = (10.0, 10.0, 5.0, 5.0)
+# Unit weights of the (dx, dy, dw, dh) coding with smooth-L1 at beta 1/9, as RetinaNet: box and class
+# losses then start at similar sizes (Faster R-CNN's 10, 10, 5, 5 let the box term dominate here).
+BOX_CODER_WEIGHTS = (1.0, 1.0, 1.0, 1.0)
 _DWH_CLAMP = math.log(1000.0 / 16)
 
 

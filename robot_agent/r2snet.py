@@ -14,6 +14,7 @@ Data flow for a batch of B images with k proposals each:
 Design choices beyond the paper (each configurable in ``R2SNetConfig``):
 - Masked pooling: ``pooling="mean"`` (default; the reference code's masked mean, which gives a
   gradient to every cell of the box) or ``"max"`` (the paper's text).
+- BFNet's multi-scale pooling: ``multiscale_pool="avg"`` (default, the paper) or ``"max"`` (reference).
 - The image is resized to ``image_size`` (default 240 x 320, the simulator's native frame) and
   NOT padded to a square: adaptive pooling then maps the whole image onto the 32 x 32 grid, so a
   normalised box coordinate times 32 is exactly its grid coordinate (padding, as the reference
@@ -46,9 +47,12 @@ class R2SNetConfig:
     pooling: str = "mean"  # masked pooling of IF over a box: "mean" (reference) or "max" (paper)
     image_size: tuple[int, int] = (240, 320)  # (height, width) BFNet input; boxes are normalised
     grid: int = GRID
+    multiscale_pool: str = "avg"  # BFNet's pooling of the backbone maps to 32/16/8: "avg" (paper) or "max" (reference)
 
     def __post_init__(self) -> None:
         self.image_size = tuple(int(v) for v in self.image_size)  # type: ignore[assignment]
+        if self.multiscale_pool not in ("avg", "max"):
+            raise ValueError(f"multiscale_pool must be 'avg' or 'max', got {self.multiscale_pool!r}")
         if self.pooling not in ("mean", "max"):
             raise ValueError(f"pooling must be 'mean' or 'max', got {self.pooling!r}")
         if len(self.image_size) != 2 or min(self.image_size) < 32:
@@ -247,7 +251,7 @@ class R2SNet(nn.Module):
     def __init__(self, config: R2SNetConfig | None = None):
         super().__init__()
         self.config = config or R2SNetConfig()
-        self.bfnet = BFNet(self.config.grid)
+        self.bfnet = BFNet(self.config.grid, self.config.multiscale_pool)
         self.bd = DescriptorNet(PROPOSAL_DIM)
         self.id = DescriptorNet(IF_CHANNELS)
         self.suppress_head = head([128, 64, 32, 16, 8, 2])

@@ -10,7 +10,7 @@ one right after the other, so both see the same machine load. Figures:
   overhead       = (b) - (a), paired per repetition, median and p99
   transport      = (b) - the responder's own model time (reply.inference_ms): Zenoh + JPEG
                    decode + queue hand-off in the responder
-  zenoh only     = (b) - the responder's intake-to-reply time (reply.server_ms): the router
+  outside resp.  = (b) - the responder's intake-to-reply time (reply.server_ms): the router
                    hops and the client's framing alone
   floor          = a bare Zenoh queryable (another process, same router, same request and
                    reply sizes): what Zenoh itself costs on this machine right now
@@ -57,52 +57,56 @@ def main() -> int:
     router = procs.start_router(endpoint)
     responder = None
     session = None
+    echo = responder = session = None
     try:
         responder = procs.start_responder(endpoint, "bench", weights, "--workers", "1", "--max-batch", "1", "--torch-threads", str(args.torch_threads))
         session = open_session(endpoint)
         client = TaskNetClient(session, timeout_s=10)
         client.wait_for_responders(1, 10)
-        local_ms, remote_ms, model_ms, server_ms = [], [], [], []
-        for i in range(args.warmup + args.reps):
-            t0 = time.perf_counter()
-            img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-            local = model.propose_topk([img], args.k)[0]
-            t1 = time.perf_counter()
-            remote, meta = client.propose(data, args.k)
-            t2 = time.perf_counter()
-            if i >= args.warmup:
-                local_ms.append((t1 - t0) * 1000)
-                remote_ms.append((t2 - t1) * 1000)
-                model_ms.append(meta.inference_ms)
-                server_ms.append(meta.server_ms)
-        same = bool(np.allclose(local, remote, atol=1e-4))
-        client.close()
+        remote, meta = client.propose(data, args.k)
         # The floor: a bare queryable in another process answering a reply of the same size
         # through the same router, with no framing, decoding or worker hand-off.
         reply_bytes = len(wire.encode(wire.ProposalsReply(proposals=remote, request_id="x" * 16, model_id=meta.model_id,
                                                           model_version=meta.model_version, image_width=320, image_height=240,
                                                           inference_ms=1.0, responder_id="bench")))
         echo = procs.start_echo(endpoint, "bench/echo", reply_bytes)
-        echo_ms = []
-        try:
-            querier = session.declare_querier("bench/echo", timeout=10)
-            time.sleep(0.3)
-            req_frame = wire.encode(wire.ProposalsRequest(image=data, k=args.k, request_id="x" * 16))
-            for i in range(args.warmup + args.reps):
-                t0 = time.perf_counter()
-                replies = list(querier.get(payload=req_frame))
-                t1 = time.perf_counter()
-                assert replies and replies[0].ok is not None
-                if i >= args.warmup:
-                    echo_ms.append((t1 - t0) * 1000)
-            querier.undeclare()
-        finally:
-            procs.stop(echo)
+        querier = session.declare_querier("bench/echo", timeout=10)
+        time.sleep(0.3)
+        req_frame = wire.encode(wire.ProposalsRequest(image=data, k=args.k, request_id="x" * 16))
+
+        def run_local():
+            img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+            return model.propose_topk([img], args.k)[0]
+
+        local_ms, remote_ms, model_ms, server_ms, echo_ms = [], [], [], [], []
+        for i in range(args.warmup + args.reps):
+            t0 = time.perf_counter()
+            local = run_local()
+            t1 = time.perf_counter()
+            remote, meta = client.propose(data, args.k)
+            t2 = time.perf_counter()
+            # Same pattern for the floor (a model run right before the query: idle Zenoh
+            # threads park and wake like they do before the real query).
+            run_local()
+            t3 = time.perf_counter()
+            replies = list(querier.get(payload=req_frame))
+            t4 = time.perf_counter()
+            assert replies and replies[0].ok is not None
+            if i >= args.warmup:
+                local_ms.append((t1 - t0) * 1000)
+                remote_ms.append((t2 - t1) * 1000)
+                model_ms.append(meta.inference_ms)
+                server_ms.append(meta.server_ms)
+                echo_ms.append((t4 - t3) * 1000)
+        same = bool(np.allclose(local, remote, atol=1e-4))
+        querier.undeclare()
+        client.close()
     finally:
         if session is not None:
             session.close()
-        if responder is not None:
-            procs.stop(responder)
+        for proc in (echo, responder):
+            if proc is not None:
+                procs.stop(proc)
         procs.stop(router)
 
     local_a, remote_a, model_a, server_a = (np.asarray(v) for v in (local_ms, remote_ms, model_ms, server_ms))
@@ -118,8 +122,8 @@ def main() -> int:
     print(f"responder's model time       median {p(model_ms, 50):7.2f} ms   p99 {p(model_ms, 99):7.2f} ms")
     print(f"overhead (rtt - in-process)  median {p(list(overhead), 50):7.2f} ms   p99 {p(list(overhead), 99):7.2f} ms   (paired)")
     print(f"transport (rtt - model time) median {p(list(transport), 50):7.2f} ms   p99 {p(list(transport), 99):7.2f} ms")
-    print(f"zenoh only (rtt - responder intake-to-reply) median {p(list(wire_only), 50):5.2f} ms   p99 {p(list(wire_only), 99):5.2f} ms   (router hops, client framing)")
-    print(f"floor: bare zenoh query, same sizes, same router   median {p(echo_ms, 50):5.2f} ms   p99 {p(echo_ms, 99):5.2f} ms")
+    print(f"outside responder (rtt - intake-to-reply) median {p(list(wire_only), 50):5.2f} ms   p99 {p(list(wire_only), 99):5.2f} ms")
+    print(f"floor: bare zenoh query, same sizes  median {p(echo_ms, 50):7.2f} ms   p99 {p(echo_ms, 99):7.2f} ms   (same router, same pattern)")
     print(f"remote proposals equal in-process ones: {same}")
     print(f"target <= 1 ms median overhead: {'met' if np.median(overhead) <= 1.0 else 'NOT met'}")
     return 0

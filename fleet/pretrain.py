@@ -4,10 +4,12 @@ simulated general domain.
 Stages (each writes its output atomically into the run directory and is skipped when that
 output exists, so an interrupted run resumes where it stopped):
 
-1. ``loo_<segment>``: for every general segment, a TaskNet trained on all the OTHER segments
-   (leave-one-out, a small time budget each) produces the raw proposals of the held-out
-   segment -> ``proposals_<segment>.npz`` (so R2SNet only learns from proposals on images the
-   TaskNet never saw).
+1. ``loo_<fold>``: for every fold of general segments (default: one segment per fold, the
+   paper's leave-one-out; ``folds = n`` groups the segments round-robin into n folds to save
+   TaskNet trainings), a TaskNet trained on all the OTHER segments (a small wall / CPU budget
+   each, via ``fleet.tasknet_training.train_on_segments``) produces the raw proposals of the
+   held-out segments -> ``proposals_<segment>.npz`` (so R2SNet only learns from proposals on
+   images of segments the TaskNet never saw).
 2. ``bfnet``: BFNet pre-trained on the low-resolution door segmentation (L_seg) of all general
    images -> ``bfnet.safetensors``.
 3. ``r2snet``: R2SNet trained with L_R2S on the combined proposals at k = 30 -> ``r2snet.safetensors``.
@@ -16,8 +18,12 @@ output exists, so an interrupted run resumes where it stopped):
 4. export: the weights to ``--out`` with a JSON beside them (command, seed, config, CPU and
    wall time of every stage).
 
-Deterministic for a given seed, except where a wall-clock budget stops a loop (the TaskNets'
-``tasknet_minutes``, and ``bfnet_max_minutes`` if it is reached).
+``only`` runs a subset of the stages, so the BFNet stage (which needs no proposals) can run in
+a second process beside the TaskNet trainings; a final run without ``only`` skips what exists.
+
+Deterministic for a given seed, except where a time budget stops a loop (the TaskNets'
+``tasknet_minutes`` / ``tasknet_cpu_minutes``, ``bfnet_max_minutes`` and ``r2s_max_minutes``
+when they are reached; the epochs actually run are recorded).
 """
 from __future__ import annotations
 
@@ -44,7 +50,9 @@ class PretrainConfig:
     cache_dir: str | None = None  # sim render cache (None: the sim's default)
     threads: int = 1  # torch threads; see AdaptationConfig.threads for why 1
     # leave-one-out TaskNets
-    tasknet_minutes: float = 3.0
+    folds: int = 0  # 0: one leave-out fold per segment (the paper); n: segments grouped round-robin into n folds
+    tasknet_minutes: float = 8.0  # wall-clock cap per leave-out TaskNet
+    tasknet_cpu_minutes: float | None = 3.5  # CPU-time budget per leave-out TaskNet (reached first on a loaded machine)
     tasknet_calib_per_segment: int = 40  # held-out calibration frames per training segment
     proposals_top_k: int = 100  # proposals stored per image
     # BFNet segmentation pre-training
@@ -65,8 +73,11 @@ class PretrainConfig:
     pooling: str = "mean"
     image_size: tuple[int, int] = (240, 320)
 
+    only: tuple[str, ...] = ()  # run only these stages ("loo", "bfnet", "r2snet"), e.g. two processes side by side
+
     def __post_init__(self) -> None:
         self.segments = tuple(self.segments)
+        self.only = tuple(self.only)
         self.image_size = tuple(self.image_size)  # type: ignore[assignment]
 
 
@@ -123,9 +134,18 @@ class Stages:
         return False
 
     def record(self, name: str, wall: float, cpu: float, extra: dict | None = None) -> None:
+        if self.path.exists():  # another process may have recorded a stage meanwhile
+            self.doc = {**json.loads(self.path.read_text()), **self.doc}
         self.doc[name] = {"wall_s": round(wall, 1), "cpu_s": round(cpu, 1), **(extra or {})}
         _save_json(self.path, self.doc)
         self.log(f"[done] {name}: {wall:.0f} s wall, {cpu:.0f} s CPU")
+
+
+def make_folds(segments: tuple[str, ...], folds: int) -> list[tuple[str, ...]]:
+    """Leave-out folds: one per segment (folds <= 0 or >= len), else round-robin groups."""
+    if folds <= 0 or folds >= len(segments):
+        return [(s,) for s in segments]
+    return [tuple(segments[i::folds]) for i in range(folds)]
 
 
 def _train_loo_tasknet(segments: tuple[str, ...], cfg: PretrainConfig, seed: int, log: Log):
@@ -134,9 +154,11 @@ def _train_loo_tasknet(segments: tuple[str, ...], cfg: PretrainConfig, seed: int
     (``fleet.tasknet_training.train_on_segments``) -> ``ProposalModel``."""
     from fleet.tasknet_training import train_on_segments
 
+    from cloud_tasknet.training import TaskNetTrainConfig
+
     pm = train_on_segments(segments, minutes=cfg.tasknet_minutes, seed=seed, n_per_segment=cfg.n_per_segment,
                            calib_per_segment=cfg.tasknet_calib_per_segment, threads=cfg.threads, cache_dir=cfg.cache_dir,
-                           workers=cfg.workers)
+                           workers=cfg.workers, config=TaskNetTrainConfig(cpu_minutes=cfg.tasknet_cpu_minutes))
     cal = pm.metadata.get("calibration") or {}
     if cal:
         log(f"    calibration: scale {cal.get('scale', float('nan')):.2f} bias {cal.get('bias', float('nan')):.2f} "
@@ -159,10 +181,14 @@ def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> di
     run_dir = Path(cfg.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     stages = Stages(run_dir, log)
+    stages_to_run = set(cfg.only) or {"loo", "bfnet", "r2snet"}
+    if stages_to_run - {"loo", "bfnet", "r2snet"}:
+        raise ValueError(f"only: unknown stage(s) {sorted(stages_to_run - {'loo', 'bfnet', 'r2snet'})}; known: loo, bfnet, r2snet")
     segments = tuple(cfg.segments) or tuple(GENERAL_SEGMENTS)
     if len(segments) < 2:
         raise ValueError("leave-one-out needs at least 2 general segments")
-    _save_json(run_dir / "config.json", asdict(cfg))
+    if not cfg.only:
+        _save_json(run_dir / "config.json", asdict(cfg))
     t_all = time.monotonic()
 
     t, c = time.monotonic(), _cpu_seconds()
@@ -173,54 +199,69 @@ def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> di
     samples = general_samples(cfg.n_per_segment, TRAIN_SEED, cfg.cache_dir, cfg.workers, segments)
     by_seg = {seg: [s for s in samples if s.meta.get("segment") == seg] for seg in segments}
     log(f"general domain: {len(samples)} frames in {len(segments)} segments ({time.monotonic() - t:.0f} s)")
-    if "render" not in stages.doc:
+    if "render" not in stages.doc and not cfg.only:
         stages.record("render", time.monotonic() - t, _cpu_seconds() - c, {"n_images": len(samples)})
 
-    # 1. leave-one-out TaskNets -> proposals of each held-out segment
+    # 1. leave-one-out TaskNets -> proposals of each held-out fold (a fold = one segment by default)
     from cloud_tasknet.weights import save_tasknet
     from perception_common.metrics import proposal_metrics
 
-    for i, seg in enumerate(segments):
-        out = run_dir / f"proposals_{seg}.npz"
-        if stages.done(f"loo_{seg}", out):
+    folds = make_folds(segments, cfg.folds)
+    mcfg = R2SNetConfig(pooling=cfg.pooling, image_size=cfg.image_size)
+    for i, fold in enumerate(folds):
+        if "loo" not in stages_to_run:
+            break
+        name = "loo_" + "+".join(fold)
+        outs = [run_dir / f"proposals_{seg}.npz" for seg in fold]
+        if all(o.exists() for o in outs):
+            log(f"[skip] {name}: proposals exist")
             continue
         t, c = time.monotonic(), _cpu_seconds()
-        others = tuple(o for o in segments if o != seg)
-        log(f"[{i + 1}/{len(segments)}] TaskNet without {seg}: {len(others) * cfg.n_per_segment} frames, {cfg.tasknet_minutes} min")
+        others = tuple(o for o in segments if o not in fold)
+        log(f"[{i + 1}/{len(folds)}] TaskNet without {'+'.join(fold)}: {len(others) * cfg.n_per_segment} frames, "
+            f"{cfg.tasknet_minutes} min wall / {cfg.tasknet_cpu_minutes} min CPU")
         pm = _train_loo_tasknet(others, cfg, cfg.seed + 1 + i, log)
-        save_tasknet(pm.model, run_dir / f"tasknet_loo_{seg}.safetensors", {"model_id": f"tasknet-loo-{seg}", "held_out": seg})
-        held = by_seg[seg]
-        props = pm.propose_topk([s.image for s in held], cfg.proposals_top_k)
-        m = proposal_metrics(props, held)
-        log(f"    on held-out {seg}: mAP {m['map']:.1f} (conf >= 0.75), {m['map_full']:.1f} (full curve)")
-        save_proposals(out, [s.image_id for s in held], props)
-        stages.record(f"loo_{seg}", time.monotonic() - t, _cpu_seconds() - c,
-                      {"held_out_map": m["map"], "held_out_map_full": m["map_full"], "train_info": pm.metadata.get("train", {})})
+        save_tasknet(pm.model, run_dir / f"tasknet_{name}.safetensors", {"model_id": f"tasknet-{name}", "held_out": list(fold)})
+        extra = {"train_info": pm.metadata.get("train", {}), "trained_on": list(others)}
+        for seg, out in zip(fold, outs):
+            held = by_seg[seg]
+            props = pm.propose_topk([s.image for s in held], cfg.proposals_top_k)
+            m = proposal_metrics(props, held)
+            log(f"    on held-out {seg}: mAP {m['map']:.1f} (conf >= 0.75), {m['map_full']:.1f} (full curve)")
+            save_proposals(out, [s.image_id for s in held], props)
+            extra[f"{seg}_map"], extra[f"{seg}_map_full"] = m["map"], m["map_full"]
+        stages.record(name, time.monotonic() - t, _cpu_seconds() - c, extra)
+
+    # 2. BFNet segmentation pre-training (needs only the images: can run beside stage 1)
+    ordered = [s for seg in segments for s in by_seg[seg]]
+    bf_path = run_dir / "bfnet.safetensors"
+    if "bfnet" in stages_to_run and not stages.done("bfnet", bf_path):
+        seg_data = build_data(ordered, [np.zeros((0, 7), np.float32)] * len(ordered), 1, mcfg)
+        t, c = time.monotonic(), _cpu_seconds()
+        torch.manual_seed(cfg.seed)
+        model = R2SNet(mcfg)
+        max_s = None if cfg.bfnet_max_minutes is None else cfg.bfnet_max_minutes * 60
+        hist = train_bfnet_segmentation(model.bfnet, seg_data, SegTrainConfig(epochs=cfg.bfnet_epochs, batch_size=cfg.bfnet_batch_size,
+                                                                                lr=cfg.bfnet_lr, seed=cfg.seed, max_seconds=max_s), show_bar=True)
+        log(f"    L_seg per epoch: {[round(h, 4) for h in hist]}")
+        save_weights(model, bf_path, {"stage": "bfnet"})
+        stages.record("bfnet", time.monotonic() - t, _cpu_seconds() - c, {"loss_per_epoch": hist})
+        del seg_data
+    if "r2snet" not in stages_to_run:
+        log(f"stages {sorted(stages_to_run)} done")
+        return {}
+    missing = [seg for seg in segments if not (run_dir / f"proposals_{seg}.npz").exists()]
+    if missing or not bf_path.exists():
+        raise RuntimeError(f"R2SNet stage needs the proposals of {missing} and {bf_path}: run the other stages first")
 
     proposals: list[np.ndarray] = []
-    ordered = []
     for seg in segments:
         ids, props = load_proposals(run_dir / f"proposals_{seg}.npz")
         if ids != [s.image_id for s in by_seg[seg]]:
             raise RuntimeError(f"{run_dir}/proposals_{seg}.npz does not match the rendered frames; delete the run dir")
         proposals += props
-        ordered += by_seg[seg]
-    mcfg = R2SNetConfig(pooling=cfg.pooling, image_size=cfg.image_size)
     data = build_data(ordered, proposals, cfg.k, mcfg, suppress_rule=cfg.suppress_rule)
     log(f"R2SNet data: {len(data)} images, k={cfg.k}, {int(data.suppress.sum())} object / {int(data.valid.sum())} proposals")
-
-    # 2. BFNet segmentation pre-training
-    bf_path = run_dir / "bfnet.safetensors"
-    if not stages.done("bfnet", bf_path):
-        t, c = time.monotonic(), _cpu_seconds()
-        torch.manual_seed(cfg.seed)
-        model = R2SNet(mcfg)
-        max_s = None if cfg.bfnet_max_minutes is None else cfg.bfnet_max_minutes * 60
-        hist = train_bfnet_segmentation(model.bfnet, data, SegTrainConfig(epochs=cfg.bfnet_epochs, batch_size=cfg.bfnet_batch_size,
-                                                                            lr=cfg.bfnet_lr, seed=cfg.seed, max_seconds=max_s), show_bar=True)
-        log(f"    L_seg per epoch: {[round(h, 4) for h in hist]}")
-        save_weights(model, bf_path, {"stage": "bfnet"})
-        stages.record("bfnet", time.monotonic() - t, _cpu_seconds() - c, {"loss_per_epoch": hist})
 
     # 3. R2SNet pre-training on the combined leave-one-out proposals
     r2_path = run_dir / "r2snet.safetensors"

@@ -238,6 +238,7 @@ def test_pretrain_pipeline_resumes(tmp_path, monkeypatch, tiny_world):
                                   image_size=(48, 64))
     meta = pretrain.run_pretrain(cfg, command="fleet r2snet pretrain --test", log=lambda m: None)
     assert calls == [("segB",), ("segA",)]  # leave-one-out: each TaskNet sees only the other segment
+    assert pretrain.make_folds(("a", "b", "c", "d", "e"), 2) == [("a", "c", "e"), ("b", "d")]
     assert (tmp_path / "w.safetensors").is_file() and meta["command"] == "fleet r2snet pretrain --test"
     assert set(meta["stages"]) >= {"loo_segA", "loo_segB", "bfnet", "r2snet"}
     first = (tmp_path / "run" / "r2snet.safetensors").stat().st_mtime_ns

@@ -19,8 +19,9 @@ def register(parser: argparse.ArgumentParser) -> None:
 
     verbs = parser.add_subparsers(dest="verb", metavar="VERB")
     p = verbs.add_parser("pretrain", help="leave-one-out TaskNets -> BFNet segmentation -> R2SNet (resumable)")
-    add_config_flags(p, PretrainConfig, skip=("segments", "image_size"))
+    add_config_flags(p, PretrainConfig, skip=("segments", "image_size", "only"))
     p.add_argument("--segments", nargs="+", default=None, help="general segments (default: fleet.sim GENERAL_SEGMENTS)")
+    p.add_argument("--only", nargs="+", default=None, choices=["loo", "bfnet", "r2snet"], help="run only these stages")
     p.set_defaults(func=_pretrain)
 
     a = verbs.add_parser("adapt", help="adapt R2SNet to a labelled COCO folder, write an adapter file")
@@ -42,7 +43,8 @@ def _pretrain(args: argparse.Namespace) -> int:
     from fleet.pretrain import PretrainConfig, command_line, run_pretrain
 
     try:
-        cfg = config_from_args(PretrainConfig, args, {"segments": tuple(args.segments) if args.segments else None})
+        cfg = config_from_args(PretrainConfig, args, {"segments": tuple(args.segments) if args.segments else None,
+                                                      "only": tuple(args.only) if args.only else None})
     except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -42,7 +42,7 @@ def main() -> None:
     import torch
 
     from fleet.r2s_training import tune_malloc
-    from robot_agent.r2snet import R2SNet, load_weights, parameter_summary, preprocess
+    from robot_agent.r2snet import R2SNet, fuse_for_inference, load_weights, parameter_summary, preprocess
     from robot_agent.refine import RefineConfig, Refiner, pad_proposals
 
     tune_malloc()
@@ -71,15 +71,20 @@ def main() -> None:
     t_wall, t_cpu = timeit(lambda: tasknet.propose_topk([image], 100), args.repeats)
     print(f"TaskNet proposals:                 {t_wall:7.1f} ms wall  {t_cpu:7.1f} ms CPU")
     x = preprocess([image], model.config)
+    fused = fuse_for_inference(model)
     with torch.inference_mode():
-        bf_wall, bf_cpu = timeit(lambda: model.bfnet(x), args.repeats)
-        feats = model.bfnet(x)
+        pre_wall, pre_cpu = timeit(lambda: preprocess([image], model.config), args.repeats)
+        bf_wall, bf_cpu = timeit(lambda: model.eval().bfnet(x), args.repeats)
+        fbf_wall, fbf_cpu = timeit(lambda: fused.bfnet(x), args.repeats)
+        feats = fused.bfnet(x)
+    print(f"preprocess (resize, normalise):    {pre_wall:7.1f} ms wall  {pre_cpu:7.1f} ms CPU")
     print(f"BFNet only (IF 8x32x32):           {bf_wall:7.1f} ms wall  {bf_cpu:7.1f} ms CPU")
+    print(f"BFNet, BN folded (what Refiner runs): {fbf_wall:5.1f} ms wall  {fbf_cpu:7.1f} ms CPU")
     for k in (30, 100):
         p, _ = pad_proposals(proposals, k)
         pt = torch.from_numpy(p)[None]
         with torch.inference_mode():
-            h_wall, h_cpu = timeit(lambda: model.forward_features(feats, pt), args.repeats)
+            h_wall, h_cpu = timeit(lambda: fused.forward_features(feats, pt), args.repeats)
         r = Refiner(model, RefineConfig(k=k))
         wall, cpu = timeit(lambda: r.refine(image, proposals), args.repeats)
         print(f"k={k:<3} heads only:                  {h_wall:7.1f} ms wall  {h_cpu:7.1f} ms CPU")

@@ -16,9 +16,9 @@ from typing import Sequence
 
 import torch
 
-# Unit weights of the (dx, dy, dw, dh) coding with smooth-L1 at beta 1/9, as RetinaNet: box and class
-# losses then start at similar sizes (Faster R-CNN's 10, 10, 5, 5 let the box term dominate here).
-BOX_CODER_WEIGHTS = (1.0, 1.0, 1.0, 1.0)
+# Weights of the (dx, dy, dw, dh) coding (Faster R-CNN's): regression targets of about unit scale.
+# Stored in TaskNetConfig.box_weights, so a weights file always decodes with its own coding.
+BOX_CODER_WEIGHTS = (10.0, 10.0, 5.0, 5.0)
 _DWH_CLAMP = math.log(1000.0 / 16)
 
 
@@ -67,9 +67,9 @@ class AnchorGenerator:
         return self._cache[key]
 
 
-def encode(anchors: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
+def encode(anchors: torch.Tensor, boxes: torch.Tensor, weights: tuple = BOX_CODER_WEIGHTS) -> torch.Tensor:
     """Regression targets of ``boxes`` [N, 4] xyxy relative to ``anchors`` [N, 4] -> [N, 4]."""
-    wx, wy, ww, wh = BOX_CODER_WEIGHTS
+    wx, wy, ww, wh = weights
     aw = anchors[:, 2] - anchors[:, 0]
     ah = anchors[:, 3] - anchors[:, 1]
     ax = anchors[:, 0] + 0.5 * aw
@@ -81,9 +81,9 @@ def encode(anchors: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
     return torch.stack([wx * (bx - ax) / aw, wy * (by - ay) / ah, ww * torch.log(bw / aw), wh * torch.log(bh / ah)], -1)
 
 
-def decode(anchors: torch.Tensor, deltas: torch.Tensor) -> torch.Tensor:
+def decode(anchors: torch.Tensor, deltas: torch.Tensor, weights: tuple = BOX_CODER_WEIGHTS) -> torch.Tensor:
     """Inverse of ``encode``: ``deltas`` [..., N, 4] on ``anchors`` [N, 4] -> boxes [..., N, 4] xyxy."""
-    wx, wy, ww, wh = BOX_CODER_WEIGHTS
+    wx, wy, ww, wh = weights
     aw = anchors[:, 2] - anchors[:, 0]
     ah = anchors[:, 3] - anchors[:, 1]
     ax = anchors[:, 0] + 0.5 * aw

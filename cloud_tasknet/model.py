@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from cloud_tasknet.anchors import AnchorGenerator, decode
+from cloud_tasknet.anchors import BOX_CODER_WEIGHTS, AnchorGenerator, decode
 
 NUM_OUTPUTS = 3  # background, closed, open (background first, the perception_common labels + 1)
 # ImageNet statistics in BGR order (the images are OpenCV BGR); only a fixed normalisation.
@@ -56,6 +56,7 @@ class TaskNetConfig:
     anchor_sizes: tuple = (16.0, 36.8, 84.6)
     anchor_scales: tuple = (1.0, 1.516)
     anchor_ratios: tuple = (2.0, 4.0, 8.0)  # height / width: doors are tall
+    box_weights: tuple = BOX_CODER_WEIGHTS  # (dx, dy, dw, dh) coding weights, see cloud_tasknet.anchors
 
     @property
     def strides(self) -> tuple[int, ...]:
@@ -187,7 +188,7 @@ class TaskNet(nn.Module):
         k = min(int(top_k), sc.shape[1])
         conf, idx = sc[..., 0].topk(k, dim=1, sorted=True)
         sel_deltas = torch.gather(deltas, 1, idx.unsqueeze(-1).expand(-1, -1, 4))
-        boxes = decode(anchors[idx.reshape(-1)].reshape(-1, 4), sel_deltas.reshape(-1, 4)).reshape(-1, k, 4)
+        boxes = decode(anchors[idx.reshape(-1)].reshape(-1, 4), sel_deltas.reshape(-1, 4), self.config.box_weights).reshape(-1, k, 4)
         h, w = images.shape[-2:]
         boxes = torch.stack([boxes[..., 0].clamp(0, w), boxes[..., 1].clamp(0, h), boxes[..., 2].clamp(0, w), boxes[..., 3].clamp(0, h)], -1)
         return boxes, torch.gather(sc, 1, idx.unsqueeze(-1).expand(-1, -1, 3))

@@ -5,9 +5,10 @@ Recipe (a dense one-stage detector, SSD / RetinaNet style):
   of that GT's class; every GT also claims its best anchor(s) (thin side-wall doors reach
   IoU 0.5 with no anchor); IoU < ``neg_iou`` -> background; in between, or overlapping a
   difficult box, -> ignored;
-- softmax cross-entropy over {bg, closed, open} on the positives and the hardest negatives
-  (``neg_ratio`` : 1, at least ``min_neg`` per image, so door-free frames teach background too),
-  smooth-L1 on the positives' box coding, both normalised by the number of positives;
+- softmax focal loss over {bg, closed, open} on every non-ignored anchor (default; it learned
+  faster here than cross-entropy with 3:1 hard-negative mining, which ``cls_loss="ohem"``
+  keeps: ``neg_ratio`` : 1, at least ``min_neg`` per image), smooth-L1 on the positives' box
+  coding, both normalised by the number of positives;
 - AdamW, linear warm-up then cosine decay over the time budget (or ``max_steps``), an
   exponential moving average of the weights used as the final model;
 - augmentation on the fly: horizontal flip and photometric jitter (brightness, contrast,
@@ -29,7 +30,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from cloud_tasknet.anchors import box_iou, encode
+from cloud_tasknet.anchors import BOX_CODER_WEIGHTS, box_iou, encode
 from cloud_tasknet.model import TaskNet, TaskNetConfig
 from perception_common.samples import Sample
 
@@ -52,7 +53,9 @@ class TaskNetTrainConfig:
     threads: int = 2
     pos_iou: float = 0.5
     neg_iou: float = 0.4
-    cls_loss: str = "ohem"  # "ohem": cross-entropy on positives + hard negatives; "focal": softmax focal loss on all anchors
+    # "focal": softmax focal loss on every anchor; "ohem": cross-entropy on positives + hard negatives.
+    # Measured on these machines at equal CPU time (~2.5 CPU-min): focal 22.6 vs ohem 13.5 mAP.
+    cls_loss: str = "focal"
     focal_gamma: float = 2.0
     neg_ratio: float = 3.0
     min_neg: int = 16
@@ -134,7 +137,7 @@ def augment(images: torch.Tensor, boxes: list, gen: torch.Generator, flip_prob: 
 
 # -------------------------------------------------------------------------- targets
 def assign_targets(anchors: torch.Tensor, boxes: torch.Tensor, labels: torch.Tensor, difficult: torch.Tensor,
-                   pos_iou: float, neg_iou: float) -> tuple[torch.Tensor, torch.Tensor]:
+                   pos_iou: float, neg_iou: float, box_weights: tuple = BOX_CODER_WEIGHTS) -> tuple[torch.Tensor, torch.Tensor]:
     """One image: anchors [N, 4], GT [m, 4] / [m] / [m] ->
     (class target [N] int64: -1 ignore, 0 background, 1 closed, 2 open; box target [N, 4])."""
     n = anchors.shape[0]
@@ -154,7 +157,7 @@ def assign_targets(anchors: torch.Tensor, boxes: torch.Tensor, labels: torch.Ten
         arg[ca] = cg
         pos[ca] = True
         cls_t[pos] = gl[arg[pos]] + 1
-        box_t[pos] = encode(anchors[pos], gt[arg[pos]])
+        box_t[pos] = encode(anchors[pos], gt[arg[pos]], box_weights)
     if difficult.any():
         d_iou = box_iou(anchors, boxes[difficult]).max(1).values
         cls_t[(d_iou >= neg_iou) & (cls_t == 0)] = -1  # a difficult door is not background
@@ -162,7 +165,7 @@ def assign_targets(anchors: torch.Tensor, boxes: torch.Tensor, labels: torch.Ten
 
 
 def detection_loss(logits: torch.Tensor, deltas: torch.Tensor, cls_t: torch.Tensor, box_t: torch.Tensor,
-                   neg_ratio: float, min_neg: int, box_weight: float, cls_loss_kind: str = "ohem",
+                   neg_ratio: float, min_neg: int, box_weight: float, cls_loss_kind: str = "focal",
                    focal_gamma: float = 2.0) -> tuple[torch.Tensor, dict]:
     """logits [B, N, 3], deltas [B, N, 4], targets [B, N] / [B, N, 4] -> (loss, parts).
     "ohem": per image the ``max(neg_ratio * positives, min_neg)`` negatives with the highest
@@ -248,7 +251,8 @@ def train_tasknet(samples: Sequence[Sample], config: TaskNetTrainConfig | None =
         idx = perm[cursor:cursor + bs]
         cursor += bs
         x, boxes = augment(data.images[idx], [data.boxes[i] for i in idx.tolist()], gen, cfg.flip_prob, cfg.photometric)
-        targets = [assign_targets(anchors, bx, data.labels[i], data.difficult[i], cfg.pos_iou, cfg.neg_iou) for bx, i in zip(boxes, idx.tolist())]
+        targets = [assign_targets(anchors, bx, data.labels[i], data.difficult[i], cfg.pos_iou, cfg.neg_iou, mcfg.box_weights)
+                   for bx, i in zip(boxes, idx.tolist())]
         cls_t = torch.stack([t[0] for t in targets])
         box_t = torch.stack([t[1] for t in targets])
         for g in opt.param_groups:
@@ -310,7 +314,7 @@ def evaluate_loss(model: TaskNet, samples: Sequence[Sample], config: TaskNetTrai
         imgs = data.images[a:a + batch_size]
         x = imgs.permute(0, 3, 1, 2).float()
         logits, deltas, anchors = model(x)
-        ts = [assign_targets(anchors, data.boxes[i], data.labels[i], data.difficult[i], cfg.pos_iou, cfg.neg_iou)
+        ts = [assign_targets(anchors, data.boxes[i], data.labels[i], data.difficult[i], cfg.pos_iou, cfg.neg_iou, mc.box_weights)
               for i in range(a, a + imgs.shape[0])]
         loss, _ = detection_loss(logits, deltas, torch.stack([t[0] for t in ts]), torch.stack([t[1] for t in ts]),
                                  cfg.neg_ratio, cfg.min_neg, cfg.box_loss_weight, cfg.cls_loss, cfg.focal_gamma)

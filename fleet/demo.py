@@ -164,6 +164,7 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
     robots = [(f"{config.robot_prefix}{i + 1}", envs[i % len(envs)]) for i in range(config.robots)]
     jobs: dict[str, dict] = {}
     phases: dict[str, float] = {}
+    timed_out = False
     last_print: dict[str, float] = {}
 
     # SIGTERM ends the demo like Ctrl-C does: through the finally-blocks below.
@@ -239,11 +240,16 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
                     if dead:
                         raise RuntimeError(f"{dead[0].name} exited with {dead[0].proc.returncode}:\n{dead[0].tail()}")
                     if time.monotonic() > deadline:
-                        raise TimeoutError(f"demo did not finish within {config.timeout_s:.0f}s")
+                        # Stop the robots gracefully: each writes its report with what it has.
+                        timed_out = True
+                        _log(f"[{time.monotonic() - t_start:6.1f}s] timeout ({config.timeout_s:.0f}s): stopping the robots", as_json)
+                        for c in agents.values():
+                            sup.stop(c, 20.0)
+                        break
                     time.sleep(0.5)
                 sub.undeclare()
                 phases["robots_done_s"] = round(time.monotonic() - t_start, 2)
-            failed = {rid: c for rid, c in agents.items() if c.proc.returncode != 0}
+            failed = {rid: c for rid, c in agents.items() if c.proc.returncode not in (0, None) and not timed_out}
             for rid, c in failed.items():
                 _log(f"{rid} exited with {c.proc.returncode}:\n{c.tail()}", as_json)
     except KeyboardInterrupt:
@@ -257,7 +263,7 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
             signal.signal(sig, handler)
 
     phases["stopped_s"] = round(time.monotonic() - t_start, 2)
-    results = {"wall_s": round(time.monotonic() - t_start, 2), "phases": phases, "router": router, "config": asdict(config),
+    results = {"wall_s": round(time.monotonic() - t_start, 2), "timed_out": timed_out, "phases": phases, "router": router, "config": asdict(config),
                "robots": [], "logs": str(out / "logs"), "report": None}
     for rid, env in robots:
         path = out / "robots" / f"{rid}.json"
@@ -278,7 +284,7 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
         print(json.dumps(results, indent=1, default=float))
     else:
         print_table(results)
-    ok = not failed and all(r["eval_frames"] for r in results["robots"])
+    ok = not failed and not timed_out and all(r["eval_frames"] for r in results["robots"])
     return 0 if ok else 1
 
 

@@ -57,7 +57,8 @@ class ExperimentConfig:
     head_ft_lr: float = 1e-3
     out: str = "runs/experiments"
     cache_dir: str | None = None
-    workers: int = 2
+    workers: int = 2  # render processes
+    env_workers: int = 1  # environments run side by side in separate processes
     threads: int = 1  # torch threads; see AdaptationConfig.threads for why 1
 
     def __post_init__(self) -> None:
@@ -69,17 +70,20 @@ class ExperimentConfig:
 
 
 def quick_config(cfg: ExperimentConfig) -> ExperimentConfig:
-    """A cheaper variant with the same structure: fewer frames, epochs and settings."""
+    """A cheaper variant with the same structure: fewer frames, epochs and settings (Table I at
+    25 / 75 %, Fig. 4 at k = 10 / 30, the ablation at k = 30, two environments at a time)."""
     return ExperimentConfig(**{**asdict(cfg), "n_per_env": min(cfg.n_per_env, 200), "fractions": (0.25, 0.75),
-                               "ks": (30, 100), "epochs": min(cfg.epochs, 30), "head_ft_epochs": min(cfg.head_ft_epochs, 15)})
+                               "ks": (10, 30), "ablation_k": 30, "epochs": min(cfg.epochs, 20),
+                               "head_ft_epochs": min(cfg.head_ft_epochs, 10), "env_workers": max(cfg.env_workers, 2)})
 
 
 # ----------------------------------------------------------------- head fine-tuning baseline
 def finetune_tasknet_head(tasknet, samples, epochs: int = 30, lr: float = 1e-3, batch_size: int = 16, seed: int = 0,
-                          flip: bool = True):
+                          flip: bool = True, recalibrate: bool = True):
     """A copy of the TaskNet whose detection head (head convs, class and box outputs) is
     fine-tuned on ``samples`` with the TaskNet's own loss; the backbone and FPN stay frozen,
-    their outputs cached once per image (and once mirrored). Calibration is kept."""
+    their outputs cached once per image (and once mirrored). The confidence calibration is
+    then refitted on the same samples (``recalibrate``)."""
     import torch
 
     from cloud_tasknet.training import TaskNetTrainConfig, assign_targets, detection_loss, prepare_samples
@@ -133,7 +137,15 @@ def finetune_tasknet_head(tasknet, samples, epochs: int = 30, lr: float = 1e-3, 
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-    return model.eval()
+    model.eval()
+    if recalibrate:  # the new head's logits need their own confidence map (fit on the same samples)
+        from cloud_tasknet.training import calibrate
+
+        try:
+            calibrate(model, samples)
+        except ValueError:
+            pass  # too few detections to fit: keep the general calibration
+    return model
 
 
 # ------------------------------------------------------------------------- one environment
@@ -383,9 +395,9 @@ def summary(doc: dict) -> dict:
         return {}
     per = doc["environments"]
     better = [e for e, r in per.items() if r[main]["map"] > r[base]["map"]]
-    ratio = m[main]["map"] / m[base]["map"] if m[base]["map"] > 0 else float("inf")
+    ratio = f"x{m[main]['map'] / m[base]['map']:.2f}" if m[base]["map"] > 0 else "ratio n/a: TaskNet mAP 0"
     return {
-        f"mean mAP {base} -> {main}": f"{m[base]['map']:.1f} -> {m[main]['map']:.1f} (x{ratio:.2f}; target >= 1.3)",
+        f"mean mAP {base} -> {main}": f"{m[base]['map']:.1f} -> {m[main]['map']:.1f} ({ratio}; target >= 1.3)",
         "mean full-curve mAP": f"{m[base]['map_full']:.1f} -> {m[main]['map_full']:.1f}",
         "mean BFD": f"{m[base]['bfd']:.1f} -> {m[main]['bfd']:.1f} ({'lower' if m[main]['bfd'] < m[base]['bfd'] else 'NOT lower'})",
         "environments where R2S beats the TaskNet (mAP)": f"{len(better)}/{len(per)} {better}",
@@ -409,10 +421,23 @@ def run_experiments(cfg: ExperimentConfig, log: Log = print) -> dict:
     tasknet = ProposalModel.from_weights(cfg.tasknet, top_k=max([*cfg.ks, cfg.table_k, cfg.ablation_k]))
     pretrained = load_pretrained(cfg.pretrained)
     log(f"experiments on {len(envs)} environments: {envs}")
+    for name in envs:  # fail early on a bad environment name or file
+        from fleet.sim.environment import load_environment
+
+        load_environment(name)
     per_env = {}
-    for name in envs:
-        res = run_environment(name, cfg, tasknet, pretrained, log)
-        per_env[Path(name).stem if name.endswith(".json") else name] = res
+    if cfg.env_workers > 1 and len(envs) > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(min(cfg.env_workers, len(envs)), mp_context=mp.get_context("spawn")) as pool:
+            done = list(pool.map(_env_worker, [(name, asdict(cfg)) for name in envs]))
+        for name, res in zip(envs, done):
+            per_env[Path(name).stem if name.endswith(".json") else name] = res
+    else:
+        for name in envs:
+            res = run_environment(name, cfg, tasknet, pretrained, log)
+            per_env[Path(name).stem if name.endswith(".json") else name] = res
     doc = {"config": asdict(cfg), "environments": per_env, "mean": mean_over_envs(per_env),
            "tasknet": {"path": cfg.tasknet, "model_version": tasknet.model_version},
            "pretrained": str(cfg.pretrained or "weights/r2snet_pretrained.safetensors"), "seconds": round(time.monotonic() - t0, 1)}
@@ -428,6 +453,22 @@ def run_experiments(cfg: ExperimentConfig, log: Log = print) -> dict:
     for k, v in doc["summary"].items():
         log(f"  {k}: {v}")
     return doc
+
+
+def _env_worker(args: tuple[str, dict]) -> dict:
+    """One environment in a worker process (spawned: loads its own models)."""
+    import torch
+
+    from cloud_tasknet.inference import ProposalModel
+    from fleet.adaptation import load_pretrained
+    from fleet.r2s_training import tune_malloc
+
+    name, cfg_dict = args
+    cfg = ExperimentConfig(**cfg_dict)
+    tune_malloc()
+    torch.set_num_threads(cfg.threads)
+    tasknet = ProposalModel.from_weights(cfg.tasknet, top_k=max([*cfg.ks, cfg.table_k, cfg.ablation_k]))
+    return run_environment(name, cfg, tasknet, load_pretrained(cfg.pretrained), stderr_log)
 
 
 def stderr_log(msg: str) -> None:

@@ -73,7 +73,7 @@ class PretrainConfig:
     pooling: str = "mean"
     image_size: tuple[int, int] = (240, 320)
 
-    only: tuple[str, ...] = ()  # run only these stages ("loo", "bfnet", "r2snet"), e.g. two processes side by side
+    only: tuple[str, ...] = ()  # run only these stages ("loo", "bfnet", "features", "r2snet"), e.g. side by side
 
     def __post_init__(self) -> None:
         self.segments = tuple(self.segments)
@@ -141,6 +141,31 @@ class Stages:
         self.log(f"[done] {name}: {wall:.0f} s wall, {cpu:.0f} s CPU")
 
 
+def _sha(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+
+
+def _cached_features(path: Path, ordered, bf_path: Path, flip: bool, log: Log):
+    """(IF, mirrored IF or None) from the features stage, if it matches these frames and BFNet."""
+    if not path.exists():
+        return None
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata() or {}
+    if json.loads(meta.get("ids", "[]")) != [s.image_id for s in ordered] or meta.get("bfnet_sha") != _sha(bf_path):
+        log(f"    {path} is stale (other frames or BFNet): recomputing")
+        return None
+    t = load_file(str(path))
+    if flip and "if_flip" not in t:
+        return None
+    log(f"    BFNet features from {path}")
+    return t["if"], t.get("if_flip")
+
+
 def make_folds(segments: tuple[str, ...], folds: int) -> list[tuple[str, ...]]:
     """Leave-out folds: one per segment (folds <= 0 or >= len), else round-robin groups."""
     if folds <= 0 or folds >= len(segments):
@@ -181,9 +206,10 @@ def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> di
     run_dir = Path(cfg.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     stages = Stages(run_dir, log)
-    stages_to_run = set(cfg.only) or {"loo", "bfnet", "r2snet"}
-    if stages_to_run - {"loo", "bfnet", "r2snet"}:
-        raise ValueError(f"only: unknown stage(s) {sorted(stages_to_run - {'loo', 'bfnet', 'r2snet'})}; known: loo, bfnet, r2snet")
+    known = {"loo", "bfnet", "features", "r2snet"}
+    stages_to_run = set(cfg.only) or known
+    if stages_to_run - known:
+        raise ValueError(f"only: unknown stage(s) {sorted(stages_to_run - known)}; known: {', '.join(sorted(known))}")
     segments = tuple(cfg.segments) or tuple(GENERAL_SEGMENTS)
     if len(segments) < 2:
         raise ValueError("leave-one-out needs at least 2 general segments")
@@ -247,6 +273,25 @@ def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> di
         save_weights(model, bf_path, {"stage": "bfnet"})
         stages.record("bfnet", time.monotonic() - t, _cpu_seconds() - c, {"loss_per_epoch": hist})
         del seg_data
+    # 2b. BFNet feature maps of every image (BFNet is frozen in stage 3): also runnable beside stage 1
+    feat_path = run_dir / "features.safetensors"
+    if "features" in stages_to_run and not cfg.r2s_train_bfnet and not stages.done("features", feat_path):
+        if not bf_path.exists():
+            raise RuntimeError(f"the features stage needs {bf_path}: run the bfnet stage first")
+        from safetensors.torch import save_file
+
+        t, c = time.monotonic(), _cpu_seconds()
+        img = build_data(ordered, [np.zeros((0, 7), np.float32)] * len(ordered), 1, mcfg).images
+        bf_model = load_weights(bf_path)
+        f = compute_features(bf_model.bfnet, img)
+        tensors = {"if": f.contiguous()}
+        if cfg.r2s_flip:
+            tensors["if_flip"] = compute_features(bf_model.bfnet, img, flip=True).contiguous()
+        tmp = feat_path.with_name(feat_path.name + ".tmp")
+        save_file(tensors, str(tmp), metadata={"ids": json.dumps([s.image_id for s in ordered]), "bfnet_sha": _sha(bf_path)})
+        os.replace(tmp, feat_path)
+        stages.record("features", time.monotonic() - t, _cpu_seconds() - c, {"n_images": len(ordered)})
+        del img
     if "r2snet" not in stages_to_run:
         log(f"stages {sorted(stages_to_run)} done")
         return {}
@@ -273,9 +318,11 @@ def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> di
                               max_seconds=None if cfg.r2s_max_minutes is None else cfg.r2s_max_minutes * 60)
         feats = None
         if not cfg.r2s_train_bfnet:
-            log("    caching BFNet features")
-            f = compute_features(model.bfnet, data.images)
-            feats = (f, compute_features(model.bfnet, data.images, flip=True) if cfg.r2s_flip else None)
+            feats = _cached_features(feat_path, ordered, bf_path, cfg.r2s_flip, log)
+            if feats is None:
+                log("    computing BFNet features")
+                f = compute_features(model.bfnet, data.images)
+                feats = (f, compute_features(model.bfnet, data.images, flip=True) if cfg.r2s_flip else None)
         hist = train_r2snet(model, data, tcfg, features=feats, show_bar=True)
         log(f"    L_R2S first / last epoch: {hist[0]:.4f} / {hist[-1]:.4f} ({len(hist)} epochs)")
         save_weights(model, r2_path, {"stage": "r2snet"})

@@ -36,7 +36,7 @@ class GeneralTrainingConfig:
     same config file (they are split off by name)."""
 
     segments: tuple = ()  # empty = fleet.sim.environment.GENERAL_SEGMENTS
-    n_per_segment: int = 1600  # training frames per segment
+    n_per_segment: int = 1000  # training frames per segment
     calib_per_segment: int = 100  # held-out calibration frames per segment
     cache_dir: str | None = None  # fleet.sim cache (None: $FLEET_SIM_CACHE or ~/.cache/door_fleet/sim)
     workers: int = 2  # rendering processes
@@ -52,7 +52,7 @@ def _calibration_subset(calib, max_frames: int):
     return calib[:max_frames]
 
 
-def train_on_segments(segments, minutes: float = 13.0, seed: int = 0, n_per_segment: int = 1600,
+def train_on_segments(segments, minutes: float = 13.0, seed: int = 0, n_per_segment: int = 1000,
                       calib_per_segment: int = 100, threads: int = 2, cache_dir: str | None = None,
                       workers: int = 2, config=None, progress=None, show_bar: bool = True, calibrate: bool = True):
     """Train (and calibrate) a TaskNet on general-domain ``segments`` -> ``ProposalModel``.
@@ -178,7 +178,7 @@ def register_train(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, help="training seed (default 0)")
     parser.add_argument("--out", help=f"weights path (default {DEFAULT_WEIGHTS}); a .json is written beside it")
     parser.add_argument("--segments", nargs="+", help="general segments to train on (default all)")
-    parser.add_argument("--n-per-segment", type=int, help="training frames per segment (default 1600)")
+    parser.add_argument("--n-per-segment", type=int, help="training frames per segment (default 1000)")
     parser.add_argument("--calib-per-segment", type=int, help="calibration frames per segment (default 100)")
     parser.add_argument("--threads", type=int, help="torch threads (default 2)")
     parser.add_argument("--workers", type=int, help="rendering processes (default 2)")

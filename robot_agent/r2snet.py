@@ -307,6 +307,50 @@ def parameter_summary(model: R2SNet) -> dict[str, int]:
     return {"total": total, "bfnet": bf, "mlps_and_heads": total - bf, "seg_head": seg}
 
 
+# ------------------------------------------------------------------- inference-only fusion
+def _fuse_sequential(seq: nn.Sequential) -> nn.Sequential:
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    mods = list(seq)
+    out: list[nn.Module] = []
+    i = 0
+    while i < len(mods):
+        m = mods[i]
+        if isinstance(m, nn.Conv2d) and i + 1 < len(mods) and isinstance(mods[i + 1], nn.BatchNorm2d):
+            out.append(fuse_conv_bn_eval(m, mods[i + 1]))
+            i += 2
+            continue
+        out.append(fuse_for_inference(m, inplace=True))
+        i += 1
+    return nn.Sequential(*out)
+
+
+def fuse_for_inference(module: nn.Module, inplace: bool = False) -> nn.Module:
+    """A copy (eval mode) with every BatchNorm folded into the conv / linear layer before it:
+    the same outputs up to float rounding, fewer passes over memory. Not for training."""
+    import copy
+
+    from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
+
+    m = module if inplace else copy.deepcopy(module).eval()
+    if isinstance(m, nn.Sequential):
+        return _fuse_sequential(m)
+    if isinstance(m, BasicBlock):
+        m.conv1, m.bn1 = fuse_conv_bn_eval(m.conv1, m.bn1), nn.Identity()
+        m.conv2, m.bn2 = fuse_conv_bn_eval(m.conv2, m.bn2), nn.Identity()
+        if m.down is not None:
+            m.down = _fuse_sequential(m.down)
+        return m
+    if isinstance(m, SharedMLP):
+        for i, bn in enumerate(m.norms):
+            m.linears[i] = fuse_linear_bn_eval(m.linears[i], bn)
+            m.norms[i] = nn.Identity()
+        return m
+    for name, child in list(m.named_children()):
+        setattr(m, name, fuse_for_inference(child, inplace=True))
+    return m
+
+
 # ----------------------------------------------------------------------------- weights I/O
 def save_weights(model: R2SNet, path: str | Path, metadata: dict | None = None) -> None:
     """Write the full state dict (buffers included) as safetensors, atomically; ``metadata``

@@ -141,10 +141,13 @@ def tasknet_baseline(proposals: np.ndarray, width: int, height: int, k: int = 30
 class Refiner:
     """Runs R2SNet on frames: ``refine(image, proposals) -> Detections``.
 
-    ``model`` is a ``robot_agent.r2snet.R2SNet`` (put in eval mode here)."""
+    ``model`` is a ``robot_agent.r2snet.R2SNet``; with ``fuse`` (default) the refiner runs a
+    copy with BatchNorm folded into the layers before it (same outputs, faster)."""
 
-    def __init__(self, model, config: RefineConfig | None = None):
-        self.model = model.eval()
+    def __init__(self, model, config: RefineConfig | None = None, fuse: bool = True):
+        from robot_agent.r2snet import fuse_for_inference
+
+        self.model = fuse_for_inference(model) if fuse else model.eval()
         self.config = config or RefineConfig()
 
     @classmethod

@@ -232,3 +232,30 @@ def test_refiner_end_to_end(model):
     x = preprocess([img, img[:120, :160]], model.config)
     assert x.shape == (2, 3, 96, 128)
     assert math.isfinite(float(x.mean()))
+
+
+def test_fused_inference_model_matches(model):
+    from robot_agent.r2snet import fuse_for_inference
+
+    m = copy_with_random_bn(model)
+    fused = fuse_for_inference(m)
+    assert not any(isinstance(x, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)) for x in fused.modules())
+    x, p = torch.randn(2, 3, 96, 128), torch.rand(2, 20, 7)
+    with torch.no_grad():
+        a, b = m(x, p), fused(x, p)
+    for name in a:
+        torch.testing.assert_close(a[name], b[name], atol=1e-5, rtol=1e-4)
+
+
+def copy_with_random_bn(model):
+    import copy
+
+    m = copy.deepcopy(model).eval()
+    g = torch.Generator().manual_seed(0)
+    for mod in m.modules():
+        if isinstance(mod, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
+            n = mod.num_features
+            mod.running_mean.copy_(torch.rand(n, generator=g) * 0.4 - 0.2)
+            mod.running_var.copy_(torch.rand(n, generator=g) + 0.5)
+            mod.weight.data.copy_(torch.rand(n, generator=g) + 0.5)
+    return m

@@ -153,6 +153,7 @@ def _run(args: argparse.Namespace) -> int:
                         print(f"error: onboarding refused: {e}", file=sys.stderr)
                         return 2 if e.code in _BAD_INPUT_CODES else 1
                     agent.follow_job(res.job_id)
+                    onboard = what = None  # the uploaded samples are not needed any more (memory)
                     agent._event("onboarded", job=res.job_id, samples=res.n_samples, bytes=res.bytes_sent,
                                  upload_s=round(res.seconds, 3))
                     print(f"agent {config.robot_id}: onboarded {res.n_samples} samples "

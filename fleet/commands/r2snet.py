@@ -21,7 +21,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     p = verbs.add_parser("pretrain", help="leave-one-out TaskNets -> BFNet segmentation -> R2SNet (resumable)")
     add_config_flags(p, PretrainConfig, skip=("segments", "image_size", "only"))
     p.add_argument("--segments", nargs="+", default=None, help="general segments (default: fleet.sim GENERAL_SEGMENTS)")
-    p.add_argument("--only", nargs="+", default=None, choices=["loo", "bfnet", "r2snet"], help="run only these stages")
+    p.add_argument("--only", nargs="+", default=None, choices=["loo", "bfnet", "features", "r2snet"], help="run only these stages")
     p.set_defaults(func=_pretrain)
 
     a = verbs.add_parser("adapt", help="adapt R2SNet to a labelled COCO folder, write an adapter file")

@@ -32,7 +32,7 @@ import os
 import queue
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -199,7 +199,7 @@ class Agent:
 
             tasknet = TaskNetClient(session, timeout_s=config.tasknet_timeout_s, client_id=self.robot_id)
         self.tasknet = tasknet
-        self.load_refiner = refiner_loader or (lambda data: default_refiner_loader(data, config.nms_iou))
+        self.load_refiner = refiner_loader or self._load_refiner
         self.cache = AdapterCache(Path(config.cache_dir) / self.robot_id)
         self.slot = AdapterSlot()
         self.eval = _Eval()
@@ -223,13 +223,20 @@ class Agent:
         self._frame_ms: list[float] = []
         self._current: Installed | None = None
 
+    def _load_refiner(self, data: bytes) -> Any:
+        # torch is imported only once there is an adapter: a robot on the TaskNet baseline
+        # stays small (see benchmarks/bench_fleet_throughput.py for its RSS).
+        if self.config.torch_threads:
+            import torch
+
+            torch.set_num_threads(int(self.config.torch_threads))
+        return default_refiner_loader(data, self.config.nms_iou)
+
     def _event(self, name: str, **extra: Any) -> None:
         self.events.append({"event": name, "t": round(time.monotonic() - self.t0, 3), **extra})
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "Agent":
-        import zenoh
-
         self._event("start")
         cached = self.cache.load()
         if cached is not None:

@@ -256,3 +256,16 @@ def test_torchvision_backend_raw_proposals(tmp_path):
     assert p.dtype == np.float32 and p.shape[1] == 7 and 0 < len(p) <= 300
     assert np.all(np.diff(p[:, 4]) <= 1e-7)
     assert np.all((p[:, :4] >= 0) & (p[:, :4] <= 1 + 1e-6))
+
+
+# ------------------------------------------------------------------------------- CLI
+def test_cli_reports_bad_input_with_exit_codes(tmp_path, capsys):
+    from fleet.cli import main
+
+    assert main(["tasknet", "eval", "--weights", str(tmp_path / "none.safetensors"), "--envs", "general"]) == 3
+    assert "no such weights file" in capsys.readouterr().err
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"not_a_setting": 1}')
+    assert main(["tasknet", "train", "--config", str(bad)]) == 2
+    assert "not_a_setting" in capsys.readouterr().err
+    assert main(["tasknet", "train", "--segments", "no_such_house"]) == 2

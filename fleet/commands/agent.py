@@ -114,10 +114,6 @@ def _run(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 3 if "environment" in str(e).lower() else 2
-    if config.torch_threads:
-        import torch
-
-        torch.set_num_threads(int(config.torch_threads))
 
     import zenoh
 

@@ -37,6 +37,7 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=60)
     ap.add_argument("--full-epochs", type=int, default=60)
     ap.add_argument("--skip-full", action="store_true")
+    ap.add_argument("--skip-fast", action="store_true", help="only the full recipe (compare with an earlier fast run)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true")
@@ -52,7 +53,7 @@ def main() -> None:
     tasknet = ProposalModel.from_weights(args.tasknet, top_k=max(100, args.k), threads=args.threads)
     fn = lambda imgs: tasknet.propose_topk(imgs, max(100, args.k))  # noqa: E731
     runs = {}
-    variants = [("fast", AdaptationConfig(k=args.k, epochs=args.epochs, threads=args.threads, seed=args.seed))]
+    variants = [] if args.skip_fast else [("fast", AdaptationConfig(k=args.k, epochs=args.epochs, threads=args.threads, seed=args.seed))]
     if not args.skip_full:
         variants.append(("full", AdaptationConfig(k=args.k, epochs=args.full_epochs, train_bfnet=True, threads=args.threads, seed=args.seed)))
     for name, cfg in variants:
@@ -70,7 +71,7 @@ def main() -> None:
         print(f"      TaskNet mAP {r['tasknet']['map']:.1f} (full {r['tasknet']['map_full']:.1f}) BFD {r['tasknet']['bfd']:.1f}  ->  "
               f"adapted mAP {r['adapted']['map']:.1f} (full {r['adapted']['map_full']:.1f}) BFD {r['adapted']['bfd']:.1f}",
               file=sys.stderr if args.json else sys.stdout)
-    if "full" in runs:
+    if "full" in runs and "fast" in runs:
         for key in ("map", "map_full"):
             g_fast = runs["fast"]["adapted"][key] - runs["fast"]["tasknet"][key]
             g_full = runs["full"]["adapted"][key] - runs["full"]["tasknet"][key]

@@ -339,7 +339,7 @@ def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> di
             "machine": f"{os.cpu_count()} CPUs, torch {torch.__version__}, {torch.get_num_threads()} threads",
             "finished_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     out = Path(cfg.out)
-    save_weights(model, out, {"command": command, "seed": cfg.seed, "cpu_seconds": total_cpu})
+    save_weights(model, out, {"command": command, "seed": cfg.seed, "cpu_seconds": total_cpu}, half=True)
     _save_json(out.with_suffix(".json"), meta)
     log(f"wrote {out} and {out.with_suffix('.json')} ({total_wall / 60:.1f} min wall, {total_cpu / 60:.1f} min CPU in all stages; "
         f"this invocation {time.monotonic() - t_all:.0f} s)")

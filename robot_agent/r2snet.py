@@ -352,9 +352,11 @@ def fuse_for_inference(module: nn.Module, inplace: bool = False) -> nn.Module:
 
 
 # ----------------------------------------------------------------------------- weights I/O
-def save_weights(model: R2SNet, path: str | Path, metadata: dict | None = None) -> None:
+def save_weights(model: R2SNet, path: str | Path, metadata: dict | None = None, half: bool = False) -> None:
     """Write the full state dict (buffers included) as safetensors, atomically; ``metadata``
-    and the model config are stored in the safetensors header (strings)."""
+    and the model config are stored in the safetensors header (strings). ``half`` stores
+    floating tensors as float16 (halves the committed pre-trained file; ``load_weights`` copies
+    them back into float32 parameters)."""
     from safetensors.torch import save_file
 
     path = Path(path)
@@ -363,6 +365,9 @@ def save_weights(model: R2SNet, path: str | Path, metadata: dict | None = None) 
     for key, value in (metadata or {}).items():
         meta[str(key)] = value if isinstance(value, str) else json.dumps(value)
     state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+    if half:
+        state = {k: (v.half() if v.is_floating_point() else v).contiguous() for k, v in state.items()}
+        meta["storage_dtype"] = "float16"
     tmp = path.with_name(path.name + ".tmp")
     save_file(state, str(tmp), metadata=meta)
     tmp.replace(path)

@@ -28,7 +28,7 @@ from __future__ import annotations
 import argparse
 import logging
 import queue
-import signal
+from perception_common.signals import stop_on_signals
 import sys
 import threading
 import time
@@ -433,11 +433,7 @@ def serve(config: ResponderConfig, stop: threading.Event | None = None, model: P
         import torch
 
         torch.set_num_threads(int(config.torch_threads))
-    previous = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, lambda *_: stop.set())
-    try:
+    with stop_on_signals(stop):
         # Connect first: no router fails in milliseconds, before paying for the model.
         with zenoh.open(client_config(config.router, config.connect_timeout_ms)) as session:
             if model is None:
@@ -447,9 +443,6 @@ def serve(config: ResponderConfig, stop: threading.Event | None = None, model: P
                 while not stop.wait(0.5):
                     pass
                 print(f"tasknet responder {config.responder_id} stopping: {responder.stats.as_dict()}", flush=True)
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
     return 0
 
 

@@ -337,29 +337,23 @@ def _status_dict(msg: wire.JobStatus) -> dict:
 
 def run(config: OrchestratorConfig, stop: threading.Event | None = None) -> int:
     """Run until ``stop`` is set or SIGINT/SIGTERM (main thread). Exit code."""
-    import signal
+    from perception_common.signals import stop_on_signals
 
     import zenoh
 
     from perception_common.zenoh_config import client_config
 
     stop = stop or threading.Event()
-    previous = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, lambda *_: stop.set())
     Path(config.upload_root).mkdir(parents=True, exist_ok=True)
     store = open_registry(config.registry_url, config.artifact_root)
     try:
-        with zenoh.open(client_config(config.router, config.connect_timeout_ms)) as session:
+        with stop_on_signals(stop), zenoh.open(client_config(config.router, config.connect_timeout_ms)) as session:
             with Orchestrator(config, session, store) as orch:
                 print(f"orchestrator ready: registry {config.registry_url}, uploads in {config.upload_root}", flush=True)
                 while not stop.wait(0.5):
                     pass
                 print(f"orchestrator stopping: {orch.stats}", flush=True)
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
         close = getattr(store, "close", None)
         if close:
             close()

@@ -350,31 +350,23 @@ def _jsonable(value: Any) -> Any:
 
 
 def run(config: WorkerConfig, stop: threading.Event | None = None) -> int:
-    import signal
+    from perception_common.signals import stop_on_signals
 
     import zenoh
 
     from perception_common.zenoh_config import client_config
 
     stop = stop or threading.Event()
-    previous = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, lambda *_: stop.set())
     if config.torch_threads:
         import torch
 
         torch.set_num_threads(int(config.torch_threads))
-    try:
-        with zenoh.open(client_config(config.router, config.connect_timeout_ms)) as session:
-            worker = Worker(config, session)
-            print(f"worker {worker.worker_id} ready: registry {config.registry_url}", flush=True)
-            try:
-                return worker.run(stop)
-            finally:
-                worker.close()
-                worker.tasknet.close()
-                worker.store.close()
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    with stop_on_signals(stop), zenoh.open(client_config(config.router, config.connect_timeout_ms)) as session:
+        worker = Worker(config, session)
+        print(f"worker {worker.worker_id} ready: registry {config.registry_url}", flush=True)
+        try:
+            return worker.run(stop)
+        finally:
+            worker.close()
+            worker.tasknet.close()
+            worker.store.close()

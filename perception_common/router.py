@@ -6,7 +6,7 @@ SIGTERM; tests and the demo may call ``open_router`` in-process.
 """
 from __future__ import annotations
 
-import signal
+from perception_common.signals import stop_on_signals
 import threading
 from typing import Any
 
@@ -26,11 +26,7 @@ def run_router(listen_endpoint: str | None = None, stop: threading.Event | None 
     installed only from the main thread). Returns the exit code (0)."""
     stop = stop or threading.Event()
     endpoint = listen_endpoint or router_endpoint_from_env()
-    previous = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, lambda *_: stop.set())
-    try:
+    with stop_on_signals(stop):
         session = open_router(endpoint)
         try:
             print(f"zenoh router listening on {endpoint} (zid {session.zid()})", flush=True)
@@ -41,7 +37,4 @@ def run_router(listen_endpoint: str | None = None, stop: threading.Event | None 
         finally:
             session.close()
         print("zenoh router stopped", flush=True)
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
     return 0

@@ -87,7 +87,7 @@ def wait_for_orchestrator(session, timeout_s: float) -> bool:
 
 def _run(args: argparse.Namespace) -> int:
     import logging
-    import signal
+    from perception_common.signals import stop_on_signals
     import threading
 
     from fleet.config_flags import config_from_args
@@ -122,12 +122,9 @@ def _run(args: argparse.Namespace) -> int:
     from robot_agent.onboarding import OnboardingClient, OnboardingError
 
     stop = threading.Event()
-    previous = {}
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        previous[sig] = signal.signal(sig, lambda *_: stop.set())
     rc = 0
     try:
-        with zenoh.open(client_config(config.router, config.connect_timeout_ms)) as session:
+        with stop_on_signals(stop), zenoh.open(client_config(config.router, config.connect_timeout_ms)) as session:
             agent = Agent(config, session, source)
             stopper = threading.Thread(target=lambda: (stop.wait(), agent.stop_event.set()), daemon=True)
             stopper.start()
@@ -166,7 +163,4 @@ def _run(args: argparse.Namespace) -> int:
     except Exception as e:
         print(f"error: agent failed: {type(e).__name__}: {e}", file=sys.stderr)
         return 1
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
     return rc

@@ -31,15 +31,16 @@ from typing import Any
 class DemoConfig:
     robots: int = 4
     environments: list = field(default_factory=list)  # default: the target environments, cycled
-    onboard_samples: int = 60  # labelled frames each robot uploads
+    onboard_samples: int = 160  # labelled frames each robot uploads (75 % train, 25 % held out for the gate)
     eval_frames: int = 40  # unseen frames each robot evaluates with its final adapter
     tasknet_weights: str = "weights/tasknet_general.safetensors"
     r2snet_weights: str = ""  # pre-trained R2SNet; "" = weights/r2snet_pretrained.safetensors ($R2SNET_PRETRAINED)
     workers: int = 1
     worker_torch_threads: int = 2
-    # AdaptationConfig overrides for every job; fewer epochs than the paper's 60 keep 4 robots
-    # adapted by one worker within the demo's 10-minute budget on 2 cores.
-    adaptation: dict = field(default_factory=lambda: {"epochs": 15})
+    # AdaptationConfig overrides for every job. The paper's 60 epochs: measured 2026-12-13, 15
+    # epochs on 45 images left every adapter below the TaskNet (all gates "kept"); 60 epochs on
+    # 120 images promoted all 4 robots, about 50 s per job, 3.7 min for the whole demo.
+    adaptation: dict = field(default_factory=lambda: {"epochs": 60})
     gate_metric: str = "map"
     min_samples: int = 10
     k: int = 30

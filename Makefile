@@ -7,18 +7,20 @@ STAMP := $(VENV)/.installed
 
 .PHONY: venv demo test test-all bench clean-venv
 
+# Recipes are silent (@) and pip's output goes to stderr, so `make demo ARGS=--json` prints only JSON.
 $(STAMP): pyproject.toml
-	test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	$(BIN)/python -m pip install -q --upgrade pip
-	# torch is pinned to the CPU build 2.13.0: an unpinned torch would pull a multi-GB CUDA build.
-	$(BIN)/python -m pip install -q "torch==2.13.0"
-	$(BIN)/python -m pip install -q -e ".[test]"
-	touch $(STAMP)
+	@echo "bootstrapping $(VENV) (once)" >&2
+	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	@$(BIN)/python -m pip install -q --upgrade pip >&2
+	@# torch is pinned to the CPU build 2.13.0: an unpinned torch would pull a multi-GB CUDA build.
+	@$(BIN)/python -m pip install -q "torch==2.13.0" >&2
+	@$(BIN)/python -m pip install -q -e ".[test]" >&2
+	@touch $(STAMP)
 
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/fleet demo $(ARGS)
+	@$(BIN)/fleet demo $(ARGS)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q $(ARGS)

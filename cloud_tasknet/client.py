@@ -306,6 +306,7 @@ def open_session(router_endpoint: str | None = None, connect_timeout_ms: int = 1
 
     from perception_common.zenoh_config import client_config
 
+    # Loopback rule: the config comes from perception_common.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
     return zenoh.open(client_config(router_endpoint, connect_timeout_ms))
 
 

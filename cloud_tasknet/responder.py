@@ -435,6 +435,7 @@ def serve(config: ResponderConfig, stop: threading.Event | None = None, model: P
         torch.set_num_threads(int(config.torch_threads))
     with stop_on_signals(stop):
         # Connect first: no router fails in milliseconds, before paying for the model.
+        # Loopback rule: the config comes from perception_common.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
         with zenoh.open(client_config(config.router, config.connect_timeout_ms)) as session:
             if model is None:
                 model = load_model(config.weights)

@@ -184,6 +184,7 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
             r = sup.start("router", ["router", "--listen", router])
             sup.wait_for_line(r, "listening", 30)
             _log(f"[{time.monotonic() - t_start:6.1f}s] router on {router}", as_json)
+            # Loopback rule: the config comes from perception_common.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
             with zenoh.open(client_config(router)) as session:
                 def on_status(sample):
                     try:

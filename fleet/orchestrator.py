@@ -347,6 +347,7 @@ def run(config: OrchestratorConfig, stop: threading.Event | None = None) -> int:
     Path(config.upload_root).mkdir(parents=True, exist_ok=True)
     store = open_registry(config.registry_url, config.artifact_root)
     try:
+        # Loopback rule: the config comes from perception_common.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
         with stop_on_signals(stop), zenoh.open(client_config(config.router, config.connect_timeout_ms)) as session:
             with Orchestrator(config, session, store) as orch:
                 print(f"orchestrator ready: registry {config.registry_url}, uploads in {config.upload_root}", flush=True)

@@ -361,6 +361,7 @@ def run(config: WorkerConfig, stop: threading.Event | None = None) -> int:
         import torch
 
         torch.set_num_threads(int(config.torch_threads))
+    # Loopback rule: the config comes from perception_common.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
     with stop_on_signals(stop), zenoh.open(client_config(config.router, config.connect_timeout_ms)) as session:
         worker = Worker(config, session)
         print(f"worker {worker.worker_id} ready: registry {config.registry_url}", flush=True)

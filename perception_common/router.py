@@ -18,6 +18,7 @@ def open_router(listen_endpoint: str | None = None) -> Any:
     $FLEET_ROUTER or tcp/127.0.0.1:7447). The caller must close it."""
     import zenoh
 
+    # Loopback rule: the config comes from perception_common.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
     return zenoh.open(router_config(listen_endpoint))
 
 

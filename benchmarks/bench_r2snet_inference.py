@@ -67,7 +67,7 @@ def main() -> None:
         tasknet, tsrc = ProposalModel(TaskNet(), top_k=100), "random init"
     proposals = tasknet.propose_topk([image], 100)[0]
     print(f"R2SNet ({src}): {parameter_summary(model)['total'] / 1e6:.2f} M parameters; TaskNet ({tsrc}); "
-          f"frame {image.shape[1]}x{image.shape[0]}, {args.threads} threads, torch {torch.__version__}")
+          f"frame {image.shape[1]}x{image.shape[0]} (BFNet input {model.config.image_size[1]}x{model.config.image_size[0]}), {args.threads} threads, torch {torch.__version__}")
     t_wall, t_cpu = timeit(lambda: tasknet.propose_topk([image], 100), args.repeats)
     print(f"TaskNet proposals:                 {t_wall:7.1f} ms wall  {t_cpu:7.1f} ms CPU")
     x = preprocess([image], model.config)
@@ -77,9 +77,14 @@ def main() -> None:
         bf_wall, bf_cpu = timeit(lambda: model.eval().bfnet(x), args.repeats)
         fbf_wall, fbf_cpu = timeit(lambda: fused.bfnet(x), args.repeats)
         feats = fused.bfnet(x)
+        fused_cl = fuse_for_inference(model)
+        fused_cl.bfnet.to(memory_format=torch.channels_last)
+        x_cl = x.contiguous(memory_format=torch.channels_last)
+        cl_wall, cl_cpu = timeit(lambda: fused_cl.bfnet(x_cl), args.repeats)
     print(f"preprocess (resize, normalise):    {pre_wall:7.1f} ms wall  {pre_cpu:7.1f} ms CPU")
     print(f"BFNet only (IF 8x32x32):           {bf_wall:7.1f} ms wall  {bf_cpu:7.1f} ms CPU")
-    print(f"BFNet, BN folded (what Refiner runs): {fbf_wall:5.1f} ms wall  {fbf_cpu:7.1f} ms CPU")
+    print(f"BFNet, BN folded:                  {fbf_wall:7.1f} ms wall  {fbf_cpu:7.1f} ms CPU")
+    print(f"BFNet, BN folded, channels-last (what Refiner runs): {cl_wall:5.1f} ms wall  {cl_cpu:7.1f} ms CPU")
     for k in (30, 100):
         p, _ = pad_proposals(proposals, k)
         pt = torch.from_numpy(p)[None]

@@ -64,6 +64,9 @@ class TaskNetTrainConfig:
     photometric: float = 1.0  # strength of the photometric jitter (0 = off)
     ema_decay: float = 0.999
     model: dict = field(default_factory=dict)  # TaskNetConfig fields to override
+    # start from these TaskNet weights (a second training stage with a fresh schedule) instead of
+    # random initialisation; the architecture comes from the file and ``model`` must then be empty
+    init_weights: str | None = None
 
 
 # ----------------------------------------------------------------------------- data
@@ -207,8 +210,18 @@ def train_tasknet(samples: Sequence[Sample], config: TaskNetTrainConfig | None =
     torch.set_num_threads(max(1, int(cfg.threads)))
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
-    model = TaskNet(TaskNetConfig.from_dict(dict(cfg.model)))
-    if cfg.cls_loss == "focal":
+    if cfg.init_weights:
+        from cloud_tasknet.weights import load_tasknet
+
+        if cfg.model:
+            raise ValueError("init_weights takes the architecture from the weights file; leave 'model' empty")
+        model, _ = load_tasknet(cfg.init_weights)
+        model.train()
+        for p in model.parameters():
+            p.requires_grad_(True)
+    else:
+        model = TaskNet(TaskNetConfig.from_dict(dict(cfg.model)))
+    if cfg.cls_loss == "focal" and not cfg.init_weights:
         with torch.no_grad():  # focal loss sees every anchor: start from a ~1 % door prior (RetinaNet)
             model.cls_out.bias.view(-1, 3)[:, 0] = 5.3
     mcfg = model.config

@@ -129,6 +129,10 @@ def adapter_state(model, config: AdaptationConfig) -> dict:
              if config.train_bfnet or not k.startswith("bfnet.")}
     state = {k: v for k, v in state.items() if not k.startswith("bfnet.seg_head.")}
     state["adapter.k"] = torch.tensor([config.k], dtype=torch.int64)
+    # the BFNet input size, so a full adapter rebuilds the same architecture without a base
+    state["adapter.image_height"] = torch.tensor([model.config.image_size[0]], dtype=torch.int64)
+    state["adapter.image_width"] = torch.tensor([model.config.image_size[1]], dtype=torch.int64)
+    state["adapter.grid"] = torch.tensor([model.config.grid], dtype=torch.int64)
     return state
 
 

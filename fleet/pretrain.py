@@ -71,7 +71,7 @@ class PretrainConfig:
     rescore_loss: str = "l1"
     suppress_rule: str = "paper"
     pooling: str = "mean"
-    image_size: tuple[int, int] = (240, 320)
+    image_size: tuple[int, int] = (120, 160)  # BFNet input (see robot_agent.r2snet.R2SNetConfig)
 
     only: tuple[str, ...] = ()  # run only these stages ("loo", "bfnet", "features", "r2snet"), e.g. side by side
 

@@ -176,6 +176,7 @@ def register_train(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cpu-minutes", type=float, help="also stop when the process has used this much CPU time (all threads)")
     parser.add_argument("--max-steps", type=int, help="train exactly this many steps instead (deterministic)")
     parser.add_argument("--seed", type=int, help="training seed (default 0)")
+    parser.add_argument("--init-weights", help="continue from these TaskNet weights with a fresh schedule (second stage)")
     parser.add_argument("--out", help=f"weights path (default {DEFAULT_WEIGHTS}); a .json is written beside it")
     parser.add_argument("--segments", nargs="+", help="general segments to train on (default all)")
     parser.add_argument("--n-per-segment", type=int, help="training frames per segment (default 1000)")
@@ -204,7 +205,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
             "calib_per_segment": args.calib_per_segment, "cache_dir": args.cache_dir, "workers": args.workers,
             "out": args.out, "calibrate": False if args.no_calibrate else None}})
         tcfg = load_config(TaskNetTrainConfig, None, {**train_vals, **{
-            "minutes": args.minutes, "cpu_minutes": args.cpu_minutes, "max_steps": args.max_steps, "seed": args.seed, "threads": args.threads}})
+            "minutes": args.minutes, "cpu_minutes": args.cpu_minutes, "max_steps": args.max_steps, "seed": args.seed, "threads": args.threads,
+            "init_weights": args.init_weights}})
         segments = tuple(gen.segments) or GENERAL_SEGMENTS
         unknown = sorted(set(segments) - set(GENERAL_SEGMENTS))
         if unknown:

@@ -15,8 +15,9 @@ Design choices beyond the paper (each configurable in ``R2SNetConfig``):
 - Masked pooling: ``pooling="mean"`` (default; the reference code's masked mean, which gives a
   gradient to every cell of the box) or ``"max"`` (the paper's text).
 - BFNet's multi-scale pooling: ``multiscale_pool="avg"`` (default, the paper) or ``"max"`` (reference).
-- The image is resized to ``image_size`` (default 240 x 320, the simulator's native frame) and
-  NOT padded to a square: adaptive pooling then maps the whole image onto the 32 x 32 grid, so a
+- The image is resized to ``image_size`` (default 120 x 160, half the simulator's 240 x 320
+  frame: the backbone then costs a quarter, and its stride-8 map (15 x 20) is still about as
+  fine as the 32 x 32 feature grid it is pooled to) and NOT padded to a square: adaptive pooling then maps the whole image onto the 32 x 32 grid, so a
   normalised box coordinate times 32 is exactly its grid coordinate (padding, as the reference
   does, would shift boxes against the grid).
 - The mask is laid out as IF is: ``mask[b, k, row, col]`` with row from y and col from x (the
@@ -45,7 +46,7 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 @dataclass
 class R2SNetConfig:
     pooling: str = "mean"  # masked pooling of IF over a box: "mean" (reference) or "max" (paper)
-    image_size: tuple[int, int] = (240, 320)  # (height, width) BFNet input; boxes are normalised
+    image_size: tuple[int, int] = (120, 160)  # (height, width) BFNet input; boxes are normalised
     grid: int = GRID
     multiscale_pool: str = "avg"  # BFNet's pooling of the backbone maps to 32/16/8: "avg" (paper) or "max" (reference)
 
@@ -424,7 +425,9 @@ def model_from_adapter_state(state: dict[str, torch.Tensor], base: "R2SNet | str
 
         model = copy.deepcopy(base)
     elif full and base is None:
-        model = R2SNet()
+        default = R2SNetConfig()
+        size = (int(settings["image_height"]), int(settings["image_width"])) if "image_height" in settings else default.image_size
+        model = R2SNet(R2SNetConfig(image_size=size, grid=int(settings.get("grid", default.grid))))
     else:
         model = load_weights(base if base is not None else default_pretrained_path())
     own = model.state_dict()

@@ -147,7 +147,12 @@ class Refiner:
     def __init__(self, model, config: RefineConfig | None = None, fuse: bool = True):
         from robot_agent.r2snet import fuse_for_inference
 
+        import torch
+
         self.model = fuse_for_inference(model) if fuse else model.eval()
+        # channels-last convolutions take oneDNN's faster path on the CPU (measured ~1.2-1.4x
+        # for BFNet); the outputs are the same up to float rounding
+        self.model.bfnet.to(memory_format=torch.channels_last)
         self.config = config or RefineConfig()
 
     @classmethod
@@ -196,7 +201,8 @@ class Refiner:
             return []
         padded, valids = zip(*(pad_proposals(p, self.config.k) for p in proposals))
         with torch.inference_mode():
-            out = self.model(preprocess(list(images), self.model.config), torch.from_numpy(np.stack(padded)))
+            x = preprocess(list(images), self.model.config).contiguous(memory_format=torch.channels_last)
+            out = self.model(x, torch.from_numpy(np.stack(padded)))
             out = {name: t.numpy() for name, t in out.items()}
         cfg = self.config if conf_threshold is None else dataclasses.replace(self.config, conf_threshold=conf_threshold)
         dets = []

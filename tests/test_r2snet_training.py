@@ -244,3 +244,17 @@ def test_pretrain_pipeline_resumes(tmp_path, monkeypatch, tiny_world):
     first = (tmp_path / "run" / "r2snet.safetensors").stat().st_mtime_ns
     pretrain.run_pretrain(cfg, command="again", log=lambda m: None)
     assert len(calls) == 2 and (tmp_path / "run" / "r2snet.safetensors").stat().st_mtime_ns == first
+
+
+def test_full_adapter_rebuilds_its_own_input_size_without_a_base():
+    from fleet.adaptation import adapter_state
+    from robot_agent.r2snet import model_from_adapter_state
+
+    model = R2SNet(SMALL).eval()
+    state = adapter_state(model, AdaptationConfig(k=12, train_bfnet=True))
+    rebuilt, settings = model_from_adapter_state(state)
+    assert rebuilt.config.image_size == SMALL.image_size and rebuilt.config.grid == SMALL.grid and settings["k"] == 12
+    # an adapter of the MLPs and heads only takes BFNet (and its input size) from the base
+    partial = adapter_state(model, AdaptationConfig(k=12, train_bfnet=False))
+    assert not any(k.startswith("bfnet.") for k in partial)
+    assert model_from_adapter_state(partial, model)[0].config.image_size == SMALL.image_size

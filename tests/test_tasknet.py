@@ -217,6 +217,24 @@ def test_tiny_training_lowers_the_loss():
     assert after < 0.85 * before, (before, after)
 
 
+def test_training_can_continue_from_saved_weights(tmp_path):
+    torch.manual_seed(3)
+    start = TaskNet(TaskNetConfig(**TINY))
+    path, _ = save_tasknet(start, tmp_path / "stage1.safetensors", {"command": "test"})
+    samples = synthetic_samples(8, seed=4)
+    # lr 0: the second stage must begin exactly at the saved weights (not at a fresh init)
+    cfg = TaskNetTrainConfig(max_steps=2, batch_size=4, lr=0.0, threads=1, seed=9, init_weights=str(path), photometric=0.0)
+    model = train_tasknet(samples, cfg, show_bar=False)
+    trained = dict(model.named_parameters())  # (BatchNorm statistics do move in train mode)
+    for k, v in start.named_parameters():
+        assert torch.allclose(v, trained[k], atol=1e-6), k
+    # with a learning rate it moves away from them
+    moved = train_tasknet(samples, TaskNetTrainConfig(**{**cfg.__dict__, "lr": 3e-3, "max_steps": 5, "ema_decay": 0.0}), show_bar=False)
+    assert any(not torch.allclose(v, moved.state_dict()[k]) for k, v in start.state_dict().items() if v.is_floating_point())
+    with pytest.raises(ValueError, match="architecture"):
+        train_tasknet(samples, TaskNetTrainConfig(max_steps=1, init_weights=str(path), model=TINY), show_bar=False)
+
+
 def test_prepare_samples_rescales_boxes():
     s = Sample(np.zeros((120, 160, 3), np.uint8), [[16, 12, 32, 60]], [1])
     d = prepare_samples([s], 80, 60)

@@ -78,8 +78,10 @@ def main() -> int:
             img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
             return model.propose_topk([img], args.k)[0]
 
-        local_ms, remote_ms, model_ms, server_ms, echo_ms = [], [], [], [], []
+        local_ms, remote_ms, model_ms, server_ms, echo_ms, decode_ms = [], [], [], [], [], []
         for i in range(args.warmup + args.reps):
+            td = time.perf_counter()
+            cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
             t0 = time.perf_counter()
             local = run_local()
             t1 = time.perf_counter()
@@ -94,6 +96,7 @@ def main() -> int:
             assert replies and replies[0].ok is not None
             if i >= args.warmup:
                 local_ms.append((t1 - t0) * 1000)
+                decode_ms.append((t0 - td) * 1000)
                 remote_ms.append((t2 - t1) * 1000)
                 model_ms.append(meta.inference_ms)
                 server_ms.append(meta.server_ms)
@@ -118,8 +121,12 @@ def main() -> int:
           f"{args.reps} reps; torch threads {args.torch_threads}; CPU")
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the end (other work running skews every figure)")
     print(f"in-process decode+propose    median {p(local_ms, 50):7.2f} ms   p99 {p(local_ms, 99):7.2f} ms")
+    print(f"  of which JPEG decode       median {p(decode_ms, 50):7.2f} ms")
+    local_model = np.asarray(local_ms) - np.asarray(decode_ms)
     print(f"zenoh query round trip       median {p(remote_ms, 50):7.2f} ms   p99 {p(remote_ms, 99):7.2f} ms")
     print(f"responder's model time       median {p(model_ms, 50):7.2f} ms   p99 {p(model_ms, 99):7.2f} ms")
+    print(f"  vs in-process model alone  median {p(list(model_a - local_model), 50):+7.2f} ms   (responder's model time - the same model call here)")
+    print(f"responder intake to reply minus model time  median {p(list(server_a - model_a), 50):5.2f} ms   (queue hand-off, frame + JPEG decode, reply encode)")
     print(f"overhead (rtt - in-process)  median {p(list(overhead), 50):7.2f} ms   p99 {p(list(overhead), 99):7.2f} ms   (paired)")
     print(f"transport (rtt - model time) median {p(list(transport), 50):7.2f} ms   p99 {p(list(transport), 99):7.2f} ms")
     print(f"outside responder (rtt - intake-to-reply) median {p(list(wire_only), 50):5.2f} ms   p99 {p(list(wire_only), 99):5.2f} ms")

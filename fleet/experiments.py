@@ -34,6 +34,7 @@ import numpy as np
 
 Log = Callable[[str], None]
 METRIC_KEYS = ("map", "map_full", "tp", "fp", "bfd")
+DECODINGS = ("expected", "soft")  # alternative decodings of the same R2SNet outputs (RefineConfig.confidence)
 
 
 @dataclass
@@ -223,10 +224,11 @@ def run_environment(env_name: str, cfg: ExperimentConfig, tasknet, pretrained, l
         outputs = predict_outputs(model, test_data, test_feats)
         entry = {"k": k, "fraction": frac, "n_train": len(train), "heads": list(heads)}
         entry.update(_metrics_of(detections_from_outputs(test_data, outputs, RefineConfig(k=k, conf_threshold=0.0, heads=heads)), test, 0.5))
-        if "rescore" in heads:
-            exp = _metrics_of(detections_from_outputs(test_data, outputs, RefineConfig(k=k, conf_threshold=0.0, heads=heads,
-                                                                                        confidence="expected")), test, 0.5)
-            entry["expected"] = exp
+        for variant in DECODINGS:
+            if variant == "expected" and "rescore" not in heads:
+                continue
+            entry[variant] = _metrics_of(detections_from_outputs(test_data, outputs, RefineConfig(k=k, conf_threshold=0.0, heads=heads,
+                                                                                                  confidence=variant)), test, 0.5)
         entry["train_loss"] = [round(hist[0], 4), round(hist[-1], 4)]
         entry["seconds"] = round(time.monotonic() - t, 1)
         results[name] = entry
@@ -260,8 +262,9 @@ def mean_over_envs(per_env: dict[str, dict]) -> dict:
     for n in names:
         rows = [r[n] for r in per_env.values() if n in r]
         out[n] = {k: float(np.nanmean([row[k] for row in rows])) for k in METRIC_KEYS}
-        if all("expected" in row for row in rows):
-            out[n]["expected"] = {k: float(np.nanmean([row["expected"][k] for row in rows])) for k in METRIC_KEYS}
+        for variant in DECODINGS:
+            if all(variant in row for row in rows):
+                out[n][variant] = {k: float(np.nanmean([row[variant][k] for row in rows])) for k in METRIC_KEYS}
     return out
 
 
@@ -309,17 +312,20 @@ def markdown_tables(doc: dict) -> str:
         ak = cfg["ablation_k"]
         table(f"Head ablation (k={ak}, {fmax} %)", [("relabel", f"ablation_relabel_k{ak}"), ("relabel + rescore", f"ablation_relabel_rescore_k{ak}"),
                                                     ("relabel + rescore + suppress", f"r2s_k{ak}_{fmax}")])
-    # the continuous-confidence decoding of the same networks
-    exp_rows = [k for k in doc["mean"] if "expected" in doc["mean"][k]]
-    if exp_rows:
-        lines.append("## Expected-value confidence (same networks, continuous confidence instead of argmax bin)")
+    # other decodings of the same networks
+    dec_rows = [k for k in doc["mean"] if any(v in doc["mean"][k] for v in DECODINGS)]
+    if dec_rows:
+        lines.append("## Decodings of the same networks (argmax bin = paper; expected = continuous confidence; "
+                     "soft = nothing dropped, score P(door) x P(object) x E[IoU])")
         lines.append("")
-        lines.append("| setting | mean mAP argmax / expected | mean full argmax / expected | BFD argmax / expected |")
+        lines.append("| setting | mean mAP argmax / expected / soft | mean full argmax / expected / soft | BFD argmax / expected / soft |")
         lines.append("|---|---|---|---|")
-        for k in exp_rows:
+        for k in dec_rows:
             m = doc["mean"][k]
-            lines.append(f"| {k} | {_fmt(m['map'])} / {_fmt(m['expected']['map'])} | {_fmt(m['map_full'])} / {_fmt(m['expected']['map_full'])} "
-                         f"| {_fmt(m['bfd'])} / {_fmt(m['expected']['bfd'])} |")
+            cells = []
+            for metric in ("map", "map_full", "bfd"):
+                cells.append(" / ".join([_fmt(m[metric])] + [_fmt(m[v][metric]) if v in m else "-" for v in DECODINGS]))
+            lines.append(f"| {k} | " + " | ".join(cells) + " |")
         lines.append("")
     s = doc.get("summary", {})
     if s:
@@ -398,7 +404,8 @@ def summary(doc: dict) -> dict:
     ratio = f"x{m[main]['map'] / m[base]['map']:.2f}" if m[base]["map"] > 0 else "ratio n/a: TaskNet mAP 0"
     return {
         f"mean mAP {base} -> {main}": f"{m[base]['map']:.1f} -> {m[main]['map']:.1f} ({ratio}; target >= 1.3)",
-        "mean full-curve mAP": f"{m[base]['map_full']:.1f} -> {m[main]['map_full']:.1f}",
+        "mean full-curve mAP": f"{m[base]['map_full']:.1f} -> {m[main]['map_full']:.1f}"
+                               + (f" (soft decoding {m[main]['soft']['map_full']:.1f})" if "soft" in m[main] else ""),
         "mean BFD": f"{m[base]['bfd']:.1f} -> {m[main]['bfd']:.1f} ({'lower' if m[main]['bfd'] < m[base]['bfd'] else 'NOT lower'})",
         "environments where R2S beats the TaskNet (mAP)": f"{len(better)}/{len(per)} {better}",
     }

@@ -19,7 +19,9 @@ output exists, so an interrupted run resumes where it stopped):
    wall time of every stage).
 
 ``only`` runs a subset of the stages, so the BFNet stage (which needs no proposals) can run in
-a second process beside the TaskNet trainings; a final run without ``only`` skips what exists.
+a second process beside the TaskNet trainings (``loo_folds`` splits the folds between
+processes: on 2 cores, two 1-thread trainings side by side do more than one with 2 threads);
+a final run without ``only`` skips what exists.
 
 Deterministic for a given seed, except where a time budget stops a loop (the TaskNets'
 ``tasknet_minutes`` / ``tasknet_cpu_minutes``, ``bfnet_max_minutes`` and ``r2s_max_minutes``
@@ -41,43 +43,45 @@ import numpy as np
 
 @dataclass
 class PretrainConfig:
-    run_dir: str = "runs/r2snet_pretrain"
+    run_dir: str = "runs/r2snet_pretrain_v2"
     out: str = "weights/r2snet_pretrained.safetensors"
     segments: tuple[str, ...] = ()  # empty: fleet.sim.environment.GENERAL_SEGMENTS
-    n_per_segment: int = 240  # general frames per segment (LOO TaskNet training and R2SNet data alike)
+    n_per_segment: int = 1000  # general frames per segment (LOO TaskNet training and R2SNet data alike; = the TaskNet's)
     seed: int = 0  # model initialisation, shuffling, TaskNet training seeds (seed + 1 + i)
     workers: int = 2  # render processes
     cache_dir: str | None = None  # sim render cache (None: the sim's default)
     threads: int = 1  # torch threads; see AdaptationConfig.threads for why 1
     # leave-one-out TaskNets
     folds: int = 0  # 0: one leave-out fold per segment (the paper); n: segments grouped round-robin into n folds
-    tasknet_minutes: float = 8.0  # wall-clock cap per leave-out TaskNet
-    tasknet_cpu_minutes: float | None = 3.5  # CPU-time budget per leave-out TaskNet (reached first on a loaded machine)
-    tasknet_calib_per_segment: int = 40  # held-out calibration frames per training segment
+    tasknet_minutes: float = 14.0  # wall-clock cap per leave-out TaskNet
+    tasknet_cpu_minutes: float | None = 11.0  # CPU-time budget per leave-out TaskNet (reached first on a loaded machine)
+    tasknet_calib_per_segment: int = 100  # held-out calibration frames per training segment
     proposals_top_k: int = 100  # proposals stored per image
     # BFNet segmentation pre-training
-    bfnet_epochs: int = 3
+    bfnet_epochs: int = 4
     bfnet_batch_size: int = 16
     bfnet_lr: float = 1e-3
-    bfnet_max_minutes: float | None = 8.0  # wall-clock cap of the BFNet stage
+    bfnet_max_minutes: float | None = 30.0  # wall-clock cap of the BFNet stage
     # R2SNet pre-training
     k: int = 30
     r2s_epochs: int = 60
     r2s_batch_size: int = 16
     r2s_lr: float = 1e-3
-    r2s_flip: bool = False  # mirrored features cost a second BFNet pass over every image
+    r2s_flip: bool = True  # mirrored features cost a second BFNet pass over every image
     r2s_train_bfnet: bool = False
-    r2s_max_minutes: float | None = 5.0  # wall-clock cap of the R2SNet training loop
+    r2s_max_minutes: float | None = 8.0  # wall-clock cap of the R2SNet training loop
     rescore_loss: str = "l1"
     suppress_rule: str = "paper"
     pooling: str = "mean"
     image_size: tuple[int, int] = (120, 160)  # BFNet input (see robot_agent.r2snet.R2SNetConfig)
 
     only: tuple[str, ...] = ()  # run only these stages ("loo", "bfnet", "features", "r2snet"), e.g. side by side
+    loo_folds: tuple[int, ...] = ()  # run only these leave-out folds (0-based), e.g. two processes side by side
 
     def __post_init__(self) -> None:
         self.segments = tuple(self.segments)
         self.only = tuple(self.only)
+        self.loo_folds = tuple(int(i) for i in self.loo_folds)
         self.image_size = tuple(self.image_size)  # type: ignore[assignment]
 
 
@@ -213,6 +217,10 @@ def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> di
     segments = tuple(cfg.segments) or tuple(GENERAL_SEGMENTS)
     if len(segments) < 2:
         raise ValueError("leave-one-out needs at least 2 general segments")
+    folds = make_folds(segments, cfg.folds)
+    bad = [i for i in cfg.loo_folds if not 0 <= i < len(folds)]
+    if bad:
+        raise ValueError(f"loo_folds {bad} out of range: there are {len(folds)} folds (0..{len(folds) - 1})")
     if not cfg.only:
         _save_json(run_dir / "config.json", asdict(cfg))
     t_all = time.monotonic()
@@ -232,11 +240,12 @@ def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> di
     from cloud_tasknet.weights import save_tasknet
     from perception_common.metrics import proposal_metrics
 
-    folds = make_folds(segments, cfg.folds)
     mcfg = R2SNetConfig(pooling=cfg.pooling, image_size=cfg.image_size)
     for i, fold in enumerate(folds):
         if "loo" not in stages_to_run:
             break
+        if cfg.loo_folds and i not in cfg.loo_folds:
+            continue
         name = "loo_" + "+".join(fold)
         outs = [run_dir / f"proposals_{seg}.npz" for seg in fold]
         if all(o.exists() for o in outs):

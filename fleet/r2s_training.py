@@ -26,7 +26,6 @@ the targets are flip-invariant (targets computed before the transform, as the re
 """
 from __future__ import annotations
 
-import ctypes
 import math
 import threading
 import time
@@ -38,6 +37,7 @@ import torch
 import torch.nn.functional as F
 
 from perception_common.boxes import pairwise_iou
+from perception_common.malloc import tune_malloc  # noqa: F401 - re-exported for the training entry points
 from perception_common.samples import Sample
 from robot_agent.r2snet import (GRID, IMAGENET_MEAN, IMAGENET_STD, NUM_BINS, BFNet, R2SNet, R2SNetConfig,
                                 box_masks)
@@ -48,21 +48,6 @@ ProgressFn = Callable[[float, str], None]
 
 class TrainingCancelled(RuntimeError):
     """Raised inside a training loop when its ``cancel`` event is set."""
-
-
-def tune_malloc() -> None:
-    """Keep freed memory in the process instead of returning it to the OS after every step.
-
-    On these VMs glibc's default (large blocks are mmap'ed and unmapped each time) makes every
-    training step page-fault its activations in again: measured 2.1 s -> 0.55 s per image for
-    a BFNet training step. Harmless elsewhere; a no-op where glibc is absent."""
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-        libc.mallopt(-3, 1 << 30)  # M_MMAP_THRESHOLD
-        libc.mallopt(-1, 1 << 34)  # M_TRIM_THRESHOLD
-        libc.mallopt(-2, 1 << 28)  # M_TOP_PAD
-    except (OSError, AttributeError):
-        pass
 
 
 # ---------------------------------------------------------------------------- targets

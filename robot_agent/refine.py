@@ -25,13 +25,16 @@ class RefineConfig:
     k: int = 30  # proposals per image given to R2SNet (the k most confident)
     nms_iou: float = 0.5
     conf_threshold: float = 0.5  # rho_c for R2SNet (paper text; the reference evaluation used 0.38)
-    confidence: str = "argmax"  # "argmax": bin index x 0.1 (paper); "expected": sum_i p_i * 0.1 i
+    # "argmax": bin index x 0.1 (paper); "expected": sum_i p_i * 0.1 i; "soft": nothing is dropped
+    # by a label: every box keeps its most likely door class and scores
+    # P(door) x P(object) x expected IoU (a ranking of all k boxes, for the full-curve mAP)
+    confidence: str = "argmax"
     heads: tuple[str, ...] = ALL_HEADS
 
     def __post_init__(self) -> None:
         self.heads = tuple(self.heads)
-        if self.confidence not in ("argmax", "expected"):
-            raise ValueError(f"confidence must be 'argmax' or 'expected', got {self.confidence!r}")
+        if self.confidence not in ("argmax", "expected", "soft"):
+            raise ValueError(f"confidence must be 'argmax', 'expected' or 'soft', got {self.confidence!r}")
         bad = set(self.heads) - set(ALL_HEADS)
         if bad or not self.heads:
             raise ValueError(f"heads must be a non-empty subset of {ALL_HEADS}, got {self.heads}")
@@ -97,6 +100,8 @@ def decode_heads(proposals: np.ndarray, outputs: dict[str, np.ndarray], config: 
     tasknet_label = np.argmax(proposals[:, 5:7], axis=1).astype(np.int64)
     labels = tasknet_label.copy()
     conf = proposals[:, 4].astype(np.float32).copy()
+    if config.confidence == "soft":
+        return _decode_soft(proposals, outputs, config, labels, conf)
     if "relabel" in config.heads:
         labels = np.argmax(outputs["relabel"], axis=1).astype(np.int64) - 1  # 0 background -> -1
     if "rescore" in config.heads:
@@ -108,6 +113,24 @@ def decode_heads(proposals: np.ndarray, outputs: dict[str, np.ndarray], config: 
     if "suppress" in config.heads:
         labels = np.where(np.argmax(outputs["suppress"], axis=1) == 0, -1, labels)
     return labels, conf
+
+
+def _decode_soft(proposals, outputs, config, labels, conf) -> tuple[np.ndarray, np.ndarray]:
+    """``confidence="soft"``: no box is dropped; score = P(door) x P(object) x E[IoU] over the
+    heads in use (a missing head contributes the TaskNet's confidence or a factor 1)."""
+    score = np.ones(len(proposals), np.float32)
+    if "relabel" in config.heads:
+        p = _softmax(outputs["relabel"])
+        labels = np.argmax(p[:, 1:], axis=1).astype(np.int64)
+        score *= 1.0 - p[:, 0]
+    if "rescore" in config.heads:
+        p = _softmax(outputs["rescore"])
+        score *= (p * (np.arange(p.shape[1], dtype=np.float32) * 0.1)).sum(axis=1)
+    else:
+        score *= conf
+    if "suppress" in config.heads:
+        score *= _softmax(outputs["suppress"])[:, 1]
+    return labels, score.astype(np.float32)
 
 
 def postprocess(boxes_norm: np.ndarray, labels: np.ndarray, scores: np.ndarray, width: int, height: int,

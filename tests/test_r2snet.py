@@ -195,6 +195,11 @@ def test_refinement_rules():
     # expected-value confidence is continuous
     _, conf = decode_heads(props, out, RefineConfig(k=4, confidence="expected"))
     assert conf[0] == pytest.approx(0.6, abs=1e-3)
+    # soft decoding drops nothing: background / suppressed boxes just rank low
+    labels, conf = decode_heads(props, out, RefineConfig(k=4, confidence="soft"))
+    assert (labels >= 0).all() and labels[1] == 1
+    assert conf[3] < 0.01 and conf[2] < 0.01 and conf[1] > 0.7
+    assert len(refine_outputs(props, out, np.ones(4, bool), 100, 100, RefineConfig(k=4, conf_threshold=0.0, confidence="soft"))) == 3
 
 
 def test_tasknet_baseline_and_padding():

@@ -1,6 +1,7 @@
 """R2SNet targets, losses, and a tiny pre-train + adaptation run (fast, synthetic data)."""
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 
@@ -236,8 +237,13 @@ def test_pretrain_pipeline_resumes(tmp_path, monkeypatch, tiny_world):
     cfg = pretrain.PretrainConfig(run_dir=str(tmp_path / "run"), out=str(tmp_path / "w.safetensors"), segments=segs,
                                   bfnet_epochs=1, bfnet_batch_size=10, r2s_epochs=2, r2s_batch_size=10, k=16,
                                   image_size=(48, 64))
+    # one process may take some folds only (fold 1 holds out segB: its TaskNet trains on segA)
+    pretrain.run_pretrain(dataclasses.replace(cfg, only=("loo",), loo_folds=(1,)), log=lambda m: None)
+    assert calls == [("segA",)]
+    with pytest.raises(ValueError, match="out of range"):
+        pretrain.run_pretrain(dataclasses.replace(cfg, loo_folds=(2,)), log=lambda m: None)
     meta = pretrain.run_pretrain(cfg, command="fleet r2snet pretrain --test", log=lambda m: None)
-    assert calls == [("segB",), ("segA",)]  # leave-one-out: each TaskNet sees only the other segment
+    assert calls == [("segA",), ("segB",)]  # leave-one-out: each TaskNet sees only the other segment
     assert pretrain.make_folds(("a", "b", "c", "d", "e"), 2) == [("a", "c", "e"), ("b", "d")]
     assert (tmp_path / "w.safetensors").is_file() and meta["command"] == "fleet r2snet pretrain --test"
     assert set(meta["stages"]) >= {"loo_segA", "loo_segB", "bfnet", "r2snet"}

@@ -58,10 +58,10 @@ class PretrainConfig:
     tasknet_calib_per_segment: int = 100  # held-out calibration frames per training segment
     proposals_top_k: int = 100  # proposals stored per image
     # BFNet segmentation pre-training
-    bfnet_epochs: int = 4
+    bfnet_epochs: int = 3
     bfnet_batch_size: int = 16
     bfnet_lr: float = 1e-3
-    bfnet_max_minutes: float | None = 30.0  # wall-clock cap of the BFNet stage
+    bfnet_max_minutes: float | None = 22.0  # wall-clock cap of the BFNet stage
     # R2SNet pre-training
     k: int = 30
     r2s_epochs: int = 60

@@ -48,6 +48,9 @@ def main() -> int:
     from perception_common import wire
     from perception_common.zenoh_config import free_loopback_port
 
+    from perception_common.malloc import tune_malloc
+
+    tune_malloc()  # the responder process does the same (cloud_tasknet.responder.serve): a fair comparison
     torch.set_num_threads(args.torch_threads)
     weights, described = procs.weights_spec()
     frame = procs.bench_frame(0)

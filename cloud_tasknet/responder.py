@@ -429,6 +429,9 @@ def serve(config: ResponderConfig, stop: threading.Event | None = None, model: P
 
     config.validate()
     stop = stop or threading.Event()
+    from perception_common.malloc import tune_malloc
+
+    tune_malloc()
     if config.torch_threads:
         import torch
 

@@ -226,9 +226,6 @@ class Agent:
     def _load_refiner(self, data: bytes) -> Any:
         # torch is imported only once there is an adapter: a robot on the TaskNet baseline
         # stays small (see benchmarks/bench_fleet_throughput.py for its RSS).
-        from perception_common.malloc import tune_malloc
-
-        tune_malloc()  # R2SNet's activations would otherwise be mmap'ed and page-faulted in every frame
         if self.config.torch_threads:
             import torch
 

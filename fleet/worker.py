@@ -293,8 +293,11 @@ class Worker:
         meta = {"robot_id": job.robot_id, "job_id": job.id, "format": "r2snet-adapter-v1"}
         artifact = state_dict_bytes(res.state_dict, meta)
         cfg_dict = _jsonable(getattr(res, "config", None) or overrides)
+        # undefined figures (the AP of a class with no door in a small held-out share is NaN)
+        # are stored as null: the registry only takes plain JSON
+        metrics = finite_or_none(res.metrics)
         ver = self.store.register_version(
-            job.robot_id, artifact, metrics=res.metrics, config=cfg_dict,
+            job.robot_id, artifact, metrics=metrics, config=cfg_dict,
             dataset_fingerprint=payload.get("upload_id"),
             parent_version=None if champion is None else champion.version)
         champion_metrics = None
@@ -302,15 +305,16 @@ class Worker:
             champion_metrics = self._champion_on_heldout(champion, samples, cfg)
             if champion_metrics is None:  # could not re-evaluate: use its own recorded figures
                 champion_metrics = champion.metrics
-        ok, reason = gate(res.metrics, champion_metrics, self.config.gate_metric, self.config.gate_min_gain)
+            champion_metrics = finite_or_none(champion_metrics)
+        ok, reason = gate(metrics, champion_metrics, self.config.gate_metric, self.config.gate_min_gain)
         outcome = "kept"
         if ok:
             self.store.set_alias(job.robot_id, "champion", ver.version, reason=f"gate: {reason}")
             outcome = "champion"
             ann = wire.ChampionAnnouncement(job.robot_id, ver.version, ver.artifact_sha256, ver.artifact_size,
-                                            res.metrics, time.time())
+                                            metrics, time.time())
             self._pub(keys.adapter_champion(job.robot_id)).put(wire.encode(ann))
-        return {"version": ver.version, "outcome": outcome, "reason": reason, "metrics": res.metrics,
+        return {"version": ver.version, "outcome": outcome, "reason": reason, "metrics": metrics,
                 "champion_before": None if champion is None else champion.version,
                 "champion_metrics": champion_metrics,
                 "seconds": float(getattr(res, "seconds", 0.0)), "n_samples": len(samples), "worker_id": self.worker_id}
@@ -338,6 +342,19 @@ class Worker:
         except Exception as e:  # an old adapter that no longer loads, a corrupt artifact...
             log.warning("could not evaluate champion v%s: %s", getattr(champion, "version", "?"), e)
             return None
+
+
+def finite_or_none(value: Any) -> Any:
+    """``value`` with every NaN / infinite float (nested in dicts, lists, tuples) replaced by None."""
+    import math
+
+    if isinstance(value, dict):
+        return {k: finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite_or_none(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
 
 
 def _jsonable(value: Any) -> Any:

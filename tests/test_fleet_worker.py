@@ -36,7 +36,7 @@ class _FakeTaskNet:
         pass
 
 
-def _fake_adapt(score):
+def _fake_adapt(score, extra=None):
     def adapt(samples, proposals_fn, cfg, progress, cancel):
         import torch
 
@@ -45,7 +45,7 @@ def _fake_adapt(score):
         if score is None:
             raise ValueError("no doors could be learnt")
         return SimpleNamespace(state_dict={"w": torch.ones(3)}, config={"epochs": cfg.epochs}, seconds=0.1,
-                               metrics={"tasknet": {"map": 10.0}, "adapted": {"map": float(score)}})
+                               metrics={"tasknet": {"map": 10.0, **(extra or {})}, "adapted": {"map": float(score), **(extra or {})}})
     return adapt
 
 
@@ -65,9 +65,9 @@ def _job(store, tmp_path, robot="r1"):
     return store.enqueue_job(robot, {"upload": str(folder), "adaptation": {"epochs": 1}}, max_attempts=2)
 
 
-def _worker(store, session, score, wid="w1"):
+def _worker(store, session, score, wid="w1", extra=None):
     cfg = WorkerConfig(worker_id=wid, lease_seconds=1.0, heartbeat_s=0.2, poll_s=0.1, max_jobs=1)
-    return Worker(cfg, session, store=store, tasknet=_FakeTaskNet(), adapt_fn=_fake_adapt(score))
+    return Worker(cfg, session, store=store, tasknet=_FakeTaskNet(), adapt_fn=_fake_adapt(score, extra))
 
 
 def test_gate_moves_champion_only_when_better(store, tmp_path, zenoh_session):
@@ -83,6 +83,16 @@ def test_gate_moves_champion_only_when_better(store, tmp_path, zenoh_session):
     assert j2.result["version"] == 2 and j2.result["outcome"] == "kept" and "champion" in j2.result["reason"]
     assert j1.result["outcome"] == "champion"
     assert store.read_artifact(store.get_version("r1", 2))[:8]  # the artifact is stored either way
+
+
+def test_undefined_metrics_are_stored_as_null(store, tmp_path, zenoh_session):
+    # a held-out share without open doors has no AP for that class (NaN): the version must
+    # still register (the registry takes plain JSON only) and the gate still decide on mAP
+    _job(store, tmp_path)
+    _worker(store, zenoh_session, 20.0, extra={"ap_open": float("nan"), "bfd": float("inf")}).run(threading.Event())
+    v = store.get_alias("r1", "champion")
+    assert v.version == 1 and v.metrics["adapted"]["ap_open"] is None and v.metrics["tasknet"]["bfd"] is None
+    assert store.list_jobs("r1").items[0].state == "succeeded"
 
 
 def test_failure_is_recorded(store, tmp_path, zenoh_session):

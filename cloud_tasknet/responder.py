@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import logging
 import queue
-from perception_common.signals import stop_on_signals
 import sys
 import threading
 import time
@@ -38,6 +37,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from perception_common import keys, wire
+from perception_common.signals import stop_on_signals
 
 log = logging.getLogger("cloud_tasknet.responder")
 

@@ -215,10 +215,7 @@ def train_tasknet(samples: Sequence[Sample], config: TaskNetTrainConfig | None =
 
         if cfg.model:
             raise ValueError("init_weights takes the architecture from the weights file; leave 'model' empty")
-        model, _ = load_tasknet(cfg.init_weights)
-        model.train()
-        for p in model.parameters():
-            p.requires_grad_(True)
+        model, _ = load_tasknet(cfg.init_weights)  # (put in train mode below, like a fresh one)
     else:
         model = TaskNet(TaskNetConfig.from_dict(dict(cfg.model)))
     if cfg.cls_loss == "focal" and not cfg.init_weights:

@@ -17,9 +17,10 @@ Design choices beyond the paper (each configurable in ``R2SNetConfig``):
 - BFNet's multi-scale pooling: ``multiscale_pool="avg"`` (default, the paper) or ``"max"`` (reference).
 - The image is resized to ``image_size`` (default 120 x 160, half the simulator's 240 x 320
   frame: the backbone then costs a quarter, and its stride-8 map (15 x 20) is still about as
-  fine as the 32 x 32 feature grid it is pooled to) and NOT padded to a square: adaptive pooling then maps the whole image onto the 32 x 32 grid, so a
-  normalised box coordinate times 32 is exactly its grid coordinate (padding, as the reference
-  does, would shift boxes against the grid).
+  fine as the 32 x 32 feature grid it is pooled to) and NOT padded to a square: adaptive
+  pooling then maps the whole image onto the 32 x 32 grid, so a normalised box coordinate
+  times 32 is exactly its grid coordinate (padding, as the reference does, would shift boxes
+  against the grid).
 - The mask is laid out as IF is: ``mask[b, k, row, col]`` with row from y and col from x (the
   reference transposes it; see the spec's "known bug").
 """

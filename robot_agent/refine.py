@@ -109,10 +109,16 @@ def decode_heads(proposals: np.ndarray, outputs: dict[str, np.ndarray], config: 
         if config.confidence == "argmax":
             conf = np.argmax(logits, axis=1).astype(np.float32) * 0.1
         else:
-            conf = (_softmax(logits) * (np.arange(logits.shape[1], dtype=np.float32) * 0.1)).sum(axis=1).astype(np.float32)
+            conf = _expected_iou(logits)
     if "suppress" in config.heads:
         labels = np.where(np.argmax(outputs["suppress"], axis=1) == 0, -1, labels)
     return labels, conf
+
+
+def _expected_iou(rescore_logits: np.ndarray) -> np.ndarray:
+    """Rescore logits [k, 10] -> the expected value of the bins, sum_i p_i * 0.1 i, float32 [k]."""
+    bins = np.arange(rescore_logits.shape[1], dtype=np.float32) * 0.1
+    return (_softmax(rescore_logits) * bins).sum(axis=1).astype(np.float32)
 
 
 def _decode_soft(proposals, outputs, config, labels, conf) -> tuple[np.ndarray, np.ndarray]:
@@ -124,8 +130,7 @@ def _decode_soft(proposals, outputs, config, labels, conf) -> tuple[np.ndarray, 
         labels = np.argmax(p[:, 1:], axis=1).astype(np.int64)
         score *= 1.0 - p[:, 0]
     if "rescore" in config.heads:
-        p = _softmax(outputs["rescore"])
-        score *= (p * (np.arange(p.shape[1], dtype=np.float32) * 0.1)).sum(axis=1)
+        score *= _expected_iou(outputs["rescore"])
     else:
         score *= conf
     if "suppress" in config.heads:
@@ -173,9 +178,9 @@ class Refiner:
         import torch
 
         self.model = fuse_for_inference(model) if fuse else model.eval()
-        # channels-last convolutions take oneDNN's faster path on the CPU (measured ~1.2-1.4x
-        # for BFNet); the outputs are the same up to float rounding
-        self.model.bfnet.to(memory_format=torch.channels_last)
+        if fuse:  # the fused copy is ours: channels-last convolutions take oneDNN's faster CPU
+            # path (measured ~1.2-1.6x for BFNet), same outputs up to float rounding
+            self.model.bfnet.to(memory_format=torch.channels_last)
         self.config = config or RefineConfig()
 
     @classmethod

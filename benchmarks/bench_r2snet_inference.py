@@ -1,5 +1,7 @@
 """R2SNet inference speed: one frame through BFNet + R2SNet heads + decoding + NMS at k = 30
-and k = 100, on 2 CPU threads, and its ratio to the TaskNet's inference on the same frame.
+and k = 100, on 2 CPU threads, and its ratio to the TaskNet's inference on the same frame; in
+float32 and with BFNet in bfloat16 (``RefineConfig.precision``), plus how far bfloat16 moves
+the detections on simulated frames.
 
     .venv/bin/python benchmarks/bench_r2snet_inference.py [--weights W] [--tasknet T] [--repeats 30] [--threads 2]
 
@@ -36,6 +38,7 @@ def main() -> None:
     ap.add_argument("--tasknet", default="weights/tasknet_general.safetensors")
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--frames", type=int, default=25, help="frames per target environment for the bfloat16 agreement check")
     args = ap.parse_args()
 
     import numpy as np
@@ -43,7 +46,7 @@ def main() -> None:
 
     from fleet.r2s_training import tune_malloc
     from robot_agent.r2snet import R2SNet, fuse_for_inference, load_weights, parameter_summary, preprocess
-    from robot_agent.refine import RefineConfig, Refiner, pad_proposals
+    from robot_agent.refine import RefineConfig, Refiner, native_bfloat16, pad_proposals
 
     tune_malloc()
     torch.set_num_threads(args.threads)
@@ -52,8 +55,11 @@ def main() -> None:
         from fleet.sim.environment import load_environment
 
         image = render_frame(load_environment("e1_dark_corridor"), 0).image
+        frames = [render_frame(load_environment(e), 5000 + i) for e in
+                  ("e1_dark_corridor", "e2_wood_apartment", "e3_glass_office", "e4_bright_hospital") for i in range(args.frames)]
     except Exception:  # noqa: BLE001 - any frame will do
         image = np.random.default_rng(0).integers(0, 255, (240, 320, 3), dtype=np.uint8)
+        frames = []
     model = load_weights(args.weights) if Path(args.weights).is_file() else R2SNet()
     src = args.weights if Path(args.weights).is_file() else "random init"
 
@@ -81,21 +87,55 @@ def main() -> None:
         fused_cl.bfnet.to(memory_format=torch.channels_last)
         x_cl = x.contiguous(memory_format=torch.channels_last)
         cl_wall, cl_cpu = timeit(lambda: fused_cl.bfnet(x_cl), args.repeats)
+        fused_bf = fuse_for_inference(model)
+        fused_bf.bfnet.to(memory_format=torch.channels_last).to(torch.bfloat16)
+        x_bf = x_cl.to(torch.bfloat16)
+        bfl_wall, bfl_cpu = timeit(lambda: fused_bf.bfnet(x_bf), args.repeats)
     print(f"preprocess (resize, normalise):    {pre_wall:7.1f} ms wall  {pre_cpu:7.1f} ms CPU")
     print(f"BFNet only (IF 8x32x32):           {bf_wall:7.1f} ms wall  {bf_cpu:7.1f} ms CPU")
     print(f"BFNet, BN folded:                  {fbf_wall:7.1f} ms wall  {fbf_cpu:7.1f} ms CPU")
-    print(f"BFNet, BN folded, channels-last (what Refiner runs): {cl_wall:5.1f} ms wall  {cl_cpu:7.1f} ms CPU")
+    print(f"BFNet, BN folded, channels-last (Refiner, float32): {cl_wall:5.1f} ms wall  {cl_cpu:7.1f} ms CPU")
+    print(f"BFNet, BN folded, channels-last, bfloat16 (precision bfloat16; native on this CPU: {native_bfloat16()}): "
+          f"{bfl_wall:5.1f} ms wall  {bfl_cpu:7.1f} ms CPU   ({cl_wall / bfl_wall:.2f}x faster than float32)")
     for k in (30, 100):
         p, _ = pad_proposals(proposals, k)
         pt = torch.from_numpy(p)[None]
         with torch.inference_mode():
             h_wall, h_cpu = timeit(lambda: fused.forward_features(feats, pt), args.repeats)
-        r = Refiner(model, RefineConfig(k=k))
-        wall, cpu = timeit(lambda: r.refine(image, proposals), args.repeats)
         print(f"k={k:<3} heads only:                  {h_wall:7.1f} ms wall  {h_cpu:7.1f} ms CPU")
-        print(f"k={k:<3} full refine (BFNet+R2SNet+NMS): {wall:7.1f} ms wall  {cpu:7.1f} ms CPU   "
-              f"= {wall / t_wall:.2f}x the TaskNet's wall time (target <= 20 ms at k=100)")
+        for precision in ("float32", "bfloat16"):
+            r = Refiner(model, RefineConfig(k=k, precision=precision))
+            wall, cpu = timeit(lambda: r.refine(image, proposals), args.repeats)
+            print(f"k={k:<3} full refine (BFNet+R2SNet+NMS), {precision:<8}: {wall:7.1f} ms wall  {cpu:7.1f} ms CPU   "
+                  f"= {wall / t_wall:.2f}x the TaskNet's wall time (target <= 20 ms at k=100: "
+                  f"{'met' if k == 100 and wall <= 20 else ('NOT met' if k == 100 else '-')})")
+    if frames:
+        agreement(model, tasknet, frames)
 
+
+def agreement(model, tasknet, frames) -> None:
+    """bfloat16 against float32 refinement on the same frames: identical detections, largest
+    score change, and the mAP of both (R2SNet weights as given: not adapted to these frames)."""
+    import numpy as np
+
+    from perception_common.metrics import detection_metrics
+    from robot_agent.refine import RefineConfig, Refiner
+
+    props = [tasknet.propose_topk([f.image], 100)[0] for f in frames]
+    dets = {}
+    for precision in ("float32", "bfloat16"):
+        r = Refiner(model, RefineConfig(k=30, precision=precision, confidence="expected"))
+        dets[precision] = [r.detect(f.image, p) for f, p in zip(frames, props)]
+    same, worst = 0, 0.0
+    for a, b in zip(dets["float32"], dets["bfloat16"]):
+        if len(a[1]) == len(b[1]) and np.array_equal(a[2], b[2]) and np.allclose(a[0], b[0]):
+            same += 1
+            worst = max(worst, float(np.abs(a[1] - b[1]).max(initial=0.0)))
+    print(f"bfloat16 vs float32 on {len(frames)} frames of the 4 target environments (k=30, expected-IoU scores):")
+    print(f"  identical boxes and labels on {same}/{len(frames)} frames; largest score change there {worst:.4f}")
+    for precision, d in dets.items():
+        m = detection_metrics(d, frames, conf_threshold=0.5, nms_iou=None)
+        print(f"  {precision:<8} mAP {m['map']:5.1f} (full curve {m['map_full']:5.1f})")
 
 if __name__ == "__main__":
     main()

@@ -15,7 +15,7 @@ one right after the other, so both see the same machine load. Figures:
   floor          = a bare Zenoh queryable (another process, same router, same request and
                    reply sizes): what Zenoh itself costs on this machine right now
 
-    .venv/bin/python benchmarks/bench_zenoh_overhead.py [--reps 300] [--k 100]
+    .venv/bin/python benchmarks/bench_zenoh_overhead.py [--reps 300] [--k 100] [--transport tcp|unix]
 """
 from __future__ import annotations
 
@@ -36,6 +36,8 @@ def main() -> int:
     ap.add_argument("--reps", type=int, default=300)
     ap.add_argument("--warmup", type=int, default=20)
     ap.add_argument("--k", type=int, default=100)
+    ap.add_argument("--transport", choices=("tcp", "unix"), default="tcp",
+                    help="router link: tcp/127.0.0.1:<free port> (default) or a unix socket in a temp dir")
     ap.add_argument("--torch-threads", type=int, default=1, help="torch threads in both processes (they alternate, never overlap)")
     args = ap.parse_args()
 
@@ -56,7 +58,12 @@ def main() -> int:
     frame = procs.bench_frame(0)
     data = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
     model = load_model(weights)
-    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    if args.transport == "tcp":
+        endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    else:
+        import tempfile
+
+        endpoint = f"unixsock-stream/{tempfile.mkdtemp(prefix='zbench-')}/router.sock"
     router = procs.start_router(endpoint)
     responder = None
     session = None
@@ -121,7 +128,7 @@ def main() -> int:
     wire_only = remote_a - server_a
     p = procs.percentile
     print(f"model: {described}; frame {frame.shape[1]}x{frame.shape[0]} JPEG {len(data)} bytes; k={args.k}; "
-          f"{args.reps} reps; torch threads {args.torch_threads}; CPU")
+          f"{args.reps} reps; torch threads {args.torch_threads}; CPU; router link {endpoint}")
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the end (other work running skews every figure)")
     print(f"in-process decode+propose    median {p(local_ms, 50):7.2f} ms   p99 {p(local_ms, 99):7.2f} ms")
     print(f"  of which JPEG decode       median {p(decode_ms, 50):7.2f} ms")

@@ -308,17 +308,28 @@ class Worker:
             champion_metrics = finite_or_none(champion_metrics)
         ok, reason = gate(metrics, champion_metrics, self.config.gate_metric, self.config.gate_min_gain)
         outcome = "kept"
+        announced = None
         if ok:
             self.store.set_alias(job.robot_id, "champion", ver.version, reason=f"gate: {reason}")
             outcome = "champion"
-            ann = wire.ChampionAnnouncement(job.robot_id, ver.version, ver.artifact_sha256, ver.artifact_size,
-                                            metrics, time.time())
-            self._pub(keys.adapter_champion(job.robot_id)).put(wire.encode(ann))
-        return {"version": ver.version, "outcome": outcome, "reason": reason, "metrics": metrics,
+            announced = self._announce(job.robot_id, ver, metrics)
+        return {"version": ver.version, "outcome": outcome, "reason": reason, "metrics": metrics, "announced": announced,
                 "champion_before": None if champion is None else champion.version,
                 "champion_metrics": champion_metrics,
                 "seconds": float(getattr(res, "seconds", 0.0)), "n_samples": len(samples), "worker_id": self.worker_id}
 
+
+    def _announce(self, robot_id: str, ver: Any, metrics: dict) -> bool:
+        """Publish the new champion. The alias has already moved and the registry is the source
+        of truth (a robot that misses this asks for its champion when it (re)joins), so a failed
+        publish is logged and reported in the job result, not turned into a failed job."""
+        ann = wire.ChampionAnnouncement(robot_id, ver.version, ver.artifact_sha256, ver.artifact_size, metrics, time.time())
+        try:
+            self._pub(keys.adapter_champion(robot_id)).put(wire.encode(ann))
+            return True
+        except Exception as e:  # a closing session, an unencodable figure
+            log.warning("champion v%s of %s registered but not announced: %s", ver.version, robot_id, e)
+            return False
 
     def _champion_on_heldout(self, champion: Any, samples: list, cfg: Any) -> dict | None:
         """The current champion's metrics on THIS job's held-out share (same split as the

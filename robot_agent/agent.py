@@ -62,6 +62,7 @@ class AgentConfig:
     tasknet_threshold: float = 0.75  # paper's rho_c for the TaskNet baseline
     r2snet_threshold: float = 0.5  # paper's rho_c after refinement
     nms_iou: float = 0.5
+    precision: str = "float32"  # BFNet arithmetic: float32 | bfloat16 | auto (see robot_agent.refine.RefineConfig)
     publish_detections: bool = True
     health_interval_s: float = 1.0
     onboard: str | None = None  # upload these samples first: a COCO/VOC/YOLO folder, or "sim:N"
@@ -73,6 +74,12 @@ class AgentConfig:
     examples: int = 0  # keep this many example frames (image + both detections) for the report
     torch_threads: int | None = 1
     connect_timeout_ms: int = 10_000
+
+    def __post_init__(self) -> None:
+        from robot_agent.refine import PRECISIONS
+
+        if self.precision not in PRECISIONS:  # fail at start, not when the first adapter arrives
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
 
 
 # ------------------------------------------------------------------------ detection steps
@@ -93,12 +100,12 @@ def threshold(det: tuple[np.ndarray, np.ndarray, np.ndarray], conf: float) -> np
     return np.concatenate([boxes[m], scores[m, None], labels[m, None].astype(np.float32)], axis=1).astype(np.float32).reshape(-1, 6)
 
 
-def default_refiner_loader(data: bytes, nms_iou: float = 0.5) -> Any:
+def default_refiner_loader(data: bytes, nms_iou: float = 0.5, precision: str = "float32") -> Any:
     """safetensors bytes -> an object with ``detect(image, proposals) -> (xyxy, conf, label)``
     (R2SNet refinement + NMS, before the confidence threshold)."""
     from robot_agent.refine import Refiner
 
-    return Refiner.from_bytes(data, nms_iou=nms_iou)
+    return Refiner.from_bytes(data, nms_iou=nms_iou, precision=precision)
 
 
 def rss_mb() -> float:
@@ -230,7 +237,7 @@ class Agent:
             import torch
 
             torch.set_num_threads(int(self.config.torch_threads))
-        return default_refiner_loader(data, self.config.nms_iou)
+        return default_refiner_loader(data, self.config.nms_iou, self.config.precision)
 
     def _event(self, name: str, **extra: Any) -> None:
         self.events.append({"event": name, "t": round(time.monotonic() - self.t0, 3), **extra})

@@ -18,6 +18,24 @@ import numpy as np
 from perception_common.boxes import cxcywh_norm_to_xyxy, nms
 
 ALL_HEADS = ("relabel", "rescore", "suppress")
+PRECISIONS = ("float32", "bfloat16", "auto")
+
+
+def native_bfloat16() -> bool:
+    """True where this CPU has bfloat16 matrix instructions (AMX or AVX512-BF16) that oneDNN uses."""
+    import torch
+
+    try:
+        return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
+    except AttributeError:  # an older torch without the probes
+        return False
+
+
+def resolve_precision(precision: str) -> str:
+    """"auto" -> "bfloat16" or "float32" for this machine; the others unchanged."""
+    if precision == "auto":
+        return "bfloat16" if native_bfloat16() else "float32"
+    return precision
 
 
 @dataclass
@@ -30,6 +48,10 @@ class RefineConfig:
     # P(door) x P(object) x expected IoU (a ranking of all k boxes, for the full-curve mAP)
     confidence: str = "argmax"
     heads: tuple[str, ...] = ALL_HEADS
+    # BFNet arithmetic: "float32"; "bfloat16" (BFNet weights and input in bfloat16, the box
+    # descriptors and heads stay float32); "auto" = bfloat16 where the CPU has native bfloat16
+    # matrix units (AMX / AVX512-BF16, where oneDNN runs it ~2x faster), else float32
+    precision: str = "float32"
 
     def __post_init__(self) -> None:
         self.heads = tuple(self.heads)
@@ -40,6 +62,8 @@ class RefineConfig:
             raise ValueError(f"heads must be a non-empty subset of {ALL_HEADS}, got {self.heads}")
         if self.k < 1:
             raise ValueError("k must be >= 1")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
 
 
 @dataclass
@@ -170,18 +194,26 @@ class Refiner:
     """Runs R2SNet on frames: ``refine(image, proposals) -> Detections``.
 
     ``model`` is a ``robot_agent.r2snet.R2SNet``; with ``fuse`` (default) the refiner runs a
-    copy with BatchNorm folded into the layers before it (same outputs, faster)."""
+    copy with BatchNorm folded into the layers before it (same outputs, faster). With
+    ``config.precision`` bfloat16 that copy's BFNet is cast to bfloat16 (needs ``fuse``: the
+    caller's model is never changed)."""
 
     def __init__(self, model, config: RefineConfig | None = None, fuse: bool = True):
         from robot_agent.r2snet import fuse_for_inference
 
         import torch
 
+        self.config = config or RefineConfig()
+        self.precision = resolve_precision(self.config.precision)
+        if self.precision == "bfloat16" and not fuse:
+            raise ValueError("precision bfloat16 needs fuse=True (it casts the refiner's own copy)")
         self.model = fuse_for_inference(model) if fuse else model.eval()
         if fuse:  # the fused copy is ours: channels-last convolutions take oneDNN's faster CPU
             # path (measured ~1.2-1.6x for BFNet), same outputs up to float rounding
             self.model.bfnet.to(memory_format=torch.channels_last)
-        self.config = config or RefineConfig()
+            if self.precision == "bfloat16":
+                self.model.bfnet.to(torch.bfloat16)
+        self._dtype = torch.bfloat16 if self.precision == "bfloat16" else torch.float32
 
     @classmethod
     def from_state(cls, state: dict, base=None, **overrides) -> "Refiner":
@@ -230,7 +262,8 @@ class Refiner:
         padded, valids = zip(*(pad_proposals(p, self.config.k) for p in proposals))
         with torch.inference_mode():
             x = preprocess(list(images), self.model.config).contiguous(memory_format=torch.channels_last)
-            out = self.model(x, torch.from_numpy(np.stack(padded)))
+            feats = self.model.bfnet(x.to(self._dtype)).float()  # IF [B, 8, G, G]
+            out = self.model.forward_features(feats, torch.from_numpy(np.stack(padded)))
             out = {name: t.numpy() for name, t in out.items()}
         cfg = self.config if conf_threshold is None else dataclasses.replace(self.config, conf_threshold=conf_threshold)
         dets = []

@@ -14,6 +14,7 @@ from fleet.cli import main
     (["agent", "--robot", "r1", "--source", "/no/such/place"], 3, "frame source"),
     (["agent", "--robot", "r1", "--source", "folder:/no/such/dir"], 3, "no such folder"),
     (["agent", "--robot", "r1", "--k", "ten"], 2, "invalid"),
+    (["agent", "--robot", "r1", "--precision", "fp8"], 2, "precision must be one of"),
     (["agent", "--robot", "r1", "--config", "/no/such.json"], 2, "No such file"),
     (["orchestrator", "--adaptation", "[1, 2]"], 2, "expected a JSON dict"),
     (["demo", "--environments", "[\"atlantis\"]"], 2, "atlantis"),

@@ -95,6 +95,26 @@ def test_undefined_metrics_are_stored_as_null(store, tmp_path, zenoh_session):
     assert store.list_jobs("r1").items[0].state == "succeeded"
 
 
+def test_failed_announcement_keeps_the_promotion(store, tmp_path, zenoh_session):
+    # the alias moves first (the registry is the truth robots catch up from when they join):
+    # a publish that fails afterwards is reported in the result, the job still succeeds once
+    _job(store, tmp_path)
+    w = _worker(store, zenoh_session, 20.0)
+
+    class _BrokenPublisher:
+        def put(self, payload):
+            raise RuntimeError("session closing")
+
+    real_pub = w._pub
+    w._pub = lambda key: _BrokenPublisher() if key.endswith("champion") else real_pub(key)
+    w.run(threading.Event())
+    [job] = store.list_jobs("r1").items
+    assert job.state == "succeeded" and job.attempts == 1
+    assert job.result["outcome"] == "champion" and job.result["announced"] is False
+    assert store.get_alias("r1", "champion").version == 1
+    assert len(store.list_versions("r1").items) == 1  # no retry registered a second version
+
+
 def test_failure_is_recorded(store, tmp_path, zenoh_session):
     from adapter_registry.errors import NotFound
 

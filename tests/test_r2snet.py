@@ -264,3 +264,31 @@ def copy_with_random_bn(model):
             mod.running_var.copy_(torch.rand(n, generator=g) + 0.5)
             mod.weight.data.copy_(torch.rand(n, generator=g) + 0.5)
     return m
+
+
+def test_refiner_bfloat16_close_to_float32(model):
+    """precision bfloat16 runs BFNet in bfloat16 on the refiner's own copy: the caller's model
+    stays float32, the image features move by bfloat16 rounding only, and the heads see them
+    in float32."""
+    from robot_agent.refine import native_bfloat16, resolve_precision
+
+    m = copy_with_random_bn(model)
+    img = np.random.default_rng(0).integers(0, 255, (240, 320, 3), dtype=np.uint8)
+    props = np.random.default_rng(1).uniform(0.1, 0.5, (50, 7)).astype(np.float32)
+    r32 = Refiner(m, RefineConfig(k=30, conf_threshold=0.0))
+    r16 = Refiner(m, RefineConfig(k=30, conf_threshold=0.0, precision="bfloat16"))
+    assert all(p.dtype == torch.float32 for p in m.parameters())
+    assert r16.model.bfnet.stem[0].weight.dtype == torch.bfloat16
+    x = preprocess([img], m.config).contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode():
+        f32 = r32.model.bfnet(x)
+        f16 = r16.model.bfnet(x.to(torch.bfloat16)).float()
+    scale = float(f32.abs().max())
+    assert scale > 0 and float((f32 - f16).abs().max()) <= 0.05 * scale
+    d = r16.refine(img, props)
+    assert d.scores.dtype == np.float32 and set(d.labels.tolist()) <= {0, 1}
+    assert resolve_precision("auto") == ("bfloat16" if native_bfloat16() else "float32")
+    with pytest.raises(ValueError, match="precision"):
+        RefineConfig(precision="fp8")
+    with pytest.raises(ValueError, match="fuse"):
+        Refiner(m, RefineConfig(precision="bfloat16"), fuse=False)

@@ -91,12 +91,19 @@ def main() -> None:
         fused_bf.bfnet.to(memory_format=torch.channels_last).to(torch.bfloat16)
         x_bf = x_cl.to(torch.bfloat16)
         bfl_wall, bfl_cpu = timeit(lambda: fused_bf.bfnet(x_bf), args.repeats)
+        packed = {}  # what the Refiner runs: the above with every convolution prepacked
+        for precision, xin in (("float32", x_cl), ("bfloat16", x_bf)):
+            r = Refiner(model, RefineConfig(precision=precision))
+            packed[precision] = (*timeit(lambda: r.model.bfnet(xin), args.repeats), r.packed_layers)
     print(f"preprocess (resize, normalise):    {pre_wall:7.1f} ms wall  {pre_cpu:7.1f} ms CPU")
     print(f"BFNet only (IF 8x32x32):           {bf_wall:7.1f} ms wall  {bf_cpu:7.1f} ms CPU")
     print(f"BFNet, BN folded:                  {fbf_wall:7.1f} ms wall  {fbf_cpu:7.1f} ms CPU")
-    print(f"BFNet, BN folded, channels-last (Refiner, float32): {cl_wall:5.1f} ms wall  {cl_cpu:7.1f} ms CPU")
-    print(f"BFNet, BN folded, channels-last, bfloat16 (precision bfloat16; native on this CPU: {native_bfloat16()}): "
-          f"{bfl_wall:5.1f} ms wall  {bfl_cpu:7.1f} ms CPU   ({cl_wall / bfl_wall:.2f}x faster than float32)")
+    print(f"BFNet, BN folded, channels-last:   {cl_wall:7.1f} ms wall  {cl_cpu:7.1f} ms CPU")
+    print(f"BFNet, BN folded, channels-last, bfloat16: {bfl_wall:5.1f} ms wall  {bfl_cpu:7.1f} ms CPU   "
+          f"(native bfloat16 on this CPU: {native_bfloat16()})")
+    for precision, (w, c, n) in packed.items():
+        print(f"BFNet as the Refiner runs it, {precision:<8} ({n} convolutions prepacked): {w:5.1f} ms wall  {c:7.1f} ms CPU   "
+              f"({cl_wall / w:.2f}x the channels-last float32 BFNet)")
     for k in (30, 100):
         p, _ = pad_proposals(proposals, k)
         pt = torch.from_numpy(p)[None]

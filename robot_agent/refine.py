@@ -194,9 +194,9 @@ class Refiner:
     """Runs R2SNet on frames: ``refine(image, proposals) -> Detections``.
 
     ``model`` is a ``robot_agent.r2snet.R2SNet``; with ``fuse`` (default) the refiner runs a
-    copy with BatchNorm folded into the layers before it (same outputs, faster). With
-    ``config.precision`` bfloat16 that copy's BFNet is cast to bfloat16 (needs ``fuse``: the
-    caller's model is never changed)."""
+    copy with BatchNorm folded into the layers before it and BFNet's convolutions prepacked for
+    oneDNN (same outputs up to float rounding, faster). With ``config.precision`` bfloat16 that
+    copy's BFNet is cast to bfloat16 (needs ``fuse``: the caller's model is never changed)."""
 
     def __init__(self, model, config: RefineConfig | None = None, fuse: bool = True):
         from robot_agent.r2snet import fuse_for_inference
@@ -207,13 +207,18 @@ class Refiner:
         self.precision = resolve_precision(self.config.precision)
         if self.precision == "bfloat16" and not fuse:
             raise ValueError("precision bfloat16 needs fuse=True (it casts the refiner's own copy)")
-        self.model = fuse_for_inference(model) if fuse else model.eval()
-        if fuse:  # the fused copy is ours: channels-last convolutions take oneDNN's faster CPU
-            # path (measured ~1.2-1.6x for BFNet), same outputs up to float rounding
-            self.model.bfnet.to(memory_format=torch.channels_last)
-            if self.precision == "bfloat16":
-                self.model.bfnet.to(torch.bfloat16)
         self._dtype = torch.bfloat16 if self.precision == "bfloat16" else torch.float32
+        self.model = fuse_for_inference(model) if fuse else model.eval()
+        self.packed_layers = 0
+        if fuse:  # the fused copy is ours: channels-last convolutions take oneDNN's faster CPU
+            # path (measured ~1.2-1.6x for BFNet), same outputs up to float rounding; weights
+            # prepacked once instead of reordered on every call (robot_agent/packed_conv.py)
+            from robot_agent.packed_conv import prepack_convolutions
+
+            self.model.bfnet.to(memory_format=torch.channels_last).to(self._dtype)
+            h, w = self.model.config.image_size
+            example = torch.zeros((1, 3, h, w), dtype=self._dtype).contiguous(memory_format=torch.channels_last)
+            self.packed_layers = prepack_convolutions(self.model.bfnet, example)
 
     @classmethod
     def from_state(cls, state: dict, base=None, **overrides) -> "Refiner":

@@ -292,3 +292,31 @@ def test_refiner_bfloat16_close_to_float32(model):
         RefineConfig(precision="fp8")
     with pytest.raises(ValueError, match="fuse"):
         Refiner(m, RefineConfig(precision="bfloat16"), fuse=False)
+
+
+@pytest.mark.skipif(not __import__("robot_agent.packed_conv").packed_conv.packing_available(), reason="torch built without oneDNN")
+def test_prepacked_convolutions_match_plain_ones(model):
+    """The Refiner's BFNet with every convolution prepacked (and the ReLU after a conv inside
+    a Sequential fused into it) gives the plain fused BFNet's features, for the packed batch
+    size and another one; the caller's model keeps its plain layers."""
+    import copy
+
+    from robot_agent.packed_conv import PackedConv2d, prepack_convolutions
+    from robot_agent.r2snet import fuse_for_inference
+
+    plain = fuse_for_inference(copy_with_random_bn(model))
+    plain.bfnet.to(memory_format=torch.channels_last)
+    packed = copy.deepcopy(plain)
+    h, w = model.config.image_size
+    x = torch.randn(2, 3, h, w).contiguous(memory_format=torch.channels_last)
+    n = prepack_convolutions(packed.bfnet, x[:1])
+    n_conv = sum(isinstance(m, torch.nn.Conv2d) for m in plain.bfnet.modules()) - 1  # seg_head is not run
+    assert n == n_conv and sum(isinstance(m, PackedConv2d) for m in packed.bfnet.modules()) == n
+    assert any(m.attr == "relu" for m in packed.bfnet.modules() if isinstance(m, PackedConv2d))
+    assert not any(isinstance(m, torch.nn.ReLU) for m in packed.bfnet.stem)  # fused into the stem conv
+    with torch.inference_mode():
+        for batch in (x[:1], x):
+            torch.testing.assert_close(packed.bfnet(batch), plain.bfnet(batch), atol=1e-4, rtol=1e-4)
+    r = Refiner(model, RefineConfig(k=30))
+    assert r.packed_layers == n_conv
+    assert not any(isinstance(m, PackedConv2d) for m in model.modules())

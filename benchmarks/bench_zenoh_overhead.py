@@ -80,7 +80,9 @@ def main() -> int:
                                                           model_version=meta.model_version, image_width=320, image_height=240,
                                                           inference_ms=1.0, responder_id="bench")))
         echo = procs.start_echo(endpoint, "bench/echo", reply_bytes)
-        querier = session.declare_querier("bench/echo", timeout=10)
+        import zenoh
+
+        querier = session.declare_querier("bench/echo", timeout=10, consolidation=zenoh.ConsolidationMode.NONE)  # as the client's
         time.sleep(0.3)
         req_frame = wire.encode(wire.ProposalsRequest(image=data, k=args.k, request_id="x" * 16))
 

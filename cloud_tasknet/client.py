@@ -33,6 +33,15 @@ from perception_common import keys, wire
 RETRYABLE = frozenset({"busy", "internal", "timeout", "no_reply", "bad_reply"})
 
 
+
+def _unconsolidated() -> Any:
+    """One responder sends one reply per query, so there is nothing to consolidate; Zenoh's
+    default (latest per key) holds a reply back until the query's final message arrives, which
+    costs ~0.1 ms per round trip here (measured)."""
+    import zenoh
+
+    return zenoh.ConsolidationMode.NONE
+
 class TaskNetError(RuntimeError):
     """A proposals request that failed. ``code``: the responder's ErrorReply code, or
     ``timeout`` / ``no_reply`` / ``bad_reply`` / ``no_responder`` on the client side."""
@@ -160,7 +169,7 @@ class TaskNetClient:
         with self._lock:
             q = self._queriers.get(rid)
             if q is None:
-                q = self.session.declare_querier(keys.tasknet_proposals(rid), timeout=self.timeout_s)
+                q = self.session.declare_querier(keys.tasknet_proposals(rid), timeout=self.timeout_s, consolidation=_unconsolidated())
                 self._queriers[rid] = q
             return q
 
@@ -256,7 +265,8 @@ class TaskNetClient:
             if timeout_s is None:
                 replies = self._querier(rid).get(payload=frame)
             else:
-                replies = self.session.get(keys.tasknet_proposals(rid), payload=frame, timeout=float(timeout_s))
+                replies = self.session.get(keys.tasknet_proposals(rid), payload=frame, timeout=float(timeout_s),
+                                           consolidation=_unconsolidated())
             reply = next(iter(replies), None)
         except Exception as e:  # ZError: querier undeclared as its responder left, session closing
             raise TaskNetError("no_reply", f"query failed: {e}", rid) from None

@@ -319,42 +319,58 @@ def train_bfnet_segmentation(bfnet: BFNet, data: R2SData, config: SegTrainConfig
     gen = torch.Generator().manual_seed(cfg.seed)
     opt = make_adam(bfnet.parameters(), cfg.lr)
     bfnet.train()
-    n = len(data)
-    steps_per_epoch = math.ceil(n / cfg.batch_size)
+
+    def step(idx: torch.Tensor) -> float:
+        x, y = data.images[idx], data.seg[idx]
+        if cfg.flip:
+            f = torch.rand(len(idx), generator=gen) < 0.5
+            x = torch.where(f[:, None, None, None], x.flip(2), x)
+            y = torch.where(f[:, None, None], y.flip(2), y)
+        loss = seg_loss(bfnet.segment_logits(bfnet(normalise(x))), y, cfg.loss)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        return loss.item()
+
+    history = _run_epochs(step, len(data), cfg.batch_size, cfg.epochs, gen, "BFNet", show_bar, progress, cancel, cfg.max_seconds)
+    bfnet.eval()
+    return history
+
+
+def _run_epochs(step: Callable[[torch.Tensor], float], n: int, batch_size: int, epochs: int, gen: torch.Generator,
+                name: str, show_bar: bool, progress: ProgressFn | None, cancel: threading.Event | None,
+                max_seconds: float | None) -> list[float]:
+    """The training loop both stages share: ``epochs`` shuffled passes of ``step(batch indices)
+    -> loss`` with a progress bar / callback, cancellation and an optional wall-clock cap.
+    Returns the mean loss of every epoch run."""
+    total_steps = epochs * math.ceil(n / batch_size)
+    bar = _bar(show_bar, total_steps, name)
     history: list[float] = []
     t0 = time.monotonic()
-    bar = _bar(show_bar, cfg.epochs * steps_per_epoch, "BFNet seg")
-    step = 0
-    for epoch in range(cfg.epochs):
-        total, count = 0.0, 0
-        for idx in _batches(n, cfg.batch_size, gen):
-            if cancel is not None and cancel.is_set():
-                raise TrainingCancelled("cancelled during BFNet training")
-            x, y = data.images[idx], data.seg[idx]
-            if cfg.flip:
-                f = torch.rand(len(idx), generator=gen) < 0.5
-                x = torch.where(f[:, None, None, None], x.flip(2), x)
-                y = torch.where(f[:, None, None], y.flip(2), y)
-            loss = seg_loss(bfnet.segment_logits(bfnet(normalise(x))), y, cfg.loss)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            total += loss.item() * len(idx)
-            count += len(idx)
-            step += 1
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(loss=f"{loss.item():.4f}")
-            if progress is not None:
-                progress(step / (cfg.epochs * steps_per_epoch), f"BFNet epoch {epoch + 1}/{cfg.epochs} loss {loss.item():.4f}")
-            if cfg.max_seconds is not None and time.monotonic() - t0 > cfg.max_seconds:
+    done = 0
+    try:
+        for epoch in range(epochs):
+            total, count = 0.0, 0
+            for idx in _batches(n, batch_size, gen):
+                if cancel is not None and cancel.is_set():
+                    raise TrainingCancelled(f"cancelled during {name} training")
+                loss = step(idx)
+                total += loss * len(idx)
+                count += len(idx)
+                done += 1
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{loss:.4f}")
+                if progress is not None:
+                    progress(done / total_steps, f"{name} epoch {epoch + 1}/{epochs} loss {loss:.4f}")
+                if max_seconds is not None and time.monotonic() - t0 > max_seconds:
+                    break
+            history.append(total / max(count, 1))
+            if max_seconds is not None and time.monotonic() - t0 > max_seconds:
                 break
-        history.append(total / max(count, 1))
-        if cfg.max_seconds is not None and time.monotonic() - t0 > cfg.max_seconds:
-            break
-    if bar is not None:
-        bar.close()
-    bfnet.eval()
+    finally:
+        if bar is not None:
+            bar.close()
     return history
 
 
@@ -411,50 +427,29 @@ def train_r2snet(model: R2SNet, data: R2SData, config: R2STrainConfig | None = N
         else:
             feats = compute_features(model.bfnet, data.images, cancel=cancel)
             feats_flip = compute_features(model.bfnet, data.images, flip=True, cancel=cancel) if cfg.flip else None
-    steps_per_epoch = math.ceil(n / cfg.batch_size)
-    total_steps = cfg.epochs * steps_per_epoch
-    bar = _bar(show_bar, total_steps, "R2SNet")
-    history: list[float] = []
-    t0 = time.monotonic()
-    step = 0
     _train_mode(model, cfg)
-    for epoch in range(cfg.epochs):
-        total, count = 0.0, 0
-        for idx in _batches(n, cfg.batch_size, gen):
-            if cancel is not None and cancel.is_set():
-                raise TrainingCancelled("cancelled during R2SNet training")
-            props = data.proposals[idx]
-            flip = (torch.rand(len(idx), generator=gen) < 0.5) if cfg.flip else torch.zeros(len(idx), dtype=torch.bool)
-            props = torch.where(flip[:, None, None], flip_proposals(props), props)
-            if cfg.train_bfnet:
-                x = data.images[idx]
-                x = torch.where(flip[:, None, None, None], x.flip(2), x)
-                out = model(normalise(x), props)
-            else:
-                f = feats[idx]
-                if feats_flip is not None:
-                    f = torch.where(flip[:, None, None, None], feats_flip[idx], f)
-                out = model.forward_features(f, props)
-            targets = {"relabel": data.relabel[idx], "rescore": data.rescore[idx], "suppress": data.suppress[idx]}
-            loss = r2s_losses(out, targets, data.valid[idx], cfg.heads, cfg.rescore_loss)["total"]
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            total += loss.item() * len(idx)
-            count += len(idx)
-            step += 1
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(loss=f"{loss.item():.4f}")
-            if progress is not None:
-                progress(step / total_steps, f"R2SNet epoch {epoch + 1}/{cfg.epochs} loss {loss.item():.4f}")
-            if cfg.max_seconds is not None and time.monotonic() - t0 > cfg.max_seconds:
-                break
-        history.append(total / max(count, 1))
-        if cfg.max_seconds is not None and time.monotonic() - t0 > cfg.max_seconds:
-            break
-    if bar is not None:
-        bar.close()
+
+    def step(idx: torch.Tensor) -> float:
+        props = data.proposals[idx]
+        flip = (torch.rand(len(idx), generator=gen) < 0.5) if cfg.flip else torch.zeros(len(idx), dtype=torch.bool)
+        props = torch.where(flip[:, None, None], flip_proposals(props), props)
+        if cfg.train_bfnet:
+            x = data.images[idx]
+            x = torch.where(flip[:, None, None, None], x.flip(2), x)
+            out = model(normalise(x), props)
+        else:
+            f = feats[idx]
+            if feats_flip is not None:
+                f = torch.where(flip[:, None, None, None], feats_flip[idx], f)
+            out = model.forward_features(f, props)
+        targets = {"relabel": data.relabel[idx], "rescore": data.rescore[idx], "suppress": data.suppress[idx]}
+        loss = r2s_losses(out, targets, data.valid[idx], cfg.heads, cfg.rescore_loss)["total"]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        return loss.item()
+
+    history = _run_epochs(step, n, cfg.batch_size, cfg.epochs, gen, "R2SNet", show_bar, progress, cancel, cfg.max_seconds)
     for p in model.parameters():
         p.requires_grad_(True)
     model.eval()

@@ -62,7 +62,7 @@ class AgentConfig:
     tasknet_threshold: float = 0.75  # paper's rho_c for the TaskNet baseline
     r2snet_threshold: float = 0.5  # paper's rho_c after refinement
     nms_iou: float = 0.5
-    precision: str = "float32"  # BFNet arithmetic: float32 | bfloat16 | auto (see robot_agent.refine.RefineConfig)
+    precision: str = "auto"  # BFNet arithmetic: float32 | bfloat16 | auto = bfloat16 where the CPU does it natively (robot_agent.refine.RefineConfig)
     publish_detections: bool = True
     health_interval_s: float = 1.0
     onboard: str | None = None  # upload these samples first: a COCO/VOC/YOLO folder, or "sim:N"

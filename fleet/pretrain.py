@@ -69,7 +69,7 @@ class PretrainConfig:
     r2s_lr: float = 1e-3
     r2s_flip: bool = True  # mirrored features cost a second BFNet pass over every image
     r2s_train_bfnet: bool = False
-    r2s_max_minutes: float | None = 8.0  # wall-clock cap of the R2SNet training loop
+    r2s_max_minutes: float | None = 60.0  # wall-clock cap of the R2SNet training loop (60 epochs took 30 min here)
     rescore_loss: str = "l1"
     suppress_rule: str = "paper"
     pooling: str = "mean"

@@ -213,11 +213,21 @@ class SharedMLP(nn.Module):
         n_bn = len(self.linears) - (1 if last_linear else 0)
         self.norms = nn.ModuleList(nn.BatchNorm1d(c) for c in channels[1:1 + n_bn])
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, per_image: torch.Tensor | None = None) -> torch.Tensor:
+        """x [B, k, c] -> [B, k, cout]. ``per_image`` [B, 1, e] acts as if concatenated to every
+        row of x (the first layer then has c + e inputs) without building its k copies: the
+        first layer's W [x; g] = W_x x + W_g g, and W_g g is one row per image."""
         shape = x.shape[:-1]
+        first = self.linears[0]
+        if per_image is None:
+            x = first(x)
+        else:
+            w_x, w_g = first.weight.split([x.shape[-1], per_image.shape[-1]], dim=1)
+            x = F.linear(x, w_x, first.bias) + F.linear(per_image, w_g)
         x = x.reshape(-1, x.shape[-1])  # [B*k, C]
         for i, lin in enumerate(self.linears):
-            x = lin(x)
+            if i > 0:
+                x = lin(x)
             if i < len(self.norms):
                 x = F.relu(self.norms[i](x))
         return x.reshape(*shape, x.shape[-1])
@@ -240,7 +250,7 @@ class DescriptorNet(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         local = self.local(x)  # [B, k, 128]
         g = self.glob(local).amax(dim=1, keepdim=True)  # [B, 1, 512], max over the k proposals
-        return self.mix(torch.cat([local, g.expand(-1, local.shape[1], -1)], dim=2))
+        return self.mix(local, per_image=g)  # = mix(cat[local, g repeated k times]), 640 inputs
 
 
 class R2SNet(nn.Module):

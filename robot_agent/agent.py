@@ -237,7 +237,10 @@ class Agent:
             import torch
 
             torch.set_num_threads(int(self.config.torch_threads))
-        return default_refiner_loader(data, self.config.nms_iou, self.config.precision)
+        refiner = default_refiner_loader(data, self.config.nms_iou, self.config.precision)
+        log.info("adapter loaded: BFNet in %s, %s convolutions prepacked", getattr(refiner, "precision", "?"),
+                 getattr(refiner, "packed_layers", "?"))
+        return refiner
 
     def _event(self, name: str, **extra: Any) -> None:
         self.events.append({"event": name, "t": round(time.monotonic() - self.t0, 3), **extra})

@@ -37,31 +37,27 @@ def rank_outputs(proposals, valid, outputs, ranking: str):
     """One image's head logits -> (labels [k], scores [k]) under ``ranking``; labels -1 = dropped."""
     import numpy as np
 
-    from robot_agent.refine import _expected_iou, _softmax
+    from robot_agent.refine import RefineConfig, _softmax, decode_heads
 
+    if ranking in ("soft", "no_sup"):  # the refiner's own soft decoding, with or without the suppression head
+        heads = ("relabel", "rescore", "suppress") if ranking == "soft" else ("relabel", "rescore")
+        labels, score = decode_heads(proposals, outputs, RefineConfig(k=len(proposals), confidence="soft", heads=heads))
+        return np.where(valid, labels, -1), score
     rel = _softmax(outputs["relabel"])
-    idx = np.arange(len(rel))
-    label = np.argmax(rel[:, 1:], axis=1)
-    if ranking == "soft":
-        score = (1 - rel[:, 0]) * _expected_iou(outputs["rescore"]) * _softmax(outputs["suppress"])[:, 1]
-    elif ranking == "no_sup":
-        score = (1 - rel[:, 0]) * _expected_iou(outputs["rescore"])
-    elif ranking == "p_class":
-        score = rel[idx, label + 1]
+    if ranking == "p_class":
+        label = np.argmax(rel[:, 1:], axis=1)
     elif ranking == "tn_label":
         label = np.argmax(proposals[:, 5:7], axis=1)
-        score = rel[idx, label + 1]
     else:
         raise ValueError(ranking)
-    return np.where(valid, label, -1), score.astype(np.float32)
+    return np.where(valid, label, -1), rel[np.arange(len(rel)), label + 1].astype(np.float32)
 
 
 def full_curve(data, outputs=None) -> dict[str, float]:
-    """Full-curve mAP of the TaskNet (outputs None) or of every ranking of ``outputs``."""
-    import numpy as np
-
+    """Full-curve mAP of the TaskNet (outputs None: its top-k proposals -> NMS, no threshold) or
+    of every ranking of ``outputs``."""
     from perception_common.metrics import detection_metrics
-    from robot_agent.refine import postprocess
+    from robot_agent.refine import postprocess, tasknet_baseline
 
     P, V = data.proposals.numpy(), data.valid.numpy()
     result = {}
@@ -69,10 +65,10 @@ def full_curve(data, outputs=None) -> dict[str, float]:
         dets = []
         for i, s in enumerate(data.samples):
             if outputs is None:
-                labels, scores = np.where(V[i], np.argmax(P[i][:, 5:7], 1), -1), P[i][:, 4]
+                d = tasknet_baseline(data.raw_proposals[i], s.width, s.height, data.k, 0.5, 0.0)
             else:
                 labels, scores = rank_outputs(P[i], V[i], {n: v[i] for n, v in outputs.items()}, ranking)
-            d = postprocess(P[i][:, :4], labels, scores, s.width, s.height, 0.5, 0.0)
+                d = postprocess(P[i][:, :4], labels, scores, s.width, s.height, 0.5, 0.0)
             dets.append((d.boxes, d.scores, d.labels))
         result[ranking] = float(detection_metrics(dets, data.samples, 0.0, nms_iou=None)["map_full"])
     return result
@@ -90,16 +86,13 @@ def label_accuracy(data, outputs) -> dict[str, float]:
 
 
 def environment(name: str, args, tasknet, pretrained) -> dict:
-    import numpy as np
-
-    from fleet.adaptation import split_indices
+    from fleet.experiments import protocol_split
     from fleet.r2s_training import R2STrainConfig, build_data, compute_features, predict_outputs, train_r2snet
     from fleet.sim.dataset import load_or_render
     from fleet.sim.environment import load_environment
 
     samples = load_or_render(load_environment(name), args.n, args.seed, None, 2)
-    pool, test_idx = split_indices(len(samples), 0.25, args.seed)
-    pool = [pool[i] for i in np.random.default_rng(args.seed + 1).permutation(len(pool))]  # as the experiments
+    pool, test_idx = protocol_split(len(samples), 0.25, args.seed)
     props = tasknet.propose_topk([s.image for s in samples], args.k)
     data = lambda idx: build_data([samples[i] for i in idx], [props[i] for i in idx], args.k, pretrained.config)  # noqa: E731
     train, test = data(pool), data(test_idx)

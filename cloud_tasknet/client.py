@@ -33,7 +33,6 @@ from perception_common import keys, wire
 RETRYABLE = frozenset({"busy", "internal", "timeout", "no_reply", "bad_reply"})
 
 
-
 def _unconsolidated() -> Any:
     """One responder sends one reply per query, so there is nothing to consolidate; Zenoh's
     default (latest per key) holds a reply back until the query's final message arrives, which
@@ -41,6 +40,7 @@ def _unconsolidated() -> Any:
     import zenoh
 
     return zenoh.ConsolidationMode.NONE
+
 
 class TaskNetError(RuntimeError):
     """A proposals request that failed. ``code``: the responder's ErrorReply code, or

@@ -164,11 +164,21 @@ def _baseline_metrics(proposals, samples, k: int) -> dict:
     return _metrics_of(dets, samples, 0.75)
 
 
+def protocol_split(n: int, test_share: float, seed: int) -> tuple[list[int], list[int]]:
+    """The paper's split of one environment's n frames -> (pool, test) indices: a seeded test
+    share, and the pool shuffled once more so that the 25 / 50 / 75 % training sets are nested
+    prefixes of it."""
+    from fleet.adaptation import split_indices
+
+    pool_idx, test_idx = split_indices(n, test_share, seed)
+    order = np.random.default_rng(seed + 1).permutation(len(pool_idx))
+    return [pool_idx[i] for i in order], test_idx
+
+
 def run_environment(env_name: str, cfg: ExperimentConfig, tasknet, pretrained, log: Log = print) -> dict:
     """All settings on one environment -> {setting: metrics} (+ "info")."""
     import torch
 
-    from fleet.adaptation import split_indices
     from fleet.r2s_training import R2STrainConfig, build_data, compute_features, detections_from_outputs, predict_outputs, train_r2snet
     from fleet.sim.dataset import load_or_render
     from fleet.sim.environment import load_environment
@@ -177,9 +187,7 @@ def run_environment(env_name: str, cfg: ExperimentConfig, tasknet, pretrained, l
     t_env = time.monotonic()
     env = load_environment(env_name)
     samples = load_or_render(env, cfg.n_per_env, cfg.seed, cfg.cache_dir, cfg.workers)
-    pool_idx, test_idx = split_indices(len(samples), cfg.test_share, cfg.seed)
-    order = np.random.default_rng(cfg.seed + 1).permutation(len(pool_idx))
-    pool_idx = [pool_idx[i] for i in order]  # nested subsets: 25 % is a prefix of 50 %, of 75 %
+    pool_idx, test_idx = protocol_split(len(samples), cfg.test_share, cfg.seed)
     test = [samples[i] for i in test_idx]
     kmax = max([*cfg.ks, cfg.table_k, cfg.ablation_k])
     props = tasknet.propose_topk([s.image for s in samples], kmax)

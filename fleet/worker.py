@@ -318,7 +318,6 @@ class Worker:
                 "champion_metrics": champion_metrics,
                 "seconds": float(getattr(res, "seconds", 0.0)), "n_samples": len(samples), "worker_id": self.worker_id}
 
-
     def _announce(self, robot_id: str, ver: Any, metrics: dict) -> bool:
         """Publish the new champion. The alias has already moved and the registry is the source
         of truth (a robot that misses this asks for its champion when it (re)joins), so a failed

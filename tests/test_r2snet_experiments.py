@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import math
 
-from fleet.experiments import ExperimentConfig, markdown_tables, mean_over_envs, plots, quick_config, summary
+from fleet.experiments import ExperimentConfig, markdown_tables, mean_over_envs, plots, protocol_split, quick_config, summary
 from dataclasses import asdict
 
 
@@ -49,3 +49,12 @@ def test_quick_config_keeps_structure():
     q = quick_config(ExperimentConfig())
     assert q.n_per_env <= 200 and q.epochs <= 20 and 0.75 in q.fractions and 30 in q.ks
     assert not math.isnan(q.test_share)
+
+
+def test_protocol_split_is_seeded_and_disjoint():
+    pool, test = protocol_split(400, 0.25, seed=0)
+    assert len(test) == 100 and len(pool) == 300
+    assert not set(pool) & set(test) and set(pool) | set(test) == set(range(400))
+    assert protocol_split(400, 0.25, seed=0) == (pool, test)
+    assert pool != sorted(pool)  # shuffled, so the 25 / 50 / 75 % prefixes mix the whole pool
+    assert protocol_split(400, 0.25, seed=1)[1] != test

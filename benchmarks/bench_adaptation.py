@@ -1,4 +1,4 @@
-"""Adaptation time and gain: `fleet.adaptation.adapt` on one simulated target environment with
+"""Adaptation time and gain: `r2snet.adaptation.adapt` on one simulated target environment with
 240 training images at k = 30 (plus a 25 % held-out share), the fast default (BFNet frozen,
 IF cached) against the paper's full recipe (BFNet fine-tuned except stem and first stage).
 
@@ -44,8 +44,8 @@ def main() -> None:
     args = ap.parse_args()
 
     from cloud_tasknet.inference import ProposalModel
-    from fleet.adaptation import AdaptationConfig, adapt
-    from fleet.r2s_training import tune_malloc
+    from r2snet.adaptation import AdaptationConfig, adapt
+    from r2snet.training import tune_malloc
     from fleet.sim.dataset import load_or_render
 
     tune_malloc()

@@ -33,8 +33,8 @@ def main() -> int:
     args = ap.parse_args()
 
     from fleet.sim.dataset import render_samples
-    from fleet.supervisor import Supervisor
-    from perception_common.zenoh_config import free_loopback_port
+    from fleet.services.supervisor import Supervisor
+    from perception_common.transport.zenoh_config import free_loopback_port
 
     weights = args.weights
     if not weights.startswith("random") and not (ROOT / weights).is_file():

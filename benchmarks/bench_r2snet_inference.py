@@ -44,9 +44,9 @@ def main() -> None:
     import numpy as np
     import torch
 
-    from fleet.r2s_training import tune_malloc
-    from robot_agent.r2snet import R2SNet, fuse_for_inference, load_weights, parameter_summary, preprocess
-    from robot_agent.refine import RefineConfig, Refiner, native_bfloat16, pad_proposals
+    from r2snet.training import tune_malloc
+    from r2snet.model import R2SNet, fuse_for_inference, load_weights, parameter_summary, preprocess
+    from r2snet.refine import RefineConfig, Refiner, native_bfloat16, pad_proposals
 
     tune_malloc()
     torch.set_num_threads(args.threads)
@@ -126,7 +126,7 @@ def agreement(model, tasknet, frames) -> None:
     import numpy as np
 
     from perception_common.metrics import detection_metrics
-    from robot_agent.refine import RefineConfig, Refiner
+    from r2snet.refine import RefineConfig, Refiner
 
     props = [tasknet.propose_topk([f.image], 100)[0] for f in frames]
     dets = {}

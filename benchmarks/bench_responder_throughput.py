@@ -96,7 +96,7 @@ def main() -> int:
 
     import cv2
 
-    from perception_common.zenoh_config import free_loopback_port
+    from perception_common.transport.zenoh_config import free_loopback_port
 
     weights, described = procs.weights_spec()
     frame = procs.bench_frame(0)

@@ -47,10 +47,10 @@ def main() -> int:
 
     from cloud_tasknet.client import TaskNetClient, open_session
     from cloud_tasknet.responder import load_model
-    from perception_common import wire
-    from perception_common.zenoh_config import free_loopback_port
+    from perception_common.transport import wire
+    from perception_common.transport.zenoh_config import free_loopback_port
 
-    from perception_common.malloc import tune_malloc
+    from perception_common.runtime.malloc import tune_malloc
 
     tune_malloc()  # the responder process does the same (cloud_tasknet.responder.serve): a fair comparison
     torch.set_num_threads(args.torch_threads)

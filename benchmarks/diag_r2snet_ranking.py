@@ -37,7 +37,7 @@ def rank_outputs(proposals, valid, outputs, ranking: str):
     """One image's head logits -> (labels [k], scores [k]) under ``ranking``; labels -1 = dropped."""
     import numpy as np
 
-    from robot_agent.refine import RefineConfig, _softmax, decode_heads
+    from r2snet.refine import RefineConfig, _softmax, decode_heads
 
     if ranking in ("soft", "no_sup"):  # the refiner's own soft decoding, with or without the suppression head
         heads = ("relabel", "rescore", "suppress") if ranking == "soft" else ("relabel", "rescore")
@@ -57,7 +57,7 @@ def full_curve(data, outputs=None) -> dict[str, float]:
     """Full-curve mAP of the TaskNet (outputs None: its top-k proposals -> NMS, no threshold) or
     of every ranking of ``outputs``."""
     from perception_common.metrics import detection_metrics
-    from robot_agent.refine import postprocess, tasknet_baseline
+    from r2snet.refine import postprocess, tasknet_baseline
 
     P, V = data.proposals.numpy(), data.valid.numpy()
     result = {}
@@ -86,8 +86,8 @@ def label_accuracy(data, outputs) -> dict[str, float]:
 
 
 def environment(name: str, args, tasknet, pretrained) -> dict:
-    from fleet.experiments import protocol_split
-    from fleet.r2s_training import R2STrainConfig, build_data, compute_features, predict_outputs, train_r2snet
+    from fleet.experiments.paper import protocol_split
+    from r2snet.training import R2STrainConfig, build_data, compute_features, predict_outputs, train_r2snet
     from fleet.sim.dataset import load_or_render
     from fleet.sim.environment import load_environment
 
@@ -145,8 +145,8 @@ def main() -> None:
     import torch
 
     from cloud_tasknet.inference import ProposalModel
-    from fleet.adaptation import load_pretrained
-    from fleet.r2s_training import tune_malloc
+    from r2snet.adaptation import load_pretrained
+    from r2snet.training import tune_malloc
     from fleet.sim.environment import TARGET_ENVIRONMENTS
 
     tune_malloc()

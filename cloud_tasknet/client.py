@@ -28,7 +28,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from perception_common import keys, wire
+from perception_common.transport import keys, wire
 
 RETRYABLE = frozenset({"busy", "internal", "timeout", "no_reply", "bad_reply"})
 
@@ -314,9 +314,9 @@ def open_session(router_endpoint: str | None = None, connect_timeout_ms: int = 1
     The caller must close it."""
     import zenoh
 
-    from perception_common.zenoh_config import client_config
+    from perception_common.transport.zenoh_config import client_config
 
-    # Loopback rule: the config comes from perception_common.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
+    # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
     return zenoh.open(client_config(router_endpoint, connect_timeout_ms))
 
 

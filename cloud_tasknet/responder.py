@@ -36,8 +36,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from perception_common import keys, wire
-from perception_common.signals import stop_on_signals
+from perception_common.transport import keys, wire
+from perception_common.runtime.signals import stop_on_signals
 
 log = logging.getLogger("cloud_tasknet.responder")
 
@@ -425,11 +425,11 @@ def serve(config: ResponderConfig, stop: threading.Event | None = None, model: P
     """Run a responder until ``stop`` is set or SIGINT/SIGTERM (main thread only). Exit code."""
     import zenoh
 
-    from perception_common.zenoh_config import client_config
+    from perception_common.transport.zenoh_config import client_config
 
     config.validate()
     stop = stop or threading.Event()
-    from perception_common.malloc import tune_malloc
+    from perception_common.runtime.malloc import tune_malloc
 
     tune_malloc()
     if config.torch_threads:
@@ -438,7 +438,7 @@ def serve(config: ResponderConfig, stop: threading.Event | None = None, model: P
         torch.set_num_threads(int(config.torch_threads))
     with stop_on_signals(stop):
         # Connect first: no router fails in milliseconds, before paying for the model.
-        # Loopback rule: the config comes from perception_common.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
+        # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
         with zenoh.open(client_config(config.router, config.connect_timeout_ms)) as session:
             if model is None:
                 model = load_model(config.weights)

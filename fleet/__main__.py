@@ -1,3 +1,3 @@
-from fleet.cli import main
+from fleet.cli.main import main
 
 raise SystemExit(main())

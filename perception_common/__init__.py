@@ -6,6 +6,6 @@ Import direction: every other package may import this one; this one imports none
 """
 
 # Class ids used everywhere. Model heads that include background put it at index 0 and shift
-# these by one (see `robot_agent.r2snet`).
+# these by one (see `r2snet.model`).
 CLASS_NAMES = ("closed", "open")
 NUM_CLASSES = len(CLASS_NAMES)

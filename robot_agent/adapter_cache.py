@@ -75,7 +75,7 @@ class AdapterCache:
 class Installed:
     version: int
     sha256: str
-    refiner: Any  # whatever the agent refines with (robot_agent.refine's model wrapper)
+    refiner: Any  # whatever the agent refines with (r2snet.refine's model wrapper)
 
 
 class AdapterSlot:

@@ -38,8 +38,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from perception_common import keys, wire
-from perception_common.zenoh_config import DEFAULT_ROUTER_ENDPOINT
+from perception_common.transport import keys, wire
+from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
 from robot_agent.adapter_cache import AdapterCache, AdapterSlot, CachedAdapter, Installed
 from robot_agent.sources import Frame, FrameSource
 
@@ -62,7 +62,7 @@ class AgentConfig:
     tasknet_threshold: float = 0.75  # paper's rho_c for the TaskNet baseline
     r2snet_threshold: float = 0.5  # paper's rho_c after refinement
     nms_iou: float = 0.5
-    precision: str = "auto"  # BFNet arithmetic: float32 | bfloat16 | auto = bfloat16 where the CPU does it natively (robot_agent.refine.RefineConfig)
+    precision: str = "auto"  # BFNet arithmetic: float32 | bfloat16 | auto = bfloat16 where the CPU does it natively (r2snet.refine.RefineConfig)
     publish_detections: bool = True
     health_interval_s: float = 1.0
     onboard: str | None = None  # upload these samples first: a COCO/VOC/YOLO folder, or "sim:N"
@@ -76,7 +76,7 @@ class AgentConfig:
     connect_timeout_ms: int = 10_000
 
     def __post_init__(self) -> None:
-        from robot_agent.refine import PRECISIONS
+        from r2snet.refine import PRECISIONS
 
         if self.precision not in PRECISIONS:  # fail at start, not when the first adapter arrives
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
@@ -103,7 +103,7 @@ def threshold(det: tuple[np.ndarray, np.ndarray, np.ndarray], conf: float) -> np
 def default_refiner_loader(data: bytes, nms_iou: float = 0.5, precision: str = "float32") -> Any:
     """safetensors bytes -> an object with ``detect(image, proposals) -> (xyxy, conf, label)``
     (R2SNet refinement + NMS, before the confidence threshold)."""
-    from robot_agent.refine import Refiner
+    from r2snet.refine import Refiner
 
     return Refiner.from_bytes(data, nms_iou=nms_iou, precision=precision)
 

@@ -22,10 +22,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from perception_common import keys, wire
+from perception_common.transport import keys, wire
 from perception_common.sample_formats import detect_format, read_samples
 from perception_common.samples import Sample, coco_document
-from robot_agent.bundle import DEFAULT_CHUNK_SIZE, Manifest, bundle_from_files, bundle_from_folder, iter_chunks
+from perception_common.transport.bundle import DEFAULT_CHUNK_SIZE, Manifest, bundle_from_files, bundle_from_folder, iter_chunks
 
 
 class OnboardingError(RuntimeError):

@@ -1,7 +1,7 @@
 """Frame sources for the robot agent: anything that yields ``Frame`` objects.
 
 - ``SampleStream``: frames made by a callable ``render(index) -> Sample`` (ground truth known).
-  The simulated environment stream is built this way in ``fleet/commands/agent.py`` from
+  The simulated environment stream is built this way in ``fleet/cli/agent.py`` from
   ``fleet.sim`` and passed in: robot_agent never imports fleet.
 - ``FolderSource``: the images of a folder, sorted by name (optionally looping).
 - ``VideoSource``: a video file or a camera index through OpenCV.

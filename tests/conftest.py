@@ -78,8 +78,8 @@ def pytest_unconfigure(config) -> None:
 @pytest.fixture(scope="session")
 def router_endpoint():
     """A real Zenoh router on a free loopback port, for the whole test session."""
-    from perception_common.router import open_router
-    from perception_common.zenoh_config import free_loopback_port
+    from perception_common.transport.router import open_router
+    from perception_common.transport.zenoh_config import free_loopback_port
 
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     router = open_router(endpoint)
@@ -94,7 +94,7 @@ def open_session(router_endpoint):
     """Factory of client sessions on ``router_endpoint``; all closed after the test."""
     import zenoh
 
-    from perception_common.zenoh_config import client_config
+    from perception_common.transport.zenoh_config import client_config
 
     sessions = []
 
@@ -128,7 +128,7 @@ def _subprocess_env() -> dict:
 def router_process():
     """Factory: start `python -m fleet router` on a free loopback port -> (endpoint, Popen).
     Waits until the router prints that it listens; terminated (then killed) after the test."""
-    from perception_common.zenoh_config import free_loopback_port
+    from perception_common.transport.zenoh_config import free_loopback_port
 
     procs: list[subprocess.Popen] = []
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from fleet.cli import main
+from fleet.cli.main import main
 
 
 @pytest.mark.parametrize("argv, code, text", [
@@ -33,7 +33,7 @@ def test_bad_input(argv, code, text, capsys):
 def test_config_file_then_flags(tmp_path):
     import argparse
 
-    from fleet.config_flags import add_config_flags, config_from_args
+    from fleet.cli.config_flags import add_config_flags, config_from_args
     from robot_agent.agent import AgentConfig
 
     f = tmp_path / "agent.toml"

@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_demo_json(tmp_path):
     import torch
 
-    from robot_agent.r2snet import R2SNet, default_pretrained_path, save_weights
+    from r2snet.model import R2SNet, default_pretrained_path, save_weights
 
     tasknet = ROOT / "weights" / "tasknet_general.safetensors"
     r2s = default_pretrained_path()

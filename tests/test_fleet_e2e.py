@@ -32,7 +32,7 @@ def base_r2snet(tmp_path_factory):
     """A seeded, untrained R2SNet as the 'pre-trained' base (pre-training takes minutes)."""
     import torch
 
-    from robot_agent.r2snet import R2SNet, save_weights
+    from r2snet.model import R2SNet, save_weights
 
     path = tmp_path_factory.mktemp("r2s") / "base.safetensors"
     torch.manual_seed(0)
@@ -63,11 +63,11 @@ def _robot(rid, env, upload, frames, endpoint, open_session, cache, wait_s=120.0
 
 def test_small_fleet_end_to_end(tmp_path, router_endpoint, open_session, monkeypatch, base_r2snet):
     from cloud_tasknet.responder import Responder, ResponderConfig
-    from fleet.orchestrator import Orchestrator, OrchestratorConfig
+    from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
     from fleet.sim.dataset import render_samples
     from fleet.sim.environment import TARGET_ENVIRONMENTS
-    from fleet.worker import Worker, WorkerConfig
-    from perception_common import keys, wire
+    from fleet.services.worker import Worker, WorkerConfig
+    from perception_common.transport import keys, wire
     from robot_agent.onboarding import OnboardingClient, OnboardingError
 
     monkeypatch.setenv("R2SNET_PRETRAINED", str(base_r2snet))

@@ -9,8 +9,8 @@ import time
 import numpy as np
 import pytest
 
-from fleet.orchestrator import Orchestrator, OrchestratorConfig, open_registry
-from perception_common import keys, wire
+from fleet.services.orchestrator import Orchestrator, OrchestratorConfig, open_registry
+from perception_common.transport import keys, wire
 from perception_common.samples import Sample, read_coco
 from robot_agent.agent import AdapterFetchError, fetch_adapter
 from robot_agent.onboarding import OnboardingClient, OnboardingError

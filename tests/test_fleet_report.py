@@ -5,8 +5,8 @@ import json
 
 import numpy as np
 
-from fleet.demo import print_table, robot_result
-from fleet.report import write_report
+from fleet.demo.run import print_table, robot_result
+from fleet.demo.report import write_report
 
 
 def _results(tmp_path):

@@ -6,10 +6,10 @@ import json
 import numpy as np
 import pytest
 
-from fleet.uploads import UploadError, UploadStore
+from fleet.services.uploads import UploadError, UploadStore
 from perception_common.sample_formats import write_voc, write_yolo
 from perception_common.samples import Sample, read_coco
-from robot_agent.bundle import BundleError, Manifest, bundle_from_files, bundle_from_folder, iter_chunks, safe_name
+from perception_common.transport.bundle import BundleError, Manifest, bundle_from_files, bundle_from_folder, iter_chunks, safe_name
 from robot_agent.onboarding import folder_bundle, samples_bundle
 
 

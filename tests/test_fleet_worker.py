@@ -10,8 +10,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from fleet.orchestrator import open_registry
-from fleet.worker import Worker, WorkerConfig, gate
+from fleet.services.orchestrator import open_registry
+from fleet.services.worker import Worker, WorkerConfig, gate
 from perception_common.samples import Sample, write_coco
 
 

@@ -16,9 +16,9 @@ def one_thread():
     yield
     torch.set_num_threads(before)
 
-from robot_agent.r2snet import (R2SNet, R2SNetConfig, box_grid_corners, box_masks, load_weights, masked_pool,
+from r2snet.model import (R2SNet, R2SNetConfig, box_grid_corners, box_masks, load_weights, masked_pool,
                                 model_from_adapter_state, parameter_summary, preprocess, save_weights)
-from robot_agent.refine import Detections, RefineConfig, Refiner, decode_heads, pad_proposals, refine_outputs, tasknet_baseline
+from r2snet.refine import Detections, RefineConfig, Refiner, decode_heads, pad_proposals, refine_outputs, tasknet_baseline
 
 
 @pytest.fixture(scope="module")
@@ -240,7 +240,7 @@ def test_refiner_end_to_end(model):
 
 
 def test_fused_inference_model_matches(model):
-    from robot_agent.r2snet import fuse_for_inference
+    from r2snet.model import fuse_for_inference
 
     m = copy_with_random_bn(model)
     fused = fuse_for_inference(m)
@@ -270,7 +270,7 @@ def test_refiner_bfloat16_close_to_float32(model):
     """precision bfloat16 runs BFNet in bfloat16 on the refiner's own copy: the caller's model
     stays float32, the image features move by bfloat16 rounding only, and the heads see them
     in float32."""
-    from robot_agent.refine import native_bfloat16, resolve_precision
+    from r2snet.refine import native_bfloat16, resolve_precision
 
     m = copy_with_random_bn(model)
     img = np.random.default_rng(0).integers(0, 255, (240, 320, 3), dtype=np.uint8)
@@ -294,15 +294,15 @@ def test_refiner_bfloat16_close_to_float32(model):
         Refiner(m, RefineConfig(precision="bfloat16"), fuse=False)
 
 
-@pytest.mark.skipif(not __import__("robot_agent.packed_conv").packed_conv.packing_available(), reason="torch built without oneDNN")
+@pytest.mark.skipif(not __import__("r2snet.packed_conv").packed_conv.packing_available(), reason="torch built without oneDNN")
 def test_prepacked_convolutions_match_plain_ones(model):
     """The Refiner's BFNet with every convolution prepacked (and the ReLU after a conv inside
     a Sequential fused into it) gives the plain fused BFNet's features, for the packed batch
     size and another one; the caller's model keeps its plain layers."""
     import copy
 
-    from robot_agent.packed_conv import PackedConv2d, prepack_convolutions
-    from robot_agent.r2snet import fuse_for_inference
+    from r2snet.packed_conv import PackedConv2d, prepack_convolutions
+    from r2snet.model import fuse_for_inference
 
     plain = fuse_for_inference(copy_with_random_bn(model))
     plain.bfnet.to(memory_format=torch.channels_last)

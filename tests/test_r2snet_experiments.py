@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import math
 
-from fleet.experiments import ExperimentConfig, markdown_tables, mean_over_envs, plots, protocol_split, quick_config, summary
+from fleet.experiments.paper import ExperimentConfig, markdown_tables, mean_over_envs, plots, protocol_split, quick_config, summary
 from dataclasses import asdict
 
 

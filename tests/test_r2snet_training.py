@@ -18,13 +18,13 @@ def one_thread():
     yield
     torch.set_num_threads(before)
 
-from fleet.adaptation import (AdaptationCancelled, AdaptationConfig, adapt, load_adapter, save_adapter,
+from r2snet.adaptation import (AdaptationCancelled, AdaptationConfig, adapt, load_adapter, save_adapter,
                               split_indices)
-from fleet.r2s_training import (R2STrainConfig, SegTrainConfig, build_data, compute_features, proposal_targets,
+from r2snet.training import (R2STrainConfig, SegTrainConfig, build_data, compute_features, proposal_targets,
                                 r2s_losses, rescore_target, segmentation_target, train_bfnet_segmentation,
                                 train_r2snet)
 from perception_common.samples import Sample
-from robot_agent.r2snet import R2SNet, R2SNetConfig
+from r2snet.model import R2SNet, R2SNetConfig
 
 
 # ----------------------------------------------------------------------------- targets
@@ -211,7 +211,7 @@ def test_flipped_features_are_mirrored_inputs(pretrained, tiny_world):
 def test_pretrain_pipeline_resumes(tmp_path, monkeypatch, tiny_world):
     """The pipeline's stages write their outputs and are skipped when re-run (TaskNet training
     and rendering replaced by the synthetic world: this checks the pipeline, not the TaskNet)."""
-    import fleet.pretrain as pretrain
+    import fleet.pipelines.r2snet_pretrain as pretrain
     import fleet.sim.dataset as sim_dataset
     from cloud_tasknet.model import TaskNet
 
@@ -253,8 +253,8 @@ def test_pretrain_pipeline_resumes(tmp_path, monkeypatch, tiny_world):
 
 
 def test_full_adapter_rebuilds_its_own_input_size_without_a_base():
-    from fleet.adaptation import adapter_state
-    from robot_agent.r2snet import model_from_adapter_state
+    from r2snet.adaptation import adapter_state
+    from r2snet.model import model_from_adapter_state
 
     model = R2SNet(SMALL).eval()
     state = adapter_state(model, AdaptationConfig(k=12, train_bfnet=True))

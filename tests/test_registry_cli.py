@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from fleet.cli import main
+from fleet.cli.main import main
 
 try:
     from registry_fixtures import make_artifact, make_metrics, register, registry_url  # noqa: F401

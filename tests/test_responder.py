@@ -17,7 +17,7 @@ import pytest
 
 from cloud_tasknet.client import NoResponderError, TaskNetClient, TaskNetError
 from cloud_tasknet.responder import Responder, ResponderConfig
-from perception_common import keys, wire
+from perception_common.transport import keys, wire
 
 
 # -- helpers ---------------------------------------------------------------------------------
@@ -532,7 +532,7 @@ def test_serve_command_refuses_bad_settings(argv, rc, message, capsys) -> None:
 
 
 def test_serve_command_without_router(capsys) -> None:
-    from perception_common.zenoh_config import free_loopback_port
+    from perception_common.transport.zenoh_config import free_loopback_port
 
     args = _parse(["--weights", "random:0", "--router", f"tcp/127.0.0.1:{free_loopback_port()}", "--connect-timeout-ms", "0"])
     assert args.func(args) == 1
@@ -542,7 +542,7 @@ def test_serve_command_without_router(capsys) -> None:
 def test_router_command_refuses_non_loopback_style_endpoint(capsys) -> None:
     import argparse
 
-    from fleet.commands import router
+    from fleet.cli import router
 
     p = argparse.ArgumentParser()
     router.register(p)

@@ -172,7 +172,7 @@ def test_general_samples_tagged_by_segment(tmp_path):
 
 
 def test_cli_render_preview_stats_and_bad_file(tmp_path, capsys):
-    from fleet.cli import main
+    from fleet.cli.main import main
 
     assert main(["sim", "list"]) == 0
     assert "e1_dark_corridor" in capsys.readouterr().out

@@ -278,7 +278,7 @@ def test_torchvision_backend_raw_proposals(tmp_path):
 
 # ------------------------------------------------------------------------------- CLI
 def test_cli_reports_bad_input_with_exit_codes(tmp_path, capsys):
-    from fleet.cli import main
+    from fleet.cli.main import main
 
     assert main(["tasknet", "eval", "--weights", str(tmp_path / "none.safetensors"), "--envs", "general"]) == 3
     assert "no such weights file" in capsys.readouterr().err

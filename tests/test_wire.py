@@ -1,4 +1,4 @@
-"""perception_common.wire: round trips and strict decoding."""
+"""perception_common.transport.wire: round trips and strict decoding."""
 from __future__ import annotations
 
 import json
@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from perception_common import wire
+from perception_common.transport import wire
 
 
 def _reply(n: int = 5) -> wire.ProposalsReply:

@@ -6,11 +6,11 @@ SIGTERM; tests and the demo may call ``open_router`` in-process.
 """
 from __future__ import annotations
 
-from perception_common.signals import stop_on_signals
+from perception_common.runtime.signals import stop_on_signals
 import threading
 from typing import Any
 
-from perception_common.zenoh_config import router_config, router_endpoint_from_env
+from perception_common.transport.zenoh_config import router_config, router_endpoint_from_env
 
 
 def open_router(listen_endpoint: str | None = None) -> Any:
@@ -18,7 +18,7 @@ def open_router(listen_endpoint: str | None = None) -> Any:
     $FLEET_ROUTER or tcp/127.0.0.1:7447). The caller must close it."""
     import zenoh
 
-    # Loopback rule: the config comes from perception_common.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
+    # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
     return zenoh.open(router_config(listen_endpoint))
 
 

@@ -8,7 +8,7 @@ job's payload names), may run at once:
 2. A heartbeat thread renews the lease and writes progress; if the registry says the lease is
    lost (another worker took over, or the job was cancelled) the adaptation is cancelled.
 3. TaskNet proposals for the robot's samples come over Zenoh (``TaskNetClient``, which picks a
-   responder and retries another), then ``fleet.adaptation.adapt`` trains the adapter.
+   responder and retries another), then ``r2snet.adaptation.adapt`` trains the adapter.
 4. The gate: the version is always registered (with its held-out metrics); the robot's
    ``champion`` alias moves to it only if its held-out mAP beats the TaskNet baseline and the
    current champion (if any), the champion being re-evaluated on this job's held-out share
@@ -31,10 +31,10 @@ from typing import Any, Callable
 
 import numpy as np
 
-from perception_common import keys, wire
-from perception_common.zenoh_config import DEFAULT_ROUTER_ENDPOINT
+from perception_common.transport import keys, wire
+from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
 
-log = logging.getLogger("fleet.worker")
+log = logging.getLogger("fleet.services.worker")
 
 
 @dataclass
@@ -131,7 +131,7 @@ class Worker:
         self.worker_id = config.worker_id or default_worker_id()
         keys.check_id(self.worker_id, "worker id")
         if store is None:
-            from fleet.orchestrator import open_registry
+            from fleet.services.orchestrator import open_registry
 
             store = open_registry(config.registry_url, config.artifact_root)
         self.store = store
@@ -261,7 +261,7 @@ class Worker:
     def _adapt_and_gate(self, job: Any, hb: _Heartbeat) -> dict:
         from adapter_registry.errors import NotFound
 
-        from fleet import adaptation
+        from r2snet import adaptation
         from perception_common.config import load_config
         from perception_common.samples import read_coco
 
@@ -335,9 +335,9 @@ class Worker:
         adaptation, same TaskNet proposals), so the gate compares like with like.
         -> {"adapted": {...}} or None if it cannot be evaluated."""
         try:
-            from fleet.adaptation import split_indices
+            from r2snet.adaptation import split_indices
             from perception_common.metrics import detection_metrics
-            from robot_agent.refine import Refiner
+            from r2snet.refine import Refiner
 
             if len(self._proposals) != len(samples):
                 return None
@@ -377,18 +377,18 @@ def _jsonable(value: Any) -> Any:
 
 
 def run(config: WorkerConfig, stop: threading.Event | None = None) -> int:
-    from perception_common.signals import stop_on_signals
+    from perception_common.runtime.signals import stop_on_signals
 
     import zenoh
 
-    from perception_common.zenoh_config import client_config
+    from perception_common.transport.zenoh_config import client_config
 
     stop = stop or threading.Event()
     if config.torch_threads:
         import torch
 
         torch.set_num_threads(int(config.torch_threads))
-    # Loopback rule: the config comes from perception_common.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
+    # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
     with stop_on_signals(stop), zenoh.open(client_config(config.router, config.connect_timeout_ms)) as session:
         worker = Worker(config, session)
         print(f"worker {worker.worker_id} ready: registry {config.registry_url}", flush=True)

@@ -1,6 +1,6 @@
 """R2SNet targets, losses, data and training loops (BFNet segmentation pre-training and R2SNet
-training), shared by the pre-training pipeline (`fleet.pretrain`), the adaptation function
-(`fleet.adaptation`) and the experiments (`fleet.experiments`).
+training), shared by the pre-training pipeline (`fleet.pipelines.r2snet_pretrain`), the adaptation function
+(`r2snet.adaptation`) and the experiments (`fleet.experiments.paper`).
 
 Targets (spec "Targets", paper Sec. III-B), per proposal p with matched GT g = argmax IoU:
 - relabel: class(g) + 1 if IoU >= 0.5 else 0 (background)                      [k] int64
@@ -37,11 +37,11 @@ import torch
 import torch.nn.functional as F
 
 from perception_common.boxes import pairwise_iou
-from perception_common.malloc import tune_malloc  # noqa: F401 - re-exported for the training entry points
+from perception_common.runtime.malloc import tune_malloc  # noqa: F401 - re-exported for the training entry points
 from perception_common.samples import Sample
-from robot_agent.r2snet import (GRID, IMAGENET_MEAN, IMAGENET_STD, NUM_BINS, BFNet, R2SNet, R2SNetConfig,
+from r2snet.model import (GRID, IMAGENET_MEAN, IMAGENET_STD, NUM_BINS, BFNet, R2SNet, R2SNetConfig,
                                 box_masks)
-from robot_agent.refine import ALL_HEADS, Detections, RefineConfig, pad_proposals, refine_outputs
+from r2snet.refine import ALL_HEADS, Detections, RefineConfig, pad_proposals, refine_outputs
 
 ProgressFn = Callable[[float, str], None]
 

@@ -19,10 +19,10 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from perception_common import keys
+from perception_common.transport import keys
 from perception_common.sample_formats import FORMATS, read_samples
 from perception_common.samples import Sample, SampleError, write_coco
-from robot_agent.bundle import BundleError, Manifest, check_manifest, expected_chunk_length, unpack_stream
+from perception_common.transport.bundle import BundleError, Manifest, check_manifest, expected_chunk_length, unpack_stream
 
 
 class UploadError(ValueError):

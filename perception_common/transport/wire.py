@@ -50,7 +50,7 @@ from typing import Any, ClassVar, TypeVar, Union
 
 import numpy as np
 
-from perception_common.zenoh_config import MAX_MESSAGE_SIZE
+from perception_common.transport.zenoh_config import MAX_MESSAGE_SIZE
 
 MAGIC = b"DFW\x00"
 FORMAT_VERSION = 1
@@ -430,7 +430,7 @@ UPLOAD_ERROR_CODES = frozenset(
 @message(100)
 @dataclass
 class OnboardBegin:
-    """Open an upload. ``manifest``: ``robot_agent.bundle.Manifest.to_json()`` as an object
+    """Open an upload. ``manifest``: ``perception_common.transport.bundle.Manifest.to_json()`` as an object
     (files with name/size/sha256, chunk_size, format, sha256 of the stream, meta)."""
 
     robot_id: str

@@ -1,12 +1,12 @@
 """`fleet orchestrator`: accept onboarding uploads, queue adaptation jobs, publish job status,
-serve adapters (fleet/orchestrator.py). Every OrchestratorConfig field is a flag."""
+serve adapters (fleet/services/orchestrator.py). Every OrchestratorConfig field is a flag."""
 from __future__ import annotations
 
 import argparse
 
 
 def register(parser: argparse.ArgumentParser) -> None:
-    from fleet.config_flags import register_service
-    from fleet.orchestrator import OrchestratorConfig, run
+    from fleet.cli.config_flags import register_service
+    from fleet.services.orchestrator import OrchestratorConfig, run
 
     register_service(parser, OrchestratorConfig, run, "orchestrator")

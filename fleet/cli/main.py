@@ -12,16 +12,16 @@ import sys
 
 # noun -> (module defining register(parser), one-line help)
 NOUNS: dict[str, tuple[str, str]] = {
-    "sim": ("fleet.commands.sim", "render simulated door environments, export COCO"),
-    "tasknet": ("fleet.commands.tasknet", "train, evaluate and serve the built-in TaskNet"),
-    "router": ("fleet.commands.router", "run a Zenoh router on loopback"),
-    "r2snet": ("fleet.commands.r2snet", "pre-train and adapt R2SNet"),
-    "experiments": ("fleet.commands.experiments", "the paper's experiments on simulated environments"),
+    "sim": ("fleet.cli.sim", "render simulated door environments, export COCO"),
+    "tasknet": ("fleet.cli.tasknet", "train, evaluate and serve the built-in TaskNet"),
+    "router": ("fleet.cli.router", "run a Zenoh router on loopback"),
+    "r2snet": ("fleet.cli.r2snet", "pre-train and adapt R2SNet"),
+    "experiments": ("fleet.cli.experiments", "the paper's experiments on simulated environments"),
     "registry": ("adapter_registry.cli", "query and manage the adapter registry"),
-    "orchestrator": ("fleet.commands.orchestrator", "run the onboarding orchestrator"),
-    "worker": ("fleet.commands.worker", "run an adaptation worker"),
-    "agent": ("fleet.commands.agent", "run a robot agent"),
-    "demo": ("fleet.commands.demo", "run the simulated fleet demo end to end"),
+    "orchestrator": ("fleet.cli.orchestrator", "run the onboarding orchestrator"),
+    "worker": ("fleet.cli.worker", "run an adaptation worker"),
+    "agent": ("fleet.cli.agent", "run a robot agent"),
+    "demo": ("fleet.cli.demo", "run the simulated fleet demo end to end"),
 }
 
 

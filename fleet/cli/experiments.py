@@ -1,5 +1,5 @@
 """`fleet experiments run`: the paper's Table I, Fig. 4 and head ablation on simulated target
-environments (fleet/experiments.py). Markdown tables, PNG plots and results.json land in
+environments (fleet/experiments/paper.py). Markdown tables, PNG plots and results.json land in
 ``--out``; ``--json`` prints the same figures as one JSON document on stdout (progress goes
 to stderr)."""
 from __future__ import annotations
@@ -10,8 +10,8 @@ import sys
 
 
 def register(parser: argparse.ArgumentParser) -> None:
-    from fleet.config_flags import add_config_flags
-    from fleet.experiments import ExperimentConfig
+    from fleet.cli.config_flags import add_config_flags
+    from fleet.experiments.paper import ExperimentConfig
 
     verbs = parser.add_subparsers(dest="verb", metavar="VERB")
     p = verbs.add_parser("run", help="run the experiments, write tables and plots")
@@ -26,8 +26,8 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from fleet.config_flags import config_from_args
-    from fleet.experiments import ExperimentConfig, quick_config, run_experiments, stderr_log
+    from fleet.cli.config_flags import config_from_args
+    from fleet.experiments.paper import ExperimentConfig, quick_config, run_experiments, stderr_log
 
     extra = {"envs": tuple(args.envs) if args.envs else None, "env_files": tuple(args.env_file) if args.env_file else None,
              "fractions": tuple(args.fractions) if args.fractions else None, "ks": tuple(args.ks) if args.ks else None}

@@ -1,5 +1,5 @@
 """`fleet worker`: claim adaptation jobs from the registry, adapt, gate, announce
-(fleet/worker.py). Run as many as wanted, on any machine sharing the registry URL.
+(fleet/services/worker.py). Run as many as wanted, on any machine sharing the registry URL.
 Every WorkerConfig field is a flag."""
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import argparse
 
 
 def register(parser: argparse.ArgumentParser) -> None:
-    from fleet.config_flags import register_service
-    from fleet.worker import WorkerConfig, run
+    from fleet.cli.config_flags import register_service
+    from fleet.services.worker import WorkerConfig, run
 
     register_service(parser, WorkerConfig, run, "worker")

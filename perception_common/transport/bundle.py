@@ -1,7 +1,7 @@
 """An upload bundle: a set of files sent as one byte stream in fixed-size chunks, described by a
 manifest with the sha256 of every file and of the whole stream.
 
-Zenoh drops messages over its cap silently (``perception_common.zenoh_config.MAX_MESSAGE_SIZE``),
+Zenoh drops messages over its cap silently (``perception_common.transport.zenoh_config.MAX_MESSAGE_SIZE``),
 so nothing big travels in one message: the sender sends the manifest first, then chunks of
 ``chunk_size`` bytes (1 MiB by default, far below the 16 MiB cap), then a commit. The receiver
 writes each chunk at its offset (so a retried chunk is harmless) and checks every sha256 before

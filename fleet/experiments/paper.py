@@ -13,7 +13,7 @@ rho_c = 0.5, after class-agnostic NMS 0.5; TP / FP / BFD at the same thresholds)
 full curve (``map_full``); R2S settings also report the continuous expected-value confidence
 (``expected``) as an alternative decoding of the same network.
 
-BFNet is frozen during these adaptations (as in ``fleet.adaptation``'s default), so its
+BFNet is frozen during these adaptations (as in ``r2snet.adaptation``'s default), so its
 feature maps are computed once per environment and shared by all settings.
 
 Nothing here knows the named environments: an environment given only by a JSON file
@@ -158,7 +158,7 @@ def _metrics_of(dets, samples, threshold: float) -> dict:
 
 
 def _baseline_metrics(proposals, samples, k: int) -> dict:
-    from robot_agent.refine import tasknet_baseline
+    from r2snet.refine import tasknet_baseline
 
     dets = [tasknet_baseline(p, s.width, s.height, k, 0.5, 0.0) for p, s in zip(proposals, samples)]
     return _metrics_of(dets, samples, 0.75)
@@ -168,7 +168,7 @@ def protocol_split(n: int, test_share: float, seed: int) -> tuple[list[int], lis
     """The paper's split of one environment's n frames -> (pool, test) indices: a seeded test
     share, and the pool shuffled once more so that the 25 / 50 / 75 % training sets are nested
     prefixes of it."""
-    from fleet.adaptation import split_indices
+    from r2snet.adaptation import split_indices
 
     pool_idx, test_idx = split_indices(n, test_share, seed)
     order = np.random.default_rng(seed + 1).permutation(len(pool_idx))
@@ -179,10 +179,10 @@ def run_environment(env_name: str, cfg: ExperimentConfig, tasknet, pretrained, l
     """All settings on one environment -> {setting: metrics} (+ "info")."""
     import torch
 
-    from fleet.r2s_training import R2STrainConfig, build_data, compute_features, detections_from_outputs, predict_outputs, train_r2snet
+    from r2snet.training import R2STrainConfig, build_data, compute_features, detections_from_outputs, predict_outputs, train_r2snet
     from fleet.sim.dataset import load_or_render
     from fleet.sim.environment import load_environment
-    from robot_agent.refine import RefineConfig
+    from r2snet.refine import RefineConfig
 
     t_env = time.monotonic()
     env = load_environment(env_name)
@@ -423,8 +423,8 @@ def run_experiments(cfg: ExperimentConfig, log: Log = print) -> dict:
     import torch
 
     from cloud_tasknet.inference import ProposalModel
-    from fleet.adaptation import load_pretrained
-    from fleet.r2s_training import tune_malloc
+    from r2snet.adaptation import load_pretrained
+    from r2snet.training import tune_malloc
     from fleet.sim.environment import TARGET_ENVIRONMENTS
 
     tune_malloc()
@@ -475,8 +475,8 @@ def _env_worker(args: tuple[str, dict]) -> dict:
     import torch
 
     from cloud_tasknet.inference import ProposalModel
-    from fleet.adaptation import load_pretrained
-    from fleet.r2s_training import tune_malloc
+    from r2snet.adaptation import load_pretrained
+    from r2snet.training import tune_malloc
 
     name, cfg_dict = args
     cfg = ExperimentConfig(**cfg_dict)

@@ -11,7 +11,7 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from perception_common.router import run_router
+    from perception_common.transport.router import run_router
 
     try:
         return run_router(args.listen)

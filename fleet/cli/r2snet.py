@@ -1,6 +1,6 @@
 """`fleet r2snet pretrain|adapt|info`.
 
-- ``pretrain``: the leave-one-out pre-training pipeline (fleet/pretrain.py), resumable.
+- ``pretrain``: the leave-one-out pre-training pipeline (fleet/pipelines/r2snet_pretrain.py), resumable.
 - ``adapt``: adapt the pre-trained R2SNet to a labelled COCO folder with an in-process TaskNet
   and write the adapter (safetensors + JSON with the held-out metrics).
 - ``info``: parameter counts of the model, or the metadata of a weights / adapter file.
@@ -13,9 +13,9 @@ import sys
 
 
 def register(parser: argparse.ArgumentParser) -> None:
-    from fleet.adaptation import AdaptationConfig
-    from fleet.config_flags import add_config_flags
-    from fleet.pretrain import PretrainConfig
+    from r2snet.adaptation import AdaptationConfig
+    from fleet.cli.config_flags import add_config_flags
+    from fleet.pipelines.r2snet_pretrain import PretrainConfig
 
     verbs = parser.add_subparsers(dest="verb", metavar="VERB")
     p = verbs.add_parser("pretrain", help="leave-one-out TaskNets -> BFNet segmentation -> R2SNet (resumable)")
@@ -40,8 +40,8 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def _pretrain(args: argparse.Namespace) -> int:
-    from fleet.config_flags import config_from_args
-    from fleet.pretrain import PretrainConfig, command_line, run_pretrain
+    from fleet.cli.config_flags import config_from_args
+    from fleet.pipelines.r2snet_pretrain import PretrainConfig, command_line, run_pretrain
 
     try:
         cfg = config_from_args(PretrainConfig, args, {"segments": tuple(args.segments) if args.segments else None,
@@ -62,8 +62,8 @@ def _adapt(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from cloud_tasknet.inference import ProposalModel
-    from fleet.adaptation import AdaptationConfig, adapt, result_summary, save_adapter
-    from fleet.config_flags import config_from_args
+    from r2snet.adaptation import AdaptationConfig, adapt, result_summary, save_adapter
+    from fleet.cli.config_flags import config_from_args
     from perception_common.samples import SampleError, read_coco
 
     try:
@@ -98,7 +98,7 @@ def _adapt(args: argparse.Namespace) -> int:
 
 
 def _info(args: argparse.Namespace) -> int:
-    from robot_agent.r2snet import R2SNet, parameter_summary, read_metadata
+    from r2snet.model import R2SNet, parameter_summary, read_metadata
 
     if args.path:
         try:

@@ -193,13 +193,13 @@ def tasknet_baseline(proposals: np.ndarray, width: int, height: int, k: int = 30
 class Refiner:
     """Runs R2SNet on frames: ``refine(image, proposals) -> Detections``.
 
-    ``model`` is a ``robot_agent.r2snet.R2SNet``; with ``fuse`` (default) the refiner runs a
+    ``model`` is a ``r2snet.model.R2SNet``; with ``fuse`` (default) the refiner runs a
     copy with BatchNorm folded into the layers before it and BFNet's convolutions prepacked for
     oneDNN (same outputs up to float rounding, faster). With ``config.precision`` bfloat16 that
     copy's BFNet is cast to bfloat16 (needs ``fuse``: the caller's model is never changed)."""
 
     def __init__(self, model, config: RefineConfig | None = None, fuse: bool = True):
-        from robot_agent.r2snet import fuse_for_inference
+        from r2snet.model import fuse_for_inference
 
         import torch
 
@@ -212,8 +212,8 @@ class Refiner:
         self.packed_layers = 0
         if fuse:  # the fused copy is ours: channels-last convolutions take oneDNN's faster CPU
             # path (measured ~1.2-1.6x for BFNet), same outputs up to float rounding; weights
-            # prepacked once instead of reordered on every call (robot_agent/packed_conv.py)
-            from robot_agent.packed_conv import prepack_convolutions
+            # prepacked once instead of reordered on every call (r2snet/packed_conv.py)
+            from r2snet.packed_conv import prepack_convolutions
 
             self.model.bfnet.to(memory_format=torch.channels_last).to(self._dtype)
             h, w = self.model.config.image_size
@@ -222,9 +222,9 @@ class Refiner:
 
     @classmethod
     def from_state(cls, state: dict, base=None, **overrides) -> "Refiner":
-        """An adapter state dict (see ``robot_agent.r2snet.model_from_adapter_state``) -> Refiner;
+        """An adapter state dict (see ``r2snet.model.model_from_adapter_state``) -> Refiner;
         the adapter's own ``k`` is used unless ``overrides`` sets it."""
-        from robot_agent.r2snet import model_from_adapter_state
+        from r2snet.model import model_from_adapter_state
 
         model, settings = model_from_adapter_state(state, base)
         if "k" in settings:
@@ -258,7 +258,7 @@ class Refiner:
 
         import torch
 
-        from robot_agent.r2snet import preprocess
+        from r2snet.model import preprocess
 
         if len(images) != len(proposals):
             raise ValueError(f"{len(images)} images but {len(proposals)} proposal sets")

@@ -12,7 +12,7 @@
    TaskNet vs adapted mAP / TP / FP / BFD and the timings (``--json``: one JSON document on
    stdout, progress on stderr), and writes ``out_dir/report/index.html``.
 
-Every process is stopped at the end, on error and on Ctrl-C (``fleet.supervisor``).
+Every process is stopped at the end, on error and on Ctrl-C (``fleet.services.supervisor``).
 """
 from __future__ import annotations
 
@@ -129,9 +129,9 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
     import zenoh
 
     from fleet.sim.environment import TARGET_ENVIRONMENTS, load_environment
-    from fleet.supervisor import Supervisor
-    from perception_common import keys, wire
-    from perception_common.zenoh_config import client_config, free_loopback_port
+    from fleet.services.supervisor import Supervisor
+    from perception_common.transport import keys, wire
+    from perception_common.transport.zenoh_config import client_config, free_loopback_port
 
     t_start = time.monotonic()
     envs = list(config.environments) or list(TARGET_ENVIRONMENTS)
@@ -146,7 +146,7 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
         print(f"error: TaskNet weights not found: {weights} (train them with `fleet tasknet train`, "
               f"or pass --tasknet-weights)", file=sys.stderr)
         return 2
-    from robot_agent.r2snet import default_pretrained_path
+    from r2snet.model import default_pretrained_path
 
     r2s = Path(config.r2snet_weights) if config.r2snet_weights else default_pretrained_path()
     if not r2s.is_file():
@@ -184,7 +184,7 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
             r = sup.start("router", ["router", "--listen", router])
             sup.wait_for_line(r, "listening", 30)
             _log(f"[{time.monotonic() - t_start:6.1f}s] router on {router}", as_json)
-            # Loopback rule: the config comes from perception_common.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
+            # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
             with zenoh.open(client_config(router)) as session:
                 def on_status(sample):
                     try:
@@ -278,7 +278,7 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
         results["robots"].append(robot_result(summary, job))
     _fill_job_seconds(results, registry, str(out / "artifacts"))
     if config.report:
-        from fleet.report import write_report
+        from fleet.demo.report import write_report
 
         results["report"] = str(write_report(results, out / "report"))
     results["wall_s"] = round(time.monotonic() - t_start, 2)
@@ -293,7 +293,7 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
 def _fill_job_seconds(results: dict, registry_url: str, artifact_root: str) -> None:
     """Adaptation seconds come from the job results stored in the registry."""
     try:
-        from fleet.orchestrator import open_registry
+        from fleet.services.orchestrator import open_registry
 
         store = open_registry(registry_url, artifact_root)
     except Exception:

@@ -1,11 +1,11 @@
 """The orchestrator (`fleet orchestrator`): onboarding uploads in, adaptation jobs queued,
 job status out, adapters served to robots.
 
-Zenoh entities (keys in ``perception_common.keys``):
+Zenoh entities (keys in ``perception_common.transport.keys``):
 
 | key | entity | what |
 |---|---|---|
-| fleet/robot/*/onboard | queryable | OnboardBegin / OnboardChunk / OnboardCommit / OnboardAbort (``fleet.uploads``) |
+| fleet/robot/*/onboard | queryable | OnboardBegin / OnboardChunk / OnboardCommit / OnboardAbort (``fleet.services.uploads``) |
 | fleet/robot/*/jobs | queryable | JobStatusQuery -> JobList read from the registry |
 | fleet/robot/*/adapter/fetch | queryable | AdapterFetchRequest -> AdapterChunk (registry artifact, sha256-verified) |
 | fleet/robot/<robot>/job/status | publisher | JobStatus when a job is queued, and on every change seen in the registry |
@@ -30,12 +30,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from perception_common import keys, wire
-from perception_common.zenoh_config import DEFAULT_ROUTER_ENDPOINT
-from fleet.uploads import UploadError, UploadStore
-from robot_agent.bundle import BundleError, Manifest
+from perception_common.transport import keys, wire
+from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
+from fleet.services.uploads import UploadError, UploadStore
+from perception_common.transport.bundle import BundleError, Manifest
 
-log = logging.getLogger("fleet.orchestrator")
+log = logging.getLogger("fleet.services.orchestrator")
 
 
 @dataclass
@@ -337,17 +337,17 @@ def _status_dict(msg: wire.JobStatus) -> dict:
 
 def run(config: OrchestratorConfig, stop: threading.Event | None = None) -> int:
     """Run until ``stop`` is set or SIGINT/SIGTERM (main thread). Exit code."""
-    from perception_common.signals import stop_on_signals
+    from perception_common.runtime.signals import stop_on_signals
 
     import zenoh
 
-    from perception_common.zenoh_config import client_config
+    from perception_common.transport.zenoh_config import client_config
 
     stop = stop or threading.Event()
     Path(config.upload_root).mkdir(parents=True, exist_ok=True)
     store = open_registry(config.registry_url, config.artifact_root)
     try:
-        # Loopback rule: the config comes from perception_common.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
+        # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
         with stop_on_signals(stop), zenoh.open(client_config(config.router, config.connect_timeout_ms)) as session:
             with Orchestrator(config, session, store) as orch:
                 print(f"orchestrator ready: registry {config.registry_url}, uploads in {config.upload_root}", flush=True)

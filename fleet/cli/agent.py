@@ -20,7 +20,7 @@ _BAD_INPUT_CODES = {"bad_request", "bad_robot", "bad_manifest", "bad_format", "t
 
 
 def register(parser: argparse.ArgumentParser) -> None:
-    from fleet.config_flags import add_config_flags
+    from fleet.cli.config_flags import add_config_flags
     from robot_agent.agent import AgentConfig
 
     add_config_flags(parser, AgentConfig, skip=("robot_id",))
@@ -75,7 +75,7 @@ def onboarding_samples(config):
 def wait_for_orchestrator(session, timeout_s: float) -> bool:
     import time
 
-    from perception_common import keys
+    from perception_common.transport import keys
 
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -87,10 +87,10 @@ def wait_for_orchestrator(session, timeout_s: float) -> bool:
 
 def _run(args: argparse.Namespace) -> int:
     import logging
-    from perception_common.signals import stop_on_signals
+    from perception_common.runtime.signals import stop_on_signals
     import threading
 
-    from fleet.config_flags import config_from_args
+    from fleet.cli.config_flags import config_from_args
     from robot_agent.agent import AgentConfig
 
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
@@ -99,7 +99,7 @@ def _run(args: argparse.Namespace) -> int:
         config = config_from_args(AgentConfig, args)
         if not config.robot_id:
             raise ValueError("--robot ID is required")
-        from perception_common import keys
+        from perception_common.transport import keys
 
         keys.check_id(config.robot_id, "robot id")
     except (OSError, ValueError, TypeError) as e:
@@ -117,14 +117,14 @@ def _run(args: argparse.Namespace) -> int:
 
     import zenoh
 
-    from perception_common.zenoh_config import client_config
+    from perception_common.transport.zenoh_config import client_config
     from robot_agent.agent import Agent
     from robot_agent.onboarding import OnboardingClient, OnboardingError
 
     stop = threading.Event()
     rc = 0
     try:
-        # Loopback rule: the config comes from perception_common.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
+        # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
         with stop_on_signals(stop), zenoh.open(client_config(config.router, config.connect_timeout_ms)) as session:
             agent = Agent(config, session, source)
             stopper = threading.Thread(target=lambda: (stop.wait(), agent.stop_event.set()), daemon=True)

@@ -14,7 +14,7 @@ worker runs for an onboarding job).
    (refine, NMS 0.5, conf >= 0.5) on the held-out share with ``perception_common.metrics``.
 
 The result's ``state_dict`` holds what changed (only the R2SNet MLPs and heads when BFNet is
-frozen, else the whole model) plus ``adapter.k``; ``robot_agent.refine.Refiner.from_state`` /
+frozen, else the whole model) plus ``adapter.k``; ``r2snet.refine.Refiner.from_state`` /
 ``from_bytes`` rebuild a refiner from it (BFNet from the pre-trained weights).
 """
 from __future__ import annotations
@@ -92,7 +92,7 @@ def collect_proposals(images: Sequence[np.ndarray], proposals_fn: ProposalsFn, b
                       progress: ProgressFn | None = None, cancel: threading.Event | None = None,
                       span: tuple[float, float] = (0.0, 1.0)) -> list[np.ndarray]:
     """proposals_fn over ``images`` in chunks, validating every answer."""
-    from robot_agent.refine import check_proposals
+    from r2snet.refine import check_proposals
 
     out: list[np.ndarray] = []
     n = len(images)
@@ -111,7 +111,7 @@ def collect_proposals(images: Sequence[np.ndarray], proposals_fn: ProposalsFn, b
 
 def load_pretrained(pretrained: Any = None):
     """An R2SNet from a model (copied), a path, or None (weights/r2snet_pretrained.safetensors)."""
-    from robot_agent.r2snet import R2SNet, default_pretrained_path, load_weights
+    from r2snet.model import R2SNet, default_pretrained_path, load_weights
 
     if isinstance(pretrained, R2SNet):
         return copy.deepcopy(pretrained)
@@ -138,9 +138,9 @@ def adapter_state(model, config: AdaptationConfig) -> dict:
 
 def evaluate_split(model, test, features, config: AdaptationConfig) -> dict:
     """{"tasknet": metrics, "adapted": metrics} of one held-out R2SData (see module docstring)."""
-    from fleet.r2s_training import detections_from_outputs, predict_outputs
+    from r2snet.training import detections_from_outputs, predict_outputs
     from perception_common.metrics import detection_metrics
-    from robot_agent.refine import RefineConfig, tasknet_baseline
+    from r2snet.refine import RefineConfig, tasknet_baseline
 
     base = [tasknet_baseline(p, s.width, s.height, config.k, config.nms_iou, 0.0) for p, s in zip(test.raw_proposals, test.samples)]
     rcfg = RefineConfig(k=config.k, nms_iou=config.nms_iou, conf_threshold=0.0, confidence=config.confidence, heads=config.heads)
@@ -160,7 +160,7 @@ def adapt_split(train_samples: Sequence[Sample], train_proposals: Sequence[np.nd
     use this directly; ``adapt`` splits and asks the TaskNet first)."""
     import torch
 
-    from fleet.r2s_training import R2STrainConfig, TrainingCancelled, build_data, compute_features, train_r2snet
+    from r2snet.training import R2STrainConfig, TrainingCancelled, build_data, compute_features, train_r2snet
 
     t0 = time.monotonic()
     if config.threads is not None:
@@ -251,11 +251,11 @@ def save_adapter(state_dict: dict, path: str | Path, metadata: dict | None = Non
 
 
 def load_adapter(path: str | Path, pretrained: Any = None, **refine_overrides):
-    """Adapter file -> (``robot_agent.refine.Refiner``, metadata dict)."""
+    """Adapter file -> (``r2snet.refine.Refiner``, metadata dict)."""
     from safetensors import safe_open
     from safetensors.torch import load_file
 
-    from robot_agent.refine import Refiner
+    from r2snet.refine import Refiner
 
     path = Path(path)
     if not path.is_file():

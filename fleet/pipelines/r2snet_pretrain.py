@@ -7,7 +7,7 @@ output exists, so an interrupted run resumes where it stopped):
 1. ``loo_<fold>``: for every fold of general segments (default: one segment per fold, the
    paper's leave-one-out; ``folds = n`` groups the segments round-robin into n folds to save
    TaskNet trainings), a TaskNet trained on all the OTHER segments (a small wall / CPU budget
-   each, via ``fleet.tasknet_training.train_on_segments``) produces the raw proposals of the
+   each, via ``fleet.pipelines.tasknet_train.train_on_segments``) produces the raw proposals of the
    held-out segments -> ``proposals_<segment>.npz`` (so R2SNet only learns from proposals on
    images of segments the TaskNet never saw).
 2. ``bfnet``: BFNet pre-trained on the low-resolution door segmentation (L_seg) of all general
@@ -73,7 +73,7 @@ class PretrainConfig:
     rescore_loss: str = "l1"
     suppress_rule: str = "paper"
     pooling: str = "mean"
-    image_size: tuple[int, int] = (120, 160)  # BFNet input (see robot_agent.r2snet.R2SNetConfig)
+    image_size: tuple[int, int] = (120, 160)  # BFNet input (see r2snet.model.R2SNetConfig)
 
     only: tuple[str, ...] = ()  # run only these stages ("loo", "bfnet", "features", "r2snet"), e.g. side by side
     loo_folds: tuple[int, ...] = ()  # run only these leave-out folds (0-based), e.g. two processes side by side
@@ -180,8 +180,8 @@ def make_folds(segments: tuple[str, ...], folds: int) -> list[tuple[str, ...]]:
 def _train_loo_tasknet(segments: tuple[str, ...], cfg: PretrainConfig, seed: int, log: Log):
     """A TaskNet trained on the general ``segments`` within ``tasknet_minutes`` and calibrated
     on held-out frames of them, by the project's TaskNet recipe
-    (``fleet.tasknet_training.train_on_segments``) -> ``ProposalModel``."""
-    from fleet.tasknet_training import train_on_segments
+    (``fleet.pipelines.tasknet_train.train_on_segments``) -> ``ProposalModel``."""
+    from fleet.pipelines.tasknet_train import train_on_segments
 
     from cloud_tasknet.training import TaskNetTrainConfig
 
@@ -199,11 +199,11 @@ def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> di
     """Run (or resume) the pipeline; returns the metadata written beside the weights."""
     import torch
 
-    from fleet.r2s_training import (R2STrainConfig, SegTrainConfig, build_data, compute_features,
+    from r2snet.training import (R2STrainConfig, SegTrainConfig, build_data, compute_features,
                                     train_bfnet_segmentation, train_r2snet, tune_malloc)
     from fleet.sim.dataset import general_samples
     from fleet.sim.environment import GENERAL_SEGMENTS
-    from robot_agent.r2snet import R2SNet, R2SNetConfig, load_weights, parameter_summary, save_weights
+    from r2snet.model import R2SNet, R2SNetConfig, load_weights, parameter_summary, save_weights
 
     tune_malloc()
     torch.set_num_threads(cfg.threads)
@@ -226,7 +226,7 @@ def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> di
     t_all = time.monotonic()
 
     t, c = time.monotonic(), _cpu_seconds()
-    from fleet.tasknet_training import TRAIN_SEED
+    from fleet.pipelines.tasknet_train import TRAIN_SEED
 
     # the held-out segment's frames are the TaskNet training frames of that segment (same seed,
     # same render cache): frames the leave-one-out TaskNet never saw

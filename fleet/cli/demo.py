@@ -1,4 +1,4 @@
-"""`fleet demo`: the simulated fleet end to end on loopback (fleet/demo.py)."""
+"""`fleet demo`: the simulated fleet end to end on loopback (fleet/demo/run.py)."""
 from __future__ import annotations
 
 import argparse
@@ -6,8 +6,8 @@ import sys
 
 
 def register(parser: argparse.ArgumentParser) -> None:
-    from fleet.config_flags import add_config_flags
-    from fleet.demo import DemoConfig
+    from fleet.cli.config_flags import add_config_flags
+    from fleet.demo.run import DemoConfig
 
     add_config_flags(parser, DemoConfig)
     parser.add_argument("--json", action="store_true", help="print the results as one JSON document (progress goes to stderr)")
@@ -15,8 +15,8 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from fleet.config_flags import config_from_args
-    from fleet.demo import DemoConfig, run_demo
+    from fleet.cli.config_flags import config_from_args
+    from fleet.demo.run import DemoConfig, run_demo
 
     try:
         config = config_from_args(DemoConfig, args)

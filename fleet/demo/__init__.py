@@ -1,0 +1,1 @@
+"""`fleet demo`: the simulated fleet end to end (``run``) and its HTML report (``report``)."""

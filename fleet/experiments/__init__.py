@@ -1,0 +1,1 @@
+"""Experiments on simulated target environments (`fleet experiments run`)."""

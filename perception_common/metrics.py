@@ -83,7 +83,7 @@ def _as_gt(g: Any, where: str) -> _GT:
     return _GT(boxes, labels, difficult)
 
 
-def _prepare(predictions: Sequence, ground_truth: Sequence, drop_images_without_gt: bool) -> tuple[list[_Det], list[_GT]]:
+def prepare(predictions: Sequence, ground_truth: Sequence, drop_images_without_gt: bool) -> tuple[list[_Det], list[_GT]]:
     if len(predictions) != len(ground_truth):
         raise ValueError(f"{len(predictions)} prediction entries but {len(ground_truth)} ground-truth images")
     dets = [_as_det(p, f"image {i}") for i, p in enumerate(predictions)]
@@ -123,7 +123,7 @@ def coco_ap_101_point(recall: np.ndarray, precision: np.ndarray) -> float:
 def precision_recall_curve(predictions: Sequence, ground_truth: Sequence, cls: int, iou_threshold: float = IOU_THRESHOLD,
                            drop_images_without_gt: bool = True) -> tuple[np.ndarray, np.ndarray, int]:
     """(recall [d], precision [d], n positives) of class ``cls`` with VOC matching."""
-    dets, gts = _prepare(predictions, ground_truth, drop_images_without_gt)
+    dets, gts = prepare(predictions, ground_truth, drop_images_without_gt)
     return _pr_curve(dets, gts, cls, iou_threshold)
 
 
@@ -133,54 +133,65 @@ def _pr_curve(dets: list[_Det], gts: list[_GT], cls: int, iou_threshold: float =
     Detections of the class from all images, in descending score (stable, so ties keep image
     order), each goes to the highest-IoU GT box of the same class in its image: IoU >= the
     threshold and not difficult -> TP if that GT is unmatched, else FP; difficult -> ignored;
-    lower IoU -> FP."""
-    n_pos = int(sum(((g.labels == cls) & ~g.difficult).sum() for g in gts))
-    img_ids, scores, boxes = [], [], []
-    for i, d in enumerate(dets):
-        m = d.labels == cls
-        img_ids.append(np.full(int(m.sum()), i))
-        scores.append(d.scores[m])
-        boxes.append(d.boxes[m])
-    if not scores:
-        return np.zeros(0), np.zeros(0), n_pos
-    img_ids = np.concatenate(img_ids)
-    scores = np.concatenate(scores)
-    boxes = np.concatenate(boxes).reshape(-1, 4)
-    order = np.argsort(-scores, kind="stable")
-    gt_cls = [(g.boxes[g.labels == cls], g.difficult[g.labels == cls]) for g in gts]
-    matched = [np.zeros(len(b), bool) for b, _ in gt_cls]
-    # IoU of each detection with its image's GT of this class, computed once per image
-    ious = {}
-    for i in np.unique(img_ids):
-        sel = np.where(img_ids == i)[0]
-        ious[int(i)] = (sel, pairwise_iou(boxes[sel], gt_cls[i][0]))
-    row_of = np.empty(len(scores), np.int64)
-    for i, (sel, _) in ious.items():
-        row_of[sel] = np.arange(len(sel))
-    tp = np.zeros(len(order))
-    fp = np.zeros(len(order))
-    for rank, j in enumerate(order):
-        i = int(img_ids[j])
-        iou_row = ious[i][1][row_of[j]]
-        if iou_row.size == 0:
-            fp[rank] = 1
-            continue
-        g = int(np.argmax(iou_row))
-        if iou_row[g] >= iou_threshold:
-            if gt_cls[i][1][g]:
-                continue  # difficult: neither TP nor FP
-            if not matched[i][g]:
-                tp[rank] = 1
-                matched[i][g] = True
-            else:
-                fp[rank] = 1
-        else:
-            fp[rank] = 1
-    counted = (tp + fp) > 0  # drop the ignored (difficult) ones from the curve
-    tp, fp = np.cumsum(tp[counted]), np.cumsum(fp[counted])
-    recall = tp / max(n_pos, 1)
+    lower IoU -> FP. Matching only depends on the order of detections inside one image, so it
+    is done per image (``class_match_flags``) and the curve merges the images."""
+    flags = class_match_flags(dets, gts, cls, iou_threshold)
+    order = np.argsort(-flags.scores, kind="stable")
+    tp, fp = np.cumsum(flags.tp[order]), np.cumsum(flags.fp[order])
+    recall = tp / max(flags.n_pos, 1)
     precision = tp / np.maximum(tp + fp, np.finfo(np.float64).eps)
-    return recall, precision, n_pos
+    return recall, precision, flags.n_pos
+
+
+@dataclass
+class ClassFlags:
+    """VOC match outcome of every counted detection of one class over a set of images (the
+    detections matched to difficult GT are left out): ``scores`` [d], ``tp`` / ``fp`` [d] 0/1,
+    ``image`` [d] (index into the image list), ``n_pos_per_image`` [n_images]."""
+
+    scores: np.ndarray
+    tp: np.ndarray
+    fp: np.ndarray
+    image: np.ndarray
+    n_pos_per_image: np.ndarray
+
+    @property
+    def n_pos(self) -> int:
+        return int(self.n_pos_per_image.sum())
+
+
+def class_match_flags(dets: list[_Det], gts: list[_GT], cls: int, iou_threshold: float = IOU_THRESHOLD) -> ClassFlags:
+    """Per-image VOC matching of class ``cls`` (see ``_pr_curve``) -> ClassFlags, images in order,
+    detections of one image in descending score (stable)."""
+    scores, tps, fps, imgs, n_pos = [], [], [], [], []
+    for i, (d, g) in enumerate(zip(dets, gts)):
+        gt_boxes, gt_diff = g.boxes[g.labels == cls], g.difficult[g.labels == cls]
+        n_pos.append(int((~gt_diff).sum()))
+        sel = np.where(d.labels == cls)[0]
+        sel = sel[np.argsort(-d.scores[sel], kind="stable")]
+        tp, fp, counted = np.zeros(len(sel)), np.zeros(len(sel)), np.ones(len(sel), bool)
+        iou = pairwise_iou(d.boxes[sel], gt_boxes)
+        matched = np.zeros(len(gt_boxes), bool)
+        for r in range(len(sel)):
+            if iou.shape[1] == 0:
+                fp[r] = 1
+                continue
+            best = int(np.argmax(iou[r]))
+            if iou[r, best] < iou_threshold:
+                fp[r] = 1
+            elif gt_diff[best]:
+                counted[r] = False  # difficult: neither TP nor FP
+            elif matched[best]:
+                fp[r] = 1
+            else:
+                tp[r], matched[best] = 1, True
+        scores.append(d.scores[sel][counted])
+        tps.append(tp[counted])
+        fps.append(fp[counted])
+        imgs.append(np.full(int(counted.sum()), i))
+    cat = lambda xs, dt: np.concatenate(xs).astype(dt) if xs else np.zeros(0, dt)  # noqa: E731
+    return ClassFlags(cat(scores, np.float64), cat(tps, np.float64), cat(fps, np.float64), cat(imgs, np.int64),
+                      np.asarray(n_pos, np.int64))
 
 
 def average_precision(predictions: Sequence, ground_truth: Sequence, iou_threshold: float = IOU_THRESHOLD,
@@ -188,7 +199,7 @@ def average_precision(predictions: Sequence, ground_truth: Sequence, iou_thresho
     """VOC all-point AP per class and their mean, x100. A class without any (non-difficult)
     GT has AP NaN and is left out of the mean (NaN if no class has GT).
     -> {"map", "ap_closed", "ap_open"}"""
-    dets, gts = _prepare(predictions, ground_truth, drop_images_without_gt)
+    dets, gts = prepare(predictions, ground_truth, drop_images_without_gt)
     return _average_precision(dets, gts, iou_threshold)
 
 
@@ -212,37 +223,66 @@ def tp_fp_bfd(predictions: Sequence, ground_truth: Sequence, conf_threshold: flo
     ``conf_threshold`` keeps predictions with score >= it (None keeps all). Predictions whose
     best GT (IoU >= threshold) is difficult are not counted, and difficult GT is not in n_gt.
     -> {"tp", "fp", "bfd", "duplicates", "n_gt"} (duplicates and n_gt are counts)."""
-    dets, gts = _prepare(predictions, ground_truth, drop_images_without_gt)
+    dets, gts = prepare(predictions, ground_truth, drop_images_without_gt)
     return _tp_fp_bfd(dets, gts, conf_threshold, iou_threshold)
 
 
-def _tp_fp_bfd(dets: list[_Det], gts: list[_GT], conf_threshold: float | None, iou_threshold: float) -> dict[str, float]:
-    n_gt = int(sum((~g.difficult).sum() for g in gts))
-    tp = fp = bfd = dup = 0
-    for d, g in zip(dets, gts):
-        keep = np.ones(len(d.scores), bool) if conf_threshold is None else d.scores >= conf_threshold
-        order = np.where(keep)[0][np.argsort(-d.scores[keep], kind="stable")]
-        if len(g.labels) == 0:
-            bfd += len(order)
-            continue
-        iou = pairwise_iou(d.boxes[order], g.boxes)
-        matched = np.zeros(len(g.labels), bool)
-        for r, j in enumerate(order):
-            best = int(np.argmax(iou[r]))
-            if iou[r, best] < iou_threshold:
-                bfd += 1
-            elif g.difficult[best]:
-                continue
-            elif matched[best]:
-                dup += 1
-            else:
-                matched[best] = True
-                if d.labels[j] == g.labels[best]:
-                    tp += 1
+INDICATOR_KINDS = ("tp", "fp", "bfd", "duplicate", "ignored")
+
+
+@dataclass
+class IndicatorFlags:
+    """The paper's indicator outcome of every detection over a set of images: ``scores`` [d],
+    ``kind`` [d] (index into INDICATOR_KINDS), ``image`` [d], ``n_gt`` (non-difficult GT doors).
+    A detection's outcome does not depend on any threshold: thresholding only removes
+    detections ranked after it in its image."""
+
+    scores: np.ndarray
+    kind: np.ndarray
+    image: np.ndarray
+    n_gt: int
+
+    def counts(self, conf_threshold: float | None = None) -> dict[str, int]:
+        keep = np.ones(len(self.scores), bool) if conf_threshold is None else self.scores >= conf_threshold
+        c = np.bincount(self.kind[keep], minlength=len(INDICATOR_KINDS))
+        return dict(zip(INDICATOR_KINDS, (int(v) for v in c)))
+
+
+def indicator_flags(dets: list[_Det], gts: list[_GT], iou_threshold: float = IOU_THRESHOLD) -> IndicatorFlags:
+    """Class-agnostic greedy matching of every detection (see ``tp_fp_bfd``) -> IndicatorFlags."""
+    tp, fp, bfd, dup, ign = range(len(INDICATOR_KINDS))
+    scores, kinds, imgs = [], [], []
+    for i, (d, g) in enumerate(zip(dets, gts)):
+        order = np.argsort(-d.scores, kind="stable")
+        kind = np.full(len(order), bfd, np.int64)
+        if len(g.labels):
+            iou = pairwise_iou(d.boxes[order], g.boxes)
+            matched = np.zeros(len(g.labels), bool)
+            for r, j in enumerate(order):
+                best = int(np.argmax(iou[r]))
+                if iou[r, best] < iou_threshold:
+                    continue
+                if g.difficult[best]:
+                    kind[r] = ign
+                elif matched[best]:
+                    kind[r] = dup
                 else:
-                    fp += 1
+                    matched[best] = True
+                    kind[r] = tp if d.labels[j] == g.labels[best] else fp
+        scores.append(d.scores[order])
+        kinds.append(kind)
+        imgs.append(np.full(len(order), i))
+    cat = lambda xs, dt: np.concatenate(xs).astype(dt) if xs else np.zeros(0, dt)  # noqa: E731
+    n_gt = int(sum((~g.difficult).sum() for g in gts))
+    return IndicatorFlags(cat(scores, np.float64), cat(kinds, np.int64), cat(imgs, np.int64), n_gt)
+
+
+def _tp_fp_bfd(dets: list[_Det], gts: list[_GT], conf_threshold: float | None, iou_threshold: float) -> dict[str, float]:
+    flags = indicator_flags(dets, gts, iou_threshold)
+    c = flags.counts(conf_threshold)
+    n_gt = flags.n_gt
     pct = (lambda v: 100.0 * v / n_gt) if n_gt > 0 else (lambda v: float("nan"))
-    return {"tp": pct(tp), "fp": pct(fp), "bfd": pct(bfd), "duplicates": dup, "n_gt": n_gt}
+    return {"tp": pct(c["tp"]), "fp": pct(c["fp"]), "bfd": pct(c["bfd"]), "duplicates": c["duplicate"], "n_gt": n_gt}
 
 
 # -------------------------------------------------------------------------- combined
@@ -251,7 +291,7 @@ def evaluate(predictions: Sequence, ground_truth: Sequence, conf_threshold: floa
     """AP and TP / FP / BFD of ``predictions`` as given (no NMS here), keeping only scores >=
     ``conf_threshold`` when it is set (AP then covers a truncated curve).
     -> {"map", "ap_closed", "ap_open", "tp", "fp", "bfd", "duplicates", "n_gt", "n_images"}"""
-    dets, gts = _prepare(predictions, ground_truth, drop_images_without_gt)
+    dets, gts = prepare(predictions, ground_truth, drop_images_without_gt)
     if conf_threshold is not None:
         dets = [_Det(d.boxes[m], d.scores[m], d.labels[m]) for d in dets for m in [d.scores >= conf_threshold]]
     out = _average_precision(dets, gts, iou_threshold)
@@ -309,4 +349,5 @@ __all__ = [
     "IOU_THRESHOLD", "NMS_IOU", "TASKNET_CONF_THRESHOLD", "NUM_CLASSES",
     "voc_ap_all_point", "coco_ap_101_point", "precision_recall_curve", "average_precision", "tp_fp_bfd", "evaluate",
     "apply_nms", "detections_from_proposals", "detection_metrics", "proposal_metrics",
+    "ClassFlags", "class_match_flags", "IndicatorFlags", "indicator_flags", "INDICATOR_KINDS", "prepare",
 ]

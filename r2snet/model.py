@@ -275,16 +275,21 @@ class R2SNet(nn.Module):
         masks = box_masks(proposals[..., :4], self.config.grid)
         return masked_pool(feats, masks, self.config.pooling)
 
-    def forward_features(self, feats: torch.Tensor, proposals: torch.Tensor) -> dict[str, torch.Tensor]:
+    def descriptors(self, feats: torch.Tensor, proposals: torch.Tensor) -> torch.Tensor:
+        """IF [B, 8, G, G], proposals [B, k, 7] -> [LG_BD; LG_ID] [B, k, 256] (the heads' input)."""
         ident = self.image_descriptors(feats, proposals)
-        lg_bd = self.bd(proposals)  # [B, k, 128]
-        lg_id = self.id(ident)  # [B, k, 128]
-        both = torch.cat([lg_bd, lg_id], dim=2)  # [B, k, 256]
+        return torch.cat([self.bd(proposals), self.id(ident)], dim=2)
+
+    def heads(self, both: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Descriptors [B, k, 256] -> head logits (the suppression head sees only LG_ID)."""
         return {
             "relabel": self.relabel_head(both),  # [B, k, 3]
             "rescore": self.rescore_head(both),  # [B, k, 10]
-            "suppress": self.suppress_head(lg_id),  # [B, k, 2]
+            "suppress": self.suppress_head(both[..., 128:]),  # [B, k, 2]
         }
+
+    def forward_features(self, feats: torch.Tensor, proposals: torch.Tensor) -> dict[str, torch.Tensor]:
+        return self.heads(self.descriptors(feats, proposals))
 
     def forward(self, images: torch.Tensor, proposals: torch.Tensor) -> dict[str, torch.Tensor]:
         return self.forward_features(self.bfnet(images), proposals)

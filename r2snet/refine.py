@@ -181,12 +181,21 @@ def refine_outputs(proposals: np.ndarray, outputs: dict[str, np.ndarray], valid:
     return postprocess(proposals[:, :4], labels, conf, width, height, config.nms_iou, config.conf_threshold)
 
 
+def tasknet_labels(proposals: np.ndarray, class_bias: float = 0.0) -> np.ndarray:
+    """TaskNet labels of proposal rows [N, 7]: open (1) where log p_open - log p_closed +
+    ``class_bias`` > 0, else closed (0). With bias 0 this is the argmax of the class scores."""
+    eps = 1e-12
+    ratio = np.log(proposals[:, 6].astype(np.float64) + eps) - np.log(proposals[:, 5].astype(np.float64) + eps)
+    return (ratio + class_bias > 0).astype(np.int64)
+
+
 def tasknet_baseline(proposals: np.ndarray, width: int, height: int, k: int = 30,
-                     nms_iou: float = 0.5, conf_threshold: float = 0.75) -> Detections:
+                     nms_iou: float = 0.5, conf_threshold: float = 0.75, class_bias: float = 0.0) -> Detections:
     """The paper's TaskNet post-processing: top-k raw proposals -> class-agnostic NMS 0.5 ->
-    confidence >= 0.75; the label is the argmax of the class scores."""
+    confidence >= 0.75; the label is the argmax of the class scores (shifted by ``class_bias``,
+    a per-robot recalibration, see ``r2snet.recalibrated``)."""
     p = topk_proposals(proposals, k)
-    labels = np.argmax(p[:, 5:7], axis=1).astype(np.int64) if len(p) else np.zeros(0, np.int64)
+    labels = tasknet_labels(p, class_bias)
     return postprocess(p[:, :4], labels, p[:, 4], width, height, nms_iou, conf_threshold)
 
 
@@ -197,6 +206,8 @@ class Refiner:
     copy with BatchNorm folded into the layers before it and BFNet's convolutions prepacked for
     oneDNN (same outputs up to float rounding, faster). With ``config.precision`` bfloat16 that
     copy's BFNet is cast to bfloat16 (needs ``fuse``: the caller's model is never changed)."""
+
+    kind = "r2snet"
 
     def __init__(self, model, config: RefineConfig | None = None, fuse: bool = True):
         from r2snet.model import fuse_for_inference
@@ -268,11 +279,20 @@ class Refiner:
         with torch.inference_mode():
             x = preprocess(list(images), self.model.config).contiguous(memory_format=torch.channels_last)
             feats = self.model.bfnet(x.to(self._dtype)).float()  # IF [B, 8, G, G]
-            out = self.model.forward_features(feats, torch.from_numpy(np.stack(padded)))
+            out = self.outputs(feats, torch.from_numpy(np.stack(padded)))
             out = {name: t.numpy() for name, t in out.items()}
         cfg = self.config if conf_threshold is None else dataclasses.replace(self.config, conf_threshold=conf_threshold)
         dets = []
         for i, img in enumerate(images):
             per_image = {name: v[i] for name, v in out.items()}
-            dets.append(refine_outputs(padded[i], per_image, valids[i], img.shape[1], img.shape[0], cfg))
+            dets.append(self.decode(padded[i], per_image, valids[i], img.shape[1], img.shape[0], cfg))
         return dets
+
+    def outputs(self, feats, proposals) -> dict:
+        """IF [B, 8, G, G], padded proposals [B, k, 7] -> per-proposal outputs (tensors [B, k, ...])."""
+        return self.model.forward_features(feats, proposals)
+
+    def decode(self, proposals: np.ndarray, outputs: dict[str, np.ndarray], valid: np.ndarray, width: int, height: int,
+               config: RefineConfig) -> Detections:
+        """One image's outputs -> Detections (NMS, threshold)."""
+        return refine_outputs(proposals, outputs, valid, width, height, config)

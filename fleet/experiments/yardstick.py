@@ -1,0 +1,325 @@
+"""The honest yardstick on simulated target environments (`fleet experiments yardstick`).
+
+Per environment: ``n_pool`` labelled pool frames (what a robot uploads, ~300) and ``n_test``
+unseen test frames (>= 300), rendered with one seed; every method is fitted on the pool only
+and scored on the test frames:
+
+- ``tasknet_075``: the paper's baseline, the TaskNet at confidence 0.75;
+- ``recalibrated``: the TaskNet with a per-robot class bias and F1 threshold fitted on the pool
+  (``r2snet.recalibrated``); its full curve is the TaskNet's unless the bias relabels boxes;
+- ``anchored``: the shipped adapter, residual logits on the TaskNet (``r2snet.anchored``),
+  with all of the pool and with a third of it (``anchored_small``: the paper's 25 % of the
+  data against its 75 %);
+- ``r2snet``: the paper's R2SNet adaptation (argmax decoding, rho_c 0.5) on all of the pool;
+- ``head_ft``: the TaskNet's detection head fine-tuned on the pool (recalibrated after);
+- ``full_ft``: the whole TaskNet fine-tuned on the pool for ``full_ft_seconds`` of CPU time,
+  about an adapter's budget;
+- ceilings: ``topk_recall`` (% of GT doors that some top-k proposal covers at IoU >= 0.5: no
+  rescoring of the proposals can recall more) and ``oracle`` (the proposals rescored by their
+  true IoU and labelled with the true class: the best a rescoring could reach over the curve).
+
+Every method reports ``map_full`` (primary) with a bootstrap 95 % interval over the test
+frames and its paired difference to ``recalibrated``; an operating point chosen on the pool
+(the F1 threshold; 0.75 for ``tasknet_075``, rho_c 0.5 for ``r2snet``) with TP / FP / BFD there
+and ``map`` truncated at it (the paper's thresholded mAP); and ``bfd_recal_at_tp``: the lowest
+BFD the recalibrated TaskNet reaches on the test frames with at least the method's TP rate.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from perception_common.boxes import cxcywh_norm_to_xyxy, nms, pairwise_iou
+from perception_common.metrics import evaluate
+from perception_common.yardstick import Scored, bootstrap_weights, interval, mean_interval, paired_difference
+
+Log = Callable[[str], None]
+METHODS = ("tasknet_075", "recalibrated", "anchored", "anchored_small", "r2snet", "head_ft", "full_ft", "oracle")
+
+
+@dataclass
+class YardstickConfig:
+    envs: tuple[str, ...] = ()  # names or JSON files; empty: the four target environments
+    n_pool: int = 300
+    n_test: int = 300
+    small_fraction: float = 1 / 3  # anchored_small: this share of the pool (25 % vs 75 % of the data)
+    k: int = 30
+    seed: int = 0
+    n_boot: int = 1000
+    tasknet: str = "weights/tasknet_general.safetensors"
+    pretrained: str | None = None
+    methods: tuple[str, ...] = METHODS
+    r2snet_epochs: int = 60
+    head_ft_epochs: int = 30
+    full_ft_seconds: float = 90.0
+    out: str = "runs/yardstick"
+    cache_dir: str | None = None
+    workers: int = 2
+
+    def __post_init__(self) -> None:
+        self.envs, self.methods = tuple(self.envs), tuple(self.methods)
+        bad = set(self.methods) - set(METHODS)
+        if bad:
+            raise ValueError(f"unknown methods {sorted(bad)}; choose from {METHODS}")
+
+
+# ----------------------------------------------------------------------------- methods
+def _as_preds(dets) -> list[tuple]:
+    return [(d.boxes, d.scores, d.labels) for d in dets]
+
+
+def oracle_predictions(proposals, samples, k: int) -> list[tuple]:
+    """Top-k proposals scored by their IoU with the best GT and labelled with its class, NMS 0.5."""
+    out = []
+    for p, s in zip(proposals, samples):
+        p = p[np.argsort(-p[:, 4], kind="stable")[:k]]
+        boxes = cxcywh_norm_to_xyxy(p[:, :4], s.width, s.height)
+        if len(s.boxes) and len(p):
+            iou = pairwise_iou(boxes, s.boxes)
+            best = iou.argmax(1)
+            score, labels = iou.max(1).astype(np.float32), np.asarray(s.labels)[best].astype(np.int64)
+        else:
+            score, labels = np.zeros(len(p), np.float32), np.zeros(len(p), np.int64)
+        keep = nms(boxes, score, 0.5)
+        out.append((boxes[keep], score[keep], labels[keep]))
+    return out
+
+
+def topk_recall(proposals, samples, k: int) -> float:
+    """% of non-difficult GT doors covered (IoU >= 0.5, any class) by some top-k proposal."""
+    hit = total = 0
+    for p, s in zip(proposals, samples):
+        keep = ~np.asarray(s.difficult, bool) if getattr(s, "difficult", None) is not None else np.ones(len(s.boxes), bool)
+        total += int(keep.sum())
+        if not len(p) or not keep.any():
+            continue
+        p = p[np.argsort(-p[:, 4], kind="stable")[:k]]
+        iou = pairwise_iou(cxcywh_norm_to_xyxy(p[:, :4], s.width, s.height), s.boxes[keep])
+        hit += int((iou.max(0) >= 0.5).sum())
+    return 100.0 * hit / max(total, 1)
+
+
+def _score(preds, test, threshold: float, recal: Scored | None, weights: np.ndarray) -> tuple[dict, Scored, np.ndarray]:
+    scored = Scored.of(preds, test)
+    boot = scored.map_full(weights)
+    lo, hi = interval(boot)
+    m = {"map_full": scored.map_full(), "map_full_lo": lo, "map_full_hi": hi,
+         "map": evaluate(preds, test, threshold)["map"], **scored.indicators(threshold)}
+    if recal is not None:
+        d = paired_difference(scored, recal, weights)
+        ok, bfd = scored.bfd_no_worse_than(recal, threshold)
+        m.update({"vs_recal": d["diff"], "vs_recal_lo": d["lo"], "vs_recal_hi": d["hi"],
+                  "bfd_recal_at_tp": bfd["other_bfd_at_tp"], "tp_recal_at_bfd": bfd["other_tp_at_bfd"], "bfd_ok": ok})
+    return m, scored, boot
+
+
+# ------------------------------------------------------------------------- one environment
+def run_environment(env_name: str, cfg: YardstickConfig, tasknet, pretrained, log: Log = print) -> tuple[dict, dict]:
+    """-> ({method: metrics} + "info", {method: bootstrap mAP samples [B]})."""
+    from fleet.experiments.paper import finetune_tasknet_head
+    from fleet.sim.dataset import load_or_render
+    from fleet.sim.environment import load_environment
+    from r2snet.anchored import AnchoredTrainConfig, build_anchored_data, fit_anchored, predict
+    from r2snet.recalibrated import fit_recalibration, recalibrated_detections
+    from r2snet.refine import RefineConfig, tasknet_baseline
+    from r2snet.training import (R2STrainConfig, build_data, compute_features, detections_from_outputs,
+                                 predict_outputs, train_r2snet)
+
+    t_env = time.monotonic()
+    env = load_environment(env_name)
+    samples = load_or_render(env, cfg.n_pool + cfg.n_test, cfg.seed, cfg.cache_dir, cfg.workers)
+    order = np.random.default_rng(cfg.seed).permutation(len(samples))
+    pool = [samples[i] for i in order[:cfg.n_pool]]
+    test = [samples[i] for i in order[cfg.n_pool:]]
+    props = tasknet.propose_topk([s.image for s in pool + test], cfg.k)
+    pool_props, test_props = props[:cfg.n_pool], props[cfg.n_pool:]
+    weights = bootstrap_weights(sum(1 for s in test if len(s.boxes)), cfg.n_boot, cfg.seed)
+    res, boots, timing = {}, {}, {}
+
+    def record(name: str, preds, threshold: float, seconds: float, recal_scored=None, **extra) -> Scored:
+        m, scored, boot = _score(preds, test, threshold, recal_scored, weights)
+        m.update(seconds=round(seconds, 1), **extra)
+        res[name], boots[name] = m, boot
+        log(f"    {name:<15} full {m['map_full']:5.1f} [{m['map_full_lo']:5.1f}, {m['map_full_hi']:5.1f}]"
+            + (f"  vs recal {m['vs_recal']:+5.1f} [{m['vs_recal_lo']:+5.1f}, {m['vs_recal_hi']:+5.1f}]" if "vs_recal" in m else "")
+            + f"  @thr {threshold:.2f}: mAP {m['map']:5.1f} TP {m['tp']:5.1f} FP {m['fp']:4.1f} BFD {m['bfd']:5.1f}"
+            + (f" (recal at that TP: BFD {m['bfd_recal_at_tp']:4.1f}; at that BFD: TP {m['tp_recal_at_bfd']:4.1f})"
+               if "bfd_recal_at_tp" in m else "") + f"  [{seconds:.0f} s]")
+        return scored
+
+    # the floor: recalibrated TaskNet (always computed: every comparison is paired against it)
+    t = time.monotonic()
+    recal, recal_info = fit_recalibration(pool_props, pool, cfg.k)
+    recal_preds = recalibrated_detections(test_props, [(s.width, s.height) for s in test], cfg.k, 0.5, recal.class_bias)
+    recal_scored = record("recalibrated", recal_preds, recal.threshold, time.monotonic() - t,
+                          threshold_fitted=recal.threshold, class_bias=recal.class_bias)
+    if "tasknet_075" in cfg.methods:
+        base = _as_preds([tasknet_baseline(p, s.width, s.height, cfg.k, 0.5, 0.0) for p, s in zip(test_props, test)])
+        record("tasknet_075", base, 0.75, 0.0, recal_scored)
+
+    needs_r2s = {"anchored", "anchored_small", "r2snet"} & set(cfg.methods)
+    if needs_r2s:
+        t = time.monotonic()
+        mcfg = pretrained.config
+        pool_data, test_data = build_data(pool, pool_props, cfg.k, mcfg), build_data(test, test_props, cfg.k, mcfg)
+        f_pool = compute_features(pretrained.bfnet, pool_data.images)
+        f_pool_flip = compute_features(pretrained.bfnet, pool_data.images, flip=True)
+        f_test = compute_features(pretrained.bfnet, test_data.images)
+        timing["features"] = time.monotonic() - t
+        a_pool = build_anchored_data(pretrained, pool_data, f_pool, f_pool_flip)
+        a_test = build_anchored_data(pretrained, test_data, f_test)
+    for name, n in (("anchored", cfg.n_pool), ("anchored_small", int(round(cfg.small_fraction * cfg.n_pool)))):
+        if name not in cfg.methods:
+            continue
+        t = time.monotonic()
+        acfg = AnchoredTrainConfig(seed=cfg.seed)
+        head, info = fit_anchored(a_pool.subset(range(n)), acfg)
+        record(name, predict(head, a_test), info["threshold"], time.monotonic() - t, recal_scored, n_train=n,
+               epochs=info["epochs"], cv_map_full=info.get("cv_map_full"))
+    if "r2snet" in cfg.methods:
+        import copy
+
+        t = time.monotonic()
+        model = copy.deepcopy(pretrained)
+        hist = train_r2snet(model, pool_data, R2STrainConfig(epochs=cfg.r2snet_epochs, batch_size=16, seed=cfg.seed),
+                            features=(f_pool, f_pool_flip))
+        dets = detections_from_outputs(test_data, predict_outputs(model, test_data, f_test), RefineConfig(k=cfg.k, conf_threshold=0.0))
+        record("r2snet", _as_preds(dets), 0.5, time.monotonic() - t, recal_scored, train_loss=[hist[0], hist[-1]])
+    for name in ("head_ft", "full_ft"):
+        if name not in cfg.methods:
+            continue
+        t = time.monotonic()
+        model = (finetune_tasknet_head(tasknet.model, pool, cfg.head_ft_epochs, seed=cfg.seed) if name == "head_ft"
+                 else finetune_tasknet_full(cfg.tasknet, pool, cfg.full_ft_seconds, cfg.seed))
+        from cloud_tasknet.inference import ProposalModel
+
+        ft = ProposalModel(model, top_k=cfg.k)
+        ft_pool, ft_test = ft.propose_topk([s.image for s in pool], cfg.k), ft.propose_topk([s.image for s in test], cfg.k)
+        ft_recal, _ = fit_recalibration(ft_pool, pool, cfg.k)
+        preds = recalibrated_detections(ft_test, [(s.width, s.height) for s in test], cfg.k, 0.5, ft_recal.class_bias)
+        record(name, preds, ft_recal.threshold, time.monotonic() - t, recal_scored)
+    if "oracle" in cfg.methods:
+        record("oracle", oracle_predictions(test_props, test, cfg.k), 0.5, 0.0, recal_scored)
+    res["info"] = {"n_pool": len(pool), "n_test": len(test), "n_test_with_doors": int(weights.shape[1]),
+                   "topk_recall": topk_recall(test_props, test, cfg.k), "recal_pool_map_full": recal_info["pool_map_full"],
+                   "seconds": round(time.monotonic() - t_env, 1), "timing": {k: round(v, 1) for k, v in timing.items()},
+                   "environment_file": str(getattr(env, "source", "") or env_name)}
+    log(f"    top-{cfg.k} recall ceiling {res['info']['topk_recall']:.1f} %  [{res['info']['seconds']:.0f} s]")
+    return res, boots
+
+
+def finetune_tasknet_full(tasknet_path: str, samples, seconds: float, seed: int = 0):
+    """The whole TaskNet fine-tuned on ``samples`` from its weights for ``seconds`` of CPU time
+    (1 thread, a short warm-up, lr 1e-3), then its confidence recalibrated on the same samples."""
+    from cloud_tasknet.training import TaskNetTrainConfig, calibrate, train_tasknet
+
+    cfg = TaskNetTrainConfig(minutes=seconds / 60.0, cpu_minutes=seconds / 60.0, lr=1e-3, warmup_steps=20,
+                             threads=1, seed=seed, init_weights=tasknet_path)
+    model = train_tasknet(list(samples), cfg, show_bar=False)
+    try:
+        calibrate(model, list(samples))
+    except ValueError:
+        pass  # too few detections to fit a calibration: keep the general one
+    return model
+
+
+# ---------------------------------------------------------------------------- all of it
+def summarise(per_env: dict, boots: dict) -> dict:
+    """Means over environments with bootstrap intervals, and the issue's targets checked."""
+    names = [m for m in METHODS if all(m in r for r in per_env.values())]
+    mean = {}
+    for m in names:
+        rows = [per_env[e][m] for e in per_env]
+        entry = {k: float(np.nanmean([r[k] for r in rows])) for k in ("map_full", "map", "tp", "fp", "bfd")}
+        entry["map_full_lo"], entry["map_full_hi"] = mean_interval([boots[e][m] for e in per_env])
+        if "vs_recal" in rows[0]:
+            entry["vs_recal"] = float(np.nanmean([r["vs_recal"] for r in rows]))
+            diffs = [boots[e][m] - boots[e]["recalibrated"] for e in per_env]
+            entry["vs_recal_lo"], entry["vs_recal_hi"] = mean_interval(diffs)
+            with np.errstate(all="ignore"):
+                entry["bfd_recal_at_tp"] = float(np.nanmean([r["bfd_recal_at_tp"] for r in rows])) if any(
+                    np.isfinite(r["bfd_recal_at_tp"]) for r in rows) else float("nan")
+        mean[m] = entry
+    targets = {}
+    if "anchored" in mean:
+        a, r = mean["anchored"], mean["recalibrated"]
+        targets["mean full-curve mAP >= recalibrated + 5"] = {"value": a["map_full"], "floor": r["map_full"] + 5,
+                                                              "met": a["map_full"] >= r["map_full"] + 5}
+        worse = [e for e, rr in per_env.items() if rr["anchored"]["vs_recal_hi"] < 0]
+        targets["not below recalibrated (outside the interval) on any environment"] = {"below_on": worse, "met": not worse}
+        bfd_ok = [e for e, rr in per_env.items() if rr["anchored"]["bfd_ok"]]
+        targets["BFD <= recalibrated's at the same TP rate, or TP higher at the same BFD"] = {
+            "ok_on": bfd_ok, "met": len(bfd_ok) == len(per_env)}
+        if "anchored_small" in mean:
+            gain, gain_small = a["map_full"] - r["map_full"], mean["anchored_small"]["map_full"] - r["map_full"]
+            targets["25 % of the data reaches >= 85 % of the 75 % gain"] = {
+                "gain": gain, "gain_small": gain_small, "met": gain > 0 and gain_small >= 0.85 * gain}
+        if "tasknet_075" in mean:
+            t = mean["tasknet_075"]["map"]
+            targets["thresholded mAP >= 1.3x the TaskNet at 0.75"] = {"ratio": a["map"] / t if t else math.nan,
+                                                                      "met": bool(t and a["map"] / t >= 1.3)}
+        if "oracle" in mean:
+            targets["gap to the oracle ceiling"] = {"oracle": mean["oracle"]["map_full"], "gap": mean["oracle"]["map_full"] - a["map_full"]}
+    return {"mean": mean, "targets": targets}
+
+
+def run_yardstick(cfg: YardstickConfig, log: Log = print) -> dict:
+    """Every environment -> the JSON document (also written to ``cfg.out``/yardstick.json)."""
+    from cloud_tasknet.inference import ProposalModel
+    from fleet.sim.environment import TARGET_ENVIRONMENTS
+    from r2snet.adaptation import load_pretrained
+
+    t0 = time.monotonic()
+    envs = list(cfg.envs or TARGET_ENVIRONMENTS)
+    tasknet = ProposalModel.from_weights(cfg.tasknet, top_k=cfg.k)
+    pretrained = load_pretrained(cfg.pretrained)
+    per_env, boots = {}, {}
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for name in envs:
+        key = Path(name).stem if name.endswith(".json") else name
+        log(f"  {key}:")
+        per_env[key], boots[key] = run_environment(name, cfg, tasknet, pretrained, log)
+        _write(out / "yardstick.json", {"config": asdict(cfg), "environments": per_env, "partial": True})
+    doc = {"config": asdict(cfg), "environments": per_env, **summarise(per_env, boots),
+           "tasknet": {"path": cfg.tasknet, "model_version": tasknet.model_version},
+           "seconds": round(time.monotonic() - t0, 1)}
+    _write(out / "yardstick.json", doc)
+    for name, t in doc["targets"].items():
+        log(f"  target: {name}: {t}")
+    return doc
+
+
+def _write(path: Path, doc: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=2, default=_json_default))
+    tmp.replace(path)
+
+
+def _json_default(v):
+    if isinstance(v, (np.floating, np.integer)):
+        return v.item()
+    if isinstance(v, np.bool_):
+        return bool(v)
+    return str(v)
+
+
+def markdown(doc: dict) -> str:
+    """The per-environment and mean table of a yardstick document."""
+    envs = list(doc["environments"])
+    lines = ["| method | " + " | ".join(envs) + " | mean [95 % CI] | mean vs recalibrated [95 % CI] | TP / FP / BFD (mean) |",
+             "|---|" + "---|" * (len(envs) + 3)]
+    for m, row in doc["mean"].items():
+        cells = [f"{doc['environments'][e][m]['map_full']:.1f}" for e in envs]
+        vs = (f"{row['vs_recal']:+.1f} [{row['vs_recal_lo']:+.1f}, {row['vs_recal_hi']:+.1f}]" if "vs_recal" in row and m != "recalibrated"
+              else "-")
+        lines.append(f"| {m} | " + " | ".join(cells) + f" | {row['map_full']:.1f} [{row['map_full_lo']:.1f}, {row['map_full_hi']:.1f}] | {vs} | "
+                     f"{row['tp']:.1f} / {row['fp']:.1f} / {row['bfd']:.1f} |")
+    return "\n".join(lines)

@@ -1,0 +1,196 @@
+"""The honest yardstick for a robot's detector: full-curve mAP with a bootstrap interval, an
+operating point chosen on the robot's own data, and BFD compared at the same TP rate.
+
+Why: a fixed confidence threshold (the paper's TaskNet at 0.75) caps the TaskNet's recall
+under domain shift, so any rescoring method looks better against it. The comparison that
+matters to a robot is against the TaskNet with its own per-robot operating point, over the
+whole precision-recall curve, on enough frames to tell the methods apart.
+
+- ``Scored.of(predictions, ground_truth)``: the VOC / indicator match outcome of every
+  detection, computed once (``perception_common.metrics``); everything below reuses it.
+- ``Scored.map_full(weights)``: mAP x100 over the whole curve, for one image set or for B
+  bootstrap resamples at once (``weights`` [B, n_images] = how often each image is drawn).
+- ``bootstrap_weights``: seeded resamples of the test images (with replacement).
+- ``interval`` / ``paired_difference``: 95 % percentile intervals of one method's mAP and of
+  the difference of two methods on the SAME resamples (paired: the frame-to-frame variation
+  both methods share cancels).
+- ``operating_threshold``: the confidence threshold that maximises F1 (precision: TP over all
+  kept detections; recall: TP over GT doors; TP needs the right class) on the robot's own data.
+- ``Scored.indicators(threshold)``: TP / FP / BFD in % of GT doors at a threshold, and
+  ``Scored.bfd_at_tp(tp)``: the lowest BFD this detector reaches with at least that TP rate.
+
+Predictions are per image ``(boxes, scores, labels)`` after NMS (pixel xyxy), ground truth as
+in ``perception_common.metrics``; images without GT doors are dropped, as there.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from perception_common import NUM_CLASSES
+from perception_common.metrics import (IOU_THRESHOLD, ClassFlags, IndicatorFlags, class_match_flags, indicator_flags,
+                                       prepare)
+
+N_BOOT = 1000
+CI_LEVEL = 0.95
+
+
+def bootstrap_weights(n_images: int, n_boot: int = N_BOOT, seed: int = 0) -> np.ndarray:
+    """float64 [n_boot, n_images]: row b counts how often each image is drawn in resample b."""
+    rng = np.random.default_rng(seed)
+    draws = rng.integers(0, n_images, size=(n_boot, n_images))
+    w = np.zeros((n_boot, n_images))
+    np.add.at(w, (np.repeat(np.arange(n_boot), n_images), draws.reshape(-1)), 1.0)
+    return w
+
+
+def _ap_rows(flags: ClassFlags, weights: np.ndarray) -> np.ndarray:
+    """VOC all-point AP (0-1) of one class for every weight row [B, n] -> [B] (NaN: no positive)."""
+    order = np.argsort(-flags.scores, kind="stable")
+    w = weights[:, flags.image[order]]  # [B, d]
+    ctp = np.cumsum(w * flags.tp[order], axis=1)
+    cfp = np.cumsum(w * flags.fp[order], axis=1)
+    n_pos = weights @ flags.n_pos_per_image.astype(np.float64)  # [B]
+    rec = ctp / np.maximum(n_pos, 1.0)[:, None]
+    prec = ctp / np.maximum(ctp + cfp, np.finfo(np.float64).eps)
+    b = weights.shape[0]
+    mrec = np.concatenate([np.zeros((b, 1)), rec, np.ones((b, 1))], axis=1)
+    mpre = np.concatenate([np.zeros((b, 1)), prec, np.zeros((b, 1))], axis=1)
+    env = np.maximum.accumulate(mpre[:, ::-1], axis=1)[:, ::-1]
+    ap = np.sum((mrec[:, 1:] - mrec[:, :-1]) * env[:, 1:], axis=1)
+    return np.where(n_pos > 0, ap, np.nan)
+
+
+@dataclass
+class Scored:
+    """One detector's match outcomes on one image set (see the module docstring)."""
+
+    classes: list[ClassFlags]
+    indicator: IndicatorFlags
+    n_images: int
+
+    @classmethod
+    def of(cls, predictions: Sequence, ground_truth: Sequence, iou_threshold: float = IOU_THRESHOLD) -> "Scored":
+        dets, gts = prepare(predictions, ground_truth, drop_images_without_gt=True)
+        return cls([class_match_flags(dets, gts, c, iou_threshold) for c in range(NUM_CLASSES)],
+                   indicator_flags(dets, gts, iou_threshold), len(gts))
+
+    def map_full(self, weights: np.ndarray | None = None) -> np.ndarray | float:
+        """mAP x100 over the whole curve: a float for the image set itself (``weights`` None), or
+        [B] for weight rows [B, n_images]. Classes without GT in a row are left out of its mean."""
+        w = np.ones((1, self.n_images)) if weights is None else np.asarray(weights, np.float64)
+        aps = np.stack([_ap_rows(f, w) for f in self.classes])  # [C, B]
+        with np.errstate(invalid="ignore"), _quiet_nanmean():
+            m = np.nanmean(aps, axis=0) * 100.0
+        return float(m[0]) if weights is None else m
+
+    def indicators(self, threshold: float) -> dict[str, float]:
+        """TP / FP / BFD in % of GT doors among detections with score >= ``threshold``."""
+        c = self.indicator.counts(threshold)
+        n = self.indicator.n_gt
+        pct = (lambda v: 100.0 * v / n) if n else (lambda v: float("nan"))
+        return {"tp": pct(c["tp"]), "fp": pct(c["fp"]), "bfd": pct(c["bfd"]), "threshold": float(threshold)}
+
+    def _cuts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Every distinct threshold (descending) -> (thresholds, TP, BFD, kept) cumulative counts."""
+        flags = self.indicator
+        counted = flags.kind != 4  # ignored (difficult) detections count nowhere
+        s, k = flags.scores[counted], flags.kind[counted]
+        order = np.argsort(-s, kind="stable")
+        s, k = s[order], k[order]
+        tp, bfd, kept = np.cumsum(k == 0), np.cumsum(k == 2), np.arange(1, len(k) + 1)
+        last = np.r_[s[1:] != s[:-1], True] if len(s) else np.zeros(0, bool)  # a cut keeps all ties
+        return s[last], tp[last], bfd[last], kept[last]
+
+    def f1_threshold(self) -> float:
+        """The threshold with the highest F1 on this image set (the highest such threshold on ties);
+        1.0 + a tiny margin (keep nothing) when there is no TP at all."""
+        thr, tp, _, kept = self._cuts()
+        n = self.indicator.n_gt
+        if not len(thr) or n == 0 or tp[-1] == 0:
+            return float(np.nextafter(1.0, 2.0))
+        f1 = 2.0 * tp / (kept + n)
+        return float(thr[int(np.argmax(f1))])
+
+    def bfd_at_tp(self, tp_percent: float) -> float:
+        """The lowest BFD (% of GT doors) over thresholds whose TP rate is >= ``tp_percent``;
+        NaN if this detector never reaches that TP rate."""
+        _, tp, bfd, _ = self._cuts()
+        n = self.indicator.n_gt
+        if n == 0:
+            return float("nan")
+        ok = 100.0 * tp / n >= tp_percent - 1e-9
+        if tp_percent <= 0:
+            return 0.0
+        return float(100.0 * bfd[ok].min() / n) if ok.any() else float("nan")
+
+
+    def tp_at_bfd(self, bfd_percent: float) -> float:
+        """The highest TP rate (% of GT doors) over thresholds whose BFD is <= ``bfd_percent``
+        (0 when even the highest threshold has more BFD)."""
+        _, tp, bfd, _ = self._cuts()
+        n = self.indicator.n_gt
+        if n == 0:
+            return float("nan")
+        ok = 100.0 * bfd / n <= bfd_percent + 1e-9
+        return float(100.0 * tp[ok].max() / n) if ok.any() else 0.0
+
+    def bfd_no_worse_than(self, other: "Scored", threshold: float) -> tuple[bool, dict]:
+        """This detector's BFD at ``threshold`` against ``other`` at the same TP rate: no higher
+        than the lowest BFD ``other`` reaches with at least this TP rate, or a higher TP rate
+        than ``other`` reaches with at most this BFD. -> (ok, the figures)."""
+        op = self.indicators(threshold)
+        other_bfd, other_tp = other.bfd_at_tp(op["tp"]), other.tp_at_bfd(op["bfd"])
+        ok = bool(not np.isfinite(other_bfd) or op["bfd"] <= other_bfd + 1e-9 or op["tp"] > other_tp + 1e-9)
+        return ok, {"tp": op["tp"], "bfd": op["bfd"], "other_bfd_at_tp": other_bfd, "other_tp_at_bfd": other_tp}
+
+
+class _quiet_nanmean:
+    """Silence numpy's 'Mean of empty slice' for rows without any class (the NaN is intended)."""
+
+    def __enter__(self):
+        import warnings
+
+        self._w = warnings.catch_warnings()
+        self._w.__enter__()
+        warnings.simplefilter("ignore", RuntimeWarning)
+
+    def __exit__(self, *exc):
+        self._w.__exit__(*exc)
+
+
+def interval(samples: np.ndarray, level: float = CI_LEVEL) -> tuple[float, float]:
+    """Percentile interval of bootstrap samples [B] (NaN rows ignored)."""
+    s = np.asarray(samples, np.float64)
+    s = s[np.isfinite(s)]
+    if not len(s):
+        return float("nan"), float("nan")
+    a = (1.0 - level) / 2.0
+    return float(np.quantile(s, a)), float(np.quantile(s, 1.0 - a))
+
+
+def map_with_interval(scored: Scored, weights: np.ndarray) -> dict[str, float]:
+    """{"map_full", "lo", "hi"}: mAP on the set itself and its bootstrap interval."""
+    lo, hi = interval(scored.map_full(weights))
+    return {"map_full": scored.map_full(), "lo": lo, "hi": hi}
+
+
+def paired_difference(a: Scored, b: Scored, weights: np.ndarray) -> dict[str, float]:
+    """mAP(a) - mAP(b) on the set itself and its paired bootstrap interval ({"diff", "lo", "hi"}).
+    ``a`` and ``b`` must be scored on the same images."""
+    if a.n_images != b.n_images:
+        raise ValueError(f"paired comparison needs the same images ({a.n_images} vs {b.n_images})")
+    lo, hi = interval(a.map_full(weights) - b.map_full(weights))
+    return {"diff": a.map_full() - b.map_full(), "lo": lo, "hi": hi}
+
+
+def mean_interval(per_env_samples: Sequence[np.ndarray], level: float = CI_LEVEL) -> tuple[float, float]:
+    """Interval of the mean over environments: each environment resampled on its own, row b of
+    the mean = the mean of the environments' rows b."""
+    return interval(np.nanmean(np.stack([np.asarray(s, np.float64) for s in per_env_samples]), axis=0), level)
+
+
+__all__ = ["N_BOOT", "CI_LEVEL", "Scored", "bootstrap_weights", "interval", "map_with_interval", "paired_difference",
+           "mean_interval"]

@@ -309,21 +309,23 @@ class TaskNetClient:
         self.close()
 
 
-def open_session(router_endpoint: str | None = None, connect_timeout_ms: int = 10_000) -> Any:
-    """A Zenoh client session to the fleet's router (loopback config from zenoh_config).
+def open_session(router_endpoint: str | None = None, connect_timeout_ms: int = 10_000, credentials: str | None = None) -> Any:
+    """A Zenoh client session to the fleet's router (loopback config from zenoh_config);
+    ``credentials``: an identity folder (mutual TLS, perception_common/transport/security.py).
     The caller must close it."""
     import zenoh
 
     from perception_common.transport.zenoh_config import client_config
 
     # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
-    return zenoh.open(client_config(router_endpoint, connect_timeout_ms))
+    return zenoh.open(client_config(router_endpoint, connect_timeout_ms, credentials))
 
 
 @contextlib.contextmanager
-def connect(router_endpoint: str | None = None, connect_timeout_ms: int = 10_000, **client_kwargs: Any) -> Iterator[TaskNetClient]:
+def connect(router_endpoint: str | None = None, connect_timeout_ms: int = 10_000, credentials: str | None = None,
+            **client_kwargs: Any) -> Iterator[TaskNetClient]:
     """A TaskNetClient on its own session, both closed on exit."""
-    session = open_session(router_endpoint, connect_timeout_ms)
+    session = open_session(router_endpoint, connect_timeout_ms, credentials)
     try:
         with TaskNetClient(session, **client_kwargs) as client:
             yield client

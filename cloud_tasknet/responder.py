@@ -59,6 +59,7 @@ class ResponderConfig:
     max_queue_wait_ms: float = 10_000.0  # a request queued longer gets busy (its client has given up)
     torch_threads: int | None = None  # torch.set_num_threads; None leaves torch's default
     connect_timeout_ms: int = 10_000  # how long to wait for the router at start
+    credentials: str = ""  # identity folder (fleet credentials issue responder ID): mutual TLS; "" = plain TCP (tests only)
 
     def validate(self) -> None:
         keys.check_id(self.responder_id, "responder id")
@@ -439,7 +440,7 @@ def serve(config: ResponderConfig, stop: threading.Event | None = None, model: P
     with stop_on_signals(stop):
         # Connect first: no router fails in milliseconds, before paying for the model.
         # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
-        with zenoh.open(client_config(config.router, config.connect_timeout_ms)) as session:
+        with zenoh.open(client_config(config.router, config.connect_timeout_ms, config.credentials or None)) as session:
             if model is None:
                 model = load_model(config.weights)
             with Responder(session, model, config) as responder:
@@ -464,6 +465,7 @@ def register_serve(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--queue-size", dest="queue_size", type=int, help="waiting requests before 'busy'")
     parser.add_argument("--torch-threads", dest="torch_threads", type=int, help="torch.set_num_threads")
     parser.add_argument("--connect-timeout-ms", dest="connect_timeout_ms", type=int, help="how long to wait for the router at start")
+    parser.add_argument("--credentials", help="identity folder (fleet credentials issue responder ID): mutual TLS on a tls/ endpoint")
     parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
     parser.set_defaults(func=_serve_command)
 
@@ -474,7 +476,7 @@ def _serve_command(args: argparse.Namespace) -> int:
     from perception_common.config import load_config
 
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    names = ("weights", "responder_id", "router", "workers", "max_batch", "batch_window_ms", "max_k", "max_image_bytes", "queue_size", "torch_threads", "connect_timeout_ms")
+    names = ("weights", "responder_id", "router", "workers", "max_batch", "batch_window_ms", "max_k", "max_image_bytes", "queue_size", "torch_threads", "connect_timeout_ms", "credentials")
     try:
         config = load_config(ResponderConfig, args.config, {n: getattr(args, n) for n in names})
         config.validate()

@@ -11,7 +11,8 @@ Around it:
 - presence: a liveliness token on keys.robot_presence(robot) while it runs;
 - adapters: on a ChampionAnnouncement (keys.adapter_champion(robot)), and once at start, a
   background thread fetches the adapter in chunks from the orchestrator
-  (keys.adapter_fetch(robot)), verifies its sha256, loads it, stores it as the last good
+  (keys.adapter_fetch(robot)), verifies its sha256 and, with credentials, its fleet signature
+  and registry listing (robot_agent/adapter_trust.py), loads it, stores it as the last good
   adapter on disk (``AdapterCache``) and offers it to the ``AdapterSlot``; the frame loop
   swaps it in between two frames, so no frame waits and none is lost;
 - start-up: the cached adapter is loaded first, so a robot restarts working with its last good
@@ -41,6 +42,7 @@ import numpy as np
 from perception_common.transport import keys, wire
 from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
 from robot_agent.adapter_cache import AdapterCache, AdapterSlot, CachedAdapter, Installed
+from robot_agent.adapter_trust import trust_from_credentials
 from robot_agent.sources import Frame, FrameSource
 
 log = logging.getLogger("robot_agent.agent")
@@ -74,6 +76,7 @@ class AgentConfig:
     examples: int = 0  # keep this many example frames (image + both detections) for the report
     torch_threads: int | None = 1
     connect_timeout_ms: int = 10_000
+    credentials: str = ""  # identity folder (fleet credentials issue robot ID): mutual TLS + signed adapters only; "" = plain TCP (tests only)
 
     def __post_init__(self) -> None:
         from r2snet.refine import PRECISIONS
@@ -165,7 +168,7 @@ def fetch_adapter(session: Any, robot_id: str, ref: str = "champion", chunk_size
     data = b"".join(parts)
     if len(data) != first.total_size or hashlib.sha256(data).hexdigest() != first.sha256:
         raise AdapterFetchError("checksum", f"adapter v{first.version}: fetched bytes do not match sha256 {first.sha256[:12]}")
-    return CachedAdapter(first.version, first.sha256, data, {"metrics": first.metrics or {}})
+    return CachedAdapter(first.version, first.sha256, data, {"metrics": first.metrics or {}, "signature": first.signature})
 
 
 class _Eval:
@@ -208,6 +211,7 @@ class Agent:
         self.tasknet = tasknet
         self.load_refiner = refiner_loader or self._load_refiner
         self.cache = AdapterCache(Path(config.cache_dir) / self.robot_id)
+        self.trust = trust_from_credentials(config.credentials, self.robot_id)
         self.slot = AdapterSlot()
         self.eval = _Eval()
         self.examples: list[dict] = []
@@ -251,6 +255,8 @@ class Agent:
         cached = self.cache.load()
         if cached is not None:
             try:
+                if self.trust is not None:  # re-verified at every start (adapter_trust.py)
+                    self.trust.check_signature(cached.version, cached.sha256, cached.meta.get("signature"))
                 self.slot.offer(Installed(cached.version, cached.sha256, self.load_refiner(cached.data)))
                 self._event("cached_adapter", version=cached.version)
                 print(f"agent {self.robot_id}: loaded cached adapter v{cached.version}", flush=True)
@@ -348,6 +354,8 @@ class Agent:
                     raise AdapterFetchError("checksum", "fetched adapter differs from the announced one")
                 if current is not None and adapter.version <= current:
                     continue
+                if self.trust is not None:
+                    self.trust.check(self.session, adapter.version, adapter.sha256, adapter.meta.get("signature"))
                 refiner = self.load_refiner(adapter.data)
                 self.cache.store(adapter)  # the last good adapter survives a restart
                 if self.slot.offer(Installed(adapter.version, adapter.sha256, refiner)):

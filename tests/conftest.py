@@ -13,6 +13,11 @@ Fixtures:
   all closed after the test.
 - ``router_process``: factory starting `python -m fleet router` in a subprocess on a free
   port -> (endpoint, Popen); terminated after the test.
+- ``secure_fleet`` (session scope): fleet credentials (CA, signing key, the identities in
+  ``SECURE_IDENTITIES``) and a real router with mutual TLS and the generated access control
+  on a free ``tls/127.0.0.1`` port (``SecureFleet``).
+- ``secure_session``: factory ``secure_session(role, id) -> session`` with that identity; all
+  closed after the test.
 """
 from __future__ import annotations
 
@@ -158,3 +163,65 @@ def router_process():
                 proc.wait()
         if proc.stdout is not None:
             proc.stdout.close()
+
+
+# Every identity the secured tests use; the router's access control is generated from them at
+# start, as `fleet router --credentials` does.
+SECURE_IDENTITIES = (
+    [("router", "main"), ("orchestrator", "main"), ("worker", "w1"), ("responder", "oracle-0"), ("observer", "probe")]
+    + [("robot", r) for r in ("r1", "r2", "r3", "rbad", "x", "y", "w", "victim")]
+)
+
+
+class SecureFleet:
+    """Credentials root + a running secured router (in this process)."""
+
+    def __init__(self, root: Path, endpoint: str):
+        self.root = root
+        self.endpoint = endpoint
+
+    def identity(self, role: str, ident: str) -> str:
+        from fleet.security.credentials import identity_folder
+
+        return str(identity_folder(self.root, role, ident))
+
+
+@pytest.fixture(scope="session")
+def secure_fleet(tmp_path_factory):
+    from fleet.security.access_control import access_control_for_root
+    from fleet.security.credentials import init_fleet, issue
+    from perception_common.transport.router import open_router
+    from perception_common.transport.zenoh_config import free_loopback_port
+
+    root = tmp_path_factory.mktemp("credentials")
+    init_fleet(root)
+    for role, ident in SECURE_IDENTITIES:
+        issue(root, role, ident)
+    fleet = SecureFleet(root, f"tls/127.0.0.1:{free_loopback_port()}")
+    router = open_router(fleet.endpoint, fleet.identity("router", "main"), access_control_for_root(root))
+    try:
+        yield fleet
+    finally:
+        router.close()
+
+
+@pytest.fixture
+def secure_session(secure_fleet):
+    """Factory ``secure_session(role, id, endpoint=None)`` of mutual-TLS client sessions."""
+    import zenoh
+
+    from perception_common.transport.zenoh_config import client_config
+
+    sessions = []
+
+    def make(role: str, ident: str, endpoint: str | None = None):
+        s = zenoh.open(client_config(endpoint or secure_fleet.endpoint, 5000, secure_fleet.identity(role, ident)))
+        sessions.append(s)
+        return s
+
+    yield make
+    for s in reversed(sessions):
+        try:
+            s.close()
+        except Exception:
+            pass

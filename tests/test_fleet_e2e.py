@@ -1,4 +1,6 @@
-"""A small simulated fleet end to end over real Zenoh and a real SQLite registry file.
+"""A small simulated fleet end to end over real Zenoh and a real SQLite registry file, secured:
+mutual TLS with one identity per component, the router's generated access control, signed
+adapters (conftest ``secure_fleet``).
 
 Router (conftest), TaskNet responder (the real ``Responder`` serving the shifted test double
 of tests/fleet_oracle.py), orchestrator, one adaptation worker and three robot agents run in
@@ -15,6 +17,7 @@ this process, each with its own Zenoh session, talking only through Zenoh and th
 """
 from __future__ import annotations
 
+import json
 import threading
 import time
 
@@ -40,16 +43,16 @@ def base_r2snet(tmp_path_factory):
     return path
 
 
-def _robot(rid, env, upload, frames, endpoint, open_session, cache, wait_s=120.0, onboard=True):
+def _robot(rid, env, upload, frames, fleet, secure_session, cache, wait_s=120.0, onboard=True):
     from perception_common.samples import Sample  # noqa: F401
     from robot_agent.agent import Agent, AgentConfig
     from robot_agent.onboarding import OnboardingClient
     from robot_agent.sources import SampleStream
 
-    cfg = AgentConfig(robot_id=rid, router=endpoint, environment=env, k=30, cache_dir=str(cache),
+    cfg = AgentConfig(robot_id=rid, router=fleet.endpoint, environment=env, k=30, cache_dir=str(cache),
                       wait_champion_s=wait_s if onboard else 0.0, frames=N_EVAL if onboard else 2,
-                      waiting_fps=4.0, examples=1, health_interval_s=0.5)
-    session = open_session()
+                      waiting_fps=4.0, examples=1, health_interval_s=0.5, credentials=fleet.identity("robot", rid))
+    session = secure_session("robot", rid)
     agent = Agent(cfg, session, SampleStream(lambda i: frames[i % len(frames)], start=0))
     agent.start()
     if onboard:
@@ -61,7 +64,7 @@ def _robot(rid, env, upload, frames, endpoint, open_session, cache, wait_s=120.0
     return agent
 
 
-def test_small_fleet_end_to_end(tmp_path, router_endpoint, open_session, monkeypatch, base_r2snet):
+def test_small_fleet_end_to_end(tmp_path, secure_fleet, secure_session, monkeypatch, base_r2snet):
     from cloud_tasknet.responder import Responder, ResponderConfig
     from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
     from fleet.sim.dataset import render_samples
@@ -85,19 +88,23 @@ def test_small_fleet_end_to_end(tmp_path, router_endpoint, open_session, monkeyp
     registry = f"sqlite:///{tmp_path / 'registry.db'}"
     art = str(tmp_path / "artifacts")
     cache = tmp_path / "agents"
-    responder = Responder(open_session(), oracle, ResponderConfig(responder_id="oracle-0", workers=1)).start()
-    orch = Orchestrator(OrchestratorConfig(router=router_endpoint, registry_url=registry, artifact_root=art,
+    fleet = secure_fleet
+    responder = Responder(secure_session("responder", "oracle-0"), oracle, ResponderConfig(responder_id="oracle-0", workers=1)).start()
+    orch = Orchestrator(OrchestratorConfig(router=fleet.endpoint, registry_url=registry, artifact_root=art,
                                            upload_root=str(tmp_path / "uploads"), min_samples=8, status_poll_s=0.5,
-                                           adaptation={"epochs": 4, "flip": False, "threads": 1}),
-                        open_session()).start()
+                                           adaptation={"epochs": 4, "flip": False, "threads": 1},
+                                           credentials=fleet.identity("orchestrator", "main")),
+                        secure_session("orchestrator", "main")).start()
     stop = threading.Event()
-    worker = Worker(WorkerConfig(router=router_endpoint, registry_url=registry, artifact_root=art, worker_id="w1",
-                                 lease_seconds=30, heartbeat_s=1.0, poll_s=0.2, gate_metric="map_full"),
-                    open_session())
+    worker = Worker(WorkerConfig(router=fleet.endpoint, registry_url=registry, artifact_root=art, worker_id="w1",
+                                 lease_seconds=30, heartbeat_s=1.0, poll_s=0.2, gate_metric="map_full",
+                                 credentials=fleet.identity("worker", "w1")),
+                    secure_session("worker", "w1"))
+    assert worker.signer is not None  # champions go out signed
     wt = threading.Thread(target=worker.run, args=(stop,), daemon=True)
     wt.start()
     try:
-        probe = open_session()
+        probe = secure_session("observer", "probe")
         deadline = time.monotonic() + 10
         while not list(probe.liveliness().get(keys.ORCHESTRATOR_PRESENCE, timeout=1)):
             assert time.monotonic() < deadline, "orchestrator never announced itself"
@@ -108,7 +115,7 @@ def test_small_fleet_end_to_end(tmp_path, router_endpoint, open_session, monkeyp
         bad = [type(s)(s.image, s.boxes.copy(), s.labels, s.image_id) for s in bad]
         bad[4].boxes[0] = [10, 10, 900, 60]
         with pytest.raises(OnboardingError) as e:
-            OnboardingClient(probe, "rbad").upload_samples(bad)
+            OnboardingClient(secure_session("robot", "rbad"), "rbad").upload_samples(bad)
         assert e.value.code == "bad_samples" and "outside the 320x240 image" in e.value.message
         assert orch.store.list_robots().total == 0 and orch.store.list_jobs().total == 0
 
@@ -118,13 +125,13 @@ def test_small_fleet_end_to_end(tmp_path, router_endpoint, open_session, monkeyp
             wire.decode(s.payload.to_bytes(), wire.Detections)))
         agents = {}
         threads = [threading.Thread(target=lambda r=r: agents.__setitem__(
-            r, _robot(r, envs[r], uploads[r], evals[r], router_endpoint, open_session, cache))) for r in ("r1", "r2")]
+            r, _robot(r, envs[r], uploads[r], evals[r], fleet, secure_session, cache))) for r in ("r1", "r2")]
         for t in threads:
             t.start()
         for t in threads:
             t.join(150)
         # --- r3 joins late
-        agents["r3"] = _robot("r3", envs["r3"], uploads["r3"], evals["r3"], router_endpoint, open_session, cache)
+        agents["r3"] = _robot("r3", envs["r3"], uploads["r3"], evals["r3"], fleet, secure_session, cache)
 
         for rid, agent in agents.items():
             champ = orch.store.get_alias(rid, "champion")
@@ -142,6 +149,7 @@ def test_small_fleet_end_to_end(tmp_path, router_endpoint, open_session, monkeyp
             assert job.state == "succeeded" and job.result["outcome"] == "champion"
             assert job.result["metrics"]["adapted"]["map_full"] > job.result["metrics"]["tasknet"]["map_full"]
             assert (cache / rid / "current.json").is_file()
+            assert json.loads((cache / rid / "current.json").read_text())["meta"]["signature"]  # cached with its signature
 
         # every frame published, in order, TaskNet baseline until the swap, adapted after it
         det_sub.undeclare()
@@ -153,7 +161,7 @@ def test_small_fleet_end_to_end(tmp_path, router_endpoint, open_session, monkeyp
         assert {d.adapter_version for d in seen[swap:]} == {1}
 
         # --- second onboarding of r1: version 2
-        again = _robot("r1", envs["r1"], second, evals["r1"], router_endpoint, open_session, cache)
+        again = _robot("r1", envs["r1"], second, evals["r1"], fleet, secure_session, cache)
         assert any(e["event"] == "cached_adapter" and e["version"] == 1 for e in again.events)
         versions = orch.store.list_versions("r1").items
         assert sorted(v.version for v in versions) == [1, 2]
@@ -166,7 +174,7 @@ def test_small_fleet_end_to_end(tmp_path, router_endpoint, open_session, monkeyp
 
         # --- orchestrator unreachable: a restarted robot works with its cached adapter
         orch.stop()
-        offline = _robot("r2", envs["r2"], None, evals["r2"], router_endpoint, open_session, cache, onboard=False)
+        offline = _robot("r2", envs["r2"], None, evals["r2"], fleet, secure_session, cache, onboard=False)
         assert offline.slot.version == 1 and offline.adapted_frames >= 1
         assert time.monotonic() - t0 < 170, f"fleet test took {time.monotonic() - t0:.0f}s"
     finally:

@@ -125,7 +125,7 @@ def _run(args: argparse.Namespace) -> int:
     rc = 0
     try:
         # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
-        with stop_on_signals(stop), zenoh.open(client_config(config.router, config.connect_timeout_ms)) as session:
+        with stop_on_signals(stop), zenoh.open(client_config(config.router, config.connect_timeout_ms, config.credentials or None)) as session:
             agent = Agent(config, session, source)
             stopper = threading.Thread(target=lambda: (stop.wait(), agent.stop_event.set()), daemon=True)
             stopper.start()

@@ -15,6 +15,7 @@ NOUNS: dict[str, tuple[str, str]] = {
     "sim": ("fleet.cli.sim", "render simulated door environments, export COCO"),
     "tasknet": ("fleet.cli.tasknet", "train, evaluate and serve the built-in TaskNet"),
     "router": ("fleet.cli.router", "run a Zenoh router on loopback"),
+    "credentials": ("fleet.cli.credentials", "fleet CA, per-process identities and the router's access rules"),
     "r2snet": ("fleet.cli.r2snet", "pre-train and adapt R2SNet"),
     "experiments": ("fleet.cli.experiments", "the paper's experiments on simulated environments"),
     "registry": ("adapter_registry.cli", "query and manage the adapter registry"),

@@ -1,4 +1,10 @@
-"""`fleet router [--listen tcp/127.0.0.1:7447]`: run the fleet's Zenoh router until SIGINT/SIGTERM."""
+"""`fleet router [--listen ENDPOINT] [--credentials ROOT]`: run the fleet's Zenoh router until SIGINT/SIGTERM.
+
+With ``--credentials ROOT`` (a credentials root from `fleet credentials init`), the router
+listens with mutual TLS as identity ``router.<--identity>`` and enforces the access-control
+rules generated from every identity issued under ROOT (fleet/security/access_control.py);
+the endpoint must then be ``tls/<host>:<port>``.
+"""
 from __future__ import annotations
 
 import argparse
@@ -7,15 +13,25 @@ import sys
 
 def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--listen", default=None, help="endpoint to listen on (default $FLEET_ROUTER or tcp/127.0.0.1:7447)")
+    parser.add_argument("--credentials", default=None,
+                        help="credentials root (fleet credentials init): mutual TLS + per-role access control")
+    parser.add_argument("--identity", default="main", help="router identity id under the root (default main: router.main)")
     parser.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
     from perception_common.transport.router import run_router
 
+    credentials = access = None
     try:
-        return run_router(args.listen)
-    except ValueError as e:  # an endpoint that is not tcp/<host>:<port>
+        if args.credentials:
+            from fleet.security.access_control import access_control_for_root
+            from fleet.security.credentials import identity_folder
+
+            credentials = str(identity_folder(args.credentials, "router", args.identity))
+            access = access_control_for_root(args.credentials)
+        return run_router(args.listen, credentials=credentials, access_control=access)
+    except ValueError as e:  # an endpoint that is not tcp/<host>:<port>, missing credentials
         print(f"error: {e}", file=sys.stderr)
         return 2
     except Exception as e:  # e.g. the port is taken

@@ -13,6 +13,12 @@
    stdout, progress on stderr), and writes ``out_dir/report/index.html``.
 
 Every process is stopped at the end, on error and on Ctrl-C (``fleet.services.supervisor``).
+
+Secure by default (``secure``): the demo creates a fresh fleet CA in ``out_dir/credentials``,
+issues one identity per process (router, orchestrator, responder, workers, robots and the
+demo's own observer session), and every process joins over mutual TLS on a
+``tls/127.0.0.1`` port, under the router's generated access control; workers sign every
+adapter and robots install only signed, registry-listed ones (docs/security.md).
 """
 from __future__ import annotations
 
@@ -50,6 +56,7 @@ class DemoConfig:
     waiting_fps: float = 0.5  # camera pace of a robot waiting for its adapter (CPU left to the worker)
     report: bool = True
     robot_prefix: str = "robot"
+    secure: bool = True  # mutual TLS + access control + signed adapters (--no-secure: plain TCP, for debugging)
 
 
 def _log(msg: str, as_json: bool) -> None:
@@ -60,9 +67,26 @@ def _fresh(out: Path) -> None:
     """The demo's own data only (registry, artifacts, uploads, caches, logs, report)."""
     for name in ("registry.db", "registry.db-wal", "registry.db-shm"):
         (out / name).unlink(missing_ok=True)
-    for name in ("artifacts", "uploads", "agents", "logs", "robots", "report"):
+    for name in ("artifacts", "uploads", "agents", "logs", "robots", "report", "credentials"):
         shutil.rmtree(out / name, ignore_errors=True)
     out.mkdir(parents=True, exist_ok=True)
+
+
+def demo_credentials(root: Path, robots: list[str], workers: int) -> dict[str, str]:
+    """A fresh fleet CA under ``root`` and one identity per demo process -> {process name:
+    identity folder}; "router" maps to the credentials root itself (the router's flag)."""
+    from fleet.security.credentials import identity_folder, init_fleet, issue
+
+    init_fleet(root)
+    out = {"router": str(root)}
+    for name, role, ident in ([("router-id", "router", "main"), ("orchestrator", "orchestrator", "main"),
+                               ("tasknet", "responder", "tasknet-0"), ("demo", "observer", "demo")]
+                              + [(f"worker{w + 1}", "worker", f"worker{w + 1}") for w in range(workers)]
+                              + [(r, "robot", r) for r in robots]):
+        issue(root, role, ident)
+        if name != "router-id":
+            out[name] = str(identity_folder(root, role, ident))
+    return out
 
 
 def _wait_presence(session: Any, key: str, timeout_s: float, sup, watch: set[str]) -> None:
@@ -159,10 +183,15 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
     out = Path(config.out_dir).resolve()
     _fresh(out)
     registry = f"sqlite:///{out / 'registry.db'}"
-    router = f"tcp/127.0.0.1:{free_loopback_port()}"
+    robots = [(f"{config.robot_prefix}{i + 1}", envs[i % len(envs)]) for i in range(config.robots)]
+    router = f"{'tls' if config.secure else 'tcp'}/127.0.0.1:{free_loopback_port()}"
+    creds = demo_credentials(out / "credentials", [r for r, _ in robots], config.workers) if config.secure else {}
+
+    def cred(name: str) -> list[str]:
+        return ["--credentials", creds[name]] if creds else []
+
     common = ["--router", router]
     store_args = ["--registry-url", registry, "--artifact-root", str(out / "artifacts")]
-    robots = [(f"{config.robot_prefix}{i + 1}", envs[i % len(envs)]) for i in range(config.robots)]
     jobs: dict[str, dict] = {}
     phases: dict[str, float] = {}
     timed_out = False
@@ -181,11 +210,11 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
     sup = Supervisor(out / "logs", env={**__import__("os").environ, "R2SNET_PRETRAINED": str(r2s.resolve())})
     try:
         with sup:
-            r = sup.start("router", ["router", "--listen", router])
+            r = sup.start("router", ["router", "--listen", router, *cred("router")])
             sup.wait_for_line(r, "listening", 30)
             _log(f"[{time.monotonic() - t_start:6.1f}s] router on {router}", as_json)
             # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
-            with zenoh.open(client_config(router)) as session:
+            with zenoh.open(client_config(router, credentials=creds.get("demo"))) as session:
                 def on_status(sample):
                     try:
                         st = wire.decode(sample.payload.to_bytes(), wire.JobStatus)
@@ -209,16 +238,16 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
                 sub = session.declare_subscriber("fleet/robot/*/job/status", on_status)
                 # `python -m cloud_tasknet` is `fleet tasknet serve` without the training CLI's imports.
                 sup.start("tasknet", [*common, "--weights", weights, "--responder-id", "tasknet-0",
-                                      "--workers", "1", "--torch-threads", "1"], module="cloud_tasknet")
+                                      "--workers", "1", "--torch-threads", "1", *cred("tasknet")], module="cloud_tasknet")
                 orch_args = ["orchestrator", *common, *store_args, "--upload-root", str(out / "uploads"),
-                             "--min-samples", str(config.min_samples)]
+                             "--min-samples", str(config.min_samples), *cred("orchestrator")]
                 if config.adaptation:
                     orch_args += ["--adaptation", json.dumps(config.adaptation)]
                 sup.start("orchestrator", orch_args)
                 for w in range(config.workers):
                     sup.start(f"worker{w + 1}", ["worker", *common, *store_args, "--worker-id", f"worker{w + 1}",
                                                  "--torch-threads", str(config.worker_torch_threads),
-                                                 "--gate-metric", config.gate_metric])
+                                                 "--gate-metric", config.gate_metric, *cred(f"worker{w + 1}")])
                 infra = {"router", "tasknet", "orchestrator"} | {f"worker{w + 1}" for w in range(config.workers)}
                 _wait_presence(session, keys.TASKNET_PRESENCE_PATTERN, 120, sup, infra)
                 _wait_presence(session, keys.ORCHESTRATOR_PRESENCE, 60, sup, infra)
@@ -234,7 +263,7 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
                         "--wait-champion-s", str(config.timeout_s), "--waiting-fps", str(config.waiting_fps),
                         "--k", str(config.k),
                         "--cache-dir", str(out / "agents"), "--report", str(out / "robots" / f"{rid}.json"),
-                        "--examples", str(config.examples)])
+                        "--examples", str(config.examples), *cred(rid)])
                     _log(f"[{time.monotonic() - t_start:6.1f}s] {rid} started ({env})", as_json)
                 deadline = t_start + config.timeout_s
                 while any(c.proc.poll() is None for c in agents.values()):
@@ -265,7 +294,8 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
             signal.signal(sig, handler)
 
     phases["stopped_s"] = round(time.monotonic() - t_start, 2)
-    results = {"wall_s": round(time.monotonic() - t_start, 2), "timed_out": timed_out, "phases": phases, "router": router, "config": asdict(config),
+    results = {"wall_s": round(time.monotonic() - t_start, 2), "timed_out": timed_out, "phases": phases, "router": router,
+               "secure": bool(creds), "config": asdict(config),
                "robots": [], "logs": str(out / "logs"), "report": None}
     for rid, env in robots:
         path = out / "robots" / f"{rid}.json"
@@ -300,7 +330,10 @@ def _fill_job_seconds(results: dict, registry_url: str, artifact_root: str) -> N
         return
     try:
         for r in results["robots"]:
-            jobs = store.list_jobs(robot_id=r["robot_id"], page_size=10).items
+            try:
+                jobs = store.list_jobs(robot_id=r["robot_id"], page_size=10).items
+            except LookupError:  # a robot that never onboarded is not in the registry
+                continue
             done = [j for j in jobs if j.state == "succeeded"]
             if done:
                 res = done[0].result or {}

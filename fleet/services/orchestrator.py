@@ -7,7 +7,8 @@ Zenoh entities (keys in ``perception_common.transport.keys``):
 |---|---|---|
 | fleet/robot/*/onboard | queryable | OnboardBegin / OnboardChunk / OnboardCommit / OnboardAbort (``fleet.services.uploads``) |
 | fleet/robot/*/jobs | queryable | JobStatusQuery -> JobList read from the registry |
-| fleet/robot/*/adapter/fetch | queryable | AdapterFetchRequest -> AdapterChunk (registry artifact, sha256-verified) |
+| fleet/robot/*/adapter/fetch | queryable | AdapterFetchRequest -> AdapterChunk (registry artifact, sha256-verified; chunk 0 carries the fleet signature) |
+| fleet/robot/*/adapter/versions | queryable | AdapterVersionsQuery -> AdapterVersionList (``fleet.services.adapter_listing``) |
 | fleet/robot/<robot>/job/status | publisher | JobStatus when a job is queued, and on every change seen in the registry |
 | fleet/presence/orchestrator | liveliness | declared once everything above is ready |
 
@@ -32,6 +33,8 @@ from typing import Any
 
 from perception_common.transport import keys, wire
 from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
+from fleet.security.signatures import SignatureStore
+from fleet.services.adapter_listing import answer_versions
 from fleet.services.uploads import UploadError, UploadStore
 from perception_common.transport.bundle import BundleError, Manifest
 
@@ -52,6 +55,7 @@ class OrchestratorConfig:
     status_poll_s: float = 1.0  # how often the registry is read for job changes to publish
     adaptation: dict = field(default_factory=dict)  # AdaptationConfig overrides put in each job
     connect_timeout_ms: int = 10_000
+    credentials: str = ""  # identity folder (fleet credentials issue orchestrator main): mutual TLS; "" = plain TCP (tests only)
 
 
 def open_registry(url: str, artifact_root: str):
@@ -96,6 +100,7 @@ class Orchestrator:
         self._publishers: dict[str, Any] = {}
         self._pub_lock = threading.Lock()
         self._artifacts: OrderedDict[tuple[str, int], tuple[bytes, Any]] = OrderedDict()
+        self.signatures = SignatureStore(config.artifact_root)
         self._art_lock = threading.Lock()
         self._stop = threading.Event()
         self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="commit")
@@ -109,6 +114,7 @@ class Orchestrator:
         self._entities.append(s.declare_queryable(keys.ALL_ONBOARD, self._on_onboard))
         self._entities.append(s.declare_queryable(keys.ALL_JOBS, self._on_jobs))
         self._entities.append(s.declare_queryable(keys.ALL_ADAPTER_FETCH, self._on_fetch))
+        self._entities.append(s.declare_queryable(keys.ALL_ADAPTER_VERSIONS, lambda q: answer_versions(self.store, q)))
         self._poller = threading.Thread(target=self._poll_jobs, name="job-status", daemon=True)
         self._poller.start()
         self._entities.append(s.liveliness().declare_token(keys.ORCHESTRATOR_PRESENCE))
@@ -308,8 +314,9 @@ class Orchestrator:
                 raise wire.WireError(f"chunk {msg.index} outside 0..{n - 1}")
             part = data[msg.index * msg.chunk_size:(msg.index + 1) * msg.chunk_size]
             self.stats["adapter_chunks"] += 1
+            signature = self.signatures.get(robot, int(version), ver.artifact_sha256) if msg.index == 0 else None
             _reply(query, wire.AdapterChunk(robot, int(version), ver.artifact_sha256, len(data), msg.index, n,
-                                            msg.chunk_size, ver.metrics if msg.index == 0 else None, part))
+                                            msg.chunk_size, ver.metrics if msg.index == 0 else None, part, signature))
         except wire.WireError as e:
             _reply_err(query, wire.ErrorReply(e.code, str(e)))
         except LookupError as e:  # registry NotFound family
@@ -348,7 +355,7 @@ def run(config: OrchestratorConfig, stop: threading.Event | None = None) -> int:
     store = open_registry(config.registry_url, config.artifact_root)
     try:
         # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
-        with stop_on_signals(stop), zenoh.open(client_config(config.router, config.connect_timeout_ms)) as session:
+        with stop_on_signals(stop), zenoh.open(client_config(config.router, config.connect_timeout_ms, config.credentials or None)) as session:
             with Orchestrator(config, session, store) as orch:
                 print(f"orchestrator ready: registry {config.registry_url}, uploads in {config.upload_root}", flush=True)
                 while not stop.wait(0.5):

@@ -55,6 +55,8 @@ class WorkerConfig:
     torch_threads: int | None = None
     adaptation: dict = field(default_factory=dict)  # AdaptationConfig overrides (jobs may add their own)
     connect_timeout_ms: int = 10_000
+    credentials: str = ""  # identity folder (fleet credentials issue worker ID): mutual TLS + the fleet signing key; "" = plain TCP (tests only)
+    signing_key: str = ""  # fleet adapter-signing key (PEM); "" = the one in `credentials`, if any
 
 
 def default_worker_id() -> str:
@@ -141,6 +143,9 @@ class Worker:
             tasknet = TaskNetClient(session, timeout_s=config.tasknet_timeout_s, client_id=self.worker_id)
         self.tasknet = tasknet
         self._adapt_fn = adapt_fn
+        from fleet.security.signatures import signer_from_settings
+
+        self.signer = signer_from_settings(config.signing_key, config.credentials, config.artifact_root)
         self._publishers: dict[str, Any] = {}
         self.jobs_done = 0
 
@@ -300,6 +305,7 @@ class Worker:
             job.robot_id, artifact, metrics=metrics, config=cfg_dict,
             dataset_fingerprint=payload.get("upload_id"),
             parent_version=None if champion is None else champion.version)
+        signature = None if self.signer is None else self.signer.sign_version(ver)  # before any robot can see it
         champion_metrics = None
         if champion is not None:
             champion_metrics = self._champion_on_heldout(champion, samples, cfg)
@@ -312,17 +318,18 @@ class Worker:
         if ok:
             self.store.set_alias(job.robot_id, "champion", ver.version, reason=f"gate: {reason}")
             outcome = "champion"
-            announced = self._announce(job.robot_id, ver, metrics)
+            announced = self._announce(job.robot_id, ver, metrics, signature)
         return {"version": ver.version, "outcome": outcome, "reason": reason, "metrics": metrics, "announced": announced,
                 "champion_before": None if champion is None else champion.version,
                 "champion_metrics": champion_metrics,
                 "seconds": float(getattr(res, "seconds", 0.0)), "n_samples": len(samples), "worker_id": self.worker_id}
 
-    def _announce(self, robot_id: str, ver: Any, metrics: dict) -> bool:
+    def _announce(self, robot_id: str, ver: Any, metrics: dict, signature: str | None = None) -> bool:
         """Publish the new champion. The alias has already moved and the registry is the source
         of truth (a robot that misses this asks for its champion when it (re)joins), so a failed
         publish is logged and reported in the job result, not turned into a failed job."""
-        ann = wire.ChampionAnnouncement(robot_id, ver.version, ver.artifact_sha256, ver.artifact_size, metrics, time.time())
+        ann = wire.ChampionAnnouncement(robot_id, ver.version, ver.artifact_sha256, ver.artifact_size, metrics, time.time(),
+                                        signature)
         try:
             self._pub(keys.adapter_champion(robot_id)).put(wire.encode(ann))
             return True
@@ -389,7 +396,7 @@ def run(config: WorkerConfig, stop: threading.Event | None = None) -> int:
 
         torch.set_num_threads(int(config.torch_threads))
     # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
-    with stop_on_signals(stop), zenoh.open(client_config(config.router, config.connect_timeout_ms)) as session:
+    with stop_on_signals(stop), zenoh.open(client_config(config.router, config.connect_timeout_ms, config.credentials or None)) as session:
         worker = Worker(config, session)
         print(f"worker {worker.worker_id} ready: registry {config.registry_url}", flush=True)
         try:

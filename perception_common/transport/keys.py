@@ -1,6 +1,7 @@
 """The fleet's Zenoh key space, in one place.
 
-Keys that concern one robot carry its id (so access control can later be per robot); none
+Keys that concern one robot carry its id (the router's access control is per robot:
+fleet/security/access_control.py); none
 starts with ``@`` (reserved by Zenoh for its admin space). Robot and responder ids are
 restricted to ``[A-Za-z0-9_-]`` so they can never inject ``/``, ``*`` or ``$`` into a key.
 
@@ -15,6 +16,7 @@ restricted to ``[A-Za-z0-9_-]`` so they can never inject ``/``, ``*`` or ``$`` i
 | fleet/robot/<robot>/job/status | publication: job status and progress | orchestrator, workers |
 | fleet/robot/<robot>/adapter/champion | publication: new champion announced | workers (after the gate) |
 | fleet/robot/<robot>/adapter/fetch | queryable: adapter bytes by chunk | orchestrator |
+| fleet/robot/<robot>/adapter/versions | queryable: versions the registry lists | orchestrator |
 | fleet/robot/<robot>/detections | publication: detections per frame | robot agent |
 | fleet/robot/<robot>/health | publication: agent health | robot agent |
 """
@@ -81,6 +83,10 @@ def adapter_fetch(robot: str) -> str:
     return _robot(robot, "adapter/fetch")
 
 
+def adapter_versions(robot: str) -> str:
+    return _robot(robot, "adapter/versions")
+
+
 def detections(robot: str) -> str:
     return _robot(robot, "detections")
 
@@ -103,3 +109,11 @@ def robot_from_key(key: str) -> str:
 ALL_ONBOARD = f"{ROOT}/robot/*/onboard"
 ALL_JOBS = f"{ROOT}/robot/*/jobs"
 ALL_ADAPTER_FETCH = f"{ROOT}/robot/*/adapter/fetch"
+ALL_ADAPTER_VERSIONS = f"{ROOT}/robot/*/adapter/versions"
+# ... and the wildcards the access-control rules name for whole roles.
+ALL_JOB_STATUS = f"{ROOT}/robot/*/job/status"
+ALL_ADAPTER_CHAMPION = f"{ROOT}/robot/*/adapter/champion"
+ALL_DETECTIONS = f"{ROOT}/robot/*/detections"
+ALL_HEALTH = f"{ROOT}/robot/*/health"
+ALL_TASKNET_PROPOSALS = f"{ROOT}/tasknet/*/proposals"
+ALL_PRESENCE = f"{ROOT}/presence/**"

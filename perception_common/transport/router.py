@@ -13,24 +13,29 @@ from typing import Any
 from perception_common.transport.zenoh_config import router_config, router_endpoint_from_env
 
 
-def open_router(listen_endpoint: str | None = None) -> Any:
+def open_router(listen_endpoint: str | None = None, credentials: str | None = None,
+                access_control: dict | None = None) -> Any:
     """An open Zenoh session in router mode listening on ``listen_endpoint`` (default
-    $FLEET_ROUTER or tcp/127.0.0.1:7447). The caller must close it."""
+    $FLEET_ROUTER or tcp/127.0.0.1:7447). ``credentials``: the router's identity folder (mutual
+    TLS on a tls/ endpoint); ``access_control``: Zenoh's rules (fleet/security/access_control.py).
+    The caller must close it."""
     import zenoh
 
     # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
-    return zenoh.open(router_config(listen_endpoint))
+    return zenoh.open(router_config(listen_endpoint, credentials, access_control))
 
 
-def run_router(listen_endpoint: str | None = None, stop: threading.Event | None = None, ready: threading.Event | None = None) -> int:
+def run_router(listen_endpoint: str | None = None, stop: threading.Event | None = None, ready: threading.Event | None = None,
+               credentials: str | None = None, access_control: dict | None = None) -> int:
     """Route until ``stop`` is set or the process gets SIGINT/SIGTERM (signal handlers are
     installed only from the main thread). Returns the exit code (0)."""
     stop = stop or threading.Event()
     endpoint = listen_endpoint or router_endpoint_from_env()
     with stop_on_signals(stop):
-        session = open_router(endpoint)
+        session = open_router(endpoint, credentials, access_control)
         try:
-            print(f"zenoh router listening on {endpoint} (zid {session.zid()})", flush=True)
+            rules = "" if access_control is None else f", access control: {len(access_control.get('subjects', []))} identities"
+            print(f"zenoh router listening on {endpoint} (zid {session.zid()}{rules})", flush=True)
             if ready is not None:
                 ready.set()
             while not stop.wait(0.5):

@@ -563,7 +563,9 @@ class JobList:
 @message(130)
 @dataclass
 class ChampionAnnouncement:
-    """Published on keys.adapter_champion(robot) when the gate moves the champion alias."""
+    """Published on keys.adapter_champion(robot) when the gate moves the champion alias.
+    ``signature``: the fleet's Ed25519 signature of (robot, version, sha256), base64
+    (perception_common/transport/adapter_signature.py); None on a fleet without a signing key."""
 
     robot_id: str
     version: int
@@ -571,6 +573,7 @@ class ChampionAnnouncement:
     size: int
     metrics: dict | None = None
     stamp: float = 0.0
+    signature: str | None = None
 
 
 @message(131)
@@ -595,7 +598,8 @@ class AdapterFetchRequest:
 @dataclass
 class AdapterChunk:
     """Chunk ``index`` of ``n_chunks`` of adapter ``version`` (safetensors bytes, sha256 of the
-    whole file given so the robot can verify after the last chunk)."""
+    whole file given so the robot can verify after the last chunk). ``signature`` (chunk 0):
+    the fleet's signature of (robot, version, sha256), as in ChampionAnnouncement."""
 
     BODY: ClassVar[str] = "data"
     robot_id: str
@@ -607,6 +611,31 @@ class AdapterChunk:
     chunk_size: int
     metrics: dict | None = None
     data: bytes = b""
+    signature: str | None = None
+
+
+@message(133)
+@dataclass
+class AdapterVersionsQuery:
+    """Ask the registry (through the orchestrator, keys.adapter_versions(robot)) which adapter
+    versions it lists for the robot."""
+
+    robot_id: str
+
+
+@message(134)
+@dataclass
+class AdapterVersionList:
+    """Answer to AdapterVersionsQuery: ``versions`` [{"version": int, "sha256": str}], newest
+    first (at most the registry's newest page)."""
+
+    robot_id: str
+    versions: list
+
+    def validate(self) -> None:
+        for v in self.versions:
+            if not (isinstance(v, dict) and isinstance(v.get("version"), int) and isinstance(v.get("sha256"), str)):
+                raise WireError("AdapterVersionList.versions must hold {version: int, sha256: str} objects")
 
 
 # ---- robot outputs (140-149) --------------------------------------------------------------

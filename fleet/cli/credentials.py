@@ -1,0 +1,87 @@
+"""`fleet credentials init|issue|list|acl`: the fleet CA, identities and the router's rules.
+
+    fleet credentials init   [--root DIR] [--force]        CA + adapter-signing key (DIR/ca)
+    fleet credentials issue  ROLE ID [--root DIR] [--days N] [--host NAME] [--force]
+                                                           DIR/identities/ROLE.ID (give it to that process)
+    fleet credentials list   [--root DIR]                  issued identities
+    fleet credentials acl    [--root DIR]                  the router's access_control section (JSON)
+
+ROLE: router, orchestrator, worker, responder, robot, observer. Private keys are written 0600.
+The router reads DIR at start (`fleet router --credentials DIR`), so restart it after issuing
+a new robot. Exit codes: 0 ok, 2 bad input (unknown role, bad id, existing CA or identity).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+DEFAULT_ROOT = "fleet-data/credentials"
+
+
+def register(parser: argparse.ArgumentParser) -> None:
+    verbs = parser.add_subparsers(dest="verb", metavar="VERB", required=True)
+    p = verbs.add_parser("init", help="create the fleet CA and adapter-signing key")
+    p.add_argument("--force", action="store_true", help="replace an existing CA (and drop every identity it issued)")
+    p.add_argument("--days", type=int, default=3650, help="CA validity in days (default 3650)")
+    p.set_defaults(func=_init)
+    p = verbs.add_parser("issue", help="issue an identity (certificate + key) for one process")
+    p.add_argument("role", help="router | orchestrator | worker | responder | robot | observer")
+    p.add_argument("id", help="the robot / worker / responder id (A-Z a-z 0-9 _ -); 'main' for the router and orchestrator")
+    p.add_argument("--days", type=int, default=365, help="certificate validity in days (default 365)")
+    p.add_argument("--host", action="append", default=[], help="router only: another host name or IP its certificate names")
+    p.add_argument("--force", action="store_true", help="re-issue an existing identity")
+    p.set_defaults(func=_issue)
+    p = verbs.add_parser("list", help="list the issued identities")
+    p.set_defaults(func=_list)
+    p = verbs.add_parser("acl", help="print the router's generated access_control section")
+    p.set_defaults(func=_acl)
+    for sub in verbs.choices.values():
+        sub.add_argument("--root", default=DEFAULT_ROOT, help=f"credentials root (default {DEFAULT_ROOT})")
+
+
+def _guard(fn):
+    def run(args: argparse.Namespace) -> int:
+        from fleet.security.credentials import CredentialsError
+
+        try:
+            return fn(args)
+        except CredentialsError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+    return run
+
+
+@_guard
+def _init(args: argparse.Namespace) -> int:
+    from fleet.security.credentials import init_fleet
+
+    ca = init_fleet(args.root, days=args.days, force=args.force)
+    print(f"fleet CA and adapter-signing key in {ca} (private keys 0600)")
+    return 0
+
+
+@_guard
+def _issue(args: argparse.Namespace) -> int:
+    from fleet.security.credentials import issue
+
+    folder = issue(args.root, args.role, args.id, days=args.days, hosts=tuple(args.host), force=args.force)
+    print(f"{args.role}.{args.id}: {folder} (pass it as --credentials; restart the router to apply its rules)")
+    return 0
+
+
+@_guard
+def _list(args: argparse.Namespace) -> int:
+    from fleet.security.credentials import list_identities
+
+    for ref in list_identities(args.root):
+        print(f"{ref.role:12} {ref.id}")
+    return 0
+
+
+@_guard
+def _acl(args: argparse.Namespace) -> int:
+    from fleet.security.access_control import access_control_for_root
+
+    print(json.dumps(access_control_for_root(args.root), indent=1))
+    return 0

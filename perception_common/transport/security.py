@@ -1,0 +1,92 @@
+"""Mutual TLS settings for the fleet's Zenoh sessions, read from an identity folder.
+
+An identity folder (written by `fleet credentials issue`, see fleet/security/credentials.py)
+holds what one process needs to join the fleet::
+
+    ca.pem            the fleet CA certificate (trust anchor for the router and for peers)
+    cert.pem          this identity's certificate, signed by the fleet CA; its common name is
+                      "<role>.<id>" (e.g. "robot.r1"): the router's access_control matches it
+    key.pem           this identity's private key (mode 0600)
+    fleet-signing.pub the fleet's Ed25519 adapter-signing public key (every identity)
+    fleet-signing.key the fleet's Ed25519 adapter-signing private key (workers only, mode 0600)
+
+A process with an identity connects to a ``tls/127.0.0.1:<port>`` endpoint and presents its
+certificate (mutual TLS); the router refuses any session without a certificate from the fleet
+CA, then applies its access_control rules to the certificate's common name. The facts about
+Zenoh 1.10.2 this relies on are in docs/security.md.
+
+An empty identity ("") means plain TCP with no authentication: only for unit tests that do not
+exercise security. Every shipped default (demo, `fleet credentials` workflow) uses identities.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+CA_FILE = "ca.pem"
+CERT_FILE = "cert.pem"
+KEY_FILE = "key.pem"
+SIGNING_PUBLIC_FILE = "fleet-signing.pub"
+SIGNING_PRIVATE_FILE = "fleet-signing.key"
+
+
+class CredentialsError(ValueError):
+    """An identity folder that is missing a file or does not fit the endpoint."""
+
+
+@dataclass(frozen=True)
+class Identity:
+    """The files of one identity folder (paths, checked to exist)."""
+
+    folder: Path
+    ca: Path
+    cert: Path
+    key: Path
+
+    @property
+    def signing_public_key(self) -> Path:
+        return self.folder / SIGNING_PUBLIC_FILE
+
+    @property
+    def signing_private_key(self) -> Path:
+        return self.folder / SIGNING_PRIVATE_FILE
+
+
+def load_identity(folder: str | Path) -> Identity:
+    folder = Path(folder)
+    files = {name: folder / name for name in (CA_FILE, CERT_FILE, KEY_FILE)}
+    missing = [name for name, p in files.items() if not p.is_file()]
+    if missing:
+        raise CredentialsError(f"identity folder {str(folder)!r} lacks {', '.join(missing)} (create it with `fleet credentials issue`)")
+    return Identity(folder, files[CA_FILE], files[CERT_FILE], files[KEY_FILE])
+
+
+def check_endpoint_security(endpoint: str, identity: Identity | None) -> None:
+    """A tls/ endpoint needs an identity and an identity needs a tls/ endpoint: a secured
+    process never falls back to plain TCP by a typo in its configuration."""
+    if identity is not None and not endpoint.startswith("tls/"):
+        raise CredentialsError(f"credentials are set, so the endpoint must be tls/<host>:<port>, got {endpoint!r}")
+    if identity is None and endpoint.startswith("tls/"):
+        raise CredentialsError(f"endpoint {endpoint!r} is TLS: give the process its credentials (an identity folder)")
+
+
+def client_tls(identity: Identity) -> dict:
+    """``transport.link.tls`` of a client: trust the fleet CA, present our certificate."""
+    return {
+        "root_ca_certificate": str(identity.ca),
+        "enable_mtls": True,
+        "connect_certificate": str(identity.cert),
+        "connect_private_key": str(identity.key),
+        # the router's certificate names 127.0.0.1 and localhost (fleet/security/credentials.py)
+        "verify_name_on_connect": True,
+    }
+
+
+def router_tls(identity: Identity) -> dict:
+    """``transport.link.tls`` of the router: present its certificate, require the clients'."""
+    return {
+        "root_ca_certificate": str(identity.ca),
+        "enable_mtls": True,
+        "listen_certificate": str(identity.cert),
+        "listen_private_key": str(identity.key),
+    }

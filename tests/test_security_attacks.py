@@ -1,0 +1,374 @@
+"""The attacks of issue 12's Security section, each tried against a real secured fleet and shown
+refused: real Zenoh sessions over mutual TLS on loopback, the router of conftest
+``secure_fleet`` with the generated access control, a real orchestrator on a real SQLite
+registry, the real agent with its trust checks.
+
+The attacker is a legitimate identity of another role (robot ``x``), since a session without a
+certificate from the fleet CA cannot even connect (first test). Every test also shows the
+legitimate path working on the same keys, so a refusal is not just a broken setup.
+"""
+from __future__ import annotations
+
+import hashlib
+import time
+import types
+
+import pytest
+
+from perception_common.transport import keys, wire
+
+
+def _wait(cond, timeout_s: float = 15.0, step: float = 0.05) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(step)
+    return cond()
+
+
+def _settle() -> None:
+    """Let declarations propagate through the router (zenoh-notes pitfall 7)."""
+    time.sleep(0.5)
+
+
+class _NoTaskNet:
+    def propose(self, image, k):
+        raise RuntimeError("no TaskNet in this test")
+
+    def close(self):
+        pass
+
+
+def _agent(fleet, session, robot, cache_dir, loads):
+    """The real robot agent with its trust checks; the refiner loader records what it loads."""
+    from robot_agent.agent import Agent, AgentConfig
+
+    cfg = AgentConfig(robot_id=robot, router=fleet.endpoint, cache_dir=str(cache_dir), credentials=fleet.identity("robot", robot))
+    return Agent(cfg, session, types.SimpleNamespace(close=lambda: None), tasknet=_NoTaskNet(),
+                 refiner_loader=lambda data: loads.append(data) or object())
+
+
+@pytest.fixture
+def orchestrator(tmp_path, secure_fleet, secure_session):
+    from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
+
+    cfg = OrchestratorConfig(router=secure_fleet.endpoint, registry_url=f"sqlite:///{tmp_path / 'registry.db'}",
+                             artifact_root=str(tmp_path / "artifacts"), upload_root=str(tmp_path / "uploads"),
+                             min_samples=2, status_poll_s=0.5, credentials=secure_fleet.identity("orchestrator", "main"))
+    orch = Orchestrator(cfg, secure_session("orchestrator", "main")).start()
+    probe = secure_session("observer", "probe")
+    assert _wait(lambda: list(probe.liveliness().get(keys.ORCHESTRATOR_PRESENCE, timeout=1.0)))
+    try:
+        yield orch
+    finally:
+        orch.stop()
+        orch.store.close()
+
+
+def _register_signed(fleet, orch, robot: str, data: bytes):
+    """A version registered and signed as a worker does (fleet/services/worker.py)."""
+    from fleet.security.signatures import signer_from_settings
+
+    orch.store.ensure_robot(robot)
+    ver = orch.store.register_version(robot, data, metrics={"adapted": {"map": 1.0}})
+    signer = signer_from_settings("", fleet.identity("worker", "w1"), orch.config.artifact_root)
+    return ver, signer.sign_version(ver)
+
+
+def _adapter_bytes(tag: str, n: int = 256) -> bytes:
+    """A small, valid safetensors file (the registry checks the format), distinct per ``tag``."""
+    import numpy as np
+    from safetensors.numpy import save
+
+    return save({"w": np.arange(n, dtype=np.float32)}, metadata={"tag": tag})
+
+
+def _rogue_adapter(robot: str, version: int, data: bytes, signature: str | None = None):
+    sha = hashlib.sha256(data).hexdigest()
+    chunk = wire.AdapterChunk(robot, version, sha, len(data), 0, 1, 1 << 20, None, data, signature)
+    ann = wire.ChampionAnnouncement(robot, version, sha, len(data), None, time.time(), signature)
+    return chunk, ann
+
+
+# ------------------------------------------------------------------------------ identities
+def test_sessions_without_a_fleet_certificate_cannot_connect(secure_fleet, tmp_path):
+    import zenoh
+
+    from fleet.security.credentials import init_fleet, issue
+    from perception_common.transport.zenoh_config import client_config
+
+    # no client certificate at all (TLS to the router, trusting its CA)
+    cfg = client_config(secure_fleet.endpoint, 1500, secure_fleet.identity("robot", "x"))
+    cfg.insert_json5("transport/link/tls/enable_mtls", "false")
+    cfg.insert_json5("transport/link/tls/connect_certificate", "null")
+    cfg.insert_json5("transport/link/tls/connect_private_key", "null")
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(cfg).close()
+    # a certificate named like a fleet robot, from another CA
+    other = tmp_path / "other"
+    init_fleet(other)
+    forged = issue(other, "robot", "x")
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(client_config(secure_fleet.endpoint, 1500, str(forged))).close()
+    # plain TCP to the TLS port
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(client_config(secure_fleet.endpoint.replace("tls/", "tcp/"), 1500)).close()
+    # and the fleet's own certificate works
+    zenoh.open(client_config(secure_fleet.endpoint, 5000, secure_fleet.identity("robot", "x"))).close()
+
+
+# ------------------------------------------------------------------------------ attack 1
+def test_rogue_announcement_and_fetch_queryable_install_nothing(secure_fleet, secure_session, orchestrator, tmp_path):
+    """Robot x announces a champion for the victim and serves a matching 'complete' fetch
+    queryable on the victim's key: the router drops both; the victim installs the legitimate
+    signed v1 the worker announces afterwards, and only that."""
+    rogue = secure_session("robot", "x")
+    rogue_data = _adapter_bytes("rogue")
+    chunk, ann = _rogue_adapter("victim", 99, rogue_data)
+    served = []
+
+    def serve(q):
+        served.append(str(q.key_expr))
+        q.reply(q.key_expr, wire.encode(chunk))
+
+    rogue.declare_queryable(keys.adapter_fetch("victim"), serve, complete=True)
+    rogue.declare_queryable(keys.ALL_ADAPTER_FETCH, serve, complete=True)
+    rogue.declare_queryable(keys.adapter_versions("victim"), lambda q: q.reply(q.key_expr, wire.encode(
+        wire.AdapterVersionList("victim", [{"version": 99, "sha256": ann.sha256}]))), complete=True)
+    loads: list[bytes] = []
+    agent = _agent(secure_fleet, secure_session("robot", "victim"), "victim", tmp_path / "cache", loads).start()
+    try:
+        _settle()
+        rogue.put(keys.adapter_champion("victim"), wire.encode(ann))
+        rogue.put(keys.adapter_champion("x"), wire.encode(_rogue_adapter("x", 99, rogue_data)[1]))  # not even on its own key
+        # the legitimate champion, signed by the worker and announced by it
+        good = _adapter_bytes("legitimate")
+        ver, sig = _register_signed(secure_fleet, orchestrator, "victim", good)
+        worker = secure_session("worker", "w1")
+        _settle()
+        worker.put(keys.adapter_champion("victim"), wire.encode(
+            wire.ChampionAnnouncement("victim", ver.version, ver.artifact_sha256, ver.artifact_size, None, time.time(), sig)))
+        assert _wait(lambda: agent.slot.version == ver.version), agent.fetch_errors
+        announced = [e["version"] for e in agent.events if e["event"] == "champion_announced"]
+        assert announced == [ver.version]  # the rogue announcement never reached the robot
+        assert served == [] and loads == [good]
+        assert agent.cache.load().sha256 == ver.artifact_sha256
+    finally:
+        agent.stop()
+
+
+@pytest.fixture
+def compromised_router(secure_fleet):
+    """A router with the fleet's TLS identity but no access control: what a compromised router
+    (or a misconfigured one) lets through. Only the signature stands in the way."""
+    from perception_common.transport.router import open_router
+    from perception_common.transport.zenoh_config import free_loopback_port
+
+    endpoint = f"tls/127.0.0.1:{free_loopback_port()}"
+    router = open_router(endpoint, secure_fleet.identity("router", "main"), access_control=None)
+    try:
+        yield endpoint
+    finally:
+        router.close()
+
+
+def test_compromised_router_cannot_install_a_foreign_adapter(secure_fleet, secure_session, compromised_router, tmp_path):
+    """Through a router that forwards everything, a rogue serves forged fetch and listing
+    queryables: unsigned, signed with another key, another robot's genuine signature, and a
+    genuine fleet signature for a version the registry does not list. All refused, nothing
+    cached; a forged cache is refused at restart."""
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    from fleet.security.signatures import signer_from_settings
+    from fleet.services.adapter_listing import answer_versions
+    from perception_common.transport.adapter_signature import sign_adapter
+    from robot_agent.adapter_cache import AdapterCache, CachedAdapter
+
+    ep = compromised_router
+    rogue = secure_session("robot", "x", endpoint=ep)
+    data = _adapter_bytes("foreign")
+    sha = hashlib.sha256(data).hexdigest()
+    fleet_signer = signer_from_settings("", secure_fleet.identity("worker", "w1"), tmp_path / "art")
+    offers = {
+        1: None,  # unsigned
+        2: sign_adapter(Ed25519PrivateKey.generate(), "victim", 2, sha),  # another key
+        3: sign_adapter(fleet_signer.key, "y", 3, sha),  # robot y's genuine signature, replayed
+    }
+    current = {"version": 1}
+
+    def serve_fetch(q):
+        v = current["version"]
+        q.reply(q.key_expr, wire.encode(_rogue_adapter("victim", v, data, offers.get(v))[0]))
+
+    def serve_listing(q):  # the forged listing lists whatever is offered
+        q.reply(q.key_expr, wire.encode(wire.AdapterVersionList("victim", [{"version": current["version"], "sha256": sha}])))
+
+    rogue.declare_queryable(keys.adapter_fetch("victim"), serve_fetch, complete=True)
+    listing = rogue.declare_queryable(keys.adapter_versions("victim"), serve_listing, complete=True)
+    loads: list[bytes] = []
+    agent = _agent(secure_fleet, secure_session("robot", "victim", endpoint=ep), "victim", tmp_path / "cache", loads)
+    agent.config.router = ep
+    agent.start()
+    try:
+        _settle()
+        for v in (1, 2, 3):
+            current["version"] = v
+            n = len(agent.fetch_errors)
+            rogue.put(keys.adapter_champion("victim"), wire.encode(_rogue_adapter("victim", v, data, offers[v])[1]))
+            assert _wait(lambda: len(agent.fetch_errors) > n), f"v{v}: the agent never finished the fetch"
+            assert "signature" in agent.fetch_errors[-1]
+        # a genuine fleet signature (a leaked worker key) for a version the registry does not list
+        from adapter_registry.sqlalchemy_store import open_store
+
+        store = open_store(f"sqlite:///{tmp_path / 'registry.db'}", str(tmp_path / "art"))
+        try:
+            store.ensure_robot("victim")
+            listing.undeclare()
+            rogue.declare_queryable(keys.adapter_versions("victim"), lambda q: answer_versions(store, q), complete=True)
+            current["version"] = 4
+            offers[4] = sign_adapter(fleet_signer.key, "victim", 4, sha)
+            _settle()
+            n = len(agent.fetch_errors)
+            rogue.put(keys.adapter_champion("victim"), wire.encode(_rogue_adapter("victim", 4, data, offers[4])[1]))
+            assert _wait(lambda: len(agent.fetch_errors) > n)
+            assert "not_listed" in agent.fetch_errors[-1]
+        finally:
+            store.close()
+        assert loads == [] and agent.slot.version is None and agent.cache.load() is None
+    finally:
+        agent.stop()
+
+    # at restart, a cache holding a foreign adapter (unsigned, or another robot's signature) is refused
+    for sig in (None, offers[3]):
+        AdapterCache(tmp_path / "cache" / "victim").store(CachedAdapter(5, sha, data, {"signature": sig}))
+        again = _agent(secure_fleet, secure_session("robot", "victim"), "victim", tmp_path / "cache", loads)
+        again.config.router = ep
+        again.start()
+        again.stop()
+        assert loads == [] and not any(e["event"] == "cached_adapter" for e in again.events)
+    # ... and one with the fleet's signature for this robot is used
+    AdapterCache(tmp_path / "cache" / "victim").store(
+        CachedAdapter(5, sha, data, {"signature": sign_adapter(fleet_signer.key, "victim", 5, sha)}))
+    ok = _agent(secure_fleet, secure_session("robot", "victim"), "victim", tmp_path / "cache", loads).start()
+    ok.stop()
+    assert loads == [data] and any(e["event"] == "cached_adapter" and e["version"] == 5 for e in ok.events)
+
+
+# ------------------------------------------------------------------------------ attack 2
+def _samples(n: int = 3):
+    from fleet.sim.dataset import render_samples
+    from fleet.sim.environment import TARGET_ENVIRONMENTS
+
+    return render_samples(TARGET_ENVIRONMENTS[0], n, 0)
+
+
+def test_upload_as_another_robot_is_refused(secure_fleet, secure_session, orchestrator):
+    from robot_agent.onboarding import OnboardingClient, OnboardingError
+
+    x = secure_session("robot", "x")
+    samples = _samples()
+    for client in (OnboardingClient(x, "y"), OnboardingClient(x, "y", timeout_s=2.0, retries=1)):
+        with pytest.raises(OnboardingError) as e:
+            client.upload_samples(samples, "hall")
+        assert e.value.code == "unreachable"  # the router drops the query: no orchestrator sees it
+    store = orchestrator.store
+    assert store.list_robots().total == 0 and store.list_jobs().total == 0
+    assert orchestrator.stats["uploads_accepted"] == 0 and orchestrator.stats["chunks"] == 0
+    # on its own key, x cannot claim to be y either (the orchestrator checks the message)
+    bad = OnboardingClient(x, "x")
+    bad.robot_id = "y"
+    with pytest.raises(OnboardingError) as e:
+        bad.upload_samples(samples, "hall")
+    assert e.value.code == "bad_request"
+    # y itself uploads fine
+    res = OnboardingClient(secure_session("robot", "y"), "y").upload_samples(samples, "hall")
+    assert store.get_job(res.job_id).robot_id == "y" and store.list_robots().total == 1
+
+
+# ------------------------------------------------------------------------------ attack 3
+def test_fetching_another_robots_adapter_is_refused(secure_fleet, secure_session, orchestrator):
+    from robot_agent.adapter_trust import AdapterTrust, UntrustedAdapter
+    from robot_agent.agent import AdapterFetchError, fetch_adapter
+
+    data = _adapter_bytes("y", 100_000)
+    ver, _sig = _register_signed(secure_fleet, orchestrator, "y", data)
+    orchestrator.store.set_alias("y", "champion", ver.version)
+    x = secure_session("robot", "x")
+    with pytest.raises(AdapterFetchError) as e:
+        fetch_adapter(x, "y", timeout_s=2.0, retries=1)
+    assert e.value.code == "unreachable"
+    with pytest.raises(UntrustedAdapter):  # not even y's version list
+        AdapterTrust(None, "y", timeout_s=2.0).listed_versions(x)
+    # wildcard queries are dropped too
+    assert list(x.get("fleet/robot/*/adapter/fetch", payload=wire.encode(wire.AdapterFetchRequest("y")), timeout=2.0)) == []
+    assert orchestrator.stats["adapter_chunks"] == 0
+    got = fetch_adapter(secure_session("robot", "y"), "y")
+    assert got.data == data and got.meta["signature"] == _sig
+
+
+# ------------------------------------------------------------------------------ attack 4
+def test_hijacking_another_robots_upload_is_refused(secure_fleet, secure_session, orchestrator):
+    from robot_agent.onboarding import OnboardingClient
+
+    x = secure_session("robot", "x")
+    answered = []
+
+    def fake_accept(q):
+        answered.append(str(q.key_expr))
+        q.reply(q.key_expr, wire.encode(wire.OnboardAccepted("w", "fake", 4242, 999)))
+
+    for key in (keys.onboard("w"), keys.ALL_ONBOARD, "fleet/robot/w/**"):
+        x.declare_queryable(key, fake_accept, complete=True)
+    _settle()
+    res = OnboardingClient(secure_session("robot", "w"), "w").upload_samples(_samples(), "hall")
+    assert answered == []
+    assert res.job_id != 4242 and orchestrator.store.get_job(res.job_id).robot_id == "w"
+    assert orchestrator.stats["uploads_accepted"] == 1
+
+
+# ------------------------------------------------------------------------------ attack 5
+def test_only_responders_serve_proposals(secure_fleet, secure_session):
+    """A robot cannot declare a proposals queryable or a TaskNet presence token; a responder
+    only its own."""
+    from cloud_tasknet.client import TaskNetClient
+
+    asked = []
+    x = secure_session("robot", "x")
+    x.declare_queryable(keys.tasknet_proposals("evil"), lambda q: asked.append(1) or q.reply(q.key_expr, b"nan"), complete=True)
+    x.declare_queryable(keys.ALL_TASKNET_PROPOSALS, lambda q: asked.append(1) or q.reply(q.key_expr, b"nan"), complete=True)
+    tokens = [x.liveliness().declare_token(keys.tasknet_presence("evil"))]
+    resp = secure_session("responder", "oracle-0")
+    resp.declare_queryable(keys.tasknet_proposals("impostor"), lambda q: asked.append(2), complete=True)
+    tokens.append(resp.liveliness().declare_token(keys.tasknet_presence("impostor")))
+    resp.declare_queryable(keys.tasknet_proposals("oracle-0"), lambda q: q.reply(q.key_expr, b"real"), complete=True)
+    tokens.append(resp.liveliness().declare_token(keys.tasknet_presence("oracle-0")))
+    y = secure_session("robot", "y")
+    _settle()
+    seen = {keys.responder_from_presence(str(r.ok.key_expr)) for r in y.liveliness().get(keys.TASKNET_PRESENCE_PATTERN, timeout=2.0)}
+    assert seen == {"oracle-0"}
+    for rid in ("evil", "impostor"):
+        assert list(y.get(keys.tasknet_proposals(rid), payload=b"img", timeout=2.0)) == []
+    assert [r.ok.payload.to_bytes() for r in y.get(keys.tasknet_proposals("oracle-0"), payload=b"img", timeout=2.0)] == [b"real"]
+    assert asked == []
+    client = TaskNetClient(y, timeout_s=2.0, client_id="y")
+    try:
+        assert _wait(lambda: client.responders() == ["oracle-0"], 5.0), client.responders()
+    finally:
+        client.close()
+
+
+def test_only_workers_announce_champions(secure_fleet, secure_session):
+    got = []
+    obs = secure_session("observer", "probe")
+    obs.declare_subscriber(keys.ALL_ADAPTER_CHAMPION, lambda s: got.append(wire.decode(s.payload.to_bytes(), wire.ChampionAnnouncement).version))
+    _settle()
+    for role, ident, version in (("robot", "x", 1), ("robot", "y", 2), ("orchestrator", "main", 3), ("responder", "oracle-0", 4),
+                                 ("observer", "probe", 5), ("worker", "w1", 6)):
+        s = secure_session(role, ident)  # its own session: a session's own subscribers get its puts locally
+        _settle()
+        s.put(keys.adapter_champion("y"), wire.encode(wire.ChampionAnnouncement("y", version, "0" * 64, 1)))
+    assert _wait(lambda: 6 in got)
+    time.sleep(0.3)  # give the refused ones the same chance to arrive
+    assert got == [6]
+

@@ -12,7 +12,8 @@ Fixtures:
 - ``open_session``: factory ``open_session() -> session`` for tests needing several clients;
   all closed after the test.
 - ``router_process``: factory starting `python -m fleet router` in a subprocess on a free
-  port -> (endpoint, Popen); terminated after the test.
+  port -> (endpoint, Popen); terminated after the test. ``credentials=ROOT`` starts it secured
+  (mutual TLS on a tls/ port, access control generated from ROOT's identities).
 - ``secure_fleet`` (session scope): fleet credentials (CA, signing key, the identities in
   ``SECURE_IDENTITIES``) and a real router with mutual TLS and the generated access control
   on a free ``tls/127.0.0.1`` port (``SecureFleet``).
@@ -137,10 +138,12 @@ def router_process():
 
     procs: list[subprocess.Popen] = []
 
-    def start(timeout_s: float = 20.0):
-        endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    def start(timeout_s: float = 20.0, credentials: str | None = None):
+        scheme = "tls" if credentials else "tcp"
+        endpoint = f"{scheme}/127.0.0.1:{free_loopback_port()}"
+        extra = ["--credentials", credentials] if credentials else []
         proc = subprocess.Popen(
-            [sys.executable, "-m", "fleet", "router", "--listen", endpoint],
+            [sys.executable, "-m", "fleet", "router", "--listen", endpoint, *extra],
             cwd=ROOT, env=_subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         )
         procs.append(proc)

@@ -35,6 +35,7 @@ def test_demo_json(tmp_path):
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=580)
     assert p.returncode == 0, p.stderr[-3000:]
     res = json.loads(p.stdout)
+    assert res["secure"] is True and res["router"].startswith("tls/")  # the shipped default: mTLS + access control
     assert len(res["robots"]) == 2 and res["wall_s"] > 0 and set(res["phases"]) >= {"infra_up_s", "robots_done_s"}
     for r in res["robots"]:
         assert r["environment"] and r["eval_frames"] == 3 and r["gate"] in ("champion", "kept")

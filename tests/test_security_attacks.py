@@ -372,3 +372,27 @@ def test_only_workers_announce_champions(secure_fleet, secure_session):
     time.sleep(0.3)  # give the refused ones the same chance to arrive
     assert got == [6]
 
+
+
+def test_router_process_enforces_the_rules_generated_from_the_credentials(secure_fleet, router_process):
+    """`fleet router --credentials ROOT` (a real router process): the rules come from the
+    identities under ROOT."""
+    import zenoh
+
+    from perception_common.transport.zenoh_config import client_config
+
+    endpoint, proc = router_process(credentials=str(secure_fleet.root))
+    open_ = lambda role, ident: zenoh.open(client_config(endpoint, 5000, secure_fleet.identity(role, ident)))  # noqa: E731
+    sessions = [open_("observer", "probe"), open_("robot", "x")]
+    try:
+        got = []
+        sessions[0].declare_subscriber(keys.ALL_DETECTIONS, lambda s: got.append(str(s.key_expr)))
+        _settle()
+        sessions[1].put(keys.detections("y"), b"forged")
+        sessions[1].put(keys.detections("x"), b"own")
+        assert _wait(lambda: got)
+        time.sleep(0.3)
+        assert got == [keys.detections("x")]
+    finally:
+        for s in reversed(sessions):
+            s.close()

@@ -95,6 +95,15 @@ def router_endpoint():
         router.close()
 
 
+def _close_all(sessions: list) -> None:
+    """Close a test's sessions, newest first (one that failed to close does not stop the rest)."""
+    for s in reversed(sessions):
+        try:
+            s.close()
+        except Exception:
+            pass
+
+
 @pytest.fixture
 def open_session(router_endpoint):
     """Factory of client sessions on ``router_endpoint``; all closed after the test."""
@@ -110,11 +119,7 @@ def open_session(router_endpoint):
         return s
 
     yield make
-    for s in reversed(sessions):
-        try:
-            s.close()
-        except Exception:
-            pass
+    _close_all(sessions)
 
 
 @pytest.fixture
@@ -223,8 +228,4 @@ def secure_session(secure_fleet):
         return s
 
     yield make
-    for s in reversed(sessions):
-        try:
-            s.close()
-        except Exception:
-            pass
+    _close_all(sessions)

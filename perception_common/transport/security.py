@@ -70,23 +70,19 @@ def check_endpoint_security(endpoint: str, identity: Identity | None) -> None:
         raise CredentialsError(f"endpoint {endpoint!r} is TLS: give the process its credentials (an identity folder)")
 
 
+def _tls(identity: Identity, side: str) -> dict:
+    """Trust the fleet CA, require mutual TLS, and present our certificate on ``side``
+    ("connect" for a client, "listen" for the router)."""
+    return {"root_ca_certificate": str(identity.ca), "enable_mtls": True,
+            f"{side}_certificate": str(identity.cert), f"{side}_private_key": str(identity.key)}
+
+
 def client_tls(identity: Identity) -> dict:
-    """``transport.link.tls`` of a client: trust the fleet CA, present our certificate."""
-    return {
-        "root_ca_certificate": str(identity.ca),
-        "enable_mtls": True,
-        "connect_certificate": str(identity.cert),
-        "connect_private_key": str(identity.key),
-        # the router's certificate names 127.0.0.1 and localhost (fleet/security/credentials.py)
-        "verify_name_on_connect": True,
-    }
+    """``transport.link.tls`` of a client. The router's certificate names 127.0.0.1 and
+    localhost (fleet/security/credentials.py), so its name is checked too."""
+    return {**_tls(identity, "connect"), "verify_name_on_connect": True}
 
 
 def router_tls(identity: Identity) -> dict:
     """``transport.link.tls`` of the router: present its certificate, require the clients'."""
-    return {
-        "root_ca_certificate": str(identity.ca),
-        "enable_mtls": True,
-        "listen_certificate": str(identity.cert),
-        "listen_private_key": str(identity.key),
-    }
+    return _tls(identity, "listen")

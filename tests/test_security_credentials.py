@@ -148,3 +148,30 @@ def test_zenoh_configs_with_credentials(tmp_path):
         zenoh_config.client_config_json("tls/127.0.0.1:7000")
     with pytest.raises(CredentialsError, match="lacks"):
         zenoh_config.client_config_json("tls/127.0.0.1:7000", credentials=str(tmp_path / "nowhere"))
+
+
+def test_sign_a_version_registered_by_hand(tmp_path):
+    import numpy as np
+    from safetensors.numpy import save
+
+    from adapter_registry.sqlalchemy_store import open_store
+    from fleet.cli.main import main
+    from fleet.security.signatures import SignatureStore
+    from perception_common.transport.adapter_signature import load_public_key, verify_adapter
+
+    root, art, url = str(tmp_path / "c"), str(tmp_path / "art"), f"sqlite:///{tmp_path / 'reg.db'}"
+    args = ["--root", root, "--registry-url", url, "--artifact-root", art]
+    assert main(["credentials", "sign", "r1", "1", *args]) == 2  # no fleet key yet
+    creds.init_fleet(root)
+    store = open_store(url, art)
+    try:
+        store.ensure_robot("r1")
+        ver = store.register_version("r1", save({"w": np.zeros(4, np.float32)}), metrics={})
+    finally:
+        store.close()
+    assert SignatureStore(art).get("r1", 1, ver.artifact_sha256) is None
+    assert main(["credentials", "sign", "r1", "1", *args]) == 0
+    sig = SignatureStore(art).get("r1", 1, ver.artifact_sha256)
+    verify_adapter(load_public_key(tmp_path / "c" / "ca" / "fleet-signing.pub"), "r1", 1, ver.artifact_sha256, sig)
+    assert SignatureStore(art).get("r1", 1, "0" * 64) is None  # a signature is only handed out for its own bytes
+    assert main(["credentials", "sign", "r1", "7", *args]) == 3

@@ -5,10 +5,14 @@
                                                            DIR/identities/ROLE.ID (give it to that process)
     fleet credentials list   [--root DIR]                  issued identities
     fleet credentials acl    [--root DIR]                  the router's access_control section (JSON)
+    fleet credentials sign   ROBOT VERSION [--root DIR] [--registry-url URL] [--artifact-root DIR]
+                                                           sign a version registered by hand (`fleet registry
+                                                           register`): workers sign theirs themselves
 
 ROLE: router, orchestrator, worker, responder, robot, observer. Private keys are written 0600.
 The router reads DIR at start (`fleet router --credentials DIR`), so restart it after issuing
-a new robot. Exit codes: 0 ok, 2 bad input (unknown role, bad id, existing CA or identity).
+a new robot. Exit codes: 0 ok, 2 bad input (unknown role, bad id, existing CA or identity, no
+fleet key), 3 unknown robot or version (sign).
 """
 from __future__ import annotations
 
@@ -36,6 +40,12 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.set_defaults(func=_list)
     p = verbs.add_parser("acl", help="print the router's generated access_control section")
     p.set_defaults(func=_acl)
+    p = verbs.add_parser("sign", help="sign a registered adapter version with the fleet key (robots install only signed ones)")
+    p.add_argument("robot", help="robot id")
+    p.add_argument("version", type=int, help="registered version number")
+    p.add_argument("--registry-url", default="sqlite:///fleet-data/registry.db", help="registry (default sqlite:///fleet-data/registry.db)")
+    p.add_argument("--artifact-root", default="fleet-data/artifacts", help="artifact store (default fleet-data/artifacts)")
+    p.set_defaults(func=_sign)
     for sub in verbs.choices.values():
         sub.add_argument("--root", default=DEFAULT_ROOT, help=f"credentials root (default {DEFAULT_ROOT})")
 
@@ -84,4 +94,30 @@ def _acl(args: argparse.Namespace) -> int:
     from fleet.security.access_control import access_control_for_root
 
     print(json.dumps(access_control_for_root(args.root), indent=1))
+    return 0
+
+
+@_guard
+def _sign(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from fleet.security.signatures import AdapterSigner
+    from fleet.services.orchestrator import open_registry
+    from perception_common.transport.security import SIGNING_PRIVATE_FILE
+
+    key = Path(args.root) / "ca" / SIGNING_PRIVATE_FILE
+    if not key.is_file():
+        print(f"error: no fleet signing key at {key} (run `fleet credentials init` first)", file=sys.stderr)
+        return 2
+    store = open_registry(args.registry_url, args.artifact_root)
+    try:
+        try:
+            version = store.get_version(args.robot, args.version)
+        except LookupError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 3
+        AdapterSigner(key, args.artifact_root).sign_version(version)
+    finally:
+        store.close()
+    print(f"signed {args.robot} v{args.version} (sha256 {version.artifact_sha256[:12]})")
     return 0

@@ -1,4 +1,4 @@
-"""`fleet credentials init|issue|list|acl`: the fleet CA, identities and the router's rules.
+"""`fleet credentials init|issue|list|acl|sign`: the fleet CA, identities, the router's rules, signatures.
 
     fleet credentials init   [--root DIR] [--force]        CA + adapter-signing key (DIR/ca)
     fleet credentials issue  ROLE ID [--root DIR] [--days N] [--host NAME] [--force]

@@ -13,7 +13,9 @@ job's payload names), may run at once:
    ``champion`` alias moves to it only if its held-out mAP beats the TaskNet baseline and the
    current champion (if any), the champion being re-evaluated on this job's held-out share
    with the same proposals (its recorded figures are used only if it cannot be loaded). A new
-   champion is announced on ``keys.adapter_champion(robot)``.
+   champion is announced on ``keys.adapter_champion(robot)``. Every registered version is
+   signed first with the fleet key (``fleet.security.signatures``; robots install only signed
+   adapters), the signature going out with the announcement.
 5. The job is completed with ``{version, outcome, metrics, seconds}``, or failed with the error.
 
 Progress and state changes are also published at once on ``keys.job_status(robot)``.
@@ -31,6 +33,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from fleet.security.signatures import signer_from_settings
 from perception_common.transport import keys, wire
 from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
 
@@ -143,8 +146,6 @@ class Worker:
             tasknet = TaskNetClient(session, timeout_s=config.tasknet_timeout_s, client_id=self.worker_id)
         self.tasknet = tasknet
         self._adapt_fn = adapt_fn
-        from fleet.security.signatures import signer_from_settings
-
         self.signer = signer_from_settings(config.signing_key, config.credentials, config.artifact_root)
         self._publishers: dict[str, Any] = {}
         self.jobs_done = 0

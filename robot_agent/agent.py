@@ -42,7 +42,7 @@ import numpy as np
 from perception_common.transport import keys, wire
 from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
 from robot_agent.adapter_cache import AdapterCache, AdapterSlot, CachedAdapter, Installed
-from robot_agent.adapter_trust import trust_from_credentials
+from robot_agent.adapter_trust import UntrustedAdapter, trust_from_credentials
 from robot_agent.sources import Frame, FrameSource
 
 log = logging.getLogger("robot_agent.agent")
@@ -363,6 +363,10 @@ class Agent:
                                 bytes=len(adapter.data))
                     print(f"agent {self.robot_id}: adapter v{adapter.version} fetched and verified "
                           f"({len(adapter.data) / 2**20:.1f} MiB, {time.monotonic() - t:.2f}s)", flush=True)
+            except UntrustedAdapter as e:  # not signed for us by the fleet, or not in the registry
+                self.fetch_errors.append(f"refused: {e}")
+                self._event("adapter_refused", ref=ref, reason=e.code)
+                log.warning("adapter refused: %s", e)
             except AdapterFetchError as e:
                 if e.code != "not_found":
                     self.fetch_errors.append(str(e))

@@ -396,3 +396,27 @@ def test_router_process_enforces_the_rules_generated_from_the_credentials(secure
     finally:
         for s in reversed(sessions):
             s.close()
+
+
+def test_a_robot_sees_nothing_of_another_robot(secure_fleet, secure_session, orchestrator):
+    """Job status, champions and detections of robot y, and its job list: y and the observer
+    get them, x gets nothing."""
+    x, y, obs = secure_session("robot", "x"), secure_session("robot", "y"), secure_session("observer", "probe")
+    seen = {"x": [], "y": [], "obs": []}
+    for who, s in (("x", x), ("y", y), ("obs", obs)):
+        for key in (keys.job_status("y"), keys.adapter_champion("y")):
+            s.declare_subscriber(key, lambda smp, who=who: seen[who].append(str(smp.key_expr)))
+    for who, s in (("x", x), ("obs", obs)):
+        s.declare_subscriber(keys.detections("y"), lambda smp, who=who: seen[who].append(str(smp.key_expr)))
+    orchestrator.store.ensure_robot("y")
+    worker = secure_session("worker", "w1")
+    _settle()
+    worker.put(keys.adapter_champion("y"), wire.encode(wire.ChampionAnnouncement("y", 1, "0" * 64, 1)))
+    orchestrator.publish_status(wire.JobStatus("y", 1, "queued"))
+    y.put(keys.detections("y"), b"frame")
+    assert _wait(lambda: len(seen["obs"]) == 3 and len(seen["y"]) == 2), seen
+    time.sleep(0.3)
+    assert seen["x"] == []
+    query = wire.encode(wire.JobStatusQuery("y"))
+    assert list(x.get(keys.jobs("y"), payload=query, timeout=2.0)) == []
+    assert wire.decode(list(y.get(keys.jobs("y"), payload=query, timeout=5.0))[0].ok.payload.to_bytes(), wire.JobList).robot_id == "y"

@@ -54,7 +54,7 @@ class ResponderConfig:
     batch_window_ms: float = 2.0  # wait to fill a batch, used only while requests arrive concurrently
     max_k: int = 1000  # k above this gets bad_k
     max_image_bytes: int = 8 * 1024 * 1024  # encoded image bytes above this get too_large
-    max_image_pixels: int = 4096 * 4096  # decoded images above this get bad_image (decompression bombs)
+    max_image_pixels: int = 4096 * 4096  # images whose header announces more get bad_image, before decoding (perception_common.images)
     queue_size: int = 64  # waiting requests above this get busy
     max_queue_wait_ms: float = 10_000.0  # a request queued longer gets busy (its client has given up)
     torch_threads: int | None = None  # torch.set_num_threads; None leaves torch's default
@@ -342,7 +342,7 @@ class Responder:
 
     def _prepare(self, job: _Job) -> None:
         """Frame -> validated request and decoded image, or _BadInput with a clear message."""
-        from perception_common.samples import decode_image
+        from perception_common.images import ImageError, ImageLimits, decode_image
 
         cfg = self.config
         if len(job.payload) > cfg.max_image_bytes + wire.MAX_HEADER_BYTES + 16:
@@ -356,43 +356,14 @@ class Responder:
             raise _BadInput("bad_k", f"k must be in [1, {cfg.max_k}], got {req.k}")
         if len(req.image) > cfg.max_image_bytes:
             raise _BadInput("too_large", f"image of {len(req.image)} bytes exceeds this responder's cap of {cfg.max_image_bytes}")
-        w, h = _encoded_size(req.image)
-        if w is not None and w * h > cfg.max_image_pixels:
-            raise _BadInput("bad_image", f"image of {w}x{h} pixels exceeds this responder's cap of {cfg.max_image_pixels} pixels")
+        # The one safe decoder: byte cap, format and pixel cap from the header before decoding.
         try:
-            image = decode_image(req.image, where="request image")
-        except Exception as e:
-            raise _BadInput("bad_image", str(e)) from None
+            image = decode_image(req.image, ImageLimits(cfg.max_image_bytes, cfg.max_image_pixels))
+        except ImageError as e:
+            raise _BadInput(e.code, f"request image: {e}") from None
         if image.shape[0] < MIN_IMAGE_SIDE or image.shape[1] < MIN_IMAGE_SIDE:
             raise _BadInput("bad_image", f"image of {image.shape[1]}x{image.shape[0]} pixels is smaller than {MIN_IMAGE_SIDE}x{MIN_IMAGE_SIDE}")
-        if image.shape[0] * image.shape[1] > cfg.max_image_pixels:
-            raise _BadInput("bad_image", f"image of {image.shape[1]}x{image.shape[0]} pixels exceeds {cfg.max_image_pixels} pixels")
         job.image = image
-
-
-def _encoded_size(data: bytes) -> tuple[int | None, int | None]:
-    """Width and height read from a PNG/JPEG header without decoding (guards decompression
-    bombs); (None, None) if the header is not recognised (decode_image then judges)."""
-    import struct
-
-    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24:
-        w, h = struct.unpack(">II", data[16:24])
-        return w, h
-    if data[:2] == b"\xff\xd8":
-        i = 2
-        while i + 9 < len(data):
-            if data[i] != 0xFF:
-                return None, None
-            marker = data[i + 1]
-            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-                i += 2
-                continue
-            (seg_len,) = struct.unpack(">H", data[i + 2 : i + 4])
-            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-                h, w = struct.unpack(">HH", data[i + 5 : i + 9])
-                return w, h
-            i += 2 + seg_len
-    return None, None
 
 
 def _drop(query: Any) -> None:

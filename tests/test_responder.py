@@ -221,6 +221,23 @@ def test_bad_requests_get_error_replies_and_responder_survives(serve, zenoh_sess
         assert isinstance(ok, wire.ProposalsReply) and ok.proposals.shape == (5, 7)
 
 
+def test_bombs_of_every_format_are_refused_before_decoding(serve, zenoh_session, monkeypatch) -> None:
+    from image_bombs import FORMATS, header_bomb
+
+    decoded = []
+    real_imdecode = cv2.imdecode
+    monkeypatch.setattr(cv2, "imdecode", lambda *a: decoded.append(1) or real_imdecode(*a))
+    serve(FakeModel(), "r0", max_image_bytes=200_000, max_image_pixels=1000 * 1000)
+    time.sleep(0.2)
+    for fmt in FORMATS:
+        reply = ask_raw(zenoh_session, "r0", request(header_bomb(fmt, 1200, 1000)))
+        assert isinstance(reply, wire.ErrorReply) and reply.code == "bad_image", (fmt, reply)
+        assert "1200x1000 pixels exceeds the cap of 1000000" in reply.message, reply.message
+    assert decoded == []  # refused from the header alone
+    assert isinstance(ask_raw(zenoh_session, "r0", request(jpeg(synthetic_frame(1)))), wire.ProposalsReply)
+    assert decoded == [1]
+
+
 def test_model_failure_is_internal_error(serve, open_session) -> None:
     model = FakeModel(fail=True)
     serve(model, "r0")

@@ -15,10 +15,14 @@ Frame layout (all integers big-endian)::
     16+H    B     body: raw bytes (an encoded image, a chunk, a numpy array's buffer) or empty
 
 Decoding is strict: a wrong magic, an unknown version or type, a length that runs past the end,
-trailing bytes, a header that is not a JSON object, a missing/unknown/mistyped field, a NaN in
-the header or an array whose dtype/shape does not match its body all raise ``WireError`` with
-a message that says what was wrong. ``WireError.code`` is the ``ErrorReply`` code a server
-should answer with.
+trailing bytes, a header that is not a JSON object, a missing/unknown/mistyped field, a
+non-finite number anywhere in the header (NaN, Infinity, or a literal such as 1e999 that
+overflows), a float field holding an integer too large for a float, an array whose dtype/shape
+does not match its body, a float array holding NaN or inf, and a field outside its message's
+range (each message's ``validate``: negative counts, sizes, indices...) all raise ``WireError``
+with a message that says what was wrong. ``decode`` raises nothing but ``WireError``, whatever
+the bytes (``tests/test_wire_fuzz.py`` checks it on mutated frames of every message type).
+``WireError.code`` is the ``ErrorReply`` code a server should answer with.
 
 Adding a message type (see the marked section at the end of the file)::
 
@@ -165,9 +169,13 @@ def _check_value(cls: type, name: str, kind: tuple, value: Any) -> Any:
     elif isinstance(value, int) and int in accepted:
         return value
     elif isinstance(value, (int, float)) and float in accepted:
-        if not math.isfinite(value):
-            raise WireError(f"{cls.__name__}.{name} must be finite, got {value!r}")
-        return float(value)
+        try:
+            as_float = float(value)
+        except OverflowError:  # an int such as 10**400
+            as_float = math.inf
+        if not math.isfinite(as_float):
+            raise WireError(f"{cls.__name__}.{name} must be finite, got {_short(value)}")
+        return as_float
     elif isinstance(value, str) and str in accepted:
         return value
     elif isinstance(value, dict) and dict in accepted:
@@ -185,6 +193,28 @@ def _short(value: Any) -> str:
 
 def _reject_constant(name: str) -> Any:
     raise WireError(f"header holds non-finite number {name}")
+
+
+def _finite_float(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):  # e.g. 1e999, which json would read as inf
+        raise WireError(f"header holds non-finite number {text[:40]}")
+    return value
+
+
+def _check_range(cls_name: str, name: str, value: float | int | None, lo: float | None = None,
+                 hi: float | None = None) -> None:
+    """WireError unless lo <= value <= hi (a None value, an optional field left out, passes)."""
+    if value is None:
+        return
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        span = f"[{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}]"
+        raise WireError(f"{cls_name}.{name} = {_short(value)} outside {span}")
+
+
+def _check_sha256(cls_name: str, name: str, value: str) -> None:
+    if len(value) != 64 or any(c not in "0123456789abcdef" for c in value):
+        raise WireError(f"{cls_name}.{name} must be 64 lowercase hex digits")
 
 
 def encode(msg: Any) -> bytes:
@@ -209,6 +239,8 @@ def encode(msg: Any) -> bytes:
                 arr = np.asarray(value)
                 if arr.dtype.name not in ALLOWED_DTYPES:
                     raise WireError(f"{cls.__name__}.{name}: dtype {arr.dtype} not in {sorted(ALLOWED_DTYPES)}")
+                if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+                    raise WireError(f"{cls.__name__}.{name}: array holds NaN or inf")
                 arr = np.ascontiguousarray(arr, dtype=arr.dtype.newbyteorder("<"))
                 header["_dtype"] = arr.dtype.name
                 header["_shape"] = list(arr.shape)
@@ -267,14 +299,19 @@ def decode(data: bytes | bytearray | memoryview, expect: type | tuple[type, ...]
         raise WireError(f"truncated {cls.__name__} frame: body of {body_len} bytes, only {n - pos} present")
     body = data[pos:]
     try:
-        header = json.loads(head.decode("utf-8"), parse_constant=_reject_constant)
+        header = json.loads(head.decode("utf-8"), parse_constant=_reject_constant, parse_float=_finite_float)
     except WireError:
         raise
     except (UnicodeDecodeError, ValueError, RecursionError) as e:
         raise WireError(f"{cls.__name__}: header is not UTF-8 JSON ({e})") from None
     if not isinstance(header, dict):
         raise WireError(f"{cls.__name__}: header must be a JSON object, got {type(header).__name__}")
-    return _from_parts(cls, header, body)
+    try:
+        return _from_parts(cls, header, body)
+    except WireError:
+        raise
+    except Exception as e:  # noqa: BLE001 - a safety net: decode raises WireError only
+        raise WireError(f"{cls.__name__}: malformed message ({type(e).__name__})") from None
 
 
 def _from_parts(cls: type, header: dict, body: bytes) -> Any:
@@ -286,20 +323,23 @@ def _from_parts(cls: type, header: dict, body: bytes) -> Any:
     if body_name is not None and fields[body_name] == "ndarray":
         dtype_name = header.pop("_dtype", None)
         shape = header.pop("_shape", None)
-        if dtype_name not in ALLOWED_DTYPES:
+        if not isinstance(dtype_name, str) or dtype_name not in ALLOWED_DTYPES:
             raise WireError(f"{cls.__name__}: array dtype {_short(dtype_name)} not in {sorted(ALLOWED_DTYPES)}")
         if (
             not isinstance(shape, list)
             or len(shape) > 8
-            or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s for s in shape)
+            or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s <= MAX_BODY_BYTES for s in shape)
         ):
-            raise WireError(f"{cls.__name__}: array shape {_short(shape)} must be a list of at most 8 non-negative ints")
+            raise WireError(f"{cls.__name__}: array shape {_short(shape)} must be a list of at most 8 ints in [0, {MAX_BODY_BYTES}]")
         dtype = np.dtype(dtype_name).newbyteorder("<")
-        expected = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize if shape else dtype.itemsize
+        expected = math.prod(shape) * dtype.itemsize  # Python ints: no int64 wrap-around
         if expected != len(body):
-            raise WireError(f"{cls.__name__}: array {dtype_name}{shape} needs {expected} bytes, body has {len(body)}")
+            raise WireError(f"{cls.__name__}: array {dtype_name}{_short(shape)} needs {expected} bytes, body has {len(body)}")
         # Native-order copy: writable and independent of the frame buffer.
-        values[body_name] = np.frombuffer(body, dtype=dtype).reshape(shape).astype(dtype.newbyteorder("="))
+        arr = np.frombuffer(body, dtype=dtype).reshape(shape).astype(dtype.newbyteorder("="))
+        if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+            raise WireError(f"{cls.__name__}.{body_name}: array holds NaN or inf")
+        values[body_name] = arr
     elif body_name is not None:
         values[body_name] = body
     unknown = sorted(set(header) - set(fields))
@@ -373,6 +413,28 @@ class ProposalsRequest:
         _check_text("ProposalsRequest", "client_id", self.client_id, 128)
 
 
+MAX_IMAGE_SIDE = 1 << 16  # pixels: no image side on the wire is larger
+
+
+def proposal_rows_problem(p: np.ndarray) -> str | None:
+    """What is wrong with proposal rows float [n, 7] ``[cx, cy, w, h, conf, p_closed, p_open]``,
+    or None. Boxes are normalised by the image size (a TaskNet clips them to the image, so
+    [0, 1]; a little slack is allowed); conf and the class probabilities are in [0, 1]."""
+    if not isinstance(p, np.ndarray) or p.ndim != 2 or p.shape[1] != 7 or p.dtype.kind != "f":
+        return f"expected float [n, 7] rows, got {getattr(p, 'dtype', type(p).__name__)} {getattr(p, 'shape', '')}"
+    if not np.isfinite(p).all():
+        return "NaN or inf values"
+    if len(p) == 0:
+        return None
+    if (p[:, 0:2] < -1).any() or (p[:, 0:2] > 2).any():
+        return "box centres outside [-1, 2] (normalised)"
+    if (p[:, 2:4] < 0).any() or (p[:, 2:4] > 2).any():
+        return "box sizes outside [0, 2] (normalised)"
+    if (p[:, 4:7] < 0).any() or (p[:, 4:7] > 1 + 1e-3).any():
+        return "confidence or class probabilities outside [0, 1]"
+    return None
+
+
 @message(11)
 @dataclass
 class ProposalsReply:
@@ -398,6 +460,14 @@ class ProposalsReply:
             raise WireError(f"ProposalsReply.proposals must be float32 [n, 7], got {getattr(p, 'dtype', type(p))} {getattr(p, 'shape', '')}")
         if self.image_width <= 0 or self.image_height <= 0:
             raise WireError(f"ProposalsReply image size must be positive, got {self.image_width}x{self.image_height}")
+        _check_range("ProposalsReply", "image_width", self.image_width, 1, MAX_IMAGE_SIDE)
+        _check_range("ProposalsReply", "image_height", self.image_height, 1, MAX_IMAGE_SIDE)
+        _check_range("ProposalsReply", "inference_ms", self.inference_ms, 0)
+        _check_range("ProposalsReply", "server_ms", self.server_ms, 0)
+        _check_range("ProposalsReply", "batch_size", self.batch_size, 1, 1 << 16)
+        problem = proposal_rows_problem(p)
+        if problem:
+            raise WireError(f"ProposalsReply.proposals: {problem}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -484,6 +554,10 @@ class UploadAck:
     received: int
     n_chunks: int
 
+    def validate(self) -> None:
+        _check_range("UploadAck", "n_chunks", self.n_chunks, 0)
+        _check_range("UploadAck", "received", self.received, 0, self.n_chunks)
+
 
 @message(105)
 @dataclass
@@ -510,6 +584,10 @@ class OnboardAccepted:
     job_id: int
     n_samples: int
 
+    def validate(self) -> None:
+        _check_range("OnboardAccepted", "job_id", self.job_id, 1)
+        _check_range("OnboardAccepted", "n_samples", self.n_samples, 0)
+
 
 # ---- jobs (120-129): status and progress on keys.job_status(robot), queries on keys.jobs ----
 JOB_STATES = frozenset({"queued", "running", "succeeded", "failed", "cancelled"})
@@ -522,6 +600,9 @@ class JobStatusQuery:
 
     robot_id: str
     job_id: int | None = None
+
+    def validate(self) -> None:
+        _check_range("JobStatusQuery", "job_id", self.job_id, 1)
 
 
 @message(121)
@@ -546,6 +627,10 @@ class JobStatus:
     def validate(self) -> None:
         if self.state not in JOB_STATES:
             raise WireError(f"JobStatus.state {self.state!r} not in {sorted(JOB_STATES)}")
+        _check_range("JobStatus", "job_id", self.job_id, 1)
+        _check_range("JobStatus", "progress", self.progress, 0.0, 1.0)
+        _check_range("JobStatus", "version", self.version, 1)
+        _check_range("JobStatus", "stamp", self.stamp, 0.0)
         _check_text("JobStatus", "message", self.message, 4096)
         _check_text("JobStatus", "error", self.error, 8192)
 
@@ -572,6 +657,12 @@ class ChampionAnnouncement:
     metrics: dict | None = None
     stamp: float = 0.0
 
+    def validate(self) -> None:
+        _check_range("ChampionAnnouncement", "version", self.version, 1)
+        _check_range("ChampionAnnouncement", "size", self.size, 0)
+        _check_range("ChampionAnnouncement", "stamp", self.stamp, 0.0)
+        _check_sha256("ChampionAnnouncement", "sha256", self.sha256)
+
 
 @message(131)
 @dataclass
@@ -589,6 +680,7 @@ class AdapterFetchRequest:
     def validate(self) -> None:
         if self.index < 0 or not 1 <= self.chunk_size <= 4 << 20:
             raise WireError(f"AdapterFetchRequest: index {self.index} / chunk_size {self.chunk_size} out of range")
+        _check_range("AdapterFetchRequest", "version", self.version, 1)
 
 
 @message(132)
@@ -607,6 +699,16 @@ class AdapterChunk:
     chunk_size: int
     metrics: dict | None = None
     data: bytes = b""
+
+    def validate(self) -> None:
+        _check_range("AdapterChunk", "version", self.version, 1)
+        _check_sha256("AdapterChunk", "sha256", self.sha256)
+        _check_range("AdapterChunk", "chunk_size", self.chunk_size, 1, 4 << 20)
+        _check_range("AdapterChunk", "total_size", self.total_size, 0)
+        _check_range("AdapterChunk", "n_chunks", self.n_chunks, 1)
+        _check_range("AdapterChunk", "index", self.index, 0, self.n_chunks - 1)
+        if len(self.data) > self.chunk_size:
+            raise WireError(f"AdapterChunk: {len(self.data)} data bytes exceed chunk_size {self.chunk_size}")
 
 
 # ---- robot outputs (140-149) --------------------------------------------------------------
@@ -635,6 +737,13 @@ class Detections:
             raise WireError(f"Detections.boxes must be float32 [n, 6], got {getattr(b, 'dtype', type(b))} {getattr(b, 'shape', '')}")
         if self.mode not in ("adapted", "tasknet", "none"):
             raise WireError(f"Detections.mode {self.mode!r} not adapted/tasknet/none")
+        _check_range("Detections", "frame_index", self.frame_index, 0)
+        _check_range("Detections", "width", self.width, 0, MAX_IMAGE_SIDE)
+        _check_range("Detections", "height", self.height, 0, MAX_IMAGE_SIDE)
+        _check_range("Detections", "latency_ms", self.latency_ms, 0.0)
+        _check_range("Detections", "adapter_version", self.adapter_version, 1)
+        _check_range("Detections", "stamp", self.stamp, 0.0)
+        _check_text("Detections", "source_id", self.source_id, 256)
 
 
 @message(141)
@@ -651,3 +760,8 @@ class Health:
     rss_mb: float = 0.0
     detail: dict | None = None
     stamp: float = 0.0
+
+    def validate(self) -> None:
+        for name in ("frames", "fps", "tasknet_failures", "rss_mb", "stamp"):
+            _check_range("Health", name, getattr(self, name), 0)
+        _check_range("Health", "adapter_version", self.adapter_version, 1)

@@ -58,8 +58,9 @@ def test_coco_bad_inputs(tmp_path):
     write_coco([_sample()], tmp_path)
     doc = json.loads((tmp_path / "annotations.json").read_text())
     doc["categories"].append({"id": 9, "name": "window"})
+    doc["annotations"][0]["category_id"] = 9  # an unused unknown category would be ignored
     (tmp_path / "annotations.json").write_text(json.dumps(doc))
-    with pytest.raises(SampleError, match="unknown category"):
+    with pytest.raises(SampleError, match=r"categories\[2\]\.name: unknown class 'window'"):
         read_coco(tmp_path)
     (tmp_path / "annotations.json").write_text("{not json")
     with pytest.raises(SampleError, match="cannot read COCO"):

@@ -90,7 +90,8 @@ def test_refusals_leave_nothing(tmp_path):
 
 
 def test_corrupt_image_and_unknown_class_are_refused(tmp_path):
-    files = {"annotations.json": json.dumps({"images": [{"id": 1, "file_name": "a.png"}], "annotations": [],
+    files = {"annotations.json": json.dumps({"images": [{"id": 1, "file_name": "a.png"}],
+                                             "annotations": [{"id": 1, "image_id": 1, "category_id": 1, "bbox": [1, 1, 5, 5]}],
                                              "categories": [{"id": 1, "name": "closed"}]}).encode(),
              "a.png": b"\x89PNG garbage"}
     store = UploadStore(tmp_path / "up", 1 << 20, 1)
@@ -100,7 +101,7 @@ def test_corrupt_image_and_unknown_class_are_refused(tmp_path):
     files["annotations.json"] = files["annotations.json"].replace(b'"closed"', b'"window"')
     m, stream = bundle_from_files(files, "coco")
     e = pytest.raises(UploadError, store.commit, "r", _send(store, "r", m, stream)).value
-    assert "unknown category 'window'" in str(e)
+    assert "unknown class 'window'" in str(e)
 
 
 def test_bad_manifests_and_chunks(tmp_path):

@@ -83,7 +83,7 @@ def test_yolo_errors(tmp_path):
         read_yolo(tmp_path)
     lbl.write_text("")
     (tmp_path / "labels" / "ghost.txt").write_text("0 0.5 0.5 0.1 0.1\n")
-    with pytest.raises(SampleError, match="without an image: ghost.txt"):
+    with pytest.raises(SampleError, match="without an image: labels/ghost.txt"):
         read_yolo(tmp_path)
 
 

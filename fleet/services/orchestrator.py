@@ -33,9 +33,13 @@ from typing import Any
 from perception_common.transport import keys, wire
 from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
 from fleet.services.uploads import UploadError, UploadStore
+from perception_common.images import ImageLimits
 from perception_common.transport.bundle import BundleError, Manifest
 
 log = logging.getLogger("fleet.services.orchestrator")
+# What a client is told when the orchestrator itself failed: details only in the log (they may
+# hold server paths).
+INTERNAL_MESSAGE = "the orchestrator failed on this request; nothing was registered (details in its log)"
 
 
 @dataclass
@@ -45,6 +49,8 @@ class OrchestratorConfig:
     artifact_root: str = "fleet-data/artifacts"
     upload_root: str = "fleet-data/uploads"
     max_upload_mb: float = 512.0  # total bytes of one upload
+    max_image_mb: float = 8.0  # bytes of one image file (refused at begin, from the manifest)
+    max_image_pixels: int = 4096 * 4096  # pixels of one image (from its header, before decoding)
     min_samples: int = 10  # fewer labelled samples are refused
     max_open_uploads: int = 16
     upload_idle_timeout_s: float = 300.0  # an upload with no chunk for this long is dropped
@@ -91,7 +97,8 @@ class Orchestrator:
         self.session = session
         self.store = store or open_registry(config.registry_url, config.artifact_root)
         self.uploads = UploadStore(config.upload_root, int(config.max_upload_mb * 2**20), config.min_samples,
-                                   config.max_open_uploads, config.upload_idle_timeout_s)
+                                   config.max_open_uploads, config.upload_idle_timeout_s,
+                                   ImageLimits(int(config.max_image_mb * 2**20), config.max_image_pixels))
         self._entities: list[Any] = []
         self._publishers: dict[str, Any] = {}
         self._pub_lock = threading.Lock()
@@ -194,6 +201,10 @@ class Orchestrator:
         upload_id = getattr(msg, "upload_id", None)
         try:
             robot = keys.robot_from_key(str(query.key_expr))
+        except ValueError as e:  # the robot id in the key
+            _reply_err(query, wire.UploadError("bad_robot", str(e), upload_id))
+            return
+        try:
             if msg.robot_id != robot:
                 raise UploadError("bad_request", f"message for robot {msg.robot_id!r} sent on {robot!r}'s key")
             if isinstance(msg, wire.OnboardBegin):
@@ -219,11 +230,9 @@ class Orchestrator:
             self.stats["uploads_refused"] += e.code not in ("busy",)
             log.warning("upload refused (%s): %s", e.code, str(e))
             _reply_err(query, wire.UploadError(e.code, str(e), upload_id))
-        except ValueError as e:  # robot id in the key
-            _reply_err(query, wire.UploadError("bad_robot", str(e), upload_id))
-        except Exception as e:
+        except Exception:  # the details (paths, exception) go to the log only
             log.exception("onboarding failed")
-            _reply_err(query, wire.UploadError("internal", f"{type(e).__name__}: {e}", upload_id))
+            _reply_err(query, wire.UploadError("internal", INTERNAL_MESSAGE, upload_id))
 
     def _commit(self, robot: str, upload_id: str) -> wire.OnboardAccepted:
         acc = self.uploads.commit(robot, upload_id)  # raises UploadError; nothing kept then
@@ -233,9 +242,10 @@ class Orchestrator:
             payload = {"upload": str(acc.folder.resolve()), "upload_id": upload_id, "n_samples": acc.n_samples,
                        "environment": env, "adaptation": dict(self.config.adaptation)}
             job = self.store.enqueue_job(robot, payload, max_attempts=self.config.job_max_attempts)
-        except Exception as e:
+        except Exception:
+            log.exception("registering upload %s failed", upload_id)
             self.uploads.remove_accepted(acc)
-            raise UploadError("internal", f"could not register the upload: {type(e).__name__}: {e}") from None
+            raise UploadError("internal", INTERNAL_MESSAGE) from None
         self.stats["uploads_accepted"] += 1
         log.info("upload %s from %s accepted: %d samples, job %s", upload_id, robot, acc.n_samples, job.id)
         try:
@@ -265,9 +275,13 @@ class Orchestrator:
             _reply(query, wire.JobList(robot, items))
         except wire.WireError as e:
             _reply_err(query, wire.ErrorReply(e.code, str(e)))
-        except Exception as e:
+        except LookupError as e:  # registry NotFound family: an unknown robot
+            _reply_err(query, wire.ErrorReply("not_found", str(e)))
+        except ValueError as e:  # a malformed robot id
+            _reply_err(query, wire.ErrorReply("bad_request", str(e)))
+        except Exception:
             log.exception("job query failed")
-            _reply_err(query, wire.ErrorReply("internal", f"{type(e).__name__}: {e}"))
+            _reply_err(query, wire.ErrorReply("internal", INTERNAL_MESSAGE))
 
     # ------------------------------------------------------------------ adapter fetch
     def _artifact(self, robot: str, version: int) -> tuple[bytes, Any]:

@@ -9,6 +9,12 @@ Layout under ``root`` (one folder per robot, one per accepted upload):
 
 A folder under ``root/<robot>/`` appears only by one ``os.replace`` of a complete, validated
 folder, so a worker never sees half an upload, and a rejected upload leaves nothing there.
+
+Limits: the whole upload (``max_upload_bytes``), each image file (``image_limits.max_bytes``,
+refused at ``begin`` from the manifest, before a byte is sent) and each image's pixel count
+(``image_limits.max_pixels``, read from its header at commit, before it is decoded). The
+commit reads, checks and re-writes one sample at a time, so its memory does not grow with the
+number of images. Error messages name files relative to the upload, never a server path.
 """
 from __future__ import annotations
 
@@ -19,9 +25,10 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from perception_common.images import ImageLimits
 from perception_common.transport import keys
-from perception_common.sample_formats import FORMATS, read_samples
-from perception_common.samples import Sample, SampleError, write_coco
+from perception_common.sample_formats import FORMATS, IMAGE_EXTENSIONS, iter_samples
+from perception_common.samples import CocoWriter, SampleError
 from perception_common.transport.bundle import BundleError, Manifest, check_manifest, expected_chunk_length, unpack_stream
 
 
@@ -49,14 +56,18 @@ class Accepted:
     robot: str
     folder: Path  # root/<robot>/<upload_id>
     n_samples: int
-    samples: list[Sample]
     meta: dict
+
+
+# Annotation files (COCO JSON, VOC XML, YOLO txt, data.yaml) above this are refused at begin.
+MAX_ANNOTATION_FILE_BYTES = 16 * 2**20
 
 
 class UploadStore:
     def __init__(self, root: str | Path, max_upload_bytes: int, min_samples: int,
-                 max_open: int = 16, idle_timeout_s: float = 300.0):
+                 max_open: int = 16, idle_timeout_s: float = 300.0, image_limits: ImageLimits = ImageLimits()):
         self.root = Path(root)
+        self.image_limits = image_limits
         self.max_upload_bytes = max_upload_bytes
         self.min_samples = min_samples
         self.max_open = max_open
@@ -78,6 +89,7 @@ class UploadStore:
         except BundleError as e:
             code = "too_large" if "exceeds the limit" in str(e) else "bad_manifest"
             raise UploadError(code, str(e)) from None
+        self._check_file_sizes(manifest)
         self.expire_idle()
         with self._lock:
             if len(self._open) >= self.max_open:
@@ -89,6 +101,16 @@ class UploadStore:
                 f.truncate(manifest.total_size)
             self._open[upload_id] = _Open(upload_id, robot, manifest, folder)
         return upload_id
+
+    def _check_file_sizes(self, manifest: Manifest) -> None:
+        """The per-file caps, from the manifest alone (so a 50 MB image is refused before it is sent)."""
+        for f in manifest.files:
+            is_image = Path(f.name).suffix.lower() in IMAGE_EXTENSIONS
+            cap = self.image_limits.max_bytes if is_image else MAX_ANNOTATION_FILE_BYTES
+            if f.size > cap:
+                kind = "image" if is_image else "file"
+                raise UploadError("too_large", f"{kind} {f.name} of {f.size / 2**20:.1f} MiB exceeds the cap of "
+                                               f"{cap / 2**20:.1f} MiB per {kind}")
 
     def _get(self, robot: str, upload_id: str) -> _Open:
         with self._lock:
@@ -125,23 +147,28 @@ class UploadStore:
                 unpack_stream(up.manifest, up.folder / "stream", files)
             except BundleError as e:
                 raise UploadError("checksum", str(e)) from None
-            try:
-                samples = read_samples(files, up.manifest.format, validate=True)
-            except SampleError as e:
-                raise UploadError("bad_samples", str(e).replace(str(files) + "/", "")) from None
-            if len(samples) < self.min_samples:
-                raise UploadError("too_few_samples", f"{len(samples)} sample(s) uploaded; at least {self.min_samples} are needed")
-            if sum(len(s.boxes) for s in samples) == 0:
-                raise UploadError("no_doors", "no sample has a door box: nothing to adapt to")
-            # Always store COCO, whatever was uploaded, so workers read one format.
+            # Always store COCO, whatever was uploaded, so workers read one format; one sample
+            # in memory at a time.
             out = up.folder / "coco"
-            for i, s in enumerate(samples):
-                s.image_id = f"{i:06d}"
-            write_coco(samples, out)
+            writer = CocoWriter(out)
+            n_samples = n_boxes = 0
+            try:
+                for s in iter_samples(files, up.manifest.format, validate=True, limits=self.image_limits):
+                    s.image_id = f"{n_samples:06d}"
+                    writer.add(s)
+                    n_samples += 1
+                    n_boxes += len(s.boxes)
+            except SampleError as e:
+                raise UploadError("bad_samples", _scrub(str(e), files, up.folder, self.root)) from None
+            if n_samples < self.min_samples:
+                raise UploadError("too_few_samples", f"{n_samples} sample(s) uploaded; at least {self.min_samples} are needed")
+            if n_boxes == 0:
+                raise UploadError("no_doors", "no sample has a door box: nothing to adapt to")
+            writer.close()
             final = self.root / robot / upload_id
             final.parent.mkdir(parents=True, exist_ok=True)
             out.replace(final)
-            return Accepted(upload_id, robot, final, len(samples), samples, dict(up.manifest.meta))
+            return Accepted(upload_id, robot, final, n_samples, dict(up.manifest.meta))
         finally:
             self._discard(upload_id)
 
@@ -172,3 +199,12 @@ class UploadStore:
             ids = list(self._open)
         for u in ids:
             self._discard(u)
+
+
+def _scrub(message: str, *folders: Path) -> str:
+    """``message`` without any server folder in it (readers already name files relative to
+    the upload; this is the belt to those braces)."""
+    for folder in folders:
+        for text in (str(folder.resolve()), str(folder)):
+            message = message.replace(text + "/", "").replace(text, "<upload>")
+    return message

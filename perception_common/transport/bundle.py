@@ -58,17 +58,51 @@ class Manifest:
 
     @classmethod
     def from_json(cls, text: str | bytes) -> "Manifest":
+        """Parse a manifest strictly: every malformed field is a BundleError naming it (never a
+        TypeError / OverflowError / ZeroDivisionError from the values)."""
         try:
             d = json.loads(text)
-            files = [BundleFile(str(f["name"]), int(f["size"]), str(f["sha256"])) for f in d["files"]]
-            m = cls(files, int(d.get("chunk_size", DEFAULT_CHUNK_SIZE)), str(d.get("format", "coco")),
-                    str(d.get("sha256", "")), dict(d.get("meta") or {}))
-        except (ValueError, KeyError, TypeError) as e:
-            raise BundleError(f"malformed manifest ({e.__class__.__name__}: {e})") from None
+        except (ValueError, RecursionError) as e:
+            raise BundleError(f"malformed manifest (not JSON: {e})") from None
+        if not isinstance(d, dict) or not isinstance(d.get("files"), list):
+            raise BundleError("malformed manifest: must be an object with a 'files' list")
+        files = []
+        for i, f in enumerate(d["files"]):
+            if not isinstance(f, dict):
+                raise BundleError(f"malformed manifest: files[{i}] must be an object")
+            files.append(BundleFile(_text(f, "name", f"files[{i}]"), _count(f, "size", f"files[{i}]"),
+                                    _text(f, "sha256", f"files[{i}]")))
+        meta = d.get("meta") or {}
+        if not isinstance(meta, dict):
+            raise BundleError("malformed manifest: 'meta' must be an object")
+        chunk_size = _count(d, "chunk_size", "manifest", DEFAULT_CHUNK_SIZE)
+        if chunk_size < 1:
+            raise BundleError(f"chunk_size {chunk_size} outside 1..{MAX_CHUNK_SIZE} bytes")
+        m = cls(files, chunk_size, _text(d, "format", "manifest", "coco"), _text(d, "sha256", "manifest", ""), dict(meta))
         for key in ("total_size", "n_chunks"):
-            if key in d and int(d[key]) != getattr(m, key):
+            if key in d and _count(d, key, "manifest") != getattr(m, key):
                 raise BundleError(f"manifest {key} {d[key]} does not match its file list ({getattr(m, key)})")
         return m
+
+
+def _count(d: dict, key: str, where: str, default: int | None = None) -> int:
+    """A non-negative integer field (not a bool, not a float such as 1e999)."""
+    value = d.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise BundleError(f"malformed manifest: {where}.{key} must be a non-negative integer, got {_short(value)}")
+    return value
+
+
+def _text(d: dict, key: str, where: str, default: str | None = None) -> str:
+    value = d.get(key, default)
+    if not isinstance(value, str):
+        raise BundleError(f"malformed manifest: {where}.{key} must be a string, got {_short(value)}")
+    return value
+
+
+def _short(value: object) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def safe_name(name: str) -> str:
@@ -138,19 +172,30 @@ def expected_chunk_length(m: Manifest, index: int) -> int:
     return min(m.chunk_size, m.total_size - index * m.chunk_size)
 
 
-def unpack_stream(m: Manifest, stream_path: Path, out_dir: Path) -> None:
-    """Check the stream's sha256 and every file's, then write the files under ``out_dir``."""
-    data = stream_path.read_bytes()
-    if len(data) != m.total_size:
-        raise BundleError(f"received {len(data)} bytes, the manifest announced {m.total_size}")
-    if hashlib.sha256(data).hexdigest() != m.sha256:
+def unpack_stream(m: Manifest, stream_path: Path, out_dir: Path, block: int = 1 << 20) -> None:
+    """Check the stream's sha256 and every file's, then write the files under ``out_dir``.
+    Reads ``block`` bytes at a time, so memory does not grow with the upload; on a mismatch the
+    files written so far stay in ``out_dir`` (the caller's staging folder, discarded)."""
+    size = stream_path.stat().st_size
+    if size != m.total_size:
+        raise BundleError(f"received {size} bytes, the manifest announced {m.total_size}")
+    whole = hashlib.sha256()
+    with open(stream_path, "rb") as src:
+        for f in m.files:
+            path = out_dir / safe_name(f.name)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            digest = hashlib.sha256()
+            with open(path, "wb") as dst:
+                left = f.size
+                while left:
+                    part = src.read(min(block, left))
+                    if not part:
+                        raise BundleError(f"stream ends inside {f.name}")
+                    left -= len(part)
+                    digest.update(part)
+                    whole.update(part)
+                    dst.write(part)
+            if digest.hexdigest() != f.sha256:
+                raise BundleError(f"sha256 of {f.name} does not match the manifest")
+    if whole.hexdigest() != m.sha256:
         raise BundleError("sha256 of the received stream does not match the manifest")
-    offset = 0
-    for f in m.files:
-        part = data[offset:offset + f.size]
-        offset += f.size
-        if hashlib.sha256(part).hexdigest() != f.sha256:
-            raise BundleError(f"sha256 of {f.name} does not match the manifest")
-        path = out_dir / safe_name(f.name)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_bytes(part)

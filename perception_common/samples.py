@@ -120,8 +120,9 @@ def member_path(root: Path, name: Any, where: str, base: Path | None = None) -> 
         raise SampleError(f"{where}: must be a non-empty file name, got {_short(name)}")
     rel = PurePosixPath(name.replace("\\", "/"))
     if rel.is_absolute() or re.match(r"^[A-Za-z]:", rel.as_posix()) or ".." in rel.parts:
-        raise SampleError(f"{where}: {_short(name)} is not a file name inside the dataset folder "
-                          "(absolute paths and '..' are refused)")
+        # The name is not echoed: it may spell a server path, and the answer must not vary with it.
+        raise SampleError(f"{where}: not a file name inside the dataset folder (absolute paths, drive "
+                          "letters and '..' are refused)")
     path = (base or root) / rel
     try:
         inside = path.resolve().is_relative_to(root.resolve())

@@ -81,7 +81,7 @@ class Manifest:
         m = cls(files, chunk_size, _text(d, "format", "manifest", "coco"), _text(d, "sha256", "manifest", ""), dict(meta))
         for key in ("total_size", "n_chunks"):
             if key in d and _count(d, key, "manifest") != getattr(m, key):
-                raise BundleError(f"manifest {key} {d[key]} does not match its file list ({getattr(m, key)})")
+                raise BundleError(f"manifest {key} {_short(d[key])} does not match its file list ({_short(getattr(m, key))})")
         return m
 
 

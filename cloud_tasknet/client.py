@@ -230,6 +230,7 @@ class TaskNetClient:
             if result.request_id != request_id:
                 failures.append(f"{rid}: reply for request {result.request_id}, expected {request_id}")
                 last_code = "bad_reply"
+                self._cool(rid)
                 continue
             meta = ProposalsMeta(
                 responder_id=result.responder_id,
@@ -273,10 +274,12 @@ class TaskNetClient:
         if reply is None:  # no queryable on the key (it just left): zero replies, no error
             raise TaskNetError("no_reply", "no queryable answered", rid)
         if reply.ok is not None:
+            # Any malformed reply (wrong type, NaN or out-of-range proposals, bad shapes: the
+            # decoder raises WireError for all of them) is this responder's failure: retried.
             try:
                 return wire.decode(reply.ok.payload.to_bytes(), expect=wire.ProposalsReply)
             except wire.WireError as e:
-                raise TaskNetError("bad_reply", f"undecodable reply: {e}", rid) from None
+                raise TaskNetError("bad_reply", f"malformed reply: {e}", rid) from None
         payload = reply.err.payload.to_bytes()
         try:
             err = wire.decode(payload, expect=wire.ErrorReply)

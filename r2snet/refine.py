@@ -80,12 +80,20 @@ class Detections:
 
 
 def check_proposals(proposals: np.ndarray, where: str = "proposals") -> np.ndarray:
-    """Validate and return float32 [N, 7]; ValueError with a clear message otherwise."""
-    p = np.asarray(proposals, dtype=np.float32)
+    """Validate and return float32 [N, 7]; ValueError with a clear message for anything else
+    (garbage objects, wrong shapes, NaN/inf, values out of range: the checks of the wire's
+    ``proposal_rows_problem``, shared with the responder's replies)."""
+    from perception_common.transport.wire import proposal_rows_problem
+
+    try:
+        p = np.asarray(proposals, dtype=np.float32)
+    except (TypeError, ValueError, OverflowError) as e:
+        raise ValueError(f"{where}: not an array of numbers ({type(e).__name__})") from None
     if p.ndim != 2 or p.shape[1] != 7:
         raise ValueError(f"{where}: expected [N, 7] rows [cx, cy, w, h, conf, p_closed, p_open], got shape {p.shape}")
-    if not np.isfinite(p).all():
-        raise ValueError(f"{where}: non-finite values (NaN or inf)")
+    problem = proposal_rows_problem(p)
+    if problem:
+        raise ValueError(f"{where}: {problem}")
     return p
 
 

@@ -217,6 +217,7 @@ class Agent:
         self.frames = 0
         self.adapted_frames = 0
         self.tasknet_failures = 0
+        self.refine_failures = 0  # frames the adapter failed on (they got the TaskNet baseline)
         self.fetch_errors: list[str] = []
         self.events: list[dict] = []  # timeline: start, onboarded, champion announced/installed
         self.t0 = time.monotonic()
@@ -376,22 +377,17 @@ class Agent:
                 self._event("adapter_installed", version=adapter.version, frame=frame.index)
         h, w = frame.image.shape[:2]
         mode, boxes = "none", np.zeros((0, 6), np.float32)
-        try:
-            proposals, _meta = self.tasknet.propose(frame.image, self.config.k)
-        except Exception as e:
-            self.tasknet_failures += 1
-            proposals = None
-            log.warning("frame %d: no TaskNet answer: %s", frame.index, e)
+        proposals = self._tasknet_proposals(frame)  # None: no usable answer (logged)
         if proposals is not None:
             base = tasknet_detections(proposals, w, h, self.config.nms_iou)
-            refined = None
-            if adapter is not None:
-                refined = adapter.refiner.detect(frame.image, proposals)
+            refined = None if adapter is None else self._refine(adapter, frame, proposals)
+            if refined is not None:
                 mode, boxes = "adapted", threshold(refined, self.config.r2snet_threshold)
                 self.adapted_frames += 1
-            else:
+            else:  # no adapter, or it failed on this frame: the TaskNet baseline
                 mode, boxes = "tasknet", threshold(base, self.config.tasknet_threshold)
-            if frame.truth is not None and len(self.eval.truth) < self.EVAL_MAX_FRAMES:
+            # A frame the adapter failed on is left out of the metrics (the lists stay aligned).
+            if frame.truth is not None and len(self.eval.truth) < self.EVAL_MAX_FRAMES and (adapter is None or refined is not None):
                 self.eval.truth.append(frame.truth)
                 self.eval.tasknet.append(base)
                 if refined is not None:
@@ -410,6 +406,32 @@ class Agent:
         if now - self._last_health >= self.config.health_interval_s:
             self._publish_health("running")
         return msg
+
+    def _tasknet_proposals(self, frame: Frame) -> np.ndarray | None:
+        """The TaskNet's proposals float32 [n, 7] for this frame, or None (logged) when there is
+        no answer or the answer is unusable (wrong shape, NaN, out of range: a rogue responder)."""
+        from r2snet.refine import check_proposals  # numpy only; torch stays unloaded
+
+        try:
+            proposals, _meta = self.tasknet.propose(frame.image, self.config.k)
+            return check_proposals(proposals, "TaskNet reply")
+        except Exception as e:  # noqa: BLE001 - any bad answer costs this frame only
+            self.tasknet_failures += 1
+            log.warning("frame %d: no usable TaskNet answer: %s", frame.index, e)
+            return None
+
+    def _refine(self, adapter: Installed, frame: Frame, proposals: np.ndarray):
+        """R2SNet's (boxes, scores, labels) for this frame, or None (logged) if the refinement
+        failed or gave non-finite values: the frame then falls back to the TaskNet baseline."""
+        try:
+            boxes, scores, labels = adapter.refiner.detect(frame.image, proposals)
+            if not (np.isfinite(boxes).all() and np.isfinite(scores).all()):
+                raise ValueError("non-finite detections")
+            return boxes, scores, labels
+        except Exception as e:  # noqa: BLE001 - the frame loop goes on
+            self.refine_failures += 1
+            log.warning("frame %d: adapter v%s failed (%s); TaskNet baseline used", frame.index, adapter.version, e)
+            return None
 
     def _keep_example(self, frame: Frame, base, refined, version: int) -> None:
         def rows(det, conf):
@@ -477,7 +499,8 @@ class Agent:
         return {
             "robot_id": self.robot_id, "environment": self.config.environment or None,
             "adapter_version": self.slot.version, "frames": self.frames, "adapted_frames": self.adapted_frames,
-            "tasknet_failures": self.tasknet_failures, "fetch_errors": self.fetch_errors[-5:],
+            "tasknet_failures": self.tasknet_failures, "refine_failures": self.refine_failures,
+            "fetch_errors": self.fetch_errors[-5:],
             "run_s": round(getattr(self, "run_s", 0.0), 3),
             "frame_ms_median": round(float(np.median(ft)), 2), "frame_ms_p95": round(float(np.percentile(ft, 95)), 2),
             "rss_mb": round(rss_mb(), 1), "events": self.events,

@@ -35,6 +35,7 @@ from perception_common.transport import keys, wire
 from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
 
 log = logging.getLogger("fleet.services.worker")
+PROPOSAL_ATTEMPTS = 3  # tries per image before a job fails for want of TaskNet proposals
 
 
 @dataclass
@@ -251,12 +252,28 @@ class Worker:
         def fn(images: list[np.ndarray], k: int | None = None) -> list[np.ndarray]:
             out = []
             for img in images:
-                props, _meta = self.tasknet.propose(img, int(k or k_max))
-                out.append(props)
+                out.append(self._propose(img, int(k or k_max)))
             self._proposals.extend(out)  # kept to evaluate the current champion on the same split
             return out
 
         return fn
+
+    def _propose(self, image: np.ndarray, k: int) -> np.ndarray:
+        """One image's proposals float32 [n, 7]. A failed or malformed reply is retried (the
+        client tries another responder first), so one rogue reply does not fail the job."""
+        from cloud_tasknet.client import RETRYABLE, TaskNetError
+        from r2snet.refine import check_proposals
+
+        for attempt in range(1, PROPOSAL_ATTEMPTS + 1):
+            try:
+                props, _meta = self.tasknet.propose(image, k)
+                return check_proposals(props, "TaskNet reply")
+            except (TaskNetError, ValueError) as e:
+                retryable = not isinstance(e, TaskNetError) or e.code in RETRYABLE
+                if attempt == PROPOSAL_ATTEMPTS or not retryable:
+                    raise
+                log.warning("TaskNet reply %d/%d unusable, asking again: %s", attempt, PROPOSAL_ATTEMPTS, e)
+        raise AssertionError("unreachable")
 
     def _adapt_and_gate(self, job: Any, hb: _Heartbeat) -> dict:
         from adapter_registry.errors import NotFound

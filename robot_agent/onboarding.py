@@ -65,9 +65,12 @@ def samples_bundle(samples: list[Sample], chunk_size: int = DEFAULT_CHUNK_SIZE, 
 
 def folder_bundle(folder: str | Path, convert: bool = True, chunk_size: int = DEFAULT_CHUNK_SIZE,
                   meta: dict | None = None) -> tuple[Manifest, bytes]:
-    """A COCO / VOC / YOLO folder -> a bundle; converted to COCO here when ``convert``."""
+    """A COCO / VOC / YOLO folder (any layout of ``perception_common.sample_formats``) -> a
+    bundle; converted to plain COCO here when ``convert`` (a plain COCO folder, with its
+    ``annotations.json`` at the top, is sent as it is)."""
     fmt = detect_format(folder)
-    if convert and fmt != "coco":
+    plain_coco = fmt == "coco" and (Path(folder) / "annotations.json").is_file()
+    if convert and not plain_coco:
         return samples_bundle(read_samples(folder, fmt), chunk_size, meta)
     return bundle_from_folder(folder, fmt, chunk_size, meta)
 

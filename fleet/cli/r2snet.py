@@ -1,8 +1,9 @@
 """`fleet r2snet pretrain|adapt|info`.
 
 - ``pretrain``: the leave-one-out pre-training pipeline (fleet/pipelines/r2snet_pretrain.py), resumable.
-- ``adapt``: adapt the pre-trained R2SNet to a labelled COCO folder with an in-process TaskNet
-  and write the adapter (safetensors + JSON with the held-out metrics).
+- ``adapt``: adapt the pre-trained R2SNet to a labelled folder (COCO, Roboflow COCO, Pascal VOC,
+  YOLO / Ultralytics data.yaml: the layouts of ``perception_common.sample_formats``) with an
+  in-process TaskNet and write the adapter (safetensors + JSON with the held-out metrics).
 - ``info``: parameter counts of the model, or the metadata of a weights / adapter file.
 """
 from __future__ import annotations
@@ -25,8 +26,11 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--loo-folds", nargs="+", type=int, default=None, help="run only these leave-out folds (0-based), e.g. split between two processes")
     p.set_defaults(func=_pretrain)
 
-    a = verbs.add_parser("adapt", help="adapt R2SNet to a labelled COCO folder, write an adapter file")
-    a.add_argument("data", help="COCO folder (annotations.json + images) or JSON path")
+    a = verbs.add_parser("adapt", help="adapt R2SNet to a labelled COCO / VOC / YOLO folder, write an adapter file")
+    a.add_argument("data", help="labelled folder: COCO (annotations.json or a Roboflow export), Pascal VOC, "
+                                "YOLO (labels/ or an Ultralytics data.yaml), or a COCO JSON path")
+    a.add_argument("--format", dest="data_format", default="auto", choices=["auto", "coco", "voc", "yolo"],
+                   help="layout of DATA (default: detected from the folder)")
     a.add_argument("--tasknet", default="weights/tasknet_general.safetensors", help="TaskNet weights (in-process)")
     a.add_argument("--pretrained", default=None, help="R2SNet weights (default weights/r2snet_pretrained.safetensors)")
     a.add_argument("--out", required=True, help="adapter file to write (.safetensors; a .json lands beside it)")
@@ -64,11 +68,15 @@ def _adapt(args: argparse.Namespace) -> int:
     from cloud_tasknet.inference import ProposalModel
     from r2snet.adaptation import AdaptationConfig, adapt, result_summary, save_adapter
     from fleet.cli.config_flags import config_from_args
-    from perception_common.samples import SampleError, read_coco
+    from perception_common.sample_formats import read_samples
+    from perception_common.samples import SampleError
 
     try:
         cfg = config_from_args(AdaptationConfig, args, {"heads": tuple(args.heads) if args.heads else None})
-        samples = read_coco(args.data)
+        try:
+            samples = read_samples(args.data, args.data_format)
+        except SampleError as e:  # messages name files relative to the folder: say which folder
+            raise SampleError(f"{args.data}: {e}") from None
         if not Path(args.tasknet).is_file():
             raise FileNotFoundError(f"TaskNet weights not found: {args.tasknet}")
         tasknet = ProposalModel.from_weights(args.tasknet)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from image_bombs import header_bomb
 
-from fleet.services.uploads import UploadError, UploadStore
+from fleet.services.uploads import UploadError, UploadStore, read_accepted
 from perception_common.images import ImageLimits
 from perception_common.sample_formats import read_voc, write_voc
 from perception_common.samples import Sample, SampleError, read_coco
@@ -181,3 +181,19 @@ def test_accepted_upload_is_streamed_one_sample_at_a_time(tmp_path, monkeypatch)
     acc = store.commit("r1", uid)
     assert len(decoded) == 6 and max(alive_at_add) == 1
     assert acc.n_samples == 6 and len(read_coco(acc.folder)) == 6
+
+
+def test_a_worker_reads_back_an_image_whose_png_exceeds_the_upload_byte_cap(tmp_path):
+    noise = np.random.default_rng(0).integers(0, 255, (300, 400, 3), dtype=np.uint8)
+    jpg = cv2.imencode(".jpg", noise, [cv2.IMWRITE_JPEG_QUALITY, 40])[1].tobytes()
+    cap = 2 * len(jpg)
+    store = UploadStore(tmp_path / "up", 64 << 20, 1, image_limits=ImageLimits(max_bytes=cap))
+    m, stream = bundle_from_files({"annotations.json": _coco(["a.jpg"]), "a.jpg": jpg}, "coco")
+    uid = store.begin("r1", m)
+    store.chunk("r1", uid, 0, stream)
+    acc = store.commit("r1", uid)
+    assert (acc.folder / "images" / "000000.png").stat().st_size > cap  # stored lossless: larger
+    with pytest.raises(SampleError, match="exceeds the cap"):  # what reading it with the upload's caps would do
+        read_coco(acc.folder, limits=ImageLimits(max_bytes=cap))
+    [s] = read_accepted(acc.folder)  # the worker's way
+    assert s.image.shape == (300, 400, 3)

@@ -28,7 +28,7 @@ from pathlib import Path
 from perception_common.images import ImageLimits
 from perception_common.transport import keys
 from perception_common.sample_formats import FORMATS, IMAGE_EXTENSIONS, iter_samples
-from perception_common.samples import CocoWriter, SampleError
+from perception_common.samples import CocoWriter, Sample, SampleError, read_coco
 from perception_common.transport.bundle import BundleError, Manifest, check_manifest, expected_chunk_length, unpack_stream
 
 
@@ -61,6 +61,15 @@ class Accepted:
 
 # Annotation files (COCO JSON, VOC XML, YOLO txt, data.yaml) above this are refused at begin.
 MAX_ANNOTATION_FILE_BYTES = 16 * 2**20
+# An accepted upload holds the orchestrator's own PNGs of images already checked against the
+# upload's caps; a lossless PNG of the largest accepted image may be far larger than the JPEG
+# it came from, so the byte cap of an upload does not apply when a worker reads it back.
+STORED_IMAGE_LIMITS = ImageLimits(max_bytes=2**31, max_pixels=2**31)
+
+
+def read_accepted(folder: str | Path) -> list[Sample]:
+    """The samples of an accepted upload (``Accepted.folder``, a job's ``upload``)."""
+    return read_coco(folder, limits=STORED_IMAGE_LIMITS)
 
 
 class UploadStore:

@@ -280,13 +280,13 @@ class Worker:
 
         from r2snet import adaptation
         from perception_common.config import load_config
-        from perception_common.samples import read_coco
+        from fleet.services.uploads import read_accepted
 
         payload = job.payload or {}
         folder = payload.get("upload")
         if not folder:
             raise ValueError("job payload has no 'upload' folder")
-        samples = read_coco(folder)
+        samples = read_accepted(folder)
         overrides = {**self.config.adaptation, **(payload.get("adaptation") or {})}
         cfg = load_config(adaptation.AdaptationConfig, None, overrides)
 

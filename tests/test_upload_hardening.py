@@ -197,3 +197,11 @@ def test_a_worker_reads_back_an_image_whose_png_exceeds_the_upload_byte_cap(tmp_
         read_coco(acc.folder, limits=ImageLimits(max_bytes=cap))
     [s] = read_accepted(acc.folder)  # the worker's way
     assert s.image.shape == (300, 400, 3)
+
+
+def test_refusal_messages_fit_the_wire():
+    from perception_common.transport import wire
+
+    e = UploadError("bad_samples", "x" * 9000)
+    assert len(str(e)) == UploadError.MAX_MESSAGE
+    assert wire.decode(wire.encode(wire.UploadError(e.code, str(e)))).code == "bad_samples"

@@ -35,8 +35,10 @@ from perception_common.transport.bundle import BundleError, Manifest, check_mani
 class UploadError(ValueError):
     """An upload refused; ``code`` is short and stable (for clients), the message is for people."""
 
+    MAX_MESSAGE = 2000  # characters; the wire's UploadError allows 4096
+
     def __init__(self, code: str, message: str):
-        super().__init__(message)
+        super().__init__(message if len(message) <= self.MAX_MESSAGE else message[: self.MAX_MESSAGE - 3] + "...")
         self.code = code
 
 

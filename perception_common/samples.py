@@ -350,7 +350,7 @@ def coco_files(folder_or_json: str | Path) -> tuple[Path, list[Path]]:
     splits = [p / d / n for d in COCO_SPLITS for n in COCO_FILE_NAMES if (p / d / n).is_file()]
     if splits:
         return p, splits
-    raise SampleError(f"{p.name or p}: no COCO annotations ({' or '.join(COCO_FILE_NAMES)}, "
+    raise SampleError(f"no COCO annotations ({' or '.join(COCO_FILE_NAMES)}, "
                       f"here or in {'/'.join(COCO_SPLITS)} split folders)")
 
 

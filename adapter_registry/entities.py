@@ -74,6 +74,7 @@ class AdapterVersion(_ToDict):
     artifact_uri: str
     created: datetime
     aliases: tuple[str, ...] = ()
+    job_id: int | None = None  # the adaptation job that registered it (None: registered by hand)
 
     @property
     def ref(self) -> str:

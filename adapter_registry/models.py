@@ -91,6 +91,8 @@ class AdapterVersionRow(Base):
     artifact_size: Mapped[int] = mapped_column(BigInteger, nullable=False)
     artifact_uri: Mapped[str] = mapped_column(Text, nullable=False)
     created: Mapped[datetime] = mapped_column(UTCDateTime(), nullable=False)
+    # Migration 0003: the adaptation job that registered it (unique: one version per job).
+    job_id: Mapped[int | None] = mapped_column(Integer, index=True, unique=True)
 
 
 class AliasRow(Base):

@@ -183,7 +183,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
                  aliases: Iterable[str] = ()) -> AdapterVersion:
         return AdapterVersion(v.robot_id, v.version, v.parent_version, self._base(tn), self._base(r2),
                               v.dataset_fingerprint, v.config, v.metrics, v.artifact_sha256, v.artifact_size,
-                              v.artifact_uri, v.created, tuple(sorted(aliases)))
+                              v.artifact_uri, v.created, tuple(sorted(aliases)), v.job_id)
 
     @staticmethod
     def _version_from_mapping(m: Any) -> AdapterVersion:
@@ -196,7 +196,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
         return AdapterVersion(m["robot_id"], m["version"], m["parent_version"], base("tn"), base("r2"),
                               m["dataset_fingerprint"], m["config"], m["metrics"], m["artifact_sha256"],
                               m["artifact_size"], m["artifact_uri"], m["created"],
-                              tuple(sorted(m["alias_names"].split(","))) if m["alias_names"] else ())
+                              tuple(sorted(m["alias_names"].split(","))) if m["alias_names"] else (), m["job_id"])
 
     @staticmethod
     def _event(e: AliasHistoryRow) -> AliasEvent:
@@ -303,8 +303,11 @@ class SqlAlchemyAdapterStore(AdapterStore):
     def register_version(self, robot_id: str, artifact: bytes | str | os.PathLike[str], *,
                          metrics: dict[str, Any], config: dict[str, Any] | None = None,
                          dataset_fingerprint: str | None = None, tasknet_id: int | None = None,
-                         r2snet_id: int | None = None, parent_version: int | None = None) -> AdapterVersion:
+                         r2snet_id: int | None = None, parent_version: int | None = None,
+                         job_id: int | None = None) -> AdapterVersion:
         check_robot_id(robot_id)
+        if job_id is not None and (isinstance(job_id, bool) or not isinstance(job_id, int) or job_id < 1):
+            raise InvalidInput(f"job id must be a positive integer, got {job_id!r}")
         metrics = _check_json("metrics", metrics)
         config = _check_json("config", config if config is not None else {})
         if dataset_fingerprint is not None and (not isinstance(dataset_fingerprint, str) or len(dataset_fingerprint) > 128):
@@ -318,6 +321,13 @@ class SqlAlchemyAdapterStore(AdapterStore):
         info = self.artifacts.put(data)
 
         def txn(s: Session) -> AdapterVersion:
+            if job_id is not None:  # idempotent on the job: a rerun gets the version already registered
+                existing = self._version_of_job(s, job_id)
+                if existing is not None:
+                    if existing.robot_id != robot_id:
+                        raise InvalidInput(f"job {job_id} registered a version of robot {existing.robot_id!r}, "
+                                           f"not of {robot_id!r}")
+                    return existing
             table = RobotRow.__table__
             n = s.execute(update(table).where(table.c.id == robot_id)
                           .values(last_version=table.c.last_version + 1)
@@ -333,12 +343,26 @@ class SqlAlchemyAdapterStore(AdapterStore):
             row = AdapterVersionRow(robot_id=robot_id, version=n, parent_version=parent_version, tasknet_id=tasknet_id,
                                     r2snet_id=r2snet_id, dataset_fingerprint=dataset_fingerprint, config=config,
                                     metrics=metrics, artifact_sha256=info.sha256, artifact_size=info.size,
-                                    artifact_uri=info.uri, created=self._now())
+                                    artifact_uri=info.uri, created=self._now(), job_id=job_id)
             s.add(row)
             s.flush()
             return self._version(row, tn, r2)
 
-        return self._write(txn)
+        # Two registrations of one job racing on PostgreSQL: the unique job_id index refuses the
+        # second insert, and its retry finds the first one's version.
+        return self._write(txn, retry_integrity=job_id is not None)
+
+    def _version_of_job(self, s: Session, job_id: int) -> AdapterVersion | None:
+        row = s.execute(select(AdapterVersionRow).where(AdapterVersionRow.job_id == job_id)).scalar_one_or_none()
+        if row is None:
+            return None
+        names = s.execute(select(AliasRow.name).where(AliasRow.robot_id == row.robot_id,
+                                                      AliasRow.version == row.version)).scalars()
+        return self._version(row, self._base_of_kind(s, row.tasknet_id, TASKNET),
+                             self._base_of_kind(s, row.r2snet_id, R2SNET), names)
+
+    def version_for_job(self, job_id: int) -> AdapterVersion | None:
+        return self._read(lambda s: self._version_of_job(s, job_id))
 
     @staticmethod
     def _artifact_bytes(artifact: bytes | str | os.PathLike[str]) -> bytes:

@@ -97,8 +97,16 @@ class AdapterStore(ABC):
     def register_version(self, robot_id: str, artifact: bytes | str | PathLike[str], *,
                          metrics: dict[str, Any], config: dict[str, Any] | None = None,
                          dataset_fingerprint: str | None = None, tasknet_id: int | None = None,
-                         r2snet_id: int | None = None, parent_version: int | None = None) -> AdapterVersion:
-        """Store the artifact, then record the next version number of the robot."""
+                         r2snet_id: int | None = None, parent_version: int | None = None,
+                         job_id: int | None = None) -> AdapterVersion:
+        """Store the artifact, then record the next version number of the robot.
+
+        Idempotent on ``job_id``: if that job already registered a version, that version is
+        returned and nothing new is recorded (a job's rerun after its worker died)."""
+
+    @abstractmethod
+    def version_for_job(self, job_id: int) -> AdapterVersion | None:
+        """The version adaptation job ``job_id`` registered, or None."""
 
     @abstractmethod
     def get_version(self, robot_id: str, version: int) -> AdapterVersion: ...

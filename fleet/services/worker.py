@@ -16,6 +16,11 @@ job's payload names), may run at once:
    champion is announced on ``keys.adapter_champion(robot)``.
 5. The job is completed with ``{version, outcome, metrics, seconds}``, or failed with the error.
 
+Exactly one version per job: the version is registered under the job's id (idempotent in the
+registry), and a job claimed again after its worker died between registering and completing
+(``version_for_job`` finds that version) is finished from the registered version, gate and
+announcement included, without adapting a second time.
+
 Progress and state changes are also published at once on ``keys.job_status(robot)``.
 """
 from __future__ import annotations
@@ -31,6 +36,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from fleet.services import fault_points
 from perception_common.transport import keys, wire
 from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
 
@@ -208,8 +214,15 @@ class Worker:
         t0 = time.monotonic()
         print(f"worker {self.worker_id}: job {job.id} for {job.robot_id} (attempt {job.attempts})", flush=True)
         self._status(job, "running", 0.0, "claimed")
+        fault_points.reached("worker.claimed")
         try:
-            result = self._adapt_and_gate(job, hb)
+            registered = self.store.version_for_job(int(job.id))
+            if registered is not None:
+                print(f"worker {self.worker_id}: job {job.id} already registered version {registered.version} "
+                      "(an earlier attempt died before completing): finishing it", flush=True)
+                result = self._gate_registered(job, registered)
+            else:
+                result = self._adapt_and_gate(job, hb)
         except Exception as e:
             hb.stop_event.set()
             if hb.lost:
@@ -299,7 +312,8 @@ class Worker:
         ver = self.store.register_version(
             job.robot_id, artifact, metrics=metrics, config=cfg_dict,
             dataset_fingerprint=payload.get("upload_id"),
-            parent_version=None if champion is None else champion.version)
+            parent_version=None if champion is None else champion.version, job_id=int(job.id))
+        fault_points.reached("worker.registered")
         champion_metrics = None
         if champion is not None:
             champion_metrics = self._champion_on_heldout(champion, samples, cfg)
@@ -317,6 +331,31 @@ class Worker:
                 "champion_before": None if champion is None else champion.version,
                 "champion_metrics": champion_metrics,
                 "seconds": float(getattr(res, "seconds", 0.0)), "n_samples": len(samples), "worker_id": self.worker_id}
+
+    def _gate_registered(self, job: Any, ver: Any) -> dict:
+        """Finish a job whose earlier attempt registered ``ver`` and died: the gate again on the
+        version's recorded metrics (against the current champion's recorded ones), the alias
+        move and the announcement; nothing is trained or registered again."""
+        from adapter_registry.errors import NotFound
+
+        try:
+            champion = self.store.get_alias(job.robot_id, "champion")
+        except NotFound:
+            champion = None
+        metrics = finite_or_none(ver.metrics)
+        champion_metrics = None
+        if champion is not None and champion.version == ver.version:  # the dead attempt had promoted it
+            ok, reason = True, "promoted by an earlier attempt of this job"
+        else:
+            champion_metrics = None if champion is None else finite_or_none(champion.metrics)
+            ok, reason = gate(metrics, champion_metrics, self.config.gate_metric, self.config.gate_min_gain)
+            if ok:
+                self.store.set_alias(job.robot_id, "champion", ver.version, reason=f"gate: {reason}")
+        announced = self._announce(job.robot_id, ver, metrics) if ok else None
+        return {"version": ver.version, "outcome": "champion" if ok else "kept", "reason": reason, "metrics": metrics,
+                "announced": announced, "champion_before": ver.parent_version, "champion_metrics": champion_metrics,
+                "seconds": 0.0, "n_samples": (job.payload or {}).get("n_samples"), "worker_id": self.worker_id,
+                "resumed": True}
 
     def _announce(self, robot_id: str, ver: Any, metrics: dict) -> bool:
         """Publish the new champion. The alias has already moved and the registry is the source

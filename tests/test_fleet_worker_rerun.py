@@ -1,0 +1,101 @@
+"""Exactly one version per upload: a job whose worker died after registering its version and
+before completing the job is finished by the next worker from that version, without a second
+adaptation or registration (real registry: SQLite, and PostgreSQL when FLEET_TEST_POSTGRES_URL
+is set; the adaptation is a stand-in, test_fleet_e2e.py runs the real one). Killing real worker
+processes in both windows is in tests/faults/."""
+from __future__ import annotations
+
+import threading
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from fleet.services.worker import Worker, WorkerConfig
+from perception_common.samples import Sample, write_coco
+
+try:
+    from registry_fixtures import clock, make_artifact, make_metrics, registry_url, store  # noqa: F401
+except ImportError:  # tests/ imported as a package
+    from tests.registry_fixtures import clock, make_artifact, make_metrics, registry_url, store  # noqa: F401
+
+
+class _FakeTaskNet:
+    def propose(self, image, k):
+        return np.zeros((0, 7), np.float32), None
+
+    def close(self):
+        pass
+
+
+def _adapt(calls: list):
+    def adapt(samples, proposals_fn, cfg, progress, cancel):
+        import torch
+
+        calls.append(len(samples))
+        return SimpleNamespace(state_dict={"w": torch.ones(3)}, config={}, seconds=0.1,
+                               metrics={"tasknet": {"map": 10.0}, "adapted": {"map": 30.0}})
+    return adapt
+
+
+def _job(store, tmp_path, robot="r1"):
+    rng = np.random.default_rng(0)
+    samples = [Sample(rng.integers(0, 255, (40, 40, 3), dtype=np.uint8), [[2, 2, 20, 30]], [0]) for _ in range(4)]
+    folder = tmp_path / "up" / robot
+    write_coco(samples, folder)
+    store.ensure_robot(robot)
+    return store.enqueue_job(robot, {"upload": str(folder), "upload_id": "u1", "n_samples": 4}, max_attempts=3)
+
+
+def _run_worker(store, session, calls, wid="w2"):
+    cfg = WorkerConfig(worker_id=wid, lease_seconds=30.0, heartbeat_s=0.2, poll_s=0.05, max_jobs=1)
+    Worker(cfg, session, store=store, tasknet=_FakeTaskNet(), adapt_fn=_adapt(calls)).run(threading.Event())
+
+
+def _die_after_registering(store, clock, job, promote: bool):
+    """What a worker SIGKILLed between registering and completing leaves: a running job with
+    an expiring lease and a version registered under the job's id (champion moved or not)."""
+    claimed = store.claim_job("dead-worker", lease_seconds=5)
+    assert claimed.id == job.id
+    ver = store.register_version(job.robot_id, make_artifact(1), metrics=make_metrics(10.0, 40.0), job_id=job.id)
+    if promote:
+        store.set_alias(job.robot_id, "champion", ver.version, reason="gate: dead attempt")
+    clock.advance(10)  # its lease runs out: the job is claimable again
+    return ver
+
+
+@pytest.mark.parametrize("promoted", [False, True], ids=["before-promotion", "after-promotion"])
+def test_rerun_completes_the_version_the_dead_attempt_registered(store, clock, tmp_path, zenoh_session, promoted):
+    job = _job(store, tmp_path)
+    ver = _die_after_registering(store, clock, job, promoted)
+    calls: list = []
+    _run_worker(store, zenoh_session, calls)
+    j = store.get_job(job.id)
+    assert j.state == "succeeded" and j.attempts == 2 and j.worker_id == "w2"
+    assert j.result["version"] == ver.version and j.result["resumed"] is True
+    assert j.result["outcome"] == "champion"
+    assert calls == []  # no second adaptation
+    assert store.list_versions("r1").total == 1
+    assert store.get_alias("r1", "champion").version == ver.version
+
+
+def test_rerun_gates_the_registered_version_against_the_champion(store, clock, tmp_path, zenoh_session):
+    store.ensure_robot("r1")
+    champ = store.register_version("r1", make_artifact(9), metrics=make_metrics(10.0, 60.0))
+    store.set_alias("r1", "champion", champ.version)
+    job = _job(store, tmp_path)
+    ver = _die_after_registering(store, clock, job, promote=False)  # adapted 40 < champion 60
+    _run_worker(store, zenoh_session, [])
+    j = store.get_job(job.id)
+    assert j.state == "succeeded" and j.result["version"] == ver.version and j.result["outcome"] == "kept"
+    assert store.get_alias("r1", "champion").version == champ.version
+    assert store.list_versions("r1").total == 2
+
+
+def test_a_normal_run_registers_under_its_job_id(store, tmp_path, zenoh_session):
+    job = _job(store, tmp_path)
+    calls: list = []
+    _run_worker(store, zenoh_session, calls, wid="w1")
+    j = store.get_job(job.id)
+    assert j.state == "succeeded" and calls == [4] and "resumed" not in j.result
+    assert store.version_for_job(job.id).version == j.result["version"] == 1

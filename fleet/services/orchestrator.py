@@ -32,6 +32,7 @@ from typing import Any
 
 from perception_common.transport import keys, wire
 from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
+from fleet.services.staging import clean_staging
 from fleet.services.uploads import UploadError, UploadStore
 from perception_common.transport.bundle import BundleError, Manifest
 
@@ -90,6 +91,10 @@ class Orchestrator:
         self.config = config
         self.session = session
         self.store = store or open_registry(config.registry_url, config.artifact_root)
+        cleaned = clean_staging(config.upload_root)  # a previous orchestrator's abandoned uploads
+        if cleaned.entries:
+            print(f"orchestrator: removed stale staging data of {cleaned.entries} upload(s): {cleaned.files} files, "
+                  f"{cleaned.bytes / 2**20:.1f} MiB", flush=True)
         self.uploads = UploadStore(config.upload_root, int(config.max_upload_mb * 2**20), config.min_samples,
                                    config.max_open_uploads, config.upload_idle_timeout_s)
         self._entities: list[Any] = []

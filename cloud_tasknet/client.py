@@ -11,7 +11,9 @@ Discovery: responders announce themselves with a liveliness token on
 exist already and those that come and go (a killed process disappears within milliseconds).
 Each responder has its own key (zenoh-notes pitfall 10), so the client spreads requests
 round-robin and, when one does not answer in time or answers ``busy``/``internal``, puts it on
-a short cool-down and tries the next. Input errors (``bad_image``, ``bad_k``, ``too_large``...)
+a short cool-down (the responder's retry-after when its ``busy`` carries one) and tries the
+next; with ``busy_wait_s`` > 0, a request every responder refused ``busy`` waits out the
+shortest retry-after and is asked again, within that budget. Input errors (``bad_image``, ``bad_k``, ``too_large``...)
 are not retried: another responder would answer the same.
 
 Free of torch on purpose (robots may not carry it); cv2 only to encode ndarray frames.
@@ -31,6 +33,7 @@ import numpy as np
 from perception_common.transport import keys, wire
 
 RETRYABLE = frozenset({"busy", "internal", "timeout", "no_reply", "bad_reply"})
+BUSY_ROUNDS = 100  # at most this many waits on busy responders per request (besides busy_wait_s)
 
 
 def _unconsolidated() -> Any:
@@ -46,11 +49,13 @@ class TaskNetError(RuntimeError):
     """A proposals request that failed. ``code``: the responder's ErrorReply code, or
     ``timeout`` / ``no_reply`` / ``bad_reply`` / ``no_responder`` on the client side."""
 
-    def __init__(self, code: str, message: str, responder_id: str | None = None) -> None:
+    def __init__(self, code: str, message: str, responder_id: str | None = None,
+                 retry_after_s: float | None = None) -> None:
         super().__init__(f"[{code}] {message}")
         self.code = code
         self.message = message
         self.responder_id = responder_id
+        self.retry_after_s = retry_after_s  # a busy responder's hint: when to ask it again
 
 
 class NoResponderError(TaskNetError):
@@ -89,6 +94,7 @@ class TaskNetClient:
         max_attempts: int | None = None,
         image_format: str = "jpeg",
         responder_ids: list[str] | None = None,
+        busy_wait_s: float = 0.0,
     ) -> None:
         import zenoh
 
@@ -106,6 +112,7 @@ class TaskNetClient:
         self.cooldown_s = float(cooldown_s)
         self.jpeg_quality = int(jpeg_quality)
         self.max_attempts = max_attempts
+        self.busy_wait_s = float(busy_wait_s)  # 0: a busy refusal from every responder fails at once
         self._lock = threading.Condition()
         self._live: set[str] = set()
         self._queriers: dict[str, Any] = {}
@@ -173,9 +180,9 @@ class TaskNetClient:
                 self._queriers[rid] = q
             return q
 
-    def _cool(self, rid: str) -> None:
+    def _cool(self, rid: str, seconds: float | None = None) -> None:
         with self._lock:
-            self._cooldown_until[rid] = time.monotonic() + self.cooldown_s
+            self._cooldown_until[rid] = time.monotonic() + (self.cooldown_s if seconds is None else seconds)
 
     # -- requests --------------------------------------------------------------------------
     def encode_image(self, image: np.ndarray | bytes | bytearray) -> bytes:
@@ -210,11 +217,26 @@ class TaskNetClient:
             frame = wire.encode(wire.ProposalsRequest(image=self.encode_image(image), k=int(k), request_id=request_id, client_id=self.client_id))
         except wire.WireError as e:  # e.g. an image over one Zenoh message: it would vanish silently
             raise TaskNetError(e.code, str(e)) from None
+        deadline = time.monotonic() + self.busy_wait_s
+        for _ in range(BUSY_ROUNDS):
+            try:
+                return self._propose_once(frame, request_id, timeout_s)
+            except TaskNetError as e:
+                wait = e.retry_after_s
+                if e.code != "busy" or wait is None or time.monotonic() + wait > deadline:
+                    raise
+                time.sleep(wait)
+        raise TaskNetError("busy", f"every responder still busy after {BUSY_ROUNDS} waits")
+
+    def _propose_once(self, frame: bytes, request_id: str, timeout_s: float | None) -> tuple[np.ndarray, ProposalsMeta]:
+        """One pass over the candidate responders. A TaskNetError ``busy`` raised when every one
+        tried refused busy carries the shortest retry-after they gave."""
         candidates = self._candidates()
         if self.max_attempts is not None:
             candidates = candidates[: max(1, self.max_attempts)]
         failures: list[str] = []
         last_code = "no_reply"
+        busy_after: list[float | None] = []
         for attempt, rid in enumerate(candidates, start=1):
             t0 = time.perf_counter()
             try:
@@ -224,7 +246,8 @@ class TaskNetClient:
                     raise
                 failures.append(f"{rid}: {e}")
                 last_code = e.code
-                self._cool(rid)
+                busy_after.append(e.retry_after_s if e.code == "busy" else None)
+                self._cool(rid, e.retry_after_s)
                 continue
             rtt = (time.perf_counter() - t0) * 1000.0
             if result.request_id != request_id:
@@ -245,7 +268,10 @@ class TaskNetClient:
                 attempts=attempt,
             )
             return result.proposals, meta
-        raise TaskNetError(last_code, f"no responder answered ({len(candidates)} tried): " + "; ".join(failures))
+        all_busy = len(busy_after) == len(candidates) and None not in busy_after
+        raise TaskNetError("busy" if all_busy else last_code,
+                           f"no responder answered ({len(candidates)} tried): " + "; ".join(failures),
+                           retry_after_s=min(busy_after) if all_busy else None)
 
     def propose_many(self, images: list, k: int, parallel: int = 8) -> list[tuple[np.ndarray, ProposalsMeta]]:
         """``propose`` for many images with up to ``parallel`` queries in flight (so the
@@ -285,7 +311,7 @@ class TaskNetClient:
             text = payload[:200].decode("utf-8", "replace")
             code = "timeout" if "timeout" in text.lower() else "no_reply"
             raise TaskNetError(code, f"{text} after {timeout_s or self.timeout_s:.1f} s", rid) from None
-        raise TaskNetError(err.code, err.message, rid)
+        raise TaskNetError(err.code, err.message, rid, err.retry_after_s)
 
     # -- lifecycle -------------------------------------------------------------------------
     def close(self) -> None:

@@ -56,6 +56,7 @@ class ResponderConfig:
     max_image_bytes: int = 8 * 1024 * 1024  # encoded image bytes above this get too_large
     max_image_pixels: int = 4096 * 4096  # decoded images above this get bad_image (decompression bombs)
     queue_size: int = 64  # waiting requests above this get busy
+    busy_retry_after_s: float = 0.5  # retry-after told with a queue-full busy (the client skips this responder that long)
     max_queue_wait_ms: float = 10_000.0  # a request queued longer gets busy (its client has given up)
     torch_threads: int | None = None  # torch.set_num_threads; None leaves torch's default
     connect_timeout_ms: int = 10_000  # how long to wait for the router at start
@@ -212,15 +213,17 @@ class Responder:
             try:
                 self._queue.put_nowait(job)
             except queue.Full:
-                self._reply_error(job, "busy", f"responder {self.config.responder_id} queue full ({self.config.queue_size} waiting)")
+                self._reply_error(job, "busy", f"responder {self.config.responder_id} queue full ({self.config.queue_size} waiting)",
+                                  retry_after_s=self.config.busy_retry_after_s)
         except Exception:  # never let one query break the callback thread
             log.exception("query intake failed")
 
-    def _reply_error(self, job: _Job, code: str, message: str) -> None:
+    def _reply_error(self, job: _Job, code: str, message: str, retry_after_s: float | None = None) -> None:
         self.stats.count_error(code)
         request_id = job.request.request_id if job.request is not None else None
         try:
-            job.query.reply_err(wire.encode(wire.ErrorReply(code=code, message=message[:4000], request_id=request_id)))
+            job.query.reply_err(wire.encode(wire.ErrorReply(code=code, message=message[:4000], request_id=request_id,
+                                                            retry_after_s=retry_after_s)))
         except Exception as e:
             log.warning("could not send error reply: %s", e)
         finally:

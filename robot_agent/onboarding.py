@@ -7,7 +7,10 @@ Protocol on ``keys.onboard(robot)`` (queries, each answered by one reply):
     ...                                  (chunks of 1 MiB, far below Zenoh's message cap)
     OnboardCommit(upload_id)          -> OnboardAccepted(job_id, n_samples)         | UploadError
 
-A chunk is retried on a timeout (writing it twice is harmless). Any UploadError ends the
+A chunk is retried on a timeout (writing it twice is harmless). A ``busy`` refusal (every
+upload slot of the orchestrator taken) carries a retry-after: the client waits that long (plus
+jitter, so refused robots do not all come back at once) and asks again, at most
+``busy_retries`` times and ``busy_wait_s`` seconds in all. Any other UploadError ends the
 upload: ``OnboardingError`` carries its code and message.
 
 What can be uploaded: ``Sample`` objects (sent as COCO JSON + PNG images), or a COCO / Pascal
@@ -17,6 +20,7 @@ then receives COCO) or sent as is for the orchestrator to convert.
 from __future__ import annotations
 
 import json
+import random
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,10 +33,11 @@ from perception_common.transport.bundle import DEFAULT_CHUNK_SIZE, Manifest, bun
 
 
 class OnboardingError(RuntimeError):
-    def __init__(self, code: str, message: str):
+    def __init__(self, code: str, message: str, retry_after_s: float | None = None):
         super().__init__(f"{code}: {message}")
         self.code = code
         self.message = message
+        self.retry_after_s = retry_after_s
 
 
 @dataclass
@@ -73,12 +78,34 @@ def folder_bundle(folder: str | Path, convert: bool = True, chunk_size: int = DE
 
 
 class OnboardingClient:
-    def __init__(self, session, robot_id: str, timeout_s: float = 30.0, retries: int = 3):
+    def __init__(self, session, robot_id: str, timeout_s: float = 30.0, retries: int = 3,
+                 busy_retries: int = 200, busy_wait_s: float = 600.0):
         self.session = session
         self.robot_id = keys.check_id(robot_id, "robot id")
         self.key = keys.onboard(robot_id)
         self.timeout_s = timeout_s
         self.retries = retries
+        self.busy_retries = busy_retries  # "busy" refusals honoured before giving up...
+        self.busy_wait_s = busy_wait_s  # ...and seconds spent waiting on them in all
+        self.busy_refusals = 0  # how many this client was given (reported by the load benchmark)
+
+    def _ask_when_free(self, msg, retry: bool) -> object:
+        """``_ask``, waiting out ``busy`` refusals as the orchestrator's retry-after says
+        (bounded by ``busy_retries`` and ``busy_wait_s``)."""
+        deadline = time.monotonic() + self.busy_wait_s
+        for _ in range(self.busy_retries + 1):
+            try:
+                return self._ask(msg, retry)
+            except OnboardingError as e:
+                if e.code != "busy" or e.retry_after_s is None:
+                    raise
+                self.busy_refusals += 1
+                wait = e.retry_after_s * random.uniform(1.0, 1.5)
+                if time.monotonic() + wait > deadline:
+                    raise OnboardingError("busy", f"{e.message} (gave up after {self.busy_refusals} busy refusal(s), "
+                                                  f"{self.busy_wait_s:.0f} s)", e.retry_after_s) from None
+                time.sleep(wait)
+        raise OnboardingError("busy", f"still busy after {self.busy_refusals} refusal(s)")
 
     def _ask(self, msg, retry: bool) -> object:
         payload = wire.encode(msg)
@@ -96,17 +123,16 @@ class OnboardingClient:
             except wire.WireError:  # e.g. Zenoh's own "Timeout" error reply
                 last = f"query failed: {data[:200]!r}"
                 continue
-            if isinstance(out, wire.UploadError):
-                raise OnboardingError(out.code, out.message)
-            if isinstance(out, wire.ErrorReply):
-                raise OnboardingError(out.code, out.message)
+            if isinstance(out, (wire.UploadError, wire.ErrorReply)):
+                raise OnboardingError(out.code, out.message, out.retry_after_s)
             return out
         raise OnboardingError("unreachable", last)
 
     def upload_bundle(self, manifest: Manifest, stream: bytes, environment: str | None = None,
                       progress: Callable[[int, int], None] | None = None) -> OnboardResult:
         t0 = time.monotonic()
-        ack = self._ask(wire.OnboardBegin(self.robot_id, json.loads(manifest.to_json()), environment), retry=False)
+        ack = self._ask_when_free(wire.OnboardBegin(self.robot_id, json.loads(manifest.to_json()), environment),
+                                  retry=False)
         assert isinstance(ack, wire.UploadAck)
         upload_id = ack.upload_id
         try:

@@ -48,6 +48,7 @@ class OrchestratorConfig:
     max_upload_mb: float = 512.0  # total bytes of one upload
     min_samples: int = 10  # fewer labelled samples are refused
     max_open_uploads: int = 16
+    busy_retry_after_s: float = 1.0  # told to a robot refused "busy" (every upload slot taken): retry after this
     upload_idle_timeout_s: float = 300.0  # an upload with no chunk for this long is dropped
     job_max_attempts: int = 3  # a job whose worker dies is retried until this many attempts
     status_poll_s: float = 1.0  # how often the registry is read for job changes to publish
@@ -223,7 +224,8 @@ class Orchestrator:
         except UploadError as e:
             self.stats["uploads_refused"] += e.code not in ("busy",)
             log.warning("upload refused (%s): %s", e.code, str(e))
-            _reply_err(query, wire.UploadError(e.code, str(e), upload_id))
+            retry_after = self.config.busy_retry_after_s if e.code == "busy" else None
+            _reply_err(query, wire.UploadError(e.code, str(e), upload_id, retry_after))
         except ValueError as e:  # robot id in the key
             _reply_err(query, wire.UploadError("bad_robot", str(e), upload_id))
         except Exception as e:

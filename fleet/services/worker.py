@@ -58,6 +58,7 @@ class WorkerConfig:
     gate_min_gain: float = 0.0  # the new version must beat the others by more than this
     tasknet_timeout_s: float = 10.0
     tasknet_wait_s: float = 30.0  # how long to wait for a TaskNet responder to appear
+    tasknet_busy_wait_s: float = 60.0  # per request: wait out busy responders' retry-after this long at most
     torch_threads: int | None = None
     adaptation: dict = field(default_factory=dict)  # AdaptationConfig overrides (jobs may add their own)
     connect_timeout_ms: int = 10_000
@@ -144,7 +145,8 @@ class Worker:
         if tasknet is None:
             from cloud_tasknet.client import TaskNetClient
 
-            tasknet = TaskNetClient(session, timeout_s=config.tasknet_timeout_s, client_id=self.worker_id)
+            tasknet = TaskNetClient(session, timeout_s=config.tasknet_timeout_s, client_id=self.worker_id,
+                                    busy_wait_s=config.tasknet_busy_wait_s)
         self.tasknet = tasknet
         self._adapt_fn = adapt_fn
         self._publishers: dict[str, Any] = {}

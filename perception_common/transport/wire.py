@@ -337,17 +337,29 @@ def _check_text(cls_name: str, name: str, value: str | None, max_len: int = 256)
 @message(1)
 @dataclass
 class ErrorReply:
-    """Any server's answer to a request it cannot serve. ``code`` is one of ERROR_CODES."""
+    """Any server's answer to a request it cannot serve. ``code`` is one of ERROR_CODES.
+    ``retry_after_s``: with ``busy``, how long the client should wait before asking this server
+    again (None: no hint)."""
 
     code: str
     message: str
     request_id: str | None = None
+    retry_after_s: float | None = None
 
     def validate(self) -> None:
         if self.code not in ERROR_CODES:
             raise WireError(f"ErrorReply.code {self.code!r} not in {sorted(ERROR_CODES)}")
         _check_text("ErrorReply", "message", self.message, 4096)
         _check_text("ErrorReply", "request_id", self.request_id, 128)
+        _check_retry_after("ErrorReply", self.retry_after_s)
+
+
+MAX_RETRY_AFTER_S = 600.0
+
+
+def _check_retry_after(cls_name: str, value: float | None) -> None:
+    if value is not None and not 0.0 <= value <= MAX_RETRY_AFTER_S:
+        raise WireError(f"{cls_name}.retry_after_s must be within [0, {MAX_RETRY_AFTER_S:.0f}] s, got {value!r}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -488,16 +500,19 @@ class UploadAck:
 @message(105)
 @dataclass
 class UploadError:
-    """An upload refused. ``code`` is one of UPLOAD_ERROR_CODES; ``message`` says what to fix."""
+    """An upload refused. ``code`` is one of UPLOAD_ERROR_CODES; ``message`` says what to fix.
+    ``retry_after_s``: with ``busy``, when to try again (the client waits that long, then retries)."""
 
     code: str
     message: str
     upload_id: str | None = None
+    retry_after_s: float | None = None
 
     def validate(self) -> None:
         if self.code not in UPLOAD_ERROR_CODES:
             raise WireError(f"UploadError.code {self.code!r} not in {sorted(UPLOAD_ERROR_CODES)}")
         _check_text("UploadError", "message", self.message, 4096)
+        _check_retry_after("UploadError", self.retry_after_s)
 
 
 @message(106)

@@ -1,0 +1,103 @@
+"""TaskNet busy path: a responder whose queue is full answers ``busy`` with a retry-after; the
+client skips that responder for that long, and with ``busy_wait_s`` waits it out and asks again
+(bounded), so a request is served once the responder has room instead of failing."""
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from cloud_tasknet.client import TaskNetClient, TaskNetError
+from cloud_tasknet.responder import Responder, ResponderConfig
+
+
+class GatedModel:
+    """Holds every model call until ``gate`` is set; [3, 7] proposals per image."""
+
+    model_id = "gated"
+    model_version = "0"
+
+    def __init__(self) -> None:
+        self.gate = threading.Event()
+
+    def propose(self, images):
+        self.gate.wait(30)
+        p = np.zeros((3, 7), np.float32)
+        p[:, 2:4] = 0.1
+        p[:, 4] = [0.9, 0.5, 0.1]
+        return [p.copy() for _ in images]
+
+
+@pytest.fixture
+def gated(open_session):
+    model = GatedModel()
+    cfg = ResponderConfig(responder_id="busy0", workers=1, max_batch=1, queue_size=1, busy_retry_after_s=0.2)
+    responder = Responder(open_session(), model, cfg).start()
+    yield model, responder
+    model.gate.set()
+    responder.stop()
+
+
+def _image(seed: int) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 255, (64, 80, 3), dtype=np.uint8)
+
+
+def _propose_in_threads(client: TaskNetClient, n: int) -> tuple[list, list[threading.Thread]]:
+    results: list = []
+    lock = threading.Lock()
+
+    def one(i: int) -> None:
+        try:
+            out = client.propose(_image(i), 3)[0]
+        except TaskNetError as e:
+            out = e
+        with lock:
+            results.append(out)
+
+    threads = [threading.Thread(target=one, args=(i,)) for i in range(n)]
+    for t in threads:
+        t.start()
+    return results, threads
+
+
+def _wait_for(cond, timeout_s: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not cond() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return cond()
+
+
+def test_busy_reply_carries_retry_after(gated, open_session):
+    model, responder = gated
+    client = TaskNetClient(open_session(), timeout_s=10, busy_wait_s=0.0)
+    try:
+        client.wait_for_responders(1, timeout_s=5)
+        results, threads = _propose_in_threads(client, 4)  # 1 in the model, 1 queued, 2 refused
+        assert _wait_for(lambda: sum(isinstance(r, TaskNetError) for r in results) >= 2)
+        refused = [r for r in results if isinstance(r, TaskNetError)]
+        assert all(e.code == "busy" and e.retry_after_s == 0.2 for e in refused), refused
+        model.gate.set()
+        for t in threads:
+            t.join(20)
+        assert sum(isinstance(r, np.ndarray) for r in results) == 2
+    finally:
+        client.close()
+
+
+def test_client_waits_out_busy_and_is_served(gated, open_session):
+    model, responder = gated
+    client = TaskNetClient(open_session(), timeout_s=10, busy_wait_s=30.0)
+    try:
+        client.wait_for_responders(1, timeout_s=5)
+        results, threads = _propose_in_threads(client, 4)
+        # the two refused keep asking every retry-after while the model is held
+        assert _wait_for(lambda: responder.stats.errors.get("busy", 0) >= 4)
+        assert results == []
+        model.gate.set()
+        for t in threads:
+            t.join(30)
+        assert len(results) == 4 and all(isinstance(r, np.ndarray) and r.shape == (3, 7) for r in results), results
+    finally:
+        client.close()

@@ -16,6 +16,10 @@ Around it:
   swaps it in between two frames, so no frame waits and none is lost;
 - start-up: the cached adapter is loaded first, so a robot restarts working with its last good
   adapter even while the orchestrator is unreachable;
+- no responder: TaskNet discovery runs in the background (liveliness), so during a responder
+  outage a frame does not wait for one: it is published at once with mode "none" and
+  ``tasknet_error`` "no_responder", and the frame rate holds (benchmarks/bench_agent_outage.py);
+  only start-up waits once, up to ``tasknet_startup_wait_s``, for a first responder;
 - health on keys.health(robot) about once a second;
 - evaluation: when frames carry ground truth (the simulator), the agent also accumulates the
   TaskNet baseline and the adapted detections of every frame since the last swap, so it can
@@ -59,6 +63,8 @@ class AgentConfig:
     k: int = 30  # TaskNet proposals per frame (the adapter was trained with this k)
     cache_dir: str = "fleet-data/agents"  # last good adapter: <cache_dir>/<robot>/
     tasknet_timeout_s: float = 5.0
+    tasknet_startup_wait_s: float = 2.0  # once, at start: wait this long for a first TaskNet responder
+    tasknet_discovery_wait_s: float = 0.0  # per frame, with no responder announced (0: mark it "no TaskNet" at once)
     tasknet_threshold: float = 0.75  # paper's rho_c for the TaskNet baseline
     r2snet_threshold: float = 0.5  # paper's rho_c after refinement
     nms_iou: float = 0.5
@@ -204,7 +210,8 @@ class Agent:
         if tasknet is None:
             from cloud_tasknet.client import TaskNetClient
 
-            tasknet = TaskNetClient(session, timeout_s=config.tasknet_timeout_s, client_id=self.robot_id)
+            tasknet = TaskNetClient(session, timeout_s=config.tasknet_timeout_s, client_id=self.robot_id,
+                                    discovery_wait_s=config.tasknet_discovery_wait_s)
         self.tasknet = tasknet
         self.load_refiner = refiner_loader or self._load_refiner
         self.cache = AdapterCache(Path(config.cache_dir) / self.robot_id)
@@ -266,7 +273,19 @@ class Agent:
         self._threads.append(t)
         self._fetch_q.put(("champion", None))  # catch up on a champion announced while we were away
         self._entities.append(s.liveliness().declare_token(keys.robot_presence(self.robot_id)))
+        self._wait_for_tasknet()
         return self
+
+    def _wait_for_tasknet(self) -> None:
+        """Give discovery a moment at start, so the first frames are not "no TaskNet" only
+        because the responders' liveliness tokens have not arrived yet."""
+        wait = getattr(self.tasknet, "wait_for_responders", None)
+        if wait is None or self.config.tasknet_startup_wait_s <= 0:
+            return
+        try:
+            wait(1, timeout_s=self.config.tasknet_startup_wait_s)
+        except Exception as e:  # no responder yet: frames go out marked "no TaskNet" until one comes
+            log.warning("no TaskNet responder at start: %s", e)
 
     def stop(self) -> None:
         self.stop_event.set()
@@ -376,13 +395,16 @@ class Agent:
                 self._event("adapter_installed", version=adapter.version, frame=frame.index)
         h, w = frame.image.shape[:2]
         mode, boxes = "none", np.zeros((0, 6), np.float32)
+        tasknet_error = None
         try:
             proposals, _meta = self.tasknet.propose(frame.image, self.config.k)
         except Exception as e:
             self.tasknet_failures += 1
             proposals = None
-            log.warning("frame %d: no TaskNet answer: %s", frame.index, e)
+            tasknet_error = str(getattr(e, "code", None) or "error")[:64]
+            self._warn_no_tasknet(frame.index, tasknet_error, e)
         if proposals is not None:
+            self._last_tasknet_error = None
             base = tasknet_detections(proposals, w, h, self.config.nms_iou)
             refined = None
             if adapter is not None:
@@ -401,7 +423,7 @@ class Agent:
         dt = (time.monotonic() - t) * 1000
         self._frame_ms.append(dt)
         msg = wire.Detections(self.robot_id, frame.index, frame.source_id[:256], mode, w, h, dt,
-                              None if adapter is None else adapter.version, time.time(), boxes)
+                              None if adapter is None else adapter.version, time.time(), boxes, tasknet_error)
         if self.config.publish_detections:
             self._det_pub.put(wire.encode(msg))
         self.frames += 1
@@ -410,6 +432,12 @@ class Agent:
         if now - self._last_health >= self.config.health_interval_s:
             self._publish_health("running")
         return msg
+
+    def _warn_no_tasknet(self, index: int, code: str, error: Exception) -> None:
+        """Log the first frame of each outage (and its cause), not every frame of it."""
+        if code != getattr(self, "_last_tasknet_error", None):
+            log.warning("frame %d: no TaskNet answer (%s): %s; frames go out marked no-TaskNet", index, code, error)
+        self._last_tasknet_error = code
 
     def _keep_example(self, frame: Frame, base, refined, version: int) -> None:
         def rows(det, conf):

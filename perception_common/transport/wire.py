@@ -630,7 +630,9 @@ class AdapterChunk:
 class Detections:
     """One frame's detections on keys.detections(robot): ``boxes`` float32 [n, 6] rows
     ``[x0, y0, x1, y1, score, label]`` in pixels; ``mode`` 'adapted' (R2SNet + NMS) or
-    'tasknet' (TaskNet + NMS baseline) or 'none' (no TaskNet answer for this frame)."""
+    'tasknet' (TaskNet + NMS baseline) or 'none' (no TaskNet answer for this frame).
+    ``tasknet_error``: with mode 'none', why there was no TaskNet answer ('no_responder' during
+    a responder outage, 'timeout', 'busy'...); None when TaskNet answered."""
 
     BODY: ClassVar[str] = "boxes"
     robot_id: str
@@ -643,8 +645,10 @@ class Detections:
     adapter_version: int | None = None
     stamp: float = 0.0
     boxes: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 6), np.float32))
+    tasknet_error: str | None = None
 
     def validate(self) -> None:
+        _check_text("Detections", "tasknet_error", self.tasknet_error, 64)
         b = self.boxes
         if not isinstance(b, np.ndarray) or b.dtype != np.float32 or b.ndim != 2 or b.shape[1] != 6:
             raise WireError(f"Detections.boxes must be float32 [n, 6], got {getattr(b, 'dtype', type(b))} {getattr(b, 'shape', '')}")

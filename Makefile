@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test test-all bench clean-venv
+.PHONY: venv demo test test-all faults bench clean-venv
 
 # Recipes are silent (@) and pip's output goes to stderr, so `make demo ARGS=--json` prints only JSON.
 $(STAMP): pyproject.toml
@@ -27,6 +27,10 @@ test: $(STAMP)
 
 test-all: $(STAMP)
 	$(BIN)/python -m pytest -q -m "slow or not slow" $(ARGS)
+
+# Fault injection (tests/faults/): SIGKILL of workers, responder, router, orchestrator, agent.
+faults: $(STAMP)
+	$(BIN)/python -m pytest -q -m faults tests/faults $(ARGS)
 
 bench: $(STAMP)
 	for f in benchmarks/bench_*.py; do echo "== $$f"; $(BIN)/python $$f || exit 1; done

@@ -1,0 +1,177 @@
+"""Fault injection on a real fleet (tests/faults/fleet_harness.py: every component a real
+process on loopback, one SQLite registry): SIGKILL a worker in both windows of a job, the TaskNet
+responder, the router and the orchestrator, and a robot agent, and check that the fleet recovers.
+
+Behind the ``faults`` marker, out of the default suite: ``make faults`` (a few minutes on 2
+cores). No wall-clock asserts: every wait is a condition polled up to a generous bound.
+"""
+from __future__ import annotations
+
+import threading
+
+import pytest
+
+from fleet_harness import R2SNET_WEIGHTS, Fleet, until
+from perception_common.transport import keys, wire
+
+pytestmark = [pytest.mark.faults, pytest.mark.timeout(600)]
+
+
+@pytest.fixture
+def fleet(tmp_path):
+    f = Fleet(tmp_path)
+    try:
+        yield f
+    finally:
+        f.close()
+
+
+class Detections:
+    """Every Detections message of one robot, as received."""
+
+    def __init__(self, session, robot: str):
+        self.items: list[wire.Detections] = []
+        self._lock = threading.Lock()
+        self.sub = session.declare_subscriber(keys.detections(robot), self._on)
+
+    def _on(self, sample) -> None:
+        d = wire.decode(sample.payload.to_bytes(), wire.Detections)
+        with self._lock:
+            self.items.append(d)
+
+    def since(self, n: int) -> list[wire.Detections]:
+        with self._lock:
+            return self.items[n:]
+
+    def count(self) -> int:
+        with self._lock:
+            return len(self.items)
+
+
+# -- workers ----------------------------------------------------------------------------------
+def test_worker_killed_after_claiming_is_reclaimed_once(fleet):
+    fleet.start_router()
+    fleet.start_responder()
+    fleet.start_orchestrator()
+    w1 = fleet.start_worker("w1", pause_at="worker.claimed")
+    res = fleet.onboard(fleet.session(), "bot-a")
+    fleet.sup.wait_for_line(w1, "fault point worker.claimed reached", 60)
+    fleet.kill(w1)
+    [job] = fleet.jobs("bot-a")
+    assert job.id == res.job_id and job.state == "running" and job.attempts == 1
+    assert fleet.versions("bot-a") == []
+    fleet.start_worker("w2")
+    job = fleet.wait_job_done("bot-a")
+    assert job.state == "succeeded" and job.attempts == 2 and job.worker_id == "w2", job.error
+    [version] = fleet.versions("bot-a")
+    assert version.job_id == job.id and job.result["version"] == version.version
+
+
+def test_worker_killed_after_registering_completes_that_version(fleet):
+    fleet.start_router()
+    fleet.start_responder()
+    fleet.start_orchestrator()
+    w1 = fleet.start_worker("w1", pause_at="worker.registered")
+    res = fleet.onboard(fleet.session(), "bot-b")
+    fleet.sup.wait_for_line(w1, "fault point worker.registered reached", 240)
+    fleet.kill(w1)
+    [registered] = fleet.versions("bot-b")
+    [job] = fleet.jobs("bot-b")
+    assert registered.job_id == job.id == res.job_id and job.state == "running"
+    w2 = fleet.start_worker("w2")
+    job = fleet.wait_job_done("bot-b")
+    assert job.state == "succeeded" and job.attempts == 2 and job.worker_id == "w2", job.error
+    assert job.result["version"] == registered.version and job.result["resumed"] is True
+    assert [v.version for v in fleet.versions("bot-b")] == [registered.version]  # exactly one version
+    assert f"already registered version {registered.version}" in fleet.log(w2)
+
+
+# -- TaskNet responder ------------------------------------------------------------------------
+def test_responder_killed_agent_keeps_its_frames_and_recovers(fleet):
+    fleet.start_router()
+    tn = fleet.start_responder("tasknet")
+    det = Detections(fleet.session(), "bot-r")
+    agent = fleet.start_agent("bot-r", fps=5.0)
+    until(lambda: sum(d.tasknet_error is None for d in det.since(0)) >= 3, 60, "frames with TaskNet")
+    fleet.kill(tn)
+    n = det.count()
+    # frames keep coming during the outage, each marked no-TaskNet (the one in flight may time out)
+    until(lambda: sum(d.tasknet_error == "no_responder" for d in det.since(n)) >= 10, 60, "marked outage frames")
+    assert all(d.mode == "none" and d.tasknet_error in ("no_responder", "timeout", "no_reply") for d in det.since(n))
+    fleet.start_responder("tasknet2")
+    m = det.count()
+    until(lambda: sum(d.tasknet_error is None and d.mode == "tasknet" for d in det.since(m)) >= 3, 60,
+          "frames with the new responder")
+    assert agent.proc.poll() is None
+
+
+# -- router -----------------------------------------------------------------------------------
+def test_every_component_recovers_after_a_router_restart(fleet):
+    router = fleet.start_router()
+    fleet.start_responder()
+    fleet.start_orchestrator()
+    fleet.start_worker("w1")
+    agent = fleet.start_agent("bot-x", fps=5.0)
+    before = fleet.session()
+    det = Detections(before, "bot-x")
+    until(lambda: sum(d.tasknet_error is None for d in det.since(0)) >= 2, 60, "frames before the restart")
+    fleet.kill(router)
+    fleet.start_router("router2")  # same endpoint
+    s = fleet.session()
+    until(lambda: fleet.presence(s, keys.TASKNET_PRESENCE_PATTERN), 60, "the responder back on the router")
+    until(lambda: fleet.presence(s, keys.ORCHESTRATOR_PRESENCE), 60, "the orchestrator back on the router")
+    after = Detections(s, "bot-x")
+    until(lambda: sum(d.tasknet_error is None for d in after.since(0)) >= 3, 60, "the agent's frames with TaskNet")
+    res = fleet.onboard(s, "bot-y")  # orchestrator and worker recovered too
+    job = fleet.wait_job_done("bot-y")
+    assert job.id == res.job_id and job.state == "succeeded", job.error
+    assert len(fleet.versions("bot-y")) == 1
+    assert agent.proc.poll() is None and not fleet.sup.dead({"tasknet", "orchestrator", "w1"})
+
+
+# -- orchestrator -----------------------------------------------------------------------------
+def test_orchestrator_killed_mid_upload_registers_nothing_and_its_restart_cleans_staging(fleet):
+    from robot_agent.onboarding import OnboardingError
+
+    fleet.start_router()
+    orch = fleet.start_orchestrator()
+    s = fleet.session()
+    samples = fleet.samples(16)
+
+    def kill_at_chunk(done: int, total: int) -> None:
+        if done == 3 and orch.proc.poll() is None:
+            fleet.kill(orch)
+
+    with pytest.raises(OnboardingError) as e:
+        fleet.onboard(s, "bot-u", samples, chunk_size=32 * 1024, progress=kill_at_chunk)
+    assert e.value.code == "unreachable"
+    assert fleet.jobs("bot-u") == [] and fleet.versions("bot-u") == []
+    assert not (fleet.upload_root / "bot-u").exists()  # nothing committed
+    assert list((fleet.upload_root / ".staging").iterdir())  # the half upload it left
+    orch2 = fleet.start_orchestrator("orchestrator2")
+    assert "removed stale staging data of 1 upload(s)" in fleet.log(orch2)
+    assert list((fleet.upload_root / ".staging").iterdir()) == []
+    until(lambda: fleet.presence(s, keys.ORCHESTRATOR_PRESENCE), 30, "the new orchestrator")
+    res = fleet.onboard(s, "bot-u", samples, chunk_size=32 * 1024)
+    assert [j.id for j in fleet.jobs("bot-u")] == [res.job_id]  # exactly one job, the new upload's
+
+
+# -- robot agent ------------------------------------------------------------------------------
+def test_restarted_agent_comes_back_on_its_cached_adapter(fleet):
+    fleet.start_router()
+    fleet.start_responder()
+    orch = fleet.start_orchestrator()
+    fleet.store.ensure_robot("bot-c")
+    champion = fleet.store.register_version("bot-c", R2SNET_WEIGHTS.read_bytes(),
+                                            metrics={"tasknet": {"map": 1.0}, "adapted": {"map": 2.0}})
+    fleet.store.set_alias("bot-c", "champion", champion.version)
+    first = fleet.start_agent("bot-c-1", robot="bot-c")
+    fleet.sup.wait_for_line(first, f"adapter v{champion.version} fetched and verified", 120)
+    fleet.kill(first)
+    fleet.kill(orch)  # the restarted agent cannot fetch: only its cache can give it the adapter
+    s = fleet.session()
+    det = Detections(s, "bot-c")
+    second = fleet.start_agent("bot-c-2", robot="bot-c")
+    assert f"loaded cached adapter v{champion.version}" in fleet.log(second)
+    until(lambda: sum(d.mode == "adapted" and d.adapter_version == champion.version for d in det.since(0)) >= 3, 120,
+          "frames refined by the cached adapter")

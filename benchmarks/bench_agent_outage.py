@@ -28,6 +28,8 @@ def main() -> int:
     p.add_argument("--fps", type=float, default=4.0, help="camera pace (0: as fast as processed)")
     p.add_argument("--frames", type=int, default=20, help="frames measured per phase")
     p.add_argument("--environment", default="e1_dark_corridor")
+    p.add_argument("--discovery-wait-s", type=float, default=0.0,
+                   help="AgentConfig.tasknet_discovery_wait_s (2.0 reproduces the earlier per-frame wait)")
     args = p.parse_args()
 
     import zenoh
@@ -64,7 +66,8 @@ def main() -> int:
         with zenoh.open(client_config(router)) as session:
             sub = session.declare_subscriber(keys.detections("bench-bot"), on_det)
             cfg = AgentConfig(robot_id="bench-bot", router=router, environment=args.environment, k=30,
-                              cache_dir=str(out / "cache"), health_interval_s=1.0)
+                              cache_dir=str(out / "cache"), health_interval_s=1.0,
+                              tasknet_discovery_wait_s=args.discovery_wait_s)
 
             def frames(start: int) -> SampleStream:
                 return SampleStream(lambda seed: render_frame(env, seed), limit=args.frames, start=start, fps=fps)
@@ -88,7 +91,8 @@ def main() -> int:
                 sub.undeclare()
     ratio = rates["without"] / rates["with"]
     pace = f"camera paced at {args.fps:g} fps" if fps else "unpaced camera"
-    print(f"agent frame rate ({pace}, {args.frames} frames per phase, TaskNet {described}):")
+    print(f"agent frame rate ({pace}, {args.frames} frames per phase, per-frame discovery wait "
+          f"{args.discovery_wait_s:g} s, TaskNet {described}):")
     print(f"  with the responder:        {rates['with']:6.2f} fps, {marks['with']} frame(s) marked no-TaskNet")
     print(f"  responder SIGKILLed:       {rates['without']:6.2f} fps, {marks['without']} of {args.frames} frame(s) "
           f"marked no-TaskNet")

@@ -6,11 +6,11 @@ benchmarks/bench_agent_outage.py."""
 from __future__ import annotations
 
 import threading
-import time
 
 import numpy as np
 
 from cloud_tasknet.responder import Responder, ResponderConfig
+from conditions import wait_for as _until
 from perception_common.samples import Sample
 from perception_common.transport import keys, wire
 from robot_agent.agent import Agent, AgentConfig
@@ -34,13 +34,6 @@ def _frames(n: int, start: int = 0) -> SampleStream:
                       np.array([0]), f"f{i}")
 
     return SampleStream(render, limit=n, start=start)
-
-
-def _until(cond, timeout_s: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while not cond() and time.monotonic() < deadline:
-        time.sleep(0.02)
-    return cond()
 
 
 def test_frames_keep_coming_marked_no_tasknet_without_a_responder(tmp_path, open_session):

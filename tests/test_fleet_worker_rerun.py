@@ -8,24 +8,16 @@ from __future__ import annotations
 import threading
 from types import SimpleNamespace
 
-import numpy as np
 import pytest
 
 from fleet.services.worker import Worker, WorkerConfig
-from perception_common.samples import Sample, write_coco
 
 try:
     from registry_fixtures import clock, make_artifact, make_metrics, registry_url, store  # noqa: F401
+    from test_fleet_worker import _FakeTaskNet, _job
 except ImportError:  # tests/ imported as a package
     from tests.registry_fixtures import clock, make_artifact, make_metrics, registry_url, store  # noqa: F401
-
-
-class _FakeTaskNet:
-    def propose(self, image, k):
-        return np.zeros((0, 7), np.float32), None
-
-    def close(self):
-        pass
+    from tests.test_fleet_worker import _FakeTaskNet, _job
 
 
 def _adapt(calls: list):
@@ -36,15 +28,6 @@ def _adapt(calls: list):
         return SimpleNamespace(state_dict={"w": torch.ones(3)}, config={}, seconds=0.1,
                                metrics={"tasknet": {"map": 10.0}, "adapted": {"map": 30.0}})
     return adapt
-
-
-def _job(store, tmp_path, robot="r1"):
-    rng = np.random.default_rng(0)
-    samples = [Sample(rng.integers(0, 255, (40, 40, 3), dtype=np.uint8), [[2, 2, 20, 30]], [0]) for _ in range(4)]
-    folder = tmp_path / "up" / robot
-    write_coco(samples, folder)
-    store.ensure_robot(robot)
-    return store.enqueue_job(robot, {"upload": str(folder), "upload_id": "u1", "n_samples": 4}, max_attempts=3)
 
 
 def _run_worker(store, session, calls, wid="w2"):

@@ -4,13 +4,13 @@ client skips that responder for that long, and with ``busy_wait_s`` waits it out
 from __future__ import annotations
 
 import threading
-import time
 
 import numpy as np
 import pytest
 
 from cloud_tasknet.client import TaskNetClient, TaskNetError
 from cloud_tasknet.responder import Responder, ResponderConfig
+from conditions import wait_for as _wait_for
 
 
 class GatedModel:
@@ -60,13 +60,6 @@ def _propose_in_threads(client: TaskNetClient, n: int) -> tuple[list, list[threa
     for t in threads:
         t.start()
     return results, threads
-
-
-def _wait_for(cond, timeout_s: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while not cond() and time.monotonic() < deadline:
-        time.sleep(0.02)
-    return cond()
 
 
 def test_busy_reply_carries_retry_after(gated, open_session):

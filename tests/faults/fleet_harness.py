@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import json
 import os
-import time
 from pathlib import Path
 from typing import Any, Callable
 
+from conditions import wait_for
 from fleet.services.supervisor import ROOT, Child, Supervisor
 
 TASKNET_WEIGHTS = ROOT / "weights" / "tasknet_general.safetensors"
@@ -22,16 +22,12 @@ FAST_ADAPTATION = {"epochs": 1, "flip": False, "threads": 1, "proposal_batch": 4
 ENVIRONMENT = "e1_dark_corridor"
 
 
-def until(cond: Callable[[], Any], timeout_s: float, what: str, poll_s: float = 0.1) -> Any:
-    """Poll ``cond`` until it returns something truthy (returned); AssertionError after the timeout."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = cond()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s:.0f}s waiting for {what}")
-        time.sleep(poll_s)
+def until(cond: Callable[[], Any], timeout_s: float, what: str) -> Any:
+    """``cond``'s first truthy value within ``timeout_s``; AssertionError naming ``what`` after it."""
+    value = wait_for(cond, timeout_s, poll_s=0.1)
+    if not value:
+        raise AssertionError(f"timed out after {timeout_s:.0f}s waiting for {what}")
+    return value
 
 
 class Fleet:

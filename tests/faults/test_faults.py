@@ -49,14 +49,21 @@ class Detections:
 
 
 # -- workers ----------------------------------------------------------------------------------
-def test_worker_killed_after_claiming_is_reclaimed_once(fleet):
+def _kill_worker_at(fleet, point: str, robot: str):
+    """Onboard ``robot`` with one worker held at fault point ``point``; SIGKILL it there.
+    -> the OnboardResult."""
     fleet.start_router()
     fleet.start_responder()
     fleet.start_orchestrator()
-    w1 = fleet.start_worker("w1", pause_at="worker.claimed")
-    res = fleet.onboard(fleet.session(), "bot-a")
-    fleet.sup.wait_for_line(w1, "fault point worker.claimed reached", 60)
+    w1 = fleet.start_worker("w1", pause_at=point)
+    res = fleet.onboard(fleet.session(), robot)
+    fleet.sup.wait_for_line(w1, f"fault point {point} reached", 240)
     fleet.kill(w1)
+    return res
+
+
+def test_worker_killed_after_claiming_is_reclaimed_once(fleet):
+    res = _kill_worker_at(fleet, "worker.claimed", "bot-a")
     [job] = fleet.jobs("bot-a")
     assert job.id == res.job_id and job.state == "running" and job.attempts == 1
     assert fleet.versions("bot-a") == []
@@ -68,13 +75,7 @@ def test_worker_killed_after_claiming_is_reclaimed_once(fleet):
 
 
 def test_worker_killed_after_registering_completes_that_version(fleet):
-    fleet.start_router()
-    fleet.start_responder()
-    fleet.start_orchestrator()
-    w1 = fleet.start_worker("w1", pause_at="worker.registered")
-    res = fleet.onboard(fleet.session(), "bot-b")
-    fleet.sup.wait_for_line(w1, "fault point worker.registered reached", 240)
-    fleet.kill(w1)
+    res = _kill_worker_at(fleet, "worker.registered", "bot-b")
     [registered] = fleet.versions("bot-b")
     [job] = fleet.jobs("bot-b")
     assert registered.job_id == job.id == res.job_id and job.state == "running"

@@ -236,6 +236,7 @@ class Agent:
         self._fps_window: list[float] = []
         self._frame_ms: list[float] = []
         self._current: Installed | None = None
+        self._last_tasknet_error: str | None = None  # the running outage's cause (logged once)
 
     def _load_refiner(self, data: bytes) -> Any:
         # torch is imported only once there is an adapter: a robot on the TaskNet baseline
@@ -435,7 +436,7 @@ class Agent:
 
     def _warn_no_tasknet(self, index: int, code: str, error: Exception) -> None:
         """Log the first frame of each outage (and its cause), not every frame of it."""
-        if code != getattr(self, "_last_tasknet_error", None):
+        if code != self._last_tasknet_error:
             log.warning("frame %d: no TaskNet answer (%s): %s; frames go out marked no-TaskNet", index, code, error)
         self._last_tasknet_error = code
 

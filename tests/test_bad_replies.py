@@ -153,7 +153,7 @@ def test_agent_falls_back_per_frame_on_garbage_and_failing_adapters(tmp_path, ze
     # frame 0 adapted; 1-5 unusable TaskNet answers; 6 adapter raised, 7 adapter NaN -> baseline
     assert modes == ["adapted", "none", "none", "none", "none", "none", "tasknet", "tasknet", "adapted", "adapted"]
     assert agent.tasknet_failures == 5 and agent.refine_failures == 2 and agent.frames == len(answers)
-    assert "adapter v1 failed" in caplog.text and "no usable TaskNet answer" in caplog.text
+    assert "adapter v1 failed" in caplog.text and "no TaskNet answer (bad_reply)" in caplog.text
 
 
 def test_worker_job_survives_one_bad_reply():

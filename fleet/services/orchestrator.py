@@ -35,6 +35,7 @@ from perception_common.transport import keys, wire
 from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
 from fleet.security.signatures import SignatureStore
 from fleet.services.adapter_listing import answer_versions
+from fleet.services.staging import clean_staging
 from fleet.services.uploads import UploadError, UploadStore
 from perception_common.images import ImageLimits
 from perception_common.transport.bundle import BundleError, Manifest
@@ -56,6 +57,7 @@ class OrchestratorConfig:
     max_image_pixels: int = 4096 * 4096  # pixels of one image (from its header, before decoding)
     min_samples: int = 10  # fewer labelled samples are refused
     max_open_uploads: int = 16
+    busy_retry_after_s: float = 1.0  # told to a robot refused "busy" (every upload slot taken): retry after this
     upload_idle_timeout_s: float = 300.0  # an upload with no chunk for this long is dropped
     job_max_attempts: int = 3  # a job whose worker dies is retried until this many attempts
     status_poll_s: float = 1.0  # how often the registry is read for job changes to publish
@@ -100,6 +102,10 @@ class Orchestrator:
         self.config = config
         self.session = session
         self.store = store or open_registry(config.registry_url, config.artifact_root)
+        cleaned = clean_staging(config.upload_root)  # a previous orchestrator's abandoned uploads
+        if cleaned.entries:
+            print(f"orchestrator: removed stale staging data of {cleaned.entries} upload(s): {cleaned.files} files, "
+                  f"{cleaned.bytes / 2**20:.1f} MiB", flush=True)
         self.uploads = UploadStore(config.upload_root, int(config.max_upload_mb * 2**20), config.min_samples,
                                    config.max_open_uploads, config.upload_idle_timeout_s,
                                    ImageLimits(int(config.max_image_mb * 2**20), config.max_image_pixels))
@@ -235,7 +241,8 @@ class Orchestrator:
         except UploadError as e:
             self.stats["uploads_refused"] += e.code not in ("busy",)
             log.warning("upload refused (%s): %s", e.code, str(e))
-            _reply_err(query, wire.UploadError(e.code, str(e), upload_id))
+            retry_after = self.config.busy_retry_after_s if e.code == "busy" else None
+            _reply_err(query, wire.UploadError(e.code, str(e), upload_id, retry_after))
         except Exception:  # the details (paths, exception) go to the log only
             log.exception("onboarding failed")
             _reply_err(query, wire.UploadError("internal", INTERNAL_MESSAGE, upload_id))

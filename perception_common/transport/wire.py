@@ -377,17 +377,29 @@ def _check_text(cls_name: str, name: str, value: str | None, max_len: int = 256)
 @message(1)
 @dataclass
 class ErrorReply:
-    """Any server's answer to a request it cannot serve. ``code`` is one of ERROR_CODES."""
+    """Any server's answer to a request it cannot serve. ``code`` is one of ERROR_CODES.
+    ``retry_after_s``: with ``busy``, how long the client should wait before asking this server
+    again (None: no hint)."""
 
     code: str
     message: str
     request_id: str | None = None
+    retry_after_s: float | None = None
 
     def validate(self) -> None:
         if self.code not in ERROR_CODES:
             raise WireError(f"ErrorReply.code {self.code!r} not in {sorted(ERROR_CODES)}")
         _check_text("ErrorReply", "message", self.message, 4096)
         _check_text("ErrorReply", "request_id", self.request_id, 128)
+        _check_retry_after("ErrorReply", self.retry_after_s)
+
+
+MAX_RETRY_AFTER_S = 600.0
+
+
+def _check_retry_after(cls_name: str, value: float | None) -> None:
+    if value is not None and not 0.0 <= value <= MAX_RETRY_AFTER_S:
+        raise WireError(f"{cls_name}.retry_after_s must be within [0, {MAX_RETRY_AFTER_S:.0f}] s, got {value!r}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -562,16 +574,19 @@ class UploadAck:
 @message(105)
 @dataclass
 class UploadError:
-    """An upload refused. ``code`` is one of UPLOAD_ERROR_CODES; ``message`` says what to fix."""
+    """An upload refused. ``code`` is one of UPLOAD_ERROR_CODES; ``message`` says what to fix.
+    ``retry_after_s``: with ``busy``, when to try again (the client waits that long, then retries)."""
 
     code: str
     message: str
     upload_id: str | None = None
+    retry_after_s: float | None = None
 
     def validate(self) -> None:
         if self.code not in UPLOAD_ERROR_CODES:
             raise WireError(f"UploadError.code {self.code!r} not in {sorted(UPLOAD_ERROR_CODES)}")
         _check_text("UploadError", "message", self.message, 4096)
+        _check_retry_after("UploadError", self.retry_after_s)
 
 
 @message(106)
@@ -705,6 +720,16 @@ class AdapterChunk:
     data: bytes = b""
     signature: str | None = None
 
+    def validate(self) -> None:
+        _check_range("AdapterChunk", "version", self.version, 1)
+        _check_sha256("AdapterChunk", "sha256", self.sha256)
+        _check_range("AdapterChunk", "chunk_size", self.chunk_size, 1, 4 << 20)
+        _check_range("AdapterChunk", "total_size", self.total_size, 0)
+        _check_range("AdapterChunk", "n_chunks", self.n_chunks, 1)
+        _check_range("AdapterChunk", "index", self.index, 0, self.n_chunks - 1)
+        if len(self.data) > self.chunk_size:
+            raise WireError(f"AdapterChunk: {len(self.data)} data bytes exceed chunk_size {self.chunk_size}")
+
 
 @message(133)
 @dataclass
@@ -729,16 +754,6 @@ class AdapterVersionList:
             if not (isinstance(v, dict) and isinstance(v.get("version"), int) and isinstance(v.get("sha256"), str)):
                 raise WireError("AdapterVersionList.versions must hold {version: int, sha256: str} objects")
 
-    def validate(self) -> None:
-        _check_range("AdapterChunk", "version", self.version, 1)
-        _check_sha256("AdapterChunk", "sha256", self.sha256)
-        _check_range("AdapterChunk", "chunk_size", self.chunk_size, 1, 4 << 20)
-        _check_range("AdapterChunk", "total_size", self.total_size, 0)
-        _check_range("AdapterChunk", "n_chunks", self.n_chunks, 1)
-        _check_range("AdapterChunk", "index", self.index, 0, self.n_chunks - 1)
-        if len(self.data) > self.chunk_size:
-            raise WireError(f"AdapterChunk: {len(self.data)} data bytes exceed chunk_size {self.chunk_size}")
-
 
 # ---- robot outputs (140-149) --------------------------------------------------------------
 @message(140)
@@ -746,7 +761,9 @@ class AdapterVersionList:
 class Detections:
     """One frame's detections on keys.detections(robot): ``boxes`` float32 [n, 6] rows
     ``[x0, y0, x1, y1, score, label]`` in pixels; ``mode`` 'adapted' (R2SNet + NMS) or
-    'tasknet' (TaskNet + NMS baseline) or 'none' (no TaskNet answer for this frame)."""
+    'tasknet' (TaskNet + NMS baseline) or 'none' (no TaskNet answer for this frame).
+    ``tasknet_error``: with mode 'none', why there was no TaskNet answer ('no_responder' during
+    a responder outage, 'timeout', 'busy'...); None when TaskNet answered."""
 
     BODY: ClassVar[str] = "boxes"
     robot_id: str
@@ -759,8 +776,10 @@ class Detections:
     adapter_version: int | None = None
     stamp: float = 0.0
     boxes: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 6), np.float32))
+    tasknet_error: str | None = None
 
     def validate(self) -> None:
+        _check_text("Detections", "tasknet_error", self.tasknet_error, 64)
         b = self.boxes
         if not isinstance(b, np.ndarray) or b.dtype != np.float32 or b.ndim != 2 or b.shape[1] != 6:
             raise WireError(f"Detections.boxes must be float32 [n, 6], got {getattr(b, 'dtype', type(b))} {getattr(b, 'shape', '')}")

@@ -197,8 +197,25 @@ def _print_version(v: Any) -> None:
         b = d[kind]
         text = "-" if b is None else "{} {} (id {}, sha256 {})".format(b["name"], b["version"], b["id"], b["sha256"] or "-")
         print(f"{kind:20} {text}")
+    print(f"{'kind':20} {(d['config'] or {}).get('kind') or '-'}")
+    _print_detectors(v)
     print(f"{'metrics':20} {json.dumps(d['metrics'], sort_keys=True)}")
     print(f"{'config':20} {json.dumps(d['config'], sort_keys=True)}")
+
+
+def _print_detectors(v: Any) -> None:
+    """The held-out figures of the three detectors and the gate's decision, where recorded."""
+    for side, label in (("tasknet", "TaskNet @0.75"), ("recalibrated", "recalibrated"), ("adapted", "adapter")):
+        m = v.metrics.get(side)
+        if isinstance(m, dict) and "map_full" in m:
+            f = lambda k: "-" if m.get(k) is None else f"{m[k]:.1f}"  # noqa: E731
+            print(f"{label:20} full mAP {f('map_full')} [{f('map_full_lo')}, {f('map_full_hi')}]  at {f('threshold')}: "
+                  f"TP {f('tp')} FP {f('fp')} BFD {f('bfd')}")
+    gate = v.metrics.get("gate")
+    if isinstance(gate, dict):
+        print(f"{'gate':20} {gate.get('reason')} (registered: {gate.get('register')}, champion: {gate.get('promote')})")
+        for r in gate.get("reasons") or []:
+            print(f"{'':20} - {r}")
 
 
 # -- verbs ------------------------------------------------------------------------------------
@@ -252,8 +269,12 @@ def _show(store: Any, args: argparse.Namespace) -> int:
     print(f"{'versions':20} {versions.total} stored, latest {versions.items[0].version if versions.items else '-'}")
     print(f"{'aliases':20} {', '.join(f'{k}={v}' for k, v in aliases.items()) or '-'}")
     if champion:
-        print(f"{'champion':20} {champion.ref}: adapted mAP {_metric(champion, 'adapted')}, "
-              f"TaskNet mAP {_metric(champion, 'tasknet')}")
+        print(f"{'champion':20} {champion.ref} ({(champion.config or {}).get('kind') or 'r2snet'}): full-curve mAP "
+              f"adapter {_metric(champion, 'adapted', 'map_full')}, recalibrated TaskNet "
+              f"{_metric(champion, 'recalibrated', 'map_full')}, TaskNet {_metric(champion, 'tasknet', 'map_full')}")
+        gate = champion.metrics.get("gate")
+        if isinstance(gate, dict):
+            print(f"{'why':20} {gate.get('reason')}")
     return 0
 
 

@@ -1,21 +1,26 @@
-"""Adaptation of the pre-trained R2SNet to one robot's labelled samples (what the fleet
-worker runs for an onboarding job).
+"""Adaptation to one robot's labelled samples (what the fleet worker runs for an onboarding job).
 
     adapt(samples, proposals_fn, config, progress, cancel) -> AdaptationResult
 
-1. Split the robot's samples (seeded) into a training share and a held-out share (25 %).
+1. Split the robot's samples (seeded) into a training share (the pool) and a held-out share (25 %).
 2. Ask the TaskNet (``proposals_fn(images) -> list of [N, 7]``, a Zenoh client call in the
    worker or an in-process ``ProposalModel``) for the raw proposals of every image.
-3. Train R2SNet with L_R2S starting from the pre-trained weights with a fresh Adam.
-   Default (``train_bfnet=False``): BFNet frozen, its feature maps IF cached once per image
-   (and once mirrored), only the descriptor MLPs and heads learn; the paper's recipe
-   (BFNet fine-tuned except stem and first stage, 60 epochs) is ``train_bfnet=True``.
-4. Evaluate the TaskNet baseline (top-k, NMS 0.5, conf >= 0.75) and the adapted R2SNet
-   (refine, NMS 0.5, conf >= 0.5) on the held-out share with ``perception_common.metrics``.
+3. Fit the recalibrated TaskNet on the pool (class bias + F1 threshold, ``r2snet.recalibrated``):
+   the floor every adapter must beat, and the detector the robot runs when none does.
+4. Adapt, by ``method``:
+   - ``"anchored"`` (default): the anchored residual head on the frozen pre-trained R2SNet
+     (``r2snet.anchored``), epochs chosen by cross-validation on the pool, dual decoding,
+     operating threshold chosen on the pool's out-of-fold predictions; seconds of CPU;
+   - ``"r2snet"``: the paper's R2SNet adaptation with L_R2S from the pre-trained weights
+     (BFNet frozen and its IF cached by default; ``train_bfnet=True`` is the paper's recipe).
+5. Evaluate on the held-out share with the yardstick (``r2snet.evaluation``): the TaskNet at
+   0.75, the recalibrated TaskNet and the adapter, each with full-curve mAP and its bootstrap
+   interval, TP / FP / BFD at its operating point, and the adapter's paired difference to the
+   recalibrated TaskNet.
 
-The result's ``state_dict`` holds what changed (only the R2SNet MLPs and heads when BFNet is
-frozen, else the whole model) plus ``adapter.k``; ``r2snet.refine.Refiner.from_state`` /
-``from_bytes`` rebuild a refiner from it (BFNet from the pre-trained weights).
+The result's ``state_dict`` is the adapter (its kind in ``adapter.kind``, r2snet/adapters.py;
+an anchored adapter also carries its robot's recalibration, so the robot can report all three
+detectors); ``recalibrated_state`` is the recalibrated TaskNet as an adapter of its own.
 """
 from __future__ import annotations
 
@@ -39,8 +44,12 @@ class AdaptationCancelled(RuntimeError):
     """The ``cancel`` event was set; nothing was produced."""
 
 
+METHODS = ("anchored", "r2snet")
+
+
 @dataclass
 class AdaptationConfig:
+    method: str = "anchored"  # see the module docstring
     k: int = 30  # proposals per image
     holdout: float = 0.25  # share of the robot's samples held out for the metrics
     split_seed: int = 0
@@ -62,8 +71,13 @@ class AdaptationConfig:
     # machines 2 threads measured 2-9x more CPU time per step under load (threads spin-waiting).
     threads: int | None = 1
 
+    n_boot: int = 1000  # bootstrap resamples of the held-out share (intervals, the gate's noise)
+    anchored: dict = field(default_factory=dict)  # AnchoredTrainConfig overrides
+
     def __post_init__(self) -> None:
         self.heads = tuple(self.heads)
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         if not 0.0 < self.holdout < 1.0:
             raise ValueError(f"holdout must be in (0, 1), got {self.holdout}")
         if self.k < 1 or self.epochs < 1:
@@ -72,12 +86,13 @@ class AdaptationConfig:
 
 @dataclass
 class AdaptationResult:
-    state_dict: dict  # str -> torch.Tensor (safetensors-ready)
-    metrics: dict  # {"tasknet": {...}, "adapted": {...}, "n_train": .., "n_test": ..}
+    state_dict: dict  # str -> torch.Tensor (safetensors-ready): the adapter
+    metrics: dict  # {"tasknet": {...}, "recalibrated": {...}, "adapted": {...}, "recalibration": {...}, "n_train", "n_test"}
     config: AdaptationConfig
     seconds: float
     history: list[float] = field(default_factory=list)  # mean training loss per epoch
     timings: dict = field(default_factory=dict)  # seconds per phase
+    recalibrated_state: dict = field(default_factory=dict)  # the recalibrated TaskNet as an adapter
 
 
 def split_indices(n: int, holdout: float, seed: int) -> tuple[list[int], list[int]]:
@@ -136,20 +151,47 @@ def adapter_state(model, config: AdaptationConfig) -> dict:
     return state
 
 
-def evaluate_split(model, test, features, config: AdaptationConfig) -> dict:
-    """{"tasknet": metrics, "adapted": metrics} of one held-out R2SData (see module docstring)."""
-    from r2snet.training import detections_from_outputs, predict_outputs
-    from perception_common.metrics import detection_metrics
-    from r2snet.refine import RefineConfig, tasknet_baseline
+def evaluate_split(test_samples: Sequence[Sample], test_proposals: Sequence[np.ndarray], refiners: dict,
+                   config: AdaptationConfig) -> dict:
+    """The yardstick on the held-out share: {"tasknet": .., "recalibrated": .., "adapted": ..}
+    (see the module docstring); ``refiners``: {"recalibrated": .., "adapted": ..} of any kind."""
+    from perception_common.yardstick import bootstrap_weights
+    from r2snet.evaluation import summary
+    from r2snet.refine import tasknet_baseline
 
-    base = [tasknet_baseline(p, s.width, s.height, config.k, config.nms_iou, 0.0) for p, s in zip(test.raw_proposals, test.samples)]
-    rcfg = RefineConfig(k=config.k, nms_iou=config.nms_iou, conf_threshold=0.0, confidence=config.confidence, heads=config.heads)
-    refined = detections_from_outputs(test, predict_outputs(model, test, features), rcfg)
-    as_tuples = lambda dets: [(d.boxes, d.scores, d.labels) for d in dets]  # noqa: E731
-    keep = ("map", "map_full", "tp", "fp", "bfd", "ap_closed", "ap_open", "n_gt", "n_images")
-    tn = detection_metrics(as_tuples(base), test.samples, config.tasknet_conf_threshold, nms_iou=None)
-    ad = detection_metrics(as_tuples(refined), test.samples, config.conf_threshold, nms_iou=None)
-    return {"tasknet": {k: tn[k] for k in keep}, "adapted": {k: ad[k] for k in keep}}
+    weights = bootstrap_weights(sum(1 for s in test_samples if len(s.boxes)), config.n_boot, config.split_seed)
+    rec = refiners["recalibrated"]
+    rec_m, rec_scored = summary([rec.detect(s.image, p) for s, p in zip(test_samples, test_proposals)], test_samples,
+                                rec.operating_threshold, weights)
+    base = [tasknet_baseline(p, s.width, s.height, config.k, config.nms_iou, 0.0) for p, s in zip(test_proposals, test_samples)]
+    tn_m, _ = summary([(d.boxes, d.scores, d.labels) for d in base], test_samples, config.tasknet_conf_threshold, weights,
+                      rec_scored)
+    ad = refiners["adapted"]
+    thr = ad.operating_threshold if ad.operating_threshold is not None else config.conf_threshold
+    ad_m, _ = summary([ad.detect(s.image, p) for s, p in zip(test_samples, test_proposals)], test_samples, thr, weights,
+                      rec_scored)
+    n_gt = sum(int((~np.asarray(s.difficult, bool)).sum()) if s.difficult is not None else len(s.boxes) for s in test_samples)
+    return {"tasknet": tn_m, "recalibrated": rec_m, "adapted": ad_m, "n_gt": n_gt, "n_images_with_doors": int(weights.shape[1])}
+
+
+def _adapt_anchored(model, train, config: AdaptationConfig, prog, cancel) -> tuple[dict, dict, list[float], dict]:
+    """Anchored head on the frozen ``model`` -> (head state, info, history, timings)."""
+    from r2snet.anchored import AnchoredTrainConfig, build_anchored_data, fit_anchored, head_state
+    from r2snet.training import compute_features
+
+    timings = {}
+    t = time.monotonic()
+    prog(0.0, "caching BFNet features")
+    f = compute_features(model.bfnet, train.images, cancel=cancel, progress=lambda x, m: prog(0.5 * x, m))
+    ff = compute_features(model.bfnet, train.images, flip=True, cancel=cancel) if config.flip else None
+    data = build_anchored_data(model, train, f, ff)
+    timings["features"] = time.monotonic() - t
+    t = time.monotonic()
+    prog(0.6, "fitting the anchored head (cross-validated epochs)")
+    acfg = AnchoredTrainConfig(**{"nms_iou": config.nms_iou, "flip": config.flip, "seed": config.seed, **config.anchored})
+    head, info = fit_anchored(data, acfg)
+    timings["train"] = time.monotonic() - t
+    return head_state(head, config.k, info["threshold"], config.nms_iou, acfg.decoding), info, [], timings
 
 
 def adapt_split(train_samples: Sequence[Sample], train_proposals: Sequence[np.ndarray],
@@ -160,7 +202,9 @@ def adapt_split(train_samples: Sequence[Sample], train_proposals: Sequence[np.nd
     use this directly; ``adapt`` splits and asks the TaskNet first)."""
     import torch
 
-    from r2snet.training import R2STrainConfig, TrainingCancelled, build_data, compute_features, train_r2snet
+    from r2snet.adapters import load_refiner
+    from r2snet.recalibrated import RecalibratedTaskNet, fit_recalibration
+    from r2snet.training import TrainingCancelled, build_data
 
     t0 = time.monotonic()
     if config.threads is not None:
@@ -173,33 +217,58 @@ def adapt_split(train_samples: Sequence[Sample], train_proposals: Sequence[np.nd
 
     model = load_pretrained(pretrained)
     timings: dict[str, float] = {}
+    t = time.monotonic()
+    recal, recal_info = fit_recalibration(train_proposals, train_samples, config.k, config.nms_iou)
+    timings["recalibration"] = time.monotonic() - t
+    info: dict = {}
     try:
         train = build_data(train_samples, train_proposals, config.k, model.config, suppress_rule=config.suppress_rule)
-        test = build_data(test_samples, test_proposals, config.k, model.config, suppress_rule=config.suppress_rule)
-        features = None
-        t = time.monotonic()
-        if not config.train_bfnet:
-            prog(0.0, "caching BFNet features")
-            f = compute_features(model.bfnet, train.images, cancel=cancel, progress=lambda x, m: prog(0.3 * x, m))
-            ff = compute_features(model.bfnet, train.images, flip=True, cancel=cancel) if config.flip else None
-            features = (f, ff)
-        timings["features"] = time.monotonic() - t
-        bs = config.batch_size or (8 if len(train) < 120 else 16)
-        tcfg = R2STrainConfig(epochs=config.epochs, batch_size=bs, lr=config.lr, flip=config.flip, heads=config.heads,
-                              rescore_loss=config.rescore_loss, train_bfnet=config.train_bfnet, seed=config.seed)
-        t = time.monotonic()
-        history = train_r2snet(model, train, tcfg, progress=lambda x, m: prog(0.3 + 0.6 * x, m), cancel=cancel, features=features)
-        timings["train"] = time.monotonic() - t
+        if config.method == "anchored":
+            state, info, history, more = _adapt_anchored(model, train, config, lambda f, m: prog(0.9 * f, m), cancel)
+            timings.update(more)
+        else:
+            state, history, more = _adapt_r2snet(model, train, config, prog, cancel)
+            timings.update(more)
+        state.update({k: v for k, v in recal.to_state().items() if k.startswith("recalibration.")})
         t = time.monotonic()
         prog(0.9, "evaluating on the held-out share")
-        test_feats = compute_features(model.bfnet, test.images, cancel=cancel) if len(test) else None
-        metrics = evaluate_split(model, test, test_feats, config) if len(test) else {"tasknet": {}, "adapted": {}}
+        base = model if config.method == "anchored" else pretrained  # r2snet: trained in place, the state holds it
+        refiners = {"recalibrated": RecalibratedTaskNet(recal), "adapted": load_refiner(state, base, nms_iou=config.nms_iou)}
+        metrics = evaluate_split(test_samples, test_proposals, refiners, config) if len(test_samples) else {}
         timings["evaluate"] = time.monotonic() - t
     except TrainingCancelled as e:
         raise AdaptationCancelled(str(e)) from None
-    metrics["n_train"], metrics["n_test"] = len(train), len(test)
+    metrics["recalibration"] = {"threshold": recal.threshold, "class_bias": recal.class_bias,
+                                "pool_map_full": recal_info["pool_map_full"]}
+    if info:
+        metrics["anchored"] = {"epochs": info["epochs"], "threshold": info["threshold"],
+                               "cv_map_full": info.get("cv_map_full")}
+    metrics["kind"] = "r2snet_anchored" if config.method == "anchored" else "r2snet"
+    metrics["n_train"], metrics["n_test"] = len(train), len(test_samples)
     prog(1.0, "done")
-    return AdaptationResult(adapter_state(model, config), metrics, config, time.monotonic() - t0, history, timings)
+    return AdaptationResult(state, metrics, config, time.monotonic() - t0, history, timings, recal.to_state())
+
+
+def _adapt_r2snet(model, train, config: AdaptationConfig, prog, cancel) -> tuple[dict, list[float], dict]:
+    """The paper's R2SNet adaptation of ``model`` (in place) -> (adapter state, history, timings)."""
+    from r2snet.training import R2STrainConfig, compute_features, train_r2snet
+
+    timings = {}
+    features = None
+    t = time.monotonic()
+    if not config.train_bfnet:
+        prog(0.0, "caching BFNet features")
+        f = compute_features(model.bfnet, train.images, cancel=cancel, progress=lambda x, m: prog(0.3 * x, m))
+        ff = compute_features(model.bfnet, train.images, flip=True, cancel=cancel) if config.flip else None
+        features = (f, ff)
+    timings["features"] = time.monotonic() - t
+    bs = config.batch_size or (8 if len(train) < 120 else 16)
+    tcfg = R2STrainConfig(epochs=config.epochs, batch_size=bs, lr=config.lr, flip=config.flip, heads=config.heads,
+                          rescore_loss=config.rescore_loss, train_bfnet=config.train_bfnet, seed=config.seed)
+    t = time.monotonic()
+    history = train_r2snet(model, train, tcfg, progress=lambda x, m: prog(0.3 + 0.6 * x, m), cancel=cancel, features=features)
+    timings["train"] = time.monotonic() - t
+    return adapter_state(model, config), history, timings
 
 
 def adapt(samples: list[Sample], proposals_fn: ProposalsFn, config: AdaptationConfig | None = None,

@@ -9,8 +9,9 @@ a file without it is a plain R2SNet adapter (the paper's heads, ``r2snet.refine.
 | ``recalibrated_tasknet`` | 1 | threshold, class bias, k | ``r2snet.recalibrated.RecalibratedTaskNet`` |
 | ``r2snet_anchored`` | 2 | the residual head + its threshold | ``r2snet.anchored.AnchoredRefiner`` (pre-trained R2SNet base) |
 
-Every loaded refiner has ``refine(image, proposals)``, ``refine_batch``, ``detect`` and a
-``kind`` name.
+Every loaded refiner has ``refine(image, proposals)``, ``refine_batch``, ``detect``, a ``kind``
+name, an ``operating_threshold`` (None: the caller's) and ``recalibration`` (the robot's
+recalibrated TaskNet when the file carries one, else None).
 """
 from __future__ import annotations
 
@@ -41,16 +42,20 @@ def load_refiner(data: bytes | dict, base=None, **overrides):
     """Adapter bytes or state dict -> a refiner of its kind. ``base``: the pre-trained R2SNet
     (model or path; None: the default weights) for the kinds that need one; ``overrides``:
     RefineConfig fields (``nms_iou``, ``precision``, ...), ignored where a kind has no such field."""
+    from r2snet.recalibrated import Recalibration, RecalibratedTaskNet
+
     state = state_from_bytes(data) if isinstance(data, (bytes, bytearray, memoryview)) else data
     kind = adapter_kind(state)
     if kind == "recalibrated_tasknet":
-        from r2snet.recalibrated import RecalibratedTaskNet
-
-        return RecalibratedTaskNet.from_state(state, **overrides)
-    if kind == "r2snet_anchored":
+        refiner = RecalibratedTaskNet.from_state(state, **overrides)
+    elif kind == "r2snet_anchored":
         from r2snet.anchored import AnchoredRefiner
 
-        return AnchoredRefiner.from_state(state, base, **overrides)
-    from r2snet.refine import Refiner
+        refiner = AnchoredRefiner.from_state(state, base, **overrides)
+    else:
+        from r2snet.refine import Refiner
 
-    return Refiner.from_state(state, base, **overrides)
+        refiner = Refiner.from_state(state, base, **overrides)
+    # every kind may carry the robot's recalibrated TaskNet, so the robot can report all three
+    refiner.recalibration = Recalibration.from_state(state) if "recalibration.threshold" in state else None
+    return refiner

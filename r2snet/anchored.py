@@ -310,6 +310,11 @@ class AnchoredRefiner(Refiner):
 
     kind = "r2snet_anchored"
 
+    @property
+    def operating_threshold(self) -> float:
+        """The F1 threshold chosen on the robot's pool at adaptation."""
+        return self.config.conf_threshold
+
     def __init__(self, model, head: AnchoredHead, config: RefineConfig | None = None, fuse: bool = True,
                  decoding: str = "dual"):
         super().__init__(model, config, fuse)

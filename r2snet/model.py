@@ -434,7 +434,8 @@ def model_from_adapter_state(state: dict[str, torch.Tensor], base: "R2SNet | str
     descriptor branches and heads, in which case BFNet comes from ``base`` (a model or a
     weights path; default: the pre-trained weights of this checkout)."""
     settings = {k[len(ADAPTER_PREFIX):]: float(v.reshape(-1)[0]) for k, v in state.items() if k.startswith(ADAPTER_PREFIX)}
-    weights = {k: v for k, v in state.items() if not k.startswith(ADAPTER_PREFIX)}
+    # "recalibration.*": the robot's recalibrated TaskNet carried along (r2snet/recalibrated.py)
+    weights = {k: v for k, v in state.items() if not k.startswith((ADAPTER_PREFIX, "recalibration."))}
     full = any(k.startswith("bfnet.") for k in weights)
     if isinstance(base, R2SNet):
         import copy

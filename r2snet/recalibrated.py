@@ -87,6 +87,10 @@ class RecalibratedTaskNet:
 
     kind = KIND_NAMES[KIND_RECALIBRATED]
 
+    @property
+    def operating_threshold(self) -> float:
+        return self.recalibration.threshold
+
     def __init__(self, recalibration: Recalibration):
         self.recalibration = recalibration
         self.config = dataclasses.replace(recalibration)  # what the agent logs

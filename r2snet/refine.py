@@ -216,6 +216,7 @@ class Refiner:
     copy's BFNet is cast to bfloat16 (needs ``fuse``: the caller's model is never changed)."""
 
     kind = "r2snet"
+    operating_threshold = None  # the agent applies its r2snet_threshold (paper rho_c)
 
     def __init__(self, model, config: RefineConfig | None = None, fuse: bool = True):
         from r2snet.model import fuse_for_inference

@@ -110,11 +110,26 @@ def threshold(det: tuple[np.ndarray, np.ndarray, np.ndarray], conf: float) -> np
 
 
 def default_refiner_loader(data: bytes, nms_iou: float = 0.5, precision: str = "float32") -> Any:
-    """safetensors bytes -> an object with ``detect(image, proposals) -> (xyxy, conf, label)``
-    (R2SNet refinement + NMS, before the confidence threshold)."""
-    from r2snet.refine import Refiner
+    """safetensors bytes of an adapter of any kind (r2snet/adapters.py) -> an object with
+    ``detect(image, proposals) -> (xyxy, conf, label)`` (refinement + NMS, before the confidence
+    threshold) and ``operating_threshold`` (None: use AgentConfig.r2snet_threshold)."""
+    from r2snet.adapters import load_refiner
 
-    return Refiner.from_bytes(data, nms_iou=nms_iou, precision=precision)
+    return load_refiner(data, nms_iou=nms_iou, precision=precision)
+
+
+def recalibrated_detections(proposals: np.ndarray, width: int, height: int, recal: Any) -> tuple:
+    """The robot's recalibrated TaskNet on one frame, nothing thresholded -> (xyxy, conf, label)."""
+    from r2snet.refine import tasknet_baseline  # numpy only
+
+    d = tasknet_baseline(proposals, width, height, recal.k, recal.nms_iou, 0.0, recal.class_bias)
+    return d.boxes, d.scores, d.labels
+
+
+def adapted_threshold(refiner: Any, default: float) -> float:
+    """The adapter's own operating point (chosen on the robot's pool at adaptation), else ``default``."""
+    thr = getattr(refiner, "operating_threshold", None)
+    return default if thr is None else float(thr)
 
 
 def rss_mb() -> float:
@@ -178,25 +193,34 @@ def fetch_adapter(session: Any, robot_id: str, ref: str = "champion", chunk_size
 
 
 class _Eval:
-    """Both pipelines' detections on every frame with ground truth since the last swap."""
+    """The detectors' detections on every frame with ground truth since the last swap: the
+    TaskNet (NMS, nothing thresholded), the installed adapter, and the robot's recalibrated
+    TaskNet when the adapter carries one (r2snet/recalibrated.py)."""
+
+    N_BOOT = 200  # bootstrap resamples of the evaluated frames (the intervals in the report)
 
     def __init__(self) -> None:
-        self.truth: list = []
-        self.tasknet: list = []
-        self.adapted: list = []
+        self.reset()
 
     def reset(self) -> None:
-        self.truth, self.tasknet, self.adapted = [], [], []
+        self.truth, self.tasknet, self.adapted, self.recalibrated = [], [], [], []
+        self.thresholds: dict[str, float] = {}
 
-    def metrics(self, tasknet_conf: float, r2snet_conf: float) -> dict | None:
-        from perception_common.metrics import detection_metrics
+    def metrics(self, tasknet_conf: float, adapted_conf: float) -> dict | None:
+        """{"frames", "tasknet", "adapted"?, "recalibrated"?}: full-curve mAP with its interval,
+        and mAP / TP / FP / BFD at each detector's operating threshold (the TaskNet's is
+        ``tasknet_conf``, the paper's 0.75)."""
+        from perception_common.yardstick import bootstrap_weights
+        from r2snet.evaluation import summary
 
         if not self.truth:
             return None
-        out = {"frames": len(self.truth),
-               "tasknet": detection_metrics(self.tasknet, self.truth, tasknet_conf, nms_iou=None)}
-        if self.adapted:
-            out["adapted"] = detection_metrics(self.adapted, self.truth, r2snet_conf, nms_iou=None)
+        w = bootstrap_weights(sum(1 for s in self.truth if len(s.boxes)), self.N_BOOT)
+        out = {"frames": len(self.truth), "tasknet": summary(self.tasknet, self.truth, tasknet_conf, w)[0]}
+        if len(self.recalibrated) == len(self.truth):
+            out["recalibrated"] = summary(self.recalibrated, self.truth, self.thresholds["recalibrated"], w)[0]
+        if len(self.adapted) == len(self.truth):
+            out["adapted"] = summary(self.adapted, self.truth, self.thresholds.get("adapted", adapted_conf), w)[0]
         return out
 
 
@@ -415,7 +439,7 @@ class Agent:
             base = tasknet_detections(proposals, w, h, self.config.nms_iou)
             refined = None if adapter is None else self._refine(adapter, frame, proposals)
             if refined is not None:
-                mode, boxes = "adapted", threshold(refined, self.config.r2snet_threshold)
+                mode, boxes = "adapted", threshold(refined, adapted_threshold(adapter.refiner, self.config.r2snet_threshold))
                 self.adapted_frames += 1
             else:  # no adapter, or it failed on this frame: the TaskNet baseline
                 mode, boxes = "tasknet", threshold(base, self.config.tasknet_threshold)
@@ -425,6 +449,11 @@ class Agent:
                 self.eval.tasknet.append(base)
                 if refined is not None:
                     self.eval.adapted.append(refined)
+                    self.eval.thresholds["adapted"] = adapted_threshold(adapter.refiner, self.config.r2snet_threshold)
+                    recal = getattr(adapter.refiner, "recalibration", None)
+                    if recal is not None:
+                        self.eval.recalibrated.append(recalibrated_detections(proposals, w, h, recal))
+                        self.eval.thresholds["recalibrated"] = recal.threshold
                 if adapter is not None and len(self.examples) < self.config.examples:
                     self._keep_example(frame, base, refined, adapter.version)
         dt = (time.monotonic() - t) * 1000
@@ -481,7 +510,8 @@ class Agent:
         self.examples.append({"frame": frame.index, "source_id": frame.source_id, "image": frame.image,
                               "truth": np.concatenate([frame.truth.boxes, frame.truth.labels[:, None]], 1).tolist(),
                               "tasknet": rows(base, self.config.tasknet_threshold),
-                              "adapted": rows(refined, self.config.r2snet_threshold), "adapter_version": version})
+                              "adapted": rows(refined, self.eval.thresholds.get("adapted", self.config.r2snet_threshold)),
+                              "adapter_version": version})
 
     def fps(self) -> float:
         w = self._fps_window

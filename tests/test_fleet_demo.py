@@ -39,8 +39,9 @@ def test_demo_json(tmp_path):
     assert len(res["robots"]) == 2 and res["wall_s"] > 0 and set(res["phases"]) >= {"infra_up_s", "robots_done_s"}
     for r in res["robots"]:
         assert r["environment"] and r["eval_frames"] == 3 and r["gate"] in ("champion", "kept")
-        assert {"map", "tp", "fp", "bfd"} <= set(r["tasknet"])
-        assert (r["adapted"] is not None) == (r["adapter_version"] is not None)
+        for detector in ("tasknet", "recalibrated", "adapted"):  # all three detectors per robot
+            assert {"map_full", "map_full_lo", "map_full_hi", "map", "tp", "fp", "bfd", "threshold"} <= set(r[detector])
+        assert r["runs"] in ("r2snet_anchored", "recalibrated_tasknet") and r["gate_reason"]
         assert r["timings"]["adaptation_s"] > 0 and r["agent_rss_mb"] > 0
     html = Path(res["report"])
     assert html.is_file() and "TaskNet" in html.read_text()

@@ -97,7 +97,7 @@ def test_small_fleet_end_to_end(tmp_path, secure_fleet, secure_session, monkeypa
                         secure_session("orchestrator", "main")).start()
     stop = threading.Event()
     worker = Worker(WorkerConfig(router=fleet.endpoint, registry_url=registry, artifact_root=art, worker_id="w1",
-                                 lease_seconds=30, heartbeat_s=1.0, poll_s=0.2, gate_metric="map_full",
+                                 lease_seconds=30, heartbeat_s=1.0, poll_s=0.2,
                                  credentials=fleet.identity("worker", "w1")),
                     secure_session("worker", "w1"))
     assert worker.signer is not None  # champions go out signed

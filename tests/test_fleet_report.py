@@ -19,10 +19,15 @@ def _results(tmp_path):
                "events": [{"event": "onboarded", "t": 10.0, "upload_s": 2.0}, {"event": "adapter_ready", "t": 50.0, "fetch_s": 0.5},
                           {"event": "adapter_installed", "t": 51.0}],
                "metrics": {"frames": 40, "tasknet": {"map": 20.0, "map_full": 30.0, "tp": 25.0, "fp": 5.0, "bfd": 30.0},
-                           "adapted": {"map": 35.0, "map_full": 45.0, "tp": 40.0, "fp": 4.0, "bfd": 10.0}},
+                           "recalibrated": {"map": 28.0, "map_full": 31.0, "map_full_lo": 25.0, "map_full_hi": 37.0,
+                                            "tp": 35.0, "fp": 5.0, "bfd": 12.0},
+                           "adapted": {"map": 35.0, "map_full": 45.0, "map_full_lo": 39.5, "map_full_hi": 50.0,
+                                       "tp": 40.0, "fp": 4.0, "bfd": 10.0}},
                "examples": [{"image": str(tmp_path / "f.png"), "truth": [[5, 5, 20, 50, 0]],
                              "tasknet": [[6, 6, 21, 50, 0.8, 1]], "adapted": [[5, 5, 20, 50, 0.9, 0]], "adapter_version": 2}]}
-    r = robot_result(summary, {"outcome": "champion", "message": "adapted map 35 > TaskNet 20", "seconds": 30.0})
+    r = robot_result(summary, {"outcome": "champion", "message": "adapter beats the recalibrated TaskNet over the full curve",
+                               "seconds": 30.0, "metrics": {"kind": "r2snet_anchored",
+                                                            "gate": {"reasons": ["adapter full-curve mAP 45.0 vs 31.0"]}}})
     return {"wall_s": 120.0, "router": "tcp/127.0.0.1:1", "robots": [r], "report": None}
 
 
@@ -30,13 +35,15 @@ def test_robot_result_and_report(tmp_path, capsys):
     res = _results(tmp_path)
     r = res["robots"][0]
     assert r["timings"]["onboarding_to_champion_s"] == 43.0  # installed at 51 s, upload began at 8 s
-    assert r["adapted"]["map"] == 35.0 and r["gate"] == "champion"
+    assert r["adapted"]["map"] == 35.0 and r["gate"] == "champion" and r["runs"] == "r2snet_anchored"
+    assert r["recalibrated"]["map_full"] == 31.0 and r["tasknet"]["map_full"] == 30.0
     path = write_report(res, tmp_path / "report")
     text = path.read_text()
-    assert "robot1" in text and "35.0" in text and "robot1_example0.png" in text
+    assert "robot1" in text and "45.0 [39.5, 50.0]" in text and "robot1_example0.png" in text
+    assert "recalibrated TaskNet" in text and "adapter full-curve mAP 45.0 vs 31.0" in text
     for name in ("robot1_chart.png", "fleet_map.png", "robot1_example0.png"):
         assert (tmp_path / "report" / name).stat().st_size > 1000
     assert json.loads((tmp_path / "report" / "results.json").read_text())["wall_s"] == 120.0
     print_table(res)
     out = capsys.readouterr().out
-    assert "e1_dark_corridor" in out and "champion" in out
+    assert "e1_dark_corridor" in out and "r2snet_anchored" in out and "why: adapter beats" in out

@@ -11,21 +11,11 @@ import numpy as np
 import pytest
 
 from fleet.services.orchestrator import open_registry
-from fleet.services.worker import Worker, WorkerConfig, gate
+from fleet.services.worker import Worker, WorkerConfig
 from perception_common.samples import Sample, write_coco
 
-
-def test_gate_rules():
-    m = lambda a, t: {"adapted": {"map": a}, "tasknet": {"map": t}}  # noqa: E731
-    assert gate(m(40, 30), None)[0]
-    ok, why = gate(m(30, 30), None)
-    assert not ok and "does not beat the TaskNet" in why
-    assert gate(m(40, 30), m(35, 30))[0]
-    ok, why = gate(m(40, 30), m(45, 30))
-    assert not ok and "champion" in why
-    assert not gate(m(40, 30), None, min_gain=15)[0]
-    assert not gate({"adapted": {}}, None)[0]
-    assert gate({"adapted": {"map_full": 5}, "tasknet": {"map_full": 1}}, None, metric="map_full")[0]
+N_SAMPLES = 40  # 10 held out: enough for the gate's bootstrap to tell a clear winner
+DOOR = [[2, 2, 20, 30]]
 
 
 class _FakeTaskNet:
@@ -36,16 +26,48 @@ class _FakeTaskNet:
         pass
 
 
-def _fake_adapt(score, extra=None):
-    def adapt(samples, proposals_fn, cfg, progress, cancel):
-        import torch
+# Stand-in detectors, keyed by a "quality" tensor in their adapter file: GOOD finds every door
+# with the right class, BAD finds it with the wrong one (AP 0). The worker loads them through
+# its refiner_loader, so the gate, the registration and the alias logic run for real.
+GOOD, BAD = 1, 0
+KIND_CODE = {"r2snet_anchored": 2, "recalibrated_tasknet": 1}
 
-        proposals_fn([s.image for s in samples[:2]])
+
+class _FakeRefiner:
+    operating_threshold = 0.5
+
+    def __init__(self, quality: int, kind: str):
+        self.quality, self.kind = quality, kind
+
+    def detect(self, image, proposals):
+        label = 0 if self.quality == GOOD else 1
+        return np.array(DOOR, np.float32), np.array([0.9], np.float32), np.array([label])
+
+
+def _state(quality: int, kind: str) -> dict:
+    import torch
+
+    return {"adapter.kind": torch.tensor([KIND_CODE[kind]]), "quality": torch.tensor([quality])}
+
+
+def fake_loader(data):
+    from safetensors.torch import load
+
+    state = load(bytes(data)) if isinstance(data, (bytes, bytearray)) else data
+    kind = {v: k for k, v in KIND_CODE.items()}[int(state["adapter.kind"][0])]
+    return _FakeRefiner(int(state["quality"][0]), kind)
+
+
+def _fake_adapt(adapter_quality, recal_quality=BAD, extra=None):
+    def adapt(samples, proposals_fn, cfg, progress, cancel):
+        proposals_fn([s.image for s in samples])
         progress(0.5, "half way")
-        if score is None:
+        if adapter_quality is None:
             raise ValueError("no doors could be learnt")
-        return SimpleNamespace(state_dict={"w": torch.ones(3)}, config={"epochs": cfg.epochs}, seconds=0.1,
-                               metrics={"tasknet": {"map": 10.0, **(extra or {})}, "adapted": {"map": float(score), **(extra or {})}})
+        return SimpleNamespace(state_dict=_state(adapter_quality, "r2snet_anchored"),
+                               recalibrated_state=_state(recal_quality, "recalibrated_tasknet"),
+                               config={"epochs": cfg.epochs}, seconds=0.1,
+                               metrics={"tasknet": {"map": 10.0, **(extra or {})}, "adapted": {"map": 20.0, **(extra or {})}})
     return adapt
 
 
@@ -58,38 +80,64 @@ def store(tmp_path):
 
 def _job(store, tmp_path, robot="r1"):
     rng = np.random.default_rng(0)
-    samples = [Sample(rng.integers(0, 255, (40, 40, 3), dtype=np.uint8), [[2, 2, 20, 30]], [0]) for _ in range(4)]
+    samples = [Sample(rng.integers(0, 255, (40, 40, 3), dtype=np.uint8), DOOR, [0]) for _ in range(N_SAMPLES)]
     folder = tmp_path / "up" / robot
     write_coco(samples, folder)
     store.ensure_robot(robot)
     return store.enqueue_job(robot, {"upload": str(folder), "adaptation": {"epochs": 1}}, max_attempts=2)
 
 
-def _worker(store, session, score, wid="w1", extra=None):
+def _worker(store, session, quality, wid="w1", extra=None, recal=BAD):
     cfg = WorkerConfig(worker_id=wid, lease_seconds=1.0, heartbeat_s=0.2, poll_s=0.1, max_jobs=1)
-    return Worker(cfg, session, store=store, tasknet=_FakeTaskNet(), adapt_fn=_fake_adapt(score, extra))
+    return Worker(cfg, session, store=store, tasknet=_FakeTaskNet(), adapt_fn=_fake_adapt(quality, recal, extra),
+                  refiner_loader=fake_loader)
 
 
 def test_gate_moves_champion_only_when_better(store, tmp_path, zenoh_session):
     _job(store, tmp_path)
-    w = _worker(store, zenoh_session, 20.0)
-    w.run(threading.Event())
-    assert store.get_alias("r1", "champion").version == 1
+    _worker(store, zenoh_session, GOOD).run(threading.Event())  # beats the (bad) recalibrated TaskNet
+    v1 = store.get_alias("r1", "champion")
+    assert v1.version == 1 and v1.config["kind"] == "r2snet_anchored" and v1.metrics["gate"]["promote"]
     _job(store, tmp_path)
-    w = _worker(store, zenoh_session, 15.0)  # beats TaskNet (10) but not the champion (20)
-    w.run(threading.Event())
+    _worker(store, zenoh_session, GOOD).run(threading.Event())  # as good as the champion: not better
     assert store.get_alias("r1", "champion").version == 1
     [j2, j1] = store.list_jobs("r1").items
-    assert j2.result["version"] == 2 and j2.result["outcome"] == "kept" and "champion" in j2.result["reason"]
+    assert j2.result["version"] == 2 and j2.result["outcome"] == "kept" and "champion v1 stays" in j2.result["reason"]
     assert j1.result["outcome"] == "champion"
     assert store.read_artifact(store.get_version("r1", 2))[:8]  # the artifact is stored either way
+
+
+def test_a_losing_adapter_leaves_the_robot_on_the_recalibrated_tasknet(store, tmp_path, zenoh_session):
+    _job(store, tmp_path)
+    _worker(store, zenoh_session, BAD, recal=GOOD).run(threading.Event())
+    v = store.get_alias("r1", "champion")
+    assert v.version == 1 and v.config["kind"] == "recalibrated_tasknet"
+    gate = v.metrics["gate"]
+    assert gate["register"] == "recalibrated" and "no adapter beats" in gate["reason"]
+    assert any("within the noise or worse" in r for r in gate["reasons"])
+    assert store.alias_history("r1", "champion")[-1].reason.startswith("gate: no adapter beats")
+    assert store.list_versions("r1").total == 1  # exactly one version for the job
+
+
+def test_registry_show_tells_why(store, tmp_path, zenoh_session, capsys):
+    from fleet.cli.main import main
+
+    _job(store, tmp_path)
+    _worker(store, zenoh_session, BAD, recal=GOOD).run(threading.Event())
+    capsys.readouterr()
+    assert main(["registry", "show", "r1", "--db", f"sqlite:///{tmp_path / 'reg.db'}", "--artifacts", str(tmp_path / "art")]) == 0
+    out = capsys.readouterr().out
+    assert "r1/1 (recalibrated_tasknet)" in out and "why" in out and "no adapter beats the recalibrated TaskNet" in out
+    assert main(["registry", "show", "r1/1", "--db", f"sqlite:///{tmp_path / 'reg.db'}", "--artifacts", str(tmp_path / "art")]) == 0
+    out = capsys.readouterr().out
+    assert "recalibrated_tasknet" in out and "within the noise or worse" in out
 
 
 def test_undefined_metrics_are_stored_as_null(store, tmp_path, zenoh_session):
     # a held-out share without open doors has no AP for that class (NaN): the version must
     # still register (the registry takes plain JSON only) and the gate still decide on mAP
     _job(store, tmp_path)
-    _worker(store, zenoh_session, 20.0, extra={"ap_open": float("nan"), "bfd": float("inf")}).run(threading.Event())
+    _worker(store, zenoh_session, GOOD, extra={"ap_open": float("nan"), "bfd": float("inf")}).run(threading.Event())
     v = store.get_alias("r1", "champion")
     assert v.version == 1 and v.metrics["adapted"]["ap_open"] is None and v.metrics["tasknet"]["bfd"] is None
     assert store.list_jobs("r1").items[0].state == "succeeded"
@@ -99,7 +147,7 @@ def test_failed_announcement_keeps_the_promotion(store, tmp_path, zenoh_session)
     # the alias moves first (the registry is the truth robots catch up from when they join):
     # a publish that fails afterwards is reported in the result, the job still succeeds once
     _job(store, tmp_path)
-    w = _worker(store, zenoh_session, 20.0)
+    w = _worker(store, zenoh_session, GOOD)
 
     class _BrokenPublisher:
         def put(self, payload):
@@ -132,7 +180,7 @@ def test_dead_workers_job_is_retried_after_its_lease(store, tmp_path, zenoh_sess
     assert claimed.id == job.id
     assert store.claim_job("w2", lease_seconds=5) is None  # still leased
     time.sleep(0.8)
-    _worker(store, zenoh_session, 30.0, wid="w2").run(threading.Event())
+    _worker(store, zenoh_session, GOOD, wid="w2").run(threading.Event())
     j = store.get_job(job.id)
     assert j.state == "succeeded" and j.attempts == 2 and j.worker_id == "w2"
     assert store.get_alias("r1", "champion").version == 1

@@ -6,7 +6,6 @@ processes in both windows is in tests/faults/."""
 from __future__ import annotations
 
 import threading
-from types import SimpleNamespace
 
 import pytest
 
@@ -14,33 +13,35 @@ from fleet.services.worker import Worker, WorkerConfig
 
 try:
     from registry_fixtures import clock, make_artifact, make_metrics, registry_url, store  # noqa: F401
-    from test_fleet_worker import _FakeTaskNet, _job
+    from test_fleet_worker import GOOD, _FakeTaskNet, _fake_adapt, _job, fake_loader
 except ImportError:  # tests/ imported as a package
     from tests.registry_fixtures import clock, make_artifact, make_metrics, registry_url, store  # noqa: F401
-    from tests.test_fleet_worker import _FakeTaskNet, _job
+    from tests.test_fleet_worker import GOOD, _FakeTaskNet, _fake_adapt, _job, fake_loader
 
 
 def _adapt(calls: list):
-    def adapt(samples, proposals_fn, cfg, progress, cancel):
-        import torch
+    inner = _fake_adapt(GOOD)
 
+    def adapt(samples, proposals_fn, cfg, progress, cancel):
         calls.append(len(samples))
-        return SimpleNamespace(state_dict={"w": torch.ones(3)}, config={}, seconds=0.1,
-                               metrics={"tasknet": {"map": 10.0}, "adapted": {"map": 30.0}})
+        return inner(samples, proposals_fn, cfg, progress, cancel)
     return adapt
 
 
 def _run_worker(store, session, calls, wid="w2"):
     cfg = WorkerConfig(worker_id=wid, lease_seconds=30.0, heartbeat_s=0.2, poll_s=0.05, max_jobs=1)
-    Worker(cfg, session, store=store, tasknet=_FakeTaskNet(), adapt_fn=_adapt(calls)).run(threading.Event())
+    Worker(cfg, session, store=store, tasknet=_FakeTaskNet(), adapt_fn=_adapt(calls),
+           refiner_loader=fake_loader).run(threading.Event())
 
 
-def _die_after_registering(store, clock, job, promote: bool):
+def _die_after_registering(store, clock, job, promote: bool, decided: bool = True):
     """What a worker SIGKILLed between registering and completing leaves: a running job with
-    an expiring lease and a version registered under the job's id (champion moved or not)."""
+    an expiring lease and a version registered under the job's id, with the gate's decision
+    (``decided``) in its metrics (champion moved or not)."""
     claimed = store.claim_job("dead-worker", lease_seconds=5)
     assert claimed.id == job.id
-    ver = store.register_version(job.robot_id, make_artifact(1), metrics=make_metrics(10.0, 40.0), job_id=job.id)
+    metrics = {**make_metrics(10.0, 40.0), "gate": {"promote": decided, "reason": "adapter beats the recalibrated TaskNet"}}
+    ver = store.register_version(job.robot_id, make_artifact(1), metrics=metrics, job_id=job.id)
     if promote:
         store.set_alias(job.robot_id, "champion", ver.version, reason="gate: dead attempt")
     clock.advance(10)  # its lease runs out: the job is claimable again
@@ -67,7 +68,7 @@ def test_rerun_gates_the_registered_version_against_the_champion(store, clock, t
     champ = store.register_version("r1", make_artifact(9), metrics=make_metrics(10.0, 60.0))
     store.set_alias("r1", "champion", champ.version)
     job = _job(store, tmp_path)
-    ver = _die_after_registering(store, clock, job, promote=False)  # adapted 40 < champion 60
+    ver = _die_after_registering(store, clock, job, promote=False, decided=False)  # the gate kept the champion
     _run_worker(store, zenoh_session, [])
     j = store.get_job(job.id)
     assert j.state == "succeeded" and j.result["version"] == ver.version and j.result["outcome"] == "kept"
@@ -80,5 +81,5 @@ def test_a_normal_run_registers_under_its_job_id(store, tmp_path, zenoh_session)
     calls: list = []
     _run_worker(store, zenoh_session, calls, wid="w1")
     j = store.get_job(job.id)
-    assert j.state == "succeeded" and calls == [4] and "resumed" not in j.result
+    assert j.state == "succeeded" and len(calls) == 1 and "resumed" not in j.result
     assert store.version_for_job(job.id).version == j.result["version"] == 1

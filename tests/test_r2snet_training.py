@@ -164,7 +164,7 @@ def test_split_is_seeded_and_disjoint():
 def test_adaptation_lowers_loss_and_changes_predictions(tiny_world, pretrained, tmp_path):
     samples, fn = tiny_world
     seen = []
-    cfg = AdaptationConfig(k=16, epochs=6, batch_size=8, threads=None)
+    cfg = AdaptationConfig(method="r2snet", k=16, epochs=6, batch_size=8, threads=None)
     res = adapt(samples, fn, cfg, progress=lambda f, m: seen.append(f), pretrained=pretrained)
     assert res.history[-1] < res.history[0]
     assert set(res.metrics) >= {"tasknet", "adapted", "n_train", "n_test"}
@@ -264,3 +264,108 @@ def test_full_adapter_rebuilds_its_own_input_size_without_a_base():
     partial = adapter_state(model, AdaptationConfig(k=12, train_bfnet=False))
     assert not any(k.startswith("bfnet.") for k in partial)
     assert model_from_adapter_state(partial, model)[0].config.image_size == SMALL.image_size
+
+
+# ------------------------------------------------------------ anchored + recalibrated kinds
+def _tasknet_dets(props, s, k):
+    from r2snet.refine import tasknet_baseline
+
+    d = tasknet_baseline(props, s.width, s.height, k, 0.5, 0.0)
+    return d.boxes, d.scores, d.labels
+
+
+def test_untrained_anchored_adapter_reproduces_the_tasknet(tiny_world, pretrained):
+    from r2snet.adapters import load_refiner
+    from r2snet.anchored import AnchoredHead, head_state
+
+    samples, fn = tiny_world
+    head = AnchoredHead()
+    for decoding in ("argmax", "dual"):
+        refiner = load_refiner(head_state(head, 16, 0.3, 0.5, decoding), pretrained)
+        assert refiner.kind == "r2snet_anchored" and refiner.operating_threshold == pytest.approx(0.3)
+        for s in samples[:6]:
+            props = fn([s.image])[0]
+            boxes, scores, labels = refiner.detect(s.image, props)
+            tb, ts, tl = _tasknet_dets(props, s, 16)
+            if decoding == "argmax":  # exactly the TaskNet's detections
+                np.testing.assert_array_equal(boxes, tb)
+                np.testing.assert_array_equal(scores, ts)
+                np.testing.assert_array_equal(labels, tl)
+            else:  # the TaskNet's boxes, once per class, scored conf x P(class)
+                assert len(boxes) == 2 * len(tb)
+                top = np.argsort(-props[:16, 4], kind="stable")
+                q_open = props[top, 6] / (props[top, 5] + props[top, 6])
+                for b, c, lab in zip(boxes, scores, labels):
+                    j = int(np.argmin(np.abs(tb - b).sum(1)))
+                    row = int(np.argmin(np.abs(props[top, 4] - ts[j])))
+                    want = ts[j] * (q_open[row] if lab == 1 else 1 - q_open[row])
+                    assert c == pytest.approx(want, rel=1e-4, abs=1e-6)
+
+
+def test_recalibration_fit_on_hand_built_scores():
+    """The TaskNet calls every open door 'closed' a little more likely (p_open = 0.8 p_closed):
+    the fitted class bias must turn them back, and the F1 threshold must fall between the doors'
+    confidence (0.6-0.7) and the background boxes' (0.2-0.3)."""
+    from perception_common.samples import Sample
+    from r2snet.recalibrated import fit_recalibration, recalibrated_detections
+    from perception_common.yardstick import Scored
+
+    rng = np.random.default_rng(0)
+    samples, props = [], []
+    for i in range(12):
+        lab = i % 2
+        box = np.array([[10, 10, 30, 60]], np.float32)
+        samples.append(Sample(np.zeros((96, 128, 3), np.uint8), box, np.array([lab]), f"s{i}"))
+        conf = rng.uniform(0.6, 0.7)
+        p_closed = 0.55 if lab == 1 else 0.9
+        p_open = 0.8 * p_closed if lab == 1 else 0.05
+        door = [20 / 128, 35 / 96, 20 / 128, 50 / 96, conf, p_closed, p_open]
+        bg = [0.8, 0.5, 0.1, 0.3, rng.uniform(0.2, 0.3), 0.5, 0.4]
+        props.append(np.array([door, bg], np.float32))
+    recal, info = fit_recalibration(props, samples, k=30)
+    assert recal.class_bias > 0 and info["pool_map_full"][0.0] < info["pool_map_full"][recal.class_bias]
+    assert 0.3 < recal.threshold <= 0.7
+    dets = recalibrated_detections(props, [(128, 96)] * 12, 30, 0.5, recal.class_bias)
+    assert Scored.of(dets, samples).map_full() == pytest.approx(100.0)
+
+
+def test_anchored_adaptation_and_its_kinds(tiny_world, pretrained):
+    from r2snet.adapters import adapter_kind, load_refiner
+
+    samples, fn = tiny_world
+    cfg = AdaptationConfig(k=16, threads=None, n_boot=50, anchored={"epoch_grid": (0, 2), "folds": 2})
+    res = adapt(samples, fn, cfg, pretrained=pretrained)
+    assert adapter_kind(res.state_dict) == "r2snet_anchored" and adapter_kind(res.recalibrated_state) == "recalibrated_tasknet"
+    m = res.metrics
+    assert m["kind"] == "r2snet_anchored" and m["anchored"]["epochs"] in (0, 2)
+    for side in ("tasknet", "recalibrated", "adapted"):
+        assert {"map_full", "map_full_lo", "map_full_hi", "map", "tp", "fp", "bfd", "threshold"} <= set(m[side])
+        assert m[side]["map_full_lo"] <= m[side]["map_full"] <= m[side]["map_full_hi"]
+    assert {"vs_recal", "vs_recal_lo", "vs_recal_hi", "bfd_ok"} <= set(m["adapted"])
+    # both files load as refiners of their kind; the adapter also carries the recalibration
+    assert load_refiner(res.state_dict, pretrained).kind == "r2snet_anchored"
+    rec = load_refiner(res.recalibrated_state)
+    assert rec.kind == "recalibrated_tasknet" and rec.operating_threshold == pytest.approx(m["recalibration"]["threshold"])
+    d = rec.refine(samples[0].image, fn([samples[0].image])[0])
+    assert (d.scores >= rec.operating_threshold - 1e-6).all()
+
+
+def test_malformed_adapters_are_refused(pretrained):
+    from r2snet.adapters import load_refiner
+    from r2snet.anchored import AnchoredHead, head_state
+    from r2snet.recalibrated import Recalibration
+
+    state = head_state(AnchoredHead(), 16, 0.3, 0.5)
+    state["anchored.threshold"] = torch.tensor([float("nan")], dtype=torch.float64)
+    with pytest.raises(ValueError, match="non-finite"):
+        load_refiner(state, pretrained)
+    bad = Recalibration().to_state()
+    del bad["recalibration.class_bias"]
+    with pytest.raises(ValueError, match="lacks"):
+        load_refiner(bad)
+    bad = Recalibration().to_state()
+    bad["adapter.kind"] = torch.tensor([7])
+    with pytest.raises(ValueError, match="unknown adapter kind"):
+        load_refiner(bad)
+    with pytest.raises(ValueError, match="not a safetensors"):
+        load_refiner(b"garbage")

@@ -1,6 +1,7 @@
-"""The demo's HTML report: a results table, per-robot charts (TaskNet vs adapted mAP / TP / FP /
-BFD) and example frames with TaskNet+NMS boxes next to TaskNet+R2SNet+NMS boxes (like the
-paper's Fig. 2). Plain HTML with PNG images beside it; no network resources."""
+"""The demo's HTML report: a results table of the three detectors per robot (TaskNet at 0.75,
+recalibrated TaskNet, adapter: full-curve mAP with its interval, TP / FP / BFD at each one's
+operating point), which one each robot runs and why, per-robot charts and example frames with
+TaskNet+NMS boxes next to the adapter's (like the paper's Fig. 2). Plain HTML with PNG images beside it; no network resources."""
 from __future__ import annotations
 
 import html
@@ -11,6 +12,8 @@ import numpy as np
 
 from perception_common import CLASS_NAMES
 
+_SERIES = (("tasknet", "TaskNet @0.75", "#bbbbbb"), ("recalibrated", "recalibrated TaskNet", "#777777"),
+           ("adapted", "adapted", "#2b7bba"))
 # BGR colours: closed doors red-ish, open doors green, ground truth thin white.
 _COLORS = {0: (60, 60, 230), 1: (60, 200, 60)}
 
@@ -43,7 +46,7 @@ def side_by_side(example: dict) -> np.ndarray:
         raise FileNotFoundError(example["image"])
     left = draw_boxes(image, example.get("tasknet", []), example.get("truth"), "TaskNet + NMS")
     right = draw_boxes(image, example.get("adapted", []), example.get("truth"),
-                       f"TaskNet + R2SNet v{example.get('adapter_version')} + NMS")
+                       f"TaskNet + adapter v{example.get('adapter_version')} + NMS")
     gap = np.full((image.shape[0], 6, 3), 255, np.uint8)
     return np.concatenate([left, gap, right], axis=1)
 
@@ -54,16 +57,16 @@ def robot_chart(robot: dict, path: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    t, a = robot.get("tasknet"), robot.get("adapted")
-    if not t:
+    if not robot.get("tasknet"):
         return None
-    names = ["map", "tp", "fp", "bfd"]
+    names = ["map_full", "tp", "fp", "bfd"]
     x = np.arange(len(names))
-    fig, ax = plt.subplots(figsize=(4.2, 2.6), dpi=100)
-    ax.bar(x - 0.2, [t.get(n) or 0 for n in names], 0.4, label="TaskNet + NMS", color="#999999")
-    if a:
-        ax.bar(x + 0.2, [a.get(n) or 0 for n in names], 0.4, label="+ R2SNet", color="#2b7bba")
-    ax.set_xticks(x, ["mAP", "TP %", "FP %", "BFD %"])
+    fig, ax = plt.subplots(figsize=(4.6, 2.6), dpi=100)
+    for j, (key, label, color) in enumerate(_SERIES):
+        d = robot.get(key)
+        if d:
+            ax.bar(x + (j - 1) * 0.27, [d.get(n) or 0 for n in names], 0.27, label=label, color=color)
+    ax.set_xticks(x, ["full mAP", "TP %", "FP %", "BFD %"])
     ax.set_title(f"{robot['robot_id']} ({robot.get('environment')})", fontsize=9)
     ax.legend(fontsize=7)
     ax.tick_params(labelsize=8)
@@ -83,11 +86,11 @@ def fleet_chart(results: dict, path: Path) -> Path | None:
     if not robots:
         return None
     x = np.arange(len(robots))
-    fig, ax = plt.subplots(figsize=(1.4 * len(robots) + 2, 2.8), dpi=100)
-    ax.bar(x - 0.2, [r["tasknet"].get("map") or 0 for r in robots], 0.4, label="TaskNet + NMS", color="#999999")
-    ax.bar(x + 0.2, [(r.get("adapted") or {}).get("map") or 0 for r in robots], 0.4, label="+ R2SNet", color="#2b7bba")
+    fig, ax = plt.subplots(figsize=(1.6 * len(robots) + 2, 2.8), dpi=100)
+    for j, (key, label, color) in enumerate(_SERIES):
+        ax.bar(x + (j - 1) * 0.27, [(r.get(key) or {}).get("map_full") or 0 for r in robots], 0.27, label=label, color=color)
     ax.set_xticks(x, [f"{r['robot_id']}\n{r.get('environment')}" for r in robots], fontsize=7)
-    ax.set_ylabel("mAP (unseen frames)", fontsize=8)
+    ax.set_ylabel("full-curve mAP (unseen frames)", fontsize=8)
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path)
@@ -97,6 +100,12 @@ def fleet_chart(results: dict, path: Path) -> Path | None:
 
 def _fmt(d: dict | None, k: str) -> str:
     return "-" if not d or d.get(k) is None else f"{d[k]:.1f}"
+
+
+def _ci(d: dict | None) -> str:
+    if not d or d.get("map_full") is None:
+        return "-"
+    return f"{d['map_full']:.1f} [{_fmt(d, 'map_full_lo')}, {_fmt(d, 'map_full_hi')}]"
 
 
 def write_report(results: dict, folder: str | Path) -> Path:
@@ -111,19 +120,21 @@ def write_report(results: dict, folder: str | Path) -> Path:
              "td,th{border:1px solid #ccc;padding:3px 7px;text-align:right}th{background:#eee}"
              "img{margin:4px}</style></head><body>",
              f"<h1>Fleet demo: {len(results['robots'])} robots, {results['wall_s']:.0f} s</h1>",
-             "<p>Metrics on frames each robot never uploaded: VOC mAP@0.5 after NMS and the confidence "
-             "threshold (TaskNet 0.75, R2SNet 0.5); TP / FP / BFD as % of ground-truth doors.</p>",
-             "<table><tr><th>robot</th><th>environment</th><th>adapter</th><th>gate</th><th>frames</th>"
-             "<th>TaskNet mAP</th><th>TP</th><th>FP</th><th>BFD</th><th>adapted mAP</th><th>TP</th><th>FP</th>"
-             "<th>BFD</th><th>adaptation s</th><th>onboarding to champion s</th></tr>"]
+             "<p>Three detectors on frames each robot never uploaded: the TaskNet at the paper's 0.75, the "
+             "robot's recalibrated TaskNet and its adapter. Full-curve mAP: VOC AP@0.5 x100 after NMS, with a "
+             "bootstrap 95 % interval over the frames; TP / FP / BFD as % of ground-truth doors at each "
+             "detector's operating threshold (chosen on the robot's own pool).</p>",
+             "<table><tr><th>robot</th><th>environment</th><th>version</th><th>runs</th><th>frames</th>"
+             + "".join(f"<th>{label} full mAP</th><th>TP</th><th>FP</th><th>BFD</th>" for _, label, _ in _SERIES)
+             + "<th>adaptation s</th><th>onboarding to champion s</th></tr>"]
     for r in results["robots"]:
-        t, a, tm = r.get("tasknet"), r.get("adapted"), r.get("timings", {})
+        tm = r.get("timings", {})
         parts.append(
             f"<tr><td>{html.escape(r['robot_id'])}</td><td>{html.escape(str(r.get('environment')))}</td>"
-            f"<td>{r.get('adapter_version') or '-'}</td><td>{html.escape(str(r.get('gate') or '-'))}</td>"
+            f"<td>{r.get('adapter_version') or '-'}</td><td>{html.escape(str(r.get('runs') or '-'))}</td>"
             f"<td>{r.get('eval_frames')}</td>"
-            + "".join(f"<td>{_fmt(t, k)}</td>" for k in ("map", "tp", "fp", "bfd"))
-            + "".join(f"<td>{_fmt(a, k)}</td>" for k in ("map", "tp", "fp", "bfd"))
+            + "".join(f"<td>{_ci(r.get(key))}</td>" + "".join(f"<td>{_fmt(r.get(key), k)}</td>" for k in ("tp", "fp", "bfd"))
+                      for key, _, _ in _SERIES)
             + f"<td>{_fmt(tm, 'adaptation_s')}</td><td>{_fmt(tm, 'onboarding_to_champion_s')}</td></tr>")
     parts.append("</table>")
     chart = fleet_chart(results, folder / "fleet_map.png")
@@ -132,7 +143,9 @@ def write_report(results: dict, folder: str | Path) -> Path:
     for r in results["robots"]:
         parts.append(f"<h2>{html.escape(r['robot_id'])} &mdash; {html.escape(str(r.get('environment')))}</h2>")
         if r.get("gate_reason"):
-            parts.append(f"<p>gate: {html.escape(str(r['gate_reason']))}</p>")
+            parts.append(f"<p>runs {html.escape(str(r.get('runs') or '-'))}: {html.escape(str(r['gate_reason']))}</p>")
+        if r.get("gate_reasons"):
+            parts.append("<ul>" + "".join(f"<li>{html.escape(str(x))}</li>" for x in r["gate_reasons"]) + "</ul>")
         c = robot_chart(r, folder / f"{r['robot_id']}_chart.png")
         if c:
             parts.append(f"<img src='{c.name}'><br>")

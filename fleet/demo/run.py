@@ -5,11 +5,12 @@
    workers, sharing a fresh SQLite registry in ``out_dir``;
 2. starts ``robots`` robot agents (default 4, one per target environment), each onboarding
    with ``onboard_samples`` frames rendered from its environment, then running its simulated
-   camera; the worker adapts each robot's R2SNet, the gate decides, the robot fetches and
-   hot-swaps its champion, then evaluates ``eval_frames`` frames it never uploaded with both
-   the TaskNet baseline and its adapter;
-3. prints progress (job status from Zenoh), then per robot: environment, adapter version,
-   TaskNet vs adapted mAP / TP / FP / BFD and the timings (``--json``: one JSON document on
+   camera; the worker adapts each robot, the gate decides (fleet/services/gate.py), the robot
+   fetches and hot-swaps its champion, then evaluates ``eval_frames`` frames it never
+   uploaded with the TaskNet at 0.75, its recalibrated TaskNet and its adapter;
+3. prints progress (job status from Zenoh), then per robot: environment, version, which
+   detector it runs and why, the three detectors' full-curve mAP and TP / FP / BFD at their
+   operating points, and the timings (``--json``: one JSON document on
    stdout, progress on stderr), and writes ``out_dir/report/index.html``.
 
 Every process is stopped at the end, on error and on Ctrl-C (``fleet.services.supervisor``).
@@ -43,11 +44,8 @@ class DemoConfig:
     r2snet_weights: str = ""  # pre-trained R2SNet; "" = weights/r2snet_pretrained.safetensors ($R2SNET_PRETRAINED)
     workers: int = 1
     worker_torch_threads: int = 2
-    # AdaptationConfig overrides for every job. The paper's 60 epochs: measured 2026-12-13, 15
-    # epochs on 45 images left every adapter below the TaskNet (all gates "kept"); 60 epochs on
-    # 120 images promoted all 4 robots, about 50 s per job, 3.7 min for the whole demo.
-    adaptation: dict = field(default_factory=lambda: {"epochs": 60})
-    gate_metric: str = "map"
+    # AdaptationConfig overrides for every job ({}: the anchored adapter, r2snet/adaptation.py)
+    adaptation: dict = field(default_factory=dict)
     min_samples: int = 10
     k: int = 30
     out_dir: str = "fleet-data/demo"
@@ -100,20 +98,28 @@ def _wait_presence(session: Any, key: str, timeout_s: float, sup, watch: set[str
     raise TimeoutError(f"nothing announced {key} within {timeout_s:.0f}s")
 
 
+DETECTORS = (("tasknet", "TaskNet @0.75"), ("recalibrated", "recalibrated TaskNet"), ("adapted", "adapted"))
+FIGURES = ("map_full", "map_full_lo", "map_full_hi", "map", "tp", "fp", "bfd", "threshold")
+
+
 def robot_result(summary: dict, job: dict | None) -> dict:
-    """One robot's line of the demo's results, from its agent report and its final job status."""
+    """One robot's line of the demo's results, from its agent report and its final job status:
+    the three detectors on frames it never uploaded, which one it runs and why."""
     m = summary.get("metrics") or {}
-    pick = lambda d: None if d is None else {k: d.get(k) for k in ("map", "map_full", "tp", "fp", "bfd")}  # noqa: E731
+    pick = lambda d: None if d is None else {k: d.get(k) for k in FIGURES}  # noqa: E731
     ev = {e["event"]: e for e in summary.get("events", [])}
     t_onb = ev.get("onboarded", {}).get("t")
     t_inst = ev.get("adapter_installed", {}).get("t")
+    job_metrics = (job or {}).get("metrics") or {}
     return {
         "robot_id": summary["robot_id"], "environment": summary.get("environment"),
         "adapter_version": summary.get("adapter_version"),
+        "runs": job_metrics.get("kind") if summary.get("adapter_version") else "tasknet",
         "gate": None if job is None else job.get("outcome"),
         "gate_reason": None if job is None else job.get("message"),
+        "gate_reasons": (job_metrics.get("gate") or {}).get("reasons", []),
         "eval_frames": m.get("frames", 0),
-        "tasknet": pick(m.get("tasknet")), "adapted": pick(m.get("adapted")),
+        **{name: pick(m.get(name)) for name, _ in DETECTORS},
         "heldout_at_adaptation": None if job is None else job.get("metrics"),
         "timings": {
             "upload_s": ev.get("onboarded", {}).get("upload_s"),
@@ -131,19 +137,20 @@ def robot_result(summary: dict, job: dict | None) -> dict:
 def print_table(results: dict) -> None:
     print(f"\nfleet demo: {len(results['robots'])} robots in {results['wall_s']:.1f}s "
           f"(router {results['router']})")
-    head = f"{'robot':10} {'environment':20} {'ver':>3} {'gate':8} | {'TaskNet mAP':>11} {'TP':>5} {'FP':>5} {'BFD':>5} | " \
-           f"{'adapted mAP':>11} {'TP':>5} {'FP':>5} {'BFD':>5} | {'frames':>6} {'adapt s':>7} {'onb->champ s':>12}"
+    cols = "".join(f" | {label[:20]:>20} {'TP':>5} {'FP':>5} {'BFD':>5}" for _, label in DETECTORS)
+    head = f"{'robot':10} {'environment':20} {'ver':>3} {'runs':22}{cols} | {'frames':>6} {'adapt s':>7}"
     print(head)
     print("-" * len(head))
     f = lambda d, k: "-" if not d or d.get(k) is None else f"{d[k]:.1f}"  # noqa: E731
     for r in results["robots"]:
-        t, a, tm = r["tasknet"], r["adapted"], r["timings"]
-        print(f"{r['robot_id']:10} {str(r['environment']):20} {str(r['adapter_version'] or '-'):>3} {str(r['gate'] or '-'):8} | "
-              f"{f(t, 'map'):>11} {f(t, 'tp'):>5} {f(t, 'fp'):>5} {f(t, 'bfd'):>5} | "
-              f"{f(a, 'map'):>11} {f(a, 'tp'):>5} {f(a, 'fp'):>5} {f(a, 'bfd'):>5} | {r['eval_frames']:>6} "
-              f"{(tm['adaptation_s'] or 0):7.1f} {(tm['onboarding_to_champion_s'] or 0):12.1f}")
-    print("mAP: VOC AP@0.5 (x100) after NMS and the confidence threshold (TaskNet 0.75, R2SNet 0.5); "
-          "TP/FP/BFD: % of ground-truth doors; frames the robot never uploaded.")
+        cells = "".join(f" | {f(r.get(n), 'map_full'):>20} {f(r.get(n), 'tp'):>5} {f(r.get(n), 'fp'):>5} {f(r.get(n), 'bfd'):>5}"
+                        for n, _ in DETECTORS)
+        print(f"{r['robot_id']:10} {str(r['environment']):20} {str(r['adapter_version'] or '-'):>3} {str(r.get('runs') or '-'):22}"
+              f"{cells} | {r['eval_frames']:>6} {(r['timings']['adaptation_s'] or 0):7.1f}")
+        if r.get("gate_reason"):
+            print(f"{'':10} why: {r['gate_reason']}")
+    print("Full-curve mAP (VOC AP@0.5 x100 after NMS) on frames each robot never uploaded; TP / FP / BFD in % of "
+          "ground-truth doors at each detector's operating threshold (TaskNet 0.75; the others chosen on the robot's pool).")
     if results.get("report"):
         print(f"report: {results['report']}")
 
@@ -247,7 +254,7 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
                 for w in range(config.workers):
                     sup.start(f"worker{w + 1}", ["worker", *common, *store_args, "--worker-id", f"worker{w + 1}",
                                                  "--torch-threads", str(config.worker_torch_threads),
-                                                 "--gate-metric", config.gate_metric, *cred(f"worker{w + 1}")])
+                                                 *cred(f"worker{w + 1}")])
                 infra = {"router", "tasknet", "orchestrator"} | {f"worker{w + 1}" for w in range(config.workers)}
                 _wait_presence(session, keys.TASKNET_PRESENCE_PATTERN, 120, sup, infra)
                 _wait_presence(session, keys.ORCHESTRATOR_PRESENCE, 60, sup, infra)

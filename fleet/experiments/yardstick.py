@@ -37,8 +37,8 @@ import numpy as np
 import torch
 
 from perception_common.boxes import cxcywh_norm_to_xyxy, nms, pairwise_iou
-from perception_common.metrics import evaluate
-from perception_common.yardstick import Scored, bootstrap_weights, interval, mean_interval, paired_difference
+from perception_common.yardstick import Scored, bootstrap_weights, mean_interval
+from r2snet.evaluation import summary
 
 Log = Callable[[str], None]
 METHODS = ("tasknet_075", "recalibrated", "anchored", "anchored_small", "r2snet", "head_ft", "full_ft", "oracle")
@@ -107,17 +107,8 @@ def topk_recall(proposals, samples, k: int) -> float:
 
 
 def _score(preds, test, threshold: float, recal: Scored | None, weights: np.ndarray) -> tuple[dict, Scored, np.ndarray]:
-    scored = Scored.of(preds, test)
-    boot = scored.map_full(weights)
-    lo, hi = interval(boot)
-    m = {"map_full": scored.map_full(), "map_full_lo": lo, "map_full_hi": hi,
-         "map": evaluate(preds, test, threshold)["map"], **scored.indicators(threshold)}
-    if recal is not None:
-        d = paired_difference(scored, recal, weights)
-        ok, bfd = scored.bfd_no_worse_than(recal, threshold)
-        m.update({"vs_recal": d["diff"], "vs_recal_lo": d["lo"], "vs_recal_hi": d["hi"],
-                  "bfd_recal_at_tp": bfd["other_bfd_at_tp"], "tp_recal_at_bfd": bfd["other_tp_at_bfd"], "bfd_ok": ok})
-    return m, scored, boot
+    m, scored = summary(preds, test, threshold, weights, recal)
+    return m, scored, scored.map_full(weights)
 
 
 # ------------------------------------------------------------------------- one environment

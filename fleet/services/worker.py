@@ -9,13 +9,17 @@ job's payload names), may run at once:
    lost (another worker took over, or the job was cancelled) the adaptation is cancelled.
 3. TaskNet proposals for the robot's samples come over Zenoh (``TaskNetClient``, which picks a
    responder and retries another), then ``r2snet.adaptation.adapt`` trains the adapter.
-4. The gate: the version is always registered (with its held-out metrics); the robot's
-   ``champion`` alias moves to it only if its held-out mAP beats the TaskNet baseline and the
-   current champion (if any), the champion being re-evaluated on this job's held-out share
-   with the same proposals (its recorded figures are used only if it cannot be loaded). A new
-   champion is announced on ``keys.adapter_champion(robot)``. Every registered version is
-   signed first with the fleet key (``fleet.security.signatures``; robots install only signed
-   adapters), the signature going out with the announcement.
+4. The gate (fleet/services/gate.py): the adapter, the recalibrated TaskNet fitted on the
+   same pool and the current champion are scored on this job's held-out share with the same
+   proposals and bootstrap resamples. The adapter becomes champion only if it beats the
+   recalibrated TaskNet and the champion over the full curve by more than the bootstrap noise,
+   with no more phantom doors at the same TP rate; otherwise the robot runs the recalibrated
+   TaskNet (registered as this job's version, kind ``recalibrated_tasknet``) unless its champion
+   still clears that bar. The decision and every rule's outcome are stored in the version's
+   metrics (``gate``) and the alias history. A new champion is announced on
+   ``keys.adapter_champion(robot)``. Every registered version is signed first with the fleet
+   key (``fleet.security.signatures``; robots install only signed adapters), the signature
+   going out with the announcement.
 5. The job is completed with ``{version, outcome, metrics, seconds}``, or failed with the error.
 
 Exactly one version per job: the version is registered under the job's id (idempotent in the
@@ -40,6 +44,8 @@ import numpy as np
 
 from fleet.security.signatures import signer_from_settings
 from fleet.services import fault_points
+from fleet.services.gate import ADAPTER
+from r2snet.adapters import adapter_kind
 from perception_common.transport import keys, wire
 from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
 
@@ -58,8 +64,6 @@ class WorkerConfig:
     poll_s: float = 1.0  # wait between claims when the queue is empty
     max_jobs: int | None = None  # exit after this many jobs (None: run until stopped)
     idle_exit_s: float | None = None  # exit after this long with no job (None: never)
-    gate_metric: str = "map"  # held-out metric the gate compares (adapted vs tasknet vs champion)
-    gate_min_gain: float = 0.0  # the new version must beat the others by more than this
     tasknet_timeout_s: float = 10.0
     tasknet_wait_s: float = 30.0  # how long to wait for a TaskNet responder to appear
     tasknet_busy_wait_s: float = 60.0  # per request: wait out busy responders' retry-after this long at most
@@ -72,32 +76,6 @@ class WorkerConfig:
 
 def default_worker_id() -> str:
     return f"{socket.gethostname()}-{os.getpid()}".replace(".", "-")[:64]
-
-
-def _metric(metrics: dict | None, side: str, name: str) -> float | None:
-    try:
-        v = (metrics or {})[side][name]
-        return None if v is None else float(v)
-    except (KeyError, TypeError, ValueError):
-        return None
-
-
-def gate(metrics: dict, champion_metrics: dict | None, metric: str = "map", min_gain: float = 0.0) -> tuple[bool, str]:
-    """Whether a new adapter becomes champion, and why.
-
-    It must beat the TaskNet baseline on its own held-out share, and the current champion's
-    held-out figure (when there is one) by more than ``min_gain``."""
-    adapted = _metric(metrics, "adapted", metric)
-    base = _metric(metrics, "tasknet", metric)
-    if adapted is None or base is None:
-        return False, f"metrics lack adapted/tasknet {metric!r}"
-    if not adapted > base + min_gain:
-        return False, f"adapted {metric} {adapted:.2f} does not beat the TaskNet's {base:.2f}"
-    champ = _metric(champion_metrics, "adapted", metric) if champion_metrics is not None else None
-    if champ is not None and not adapted > champ + min_gain:
-        return False, f"adapted {metric} {adapted:.2f} does not beat the champion's {champ:.2f}"
-    why = f"adapted {metric} {adapted:.2f} > TaskNet {base:.2f}"
-    return True, why + (f" and > champion {champ:.2f}" if champ is not None else "")
 
 
 def state_dict_bytes(state_dict: dict, metadata: dict | None = None) -> bytes:
@@ -138,7 +116,7 @@ class _Heartbeat(threading.Thread):
 
 class Worker:
     def __init__(self, config: WorkerConfig, session: Any, store: Any | None = None, tasknet: Any | None = None,
-                 adapt_fn: Callable | None = None):
+                 adapt_fn: Callable | None = None, refiner_loader: Callable | None = None):
         self.config = config
         self.session = session
         self.worker_id = config.worker_id or default_worker_id()
@@ -155,6 +133,7 @@ class Worker:
                                     busy_wait_s=config.tasknet_busy_wait_s)
         self.tasknet = tasknet
         self._adapt_fn = adapt_fn
+        self._refiner_loader = refiner_loader  # None: r2snet.adapters.load_refiner
         self.signer = signer_from_settings(config.signing_key, config.credentials, config.artifact_root)
         self._publishers: dict[str, Any] = {}
         self.jobs_done = 0
@@ -328,35 +307,63 @@ class Worker:
             champion = self.store.get_alias(job.robot_id, "champion")
         except NotFound:
             champion = None
-        meta = {"robot_id": job.robot_id, "job_id": job.id, "format": "r2snet-adapter-v1"}
-        artifact = state_dict_bytes(res.state_dict, meta)
-        cfg_dict = _jsonable(getattr(res, "config", None) or overrides)
+        decision = self._decide(samples, cfg, res, champion)
+        state = res.state_dict if decision.register == ADAPTER else res.recalibrated_state
+        kind = adapter_kind(state)
+        meta = {"robot_id": job.robot_id, "job_id": job.id, "format": "r2snet-adapter-v1", "kind": kind}
+        artifact = state_dict_bytes(state, meta)
+        cfg_dict = {**_jsonable(getattr(res, "config", None) or overrides), "kind": kind}
         # undefined figures (the AP of a class with no door in a small held-out share is NaN)
         # are stored as null: the registry only takes plain JSON
-        metrics = finite_or_none(res.metrics)
+        metrics = finite_or_none({**res.metrics, "kind": kind, "gate": decision.to_dict()})
         ver = self.store.register_version(
             job.robot_id, artifact, metrics=metrics, config=cfg_dict,
             dataset_fingerprint=payload.get("upload_id"),
             parent_version=None if champion is None else champion.version, job_id=int(job.id))
         signature = None if self.signer is None else self.signer.sign_version(ver)  # before any robot can see it
         fault_points.reached("worker.registered")
-        champion_metrics = None
-        if champion is not None:
-            champion_metrics = self._champion_on_heldout(champion, samples, cfg)
-            if champion_metrics is None:  # could not re-evaluate: use its own recorded figures
-                champion_metrics = champion.metrics
-            champion_metrics = finite_or_none(champion_metrics)
-        ok, reason = gate(metrics, champion_metrics, self.config.gate_metric, self.config.gate_min_gain)
-        outcome = "kept"
         announced = None
-        if ok:
-            self.store.set_alias(job.robot_id, "champion", ver.version, reason=f"gate: {reason}")
-            outcome = "champion"
+        if decision.promote:
+            self.store.set_alias(job.robot_id, "champion", ver.version, reason=f"gate: {decision.reason}")
             announced = self._announce(job.robot_id, ver, metrics, signature)
-        return {"version": ver.version, "outcome": outcome, "reason": reason, "metrics": metrics, "announced": announced,
+        return {"version": ver.version, "kind": kind, "outcome": "champion" if decision.promote else "kept",
+                "reason": decision.reason, "metrics": metrics, "announced": announced,
                 "champion_before": None if champion is None else champion.version,
-                "champion_metrics": champion_metrics,
                 "seconds": float(getattr(res, "seconds", 0.0)), "n_samples": len(samples), "worker_id": self.worker_id}
+
+    def _load(self, data: Any, cfg: Any) -> Any:
+        if self._refiner_loader is not None:
+            return self._refiner_loader(data)
+        from r2snet.adapters import load_refiner
+
+        return load_refiner(data, nms_iou=cfg.nms_iou)
+
+    def _decide(self, samples: list, cfg: Any, res: Any, champion: Any) -> Any:
+        """Score the adapter, the recalibrated TaskNet and the champion on this job's held-out
+        share (same split as the adaptation, same TaskNet proposals) -> GateDecision."""
+        from fleet.services.gate import Contender, decide
+        from perception_common.yardstick import Scored, bootstrap_weights
+        from r2snet.adaptation import split_indices
+        from r2snet.evaluation import detections
+
+        if len(self._proposals) != len(samples):
+            raise RuntimeError(f"{len(self._proposals)} proposal sets for {len(samples)} samples")
+        _, test_idx = split_indices(len(samples), cfg.holdout, cfg.split_seed)
+        test, props = [samples[i] for i in test_idx], [self._proposals[i] for i in test_idx]
+        weights = bootstrap_weights(sum(1 for s in test if len(s.boxes)), cfg.n_boot, cfg.split_seed)
+
+        def contender(refiner: Any, version: int | None = None) -> Contender:
+            thr = refiner.operating_threshold if refiner.operating_threshold is not None else cfg.conf_threshold
+            return Contender(Scored.of(detections(refiner, test, props), test), float(thr), refiner.kind, version)
+
+        adapter, recal = contender(self._load(res.state_dict, cfg)), contender(self._load(res.recalibrated_state, cfg))
+        champ = None
+        if champion is not None:
+            try:
+                champ = contender(self._load(self.store.read_artifact(champion), cfg), champion.version)
+            except Exception as e:  # noqa: BLE001 - an old adapter that no longer loads, a corrupt artifact
+                log.warning("could not evaluate champion v%s on this share (%s): judged without it", champion.version, e)
+        return decide(adapter, recal, champ, weights)
 
     def _gate_registered(self, job: Any, ver: Any) -> dict:
         """Finish a job whose earlier attempt registered ``ver`` and died: the gate again on the
@@ -369,18 +376,17 @@ class Worker:
         except NotFound:
             champion = None
         metrics = finite_or_none(ver.metrics)
-        champion_metrics = None
+        decided = (metrics or {}).get("gate") or {}
         if champion is not None and champion.version == ver.version:  # the dead attempt had promoted it
             ok, reason = True, "promoted by an earlier attempt of this job"
         else:
-            champion_metrics = None if champion is None else finite_or_none(champion.metrics)
-            ok, reason = gate(metrics, champion_metrics, self.config.gate_metric, self.config.gate_min_gain)
+            ok, reason = bool(decided.get("promote")), decided.get("reason") or "no gate decision recorded"
             if ok:
                 self.store.set_alias(job.robot_id, "champion", ver.version, reason=f"gate: {reason}")
         signature = None if self.signer is None else self.signer.sign_version(ver)  # deterministic: signing again is harmless
         announced = self._announce(job.robot_id, ver, metrics, signature) if ok else None
         return {"version": ver.version, "outcome": "champion" if ok else "kept", "reason": reason, "metrics": metrics,
-                "announced": announced, "champion_before": ver.parent_version, "champion_metrics": champion_metrics,
+                "announced": announced, "champion_before": ver.parent_version, "kind": (ver.config or {}).get("kind"),
                 "seconds": 0.0, "n_samples": (job.payload or {}).get("n_samples"), "worker_id": self.worker_id,
                 "resumed": True}
 
@@ -396,29 +402,6 @@ class Worker:
         except Exception as e:  # a closing session, an unencodable figure
             log.warning("champion v%s of %s registered but not announced: %s", ver.version, robot_id, e)
             return False
-
-    def _champion_on_heldout(self, champion: Any, samples: list, cfg: Any) -> dict | None:
-        """The current champion's metrics on THIS job's held-out share (same split as the
-        adaptation, same TaskNet proposals), so the gate compares like with like.
-        -> {"adapted": {...}} or None if it cannot be evaluated."""
-        try:
-            from r2snet.adaptation import split_indices
-            from perception_common.metrics import detection_metrics
-            from r2snet.refine import Refiner
-
-            if len(self._proposals) != len(samples):
-                return None
-            _, test_idx = split_indices(len(samples), cfg.holdout, cfg.split_seed)
-            if not test_idx:
-                return None
-            refiner = Refiner.from_bytes(self.store.read_artifact(champion), nms_iou=cfg.nms_iou)
-            preds = [refiner.detect(samples[i].image, self._proposals[i]) for i in test_idx]
-            m = detection_metrics(preds, [samples[i] for i in test_idx], cfg.conf_threshold, nms_iou=None)
-            keep = ("map", "map_full", "tp", "fp", "bfd")
-            return {"adapted": {k: m[k] for k in keep}, "version": champion.version, "evaluated_on": "this job's held-out share"}
-        except Exception as e:  # an old adapter that no longer loads, a corrupt artifact...
-            log.warning("could not evaluate champion v%s: %s", getattr(champion, "version", "?"), e)
-            return None
 
 
 def finite_or_none(value: Any) -> Any:

@@ -1,0 +1,39 @@
+"""Held-out evaluation of per-robot detectors on the yardstick (perception_common/yardstick.py),
+shared by adaptation (what a version records), the fleet's gate and the experiments.
+
+- ``detections(refiner, samples, proposals)``: any refiner kind (r2snet/adapters.py) over
+  frames -> per-image (boxes, scores, labels) after NMS, nothing thresholded.
+- ``summary(scored, threshold, weights, reference)``: the figures of one detector on one image
+  set: full-curve mAP with its bootstrap interval, the paper's thresholded mAP, TP / FP / BFD at
+  its operating threshold, and against ``reference`` (the recalibrated TaskNet) the paired
+  full-curve difference and the BFD-at-the-same-TP rule.
+"""
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+
+from perception_common.metrics import evaluate
+from perception_common.yardstick import Scored, interval, paired_difference
+
+
+def detections(refiner: Any, samples: Sequence, proposals: Sequence[np.ndarray]) -> list[tuple]:
+    """(boxes, scores, labels) per frame, after NMS, before any threshold."""
+    return [refiner.detect(s.image, p) for s, p in zip(samples, proposals)]
+
+
+def summary(preds: Sequence, samples: Sequence, threshold: float, weights: np.ndarray,
+            reference: Scored | None = None) -> tuple[dict, Scored]:
+    """-> ({map_full, map_full_lo, map_full_hi, map, tp, fp, bfd, threshold[, vs_recal,
+    vs_recal_lo, vs_recal_hi, bfd_recal_at_tp, tp_recal_at_bfd, bfd_ok]}, Scored)."""
+    scored = Scored.of(preds, samples)
+    lo, hi = interval(scored.map_full(weights))
+    m = {"map_full": scored.map_full(), "map_full_lo": lo, "map_full_hi": hi,
+         "map": evaluate(preds, samples, threshold)["map"], **scored.indicators(threshold)}
+    if reference is not None:
+        d = paired_difference(scored, reference, weights)
+        ok, bfd = scored.bfd_no_worse_than(reference, threshold)
+        m.update({"vs_recal": d["diff"], "vs_recal_lo": d["lo"], "vs_recal_hi": d["hi"],
+                  "bfd_recal_at_tp": bfd["other_bfd_at_tp"], "tp_recal_at_bfd": bfd["other_tp_at_bfd"], "bfd_ok": ok})
+    return m, scored

@@ -1,14 +1,16 @@
 """Adaptation time and gain: `r2snet.adaptation.adapt` on one simulated target environment with
-240 training images at k = 30 (plus a 25 % held-out share), the fast default (BFNet frozen,
-IF cached) against the paper's full recipe (BFNet fine-tuned except stem and first stage).
+240 training images at k = 30 (plus a 25 % held-out share): the default anchored adapter, the
+paper's R2SNet adaptation with BFNet frozen (``fast``), and with ``--full`` the paper's full
+recipe (BFNet fine-tuned except stem and first stage; ~15 min on 2 cores).
 
     .venv/bin/python benchmarks/bench_adaptation.py [--env e1_dark_corridor] [--n 320]
         [--tasknet weights/tasknet_general.safetensors] [--pretrained weights/r2snet_pretrained.safetensors]
-        [--full-epochs 60] [--skip-full] [--threads 2] [--json]
+        [--full] [--full-epochs 60] [--threads 2] [--json]
 
-Prints wall seconds (target <= 180 s for the fast path on 2 cores), CPU seconds, the held-out
-mAP (paper thresholds and full curve) of the TaskNet and of each adapted R2SNet, and the ratio
-of the fast path's mAP gain to the full recipe's.
+Prints wall seconds (target <= 180 s on 2 cores), CPU seconds, the held-out full-curve mAP of
+the TaskNet, the recalibrated TaskNet and each adapter (with the adapter's paired difference
+to the recalibrated TaskNet and its interval), and with ``--full`` the ratio of the fast
+path's full-curve gain to the full recipe's.
 """
 from __future__ import annotations
 
@@ -36,8 +38,8 @@ def main() -> None:
     ap.add_argument("--pretrained", default="weights/r2snet_pretrained.safetensors")
     ap.add_argument("--epochs", type=int, default=60)
     ap.add_argument("--full-epochs", type=int, default=60)
-    ap.add_argument("--skip-full", action="store_true")
-    ap.add_argument("--skip-fast", action="store_true", help="only the full recipe (compare with an earlier fast run)")
+    ap.add_argument("--full", action="store_true", help="also the paper's full recipe (slow)")
+    ap.add_argument("--skip-fast", action="store_true", help="skip the paper's frozen-BFNet adaptation")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true")
@@ -53,9 +55,12 @@ def main() -> None:
     tasknet = ProposalModel.from_weights(args.tasknet, top_k=max(100, args.k), threads=args.threads)
     fn = lambda imgs: tasknet.propose_topk(imgs, max(100, args.k))  # noqa: E731
     runs = {}
-    variants = [] if args.skip_fast else [("fast", AdaptationConfig(k=args.k, epochs=args.epochs, threads=args.threads, seed=args.seed))]
-    if not args.skip_full:
-        variants.append(("full", AdaptationConfig(k=args.k, epochs=args.full_epochs, train_bfnet=True, threads=args.threads, seed=args.seed)))
+    variants = [("anchored", AdaptationConfig(k=args.k, threads=args.threads, seed=args.seed))]
+    if not args.skip_fast:
+        variants.append(("fast", AdaptationConfig(method="r2snet", k=args.k, epochs=args.epochs, threads=args.threads, seed=args.seed)))
+    if args.full:
+        variants.append(("full", AdaptationConfig(method="r2snet", k=args.k, epochs=args.full_epochs, train_bfnet=True,
+                                                  threads=args.threads, seed=args.seed)))
     for name, cfg in variants:
         c0, w0 = cpu_s(), time.perf_counter()
         res = adapt(samples, fn, cfg, pretrained=args.pretrained)
@@ -63,18 +68,21 @@ def main() -> None:
         m = res.metrics
         runs[name] = {"wall_s": round(wall, 1), "cpu_s": round(cpu, 1), "timings": {k: round(v, 1) for k, v in res.timings.items()},
                       "epochs": cfg.epochs, "train_bfnet": cfg.train_bfnet, "n_train": m["n_train"], "n_test": m["n_test"],
-                      "tasknet": {k: round(m["tasknet"][k], 2) for k in ("map", "map_full", "tp", "fp", "bfd")},
-                      "adapted": {k: round(m["adapted"][k], 2) for k in ("map", "map_full", "tp", "fp", "bfd")}}
+                      **{side: {k: round(m[side][k], 2) for k in ("map", "map_full", "tp", "fp", "bfd")}
+                         for side in ("tasknet", "recalibrated", "adapted")},
+                      "vs_recal": [round(m["adapted"][k], 2) for k in ("vs_recal", "vs_recal_lo", "vs_recal_hi")]}
         r = runs[name]
-        print(f"{name:>4}: {r['wall_s']:7.1f} s wall {r['cpu_s']:7.1f} s CPU  ({r['n_train']} train / {r['n_test']} held out, "
-              f"{cfg.epochs} epochs, train_bfnet={cfg.train_bfnet}) phases {r['timings']}", file=sys.stderr if args.json else sys.stdout)
-        print(f"      TaskNet mAP {r['tasknet']['map']:.1f} (full {r['tasknet']['map_full']:.1f}) BFD {r['tasknet']['bfd']:.1f}  ->  "
-              f"adapted mAP {r['adapted']['map']:.1f} (full {r['adapted']['map_full']:.1f}) BFD {r['adapted']['bfd']:.1f}",
-              file=sys.stderr if args.json else sys.stdout)
+        out = sys.stderr if args.json else sys.stdout
+        print(f"{name:>8}: {r['wall_s']:7.1f} s wall {r['cpu_s']:7.1f} s CPU  ({r['n_train']} train / {r['n_test']} held out, "
+              f"method {cfg.method}, train_bfnet={cfg.train_bfnet}) phases {r['timings']}", file=out)
+        print(f"          full-curve mAP: TaskNet {r['tasknet']['map_full']:.1f}, recalibrated {r['recalibrated']['map_full']:.1f}, "
+              f"adapted {r['adapted']['map_full']:.1f} (vs recalibrated {r['vs_recal'][0]:+.1f} "
+              f"[{r['vs_recal'][1]:+.1f}, {r['vs_recal'][2]:+.1f}]); BFD at the operating point: recalibrated "
+              f"{r['recalibrated']['bfd']:.1f}, adapted {r['adapted']['bfd']:.1f}", file=out)
     if "full" in runs and "fast" in runs:
         for key in ("map", "map_full"):
-            g_fast = runs["fast"]["adapted"][key] - runs["fast"]["tasknet"][key]
-            g_full = runs["full"]["adapted"][key] - runs["full"]["tasknet"][key]
+            g_fast = runs["fast"]["adapted"][key] - runs["fast"]["recalibrated"][key]
+            g_full = runs["full"]["adapted"][key] - runs["full"]["recalibrated"][key]
             runs[f"gain_ratio_{key}"] = round(g_fast / g_full, 3) if g_full else None
             print(f"gain ({key}): fast {g_fast:+.1f} vs full {g_full:+.1f} -> ratio {runs[f'gain_ratio_{key}']}; "
                   f"time ratio fast/full {runs['fast']['wall_s'] / runs['full']['wall_s']:.3f}", file=sys.stderr if args.json else sys.stdout)

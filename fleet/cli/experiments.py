@@ -1,7 +1,12 @@
-"""`fleet experiments run`: the paper's Table I, Fig. 4 and head ablation on simulated target
-environments (fleet/experiments/paper.py). Markdown tables, PNG plots and results.json land in
-``--out``; ``--json`` prints the same figures as one JSON document on stdout (progress goes
-to stderr)."""
+"""`fleet experiments run|yardstick`.
+
+- ``run``: the paper's Table I, Fig. 4 and head ablation on simulated target environments
+  (fleet/experiments/paper.py). Markdown tables, PNG plots and results.json land in ``--out``.
+- ``yardstick``: every method against the recalibrated TaskNet over the full curve, with
+  bootstrap intervals, operating points and ceilings (fleet/experiments/yardstick.py);
+  yardstick.json and yardstick.md land in ``--out``.
+
+``--json`` prints the figures as one JSON document on stdout (progress goes to stderr)."""
 from __future__ import annotations
 
 import argparse
@@ -24,6 +29,15 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the results as one JSON document on stdout")
     p.set_defaults(func=_run)
 
+    from fleet.experiments.yardstick import METHODS, YardstickConfig
+
+    p = verbs.add_parser("yardstick", help="every method vs the recalibrated TaskNet over the full curve, with intervals")
+    add_config_flags(p, YardstickConfig, skip=("envs", "methods"))
+    p.add_argument("--envs", nargs="+", default=None, help="environment names or JSON files (default: the 4 target environments)")
+    p.add_argument("--methods", nargs="+", default=None, choices=METHODS, help="methods to run (default: all but ceiling_ft)")
+    p.add_argument("--json", action="store_true", help="print the results as one JSON document on stdout")
+    p.set_defaults(func=_yardstick)
+
 
 def _run(args: argparse.Namespace) -> int:
     from fleet.cli.config_flags import config_from_args
@@ -44,6 +58,33 @@ def _run(args: argparse.Namespace) -> int:
     except (FileNotFoundError, ValueError) as e:  # missing weights, unknown or bad environment files
         print(f"error: {e}", file=sys.stderr)
         return 2
+    if args.json:
+        print(json.dumps(doc, indent=2, default=str))
+    return 0
+
+
+def _yardstick(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from fleet.cli.config_flags import config_from_args
+    from fleet.experiments.paper import stderr_log
+    from fleet.experiments.yardstick import YardstickConfig, markdown, run_yardstick
+
+    extra = {"envs": tuple(args.envs) if args.envs else None, "methods": tuple(args.methods) if args.methods else None}
+    try:
+        cfg = config_from_args(YardstickConfig, args, extra)
+    except (ValueError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    import torch
+
+    torch.set_num_threads(1)  # the figures do not depend on it; 1 thread keeps a shared machine usable
+    try:
+        doc = run_yardstick(cfg, stderr_log if args.json else print)
+    except (FileNotFoundError, ValueError) as e:  # missing weights, unknown or bad environment files
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    (Path(cfg.out) / "yardstick.md").write_text(markdown(doc) + "\n")
     if args.json:
         print(json.dumps(doc, indent=2, default=str))
     return 0

@@ -7,6 +7,9 @@ and scored on the test frames:
 - ``tasknet_075``: the paper's baseline, the TaskNet at confidence 0.75;
 - ``recalibrated``: the TaskNet with a per-robot class bias and F1 threshold fitted on the pool
   (``r2snet.recalibrated``); its full curve is the TaskNet's unless the bias relabels boxes;
+- ``tasknet_dual``: the TaskNet's own proposals with the anchored adapter's dual decoding and
+  nothing learnt (an untrained head), threshold chosen on the pool: how much of the adapter's
+  gain the decoding alone gives;
 - ``anchored``: the shipped adapter, residual logits on the TaskNet (``r2snet.anchored``),
   with all of the pool and with a third of it (``anchored_small``: the paper's 25 % of the
   data against its 75 %);
@@ -14,6 +17,10 @@ and scored on the test frames:
 - ``head_ft``: the TaskNet's detection head fine-tuned on the pool (recalibrated after);
 - ``full_ft``: the whole TaskNet fine-tuned on the pool for ``full_ft_seconds`` of CPU time,
   about an adapter's budget;
+- ``ceiling_ft`` (opt-in, minutes per environment): the whole TaskNet fine-tuned on the pool
+  plus ``ceiling_frames`` more frames of the environment for ``ceiling_seconds``: a TaskNet
+  that has seen plenty of the environment (a shortened form of training on general + target
+  frames with the same recipe);
 - ceilings: ``topk_recall`` (% of GT doors that some top-k proposal covers at IoU >= 0.5: no
   rescoring of the proposals can recall more) and ``oracle`` (the proposals rescored by their
   true IoU and labelled with the true class: the best a rescoring could reach over the curve).
@@ -41,7 +48,9 @@ from perception_common.yardstick import Scored, bootstrap_weights, mean_interval
 from r2snet.evaluation import summary
 
 Log = Callable[[str], None]
-METHODS = ("tasknet_075", "recalibrated", "anchored", "anchored_small", "r2snet", "head_ft", "full_ft", "oracle")
+METHODS = ("tasknet_075", "recalibrated", "tasknet_dual", "anchored", "anchored_small", "r2snet", "head_ft", "full_ft",
+           "ceiling_ft", "oracle")
+DEFAULT_METHODS = tuple(m for m in METHODS if m != "ceiling_ft")  # the ceiling trains for minutes per environment
 
 
 @dataclass
@@ -55,7 +64,9 @@ class YardstickConfig:
     n_boot: int = 1000
     tasknet: str = "weights/tasknet_general.safetensors"
     pretrained: str | None = None
-    methods: tuple[str, ...] = METHODS
+    methods: tuple[str, ...] = DEFAULT_METHODS
+    ceiling_frames: int = 2000
+    ceiling_seconds: float = 300.0
     r2snet_epochs: int = 60
     head_ft_epochs: int = 30
     full_ft_seconds: float = 90.0
@@ -155,7 +166,7 @@ def run_environment(env_name: str, cfg: YardstickConfig, tasknet, pretrained, lo
         base = _as_preds([tasknet_baseline(p, s.width, s.height, cfg.k, 0.5, 0.0) for p, s in zip(test_props, test)])
         record("tasknet_075", base, 0.75, 0.0, recal_scored)
 
-    needs_r2s = {"anchored", "anchored_small", "r2snet"} & set(cfg.methods)
+    needs_r2s = {"tasknet_dual", "anchored", "anchored_small", "r2snet"} & set(cfg.methods)
     if needs_r2s:
         t = time.monotonic()
         mcfg = pretrained.config
@@ -166,6 +177,12 @@ def run_environment(env_name: str, cfg: YardstickConfig, tasknet, pretrained, lo
         timing["features"] = time.monotonic() - t
         a_pool = build_anchored_data(pretrained, pool_data, f_pool, f_pool_flip)
         a_test = build_anchored_data(pretrained, test_data, f_test)
+    if "tasknet_dual" in cfg.methods:
+        from r2snet.anchored import AnchoredHead
+
+        untrained = AnchoredHead()
+        thr = Scored.of(predict(untrained, a_pool), pool).f1_threshold()
+        record("tasknet_dual", predict(untrained, a_test), thr, 0.0, recal_scored)
     for name, n in (("anchored", cfg.n_pool), ("anchored_small", int(round(cfg.small_fraction * cfg.n_pool)))):
         if name not in cfg.methods:
             continue
@@ -183,12 +200,17 @@ def run_environment(env_name: str, cfg: YardstickConfig, tasknet, pretrained, lo
                             features=(f_pool, f_pool_flip))
         dets = detections_from_outputs(test_data, predict_outputs(model, test_data, f_test), RefineConfig(k=cfg.k, conf_threshold=0.0))
         record("r2snet", _as_preds(dets), 0.5, time.monotonic() - t, recal_scored, train_loss=[hist[0], hist[-1]])
-    for name in ("head_ft", "full_ft"):
+    for name in ("head_ft", "full_ft", "ceiling_ft"):
         if name not in cfg.methods:
             continue
         t = time.monotonic()
-        model = (finetune_tasknet_head(tasknet.model, pool, cfg.head_ft_epochs, seed=cfg.seed) if name == "head_ft"
-                 else finetune_tasknet_full(cfg.tasknet, pool, cfg.full_ft_seconds, cfg.seed))
+        if name == "head_ft":
+            model = finetune_tasknet_head(tasknet.model, pool, cfg.head_ft_epochs, seed=cfg.seed)
+        elif name == "full_ft":
+            model = finetune_tasknet_full(cfg.tasknet, pool, cfg.full_ft_seconds, cfg.seed)
+        else:
+            extra = load_or_render(env, cfg.ceiling_frames, cfg.seed + 7919, cfg.cache_dir, cfg.workers)
+            model = finetune_tasknet_full(cfg.tasknet, pool + extra, cfg.ceiling_seconds, cfg.seed)
         from cloud_tasknet.inference import ProposalModel
 
         ft = ProposalModel(model, top_k=cfg.k)
@@ -241,15 +263,19 @@ def summarise(per_env: dict, boots: dict) -> dict:
     targets = {}
     if "anchored" in mean:
         a, r = mean["anchored"], mean["recalibrated"]
-        targets["mean full-curve mAP >= recalibrated + 5"] = {"value": a["map_full"], "floor": r["map_full"] + 5,
-                                                              "met": a["map_full"] >= r["map_full"] + 5}
-        worse = [e for e, rr in per_env.items() if rr["anchored"]["vs_recal_hi"] < 0]
-        targets["not below recalibrated (outside the interval) on any environment"] = {"below_on": worse, "met": not worse}
+        # the floor is the better of the recalibrated and the plain TaskNet over the full curve:
+        # a class bias fitted on the pool can lower the full curve on unseen frames
+        floor = max(r["map_full"], mean.get("tasknet_075", r)["map_full"])
+        targets["mean full-curve mAP >= floor (recalibrated or plain TaskNet) + 5"] = {
+            "value": a["map_full"], "floor": floor, "gain": a["map_full"] - floor, "met": a["map_full"] >= floor + 5}
+        worse = [e for e, rr in per_env.items()
+                 if rr["anchored"]["vs_recal_hi"] < 0 or ("tasknet_075" in rr and rr["anchored"]["map_full"] < rr["tasknet_075"]["map_full_lo"])]
+        targets["not below the floor (outside the interval) on any environment"] = {"below_on": worse, "met": not worse}
         bfd_ok = [e for e, rr in per_env.items() if rr["anchored"]["bfd_ok"]]
         targets["BFD <= recalibrated's at the same TP rate, or TP higher at the same BFD"] = {
             "ok_on": bfd_ok, "met": len(bfd_ok) == len(per_env)}
         if "anchored_small" in mean:
-            gain, gain_small = a["map_full"] - r["map_full"], mean["anchored_small"]["map_full"] - r["map_full"]
+            gain, gain_small = a["map_full"] - floor, mean["anchored_small"]["map_full"] - floor
             targets["25 % of the data reaches >= 85 % of the 75 % gain"] = {
                 "gain": gain, "gain_small": gain_small, "met": gain > 0 and gain_small >= 0.85 * gain}
         if "tasknet_075" in mean:
@@ -258,6 +284,8 @@ def summarise(per_env: dict, boots: dict) -> dict:
                                                                       "met": bool(t and a["map"] / t >= 1.3)}
         if "oracle" in mean:
             targets["gap to the oracle ceiling"] = {"oracle": mean["oracle"]["map_full"], "gap": mean["oracle"]["map_full"] - a["map_full"]}
+        if "tasknet_dual" in mean:
+            targets["of which the decoding alone (tasknet_dual - floor)"] = {"gain": mean["tasknet_dual"]["map_full"] - floor}
     return {"mean": mean, "targets": targets}
 
 
@@ -279,6 +307,7 @@ def run_yardstick(cfg: YardstickConfig, log: Log = print) -> dict:
         log(f"  {key}:")
         per_env[key], boots[key] = run_environment(name, cfg, tasknet, pretrained, log)
         _write(out / "yardstick.json", {"config": asdict(cfg), "environments": per_env, "partial": True})
+    np.savez_compressed(out / "yardstick_boot.npz", **{f"{e}/{m}": v for e, r in boots.items() for m, v in r.items()})
     doc = {"config": asdict(cfg), "environments": per_env, **summarise(per_env, boots),
            "tasknet": {"path": cfg.tasknet, "model_version": tasknet.model_version},
            "seconds": round(time.monotonic() - t0, 1)}

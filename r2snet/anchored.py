@@ -21,7 +21,9 @@ Decoding (``decoding``):
 - ``"dual"`` (default): class-agnostic NMS on P(door), then every kept box is emitted once per
   class with score P(door) x P(class | door). A door whose class the TaskNet gets wrong is
   then still found, lower in the ranking, instead of being lost to the wrong class: this alone
-  raises the full-curve mAP of the TaskNet's own proposals (measured in docs/results.md).
+  raises the full-curve mAP of the TaskNet's own proposals (measured in docs/results.md). A
+  deployed adapter ranks the less likely class's copies just below its operating threshold, so
+  the detections it publishes hold every box once, with its more likely class.
 
 Only the head is adapted (about 800 parameters); BFNet and the descriptor networks stay the
 pre-trained ones, which the robot already has.
@@ -83,9 +85,13 @@ def anchored_logits(proposals: torch.Tensor, residual: torch.Tensor) -> tuple[to
 
 
 def decode_anchored(proposals: np.ndarray, residual: np.ndarray, valid: np.ndarray, width: int, height: int,
-                    nms_iou: float, conf_threshold: float, decoding: str = "dual") -> Detections:
+                    nms_iou: float, conf_threshold: float, decoding: str = "dual",
+                    operating_threshold: float | None = None) -> Detections:
     """One image: proposals [k, 7], residual [k, 2], valid [k] -> Detections (see the module
-    docstring for the decodings; NMS is class-agnostic on P(door), then the threshold)."""
+    docstring for the decodings; NMS is class-agnostic on P(door), then ``conf_threshold``).
+    With ``operating_threshold`` the second-class copies of the dual decoding are ranked just
+    below it, so that above the operating point every box appears once, with its more likely
+    class (the robot publishes one detection per box), and below it the ranking goes on."""
     if decoding not in DECODINGS:
         raise ValueError(f"decoding must be one of {DECODINGS}, got {decoding!r}")
     rows = np.where(valid)[0]
@@ -101,6 +107,10 @@ def decode_anchored(proposals: np.ndarray, residual: np.ndarray, valid: np.ndarr
     keep = nms(boxes, p_door, nms_iou)
     n = len(keep)
     scores = np.concatenate([p_door[keep] * (1 - p_open[keep]), p_door[keep] * p_open[keep]]).astype(np.float32)
+    if operating_threshold is not None and n:
+        second = np.concatenate([p_open[keep] > 0.5, p_open[keep] <= 0.5])  # the less likely class's copy
+        cap = np.float32(operating_threshold - 1e-5)  # below it for every threshold test (exact or with 1e-6 slack)
+        scores = np.where(second, np.minimum(scores, cap), scores).astype(np.float32)
     order = np.argsort(-scores, kind="stable")
     order = order[scores[order] >= conf_threshold - 1e-6]
     return Detections(np.concatenate([boxes[keep], boxes[keep]])[order].astype(np.float32),
@@ -195,14 +205,15 @@ def train_head(data: AnchoredData, epochs: int, cfg: AnchoredTrainConfig,
 
 @torch.no_grad()
 def predict(head: AnchoredHead, data: AnchoredData, nms_iou: float = 0.5, conf_threshold: float = 0.0,
-            decoding: str = "dual") -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """(boxes, scores, labels) of every image after NMS and ``conf_threshold``."""
+            decoding: str = "dual", operating_threshold: float | None = None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(boxes, scores, labels) of every image after NMS and ``conf_threshold`` (see
+    ``decode_anchored`` for ``operating_threshold``)."""
     head.eval()
     res = head(data.x).numpy()
     out = []
     for i, s in enumerate(data.samples):
         d = decode_anchored(data.proposals[i].numpy(), res[i], data.valid[i].numpy(), s.width, s.height, nms_iou,
-                            conf_threshold, decoding)
+                            conf_threshold, decoding, operating_threshold)
         out.append((d.boxes, d.scores, d.labels))
     return out
 
@@ -313,13 +324,14 @@ class AnchoredRefiner(Refiner):
     @property
     def operating_threshold(self) -> float:
         """The F1 threshold chosen on the robot's pool at adaptation."""
-        return self.config.conf_threshold
+        return self._operating_threshold
 
     def __init__(self, model, head: AnchoredHead, config: RefineConfig | None = None, fuse: bool = True,
                  decoding: str = "dual"):
         super().__init__(model, config, fuse)
         self.head = head.eval()
         self.decoding = decoding
+        self._operating_threshold = self.config.conf_threshold  # detect() thresholds nothing, refine() at this
 
     @classmethod
     def from_state(cls, state: dict, base=None, **overrides) -> "AnchoredRefiner":
@@ -338,4 +350,4 @@ class AnchoredRefiner(Refiner):
 
     def decode(self, proposals, outputs, valid, width, height, config) -> Detections:
         return decode_anchored(proposals, outputs["residual"], valid, width, height, config.nms_iou, config.conf_threshold,
-                               self.decoding)
+                               self.decoding, self.operating_threshold)

@@ -565,11 +565,16 @@ class Agent:
         return 0
 
     # ------------------------------------------------------------------ results
+    def _adapter_kind(self) -> str | None:
+        current = self._current
+        return None if current is None else getattr(current.refiner, "kind", None)
+
     def summary(self) -> dict:
         ft = np.asarray(self._frame_ms or [0.0])
         return {
             "robot_id": self.robot_id, "environment": self.config.environment or None,
-            "adapter_version": self.slot.version, "frames": self.frames, "adapted_frames": self.adapted_frames,
+            "adapter_version": self.slot.version, "adapter_kind": self._adapter_kind(),
+            "frames": self.frames, "adapted_frames": self.adapted_frames,
             "tasknet_failures": self.tasknet_failures, "refine_failures": self.refine_failures,
             "fetch_errors": self.fetch_errors[-5:],
             "run_s": round(getattr(self, "run_s", 0.0), 3),

@@ -299,7 +299,12 @@ def test_untrained_anchored_adapter_reproduces_the_tasknet(tiny_world, pretraine
                     j = int(np.argmin(np.abs(tb - b).sum(1)))
                     row = int(np.argmin(np.abs(props[top, 4] - ts[j])))
                     want = ts[j] * (q_open[row] if lab == 1 else 1 - q_open[row])
+                    if lab != tl[j]:  # the less likely class's copy ranks below the operating threshold
+                        want = min(want, 0.3 - 1e-5)
                     assert c == pytest.approx(want, rel=1e-4, abs=1e-6)
+                # above the operating threshold every box appears once, with the TaskNet's label
+                above = scores >= refiner.operating_threshold
+                assert len(np.unique(boxes[above], axis=0)) == above.sum()
 
 
 def test_recalibration_fit_on_hand_built_scores():

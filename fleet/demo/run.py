@@ -114,7 +114,7 @@ def robot_result(summary: dict, job: dict | None) -> dict:
     return {
         "robot_id": summary["robot_id"], "environment": summary.get("environment"),
         "adapter_version": summary.get("adapter_version"),
-        "runs": job_metrics.get("kind") if summary.get("adapter_version") else "tasknet",
+        "runs": summary.get("adapter_kind") or job_metrics.get("kind") if summary.get("adapter_version") else "tasknet",
         "gate": None if job is None else job.get("outcome"),
         "gate_reason": None if job is None else job.get("message"),
         "gate_reasons": (job_metrics.get("gate") or {}).get("reasons", []),

@@ -182,14 +182,15 @@ def run_environment(env_name: str, cfg: YardstickConfig, tasknet, pretrained, lo
 
         untrained = AnchoredHead()
         thr = Scored.of(predict(untrained, a_pool), pool).f1_threshold()
-        record("tasknet_dual", predict(untrained, a_test), thr, 0.0, recal_scored)
+        record("tasknet_dual", predict(untrained, a_test, operating_threshold=thr), thr, 0.0, recal_scored)
     for name, n in (("anchored", cfg.n_pool), ("anchored_small", int(round(cfg.small_fraction * cfg.n_pool)))):
         if name not in cfg.methods:
             continue
         t = time.monotonic()
         acfg = AnchoredTrainConfig(seed=cfg.seed)
         head, info = fit_anchored(a_pool.subset(range(n)), acfg)
-        record(name, predict(head, a_test), info["threshold"], time.monotonic() - t, recal_scored, n_train=n,
+        record(name, predict(head, a_test, operating_threshold=info["threshold"]), info["threshold"], time.monotonic() - t,
+               recal_scored, n_train=n,
                epochs=info["epochs"], cv_map_full=info.get("cv_map_full"))
     if "r2snet" in cfg.methods:
         import copy

@@ -13,7 +13,7 @@ put (a declared publisher also egress declare_subscriber)).
 |---|---|
 | robot <r> | put detections, health of r; subscribe to r's champion and job status; query r's onboard, jobs, adapter fetch and versions; liveliness token of r; see the orchestrator's presence; TaskNet client (query any responder's proposals, see responders' presence) |
 | orchestrator | declare the onboard, jobs, adapter fetch and versions queryables of all robots; put job status; its presence token |
-| worker | put job status and champion announcements of any robot; TaskNet client |
+| worker <w> | put job status and champion announcements of any robot; w's presence token; TaskNet client |
 | responder <x> | declare x's proposals queryable; x's presence token |
 | observer | subscribe to job status, detections, health, champions; watch presence |
 
@@ -111,7 +111,9 @@ def _role_rules(ref: IdentityRef) -> list[dict]:
                 + _publisher([keys.ALL_JOB_STATUS])
                 + _presence_token([keys.ORCHESTRATOR_PRESENCE]))
     if ref.role == "worker":
-        return _publisher([keys.ALL_JOB_STATUS, keys.ALL_ADAPTER_CHAMPION]) + _tasknet_client()
+        return (_publisher([keys.ALL_JOB_STATUS, keys.ALL_ADAPTER_CHAMPION])
+                + _presence_token([keys.worker_presence(r)])
+                + _tasknet_client())
     if ref.role == "responder":
         return _queryable([keys.tasknet_proposals(r)]) + _presence_token([keys.tasknet_presence(r)])
     if ref.role == "observer":

@@ -158,6 +158,9 @@ class Worker:
         self.signer = signer_from_settings(config.signing_key, config.credentials, config.artifact_root)
         self._publishers: dict[str, Any] = {}
         self.jobs_done = 0
+        # Presence as the other services have it (docs/wire-format.md, section 2): observers see
+        # which workers are up; withdrawn by close(), or by Zenoh when the process dies.
+        self._presence = session.liveliness().declare_token(keys.worker_presence(self.worker_id))
 
     # ------------------------------------------------------------------ publishing
     def _pub(self, key: str) -> Any:
@@ -178,7 +181,7 @@ class Worker:
             log.warning("status publish failed: %s", e)
 
     def close(self) -> None:
-        for p in self._publishers.values():
+        for p in [self._presence, *self._publishers.values()]:
             try:
                 p.undeclare()
             except Exception:

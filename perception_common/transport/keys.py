@@ -11,6 +11,7 @@ restricted to ``[A-Za-z0-9_-]`` so they can never inject ``/``, ``*`` or ``$`` i
 | fleet/presence/tasknet/<responder> | liveliness token | cloud_tasknet responder |
 | fleet/presence/robot/<robot> | liveliness token | robot agent |
 | fleet/presence/orchestrator | liveliness token | orchestrator |
+| fleet/presence/worker/<worker> | liveliness token | adaptation worker |
 | fleet/robot/<robot>/onboard | queryable: upload begin / chunk / commit | orchestrator |
 | fleet/robot/<robot>/jobs | queryable: job status query | orchestrator |
 | fleet/robot/<robot>/job/status | publication: job status and progress | orchestrator, workers |
@@ -57,6 +58,14 @@ def robot_presence(robot: str) -> str:
 
 ROBOT_PRESENCE_PATTERN = f"{ROOT}/presence/robot/*"
 ORCHESTRATOR_PRESENCE = f"{ROOT}/presence/orchestrator"
+
+
+# Adaptation workers
+def worker_presence(worker: str) -> str:
+    return f"{ROOT}/presence/worker/{check_id(worker, 'worker id')}"
+
+
+WORKER_PRESENCE_PATTERN = f"{ROOT}/presence/worker/*"
 
 
 def _robot(robot: str, suffix: str) -> str:

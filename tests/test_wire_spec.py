@@ -1,0 +1,184 @@
+"""docs/wire-format.md is the truth a second-language author works from: its test vectors
+(docs/wire-vectors.json) decode with the project's wire module field by field and re-encode
+bit for bit, and a client written from the spec alone (tests/spec_client.py) talks to the
+project's real TaskNet responder."""
+from __future__ import annotations
+
+import ast
+import dataclasses
+import json
+import struct
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+import spec_client
+from test_responder import serve, simulated_frame  # noqa: F401 - serve is a fixture
+from wire_vectors import build_vectors, load_vectors
+
+from perception_common.transport import wire
+
+VECTORS = load_vectors()
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _expected(field: dict | object):
+    """A vector's JSON field -> the value the wire module decodes it to."""
+    if isinstance(field, dict) and set(field) == {"hex"}:
+        return bytes.fromhex(field["hex"])
+    if isinstance(field, dict) and set(field) == {"dtype", "shape", "values"}:
+        return np.array(field["values"], dtype=field["dtype"]).reshape(field["shape"])
+    return field
+
+
+@pytest.mark.parametrize("vector", VECTORS, ids=lambda v: v["name"])
+def test_vector_decodes_field_by_field_and_reencodes_bit_for_bit(vector) -> None:
+    frame = bytes.fromhex(vector["hex"])
+    msg = wire.decode(frame)
+    assert type(msg).__name__ == vector["message"] and type(msg)._wire_type == vector["type_id"]
+    assert {f.name for f in dataclasses.fields(msg)} == set(vector["fields"])
+    for name, field in vector["fields"].items():
+        got, want = getattr(msg, name), _expected(field)
+        if isinstance(want, np.ndarray):
+            assert got.dtype == want.dtype and got.shape == want.shape and np.array_equal(got, want), name
+        else:
+            assert got == want and type(got) is type(want), name
+    assert wire.encode(msg) == frame
+
+
+@pytest.mark.parametrize("vector", VECTORS, ids=lambda v: v["name"])
+def test_vector_follows_the_documented_layout(vector) -> None:
+    """§3 byte by byte, read with struct as the doc says (not with the wire module)."""
+    frame = bytes.fromhex(vector["hex"])
+    magic, version, type_id, head_len = struct.unpack_from(">4sHHI", frame, 0)
+    assert (magic, version, type_id) == (b"DFW\x00", 1, vector["type_id"])
+    header = json.loads(frame[12:12 + head_len].decode("utf-8"))
+    (body_len,) = struct.unpack_from(">I", frame, 12 + head_len)
+    assert 16 + head_len + body_len == len(frame)
+    body = frame[16 + head_len:]
+    for name, field in vector["fields"].items():
+        if isinstance(field, dict) and set(field) == {"hex"}:
+            assert body.hex() == field["hex"] and name not in header
+        elif isinstance(field, dict) and "dtype" in field:
+            assert (header["_dtype"], header["_shape"]) == (field["dtype"], field["shape"])
+            assert body == np.array(field["values"], "<f4" if field["dtype"] == "float32" else field["dtype"]).tobytes()
+        else:
+            assert header[name] == field
+    # the spec client's own decoder agrees
+    assert spec_client.decode_frame(frame)[2] == header
+
+
+def test_vectors_cover_every_message_type_and_match_the_generator() -> None:
+    shipped = {c.__name__ for c in wire.registered_types().values() if c.__module__ == wire.__name__}
+    assert {v["message"] for v in VECTORS} == shipped
+    # the stored file is what the generator makes from today's wire module (a changed encoder
+    # shows up here as well as in the bit-for-bit test above)
+    assert build_vectors() == VECTORS
+
+
+def test_spec_documents_every_type_id_and_error_code() -> None:
+    text = (ROOT / "docs" / "wire-format.md").read_text()
+    for type_id, cls in wire.registered_types().items():
+        if cls.__module__ == wire.__name__:
+            assert f"| {type_id} | `{cls.__name__}` |" in text, cls.__name__  # §5
+            assert f"### {type_id} {cls.__name__}" in text or f", {type_id} {cls.__name__}" in text, cls.__name__  # §6
+    for code in wire.ERROR_CODES | wire.UPLOAD_ERROR_CODES:
+        assert f"`{code}`" in text, code
+    assert f"{wire.MAX_FRAME_BYTES}" in text and f"{wire.MAX_HEADER_BYTES}" in text and f"{wire.MAX_BODY_BYTES}" in text
+
+
+def test_spec_client_imports_nothing_of_the_project() -> None:
+    tree = ast.parse((ROOT / "tests" / "spec_client.py").read_text())
+    imported = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            imported |= {a.name.split(".")[0] for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            imported.add((node.module or "").split(".")[0])
+    assert imported <= {"zenoh", "struct", "json", "__future__"}, imported
+
+
+# -- the spec client against the project's responder ---------------------------------------
+@pytest.fixture(scope="module")
+def real_model():
+    from cloud_tasknet.responder import load_model
+
+    trained = ROOT / "weights" / "tasknet_general.safetensors"
+    return load_model(str(trained) if trained.is_file() else "random:0")
+
+
+@pytest.fixture
+def spec_session(router_endpoint):
+    session = spec_client.open_session(router_endpoint)
+    yield session
+    session.close()
+
+
+def _jpeg(seed: int) -> bytes:
+    return cv2.imencode(".jpg", simulated_frame(seed), [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
+
+
+def test_spec_client_gets_proposals_from_the_real_responder(serve, spec_session, real_model) -> None:  # noqa: F811
+    from cloud_tasknet.client import TaskNetClient
+
+    _responder, session = serve(real_model, "spec-0")
+    deadline_tries = 50
+    while "spec-0" not in spec_client.discover_responders(spec_session, 1.0) and deadline_tries:
+        deadline_tries -= 1
+    assert "spec-0" in spec_client.discover_responders(spec_session, 2.0)
+    image = _jpeg(3)
+    frame = spec_client.proposals_request(image, 25, "spec-req-1", "spec-client")
+    # the spec's encoding is the reference encoder's, bit for bit
+    assert frame == wire.encode(wire.ProposalsRequest(image=image, k=25, request_id="spec-req-1", client_id="spec-client"))
+    answer = spec_client.ask(spec_session, "spec-0", frame)
+    assert answer["ok"], answer
+    rows, header = answer["proposals"], answer["header"]
+    assert 1 <= len(rows) <= 25 and all(len(r) == 7 for r in rows)
+    assert header["request_id"] == "spec-req-1" and header["responder_id"] == "spec-0"
+    assert (header["image_width"], header["image_height"]) == (320, 240)
+    confs = [r[4] for r in rows]
+    assert confs == sorted(confs, reverse=True)
+    # the project's own client gets the same proposals for the same bytes
+    client = TaskNetClient(session, timeout_s=10.0)
+    try:
+        client.wait_for_responders(1, 5)
+        props, _meta = client.propose(image, k=25)
+    finally:
+        client.close()
+    assert np.allclose(np.array(rows, np.float32), props, atol=1e-5)
+
+
+def test_spec_client_decodes_error_replies(serve, spec_session) -> None:  # noqa: F811
+    from test_responder import FakeModel
+
+    serve(FakeModel(), "spec-1", max_k=50)
+    image = _jpeg(1)
+    cases = [
+        (spec_client.proposals_request(image, 0, "k0"), "bad_k", "k0"),
+        (spec_client.proposals_request(image, 51, "k51"), "bad_k", "k51"),
+        (spec_client.proposals_request(b"not an image", 5, "junk"), "bad_image", "junk"),
+        (spec_client.proposals_request(image, 5, "v2", version=2), "unsupported_version", None),
+        (spec_client.encode_frame(999, {}), "unknown_type", None),
+        (spec_client.encode_frame(spec_client.PROPOSALS_REQUEST, {"k": 5, "request_id": "x", "extra": 1}, image),
+         "bad_request", None),
+    ]
+    for frame, code, request_id in cases:
+        answer = None
+        for _ in range(20):  # the queryable may take a moment to reach the router
+            answer = spec_client.ask(spec_session, "spec-1", frame)
+            if answer["code"] != "no_reply":
+                break
+        assert answer is not None and not answer["ok"] and answer["code"] == code, answer
+        assert answer["message"] and answer["request_id"] == request_id
+        assert answer["retry_after_s"] is None
+
+
+def test_spec_client_reads_retry_after_from_a_busy_vector() -> None:
+    """A busy ErrorReply's retry_after_s, as the spec client decodes it (the live busy path is
+    exercised in tests/test_responder.py: test_overload_answers_busy)."""
+    vector = next(v for v in VECTORS if v["name"] == "error-busy")
+    _version, type_id, header, body = spec_client.decode_frame(bytes.fromhex(vector["hex"]))
+    assert type_id == spec_client.ERROR_REPLY and body == b""
+    assert header["code"] == "busy" and header["retry_after_s"] == 0.5

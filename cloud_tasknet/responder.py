@@ -445,9 +445,8 @@ def register_serve(parser: argparse.ArgumentParser) -> None:
 
 
 def _serve_command(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from perception_common.config import load_config
+    from perception_common.weights_path import resolve_weights
 
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     names = ("weights", "responder_id", "router", "workers", "max_batch", "batch_window_ms", "max_k", "max_image_bytes", "queue_size", "torch_threads", "connect_timeout_ms", "credentials")
@@ -457,7 +456,7 @@ def _serve_command(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    if not config.weights.startswith("random") and not Path(config.weights).is_file():
+    if not config.weights.startswith("random") and not resolve_weights(config.weights).is_file():
         print(f"error: TaskNet weights not found: {config.weights} (train them with `fleet tasknet train`)", file=sys.stderr)
         return 3
     try:

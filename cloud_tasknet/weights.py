@@ -81,7 +81,9 @@ def load_tasknet(path: str | Path) -> tuple[TaskNet, dict]:
     from safetensors import safe_open
     from safetensors.torch import load_file
 
-    path = Path(path)
+    from perception_common.weights_path import resolve_weights
+
+    path = resolve_weights(path)  # weights/<name>: the checkout's, $FLEET_WEIGHTS_DIR's or the wheel's
     if not path.is_file():
         raise WeightsError(f"{path}: no such weights file")
     meta = read_metadata(path)

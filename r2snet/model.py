@@ -420,11 +420,14 @@ ADAPTER_PREFIX = "adapter."  # non-weight entries of an adapter state dict (e.g.
 
 
 def default_pretrained_path() -> Path:
-    """weights/r2snet_pretrained.safetensors of this checkout (env R2SNET_PRETRAINED overrides)."""
+    """weights/r2snet_pretrained.safetensors, found as perception_common/weights_path.py says
+    (checkout, $FLEET_WEIGHTS_DIR or the installed wheel); env R2SNET_PRETRAINED overrides."""
     import os
 
+    from perception_common.weights_path import resolve_weights
+
     env = os.environ.get("R2SNET_PRETRAINED")
-    return Path(env) if env else Path(__file__).resolve().parent.parent / "weights" / "r2snet_pretrained.safetensors"
+    return Path(env) if env else resolve_weights("weights/r2snet_pretrained.safetensors")
 
 
 def model_from_adapter_state(state: dict[str, torch.Tensor], base: "R2SNet | str | Path | None" = None) -> tuple["R2SNet", dict[str, float]]:

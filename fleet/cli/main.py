@@ -10,6 +10,8 @@ import argparse
 import importlib
 import sys
 
+DISTRIBUTION = "door-fleet"  # the name in pyproject.toml
+
 # noun -> (module defining register(parser), one-line help)
 NOUNS: dict[str, tuple[str, str]] = {
     "sim": ("fleet.cli.sim", "render simulated door environments, export COCO"),
@@ -26,8 +28,39 @@ NOUNS: dict[str, tuple[str, str]] = {
 }
 
 
+def version() -> str:
+    """The installed distribution's version (importlib.metadata), e.g. "0.1.0"."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as dist_version
+
+    try:
+        return dist_version(DISTRIBUTION)
+    except PackageNotFoundError:  # run from a checkout that was never installed
+        return "unknown (not installed)"
+
+
+def _global_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--version", action="version", version=f"fleet ({DISTRIBUTION}) {version()}")
+    parser.add_argument("--weights-dir", help="folder searched first for weights/<name> defaults "
+                        "(sets $FLEET_WEIGHTS_DIR; see perception_common/weights_path.py)")
+
+
+def _noun_index(argv: list[str]) -> int:
+    """Index of the noun: the first argument that is neither an option nor an option's value."""
+    i = 0
+    while i < len(argv):
+        if argv[i] == "--weights-dir":
+            i += 2
+        elif argv[i].startswith("-"):
+            i += 1
+        else:
+            return i
+    return len(argv)
+
+
 def build_parser(noun: str | None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fleet", description="Fleet-scale adaptation orchestrator for robot door detection.")
+    _global_options(parser)
     sub = parser.add_subparsers(dest="noun", metavar="NOUN")
     for name, (module, help_text) in NOUNS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
@@ -38,9 +71,14 @@ def build_parser(noun: str | None) -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    noun = next((a for a in argv if not a.startswith("-")), None)
+    i = _noun_index(argv)
+    noun = argv[i] if i < len(argv) else None
     parser = build_parser(noun if noun in NOUNS else None)
     args = parser.parse_args(argv)
+    if args.weights_dir:  # process-wide, inherited by the services a command starts (the demo)
+        import os
+
+        os.environ["FLEET_WEIGHTS_DIR"] = os.path.abspath(args.weights_dir)
     func = getattr(args, "func", None)
     if func is None:
         (parser if args.noun is None else parser._subparsers._group_actions[0].choices[args.noun]).print_help()  # type: ignore[union-attr]

@@ -12,6 +12,8 @@ import argparse
 import json
 import sys
 
+from perception_common.weights_path import resolve_weights
+
 
 def register(parser: argparse.ArgumentParser) -> None:
     from r2snet.adaptation import AdaptationConfig
@@ -77,7 +79,7 @@ def _adapt(args: argparse.Namespace) -> int:
             samples = read_samples(args.data, args.data_format)
         except SampleError as e:  # messages name files relative to the folder: say which folder
             raise SampleError(f"{args.data}: {e}") from None
-        if not Path(args.tasknet).is_file():
+        if not resolve_weights(args.tasknet).is_file():
             raise FileNotFoundError(f"TaskNet weights not found: {args.tasknet}")
         tasknet = ProposalModel.from_weights(args.tasknet)
     except (ValueError, OSError, SampleError) as e:

@@ -32,6 +32,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from perception_common.weights_path import resolve_weights
+
 
 @dataclass
 class DemoConfig:
@@ -166,7 +168,7 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     weights = config.tasknet_weights
-    if not weights.startswith("random") and not Path(weights).is_file():
+    if not weights.startswith("random") and not resolve_weights(weights).is_file():
         print(f"error: TaskNet weights not found: {weights} (train them with `fleet tasknet train`, "
               f"or pass --tasknet-weights)", file=sys.stderr)
         return 2

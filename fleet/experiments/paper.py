@@ -32,6 +32,8 @@ from typing import Callable
 
 import numpy as np
 
+from perception_common.weights_path import resolve_weights
+
 Log = Callable[[str], None]
 METRIC_KEYS = ("map", "map_full", "tp", "fp", "bfd")
 DECODINGS = ("expected", "soft")  # alternative decodings of the same R2SNet outputs (RefineConfig.confidence)
@@ -431,7 +433,7 @@ def run_experiments(cfg: ExperimentConfig, log: Log = print) -> dict:
     torch.set_num_threads(cfg.threads)
     t0 = time.monotonic()
     envs = list(cfg.envs or (() if cfg.env_files else TARGET_ENVIRONMENTS)) + list(cfg.env_files)
-    if not Path(cfg.tasknet).is_file():
+    if not resolve_weights(cfg.tasknet).is_file():
         raise FileNotFoundError(f"TaskNet weights not found: {cfg.tasknet}")
     tasknet = ProposalModel.from_weights(cfg.tasknet, top_k=max([*cfg.ks, cfg.table_k, cfg.ablation_k]))
     pretrained = load_pretrained(cfg.pretrained)

@@ -254,6 +254,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from cloud_tasknet.inference import ProposalModel
     from cloud_tasknet.weights import WeightsError, metadata_path, read_metadata
     from fleet.sim.environment import TARGET_ENVIRONMENTS, EnvironmentError, load_environment
+    from perception_common.weights_path import resolve_weights
 
     if args.n < 1:
         print("fleet tasknet eval: --n must be >= 1", file=sys.stderr)
@@ -276,7 +277,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(results, indent=2))
     else:
-        print(f"TaskNet {pm.model_id} {pm.model_version} ({args.weights}); NMS 0.5, threshold {args.threshold}, {args.n} frames per environment")
+        print(f"TaskNet {pm.model_id} {pm.model_version} ({resolve_weights(args.weights)}); NMS 0.5, threshold {args.threshold}, {args.n} frames per environment")
         print(format_results(results))
     if args.store:
         meta = read_metadata(args.weights)

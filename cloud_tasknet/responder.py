@@ -36,8 +36,10 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from perception_common.transport import keys, wire
+from perception_common.runtime import metrics
+from perception_common.runtime.service_cli import add_service_flags, service_runtime
 from perception_common.runtime.signals import stop_on_signals
+from perception_common.transport import keys, wire
 
 log = logging.getLogger("cloud_tasknet.responder")
 
@@ -108,6 +110,7 @@ class ResponderStats:
         self.batched_requests = 0
 
     def count_error(self, code: str) -> None:
+        metrics.ERROR_REPLIES.labels("proposals", code).inc()
         with self._lock:
             self.errors[code] = self.errors.get(code, 0) + 1
 
@@ -158,6 +161,7 @@ class Responder:
             self._threads.append(t)
         self._queryable = self.session.declare_queryable(self.key, zenoh.handlers.Callback(self._on_query), complete=True)
         self._token = self.session.liveliness().declare_token(keys.tasknet_presence(self.config.responder_id))
+        metrics.watch_queue("tasknet_requests", self._queue.qsize)
         log.info("responder %s ready on %s (%d workers, batch <= %d)", self.config.responder_id, self.key, self.config.workers, self.config.max_batch)
         return self
 
@@ -336,6 +340,7 @@ class Responder:
                 batch_size=len(ready),
                 server_ms=(time.perf_counter() - job.received) * 1000.0,
             )
+            metrics.REQUEST_SECONDS.labels("proposals").observe(reply.server_ms / 1000.0)
             try:
                 job.query.reply(self.key, wire.encode(reply))
             except Exception as e:
@@ -418,10 +423,12 @@ def serve(config: ResponderConfig, stop: threading.Event | None = None, model: P
             if model is None:
                 model = load_model(config.weights)
             with Responder(session, model, config) as responder:
-                print(f"tasknet responder {config.responder_id} serving {model.model_id} {model.model_version} on {responder.key}", flush=True)
+                log.info("tasknet responder %s serving %s %s on %s", config.responder_id, model.model_id, model.model_version,
+                         responder.key, extra={"event": "ready", "key": responder.key})
                 while not stop.wait(0.5):
                     pass
-                print(f"tasknet responder {config.responder_id} stopping: {responder.stats.as_dict()}", flush=True)
+                log.info("tasknet responder %s stopping: %s", config.responder_id, responder.stats.as_dict(),
+                         extra={"event": "stopping", "stats": responder.stats.as_dict()})
     return 0
 
 
@@ -440,7 +447,7 @@ def register_serve(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--torch-threads", dest="torch_threads", type=int, help="torch.set_num_threads")
     parser.add_argument("--connect-timeout-ms", dest="connect_timeout_ms", type=int, help="how long to wait for the router at start")
     parser.add_argument("--credentials", help="identity folder (fleet credentials issue responder ID): mutual TLS on a tls/ endpoint")
-    parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    add_service_flags(parser)
     parser.set_defaults(func=_serve_command)
 
 
@@ -448,7 +455,6 @@ def _serve_command(args: argparse.Namespace) -> int:
     from perception_common.config import load_config
     from perception_common.weights_path import resolve_weights
 
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     names = ("weights", "responder_id", "router", "workers", "max_batch", "batch_window_ms", "max_k", "max_image_bytes", "queue_size", "torch_threads", "connect_timeout_ms", "credentials")
     try:
         config = load_config(ResponderConfig, args.config, {n: getattr(args, n) for n in names})
@@ -460,7 +466,8 @@ def _serve_command(args: argparse.Namespace) -> int:
         print(f"error: TaskNet weights not found: {config.weights} (train them with `fleet tasknet train`)", file=sys.stderr)
         return 3
     try:
-        return serve(config)
+        with service_runtime(args, "tasknet", config.responder_id):
+            return serve(config)
     except Exception as e:  # e.g. no router: ZError "Unable to connect"
         print(f"error: responder failed: {type(e).__name__}: {e}", file=sys.stderr)
         return 1

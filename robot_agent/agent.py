@@ -43,6 +43,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from perception_common.runtime import metrics
 from perception_common.transport import keys, wire
 from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
 from robot_agent.adapter_cache import AdapterCache, AdapterSlot, CachedAdapter, Installed
@@ -268,7 +269,8 @@ class Agent:
                     self.trust.check_signature(cached.version, cached.sha256, cached.meta.get("signature"))
                 self.slot.offer(Installed(cached.version, cached.sha256, self.load_refiner(cached.data)))
                 self._event("cached_adapter", version=cached.version)
-                print(f"agent {self.robot_id}: loaded cached adapter v{cached.version}", flush=True)
+                log.info("agent %s: loaded cached adapter v%s", self.robot_id, cached.version,
+                         extra={"event": "cached_adapter", "version": cached.version})
             except Exception as e:  # a cache that no longer loads is ignored, not fatal
                 log.warning("cached adapter unusable: %s", e)
         s = self.session
@@ -382,8 +384,8 @@ class Agent:
                 if self.slot.offer(Installed(adapter.version, adapter.sha256, refiner)):
                     self._event("adapter_ready", version=adapter.version, fetch_s=round(time.monotonic() - t, 3),
                                 bytes=len(adapter.data))
-                    print(f"agent {self.robot_id}: adapter v{adapter.version} fetched and verified "
-                          f"({len(adapter.data) / 2**20:.1f} MiB, {time.monotonic() - t:.2f}s)", flush=True)
+                    log.info("agent %s: adapter v%s fetched and verified (%.1f MiB, %.2fs)", self.robot_id, adapter.version,
+                             len(adapter.data) / 2**20, time.monotonic() - t, extra={"event": "adapter_ready", "version": adapter.version})
             except UntrustedAdapter as e:  # not signed for us by the fleet, or not in the registry
                 self.fetch_errors.append(f"refused: {e}")
                 self._event("adapter_refused", ref=ref, reason=e.code)
@@ -433,6 +435,10 @@ class Agent:
                               None if adapter is None else adapter.version, time.time(), boxes, tasknet_error)
         if self.config.publish_detections:
             self._det_pub.put(wire.encode(msg))
+        metrics.FRAMES.labels(mode).inc()
+        metrics.REQUEST_SECONDS.labels("frame").observe(dt / 1000.0)
+        if tasknet_error:
+            metrics.ERROR_REPLIES.labels("proposals", tasknet_error).inc()
         self.frames += 1
         now = time.monotonic()
         self._fps_window = [x for x in self._fps_window if now - x < 5.0] + [now]

@@ -10,6 +10,7 @@ Images are BGR uint8 [H, W, 3]. A source is an iterator; ``close()`` releases it
 """
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +19,8 @@ from typing import Callable, Iterator
 import numpy as np
 
 from perception_common.samples import Sample, SampleError, decode_image
+
+log = logging.getLogger("robot_agent.sources")
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp")
 
@@ -89,7 +92,7 @@ class FolderSource(FrameSource):
                 except (OSError, SampleError) as e:
                     if self.strict:
                         raise
-                    print(f"warning: skipping {p}: {e}", flush=True)
+                    log.warning("skipping %s: %s", p, e, extra={"event": "frame_skipped"})
                     continue
                 yield Frame(i, image, p.name, None, time.time())
                 i += 1

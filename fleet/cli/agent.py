@@ -23,9 +23,11 @@ def register(parser: argparse.ArgumentParser) -> None:
     from fleet.cli.config_flags import add_config_flags
     from robot_agent.agent import AgentConfig
 
+    from perception_common.runtime.service_cli import add_service_flags
+
     add_config_flags(parser, AgentConfig, skip=("robot_id",))
     parser.add_argument("--robot", dest="robot_id", help="robot id (A-Z a-z 0-9 _ -)")
-    parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    add_service_flags(parser)
     parser.set_defaults(func=_run)
 
 
@@ -86,15 +88,25 @@ def wait_for_orchestrator(session, timeout_s: float) -> bool:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from perception_common.runtime.service_cli import service_runtime
+
+    try:
+        with service_runtime(args, "agent", getattr(args, "robot_id", None)):
+            return _run_agent(args)
+    except OSError as e:  # e.g. the metrics port is taken
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+
+
+def _run_agent(args: argparse.Namespace) -> int:
     import logging
-    from perception_common.runtime.signals import stop_on_signals
     import threading
 
     from fleet.cli.config_flags import config_from_args
+    from perception_common.runtime.signals import stop_on_signals
     from robot_agent.agent import AgentConfig
 
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    log = logging.getLogger("fleet.cli.agent")
     try:
         config = config_from_args(AgentConfig, args)
         if not config.robot_id:
@@ -150,9 +162,9 @@ def _run(args: argparse.Namespace) -> int:
                     onboard = what = None  # the uploaded samples are not needed any more (memory)
                     agent._event("onboarded", job=res.job_id, samples=res.n_samples, bytes=res.bytes_sent,
                                  upload_s=round(res.seconds, 3))
-                    print(f"agent {config.robot_id}: onboarded {res.n_samples} samples "
-                          f"({res.bytes_sent / 2**20:.1f} MiB in {res.seconds:.2f}s), job {res.job_id}", flush=True)
-                print(f"agent {config.robot_id}: running on {config.source}", flush=True)
+                    log.info("agent %s: onboarded %d samples (%.1f MiB in %.2fs), job %s", config.robot_id, res.n_samples,
+                             res.bytes_sent / 2**20, res.seconds, res.job_id, extra={"event": "onboarded", "job_id": res.job_id})
+                log.info("agent %s: running on %s", config.robot_id, config.source, extra={"event": "running"})
                 rc = agent.run()
             finally:
                 agent.stop()

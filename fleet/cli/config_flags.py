@@ -102,22 +102,22 @@ def config_from_args(cls: type, args: argparse.Namespace, extra: dict[str, Any] 
 def register_service(parser: argparse.ArgumentParser, cls: type, run: Any, what: str) -> None:
     """A service noun (`fleet orchestrator`, `fleet worker`): every field of ``cls`` as a flag,
     then ``run(config) -> exit code``. Bad settings exit 2; a failure while running exits 1."""
+    from perception_common.runtime.service_cli import add_service_flags, service_runtime
+
     add_config_flags(parser, cls)
-    parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    add_service_flags(parser)
 
     def _run(args: argparse.Namespace) -> int:
-        import logging
         import sys
 
-        logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                            format="%(asctime)s %(name)s %(levelname)s %(message)s")
         try:
             config = config_from_args(cls, args)
         except (OSError, ValueError, TypeError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
         try:
-            return run(config)
+            with service_runtime(args, what, getattr(config, "worker_id", None) or None):
+                return run(config)
         except Exception as e:  # e.g. no router, registry unreachable
             print(f"error: {what} failed: {type(e).__name__}: {e}", file=sys.stderr)
             return 1

@@ -10,12 +10,15 @@ from __future__ import annotations
 import argparse
 import sys
 
+from perception_common.runtime.service_cli import add_service_flags, service_runtime
+
 
 def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--listen", default=None, help="endpoint to listen on (default $FLEET_ROUTER or tcp/127.0.0.1:7447)")
     parser.add_argument("--credentials", default=None,
                         help="credentials root (fleet credentials init): mutual TLS + per-role access control")
     parser.add_argument("--identity", default="main", help="router identity id under the root (default main: router.main)")
+    add_service_flags(parser)
     parser.set_defaults(func=_run)
 
 
@@ -30,7 +33,8 @@ def _run(args: argparse.Namespace) -> int:
 
             credentials = str(identity_folder(args.credentials, "router", args.identity))
             access = access_control_for_root(args.credentials)
-        return run_router(args.listen, credentials=credentials, access_control=access)
+        with service_runtime(args, "router", args.identity):
+            return run_router(args.listen, credentials=credentials, access_control=access)
     except ValueError as e:  # an endpoint that is not tcp/<host>:<port>, missing credentials
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from perception_common.runtime import metrics
 from perception_common.transport import keys, wire
 from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
 from fleet.security.signatures import SignatureStore
@@ -89,7 +90,13 @@ def _reply(query: Any, msg: Any) -> None:
 
 
 def _reply_err(query: Any, msg: Any) -> None:
+    metrics.ERROR_REPLIES.labels(_operation(query), msg.code).inc()
     query.reply_err(wire.encode(msg))
+
+
+def _operation(query: Any) -> str:
+    """fleet/robot/<robot>/adapter/fetch -> "adapter_fetch" (the metrics' operation label)."""
+    return str(query.key_expr).split("/", 3)[-1].replace("/", "_")
 
 
 def _payload(query: Any) -> bytes:
@@ -104,8 +111,8 @@ class Orchestrator:
         self.store = store or open_registry(config.registry_url, config.artifact_root)
         cleaned = clean_staging(config.upload_root)  # a previous orchestrator's abandoned uploads
         if cleaned.entries:
-            print(f"orchestrator: removed stale staging data of {cleaned.entries} upload(s): {cleaned.files} files, "
-                  f"{cleaned.bytes / 2**20:.1f} MiB", flush=True)
+            log.info("removed stale staging data of %d upload(s): %d files, %.1f MiB", cleaned.entries, cleaned.files,
+                     cleaned.bytes / 2**20, extra={"event": "staging_cleaned", "uploads": cleaned.entries})
         self.uploads = UploadStore(config.upload_root, int(config.max_upload_mb * 2**20), config.min_samples,
                                    config.max_open_uploads, config.upload_idle_timeout_s,
                                    ImageLimits(int(config.max_image_mb * 2**20), config.max_image_pixels))
@@ -127,7 +134,8 @@ class Orchestrator:
         self._entities.append(s.declare_queryable(keys.ALL_ONBOARD, self._on_onboard))
         self._entities.append(s.declare_queryable(keys.ALL_JOBS, self._on_jobs))
         self._entities.append(s.declare_queryable(keys.ALL_ADAPTER_FETCH, self._on_fetch))
-        self._entities.append(s.declare_queryable(keys.ALL_ADAPTER_VERSIONS, lambda q: answer_versions(self.store, q)))
+        self._entities.append(s.declare_queryable(keys.ALL_ADAPTER_VERSIONS, self._on_versions))
+        metrics.watch_queue("open_uploads", lambda: self.uploads.open_count)
         self._poller = threading.Thread(target=self._poll_jobs, name="job-status", daemon=True)
         self._poller.start()
         self._entities.append(s.liveliness().declare_token(keys.ORCHESTRATOR_PRESENCE))
@@ -178,6 +186,7 @@ class Orchestrator:
             except Exception as e:  # registry briefly locked or down: try again next tick
                 log.warning("job poll failed: %s", e)
                 continue
+            metrics.QUEUE_DEPTH.labels("queued_jobs").set(sum(job.state == "queued" for job in jobs))
             for job in jobs:
                 sig = (job.state, round(float(job.progress or 0), 3), job.message, job.error, job.attempts)
                 if self._seen.get(job.id) != sig:
@@ -206,7 +215,7 @@ class Orchestrator:
     def _answer_onboard(self, query: Any, msg: Any) -> None:
         # End the query as soon as it is answered: a reference kept elsewhere (e.g. by a
         # logged exception's traceback) would otherwise hold the client until its timeout.
-        with query:
+        with query, metrics.REQUEST_SECONDS.labels("onboard").time():
             self._handle_onboard(query, msg)
 
     def _handle_onboard(self, query: Any, msg: Any) -> None:
@@ -260,6 +269,7 @@ class Orchestrator:
             self.uploads.remove_accepted(acc)
             raise UploadError("internal", INTERNAL_MESSAGE) from None
         self.stats["uploads_accepted"] += 1
+        metrics.JOBS.labels("queued").inc()
         log.info("upload %s from %s accepted: %d samples, job %s", upload_id, robot, acc.n_samples, job.id)
         try:
             self.publish_status(job_status_message(job))
@@ -271,7 +281,7 @@ class Orchestrator:
     def _on_jobs(self, query: Any) -> None:
         # End the query as soon as it is answered: a reference kept elsewhere (e.g. by a
         # logged exception's traceback) would otherwise hold the client until its timeout.
-        with query:
+        with query, metrics.REQUEST_SECONDS.labels("jobs").time():
             self._handle_jobs(query)
 
     def _handle_jobs(self, query: Any) -> None:
@@ -314,8 +324,12 @@ class Orchestrator:
     def _on_fetch(self, query: Any) -> None:
         # End the query as soon as it is answered: a reference kept elsewhere (e.g. by a
         # logged exception's traceback) would otherwise hold the client until its timeout.
-        with query:
+        with query, metrics.REQUEST_SECONDS.labels("adapter_fetch").time():
             self._handle_fetch(query)
+
+    def _on_versions(self, query: Any) -> None:
+        with metrics.REQUEST_SECONDS.labels("adapter_versions").time():
+            answer_versions(self.store, query)
 
     def _handle_fetch(self, query: Any) -> None:
         try:
@@ -378,10 +392,11 @@ def run(config: OrchestratorConfig, stop: threading.Event | None = None) -> int:
         # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
         with stop_on_signals(stop), zenoh.open(client_config(config.router, config.connect_timeout_ms, config.credentials or None)) as session:
             with Orchestrator(config, session, store) as orch:
-                print(f"orchestrator ready: registry {config.registry_url}, uploads in {config.upload_root}", flush=True)
+                log.info("orchestrator ready: registry %s, uploads in %s", config.registry_url, config.upload_root,
+                         extra={"event": "ready"})
                 while not stop.wait(0.5):
                     pass
-                print(f"orchestrator stopping: {orch.stats}", flush=True)
+                log.info("orchestrator stopping: %s", orch.stats, extra={"event": "stopping", "stats": dict(orch.stats)})
     finally:
         close = getattr(store, "close", None)
         if close:

@@ -198,6 +198,11 @@ class UploadStore:
         if up is not None:
             shutil.rmtree(up.folder, ignore_errors=True)
 
+    @property
+    def open_count(self) -> int:
+        """Uploads begun and not yet committed, aborted or expired."""
+        return len(self._open)
+
     def expire_idle(self) -> None:
         now = time.monotonic()
         with self._lock:

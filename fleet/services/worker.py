@@ -40,6 +40,7 @@ import numpy as np
 
 from fleet.security.signatures import signer_from_settings
 from fleet.services import fault_points
+from perception_common.runtime import metrics
 from perception_common.transport import keys, wire
 from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
 
@@ -224,29 +225,34 @@ class Worker:
             stopper = threading.Thread(target=watch, daemon=True)
             stopper.start()
         t0 = time.monotonic()
-        print(f"worker {self.worker_id}: job {job.id} for {job.robot_id} (attempt {job.attempts})", flush=True)
+        log.info("worker %s: job %s for %s (attempt %s)", self.worker_id, job.id, job.robot_id, job.attempts,
+                 extra={"event": "job_claimed", "job_id": job.id, "robot_id": job.robot_id})
         self._status(job, "running", 0.0, "claimed")
         fault_points.reached("worker.claimed")
         try:
             registered = self.store.version_for_job(int(job.id))
             if registered is not None:
-                print(f"worker {self.worker_id}: job {job.id} already registered version {registered.version} "
-                      "(an earlier attempt died before completing): finishing it", flush=True)
+                log.info("worker %s: job %s already registered version %s (an earlier attempt died before "
+                         "completing): finishing it", self.worker_id, job.id, registered.version,
+                         extra={"event": "job_resumed", "job_id": job.id, "version": registered.version})
                 result = self._gate_registered(job, registered)
             else:
                 result = self._adapt_and_gate(job, hb)
         except Exception as e:
             hb.stop_event.set()
             if hb.lost:
-                log.warning("job %s: lease lost (%s); dropping it", job.id, hb.lost)
-                print(f"worker {self.worker_id}: job {job.id} lease lost: {hb.lost}", flush=True)
+                log.warning("worker %s: job %s lease lost (%s); dropping it", self.worker_id, job.id, hb.lost,
+                            extra={"event": "job_lease_lost", "job_id": job.id})
+                metrics.JOBS.labels("lease_lost").inc()
                 return None
             err = f"{type(e).__name__}: {e}"
             detail = traceback.format_exc(limit=6)
             retry = stop is not None and stop.is_set()  # this worker is stopping: give the job back
             if retry:
                 err = f"worker {self.worker_id} stopped during the job ({err}); queued again"
-            print(f"worker {self.worker_id}: job {job.id} failed: {err}", flush=True)
+            log.warning("worker %s: job %s failed: %s", self.worker_id, job.id, err,
+                        extra={"event": "job_failed", "job_id": job.id, "requeued": retry})
+            metrics.JOBS.labels("requeued" if retry else "failed").inc()
             try:
                 self.store.fail_job(job.id, self.worker_id, f"{err}\n{detail}"[:8000], retry=retry)
             except Exception as e2:
@@ -262,12 +268,18 @@ class Worker:
         try:
             self.store.complete_job(job.id, self.worker_id, result)
         except LeaseLost as e:
-            print(f"worker {self.worker_id}: job {job.id} finished after its lease was lost: {e}", flush=True)
+            log.warning("worker %s: job %s finished after its lease was lost: %s", self.worker_id, job.id, e,
+                        extra={"event": "job_lease_lost", "job_id": job.id})
+            metrics.JOBS.labels("lease_lost").inc()
             return None
         self._status(job, "succeeded", 1.0, result["reason"], version=result["version"], outcome=result["outcome"],
                      metrics=result["metrics"])
-        print(f"worker {self.worker_id}: job {job.id} for {job.robot_id} -> version {result['version']} "
-              f"({result['outcome']}: {result['reason']}) in {result['seconds_total']:.1f}s", flush=True)
+        log.info("worker %s: job %s for %s -> version %s (%s: %s) in %.1fs", self.worker_id, job.id, job.robot_id,
+                 result["version"], result["outcome"], result["reason"], result["seconds_total"],
+                 extra={"event": "job_done", "job_id": job.id, "version": result["version"], "outcome": result["outcome"]})
+        metrics.JOBS.labels("succeeded").inc()
+        metrics.GATE_OUTCOMES.labels(result["outcome"]).inc()
+        metrics.JOB_SECONDS.observe(result["seconds_total"])
         return result
 
     # ------------------------------------------------------------------ one job
@@ -461,7 +473,7 @@ def run(config: WorkerConfig, stop: threading.Event | None = None) -> int:
     # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
     with stop_on_signals(stop), zenoh.open(client_config(config.router, config.connect_timeout_ms, config.credentials or None)) as session:
         worker = Worker(config, session)
-        print(f"worker {worker.worker_id} ready: registry {config.registry_url}", flush=True)
+        log.info("worker %s ready: registry %s", worker.worker_id, config.registry_url, extra={"event": "ready"})
         try:
             return worker.run(stop)
         finally:

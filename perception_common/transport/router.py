@@ -6,11 +6,15 @@ SIGTERM; tests and the demo may call ``open_router`` in-process.
 """
 from __future__ import annotations
 
-from perception_common.runtime.signals import stop_on_signals
+import logging
 import threading
 from typing import Any
 
+from perception_common.runtime.signals import stop_on_signals
+
 from perception_common.transport.zenoh_config import router_config, router_endpoint_from_env
+
+log = logging.getLogger("perception_common.transport.router")
 
 
 def open_router(listen_endpoint: str | None = None, credentials: str | None = None,
@@ -35,12 +39,13 @@ def run_router(listen_endpoint: str | None = None, stop: threading.Event | None 
         session = open_router(endpoint, credentials, access_control)
         try:
             rules = "" if access_control is None else f", access control: {len(access_control.get('subjects', []))} identities"
-            print(f"zenoh router listening on {endpoint} (zid {session.zid()}{rules})", flush=True)
+            log.info("zenoh router listening on %s (zid %s%s)", endpoint, session.zid(), rules,
+                     extra={"event": "ready", "endpoint": endpoint})
             if ready is not None:
                 ready.set()
             while not stop.wait(0.5):
                 pass
         finally:
             session.close()
-        print("zenoh router stopped", flush=True)
+        log.info("zenoh router stopped", extra={"event": "stopped"})
     return 0

@@ -86,6 +86,11 @@ ERROR_CODES = frozenset(
 )
 
 
+# Called as f(direction "encoded" | "decoded", message type name, frame bytes, error code or
+# None) for every frame; perception_common/runtime/metrics.py counts them this way.
+FRAME_OBSERVERS: list = []
+
+
 class WireError(ValueError):
     """A frame or message that does not follow the wire format. ``code`` is the ErrorReply code
     a server answers with (``bad_request``, ``unsupported_version``, ``too_large``...)."""
@@ -256,12 +261,29 @@ def encode(msg: Any) -> bytes:
         raise WireError(f"{cls.__name__}: header of {len(head)} bytes exceeds {MAX_HEADER_BYTES}", "too_large")
     if len(body) > MAX_BODY_BYTES:
         raise WireError(f"{cls.__name__}: body of {len(body)} bytes exceeds {MAX_BODY_BYTES}", "too_large")
-    return b"".join((_PREFIX.pack(MAGIC, FORMAT_VERSION, type_id, len(head)), head, _U32.pack(len(body)), body))
+    frame = b"".join((_PREFIX.pack(MAGIC, FORMAT_VERSION, type_id, len(head)), head, _U32.pack(len(body)), body))
+    for observe in FRAME_OBSERVERS:
+        observe("encoded", cls.__name__, len(frame), None)
+    return frame
 
 
 def decode(data: bytes | bytearray | memoryview, expect: type | tuple[type, ...] | None = None) -> Any:
     """One frame -> its message object. ``expect``: the class(es) the caller accepts (anything
     else is a WireError with code ``unknown_type``). Raises WireError on any malformation."""
+    if not FRAME_OBSERVERS:
+        return _decode(data, expect)
+    try:
+        msg = _decode(data, expect)
+    except WireError as e:
+        for observe in FRAME_OBSERVERS:
+            observe("decoded", "", len(data), e.code)
+        raise
+    for observe in FRAME_OBSERVERS:
+        observe("decoded", type(msg).__name__, len(data), None)
+    return msg
+
+
+def _decode(data: bytes | bytearray | memoryview, expect: type | tuple[type, ...] | None) -> Any:
     data = bytes(data)
     n = len(data)
     if n > MAX_FRAME_BYTES:

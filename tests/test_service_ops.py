@@ -132,6 +132,17 @@ def test_router_process_logs_json_and_serves_metrics_on_loopback() -> None:
 
 
 # -- metrics ---------------------------------------------------------------------------------
+def test_metrics_cost_nothing_unless_served() -> None:
+    """Without an endpoint the services never import prometheus-client, and counting is a no-op."""
+    code = ("import sys; import robot_agent.agent, cloud_tasknet.responder, fleet.services.worker, fleet.services.orchestrator; "
+            "from perception_common.runtime import metrics; metrics.FRAMES.labels('none').inc(); "
+            "metrics.JOB_SECONDS.observe(1.0); metrics.watch_queue('q', lambda: 1)\n"
+            "with metrics.REQUEST_SECONDS.labels('x').time(): pass\n"
+            "print('prometheus_client' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=_subprocess_env(), capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "False", out
+
+
 def test_endpoint_binds_loopback_and_port_zero_serves_nothing(endpoint) -> None:
     assert endpoint._server.server_address[0] == "127.0.0.1"
     assert metrics.serve_metrics(0) is None

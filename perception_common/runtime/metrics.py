@@ -18,35 +18,94 @@ which service it is. Families (every service fills those that concern it):
 
 plus prometheus-client's process metrics (CPU, RSS, open files). The endpoint binds to
 127.0.0.1 unless told otherwise; port 0 means no endpoint.
+
+Metrics cost nothing unless served: prometheus-client (about 9 MB of RSS in an agent, with the
+HTTP and TLS modules it loads) is imported, and the families created, only when
+``serve_metrics`` starts an endpoint; until then every family below hands out no-op children.
 """
 from __future__ import annotations
 
+import contextlib
 import threading
 from typing import Any
-
-from prometheus_client import REGISTRY, Counter, Gauge, Histogram, start_http_server
 
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
 JOB_BUCKETS = (1.0, 5.0, 15.0, 30.0, 60.0, 120.0, 300.0, 600.0, 1800.0, 3600.0)
 
-WIRE_FRAMES = Counter("fleet_wire_frames_total", "Wire frames encoded or decoded", ["direction", "message"])
-WIRE_BYTES = Counter("fleet_wire_bytes_total", "Bytes of the wire frames encoded or decoded", ["direction"])
-WIRE_ERRORS = Counter("fleet_wire_errors_total", "Frames that failed to decode, by error code", ["code"])
-REQUEST_SECONDS = Histogram("fleet_request_seconds", "Time to answer a request or process a frame", ["operation"],
-                            buckets=LATENCY_BUCKETS)
-ERROR_REPLIES = Counter("fleet_error_replies_total", "Error replies sent, or TaskNet failures seen by an agent",
-                        ["operation", "code"])
-QUEUE_DEPTH = Gauge("fleet_queue_depth", "Items waiting in a service's queue", ["queue"])
-FRAMES = Counter("fleet_frames_total", "Camera frames processed by an agent, by detection mode", ["mode"])
-JOBS = Counter("fleet_jobs_total", "Adaptation jobs by outcome", ["outcome"])
-JOB_SECONDS = Histogram("fleet_job_seconds", "Adaptation job duration, claim to completion", buckets=JOB_BUCKETS)
-GATE_OUTCOMES = Counter("fleet_gate_outcomes_total", "Gate decisions on new adapter versions", ["outcome"])
+
+class _NoOp:
+    """What a family hands out while metrics are not served."""
+
+    def inc(self, amount: float = 1.0) -> None:
+        pass
+
+    def observe(self, value: float) -> None:
+        pass
+
+    def set(self, value: float) -> None:
+        pass
+
+    def set_function(self, fn: Any) -> None:
+        pass
+
+    def time(self) -> contextlib.AbstractContextManager:
+        return contextlib.nullcontext()
+
+
+_NOOP = _NoOp()
+
+
+class _Family:
+    """A metric family that exists in prometheus-client only once ``enable()`` ran."""
+
+    def __init__(self, kind: str, name: str, doc: str, labels: tuple[str, ...] = (), buckets: tuple | None = None) -> None:
+        self.kind, self.name, self.doc, self.label_names, self.buckets = kind, name, doc, labels, buckets
+        self.real: Any = None
+
+    def create(self) -> None:
+        import prometheus_client
+
+        cls = {"counter": prometheus_client.Counter, "gauge": prometheus_client.Gauge,
+               "histogram": prometheus_client.Histogram}[self.kind]
+        extra = {"buckets": self.buckets} if self.buckets else {}
+        self.real = cls(self.name, self.doc, list(self.label_names), **extra)
+
+    def labels(self, *values: str) -> Any:
+        return _NOOP if self.real is None else self.real.labels(*values)
+
+    def _target(self) -> Any:
+        return _NOOP if self.real is None else self.real
+
+    def inc(self, amount: float = 1.0) -> None:
+        self._target().inc(amount)
+
+    def observe(self, value: float) -> None:
+        self._target().observe(value)
+
+    def time(self) -> contextlib.AbstractContextManager:
+        return self._target().time()
+
+
+WIRE_FRAMES = _Family("counter", "fleet_wire_frames_total", "Wire frames encoded or decoded", ("direction", "message"))
+WIRE_BYTES = _Family("counter", "fleet_wire_bytes_total", "Bytes of the wire frames encoded or decoded", ("direction",))
+WIRE_ERRORS = _Family("counter", "fleet_wire_errors_total", "Frames that failed to decode, by error code", ("code",))
+REQUEST_SECONDS = _Family("histogram", "fleet_request_seconds", "Time to answer a request or process a frame",
+                          ("operation",), LATENCY_BUCKETS)
+ERROR_REPLIES = _Family("counter", "fleet_error_replies_total", "Error replies sent, or TaskNet failures seen by an agent",
+                        ("operation", "code"))
+QUEUE_DEPTH = _Family("gauge", "fleet_queue_depth", "Items waiting in a service's queue", ("queue",))
+FRAMES = _Family("counter", "fleet_frames_total", "Camera frames processed by an agent, by detection mode", ("mode",))
+JOBS = _Family("counter", "fleet_jobs_total", "Adaptation jobs by outcome", ("outcome",))
+JOB_SECONDS = _Family("histogram", "fleet_job_seconds", "Adaptation job duration, claim to completion", (), JOB_BUCKETS)
+GATE_OUTCOMES = _Family("counter", "fleet_gate_outcomes_total", "Gate decisions on new adapter versions", ("outcome",))
+FAMILIES = (WIRE_FRAMES, WIRE_BYTES, WIRE_ERRORS, REQUEST_SECONDS, ERROR_REPLIES, QUEUE_DEPTH, FRAMES, JOBS, JOB_SECONDS,
+            GATE_OUTCOMES)
 
 _lock = threading.Lock()
-_wire_counting = False
 
 
-def _count_frame(direction: str, message: str, size: int, error_code: str | None) -> None:
+def count_frame(direction: str, message: str, size: int, error_code: str | None) -> None:
+    """The wire module's frame observer (perception_common/transport/wire.py: FRAME_OBSERVERS)."""
     if error_code is not None:
         WIRE_ERRORS.labels(error_code).inc()
         return
@@ -54,19 +113,21 @@ def _count_frame(direction: str, message: str, size: int, error_code: str | None
     WIRE_BYTES.labels(direction).inc(size)
 
 
-def count_wire_frames() -> None:
-    """Count every frame this process encodes or decodes (idempotent)."""
-    global _wire_counting
+def enable() -> None:
+    """Create the families in prometheus-client's default registry and count every wire frame
+    this process encodes or decodes (idempotent)."""
     from perception_common.transport import wire
 
     with _lock:
-        if not _wire_counting:
-            wire.FRAME_OBSERVERS.append(_count_frame)
-            _wire_counting = True
+        for family in FAMILIES:
+            if family.real is None:
+                family.create()
+        if count_frame not in wire.FRAME_OBSERVERS:
+            wire.FRAME_OBSERVERS.append(count_frame)
 
 
 def watch_queue(queue: str, size_fn: Any) -> None:
-    """``fleet_queue_depth{queue}`` reads ``size_fn()`` at every scrape."""
+    """``fleet_queue_depth{queue}`` reads ``size_fn()`` at every scrape (once metrics are served)."""
     QUEUE_DEPTH.labels(queue).set_function(lambda: float(size_fn()))
 
 
@@ -74,6 +135,8 @@ class MetricsEndpoint:
     """A running ``/metrics`` HTTP server; ``close()`` stops it."""
 
     def __init__(self, host: str, port: int) -> None:
+        from prometheus_client import REGISTRY, start_http_server
+
         self._server, self._thread = start_http_server(port, addr=host, registry=REGISTRY)
         self.host, self.port = host, int(self._server.server_address[1])
 
@@ -88,10 +151,11 @@ class MetricsEndpoint:
 
 
 def serve_metrics(port: int, host: str = "127.0.0.1") -> MetricsEndpoint | None:
-    """Start the endpoint on ``host:port`` and count wire frames; None when ``port`` is 0."""
+    """Enable the metrics and serve them on ``host:port``; None (and nothing enabled) when
+    ``port`` is 0."""
     if not port:
         return None
     if not 1 <= int(port) <= 65535:
         raise ValueError(f"metrics port {port} outside 1..65535 (0 = no endpoint)")
-    count_wire_frames()
+    enable()
     return MetricsEndpoint(host, int(port))

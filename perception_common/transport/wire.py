@@ -39,7 +39,9 @@ Adding a message type (see the marked section at the end of the file)::
 
 Field types allowed: ``str``, ``int``, ``float``, ``bool``, ``dict``, ``list``, their
 ``X | None`` forms, and for the body field ``bytes`` or ``np.ndarray``. Changing the meaning
-or layout of an existing message means bumping FORMAT_VERSION.
+or layout of an existing message means bumping FORMAT_VERSION; the prefix and ErrorReply stay
+as they are in every version, so a peer can always read why it was refused (the written spec,
+docs/wire-format.md, section 9).
 """
 from __future__ import annotations
 

@@ -17,7 +17,7 @@ PREFIX = struct.Struct(">4sHHI")  # §3: magic, version, type id, header length 
 BODY_LENGTH = struct.Struct(">I")
 MAX_FRAME_BYTES = 16777216  # §7
 MAX_HEADER_BYTES = 65536
-ERROR_REPLY, PROPOSALS_REQUEST, PROPOSALS_REPLY = 1, 10, 11  # §5
+ERROR_REPLY, PROPOSALS_REQUEST, PROPOSALS_REPLY, JOB_STATUS_QUERY, JOB_LIST = 1, 10, 11, 120, 122  # §5
 PRESENCE_PATTERN = "fleet/presence/tasknet/*"  # §2
 
 
@@ -92,18 +92,34 @@ def discover_responders(session, timeout_s: float = 5.0) -> list[str]:
     return sorted(str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None)
 
 
+def query(session, key: str, frame: bytes, timeout_s: float = 10.0) -> tuple[str, int, dict, bytes]:
+    """One query (§2, §8) -> (how, type id, header, body); ``how`` is "ok" or "err" for a frame
+    in an ok or error reply, "timeout" for Zenoh's own error (type id 0), "no_reply" when no
+    queryable answered (type id 0)."""
+    replies = list(session.get(key, payload=frame, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE))
+    if not replies:
+        return "no_reply", 0, {}, b""
+    reply = replies[0]
+    if reply.ok is not None:
+        _version, type_id, header, body = decode_frame(reply.ok.payload.to_bytes())
+        return "ok", type_id, header, body
+    payload = reply.err.payload.to_bytes()
+    try:
+        _version, type_id, header, body = decode_frame(payload)
+    except (SpecError, ValueError):  # not a frame: Zenoh's own error (case 3)
+        return "timeout", 0, {"message": payload[:200].decode("utf-8", "replace")}, b""
+    return "err", type_id, header, body
+
+
 def ask(session, responder_id: str, frame: bytes, timeout_s: float = 10.0) -> dict:
     """One query on the responder's key (§2). -> a dict:
     ``{"ok": True, "header": ..., "proposals": [[7 floats], ...]}`` for a ProposalsReply,
     ``{"ok": False, "code": ..., "message": ..., "retry_after_s": ..., "request_id": ...}`` for
     an ErrorReply, or ``{"ok": False, "code": "timeout" | "no_reply"}`` (§8, cases 3 and 4)."""
-    key = f"fleet/tasknet/{responder_id}/proposals"
-    replies = list(session.get(key, payload=frame, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE))
-    if not replies:
-        return {"ok": False, "code": "no_reply", "message": "no queryable on " + key}
-    reply = replies[0]
-    if reply.ok is not None:
-        _version, type_id, header, body = decode_frame(reply.ok.payload.to_bytes())
+    how, type_id, header, body = query(session, f"fleet/tasknet/{responder_id}/proposals", frame, timeout_s)
+    if how in ("no_reply", "timeout"):
+        return {"ok": False, "code": how, "message": header.get("message", "no queryable answered")}
+    if how == "ok":
         if type_id != PROPOSALS_REPLY:
             raise SpecError(f"ok reply of type {type_id}, expected {PROPOSALS_REPLY}")
         shape, values = decode_array(header, body)
@@ -111,11 +127,6 @@ def ask(session, responder_id: str, frame: bytes, timeout_s: float = 10.0) -> di
             raise SpecError(f"proposals must be float32 [n, 7], got {header['_dtype']}{shape}")
         rows = [values[i * 7:(i + 1) * 7] for i in range(shape[0])]
         return {"ok": True, "header": header, "proposals": rows}
-    payload = reply.err.payload.to_bytes()
-    try:
-        _version, type_id, header, _body = decode_frame(payload)
-    except (SpecError, ValueError):  # not a frame: Zenoh's own error (case 3)
-        return {"ok": False, "code": "timeout", "message": payload[:200].decode("utf-8", "replace")}
     if type_id != ERROR_REPLY:
         raise SpecError(f"error reply of type {type_id}, expected {ERROR_REPLY}")
     return {"ok": False, "code": header["code"], "message": header["message"],

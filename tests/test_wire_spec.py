@@ -182,3 +182,32 @@ def test_spec_client_reads_retry_after_from_a_busy_vector() -> None:
     _version, type_id, header, body = spec_client.decode_frame(bytes.fromhex(vector["hex"]))
     assert type_id == spec_client.ERROR_REPLY and body == b""
     assert header["code"] == "busy" and header["retry_after_s"] == 0.5
+
+
+def test_spec_client_queries_the_orchestrator(tmp_path, open_session, spec_session) -> None:
+    """Beyond TaskNet: a job query on fleet/robot/<robot>/jobs (§6 JobStatusQuery) gets
+    ErrorReply not_found for a robot the registry does not know, then a JobList."""
+    from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
+
+    cfg = OrchestratorConfig(registry_url=f"sqlite:///{tmp_path / 'reg.db'}", artifact_root=str(tmp_path / "art"),
+                             upload_root=str(tmp_path / "up"))
+    orch = Orchestrator(cfg, open_session()).start()
+    try:
+        frame = spec_client.encode_frame(spec_client.JOB_STATUS_QUERY, {"robot_id": "spec-bot", "job_id": None})
+        assert frame == wire.encode(wire.JobStatusQuery("spec-bot"))
+        answer = ("no_reply",)
+        for _ in range(50):  # until the queryable has reached the router
+            answer = spec_client.query(spec_session, "fleet/robot/spec-bot/jobs", frame, 5.0)
+            if answer[0] != "no_reply":
+                break
+        how, type_id, header, _body = answer
+        assert (how, type_id, header["code"]) == ("err", spec_client.ERROR_REPLY, "not_found"), answer
+        orch.store.ensure_robot("spec-bot")
+        job = orch.store.enqueue_job("spec-bot", {"upload": "nowhere"})
+        how, type_id, header, body = spec_client.query(spec_session, "fleet/robot/spec-bot/jobs", frame, 5.0)
+        assert (how, type_id, body) == ("ok", spec_client.JOB_LIST, b"")
+        assert header["robot_id"] == "spec-bot"
+        assert [(j["job_id"], j["state"]) for j in header["jobs"]] == [(job.id, "queued")]
+    finally:
+        orch.stop()
+        orch.store.close()

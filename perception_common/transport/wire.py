@@ -39,7 +39,9 @@ Adding a message type (see the marked section at the end of the file)::
 
 Field types allowed: ``str``, ``int``, ``float``, ``bool``, ``dict``, ``list``, their
 ``X | None`` forms, and for the body field ``bytes`` or ``np.ndarray``. Changing the meaning
-or layout of an existing message means bumping FORMAT_VERSION.
+or layout of an existing message means bumping FORMAT_VERSION; the prefix and ErrorReply stay
+as they are in every version, so a peer can always read why it was refused (the written spec,
+docs/wire-format.md, section 9).
 """
 from __future__ import annotations
 
@@ -84,6 +86,11 @@ ERROR_CODES = frozenset(
         "conflict",  # the request conflicts with the server's state (e.g. an upload in progress)
     }
 )
+
+
+# Called as f(direction "encoded" | "decoded", message type name, frame bytes, error code or
+# None) for every frame; perception_common/runtime/metrics.py counts them this way.
+FRAME_OBSERVERS: list = []
 
 
 class WireError(ValueError):
@@ -256,12 +263,29 @@ def encode(msg: Any) -> bytes:
         raise WireError(f"{cls.__name__}: header of {len(head)} bytes exceeds {MAX_HEADER_BYTES}", "too_large")
     if len(body) > MAX_BODY_BYTES:
         raise WireError(f"{cls.__name__}: body of {len(body)} bytes exceeds {MAX_BODY_BYTES}", "too_large")
-    return b"".join((_PREFIX.pack(MAGIC, FORMAT_VERSION, type_id, len(head)), head, _U32.pack(len(body)), body))
+    frame = b"".join((_PREFIX.pack(MAGIC, FORMAT_VERSION, type_id, len(head)), head, _U32.pack(len(body)), body))
+    for observe in FRAME_OBSERVERS:
+        observe("encoded", cls.__name__, len(frame), None)
+    return frame
 
 
 def decode(data: bytes | bytearray | memoryview, expect: type | tuple[type, ...] | None = None) -> Any:
     """One frame -> its message object. ``expect``: the class(es) the caller accepts (anything
     else is a WireError with code ``unknown_type``). Raises WireError on any malformation."""
+    if not FRAME_OBSERVERS:
+        return _decode(data, expect)
+    try:
+        msg = _decode(data, expect)
+    except WireError as e:
+        for observe in FRAME_OBSERVERS:
+            observe("decoded", "", len(data), e.code)
+        raise
+    for observe in FRAME_OBSERVERS:
+        observe("decoded", type(msg).__name__, len(data), None)
+    return msg
+
+
+def _decode(data: bytes | bytearray | memoryview, expect: type | tuple[type, ...] | None) -> Any:
     data = bytes(data)
     n = len(data)
     if n > MAX_FRAME_BYTES:

@@ -204,16 +204,16 @@ def test_orchestrator_metrics(endpoint, tmp_path, open_session) -> None:
 
 
 def test_worker_metrics_count_jobs_and_gate_outcomes(endpoint, tmp_path, zenoh_session) -> None:
-    from test_fleet_worker import _job, _worker
+    from test_fleet_worker import GOOD, _job, _worker
     from fleet.services.orchestrator import open_registry
 
     store = open_registry(f"sqlite:///{tmp_path / 'reg.db'}", str(tmp_path / "art"))
     try:
         before = scrape(endpoint)
         _job(store, tmp_path)
-        _worker(store, zenoh_session, 20.0).run(threading.Event())  # beats the TaskNet: champion
+        _worker(store, zenoh_session, GOOD).run(threading.Event())  # beats the recalibrated TaskNet: champion
         _job(store, tmp_path)
-        _worker(store, zenoh_session, 15.0).run(threading.Event())  # not the champion: kept
+        _worker(store, zenoh_session, GOOD).run(threading.Event())  # no better than the champion: kept
         after = scrape(endpoint)
     finally:
         store.close()

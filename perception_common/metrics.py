@@ -26,7 +26,7 @@ their detections become false positives in AP and BFD in the indicators.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 import numpy as np
@@ -241,6 +241,7 @@ class IndicatorFlags:
     kind: np.ndarray
     image: np.ndarray
     n_gt: int
+    n_gt_per_image: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
     def counts(self, conf_threshold: float | None = None) -> dict[str, int]:
         keep = np.ones(len(self.scores), bool) if conf_threshold is None else self.scores >= conf_threshold
@@ -273,8 +274,8 @@ def indicator_flags(dets: list[_Det], gts: list[_GT], iou_threshold: float = IOU
         kinds.append(kind)
         imgs.append(np.full(len(order), i))
     cat = lambda xs, dt: np.concatenate(xs).astype(dt) if xs else np.zeros(0, dt)  # noqa: E731
-    n_gt = int(sum((~g.difficult).sum() for g in gts))
-    return IndicatorFlags(cat(scores, np.float64), cat(kinds, np.int64), cat(imgs, np.int64), n_gt)
+    per_image = np.array([int((~g.difficult).sum()) for g in gts], np.int64)
+    return IndicatorFlags(cat(scores, np.float64), cat(kinds, np.int64), cat(imgs, np.int64), int(per_image.sum()), per_image)
 
 
 def _tp_fp_bfd(dets: list[_Det], gts: list[_GT], conf_threshold: float | None, iou_threshold: float) -> dict[str, float]:

@@ -137,14 +137,55 @@ class Scored:
         ok = 100.0 * bfd / n <= bfd_percent + 1e-9
         return float(100.0 * tp[ok].max() / n) if ok.any() else 0.0
 
-    def bfd_no_worse_than(self, other: "Scored", threshold: float) -> tuple[bool, dict]:
-        """This detector's BFD at ``threshold`` against ``other`` at the same TP rate: no higher
-        than the lowest BFD ``other`` reaches with at least this TP rate, or a higher TP rate
-        than ``other`` reaches with at most this BFD. -> (ok, the figures)."""
+    def bfd_no_worse_than(self, other: "Scored", threshold: float, weights: np.ndarray | None = None) -> tuple[bool, dict]:
+        """This detector's BFD at ``threshold`` against ``other`` at the same TP rate.
+
+        Without ``weights``: no higher than the lowest BFD ``other`` reaches with at least this
+        TP rate, or a higher TP rate than ``other`` reaches with at most this BFD. With bootstrap
+        ``weights`` the same comparison is made on every resample, and the detector is worse
+        only if its BFD excess is above 0 beyond the noise (the interval's lower end > 0).
+        -> (ok, the figures)."""
         op = self.indicators(threshold)
         other_bfd, other_tp = other.bfd_at_tp(op["tp"]), other.tp_at_bfd(op["bfd"])
-        ok = bool(not np.isfinite(other_bfd) or op["bfd"] <= other_bfd + 1e-9 or op["tp"] > other_tp + 1e-9)
-        return ok, {"tp": op["tp"], "bfd": op["bfd"], "other_bfd_at_tp": other_bfd, "other_tp_at_bfd": other_tp}
+        figs = {"tp": op["tp"], "bfd": op["bfd"], "other_bfd_at_tp": other_bfd, "other_tp_at_bfd": other_tp}
+        point_ok = bool(not np.isfinite(other_bfd) or op["bfd"] <= other_bfd + 1e-9 or op["tp"] > other_tp + 1e-9)
+        if weights is None:
+            return point_ok, figs
+        excess = self.bfd_excess(other, threshold, weights)
+        lo, hi = interval(excess)
+        figs.update({"bfd_excess": op["bfd"] - other_bfd if np.isfinite(other_bfd) else float("nan"),
+                     "bfd_excess_lo": lo, "bfd_excess_hi": hi})
+        return bool(point_ok or not (lo > 0)), figs
+
+    def bfd_excess(self, other: "Scored", threshold: float, weights: np.ndarray, chunk: int = 100) -> np.ndarray:
+        """Per bootstrap row: this detector's BFD at ``threshold`` minus the lowest BFD ``other``
+        reaches with at least the same TP count, in % of that row's GT doors (NaN where ``other``
+        never reaches it) -> [B]."""
+        mine = self.indicator
+        keep = mine.scores >= threshold
+        w_img = np.asarray(weights, np.float64)
+        tp_b = w_img[:, mine.image[keep & (mine.kind == 0)]].sum(1)
+        bfd_b = w_img[:, mine.image[keep & (mine.kind == 2)]].sum(1)
+        o = other.indicator
+        counted = o.kind != 4
+        order = np.argsort(-o.scores[counted], kind="stable")
+        img, kind = o.image[counted][order], o.kind[counted][order]
+        n_gt = w_img @ _gt_per_image(mine)
+        out = np.full(len(w_img), np.nan)
+        for a in range(0, len(w_img), chunk):
+            w = w_img[a:a + chunk][:, img]  # [b, d]
+            ctp, cbfd = np.cumsum(w * (kind == 0), 1), np.cumsum(w * (kind == 2), 1)
+            reach = ctp >= tp_b[a:a + chunk, None] - 1e-9
+            first = reach.argmax(1)
+            ok = reach.any(1) | (tp_b[a:a + chunk] <= 0)
+            other_bfd = np.where(tp_b[a:a + chunk] <= 0, 0.0, cbfd[np.arange(len(w)), first])
+            out[a:a + chunk] = np.where(ok, bfd_b[a:a + chunk] - other_bfd, np.nan)
+        return 100.0 * out / np.maximum(n_gt, 1.0)
+
+
+def _gt_per_image(flags: IndicatorFlags) -> np.ndarray:
+    """Non-difficult GT doors per image, from the per-image counts kept by ``Scored.of``."""
+    return flags.n_gt_per_image.astype(np.float64)
 
 
 class _quiet_nanmean:

@@ -33,7 +33,8 @@ def summary(preds: Sequence, samples: Sequence, threshold: float, weights: np.nd
          "map": evaluate(preds, samples, threshold)["map"], **scored.indicators(threshold)}
     if reference is not None:
         d = paired_difference(scored, reference, weights)
-        ok, bfd = scored.bfd_no_worse_than(reference, threshold)
+        ok, bfd = scored.bfd_no_worse_than(reference, threshold, weights)
         m.update({"vs_recal": d["diff"], "vs_recal_lo": d["lo"], "vs_recal_hi": d["hi"],
-                  "bfd_recal_at_tp": bfd["other_bfd_at_tp"], "tp_recal_at_bfd": bfd["other_tp_at_bfd"], "bfd_ok": ok})
+                  "bfd_recal_at_tp": bfd["other_bfd_at_tp"], "tp_recal_at_bfd": bfd["other_tp_at_bfd"],
+                  "bfd_excess_lo": bfd["bfd_excess_lo"], "bfd_excess_hi": bfd["bfd_excess_hi"], "bfd_ok": ok})
     return m, scored

@@ -8,7 +8,8 @@ only if:
    noise (the lower end of the paired 95 % interval of the difference is above 0);
 2. it beats the current champion the same way (when there is one);
 3. its BFD at its operating point is no higher than the recalibrated TaskNet's at the same TP
-   rate (or its TP rate is higher at the same BFD).
+   rate (or its TP rate is higher at the same BFD), beyond the noise: refused when, over the
+   same resamples, its BFD excess at the same TP count is above 0 (the interval's lower end).
 
 Otherwise the robot runs the recalibrated TaskNet, unless its current champion is an adapter
 that still passes rules 1 and 3 on this share: then that champion stays and the new adapter is
@@ -55,11 +56,12 @@ def _beats(a: Contender, b: Contender, weights: np.ndarray) -> tuple[bool, dict]
 
 def _passes_floor(c: Contender, recal: Contender, weights: np.ndarray, name: str) -> tuple[bool, list[str], dict]:
     beats, d = _beats(c, recal, weights)
-    bfd_ok, bfd = c.scored.bfd_no_worse_than(recal.scored, c.threshold)
+    bfd_ok, bfd = c.scored.bfd_no_worse_than(recal.scored, c.threshold, weights)
     reasons = [f"{name} full-curve mAP {c.scored.map_full():.1f} vs recalibrated TaskNet {recal.scored.map_full():.1f}: "
                f"{d['diff']:+.1f} [{d['lo']:+.1f}, {d['hi']:+.1f}] -> {'beats' if beats else 'within the noise or worse'}",
                f"{name} BFD {bfd['bfd']:.1f} at TP {bfd['tp']:.1f} (recalibrated at that TP: BFD {bfd['other_bfd_at_tp']:.1f}, "
-               f"at that BFD: TP {bfd['other_tp_at_bfd']:.1f}) -> {'ok' if bfd_ok else 'too many phantom doors'}"]
+               f"at that BFD: TP {bfd['other_tp_at_bfd']:.1f}; excess [{bfd['bfd_excess_lo']:+.1f}, "
+               f"{bfd['bfd_excess_hi']:+.1f}]) -> {'ok' if bfd_ok else 'too many phantom doors'}"]
     return beats and bfd_ok, reasons, {"vs_recal": d, "bfd": bfd}
 
 

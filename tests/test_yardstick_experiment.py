@@ -45,3 +45,25 @@ def test_ceilings_on_a_hand_case():
     assert topk_recall([p], [s], 30) == 50.0
     boxes, scores, labels = oracle_predictions([p], [s], 30)[0]
     assert labels[np.argmax(scores)] == 0 and scores.max() == pytest.approx(1.0)
+
+
+def test_combine_runs_overrides_methods_and_keeps_others_out_of_the_mean(tmp_path):
+    import json
+
+    from fleet.experiments.yardstick import combine_runs
+
+    per_env, boots = _doc()
+    per_env = {"e1_dark_corridor": per_env["a"], "x9_never_seen": per_env["b"]}
+    boots = {"e1_dark_corridor": boots["a"], "x9_never_seen": boots["b"]}
+    for name, tweak in (("run1", 0.0), ("run2", 1.0)):
+        d = tmp_path / name
+        d.mkdir()
+        envs = {e: ({m: {**v, "map_full": v["map_full"] + tweak} for m, v in r.items() if m in ("anchored", "recalibrated")}
+                    if tweak else r) for e, r in per_env.items()}
+        (d / "yardstick.json").write_text(json.dumps({"config": {"n_pool": 300}, "environments": envs}))
+        np.savez_compressed(d / "yardstick_boot.npz", **{f"{e}/{m}": v for e, r in boots.items() for m, v in r.items()})
+    doc = combine_runs([tmp_path / "run1", tmp_path / "run2"], tmp_path / "out")
+    assert doc["mean_over"] == ["e1_dark_corridor"] and set(doc["others"]) == {"x9_never_seen"}
+    assert doc["environments"]["e1_dark_corridor"]["anchored"]["map_full"] == 50.0  # run2 overrides
+    assert doc["environments"]["e1_dark_corridor"]["oracle"]["map_full"] == 90.0  # kept from run1
+    assert (tmp_path / "out" / "yardstick.md").read_text().count("x9_never_seen (not in the mean)") == 1

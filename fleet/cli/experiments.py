@@ -35,6 +35,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     add_config_flags(p, YardstickConfig, skip=("envs", "methods"))
     p.add_argument("--envs", nargs="+", default=None, help="environment names or JSON files (default: the 4 target environments)")
     p.add_argument("--methods", nargs="+", default=None, choices=METHODS, help="methods to run (default: all but ceiling_ft)")
+    p.add_argument("--combine", nargs="+", default=None, metavar="RUN_DIR",
+                   help="run nothing: combine finished runs on the same frames (later ones override a method) into --out")
     p.add_argument("--json", action="store_true", help="print the results as one JSON document on stdout")
     p.set_defaults(func=_yardstick)
 
@@ -76,6 +78,12 @@ def _yardstick(args: argparse.Namespace) -> int:
     except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    if args.combine:
+        from fleet.experiments.yardstick import combine_runs
+
+        doc = combine_runs(args.combine, cfg.out)
+        print(json.dumps(doc, indent=2, default=str) if args.json else markdown(doc))
+        return 0
     import torch
 
     torch.set_num_threads(1)  # the figures do not depend on it; 1 thread keeps a shared machine usable

@@ -246,7 +246,19 @@ def finetune_tasknet_full(tasknet_path: str, samples, seconds: float, seed: int 
 
 # ---------------------------------------------------------------------------- all of it
 def summarise(per_env: dict, boots: dict) -> dict:
-    """Means over environments with bootstrap intervals, and the issue's targets checked."""
+    """Means over the target environments (all environments when none of them ran) with
+    bootstrap intervals, the targets checked on them, and every other environment's targets
+    on its own (an environment file never tuned on)."""
+    from fleet.sim.environment import TARGET_ENVIRONMENTS
+
+    targets_run = [e for e in per_env if e in TARGET_ENVIRONMENTS] or list(per_env)
+    out = _summarise({e: per_env[e] for e in targets_run}, boots)
+    out["mean_over"] = targets_run
+    out["others"] = {e: _summarise({e: per_env[e]}, boots)["targets"] for e in per_env if e not in targets_run}
+    return out
+
+
+def _summarise(per_env: dict, boots: dict) -> dict:
     names = [m for m in METHODS if all(m in r for r in per_env.values())]
     mean = {}
     for m in names:
@@ -318,6 +330,40 @@ def run_yardstick(cfg: YardstickConfig, log: Log = print) -> dict:
     return doc
 
 
+def load_run(folder: str | Path) -> tuple[dict, dict, dict]:
+    """A finished run's (config, per-environment figures, bootstrap samples) from its folder."""
+    folder = Path(folder)
+    doc = json.loads((folder / "yardstick.json").read_text())
+    boots: dict = {}
+    with np.load(folder / "yardstick_boot.npz") as z:
+        for key in z.files:
+            env, method = key.split("/", 1)
+            boots.setdefault(env, {})[method] = z[key]
+    return doc["config"], doc["environments"], boots
+
+
+def combine_runs(folders: list[str | Path], out: str | Path) -> dict:
+    """Per-environment figures of several runs on the same frames (later runs override a
+    method they also ran) -> one summarised document in ``out``/yardstick.json."""
+    per_env: dict = {}
+    boots: dict = {}
+    configs = []
+    for f in folders:
+        cfg, envs, b = load_run(f)
+        configs.append(cfg)
+        for e, methods in envs.items():
+            per_env.setdefault(e, {}).update({m: v for m, v in methods.items() if m != "info"})
+            per_env[e]["info"] = methods.get("info", per_env[e].get("info"))
+            boots.setdefault(e, {}).update(b.get(e, {}))
+    doc = {"config": configs[-1], "combined_from": [str(f) for f in folders], "environments": per_env,
+           **summarise(per_env, boots)}
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    _write(out / "yardstick.json", doc)
+    (out / "yardstick.md").write_text(markdown(doc) + "\n")
+    return doc
+
+
 def _write(path: Path, doc: dict) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(doc, indent=2, default=_json_default))
@@ -334,13 +380,16 @@ def _json_default(v):
 
 def markdown(doc: dict) -> str:
     """The per-environment and mean table of a yardstick document."""
-    envs = list(doc["environments"])
-    lines = ["| method | " + " | ".join(envs) + " | mean [95 % CI] | mean vs recalibrated [95 % CI] | TP / FP / BFD (mean) |",
-             "|---|" + "---|" * (len(envs) + 3)]
+    envs = list(doc.get("mean_over") or doc["environments"])
+    others = [e for e in doc["environments"] if e not in envs]
+    lines = ["| method | " + " | ".join(envs) + " | mean [95 % CI] | mean vs recalibrated [95 % CI] | TP / FP / BFD (mean) |"
+             + "".join(f" {e} (not in the mean) |" for e in others),
+             "|---|" + "---|" * (len(envs) + 3 + len(others))]
+    cell = lambda e, m: f"{doc['environments'][e][m]['map_full']:.1f}" if m in doc["environments"][e] else "-"  # noqa: E731
     for m, row in doc["mean"].items():
-        cells = [f"{doc['environments'][e][m]['map_full']:.1f}" for e in envs]
+        cells = [cell(e, m) for e in envs]
         vs = (f"{row['vs_recal']:+.1f} [{row['vs_recal_lo']:+.1f}, {row['vs_recal_hi']:+.1f}]" if "vs_recal" in row and m != "recalibrated"
               else "-")
         lines.append(f"| {m} | " + " | ".join(cells) + f" | {row['map_full']:.1f} [{row['map_full_lo']:.1f}, {row['map_full_hi']:.1f}] | {vs} | "
-                     f"{row['tp']:.1f} / {row['fp']:.1f} / {row['bfd']:.1f} |")
+                     f"{row['tp']:.1f} / {row['fp']:.1f} / {row['bfd']:.1f} |" + "".join(f" {cell(e, m)} |" for e in others))
     return "\n".join(lines)

@@ -36,13 +36,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from perception_common.boxes import cxcywh_norm_to_xyxy, nms
 from perception_common.yardstick import Scored
-from r2snet.refine import Detections, Refiner, RefineConfig, postprocess
+from r2snet.anchored_decode import CONF_EPS, DECODINGS, decode_anchored  # noqa: F401 (decode_anchored: numpy, shared with the onnx refiner)
+from r2snet.refine import Detections, Refiner, RefineConfig
 
 N_FEATURES = 3 + 10 + 2 + 2 + 4
-DECODINGS = ("argmax", "dual")
-CONF_EPS = 1e-4
 
 
 class AnchoredHead(nn.Module):
@@ -80,31 +78,6 @@ def anchored_logits(proposals: torch.Tensor, residual: torch.Tensor) -> tuple[to
     conf = proposals[..., 4].clamp(CONF_EPS, 1 - CONF_EPS)
     ratio = torch.log(proposals[..., 6] + 1e-12) - torch.log(proposals[..., 5] + 1e-12)
     return torch.logit(conf) + residual[..., 0], ratio + residual[..., 1]
-
-
-def decode_anchored(proposals: np.ndarray, residual: np.ndarray, valid: np.ndarray, width: int, height: int,
-                    nms_iou: float, conf_threshold: float, decoding: str = "dual") -> Detections:
-    """One image: proposals [k, 7], residual [k, 2], valid [k] -> Detections (see the module
-    docstring for the decodings; NMS is class-agnostic on P(door), then the threshold)."""
-    if decoding not in DECODINGS:
-        raise ValueError(f"decoding must be one of {DECODINGS}, got {decoding!r}")
-    rows = np.where(valid)[0]
-    p, r = proposals[rows], residual[rows]
-    door, cls = anchored_logits(torch.from_numpy(p), torch.from_numpy(r))
-    # sigmoid(logit(c)) must give back c exactly when the residual is 0, so that an untrained
-    # adapter ranks (and thresholds) like the TaskNet: use conf itself there
-    p_door = np.where(r[:, 0] == 0, p[:, 4], torch.sigmoid(door).numpy()).astype(np.float32)
-    if decoding == "argmax":
-        return postprocess(p[:, :4], (cls > 0).numpy().astype(np.int64), p_door, width, height, nms_iou, conf_threshold)
-    p_open = torch.sigmoid(cls).numpy().astype(np.float32)
-    boxes = cxcywh_norm_to_xyxy(p[:, :4], width, height)
-    keep = nms(boxes, p_door, nms_iou)
-    n = len(keep)
-    scores = np.concatenate([p_door[keep] * (1 - p_open[keep]), p_door[keep] * p_open[keep]]).astype(np.float32)
-    order = np.argsort(-scores, kind="stable")
-    order = order[scores[order] >= conf_threshold - 1e-6]
-    return Detections(np.concatenate([boxes[keep], boxes[keep]])[order].astype(np.float32),
-                      np.concatenate([np.zeros(n, np.int64), np.ones(n, np.int64)])[order], scores[order])
 
 
 @dataclass

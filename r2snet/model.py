@@ -35,13 +35,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from r2snet.preprocess import IMAGENET_MEAN, IMAGENET_STD, preprocess_array  # noqa: F401 (IMAGENET_*: re-exported)
+
 GRID = 32  # W = H = 32 cells of the image-feature grid
 NUM_LABELS = 3  # relabel head: 0 background, 1 closed, 2 open (CLASS_NAMES shifted by one)
 NUM_BINS = 10  # rescore head: confidence bins of width 0.1
 PROPOSAL_DIM = 7  # [cx, cy, w, h, conf, p_closed, p_open]
 IF_CHANNELS = 8
-IMAGENET_MEAN = (0.485, 0.456, 0.406)  # RGB
-IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 @dataclass
@@ -297,19 +297,9 @@ class R2SNet(nn.Module):
 
 # ------------------------------------------------------------------------- preprocessing
 def preprocess(images: list[np.ndarray], config: R2SNetConfig) -> torch.Tensor:
-    """BGR uint8 [H, W, 3] images (any size) -> normalised RGB float [B, 3, h, w]."""
-    import cv2
-
-    h, w = config.image_size
-    out = np.empty((len(images), h, w, 3), dtype=np.float32)
-    for i, img in enumerate(images):
-        if not isinstance(img, np.ndarray) or img.ndim != 3 or img.shape[2] != 3:
-            raise ValueError(f"image {i}: expected [H, W, 3] BGR, got {getattr(img, 'shape', type(img))}")
-        if img.shape[:2] != (h, w):
-            img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
-        out[i] = img[:, :, ::-1]
-    out = (out / 255.0 - np.asarray(IMAGENET_MEAN, np.float32)) / np.asarray(IMAGENET_STD, np.float32)
-    return torch.from_numpy(out).permute(0, 3, 1, 2).contiguous()
+    """BGR uint8 [H, W, 3] images (any size) -> normalised RGB float [B, 3, h, w]
+    (r2snet/preprocess.py, which the onnxruntime refiner uses without torch)."""
+    return torch.from_numpy(preprocess_array(images, config.image_size))
 
 
 def count_parameters(module: nn.Module) -> int:

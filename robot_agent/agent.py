@@ -50,13 +50,14 @@ from robot_agent.adapter_trust import UntrustedAdapter, trust_from_credentials
 from robot_agent.sources import Frame, FrameSource
 
 log = logging.getLogger("robot_agent.agent")
+REFINERS = ("auto", "onnx", "torch")
 
 
 @dataclass
 class AgentConfig:
     robot_id: str = ""
     router: str = DEFAULT_ROUTER_ENDPOINT
-    source: str = "sim"  # sim | folder:PATH | video:PATH | camera:INDEX (a bare path: folder or video)
+    source: str = "sim"  # sim | folder:PATH | video:PATH | camera:INDEX | rosbag:PATH[:TOPIC] | ros:TOPIC (a bare path: folder or video)
     loop: bool = False  # loop a folder source (benchmarks)
     environment: str = ""  # simulated environment (source sim, and the onboarding metadata)
     seed: int = 100_000  # first simulated frame seed (keep it apart from the onboarding seeds)
@@ -83,12 +84,24 @@ class AgentConfig:
     torch_threads: int | None = 1
     connect_timeout_ms: int = 10_000
     credentials: str = ""  # identity folder (fleet credentials issue robot ID): mutual TLS + signed adapters only; "" = plain TCP (tests only)
+    # R2SNet on "onnx" (onnxruntime, no torch in this process; robot_agent/onnx_refiner.py),
+    # "torch", or "auto" = onnx where onnxruntime is installed (the faster path, docs/results.md)
+    refiner: str = "auto"
+    ros_topic: str = ""  # also publish vision_msgs/msg/Detection2DArray on this ROS 2 topic over rmw_zenoh keys ("" = off; docs/ros2.md)
+    ros_domain: int = 0  # ROS_DOMAIN_ID of the ROS 2 graph (ros_topic and the ros: source)
+    ros_frame_id: str = "camera"  # header.frame_id of the detections when the frame source gives none
 
     def __post_init__(self) -> None:
         from r2snet.refine import PRECISIONS
 
         if self.precision not in PRECISIONS:  # fail at start, not when the first adapter arrives
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+        if self.refiner not in REFINERS:
+            raise ValueError(f"refiner must be one of {REFINERS}, got {self.refiner!r}")
+        if self.ros_topic:
+            from robot_agent.rmw_zenoh import check_topic
+
+            check_topic(self.ros_topic)
 
 
 # ------------------------------------------------------------------------ detection steps
@@ -237,6 +250,7 @@ class Agent:
         self._threads: list[threading.Thread] = []
         self._det_pub = None
         self._health_pub = None
+        self._ros_pub = None  # vision_msgs Detection2DArray on config.ros_topic (robot_agent/rmw_zenoh.py)
         self._last_health = 0.0
         self._fps_window: list[float] = []
         self._frame_ms: list[float] = []
@@ -244,6 +258,12 @@ class Agent:
         self._last_tasknet_error: str | None = None  # the running outage's cause (logged once)
 
     def _load_refiner(self, data: bytes) -> Any:
+        if self.config.refiner != "torch":  # onnxruntime: this process never imports torch
+            from robot_agent.onnx_refiner import agent_onnx_refiner
+
+            refiner = agent_onnx_refiner(data, self.cache.folder / "onnx", self.config)
+            if refiner is not None:  # None: "auto" without onnxruntime, or its load failed (logged)
+                return refiner
         # torch is imported only once there is an adapter: a robot on the TaskNet baseline
         # stays small (see benchmarks/bench_fleet_throughput.py for its RSS).
         if self.config.torch_threads:
@@ -274,6 +294,11 @@ class Agent:
         s = self.session
         self._det_pub = s.declare_publisher(keys.detections(self.robot_id))  # DROP: a slow viewer must not stall frames
         self._health_pub = s.declare_publisher(keys.health(self.robot_id))
+        if self.config.ros_topic:
+            from robot_agent.rmw_zenoh import RosDetectionPublisher
+
+            self._ros_pub = RosDetectionPublisher(s, self.config.ros_topic, f"door_agent_{self.robot_id.replace('-', '_')}",
+                                                  self.config.ros_domain)
         self._entities.append(s.declare_subscriber(keys.adapter_champion(self.robot_id), self._on_champion))
         self._entities.append(s.declare_subscriber(keys.job_status(self.robot_id), self._on_job_status))
         t = threading.Thread(target=self._fetch_loop, name="adapter-fetch", daemon=True)
@@ -307,6 +332,8 @@ class Agent:
                 pass
         self._entities.clear()
         self._publish_health("stopped")
+        if self._ros_pub is not None:
+            self._ros_pub.close()
         for p in (self._det_pub, self._health_pub):
             try:
                 if p is not None:
@@ -429,10 +456,13 @@ class Agent:
                     self._keep_example(frame, base, refined, adapter.version)
         dt = (time.monotonic() - t) * 1000
         self._frame_ms.append(dt)
+        stamp = frame.stamp or time.time()  # the capture stamp travels with the detections
         msg = wire.Detections(self.robot_id, frame.index, frame.source_id[:256], mode, w, h, dt,
-                              None if adapter is None else adapter.version, time.time(), boxes, tasknet_error)
+                              None if adapter is None else adapter.version, stamp, boxes, tasknet_error)
         if self.config.publish_detections:
             self._det_pub.put(wire.encode(msg))
+            if self._ros_pub is not None:
+                self._ros_pub.publish(boxes, stamp, frame.frame_id or self.config.ros_frame_id)
         self.frames += 1
         now = time.monotonic()
         self._fps_window = [x for x in self._fps_window if now - x < 5.0] + [now]

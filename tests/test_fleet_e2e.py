@@ -51,7 +51,8 @@ def _robot(rid, env, upload, frames, fleet, secure_session, cache, wait_s=120.0,
 
     cfg = AgentConfig(robot_id=rid, router=fleet.endpoint, environment=env, k=30, cache_dir=str(cache),
                       wait_champion_s=wait_s if onboard else 0.0, frames=N_EVAL if onboard else 2,
-                      waiting_fps=4.0, examples=1, health_interval_s=0.5, credentials=fleet.identity("robot", rid))
+                      waiting_fps=4.0, examples=1, health_interval_s=0.5, credentials=fleet.identity("robot", rid),
+                      refiner="torch")  # three in-process robots would run three ONNX exports (tests/test_onnx_refiner.py covers that path)
     session = secure_session("robot", rid)
     agent = Agent(cfg, session, SampleStream(lambda i: frames[i % len(frames)], start=0))
     agent.start()

@@ -2,7 +2,10 @@
 
 Frame sources (``--source``): ``sim`` (the simulated environment ``--environment``, built here
 from fleet.sim and passed in, since robot_agent never imports fleet), ``folder:PATH``,
-``video:PATH``, ``camera:INDEX``, or a bare path (a folder or a video file).
+``video:PATH``, ``camera:INDEX``, ``rosbag:PATH[:TOPIC]`` (the Image / CompressedImage messages of
+a ROS 2 bag), ``ros:TOPIC`` (a live ROS 2 topic over rmw_zenoh; docs/ros2.md), or a bare path
+(a folder or a video file). ``--ros-topic /robot/doors`` also publishes the detections as
+vision_msgs/msg/Detection2DArray for ROS 2 nodes.
 ``--onboard SAMPLES`` uploads labelled samples first: a COCO / Pascal VOC / YOLO folder, or
 ``sim:N`` (N frames rendered from the environment with ``--onboard-seed``).
 
@@ -29,9 +32,9 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.set_defaults(func=_run)
 
 
-def build_source(config):
-    """The FrameSource for ``config.source``."""
-    from robot_agent.sources import FolderSource, SampleStream, VideoSource
+def build_source(config, session=None):
+    """The FrameSource for ``config.source`` (``ros:TOPIC`` needs the agent's open ``session``)."""
+    from robot_agent.sources import FolderSource, RosbagSource, RosTopicSource, SampleStream, VideoSource
 
     spec = config.source
     if spec == "sim":
@@ -44,6 +47,16 @@ def build_source(config):
         return SampleStream(lambda seed: render_frame(env, seed), limit=None, start=config.seed, fps=config.fps,
                             name=f"sim:{config.environment}")
     kind, _, rest = spec.partition(":")
+    if kind == "ros":
+        if session is None:
+            raise ValueError("ros:TOPIC needs the agent's Zenoh session")
+        return RosTopicSource(session, rest, config.ros_domain)
+    if kind == "rosbag":
+        path, sep, topic = rest.rpartition(":/")  # rosbag:PATH[:TOPIC], TOPIC starting with /
+        path, topic = (path, "/" + topic) if sep else (rest, "")
+        if not Path(path).exists():
+            raise FileNotFoundError(f"{path}: no such ROS 2 bag")
+        return RosbagSource(path, topic)
     if kind in ("folder", "video") and not Path(rest).exists():
         raise FileNotFoundError(f"{rest}: no such {'folder of images' if kind == 'folder' else 'video file'}")
     if kind == "folder":
@@ -57,7 +70,8 @@ def build_source(config):
         return FolderSource(p, loop=config.loop, fps=config.fps)
     if p.is_file():
         return VideoSource(str(p))
-    raise FileNotFoundError(f"frame source {spec!r}: not sim, folder:PATH, video:PATH, camera:N or an existing path")
+    raise FileNotFoundError(f"frame source {spec!r}: not sim, folder:PATH, video:PATH, camera:N, rosbag:PATH[:TOPIC], "
+                            "ros:TOPIC or an existing path")
 
 
 def onboarding_samples(config):
@@ -106,7 +120,11 @@ def _run(args: argparse.Namespace) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     try:
-        source = build_source(config)
+        if config.source.startswith("ros:"):  # built once the session is open
+            from robot_agent.rmw_zenoh import check_topic
+
+            check_topic(config.source[4:])
+        source = None if config.source.startswith("ros:") else build_source(config)
         onboard = onboarding_samples(config) if config.onboard else None
     except (FileNotFoundError, LookupError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -126,6 +144,8 @@ def _run(args: argparse.Namespace) -> int:
     try:
         # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
         with stop_on_signals(stop), zenoh.open(client_config(config.router, config.connect_timeout_ms, config.credentials or None)) as session:
+            if source is None:
+                source = build_source(config, session)
             agent = Agent(config, session, source)
             stopper = threading.Thread(target=lambda: (stop.wait(), agent.stop_event.set()), daemon=True)
             stopper.start()

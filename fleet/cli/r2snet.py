@@ -1,9 +1,12 @@
-"""`fleet r2snet pretrain|adapt|info`.
+"""`fleet r2snet pretrain|adapt|export|info`.
 
 - ``pretrain``: the leave-one-out pre-training pipeline (fleet/pipelines/r2snet_pretrain.py), resumable.
 - ``adapt``: adapt the pre-trained R2SNet to a labelled folder (COCO, Roboflow COCO, Pascal VOC,
   YOLO / Ultralytics data.yaml: the layouts of ``perception_common.sample_formats``) with an
   in-process TaskNet and write the adapter (safetensors + JSON with the held-out metrics).
+- ``export``: an adapter as ONNX for the robot's onnxruntime refiner (r2snet/export.py), checked
+  against torch (the largest absolute difference is printed); a recalibrated TaskNet adapter,
+  which has no network, is written as JSON settings.
 - ``info``: parameter counts of the model, or the metadata of a weights / adapter file.
 """
 from __future__ import annotations
@@ -37,6 +40,12 @@ def register(parser: argparse.ArgumentParser) -> None:
     add_config_flags(a, AdaptationConfig, skip=("heads",))
     a.add_argument("--heads", nargs="+", default=None, choices=["relabel", "rescore", "suppress"])
     a.set_defaults(func=_adapt)
+
+    e = verbs.add_parser("export", help="write an adapter as ONNX (dynamic k), checked against torch")
+    e.add_argument("adapter", help="adapter file (.safetensors)")
+    e.add_argument("--out", required=True, help="ONNX file to write (a recalibrated TaskNet adapter: .json beside it)")
+    e.add_argument("--pretrained", default=None, help="R2SNet weights the adapter builds on (default weights/r2snet_pretrained.safetensors)")
+    e.set_defaults(func=_export)
 
     i = verbs.add_parser("info", help="parameter counts, or the metadata of a weights file")
     i.add_argument("path", nargs="?", help="an R2SNet weights or adapter file")
@@ -103,6 +112,18 @@ def _adapt(args: argparse.Namespace) -> int:
     save_adapter(res.state_dict, args.out, {"tasknet": args.tasknet, **summary})
     print(json.dumps({"out": args.out, "seconds": round(res.seconds, 1), "metrics": res.metrics}, indent=2, default=str))
     return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from r2snet.export import main
+
+    if not Path(args.adapter).is_file():
+        print(f"error: {args.adapter}: no such adapter file", file=sys.stderr)
+        return 2
+    argv = [args.adapter, args.out] + (["--pretrained", args.pretrained] if args.pretrained else [])
+    return main(argv)
 
 
 def _info(args: argparse.Namespace) -> int:

@@ -17,3 +17,13 @@ def tune_malloc() -> None:
         libc.mallopt(-2, 1 << 28)  # M_TOP_PAD
     except (OSError, AttributeError):
         pass
+
+
+def release_free_memory() -> None:
+    """Hand the heap's free pages back to the OS (glibc ``malloc_trim``): after a one-off peak,
+    such as onnxruntime building a session (about 40 MB of scratch for BFNet, measured), the
+    process's RSS drops to what it still uses. A no-op where glibc is absent."""
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass

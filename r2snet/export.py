@@ -1,0 +1,210 @@
+"""Adapters as ONNX, for the robot's onnxruntime refiner (robot_agent/onnx_refiner.py): no
+torch on the robot's frame path.
+
+What each adapter kind becomes (``export_adapter``):
+
+| kind | file | graph |
+|---|---|---|
+| ``r2snet`` | ``.onnx`` | BFNet + descriptor nets + the three heads: ``image`` [1, 3, h, w], ``proposals`` [1, k, 7] -> ``relabel`` [1, k, 3], ``rescore`` [1, k, 10], ``suppress`` [1, k, 2] |
+| ``r2snet_anchored`` | ``.onnx`` | BFNet + descriptor nets + heads of the pre-trained base, then the residual head: same inputs -> ``residual`` [1, k, 2] |
+| ``recalibrated_tasknet`` | ``.json`` | no network: its settings (threshold, class bias, k, NMS IoU) |
+
+``image`` is the preprocessed frame (r2snet/preprocess.py: resize, RGB, ImageNet
+normalisation), ``proposals`` the padded top-k TaskNet rows; k is a dynamic axis (1..MAX_K).
+Decoding (argmax / NMS / threshold) stays in numpy (r2snet/refine.py, r2snet/anchored_decode.py),
+as on the torch path. Every export is checked against the torch model at several k before the
+file is written; the largest absolute difference per output is in the report.
+
+The ONNX file's metadata (``metadata_props``) names the kind, the adapter's sha256, its k and
+the decoding settings, so a file found on disk says what it is.
+
+``python -m r2snet.export ADAPTER OUT`` is what the agent runs in a child process (so the
+agent process itself never imports torch); ``fleet r2snet export`` is the same for people.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+MAX_K = 4096  # upper bound of the dynamic k axis
+CHECK_K = (1, 30, 100)  # k values the export is checked at against torch
+TOLERANCE = 1e-3  # largest absolute difference of any output logit accepted
+R2SNET_OUTPUTS = ("relabel", "rescore", "suppress")
+ANCHORED_OUTPUTS = ("residual",)
+ONNX_INPUTS = ("image", "proposals")
+
+
+class ExportError(ValueError):
+    """The adapter cannot be exported, or the ONNX graph does not reproduce the torch model."""
+
+
+@dataclass
+class ExportReport:
+    kind: str
+    path: str
+    adapter_sha256: str
+    outputs: tuple[str, ...] = ()
+    max_abs_diff: dict[str, float] = field(default_factory=dict)  # per output, over CHECK_K
+    checked_k: tuple[int, ...] = ()
+    seconds: float = 0.0
+    settings: dict = field(default_factory=dict)
+
+
+def example_proposals(k: int, seed: int = 0) -> np.ndarray:
+    """Plausible TaskNet rows float32 [1, k, 7]: boxes inside the image, conf in (0, 1),
+    class scores that sum to at most 1."""
+    rng = np.random.default_rng(seed)
+    p = np.empty((1, k, 7), np.float32)
+    p[..., 0:2] = rng.uniform(0.1, 0.9, (1, k, 2))
+    p[..., 2:4] = rng.uniform(0.05, 0.5, (1, k, 2))
+    p[..., 4] = rng.uniform(0.01, 0.99, (1, k))
+    closed = rng.uniform(0.0, 1.0, (1, k))
+    p[..., 5], p[..., 6] = closed * 0.98, (1 - closed) * 0.98
+    return p
+
+
+def _graphs(state: dict, base):
+    """(kind, torch module (image, proposals) -> tuple of outputs, output names, image (h, w),
+    settings for the metadata) of an adapter state dict."""
+    import torch
+
+    from r2snet.adapters import adapter_kind
+
+    kind = adapter_kind(state)
+    if kind == "r2snet":
+        from r2snet.model import model_from_adapter_state
+
+        model, settings = model_from_adapter_state(state, base)
+
+        class R2SNetGraph(torch.nn.Module):
+            def __init__(self) -> None:
+                super().__init__()
+                self.model = model
+
+            def forward(self, image, proposals):
+                out = self.model(image, proposals)
+                return tuple(out[name] for name in R2SNET_OUTPUTS)
+
+        return kind, R2SNetGraph().eval(), R2SNET_OUTPUTS, model.config.image_size, {"k": int(settings.get("k", 30))}
+    if kind == "r2snet_anchored":
+        from r2snet.adaptation import load_pretrained
+        from r2snet.anchored import anchor_features, head_from_state
+
+        head, settings = head_from_state(state)
+        model = load_pretrained(base).eval()
+
+        class AnchoredGraph(torch.nn.Module):
+            def __init__(self) -> None:
+                super().__init__()
+                self.model, self.head = model, head
+
+            def forward(self, image, proposals):
+                return (self.head(anchor_features(self.model, self.model.bfnet(image), proposals)),)
+
+        return kind, AnchoredGraph().eval(), ANCHORED_OUTPUTS, model.config.image_size, settings
+    raise ExportError(f"adapter kind {kind!r} has no network to export")
+
+
+def _recalibration_json(state: dict, out: Path, sha: str) -> ExportReport:
+    from r2snet.recalibrated import Recalibration
+
+    r = Recalibration.from_state(state)
+    path = out.with_suffix(".json")
+    settings = asdict(r)
+    _write_atomic(path, json.dumps({"kind": "recalibrated_tasknet", "adapter_sha256": sha, **settings}, indent=1).encode())
+    return ExportReport("recalibrated_tasknet", str(path), sha, settings=settings)
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def export_adapter(data: bytes, out: str | Path, base=None, check_k: tuple[int, ...] = CHECK_K,
+                   tolerance: float = TOLERANCE, threads: int = 1) -> ExportReport:
+    """Adapter safetensors bytes -> ``out`` (.onnx; a .json beside it for the recalibrated kind).
+    ``base``: the pre-trained R2SNet (model or path; None: the default weights) for kinds that
+    need it. Raises ExportError if the graph differs from torch by more than ``tolerance``."""
+    import onnx
+    import onnxruntime as ort
+    import torch
+
+    from r2snet.adapters import adapter_kind, state_from_bytes
+
+    t0 = time.monotonic()
+    out = Path(out)
+    sha = hashlib.sha256(bytes(data)).hexdigest()
+    state = state_from_bytes(data)
+    if adapter_kind(state) == "recalibrated_tasknet":
+        return _recalibration_json(state, out, sha)
+    kind, graph, outputs, (h, w), settings = _graphs(state, base)
+    image = torch.from_numpy(np.random.default_rng(1).standard_normal((1, 3, h, w)).astype(np.float32))
+    tmp = out.with_name(out.name + f".tmp{os.getpid()}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    k_dim = torch.export.Dim("k", min=1, max=MAX_K)
+    try:
+        torch.onnx.export(graph, (image, torch.from_numpy(example_proposals(30))), str(tmp), input_names=list(ONNX_INPUTS),
+                          output_names=list(outputs), dynamic_shapes={"image": None, "proposals": {1: k_dim}},
+                          dynamo=True, external_data=False, verbose=False)
+        model = onnx.load(str(tmp))
+        meta = {"door_fleet.kind": kind, "door_fleet.adapter_sha256": sha, "door_fleet.image_size": json.dumps([h, w]),
+                "door_fleet.settings": json.dumps(settings)}
+        for key, value in meta.items():
+            entry = model.metadata_props.add()
+            entry.key, entry.value = key, value
+        onnx.save(model, str(tmp))
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads
+        session = ort.InferenceSession(str(tmp), options, providers=["CPUExecutionProvider"])
+        worst = {name: 0.0 for name in outputs}
+        for k in check_k:
+            p = example_proposals(k, seed=k)
+            with torch.no_grad():
+                want = graph(image, torch.from_numpy(p))
+            got = session.run(list(outputs), {"image": image.numpy(), "proposals": p})
+            for name, a, b in zip(outputs, got, want):
+                if a.shape != tuple(b.shape):
+                    raise ExportError(f"{name}: ONNX shape {a.shape} != torch {tuple(b.shape)} at k={k}")
+                worst[name] = max(worst[name], float(np.abs(a - b.numpy()).max()))
+        bad = {n: d for n, d in worst.items() if not d <= tolerance}
+        if bad:
+            raise ExportError(f"ONNX differs from torch by more than {tolerance}: {bad}")
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+        tmp.with_name(tmp.name + ".data").unlink(missing_ok=True)  # in case an exporter wrote weights apart
+    return ExportReport(kind, str(out), sha, tuple(outputs), worst, tuple(check_k), round(time.monotonic() - t0, 2), settings)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m r2snet.export ADAPTER OUT [--pretrained PATH]``: prints the report as JSON."""
+    ap = argparse.ArgumentParser(prog="python -m r2snet.export", description=__doc__.split("\n")[0])
+    ap.add_argument("adapter", help="adapter file (.safetensors)")
+    ap.add_argument("out", help="ONNX file to write (a recalibrated TaskNet adapter writes .json)")
+    ap.add_argument("--pretrained", default=None, help="pre-trained R2SNet weights (default: the package's)")
+    ap.add_argument("--threads", type=int, default=1, help="torch / onnxruntime threads for the check")
+    args = ap.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(max(1, args.threads))
+    try:
+        report = export_adapter(Path(args.adapter).read_bytes(), args.out, args.pretrained, threads=args.threads)
+    except (OSError, ValueError) as e:  # ExportError is a ValueError; so are malformed adapters
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(asdict(report), indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,200 @@
+"""The robot's refiner on onnxruntime + numpy: no torch in the agent process.
+
+How an adapter's ONNX reaches the robot (docs/onnx.md): the robot receives the same signed
+safetensors adapter as before (fetched, verified, cached); ``load_onnx_refiner`` looks for
+``<onnx_dir>/<sha256>.onnx`` and, when it is missing, writes it once with
+``python -m r2snet.export`` in a *child process* (the package depends on torch, so it is on
+disk; it is just never loaded into the agent). The file is named by the adapter's sha256, so
+a cached export can never be applied to another adapter, and the ONNX metadata repeats it.
+
+Per frame (shapes for one image, k proposals):
+
+    image uint8 BGR [H, W, 3] --r2snet/preprocess.py--> [1, 3, h, w]
+    proposals [N, 7] --top-k, pad--> [1, k, 7] (+ valid [k])
+    onnxruntime -> r2snet: relabel [1, k, 3], rescore [1, k, 10], suppress [1, k, 2]
+                   anchored: residual [1, k, 2]
+    numpy decoding (r2snet/refine.py, r2snet/anchored_decode.py) -> NMS -> Detections
+
+The recalibrated TaskNet kind has no network: it runs as ``RecalibratedTaskNet`` from the
+adapter tensors read with safetensors' numpy loader.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from perception_common.runtime.malloc import release_free_memory
+from r2snet.adapters import adapter_kind
+from r2snet.preprocess import preprocess_array
+from r2snet.refine import Detections, RefineConfig, pad_proposals, refine_outputs
+
+log = logging.getLogger("robot_agent.onnx_refiner")
+EXPORT_TIMEOUT_S = 600.0
+# Every this many frames the freed heap goes back to the OS: per-frame numpy / onnxruntime
+# scratch otherwise leaves ~20 MB of free pages counted in the RSS (measured, docs/results.md).
+TRIM_EVERY_FRAMES = 32
+
+
+class OnnxRefinerError(RuntimeError):
+    """The adapter could not be exported or loaded for onnxruntime."""
+
+
+def numpy_state(data: bytes) -> dict[str, np.ndarray]:
+    """safetensors bytes -> numpy arrays (never pickle); ValueError if they are not safetensors."""
+    from safetensors.numpy import load
+
+    try:
+        return load(bytes(data))
+    except Exception as e:  # safetensors raises its own error types
+        raise ValueError(f"not a safetensors adapter ({len(data)} bytes): {e}") from None
+
+
+def _first(state: dict, name: str) -> float:
+    return float(np.asarray(state[name]).reshape(-1)[0])
+
+
+class OnnxRefiner:
+    """An exported adapter on onnxruntime behind the agent's refiner interface
+    (``refine`` / ``refine_batch`` / ``detect``, ``kind``)."""
+
+    precision = "float32"
+    packed_layers = 0
+
+    def __init__(self, onnx_path: str | Path, kind: str, config: RefineConfig, decoding: str = "dual",
+                 threads: int | None = 1):
+        import onnxruntime as ort
+
+        options = ort.SessionOptions()
+        if threads:
+            options.intra_op_num_threads = int(threads)
+            options.inter_op_num_threads = 1
+        options.log_severity_level = 3  # errors only: its graph-optimisation notes are not the robot's concern
+        self.session = ort.InferenceSession(str(onnx_path), options, providers=["CPUExecutionProvider"])
+        release_free_memory()  # building the session peaks ~40 MB above what it keeps (docs/results.md)
+        meta = self.session.get_modelmeta().custom_metadata_map
+        if meta.get("door_fleet.kind") != kind:
+            raise OnnxRefinerError(f"{onnx_path}: ONNX holds kind {meta.get('door_fleet.kind')!r}, adapter is {kind!r}")
+        self.image_size = tuple(json.loads(meta["door_fleet.image_size"]))
+        self.kind, self.config, self.decoding = kind, config, decoding
+        self.outputs = [o.name for o in self.session.get_outputs()]
+        self.sha256 = meta.get("door_fleet.adapter_sha256", "")
+        self._frames_since_trim = 0
+
+    def refine_batch(self, images: list[np.ndarray], proposals: list[np.ndarray],
+                     conf_threshold: float | None = None) -> list[Detections]:
+        if len(images) != len(proposals):
+            raise ValueError(f"{len(images)} images but {len(proposals)} proposal sets")
+        cfg = self.config if conf_threshold is None else dataclasses.replace(self.config, conf_threshold=conf_threshold)
+        dets = []
+        for image, rows in zip(images, proposals):
+            padded, valid = pad_proposals(rows, cfg.k)
+            x = preprocess_array([image], self.image_size)
+            out = dict(zip(self.outputs, self.session.run(self.outputs, {"image": x, "proposals": padded[None]})))
+            h, w = image.shape[:2]
+            if self.kind == "r2snet_anchored":
+                from r2snet.anchored_decode import decode_anchored
+
+                dets.append(decode_anchored(padded, out["residual"][0], valid, w, h, cfg.nms_iou, cfg.conf_threshold,
+                                            self.decoding))
+            else:
+                dets.append(refine_outputs(padded, {n: v[0] for n, v in out.items()}, valid, w, h, cfg))
+        self._frames_since_trim += len(images)
+        if self._frames_since_trim >= TRIM_EVERY_FRAMES:
+            self._frames_since_trim = 0
+            release_free_memory()
+        return dets
+
+    def refine(self, image: np.ndarray, proposals: np.ndarray) -> Detections:
+        return self.refine_batch([image], [proposals])[0]
+
+    def detect(self, image: np.ndarray, proposals: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Refinement + NMS without the confidence threshold -> (pixel xyxy [n, 4], conf [n], label [n])."""
+        d = self.refine_batch([image], [proposals], conf_threshold=0.0)[0]
+        return d.boxes, d.scores, d.labels
+
+
+def export_in_child(data: bytes, onnx_path: Path, pretrained: str | None = None, timeout_s: float = EXPORT_TIMEOUT_S) -> None:
+    """Write ``onnx_path`` for adapter ``data`` with ``python -m r2snet.export`` in a child
+    process (torch is loaded there, never here). OnnxRefinerError with the child's message."""
+    onnx_path.parent.mkdir(parents=True, exist_ok=True)
+    adapter = onnx_path.with_suffix(f".adapter{os.getpid()}.safetensors")
+    adapter.write_bytes(data)
+    cmd = [sys.executable, "-m", "r2snet.export", str(adapter), str(onnx_path), "--threads", "1"]
+    if pretrained:
+        cmd += ["--pretrained", str(pretrained)]
+    try:
+        res = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        raise OnnxRefinerError(f"ONNX export took longer than {timeout_s:.0f}s") from None
+    finally:
+        adapter.unlink(missing_ok=True)
+    if res.returncode != 0 or not onnx_path.is_file():
+        tail = (res.stderr.strip().splitlines() or ["no message"])[-1]
+        raise OnnxRefinerError(f"ONNX export failed (exit {res.returncode}): {tail[:300]}")
+    log.info("adapter exported to %s", onnx_path)
+
+
+def load_onnx_refiner(data: bytes, onnx_dir: str | Path, nms_iou: float = 0.5, threads: int | None = 1,
+                      pretrained: str | None = None):
+    """Adapter safetensors bytes -> a torch-free refiner of its kind (exporting it once when
+    ``<onnx_dir>/<sha256>.onnx`` is missing). ValueError for a malformed adapter,
+    OnnxRefinerError when the export fails."""
+    import hashlib
+
+    state = numpy_state(data)
+    kind = adapter_kind(state)
+    if kind == "recalibrated_tasknet":
+        from r2snet.recalibrated import RecalibratedTaskNet
+
+        return RecalibratedTaskNet.from_state(state, nms_iou=nms_iou)
+    sha = hashlib.sha256(bytes(data)).hexdigest()
+    onnx_path = Path(onnx_dir) / f"{sha}.onnx"
+    try:
+        if kind == "r2snet_anchored":
+            from r2snet.anchored_decode import DECODINGS
+
+            code = int(_first(state, "anchored.decoding"))
+            if not 0 <= code < len(DECODINGS):
+                raise ValueError(f"unknown decoding code {code}")
+            # the agent's NMS IoU overrides the adapter's, as r2snet.adapters.load_refiner does
+            cfg = RefineConfig(k=int(_first(state, "adapter.k")), nms_iou=nms_iou,
+                               conf_threshold=_first(state, "anchored.threshold"))
+            decoding = DECODINGS[code]
+        else:
+            cfg = RefineConfig(k=int(_first(state, "adapter.k")) if "adapter.k" in state else RefineConfig.k, nms_iou=nms_iou)
+            decoding = "dual"
+    except KeyError as e:
+        raise ValueError(f"malformed {kind} adapter: lacks {e.args[0]}") from None
+    del state  # the weights live in the ONNX session from here on (RSS: docs/results.md)
+    if not onnx_path.is_file():
+        export_in_child(data, onnx_path, pretrained)
+    return OnnxRefiner(onnx_path, kind, cfg, decoding, threads)
+
+def onnx_available() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("onnxruntime") is not None
+
+
+def agent_onnx_refiner(data: bytes, onnx_dir: str | Path, config):
+    """The agent's choice (``AgentConfig.refiner``): the onnxruntime refiner, or None where the
+    agent should use torch ("auto" without onnxruntime, or when loading it failed; logged).
+    With "onnx" a failure raises."""
+    if config.refiner == "auto" and not onnx_available():
+        return None
+    try:
+        refiner = load_onnx_refiner(data, onnx_dir, config.nms_iou, config.torch_threads)
+    except Exception as e:  # noqa: BLE001 - "auto" falls back to torch
+        if config.refiner == "onnx":
+            raise
+        log.warning("onnxruntime refiner unavailable (%s); using torch", e)
+        return None
+    log.info("adapter loaded on onnxruntime (%s)", refiner.kind)
+    return refiner

@@ -1,0 +1,157 @@
+"""ONNX on the robot (docs/onnx.md): export checked against torch, the onnxruntime refiner gives
+the torch refiner's detections, and its import chain never loads torch."""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from r2snet.export import TOLERANCE, ExportError, example_proposals, export_adapter
+from robot_agent.onnx_refiner import load_onnx_refiner
+
+PRETRAINED = Path(__file__).resolve().parent.parent / "weights" / "r2snet_pretrained.safetensors"
+
+
+def _frame():
+    """A simulated frame and TaskNet-like proposals around its doors (plus clutter) [100, 7]."""
+    from fleet.sim.environment import load_environment
+    from fleet.sim.render import render_frame
+
+    s = render_frame(load_environment("house1"), 100_000)
+    h, w = s.image.shape[:2]
+    rows = []
+    rng = np.random.default_rng(0)
+    for (x0, y0, x1, y1), label in zip(s.boxes, s.labels):
+        for j in range(10):
+            j_xy = rng.normal(0, 0.01, 4)
+            cx, cy, bw, bh = (x0 + x1) / 2 / w + j_xy[0], (y0 + y1) / 2 / h + j_xy[1], (x1 - x0) / w, (y1 - y0) / h
+            p_open = 0.8 if label == 1 else 0.15
+            rows.append([cx, cy, bw * (1 + j_xy[2]), bh * (1 + j_xy[3]), 0.95 - 0.05 * j, (1 - p_open) * 0.98, p_open * 0.98])
+    clutter = example_proposals(100, seed=5)[0]
+    p = np.concatenate([np.asarray(rows, np.float32), clutter])[:100]
+    return s.image, np.clip(p, 0.0, 1.0).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def plain_export(tmp_path_factory):
+    """The pre-trained R2SNet as a (full) r2snet adapter, exported once for this module."""
+    data = PRETRAINED.read_bytes()
+    out = tmp_path_factory.mktemp("onnx") / "plain.onnx"
+    return data, export_adapter(data, out)
+
+
+def _same_detections(a, b, atol=1e-3):
+    (ba, sa, la), (bb, sb, lb) = a, b
+    assert len(sa) == len(sb) and len(sa) > 0
+    np.testing.assert_allclose(ba, bb, atol=atol)
+    np.testing.assert_allclose(sa, sb, atol=atol)
+    np.testing.assert_array_equal(la, lb)
+
+
+def test_export_matches_torch_and_names_itself(plain_export):
+    import onnx
+
+    data, report = plain_export
+    assert report.kind == "r2snet" and report.outputs == ("relabel", "rescore", "suppress")
+    assert set(report.max_abs_diff) == set(report.outputs) and max(report.max_abs_diff.values()) <= TOLERANCE
+    assert 1 in report.checked_k and 100 in report.checked_k  # dynamic k
+    meta = {p.key: p.value for p in onnx.load(report.path).metadata_props}
+    assert meta["door_fleet.kind"] == "r2snet" and meta["door_fleet.adapter_sha256"] == report.adapter_sha256
+    assert not list(Path(report.path).parent.glob("*.tmp*"))  # nothing half-written left beside it
+
+
+def test_onnx_refiner_gives_the_torch_detections(plain_export, tmp_path):
+    from r2snet.refine import Refiner
+
+    data, report = plain_export
+    onnx_dir = tmp_path / "onnx"
+    onnx_dir.mkdir()
+    shutil.copy(report.path, onnx_dir / f"{report.adapter_sha256}.onnx")  # as the agent caches it
+    image, proposals = _frame()
+    got = load_onnx_refiner(data, onnx_dir).detect(image, proposals)
+    want = Refiner.from_bytes(data, precision="float32").detect(image, proposals)
+    _same_detections(got, want)
+
+
+def test_onnx_path_never_imports_torch(plain_export, tmp_path):
+    """The agent's import chain and a refinement on onnxruntime, in a fresh interpreter."""
+    data, report = plain_export
+    onnx_dir = tmp_path / "onnx"
+    onnx_dir.mkdir()
+    shutil.copy(report.path, onnx_dir / f"{report.adapter_sha256}.onnx")
+    (tmp_path / "adapter.safetensors").write_bytes(data)
+    image, proposals = _frame()
+    np.savez(tmp_path / "frame.npz", image=image, proposals=proposals)
+    code = f"""
+import sys, numpy as np
+import robot_agent.agent, robot_agent.sources, robot_agent.rmw_zenoh, robot_agent.ros2_messages
+from robot_agent.agent import AgentConfig
+from robot_agent.onnx_refiner import agent_onnx_refiner
+cfg = AgentConfig(robot_id="r1", refiner="onnx")
+r = agent_onnx_refiner(open({str(tmp_path / 'adapter.safetensors')!r}, "rb").read(), {str(onnx_dir)!r}, cfg)
+f = np.load({str(tmp_path / 'frame.npz')!r})
+boxes, scores, labels = r.detect(f["image"], f["proposals"])
+print(len(scores), "torch" in sys.modules)
+"""
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    n, torch_loaded = res.stdout.split()
+    assert int(n) > 0 and torch_loaded == "False"
+
+
+@pytest.mark.slow  # a second full export (~15-30 s on 2 cores)
+def test_anchored_export_and_refiner(tmp_path):
+    import torch
+    from safetensors.torch import save
+
+    from r2snet.anchored import AnchoredHead, AnchoredRefiner, head_state
+    from r2snet.adapters import state_from_bytes
+
+    torch.manual_seed(0)
+    head = AnchoredHead()
+    torch.nn.init.normal_(head.out.weight, std=0.3)  # a trained-looking residual (an untrained one is 0)
+    torch.nn.init.normal_(head.out.bias, std=0.3)
+    data = save(head_state(head.eval(), 30, 0.2, 0.5))
+    report = export_adapter(data, tmp_path / "onnx" / "anchored.onnx")
+    assert report.kind == "r2snet_anchored" and report.outputs == ("residual",)
+    assert report.max_abs_diff["residual"] <= TOLERANCE
+    (tmp_path / "onnx" / "anchored.onnx").rename(tmp_path / "onnx" / f"{report.adapter_sha256}.onnx")
+    image, proposals = _frame()
+    got = load_onnx_refiner(data, tmp_path / "onnx").detect(image, proposals)
+    want = AnchoredRefiner.from_state(state_from_bytes(data), precision="float32", nms_iou=0.5).detect(image, proposals)
+    _same_detections(got, want)
+
+
+def test_recalibrated_kind_needs_no_network(tmp_path):
+    from safetensors.torch import save
+
+    from r2snet.recalibrated import Recalibration, RecalibratedTaskNet
+
+    data = save(Recalibration(0.6, 0.25, 30, 0.5).to_state())
+    report = export_adapter(data, tmp_path / "r.onnx")
+    assert report.path.endswith("r.json") and report.kind == "recalibrated_tasknet"
+    assert json.loads(Path(report.path).read_text())["class_bias"] == 0.25
+    refiner = load_onnx_refiner(data, tmp_path / "none")  # nothing exported, nothing needed
+    assert isinstance(refiner, RecalibratedTaskNet) and not (tmp_path / "none").exists()
+
+
+def test_bad_adapters_get_clear_errors(tmp_path):
+    with pytest.raises(ValueError, match="not a safetensors adapter"):
+        export_adapter(b"garbage", tmp_path / "x.onnx")
+    with pytest.raises(ValueError, match="not a safetensors adapter"):
+        load_onnx_refiner(b"garbage", tmp_path)
+    (tmp_path / "bad.safetensors").write_bytes(b"garbage")
+    res = subprocess.run([sys.executable, "-m", "fleet", "r2snet", "export", str(tmp_path / "bad.safetensors"),
+                          "--out", str(tmp_path / "x.onnx")], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and "not a safetensors adapter" in res.stderr and "Traceback" not in res.stderr
+    assert not (tmp_path / "x.onnx").exists()
+    with pytest.raises(ValueError, match="refiner must be one of"):
+        from robot_agent.agent import AgentConfig
+
+        AgentConfig(robot_id="r1", refiner="tensorrt")
+    assert issubclass(ExportError, ValueError)

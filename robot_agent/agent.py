@@ -81,12 +81,10 @@ class AgentConfig:
     waiting_fps: float | None = 2.0  # pace while waiting for the adapter (leaves CPU to the worker)
     report: str | None = None  # write summary() as JSON here at exit
     examples: int = 0  # keep this many example frames (image + both detections) for the report
-    torch_threads: int | None = 1
+    torch_threads: int | None = 1  # threads of the refiner (torch or onnxruntime)
     connect_timeout_ms: int = 10_000
     credentials: str = ""  # identity folder (fleet credentials issue robot ID): mutual TLS + signed adapters only; "" = plain TCP (tests only)
-    # R2SNet on "onnx" (onnxruntime, no torch in this process; robot_agent/onnx_refiner.py),
-    # "torch", or "auto" = onnx where onnxruntime is installed (the faster path, docs/results.md)
-    refiner: str = "auto"
+    refiner: str = "auto"  # R2SNet on onnx (onnxruntime, torch never imported; docs/onnx.md) | torch | auto = onnx where onnxruntime is installed (faster, docs/results.md)
     ros_topic: str = ""  # also publish vision_msgs/msg/Detection2DArray on this ROS 2 topic over rmw_zenoh keys ("" = off; docs/ros2.md)
     ros_domain: int = 0  # ROS_DOMAIN_ID of the ROS 2 graph (ros_topic and the ros: source)
     ros_frame_id: str = "camera"  # header.frame_id of the detections when the frame source gives none

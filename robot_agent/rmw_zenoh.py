@@ -30,6 +30,11 @@ QOS_KEEP_LAST_10 = "::,10:,:,:,,"
 _ENTITY_IDS = itertools.count(1)  # node and entity ids, unique within this process's session(s)
 
 
+def next_entity_id() -> int:
+    """A node or entity id not used before by this process (ids only need to be unique per session)."""
+    return next(_ENTITY_IDS)
+
+
 def check_topic(topic: str) -> str:
     """A ROS 2 topic name, fully qualified ("/a/b"): ValueError for one Zenoh or ROS would refuse."""
     import re
@@ -115,7 +120,7 @@ class RosPublisher:
 
         self.session, self.topic, self.typename = session, check_topic(topic), typename
         zid = str(session.info.zid())
-        node_id, entity_id = next(_ENTITY_IDS), next(_ENTITY_IDS)
+        node_id, entity_id = next_entity_id(), next_entity_id()
         self.key = topic_key(domain, topic, typename)
         self.node_key = node_token(domain, zid, node_id, valid_node_name(node))
         self.publisher_key = endpoint_token("MP", domain, zid, node_id, entity_id, node, topic, typename, qos)

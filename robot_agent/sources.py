@@ -215,7 +215,7 @@ class RosTopicSource(FrameSource):
         # any type hash: Humble's rmw_zenoh has none, and the hash does not change the CDR layout
         self.key = f"{int(domain)}/{self.topic.strip('/')}/{rmw_zenoh.dds_type_name(self.typename)}/*"
         zid = str(session.info.zid())
-        node_id, entity_id = next(rmw_zenoh._ENTITY_IDS), next(rmw_zenoh._ENTITY_IDS)
+        node_id, entity_id = rmw_zenoh.next_entity_id(), rmw_zenoh.next_entity_id()
         self._entities = [
             session.liveliness().declare_token(rmw_zenoh.node_token(domain, zid, node_id, rmw_zenoh.valid_node_name(node))),
             session.liveliness().declare_token(rmw_zenoh.endpoint_token("MS", domain, zid, node_id, entity_id, node,

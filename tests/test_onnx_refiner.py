@@ -79,10 +79,11 @@ def test_onnx_refiner_gives_the_torch_detections(plain_export, tmp_path):
 
 
 def test_onnx_path_never_imports_torch(plain_export, tmp_path):
-    """The agent's import chain and a refinement on onnxruntime, in a fresh interpreter."""
+    """The agent's import chain, its default refiner choice ("auto") and a refinement on
+    onnxruntime, in a fresh interpreter."""
     data, report = plain_export
-    onnx_dir = tmp_path / "onnx"
-    onnx_dir.mkdir()
+    onnx_dir = tmp_path / "cache" / "r1" / "onnx"  # where the agent of robot r1 keeps its exports
+    onnx_dir.mkdir(parents=True)
     shutil.copy(report.path, onnx_dir / f"{report.adapter_sha256}.onnx")
     (tmp_path / "adapter.safetensors").write_bytes(data)
     image, proposals = _frame()
@@ -90,10 +91,11 @@ def test_onnx_path_never_imports_torch(plain_export, tmp_path):
     code = f"""
 import sys, numpy as np
 import robot_agent.agent, robot_agent.sources, robot_agent.rmw_zenoh, robot_agent.ros2_messages
-from robot_agent.agent import AgentConfig
-from robot_agent.onnx_refiner import agent_onnx_refiner
-cfg = AgentConfig(robot_id="r1", refiner="onnx")
-r = agent_onnx_refiner(open({str(tmp_path / 'adapter.safetensors')!r}, "rb").read(), {str(onnx_dir)!r}, cfg)
+from robot_agent.agent import Agent, AgentConfig
+from robot_agent.sources import FrameSource
+agent = Agent(AgentConfig(robot_id="r1", cache_dir={str(tmp_path / 'cache')!r}), None, FrameSource(), tasknet=object())
+r = agent.load_refiner(open({str(tmp_path / 'adapter.safetensors')!r}, "rb").read())
+assert type(r).__name__ == "OnnxRefiner", type(r)
 f = np.load({str(tmp_path / 'frame.npz')!r})
 boxes, scores, labels = r.detect(f["image"], f["proposals"])
 print(len(scores), "torch" in sys.modules)

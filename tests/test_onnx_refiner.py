@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from r2snet.export import TOLERANCE, ExportError, example_proposals, export_adapter
+from r2snet.export import TOLERANCE, ExportError, ExportReport, example_proposals, export_adapter
 from robot_agent.onnx_refiner import load_onnx_refiner
 
 PRETRAINED = Path(__file__).resolve().parent.parent / "weights" / "r2snet_pretrained.safetensors"
@@ -39,10 +39,15 @@ def _frame():
 
 @pytest.fixture(scope="module")
 def plain_export(tmp_path_factory):
-    """The pre-trained R2SNet as a (full) r2snet adapter, exported once for this module."""
-    data = PRETRAINED.read_bytes()
+    """The pre-trained R2SNet as a (full) r2snet adapter, exported once for this module with
+    `fleet r2snet export` (its report, with the largest differences to torch, on stdout)."""
     out = tmp_path_factory.mktemp("onnx") / "plain.onnx"
-    return data, export_adapter(data, out)
+    res = subprocess.run([sys.executable, "-m", "fleet", "r2snet", "export", str(PRETRAINED), "--out", str(out)],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    d = json.loads(res.stdout)
+    report = ExportReport(**{**d, "outputs": tuple(d["outputs"]), "checked_k": tuple(d["checked_k"])})
+    return PRETRAINED.read_bytes(), report
 
 
 def _same_detections(a, b, atol=1e-3):

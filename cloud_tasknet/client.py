@@ -342,12 +342,10 @@ def open_session(router_endpoint: str | None = None, connect_timeout_ms: int = 1
     """A Zenoh client session to the fleet's router (loopback config from zenoh_config);
     ``credentials``: an identity folder (mutual TLS, perception_common/transport/security.py).
     The caller must close it."""
-    import zenoh
-
-    from perception_common.transport.zenoh_config import client_config
+    from perception_common.transport.zenoh_config import open_client
 
     # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
-    return zenoh.open(client_config(router_endpoint, connect_timeout_ms, credentials))
+    return open_client(router_endpoint, connect_timeout_ms, credentials)
 
 
 @contextlib.contextmanager

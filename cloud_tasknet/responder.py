@@ -400,7 +400,7 @@ def serve(config: ResponderConfig, stop: threading.Event | None = None, model: P
     """Run a responder until ``stop`` is set or SIGINT/SIGTERM (main thread only). Exit code."""
     import zenoh
 
-    from perception_common.transport.zenoh_config import client_config
+    from perception_common.transport.zenoh_config import open_client
 
     config.validate()
     stop = stop or threading.Event()
@@ -414,7 +414,7 @@ def serve(config: ResponderConfig, stop: threading.Event | None = None, model: P
     with stop_on_signals(stop):
         # Connect first: no router fails in milliseconds, before paying for the model.
         # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
-        with zenoh.open(client_config(config.router, config.connect_timeout_ms, config.credentials or None)) as session:
+        with open_client(config.router, config.connect_timeout_ms, config.credentials or None) as session:
             if model is None:
                 model = load_model(config.weights)
             with Responder(session, model, config) as responder:
@@ -430,7 +430,7 @@ def register_serve(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", help="ResponderConfig file (.json or .toml); flags override it")
     parser.add_argument("--weights", help="TaskNet safetensors (default weights/tasknet_general.safetensors; 'random:SEED' = untrained, for benchmarks)")
     parser.add_argument("--responder-id", dest="responder_id", help="responder id in the key space (A-Z a-z 0-9 _ -)")
-    parser.add_argument("--router", help="Zenoh router endpoint (default $FLEET_ROUTER or tcp/127.0.0.1:7447)")
+    parser.add_argument("--router", action="append", help="Zenoh router endpoint, repeatable or comma-separated: failover order (default $FLEET_ROUTER or tcp/127.0.0.1:7447)")
     parser.add_argument("--workers", type=int, help="dispatcher threads")
     parser.add_argument("--max-batch", dest="max_batch", type=int, help="most requests per model call (1 = no micro-batching)")
     parser.add_argument("--batch-window-ms", dest="batch_window_ms", type=float, help="wait to fill a batch")
@@ -452,7 +452,9 @@ def _serve_command(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     names = ("weights", "responder_id", "router", "workers", "max_batch", "batch_window_ms", "max_k", "max_image_bytes", "queue_size", "torch_threads", "connect_timeout_ms", "credentials")
     try:
-        config = load_config(ResponderConfig, args.config, {n: getattr(args, n) for n in names})
+        flags = {n: getattr(args, n) for n in names}
+        flags["router"] = ",".join(args.router) if args.router else None
+        config = load_config(ResponderConfig, args.config, flags)
         config.validate()
     except (OSError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -47,6 +47,7 @@ from perception_common.transport import keys, wire
 from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
 from robot_agent.adapter_cache import AdapterCache, AdapterSlot, CachedAdapter, Installed
 from robot_agent.adapter_trust import UntrustedAdapter, trust_from_credentials
+from robot_agent.cloud_rejoin import CloudRejoin
 from robot_agent.sources import Frame, FrameSource
 
 log = logging.getLogger("robot_agent.agent")
@@ -280,9 +281,14 @@ class Agent:
         t.start()
         self._threads.append(t)
         self._fetch_q.put(("champion", None))  # catch up on a champion announced while we were away
+        self._entities.append(CloudRejoin(s, self._catch_up))  # ... and again whenever the cloud is back in view
         self._entities.append(s.liveliness().declare_token(keys.robot_presence(self.robot_id)))
         self._wait_for_tasknet()
         return self
+
+    def _catch_up(self) -> None:
+        self._event("orchestrator_seen")
+        self._fetch_q.put(("champion", None))
 
     def _wait_for_tasknet(self) -> None:
         """Give discovery a moment at start, so the first frames are not "no TaskNet" only

@@ -83,7 +83,8 @@ def test_access_control_scopes_each_role():
     acl = access_control(ids)
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
     assert len({r["id"] for r in acl["rules"]}) == len(acl["rules"])  # Zenoh refuses repeated ids
-    assert [s["id"] for s in acl["subjects"]] == ["robot.r1", "orchestrator.main", "worker.w1", "responder.t1", "observer.o"]
+    assert [s["id"] for s in acl["subjects"]] == ["robot.r1", "orchestrator.main", "worker.w1", "responder.t1", "observer.o",
+                                                 "router.main"]
     by_role = {p["subjects"][0]: [r for r in acl["rules"] if r["id"] in p["rules"]] for p in acl["policies"]}
 
     def allowed(cn, message, flow):
@@ -98,10 +99,12 @@ def test_access_control_scopes_each_role():
     assert "fleet/robot/r1/adapter/champion" in allowed("robot.r1", "put", "egress")
     # only the orchestrator declares onboard / fetch queryables, only workers put champions,
     # only responders declare proposals queryables
-    declaring = {cn for cn in by_role for k in allowed(cn, "declare_queryable", "ingress")}
+    declaring = {cn for cn in by_role for k in allowed(cn, "declare_queryable", "ingress") if not cn.startswith("router.")}
     assert declaring == {"orchestrator.main", "responder.t1"}
     assert allowed("responder.t1", "declare_queryable", "ingress") == {"fleet/tasknet/t1/proposals"}
     assert {cn for cn in by_role if "fleet/robot/*/adapter/champion" in allowed(cn, "put", "ingress")} == {"worker.w1"}
+    # another router of the mesh: the whole key space both ways, and only that (docs/deployment.md)
+    assert allowed("router.main", "declare_queryable", "ingress") == allowed("router.main", "put", "egress") == {"fleet/**"}
     assert allowed("observer.o", "put", "ingress") == set() and allowed("observer.o", "query", "ingress") == set()
 
 

@@ -115,9 +115,7 @@ def _run(args: argparse.Namespace) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 3 if "environment" in str(e).lower() else 2
 
-    import zenoh
-
-    from perception_common.transport.zenoh_config import client_config
+    from perception_common.transport.zenoh_config import open_client
     from robot_agent.agent import Agent
     from robot_agent.onboarding import OnboardingClient, OnboardingError
 
@@ -125,7 +123,7 @@ def _run(args: argparse.Namespace) -> int:
     rc = 0
     try:
         # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
-        with stop_on_signals(stop), zenoh.open(client_config(config.router, config.connect_timeout_ms, config.credentials or None)) as session:
+        with stop_on_signals(stop), open_client(config.router, config.connect_timeout_ms, config.credentials or None) as session:
             agent = Agent(config, session, source)
             stopper = threading.Thread(target=lambda: (stop.wait(), agent.stop_event.set()), daemon=True)
             stopper.start()

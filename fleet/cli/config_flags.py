@@ -4,7 +4,8 @@ by a flag (``--field-name``), with flags winning (``perception_common.config.loa
 
 Types: str / int / float take one value; bool fields get ``--x`` / ``--no-x``; dict and list
 fields take JSON text (e.g. ``--adaptation '{"epochs": 5}'``); ``X | None`` fields accept
-``none`` for None.
+``none`` for None. Fields in ``REPEATABLE`` (``router``) may be given several times; the values
+are joined with commas (zenoh_config reads a comma-separated endpoint list: failover order).
 """
 from __future__ import annotations
 
@@ -46,6 +47,7 @@ class _NoneValue:
 
 
 _NONE = _NoneValue()
+REPEATABLE = frozenset({"router"})
 
 
 def field_comments(cls: type) -> dict[str, str]:
@@ -81,6 +83,8 @@ def add_config_flags(parser: argparse.ArgumentParser, cls: type, skip: tuple[str
         text = f"{text} (default {default!r})".strip().replace("%", "%%")
         if t is bool:
             parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=None, help=text)
+        elif f.name in REPEATABLE:
+            parser.add_argument(flag, dest=f.name, action="append", default=None, help=f"{text}; repeatable")
         else:
             parser.add_argument(flag, dest=f.name, type=_parser_for(t), default=None, help=text)
 
@@ -91,6 +95,7 @@ def config_from_args(cls: type, args: argparse.Namespace, extra: dict[str, Any] 
 
     names = {f.name for f in dataclasses.fields(cls)}
     overrides = {n: getattr(args, n) for n in names if getattr(args, n, None) is not None}
+    overrides.update({n: ",".join(v) for n, v in overrides.items() if n in REPEATABLE and isinstance(v, list)})
     overrides.update({k: v for k, v in (extra or {}).items() if v is not None})
     cfg = load_config(cls, getattr(args, "config_file", None), {k: v for k, v in overrides.items() if v is not _NONE})
     for k, v in overrides.items():  # explicit "none" on the command line

@@ -1,4 +1,8 @@
-"""`fleet router [--listen ENDPOINT] [--credentials ROOT]`: run the fleet's Zenoh router until SIGINT/SIGTERM.
+"""`fleet router [--listen ENDPOINT]... [--connect ENDPOINT]... [--credentials ROOT]`: run the fleet's Zenoh router until SIGINT/SIGTERM.
+
+``--listen`` and ``--connect`` repeat (or take comma-separated endpoints). ``--connect`` makes
+this router keep a link to another router (a building router to the cloud's: the mesh); the
+link is re-dialled while the other router is unreachable.
 
 With ``--credentials ROOT`` (a credentials root from `fleet credentials init`), the router
 listens with mutual TLS as identity ``router.<--identity>`` and enforces the access-control
@@ -12,7 +16,10 @@ import sys
 
 
 def register(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--listen", default=None, help="endpoint to listen on (default $FLEET_ROUTER or tcp/127.0.0.1:7447)")
+    parser.add_argument("--listen", action="append", default=None,
+                        help="endpoint to listen on, repeatable (default $FLEET_ROUTER or tcp/127.0.0.1:7447)")
+    parser.add_argument("--connect", action="append", default=None,
+                        help="another router's endpoint to keep a link to (the mesh), repeatable")
     parser.add_argument("--credentials", default=None,
                         help="credentials root (fleet credentials init): mutual TLS + per-role access control")
     parser.add_argument("--identity", default="main", help="router identity id under the root (default main: router.main)")
@@ -30,7 +37,7 @@ def _run(args: argparse.Namespace) -> int:
 
             credentials = str(identity_folder(args.credentials, "router", args.identity))
             access = access_control_for_root(args.credentials)
-        return run_router(args.listen, credentials=credentials, access_control=access)
+        return run_router(args.listen, credentials=credentials, access_control=access, connect=args.connect)
     except ValueError as e:  # an endpoint that is not tcp/<host>:<port>, missing credentials
         print(f"error: {e}", file=sys.stderr)
         return 2

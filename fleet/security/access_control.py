@@ -16,6 +16,12 @@ put (a declared publisher also egress declare_subscriber)).
 | worker | put job status and champion announcements of any robot; TaskNet client |
 | responder <x> | declare x's proposals queryable; x's presence token |
 | observer | subscribe to job status, detections, health, champions; watch presence |
+| router <x> | everything under fleet/**, both ways: another router of the mesh (`fleet router --connect`) |
+
+A router link carries the traffic of that router's own clients, which already passed their own
+per-role rules at that router's ingress (each router of the mesh enforces the same generated
+section), so the link itself is trusted with the whole key space; a router identity is issued
+only to routers (docs/deployment.md).
 
 Robot rules are per robot, so the router's rules are regenerated (and the router restarted)
 when a robot is issued: `fleet router --credentials ROOT` does this at every start.
@@ -83,6 +89,16 @@ def _presence_watcher(key_exprs: list[str]) -> list[dict]:
             _rule("tokens", ["liveliness_token", "reply"], OUT, key_exprs)]
 
 
+ROUTER_LINK_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
+                        "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"]
+
+
+def _router_link() -> list[dict]:
+    """Another router of the mesh: every message type, both ways, on the fleet's key space
+    (without it a router-to-router link opens but carries nothing: default deny)."""
+    return [_rule("mesh", ROUTER_LINK_MESSAGES, BOTH, [f"{keys.ROOT}/**"])]
+
+
 def _tasknet_client() -> list[dict]:
     return _querier([keys.ALL_TASKNET_PROPOSALS]) + \
         _presence_watcher([keys.TASKNET_PRESENCE_PATTERN])
@@ -117,7 +133,9 @@ def _role_rules(ref: IdentityRef) -> list[dict]:
     if ref.role == "observer":
         return (_subscriber([keys.ALL_JOB_STATUS, keys.ALL_DETECTIONS, keys.ALL_HEALTH, keys.ALL_ADAPTER_CHAMPION])
                 + _presence_watcher([keys.ALL_PRESENCE]))
-    return []  # the router's own identity needs no rule
+    if ref.role == "router":
+        return _router_link()
+    return []
 
 
 def access_control(identities: list[IdentityRef]) -> dict:

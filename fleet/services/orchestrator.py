@@ -369,14 +369,14 @@ def run(config: OrchestratorConfig, stop: threading.Event | None = None) -> int:
 
     import zenoh
 
-    from perception_common.transport.zenoh_config import client_config
+    from perception_common.transport.zenoh_config import open_client
 
     stop = stop or threading.Event()
     Path(config.upload_root).mkdir(parents=True, exist_ok=True)
     store = open_registry(config.registry_url, config.artifact_root)
     try:
         # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
-        with stop_on_signals(stop), zenoh.open(client_config(config.router, config.connect_timeout_ms, config.credentials or None)) as session:
+        with stop_on_signals(stop), open_client(config.router, config.connect_timeout_ms, config.credentials or None) as session:
             with Orchestrator(config, session, store) as orch:
                 print(f"orchestrator ready: registry {config.registry_url}, uploads in {config.upload_root}", flush=True)
                 while not stop.wait(0.5):

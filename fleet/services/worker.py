@@ -446,9 +446,7 @@ def _jsonable(value: Any) -> Any:
 def run(config: WorkerConfig, stop: threading.Event | None = None) -> int:
     from perception_common.runtime.signals import stop_on_signals
 
-    import zenoh
-
-    from perception_common.transport.zenoh_config import client_config
+    from perception_common.transport.zenoh_config import open_client
 
     stop = stop or threading.Event()
     if config.torch_threads:
@@ -456,7 +454,7 @@ def run(config: WorkerConfig, stop: threading.Event | None = None) -> int:
 
         torch.set_num_threads(int(config.torch_threads))
     # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
-    with stop_on_signals(stop), zenoh.open(client_config(config.router, config.connect_timeout_ms, config.credentials or None)) as session:
+    with stop_on_signals(stop), open_client(config.router, config.connect_timeout_ms, config.credentials or None) as session:
         worker = Worker(config, session)
         print(f"worker {worker.worker_id} ready: registry {config.registry_url}", flush=True)
         try:

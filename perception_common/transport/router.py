@@ -10,32 +10,35 @@ from perception_common.runtime.signals import stop_on_signals
 import threading
 from typing import Any
 
-from perception_common.transport.zenoh_config import router_config, router_endpoint_from_env
+from perception_common.transport.zenoh_config import parse_endpoints, router_config
 
 
-def open_router(listen_endpoint: str | None = None, credentials: str | None = None,
-                access_control: dict | None = None) -> Any:
-    """An open Zenoh session in router mode listening on ``listen_endpoint`` (default
-    $FLEET_ROUTER or tcp/127.0.0.1:7447). ``credentials``: the router's identity folder (mutual
-    TLS on a tls/ endpoint); ``access_control``: Zenoh's rules (fleet/security/access_control.py).
-    The caller must close it."""
+def open_router(listen_endpoint: str | list[str] | None = None, credentials: str | None = None,
+                access_control: dict | None = None, connect: list[str] | None = None) -> Any:
+    """An open Zenoh session in router mode listening on ``listen_endpoint`` (one, several
+    comma-separated, or a list; default $FLEET_ROUTER or tcp/127.0.0.1:7447) and keeping a link
+    to every router in ``connect`` (the mesh: a building router connects to the cloud's).
+    ``credentials``: the router's identity folder (mutual TLS on tls/ or quic/ endpoints);
+    ``access_control``: Zenoh's rules (fleet/security/access_control.py). The caller must close it."""
     import zenoh
 
     # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
-    return zenoh.open(router_config(listen_endpoint, credentials, access_control))
+    return zenoh.open(router_config(listen_endpoint, credentials, access_control, connect))
 
 
-def run_router(listen_endpoint: str | None = None, stop: threading.Event | None = None, ready: threading.Event | None = None,
-               credentials: str | None = None, access_control: dict | None = None) -> int:
+def run_router(listen_endpoint: str | list[str] | None = None, stop: threading.Event | None = None,
+               ready: threading.Event | None = None, credentials: str | None = None,
+               access_control: dict | None = None, connect: list[str] | None = None) -> int:
     """Route until ``stop`` is set or the process gets SIGINT/SIGTERM (signal handlers are
     installed only from the main thread). Returns the exit code (0)."""
     stop = stop or threading.Event()
-    endpoint = listen_endpoint or router_endpoint_from_env()
+    endpoints = parse_endpoints(listen_endpoint)
     with stop_on_signals(stop):
-        session = open_router(endpoint, credentials, access_control)
+        session = open_router(endpoints, credentials, access_control, connect)
         try:
             rules = "" if access_control is None else f", access control: {len(access_control.get('subjects', []))} identities"
-            print(f"zenoh router listening on {endpoint} (zid {session.zid()}{rules})", flush=True)
+            mesh = f", connecting to {', '.join(parse_endpoints(connect))}" if connect else ""
+            print(f"zenoh router listening on {', '.join(endpoints)}{mesh} (zid {session.zid()}{rules})", flush=True)
             if ready is not None:
                 ready.set()
             while not stop.wait(0.5):

@@ -61,12 +61,16 @@ def load_identity(folder: str | Path) -> Identity:
     return Identity(folder, files[CA_FILE], files[CERT_FILE], files[KEY_FILE])
 
 
+# QUIC always runs TLS 1.3 and takes the same transport.link.tls settings (docs/deployment.md).
+SECURE_PROTOCOLS = ("tls/", "quic/")
+
+
 def check_endpoint_security(endpoint: str, identity: Identity | None) -> None:
-    """A tls/ endpoint needs an identity and an identity needs a tls/ endpoint: a secured
-    process never falls back to plain TCP by a typo in its configuration."""
-    if identity is not None and not endpoint.startswith("tls/"):
-        raise CredentialsError(f"credentials are set, so the endpoint must be tls/<host>:<port>, got {endpoint!r}")
-    if identity is None and endpoint.startswith("tls/"):
+    """A tls/ (or quic/) endpoint needs an identity and an identity needs a tls/ (or quic/)
+    endpoint: a secured process never falls back to plain TCP by a typo in its configuration."""
+    if identity is not None and not endpoint.startswith(SECURE_PROTOCOLS):
+        raise CredentialsError(f"credentials are set, so the endpoint must be tls/<host>:<port> or quic/<host>:<port>, got {endpoint!r}")
+    if identity is None and endpoint.startswith(SECURE_PROTOCOLS):
         raise CredentialsError(f"endpoint {endpoint!r} is TLS: give the process its credentials (an identity folder)")
 
 
@@ -83,6 +87,12 @@ def client_tls(identity: Identity) -> dict:
     return {**_tls(identity, "connect"), "verify_name_on_connect": True}
 
 
-def router_tls(identity: Identity) -> dict:
-    """``transport.link.tls`` of the router: present its certificate, require the clients'."""
-    return _tls(identity, "listen")
+def router_tls(identity: Identity, connects: bool = False) -> dict:
+    """``transport.link.tls`` of the router: present its certificate, require the clients'.
+    ``connects``: it also dials other routers (the mesh), as a TLS client presenting the same
+    certificate and checking theirs against the endpoint's host."""
+    tls = _tls(identity, "listen")
+    if connects:
+        tls.update({f"connect_{k}": str(v) for k, v in (("certificate", identity.cert), ("private_key", identity.key))})
+        tls["verify_name_on_connect"] = True
+    return tls

@@ -17,7 +17,7 @@ from sqlalchemy import Engine, create_engine, event, inspect, text
 from sqlalchemy.engine import make_url
 
 MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
-HEAD_REVISION = "0003"
+HEAD_REVISION = "0004"
 DEFAULT_URL = "sqlite:///.fleet/registry.db"
 SQLITE_BUSY_TIMEOUT_S = 30.0
 # Any 64-bit constant: the advisory lock that serializes concurrent migrations on PostgreSQL.

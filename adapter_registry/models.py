@@ -1,7 +1,8 @@
 """SQLAlchemy 2.x ORM schema of the registry (the state at the newest Alembic migration; the
 migrations in ``migrations/versions`` build exactly this, a test checks they agree).
 
-Tables: robots, base_models, adapter_versions, aliases, alias_history, jobs. Timestamps are
+Tables: robots, base_models, adapter_versions, aliases, alias_history, jobs, artifact_blobs,
+artifact_signatures. Timestamps are
 stored as naive UTC (the same on SQLite and PostgreSQL, so lease comparisons are plain
 comparisons) and come back timezone-aware.
 """
@@ -10,7 +11,7 @@ from __future__ import annotations
 from datetime import datetime, timezone
 from typing import Any
 
-from sqlalchemy import (JSON, BigInteger, DateTime, Float, ForeignKey, ForeignKeyConstraint, Index, Integer,
+from sqlalchemy import (JSON, BigInteger, DateTime, Float, ForeignKey, ForeignKeyConstraint, Index, Integer, LargeBinary,
                         MetaData, String, Text, UniqueConstraint)
 from sqlalchemy.dialects.postgresql import JSONB
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
@@ -147,3 +148,28 @@ class JobRow(Base):
     created: Mapped[datetime] = mapped_column(UTCDateTime(), nullable=False)
     updated: Mapped[datetime] = mapped_column(UTCDateTime(), nullable=False)
     finished: Mapped[datetime | None] = mapped_column(UTCDateTime())
+
+
+class ArtifactBlobRow(Base):
+    """Migration 0004: one content-addressed blob (adapter weights, an accepted upload's files)
+    when the artifact store is the database (adapter_registry/db_artifacts.py). ``touched``:
+    last put, so gc's grace period covers a registration in flight."""
+
+    __tablename__ = "artifact_blobs"
+
+    sha256: Mapped[str] = mapped_column(String(64), primary_key=True)
+    size: Mapped[int] = mapped_column(BigInteger, nullable=False)
+    data: Mapped[bytes] = mapped_column(LargeBinary, nullable=False)
+    created: Mapped[datetime] = mapped_column(UTCDateTime(), nullable=False)
+    touched: Mapped[datetime] = mapped_column(UTCDateTime(), nullable=False)
+
+
+class ArtifactSignatureRow(Base):
+    """Migration 0004: the fleet signature of one adapter version, beside database blobs."""
+
+    __tablename__ = "artifact_signatures"
+
+    robot_id: Mapped[str] = mapped_column(String(128), primary_key=True)
+    version: Mapped[int] = mapped_column(Integer, primary_key=True)
+    sha256: Mapped[str] = mapped_column(String(64), nullable=False)
+    signature: Mapped[str] = mapped_column(Text, nullable=False)

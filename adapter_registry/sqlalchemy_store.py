@@ -33,7 +33,7 @@ from sqlalchemy.exc import DBAPIError, IntegrityError, OperationalError
 from sqlalchemy.orm import Session
 
 from adapter_registry import db
-from adapter_registry.artifacts import ArtifactStore, LocalArtifactStore, check_safetensors
+from adapter_registry.artifacts import ArtifactStore, LocalArtifactStore, check_safetensors, open_artifact_store
 from adapter_registry.entities import (BASE_MODEL_KINDS, CANCELLED, CHAMPION, FAILED, JOB_STATES, QUEUED, R2SNET,
                                        RUNNING, SUCCEEDED, TASKNET, AdapterVersion, AliasEvent, BaseModel, GcReport,
                                        Job, MetricDelta, Page, Robot, VersionDiff)
@@ -112,6 +112,9 @@ class SqlAlchemyAdapterStore(AdapterStore):
 
     def close(self) -> None:
         self.engine.dispose()
+        close_artifacts = getattr(self.artifacts, "close", None)  # a database artifact store's engine
+        if close_artifacts is not None:
+            close_artifacts()
 
     # -- transactions --------------------------------------------------------------------------
     def _read(self, fn: Callable[[Session], T]) -> T:
@@ -631,6 +634,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
         if dry_run:
             return report
         referenced = self._read(lambda s: set(s.execute(select(AdapterVersionRow.artifact_sha256).distinct()).scalars()))
+        referenced |= self._read(_job_blobs)  # an accepted upload's files stay as long as its job
         freed, n = 0, 0
         for digest, _size, age in self.artifacts.iter_blobs():
             if digest not in referenced and age >= artifact_grace_s:
@@ -803,6 +807,17 @@ def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
+def _job_blobs(s: Session) -> set[str]:
+    """Blobs the jobs' payloads list under "blobs" (fleet/services/upload_blobs.py puts an
+    accepted upload's files and manifest there)."""
+    out: set[str] = set()
+    for payload in s.execute(select(JobRow.payload)).scalars():
+        blobs = payload.get("blobs") if isinstance(payload, dict) else None
+        if isinstance(blobs, list):
+            out.update(b for b in blobs if isinstance(b, str))
+    return out
+
+
 def default_url() -> str:
     return os.environ.get("FLEET_REGISTRY_URL") or db.DEFAULT_URL
 
@@ -822,6 +837,6 @@ def open_store(url: str | None = None, artifact_root: str | os.PathLike[str] | N
     ``artifact_root`` (default: $FLEET_ARTIFACT_ROOT, else ``artifacts/`` beside a SQLite file,
     else .fleet/artifacts)."""
     url = db.normalize_url(url or default_url())
-    if artifact_store is None:
-        artifact_store = LocalArtifactStore(artifact_root if artifact_root is not None else default_artifact_root(url))
+    if artifact_store is None:  # a folder, or "registry" / a database URL (adapter_registry/db_artifacts.py)
+        artifact_store = open_artifact_store(artifact_root if artifact_root is not None else default_artifact_root(url), url)
     return SqlAlchemyAdapterStore(url, artifact_store, **kwargs)

@@ -11,7 +11,8 @@ import pytest
 
 from fleet.services.orchestrator import Orchestrator, OrchestratorConfig, open_registry
 from perception_common.transport import keys, wire
-from perception_common.samples import Sample, read_coco
+from fleet.services.upload_blobs import read_upload
+from perception_common.samples import Sample
 from robot_agent.agent import AdapterFetchError, fetch_adapter
 from robot_agent.onboarding import OnboardingClient, OnboardingError
 
@@ -53,7 +54,9 @@ def test_upload_registers_robot_and_enqueues_job(orch):
     assert res.n_samples == 6 and res.job_id >= 1
     job = o.store.get_job(res.job_id)
     assert job.state == "queued" and job.payload["n_samples"] == 6 and job.payload["adaptation"] == {"epochs": 1}
-    assert len(read_coco(job.payload["upload"])) == 6
+    # the samples are in the artifact store (where any worker reads them), not in a folder
+    assert len(read_upload(o.store.artifacts, job.payload)) == 6 and "upload" not in job.payload
+    assert not any((tmp / "up" / "r1").glob("*"))
     assert o.store.get_robot("r1").environment == "e1_dark_corridor"
     assert ev.wait(5) and statuses[0].job_id == res.job_id and statuses[0].state == "queued"
     # the jobs queryable answers from the registry

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from fleet.services.orchestrator import open_registry
+from fleet.services.upload_blobs import store_upload
 from fleet.services.worker import Worker, WorkerConfig, gate
 from perception_common.samples import Sample, write_coco
 
@@ -62,7 +63,8 @@ def _job(store, tmp_path, robot="r1"):
     folder = tmp_path / "up" / robot
     write_coco(samples, folder)
     store.ensure_robot(robot)
-    return store.enqueue_job(robot, {"upload": str(folder), "adaptation": {"epochs": 1}}, max_attempts=2)
+    stored = store_upload(store.artifacts, folder)  # as the orchestrator does: workers read the store
+    return store.enqueue_job(robot, {**stored.payload(), "adaptation": {"epochs": 1}}, max_attempts=2)
 
 
 def _worker(store, session, score, wid="w1", extra=None):

@@ -116,7 +116,7 @@ def _sign(args: argparse.Namespace) -> int:
         except LookupError as e:
             print(f"error: {e}", file=sys.stderr)
             return 3
-        AdapterSigner(key, args.artifact_root).sign_version(version)
+        AdapterSigner(key, args.artifact_root, args.registry_url).sign_version(version)
     finally:
         store.close()
     print(f"signed {args.robot} v{args.version} (sha256 {version.artifact_sha256[:12]})")

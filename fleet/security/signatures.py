@@ -1,6 +1,11 @@
-"""Adapter signatures beside the registry's artifacts: one small JSON file per version.
+"""Adapter signatures beside the registry's artifacts: one small JSON file per version,
 
     <artifact_root>/signatures/<robot>/v<version>.json   {"robot", "version", "sha256", "signature"}
+
+or, when the artifacts live in a database (``artifact_root`` "registry" or a database URL,
+adapter_registry/artifacts.py), one row of ``artifact_signatures`` in it, so a worker and the
+orchestrator on different hosts share signatures the way they share artifacts
+(``open_signature_store`` picks the one that goes with the artifact store).
 
 A worker writes it right after registering the version (``sign_version``); the orchestrator
 reads it to put the signature in chunk 0 of every fetch, so a robot that (re)joins and fetches
@@ -45,12 +50,56 @@ class SignatureStore:
         return doc["signature"]
 
 
+class DatabaseSignatureStore:
+    """The same two methods on the ``artifact_signatures`` table (registry migration 0004)."""
+
+    def __init__(self, url: str):
+        from adapter_registry import db
+
+        self.engine = db.make_engine(db.normalize_url(url))
+        self._write_engine = db.write_engine(self.engine)
+        db.upgrade(self.engine)
+
+    def put(self, robot_id: str, version: int, sha256: str, signature: str) -> None:
+        from sqlalchemy import delete
+
+        from adapter_registry.models import ArtifactSignatureRow as Row
+
+        keys.check_id(robot_id, "robot id")
+        with self._write_engine.begin() as conn:  # replace: signing again is deterministic
+            conn.execute(delete(Row).where(Row.robot_id == robot_id, Row.version == int(version)))
+            conn.execute(Row.__table__.insert().values(robot_id=robot_id, version=int(version), sha256=sha256,
+                                                       signature=signature))
+
+    def get(self, robot_id: str, version: int, sha256: str) -> str | None:
+        from sqlalchemy import select
+
+        from adapter_registry.models import ArtifactSignatureRow as Row
+
+        with self.engine.connect() as conn:
+            row = conn.execute(select(Row.sha256, Row.signature).where(Row.robot_id == robot_id,
+                                                                       Row.version == int(version))).first()
+        return None if row is None or row.sha256 != sha256 else row.signature
+
+    def close(self) -> None:
+        self.engine.dispose()
+
+
+def open_signature_store(artifact_root: str | Path, registry_url: str = "") -> SignatureStore | DatabaseSignatureStore:
+    """The signature store that goes with the artifact store ``artifact_root`` names."""
+    from adapter_registry.artifacts import database_url, is_database_spec
+
+    if is_database_spec(artifact_root):
+        return DatabaseSignatureStore(database_url(str(artifact_root), registry_url))
+    return SignatureStore(artifact_root)
+
+
 class AdapterSigner:
     """The worker side: sign (robot, version, sha256) with the fleet's key and store it."""
 
-    def __init__(self, private_key_path: str | Path, artifact_root: str | Path):
+    def __init__(self, private_key_path: str | Path, artifact_root: str | Path, registry_url: str = ""):
         self.key = load_private_key(private_key_path)
-        self.store = SignatureStore(artifact_root)
+        self.store = open_signature_store(artifact_root, registry_url)
 
     def sign_version(self, version: Any) -> str:
         """``version``: a registry AdapterVersion -> its signature (stored for the orchestrator)."""
@@ -59,7 +108,8 @@ class AdapterSigner:
         return sig
 
 
-def signer_from_settings(signing_key: str, credentials: str, artifact_root: str | Path) -> AdapterSigner | None:
+def signer_from_settings(signing_key: str, credentials: str, artifact_root: str | Path,
+                         registry_url: str = "") -> AdapterSigner | None:
     """The worker's signer: ``signing_key`` (a PEM file) or, when empty, the fleet signing key
     in the worker's identity folder ``credentials``; None when neither is set (an unsecured
     test fleet: adapters then go out unsigned and secured robots refuse them)."""
@@ -70,4 +120,4 @@ def signer_from_settings(signing_key: str, credentials: str, artifact_root: str 
         return None
     if not Path(path).is_file():
         raise FileNotFoundError(f"fleet signing key {path} not found (workers get it from `fleet credentials issue worker ID`)")
-    return AdapterSigner(path, artifact_root)
+    return AdapterSigner(path, artifact_root, registry_url)

@@ -15,9 +15,11 @@ Zenoh entities (keys in ``perception_common.transport.keys``):
 Each queryable's callback runs on its own thread (one at a time per queryable, zenoh-notes
 pitfall 2); uploads, job queries and adapter fetches therefore never wait on each other.
 
-On a commit, the upload is checked and stored first (``UploadStore.commit``); only then is the
-robot registered and the job enqueued. If that fails, the stored upload is removed again, so a
-bad upload leaves nothing behind, neither on disk nor in the registry.
+On a commit, the upload is checked and stored first (``UploadStore.commit``), then copied into
+the artifact store (``fleet.services.upload_blobs``: where workers on any host read it); only
+then is the robot registered and the job enqueued, and the local copy removed. If that fails,
+the local copy is removed too and the blobs, listed by no job, go at the registry's next gc, so
+a bad upload leaves nothing behind, neither on disk nor in the registry.
 """
 from __future__ import annotations
 
@@ -33,9 +35,10 @@ from typing import Any
 
 from perception_common.transport import keys, wire
 from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
-from fleet.security.signatures import SignatureStore
+from fleet.security.signatures import open_signature_store
 from fleet.services.adapter_listing import answer_versions
 from fleet.services.staging import clean_staging
+from fleet.services.upload_blobs import store_upload
 from fleet.services.uploads import UploadError, UploadStore
 from perception_common.images import ImageLimits
 from perception_common.transport.bundle import BundleError, Manifest
@@ -50,7 +53,7 @@ INTERNAL_MESSAGE = "the orchestrator failed on this request; nothing was registe
 class OrchestratorConfig:
     router: str = DEFAULT_ROUTER_ENDPOINT
     registry_url: str = "sqlite:///fleet-data/registry.db"
-    artifact_root: str = "fleet-data/artifacts"
+    artifact_root: str = "fleet-data/artifacts"  # a folder, or "registry" / a database URL: blobs in the database (no shared folder)
     upload_root: str = "fleet-data/uploads"
     max_upload_mb: float = 512.0  # total bytes of one upload
     max_image_mb: float = 8.0  # bytes of one image file (refused at begin, from the manifest)
@@ -113,7 +116,7 @@ class Orchestrator:
         self._publishers: dict[str, Any] = {}
         self._pub_lock = threading.Lock()
         self._artifacts: OrderedDict[tuple[str, int], tuple[bytes, Any]] = OrderedDict()
-        self.signatures = SignatureStore(config.artifact_root)
+        self.signatures = open_signature_store(config.artifact_root, config.registry_url)
         self._art_lock = threading.Lock()
         self._stop = threading.Event()
         self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="commit")
@@ -252,13 +255,15 @@ class Orchestrator:
         try:
             env = acc.meta.get("environment")
             self.store.ensure_robot(robot, environment=env)
-            payload = {"upload": str(acc.folder.resolve()), "upload_id": upload_id, "n_samples": acc.n_samples,
+            stored = store_upload(self.store.artifacts, acc.folder)  # where every worker reads it
+            payload = {**stored.payload(), "upload_id": upload_id, "n_samples": acc.n_samples,
                        "environment": env, "adaptation": dict(self.config.adaptation)}
             job = self.store.enqueue_job(robot, payload, max_attempts=self.config.job_max_attempts)
         except Exception:
             log.exception("registering upload %s failed", upload_id)
             self.uploads.remove_accepted(acc)
             raise UploadError("internal", INTERNAL_MESSAGE) from None
+        self.uploads.remove_accepted(acc)  # the job reads the artifact store's copy: no local folder is kept
         self.stats["uploads_accepted"] += 1
         log.info("upload %s from %s accepted: %d samples, job %s", upload_id, robot, acc.n_samples, job.id)
         try:

@@ -8,7 +8,9 @@ Layout under ``root`` (one folder per robot, one per accepted upload):
     root/<robot>/<upload_id>/annotations.json + images/   the accepted samples, always COCO
 
 A folder under ``root/<robot>/`` appears only by one ``os.replace`` of a complete, validated
-folder, so a worker never sees half an upload, and a rejected upload leaves nothing there.
+folder, so nobody sees half an upload, and a rejected upload leaves nothing there. The
+orchestrator then copies it into the artifact store, where workers read it
+(fleet/services/upload_blobs.py), and removes the folder.
 
 Limits: the whole upload (``max_upload_bytes``), each image file (``image_limits.max_bytes``,
 refused at ``begin`` from the manifest, before a byte is sent) and each image's pixel count

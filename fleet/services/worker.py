@@ -1,7 +1,8 @@
 """Adaptation worker (`fleet worker`): claims jobs from the registry, adapts, gates, announces.
 
-Any number of workers, on any machines sharing the registry URL (and the upload folder the
-job's payload names), may run at once:
+Any number of workers, on any machines sharing the registry URL and the artifact store (with
+``artifact_root = "registry"`` the registry database itself holds the accepted uploads and the
+adapters: no shared folder, fleet/services/upload_blobs.py), may run at once:
 
 1. ``claim_job(worker_id, lease)`` takes one queued job atomically (or a running one whose
    worker stopped heart-beating: its lease expired, so it is retried).
@@ -51,7 +52,7 @@ PROPOSAL_ATTEMPTS = 3  # tries per image before a job fails for want of TaskNet 
 class WorkerConfig:
     router: str = DEFAULT_ROUTER_ENDPOINT
     registry_url: str = "sqlite:///fleet-data/registry.db"
-    artifact_root: str = "fleet-data/artifacts"
+    artifact_root: str = "fleet-data/artifacts"  # a folder, or "registry" / a database URL: blobs in the database (no shared folder)
     worker_id: str = ""  # "" = <hostname>-<pid>
     lease_seconds: float = 60.0
     heartbeat_s: float = 5.0
@@ -155,7 +156,8 @@ class Worker:
                                     busy_wait_s=config.tasknet_busy_wait_s)
         self.tasknet = tasknet
         self._adapt_fn = adapt_fn
-        self.signer = signer_from_settings(config.signing_key, config.credentials, config.artifact_root)
+        self.signer = signer_from_settings(config.signing_key, config.credentials, config.artifact_root,
+                                           config.registry_url)
         self._publishers: dict[str, Any] = {}
         self.jobs_done = 0
 
@@ -301,13 +303,10 @@ class Worker:
 
         from r2snet import adaptation
         from perception_common.config import load_config
-        from fleet.services.uploads import read_accepted
+        from fleet.services.upload_blobs import read_upload
 
         payload = job.payload or {}
-        folder = payload.get("upload")
-        if not folder:
-            raise ValueError("job payload has no 'upload' folder")
-        samples = read_accepted(folder)
+        samples = read_upload(self.store.artifacts, payload)  # from the artifact store, not a shared folder
         overrides = {**self.config.adaptation, **(payload.get("adaptation") or {})}
         cfg = load_config(adaptation.AdaptationConfig, None, overrides)
 

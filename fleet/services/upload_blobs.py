@@ -1,0 +1,98 @@
+"""Accepted uploads in the artifact store, so a worker on another host reads them from the
+store every machine reaches (the registry database: adapter_registry/db_artifacts.py), not
+from the orchestrator's folder.
+
+An accepted upload (``fleet.services.uploads``: ``annotations.json`` + ``images/*``, always
+COCO) is stored file by file, each file a content-addressed blob, plus one manifest blob::
+
+    {"format": "accepted-upload-v1", "files": [{"name": "images/000000.png", "sha256": ..., "size": ...}, ...]}
+
+The job's payload carries ``upload_sha256`` (the manifest) and ``blobs`` (the manifest and
+every file: the registry's gc keeps what a job lists). A worker fetches the manifest and the
+files, each re-hashed by the store, into a private temporary folder, reads the samples and
+removes the folder. The manifest is checked before anything is written: names are relative
+paths inside the upload (no ``..``, no absolute path), sizes and digests well formed.
+"""
+from __future__ import annotations
+
+import json
+import re
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+FORMAT = "accepted-upload-v1"
+MAX_FILES = 100_000
+_NAME = re.compile(r"^[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)*$")
+_DIGEST = re.compile(r"^[0-9a-f]{64}$")
+
+
+class UploadBlobError(ValueError):
+    """A manifest that is not one this module wrote (bad JSON, a name outside the upload...)."""
+
+
+@dataclass(frozen=True)
+class StoredUpload:
+    manifest_sha256: str
+    blobs: list[str]  # the manifest first, then every file's digest
+    n_files: int
+    bytes: int
+
+    def payload(self) -> dict:
+        """The job payload's share: what the worker reads and the registry's gc keeps."""
+        return {"upload_sha256": self.manifest_sha256, "blobs": list(self.blobs)}
+
+
+def store_upload(artifacts: Any, folder: str | Path) -> StoredUpload:
+    """Put every file under ``folder`` (one in memory at a time), then the manifest."""
+    folder = Path(folder)
+    files, total = [], 0
+    for path in sorted(p for p in folder.rglob("*") if p.is_file()):
+        name = path.relative_to(folder).as_posix()
+        info = artifacts.put(path.read_bytes())
+        files.append({"name": name, "sha256": info.sha256, "size": info.size})
+        total += info.size
+    manifest = artifacts.put(json.dumps({"format": FORMAT, "files": files}, sort_keys=True).encode())
+    return StoredUpload(manifest.sha256, [manifest.sha256] + sorted({f["sha256"] for f in files}), len(files), total)
+
+
+def _manifest(artifacts: Any, sha256: str) -> list[dict]:
+    try:
+        doc = json.loads(artifacts.get(sha256))
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise UploadBlobError(f"upload manifest {sha256[:12]} is not JSON") from None
+    files = doc.get("files") if isinstance(doc, dict) and doc.get("format") == FORMAT else None
+    if not isinstance(files, list) or len(files) > MAX_FILES:
+        raise UploadBlobError(f"upload manifest {sha256[:12]} is not an {FORMAT} manifest")
+    for f in files:
+        name = f.get("name") if isinstance(f, dict) else None
+        if not (isinstance(name, str) and _NAME.match(name) and ".." not in PurePosixPath(name).parts):
+            raise UploadBlobError(f"upload manifest {sha256[:12]} names a file outside the upload: {str(name)[:80]!r}")
+        if not (isinstance(f.get("sha256"), str) and _DIGEST.match(f["sha256"]) and isinstance(f.get("size"), int)):
+            raise UploadBlobError(f"upload manifest {sha256[:12]}: bad digest or size for {name!r}")
+    return files
+
+
+def fetch_upload(artifacts: Any, manifest_sha256: str, dest: str | Path) -> Path:
+    """Write the stored upload's files under ``dest`` (a folder of this host) -> ``dest``."""
+    dest = Path(dest)
+    for f in _manifest(artifacts, manifest_sha256):
+        data = artifacts.get(f["sha256"])  # re-hashed by the store
+        if len(data) != f["size"]:
+            raise UploadBlobError(f"upload file {f['name']!r} has {len(data)} bytes, the manifest says {f['size']}")
+        path = dest / f["name"]
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(data)
+    return dest
+
+
+def read_upload(artifacts: Any, payload: dict) -> list:
+    """The samples of the upload a job's ``payload`` names (``upload_sha256``)."""
+    from fleet.services.uploads import read_accepted
+
+    sha = payload.get("upload_sha256")
+    if not isinstance(sha, str) or not _DIGEST.match(sha):
+        raise UploadBlobError("job payload names no stored upload ('upload_sha256')")
+    with tempfile.TemporaryDirectory(prefix="fleet-upload-") as tmp:
+        return read_accepted(fetch_upload(artifacts, sha, tmp))

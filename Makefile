@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test test-all faults bench clean-venv
+.PHONY: venv demo test test-all faults netns bench clean-venv
 
 # Recipes are silent (@) and pip's output goes to stderr, so `make demo ARGS=--json` prints only JSON.
 $(STAMP): pyproject.toml
@@ -31,6 +31,10 @@ test-all: $(STAMP)
 # Fault injection (tests/faults/): SIGKILL of workers, responder, router, orchestrator, agent.
 faults: $(STAMP)
 	$(BIN)/python -m pytest -q -m faults tests/faults $(ARGS)
+
+# Multi-host over Linux network namespaces (tests/netns/): needs root and PostgreSQL; a few minutes.
+netns: $(STAMP)
+	$(BIN)/python -m pytest -q -s -m netns tests/netns $(ARGS)
 
 bench: $(STAMP)
 	for f in benchmarks/bench_*.py; do echo "== $$f"; $(BIN)/python $$f || exit 1; done

@@ -173,3 +173,11 @@ def test_cloud_rejoin_fires_each_time_the_orchestrator_comes_into_view(open_sess
         assert watch.rejoins == 2
     finally:
         watch.undeclare()
+
+
+def test_router_lease_is_explicit_and_bounded():
+    cfg = json.loads(zenoh_config.router_config_json("tcp/127.0.0.1:7001", lease_ms=3000))
+    assert cfg["transport"]["link"]["tx"] == {"lease": 3000}
+    assert "tx" not in json.loads(zenoh_config.router_config_json("tcp/127.0.0.1:7001"))["transport"]["link"]
+    with pytest.raises(ValueError, match="lease_ms"):
+        zenoh_config.router_config_json("tcp/127.0.0.1:7001", lease_ms=10)

@@ -20,6 +20,8 @@ def register(parser: argparse.ArgumentParser) -> None:
                         help="endpoint to listen on, repeatable (default $FLEET_ROUTER or tcp/127.0.0.1:7447)")
     parser.add_argument("--connect", action="append", default=None,
                         help="another router's endpoint to keep a link to (the mesh), repeatable")
+    parser.add_argument("--lease-ms", type=int, default=None,
+                        help="close a link silent this long (default Zenoh's 10000; 3000 for mesh routers: docs/deployment.md)")
     parser.add_argument("--credentials", default=None,
                         help="credentials root (fleet credentials init): mutual TLS + per-role access control")
     parser.add_argument("--identity", default="main", help="router identity id under the root (default main: router.main)")
@@ -37,7 +39,8 @@ def _run(args: argparse.Namespace) -> int:
 
             credentials = str(identity_folder(args.credentials, "router", args.identity))
             access = access_control_for_root(args.credentials)
-        return run_router(args.listen, credentials=credentials, access_control=access, connect=args.connect)
+        return run_router(args.listen, credentials=credentials, access_control=access, connect=args.connect,
+                          lease_ms=args.lease_ms)
     except ValueError as e:  # an endpoint that is not tcp/<host>:<port>, missing credentials
         print(f"error: {e}", file=sys.stderr)
         return 2

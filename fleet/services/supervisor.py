@@ -45,13 +45,15 @@ class Supervisor:
         # Each child gets few threads: the fleet shares a small machine.
         self.env.setdefault("OMP_NUM_THREADS", "1")
 
-    def start(self, name: str, args: list[str], env: dict | None = None, module: str = "fleet") -> Child:
-        """Start ``python -m MODULE ARGS`` as ``name`` (log: log_dir/name.log)."""
+    def start(self, name: str, args: list[str], env: dict | None = None, module: str = "fleet",
+              prefix: list[str] | None = None) -> Child:
+        """Start ``python -m MODULE ARGS`` as ``name`` (log: log_dir/name.log). ``prefix``: a
+        command that execs the rest, e.g. ``["ip", "netns", "exec", NS]`` (tests/netns/)."""
         log = self.log_dir / f"{name}.log"
         f = open(log, "w")
         try:
             proc = subprocess.Popen(
-                [sys.executable, "-m", module, *args], cwd=ROOT, env={**self.env, **(env or {})},
+                [*(prefix or []), sys.executable, "-m", module, *args], cwd=ROOT, env={**self.env, **(env or {})},
                 stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                 process_group=0 if self.pgid is None else self.pgid)
         finally:

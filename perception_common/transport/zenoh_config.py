@@ -105,12 +105,15 @@ def client_config_json(router_endpoint: str | list[str] | None = None, connect_t
 
 
 def router_config_json(listen_endpoint: str | list[str] | None = None, credentials: str | None = None,
-                       access_control: dict | None = None, connect: list[str] | None = None) -> str:
+                       access_control: dict | None = None, connect: list[str] | None = None,
+                       lease_ms: int | None = None) -> str:
     """JSON5 text of a router config listening on explicit endpoints (one, comma-separated or a
     list). ``connect``: other routers' endpoints to keep a link to (re-dialled while down,
     ``ROUTER_RETRY``). ``credentials``: the router's identity folder (mutual TLS, on both its
     listening and its connecting side); ``access_control``: Zenoh's access_control section
-    (fleet/security/access_control.py builds it from the issued identities)."""
+    (fleet/security/access_control.py builds it from the issued identities). ``lease_ms``: how
+    long a link may stay silent before it is closed (Zenoh's default: 10 s; a mesh router wants
+    less: docs/deployment.md has what was measured when a link dies)."""
     listen = parse_endpoints(listen_endpoint)
     peers = parse_endpoints(connect) if connect else []
     identity = _identity(credentials, listen + peers)
@@ -119,6 +122,10 @@ def router_config_json(listen_endpoint: str | list[str] | None = None, credentia
     cfg["connect"] = {"endpoints": peers}
     if peers:
         cfg["connect"]["retry"] = dict(ROUTER_RETRY)
+    if lease_ms is not None:
+        if not 1000 <= int(lease_ms) <= 600_000:
+            raise ValueError(f"lease_ms must be within 1000..600000, got {lease_ms}")
+        cfg["transport"]["link"]["tx"] = {"lease": int(lease_ms)}
     if identity is not None:
         from perception_common.transport.security import router_tls
 
@@ -158,10 +165,10 @@ def open_client(router_endpoint: str | list[str] | None = None, connect_timeout_
 
 
 def router_config(listen_endpoint: str | list[str] | None = None, credentials: str | None = None,
-                  access_control: dict | None = None, connect: list[str] | None = None):
+                  access_control: dict | None = None, connect: list[str] | None = None, lease_ms: int | None = None):
     import zenoh
 
-    return zenoh.Config.from_json5(router_config_json(listen_endpoint, credentials, access_control, connect))
+    return zenoh.Config.from_json5(router_config_json(listen_endpoint, credentials, access_control, connect, lease_ms))
 
 
 def free_loopback_port() -> int:

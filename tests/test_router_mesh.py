@@ -181,3 +181,24 @@ def test_router_lease_is_explicit_and_bounded():
     assert "tx" not in json.loads(zenoh_config.router_config_json("tcp/127.0.0.1:7001"))["transport"]["link"]
     with pytest.raises(ValueError, match="lease_ms"):
         zenoh_config.router_config_json("tcp/127.0.0.1:7001", lease_ms=10)
+
+
+def test_router_rules_need_only_certificates(tmp_path):
+    """A building router's host gets the CA certificate and the issued certificates, never the
+    CA's private key: the access control is generated from those alone."""
+    import shutil
+
+    from fleet.security.access_control import access_control_for_root
+    from fleet.security.credentials import init_fleet, issue
+
+    init_fleet(tmp_path / "admin")
+    for role, ident in [("router", "b1"), ("robot", "r1")]:
+        issue(tmp_path / "admin", role, ident)
+    host = tmp_path / "router-host"
+    (host / "ca").mkdir(parents=True)
+    shutil.copy(tmp_path / "admin" / "ca" / "ca.pem", host / "ca" / "ca.pem")
+    for cert in (tmp_path / "admin" / "identities").glob("*/cert.pem"):
+        (host / "identities" / cert.parent.name).mkdir(parents=True)
+        shutil.copy(cert, host / "identities" / cert.parent.name / "cert.pem")
+    acl = access_control_for_root(host)
+    assert [s["id"] for s in acl["subjects"]] == ["robot.r1", "router.b1"]

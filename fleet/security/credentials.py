@@ -211,7 +211,10 @@ def list_identities(root: str | Path) -> list[IdentityRef]:
     from cryptography.x509.oid import NameOID
 
     root = Path(root)
-    ca_cert, _ = _load_ca(root)
+    try:  # the CA certificate only: a router host holds no CA private key (docs/deployment.md)
+        ca_cert = x509.load_pem_x509_certificate((root / "ca" / CA_FILE).read_bytes())
+    except FileNotFoundError:
+        raise CredentialsError(f"{root} holds no fleet CA certificate: run `fleet credentials init {root}` first") from None
     out = []
     for cert_path in sorted((root / "identities").glob(f"*/{CERT_FILE}")):
         cert = x509.load_pem_x509_certificate(cert_path.read_bytes())

@@ -142,3 +142,25 @@ def test_worker_on_another_host_adapts_from_the_store_alone(registry_url, tmp_pa
     finally:
         store.close()
     assert not any(tmp_path.rglob("*.safetensors"))
+
+
+def test_migration_0004_up_and_down_keeps_the_registry(registry_url, tmp_path):
+    from sqlalchemy import inspect
+
+    from adapter_registry import db
+    from adapter_registry.sqlalchemy_store import open_store
+
+    with open_store(registry_url, "registry") as s:
+        s.ensure_robot("r1")
+        register(s, "r1", 4)
+    engine = db.make_engine(registry_url)
+    try:
+        assert {"artifact_blobs", "artifact_signatures"} <= set(inspect(engine).get_table_names())
+        db.downgrade(engine, "0003")
+        assert not {"artifact_blobs", "artifact_signatures"} & set(inspect(engine).get_table_names())
+        with engine.connect() as conn:
+            assert conn.execute(text("SELECT version FROM adapter_versions")).scalar() == 1  # the version row stays
+        db.upgrade(engine)
+        assert db.current_revision(engine) == "0004"
+    finally:
+        engine.dispose()

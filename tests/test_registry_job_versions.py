@@ -87,7 +87,7 @@ def test_database_at_0002_upgrades_and_keeps_its_versions(registry_url, tmp_path
                               "artifact_size, artifact_uri, created) VALUES ('old', 1, '{}', '{}', :sha, 10, "
                               "'file:///gone', :t)"), {"sha": "0" * 64, "t": now})
         with open_store(registry_url, tmp_path / "artifacts") as s:
-            assert db.current_revision(s.engine) == "0003"
+            assert db.current_revision(s.engine) == db.HEAD_REVISION
             assert s.resolve("old/1").job_id is None
             assert register(s, "old", 5, job_id=3).version == 2
             assert register(s, "old", 6, job_id=3).version == 2

@@ -398,8 +398,6 @@ def load_model(weights: str) -> ProposalModelLike:
 
 def serve(config: ResponderConfig, stop: threading.Event | None = None, model: ProposalModelLike | None = None) -> int:
     """Run a responder until ``stop`` is set or SIGINT/SIGTERM (main thread only). Exit code."""
-    import zenoh
-
     from perception_common.transport.zenoh_config import open_client
 
     config.validate()

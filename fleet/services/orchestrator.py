@@ -372,8 +372,6 @@ def run(config: OrchestratorConfig, stop: threading.Event | None = None) -> int:
     """Run until ``stop`` is set or SIGINT/SIGTERM (main thread). Exit code."""
     from perception_common.runtime.signals import stop_on_signals
 
-    import zenoh
-
     from perception_common.transport.zenoh_config import open_client
 
     stop = stop or threading.Event()

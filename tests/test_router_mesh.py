@@ -202,3 +202,26 @@ def test_router_rules_need_only_certificates(tmp_path):
         shutil.copy(cert, host / "identities" / cert.parent.name / "cert.pem")
     acl = access_control_for_root(host)
     assert [s["id"] for s in acl["subjects"]] == ["robot.r1", "router.b1"]
+
+
+def test_quic_endpoint_with_mutual_tls_carries_queries(secure_fleet):
+    """The installed wheel has QUIC: a router on quic/ with the fleet's TLS settings, a
+    responder-like queryable and a robot's query through it."""
+    from fleet.security.access_control import access_control_for_root
+
+    endpoint = f"quic/127.0.0.1:{free_loopback_port()}"
+    router = open_router(endpoint, secure_fleet.identity("router", "main"), access_control_for_root(secure_fleet.root))
+    sessions = []
+    try:
+        responder = open_client(endpoint, 5000, secure_fleet.identity("responder", "oracle-0"))
+        robot = open_client(endpoint, 5000, secure_fleet.identity("robot", "r1"))
+        sessions += [responder, robot]
+        q = responder.declare_queryable("fleet/tasknet/oracle-0/proposals", lambda q: q.reply(q.key_expr, b"proposals"))
+        key = "fleet/tasknet/oracle-0/proposals"
+        assert wait_for(lambda: [r.ok.payload.to_bytes() for r in robot.get(key, timeout=2.0) if r.ok] == [b"proposals"],
+                        10.0, poll_s=0.2)
+        q.undeclare()
+    finally:
+        for s in reversed(sessions):
+            s.close()
+        router.close()

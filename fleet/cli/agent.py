@@ -145,9 +145,7 @@ def _run_agent(args: argparse.Namespace) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 3 if "environment" in str(e).lower() else 2
 
-    import zenoh
-
-    from perception_common.transport.zenoh_config import client_config
+    from perception_common.transport.zenoh_config import open_client
     from robot_agent.agent import Agent
     from robot_agent.onboarding import OnboardingClient, OnboardingError
 
@@ -155,7 +153,7 @@ def _run_agent(args: argparse.Namespace) -> int:
     rc = 0
     try:
         # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
-        with stop_on_signals(stop), zenoh.open(client_config(config.router, config.connect_timeout_ms, config.credentials or None)) as session:
+        with stop_on_signals(stop), open_client(config.router, config.connect_timeout_ms, config.credentials or None) as session:
             if source is None:
                 source = build_source(config, session)
             agent = Agent(config, session, source)

@@ -1,7 +1,8 @@
 """Adaptation worker (`fleet worker`): claims jobs from the registry, adapts, gates, announces.
 
-Any number of workers, on any machines sharing the registry URL (and the upload folder the
-job's payload names), may run at once:
+Any number of workers, on any machines sharing the registry URL and the artifact store (with
+``artifact_root = "registry"`` the registry database itself holds the accepted uploads and the
+adapters: no shared folder, fleet/services/upload_blobs.py), may run at once:
 
 1. ``claim_job(worker_id, lease)`` takes one queued job atomically (or a running one whose
    worker stopped heart-beating: its lease expired, so it is retried).
@@ -31,6 +32,7 @@ Progress and state changes are also published at once on ``keys.job_status(robot
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import socket
@@ -58,13 +60,17 @@ PROPOSAL_ATTEMPTS = 3  # tries per image before a job fails for want of TaskNet 
 class WorkerConfig:
     router: str = DEFAULT_ROUTER_ENDPOINT
     registry_url: str = "sqlite:///fleet-data/registry.db"
-    artifact_root: str = "fleet-data/artifacts"
+    artifact_root: str = "fleet-data/artifacts"  # a folder, or "registry" / a database URL: blobs in the database (no shared folder)
     worker_id: str = ""  # "" = <hostname>-<pid>
     lease_seconds: float = 60.0
     heartbeat_s: float = 5.0
     poll_s: float = 1.0  # wait between claims when the queue is empty
     max_jobs: int | None = None  # exit after this many jobs (None: run until stopped)
     idle_exit_s: float | None = None  # exit after this long with no job (None: never)
+    # "yardstick": fleet/services/gate.py decides. "always": every adapter is registered and
+    # promoted, its figures still recorded -- for fleet tests whose subject is not the gate
+    # (tests/netns/), never for robots in service
+    gate: str = "yardstick"
     tasknet_timeout_s: float = 10.0
     tasknet_wait_s: float = 30.0  # how long to wait for a TaskNet responder to appear
     tasknet_busy_wait_s: float = 60.0  # per request: wait out busy responders' retry-after this long at most
@@ -118,6 +124,8 @@ class _Heartbeat(threading.Thread):
 class Worker:
     def __init__(self, config: WorkerConfig, session: Any, store: Any | None = None, tasknet: Any | None = None,
                  adapt_fn: Callable | None = None, refiner_loader: Callable | None = None):
+        if config.gate not in ("yardstick", "always"):
+            raise ValueError(f"gate must be 'yardstick' or 'always', got {config.gate!r}")
         self.config = config
         self.session = session
         self.worker_id = config.worker_id or default_worker_id()
@@ -135,7 +143,8 @@ class Worker:
         self.tasknet = tasknet
         self._adapt_fn = adapt_fn
         self._refiner_loader = refiner_loader  # None: r2snet.adapters.load_refiner
-        self.signer = signer_from_settings(config.signing_key, config.credentials, config.artifact_root)
+        self.signer = signer_from_settings(config.signing_key, config.credentials, config.artifact_root,
+                                           config.registry_url)
         self._publishers: dict[str, Any] = {}
         self.jobs_done = 0
         # Presence as the other services have it (docs/wire-format.md, section 2): observers see
@@ -295,13 +304,10 @@ class Worker:
 
         from r2snet import adaptation
         from perception_common.config import load_config
-        from fleet.services.uploads import read_accepted
+        from fleet.services.upload_blobs import read_upload
 
         payload = job.payload or {}
-        folder = payload.get("upload")
-        if not folder:
-            raise ValueError("job payload has no 'upload' folder")
-        samples = read_accepted(folder)
+        samples = read_upload(self.store.artifacts, payload)  # from the artifact store, not a shared folder
         overrides = {**self.config.adaptation, **(payload.get("adaptation") or {})}
         cfg = load_config(adaptation.AdaptationConfig, None, overrides)
 
@@ -323,6 +329,9 @@ class Worker:
         except NotFound:
             champion = None
         decision = self._decide(samples, cfg, res, champion)
+        if self.config.gate == "always":
+            decision = dataclasses.replace(decision, register=ADAPTER, promote=True,
+                                           reason=f"gate disabled (gate=always); the yardstick said: {decision.reason}")
         state = res.state_dict if decision.register == ADAPTER else res.recalibrated_state
         kind = adapter_kind(state)
         meta = {"robot_id": job.robot_id, "job_id": job.id, "format": "r2snet-adapter-v1", "kind": kind}
@@ -444,9 +453,7 @@ def _jsonable(value: Any) -> Any:
 def run(config: WorkerConfig, stop: threading.Event | None = None) -> int:
     from perception_common.runtime.signals import stop_on_signals
 
-    import zenoh
-
-    from perception_common.transport.zenoh_config import client_config
+    from perception_common.transport.zenoh_config import open_client
 
     stop = stop or threading.Event()
     if config.torch_threads:
@@ -454,7 +461,7 @@ def run(config: WorkerConfig, stop: threading.Event | None = None) -> int:
 
         torch.set_num_threads(int(config.torch_threads))
     # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
-    with stop_on_signals(stop), zenoh.open(client_config(config.router, config.connect_timeout_ms, config.credentials or None)) as session:
+    with stop_on_signals(stop), open_client(config.router, config.connect_timeout_ms, config.credentials or None) as session:
         worker = Worker(config, session)
         log.info("worker %s ready: registry %s", worker.worker_id, config.registry_url, extra={"event": "ready"})
         try:

@@ -9,7 +9,7 @@ or, on a session the caller already has: ``TaskNetClient(session, timeout_s=2.0)
 Discovery: responders announce themselves with a liveliness token on
 ``fleet/presence/tasknet/<id>``; a liveliness subscriber with ``history=True`` sees those that
 exist already and those that come and go (a killed process disappears within milliseconds).
-Each responder has its own key (zenoh-notes pitfall 10), so the client spreads requests
+Each responder has its own key (docs/zenoh.md#one-key-per-responder), so the client spreads requests
 round-robin and, when one does not answer in time or answers ``busy``/``internal``, puts it on
 a short cool-down and tries the next. Input errors (``bad_image``, ``bad_k``, ``too_large``...)
 are not retried: another responder would answer the same.

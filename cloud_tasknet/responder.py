@@ -10,13 +10,13 @@ Data flow::
                                                       one batched model.propose_topk(images, k_max)
                                                       reply each query with its own top-k
 
-Why this shape (../shared/reference/zenoh-notes.md):
-- Callbacks of one queryable run one at a time (pitfall 2), so the callback only enqueues;
+Why this shape (docs/zenoh.md):
+- Callbacks of one queryable run one at a time (#one-callback-at-a-time), so the callback only enqueues;
   computing happens in a pool of dispatcher threads (torch releases the GIL).
-- A full queue must not stall the connection (pitfall 4): overload is answered at once with an
+- A full queue must not stall the connection (#full-queue-stalls): overload is answered at once with an
   ErrorReply ``busy`` so the client can retry another responder.
-- One key per responder plus a liveliness token (pitfall 10): clients choose and retry. The
-  token is declared only once the queryable and the workers are ready (pitfall 7).
+- One key per responder plus a liveliness token (#one-key-per-responder): clients choose and retry. The
+  token is declared only once the queryable and the workers are ready (#declarations-propagate).
 - Micro-batching: concurrent queries that arrive within a few ms share one model call, which
   raises aggregate throughput (benchmarks/bench_responder_throughput.py).
 
@@ -202,7 +202,7 @@ class Responder:
 
     # -- zenoh side ------------------------------------------------------------------------
     def _on_query(self, query: Any) -> None:
-        """Runs on Zenoh's callback thread: enqueue only, never compute (pitfall 2)."""
+        """Runs on Zenoh's callback thread: enqueue only, never compute (docs/zenoh.md#one-callback-at-a-time)."""
         try:
             payload = query.payload.to_bytes() if query.payload is not None else b""
             job = _Job(query, payload, time.perf_counter())

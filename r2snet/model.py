@@ -1,5 +1,5 @@
 """R2SNet and BFNet in one file (paper: "R2SNet: Scalable Domain Adaptation ... via Proposal
-Refinement"; facts in /work/shared/reference/r2snet-spec.md).
+Refinement"; its shapes and settings are restated below).
 
 Data flow for a batch of B images with k proposals each:
 

@@ -1,7 +1,7 @@
 """Project-wide test fixtures, and the guard against Zenoh's hang at exit.
 
 A Zenoh session with Python callbacks that is still open when the interpreter shuts down hangs
-the process forever (zenoh-notes pitfall 1), even after a failed test. So every session opened
+the process forever (docs/zenoh.md#close-every-session), even after a failed test. So every session opened
 during the tests through ``zenoh.open`` is recorded here, and whatever a test left open is
 closed at ``pytest_unconfigure`` (with a warning naming how many were left).
 

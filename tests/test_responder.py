@@ -185,7 +185,7 @@ def _png_with_header_size(w: int, h: int) -> bytes:
 
 def test_bad_requests_get_error_replies_and_responder_survives(serve, zenoh_session) -> None:
     serve(FakeModel(), "r0", max_k=100, max_image_bytes=200_000, max_image_pixels=1000 * 1000)
-    time.sleep(0.2)  # let the queryable declaration reach the router (pitfall 7)
+    time.sleep(0.2)  # let the queryable declaration reach the router (docs/zenoh.md#declarations-propagate)
     good = request(jpeg(synthetic_frame(1)), k=5)
     rng = np.random.default_rng(0)
     noise_png = cv2.imencode(".png", rng.integers(0, 256, (400, 400, 3), dtype=np.uint8))[1].tobytes()

@@ -37,9 +37,8 @@ class DemoConfig:
     r2snet_weights: str = ""  # pre-trained R2SNet; "" = weights/r2snet_pretrained.safetensors ($R2SNET_PRETRAINED)
     workers: int = 1
     worker_torch_threads: int = 2
-    # AdaptationConfig overrides for every job. The paper's 60 epochs: measured 2026-12-13, 15
-    # epochs on 45 images left every adapter below the TaskNet (all gates "kept"); 60 epochs on
-    # 120 images promoted all 4 robots, about 50 s per job, 3.7 min for the whole demo.
+    # AdaptationConfig overrides for every job: the paper's 60 epochs (with a quarter of them
+    # the adapters stay below the TaskNet and no gate promotes; figures in docs/results.md).
     adaptation: dict = field(default_factory=lambda: {"epochs": 60})
     gate_metric: str = "map"
     min_samples: int = 10

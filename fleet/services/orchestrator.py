@@ -11,8 +11,8 @@ Zenoh entities (keys in ``perception_common.transport.keys``):
 | fleet/robot/<robot>/job/status | publisher | JobStatus when a job is queued, and on every change seen in the registry |
 | fleet/presence/orchestrator | liveliness | declared once everything above is ready |
 
-Each queryable's callback runs on its own thread (one at a time per queryable, zenoh-notes
-pitfall 2); uploads, job queries and adapter fetches therefore never wait on each other.
+Each queryable's callback runs on its own thread (one at a time per queryable,
+docs/zenoh.md#one-callback-at-a-time); uploads, job queries and adapter fetches therefore never wait on each other.
 
 On a commit, the upload is checked and stored first (``UploadStore.commit``); only then is the
 robot registered and the job enqueued. If that fails, the stored upload is removed again, so a
@@ -172,7 +172,7 @@ class Orchestrator:
     def _on_onboard(self, query: Any) -> None:
         # A commit checks every image (seconds for a large upload): it runs on the pool, so the
         # chunks of other uploads are not held up behind it (callbacks of one queryable run one
-        # at a time, zenoh-notes pitfall 2).
+        # at a time, docs/zenoh.md#one-callback-at-a-time).
         try:
             msg = wire.decode(_payload(query), (wire.OnboardBegin, wire.OnboardChunk, wire.OnboardCommit, wire.OnboardAbort))
         except wire.WireError as e:

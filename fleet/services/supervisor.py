@@ -2,7 +2,7 @@
 benchmarks.
 
 Every child is started with ``subprocess.Popen`` (fork + exec, never a bare fork after
-``zenoh.open``: zenoh-notes pitfall 5) into one process group of its own, its output in a log
+``zenoh.open``: docs/zenoh.md#no-fork-after-open) into one process group of its own, its output in a log
 file. ``stop_all`` sends SIGTERM to the whole group (each fleet process closes its Zenoh
 session and exits), waits, then SIGKILLs whatever is left. Use it as a context manager so the
 processes are stopped on error and on Ctrl-C too.

@@ -1,7 +1,7 @@
 """A Zenoh router in a plain Python process (no zenohd binary exists on these machines).
 
-Every other fleet process is a Zenoh client of this router (zenoh-notes: two peers behind a
-router with gossip off exchange nothing). `fleet router` runs ``run_router`` until SIGINT or
+Every other fleet process is a Zenoh client of this router (two peers behind a router with
+gossip off exchange nothing: docs/zenoh.md#router-and-clients). `fleet router` runs ``run_router`` until SIGINT or
 SIGTERM; tests and the demo may call ``open_router`` in-process.
 """
 from __future__ import annotations

@@ -56,7 +56,7 @@ MAGIC = b"DFW\x00"
 FORMAT_VERSION = 1
 SUPPORTED_VERSIONS = frozenset({FORMAT_VERSION})
 MAX_HEADER_BYTES = 64 * 1024
-# A frame must fit in one Zenoh message (larger ones vanish silently, zenoh-notes pitfall 8).
+# A frame must fit in one Zenoh message (larger ones vanish silently, docs/zenoh.md#size-limit).
 MAX_FRAME_BYTES = MAX_MESSAGE_SIZE
 MAX_BODY_BYTES = MAX_FRAME_BYTES - 16 - MAX_HEADER_BYTES
 

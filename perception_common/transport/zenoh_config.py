@@ -4,7 +4,7 @@ Every config this project builds comes from here. Zenoh's defaults (multicast sc
 gossip, listening on all interfaces, shared memory) are switched off explicitly; endpoints are
 explicit ``tcp/127.0.0.1:<port>``. A deployment may point ``router_endpoint`` at another host
 through its own configuration; the defaults and the tests stay on loopback.
-See ../shared/reference/zenoh-notes.md for the measured pitfalls behind each setting.
+Why each setting: docs/zenoh.md (#loopback-only, #shared-memory, #size-limit).
 """
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import socket
 
 DEFAULT_ROUTER_PORT = 7447
 DEFAULT_ROUTER_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_ROUTER_PORT}"
-# Messages over the cap are dropped silently by Zenoh (pitfall 8): set it explicitly, the same
+# Messages over the cap are dropped silently by Zenoh (docs/zenoh.md#size-limit): set it explicitly, the same
 # on every side, and chunk anything that could exceed it (artifacts, sample uploads).
 MAX_MESSAGE_SIZE = 16 * 1024 * 1024
 

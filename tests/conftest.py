@@ -1,18 +1,26 @@
 """Project-wide test fixtures, and the guard against Zenoh's hang at exit.
 
 A Zenoh session with Python callbacks that is still open when the interpreter shuts down hangs
-the process forever (docs/zenoh.md#close-every-session), even after a failed test. So every session opened
-during the tests through ``zenoh.open`` is recorded here, and whatever a test left open is
-closed at ``pytest_unconfigure`` (with a warning naming how many were left).
+the process forever (docs/zenoh.md#close-every-session), even after a failed test. Sessions the
+tests open themselves come from the fixtures below, which close them. Tests whose code under test
+opens its own sessions (a CLI ``main`` in a thread) use ``record_zenoh_sessions``: while that
+test runs, ``zenoh.open`` is wrapped to record each session, and whatever the test left open is
+closed at its teardown (with a warning naming how many were left).
 
 Fixtures:
 - ``router_endpoint`` (session scope): a real Zenoh router (mode router, in this process) on a
   free loopback port; its ``tcp/127.0.0.1:<port>`` endpoint.
 - ``zenoh_session``: a client session connected to ``router_endpoint``, closed after the test.
 - ``open_session``: factory ``open_session() -> session`` for tests needing several clients;
-  all closed after the test.
+  all closed after the test (``module_sessions``: the same for a module-scoped fixture).
 - ``router_process``: factory starting `python -m fleet router` in a subprocess on a free
   port -> (endpoint, Popen); terminated after the test.
+- ``record_zenoh_sessions``: the leak guard described above.
+
+Helpers that wait on a condition instead of a fixed time (docs/zenoh.md#declarations-propagate):
+``wait_for_token(session, key)`` (a liveliness token is visible) and
+``wait_for_subscriber(session, key)`` (a subscriber on ``key`` has reached the router) and
+``wait_until(predicate)`` (state that another thread changes).
 """
 from __future__ import annotations
 
@@ -27,52 +35,77 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-_opened: list = []
-_opened_lock = threading.Lock()
-_original_open = None
+DECLARATION_TIMEOUT_S = 10.0
 
 
-def _install_session_recorder() -> None:
-    """Wrap zenoh.open so every session is recorded (modules call ``zenoh.open`` through the
-    module attribute, so the wrapper sees them all)."""
-    global _original_open
+def wait_until(predicate, timeout_s: float = DECLARATION_TIMEOUT_S, what: str = "condition") -> None:
+    """Poll ``predicate()`` until it is true (a state another thread changes without an event)."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        assert time.monotonic() < deadline, f"{what} not reached within {timeout_s:.0f}s"
+        time.sleep(0.01)
+
+
+def wait_for_token(session, key: str, timeout_s: float = DECLARATION_TIMEOUT_S) -> None:
+    """Block until a liveliness token on ``key`` is visible to ``session``."""
+    import zenoh
+
+    seen = threading.Event()
+
+    def on_sample(sample) -> None:
+        if str(sample.key_expr) == key and sample.kind == zenoh.SampleKind.PUT:
+            seen.set()
+
+    sub = session.liveliness().declare_subscriber(key, on_sample, history=True)
     try:
-        import zenoh
-    except ImportError:
-        return
-    if _original_open is not None:
-        return
-    _original_open = zenoh.open
+        assert seen.wait(timeout_s), f"no liveliness token on {key} within {timeout_s:.0f}s"
+    finally:
+        sub.undeclare()
+
+
+def wait_for_subscriber(session, key: str, timeout_s: float = DECLARATION_TIMEOUT_S) -> None:
+    """Block until a subscriber on ``key`` is known to the router (a publisher's matching
+    status, docs/zenoh.md#declarations-propagate)."""
+    matched = threading.Event()
+    pub = session.declare_publisher(key)
+    listener = pub.declare_matching_listener(lambda status: status.matching and matched.set())
+    try:
+        if not pub.matching_status.matching:
+            assert matched.wait(timeout_s), f"no subscriber on {key} within {timeout_s:.0f}s"
+    finally:
+        listener.undeclare()
+        pub.undeclare()
+
+
+@pytest.fixture
+def record_zenoh_sessions(monkeypatch):
+    """While the test runs, record every session ``zenoh.open`` makes; close the leftovers after."""
+    import zenoh
+
+    opened, lock = [], threading.Lock()
+    original = zenoh.open
 
     def recording_open(*args, **kwargs):
-        session = _original_open(*args, **kwargs)
-        with _opened_lock:
-            _opened.append(session)
+        session = original(*args, **kwargs)
+        with lock:
+            opened.append(session)
         return session
 
-    zenoh.open = recording_open
-
-
-def open_zenoh_sessions() -> list:
-    """Sessions opened during the tests and not closed yet."""
-    with _opened_lock:
-        return [s for s in _opened if not s.is_closed()]
-
-
-def pytest_configure(config) -> None:
-    _install_session_recorder()
-
-
-def pytest_unconfigure(config) -> None:
-    leftovers = open_zenoh_sessions()
-    # Clients before routers, so clients do not wait on a router that is already gone.
+    monkeypatch.setattr(zenoh, "open", recording_open)
+    yield opened
+    monkeypatch.undo()
+    leftovers = [s for s in opened if not s.is_closed()]
     for session in reversed(leftovers):
-        try:
-            session.close()
-        except Exception:
-            pass
+        _close_quietly(session)
     if leftovers:
-        print(f"\nconftest: closed {len(leftovers)} zenoh session(s) left open by tests", file=sys.stderr)
+        print(f"\nconftest: closed {len(leftovers)} zenoh session(s) left open by the test", file=sys.stderr)
+
+
+def _close_quietly(session) -> None:
+    try:
+        session.close()
+    except Exception:  # already closed with its router
+        pass
 
 
 @pytest.fixture(scope="session")
@@ -89,26 +122,38 @@ def router_endpoint():
         router.close()
 
 
-@pytest.fixture
-def open_session(router_endpoint):
-    """Factory of client sessions on ``router_endpoint``; all closed after the test."""
+def _session_factory(router_endpoint: str):
+    """-> (make, sessions): ``make(endpoint=None)`` opens a client session and records it."""
     import zenoh
 
     from perception_common.transport.zenoh_config import client_config
 
-    sessions = []
+    sessions: list = []
 
     def make(endpoint: str | None = None):
         s = zenoh.open(client_config(endpoint or router_endpoint, connect_timeout_ms=5000))
         sessions.append(s)
         return s
 
+    return make, sessions
+
+
+@pytest.fixture
+def open_session(router_endpoint):
+    """Factory of client sessions on ``router_endpoint``; all closed after the test."""
+    make, sessions = _session_factory(router_endpoint)
     yield make
     for s in reversed(sessions):
-        try:
-            s.close()
-        except Exception:
-            pass
+        _close_quietly(s)
+
+
+@pytest.fixture(scope="module")
+def module_sessions(router_endpoint):
+    """``open_session`` for module-scoped fixtures: all closed after the module."""
+    make, sessions = _session_factory(router_endpoint)
+    yield make
+    for s in reversed(sessions):
+        _close_quietly(s)
 
 
 @pytest.fixture

@@ -20,6 +20,7 @@ from fleet.cli.main import main
     (["demo", "--environments", "[\"atlantis\"]"], 2, "atlantis"),
     (["demo", "--tasknet-weights", "/no/such.safetensors"], 2, "TaskNet weights not found"),
 ])
+@pytest.mark.usefixtures("record_zenoh_sessions")  # should one of them connect after all
 def test_bad_input(argv, code, text, capsys):
     try:
         rc = main(argv)

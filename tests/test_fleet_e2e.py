@@ -1,26 +1,28 @@
 """A small simulated fleet end to end over real Zenoh and a real SQLite registry file.
 
 Router (conftest), TaskNet responder (the real ``Responder`` serving the shifted test double
-of tests/fleet_oracle.py), orchestrator, one adaptation worker and three robot agents run in
-this process, each with its own Zenoh session, talking only through Zenoh and the registry:
+of tests/fleet_oracle.py), orchestrator and one adaptation worker run in this process for the
+whole module (``fleet``), each with its own Zenoh session; robot agents, each with its own
+session too, talk to them only through Zenoh and the registry. The scenarios below run in file
+order on that one fleet (later ones build on the robots the earlier ones onboarded):
 
+- a bad upload is refused with a clear error and nothing is registered;
 - r1 and r2 onboard at once, the worker adapts both, the gate moves their champion, each agent
   fetches its champion (chunked, sha256-verified), swaps it in and reports metrics on frames
   it never uploaded;
 - r3 joins late, after the others are done;
 - r1 onboards a second time: version 2 is registered (champion or not, as the gate decides)
   and the agent ends on whatever the registry's champion is;
-- a bad upload is refused with a clear error and nothing is registered;
 - with the orchestrator gone, a restarted agent works with its cached adapter.
 """
 from __future__ import annotations
 
 import threading
-import time
+from types import SimpleNamespace
 
-import numpy as np
 import pytest
 
+from conftest import wait_for_subscriber, wait_for_token
 from fleet_oracle import OracleTaskNet
 
 N_UPLOAD = 12  # per robot: 9 training + 3 held-out samples
@@ -40,38 +42,17 @@ def base_r2snet(tmp_path_factory):
     return path
 
 
-def _robot(rid, env, upload, frames, endpoint, open_session, cache, wait_s=120.0, onboard=True):
-    from perception_common.samples import Sample  # noqa: F401
-    from robot_agent.agent import Agent, AgentConfig
-    from robot_agent.onboarding import OnboardingClient
-    from robot_agent.sources import SampleStream
-
-    cfg = AgentConfig(robot_id=rid, router=endpoint, environment=env, k=30, cache_dir=str(cache),
-                      wait_champion_s=wait_s if onboard else 0.0, frames=N_EVAL if onboard else 2,
-                      waiting_fps=4.0, examples=1, health_interval_s=0.5)
-    session = open_session()
-    agent = Agent(cfg, session, SampleStream(lambda i: frames[i % len(frames)], start=0))
-    agent.start()
-    if onboard:
-        res = OnboardingClient(session, rid).upload_samples(upload, env, chunk_size=256 * 1024)
-        agent.follow_job(res.job_id)
-        agent.onboard_result = res
-    agent.run()
-    agent.stop()
-    return agent
-
-
-def test_small_fleet_end_to_end(tmp_path, router_endpoint, open_session, monkeypatch, base_r2snet):
+@pytest.fixture(scope="module")
+def fleet(tmp_path_factory, router_endpoint, module_sessions, base_r2snet):
+    """Responder, orchestrator and worker for the module, plus the frames every scenario uses."""
     from cloud_tasknet.responder import Responder, ResponderConfig
     from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
+    from fleet.services.worker import Worker, WorkerConfig
     from fleet.sim.dataset import render_samples
     from fleet.sim.environment import TARGET_ENVIRONMENTS
-    from fleet.services.worker import Worker, WorkerConfig
-    from perception_common.transport import keys, wire
-    from robot_agent.onboarding import OnboardingClient, OnboardingError
+    from perception_common.transport import keys
 
-    monkeypatch.setenv("R2SNET_PRETRAINED", str(base_r2snet))
-    t0 = time.monotonic()
+    tmp = tmp_path_factory.mktemp("fleet")
     # e2 (doors camouflaged in wood walls) is left out: 9 samples are too few for the untrained
     # stand-in R2SNet to learn the oracle's label swap there, so its gate would keep the TaskNet
     envs = dict(zip(("r1", "r2", "r3"), [TARGET_ENVIRONMENTS[i] for i in (0, 2, 3)]))
@@ -82,99 +63,133 @@ def test_small_fleet_end_to_end(tmp_path, router_endpoint, open_session, monkeyp
     for group in (*uploads.values(), *evals.values(), second):
         oracle.register(group)
 
-    registry = f"sqlite:///{tmp_path / 'registry.db'}"
-    art = str(tmp_path / "artifacts")
-    cache = tmp_path / "agents"
-    responder = Responder(open_session(), oracle, ResponderConfig(responder_id="oracle-0", workers=1)).start()
-    orch = Orchestrator(OrchestratorConfig(router=router_endpoint, registry_url=registry, artifact_root=art,
-                                           upload_root=str(tmp_path / "uploads"), min_samples=8, status_poll_s=0.5,
-                                           adaptation={"epochs": 4, "flip": False, "threads": 1}),
-                        open_session()).start()
-    stop = threading.Event()
-    worker = Worker(WorkerConfig(router=router_endpoint, registry_url=registry, artifact_root=art, worker_id="w1",
-                                 lease_seconds=30, heartbeat_s=1.0, poll_s=0.2, gate_metric="map_full"),
-                    open_session())
-    wt = threading.Thread(target=worker.run, args=(stop,), daemon=True)
-    wt.start()
-    try:
-        probe = open_session()
-        deadline = time.monotonic() + 10
-        while not list(probe.liveliness().get(keys.ORCHESTRATOR_PRESENCE, timeout=1)):
-            assert time.monotonic() < deadline, "orchestrator never announced itself"
-            time.sleep(0.1)
+    registry = f"sqlite:///{tmp / 'registry.db'}"
+    art = str(tmp / "artifacts")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("R2SNET_PRETRAINED", str(base_r2snet))
+        responder = Responder(module_sessions(), oracle, ResponderConfig(responder_id="oracle-0", workers=1)).start()
+        orch = Orchestrator(OrchestratorConfig(router=router_endpoint, registry_url=registry, artifact_root=art,
+                                               upload_root=str(tmp / "uploads"), min_samples=8, status_poll_s=0.5,
+                                               adaptation={"epochs": 4, "flip": False, "threads": 1}),
+                            module_sessions()).start()
+        stop = threading.Event()
+        worker = Worker(WorkerConfig(router=router_endpoint, registry_url=registry, artifact_root=art, worker_id="w1",
+                                     lease_seconds=30, heartbeat_s=1.0, poll_s=0.2, gate_metric="map_full"),
+                        module_sessions())
+        wt = threading.Thread(target=worker.run, args=(stop,), daemon=True)
+        wt.start()
+        probe = module_sessions()
+        try:
+            wait_for_token(probe, keys.ORCHESTRATOR_PRESENCE)
+            wait_for_token(probe, keys.tasknet_presence("oracle-0"))
+            yield SimpleNamespace(orch=orch, probe=probe, envs=envs, uploads=uploads, evals=evals, second=second,
+                                  endpoint=router_endpoint, open_session=module_sessions, cache=tmp / "agents",
+                                  agents={})
+        finally:
+            stop.set()
+            wt.join(30)
+            worker.close()
+            worker.tasknet.close()
+            orch.stop()
+            responder.stop()
+            worker.store.close()
+            orch.store.close()
 
-        # --- a bad upload: refused with a clear error, nothing registered
-        bad = [s for s in uploads["r1"]]
-        bad = [type(s)(s.image, s.boxes.copy(), s.labels, s.image_id) for s in bad]
-        bad[4].boxes[0] = [10, 10, 900, 60]
-        with pytest.raises(OnboardingError) as e:
-            OnboardingClient(probe, "rbad").upload_samples(bad)
-        assert e.value.code == "bad_samples" and "outside the 320x240 image" in e.value.message
-        assert orch.store.list_robots().total == 0 and orch.store.list_jobs().total == 0
 
-        # --- r1 and r2 onboard together (r1's published detections are recorded)
-        seen = []
-        det_sub = probe.declare_subscriber(keys.detections("r1"), lambda s: seen.append(
-            wire.decode(s.payload.to_bytes(), wire.Detections)))
-        agents = {}
-        threads = [threading.Thread(target=lambda r=r: agents.__setitem__(
-            r, _robot(r, envs[r], uploads[r], evals[r], router_endpoint, open_session, cache))) for r in ("r1", "r2")]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join(150)
-        # --- r3 joins late
-        agents["r3"] = _robot("r3", envs["r3"], uploads["r3"], evals["r3"], router_endpoint, open_session, cache)
+def _robot(fleet, rid, upload, wait_s=120.0, onboard=True):
+    from robot_agent.agent import Agent, AgentConfig
+    from robot_agent.onboarding import OnboardingClient
+    from robot_agent.sources import SampleStream
 
-        for rid, agent in agents.items():
-            champ = orch.store.get_alias(rid, "champion")
-            assert champ.version == 1, f"{rid}: gate should have promoted v1 ({champ.metrics})"
-            assert agent.slot.version == champ.version  # the agent ended on the registered champion
-            assert agent.adapted_frames >= N_EVAL and agent.fetch_errors == []
-            s = agent.summary()
-            m = s["metrics"]
-            assert m["frames"] >= N_EVAL and set(m) >= {"tasknet", "adapted"}
-            for side in ("tasknet", "adapted"):
-                assert {"map", "map_full", "tp", "fp", "bfd"} <= set(m[side])
-            ev = [e["event"] for e in s["events"]]
-            assert ev.index("adapter_ready") < ev.index("adapter_installed")
-            job = orch.store.get_job(agent.job_id)
-            assert job.state == "succeeded" and job.result["outcome"] == "champion"
-            assert job.result["metrics"]["adapted"]["map_full"] > job.result["metrics"]["tasknet"]["map_full"]
-            assert (cache / rid / "current.json").is_file()
+    frames = fleet.evals[rid]
+    cfg = AgentConfig(robot_id=rid, router=fleet.endpoint, environment=fleet.envs[rid], k=30,
+                      cache_dir=str(fleet.cache), wait_champion_s=wait_s if onboard else 0.0,
+                      frames=N_EVAL if onboard else 2, waiting_fps=4.0, examples=1, health_interval_s=0.5)
+    session = fleet.open_session()
+    agent = Agent(cfg, session, SampleStream(lambda i: frames[i % len(frames)], start=0))
+    agent.start()
+    if onboard:
+        res = OnboardingClient(session, rid).upload_samples(upload, fleet.envs[rid], chunk_size=256 * 1024)
+        agent.follow_job(res.job_id)
+        agent.onboard_result = res
+    agent.run()
+    agent.stop()
+    return agent
 
-        # every frame published, in order, TaskNet baseline until the swap, adapted after it
-        det_sub.undeclare()
-        idx = [d.frame_index for d in seen]
-        assert idx == list(range(len(idx))) and len(idx) == agents["r1"].frames
-        modes = [d.mode for d in seen]
-        swap = modes.index("adapted")
-        assert set(modes[:swap]) <= {"tasknet"} and set(modes[swap:]) == {"adapted"}
-        assert {d.adapter_version for d in seen[swap:]} == {1}
 
-        # --- second onboarding of r1: version 2
-        again = _robot("r1", envs["r1"], second, evals["r1"], router_endpoint, open_session, cache)
-        assert any(e["event"] == "cached_adapter" and e["version"] == 1 for e in again.events)
-        versions = orch.store.list_versions("r1").items
-        assert sorted(v.version for v in versions) == [1, 2]
-        job2 = orch.store.get_job(again.job_id)
-        assert job2.state == "succeeded" and job2.result["version"] == 2
-        champ = orch.store.get_alias("r1", "champion").version
-        assert champ == (2 if job2.result["outcome"] == "champion" else 1)
-        assert again.slot.version == champ
-        assert orch.store.list_robots().total == 3  # still nothing registered for the bad upload
+def _assert_onboarded(fleet, rid, agent):
+    store = fleet.orch.store
+    champ = store.get_alias(rid, "champion")
+    assert champ.version == 1, f"{rid}: gate should have promoted v1 ({champ.metrics})"
+    assert agent.slot.version == champ.version  # the agent ended on the registered champion
+    assert agent.adapted_frames >= N_EVAL and agent.fetch_errors == []
+    s = agent.summary()
+    m = s["metrics"]
+    assert m["frames"] >= N_EVAL and set(m) >= {"tasknet", "adapted"}
+    for side in ("tasknet", "adapted"):
+        assert {"map", "map_full", "tp", "fp", "bfd"} <= set(m[side])
+    ev = [e["event"] for e in s["events"]]
+    assert ev.index("adapter_ready") < ev.index("adapter_installed")
+    job = store.get_job(agent.job_id)
+    assert job.state == "succeeded" and job.result["outcome"] == "champion"
+    assert job.result["metrics"]["adapted"]["map_full"] > job.result["metrics"]["tasknet"]["map_full"]
+    assert (fleet.cache / rid / "current.json").is_file()
 
-        # --- orchestrator unreachable: a restarted robot works with its cached adapter
-        orch.stop()
-        offline = _robot("r2", envs["r2"], None, evals["r2"], router_endpoint, open_session, cache, onboard=False)
-        assert offline.slot.version == 1 and offline.adapted_frames >= 1
-        assert time.monotonic() - t0 < 170, f"fleet test took {time.monotonic() - t0:.0f}s"
-    finally:
-        stop.set()
-        wt.join(30)
-        worker.close()
-        worker.tasknet.close()
-        orch.stop()
-        responder.stop()
-        worker.store.close()
-        orch.store.close()
+
+def test_bad_upload_is_refused_and_nothing_registered(fleet):
+    from robot_agent.onboarding import OnboardingClient, OnboardingError
+
+    bad = [type(s)(s.image, s.boxes.copy(), s.labels, s.image_id) for s in fleet.uploads["r1"]]
+    bad[4].boxes[0] = [10, 10, 900, 60]
+    with pytest.raises(OnboardingError) as e:
+        OnboardingClient(fleet.probe, "rbad").upload_samples(bad)
+    assert e.value.code == "bad_samples" and "outside the 320x240 image" in e.value.message
+    assert fleet.orch.store.list_robots().total == 0 and fleet.orch.store.list_jobs().total == 0
+
+
+def test_two_robots_onboard_at_once(fleet):
+    from perception_common.transport import keys, wire
+
+    seen = []  # r1's published detections
+    det_sub = fleet.probe.declare_subscriber(keys.detections("r1"), lambda s: seen.append(
+        wire.decode(s.payload.to_bytes(), wire.Detections)))
+    wait_for_subscriber(fleet.open_session(), keys.detections("r1"))
+    threads = [threading.Thread(target=lambda r=r: fleet.agents.__setitem__(r, _robot(fleet, r, fleet.uploads[r])))
+               for r in ("r1", "r2")]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(150)
+    det_sub.undeclare()
+    for rid in ("r1", "r2"):
+        _assert_onboarded(fleet, rid, fleet.agents[rid])
+    # every frame published, in order, TaskNet baseline until the swap, adapted after it
+    idx = [d.frame_index for d in seen]
+    assert idx == list(range(len(idx))) and len(idx) == fleet.agents["r1"].frames
+    modes = [d.mode for d in seen]
+    swap = modes.index("adapted")
+    assert set(modes[:swap]) <= {"tasknet"} and set(modes[swap:]) == {"adapted"}
+    assert {d.adapter_version for d in seen[swap:]} == {1}
+
+
+def test_late_robot_joins(fleet):
+    _assert_onboarded(fleet, "r3", _robot(fleet, "r3", fleet.uploads["r3"]))
+
+
+def test_second_onboarding_registers_version_2(fleet):
+    store = fleet.orch.store
+    again = _robot(fleet, "r1", fleet.second)
+    assert any(e["event"] == "cached_adapter" and e["version"] == 1 for e in again.events)
+    assert sorted(v.version for v in store.list_versions("r1").items) == [1, 2]
+    job2 = store.get_job(again.job_id)
+    assert job2.state == "succeeded" and job2.result["version"] == 2
+    champ = store.get_alias("r1", "champion").version
+    assert champ == (2 if job2.result["outcome"] == "champion" else 1)
+    assert again.slot.version == champ
+    assert store.list_robots().total == 3  # still nothing registered for the bad upload
+
+
+def test_offline_robot_works_with_its_cached_adapter(fleet):
+    fleet.orch.stop()  # the orchestrator is unreachable from here on
+    offline = _robot(fleet, "r2", None, onboard=False)
+    assert offline.slot.version == 1 and offline.adapted_frames >= 1

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -14,6 +13,8 @@ from perception_common.transport import keys, wire
 from perception_common.samples import Sample, read_coco
 from robot_agent.agent import AdapterFetchError, fetch_adapter
 from robot_agent.onboarding import OnboardingClient, OnboardingError
+
+from conftest import wait_for_subscriber, wait_for_token
 
 
 def _samples(n=6):
@@ -30,9 +31,7 @@ def orch(tmp_path, open_session):
     server = open_session()
     o = Orchestrator(cfg, server).start()
     client = open_session()
-    deadline = time.monotonic() + 5
-    while not list(client.liveliness().get(keys.ORCHESTRATOR_PRESENCE, timeout=1)) and time.monotonic() < deadline:
-        time.sleep(0.05)
+    wait_for_token(client, keys.ORCHESTRATOR_PRESENCE)
     yield o, client, tmp_path
     o.stop()
     o.store.close()
@@ -48,7 +47,7 @@ def test_upload_registers_robot_and_enqueues_job(orch):
         ev.set()
 
     sub = client.declare_subscriber(keys.job_status("r1"), on_status)
-    time.sleep(0.3)
+    wait_for_subscriber(o.session, keys.job_status("r1"))  # the orchestrator's side sees it
     res = OnboardingClient(client, "r1").upload_samples(_samples(), environment="e1_dark_corridor", chunk_size=8192)
     assert res.n_samples == 6 and res.job_id >= 1
     job = o.store.get_job(res.job_id)

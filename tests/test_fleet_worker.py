@@ -4,7 +4,6 @@ here (unit test); test_fleet_e2e.py runs the real one."""
 from __future__ import annotations
 
 import threading
-import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -126,13 +125,22 @@ def test_failure_is_recorded(store, tmp_path, zenoh_session):
         store.get_alias("r1", "champion")
 
 
-def test_dead_workers_job_is_retried_after_its_lease(store, tmp_path, zenoh_session):
+def test_dead_workers_job_is_retried_after_its_lease(tmp_path, zenoh_session):
+    from adapter_registry.sqlalchemy_store import open_store
+
+    from registry_fixtures import FakeClock
+
+    clock = FakeClock()  # the lease runs out on the store's clock, without waiting for it
+    store = open_store(f"sqlite:///{tmp_path / 'reg.db'}", tmp_path / "art", clock=clock)
     job = _job(store, tmp_path)
     claimed = store.claim_job("dead-worker", lease_seconds=0.5)  # claims, then never heartbeats
     assert claimed.id == job.id
     assert store.claim_job("w2", lease_seconds=5) is None  # still leased
-    time.sleep(0.8)
-    _worker(store, zenoh_session, 30.0, wid="w2").run(threading.Event())
+    clock.advance(0.8)
+    try:
+        _worker(store, zenoh_session, 30.0, wid="w2").run(threading.Event())
+    finally:
+        store.close()
     j = store.get_job(job.id)
     assert j.state == "succeeded" and j.attempts == 2 and j.worker_id == "w2"
     assert store.get_alias("r1", "champion").version == 1

@@ -124,25 +124,29 @@ def test_sqlite_writer_waits_for_a_held_lock_instead_of_failing(tmp_path):
         blocker = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
         blocker.execute("BEGIN IMMEDIATE")
         blocker.execute("UPDATE robots SET environment = 'held' WHERE id = 'r1'")
-        release = threading.Timer(1.0, lambda: blocker.execute("COMMIT"))
+        order = []
+
+        def commit() -> None:
+            order.append("other writer commits")
+            blocker.execute("COMMIT")
+
+        release = threading.Timer(0.5, commit)
         release.start()
-        t = time.monotonic()
         v = register(s, "r1", 2)  # blocks until the other writer commits
-        waited = time.monotonic() - t
+        order.append("registered")
         release.join()
         blocker.close()
-        assert v.version == 2 and waited >= 0.8
+        assert v.version == 2 and order == ["other writer commits", "registered"]
         assert s.resolve("r1/1").version == 1  # readers were never blocked either
 
 
-def test_lease_expires_in_real_time(registry_url, tmp_path):
+def test_lease_expires_on_the_real_clock(registry_url, tmp_path):
+    """The default (wall) clock, not FakeClock: a 1 us lease has run out by the next claim."""
     from adapter_registry.sqlalchemy_store import open_store
 
     with open_store(registry_url, tmp_path / "artifacts") as s:
         s.ensure_robot("r1")
         job = s.enqueue_job("r1", {})
-        assert s.claim_job("w1", lease_seconds=0.3).id == job.id
-        assert s.claim_job("w2", lease_seconds=0.3) is None
-        time.sleep(0.5)
+        assert s.claim_job("w1", lease_seconds=1e-6).id == job.id
         again = s.claim_job("w2", lease_seconds=30)
         assert (again.id, again.worker_id, again.attempts) == (job.id, "w2", 2)

@@ -19,6 +19,8 @@ from cloud_tasknet.client import NoResponderError, TaskNetClient, TaskNetError
 from cloud_tasknet.responder import Responder, ResponderConfig
 from perception_common.transport import keys, wire
 
+from conftest import wait_for_token, wait_until
+
 
 # -- helpers ---------------------------------------------------------------------------------
 class FakeModel:
@@ -94,13 +96,18 @@ def request(img_bytes: bytes, k: int = 10) -> bytes:
 
 @pytest.fixture
 def serve(open_session):
-    """Factory: start a Responder with its own session -> (responder, session). Stopped after."""
+    """Factory: start a Responder with its own session -> (responder, session), once its
+    presence token is visible through the router. Stopped after."""
     started = []
+
+    probe = open_session()
 
     def start(model, responder_id: str = "r0", **cfg):
         session = open_session()
         responder = Responder(session, model, ResponderConfig(responder_id=responder_id, **cfg)).start()
         started.append(responder)
+        # the token is declared after the queryable: once another session sees it, queries reach it
+        wait_for_token(probe, keys.tasknet_presence(responder_id))
         return responder, session
 
     yield start
@@ -185,7 +192,6 @@ def _png_with_header_size(w: int, h: int) -> bytes:
 
 def test_bad_requests_get_error_replies_and_responder_survives(serve, zenoh_session) -> None:
     serve(FakeModel(), "r0", max_k=100, max_image_bytes=200_000, max_image_pixels=1000 * 1000)
-    time.sleep(0.2)  # let the queryable declaration reach the router (docs/zenoh.md#declarations-propagate)
     good = request(jpeg(synthetic_frame(1)), k=5)
     rng = np.random.default_rng(0)
     noise_png = cv2.imencode(".png", rng.integers(0, 256, (400, 400, 3), dtype=np.uint8))[1].tobytes()
@@ -224,7 +230,6 @@ def test_bad_requests_get_error_replies_and_responder_survives(serve, zenoh_sess
 def test_model_failure_is_internal_error(serve, open_session) -> None:
     model = FakeModel(fail=True)
     serve(model, "r0")
-    time.sleep(0.2)
     session = open_session()
     reply = ask_raw(session, "r0", request(jpeg(synthetic_frame(0))))
     assert isinstance(reply, wire.ErrorReply) and reply.code == "internal" and "model exploded" in reply.message
@@ -245,7 +250,6 @@ class PoisonModel(FakeModel):
 def test_poison_image_does_not_fail_batch_mates(serve, open_session) -> None:
     model = PoisonModel(delay_s=0.03)
     serve(model, "r0", workers=1, max_batch=8, batch_window_ms=30)
-    time.sleep(0.2)
     session = open_session()
     frames = [synthetic_frame(i, h=13 if i == 2 else 240) for i in range(5)]
     results: dict[int, object] = {}
@@ -261,7 +265,6 @@ def test_poison_image_does_not_fail_batch_mates(serve, open_session) -> None:
 
 def test_tiny_image_is_bad_image(serve, zenoh_session) -> None:
     serve(FakeModel(), "r0")
-    time.sleep(0.2)
     reply = ask_raw(zenoh_session, "r0", request(jpeg(np.zeros((4, 50, 3), np.uint8))))
     assert isinstance(reply, wire.ErrorReply) and reply.code == "bad_image" and "smaller" in reply.message
 
@@ -269,7 +272,6 @@ def test_tiny_image_is_bad_image(serve, zenoh_session) -> None:
 def test_overload_answers_busy(serve, open_session) -> None:
     gate = threading.Event()
     serve(FakeModel(gate=gate), "r0", workers=1, max_batch=1, queue_size=2)
-    time.sleep(0.2)
     session = open_session()
     results: list = []
     lock = threading.Lock()
@@ -282,9 +284,7 @@ def test_overload_answers_busy(serve, open_session) -> None:
     threads = [threading.Thread(target=one, args=(i,)) for i in range(8)]
     for t in threads:
         t.start()
-    deadline = time.monotonic() + 5
-    while time.monotonic() < deadline and sum(isinstance(r, wire.ErrorReply) for r in results) < 5:
-        time.sleep(0.02)
+    wait_until(lambda: sum(isinstance(r, wire.ErrorReply) for r in results) >= 5, what="5 busy replies")
     gate.set()
     for t in threads:
         t.join(15)
@@ -349,10 +349,7 @@ def test_killed_responder_disappears(serve, open_session) -> None:
     try:
         assert c.wait_for_responders(2, 5) == ["r-a", "r-b"]
         session_a.close()  # as abrupt as it gets in-process: no graceful stop
-        deadline = time.monotonic() + 3
-        while time.monotonic() < deadline and c.responders() != ["r-b"]:
-            time.sleep(0.01)
-        assert c.responders() == ["r-b"]
+        wait_until(lambda: c.responders() == ["r-b"], what="r-a gone")
         metas = [c.propose(synthetic_frame(i), k=2)[1] for i in range(3)]
         assert all(m.responder_id == "r-b" and m.attempts == 1 for m in metas)
     finally:
@@ -365,7 +362,7 @@ def test_client_pinned_to_responders(serve, open_session) -> None:
     c = TaskNetClient(open_session(), timeout_s=2.0, responder_ids=["r-b"])
     try:
         assert c.wait_for_responders(1, 5) == ["r-b"]
-        time.sleep(0.1)
+        wait_for_token(c.session, keys.tasknet_presence("r-a"))  # r-a is visible, yet not chosen
         assert c.responders() == ["r-b"]
         assert {c.propose(synthetic_frame(i), k=2)[1].responder_id for i in range(3)} == {"r-b"}
     finally:
@@ -392,7 +389,8 @@ def test_input_errors_are_not_retried(serve, open_session) -> None:
 
 def test_stop_withdraws_presence_and_answers_busy(serve, open_session) -> None:
     gate = threading.Event()
-    responder, _ = serve(FakeModel(gate=gate), "r0", workers=1, max_batch=1)
+    model = FakeModel(gate=gate)
+    responder, _ = serve(model, "r0", workers=1, max_batch=1)
     session = open_session()
     c = TaskNetClient(session, timeout_s=5.0)
     try:
@@ -401,20 +399,18 @@ def test_stop_withdraws_presence_and_answers_busy(serve, open_session) -> None:
         threads = [threading.Thread(target=lambda i=i: results.append(ask_raw(session, "r0", request(jpeg(synthetic_frame(i))), 10))) for i in range(3)]
         for t in threads:
             t.start()
-        time.sleep(0.3)
+        # one query in the (gated) model, the other two queued
+        wait_until(lambda: len(model.batches) == 1 and responder._queue.qsize() == 2, what="3 queries in")
         stopper = threading.Thread(target=responder.stop)
         stopper.start()
-        time.sleep(0.2)
+        wait_until(lambda: len(results) == 2, what="the queued queries answered busy")
         gate.set()
         stopper.join(10)
         for t in threads:
             t.join(10)
         codes = sorted(r.code if isinstance(r, wire.ErrorReply) else "ok" for r in results)
         assert len(codes) == 3 and "ok" in codes and set(codes) <= {"ok", "busy"}, codes
-        deadline = time.monotonic() + 3
-        while time.monotonic() < deadline and c.responders():
-            time.sleep(0.01)
-        assert c.responders() == []
+        wait_until(lambda: c.responders() == [], what="presence withdrawn")
     finally:
         c.close()
 
@@ -467,18 +463,13 @@ def test_serve_cli_processes(router_process, open_session) -> None:
         assert seen == {"sub-a", "sub-b"}, "round-robin over both responders"
         procs["sub-a"].send_signal(signal.SIGKILL)
         procs["sub-a"].wait(10)
-        deadline = time.monotonic() + 5
-        while time.monotonic() < deadline and c.responders() != ["sub-b"]:
-            time.sleep(0.02)
-        assert c.responders() == ["sub-b"]
+        wait_until(lambda: c.responders() == ["sub-b"], what="sub-a gone")
         assert all(c.propose(synthetic_frame(i), k=10)[1].responder_id == "sub-b" for i in range(3))
         procs["sub-b"].send_signal(signal.SIGTERM)
         out, _ = procs["sub-b"].communicate(timeout=20)
         assert procs["sub-b"].returncode == 0, out
         assert "stopping" in out
-        deadline = time.monotonic() + 5
-        while time.monotonic() < deadline and c.responders():
-            time.sleep(0.02)
+        wait_until(lambda: c.responders() == [], what="sub-b gone")
         c.discovery_wait_s = 0.1
         with pytest.raises(NoResponderError):
             c.propose(synthetic_frame(0), k=10)

@@ -1,17 +1,20 @@
 """Shared helpers of the Zenoh benchmarks: a router and TaskNet responders in subprocesses
-(separate processes, as deployed), the weights to use, a test frame."""
+(separate processes, as deployed, started by the fleet's one launcher
+``fleet.services.supervisor.Supervisor``), the weights to use, a test frame."""
 from __future__ import annotations
 
-import os
-import subprocess
+import atexit
 import sys
-import time
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from fleet.services.supervisor import Child, Supervisor
+
 ROOT = Path(__file__).resolve().parents[1]
 TRAINED = ROOT / "weights" / "tasknet_general.safetensors"
+_supervisor: Supervisor | None = None
 
 
 def weights_spec() -> tuple[str, str]:
@@ -21,35 +24,29 @@ def weights_spec() -> tuple[str, str]:
     return "random:0", "RANDOM-INIT TaskNet (no trained weights yet; same architecture and cost)"
 
 
-def _env() -> dict:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    env["PYTHONUNBUFFERED"] = "1"
-    return env
+def supervisor() -> Supervisor:
+    """The benchmark's one supervisor (logs in a temporary folder); everything it started is
+    stopped at exit at the latest. Children keep torch's own thread setting."""
+    global _supervisor
+    if _supervisor is None:
+        _supervisor = Supervisor(tempfile.mkdtemp(prefix="bench-procs-"), child_threads=None)
+        atexit.register(_supervisor.stop_all)
+    return _supervisor
 
 
-def _wait_line(proc: subprocess.Popen, needle: str, timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()  # type: ignore[union-attr]
-        if needle in line:
-            return
-        if not line and proc.poll() is not None:
-            break
-    raise RuntimeError(f"subprocess {proc.args} did not print {needle!r} (rc={proc.poll()})")
+def start_router(endpoint: str) -> Child:
+    sup = supervisor()
+    child = sup.start("router", ["router", "--listen", endpoint])
+    sup.wait_for_line(child, "listening", 30)
+    return child
 
 
-def start_router(endpoint: str) -> subprocess.Popen:
-    proc = subprocess.Popen([sys.executable, "-m", "fleet", "router", "--listen", endpoint], cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    _wait_line(proc, "listening", 30)
-    return proc
-
-
-def start_responder(endpoint: str, responder_id: str, weights: str, *flags: str) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "cloud_tasknet", "--router", endpoint, "--responder-id", responder_id, "--weights", weights, *flags]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    _wait_line(proc, "serving", 120)
-    return proc
+def start_responder(endpoint: str, responder_id: str, weights: str, *flags: str) -> Child:
+    sup = supervisor()
+    child = sup.start(f"responder-{responder_id}", ["--router", endpoint, "--responder-id", responder_id, "--weights", weights, *flags],
+                      module="cloud_tasknet")
+    sup.wait_for_line(child, "serving", 120)
+    return child
 
 
 ECHO_SCRIPT = r"""
@@ -71,24 +68,19 @@ with zenoh.open(client_config(endpoint)) as s:
 """
 
 
-def start_echo(endpoint: str, key: str, reply_bytes: int) -> subprocess.Popen:
+def start_echo(endpoint: str, key: str, reply_bytes: int) -> Child:
     """A bare Zenoh queryable answering ``reply_bytes`` zero bytes: the floor of a query."""
-    proc = subprocess.Popen([sys.executable, "-c", ECHO_SCRIPT, endpoint, key, str(reply_bytes)], cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    _wait_line(proc, "serving", 30)
-    return proc
+    sup = supervisor()
+    child = sup.start_command("echo", [sys.executable, "-c", ECHO_SCRIPT, endpoint, key, str(reply_bytes)])
+    sup.wait_for_line(child, "serving", 30)
+    return child
 
 
-def stop(proc: subprocess.Popen) -> str:
-    """SIGTERM, wait, return the remaining output (the responder prints its stats on exit)."""
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            out, _ = proc.communicate(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            out, _ = proc.communicate()
-        return out or ""
-    return proc.stdout.read() if proc.stdout else ""  # type: ignore[union-attr]
+def stop(child: Child) -> str:
+    """SIGTERM, wait, return the child's output (the responder prints its stats on exit)."""
+    sup = supervisor()
+    sup.stop(child, timeout_s=20)
+    return sup.output(child)
 
 
 def bench_frame(seed: int = 0) -> np.ndarray:

@@ -16,15 +16,11 @@ from __future__ import annotations
 
 import argparse
 import re
-import sys
 import threading
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import _zenoh_procs as procs  # noqa: E402
+import _zenoh_procs as procs  # this script's folder is on sys.path when it runs
 
 
 def run_clients(endpoint: str, responder_id: str, data: bytes, n_clients: int, seconds: float, k: int) -> dict:

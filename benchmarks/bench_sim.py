@@ -8,11 +8,8 @@ sensitive to other load on a shared machine).
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from anywhere without installing
 
 
 def main() -> None:

@@ -12,12 +12,10 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import sys
 import time
 from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch is imported
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def _frames(n: int):

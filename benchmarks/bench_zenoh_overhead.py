@@ -21,14 +21,10 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import _zenoh_procs as procs  # noqa: E402
+import _zenoh_procs as procs  # this script's folder is on sys.path when it runs
 
 
 def main() -> int:

@@ -24,11 +24,9 @@ from __future__ import annotations
 import argparse
 import copy
 import json
-import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from anywhere without installing
 
 RANKINGS = ("soft", "no_sup", "p_class", "tn_label")
 

@@ -13,8 +13,8 @@ Fixtures:
 - ``zenoh_session``: a client session connected to ``router_endpoint``, closed after the test.
 - ``open_session``: factory ``open_session() -> session`` for tests needing several clients;
   all closed after the test (``module_sessions``: the same for a module-scoped fixture).
-- ``router_process``: factory starting `python -m fleet router` in a subprocess on a free
-  port -> (endpoint, Popen); terminated after the test.
+- ``supervisor``: the fleet's process launcher for tests that run real processes; all stopped
+  after the test.
 - ``record_zenoh_sessions``: the leak guard described above.
 
 Helpers that wait on a condition instead of a fixed time (docs/zenoh.md#declarations-propagate):
@@ -24,16 +24,12 @@ Helpers that wait on a condition instead of a fixed time (docs/zenoh.md#declarat
 """
 from __future__ import annotations
 
-import os
-import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
 
 DECLARATION_TIMEOUT_S = 10.0
 
@@ -162,44 +158,11 @@ def zenoh_session(open_session):
     return open_session()
 
 
-def _subprocess_env() -> dict:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    env.setdefault("PYTHONUNBUFFERED", "1")
-    return env
-
-
 @pytest.fixture
-def router_process():
-    """Factory: start `python -m fleet router` on a free loopback port -> (endpoint, Popen).
-    Waits until the router prints that it listens; terminated (then killed) after the test."""
-    from perception_common.transport.zenoh_config import free_loopback_port
+def supervisor(tmp_path):
+    """The fleet's process launcher (``fleet.services.supervisor``) with its logs under
+    ``tmp_path``; every process it started is stopped after the test."""
+    from fleet.services.supervisor import Supervisor
 
-    procs: list[subprocess.Popen] = []
-
-    def start(timeout_s: float = 20.0):
-        endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "fleet", "router", "--listen", endpoint],
-            cwd=ROOT, env=_subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-        )
-        procs.append(proc)
-        deadline = time.monotonic() + timeout_s
-        line = proc.stdout.readline()  # type: ignore[union-attr]
-        while "listening" not in line:
-            if proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"router did not start: {line!r} rc={proc.poll()}")
-            line = proc.stdout.readline()  # type: ignore[union-attr]
-        return endpoint, proc
-
-    yield start
-    for proc in procs:
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        if proc.stdout is not None:
-            proc.stdout.close()
+    with Supervisor(tmp_path / "logs") as sup:
+        yield sup

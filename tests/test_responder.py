@@ -441,46 +441,36 @@ def test_real_model_end_to_end(serve, client, real_model) -> None:
         assert meta.model_id == str(real_model.model_id) and meta.model_version == str(real_model.model_version)
 
 
-def test_serve_cli_processes(router_process, open_session) -> None:
+def test_serve_cli_processes(supervisor, open_session) -> None:
     """`fleet router` and `python -m cloud_tasknet` as real processes: SIGKILL one responder,
     the client fails over to the other; SIGTERM the other, it exits 0 and withdraws itself."""
     import signal
-    import subprocess
-    import sys
 
-    import os
-    from pathlib import Path
+    from perception_common.transport.zenoh_config import free_loopback_port
 
-    root = Path(__file__).resolve().parents[1]
-    env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""), PYTHONUNBUFFERED="1")
-    endpoint, router = router_process()
-    cmd = [sys.executable, "-m", "cloud_tasknet", "--router", endpoint, "--weights", "random:0", "--torch-threads", "1", "--responder-id"]
-    procs = {rid: subprocess.Popen(cmd + [rid], cwd=root, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for rid in ("sub-a", "sub-b")}
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    router = supervisor.start("router", ["router", "--listen", endpoint])
+    supervisor.wait_for_line(router, "listening", 20)
+    procs = {rid: supervisor.start(rid, ["--router", endpoint, "--weights", "random:0", "--torch-threads", "1",
+                                         "--responder-id", rid], module="cloud_tasknet") for rid in ("sub-a", "sub-b")}
     c = TaskNetClient(open_session(endpoint), timeout_s=5.0)
     try:
         assert c.wait_for_responders(2, 90) == ["sub-a", "sub-b"]
         seen = {c.propose(synthetic_frame(i), k=10)[1].responder_id for i in range(4)}
         assert seen == {"sub-a", "sub-b"}, "round-robin over both responders"
-        procs["sub-a"].send_signal(signal.SIGKILL)
-        procs["sub-a"].wait(10)
+        procs["sub-a"].proc.send_signal(signal.SIGKILL)
+        procs["sub-a"].proc.wait(10)
         wait_until(lambda: c.responders() == ["sub-b"], what="sub-a gone")
         assert all(c.propose(synthetic_frame(i), k=10)[1].responder_id == "sub-b" for i in range(3))
-        procs["sub-b"].send_signal(signal.SIGTERM)
-        out, _ = procs["sub-b"].communicate(timeout=20)
-        assert procs["sub-b"].returncode == 0, out
-        assert "stopping" in out
+        assert supervisor.stop(procs["sub-b"], timeout_s=20) == 0, procs["sub-b"].tail()
+        assert "stopping" in supervisor.output(procs["sub-b"])
         wait_until(lambda: c.responders() == [], what="sub-b gone")
         c.discovery_wait_s = 0.1
         with pytest.raises(NoResponderError):
             c.propose(synthetic_frame(0), k=10)
-        router.send_signal(signal.SIGTERM)
-        assert router.wait(10) == 0
+        assert supervisor.stop(router, timeout_s=10) == 0
     finally:
         c.close()
-        for p in procs.values():
-            if p.poll() is None:
-                p.kill()
-            p.communicate(timeout=10)
 
 
 # -- configuration and command line ----------------------------------------------------------

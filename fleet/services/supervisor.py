@@ -34,24 +34,30 @@ class Child:
 
 
 class Supervisor:
-    def __init__(self, log_dir: str | Path, env: dict | None = None):
+    """``child_threads``: OMP_NUM_THREADS of every child unless the environment sets it (the
+    fleet shares a small machine); None leaves it to each child."""
+
+    def __init__(self, log_dir: str | Path, env: dict | None = None, child_threads: int | None = 1):
         self.log_dir = Path(log_dir)
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.children: list[Child] = []
         self.pgid: int | None = None
         self.env = dict(os.environ if env is None else env)
-        self.env["PYTHONPATH"] = str(ROOT) + os.pathsep + self.env.get("PYTHONPATH", "")
         self.env.setdefault("PYTHONUNBUFFERED", "1")
-        # Each child gets few threads: the fleet shares a small machine.
-        self.env.setdefault("OMP_NUM_THREADS", "1")
+        if child_threads is not None:
+            self.env.setdefault("OMP_NUM_THREADS", str(child_threads))
 
     def start(self, name: str, args: list[str], env: dict | None = None, module: str = "fleet") -> Child:
         """Start ``python -m MODULE ARGS`` as ``name`` (log: log_dir/name.log)."""
+        return self.start_command(name, [sys.executable, "-m", module, *args], env)
+
+    def start_command(self, name: str, argv: list[str], env: dict | None = None) -> Child:
+        """Start ``argv`` as ``name`` in the supervisor's process group (log: log_dir/name.log)."""
         log = self.log_dir / f"{name}.log"
         f = open(log, "w")
         try:
             proc = subprocess.Popen(
-                [sys.executable, "-m", module, *args], cwd=ROOT, env={**self.env, **(env or {})},
+                argv, cwd=ROOT, env={**self.env, **(env or {})},
                 stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                 process_group=0 if self.pgid is None else self.pgid)
         finally:
@@ -71,6 +77,13 @@ class Supervisor:
                 raise RuntimeError(f"{child.name} exited with {child.proc.returncode}:\n{child.tail()}")
             time.sleep(0.1)
         raise TimeoutError(f"{child.name} did not print {text!r} within {timeout_s:.0f}s:\n{child.tail()}")
+
+    def output(self, child: Child) -> str:
+        """Everything the child has printed so far."""
+        try:
+            return child.log.read_text(errors="replace")
+        except OSError:
+            return ""
 
     def dead(self, names: set[str] | None = None) -> list[Child]:
         return [c for c in self.children if (names is None or c.name in names) and c.proc.poll() is not None]

@@ -1,12 +1,15 @@
 """SQLAlchemy 2.x ORM schema of the registry (the state at the newest Alembic migration; the
 migrations in ``migrations/versions`` build exactly this, a test checks they agree).
 
-Tables: robots, base_models, adapter_versions, aliases, alias_history, jobs. Timestamps are
+Tables: robots, base_models, adapter_versions, aliases, alias_history, jobs. Each row class
+converts itself to the plain entity the store returns (``to_entity``, as MLflow's
+``to_mlflow_entity``), so a column is mapped to an entity field in one place. Timestamps are
 stored as naive UTC (the same on SQLite and PostgreSQL, so lease comparisons are plain
 comparisons) and come back timezone-aware.
 """
 from __future__ import annotations
 
+from collections.abc import Iterable
 from datetime import datetime, timezone
 from typing import Any
 
@@ -15,6 +18,8 @@ from sqlalchemy import (JSON, BigInteger, DateTime, Float, ForeignKey, ForeignKe
 from sqlalchemy.dialects.postgresql import JSONB
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 from sqlalchemy.types import TypeDecorator
+
+from adapter_registry.entities import AdapterVersion, AliasEvent, BaseModel, Job, Robot
 
 # Stable constraint names, so migrations can refer to them on every backend.
 NAMING = {
@@ -61,6 +66,10 @@ class RobotRow(Base):
     # registrations get distinct, increasing numbers, never reused even after gc.
     last_version: Mapped[int] = mapped_column(Integer, nullable=False, server_default="0")
 
+    def to_entity(self) -> Robot:
+        return Robot(id=self.id, environment=self.environment, tags=dict(self.tags or {}), created=self.created,
+                     last_version=self.last_version)
+
 
 class BaseModelRow(Base):
     __tablename__ = "base_models"
@@ -72,6 +81,18 @@ class BaseModelRow(Base):
     version: Mapped[str] = mapped_column(String(128), nullable=False)
     sha256: Mapped[str | None] = mapped_column(String(64))
     created: Mapped[datetime] = mapped_column(UTCDateTime(), nullable=False)
+
+    def to_entity(self) -> BaseModel:
+        return BaseModel(id=self.id, kind=self.kind, name=self.name, version=self.version, sha256=self.sha256,
+                         created=self.created)
+
+    @staticmethod
+    def entity_from_mapping(m: Any, prefix: str) -> BaseModel | None:
+        """A base model from the ``{prefix}_<column>`` fields of a joined Core row (None: no base)."""
+        if m[f"{prefix}_id"] is None:
+            return None
+        return BaseModel(id=m[f"{prefix}_id"], kind=m[f"{prefix}_kind"], name=m[f"{prefix}_name"],
+                         version=m[f"{prefix}_version"], sha256=m[f"{prefix}_sha256"], created=m[f"{prefix}_created"])
 
 
 class AdapterVersionRow(Base):
@@ -91,6 +112,27 @@ class AdapterVersionRow(Base):
     artifact_size: Mapped[int] = mapped_column(BigInteger, nullable=False)
     artifact_uri: Mapped[str] = mapped_column(Text, nullable=False)
     created: Mapped[datetime] = mapped_column(UTCDateTime(), nullable=False)
+
+    def to_entity(self, tasknet: BaseModelRow | None, r2snet: BaseModelRow | None,
+                  aliases: Iterable[str] = ()) -> AdapterVersion:
+        return AdapterVersion(
+            robot_id=self.robot_id, version=self.version, parent_version=self.parent_version,
+            tasknet=None if tasknet is None else tasknet.to_entity(),
+            r2snet=None if r2snet is None else r2snet.to_entity(),
+            dataset_fingerprint=self.dataset_fingerprint, config=self.config, metrics=self.metrics,
+            artifact_sha256=self.artifact_sha256, artifact_size=self.artifact_size, artifact_uri=self.artifact_uri,
+            created=self.created, aliases=tuple(sorted(aliases)))
+
+    @staticmethod
+    def entity_from_mapping(m: Any) -> AdapterVersion:
+        """A version from one row of the store's joined Core lookup: this table's columns, the
+        TaskNet's and R2SNet's as ``tn_*`` / ``r2_*``, and ``alias_names`` (comma-separated)."""
+        return AdapterVersion(
+            robot_id=m["robot_id"], version=m["version"], parent_version=m["parent_version"],
+            tasknet=BaseModelRow.entity_from_mapping(m, "tn"), r2snet=BaseModelRow.entity_from_mapping(m, "r2"),
+            dataset_fingerprint=m["dataset_fingerprint"], config=m["config"], metrics=m["metrics"],
+            artifact_sha256=m["artifact_sha256"], artifact_size=m["artifact_size"], artifact_uri=m["artifact_uri"],
+            created=m["created"], aliases=tuple(sorted(m["alias_names"].split(","))) if m["alias_names"] else ())
 
 
 class AliasRow(Base):
@@ -124,6 +166,10 @@ class AliasHistoryRow(Base):
     reason: Mapped[str] = mapped_column(Text, nullable=False)
     created: Mapped[datetime] = mapped_column(UTCDateTime(), nullable=False)
 
+    def to_entity(self) -> AliasEvent:
+        return AliasEvent(id=self.id, robot_id=self.robot_id, alias=self.alias, from_version=self.from_version,
+                          to_version=self.to_version, action=self.action, reason=self.reason, created=self.created)
+
 
 class JobRow(Base):
     __tablename__ = "jobs"
@@ -145,3 +191,9 @@ class JobRow(Base):
     created: Mapped[datetime] = mapped_column(UTCDateTime(), nullable=False)
     updated: Mapped[datetime] = mapped_column(UTCDateTime(), nullable=False)
     finished: Mapped[datetime | None] = mapped_column(UTCDateTime())
+
+    def to_entity(self) -> Job:
+        return Job(id=self.id, robot_id=self.robot_id, state=self.state, payload=self.payload, result=self.result,
+                   attempts=self.attempts, max_attempts=self.max_attempts, worker_id=self.worker_id,
+                   lease_expiry=self.lease_expiry, progress=self.progress, message=self.message, error=self.error,
+                   created=self.created, updated=self.updated, finished=self.finished)

@@ -170,43 +170,6 @@ class SqlAlchemyAdapterStore(AdapterStore):
         if s.execute(select(RobotRow.id).where(RobotRow.id == robot_id)).first() is None:
             raise UnknownRobot(robot_id)
 
-    # -- conversions ---------------------------------------------------------------------------
-    @staticmethod
-    def _robot(r: RobotRow) -> Robot:
-        return Robot(r.id, r.environment, dict(r.tags or {}), r.created, r.last_version)
-
-    @staticmethod
-    def _base(b: BaseModelRow | None) -> BaseModel | None:
-        return None if b is None else BaseModel(b.id, b.kind, b.name, b.version, b.sha256, b.created)
-
-    def _version(self, v: AdapterVersionRow, tn: BaseModelRow | None, r2: BaseModelRow | None,
-                 aliases: Iterable[str] = ()) -> AdapterVersion:
-        return AdapterVersion(v.robot_id, v.version, v.parent_version, self._base(tn), self._base(r2),
-                              v.dataset_fingerprint, v.config, v.metrics, v.artifact_sha256, v.artifact_size,
-                              v.artifact_uri, v.created, tuple(sorted(aliases)))
-
-    @staticmethod
-    def _version_from_mapping(m: Any) -> AdapterVersion:
-        def base(p: str) -> BaseModel | None:
-            if m[f"{p}_id"] is None:
-                return None
-            return BaseModel(m[f"{p}_id"], m[f"{p}_kind"], m[f"{p}_name"], m[f"{p}_version"], m[f"{p}_sha256"],
-                             m[f"{p}_created"])
-
-        return AdapterVersion(m["robot_id"], m["version"], m["parent_version"], base("tn"), base("r2"),
-                              m["dataset_fingerprint"], m["config"], m["metrics"], m["artifact_sha256"],
-                              m["artifact_size"], m["artifact_uri"], m["created"],
-                              tuple(sorted(m["alias_names"].split(","))) if m["alias_names"] else ())
-
-    @staticmethod
-    def _event(e: AliasHistoryRow) -> AliasEvent:
-        return AliasEvent(e.id, e.robot_id, e.alias, e.from_version, e.to_version, e.action, e.reason, e.created)
-
-    @staticmethod
-    def _job(j: JobRow) -> Job:
-        return Job(j.id, j.robot_id, j.state, j.payload, j.result, j.attempts, j.max_attempts, j.worker_id,
-                   j.lease_expiry, j.progress, j.message, j.error, j.created, j.updated, j.finished)
-
     # -- robots and base models ----------------------------------------------------------------
     def ensure_robot(self, robot_id: str, environment: str | None = None,
                      tags: dict[str, str] | None = None) -> Robot:
@@ -221,7 +184,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
         # exists unchanged should not take the write lock.
         def peek(s: Session) -> Robot | None:
             row = s.get(RobotRow, robot_id)
-            return None if row is None else self._robot(row)
+            return None if row is None else row.to_entity()
 
         known = self._read(peek)
         if known is not None and environment in (None, known.environment) and tags in (None, known.tags):
@@ -240,7 +203,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
                     row.environment = environment
                 if tags is not None:
                     row.tags = dict(tags)
-            return self._robot(row)
+            return row.to_entity()
 
         return self._write(txn, retry_integrity=True)
 
@@ -251,7 +214,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
             row = s.get(RobotRow, robot_id)
             if row is None:
                 raise UnknownRobot(robot_id)
-            return self._robot(row)
+            return row.to_entity()
 
         return self._read(q)
 
@@ -263,7 +226,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
             total = s.execute(select(func.count()).select_from(RobotRow).where(*where)).scalar_one()
             rows = s.execute(select(RobotRow).where(*where).order_by(RobotRow.id)
                              .offset((page - 1) * page_size).limit(page_size)).scalars()
-            return Page([self._robot(r) for r in rows], page, page_size, total)
+            return Page([r.to_entity() for r in rows], page, page_size, total)
 
         return self._read(q)
 
@@ -286,7 +249,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
                 raise ChecksumMismatch(f"{kind} {name} {version} was registered with sha256 {row.sha256}, not {sha256}")
             elif sha256 is not None and row.sha256 is None:
                 row.sha256 = sha256
-            return self._base(row)  # type: ignore[return-value]
+            return row.to_entity()
 
         return self._write(txn, retry_integrity=True)
 
@@ -295,7 +258,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
             row = s.get(BaseModelRow, base_model_id)
             if row is None:
                 raise UnknownBaseModel(base_model_id)
-            return self._base(row)  # type: ignore[return-value]
+            return row.to_entity()
 
         return self._read(q)
 
@@ -336,7 +299,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
                                     artifact_uri=info.uri, created=self._now())
             s.add(row)
             s.flush()
-            return self._version(row, tn, r2)
+            return row.to_entity(tn, r2)
 
         return self._write(txn)
 
@@ -377,7 +340,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
                 if c.execute(_ROBOT_EXISTS, {"robot": robot_id}).first() is None:
                     raise UnknownRobot(robot_id)
                 raise UnknownVersion(robot_id, version)
-            return self._version_from_mapping(m)
+            return AdapterVersionRow.entity_from_mapping(m)
 
         return self._read_core(q)
 
@@ -391,7 +354,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
                 if c.execute(_ROBOT_EXISTS, {"robot": robot_id}).first() is None:
                     raise UnknownRobot(robot_id)
                 raise UnknownAlias(robot_id, alias)
-            return self._version_from_mapping(m)
+            return AdapterVersionRow.entity_from_mapping(m)
 
         return self._read_core(q)
 
@@ -411,7 +374,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
             total = c.execute(select(func.count()).select_from(_AV).where(_AV.c.robot_id == robot_id)).scalar_one()
             rows = c.execute(select(*_VERSION_COLS).select_from(_VERSION_FROM).where(_AV.c.robot_id == robot_id)
                              .order_by(_AV.c.version.desc()).offset((page - 1) * page_size).limit(page_size)).mappings()
-            return Page([self._version_from_mapping(m) for m in rows], page, page_size, total)
+            return Page([AdapterVersionRow.entity_from_mapping(m) for m in rows], page, page_size, total)
 
         return self._read_core(q)
 
@@ -439,7 +402,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
                             reason=reason or "", created=self._now())
         s.add(e)
         s.flush()
-        return self._event(e)
+        return e.to_entity()
 
     def _move_alias(self, s: Session, robot_id: str, alias: str, version: int, action: str,
                     reason: str) -> AliasEvent:
@@ -468,7 +431,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
                 last = s.execute(select(AliasHistoryRow).where(AliasHistoryRow.robot_id == robot_id,
                                                                 AliasHistoryRow.alias == alias)
                                  .order_by(AliasHistoryRow.id.desc()).limit(1)).scalar_one()
-                return self._event(last)
+                return last.to_entity()
             return self._move_alias(s, robot_id, alias, version, "set", reason)
 
         return self._write(txn)
@@ -507,7 +470,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
             self._require_robot(s, robot_id)
             where = [AliasHistoryRow.robot_id == robot_id] + ([] if alias is None else [AliasHistoryRow.alias == alias])
             rows = s.execute(select(AliasHistoryRow).where(*where).order_by(AliasHistoryRow.id)).scalars()
-            return [self._event(e) for e in rows]
+            return [e.to_entity() for e in rows]
 
         return self._read(q)
 
@@ -628,7 +591,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
                        progress=0.0, created=now, updated=now)
             s.add(j)
             s.flush()
-            return self._job(j)
+            return j.to_entity()
 
         return self._write(txn)
 
@@ -657,7 +620,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
                 lease_expiry=now + timedelta(seconds=lease_seconds)))
             if res.rowcount != 1:
                 raise _Retry()  # another worker took it between our SELECT and UPDATE
-            return self._job(s.get(JobRow, job_id, populate_existing=True))  # type: ignore[arg-type]
+            return s.get(JobRow, job_id, populate_existing=True).to_entity()  # type: ignore[union-attr]
 
         return self._write(txn)
 
@@ -687,7 +650,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
                 j.progress = float(progress)
             if message is not None:
                 j.message = message
-            return self._job(j)
+            return j.to_entity()
 
         return self._write(txn)
 
@@ -698,7 +661,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
             j = self._owned_job(s, job_id, worker_id)
             now = self._now()
             j.state, j.result, j.progress, j.lease_expiry, j.updated, j.finished = SUCCEEDED, result, 1.0, None, now, now
-            return self._job(j)
+            return j.to_entity()
 
         return self._write(txn)
 
@@ -714,7 +677,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
                 j.state, j.worker_id = QUEUED, None
             else:
                 j.state, j.finished = FAILED, now
-            return self._job(j)
+            return j.to_entity()
 
         return self._write(txn)
 
@@ -729,7 +692,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
                 now = self._now()
                 j.state, j.lease_expiry, j.updated, j.finished = CANCELLED, None, now, now
                 j.message = reason or "cancelled"
-            return self._job(j)
+            return j.to_entity()
 
         return self._write(txn)
 
@@ -738,7 +701,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
             j = s.get(JobRow, job_id)
             if j is None:
                 raise UnknownJob(job_id)
-            return self._job(j)
+            return j.to_entity()
 
         return self._read(q)
 
@@ -759,7 +722,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
             total = s.execute(select(func.count()).select_from(JobRow).where(*where)).scalar_one()
             rows = s.execute(select(JobRow).where(*where).order_by(JobRow.id.desc())
                              .offset((page - 1) * page_size).limit(page_size)).scalars()
-            return Page([self._job(j) for j in rows], page, page_size, total)
+            return Page([j.to_entity() for j in rows], page, page_size, total)
 
         return self._read(q)
 

@@ -3,46 +3,39 @@
 Every public method runs in its own short transaction and returns plain dataclasses.
 
 Concurrency design
-- Write transactions go through ``_write``: on SQLite they start with BEGIN IMMEDIATE (the
-  write lock is taken first, waiting up to the busy timeout), on PostgreSQL they take row locks.
-  Transient lock errors are retried with jittered backoff, so callers never see
-  'database is locked'.
+- Write transactions go through ``_write`` (``adapter_registry/transactions.py``): on SQLite
+  BEGIN IMMEDIATE, on PostgreSQL row locks; transient lock errors are retried, so callers never
+  see 'database is locked'.
 - Version numbers: ``UPDATE robots SET last_version = last_version + 1 ... RETURNING`` inside
   the registering transaction. The robot row is the lock (PostgreSQL row lock, SQLite's write
   lock), so concurrent registrations for one robot get distinct increasing numbers; the
   (robot_id, version) unique constraint backs this up.
 - Alias moves lock the robot row too, so the history's from -> to chain has no gaps.
-- Job claim: pick the oldest claimable job (``FOR UPDATE SKIP LOCKED`` on PostgreSQL) and take
-  it with a compare-and-set UPDATE whose WHERE repeats the claimability test; only one worker's
-  UPDATE can match.
+- Adaptation jobs live beside the store in the same database (``adapter_registry/job_queue.py``,
+  ``self.jobs``); the store's job methods are that queue's.
 """
 from __future__ import annotations
 
-import json
-import math
 import os
-import random
-import time
-from collections.abc import Callable, Iterable
-from datetime import datetime, timedelta, timezone
+from collections.abc import Callable
+from datetime import datetime
 from pathlib import Path
 from typing import Any, TypeVar
 
-from sqlalchemy import Connection, and_, bindparam, delete, func, or_, select, update
-from sqlalchemy.exc import DBAPIError, IntegrityError, OperationalError
+from sqlalchemy import Connection, and_, bindparam, func, select, update
 from sqlalchemy.orm import Session
 
 from adapter_registry import db
 from adapter_registry.artifacts import ArtifactStore, LocalArtifactStore, check_safetensors
-from adapter_registry.entities import (BASE_MODEL_KINDS, CANCELLED, CHAMPION, FAILED, JOB_STATES, QUEUED, R2SNET,
-                                       RUNNING, SUCCEEDED, TASKNET, AdapterVersion, AliasEvent, BaseModel, GcReport,
-                                       Job, MetricDelta, Page, Robot, VersionDiff)
-from adapter_registry.errors import (ChecksumMismatch, InvalidInput, JobCancelled, JobStateError, LeaseLost,
-                                     NothingToRollback, RegistryBusy, UnknownAlias, UnknownBaseModel, UnknownJob,
-                                     UnknownRobot, UnknownVersion)
-from adapter_registry.models import (AdapterVersionRow, AliasHistoryRow, AliasRow, BaseModelRow, JobRow,
-                                     RobotRow)
+from adapter_registry.entities import (BASE_MODEL_KINDS, CHAMPION, R2SNET, TASKNET, AdapterVersion, AliasEvent,
+                                       BaseModel, GcReport, Job, MetricDelta, Page, Robot, VersionDiff)
+from adapter_registry.errors import (ChecksumMismatch, InvalidInput, NothingToRollback, UnknownAlias,
+                                     UnknownBaseModel, UnknownRobot, UnknownVersion)
+from adapter_registry.job_queue import SqlJobQueue
+from adapter_registry.models import AdapterVersionRow, AliasHistoryRow, AliasRow, BaseModelRow, RobotRow
+from adapter_registry.retention import live_versions, prune_versions, rollback_target
 from adapter_registry.store import AdapterStore, check_alias, check_page, check_robot_id, parse_ref
+from adapter_registry.transactions import Transactions, check_json, require_robot, utcnow
 
 T = TypeVar("T")
 
@@ -67,32 +60,6 @@ _BY_ALIAS = select(*_VERSION_COLS).select_from(
 _ROBOT_EXISTS = select(RobotRow.__table__.c.id).where(RobotRow.__table__.c.id == bindparam("robot"))
 MAX_ARTIFACT_BYTES = 2 * 1024**3
 ARTIFACT_GRACE_S = 3600.0  # gc leaves unreferenced blobs younger than this (a registration may be mid-flight)
-_WRITE_ATTEMPTS = 10
-
-
-def _utcnow() -> datetime:
-    return datetime.now(timezone.utc)
-
-
-def _check_json(name: str, value: Any) -> Any:
-    """Plain JSON only (PostgreSQL's JSONB refuses NaN, and a registry must round-trip)."""
-    if not isinstance(value, dict):
-        raise InvalidInput(f"{name} must be a JSON object (dict), got {type(value).__name__}")
-    try:
-        return json.loads(json.dumps(value, allow_nan=False))
-    except (TypeError, ValueError) as exc:
-        raise InvalidInput(f"{name} is not plain JSON (finite numbers, strings, lists, dicts): {exc}") from None
-
-
-def _is_transient(exc: DBAPIError) -> bool:
-    msg = str(exc.orig).lower() if exc.orig is not None else str(exc).lower()
-    sqlstate = getattr(exc.orig, "sqlstate", None)
-    return ("database is locked" in msg or "database is busy" in msg or "deadlock" in msg
-            or sqlstate in ("40001", "40P01", "55P03"))
-
-
-class _Retry(Exception):
-    """Raised inside a write transaction to roll it back and run it again."""
 
 
 class SqlAlchemyAdapterStore(AdapterStore):
@@ -100,63 +67,18 @@ class SqlAlchemyAdapterStore(AdapterStore):
                  sqlite_synchronous: str = "FULL", migrate: bool = True):
         self.url = db.normalize_url(url)
         self.engine = db.make_engine(self.url, synchronous=sqlite_synchronous)
-        self._write_engine = db.write_engine(self.engine)
-        self._pg = self.engine.dialect.name == "postgresql"
-        # PostgreSQL reads run in autocommit: no BEGIN / ROLLBACK round trips around a lookup
-        # (each is one statement, consistent on its own). SQLite reads use deferred transactions.
-        self._read_engine = self.engine.execution_options(isolation_level="AUTOCOMMIT") if self._pg else self.engine
+        self.transactions = Transactions(self.engine)
+        self._read, self._read_core, self._write = (self.transactions.read, self.transactions.read_core,
+                                                    self.transactions.write)
+        self._pg = self.transactions.postgres
         self.artifacts = artifact_store
-        self._now = clock or _utcnow
+        self._now = clock or utcnow
+        self.jobs = SqlJobQueue(self.transactions, self._now)
         if migrate:
             db.upgrade(self.engine)
 
     def close(self) -> None:
         self.engine.dispose()
-
-    # -- transactions --------------------------------------------------------------------------
-    def _read(self, fn: Callable[[Session], T]) -> T:
-        for attempt in (0, 1):
-            try:
-                with Session(self._read_engine, expire_on_commit=False) as s, s.begin():
-                    return fn(s)
-            except DBAPIError as exc:
-                # A pooled connection died (server restart): the pool drops it; read once more.
-                if not exc.connection_invalidated or attempt:
-                    raise
-        raise AssertionError("unreachable")
-
-    def _read_core(self, fn: Callable[[Connection], T]) -> T:
-        for attempt in (0, 1):
-            try:
-                with self._read_engine.connect() as conn:
-                    return fn(conn)
-            except DBAPIError as exc:
-                if not exc.connection_invalidated or attempt:
-                    raise
-        raise AssertionError("unreachable")
-
-    def _write(self, fn: Callable[[Session], T], *, retry_integrity: bool = False) -> T:
-        delay, start = 0.005, time.monotonic()
-        for attempt in range(_WRITE_ATTEMPTS):
-            try:
-                with Session(self._write_engine, expire_on_commit=False) as s, s.begin():
-                    return fn(s)
-            except _Retry:
-                pass
-            except IntegrityError:
-                # A concurrent insert of the same key (e.g. two processes creating one robot).
-                if not retry_integrity or attempt == _WRITE_ATTEMPTS - 1:
-                    raise
-            except (OperationalError, DBAPIError) as exc:
-                if not _is_transient(exc):
-                    raise
-                # The busy timeout already waited; keep retrying only within that same budget.
-                if attempt == _WRITE_ATTEMPTS - 1 or time.monotonic() - start > db.SQLITE_BUSY_TIMEOUT_S:
-                    raise RegistryBusy(f"registry database stayed locked for {time.monotonic() - start:.0f} s "
-                                       "(another process holds a long write transaction)") from exc
-            time.sleep(delay * random.uniform(0.5, 1.5))
-            delay = min(delay * 2, 0.5)
-        raise RuntimeError("write transaction kept conflicting")  # pragma: no cover - _Retry storm
 
     def _lock_robot(self, s: Session, robot_id: str) -> RobotRow:
         q = select(RobotRow).where(RobotRow.id == robot_id)
@@ -164,11 +86,6 @@ class SqlAlchemyAdapterStore(AdapterStore):
         if row is None:
             raise UnknownRobot(robot_id)
         return row
-
-    @staticmethod
-    def _require_robot(s: Session, robot_id: str) -> None:
-        if s.execute(select(RobotRow.id).where(RobotRow.id == robot_id)).first() is None:
-            raise UnknownRobot(robot_id)
 
     # -- robots and base models ----------------------------------------------------------------
     def ensure_robot(self, robot_id: str, environment: str | None = None,
@@ -268,8 +185,8 @@ class SqlAlchemyAdapterStore(AdapterStore):
                          dataset_fingerprint: str | None = None, tasknet_id: int | None = None,
                          r2snet_id: int | None = None, parent_version: int | None = None) -> AdapterVersion:
         check_robot_id(robot_id)
-        metrics = _check_json("metrics", metrics)
-        config = _check_json("config", config if config is not None else {})
+        metrics = check_json("metrics", metrics)
+        config = check_json("config", config if config is not None else {})
         if dataset_fingerprint is not None and (not isinstance(dataset_fingerprint, str) or len(dataset_fingerprint) > 128):
             raise InvalidInput("dataset fingerprint must be a string of at most 128 characters")
         if parent_version is not None and (not isinstance(parent_version, int) or parent_version < 1):
@@ -455,7 +372,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
         check_robot_id(robot_id)
 
         def q(s: Session) -> dict[str, int]:
-            self._require_robot(s, robot_id)
+            require_robot(s, robot_id)
             return dict(s.execute(select(AliasRow.name, AliasRow.version).where(AliasRow.robot_id == robot_id)
                                   .order_by(AliasRow.name)).all())
 
@@ -467,39 +384,12 @@ class SqlAlchemyAdapterStore(AdapterStore):
             check_alias(alias)
 
         def q(s: Session) -> list[AliasEvent]:
-            self._require_robot(s, robot_id)
+            require_robot(s, robot_id)
             where = [AliasHistoryRow.robot_id == robot_id] + ([] if alias is None else [AliasHistoryRow.alias == alias])
             rows = s.execute(select(AliasHistoryRow).where(*where).order_by(AliasHistoryRow.id)).scalars()
             return [e.to_entity() for e in rows]
 
         return self._read(q)
-
-    @staticmethod
-    def _champion_stack(events: Iterable[AliasHistoryRow]) -> list[int]:
-        """The alias's live versions, oldest first: a set pushes, a rollback pops back to its
-        target, a delete clears. The last entry is the current version."""
-        stack: list[int] = []
-        for e in events:
-            if e.action == "set":
-                stack.append(e.to_version)  # type: ignore[arg-type]
-            elif e.action == "rollback":
-                if stack:
-                    stack.pop()
-                while stack and stack[-1] != e.to_version:
-                    stack.pop()
-                if not stack:
-                    stack.append(e.to_version)  # type: ignore[arg-type]
-            elif e.action == "delete":
-                stack.clear()
-        return stack
-
-    @staticmethod
-    def _rollback_target(stack: list[int], existing: set[int]) -> int | None:
-        current = stack[-1] if stack else None
-        for v in reversed(stack[:-1]):
-            if v != current and v in existing:
-                return v
-        return None
 
     def rollback(self, robot_id: str, alias: str = CHAMPION, reason: str = "") -> AliasEvent:
         check_robot_id(robot_id)
@@ -514,7 +404,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
                                .order_by(AliasHistoryRow.id)).scalars().all()
             existing = set(s.execute(select(AdapterVersionRow.version)
                                      .where(AdapterVersionRow.robot_id == robot_id)).scalars())
-            target = self._rollback_target(self._champion_stack(events), existing)
+            target = rollback_target(live_versions(events), existing)
             if target is None:
                 raise NothingToRollback(robot_id, alias)
             return self._move_alias(s, robot_id, alias, target, "rollback", reason or "rollback")
@@ -526,46 +416,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
         if not isinstance(keep_last, int) or keep_last < 1:
             raise InvalidInput(f"keep_last must be an integer >= 1, got {keep_last!r}")
 
-        def txn(s: Session) -> tuple[list[tuple[str, int]], int]:
-            rank = func.row_number().over(partition_by=AdapterVersionRow.robot_id,
-                                          order_by=AdapterVersionRow.version.desc()).label("rank")
-            ranked = select(AdapterVersionRow.id, AdapterVersionRow.robot_id, AdapterVersionRow.version,
-                            rank).subquery()
-            old = s.execute(select(ranked.c.id, ranked.c.robot_id, ranked.c.version)
-                            .where(ranked.c.rank > keep_last)).all()
-            if not old:
-                return [], 0
-            robots = sorted({r for _, r, _ in old})
-            protected: set[tuple[str, int]] = {(r, v) for r, v in s.execute(select(AliasRow.robot_id, AliasRow.version))}
-            # A rollback must still find its target: keep each alias's previous live version.
-            existing: dict[str, set[int]] = {}
-            by_alias: dict[tuple[str, str], list[AliasHistoryRow]] = {}
-            for k in range(0, len(robots), 500):
-                chunk = robots[k:k + 500]
-                for r, v in s.execute(select(AdapterVersionRow.robot_id, AdapterVersionRow.version)
-                                      .where(AdapterVersionRow.robot_id.in_(chunk))):
-                    existing.setdefault(r, set()).add(v)
-                for e in s.execute(select(AliasHistoryRow).where(AliasHistoryRow.robot_id.in_(chunk))
-                                   .order_by(AliasHistoryRow.id)).scalars():
-                    by_alias.setdefault((e.robot_id, e.alias), []).append(e)
-            for (r, _), events in by_alias.items():
-                t = self._rollback_target(self._champion_stack(events), existing.get(r, set()))
-                if t is not None:
-                    protected.add((r, t))
-            doomed = [(i, r, v) for i, r, v in old if (r, v) not in protected]
-            kept = len(old) - len(doomed)
-            if doomed and not dry_run:
-                ids = [i for i, _, _ in doomed]
-                for k in range(0, len(ids), 500):
-                    # The NOT EXISTS repeats the alias guard inside the statement itself.
-                    s.execute(delete(AdapterVersionRow).where(
-                        AdapterVersionRow.id.in_(ids[k:k + 500]),
-                        ~select(AliasRow.name).where(AliasRow.robot_id == AdapterVersionRow.robot_id,
-                                                     AliasRow.version == AdapterVersionRow.version).exists()),
-                        execution_options={"synchronize_session": False})
-            return sorted((r, v) for _, r, v in doomed), kept
-
-        doomed, kept = (self._read if dry_run else self._write)(txn)
+        doomed, kept = (self._read if dry_run else self._write)(lambda s: prune_versions(s, keep_last, dry_run))
         report = GcReport(keep_last, dry_run, [f"{r}/{v}" for r, v in doomed], kept)
         if dry_run:
             return report
@@ -577,154 +428,32 @@ class SqlAlchemyAdapterStore(AdapterStore):
                 n += 1
         return GcReport(keep_last, dry_run, report.deleted_versions, kept, n, freed)
 
-    # -- jobs ----------------------------------------------------------------------------------
+    # -- jobs (the queue beside the store: adapter_registry/job_queue.py) ------------------------
     def enqueue_job(self, robot_id: str, payload: dict[str, Any], max_attempts: int = 3) -> Job:
-        check_robot_id(robot_id)
-        payload = _check_json("payload", payload)
-        if not isinstance(max_attempts, int) or max_attempts < 1:
-            raise InvalidInput(f"max_attempts must be an integer >= 1, got {max_attempts!r}")
-
-        def txn(s: Session) -> Job:
-            self._require_robot(s, robot_id)
-            now = self._now()
-            j = JobRow(robot_id=robot_id, state=QUEUED, payload=payload, attempts=0, max_attempts=max_attempts,
-                       progress=0.0, created=now, updated=now)
-            s.add(j)
-            s.flush()
-            return j.to_entity()
-
-        return self._write(txn)
+        return self.jobs.enqueue(robot_id, payload, max_attempts)
 
     def claim_job(self, worker_id: str, lease_seconds: float = 60.0) -> Job | None:
-        if not worker_id or not isinstance(worker_id, str) or len(worker_id) > 128:
-            raise InvalidInput("worker id must be a non-empty string of at most 128 characters")
-        if not lease_seconds > 0:
-            raise InvalidInput(f"lease must be positive, got {lease_seconds!r}")
-        t = JobRow.__table__
-
-        def txn(s: Session) -> Job | None:
-            now = self._now()
-            expired = and_(t.c.state == RUNNING, t.c.lease_expiry < now)
-            # Dead workers used up every attempt: fail the job instead of retrying forever.
-            s.execute(update(t).where(expired, t.c.attempts >= t.c.max_attempts).values(
-                state=FAILED, finished=now, updated=now, lease_expiry=None,
-                error=func.coalesce(t.c.error, "") + "lease expired on the last attempt (worker " +
-                func.coalesce(t.c.worker_id, "?") + " stopped sending heartbeats)"))
-            claimable = or_(t.c.state == QUEUED, and_(expired, t.c.attempts < t.c.max_attempts))
-            pick = select(t.c.id).where(claimable).order_by(t.c.id).limit(1)
-            job_id = s.execute(pick.with_for_update(skip_locked=True) if self._pg else pick).scalar()
-            if job_id is None:
-                return None
-            res = s.execute(update(t).where(t.c.id == job_id, claimable).values(
-                state=RUNNING, worker_id=worker_id, attempts=t.c.attempts + 1, updated=now,
-                lease_expiry=now + timedelta(seconds=lease_seconds)))
-            if res.rowcount != 1:
-                raise _Retry()  # another worker took it between our SELECT and UPDATE
-            return s.get(JobRow, job_id, populate_existing=True).to_entity()  # type: ignore[union-attr]
-
-        return self._write(txn)
-
-    def _owned_job(self, s: Session, job_id: int, worker_id: str) -> JobRow:
-        j = s.get(JobRow, job_id, with_for_update=self._pg)
-        if j is None:
-            raise UnknownJob(job_id)
-        if j.state == CANCELLED:
-            raise JobCancelled(f"job {job_id} was cancelled")
-        if j.state != RUNNING or j.worker_id != worker_id:
-            raise LeaseLost(f"job {job_id} is {j.state} and held by {j.worker_id or 'nobody'}, not {worker_id}")
-        return j
+        return self.jobs.claim(worker_id, lease_seconds)
 
     def heartbeat(self, job_id: int, worker_id: str, progress: float | None = None,
                   message: str | None = None, lease_seconds: float = 60.0) -> Job:
-        if progress is not None:
-            if isinstance(progress, bool) or not isinstance(progress, (int, float)) or not math.isfinite(progress):
-                raise InvalidInput(f"progress must be a finite number in [0, 1], got {progress!r}")
-            # Clamp rather than refuse: a heartbeat that fails over 1.0000001 would let the lease lapse.
-            progress = min(1.0, max(0.0, float(progress)))
-
-        def txn(s: Session) -> Job:
-            j = self._owned_job(s, job_id, worker_id)
-            now = self._now()
-            j.lease_expiry, j.updated = now + timedelta(seconds=lease_seconds), now
-            if progress is not None:
-                j.progress = float(progress)
-            if message is not None:
-                j.message = message
-            return j.to_entity()
-
-        return self._write(txn)
+        return self.jobs.heartbeat(job_id, worker_id, progress, message, lease_seconds)
 
     def complete_job(self, job_id: int, worker_id: str, result: dict[str, Any]) -> Job:
-        result = _check_json("result", result)
-
-        def txn(s: Session) -> Job:
-            j = self._owned_job(s, job_id, worker_id)
-            now = self._now()
-            j.state, j.result, j.progress, j.lease_expiry, j.updated, j.finished = SUCCEEDED, result, 1.0, None, now, now
-            return j.to_entity()
-
-        return self._write(txn)
+        return self.jobs.complete(job_id, worker_id, result)
 
     def fail_job(self, job_id: int, worker_id: str, error: str, retry: bool = False) -> Job:
-        """``retry=True`` re-queues the job while attempts remain (transient failures);
-        the default is a final failure (a deterministic error would fail again)."""
-
-        def txn(s: Session) -> Job:
-            j = self._owned_job(s, job_id, worker_id)
-            now = self._now()
-            j.error, j.updated, j.lease_expiry = str(error), now, None
-            if retry and j.attempts < j.max_attempts:
-                j.state, j.worker_id = QUEUED, None
-            else:
-                j.state, j.finished = FAILED, now
-            return j.to_entity()
-
-        return self._write(txn)
+        return self.jobs.fail(job_id, worker_id, error, retry)
 
     def cancel_job(self, job_id: int, reason: str = "") -> Job:
-        def txn(s: Session) -> Job:
-            j = s.get(JobRow, job_id, with_for_update=self._pg)
-            if j is None:
-                raise UnknownJob(job_id)
-            if j.state in (SUCCEEDED, FAILED):
-                raise JobStateError(f"job {job_id} already {j.state}; it cannot be cancelled")
-            if j.state != CANCELLED:
-                now = self._now()
-                j.state, j.lease_expiry, j.updated, j.finished = CANCELLED, None, now, now
-                j.message = reason or "cancelled"
-            return j.to_entity()
-
-        return self._write(txn)
+        return self.jobs.cancel(job_id, reason)
 
     def get_job(self, job_id: int) -> Job:
-        def q(s: Session) -> Job:
-            j = s.get(JobRow, job_id)
-            if j is None:
-                raise UnknownJob(job_id)
-            return j.to_entity()
-
-        return self._read(q)
+        return self.jobs.get(job_id)
 
     def list_jobs(self, robot_id: str | None = None, state: str | None = None,
                   page: int = 1, page_size: int = 50) -> Page[Job]:
-        check_page(page, page_size)
-        if state is not None and state not in JOB_STATES:
-            raise InvalidInput(f"job state must be one of {', '.join(JOB_STATES)}, got {state!r}")
-
-        def q(s: Session) -> Page[Job]:
-            where = []
-            if robot_id is not None:
-                check_robot_id(robot_id)
-                self._require_robot(s, robot_id)
-                where.append(JobRow.robot_id == robot_id)
-            if state is not None:
-                where.append(JobRow.state == state)
-            total = s.execute(select(func.count()).select_from(JobRow).where(*where)).scalar_one()
-            rows = s.execute(select(JobRow).where(*where).order_by(JobRow.id.desc())
-                             .offset((page - 1) * page_size).limit(page_size)).scalars()
-            return Page([j.to_entity() for j in rows], page, page_size, total)
-
-        return self._read(q)
+        return self.jobs.list(robot_id, state, page, page_size)
 
     # -- maintenance ---------------------------------------------------------------------------
     def database_size_bytes(self) -> int:

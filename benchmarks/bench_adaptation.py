@@ -41,14 +41,17 @@ def main() -> None:
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
 
+    import torch
+
     from cloud_tasknet.inference import ProposalModel
     from r2snet.adaptation import AdaptationConfig, adapt
-    from r2snet.training import tune_malloc
     from fleet.sim.dataset import load_or_render
+    from perception_common.runtime.malloc import tune_malloc
 
     tune_malloc()
+    torch.set_num_threads(args.threads)
     samples = load_or_render(args.env, args.n, args.seed, workers=2)
-    tasknet = ProposalModel.from_weights(args.tasknet, top_k=max(100, args.k), threads=args.threads)
+    tasknet = ProposalModel.from_weights(args.tasknet, top_k=max(100, args.k))
     fn = lambda imgs: tasknet.propose_topk(imgs, max(100, args.k))  # noqa: E731
     runs = {}
     variants = [] if args.skip_fast else [("fast", AdaptationConfig(k=args.k, epochs=args.epochs, threads=args.threads, seed=args.seed))]

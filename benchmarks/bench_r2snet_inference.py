@@ -42,7 +42,7 @@ def main() -> None:
     import numpy as np
     import torch
 
-    from r2snet.training import tune_malloc
+    from perception_common.runtime.malloc import tune_malloc
     from r2snet.model import R2SNet, fuse_for_inference, load_weights, parameter_summary, preprocess
     from r2snet.refine import RefineConfig, Refiner, native_bfloat16, pad_proposals
 

@@ -144,7 +144,7 @@ def main() -> None:
 
     from cloud_tasknet.inference import ProposalModel
     from r2snet.adaptation import load_pretrained
-    from r2snet.training import tune_malloc
+    from perception_common.runtime.malloc import tune_malloc
     from fleet.sim.environment import TARGET_ENVIRONMENTS
 
     tune_malloc()

@@ -53,17 +53,14 @@ def images_to_tensor(images: Sequence[np.ndarray], width: int, height: int):
 class ProposalModel:
     """The built-in TaskNet behind the proposal interface.
 
-    ``threads``: torch intra-op threads for inference (None leaves torch's setting alone).
     ``batch_size``: images per forward pass. ``top_k``: proposals returned per image."""
 
     def __init__(self, model, model_id: str = "tasknet", model_version: str = "untrained", top_k: int = 300,
-                 batch_size: int = 8, threads: int | None = None, metadata: dict | None = None):
+                 batch_size: int = 8, metadata: dict | None = None):
         import torch
 
         if top_k < 1 or batch_size < 1:
             raise ValueError("top_k and batch_size must be >= 1")
-        if threads is not None:
-            torch.set_num_threads(int(threads))
         self.model = model.eval()
         self.model_id = str(model_id)
         self.model_version = str(model_version)

@@ -416,8 +416,10 @@ def load_model(weights: str) -> ProposalModelLike:
         from cloud_tasknet.model import TaskNet
 
         seed = int(weights.split(":", 1)[1]) if ":" in weights else 0
-        torch.manual_seed(seed)
-        return ProposalModel(TaskNet(), model_id="tasknet-random-init", model_version=f"seed-{seed}")
+        with torch.random.fork_rng(devices=[]):  # the seed is this model's, not the process's
+            torch.manual_seed(seed)
+            net = TaskNet()
+        return ProposalModel(net, model_id="tasknet-random-init", model_version=f"seed-{seed}")
     return ProposalModel.from_weights(weights)
 
 

@@ -50,16 +50,13 @@ class TorchvisionProposalModel:
     torchvision's internal resize (None keeps its defaults, 800 / 1333)."""
 
     def __init__(self, weights: str | Path | None, builder: str = "fasterrcnn_resnet50_fpn", num_classes: int = 3,
-                 top_k: int = 300, min_size: int | None = None, max_size: int | None = None, threads: int | None = None,
+                 top_k: int = 300, min_size: int | None = None, max_size: int | None = None,
                  model_id: str | None = None, model_version: str | None = None, batch_size: int = 4):
         import hashlib
 
-        import torch
         import torchvision  # noqa: F401  - a clear ImportError when the extra is missing
         from torchvision.models import detection
 
-        if threads is not None:
-            torch.set_num_threads(int(threads))
         build = getattr(detection, builder, None)
         if build is None or not callable(build):
             raise ValueError(f"torchvision.models.detection has no model builder {builder!r}")

@@ -32,6 +32,7 @@ import torch.nn.functional as F
 
 from cloud_tasknet.anchors import BOX_CODER_WEIGHTS, box_iou, encode
 from cloud_tasknet.model import TaskNet, TaskNetConfig
+from perception_common.runtime.rng import restores_torch_rng
 from perception_common.samples import Sample
 
 ProgressFn = Callable[[float, str], None]
@@ -202,12 +203,12 @@ def _lr_factor(progress: float, step: int, cfg: TaskNetTrainConfig) -> float:
     return warm * cos
 
 
+@restores_torch_rng
 def train_tasknet(samples: Sequence[Sample], config: TaskNetTrainConfig | None = None,
                   progress: ProgressFn | None = None, show_bar: bool = True) -> TaskNet:
     """Train a TaskNet on ``samples`` within ``config.minutes`` (or ``max_steps``).
     Returns the EMA model in eval mode; ``model.train_info`` holds steps, seconds, final loss."""
     cfg = config or TaskNetTrainConfig()
-    torch.set_num_threads(max(1, int(cfg.threads)))
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     if cfg.init_weights:

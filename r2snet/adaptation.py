@@ -58,8 +58,10 @@ class AdaptationConfig:
     nms_iou: float = 0.5
     proposal_batch: int = 16  # images per proposals_fn call
     seed: int = 0
-    # torch intra-op threads (None leaves torch's setting). 1 by default: on the shared 2-core
-    # machines 2 threads measured 2-9x more CPU time per step under load (threads spin-waiting).
+    # torch intra-op threads, set by the entry point that runs one adaptation (`fleet r2snet
+    # adapt`, the benchmarks; a worker uses its own --torch-threads). None leaves torch's
+    # setting. 1 by default: on the shared 2-core machines 2 threads measured 2-9x more CPU time
+    # per step under load (threads spin-waiting).
     threads: int | None = 1
 
     def __post_init__(self) -> None:
@@ -158,13 +160,9 @@ def adapt_split(train_samples: Sequence[Sample], train_proposals: Sequence[np.nd
                 pretrained: Any = None, span: tuple[float, float] = (0.0, 1.0)) -> AdaptationResult:
     """Adapt on a given train / test split whose proposals are already known (the experiments
     use this directly; ``adapt`` splits and asks the TaskNet first)."""
-    import torch
-
     from r2snet.training import R2STrainConfig, TrainingCancelled, build_data, compute_features, train_r2snet
 
     t0 = time.monotonic()
-    if config.threads is not None:
-        torch.set_num_threads(int(config.threads))
     lo, hi = span
 
     def prog(f: float, msg: str) -> None:

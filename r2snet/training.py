@@ -37,7 +37,7 @@ import torch
 import torch.nn.functional as F
 
 from perception_common.boxes import pairwise_iou
-from perception_common.runtime.malloc import tune_malloc  # noqa: F401 - re-exported for the training entry points
+from perception_common.runtime.rng import restores_torch_rng
 from perception_common.samples import Sample
 from r2snet.model import (GRID, IMAGENET_MEAN, IMAGENET_STD, NUM_BINS, BFNet, R2SNet, R2SNetConfig,
                                 box_masks)
@@ -309,12 +309,12 @@ def _batches(n: int, batch_size: int, gen: torch.Generator) -> list[torch.Tensor
     return [perm[a:a + batch_size] for a in range(0, n, batch_size)]
 
 
+@restores_torch_rng
 def train_bfnet_segmentation(bfnet: BFNet, data: R2SData, config: SegTrainConfig | None = None,
                              progress: ProgressFn | None = None, cancel: threading.Event | None = None,
                              show_bar: bool = False) -> list[float]:
     """Pre-train BFNet (with its seg head) on L_seg. Returns the mean loss of every epoch."""
     cfg = config or SegTrainConfig()
-    tune_malloc()
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     opt = make_adam(bfnet.parameters(), cfg.lr)
@@ -405,6 +405,7 @@ def _train_mode(model: R2SNet, cfg: R2STrainConfig) -> None:
             getattr(model.bfnet, name).eval()
 
 
+@restores_torch_rng
 def train_r2snet(model: R2SNet, data: R2SData, config: R2STrainConfig | None = None,
                  progress: ProgressFn | None = None, cancel: threading.Event | None = None,
                  features: tuple[torch.Tensor, torch.Tensor | None] | None = None,
@@ -414,7 +415,6 @@ def train_r2snet(model: R2SNet, data: R2SData, config: R2STrainConfig | None = N
     With ``train_bfnet=False`` IF is computed once (or taken from ``features`` = (IF [N,8,G,G],
     mirrored IF or None)) and only the MLPs and heads learn."""
     cfg = config or R2STrainConfig()
-    tune_malloc()
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     params = _set_trainable(model, cfg)

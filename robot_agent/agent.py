@@ -72,7 +72,7 @@ class AgentConfig:
     waiting_fps: float | None = 2.0  # pace while waiting for the adapter (leaves CPU to the worker)
     report: str | None = None  # write summary() as JSON here at exit
     examples: int = 0  # keep this many example frames (image + both detections) for the report
-    torch_threads: int | None = 1
+    torch_threads: int | None = 1  # set by the entry point (`fleet agent`) before torch loads
     connect_timeout_ms: int = 10_000
 
     def __post_init__(self) -> None:
@@ -232,11 +232,8 @@ class Agent:
 
     def _load_refiner(self, data: bytes) -> Any:
         # torch is imported only once there is an adapter: a robot on the TaskNet baseline
-        # stays small (see benchmarks/bench_fleet_throughput.py for its RSS).
-        if self.config.torch_threads:
-            import torch
-
-            torch.set_num_threads(int(self.config.torch_threads))
+        # stays small (see benchmarks/bench_fleet_throughput.py for its RSS). Its thread count
+        # is the entry point's (fleet/cli/agent.py sets OMP_NUM_THREADS before that import).
         refiner = default_refiner_loader(data, self.config.nms_iou, self.config.precision)
         log.info("adapter loaded: BFNet in %s, %s convolutions prepacked", getattr(refiner, "precision", "?"),
                  getattr(refiner, "packed_layers", "?"))

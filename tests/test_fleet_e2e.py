@@ -65,6 +65,12 @@ def fleet(tmp_path_factory, router_endpoint, module_sessions, base_r2snet):
 
     registry = f"sqlite:///{tmp / 'registry.db'}"
     art = str(tmp / "artifacts")
+    import torch
+
+    # this process is the entry point of every service here: one torch thread, as each of them
+    # would set in its own process (AdaptationConfig.threads says why)
+    threads_before = torch.get_num_threads()
+    torch.set_num_threads(1)
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("R2SNET_PRETRAINED", str(base_r2snet))
         responder = Responder(module_sessions(), oracle, ResponderConfig(responder_id="oracle-0", workers=1)).start()
@@ -94,6 +100,7 @@ def fleet(tmp_path_factory, router_endpoint, module_sessions, base_r2snet):
             responder.stop()
             worker.store.close()
             orch.store.close()
+            torch.set_num_threads(threads_before)
 
 
 def _robot(fleet, rid, upload, wait_s=120.0, onboard=True):

@@ -12,6 +12,7 @@ Exit codes: 0 ok, 1 runtime failure (no router, orchestrator unreachable), 2 bad
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -115,6 +116,9 @@ def _run(args: argparse.Namespace) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 3 if "environment" in str(e).lower() else 2
 
+    if config.torch_threads:
+        # torch reads this when the first adapter imports it (the agent imports torch lazily)
+        os.environ["OMP_NUM_THREADS"] = str(int(config.torch_threads))
     import zenoh
 
     from perception_common.transport.zenoh_config import client_config

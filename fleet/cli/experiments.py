@@ -39,6 +39,12 @@ def _run(args: argparse.Namespace) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     log = stderr_log if args.json else print
+    import torch
+
+    from perception_common.runtime.malloc import tune_malloc
+
+    tune_malloc()
+    torch.set_num_threads(cfg.threads)
     try:
         doc = run_experiments(cfg, log)
     except (FileNotFoundError, ValueError) as e:  # missing weights, unknown or bad environment files

@@ -11,6 +11,8 @@ import argparse
 import json
 import sys
 
+from perception_common.runtime.malloc import tune_malloc
+
 
 def register(parser: argparse.ArgumentParser) -> None:
     from r2snet.adaptation import AdaptationConfig
@@ -77,6 +79,11 @@ def _adapt(args: argparse.Namespace) -> int:
         return 2
     from tqdm import tqdm
 
+    tune_malloc()
+    if cfg.threads is not None:
+        import torch
+
+        torch.set_num_threads(int(cfg.threads))
     bar = tqdm(total=100, desc="adapt", unit="%")
 
     def progress(f: float, msg: str) -> None:

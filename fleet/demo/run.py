@@ -36,7 +36,7 @@ class DemoConfig:
     tasknet_weights: str = "weights/tasknet_general.safetensors"
     r2snet_weights: str = ""  # pre-trained R2SNet; "" = weights/r2snet_pretrained.safetensors ($R2SNET_PRETRAINED)
     workers: int = 1
-    worker_torch_threads: int = 2
+    worker_torch_threads: int = 1  # see AdaptationConfig.threads
     # AdaptationConfig overrides for every job: the paper's 60 epochs (with a quarter of them
     # the adapters stay below the TaskNet and no gate promotes; figures in docs/results.md).
     adaptation: dict = field(default_factory=lambda: {"epochs": 60})

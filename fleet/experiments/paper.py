@@ -420,15 +420,12 @@ def summary(doc: dict) -> dict:
 
 
 def run_experiments(cfg: ExperimentConfig, log: Log = print) -> dict:
-    import torch
-
+    """The whole protocol; the caller (`fleet experiments run`) sets the process's torch
+    threads (``cfg.threads``) and allocator first. Environment workers set their own."""
     from cloud_tasknet.inference import ProposalModel
     from r2snet.adaptation import load_pretrained
-    from r2snet.training import tune_malloc
     from fleet.sim.environment import TARGET_ENVIRONMENTS
 
-    tune_malloc()
-    torch.set_num_threads(cfg.threads)
     t0 = time.monotonic()
     envs = list(cfg.envs or (() if cfg.env_files else TARGET_ENVIRONMENTS)) + list(cfg.env_files)
     if not Path(cfg.tasknet).is_file():
@@ -476,7 +473,7 @@ def _env_worker(args: tuple[str, dict]) -> dict:
 
     from cloud_tasknet.inference import ProposalModel
     from r2snet.adaptation import load_pretrained
-    from r2snet.training import tune_malloc
+    from perception_common.runtime.malloc import tune_malloc
 
     name, cfg_dict = args
     cfg = ExperimentConfig(**cfg_dict)

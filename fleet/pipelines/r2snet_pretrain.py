@@ -199,8 +199,9 @@ def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> di
     """Run (or resume) the pipeline; returns the metadata written beside the weights."""
     import torch
 
+    from perception_common.runtime.malloc import tune_malloc
     from r2snet.training import (R2STrainConfig, SegTrainConfig, build_data, compute_features,
-                                    train_bfnet_segmentation, train_r2snet, tune_malloc)
+                                    train_bfnet_segmentation, train_r2snet)
     from fleet.sim.dataset import general_samples
     from fleet.sim.environment import GENERAL_SEGMENTS
     from r2snet.model import R2SNet, R2SNetConfig, load_weights, parameter_summary, save_weights

@@ -83,7 +83,7 @@ def train_on_segments(segments, minutes: float = 13.0, seed: int = 0, n_per_segm
         "data_seconds": data_seconds, "train": info, "calibration": calib_info,
         "train_config": dataclasses.asdict(cfg), "train_seed": TRAIN_SEED, "calib_seed": CALIB_SEED,
     }
-    return ProposalModel(model, model_id="tasknet", model_version="unsaved", threads=threads, metadata=meta)
+    return ProposalModel(model, model_id="tasknet", model_version="unsaved", metadata=meta)
 
 
 # ------------------------------------------------------------------------ evaluation
@@ -214,6 +214,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
     except (ValueError, TypeError) as e:
         print(f"fleet tasknet train: {e}", file=sys.stderr)
         return 2
+    import torch
+
+    torch.set_num_threads(max(1, int(tcfg.threads)))
     _log(f"training TaskNet on {', '.join(segments)}: {gen.n_per_segment} frames each, "
          f"{tcfg.max_steps or tcfg.minutes} {'steps' if tcfg.max_steps else 'min'}, seed {tcfg.seed}, {tcfg.threads} threads")
     pm = train_on_segments(segments, tcfg.minutes, tcfg.seed, gen.n_per_segment, gen.calib_per_segment, tcfg.threads,
@@ -267,7 +270,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
                 print(f"fleet tasknet eval: {err}", file=sys.stderr)
                 return 2
     try:
-        pm = ProposalModel.from_weights(args.weights, threads=args.threads)
+        import torch
+
+        torch.set_num_threads(args.threads)
+        pm = ProposalModel.from_weights(args.weights)
     except WeightsError as e:
         print(f"fleet tasknet eval: {e}", file=sys.stderr)
         return 3 if "no such" in str(e) else 2

@@ -31,6 +31,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from perception_common.runtime.malloc import tune_malloc
 from perception_common.transport import keys, wire
 from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
 
@@ -52,7 +53,7 @@ class WorkerConfig:
     gate_min_gain: float = 0.0  # the new version must beat the others by more than this
     tasknet_timeout_s: float = 10.0
     tasknet_wait_s: float = 30.0  # how long to wait for a TaskNet responder to appear
-    torch_threads: int | None = None
+    torch_threads: int | None = 1  # set once at start (main); 1 for the reason in AdaptationConfig.threads
     adaptation: dict = field(default_factory=dict)  # AdaptationConfig overrides (jobs may add their own)
     connect_timeout_ms: int = 10_000
 
@@ -384,6 +385,7 @@ def run(config: WorkerConfig, stop: threading.Event | None = None) -> int:
     from perception_common.transport.zenoh_config import client_config
 
     stop = stop or threading.Event()
+    tune_malloc()
     if config.torch_threads:
         import torch
 

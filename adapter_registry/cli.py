@@ -188,6 +188,24 @@ def _page_footer(page: Any, what: str) -> None:
     _log(f"page {page.page}/{page.pages} ({page.total} {what})")
 
 
+def _print_page(args: argparse.Namespace, page: Any, what: str, header: list[str], row: Any) -> int:
+    """A page as JSON (``--json``) or as a table of ``row(item)``; its footer on stderr."""
+    if args.json:
+        _emit(page.to_dict())
+    else:
+        _table([row(item) for item in page.items], header)
+    _page_footer(page, what)
+    return 0
+
+
+def _print_event(args: argparse.Namespace, event: Any, text: str) -> int:
+    if args.json:
+        _emit(event.to_dict())
+    else:
+        _log(text)
+    return 0
+
+
 def _print_version(v: Any) -> None:
     d = v.to_dict()
     for k in ("robot_id", "version", "aliases", "parent_version", "created", "dataset_fingerprint",
@@ -204,25 +222,16 @@ def _print_version(v: Any) -> None:
 # -- verbs ------------------------------------------------------------------------------------
 def _robots_list(store: Any, args: argparse.Namespace) -> int:
     page = store.list_robots(args.page, args.page_size, environment=args.environment)
-    if args.json:
-        _emit(page.to_dict())
-    else:
-        _table([[r.id, r.environment, r.last_version, json.dumps(r.tags, sort_keys=True), r.created.isoformat()]
-                for r in page.items], ["ROBOT", "ENVIRONMENT", "VERSIONS", "TAGS", "CREATED"])
-    _page_footer(page, "robots")
-    return 0
+    return _print_page(args, page, "robots", ["ROBOT", "ENVIRONMENT", "VERSIONS", "TAGS", "CREATED"],
+                       lambda r: [r.id, r.environment, r.last_version, json.dumps(r.tags, sort_keys=True),
+                                  r.created.isoformat()])
 
 
 def _versions_list(store: Any, args: argparse.Namespace) -> int:
     page = store.list_versions(args.robot, args.page, args.page_size)
-    if args.json:
-        _emit(page.to_dict())
-    else:
-        _table([[v.version, ",".join(v.aliases) or None, v.parent_version, _metric(v, "tasknet"), _metric(v, "adapted"),
-                 v.artifact_sha256[:12], v.created.isoformat()] for v in page.items],
-               ["VERSION", "ALIASES", "PARENT", "TASKNET_MAP", "ADAPTED_MAP", "SHA256", "CREATED"])
-    _page_footer(page, "versions")
-    return 0
+    return _print_page(args, page, "versions", ["VERSION", "ALIASES", "PARENT", "TASKNET_MAP", "ADAPTED_MAP", "SHA256", "CREATED"],
+                       lambda v: [v.version, ",".join(v.aliases) or None, v.parent_version, _metric(v, "tasknet"),
+                                  _metric(v, "adapted"), v.artifact_sha256[:12], v.created.isoformat()])
 
 
 def _show(store: Any, args: argparse.Namespace) -> int:
@@ -274,20 +283,12 @@ def _promote(store: Any, args: argparse.Namespace) -> int:
         raise InvalidInput("promote needs ROBOT/N (or ROBOT@ALIAS), not a bare robot id")
     version = ref.version if ref.version is not None else store.resolve(args.ref).version
     event = store.set_alias(ref.robot_id, args.alias, version, args.reason)
-    if args.json:
-        _emit(event.to_dict())
-    else:
-        _log(f"{ref.robot_id}@{args.alias}: {event.from_version or '-'} -> {event.to_version}")
-    return 0
+    return _print_event(args, event, f"{ref.robot_id}@{args.alias}: {event.from_version or '-'} -> {event.to_version}")
 
 
 def _rollback(store: Any, args: argparse.Namespace) -> int:
     event = store.rollback(args.robot, args.alias, args.reason)
-    if args.json:
-        _emit(event.to_dict())
-    else:
-        _log(f"{args.robot}@{args.alias}: rolled back {event.from_version} -> {event.to_version}")
-    return 0
+    return _print_event(args, event, f"{args.robot}@{args.alias}: rolled back {event.from_version} -> {event.to_version}")
 
 
 def _history(store: Any, args: argparse.Namespace) -> int:
@@ -370,13 +371,9 @@ def _register(store: Any, args: argparse.Namespace) -> int:
 
 def _jobs_list(store: Any, args: argparse.Namespace) -> int:
     page = store.list_jobs(args.robot, args.state, args.page, args.page_size)
-    if args.json:
-        _emit(page.to_dict())
-    else:
-        _table([[j.id, j.robot_id, j.state, j.attempts, f"{j.progress:.2f}", j.worker_id, j.message, j.error]
-                for j in page.items], ["JOB", "ROBOT", "STATE", "ATTEMPTS", "PROGRESS", "WORKER", "MESSAGE", "ERROR"])
-    _page_footer(page, "jobs")
-    return 0
+    return _print_page(args, page, "jobs", ["JOB", "ROBOT", "STATE", "ATTEMPTS", "PROGRESS", "WORKER", "MESSAGE", "ERROR"],
+                       lambda j: [j.id, j.robot_id, j.state, j.attempts, f"{j.progress:.2f}", j.worker_id, j.message,
+                                  j.error])
 
 
 def _jobs_show(store: Any, args: argparse.Namespace) -> int:

@@ -149,13 +149,7 @@ class SqlJobQueue:
         return self._tx.write(txn)
 
     def get(self, job_id: int) -> Job:
-        def q(s: Session) -> Job:
-            j = s.get(JobRow, job_id)
-            if j is None:
-                raise UnknownJob(job_id)
-            return j.to_entity()
-
-        return self._tx.read(q)
+        return self._tx.read_entity(JobRow, job_id, UnknownJob(job_id))
 
     def list(self, robot_id: str | None = None, state: str | None = None,
                   page: int = 1, page_size: int = 50) -> Page[Job]:

@@ -171,13 +171,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
         return self._write(txn, retry_integrity=True)
 
     def get_base_model(self, base_model_id: int) -> BaseModel:
-        def q(s: Session) -> BaseModel:
-            row = s.get(BaseModelRow, base_model_id)
-            if row is None:
-                raise UnknownBaseModel(base_model_id)
-            return row.to_entity()
-
-        return self._read(q)
+        return self.transactions.read_entity(BaseModelRow, base_model_id, UnknownBaseModel(base_model_id))
 
     # -- versions ------------------------------------------------------------------------------
     def register_version(self, robot_id: str, artifact: bytes | str | os.PathLike[str], *,
@@ -248,32 +242,27 @@ class SqlAlchemyAdapterStore(AdapterStore):
             raise InvalidInput(f"base model {base_id} is a {row.kind}, not a {kind}")
         return row
 
-    def get_version(self, robot_id: str, version: int) -> AdapterVersion:
-        check_robot_id(robot_id)
-
+    def _one_version(self, statement: Any, params: dict[str, Any], not_found: Exception) -> AdapterVersion:
+        """The version one hot lookup finds; ``UnknownRobot`` or ``not_found`` when none."""
         def q(c: Connection) -> AdapterVersion:
-            m = c.execute(_BY_VERSION, {"robot": robot_id, "version": version}).mappings().first()
+            m = c.execute(statement, params).mappings().first()
             if m is None:
-                if c.execute(_ROBOT_EXISTS, {"robot": robot_id}).first() is None:
-                    raise UnknownRobot(robot_id)
-                raise UnknownVersion(robot_id, version)
+                if c.execute(_ROBOT_EXISTS, {"robot": params["robot"]}).first() is None:
+                    raise UnknownRobot(params["robot"])
+                raise not_found
             return AdapterVersionRow.entity_from_mapping(m)
 
         return self._read_core(q)
+
+    def get_version(self, robot_id: str, version: int) -> AdapterVersion:
+        check_robot_id(robot_id)
+        return self._one_version(_BY_VERSION, {"robot": robot_id, "version": version},
+                                 UnknownVersion(robot_id, version))
 
     def get_alias(self, robot_id: str, alias: str = CHAMPION) -> AdapterVersion:
         check_robot_id(robot_id)
         check_alias(alias)
-
-        def q(c: Connection) -> AdapterVersion:
-            m = c.execute(_BY_ALIAS, {"robot": robot_id, "alias": alias}).mappings().first()
-            if m is None:
-                if c.execute(_ROBOT_EXISTS, {"robot": robot_id}).first() is None:
-                    raise UnknownRobot(robot_id)
-                raise UnknownAlias(robot_id, alias)
-            return AdapterVersionRow.entity_from_mapping(m)
-
-        return self._read_core(q)
+        return self._one_version(_BY_ALIAS, {"robot": robot_id, "alias": alias}, UnknownAlias(robot_id, alias))
 
     def resolve(self, ref: str) -> AdapterVersion:
         r = parse_ref(ref)

@@ -86,6 +86,17 @@ class Transactions:
                     raise
         raise AssertionError("unreachable")
 
+    def read_entity(self, row_class: type, key: Any, not_found: Exception) -> Any:
+        """The row ``row_class`` with primary key ``key`` as its entity (``to_entity()``), or
+        raise ``not_found``."""
+        def q(s: Session) -> Any:
+            row = s.get(row_class, key)
+            if row is None:
+                raise not_found
+            return row.to_entity()
+
+        return self.read(q)
+
     def write(self, fn: Callable[[Session], T], *, retry_integrity: bool = False) -> T:
         delay, start = 0.005, time.monotonic()
         for attempt in range(WRITE_ATTEMPTS):

@@ -67,6 +67,38 @@ def metrics_for(rng: random.Random) -> dict:
 CONFIG = {"lr": 0.001, "epochs": 30, "batch_size": 16, "proposals_k": 100, "seed": 0}
 
 
+def _all_versions(names: list[str], versions: int):
+    """(robot, version, a fake artifact sha256) for every version of the fixture."""
+    for r in names:
+        for n in range(1, versions + 1):
+            yield r, n, hashlib.sha256(f"{r}/{n}".encode()).hexdigest()
+
+
+def fill_and_sample(fill, store, robots: int, versions: int, champions: dict[str, int], lookups: int):
+    """Fill ``store`` with ``fill`` -> (fill seconds, robot names, the rng, ``lookups`` robots to
+    look up), the same sample for both stores."""
+    t = time.perf_counter()
+    fill(store, robots, versions, champions)
+    fill_s = time.perf_counter() - t
+    names = list(champions)
+    rng = random.Random(2)
+    return fill_s, names, rng, [rng.choice(names) for _ in range(lookups)]
+
+
+def insert_in_chunks(conn, table, rows) -> None:
+    """Bulk INSERT of ``rows`` (dicts) into an ORM ``table``, CHUNK rows per statement."""
+    from sqlalchemy import insert
+
+    batch = []
+    for row in rows:
+        batch.append(row)
+        if len(batch) >= CHUNK:
+            conn.execute(insert(table), batch)
+            batch = []
+    if batch:
+        conn.execute(insert(table), batch)
+
+
 # -- this registry --------------------------------------------------------------------------------------
 def fill_ours(store, robots: int, versions: int, champions: dict[str, int]) -> None:
     from sqlalchemy import insert
@@ -83,20 +115,15 @@ def fill_ours(store, robots: int, versions: int, champions: dict[str, int]) -> N
             conn.execute(insert(RobotRow), [{"id": r, "environment": f"env-{i % 8}", "tags": {"site": f"s{i % 50}"},
                                              "created": t0, "last_version": versions}
                                             for i, r in enumerate(names[k:k + CHUNK], start=k)])
-        batch = []
-        for r in names:
-            for n in range(1, versions + 1):
-                sha = hashlib.sha256(f"{r}/{n}".encode()).hexdigest()
-                batch.append({"robot_id": r, "version": n, "parent_version": n - 1 or None, "tasknet_id": tn.id,
-                              "r2snet_id": r2.id, "dataset_fingerprint": sha[:16], "config": CONFIG,
-                              "metrics": metrics_for(rng), "artifact_sha256": sha, "artifact_size": 1_200_000,
-                              "artifact_uri": f"file:///artifacts/sha256/{sha[:2]}/{sha}.safetensors",
-                              "created": t0 + timedelta(minutes=n)})
-                if len(batch) >= CHUNK:
-                    conn.execute(insert(AdapterVersionRow), batch)
-                    batch = []
-        if batch:
-            conn.execute(insert(AdapterVersionRow), batch)
+        def version_rows():
+            for r, n, sha in _all_versions(names, versions):
+                yield {"robot_id": r, "version": n, "parent_version": n - 1 or None, "tasknet_id": tn.id,
+                       "r2snet_id": r2.id, "dataset_fingerprint": sha[:16], "config": CONFIG,
+                       "metrics": metrics_for(rng), "artifact_sha256": sha, "artifact_size": 1_200_000,
+                       "artifact_uri": f"file:///artifacts/sha256/{sha[:2]}/{sha}.safetensors",
+                       "created": t0 + timedelta(minutes=n)}
+
+        insert_in_chunks(conn, AdapterVersionRow, version_rows())
         for k in range(0, robots, CHUNK):
             chunk = names[k:k + CHUNK]
             conn.execute(insert(AliasRow), [{"robot_id": r, "name": "champion", "version": champions[r],
@@ -112,12 +139,7 @@ def bench_ours(url: str, workdir: Path, robots: int, versions: int, lookups: int
 
     store = open_store(url, workdir / "artifacts")
     try:
-        t = time.perf_counter()
-        fill_ours(store, robots, versions, champions)
-        fill_s = time.perf_counter() - t
-        names = list(champions)
-        rng = random.Random(2)
-        sample = [rng.choice(names) for _ in range(lookups)]
+        fill_s, names, rng, sample = fill_and_sample(fill_ours, store, robots, versions, champions, lookups)
         for r in sample[:50]:  # warm the pool and statement caches
             store.get_alias(r)
         champ = timed(lambda i: store.get_alias(sample[i], "champion"), lookups)
@@ -155,21 +177,16 @@ def fill_mlflow(store, robots: int, versions: int, champions: dict[str, int]) ->
         for k in range(0, robots, CHUNK):
             conn.execute(insert(SqlRegisteredModel), [{"name": r, "creation_time": t0, "last_updated_time": t0}
                                                       for r in names[k:k + CHUNK]])
-        batch = []
-        for r in names:
-            for n in range(1, versions + 1):
-                sha = hashlib.sha256(f"{r}/{n}".encode()).hexdigest()
+        def version_rows():
+            for r, n, sha in _all_versions(names, versions):
                 # MLflow keeps metrics on runs, not versions; the description carries the same JSON
                 # so both databases hold comparable data.
-                batch.append({"name": r, "version": n, "creation_time": t0 + n * 60000, "last_updated_time": t0,
-                              "description": json.dumps({"metrics": metrics_for(rng), "config": CONFIG}),
-                              "current_stage": "None", "source": f"file:///artifacts/{sha}",
-                              "storage_location": f"file:///artifacts/{sha}", "status": "READY"})
-                if len(batch) >= CHUNK:
-                    conn.execute(insert(SqlModelVersion), batch)
-                    batch = []
-        if batch:
-            conn.execute(insert(SqlModelVersion), batch)
+                yield {"name": r, "version": n, "creation_time": t0 + n * 60000, "last_updated_time": t0,
+                       "description": json.dumps({"metrics": metrics_for(rng), "config": CONFIG}),
+                       "current_stage": "None", "source": f"file:///artifacts/{sha}",
+                       "storage_location": f"file:///artifacts/{sha}", "status": "READY"}
+
+        insert_in_chunks(conn, SqlModelVersion, version_rows())
         for k in range(0, robots, CHUNK):
             conn.execute(insert(SqlRegisteredModelAlias), [{"name": r, "alias": "champion", "version": champions[r]}
                                                            for r in names[k:k + CHUNK]])
@@ -183,12 +200,7 @@ def bench_mlflow(workdir: Path, robots: int, versions: int, lookups: int, regist
     t = time.perf_counter()
     store = SqlAlchemyStore(f"sqlite:///{path}")
     init_s = time.perf_counter() - t
-    t = time.perf_counter()
-    fill_mlflow(store, robots, versions, champions)
-    fill_s = time.perf_counter() - t
-    names = list(champions)
-    rng = random.Random(2)
-    sample = [rng.choice(names) for _ in range(lookups)]
+    fill_s, names, rng, sample = fill_and_sample(fill_mlflow, store, robots, versions, champions, lookups)
     for r in sample[:50]:
         store.get_model_version_by_alias(r, "champion")
     champ = timed(lambda i: store.get_model_version_by_alias(sample[i], "champion"), lookups)

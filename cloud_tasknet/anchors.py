@@ -67,27 +67,27 @@ class AnchorGenerator:
         return self._cache[key]
 
 
+def _centre_size(boxes: torch.Tensor, min_size: float | None = None) -> tuple[torch.Tensor, ...]:
+    """xyxy [N, 4] -> (cx, cy, w, h), each [N]; ``min_size`` clamps w and h first."""
+    w = boxes[:, 2] - boxes[:, 0]
+    h = boxes[:, 3] - boxes[:, 1]
+    if min_size is not None:
+        w, h = w.clamp(min=min_size), h.clamp(min=min_size)
+    return boxes[:, 0] + 0.5 * w, boxes[:, 1] + 0.5 * h, w, h
+
+
 def encode(anchors: torch.Tensor, boxes: torch.Tensor, weights: tuple = BOX_CODER_WEIGHTS) -> torch.Tensor:
     """Regression targets of ``boxes`` [N, 4] xyxy relative to ``anchors`` [N, 4] -> [N, 4]."""
     wx, wy, ww, wh = weights
-    aw = anchors[:, 2] - anchors[:, 0]
-    ah = anchors[:, 3] - anchors[:, 1]
-    ax = anchors[:, 0] + 0.5 * aw
-    ay = anchors[:, 1] + 0.5 * ah
-    bw = (boxes[:, 2] - boxes[:, 0]).clamp(min=1e-3)
-    bh = (boxes[:, 3] - boxes[:, 1]).clamp(min=1e-3)
-    bx = boxes[:, 0] + 0.5 * bw
-    by = boxes[:, 1] + 0.5 * bh
+    ax, ay, aw, ah = _centre_size(anchors)
+    bx, by, bw, bh = _centre_size(boxes, min_size=1e-3)
     return torch.stack([wx * (bx - ax) / aw, wy * (by - ay) / ah, ww * torch.log(bw / aw), wh * torch.log(bh / ah)], -1)
 
 
 def decode(anchors: torch.Tensor, deltas: torch.Tensor, weights: tuple = BOX_CODER_WEIGHTS) -> torch.Tensor:
     """Inverse of ``encode``: ``deltas`` [..., N, 4] on ``anchors`` [N, 4] -> boxes [..., N, 4] xyxy."""
     wx, wy, ww, wh = weights
-    aw = anchors[:, 2] - anchors[:, 0]
-    ah = anchors[:, 3] - anchors[:, 1]
-    ax = anchors[:, 0] + 0.5 * aw
-    ay = anchors[:, 1] + 0.5 * ah
+    ax, ay, aw, ah = _centre_size(anchors)
     dx, dy = deltas[..., 0] / wx, deltas[..., 1] / wy
     dw = (deltas[..., 2] / ww).clamp(max=_DWH_CLAMP)
     dh = (deltas[..., 3] / wh).clamp(max=_DWH_CLAMP)

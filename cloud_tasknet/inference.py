@@ -50,7 +50,25 @@ def images_to_tensor(images: Sequence[np.ndarray], width: int, height: int):
     return torch.from_numpy(batch).permute(0, 3, 1, 2).float()
 
 
-class ProposalModel:
+class TopKProposer:
+    """``propose`` in terms of ``propose_topk`` and ``top_k``, for every proposal model."""
+
+    top_k: int
+
+    def propose(self, images: Sequence[np.ndarray]) -> list[np.ndarray]:
+        """BGR uint8 images -> per image float32 [min(top_k, anchors), 7] raw proposals."""
+        return self.propose_topk(images, self.top_k)
+
+    def propose_topk(self, images: Sequence[np.ndarray], k: int) -> list[np.ndarray]:
+        raise NotImplementedError
+
+
+def check_k(k: int) -> None:
+    if k < 1:
+        raise ValueError(f"k must be >= 1, got {k}")
+
+
+class ProposalModel(TopKProposer):
     """The built-in TaskNet behind the proposal interface.
 
     ``batch_size``: images per forward pass. ``top_k``: proposals returned per image."""
@@ -78,16 +96,11 @@ class ProposalModel:
         kwargs.setdefault("model_version", meta.get("model_version", "unknown"))
         return cls(model, metadata=meta, **kwargs)
 
-    def propose(self, images: Sequence[np.ndarray]) -> list[np.ndarray]:
-        """BGR uint8 images -> per image float32 [min(top_k, anchors), 7] raw proposals."""
-        return self.propose_topk(images, self.top_k)
-
     def propose_topk(self, images: Sequence[np.ndarray], k: int) -> list[np.ndarray]:
         """As ``propose`` with the ``k`` most confident proposals per image."""
         import torch
 
-        if k < 1:
-            raise ValueError(f"k must be >= 1, got {k}")
+        check_k(k)
         images = list(images)
         cfg = self.model.config
         w_in, h_in = cfg.input_width, cfg.input_height

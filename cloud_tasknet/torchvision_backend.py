@@ -21,7 +21,7 @@ from typing import Sequence
 
 import numpy as np
 
-from cloud_tasknet.inference import check_image
+from cloud_tasknet.inference import TopKProposer, check_image, check_k
 
 
 def load_state_dict_file(path: str | Path) -> dict:
@@ -43,7 +43,7 @@ def load_state_dict_file(path: str | Path) -> dict:
     return obj
 
 
-class TorchvisionProposalModel:
+class TorchvisionProposalModel(TopKProposer):
     """``ProposalModel`` interface over ``torchvision.models.detection.<builder>``.
 
     ``num_classes`` counts background (3 = bg, closed, open). ``min_size`` / ``max_size`` set
@@ -78,14 +78,10 @@ class TorchvisionProposalModel:
         self.top_k = int(top_k)
         self.batch_size = int(batch_size)
 
-    def propose(self, images: Sequence[np.ndarray]) -> list[np.ndarray]:
-        return self.propose_topk(images, self.top_k)
-
     def propose_topk(self, images: Sequence[np.ndarray], k: int) -> list[np.ndarray]:
         import torch
 
-        if k < 1:
-            raise ValueError(f"k must be >= 1, got {k}")
+        check_k(k)
         images = list(images)
         out: list[np.ndarray] = []
         with torch.inference_mode():

@@ -35,6 +35,19 @@ _ALIASES = {
 }
 
 
+
+def _checked(sample: Sample, where: str, validate: bool) -> Sample:
+    if validate:
+        validate_sample(sample, where)
+    return sample
+
+
+def _make_dirs(folder: str | Path, *names: str) -> Path:
+    folder = Path(folder)
+    for name in names:
+        (folder / name).mkdir(parents=True, exist_ok=True)
+    return folder
+
 def class_label(name: str, where: str) -> int:
     """A class name -> label id (0 closed, 1 open); SampleError for anything else."""
     n = str(name).strip().lower()
@@ -128,10 +141,7 @@ def read_voc(folder: str | Path, validate: bool = True) -> list[Sample]:
         image = _read_image(img_path)
         if size is not None and size != (image.shape[1], image.shape[0]):
             raise SampleError(f"{xml_path}: <size> says {size[0]}x{size[1]} but {img_path.name} is {image.shape[1]}x{image.shape[0]}")
-        s = Sample(image, boxes, labels, img_path.stem, diff)
-        if validate:
-            validate_sample(s, str(xml_path))
-        samples.append(s)
+        samples.append(_checked(Sample(image, boxes, labels, img_path.stem, diff), str(xml_path), validate))
     return samples
 
 
@@ -139,9 +149,7 @@ def write_voc(samples: list[Sample], folder: str | Path) -> Path:
     """Write ``folder/JPEGImages/*.png`` + ``folder/Annotations/*.xml`` (for exports and tests)."""
     import cv2
 
-    folder = Path(folder)
-    (folder / "JPEGImages").mkdir(parents=True, exist_ok=True)
-    (folder / "Annotations").mkdir(parents=True, exist_ok=True)
+    folder = _make_dirs(folder, "JPEGImages", "Annotations")
     for i, s in enumerate(samples):
         stem = s.image_id or f"{i:06d}"
         if not cv2.imwrite(str(folder / "JPEGImages" / f"{stem}.png"), s.image):
@@ -221,10 +229,7 @@ def read_yolo(folder: str | Path, validate: bool = True) -> list[Sample]:
         lbl = lbl_dir / f"{img_path.stem}.txt"
         text = lbl.read_text() if lbl.is_file() else ""
         boxes, labels = parse_yolo_txt(text, image.shape[1], image.shape[0], str(lbl), names)
-        s = Sample(image, boxes, labels, img_path.stem)
-        if validate:
-            validate_sample(s, str(lbl))
-        samples.append(s)
+        samples.append(_checked(Sample(image, boxes, labels, img_path.stem), str(lbl), validate))
     return samples
 
 
@@ -232,9 +237,7 @@ def write_yolo(samples: list[Sample], folder: str | Path) -> Path:
     """Write ``folder/images/*.png`` + ``folder/labels/*.txt`` + ``folder/classes.txt``."""
     import cv2
 
-    folder = Path(folder)
-    (folder / "images").mkdir(parents=True, exist_ok=True)
-    (folder / "labels").mkdir(parents=True, exist_ok=True)
+    folder = _make_dirs(folder, "images", "labels")
     (folder / "classes.txt").write_text("\n".join(CLASS_NAMES) + "\n")
     for i, s in enumerate(samples):
         stem = s.image_id or f"{i:06d}"

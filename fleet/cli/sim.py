@@ -6,6 +6,7 @@ file, bad numbers).
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 
 
@@ -53,6 +54,17 @@ def _load(args) -> "object | None":
         return None
 
 
+def _with_environment(cmd):
+    """``cmd(args, env)`` -> ``run(args)``: loads ``--env`` first; exit code 2 if it cannot."""
+
+    @functools.wraps(cmd)
+    def run(args) -> int:
+        env = _load(args)
+        return 2 if env is None else cmd(args, env)
+
+    return run
+
+
 def cmd_list(args) -> int:
     from fleet.sim.environment import GENERAL_SEGMENTS, TARGET_ENVIRONMENTS, list_environments, load_environment
 
@@ -62,10 +74,8 @@ def cmd_list(args) -> int:
     return 0
 
 
-def cmd_render(args) -> int:
-    env = _load(args)
-    if env is None:
-        return 2
+@_with_environment
+def cmd_render(args, env) -> int:
     from fleet.sim.dataset import render_samples
     from perception_common.samples import write_coco
 
@@ -86,10 +96,8 @@ def draw_boxes(sample) -> "object":
     return img
 
 
-def cmd_preview(args) -> int:
-    env = _load(args)
-    if env is None:
-        return 2
+@_with_environment
+def cmd_preview(args, env) -> int:
     import cv2
     import numpy as np
 
@@ -108,10 +116,8 @@ def cmd_preview(args) -> int:
     return 0
 
 
-def cmd_stats(args) -> int:
-    env = _load(args)
-    if env is None:
-        return 2
+@_with_environment
+def cmd_stats(args, env) -> int:
     from fleet.sim.dataset import render_samples
     from fleet.sim.stats import format_stats, set_stats
 

@@ -61,32 +61,22 @@ def _robot(robot: str, suffix: str) -> str:
     return f"{ROOT}/robot/{check_id(robot, 'robot id')}/{suffix}"
 
 
-def onboard(robot: str) -> str:
-    return _robot(robot, "onboard")
+def _robot_key(suffix: str):
+    """-> ``key(robot) = fleet/robot/<robot>/<suffix>``."""
+    def key(robot: str) -> str:
+        return _robot(robot, suffix)
+
+    key.__doc__ = f"{ROOT}/robot/<robot>/{suffix}"
+    return key
 
 
-def jobs(robot: str) -> str:
-    return _robot(robot, "jobs")
-
-
-def job_status(robot: str) -> str:
-    return _robot(robot, "job/status")
-
-
-def adapter_champion(robot: str) -> str:
-    return _robot(robot, "adapter/champion")
-
-
-def adapter_fetch(robot: str) -> str:
-    return _robot(robot, "adapter/fetch")
-
-
-def detections(robot: str) -> str:
-    return _robot(robot, "detections")
-
-
-def health(robot: str) -> str:
-    return _robot(robot, "health")
+onboard = _robot_key("onboard")
+jobs = _robot_key("jobs")
+job_status = _robot_key("job/status")
+adapter_champion = _robot_key("adapter/champion")
+adapter_fetch = _robot_key("adapter/fetch")
+detections = _robot_key("detections")
+health = _robot_key("health")
 
 
 def robot_from_key(key: str) -> str:

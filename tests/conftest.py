@@ -104,6 +104,18 @@ def _close_quietly(session) -> None:
         pass
 
 
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """One torch thread for a module: on a shared 2-core machine intra-op threads mostly wait on
+    each other (the test process is the entry point here; restored after the module)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="session")
 def router_endpoint():
     """A real Zenoh router on a free loopback port, for the whole test session."""

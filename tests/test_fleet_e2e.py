@@ -43,8 +43,10 @@ def base_r2snet(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def fleet(tmp_path_factory, router_endpoint, module_sessions, base_r2snet):
-    """Responder, orchestrator and worker for the module, plus the frames every scenario uses."""
+def fleet(tmp_path_factory, router_endpoint, module_sessions, base_r2snet, one_torch_thread):
+    """Responder, orchestrator and worker for the module, plus the frames every scenario uses.
+    This process is the entry point of every service here, so it runs them on one torch thread
+    (``one_torch_thread``), as each would set in its own process (AdaptationConfig.threads)."""
     from cloud_tasknet.responder import Responder, ResponderConfig
     from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
     from fleet.services.worker import Worker, WorkerConfig
@@ -65,12 +67,6 @@ def fleet(tmp_path_factory, router_endpoint, module_sessions, base_r2snet):
 
     registry = f"sqlite:///{tmp / 'registry.db'}"
     art = str(tmp / "artifacts")
-    import torch
-
-    # this process is the entry point of every service here: one torch thread, as each of them
-    # would set in its own process (AdaptationConfig.threads says why)
-    threads_before = torch.get_num_threads()
-    torch.set_num_threads(1)
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("R2SNET_PRETRAINED", str(base_r2snet))
         responder = Responder(module_sessions(), oracle, ResponderConfig(responder_id="oracle-0", workers=1)).start()
@@ -100,7 +96,6 @@ def fleet(tmp_path_factory, router_endpoint, module_sessions, base_r2snet):
             responder.stop()
             worker.store.close()
             orch.store.close()
-            torch.set_num_threads(threads_before)
 
 
 def _robot(fleet, rid, upload, wait_s=120.0, onboard=True):

@@ -8,13 +8,7 @@ import pytest
 import torch
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One torch thread: on a shared 2-core machine intra-op threads mostly wait on each other."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 from r2snet.model import (R2SNet, R2SNetConfig, box_grid_corners, box_masks, load_weights, masked_pool,
                                 model_from_adapter_state, parameter_summary, preprocess, save_weights)
@@ -203,12 +197,11 @@ def test_refinement_rules():
 
 
 def test_tasknet_baseline_and_padding():
-    props = np.array([
-        [0.5, 0.5, 0.2, 0.2, 0.70, 0.1, 0.9],
-        [0.5, 0.5, 0.2, 0.2, 0.95, 0.9, 0.1],
-        [0.51, 0.5, 0.2, 0.2, 0.90, 0.1, 0.9],
-        [0.1, 0.1, 0.1, 0.1, 0.80, 0.1, 0.9],
-    ], np.float32)
+    # rows [cx, cy, w, h, conf, p_closed, p_open]: one box at conf 0.70 and 0.95, the same box
+    # shifted a little at 0.90, another box apart at 0.80
+    box, shifted, apart = [0.5, 0.5, 0.2, 0.2], [0.51, 0.5, 0.2, 0.2], [0.1, 0.1, 0.1, 0.1]
+    props = np.array([box + [0.70, 0.1, 0.9], box + [0.95, 0.9, 0.1], shifted + [0.90, 0.1, 0.9],
+                      apart + [0.80, 0.1, 0.9]], np.float32)
     d = tasknet_baseline(props, 200, 100, k=2)
     assert d.scores.tolist() == pytest.approx([0.95])  # top-2 = 0.95, 0.90; NMS removes 0.90
     assert d.labels.tolist() == [0]

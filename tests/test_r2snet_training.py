@@ -10,13 +10,7 @@ import pytest
 import torch
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One torch thread: on a shared 2-core machine intra-op threads mostly wait on each other."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 from r2snet.adaptation import (AdaptationCancelled, AdaptationConfig, adapt, load_adapter, save_adapter,
                               split_indices)

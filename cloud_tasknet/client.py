@@ -42,14 +42,12 @@ def _unconsolidated() -> Any:
     return zenoh.ConsolidationMode.NONE
 
 
-class TaskNetError(RuntimeError):
+class TaskNetError(wire.CodedError, RuntimeError):
     """A proposals request that failed. ``code``: the responder's ErrorReply code, or
     ``timeout`` / ``no_reply`` / ``bad_reply`` / ``no_responder`` on the client side."""
 
     def __init__(self, code: str, message: str, responder_id: str | None = None) -> None:
-        super().__init__(f"[{code}] {message}")
-        self.code = code
-        self.message = message
+        super().__init__(code, message, f"[{code}] {message}")
         self.responder_id = responder_id
 
 

@@ -76,10 +76,8 @@ class ProposalModelLike(Protocol):
     def propose(self, images: list[np.ndarray]) -> list[np.ndarray]: ...
 
 
-class _BadInput(Exception):
-    def __init__(self, code: str, message: str) -> None:
-        super().__init__(message)
-        self.code = code
+class _BadInput(wire.CodedError):
+    """A request the responder refuses (bad frame, k, image or size); answered, never raised."""
 
 
 @dataclass
@@ -220,7 +218,7 @@ class Responder:
         self.stats.count_error(code)
         request_id = job.request.request_id if job.request is not None else None
         try:
-            job.query.reply_err(wire.encode(wire.ErrorReply(code=code, message=message[:4000], request_id=request_id)))
+            job.query.reply_err(wire.encode(wire.CodedError(code, message).to_reply(request_id)))
         except Exception as e:
             log.warning("could not send error reply: %s", e)
         finally:

@@ -119,10 +119,12 @@ def rss_mb() -> float:
     return 0.0
 
 
-class AdapterFetchError(RuntimeError):
+class AdapterFetchError(wire.CodedError, RuntimeError):
+    """An adapter that could not be fetched or verified (the orchestrator's code, or
+    ``checksum`` / ``conflict`` / ``unreachable`` here)."""
+
     def __init__(self, code: str, message: str):
-        super().__init__(f"{code}: {message}")
-        self.code = code
+        super().__init__(code, message, f"{code}: {message}")
 
 
 def fetch_adapter(session: Any, robot_id: str, ref: str = "champion", chunk_size: int = 1 << 20,

@@ -28,11 +28,11 @@ from perception_common.samples import Sample, coco_document
 from perception_common.transport.bundle import DEFAULT_CHUNK_SIZE, Manifest, bundle_from_files, bundle_from_folder, iter_chunks
 
 
-class OnboardingError(RuntimeError):
+class OnboardingError(wire.CodedError, RuntimeError):
+    """An upload the orchestrator refused (its UploadError code) or could not be reached."""
+
     def __init__(self, code: str, message: str):
-        super().__init__(f"{code}: {message}")
-        self.code = code
-        self.message = message
+        super().__init__(code, message, f"{code}: {message}")
 
 
 @dataclass

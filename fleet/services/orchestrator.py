@@ -264,7 +264,7 @@ class Orchestrator:
             items = [_status_dict(job_status_message(j)) for j in jobs]
             _reply(query, wire.JobList(robot, items))
         except wire.WireError as e:
-            _reply_err(query, wire.ErrorReply(e.code, str(e)))
+            _reply_err(query, e.to_reply())
         except Exception as e:
             log.exception("job query failed")
             _reply_err(query, wire.ErrorReply("internal", f"{type(e).__name__}: {e}"))
@@ -311,7 +311,7 @@ class Orchestrator:
             _reply(query, wire.AdapterChunk(robot, int(version), ver.artifact_sha256, len(data), msg.index, n,
                                             msg.chunk_size, ver.metrics if msg.index == 0 else None, part))
         except wire.WireError as e:
-            _reply_err(query, wire.ErrorReply(e.code, str(e)))
+            _reply_err(query, e.to_reply())
         except LookupError as e:  # registry NotFound family
             _reply_err(query, wire.ErrorReply("not_found", str(e)))
         except ValueError as e:

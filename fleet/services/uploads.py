@@ -19,18 +19,17 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from perception_common.transport import keys
+from perception_common.transport import keys, wire
 from perception_common.sample_formats import FORMATS, read_samples
 from perception_common.samples import Sample, SampleError, write_coco
 from perception_common.transport.bundle import BundleError, Manifest, check_manifest, expected_chunk_length, unpack_stream
 
 
-class UploadError(ValueError):
+class UploadError(wire.CodedError, ValueError):
     """An upload refused; ``code`` is short and stable (for clients), the message is for people."""
 
     def __init__(self, code: str, message: str):
-        super().__init__(message)
-        self.code = code
+        super().__init__(code, message)
 
 
 @dataclass

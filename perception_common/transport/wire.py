@@ -82,13 +82,28 @@ ERROR_CODES = frozenset(
 )
 
 
-class WireError(ValueError):
+class CodedError(Exception):
+    """The one error type with a code: every error that crosses the wire (or came from it)
+    carries a short stable ``code`` for programs and a ``message`` for people. ``to_reply``
+    is the one mapping to the wire's ``ErrorReply`` (a code the wire does not know is sent as
+    ``internal``). ``text`` is what ``str()`` shows (default: the message)."""
+
+    def __init__(self, code: str, message: str, text: str | None = None) -> None:
+        super().__init__(message if text is None else text)
+        self.code = code
+        self.message = message
+
+    def to_reply(self, request_id: str | None = None) -> "ErrorReply":
+        code = self.code if self.code in ERROR_CODES else "internal"
+        return ErrorReply(code=code, message=self.message[:4000], request_id=request_id)
+
+
+class WireError(CodedError, ValueError):
     """A frame or message that does not follow the wire format. ``code`` is the ErrorReply code
     a server answers with (``bad_request``, ``unsupported_version``, ``too_large``...)."""
 
     def __init__(self, message: str, code: str = "bad_request") -> None:
-        super().__init__(message)
-        self.code = code
+        super().__init__(code, message)
 
 
 # --------------------------------------------------------------------------------------------

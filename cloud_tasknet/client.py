@@ -29,6 +29,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from perception_common.transport import keys, wire
+from perception_common.transport.request import read_reply
 
 RETRYABLE = frozenset({"busy", "internal", "timeout", "no_reply", "bad_reply"})
 
@@ -270,20 +271,13 @@ class TaskNetClient:
             raise TaskNetError("no_reply", f"query failed: {e}", rid) from None
         if reply is None:  # no queryable on the key (it just left): zero replies, no error
             raise TaskNetError("no_reply", "no queryable answered", rid)
-        if reply.ok is not None:
-            try:
-                return wire.decode(reply.ok.payload.to_bytes(), expect=wire.ProposalsReply)
-            except wire.WireError as e:
-                raise TaskNetError("bad_reply", f"undecodable reply: {e}", rid) from None
-        payload = reply.err.payload.to_bytes()
         try:
-            err = wire.decode(payload, expect=wire.ErrorReply)
-        except wire.WireError:
-            # Not ours: Zenoh's own error, i.e. the query timed out.
-            text = payload[:200].decode("utf-8", "replace")
-            code = "timeout" if "timeout" in text.lower() else "no_reply"
-            raise TaskNetError(code, f"{text} after {timeout_s or self.timeout_s:.1f} s", rid) from None
-        raise TaskNetError(err.code, err.message, rid)
+            return read_reply(reply, wire.ProposalsReply)
+        except wire.CodedError as e:
+            # timeout / no_reply here are Zenoh's own error replies, i.e. the query timed out
+            late = e.code in ("timeout", "no_reply")
+            raise TaskNetError(e.code, f"{e.message} after {timeout_s or self.timeout_s:.1f} s" if late else e.message,
+                               rid) from None
 
     # -- lifecycle -------------------------------------------------------------------------
     def close(self) -> None:

@@ -39,6 +39,7 @@ from typing import Any, Callable
 import numpy as np
 
 from perception_common.transport import keys, wire
+from perception_common.transport.request import request
 from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
 from robot_agent.adapter_cache import AdapterCache, AdapterSlot, CachedAdapter, Installed
 from robot_agent.sources import Frame, FrameSource
@@ -134,28 +135,9 @@ def fetch_adapter(session: Any, robot_id: str, ref: str = "champion", chunk_size
     key = keys.adapter_fetch(robot_id)
 
     def ask(index: int, version: int | None) -> wire.AdapterChunk:
-        req = wire.encode(wire.AdapterFetchRequest(robot_id, ref, index, chunk_size, version))
-        last = "no reply"
-        for attempt in range(retries):
-            replies = list(session.get(key, payload=req, timeout=timeout_s))
-            if not replies:
-                last = f"no orchestrator answers on {key}"
-                time.sleep(0.2 * (attempt + 1))
-                continue
-            r = replies[0]
-            data = (r.ok or r.err).payload.to_bytes()
-            try:
-                msg = wire.decode(data, (wire.AdapterChunk, wire.ErrorReply))
-            except wire.WireError as e:
-                last = f"bad reply: {e}"
-                continue
-            if isinstance(msg, wire.ErrorReply):
-                if msg.code in ("busy", "internal"):
-                    last = f"{msg.code}: {msg.message}"
-                    continue
-                raise AdapterFetchError(msg.code, msg.message)
-            return msg
-        raise AdapterFetchError("unreachable", last)
+        return request(session, key, wire.AdapterFetchRequest(robot_id, ref, index, chunk_size, version),
+                       wire.AdapterChunk, timeout_s=timeout_s, attempts=retries, retry_codes=("busy", "internal"),
+                       error_type=AdapterFetchError, unreachable=f"no orchestrator answers on {key}")
 
     first = ask(0, None)
     parts = [first.data]

@@ -25,6 +25,7 @@ from typing import Callable
 from perception_common.transport import keys, wire
 from perception_common.sample_formats import detect_format, read_samples
 from perception_common.samples import Sample, coco_document
+from perception_common.transport.request import request
 from perception_common.transport.bundle import DEFAULT_CHUNK_SIZE, Manifest, bundle_from_files, bundle_from_folder, iter_chunks
 
 
@@ -81,27 +82,9 @@ class OnboardingClient:
         self.retries = retries
 
     def _ask(self, msg, retry: bool) -> object:
-        payload = wire.encode(msg)
-        last = "no reply"
-        for attempt in range(self.retries if retry else 1):
-            replies = list(self.session.get(self.key, payload=payload, timeout=self.timeout_s))
-            if not replies:
-                last = f"no orchestrator answers on {self.key} (is it running and connected?)"
-                time.sleep(0.5 * (attempt + 1))
-                continue
-            r = replies[0]
-            data = (r.ok if r.ok is not None else r.err).payload.to_bytes()
-            try:
-                out = wire.decode(data, (wire.UploadAck, wire.UploadError, wire.OnboardAccepted, wire.ErrorReply))
-            except wire.WireError:  # e.g. Zenoh's own "Timeout" error reply
-                last = f"query failed: {data[:200]!r}"
-                continue
-            if isinstance(out, wire.UploadError):
-                raise OnboardingError(out.code, out.message)
-            if isinstance(out, wire.ErrorReply):
-                raise OnboardingError(out.code, out.message)
-            return out
-        raise OnboardingError("unreachable", last)
+        return request(self.session, self.key, msg, (wire.UploadAck, wire.OnboardAccepted), timeout_s=self.timeout_s,
+                       attempts=self.retries if retry else 1, backoff_s=0.5, error_type=OnboardingError,
+                       unreachable=f"no orchestrator answers on {self.key} (is it running and connected?)")
 
     def upload_bundle(self, manifest: Manifest, stream: bytes, environment: str | None = None,
                       progress: Callable[[int, int], None] | None = None) -> OnboardResult:

@@ -1,0 +1,75 @@
+"""One Zenoh request, the same way on every side: send a wire message to a key, read one reply,
+retry only what is worth retrying.
+
+A query ends in one of four ways (docs/zenoh.md#empty-vs-timeout): a reply of the expected
+type; a server's refusal (an ``ErrorReply`` or ``UploadError``, raised as its code); no reply at
+all (no queryable on the key, or it just left); or an error reply that is not ours (Zenoh's
+own, e.g. its timeout). ``read_reply`` tells them apart for one reply; ``request`` sends,
+retries the transient outcomes a bounded number of times and raises ``error_type``.
+"""
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable
+from typing import Any
+
+from perception_common.transport import wire
+
+# Outcomes that another attempt may change: nothing answered, Zenoh's own error (a timeout),
+# an undecodable reply.
+TRANSIENT_CODES = frozenset({"no_reply", "timeout", "bad_reply"})
+_REFUSALS = (wire.ErrorReply, wire.UploadError)
+
+
+def read_reply(reply: Any, expect: type | tuple[type, ...]) -> Any:
+    """One Zenoh reply -> the decoded message of an ``expect`` type. Raises ``wire.CodedError``:
+    the server's code for a refusal, ``bad_reply`` for a reply that does not decode, ``timeout``
+    / ``no_reply`` for an error reply that is not a wire message (Zenoh's own)."""
+    expect = expect if isinstance(expect, tuple) else (expect,)
+    if reply.ok is not None:
+        try:
+            msg = wire.decode(reply.ok.payload.to_bytes(), expect=(*expect, *_REFUSALS))
+        except wire.WireError as e:
+            raise wire.CodedError("bad_reply", f"undecodable reply: {e}") from None
+    else:
+        payload = reply.err.payload.to_bytes()
+        try:
+            msg = wire.decode(payload, expect=_REFUSALS)
+        except wire.WireError:
+            text = payload[:200].decode("utf-8", "replace")
+            raise wire.CodedError("timeout" if "timeout" in text.lower() else "no_reply", text) from None
+    if isinstance(msg, _REFUSALS):
+        raise wire.CodedError(msg.code, msg.message)
+    return msg
+
+
+def first_reply(replies: Iterable[Any], expect: type | tuple[type, ...]) -> Any:
+    """The first of ``replies`` through ``read_reply``; ``no_reply`` when there is none."""
+    reply = next(iter(replies), None)
+    if reply is None:
+        raise wire.CodedError("no_reply", "no queryable answered")
+    return read_reply(reply, expect)
+
+
+def request(session: Any, key: str, msg: Any, expect: type | tuple[type, ...], *, timeout_s: float,
+            attempts: int = 1, retry_codes: Iterable[str] = (), backoff_s: float = 0.2,
+            error_type: type[wire.CodedError] = wire.CodedError, unreachable: str = "") -> Any:
+    """Send ``msg`` to ``key`` -> the reply of an ``expect`` type. Up to ``attempts`` tries for
+    the transient outcomes and ``retry_codes``; after no reply at all it waits ``backoff_s`` x
+    the attempt number. A refusal raises ``error_type(code, message)`` at once; when every try
+    failed, ``error_type("unreachable", ...)`` with ``unreachable`` (or the last failure)."""
+    payload = wire.encode(msg)
+    retry = TRANSIENT_CODES | frozenset(retry_codes)
+    last = "no reply"
+    for attempt in range(max(1, attempts)):
+        try:
+            return first_reply(list(session.get(key, payload=payload, timeout=timeout_s)), expect)
+        except wire.CodedError as e:
+            if e.code not in retry:
+                raise error_type(e.code, e.message) from None
+            if e.code == "no_reply":
+                last = unreachable or f"no reply on {key}"
+                time.sleep(backoff_s * (attempt + 1))
+            else:
+                last = f"{e.code}: {e.message}"
+    raise error_type("unreachable", last)

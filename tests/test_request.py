@@ -1,0 +1,57 @@
+"""perception_common.transport.request: how one reply is read and which outcomes are retried
+(fake replies and a fake session stand in for Zenoh's; the real path runs in the onboarding,
+adapter-fetch and responder tests)."""
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import pytest
+
+from perception_common.transport import wire
+from perception_common.transport.request import read_reply, request
+
+
+def _ok(msg):
+    return SimpleNamespace(ok=SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: wire.encode(msg))), err=None)
+
+
+def _err(data: bytes):
+    return SimpleNamespace(ok=None, err=SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: data)))
+
+
+ACK = wire.UploadAck("u1", 0, 3)
+
+
+def test_read_reply_tells_the_outcomes_apart():
+    assert read_reply(_ok(ACK), wire.UploadAck) == ACK
+    for reply, code in [(_err(wire.encode(wire.ErrorReply("busy", "full"))), "busy"),
+                        (_ok(wire.UploadError("checksum", "sha256 differs")), "checksum"),
+                        (_err(b"Timeout"), "timeout"),
+                        (_ok(ACK), "bad_reply")]:  # a message of a type not expected here
+        with pytest.raises(wire.CodedError) as e:
+            read_reply(reply, wire.OnboardAccepted if code == "bad_reply" else wire.UploadAck)
+        assert e.value.code == code
+
+
+class _Session:
+    def __init__(self, answers):
+        self.answers, self.calls = list(answers), 0
+
+    def get(self, key, payload, timeout):
+        self.calls += 1
+        return self.answers.pop(0)
+
+
+def test_request_retries_transient_outcomes_and_refuses_at_once():
+    s = _Session([[], [_err(b"Timeout")], [_ok(ACK)]])
+    assert request(s, "k", wire.OnboardCommit("r1", "u1"), wire.UploadAck, timeout_s=1, attempts=3, backoff_s=0) == ACK
+    assert s.calls == 3
+    s = _Session([[_ok(wire.UploadError("checksum", "no"))], [_ok(ACK)]])
+    with pytest.raises(wire.CodedError) as e:
+        request(s, "k", wire.OnboardCommit("r1", "u1"), wire.UploadAck, timeout_s=1, attempts=3)
+    assert e.value.code == "checksum" and s.calls == 1
+    s = _Session([[_err(wire.encode(wire.ErrorReply("busy", "full")))], []])
+    with pytest.raises(wire.CodedError) as e:
+        request(s, "k", wire.OnboardCommit("r1", "u1"), wire.UploadAck, timeout_s=1, attempts=2,
+                retry_codes=("busy",), backoff_s=0, unreachable="nobody there")
+    assert (e.value.code, e.value.message, s.calls) == ("unreachable", "nobody there", 2)

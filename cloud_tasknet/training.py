@@ -26,12 +26,18 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
+from tqdm import tqdm
 
 from cloud_tasknet.anchors import BOX_CODER_WEIGHTS, box_iou, encode
+from cloud_tasknet.inference import ProposalModel
 from cloud_tasknet.model import TaskNet, TaskNetConfig
+from cloud_tasknet.weights import load_tasknet
+from perception_common.boxes import nms, pairwise_iou
+from perception_common.metrics import detections_from_proposals
 from perception_common.runtime.rng import restores_torch_rng
 from perception_common.samples import Sample
 
@@ -81,8 +87,6 @@ class _Prepared:
 
 def prepare_samples(samples: Sequence[Sample], width: int, height: int) -> _Prepared:
     """Resize every sample to the network input size (boxes scaled alike)."""
-    import cv2
-
     if not samples:
         raise ValueError("no training samples")
     imgs = np.empty((len(samples), height, width, 3), np.uint8)
@@ -104,8 +108,6 @@ def augment(images: torch.Tensor, boxes: list, gen: torch.Generator, flip_prob: 
     Done on uint8 with OpenCV, per image (cheap on 2 cores): brightness, contrast and gamma as
     one 256-entry lookup table, saturation and colour cast as one 3x3 colour matrix, a flip;
     sensor noise is added to about a third of the images."""
-    import cv2
-
     b, h, w, _ = images.shape
     flip = (torch.rand(b, generator=gen) < flip_prob).tolist()
     r = torch.rand(b, 8, generator=gen).numpy().astype(np.float64)  # all random draws, one call
@@ -212,8 +214,6 @@ def train_tasknet(samples: Sequence[Sample], config: TaskNetTrainConfig | None =
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     if cfg.init_weights:
-        from cloud_tasknet.weights import load_tasknet
-
         if cfg.model:
             raise ValueError("init_weights takes the architecture from the weights file; leave 'model' empty")
         model, _ = load_tasknet(cfg.init_weights)  # (put in train mode below, like a fresh one)
@@ -238,8 +238,6 @@ def train_tasknet(samples: Sequence[Sample], config: TaskNetTrainConfig | None =
     budget = float(cfg.minutes) * 60.0
     bar = None
     if show_bar:
-        from tqdm import tqdm
-
         bar = tqdm(total=cfg.max_steps if cfg.max_steps else int(budget), unit="step" if cfg.max_steps else "s", desc="tasknet", leave=False)
     model.train()
     step, seen, t0, cpu0 = 0, 0, time.monotonic(), time.process_time()
@@ -339,8 +337,6 @@ def evaluate_loss(model: TaskNet, samples: Sequence[Sample], config: TaskNetTrai
 def _match_correct(boxes: np.ndarray, labels: np.ndarray, gt: Sample, iou_threshold: float = 0.5) -> np.ndarray:
     """Per detection (already in descending confidence): 1 = correct (TP in the paper's sense),
     0 = wrong (FP / BFD / duplicate), -1 = on a difficult door (left out of the fit)."""
-    from perception_common.boxes import pairwise_iou
-
     out = np.zeros(len(boxes), np.int64)
     if len(gt.boxes) == 0 or len(boxes) == 0:
         return out
@@ -362,10 +358,6 @@ def calibration_data(model: TaskNet, samples: Sequence[Sample], nms_iou: float =
                      min_conf: float = 0.01, batch_size: int = 16) -> tuple[np.ndarray, np.ndarray]:
     """Door logits (uncalibrated) and correctness of the post-NMS detections on ``samples``
     with raw confidence >= ``min_conf`` -> (logit [d], correct [d] in {0, 1})."""
-    from cloud_tasknet.inference import ProposalModel
-    from perception_common.boxes import nms
-    from perception_common.metrics import detections_from_proposals
-
     saved = (model.calib_scale.clone(), model.calib_bias.clone())
     model.calib_scale.fill_(1.0)
     model.calib_bias.fill_(0.0)

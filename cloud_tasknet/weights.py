@@ -16,6 +16,8 @@ import tempfile
 from pathlib import Path
 
 import torch
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
 
 from cloud_tasknet.model import TaskNet, TaskNetConfig
 
@@ -44,8 +46,6 @@ def _atomic_write(path: Path, write) -> None:
 def save_tasknet(model: TaskNet, path: str | Path, metadata: dict | None = None) -> tuple[Path, Path]:
     """Write ``path`` (.safetensors) and its JSON metadata; returns both paths.
     ``metadata['model_version']`` defaults to the first 12 hex digits of the tensors' SHA-256."""
-    from safetensors.torch import save_file
-
     path = Path(path)
     tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     cfg = model.config.to_dict()
@@ -78,9 +78,6 @@ def read_metadata(path: str | Path) -> dict:
 
 def load_tasknet(path: str | Path) -> tuple[TaskNet, dict]:
     """-> (TaskNet in eval mode, metadata). WeightsError for a missing, corrupt or mismatched file."""
-    from safetensors import safe_open
-    from safetensors.torch import load_file
-
     path = Path(path)
     if not path.is_file():
         raise WeightsError(f"{path}: no such weights file")

@@ -26,14 +26,20 @@ Design choices beyond the paper (each configurable in ``R2SNetConfig``):
 """
 from __future__ import annotations
 
+import copy
 import json
+import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
 from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
 
 GRID = 32  # W = H = 32 cells of the image-feature grid
 NUM_LABELS = 3  # relabel head: 0 background, 1 closed, 2 open (CLASS_NAMES shifted by one)
@@ -293,8 +299,6 @@ class R2SNet(nn.Module):
 # ------------------------------------------------------------------------- preprocessing
 def preprocess(images: list[np.ndarray], config: R2SNetConfig) -> torch.Tensor:
     """BGR uint8 [H, W, 3] images (any size) -> normalised RGB float [B, 3, h, w]."""
-    import cv2
-
     h, w = config.image_size
     out = np.empty((len(images), h, w, 3), dtype=np.float32)
     for i, img in enumerate(images):
@@ -321,8 +325,6 @@ def parameter_summary(model: R2SNet) -> dict[str, int]:
 
 # ------------------------------------------------------------------- inference-only fusion
 def _fuse_sequential(seq: nn.Sequential) -> nn.Sequential:
-    from torch.nn.utils.fusion import fuse_conv_bn_eval
-
     mods = list(seq)
     out: list[nn.Module] = []
     i = 0
@@ -340,10 +342,6 @@ def _fuse_sequential(seq: nn.Sequential) -> nn.Sequential:
 def fuse_for_inference(module: nn.Module, inplace: bool = False) -> nn.Module:
     """A copy (eval mode) with every BatchNorm folded into the conv / linear layer before it:
     the same outputs up to float rounding, fewer passes over memory. Not for training."""
-    import copy
-
-    from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
-
     m = module if inplace else copy.deepcopy(module).eval()
     if isinstance(m, nn.Sequential):
         return _fuse_sequential(m)
@@ -369,8 +367,6 @@ def save_weights(model: R2SNet, path: str | Path, metadata: dict | None = None, 
     and the model config are stored in the safetensors header (strings). ``half`` stores
     floating tensors as float16 (halves the committed pre-trained file; ``load_weights`` copies
     them back into float32 parameters)."""
-    from safetensors.torch import save_file
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     meta = {"config": json.dumps(asdict(model.config)), "format": "r2snet-v1"}
@@ -386,16 +382,12 @@ def save_weights(model: R2SNet, path: str | Path, metadata: dict | None = None, 
 
 
 def read_metadata(path: str | Path) -> dict[str, str]:
-    from safetensors import safe_open
-
     with safe_open(str(path), framework="pt") as f:
         return dict(f.metadata() or {})
 
 
 def load_weights(path: str | Path, config: R2SNetConfig | None = None) -> R2SNet:
     """R2SNet from a safetensors file written by ``save_weights`` (strict: every key must match)."""
-    from safetensors.torch import load_file
-
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"R2SNet weights not found: {path}")
@@ -416,8 +408,6 @@ ADAPTER_PREFIX = "adapter."  # non-weight entries of an adapter state dict (e.g.
 
 def default_pretrained_path() -> Path:
     """weights/r2snet_pretrained.safetensors of this checkout (env R2SNET_PRETRAINED overrides)."""
-    import os
-
     env = os.environ.get("R2SNET_PRETRAINED")
     return Path(env) if env else Path(__file__).resolve().parent.parent / "weights" / "r2snet_pretrained.safetensors"
 
@@ -432,8 +422,6 @@ def model_from_adapter_state(state: dict[str, torch.Tensor], base: "R2SNet | str
     weights = {k: v for k, v in state.items() if not k.startswith(ADAPTER_PREFIX)}
     full = any(k.startswith("bfnet.") for k in weights)
     if isinstance(base, R2SNet):
-        import copy
-
         model = copy.deepcopy(base)
     elif full and base is None:
         default = R2SNetConfig()

@@ -32,9 +32,11 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
+from tqdm import tqdm
 
 from perception_common.boxes import pairwise_iou
 from perception_common.runtime.rng import restores_torch_rng
@@ -184,8 +186,6 @@ class R2SData:
 
 def resize_images(images: Sequence[np.ndarray], config: R2SNetConfig) -> torch.Tensor:
     """BGR uint8 images -> RGB uint8 [N, h, w, 3] at ``config.image_size``."""
-    import cv2
-
     h, w = config.image_size
     out = np.empty((len(images), h, w, 3), np.uint8)
     for i, img in enumerate(images):
@@ -377,8 +377,6 @@ def _run_epochs(step: Callable[[torch.Tensor], float], n: int, batch_size: int, 
 def _bar(show: bool, total: int, desc: str):
     if not show:
         return None
-    from tqdm import tqdm
-
     return tqdm(total=total, desc=desc, unit="step", dynamic_ncols=True)
 
 

@@ -10,6 +10,9 @@ sorted by ``conf`` descending, no NMS and no threshold (the robot does post-proc
 
 Any image size is accepted: frames are resized to the network's input size and the boxes come
 back normalised, so they apply to the original frame.
+
+Imports: torch and cv2 load inside the methods, so that the ``ProposalSource`` interface and
+``check_image`` can be imported without them.
 """
 from __future__ import annotations
 

@@ -16,6 +16,9 @@ worker runs for an onboarding job).
 The result's ``state_dict`` holds what changed (only the R2SNet MLPs and heads when BFNet is
 frozen, else the whole model) plus ``adapter.k``; ``r2snet.refine.Refiner.from_state`` /
 ``from_bytes`` rebuild a refiner from it (BFNet from the pre-trained weights).
+
+Imports: torch and safetensors load inside the functions that train, because ``AdaptationConfig``
+is read without them (`fleet r2snet`'s flag parser).
 """
 from __future__ import annotations
 

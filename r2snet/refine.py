@@ -8,6 +8,9 @@ TaskNet baseline: the same top-k raw proposals -> class-agnostic NMS 0.5 -> conf
 
 Ablations: ``heads`` lists the heads in use. Without "relabel" a box keeps the TaskNet's label;
 without "rescore" it keeps the TaskNet's confidence; without "suppress" nothing is suppressed.
+
+Imports: torch loads inside the functions and the ``Refiner`` that need it, because the robot agent
+imports this module for its settings (``PRECISIONS``) and stays torch-free until its first adapter.
 """
 from __future__ import annotations
 

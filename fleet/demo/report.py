@@ -1,6 +1,9 @@
 """The demo's HTML report: a results table, per-robot charts (TaskNet vs adapted mAP / TP / FP /
 BFD) and example frames with TaskNet+NMS boxes next to TaskNet+R2SNet+NMS boxes (like the
-paper's Fig. 2). Plain HTML with PNG images beside it; no network resources."""
+paper's Fig. 2). Plain HTML with PNG images beside it; no network resources.
+
+Imports: cv2 and matplotlib load inside the functions that draw, only when a report is written.
+"""
 from __future__ import annotations
 
 import html

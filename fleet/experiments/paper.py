@@ -18,6 +18,9 @@ feature maps are computed once per environment and shared by all settings.
 
 Nothing here knows the named environments: an environment given only by a JSON file
 (``--env-file``) runs the same way.
+
+Imports: torch, matplotlib and the models load inside the functions, because ``ExperimentConfig``
+builds `fleet experiments`' flags without them.
 """
 from __future__ import annotations
 

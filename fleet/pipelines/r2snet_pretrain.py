@@ -26,6 +26,9 @@ a final run without ``only`` skips what exists.
 Deterministic for a given seed, except where a time budget stops a loop (the TaskNets'
 ``tasknet_minutes`` / ``tasknet_cpu_minutes``, ``bfnet_max_minutes`` and ``r2s_max_minutes``
 when they are reached; the epochs actually run are recorded).
+
+Imports: torch and the training modules load inside ``run_pretrain``, because ``PretrainConfig``
+builds `fleet r2snet`'s flags without them.
 """
 from __future__ import annotations
 

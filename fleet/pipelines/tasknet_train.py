@@ -12,6 +12,9 @@
 Frame sets (``fleet.sim.dataset`` seeds; frame i of seed s is the same on every machine):
 training frames use ``TRAIN_SEED``, calibration frames ``CALIB_SEED``, test frames
 ``TEST_SEED``, so the three never share a frame.
+
+Imports: torch and the TaskNet modules load inside the functions, because `fleet tasknet`'s flag
+parser imports this module for every verb.
 """
 from __future__ import annotations
 

@@ -55,3 +55,46 @@ def test_request_retries_transient_outcomes_and_refuses_at_once():
         request(s, "k", wire.OnboardCommit("r1", "u1"), wire.UploadAck, timeout_s=1, attempts=2,
                 retry_codes=("busy",), backoff_s=0, unreachable="nobody there")
     assert (e.value.code, e.value.message, s.calls) == ("unreachable", "nobody there", 2)
+
+
+class _Query:
+    """Stands in for a Zenoh query: records the reply and whether the query was ended."""
+
+    key_expr = "k"
+
+    def __init__(self, payload: bytes = b""):
+        self.payload = SimpleNamespace(to_bytes=lambda: payload)
+        self.ok = self.err = None
+        self.ended = False
+
+    def reply(self, key, data):
+        self.ok = data
+
+    def reply_err(self, data):
+        self.err = data
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.ended = True
+
+
+def test_answer_replies_once_and_maps_errors_to_codes():
+    import logging
+
+    from perception_common.transport.request import answer
+
+    q = _Query(b"ping")
+    answer(q, lambda payload: ACK if payload == b"ping" else None, logging.getLogger("test"), "echo")
+    assert wire.decode(q.ok) == ACK and q.err is None and q.ended
+    for exc, code in [(wire.CodedError("busy", "full"), "busy"), (LookupError("no robot r9"), "not_found"),
+                      (ValueError("bad id"), "bad_request"), (RuntimeError("boom"), "internal")]:
+        q = _Query()
+
+        def fail(payload, exc=exc):
+            raise exc
+
+        answer(q, fail, logging.getLogger("test"), "failing handler")
+        reply = wire.decode(q.err, wire.ErrorReply)
+        assert q.ok is None and q.ended and reply.code == code and reply.message

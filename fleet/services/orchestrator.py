@@ -34,6 +34,7 @@ from perception_common.transport import keys, wire
 from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
 from fleet.services.uploads import UploadError, UploadStore
 from perception_common.transport.bundle import BundleError, Manifest
+from perception_common.transport.request import answer, query_payload
 
 log = logging.getLogger("fleet.services.orchestrator")
 
@@ -78,11 +79,6 @@ def _reply(query: Any, msg: Any) -> None:
 
 def _reply_err(query: Any, msg: Any) -> None:
     query.reply_err(wire.encode(msg))
-
-
-def _payload(query: Any) -> bytes:
-    p = query.payload
-    return b"" if p is None else p.to_bytes()
 
 
 class Orchestrator:
@@ -174,7 +170,7 @@ class Orchestrator:
         # chunks of other uploads are not held up behind it (callbacks of one queryable run one
         # at a time, docs/zenoh.md#one-callback-at-a-time).
         try:
-            msg = wire.decode(_payload(query), (wire.OnboardBegin, wire.OnboardChunk, wire.OnboardCommit, wire.OnboardAbort))
+            msg = wire.decode(query_payload(query), (wire.OnboardBegin, wire.OnboardChunk, wire.OnboardCommit, wire.OnboardAbort))
         except wire.WireError as e:
             with query:
                 _reply_err(query, wire.UploadError("bad_request", str(e)))
@@ -246,28 +242,16 @@ class Orchestrator:
 
     # ------------------------------------------------------------------ job queries
     def _on_jobs(self, query: Any) -> None:
-        # End the query as soon as it is answered: a reference kept elsewhere (e.g. by a
-        # logged exception's traceback) would otherwise hold the client until its timeout.
-        with query:
-            self._handle_jobs(query)
+        answer(query, lambda payload: self._jobs(keys.robot_from_key(str(query.key_expr)), payload), log, "job query")
 
-    def _handle_jobs(self, query: Any) -> None:
-        try:
-            robot = keys.robot_from_key(str(query.key_expr))
-            msg = wire.decode(_payload(query), wire.JobStatusQuery)
-            jobs = self.store.list_jobs(robot_id=robot, page_size=200).items
-            if msg.job_id is not None:
-                jobs = [j for j in jobs if j.id == msg.job_id]
-                if not jobs:
-                    _reply_err(query, wire.ErrorReply("not_found", f"robot {robot!r} has no job {msg.job_id}"))
-                    return
-            items = [_status_dict(job_status_message(j)) for j in jobs]
-            _reply(query, wire.JobList(robot, items))
-        except wire.WireError as e:
-            _reply_err(query, e.to_reply())
-        except Exception as e:
-            log.exception("job query failed")
-            _reply_err(query, wire.ErrorReply("internal", f"{type(e).__name__}: {e}"))
+    def _jobs(self, robot: str, payload: bytes) -> wire.JobList:
+        msg = wire.decode(payload, wire.JobStatusQuery)
+        jobs = self.store.list_jobs(robot_id=robot, page_size=200).items
+        if msg.job_id is not None:
+            jobs = [j for j in jobs if j.id == msg.job_id]
+            if not jobs:
+                raise wire.CodedError("not_found", f"robot {robot!r} has no job {msg.job_id}")
+        return wire.JobList(robot, [_status_dict(job_status_message(j)) for j in jobs])
 
     # ------------------------------------------------------------------ adapter fetch
     def _artifact(self, robot: str, version: int) -> tuple[bytes, Any]:
@@ -285,40 +269,26 @@ class Orchestrator:
         return data, ver
 
     def _on_fetch(self, query: Any) -> None:
-        # End the query as soon as it is answered: a reference kept elsewhere (e.g. by a
-        # logged exception's traceback) would otherwise hold the client until its timeout.
-        with query:
-            self._handle_fetch(query)
+        answer(query, lambda payload: self._fetch(keys.robot_from_key(str(query.key_expr)), payload), log,
+               "adapter fetch")
 
-    def _handle_fetch(self, query: Any) -> None:
-        try:
-            robot = keys.robot_from_key(str(query.key_expr))
-            msg = wire.decode(_payload(query), wire.AdapterFetchRequest)
-            if msg.robot_id != robot:
-                raise wire.WireError(f"request for robot {msg.robot_id!r} sent on {robot!r}'s key")
-            version = msg.version
+    def _fetch(self, robot: str, payload: bytes) -> wire.AdapterChunk:
+        msg = wire.decode(payload, wire.AdapterFetchRequest)
+        if msg.robot_id != robot:
+            raise wire.WireError(f"request for robot {msg.robot_id!r} sent on {robot!r}'s key")
+        version = msg.version
+        if version is None:
+            version = self._resolve(robot, msg.ref)
             if version is None:
-                version = self._resolve(robot, msg.ref)
-                if version is None:
-                    _reply_err(query, wire.ErrorReply("not_found", f"robot {robot!r} has no adapter {msg.ref!r} yet"))
-                    return
-            data, ver = self._artifact(robot, int(version))
-            n = max(1, -(-len(data) // msg.chunk_size))
-            if msg.index >= n:
-                raise wire.WireError(f"chunk {msg.index} outside 0..{n - 1}")
-            part = data[msg.index * msg.chunk_size:(msg.index + 1) * msg.chunk_size]
-            self.stats["adapter_chunks"] += 1
-            _reply(query, wire.AdapterChunk(robot, int(version), ver.artifact_sha256, len(data), msg.index, n,
-                                            msg.chunk_size, ver.metrics if msg.index == 0 else None, part))
-        except wire.WireError as e:
-            _reply_err(query, e.to_reply())
-        except LookupError as e:  # registry NotFound family
-            _reply_err(query, wire.ErrorReply("not_found", str(e)))
-        except ValueError as e:
-            _reply_err(query, wire.ErrorReply("bad_request", str(e)))
-        except Exception as e:
-            log.exception("adapter fetch failed")
-            _reply_err(query, wire.ErrorReply("internal", f"{type(e).__name__}: {e}"))
+                raise wire.CodedError("not_found", f"robot {robot!r} has no adapter {msg.ref!r} yet")
+        data, ver = self._artifact(robot, int(version))
+        n = max(1, -(-len(data) // msg.chunk_size))
+        if msg.index >= n:
+            raise wire.WireError(f"chunk {msg.index} outside 0..{n - 1}")
+        part = data[msg.index * msg.chunk_size:(msg.index + 1) * msg.chunk_size]
+        self.stats["adapter_chunks"] += 1
+        return wire.AdapterChunk(robot, int(version), ver.artifact_sha256, len(data), msg.index, n, msg.chunk_size,
+                                 ver.metrics if msg.index == 0 else None, part)
 
     def _resolve(self, robot: str, ref: str) -> int | None:
         if ref.isdigit():

@@ -1,5 +1,5 @@
 """One Zenoh request, the same way on every side: send a wire message to a key, read one reply,
-retry only what is worth retrying.
+retry only what is worth retrying; and its server side, ``answer``: one query, one reply.
 
 A query ends in one of four ways (docs/zenoh.md#empty-vs-timeout): a reply of the expected
 type; a server's refusal (an ``ErrorReply`` or ``UploadError``, raised as its code); no reply at
@@ -9,8 +9,9 @@ retries the transient outcomes a bounded number of times and raises ``error_type
 """
 from __future__ import annotations
 
+import logging
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 from perception_common.transport import wire
@@ -73,3 +74,30 @@ def request(session: Any, key: str, msg: Any, expect: type | tuple[type, ...], *
             else:
                 last = f"{e.code}: {e.message}"
     raise error_type("unreachable", last)
+
+
+def query_payload(query: Any) -> bytes:
+    p = query.payload
+    return b"" if p is None else p.to_bytes()
+
+
+def answer(query: Any, handle: Callable[[bytes], Any], log: logging.Logger, what: str) -> None:
+    """Serve one query: ``handle(payload)`` -> the reply message. Errors become an
+    ``ErrorReply``: a ``wire.CodedError`` its own code, a ``LookupError`` (unknown robot, version)
+    ``not_found``, another ``ValueError`` ``bad_request``, anything else ``internal`` (logged as
+    ``what``). The query ends as soon as it is answered: a reference kept elsewhere (a logged
+    traceback) would otherwise hold the client until its timeout."""
+    with query:
+        try:
+            query.reply(query.key_expr, wire.encode(handle(query_payload(query))))
+            return
+        except wire.CodedError as e:
+            reply = e.to_reply()
+        except LookupError as e:  # the registry's NotFound family
+            reply = wire.ErrorReply("not_found", str(e)[:4000])
+        except ValueError as e:
+            reply = wire.ErrorReply("bad_request", str(e)[:4000])
+        except Exception as e:
+            log.exception("%s failed", what)
+            reply = wire.ErrorReply("internal", f"{type(e).__name__}: {e}"[:4000])
+        query.reply_err(wire.encode(reply))

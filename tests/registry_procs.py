@@ -6,20 +6,24 @@ from __future__ import annotations
 import json
 import os
 import struct
-import time
 
 
-def warm() -> int:
-    """Import the registry once per pool process (the slow part of a spawned child)."""
+BARRIER_TIMEOUT_S = 60.0
+
+
+def warm(barrier) -> int:
+    """Import the registry once per pool process (the slow part of a spawned child), then wait
+    at ``barrier`` for the others: a process held there cannot take a second warm task, so the
+    pool has to start all of its processes."""
     import adapter_registry.sqlalchemy_store  # noqa: F401
 
-    time.sleep(0.5)  # hold this process so the pool has to start the others too
+    barrier.wait(BARRIER_TIMEOUT_S)
     return os.getpid()
 
 
-def _wait_until(start_at: float) -> None:
-    """Every task of one test starts at the same wall-clock moment, so they really overlap."""
-    time.sleep(max(0.0, start_at - time.time()))
+def _wait_until(start) -> None:
+    """Every task of one test waits at ``start`` (a barrier of all of them), so they really overlap."""
+    start.wait(BARRIER_TIMEOUT_S)
 
 
 def tiny_safetensors(seed: int) -> bytes:
@@ -31,12 +35,12 @@ def tiny_safetensors(seed: int) -> bytes:
 
 
 def register_proc(url: str, artifact_root: str, robot_id: str, count: int, seed0: int,
-                  start_at: float) -> tuple[int, list[int]]:
+                  start) -> tuple[int, list[int]]:
     """Open the store (possibly racing other processes through the first migration), create
     the robot (racing too), then register ``count`` versions -> (pid, version numbers got)."""
     from adapter_registry.sqlalchemy_store import open_store
 
-    _wait_until(start_at)
+    _wait_until(start)
     with open_store(url, artifact_root) as s:
         s.ensure_robot(robot_id, "race")
         got = [s.register_version(robot_id, tiny_safetensors(seed0 + i), metrics={"adapted": {"map": 0.5}},
@@ -44,11 +48,11 @@ def register_proc(url: str, artifact_root: str, robot_id: str, count: int, seed0
     return os.getpid(), got
 
 
-def claim_proc(url: str, artifact_root: str, worker_id: str, start_at: float) -> tuple[int, str, list[int]]:
+def claim_proc(url: str, artifact_root: str, worker_id: str, start) -> tuple[int, str, list[int]]:
     """Claim and complete jobs until none is left -> (pid, worker id, job ids it ran)."""
     from adapter_registry.sqlalchemy_store import open_store
 
-    _wait_until(start_at)
+    _wait_until(start)
     done = []
     with open_store(url, artifact_root) as s:
         while (job := s.claim_job(worker_id, lease_seconds=60)) is not None:

@@ -4,8 +4,8 @@ robot's creation, and atomic job claiming by two workers."""
 from __future__ import annotations
 
 import multiprocessing as mp
-import time
 from concurrent.futures import ProcessPoolExecutor
+from types import SimpleNamespace
 
 import pytest
 
@@ -21,18 +21,22 @@ WRITERS, PER_WRITER = 3, 5
 
 @pytest.fixture(scope="module")
 def pool():
-    """Spawned worker processes shared by this module's tests: starting Python and importing
-    SQLAlchemy is the slow part of a child, so it is paid once, not per test."""
+    """Spawned worker processes shared by this module's tests (and a manager for the barriers
+    that start them together): starting Python and importing SQLAlchemy is the slow part of a
+    child, so it is paid once, not per test."""
     ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=WRITERS, mp_context=ctx) as ex:
-        pids = {f.result(timeout=120) for f in [ex.submit(warm) for _ in range(WRITERS)]}
-        assert len(pids) >= 2
-        yield ex
+    with ctx.Manager() as manager, ProcessPoolExecutor(max_workers=WRITERS, mp_context=ctx) as ex:
+        ready = manager.Barrier(WRITERS)
+        pids = {f.result(timeout=120) for f in [ex.submit(warm, ready) for _ in range(WRITERS)]}
+        assert len(pids) == WRITERS
+        yield SimpleNamespace(executor=ex, manager=manager)
 
 
 def _together(pool, fn, args_list):
-    start_at = time.time() + 0.5
-    futures = [pool.submit(fn, *args, start_at) for args in args_list]
+    """Run ``fn(*args, start)`` for each args at once: every task waits at ``start`` (a barrier
+    of all of them) before it begins."""
+    start = pool.manager.Barrier(len(args_list))
+    futures = [pool.executor.submit(fn, *args, start) for args in args_list]
     return [f.result(timeout=120) for f in futures]
 
 

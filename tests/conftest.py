@@ -24,6 +24,7 @@ Helpers that wait on a condition instead of a fixed time (docs/zenoh.md#declarat
 """
 from __future__ import annotations
 
+import os
 import sys
 import threading
 import time
@@ -104,16 +105,12 @@ def _close_quietly(session) -> None:
         pass
 
 
-@pytest.fixture(scope="module")
-def one_torch_thread():
-    """One torch thread for a module: on a shared 2-core machine intra-op threads mostly wait on
-    each other (the test process is the entry point here; restored after the module)."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+def pytest_configure(config) -> None:
+    # The test process is the entry point of everything it runs in-process (trainings, the
+    # services of the e2e test): one OpenMP / torch thread, set before torch is imported. On the
+    # shared 2-core machines intra-op threads mostly spin-wait on each other (see
+    # AdaptationConfig.threads); child processes get the same from the supervisor.
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 @pytest.fixture(scope="session")

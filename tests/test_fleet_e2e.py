@@ -43,10 +43,9 @@ def base_r2snet(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def fleet(tmp_path_factory, router_endpoint, module_sessions, base_r2snet, one_torch_thread):
-    """Responder, orchestrator and worker for the module, plus the frames every scenario uses.
-    This process is the entry point of every service here, so it runs them on one torch thread
-    (``one_torch_thread``), as each would set in its own process (AdaptationConfig.threads)."""
+def fleet(tmp_path_factory, router_endpoint, module_sessions, base_r2snet):
+    """Responder, orchestrator and worker for the module, plus the frames every scenario uses
+    (on one torch thread, as each would run in its own process: conftest's pytest_configure)."""
     from cloud_tasknet.responder import Responder, ResponderConfig
     from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
     from fleet.services.worker import Worker, WorkerConfig

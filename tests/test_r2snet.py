@@ -7,9 +7,6 @@ import numpy as np
 import pytest
 import torch
 
-
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
 from r2snet.model import (R2SNet, R2SNetConfig, box_grid_corners, box_masks, load_weights, masked_pool,
                                 model_from_adapter_state, parameter_summary, preprocess, save_weights)
 from r2snet.refine import Detections, RefineConfig, Refiner, decode_heads, pad_proposals, refine_outputs, tasknet_baseline

@@ -9,9 +9,6 @@ import numpy as np
 import pytest
 import torch
 
-
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
 from r2snet.adaptation import (AdaptationCancelled, AdaptationConfig, adapt, load_adapter, save_adapter,
                               split_indices)
 from r2snet.training import (R2STrainConfig, SegTrainConfig, build_data, compute_features, proposal_targets,

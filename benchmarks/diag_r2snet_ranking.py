@@ -24,11 +24,9 @@ from __future__ import annotations
 import argparse
 import copy
 import json
-import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from anywhere without installing
 
 RANKINGS = ("soft", "no_sup", "p_class", "tn_label")
 
@@ -146,7 +144,7 @@ def main() -> None:
 
     from cloud_tasknet.inference import ProposalModel
     from r2snet.adaptation import load_pretrained
-    from r2snet.training import tune_malloc
+    from perception_common.runtime.malloc import tune_malloc
     from fleet.sim.environment import TARGET_ENVIRONMENTS
 
     tune_malloc()

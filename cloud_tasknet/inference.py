@@ -10,6 +10,9 @@ sorted by ``conf`` descending, no NMS and no threshold (the robot does post-proc
 
 Any image size is accepted: frames are resized to the network's input size and the boxes come
 back normalised, so they apply to the original frame.
+
+Imports: torch and cv2 load inside the methods, so that the ``ProposalSource`` interface and
+``check_image`` can be imported without them.
 """
 from __future__ import annotations
 
@@ -50,20 +53,35 @@ def images_to_tensor(images: Sequence[np.ndarray], width: int, height: int):
     return torch.from_numpy(batch).permute(0, 3, 1, 2).float()
 
 
-class ProposalModel:
+class TopKProposer:
+    """``propose`` in terms of ``propose_topk`` and ``top_k``, for every proposal model."""
+
+    top_k: int
+
+    def propose(self, images: Sequence[np.ndarray]) -> list[np.ndarray]:
+        """BGR uint8 images -> per image float32 [min(top_k, anchors), 7] raw proposals."""
+        return self.propose_topk(images, self.top_k)
+
+    def propose_topk(self, images: Sequence[np.ndarray], k: int) -> list[np.ndarray]:
+        raise NotImplementedError
+
+
+def check_k(k: int) -> None:
+    if k < 1:
+        raise ValueError(f"k must be >= 1, got {k}")
+
+
+class ProposalModel(TopKProposer):
     """The built-in TaskNet behind the proposal interface.
 
-    ``threads``: torch intra-op threads for inference (None leaves torch's setting alone).
     ``batch_size``: images per forward pass. ``top_k``: proposals returned per image."""
 
     def __init__(self, model, model_id: str = "tasknet", model_version: str = "untrained", top_k: int = 300,
-                 batch_size: int = 8, threads: int | None = None, metadata: dict | None = None):
+                 batch_size: int = 8, metadata: dict | None = None):
         import torch
 
         if top_k < 1 or batch_size < 1:
             raise ValueError("top_k and batch_size must be >= 1")
-        if threads is not None:
-            torch.set_num_threads(int(threads))
         self.model = model.eval()
         self.model_id = str(model_id)
         self.model_version = str(model_version)
@@ -81,16 +99,11 @@ class ProposalModel:
         kwargs.setdefault("model_version", meta.get("model_version", "unknown"))
         return cls(model, metadata=meta, **kwargs)
 
-    def propose(self, images: Sequence[np.ndarray]) -> list[np.ndarray]:
-        """BGR uint8 images -> per image float32 [min(top_k, anchors), 7] raw proposals."""
-        return self.propose_topk(images, self.top_k)
-
     def propose_topk(self, images: Sequence[np.ndarray], k: int) -> list[np.ndarray]:
         """As ``propose`` with the ``k`` most confident proposals per image."""
         import torch
 
-        if k < 1:
-            raise ValueError(f"k must be >= 1, got {k}")
+        check_k(k)
         images = list(images)
         cfg = self.model.config
         w_in, h_in = cfg.input_width, cfg.input_height

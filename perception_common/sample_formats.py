@@ -48,6 +48,19 @@ DATA_YAML_NAMES = ("data.yaml", "data.yml", "dataset.yaml")
 YOLO_SPLIT_KEYS = ("train", "val", "test")
 
 
+def _checked(sample: Sample, where: str, validate: bool) -> Sample:
+    if validate:
+        validate_sample(sample, where)
+    return sample
+
+
+def _make_dirs(folder: str | Path, *names: str) -> Path:
+    folder = Path(folder)
+    for name in names:
+        (folder / name).mkdir(parents=True, exist_ok=True)
+    return folder
+
+
 def detect_format(folder: str | Path) -> str:
     """'coco', 'voc' or 'yolo' from a folder's layout; SampleError when none fits."""
     p = Path(folder)
@@ -137,10 +150,7 @@ def iter_voc(folder: str | Path, validate: bool = True, limits: ImageLimits | No
         if size is not None and size != (image.shape[1], image.shape[0]):
             raise SampleError(f"{where}: <size> says {size[0]}x{size[1]} but {img_path.name} is {image.shape[1]}x{image.shape[0]}")
         stem = img_path.stem if xml_path.parent in (folder, folder / "Annotations") else f"{xml_path.parent.name}_{img_path.stem}"
-        s = Sample(image, boxes, labels, stem, diff)
-        if validate:
-            validate_sample(s, where)
-        yield s
+        yield _checked(Sample(image, boxes, labels, stem, diff), where, validate)
 
 
 def read_voc(folder: str | Path, validate: bool = True, limits: ImageLimits | None = None) -> list[Sample]:
@@ -151,9 +161,7 @@ def write_voc(samples: list[Sample], folder: str | Path) -> Path:
     """Write ``folder/JPEGImages/*.png`` + ``folder/Annotations/*.xml`` (for exports and tests)."""
     import cv2
 
-    folder = Path(folder)
-    (folder / "JPEGImages").mkdir(parents=True, exist_ok=True)
-    (folder / "Annotations").mkdir(parents=True, exist_ok=True)
+    folder = _make_dirs(folder, "JPEGImages", "Annotations")
     for i, s in enumerate(samples):
         stem = s.image_id or f"{i:06d}"
         if not cv2.imwrite(str(folder / "JPEGImages" / f"{stem}.png"), s.image):
@@ -331,10 +339,7 @@ def iter_yolo(folder: str | Path, validate: bool = True, limits: ImageLimits | N
         boxes, lab = parse_yolo_txt(text, image.shape[1], image.shape[0], where, names)
         rel = img_path.relative_to(folder).with_suffix("")
         stem = img_path.stem if len(rel.parts) <= 2 else "_".join(p for p in rel.parts if p not in ("images",))
-        s = Sample(image, boxes, lab, stem)
-        if validate:
-            validate_sample(s, where)
-        yield s
+        yield _checked(Sample(image, boxes, lab, stem), where, validate)
 
 
 def read_yolo(folder: str | Path, validate: bool = True, limits: ImageLimits | None = None) -> list[Sample]:
@@ -345,9 +350,7 @@ def write_yolo(samples: list[Sample], folder: str | Path) -> Path:
     """Write ``folder/images/*.png`` + ``folder/labels/*.txt`` + ``folder/classes.txt``."""
     import cv2
 
-    folder = Path(folder)
-    (folder / "images").mkdir(parents=True, exist_ok=True)
-    (folder / "labels").mkdir(parents=True, exist_ok=True)
+    folder = _make_dirs(folder, "images", "labels")
     (folder / "classes.txt").write_text("\n".join(CLASS_NAMES) + "\n")
     for i, s in enumerate(samples):
         stem = s.image_id or f"{i:06d}"

@@ -32,12 +32,14 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
+from tqdm import tqdm
 
 from perception_common.boxes import pairwise_iou
-from perception_common.runtime.malloc import tune_malloc  # noqa: F401 - re-exported for the training entry points
+from perception_common.runtime.rng import restores_torch_rng
 from perception_common.samples import Sample
 from r2snet.model import (GRID, IMAGENET_MEAN, IMAGENET_STD, NUM_BINS, BFNet, R2SNet, R2SNetConfig,
                                 box_masks)
@@ -184,8 +186,6 @@ class R2SData:
 
 def resize_images(images: Sequence[np.ndarray], config: R2SNetConfig) -> torch.Tensor:
     """BGR uint8 images -> RGB uint8 [N, h, w, 3] at ``config.image_size``."""
-    import cv2
-
     h, w = config.image_size
     out = np.empty((len(images), h, w, 3), np.uint8)
     for i, img in enumerate(images):
@@ -309,12 +309,12 @@ def _batches(n: int, batch_size: int, gen: torch.Generator) -> list[torch.Tensor
     return [perm[a:a + batch_size] for a in range(0, n, batch_size)]
 
 
+@restores_torch_rng
 def train_bfnet_segmentation(bfnet: BFNet, data: R2SData, config: SegTrainConfig | None = None,
                              progress: ProgressFn | None = None, cancel: threading.Event | None = None,
                              show_bar: bool = False) -> list[float]:
     """Pre-train BFNet (with its seg head) on L_seg. Returns the mean loss of every epoch."""
     cfg = config or SegTrainConfig()
-    tune_malloc()
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     opt = make_adam(bfnet.parameters(), cfg.lr)
@@ -377,8 +377,6 @@ def _run_epochs(step: Callable[[torch.Tensor], float], n: int, batch_size: int, 
 def _bar(show: bool, total: int, desc: str):
     if not show:
         return None
-    from tqdm import tqdm
-
     return tqdm(total=total, desc=desc, unit="step", dynamic_ncols=True)
 
 
@@ -405,6 +403,7 @@ def _train_mode(model: R2SNet, cfg: R2STrainConfig) -> None:
             getattr(model.bfnet, name).eval()
 
 
+@restores_torch_rng
 def train_r2snet(model: R2SNet, data: R2SData, config: R2STrainConfig | None = None,
                  progress: ProgressFn | None = None, cancel: threading.Event | None = None,
                  features: tuple[torch.Tensor, torch.Tensor | None] | None = None,
@@ -414,7 +413,6 @@ def train_r2snet(model: R2SNet, data: R2SData, config: R2STrainConfig | None = N
     With ``train_bfnet=False`` IF is computed once (or taken from ``features`` = (IF [N,8,G,G],
     mirrored IF or None)) and only the MLPs and heads learn."""
     cfg = config or R2STrainConfig()
-    tune_malloc()
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     params = _set_trainable(model, cfg)

@@ -45,6 +45,7 @@ import numpy as np
 
 from perception_common.runtime import metrics
 from perception_common.transport import keys, wire
+from perception_common.transport.request import request
 from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
 from robot_agent.adapter_cache import AdapterCache, AdapterSlot, CachedAdapter, Installed
 from robot_agent.adapter_trust import UntrustedAdapter, trust_from_credentials
@@ -81,7 +82,7 @@ class AgentConfig:
     waiting_fps: float | None = 2.0  # pace while waiting for the adapter (leaves CPU to the worker)
     report: str | None = None  # write summary() as JSON here at exit
     examples: int = 0  # keep this many example frames (image + both detections) for the report
-    torch_threads: int | None = 1
+    torch_threads: int | None = 1  # set by the entry point (`fleet agent`) before torch loads
     connect_timeout_ms: int = 10_000
     credentials: str = ""  # identity folder (fleet credentials issue robot ID): mutual TLS + signed adapters only; "" = plain TCP (tests only)
 
@@ -144,10 +145,12 @@ def rss_mb() -> float:
     return 0.0
 
 
-class AdapterFetchError(RuntimeError):
+class AdapterFetchError(wire.CodedError, RuntimeError):
+    """An adapter that could not be fetched or verified (the orchestrator's code, or
+    ``checksum`` / ``conflict`` / ``unreachable`` here)."""
+
     def __init__(self, code: str, message: str):
-        super().__init__(f"{code}: {message}")
-        self.code = code
+        super().__init__(code, message, f"{code}: {message}")
 
 
 def fetch_adapter(session: Any, robot_id: str, ref: str = "champion", chunk_size: int = 1 << 20,
@@ -157,28 +160,9 @@ def fetch_adapter(session: Any, robot_id: str, ref: str = "champion", chunk_size
     key = keys.adapter_fetch(robot_id)
 
     def ask(index: int, version: int | None) -> wire.AdapterChunk:
-        req = wire.encode(wire.AdapterFetchRequest(robot_id, ref, index, chunk_size, version))
-        last = "no reply"
-        for attempt in range(retries):
-            replies = list(session.get(key, payload=req, timeout=timeout_s))
-            if not replies:
-                last = f"no orchestrator answers on {key}"
-                time.sleep(0.2 * (attempt + 1))
-                continue
-            r = replies[0]
-            data = (r.ok or r.err).payload.to_bytes()
-            try:
-                msg = wire.decode(data, (wire.AdapterChunk, wire.ErrorReply))
-            except wire.WireError as e:
-                last = f"bad reply: {e}"
-                continue
-            if isinstance(msg, wire.ErrorReply):
-                if msg.code in ("busy", "internal"):
-                    last = f"{msg.code}: {msg.message}"
-                    continue
-                raise AdapterFetchError(msg.code, msg.message)
-            return msg
-        raise AdapterFetchError("unreachable", last)
+        return request(session, key, wire.AdapterFetchRequest(robot_id, ref, index, chunk_size, version),
+                       wire.AdapterChunk, timeout_s=timeout_s, attempts=retries, retry_codes=("busy", "internal"),
+                       error_type=AdapterFetchError, unreachable=f"no orchestrator answers on {key}")
 
     first = ask(0, None)
     parts = [first.data]
@@ -270,11 +254,8 @@ class Agent:
 
     def _load_refiner(self, data: bytes) -> Any:
         # torch is imported only once there is an adapter: a robot on the TaskNet baseline
-        # stays small (see benchmarks/bench_fleet_throughput.py for its RSS).
-        if self.config.torch_threads:
-            import torch
-
-            torch.set_num_threads(int(self.config.torch_threads))
+        # stays small (see benchmarks/bench_fleet_throughput.py for its RSS). Its thread count
+        # is the entry point's (fleet/cli/agent.py sets OMP_NUM_THREADS before that import).
         refiner = default_refiner_loader(data, self.config.nms_iou, self.config.precision)
         log.info("adapter loaded: BFNet in %s, %s convolutions prepacked", getattr(refiner, "precision", "?"),
                  getattr(refiner, "packed_layers", "?"))

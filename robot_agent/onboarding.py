@@ -29,15 +29,16 @@ from typing import Callable
 from perception_common.transport import keys, wire
 from perception_common.sample_formats import detect_format, read_samples
 from perception_common.samples import Sample, coco_document
+from perception_common.transport.request import request
 from perception_common.transport.bundle import DEFAULT_CHUNK_SIZE, Manifest, bundle_from_files, bundle_from_folder, iter_chunks
 
 
-class OnboardingError(RuntimeError):
+class OnboardingError(wire.CodedError, RuntimeError):
+    """An upload the orchestrator refused (its UploadError code, with its retry-after hint) or
+    could not be reached."""
+
     def __init__(self, code: str, message: str, retry_after_s: float | None = None):
-        super().__init__(f"{code}: {message}")
-        self.code = code
-        self.message = message
-        self.retry_after_s = retry_after_s
+        super().__init__(code, message, f"{code}: {message}", retry_after_s)
 
 
 @dataclass
@@ -111,25 +112,9 @@ class OnboardingClient:
         raise OnboardingError("busy", f"still busy after {self.busy_refusals} refusal(s)")
 
     def _ask(self, msg, retry: bool) -> object:
-        payload = wire.encode(msg)
-        last = "no reply"
-        for attempt in range(self.retries if retry else 1):
-            replies = list(self.session.get(self.key, payload=payload, timeout=self.timeout_s))
-            if not replies:
-                last = f"no orchestrator answers on {self.key} (is it running and connected?)"
-                time.sleep(0.5 * (attempt + 1))
-                continue
-            r = replies[0]
-            data = (r.ok if r.ok is not None else r.err).payload.to_bytes()
-            try:
-                out = wire.decode(data, (wire.UploadAck, wire.UploadError, wire.OnboardAccepted, wire.ErrorReply))
-            except wire.WireError:  # e.g. Zenoh's own "Timeout" error reply
-                last = f"query failed: {data[:200]!r}"
-                continue
-            if isinstance(out, (wire.UploadError, wire.ErrorReply)):
-                raise OnboardingError(out.code, out.message, out.retry_after_s)
-            return out
-        raise OnboardingError("unreachable", last)
+        return request(self.session, self.key, msg, (wire.UploadAck, wire.OnboardAccepted), timeout_s=self.timeout_s,
+                       attempts=self.retries if retry else 1, backoff_s=0.5, error_type=OnboardingError,
+                       unreachable=f"no orchestrator answers on {self.key} (is it running and connected?)")
 
     def upload_bundle(self, manifest: Manifest, stream: bytes, environment: str | None = None,
                       progress: Callable[[int, int], None] | None = None) -> OnboardResult:

@@ -1,29 +1,36 @@
 """Project-wide test fixtures, and the guard against Zenoh's hang at exit.
 
 A Zenoh session with Python callbacks that is still open when the interpreter shuts down hangs
-the process forever (zenoh-notes pitfall 1), even after a failed test. So every session opened
-during the tests through ``zenoh.open`` is recorded here, and whatever a test left open is
-closed at ``pytest_unconfigure`` (with a warning naming how many were left).
+the process forever (docs/zenoh.md#close-every-session), even after a failed test. Sessions the
+tests open themselves come from the fixtures below, which close them. Tests whose code under test
+opens its own sessions (a CLI ``main`` in a thread) use ``record_zenoh_sessions``: while that
+test runs, ``zenoh.open`` is wrapped to record each session, and whatever the test left open is
+closed at its teardown (with a warning naming how many were left).
 
 Fixtures:
 - ``router_endpoint`` (session scope): a real Zenoh router (mode router, in this process) on a
   free loopback port; its ``tcp/127.0.0.1:<port>`` endpoint.
 - ``zenoh_session``: a client session connected to ``router_endpoint``, closed after the test.
 - ``open_session``: factory ``open_session() -> session`` for tests needing several clients;
-  all closed after the test.
-- ``router_process``: factory starting `python -m fleet router` in a subprocess on a free
-  port -> (endpoint, Popen); terminated after the test. ``credentials=ROOT`` starts it secured
-  (mutual TLS on a tls/ port, access control generated from ROOT's identities).
+  all closed after the test (``module_sessions``: the same for a module-scoped fixture).
+- ``supervisor``: the fleet's process launcher for tests that run real processes (a router:
+  ``supervisor.start("router", ["router", "--listen", ep, "--credentials", ROOT])``); all
+  stopped after the test.
+- ``record_zenoh_sessions``: the leak guard described above.
 - ``secure_fleet`` (session scope): fleet credentials (CA, signing key, the identities in
   ``SECURE_IDENTITIES``) and a real router with mutual TLS and the generated access control
   on a free ``tls/127.0.0.1`` port (``SecureFleet``).
 - ``secure_session``: factory ``secure_session(role, id) -> session`` with that identity; all
-  closed after the test.
+  closed after the test (``module_secure_sessions``: the same for a module-scoped fixture).
+
+Helpers that wait on a condition instead of a fixed time (docs/zenoh.md#declarations-propagate):
+``wait_for_token(session, key)`` (a liveliness token is visible) and
+``wait_for_subscriber(session, key)`` (a subscriber on ``key`` has reached the router) and
+``wait_until(predicate)`` (state that another thread changes).
 """
 from __future__ import annotations
 
 import os
-import subprocess
 import sys
 import threading
 import time
@@ -31,54 +38,86 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
 
-_opened: list = []
-_opened_lock = threading.Lock()
-_original_open = None
+DECLARATION_TIMEOUT_S = 10.0
 
 
-def _install_session_recorder() -> None:
-    """Wrap zenoh.open so every session is recorded (modules call ``zenoh.open`` through the
-    module attribute, so the wrapper sees them all)."""
-    global _original_open
+def wait_until(predicate, timeout_s: float = DECLARATION_TIMEOUT_S, what: str = "condition") -> None:
+    """Poll ``predicate()`` until it is true (a state another thread changes without an event)."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        assert time.monotonic() < deadline, f"{what} not reached within {timeout_s:.0f}s"
+        time.sleep(0.01)
+
+
+def wait_for_token(session, key: str, timeout_s: float = DECLARATION_TIMEOUT_S) -> None:
+    """Block until a liveliness token on ``key`` is visible to ``session``."""
+    import zenoh
+
+    seen = threading.Event()
+
+    def on_sample(sample) -> None:
+        if str(sample.key_expr) == key and sample.kind == zenoh.SampleKind.PUT:
+            seen.set()
+
+    sub = session.liveliness().declare_subscriber(key, on_sample, history=True)
     try:
-        import zenoh
-    except ImportError:
-        return
-    if _original_open is not None:
-        return
-    _original_open = zenoh.open
+        assert seen.wait(timeout_s), f"no liveliness token on {key} within {timeout_s:.0f}s"
+    finally:
+        sub.undeclare()
+
+
+def wait_for_subscriber(session, key: str, timeout_s: float = DECLARATION_TIMEOUT_S) -> None:
+    """Block until a subscriber on ``key`` is known to the router (a publisher's matching
+    status, docs/zenoh.md#declarations-propagate)."""
+    matched = threading.Event()
+    pub = session.declare_publisher(key)
+    listener = pub.declare_matching_listener(lambda status: status.matching and matched.set())
+    try:
+        if not pub.matching_status.matching:
+            assert matched.wait(timeout_s), f"no subscriber on {key} within {timeout_s:.0f}s"
+    finally:
+        listener.undeclare()
+        pub.undeclare()
+
+
+@pytest.fixture
+def record_zenoh_sessions(monkeypatch):
+    """While the test runs, record every session ``zenoh.open`` makes; close the leftovers after."""
+    import zenoh
+
+    opened, lock = [], threading.Lock()
+    original = zenoh.open
 
     def recording_open(*args, **kwargs):
-        session = _original_open(*args, **kwargs)
-        with _opened_lock:
-            _opened.append(session)
+        session = original(*args, **kwargs)
+        with lock:
+            opened.append(session)
         return session
 
-    zenoh.open = recording_open
+    monkeypatch.setattr(zenoh, "open", recording_open)
+    yield opened
+    monkeypatch.undo()
+    leftovers = [s for s in opened if not s.is_closed()]
+    for session in reversed(leftovers):
+        _close_quietly(session)
+    if leftovers:
+        print(f"\nconftest: closed {len(leftovers)} zenoh session(s) left open by the test", file=sys.stderr)
 
 
-def open_zenoh_sessions() -> list:
-    """Sessions opened during the tests and not closed yet."""
-    with _opened_lock:
-        return [s for s in _opened if not s.is_closed()]
+def _close_quietly(session) -> None:
+    try:
+        session.close()
+    except Exception:  # already closed with its router
+        pass
 
 
 def pytest_configure(config) -> None:
-    _install_session_recorder()
-
-
-def pytest_unconfigure(config) -> None:
-    leftovers = open_zenoh_sessions()
-    # Clients before routers, so clients do not wait on a router that is already gone.
-    for session in reversed(leftovers):
-        try:
-            session.close()
-        except Exception:
-            pass
-    if leftovers:
-        print(f"\nconftest: closed {len(leftovers)} zenoh session(s) left open by tests", file=sys.stderr)
+    # The test process is the entry point of everything it runs in-process (trainings, the
+    # services of the e2e test): one OpenMP / torch thread, set before torch is imported. On the
+    # shared 2-core machines intra-op threads mostly spin-wait on each other (see
+    # AdaptationConfig.threads); child processes get the same from the supervisor.
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 @pytest.fixture(scope="session")
@@ -98,28 +137,41 @@ def router_endpoint():
 def _close_all(sessions: list) -> None:
     """Close a test's sessions, newest first (one that failed to close does not stop the rest)."""
     for s in reversed(sessions):
-        try:
-            s.close()
-        except Exception:
-            pass
+        _close_quietly(s)
 
 
-@pytest.fixture
-def open_session(router_endpoint):
-    """Factory of client sessions on ``router_endpoint``; all closed after the test."""
+def _sessions(config_for):
+    """A fixture's body: yields ``make(*args)``, which opens a client session on
+    ``config_for(*args)``; every session it opened is closed afterwards."""
     import zenoh
 
-    from perception_common.transport.zenoh_config import client_config
+    sessions: list = []
 
-    sessions = []
-
-    def make(endpoint: str | None = None):
-        s = zenoh.open(client_config(endpoint or router_endpoint, connect_timeout_ms=5000))
+    def make(*args, **kwargs):
+        s = zenoh.open(config_for(*args, **kwargs))
         sessions.append(s)
         return s
 
     yield make
     _close_all(sessions)
+
+
+def _plain_config(router_endpoint: str):
+    from perception_common.transport.zenoh_config import client_config
+
+    return lambda endpoint=None: client_config(endpoint or router_endpoint, connect_timeout_ms=5000)
+
+
+@pytest.fixture
+def open_session(router_endpoint):
+    """Factory of client sessions on ``router_endpoint``; all closed after the test."""
+    yield from _sessions(_plain_config(router_endpoint))
+
+
+@pytest.fixture(scope="module")
+def module_sessions(router_endpoint):
+    """``open_session`` for module-scoped fixtures: all closed after the module."""
+    yield from _sessions(_plain_config(router_endpoint))
 
 
 @pytest.fixture
@@ -128,49 +180,14 @@ def zenoh_session(open_session):
     return open_session()
 
 
-def _subprocess_env() -> dict:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    env.setdefault("PYTHONUNBUFFERED", "1")
-    return env
-
-
 @pytest.fixture
-def router_process():
-    """Factory: start `python -m fleet router` on a free loopback port -> (endpoint, Popen).
-    Waits until the router prints that it listens; terminated (then killed) after the test."""
-    from perception_common.transport.zenoh_config import free_loopback_port
+def supervisor(tmp_path):
+    """The fleet's process launcher (``fleet.services.supervisor``) with its logs under
+    ``tmp_path``; every process it started is stopped after the test."""
+    from fleet.services.supervisor import Supervisor
 
-    procs: list[subprocess.Popen] = []
-
-    def start(timeout_s: float = 20.0, credentials: str | None = None):
-        scheme = "tls" if credentials else "tcp"
-        endpoint = f"{scheme}/127.0.0.1:{free_loopback_port()}"
-        extra = ["--credentials", credentials] if credentials else []
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "fleet", "router", "--listen", endpoint, *extra],
-            cwd=ROOT, env=_subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-        )
-        procs.append(proc)
-        deadline = time.monotonic() + timeout_s
-        line = proc.stdout.readline()  # type: ignore[union-attr]
-        while "listening" not in line:
-            if proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"router did not start: {line!r} rc={proc.poll()}")
-            line = proc.stdout.readline()  # type: ignore[union-attr]
-        return endpoint, proc
-
-    yield start
-    for proc in procs:
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        if proc.stdout is not None:
-            proc.stdout.close()
+    with Supervisor(tmp_path / "logs") as sup:
+        yield sup
 
 
 # Every identity the secured tests use; the router's access control is generated from them at
@@ -213,19 +230,20 @@ def secure_fleet(tmp_path_factory):
         router.close()
 
 
+def _secure_config(fleet: SecureFleet):
+    """-> ``config(role, id, endpoint=None)``: a mutual-TLS client config with that identity."""
+    from perception_common.transport.zenoh_config import client_config
+
+    return lambda role, ident, endpoint=None: client_config(endpoint or fleet.endpoint, 5000, fleet.identity(role, ident))
+
+
 @pytest.fixture
 def secure_session(secure_fleet):
     """Factory ``secure_session(role, id, endpoint=None)`` of mutual-TLS client sessions."""
-    import zenoh
+    yield from _sessions(_secure_config(secure_fleet))
 
-    from perception_common.transport.zenoh_config import client_config
 
-    sessions = []
-
-    def make(role: str, ident: str, endpoint: str | None = None):
-        s = zenoh.open(client_config(endpoint or secure_fleet.endpoint, 5000, secure_fleet.identity(role, ident)))
-        sessions.append(s)
-        return s
-
-    yield make
-    _close_all(sessions)
+@pytest.fixture(scope="module")
+def module_secure_sessions(secure_fleet):
+    """``secure_session`` for module-scoped fixtures: all closed after the module."""
+    yield from _sessions(_secure_config(secure_fleet))

@@ -12,6 +12,7 @@ import argparse
 import json
 import sys
 
+from perception_common.runtime.malloc import tune_malloc
 from perception_common.weights_path import resolve_weights
 
 
@@ -87,6 +88,11 @@ def _adapt(args: argparse.Namespace) -> int:
         return 2
     from tqdm import tqdm
 
+    tune_malloc()
+    if cfg.threads is not None:
+        import torch
+
+        torch.set_num_threads(int(cfg.threads))
     bar = tqdm(total=100, desc="adapt", unit="%")
 
     def progress(f: float, msg: str) -> None:

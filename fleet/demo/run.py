@@ -45,7 +45,7 @@ class DemoConfig:
     tasknet_weights: str = "weights/tasknet_general.safetensors"
     r2snet_weights: str = ""  # pre-trained R2SNet; "" = weights/r2snet_pretrained.safetensors ($R2SNET_PRETRAINED)
     workers: int = 1
-    worker_torch_threads: int = 2
+    worker_torch_threads: int = 1  # see AdaptationConfig.threads
     # AdaptationConfig overrides for every job ({}: the anchored adapter, r2snet/adaptation.py)
     adaptation: dict = field(default_factory=dict)
     min_samples: int = 10

@@ -26,6 +26,9 @@ a final run without ``only`` skips what exists.
 Deterministic for a given seed, except where a time budget stops a loop (the TaskNets'
 ``tasknet_minutes`` / ``tasknet_cpu_minutes``, ``bfnet_max_minutes`` and ``r2s_max_minutes``
 when they are reached; the epochs actually run are recorded).
+
+Imports: torch and the training modules load inside ``run_pretrain``, because ``PretrainConfig``
+builds `fleet r2snet`'s flags without them.
 """
 from __future__ import annotations
 
@@ -199,8 +202,9 @@ def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> di
     """Run (or resume) the pipeline; returns the metadata written beside the weights."""
     import torch
 
+    from perception_common.runtime.malloc import tune_malloc
     from r2snet.training import (R2STrainConfig, SegTrainConfig, build_data, compute_features,
-                                    train_bfnet_segmentation, train_r2snet, tune_malloc)
+                                    train_bfnet_segmentation, train_r2snet)
     from fleet.sim.dataset import general_samples
     from fleet.sim.environment import GENERAL_SEGMENTS
     from r2snet.model import R2SNet, R2SNetConfig, load_weights, parameter_summary, save_weights

@@ -47,6 +47,7 @@ from fleet.services import fault_points
 from fleet.services.gate import ADAPTER
 from r2snet.adapters import adapter_kind
 from perception_common.runtime import metrics
+from perception_common.runtime.malloc import tune_malloc
 from perception_common.transport import keys, wire
 from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
 
@@ -68,7 +69,7 @@ class WorkerConfig:
     tasknet_timeout_s: float = 10.0
     tasknet_wait_s: float = 30.0  # how long to wait for a TaskNet responder to appear
     tasknet_busy_wait_s: float = 60.0  # per request: wait out busy responders' retry-after this long at most
-    torch_threads: int | None = None
+    torch_threads: int | None = 1  # set once at start (main); 1 for the reason in AdaptationConfig.threads
     adaptation: dict = field(default_factory=dict)  # AdaptationConfig overrides (jobs may add their own)
     connect_timeout_ms: int = 10_000
     credentials: str = ""  # identity folder (fleet credentials issue worker ID): mutual TLS + the fleet signing key; "" = plain TCP (tests only)
@@ -449,6 +450,7 @@ def run(config: WorkerConfig, stop: threading.Event | None = None) -> int:
     from perception_common.transport.zenoh_config import client_config
 
     stop = stop or threading.Event()
+    tune_malloc()
     if config.torch_threads:
         import torch
 

@@ -34,9 +34,10 @@ def supervisor() -> Supervisor:
     return _supervisor
 
 
-def start_router(endpoint: str) -> Child:
+def start_router(endpoint: str, *flags: str) -> Child:
+    """`fleet router --listen endpoint FLAGS` (e.g. ``--credentials ROOT``), once it listens."""
     sup = supervisor()
-    child = sup.start("router", ["router", "--listen", endpoint])
+    child = sup.start("router", ["router", "--listen", endpoint, *flags])
     sup.wait_for_line(child, "listening", 30)
     return child
 

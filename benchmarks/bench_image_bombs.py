@@ -24,11 +24,9 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(ROOT / "tests"))  # the bomb makers (tests/image_bombs.py)
 
-from _zenoh_procs import _env, _wait_line, start_responder, start_router, stop, weights_spec  # noqa: E402
+from _zenoh_procs import start_responder, start_router, stop, supervisor, weights_spec  # noqa: E402
 
 
 def rss_mb(pid: int, field: str = "VmRSS") -> float:
@@ -99,12 +97,12 @@ def responder_run(endpoint: str, inputs: dict[str, bytes], big: bytes, rounds: i
             time.sleep(0.5)
             for _ in range(5):
                 assert ask(s, good) == "ok"
-            idle = rss_mb(proc.pid)
-            reset_peak(proc.pid)
+            idle = rss_mb(proc.proc.pid)
+            reset_peak(proc.proc.pid)
             codes = {name: {ask(s, data) for _ in range(rounds)} for name, data in inputs.items()}
-            bomb_peak = rss_mb(proc.pid, "VmHWM")
+            bomb_peak = rss_mb(proc.proc.pid, "VmHWM")
             big_code = ask(s, big)
-            big_peak = rss_mb(proc.pid, "VmHWM")
+            big_peak = rss_mb(proc.proc.pid, "VmHWM")
     finally:
         stop(proc)
     return {"idle": idle, "bomb_peak": bomb_peak, "codes": codes, "big_code": big_code, "big_peak": big_peak}
@@ -118,11 +116,11 @@ def orchestrator_run(endpoint: str, inputs: dict[str, bytes], big: bytes, rounds
     from perception_common.transport.zenoh_config import client_config
     from robot_agent.onboarding import OnboardingClient, OnboardingError
 
-    cmd = [sys.executable, "-m", "fleet", "orchestrator", "--router", endpoint, "--registry-url",
-           f"sqlite:///{work / 'reg.db'}", "--artifact-root", str(work / "art"), "--upload-root", str(work / "up"),
-           "--min-samples", "2"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    _wait_line(proc, "orchestrator ready", 60)
+    sup = supervisor()
+    proc = sup.start("orchestrator", ["orchestrator", "--router", endpoint, "--registry-url", f"sqlite:///{work / 'reg.db'}",
+                                      "--artifact-root", str(work / "art"), "--upload-root", str(work / "up"),
+                                      "--min-samples", "2"])
+    sup.wait_for_line(proc, "orchestrator ready", 60)
     small = cv2.imencode(".png", np.full((48, 64, 3), 90, np.uint8))[1].tobytes()
 
     def upload(session, image: bytes, robot: str) -> str:
@@ -141,12 +139,12 @@ def orchestrator_run(endpoint: str, inputs: dict[str, bytes], big: bytes, rounds
             time.sleep(0.5)
             for i in range(3):
                 assert upload(s, small, f"warm{i}") == "accepted"
-            idle = rss_mb(proc.pid)
-            reset_peak(proc.pid)
+            idle = rss_mb(proc.proc.pid)
+            reset_peak(proc.proc.pid)
             codes = {name: {upload(s, data, "bomb") for _ in range(rounds)} for name, data in inputs.items()}
-            bomb_peak = rss_mb(proc.pid, "VmHWM")
+            bomb_peak = rss_mb(proc.proc.pid, "VmHWM")
             big_code = upload(s, big, "big")
-            big_peak = rss_mb(proc.pid, "VmHWM")
+            big_peak = rss_mb(proc.proc.pid, "VmHWM")
     finally:
         stop(proc)
     return {"idle": idle, "bomb_peak": bomb_peak, "codes": codes, "big_code": big_code, "big_peak": big_peak}

@@ -12,12 +12,7 @@ from __future__ import annotations
 import argparse
 import io
 import logging
-import sys
 import time
-from pathlib import Path
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 
 def _best_us(fn, n: int, rounds: int = 5) -> float:

@@ -18,33 +18,15 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+import _zenoh_procs as procs  # this script's folder is on sys.path when it runs
 
 
-def start_router(endpoint: str, credentials: str | None) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "fleet", "router", "--listen", endpoint] + (["--credentials", credentials] if credentials else [])
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    deadline = time.monotonic() + 30
-    while "listening" not in (proc.stdout.readline() or ""):  # type: ignore[union-attr]
-        if proc.poll() is not None or time.monotonic() > deadline:
-            raise RuntimeError(f"router did not start (rc={proc.poll()})")
-    return proc
-
-
-def stop_router(proc: subprocess.Popen) -> None:
-    proc.terminate()
-    try:
-        proc.wait(10)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
+def start_router(endpoint: str, credentials: str | None):
+    return procs.start_router(endpoint, *(["--credentials", credentials] if credentials else []))
 
 
 def measure(mode: str, root: Path | None, reps: int, restarts: int) -> dict:
@@ -89,7 +71,7 @@ def measure(mode: str, root: Path | None, reps: int, restarts: int) -> dict:
         pub = robot.declare_publisher(keys.detections("r1"))
         recon = []
         for _ in range(restarts):
-            stop_router(router)
+            procs.stop(router)
             time.sleep(0.5)
             n = len(received)
             t = time.monotonic()
@@ -106,7 +88,7 @@ def measure(mode: str, root: Path | None, reps: int, restarts: int) -> dict:
     finally:
         for s in reversed(sessions):
             s.close()
-        stop_router(router)
+        procs.stop(router)
 
 
 def main() -> int:

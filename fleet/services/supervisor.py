@@ -54,19 +54,30 @@ class Supervisor:
     def start_command(self, name: str, argv: list[str], env: dict | None = None) -> Child:
         """Start ``argv`` as ``name`` in the supervisor's process group (log: log_dir/name.log)."""
         log = self.log_dir / f"{name}.log"
+        group = self._live_group()
         f = open(log, "w")
         try:
             proc = subprocess.Popen(
                 argv, cwd=ROOT, env={**self.env, **(env or {})},
-                stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                process_group=0 if self.pgid is None else self.pgid)
+                stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, process_group=group)
         finally:
             f.close()
-        if self.pgid is None:
+        if group == 0:
             self.pgid = proc.pid
         child = Child(name, proc, log)
         self.children.append(child)
         return child
+
+    def _live_group(self) -> int:
+        """The group to start the next child in: the supervisor's, or 0 (a new one) when none
+        was made yet or every process in it has exited (a group cannot be joined then)."""
+        if self.pgid is not None:
+            try:
+                os.killpg(self.pgid, 0)
+                return self.pgid
+            except (ProcessLookupError, PermissionError):
+                pass
+        return 0
 
     def wait_for_line(self, child: Child, text: str, timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s

@@ -39,6 +39,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from perception_common.boxes import cxcywh_norm_to_xyxy, nms
+from perception_common.runtime.rng import restores_torch_rng
 from perception_common.yardstick import Scored
 from r2snet.refine import Detections, Refiner, RefineConfig, postprocess
 
@@ -174,6 +175,7 @@ def fit_standardisation(head: AnchoredHead, data: AnchoredData) -> None:
         head.std.copy_(rows.std(0).clamp_min(1e-3))
 
 
+@restores_torch_rng
 def train_head(data: AnchoredData, epochs: int, cfg: AnchoredTrainConfig,
                checkpoints: Sequence[int] = ()) -> tuple[AnchoredHead, dict[int, dict]]:
     """Train a fresh head for ``epochs`` -> (head in eval mode, {epoch: state_dict} at every

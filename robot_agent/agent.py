@@ -30,7 +30,6 @@ robot_agent never imports fleet: the frame source (e.g. the simulated stream) is
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
@@ -45,10 +44,12 @@ import numpy as np
 
 from perception_common.runtime import metrics
 from perception_common.transport import keys, wire
-from perception_common.transport.request import request
 from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
-from robot_agent.adapter_cache import AdapterCache, AdapterSlot, CachedAdapter, Installed
+from robot_agent.adapter_cache import AdapterCache, AdapterSlot, Installed
+from robot_agent.adapter_fetch import AdapterFetchError, fetch_adapter
 from robot_agent.adapter_trust import UntrustedAdapter, trust_from_credentials
+from robot_agent.detection import (DetectorEvaluation, adapted_threshold, default_refiner_loader,
+                                   recalibrated_detections, tasknet_detections, threshold)
 from robot_agent.sources import Frame, FrameSource
 
 log = logging.getLogger("robot_agent.agent")
@@ -93,47 +94,6 @@ class AgentConfig:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
 
 
-# ------------------------------------------------------------------------ detection steps
-def tasknet_detections(proposals: np.ndarray, width: int, height: int, nms_iou: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """TaskNet baseline before the threshold: NMS over the raw proposals -> (xyxy, conf, label)."""
-    from perception_common.boxes import nms
-    from perception_common.metrics import detections_from_proposals
-
-    boxes, scores, labels = detections_from_proposals(proposals, width, height)
-    keep = nms(boxes, scores, nms_iou)
-    return boxes[keep], scores[keep], labels[keep]
-
-
-def threshold(det: tuple[np.ndarray, np.ndarray, np.ndarray], conf: float) -> np.ndarray:
-    """(boxes, scores, labels) -> float32 [n, 6] rows [x0, y0, x1, y1, score, label], score >= conf."""
-    boxes, scores, labels = det
-    m = scores >= conf
-    return np.concatenate([boxes[m], scores[m, None], labels[m, None].astype(np.float32)], axis=1).astype(np.float32).reshape(-1, 6)
-
-
-def default_refiner_loader(data: bytes, nms_iou: float = 0.5, precision: str = "float32") -> Any:
-    """safetensors bytes of an adapter of any kind (r2snet/adapters.py) -> an object with
-    ``detect(image, proposals) -> (xyxy, conf, label)`` (refinement + NMS, before the confidence
-    threshold) and ``operating_threshold`` (None: use AgentConfig.r2snet_threshold)."""
-    from r2snet.adapters import load_refiner
-
-    return load_refiner(data, nms_iou=nms_iou, precision=precision)
-
-
-def recalibrated_detections(proposals: np.ndarray, width: int, height: int, recal: Any) -> tuple:
-    """The robot's recalibrated TaskNet on one frame, nothing thresholded -> (xyxy, conf, label)."""
-    from r2snet.refine import tasknet_baseline  # numpy only
-
-    d = tasknet_baseline(proposals, width, height, recal.k, recal.nms_iou, 0.0, recal.class_bias)
-    return d.boxes, d.scores, d.labels
-
-
-def adapted_threshold(refiner: Any, default: float) -> float:
-    """The adapter's own operating point (chosen on the robot's pool at adaptation), else ``default``."""
-    thr = getattr(refiner, "operating_threshold", None)
-    return default if thr is None else float(thr)
-
-
 def rss_mb() -> float:
     try:
         with open("/proc/self/status") as f:
@@ -143,70 +103,6 @@ def rss_mb() -> float:
     except OSError:
         pass
     return 0.0
-
-
-class AdapterFetchError(wire.CodedError, RuntimeError):
-    """An adapter that could not be fetched or verified (the orchestrator's code, or
-    ``checksum`` / ``conflict`` / ``unreachable`` here)."""
-
-    def __init__(self, code: str, message: str):
-        super().__init__(code, message, f"{code}: {message}")
-
-
-def fetch_adapter(session: Any, robot_id: str, ref: str = "champion", chunk_size: int = 1 << 20,
-                  timeout_s: float = 10.0, retries: int = 3) -> CachedAdapter:
-    """Fetch an adapter from the orchestrator in chunks and verify its sha256.
-    Raises AdapterFetchError ('not_found', 'unreachable', 'checksum', ...)."""
-    key = keys.adapter_fetch(robot_id)
-
-    def ask(index: int, version: int | None) -> wire.AdapterChunk:
-        return request(session, key, wire.AdapterFetchRequest(robot_id, ref, index, chunk_size, version),
-                       wire.AdapterChunk, timeout_s=timeout_s, attempts=retries, retry_codes=("busy", "internal"),
-                       error_type=AdapterFetchError, unreachable=f"no orchestrator answers on {key}")
-
-    first = ask(0, None)
-    parts = [first.data]
-    for i in range(1, first.n_chunks):
-        c = ask(i, first.version)
-        if c.version != first.version or c.sha256 != first.sha256:
-            raise AdapterFetchError("conflict", "adapter changed during the fetch")
-        parts.append(c.data)
-    data = b"".join(parts)
-    if len(data) != first.total_size or hashlib.sha256(data).hexdigest() != first.sha256:
-        raise AdapterFetchError("checksum", f"adapter v{first.version}: fetched bytes do not match sha256 {first.sha256[:12]}")
-    return CachedAdapter(first.version, first.sha256, data, {"metrics": first.metrics or {}, "signature": first.signature})
-
-
-class _Eval:
-    """The detectors' detections on every frame with ground truth since the last swap: the
-    TaskNet (NMS, nothing thresholded), the installed adapter, and the robot's recalibrated
-    TaskNet when the adapter carries one (r2snet/recalibrated.py)."""
-
-    N_BOOT = 200  # bootstrap resamples of the evaluated frames (the intervals in the report)
-
-    def __init__(self) -> None:
-        self.reset()
-
-    def reset(self) -> None:
-        self.truth, self.tasknet, self.adapted, self.recalibrated = [], [], [], []
-        self.thresholds: dict[str, float] = {}
-
-    def metrics(self, tasknet_conf: float, adapted_conf: float) -> dict | None:
-        """{"frames", "tasknet", "adapted"?, "recalibrated"?}: full-curve mAP with its interval,
-        and mAP / TP / FP / BFD at each detector's operating threshold (the TaskNet's is
-        ``tasknet_conf``, the paper's 0.75)."""
-        from perception_common.yardstick import bootstrap_weights
-        from r2snet.evaluation import summary
-
-        if not self.truth:
-            return None
-        w = bootstrap_weights(sum(1 for s in self.truth if len(s.boxes)), self.N_BOOT)
-        out = {"frames": len(self.truth), "tasknet": summary(self.tasknet, self.truth, tasknet_conf, w)[0]}
-        if len(self.recalibrated) == len(self.truth):
-            out["recalibrated"] = summary(self.recalibrated, self.truth, self.thresholds["recalibrated"], w)[0]
-        if len(self.adapted) == len(self.truth):
-            out["adapted"] = summary(self.adapted, self.truth, self.thresholds.get("adapted", adapted_conf), w)[0]
-        return out
 
 
 class Agent:
@@ -229,7 +125,7 @@ class Agent:
         self.cache = AdapterCache(Path(config.cache_dir) / self.robot_id)
         self.trust = trust_from_credentials(config.credentials, self.robot_id)
         self.slot = AdapterSlot()
-        self.eval = _Eval()
+        self.eval = DetectorEvaluation()
         self.examples: list[dict] = []
         self.stop_event = threading.Event()
         self.job_done = threading.Event()  # our onboarding job ended without moving the champion

@@ -11,7 +11,7 @@ import pytest
 from fleet.services.orchestrator import Orchestrator, OrchestratorConfig, open_registry
 from perception_common.transport import keys, wire
 from perception_common.samples import Sample, read_coco
-from robot_agent.agent import AdapterFetchError, fetch_adapter
+from robot_agent.adapter_fetch import AdapterFetchError, fetch_adapter
 from robot_agent.onboarding import OnboardingClient, OnboardingError
 
 from conftest import wait_for_subscriber, wait_for_token

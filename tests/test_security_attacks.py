@@ -289,7 +289,7 @@ def test_upload_as_another_robot_is_refused(secure_fleet, secure_session, orches
 # ------------------------------------------------------------------------------ attack 3
 def test_fetching_another_robots_adapter_is_refused(secure_fleet, secure_session, orchestrator):
     from robot_agent.adapter_trust import AdapterTrust, UntrustedAdapter
-    from robot_agent.agent import AdapterFetchError, fetch_adapter
+    from robot_agent.adapter_fetch import AdapterFetchError, fetch_adapter
 
     data = _adapter_bytes("y", 100_000)
     ver, _sig = _register_signed(secure_fleet, orchestrator, "y", data)

@@ -71,8 +71,8 @@ def test_client_retries_another_responder_on_any_malformed_reply(serve, open_ses
     serve(FakeModel(), "b-good")
     c = TaskNetClient(open_session(), timeout_s=3.0, cooldown_s=0.0)
     try:
+        # each presence token is declared after its queryable: seen, its queries get there
         assert c.wait_for_responders(2, 5) == ["a-rogue", "b-good"]
-        time.sleep(0.2)
         for i in range(2 * len(BAD_REPLIES)):
             props, meta = c.propose(synthetic_frame(i), k=5)
             assert meta.responder_id == "b-good" and props.shape == (5, 7)
@@ -101,8 +101,7 @@ def test_agent_survives_a_rogue_responder(tmp_path, open_session):
     rogue = Rogue(open_session())
     client = TaskNetClient(open_session(), timeout_s=3.0)
     try:
-        client.wait_for_responders(1, 5)
-        time.sleep(0.2)
+        client.wait_for_responders(1, 5)  # the rogue's token follows its queryable
         agent = _agent(tmp_path, open_session(), client)
         modes = [agent.process(f).mode for f in agent.source]
         assert modes == ["none"] * len(modes) and agent.tasknet_failures == len(modes)

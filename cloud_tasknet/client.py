@@ -9,7 +9,7 @@ or, on a session the caller already has: ``TaskNetClient(session, timeout_s=2.0)
 Discovery: responders announce themselves with a liveliness token on
 ``fleet/presence/tasknet/<id>``; a liveliness subscriber with ``history=True`` sees those that
 exist already and those that come and go (a killed process disappears within milliseconds).
-Each responder has its own key (zenoh-notes pitfall 10), so the client spreads requests
+Each responder has its own key (docs/zenoh.md#one-key-per-responder), so the client spreads requests
 round-robin and, when one does not answer in time or answers ``busy``/``internal``, puts it on
 a short cool-down (the responder's retry-after when its ``busy`` carries one) and tries the
 next; with ``busy_wait_s`` > 0, a request every responder refused ``busy`` waits out the
@@ -31,6 +31,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from perception_common.transport import keys, wire
+from perception_common.transport.request import read_reply
 
 RETRYABLE = frozenset({"busy", "internal", "timeout", "no_reply", "bad_reply"})
 BUSY_ROUNDS = 100  # at most this many waits on busy responders per request (besides busy_wait_s)
@@ -45,17 +46,15 @@ def _unconsolidated() -> Any:
     return zenoh.ConsolidationMode.NONE
 
 
-class TaskNetError(RuntimeError):
+class TaskNetError(wire.CodedError, RuntimeError):
     """A proposals request that failed. ``code``: the responder's ErrorReply code, or
     ``timeout`` / ``no_reply`` / ``bad_reply`` / ``no_responder`` on the client side."""
 
     def __init__(self, code: str, message: str, responder_id: str | None = None,
                  retry_after_s: float | None = None) -> None:
-        super().__init__(f"[{code}] {message}")
-        self.code = code
-        self.message = message
+        # retry_after_s: a busy responder's hint of when to ask it again
+        super().__init__(code, message, f"[{code}] {message}", retry_after_s)
         self.responder_id = responder_id
-        self.retry_after_s = retry_after_s  # a busy responder's hint: when to ask it again
 
 
 class NoResponderError(TaskNetError):
@@ -299,22 +298,13 @@ class TaskNetClient:
             raise TaskNetError("no_reply", f"query failed: {e}", rid) from None
         if reply is None:  # no queryable on the key (it just left): zero replies, no error
             raise TaskNetError("no_reply", "no queryable answered", rid)
-        if reply.ok is not None:
-            # Any malformed reply (wrong type, NaN or out-of-range proposals, bad shapes: the
-            # decoder raises WireError for all of them) is this responder's failure: retried.
-            try:
-                return wire.decode(reply.ok.payload.to_bytes(), expect=wire.ProposalsReply)
-            except wire.WireError as e:
-                raise TaskNetError("bad_reply", f"malformed reply: {e}", rid) from None
-        payload = reply.err.payload.to_bytes()
         try:
-            err = wire.decode(payload, expect=wire.ErrorReply)
-        except wire.WireError:
-            # Not ours: Zenoh's own error, i.e. the query timed out.
-            text = payload[:200].decode("utf-8", "replace")
-            code = "timeout" if "timeout" in text.lower() else "no_reply"
-            raise TaskNetError(code, f"{text} after {timeout_s or self.timeout_s:.1f} s", rid) from None
-        raise TaskNetError(err.code, err.message, rid, err.retry_after_s)
+            return read_reply(reply, wire.ProposalsReply)
+        except wire.CodedError as e:
+            # timeout / no_reply here are Zenoh's own error replies, i.e. the query timed out
+            late = e.code in ("timeout", "no_reply")
+            raise TaskNetError(e.code, f"{e.message} after {timeout_s or self.timeout_s:.1f} s" if late else e.message,
+                               rid, e.retry_after_s) from None
 
     # -- lifecycle -------------------------------------------------------------------------
     def close(self) -> None:

@@ -10,13 +10,13 @@ Data flow::
                                                       one batched model.propose_topk(images, k_max)
                                                       reply each query with its own top-k
 
-Why this shape (../shared/reference/zenoh-notes.md):
-- Callbacks of one queryable run one at a time (pitfall 2), so the callback only enqueues;
+Why this shape (docs/zenoh.md):
+- Callbacks of one queryable run one at a time (#one-callback-at-a-time), so the callback only enqueues;
   computing happens in a pool of dispatcher threads (torch releases the GIL).
-- A full queue must not stall the connection (pitfall 4): overload is answered at once with an
+- A full queue must not stall the connection (#full-queue-stalls): overload is answered at once with an
   ErrorReply ``busy`` so the client can retry another responder.
-- One key per responder plus a liveliness token (pitfall 10): clients choose and retry. The
-  token is declared only once the queryable and the workers are ready (pitfall 7).
+- One key per responder plus a liveliness token (#one-key-per-responder): clients choose and retry. The
+  token is declared only once the queryable and the workers are ready (#declarations-propagate).
 - Micro-batching: concurrent queries that arrive within a few ms share one model call, which
   raises aggregate throughput (benchmarks/bench_responder_throughput.py).
 
@@ -80,10 +80,8 @@ class ProposalModelLike(Protocol):
     def propose(self, images: list[np.ndarray]) -> list[np.ndarray]: ...
 
 
-class _BadInput(Exception):
-    def __init__(self, code: str, message: str) -> None:
-        super().__init__(message)
-        self.code = code
+class _BadInput(wire.CodedError):
+    """A request the responder refuses (bad frame, k, image or size); answered, never raised."""
 
 
 @dataclass
@@ -208,7 +206,7 @@ class Responder:
 
     # -- zenoh side ------------------------------------------------------------------------
     def _on_query(self, query: Any) -> None:
-        """Runs on Zenoh's callback thread: enqueue only, never compute (pitfall 2)."""
+        """Runs on Zenoh's callback thread: enqueue only, never compute (docs/zenoh.md#one-callback-at-a-time)."""
         try:
             payload = query.payload.to_bytes() if query.payload is not None else b""
             job = _Job(query, payload, time.perf_counter())
@@ -227,8 +225,7 @@ class Responder:
         self.stats.count_error(code)
         request_id = job.request.request_id if job.request is not None else None
         try:
-            job.query.reply_err(wire.encode(wire.ErrorReply(code=code, message=message[:4000], request_id=request_id,
-                                                            retry_after_s=retry_after_s)))
+            job.query.reply_err(wire.encode(wire.CodedError(code, message, retry_after_s=retry_after_s).to_reply(request_id)))
         except Exception as e:
             log.warning("could not send error reply: %s", e)
         finally:
@@ -396,8 +393,10 @@ def load_model(weights: str) -> ProposalModelLike:
         from cloud_tasknet.model import TaskNet
 
         seed = int(weights.split(":", 1)[1]) if ":" in weights else 0
-        torch.manual_seed(seed)
-        return ProposalModel(TaskNet(), model_id="tasknet-random-init", model_version=f"seed-{seed}")
+        with torch.random.fork_rng(devices=[]):  # the seed is this model's, not the process's
+            torch.manual_seed(seed)
+            net = TaskNet()
+        return ProposalModel(net, model_id="tasknet-random-init", model_version=f"seed-{seed}")
     return ProposalModel.from_weights(weights)
 
 

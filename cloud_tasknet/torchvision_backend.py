@@ -21,7 +21,7 @@ from typing import Sequence
 
 import numpy as np
 
-from cloud_tasknet.inference import check_image
+from cloud_tasknet.inference import TopKProposer, check_image, check_k
 
 
 def load_state_dict_file(path: str | Path) -> dict:
@@ -43,23 +43,20 @@ def load_state_dict_file(path: str | Path) -> dict:
     return obj
 
 
-class TorchvisionProposalModel:
+class TorchvisionProposalModel(TopKProposer):
     """``ProposalModel`` interface over ``torchvision.models.detection.<builder>``.
 
     ``num_classes`` counts background (3 = bg, closed, open). ``min_size`` / ``max_size`` set
     torchvision's internal resize (None keeps its defaults, 800 / 1333)."""
 
     def __init__(self, weights: str | Path | None, builder: str = "fasterrcnn_resnet50_fpn", num_classes: int = 3,
-                 top_k: int = 300, min_size: int | None = None, max_size: int | None = None, threads: int | None = None,
+                 top_k: int = 300, min_size: int | None = None, max_size: int | None = None,
                  model_id: str | None = None, model_version: str | None = None, batch_size: int = 4):
         import hashlib
 
-        import torch
         import torchvision  # noqa: F401  - a clear ImportError when the extra is missing
         from torchvision.models import detection
 
-        if threads is not None:
-            torch.set_num_threads(int(threads))
         build = getattr(detection, builder, None)
         if build is None or not callable(build):
             raise ValueError(f"torchvision.models.detection has no model builder {builder!r}")
@@ -81,14 +78,10 @@ class TorchvisionProposalModel:
         self.top_k = int(top_k)
         self.batch_size = int(batch_size)
 
-    def propose(self, images: Sequence[np.ndarray]) -> list[np.ndarray]:
-        return self.propose_topk(images, self.top_k)
-
     def propose_topk(self, images: Sequence[np.ndarray], k: int) -> list[np.ndarray]:
         import torch
 
-        if k < 1:
-            raise ValueError(f"k must be >= 1, got {k}")
+        check_k(k)
         images = list(images)
         out: list[np.ndarray] = []
         with torch.inference_mode():

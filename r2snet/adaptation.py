@@ -21,6 +21,9 @@
 The result's ``state_dict`` is the adapter (its kind in ``adapter.kind``, r2snet/adapters.py;
 an anchored adapter also carries its robot's recalibration, so the robot can report all three
 detectors); ``recalibrated_state`` is the recalibrated TaskNet as an adapter of its own.
+
+Imports: torch and the adapter kinds load inside the functions that train, because
+``AdaptationConfig`` is read without them (`fleet r2snet`'s flag parser).
 """
 from __future__ import annotations
 
@@ -67,8 +70,10 @@ class AdaptationConfig:
     nms_iou: float = 0.5
     proposal_batch: int = 16  # images per proposals_fn call
     seed: int = 0
-    # torch intra-op threads (None leaves torch's setting). 1 by default: on the shared 2-core
-    # machines 2 threads measured 2-9x more CPU time per step under load (threads spin-waiting).
+    # torch intra-op threads, set by the entry point that runs one adaptation (`fleet r2snet
+    # adapt`, the benchmarks; a worker uses its own --torch-threads). None leaves torch's
+    # setting. 1 by default: on the shared 2-core machines 2 threads measured 2-9x more CPU time
+    # per step under load (threads spin-waiting).
     threads: int | None = 1
 
     n_boot: int = 1000  # bootstrap resamples of the held-out share (intervals, the gate's noise)
@@ -200,15 +205,11 @@ def adapt_split(train_samples: Sequence[Sample], train_proposals: Sequence[np.nd
                 pretrained: Any = None, span: tuple[float, float] = (0.0, 1.0)) -> AdaptationResult:
     """Adapt on a given train / test split whose proposals are already known (the experiments
     use this directly; ``adapt`` splits and asks the TaskNet first)."""
-    import torch
-
     from r2snet.adapters import load_refiner
     from r2snet.recalibrated import RecalibratedTaskNet, fit_recalibration
     from r2snet.training import TrainingCancelled, build_data
 
     t0 = time.monotonic()
-    if config.threads is not None:
-        torch.set_num_threads(int(config.threads))
     lo, hi = span
 
     def prog(f: float, msg: str) -> None:

@@ -1,5 +1,5 @@
 """R2SNet and BFNet in one file (paper: "R2SNet: Scalable Domain Adaptation ... via Proposal
-Refinement"; facts in /work/shared/reference/r2snet-spec.md).
+Refinement"; its shapes and settings are restated below).
 
 Data flow for a batch of B images with k proposals each:
 
@@ -26,15 +26,21 @@ Design choices beyond the paper (each configurable in ``R2SNetConfig``):
 """
 from __future__ import annotations
 
+import copy
 import json
+import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
 from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
 
+from perception_common.weights_path import resolve_weights
 from r2snet.preprocess import IMAGENET_MEAN, IMAGENET_STD, preprocess_array  # noqa: F401 (IMAGENET_*: re-exported)
 
 GRID = 32  # W = H = 32 cells of the image-feature grid
@@ -316,8 +322,6 @@ def parameter_summary(model: R2SNet) -> dict[str, int]:
 
 # ------------------------------------------------------------------- inference-only fusion
 def _fuse_sequential(seq: nn.Sequential) -> nn.Sequential:
-    from torch.nn.utils.fusion import fuse_conv_bn_eval
-
     mods = list(seq)
     out: list[nn.Module] = []
     i = 0
@@ -335,10 +339,6 @@ def _fuse_sequential(seq: nn.Sequential) -> nn.Sequential:
 def fuse_for_inference(module: nn.Module, inplace: bool = False) -> nn.Module:
     """A copy (eval mode) with every BatchNorm folded into the conv / linear layer before it:
     the same outputs up to float rounding, fewer passes over memory. Not for training."""
-    import copy
-
-    from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
-
     m = module if inplace else copy.deepcopy(module).eval()
     if isinstance(m, nn.Sequential):
         return _fuse_sequential(m)
@@ -364,8 +364,6 @@ def save_weights(model: R2SNet, path: str | Path, metadata: dict | None = None, 
     and the model config are stored in the safetensors header (strings). ``half`` stores
     floating tensors as float16 (halves the committed pre-trained file; ``load_weights`` copies
     them back into float32 parameters)."""
-    from safetensors.torch import save_file
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     meta = {"config": json.dumps(asdict(model.config)), "format": "r2snet-v1"}
@@ -381,16 +379,12 @@ def save_weights(model: R2SNet, path: str | Path, metadata: dict | None = None, 
 
 
 def read_metadata(path: str | Path) -> dict[str, str]:
-    from safetensors import safe_open
-
     with safe_open(str(path), framework="pt") as f:
         return dict(f.metadata() or {})
 
 
 def load_weights(path: str | Path, config: R2SNetConfig | None = None) -> R2SNet:
     """R2SNet from a safetensors file written by ``save_weights`` (strict: every key must match)."""
-    from safetensors.torch import load_file
-
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"R2SNet weights not found: {path}")
@@ -412,10 +406,6 @@ ADAPTER_PREFIX = "adapter."  # non-weight entries of an adapter state dict (e.g.
 def default_pretrained_path() -> Path:
     """weights/r2snet_pretrained.safetensors, found as perception_common/weights_path.py says
     (checkout, $FLEET_WEIGHTS_DIR or the installed wheel); env R2SNET_PRETRAINED overrides."""
-    import os
-
-    from perception_common.weights_path import resolve_weights
-
     env = os.environ.get("R2SNET_PRETRAINED")
     return Path(env) if env else resolve_weights("weights/r2snet_pretrained.safetensors")
 
@@ -431,8 +421,6 @@ def model_from_adapter_state(state: dict[str, torch.Tensor], base: "R2SNet | str
     weights = {k: v for k, v in state.items() if not k.startswith((ADAPTER_PREFIX, "recalibration."))}
     full = any(k.startswith("bfnet.") for k in weights)
     if isinstance(base, R2SNet):
-        import copy
-
         model = copy.deepcopy(base)
     elif full and base is None:
         default = R2SNetConfig()

@@ -120,7 +120,7 @@ def test_worker_on_another_host_adapts_from_the_store_alone(registry_url, tmp_pa
     from fleet.services.upload_blobs import store_upload
     from fleet.services.worker import Worker, WorkerConfig
     from perception_common.samples import write_coco
-    from test_fleet_worker import _FakeTaskNet, _fake_adapt
+    from test_fleet_worker import GOOD, _FakeTaskNet, _fake_adapt, fake_loader
 
     with open_registry(registry_url, "registry") as cloud:
         folder = tmp_path / "orchestrator-host" / "up"
@@ -132,7 +132,7 @@ def test_worker_on_another_host_adapts_from_the_store_alone(registry_url, tmp_pa
                        heartbeat_s=0.2, poll_s=0.1, max_jobs=1)
     store = open_registry(registry_url, "registry")
     try:
-        w = Worker(cfg, zenoh_session, store=store, tasknet=_FakeTaskNet(), adapt_fn=_fake_adapt(20.0))
+        w = Worker(cfg, zenoh_session, store=store, tasknet=_FakeTaskNet(), adapt_fn=_fake_adapt(GOOD), refiner_loader=fake_loader)
         w.run(threading.Event())
         done = store.get_job(job.id)
         assert done.state == "succeeded", done.error

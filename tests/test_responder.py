@@ -1,15 +1,13 @@
 """TaskNet responder + client over a real Zenoh router on loopback.
 
-Unit tests use a small fake model (its proposals encode the image's mean colour, so a reply
-mixed up with another request's is detected); the end-to-end tests at the end serve the real
-``cloud_tasknet.inference.ProposalModel``.
+Unit tests use a small fake model (tests/tasknet_fakes.py: its proposals encode the image's
+mean colour, so a reply mixed up with another request's is detected); the end-to-end tests at
+the end serve the real ``cloud_tasknet.inference.ProposalModel``.
 """
 from __future__ import annotations
 
 import struct
 import threading
-import time
-import uuid
 
 import cv2
 import numpy as np
@@ -19,88 +17,25 @@ from cloud_tasknet.client import NoResponderError, TaskNetClient, TaskNetError
 from cloud_tasknet.responder import Responder, ResponderConfig
 from perception_common.transport import keys, wire
 
+from conftest import wait_for_token, wait_until
+from tasknet_fakes import FakeModel, ask_raw, jpeg, request, simulated_frame, synthetic_frame
+
 
 # -- helpers ---------------------------------------------------------------------------------
-class FakeModel:
-    """propose(images) -> [N, 7] per image; row i = [mean_b, mean_g, mean_r, h/1000, conf_i, 0, 0]
-    with conf descending. Records the batch sizes it was called with."""
-
-    model_id = "fake-tasknet"
-    model_version = "0"
-
-    def __init__(self, n: int = 50, delay_s: float = 0.0, gate: threading.Event | None = None, fail: bool = False):
-        self.n, self.delay_s, self.gate, self.fail = n, delay_s, gate, fail
-        self.batches: list[int] = []
-
-    def propose(self, images):
-        self.batches.append(len(images))
-        if self.gate is not None:
-            self.gate.wait(30)
-        if self.delay_s:
-            time.sleep(self.delay_s)
-        if self.fail:
-            raise RuntimeError("model exploded")
-        out = []
-        for img in images:
-            m = img.reshape(-1, 3).mean(0) / 255.0
-            p = np.zeros((self.n, 7), np.float32)
-            p[:, 0:3] = m
-            p[:, 3] = img.shape[0] / 1000.0
-            p[:, 4] = np.linspace(1.0, 0.01, self.n)
-            out.append(p)
-        return out
-
-
-def synthetic_frame(seed: int, w: int = 320, h: int = 240) -> np.ndarray:
-    """A door-like drawing: a wall colour, a darker door rectangle with a handle."""
-    rng = np.random.default_rng(seed)
-    img = np.full((h, w, 3), rng.integers(60, 200, 3), np.uint8)
-    x0 = int(rng.integers(10, w - 90))
-    y0 = int(rng.integers(10, 60))
-    colour = tuple(int(c) for c in rng.integers(20, 120, 3))
-    cv2.rectangle(img, (x0, y0), (x0 + 70, h - 5), colour, -1)
-    cv2.circle(img, (x0 + 60, (y0 + h) // 2), 4, (200, 200, 200), -1)
-    return img
-
-
-def simulated_frame(seed: int) -> np.ndarray:
-    """A 320x240 frame of the simulated door world (fleet.sim), or a synthetic drawing when
-    fleet.sim is not importable."""
-    try:
-        from fleet.sim.environment import list_environments, load_environment
-        from fleet.sim.render import render_frame
-    except ImportError:
-        return synthetic_frame(seed)
-    names = list_environments()
-    return render_frame(load_environment("house1" if "house1" in names else names[0]), seed).image
-
-
-def jpeg(img: np.ndarray) -> bytes:
-    return cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
-
-
-def ask_raw(session, responder_id: str, payload: bytes, timeout: float = 5.0):
-    """One raw query -> decoded ProposalsReply or ErrorReply."""
-    replies = list(session.get(keys.tasknet_proposals(responder_id), payload=payload, timeout=timeout))
-    assert len(replies) == 1, f"expected one reply, got {len(replies)}"
-    r = replies[0]
-    data = r.ok.payload.to_bytes() if r.ok is not None else r.err.payload.to_bytes()
-    return wire.decode(data, expect=(wire.ProposalsReply, wire.ErrorReply))
-
-
-def request(img_bytes: bytes, k: int = 10) -> bytes:
-    return wire.encode(wire.ProposalsRequest(image=img_bytes, k=k, request_id=uuid.uuid4().hex[:12]))
-
-
 @pytest.fixture
 def serve(open_session):
-    """Factory: start a Responder with its own session -> (responder, session). Stopped after."""
+    """Factory: start a Responder with its own session -> (responder, session), once its
+    presence token is visible through the router. Stopped after."""
     started = []
+
+    probe = open_session()
 
     def start(model, responder_id: str = "r0", **cfg):
         session = open_session()
         responder = Responder(session, model, ResponderConfig(responder_id=responder_id, **cfg)).start()
         started.append(responder)
+        # the token is declared after the queryable: once another session sees it, queries reach it
+        wait_for_token(probe, keys.tasknet_presence(responder_id))
         return responder, session
 
     yield start
@@ -185,7 +120,6 @@ def _png_with_header_size(w: int, h: int) -> bytes:
 
 def test_bad_requests_get_error_replies_and_responder_survives(serve, zenoh_session) -> None:
     serve(FakeModel(), "r0", max_k=100, max_image_bytes=200_000, max_image_pixels=1000 * 1000)
-    time.sleep(0.2)  # let the queryable declaration reach the router (pitfall 7)
     good = request(jpeg(synthetic_frame(1)), k=5)
     rng = np.random.default_rng(0)
     noise_png = cv2.imencode(".png", rng.integers(0, 256, (400, 400, 3), dtype=np.uint8))[1].tobytes()
@@ -228,7 +162,6 @@ def test_bombs_of_every_format_are_refused_before_decoding(serve, zenoh_session,
     real_imdecode = cv2.imdecode
     monkeypatch.setattr(cv2, "imdecode", lambda *a: decoded.append(1) or real_imdecode(*a))
     serve(FakeModel(), "r0", max_image_bytes=200_000, max_image_pixels=1000 * 1000)
-    time.sleep(0.2)
     for fmt in FORMATS:
         reply = ask_raw(zenoh_session, "r0", request(header_bomb(fmt, 1200, 1000)))
         assert isinstance(reply, wire.ErrorReply) and reply.code == "bad_image", (fmt, reply)
@@ -241,7 +174,6 @@ def test_bombs_of_every_format_are_refused_before_decoding(serve, zenoh_session,
 def test_model_failure_is_internal_error(serve, open_session) -> None:
     model = FakeModel(fail=True)
     serve(model, "r0")
-    time.sleep(0.2)
     session = open_session()
     reply = ask_raw(session, "r0", request(jpeg(synthetic_frame(0))))
     assert isinstance(reply, wire.ErrorReply) and reply.code == "internal" and "model exploded" in reply.message
@@ -262,7 +194,6 @@ class PoisonModel(FakeModel):
 def test_poison_image_does_not_fail_batch_mates(serve, open_session) -> None:
     model = PoisonModel(delay_s=0.03)
     serve(model, "r0", workers=1, max_batch=8, batch_window_ms=30)
-    time.sleep(0.2)
     session = open_session()
     frames = [synthetic_frame(i, h=13 if i == 2 else 240) for i in range(5)]
     results: dict[int, object] = {}
@@ -278,7 +209,6 @@ def test_poison_image_does_not_fail_batch_mates(serve, open_session) -> None:
 
 def test_tiny_image_is_bad_image(serve, zenoh_session) -> None:
     serve(FakeModel(), "r0")
-    time.sleep(0.2)
     reply = ask_raw(zenoh_session, "r0", request(jpeg(np.zeros((4, 50, 3), np.uint8))))
     assert isinstance(reply, wire.ErrorReply) and reply.code == "bad_image" and "smaller" in reply.message
 
@@ -286,7 +216,6 @@ def test_tiny_image_is_bad_image(serve, zenoh_session) -> None:
 def test_overload_answers_busy(serve, open_session) -> None:
     gate = threading.Event()
     serve(FakeModel(gate=gate), "r0", workers=1, max_batch=1, queue_size=2)
-    time.sleep(0.2)
     session = open_session()
     results: list = []
     lock = threading.Lock()
@@ -299,9 +228,7 @@ def test_overload_answers_busy(serve, open_session) -> None:
     threads = [threading.Thread(target=one, args=(i,)) for i in range(8)]
     for t in threads:
         t.start()
-    deadline = time.monotonic() + 5
-    while time.monotonic() < deadline and sum(isinstance(r, wire.ErrorReply) for r in results) < 5:
-        time.sleep(0.02)
+    wait_until(lambda: sum(isinstance(r, wire.ErrorReply) for r in results) >= 5, what="5 busy replies")
     gate.set()
     for t in threads:
         t.join(15)
@@ -366,10 +293,7 @@ def test_killed_responder_disappears(serve, open_session) -> None:
     try:
         assert c.wait_for_responders(2, 5) == ["r-a", "r-b"]
         session_a.close()  # as abrupt as it gets in-process: no graceful stop
-        deadline = time.monotonic() + 3
-        while time.monotonic() < deadline and c.responders() != ["r-b"]:
-            time.sleep(0.01)
-        assert c.responders() == ["r-b"]
+        wait_until(lambda: c.responders() == ["r-b"], what="r-a gone")
         metas = [c.propose(synthetic_frame(i), k=2)[1] for i in range(3)]
         assert all(m.responder_id == "r-b" and m.attempts == 1 for m in metas)
     finally:
@@ -382,7 +306,7 @@ def test_client_pinned_to_responders(serve, open_session) -> None:
     c = TaskNetClient(open_session(), timeout_s=2.0, responder_ids=["r-b"])
     try:
         assert c.wait_for_responders(1, 5) == ["r-b"]
-        time.sleep(0.1)
+        wait_for_token(c.session, keys.tasknet_presence("r-a"))  # r-a is visible, yet not chosen
         assert c.responders() == ["r-b"]
         assert {c.propose(synthetic_frame(i), k=2)[1].responder_id for i in range(3)} == {"r-b"}
     finally:
@@ -409,7 +333,8 @@ def test_input_errors_are_not_retried(serve, open_session) -> None:
 
 def test_stop_withdraws_presence_and_answers_busy(serve, open_session) -> None:
     gate = threading.Event()
-    responder, _ = serve(FakeModel(gate=gate), "r0", workers=1, max_batch=1)
+    model = FakeModel(gate=gate)
+    responder, _ = serve(model, "r0", workers=1, max_batch=1)
     session = open_session()
     c = TaskNetClient(session, timeout_s=5.0)
     try:
@@ -418,20 +343,18 @@ def test_stop_withdraws_presence_and_answers_busy(serve, open_session) -> None:
         threads = [threading.Thread(target=lambda i=i: results.append(ask_raw(session, "r0", request(jpeg(synthetic_frame(i))), 10))) for i in range(3)]
         for t in threads:
             t.start()
-        time.sleep(0.3)
+        # one query in the (gated) model, the other two queued
+        wait_until(lambda: len(model.batches) == 1 and responder._queue.qsize() == 2, what="3 queries in")
         stopper = threading.Thread(target=responder.stop)
         stopper.start()
-        time.sleep(0.2)
+        wait_until(lambda: len(results) == 2, what="the queued queries answered busy")
         gate.set()
         stopper.join(10)
         for t in threads:
             t.join(10)
         codes = sorted(r.code if isinstance(r, wire.ErrorReply) else "ok" for r in results)
         assert len(codes) == 3 and "ok" in codes and set(codes) <= {"ok", "busy"}, codes
-        deadline = time.monotonic() + 3
-        while time.monotonic() < deadline and c.responders():
-            time.sleep(0.01)
-        assert c.responders() == []
+        wait_until(lambda: c.responders() == [], what="presence withdrawn")
     finally:
         c.close()
 
@@ -462,51 +385,36 @@ def test_real_model_end_to_end(serve, client, real_model) -> None:
         assert meta.model_id == str(real_model.model_id) and meta.model_version == str(real_model.model_version)
 
 
-def test_serve_cli_processes(router_process, open_session) -> None:
+def test_serve_cli_processes(supervisor, open_session) -> None:
     """`fleet router` and `python -m cloud_tasknet` as real processes: SIGKILL one responder,
     the client fails over to the other; SIGTERM the other, it exits 0 and withdraws itself."""
     import signal
-    import subprocess
-    import sys
 
-    import os
-    from pathlib import Path
+    from perception_common.transport.zenoh_config import free_loopback_port
 
-    root = Path(__file__).resolve().parents[1]
-    env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""), PYTHONUNBUFFERED="1")
-    endpoint, router = router_process()
-    cmd = [sys.executable, "-m", "cloud_tasknet", "--router", endpoint, "--weights", "random:0", "--torch-threads", "1", "--responder-id"]
-    procs = {rid: subprocess.Popen(cmd + [rid], cwd=root, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for rid in ("sub-a", "sub-b")}
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    router = supervisor.start("router", ["router", "--listen", endpoint])
+    supervisor.wait_for_line(router, "listening", 20)
+    procs = {rid: supervisor.start(rid, ["--router", endpoint, "--weights", "random:0", "--torch-threads", "1",
+                                         "--responder-id", rid], module="cloud_tasknet") for rid in ("sub-a", "sub-b")}
     c = TaskNetClient(open_session(endpoint), timeout_s=5.0)
     try:
         assert c.wait_for_responders(2, 90) == ["sub-a", "sub-b"]
         seen = {c.propose(synthetic_frame(i), k=10)[1].responder_id for i in range(4)}
         assert seen == {"sub-a", "sub-b"}, "round-robin over both responders"
-        procs["sub-a"].send_signal(signal.SIGKILL)
-        procs["sub-a"].wait(10)
-        deadline = time.monotonic() + 5
-        while time.monotonic() < deadline and c.responders() != ["sub-b"]:
-            time.sleep(0.02)
-        assert c.responders() == ["sub-b"]
+        procs["sub-a"].proc.send_signal(signal.SIGKILL)
+        procs["sub-a"].proc.wait(10)
+        wait_until(lambda: c.responders() == ["sub-b"], what="sub-a gone")
         assert all(c.propose(synthetic_frame(i), k=10)[1].responder_id == "sub-b" for i in range(3))
-        procs["sub-b"].send_signal(signal.SIGTERM)
-        out, _ = procs["sub-b"].communicate(timeout=20)
-        assert procs["sub-b"].returncode == 0, out
-        assert "stopping" in out
-        deadline = time.monotonic() + 5
-        while time.monotonic() < deadline and c.responders():
-            time.sleep(0.02)
+        assert supervisor.stop(procs["sub-b"], timeout_s=20) == 0, procs["sub-b"].tail()
+        assert "stopping" in supervisor.output(procs["sub-b"])
+        wait_until(lambda: c.responders() == [], what="sub-b gone")
         c.discovery_wait_s = 0.1
         with pytest.raises(NoResponderError):
             c.propose(synthetic_frame(0), k=10)
-        router.send_signal(signal.SIGTERM)
-        assert router.wait(10) == 0
+        assert supervisor.stop(router, timeout_s=10) == 0
     finally:
         c.close()
-        for p in procs.values():
-            if p.poll() is None:
-                p.kill()
-            p.communicate(timeout=10)
 
 
 # -- configuration and command line ----------------------------------------------------------

@@ -28,7 +28,7 @@ def _wait(cond, timeout_s: float = 15.0, step: float = 0.05) -> bool:
 
 
 def _settle() -> None:
-    """Let declarations propagate through the router (zenoh-notes pitfall 7)."""
+    """Let declarations propagate through the router (docs/zenoh.md#declarations-propagate)."""
     time.sleep(0.5)
 
 
@@ -289,7 +289,7 @@ def test_upload_as_another_robot_is_refused(secure_fleet, secure_session, orches
 # ------------------------------------------------------------------------------ attack 3
 def test_fetching_another_robots_adapter_is_refused(secure_fleet, secure_session, orchestrator):
     from robot_agent.adapter_trust import AdapterTrust, UntrustedAdapter
-    from robot_agent.agent import AdapterFetchError, fetch_adapter
+    from robot_agent.adapter_fetch import AdapterFetchError, fetch_adapter
 
     data = _adapter_bytes("y", 100_000)
     ver, _sig = _register_signed(secure_fleet, orchestrator, "y", data)
@@ -374,14 +374,16 @@ def test_only_workers_announce_champions(secure_fleet, secure_session):
 
 
 
-def test_router_process_enforces_the_rules_generated_from_the_credentials(secure_fleet, router_process):
+def test_router_process_enforces_the_rules_generated_from_the_credentials(secure_fleet, supervisor):
     """`fleet router --credentials ROOT` (a real router process): the rules come from the
     identities under ROOT."""
     import zenoh
 
-    from perception_common.transport.zenoh_config import client_config
+    from perception_common.transport.zenoh_config import client_config, free_loopback_port
 
-    endpoint, proc = router_process(credentials=str(secure_fleet.root))
+    endpoint = f"tls/127.0.0.1:{free_loopback_port()}"
+    router = supervisor.start("router", ["router", "--listen", endpoint, "--credentials", str(secure_fleet.root)])
+    supervisor.wait_for_line(router, "listening", 20)
     open_ = lambda role, ident: zenoh.open(client_config(endpoint, 5000, secure_fleet.identity(role, ident)))  # noqa: E731
     sessions = [open_("observer", "probe"), open_("robot", "x")]
     try:

@@ -1,7 +1,10 @@
 """The demo's HTML report: a results table of the three detectors per robot (TaskNet at 0.75,
 recalibrated TaskNet, adapter: full-curve mAP with its interval, TP / FP / BFD at each one's
 operating point), which one each robot runs and why, per-robot charts and example frames with
-TaskNet+NMS boxes next to the adapter's (like the paper's Fig. 2). Plain HTML with PNG images beside it; no network resources."""
+TaskNet+NMS boxes next to the adapter's (like the paper's Fig. 2). Plain HTML with PNG images beside it; no network resources.
+
+Imports: cv2 and matplotlib load inside the functions that draw, only when a report is written.
+"""
 from __future__ import annotations
 
 import html

@@ -12,8 +12,8 @@ Zenoh entities (keys in ``perception_common.transport.keys``):
 | fleet/robot/<robot>/job/status | publisher | JobStatus when a job is queued, and on every change seen in the registry |
 | fleet/presence/orchestrator | liveliness | declared once everything above is ready |
 
-Each queryable's callback runs on its own thread (one at a time per queryable, zenoh-notes
-pitfall 2); uploads, job queries and adapter fetches therefore never wait on each other.
+Each queryable's callback runs on its own thread (one at a time per queryable,
+docs/zenoh.md#one-callback-at-a-time); uploads, job queries and adapter fetches therefore never wait on each other.
 
 On a commit, the upload is checked and stored first (``UploadStore.commit``), then copied into
 the artifact store (``fleet.services.upload_blobs``: where workers on any host read it); only
@@ -43,6 +43,7 @@ from fleet.services.upload_blobs import store_upload
 from fleet.services.uploads import UploadError, UploadStore
 from perception_common.images import ImageLimits
 from perception_common.transport.bundle import BundleError, Manifest
+from perception_common.transport.request import answer, query_payload
 
 log = logging.getLogger("fleet.services.orchestrator")
 # What a client is told when the orchestrator itself failed: details only in the log (they may
@@ -100,13 +101,6 @@ def _reply_err(query: Any, msg: Any) -> None:
 def _operation(query: Any) -> str:
     """fleet/robot/<robot>/adapter/fetch -> "adapter_fetch" (the metrics' operation label)."""
     return str(query.key_expr).split("/", 3)[-1].replace("/", "_")
-
-
-def _payload(query: Any) -> bytes:
-    p = query.payload
-    return b"" if p is None else p.to_bytes()
-
-
 class Orchestrator:
     def __init__(self, config: OrchestratorConfig, session: Any, store: Any | None = None):
         self.config = config
@@ -203,9 +197,9 @@ class Orchestrator:
     def _on_onboard(self, query: Any) -> None:
         # A commit checks every image (seconds for a large upload): it runs on the pool, so the
         # chunks of other uploads are not held up behind it (callbacks of one queryable run one
-        # at a time, zenoh-notes pitfall 2).
+        # at a time, docs/zenoh.md#one-callback-at-a-time).
         try:
-            msg = wire.decode(_payload(query), (wire.OnboardBegin, wire.OnboardChunk, wire.OnboardCommit, wire.OnboardAbort))
+            msg = wire.decode(query_payload(query), (wire.OnboardBegin, wire.OnboardChunk, wire.OnboardCommit, wire.OnboardAbort))
         except wire.WireError as e:
             with query:
                 _reply_err(query, wire.UploadError("bad_request", str(e)))
@@ -284,32 +278,18 @@ class Orchestrator:
 
     # ------------------------------------------------------------------ job queries
     def _on_jobs(self, query: Any) -> None:
-        # End the query as soon as it is answered: a reference kept elsewhere (e.g. by a
-        # logged exception's traceback) would otherwise hold the client until its timeout.
-        with query, metrics.REQUEST_SECONDS.labels("jobs").time():
-            self._handle_jobs(query)
+        with metrics.REQUEST_SECONDS.labels("jobs").time():
+            answer(query, lambda payload: self._jobs(keys.robot_from_key(str(query.key_expr)), payload), log,
+                   "job query", send_err=_reply_err, internal_message=INTERNAL_MESSAGE)
 
-    def _handle_jobs(self, query: Any) -> None:
-        try:
-            robot = keys.robot_from_key(str(query.key_expr))
-            msg = wire.decode(_payload(query), wire.JobStatusQuery)
-            jobs = self.store.list_jobs(robot_id=robot, page_size=200).items
-            if msg.job_id is not None:
-                jobs = [j for j in jobs if j.id == msg.job_id]
-                if not jobs:
-                    _reply_err(query, wire.ErrorReply("not_found", f"robot {robot!r} has no job {msg.job_id}"))
-                    return
-            items = [_status_dict(job_status_message(j)) for j in jobs]
-            _reply(query, wire.JobList(robot, items))
-        except wire.WireError as e:
-            _reply_err(query, wire.ErrorReply(e.code, str(e)))
-        except LookupError as e:  # registry NotFound family: an unknown robot
-            _reply_err(query, wire.ErrorReply("not_found", str(e)))
-        except ValueError as e:  # a malformed robot id
-            _reply_err(query, wire.ErrorReply("bad_request", str(e)))
-        except Exception:
-            log.exception("job query failed")
-            _reply_err(query, wire.ErrorReply("internal", INTERNAL_MESSAGE))
+    def _jobs(self, robot: str, payload: bytes) -> wire.JobList:
+        msg = wire.decode(payload, wire.JobStatusQuery)
+        jobs = self.store.list_jobs(robot_id=robot, page_size=200).items
+        if msg.job_id is not None:
+            jobs = [j for j in jobs if j.id == msg.job_id]
+            if not jobs:
+                raise wire.CodedError("not_found", f"robot {robot!r} has no job {msg.job_id}")
+        return wire.JobList(robot, [_status_dict(job_status_message(j)) for j in jobs])
 
     # ------------------------------------------------------------------ adapter fetch
     def _artifact(self, robot: str, version: int) -> tuple[bytes, Any]:
@@ -327,45 +307,32 @@ class Orchestrator:
         return data, ver
 
     def _on_fetch(self, query: Any) -> None:
-        # End the query as soon as it is answered: a reference kept elsewhere (e.g. by a
-        # logged exception's traceback) would otherwise hold the client until its timeout.
-        with query, metrics.REQUEST_SECONDS.labels("adapter_fetch").time():
-            self._handle_fetch(query)
+        with metrics.REQUEST_SECONDS.labels("adapter_fetch").time():
+            answer(query, lambda payload: self._fetch(keys.robot_from_key(str(query.key_expr)), payload), log,
+                   "adapter fetch", send_err=_reply_err, internal_message=INTERNAL_MESSAGE)
 
     def _on_versions(self, query: Any) -> None:
         with metrics.REQUEST_SECONDS.labels("adapter_versions").time():
             answer_versions(self.store, query)
 
-    def _handle_fetch(self, query: Any) -> None:
-        try:
-            robot = keys.robot_from_key(str(query.key_expr))
-            msg = wire.decode(_payload(query), wire.AdapterFetchRequest)
-            if msg.robot_id != robot:
-                raise wire.WireError(f"request for robot {msg.robot_id!r} sent on {robot!r}'s key")
-            version = msg.version
+    def _fetch(self, robot: str, payload: bytes) -> wire.AdapterChunk:
+        msg = wire.decode(payload, wire.AdapterFetchRequest)
+        if msg.robot_id != robot:
+            raise wire.WireError(f"request for robot {msg.robot_id!r} sent on {robot!r}'s key")
+        version = msg.version
+        if version is None:
+            version = self._resolve(robot, msg.ref)
             if version is None:
-                version = self._resolve(robot, msg.ref)
-                if version is None:
-                    _reply_err(query, wire.ErrorReply("not_found", f"robot {robot!r} has no adapter {msg.ref!r} yet"))
-                    return
-            data, ver = self._artifact(robot, int(version))
-            n = max(1, -(-len(data) // msg.chunk_size))
-            if msg.index >= n:
-                raise wire.WireError(f"chunk {msg.index} outside 0..{n - 1}")
-            part = data[msg.index * msg.chunk_size:(msg.index + 1) * msg.chunk_size]
-            self.stats["adapter_chunks"] += 1
-            signature = self.signatures.get(robot, int(version), ver.artifact_sha256) if msg.index == 0 else None
-            _reply(query, wire.AdapterChunk(robot, int(version), ver.artifact_sha256, len(data), msg.index, n,
-                                            msg.chunk_size, ver.metrics if msg.index == 0 else None, part, signature))
-        except wire.WireError as e:
-            _reply_err(query, wire.ErrorReply(e.code, str(e)))
-        except LookupError as e:  # registry NotFound family
-            _reply_err(query, wire.ErrorReply("not_found", str(e)))
-        except ValueError as e:
-            _reply_err(query, wire.ErrorReply("bad_request", str(e)))
-        except Exception as e:
-            log.exception("adapter fetch failed")
-            _reply_err(query, wire.ErrorReply("internal", f"{type(e).__name__}: {e}"))
+                raise wire.CodedError("not_found", f"robot {robot!r} has no adapter {msg.ref!r} yet")
+        data, ver = self._artifact(robot, int(version))
+        n = max(1, -(-len(data) // msg.chunk_size))
+        if msg.index >= n:
+            raise wire.WireError(f"chunk {msg.index} outside 0..{n - 1}")
+        part = data[msg.index * msg.chunk_size:(msg.index + 1) * msg.chunk_size]
+        self.stats["adapter_chunks"] += 1
+        signature = self.signatures.get(robot, int(version), ver.artifact_sha256) if msg.index == 0 else None
+        return wire.AdapterChunk(robot, int(version), ver.artifact_sha256, len(data), msg.index, n, msg.chunk_size,
+                                 ver.metrics if msg.index == 0 else None, part, signature)
 
     def _resolve(self, robot: str, ref: str) -> int | None:
         if ref.isdigit():

@@ -28,20 +28,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from perception_common.images import ImageLimits
-from perception_common.transport import keys
+from perception_common.transport import keys, wire
 from perception_common.sample_formats import FORMATS, IMAGE_EXTENSIONS, iter_samples
 from perception_common.samples import CocoWriter, Sample, SampleError, read_coco
 from perception_common.transport.bundle import BundleError, Manifest, check_manifest, expected_chunk_length, unpack_stream
 
 
-class UploadError(ValueError):
+class UploadError(wire.CodedError, ValueError):
     """An upload refused; ``code`` is short and stable (for clients), the message is for people."""
 
     MAX_MESSAGE = 2000  # characters; the wire's UploadError allows 4096
 
     def __init__(self, code: str, message: str):
-        super().__init__(message if len(message) <= self.MAX_MESSAGE else message[: self.MAX_MESSAGE - 3] + "...")
-        self.code = code
+        super().__init__(code, message if len(message) <= self.MAX_MESSAGE else message[: self.MAX_MESSAGE - 3] + "...")
 
 
 @dataclass

@@ -62,7 +62,7 @@ MAGIC = b"DFW\x00"
 FORMAT_VERSION = 1
 SUPPORTED_VERSIONS = frozenset({FORMAT_VERSION})
 MAX_HEADER_BYTES = 64 * 1024
-# A frame must fit in one Zenoh message (larger ones vanish silently, zenoh-notes pitfall 8).
+# A frame must fit in one Zenoh message (larger ones vanish silently, docs/zenoh.md#size-limit).
 MAX_FRAME_BYTES = MAX_MESSAGE_SIZE
 MAX_BODY_BYTES = MAX_FRAME_BYTES - 16 - MAX_HEADER_BYTES
 
@@ -93,13 +93,32 @@ ERROR_CODES = frozenset(
 FRAME_OBSERVERS: list = []
 
 
-class WireError(ValueError):
+class CodedError(Exception):
+    """The one error type with a code: every error that crosses the wire (or came from it)
+    carries a short stable ``code`` for programs and a ``message`` for people. ``to_reply``
+    is the one mapping to the wire's ``ErrorReply`` (a code the wire does not know is sent as
+    ``internal``). ``text`` is what ``str()`` shows (default: the message). ``retry_after_s``:
+    with ``busy``, the server's hint of when to ask again (None: no hint)."""
+
+    def __init__(self, code: str, message: str, text: str | None = None,
+                 retry_after_s: float | None = None) -> None:
+        super().__init__(message if text is None else text)
+        self.code = code
+        self.message = message
+        self.retry_after_s = retry_after_s
+
+    def to_reply(self, request_id: str | None = None) -> "ErrorReply":
+        code = self.code if self.code in ERROR_CODES else "internal"
+        return ErrorReply(code=code, message=self.message[:4000], request_id=request_id,
+                          retry_after_s=self.retry_after_s)
+
+
+class WireError(CodedError, ValueError):
     """A frame or message that does not follow the wire format. ``code`` is the ErrorReply code
     a server answers with (``bad_request``, ``unsupported_version``, ``too_large``...)."""
 
     def __init__(self, message: str, code: str = "bad_request") -> None:
-        super().__init__(message)
-        self.code = code
+        super().__init__(code, message)
 
 
 # --------------------------------------------------------------------------------------------

@@ -12,7 +12,7 @@ Several endpoints (a list, or one string of comma-separated endpoints): a client
 to the first one that answers and fails over to another listed one when its router goes away;
 a router listens on all of its ``listen`` endpoints and keeps a link to each ``connect``
 endpoint (another router: the mesh). docs/deployment.md has the Zenoh behaviour behind this.
-See ../shared/reference/zenoh-notes.md for the measured pitfalls behind each setting.
+Why each setting: docs/zenoh.md (#loopback-only, #shared-memory, #size-limit).
 """
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ import socket
 
 DEFAULT_ROUTER_PORT = 7447
 DEFAULT_ROUTER_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_ROUTER_PORT}"
-# Messages over the cap are dropped silently by Zenoh (pitfall 8): set it explicitly, the same
+# Messages over the cap are dropped silently by Zenoh (docs/zenoh.md#size-limit): set it explicitly, the same
 # on every side, and chunk anything that could exceed it (artifacts, sample uploads).
 MAX_MESSAGE_SIZE = 16 * 1024 * 1024
 

@@ -355,7 +355,7 @@ def combine_runs(folders: list[str | Path], out: str | Path) -> dict:
             per_env.setdefault(e, {}).update({m: v for m, v in methods.items() if m != "info"})
             per_env[e]["info"] = methods.get("info", per_env[e].get("info"))
             boots.setdefault(e, {}).update(b.get(e, {}))
-    doc = {"config": configs[-1], "combined_from": [str(f) for f in folders], "environments": per_env,
+    doc = {"config": configs[0], "configs": configs, "combined_from": [str(f) for f in folders], "environments": per_env,
            **summarise(per_env, boots)}
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -40,7 +40,7 @@ from perception_common.weights_path import resolve_weights
 class DemoConfig:
     robots: int = 4
     environments: list = field(default_factory=list)  # default: the target environments, cycled
-    onboard_samples: int = 160  # labelled frames each robot uploads (75 % train, 25 % held out for the gate)
+    onboard_samples: int = 300  # labelled frames each robot uploads (75 % train, 25 % held out for the gate)
     eval_frames: int = 40  # unseen frames each robot evaluates with its final adapter
     tasknet_weights: str = "weights/tasknet_general.safetensors"
     r2snet_weights: str = ""  # pre-trained R2SNet; "" = weights/r2snet_pretrained.safetensors ($R2SNET_PRETRAINED)

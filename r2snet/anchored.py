@@ -19,12 +19,11 @@ Decoding (``decoding``):
 - ``"argmax"``: one box per proposal with its most likely class and score P(door): with a zero
   residual exactly the TaskNet's own detections;
 - ``"dual"`` (default): class-agnostic NMS on P(door), then every kept box is emitted once per
-  class: its more likely class with score P(door), the other with P(door) x P(other | door).
-  A door whose class the TaskNet gets wrong is then still found, lower in the ranking, instead
-  of being lost to the wrong class, while the primary copies rank as the TaskNet's boxes do.
-  This alone raises the full-curve mAP of the TaskNet's own proposals (docs/results.md). A
-  deployed adapter ranks the second copies just below its operating threshold, so the
-  detections it publishes hold every box once, with its more likely class.
+  class with score P(door) x P(class | door). A door whose class the TaskNet gets wrong is
+  then still found, lower in the ranking, instead of being lost to the wrong class: this alone
+  raises the full-curve mAP of the TaskNet's own proposals (measured in docs/results.md). A
+  deployed adapter ranks the less likely class's copies just below its operating threshold, so
+  the detections it publishes hold every box once, with its more likely class.
 
 Only the head is adapted (about 800 parameters); BFNet and the descriptor networks stay the
 pre-trained ones, which the robot already has.

@@ -49,14 +49,9 @@ def decode_anchored(proposals: np.ndarray, residual: np.ndarray, valid: np.ndarr
     boxes = cxcywh_norm_to_xyxy(p[:, :4], width, height)
     keep = nms(boxes, p_door, nms_iou)
     n = len(keep)
-    # a box's more likely class keeps the score P(door), the other class's copy scores
-    # P(door) x P(that class | door): the primary copies rank as the TaskNet's boxes do (so the
-    # phantom doors per found door are the TaskNet's), the second copies add the doors whose
-    # class the TaskNet gets wrong, lower in the ranking
-    second = np.concatenate([p_open[keep] > 0.5, p_open[keep] <= 0.5])  # the less likely class's copy
-    by_class = np.concatenate([p_door[keep] * (1 - p_open[keep]), p_door[keep] * p_open[keep]])
-    scores = np.where(second, by_class, np.concatenate([p_door[keep], p_door[keep]])).astype(np.float32)
+    scores = np.concatenate([p_door[keep] * (1 - p_open[keep]), p_door[keep] * p_open[keep]]).astype(np.float32)
     if operating_threshold is not None and n:
+        second = np.concatenate([p_open[keep] > 0.5, p_open[keep] <= 0.5])  # the less likely class's copy
         cap = np.float32(operating_threshold - 1e-5)  # below it for every threshold test (exact or with 1e-6 slack)
         scores = np.where(second, np.minimum(scores, cap), scores).astype(np.float32)
     order = np.argsort(-scores, kind="stable")

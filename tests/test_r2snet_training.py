@@ -282,16 +282,16 @@ def test_untrained_anchored_adapter_reproduces_the_tasknet(tiny_world, pretraine
                 np.testing.assert_array_equal(boxes, tb)
                 np.testing.assert_array_equal(scores, ts)
                 np.testing.assert_array_equal(labels, tl)
-            else:  # the TaskNet's boxes: its label with its conf, the other class with conf x P(class)
+            else:  # the TaskNet's boxes, once per class, scored conf x P(class)
                 assert len(boxes) == 2 * len(tb)
                 top = np.argsort(-props[:16, 4], kind="stable")
                 q_open = props[top, 6] / (props[top, 5] + props[top, 6])
                 for b, c, lab in zip(boxes, scores, labels):
                     j = int(np.argmin(np.abs(tb - b).sum(1)))
                     row = int(np.argmin(np.abs(props[top, 4] - ts[j])))
-                    want = ts[j]
-                    if lab != tl[j]:  # the less likely class's copy, ranked below the operating threshold
-                        want = min(ts[j] * (q_open[row] if lab == 1 else 1 - q_open[row]), 0.3 - 1e-5)
+                    want = ts[j] * (q_open[row] if lab == 1 else 1 - q_open[row])
+                    if lab != tl[j]:  # the less likely class's copy ranks below the operating threshold
+                        want = min(want, 0.3 - 1e-5)
                     assert c == pytest.approx(want, rel=1e-4, abs=1e-6)
                 # above the operating threshold every box appears once, with the TaskNet's label
                 above = scores >= refiner.operating_threshold

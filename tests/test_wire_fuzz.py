@@ -15,7 +15,7 @@ from perception_common.transport import wire
 
 def test_fuzzed_frames_raise_wire_error_only() -> None:
     stats = wire_fuzz.run(frames_per_type=10_000, seed=0)
-    shipped = {c.__name__ for c in wire.registered_types().values() if c.__module__ == wire.__name__}
+    shipped = {c.__name__ for c in wire.registered_types().values() if (c.__module__ + ".").startswith(wire.__name__ + ".")}
     assert set(stats) == shipped  # every message type of the wire module is fuzzed
     for name, st in stats.items():
         assert st.frames >= 10_000

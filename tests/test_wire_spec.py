@@ -71,7 +71,7 @@ def test_vector_follows_the_documented_layout(vector) -> None:
 
 
 def test_vectors_cover_every_message_type_and_match_the_generator() -> None:
-    shipped = {c.__name__ for c in wire.registered_types().values() if c.__module__ == wire.__name__}
+    shipped = {c.__name__ for c in wire.registered_types().values() if (c.__module__ + ".").startswith(wire.__name__ + ".")}
     assert {v["message"] for v in VECTORS} == shipped
     # the stored file is what the generator makes from today's wire module (a changed encoder
     # shows up here as well as in the bit-for-bit test above)
@@ -81,7 +81,7 @@ def test_vectors_cover_every_message_type_and_match_the_generator() -> None:
 def test_spec_documents_every_type_id_and_error_code() -> None:
     text = (ROOT / "docs" / "wire-format.md").read_text()
     for type_id, cls in wire.registered_types().items():
-        if cls.__module__ == wire.__name__:
+        if (cls.__module__ + ".").startswith(wire.__name__ + "."):
             assert f"| {type_id} | `{cls.__name__}` |" in text, cls.__name__  # §5
             assert f"### {type_id} {cls.__name__}" in text or f", {type_id} {cls.__name__}" in text, cls.__name__  # §6
     for code in wire.ERROR_CODES | wire.UPLOAD_ERROR_CODES:

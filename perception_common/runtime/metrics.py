@@ -5,7 +5,7 @@ which service it is. Families (every service fills those that concern it):
 
 | metric | kind | labels | filled by |
 |---|---|---|---|
-| fleet_wire_frames_total | counter | direction (encoded, decoded), message | every wire frame (perception_common/transport/wire.py) once the endpoint runs |
+| fleet_wire_frames_total | counter | direction (encoded, decoded), message | every wire frame (perception_common/transport/wire/) once the endpoint runs |
 | fleet_wire_bytes_total | counter | direction | the same frames' bytes |
 | fleet_wire_errors_total | counter | code | frames that failed to decode |
 | fleet_request_seconds | histogram | operation | responder (proposals), orchestrator (onboard, jobs, adapter_fetch, adapter_versions), agent (frame) |
@@ -105,7 +105,7 @@ _lock = threading.Lock()
 
 
 def count_frame(direction: str, message: str, size: int, error_code: str | None) -> None:
-    """The wire module's frame observer (perception_common/transport/wire.py: FRAME_OBSERVERS)."""
+    """The wire module's frame observer (perception_common/transport/wire/framing.py: FRAME_OBSERVERS)."""
     if error_code is not None:
         WIRE_ERRORS.labels(error_code).inc()
         return

@@ -13,7 +13,7 @@ Signed bytes (UTF-8)::
                                                       sort_keys=True, separators=(",", ":"))
 
 The signature travels base64-encoded (standard alphabet) in ChampionAnnouncement and in chunk 0
-of AdapterChunk (perception_common/transport/wire.py).
+of AdapterChunk (perception_common/transport/wire/messages.py).
 """
 from __future__ import annotations
 

@@ -1,0 +1,432 @@
+"""The wire package's message types (type ids 10-999): TaskNet proposals and the fleet's
+messages. Import them through the package: ``from perception_common.transport import wire``;
+adding a message type: see the package docstring (perception_common/transport/wire/__init__.py)."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from perception_common.transport.wire.framing import (
+    WireError,
+    _check_range,
+    _check_retry_after,
+    _check_sha256,
+    _check_text,
+    message,
+)
+
+
+# --------------------------------------------------------------------------------------------
+# TaskNet proposals (type ids 10-19): robot/fleet -> cloud_tasknet responder
+# --------------------------------------------------------------------------------------------
+@message(10)
+@dataclass
+class ProposalsRequest:
+    """Ask a TaskNet responder for the ``k`` most confident proposals on one image.
+
+    body ``image``: encoded JPEG or PNG bytes of a BGR image."""
+
+    BODY: ClassVar[str] = "image"
+    image: bytes
+    k: int
+    request_id: str
+    client_id: str | None = None
+
+    def validate(self) -> None:
+        # The range of k is the responder's policy (its max_k, answered with bad_k); here only
+        # the type and sign are checked.
+        _check_text("ProposalsRequest", "request_id", self.request_id, 128)
+        _check_text("ProposalsRequest", "client_id", self.client_id, 128)
+
+
+MAX_IMAGE_SIDE = 1 << 16  # pixels: no image side on the wire is larger
+
+
+def proposal_rows_problem(p: np.ndarray) -> str | None:
+    """What is wrong with proposal rows float [n, 7] ``[cx, cy, w, h, conf, p_closed, p_open]``,
+    or None. Boxes are normalised by the image size (a TaskNet clips them to the image, so
+    [0, 1]; a little slack is allowed); conf and the class probabilities are in [0, 1]."""
+    if not isinstance(p, np.ndarray) or p.ndim != 2 or p.shape[1] != 7 or p.dtype.kind != "f":
+        return f"expected float [n, 7] rows, got {getattr(p, 'dtype', type(p).__name__)} {getattr(p, 'shape', '')}"
+    if not np.isfinite(p).all():
+        return "NaN or inf values"
+    if len(p) == 0:
+        return None
+    if (p[:, 0:2] < -1).any() or (p[:, 0:2] > 2).any():
+        return "box centres outside [-1, 2] (normalised)"
+    if (p[:, 2:4] < 0).any() or (p[:, 2:4] > 2).any():
+        return "box sizes outside [0, 2] (normalised)"
+    if (p[:, 4:7] < 0).any() or (p[:, 4:7] > 1 + 1e-3).any():
+        return "confidence or class probabilities outside [0, 1]"
+    return None
+
+
+@message(11)
+@dataclass
+class ProposalsReply:
+    """The responder's answer: ``proposals`` float32 [n, 7] rows ``[cx, cy, w, h, conf,
+    p_closed, p_open]`` (boxes normalised by image width/height, sorted by conf descending),
+    n = min(k, proposals the model produced)."""
+
+    BODY: ClassVar[str] = "proposals"
+    proposals: np.ndarray
+    request_id: str
+    model_id: str
+    model_version: str
+    image_width: int
+    image_height: int
+    inference_ms: float
+    responder_id: str
+    batch_size: int = 1  # how many requests shared the model call that answered this one
+    server_ms: float = 0.0  # intake to reply in the responder: queue wait + decode + model + encode
+
+    def validate(self) -> None:
+        p = self.proposals
+        if not isinstance(p, np.ndarray) or p.dtype != np.float32 or p.ndim != 2 or p.shape[1] != 7:
+            raise WireError(f"ProposalsReply.proposals must be float32 [n, 7], got {getattr(p, 'dtype', type(p))} {getattr(p, 'shape', '')}")
+        if self.image_width <= 0 or self.image_height <= 0:
+            raise WireError(f"ProposalsReply image size must be positive, got {self.image_width}x{self.image_height}")
+        _check_range("ProposalsReply", "image_width", self.image_width, 1, MAX_IMAGE_SIDE)
+        _check_range("ProposalsReply", "image_height", self.image_height, 1, MAX_IMAGE_SIDE)
+        _check_range("ProposalsReply", "inference_ms", self.inference_ms, 0)
+        _check_range("ProposalsReply", "server_ms", self.server_ms, 0)
+        _check_range("ProposalsReply", "batch_size", self.batch_size, 1, 1 << 16)
+        problem = proposal_rows_problem(p)
+        if problem:
+            raise WireError(f"ProposalsReply.proposals: {problem}")
+
+
+# --------------------------------------------------------------------------------------------
+# FLEET MESSAGES (type ids 100-999): onboarding uploads, job status, adapter announcements and
+# chunks, detections, health. Add them below with @message(<id>) + @dataclass, following the
+# pattern in the module docstring; never reuse or renumber an id.
+# --------------------------------------------------------------------------------------------
+
+# ---- onboarding uploads (100-119): robot -> orchestrator on keys.onboard(robot) ----------
+UPLOAD_ERROR_CODES = frozenset(
+    {
+        "bad_request",  # a malformed frame or field
+        "bad_robot",  # the robot id is not a valid id
+        "bad_manifest",  # file list, names, sizes or sha256 entries are malformed
+        "bad_format",  # sample format not coco / voc / yolo
+        "too_large",  # the upload exceeds the orchestrator's size limit
+        "busy",  # too many uploads in progress
+        "unknown_upload",  # no such upload in progress (expired, committed or never begun)
+        "bad_chunk",  # chunk index or length does not fit the manifest
+        "incomplete",  # commit before every chunk arrived
+        "checksum",  # a sha256 does not match the manifest
+        "bad_samples",  # an image does not decode, a box lies outside, a class is unknown...
+        "too_few_samples",  # fewer samples than the orchestrator requires
+        "no_doors",  # no sample has any door box
+        "internal",  # the orchestrator failed; nothing was registered
+    }
+)
+
+
+@message(100)
+@dataclass
+class OnboardBegin:
+    """Open an upload. ``manifest``: ``perception_common.transport.bundle.Manifest.to_json()`` as an object
+    (files with name/size/sha256, chunk_size, format, sha256 of the stream, meta)."""
+
+    robot_id: str
+    manifest: dict
+    environment: str | None = None
+
+    def validate(self) -> None:
+        _check_text("OnboardBegin", "robot_id", self.robot_id, 64)
+        _check_text("OnboardBegin", "environment", self.environment, 128)
+
+
+@message(101)
+@dataclass
+class OnboardChunk:
+    """Chunk ``index`` of upload ``upload_id``: bytes [index * chunk_size, ...) of the stream."""
+
+    BODY: ClassVar[str] = "data"
+    robot_id: str
+    upload_id: str
+    index: int
+    data: bytes = b""
+
+    def validate(self) -> None:
+        if self.index < 0:
+            raise WireError(f"OnboardChunk.index must be >= 0, got {self.index}")
+        _check_text("OnboardChunk", "upload_id", self.upload_id, 64)
+
+
+@message(102)
+@dataclass
+class OnboardCommit:
+    """Every chunk sent: check, store, register and enqueue (answered by OnboardAccepted)."""
+
+    robot_id: str
+    upload_id: str
+
+
+@message(103)
+@dataclass
+class OnboardAbort:
+    robot_id: str
+    upload_id: str
+
+
+@message(104)
+@dataclass
+class UploadAck:
+    """Answer to OnboardBegin (received = 0) and to each OnboardChunk."""
+
+    upload_id: str
+    received: int
+    n_chunks: int
+
+    def validate(self) -> None:
+        _check_range("UploadAck", "n_chunks", self.n_chunks, 0)
+        _check_range("UploadAck", "received", self.received, 0, self.n_chunks)
+
+
+@message(105)
+@dataclass
+class UploadError:
+    """An upload refused. ``code`` is one of UPLOAD_ERROR_CODES; ``message`` says what to fix.
+    ``retry_after_s``: with ``busy``, when to try again (the client waits that long, then retries)."""
+
+    code: str
+    message: str
+    upload_id: str | None = None
+    retry_after_s: float | None = None
+
+    def validate(self) -> None:
+        if self.code not in UPLOAD_ERROR_CODES:
+            raise WireError(f"UploadError.code {self.code!r} not in {sorted(UPLOAD_ERROR_CODES)}")
+        _check_text("UploadError", "message", self.message, 4096)
+        _check_retry_after("UploadError", self.retry_after_s)
+
+
+@message(106)
+@dataclass
+class OnboardAccepted:
+    """The upload is stored and an adaptation job is queued."""
+
+    robot_id: str
+    upload_id: str
+    job_id: int
+    n_samples: int
+
+    def validate(self) -> None:
+        _check_range("OnboardAccepted", "job_id", self.job_id, 1)
+        _check_range("OnboardAccepted", "n_samples", self.n_samples, 0)
+
+
+# ---- jobs (120-129): status and progress on keys.job_status(robot), queries on keys.jobs ----
+JOB_STATES = frozenset({"queued", "running", "succeeded", "failed", "cancelled"})
+
+
+@message(120)
+@dataclass
+class JobStatusQuery:
+    """Ask for a robot's jobs (``job_id`` None: all of them, newest first)."""
+
+    robot_id: str
+    job_id: int | None = None
+
+    def validate(self) -> None:
+        _check_range("JobStatusQuery", "job_id", self.job_id, 1)
+
+
+@message(121)
+@dataclass
+class JobStatus:
+    """A job's state and progress (0..1). ``outcome`` after the gate: 'champion' (the alias
+    moved) or 'kept' (registered, alias unchanged); ``metrics`` {'tasknet': {...}, 'adapted':
+    {...}} on the held-out share."""
+
+    robot_id: str
+    job_id: int
+    state: str
+    progress: float = 0.0
+    message: str = ""
+    worker_id: str | None = None
+    version: int | None = None
+    outcome: str | None = None
+    metrics: dict | None = None
+    error: str | None = None
+    stamp: float = 0.0
+
+    def validate(self) -> None:
+        if self.state not in JOB_STATES:
+            raise WireError(f"JobStatus.state {self.state!r} not in {sorted(JOB_STATES)}")
+        _check_range("JobStatus", "job_id", self.job_id, 1)
+        _check_range("JobStatus", "progress", self.progress, 0.0, 1.0)
+        _check_range("JobStatus", "version", self.version, 1)
+        _check_range("JobStatus", "stamp", self.stamp, 0.0)
+        _check_text("JobStatus", "message", self.message, 4096)
+        _check_text("JobStatus", "error", self.error, 8192)
+
+
+@message(122)
+@dataclass
+class JobList:
+    """Answer to JobStatusQuery: ``jobs`` a list of JobStatus-shaped objects, newest first."""
+
+    robot_id: str
+    jobs: list
+
+
+# ---- adapters (130-139): champion announcements and chunked fetch --------------------------
+@message(130)
+@dataclass
+class ChampionAnnouncement:
+    """Published on keys.adapter_champion(robot) when the gate moves the champion alias.
+    ``signature``: the fleet's Ed25519 signature of (robot, version, sha256), base64
+    (perception_common/transport/adapter_signature.py); None on a fleet without a signing key."""
+
+    robot_id: str
+    version: int
+    sha256: str
+    size: int
+    metrics: dict | None = None
+    stamp: float = 0.0
+    signature: str | None = None
+
+    def validate(self) -> None:
+        _check_range("ChampionAnnouncement", "version", self.version, 1)
+        _check_range("ChampionAnnouncement", "size", self.size, 0)
+        _check_range("ChampionAnnouncement", "stamp", self.stamp, 0.0)
+        _check_sha256("ChampionAnnouncement", "sha256", self.sha256)
+
+
+@message(131)
+@dataclass
+class AdapterFetchRequest:
+    """Ask for chunk ``index`` of an adapter. ``ref``: 'champion' (alias) or a version number
+    as text; ``version`` pins the version resolved by chunk 0, so later chunks cannot come
+    from a newer adapter that appeared mid-fetch."""
+
+    robot_id: str
+    ref: str = "champion"
+    index: int = 0
+    chunk_size: int = 1 << 20
+    version: int | None = None
+
+    def validate(self) -> None:
+        if self.index < 0 or not 1 <= self.chunk_size <= 4 << 20:
+            raise WireError(f"AdapterFetchRequest: index {self.index} / chunk_size {self.chunk_size} out of range")
+        _check_range("AdapterFetchRequest", "version", self.version, 1)
+
+
+@message(132)
+@dataclass
+class AdapterChunk:
+    """Chunk ``index`` of ``n_chunks`` of adapter ``version`` (safetensors bytes, sha256 of the
+    whole file given so the robot can verify after the last chunk). ``signature`` (chunk 0):
+    the fleet's signature of (robot, version, sha256), as in ChampionAnnouncement."""
+
+    BODY: ClassVar[str] = "data"
+    robot_id: str
+    version: int
+    sha256: str
+    total_size: int
+    index: int
+    n_chunks: int
+    chunk_size: int
+    metrics: dict | None = None
+    data: bytes = b""
+    signature: str | None = None
+
+    def validate(self) -> None:
+        _check_range("AdapterChunk", "version", self.version, 1)
+        _check_sha256("AdapterChunk", "sha256", self.sha256)
+        _check_range("AdapterChunk", "chunk_size", self.chunk_size, 1, 4 << 20)
+        _check_range("AdapterChunk", "total_size", self.total_size, 0)
+        _check_range("AdapterChunk", "n_chunks", self.n_chunks, 1)
+        _check_range("AdapterChunk", "index", self.index, 0, self.n_chunks - 1)
+        if len(self.data) > self.chunk_size:
+            raise WireError(f"AdapterChunk: {len(self.data)} data bytes exceed chunk_size {self.chunk_size}")
+
+
+@message(133)
+@dataclass
+class AdapterVersionsQuery:
+    """Ask the registry (through the orchestrator, keys.adapter_versions(robot)) which adapter
+    versions it lists for the robot."""
+
+    robot_id: str
+
+
+@message(134)
+@dataclass
+class AdapterVersionList:
+    """Answer to AdapterVersionsQuery: ``versions`` [{"version": int, "sha256": str}], newest
+    first (at most the registry's newest page)."""
+
+    robot_id: str
+    versions: list
+
+    def validate(self) -> None:
+        for v in self.versions:
+            if not (isinstance(v, dict) and isinstance(v.get("version"), int) and isinstance(v.get("sha256"), str)):
+                raise WireError("AdapterVersionList.versions must hold {version: int, sha256: str} objects")
+
+
+# ---- robot outputs (140-149) --------------------------------------------------------------
+@message(140)
+@dataclass
+class Detections:
+    """One frame's detections on keys.detections(robot): ``boxes`` float32 [n, 6] rows
+    ``[x0, y0, x1, y1, score, label]`` in pixels; ``mode`` 'adapted' (R2SNet + NMS) or
+    'tasknet' (TaskNet + NMS baseline) or 'none' (no TaskNet answer for this frame).
+    ``tasknet_error``: with mode 'none', why there was no TaskNet answer ('no_responder' during
+    a responder outage, 'timeout', 'busy'...); None when TaskNet answered."""
+
+    BODY: ClassVar[str] = "boxes"
+    robot_id: str
+    frame_index: int
+    source_id: str
+    mode: str
+    width: int
+    height: int
+    latency_ms: float
+    adapter_version: int | None = None
+    stamp: float = 0.0
+    boxes: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 6), np.float32))
+    tasknet_error: str | None = None
+
+    def validate(self) -> None:
+        _check_text("Detections", "tasknet_error", self.tasknet_error, 64)
+        b = self.boxes
+        if not isinstance(b, np.ndarray) or b.dtype != np.float32 or b.ndim != 2 or b.shape[1] != 6:
+            raise WireError(f"Detections.boxes must be float32 [n, 6], got {getattr(b, 'dtype', type(b))} {getattr(b, 'shape', '')}")
+        if self.mode not in ("adapted", "tasknet", "none"):
+            raise WireError(f"Detections.mode {self.mode!r} not adapted/tasknet/none")
+        _check_range("Detections", "frame_index", self.frame_index, 0)
+        _check_range("Detections", "width", self.width, 0, MAX_IMAGE_SIDE)
+        _check_range("Detections", "height", self.height, 0, MAX_IMAGE_SIDE)
+        _check_range("Detections", "latency_ms", self.latency_ms, 0.0)
+        _check_range("Detections", "adapter_version", self.adapter_version, 1)
+        _check_range("Detections", "stamp", self.stamp, 0.0)
+        _check_text("Detections", "source_id", self.source_id, 256)
+
+
+@message(141)
+@dataclass
+class Health:
+    """Agent health on keys.health(robot), about once a second."""
+
+    robot_id: str
+    state: str  # starting | running | stopped
+    frames: int
+    fps: float
+    adapter_version: int | None = None
+    tasknet_failures: int = 0
+    rss_mb: float = 0.0
+    detail: dict | None = None
+    stamp: float = 0.0
+
+    def validate(self) -> None:
+        for name in ("frames", "fps", "tasknet_failures", "rss_mb", "stamp"):
+            _check_range("Health", name, getattr(self, name), 0)
+        _check_range("Health", "adapter_version", self.adapter_version, 1)

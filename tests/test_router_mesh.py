@@ -166,6 +166,18 @@ def test_cloud_rejoin_fires_each_time_the_orchestrator_comes_into_view(open_sess
     calls = []
     watch = CloudRejoin(robot, lambda: calls.append(1))
     try:
+        # the robot's liveliness subscriber takes a moment to reach the router, and a token
+        # declared before that is not replayed to it: warm up until one PUT arrives, then count
+        for _ in range(10):
+            token = orchestrator.liveliness().declare_token("fleet/presence/orchestrator")
+            seen = wait_for(lambda: len(calls) >= 1, 1.0)
+            token.undeclare()
+            if seen:
+                break
+        assert calls, "the robot's liveliness subscriber never saw the orchestrator"
+        assert wait_for(lambda: not list(robot.liveliness().get("fleet/presence/orchestrator", timeout=0.5)), 5.0)
+        calls.clear()
+        watch.rejoins = 0
         for n in (1, 2):
             token = orchestrator.liveliness().declare_token("fleet/presence/orchestrator")
             assert wait_for(lambda: len(calls) == n, 5.0)

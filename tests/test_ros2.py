@@ -149,7 +149,8 @@ def test_agent_publishes_detection2darray_with_liveliness(tmp_path, open_session
         pub = [t for t in tokens if t.split("/")[5] == "MP"]  # the publisher, for `ros2 topic list`
         assert len(pub) == 1 and pub[0].split("/")[9:12] == ["%r1%doors", "vision_msgs::msg::dds_::Detection2DArray_",
                                                              rmw_zenoh.type_hash(DETECTION2D_ARRAY)]
-        time.sleep(0.3)  # the subscription reaches the agent's publisher through the router
+        # the listener's subscription must have reached the agent's publisher through the router
+        assert wait_for(lambda: agent._ros_pub.ros._pub.matching_status.matching, timeout_s=10)
         sent = [agent.process(f) for f in agent.source]
         assert wait_for(lambda: len(got) == 3, timeout_s=10)
     finally:
@@ -172,7 +173,7 @@ def test_ros_topic_source_takes_frames_from_a_ros_publisher(open_session):
     source = RosTopicSource(open_session(), "/cam/image_raw", limit=2, idle_s=10)
     try:
         pub = camera.declare_publisher(rmw_zenoh.topic_key(0, "/cam/image_raw", IMAGE))
-        time.sleep(0.3)
+        assert wait_for(lambda: pub.matching_status.matching, timeout_s=10)  # the source's subscription is in place
         for i in range(2):
             bad = image_message(_image(), 1.0, "cam")
             bad.encoding = "32FC1"  # refused with a warning, the source goes on

@@ -57,7 +57,7 @@ def main() -> int:
         tn = sup.start("tasknet", ["--router", router, "--weights", weights, "--responder-id", "tn-bench",
                                    "--workers", "1", "--torch-threads", "1"], module="cloud_tasknet")
         sup.wait_for_line(tn, "serving", 120)
-        # Loopback rule: the config comes from perception_common.transport.zenoh_config.
+        # Loopback rule: client_config (perception_common/transport/zenoh_config.py) turns multicast scouting and gossip off and connects only to the given endpoint.
         with zenoh.open(client_config(router)) as session:
             sub = session.declare_subscriber(keys.detections("bench-bot"), on_det)
             cfg = AgentConfig(robot_id="bench-bot", router=router, environment=args.environment, k=30,

@@ -93,6 +93,7 @@ def responder_run(endpoint: str, inputs: dict[str, bytes], big: bytes, rounds: i
         return "ok" if isinstance(msg, wire.ProposalsReply) else msg.code
 
     try:
+        # Loopback rule: client_config (perception_common/transport/zenoh_config.py) turns multicast scouting and gossip off and connects only to the given endpoint.
         with zenoh.open(client_config(endpoint)) as s:
             time.sleep(0.5)
             for _ in range(5):
@@ -135,6 +136,7 @@ def orchestrator_run(endpoint: str, inputs: dict[str, bytes], big: bytes, rounds
             return e.code
 
     try:
+        # Loopback rule: client_config (perception_common/transport/zenoh_config.py) turns multicast scouting and gossip off and connects only to the given endpoint.
         with zenoh.open(client_config(endpoint)) as s:
             time.sleep(0.5)
             for i in range(3):

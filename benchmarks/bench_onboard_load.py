@@ -74,6 +74,7 @@ def main() -> int:
                                                 "--torch-threads", "1"]) for w in range(args.workers)]
         for child, line in [(tn, "serving"), (orch, "orchestrator ready"), *[(w, "ready") for w in workers]]:
             sup.wait_for_line(child, line, 180)
+        # Loopback rule: client_config (perception_common/transport/zenoh_config.py) turns multicast scouting and gossip off and connects only to the given endpoint.
         sessions = [zenoh.open(client_config(router)) for _ in robots]  # one per robot, as on the robots
         try:
             until = time.monotonic() + 30

@@ -45,6 +45,7 @@ def measure(mode: str, root: Path | None, reps: int, restarts: int) -> dict:
         opens = []
         for role, ident in (("responder", "t1"), ("robot", "r1"), ("observer", "o")):
             t = time.perf_counter()
+            # Loopback rule: client_config (perception_common/transport/zenoh_config.py) turns multicast scouting and gossip off and connects only to the given endpoint.
             sessions.append(zenoh.open(client_config(endpoint, 5000, cred(role, ident))))
             opens.append((time.perf_counter() - t) * 1000)
         server, robot, observer = sessions

@@ -148,6 +148,7 @@ def _sessions(config_for):
     sessions: list = []
 
     def make(*args, **kwargs):
+        # Loopback rule: client_config (perception_common/transport/zenoh_config.py) turns multicast scouting and gossip off and connects only to the given endpoint.
         s = zenoh.open(config_for(*args, **kwargs))
         sessions.append(s)
         return s

@@ -99,6 +99,7 @@ def test_sessions_without_a_fleet_certificate_cannot_connect(secure_fleet, tmp_p
     from perception_common.transport.zenoh_config import client_config
 
     # no client certificate at all (TLS to the router, trusting its CA)
+    # Loopback rule: client_config (perception_common/transport/zenoh_config.py) turns multicast scouting and gossip off and connects only to the given endpoint.
     cfg = client_config(secure_fleet.endpoint, 1500, secure_fleet.identity("robot", "x"))
     cfg.insert_json5("transport/link/tls/enable_mtls", "false")
     cfg.insert_json5("transport/link/tls/connect_certificate", "null")

@@ -95,6 +95,7 @@ class Fleet:
 
         from perception_common.transport.zenoh_config import client_config
 
+        # Loopback rule: client_config (perception_common/transport/zenoh_config.py) turns multicast scouting and gossip off and connects only to the given endpoint.
         s = zenoh.open(client_config(self.router, connect_timeout_ms=10_000))
         self._sessions.append(s)
         return s

@@ -26,7 +26,7 @@ from sqlalchemy import Connection, and_, bindparam, func, select, update
 from sqlalchemy.orm import Session
 
 from adapter_registry import db
-from adapter_registry.artifacts import ArtifactStore, LocalArtifactStore, check_safetensors, open_artifact_store
+from adapter_registry.artifacts import ArtifactStore, check_safetensors, open_artifact_store
 from adapter_registry.entities import (BASE_MODEL_KINDS, CHAMPION, R2SNET, TASKNET, AdapterVersion, AliasEvent,
                                        BaseModel, GcReport, Job, MetricDelta, Page, Robot, VersionDiff)
 from adapter_registry.errors import (ChecksumMismatch, InvalidInput, NothingToRollback, UnknownAlias,

@@ -19,7 +19,6 @@ import argparse
 import hashlib
 import json
 import logging
-import os
 import random
 import shutil
 import statistics

@@ -78,8 +78,6 @@ class ProposalModel(TopKProposer):
 
     def __init__(self, model, model_id: str = "tasknet", model_version: str = "untrained", top_k: int = 300,
                  batch_size: int = 8, metadata: dict | None = None):
-        import torch
-
         if top_k < 1 or batch_size < 1:
             raise ValueError("top_k and batch_size must be >= 1")
         self.model = model.eval()

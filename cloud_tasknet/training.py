@@ -443,3 +443,16 @@ def calibrate(model: TaskNet, samples: Sequence[Sample], nms_iou: float = 0.5, t
     return {"scale": a, "bias": b, "n_detections": int(len(y)), "n_correct": int(y.sum()), "n_images": len(samples),
             "ece_before": expected_calibration_error(before, y), "ece_after": expected_calibration_error(after, y),
             f"above_{threshold}_before": above(before), f"above_{threshold}_after": above(after)}
+
+
+def finetune_tasknet(tasknet_path: str, samples, seconds: float, seed: int = 0):
+    """The whole TaskNet fine-tuned on ``samples`` from its weights for ``seconds`` of CPU time
+    (1 thread, a short warm-up, lr 1e-3), then its confidence recalibrated on the same samples."""
+    cfg = TaskNetTrainConfig(minutes=seconds / 60.0, cpu_minutes=seconds / 60.0, lr=1e-3, warmup_steps=20,
+                             threads=1, seed=seed, init_weights=tasknet_path)
+    model = train_tasknet(list(samples), cfg, show_bar=False)
+    try:
+        calibrate(model, list(samples))
+    except ValueError:
+        pass  # too few detections to fit a calibration: keep the general one
+    return model

@@ -24,6 +24,7 @@ in ``perception_common.metrics``; images without GT doors are dropped, as there.
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -82,7 +83,8 @@ class Scored:
         [B] for weight rows [B, n_images]. Classes without GT in a row are left out of its mean."""
         w = np.ones((1, self.n_images)) if weights is None else np.asarray(weights, np.float64)
         aps = np.stack([_ap_rows(f, w) for f in self.classes])  # [C, B]
-        with np.errstate(invalid="ignore"), _quiet_nanmean():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # a row without any class: NaN is intended
             m = np.nanmean(aps, axis=0) * 100.0
         return float(m[0]) if weights is None else m
 
@@ -170,7 +172,7 @@ class Scored:
         counted = o.kind != 4
         order = np.argsort(-o.scores[counted], kind="stable")
         img, kind = o.image[counted][order], o.kind[counted][order]
-        n_gt = w_img @ _gt_per_image(mine)
+        n_gt = w_img @ mine.n_gt_per_image.astype(np.float64)
         out = np.full(len(w_img), np.nan)
         for a in range(0, len(w_img), chunk):
             w = w_img[a:a + chunk][:, img]  # [b, d]
@@ -181,25 +183,6 @@ class Scored:
             other_bfd = np.where(tp_b[a:a + chunk] <= 0, 0.0, cbfd[np.arange(len(w)), first])
             out[a:a + chunk] = np.where(ok, bfd_b[a:a + chunk] - other_bfd, np.nan)
         return 100.0 * out / np.maximum(n_gt, 1.0)
-
-
-def _gt_per_image(flags: IndicatorFlags) -> np.ndarray:
-    """Non-difficult GT doors per image, from the per-image counts kept by ``Scored.of``."""
-    return flags.n_gt_per_image.astype(np.float64)
-
-
-class _quiet_nanmean:
-    """Silence numpy's 'Mean of empty slice' for rows without any class (the NaN is intended)."""
-
-    def __enter__(self):
-        import warnings
-
-        self._w = warnings.catch_warnings()
-        self._w.__enter__()
-        warnings.simplefilter("ignore", RuntimeWarning)
-
-    def __exit__(self, *exc):
-        self._w.__exit__(*exc)
 
 
 def interval(samples: np.ndarray, level: float = CI_LEVEL) -> tuple[float, float]:

@@ -98,6 +98,8 @@ class AdaptationResult:
     history: list[float] = field(default_factory=list)  # mean training loss per epoch
     timings: dict = field(default_factory=dict)  # seconds per phase
     recalibrated_state: dict = field(default_factory=dict)  # the recalibrated TaskNet as an adapter
+    # {"recalibrated" / "adapted": (Scored, threshold, kind)} on the held-out share (not JSON)
+    heldout: dict = field(default_factory=dict)
 
 
 def split_indices(n: int, holdout: float, seed: int) -> tuple[list[int], list[int]]:
@@ -157,26 +159,31 @@ def adapter_state(model, config: AdaptationConfig) -> dict:
 
 
 def evaluate_split(test_samples: Sequence[Sample], test_proposals: Sequence[np.ndarray], refiners: dict,
-                   config: AdaptationConfig) -> dict:
-    """The yardstick on the held-out share: {"tasknet": .., "recalibrated": .., "adapted": ..}
-    (see the module docstring); ``refiners``: {"recalibrated": .., "adapted": ..} of any kind."""
+                   config: AdaptationConfig) -> tuple[dict, dict]:
+    """The yardstick on the held-out share -> (metrics {"tasknet": .., "recalibrated": ..,
+    "adapted": .., ...}, scored {"recalibrated" / "adapted": (Scored, threshold, kind)}) (see
+    the module docstring); ``refiners``: {"recalibrated": .., "adapted": ..} of any kind. The
+    scored detectors let the gate compare a champion on the same share without refining again."""
     from perception_common.yardstick import bootstrap_weights
-    from r2snet.evaluation import summary
+    from r2snet.evaluation import detections, summary
     from r2snet.refine import tasknet_baseline
 
     weights = bootstrap_weights(sum(1 for s in test_samples if len(s.boxes)), config.n_boot, config.split_seed)
-    rec = refiners["recalibrated"]
-    rec_m, rec_scored = summary([rec.detect(s.image, p) for s, p in zip(test_samples, test_proposals)], test_samples,
-                                rec.operating_threshold, weights)
+    scored = {}
+    metrics = {}
+    for name in ("recalibrated", "adapted"):
+        r = refiners[name]
+        thr = r.operating_threshold if r.operating_threshold is not None else config.conf_threshold
+        reference = scored["recalibrated"][0] if name == "adapted" else None
+        metrics[name], s = summary(detections(r, test_samples, test_proposals), test_samples, thr, weights, reference)
+        scored[name] = (s, float(thr), r.kind)
     base = [tasknet_baseline(p, s.width, s.height, config.k, config.nms_iou, 0.0) for p, s in zip(test_proposals, test_samples)]
-    tn_m, _ = summary([(d.boxes, d.scores, d.labels) for d in base], test_samples, config.tasknet_conf_threshold, weights,
-                      rec_scored)
-    ad = refiners["adapted"]
-    thr = ad.operating_threshold if ad.operating_threshold is not None else config.conf_threshold
-    ad_m, _ = summary([ad.detect(s.image, p) for s, p in zip(test_samples, test_proposals)], test_samples, thr, weights,
-                      rec_scored)
-    n_gt = sum(int((~np.asarray(s.difficult, bool)).sum()) if s.difficult is not None else len(s.boxes) for s in test_samples)
-    return {"tasknet": tn_m, "recalibrated": rec_m, "adapted": ad_m, "n_gt": n_gt, "n_images_with_doors": int(weights.shape[1])}
+    metrics["tasknet"], _ = summary([(d.boxes, d.scores, d.labels) for d in base], test_samples,
+                                    config.tasknet_conf_threshold, weights, scored["recalibrated"][0])
+    metrics["n_gt"] = sum(int((~np.asarray(s.difficult, bool)).sum()) if s.difficult is not None else len(s.boxes)
+                          for s in test_samples)
+    metrics["n_images_with_doors"] = int(weights.shape[1])
+    return metrics, scored
 
 
 def _adapt_anchored(model, train, config: AdaptationConfig, prog, cancel) -> tuple[dict, dict, list[float], dict]:
@@ -235,7 +242,7 @@ def adapt_split(train_samples: Sequence[Sample], train_proposals: Sequence[np.nd
         prog(0.9, "evaluating on the held-out share")
         base = model if config.method == "anchored" else pretrained  # r2snet: trained in place, the state holds it
         refiners = {"recalibrated": RecalibratedTaskNet(recal), "adapted": load_refiner(state, base, nms_iou=config.nms_iou)}
-        metrics = evaluate_split(test_samples, test_proposals, refiners, config) if len(test_samples) else {}
+        metrics, scored = evaluate_split(test_samples, test_proposals, refiners, config) if len(test_samples) else ({}, {})
         timings["evaluate"] = time.monotonic() - t
     except TrainingCancelled as e:
         raise AdaptationCancelled(str(e)) from None
@@ -247,7 +254,7 @@ def adapt_split(train_samples: Sequence[Sample], train_proposals: Sequence[np.nd
     metrics["kind"] = "r2snet_anchored" if config.method == "anchored" else "r2snet"
     metrics["n_train"], metrics["n_test"] = len(train), len(test_samples)
     prog(1.0, "done")
-    return AdaptationResult(state, metrics, config, time.monotonic() - t0, history, timings, recal.to_state())
+    return AdaptationResult(state, metrics, config, time.monotonic() - t0, history, timings, recal.to_state(), scored)
 
 
 def _adapt_r2snet(model, train, config: AdaptationConfig, prog, cancel) -> tuple[dict, list[float], dict]:

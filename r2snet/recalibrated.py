@@ -93,7 +93,6 @@ class RecalibratedTaskNet:
 
     def __init__(self, recalibration: Recalibration):
         self.recalibration = recalibration
-        self.config = dataclasses.replace(recalibration)  # what the agent logs
         self.precision = "float32"
         self.packed_layers = 0
 

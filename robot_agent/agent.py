@@ -49,8 +49,7 @@ from robot_agent.adapter_cache import AdapterCache, AdapterSlot, Installed
 from robot_agent.adapter_fetch import AdapterFetchError, fetch_adapter
 from robot_agent.adapter_trust import UntrustedAdapter, trust_from_credentials
 from robot_agent.cloud_rejoin import CloudRejoin
-from robot_agent.detection import (DetectorEvaluation, adapted_threshold, default_refiner_loader,
-                                   recalibrated_detections, tasknet_detections, threshold)
+from robot_agent.detection import DetectorEvaluation, adapted_threshold, default_refiner_loader, tasknet_detections, threshold
 from robot_agent.sources import Frame, FrameSource
 
 log = logging.getLogger("robot_agent.agent")
@@ -362,7 +361,10 @@ class Agent:
                     self.eval.thresholds["adapted"] = adapted_threshold(adapter.refiner, self.config.r2snet_threshold)
                     recal = getattr(adapter.refiner, "recalibration", None)
                     if recal is not None:
-                        self.eval.recalibrated.append(recalibrated_detections(proposals, w, h, recal))
+                        from r2snet.recalibrated import recalibrated_detections  # numpy only
+
+                        self.eval.recalibrated.append(
+                            recalibrated_detections([proposals], [(w, h)], recal.k, recal.nms_iou, recal.class_bias)[0])
                         self.eval.thresholds["recalibrated"] = recal.threshold
                 if adapter is not None and len(self.examples) < self.config.examples:
                     self._keep_example(frame, base, refined, adapter.version)

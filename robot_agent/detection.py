@@ -39,14 +39,6 @@ def default_refiner_loader(data: bytes, nms_iou: float = 0.5, precision: str = "
     return load_refiner(data, nms_iou=nms_iou, precision=precision)
 
 
-def recalibrated_detections(proposals: np.ndarray, width: int, height: int, recal: Any) -> tuple:
-    """The robot's recalibrated TaskNet on one frame, nothing thresholded -> (xyxy, conf, label)."""
-    from r2snet.refine import tasknet_baseline  # numpy only
-
-    d = tasknet_baseline(proposals, width, height, recal.k, recal.nms_iou, 0.0, recal.class_bias)
-    return d.boxes, d.scores, d.labels
-
-
 def adapted_threshold(refiner: Any, default: float) -> float:
     """The adapter's own operating point (chosen on the robot's pool at adaptation), else ``default``."""
     thr = getattr(refiner, "operating_threshold", None)

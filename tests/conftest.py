@@ -33,10 +33,10 @@ from __future__ import annotations
 import os
 import sys
 import threading
-import time
 from pathlib import Path
 
 import pytest
+from conditions import wait_for
 
 
 DECLARATION_TIMEOUT_S = 10.0
@@ -44,10 +44,7 @@ DECLARATION_TIMEOUT_S = 10.0
 
 def wait_until(predicate, timeout_s: float = DECLARATION_TIMEOUT_S, what: str = "condition") -> None:
     """Poll ``predicate()`` until it is true (a state another thread changes without an event)."""
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        assert time.monotonic() < deadline, f"{what} not reached within {timeout_s:.0f}s"
-        time.sleep(0.01)
+    assert wait_for(predicate, timeout_s, poll_s=0.01), f"{what} not reached within {timeout_s:.0f}s"
 
 
 def wait_for_token(session, key: str, timeout_s: float = DECLARATION_TIMEOUT_S) -> None:

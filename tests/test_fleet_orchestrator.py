@@ -8,7 +8,7 @@ import threading
 import numpy as np
 import pytest
 
-from fleet.services.orchestrator import Orchestrator, OrchestratorConfig, open_registry
+from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
 from perception_common.transport import keys, wire
 from fleet.services.upload_blobs import read_upload
 from perception_common.samples import Sample

@@ -338,6 +338,11 @@ def test_anchored_adaptation_and_its_kinds(tiny_world, pretrained):
         assert {"map_full", "map_full_lo", "map_full_hi", "map", "tp", "fp", "bfd", "threshold"} <= set(m[side])
         assert m[side]["map_full_lo"] <= m[side]["map_full"] <= m[side]["map_full_hi"]
     assert {"vs_recal", "vs_recal_lo", "vs_recal_hi", "bfd_ok"} <= set(m["adapted"])
+    # the scored held-out detectors the gate reuses are the ones the metrics describe
+    for side in ("recalibrated", "adapted"):
+        scored, thr, kind = res.heldout[side]
+        assert scored.map_full() == pytest.approx(m[side]["map_full"], nan_ok=True) and thr == m[side]["threshold"]
+    assert res.heldout["adapted"][2] == "r2snet_anchored" and res.heldout["recalibrated"][2] == "recalibrated_tasknet"
     # both files load as refiners of their kind; the adapter also carries the recalibration
     assert load_refiner(res.state_dict, pretrained).kind == "r2snet_anchored"
     rec = load_refiner(res.recalibrated_state)

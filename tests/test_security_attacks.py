@@ -16,15 +16,11 @@ import types
 import pytest
 
 from perception_common.transport import keys, wire
+from conditions import wait_for
 
 
-def _wait(cond, timeout_s: float = 15.0, step: float = 0.05) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(step)
-    return cond()
+def _wait(cond, timeout_s: float = 15.0) -> bool:
+    return bool(wait_for(cond, timeout_s))
 
 
 def _settle() -> None:

@@ -41,7 +41,6 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-import torch
 
 from perception_common.boxes import cxcywh_norm_to_xyxy, nms, pairwise_iou
 from perception_common.yardstick import Scored, bootstrap_weights, mean_interval
@@ -125,6 +124,7 @@ def _score(preds, test, threshold: float, recal: Scored | None, weights: np.ndar
 # ------------------------------------------------------------------------- one environment
 def run_environment(env_name: str, cfg: YardstickConfig, tasknet, pretrained, log: Log = print) -> tuple[dict, dict]:
     """-> ({method: metrics} + "info", {method: bootstrap mAP samples [B]})."""
+    from cloud_tasknet.training import finetune_tasknet
     from fleet.experiments.paper import finetune_tasknet_head
     from fleet.sim.dataset import load_or_render
     from fleet.sim.environment import load_environment
@@ -208,10 +208,10 @@ def run_environment(env_name: str, cfg: YardstickConfig, tasknet, pretrained, lo
         if name == "head_ft":
             model = finetune_tasknet_head(tasknet.model, pool, cfg.head_ft_epochs, seed=cfg.seed)
         elif name == "full_ft":
-            model = finetune_tasknet_full(cfg.tasknet, pool, cfg.full_ft_seconds, cfg.seed)
+            model = finetune_tasknet(cfg.tasknet, pool, cfg.full_ft_seconds, cfg.seed)
         else:
             extra = load_or_render(env, cfg.ceiling_frames, cfg.seed + 7919, cfg.cache_dir, cfg.workers)
-            model = finetune_tasknet_full(cfg.tasknet, pool + extra, cfg.ceiling_seconds, cfg.seed)
+            model = finetune_tasknet(cfg.tasknet, pool + extra, cfg.ceiling_seconds, cfg.seed)
         from cloud_tasknet.inference import ProposalModel
 
         ft = ProposalModel(model, top_k=cfg.k)
@@ -227,21 +227,6 @@ def run_environment(env_name: str, cfg: YardstickConfig, tasknet, pretrained, lo
                    "environment_file": str(getattr(env, "source", "") or env_name)}
     log(f"    top-{cfg.k} recall ceiling {res['info']['topk_recall']:.1f} %  [{res['info']['seconds']:.0f} s]")
     return res, boots
-
-
-def finetune_tasknet_full(tasknet_path: str, samples, seconds: float, seed: int = 0):
-    """The whole TaskNet fine-tuned on ``samples`` from its weights for ``seconds`` of CPU time
-    (1 thread, a short warm-up, lr 1e-3), then its confidence recalibrated on the same samples."""
-    from cloud_tasknet.training import TaskNetTrainConfig, calibrate, train_tasknet
-
-    cfg = TaskNetTrainConfig(minutes=seconds / 60.0, cpu_minutes=seconds / 60.0, lr=1e-3, warmup_steps=20,
-                             threads=1, seed=seed, init_weights=tasknet_path)
-    model = train_tasknet(list(samples), cfg, show_bar=False)
-    try:
-        calibrate(model, list(samples))
-    except ValueError:
-        pass  # too few detections to fit a calibration: keep the general one
-    return model
 
 
 # ---------------------------------------------------------------------------- all of it

@@ -381,7 +381,12 @@ class Worker:
             thr = refiner.operating_threshold if refiner.operating_threshold is not None else cfg.conf_threshold
             return Contender(Scored.of(detections(refiner, test, props), test), float(thr), refiner.kind, version)
 
-        adapter, recal = contender(self._load(res.state_dict, cfg)), contender(self._load(res.recalibrated_state, cfg))
+        def scored(name: str, state: dict) -> Contender:
+            # adapt() scored both on this same share (same split, same proposals): reuse them
+            done = (getattr(res, "heldout", None) or {}).get(name)
+            return Contender(*done) if done is not None else contender(self._load(state, cfg))
+
+        adapter, recal = scored("adapted", res.state_dict), scored("recalibrated", res.recalibrated_state)
         champ = None
         if champion is not None:
             try:

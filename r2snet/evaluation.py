@@ -6,7 +6,8 @@ shared by adaptation (what a version records), the fleet's gate and the experime
 - ``summary(scored, threshold, weights, reference)``: the figures of one detector on one image
   set: full-curve mAP with its bootstrap interval, the paper's thresholded mAP, TP / FP / BFD at
   its operating threshold, and against ``reference`` (the recalibrated TaskNet) the paired
-  full-curve difference and the BFD-at-the-same-TP rule.
+  full-curve difference and the BFD-at-the-same-TP rule; ``bfd_curve``: the lowest BFD the
+  detector reaches at each TP rate of ``TP_GRID`` (how it ranks doors against background).
 """
 from __future__ import annotations
 
@@ -17,6 +18,8 @@ import numpy as np
 from perception_common.metrics import evaluate
 from perception_common.yardstick import Scored, interval, paired_difference
 
+TP_GRID = (30, 40, 50)  # % of GT doors
+
 
 def detections(refiner: Any, samples: Sequence, proposals: Sequence[np.ndarray]) -> list[tuple]:
     """(boxes, scores, labels) per frame, after NMS, before any threshold."""
@@ -25,12 +28,13 @@ def detections(refiner: Any, samples: Sequence, proposals: Sequence[np.ndarray])
 
 def summary(preds: Sequence, samples: Sequence, threshold: float, weights: np.ndarray,
             reference: Scored | None = None) -> tuple[dict, Scored]:
-    """-> ({map_full, map_full_lo, map_full_hi, map, tp, fp, bfd, threshold[, vs_recal,
+    """-> ({map_full, map_full_lo, map_full_hi, map, tp, fp, bfd, threshold, bfd_curve[, vs_recal,
     vs_recal_lo, vs_recal_hi, bfd_recal_at_tp, tp_recal_at_bfd, bfd_ok]}, Scored)."""
     scored = Scored.of(preds, samples)
     lo, hi = interval(scored.map_full(weights))
     m = {"map_full": scored.map_full(), "map_full_lo": lo, "map_full_hi": hi,
-         "map": evaluate(preds, samples, threshold)["map"], **scored.indicators(threshold)}
+         "map": evaluate(preds, samples, threshold)["map"], **scored.indicators(threshold),
+         "bfd_curve": {str(t): scored.bfd_at_tp(t) for t in TP_GRID}}
     if reference is not None:
         d = paired_difference(scored, reference, weights)
         ok, bfd = scored.bfd_no_worse_than(reference, threshold, weights)

@@ -1,10 +1,12 @@
-"""`fleet experiments run|yardstick`.
+"""`fleet experiments run|yardstick|anchored-prior`.
 
 - ``run``: the paper's Table I, Fig. 4 and head ablation on simulated target environments
   (fleet/experiments/paper.py). Markdown tables, PNG plots and results.json land in ``--out``.
 - ``yardstick``: every method against the recalibrated TaskNet over the full curve, with
   bootstrap intervals, operating points and ceilings (fleet/experiments/yardstick.py);
   yardstick.json and yardstick.md land in ``--out``.
+- ``anchored-prior``: pre-trains the anchored head on many domain-randomised buildings and
+  scores it on held-out ones against the untrained head (fleet/experiments/anchored_prior.py).
 
 ``--json`` prints the figures as one JSON document on stdout (progress goes to stderr)."""
 from __future__ import annotations
@@ -39,6 +41,15 @@ def register(parser: argparse.ArgumentParser) -> None:
                    help="run nothing: combine finished runs on the same frames (later ones override a method) into --out")
     p.add_argument("--json", action="store_true", help="print the results as one JSON document on stdout")
     p.set_defaults(func=_yardstick)
+
+    from fleet.experiments.anchored_prior import DOOR_TARGETS, AnchoredPriorConfig
+
+    p = verbs.add_parser("anchored-prior", help="pre-train the anchored head on randomised buildings, score it on held-out ones")
+    add_config_flags(p, AnchoredPriorConfig, skip=("targets",))
+    p.add_argument("--targets", nargs="+", default=None, choices=DOOR_TARGETS, help="door targets to compare (default: all)")
+    p.add_argument("--out", default=None, help="also write the JSON document to this file")
+    p.add_argument("--json", action="store_true", help="print the results as one JSON document on stdout")
+    p.set_defaults(func=_anchored_prior)
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -101,4 +112,33 @@ def _yardstick(args: argparse.Namespace) -> int:
     (Path(cfg.out) / "yardstick.md").write_text(markdown(doc) + "\n")
     if args.json:
         print(json.dumps(doc, indent=2, default=str))
+    return 0
+
+
+def _anchored_prior(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from fleet.cli.config_flags import config_from_args
+    from fleet.experiments.anchored_prior import AnchoredPriorConfig, run_anchored_prior
+    from fleet.experiments.paper import stderr_log
+
+    try:
+        cfg = config_from_args(AnchoredPriorConfig, args, {"targets": tuple(args.targets) if args.targets else None})
+    except (ValueError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    import torch
+
+    torch.set_num_threads(1)  # the figures do not depend on it; 1 thread keeps a shared machine usable
+    try:
+        doc = run_anchored_prior(cfg, stderr_log if args.json else print)
+    except (FileNotFoundError, ValueError) as e:  # missing weights
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    text = json.dumps(doc, indent=2, default=str)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(text + "\n")
+    if args.json:
+        print(text)
     return 0

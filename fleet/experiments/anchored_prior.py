@@ -1,0 +1,175 @@
+"""Can the anchored head learn to rank doors above background better than the TaskNet does?
+(`fleet experiments anchored-prior`)
+
+The anchored adapter's BFD at a given TP rate depends only on how it ranks door boxes against
+background boxes. Adapted on a robot's ~300 frames its residual barely moves that ranking
+(docs/results.md). This experiment asks whether plenty of data would help: it pre-trains the
+same head (same 21 features: the frozen pre-trained R2SNet's head outputs, the TaskNet's
+confidence and class log-ratio, the box) on the deployed TaskNet's proposals over many
+domain-randomised buildings (fleet/sim/randomise.py; no target or evaluation environment),
+and scores it on held-out randomised buildings against the untrained head (which is the
+TaskNet with the dual decoding).
+
+Door targets compared: ``binary`` (IoU >= 0.5 with a GT, the shipped loss), ``soft``
+((IoU - 0.3) / 0.4 clipped to [0, 1]) and ``iou`` (the IoU itself on boxes that match a door).
+Reported per epoch: the held-out loss and full-curve mAP with a bootstrap 95 % interval, and
+the BFD at fixed TP rates (``bfd_curve``) next to the untrained head's.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from typing import Callable
+
+import numpy as np
+import torch
+
+from perception_common.boxes import cxcywh_norm_to_xyxy, pairwise_iou
+from perception_common.yardstick import Scored, bootstrap_weights, interval, paired_difference
+from r2snet.anchored import AnchoredData, AnchoredHead, fit_standardisation, head_loss, predict
+from r2snet.evaluation import TP_GRID
+
+Log = Callable[[str], None]
+DOOR_TARGETS = ("binary", "soft", "iou")
+
+
+@dataclass
+class AnchoredPriorConfig:
+    n_buildings: int = 160
+    frames_per_building: int = 16
+    val_buildings: int = 30  # the last ones: held out by building, not by frame
+    epochs: int = 6
+    lr: float = 1e-3
+    weight_decay: float = 0.01
+    batch_size: int = 16
+    targets: tuple[str, ...] = DOOR_TARGETS
+    k: int = 30
+    seed: int = 0
+    n_boot: int = 1000
+    tasknet: str = "weights/tasknet_general.safetensors"
+    pretrained: str | None = None
+
+    def __post_init__(self) -> None:
+        self.targets = tuple(self.targets)
+        bad = set(self.targets) - set(DOOR_TARGETS)
+        if bad:
+            raise ValueError(f"unknown door targets {sorted(bad)}; choose from {DOOR_TARGETS}")
+        if not 0 < self.val_buildings < self.n_buildings:
+            raise ValueError(f"val_buildings must be in 1..n_buildings-1, got {self.val_buildings} of {self.n_buildings}")
+
+
+def proposal_ious(data: AnchoredData) -> torch.Tensor:
+    """[N, k]: each proposal's best IoU with a GT door of its image (0 without doors)."""
+    out = torch.zeros(data.valid.shape)
+    for i, s in enumerate(data.samples):
+        if len(s.boxes):
+            boxes = cxcywh_norm_to_xyxy(data.proposals[i, :, :4].numpy(), s.width, s.height)
+            out[i] = torch.from_numpy(pairwise_iou(boxes, np.asarray(s.boxes)).max(1)).float()
+    return out
+
+
+def door_targets(name: str, relabel: torch.Tensor, iou: torch.Tensor) -> torch.Tensor | None:
+    """The door target [N, k] of ``name`` (None: the shipped binary target)."""
+    if name == "binary":
+        return None
+    if name == "soft":
+        return ((iou - 0.3) / 0.4).clamp(0.0, 1.0)
+    return torch.where(relabel > 0, iou, torch.zeros_like(iou))
+
+
+def build_buildings(cfg: AnchoredPriorConfig, tasknet, pretrained, log: Log = print) -> tuple[AnchoredData, np.ndarray]:
+    """Render every randomised building, propose, and build the head's data (mirrored too)
+    -> (AnchoredData of all frames, building index of each frame)."""
+    from fleet.sim.dataset import render_samples
+    from fleet.sim.randomise import random_environment
+    from r2snet.anchored import build_anchored_data
+    from r2snet.training import build_data, compute_features
+
+    parts, building = [], []
+    for a in range(0, cfg.n_buildings, 10):  # ten buildings at a time bound the memory of the images
+        samples = []
+        for b in range(a, min(cfg.n_buildings, a + 10)):
+            frames = render_samples(random_environment(b), cfg.frames_per_building, cfg.seed)
+            samples += frames
+            building += [b] * len(frames)
+        props = tasknet.propose_topk([s.image for s in samples], cfg.k)
+        data = build_data(samples, props, cfg.k, pretrained.config)
+        feats = compute_features(pretrained.bfnet, data.images)
+        feats_flip = compute_features(pretrained.bfnet, data.images, flip=True)
+        parts.append(build_anchored_data(pretrained, data, feats, feats_flip))
+        log(f"  buildings {a}..{min(cfg.n_buildings, a + 10) - 1}: {len(samples)} frames")
+    cat = lambda name: torch.cat([getattr(p, name) for p in parts])  # noqa: E731
+    return (AnchoredData(cat("x"), cat("x_flip"), cat("proposals"), cat("valid"), cat("relabel"),
+                         [s for p in parts for s in p.samples]), np.asarray(building))
+
+
+def _evaluate(head: AnchoredHead, val: AnchoredData, weights: np.ndarray,
+              reference: Scored | None = None) -> tuple[Scored, dict]:
+    scored = Scored.of(predict(head, val), val.samples)
+    lo, hi = interval(scored.map_full(weights))
+    figs = {"map_full": scored.map_full(), "map_full_lo": lo, "map_full_hi": hi,
+            "bfd_curve": {str(t): scored.bfd_at_tp(t) for t in TP_GRID}}
+    if reference is not None:
+        d = paired_difference(scored, reference, weights)
+        figs.update(vs_untrained=d["diff"], vs_untrained_lo=d["lo"], vs_untrained_hi=d["hi"])
+    return scored, figs
+
+
+def train_prior(train: AnchoredData, val: AnchoredData, target: str, cfg: AnchoredPriorConfig, weights: np.ndarray,
+                reference: Scored, log: Log = print) -> list[dict]:
+    """Train a fresh head on ``train`` with door target ``target``; held-out figures per epoch."""
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    head = AnchoredHead()
+    fit_standardisation(head, train)
+    opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    t_train = door_targets(target, train.relabel, proposal_ious(train))
+    t_val = door_targets(target, val.relabel, proposal_ious(val))
+    history = []
+    for epoch in range(1, cfg.epochs + 1):
+        head.train()
+        for idx in torch.randperm(len(train), generator=gen).split(cfg.batch_size):
+            mirror = torch.rand(len(idx), generator=gen) < 0.5
+            x = torch.where(mirror[:, None, None], train.x_flip[idx], train.x[idx])
+            loss = head_loss(head, x, train.proposals[idx], train.valid[idx], train.relabel[idx],
+                             None if t_train is None else t_train[idx])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        head.eval()
+        with torch.no_grad():
+            val_loss = float(head_loss(head, val.x, val.proposals, val.valid, val.relabel, t_val))
+        _, figs = _evaluate(head, val, weights, reference)
+        history.append({"epoch": epoch, "val_loss": val_loss, **figs})
+        log(f"    {target:<6} epoch {epoch}: val loss {val_loss:.4f}, full-curve mAP {figs['map_full']:.1f} "
+            f"[{figs['map_full_lo']:.1f}, {figs['map_full_hi']:.1f}], vs untrained {figs['vs_untrained']:+.1f} "
+            f"[{figs['vs_untrained_lo']:+.1f}, {figs['vs_untrained_hi']:+.1f}]")
+    return history
+
+
+def run_anchored_prior(cfg: AnchoredPriorConfig, log: Log = print) -> dict:
+    """-> {"config", "untrained", "targets": {target: [per-epoch figures]}, "best", "seconds"}."""
+    from cloud_tasknet.inference import ProposalModel
+    from r2snet.adaptation import load_pretrained
+
+    t0 = time.monotonic()
+    tasknet = ProposalModel.from_weights(cfg.tasknet, top_k=cfg.k)
+    pretrained = load_pretrained(cfg.pretrained)
+    log(f"anchored prior: {cfg.n_buildings} randomised buildings x {cfg.frames_per_building} frames "
+        f"({cfg.val_buildings} held out)")
+    data, building = build_buildings(cfg, tasknet, pretrained, log)
+    held = building >= cfg.n_buildings - cfg.val_buildings
+    train, val = data.subset(np.where(~held)[0].tolist()), data.subset(np.where(held)[0].tolist())
+    weights = bootstrap_weights(sum(1 for s in val.samples if len(s.boxes)), cfg.n_boot, cfg.seed)
+    untrained = AnchoredHead()
+    fit_standardisation(untrained, train)
+    untrained_scored, untrained_figs = _evaluate(untrained.eval(), val, weights)
+    log(f"    untrained head (the TaskNet, dual decoding): full-curve mAP {untrained_figs['map_full']:.1f} "
+        f"[{untrained_figs['map_full_lo']:.1f}, {untrained_figs['map_full_hi']:.1f}]")
+    histories = {t: train_prior(train, val, t, cfg, weights, untrained_scored, log) for t in cfg.targets}
+    best = {t: max(h, key=lambda r: r["map_full"]) for t, h in histories.items()}
+    return {"config": asdict(cfg), "n_train_frames": len(train), "n_val_frames": len(val),
+            "untrained": untrained_figs, "targets": histories,
+            "best": {t: {k: b[k] for k in ("epoch", "map_full", "vs_untrained", "vs_untrained_lo", "vs_untrained_hi")}
+                     for t, b in best.items()},
+            "seconds": round(time.monotonic() - t0, 1)}

@@ -121,15 +121,17 @@ class AnchoredData:
 
 
 def head_loss(head: AnchoredHead, x: torch.Tensor, proposals: torch.Tensor, valid: torch.Tensor,
-              relabel: torch.Tensor, door_target: torch.Tensor | None = None) -> torch.Tensor:
+              relabel: torch.Tensor, door_target: torch.Tensor | None = None,
+              door_weight: torch.Tensor | None = None) -> torch.Tensor:
     """BCE on door-ness over valid proposals + BCE on open-vs-closed over the proposals that
     match a door. The door target is 1 for IoU >= 0.5 with a GT unless ``door_target`` [B, k]
-    (soft, in [0, 1]) is given."""
+    (soft, in [0, 1]) is given; ``door_weight`` [B, k] weighs each proposal's door term."""
     door, cls = anchored_logits(proposals, head(x))
     is_door = (relabel > 0).float()
     v = valid.float()
     target = is_door if door_target is None else door_target
-    l_door = (F.binary_cross_entropy_with_logits(door, target, reduction="none") * v).sum() / v.sum().clamp_min(1)
+    w = v if door_weight is None else v * door_weight
+    l_door = (F.binary_cross_entropy_with_logits(door, target, reduction="none") * w).sum() / w.sum().clamp_min(1)
     pos = v * is_door
     l_cls = (F.binary_cross_entropy_with_logits(cls, (relabel == 2).float(), reduction="none") * pos).sum() / pos.sum().clamp_min(1)
     return l_door + l_cls

@@ -4,6 +4,7 @@ import math
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
@@ -28,9 +29,29 @@ def test_random_buildings_are_valid_reproducible_and_differ():
 def test_door_targets_on_hand_built_ious():
     relabel = torch.tensor([[0, 1, 2, 0]])
     iou = torch.tensor([[0.2, 0.5, 0.9, 0.45]])
-    assert door_targets("binary", relabel, iou) is None  # the shipped loss: IoU >= 0.5
-    assert torch.allclose(door_targets("soft", relabel, iou), torch.tensor([[0.0, 0.5, 1.0, 0.375]]))
-    assert torch.allclose(door_targets("iou", relabel, iou), torch.tensor([[0.0, 0.5, 0.9, 0.0]]))
+    assert door_targets("binary", relabel, iou) == (None, None)  # the shipped loss: IoU >= 0.5
+    assert torch.allclose(door_targets("soft", relabel, iou)[0], torch.tensor([[0.0, 0.5, 1.0, 0.375]]))
+    assert torch.allclose(door_targets("iou", relabel, iou)[0], torch.tensor([[0.0, 0.5, 0.9, 0.0]]))
+    # keeper: proposal 2 is its door's best box; proposal 1 (same door, worse) leaves the door term
+    target, weight = door_targets("keeper", relabel, iou, torch.tensor([[False, False, True, False]]))
+    assert target.tolist() == [[0.0, 0.0, 1.0, 0.0]] and weight.tolist() == [[1.0, 0.0, 1.0, 1.0]]
+
+
+def test_keepers_are_each_doors_best_valid_proposal():
+    from types import SimpleNamespace
+
+    from fleet.experiments.anchored_prior import proposal_ious
+    from r2snet.anchored import AnchoredData
+
+    # one 100x100 image, one door at [10, 10, 50, 90]; proposals as normalised cxcywh
+    props = torch.tensor([[[0.30, 0.50, 0.40, 0.80, 0.9, 1, 0], [0.31, 0.50, 0.40, 0.80, 0.8, 1, 0],
+                           [0.80, 0.20, 0.10, 0.10, 0.7, 1, 0], [0.30, 0.50, 0.40, 0.80, 0.9, 1, 0]]])
+    valid = torch.tensor([[False, True, True, True]])  # row 0 is padding even though it fits best
+    data = AnchoredData(torch.zeros(1, 4, 21), None, props, valid, torch.tensor([[0, 1, 0, 1]]),
+                        [SimpleNamespace(boxes=np.array([[10.0, 10.0, 50.0, 90.0]]), width=100, height=100)])
+    iou, keeper = proposal_ious(data)
+    assert keeper.tolist() == [[False, False, False, True]]
+    assert iou[0, 2] == 0.0 and iou[0, 3] > 0.99
 
 
 def test_config_refuses_bad_targets_and_splits():
@@ -49,7 +70,7 @@ def test_tiny_run_from_the_cli_reports_every_target(tmp_path):
     doc = json.loads(r.stdout)
     assert json.loads(out.read_text()) == doc
     assert doc["n_train_frames"] == 6 and doc["n_val_frames"] == 3
-    assert set(doc["targets"]) == {"binary", "soft", "iou"}
+    assert set(doc["targets"]) == {"binary", "soft", "iou", "keeper"}
     for hist in doc["targets"].values():
         assert [h["epoch"] for h in hist] == [1] and math.isfinite(hist[0]["val_loss"])
-    assert math.isfinite(doc["untrained"]["map_full"])
+    assert math.isfinite(doc["untrained"]["map_full"]) and 0 <= doc["untrained"]["door_ap"] <= 100

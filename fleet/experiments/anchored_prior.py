@@ -11,14 +11,19 @@ and scores it on held-out randomised buildings against the untrained head (which
 TaskNet with the dual decoding).
 
 Door targets compared: ``binary`` (IoU >= 0.5 with a GT, the shipped loss), ``soft``
-((IoU - 0.3) / 0.4 clipped to [0, 1]) and ``iou`` (the IoU itself on boxes that match a door).
-Reported per epoch: the held-out loss and full-curve mAP with a bootstrap 95 % interval, and
-the BFD at fixed TP rates (``bfd_curve``) next to the untrained head's.
+((IoU - 0.3) / 0.4 clipped to [0, 1]), ``iou`` (the IoU itself on boxes that match a door) and
+``keeper`` (only each door's best proposal is a positive; the door's other boxes, which NMS
+removes anyway, are left out of the door term).
+Reported per epoch: the held-out loss and full-curve mAP with a bootstrap 95 % interval, the
+BFD at fixed TP rates (``bfd_curve``) next to the untrained head's, and ``door_ap``: the
+class-agnostic AP of the door score alone (one box per proposal, classes ignored), i.e. how
+well the head separates doors from background, whatever their class.
 """
 from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass
+from types import SimpleNamespace
 from typing import Callable
 
 import numpy as np
@@ -30,7 +35,7 @@ from r2snet.anchored import AnchoredData, AnchoredHead, fit_standardisation, hea
 from r2snet.evaluation import TP_GRID
 
 Log = Callable[[str], None]
-DOOR_TARGETS = ("binary", "soft", "iou")
+DOOR_TARGETS = ("binary", "soft", "iou", "keeper")
 
 
 @dataclass
@@ -58,23 +63,33 @@ class AnchoredPriorConfig:
             raise ValueError(f"val_buildings must be in 1..n_buildings-1, got {self.val_buildings} of {self.n_buildings}")
 
 
-def proposal_ious(data: AnchoredData) -> torch.Tensor:
-    """[N, k]: each proposal's best IoU with a GT door of its image (0 without doors)."""
-    out = torch.zeros(data.valid.shape)
+def proposal_ious(data: AnchoredData) -> tuple[torch.Tensor, torch.Tensor]:
+    """-> (IoU [N, k]: each proposal's best IoU with a GT door of its image, 0 without doors;
+    keeper [N, k] bool: the best valid proposal of each GT door, if its IoU is >= 0.5)."""
+    iou_best = torch.zeros(data.valid.shape)
+    keeper = torch.zeros(data.valid.shape, dtype=torch.bool)
     for i, s in enumerate(data.samples):
         if len(s.boxes):
             boxes = cxcywh_norm_to_xyxy(data.proposals[i, :, :4].numpy(), s.width, s.height)
-            out[i] = torch.from_numpy(pairwise_iou(boxes, np.asarray(s.boxes)).max(1)).float()
-    return out
+            iou = pairwise_iou(boxes, np.asarray(s.boxes))
+            iou[~data.valid[i].numpy()] = -1.0
+            iou_best[i] = torch.from_numpy(iou.max(1)).float().clamp_min(0.0)
+            best = iou.argmax(0)
+            keeper[i, torch.from_numpy(best[iou[best, np.arange(iou.shape[1])] >= 0.5])] = True
+    return iou_best, keeper
 
 
-def door_targets(name: str, relabel: torch.Tensor, iou: torch.Tensor) -> torch.Tensor | None:
-    """The door target [N, k] of ``name`` (None: the shipped binary target)."""
+def door_targets(name: str, relabel: torch.Tensor, iou: torch.Tensor,
+                 keeper: torch.Tensor | None = None) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """(door target [N, k], door weight [N, k]) of ``name``; None: the shipped binary form."""
     if name == "binary":
-        return None
+        return None, None
     if name == "soft":
-        return ((iou - 0.3) / 0.4).clamp(0.0, 1.0)
-    return torch.where(relabel > 0, iou, torch.zeros_like(iou))
+        return ((iou - 0.3) / 0.4).clamp(0.0, 1.0), None
+    if name == "iou":
+        return torch.where(relabel > 0, iou, torch.zeros_like(iou)), None
+    keeper = keeper.float()
+    return keeper, (relabel == 0).float() + keeper
 
 
 def build_buildings(cfg: AnchoredPriorConfig, tasknet, pretrained, log: Log = print) -> tuple[AnchoredData, np.ndarray]:
@@ -103,12 +118,21 @@ def build_buildings(cfg: AnchoredPriorConfig, tasknet, pretrained, log: Log = pr
                          [s for p in parts for s in p.samples]), np.asarray(building))
 
 
+def _class_agnostic(predictions: list, samples: list) -> tuple[list, list]:
+    """Every label (predicted and GT) set to 0: door or not, whatever the class."""
+    preds = [(b, sc, np.zeros(len(lab), np.int64)) for b, sc, lab in predictions]
+    gts = [SimpleNamespace(boxes=s.boxes, labels=np.zeros(len(s.labels), np.int64), difficult=s.difficult,
+                           width=s.width, height=s.height) for s in samples]
+    return preds, gts
+
+
 def _evaluate(head: AnchoredHead, val: AnchoredData, weights: np.ndarray,
               reference: Scored | None = None) -> tuple[Scored, dict]:
     scored = Scored.of(predict(head, val), val.samples)
     lo, hi = interval(scored.map_full(weights))
+    door = Scored.of(*_class_agnostic(predict(head, val, decoding="argmax"), val.samples))
     figs = {"map_full": scored.map_full(), "map_full_lo": lo, "map_full_hi": hi,
-            "bfd_curve": {str(t): scored.bfd_at_tp(t) for t in TP_GRID}}
+            "bfd_curve": {str(t): scored.bfd_at_tp(t) for t in TP_GRID}, "door_ap": door.map_full()}
     if reference is not None:
         d = paired_difference(scored, reference, weights)
         figs.update(vs_untrained=d["diff"], vs_untrained_lo=d["lo"], vs_untrained_hi=d["hi"])
@@ -123,8 +147,9 @@ def train_prior(train: AnchoredData, val: AnchoredData, target: str, cfg: Anchor
     head = AnchoredHead()
     fit_standardisation(head, train)
     opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    t_train = door_targets(target, train.relabel, proposal_ious(train))
-    t_val = door_targets(target, val.relabel, proposal_ious(val))
+    t_train, w_train = door_targets(target, train.relabel, *proposal_ious(train))
+    t_val, w_val = door_targets(target, val.relabel, *proposal_ious(val))
+    pick = lambda t, idx: None if t is None else t[idx]  # noqa: E731
     history = []
     for epoch in range(1, cfg.epochs + 1):
         head.train()
@@ -132,18 +157,18 @@ def train_prior(train: AnchoredData, val: AnchoredData, target: str, cfg: Anchor
             mirror = torch.rand(len(idx), generator=gen) < 0.5
             x = torch.where(mirror[:, None, None], train.x_flip[idx], train.x[idx])
             loss = head_loss(head, x, train.proposals[idx], train.valid[idx], train.relabel[idx],
-                             None if t_train is None else t_train[idx])
+                             pick(t_train, idx), pick(w_train, idx))
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
         head.eval()
         with torch.no_grad():
-            val_loss = float(head_loss(head, val.x, val.proposals, val.valid, val.relabel, t_val))
+            val_loss = float(head_loss(head, val.x, val.proposals, val.valid, val.relabel, t_val, w_val))
         _, figs = _evaluate(head, val, weights, reference)
         history.append({"epoch": epoch, "val_loss": val_loss, **figs})
         log(f"    {target:<6} epoch {epoch}: val loss {val_loss:.4f}, full-curve mAP {figs['map_full']:.1f} "
             f"[{figs['map_full_lo']:.1f}, {figs['map_full_hi']:.1f}], vs untrained {figs['vs_untrained']:+.1f} "
-            f"[{figs['vs_untrained_lo']:+.1f}, {figs['vs_untrained_hi']:+.1f}]")
+            f"[{figs['vs_untrained_lo']:+.1f}, {figs['vs_untrained_hi']:+.1f}], door AP {figs['door_ap']:.1f}")
     return history
 
 
@@ -165,11 +190,11 @@ def run_anchored_prior(cfg: AnchoredPriorConfig, log: Log = print) -> dict:
     fit_standardisation(untrained, train)
     untrained_scored, untrained_figs = _evaluate(untrained.eval(), val, weights)
     log(f"    untrained head (the TaskNet, dual decoding): full-curve mAP {untrained_figs['map_full']:.1f} "
-        f"[{untrained_figs['map_full_lo']:.1f}, {untrained_figs['map_full_hi']:.1f}]")
+        f"[{untrained_figs['map_full_lo']:.1f}, {untrained_figs['map_full_hi']:.1f}], door AP {untrained_figs['door_ap']:.1f}")
     histories = {t: train_prior(train, val, t, cfg, weights, untrained_scored, log) for t in cfg.targets}
     best = {t: max(h, key=lambda r: r["map_full"]) for t, h in histories.items()}
     return {"config": asdict(cfg), "n_train_frames": len(train), "n_val_frames": len(val),
             "untrained": untrained_figs, "targets": histories,
-            "best": {t: {k: b[k] for k in ("epoch", "map_full", "vs_untrained", "vs_untrained_lo", "vs_untrained_hi")}
+            "best": {t: {k: b[k] for k in ("epoch", "map_full", "vs_untrained", "vs_untrained_lo", "vs_untrained_hi", "door_ap")}
                      for t, b in best.items()},
             "seconds": round(time.monotonic() - t0, 1)}

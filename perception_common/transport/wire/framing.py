@@ -187,14 +187,18 @@ def _finite_float(text: str) -> float:
     return value
 
 
-def _check_range(cls_name: str, name: str, value: float | int | None, lo: float | None = None,
-                 hi: float | None = None) -> None:
-    """WireError unless lo <= value <= hi (a None value, an optional field left out, passes)."""
-    if value is None:
-        return
-    if (lo is not None and value < lo) or (hi is not None and value > hi):
-        span = f"[{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}]"
-        raise WireError(f"{cls_name}.{name} = {_short(value)} outside {span}")
+def _check_ranges(msg: Any, **bounds: float | tuple) -> None:
+    """WireError unless each named field of ``msg`` is within its bounds: a number is the lowest
+    allowed value, a pair (lo, hi) both ends (None: unbounded). A None value (an optional field
+    left out) passes."""
+    for name, bound in bounds.items():
+        lo, hi = bound if isinstance(bound, tuple) else (bound, None)
+        value = getattr(msg, name)
+        if value is None:
+            continue
+        if (lo is not None and value < lo) or (hi is not None and value > hi):
+            span = f"[{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}]"
+            raise WireError(f"{type(msg).__name__}.{name} = {_short(value)} outside {span}")
 
 
 def _check_sha256(cls_name: str, name: str, value: str) -> None:
@@ -368,9 +372,12 @@ def _validate(msg: Any) -> None:
         check()
 
 
-def _check_text(cls_name: str, name: str, value: str | None, max_len: int = 256) -> None:
-    if value is not None and len(value) > max_len:
-        raise WireError(f"{cls_name}.{name} longer than {max_len} characters")
+def _check_texts(msg: Any, **max_lens: int) -> None:
+    """WireError if a named text field of ``msg`` is longer than its limit (None passes)."""
+    for name, max_len in max_lens.items():
+        value = getattr(msg, name)
+        if value is not None and len(value) > max_len:
+            raise WireError(f"{type(msg).__name__}.{name} longer than {max_len} characters")
 
 
 # --------------------------------------------------------------------------------------------
@@ -389,17 +396,19 @@ class ErrorReply:
     retry_after_s: float | None = None
 
     def validate(self) -> None:
-        if self.code not in ERROR_CODES:
-            raise WireError(f"ErrorReply.code {self.code!r} not in {sorted(ERROR_CODES)}")
-        _check_text("ErrorReply", "message", self.message, 4096)
-        _check_text("ErrorReply", "request_id", self.request_id, 128)
-        _check_retry_after("ErrorReply", self.retry_after_s)
+        _check_refusal(self, ERROR_CODES)
+        _check_texts(self, request_id=128)
 
 
 MAX_RETRY_AFTER_S = 600.0
 
 
-def _check_retry_after(cls_name: str, value: float | None) -> None:
-    if value is not None and not 0.0 <= value <= MAX_RETRY_AFTER_S:
-        raise WireError(f"{cls_name}.retry_after_s must be within [0, {MAX_RETRY_AFTER_S:.0f}] s, got {value!r}")
-
+def _check_refusal(msg: Any, codes: frozenset) -> None:
+    """The checks ErrorReply and UploadError share: ``code`` one of ``codes``, ``message`` at
+    most 4096 characters, ``retry_after_s`` within [0, MAX_RETRY_AFTER_S] or None."""
+    name = type(msg).__name__
+    if msg.code not in codes:
+        raise WireError(f"{name}.code {msg.code!r} not in {sorted(codes)}")
+    _check_texts(msg, message=4096)
+    if msg.retry_after_s is not None and not 0.0 <= msg.retry_after_s <= MAX_RETRY_AFTER_S:
+        raise WireError(f"{name}.retry_after_s must be within [0, {MAX_RETRY_AFTER_S:.0f}] s, got {msg.retry_after_s!r}")

@@ -11,10 +11,10 @@ import numpy as np
 
 from perception_common.transport.wire.framing import (
     WireError,
-    _check_range,
-    _check_retry_after,
+    _check_ranges,
+    _check_refusal,
     _check_sha256,
-    _check_text,
+    _check_texts,
     message,
 )
 
@@ -38,8 +38,7 @@ class ProposalsRequest:
     def validate(self) -> None:
         # The range of k is the responder's policy (its max_k, answered with bad_k); here only
         # the type and sign are checked.
-        _check_text("ProposalsRequest", "request_id", self.request_id, 128)
-        _check_text("ProposalsRequest", "client_id", self.client_id, 128)
+        _check_texts(self, request_id=128, client_id=128)
 
 
 MAX_IMAGE_SIDE = 1 << 16  # pixels: no image side on the wire is larger
@@ -89,11 +88,8 @@ class ProposalsReply:
             raise WireError(f"ProposalsReply.proposals must be float32 [n, 7], got {getattr(p, 'dtype', type(p))} {getattr(p, 'shape', '')}")
         if self.image_width <= 0 or self.image_height <= 0:
             raise WireError(f"ProposalsReply image size must be positive, got {self.image_width}x{self.image_height}")
-        _check_range("ProposalsReply", "image_width", self.image_width, 1, MAX_IMAGE_SIDE)
-        _check_range("ProposalsReply", "image_height", self.image_height, 1, MAX_IMAGE_SIDE)
-        _check_range("ProposalsReply", "inference_ms", self.inference_ms, 0)
-        _check_range("ProposalsReply", "server_ms", self.server_ms, 0)
-        _check_range("ProposalsReply", "batch_size", self.batch_size, 1, 1 << 16)
+        _check_ranges(self, image_width=(1, MAX_IMAGE_SIDE), image_height=(1, MAX_IMAGE_SIDE), inference_ms=0,
+                      server_ms=0, batch_size=(1, 1 << 16))
         problem = proposal_rows_problem(p)
         if problem:
             raise WireError(f"ProposalsReply.proposals: {problem}")
@@ -137,8 +133,7 @@ class OnboardBegin:
     environment: str | None = None
 
     def validate(self) -> None:
-        _check_text("OnboardBegin", "robot_id", self.robot_id, 64)
-        _check_text("OnboardBegin", "environment", self.environment, 128)
+        _check_texts(self, robot_id=64, environment=128)
 
 
 @message(101)
@@ -155,7 +150,7 @@ class OnboardChunk:
     def validate(self) -> None:
         if self.index < 0:
             raise WireError(f"OnboardChunk.index must be >= 0, got {self.index}")
-        _check_text("OnboardChunk", "upload_id", self.upload_id, 64)
+        _check_texts(self, upload_id=64)
 
 
 @message(102)
@@ -184,8 +179,7 @@ class UploadAck:
     n_chunks: int
 
     def validate(self) -> None:
-        _check_range("UploadAck", "n_chunks", self.n_chunks, 0)
-        _check_range("UploadAck", "received", self.received, 0, self.n_chunks)
+        _check_ranges(self, n_chunks=0, received=(0, self.n_chunks))
 
 
 @message(105)
@@ -200,10 +194,7 @@ class UploadError:
     retry_after_s: float | None = None
 
     def validate(self) -> None:
-        if self.code not in UPLOAD_ERROR_CODES:
-            raise WireError(f"UploadError.code {self.code!r} not in {sorted(UPLOAD_ERROR_CODES)}")
-        _check_text("UploadError", "message", self.message, 4096)
-        _check_retry_after("UploadError", self.retry_after_s)
+        _check_refusal(self, UPLOAD_ERROR_CODES)
 
 
 @message(106)
@@ -217,8 +208,7 @@ class OnboardAccepted:
     n_samples: int
 
     def validate(self) -> None:
-        _check_range("OnboardAccepted", "job_id", self.job_id, 1)
-        _check_range("OnboardAccepted", "n_samples", self.n_samples, 0)
+        _check_ranges(self, job_id=1, n_samples=0)
 
 
 # ---- jobs (120-129): status and progress on keys.job_status(robot), queries on keys.jobs ----
@@ -234,7 +224,7 @@ class JobStatusQuery:
     job_id: int | None = None
 
     def validate(self) -> None:
-        _check_range("JobStatusQuery", "job_id", self.job_id, 1)
+        _check_ranges(self, job_id=1)
 
 
 @message(121)
@@ -259,12 +249,8 @@ class JobStatus:
     def validate(self) -> None:
         if self.state not in JOB_STATES:
             raise WireError(f"JobStatus.state {self.state!r} not in {sorted(JOB_STATES)}")
-        _check_range("JobStatus", "job_id", self.job_id, 1)
-        _check_range("JobStatus", "progress", self.progress, 0.0, 1.0)
-        _check_range("JobStatus", "version", self.version, 1)
-        _check_range("JobStatus", "stamp", self.stamp, 0.0)
-        _check_text("JobStatus", "message", self.message, 4096)
-        _check_text("JobStatus", "error", self.error, 8192)
+        _check_ranges(self, job_id=1, progress=(0.0, 1.0), version=1, stamp=0.0)
+        _check_texts(self, message=4096, error=8192)
 
 
 @message(122)
@@ -293,9 +279,7 @@ class ChampionAnnouncement:
     signature: str | None = None
 
     def validate(self) -> None:
-        _check_range("ChampionAnnouncement", "version", self.version, 1)
-        _check_range("ChampionAnnouncement", "size", self.size, 0)
-        _check_range("ChampionAnnouncement", "stamp", self.stamp, 0.0)
+        _check_ranges(self, version=1, size=0, stamp=0.0)
         _check_sha256("ChampionAnnouncement", "sha256", self.sha256)
 
 
@@ -315,7 +299,7 @@ class AdapterFetchRequest:
     def validate(self) -> None:
         if self.index < 0 or not 1 <= self.chunk_size <= 4 << 20:
             raise WireError(f"AdapterFetchRequest: index {self.index} / chunk_size {self.chunk_size} out of range")
-        _check_range("AdapterFetchRequest", "version", self.version, 1)
+        _check_ranges(self, version=1)
 
 
 @message(132)
@@ -338,12 +322,8 @@ class AdapterChunk:
     signature: str | None = None
 
     def validate(self) -> None:
-        _check_range("AdapterChunk", "version", self.version, 1)
         _check_sha256("AdapterChunk", "sha256", self.sha256)
-        _check_range("AdapterChunk", "chunk_size", self.chunk_size, 1, 4 << 20)
-        _check_range("AdapterChunk", "total_size", self.total_size, 0)
-        _check_range("AdapterChunk", "n_chunks", self.n_chunks, 1)
-        _check_range("AdapterChunk", "index", self.index, 0, self.n_chunks - 1)
+        _check_ranges(self, version=1, chunk_size=(1, 4 << 20), total_size=0, n_chunks=1, index=(0, self.n_chunks - 1))
         if len(self.data) > self.chunk_size:
             raise WireError(f"AdapterChunk: {len(self.data)} data bytes exceed chunk_size {self.chunk_size}")
 
@@ -396,19 +376,14 @@ class Detections:
     tasknet_error: str | None = None
 
     def validate(self) -> None:
-        _check_text("Detections", "tasknet_error", self.tasknet_error, 64)
         b = self.boxes
         if not isinstance(b, np.ndarray) or b.dtype != np.float32 or b.ndim != 2 or b.shape[1] != 6:
             raise WireError(f"Detections.boxes must be float32 [n, 6], got {getattr(b, 'dtype', type(b))} {getattr(b, 'shape', '')}")
         if self.mode not in ("adapted", "tasknet", "none"):
             raise WireError(f"Detections.mode {self.mode!r} not adapted/tasknet/none")
-        _check_range("Detections", "frame_index", self.frame_index, 0)
-        _check_range("Detections", "width", self.width, 0, MAX_IMAGE_SIDE)
-        _check_range("Detections", "height", self.height, 0, MAX_IMAGE_SIDE)
-        _check_range("Detections", "latency_ms", self.latency_ms, 0.0)
-        _check_range("Detections", "adapter_version", self.adapter_version, 1)
-        _check_range("Detections", "stamp", self.stamp, 0.0)
-        _check_text("Detections", "source_id", self.source_id, 256)
+        _check_ranges(self, frame_index=0, width=(0, MAX_IMAGE_SIDE), height=(0, MAX_IMAGE_SIDE), latency_ms=0.0,
+                      adapter_version=1, stamp=0.0)
+        _check_texts(self, tasknet_error=64, source_id=256)
 
 
 @message(141)
@@ -427,6 +402,4 @@ class Health:
     stamp: float = 0.0
 
     def validate(self) -> None:
-        for name in ("frames", "fps", "tasknet_failures", "rss_mb", "stamp"):
-            _check_range("Health", name, getattr(self, name), 0)
-        _check_range("Health", "adapter_version", self.adapter_version, 1)
+        _check_ranges(self, frames=0, fps=0, tasknet_failures=0, rss_mb=0, stamp=0, adapter_version=1)

@@ -89,6 +89,10 @@ def add_config_flags(parser: argparse.ArgumentParser, cls: type, skip: tuple[str
             parser.add_argument(flag, dest=f.name, type=_parser_for(t), default=None, help=text)
 
 
+class UsageError(Exception):
+    """Bad input on the command line: ``fleet.cli.main`` prints ``error: <message>`` and exits 2."""
+
+
 def config_from_args(cls: type, args: argparse.Namespace, extra: dict[str, Any] | None = None):
     """Defaults <- --config file <- flags (<- ``extra``)."""
     from perception_common.config import load_config
@@ -104,6 +108,14 @@ def config_from_args(cls: type, args: argparse.Namespace, extra: dict[str, Any] 
     return cfg
 
 
+def config_or_usage_error(cls: type, args: argparse.Namespace, extra: dict[str, Any] | None = None):
+    """``config_from_args``, with a bad file, flag or value raised as UsageError (exit 2)."""
+    try:
+        return config_from_args(cls, args, extra)
+    except (OSError, ValueError, TypeError) as e:
+        raise UsageError(str(e)) from e
+
+
 def register_service(parser: argparse.ArgumentParser, cls: type, run: Any, what: str) -> None:
     """A service noun (`fleet orchestrator`, `fleet worker`): every field of ``cls`` as a flag,
     then ``run(config) -> exit code``. Bad settings exit 2; a failure while running exits 1."""
@@ -115,11 +127,7 @@ def register_service(parser: argparse.ArgumentParser, cls: type, run: Any, what:
     def _run(args: argparse.Namespace) -> int:
         import sys
 
-        try:
-            config = config_from_args(cls, args)
-        except (OSError, ValueError, TypeError) as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
+        config = config_or_usage_error(cls, args)
         try:
             with service_runtime(args, what, getattr(config, "worker_id", None) or None):
                 return run(config)

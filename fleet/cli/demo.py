@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 
 
 def register(parser: argparse.ArgumentParser) -> None:
@@ -15,12 +14,7 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from fleet.cli.config_flags import config_from_args
+    from fleet.cli.config_flags import config_or_usage_error
     from fleet.demo.run import DemoConfig, run_demo
 
-    try:
-        config = config_from_args(DemoConfig, args)
-    except (OSError, ValueError, TypeError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return run_demo(config, as_json=args.json)
+    return run_demo(config_or_usage_error(DemoConfig, args), as_json=args.json)

@@ -42,18 +42,14 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from fleet.cli.config_flags import config_from_args
+    from fleet.cli.config_flags import config_or_usage_error
     from fleet.experiments.paper import ExperimentConfig, quick_config, run_experiments, stderr_log
 
     extra = {"envs": tuple(args.envs) if args.envs else None, "env_files": tuple(args.env_file) if args.env_file else None,
              "fractions": tuple(args.fractions) if args.fractions else None, "ks": tuple(args.ks) if args.ks else None}
-    try:
-        cfg = config_from_args(ExperimentConfig, args, extra)
-        if args.quick:
-            cfg = quick_config(cfg)
-    except (ValueError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    cfg = config_or_usage_error(ExperimentConfig, args, extra)
+    if args.quick:
+        cfg = quick_config(cfg)
     log = stderr_log if args.json else print
     import torch
 
@@ -74,16 +70,12 @@ def _run(args: argparse.Namespace) -> int:
 def _yardstick(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from fleet.cli.config_flags import config_from_args
+    from fleet.cli.config_flags import config_or_usage_error
     from fleet.experiments.paper import stderr_log
     from fleet.experiments.yardstick import YardstickConfig, markdown, run_yardstick
 
     extra = {"envs": tuple(args.envs) if args.envs else None, "methods": tuple(args.methods) if args.methods else None}
-    try:
-        cfg = config_from_args(YardstickConfig, args, extra)
-    except (ValueError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    cfg = config_or_usage_error(YardstickConfig, args, extra)
     if args.combine:
         from fleet.experiments.yardstick import combine_runs
 

@@ -10,6 +10,8 @@ import argparse
 import importlib
 import sys
 
+from fleet.cli.config_flags import UsageError
+
 DISTRIBUTION = "door-fleet"  # the name in pyproject.toml
 
 # noun -> (module defining register(parser), one-line help)
@@ -85,6 +87,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(func(args) or 0)
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

@@ -56,16 +56,12 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def _pretrain(args: argparse.Namespace) -> int:
-    from fleet.cli.config_flags import config_from_args
+    from fleet.cli.config_flags import config_or_usage_error
     from fleet.pipelines.r2snet_pretrain import PretrainConfig, command_line, run_pretrain
 
-    try:
-        cfg = config_from_args(PretrainConfig, args, {"segments": tuple(args.segments) if args.segments else None,
-                                                      "only": tuple(args.only) if args.only else None,
-                                                      "loo_folds": tuple(args.loo_folds) if args.loo_folds else None})
-    except (ValueError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    cfg = config_or_usage_error(PretrainConfig, args, {"segments": tuple(args.segments) if args.segments else None,
+                                                       "only": tuple(args.only) if args.only else None,
+                                                       "loo_folds": tuple(args.loo_folds) if args.loo_folds else None})
     try:
         run_pretrain(cfg, command=command_line())
     except (FileNotFoundError, ValueError) as e:

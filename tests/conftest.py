@@ -12,7 +12,7 @@ Fixtures:
   free loopback port; its ``tcp/127.0.0.1:<port>`` endpoint.
 - ``zenoh_session``: a client session connected to ``router_endpoint``, closed after the test.
 - ``open_session``: factory ``open_session() -> session`` for tests needing several clients;
-  all closed after the test (``module_sessions``: the same for a module-scoped fixture).
+  all closed after the test.
 - ``supervisor``: the fleet's process launcher for tests that run real processes (a router:
   ``supervisor.start("router", ["router", "--listen", ep, "--credentials", ROOT])``); all
   stopped after the test.
@@ -163,12 +163,6 @@ def _plain_config(router_endpoint: str):
 @pytest.fixture
 def open_session(router_endpoint):
     """Factory of client sessions on ``router_endpoint``; all closed after the test."""
-    yield from _sessions(_plain_config(router_endpoint))
-
-
-@pytest.fixture(scope="module")
-def module_sessions(router_endpoint):
-    """``open_session`` for module-scoped fixtures: all closed after the module."""
     yield from _sessions(_plain_config(router_endpoint))
 
 

@@ -143,52 +143,48 @@ def test_layout_is_accepted_by_fleet_r2snet_adapt(tmp_path, layout, capsys):
     assert rc == 2 and "TaskNet weights not found" in capsys.readouterr().err
 
 
-def _malformed(tmp_path, layout, edit) -> str:
+# Ultralytics data.yaml files that read_samples refuses -> what the error says.
+BAD_DATA_YAML = [
+    ("train: ../../elsewhere\nnames: [closed, open]\n", "data.yaml: 'train': not a file name inside the dataset folder"),
+    ("train: /etc\nnames: [closed, open]\n", "data.yaml: 'train': not a file name inside the dataset folder"),
+    ("train: images/nope\nnames: [closed, open]\n", "data.yaml: 'train': image folder 'images/nope' is not in the dataset"),
+    ("train: [images/train, 7]\nnames: [closed, open]\n", "data.yaml: 'train'[1] must be a folder name"),
+    ("train: images/train\nnc: 3\nnames: [closed, open]\n", "data.yaml: 'nc' is 3 but 'names' lists 2 classes"),
+    ("train: images/train\nnames: {0: closed, 2: open}\n", "data.yaml: 'names' must map the ids 0..n-1"),
+    ("train: [images/train\n", "data.yaml: not valid YAML"),
+    ("- train\n", "data.yaml: must be a mapping"),
+    ("train: images/train\nnames: [closed, window]\n", "labels/train/im1.txt:1: class 1: unknown class 'window'"),
+]
+
+# (layout, a file written over it, its content, what the error says)
+MALFORMED = [(ultralytics_split, "data.yaml", content, text) for content, text in BAD_DATA_YAML] + [
+    (ultralytics_split, "labels/val/im2.txt", "0 0.5 0.5 0.1\n", "labels/val/im2.txt:1: expected 'class cx cy w h'"),
+    (ultralytics_split, "labels/train/im0.txt", b"\xff\xfe0 1 1 1 1", "labels/train/im0.txt: not UTF-8 text"),
+    (roboflow_yolo, "train/labels/ghost.txt", _yolo_line(0), "label file(s) without an image: train/labels/ghost.txt"),
+    (roboflow_coco, "valid/_annotations.coco.json", json.dumps(
+        {"images": [{"id": 0, "file_name": "x.jpg"}], "annotations": [{"image_id": 0, "category_id": 0, "bbox": [1, 1, 2, 2]}],
+         "categories": [{"id": 0, "name": "doors"}]}),
+     "valid/_annotations.coco.json: categories[0].name: unknown class 'doors'"),
+    (roboflow_coco, "test/_annotations.coco.json", "{", "test/_annotations.coco.json: cannot read COCO JSON"),
+    (coco_with_aliases, "annotations.json", json.dumps(
+        {"images": [{"id": 1, "file_name": "a.png"}], "annotations": [{"image_id": 1, "category_id": 7, "bbox": [1, 1, 2, None]}],
+         "categories": [{"id": 7, "name": "closed"}]}), "annotations.json: annotations[0].bbox[3] must be a number"),
+    (roboflow_voc, "valid/d1.xml", "<annotation><filename>../d0.jpg</filename></annotation>",
+     "valid/d1.xml: <filename>: not a file name inside the dataset folder"),
+]
+
+
+@pytest.mark.parametrize("layout, path, content, text", MALFORMED)
+def test_malformed_layouts_name_the_file_and_field(tmp_path, layout, path, content, text):
     root = tmp_path / "ds"
     layout(root)
-    edit(root)
+    target = root / path
+    target.parent.mkdir(parents=True, exist_ok=True)
+    target.write_bytes(content if isinstance(content, bytes) else content.encode())
     with pytest.raises(SampleError) as e:
         read_samples(root)
-    assert str(tmp_path) not in str(e.value)
-    return str(e.value)
-
-
-@pytest.mark.parametrize("layout, edit, text", [
-    (ultralytics_split, lambda r: _write(r / "data.yaml", "train: ../../elsewhere\nnames: [closed, open]\n"),
-     "data.yaml: 'train': not a file name inside the dataset folder"),
-    (ultralytics_split, lambda r: _write(r / "data.yaml", "train: /etc\nnames: [closed, open]\n"),
-     "data.yaml: 'train': not a file name inside the dataset folder"),
-    (ultralytics_split, lambda r: _write(r / "data.yaml", "train: images/nope\nnames: [closed, open]\n"),
-     "data.yaml: 'train': image folder 'images/nope' is not in the dataset"),
-    (ultralytics_split, lambda r: _write(r / "data.yaml", "train: [images/train, 7]\nnames: [closed, open]\n"),
-     "data.yaml: 'train'[1] must be a folder name"),
-    (ultralytics_split, lambda r: _write(r / "data.yaml", "train: images/train\nnc: 3\nnames: [closed, open]\n"),
-     "data.yaml: 'nc' is 3 but 'names' lists 2 classes"),
-    (ultralytics_split, lambda r: _write(r / "data.yaml", "train: images/train\nnames: {0: closed, 2: open}\n"),
-     "data.yaml: 'names' must map the ids 0..n-1"),
-    (ultralytics_split, lambda r: _write(r / "data.yaml", "train: [images/train\n"), "data.yaml: not valid YAML"),
-    (ultralytics_split, lambda r: _write(r / "data.yaml", "- train\n"), "data.yaml: must be a mapping"),
-    (ultralytics_split, lambda r: _write(r / "data.yaml", "train: images/train\nnames: [closed, window]\n"),
-     "labels/train/im1.txt:1: class 1: unknown class 'window'"),
-    (ultralytics_split, lambda r: _write(r / "labels" / "val" / "im2.txt", "0 0.5 0.5 0.1\n"),
-     "labels/val/im2.txt:1: expected 'class cx cy w h'"),
-    (ultralytics_split, lambda r: (r / "labels" / "train" / "im0.txt").write_bytes(b"\xff\xfe0 1 1 1 1"),
-     "labels/train/im0.txt: not UTF-8 text"),
-    (roboflow_yolo, lambda r: _write(r / "train" / "labels" / "ghost.txt", _yolo_line(0)),
-     "label file(s) without an image: train/labels/ghost.txt"),
-    (roboflow_coco, lambda r: _write(r / "valid" / "_annotations.coco.json", json.dumps(
-        {"images": [{"id": 0, "file_name": "x.jpg"}], "annotations": [{"image_id": 0, "category_id": 0, "bbox": [1, 1, 2, 2]}],
-         "categories": [{"id": 0, "name": "doors"}]})),
-     "valid/_annotations.coco.json: categories[0].name: unknown class 'doors'"),
-    (roboflow_coco, lambda r: _write(r / "test" / "_annotations.coco.json", "{"), "test/_annotations.coco.json: cannot read COCO JSON"),
-    (coco_with_aliases, lambda r: _write(r / "annotations.json", json.dumps(
-        {"images": [{"id": 1, "file_name": "a.png"}], "annotations": [{"image_id": 1, "category_id": 7, "bbox": [1, 1, 2, None]}],
-         "categories": [{"id": 7, "name": "closed"}]})), "annotations.json: annotations[0].bbox[3] must be a number"),
-    (roboflow_voc, lambda r: _write(r / "valid" / "d1.xml", "<annotation><filename>../d0.jpg</filename></annotation>"),
-     "valid/d1.xml: <filename>: not a file name inside the dataset folder"),
-])
-def test_malformed_layouts_name_the_file_and_field(tmp_path, layout, edit, text):
-    assert text in _malformed(tmp_path, layout, edit)
+    assert str(tmp_path) not in str(e.value)  # files are named relative to the dataset folder
+    assert text in str(e.value)
 
 
 def test_adapt_reports_which_folder(tmp_path, capsys):

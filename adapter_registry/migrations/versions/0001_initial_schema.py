@@ -1,7 +1,5 @@
 """Initial schema: robots, base models, adapter versions, aliases with history, jobs.
 
-Revision ID: 0001
-Revises:
 Create Date: 2026-12-13
 """
 from __future__ import annotations
@@ -12,8 +10,6 @@ from sqlalchemy.dialects import postgresql
 
 revision = "0001"
 down_revision = None
-branch_labels = None
-depends_on = None
 
 JSONType = sa.JSON().with_variant(postgresql.JSONB(), "postgresql")
 

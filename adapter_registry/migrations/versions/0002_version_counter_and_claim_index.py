@@ -6,8 +6,6 @@ counter incremented under the robot row's write lock (so PostgreSQL writers of d
 robots never wait for each other), backfilled from the versions already stored. It also adds
 the (state, lease_expiry) index the job-claim query filters on.
 
-Revision ID: 0002
-Revises: 0001
 Create Date: 2026-12-13
 """
 from __future__ import annotations
@@ -17,8 +15,6 @@ from alembic import op
 
 revision = "0002"
 down_revision = "0001"
-branch_labels = None
-depends_on = None
 
 
 def upgrade() -> None:

@@ -6,8 +6,6 @@ registering job on the version (``adapter_versions.job_id``, NULL for versions r
 hand or before this revision) under a unique index, so a rerun finds the version its dead
 attempt registered instead of adding another, and the database refuses a second one.
 
-Revision ID: 0003
-Revises: 0002
 Create Date: 2026-12-15
 """
 from __future__ import annotations
@@ -17,8 +15,6 @@ from alembic import op
 
 revision = "0003"
 down_revision = "0002"
-branch_labels = None
-depends_on = None
 
 
 def upgrade() -> None:

@@ -7,8 +7,6 @@ already reach, with no shared folder (adapter_registry/db_artifacts.py). ``artif
 holds the fleet signature of each adapter version (fleet/security/signatures.py) for the same
 reason. Both are new tables: nothing existing is rewritten.
 
-Revision ID: 0004
-Revises: 0003
 Create Date: 2026-12-15
 """
 from __future__ import annotations
@@ -18,8 +16,6 @@ from alembic import op
 
 revision = "0004"
 down_revision = "0003"
-branch_labels = None
-depends_on = None
 
 
 def upgrade() -> None:

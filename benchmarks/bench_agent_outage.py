@@ -34,7 +34,8 @@ def main() -> int:
     from fleet.sim.render import render_frame
     from perception_common.transport import keys, wire
     from perception_common.transport.zenoh_config import client_config, free_loopback_port
-    from robot_agent.agent import Agent, AgentConfig
+    from robot_agent.agent import Agent
+    from robot_agent.agent_config import AgentConfig
     from robot_agent.sources import SampleStream
 
     weights, described = weights_spec()

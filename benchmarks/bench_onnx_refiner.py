@@ -48,7 +48,8 @@ def child(args) -> int:
 
     from perception_common.transport.zenoh_config import client_config
     from robot_agent.adapter_cache import AdapterCache, CachedAdapter
-    from robot_agent.agent import Agent, AgentConfig, rss_mb
+    from robot_agent.agent import Agent, rss_mb
+    from robot_agent.agent_config import AgentConfig
     from robot_agent.sources import Frame, FrameSource
 
     rss_imports = rss_mb()

@@ -35,7 +35,7 @@ def test_config_file_then_flags(tmp_path):
     import argparse
 
     from fleet.cli.config_flags import add_config_flags, config_from_args
-    from robot_agent.agent import AgentConfig
+    from robot_agent.agent_config import AgentConfig
 
     f = tmp_path / "agent.toml"
     f.write_text('robot_id = "r7"\nk = 50\nfps = 3.0\n')

@@ -13,7 +13,8 @@ from cloud_tasknet.responder import Responder, ResponderConfig
 from conditions import wait_for as _until
 from perception_common.samples import Sample
 from perception_common.transport import keys, wire
-from robot_agent.agent import Agent, AgentConfig
+from robot_agent.agent import Agent
+from robot_agent.agent_config import AgentConfig
 from robot_agent.sources import SampleStream
 
 

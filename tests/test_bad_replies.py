@@ -17,7 +17,8 @@ from cloud_tasknet.client import TaskNetClient, TaskNetError
 from fleet.services.worker import Worker
 from perception_common.transport import keys, wire
 from robot_agent.adapter_cache import Installed
-from robot_agent.agent import Agent, AgentConfig
+from robot_agent.agent import Agent
+from robot_agent.agent_config import AgentConfig
 from robot_agent.sources import Frame, FrameSource
 
 

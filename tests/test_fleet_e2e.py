@@ -105,7 +105,8 @@ def fleet(tmp_path_factory, secure_fleet, module_secure_sessions, base_r2snet):
 
 
 def _robot(fleet, rid, upload, wait_s=120.0, onboard=True):
-    from robot_agent.agent import Agent, AgentConfig
+    from robot_agent.agent import Agent
+    from robot_agent.agent_config import AgentConfig
     from robot_agent.onboarding import OnboardingClient
     from robot_agent.sources import SampleStream
 

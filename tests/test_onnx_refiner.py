@@ -96,7 +96,8 @@ def test_onnx_path_never_imports_torch(plain_export, tmp_path):
     code = f"""
 import sys, numpy as np
 import robot_agent.agent, robot_agent.sources, robot_agent.rmw_zenoh, robot_agent.ros2_messages
-from robot_agent.agent import Agent, AgentConfig
+from robot_agent.agent import Agent
+from robot_agent.agent_config import AgentConfig
 from robot_agent.sources import FrameSource
 agent = Agent(AgentConfig(robot_id="r1", cache_dir={str(tmp_path / 'cache')!r}), None, FrameSource(), tasknet=object())
 r = agent.load_refiner(open({str(tmp_path / 'adapter.safetensors')!r}, "rb").read())
@@ -166,7 +167,7 @@ def test_bad_adapters_get_clear_errors(tmp_path):
     assert res.returncode == 2 and "not a safetensors adapter" in res.stderr and "Traceback" not in res.stderr
     assert not (tmp_path / "x.onnx").exists()
     with pytest.raises(ValueError, match="refiner must be one of"):
-        from robot_agent.agent import AgentConfig
+        from robot_agent.agent_config import AgentConfig
 
         AgentConfig(robot_id="r1", refiner="tensorrt")
     assert issubclass(ExportError, ValueError)

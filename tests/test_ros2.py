@@ -134,7 +134,8 @@ class _TaskNet:
 
 
 def test_agent_publishes_detection2darray_with_liveliness(tmp_path, open_session):
-    from robot_agent.agent import Agent, AgentConfig
+    from robot_agent.agent import Agent
+    from robot_agent.agent_config import AgentConfig
 
     listener = open_session()
     got = []
@@ -235,7 +236,7 @@ def test_rosbag_source_reads_a_bag_written_here(tmp_path):
 
 def test_cli_rosbag_source_spec(tmp_path):
     from fleet.cli.agent import build_source
-    from robot_agent.agent import AgentConfig
+    from robot_agent.agent_config import AgentConfig
 
     _write_bag(tmp_path / "bag", {"/cam/image": [(IMAGE, image_message(_image(), 1.0, "cam"))]})
     for spec in (f"rosbag:{tmp_path / 'bag'}", f"rosbag:{tmp_path / 'bag'}:/cam/image"):

@@ -38,7 +38,8 @@ class _NoTaskNet:
 
 def _agent(fleet, session, robot, cache_dir, loads):
     """The real robot agent with its trust checks; the refiner loader records what it loads."""
-    from robot_agent.agent import Agent, AgentConfig
+    from robot_agent.agent import Agent
+    from robot_agent.agent_config import AgentConfig
 
     cfg = AgentConfig(robot_id=robot, router=fleet.endpoint, cache_dir=str(cache_dir), credentials=fleet.identity("robot", robot))
     return Agent(cfg, session, types.SimpleNamespace(close=lambda: None), tasknet=_NoTaskNet(),

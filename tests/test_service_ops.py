@@ -230,7 +230,8 @@ def test_worker_metrics_count_jobs_and_gate_outcomes(endpoint, tmp_path, zenoh_s
 
 
 def test_agent_metrics_count_frames_by_mode(endpoint, tmp_path, open_session) -> None:
-    from robot_agent.agent import Agent, AgentConfig
+    from robot_agent.agent import Agent
+    from robot_agent.agent_config import AgentConfig
     from test_agent_no_tasknet import _frames
 
     before = scrape(endpoint)

@@ -25,7 +25,7 @@ _BAD_INPUT_CODES = {"bad_request", "bad_robot", "bad_manifest", "bad_format", "t
 
 def register(parser: argparse.ArgumentParser) -> None:
     from fleet.cli.config_flags import add_config_flags
-    from robot_agent.agent import AgentConfig
+    from robot_agent.agent_config import AgentConfig
 
     from perception_common.runtime.service_cli import add_service_flags
 
@@ -119,7 +119,7 @@ def _run_agent(args: argparse.Namespace) -> int:
 
     from fleet.cli.config_flags import config_from_args
     from perception_common.runtime.signals import stop_on_signals
-    from robot_agent.agent import AgentConfig
+    from robot_agent.agent_config import AgentConfig
 
     log = logging.getLogger("fleet.cli.agent")
     try:

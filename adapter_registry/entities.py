@@ -147,6 +147,33 @@ class VersionDiff(_ToDict):
     same_artifact: bool
     same_base_models: bool
 
+    @classmethod
+    def between(cls, va: AdapterVersion, vb: AdapterVersion) -> "VersionDiff":
+        """What changed from version ``va`` to ``vb``: every metric (with b - a where both are
+        numbers), the config keys that differ, and whether artifact and base models are the same."""
+        fa, fb = _flatten(va.metrics), _flatten(vb.metrics)
+        metrics = []
+        for name in sorted(set(fa) | set(fb)):
+            x, y = fa.get(name), fb.get(name)
+            numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (x, y))
+            metrics.append(MetricDelta(name, x, y, (y - x) if numeric else None))  # type: ignore[operator]
+        ca, cb = _flatten(va.config), _flatten(vb.config)
+        changes = {k: (ca.get(k), cb.get(k)) for k in sorted(set(ca) | set(cb)) if ca.get(k) != cb.get(k)}
+        same_base = (va.tasknet, va.r2snet) == (vb.tasknet, vb.r2snet)
+        return cls(va.ref, vb.ref, metrics, changes, va.artifact_sha256 == vb.artifact_sha256, same_base)
+
+
+def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """{"a": {"b": 1}} -> {"a.b": 1}."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
 
 @dataclass(frozen=True)
 class GcReport(_ToDict):

@@ -1,14 +1,18 @@
 """What an alias's history implies for retention: its live versions, the version a rollback
 returns to, and so which old versions gc must keep (``prune_versions``, run by
-``SqlAlchemyAdapterStore.gc`` inside its transaction)."""
+``SqlAlchemyAdapterStore.gc`` inside its transaction); then which artifact blobs nothing needs
+any more (``referenced_blobs``, ``sweep_blobs``)."""
 from __future__ import annotations
 
 from collections.abc import Iterable
+from typing import Any
 
 from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
-from adapter_registry.models import AdapterVersionRow, AliasHistoryRow, AliasRow
+from adapter_registry.models import AdapterVersionRow, AliasHistoryRow, AliasRow, JobRow
+
+ARTIFACT_GRACE_S = 3600.0  # gc leaves unreferenced blobs younger than this (a registration may be mid-flight)
 
 
 def live_versions(events: Iterable[AliasHistoryRow]) -> list[int]:
@@ -80,3 +84,26 @@ def prune_versions(s: Session, keep_last: int, dry_run: bool) -> tuple[list[tupl
                                              AliasRow.version == AdapterVersionRow.version).exists()),
                 execution_options={"synchronize_session": False})
     return sorted((r, v) for _, r, v in doomed), kept
+
+
+def referenced_blobs(s: Session) -> set[str]:
+    """The blobs something still needs: every version's artifact, and the blobs the jobs'
+    payloads list under "blobs" (fleet/services/upload_blobs.py puts an accepted upload's files
+    and manifest there, so they stay as long as its job)."""
+    out = set(s.execute(select(AdapterVersionRow.artifact_sha256).distinct()).scalars())
+    for payload in s.execute(select(JobRow.payload)).scalars():
+        blobs = payload.get("blobs") if isinstance(payload, dict) else None
+        if isinstance(blobs, list):
+            out.update(b for b in blobs if isinstance(b, str))
+    return out
+
+
+def sweep_blobs(artifacts: Any, referenced: set[str], grace_s: float) -> tuple[int, int]:
+    """Delete the blobs of ``artifacts`` (an ArtifactStore) not in ``referenced`` and older than
+    ``grace_s``; -> (blobs deleted, bytes freed)."""
+    n, freed = 0, 0
+    for digest, _size, age in artifacts.iter_blobs():
+        if digest not in referenced and age >= grace_s:
+            freed += artifacts.delete(digest)
+            n += 1
+    return n, freed

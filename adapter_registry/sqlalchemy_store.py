@@ -28,12 +28,13 @@ from sqlalchemy.orm import Session
 from adapter_registry import db
 from adapter_registry.artifacts import ArtifactStore, check_safetensors, open_artifact_store
 from adapter_registry.entities import (BASE_MODEL_KINDS, CHAMPION, R2SNET, TASKNET, AdapterVersion, AliasEvent,
-                                       BaseModel, GcReport, Job, MetricDelta, Page, Robot, VersionDiff)
+                                       BaseModel, GcReport, Job, Page, Robot, VersionDiff)
 from adapter_registry.errors import (ChecksumMismatch, InvalidInput, NothingToRollback, UnknownAlias,
                                      UnknownBaseModel, UnknownRobot, UnknownVersion)
 from adapter_registry.job_queue import SqlJobQueue
-from adapter_registry.models import AdapterVersionRow, AliasHistoryRow, AliasRow, BaseModelRow, JobRow, RobotRow
-from adapter_registry.retention import live_versions, prune_versions, rollback_target
+from adapter_registry.models import AdapterVersionRow, AliasHistoryRow, AliasRow, BaseModelRow, RobotRow
+from adapter_registry.retention import (ARTIFACT_GRACE_S, live_versions, prune_versions, referenced_blobs,
+                                        rollback_target, sweep_blobs)
 from adapter_registry.store import AdapterStore, check_alias, check_page, check_robot_id, parse_ref
 from adapter_registry.transactions import Transactions, check_json, require_robot, utcnow
 
@@ -59,7 +60,6 @@ _BY_ALIAS = select(*_VERSION_COLS).select_from(
     _AL.c.robot_id == bindparam("robot"), _AL.c.name == bindparam("alias"))
 _ROBOT_EXISTS = select(RobotRow.__table__.c.id).where(RobotRow.__table__.c.id == bindparam("robot"))
 MAX_ARTIFACT_BYTES = 2 * 1024**3
-ARTIFACT_GRACE_S = 3600.0  # gc leaves unreferenced blobs younger than this (a registration may be mid-flight)
 
 
 class SqlAlchemyAdapterStore(AdapterStore):
@@ -316,17 +316,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
         return self.artifacts.get(v.artifact_sha256)
 
     def diff(self, a: str, b: str) -> VersionDiff:
-        va, vb = self.resolve(a), self.resolve(b)
-        fa, fb = _flatten(va.metrics), _flatten(vb.metrics)
-        metrics = []
-        for name in sorted(set(fa) | set(fb)):
-            x, y = fa.get(name), fb.get(name)
-            numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (x, y))
-            metrics.append(MetricDelta(name, x, y, (y - x) if numeric else None))  # type: ignore[operator]
-        ca, cb = _flatten(va.config), _flatten(vb.config)
-        changes = {k: (ca.get(k), cb.get(k)) for k in sorted(set(ca) | set(cb)) if ca.get(k) != cb.get(k)}
-        same_base = (va.tasknet, va.r2snet) == (vb.tasknet, vb.r2snet)
-        return VersionDiff(va.ref, vb.ref, metrics, changes, va.artifact_sha256 == vb.artifact_sha256, same_base)
+        return VersionDiff.between(self.resolve(a), self.resolve(b))
 
     # -- aliases -------------------------------------------------------------------------------
     def _append_history(self, s: Session, robot_id: str, alias: str, from_v: int | None, to_v: int | None,
@@ -436,13 +426,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
         report = GcReport(keep_last, dry_run, [f"{r}/{v}" for r, v in doomed], kept)
         if dry_run:
             return report
-        referenced = self._read(lambda s: set(s.execute(select(AdapterVersionRow.artifact_sha256).distinct()).scalars()))
-        referenced |= self._read(_job_blobs)  # an accepted upload's files stay as long as its job
-        freed, n = 0, 0
-        for digest, _size, age in self.artifacts.iter_blobs():
-            if digest not in referenced and age >= artifact_grace_s:
-                freed += self.artifacts.delete(digest)
-                n += 1
+        n, freed = sweep_blobs(self.artifacts, self._read(referenced_blobs), artifact_grace_s)
         return GcReport(keep_last, dry_run, report.deleted_versions, kept, n, freed)
 
     # -- jobs (the queue beside the store: adapter_registry/job_queue.py) ------------------------
@@ -475,28 +459,6 @@ class SqlAlchemyAdapterStore(AdapterStore):
     # -- maintenance ---------------------------------------------------------------------------
     def database_size_bytes(self) -> int:
         return db.database_size_bytes(self.engine)
-
-
-def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.update(_flatten(v, key + "."))
-        else:
-            out[key] = v
-    return out
-
-
-def _job_blobs(s: Session) -> set[str]:
-    """Blobs the jobs' payloads list under "blobs" (fleet/services/upload_blobs.py puts an
-    accepted upload's files and manifest there)."""
-    out: set[str] = set()
-    for payload in s.execute(select(JobRow.payload)).scalars():
-        blobs = payload.get("blobs") if isinstance(payload, dict) else None
-        if isinstance(blobs, list):
-            out.update(b for b in blobs if isinstance(b, str))
-    return out
 
 
 def default_url() -> str:

@@ -124,8 +124,8 @@ def _score(preds, test, threshold: float, recal: Scored | None, weights: np.ndar
 # ------------------------------------------------------------------------- one environment
 def run_environment(env_name: str, cfg: YardstickConfig, tasknet, pretrained, log: Log = print) -> tuple[dict, dict]:
     """-> ({method: metrics} + "info", {method: bootstrap mAP samples [B]})."""
+    from cloud_tasknet.head_finetune import finetune_tasknet_head
     from cloud_tasknet.training import finetune_tasknet
-    from fleet.experiments.paper import finetune_tasknet_head
     from fleet.sim.dataset import load_or_render
     from fleet.sim.environment import load_environment
     from r2snet.anchored import AnchoredTrainConfig, build_anchored_data, fit_anchored, predict

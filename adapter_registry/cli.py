@@ -13,6 +13,9 @@ import sys
 from pathlib import Path
 from typing import Any, Callable
 
+from adapter_registry.errors import EXIT_FAILURE, InvalidInput, RegistryError, UnknownAlias, UnknownRobot
+from adapter_registry.store import parse_ref
+
 EXAMPLES = """examples:
   fleet registry robots list --page 2 --page-size 100 --json
   fleet registry versions list robot-7
@@ -124,7 +127,6 @@ def register(parser: argparse.ArgumentParser) -> None:
 def _run(args: argparse.Namespace, func: Callable[..., int]) -> int:
     from sqlalchemy.exc import SQLAlchemyError
 
-    from adapter_registry.errors import EXIT_FAILURE, RegistryError
 
     try:
         from adapter_registry.sqlalchemy_store import open_store
@@ -167,8 +169,6 @@ def _table(rows: list[list[Any]], header: list[str]) -> None:
 
 
 def _json_arg(text: str, what: str) -> dict:
-    from adapter_registry.errors import InvalidInput
-
     try:
         raw = Path(text[1:]).read_text() if text.startswith("@") else text
         value = json.loads(raw)
@@ -252,9 +252,6 @@ def _versions_list(store: Any, args: argparse.Namespace) -> int:
 
 
 def _show(store: Any, args: argparse.Namespace) -> int:
-    from adapter_registry.errors import UnknownAlias
-    from adapter_registry.store import parse_ref
-
     if "/" in args.ref or "@" in args.ref:
         v = store.resolve(args.ref)
         _emit(v.to_dict()) if args.json else _print_version(v)
@@ -296,9 +293,6 @@ _EVENT_HEADER = ["ID", "ALIAS", "ACTION", "FROM", "TO", "WHEN", "REASON"]
 
 
 def _promote(store: Any, args: argparse.Namespace) -> int:
-    from adapter_registry.errors import InvalidInput
-    from adapter_registry.store import parse_ref
-
     ref = parse_ref(args.ref)
     if ref.version is None and ("@" not in args.ref):
         raise InvalidInput("promote needs ROBOT/N (or ROBOT@ALIAS), not a bare robot id")
@@ -372,8 +366,6 @@ def _verify(store: Any, args: argparse.Namespace) -> int:
 
 
 def _register(store: Any, args: argparse.Namespace) -> int:
-    from adapter_registry.errors import UnknownRobot
-
     metrics, config = _json_arg(args.metrics, "metrics"), _json_arg(args.config, "config")
     try:
         store.get_robot(args.robot)

@@ -25,6 +25,7 @@ import itertools
 import threading
 import time
 import uuid
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Iterator
 
@@ -32,6 +33,7 @@ import numpy as np
 
 from perception_common.transport import keys, wire
 from perception_common.transport.request import read_reply
+from perception_common.transport.zenoh_config import open_client
 
 RETRYABLE = frozenset({"busy", "internal", "timeout", "no_reply", "bad_reply"})
 BUSY_ROUNDS = 100  # at most this many waits on busy responders per request (besides busy_wait_s)
@@ -277,8 +279,6 @@ class TaskNetClient:
         """``propose`` for many images with up to ``parallel`` queries in flight (so the
         responders' micro-batching and several responders serve them at once). Results in
         input order; the first failure is raised after the others finish."""
-        from concurrent.futures import ThreadPoolExecutor
-
         if not images:
             return []
         with ThreadPoolExecutor(max_workers=max(1, min(int(parallel), len(images))), thread_name_prefix="tasknet-client") as pool:
@@ -332,8 +332,6 @@ def open_session(router_endpoint: str | None = None, connect_timeout_ms: int = 1
     """A Zenoh client session to the fleet's router (loopback config from zenoh_config);
     ``credentials``: an identity folder (mutual TLS, perception_common/transport/security.py).
     The caller must close it."""
-    from perception_common.transport.zenoh_config import open_client
-
     # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
     return open_client(router_endpoint, connect_timeout_ms, credentials)
 

@@ -21,6 +21,8 @@ from typing import Protocol, Sequence
 
 import numpy as np
 
+from perception_common.metrics import detections_from_proposals
+
 
 class ProposalSource(Protocol):
     """What every TaskNet backend offers (the built-in one and the torchvision wrapper)."""
@@ -125,7 +127,5 @@ class ProposalModel(TopKProposer):
     def detections(self, images: Sequence[np.ndarray], k: int | None = None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """Per image (pixel xyxy in that image's size, conf, label) of the raw proposals, for
         ``perception_common.metrics`` (no NMS here either)."""
-        from perception_common.metrics import detections_from_proposals
-
         props = self.propose_topk(images, k or self.top_k)
         return [detections_from_proposals(p, img.shape[1], img.shape[0]) for p, img in zip(props, images)]

@@ -36,10 +36,16 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from cloud_tasknet.inference import ProposalModel
+from perception_common.config import load_config
+from perception_common.images import ImageError, ImageLimits, decode_image
 from perception_common.runtime import metrics
+from perception_common.runtime.malloc import tune_malloc
 from perception_common.runtime.service_cli import add_service_flags, service_runtime
 from perception_common.runtime.signals import stop_on_signals
 from perception_common.transport import keys, wire
+from perception_common.transport.zenoh_config import open_client
+from perception_common.weights_path import resolve_weights
 
 log = logging.getLogger("cloud_tasknet.responder")
 
@@ -348,8 +354,6 @@ class Responder:
 
     def _prepare(self, job: _Job) -> None:
         """Frame -> validated request and decoded image, or _BadInput with a clear message."""
-        from perception_common.images import ImageError, ImageLimits, decode_image
-
         cfg = self.config
         if len(job.payload) > cfg.max_image_bytes + wire.MAX_HEADER_BYTES + 16:
             raise _BadInput("too_large", f"request of {len(job.payload)} bytes exceeds this responder's cap of {cfg.max_image_bytes} image bytes")
@@ -385,8 +389,6 @@ def _drop(query: Any) -> None:
 def load_model(weights: str) -> ProposalModelLike:
     """The TaskNet to serve. ``weights`` is a safetensors path, or ``random:<seed>`` for a
     randomly initialised model (benchmarks and tests only: its proposals are meaningless)."""
-    from cloud_tasknet.inference import ProposalModel
-
     if weights.startswith("random"):
         import torch
 
@@ -402,11 +404,8 @@ def load_model(weights: str) -> ProposalModelLike:
 
 def serve(config: ResponderConfig, stop: threading.Event | None = None, model: ProposalModelLike | None = None) -> int:
     """Run a responder until ``stop`` is set or SIGINT/SIGTERM (main thread only). Exit code."""
-    from perception_common.transport.zenoh_config import open_client
-
     config.validate()
     stop = stop or threading.Event()
-    from perception_common.runtime.malloc import tune_malloc
 
     tune_malloc()
     if config.torch_threads:
@@ -449,9 +448,6 @@ def register_serve(parser: argparse.ArgumentParser) -> None:
 
 
 def _serve_command(args: argparse.Namespace) -> int:
-    from perception_common.config import load_config
-    from perception_common.weights_path import resolve_weights
-
     names = ("weights", "responder_id", "router", "workers", "max_batch", "batch_window_ms", "max_k", "max_image_bytes", "queue_size", "torch_threads", "connect_timeout_ms", "credentials")
     try:
         flags = {n: getattr(args, n) for n in names}

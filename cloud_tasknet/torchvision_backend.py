@@ -16,6 +16,7 @@ the image size and sorted by score descending (the built-in model's convention
 """
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 from typing import Sequence
 
@@ -52,8 +53,6 @@ class TorchvisionProposalModel(TopKProposer):
     def __init__(self, weights: str | Path | None, builder: str = "fasterrcnn_resnet50_fpn", num_classes: int = 3,
                  top_k: int = 300, min_size: int | None = None, max_size: int | None = None,
                  model_id: str | None = None, model_version: str | None = None, batch_size: int = 4):
-        import hashlib
-
         import torchvision  # noqa: F401  - a clear ImportError when the extra is missing
         from torchvision.models import detection
 

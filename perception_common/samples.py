@@ -26,7 +26,7 @@ from typing import Any, Iterable, Iterator
 import numpy as np
 
 from perception_common import CLASS_NAMES
-from perception_common.images import ImageError, ImageLimits
+from perception_common.images import ImageError, ImageLimits, decode_image as safe_decode
 
 
 class SampleError(ValueError):
@@ -144,8 +144,6 @@ def relative_name(root: Path, path: Path) -> str:
 def decode_image(data: bytes, where: str = "image", limits: ImageLimits | None = None) -> np.ndarray:
     """Encoded image bytes -> BGR uint8 [H, W, 3] through the safe decoder; SampleError if it is
     refused (too many bytes or pixels, a format whose size cannot be probed, corrupt)."""
-    from perception_common.images import decode_image as safe_decode
-
     try:
         return safe_decode(data, limits or ImageLimits())
     except ImageError as e:

@@ -37,7 +37,12 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from perception_common.samples import Sample
+from perception_common.samples import Sample, validate_sample
+from perception_common.yardstick import bootstrap_weights
+from r2snet.adapters import load_refiner
+from r2snet.evaluation import detections, summary
+from r2snet.recalibrated import RecalibratedTaskNet, fit_recalibration
+from r2snet.refine import Refiner, check_proposals, tasknet_baseline
 
 ProgressFn = Callable[[float, str], None]
 ProposalsFn = Callable[[list[np.ndarray]], list[np.ndarray]]
@@ -114,8 +119,6 @@ def collect_proposals(images: Sequence[np.ndarray], proposals_fn: ProposalsFn, b
                       progress: ProgressFn | None = None, cancel: threading.Event | None = None,
                       span: tuple[float, float] = (0.0, 1.0)) -> list[np.ndarray]:
     """proposals_fn over ``images`` in chunks, validating every answer."""
-    from r2snet.refine import check_proposals
-
     out: list[np.ndarray] = []
     n = len(images)
     for a in range(0, n, batch):
@@ -164,10 +167,6 @@ def evaluate_split(test_samples: Sequence[Sample], test_proposals: Sequence[np.n
     "adapted": .., ...}, scored {"recalibrated" / "adapted": (Scored, threshold, kind)}) (see
     the module docstring); ``refiners``: {"recalibrated": .., "adapted": ..} of any kind. The
     scored detectors let the gate compare a champion on the same share without refining again."""
-    from perception_common.yardstick import bootstrap_weights
-    from r2snet.evaluation import detections, summary
-    from r2snet.refine import tasknet_baseline
-
     weights = bootstrap_weights(sum(1 for s in test_samples if len(s.boxes)), config.n_boot, config.split_seed)
     scored = {}
     metrics = {}
@@ -212,8 +211,6 @@ def adapt_split(train_samples: Sequence[Sample], train_proposals: Sequence[np.nd
                 pretrained: Any = None, span: tuple[float, float] = (0.0, 1.0)) -> AdaptationResult:
     """Adapt on a given train / test split whose proposals are already known (the experiments
     use this directly; ``adapt`` splits and asks the TaskNet first)."""
-    from r2snet.adapters import load_refiner
-    from r2snet.recalibrated import RecalibratedTaskNet, fit_recalibration
     from r2snet.training import TrainingCancelled, build_data
 
     t0 = time.monotonic()
@@ -285,8 +282,6 @@ def adapt(samples: list[Sample], proposals_fn: ProposalsFn, config: AdaptationCo
     """Adapt R2SNet to ``samples`` (see the module docstring). ``pretrained``: an R2SNet, a
     weights path, or None for weights/r2snet_pretrained.safetensors. Raises
     AdaptationCancelled when ``cancel`` is set, ValueError on unusable input."""
-    from perception_common.samples import validate_sample
-
     cfg = config or AdaptationConfig()
     t0 = time.monotonic()
     samples = list(samples)
@@ -332,7 +327,6 @@ def load_adapter(path: str | Path, pretrained: Any = None, **refine_overrides):
     from safetensors import safe_open
     from safetensors.torch import load_file
 
-    from r2snet.refine import Refiner
 
     path = Path(path)
     if not path.is_file():

@@ -34,6 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
+from r2snet.adapters import adapter_kind, state_from_bytes
+from r2snet.recalibrated import Recalibration
+
 MAX_K = 4096  # upper bound of the dynamic k axis
 CHECK_K = (1, 30, 100)  # k values the export is checked at against torch
 TOLERANCE = 1e-3  # largest absolute difference of any output logit accepted
@@ -76,7 +79,6 @@ def _graphs(state: dict, base):
     settings for the metadata) of an adapter state dict."""
     import torch
 
-    from r2snet.adapters import adapter_kind
 
     kind = adapter_kind(state)
     if kind == "r2snet":
@@ -114,8 +116,6 @@ def _graphs(state: dict, base):
 
 
 def _recalibration_json(state: dict, out: Path, sha: str) -> ExportReport:
-    from r2snet.recalibrated import Recalibration
-
     r = Recalibration.from_state(state)
     path = out.with_suffix(".json")
     settings = asdict(r)
@@ -139,7 +139,6 @@ def export_adapter(data: bytes, out: str | Path, base=None, check_k: tuple[int, 
     import onnxruntime as ort
     import torch
 
-    from r2snet.adapters import adapter_kind, state_from_bytes
 
     t0 = time.monotonic()
     out = Path(out)

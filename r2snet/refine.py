@@ -14,11 +14,13 @@ imports this module for its settings (``PRECISIONS``) and stays torch-free until
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from perception_common.boxes import cxcywh_norm_to_xyxy, nms
+from perception_common.transport.wire import proposal_rows_problem
 
 ALL_HEADS = ("relabel", "rescore", "suppress")
 PRECISIONS = ("float32", "bfloat16", "auto")
@@ -86,8 +88,6 @@ def check_proposals(proposals: np.ndarray, where: str = "proposals") -> np.ndarr
     """Validate and return float32 [N, 7]; ValueError with a clear message for anything else
     (garbage objects, wrong shapes, NaN/inf, values out of range: the checks of the wire's
     ``proposal_rows_problem``, shared with the responder's replies)."""
-    from perception_common.transport.wire import proposal_rows_problem
-
     try:
         p = np.asarray(proposals, dtype=np.float32)
     except (TypeError, ValueError, OverflowError) as e:
@@ -277,8 +277,6 @@ class Refiner:
     def refine_batch(self, images: list[np.ndarray], proposals: list[np.ndarray],
                      conf_threshold: float | None = None) -> list[Detections]:
         """Batched ``refine``; ``conf_threshold`` overrides the config's (0 keeps all)."""
-        import dataclasses
-
         import torch
 
         from r2snet.model import preprocess

@@ -43,12 +43,14 @@ import numpy as np
 
 from perception_common.runtime import metrics
 from perception_common.transport import keys, wire
+from r2snet.refine import check_proposals
 from robot_agent.adapter_cache import AdapterCache, AdapterSlot, Installed
 from robot_agent.adapter_fetch import AdapterFetchError, fetch_adapter
 from robot_agent.adapter_trust import UntrustedAdapter, trust_from_credentials
 from robot_agent.agent_config import AgentConfig
 from robot_agent.cloud_rejoin import CloudRejoin
-from robot_agent.detection import DetectorEvaluation, adapted_threshold, default_refiner_loader, tasknet_detections, threshold
+from robot_agent.detection import (DetectorEvaluation, adapted_threshold, default_refiner_loader, tasknet_detections,
+                                   threshold)
 from robot_agent.sources import Frame, FrameSource
 
 log = logging.getLogger("robot_agent.agent")
@@ -341,8 +343,6 @@ class Agent:
         """(the TaskNet's proposals float32 [n, 7], None) for this frame, or (None, a short code)
         when there is no answer or it is unusable (wrong shape, NaN, out of range: a rogue
         responder); an outage is logged once, not per frame."""
-        from r2snet.refine import check_proposals  # numpy only; torch stays unloaded
-
         try:
             proposals, _meta = self.tasknet.propose(frame.image, self.config.k)
             return check_proposals(proposals, "TaskNet reply"), None

@@ -12,12 +12,15 @@ from typing import Any
 
 import numpy as np
 
+from perception_common.boxes import nms
+from perception_common.metrics import detections_from_proposals
+from perception_common.yardstick import bootstrap_weights
+from r2snet.adapters import load_refiner
+from r2snet.evaluation import summary
+
 
 def tasknet_detections(proposals: np.ndarray, width: int, height: int, nms_iou: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """TaskNet baseline before the threshold: NMS over the raw proposals -> (xyxy, conf, label)."""
-    from perception_common.boxes import nms
-    from perception_common.metrics import detections_from_proposals
-
     boxes, scores, labels = detections_from_proposals(proposals, width, height)
     keep = nms(boxes, scores, nms_iou)
     return boxes[keep], scores[keep], labels[keep]
@@ -34,8 +37,6 @@ def default_refiner_loader(data: bytes, nms_iou: float = 0.5, precision: str = "
     """safetensors bytes of an adapter of any kind (r2snet/adapters.py) -> an object with
     ``detect(image, proposals) -> (xyxy, conf, label)`` (refinement + NMS, before the confidence
     threshold) and ``operating_threshold`` (None: use AgentConfig.r2snet_threshold)."""
-    from r2snet.adapters import load_refiner
-
     return load_refiner(data, nms_iou=nms_iou, precision=precision)
 
 
@@ -63,9 +64,6 @@ class DetectorEvaluation:
         """{"frames", "tasknet", "adapted"?, "recalibrated"?}: full-curve mAP with its interval,
         and mAP / TP / FP / BFD at each detector's operating threshold (the TaskNet's is
         ``tasknet_conf``, the paper's 0.75)."""
-        from perception_common.yardstick import bootstrap_weights
-        from r2snet.evaluation import summary
-
         if not self.truth:
             return None
         w = bootstrap_weights(sum(1 for s in self.truth if len(s.boxes)), self.N_BOOT)

@@ -21,6 +21,8 @@ adapter tensors read with safetensors' numpy loader.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import importlib.util
 import json
 import logging
 import os
@@ -33,6 +35,7 @@ import numpy as np
 from perception_common.runtime.malloc import release_free_memory
 from r2snet.adapters import adapter_kind
 from r2snet.preprocess import preprocess_array
+from r2snet.recalibrated import Recalibration
 from r2snet.refine import Detections, RefineConfig, pad_proposals, refine_outputs
 
 log = logging.getLogger("robot_agent.onnx_refiner")
@@ -149,8 +152,6 @@ def load_onnx_refiner(data: bytes, onnx_dir: str | Path, nms_iou: float = 0.5, t
     """Adapter safetensors bytes -> a torch-free refiner of its kind (exporting it once when
     ``<onnx_dir>/<sha256>.onnx`` is missing). ValueError for a malformed adapter,
     OnnxRefinerError when the export fails."""
-    import hashlib
-
     state = numpy_state(data)
     kind = adapter_kind(state)
     if kind == "recalibrated_tasknet":
@@ -175,7 +176,6 @@ def load_onnx_refiner(data: bytes, onnx_dir: str | Path, nms_iou: float = 0.5, t
             decoding = "dual"
     except KeyError as e:
         raise ValueError(f"malformed {kind} adapter: lacks {e.args[0]}") from None
-    from r2snet.recalibrated import Recalibration
 
     recalibration = Recalibration.from_state(state) if "recalibration.threshold" in state else None
     del state  # the weights live in the ONNX session from here on (RSS: docs/results.md)
@@ -186,8 +186,6 @@ def load_onnx_refiner(data: bytes, onnx_dir: str | Path, nms_iou: float = 0.5, t
     return refiner
 
 def onnx_available() -> bool:
-    import importlib.util
-
     return importlib.util.find_spec("onnxruntime") is not None
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import itertools
+import re
 import threading
 import time
 from typing import Any
@@ -37,8 +38,6 @@ def next_entity_id() -> int:
 
 def check_topic(topic: str) -> str:
     """A ROS 2 topic name, fully qualified ("/a/b"): ValueError for one Zenoh or ROS would refuse."""
-    import re
-
     if not isinstance(topic, str) or not re.fullmatch(r"(/[A-Za-z_][A-Za-z0-9_]*)+", topic or ""):
         raise ValueError(f"invalid ROS 2 topic {topic!r}: use /name[/name...] of letters, digits and _")
     return topic
@@ -102,8 +101,6 @@ def parse_attachment(data: bytes) -> tuple[int, int, bytes]:
 
 
 def valid_node_name(name: str) -> str:
-    import re
-
     if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]{0,254}", name or ""):
         raise ValueError(f"invalid ROS 2 node name {name!r}: letters, digits and _, not starting with a digit")
     return name

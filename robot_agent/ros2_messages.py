@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from perception_common import CLASS_NAMES
+from perception_common.images import ImageLimits
 
 DETECTION2D_ARRAY = "vision_msgs/msg/Detection2DArray"
 IMAGE = "sensor_msgs/msg/Image"
@@ -143,7 +144,6 @@ def bgr_from_message(message: Any, typename: str, limits=None) -> np.ndarray:
     ``limits``: perception_common.images.ImageLimits (default caps)."""
     import cv2
 
-    from perception_common.images import ImageLimits
 
     limits = limits or ImageLimits()
     if typename == COMPRESSED_IMAGE:

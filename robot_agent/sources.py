@@ -15,7 +15,10 @@ Images are BGR uint8 [H, W, 3]. A source is an iterator; ``close()`` releases it
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
+import queue as queue_mod
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +27,9 @@ from typing import Callable, Iterator
 import numpy as np
 
 from perception_common.samples import Sample, SampleError, decode_image
+from robot_agent import rmw_zenoh
+from robot_agent.ros2_messages import (COMPRESSED_IMAGE, IMAGE, IMAGE_TYPES, RosMessageError, bgr_from_message,
+                                       from_cdr, stamp_seconds)
 
 log = logging.getLogger("robot_agent.sources")
 
@@ -136,8 +142,6 @@ class VideoSource(FrameSource):
 
 
 def _ros_frame(index: int, message, typename: str, source_id: str, fallback_stamp: float) -> Frame:
-    from robot_agent.ros2_messages import bgr_from_message, stamp_seconds
-
     stamp = stamp_seconds(message.header) or fallback_stamp
     return Frame(index, bgr_from_message(message, typename), source_id, None, stamp, str(message.header.frame_id))
 
@@ -150,7 +154,6 @@ class RosbagSource(FrameSource):
     def __init__(self, path: str | Path, topic: str = "", limit: int | None = None, strict: bool = False):
         from rosbags.rosbag2 import Reader
 
-        from robot_agent.ros2_messages import IMAGE_TYPES
 
         self.path = Path(path)
         bag = self.path.parent if self.path.is_file() else self.path
@@ -170,8 +173,6 @@ class RosbagSource(FrameSource):
         self.limit, self.strict = limit, strict
 
     def __iter__(self) -> Iterator[Frame]:
-        from robot_agent.ros2_messages import RosMessageError, from_cdr
-
         i = 0
         for conn, bag_ns, raw in self.reader.messages(connections=self.connections):
             if self.limit is not None and i >= self.limit:
@@ -202,12 +203,6 @@ class RosTopicSource(FrameSource):
 
     def __init__(self, session, topic: str, domain: int = 0, limit: int | None = None, idle_s: float | None = None,
                  queue_size: int = 2, node: str = "door_agent_camera_in"):
-        import queue as queue_mod
-        import threading
-
-        from robot_agent import rmw_zenoh
-        from robot_agent.ros2_messages import COMPRESSED_IMAGE, IMAGE
-
         self.topic = rmw_zenoh.check_topic(topic)
         self.limit, self.idle_s = limit, idle_s
         self._queue: queue_mod.Queue = queue_mod.Queue(maxsize=max(1, queue_size))
@@ -227,10 +222,6 @@ class RosTopicSource(FrameSource):
         ]
 
     def _on_sample(self, sample) -> None:
-        import queue as queue_mod
-
-        from robot_agent.ros2_messages import RosMessageError, from_cdr
-
         try:
             msg = from_cdr(sample.payload.to_bytes(), self.typename)
             frame = _ros_frame(0, msg, self.typename, f"ros:{self.topic}", time.time())
@@ -251,9 +242,6 @@ class RosTopicSource(FrameSource):
                     pass
 
     def __iter__(self) -> Iterator[Frame]:
-        import dataclasses
-        import queue as queue_mod
-
         i = 0
         last = time.monotonic()
         while not self._closed.is_set() and (self.limit is None or i < self.limit):

@@ -15,20 +15,25 @@ Exit codes: 0 ok, 1 runtime failure (no router, orchestrator unreachable), 2 bad
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
+import threading
+import time
 from pathlib import Path
+
+from fleet.cli.config_flags import add_config_flags, config_from_args
+from perception_common.runtime.service_cli import add_service_flags, service_runtime
+from perception_common.runtime.signals import stop_on_signals
+from perception_common.transport import keys
+from perception_common.transport.zenoh_config import open_client
+from robot_agent.agent_config import AgentConfig
 
 _BAD_INPUT_CODES = {"bad_request", "bad_robot", "bad_manifest", "bad_format", "too_large", "bad_chunk",
                     "checksum", "bad_samples", "too_few_samples", "no_doors"}
 
 
 def register(parser: argparse.ArgumentParser) -> None:
-    from fleet.cli.config_flags import add_config_flags
-    from robot_agent.agent_config import AgentConfig
-
-    from perception_common.runtime.service_cli import add_service_flags
-
     add_config_flags(parser, AgentConfig, skip=("robot_id",))
     parser.add_argument("--robot", dest="robot_id", help="robot id (A-Z a-z 0-9 _ -)")
     add_service_flags(parser)
@@ -90,10 +95,6 @@ def onboarding_samples(config):
 
 
 def wait_for_orchestrator(session, timeout_s: float) -> bool:
-    import time
-
-    from perception_common.transport import keys
-
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if list(session.liveliness().get(keys.ORCHESTRATOR_PRESENCE, timeout=2.0)):
@@ -103,8 +104,6 @@ def wait_for_orchestrator(session, timeout_s: float) -> bool:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from perception_common.runtime.service_cli import service_runtime
-
     try:
         with service_runtime(args, "agent", getattr(args, "robot_id", None)):
             return _run_agent(args)
@@ -114,13 +113,6 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _run_agent(args: argparse.Namespace) -> int:
-    import logging
-    import threading
-
-    from fleet.cli.config_flags import config_from_args
-    from perception_common.runtime.signals import stop_on_signals
-    from robot_agent.agent_config import AgentConfig
-
     log = logging.getLogger("fleet.cli.agent")
     try:
         config = config_from_args(AgentConfig, args)
@@ -149,7 +141,6 @@ def _run_agent(args: argparse.Namespace) -> int:
     if config.torch_threads:
         # torch reads this when the first adapter imports it (the agent imports torch lazily)
         os.environ["OMP_NUM_THREADS"] = str(int(config.torch_threads))
-    from perception_common.transport.zenoh_config import open_client
     from robot_agent.agent import Agent
     from robot_agent.onboarding import OnboardingClient, OnboardingError
 

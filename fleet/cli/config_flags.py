@@ -11,9 +11,14 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import inspect
 import json
+import re
 import typing
 from typing import Any
+
+from perception_common.config import load_config
+from perception_common.runtime.service_cli import add_service_flags, service_runtime
 
 
 def _base_type(hint: Any) -> type:
@@ -52,9 +57,6 @@ REPEATABLE = frozenset({"router"})
 
 def field_comments(cls: type) -> dict[str, str]:
     """``name: type = default  # comment`` lines of a dataclass's source -> {name: comment}."""
-    import inspect
-    import re
-
     try:
         src = inspect.getsource(cls)
     except (OSError, TypeError):
@@ -95,8 +97,6 @@ class UsageError(Exception):
 
 def config_from_args(cls: type, args: argparse.Namespace, extra: dict[str, Any] | None = None):
     """Defaults <- --config file <- flags (<- ``extra``)."""
-    from perception_common.config import load_config
-
     names = {f.name for f in dataclasses.fields(cls)}
     overrides = {n: getattr(args, n) for n in names if getattr(args, n, None) is not None}
     overrides.update({n: ",".join(v) for n, v in overrides.items() if n in REPEATABLE and isinstance(v, list)})
@@ -119,8 +119,6 @@ def config_or_usage_error(cls: type, args: argparse.Namespace, extra: dict[str, 
 def register_service(parser: argparse.ArgumentParser, cls: type, run: Any, what: str) -> None:
     """A service noun (`fleet orchestrator`, `fleet worker`): every field of ``cls`` as a flag,
     then ``run(config) -> exit code``. Bad settings exit 2; a failure while running exits 1."""
-    from perception_common.runtime.service_cli import add_service_flags, service_runtime
-
     add_config_flags(parser, cls)
     add_service_flags(parser)
 

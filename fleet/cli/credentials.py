@@ -19,6 +19,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
+
+from fleet.security.access_control import access_control_for_root
+from fleet.security.credentials import init_fleet, issue, list_identities
+from fleet.security.signatures import AdapterSigner
+from perception_common.transport.security import SIGNING_PRIVATE_FILE
 
 DEFAULT_ROOT = "fleet-data/credentials"
 
@@ -64,8 +70,6 @@ def _guard(fn):
 
 @_guard
 def _init(args: argparse.Namespace) -> int:
-    from fleet.security.credentials import init_fleet
-
     ca = init_fleet(args.root, days=args.days, force=args.force)
     print(f"fleet CA and adapter-signing key in {ca} (private keys 0600)")
     return 0
@@ -73,8 +77,6 @@ def _init(args: argparse.Namespace) -> int:
 
 @_guard
 def _issue(args: argparse.Namespace) -> int:
-    from fleet.security.credentials import issue
-
     folder = issue(args.root, args.role, args.id, days=args.days, hosts=tuple(args.host), force=args.force)
     print(f"{args.role}.{args.id}: {folder} (pass it as --credentials; restart the router to apply its rules)")
     return 0
@@ -82,8 +84,6 @@ def _issue(args: argparse.Namespace) -> int:
 
 @_guard
 def _list(args: argparse.Namespace) -> int:
-    from fleet.security.credentials import list_identities
-
     for ref in list_identities(args.root):
         print(f"{ref.role:12} {ref.id}")
     return 0
@@ -91,19 +91,13 @@ def _list(args: argparse.Namespace) -> int:
 
 @_guard
 def _acl(args: argparse.Namespace) -> int:
-    from fleet.security.access_control import access_control_for_root
-
     print(json.dumps(access_control_for_root(args.root), indent=1))
     return 0
 
 
 @_guard
 def _sign(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
-    from fleet.security.signatures import AdapterSigner
     from fleet.services.orchestrator import open_registry
-    from perception_common.transport.security import SIGNING_PRIVATE_FILE
 
     key = Path(args.root) / "ca" / SIGNING_PRIVATE_FILE
     if not key.is_file():

@@ -3,18 +3,15 @@ from __future__ import annotations
 
 import argparse
 
+from fleet.cli.config_flags import add_config_flags, config_or_usage_error
+from fleet.demo.run import DemoConfig, run_demo
+
 
 def register(parser: argparse.ArgumentParser) -> None:
-    from fleet.cli.config_flags import add_config_flags
-    from fleet.demo.run import DemoConfig
-
     add_config_flags(parser, DemoConfig)
     parser.add_argument("--json", action="store_true", help="print the results as one JSON document (progress goes to stderr)")
     parser.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
-    from fleet.cli.config_flags import config_or_usage_error
-    from fleet.demo.run import DemoConfig, run_demo
-
     return run_demo(config_or_usage_error(DemoConfig, args), as_json=args.json)

@@ -12,10 +12,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
+
+from fleet.cli.config_flags import add_config_flags, config_or_usage_error
+from perception_common.runtime.malloc import tune_malloc
 
 
 def register(parser: argparse.ArgumentParser) -> None:
-    from fleet.cli.config_flags import add_config_flags
     from fleet.experiments.paper import ExperimentConfig
 
     verbs = parser.add_subparsers(dest="verb", metavar="VERB")
@@ -42,7 +45,6 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from fleet.cli.config_flags import config_or_usage_error
     from fleet.experiments.paper import ExperimentConfig, quick_config, run_experiments, stderr_log
 
     extra = {"envs": tuple(args.envs) if args.envs else None, "env_files": tuple(args.env_file) if args.env_file else None,
@@ -53,7 +55,6 @@ def _run(args: argparse.Namespace) -> int:
     log = stderr_log if args.json else print
     import torch
 
-    from perception_common.runtime.malloc import tune_malloc
 
     tune_malloc()
     torch.set_num_threads(cfg.threads)
@@ -68,9 +69,6 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _yardstick(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
-    from fleet.cli.config_flags import config_or_usage_error
     from fleet.experiments.paper import stderr_log
     from fleet.experiments.yardstick import YardstickConfig, markdown, run_yardstick
 

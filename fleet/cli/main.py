@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+from importlib.metadata import PackageNotFoundError, version as dist_version
 
 from fleet.cli.config_flags import UsageError
 
@@ -32,9 +33,6 @@ NOUNS: dict[str, tuple[str, str]] = {
 
 def version() -> str:
     """The installed distribution's version (importlib.metadata), e.g. "0.1.0"."""
-    from importlib.metadata import PackageNotFoundError
-    from importlib.metadata import version as dist_version
-
     try:
         return dist_version(DISTRIBUTION)
     except PackageNotFoundError:  # run from a checkout that was never installed

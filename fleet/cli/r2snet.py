@@ -14,14 +14,15 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
+from fleet.cli.config_flags import add_config_flags, config_from_args, config_or_usage_error
 from perception_common.runtime.malloc import tune_malloc
 from perception_common.weights_path import resolve_weights
 
 
 def register(parser: argparse.ArgumentParser) -> None:
     from r2snet.adaptation import AdaptationConfig
-    from fleet.cli.config_flags import add_config_flags
     from fleet.pipelines.r2snet_pretrain import PretrainConfig
 
     verbs = parser.add_subparsers(dest="verb", metavar="VERB")
@@ -56,7 +57,6 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def _pretrain(args: argparse.Namespace) -> int:
-    from fleet.cli.config_flags import config_or_usage_error
     from fleet.pipelines.r2snet_pretrain import PretrainConfig, command_line, run_pretrain
 
     cfg = config_or_usage_error(PretrainConfig, args, {"segments": tuple(args.segments) if args.segments else None,
@@ -71,11 +71,8 @@ def _pretrain(args: argparse.Namespace) -> int:
 
 
 def _adapt(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from cloud_tasknet.inference import ProposalModel
     from r2snet.adaptation import AdaptationConfig, adapt, result_summary, save_adapter
-    from fleet.cli.config_flags import config_from_args
     from perception_common.sample_formats import read_samples
     from perception_common.samples import SampleError
 
@@ -119,8 +116,6 @@ def _adapt(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from r2snet.export import main
 
     if not Path(args.adapter).is_file():

@@ -15,6 +15,7 @@ import argparse
 import sys
 
 from perception_common.runtime.service_cli import add_service_flags, service_runtime
+from perception_common.transport.router import run_router
 
 
 def register(parser: argparse.ArgumentParser) -> None:
@@ -32,8 +33,6 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from perception_common.transport.router import run_router
-
     credentials = access = None
     try:
         if args.credentials:

@@ -9,6 +9,9 @@ import argparse
 import functools
 import sys
 
+from fleet.sim.environment import (GENERAL_SEGMENTS, TARGET_ENVIRONMENTS, EnvironmentError, list_environments,
+                                   load_environment)
+
 
 def register(parser: argparse.ArgumentParser) -> None:
     verbs = parser.add_subparsers(dest="verb", metavar="VERB")
@@ -42,8 +45,6 @@ def _env_args(p: argparse.ArgumentParser, n: int) -> None:
 
 
 def _load(args) -> "object | None":
-    from fleet.sim.environment import EnvironmentError, load_environment
-
     if args.n < 0 or args.seed < 0:
         print("error: --n and --seed must be non-negative", file=sys.stderr)
         return None
@@ -66,8 +67,6 @@ def _with_environment(cmd):
 
 
 def cmd_list(args) -> int:
-    from fleet.sim.environment import GENERAL_SEGMENTS, TARGET_ENVIRONMENTS, list_environments, load_environment
-
     for name in list_environments():
         kind = "general" if name in GENERAL_SEGMENTS else "target" if name in TARGET_ENVIRONMENTS else "other"
         print(f"{name:22s} {kind:8s} {load_environment(name).description}")

@@ -5,9 +5,10 @@ from __future__ import annotations
 
 import argparse
 
+from fleet.cli.config_flags import register_service
+
 
 def register(parser: argparse.ArgumentParser) -> None:
-    from fleet.cli.config_flags import register_service
     from fleet.services.worker import WorkerConfig, run
 
     register_service(parser, WorkerConfig, run, "worker")

@@ -33,6 +33,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from fleet.security.credentials import identity_folder, init_fleet, issue
+from fleet.services.supervisor import Supervisor
+from fleet.sim.environment import TARGET_ENVIRONMENTS, load_environment
+from perception_common.transport.zenoh_config import client_config, free_loopback_port
 from perception_common.weights_path import resolve_weights
 
 
@@ -75,8 +79,6 @@ def _fresh(out: Path) -> None:
 def demo_credentials(root: Path, robots: list[str], workers: int) -> dict[str, str]:
     """A fresh fleet CA under ``root`` and one identity per demo process -> {process name:
     identity folder}; "router" maps to the credentials root itself (the router's flag)."""
-    from fleet.security.credentials import identity_folder, init_fleet, issue
-
     init_fleet(root)
     out = {"router": str(root)}
     for name, role, ident in ([("router-id", "router", "main"), ("orchestrator", "orchestrator", "main"),
@@ -161,10 +163,7 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
     """Exit code: 0 every robot finished with results, 1 a failure, 2 bad configuration."""
     import zenoh
 
-    from fleet.sim.environment import TARGET_ENVIRONMENTS, load_environment
-    from fleet.services.supervisor import Supervisor
     from perception_common.transport import keys, wire
-    from perception_common.transport.zenoh_config import client_config, free_loopback_port
 
     t_start = time.monotonic()
     envs = list(config.environments) or list(TARGET_ENVIRONMENTS)

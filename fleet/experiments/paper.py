@@ -35,7 +35,14 @@ from typing import Callable
 
 import numpy as np
 
+from cloud_tasknet.inference import ProposalModel
+from fleet.sim.dataset import load_or_render
+from fleet.sim.environment import TARGET_ENVIRONMENTS, load_environment
+from perception_common.metrics import detection_metrics
+from perception_common.runtime.malloc import tune_malloc
 from perception_common.weights_path import resolve_weights
+from r2snet.adaptation import load_pretrained, split_indices
+from r2snet.refine import RefineConfig, tasknet_baseline
 
 Log = Callable[[str], None]
 METRIC_KEYS = ("map", "map_full", "tp", "fp", "bfd")
@@ -85,15 +92,11 @@ def quick_config(cfg: ExperimentConfig) -> ExperimentConfig:
 
 # ------------------------------------------------------------------------- one environment
 def _metrics_of(dets, samples, threshold: float) -> dict:
-    from perception_common.metrics import detection_metrics
-
     m = detection_metrics([(d.boxes, d.scores, d.labels) for d in dets], samples, threshold, nms_iou=None)
     return {k: float(m[k]) for k in METRIC_KEYS}
 
 
 def _baseline_metrics(proposals, samples, k: int) -> dict:
-    from r2snet.refine import tasknet_baseline
-
     dets = [tasknet_baseline(p, s.width, s.height, k, 0.5, 0.0) for p, s in zip(proposals, samples)]
     return _metrics_of(dets, samples, 0.75)
 
@@ -102,8 +105,6 @@ def protocol_split(n: int, test_share: float, seed: int) -> tuple[list[int], lis
     """The paper's split of one environment's n frames -> (pool, test) indices: a seeded test
     share, and the pool shuffled once more so that the 25 / 50 / 75 % training sets are nested
     prefixes of it."""
-    from r2snet.adaptation import split_indices
-
     pool_idx, test_idx = split_indices(n, test_share, seed)
     order = np.random.default_rng(seed + 1).permutation(len(pool_idx))
     return [pool_idx[i] for i in order], test_idx
@@ -114,9 +115,6 @@ def run_environment(env_name: str, cfg: ExperimentConfig, tasknet, pretrained, l
     import torch
 
     from r2snet.training import R2STrainConfig, build_data, compute_features, detections_from_outputs, predict_outputs, train_r2snet
-    from fleet.sim.dataset import load_or_render
-    from fleet.sim.environment import load_environment
-    from r2snet.refine import RefineConfig
 
     t_env = time.monotonic()
     env = load_environment(env_name)
@@ -357,10 +355,6 @@ def summary(doc: dict) -> dict:
 def run_experiments(cfg: ExperimentConfig, log: Log = print) -> dict:
     """The whole protocol; the caller (`fleet experiments run`) sets the process's torch
     threads (``cfg.threads``) and allocator first. Environment workers set their own."""
-    from cloud_tasknet.inference import ProposalModel
-    from r2snet.adaptation import load_pretrained
-    from fleet.sim.environment import TARGET_ENVIRONMENTS
-
     t0 = time.monotonic()
     envs = list(cfg.envs or (() if cfg.env_files else TARGET_ENVIRONMENTS)) + list(cfg.env_files)
     if not resolve_weights(cfg.tasknet).is_file():
@@ -406,9 +400,6 @@ def _env_worker(args: tuple[str, dict]) -> dict:
     """One environment in a worker process (spawned: loads its own models)."""
     import torch
 
-    from cloud_tasknet.inference import ProposalModel
-    from r2snet.adaptation import load_pretrained
-    from perception_common.runtime.malloc import tune_malloc
 
     name, cfg_dict = args
     cfg = ExperimentConfig(**cfg_dict)

@@ -42,9 +42,15 @@ from typing import Callable
 
 import numpy as np
 
+from cloud_tasknet.inference import ProposalModel
+from fleet.sim.dataset import load_or_render
+from fleet.sim.environment import TARGET_ENVIRONMENTS, load_environment
 from perception_common.boxes import cxcywh_norm_to_xyxy, nms, pairwise_iou
 from perception_common.yardstick import Scored, bootstrap_weights, mean_interval
+from r2snet.adaptation import load_pretrained
 from r2snet.evaluation import summary
+from r2snet.recalibrated import fit_recalibration, recalibrated_detections
+from r2snet.refine import RefineConfig, tasknet_baseline
 
 Log = Callable[[str], None]
 METHODS = ("tasknet_075", "recalibrated", "tasknet_dual", "anchored", "anchored_small", "r2snet", "head_ft", "full_ft",
@@ -126,11 +132,7 @@ def run_environment(env_name: str, cfg: YardstickConfig, tasknet, pretrained, lo
     """-> ({method: metrics} + "info", {method: bootstrap mAP samples [B]})."""
     from cloud_tasknet.head_finetune import finetune_tasknet_head
     from cloud_tasknet.training import finetune_tasknet
-    from fleet.sim.dataset import load_or_render
-    from fleet.sim.environment import load_environment
     from r2snet.anchored import AnchoredTrainConfig, build_anchored_data, fit_anchored, predict
-    from r2snet.recalibrated import fit_recalibration, recalibrated_detections
-    from r2snet.refine import RefineConfig, tasknet_baseline
     from r2snet.training import (R2STrainConfig, build_data, compute_features, detections_from_outputs,
                                  predict_outputs, train_r2snet)
 
@@ -234,8 +236,6 @@ def summarise(per_env: dict, boots: dict) -> dict:
     """Means over the target environments (all environments when none of them ran) with
     bootstrap intervals, the targets checked on them, and every other environment's targets
     on its own (an environment file never tuned on)."""
-    from fleet.sim.environment import TARGET_ENVIRONMENTS
-
     targets_run = [e for e in per_env if e in TARGET_ENVIRONMENTS] or list(per_env)
     out = _summarise({e: per_env[e] for e in targets_run}, boots)
     out["mean_over"] = targets_run
@@ -289,10 +289,6 @@ def _summarise(per_env: dict, boots: dict) -> dict:
 
 def run_yardstick(cfg: YardstickConfig, log: Log = print) -> dict:
     """Every environment -> the JSON document (also written to ``cfg.out``/yardstick.json)."""
-    from cloud_tasknet.inference import ProposalModel
-    from fleet.sim.environment import TARGET_ENVIRONMENTS
-    from r2snet.adaptation import load_pretrained
-
     t0 = time.monotonic()
     envs = list(cfg.envs or TARGET_ENVIRONMENTS)
     tasknet = ProposalModel.from_weights(cfg.tasknet, top_k=cfg.k)

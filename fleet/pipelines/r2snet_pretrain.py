@@ -32,16 +32,23 @@ builds `fleet r2snet`'s flags without them.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import resource
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
+
+from fleet.pipelines.tasknet_train import TRAIN_SEED, train_on_segments
+from fleet.sim.dataset import general_samples
+from fleet.sim.environment import GENERAL_SEGMENTS
+from perception_common.metrics import proposal_metrics
+from perception_common.runtime.malloc import tune_malloc
 
 
 @dataclass
@@ -149,8 +156,6 @@ class Stages:
 
 
 def _sha(path: Path) -> str:
-    import hashlib
-
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 
 
@@ -184,8 +189,6 @@ def _train_loo_tasknet(segments: tuple[str, ...], cfg: PretrainConfig, seed: int
     """A TaskNet trained on the general ``segments`` within ``tasknet_minutes`` and calibrated
     on held-out frames of them, by the project's TaskNet recipe
     (``fleet.pipelines.tasknet_train.train_on_segments``) -> ``ProposalModel``."""
-    from fleet.pipelines.tasknet_train import train_on_segments
-
     from cloud_tasknet.training import TaskNetTrainConfig
 
     pm = train_on_segments(segments, minutes=cfg.tasknet_minutes, seed=seed, n_per_segment=cfg.n_per_segment,
@@ -202,11 +205,8 @@ def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> di
     """Run (or resume) the pipeline; returns the metadata written beside the weights."""
     import torch
 
-    from perception_common.runtime.malloc import tune_malloc
     from r2snet.training import (R2STrainConfig, SegTrainConfig, build_data, compute_features,
                                     train_bfnet_segmentation, train_r2snet)
-    from fleet.sim.dataset import general_samples
-    from fleet.sim.environment import GENERAL_SEGMENTS
     from r2snet.model import R2SNet, R2SNetConfig, load_weights, parameter_summary, save_weights
 
     tune_malloc()
@@ -230,7 +230,6 @@ def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> di
     t_all = time.monotonic()
 
     t, c = time.monotonic(), _cpu_seconds()
-    from fleet.pipelines.tasknet_train import TRAIN_SEED
 
     # the held-out segment's frames are the TaskNet training frames of that segment (same seed,
     # same render cache): frames the leave-one-out TaskNet never saw
@@ -242,7 +241,6 @@ def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> di
 
     # 1. leave-one-out TaskNets -> proposals of each held-out fold (a fold = one segment by default)
     from cloud_tasknet.weights import save_tasknet
-    from perception_common.metrics import proposal_metrics
 
     mcfg = R2SNetConfig(pooling=cfg.pooling, image_size=cfg.image_size)
     for i, fold in enumerate(folds):

@@ -24,8 +24,13 @@ import json
 import os
 import sys
 import time
-from dataclasses import dataclass, field
+import tomllib
+from dataclasses import dataclass
 from pathlib import Path
+
+from fleet.sim.environment import GENERAL_SEGMENTS, TARGET_ENVIRONMENTS, EnvironmentError, load_environment
+from perception_common.config import load_config
+from perception_common.weights_path import resolve_weights
 
 TRAIN_SEED = 1
 CALIB_SEED = 2
@@ -93,8 +98,6 @@ def train_on_segments(segments, minutes: float = 13.0, seed: int = 0, n_per_segm
 def proposal_recall(proposals, samples, k: int) -> float:
     """Percent of non-difficult GT doors with some top-``k`` raw proposal at IoU >= 0.5
     (what a refinement stage can reach at most)."""
-    import numpy as np
-
     from perception_common.boxes import pairwise_iou
     from perception_common.metrics import detections_from_proposals
 
@@ -115,7 +118,6 @@ def evaluate_tasknet(model, envs, n: int = 500, cache_dir: str | None = None, wo
     name a fleet.sim environment. -> {env: {map, map_full, ap_*, tp, fp, bfd, n_gt, n_images,
     recall_top30, recall_top300, ms_per_image}}."""
     from fleet.sim.dataset import general_samples, load_or_render
-    from fleet.sim.environment import GENERAL_SEGMENTS
     from perception_common.metrics import proposal_metrics
 
     out = {}
@@ -150,8 +152,6 @@ def format_results(results: dict) -> str:
 # ------------------------------------------------------------------------------- CLI
 def _split_config(path: str | None) -> tuple[dict, dict]:
     """A config file -> (GeneralTrainingConfig values, TaskNetTrainConfig values)."""
-    import tomllib
-
     from cloud_tasknet.training import TaskNetTrainConfig
 
     if path is None:
@@ -198,8 +198,6 @@ def _cmd_train(args: argparse.Namespace) -> int:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     from cloud_tasknet.training import TaskNetTrainConfig
     from cloud_tasknet.weights import save_tasknet
-    from fleet.sim.environment import GENERAL_SEGMENTS, TARGET_ENVIRONMENTS
-    from perception_common.config import load_config
 
     try:
         gen_vals, train_vals = _split_config(args.config)
@@ -259,8 +257,6 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     from cloud_tasknet.inference import ProposalModel
     from cloud_tasknet.weights import WeightsError, metadata_path, read_metadata
-    from fleet.sim.environment import TARGET_ENVIRONMENTS, EnvironmentError, load_environment
-    from perception_common.weights_path import resolve_weights
 
     if args.n < 1:
         print("fleet tasknet eval: --n must be >= 1", file=sys.stderr)

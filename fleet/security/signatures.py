@@ -21,8 +21,10 @@ import os
 from pathlib import Path
 from typing import Any
 
+from adapter_registry.artifacts import database_url, is_database_spec
 from perception_common.transport import keys
 from perception_common.transport.adapter_signature import load_private_key, sign_adapter
+from perception_common.transport.security import SIGNING_PRIVATE_FILE
 
 
 class SignatureStore:
@@ -87,8 +89,6 @@ class DatabaseSignatureStore:
 
 def open_signature_store(artifact_root: str | Path, registry_url: str = "") -> SignatureStore | DatabaseSignatureStore:
     """The signature store that goes with the artifact store ``artifact_root`` names."""
-    from adapter_registry.artifacts import database_url, is_database_spec
-
     if is_database_spec(artifact_root):
         return DatabaseSignatureStore(database_url(str(artifact_root), registry_url))
     return SignatureStore(artifact_root)
@@ -113,8 +113,6 @@ def signer_from_settings(signing_key: str, credentials: str, artifact_root: str 
     """The worker's signer: ``signing_key`` (a PEM file) or, when empty, the fleet signing key
     in the worker's identity folder ``credentials``; None when neither is set (an unsecured
     test fleet: adapters then go out unsigned and secured robots refuse them)."""
-    from perception_common.transport.security import SIGNING_PRIVATE_FILE
-
     path = signing_key or (str(Path(credentials) / SIGNING_PRIVATE_FILE) if credentials else "")
     if not path:
         return None

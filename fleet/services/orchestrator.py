@@ -23,6 +23,7 @@ a bad upload leaves nothing behind, neither on disk nor in the registry.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import threading
@@ -33,17 +34,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from perception_common.runtime import metrics
-from perception_common.transport import keys, wire
-from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
 from fleet.security.signatures import open_signature_store
 from fleet.services.adapter_listing import answer_versions
 from fleet.services.staging import clean_staging
 from fleet.services.upload_blobs import store_upload
 from fleet.services.uploads import UploadError, UploadStore
 from perception_common.images import ImageLimits
+from perception_common.runtime import metrics
+from perception_common.runtime.signals import stop_on_signals
+from perception_common.transport import keys, wire
 from perception_common.transport.bundle import BundleError, Manifest
 from perception_common.transport.request import answer, query_payload
+from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT, open_client
 
 log = logging.getLogger("fleet.services.orchestrator")
 # What a client is told when the orchestrator itself failed: details only in the log (they may
@@ -344,17 +346,11 @@ class Orchestrator:
 
 
 def _status_dict(msg: wire.JobStatus) -> dict:
-    import dataclasses
-
     return dataclasses.asdict(msg)
 
 
 def run(config: OrchestratorConfig, stop: threading.Event | None = None) -> int:
     """Run until ``stop`` is set or SIGINT/SIGTERM (main thread). Exit code."""
-    from perception_common.runtime.signals import stop_on_signals
-
-    from perception_common.transport.zenoh_config import open_client
-
     stop = stop or threading.Event()
     Path(config.upload_root).mkdir(parents=True, exist_ok=True)
     store = open_registry(config.registry_url, config.artifact_root)

@@ -33,7 +33,9 @@ Progress and state changes are also published at once on ``keys.job_status(robot
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
+import math
 import os
 import socket
 import threading
@@ -44,14 +46,24 @@ from typing import Any, Callable
 
 import numpy as np
 
+from adapter_registry.errors import LeaseLost, NotFound
+from cloud_tasknet.client import RETRYABLE, TaskNetError
 from fleet.security.signatures import signer_from_settings
 from fleet.services import fault_points
-from fleet.services.gate import ADAPTER
-from r2snet.adapters import adapter_kind
+from fleet.services.gate import ADAPTER, Contender, decide
+from fleet.services.upload_blobs import read_upload
+from perception_common.config import load_config
 from perception_common.runtime import metrics
 from perception_common.runtime.malloc import tune_malloc
+from perception_common.runtime.signals import stop_on_signals
 from perception_common.transport import keys, wire
-from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
+from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT, open_client
+from perception_common.yardstick import Scored, bootstrap_weights
+from r2snet import adaptation
+from r2snet.adaptation import split_indices
+from r2snet.adapters import adapter_kind, load_refiner
+from r2snet.evaluation import detections
+from r2snet.refine import check_proposals
 
 log = logging.getLogger("fleet.services.worker")
 PROPOSAL_ATTEMPTS = 3  # tries per image before a job fails for want of TaskNet proposals
@@ -107,8 +119,6 @@ class _Heartbeat(threading.Thread):
         self.progress, self.message = float(progress), str(message)
 
     def run(self) -> None:
-        from adapter_registry.errors import LeaseLost
-
         cfg = self.worker.config
         while not self.stop_event.wait(cfg.heartbeat_s):
             try:
@@ -252,7 +262,6 @@ class Worker:
         finally:
             hb.stop_event.set()
         result["seconds_total"] = round(time.monotonic() - t0, 3)
-        from adapter_registry.errors import LeaseLost
 
         try:
             self.store.complete_job(job.id, self.worker_id, result)
@@ -286,9 +295,6 @@ class Worker:
     def _propose(self, image: np.ndarray, k: int) -> np.ndarray:
         """One image's proposals float32 [n, 7]. A failed or malformed reply is retried (the
         client tries another responder first), so one rogue reply does not fail the job."""
-        from cloud_tasknet.client import RETRYABLE, TaskNetError
-        from r2snet.refine import check_proposals
-
         for attempt in range(1, PROPOSAL_ATTEMPTS + 1):
             try:
                 props, _meta = self.tasknet.propose(image, k)
@@ -301,12 +307,6 @@ class Worker:
         raise AssertionError("unreachable")
 
     def _adapt_and_gate(self, job: Any, hb: _Heartbeat) -> dict:
-        from adapter_registry.errors import NotFound
-
-        from r2snet import adaptation
-        from perception_common.config import load_config
-        from fleet.services.upload_blobs import read_upload
-
         payload = job.payload or {}
         samples = read_upload(self.store.artifacts, payload)  # from the artifact store, not a shared folder
         overrides = {**self.config.adaptation, **(payload.get("adaptation") or {})}
@@ -359,18 +359,12 @@ class Worker:
     def _load(self, data: Any, cfg: Any) -> Any:
         if self._refiner_loader is not None:
             return self._refiner_loader(data)
-        from r2snet.adapters import load_refiner
 
         return load_refiner(data, nms_iou=cfg.nms_iou)
 
     def _decide(self, samples: list, cfg: Any, res: Any, champion: Any) -> Any:
         """Score the adapter, the recalibrated TaskNet and the champion on this job's held-out
         share (same split as the adaptation, same TaskNet proposals) -> GateDecision."""
-        from fleet.services.gate import Contender, decide
-        from perception_common.yardstick import Scored, bootstrap_weights
-        from r2snet.adaptation import split_indices
-        from r2snet.evaluation import detections
-
         if len(self._proposals) != len(samples):
             raise RuntimeError(f"{len(self._proposals)} proposal sets for {len(samples)} samples")
         _, test_idx = split_indices(len(samples), cfg.holdout, cfg.split_seed)
@@ -399,8 +393,6 @@ class Worker:
         """Finish a job whose earlier attempt registered ``ver`` and died: the gate again on the
         version's recorded metrics (against the current champion's recorded ones), the alias
         move and the announcement; nothing is trained or registered again."""
-        from adapter_registry.errors import NotFound
-
         try:
             champion = self.store.get_alias(job.robot_id, "champion")
         except NotFound:
@@ -436,8 +428,6 @@ class Worker:
 
 def finite_or_none(value: Any) -> Any:
     """``value`` with every NaN / infinite float (nested in dicts, lists, tuples) replaced by None."""
-    import math
-
     if isinstance(value, dict):
         return {k: finite_or_none(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
@@ -448,19 +438,12 @@ def finite_or_none(value: Any) -> Any:
 
 
 def _jsonable(value: Any) -> Any:
-    import dataclasses
-    import json
-
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         value = dataclasses.asdict(value)
     return json.loads(json.dumps(value, default=str))
 
 
 def run(config: WorkerConfig, stop: threading.Event | None = None) -> int:
-    from perception_common.runtime.signals import stop_on_signals
-
-    from perception_common.transport.zenoh_config import open_client
-
     stop = stop or threading.Event()
     tune_malloc()
     if config.torch_threads:

@@ -20,6 +20,7 @@ import os
 from typing import Iterator
 
 from perception_common.runtime.logs import FORMATS, configure_logging
+from perception_common.runtime.metrics import serve_metrics
 
 LOG_FORMAT_ENV = "FLEET_LOG_FORMAT"
 DEFAULT_METRICS_HOST = "127.0.0.1"
@@ -43,8 +44,6 @@ def configure_service_logging(args: argparse.Namespace, service: str, instance: 
 @contextlib.contextmanager
 def service_runtime(args: argparse.Namespace, service: str, instance: str | None = None) -> Iterator[object | None]:
     """Logging as the flags say, and the metrics endpoint while the block runs (-> it, or None)."""
-    from perception_common.runtime.metrics import serve_metrics
-
     configure_service_logging(args, service, instance)
     endpoint = serve_metrics(args.metrics_port, args.metrics_host)
     if endpoint is not None:

@@ -19,6 +19,9 @@ from __future__ import annotations
 import json
 import os
 import socket
+import time
+
+from perception_common.transport.security import check_endpoint_security, load_identity
 
 DEFAULT_ROUTER_PORT = 7447
 DEFAULT_ROUTER_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_ROUTER_PORT}"
@@ -60,8 +63,6 @@ def _check_endpoint(endpoint: str) -> None:
 
 
 def _identity(credentials: str | None, endpoints: list[str]):
-    from perception_common.transport.security import check_endpoint_security, load_identity
-
     identity = load_identity(credentials) if credentials else None
     for endpoint in endpoints:
         check_endpoint_security(endpoint, identity)
@@ -147,8 +148,6 @@ def open_client(router_endpoint: str | list[str] | None = None, connect_timeout_
     """An open client session (the caller closes it). With one endpoint Zenoh itself waits up to
     ``connect_timeout_ms`` for the router; with several, each is tried once in order per
     attempt, and attempts repeat every ``retry_s`` until ``connect_timeout_ms`` has passed."""
-    import time
-
     import zenoh
 
     config_json = client_config_json(router_endpoint, connect_timeout_ms, credentials)

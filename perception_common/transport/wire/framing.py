@@ -11,7 +11,7 @@ import struct
 import types
 import typing
 from dataclasses import dataclass
-from typing import Any, ClassVar, TypeVar, Union
+from typing import Any, TypeVar, Union
 
 import numpy as np
 

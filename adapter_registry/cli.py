@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any, Callable
 
@@ -350,9 +352,6 @@ def _verify(store: Any, args: argparse.Namespace) -> int:
     v = store.resolve(args.ref)
     data = store.read_artifact(v)  # raises ArtifactCorruptError -> exit 4
     if args.output:
-        import os
-        import tempfile
-
         out = Path(args.output)
         fd, tmp = tempfile.mkstemp(dir=out.parent if str(out.parent) else ".", suffix=".part")
         with os.fdopen(fd, "wb") as f:

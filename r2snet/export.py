@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from r2snet.adaptation import load_pretrained
 from r2snet.adapters import adapter_kind, state_from_bytes
 from r2snet.recalibrated import Recalibration
 
@@ -97,7 +98,6 @@ def _graphs(state: dict, base):
 
         return kind, R2SNetGraph().eval(), R2SNET_OUTPUTS, model.config.image_size, {"k": int(settings.get("k", 30))}
     if kind == "r2snet_anchored":
-        from r2snet.adaptation import load_pretrained
         from r2snet.anchored import anchor_features, head_from_state
 
         head, settings = head_from_state(state)

@@ -41,8 +41,10 @@ from typing import Any, Callable
 
 import numpy as np
 
+from cloud_tasknet.client import TaskNetClient
 from perception_common.runtime import metrics
 from perception_common.transport import keys, wire
+from r2snet.recalibrated import recalibrated_detections
 from r2snet.refine import check_proposals
 from robot_agent.adapter_cache import AdapterCache, AdapterSlot, Installed
 from robot_agent.adapter_fetch import AdapterFetchError, fetch_adapter
@@ -51,6 +53,8 @@ from robot_agent.agent_config import AgentConfig
 from robot_agent.cloud_rejoin import CloudRejoin
 from robot_agent.detection import (DetectorEvaluation, adapted_threshold, default_refiner_loader, tasknet_detections,
                                    threshold)
+from robot_agent.onnx_refiner import agent_onnx_refiner
+from robot_agent.rmw_zenoh import RosDetectionPublisher
 from robot_agent.sources import Frame, FrameSource
 
 log = logging.getLogger("robot_agent.agent")
@@ -78,8 +82,6 @@ class Agent:
         self.source = source
         self._owns_tasknet = tasknet is None
         if tasknet is None:
-            from cloud_tasknet.client import TaskNetClient
-
             tasknet = TaskNetClient(session, timeout_s=config.tasknet_timeout_s, client_id=self.robot_id,
                                     discovery_wait_s=config.tasknet_discovery_wait_s)
         self.tasknet = tasknet
@@ -113,8 +115,6 @@ class Agent:
 
     def _load_refiner(self, data: bytes) -> Any:
         if self.config.refiner != "torch":  # onnxruntime: this process never imports torch
-            from robot_agent.onnx_refiner import agent_onnx_refiner
-
             refiner = agent_onnx_refiner(data, self.cache.folder / "onnx", self.config)
             if refiner is not None:  # None: "auto" without onnxruntime, or its load failed (logged)
                 return refiner
@@ -147,8 +147,6 @@ class Agent:
         self._det_pub = s.declare_publisher(keys.detections(self.robot_id))  # DROP: a slow viewer must not stall frames
         self._health_pub = s.declare_publisher(keys.health(self.robot_id))
         if self.config.ros_topic:
-            from robot_agent.rmw_zenoh import RosDetectionPublisher
-
             self._ros_pub = RosDetectionPublisher(s, self.config.ros_topic, f"door_agent_{self.robot_id.replace('-', '_')}",
                                                   self.config.ros_domain)
         self._entities.append(s.declare_subscriber(keys.adapter_champion(self.robot_id), self._on_champion))
@@ -312,8 +310,6 @@ class Agent:
                     self.eval.thresholds["adapted"] = adapted_threshold(adapter.refiner, self.config.r2snet_threshold)
                     recal = getattr(adapter.refiner, "recalibration", None)
                     if recal is not None:
-                        from r2snet.recalibrated import recalibrated_detections  # numpy only
-
                         self.eval.recalibrated.append(
                             recalibrated_detections([proposals], [(w, h)], recal.k, recal.nms_iou, recal.class_bias)[0])
                         self.eval.thresholds["recalibrated"] = recal.threshold

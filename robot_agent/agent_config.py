@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
+from robot_agent.rmw_zenoh import check_topic
 
 REFINERS = ("auto", "onnx", "torch")
 
@@ -53,6 +54,4 @@ class AgentConfig:
         if self.refiner not in REFINERS:
             raise ValueError(f"refiner must be one of {REFINERS}, got {self.refiner!r}")
         if self.ros_topic:
-            from robot_agent.rmw_zenoh import check_topic
-
             check_topic(self.ros_topic)

@@ -34,8 +34,9 @@ import numpy as np
 
 from perception_common.runtime.malloc import release_free_memory
 from r2snet.adapters import adapter_kind
+from r2snet.anchored_decode import DECODINGS, decode_anchored
 from r2snet.preprocess import preprocess_array
-from r2snet.recalibrated import Recalibration
+from r2snet.recalibrated import RecalibratedTaskNet, Recalibration
 from r2snet.refine import Detections, RefineConfig, pad_proposals, refine_outputs
 
 log = logging.getLogger("robot_agent.onnx_refiner")
@@ -105,8 +106,6 @@ class OnnxRefiner:
             out = dict(zip(self.outputs, self.session.run(self.outputs, {"image": x, "proposals": padded[None]})))
             h, w = image.shape[:2]
             if self.kind == "r2snet_anchored":
-                from r2snet.anchored_decode import decode_anchored
-
                 dets.append(decode_anchored(padded, out["residual"][0], valid, w, h, cfg.nms_iou, cfg.conf_threshold,
                                             self.decoding, self.operating_threshold))
             else:
@@ -155,15 +154,11 @@ def load_onnx_refiner(data: bytes, onnx_dir: str | Path, nms_iou: float = 0.5, t
     state = numpy_state(data)
     kind = adapter_kind(state)
     if kind == "recalibrated_tasknet":
-        from r2snet.recalibrated import RecalibratedTaskNet
-
         return RecalibratedTaskNet.from_state(state, nms_iou=nms_iou)
     sha = hashlib.sha256(bytes(data)).hexdigest()
     onnx_path = Path(onnx_dir) / f"{sha}.onnx"
     try:
         if kind == "r2snet_anchored":
-            from r2snet.anchored_decode import DECODINGS
-
             code = int(_first(state, "anchored.decoding"))
             if not 0 <= code < len(DECODINGS):
                 raise ValueError(f"unknown decoding code {code}")

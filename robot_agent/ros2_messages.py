@@ -20,6 +20,7 @@ import numpy as np
 
 from perception_common import CLASS_NAMES
 from perception_common.images import ImageLimits
+from perception_common.samples import SampleError, decode_image
 
 DETECTION2D_ARRAY = "vision_msgs/msg/Detection2DArray"
 IMAGE = "sensor_msgs/msg/Image"
@@ -147,8 +148,6 @@ def bgr_from_message(message: Any, typename: str, limits=None) -> np.ndarray:
 
     limits = limits or ImageLimits()
     if typename == COMPRESSED_IMAGE:
-        from perception_common.samples import SampleError, decode_image
-
         try:
             return decode_image(bytes(message.data), f"CompressedImage ({message.format or 'no format'})", limits)
         except SampleError as e:

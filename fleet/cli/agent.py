@@ -23,11 +23,13 @@ import time
 from pathlib import Path
 
 from fleet.cli.config_flags import add_config_flags, config_from_args
+from fleet.sim.environment import load_environment
 from perception_common.runtime.service_cli import add_service_flags, service_runtime
 from perception_common.runtime.signals import stop_on_signals
 from perception_common.transport import keys
 from perception_common.transport.zenoh_config import open_client
 from robot_agent.agent_config import AgentConfig
+from robot_agent.rmw_zenoh import check_topic
 
 _BAD_INPUT_CODES = {"bad_request", "bad_robot", "bad_manifest", "bad_format", "too_large", "bad_chunk",
                     "checksum", "bad_samples", "too_few_samples", "no_doors"}
@@ -46,7 +48,6 @@ def build_source(config, session=None):
 
     spec = config.source
     if spec == "sim":
-        from fleet.sim.environment import load_environment
         from fleet.sim.render import render_frame
 
         if not config.environment:
@@ -118,7 +119,6 @@ def _run_agent(args: argparse.Namespace) -> int:
         config = config_from_args(AgentConfig, args)
         if not config.robot_id:
             raise ValueError("--robot ID is required")
-        from perception_common.transport import keys
 
         keys.check_id(config.robot_id, "robot id")
     except (OSError, ValueError, TypeError) as e:
@@ -126,8 +126,6 @@ def _run_agent(args: argparse.Namespace) -> int:
         return 2
     try:
         if config.source.startswith("ros:"):  # built once the session is open
-            from robot_agent.rmw_zenoh import check_topic
-
             check_topic(config.source[4:])
         source = None if config.source.startswith("ros:") else build_source(config)
         onboard = onboarding_samples(config) if config.onboard else None

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from importlib.metadata import PackageNotFoundError, version as dist_version
 
@@ -76,8 +77,6 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser(noun if noun in NOUNS else None)
     args = parser.parse_args(argv)
     if args.weights_dir:  # process-wide, inherited by the services a command starts (the demo)
-        import os
-
         os.environ["FLEET_WEIGHTS_DIR"] = os.path.abspath(args.weights_dir)
     func = getattr(args, "func", None)
     if func is None:

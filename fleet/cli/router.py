@@ -14,6 +14,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from fleet.security.access_control import access_control_for_root
+from fleet.security.credentials import identity_folder
 from perception_common.runtime.service_cli import add_service_flags, service_runtime
 from perception_common.transport.router import run_router
 
@@ -36,9 +38,6 @@ def _run(args: argparse.Namespace) -> int:
     credentials = access = None
     try:
         if args.credentials:
-            from fleet.security.access_control import access_control_for_root
-            from fleet.security.credentials import identity_folder
-
             credentials = str(identity_folder(args.credentials, "router", args.identity))
             access = access_control_for_root(args.credentials)
         with service_runtime(args, "router", args.identity):

@@ -27,8 +27,10 @@ from __future__ import annotations
 import copy
 import json
 import math
+import multiprocessing as mp
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
@@ -176,7 +178,6 @@ def run_environment(env_name: str, cfg: ExperimentConfig, tasknet, pretrained, l
             f"  BFD {entry['bfd']:5.1f}   [{entry['seconds']:.0f} s]")
     if cfg.head_finetune:
         from cloud_tasknet.head_finetune import finetune_tasknet_head
-        from cloud_tasknet.inference import ProposalModel
 
         t = time.monotonic()
         tr_idx = pool_idx[:min(int(round(f_max * len(samples))), len(pool_idx))]
@@ -368,9 +369,6 @@ def run_experiments(cfg: ExperimentConfig, log: Log = print) -> dict:
         load_environment(name)
     per_env = {}
     if cfg.env_workers > 1 and len(envs) > 1:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-
         with ProcessPoolExecutor(min(cfg.env_workers, len(envs)), mp_context=mp.get_context("spawn")) as pool:
             done = list(pool.map(_env_worker, [(name, asdict(cfg)) for name in envs]))
         for name, res in zip(envs, done):

@@ -33,6 +33,7 @@ BFD the recalibrated TaskNet reaches on the test frames with at least the method
 """
 from __future__ import annotations
 
+import copy
 import json
 import math
 import time
@@ -195,8 +196,6 @@ def run_environment(env_name: str, cfg: YardstickConfig, tasknet, pretrained, lo
                recal_scored, n_train=n,
                epochs=info["epochs"], cv_map_full=info.get("cv_map_full"))
     if "r2snet" in cfg.methods:
-        import copy
-
         t = time.monotonic()
         model = copy.deepcopy(pretrained)
         hist = train_r2snet(model, pool_data, R2STrainConfig(epochs=cfg.r2snet_epochs, batch_size=16, seed=cfg.seed),
@@ -214,7 +213,6 @@ def run_environment(env_name: str, cfg: YardstickConfig, tasknet, pretrained, lo
         else:
             extra = load_or_render(env, cfg.ceiling_frames, cfg.seed + 7919, cfg.cache_dir, cfg.workers)
             model = finetune_tasknet(cfg.tasknet, pool + extra, cfg.ceiling_seconds, cfg.seed)
-        from cloud_tasknet.inference import ProposalModel
 
         ft = ProposalModel(model, top_k=cfg.k)
         ft_pool, ft_test = ft.propose_topk([s.image for s in pool], cfg.k), ft.propose_topk([s.image for s in test], cfg.k)

@@ -47,10 +47,11 @@ from typing import Any, Callable
 import numpy as np
 
 from adapter_registry.errors import LeaseLost, NotFound
-from cloud_tasknet.client import RETRYABLE, TaskNetError
+from cloud_tasknet.client import RETRYABLE, TaskNetClient, TaskNetError
 from fleet.security.signatures import signer_from_settings
 from fleet.services import fault_points
 from fleet.services.gate import ADAPTER, Contender, decide
+from fleet.services.orchestrator import open_registry
 from fleet.services.upload_blobs import read_upload
 from perception_common.config import load_config
 from perception_common.runtime import metrics
@@ -142,13 +143,9 @@ class Worker:
         self.worker_id = config.worker_id or default_worker_id()
         keys.check_id(self.worker_id, "worker id")
         if store is None:
-            from fleet.services.orchestrator import open_registry
-
             store = open_registry(config.registry_url, config.artifact_root)
         self.store = store
         if tasknet is None:
-            from cloud_tasknet.client import TaskNetClient
-
             tasknet = TaskNetClient(session, timeout_s=config.tasknet_timeout_s, client_id=self.worker_id,
                                     busy_wait_s=config.tasknet_busy_wait_s)
         self.tasknet = tasknet

@@ -21,7 +21,7 @@ import os
 import socket
 import time
 
-from perception_common.transport.security import check_endpoint_security, load_identity
+from perception_common.transport.security import check_endpoint_security, client_tls, load_identity, router_tls
 
 DEFAULT_ROUTER_PORT = 7447
 DEFAULT_ROUTER_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_ROUTER_PORT}"
@@ -99,8 +99,6 @@ def client_config_json(router_endpoint: str | list[str] | None = None, connect_t
         cfg["connect"]["retry"] = {"period_init_ms": 0}
     cfg["listen"] = {"endpoints": []}
     if identity is not None:
-        from perception_common.transport.security import client_tls
-
         cfg["transport"]["link"]["tls"] = client_tls(identity)
     return json.dumps(cfg)
 
@@ -128,8 +126,6 @@ def router_config_json(listen_endpoint: str | list[str] | None = None, credentia
             raise ValueError(f"lease_ms must be within 1000..600000, got {lease_ms}")
         cfg["transport"]["link"]["tx"] = {"lease": int(lease_ms)}
     if identity is not None:
-        from perception_common.transport.security import router_tls
-
         cfg["transport"]["link"]["tls"] = router_tls(identity, connects=bool(peers))
     if access_control is not None:
         cfg["access_control"] = access_control

@@ -8,6 +8,7 @@ __all__ = ["open_store", "SqlAlchemyAdapterStore"]
 
 def __getattr__(name: str):  # noqa: ANN202 - lazy, so `import adapter_registry.cli` stays light
     if name in __all__:
+        # lazy: adapter_registry imports this module (an import cycle)
         from adapter_registry import sqlalchemy_store
 
         return getattr(sqlalchemy_store, name)

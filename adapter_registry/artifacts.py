@@ -194,6 +194,7 @@ def open_artifact_store(spec: str | os.PathLike[str], registry_url: str) -> Arti
     registry database itself), a database URL (``sqlite:///...``, ``postgresql://...``), or a
     folder (``LocalArtifactStore``; shared only by processes that see that folder)."""
     if is_database_spec(spec):
+        # lazy: adapter_registry.db_artifacts imports this module (an import cycle)
         from adapter_registry.db_artifacts import DatabaseArtifactStore
 
         return DatabaseArtifactStore(database_url(str(spec), registry_url))

@@ -127,10 +127,12 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 # -- plumbing ---------------------------------------------------------------------------------
 def _run(args: argparse.Namespace, func: Callable[..., int]) -> int:
+    # lazy: loads SQLAlchemy; a command loads only what it runs
     from sqlalchemy.exc import SQLAlchemyError
 
 
     try:
+        # lazy: loads SQLAlchemy; a command loads only what it runs
         from adapter_registry.sqlalchemy_store import open_store
 
         store = open_store(args.db, args.artifacts)
@@ -405,6 +407,7 @@ def _jobs_cancel(store: Any, args: argparse.Namespace) -> int:
 
 
 def _migrate(store: Any, args: argparse.Namespace) -> int:
+    # lazy: loads SQLAlchemy; a command loads only what it runs
     from adapter_registry import db
 
     rev = db.current_revision(store.engine)  # open_store already upgraded to the newest revision

@@ -94,6 +94,7 @@ def current_revision(engine: Engine) -> str | None:
 
 
 def _alembic_config(connection=None):  # noqa: ANN001, ANN202
+    # lazy: loads alembic, which importing this module does not
     from alembic.config import Config
 
     cfg = Config()
@@ -108,6 +109,7 @@ def upgrade(engine: Engine, revision: str = "head") -> None:
     find nothing left to do."""
     if revision in ("head", HEAD_REVISION) and current_revision(engine) == HEAD_REVISION:
         return  # fast path: every open of the store comes here
+    # lazy: loads alembic, which importing this module does not
     from alembic import command
 
     with write_engine(engine).begin() as conn:
@@ -117,6 +119,7 @@ def upgrade(engine: Engine, revision: str = "head") -> None:
 
 
 def downgrade(engine: Engine, revision: str) -> None:
+    # lazy: loads alembic, which importing this module does not
     from alembic import command
 
     with write_engine(engine).begin() as conn:

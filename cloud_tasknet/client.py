@@ -43,6 +43,7 @@ def _unconsolidated() -> Any:
     """One responder sends one reply per query, so there is nothing to consolidate; Zenoh's
     default (latest per key) holds a reply back until the query's final message arrives, which
     costs ~0.1 ms per round trip here (measured)."""
+    # lazy: loads zenoh, which importing this module does not
     import zenoh
 
     return zenoh.ConsolidationMode.NONE
@@ -97,6 +98,7 @@ class TaskNetClient:
         responder_ids: list[str] | None = None,
         busy_wait_s: float = 0.0,
     ) -> None:
+        # lazy: loads zenoh, which importing this module does not
         import zenoh
 
         if image_format not in ("jpeg", "png"):
@@ -126,6 +128,7 @@ class TaskNetClient:
 
     # -- discovery -------------------------------------------------------------------------
     def _on_presence(self, sample: Any) -> None:
+        # lazy: loads zenoh, which importing this module does not
         import zenoh
 
         rid = keys.responder_from_presence(str(sample.key_expr))
@@ -191,6 +194,7 @@ class TaskNetClient:
         image_format="png") bytes; bytes pass through unchanged."""
         if isinstance(image, (bytes, bytearray, memoryview)):
             return bytes(image)
+        # lazy: loads OpenCV, which importing this module does not
         import cv2
 
         arr = np.asarray(image)

@@ -45,6 +45,7 @@ def check_image(img: np.ndarray, where: str = "image") -> None:
 
 def images_to_tensor(images: Sequence[np.ndarray], width: int, height: int):
     """BGR uint8 images of any sizes -> float32 tensor [B, 3, height, width] (0-255, BGR)."""
+    # lazy: loads OpenCV and torch, which importing this module does not
     import cv2
     import torch
 
@@ -92,6 +93,7 @@ class ProposalModel(TopKProposer):
     @classmethod
     def from_weights(cls, path: str | Path, **kwargs) -> "ProposalModel":
         """Load ``path`` (.safetensors + its JSON); WeightsError if it cannot be used."""
+        # lazy: loads safetensors and torch, which importing this module does not
         from cloud_tasknet.weights import load_tasknet
 
         model, meta = load_tasknet(path)
@@ -101,6 +103,7 @@ class ProposalModel(TopKProposer):
 
     def propose_topk(self, images: Sequence[np.ndarray], k: int) -> list[np.ndarray]:
         """As ``propose`` with the ``k`` most confident proposals per image."""
+        # lazy: loads torch, which importing this module does not
         import torch
 
         check_k(k)

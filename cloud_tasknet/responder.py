@@ -156,6 +156,7 @@ class Responder:
 
     # -- lifecycle -------------------------------------------------------------------------
     def start(self) -> "Responder":
+        # lazy: loads zenoh, which importing this module does not
         import zenoh
 
         self._accepting = True
@@ -390,6 +391,7 @@ def load_model(weights: str) -> ProposalModelLike:
     """The TaskNet to serve. ``weights`` is a safetensors path, or ``random:<seed>`` for a
     randomly initialised model (benchmarks and tests only: its proposals are meaningless)."""
     if weights.startswith("random"):
+        # lazy: loads torch, which importing this module does not
         import torch
 
         from cloud_tasknet.model import TaskNet
@@ -409,6 +411,7 @@ def serve(config: ResponderConfig, stop: threading.Event | None = None, model: P
 
     tune_malloc()
     if config.torch_threads:
+        # lazy: loads torch, which importing this module does not
         import torch
 
         torch.set_num_threads(int(config.torch_threads))

@@ -27,12 +27,14 @@ from cloud_tasknet.inference import TopKProposer, check_image, check_k
 
 def load_state_dict_file(path: str | Path) -> dict:
     """A safetensors file or a torch state-dict file (weights_only) -> {name: tensor}."""
+    # lazy: loads torch, which importing this module does not
     import torch
 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such weights file")
     if path.suffix == ".safetensors":
+        # lazy: loads safetensors, which importing this module does not
         from safetensors.torch import load_file
 
         return load_file(str(path))
@@ -78,6 +80,7 @@ class TorchvisionProposalModel(TopKProposer):
         self.batch_size = int(batch_size)
 
     def propose_topk(self, images: Sequence[np.ndarray], k: int) -> list[np.ndarray]:
+        # lazy: loads torch, which importing this module does not
         import torch
 
         check_k(k)

@@ -159,6 +159,7 @@ def read_voc(folder: str | Path, validate: bool = True, limits: ImageLimits | No
 
 def write_voc(samples: list[Sample], folder: str | Path) -> Path:
     """Write ``folder/JPEGImages/*.png`` + ``folder/Annotations/*.xml`` (for exports and tests)."""
+    # lazy: loads OpenCV, which importing this module does not
     import cv2
 
     folder = _make_dirs(folder, "JPEGImages", "Annotations")
@@ -192,6 +193,7 @@ def _data_yaml(folder: Path) -> Path | None:
 
 def read_data_yaml(folder: Path, path: Path) -> tuple[list[Path], list[str] | None]:
     """An Ultralytics data.yaml -> (image folders of its splits, class names or None)."""
+    # lazy: loads yaml, which importing this module does not
     import yaml
 
     where = relative_name(folder, path)
@@ -348,6 +350,7 @@ def read_yolo(folder: str | Path, validate: bool = True, limits: ImageLimits | N
 
 def write_yolo(samples: list[Sample], folder: str | Path) -> Path:
     """Write ``folder/images/*.png`` + ``folder/labels/*.txt`` + ``folder/classes.txt``."""
+    # lazy: loads OpenCV, which importing this module does not
     import cv2
 
     folder = _make_dirs(folder, "images", "labels")

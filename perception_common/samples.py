@@ -224,6 +224,7 @@ class CocoWriter:
         self.annotations: list[dict] = []
 
     def add(self, s: Sample) -> str:
+        # lazy: loads OpenCV, which importing this module does not
         import cv2
 
         name = f"images/{(s.image_id or f'{len(self.images):06d}')}{self.ext}"

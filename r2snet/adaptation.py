@@ -136,6 +136,7 @@ def collect_proposals(images: Sequence[np.ndarray], proposals_fn: ProposalsFn, b
 
 def load_pretrained(pretrained: Any = None):
     """An R2SNet from a model (copied), a path, or None (weights/r2snet_pretrained.safetensors)."""
+    # lazy: loads safetensors and torch, which importing this module does not
     from r2snet.model import R2SNet, default_pretrained_path, load_weights
 
     if isinstance(pretrained, R2SNet):
@@ -148,6 +149,7 @@ def load_pretrained(pretrained: Any = None):
 
 def adapter_state(model, config: AdaptationConfig) -> dict:
     """What adaptation changed (+ ``adapter.k``): MLPs and heads, or everything."""
+    # lazy: loads torch, which importing this module does not
     import torch
 
     state = {k: v.detach().clone().contiguous() for k, v in model.state_dict().items()
@@ -187,6 +189,7 @@ def evaluate_split(test_samples: Sequence[Sample], test_proposals: Sequence[np.n
 
 def _adapt_anchored(model, train, config: AdaptationConfig, prog, cancel) -> tuple[dict, dict, list[float], dict]:
     """Anchored head on the frozen ``model`` -> (head state, info, history, timings)."""
+    # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
     from r2snet.anchored import AnchoredTrainConfig, build_anchored_data, fit_anchored, head_state
     from r2snet.training import compute_features
 
@@ -211,6 +214,7 @@ def adapt_split(train_samples: Sequence[Sample], train_proposals: Sequence[np.nd
                 pretrained: Any = None, span: tuple[float, float] = (0.0, 1.0)) -> AdaptationResult:
     """Adapt on a given train / test split whose proposals are already known (the experiments
     use this directly; ``adapt`` splits and asks the TaskNet first)."""
+    # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
     from r2snet.training import TrainingCancelled, build_data
 
     t0 = time.monotonic()
@@ -256,6 +260,7 @@ def adapt_split(train_samples: Sequence[Sample], train_proposals: Sequence[np.nd
 
 def _adapt_r2snet(model, train, config: AdaptationConfig, prog, cancel) -> tuple[dict, list[float], dict]:
     """The paper's R2SNet adaptation of ``model`` (in place) -> (adapter state, history, timings)."""
+    # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
     from r2snet.training import R2STrainConfig, compute_features, train_r2snet
 
     timings = {}
@@ -306,6 +311,7 @@ def adapt(samples: list[Sample], proposals_fn: ProposalsFn, config: AdaptationCo
 def save_adapter(state_dict: dict, path: str | Path, metadata: dict | None = None) -> Path:
     """Adapter state dict -> ``path`` (safetensors, metadata in the header and in a JSON file
     beside it), written atomically."""
+    # lazy: loads safetensors, which importing this module does not
     from safetensors.torch import save_file
 
     path = Path(path)
@@ -324,6 +330,7 @@ def save_adapter(state_dict: dict, path: str | Path, metadata: dict | None = Non
 
 def load_adapter(path: str | Path, pretrained: Any = None, **refine_overrides):
     """Adapter file -> (``r2snet.refine.Refiner``, metadata dict)."""
+    # lazy: loads safetensors, which importing this module does not
     from safetensors import safe_open
     from safetensors.torch import load_file
 

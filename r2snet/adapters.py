@@ -30,6 +30,7 @@ def adapter_kind(state: dict) -> str:
 
 def state_from_bytes(data: bytes) -> dict:
     """safetensors bytes -> tensors (never pickle); ValueError if they are not safetensors."""
+    # lazy: loads safetensors, which importing this module does not
     from safetensors.torch import load
 
     try:
@@ -42,6 +43,7 @@ def load_refiner(data: bytes | dict, base=None, **overrides):
     """Adapter bytes or state dict -> a refiner of its kind. ``base``: the pre-trained R2SNet
     (model or path; None: the default weights) for the kinds that need one; ``overrides``:
     RefineConfig fields (``nms_iou``, ``precision``, ...), ignored where a kind has no such field."""
+    # lazy: r2snet.recalibrated imports this module (an import cycle)
     from r2snet.recalibrated import Recalibration, RecalibratedTaskNet
 
     state = state_from_bytes(data) if isinstance(data, (bytes, bytearray, memoryview)) else data
@@ -49,10 +51,12 @@ def load_refiner(data: bytes | dict, base=None, **overrides):
     if kind == "recalibrated_tasknet":
         refiner = RecalibratedTaskNet.from_state(state, **overrides)
     elif kind == "r2snet_anchored":
+        # lazy: loads numpy and torch, which importing this module does not
         from r2snet.anchored import AnchoredRefiner
 
         refiner = AnchoredRefiner.from_state(state, base, **overrides)
     else:
+        # lazy: loads numpy, which importing this module does not
         from r2snet.refine import Refiner
 
         refiner = Refiner.from_state(state, base, **overrides)

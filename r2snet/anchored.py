@@ -30,6 +30,7 @@ pre-trained ones, which the robot already has.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -41,6 +42,8 @@ import torch.nn.functional as F
 from perception_common.runtime.rng import restores_torch_rng
 from perception_common.yardstick import Scored
 from r2snet.anchored_decode import CONF_EPS, DECODINGS, decode_anchored  # noqa: F401 (decode_anchored: numpy, shared with the onnx refiner)
+from r2snet.adaptation import load_pretrained
+from r2snet.adapters import KIND_ANCHORED
 from r2snet.refine import Detections, Refiner, RefineConfig
 
 N_FEATURES = 3 + 10 + 2 + 2 + 4
@@ -215,6 +218,7 @@ def build_anchored_data(model, r2s_data, feats: torch.Tensor, feats_flip: torch.
                         batch_size: int = 64) -> AnchoredData:
     """R2SData (``r2snet.training.build_data``) + its cached IF [N, 8, G, G] (and mirrored IF)
     -> AnchoredData, with the frozen R2SNet ``model`` giving the descriptors."""
+    # lazy: loads OpenCV, safetensors and tqdm, which importing this module does not
     from r2snet.training import flip_proposals
 
     model.eval()
@@ -234,8 +238,6 @@ SETTINGS = ("anchored.threshold", "anchored.nms_iou", "anchored.hidden", "anchor
 
 def head_state(head: AnchoredHead, k: int, threshold: float, nms_iou: float, decoding: str = "dual") -> dict:
     """The adapter file's tensors: the head (``anchored.*``), its threshold, k and kind."""
-    from r2snet.adapters import KIND_ANCHORED
-
     state = {f"anchored.{k_}": v.detach().clone().contiguous() for k_, v in head.state_dict().items()}
     state.update({"adapter.kind": torch.tensor([KIND_ANCHORED], dtype=torch.int64),
                   "adapter.k": torch.tensor([k], dtype=torch.int64),
@@ -302,10 +304,6 @@ class AnchoredRefiner(Refiner):
 
     @classmethod
     def from_state(cls, state: dict, base=None, **overrides) -> "AnchoredRefiner":
-        import dataclasses
-
-        from r2snet.adaptation import load_pretrained
-
         head, settings = head_from_state(state)
         known = {f.name for f in dataclasses.fields(RefineConfig)}
         cfg = {"k": settings["k"], "nms_iou": settings["nms_iou"], "conf_threshold": settings["threshold"],

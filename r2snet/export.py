@@ -78,11 +78,13 @@ def example_proposals(k: int, seed: int = 0) -> np.ndarray:
 def _graphs(state: dict, base):
     """(kind, torch module (image, proposals) -> tuple of outputs, output names, image (h, w),
     settings for the metadata) of an adapter state dict."""
+    # lazy: loads torch, which importing this module does not
     import torch
 
 
     kind = adapter_kind(state)
     if kind == "r2snet":
+        # lazy: loads safetensors and torch, which importing this module does not
         from r2snet.model import model_from_adapter_state
 
         model, settings = model_from_adapter_state(state, base)
@@ -98,6 +100,7 @@ def _graphs(state: dict, base):
 
         return kind, R2SNetGraph().eval(), R2SNET_OUTPUTS, model.config.image_size, {"k": int(settings.get("k", 30))}
     if kind == "r2snet_anchored":
+        # lazy: loads torch, which importing this module does not
         from r2snet.anchored import anchor_features, head_from_state
 
         head, settings = head_from_state(state)
@@ -135,6 +138,7 @@ def export_adapter(data: bytes, out: str | Path, base=None, check_k: tuple[int, 
     """Adapter safetensors bytes -> ``out`` (.onnx; a .json beside it for the recalibrated kind).
     ``base``: the pre-trained R2SNet (model or path; None: the default weights) for kinds that
     need it. Raises ExportError if the graph differs from torch by more than ``tolerance``."""
+    # lazy: loads onnx, onnxruntime and torch, which importing this module does not
     import onnx
     import onnxruntime as ort
     import torch
@@ -193,6 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pretrained", default=None, help="pre-trained R2SNet weights (default: the package's)")
     ap.add_argument("--threads", type=int, default=1, help="torch / onnxruntime threads for the check")
     args = ap.parse_args(argv)
+    # lazy: loads torch, which importing this module does not
     import torch
 
     torch.set_num_threads(max(1, args.threads))

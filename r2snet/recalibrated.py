@@ -34,6 +34,7 @@ class Recalibration:
     nms_iou: float = 0.5
 
     def to_state(self) -> dict:
+        # lazy: loads torch, which importing this module does not
         import torch
 
         return {"adapter.kind": torch.tensor([KIND_RECALIBRATED], dtype=torch.int64),

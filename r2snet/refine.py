@@ -28,6 +28,7 @@ PRECISIONS = ("float32", "bfloat16", "auto")
 
 def native_bfloat16() -> bool:
     """True where this CPU has bfloat16 matrix instructions (AMX or AVX512-BF16) that oneDNN uses."""
+    # lazy: loads torch, which importing this module does not
     import torch
 
     try:
@@ -222,6 +223,7 @@ class Refiner:
     operating_threshold = None  # the agent applies its r2snet_threshold (paper rho_c)
 
     def __init__(self, model, config: RefineConfig | None = None, fuse: bool = True):
+        # lazy: loads safetensors and torch, which importing this module does not
         from r2snet.model import fuse_for_inference
 
         import torch
@@ -247,6 +249,7 @@ class Refiner:
     def from_state(cls, state: dict, base=None, **overrides) -> "Refiner":
         """An adapter state dict (see ``r2snet.model.model_from_adapter_state``) -> Refiner;
         the adapter's own ``k`` is used unless ``overrides`` sets it."""
+        # lazy: loads safetensors and torch, which importing this module does not
         from r2snet.model import model_from_adapter_state
 
         model, settings = model_from_adapter_state(state, base)
@@ -257,6 +260,7 @@ class Refiner:
     @classmethod
     def from_bytes(cls, data: bytes, base=None, **overrides) -> "Refiner":
         """safetensors bytes of an adapter -> Refiner (``nms_iou`` etc. as keyword overrides)."""
+        # lazy: loads safetensors, which importing this module does not
         from safetensors.torch import load
 
         try:
@@ -277,6 +281,7 @@ class Refiner:
     def refine_batch(self, images: list[np.ndarray], proposals: list[np.ndarray],
                      conf_threshold: float | None = None) -> list[Detections]:
         """Batched ``refine``; ``conf_threshold`` overrides the config's (0 keeps all)."""
+        # lazy: loads safetensors and torch, which importing this module does not
         import torch
 
         from r2snet.model import preprocess

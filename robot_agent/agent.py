@@ -449,6 +449,7 @@ class Agent:
 
     def write_report(self, path: str | Path) -> Path:
         """summary() as JSON, and the example frames as PNG + JSON beside it."""
+        # lazy: loads OpenCV, which importing this module does not
         import cv2
 
         path = Path(path)

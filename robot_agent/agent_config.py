@@ -47,6 +47,7 @@ class AgentConfig:
     ros_frame_id: str = "camera"  # header.frame_id of the detections when the frame source gives none
 
     def __post_init__(self) -> None:
+        # lazy: loads numpy, which importing this module does not
         from r2snet.refine import PRECISIONS
 
         if self.precision not in PRECISIONS:  # fail at start, not when the first adapter arrives

@@ -26,6 +26,7 @@ class CloudRejoin:
         self._sub = session.liveliness().declare_subscriber(keys.ORCHESTRATOR_PRESENCE, self._on_sample)
 
     def _on_sample(self, sample: Any) -> None:
+        # lazy: loads zenoh, which importing this module does not
         import zenoh
 
         if sample.kind == zenoh.SampleKind.PUT:

@@ -54,6 +54,7 @@ class OnboardResult:
 def samples_bundle(samples: list[Sample], chunk_size: int = DEFAULT_CHUNK_SIZE, meta: dict | None = None,
                    ext: str = ".png") -> tuple[Manifest, bytes]:
     """Samples -> a COCO bundle (``annotations.json`` + ``images/NNNNNN.png``) in memory."""
+    # lazy: loads OpenCV, which importing this module does not
     import cv2
 
     files, names = {}, []

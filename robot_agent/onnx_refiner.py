@@ -52,6 +52,7 @@ class OnnxRefinerError(RuntimeError):
 
 def numpy_state(data: bytes) -> dict[str, np.ndarray]:
     """safetensors bytes -> numpy arrays (never pickle); ValueError if they are not safetensors."""
+    # lazy: loads safetensors, which importing this module does not
     from safetensors.numpy import load
 
     try:
@@ -73,6 +74,7 @@ class OnnxRefiner:
 
     def __init__(self, onnx_path: str | Path, kind: str, config: RefineConfig, decoding: str = "dual",
                  threads: int | None = 1):
+        # lazy: loads onnxruntime, which importing this module does not
         import onnxruntime as ort
 
         options = ort.SessionOptions()

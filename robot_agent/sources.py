@@ -116,6 +116,7 @@ class VideoSource(FrameSource):
     """A video file (path) or a camera (integer index, or a string of digits) via OpenCV."""
 
     def __init__(self, spec: str | int, limit: int | None = None):
+        # lazy: loads OpenCV, which importing this module does not
         import cv2
 
         self.spec = int(spec) if isinstance(spec, str) and spec.isdigit() else spec
@@ -152,6 +153,7 @@ class RosbagSource(FrameSource):
     Undecodable messages are skipped with a warning unless ``strict``; ``limit`` caps frames."""
 
     def __init__(self, path: str | Path, topic: str = "", limit: int | None = None, strict: bool = False):
+        # lazy: loads rosbags, which importing this module does not
         from rosbags.rosbag2 import Reader
 
 

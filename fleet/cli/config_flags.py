@@ -14,6 +14,7 @@ import dataclasses
 import inspect
 import json
 import re
+import sys
 import typing
 from typing import Any
 
@@ -123,8 +124,6 @@ def register_service(parser: argparse.ArgumentParser, cls: type, run: Any, what:
     add_service_flags(parser)
 
     def _run(args: argparse.Namespace) -> int:
-        import sys
-
         config = config_or_usage_error(cls, args)
         try:
             with service_runtime(args, what, getattr(config, "worker_id", None) or None):

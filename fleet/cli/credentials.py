@@ -22,7 +22,7 @@ import sys
 from pathlib import Path
 
 from fleet.security.access_control import access_control_for_root
-from fleet.security.credentials import init_fleet, issue, list_identities
+from fleet.security.credentials import CredentialsError, init_fleet, issue, list_identities
 from fleet.security.signatures import AdapterSigner
 from perception_common.transport.security import SIGNING_PRIVATE_FILE
 
@@ -58,8 +58,6 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 def _guard(fn):
     def run(args: argparse.Namespace) -> int:
-        from fleet.security.credentials import CredentialsError
-
         try:
             return fn(args)
         except CredentialsError as e:
@@ -97,6 +95,7 @@ def _acl(args: argparse.Namespace) -> int:
 
 @_guard
 def _sign(args: argparse.Namespace) -> int:
+    # lazy: loads numpy; a command loads only what it runs
     from fleet.services.orchestrator import open_registry
 
     key = Path(args.root) / "ca" / SIGNING_PRIVATE_FILE

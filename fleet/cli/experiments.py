@@ -19,6 +19,7 @@ from perception_common.runtime.malloc import tune_malloc
 
 
 def register(parser: argparse.ArgumentParser) -> None:
+    # lazy: loads numpy; a command loads only what it runs
     from fleet.experiments.paper import ExperimentConfig
 
     verbs = parser.add_subparsers(dest="verb", metavar="VERB")
@@ -32,6 +33,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the results as one JSON document on stdout")
     p.set_defaults(func=_run)
 
+    # lazy: loads numpy; a command loads only what it runs
     from fleet.experiments.yardstick import METHODS, YardstickConfig
 
     p = verbs.add_parser("yardstick", help="every method vs the recalibrated TaskNet over the full curve, with intervals")
@@ -45,6 +47,7 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    # lazy: loads numpy; a command loads only what it runs
     from fleet.experiments.paper import ExperimentConfig, quick_config, run_experiments, stderr_log
 
     extra = {"envs": tuple(args.envs) if args.envs else None, "env_files": tuple(args.env_file) if args.env_file else None,
@@ -53,6 +56,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.quick:
         cfg = quick_config(cfg)
     log = stderr_log if args.json else print
+    # lazy: loads torch; a command loads only what it runs
     import torch
 
 
@@ -69,17 +73,20 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _yardstick(args: argparse.Namespace) -> int:
+    # lazy: loads numpy; a command loads only what it runs
     from fleet.experiments.paper import stderr_log
     from fleet.experiments.yardstick import YardstickConfig, markdown, run_yardstick
 
     extra = {"envs": tuple(args.envs) if args.envs else None, "methods": tuple(args.methods) if args.methods else None}
     cfg = config_or_usage_error(YardstickConfig, args, extra)
     if args.combine:
+        # lazy: loads numpy; a command loads only what it runs
         from fleet.experiments.yardstick import combine_runs
 
         doc = combine_runs(args.combine, cfg.out)
         print(json.dumps(doc, indent=2, default=str) if args.json else markdown(doc))
         return 0
+    # lazy: loads torch; a command loads only what it runs
     import torch
 
     torch.set_num_threads(1)  # the figures do not depend on it; 1 thread keeps a shared machine usable

@@ -22,6 +22,7 @@ from perception_common.weights_path import resolve_weights
 
 
 def register(parser: argparse.ArgumentParser) -> None:
+    # lazy: loads numpy; a command loads only what it runs
     from r2snet.adaptation import AdaptationConfig
     from fleet.pipelines.r2snet_pretrain import PretrainConfig
 
@@ -57,6 +58,7 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def _pretrain(args: argparse.Namespace) -> int:
+    # lazy: loads numpy; a command loads only what it runs
     from fleet.pipelines.r2snet_pretrain import PretrainConfig, command_line, run_pretrain
 
     cfg = config_or_usage_error(PretrainConfig, args, {"segments": tuple(args.segments) if args.segments else None,
@@ -71,6 +73,7 @@ def _pretrain(args: argparse.Namespace) -> int:
 
 
 def _adapt(args: argparse.Namespace) -> int:
+    # lazy: loads numpy; a command loads only what it runs
     from cloud_tasknet.inference import ProposalModel
     from r2snet.adaptation import AdaptationConfig, adapt, result_summary, save_adapter
     from perception_common.sample_formats import read_samples
@@ -88,10 +91,12 @@ def _adapt(args: argparse.Namespace) -> int:
     except (ValueError, OSError, SampleError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    # lazy: loads tqdm; a command loads only what it runs
     from tqdm import tqdm
 
     tune_malloc()
     if cfg.threads is not None:
+        # lazy: loads torch; a command loads only what it runs
         import torch
 
         torch.set_num_threads(int(cfg.threads))
@@ -116,6 +121,7 @@ def _adapt(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
+    # lazy: loads numpy; a command loads only what it runs
     from r2snet.export import main
 
     if not Path(args.adapter).is_file():
@@ -126,6 +132,7 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _info(args: argparse.Namespace) -> int:
+    # lazy: loads numpy, safetensors and torch; a command loads only what it runs
     from r2snet.model import R2SNet, parameter_summary, read_metadata
 
     if args.path:

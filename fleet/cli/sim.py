@@ -75,6 +75,7 @@ def cmd_list(args) -> int:
 
 @_with_environment
 def cmd_render(args, env) -> int:
+    # lazy: loads numpy; a command loads only what it runs
     from fleet.sim.dataset import render_samples
     from perception_common.samples import write_coco
 
@@ -86,6 +87,7 @@ def cmd_render(args, env) -> int:
 
 def draw_boxes(sample) -> "object":
     """Copy of the image with GT boxes: green closed, red open, thin when difficult."""
+    # lazy: loads OpenCV; a command loads only what it runs
     import cv2
 
     img = sample.image.copy()
@@ -97,6 +99,7 @@ def draw_boxes(sample) -> "object":
 
 @_with_environment
 def cmd_preview(args, env) -> int:
+    # lazy: loads OpenCV and numpy; a command loads only what it runs
     import cv2
     import numpy as np
 
@@ -117,6 +120,7 @@ def cmd_preview(args, env) -> int:
 
 @_with_environment
 def cmd_stats(args, env) -> int:
+    # lazy: loads numpy; a command loads only what it runs
     from fleet.sim.dataset import render_samples
     from fleet.sim.stats import format_stats, set_stats
 

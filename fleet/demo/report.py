@@ -23,6 +23,7 @@ _COLORS = {0: (60, 60, 230), 1: (60, 200, 60)}
 
 def draw_boxes(image: np.ndarray, rows: list, truth: list | None = None, title: str = "") -> np.ndarray:
     """``rows``: [x0, y0, x1, y1, score, label]; ``truth``: [x0, y0, x1, y1, label]."""
+    # lazy: loads OpenCV, which importing this module does not
     import cv2
 
     img = image.copy()
@@ -42,6 +43,7 @@ def draw_boxes(image: np.ndarray, rows: list, truth: list | None = None, title: 
 
 
 def side_by_side(example: dict) -> np.ndarray:
+    # lazy: loads OpenCV, which importing this module does not
     import cv2
 
     image = cv2.imread(example["image"], cv2.IMREAD_COLOR)
@@ -55,9 +57,11 @@ def side_by_side(example: dict) -> np.ndarray:
 
 
 def robot_chart(robot: dict, path: Path) -> Path | None:
+    # lazy: loads matplotlib, which importing this module does not
     import matplotlib
 
     matplotlib.use("Agg")
+    # lazy: loads matplotlib, which importing this module does not
     import matplotlib.pyplot as plt
 
     if not robot.get("tasknet"):
@@ -80,9 +84,11 @@ def robot_chart(robot: dict, path: Path) -> Path | None:
 
 
 def fleet_chart(results: dict, path: Path) -> Path | None:
+    # lazy: loads matplotlib, which importing this module does not
     import matplotlib
 
     matplotlib.use("Agg")
+    # lazy: loads matplotlib, which importing this module does not
     import matplotlib.pyplot as plt
 
     robots = [r for r in results["robots"] if r.get("tasknet")]
@@ -113,6 +119,7 @@ def _ci(d: dict | None) -> str:
 
 def write_report(results: dict, folder: str | Path) -> Path:
     """Write ``folder/index.html`` (+ PNGs, + results.json). Returns the HTML path."""
+    # lazy: loads OpenCV, which importing this module does not
     import cv2
 
     folder = Path(folder)

@@ -161,6 +161,7 @@ def print_table(results: dict) -> None:
 
 def run_demo(config: DemoConfig, as_json: bool = False) -> int:
     """Exit code: 0 every robot finished with results, 1 a failure, 2 bad configuration."""
+    # lazy: loads numpy and zenoh, which importing this module does not
     import zenoh
 
     from perception_common.transport import keys, wire
@@ -178,6 +179,7 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
         print(f"error: TaskNet weights not found: {weights} (train them with `fleet tasknet train`, "
               f"or pass --tasknet-weights)", file=sys.stderr)
         return 2
+    # lazy: loads numpy, safetensors and torch, which importing this module does not
     from r2snet.model import default_pretrained_path
 
     r2s = Path(config.r2snet_weights) if config.r2snet_weights else default_pretrained_path()
@@ -316,6 +318,7 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
         results["robots"].append(robot_result(summary, job))
     _fill_job_seconds(results, registry, str(out / "artifacts"))
     if config.report:
+        # lazy: loads numpy, which importing this module does not
         from fleet.demo.report import write_report
 
         results["report"] = str(write_report(results, out / "report"))
@@ -331,6 +334,7 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
 def _fill_job_seconds(results: dict, registry_url: str, artifact_root: str) -> None:
     """Adaptation seconds come from the job results stored in the registry."""
     try:
+        # lazy: loads numpy, which importing this module does not
         from fleet.services.orchestrator import open_registry
 
         store = open_registry(registry_url, artifact_root)

@@ -114,6 +114,7 @@ def protocol_split(n: int, test_share: float, seed: int) -> tuple[list[int], lis
 
 def run_environment(env_name: str, cfg: ExperimentConfig, tasknet, pretrained, log: Log = print) -> dict:
     """All settings on one environment -> {setting: metrics} (+ "info")."""
+    # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
     import torch
 
     from r2snet.training import R2STrainConfig, build_data, compute_features, detections_from_outputs, predict_outputs, train_r2snet
@@ -177,6 +178,7 @@ def run_environment(env_name: str, cfg: ExperimentConfig, tasknet, pretrained, l
         log(f"    {name:<34} mAP {entry['map']:5.1f} (full {entry['map_full']:5.1f})  TP {entry['tp']:5.1f}  FP {entry['fp']:4.1f}"
             f"  BFD {entry['bfd']:5.1f}   [{entry['seconds']:.0f} s]")
     if cfg.head_finetune:
+        # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
         from cloud_tasknet.head_finetune import finetune_tasknet_head
 
         t = time.monotonic()
@@ -280,9 +282,11 @@ def markdown_tables(doc: dict) -> str:
 
 
 def plots(doc: dict, out: Path) -> list[Path]:
+    # lazy: loads matplotlib, which importing this module does not
     import matplotlib
 
     matplotlib.use("Agg")
+    # lazy: loads matplotlib, which importing this module does not
     import matplotlib.pyplot as plt
 
     cfg = doc["config"]
@@ -364,8 +368,6 @@ def run_experiments(cfg: ExperimentConfig, log: Log = print) -> dict:
     pretrained = load_pretrained(cfg.pretrained)
     log(f"experiments on {len(envs)} environments: {envs}")
     for name in envs:  # fail early on a bad environment name or file
-        from fleet.sim.environment import load_environment
-
         load_environment(name)
     per_env = {}
     if cfg.env_workers > 1 and len(envs) > 1:
@@ -396,6 +398,7 @@ def run_experiments(cfg: ExperimentConfig, log: Log = print) -> dict:
 
 def _env_worker(args: tuple[str, dict]) -> dict:
     """One environment in a worker process (spawned: loads its own models)."""
+    # lazy: loads torch, which importing this module does not
     import torch
 
 

@@ -131,6 +131,7 @@ def _score(preds, test, threshold: float, recal: Scored | None, weights: np.ndar
 # ------------------------------------------------------------------------- one environment
 def run_environment(env_name: str, cfg: YardstickConfig, tasknet, pretrained, log: Log = print) -> tuple[dict, dict]:
     """-> ({method: metrics} + "info", {method: bootstrap mAP samples [B]})."""
+    # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
     from cloud_tasknet.head_finetune import finetune_tasknet_head
     from cloud_tasknet.training import finetune_tasknet
     from r2snet.anchored import AnchoredTrainConfig, build_anchored_data, fit_anchored, predict
@@ -181,6 +182,7 @@ def run_environment(env_name: str, cfg: YardstickConfig, tasknet, pretrained, lo
         a_pool = build_anchored_data(pretrained, pool_data, f_pool, f_pool_flip)
         a_test = build_anchored_data(pretrained, test_data, f_test)
     if "tasknet_dual" in cfg.methods:
+        # lazy: loads torch, which importing this module does not
         from r2snet.anchored import AnchoredHead
 
         untrained = AnchoredHead()

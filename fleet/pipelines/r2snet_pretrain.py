@@ -163,6 +163,7 @@ def _cached_features(path: Path, ordered, bf_path: Path, flip: bool, log: Log):
     """(IF, mirrored IF or None) from the features stage, if it matches these frames and BFNet."""
     if not path.exists():
         return None
+    # lazy: loads safetensors, which importing this module does not
     from safetensors import safe_open
     from safetensors.torch import load_file
 
@@ -189,6 +190,7 @@ def _train_loo_tasknet(segments: tuple[str, ...], cfg: PretrainConfig, seed: int
     """A TaskNet trained on the general ``segments`` within ``tasknet_minutes`` and calibrated
     on held-out frames of them, by the project's TaskNet recipe
     (``fleet.pipelines.tasknet_train.train_on_segments``) -> ``ProposalModel``."""
+    # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
     from cloud_tasknet.training import TaskNetTrainConfig
 
     pm = train_on_segments(segments, minutes=cfg.tasknet_minutes, seed=seed, n_per_segment=cfg.n_per_segment,
@@ -203,6 +205,7 @@ def _train_loo_tasknet(segments: tuple[str, ...], cfg: PretrainConfig, seed: int
 
 def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> dict:
     """Run (or resume) the pipeline; returns the metadata written beside the weights."""
+    # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
     import torch
 
     from r2snet.training import (R2STrainConfig, SegTrainConfig, build_data, compute_features,
@@ -289,6 +292,7 @@ def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> di
     if "features" in stages_to_run and not cfg.r2s_train_bfnet and not stages.done("features", feat_path):
         if not bf_path.exists():
             raise RuntimeError(f"the features stage needs {bf_path}: run the bfnet stage first")
+        # lazy: loads safetensors, which importing this module does not
         from safetensors.torch import save_file
 
         t, c = time.monotonic(), _cpu_seconds()

@@ -69,6 +69,7 @@ def train_on_segments(segments, minutes: float = 13.0, seed: int = 0, n_per_segm
     arguments). ``progress(fraction, message)`` is called during training. The returned
     model's ``metadata`` holds ``train`` (steps, seconds, ...), ``calibration``, ``segments``,
     ``n_train``, ``seed``, ``train_config``."""
+    # lazy: loads OpenCV, numpy, safetensors, torch and tqdm, which importing this module does not
     from cloud_tasknet.inference import ProposalModel
     from cloud_tasknet.training import TaskNetTrainConfig, calibrate as fit_calibration, train_tasknet
     from fleet.sim.dataset import general_samples
@@ -98,6 +99,7 @@ def train_on_segments(segments, minutes: float = 13.0, seed: int = 0, n_per_segm
 def proposal_recall(proposals, samples, k: int) -> float:
     """Percent of non-difficult GT doors with some top-``k`` raw proposal at IoU >= 0.5
     (what a refinement stage can reach at most)."""
+    # lazy: loads numpy, which importing this module does not
     from perception_common.boxes import pairwise_iou
     from perception_common.metrics import detections_from_proposals
 
@@ -117,6 +119,7 @@ def evaluate_tasknet(model, envs, n: int = 500, cache_dir: str | None = None, wo
     means held-out frames of every general segment (n split evenly across them), any other
     name a fleet.sim environment. -> {env: {map, map_full, ap_*, tp, fp, bfd, n_gt, n_images,
     recall_top30, recall_top300, ms_per_image}}."""
+    # lazy: loads numpy, which importing this module does not
     from fleet.sim.dataset import general_samples, load_or_render
     from perception_common.metrics import proposal_metrics
 
@@ -152,6 +155,7 @@ def format_results(results: dict) -> str:
 # ------------------------------------------------------------------------------- CLI
 def _split_config(path: str | None) -> tuple[dict, dict]:
     """A config file -> (GeneralTrainingConfig values, TaskNetTrainConfig values)."""
+    # lazy: loads OpenCV, numpy, safetensors, torch and tqdm, which importing this module does not
     from cloud_tasknet.training import TaskNetTrainConfig
 
     if path is None:
@@ -196,6 +200,7 @@ def register_train(parser: argparse.ArgumentParser) -> None:
 def _cmd_train(args: argparse.Namespace) -> int:
     # passive OpenMP waits: on shared cores, spinning threads of a 2-thread pool slow each other badly
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    # lazy: loads OpenCV, numpy, safetensors, torch and tqdm, which importing this module does not
     from cloud_tasknet.training import TaskNetTrainConfig
     from cloud_tasknet.weights import save_tasknet
 
@@ -215,6 +220,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     except (ValueError, TypeError) as e:
         print(f"fleet tasknet train: {e}", file=sys.stderr)
         return 2
+    # lazy: loads torch, which importing this module does not
     import torch
 
     torch.set_num_threads(max(1, int(tcfg.threads)))
@@ -255,6 +261,7 @@ def register_eval(parser: argparse.ArgumentParser) -> None:
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    # lazy: loads numpy, safetensors and torch, which importing this module does not
     from cloud_tasknet.inference import ProposalModel
     from cloud_tasknet.weights import WeightsError, metadata_path, read_metadata
 
@@ -270,6 +277,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
                 print(f"fleet tasknet eval: {err}", file=sys.stderr)
                 return 2
     try:
+        # lazy: loads torch, which importing this module does not
         import torch
 
         torch.set_num_threads(args.threads)

@@ -56,6 +56,7 @@ class DatabaseSignatureStore:
     """The same two methods on the ``artifact_signatures`` table (registry migration 0004)."""
 
     def __init__(self, url: str):
+        # lazy: loads SQLAlchemy, which importing this module does not
         from adapter_registry import db
 
         self.engine = db.make_engine(db.normalize_url(url))
@@ -63,6 +64,7 @@ class DatabaseSignatureStore:
         db.upgrade(self.engine)
 
     def put(self, robot_id: str, version: int, sha256: str, signature: str) -> None:
+        # lazy: loads SQLAlchemy, which importing this module does not
         from sqlalchemy import delete
 
         from adapter_registry.models import ArtifactSignatureRow as Row
@@ -74,6 +76,7 @@ class DatabaseSignatureStore:
                                                        signature=signature))
 
     def get(self, robot_id: str, version: int, sha256: str) -> str | None:
+        # lazy: loads SQLAlchemy, which importing this module does not
         from sqlalchemy import select
 
         from adapter_registry.models import ArtifactSignatureRow as Row

@@ -74,7 +74,7 @@ class OrchestratorConfig:
 
 
 def open_registry(url: str, artifact_root: str):
-    try:
+    try:  # lazy: loads SQLAlchemy, which importing this module does not
         from adapter_registry import open_store
     except ImportError:
         from adapter_registry.sqlalchemy_store import open_store
@@ -171,6 +171,7 @@ class Orchestrator:
         with self._pub_lock:
             pub = self._publishers.get(key)
             if pub is None:
+                # lazy: loads zenoh, which importing this module does not
                 import zenoh
 
                 pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)

@@ -101,6 +101,7 @@ def default_worker_id() -> str:
 
 def state_dict_bytes(state_dict: dict, metadata: dict | None = None) -> bytes:
     """Tensors -> safetensors bytes (never pickle)."""
+    # lazy: loads safetensors, which importing this module does not
     from safetensors.torch import save
 
     state = {k: v.detach().contiguous().cpu() for k, v in state_dict.items()}
@@ -163,6 +164,7 @@ class Worker:
     def _pub(self, key: str) -> Any:
         pub = self._publishers.get(key)
         if pub is None:
+            # lazy: loads zenoh, which importing this module does not
             import zenoh
 
             pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -444,6 +446,7 @@ def run(config: WorkerConfig, stop: threading.Event | None = None) -> int:
     stop = stop or threading.Event()
     tune_malloc()
     if config.torch_threads:
+        # lazy: loads torch, which importing this module does not
         import torch
 
         torch.set_num_threads(int(config.torch_threads))

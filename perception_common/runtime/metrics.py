@@ -63,6 +63,7 @@ class _Family:
         self.real: Any = None
 
     def create(self) -> None:
+        # lazy: loads prometheus_client, which importing this module does not
         import prometheus_client
 
         cls = {"counter": prometheus_client.Counter, "gauge": prometheus_client.Gauge,
@@ -116,6 +117,7 @@ def count_frame(direction: str, message: str, size: int, error_code: str | None)
 def enable() -> None:
     """Create the families in prometheus-client's default registry and count every wire frame
     this process encodes or decodes (idempotent)."""
+    # lazy: loads numpy, which importing this module does not
     from perception_common.transport import wire
 
     with _lock:
@@ -135,6 +137,7 @@ class MetricsEndpoint:
     """A running ``/metrics`` HTTP server; ``close()`` stops it."""
 
     def __init__(self, host: str, port: int) -> None:
+        # lazy: loads prometheus_client, which importing this module does not
         from prometheus_client import REGISTRY, start_http_server
 
         self._server, self._thread = start_http_server(port, addr=host, registry=REGISTRY)

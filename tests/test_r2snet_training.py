@@ -203,14 +203,13 @@ def test_pretrain_pipeline_resumes(tmp_path, monkeypatch, tiny_world):
     """The pipeline's stages write their outputs and are skipped when re-run (TaskNet training
     and rendering replaced by the synthetic world: this checks the pipeline, not the TaskNet)."""
     import fleet.pipelines.r2snet_pretrain as pretrain
-    import fleet.sim.dataset as sim_dataset
     from cloud_tasknet.model import TaskNet
 
     samples, fn = tiny_world
     segs = ("segA", "segB")
     for i, s in enumerate(samples):
         s.meta["segment"] = segs[i % 2]
-    monkeypatch.setattr(sim_dataset, "general_samples", lambda n, seed, cache, workers, segments: list(samples))
+    monkeypatch.setattr(pretrain, "general_samples", lambda n, seed, cache, workers, segments: list(samples))
     calls = []
 
     class FakeProposalModel:

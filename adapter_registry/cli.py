@@ -9,9 +9,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any, Callable
+
+from adapter_registry.errors import EXIT_FAILURE, InvalidInput, RegistryError, UnknownAlias, UnknownRobot
+from adapter_registry.store import parse_ref
 
 EXAMPLES = """examples:
   fleet registry robots list --page 2 --page-size 100 --json
@@ -122,11 +127,12 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 # -- plumbing ---------------------------------------------------------------------------------
 def _run(args: argparse.Namespace, func: Callable[..., int]) -> int:
+    # lazy: loads SQLAlchemy; a command loads only what it runs
     from sqlalchemy.exc import SQLAlchemyError
 
-    from adapter_registry.errors import EXIT_FAILURE, RegistryError
 
     try:
+        # lazy: loads SQLAlchemy; a command loads only what it runs
         from adapter_registry.sqlalchemy_store import open_store
 
         store = open_store(args.db, args.artifacts)
@@ -167,8 +173,6 @@ def _table(rows: list[list[Any]], header: list[str]) -> None:
 
 
 def _json_arg(text: str, what: str) -> dict:
-    from adapter_registry.errors import InvalidInput
-
     try:
         raw = Path(text[1:]).read_text() if text.startswith("@") else text
         value = json.loads(raw)
@@ -252,9 +256,6 @@ def _versions_list(store: Any, args: argparse.Namespace) -> int:
 
 
 def _show(store: Any, args: argparse.Namespace) -> int:
-    from adapter_registry.errors import UnknownAlias
-    from adapter_registry.store import parse_ref
-
     if "/" in args.ref or "@" in args.ref:
         v = store.resolve(args.ref)
         _emit(v.to_dict()) if args.json else _print_version(v)
@@ -296,9 +297,6 @@ _EVENT_HEADER = ["ID", "ALIAS", "ACTION", "FROM", "TO", "WHEN", "REASON"]
 
 
 def _promote(store: Any, args: argparse.Namespace) -> int:
-    from adapter_registry.errors import InvalidInput
-    from adapter_registry.store import parse_ref
-
     ref = parse_ref(args.ref)
     if ref.version is None and ("@" not in args.ref):
         raise InvalidInput("promote needs ROBOT/N (or ROBOT@ALIAS), not a bare robot id")
@@ -356,9 +354,6 @@ def _verify(store: Any, args: argparse.Namespace) -> int:
     v = store.resolve(args.ref)
     data = store.read_artifact(v)  # raises ArtifactCorruptError -> exit 4
     if args.output:
-        import os
-        import tempfile
-
         out = Path(args.output)
         fd, tmp = tempfile.mkstemp(dir=out.parent if str(out.parent) else ".", suffix=".part")
         with os.fdopen(fd, "wb") as f:
@@ -372,8 +367,6 @@ def _verify(store: Any, args: argparse.Namespace) -> int:
 
 
 def _register(store: Any, args: argparse.Namespace) -> int:
-    from adapter_registry.errors import UnknownRobot
-
     metrics, config = _json_arg(args.metrics, "metrics"), _json_arg(args.config, "config")
     try:
         store.get_robot(args.robot)
@@ -414,6 +407,7 @@ def _jobs_cancel(store: Any, args: argparse.Namespace) -> int:
 
 
 def _migrate(store: Any, args: argparse.Namespace) -> int:
+    # lazy: loads SQLAlchemy; a command loads only what it runs
     from adapter_registry import db
 
     rev = db.current_revision(store.engine)  # open_store already upgraded to the newest revision

@@ -21,6 +21,8 @@ from typing import Protocol, Sequence
 
 import numpy as np
 
+from perception_common.metrics import detections_from_proposals
+
 
 class ProposalSource(Protocol):
     """What every TaskNet backend offers (the built-in one and the torchvision wrapper)."""
@@ -43,6 +45,7 @@ def check_image(img: np.ndarray, where: str = "image") -> None:
 
 def images_to_tensor(images: Sequence[np.ndarray], width: int, height: int):
     """BGR uint8 images of any sizes -> float32 tensor [B, 3, height, width] (0-255, BGR)."""
+    # lazy: loads OpenCV and torch, which importing this module does not
     import cv2
     import torch
 
@@ -90,6 +93,7 @@ class ProposalModel(TopKProposer):
     @classmethod
     def from_weights(cls, path: str | Path, **kwargs) -> "ProposalModel":
         """Load ``path`` (.safetensors + its JSON); WeightsError if it cannot be used."""
+        # lazy: loads safetensors and torch, which importing this module does not
         from cloud_tasknet.weights import load_tasknet
 
         model, meta = load_tasknet(path)
@@ -99,6 +103,7 @@ class ProposalModel(TopKProposer):
 
     def propose_topk(self, images: Sequence[np.ndarray], k: int) -> list[np.ndarray]:
         """As ``propose`` with the ``k`` most confident proposals per image."""
+        # lazy: loads torch, which importing this module does not
         import torch
 
         check_k(k)
@@ -125,7 +130,5 @@ class ProposalModel(TopKProposer):
     def detections(self, images: Sequence[np.ndarray], k: int | None = None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """Per image (pixel xyxy in that image's size, conf, label) of the raw proposals, for
         ``perception_common.metrics`` (no NMS here either)."""
-        from perception_common.metrics import detections_from_proposals
-
         props = self.propose_topk(images, k or self.top_k)
         return [detections_from_proposals(p, img.shape[1], img.shape[0]) for p, img in zip(props, images)]

@@ -16,6 +16,7 @@ the image size and sorted by score descending (the built-in model's convention
 """
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 from typing import Sequence
 
@@ -26,12 +27,14 @@ from cloud_tasknet.inference import TopKProposer, check_image, check_k
 
 def load_state_dict_file(path: str | Path) -> dict:
     """A safetensors file or a torch state-dict file (weights_only) -> {name: tensor}."""
+    # lazy: loads torch, which importing this module does not
     import torch
 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such weights file")
     if path.suffix == ".safetensors":
+        # lazy: loads safetensors, which importing this module does not
         from safetensors.torch import load_file
 
         return load_file(str(path))
@@ -52,8 +55,6 @@ class TorchvisionProposalModel(TopKProposer):
     def __init__(self, weights: str | Path | None, builder: str = "fasterrcnn_resnet50_fpn", num_classes: int = 3,
                  top_k: int = 300, min_size: int | None = None, max_size: int | None = None,
                  model_id: str | None = None, model_version: str | None = None, batch_size: int = 4):
-        import hashlib
-
         import torchvision  # noqa: F401  - a clear ImportError when the extra is missing
         from torchvision.models import detection
 
@@ -79,6 +80,7 @@ class TorchvisionProposalModel(TopKProposer):
         self.batch_size = int(batch_size)
 
     def propose_topk(self, images: Sequence[np.ndarray], k: int) -> list[np.ndarray]:
+        # lazy: loads torch, which importing this module does not
         import torch
 
         check_k(k)

@@ -34,6 +34,10 @@ from pathlib import Path
 
 import numpy as np
 
+from r2snet.adaptation import load_pretrained
+from r2snet.adapters import adapter_kind, state_from_bytes
+from r2snet.recalibrated import Recalibration
+
 MAX_K = 4096  # upper bound of the dynamic k axis
 CHECK_K = (1, 30, 100)  # k values the export is checked at against torch
 TOLERANCE = 1e-3  # largest absolute difference of any output logit accepted
@@ -74,12 +78,13 @@ def example_proposals(k: int, seed: int = 0) -> np.ndarray:
 def _graphs(state: dict, base):
     """(kind, torch module (image, proposals) -> tuple of outputs, output names, image (h, w),
     settings for the metadata) of an adapter state dict."""
+    # lazy: loads torch, which importing this module does not
     import torch
 
-    from r2snet.adapters import adapter_kind
 
     kind = adapter_kind(state)
     if kind == "r2snet":
+        # lazy: loads safetensors and torch, which importing this module does not
         from r2snet.model import model_from_adapter_state
 
         model, settings = model_from_adapter_state(state, base)
@@ -95,7 +100,7 @@ def _graphs(state: dict, base):
 
         return kind, R2SNetGraph().eval(), R2SNET_OUTPUTS, model.config.image_size, {"k": int(settings.get("k", 30))}
     if kind == "r2snet_anchored":
-        from r2snet.adaptation import load_pretrained
+        # lazy: loads torch, which importing this module does not
         from r2snet.anchored import anchor_features, head_from_state
 
         head, settings = head_from_state(state)
@@ -114,8 +119,6 @@ def _graphs(state: dict, base):
 
 
 def _recalibration_json(state: dict, out: Path, sha: str) -> ExportReport:
-    from r2snet.recalibrated import Recalibration
-
     r = Recalibration.from_state(state)
     path = out.with_suffix(".json")
     settings = asdict(r)
@@ -135,11 +138,11 @@ def export_adapter(data: bytes, out: str | Path, base=None, check_k: tuple[int, 
     """Adapter safetensors bytes -> ``out`` (.onnx; a .json beside it for the recalibrated kind).
     ``base``: the pre-trained R2SNet (model or path; None: the default weights) for kinds that
     need it. Raises ExportError if the graph differs from torch by more than ``tolerance``."""
+    # lazy: loads onnx, onnxruntime and torch, which importing this module does not
     import onnx
     import onnxruntime as ort
     import torch
 
-    from r2snet.adapters import adapter_kind, state_from_bytes
 
     t0 = time.monotonic()
     out = Path(out)
@@ -194,6 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pretrained", default=None, help="pre-trained R2SNet weights (default: the package's)")
     ap.add_argument("--threads", type=int, default=1, help="torch / onnxruntime threads for the check")
     args = ap.parse_args(argv)
+    # lazy: loads torch, which importing this module does not
     import torch
 
     torch.set_num_threads(max(1, args.threads))

@@ -36,73 +36,28 @@ import os
 import queue
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
+from cloud_tasknet.client import TaskNetClient
 from perception_common.runtime import metrics
 from perception_common.transport import keys, wire
-from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
+from r2snet.recalibrated import recalibrated_detections
+from r2snet.refine import check_proposals
 from robot_agent.adapter_cache import AdapterCache, AdapterSlot, Installed
 from robot_agent.adapter_fetch import AdapterFetchError, fetch_adapter
 from robot_agent.adapter_trust import UntrustedAdapter, trust_from_credentials
+from robot_agent.agent_config import AgentConfig
 from robot_agent.cloud_rejoin import CloudRejoin
-from robot_agent.detection import DetectorEvaluation, adapted_threshold, default_refiner_loader, tasknet_detections, threshold
+from robot_agent.detection import (DetectorEvaluation, adapted_threshold, default_refiner_loader, tasknet_detections,
+                                   threshold)
+from robot_agent.onnx_refiner import agent_onnx_refiner
+from robot_agent.rmw_zenoh import RosDetectionPublisher
 from robot_agent.sources import Frame, FrameSource
 
 log = logging.getLogger("robot_agent.agent")
-REFINERS = ("auto", "onnx", "torch")
-
-
-@dataclass
-class AgentConfig:
-    robot_id: str = ""
-    router: str = DEFAULT_ROUTER_ENDPOINT
-    source: str = "sim"  # sim | folder:PATH | video:PATH | camera:INDEX | rosbag:PATH[:TOPIC] | ros:TOPIC (a bare path: folder or video)
-    loop: bool = False  # loop a folder source (benchmarks)
-    environment: str = ""  # simulated environment (source sim, and the onboarding metadata)
-    seed: int = 100_000  # first simulated frame seed (keep it apart from the onboarding seeds)
-    frames: int | None = None  # stop after this many frames (None: until stopped / source ends)
-    fps: float | None = None  # pace of the source (None: as fast as processed)
-    k: int = 30  # TaskNet proposals per frame (the adapter was trained with this k)
-    cache_dir: str = "fleet-data/agents"  # last good adapter: <cache_dir>/<robot>/
-    tasknet_timeout_s: float = 5.0
-    tasknet_startup_wait_s: float = 2.0  # once, at start: wait this long for a first TaskNet responder
-    tasknet_discovery_wait_s: float = 0.0  # per frame, with no responder announced (0: mark it "no TaskNet" at once)
-    tasknet_threshold: float = 0.75  # paper's rho_c for the TaskNet baseline
-    r2snet_threshold: float = 0.5  # paper's rho_c after refinement
-    nms_iou: float = 0.5
-    precision: str = "auto"  # BFNet arithmetic: float32 | bfloat16 | auto = bfloat16 where the CPU does it natively (r2snet.refine.RefineConfig)
-    publish_detections: bool = True
-    health_interval_s: float = 1.0
-    onboard: str | None = None  # upload these samples first: a COCO/VOC/YOLO folder, or "sim:N"
-    onboard_seed: int = 0  # seed of "sim:N" onboarding samples
-    onboard_convert: bool = True  # convert VOC/YOLO to COCO here (False: the orchestrator does)
-    wait_champion_s: float = 0.0  # > 0: wait up to this long for the onboarding job's new adapter (or its end), then count `frames`
-    waiting_fps: float | None = 2.0  # pace while waiting for the adapter (leaves CPU to the worker)
-    report: str | None = None  # write summary() as JSON here at exit
-    examples: int = 0  # keep this many example frames (image + both detections) for the report
-    torch_threads: int | None = 1  # threads of the refiner (torch or onnxruntime)
-    connect_timeout_ms: int = 10_000
-    credentials: str = ""  # identity folder (fleet credentials issue robot ID): mutual TLS + signed adapters only; "" = plain TCP (tests only)
-    refiner: str = "auto"  # R2SNet on onnx (onnxruntime, torch never imported; docs/onnx.md) | torch | auto = onnx where onnxruntime is installed (faster, docs/results.md)
-    ros_topic: str = ""  # also publish vision_msgs/msg/Detection2DArray on this ROS 2 topic over rmw_zenoh keys ("" = off; docs/ros2.md)
-    ros_domain: int = 0  # ROS_DOMAIN_ID of the ROS 2 graph (ros_topic and the ros: source)
-    ros_frame_id: str = "camera"  # header.frame_id of the detections when the frame source gives none
-
-    def __post_init__(self) -> None:
-        from r2snet.refine import PRECISIONS
-
-        if self.precision not in PRECISIONS:  # fail at start, not when the first adapter arrives
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
-        if self.refiner not in REFINERS:
-            raise ValueError(f"refiner must be one of {REFINERS}, got {self.refiner!r}")
-        if self.ros_topic:
-            from robot_agent.rmw_zenoh import check_topic
-
-            check_topic(self.ros_topic)
 
 
 def rss_mb() -> float:
@@ -127,8 +82,6 @@ class Agent:
         self.source = source
         self._owns_tasknet = tasknet is None
         if tasknet is None:
-            from cloud_tasknet.client import TaskNetClient
-
             tasknet = TaskNetClient(session, timeout_s=config.tasknet_timeout_s, client_id=self.robot_id,
                                     discovery_wait_s=config.tasknet_discovery_wait_s)
         self.tasknet = tasknet
@@ -162,8 +115,6 @@ class Agent:
 
     def _load_refiner(self, data: bytes) -> Any:
         if self.config.refiner != "torch":  # onnxruntime: this process never imports torch
-            from robot_agent.onnx_refiner import agent_onnx_refiner
-
             refiner = agent_onnx_refiner(data, self.cache.folder / "onnx", self.config)
             if refiner is not None:  # None: "auto" without onnxruntime, or its load failed (logged)
                 return refiner
@@ -196,8 +147,6 @@ class Agent:
         self._det_pub = s.declare_publisher(keys.detections(self.robot_id))  # DROP: a slow viewer must not stall frames
         self._health_pub = s.declare_publisher(keys.health(self.robot_id))
         if self.config.ros_topic:
-            from robot_agent.rmw_zenoh import RosDetectionPublisher
-
             self._ros_pub = RosDetectionPublisher(s, self.config.ros_topic, f"door_agent_{self.robot_id.replace('-', '_')}",
                                                   self.config.ros_domain)
         self._entities.append(s.declare_subscriber(keys.adapter_champion(self.robot_id), self._on_champion))
@@ -361,8 +310,6 @@ class Agent:
                     self.eval.thresholds["adapted"] = adapted_threshold(adapter.refiner, self.config.r2snet_threshold)
                     recal = getattr(adapter.refiner, "recalibration", None)
                     if recal is not None:
-                        from r2snet.recalibrated import recalibrated_detections  # numpy only
-
                         self.eval.recalibrated.append(
                             recalibrated_detections([proposals], [(w, h)], recal.k, recal.nms_iou, recal.class_bias)[0])
                         self.eval.thresholds["recalibrated"] = recal.threshold
@@ -392,8 +339,6 @@ class Agent:
         """(the TaskNet's proposals float32 [n, 7], None) for this frame, or (None, a short code)
         when there is no answer or it is unusable (wrong shape, NaN, out of range: a rogue
         responder); an outage is logged once, not per frame."""
-        from r2snet.refine import check_proposals  # numpy only; torch stays unloaded
-
         try:
             proposals, _meta = self.tasknet.propose(frame.image, self.config.k)
             return check_proposals(proposals, "TaskNet reply"), None
@@ -504,6 +449,7 @@ class Agent:
 
     def write_report(self, path: str | Path) -> Path:
         """summary() as JSON, and the example frames as PNG + JSON beside it."""
+        # lazy: loads OpenCV, which importing this module does not
         import cv2
 
         path = Path(path)

@@ -21,6 +21,8 @@ adapter tensors read with safetensors' numpy loader.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import importlib.util
 import json
 import logging
 import os
@@ -32,7 +34,9 @@ import numpy as np
 
 from perception_common.runtime.malloc import release_free_memory
 from r2snet.adapters import adapter_kind
+from r2snet.anchored_decode import DECODINGS, decode_anchored
 from r2snet.preprocess import preprocess_array
+from r2snet.recalibrated import RecalibratedTaskNet, Recalibration
 from r2snet.refine import Detections, RefineConfig, pad_proposals, refine_outputs
 
 log = logging.getLogger("robot_agent.onnx_refiner")
@@ -48,6 +52,7 @@ class OnnxRefinerError(RuntimeError):
 
 def numpy_state(data: bytes) -> dict[str, np.ndarray]:
     """safetensors bytes -> numpy arrays (never pickle); ValueError if they are not safetensors."""
+    # lazy: loads safetensors, which importing this module does not
     from safetensors.numpy import load
 
     try:
@@ -69,6 +74,7 @@ class OnnxRefiner:
 
     def __init__(self, onnx_path: str | Path, kind: str, config: RefineConfig, decoding: str = "dual",
                  threads: int | None = 1):
+        # lazy: loads onnxruntime, which importing this module does not
         import onnxruntime as ort
 
         options = ort.SessionOptions()
@@ -102,8 +108,6 @@ class OnnxRefiner:
             out = dict(zip(self.outputs, self.session.run(self.outputs, {"image": x, "proposals": padded[None]})))
             h, w = image.shape[:2]
             if self.kind == "r2snet_anchored":
-                from r2snet.anchored_decode import decode_anchored
-
                 dets.append(decode_anchored(padded, out["residual"][0], valid, w, h, cfg.nms_iou, cfg.conf_threshold,
                                             self.decoding, self.operating_threshold))
             else:
@@ -149,20 +153,14 @@ def load_onnx_refiner(data: bytes, onnx_dir: str | Path, nms_iou: float = 0.5, t
     """Adapter safetensors bytes -> a torch-free refiner of its kind (exporting it once when
     ``<onnx_dir>/<sha256>.onnx`` is missing). ValueError for a malformed adapter,
     OnnxRefinerError when the export fails."""
-    import hashlib
-
     state = numpy_state(data)
     kind = adapter_kind(state)
     if kind == "recalibrated_tasknet":
-        from r2snet.recalibrated import RecalibratedTaskNet
-
         return RecalibratedTaskNet.from_state(state, nms_iou=nms_iou)
     sha = hashlib.sha256(bytes(data)).hexdigest()
     onnx_path = Path(onnx_dir) / f"{sha}.onnx"
     try:
         if kind == "r2snet_anchored":
-            from r2snet.anchored_decode import DECODINGS
-
             code = int(_first(state, "anchored.decoding"))
             if not 0 <= code < len(DECODINGS):
                 raise ValueError(f"unknown decoding code {code}")
@@ -175,7 +173,6 @@ def load_onnx_refiner(data: bytes, onnx_dir: str | Path, nms_iou: float = 0.5, t
             decoding = "dual"
     except KeyError as e:
         raise ValueError(f"malformed {kind} adapter: lacks {e.args[0]}") from None
-    from r2snet.recalibrated import Recalibration
 
     recalibration = Recalibration.from_state(state) if "recalibration.threshold" in state else None
     del state  # the weights live in the ONNX session from here on (RSS: docs/results.md)
@@ -186,8 +183,6 @@ def load_onnx_refiner(data: bytes, onnx_dir: str | Path, nms_iou: float = 0.5, t
     return refiner
 
 def onnx_available() -> bool:
-    import importlib.util
-
     return importlib.util.find_spec("onnxruntime") is not None
 
 

@@ -19,6 +19,8 @@ from typing import Any
 import numpy as np
 
 from perception_common import CLASS_NAMES
+from perception_common.images import ImageLimits
+from perception_common.samples import SampleError, decode_image
 
 DETECTION2D_ARRAY = "vision_msgs/msg/Detection2DArray"
 IMAGE = "sensor_msgs/msg/Image"
@@ -55,6 +57,7 @@ class RosMessageError(ValueError):
 @lru_cache(maxsize=1)
 def typestore():
     """rosbags' ROS 2 Jazzy type store with vision_msgs registered."""
+    # lazy: loads rosbags, which importing this module does not
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     store = get_typestore(Stores.ROS2_JAZZY)
@@ -141,14 +144,12 @@ def bgr_from_message(message: Any, typename: str, limits=None) -> np.ndarray:
     """A sensor_msgs Image or CompressedImage -> BGR uint8 [H, W, 3]; RosMessageError for an
     unsupported encoding, sizes that do not add up, too many pixels, or a corrupt image.
     ``limits``: perception_common.images.ImageLimits (default caps)."""
+    # lazy: loads OpenCV, which importing this module does not
     import cv2
 
-    from perception_common.images import ImageLimits
 
     limits = limits or ImageLimits()
     if typename == COMPRESSED_IMAGE:
-        from perception_common.samples import SampleError, decode_image
-
         try:
             return decode_image(bytes(message.data), f"CompressedImage ({message.format or 'no format'})", limits)
         except SampleError as e:

@@ -11,9 +11,15 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import inspect
 import json
+import re
+import sys
 import typing
 from typing import Any
+
+from perception_common.config import load_config
+from perception_common.runtime.service_cli import add_service_flags, service_runtime
 
 
 def _base_type(hint: Any) -> type:
@@ -52,9 +58,6 @@ REPEATABLE = frozenset({"router"})
 
 def field_comments(cls: type) -> dict[str, str]:
     """``name: type = default  # comment`` lines of a dataclass's source -> {name: comment}."""
-    import inspect
-    import re
-
     try:
         src = inspect.getsource(cls)
     except (OSError, TypeError):
@@ -89,10 +92,12 @@ def add_config_flags(parser: argparse.ArgumentParser, cls: type, skip: tuple[str
             parser.add_argument(flag, dest=f.name, type=_parser_for(t), default=None, help=text)
 
 
+class UsageError(Exception):
+    """Bad input on the command line: ``fleet.cli.main`` prints ``error: <message>`` and exits 2."""
+
+
 def config_from_args(cls: type, args: argparse.Namespace, extra: dict[str, Any] | None = None):
     """Defaults <- --config file <- flags (<- ``extra``)."""
-    from perception_common.config import load_config
-
     names = {f.name for f in dataclasses.fields(cls)}
     overrides = {n: getattr(args, n) for n in names if getattr(args, n, None) is not None}
     overrides.update({n: ",".join(v) for n, v in overrides.items() if n in REPEATABLE and isinstance(v, list)})
@@ -104,22 +109,22 @@ def config_from_args(cls: type, args: argparse.Namespace, extra: dict[str, Any] 
     return cfg
 
 
+def config_or_usage_error(cls: type, args: argparse.Namespace, extra: dict[str, Any] | None = None):
+    """``config_from_args``, with a bad file, flag or value raised as UsageError (exit 2)."""
+    try:
+        return config_from_args(cls, args, extra)
+    except (OSError, ValueError, TypeError) as e:
+        raise UsageError(str(e)) from e
+
+
 def register_service(parser: argparse.ArgumentParser, cls: type, run: Any, what: str) -> None:
     """A service noun (`fleet orchestrator`, `fleet worker`): every field of ``cls`` as a flag,
     then ``run(config) -> exit code``. Bad settings exit 2; a failure while running exits 1."""
-    from perception_common.runtime.service_cli import add_service_flags, service_runtime
-
     add_config_flags(parser, cls)
     add_service_flags(parser)
 
     def _run(args: argparse.Namespace) -> int:
-        import sys
-
-        try:
-            config = config_from_args(cls, args)
-        except (OSError, ValueError, TypeError) as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
+        config = config_or_usage_error(cls, args)
         try:
             with service_runtime(args, what, getattr(config, "worker_id", None) or None):
                 return run(config)

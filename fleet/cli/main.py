@@ -8,7 +8,11 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+from importlib.metadata import PackageNotFoundError, version as dist_version
+
+from fleet.cli.config_flags import UsageError
 
 DISTRIBUTION = "door-fleet"  # the name in pyproject.toml
 
@@ -30,9 +34,6 @@ NOUNS: dict[str, tuple[str, str]] = {
 
 def version() -> str:
     """The installed distribution's version (importlib.metadata), e.g. "0.1.0"."""
-    from importlib.metadata import PackageNotFoundError
-    from importlib.metadata import version as dist_version
-
     try:
         return dist_version(DISTRIBUTION)
     except PackageNotFoundError:  # run from a checkout that was never installed
@@ -76,8 +77,6 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser(noun if noun in NOUNS else None)
     args = parser.parse_args(argv)
     if args.weights_dir:  # process-wide, inherited by the services a command starts (the demo)
-        import os
-
         os.environ["FLEET_WEIGHTS_DIR"] = os.path.abspath(args.weights_dir)
     func = getattr(args, "func", None)
     if func is None:
@@ -85,6 +84,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(func(args) or 0)
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

@@ -14,14 +14,16 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
+from fleet.cli.config_flags import add_config_flags, config_from_args, config_or_usage_error
 from perception_common.runtime.malloc import tune_malloc
 from perception_common.weights_path import resolve_weights
 
 
 def register(parser: argparse.ArgumentParser) -> None:
+    # lazy: loads numpy; a command loads only what it runs
     from r2snet.adaptation import AdaptationConfig
-    from fleet.cli.config_flags import add_config_flags
     from fleet.pipelines.r2snet_pretrain import PretrainConfig
 
     verbs = parser.add_subparsers(dest="verb", metavar="VERB")
@@ -56,16 +58,12 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def _pretrain(args: argparse.Namespace) -> int:
-    from fleet.cli.config_flags import config_from_args
+    # lazy: loads numpy; a command loads only what it runs
     from fleet.pipelines.r2snet_pretrain import PretrainConfig, command_line, run_pretrain
 
-    try:
-        cfg = config_from_args(PretrainConfig, args, {"segments": tuple(args.segments) if args.segments else None,
-                                                      "only": tuple(args.only) if args.only else None,
-                                                      "loo_folds": tuple(args.loo_folds) if args.loo_folds else None})
-    except (ValueError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    cfg = config_or_usage_error(PretrainConfig, args, {"segments": tuple(args.segments) if args.segments else None,
+                                                       "only": tuple(args.only) if args.only else None,
+                                                       "loo_folds": tuple(args.loo_folds) if args.loo_folds else None})
     try:
         run_pretrain(cfg, command=command_line())
     except (FileNotFoundError, ValueError) as e:
@@ -75,11 +73,9 @@ def _pretrain(args: argparse.Namespace) -> int:
 
 
 def _adapt(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
+    # lazy: loads numpy; a command loads only what it runs
     from cloud_tasknet.inference import ProposalModel
     from r2snet.adaptation import AdaptationConfig, adapt, result_summary, save_adapter
-    from fleet.cli.config_flags import config_from_args
     from perception_common.sample_formats import read_samples
     from perception_common.samples import SampleError
 
@@ -95,10 +91,12 @@ def _adapt(args: argparse.Namespace) -> int:
     except (ValueError, OSError, SampleError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    # lazy: loads tqdm; a command loads only what it runs
     from tqdm import tqdm
 
     tune_malloc()
     if cfg.threads is not None:
+        # lazy: loads torch; a command loads only what it runs
         import torch
 
         torch.set_num_threads(int(cfg.threads))
@@ -123,8 +121,7 @@ def _adapt(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
+    # lazy: loads numpy; a command loads only what it runs
     from r2snet.export import main
 
     if not Path(args.adapter).is_file():
@@ -135,6 +132,7 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _info(args: argparse.Namespace) -> int:
+    # lazy: loads numpy, safetensors and torch; a command loads only what it runs
     from r2snet.model import R2SNet, parameter_summary, read_metadata
 
     if args.path:

@@ -14,7 +14,10 @@ from __future__ import annotations
 import argparse
 import sys
 
+from fleet.security.access_control import access_control_for_root
+from fleet.security.credentials import identity_folder
 from perception_common.runtime.service_cli import add_service_flags, service_runtime
+from perception_common.transport.router import run_router
 
 
 def register(parser: argparse.ArgumentParser) -> None:
@@ -32,14 +35,9 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from perception_common.transport.router import run_router
-
     credentials = access = None
     try:
         if args.credentials:
-            from fleet.security.access_control import access_control_for_root
-            from fleet.security.credentials import identity_folder
-
             credentials = str(identity_folder(args.credentials, "router", args.identity))
             access = access_control_for_root(args.credentials)
         with service_runtime(args, "router", args.identity):

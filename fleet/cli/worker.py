@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import argparse
 
+from fleet.cli.config_flags import register_service
+
 
 def register(parser: argparse.ArgumentParser) -> None:
-    from fleet.cli.config_flags import register_service
+    # lazy: loads numpy; a command loads only what it runs
     from fleet.services.worker import WorkerConfig, run
 
     register_service(parser, WorkerConfig, run, "worker")

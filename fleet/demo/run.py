@@ -33,6 +33,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from fleet.security.credentials import identity_folder, init_fleet, issue
+from fleet.services.supervisor import Supervisor
+from fleet.sim.environment import TARGET_ENVIRONMENTS, load_environment
+from perception_common.transport.zenoh_config import client_config, free_loopback_port
 from perception_common.weights_path import resolve_weights
 
 
@@ -75,8 +79,6 @@ def _fresh(out: Path) -> None:
 def demo_credentials(root: Path, robots: list[str], workers: int) -> dict[str, str]:
     """A fresh fleet CA under ``root`` and one identity per demo process -> {process name:
     identity folder}; "router" maps to the credentials root itself (the router's flag)."""
-    from fleet.security.credentials import identity_folder, init_fleet, issue
-
     init_fleet(root)
     out = {"router": str(root)}
     for name, role, ident in ([("router-id", "router", "main"), ("orchestrator", "orchestrator", "main"),
@@ -159,12 +161,10 @@ def print_table(results: dict) -> None:
 
 def run_demo(config: DemoConfig, as_json: bool = False) -> int:
     """Exit code: 0 every robot finished with results, 1 a failure, 2 bad configuration."""
+    # lazy: loads numpy and zenoh, which importing this module does not
     import zenoh
 
-    from fleet.sim.environment import TARGET_ENVIRONMENTS, load_environment
-    from fleet.services.supervisor import Supervisor
     from perception_common.transport import keys, wire
-    from perception_common.transport.zenoh_config import client_config, free_loopback_port
 
     t_start = time.monotonic()
     envs = list(config.environments) or list(TARGET_ENVIRONMENTS)
@@ -179,6 +179,7 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
         print(f"error: TaskNet weights not found: {weights} (train them with `fleet tasknet train`, "
               f"or pass --tasknet-weights)", file=sys.stderr)
         return 2
+    # lazy: loads numpy, safetensors and torch, which importing this module does not
     from r2snet.model import default_pretrained_path
 
     r2s = Path(config.r2snet_weights) if config.r2snet_weights else default_pretrained_path()
@@ -317,6 +318,7 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
         results["robots"].append(robot_result(summary, job))
     _fill_job_seconds(results, registry, str(out / "artifacts"))
     if config.report:
+        # lazy: loads numpy, which importing this module does not
         from fleet.demo.report import write_report
 
         results["report"] = str(write_report(results, out / "report"))
@@ -332,6 +334,7 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
 def _fill_job_seconds(results: dict, registry_url: str, artifact_root: str) -> None:
     """Adaptation seconds come from the job results stored in the registry."""
     try:
+        # lazy: loads numpy, which importing this module does not
         from fleet.services.orchestrator import open_registry
 
         store = open_registry(registry_url, artifact_root)

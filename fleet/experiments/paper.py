@@ -27,15 +27,24 @@ from __future__ import annotations
 import copy
 import json
 import math
+import multiprocessing as mp
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
+from cloud_tasknet.inference import ProposalModel
+from fleet.sim.dataset import load_or_render
+from fleet.sim.environment import TARGET_ENVIRONMENTS, load_environment
+from perception_common.metrics import detection_metrics
+from perception_common.runtime.malloc import tune_malloc
 from perception_common.weights_path import resolve_weights
+from r2snet.adaptation import load_pretrained, split_indices
+from r2snet.refine import RefineConfig, tasknet_baseline
 
 Log = Callable[[str], None]
 METRIC_KEYS = ("map", "map_full", "tp", "fp", "bfd")
@@ -83,88 +92,13 @@ def quick_config(cfg: ExperimentConfig) -> ExperimentConfig:
                                "head_ft_epochs": min(cfg.head_ft_epochs, 10), "env_workers": max(cfg.env_workers, 2)})
 
 
-# ----------------------------------------------------------------- head fine-tuning baseline
-def finetune_tasknet_head(tasknet, samples, epochs: int = 30, lr: float = 1e-3, batch_size: int = 16, seed: int = 0,
-                          flip: bool = True, recalibrate: bool = True):
-    """A copy of the TaskNet whose detection head (head convs, class and box outputs) is
-    fine-tuned on ``samples`` with the TaskNet's own loss; the backbone and FPN stay frozen,
-    their outputs cached once per image (and once mirrored). The confidence calibration is
-    then refitted on the same samples (``recalibrate``)."""
-    import torch
-
-    from cloud_tasknet.training import TaskNetTrainConfig, assign_targets, detection_loss, prepare_samples
-
-    model = copy.deepcopy(tasknet).eval()
-    tcfg = TaskNetTrainConfig()
-    mc = model.config
-    data = prepare_samples(samples, mc.input_width, mc.input_height)
-    w = mc.input_width
-
-    def feats_of(images_u8):
-        out = []
-        with torch.no_grad():
-            for a in range(0, len(images_u8), 32):
-                x = images_u8[a:a + 32].permute(0, 3, 1, 2).float()
-                out.append([f.clone() for f in model.features(x)])
-        return [torch.cat([o[i] for o in out]) for i in range(3)]
-
-    feats = feats_of(data.images)
-    feats_flip = feats_of(data.images.flip(2)) if flip else None
-    with torch.no_grad():
-        _, _, anchors = model(torch.zeros(1, 3, mc.input_height, w))
-
-    def targets(boxes_list, idx):
-        t = [assign_targets(anchors, b, data.labels[i], data.difficult[i], tcfg.pos_iou, tcfg.neg_iou) for b, i in zip(boxes_list, idx)]
-        return torch.stack([x[0] for x in t]), torch.stack([x[1] for x in t])
-
-    plain = targets(data.boxes, range(len(samples)))
-    mirrored = None
-    if flip:
-        fb = [torch.stack([w - b[:, 2], b[:, 1], w - b[:, 0], b[:, 3]], 1) if len(b) else b for b in data.boxes]
-        mirrored = targets(fb, range(len(samples)))
-    params = list(model.head.parameters()) + list(model.cls_out.parameters()) + list(model.box_out.parameters())
-    opt = torch.optim.Adam(params, lr=lr)
-    gen = torch.Generator().manual_seed(seed)
-    model.head.train()
-    n = len(samples)
-    for _ in range(epochs):
-        perm = torch.randperm(n, generator=gen)
-        for a in range(0, n, batch_size):
-            idx = perm[a:a + batch_size]
-            use_flip = flip and bool(torch.rand(1, generator=gen) < 0.5)
-            src, (ct, bt) = (feats_flip, mirrored) if use_flip else (feats, plain)
-            logits, deltas = [], []
-            for p in (src[0][idx], src[1][idx], src[2][idx]):
-                h = model.head(p)
-                logits.append(model.cls_out(h).permute(0, 2, 3, 1).reshape(len(idx), -1, 3))
-                deltas.append(model.box_out(h).permute(0, 2, 3, 1).reshape(len(idx), -1, 4))
-            loss, _ = detection_loss(torch.cat(logits, 1), torch.cat(deltas, 1), ct[idx], bt[idx],
-                                     tcfg.neg_ratio, tcfg.min_neg, tcfg.box_loss_weight)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-    model.eval()
-    if recalibrate:  # the new head's logits need their own confidence map (fit on the same samples)
-        from cloud_tasknet.training import calibrate
-
-        try:
-            calibrate(model, samples)
-        except ValueError:
-            pass  # too few detections to fit: keep the general calibration
-    return model
-
-
 # ------------------------------------------------------------------------- one environment
 def _metrics_of(dets, samples, threshold: float) -> dict:
-    from perception_common.metrics import detection_metrics
-
     m = detection_metrics([(d.boxes, d.scores, d.labels) for d in dets], samples, threshold, nms_iou=None)
     return {k: float(m[k]) for k in METRIC_KEYS}
 
 
 def _baseline_metrics(proposals, samples, k: int) -> dict:
-    from r2snet.refine import tasknet_baseline
-
     dets = [tasknet_baseline(p, s.width, s.height, k, 0.5, 0.0) for p, s in zip(proposals, samples)]
     return _metrics_of(dets, samples, 0.75)
 
@@ -173,8 +107,6 @@ def protocol_split(n: int, test_share: float, seed: int) -> tuple[list[int], lis
     """The paper's split of one environment's n frames -> (pool, test) indices: a seeded test
     share, and the pool shuffled once more so that the 25 / 50 / 75 % training sets are nested
     prefixes of it."""
-    from r2snet.adaptation import split_indices
-
     pool_idx, test_idx = split_indices(n, test_share, seed)
     order = np.random.default_rng(seed + 1).permutation(len(pool_idx))
     return [pool_idx[i] for i in order], test_idx
@@ -182,12 +114,10 @@ def protocol_split(n: int, test_share: float, seed: int) -> tuple[list[int], lis
 
 def run_environment(env_name: str, cfg: ExperimentConfig, tasknet, pretrained, log: Log = print) -> dict:
     """All settings on one environment -> {setting: metrics} (+ "info")."""
+    # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
     import torch
 
     from r2snet.training import R2STrainConfig, build_data, compute_features, detections_from_outputs, predict_outputs, train_r2snet
-    from fleet.sim.dataset import load_or_render
-    from fleet.sim.environment import load_environment
-    from r2snet.refine import RefineConfig
 
     t_env = time.monotonic()
     env = load_environment(env_name)
@@ -248,7 +178,8 @@ def run_environment(env_name: str, cfg: ExperimentConfig, tasknet, pretrained, l
         log(f"    {name:<34} mAP {entry['map']:5.1f} (full {entry['map_full']:5.1f})  TP {entry['tp']:5.1f}  FP {entry['fp']:4.1f}"
             f"  BFD {entry['bfd']:5.1f}   [{entry['seconds']:.0f} s]")
     if cfg.head_finetune:
-        from cloud_tasknet.inference import ProposalModel
+        # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
+        from cloud_tasknet.head_finetune import finetune_tasknet_head
 
         t = time.monotonic()
         tr_idx = pool_idx[:min(int(round(f_max * len(samples))), len(pool_idx))]
@@ -351,9 +282,11 @@ def markdown_tables(doc: dict) -> str:
 
 
 def plots(doc: dict, out: Path) -> list[Path]:
+    # lazy: loads matplotlib, which importing this module does not
     import matplotlib
 
     matplotlib.use("Agg")
+    # lazy: loads matplotlib, which importing this module does not
     import matplotlib.pyplot as plt
 
     cfg = doc["config"]
@@ -427,10 +360,6 @@ def summary(doc: dict) -> dict:
 def run_experiments(cfg: ExperimentConfig, log: Log = print) -> dict:
     """The whole protocol; the caller (`fleet experiments run`) sets the process's torch
     threads (``cfg.threads``) and allocator first. Environment workers set their own."""
-    from cloud_tasknet.inference import ProposalModel
-    from r2snet.adaptation import load_pretrained
-    from fleet.sim.environment import TARGET_ENVIRONMENTS
-
     t0 = time.monotonic()
     envs = list(cfg.envs or (() if cfg.env_files else TARGET_ENVIRONMENTS)) + list(cfg.env_files)
     if not resolve_weights(cfg.tasknet).is_file():
@@ -439,14 +368,9 @@ def run_experiments(cfg: ExperimentConfig, log: Log = print) -> dict:
     pretrained = load_pretrained(cfg.pretrained)
     log(f"experiments on {len(envs)} environments: {envs}")
     for name in envs:  # fail early on a bad environment name or file
-        from fleet.sim.environment import load_environment
-
         load_environment(name)
     per_env = {}
     if cfg.env_workers > 1 and len(envs) > 1:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-
         with ProcessPoolExecutor(min(cfg.env_workers, len(envs)), mp_context=mp.get_context("spawn")) as pool:
             done = list(pool.map(_env_worker, [(name, asdict(cfg)) for name in envs]))
         for name, res in zip(envs, done):
@@ -474,11 +398,9 @@ def run_experiments(cfg: ExperimentConfig, log: Log = print) -> dict:
 
 def _env_worker(args: tuple[str, dict]) -> dict:
     """One environment in a worker process (spawned: loads its own models)."""
+    # lazy: loads torch, which importing this module does not
     import torch
 
-    from cloud_tasknet.inference import ProposalModel
-    from r2snet.adaptation import load_pretrained
-    from perception_common.runtime.malloc import tune_malloc
 
     name, cfg_dict = args
     cfg = ExperimentConfig(**cfg_dict)

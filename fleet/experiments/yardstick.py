@@ -33,6 +33,7 @@ BFD the recalibrated TaskNet reaches on the test frames with at least the method
 """
 from __future__ import annotations
 
+import copy
 import json
 import math
 import time
@@ -42,9 +43,15 @@ from typing import Callable
 
 import numpy as np
 
+from cloud_tasknet.inference import ProposalModel
+from fleet.sim.dataset import load_or_render
+from fleet.sim.environment import TARGET_ENVIRONMENTS, load_environment
 from perception_common.boxes import cxcywh_norm_to_xyxy, nms, pairwise_iou
 from perception_common.yardstick import Scored, bootstrap_weights, mean_interval
+from r2snet.adaptation import load_pretrained
 from r2snet.evaluation import summary
+from r2snet.recalibrated import fit_recalibration, recalibrated_detections
+from r2snet.refine import RefineConfig, tasknet_baseline
 
 Log = Callable[[str], None]
 METHODS = ("tasknet_075", "recalibrated", "tasknet_dual", "anchored", "anchored_small", "r2snet", "head_ft", "full_ft",
@@ -124,13 +131,10 @@ def _score(preds, test, threshold: float, recal: Scored | None, weights: np.ndar
 # ------------------------------------------------------------------------- one environment
 def run_environment(env_name: str, cfg: YardstickConfig, tasknet, pretrained, log: Log = print) -> tuple[dict, dict]:
     """-> ({method: metrics} + "info", {method: bootstrap mAP samples [B]})."""
+    # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
+    from cloud_tasknet.head_finetune import finetune_tasknet_head
     from cloud_tasknet.training import finetune_tasknet
-    from fleet.experiments.paper import finetune_tasknet_head
-    from fleet.sim.dataset import load_or_render
-    from fleet.sim.environment import load_environment
     from r2snet.anchored import AnchoredTrainConfig, build_anchored_data, fit_anchored, predict
-    from r2snet.recalibrated import fit_recalibration, recalibrated_detections
-    from r2snet.refine import RefineConfig, tasknet_baseline
     from r2snet.training import (R2STrainConfig, build_data, compute_features, detections_from_outputs,
                                  predict_outputs, train_r2snet)
 
@@ -178,6 +182,7 @@ def run_environment(env_name: str, cfg: YardstickConfig, tasknet, pretrained, lo
         a_pool = build_anchored_data(pretrained, pool_data, f_pool, f_pool_flip)
         a_test = build_anchored_data(pretrained, test_data, f_test)
     if "tasknet_dual" in cfg.methods:
+        # lazy: loads torch, which importing this module does not
         from r2snet.anchored import AnchoredHead
 
         untrained = AnchoredHead()
@@ -193,8 +198,6 @@ def run_environment(env_name: str, cfg: YardstickConfig, tasknet, pretrained, lo
                recal_scored, n_train=n,
                epochs=info["epochs"], cv_map_full=info.get("cv_map_full"))
     if "r2snet" in cfg.methods:
-        import copy
-
         t = time.monotonic()
         model = copy.deepcopy(pretrained)
         hist = train_r2snet(model, pool_data, R2STrainConfig(epochs=cfg.r2snet_epochs, batch_size=16, seed=cfg.seed),
@@ -212,7 +215,6 @@ def run_environment(env_name: str, cfg: YardstickConfig, tasknet, pretrained, lo
         else:
             extra = load_or_render(env, cfg.ceiling_frames, cfg.seed + 7919, cfg.cache_dir, cfg.workers)
             model = finetune_tasknet(cfg.tasknet, pool + extra, cfg.ceiling_seconds, cfg.seed)
-        from cloud_tasknet.inference import ProposalModel
 
         ft = ProposalModel(model, top_k=cfg.k)
         ft_pool, ft_test = ft.propose_topk([s.image for s in pool], cfg.k), ft.propose_topk([s.image for s in test], cfg.k)
@@ -234,8 +236,6 @@ def summarise(per_env: dict, boots: dict) -> dict:
     """Means over the target environments (all environments when none of them ran) with
     bootstrap intervals, the targets checked on them, and every other environment's targets
     on its own (an environment file never tuned on)."""
-    from fleet.sim.environment import TARGET_ENVIRONMENTS
-
     targets_run = [e for e in per_env if e in TARGET_ENVIRONMENTS] or list(per_env)
     out = _summarise({e: per_env[e] for e in targets_run}, boots)
     out["mean_over"] = targets_run
@@ -289,10 +289,6 @@ def _summarise(per_env: dict, boots: dict) -> dict:
 
 def run_yardstick(cfg: YardstickConfig, log: Log = print) -> dict:
     """Every environment -> the JSON document (also written to ``cfg.out``/yardstick.json)."""
-    from cloud_tasknet.inference import ProposalModel
-    from fleet.sim.environment import TARGET_ENVIRONMENTS
-    from r2snet.adaptation import load_pretrained
-
     t0 = time.monotonic()
     envs = list(cfg.envs or TARGET_ENVIRONMENTS)
     tasknet = ProposalModel.from_weights(cfg.tasknet, top_k=cfg.k)

@@ -21,8 +21,10 @@ import os
 from pathlib import Path
 from typing import Any
 
+from adapter_registry.artifacts import database_url, is_database_spec
 from perception_common.transport import keys
 from perception_common.transport.adapter_signature import load_private_key, sign_adapter
+from perception_common.transport.security import SIGNING_PRIVATE_FILE
 
 
 class SignatureStore:
@@ -54,6 +56,7 @@ class DatabaseSignatureStore:
     """The same two methods on the ``artifact_signatures`` table (registry migration 0004)."""
 
     def __init__(self, url: str):
+        # lazy: loads SQLAlchemy, which importing this module does not
         from adapter_registry import db
 
         self.engine = db.make_engine(db.normalize_url(url))
@@ -61,6 +64,7 @@ class DatabaseSignatureStore:
         db.upgrade(self.engine)
 
     def put(self, robot_id: str, version: int, sha256: str, signature: str) -> None:
+        # lazy: loads SQLAlchemy, which importing this module does not
         from sqlalchemy import delete
 
         from adapter_registry.models import ArtifactSignatureRow as Row
@@ -72,6 +76,7 @@ class DatabaseSignatureStore:
                                                        signature=signature))
 
     def get(self, robot_id: str, version: int, sha256: str) -> str | None:
+        # lazy: loads SQLAlchemy, which importing this module does not
         from sqlalchemy import select
 
         from adapter_registry.models import ArtifactSignatureRow as Row
@@ -87,8 +92,6 @@ class DatabaseSignatureStore:
 
 def open_signature_store(artifact_root: str | Path, registry_url: str = "") -> SignatureStore | DatabaseSignatureStore:
     """The signature store that goes with the artifact store ``artifact_root`` names."""
-    from adapter_registry.artifacts import database_url, is_database_spec
-
     if is_database_spec(artifact_root):
         return DatabaseSignatureStore(database_url(str(artifact_root), registry_url))
     return SignatureStore(artifact_root)
@@ -113,8 +116,6 @@ def signer_from_settings(signing_key: str, credentials: str, artifact_root: str 
     """The worker's signer: ``signing_key`` (a PEM file) or, when empty, the fleet signing key
     in the worker's identity folder ``credentials``; None when neither is set (an unsecured
     test fleet: adapters then go out unsigned and secured robots refuse them)."""
-    from perception_common.transport.security import SIGNING_PRIVATE_FILE
-
     path = signing_key or (str(Path(credentials) / SIGNING_PRIVATE_FILE) if credentials else "")
     if not path:
         return None

@@ -19,6 +19,9 @@ from __future__ import annotations
 import json
 import os
 import socket
+import time
+
+from perception_common.transport.security import check_endpoint_security, client_tls, load_identity, router_tls
 
 DEFAULT_ROUTER_PORT = 7447
 DEFAULT_ROUTER_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_ROUTER_PORT}"
@@ -60,8 +63,6 @@ def _check_endpoint(endpoint: str) -> None:
 
 
 def _identity(credentials: str | None, endpoints: list[str]):
-    from perception_common.transport.security import check_endpoint_security, load_identity
-
     identity = load_identity(credentials) if credentials else None
     for endpoint in endpoints:
         check_endpoint_security(endpoint, identity)
@@ -98,8 +99,6 @@ def client_config_json(router_endpoint: str | list[str] | None = None, connect_t
         cfg["connect"]["retry"] = {"period_init_ms": 0}
     cfg["listen"] = {"endpoints": []}
     if identity is not None:
-        from perception_common.transport.security import client_tls
-
         cfg["transport"]["link"]["tls"] = client_tls(identity)
     return json.dumps(cfg)
 
@@ -127,8 +126,6 @@ def router_config_json(listen_endpoint: str | list[str] | None = None, credentia
             raise ValueError(f"lease_ms must be within 1000..600000, got {lease_ms}")
         cfg["transport"]["link"]["tx"] = {"lease": int(lease_ms)}
     if identity is not None:
-        from perception_common.transport.security import router_tls
-
         cfg["transport"]["link"]["tls"] = router_tls(identity, connects=bool(peers))
     if access_control is not None:
         cfg["access_control"] = access_control
@@ -137,6 +134,7 @@ def router_config_json(listen_endpoint: str | list[str] | None = None, credentia
 
 def client_config(router_endpoint: str | list[str] | None = None, connect_timeout_ms: int = 10_000,
                   credentials: str | None = None):
+    # lazy: loads zenoh, which importing this module does not
     import zenoh
 
     return zenoh.Config.from_json5(client_config_json(router_endpoint, connect_timeout_ms, credentials))
@@ -147,8 +145,7 @@ def open_client(router_endpoint: str | list[str] | None = None, connect_timeout_
     """An open client session (the caller closes it). With one endpoint Zenoh itself waits up to
     ``connect_timeout_ms`` for the router; with several, each is tried once in order per
     attempt, and attempts repeat every ``retry_s`` until ``connect_timeout_ms`` has passed."""
-    import time
-
+    # lazy: loads zenoh, which importing this module does not
     import zenoh
 
     config_json = client_config_json(router_endpoint, connect_timeout_ms, credentials)
@@ -166,6 +163,7 @@ def open_client(router_endpoint: str | list[str] | None = None, connect_timeout_
 
 def router_config(listen_endpoint: str | list[str] | None = None, credentials: str | None = None,
                   access_control: dict | None = None, connect: list[str] | None = None, lease_ms: int | None = None):
+    # lazy: loads zenoh, which importing this module does not
     import zenoh
 
     return zenoh.Config.from_json5(router_config_json(listen_endpoint, credentials, access_control, connect, lease_ms))

@@ -47,6 +47,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the results as one JSON document on stdout")
     p.set_defaults(func=_yardstick)
 
+    # lazy: loads torch (only `fleet experiments` registers this)
     from fleet.experiments.anchored_prior import DOOR_TARGETS, AnchoredPriorConfig
 
     p = verbs.add_parser("anchored-prior", help="pre-train the anchored head on randomised buildings, score it on held-out ones")
@@ -69,7 +70,6 @@ def _run(args: argparse.Namespace) -> int:
     log = stderr_log if args.json else print
     # lazy: loads torch; a command loads only what it runs
     import torch
-
 
     tune_malloc()
     torch.set_num_threads(cfg.threads)
@@ -113,19 +113,13 @@ def _yardstick(args: argparse.Namespace) -> int:
 
 
 def _anchored_prior(args: argparse.Namespace) -> int:
-    from pathlib import Path
+    # lazy: loads torch; a command loads only what it runs
+    import torch
 
-    from fleet.cli.config_flags import config_from_args
     from fleet.experiments.anchored_prior import AnchoredPriorConfig, run_anchored_prior
     from fleet.experiments.paper import stderr_log
 
-    try:
-        cfg = config_from_args(AnchoredPriorConfig, args, {"targets": tuple(args.targets) if args.targets else None})
-    except (ValueError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    import torch
-
+    cfg = config_or_usage_error(AnchoredPriorConfig, args, {"targets": tuple(args.targets) if args.targets else None})
     torch.set_num_threads(1)  # the figures do not depend on it; 1 thread keeps a shared machine usable
     try:
         doc = run_anchored_prior(cfg, stderr_log if args.json else print)

@@ -13,7 +13,9 @@ R2SNet's log-softmax head outputs (relabel 3, rescore 10, suppress 2), the TaskN
 logit(conf) and class log-ratio, and the box (cx, cy, w, h): 21 features
 (``anchor_features``). The head's last layer starts at zero, so an untrained adapter is the
 TaskNet; decoupled weight decay pulls it back toward zero, and the number of epochs is chosen
-by cross-validation on the robot's pool, where 0 epochs (no correction) is a candidate.
+by cross-validation on the robot's pool, where 0 epochs (no correction) is a candidate. The
+door term is trained on keepers (``door_keepers``): each door's best proposal is the positive,
+the background boxes the negatives, and a door's other boxes, which NMS removes, are left out.
 
 Decoding (``decoding``):
 - ``"argmax"``: one box per proposal with its most likely class and score P(door): with a zero
@@ -39,6 +41,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from perception_common.boxes import cxcywh_norm_to_xyxy, pairwise_iou
 from perception_common.runtime.rng import restores_torch_rng
 from perception_common.yardstick import Scored
 from r2snet.anchored_decode import CONF_EPS, DECODINGS, decode_anchored  # noqa: F401 (decode_anchored: numpy, shared with the onnx refiner)
@@ -47,6 +50,7 @@ from r2snet.adapters import KIND_ANCHORED
 from r2snet.refine import Detections, Refiner, RefineConfig
 
 N_FEATURES = 3 + 10 + 2 + 2 + 4
+DOOR_TARGETS = ("keeper", "binary")
 
 
 class AnchoredHead(nn.Module):
@@ -99,7 +103,12 @@ class AnchoredTrainConfig:
     flip: bool = True  # mirrored images as extra training rows
     nms_iou: float = 0.5
     decoding: str = "dual"
+    door_target: str = "keeper"  # see head_loss / door_keepers; "binary": every box at IoU >= 0.5
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.door_target not in DOOR_TARGETS:
+            raise ValueError(f"door_target must be one of {DOOR_TARGETS}, got {self.door_target!r}")
 
 
 @dataclass
@@ -121,6 +130,27 @@ class AnchoredData:
         ix = torch.as_tensor(list(idx), dtype=torch.long)
         return AnchoredData(self.x[ix], None if self.x_flip is None else self.x_flip[ix], self.proposals[ix],
                             self.valid[ix], self.relabel[ix], [self.samples[i] for i in ix.tolist()])
+
+
+def door_keepers(data: AnchoredData) -> tuple[torch.Tensor, torch.Tensor]:
+    """-> (IoU [N, k]: each proposal's best IoU with a GT door of its image, 0 without doors;
+    keeper [N, k] bool: the best valid proposal of each GT door, if its IoU is >= 0.5).
+
+    The keeper target: NMS keeps one box per door, so the door score has to rank each door's
+    best box above the background; a door's other boxes are neither doors to find again nor
+    background, and are left out of the door term (measured in docs/results.md: the binary
+    target, which makes them positives too, raises every box near a door and lowers mAP)."""
+    iou_best = torch.zeros(data.valid.shape)
+    keeper = torch.zeros(data.valid.shape, dtype=torch.bool)
+    for i, s in enumerate(data.samples):
+        if len(s.boxes):
+            boxes = cxcywh_norm_to_xyxy(data.proposals[i, :, :4].numpy(), s.width, s.height)
+            iou = pairwise_iou(boxes, np.asarray(s.boxes))
+            iou[~data.valid[i].numpy()] = -1.0
+            iou_best[i] = torch.from_numpy(iou.max(1)).float().clamp_min(0.0)
+            best = iou.argmax(0)
+            keeper[i, torch.from_numpy(best[iou[best, np.arange(iou.shape[1])] >= 0.5])] = True
+    return iou_best, keeper
 
 
 def head_loss(head: AnchoredHead, x: torch.Tensor, proposals: torch.Tensor, valid: torch.Tensor,
@@ -159,6 +189,10 @@ def train_head(data: AnchoredData, epochs: int, cfg: AnchoredTrainConfig,
     opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     saved = {0: {k: v.clone() for k, v in head.state_dict().items()}} if 0 in checkpoints else {}
     n = len(data)
+    target = weight = None
+    if cfg.door_target == "keeper":
+        target = door_keepers(data)[1].float()
+        weight = (data.relabel == 0).float() + target
     for epoch in range(1, epochs + 1):
         head.train()
         for idx in torch.randperm(n, generator=gen).split(cfg.batch_size):
@@ -167,7 +201,8 @@ def train_head(data: AnchoredData, epochs: int, cfg: AnchoredTrainConfig,
                 mirror = torch.rand(len(idx), generator=gen) < 0.5
                 # mirroring changes the boxes, never conf or the class scores that anchor the logits
                 x = torch.where(mirror[:, None, None], data.x_flip[idx], x)
-            loss = head_loss(head, x, data.proposals[idx], data.valid[idx], data.relabel[idx])
+            loss = head_loss(head, x, data.proposals[idx], data.valid[idx], data.relabel[idx],
+                             None if target is None else target[idx], None if weight is None else weight[idx])
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

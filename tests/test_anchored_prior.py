@@ -29,7 +29,7 @@ def test_random_buildings_are_valid_reproducible_and_differ():
 def test_door_targets_on_hand_built_ious():
     relabel = torch.tensor([[0, 1, 2, 0]])
     iou = torch.tensor([[0.2, 0.5, 0.9, 0.45]])
-    assert door_targets("binary", relabel, iou) == (None, None)  # the shipped loss: IoU >= 0.5
+    assert door_targets("binary", relabel, iou) == (None, None)  # every box at IoU >= 0.5
     assert torch.allclose(door_targets("soft", relabel, iou)[0], torch.tensor([[0.0, 0.5, 1.0, 0.375]]))
     assert torch.allclose(door_targets("iou", relabel, iou)[0], torch.tensor([[0.0, 0.5, 0.9, 0.0]]))
     # keeper: proposal 2 is its door's best box; proposal 1 (same door, worse) leaves the door term
@@ -40,8 +40,7 @@ def test_door_targets_on_hand_built_ious():
 def test_keepers_are_each_doors_best_valid_proposal():
     from types import SimpleNamespace
 
-    from fleet.experiments.anchored_prior import proposal_ious
-    from r2snet.anchored import AnchoredData
+    from r2snet.anchored import AnchoredData, door_keepers
 
     # one 100x100 image, one door at [10, 10, 50, 90]; proposals as normalised cxcywh
     props = torch.tensor([[[0.30, 0.50, 0.40, 0.80, 0.9, 1, 0], [0.31, 0.50, 0.40, 0.80, 0.8, 1, 0],
@@ -49,7 +48,7 @@ def test_keepers_are_each_doors_best_valid_proposal():
     valid = torch.tensor([[False, True, True, True]])  # row 0 is padding even though it fits best
     data = AnchoredData(torch.zeros(1, 4, 21), None, props, valid, torch.tensor([[0, 1, 0, 1]]),
                         [SimpleNamespace(boxes=np.array([[10.0, 10.0, 50.0, 90.0]]), width=100, height=100)])
-    iou, keeper = proposal_ious(data)
+    iou, keeper = door_keepers(data)
     assert keeper.tolist() == [[False, False, False, True]]
     assert iou[0, 2] == 0.0 and iou[0, 3] > 0.99
 
@@ -74,3 +73,25 @@ def test_tiny_run_from_the_cli_reports_every_target(tmp_path):
     for hist in doc["targets"].values():
         assert [h["epoch"] for h in hist] == [1] and math.isfinite(hist[0]["val_loss"])
     assert math.isfinite(doc["untrained"]["map_full"]) and 0 <= doc["untrained"]["door_ap"] <= 100
+
+
+def test_the_keeper_target_leaves_a_doors_other_boxes_out_of_the_door_term():
+    from types import SimpleNamespace
+
+    from r2snet.anchored import AnchoredData, AnchoredHead, door_keepers, head_loss
+
+    torch.manual_seed(0)
+    props = torch.tensor([[[0.30, 0.50, 0.40, 0.80, 0.9, 0.8, 0.2], [0.32, 0.50, 0.40, 0.80, 0.6, 0.8, 0.2],
+                           [0.80, 0.20, 0.10, 0.10, 0.7, 0.5, 0.5]]])
+    data = AnchoredData(torch.randn(1, 3, 21), None, props, torch.ones(1, 3, dtype=torch.bool), torch.tensor([[1, 1, 0]]),
+                        [SimpleNamespace(boxes=np.array([[10.0, 10.0, 50.0, 90.0]]), width=100, height=100)])
+    keeper = door_keepers(data)[1].float()
+    assert keeper.tolist() == [[1.0, 0.0, 0.0]]  # box 1 also matches the door (IoU >= 0.5) but is not its best
+    head = AnchoredHead()
+    loss = lambda p: head_loss(head, data.x, p, data.valid, data.relabel, keeper,  # noqa: E731
+                               (data.relabel == 0).float() + keeper).item()
+    moved = props.clone()
+    moved[0, 1, 4] = 0.1  # the duplicate's confidence: no part of the loss may depend on it
+    assert loss(moved) == pytest.approx(loss(props))
+    moved[0, 2, 4] = 0.1  # the background box's confidence does count
+    assert loss(moved) != pytest.approx(loss(props))

@@ -10,10 +10,10 @@ domain-randomised buildings (fleet/sim/randomise.py; no target or evaluation env
 and scores it on held-out randomised buildings against the untrained head (which is the
 TaskNet with the dual decoding).
 
-Door targets compared: ``binary`` (IoU >= 0.5 with a GT, the shipped loss), ``soft``
+Door targets compared: ``binary`` (IoU >= 0.5 with a GT), ``soft``
 ((IoU - 0.3) / 0.4 clipped to [0, 1]), ``iou`` (the IoU itself on boxes that match a door) and
 ``keeper`` (only each door's best proposal is a positive; the door's other boxes, which NMS
-removes anyway, are left out of the door term).
+removes anyway, are left out of the door term; the shipped target, ``r2snet.anchored.door_keepers``).
 Reported per epoch: the held-out loss and full-curve mAP with a bootstrap 95 % interval, the
 BFD at fixed TP rates (``bfd_curve``) next to the untrained head's, and ``door_ap``: the
 class-agnostic AP of the door score alone (one box per proposal, classes ignored), i.e. how
@@ -29,9 +29,8 @@ from typing import Callable
 import numpy as np
 import torch
 
-from perception_common.boxes import cxcywh_norm_to_xyxy, pairwise_iou
 from perception_common.yardstick import Scored, bootstrap_weights, interval, paired_difference
-from r2snet.anchored import AnchoredData, AnchoredHead, fit_standardisation, head_loss, predict
+from r2snet.anchored import AnchoredData, AnchoredHead, door_keepers, fit_standardisation, head_loss, predict
 from r2snet.evaluation import TP_GRID
 
 Log = Callable[[str], None]
@@ -61,22 +60,6 @@ class AnchoredPriorConfig:
             raise ValueError(f"unknown door targets {sorted(bad)}; choose from {DOOR_TARGETS}")
         if not 0 < self.val_buildings < self.n_buildings:
             raise ValueError(f"val_buildings must be in 1..n_buildings-1, got {self.val_buildings} of {self.n_buildings}")
-
-
-def proposal_ious(data: AnchoredData) -> tuple[torch.Tensor, torch.Tensor]:
-    """-> (IoU [N, k]: each proposal's best IoU with a GT door of its image, 0 without doors;
-    keeper [N, k] bool: the best valid proposal of each GT door, if its IoU is >= 0.5)."""
-    iou_best = torch.zeros(data.valid.shape)
-    keeper = torch.zeros(data.valid.shape, dtype=torch.bool)
-    for i, s in enumerate(data.samples):
-        if len(s.boxes):
-            boxes = cxcywh_norm_to_xyxy(data.proposals[i, :, :4].numpy(), s.width, s.height)
-            iou = pairwise_iou(boxes, np.asarray(s.boxes))
-            iou[~data.valid[i].numpy()] = -1.0
-            iou_best[i] = torch.from_numpy(iou.max(1)).float().clamp_min(0.0)
-            best = iou.argmax(0)
-            keeper[i, torch.from_numpy(best[iou[best, np.arange(iou.shape[1])] >= 0.5])] = True
-    return iou_best, keeper
 
 
 def door_targets(name: str, relabel: torch.Tensor, iou: torch.Tensor,
@@ -147,8 +130,8 @@ def train_prior(train: AnchoredData, val: AnchoredData, target: str, cfg: Anchor
     head = AnchoredHead()
     fit_standardisation(head, train)
     opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    t_train, w_train = door_targets(target, train.relabel, *proposal_ious(train))
-    t_val, w_val = door_targets(target, val.relabel, *proposal_ious(val))
+    t_train, w_train = door_targets(target, train.relabel, *door_keepers(train))
+    t_val, w_val = door_targets(target, val.relabel, *door_keepers(val))
     pick = lambda t, idx: None if t is None else t[idx]  # noqa: E731
     history = []
     for epoch in range(1, cfg.epochs + 1):

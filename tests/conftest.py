@@ -26,7 +26,9 @@ Fixtures:
 Helpers that wait on a condition instead of a fixed time (docs/zenoh.md#declarations-propagate):
 ``wait_for_token(session, key)`` (a liveliness token is visible) and
 ``wait_for_subscriber(session, key)`` (a subscriber on ``key`` has reached the router) and
-``wait_until(predicate)`` (state that another thread changes).
+``wait_until(predicate)`` (state that another thread changes), and ``router_round_trip(session,
+key)`` (the router has processed everything ``session`` sent so far: the barrier that lets a
+test assert that a refused message did NOT arrive without waiting a fixed time).
 """
 from __future__ import annotations
 
@@ -76,6 +78,19 @@ def wait_for_subscriber(session, key: str, timeout_s: float = DECLARATION_TIMEOU
     finally:
         listener.undeclare()
         pub.undeclare()
+
+
+def router_round_trip(session, key: str, timeout_s: float = DECLARATION_TIMEOUT_S) -> None:
+    """Block until the router answers a liveliness query of ``session`` on ``key`` with at least
+    one token (so ``session`` must be allowed to watch ``key``, and a token must exist there).
+
+    A session's messages reach the router over one link and are processed in order, so once the
+    answer is back the router has also handled every put, query and declaration ``session`` sent
+    before it: dropped it, or queued it to its subscribers ahead of anything routed later. A test
+    that shows a refused message did not arrive does this on the refused sender, then sends an
+    allowed message to the same receiver and waits for that one (no fixed window)."""
+    replies = wait_for(lambda: [r for r in session.liveliness().get(key, timeout=2.0) if r.ok is not None], timeout_s)
+    assert replies, f"no liveliness reply on {key} within {timeout_s:.0f}s"
 
 
 @pytest.fixture

@@ -5,11 +5,12 @@ from __future__ import annotations
 
 import json
 import threading
-import time
 
 import numpy as np
 import pytest
 
+from conditions import wait_for
+from conftest import wait_for_token
 from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
 from perception_common.samples import Sample
 from perception_common.transport import keys, wire
@@ -29,9 +30,7 @@ def orch(tmp_path, open_session):
                              busy_retry_after_s=0.2, status_poll_s=0.5)
     o = Orchestrator(cfg, open_session()).start()
     client = open_session()
-    deadline = time.monotonic() + 5
-    while not list(client.liveliness().get(keys.ORCHESTRATOR_PRESENCE, timeout=1)) and time.monotonic() < deadline:
-        time.sleep(0.05)
+    wait_for_token(client, keys.ORCHESTRATOR_PRESENCE)
     yield o, client
     o.stop()
     o.store.close()
@@ -80,10 +79,8 @@ def test_refused_robots_wait_and_all_onboard_once_slots_free(orch):
     threads = [threading.Thread(target=onboard, args=(c, i)) for i, c in enumerate(clients)]
     for t in threads:
         t.start()
-    deadline = time.monotonic() + 30
-    while not all(c.busy_refusals >= 1 for c in clients) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert all(c.busy_refusals >= 1 for c in clients)  # each was refused and is waiting, not failed
+    # each was refused and is waiting, not failed
+    assert wait_for(lambda: all(c.busy_refusals >= 1 for c in clients), 30.0), [c.busy_refusals for c in clients]
     assert results == {}
     _release(client, held)
     for t in threads:

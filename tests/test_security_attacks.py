@@ -6,6 +6,11 @@ registry, the real agent with its trust checks.
 The attacker is a legitimate identity of another role (robot ``x``), since a session without a
 certificate from the fleet CA cannot even connect (first test). Every test also shows the
 legitimate path working on the same keys, so a refusal is not just a broken setup.
+
+No test waits a fixed time. Declarations are waited for (a publisher's matching status, a
+liveliness reply); a refused message is shown not to arrive by ordering: the refused sender
+then sends something allowed to the same receiver, or does a round trip through the router
+(conftest ``router_round_trip``), before the legitimate message the test waits for.
 """
 from __future__ import annotations
 
@@ -17,15 +22,11 @@ import pytest
 
 from perception_common.transport import keys, wire
 from conditions import wait_for
+from conftest import router_round_trip, wait_for_subscriber
 
 
 def _wait(cond, timeout_s: float = 15.0) -> bool:
     return bool(wait_for(cond, timeout_s))
-
-
-def _settle() -> None:
-    """Let declarations propagate through the router (docs/zenoh.md#declarations-propagate)."""
-    time.sleep(0.5)
 
 
 class _NoTaskNet:
@@ -136,15 +137,16 @@ def test_rogue_announcement_and_fetch_queryable_install_nothing(secure_fleet, se
         wire.AdapterVersionList("victim", [{"version": 99, "sha256": ann.sha256}]))), complete=True)
     loads: list[bytes] = []
     agent = _agent(secure_fleet, secure_session("robot", "victim"), "victim", tmp_path / "cache", loads).start()
+    worker = secure_session("worker", "w1")
     try:
-        _settle()
+        wait_for_subscriber(worker, keys.adapter_champion("victim"))  # the agent's subscription is at the router
         rogue.put(keys.adapter_champion("victim"), wire.encode(ann))
         rogue.put(keys.adapter_champion("x"), wire.encode(_rogue_adapter("x", 99, rogue_data)[1]))  # not even on its own key
+        # the router has handled the rogue's queryables and announcements before the worker announces
+        router_round_trip(rogue, keys.ORCHESTRATOR_PRESENCE)
         # the legitimate champion, signed by the worker and announced by it
         good = _adapter_bytes("legitimate")
         ver, sig = _register_signed(secure_fleet, orchestrator, "victim", good)
-        worker = secure_session("worker", "w1")
-        _settle()
         worker.put(keys.adapter_champion("victim"), wire.encode(
             wire.ChampionAnnouncement("victim", ver.version, ver.artifact_sha256, ver.artifact_size, None, time.time(), sig)))
         assert _wait(lambda: agent.slot.version == ver.version), agent.fetch_errors
@@ -209,7 +211,9 @@ def test_compromised_router_cannot_install_a_foreign_adapter(secure_fleet, secur
     agent.config.router = ep
     agent.start()
     try:
-        _settle()
+        # the agent's subscription is at the router; the rogue's queryables were declared on the
+        # same link before its announcements, so they are routed before the agent's fetch
+        wait_for_subscriber(rogue, keys.adapter_champion("victim"))
         for v in (1, 2, 3):
             current["version"] = v
             n = len(agent.fetch_errors)
@@ -226,7 +230,6 @@ def test_compromised_router_cannot_install_a_foreign_adapter(secure_fleet, secur
             rogue.declare_queryable(keys.adapter_versions("victim"), lambda q: answer_versions(store, q), complete=True)
             current["version"] = 4
             offers[4] = sign_adapter(fleet_signer.key, "victim", 4, sha)
-            _settle()
             n = len(agent.fetch_errors)
             rogue.put(keys.adapter_champion("victim"), wire.encode(_rogue_adapter("victim", 4, data, offers[4])[1]))
             assert _wait(lambda: len(agent.fetch_errors) > n)
@@ -318,7 +321,7 @@ def test_hijacking_another_robots_upload_is_refused(secure_fleet, secure_session
 
     for key in (keys.onboard("w"), keys.ALL_ONBOARD, "fleet/robot/w/**"):
         x.declare_queryable(key, fake_accept, complete=True)
-    _settle()
+    router_round_trip(x, keys.ORCHESTRATOR_PRESENCE)  # the router has handled (refused) x's queryables
     res = OnboardingClient(secure_session("robot", "w"), "w").upload_samples(_samples(), "hall")
     assert answered == []
     assert res.job_id != 4242 and orchestrator.store.get_job(res.job_id).robot_id == "w"
@@ -342,8 +345,13 @@ def test_only_responders_serve_proposals(secure_fleet, secure_session):
     resp.declare_queryable(keys.tasknet_proposals("oracle-0"), lambda q: q.reply(q.key_expr, b"real"), complete=True)
     tokens.append(resp.liveliness().declare_token(keys.tasknet_presence("oracle-0")))
     y = secure_session("robot", "y")
-    _settle()
-    seen = {keys.responder_from_presence(str(r.ok.key_expr)) for r in y.liveliness().get(keys.TASKNET_PRESENCE_PATTERN, timeout=2.0)}
+    router_round_trip(x, keys.TASKNET_PRESENCE_PATTERN)  # the router has handled x's declarations
+
+    def responders_seen() -> set[str]:
+        return {keys.responder_from_presence(str(r.ok.key_expr)) for r in y.liveliness().get(keys.TASKNET_PRESENCE_PATTERN, timeout=2.0)}
+
+    # once oracle-0's token is seen, the router has also handled what the responder declared before it
+    seen = wait_for(lambda: (lambda found: found if "oracle-0" in found else None)(responders_seen()), 10.0)
     assert seen == {"oracle-0"}
     for rid in ("evil", "impostor"):
         assert list(y.get(keys.tasknet_proposals(rid), payload=b"img", timeout=2.0)) == []
@@ -357,19 +365,50 @@ def test_only_responders_serve_proposals(secure_fleet, secure_session):
 
 
 def test_only_workers_announce_champions(secure_fleet, secure_session):
-    got = []
+    """Each role announces a champion for robot y from its own session (a session's own
+    subscribers get its puts locally); only the worker's reaches the observer. Before the worker
+    announces, each refused sender shows that the router has handled its announcement: robots
+    and the orchestrator with an allowed put to the same observer, the responder by answering a
+    query, the observer with a liveliness round trip."""
+    got, controls = [], []
     obs = secure_session("observer", "probe")
     obs.declare_subscriber(keys.ALL_ADAPTER_CHAMPION, lambda s: got.append(wire.decode(s.payload.to_bytes(), wire.ChampionAnnouncement).version))
-    _settle()
-    for role, ident, version in (("robot", "x", 1), ("robot", "y", 2), ("orchestrator", "main", 3), ("responder", "oracle-0", 4),
-                                 ("observer", "probe", 5), ("worker", "w1", 6)):
-        s = secure_session(role, ident)  # its own session: a session's own subscribers get its puts locally
-        _settle()
-        s.put(keys.adapter_champion("y"), wire.encode(wire.ChampionAnnouncement("y", version, "0" * 64, 1)))
-    assert _wait(lambda: 6 in got)
-    time.sleep(0.3)  # give the refused ones the same chance to arrive
-    assert got == [6]
+    for key in (keys.ALL_DETECTIONS, keys.ALL_JOB_STATUS):
+        obs.declare_subscriber(key, lambda s: controls.append(str(s.key_expr)))
+    resp = secure_session("responder", "oracle-0")
+    resp.declare_queryable(keys.tasknet_proposals("oracle-0"), lambda q: q.reply(q.key_expr, b"ok"), complete=True)
+    token = resp.liveliness().declare_token(keys.tasknet_presence("oracle-0"))
+    worker = secure_session("worker", "w1")
+    router_round_trip(obs, keys.ALL_PRESENCE)  # the observer's subscriptions are at the router
 
+    def announce(s, version: int) -> None:
+        s.put(keys.adapter_champion("y"), wire.encode(wire.ChampionAnnouncement("y", version, "0" * 64, 1)))
+
+    def put_control(s, key: str, payload: bytes) -> None:
+        wait_for_subscriber(s, key)
+        s.put(key, payload)
+        assert _wait(lambda: key in controls), f"control on {key} never reached the observer"
+        controls.remove(key)
+
+    try:
+        for ident, version in (("x", 1), ("y", 2)):
+            s = secure_session("robot", ident)
+            announce(s, version)
+            put_control(s, keys.detections(ident), b"frame")
+        s = secure_session("orchestrator", "main")
+        announce(s, 3)
+        put_control(s, keys.job_status("y"), wire.encode(wire.JobStatus("y", 1, "queued")))
+        announce(resp, 4)
+        assert _wait(lambda: [r for r in worker.get(keys.tasknet_proposals("oracle-0"), payload=b"img", timeout=2.0) if r.ok])
+        s = secure_session("observer", "probe")
+        announce(s, 5)
+        router_round_trip(s, keys.ALL_PRESENCE)
+        wait_for_subscriber(worker, keys.adapter_champion("y"))
+        announce(worker, 6)
+        assert _wait(lambda: 6 in got)
+        assert got == [6]
+    finally:
+        token.undeclare()
 
 
 def test_router_process_enforces_the_rules_generated_from_the_credentials(secure_fleet, supervisor):
@@ -387,11 +426,10 @@ def test_router_process_enforces_the_rules_generated_from_the_credentials(secure
     try:
         got = []
         sessions[0].declare_subscriber(keys.ALL_DETECTIONS, lambda s: got.append(str(s.key_expr)))
-        _settle()
+        wait_for_subscriber(sessions[1], keys.detections("x"))
         sessions[1].put(keys.detections("y"), b"forged")
-        sessions[1].put(keys.detections("x"), b"own")
+        sessions[1].put(keys.detections("x"), b"own")  # same link, after the forged one
         assert _wait(lambda: got)
-        time.sleep(0.3)
         assert got == [keys.detections("x")]
     finally:
         for s in reversed(sessions):
@@ -400,22 +438,35 @@ def test_router_process_enforces_the_rules_generated_from_the_credentials(secure
 
 def test_a_robot_sees_nothing_of_another_robot(secure_fleet, secure_session, orchestrator):
     """Job status, champions and detections of robot y, and its job list: y and the observer
-    get them, x gets nothing."""
+    get them, x gets nothing (and does get its own champion and job status, sent after y's)."""
     x, y, obs = secure_session("robot", "x"), secure_session("robot", "y"), secure_session("observer", "probe")
-    seen = {"x": [], "y": [], "obs": []}
+    seen = {"x": [], "y": [], "obs": [], "x_own": []}
     for who, s in (("x", x), ("y", y), ("obs", obs)):
         for key in (keys.job_status("y"), keys.adapter_champion("y")):
             s.declare_subscriber(key, lambda smp, who=who: seen[who].append(str(smp.key_expr)))
     for who, s in (("x", x), ("obs", obs)):
         s.declare_subscriber(keys.detections("y"), lambda smp, who=who: seen[who].append(str(smp.key_expr)))
+    for key in (keys.job_status("x"), keys.adapter_champion("x")):
+        x.declare_subscriber(key, lambda smp: seen["x_own"].append(str(smp.key_expr)))
     orchestrator.store.ensure_robot("y")
     worker = secure_session("worker", "w1")
-    _settle()
-    worker.put(keys.adapter_champion("y"), wire.encode(wire.ChampionAnnouncement("y", 1, "0" * 64, 1)))
-    orchestrator.publish_status(wire.JobStatus("y", 1, "queued"))
+    # every subscription (x's refused ones included) is handled by the router before anything is sent
+    router_round_trip(x, keys.ORCHESTRATOR_PRESENCE)
+    router_round_trip(y, keys.ORCHESTRATOR_PRESENCE)
+    router_round_trip(obs, keys.ALL_PRESENCE)
+    wait_for_subscriber(y, keys.detections("y"))
     y.put(keys.detections("y"), b"frame")
-    assert _wait(lambda: len(seen["obs"]) == 3 and len(seen["y"]) == 2), seen
-    time.sleep(0.3)
+    router_round_trip(y, keys.ORCHESTRATOR_PRESENCE)  # routed before the worker's announcements below
+    for key in (keys.adapter_champion("y"), keys.adapter_champion("x")):
+        wait_for_subscriber(worker, key)
+    for key in (keys.job_status("y"), keys.job_status("x")):
+        wait_for_subscriber(orchestrator.session, key)
+    # y's first, then x's own on the same links: had y's been routed to x, x would have it first
+    worker.put(keys.adapter_champion("y"), wire.encode(wire.ChampionAnnouncement("y", 1, "0" * 64, 1)))
+    worker.put(keys.adapter_champion("x"), wire.encode(wire.ChampionAnnouncement("x", 1, "0" * 64, 1)))
+    orchestrator.publish_status(wire.JobStatus("y", 1, "queued"))
+    orchestrator.publish_status(wire.JobStatus("x", 2, "queued"))
+    assert _wait(lambda: len(seen["obs"]) == 3 and len(seen["y"]) == 2 and len(seen["x_own"]) == 2), seen
     assert seen["x"] == []
     query = wire.encode(wire.JobStatusQuery("y"))
     assert list(x.get(keys.jobs("y"), payload=query, timeout=2.0)) == []

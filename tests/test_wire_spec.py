@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import spec_client
+from conditions import wait_for
 from test_responder import serve, simulated_frame  # noqa: F401 - serve is a fixture
 from wire_vectors import build_vectors, load_vectors
 
@@ -124,10 +125,7 @@ def test_spec_client_gets_proposals_from_the_real_responder(serve, spec_session,
     from cloud_tasknet.client import TaskNetClient
 
     _responder, session = serve(real_model, "spec-0")
-    deadline_tries = 50
-    while "spec-0" not in spec_client.discover_responders(spec_session, 1.0) and deadline_tries:
-        deadline_tries -= 1
-    assert "spec-0" in spec_client.discover_responders(spec_session, 2.0)
+    assert wait_for(lambda: "spec-0" in spec_client.discover_responders(spec_session, 1.0), 15.0)
     image = _jpeg(3)
     frame = spec_client.proposals_request(image, 25, "spec-req-1", "spec-client")
     # the spec's encoding is the reference encoder's, bit for bit

@@ -3,9 +3,8 @@ the orchestrator and the agents do; the router's access control lets a worker de
 token only."""
 from __future__ import annotations
 
-import time
-
 from conditions import wait_for
+from conftest import router_round_trip
 from fleet.security.access_control import role_rules
 from fleet.security.credentials import IdentityRef
 from fleet.services.worker import Worker, WorkerConfig
@@ -43,14 +42,18 @@ def test_secured_router_passes_the_workers_token_and_nobody_elses(secure_fleet, 
     observer = secure_session("observer", "probe")
     worker = Worker(WorkerConfig(worker_id="w1"),
                     secure_session("worker", "w1"), store=_Unused(), tasknet=_Unused())
-    rogue = secure_session("robot", "x")
+    rogue, other_w1 = secure_session("robot", "x"), secure_session("worker", "w1")
+    # a token both senders may watch, for their round trips through the router
+    responder = secure_session("responder", "oracle-0").liveliness().declare_token(keys.tasknet_presence("oracle-0"))
     forged = [rogue.liveliness().declare_token(keys.worker_presence("w2")),
-              secure_session("worker", "w1").liveliness().declare_token(keys.worker_presence("w3"))]
+              other_w1.liveliness().declare_token(keys.worker_presence("w3"))]
     try:
         assert wait_for(lambda: "w1" in _workers_seen(observer), 10.0)
-        time.sleep(0.5)  # give the refused tokens the same chance to arrive
+        # the router has handled both refused tokens (one link each, in order): no fixed window
+        for sender in (rogue, other_w1):
+            router_round_trip(sender, keys.TASKNET_PRESENCE_PATTERN)
         assert _workers_seen(observer) == {"w1"}
     finally:
         worker.close()
-        for token in forged:
+        for token in forged + [responder]:
             token.undeclare()

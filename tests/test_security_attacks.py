@@ -347,12 +347,12 @@ def test_only_responders_serve_proposals(secure_fleet, secure_session):
     y = secure_session("robot", "y")
     router_round_trip(x, keys.TASKNET_PRESENCE_PATTERN)  # the router has handled x's declarations
 
-    def responders_seen() -> set[str]:
-        return {keys.responder_from_presence(str(r.ok.key_expr)) for r in y.liveliness().get(keys.TASKNET_PRESENCE_PATTERN, timeout=2.0)}
+    def responders_once_oracle_seen() -> set[str] | None:
+        seen = {keys.responder_from_presence(str(r.ok.key_expr)) for r in y.liveliness().get(keys.TASKNET_PRESENCE_PATTERN, timeout=2.0)}
+        return seen if "oracle-0" in seen else None
 
     # once oracle-0's token is seen, the router has also handled what the responder declared before it
-    seen = wait_for(lambda: (lambda found: found if "oracle-0" in found else None)(responders_seen()), 10.0)
-    assert seen == {"oracle-0"}
+    assert wait_for(responders_once_oracle_seen, 10.0) == {"oracle-0"}
     for rid in ("evil", "impostor"):
         assert list(y.get(keys.tasknet_proposals(rid), payload=b"img", timeout=2.0)) == []
     assert [r.ok.payload.to_bytes() for r in y.get(keys.tasknet_proposals("oracle-0"), payload=b"img", timeout=2.0)] == [b"real"]

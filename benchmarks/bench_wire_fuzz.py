@@ -4,7 +4,8 @@ exception (target 0) or of invalid messages that decoded (target 0).
 
     .venv/bin/python benchmarks/bench_wire_fuzz.py [--frames 180000] [--seed 2026]
 
-The mutations are those of tests/wire_fuzz.py (the default suite runs 10,000 per type, seed 0).
+The mutations are those of tests/wire_fuzz.py (the default suite runs 2,000 per type, seed 0;
+`-m slow`, which .ci/run includes, 10,000 per type).
 """
 from __future__ import annotations
 

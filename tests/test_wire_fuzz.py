@@ -1,6 +1,8 @@
-"""Seeded fuzzing of the wire decoder (10,000 mutated frames per message type, a few seconds):
-every malformed frame raises WireError, from a specific check rather than decode's safety net,
-and every frame that decodes is a valid message (it encodes again: no NaN, no field out of range)."""
+"""Seeded fuzzing of the wire decoder: every malformed frame raises WireError, from a specific
+check rather than decode's safety net, and every frame that decodes is a valid message (it
+encodes again: no NaN, no field out of range). The default suite fuzzes 2,000 mutated frames per
+message type (under a second); the 10,000 per type run is marked slow and run by `.ci/run`
+(`-m slow tests/test_wire_fuzz.py`); benchmarks/bench_wire_fuzz.py runs 180,000 with another seed."""
 from __future__ import annotations
 
 import json
@@ -13,12 +15,13 @@ import wire_fuzz
 from perception_common.transport import wire
 
 
-def test_fuzzed_frames_raise_wire_error_only() -> None:
-    stats = wire_fuzz.run(frames_per_type=10_000, seed=0)
+@pytest.mark.parametrize("frames_per_type", [2_000, pytest.param(10_000, marks=pytest.mark.slow)])
+def test_fuzzed_frames_raise_wire_error_only(frames_per_type: int) -> None:
+    stats = wire_fuzz.run(frames_per_type=frames_per_type, seed=0)
     shipped = {c.__name__ for c in wire.registered_types().values() if (c.__module__ + ".").startswith(wire.__name__ + ".")}
     assert set(stats) == shipped  # every message type of the wire module is fuzzed
     for name, st in stats.items():
-        assert st.frames >= 10_000
+        assert st.frames >= frames_per_type
         assert not st.other, f"{name}: non-WireError exceptions {dict(st.other)}, e.g. {st.examples[:1]}"
         assert not st.invalid_accepted, f"{name}: invalid messages accepted {dict(st.invalid_accepted)}"
         assert st.safety_net == 0, f"{name}: {st.safety_net} frames reached decode's catch-all"

@@ -91,6 +91,8 @@ def _rogue_adapter(robot: str, version: int, data: bytes, signature: str | None 
 
 # ------------------------------------------------------------------------------ identities
 def test_sessions_without_a_fleet_certificate_cannot_connect(secure_fleet, tmp_path):
+    from concurrent.futures import ThreadPoolExecutor
+
     import zenoh
 
     from fleet.security.credentials import init_fleet, issue
@@ -98,21 +100,27 @@ def test_sessions_without_a_fleet_certificate_cannot_connect(secure_fleet, tmp_p
 
     # no client certificate at all (TLS to the router, trusting its CA)
     # Loopback rule: client_config (perception_common/transport/zenoh_config.py) turns multicast scouting and gossip off and connects only to the given endpoint.
-    cfg = client_config(secure_fleet.endpoint, 1500, secure_fleet.identity("robot", "x"))
-    cfg.insert_json5("transport/link/tls/enable_mtls", "false")
-    cfg.insert_json5("transport/link/tls/connect_certificate", "null")
-    cfg.insert_json5("transport/link/tls/connect_private_key", "null")
-    with pytest.raises(zenoh.ZError):
-        zenoh.open(cfg).close()
+    no_cert = client_config(secure_fleet.endpoint, 1500, secure_fleet.identity("robot", "x"))
+    no_cert.insert_json5("transport/link/tls/enable_mtls", "false")
+    no_cert.insert_json5("transport/link/tls/connect_certificate", "null")
+    no_cert.insert_json5("transport/link/tls/connect_private_key", "null")
     # a certificate named like a fleet robot, from another CA
     other = tmp_path / "other"
     init_fleet(other)
-    forged = issue(other, "robot", "x")
-    with pytest.raises(zenoh.ZError):
-        zenoh.open(client_config(secure_fleet.endpoint, 1500, str(forged))).close()
+    forged = client_config(secure_fleet.endpoint, 1500, str(issue(other, "robot", "x")))
     # plain TCP to the TLS port
-    with pytest.raises(zenoh.ZError):
-        zenoh.open(client_config(secure_fleet.endpoint.replace("tls/", "tcp/"), 1500)).close()
+    plain = client_config(secure_fleet.endpoint.replace("tls/", "tcp/"), 1500)
+
+    def refused(cfg) -> bool:
+        try:
+            zenoh.open(cfg).close()
+        except zenoh.ZError:
+            return True
+        return False
+
+    # each attempt waits out its own 1.5 s connect timeout: the three run side by side
+    with ThreadPoolExecutor(3) as pool:
+        assert list(pool.map(refused, (no_cert, forged, plain))) == [True, True, True]
     # and the fleet's own certificate works
     zenoh.open(client_config(secure_fleet.endpoint, 5000, secure_fleet.identity("robot", "x"))).close()
 

@@ -248,7 +248,11 @@ def test_compromised_router_cannot_install_a_foreign_adapter(secure_fleet, secur
     finally:
         agent.stop()
 
-    # at restart, a cache holding a foreign adapter (unsigned, or another robot's signature) is refused
+    # at restart, a cache holding a foreign adapter (unsigned, or another robot's signature) is
+    # refused. (An orchestrator stand-in answers the agents' catch-up fetch "no champion", so
+    # that stopping them does not wait out an unanswered fetch's retries.)
+    no_champion = secure_session("orchestrator", "main").declare_queryable(
+        keys.ALL_ADAPTER_FETCH, lambda q: q.reply_err(wire.encode(wire.ErrorReply("not_found", "no champion yet"))), complete=True)
     for sig in (None, offers[3]):
         AdapterCache(tmp_path / "cache" / "victim").store(CachedAdapter(5, sha, data, {"signature": sig}))
         again = _agent(secure_fleet, secure_session("robot", "victim"), "victim", tmp_path / "cache", loads)
@@ -261,6 +265,7 @@ def test_compromised_router_cannot_install_a_foreign_adapter(secure_fleet, secur
         CachedAdapter(5, sha, data, {"signature": sign_adapter(fleet_signer.key, "victim", 5, sha)}))
     ok = _agent(secure_fleet, secure_session("robot", "victim"), "victim", tmp_path / "cache", loads).start()
     ok.stop()
+    no_champion.undeclare()
     assert loads == [data] and any(e["event"] == "cached_adapter" and e["version"] == 5 for e in ok.events)
 
 

@@ -132,6 +132,23 @@ def pytest_configure(config) -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
+def pytest_collection_finish(session) -> None:
+    """Start the ``EARLY_COMMANDS`` of the modules with a selected test (tests/early_commands.py)."""
+    if session.config.option.collectonly:
+        return
+    import early_commands
+
+    modules = {item.module for item in session.items if getattr(item, "module", None) is not None}
+    for module in sorted(modules, key=lambda m: m.__name__):
+        for name, builder in getattr(module, "EARLY_COMMANDS", {}).items():
+            early_commands.start(name, builder)
+
+
+def pytest_sessionfinish(session) -> None:
+    if "early_commands" in sys.modules:
+        sys.modules["early_commands"].stop_all()
+
+
 @pytest.fixture(scope="session")
 def router_endpoint():
     """A real Zenoh router on a free loopback port, for the whole test session."""

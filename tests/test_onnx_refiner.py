@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from early_commands import early_result
 from r2snet.export import TOLERANCE, ExportError, ExportReport, example_proposals, export_adapter
 from robot_agent.onnx_refiner import load_onnx_refiner
 
@@ -37,15 +38,29 @@ def _frame():
     return s.image, np.clip(p, 0.0, 1.0).astype(np.float32)
 
 
+def _plain_export_argv(out_dir: Path) -> list[str]:
+    return [sys.executable, "-m", "fleet", "r2snet", "export", str(PRETRAINED), "--out", str(out_dir / "plain.onnx")]
+
+
+def _bad_export_argv(out_dir: Path) -> list[str]:
+    (out_dir / "bad.safetensors").write_bytes(b"garbage")
+    return [sys.executable, "-m", "fleet", "r2snet", "export", str(out_dir / "bad.safetensors"), "--out", str(out_dir / "x.onnx")]
+
+
+# the export takes ~12 s of one core, each CLI start ~2 s: conftest starts both when collection
+# ends, beside the rest of the suite
+EARLY_COMMANDS = {"plain_onnx_export": _plain_export_argv, "bad_onnx_export": _bad_export_argv}
+
+
 @pytest.fixture(scope="module")
-def plain_export(tmp_path_factory):
+def plain_export():
     """The pre-trained R2SNet as a (full) r2snet adapter, exported once for this module with
-    `fleet r2snet export` (its report, with the largest differences to torch, on stdout)."""
-    out = tmp_path_factory.mktemp("onnx") / "plain.onnx"
-    res = subprocess.run([sys.executable, "-m", "fleet", "r2snet", "export", str(PRETRAINED), "--out", str(out)],
-                         capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stderr[-2000:]
-    d = json.loads(res.stdout)
+    `fleet r2snet export` (its report, with the largest differences to torch, on stdout), started
+    early (tests/early_commands.py)."""
+    returncode, stdout, stderr, out_dir = early_result("plain_onnx_export", _plain_export_argv)
+    assert returncode == 0, stderr[-2000:]
+    d = json.loads(stdout)
+    assert Path(d["path"]) == out_dir / "plain.onnx"
     report = ExportReport(**{**d, "outputs": tuple(d["outputs"]), "checked_k": tuple(d["checked_k"])})
     return PRETRAINED.read_bytes(), report
 
@@ -161,11 +176,9 @@ def test_bad_adapters_get_clear_errors(tmp_path):
         export_adapter(b"garbage", tmp_path / "x.onnx")
     with pytest.raises(ValueError, match="not a safetensors adapter"):
         load_onnx_refiner(b"garbage", tmp_path)
-    (tmp_path / "bad.safetensors").write_bytes(b"garbage")
-    res = subprocess.run([sys.executable, "-m", "fleet", "r2snet", "export", str(tmp_path / "bad.safetensors"),
-                          "--out", str(tmp_path / "x.onnx")], capture_output=True, text=True, timeout=120)
-    assert res.returncode == 2 and "not a safetensors adapter" in res.stderr and "Traceback" not in res.stderr
-    assert not (tmp_path / "x.onnx").exists()
+    returncode, _out, stderr, out_dir = early_result("bad_onnx_export", _bad_export_argv)  # `fleet r2snet export` on it
+    assert returncode == 2 and "not a safetensors adapter" in stderr and "Traceback" not in stderr
+    assert not (out_dir / "x.onnx").exists()
     with pytest.raises(ValueError, match="refiner must be one of"):
         from robot_agent.agent_config import AgentConfig
 

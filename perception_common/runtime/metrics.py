@@ -26,8 +26,10 @@ HTTP and TLS modules it loads) is imported, and the families created, only when
 from __future__ import annotations
 
 import contextlib
+import socket
 import threading
 from typing import Any
+from wsgiref.simple_server import WSGIRequestHandler, make_server
 
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
 JOB_BUCKETS = (1.0, 5.0, 15.0, 30.0, 60.0, 120.0, 300.0, 600.0, 1800.0, 3600.0)
@@ -137,10 +139,23 @@ class MetricsEndpoint:
     """A running ``/metrics`` HTTP server; ``close()`` stops it."""
 
     def __init__(self, host: str, port: int) -> None:
-        # lazy: loads prometheus_client, which importing this module does not
-        from prometheus_client import REGISTRY, start_http_server
+        # lazy: loads prometheus_client, which importing this module does not.
+        # prometheus_client's start_http_server, except that its serve loop polls for close()
+        # every 50 ms instead of every 0.5 s (a service's stop waited up to that long)
+        from prometheus_client import REGISTRY, make_wsgi_app
+        from prometheus_client.exposition import ThreadingWSGIServer
 
-        self._server, self._thread = start_http_server(port, addr=host, registry=REGISTRY)
+        class Server(ThreadingWSGIServer):
+            address_family = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0][0]
+
+        class QuietHandler(WSGIRequestHandler):
+            def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - the base class's name
+                pass
+
+        self._server = make_server(host, port, make_wsgi_app(REGISTRY), Server, handler_class=QuietHandler)
+        self._thread = threading.Thread(target=self._server.serve_forever, kwargs={"poll_interval": 0.05},
+                                        name="metrics-endpoint", daemon=True)
+        self._thread.start()
         self.host, self.port = host, int(self._server.server_address[1])
 
     @property

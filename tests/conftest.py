@@ -199,6 +199,29 @@ def open_session(router_endpoint):
 
 
 @pytest.fixture
+def no_champion_yet(open_session):
+    """Factory ``no_champion_yet(robot_id)``: an orchestrator stand-in on ``router_endpoint``
+    that answers that robot's adapter fetches "not_found" (no champion yet), as the real one
+    does for a new robot. For agent tests without an orchestrator: an agent's catch-up fetch at
+    start otherwise goes unanswered, and its stop() waits out the fetch's retries (~1 s)."""
+    from perception_common.transport import keys, wire
+
+    session = open_session()
+
+    def answer(query) -> None:
+        query.reply_err(wire.encode(wire.ErrorReply("not_found", "no champion yet")))
+
+    def declare(robot_id: str):
+        key = keys.adapter_fetch(robot_id)
+        queryable = session.declare_queryable(key, answer, complete=True)
+        probe = wire.encode(wire.AdapterFetchRequest(robot_id))
+        assert wait_for(lambda: list(session.get(key, payload=probe, timeout=2.0))), f"stand-in on {key} not reachable"
+        return queryable
+
+    return declare
+
+
+@pytest.fixture
 def zenoh_session(open_session):
     """One client session connected to ``router_endpoint``."""
     return open_session()

@@ -37,7 +37,8 @@ def _frames(n: int, start: int = 0) -> SampleStream:
     return SampleStream(render, limit=n, start=start)
 
 
-def test_frames_keep_coming_marked_no_tasknet_without_a_responder(tmp_path, open_session):
+def test_frames_keep_coming_marked_no_tasknet_without_a_responder(tmp_path, open_session, no_champion_yet):
+    no_champion_yet("outage-bot")
     got: list[wire.Detections] = []
     lock = threading.Lock()
 

@@ -133,9 +133,11 @@ class _TaskNet:
         return np.tile(np.array([[0.5, 0.5, 0.2, 0.5, 0.9, 0.8, 0.1]], np.float32), (3, 1)), None
 
 
-def test_agent_publishes_detection2darray_with_liveliness(tmp_path, open_session):
+def test_agent_publishes_detection2darray_with_liveliness(tmp_path, open_session, no_champion_yet):
     from robot_agent.agent import Agent
     from robot_agent.agent_config import AgentConfig
+
+    no_champion_yet("r1")
 
     listener = open_session()
     got = []

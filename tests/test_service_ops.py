@@ -229,10 +229,12 @@ def test_worker_metrics_count_jobs_and_gate_outcomes(endpoint, tmp_path, zenoh_s
     assert delta("fleet_job_seconds_count") == 2
 
 
-def test_agent_metrics_count_frames_by_mode(endpoint, tmp_path, open_session) -> None:
+def test_agent_metrics_count_frames_by_mode(endpoint, tmp_path, open_session, no_champion_yet) -> None:
     from robot_agent.agent import Agent
     from robot_agent.agent_config import AgentConfig
     from test_agent_no_tasknet import _frames
+
+    no_champion_yet("ops-agent")
 
     before = scrape(endpoint)
     cfg = AgentConfig(robot_id="ops-agent", k=5, cache_dir=str(tmp_path / "cache"), tasknet_timeout_s=1.0, tasknet_startup_wait_s=0)

@@ -26,7 +26,9 @@ Fixtures:
 Helpers that wait on a condition instead of a fixed time (docs/zenoh.md#declarations-propagate):
 ``wait_for_token(session, key)`` (a liveliness token is visible) and
 ``wait_for_subscriber(session, key)`` (a subscriber on ``key`` has reached the router) and
-``wait_until(predicate)`` (state that another thread changes).
+``wait_until(predicate)`` (state that another thread changes), and ``router_round_trip(session,
+key)`` (the router has processed everything ``session`` sent so far: the barrier that lets a
+test assert that a refused message did NOT arrive without waiting a fixed time).
 """
 from __future__ import annotations
 
@@ -78,6 +80,19 @@ def wait_for_subscriber(session, key: str, timeout_s: float = DECLARATION_TIMEOU
         pub.undeclare()
 
 
+def router_round_trip(session, key: str, timeout_s: float = DECLARATION_TIMEOUT_S) -> None:
+    """Block until the router answers a liveliness query of ``session`` on ``key`` with at least
+    one token (so ``session`` must be allowed to watch ``key``, and a token must exist there).
+
+    A session's messages reach the router over one link and are processed in order, so once the
+    answer is back the router has also handled every put, query and declaration ``session`` sent
+    before it: dropped it, or queued it to its subscribers ahead of anything routed later. A test
+    that shows a refused message did not arrive does this on the refused sender, then sends an
+    allowed message to the same receiver and waits for that one (no fixed window)."""
+    replies = wait_for(lambda: [r for r in session.liveliness().get(key, timeout=2.0) if r.ok is not None], timeout_s)
+    assert replies, f"no liveliness reply on {key} within {timeout_s:.0f}s"
+
+
 @pytest.fixture
 def record_zenoh_sessions(monkeypatch):
     """While the test runs, record every session ``zenoh.open`` makes; close the leftovers after."""
@@ -115,6 +130,23 @@ def pytest_configure(config) -> None:
     # shared 2-core machines intra-op threads mostly spin-wait on each other (see
     # AdaptationConfig.threads); child processes get the same from the supervisor.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def pytest_collection_finish(session) -> None:
+    """Start the ``EARLY_COMMANDS`` of the modules with a selected test (tests/early_commands.py)."""
+    if session.config.option.collectonly:
+        return
+    import early_commands
+
+    modules = {item.module for item in session.items if getattr(item, "module", None) is not None}
+    for module in sorted(modules, key=lambda m: m.__name__):
+        for name, builder in getattr(module, "EARLY_COMMANDS", {}).items():
+            early_commands.start(name, builder)
+
+
+def pytest_sessionfinish(session) -> None:
+    if "early_commands" in sys.modules:
+        sys.modules["early_commands"].stop_all()
 
 
 @pytest.fixture(scope="session")
@@ -164,6 +196,29 @@ def _plain_config(router_endpoint: str):
 def open_session(router_endpoint):
     """Factory of client sessions on ``router_endpoint``; all closed after the test."""
     yield from _sessions(_plain_config(router_endpoint))
+
+
+@pytest.fixture
+def no_champion_yet(open_session):
+    """Factory ``no_champion_yet(robot_id)``: an orchestrator stand-in on ``router_endpoint``
+    that answers that robot's adapter fetches "not_found" (no champion yet), as the real one
+    does for a new robot. For agent tests without an orchestrator: an agent's catch-up fetch at
+    start otherwise goes unanswered, and its stop() waits out the fetch's retries (~1 s)."""
+    from perception_common.transport import keys, wire
+
+    session = open_session()
+
+    def answer(query) -> None:
+        query.reply_err(wire.encode(wire.ErrorReply("not_found", "no champion yet")))
+
+    def declare(robot_id: str):
+        key = keys.adapter_fetch(robot_id)
+        queryable = session.declare_queryable(key, answer, complete=True)
+        probe = wire.encode(wire.AdapterFetchRequest(robot_id))
+        assert wait_for(lambda: list(session.get(key, payload=probe, timeout=2.0))), f"stand-in on {key} not reachable"
+        return queryable
+
+    return declare
 
 
 @pytest.fixture

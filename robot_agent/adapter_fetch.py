@@ -4,6 +4,7 @@ announced sha256 (the fleet signature is checked by the agent's trust, robot_age
 from __future__ import annotations
 
 import hashlib
+import threading
 from typing import Any
 
 from perception_common.transport import keys, wire
@@ -20,15 +21,15 @@ class AdapterFetchError(wire.CodedError, RuntimeError):
 
 
 def fetch_adapter(session: Any, robot_id: str, ref: str = "champion", chunk_size: int = 1 << 20,
-                  timeout_s: float = 10.0, retries: int = 3) -> CachedAdapter:
-    """Fetch an adapter from the orchestrator in chunks and verify its sha256.
-    Raises AdapterFetchError ('not_found', 'unreachable', 'checksum', ...)."""
+                  timeout_s: float = 10.0, retries: int = 3, cancel: threading.Event | None = None) -> CachedAdapter:
+    """Fetch an adapter from the orchestrator in chunks and verify its sha256; no retry starts
+    once ``cancel`` is set. Raises AdapterFetchError ('not_found', 'unreachable', 'checksum', ...)."""
     key = keys.adapter_fetch(robot_id)
 
     def ask(index: int, version: int | None) -> wire.AdapterChunk:
         return request(session, key, wire.AdapterFetchRequest(robot_id, ref, index, chunk_size, version),
                        wire.AdapterChunk, timeout_s=timeout_s, attempts=retries, retry_codes=("busy", "internal"),
-                       error_type=AdapterFetchError, unreachable=f"no orchestrator answers on {key}")
+                       error_type=AdapterFetchError, unreachable=f"no orchestrator answers on {key}", cancel=cancel)
 
     first = ask(0, None)
     parts = [first.data]

@@ -252,7 +252,7 @@ class Agent:
                 continue
             try:
                 t = time.monotonic()
-                adapter = fetch_adapter(self.session, self.robot_id, ref)
+                adapter = fetch_adapter(self.session, self.robot_id, ref, cancel=self.stop_event)
                 if sha is not None and adapter.sha256 != sha:
                     raise AdapterFetchError("checksum", "fetched adapter differs from the announced one")
                 if current is not None and adapter.version <= current:

@@ -57,6 +57,24 @@ def test_request_retries_transient_outcomes_and_refuses_at_once():
     assert (e.value.code, e.value.message, s.calls) == ("unreachable", "nobody there", 2)
 
 
+def test_a_cancelled_request_starts_no_further_try():
+    import threading
+
+    stop = threading.Event()
+
+    class _StopsAfterFirst(_Session):
+        def get(self, key, payload, timeout):
+            stop.set()  # the service is told to stop while its first try is out
+            return super().get(key, payload, timeout)
+
+    s = _StopsAfterFirst([[], [_ok(ACK)], [_ok(ACK)]])
+    with pytest.raises(wire.CodedError) as e:
+        # a backoff of an hour: the call returns only because the wait ends on the event
+        request(s, "k", wire.OnboardCommit("r1", "u1"), wire.UploadAck, timeout_s=1, attempts=3, backoff_s=3600,
+                cancel=stop)
+    assert e.value.code == "unreachable" and s.calls == 1
+
+
 class _Query:
     """Stands in for a Zenoh query: records the reply and whether the query was ended."""
 

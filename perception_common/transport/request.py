@@ -10,6 +10,7 @@ retries the transient outcomes a bounded number of times and raises ``error_type
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections.abc import Callable, Iterable
 from typing import Any
@@ -56,15 +57,19 @@ def first_reply(replies: Iterable[Any], expect: type | tuple[type, ...]) -> Any:
 
 def request(session: Any, key: str, msg: Any, expect: type | tuple[type, ...], *, timeout_s: float,
             attempts: int = 1, retry_codes: Iterable[str] = (), backoff_s: float = 0.2,
-            error_type: type[wire.CodedError] = wire.CodedError, unreachable: str = "") -> Any:
+            error_type: type[wire.CodedError] = wire.CodedError, unreachable: str = "",
+            cancel: threading.Event | None = None) -> Any:
     """Send ``msg`` to ``key`` -> the reply of an ``expect`` type. Up to ``attempts`` tries for
     the transient outcomes and ``retry_codes``; after no reply at all it waits ``backoff_s`` x
     the attempt number. A refusal raises ``error_type(code, message)`` at once; when every try
-    failed, ``error_type("unreachable", ...)`` with ``unreachable`` (or the last failure)."""
+    failed, ``error_type("unreachable", ...)`` with ``unreachable`` (or the last failure). Once
+    ``cancel`` is set no further try starts (a stopping service does not wait out retries)."""
     payload = wire.encode(msg)
     retry = TRANSIENT_CODES | frozenset(retry_codes)
     last = "no reply"
     for attempt in range(max(1, attempts)):
+        if attempt and cancel is not None and cancel.is_set():
+            break
         try:
             return first_reply(list(session.get(key, payload=payload, timeout=timeout_s)), expect)
         except wire.CodedError as e:
@@ -74,7 +79,10 @@ def request(session: Any, key: str, msg: Any, expect: type | tuple[type, ...], *
                 raise refused from None
             if e.code == "no_reply":
                 last = unreachable or f"no reply on {key}"
-                time.sleep(backoff_s * (attempt + 1))
+                if cancel is None:
+                    time.sleep(backoff_s * (attempt + 1))
+                else:
+                    cancel.wait(backoff_s * (attempt + 1))
             else:
                 last = f"{e.code}: {e.message}"
     raise error_type("unreachable", last)

@@ -1,8 +1,6 @@
 """Domain-randomised buildings and the anchored-prior experiment (fleet/experiments/anchored_prior.py)."""
 import json
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -60,19 +58,27 @@ def test_config_refuses_bad_targets_and_splits():
         AnchoredPriorConfig(n_buildings=4, val_buildings=4)
 
 
-def test_tiny_run_from_the_cli_reports_every_target(tmp_path):
+def test_tiny_run_from_the_cli_reports_every_target(tmp_path, capsys):
+    from fleet.cli.main import main
+
     out = tmp_path / "prior.json"
-    r = subprocess.run([sys.executable, "-m", "fleet.cli.main", "experiments", "anchored-prior", "--n-buildings", "3",
-                        "--frames-per-building", "3", "--val-buildings", "1", "--epochs", "1", "--n-boot", "20",
-                        "--out", str(out), "--json"], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-2000:]
-    doc = json.loads(r.stdout)
+    threads = torch.get_num_threads()
+    try:  # in this process (a child would pay torch's import again); the command sets 1 thread
+        rc = main(["experiments", "anchored-prior", "--n-buildings", "3", "--frames-per-building", "3",
+                   "--val-buildings", "1", "--epochs", "1", "--n-boot", "20", "--out", str(out), "--json"])
+    finally:
+        torch.set_num_threads(threads)
+    assert rc == 0
+    doc = json.loads(capsys.readouterr().out)
     assert json.loads(out.read_text()) == doc
     assert doc["n_train_frames"] == 6 and doc["n_val_frames"] == 3
     assert set(doc["targets"]) == {"binary", "soft", "iou", "keeper"}
     for hist in doc["targets"].values():
         assert [h["epoch"] for h in hist] == [1] and math.isfinite(hist[0]["val_loss"])
     assert math.isfinite(doc["untrained"]["map_full"]) and 0 <= doc["untrained"]["door_ap"] <= 100
+    with pytest.raises(SystemExit) as e:  # argparse refuses an unknown door target
+        main(["experiments", "anchored-prior", "--targets", "focal"])
+    assert e.value.code == 2
 
 
 def test_the_keeper_target_leaves_a_doors_other_boxes_out_of_the_door_term():

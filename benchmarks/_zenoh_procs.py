@@ -86,6 +86,7 @@ def stop(child: Child) -> str:
 
 def bench_frame(seed: int = 0) -> np.ndarray:
     """A 320x240 BGR frame: the simulated door world if fleet.sim renders one, else a drawing."""
+    # lazy: loads OpenCV and fleet.sim, which only the benchmarks that send a frame need
     import cv2
 
     try:

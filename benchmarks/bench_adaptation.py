@@ -20,6 +20,13 @@ import resource
 import sys
 import time
 
+import torch
+
+from cloud_tasknet.inference import ProposalModel
+from fleet.sim.dataset import load_or_render
+from perception_common.runtime.malloc import tune_malloc
+from r2snet.adaptation import AdaptationConfig, adapt
+
 
 
 def cpu_s() -> float:
@@ -43,12 +50,6 @@ def main() -> None:
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
 
-    import torch
-
-    from cloud_tasknet.inference import ProposalModel
-    from r2snet.adaptation import AdaptationConfig, adapt
-    from fleet.sim.dataset import load_or_render
-    from perception_common.runtime.malloc import tune_malloc
 
     tune_malloc()
     torch.set_num_threads(args.threads)

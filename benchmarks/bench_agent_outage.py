@@ -16,6 +16,18 @@ import tempfile
 import time
 from pathlib import Path
 
+import zenoh
+
+from _zenoh_procs import weights_spec
+from fleet.services.supervisor import Supervisor
+from fleet.sim.environment import load_environment
+from fleet.sim.render import render_frame
+from perception_common.transport import keys, wire
+from perception_common.transport.zenoh_config import client_config, free_loopback_port
+from robot_agent.agent import Agent
+from robot_agent.agent_config import AgentConfig
+from robot_agent.sources import SampleStream
+
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -26,17 +38,6 @@ def main() -> int:
                    help="AgentConfig.tasknet_discovery_wait_s (2.0 reproduces the earlier per-frame wait)")
     args = p.parse_args()
 
-    import zenoh
-
-    from _zenoh_procs import weights_spec
-    from fleet.services.supervisor import Supervisor
-    from fleet.sim.environment import load_environment
-    from fleet.sim.render import render_frame
-    from perception_common.transport import keys, wire
-    from perception_common.transport.zenoh_config import client_config, free_loopback_port
-    from robot_agent.agent import Agent
-    from robot_agent.agent_config import AgentConfig
-    from robot_agent.sources import SampleStream
 
     weights, described = weights_spec()
     env = load_environment(args.environment)

@@ -18,6 +18,12 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2
+
+from fleet.services.supervisor import Supervisor
+from fleet.sim.dataset import render_samples
+from perception_common.transport.zenoh_config import free_loopback_port
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -30,16 +36,11 @@ def main() -> int:
     ap.add_argument("--images", type=int, default=20, help="distinct frames in the folder")
     args = ap.parse_args()
 
-    from fleet.sim.dataset import render_samples
-    from fleet.services.supervisor import Supervisor
-    from perception_common.transport.zenoh_config import free_loopback_port
-
     weights = args.weights
     if not weights.startswith("random") and not (ROOT / weights).is_file():
         print(f"note: {weights} not found; using an untrained TaskNet (random:0): same compute, meaningless boxes")
         weights = "random:0"
     tmp = Path(tempfile.mkdtemp(prefix="bench_fleet_"))
-    import cv2
 
     frames_dir = tmp / "frames"
     frames_dir.mkdir()

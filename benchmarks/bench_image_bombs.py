@@ -21,12 +21,19 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
+import zenoh
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))  # the bomb makers (tests/image_bombs.py)
 
 from _zenoh_procs import start_responder, start_router, stop, supervisor, weights_spec  # noqa: E402
+from image_bombs import FORMATS, header_bomb, png_bomb  # noqa: E402
+from perception_common.transport import keys, wire  # noqa: E402
+from perception_common.transport.bundle import bundle_from_files  # noqa: E402
+from perception_common.transport.zenoh_config import client_config, free_loopback_port  # noqa: E402
+from robot_agent.onboarding import OnboardingClient, OnboardingError  # noqa: E402
 
 
 def rss_mb(pid: int, field: str = "VmRSS") -> float:
@@ -41,8 +48,6 @@ def reset_peak(pid: int) -> None:
 
 
 def bombs(side: int) -> dict[str, bytes]:
-    from image_bombs import FORMATS, header_bomb, png_bomb
-
     out = {f"PNG {side}x{side} (valid)": png_bomb(side, side)}
     for fmt in FORMATS:
         out[f"{fmt} header {side}x{side}"] = header_bomb(fmt, side, side)
@@ -50,8 +55,6 @@ def bombs(side: int) -> dict[str, bytes]:
 
 
 def largest_accepted() -> bytes:
-    import cv2
-
     img = np.random.default_rng(0).integers(0, 255, (4096, 4096, 3), dtype=np.uint8)
     img = cv2.GaussianBlur(img, (0, 0), 3)  # noise that still fits the 8 MiB cap as a JPEG
     data = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
@@ -76,11 +79,6 @@ def unguarded_peak(data: bytes) -> str:
 
 
 def responder_run(endpoint: str, inputs: dict[str, bytes], big: bytes, rounds: int) -> dict:
-    import zenoh
-
-    from perception_common.transport import keys, wire
-    from perception_common.transport.zenoh_config import client_config
-    import cv2
 
     weights, _ = weights_spec()
     proc = start_responder(endpoint, "bomb-rx", weights, "--workers", "1")
@@ -110,12 +108,6 @@ def responder_run(endpoint: str, inputs: dict[str, bytes], big: bytes, rounds: i
 
 
 def orchestrator_run(endpoint: str, inputs: dict[str, bytes], big: bytes, rounds: int, work: Path) -> dict:
-    import cv2
-    import zenoh
-
-    from perception_common.transport.bundle import bundle_from_files
-    from perception_common.transport.zenoh_config import client_config
-    from robot_agent.onboarding import OnboardingClient, OnboardingError
 
     sup = supervisor()
     proc = sup.start("orchestrator", ["orchestrator", "--router", endpoint, "--registry-url", f"sqlite:///{work / 'reg.db'}",
@@ -162,8 +154,6 @@ def report(name: str, r: dict) -> bool:
 
 
 def main() -> int:
-    from perception_common.transport.zenoh_config import free_loopback_port
-
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--side", type=int, default=16383, help="side in pixels the bombs announce (WebP max 16383)")
     ap.add_argument("--rounds", type=int, default=3, help="times each bomb is sent")

@@ -22,14 +22,25 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
+import cv2
+import numpy as np
+
+import _zenoh_procs as procs
+from adapter_registry.sqlalchemy_store import open_store
+from cloud_tasknet.client import TaskNetClient, open_session
+from fleet.services.supervisor import Supervisor
+from fleet.services.upload_blobs import store_upload
+from fleet.sim.dataset import render_samples
+from perception_common.samples import write_coco
+from perception_common.transport import wire
+from perception_common.transport.zenoh_config import free_loopback_port
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 FAST_ADAPTATION = {"epochs": 1, "flip": False, "threads": 1, "proposal_batch": 4}
 TICKS = os.sysconf("SC_CLK_TCK")
@@ -63,13 +74,6 @@ def _cores() -> int:
 
 def bench_jobs(n_workers: int, n_jobs: int, n_samples: int, registry_url: str | None, weights: str, out: Path,
                epochs: int = 1) -> dict:
-    from adapter_registry.sqlalchemy_store import open_store
-    from fleet.services.supervisor import Supervisor
-    from fleet.services.upload_blobs import store_upload
-    from fleet.sim.dataset import render_samples
-    from perception_common.samples import write_coco
-    from perception_common.transport.zenoh_config import free_loopback_port
-
     out.mkdir(parents=True, exist_ok=True)
     url = registry_url or f"sqlite:///{out / 'registry.db'}"
     router = f"tcp/127.0.0.1:{free_loopback_port()}"
@@ -120,14 +124,6 @@ def bench_jobs(n_workers: int, n_jobs: int, n_samples: int, registry_url: str | 
 
 
 def bench_frames(n_responders: int, n_clients: int, seconds: float, weights: str) -> dict:
-    import threading
-
-    import cv2
-
-    import _zenoh_procs as procs
-    from cloud_tasknet.client import TaskNetClient, open_session
-    from perception_common.transport.zenoh_config import free_loopback_port
-
     router = f"tcp/127.0.0.1:{free_loopback_port()}"
     started = [procs.start_router(router)]
     try:
@@ -180,11 +176,6 @@ def bench_frames(n_responders: int, n_clients: int, seconds: float, weights: str
 def message_sizes(k: int = 30) -> dict:
     """Encoded bytes of each per-frame message (wire.encode), with a simulated 320x240 frame
     encoded as the TaskNetClient sends it (JPEG) and three detected doors."""
-    import cv2
-    import numpy as np
-
-    import _zenoh_procs as procs
-    from perception_common.transport import wire
 
     # what TaskNetClient.encode_image sends (its default JPEG quality 95)
     jpeg = cv2.imencode(".jpg", procs.bench_frame(0), [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
@@ -214,7 +205,6 @@ def main() -> int:
     ap.add_argument("--skip-frames", action="store_true")
     ap.add_argument("--json", default=None, help="also write the figures here")
     args = ap.parse_args()
-    import _zenoh_procs as procs
 
     weights, what = procs.weights_spec()
     cores = _cores()

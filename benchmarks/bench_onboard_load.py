@@ -23,6 +23,17 @@ import threading
 import time
 from pathlib import Path
 
+import zenoh
+
+from _zenoh_procs import weights_spec
+from adapter_registry.sqlalchemy_store import open_store
+from fleet.services.supervisor import Supervisor
+from fleet.sim.dataset import render_samples
+from perception_common.transport import keys
+from perception_common.transport.zenoh_config import client_config, free_loopback_port
+from r2snet.model import default_pretrained_path
+from robot_agent.onboarding import OnboardingClient
+
 
 FAST_ADAPTATION = {"epochs": 1, "flip": False, "threads": 1, "proposal_batch": 4}
 
@@ -37,16 +48,6 @@ def main() -> int:
     p.add_argument("--timeout-s", type=float, default=1500.0)
     args = p.parse_args()
 
-    import zenoh
-
-    from _zenoh_procs import weights_spec
-    from adapter_registry.sqlalchemy_store import open_store
-    from fleet.services.supervisor import Supervisor
-    from fleet.sim.dataset import render_samples
-    from perception_common.transport import keys
-    from perception_common.transport.zenoh_config import client_config, free_loopback_port
-    from r2snet.model import default_pretrained_path
-    from robot_agent.onboarding import OnboardingClient
 
     weights, described = weights_spec()
     out = Path(tempfile.mkdtemp(prefix="bench_onboard_load_"))

@@ -17,6 +17,7 @@ the graph every r2snet adapter exports to).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import shutil
 import subprocess
@@ -25,8 +26,19 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+import zenoh
+
+from cloud_tasknet.inference import ProposalModel
+from fleet.sim.environment import load_environment
+from perception_common.transport.router import open_router
+from perception_common.transport.zenoh_config import client_config, free_loopback_port
+from robot_agent.adapter_cache import AdapterCache, CachedAdapter
+from robot_agent.agent import Agent, rss_mb
+from robot_agent.agent_config import AgentConfig
+from robot_agent.sources import Frame, FrameSource
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 PRETRAINED = ROOT / "weights" / "r2snet_pretrained.safetensors"
 TASKNET = ROOT / "weights" / "tasknet_general.safetensors"
 
@@ -41,17 +53,6 @@ def _peak_rss_mb() -> float:
 
 def child(args) -> int:
     """One agent on one refiner path; prints a JSON line."""
-    import hashlib
-
-    import numpy as np
-    import zenoh
-
-    from perception_common.transport.zenoh_config import client_config
-    from robot_agent.adapter_cache import AdapterCache, CachedAdapter
-    from robot_agent.agent import Agent, rss_mb
-    from robot_agent.agent_config import AgentConfig
-    from robot_agent.sources import Frame, FrameSource
-
     rss_imports = rss_mb()
     work = Path(args.dir)
     f = np.load(work / "frame.npz")
@@ -112,14 +113,11 @@ def main() -> int:
     if args.child:
         return child(args)
 
-    import numpy as np
+    # lazy: torch and OpenCV (fleet.sim.render), which the --child run of this script must not
+    # load: it measures the agent's RSS and whether torch is loaded
     import torch
 
-    from cloud_tasknet.inference import ProposalModel
-    from fleet.sim.environment import load_environment
     from fleet.sim.render import render_frame
-    from perception_common.transport.router import open_router
-    from perception_common.transport.zenoh_config import free_loopback_port
 
     torch.set_num_threads(1)
     sample = render_frame(load_environment("house1"), 100_000)

@@ -89,7 +89,7 @@ def bench_frame(seed: int = 0) -> np.ndarray:
     # lazy: loads OpenCV and fleet.sim, which only the benchmarks that send a frame need
     import cv2
 
-    try:
+    try:  # lazy: as OpenCV above
         from fleet.sim.environment import list_environments, load_environment
         from fleet.sim.render import render_frame
 

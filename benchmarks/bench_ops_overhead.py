@@ -14,6 +14,12 @@ import io
 import logging
 import time
 
+import numpy as np
+
+from perception_common.runtime import metrics
+from perception_common.runtime.logs import configure_logging
+from perception_common.transport import wire
+
 
 def _best_us(fn, n: int, rounds: int = 5) -> float:
     best = float("inf")
@@ -26,11 +32,6 @@ def _best_us(fn, n: int, rounds: int = 5) -> float:
 
 
 def main() -> int:
-    import numpy as np
-
-    from perception_common.runtime import metrics
-    from perception_common.runtime.logs import configure_logging
-    from perception_common.transport import wire
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=20_000, help="operations per round")

@@ -16,6 +16,17 @@ import statistics
 import time
 from pathlib import Path
 
+import numpy as np
+import torch
+
+from cloud_tasknet.inference import ProposalModel
+from cloud_tasknet.model import TaskNet
+from fleet.sim.environment import load_environment
+from fleet.sim.render import render_frame
+from perception_common.metrics import detection_metrics
+from perception_common.runtime.malloc import tune_malloc
+from r2snet.model import R2SNet, fuse_for_inference, load_weights, parameter_summary, preprocess
+from r2snet.refine import RefineConfig, Refiner, native_bfloat16, pad_proposals
 
 
 def timeit(fn, repeats: int) -> tuple[float, float]:
@@ -39,19 +50,9 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=25, help="frames per target environment for the bfloat16 agreement check")
     args = ap.parse_args()
 
-    import numpy as np
-    import torch
-
-    from perception_common.runtime.malloc import tune_malloc
-    from r2snet.model import R2SNet, fuse_for_inference, load_weights, parameter_summary, preprocess
-    from r2snet.refine import RefineConfig, Refiner, native_bfloat16, pad_proposals
-
     tune_malloc()
     torch.set_num_threads(args.threads)
     try:
-        from fleet.sim.render import render_frame
-        from fleet.sim.environment import load_environment
-
         image = render_frame(load_environment("e1_dark_corridor"), 0).image
         frames = [render_frame(load_environment(e), 5000 + i) for e in
                   ("e1_dark_corridor", "e2_wood_apartment", "e3_glass_office", "e4_bright_hospital") for i in range(args.frames)]
@@ -61,13 +62,9 @@ def main() -> None:
     model = load_weights(args.weights) if Path(args.weights).is_file() else R2SNet()
     src = args.weights if Path(args.weights).is_file() else "random init"
 
-    from cloud_tasknet.inference import ProposalModel
-
     if Path(args.tasknet).is_file():
         tasknet, tsrc = ProposalModel.from_weights(args.tasknet, top_k=100), args.tasknet
     else:
-        from cloud_tasknet.model import TaskNet
-
         tasknet, tsrc = ProposalModel(TaskNet(), top_k=100), "random init"
     proposals = tasknet.propose_topk([image], 100)[0]
     print(f"R2SNet ({src}): {parameter_summary(model)['total'] / 1e6:.2f} M parameters; TaskNet ({tsrc}); "
@@ -121,11 +118,6 @@ def main() -> None:
 def agreement(model, tasknet, frames) -> None:
     """bfloat16 against float32 refinement on the same frames: identical detections, largest
     score change, and the mAP of both (R2SNet weights as given: not adapted to these frames)."""
-    import numpy as np
-
-    from perception_common.metrics import detection_metrics
-    from r2snet.refine import RefineConfig, Refiner
-
     props = [tasknet.propose_topk([f.image], 100)[0] for f in frames]
     dets = {}
     for precision in ("float32", "bfloat16"):

@@ -28,6 +28,11 @@ import time
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
 
+from sqlalchemy import insert
+
+from adapter_registry.models import AdapterVersionRow, AliasHistoryRow, AliasRow, RobotRow
+from adapter_registry.sqlalchemy_store import open_store
+
 
 CHUNK = 5000
 
@@ -86,8 +91,6 @@ def fill_and_sample(fill, store, robots: int, versions: int, champions: dict[str
 
 def insert_in_chunks(conn, table, rows) -> None:
     """Bulk INSERT of ``rows`` (dicts) into an ORM ``table``, CHUNK rows per statement."""
-    from sqlalchemy import insert
-
     batch = []
     for row in rows:
         batch.append(row)
@@ -100,10 +103,6 @@ def insert_in_chunks(conn, table, rows) -> None:
 
 # -- this registry --------------------------------------------------------------------------------------
 def fill_ours(store, robots: int, versions: int, champions: dict[str, int]) -> None:
-    from sqlalchemy import insert
-
-    from adapter_registry.models import AdapterVersionRow, AliasHistoryRow, AliasRow, RobotRow
-
     rng = random.Random(1)
     t0 = datetime(2026, 1, 1, tzinfo=timezone.utc)
     tn = store.ensure_base_model("tasknet", "tasknet-builtin", "1", "0" * 64)
@@ -134,8 +133,6 @@ def fill_ours(store, robots: int, versions: int, champions: dict[str, int]) -> N
 
 def bench_ours(url: str, workdir: Path, robots: int, versions: int, lookups: int, registrations: int,
                champions: dict[str, int]) -> dict:
-    from adapter_registry.sqlalchemy_store import open_store
-
     store = open_store(url, workdir / "artifacts")
     try:
         fill_s, names, rng, sample = fill_and_sample(fill_ours, store, robots, versions, champions, lookups)
@@ -165,9 +162,9 @@ def bench_ours(url: str, workdir: Path, robots: int, versions: int, lookups: int
 
 # -- MLflow -------------------------------------------------------------------------------------------
 def fill_mlflow(store, robots: int, versions: int, champions: dict[str, int]) -> None:
+    # lazy: mlflow is the optional [bench] extra (main checks that it is installed)
     from mlflow.store.model_registry.dbmodels.models import (SqlModelVersion, SqlRegisteredModel,
                                                              SqlRegisteredModelAlias)
-    from sqlalchemy import insert
 
     rng = random.Random(1)
     t0 = int(datetime(2026, 1, 1, tzinfo=timezone.utc).timestamp() * 1000)
@@ -193,6 +190,7 @@ def fill_mlflow(store, robots: int, versions: int, champions: dict[str, int]) ->
 
 def bench_mlflow(workdir: Path, robots: int, versions: int, lookups: int, registrations: int,
                  champions: dict[str, int]) -> dict:
+    # lazy: mlflow is the optional [bench] extra (main checks that it is installed)
     from mlflow.store.model_registry.sqlalchemy_store import SqlAlchemyStore
 
     path = workdir / "mlflow.db"
@@ -256,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.no_mlflow:
             results["mlflow"] = "skipped (--no-mlflow)"
         else:
-            try:
+            try:  # lazy: mlflow is the optional [bench] extra
                 import mlflow  # noqa: F401
 
                 results["mlflow_version"] = mlflow.__version__

@@ -15,17 +15,19 @@ Settings compared (same worker count, so only batching differs):
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import threading
 import time
 
+import cv2
 
 import _zenoh_procs as procs  # this script's folder is on sys.path when it runs
+from cloud_tasknet.client import TaskNetClient, open_session
+from perception_common.transport.zenoh_config import free_loopback_port
 
 
 def run_clients(endpoint: str, responder_id: str, data: bytes, n_clients: int, seconds: float, k: int) -> dict:
-    from cloud_tasknet.client import TaskNetClient, open_session
-
     sessions = [open_session(endpoint) for _ in range(n_clients)]
     clients = [TaskNetClient(s, timeout_s=30, responder_ids=[responder_id]) for s in sessions]
     try:
@@ -87,12 +89,6 @@ def main() -> int:
     ap.add_argument("--k", type=int, default=100)
     ap.add_argument("--torch-threads", type=int, default=0, help="responder torch threads (0 = torch's default)")
     args = ap.parse_args()
-
-    import os
-
-    import cv2
-
-    from perception_common.transport.zenoh_config import free_loopback_port
 
     weights, described = procs.weights_spec()
     frame = procs.bench_frame(0)

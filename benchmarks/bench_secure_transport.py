@@ -22,7 +22,12 @@ import tempfile
 import time
 from pathlib import Path
 
+import zenoh
+
 import _zenoh_procs as procs  # this script's folder is on sys.path when it runs
+from fleet.security.credentials import identity_folder, init_fleet, issue
+from perception_common.transport import keys
+from perception_common.transport.zenoh_config import client_config, free_loopback_port
 
 
 def start_router(endpoint: str, credentials: str | None):
@@ -30,12 +35,6 @@ def start_router(endpoint: str, credentials: str | None):
 
 
 def measure(mode: str, root: Path | None, reps: int, restarts: int) -> dict:
-    import zenoh
-
-    from fleet.security.credentials import identity_folder
-    from perception_common.transport import keys
-    from perception_common.transport.zenoh_config import client_config, free_loopback_port
-
     secure = root is not None
     endpoint = f"{'tls' if secure else 'tcp'}/127.0.0.1:{free_loopback_port()}"
     cred = (lambda role, ident: str(identity_folder(root, role, ident))) if secure else (lambda role, ident: None)
@@ -98,7 +97,6 @@ def main() -> int:
     ap.add_argument("--restarts", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=3)
     args = ap.parse_args()
-    from fleet.security.credentials import init_fleet, issue
 
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "credentials"

@@ -10,6 +10,11 @@ from __future__ import annotations
 import argparse
 import time
 
+import cv2
+
+from fleet.sim.dataset import render_samples
+from fleet.sim.environment import list_environments, load_environment
+from fleet.sim.render import render_frame
 
 
 def main() -> None:
@@ -17,12 +22,6 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=400)
     ap.add_argument("--env", default=None, help="one environment (default: all shipped, n frames each for 1 worker)")
     args = ap.parse_args()
-
-    import cv2
-
-    from fleet.sim.dataset import render_samples
-    from fleet.sim.environment import list_environments, load_environment
-    from fleet.sim.render import render_frame
 
     cv2.setNumThreads(1)
     names = [args.env] if args.env else list_environments()

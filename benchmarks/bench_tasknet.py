@@ -17,13 +17,18 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch is imported
 
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from cloud_tasknet.inference import ProposalModel  # noqa: E402
+from cloud_tasknet.model import TaskNet, count_parameters  # noqa: E402
+from fleet.sim.dataset import render_samples  # noqa: E402
+from perception_common.boxes import nms  # noqa: E402
+from perception_common.metrics import detections_from_proposals  # noqa: E402
+
 
 def _frames(n: int):
-    import numpy as np
-
     try:
-        from fleet.sim.dataset import render_samples
-
         return [s.image for s in render_samples("house1", n, 999, workers=1)], "fleet.sim house1"
     except Exception as e:  # the simulator is optional for a speed figure
         rng = np.random.default_rng(0)
@@ -37,13 +42,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--batch", type=int, default=8)
     args = ap.parse_args(argv)
-
-    import torch
-
-    from cloud_tasknet.inference import ProposalModel
-    from cloud_tasknet.model import TaskNet, count_parameters
-    from perception_common.boxes import nms
-    from perception_common.metrics import detections_from_proposals
 
     torch.set_num_threads(args.threads)
     if Path(args.weights).exists():

@@ -17,10 +17,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))  # the shared fuzzer (tests/wire_fuzz.py)
 
+import wire_fuzz  # noqa: E402
+
 
 def main() -> int:
-    import wire_fuzz
-
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=180_000, help="total frames, split evenly over the message types")
     ap.add_argument("--seed", type=int, default=2026)

@@ -21,10 +21,20 @@ from __future__ import annotations
 
 import argparse
 import os
+import tempfile
 import time
 
+import cv2
+import numpy as np
+import torch
+import zenoh
 
 import _zenoh_procs as procs  # this script's folder is on sys.path when it runs
+from cloud_tasknet.client import TaskNetClient, open_session
+from cloud_tasknet.responder import load_model
+from perception_common.runtime.malloc import tune_malloc
+from perception_common.transport import wire
+from perception_common.transport.zenoh_config import free_loopback_port
 
 
 def main() -> int:
@@ -37,17 +47,6 @@ def main() -> int:
     ap.add_argument("--torch-threads", type=int, default=1, help="torch threads in both processes (they alternate, never overlap)")
     args = ap.parse_args()
 
-    import cv2
-    import numpy as np
-    import torch
-
-    from cloud_tasknet.client import TaskNetClient, open_session
-    from cloud_tasknet.responder import load_model
-    from perception_common.transport import wire
-    from perception_common.transport.zenoh_config import free_loopback_port
-
-    from perception_common.runtime.malloc import tune_malloc
-
     tune_malloc()  # the responder process does the same (cloud_tasknet.responder.serve): a fair comparison
     torch.set_num_threads(args.torch_threads)
     weights, described = procs.weights_spec()
@@ -57,8 +56,6 @@ def main() -> int:
     if args.transport == "tcp":
         endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     else:
-        import tempfile
-
         endpoint = f"unixsock-stream/{tempfile.mkdtemp(prefix='zbench-')}/router.sock"
     router = procs.start_router(endpoint)
     responder = None
@@ -76,7 +73,6 @@ def main() -> int:
                                                           model_version=meta.model_version, image_width=320, image_height=240,
                                                           inference_ms=1.0, responder_id="bench")))
         echo = procs.start_echo(endpoint, "bench/echo", reply_bytes)
-        import zenoh
 
         querier = session.declare_querier("bench/echo", timeout=10, consolidation=zenoh.ConsolidationMode.NONE)  # as the client's
         time.sleep(0.3)

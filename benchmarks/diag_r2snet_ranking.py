@@ -27,16 +27,25 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
+import torch
+
+from cloud_tasknet.inference import ProposalModel
+from fleet.experiments.paper import protocol_split
+from fleet.sim.dataset import load_or_render
+from fleet.sim.environment import TARGET_ENVIRONMENTS, load_environment
+from perception_common.metrics import detection_metrics
+from perception_common.runtime.malloc import tune_malloc
+from r2snet.adaptation import load_pretrained
+from r2snet.refine import _softmax, RefineConfig, decode_heads, postprocess, tasknet_baseline
+from r2snet.training import R2STrainConfig, build_data, compute_features, predict_outputs, train_r2snet
+
 
 RANKINGS = ("soft", "no_sup", "p_class", "tn_label")
 
 
 def rank_outputs(proposals, valid, outputs, ranking: str):
     """One image's head logits -> (labels [k], scores [k]) under ``ranking``; labels -1 = dropped."""
-    import numpy as np
-
-    from r2snet.refine import RefineConfig, _softmax, decode_heads
-
     if ranking in ("soft", "no_sup"):  # the refiner's own soft decoding, with or without the suppression head
         heads = ("relabel", "rescore", "suppress") if ranking == "soft" else ("relabel", "rescore")
         labels, score = decode_heads(proposals, outputs, RefineConfig(k=len(proposals), confidence="soft", heads=heads))
@@ -54,9 +63,6 @@ def rank_outputs(proposals, valid, outputs, ranking: str):
 def full_curve(data, outputs=None) -> dict[str, float]:
     """Full-curve mAP of the TaskNet (outputs None: its top-k proposals -> NMS, no threshold) or
     of every ranking of ``outputs``."""
-    from perception_common.metrics import detection_metrics
-    from r2snet.refine import postprocess, tasknet_baseline
-
     P, V = data.proposals.numpy(), data.valid.numpy()
     result = {}
     for ranking in (("tasknet",) if outputs is None else RANKINGS):
@@ -74,8 +80,6 @@ def full_curve(data, outputs=None) -> dict[str, float]:
 
 def label_accuracy(data, outputs) -> dict[str, float]:
     """% of door-overlapping proposals (relabel target > 0) whose class is right."""
-    import numpy as np
-
     target, V = data.relabel.numpy(), data.valid.numpy()
     m = (target > 0) & V
     r2s = np.argmax(outputs["relabel"][..., 1:], -1) + 1
@@ -84,11 +88,6 @@ def label_accuracy(data, outputs) -> dict[str, float]:
 
 
 def environment(name: str, args, tasknet, pretrained) -> dict:
-    from fleet.experiments.paper import protocol_split
-    from r2snet.training import R2STrainConfig, build_data, compute_features, predict_outputs, train_r2snet
-    from fleet.sim.dataset import load_or_render
-    from fleet.sim.environment import load_environment
-
     samples = load_or_render(load_environment(name), args.n, args.seed, None, 2)
     pool, test_idx = protocol_split(len(samples), 0.25, args.seed)
     props = tasknet.propose_topk([s.image for s in samples], args.k)
@@ -138,14 +137,6 @@ def main() -> None:
     ap.add_argument("--pretrained", default="weights/r2snet_pretrained.safetensors")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
-
-    import numpy as np
-    import torch
-
-    from cloud_tasknet.inference import ProposalModel
-    from r2snet.adaptation import load_pretrained
-    from perception_common.runtime.malloc import tune_malloc
-    from fleet.sim.environment import TARGET_ENVIRONMENTS
 
     tune_malloc()
     torch.set_num_threads(args.threads)

@@ -38,7 +38,15 @@ import threading
 from pathlib import Path
 
 import pytest
+import zenoh
+
 from conditions import wait_for
+from fleet.security.access_control import access_control_for_root
+from fleet.security.credentials import identity_folder, init_fleet, issue
+from fleet.services.supervisor import Supervisor
+from perception_common.transport import keys, wire
+from perception_common.transport.router import open_router
+from perception_common.transport.zenoh_config import client_config, free_loopback_port
 
 
 DECLARATION_TIMEOUT_S = 10.0
@@ -51,8 +59,6 @@ def wait_until(predicate, timeout_s: float = DECLARATION_TIMEOUT_S, what: str = 
 
 def wait_for_token(session, key: str, timeout_s: float = DECLARATION_TIMEOUT_S) -> None:
     """Block until a liveliness token on ``key`` is visible to ``session``."""
-    import zenoh
-
     seen = threading.Event()
 
     def on_sample(sample) -> None:
@@ -96,8 +102,6 @@ def router_round_trip(session, key: str, timeout_s: float = DECLARATION_TIMEOUT_
 @pytest.fixture
 def record_zenoh_sessions(monkeypatch):
     """While the test runs, record every session ``zenoh.open`` makes; close the leftovers after."""
-    import zenoh
-
     opened, lock = [], threading.Lock()
     original = zenoh.open
 
@@ -136,6 +140,7 @@ def pytest_collection_finish(session) -> None:
     """Start the ``EARLY_COMMANDS`` of the modules with a selected test (tests/early_commands.py)."""
     if session.config.option.collectonly:
         return
+    # lazy: pytest_sessionfinish stops early commands only where this import made them possible
     import early_commands
 
     modules = {item.module for item in session.items if getattr(item, "module", None) is not None}
@@ -152,9 +157,6 @@ def pytest_sessionfinish(session) -> None:
 @pytest.fixture(scope="session")
 def router_endpoint():
     """A real Zenoh router on a free loopback port, for the whole test session."""
-    from perception_common.transport.router import open_router
-    from perception_common.transport.zenoh_config import free_loopback_port
-
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     router = open_router(endpoint)
     try:
@@ -172,8 +174,6 @@ def _close_all(sessions: list) -> None:
 def _sessions(config_for):
     """A fixture's body: yields ``make(*args)``, which opens a client session on
     ``config_for(*args)``; every session it opened is closed afterwards."""
-    import zenoh
-
     sessions: list = []
 
     def make(*args, **kwargs):
@@ -187,8 +187,6 @@ def _sessions(config_for):
 
 
 def _plain_config(router_endpoint: str):
-    from perception_common.transport.zenoh_config import client_config
-
     return lambda endpoint=None: client_config(endpoint or router_endpoint, connect_timeout_ms=5000)
 
 
@@ -204,8 +202,6 @@ def no_champion_yet(open_session):
     that answers that robot's adapter fetches "not_found" (no champion yet), as the real one
     does for a new robot. For agent tests without an orchestrator: an agent's catch-up fetch at
     start otherwise goes unanswered, and its stop() waits out the fetch's retries (~1 s)."""
-    from perception_common.transport import keys, wire
-
     session = open_session()
 
     def answer(query) -> None:
@@ -231,8 +227,6 @@ def zenoh_session(open_session):
 def supervisor(tmp_path):
     """The fleet's process launcher (``fleet.services.supervisor``) with its logs under
     ``tmp_path``; every process it started is stopped after the test."""
-    from fleet.services.supervisor import Supervisor
-
     with Supervisor(tmp_path / "logs") as sup:
         yield sup
 
@@ -253,18 +247,11 @@ class SecureFleet:
         self.endpoint = endpoint
 
     def identity(self, role: str, ident: str) -> str:
-        from fleet.security.credentials import identity_folder
-
         return str(identity_folder(self.root, role, ident))
 
 
 @pytest.fixture(scope="session")
 def secure_fleet(tmp_path_factory):
-    from fleet.security.access_control import access_control_for_root
-    from fleet.security.credentials import init_fleet, issue
-    from perception_common.transport.router import open_router
-    from perception_common.transport.zenoh_config import free_loopback_port
-
     root = tmp_path_factory.mktemp("credentials")
     init_fleet(root)
     for role, ident in SECURE_IDENTITIES:
@@ -279,8 +266,6 @@ def secure_fleet(tmp_path_factory):
 
 def _secure_config(fleet: SecureFleet):
     """-> ``config(role, id, endpoint=None)``: a mutual-TLS client config with that identity."""
-    from perception_common.transport.zenoh_config import client_config
-
     return lambda role, ident, endpoint=None: client_config(endpoint or fleet.endpoint, 5000, fleet.identity(role, ident))
 
 

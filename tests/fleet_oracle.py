@@ -12,14 +12,13 @@ So the TaskNet baseline scores close to 0 mAP, and R2SNet can relabel its way ab
 """
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from perception_common.boxes import xyxy_to_cxcywh_norm
 
 
 def _thumb(image: np.ndarray) -> np.ndarray:
-    import cv2
-
     g = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
     return cv2.resize(g, (16, 12), interpolation=cv2.INTER_AREA).astype(np.float32).reshape(-1)
 

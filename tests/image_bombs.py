@@ -13,13 +13,12 @@ import struct
 import zlib
 
 import numpy as np
+from PIL import Image
 
 FORMATS = ("PNG", "JPEG", "WEBP", "BMP", "TIFF")
 
 
 def _small(fmt: str) -> bytes:
-    from PIL import Image
-
     img = Image.fromarray(np.full((16, 16, 3), 90, np.uint8))
     buf = io.BytesIO()
     img.save(buf, format=fmt, **({"lossless": True} if fmt == "WEBP" else {}))

@@ -14,16 +14,18 @@ from datetime import datetime, timedelta, timezone
 
 import numpy as np
 import pytest
+from safetensors.numpy import save
+from sqlalchemy import create_engine, text
+from sqlalchemy.engine import make_url
+
+from adapter_registry.db import normalize_url
+from adapter_registry.sqlalchemy_store import open_store
 
 PG_ENV = "FLEET_TEST_POSTGRES_URL"
 BACKENDS = ["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)]
 
 
 def _pg_schema_url(base: str, schema: str) -> str:
-    from sqlalchemy.engine import make_url
-
-    from adapter_registry.db import normalize_url
-
     u = make_url(normalize_url(base)).update_query_dict({"options": f"-csearch_path={schema}"})
     return u.render_as_string(hide_password=False)
 
@@ -37,10 +39,6 @@ def registry_url(request, tmp_path):
     base = os.environ.get(PG_ENV)
     if not base:
         pytest.skip(f"{PG_ENV} not set (run .ci/run, or export {PG_ENV}=$(.ci/postgres.sh start))")
-    from sqlalchemy import create_engine, text
-
-    from adapter_registry.db import normalize_url
-
     schema = f"t_{uuid.uuid4().hex[:16]}"
     admin = create_engine(normalize_url(base))
     with admin.begin() as conn:
@@ -73,8 +71,6 @@ def clock() -> FakeClock:
 
 @pytest.fixture
 def store(registry_url, tmp_path, clock):
-    from adapter_registry.sqlalchemy_store import open_store
-
     s = open_store(registry_url, tmp_path / "artifacts", clock=clock)
     try:
         yield s
@@ -84,8 +80,6 @@ def store(registry_url, tmp_path, clock):
 
 def make_artifact(seed: int, n: int = 16) -> bytes:
     """A small, real safetensors file whose bytes depend on ``seed``."""
-    from safetensors.numpy import save
-
     rng = np.random.default_rng(seed)
     return save({"head.weight": rng.standard_normal((n, 4)).astype(np.float32),
                  "head.bias": np.full((4,), seed, np.float32)}, metadata={"seed": str(seed)})

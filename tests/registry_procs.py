@@ -7,6 +7,9 @@ import json
 import os
 import struct
 
+import adapter_registry.sqlalchemy_store  # noqa: F401
+from adapter_registry.sqlalchemy_store import open_store
+
 
 BARRIER_TIMEOUT_S = 60.0
 
@@ -15,8 +18,6 @@ def warm(barrier) -> int:
     """Import the registry once per pool process (the slow part of a spawned child), then wait
     at ``barrier`` for the others: a process held there cannot take a second warm task, so the
     pool has to start all of its processes."""
-    import adapter_registry.sqlalchemy_store  # noqa: F401
-
     barrier.wait(BARRIER_TIMEOUT_S)
     return os.getpid()
 
@@ -38,8 +39,6 @@ def register_proc(url: str, artifact_root: str, robot_id: str, count: int, seed0
                   start) -> tuple[int, list[int]]:
     """Open the store (possibly racing other processes through the first migration), create
     the robot (racing too), then register ``count`` versions -> (pid, version numbers got)."""
-    from adapter_registry.sqlalchemy_store import open_store
-
     _wait_until(start)
     with open_store(url, artifact_root) as s:
         s.ensure_robot(robot_id, "race")
@@ -50,8 +49,6 @@ def register_proc(url: str, artifact_root: str, robot_id: str, count: int, seed0
 
 def claim_proc(url: str, artifact_root: str, worker_id: str, start) -> tuple[int, str, list[int]]:
     """Claim and complete jobs until none is left -> (pid, worker id, job ids it ran)."""
-    from adapter_registry.sqlalchemy_store import open_store
-
     _wait_until(start)
     done = []
     with open_store(url, artifact_root) as s:

@@ -58,7 +58,7 @@ def synthetic_frame(seed: int, w: int = 320, h: int = 240) -> np.ndarray:
 def simulated_frame(seed: int) -> np.ndarray:
     """A 320x240 frame of the simulated door world (fleet.sim), or a synthetic drawing when
     fleet.sim is not importable."""
-    try:
+    try:  # lazy: loads OpenCV and fleet.sim, which the tests that use only synthetic frames do not
         from fleet.sim.environment import list_environments, load_environment
         from fleet.sim.render import render_frame
     except ImportError:

@@ -4,6 +4,7 @@ from __future__ import annotations
 import hashlib
 import threading
 
+import cv2
 import numpy as np
 import pytest
 
@@ -70,8 +71,6 @@ def test_concurrent_offers_never_lose_a_frame():
 
 
 def test_sources(tmp_path):
-    import cv2
-
     img = np.full((20, 30, 3), 7, np.uint8)
     for name in ("b.png", "a.png"):
         cv2.imwrite(str(tmp_path / name), img)

@@ -2,9 +2,13 @@
 before anything connects anywhere."""
 from __future__ import annotations
 
+import argparse
+
 import pytest
 
+from fleet.cli.config_flags import add_config_flags, config_from_args
 from fleet.cli.main import main
+from robot_agent.agent_config import AgentConfig
 
 
 @pytest.mark.parametrize("argv, code, text", [
@@ -32,11 +36,6 @@ def test_bad_input(argv, code, text, capsys):
 
 
 def test_config_file_then_flags(tmp_path):
-    import argparse
-
-    from fleet.cli.config_flags import add_config_flags, config_from_args
-    from robot_agent.agent_config import AgentConfig
-
     f = tmp_path / "agent.toml"
     f.write_text('robot_id = "r7"\nk = 50\nfps = 3.0\n')
     p = argparse.ArgumentParser()

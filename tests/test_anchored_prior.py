@@ -1,15 +1,18 @@
 """Domain-randomised buildings and the anchored-prior experiment (fleet/experiments/anchored_prior.py)."""
 import json
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 
+from fleet.cli.main import main
 from fleet.experiments.anchored_prior import AnchoredPriorConfig, door_targets
 from fleet.sim.environment import Environment
 from fleet.sim.randomise import SEED_OFFSET, random_environment
 from fleet.sim.render import render_frame
+from r2snet.anchored import AnchoredData, AnchoredHead, door_keepers, head_loss
 
 
 def test_random_buildings_are_valid_reproducible_and_differ():
@@ -36,10 +39,6 @@ def test_door_targets_on_hand_built_ious():
 
 
 def test_keepers_are_each_doors_best_valid_proposal():
-    from types import SimpleNamespace
-
-    from r2snet.anchored import AnchoredData, door_keepers
-
     # one 100x100 image, one door at [10, 10, 50, 90]; proposals as normalised cxcywh
     props = torch.tensor([[[0.30, 0.50, 0.40, 0.80, 0.9, 1, 0], [0.31, 0.50, 0.40, 0.80, 0.8, 1, 0],
                            [0.80, 0.20, 0.10, 0.10, 0.7, 1, 0], [0.30, 0.50, 0.40, 0.80, 0.9, 1, 0]]])
@@ -59,8 +58,6 @@ def test_config_refuses_bad_targets_and_splits():
 
 
 def test_tiny_run_from_the_cli_reports_every_target(tmp_path, capsys):
-    from fleet.cli.main import main
-
     out = tmp_path / "prior.json"
     threads = torch.get_num_threads()
     try:  # in this process (a child would pay torch's import again); the command sets 1 thread
@@ -82,10 +79,6 @@ def test_tiny_run_from_the_cli_reports_every_target(tmp_path, capsys):
 
 
 def test_the_keeper_target_leaves_a_doors_other_boxes_out_of_the_door_term():
-    from types import SimpleNamespace
-
-    from r2snet.anchored import AnchoredData, AnchoredHead, door_keepers, head_loss
-
     torch.manual_seed(0)
     props = torch.tensor([[[0.30, 0.50, 0.40, 0.80, 0.9, 0.8, 0.2], [0.32, 0.50, 0.40, 0.80, 0.6, 0.8, 0.2],
                            [0.80, 0.20, 0.10, 0.10, 0.7, 0.5, 0.5]]])

@@ -6,13 +6,23 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 import threading
 
 import numpy as np
 import pytest
-from sqlalchemy import text
+from sqlalchemy import inspect, text
 
+from adapter_registry import db
+from adapter_registry.db_artifacts import DatabaseArtifactStore
 from adapter_registry.errors import ArtifactCorruptError, ArtifactMissingError, InvalidInput
+from adapter_registry.sqlalchemy_store import open_store
+from fleet.security.signatures import DatabaseSignatureStore, open_signature_store
+from fleet.services.orchestrator import open_registry
+from fleet.services.upload_blobs import UploadBlobError, read_upload, store_upload
+from fleet.services.worker import Worker, WorkerConfig
+from perception_common.samples import Sample, write_coco
+from test_fleet_worker import GOOD, _FakeTaskNet, _fake_adapt, fake_loader
 
 try:
     from registry_fixtures import make_artifact, register, registry_url  # noqa: F401
@@ -22,8 +32,6 @@ except ImportError:  # tests/ imported as a package
 
 @pytest.fixture
 def blobs(registry_url):
-    from adapter_registry.db_artifacts import DatabaseArtifactStore
-
     s = DatabaseArtifactStore(registry_url)
     yield s
     s.close()
@@ -57,10 +65,6 @@ def test_a_damaged_row_is_detected_and_repaired(blobs):
 
 
 def test_registry_with_artifacts_in_its_own_database(registry_url, tmp_path):
-    from adapter_registry.db_artifacts import DatabaseArtifactStore
-    from adapter_registry.sqlalchemy_store import open_store
-    from fleet.security.signatures import DatabaseSignatureStore, open_signature_store
-
     with open_store(registry_url, "registry") as s:
         assert isinstance(s.artifacts, DatabaseArtifactStore)
         s.ensure_robot("r1")
@@ -82,17 +86,12 @@ def test_registry_with_artifacts_in_its_own_database(registry_url, tmp_path):
 
 
 def _samples(n=5):
-    from perception_common.samples import Sample
-
     rng = np.random.default_rng(0)
     return [Sample(rng.integers(0, 255, (40, 48, 3), dtype=np.uint8), np.array([[2, 2, 20, 30]], np.float32),
                    np.array([i % 2]), image_id=f"{i:06d}") for i in range(n)]
 
 
 def test_accepted_upload_round_trip_and_bad_manifests(blobs, tmp_path):
-    from fleet.services.upload_blobs import UploadBlobError, read_upload, store_upload
-    from perception_common.samples import write_coco
-
     folder = tmp_path / "accepted"
     write_coco(_samples(), folder)
     stored = store_upload(blobs, folder)
@@ -114,14 +113,6 @@ def test_accepted_upload_round_trip_and_bad_manifests(blobs, tmp_path):
 def test_worker_on_another_host_adapts_from_the_store_alone(registry_url, tmp_path, zenoh_session):
     """Orchestrator side and worker side share only the database URL: the orchestrator's
     folder is gone before the worker runs, the worker's artifact_root is "registry"."""
-    import shutil
-
-    from fleet.services.orchestrator import open_registry
-    from fleet.services.upload_blobs import store_upload
-    from fleet.services.worker import Worker, WorkerConfig
-    from perception_common.samples import write_coco
-    from test_fleet_worker import GOOD, _FakeTaskNet, _fake_adapt, fake_loader
-
     with open_registry(registry_url, "registry") as cloud:
         folder = tmp_path / "orchestrator-host" / "up"
         write_coco(_samples(), folder)
@@ -145,11 +136,6 @@ def test_worker_on_another_host_adapts_from_the_store_alone(registry_url, tmp_pa
 
 
 def test_migration_0004_up_and_down_keeps_the_registry(registry_url, tmp_path):
-    from sqlalchemy import inspect
-
-    from adapter_registry import db
-    from adapter_registry.sqlalchemy_store import open_store
-
     with open_store(registry_url, "registry") as s:
         s.ensure_robot("r1")
         register(s, "r1", 4)

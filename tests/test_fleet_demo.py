@@ -11,6 +11,9 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
+
+from r2snet.model import R2SNet, default_pretrained_path, save_weights
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -18,10 +21,6 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_demo_json(tmp_path):
-    import torch
-
-    from r2snet.model import R2SNet, default_pretrained_path, save_weights
-
     tasknet = ROOT / "weights" / "tasknet_general.safetensors"
     r2s = default_pretrained_path()
     if not r2s.is_file():

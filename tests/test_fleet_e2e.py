@@ -24,9 +24,21 @@ import threading
 from types import SimpleNamespace
 
 import pytest
+import torch
 
+from cloud_tasknet.responder import Responder, ResponderConfig
 from conftest import wait_for_subscriber, wait_for_token
+from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
+from fleet.services.worker import Worker, WorkerConfig
+from fleet.sim.dataset import render_samples
+from fleet.sim.environment import TARGET_ENVIRONMENTS
 from fleet_oracle import OracleTaskNet
+from perception_common.transport import keys, wire
+from r2snet.model import R2SNet, save_weights
+from robot_agent.agent import Agent
+from robot_agent.agent_config import AgentConfig
+from robot_agent.onboarding import OnboardingClient, OnboardingError
+from robot_agent.sources import SampleStream
 
 N_UPLOAD = 12  # per robot: 9 training + 3 held-out samples
 N_EVAL = 4  # unseen frames each robot evaluates
@@ -35,10 +47,6 @@ N_EVAL = 4  # unseen frames each robot evaluates
 @pytest.fixture(scope="module")
 def base_r2snet(tmp_path_factory):
     """A seeded, untrained R2SNet as the 'pre-trained' base (pre-training takes minutes)."""
-    import torch
-
-    from r2snet.model import R2SNet, save_weights
-
     path = tmp_path_factory.mktemp("r2s") / "base.safetensors"
     torch.manual_seed(0)
     save_weights(R2SNet(), path)
@@ -49,13 +57,6 @@ def base_r2snet(tmp_path_factory):
 def fleet(tmp_path_factory, secure_fleet, module_secure_sessions, base_r2snet):
     """Responder, orchestrator and worker for the module, plus the frames every scenario uses
     (on one torch thread, as each would run in its own process: conftest's pytest_configure)."""
-    from cloud_tasknet.responder import Responder, ResponderConfig
-    from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
-    from fleet.services.worker import Worker, WorkerConfig
-    from fleet.sim.dataset import render_samples
-    from fleet.sim.environment import TARGET_ENVIRONMENTS
-    from perception_common.transport import keys
-
     tmp = tmp_path_factory.mktemp("fleet")
     # e2 (doors camouflaged in wood walls) is left out: 9 samples are too few for the untrained
     # stand-in R2SNet to learn the oracle's label swap there, so its gate would keep the TaskNet
@@ -105,11 +106,6 @@ def fleet(tmp_path_factory, secure_fleet, module_secure_sessions, base_r2snet):
 
 
 def _robot(fleet, rid, upload, wait_s=120.0, onboard=True):
-    from robot_agent.agent import Agent
-    from robot_agent.agent_config import AgentConfig
-    from robot_agent.onboarding import OnboardingClient
-    from robot_agent.sources import SampleStream
-
     frames = fleet.evals[rid]
     cfg = AgentConfig(robot_id=rid, router=fleet.secure.endpoint, environment=fleet.envs[rid], k=30,
                       cache_dir=str(fleet.cache), wait_champion_s=wait_s if onboard else 0.0,
@@ -149,8 +145,6 @@ def _assert_onboarded(fleet, rid, agent):
 
 
 def test_bad_upload_is_refused_and_nothing_registered(fleet):
-    from robot_agent.onboarding import OnboardingClient, OnboardingError
-
     bad = [type(s)(s.image, s.boxes.copy(), s.labels, s.image_id) for s in fleet.uploads["r1"]]
     bad[4].boxes[0] = [10, 10, 900, 60]
     with pytest.raises(OnboardingError) as e:
@@ -160,8 +154,6 @@ def test_bad_upload_is_refused_and_nothing_registered(fleet):
 
 
 def test_two_robots_onboard_at_once(fleet):
-    from perception_common.transport import keys, wire
-
     seen = []  # r1's published detections
     det_sub = fleet.probe.declare_subscriber(keys.detections("r1"), lambda s: seen.append(
         wire.decode(s.payload.to_bytes(), wire.Detections)))

@@ -7,6 +7,8 @@ import threading
 
 import numpy as np
 import pytest
+import torch
+from safetensors.torch import save
 
 from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
 from perception_common.transport import keys, wire
@@ -86,9 +88,6 @@ def test_bad_uploads_are_refused_and_nothing_registered(orch):
 
 
 def test_adapter_fetch_chunks_and_verifies(orch):
-    import torch
-    from safetensors.torch import save
-
     o, client, tmp = orch
     with pytest.raises(AdapterFetchError) as e:
         fetch_adapter(client, "nobody")

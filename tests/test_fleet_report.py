@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import numpy as np
 
 from fleet.demo.run import print_table, robot_result
@@ -10,8 +11,6 @@ from fleet.demo.report import write_report
 
 
 def _results(tmp_path):
-    import cv2
-
     img = np.full((60, 80, 3), 90, np.uint8)
     cv2.imwrite(str(tmp_path / "f.png"), img)
     summary = {"robot_id": "robot1", "environment": "e1_dark_corridor", "adapter_version": 2, "frames": 50,

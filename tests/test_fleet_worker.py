@@ -8,11 +8,17 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import torch
+from safetensors.torch import load
 
+from adapter_registry.errors import NotFound
+from adapter_registry.sqlalchemy_store import open_store
+from fleet.cli.main import main
 from fleet.services.orchestrator import open_registry
 from fleet.services.upload_blobs import store_upload
 from fleet.services.worker import Worker, WorkerConfig
 from perception_common.samples import Sample, write_coco
+from registry_fixtures import FakeClock
 
 N_SAMPLES = 40  # 10 held out: enough for the gate's bootstrap to tell a clear winner
 DOOR = [[2, 2, 20, 30]]
@@ -45,14 +51,10 @@ class _FakeRefiner:
 
 
 def _state(quality: int, kind: str) -> dict:
-    import torch
-
     return {"adapter.kind": torch.tensor([KIND_CODE[kind]]), "quality": torch.tensor([quality])}
 
 
 def fake_loader(data):
-    from safetensors.torch import load
-
     state = load(bytes(data)) if isinstance(data, (bytes, bytearray)) else data
     kind = {v: k for k, v in KIND_CODE.items()}[int(state["adapter.kind"][0])]
     return _FakeRefiner(int(state["quality"][0]), kind)
@@ -121,8 +123,6 @@ def test_a_losing_adapter_leaves_the_robot_on_the_recalibrated_tasknet(store, tm
 
 
 def test_registry_show_tells_why(store, tmp_path, zenoh_session, capsys):
-    from fleet.cli.main import main
-
     _job(store, tmp_path)
     _worker(store, zenoh_session, BAD, recal=GOOD).run(threading.Event())
     capsys.readouterr()
@@ -165,8 +165,6 @@ def test_failed_announcement_keeps_the_promotion(store, tmp_path, zenoh_session)
 
 
 def test_failure_is_recorded(store, tmp_path, zenoh_session):
-    from adapter_registry.errors import NotFound
-
     job = _job(store, tmp_path)
     _worker(store, zenoh_session, None).run(threading.Event())
     j = store.get_job(job.id)
@@ -176,10 +174,6 @@ def test_failure_is_recorded(store, tmp_path, zenoh_session):
 
 
 def test_dead_workers_job_is_retried_after_its_lease(tmp_path, zenoh_session):
-    from adapter_registry.sqlalchemy_store import open_store
-
-    from registry_fixtures import FakeClock
-
     clock = FakeClock()  # the lease runs out on the store's clock, without waiting for it
     store = open_store(f"sqlite:///{tmp_path / 'reg.db'}", tmp_path / "art", clock=clock)
     job = _job(store, tmp_path)

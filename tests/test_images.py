@@ -6,14 +6,13 @@ import io
 import cv2
 import numpy as np
 import pytest
+from PIL import Image
 from image_bombs import FORMATS, header_bomb, png_bomb
 
 from perception_common.images import ImageError, ImageLimits, decode_image, probe_image
 
 
 def _encoded(fmt: str, w: int = 40, h: int = 30) -> bytes:
-    from PIL import Image
-
     img = np.random.default_rng(0).integers(0, 255, (h, w, 3), dtype=np.uint8)
     buf = io.BytesIO()
     Image.fromarray(img).save(buf, format=fmt)

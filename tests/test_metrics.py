@@ -159,7 +159,7 @@ def test_apply_nms_keeps_labels_aligned():
 
 def test_nms_matches_torchvision():
     tv = pytest.importorskip("torchvision")
-    import torch
+    import torch  # lazy: the only torch user here, and only where torchvision is installed
 
     rng = np.random.default_rng(3)
     for _ in range(20):
@@ -221,6 +221,7 @@ def _random_case(rng, n_images=30, spaced=True):
 
 def _coco_ap50(preds, gts):
     """pycocotools AP@0.5 per category, area 'all', maxDets above any image's count."""
+    # lazy: pycocotools is optional (its callers pytest.importorskip it)
     from pycocotools.coco import COCO
     from pycocotools.cocoeval import COCOeval
 

@@ -9,10 +9,20 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import onnx
 import pytest
+import torch
+from safetensors.torch import save
 
 from early_commands import early_result
+from fleet.sim.environment import load_environment
+from fleet.sim.render import render_frame
+from r2snet.adapters import state_from_bytes
+from r2snet.anchored import AnchoredHead, AnchoredRefiner, head_state
 from r2snet.export import TOLERANCE, ExportError, ExportReport, example_proposals, export_adapter
+from r2snet.recalibrated import RecalibratedTaskNet, Recalibration
+from r2snet.refine import Refiner
+from robot_agent.agent_config import AgentConfig
 from robot_agent.onnx_refiner import load_onnx_refiner
 
 PRETRAINED = Path(__file__).resolve().parent.parent / "weights" / "r2snet_pretrained.safetensors"
@@ -20,9 +30,6 @@ PRETRAINED = Path(__file__).resolve().parent.parent / "weights" / "r2snet_pretra
 
 def _frame():
     """A simulated frame and TaskNet-like proposals around its doors (plus clutter) [100, 7]."""
-    from fleet.sim.environment import load_environment
-    from fleet.sim.render import render_frame
-
     s = render_frame(load_environment("house1"), 100_000)
     h, w = s.image.shape[:2]
     rows = []
@@ -74,8 +81,6 @@ def _same_detections(a, b, atol=1e-3):
 
 
 def test_export_matches_torch_and_names_itself(plain_export):
-    import onnx
-
     data, report = plain_export
     assert report.kind == "r2snet" and report.outputs == ("relabel", "rescore", "suppress")
     assert set(report.max_abs_diff) == set(report.outputs) and max(report.max_abs_diff.values()) <= TOLERANCE
@@ -86,8 +91,6 @@ def test_export_matches_torch_and_names_itself(plain_export):
 
 
 def test_onnx_refiner_gives_the_torch_detections(plain_export, tmp_path):
-    from r2snet.refine import Refiner
-
     data, report = plain_export
     onnx_dir = tmp_path / "onnx"
     onnx_dir.mkdir()
@@ -129,17 +132,10 @@ print(len(scores), "torch" in sys.modules)
 
 @pytest.mark.slow  # a second full export (~15-30 s on 2 cores)
 def test_anchored_export_and_refiner(tmp_path):
-    import torch
-    from safetensors.torch import save
-
-    from r2snet.anchored import AnchoredHead, AnchoredRefiner, head_state
-    from r2snet.adapters import state_from_bytes
-
     torch.manual_seed(0)
     head = AnchoredHead()
     torch.nn.init.normal_(head.out.weight, std=0.3)  # a trained-looking residual (an untrained one is 0)
     torch.nn.init.normal_(head.out.bias, std=0.3)
-    from r2snet.recalibrated import Recalibration
 
     state = head_state(head.eval(), 30, 0.2, 0.5)
     state.update({k: v for k, v in Recalibration(0.4, 0.5).to_state().items() if k.startswith("recalibration.")})
@@ -159,10 +155,6 @@ def test_anchored_export_and_refiner(tmp_path):
 
 
 def test_recalibrated_kind_needs_no_network(tmp_path):
-    from safetensors.torch import save
-
-    from r2snet.recalibrated import Recalibration, RecalibratedTaskNet
-
     data = save(Recalibration(0.6, 0.25, 30, 0.5).to_state())
     report = export_adapter(data, tmp_path / "r.onnx")
     assert report.path.endswith("r.json") and report.kind == "recalibrated_tasknet"
@@ -180,7 +172,5 @@ def test_bad_adapters_get_clear_errors(tmp_path):
     assert returncode == 2 and "not a safetensors adapter" in stderr and "Traceback" not in stderr
     assert not (out_dir / "x.onnx").exists()
     with pytest.raises(ValueError, match="refiner must be one of"):
-        from robot_agent.agent_config import AgentConfig
-
         AgentConfig(robot_id="r1", refiner="tensorrt")
     assert issubclass(ExportError, ValueError)

@@ -9,7 +9,9 @@ import shutil
 import subprocess
 import sys
 import sysconfig
+import tomllib
 import zipfile
+from importlib.metadata import version
 from pathlib import Path
 
 import pytest
@@ -46,8 +48,6 @@ def test_weights_resolve_in_the_documented_order(tmp_path, monkeypatch) -> None:
 
 
 def test_fleet_version_and_weights_dir_flag(capsys, tmp_path, monkeypatch) -> None:
-    from importlib.metadata import version
-
     with pytest.raises(SystemExit) as e:
         main(["--version"])
     assert e.value.code == 0
@@ -72,8 +72,6 @@ def _source_copy(dest: Path) -> Path:
 
 
 def _project_version() -> str:
-    import tomllib
-
     return tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
 
 

@@ -1,6 +1,7 @@
 """R2SNet model, masks, targets, refinement output and weights round trip (fast)."""
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -9,7 +10,10 @@ import torch
 
 from r2snet.model import (R2SNet, R2SNetConfig, box_grid_corners, box_masks, load_weights, masked_pool,
                                 model_from_adapter_state, parameter_summary, preprocess, save_weights)
+from r2snet.model import fuse_for_inference
+from r2snet.packed_conv import PackedConv2d, prepack_convolutions
 from r2snet.refine import Detections, RefineConfig, Refiner, decode_heads, pad_proposals, refine_outputs, tasknet_baseline
+from r2snet.refine import native_bfloat16, resolve_precision
 
 
 @pytest.fixture(scope="module")
@@ -230,8 +234,6 @@ def test_refiner_end_to_end(model):
 
 
 def test_fused_inference_model_matches(model):
-    from r2snet.model import fuse_for_inference
-
     m = copy_with_random_bn(model)
     fused = fuse_for_inference(m)
     assert not any(isinstance(x, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)) for x in fused.modules())
@@ -243,8 +245,6 @@ def test_fused_inference_model_matches(model):
 
 
 def copy_with_random_bn(model):
-    import copy
-
     m = copy.deepcopy(model).eval()
     g = torch.Generator().manual_seed(0)
     for mod in m.modules():
@@ -260,8 +260,6 @@ def test_refiner_bfloat16_close_to_float32(model):
     """precision bfloat16 runs BFNet in bfloat16 on the refiner's own copy: the caller's model
     stays float32, the image features move by bfloat16 rounding only, and the heads see them
     in float32."""
-    from r2snet.refine import native_bfloat16, resolve_precision
-
     m = copy_with_random_bn(model)
     img = np.random.default_rng(0).integers(0, 255, (240, 320, 3), dtype=np.uint8)
     props = np.random.default_rng(1).uniform(0.1, 0.5, (50, 7)).astype(np.float32)
@@ -289,11 +287,6 @@ def test_prepacked_convolutions_match_plain_ones(model):
     """The Refiner's BFNet with every convolution prepacked (and the ReLU after a conv inside
     a Sequential fused into it) gives the plain fused BFNet's features, for the packed batch
     size and another one; the caller's model keeps its plain layers."""
-    import copy
-
-    from r2snet.packed_conv import PackedConv2d, prepack_convolutions
-    from r2snet.model import fuse_for_inference
-
     plain = fuse_for_inference(copy_with_random_bn(model))
     plain.bfnet.to(memory_format=torch.channels_last)
     packed = copy.deepcopy(plain)

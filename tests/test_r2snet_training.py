@@ -9,13 +9,21 @@ import numpy as np
 import pytest
 import torch
 
+import fleet.pipelines.r2snet_pretrain as pretrain
+from cloud_tasknet.model import TaskNet
+from perception_common.yardstick import Scored
 from r2snet.adaptation import (AdaptationCancelled, AdaptationConfig, adapt, load_adapter, save_adapter,
                               split_indices)
+from r2snet.adaptation import adapter_state
+from r2snet.adapters import adapter_kind, load_refiner
+from r2snet.anchored import AnchoredHead, head_state
+from r2snet.recalibrated import Recalibration, fit_recalibration, recalibrated_detections
+from r2snet.refine import tasknet_baseline
 from r2snet.training import (R2STrainConfig, SegTrainConfig, build_data, compute_features, proposal_targets,
                                 r2s_losses, rescore_target, segmentation_target, train_bfnet_segmentation,
                                 train_r2snet)
 from perception_common.samples import Sample
-from r2snet.model import R2SNet, R2SNetConfig
+from r2snet.model import R2SNet, R2SNetConfig, model_from_adapter_state
 
 
 # ----------------------------------------------------------------------------- targets
@@ -202,9 +210,6 @@ def test_flipped_features_are_mirrored_inputs(pretrained, tiny_world):
 def test_pretrain_pipeline_resumes(tmp_path, monkeypatch, tiny_world):
     """The pipeline's stages write their outputs and are skipped when re-run (TaskNet training
     and rendering replaced by the synthetic world: this checks the pipeline, not the TaskNet)."""
-    import fleet.pipelines.r2snet_pretrain as pretrain
-    from cloud_tasknet.model import TaskNet
-
     samples, fn = tiny_world
     segs = ("segA", "segB")
     for i, s in enumerate(samples):
@@ -243,9 +248,6 @@ def test_pretrain_pipeline_resumes(tmp_path, monkeypatch, tiny_world):
 
 
 def test_full_adapter_rebuilds_its_own_input_size_without_a_base():
-    from r2snet.adaptation import adapter_state
-    from r2snet.model import model_from_adapter_state
-
     model = R2SNet(SMALL).eval()
     state = adapter_state(model, AdaptationConfig(k=12, train_bfnet=True))
     rebuilt, settings = model_from_adapter_state(state)
@@ -258,16 +260,11 @@ def test_full_adapter_rebuilds_its_own_input_size_without_a_base():
 
 # ------------------------------------------------------------ anchored + recalibrated kinds
 def _tasknet_dets(props, s, k):
-    from r2snet.refine import tasknet_baseline
-
     d = tasknet_baseline(props, s.width, s.height, k, 0.5, 0.0)
     return d.boxes, d.scores, d.labels
 
 
 def test_untrained_anchored_adapter_reproduces_the_tasknet(tiny_world, pretrained):
-    from r2snet.adapters import load_refiner
-    from r2snet.anchored import AnchoredHead, head_state
-
     samples, fn = tiny_world
     head = AnchoredHead()
     for decoding in ("argmax", "dual"):
@@ -301,10 +298,6 @@ def test_recalibration_fit_on_hand_built_scores():
     """The TaskNet calls every open door 'closed' a little more likely (p_open = 0.8 p_closed):
     the fitted class bias must turn them back, and the F1 threshold must fall between the doors'
     confidence (0.6-0.7) and the background boxes' (0.2-0.3)."""
-    from perception_common.samples import Sample
-    from r2snet.recalibrated import fit_recalibration, recalibrated_detections
-    from perception_common.yardstick import Scored
-
     rng = np.random.default_rng(0)
     samples, props = [], []
     for i in range(12):
@@ -325,8 +318,6 @@ def test_recalibration_fit_on_hand_built_scores():
 
 
 def test_anchored_adaptation_and_its_kinds(tiny_world, pretrained):
-    from r2snet.adapters import adapter_kind, load_refiner
-
     samples, fn = tiny_world
     cfg = AdaptationConfig(k=16, threads=None, n_boot=50, anchored={"epoch_grid": (0, 2), "folds": 2})
     res = adapt(samples, fn, cfg, pretrained=pretrained)
@@ -351,10 +342,6 @@ def test_anchored_adaptation_and_its_kinds(tiny_world, pretrained):
 
 
 def test_malformed_adapters_are_refused(pretrained):
-    from r2snet.adapters import load_refiner
-    from r2snet.anchored import AnchoredHead, head_state
-    from r2snet.recalibrated import Recalibration
-
     state = head_state(AnchoredHead(), 16, 0.3, 0.5)
     state["anchored.threshold"] = torch.tensor([float("nan")], dtype=torch.float64)
     with pytest.raises(ValueError, match="non-finite"):

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from adapter_registry.sqlalchemy_store import open_store
 from fleet.cli.main import main
 
 try:
@@ -24,8 +25,6 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _filled_cli(registry_url, tmp_path, capsys):
     """Fill a registry, return run(*args) -> (exit code, parsed stdout JSON or text, stderr)."""
-    from adapter_registry.sqlalchemy_store import open_store
-
     art = tmp_path / "artifacts"
     with open_store(registry_url, art) as s:
         for i in range(5):
@@ -149,7 +148,6 @@ def test_register_and_jobs_commands(cli, tmp_path):
     assert code == 0 and (data["robot_id"], data["version"], data["aliases"]) == ("robot-7", 1, ["champion"])
     assert cli("register", "robot-8", str(path), "--metrics", metrics, "--json")[0] == 3  # unknown robot
     assert cli("register", "robot-7", str(path), "--metrics", "[1]", "--json")[0] == 2
-    from adapter_registry.sqlalchemy_store import open_store
 
     with open_store(*cli.store_args) as s:
         job = s.enqueue_job("robot-7", {"samples": 3})

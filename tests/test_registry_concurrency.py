@@ -4,10 +4,14 @@ robot's creation, and atomic job claiming by two workers."""
 from __future__ import annotations
 
 import multiprocessing as mp
+import sqlite3
+import threading
 from concurrent.futures import ProcessPoolExecutor
 from types import SimpleNamespace
 
 import pytest
+
+from adapter_registry.sqlalchemy_store import open_store
 
 try:
     from registry_fixtures import register, registry_url  # noqa: F401
@@ -50,7 +54,6 @@ def test_concurrent_writers_get_distinct_increasing_version_numbers(pool, regist
     numbers = [n for per_writer in got for n in per_writer]
     assert sorted(numbers) == list(range(1, WRITERS * PER_WRITER + 1))  # no duplicates, no gaps
     assert all(seq == sorted(seq) for seq in got)  # increasing within each writer
-    from adapter_registry.sqlalchemy_store import open_store
 
     with open_store(registry_url, art) as s:
         page = s.list_versions("shared-robot", page_size=100)
@@ -61,8 +64,6 @@ def test_concurrent_writers_get_distinct_increasing_version_numbers(pool, regist
 
 
 def test_two_workers_never_claim_the_same_job(pool, registry_url, tmp_path):
-    from adapter_registry.sqlalchemy_store import open_store
-
     art = str(tmp_path / "artifacts")
     with open_store(registry_url, art) as s:
         s.ensure_robot("r1")
@@ -81,10 +82,6 @@ def test_two_workers_never_claim_the_same_job(pool, registry_url, tmp_path):
 def test_concurrent_alias_moves_keep_a_gapless_history(registry_url, tmp_path):
     """Threads promoting concurrently: every history entry's from_version is the previous
     entry's to_version (the robot row lock serializes alias moves)."""
-    import threading
-
-    from adapter_registry.sqlalchemy_store import open_store
-
     with open_store(registry_url, str(tmp_path / "artifacts")) as s:
         s.ensure_robot("r1")
         for seed in range(1, 7):
@@ -113,11 +110,6 @@ def test_concurrent_alias_moves_keep_a_gapless_history(registry_url, tmp_path):
 def test_sqlite_writer_waits_for_a_held_lock_instead_of_failing(tmp_path):
     """Another process's long write transaction makes a registration wait (busy timeout,
     BEGIN IMMEDIATE), never fail with 'database is locked'."""
-    import sqlite3
-    import threading
-
-    from adapter_registry.sqlalchemy_store import open_store
-
     path = tmp_path / "r.db"
     with open_store(f"sqlite:///{path}", tmp_path / "artifacts") as s:
         with s.engine.connect() as conn:
@@ -146,8 +138,6 @@ def test_sqlite_writer_waits_for_a_held_lock_instead_of_failing(tmp_path):
 
 def test_lease_expires_on_the_real_clock(registry_url, tmp_path):
     """The default (wall) clock, not FakeClock: a 1 us lease has run out by the next claim."""
-    from adapter_registry.sqlalchemy_store import open_store
-
     with open_store(registry_url, tmp_path / "artifacts") as s:
         s.ensure_robot("r1")
         job = s.enqueue_job("r1", {})

@@ -10,6 +10,7 @@ import pytest
 from sqlalchemy import inspect, text
 
 from adapter_registry import db, errors
+from adapter_registry.sqlalchemy_store import open_store
 
 try:
     from registry_fixtures import clock, make_artifact, make_metrics, register, registry_url, store  # noqa: F401
@@ -48,8 +49,6 @@ def test_a_job_id_belongs_to_one_robot(store):
 
 
 def test_concurrent_registrations_of_one_job_leave_one_version(registry_url, tmp_path):
-    from adapter_registry.sqlalchemy_store import open_store
-
     n = 6
     stores = [open_store(registry_url, tmp_path / "artifacts") for _ in range(n)]
     try:
@@ -74,8 +73,6 @@ def test_concurrent_registrations_of_one_job_leave_one_version(registry_url, tmp
 
 
 def test_database_at_0002_upgrades_and_keeps_its_versions(registry_url, tmp_path):
-    from adapter_registry.sqlalchemy_store import open_store
-
     engine = db.make_engine(registry_url)
     try:
         db.upgrade(engine, "0002")

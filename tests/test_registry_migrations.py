@@ -4,10 +4,13 @@ the ORM models describe exactly what the migrations build."""
 from __future__ import annotations
 
 import pytest
+from alembic.autogenerate import compare_metadata
+from alembic.migration import MigrationContext
 from sqlalchemy import inspect, text
 
 from adapter_registry import db
 from adapter_registry.models import Base
+from adapter_registry.sqlalchemy_store import open_store
 
 try:
     from registry_fixtures import register, registry_url  # noqa: F401
@@ -34,9 +37,6 @@ def test_empty_database_migrates_to_head(engine):
 
 
 def test_models_match_the_migrations(engine):
-    from alembic.autogenerate import compare_metadata
-    from alembic.migration import MigrationContext
-
     db.upgrade(engine)
     with engine.connect() as conn:
         diffs = compare_metadata(MigrationContext.configure(conn), Base.metadata)
@@ -61,7 +61,6 @@ def test_database_from_previous_migration_is_upgraded_with_its_data(engine, regi
                      {"t": now})
         conn.execute(text("INSERT INTO jobs (robot_id, state, payload, attempts, max_attempts, progress, created, "
                           "updated) VALUES ('old-robot', 'queued', '{}', 0, 3, 0.0, :t, :t)"), {"t": now})
-    from adapter_registry.sqlalchemy_store import open_store
 
     with open_store(registry_url, tmp_path / "artifacts") as s:  # opening upgrades to head
         assert db.current_revision(s.engine) == db.HEAD_REVISION
@@ -75,8 +74,6 @@ def test_database_from_previous_migration_is_upgraded_with_its_data(engine, regi
 
 
 def test_downgrade_and_upgrade_again(engine, registry_url, tmp_path):
-    from adapter_registry.sqlalchemy_store import open_store
-
     with open_store(registry_url, tmp_path / "artifacts") as s:
         s.ensure_robot("r1")
         register(s, "r1", 1)

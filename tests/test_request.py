@@ -3,12 +3,14 @@
 adapter-fetch and responder tests)."""
 from __future__ import annotations
 
+import logging
+import threading
 from types import SimpleNamespace
 
 import pytest
 
 from perception_common.transport import wire
-from perception_common.transport.request import read_reply, request
+from perception_common.transport.request import answer, read_reply, request
 
 
 def _ok(msg):
@@ -58,8 +60,6 @@ def test_request_retries_transient_outcomes_and_refuses_at_once():
 
 
 def test_a_cancelled_request_starts_no_further_try():
-    import threading
-
     stop = threading.Event()
 
     class _StopsAfterFirst(_Session):
@@ -99,10 +99,6 @@ class _Query:
 
 
 def test_answer_replies_once_and_maps_errors_to_codes():
-    import logging
-
-    from perception_common.transport.request import answer
-
     q = _Query(b"ping")
     answer(q, lambda payload: ACK if payload == b"ping" else None, logging.getLogger("test"), "echo")
     assert wire.decode(q.ok) == ACK and q.err is None and q.ended

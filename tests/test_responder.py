@@ -6,18 +6,25 @@ the end serve the real ``cloud_tasknet.inference.ProposalModel``.
 """
 from __future__ import annotations
 
+import argparse
+import signal
 import struct
 import threading
+from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
 from cloud_tasknet.client import NoResponderError, TaskNetClient, TaskNetError
-from cloud_tasknet.responder import Responder, ResponderConfig
+from cloud_tasknet.responder import Responder, ResponderConfig, load_model, register_serve
+from fleet.cli import router
+from image_bombs import FORMATS, header_bomb
+from perception_common.config import load_config
 from perception_common.transport import keys, wire
 
 from conftest import wait_for_token, wait_until
+from perception_common.transport.zenoh_config import free_loopback_port
 from tasknet_fakes import FakeModel, ask_raw, jpeg, request, simulated_frame, synthetic_frame
 
 
@@ -156,8 +163,6 @@ def test_bad_requests_get_error_replies_and_responder_survives(serve, zenoh_sess
 
 
 def test_bombs_of_every_format_are_refused_before_decoding(serve, zenoh_session, monkeypatch) -> None:
-    from image_bombs import FORMATS, header_bomb
-
     decoded = []
     real_imdecode = cv2.imdecode
     monkeypatch.setattr(cv2, "imdecode", lambda *a: decoded.append(1) or real_imdecode(*a))
@@ -363,10 +368,6 @@ def test_stop_withdraws_presence_and_answers_busy(serve, open_session) -> None:
 @pytest.fixture(scope="module")
 def real_model():
     """The real ProposalModel: trained weights when present, else random init (same code path)."""
-    from pathlib import Path
-
-    from cloud_tasknet.responder import load_model
-
     trained = Path(__file__).resolve().parents[1] / "weights" / "tasknet_general.safetensors"
     return load_model(str(trained) if trained.is_file() else "random:0")
 
@@ -388,10 +389,6 @@ def test_real_model_end_to_end(serve, client, real_model) -> None:
 def test_serve_cli_processes(supervisor, open_session) -> None:
     """`fleet router` and `python -m cloud_tasknet` as real processes: SIGKILL one responder,
     the client fails over to the other; SIGTERM the other, it exits 0 and withdraws itself."""
-    import signal
-
-    from perception_common.transport.zenoh_config import free_loopback_port
-
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     router = supervisor.start("router", ["router", "--listen", endpoint])
     supervisor.wait_for_line(router, "listening", 20)
@@ -419,19 +416,12 @@ def test_serve_cli_processes(supervisor, open_session) -> None:
 
 # -- configuration and command line ----------------------------------------------------------
 def _parse(argv):
-    import argparse
-
-    from cloud_tasknet.responder import register_serve
-
     p = argparse.ArgumentParser()
     register_serve(p)
     return p.parse_args(argv)
 
 
 def test_config_file_and_flags(tmp_path) -> None:
-    from cloud_tasknet.responder import ResponderConfig
-    from perception_common.config import load_config
-
     cfg_file = tmp_path / "responder.toml"
     cfg_file.write_text('responder_id = "from-file"\nworkers = 3\nmax_batch = 4\n')
     args = _parse(["--config", str(cfg_file), "--workers", "5", "--max-k", "50"])
@@ -457,18 +447,12 @@ def test_serve_command_refuses_bad_settings(argv, rc, message, capsys) -> None:
 
 
 def test_serve_command_without_router(capsys) -> None:
-    from perception_common.transport.zenoh_config import free_loopback_port
-
     args = _parse(["--weights", "random:0", "--router", f"tcp/127.0.0.1:{free_loopback_port()}", "--connect-timeout-ms", "0"])
     assert args.func(args) == 1
     assert "responder failed" in capsys.readouterr().err
 
 
 def test_router_command_refuses_non_loopback_style_endpoint(capsys) -> None:
-    import argparse
-
-    from fleet.cli import router
-
     p = argparse.ArgumentParser()
     router.register(p)
     args = p.parse_args(["--listen", "udp/0.0.0.0:7447"])

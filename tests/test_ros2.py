@@ -10,10 +10,14 @@ import time
 import cv2
 import numpy as np
 import pytest
+from rosbags.rosbag2 import Writer
 
 from conditions import wait_for
+from fleet.cli.agent import build_source
 from perception_common.samples import SampleError
 from robot_agent import rmw_zenoh
+from robot_agent.agent import Agent
+from robot_agent.agent_config import AgentConfig
 from robot_agent.ros2_messages import (COMPRESSED_IMAGE, DETECTION2D_ARRAY, IMAGE, RosMessageError, bgr_from_message,
                                        boxes_from_detection_array, compressed_image_message, detections_cdr, from_cdr,
                                        image_message, to_cdr, typestore)
@@ -134,9 +138,6 @@ class _TaskNet:
 
 
 def test_agent_publishes_detection2darray_with_liveliness(tmp_path, open_session, no_champion_yet):
-    from robot_agent.agent import Agent
-    from robot_agent.agent_config import AgentConfig
-
     no_champion_yet("r1")
 
     listener = open_session()
@@ -196,8 +197,6 @@ def test_ros_topic_source_takes_frames_from_a_ros_publisher(open_session):
 # ---------------------------------------------------------------------------- bags
 def _write_bag(path, topics: dict[str, list]) -> None:
     """topics: name -> [(typename, message)], written with rosbags' writer (rosbag2, sqlite3)."""
-    from rosbags.rosbag2 import Writer
-
     store = typestore()
     with Writer(path, version=9) as w:
         for topic, messages in topics.items():
@@ -237,9 +236,6 @@ def test_rosbag_source_reads_a_bag_written_here(tmp_path):
 
 
 def test_cli_rosbag_source_spec(tmp_path):
-    from fleet.cli.agent import build_source
-    from robot_agent.agent_config import AgentConfig
-
     _write_bag(tmp_path / "bag", {"/cam/image": [(IMAGE, image_message(_image(), 1.0, "cam"))]})
     for spec in (f"rosbag:{tmp_path / 'bag'}", f"rosbag:{tmp_path / 'bag'}:/cam/image"):
         source = build_source(AgentConfig(robot_id="r1", source=spec))

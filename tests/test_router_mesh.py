@@ -3,14 +3,23 @@ connected to routers (`fleet router --connect`), mutual TLS + access control acr
 and the link re-dialled after the other router comes back. Real routers on loopback."""
 from __future__ import annotations
 
+import argparse
 import json
+import shutil
 
 import pytest
+import zenoh
 
 from conditions import wait_for
+from fleet.cli.config_flags import add_config_flags, config_from_args
+from fleet.cli.main import build_parser
+from fleet.security.access_control import access_control_for_root
+from fleet.security.credentials import identity_folder, init_fleet, issue
+from fleet.services.worker import WorkerConfig
 from perception_common.transport import zenoh_config
 from perception_common.transport.router import open_router
 from perception_common.transport.zenoh_config import free_loopback_port, open_client
+from robot_agent.cloud_rejoin import CloudRejoin
 
 
 def _tcp() -> str:
@@ -70,8 +79,6 @@ def test_client_fails_over_between_listed_routers():
 
 
 def test_open_client_with_no_router_up_gives_up_within_its_timeout():
-    import zenoh
-
     with pytest.raises(zenoh.ZError):
         open_client([_tcp(), _tcp()], connect_timeout_ms=600)
 
@@ -86,9 +93,6 @@ def test_mesh_with_mutual_tls_and_access_control_reconnects(tmp_path):
     access control): a robot behind the building reaches a responder behind the cloud and sees
     the orchestrator's presence; what its role denies stays denied; the cloud router restarts
     and the link comes back by itself (presence seen going and coming: the agent's catch-up)."""
-    from fleet.security.access_control import access_control_for_root
-    from fleet.security.credentials import identity_folder, init_fleet, issue
-
     init_fleet(tmp_path)
     for role, ident in [("router", "cloud"), ("router", "b1"), ("robot", "r1"), ("robot", "r2"),
                         ("responder", "t1"), ("orchestrator", "main")]:
@@ -142,17 +146,11 @@ def test_mesh_with_mutual_tls_and_access_control_reconnects(tmp_path):
 
 
 def test_router_flag_repeats_in_every_service():
-    import argparse
-
-    from fleet.cli.config_flags import add_config_flags, config_from_args
-    from fleet.services.worker import WorkerConfig
-
     parser = argparse.ArgumentParser()
     add_config_flags(parser, WorkerConfig)
     args = parser.parse_args(["--router", "tls/10.0.0.1:7447", "--router", "tls/10.0.0.2:7447,tls/10.0.0.3:7447"])
     cfg = config_from_args(WorkerConfig, args)
     assert zenoh_config.parse_endpoints(cfg.router) == ["tls/10.0.0.1:7447", "tls/10.0.0.2:7447", "tls/10.0.0.3:7447"]
-    from fleet.cli.main import build_parser
 
     ns = build_parser("router").parse_args(["router", "--listen", "tcp/127.0.0.1:7001", "--listen", "tcp/127.0.0.1:7002",
                                     "--connect", "tcp/127.0.0.1:7447"])
@@ -160,8 +158,6 @@ def test_router_flag_repeats_in_every_service():
 
 
 def test_cloud_rejoin_fires_each_time_the_orchestrator_comes_into_view(open_session):
-    from robot_agent.cloud_rejoin import CloudRejoin
-
     robot, orchestrator = open_session(), open_session()
     calls = []
     watch = CloudRejoin(robot, lambda: calls.append(1))
@@ -198,11 +194,6 @@ def test_router_lease_is_explicit_and_bounded():
 def test_router_rules_need_only_certificates(tmp_path):
     """A building router's host gets the CA certificate and the issued certificates, never the
     CA's private key: the access control is generated from those alone."""
-    import shutil
-
-    from fleet.security.access_control import access_control_for_root
-    from fleet.security.credentials import init_fleet, issue
-
     init_fleet(tmp_path / "admin")
     for role, ident in [("router", "b1"), ("robot", "r1")]:
         issue(tmp_path / "admin", role, ident)
@@ -219,8 +210,6 @@ def test_router_rules_need_only_certificates(tmp_path):
 def test_quic_endpoint_with_mutual_tls_carries_queries(secure_fleet):
     """The installed wheel has QUIC: a router on quic/ with the fleet's TLS settings, a
     responder-like queryable and a robot's query through it."""
-    from fleet.security.access_control import access_control_for_root
-
     endpoint = f"quic/127.0.0.1:{free_loopback_port()}"
     router = open_router(endpoint, secure_fleet.identity("router", "main"), access_control_for_root(secure_fleet.root))
     sessions = []

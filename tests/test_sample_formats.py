@@ -1,6 +1,7 @@
 """Pascal VOC and YOLO folders <-> Sample lists, and their errors."""
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -33,8 +34,6 @@ def test_round_trip(tmp_path, fmt):
 
 
 def test_voc_aliases_difficult_and_flat_layout(tmp_path):
-    import cv2
-
     img = np.zeros((40, 50, 3), np.uint8)
     cv2.imwrite(str(tmp_path / "a.png"), img)
     (tmp_path / "a.xml").write_text(

@@ -17,12 +17,34 @@ from __future__ import annotations
 import hashlib
 import time
 import types
+from concurrent.futures import ThreadPoolExecutor
 
+import numpy as np
 import pytest
+import zenoh
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+from safetensors.numpy import save
 
+from adapter_registry.sqlalchemy_store import open_store
+from cloud_tasknet.client import TaskNetClient
+from fleet.security.credentials import init_fleet, issue
+from fleet.security.signatures import signer_from_settings
+from fleet.services.adapter_listing import answer_versions
+from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
+from fleet.sim.dataset import render_samples
+from fleet.sim.environment import TARGET_ENVIRONMENTS
 from perception_common.transport import keys, wire
 from conditions import wait_for
 from conftest import router_round_trip, wait_for_subscriber
+from perception_common.transport.adapter_signature import sign_adapter
+from perception_common.transport.router import open_router
+from perception_common.transport.zenoh_config import client_config, free_loopback_port
+from robot_agent.adapter_cache import AdapterCache, CachedAdapter
+from robot_agent.adapter_fetch import AdapterFetchError, fetch_adapter
+from robot_agent.adapter_trust import AdapterTrust, UntrustedAdapter
+from robot_agent.agent import Agent
+from robot_agent.agent_config import AgentConfig
+from robot_agent.onboarding import OnboardingClient, OnboardingError
 
 
 def _wait(cond, timeout_s: float = 15.0) -> bool:
@@ -39,9 +61,6 @@ class _NoTaskNet:
 
 def _agent(fleet, session, robot, cache_dir, loads):
     """The real robot agent with its trust checks; the refiner loader records what it loads."""
-    from robot_agent.agent import Agent
-    from robot_agent.agent_config import AgentConfig
-
     cfg = AgentConfig(robot_id=robot, router=fleet.endpoint, cache_dir=str(cache_dir), credentials=fleet.identity("robot", robot))
     return Agent(cfg, session, types.SimpleNamespace(close=lambda: None), tasknet=_NoTaskNet(),
                  refiner_loader=lambda data: loads.append(data) or object())
@@ -49,8 +68,6 @@ def _agent(fleet, session, robot, cache_dir, loads):
 
 @pytest.fixture
 def orchestrator(tmp_path, secure_fleet, secure_session):
-    from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
-
     cfg = OrchestratorConfig(router=secure_fleet.endpoint, registry_url=f"sqlite:///{tmp_path / 'registry.db'}",
                              artifact_root=str(tmp_path / "artifacts"), upload_root=str(tmp_path / "uploads"),
                              min_samples=2, status_poll_s=0.5, credentials=secure_fleet.identity("orchestrator", "main"))
@@ -66,8 +83,6 @@ def orchestrator(tmp_path, secure_fleet, secure_session):
 
 def _register_signed(fleet, orch, robot: str, data: bytes):
     """A version registered and signed as a worker does (fleet/services/worker.py)."""
-    from fleet.security.signatures import signer_from_settings
-
     orch.store.ensure_robot(robot)
     ver = orch.store.register_version(robot, data, metrics={"adapted": {"map": 1.0}})
     signer = signer_from_settings("", fleet.identity("worker", "w1"), orch.config.artifact_root)
@@ -76,9 +91,6 @@ def _register_signed(fleet, orch, robot: str, data: bytes):
 
 def _adapter_bytes(tag: str, n: int = 256) -> bytes:
     """A small, valid safetensors file (the registry checks the format), distinct per ``tag``."""
-    import numpy as np
-    from safetensors.numpy import save
-
     return save({"w": np.arange(n, dtype=np.float32)}, metadata={"tag": tag})
 
 
@@ -91,13 +103,6 @@ def _rogue_adapter(robot: str, version: int, data: bytes, signature: str | None 
 
 # ------------------------------------------------------------------------------ identities
 def test_sessions_without_a_fleet_certificate_cannot_connect(secure_fleet, tmp_path):
-    from concurrent.futures import ThreadPoolExecutor
-
-    import zenoh
-
-    from fleet.security.credentials import init_fleet, issue
-    from perception_common.transport.zenoh_config import client_config
-
     # no client certificate at all (TLS to the router, trusting its CA)
     # Loopback rule: client_config (perception_common/transport/zenoh_config.py) turns multicast scouting and gossip off and connects only to the given endpoint.
     no_cert = client_config(secure_fleet.endpoint, 1500, secure_fleet.identity("robot", "x"))
@@ -170,9 +175,6 @@ def test_rogue_announcement_and_fetch_queryable_install_nothing(secure_fleet, se
 def compromised_router(secure_fleet):
     """A router with the fleet's TLS identity but no access control: what a compromised router
     (or a misconfigured one) lets through. Only the signature stands in the way."""
-    from perception_common.transport.router import open_router
-    from perception_common.transport.zenoh_config import free_loopback_port
-
     endpoint = f"tls/127.0.0.1:{free_loopback_port()}"
     router = open_router(endpoint, secure_fleet.identity("router", "main"), access_control=None)
     try:
@@ -186,13 +188,6 @@ def test_compromised_router_cannot_install_a_foreign_adapter(secure_fleet, secur
     queryables: unsigned, signed with another key, another robot's genuine signature, and a
     genuine fleet signature for a version the registry does not list. All refused, nothing
     cached; a forged cache is refused at restart."""
-    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
-
-    from fleet.security.signatures import signer_from_settings
-    from fleet.services.adapter_listing import answer_versions
-    from perception_common.transport.adapter_signature import sign_adapter
-    from robot_agent.adapter_cache import AdapterCache, CachedAdapter
-
     ep = compromised_router
     rogue = secure_session("robot", "x", endpoint=ep)
     data = _adapter_bytes("foreign")
@@ -229,7 +224,6 @@ def test_compromised_router_cannot_install_a_foreign_adapter(secure_fleet, secur
             assert _wait(lambda: len(agent.fetch_errors) > n), f"v{v}: the agent never finished the fetch"
             assert "signature" in agent.fetch_errors[-1]
         # a genuine fleet signature (a leaked worker key) for a version the registry does not list
-        from adapter_registry.sqlalchemy_store import open_store
 
         store = open_store(f"sqlite:///{tmp_path / 'registry.db'}", str(tmp_path / "art"))
         try:
@@ -271,15 +265,10 @@ def test_compromised_router_cannot_install_a_foreign_adapter(secure_fleet, secur
 
 # ------------------------------------------------------------------------------ attack 2
 def _samples(n: int = 3):
-    from fleet.sim.dataset import render_samples
-    from fleet.sim.environment import TARGET_ENVIRONMENTS
-
     return render_samples(TARGET_ENVIRONMENTS[0], n, 0)
 
 
 def test_upload_as_another_robot_is_refused(secure_fleet, secure_session, orchestrator):
-    from robot_agent.onboarding import OnboardingClient, OnboardingError
-
     x = secure_session("robot", "x")
     samples = _samples()
     for client in (OnboardingClient(x, "y"), OnboardingClient(x, "y", timeout_s=2.0, retries=1)):
@@ -302,9 +291,6 @@ def test_upload_as_another_robot_is_refused(secure_fleet, secure_session, orches
 
 # ------------------------------------------------------------------------------ attack 3
 def test_fetching_another_robots_adapter_is_refused(secure_fleet, secure_session, orchestrator):
-    from robot_agent.adapter_trust import AdapterTrust, UntrustedAdapter
-    from robot_agent.adapter_fetch import AdapterFetchError, fetch_adapter
-
     data = _adapter_bytes("y", 100_000)
     ver, _sig = _register_signed(secure_fleet, orchestrator, "y", data)
     orchestrator.store.set_alias("y", "champion", ver.version)
@@ -323,8 +309,6 @@ def test_fetching_another_robots_adapter_is_refused(secure_fleet, secure_session
 
 # ------------------------------------------------------------------------------ attack 4
 def test_hijacking_another_robots_upload_is_refused(secure_fleet, secure_session, orchestrator):
-    from robot_agent.onboarding import OnboardingClient
-
     x = secure_session("robot", "x")
     answered = []
 
@@ -345,8 +329,6 @@ def test_hijacking_another_robots_upload_is_refused(secure_fleet, secure_session
 def test_only_responders_serve_proposals(secure_fleet, secure_session):
     """A robot cannot declare a proposals queryable or a TaskNet presence token; a responder
     only its own."""
-    from cloud_tasknet.client import TaskNetClient
-
     asked = []
     x = secure_session("robot", "x")
     x.declare_queryable(keys.tasknet_proposals("evil"), lambda q: asked.append(1) or q.reply(q.key_expr, b"nan"), complete=True)
@@ -427,10 +409,6 @@ def test_only_workers_announce_champions(secure_fleet, secure_session):
 def test_router_process_enforces_the_rules_generated_from_the_credentials(secure_fleet, supervisor):
     """`fleet router --credentials ROOT` (a real router process): the rules come from the
     identities under ROOT."""
-    import zenoh
-
-    from perception_common.transport.zenoh_config import client_config, free_loopback_port
-
     endpoint = f"tls/127.0.0.1:{free_loopback_port()}"
     router = supervisor.start("router", ["router", "--listen", endpoint, "--credentials", str(secure_fleet.root)])
     supervisor.wait_for_line(router, "listening", 20)

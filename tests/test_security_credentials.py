@@ -6,9 +6,23 @@ import json
 import os
 import stat
 
+import numpy as np
 import pytest
+from cryptography import x509
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+from cryptography.x509.oid import NameOID
+from safetensors.numpy import save
 
+from adapter_registry.sqlalchemy_store import open_store
+from fleet.cli.main import main
 from fleet.security import credentials as creds
+from fleet.security.access_control import access_control
+from fleet.security.credentials import IdentityRef
+from fleet.security.signatures import SignatureStore
+from perception_common.transport import zenoh_config
+from perception_common.transport.adapter_signature import (SignatureError, load_private_key, load_public_key,
+                                                           sign_adapter, verify_adapter)
+from perception_common.transport.security import CredentialsError
 
 
 def _mode(path) -> int:
@@ -16,9 +30,6 @@ def _mode(path) -> int:
 
 
 def test_init_and_issue_write_private_keys_0600(tmp_path):
-    from cryptography import x509
-    from cryptography.x509.oid import NameOID
-
     root = tmp_path / "c"
     creds.init_fleet(root)
     robot = creds.issue(root, "robot", "r1")
@@ -59,8 +70,6 @@ def test_credentials_refuse_bad_input_and_overwrites(tmp_path):
 
 
 def test_credentials_cli(tmp_path, capsys):
-    from fleet.cli.main import main
-
     root = str(tmp_path / "c")
     assert main(["credentials", "init", "--root", root]) == 0
     assert main(["credentials", "issue", "robot", "r1", "--root", root]) == 0
@@ -75,9 +84,6 @@ def test_credentials_cli(tmp_path, capsys):
 
 
 def test_access_control_scopes_each_role():
-    from fleet.security.access_control import access_control
-    from fleet.security.credentials import IdentityRef
-
     ids = [IdentityRef("robot", "r1"), IdentityRef("orchestrator", "main"), IdentityRef("worker", "w1"),
            IdentityRef("responder", "t1"), IdentityRef("observer", "o"), IdentityRef("router", "main")]
     acl = access_control(ids)
@@ -109,11 +115,6 @@ def test_access_control_scopes_each_role():
 
 
 def test_adapter_signature_binds_robot_version_and_bytes(tmp_path):
-    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
-
-    from perception_common.transport.adapter_signature import (SignatureError, load_private_key, load_public_key,
-                                                               sign_adapter, verify_adapter)
-
     creds.init_fleet(tmp_path)
     key = load_private_key(tmp_path / "ca" / "fleet-signing.key")
     pub = load_public_key(tmp_path / "ca" / "fleet-signing.pub")
@@ -130,9 +131,6 @@ def test_adapter_signature_binds_robot_version_and_bytes(tmp_path):
 
 
 def test_zenoh_configs_with_credentials(tmp_path):
-    from perception_common.transport import zenoh_config
-    from perception_common.transport.security import CredentialsError
-
     creds.init_fleet(tmp_path)
     robot = str(creds.issue(tmp_path, "robot", "r1"))
     router = str(creds.issue(tmp_path, "router", "main"))
@@ -154,14 +152,6 @@ def test_zenoh_configs_with_credentials(tmp_path):
 
 
 def test_sign_a_version_registered_by_hand(tmp_path):
-    import numpy as np
-    from safetensors.numpy import save
-
-    from adapter_registry.sqlalchemy_store import open_store
-    from fleet.cli.main import main
-    from fleet.security.signatures import SignatureStore
-    from perception_common.transport.adapter_signature import load_public_key, verify_adapter
-
     root, art, url = str(tmp_path / "c"), str(tmp_path / "art"), f"sqlite:///{tmp_path / 'reg.db'}"
     args = ["--root", root, "--registry-url", url, "--artifact-root", art]
     assert main(["credentials", "sign", "r1", "1", *args]) == 2  # no fleet key yet

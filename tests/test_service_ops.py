@@ -15,11 +15,20 @@ import urllib.request
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
+from cloud_tasknet.client import TaskNetClient, TaskNetError
+from cloud_tasknet.responder import Responder, ResponderConfig
+from fleet.cli.main import build_parser
+from fleet.services.orchestrator import Orchestrator, OrchestratorConfig, open_registry
 from fleet.services.supervisor import ROOT
 from perception_common.runtime import metrics
 from perception_common.runtime.logs import configure_logging
 from perception_common.transport import keys, wire
 from perception_common.transport.zenoh_config import free_loopback_port
+from robot_agent.agent import Agent
+from robot_agent.agent_config import AgentConfig
+from test_agent_no_tasknet import _frames
+from test_fleet_worker import GOOD, _job, _worker
+from test_responder import FakeModel, synthetic_frame
 
 _ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}  # the installed package: no PYTHONPATH needed
 
@@ -87,8 +96,6 @@ def test_text_logs_and_bad_format(restore_logging) -> None:
 
 @pytest.mark.parametrize("argv", [["router"], ["tasknet", "serve"], ["orchestrator"], ["worker"], ["agent"]])
 def test_every_service_command_takes_the_ops_flags(argv) -> None:
-    from fleet.cli.main import build_parser
-
     args = build_parser(argv[0]).parse_args(argv + ["--log-format", "json", "--metrics-port", "9464", "-v"])
     assert (args.log_format, args.metrics_port, args.metrics_host, args.verbose) == ("json", 9464, "127.0.0.1", True)
     defaults = build_parser(argv[0]).parse_args(argv)
@@ -154,10 +161,6 @@ def test_endpoint_binds_loopback_and_port_zero_serves_nothing(endpoint) -> None:
 
 
 def test_responder_metrics(endpoint, open_session) -> None:
-    from cloud_tasknet.client import TaskNetClient, TaskNetError
-    from cloud_tasknet.responder import Responder, ResponderConfig
-    from test_responder import FakeModel, synthetic_frame
-
     before = scrape(endpoint)
     responder = Responder(open_session(), FakeModel(), ResponderConfig(responder_id="ops-r", max_k=50)).start()
     client = TaskNetClient(open_session(), timeout_s=5.0)
@@ -181,8 +184,6 @@ def test_responder_metrics(endpoint, open_session) -> None:
 
 
 def test_orchestrator_metrics(endpoint, tmp_path, open_session) -> None:
-    from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
-
     cfg = OrchestratorConfig(registry_url=f"sqlite:///{tmp_path / 'reg.db'}", artifact_root=str(tmp_path / "art"),
                              upload_root=str(tmp_path / "up"), status_poll_s=0.1)
     before = scrape(endpoint)
@@ -208,9 +209,6 @@ def test_orchestrator_metrics(endpoint, tmp_path, open_session) -> None:
 
 
 def test_worker_metrics_count_jobs_and_gate_outcomes(endpoint, tmp_path, zenoh_session) -> None:
-    from test_fleet_worker import GOOD, _job, _worker
-    from fleet.services.orchestrator import open_registry
-
     store = open_registry(f"sqlite:///{tmp_path / 'reg.db'}", str(tmp_path / "art"))
     try:
         before = scrape(endpoint)
@@ -230,10 +228,6 @@ def test_worker_metrics_count_jobs_and_gate_outcomes(endpoint, tmp_path, zenoh_s
 
 
 def test_agent_metrics_count_frames_by_mode(endpoint, tmp_path, open_session, no_champion_yet) -> None:
-    from robot_agent.agent import Agent
-    from robot_agent.agent_config import AgentConfig
-    from test_agent_no_tasknet import _frames
-
     no_champion_yet("ops-agent")
 
     before = scrape(endpoint)

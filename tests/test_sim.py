@@ -6,9 +6,11 @@ import json
 import numpy as np
 import pytest
 
+from fleet.cli.main import main
 from fleet.sim.dataset import frame_seed, general_samples, load_or_render, render_samples
 from fleet.sim.environment import (GENERAL_SEGMENTS, TARGET_ENVIRONMENTS, Environment, EnvironmentError,
                                    list_environments, load_environment)
+from fleet.sim.presets import PRESETS, build
 from fleet.sim.render import H, W, render_frame
 from perception_common.samples import read_coco, validate_sample, write_coco
 
@@ -172,8 +174,6 @@ def test_general_samples_tagged_by_segment(tmp_path):
 
 
 def test_cli_render_preview_stats_and_bad_file(tmp_path, capsys):
-    from fleet.cli.main import main
-
     assert main(["sim", "list"]) == 0
     assert "e1_dark_corridor" in capsys.readouterr().out
     assert main(["sim", "render", "--env", "house2", "--n", "3", "--seed", "1", "--out", str(tmp_path / "c")]) == 0
@@ -190,8 +190,6 @@ def test_cli_render_preview_stats_and_bad_file(tmp_path, capsys):
 
 def test_shipped_json_files_match_presets():
     """fleet/sim/environments/*.json are generated from fleet/sim/presets.py: they must not drift."""
-    from fleet.sim.presets import PRESETS, build
-
     assert set(PRESETS) <= set(list_environments())
     for name in PRESETS:
         assert load_environment(name) == build(name), f"{name}.json differs from presets.py; run python -m fleet.sim.presets"

@@ -8,13 +8,16 @@ import math
 import numpy as np
 import pytest
 import torch
+from safetensors.torch import save_file
 
 from cloud_tasknet.anchors import AnchorGenerator, anchor_shapes, box_iou, decode, encode, grid_anchors
 from cloud_tasknet.inference import ProposalModel
 from cloud_tasknet.model import TaskNet, TaskNetConfig, count_parameters
+from cloud_tasknet.torchvision_backend import TorchvisionProposalModel, detections_to_rows
 from cloud_tasknet.training import (TaskNetTrainConfig, assign_targets, augment, evaluate_loss, expected_calibration_error,
                                     fit_platt, prepare_samples, train_tasknet)
 from cloud_tasknet.weights import WeightsError, load_tasknet, save_tasknet
+from fleet.cli.main import main
 from perception_common.samples import Sample
 
 # a small, fast variant for the tests (same code paths as the default)
@@ -246,8 +249,6 @@ def test_prepare_samples_rescales_boxes():
 
 # ------------------------------------------------------------------ torchvision backend
 def test_torchvision_rows_conversion():
-    from cloud_tasknet.torchvision_backend import detections_to_rows
-
     boxes = np.array([[0, 0, 10, 20], [10, 10, 30, 50]], np.float32)
     rows = detections_to_rows(boxes, np.array([0.2, 0.9], np.float32), np.array([1, 2]), 100, 50, k=300)
     assert rows.shape == (2, 7) and rows[0, 4] == pytest.approx(0.9)
@@ -258,10 +259,6 @@ def test_torchvision_rows_conversion():
 @pytest.mark.torchvision
 def test_torchvision_backend_raw_proposals(tmp_path):
     pytest.importorskip("torchvision")
-    from safetensors.torch import save_file
-
-    from cloud_tasknet.torchvision_backend import TorchvisionProposalModel
-
     torch.manual_seed(0)
     ref = TorchvisionProposalModel(None, min_size=240, max_size=320)
     assert ref.model.roi_heads.nms_thresh == 1.0 and ref.model.roi_heads.score_thresh == 0.0
@@ -278,8 +275,6 @@ def test_torchvision_backend_raw_proposals(tmp_path):
 
 # ------------------------------------------------------------------------------- CLI
 def test_cli_reports_bad_input_with_exit_codes(tmp_path, capsys):
-    from fleet.cli.main import main
-
     assert main(["tasknet", "eval", "--weights", str(tmp_path / "none.safetensors"), "--envs", "general"]) == 3
     assert "no such weights file" in capsys.readouterr().err
     bad = tmp_path / "bad.json"

@@ -8,12 +8,14 @@ import weakref
 import cv2
 import numpy as np
 import pytest
+import perception_common.samples as samples_mod
 from image_bombs import header_bomb
 
 from fleet.services.uploads import UploadError, UploadStore, read_accepted
 from perception_common.images import ImageLimits
 from perception_common.sample_formats import read_voc, write_voc
 from perception_common.samples import Sample, SampleError, read_coco
+from perception_common.transport import wire
 from perception_common.transport.bundle import BundleError, BundleFile, Manifest, bundle_from_files, iter_chunks
 
 
@@ -156,8 +158,6 @@ def test_non_utf8_yolo_label_is_a_bad_sample_file(tmp_path):
 
 def test_accepted_upload_is_streamed_one_sample_at_a_time(tmp_path, monkeypatch):
     """The commit never holds all decoded images: each is written before the next is read."""
-    import perception_common.samples as samples_mod
-
     decoded, alive_at_add = [], []
     real_decode, real_add = samples_mod.decode_image, samples_mod.CocoWriter.add
 
@@ -200,8 +200,6 @@ def test_a_worker_reads_back_an_image_whose_png_exceeds_the_upload_byte_cap(tmp_
 
 
 def test_refusal_messages_fit_the_wire():
-    from perception_common.transport import wire
-
     e = UploadError("bad_samples", "x" * 9000)
     assert len(str(e)) == UploadError.MAX_MESSAGE
     assert wire.decode(wire.encode(wire.UploadError(e.code, str(e)))).code == "bad_samples"

@@ -15,8 +15,12 @@ import numpy as np
 import pytest
 
 import spec_client
+from cloud_tasknet.client import TaskNetClient
+from cloud_tasknet.responder import load_model
 from conditions import wait_for
+from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
 from test_responder import serve, simulated_frame  # noqa: F401 - serve is a fixture
+from test_responder import FakeModel
 from wire_vectors import build_vectors, load_vectors
 
 from perception_common.transport import wire
@@ -104,8 +108,6 @@ def test_spec_client_imports_nothing_of_the_project() -> None:
 # -- the spec client against the project's responder ---------------------------------------
 @pytest.fixture(scope="module")
 def real_model():
-    from cloud_tasknet.responder import load_model
-
     trained = ROOT / "weights" / "tasknet_general.safetensors"
     return load_model(str(trained) if trained.is_file() else "random:0")
 
@@ -122,7 +124,6 @@ def _jpeg(seed: int) -> bytes:
 
 
 def test_spec_client_gets_proposals_from_the_real_responder(serve, spec_session, real_model) -> None:  # noqa: F811
-    from cloud_tasknet.client import TaskNetClient
 
     _responder, session = serve(real_model, "spec-0")
     assert wait_for(lambda: "spec-0" in spec_client.discover_responders(spec_session, 1.0), 15.0)
@@ -149,7 +150,6 @@ def test_spec_client_gets_proposals_from_the_real_responder(serve, spec_session,
 
 
 def test_spec_client_decodes_error_replies(serve, spec_session) -> None:  # noqa: F811
-    from test_responder import FakeModel
 
     serve(FakeModel(), "spec-1", max_k=50)
     image = _jpeg(1)
@@ -185,8 +185,6 @@ def test_spec_client_reads_retry_after_from_a_busy_vector() -> None:
 def test_spec_client_queries_the_orchestrator(tmp_path, open_session, spec_session) -> None:
     """Beyond TaskNet: a job query on fleet/robot/<robot>/jobs (§6 JobStatusQuery) gets
     ErrorReply not_found for a robot the registry does not know, then a JobList."""
-    from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
-
     cfg = OrchestratorConfig(registry_url=f"sqlite:///{tmp_path / 'reg.db'}", artifact_root=str(tmp_path / "art"),
                              upload_root=str(tmp_path / "up"))
     orch = Orchestrator(cfg, open_session()).start()

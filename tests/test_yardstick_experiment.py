@@ -1,8 +1,10 @@
 """The yardstick experiment's summary, targets and table on hand-built per-environment figures."""
+
+import json
 import numpy as np
 import pytest
 
-from fleet.experiments.yardstick import markdown, oracle_predictions, summarise, topk_recall
+from fleet.experiments.yardstick import combine_runs, markdown, oracle_predictions, summarise, topk_recall
 from perception_common.samples import Sample
 
 
@@ -48,10 +50,6 @@ def test_ceilings_on_a_hand_case():
 
 
 def test_combine_runs_overrides_methods_and_keeps_others_out_of_the_mean(tmp_path):
-    import json
-
-    from fleet.experiments.yardstick import combine_runs
-
     per_env, boots = _doc()
     per_env = {"e1_dark_corridor": per_env["a"], "x9_never_seen": per_env["b"]}
     boots = {"e1_dark_corridor": boots["a"], "x9_never_seen": boots["b"]}

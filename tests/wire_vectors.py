@@ -16,10 +16,13 @@ bumped, never to make a failing test pass.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
 import numpy as np
+
+from perception_common.transport import wire
 
 ROOT = Path(__file__).resolve().parents[1]
 VECTORS_PATH = ROOT / "docs" / "wire-vectors.json"
@@ -27,8 +30,6 @@ SHA = "9f86d081884c7d659a2feaa0c55ad015a3bf4f1b2b0b822cd15d6c15b0f00a08"  # sha2
 
 
 def _messages() -> list[tuple[str, object]]:
-    from perception_common.transport import wire
-
     proposals = np.array([[0.5, 0.5, 0.25, 0.75, 0.875, 0.125, 0.75],
                           [0.25, 0.5, 0.125, 0.5, 0.5, 0.5, 0.25]], np.float32)
     boxes = np.array([[16.0, 8.0, 96.0, 232.0, 0.90625, 1.0]], np.float32)
@@ -75,8 +76,6 @@ def _messages() -> list[tuple[str, object]]:
 
 def describe(msg: object) -> dict:
     """A message's fields as plain JSON (bytes -> {"hex"}, arrays -> {"dtype", "shape", "values"})."""
-    import dataclasses
-
     out = {}
     for f in dataclasses.fields(msg):  # type: ignore[arg-type]
         value = getattr(msg, f.name)
@@ -89,8 +88,6 @@ def describe(msg: object) -> dict:
 
 
 def build_vectors() -> list[dict]:
-    from perception_common.transport import wire
-
     vectors = []
     for name, msg in _messages():
         frame = wire.encode(msg)
@@ -104,8 +101,6 @@ def load_vectors() -> list[dict]:
 
 
 def main() -> int:
-    from perception_common.transport import wire
-
     doc = {"format_version": wire.FORMAT_VERSION, "spec": "docs/wire-format.md", "vectors": build_vectors()}
     VECTORS_PATH.write_text(json.dumps(doc, indent=1) + "\n")
     print(f"wrote {len(doc['vectors'])} vectors to {VECTORS_PATH.relative_to(ROOT)}")

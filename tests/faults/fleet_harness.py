@@ -12,8 +12,13 @@ import os
 from pathlib import Path
 from typing import Any, Callable
 
+import zenoh
 from conditions import wait_for
+from adapter_registry.sqlalchemy_store import open_store
 from fleet.services.supervisor import ROOT, Child, Supervisor
+from fleet.sim.dataset import render_samples
+from perception_common.transport.zenoh_config import client_config, free_loopback_port
+from robot_agent.onboarding import OnboardingClient
 
 TASKNET_WEIGHTS = ROOT / "weights" / "tasknet_general.safetensors"
 R2SNET_WEIGHTS = ROOT / "weights" / "r2snet_pretrained.safetensors"
@@ -32,8 +37,6 @@ def until(cond: Callable[[], Any], timeout_s: float, what: str) -> Any:
 
 class Fleet:
     def __init__(self, out: Path, min_samples: int = 8):
-        from perception_common.transport.zenoh_config import free_loopback_port
-
         self.out = Path(out)
         self.router = f"tcp/127.0.0.1:{free_loopback_port()}"
         self.registry_url = f"sqlite:///{self.out / 'registry.db'}"
@@ -91,10 +94,6 @@ class Fleet:
 
     # -- clients ------------------------------------------------------------------------------
     def session(self) -> Any:
-        import zenoh
-
-        from perception_common.transport.zenoh_config import client_config
-
         # Loopback rule: client_config (perception_common/transport/zenoh_config.py) turns multicast scouting and gossip off and connects only to the given endpoint.
         s = zenoh.open(client_config(self.router, connect_timeout_ms=10_000))
         self._sessions.append(s)
@@ -103,19 +102,13 @@ class Fleet:
     @property
     def store(self) -> Any:
         if self._store is None:
-            from adapter_registry.sqlalchemy_store import open_store
-
             self._store = open_store(self.registry_url, self.artifact_root)
         return self._store
 
     def samples(self, n: int = 12, seed: int = 0) -> list:
-        from fleet.sim.dataset import render_samples
-
         return render_samples(ENVIRONMENT, n, seed)
 
     def onboard(self, session: Any, robot: str, samples: list | None = None, **kw: Any) -> Any:
-        from robot_agent.onboarding import OnboardingClient
-
         return OnboardingClient(session, robot, timeout_s=10.0).upload_samples(
             samples if samples is not None else self.samples(), ENVIRONMENT, **kw)
 

@@ -13,6 +13,7 @@ import pytest
 
 from fleet_harness import R2SNET_WEIGHTS, Fleet, until
 from perception_common.transport import keys, wire
+from robot_agent.onboarding import OnboardingError
 
 pytestmark = [pytest.mark.faults, pytest.mark.timeout(600)]
 
@@ -132,8 +133,6 @@ def test_every_component_recovers_after_a_router_restart(fleet):
 
 # -- orchestrator -----------------------------------------------------------------------------
 def test_orchestrator_killed_mid_upload_registers_nothing_and_its_restart_cleans_staging(fleet):
-    from robot_agent.onboarding import OnboardingError
-
     fleet.start_router()
     orch = fleet.start_orchestrator()
     s = fleet.session()

@@ -26,6 +26,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from fleet.security.credentials import identity_folder, init_fleet, issue
 from fleet.services.supervisor import ROOT, Child, Supervisor
 
 LINKS = {"b1": 1, "b2": 2, "workers": 3}  # namespace -> third octet of its link to the cloud
@@ -113,8 +114,6 @@ class Mesh:
 
     # -- credentials -----------------------------------------------------------------------------
     def issue_credentials(self, robots: dict[str, list[str]]) -> None:
-        from fleet.security.credentials import init_fleet, issue
-
         init_fleet(self.creds)
         issue(self.creds, "router", "cloud", hosts=tuple(cloud_ip(n) for n in LINKS))
         for b in robots:
@@ -126,8 +125,6 @@ class Mesh:
             issue(self.creds, role, ident)
 
     def identity(self, role: str, ident: str) -> str:
-        from fleet.security.credentials import identity_folder
-
         return str(identity_folder(self.creds, role, ident))
 
     # -- PostgreSQL in the cloud namespace -------------------------------------------------------

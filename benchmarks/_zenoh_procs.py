@@ -86,9 +86,10 @@ def stop(child: Child) -> str:
 
 def bench_frame(seed: int = 0) -> np.ndarray:
     """A 320x240 BGR frame: the simulated door world if fleet.sim renders one, else a drawing."""
+    # lazy: loads OpenCV and fleet.sim, which only the benchmarks that send a frame need
     import cv2
 
-    try:
+    try:  # lazy: as OpenCV above
         from fleet.sim.environment import list_environments, load_environment
         from fleet.sim.render import render_frame
 

@@ -55,7 +55,8 @@ class TorchvisionProposalModel(TopKProposer):
     def __init__(self, weights: str | Path | None, builder: str = "fasterrcnn_resnet50_fpn", num_classes: int = 3,
                  top_k: int = 300, min_size: int | None = None, max_size: int | None = None,
                  model_id: str | None = None, model_version: str | None = None, batch_size: int = 4):
-        import torchvision  # noqa: F401  - a clear ImportError when the extra is missing
+        # lazy: torchvision is the optional extra; without it this raises a clear ImportError here
+        import torchvision  # noqa: F401
         from torchvision.models import detection
 
         build = getattr(detection, builder, None)

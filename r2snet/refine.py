@@ -238,6 +238,7 @@ class Refiner:
         if fuse:  # the fused copy is ours: channels-last convolutions take oneDNN's faster CPU
             # path (measured ~1.2-1.6x for BFNet), same outputs up to float rounding; weights
             # prepacked once instead of reordered on every call (r2snet/packed_conv.py)
+            # lazy: loads torch, which importing this module does not (the agent's settings use it)
             from r2snet.packed_conv import prepack_convolutions
 
             self.model.bfnet.to(memory_format=torch.channels_last).to(self._dtype)

@@ -13,6 +13,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     tasknet_training.register_train(verbs.add_parser("train", help="train the built-in TaskNet on the general domain"))
     tasknet_training.register_eval(verbs.add_parser("eval", help="mAP of a TaskNet on general and target environments"))
     # serve: cloud_tasknet/responder.py (the Zenoh queryable)
+    # lazy: loads zenoh and torch; only `fleet tasknet` registers this
     from cloud_tasknet import responder
 
     responder.register_serve(verbs.add_parser("serve", help="serve TaskNet proposals over Zenoh"))

@@ -29,9 +29,15 @@ from typing import Callable
 import numpy as np
 import torch
 
+from cloud_tasknet.inference import ProposalModel
+from fleet.sim.dataset import render_samples
+from fleet.sim.randomise import random_environment
 from perception_common.yardstick import Scored, bootstrap_weights, interval, paired_difference
-from r2snet.anchored import AnchoredData, AnchoredHead, door_keepers, fit_standardisation, head_loss, predict
+from r2snet.adaptation import load_pretrained
+from r2snet.anchored import (AnchoredData, AnchoredHead, build_anchored_data, door_keepers, fit_standardisation,
+                             head_loss, predict)
 from r2snet.evaluation import TP_GRID
+from r2snet.training import build_data, compute_features
 
 Log = Callable[[str], None]
 DOOR_TARGETS = ("binary", "soft", "iou", "keeper")
@@ -78,10 +84,6 @@ def door_targets(name: str, relabel: torch.Tensor, iou: torch.Tensor,
 def build_buildings(cfg: AnchoredPriorConfig, tasknet, pretrained, log: Log = print) -> tuple[AnchoredData, np.ndarray]:
     """Render every randomised building, propose, and build the head's data (mirrored too)
     -> (AnchoredData of all frames, building index of each frame)."""
-    from fleet.sim.dataset import render_samples
-    from fleet.sim.randomise import random_environment
-    from r2snet.anchored import build_anchored_data
-    from r2snet.training import build_data, compute_features
 
     parts, building = [], []
     for a in range(0, cfg.n_buildings, 10):  # ten buildings at a time bound the memory of the images
@@ -157,8 +159,6 @@ def train_prior(train: AnchoredData, val: AnchoredData, target: str, cfg: Anchor
 
 def run_anchored_prior(cfg: AnchoredPriorConfig, log: Log = print) -> dict:
     """-> {"config", "untrained", "targets": {target: [per-epoch figures]}, "best", "seconds"}."""
-    from cloud_tasknet.inference import ProposalModel
-    from r2snet.adaptation import load_pretrained
 
     t0 = time.monotonic()
     tasknet = ProposalModel.from_weights(cfg.tasknet, top_k=cfg.k)

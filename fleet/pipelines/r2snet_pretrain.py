@@ -243,6 +243,7 @@ def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> di
         stages.record("render", time.monotonic() - t, _cpu_seconds() - c, {"n_images": len(samples)})
 
     # 1. leave-one-out TaskNets -> proposals of each held-out fold (a fold = one segment by default)
+    # lazy: loads torch, which importing this module does not
     from cloud_tasknet.weights import save_tasknet
 
     mcfg = R2SNetConfig(pooling=cfg.pooling, image_size=cfg.image_size)

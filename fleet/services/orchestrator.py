@@ -74,10 +74,8 @@ class OrchestratorConfig:
 
 
 def open_registry(url: str, artifact_root: str):
-    try:  # lazy: loads SQLAlchemy, which importing this module does not
-        from adapter_registry import open_store
-    except ImportError:
-        from adapter_registry.sqlalchemy_store import open_store
+    # lazy: loads SQLAlchemy, which importing this module does not
+    from adapter_registry import open_store
 
     return open_store(url, artifact_root)
 

@@ -146,9 +146,10 @@ def bench_ours(url: str, workdir: Path, robots: int, versions: int, lookups: int
         metrics = metrics_for(rng)
         reg = timed(lambda i: store.register_version(reg_robots[i], tiny_safetensors(i), metrics=metrics,
                                                      config=CONFIG, dataset_fingerprint="bench"), registrations)
+        deep = max(1, robots // 100)  # a page deep in the list (page 1 for a small fixture)
         pages = {
             "robots page 1 (50)": summary(timed(lambda i: store.list_robots(1, 50), 50)),
-            f"robots page {robots // 100} (50)": summary(timed(lambda i: store.list_robots(robots // 100, 50), 50)),
+            f"robots page {deep} (50)": summary(timed(lambda i: store.list_robots(deep, 50), 50)),
             "versions of a robot, page 1 (20)": summary(timed(lambda i: store.list_versions(sample[i], 1, 20), 50)),
         }
         if store.engine.dialect.name == "sqlite":

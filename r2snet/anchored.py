@@ -50,7 +50,7 @@ from r2snet.adapters import KIND_ANCHORED
 from r2snet.refine import Detections, Refiner, RefineConfig
 
 N_FEATURES = 3 + 10 + 2 + 2 + 4
-DOOR_TARGETS = ("keeper", "binary")
+DOOR_TARGETS = ("keeper", "binary", "soft", "iou")  # see door_targets
 
 
 class AnchoredHead(nn.Module):
@@ -103,7 +103,7 @@ class AnchoredTrainConfig:
     flip: bool = True  # mirrored images as extra training rows
     nms_iou: float = 0.5
     decoding: str = "dual"
-    door_target: str = "keeper"  # see head_loss / door_keepers; "binary": every box at IoU >= 0.5
+    door_target: str = "keeper"  # one of DOOR_TARGETS (door_targets); the others are for experiments
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -153,6 +153,28 @@ def door_keepers(data: AnchoredData) -> tuple[torch.Tensor, torch.Tensor]:
     return iou_best, keeper
 
 
+def door_targets(name: str, relabel: torch.Tensor, iou: torch.Tensor,
+                 keeper: torch.Tensor | None = None) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """(door target [N, k], door weight [N, k]) of the door target ``name`` (``iou`` and
+    ``keeper`` from ``door_keepers``); (None, None): head_loss's own binary target.
+
+    - ``keeper`` (shipped): each door's best proposal 1, background 0, the door's other boxes
+      left out (weight 0);
+    - ``binary``: every box at IoU >= 0.5 with a GT is a door;
+    - ``soft``: (IoU - 0.3) / 0.4 clipped to [0, 1];
+    - ``iou``: the IoU itself on boxes that match a door, else 0."""
+    if name == "binary":
+        return None, None
+    if name == "soft":
+        return ((iou - 0.3) / 0.4).clamp(0.0, 1.0), None
+    if name == "iou":
+        return torch.where(relabel > 0, iou, torch.zeros_like(iou)), None
+    if name != "keeper":
+        raise ValueError(f"door target must be one of {DOOR_TARGETS}, got {name!r}")
+    keeper = keeper.float()
+    return keeper, (relabel == 0).float() + keeper
+
+
 def head_loss(head: AnchoredHead, x: torch.Tensor, proposals: torch.Tensor, valid: torch.Tensor,
               relabel: torch.Tensor, door_target: torch.Tensor | None = None,
               door_weight: torch.Tensor | None = None) -> torch.Tensor:
@@ -189,10 +211,7 @@ def train_head(data: AnchoredData, epochs: int, cfg: AnchoredTrainConfig,
     opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     saved = {0: {k: v.clone() for k, v in head.state_dict().items()}} if 0 in checkpoints else {}
     n = len(data)
-    target = weight = None
-    if cfg.door_target == "keeper":
-        target = door_keepers(data)[1].float()
-        weight = (data.relabel == 0).float() + target
+    target, weight = door_targets(cfg.door_target, data.relabel, *door_keepers(data))
     for epoch in range(1, epochs + 1):
         head.train()
         for idx in torch.randperm(n, generator=gen).split(cfg.batch_size):

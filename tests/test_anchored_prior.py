@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from fleet.cli.main import main
-from fleet.experiments.anchored_prior import AnchoredPriorConfig, door_targets
+from fleet.experiments.anchored_prior import AnchoredPriorConfig
+from r2snet.anchored import door_targets
 from fleet.sim.environment import Environment
 from fleet.sim.randomise import SEED_OFFSET, random_environment
 from fleet.sim.render import render_frame

@@ -48,7 +48,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.set_defaults(func=_yardstick)
 
     # lazy: loads torch (only `fleet experiments` registers this)
-    from fleet.experiments.anchored_prior import DOOR_TARGETS, AnchoredPriorConfig
+    from fleet.experiments.anchored_prior import AnchoredPriorConfig
+    from r2snet.anchored import DOOR_TARGETS
 
     p = verbs.add_parser("anchored-prior", help="pre-train the anchored head on randomised buildings, score it on held-out ones")
     add_config_flags(p, AnchoredPriorConfig, skip=("targets",))

@@ -34,13 +34,12 @@ from fleet.sim.dataset import render_samples
 from fleet.sim.randomise import random_environment
 from perception_common.yardstick import Scored, bootstrap_weights, interval, paired_difference
 from r2snet.adaptation import load_pretrained
-from r2snet.anchored import (AnchoredData, AnchoredHead, build_anchored_data, door_keepers, fit_standardisation,
-                             head_loss, predict)
+from r2snet.anchored import (DOOR_TARGETS, AnchoredData, AnchoredHead, AnchoredTrainConfig, build_anchored_data,
+                             door_keepers, door_targets, fit_standardisation, head_loss, predict, train_head)
 from r2snet.evaluation import TP_GRID
 from r2snet.training import build_data, compute_features
 
 Log = Callable[[str], None]
-DOOR_TARGETS = ("binary", "soft", "iou", "keeper")
 
 
 @dataclass
@@ -52,7 +51,7 @@ class AnchoredPriorConfig:
     lr: float = 1e-3
     weight_decay: float = 0.01
     batch_size: int = 16
-    targets: tuple[str, ...] = DOOR_TARGETS
+    targets: tuple[str, ...] = ("binary", "soft", "iou", "keeper")  # r2snet.anchored.door_targets
     k: int = 30
     seed: int = 0
     n_boot: int = 1000
@@ -66,19 +65,6 @@ class AnchoredPriorConfig:
             raise ValueError(f"unknown door targets {sorted(bad)}; choose from {DOOR_TARGETS}")
         if not 0 < self.val_buildings < self.n_buildings:
             raise ValueError(f"val_buildings must be in 1..n_buildings-1, got {self.val_buildings} of {self.n_buildings}")
-
-
-def door_targets(name: str, relabel: torch.Tensor, iou: torch.Tensor,
-                 keeper: torch.Tensor | None = None) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-    """(door target [N, k], door weight [N, k]) of ``name``; None: the shipped binary form."""
-    if name == "binary":
-        return None, None
-    if name == "soft":
-        return ((iou - 0.3) / 0.4).clamp(0.0, 1.0), None
-    if name == "iou":
-        return torch.where(relabel > 0, iou, torch.zeros_like(iou)), None
-    keeper = keeper.float()
-    return keeper, (relabel == 0).float() + keeper
 
 
 def build_buildings(cfg: AnchoredPriorConfig, tasknet, pretrained, log: Log = print) -> tuple[AnchoredData, np.ndarray]:
@@ -126,26 +112,17 @@ def _evaluate(head: AnchoredHead, val: AnchoredData, weights: np.ndarray,
 
 def train_prior(train: AnchoredData, val: AnchoredData, target: str, cfg: AnchoredPriorConfig, weights: np.ndarray,
                 reference: Scored, log: Log = print) -> list[dict]:
-    """Train a fresh head on ``train`` with door target ``target``; held-out figures per epoch."""
-    torch.manual_seed(cfg.seed)
-    gen = torch.Generator().manual_seed(cfg.seed)
-    head = AnchoredHead()
-    fit_standardisation(head, train)
-    opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    t_train, w_train = door_targets(target, train.relabel, *door_keepers(train))
+    """Train a fresh head on ``train`` with door target ``target`` (the adapter's own
+    ``train_head``); held-out figures per epoch."""
+    epochs = range(1, cfg.epochs + 1)
+    tcfg = AnchoredTrainConfig(lr=cfg.lr, weight_decay=cfg.weight_decay, batch_size=cfg.batch_size, door_target=target,
+                               seed=cfg.seed)
+    _, states = train_head(train, cfg.epochs, tcfg, checkpoints=epochs)
     t_val, w_val = door_targets(target, val.relabel, *door_keepers(val))
-    pick = lambda t, idx: None if t is None else t[idx]  # noqa: E731
     history = []
-    for epoch in range(1, cfg.epochs + 1):
-        head.train()
-        for idx in torch.randperm(len(train), generator=gen).split(cfg.batch_size):
-            mirror = torch.rand(len(idx), generator=gen) < 0.5
-            x = torch.where(mirror[:, None, None], train.x_flip[idx], train.x[idx])
-            loss = head_loss(head, x, train.proposals[idx], train.valid[idx], train.relabel[idx],
-                             pick(t_train, idx), pick(w_train, idx))
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+    for epoch in epochs:
+        head = AnchoredHead(tcfg.hidden, tcfg.dropout)
+        head.load_state_dict(states[epoch])
         head.eval()
         with torch.no_grad():
             val_loss = float(head_loss(head, val.x, val.proposals, val.valid, val.relabel, t_val, w_val))

@@ -136,8 +136,14 @@ def pytest_configure(config) -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
+def pytest_collection_modifyitems(session, config, items) -> None:
+    """Modules with ``EARLY_COMMANDS`` run last (otherwise in file order), so that their
+    commands have the rest of the suite to finish on the other core."""
+    items.sort(key=lambda item: bool(getattr(getattr(item, "module", None), "EARLY_COMMANDS", None)))
+
+
 def pytest_collection_finish(session) -> None:
-    """Start the ``EARLY_COMMANDS`` of the modules with a selected test (tests/early_commands.py)."""
+    """Queue the ``EARLY_COMMANDS`` of the modules with a selected test (tests/early_commands.py)."""
     if session.config.option.collectonly:
         return
     # lazy: pytest_sessionfinish stops early commands only where this import made them possible

@@ -1,21 +1,19 @@
 """The wheel works outside the checkout: weights resolve from the installed package, `fleet
 --version` reads the installed metadata, and `fleet tasknet eval` runs from a folder that has
-no weights/ of its own. Nothing is downloaded: the wheel is built without build isolation and
-installed with --no-deps --no-index; its dependencies come from this project's venv."""
+no weights/ of its own (tests/wheel_check.py builds, installs and runs it; nothing is
+downloaded)."""
 from __future__ import annotations
 
+import json
 import os
-import shutil
-import subprocess
 import sys
-import sysconfig
 import tomllib
-import zipfile
 from importlib.metadata import version
 from pathlib import Path
 
 import pytest
 
+from early_commands import early_result
 from fleet.cli.main import main
 from perception_common import weights_path
 from perception_common.weights_path import resolve_weights
@@ -59,64 +57,41 @@ def test_fleet_version_and_weights_dir_flag(capsys, tmp_path, monkeypatch) -> No
 
 
 # -- the wheel, installed into a fresh venv ----------------------------------------------------
-def _source_copy(dest: Path) -> Path:
-    """The files git would commit (tracked and new, not ignored): no build/ leftovers."""
-    listed = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"], cwd=ROOT,
-                            capture_output=True, check=True).stdout.decode().split("\0")
-    for rel in filter(None, listed):
-        src = ROOT / rel
-        if src.is_file():
-            (dest / rel).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(src, dest / rel)
-    return dest
+def _wheel_check_argv(out_dir: Path) -> list[str]:
+    return [sys.executable, str(Path(__file__).with_name("wheel_check.py")), str(out_dir)]
+
+
+# building, installing and running the wheel takes ~6 s, mostly in child processes: conftest
+# starts it when collection ends, beside the rest of the suite
+EARLY_COMMANDS = {"wheel_check": _wheel_check_argv}
 
 
 def _project_version() -> str:
     return tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
 
 
-def _clean_env() -> dict:
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", weights_path.ENV_DIR, "R2SNET_PRETRAINED")}
-    env["PIP_NO_INDEX"] = "1"  # never ask an index
-    return env
-
-
-def test_wheel_installs_and_runs_outside_the_checkout(tmp_path) -> None:
-    env = _clean_env()
-    src = _source_copy(tmp_path / "src")
-    dist = tmp_path / "dist"
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "--no-index",
-                    "-w", str(dist), str(src)], check=True, env=env, capture_output=True, timeout=300)
-    (wheel,) = dist.glob("door_fleet-*.whl")
-    size_mb = wheel.stat().st_size / 2**20
+def test_wheel_installs_and_runs_outside_the_checkout() -> None:
+    returncode, _out, stderr, out_dir = early_result("wheel_check", _wheel_check_argv)
+    assert returncode == 0, stderr[-2000:]
+    report = json.loads((out_dir / "report.json").read_text())
+    assert report["build"]["returncode"] == 0, report["build"]["stderr"]
+    wheel = report["wheel"]
+    size_mb = wheel["bytes"] / 2**20
     assert size_mb < MAX_WHEEL_MB, f"wheel of {size_mb:.1f} MiB"
-    names = set(zipfile.ZipFile(wheel).namelist())
+    names = set(wheel["files"])
     assert {f"perception_common/bundled_weights/{n}" for n in WEIGHTS} <= names
     assert "fleet/sim/environments/house1.json" in names
     assert not any(n.startswith(("tests/", "benchmarks/", "weights/", "build/")) for n in names)
+    assert report["install"]["returncode"] == 0, report["install"]["stderr"]
 
-    venv = tmp_path / "venv"
-    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, env=env, timeout=120)
-    site = Path(subprocess.run([str(venv / "bin" / "python"), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-                               check=True, capture_output=True, text=True, env=env).stdout.strip())
-    # dependencies (torch, zenoh, ...) from this project's venv; its own packages are not on
-    # that path (the editable install's finder lives in a .pth that this line does not run)
-    (site / "project_deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
-    subprocess.run([sys.executable, "-m", "pip", "--python", str(venv / "bin" / "python"), "install", "-q", "--no-deps",
-                    "--no-index", str(wheel)], check=True, env=env, capture_output=True, timeout=300)
-
-    elsewhere = tmp_path / "elsewhere"
-    elsewhere.mkdir()
-    fleet = str(venv / "bin" / "fleet")
-    out = subprocess.run([fleet, "--version"], cwd=elsewhere, env=env, capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0 and out.stdout.strip() == f"fleet (door-fleet) {_project_version()}", out
-    where = subprocess.run([str(venv / "bin" / "python"), "-c", "import fleet, r2snet.model as m; "
-                            "print(fleet.__file__); print(m.default_pretrained_path())"],
-                           cwd=elsewhere, env=env, capture_output=True, text=True, timeout=60, check=True).stdout.split()
-    assert all(p.startswith(str(site)) for p in where), where
-    ev = subprocess.run([fleet, "tasknet", "eval", "--n", "5", "--workers", "1", "--threads", "1", "--cache-dir", str(tmp_path / "cache")],
-                        cwd=elsewhere, env=env, capture_output=True, text=True, timeout=300)
-    assert ev.returncode == 0, ev.stderr[-2000:]
-    assert f"({site / 'perception_common' / 'bundled_weights' / 'tasknet_general.safetensors'})" in ev.stdout
-    assert "general" in ev.stdout and "e1_dark_corridor" in ev.stdout
+    site, elsewhere = report["site"], Path(report["elsewhere"])
+    version_run = report["version"]
+    assert version_run["returncode"] == 0 and version_run["stdout"].strip() == f"fleet (door-fleet) {_project_version()}", version_run
+    where = report["where"]["stdout"].split()
+    assert report["where"]["returncode"] == 0 and len(where) == 2, report["where"]
+    assert all(p.startswith(site) for p in where), where
+    ev = report["eval"]
+    assert ev["returncode"] == 0, ev["stderr"][-2000:]
+    assert f"({Path(site) / 'perception_common' / 'bundled_weights' / 'tasknet_general.safetensors'})" in ev["stdout"]
+    assert "general" in ev["stdout"] and "e1_dark_corridor" in ev["stdout"]
     assert not (elsewhere / "weights").exists()

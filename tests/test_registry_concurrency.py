@@ -126,7 +126,7 @@ def test_sqlite_writer_waits_for_a_held_lock_instead_of_failing(tmp_path):
             order.append("other writer commits")
             blocker.execute("COMMIT")
 
-        release = threading.Timer(0.5, commit)
+        release = threading.Timer(0.2, commit)
         release.start()
         v = register(s, "r1", 2)  # blocks until the other writer commits
         order.append("registered")

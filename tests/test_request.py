@@ -9,6 +9,7 @@ from types import SimpleNamespace
 
 import pytest
 
+from perception_common.transport import request as request_module
 from perception_common.transport import wire
 from perception_common.transport.request import answer, read_reply, request
 
@@ -57,6 +58,20 @@ def test_request_retries_transient_outcomes_and_refuses_at_once():
         request(s, "k", wire.OnboardCommit("r1", "u1"), wire.UploadAck, timeout_s=1, attempts=2,
                 retry_codes=("busy",), backoff_s=0, unreachable="nobody there")
     assert (e.value.code, e.value.message, s.calls) == ("unreachable", "nobody there", 2)
+
+
+def test_backoff_only_between_tries_never_after_the_last(monkeypatch):
+    slept = []
+    monkeypatch.setattr(request_module.time, "sleep", slept.append)
+    s = _Session([[], [], []])
+    with pytest.raises(wire.CodedError) as e:
+        request(s, "k", wire.OnboardCommit("r1", "u1"), wire.UploadAck, timeout_s=1, attempts=3, backoff_s=0.5)
+    assert e.value.code == "unreachable" and s.calls == 3
+    assert slept == [0.5, 1.0]  # before the 2nd and the 3rd try; a caller hears "unreachable" at once
+    slept.clear()
+    with pytest.raises(wire.CodedError):
+        request(_Session([[]]), "k", wire.OnboardCommit("r1", "u1"), wire.UploadAck, timeout_s=1, backoff_s=0.5)
+    assert slept == []
 
 
 def test_a_cancelled_request_starts_no_further_try():

@@ -11,6 +11,7 @@ import pytest
 import zenoh
 
 from conditions import wait_for
+from conftest import router_round_trip
 from fleet.cli.config_flags import add_config_flags, config_from_args
 from fleet.cli.main import build_parser
 from fleet.security.access_control import access_control_for_root
@@ -80,7 +81,7 @@ def test_client_fails_over_between_listed_routers():
 
 def test_open_client_with_no_router_up_gives_up_within_its_timeout():
     with pytest.raises(zenoh.ZError):
-        open_client([_tcp(), _tcp()], connect_timeout_ms=600)
+        open_client([_tcp(), _tcp()], connect_timeout_ms=300)
 
 
 def _proposals_reachable(robot) -> bool:
@@ -161,25 +162,18 @@ def test_cloud_rejoin_fires_each_time_the_orchestrator_comes_into_view(open_sess
     robot, orchestrator = open_session(), open_session()
     calls = []
     watch = CloudRejoin(robot, lambda: calls.append(1))
+    barrier = orchestrator.liveliness().declare_token("fleet/presence/barrier")
     try:
-        # the robot's liveliness subscriber takes a moment to reach the router, and a token
-        # declared before that is not replayed to it: warm up until one PUT arrives, then count
-        for _ in range(10):
-            token = orchestrator.liveliness().declare_token("fleet/presence/orchestrator")
-            seen = wait_for(lambda: len(calls) >= 1, 1.0)
-            token.undeclare()
-            if seen:
-                break
-        assert calls, "the robot's liveliness subscriber never saw the orchestrator"
-        assert wait_for(lambda: not list(robot.liveliness().get("fleet/presence/orchestrator", timeout=0.5)), 5.0)
-        calls.clear()
-        watch.rejoins = 0
+        # a token declared before the robot's liveliness subscriber reaches the router is not
+        # replayed to it: once the router answers the robot's query, it has that subscriber
+        router_round_trip(robot, "fleet/presence/barrier")
         for n in (1, 2):
             token = orchestrator.liveliness().declare_token("fleet/presence/orchestrator")
             assert wait_for(lambda: len(calls) == n, 5.0)
             token.undeclare()
         assert watch.rejoins == 2
     finally:
+        barrier.undeclare()
         watch.undeclare()
 
 

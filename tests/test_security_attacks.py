@@ -105,16 +105,16 @@ def _rogue_adapter(robot: str, version: int, data: bytes, signature: str | None 
 def test_sessions_without_a_fleet_certificate_cannot_connect(secure_fleet, tmp_path):
     # no client certificate at all (TLS to the router, trusting its CA)
     # Loopback rule: client_config (perception_common/transport/zenoh_config.py) turns multicast scouting and gossip off and connects only to the given endpoint.
-    no_cert = client_config(secure_fleet.endpoint, 1500, secure_fleet.identity("robot", "x"))
+    no_cert = client_config(secure_fleet.endpoint, 750, secure_fleet.identity("robot", "x"))
     no_cert.insert_json5("transport/link/tls/enable_mtls", "false")
     no_cert.insert_json5("transport/link/tls/connect_certificate", "null")
     no_cert.insert_json5("transport/link/tls/connect_private_key", "null")
     # a certificate named like a fleet robot, from another CA
     other = tmp_path / "other"
     init_fleet(other)
-    forged = client_config(secure_fleet.endpoint, 1500, str(issue(other, "robot", "x")))
+    forged = client_config(secure_fleet.endpoint, 750, str(issue(other, "robot", "x")))
     # plain TCP to the TLS port
-    plain = client_config(secure_fleet.endpoint.replace("tls/", "tcp/"), 1500)
+    plain = client_config(secure_fleet.endpoint.replace("tls/", "tcp/"), 750)
 
     def refused(cfg) -> bool:
         try:
@@ -123,7 +123,7 @@ def test_sessions_without_a_fleet_certificate_cannot_connect(secure_fleet, tmp_p
             return True
         return False
 
-    # each attempt waits out its own 1.5 s connect timeout: the three run side by side
+    # each attempt waits out its own 0.75 s connect timeout: the three run side by side
     with ThreadPoolExecutor(3) as pool:
         assert list(pool.map(refused, (no_cert, forged, plain))) == [True, True, True]
     # and the fleet's own certificate works

@@ -62,8 +62,9 @@ def request(session: Any, key: str, msg: Any, expect: type | tuple[type, ...], *
     """Send ``msg`` to ``key`` -> the reply of an ``expect`` type. Up to ``attempts`` tries for
     the transient outcomes and ``retry_codes``; after no reply at all it waits ``backoff_s`` x
     the attempt number. A refusal raises ``error_type(code, message)`` at once; when every try
-    failed, ``error_type("unreachable", ...)`` with ``unreachable`` (or the last failure). Once
-    ``cancel`` is set no further try starts (a stopping service does not wait out retries)."""
+    failed, ``error_type("unreachable", ...)`` with ``unreachable`` (or the last failure), with no
+    wait after the last try. Once ``cancel`` is set no further try starts (a stopping service
+    does not wait out retries)."""
     payload = wire.encode(msg)
     retry = TRANSIENT_CODES | frozenset(retry_codes)
     last = "no reply"
@@ -79,6 +80,8 @@ def request(session: Any, key: str, msg: Any, expect: type | tuple[type, ...], *
                 raise refused from None
             if e.code == "no_reply":
                 last = unreachable or f"no reply on {key}"
+                if attempt + 1 == max(1, attempts):
+                    break  # no try follows: nothing to wait for
                 if cancel is None:
                     time.sleep(backoff_s * (attempt + 1))
                 else:

@@ -354,8 +354,8 @@ class AnchoredRefiner(Refiner):
         return self._operating_threshold
 
     def __init__(self, model, head: AnchoredHead, config: RefineConfig | None = None, fuse: bool = True,
-                 decoding: str = "dual"):
-        super().__init__(model, config, fuse)
+                 decoding: str = "dual", own: bool = False):
+        super().__init__(model, config, fuse, own)
         self.head = head.eval()
         self.decoding = decoding
         self._operating_threshold = self.config.conf_threshold  # detect() thresholds nothing, refine() at this
@@ -366,7 +366,8 @@ class AnchoredRefiner(Refiner):
         known = {f.name for f in dataclasses.fields(RefineConfig)}
         cfg = {"k": settings["k"], "nms_iou": settings["nms_iou"], "conf_threshold": settings["threshold"],
                **{k: v for k, v in overrides.items() if k in known}}
-        return cls(load_pretrained(base), head, RefineConfig(**cfg), decoding=settings["decoding"])
+        # load_pretrained gives a new model (a copy of a given base): fused in place
+        return cls(load_pretrained(base), head, RefineConfig(**cfg), decoding=settings["decoding"], own=True)
 
     def outputs(self, feats, proposals) -> dict:
         return {"residual": self.head(anchor_features(self.model, feats, proposals))}

@@ -338,8 +338,9 @@ def _fuse_sequential(seq: nn.Sequential) -> nn.Sequential:
 
 def fuse_for_inference(module: nn.Module, inplace: bool = False) -> nn.Module:
     """A copy (eval mode) with every BatchNorm folded into the conv / linear layer before it:
-    the same outputs up to float rounding, fewer passes over memory. Not for training."""
-    m = module if inplace else copy.deepcopy(module).eval()
+    the same outputs up to float rounding, fewer passes over memory. Not for training.
+    ``inplace``: fold into ``module`` itself (put in eval mode) instead of a copy."""
+    m = (module if inplace else copy.deepcopy(module)).eval()
     if isinstance(m, nn.Sequential):
         return _fuse_sequential(m)
     if isinstance(m, BasicBlock):
@@ -391,11 +392,19 @@ def load_weights(path: str | Path, config: R2SNetConfig | None = None) -> R2SNet
     if config is None:
         meta = read_metadata(path)
         config = R2SNetConfig(**json.loads(meta["config"])) if "config" in meta else R2SNetConfig()
-    model = R2SNet(config)
+    # built on the meta device: no random initialisation of weights that are overwritten at once
+    with torch.device("meta"):
+        model = R2SNet(config)
+    own = model.state_dict()
     state = load_file(str(path))
-    missing, unexpected = model.load_state_dict(state, strict=False)
+    missing, unexpected = sorted(set(own) - set(state)), sorted(set(state) - set(own))
     if missing or unexpected:
         raise ValueError(f"{path}: not an R2SNet state dict (missing {missing[:3]}, unexpected {unexpected[:3]})")
+    bad = [k for k, v in state.items() if tuple(v.shape) != tuple(own[k].shape)]
+    if bad:
+        raise ValueError(f"{path}: R2SNet tensors with the wrong shape: {bad[:3]}")
+    # float16 storage (save_weights(half=True)) goes back to the model's own dtypes
+    model.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items()}, strict=True, assign=True)
     return model.eval()
 
 

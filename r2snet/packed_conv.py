@@ -9,7 +9,8 @@ with a following ReLU fused in where a ``Sequential`` has one.
 
 The op (``torch.ops.mkldnn._convolution_pointwise``) is the one TorchInductor's CPU backend
 emits; it is not public API, so ``prepack_convolutions`` checks each packed layer against the
-plain convolution on its own input and keeps the plain layer when the op is missing or differs.
+plain convolution on its own input and keeps the plain layer when the op is missing or differs
+(once per layer geometry, input shape and dtype in a process).
 Inference only: packed layers have no gradients and cannot be trained or saved.
 """
 from __future__ import annotations
@@ -88,10 +89,23 @@ def prepack_convolutions(module: nn.Module, example: torch.Tensor, atol: float =
     return packed
 
 
+# (layer geometry, input shape, dtype, relu, atol) -> whether the packed op reproduced the plain
+# convolution: whether the op works depends on these, not on the weight values, so each is
+# checked once per process (a worker builds a refiner per candidate adapter)
+_CHECKED: dict[tuple, bool] = {}
+
+
 def _checked(conv: nn.Conv2d, shape: tuple[int, ...], relu: bool, atol: float) -> PackedConv2d | None:
     """A PackedConv2d that reproduces ``conv`` (+ ReLU) on a random input of ``shape``, or None."""
+    key = (tuple(conv.weight.shape), conv.bias is not None, tuple(conv.stride), tuple(conv.padding),
+           tuple(conv.dilation), conv.groups, conv.padding_mode, shape, conv.weight.dtype, relu, atol)
+    known = _CHECKED.get(key)
+    if known is False:
+        return None
     try:
         layer = PackedConv2d(conv, shape, relu)
+        if known:
+            return layer
         x = torch.randn(shape, dtype=conv.weight.dtype).contiguous(memory_format=torch.channels_last)
         with torch.inference_mode():
             want = conv(x)
@@ -99,8 +113,8 @@ def _checked(conv: nn.Conv2d, shape: tuple[int, ...], relu: bool, atol: float) -
                 want = torch.relu(want)
             got = layer(x)
         scale = float(want.abs().max().float()) or 1.0
-        if got.shape != want.shape or float((got.float() - want.float()).abs().max()) > atol * scale:
-            return None
-        return layer
+        _CHECKED[key] = got.shape == want.shape and float((got.float() - want.float()).abs().max()) <= atol * scale
+        return layer if _CHECKED[key] else None
     except (RuntimeError, ValueError):  # an op this build lacks for the dtype / layout
+        _CHECKED[key] = False
         return None

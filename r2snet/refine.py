@@ -217,12 +217,14 @@ class Refiner:
     ``model`` is a ``r2snet.model.R2SNet``; with ``fuse`` (default) the refiner runs a
     copy with BatchNorm folded into the layers before it and BFNet's convolutions prepacked for
     oneDNN (same outputs up to float rounding, faster). With ``config.precision`` bfloat16 that
-    copy's BFNet is cast to bfloat16 (needs ``fuse``: the caller's model is never changed)."""
+    copy's BFNet is cast to bfloat16 (needs ``fuse``: the caller's model is never changed).
+    ``own``: the model was made for this refiner alone (``from_state``), so it is fused in place
+    instead of copied."""
 
     kind = "r2snet"
     operating_threshold = None  # the agent applies its r2snet_threshold (paper rho_c)
 
-    def __init__(self, model, config: RefineConfig | None = None, fuse: bool = True):
+    def __init__(self, model, config: RefineConfig | None = None, fuse: bool = True, own: bool = False):
         # lazy: loads safetensors and torch, which importing this module does not
         from r2snet.model import fuse_for_inference
 
@@ -233,7 +235,7 @@ class Refiner:
         if self.precision == "bfloat16" and not fuse:
             raise ValueError("precision bfloat16 needs fuse=True (it casts the refiner's own copy)")
         self._dtype = torch.bfloat16 if self.precision == "bfloat16" else torch.float32
-        self.model = fuse_for_inference(model) if fuse else model.eval()
+        self.model = fuse_for_inference(model, inplace=own) if fuse else model.eval()
         self.packed_layers = 0
         if fuse:  # the fused copy is ours: channels-last convolutions take oneDNN's faster CPU
             # path (measured ~1.2-1.6x for BFNet), same outputs up to float rounding; weights
@@ -253,10 +255,10 @@ class Refiner:
         # lazy: loads safetensors and torch, which importing this module does not
         from r2snet.model import model_from_adapter_state
 
-        model, settings = model_from_adapter_state(state, base)
+        model, settings = model_from_adapter_state(state, base)  # a new model (a copy of a given base)
         if "k" in settings:
             overrides.setdefault("k", int(settings["k"]))
-        return cls(model, RefineConfig(**overrides))
+        return cls(model, RefineConfig(**overrides), own=True)
 
     @classmethod
     def from_bytes(cls, data: bytes, base=None, **overrides) -> "Refiner":

@@ -17,6 +17,8 @@ Fixtures:
   ``supervisor.start("router", ["router", "--listen", ep, "--credentials", ROOT])``); all
   stopped after the test.
 - ``record_zenoh_sessions``: the leak guard described above.
+- ``migrated_registry`` (session scope): factory ``migrated_registry(path) -> sqlite URL`` of a
+  new registry file already at the newest schema.
 - ``secure_fleet`` (session scope): fleet credentials (CA, signing key, the identities in
   ``SECURE_IDENTITIES``) and a real router with mutual TLS and the generated access control
   on a free ``tls/127.0.0.1`` port (``SecureFleet``).
@@ -33,6 +35,7 @@ test assert that a refused message did NOT arrive without waiting a fixed time).
 from __future__ import annotations
 
 import os
+import shutil
 import sys
 import threading
 from pathlib import Path
@@ -40,6 +43,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from adapter_registry.sqlalchemy_store import open_store
 from conditions import wait_for
 from fleet.security.access_control import access_control_for_root
 from fleet.security.credentials import identity_folder, init_fleet, issue
@@ -158,6 +162,24 @@ def pytest_collection_finish(session) -> None:
 def pytest_sessionfinish(session) -> None:
     if "early_commands" in sys.modules:
         sys.modules["early_commands"].stop_all()
+
+
+@pytest.fixture(scope="session")
+def migrated_registry(tmp_path_factory):
+    """Factory ``migrated_registry(path) -> sqlite URL``: a new registry file at ``path`` whose
+    schema is already at the newest migration, copied from one database migrated once for the
+    session (migrating a new file costs ~20 ms of Alembic; a copy a fraction of one). Tests of
+    the migrations themselves start from empty files instead (tests/test_registry_migrations.py)."""
+    template = tmp_path_factory.mktemp("registry-template") / "registry.db"
+    open_store(f"sqlite:///{template}", template.parent / "artifacts").close()  # closing checkpoints the WAL
+
+    def make(path) -> str:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(template, path)
+        return f"sqlite:///{path}"
+
+    return make
 
 
 @pytest.fixture(scope="session")

@@ -70,7 +70,9 @@ def clock() -> FakeClock:
 
 
 @pytest.fixture
-def store(registry_url, tmp_path, clock):
+def store(registry_url, tmp_path, clock, migrated_registry):
+    if registry_url.startswith("sqlite:///"):  # the schema from the session's migrated copy (conftest)
+        migrated_registry(registry_url[len("sqlite:///"):])
     s = open_store(registry_url, tmp_path / "artifacts", clock=clock)
     try:
         yield s

@@ -54,7 +54,7 @@ def base_r2snet(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def fleet(tmp_path_factory, secure_fleet, module_secure_sessions, base_r2snet):
+def fleet(tmp_path_factory, secure_fleet, module_secure_sessions, base_r2snet, migrated_registry):
     """Responder, orchestrator and worker for the module, plus the frames every scenario uses
     (on one torch thread, as each would run in its own process: conftest's pytest_configure)."""
     tmp = tmp_path_factory.mktemp("fleet")
@@ -68,7 +68,7 @@ def fleet(tmp_path_factory, secure_fleet, module_secure_sessions, base_r2snet):
     for group in (*uploads.values(), *evals.values(), second):
         oracle.register(group)
 
-    registry = f"sqlite:///{tmp / 'registry.db'}"
+    registry = migrated_registry(tmp / 'registry.db')
     art = str(tmp / "artifacts")
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("R2SNET_PRETRAINED", str(base_r2snet))

@@ -11,6 +11,7 @@ import torch
 from r2snet.model import (R2SNet, R2SNetConfig, box_grid_corners, box_masks, load_weights, masked_pool,
                                 model_from_adapter_state, parameter_summary, preprocess, save_weights)
 from r2snet.model import fuse_for_inference
+from r2snet import packed_conv
 from r2snet.packed_conv import PackedConv2d, prepack_convolutions
 from r2snet.refine import Detections, RefineConfig, Refiner, decode_heads, pad_proposals, refine_outputs, tasknet_baseline
 from r2snet.refine import native_bfloat16, resolve_precision
@@ -303,3 +304,26 @@ def test_prepacked_convolutions_match_plain_ones(model):
     r = Refiner(model, RefineConfig(k=30))
     assert r.packed_layers == n_conv
     assert not any(isinstance(m, PackedConv2d) for m in model.modules())
+
+
+@pytest.mark.skipif(not __import__("r2snet.packed_conv").packed_conv.packing_available(), reason="torch built without oneDNN")
+def test_a_layer_geometry_is_checked_once_and_a_failed_one_stays_plain(monkeypatch):
+    conv = torch.nn.Conv2d(8, 16, 3, padding=1).eval()
+    shape = (1, 8, 6, 6)
+    monkeypatch.setattr(packed_conv, "_CHECKED", {})
+    runs = []
+    monkeypatch.setattr(torch.nn.Conv2d, "_conv_forward", lambda self, x, w, b: runs.append(1) or
+                        torch.nn.functional.conv2d(x, w, b, self.stride, self.padding, self.dilation, self.groups))
+    assert isinstance(packed_conv._checked(conv, shape, False, 1e-2), PackedConv2d) and len(runs) == 1
+    other = torch.nn.Conv2d(8, 16, 3, padding=1).eval()  # other weights, same geometry: not run again
+    layer = packed_conv._checked(other, shape, False, 1e-2)
+    assert isinstance(layer, PackedConv2d) and len(runs) == 1
+    x = torch.randn(shape).contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode():
+        torch.testing.assert_close(layer(x), torch.nn.functional.conv2d(x, other.weight, other.bias, padding=1),
+                                   atol=1e-4, rtol=1e-4)
+    # a geometry whose packed output differed keeps its plain layer from then on, unchecked
+    packed_conv._CHECKED.clear()
+    monkeypatch.setattr(PackedConv2d, "forward", lambda self, x: torch.zeros(1))
+    assert packed_conv._checked(conv, shape, True, 1e-2) is None and len(runs) == 2
+    assert packed_conv._checked(other, shape, True, 1e-2) is None and len(runs) == 2

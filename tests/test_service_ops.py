@@ -183,8 +183,8 @@ def test_responder_metrics(endpoint, open_session) -> None:
     assert ("fleet_queue_depth", frozenset({("queue", "tasknet_requests")})) in after
 
 
-def test_orchestrator_metrics(endpoint, tmp_path, open_session) -> None:
-    cfg = OrchestratorConfig(registry_url=f"sqlite:///{tmp_path / 'reg.db'}", artifact_root=str(tmp_path / "art"),
+def test_orchestrator_metrics(endpoint, tmp_path, open_session, migrated_registry) -> None:
+    cfg = OrchestratorConfig(registry_url=migrated_registry(tmp_path / 'reg.db'), artifact_root=str(tmp_path / "art"),
                              upload_root=str(tmp_path / "up"), status_poll_s=0.1)
     before = scrape(endpoint)
     orch = Orchestrator(cfg, open_session()).start()
@@ -208,8 +208,8 @@ def test_orchestrator_metrics(endpoint, tmp_path, open_session) -> None:
     assert ("fleet_queue_depth", frozenset({("queue", "open_uploads")})) in after
 
 
-def test_worker_metrics_count_jobs_and_gate_outcomes(endpoint, tmp_path, zenoh_session) -> None:
-    store = open_registry(f"sqlite:///{tmp_path / 'reg.db'}", str(tmp_path / "art"))
+def test_worker_metrics_count_jobs_and_gate_outcomes(endpoint, tmp_path, zenoh_session, migrated_registry) -> None:
+    store = open_registry(migrated_registry(tmp_path / 'reg.db'), str(tmp_path / "art"))
     try:
         before = scrape(endpoint)
         _job(store, tmp_path)

@@ -14,15 +14,18 @@ from conditions import wait_for as _wait_for
 
 
 class GatedModel:
-    """Holds every model call until ``gate`` is set; [3, 7] proposals per image."""
+    """Holds every model call until ``gate`` is set (``entered`` is set once the first call is
+    held); [3, 7] proposals per image."""
 
     model_id = "gated"
     model_version = "0"
 
     def __init__(self) -> None:
         self.gate = threading.Event()
+        self.entered = threading.Event()
 
     def propose(self, images):
+        self.entered.set()
         self.gate.wait(30)
         p = np.zeros((3, 7), np.float32)
         p[:, 2:4] = 0.1
@@ -44,7 +47,10 @@ def _image(seed: int) -> np.ndarray:
     return np.random.default_rng(seed).integers(0, 255, (64, 80, 3), dtype=np.uint8)
 
 
-def _propose_in_threads(client: TaskNetClient, n: int) -> tuple[list, list[threading.Thread]]:
+def _propose_in_threads(client: TaskNetClient, model: GatedModel, n: int) -> tuple[list, list[threading.Thread]]:
+    """``n`` proposals from threads: the first one alone until the model holds it, then the
+    rest at once (so the responder's queue state is known: 1 in the model, the rest queued or
+    refused), without a fixed wait."""
     results: list = []
     lock = threading.Lock()
 
@@ -57,7 +63,9 @@ def _propose_in_threads(client: TaskNetClient, n: int) -> tuple[list, list[threa
             results.append(out)
 
     threads = [threading.Thread(target=one, args=(i,)) for i in range(n)]
-    for t in threads:
+    threads[0].start()
+    assert model.entered.wait(10), "the first request never reached the model"
+    for t in threads[1:]:
         t.start()
     return results, threads
 
@@ -67,7 +75,7 @@ def test_busy_reply_carries_retry_after(gated, open_session):
     client = TaskNetClient(open_session(), timeout_s=10, busy_wait_s=0.0)
     try:
         client.wait_for_responders(1, timeout_s=5)
-        results, threads = _propose_in_threads(client, 4)  # 1 in the model, 1 queued, 2 refused
+        results, threads = _propose_in_threads(client, model, 4)  # 1 in the model, 1 queued, 2 refused
         assert _wait_for(lambda: sum(isinstance(r, TaskNetError) for r in results) >= 2)
         refused = [r for r in results if isinstance(r, TaskNetError)]
         assert all(e.code == "busy" and e.retry_after_s == 0.2 for e in refused), refused
@@ -84,7 +92,7 @@ def test_client_waits_out_busy_and_is_served(gated, open_session):
     client = TaskNetClient(open_session(), timeout_s=10, busy_wait_s=30.0)
     try:
         client.wait_for_responders(1, timeout_s=5)
-        results, threads = _propose_in_threads(client, 4)
+        results, threads = _propose_in_threads(client, model, 4)
         # the two refused keep asking every retry-after while the model is held
         assert _wait_for(lambda: responder.stats.errors.get("busy", 0) >= 4)
         assert results == []

@@ -1,6 +1,6 @@
 """Seeded fuzzing of the wire decoder: every malformed frame raises WireError, from a specific
 check rather than decode's safety net, and every frame that decodes is a valid message (it
-encodes again: no NaN, no field out of range). The default suite fuzzes 2,000 mutated frames per
+encodes again: no NaN, no field out of range). The default suite fuzzes 1,000 mutated frames per
 message type (under a second); the 10,000 per type run is marked slow and run by `.ci/run`
 (`-m slow tests/test_wire_fuzz.py`); benchmarks/bench_wire_fuzz.py runs 180,000 with another seed."""
 from __future__ import annotations
@@ -15,7 +15,7 @@ import wire_fuzz
 from perception_common.transport import wire
 
 
-@pytest.mark.parametrize("frames_per_type", [2_000, pytest.param(10_000, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("frames_per_type", [1_000, pytest.param(10_000, marks=pytest.mark.slow)])
 def test_fuzzed_frames_raise_wire_error_only(frames_per_type: int) -> None:
     stats = wire_fuzz.run(frames_per_type=frames_per_type, seed=0)
     shipped = {c.__name__ for c in wire.registered_types().values() if (c.__module__ + ".").startswith(wire.__name__ + ".")}

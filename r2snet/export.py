@@ -138,18 +138,18 @@ def export_adapter(data: bytes, out: str | Path, base=None, check_k: tuple[int, 
     """Adapter safetensors bytes -> ``out`` (.onnx; a .json beside it for the recalibrated kind).
     ``base``: the pre-trained R2SNet (model or path; None: the default weights) for kinds that
     need it. Raises ExportError if the graph differs from torch by more than ``tolerance``."""
-    # lazy: loads onnx, onnxruntime and torch, which importing this module does not
-    import onnx
-    import onnxruntime as ort
-    import torch
-
-
     t0 = time.monotonic()
     out = Path(out)
     sha = hashlib.sha256(bytes(data)).hexdigest()
     state = state_from_bytes(data)
     if adapter_kind(state) == "recalibrated_tasknet":
         return _recalibration_json(state, out, sha)
+    # lazy: loads onnx and onnxruntime, which importing this module (and the kinds without a
+    # network) do not
+    import onnx
+    import onnxruntime as ort
+    import torch
+
     kind, graph, outputs, (h, w), settings = _graphs(state, base)
     image = torch.from_numpy(np.random.default_rng(1).standard_normal((1, 3, h, w)).astype(np.float32))
     tmp = out.with_name(out.name + f".tmp{os.getpid()}")

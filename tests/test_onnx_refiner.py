@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import onnx
+import onnxruntime as ort
 import pytest
 import torch
 from safetensors.torch import save
@@ -85,7 +85,8 @@ def test_export_matches_torch_and_names_itself(plain_export):
     assert report.kind == "r2snet" and report.outputs == ("relabel", "rescore", "suppress")
     assert set(report.max_abs_diff) == set(report.outputs) and max(report.max_abs_diff.values()) <= TOLERANCE
     assert 1 in report.checked_k and 100 in report.checked_k  # dynamic k
-    meta = {p.key: p.value for p in onnx.load(report.path).metadata_props}
+    # read as the robot reads it (onnxruntime; the onnx package is only the exporter's)
+    meta = ort.InferenceSession(report.path, providers=["CPUExecutionProvider"]).get_modelmeta().custom_metadata_map
     assert meta["door_fleet.kind"] == "r2snet" and meta["door_fleet.adapter_sha256"] == report.adapter_sha256
     assert not list(Path(report.path).parent.glob("*.tmp*"))  # nothing half-written left beside it
 

@@ -34,7 +34,7 @@ from fleet.sim.dataset import render_samples
 from fleet.sim.environment import TARGET_ENVIRONMENTS
 from fleet_oracle import OracleTaskNet
 from perception_common.transport import keys, wire
-from r2snet.model import R2SNet, save_weights
+from r2snet.model import R2SNet, R2SNetConfig, save_weights
 from robot_agent.agent import Agent
 from robot_agent.agent_config import AgentConfig
 from robot_agent.onboarding import OnboardingClient, OnboardingError
@@ -46,10 +46,12 @@ N_EVAL = 4  # unseen frames each robot evaluates
 
 @pytest.fixture(scope="module")
 def base_r2snet(tmp_path_factory):
-    """A seeded, untrained R2SNet as the 'pre-trained' base (pre-training takes minutes)."""
+    """A seeded, untrained R2SNet as the 'pre-trained' base (pre-training takes minutes), on a
+    64 x 80 input: the fleet's plumbing is what this module tests, and every adapter and refiner
+    takes its input size from the base (the shipped 120 x 160 one: tests/test_r2snet*.py)."""
     path = tmp_path_factory.mktemp("r2s") / "base.safetensors"
     torch.manual_seed(0)
-    save_weights(R2SNet(), path)
+    save_weights(R2SNet(R2SNetConfig(image_size=(64, 80))), path)
     return path
 
 

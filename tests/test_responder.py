@@ -391,9 +391,11 @@ def test_serve_cli_processes(supervisor, open_session) -> None:
     the client fails over to the other; SIGTERM the other, it exits 0 and withdraws itself."""
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     router = supervisor.start("router", ["router", "--listen", endpoint])
-    supervisor.wait_for_line(router, "listening", 20)
+    # started at once: a responder spends its first second importing torch, and then connects
+    # (retrying until the router listens)
     procs = {rid: supervisor.start(rid, ["--router", endpoint, "--weights", "random:0", "--torch-threads", "1",
                                          "--responder-id", rid], module="cloud_tasknet") for rid in ("sub-a", "sub-b")}
+    supervisor.wait_for_line(router, "listening", 20)
     c = TaskNetClient(open_session(endpoint), timeout_s=5.0)
     try:
         assert c.wait_for_responders(2, 90) == ["sub-a", "sub-b"]

@@ -144,8 +144,8 @@ def export_adapter(data: bytes, out: str | Path, base=None, check_k: tuple[int, 
     state = state_from_bytes(data)
     if adapter_kind(state) == "recalibrated_tasknet":
         return _recalibration_json(state, out, sha)
-    # lazy: loads onnx and onnxruntime, which importing this module (and the kinds without a
-    # network) do not
+    # lazy: loads onnx, onnxruntime and torch, which importing this module, a malformed adapter
+    # and the kind without a network do not need
     import onnx
     import onnxruntime as ort
     import torch

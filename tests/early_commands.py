@@ -92,6 +92,7 @@ def stop_all() -> None:
     if _runner is not None:
         _runner.join(10)
     _running.clear()
+    _stopping.clear()  # a later session (pytester) queues afresh
     if _root is not None:
         shutil.rmtree(_root, ignore_errors=True)
         _root = None

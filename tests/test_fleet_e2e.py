@@ -27,7 +27,7 @@ import pytest
 import torch
 
 from cloud_tasknet.responder import Responder, ResponderConfig
-from conftest import wait_for_subscriber, wait_for_token
+from conftest import wait_for_subscriber, wait_for_token, wait_until
 from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
 from fleet.services.worker import Worker, WorkerConfig
 from fleet.sim.dataset import render_samples
@@ -166,6 +166,8 @@ def test_two_robots_onboard_at_once(fleet):
         t.start()
     for t in threads:
         t.join(150)
+    # the agent has published its last frame; the probe's copy may still be on its way
+    wait_until(lambda: len(seen) >= fleet.agents["r1"].frames, what="r1's last detections at the probe")
     det_sub.undeclare()
     for rid in ("r1", "r2"):
         _assert_onboarded(fleet, rid, fleet.agents[rid])

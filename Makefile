@@ -22,11 +22,15 @@ venv: $(STAMP)
 demo: $(STAMP)
 	@$(BIN)/fleet demo $(ARGS)
 
+# Two pytest-xdist workers, a test file each at a time (module fixtures are not set up twice);
+# tests/early_commands.py shares the long commands between them. ARGS="-n 0" runs in one process.
+XDIST := -n 2 --dist loadfile
+
 test: $(STAMP)
-	$(BIN)/python -m pytest -q $(ARGS)
+	$(BIN)/python -m pytest -q $(XDIST) $(ARGS)
 
 test-all: $(STAMP)
-	$(BIN)/python -m pytest -q -m "slow or not slow" $(ARGS)
+	$(BIN)/python -m pytest -q $(XDIST) -m "slow or not slow" $(ARGS)
 
 # Fault injection (tests/faults/): SIGKILL of workers, responder, router, orchestrator, agent.
 faults: $(STAMP)

@@ -153,6 +153,11 @@ def pytest_collection_finish(session) -> None:
     # lazy: pytest_sessionfinish stops early commands only where this import made them possible
     import early_commands
 
+    if hasattr(session.config, "workerinput"):  # a pytest-xdist worker: share with the others
+        # (a worker's base temp folder is popen-gwN inside the run's; pytest cleans both up)
+        early_commands.configure(session.config._tmp_path_factory.getbasetemp().parent / "early-commands")
+    else:
+        early_commands.configure(None)
     modules = {item.module for item in session.items if getattr(item, "module", None) is not None}
     for module in sorted(modules, key=lambda m: m.__name__):
         for name, builder in getattr(module, "EARLY_COMMANDS", {}).items():
@@ -161,7 +166,8 @@ def pytest_collection_finish(session) -> None:
 
 def pytest_sessionfinish(session) -> None:
     if "early_commands" in sys.modules:
-        sys.modules["early_commands"].stop_all()
+        cut_short = bool(session.shouldfail or session.shouldstop)
+        sys.modules["early_commands"].stop_all(let_others_finish=hasattr(session.config, "workerinput") and not cut_short)
 
 
 @pytest.fixture(scope="session")

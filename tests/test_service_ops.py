@@ -17,6 +17,7 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from cloud_tasknet.client import TaskNetClient, TaskNetError
 from cloud_tasknet.responder import Responder, ResponderConfig
+from conftest import wait_until
 from fleet.cli.main import build_parser
 from fleet.services.orchestrator import Orchestrator, OrchestratorConfig, open_registry
 from fleet.services.supervisor import ROOT
@@ -196,15 +197,23 @@ def test_orchestrator_metrics(endpoint, tmp_path, open_session, migrated_registr
             if replies:
                 break
         assert replies and replies[0].err is not None
-        after = scrape(endpoint)
+        code = wire.decode(replies[0].err.payload.to_bytes(), wire.ErrorReply).code
+
+        after = {}
+
+        def counted() -> bool:
+            after.update(scrape(endpoint))
+            # >= 1: the metrics are process-wide, and another test's orchestrator may still answer
+            return (value(after, "fleet_error_replies_total", operation="jobs", code=code)
+                    - value(before, "fleet_error_replies_total", operation="jobs", code=code) >= 1
+                    and value(after, "fleet_request_seconds_count", operation="jobs")
+                    > value(before, "fleet_request_seconds_count", operation="jobs"))
+
+        # the handler records its duration after the reply has left: it may land a moment later
+        wait_until(counted, what="the jobs query counted in the metrics")
     finally:
         orch.stop()
         orch.store.close()
-    code = wire.decode(replies[0].err.payload.to_bytes(), wire.ErrorReply).code
-    # >= 1: the metrics are process-wide, and another test's orchestrator may still answer a query
-    assert value(after, "fleet_error_replies_total", operation="jobs", code=code) - \
-        value(before, "fleet_error_replies_total", operation="jobs", code=code) >= 1
-    assert value(after, "fleet_request_seconds_count", operation="jobs") > value(before, "fleet_request_seconds_count", operation="jobs")
     assert ("fleet_queue_depth", frozenset({("queue", "open_uploads")})) in after
 
 

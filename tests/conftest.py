@@ -153,21 +153,28 @@ def pytest_collection_finish(session) -> None:
     # lazy: pytest_sessionfinish stops early commands only where this import made them possible
     import early_commands
 
-    if hasattr(session.config, "workerinput"):  # a pytest-xdist worker: share with the others
-        # (a worker's base temp folder is popen-gwN inside the run's; pytest cleans both up)
-        early_commands.configure(session.config._tmp_path_factory.getbasetemp().parent / "early-commands")
-    else:
-        early_commands.configure(None)
+    # a pytest-xdist worker shares them with the other workers; one process keeps its own
+    early_commands.configure(_shared_early_folder(session.config) if hasattr(session.config, "workerinput") else None)
     modules = {item.module for item in session.items if getattr(item, "module", None) is not None}
     for module in sorted(modules, key=lambda m: m.__name__):
         for name, builder in getattr(module, "EARLY_COMMANDS", {}).items():
             early_commands.start(name, builder)
 
 
+def _shared_early_folder(config) -> Path:
+    """The early commands' folder that the xdist workers of this run share: inside the run's
+    base temp folder, whose popen-gwN sub-folders are the workers' own."""
+    base = config._tmp_path_factory.getbasetemp()
+    return (base.parent if hasattr(config, "workerinput") else base) / "early-commands"
+
+
 def pytest_sessionfinish(session) -> None:
     if "early_commands" in sys.modules:
         cut_short = bool(session.shouldfail or session.shouldstop)
         sys.modules["early_commands"].stop_all(let_others_finish=hasattr(session.config, "workerinput") and not cut_short)
+    if not hasattr(session.config, "workerinput") and session.config.pluginmanager.hasplugin("dsession"):
+        # the xdist controller, once every worker is done: the exports and the wheel (~60 MB)
+        shutil.rmtree(_shared_early_folder(session.config), ignore_errors=True)
 
 
 @pytest.fixture(scope="session")

@@ -25,6 +25,9 @@ Fixtures:
 - ``secure_session``: factory ``secure_session(role, id) -> session`` with that identity; all
   closed after the test (``module_secure_sessions``: the same for a module-scoped fixture).
 
+`make test` runs the suite on two pytest-xdist workers, a test file each at a time; the hooks
+below queue each test module's long commands (tests/early_commands.py) once for both.
+
 Helpers that wait on a condition instead of a fixed time (docs/zenoh.md#declarations-propagate):
 ``wait_for_token(session, key)`` (a liveliness token is visible) and
 ``wait_for_subscriber(session, key)`` (a subscriber on ``key`` has reached the router) and

@@ -70,7 +70,7 @@ def fleet(tmp_path_factory, secure_fleet, module_secure_sessions, base_r2snet, m
     for group in (*uploads.values(), *evals.values(), second):
         oracle.register(group)
 
-    registry = migrated_registry(tmp / 'registry.db')
+    registry = migrated_registry(tmp / "registry.db")
     art = str(tmp / "artifacts")
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("R2SNET_PRETRAINED", str(base_r2snet))

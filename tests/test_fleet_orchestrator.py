@@ -28,7 +28,7 @@ def _samples(n=6):
 
 @pytest.fixture
 def orch(tmp_path, open_session, migrated_registry):
-    cfg = OrchestratorConfig(registry_url=migrated_registry(tmp_path / 'reg.db'), artifact_root=str(tmp_path / "art"),
+    cfg = OrchestratorConfig(registry_url=migrated_registry(tmp_path / "reg.db"), artifact_root=str(tmp_path / "art"),
                              upload_root=str(tmp_path / "up"), min_samples=4, max_upload_mb=2.0, status_poll_s=0.2,
                              adaptation={"epochs": 1})
     server = open_session()

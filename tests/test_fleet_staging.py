@@ -43,7 +43,7 @@ def test_startup_removes_stale_staging_and_keeps_accepted_uploads(tmp_path, migr
     assert len(list((root / ".staging").iterdir())) == 3
     # ...no close(): the process was killed
 
-    cfg = OrchestratorConfig(registry_url=migrated_registry(tmp_path / 'reg.db'), artifact_root=str(tmp_path / "art"),
+    cfg = OrchestratorConfig(registry_url=migrated_registry(tmp_path / "reg.db"), artifact_root=str(tmp_path / "art"),
                              upload_root=str(root), min_samples=4)
     store = open_registry(cfg.registry_url, cfg.artifact_root)
     orch = Orchestrator(cfg, session=None, store=store)

@@ -75,7 +75,7 @@ def _fake_adapt(adapter_quality, recal_quality=BAD, extra=None):
 
 @pytest.fixture
 def store(tmp_path, migrated_registry):
-    s = open_registry(migrated_registry(tmp_path / 'reg.db'), str(tmp_path / "art"))
+    s = open_registry(migrated_registry(tmp_path / "reg.db"), str(tmp_path / "art"))
     yield s
     s.close()
 

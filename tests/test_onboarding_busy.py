@@ -25,7 +25,7 @@ def _samples(n=4, seed=0):
 
 @pytest.fixture
 def orch(tmp_path, open_session, migrated_registry):
-    cfg = OrchestratorConfig(registry_url=migrated_registry(tmp_path / 'reg.db'), artifact_root=str(tmp_path / "art"),
+    cfg = OrchestratorConfig(registry_url=migrated_registry(tmp_path / "reg.db"), artifact_root=str(tmp_path / "art"),
                              upload_root=str(tmp_path / "up"), min_samples=4, max_open_uploads=2,
                              busy_retry_after_s=0.2, status_poll_s=0.5)
     o = Orchestrator(cfg, open_session()).start()

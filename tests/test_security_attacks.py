@@ -68,7 +68,7 @@ def _agent(fleet, session, robot, cache_dir, loads):
 
 @pytest.fixture
 def orchestrator(tmp_path, secure_fleet, secure_session, migrated_registry):
-    cfg = OrchestratorConfig(router=secure_fleet.endpoint, registry_url=migrated_registry(tmp_path / 'registry.db'),
+    cfg = OrchestratorConfig(router=secure_fleet.endpoint, registry_url=migrated_registry(tmp_path / "registry.db"),
                              artifact_root=str(tmp_path / "artifacts"), upload_root=str(tmp_path / "uploads"),
                              min_samples=2, status_poll_s=0.5, credentials=secure_fleet.identity("orchestrator", "main"))
     orch = Orchestrator(cfg, secure_session("orchestrator", "main")).start()

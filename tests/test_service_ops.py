@@ -185,7 +185,7 @@ def test_responder_metrics(endpoint, open_session) -> None:
 
 
 def test_orchestrator_metrics(endpoint, tmp_path, open_session, migrated_registry) -> None:
-    cfg = OrchestratorConfig(registry_url=migrated_registry(tmp_path / 'reg.db'), artifact_root=str(tmp_path / "art"),
+    cfg = OrchestratorConfig(registry_url=migrated_registry(tmp_path / "reg.db"), artifact_root=str(tmp_path / "art"),
                              upload_root=str(tmp_path / "up"), status_poll_s=0.1)
     before = scrape(endpoint)
     orch = Orchestrator(cfg, open_session()).start()
@@ -218,7 +218,7 @@ def test_orchestrator_metrics(endpoint, tmp_path, open_session, migrated_registr
 
 
 def test_worker_metrics_count_jobs_and_gate_outcomes(endpoint, tmp_path, zenoh_session, migrated_registry) -> None:
-    store = open_registry(migrated_registry(tmp_path / 'reg.db'), str(tmp_path / "art"))
+    store = open_registry(migrated_registry(tmp_path / "reg.db"), str(tmp_path / "art"))
     try:
         before = scrape(endpoint)
         _job(store, tmp_path)

@@ -185,7 +185,7 @@ def test_spec_client_reads_retry_after_from_a_busy_vector() -> None:
 def test_spec_client_queries_the_orchestrator(tmp_path, open_session, spec_session, migrated_registry) -> None:
     """Beyond TaskNet: a job query on fleet/robot/<robot>/jobs (§6 JobStatusQuery) gets
     ErrorReply not_found for a robot the registry does not know, then a JobList."""
-    cfg = OrchestratorConfig(registry_url=migrated_registry(tmp_path / 'reg.db'), artifact_root=str(tmp_path / "art"),
+    cfg = OrchestratorConfig(registry_url=migrated_registry(tmp_path / "reg.db"), artifact_root=str(tmp_path / "art"),
                              upload_root=str(tmp_path / "up"))
     orch = Orchestrator(cfg, open_session()).start()
     try:

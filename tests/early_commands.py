@@ -13,8 +13,8 @@ Under pytest-xdist every worker collects every module, so the workers share one 
 below): the first worker to claim a command runs it and writes its exit status there; the
 others wait for that file. At the end of the session a worker stops what it started, except,
 under xdist, a command another worker may still be waiting for: it lets that one finish.
-Outside xdist the folder is removed; under xdist it lives in pytest's own base temp folder,
-which pytest cleans up."""
+Outside xdist the folder is removed at the end of the session; under xdist it lives in the
+run's base temp folder, and the controller removes it once every worker is done (conftest)."""
 from __future__ import annotations
 
 import os

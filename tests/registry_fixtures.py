@@ -18,7 +18,7 @@ from safetensors.numpy import save
 from sqlalchemy import create_engine, text
 from sqlalchemy.engine import make_url
 
-from adapter_registry.db import normalize_url
+from adapter_registry.db import normalize_url, sqlite_path
 from adapter_registry.sqlalchemy_store import open_store
 
 PG_ENV = "FLEET_TEST_POSTGRES_URL"
@@ -71,8 +71,9 @@ def clock() -> FakeClock:
 
 @pytest.fixture
 def store(registry_url, tmp_path, clock, migrated_registry):
-    if registry_url.startswith("sqlite:///"):  # the schema from the session's migrated copy (conftest)
-        migrated_registry(registry_url[len("sqlite:///"):])
+    path = sqlite_path(registry_url)
+    if path is not None:  # the schema from the session's migrated copy (conftest)
+        migrated_registry(path)
     s = open_store(registry_url, tmp_path / "artifacts", clock=clock)
     try:
         yield s

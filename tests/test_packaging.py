@@ -75,6 +75,7 @@ def test_wheel_installs_and_runs_outside_the_checkout() -> None:
     assert returncode == 0, stderr[-2000:]
     report = json.loads((out_dir / "report.json").read_text())
     assert report["build"]["returncode"] == 0, report["build"]["stderr"]
+    assert "wheel" in report, "the build wrote no door_fleet wheel, or more than one"
     wheel = report["wheel"]
     size_mb = wheel["bytes"] / 2**20
     assert size_mb < MAX_WHEEL_MB, f"wheel of {size_mb:.1f} MiB"

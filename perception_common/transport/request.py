@@ -68,7 +68,8 @@ def request(session: Any, key: str, msg: Any, expect: type | tuple[type, ...], *
     payload = wire.encode(msg)
     retry = TRANSIENT_CODES | frozenset(retry_codes)
     last = "no reply"
-    for attempt in range(max(1, attempts)):
+    tries = max(1, attempts)
+    for attempt in range(tries):
         if attempt and cancel is not None and cancel.is_set():
             break
         try:
@@ -80,7 +81,7 @@ def request(session: Any, key: str, msg: Any, expect: type | tuple[type, ...], *
                 raise refused from None
             if e.code == "no_reply":
                 last = unreachable or f"no reply on {key}"
-                if attempt + 1 == max(1, attempts):
+                if attempt + 1 == tries:
                     break  # no try follows: nothing to wait for
                 if cancel is None:
                     time.sleep(backoff_s * (attempt + 1))

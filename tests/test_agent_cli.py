@@ -6,8 +6,8 @@ import argparse
 
 import pytest
 
-from fleet.cli.config_flags import add_config_flags, config_from_args
 from fleet.cli.main import main
+from perception_common.config import add_config_flags, config_from_args
 from robot_agent.agent_config import AgentConfig
 
 

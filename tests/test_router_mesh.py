@@ -12,11 +12,11 @@ import zenoh
 
 from conditions import wait_for
 from conftest import router_round_trip
-from fleet.cli.config_flags import add_config_flags, config_from_args
 from fleet.cli.main import build_parser
 from fleet.security.access_control import access_control_for_root
 from fleet.security.credentials import identity_folder, init_fleet, issue
 from fleet.services.worker import WorkerConfig
+from perception_common.config import add_config_flags, config_from_args
 from perception_common.transport import zenoh_config
 from perception_common.transport.router import open_router
 from perception_common.transport.zenoh_config import free_loopback_port, open_client

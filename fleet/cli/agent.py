@@ -22,8 +22,8 @@ import threading
 import time
 from pathlib import Path
 
-from fleet.cli.config_flags import add_config_flags, config_from_args
 from fleet.sim.environment import load_environment
+from perception_common.config import add_config_flags, config_from_args
 from perception_common.runtime.service_cli import add_service_flags, service_runtime
 from perception_common.runtime.signals import stop_on_signals
 from perception_common.transport import keys

@@ -3,8 +3,9 @@ from __future__ import annotations
 
 import argparse
 
-from fleet.cli.config_flags import add_config_flags, config_or_usage_error
+from fleet.cli.config_flags import config_or_usage_error
 from fleet.demo.run import DemoConfig, run_demo
+from perception_common.config import add_config_flags
 
 
 def register(parser: argparse.ArgumentParser) -> None:

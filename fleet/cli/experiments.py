@@ -16,7 +16,8 @@ import json
 import sys
 from pathlib import Path
 
-from fleet.cli.config_flags import add_config_flags, config_or_usage_error
+from fleet.cli.config_flags import config_or_usage_error
+from perception_common.config import add_config_flags
 from perception_common.runtime.malloc import tune_malloc
 
 

@@ -37,7 +37,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from cloud_tasknet.inference import ProposalModel
-from perception_common.config import load_config
+from perception_common.config import add_config_flags, check_types, config_from_args, require, require_valid, setting
 from perception_common.images import ImageError, ImageLimits, decode_image
 from perception_common.runtime import metrics
 from perception_common.runtime.malloc import tune_malloc
@@ -52,31 +52,35 @@ log = logging.getLogger("cloud_tasknet.responder")
 
 @dataclass
 class ResponderConfig:
-    """Settings of one responder (file: JSON/TOML via perception_common.config.load_config)."""
+    """Settings of one responder: every field is a flag of `fleet tasknet serve` and a key of its
+    ``--config`` file (perception_common/config.py); checked when built."""
 
-    responder_id: str = "tasknet-0"
-    router: str | None = None  # Zenoh router endpoint; None = $FLEET_ROUTER or tcp/127.0.0.1:7447
-    weights: str = "weights/tasknet_general.safetensors"
-    workers: int = 2  # dispatcher threads, each running its own batched model calls
-    max_batch: int = 8  # most requests in one model call (1 = no micro-batching)
-    batch_window_ms: float = 2.0  # wait to fill a batch, used only while requests arrive concurrently
-    max_k: int = 1000  # k above this gets bad_k
-    max_image_bytes: int = 8 * 1024 * 1024  # encoded image bytes above this get too_large
-    max_image_pixels: int = 4096 * 4096  # images whose header announces more get bad_image, before decoding (perception_common.images)
-    queue_size: int = 64  # waiting requests above this get busy
-    busy_retry_after_s: float = 0.5  # retry-after told with a queue-full busy (the client skips this responder that long)
-    max_queue_wait_ms: float = 10_000.0  # a request queued longer gets busy (its client has given up)
-    torch_threads: int | None = None  # torch.set_num_threads; None leaves torch's default
-    connect_timeout_ms: int = 10_000  # how long to wait for the router at start
-    credentials: str = ""  # identity folder (fleet credentials issue responder ID): mutual TLS; "" = plain TCP (tests only)
+    responder_id: str = setting("tasknet-0", "responder id in the key space (A-Z a-z 0-9 _ -)")
+    router: str | None = setting(None, "Zenoh router endpoint(s), comma-separated: failover order; none = $FLEET_ROUTER or tcp/127.0.0.1:7447",
+                                  repeatable=True)
+    weights: str = setting("weights/tasknet_general.safetensors", "TaskNet safetensors ('random:SEED' = untrained, for benchmarks)")
+    workers: int = setting(2, "dispatcher threads, each running its own batched model calls")
+    max_batch: int = setting(8, "most requests in one model call (1 = no micro-batching)")
+    batch_window_ms: float = setting(2.0, "wait to fill a batch, used only while requests arrive concurrently")
+    max_k: int = setting(1000, "k above this gets bad_k")
+    max_image_bytes: int = setting(8 * 1024 * 1024, "encoded image bytes above this get too_large")
+    max_image_pixels: int = setting(4096 * 4096, "images whose header announces more get bad_image, before decoding (perception_common.images)")
+    queue_size: int = setting(64, "waiting requests above this get busy")
+    busy_retry_after_s: float = setting(0.5, "retry-after told with a queue-full busy (the client skips this responder that long)")
+    max_queue_wait_ms: float = setting(10_000.0, "a request queued longer gets busy (its client has given up)")
+    torch_threads: int | None = setting(None, "torch.set_num_threads; none leaves torch's default")
+    connect_timeout_ms: int = setting(10_000, "how long to wait for the router at start")
+    credentials: str = setting("", 'identity folder (fleet credentials issue responder ID): mutual TLS; "" = plain TCP (tests only)')
 
-    def validate(self) -> None:
-        keys.check_id(self.responder_id, "responder id")
+    def __post_init__(self) -> None:
+        check_types(self)
+        require_valid(self, "responder_id", lambda v: keys.check_id(v, "responder id"))
         for name in ("workers", "max_batch", "max_k", "max_image_bytes", "max_image_pixels", "queue_size"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"ResponderConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if self.batch_window_ms < 0:
-            raise ValueError(f"ResponderConfig.batch_window_ms must be >= 0, got {self.batch_window_ms}")
+            require(self, name, getattr(self, name) >= 1, "must be >= 1")
+        for name in ("batch_window_ms", "busy_retry_after_s", "connect_timeout_ms"):
+            require(self, name, getattr(self, name) >= 0, "must be >= 0")
+        require(self, "max_queue_wait_ms", self.max_queue_wait_ms > 0, "must be > 0")
+        require(self, "torch_threads", self.torch_threads is None or self.torch_threads >= 1, "must be >= 1 or none")
 
 
 class ProposalModelLike(Protocol):
@@ -141,7 +145,6 @@ class Responder:
     ``busy`` and joins the threads. The session stays the caller's to close."""
 
     def __init__(self, session: Any, model: ProposalModelLike, config: ResponderConfig) -> None:
-        config.validate()
         self.session = session
         self.model = model
         self.config = config
@@ -406,7 +409,6 @@ def load_model(weights: str) -> ProposalModelLike:
 
 def serve(config: ResponderConfig, stop: threading.Event | None = None, model: ProposalModelLike | None = None) -> int:
     """Run a responder until ``stop`` is set or SIGINT/SIGTERM (main thread only). Exit code."""
-    config.validate()
     stop = stop or threading.Event()
 
     tune_malloc()
@@ -432,32 +434,17 @@ def serve(config: ResponderConfig, stop: threading.Event | None = None, model: P
 
 
 def register_serve(parser: argparse.ArgumentParser) -> None:
-    """Arguments of `fleet tasknet serve` (also `python -m cloud_tasknet`)."""
-    parser.add_argument("--config", help="ResponderConfig file (.json or .toml); flags override it")
-    parser.add_argument("--weights", help="TaskNet safetensors (default weights/tasknet_general.safetensors; 'random:SEED' = untrained, for benchmarks)")
-    parser.add_argument("--responder-id", dest="responder_id", help="responder id in the key space (A-Z a-z 0-9 _ -)")
-    parser.add_argument("--router", action="append", help="Zenoh router endpoint, repeatable or comma-separated: failover order (default $FLEET_ROUTER or tcp/127.0.0.1:7447)")
-    parser.add_argument("--workers", type=int, help="dispatcher threads")
-    parser.add_argument("--max-batch", dest="max_batch", type=int, help="most requests per model call (1 = no micro-batching)")
-    parser.add_argument("--batch-window-ms", dest="batch_window_ms", type=float, help="wait to fill a batch")
-    parser.add_argument("--max-k", dest="max_k", type=int, help="largest k served")
-    parser.add_argument("--max-image-bytes", dest="max_image_bytes", type=int, help="largest encoded image served")
-    parser.add_argument("--queue-size", dest="queue_size", type=int, help="waiting requests before 'busy'")
-    parser.add_argument("--torch-threads", dest="torch_threads", type=int, help="torch.set_num_threads")
-    parser.add_argument("--connect-timeout-ms", dest="connect_timeout_ms", type=int, help="how long to wait for the router at start")
-    parser.add_argument("--credentials", help="identity folder (fleet credentials issue responder ID): mutual TLS on a tls/ endpoint")
+    """Arguments of `fleet tasknet serve` (also `python -m cloud_tasknet`): every ResponderConfig
+    field, and the service flags."""
+    add_config_flags(parser, ResponderConfig)
     add_service_flags(parser)
     parser.set_defaults(func=_serve_command)
 
 
 def _serve_command(args: argparse.Namespace) -> int:
-    names = ("weights", "responder_id", "router", "workers", "max_batch", "batch_window_ms", "max_k", "max_image_bytes", "queue_size", "torch_threads", "connect_timeout_ms", "credentials")
     try:
-        flags = {n: getattr(args, n) for n in names}
-        flags["router"] = ",".join(args.router) if args.router else None
-        config = load_config(ResponderConfig, args.config, flags)
-        config.validate()
-    except (OSError, ValueError) as e:
+        config = config_from_args(ResponderConfig, args)
+    except (OSError, ValueError) as e:  # ConfigError is a ValueError
         print(f"error: {e}", file=sys.stderr)
         return 2
     if not config.weights.startswith("random") and not resolve_weights(config.weights).is_file():

@@ -1,63 +1,147 @@
-"""One configuration object per component: a dataclass, loadable from a JSON or TOML file and
-overridable by command-line flags (flags win over the file, the file over the defaults).
+"""One configuration object per component: a dataclass whose fields carry their flag's help text,
+loadable from a JSON or TOML file and overridable by command-line flags (flags win over the
+file, the file over the defaults), checked in its ``__post_init__``.
 
-Command-line flags are generated from the dataclass (``add_config_flags``), so every field can
-be set from a file (``--config``) and overridden by a flag (``--field-name``).
-Types: str / int / float take one value; bool fields get ``--x`` / ``--no-x``; dict and list
-fields take JSON text (e.g. ``--adaptation '{"epochs": 5}'``); ``X | None`` fields accept
-``none`` for None. Fields in ``REPEATABLE`` (``router``) may be given several times; the values
-are joined with commas (zenoh_config reads a comma-separated endpoint list: failover order).
+The one path from a config dataclass to a process's settings:
+
+- fields are declared with ``setting(default, "help text")`` (``dataclasses.field`` with the
+  help in ``metadata["help"]``);
+- ``add_config_flags(parser, cls)`` turns every field into a flag ``--field-name``, plus
+  ``--config FILE``;
+- ``config_from_args(cls, args)`` reads the file, applies the flags given and builds the
+  dataclass; ``load_config(cls, path, overrides)`` does the same without argparse;
+- the dataclass's ``__post_init__`` calls ``check_types`` and its own rules and raises
+  ``ConfigError`` naming the field, so a config built in code, from a file or from flags is
+  checked the same way; the commands print it and exit 2.
+
+Flag types: str / int / float take one value; bool fields get ``--x`` / ``--no-x``; dict and
+list fields take JSON text (e.g. ``--adaptation '{"epochs": 5}'``); ``X | None`` fields accept
+``none`` for None. A field declared ``repeatable`` (the Zenoh endpoints) may be given several
+times; the values are joined with commas (zenoh_config reads a comma-separated endpoint list:
+failover order).
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import inspect
 import json
-import re
 import tomllib
-from pathlib import Path
+import types
 import typing
-from typing import Any, TypeVar
+from pathlib import Path
+from typing import Any, Callable, TypeVar
 
 T = TypeVar("T")
+HELP = "help"
+REPEATABLE = "repeatable"
+FLAG = "flag"
+
+
+class ConfigError(ValueError):
+    """A setting whose value is not allowed; the message starts with ``<Config>.<field>``."""
+
+
+def setting(default: Any = dataclasses.MISSING, help_text: str = "", *, factory: Callable[[], Any] | Any = dataclasses.MISSING,
+            repeatable: bool = False, flag: str = "") -> Any:
+    """A dataclass field with the help text of its flag (``factory`` for a mutable default;
+    ``repeatable``: the flag may be given several times, its values joined with commas;
+    ``flag``: the flag's spelling when it is not ``--field-name``)."""
+    metadata = {HELP: help_text, REPEATABLE: repeatable, FLAG: flag}
+    if factory is not dataclasses.MISSING:
+        return dataclasses.field(default_factory=factory, metadata=metadata)
+    return dataclasses.field(default=default, metadata=metadata)
+
+
+def field_help(f: dataclasses.Field) -> str:
+    return str(f.metadata.get(HELP, ""))
+
+
+def _allowed_types(hint: Any) -> tuple[tuple[type, ...], bool]:
+    """A field's annotation -> (the types its value may have, whether None is allowed)."""
+    args = typing.get_args(hint) if typing.get_origin(hint) in (typing.Union, types.UnionType) else (hint,)
+    allowed = tuple(typing.get_origin(a) or a for a in args if a is not type(None))
+    if float in allowed:  # a file's `fps = 3` is a float setting
+        allowed += (int,)
+    if tuple in allowed:  # JSON and TOML have lists only; the dataclass makes it a tuple
+        allowed += (list,)
+    return allowed, type(None) in args
+
+
+def check_types(cfg: Any) -> None:
+    """Every field of the dataclass ``cfg`` holds a value of its annotated type, else ConfigError
+    naming the field: a file's ``workers = "3"`` fails at load, not at the first request."""
+    hints = typing.get_type_hints(type(cfg))
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        allowed, optional = _allowed_types(hints[f.name])
+        if value is None and optional or Any in allowed:
+            continue
+        if isinstance(value, bool) and bool not in allowed or not isinstance(value, allowed):
+            names = " or ".join(t.__name__ for t in allowed if t is not int or float not in allowed) + (" or None" if optional else "")
+            raise ConfigError(f"{type(cfg).__name__}.{f.name} must be {names}, got {value!r}")
+
+
+def require(cfg: Any, name: str, ok: bool, rule: str) -> None:
+    """ConfigError ``<Config>.<name> <rule>, got <value>`` unless ``ok``."""
+    if not ok:
+        raise ConfigError(f"{type(cfg).__name__}.{name} {rule}, got {getattr(cfg, name)!r}")
+
+
+def require_valid(cfg: Any, name: str, check: Callable[[Any], Any]) -> None:
+    """``check(value)`` of another module; its ValueError as the ConfigError naming the field."""
+    try:
+        check(getattr(cfg, name))
+    except ValueError as e:
+        raise ConfigError(f"{type(cfg).__name__}.{name}: {e}") from None
+
+
+def read_config_file(path: str | Path) -> dict[str, Any]:
+    """A .toml or .json file holding one table/object -> its settings."""
+    p = Path(path)
+    text = p.read_text()
+    try:
+        data = tomllib.loads(text) if p.suffix == ".toml" else json.loads(text)
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as e:
+        raise ConfigError(f"{p}: not valid {'TOML' if p.suffix == '.toml' else 'JSON'} ({e})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{p}: a config file must hold one object/table")
+    return data
+
+
+def build_config(cls: type[T], values: dict[str, Any]) -> T:
+    """``cls(**values)``; unknown keys are a ConfigError, not silently dropped."""
+    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise ConfigError(f"unknown {cls.__name__} setting(s): {', '.join(unknown)}; known: {', '.join(sorted(names))}")
+    return cls(**values)
 
 
 def load_config(cls: type[T], path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> T:
     """Build ``cls`` (a dataclass) from defaults, then ``path`` (.json or .toml), then
     ``overrides`` (entries whose value is None are ignored, so argparse defaults of None
-    leave the file's value alone). Unknown keys are an error, not silently dropped."""
-    values: dict[str, Any] = {}
-    if path is not None:
-        p = Path(path)
-        text = p.read_text()
-        data = tomllib.loads(text) if p.suffix == ".toml" else json.loads(text)
-        if not isinstance(data, dict):
-            raise ValueError(f"{p}: a config file must hold one object/table")
-        values.update(data)
-    if overrides:
-        values.update({k: v for k, v in overrides.items() if v is not None})
-    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-    unknown = sorted(set(values) - names)
-    if unknown:
-        raise ValueError(f"unknown {cls.__name__} setting(s): {', '.join(unknown)}; known: {', '.join(sorted(names))}")
-    return cls(**values)
+    leave the file's value alone)."""
+    values = read_config_file(path) if path is not None else {}
+    values.update({k: v for k, v in (overrides or {}).items() if v is not None})
+    return build_config(cls, values)
 
 
-def config_to_dict(cfg: Any) -> dict[str, Any]:
-    return dataclasses.asdict(cfg)
+# -- flags ---------------------------------------------------------------------------------------
+class _NoneValue:
+    """Marks an explicit ``none`` on the command line (argparse's None means 'not given')."""
 
 
-def _base_type(hint: Any) -> type:
-    args = [a for a in typing.get_args(hint) if a is not type(None)]
-    if args:
-        hint = args[0]
-    return typing.get_origin(hint) or hint
+_NONE = _NoneValue()
 
 
-def _parser_for(t: type):
+def _flag_type(hint: Any) -> type:
+    allowed, _ = _allowed_types(hint)
+    return allowed[0]
+
+
+def _parser_for(t: type) -> Callable[[str], Any]:
     if t in (dict, list):
-        def parse(text: str):
+        def parse_json(text: str) -> Any:
             try:
                 value = json.loads(text)
             except json.JSONDecodeError as e:
@@ -65,67 +149,54 @@ def _parser_for(t: type):
             if not isinstance(value, t):
                 raise argparse.ArgumentTypeError(f"expected a JSON {t.__name__}")
             return value
-        return parse
+        return parse_json
 
-    def parse_scalar(text: str):
+    def parse_scalar(text: str) -> Any:
         if text.lower() in ("none", "null"):
             return _NONE
         return t(text)
+    parse_scalar.__name__ = t.__name__  # argparse names it: "invalid int value: 'ten'"
     return parse_scalar
 
 
-class _NoneValue:
-    """Marks an explicit ``none`` on the command line (argparse's None means 'not given')."""
+def _default(f: dataclasses.Field) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    return f.default_factory() if f.default_factory is not dataclasses.MISSING else None  # type: ignore[misc]
 
 
-_NONE = _NoneValue()
-REPEATABLE = frozenset({"router"})
+def flag_name(f: dataclasses.Field) -> str:
+    return f.metadata.get(FLAG) or "--" + f.name.replace("_", "-")
 
 
-def field_comments(cls: type) -> dict[str, str]:
-    """``name: type = default  # comment`` lines of a dataclass's source -> {name: comment}."""
-    try:
-        src = inspect.getsource(cls)
-    except (OSError, TypeError):
-        return {}
-    out = {}
-    for line in src.splitlines():
-        m = re.match(r"\s+(\w+)\s*:[^#]*#\s*(.+)$", line)
-        if m:
-            out[m.group(1)] = m.group(2).strip()
-    return out
-
-
-def add_config_flags(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = (),
-                     help_overrides: dict[str, str] | None = None) -> None:
+def add_config_flags(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = ()) -> None:
+    """``--config FILE`` and one flag per field of ``cls`` not in ``skip`` (argparse default
+    None: a flag not given leaves the file's value or the field's default)."""
     parser.add_argument("--config", dest="config_file", help=f"{cls.__name__} file (.json or .toml); flags override it")
     hints = typing.get_type_hints(cls)
-    comments = field_comments(cls)
     for f in dataclasses.fields(cls):
         if f.name in skip:
             continue
-        t = _base_type(hints[f.name])
-        flag = "--" + f.name.replace("_", "-")
-        default = f.default if f.default is not dataclasses.MISSING else (
-            f.default_factory() if f.default_factory is not dataclasses.MISSING else None)  # type: ignore[misc]
-        text = (help_overrides or {}).get(f.name) or comments.get(f.name, "")
-        text = f"{text} (default {default!r})".strip().replace("%", "%%")
+        t = _flag_type(hints[f.name])
+        text = f"{field_help(f)} (default {_default(f)!r})".strip().replace("%", "%%")
         if t is bool:
-            parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=None, help=text)
-        elif f.name in REPEATABLE:
-            parser.add_argument(flag, dest=f.name, action="append", default=None, help=f"{text}; repeatable")
+            parser.add_argument(flag_name(f), dest=f.name, action=argparse.BooleanOptionalAction, default=None, help=text)
+        elif f.metadata.get(REPEATABLE):
+            parser.add_argument(flag_name(f), dest=f.name, action="append", default=None, help=f"{text}; repeatable")
         else:
-            parser.add_argument(flag, dest=f.name, type=_parser_for(t), default=None, help=text)
+            parser.add_argument(flag_name(f), dest=f.name, type=_parser_for(t), default=None, help=text)
 
 
-def config_from_args(cls: type, args: argparse.Namespace, extra: dict[str, Any] | None = None):
-    """Defaults <- --config file <- flags (<- ``extra``)."""
-    names = {f.name for f in dataclasses.fields(cls)}
-    overrides = {n: getattr(args, n) for n in names if getattr(args, n, None) is not None}
-    overrides.update({n: ",".join(v) for n, v in overrides.items() if n in REPEATABLE and isinstance(v, list)})
-    overrides.update({k: v for k, v in (extra or {}).items() if v is not None})
-    cfg = load_config(cls, getattr(args, "config_file", None), {k: v for k, v in overrides.items() if v is not _NONE})
-    for k, v in overrides.items():  # explicit "none" on the command line
-        if v is _NONE:
-            setattr(cfg, k, None)
-    return cfg
+def config_from_args(cls: type[T], args: argparse.Namespace, extra: dict[str, Any] | None = None) -> T:
+    """Defaults <- ``--config`` file <- flags given (<- ``extra``, entries of None ignored)."""
+    path = getattr(args, "config_file", None)
+    values = read_config_file(path) if path is not None else {}
+    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+        value = getattr(args, f.name, None)
+        if value is None:
+            continue
+        if f.metadata.get(REPEATABLE) and isinstance(value, list):
+            value = ",".join(value)
+        values[f.name] = None if value is _NONE else value
+    values.update({k: v for k, v in (extra or {}).items() if v is not None})
+    return build_config(cls, values)

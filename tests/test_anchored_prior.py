@@ -55,9 +55,9 @@ def test_keepers_are_each_doors_best_valid_proposal():
 
 
 def test_config_refuses_bad_targets_and_splits():
-    with pytest.raises(ValueError, match="door targets"):
+    with pytest.raises(ValueError, match="AnchoredPriorConfig.targets must be among"):
         AnchoredPriorConfig(targets=("focal",))
-    with pytest.raises(ValueError, match="val_buildings"):
+    with pytest.raises(ValueError, match="AnchoredPriorConfig.val_buildings"):
         AnchoredPriorConfig(n_buildings=4, val_buildings=4)
 
 

@@ -20,7 +20,7 @@ from cloud_tasknet.client import NoResponderError, TaskNetClient, TaskNetError
 from cloud_tasknet.responder import Responder, ResponderConfig, load_model, register_serve
 from fleet.cli import router
 from image_bombs import FORMATS, header_bomb
-from perception_common.config import load_config
+from perception_common.config import config_from_args
 from perception_common.transport import keys, wire
 
 from conftest import wait_for_token, wait_until
@@ -427,10 +427,19 @@ def test_config_file_and_flags(tmp_path) -> None:
     cfg_file = tmp_path / "responder.toml"
     cfg_file.write_text('responder_id = "from-file"\nworkers = 3\nmax_batch = 4\n')
     args = _parse(["--config", str(cfg_file), "--workers", "5", "--max-k", "50"])
-    names = ("responder_id", "workers", "max_batch", "max_k", "weights")
-    cfg = load_config(ResponderConfig, args.config, {n: getattr(args, n) for n in names})
+    cfg = config_from_args(ResponderConfig, args)
     assert (cfg.responder_id, cfg.workers, cfg.max_batch, cfg.max_k) == ("from-file", 5, 4, 50)
     assert cfg.weights == ResponderConfig().weights
+
+
+def test_the_flags_once_missing_set_their_fields() -> None:
+    """max_image_pixels, busy_retry_after_s and max_queue_wait_ms had no flag when the flags
+    were written by hand."""
+    args = _parse(["--max-image-pixels", "640000", "--busy-retry-after-s", "0.25", "--max-queue-wait-ms", "1500"])
+    cfg = config_from_args(ResponderConfig, args)
+    assert (cfg.max_image_pixels, cfg.busy_retry_after_s, cfg.max_queue_wait_ms) == (640000, 0.25, 1500.0)
+    defaults = ResponderConfig()
+    assert (defaults.max_image_pixels, defaults.busy_retry_after_s, defaults.max_queue_wait_ms) != (640000, 0.25, 1500.0)
 
 
 @pytest.mark.parametrize(

@@ -36,8 +36,7 @@ _BAD_INPUT_CODES = {"bad_request", "bad_robot", "bad_manifest", "bad_format", "t
 
 
 def register(parser: argparse.ArgumentParser) -> None:
-    add_config_flags(parser, AgentConfig, skip=("robot_id",))
-    parser.add_argument("--robot", dest="robot_id", help="robot id (A-Z a-z 0-9 _ -)")
+    add_config_flags(parser, AgentConfig)
     add_service_flags(parser)
     parser.set_defaults(func=_run)
 
@@ -122,9 +121,7 @@ def _run_agent(args: argparse.Namespace) -> int:
         config = config_from_args(AgentConfig, args)
         if not config.robot_id:
             raise ValueError("--robot ID is required")
-
-        keys.check_id(config.robot_id, "robot id")
-    except (OSError, ValueError, TypeError) as e:
+    except (OSError, ValueError) as e:  # ConfigError is a ValueError
         print(f"error: {e}", file=sys.stderr)
         return 2
     try:

@@ -29,38 +29,50 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 from fleet.security.credentials import identity_folder, init_fleet, issue
 from fleet.services.supervisor import Supervisor
 from fleet.sim.environment import TARGET_ENVIRONMENTS, load_environment
+from perception_common.config import check_types, require, require_valid, setting
+from perception_common.transport.keys import check_id
 from perception_common.transport.zenoh_config import client_config, free_loopback_port
 from perception_common.weights_path import resolve_weights
 
 
 @dataclass
 class DemoConfig:
-    robots: int = 4
-    environments: list = field(default_factory=list)  # default: the target environments, cycled
-    onboard_samples: int = 300  # labelled frames each robot uploads (75 % train, 25 % held out for the gate)
-    eval_frames: int = 40  # unseen frames each robot evaluates with its final adapter
-    tasknet_weights: str = "weights/tasknet_general.safetensors"
-    r2snet_weights: str = ""  # pre-trained R2SNet; "" = weights/r2snet_pretrained.safetensors ($R2SNET_PRETRAINED)
-    workers: int = 1
-    worker_torch_threads: int = 1  # see AdaptationConfig.threads
-    # AdaptationConfig overrides for every job ({}: the anchored adapter, r2snet/adaptation.py)
-    adaptation: dict = field(default_factory=dict)
-    min_samples: int = 10
-    k: int = 30
-    out_dir: str = "fleet-data/demo"
-    timeout_s: float = 900.0  # the whole demo; processes are stopped when it runs out
-    examples: int = 3  # example frames per robot in the report
-    waiting_fps: float = 0.5  # camera pace of a robot waiting for its adapter (CPU left to the worker)
-    report: bool = True
-    robot_prefix: str = "robot"
-    secure: bool = True  # mutual TLS + access control + signed adapters (--no-secure: plain TCP, for debugging)
+    robots: int = setting(4, "simulated robots, each a `fleet agent` process")
+    environments: list = setting(factory=list, help_text="environment names or JSON files, one per robot, cycled ([]: the target environments)")
+    onboard_samples: int = setting(300, "labelled frames each robot uploads (75 % train, 25 % held out for the gate)")
+    eval_frames: int = setting(40, "unseen frames each robot evaluates with its final adapter")
+    tasknet_weights: str = setting("weights/tasknet_general.safetensors", "TaskNet safetensors the responder serves ('random:SEED' = untrained)")
+    r2snet_weights: str = setting("", 'pre-trained R2SNet; "" = weights/r2snet_pretrained.safetensors ($R2SNET_PRETRAINED)')
+    workers: int = setting(1, "adaptation workers (`fleet worker` processes)")
+    worker_torch_threads: int = setting(1, "torch threads of each worker; see AdaptationConfig.threads")
+    adaptation: dict = setting(factory=dict, help_text="AdaptationConfig overrides for every job ({}: the anchored adapter, r2snet/adaptation.py)")
+    min_samples: int = setting(10, "the orchestrator refuses uploads with fewer labelled samples")
+    k: int = setting(30, "TaskNet proposals per frame")
+    out_dir: str = setting("fleet-data/demo", "the demo's registry, artifacts, logs and report (emptied first)")
+    timeout_s: float = setting(900.0, "the whole demo; processes are stopped when it runs out")
+    examples: int = setting(3, "example frames per robot in the report")
+    waiting_fps: float = setting(0.5, "camera pace of a robot waiting for its adapter (CPU left to the worker)")
+    report: bool = setting(True, "write the HTML report under <out_dir>/report")
+    robot_prefix: str = setting("robot", "robot ids are <robot_prefix>1, <robot_prefix>2, ...")
+    secure: bool = setting(True, "mutual TLS + access control + signed adapters (--no-secure: plain TCP, for debugging)")
+
+    def __post_init__(self) -> None:
+        check_types(self)
+        for name in ("robots", "onboard_samples", "workers", "worker_torch_threads", "min_samples", "k"):
+            require(self, name, getattr(self, name) >= 1, "must be >= 1")
+        for name in ("eval_frames", "examples"):
+            require(self, name, getattr(self, name) >= 0, "must be >= 0")
+        for name in ("timeout_s", "waiting_fps"):
+            require(self, name, getattr(self, name) > 0, "must be > 0")
+        require(self, "environments", all(isinstance(e, str) and e for e in self.environments), "must be a list of names or files")
+        require_valid(self, "robot_prefix", lambda v: check_id(f"{v}1", "robot id"))
 
 
 def _log(msg: str, as_json: bool) -> None:
@@ -186,9 +198,6 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
     if not r2s.is_file():
         print(f"error: pre-trained R2SNet not found: {r2s} (run `fleet r2snet pretrain`, or pass --r2snet-weights)",
               file=sys.stderr)
-        return 2
-    if config.robots < 1:
-        print("error: --robots must be >= 1", file=sys.stderr)
         return 2
     out = Path(config.out_dir).resolve()
     _fresh(out)

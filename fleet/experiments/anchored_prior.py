@@ -32,6 +32,7 @@ import torch
 from cloud_tasknet.inference import ProposalModel
 from fleet.sim.dataset import render_samples
 from fleet.sim.randomise import random_environment
+from perception_common.config import check_types, require, setting
 from perception_common.yardstick import Scored, bootstrap_weights, interval, paired_difference
 from r2snet.adaptation import load_pretrained
 from r2snet.anchored import (DOOR_TARGETS, AnchoredData, AnchoredHead, AnchoredTrainConfig, build_anchored_data,
@@ -44,27 +45,27 @@ Log = Callable[[str], None]
 
 @dataclass
 class AnchoredPriorConfig:
-    n_buildings: int = 160
-    frames_per_building: int = 16
-    val_buildings: int = 30  # the last ones: held out by building, not by frame
-    epochs: int = 6
-    lr: float = 1e-3
-    weight_decay: float = 0.01
-    batch_size: int = 16
-    targets: tuple[str, ...] = ("binary", "soft", "iou", "keeper")  # r2snet.anchored.door_targets
-    k: int = 30
-    seed: int = 0
-    n_boot: int = 1000
-    tasknet: str = "weights/tasknet_general.safetensors"
-    pretrained: str | None = None
+    n_buildings: int = setting(160, "domain-randomised buildings rendered")
+    frames_per_building: int = setting(16, "frames rendered per building")
+    val_buildings: int = setting(30, "buildings held out for scoring, the last ones: held out by building, not by frame")
+    epochs: int = setting(6, "training epochs of the anchored head")
+    lr: float = setting(1e-3, "learning rate")
+    weight_decay: float = setting(0.01, "weight decay")
+    batch_size: int = setting(16, "images per training batch")
+    targets: tuple[str, ...] = setting(("binary", "soft", "iou", "keeper"), "door targets compared (r2snet.anchored.door_targets)")
+    k: int = setting(30, "TaskNet proposals per image")
+    seed: int = setting(0, "rendering, training and bootstrap seed")
+    n_boot: int = setting(1000, "bootstrap resamples of the held-out frames (the intervals)")
+    tasknet: str = setting("weights/tasknet_general.safetensors", "TaskNet weights")
+    pretrained: str | None = setting(None, "pre-trained R2SNet weights (none: weights/r2snet_pretrained.safetensors)")
 
     def __post_init__(self) -> None:
+        check_types(self)
         self.targets = tuple(self.targets)
-        bad = set(self.targets) - set(DOOR_TARGETS)
-        if bad:
-            raise ValueError(f"unknown door targets {sorted(bad)}; choose from {DOOR_TARGETS}")
-        if not 0 < self.val_buildings < self.n_buildings:
-            raise ValueError(f"val_buildings must be in 1..n_buildings-1, got {self.val_buildings} of {self.n_buildings}")
+        require(self, "targets", set(self.targets) <= set(DOOR_TARGETS), f"must be among {', '.join(DOOR_TARGETS)}")
+        require(self, "val_buildings", 0 < self.val_buildings < self.n_buildings, f"must lie in 1..n_buildings-1 ({self.n_buildings - 1})")
+        for name in ("frames_per_building", "epochs", "batch_size", "k", "n_boot"):
+            require(self, name, getattr(self, name) >= 1, "must be >= 1")
 
 
 def build_buildings(cfg: AnchoredPriorConfig, tasknet, pretrained, log: Log = print) -> tuple[AnchoredData, np.ndarray]:

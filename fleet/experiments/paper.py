@@ -40,6 +40,7 @@ import numpy as np
 from cloud_tasknet.inference import ProposalModel
 from fleet.sim.dataset import load_or_render
 from fleet.sim.environment import TARGET_ENVIRONMENTS, load_environment
+from perception_common.config import check_types, require, setting
 from perception_common.metrics import detection_metrics
 from perception_common.runtime.malloc import tune_malloc
 from perception_common.weights_path import resolve_weights
@@ -53,35 +54,40 @@ DECODINGS = ("expected", "soft")  # alternative decodings of the same R2SNet out
 
 @dataclass
 class ExperimentConfig:
-    envs: tuple[str, ...] = ()  # environment names or JSON paths; empty: TARGET_ENVIRONMENTS
-    env_files: tuple[str, ...] = ()  # extra environments given as files
-    n_per_env: int = 400  # frames rendered per environment
-    test_share: float = 0.25
-    seed: int = 0
-    tasknet: str = "weights/tasknet_general.safetensors"
-    pretrained: str | None = None  # R2SNet weights (None: weights/r2snet_pretrained.safetensors)
-    fractions: tuple[float, ...] = (0.25, 0.5, 0.75)  # Table I data shares (of all the env's frames)
-    ks: tuple[int, ...] = (10, 30, 50, 100)  # Fig. 4
-    table_k: int = 30
-    ablation_k: int = 100
-    ablation: bool = True
-    epochs: int = 60
-    lr: float = 1e-3
-    head_finetune: bool = True
-    head_ft_epochs: int = 30
-    head_ft_lr: float = 1e-3
-    out: str = "runs/experiments"
-    cache_dir: str | None = None
-    workers: int = 2  # render processes
-    env_workers: int = 1  # environments run side by side in separate processes
-    threads: int = 1  # torch threads; see AdaptationConfig.threads for why 1
+    envs: tuple[str, ...] = setting((), "environment names or JSON paths; empty: TARGET_ENVIRONMENTS")
+    env_files: tuple[str, ...] = setting((), "extra environments given as files")
+    n_per_env: int = setting(400, "frames rendered per environment")
+    test_share: float = setting(0.25, "share of each environment's frames held out for the test")
+    seed: int = setting(0, "rendering, split and training seed")
+    tasknet: str = setting("weights/tasknet_general.safetensors", "TaskNet weights")
+    pretrained: str | None = setting(None, "pre-trained R2SNet weights (none: weights/r2snet_pretrained.safetensors)")
+    fractions: tuple[float, ...] = setting((0.25, 0.5, 0.75), "Table I data shares (of all the env's frames)")
+    ks: tuple[int, ...] = setting((10, 30, 50, 100), "proposal counts k of Fig. 4")
+    table_k: int = setting(30, "proposals per image of Table I")
+    ablation_k: int = setting(100, "proposals per image of the head ablation")
+    ablation: bool = setting(True, "run the head ablation (relabel, relabel + rescore)")
+    epochs: int = setting(60, "R2SNet adaptation epochs")
+    lr: float = setting(1e-3, "R2SNet adaptation learning rate")
+    head_finetune: bool = setting(True, "run the TaskNet head fine-tune baseline")
+    head_ft_epochs: int = setting(30, "epochs of the head fine-tune baseline")
+    head_ft_lr: float = setting(1e-3, "learning rate of the head fine-tune baseline")
+    out: str = setting("runs/experiments", "folder of the tables, plots and JSON results")
+    cache_dir: str | None = setting(None, "sim render cache (none: the sim's default)")
+    workers: int = setting(2, "render processes")
+    env_workers: int = setting(1, "environments run side by side in separate processes")
+    threads: int = setting(1, "torch threads; see AdaptationConfig.threads for why 1")
 
     def __post_init__(self) -> None:
+        check_types(self)
         self.envs, self.env_files = tuple(self.envs), tuple(self.env_files)
         self.fractions = tuple(float(f) for f in self.fractions)
         self.ks = tuple(int(k) for k in self.ks)
-        if not all(0 < f <= 1 - self.test_share + 1e-9 for f in self.fractions):
-            raise ValueError(f"fractions must be in (0, {1 - self.test_share}] (the rest is the test share)")
+        require(self, "test_share", 0 < self.test_share < 1, "must lie in (0, 1)")
+        require(self, "fractions", all(0 < f <= 1 - self.test_share + 1e-9 for f in self.fractions),
+                f"must lie in (0, {1 - self.test_share}] (the rest is the test share)")
+        require(self, "ks", bool(self.ks) and min(self.ks) >= 1, "must be proposal counts >= 1")
+        for name in ("n_per_env", "table_k", "ablation_k", "epochs", "head_ft_epochs", "workers", "env_workers", "threads"):
+            require(self, name, getattr(self, name) >= 1, "must be >= 1")
 
 
 def quick_config(cfg: ExperimentConfig) -> ExperimentConfig:

@@ -47,6 +47,7 @@ from cloud_tasknet.inference import ProposalModel
 from fleet.sim.dataset import load_or_render
 from fleet.sim.environment import TARGET_ENVIRONMENTS, load_environment
 from perception_common.boxes import cxcywh_norm_to_xyxy, nms, pairwise_iou
+from perception_common.config import check_types, require, setting
 from perception_common.yardstick import Scored, bootstrap_weights, mean_interval
 from r2snet.adaptation import load_pretrained
 from r2snet.evaluation import summary
@@ -61,30 +62,32 @@ DEFAULT_METHODS = tuple(m for m in METHODS if m != "ceiling_ft")  # the ceiling 
 
 @dataclass
 class YardstickConfig:
-    envs: tuple[str, ...] = ()  # names or JSON files; empty: the four target environments
-    n_pool: int = 300
-    n_test: int = 300
-    small_fraction: float = 1 / 3  # anchored_small: this share of the pool (25 % vs 75 % of the data)
-    k: int = 30
-    seed: int = 0
-    n_boot: int = 1000
-    tasknet: str = "weights/tasknet_general.safetensors"
-    pretrained: str | None = None
-    methods: tuple[str, ...] = DEFAULT_METHODS
-    ceiling_frames: int = 2000
-    ceiling_seconds: float = 300.0
-    r2snet_epochs: int = 60
-    head_ft_epochs: int = 30
-    full_ft_seconds: float = 90.0
-    out: str = "runs/yardstick"
-    cache_dir: str | None = None
-    workers: int = 2
+    envs: tuple[str, ...] = setting((), "names or JSON files; empty: the four target environments")
+    n_pool: int = setting(300, "frames per environment the methods adapt on")
+    n_test: int = setting(300, "held-out frames per environment every method is scored on")
+    small_fraction: float = setting(1 / 3, "anchored_small: this share of the pool (25 % vs 75 % of the data)")
+    k: int = setting(30, "TaskNet proposals per image")
+    seed: int = setting(0, "rendering, split, training and bootstrap seed")
+    n_boot: int = setting(1000, "bootstrap resamples of the test frames (the intervals)")
+    tasknet: str = setting("weights/tasknet_general.safetensors", "TaskNet weights")
+    pretrained: str | None = setting(None, "pre-trained R2SNet weights (none: weights/r2snet_pretrained.safetensors)")
+    methods: tuple[str, ...] = setting(DEFAULT_METHODS, "methods to run")
+    ceiling_frames: int = setting(2000, "extra frames of the environment the ceiling fine-tune trains on")
+    ceiling_seconds: float = setting(300.0, "training time of the ceiling fine-tune")
+    r2snet_epochs: int = setting(60, "R2SNet adaptation epochs")
+    head_ft_epochs: int = setting(30, "epochs of the head fine-tune baseline")
+    full_ft_seconds: float = setting(90.0, "training time of the whole-TaskNet fine-tune on the pool")
+    out: str = setting("runs/yardstick", "folder of the results")
+    cache_dir: str | None = setting(None, "sim render cache (none: the sim's default)")
+    workers: int = setting(2, "render processes")
 
     def __post_init__(self) -> None:
+        check_types(self)
         self.envs, self.methods = tuple(self.envs), tuple(self.methods)
-        bad = set(self.methods) - set(METHODS)
-        if bad:
-            raise ValueError(f"unknown methods {sorted(bad)}; choose from {METHODS}")
+        require(self, "methods", set(self.methods) <= set(METHODS), f"must be among {', '.join(METHODS)}")
+        require(self, "small_fraction", 0 < self.small_fraction <= 1, "must lie in (0, 1]")
+        for name in ("n_pool", "n_test", "k", "n_boot", "r2snet_epochs", "head_ft_epochs", "workers"):
+            require(self, name, getattr(self, name) >= 1, "must be >= 1")
 
 
 # ----------------------------------------------------------------------------- methods

@@ -47,52 +47,61 @@ import numpy as np
 from fleet.pipelines.tasknet_train import TRAIN_SEED, train_on_segments
 from fleet.sim.dataset import general_samples
 from fleet.sim.environment import GENERAL_SEGMENTS
+from perception_common.config import check_types, require, setting
 from perception_common.metrics import proposal_metrics
 from perception_common.runtime.malloc import tune_malloc
 
 
 @dataclass
 class PretrainConfig:
-    run_dir: str = "runs/r2snet_pretrain_v2"
-    out: str = "weights/r2snet_pretrained.safetensors"
-    segments: tuple[str, ...] = ()  # empty: fleet.sim.environment.GENERAL_SEGMENTS
-    n_per_segment: int = 1000  # general frames per segment (LOO TaskNet training and R2SNet data alike; = the TaskNet's)
-    seed: int = 0  # model initialisation, shuffling, TaskNet training seeds (seed + 1 + i)
-    workers: int = 2  # render processes
-    cache_dir: str | None = None  # sim render cache (None: the sim's default)
-    threads: int = 1  # torch threads; see AdaptationConfig.threads for why 1
+    run_dir: str = setting("runs/r2snet_pretrain_v2", "folder of the stages' outputs (a rerun resumes from it)")
+    out: str = setting("weights/r2snet_pretrained.safetensors", "where the pre-trained R2SNet is written")
+    segments: tuple[str, ...] = setting((), "general-domain segments (empty: fleet.sim.environment.GENERAL_SEGMENTS)")
+    n_per_segment: int = setting(1000, "general frames per segment (LOO TaskNet training and R2SNet data alike; = the TaskNet's)")
+    seed: int = setting(0, "model initialisation, shuffling, TaskNet training seeds (seed + 1 + i)")
+    workers: int = setting(2, "render processes")
+    cache_dir: str | None = setting(None, "sim render cache (none: the sim's default)")
+    threads: int = setting(1, "torch threads; see AdaptationConfig.threads for why 1")
     # leave-one-out TaskNets
-    folds: int = 0  # 0: one leave-out fold per segment (the paper); n: segments grouped round-robin into n folds
-    tasknet_minutes: float = 14.0  # wall-clock cap per leave-out TaskNet
-    tasknet_cpu_minutes: float | None = 11.0  # CPU-time budget per leave-out TaskNet (reached first on a loaded machine)
-    tasknet_calib_per_segment: int = 100  # held-out calibration frames per training segment
-    proposals_top_k: int = 100  # proposals stored per image
+    folds: int = setting(0, "0: one leave-out fold per segment (the paper); n: segments grouped round-robin into n folds")
+    tasknet_minutes: float = setting(14.0, "wall-clock cap per leave-out TaskNet")
+    tasknet_cpu_minutes: float | None = setting(11.0, "CPU-time budget per leave-out TaskNet (reached first on a loaded machine)")
+    tasknet_calib_per_segment: int = setting(100, "held-out calibration frames per training segment")
+    proposals_top_k: int = setting(100, "proposals stored per image")
     # BFNet segmentation pre-training
-    bfnet_epochs: int = 3
-    bfnet_batch_size: int = 16
-    bfnet_lr: float = 1e-3
-    bfnet_max_minutes: float | None = 22.0  # wall-clock cap of the BFNet stage
+    bfnet_epochs: int = setting(3, "BFNet segmentation pre-training epochs")
+    bfnet_batch_size: int = setting(16, "BFNet images per batch")
+    bfnet_lr: float = setting(1e-3, "BFNet learning rate")
+    bfnet_max_minutes: float | None = setting(22.0, "wall-clock cap of the BFNet stage")
     # R2SNet pre-training
-    k: int = 30
-    r2s_epochs: int = 60
-    r2s_batch_size: int = 16
-    r2s_lr: float = 1e-3
-    r2s_flip: bool = True  # mirrored features cost a second BFNet pass over every image
-    r2s_train_bfnet: bool = False
-    r2s_max_minutes: float | None = 60.0  # wall-clock cap of the R2SNet training loop (60 epochs took 30 min here)
-    rescore_loss: str = "l1"
-    suppress_rule: str = "paper"
-    pooling: str = "mean"
-    image_size: tuple[int, int] = (120, 160)  # BFNet input (see r2snet.model.R2SNetConfig)
+    k: int = setting(30, "TaskNet proposals per image R2SNet is trained on")
+    r2s_epochs: int = setting(60, "R2SNet pre-training epochs")
+    r2s_batch_size: int = setting(16, "R2SNet images per batch")
+    r2s_lr: float = setting(1e-3, "R2SNet learning rate")
+    r2s_flip: bool = setting(True, "mirrored features cost a second BFNet pass over every image")
+    r2s_train_bfnet: bool = setting(False, "train BFNet too while training R2SNet (the whole model again)")
+    r2s_max_minutes: float | None = setting(60.0, "wall-clock cap of the R2SNet training loop (60 epochs took 30 min here)")
+    rescore_loss: str = setting("l1", 'rescore loss: "l1" (paper) or "over" (reference: only over-prediction penalised)')
+    suppress_rule: str = setting("paper", 'suppress target: "paper" or "cover" (reference: a GT covers >= 50 % of the proposal)')
+    pooling: str = setting("mean", 'masked pooling over a box: "mean" (reference) or "max" (paper)')
+    image_size: tuple[int, int] = setting((120, 160), "BFNet input (see r2snet.model.R2SNetConfig)")
 
-    only: tuple[str, ...] = ()  # run only these stages ("loo", "bfnet", "features", "r2snet"), e.g. side by side
-    loo_folds: tuple[int, ...] = ()  # run only these leave-out folds (0-based), e.g. two processes side by side
+    only: tuple[str, ...] = setting((), 'run only these stages ("loo", "bfnet", "features", "r2snet"), e.g. side by side')
+    loo_folds: tuple[int, ...] = setting((), "run only these leave-out folds (0-based), e.g. two processes side by side")
 
     def __post_init__(self) -> None:
+        check_types(self)
         self.segments = tuple(self.segments)
         self.only = tuple(self.only)
         self.loo_folds = tuple(int(i) for i in self.loo_folds)
         self.image_size = tuple(self.image_size)  # type: ignore[assignment]
+        for name in ("n_per_segment", "workers", "threads", "tasknet_calib_per_segment", "proposals_top_k", "bfnet_epochs",
+                     "bfnet_batch_size", "k", "r2s_epochs", "r2s_batch_size"):
+            require(self, name, getattr(self, name) >= 1, "must be >= 1")
+        require(self, "folds", self.folds >= 0, "must be >= 0")
+        require(self, "rescore_loss", self.rescore_loss in ("l1", "over"), "must be l1 or over")
+        require(self, "suppress_rule", self.suppress_rule in ("paper", "cover"), "must be paper or cover")
+        require(self, "pooling", self.pooling in ("mean", "max"), "must be mean or max")
 
 
 Log = Callable[[str], None]

@@ -30,7 +30,7 @@ import threading
 import time
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +39,7 @@ from fleet.services.adapter_listing import answer_versions
 from fleet.services.staging import clean_staging
 from fleet.services.upload_blobs import store_upload
 from fleet.services.uploads import UploadError, UploadStore
+from perception_common.config import check_types, require, setting
 from perception_common.images import ImageLimits
 from perception_common.runtime import metrics
 from perception_common.runtime.signals import stop_on_signals
@@ -55,22 +56,33 @@ INTERNAL_MESSAGE = "the orchestrator failed on this request; nothing was registe
 
 @dataclass
 class OrchestratorConfig:
-    router: str = DEFAULT_ROUTER_ENDPOINT
-    registry_url: str = "sqlite:///fleet-data/registry.db"
-    artifact_root: str = "fleet-data/artifacts"  # a folder, or "registry" / a database URL: blobs in the database (no shared folder)
-    upload_root: str = "fleet-data/uploads"
-    max_upload_mb: float = 512.0  # total bytes of one upload
-    max_image_mb: float = 8.0  # bytes of one image file (refused at begin, from the manifest)
-    max_image_pixels: int = 4096 * 4096  # pixels of one image (from its header, before decoding)
-    min_samples: int = 10  # fewer labelled samples are refused
-    max_open_uploads: int = 16
-    busy_retry_after_s: float = 1.0  # told to a robot refused "busy" (every upload slot taken): retry after this
-    upload_idle_timeout_s: float = 300.0  # an upload with no chunk for this long is dropped
-    job_max_attempts: int = 3  # a job whose worker dies is retried until this many attempts
-    status_poll_s: float = 1.0  # how often the registry is read for job changes to publish
-    adaptation: dict = field(default_factory=dict)  # AdaptationConfig overrides put in each job
-    connect_timeout_ms: int = 10_000
-    credentials: str = ""  # identity folder (fleet credentials issue orchestrator main): mutual TLS; "" = plain TCP (tests only)
+    router: str = setting(DEFAULT_ROUTER_ENDPOINT, "Zenoh router endpoint(s), comma-separated: failover order", repeatable=True)
+    registry_url: str = setting("sqlite:///fleet-data/registry.db", "registry database URL (sqlite:///PATH or postgresql://...)")
+    artifact_root: str = setting("fleet-data/artifacts", 'a folder, or "registry" / a database URL: blobs in the database (no shared folder)')
+    upload_root: str = setting("fleet-data/uploads", "folder of the uploads in progress (staging)")
+    max_upload_mb: float = setting(512.0, "MiB of one upload in all")
+    max_image_mb: float = setting(8.0, "MiB of one image file (refused at begin, from the manifest)")
+    max_image_pixels: int = setting(4096 * 4096, "pixels of one image (from its header, before decoding)")
+    min_samples: int = setting(10, "fewer labelled samples are refused")
+    max_open_uploads: int = setting(16, "uploads in progress at once; more are refused busy")
+    busy_retry_after_s: float = setting(1.0, 'told to a robot refused "busy" (every upload slot taken): retry after this')
+    upload_idle_timeout_s: float = setting(300.0, "an upload with no chunk for this long is dropped")
+    job_max_attempts: int = setting(3, "a job whose worker dies is retried until this many attempts")
+    status_poll_s: float = setting(1.0, "how often the registry is read for job changes to publish")
+    adaptation: dict = setting(factory=dict, help_text="AdaptationConfig overrides put in each job")
+    connect_timeout_ms: int = setting(10_000, "how long to wait for the router at start")
+    credentials: str = setting("", 'identity folder (fleet credentials issue orchestrator main): mutual TLS; "" = plain TCP (tests only)')
+
+    def __post_init__(self) -> None:
+        check_types(self)
+        for name in ("max_upload_mb", "max_image_mb", "upload_idle_timeout_s", "status_poll_s"):
+            require(self, name, getattr(self, name) > 0, "must be > 0")
+        for name in ("max_image_pixels", "min_samples", "max_open_uploads", "job_max_attempts"):
+            require(self, name, getattr(self, name) >= 1, "must be >= 1")
+        for name in ("busy_retry_after_s", "connect_timeout_ms"):
+            require(self, name, getattr(self, name) >= 0, "must be >= 0")
+        for name in ("registry_url", "artifact_root", "upload_root"):
+            require(self, name, bool(getattr(self, name)), "must not be empty")
 
 
 def open_registry(url: str, artifact_root: str):

@@ -41,7 +41,7 @@ import socket
 import threading
 import time
 import traceback
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
@@ -53,7 +53,7 @@ from fleet.services import fault_points
 from fleet.services.gate import ADAPTER, Contender, decide
 from fleet.services.orchestrator import open_registry
 from fleet.services.upload_blobs import read_upload
-from perception_common.config import load_config
+from perception_common.config import check_types, load_config, require, require_valid, setting
 from perception_common.runtime import metrics
 from perception_common.runtime.malloc import tune_malloc
 from perception_common.runtime.signals import stop_on_signals
@@ -67,32 +67,48 @@ from r2snet.evaluation import detections
 from r2snet.refine import check_proposals
 
 log = logging.getLogger("fleet.services.worker")
+GATES = ("yardstick", "always")
 PROPOSAL_ATTEMPTS = 3  # tries per image before a job fails for want of TaskNet proposals
 
 
 @dataclass
 class WorkerConfig:
-    router: str = DEFAULT_ROUTER_ENDPOINT
-    registry_url: str = "sqlite:///fleet-data/registry.db"
-    artifact_root: str = "fleet-data/artifacts"  # a folder, or "registry" / a database URL: blobs in the database (no shared folder)
-    worker_id: str = ""  # "" = <hostname>-<pid>
-    lease_seconds: float = 60.0
-    heartbeat_s: float = 5.0
-    poll_s: float = 1.0  # wait between claims when the queue is empty
-    max_jobs: int | None = None  # exit after this many jobs (None: run until stopped)
-    idle_exit_s: float | None = None  # exit after this long with no job (None: never)
-    # "yardstick": fleet/services/gate.py decides. "always": every adapter is registered and
-    # promoted, its figures still recorded -- for fleet tests whose subject is not the gate
-    # (tests/netns/), never for robots in service
-    gate: str = "yardstick"
-    tasknet_timeout_s: float = 10.0
-    tasknet_wait_s: float = 30.0  # how long to wait for a TaskNet responder to appear
-    tasknet_busy_wait_s: float = 60.0  # per request: wait out busy responders' retry-after this long at most
-    torch_threads: int | None = 1  # set once at start (main); 1 for the reason in AdaptationConfig.threads
-    adaptation: dict = field(default_factory=dict)  # AdaptationConfig overrides (jobs may add their own)
-    connect_timeout_ms: int = 10_000
-    credentials: str = ""  # identity folder (fleet credentials issue worker ID): mutual TLS + the fleet signing key; "" = plain TCP (tests only)
-    signing_key: str = ""  # fleet adapter-signing key (PEM); "" = the one in `credentials`, if any
+    router: str = setting(DEFAULT_ROUTER_ENDPOINT, "Zenoh router endpoint(s), comma-separated: failover order", repeatable=True)
+    registry_url: str = setting("sqlite:///fleet-data/registry.db", "registry database URL (sqlite:///PATH or postgresql://...)")
+    artifact_root: str = setting("fleet-data/artifacts", 'a folder, or "registry" / a database URL: blobs in the database (no shared folder)')
+    worker_id: str = setting("", 'this worker\'s id in the registry\'s leases; "" = <hostname>-<pid>')
+    lease_seconds: float = setting(60.0, "a claimed job whose heartbeat stops this long is another worker's to retry")
+    heartbeat_s: float = setting(5.0, "renew the lease and write progress this often")
+    poll_s: float = setting(1.0, "wait between claims when the queue is empty")
+    max_jobs: int | None = setting(None, "exit after this many jobs (None: run until stopped)")
+    idle_exit_s: float | None = setting(None, "exit after this long with no job (None: never)")
+    gate: str = setting("yardstick", "yardstick: fleet/services/gate.py decides; always: every adapter is registered and promoted, "
+                        "its figures still recorded (fleet tests whose subject is not the gate, never robots in service)")
+    tasknet_timeout_s: float = setting(10.0, "per request: wait this long for a TaskNet responder's proposals")
+    tasknet_wait_s: float = setting(30.0, "how long to wait for a TaskNet responder to appear")
+    tasknet_busy_wait_s: float = setting(60.0, "per request: wait out busy responders' retry-after this long at most")
+    torch_threads: int | None = setting(1, "set once at start (main); 1 for the reason in AdaptationConfig.threads")
+    adaptation: dict = setting(factory=dict, help_text="AdaptationConfig overrides (jobs may add their own)")
+    connect_timeout_ms: int = setting(10_000, "how long to wait for the router at start")
+    credentials: str = setting(
+        "",
+        'identity folder (fleet credentials issue worker ID): mutual TLS + the fleet signing key; "" = plain TCP (tests only)')
+    signing_key: str = setting("", 'fleet adapter-signing key (PEM); "" = the one in `credentials`, if any')
+
+    def __post_init__(self) -> None:
+        check_types(self)
+        require(self, "gate", self.gate in GATES, f"must be one of {', '.join(GATES)}")
+        if self.worker_id:  # "" = default_worker_id()
+            require_valid(self, "worker_id", lambda v: keys.check_id(v, "worker id"))
+        for name in ("lease_seconds", "heartbeat_s", "poll_s", "tasknet_timeout_s"):
+            require(self, name, getattr(self, name) > 0, "must be > 0")
+        for name in ("tasknet_wait_s", "tasknet_busy_wait_s", "connect_timeout_ms"):
+            require(self, name, getattr(self, name) >= 0, "must be >= 0")
+        require(self, "max_jobs", self.max_jobs is None or self.max_jobs >= 1, "must be >= 1 or none")
+        require(self, "idle_exit_s", self.idle_exit_s is None or self.idle_exit_s >= 0, "must be >= 0 or none")
+        require(self, "torch_threads", self.torch_threads is None or self.torch_threads >= 1, "must be >= 1 or none")
+        for name in ("registry_url", "artifact_root"):
+            require(self, name, bool(getattr(self, name)), "must not be empty")
 
 
 def default_worker_id() -> str:
@@ -137,8 +153,6 @@ class _Heartbeat(threading.Thread):
 class Worker:
     def __init__(self, config: WorkerConfig, session: Any, store: Any | None = None, tasknet: Any | None = None,
                  adapt_fn: Callable | None = None, refiner_loader: Callable | None = None):
-        if config.gate not in ("yardstick", "always"):
-            raise ValueError(f"gate must be 'yardstick' or 'always', got {config.gate!r}")
         self.config = config
         self.session = session
         self.worker_id = config.worker_id or default_worker_id()

@@ -4,6 +4,9 @@ content-addressed artifact store, aliases with history, adaptation jobs with lea
 Self-contained: imports no other package of this project."""
 
 __all__ = ["open_store", "SqlAlchemyAdapterStore"]
+# The registry every command opens unless told otherwise (`fleet registry` reads
+# $FLEET_REGISTRY_URL first); `fleet orchestrator` and `fleet worker` default to it too.
+DEFAULT_URL = "sqlite:///fleet-data/registry.db"
 
 
 def __getattr__(name: str):  # noqa: ANN202 - lazy, so `import adapter_registry.cli` stays light

@@ -1,6 +1,6 @@
 """`fleet registry ...`: query and manage the adapter registry.
 
-Every command takes ``--db URL`` (default $FLEET_REGISTRY_URL, else sqlite:///.fleet/registry.db),
+Every command takes ``--db URL`` (default $FLEET_REGISTRY_URL, else sqlite:///fleet-data/registry.db),
 ``--artifacts DIR`` and ``--json`` (data on stdout as one JSON document, messages on stderr).
 Exit codes: 0 ok, 1 failure, 2 usage / bad input, 3 not found (robot, version, alias, job),
 4 corrupt or missing artifact, 5 conflict (e.g. nothing to roll back to).
@@ -15,6 +15,7 @@ import tempfile
 from pathlib import Path
 from typing import Any, Callable
 
+from adapter_registry import DEFAULT_URL
 from adapter_registry.errors import EXIT_FAILURE, InvalidInput, RegistryError, UnknownAlias, UnknownRobot
 from adapter_registry.store import parse_ref
 
@@ -37,7 +38,7 @@ def _common() -> argparse.ArgumentParser:
     g = p.add_argument_group("registry options")
     g.add_argument("--db", metavar="URL", default=None,
                    help="registry database URL (sqlite:///PATH or postgresql://...); default $FLEET_REGISTRY_URL "
-                        "or sqlite:///.fleet/registry.db")
+                        f"or {DEFAULT_URL}")
     g.add_argument("--artifacts", metavar="DIR", default=None,
                    help="artifact directory; default $FLEET_ARTIFACT_ROOT or artifacts/ beside the SQLite file")
     g.add_argument("--json", action="store_true", help="print data as JSON on stdout (messages go to stderr)")

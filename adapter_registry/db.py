@@ -18,7 +18,6 @@ from sqlalchemy.engine import make_url
 
 MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
 HEAD_REVISION = "0004"
-DEFAULT_URL = "sqlite:///.fleet/registry.db"
 SQLITE_BUSY_TIMEOUT_S = 30.0
 # Any 64-bit constant: the advisory lock that serializes concurrent migrations on PostgreSQL.
 _PG_MIGRATION_LOCK = 0x666C656574726567

@@ -25,7 +25,7 @@ from typing import Any, TypeVar
 from sqlalchemy import Connection, and_, bindparam, func, select, update
 from sqlalchemy.orm import Session
 
-from adapter_registry import db
+from adapter_registry import DEFAULT_URL, db
 from adapter_registry.artifacts import ArtifactStore, check_safetensors, open_artifact_store
 from adapter_registry.entities import (BASE_MODEL_KINDS, CHAMPION, R2SNET, TASKNET, AdapterVersion, AliasEvent,
                                        BaseModel, GcReport, Job, Page, Robot, VersionDiff)
@@ -462,7 +462,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
 
 
 def default_url() -> str:
-    return os.environ.get("FLEET_REGISTRY_URL") or db.DEFAULT_URL
+    return os.environ.get("FLEET_REGISTRY_URL") or DEFAULT_URL
 
 
 def default_artifact_root(url: str) -> Path:
@@ -476,7 +476,7 @@ def default_artifact_root(url: str) -> Path:
 def open_store(url: str | None = None, artifact_root: str | os.PathLike[str] | None = None, *,
                artifact_store: ArtifactStore | None = None, **kwargs: Any) -> SqlAlchemyAdapterStore:
     """Open (creating or upgrading the schema to the newest migration) the registry at ``url``
-    (default: $FLEET_REGISTRY_URL, else sqlite:///.fleet/registry.db) with artifacts under
+    (default: $FLEET_REGISTRY_URL, else ``DEFAULT_URL``, sqlite:///fleet-data/registry.db) with artifacts under
     ``artifact_root`` (default: $FLEET_ARTIFACT_ROOT, else ``artifacts/`` beside a SQLite file,
     else .fleet/artifacts)."""
     url = db.normalize_url(url or default_url())

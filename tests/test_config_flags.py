@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+from pathlib import Path
 
 import pytest
 
@@ -142,3 +143,16 @@ def test_repeatable_and_renamed_flags() -> None:
     cfg = config_from_args(_Endpoints, p.parse_args(["--router", "tcp/a:1", "--router", "tcp/b:2,tcp/c:3", "--label", "y"]))
     assert (cfg.router, cfg.name) == ("tcp/a:1,tcp/b:2,tcp/c:3", "y")
     assert "a 100% name" in p.format_help()
+
+
+def test_one_default_registry(monkeypatch) -> None:
+    """`fleet orchestrator`, `fleet worker` and `fleet registry` open the same registry and the
+    same artifacts unless told otherwise."""
+    # lazy: loads SQLAlchemy, as `fleet registry` does
+    from adapter_registry import DEFAULT_URL
+    from adapter_registry.sqlalchemy_store import default_artifact_root, default_url
+
+    monkeypatch.delenv("FLEET_REGISTRY_URL", raising=False)
+    monkeypatch.delenv("FLEET_ARTIFACT_ROOT", raising=False)
+    assert WorkerConfig().registry_url == OrchestratorConfig().registry_url == default_url() == DEFAULT_URL
+    assert default_artifact_root(DEFAULT_URL) == Path(WorkerConfig().artifact_root) == Path(OrchestratorConfig().artifact_root)

@@ -21,6 +21,7 @@ import json
 import sys
 from pathlib import Path
 
+from adapter_registry import DEFAULT_URL
 from fleet.security.access_control import access_control_for_root
 from fleet.security.credentials import CredentialsError, init_fleet, issue, list_identities
 from fleet.security.signatures import AdapterSigner
@@ -49,7 +50,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     p = verbs.add_parser("sign", help="sign a registered adapter version with the fleet key (robots install only signed ones)")
     p.add_argument("robot", help="robot id")
     p.add_argument("version", type=int, help="registered version number")
-    p.add_argument("--registry-url", default="sqlite:///fleet-data/registry.db", help="registry (default sqlite:///fleet-data/registry.db)")
+    p.add_argument("--registry-url", default=DEFAULT_URL, help=f"registry (default {DEFAULT_URL})")
     p.add_argument("--artifact-root", default="fleet-data/artifacts", help="artifact store (default fleet-data/artifacts)")
     p.set_defaults(func=_sign)
     for sub in verbs.choices.values():

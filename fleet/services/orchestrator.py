@@ -34,6 +34,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from adapter_registry import DEFAULT_URL
 from fleet.security.signatures import open_signature_store
 from fleet.services.adapter_listing import answer_versions
 from fleet.services.staging import clean_staging
@@ -57,7 +58,7 @@ INTERNAL_MESSAGE = "the orchestrator failed on this request; nothing was registe
 @dataclass
 class OrchestratorConfig:
     router: str = setting(DEFAULT_ROUTER_ENDPOINT, "Zenoh router endpoint(s), comma-separated: failover order", repeatable=True)
-    registry_url: str = setting("sqlite:///fleet-data/registry.db", "registry database URL (sqlite:///PATH or postgresql://...)")
+    registry_url: str = setting(DEFAULT_URL, "registry database URL (sqlite:///PATH or postgresql://...)")
     artifact_root: str = setting("fleet-data/artifacts", 'a folder, or "registry" / a database URL: blobs in the database (no shared folder)')
     upload_root: str = setting("fleet-data/uploads", "folder of the uploads in progress (staging)")
     max_upload_mb: float = setting(512.0, "MiB of one upload in all")

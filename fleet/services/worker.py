@@ -46,6 +46,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from adapter_registry import DEFAULT_URL
 from adapter_registry.errors import LeaseLost, NotFound
 from cloud_tasknet.client import RETRYABLE, TaskNetClient, TaskNetError
 from fleet.security.signatures import signer_from_settings
@@ -74,7 +75,7 @@ PROPOSAL_ATTEMPTS = 3  # tries per image before a job fails for want of TaskNet 
 @dataclass
 class WorkerConfig:
     router: str = setting(DEFAULT_ROUTER_ENDPOINT, "Zenoh router endpoint(s), comma-separated: failover order", repeatable=True)
-    registry_url: str = setting("sqlite:///fleet-data/registry.db", "registry database URL (sqlite:///PATH or postgresql://...)")
+    registry_url: str = setting(DEFAULT_URL, "registry database URL (sqlite:///PATH or postgresql://...)")
     artifact_root: str = setting("fleet-data/artifacts", 'a folder, or "registry" / a database URL: blobs in the database (no shared folder)')
     worker_id: str = setting("", 'this worker\'s id in the registry\'s leases; "" = <hostname>-<pid>')
     lease_seconds: float = setting(60.0, "a claimed job whose heartbeat stops this long is another worker's to retry")

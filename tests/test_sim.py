@@ -8,7 +8,7 @@ import pytest
 
 from fleet.cli.main import main
 from fleet.sim.dataset import frame_seed, general_samples, load_or_render, render_samples
-from fleet.sim.environment import (GENERAL_SEGMENTS, TARGET_ENVIRONMENTS, Environment, EnvironmentError,
+from fleet.sim.environment import (GENERAL_SEGMENTS, TARGET_ENVIRONMENTS, Environment, EnvironmentSpecError,
                                    list_environments, load_environment)
 from fleet.sim.presets import PRESETS, build
 from fleet.sim.render import H, W, render_frame
@@ -134,12 +134,12 @@ def test_environment_json_round_trip_and_custom_file(tmp_path):
 def test_bad_environment_file_is_a_clear_error(tmp_path, content, words):
     p = tmp_path / "bad.json"
     p.write_text(content)
-    with pytest.raises(EnvironmentError, match=words):
+    with pytest.raises(EnvironmentSpecError, match=words):
         load_environment(str(p))
 
 
 def test_unknown_environment_name():
-    with pytest.raises(EnvironmentError, match="unknown environment"):
+    with pytest.raises(EnvironmentSpecError, match="unknown environment"):
         load_environment("no_such_building")
 
 

@@ -9,7 +9,7 @@ import argparse
 import functools
 import sys
 
-from fleet.sim.environment import (GENERAL_SEGMENTS, TARGET_ENVIRONMENTS, EnvironmentError, list_environments,
+from fleet.sim.environment import (GENERAL_SEGMENTS, TARGET_ENVIRONMENTS, EnvironmentSpecError, list_environments,
                                    load_environment)
 
 
@@ -50,7 +50,7 @@ def _load(args) -> "object | None":
         return None
     try:
         return load_environment(args.env)
-    except EnvironmentError as e:
+    except EnvironmentSpecError as e:
         print(f"error: {e}", file=sys.stderr)
         return None
 

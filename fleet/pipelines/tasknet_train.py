@@ -28,7 +28,7 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from fleet.sim.environment import GENERAL_SEGMENTS, TARGET_ENVIRONMENTS, EnvironmentError, load_environment
+from fleet.sim.environment import GENERAL_SEGMENTS, TARGET_ENVIRONMENTS, EnvironmentSpecError, load_environment
 from perception_common.config import load_config
 from perception_common.weights_path import resolve_weights
 
@@ -273,7 +273,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         if e != "general":
             try:
                 load_environment(e)
-            except (EnvironmentError, OSError, ValueError) as err:
+            except (EnvironmentSpecError, OSError, ValueError) as err:
                 print(f"fleet tasknet eval: {err}", file=sys.stderr)
                 return 2
     try:

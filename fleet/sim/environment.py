@@ -40,7 +40,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
 }
 
 
-class EnvironmentError(ValueError):  # noqa: A001 - a ValueError, named for what it is about
+class EnvironmentSpecError(ValueError):
     """An environment file or value that cannot be used; the message says which field and why."""
 
 
@@ -127,13 +127,13 @@ class Environment:
     # ------------------------------------------------------------------ files
     @classmethod
     def from_dict(cls, data: dict, where: str = "environment") -> "Environment":
-        """Build from a dict (missing fields take the defaults); EnvironmentError if invalid."""
+        """Build from a dict (missing fields take the defaults); EnvironmentSpecError if invalid."""
         if not isinstance(data, dict):
-            raise EnvironmentError(f"{where}: an environment must be a JSON object, got {type(data).__name__}")
+            raise EnvironmentSpecError(f"{where}: an environment must be a JSON object, got {type(data).__name__}")
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - names)
         if unknown:
-            raise EnvironmentError(f"{where}: unknown field(s) {', '.join(unknown)}; known: {', '.join(sorted(names))}")
+            raise EnvironmentSpecError(f"{where}: unknown field(s) {', '.join(unknown)}; known: {', '.join(sorted(names))}")
         env = cls(**data)
         env.validate(where)
         return env
@@ -144,9 +144,9 @@ class Environment:
         try:
             data = json.loads(p.read_text())
         except OSError as e:
-            raise EnvironmentError(f"{p}: cannot read environment file ({e.strerror or e})") from None
+            raise EnvironmentSpecError(f"{p}: cannot read environment file ({e.strerror or e})") from None
         except json.JSONDecodeError as e:
-            raise EnvironmentError(f"{p}: not valid JSON ({e})") from None
+            raise EnvironmentSpecError(f"{p}: not valid JSON ({e})") from None
         return cls.from_dict(data, str(p))
 
     def to_dict(self) -> dict:
@@ -169,32 +169,32 @@ class Environment:
     def validate(self, where: str = "environment") -> None:
         tag = f"{where}: "
         if not isinstance(self.name, str) or not self.name:
-            raise EnvironmentError(tag + "'name' must be a non-empty string")
+            raise EnvironmentSpecError(tag + "'name' must be a non-empty string")
         if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
-            raise EnvironmentError(tag + f"'seed' must be a non-negative integer, got {self.seed!r}")
+            raise EnvironmentSpecError(tag + f"'seed' must be a non-negative integer, got {self.seed!r}")
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             if f.name in ("name", "description", "seed"):
                 continue
             if f.name.endswith("_prob"):
                 if not _is_num(v) or not 0.0 <= v <= 1.0:
-                    raise EnvironmentError(tag + f"'{f.name}' must be a probability in [0, 1], got {v!r}")
+                    raise EnvironmentSpecError(tag + f"'{f.name}' must be a probability in [0, 1], got {v!r}")
             elif f.name in CHOICES:
                 _check_weights(v, CHOICES[f.name], tag + f"'{f.name}'")
             elif f.name.endswith("_colors"):
                 _check_colors(v, tag + f"'{f.name}'")
             elif f.name == "doors_per_frame":
                 if not isinstance(v, list) or len(v) != 5 or not all(_is_num(x) and x >= 0 for x in v) or sum(v) <= 0:
-                    raise EnvironmentError(tag + "'doors_per_frame' must be 5 non-negative weights (for 0..4 doors), not all zero")
+                    raise EnvironmentSpecError(tag + "'doors_per_frame' must be 5 non-negative weights (for 0..4 doors), not all zero")
             elif f.name == "distractor_rate":
                 if not _is_num(v) or not 0 <= v <= 10:
-                    raise EnvironmentError(tag + f"'distractor_rate' must be a number in [0, 10], got {v!r}")
+                    raise EnvironmentSpecError(tag + f"'distractor_rate' must be a number in [0, 10], got {v!r}")
             else:
                 _check_range(v, tag + f"'{f.name}'")
         for name, lo, hi in _BOUNDS:
             r = getattr(self, name)
             if r[0] < lo or r[1] > hi:
-                raise EnvironmentError(tag + f"'{name}' must lie within [{lo}, {hi}], got {r}")
+                raise EnvironmentSpecError(tag + f"'{name}' must lie within [{lo}, {hi}], got {r}")
 
 
 # Physical limits of ranges (so a typo like camera_fov [60, 700] is an error, not a strange image).
@@ -215,29 +215,29 @@ def _is_num(v) -> bool:
 
 def _check_range(v, tag: str) -> None:
     if not isinstance(v, (list, tuple)) or len(v) != 2 or not all(_is_num(x) for x in v) or v[0] > v[1]:
-        raise EnvironmentError(f"{tag} must be a range [lo, hi] of numbers with lo <= hi, got {v!r}")
+        raise EnvironmentSpecError(f"{tag} must be a range [lo, hi] of numbers with lo <= hi, got {v!r}")
 
 
 def _check_weights(v, allowed: tuple[str, ...], tag: str) -> None:
     if not isinstance(v, dict) or not v:
-        raise EnvironmentError(f"{tag} must be an object of weights over {', '.join(allowed)}")
+        raise EnvironmentSpecError(f"{tag} must be an object of weights over {', '.join(allowed)}")
     bad = sorted(set(v) - set(allowed))
     if bad:
-        raise EnvironmentError(f"{tag}: unknown choice(s) {', '.join(bad)}; allowed: {', '.join(allowed)}")
+        raise EnvironmentSpecError(f"{tag}: unknown choice(s) {', '.join(bad)}; allowed: {', '.join(allowed)}")
     if not all(_is_num(x) and x >= 0 for x in v.values()) or sum(v.values()) <= 0:
-        raise EnvironmentError(f"{tag}: weights must be non-negative numbers, not all zero")
+        raise EnvironmentSpecError(f"{tag}: weights must be non-negative numbers, not all zero")
 
 
 def _check_colors(v, tag: str) -> None:
     if not isinstance(v, list) or not v:
-        raise EnvironmentError(f"{tag} must be a non-empty list of HSV boxes [[h_lo,h_hi],[s_lo,s_hi],[v_lo,v_hi]]")
+        raise EnvironmentSpecError(f"{tag} must be a non-empty list of HSV boxes [[h_lo,h_hi],[s_lo,s_hi],[v_lo,v_hi]]")
     for box in v:
         if not isinstance(box, list) or len(box) != 3:
-            raise EnvironmentError(f"{tag}: each colour must be [[h_lo,h_hi],[s_lo,s_hi],[v_lo,v_hi]], got {box!r}")
+            raise EnvironmentSpecError(f"{tag}: each colour must be [[h_lo,h_hi],[s_lo,s_hi],[v_lo,v_hi]], got {box!r}")
         for r in box:
             _check_range(r, tag)
         if not (0 <= box[1][0] and box[1][1] <= 1 and 0 <= box[2][0] and box[2][1] <= 1):
-            raise EnvironmentError(f"{tag}: saturation and value must lie in [0, 1], got {box!r}")
+            raise EnvironmentSpecError(f"{tag}: saturation and value must lie in [0, 1], got {box!r}")
 
 
 # ---------------------------------------------------------------------- lookup
@@ -248,7 +248,7 @@ def list_environments() -> list[str]:
 
 def load_environment(name_or_path: str | Path | Environment) -> Environment:
     """A bare name (e.g. ``house1``) loads fleet/sim/environments/<name>.json; anything else is
-    a JSON file path. EnvironmentError (a ValueError) with a clear message otherwise."""
+    a JSON file path. EnvironmentSpecError (a ValueError) with a clear message otherwise."""
     if isinstance(name_or_path, Environment):
         return name_or_path
     s = str(name_or_path)
@@ -258,7 +258,7 @@ def load_environment(name_or_path: str | Path | Environment) -> Environment:
         if shipped.exists():
             return Environment.from_json(shipped)
         if not p.exists():
-            raise EnvironmentError(f"unknown environment {s!r}; shipped: {', '.join(list_environments())} (or give a JSON file path)")
+            raise EnvironmentSpecError(f"unknown environment {s!r}; shipped: {', '.join(list_environments())} (or give a JSON file path)")
     if not p.exists():
-        raise EnvironmentError(f"{p}: no such environment file")
+        raise EnvironmentSpecError(f"{p}: no such environment file")
     return Environment.from_json(p)

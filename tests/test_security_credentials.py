@@ -22,7 +22,7 @@ from fleet.security.signatures import SignatureStore
 from perception_common.transport import zenoh_config
 from perception_common.transport.adapter_signature import (SignatureError, load_private_key, load_public_key,
                                                            sign_adapter, verify_adapter)
-from perception_common.transport.security import CredentialsError
+from perception_common.transport.security import IdentityError
 
 
 def _mode(path) -> int:
@@ -143,11 +143,11 @@ def test_zenoh_configs_with_credentials(tmp_path):
     assert rcfg["listen"]["endpoints"] == ["tls/127.0.0.1:7000"] and rcfg["access_control"] == {"enabled": True}
     zenoh_config.client_config("tls/127.0.0.1:7000", credentials=robot)  # Zenoh accepts both
     zenoh_config.router_config("tls/127.0.0.1:7000", router, {"enabled": False})
-    with pytest.raises(CredentialsError, match="must be tls"):
+    with pytest.raises(IdentityError, match="must be tls"):
         zenoh_config.client_config_json("tcp/127.0.0.1:7000", credentials=robot)
-    with pytest.raises(CredentialsError, match="give the process its credentials"):
+    with pytest.raises(IdentityError, match="give the process its credentials"):
         zenoh_config.client_config_json("tls/127.0.0.1:7000")
-    with pytest.raises(CredentialsError, match="lacks"):
+    with pytest.raises(IdentityError, match="lacks"):
         zenoh_config.client_config_json("tls/127.0.0.1:7000", credentials=str(tmp_path / "nowhere"))
 
 

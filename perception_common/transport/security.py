@@ -30,7 +30,7 @@ SIGNING_PUBLIC_FILE = "fleet-signing.pub"
 SIGNING_PRIVATE_FILE = "fleet-signing.key"
 
 
-class CredentialsError(ValueError):
+class IdentityError(ValueError):
     """An identity folder that is missing a file or does not fit the endpoint."""
 
 
@@ -57,7 +57,7 @@ def load_identity(folder: str | Path) -> Identity:
     files = {name: folder / name for name in (CA_FILE, CERT_FILE, KEY_FILE)}
     missing = [name for name, p in files.items() if not p.is_file()]
     if missing:
-        raise CredentialsError(f"identity folder {str(folder)!r} lacks {', '.join(missing)} (create it with `fleet credentials issue`)")
+        raise IdentityError(f"identity folder {str(folder)!r} lacks {', '.join(missing)} (create it with `fleet credentials issue`)")
     return Identity(folder, files[CA_FILE], files[CERT_FILE], files[KEY_FILE])
 
 
@@ -69,9 +69,9 @@ def check_endpoint_security(endpoint: str, identity: Identity | None) -> None:
     """A tls/ (or quic/) endpoint needs an identity and an identity needs a tls/ (or quic/)
     endpoint: a secured process never falls back to plain TCP by a typo in its configuration."""
     if identity is not None and not endpoint.startswith(SECURE_PROTOCOLS):
-        raise CredentialsError(f"credentials are set, so the endpoint must be tls/<host>:<port> or quic/<host>:<port>, got {endpoint!r}")
+        raise IdentityError(f"credentials are set, so the endpoint must be tls/<host>:<port> or quic/<host>:<port>, got {endpoint!r}")
     if identity is None and endpoint.startswith(SECURE_PROTOCOLS):
-        raise CredentialsError(f"endpoint {endpoint!r} is TLS: give the process its credentials (an identity folder)")
+        raise IdentityError(f"endpoint {endpoint!r} is TLS: give the process its credentials (an identity folder)")
 
 
 def _tls(identity: Identity, side: str) -> dict:

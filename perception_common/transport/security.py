@@ -43,14 +43,6 @@ class Identity:
     cert: Path
     key: Path
 
-    @property
-    def signing_public_key(self) -> Path:
-        return self.folder / SIGNING_PUBLIC_FILE
-
-    @property
-    def signing_private_key(self) -> Path:
-        return self.folder / SIGNING_PRIVATE_FILE
-
 
 def load_identity(folder: str | Path) -> Identity:
     folder = Path(folder)

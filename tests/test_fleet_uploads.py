@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from fleet.services.uploads import UploadError, UploadStore
+from fleet.services.uploads import UploadRefused, UploadStore
 from perception_common.sample_formats import write_voc, write_yolo
 from perception_common.samples import Sample, read_coco
 from perception_common.transport.bundle import BundleError, Manifest, bundle_from_files, bundle_from_folder, iter_chunks, safe_name
@@ -63,7 +63,7 @@ def _refusal(tmp_path, samples=None, tamper=None, min_samples=4, limit=10 << 20,
     m, stream = samples_bundle(samples or _samples(), chunk_size=4096)
     if tamper:
         stream = tamper(stream)
-    with pytest.raises(UploadError) as e:
+    with pytest.raises(UploadRefused) as e:
         uid = store.begin("r1", m)
         for i, data in iter_chunks(stream, m.chunk_size):
             if chunks is None or i in chunks:
@@ -96,11 +96,11 @@ def test_corrupt_image_and_unknown_class_are_refused(tmp_path):
              "a.png": b"\x89PNG garbage"}
     store = UploadStore(tmp_path / "up", 1 << 20, 1)
     m, stream = bundle_from_files(files, "coco")
-    e = pytest.raises(UploadError, store.commit, "r", _send(store, "r", m, stream)).value
+    e = pytest.raises(UploadRefused, store.commit, "r", _send(store, "r", m, stream)).value
     assert e.code == "bad_samples" and "not a decodable" in str(e)
     files["annotations.json"] = files["annotations.json"].replace(b'"closed"', b'"window"')
     m, stream = bundle_from_files(files, "coco")
-    e = pytest.raises(UploadError, store.commit, "r", _send(store, "r", m, stream)).value
+    e = pytest.raises(UploadRefused, store.commit, "r", _send(store, "r", m, stream)).value
     assert "unknown class 'window'" in str(e)
 
 
@@ -111,14 +111,14 @@ def test_bad_manifests_and_chunks(tmp_path):
         with pytest.raises(BundleError):
             safe_name(bad)
     evil = Manifest.from_json(m.to_json().replace('"a.txt"', '"../a.txt"'))
-    assert pytest.raises(UploadError, store.begin, "r", evil).value.code == "bad_manifest"
+    assert pytest.raises(UploadRefused, store.begin, "r", evil).value.code == "bad_manifest"
     with pytest.raises(BundleError, match="does not match"):
         Manifest.from_json(m.to_json().replace('"total_size": 3', '"total_size": 4'))
-    assert pytest.raises(UploadError, store.begin, "bad/id", m).value.code == "bad_robot"
+    assert pytest.raises(UploadRefused, store.begin, "bad/id", m).value.code == "bad_robot"
     uid = store.begin("r", m)
-    assert pytest.raises(UploadError, store.chunk, "r", uid, 0, b"abcd").value.code == "bad_chunk"
-    assert pytest.raises(UploadError, store.chunk, "r", uid, 5, b"a").value.code == "bad_chunk"
-    assert pytest.raises(UploadError, store.chunk, "other", uid, 0, b"abc").value.code == "unknown_upload"
+    assert pytest.raises(UploadRefused, store.chunk, "r", uid, 0, b"abcd").value.code == "bad_chunk"
+    assert pytest.raises(UploadRefused, store.chunk, "r", uid, 5, b"a").value.code == "bad_chunk"
+    assert pytest.raises(UploadRefused, store.chunk, "other", uid, 0, b"abc").value.code == "unknown_upload"
     store.chunk("r", uid, 0, b"abc")
     store.chunk("r", uid, 0, b"abc")  # a retried chunk is harmless
 

@@ -11,7 +11,7 @@ import pytest
 import perception_common.samples as samples_mod
 from image_bombs import header_bomb
 
-from fleet.services.uploads import UploadError, UploadStore, read_accepted
+from fleet.services.uploads import UploadRefused, UploadStore, read_accepted
 from perception_common.images import ImageLimits
 from perception_common.sample_formats import read_voc, write_voc
 from perception_common.samples import Sample, SampleError, read_coco
@@ -31,13 +31,13 @@ def _coco(names: list[str], box=(4, 4, 20, 30)) -> bytes:
         "categories": [{"id": 1, "name": "closed"}, {"id": 2, "name": "open"}]}).encode()
 
 
-def _commit(tmp_path, files: dict, fmt: str = "coco", min_samples: int = 1, **kw) -> UploadError:
+def _commit(tmp_path, files: dict, fmt: str = "coco", min_samples: int = 1, **kw) -> UploadRefused:
     store = UploadStore(tmp_path / "up", 64 << 20, min_samples, **kw)
     m, stream = bundle_from_files(files, fmt, chunk_size=1 << 16)
     uid = store.begin("r1", Manifest.from_json(m.to_json()))
     for i, data in iter_chunks(stream, m.chunk_size):
         store.chunk("r1", uid, i, data)
-    with pytest.raises(UploadError) as e:
+    with pytest.raises(UploadRefused) as e:
         store.commit("r1", uid)
     assert not (tmp_path / "up" / "r1").exists() and list((tmp_path / "up" / ".staging").iterdir()) == []
     assert str(tmp_path) not in str(e.value)  # never a server path
@@ -105,11 +105,11 @@ def test_oversized_image_is_refused_at_begin(tmp_path):
     store = UploadStore(tmp_path / "up", 512 << 20, 1, image_limits=ImageLimits(max_bytes=8 << 20))
     big = Manifest([BundleFile("annotations.json", 100, "a" * 64), BundleFile("images/big.jpg", 50 << 20, "b" * 64)],
                    sha256="c" * 64)
-    e = pytest.raises(UploadError, store.begin, "r1", big).value
+    e = pytest.raises(UploadRefused, store.begin, "r1", big).value
     assert e.code == "too_large" and "images/big.jpg of 50.0 MiB exceeds the cap of 8.0 MiB per image" in str(e)
     assert list((tmp_path / "up" / ".staging").iterdir()) == []  # nothing staged, nothing to send
     huge_json = Manifest([BundleFile("annotations.json", 40 << 20, "a" * 64)], sha256="c" * 64)
-    assert pytest.raises(UploadError, store.begin, "r1", huge_json).value.code == "too_large"
+    assert pytest.raises(UploadRefused, store.begin, "r1", huge_json).value.code == "too_large"
 
 
 @pytest.mark.parametrize("patch, field", [
@@ -200,6 +200,6 @@ def test_a_worker_reads_back_an_image_whose_png_exceeds_the_upload_byte_cap(tmp_
 
 
 def test_refusal_messages_fit_the_wire():
-    e = UploadError("bad_samples", "x" * 9000)
-    assert len(str(e)) == UploadError.MAX_MESSAGE
+    e = UploadRefused("bad_samples", "x" * 9000)
+    assert len(str(e)) == UploadRefused.MAX_MESSAGE
     assert wire.decode(wire.encode(wire.UploadError(e.code, str(e)))).code == "bad_samples"

@@ -39,7 +39,7 @@ from fleet.security.signatures import open_signature_store
 from fleet.services.adapter_listing import answer_versions
 from fleet.services.staging import clean_staging
 from fleet.services.upload_blobs import store_upload
-from fleet.services.uploads import UploadError, UploadStore
+from fleet.services.uploads import UploadRefused, UploadStore
 from perception_common.config import check_types, require, setting
 from perception_common.images import ImageLimits
 from perception_common.runtime import metrics
@@ -238,12 +238,12 @@ class Orchestrator:
             return
         try:
             if msg.robot_id != robot:
-                raise UploadError("bad_request", f"message for robot {msg.robot_id!r} sent on {robot!r}'s key")
+                raise UploadRefused("bad_request", f"message for robot {msg.robot_id!r} sent on {robot!r}'s key")
             if isinstance(msg, wire.OnboardBegin):
                 try:
                     manifest = Manifest.from_json(json.dumps(msg.manifest))
                 except BundleError as e:
-                    raise UploadError("bad_manifest", str(e)) from None
+                    raise UploadRefused("bad_manifest", str(e)) from None
                 if msg.environment:
                     manifest.meta.setdefault("environment", msg.environment)
                 upload_id = self.uploads.begin(robot, manifest)
@@ -258,7 +258,7 @@ class Orchestrator:
             else:
                 self.uploads.abort(robot, msg.upload_id)
                 _reply(query, wire.UploadAck(msg.upload_id, 0, 0))
-        except UploadError as e:
+        except UploadRefused as e:
             self.stats["uploads_refused"] += e.code not in ("busy",)
             log.warning("upload refused (%s): %s", e.code, str(e))
             retry_after = self.config.busy_retry_after_s if e.code == "busy" else None
@@ -268,7 +268,7 @@ class Orchestrator:
             _reply_err(query, wire.UploadError("internal", INTERNAL_MESSAGE, upload_id))
 
     def _commit(self, robot: str, upload_id: str) -> wire.OnboardAccepted:
-        acc = self.uploads.commit(robot, upload_id)  # raises UploadError; nothing kept then
+        acc = self.uploads.commit(robot, upload_id)  # raises UploadRefused; nothing kept then
         try:
             env = acc.meta.get("environment")
             self.store.ensure_robot(robot, environment=env)
@@ -279,7 +279,7 @@ class Orchestrator:
         except Exception:
             log.exception("registering upload %s failed", upload_id)
             self.uploads.remove_accepted(acc)
-            raise UploadError("internal", INTERNAL_MESSAGE) from None
+            raise UploadRefused("internal", INTERNAL_MESSAGE) from None
         self.uploads.remove_accepted(acc)  # the job reads the artifact store's copy: no local folder is kept
         self.stats["uploads_accepted"] += 1
         metrics.JOBS.labels("queued").inc()

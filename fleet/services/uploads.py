@@ -34,8 +34,9 @@ from perception_common.samples import CocoWriter, Sample, SampleError, read_coco
 from perception_common.transport.bundle import BundleError, Manifest, check_manifest, expected_chunk_length, unpack_stream
 
 
-class UploadError(wire.CodedError, ValueError):
-    """An upload refused; ``code`` is short and stable (for clients), the message is for people."""
+class UploadRefused(wire.CodedError, ValueError):
+    """An upload refused; ``code`` is short and stable (for clients), the message is for people.
+    The orchestrator answers it with the wire message ``UploadError`` (same code and message)."""
 
     MAX_MESSAGE = 2000  # characters; the wire's UploadError allows 4096
 
@@ -93,19 +94,19 @@ class UploadStore:
         try:
             keys.check_id(robot, "robot id")
         except ValueError as e:
-            raise UploadError("bad_robot", str(e)) from None
+            raise UploadRefused("bad_robot", str(e)) from None
         if manifest.format not in FORMATS:
-            raise UploadError("bad_format", f"unknown sample format {manifest.format!r}; known: {', '.join(FORMATS)}")
+            raise UploadRefused("bad_format", f"unknown sample format {manifest.format!r}; known: {', '.join(FORMATS)}")
         try:
             check_manifest(manifest, self.max_upload_bytes)
         except BundleError as e:
             code = "too_large" if "exceeds the limit" in str(e) else "bad_manifest"
-            raise UploadError(code, str(e)) from None
+            raise UploadRefused(code, str(e)) from None
         self._check_file_sizes(manifest)
         self.expire_idle()
         with self._lock:
             if len(self._open) >= self.max_open:
-                raise UploadError("busy", f"{len(self._open)} uploads already in progress; try again later")
+                raise UploadRefused("busy", f"{len(self._open)} uploads already in progress; try again later")
             upload_id = uuid.uuid4().hex[:16]
             folder = self.root / ".staging" / upload_id
             folder.mkdir(parents=True)
@@ -121,14 +122,14 @@ class UploadStore:
             cap = self.image_limits.max_bytes if is_image else MAX_ANNOTATION_FILE_BYTES
             if f.size > cap:
                 kind = "image" if is_image else "file"
-                raise UploadError("too_large", f"{kind} {f.name} of {f.size / 2**20:.1f} MiB exceeds the cap of "
+                raise UploadRefused("too_large", f"{kind} {f.name} of {f.size / 2**20:.1f} MiB exceeds the cap of "
                                                f"{cap / 2**20:.1f} MiB per {kind}")
 
     def _get(self, robot: str, upload_id: str) -> _Open:
         with self._lock:
             up = self._open.get(upload_id)
         if up is None or up.robot != robot:
-            raise UploadError("unknown_upload", f"no upload {upload_id!r} in progress for robot {robot!r} (expired or never begun)")
+            raise UploadRefused("unknown_upload", f"no upload {upload_id!r} in progress for robot {robot!r} (expired or never begun)")
         up.touched = time.monotonic()
         return up
 
@@ -138,9 +139,9 @@ class UploadStore:
         try:
             want = expected_chunk_length(up.manifest, index)
         except BundleError as e:
-            raise UploadError("bad_chunk", str(e)) from None
+            raise UploadRefused("bad_chunk", str(e)) from None
         if len(data) != want:
-            raise UploadError("bad_chunk", f"chunk {index} has {len(data)} bytes, expected {want}")
+            raise UploadRefused("bad_chunk", f"chunk {index} has {len(data)} bytes, expected {want}")
         with open(up.folder / "stream", "r+b") as f:
             f.seek(index * up.manifest.chunk_size)
             f.write(data)
@@ -153,12 +154,12 @@ class UploadStore:
         try:
             missing = sorted(set(range(up.manifest.n_chunks)) - up.received)
             if missing:
-                raise UploadError("incomplete", f"{len(missing)} chunk(s) missing, first {missing[:5]}")
+                raise UploadRefused("incomplete", f"{len(missing)} chunk(s) missing, first {missing[:5]}")
             files = up.folder / "files"
             try:
                 unpack_stream(up.manifest, up.folder / "stream", files)
             except BundleError as e:
-                raise UploadError("checksum", str(e)) from None
+                raise UploadRefused("checksum", str(e)) from None
             # Always store COCO, whatever was uploaded, so workers read one format; one sample
             # in memory at a time.
             out = up.folder / "coco"
@@ -171,11 +172,11 @@ class UploadStore:
                     n_samples += 1
                     n_boxes += len(s.boxes)
             except SampleError as e:
-                raise UploadError("bad_samples", _scrub(str(e), files, up.folder, self.root)) from None
+                raise UploadRefused("bad_samples", _scrub(str(e), files, up.folder, self.root)) from None
             if n_samples < self.min_samples:
-                raise UploadError("too_few_samples", f"{n_samples} sample(s) uploaded; at least {self.min_samples} are needed")
+                raise UploadRefused("too_few_samples", f"{n_samples} sample(s) uploaded; at least {self.min_samples} are needed")
             if n_boxes == 0:
-                raise UploadError("no_doors", "no sample has a door box: nothing to adapt to")
+                raise UploadRefused("no_doors", "no sample has a door box: nothing to adapt to")
             writer.close()
             final = self.root / robot / upload_id
             final.parent.mkdir(parents=True, exist_ok=True)

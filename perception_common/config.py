@@ -16,9 +16,10 @@ The one path from a config dataclass to a process's settings:
 
 Flag types: str / int / float take one value; bool fields get ``--x`` / ``--no-x``; dict and
 list fields take JSON text (e.g. ``--adaptation '{"epochs": 5}'``); ``X | None`` fields accept
-``none`` for None. A field declared ``repeatable`` (the Zenoh endpoints) may be given several
-times; the values are joined with commas (zenoh_config reads a comma-separated endpoint list:
-failover order).
+``none`` for None; ``tuple[X, ...]`` fields take one or more values (``--ks 10 30``). A field
+declared ``repeatable`` may be given several times: a string's values are joined with commas
+(the Zenoh endpoints: zenoh_config reads a comma-separated list, in failover order), a tuple's
+are collected.
 """
 from __future__ import annotations
 
@@ -35,6 +36,7 @@ T = TypeVar("T")
 HELP = "help"
 REPEATABLE = "repeatable"
 FLAG = "flag"
+CHOICES = "choices"
 
 
 class ConfigError(ValueError):
@@ -42,11 +44,12 @@ class ConfigError(ValueError):
 
 
 def setting(default: Any = dataclasses.MISSING, help_text: str = "", *, factory: Callable[[], Any] | Any = dataclasses.MISSING,
-            repeatable: bool = False, flag: str = "") -> Any:
+            repeatable: bool = False, flag: str = "", choices: tuple = ()) -> Any:
     """A dataclass field with the help text of its flag (``factory`` for a mutable default;
-    ``repeatable``: the flag may be given several times, its values joined with commas;
-    ``flag``: the flag's spelling when it is not ``--field-name``)."""
-    metadata = {HELP: help_text, REPEATABLE: repeatable, FLAG: flag}
+    ``repeatable``: the flag may be given several times, its values joined with commas (a tuple
+    field: collected); ``flag``: the flag's spelling when it is not ``--field-name``;
+    ``choices``: the values the flag accepts, each one for a tuple field)."""
+    metadata = {HELP: help_text, REPEATABLE: repeatable, FLAG: flag, CHOICES: choices}
     if factory is not dataclasses.MISSING:
         return dataclasses.field(default_factory=factory, metadata=metadata)
     return dataclasses.field(default=default, metadata=metadata)
@@ -169,6 +172,15 @@ def flag_name(f: dataclasses.Field) -> str:
     return f.metadata.get(FLAG) or "--" + f.name.replace("_", "-")
 
 
+def _tuple_items(hint: Any) -> tuple[type, int | str] | None:
+    """``tuple[X, ...]`` -> (X, "+"), ``tuple[X, X]`` -> (X, 2); None for other annotations."""
+    members = typing.get_args(hint) if typing.get_origin(hint) in (typing.Union, types.UnionType) else (hint,)
+    args = next((typing.get_args(m) for m in members if typing.get_origin(m) is tuple), None)
+    if not args:
+        return None
+    return (args[0], "+") if len(args) == 2 and args[1] is Ellipsis else (args[0], len(args))
+
+
 def add_config_flags(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = ()) -> None:
     """``--config FILE`` and one flag per field of ``cls`` not in ``skip`` (argparse default
     None: a flag not given leaves the file's value or the field's default)."""
@@ -177,26 +189,33 @@ def add_config_flags(parser: argparse.ArgumentParser, cls: type, skip: tuple[str
     for f in dataclasses.fields(cls):
         if f.name in skip:
             continue
-        t = _flag_type(hints[f.name])
+        t, items = _flag_type(hints[f.name]), _tuple_items(hints[f.name])
         text = f"{field_help(f)} (default {_default(f)!r})".strip().replace("%", "%%")
+        common = {"dest": f.name, "default": None, "help": text}
+        if f.metadata.get(CHOICES):
+            common["choices"] = f.metadata[CHOICES]
         if t is bool:
-            parser.add_argument(flag_name(f), dest=f.name, action=argparse.BooleanOptionalAction, default=None, help=text)
+            parser.add_argument(flag_name(f), action=argparse.BooleanOptionalAction, **common)
+        elif items is not None:  # a tuple: several values after the flag, or the flag repeated
+            many = {"action": "append"} if f.metadata.get(REPEATABLE) else {"nargs": items[1]}
+            parser.add_argument(flag_name(f), type=items[0], **many, **common)
         elif f.metadata.get(REPEATABLE):
-            parser.add_argument(flag_name(f), dest=f.name, action="append", default=None, help=f"{text}; repeatable")
+            parser.add_argument(flag_name(f), action="append", **{**common, "help": f"{text}; repeatable"})
         else:
-            parser.add_argument(flag_name(f), dest=f.name, type=_parser_for(t), default=None, help=text)
+            parser.add_argument(flag_name(f), type=_parser_for(t), **common)
 
 
 def config_from_args(cls: type[T], args: argparse.Namespace, extra: dict[str, Any] | None = None) -> T:
     """Defaults <- ``--config`` file <- flags given (<- ``extra``, entries of None ignored)."""
     path = getattr(args, "config_file", None)
     values = read_config_file(path) if path is not None else {}
+    hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):  # type: ignore[arg-type]
         value = getattr(args, f.name, None)
         if value is None:
             continue
-        if f.metadata.get(REPEATABLE) and isinstance(value, list):
-            value = ",".join(value)
+        if isinstance(value, list):  # a tuple field's values, or a repeated flag's
+            value = tuple(value) if _tuple_items(hints[f.name]) else ",".join(value)
         values[f.name] = None if value is _NONE else value
     values.update({k: v for k, v in (extra or {}).items() if v is not None})
     return build_config(cls, values)

@@ -1,7 +1,7 @@
 """One path from a config dataclass to a process's settings (perception_common/config.py): every
-field of every service config is a flag of its command with the field's help text, a file and
-flags combine (flags win), and a bad value is refused with exit 2, naming the field, whether it
-came from a flag or a file."""
+field of every service and experiment config is a flag of its command with the field's help
+text, a file and flags combine (flags win), and a bad value is refused with exit 2, naming the
+field, whether it came from a flag or a file."""
 from __future__ import annotations
 
 import argparse
@@ -15,6 +15,10 @@ from cloud_tasknet.responder import ResponderConfig
 from fleet.cli.main import build_parser, main
 from fleet.cli.router import RouterConfig
 from fleet.demo.run import DemoConfig
+from fleet.experiments.anchored_prior import AnchoredPriorConfig
+from fleet.experiments.paper import ExperimentConfig
+from fleet.experiments.yardstick import YardstickConfig
+from fleet.pipelines.r2snet_pretrain import PretrainConfig
 from fleet.services.orchestrator import OrchestratorConfig
 from fleet.services.worker import WorkerConfig
 from perception_common.config import (ConfigError, add_config_flags, config_from_args, field_help, flag_name, load_config,
@@ -22,15 +26,19 @@ from perception_common.config import (ConfigError, add_config_flags, config_from
 from robot_agent.agent_config import AgentConfig
 
 # command words -> the config dataclass every one of whose fields is a flag of that command
-SERVICES = [
+COMMANDS = [
     (("agent",), AgentConfig),
     (("tasknet", "serve"), ResponderConfig),
     (("orchestrator",), OrchestratorConfig),
     (("worker",), WorkerConfig),
     (("router",), RouterConfig),
     (("demo",), DemoConfig),
+    (("experiments", "run"), ExperimentConfig),
+    (("experiments", "yardstick"), YardstickConfig),
+    (("experiments", "anchored-prior"), AnchoredPriorConfig),
+    (("r2snet", "pretrain"), PretrainConfig),
 ]
-SERVICE_IDS = [" ".join(words) for words, _ in SERVICES]
+COMMAND_IDS = [" ".join(words) for words, _ in COMMANDS]
 
 
 def command_parser(words: tuple[str, ...]) -> argparse.ArgumentParser:
@@ -42,7 +50,7 @@ def command_parser(words: tuple[str, ...]) -> argparse.ArgumentParser:
     return parser
 
 
-@pytest.mark.parametrize("words, cls", SERVICES, ids=SERVICE_IDS)
+@pytest.mark.parametrize("words, cls", COMMANDS, ids=COMMAND_IDS)
 def test_every_field_is_a_flag_with_its_help(words, cls) -> None:
     actions = {a.dest: a for a in command_parser(words)._actions}
     assert actions["config_file"].option_strings == ["--config"]
@@ -54,18 +62,7 @@ def test_every_field_is_a_flag_with_its_help(words, cls) -> None:
         assert action.help.startswith(field_help(f).replace("%", "%%")), (f.name, action.help)
 
 
-def test_the_experiment_configs_have_help_on_every_field() -> None:
-    # lazy: loads torch, as `fleet experiments` does
-    from fleet.experiments.anchored_prior import AnchoredPriorConfig
-    from fleet.experiments.paper import ExperimentConfig
-    from fleet.experiments.yardstick import YardstickConfig
-    from fleet.pipelines.r2snet_pretrain import PretrainConfig
-
-    for cls in (ExperimentConfig, YardstickConfig, AnchoredPriorConfig, PretrainConfig):
-        assert [f.name for f in dataclasses.fields(cls) if not field_help(f)] == [], cls.__name__
-
-
-@pytest.mark.parametrize("words, cls", SERVICES, ids=SERVICE_IDS)
+@pytest.mark.parametrize("words, cls", COMMANDS, ids=COMMAND_IDS)
 def test_a_file_of_every_field_rebuilds_the_config(words, cls, tmp_path) -> None:
     """Every field loads from a file: a JSON file of the defaults gives the default config."""
     defaults = cls()
@@ -120,6 +117,20 @@ def test_a_bad_file_value_exits_2_naming_the_field(words, text, field, tmp_path,
     f.write_text(text)
     assert main([*words, "--config", str(f)]) == 2
     assert field in capsys.readouterr().err
+
+
+def test_tuple_fields_take_several_values(tmp_path) -> None:
+    args = command_parser(("experiments", "run")).parse_args(
+        ["--envs", "e1_dark_corridor", "e2_wood_apartment", "--env-file", "a.json", "--env-file", "b.json",
+         "--fractions", "0.25", "0.5", "--ks", "10", "30", "--no-ablation"])
+    cfg = config_from_args(ExperimentConfig, args)
+    assert (cfg.envs, cfg.env_files, cfg.fractions, cfg.ks, cfg.ablation) == (
+        ("e1_dark_corridor", "e2_wood_apartment"), ("a.json", "b.json"), (0.25, 0.5), (10, 30), False)
+    pretrain = command_parser(("r2snet", "pretrain"))
+    cfg = config_from_args(PretrainConfig, pretrain.parse_args(["--only", "bfnet", "r2snet", "--image-size", "60", "80"]))
+    assert (cfg.only, cfg.image_size) == (("bfnet", "r2snet"), (60, 80))
+    with pytest.raises(SystemExit):  # argparse: invalid choice
+        pretrain.parse_args(["--only", "everything"])
 
 
 def test_a_config_built_in_code_is_checked_the_same_way() -> None:

@@ -27,22 +27,16 @@ def register(parser: argparse.ArgumentParser) -> None:
 
     verbs = parser.add_subparsers(dest="verb", metavar="VERB")
     p = verbs.add_parser("run", help="run the experiments, write tables and plots")
-    add_config_flags(p, ExperimentConfig, skip=("envs", "env_files", "fractions", "ks"))
-    p.add_argument("--envs", nargs="+", default=None, help="environment names or JSON files (default: the 4 target environments)")
-    p.add_argument("--env-file", dest="env_file", action="append", default=None, help="an environment JSON file (repeatable)")
-    p.add_argument("--fractions", nargs="+", type=float, default=None, help="data shares for Table I (default 0.25 0.5 0.75)")
-    p.add_argument("--ks", nargs="+", type=int, default=None, help="proposal counts for Fig. 4 (default 10 30 50 100)")
+    add_config_flags(p, ExperimentConfig)
     p.add_argument("--quick", action="store_true", help="fewer frames, epochs and settings (same structure)")
     p.add_argument("--json", action="store_true", help="print the results as one JSON document on stdout")
     p.set_defaults(func=_run)
 
     # lazy: loads numpy; a command loads only what it runs
-    from fleet.experiments.yardstick import METHODS, YardstickConfig
+    from fleet.experiments.yardstick import YardstickConfig
 
     p = verbs.add_parser("yardstick", help="every method vs the recalibrated TaskNet over the full curve, with intervals")
-    add_config_flags(p, YardstickConfig, skip=("envs", "methods"))
-    p.add_argument("--envs", nargs="+", default=None, help="environment names or JSON files (default: the 4 target environments)")
-    p.add_argument("--methods", nargs="+", default=None, choices=METHODS, help="methods to run (default: all but ceiling_ft)")
+    add_config_flags(p, YardstickConfig)
     p.add_argument("--combine", nargs="+", default=None, metavar="RUN_DIR",
                    help="run nothing: combine finished runs on the same frames (later ones override a method) into --out")
     p.add_argument("--json", action="store_true", help="print the results as one JSON document on stdout")
@@ -50,11 +44,9 @@ def register(parser: argparse.ArgumentParser) -> None:
 
     # lazy: loads torch (only `fleet experiments` registers this)
     from fleet.experiments.anchored_prior import AnchoredPriorConfig
-    from r2snet.anchored import DOOR_TARGETS
 
     p = verbs.add_parser("anchored-prior", help="pre-train the anchored head on randomised buildings, score it on held-out ones")
-    add_config_flags(p, AnchoredPriorConfig, skip=("targets",))
-    p.add_argument("--targets", nargs="+", default=None, choices=DOOR_TARGETS, help="door targets to compare (default: all)")
+    add_config_flags(p, AnchoredPriorConfig)
     p.add_argument("--out", default=None, help="also write the JSON document to this file")
     p.add_argument("--json", action="store_true", help="print the results as one JSON document on stdout")
     p.set_defaults(func=_anchored_prior)
@@ -64,9 +56,7 @@ def _run(args: argparse.Namespace) -> int:
     # lazy: loads numpy; a command loads only what it runs
     from fleet.experiments.paper import ExperimentConfig, quick_config, run_experiments, stderr_log
 
-    extra = {"envs": tuple(args.envs) if args.envs else None, "env_files": tuple(args.env_file) if args.env_file else None,
-             "fractions": tuple(args.fractions) if args.fractions else None, "ks": tuple(args.ks) if args.ks else None}
-    cfg = config_or_usage_error(ExperimentConfig, args, extra)
+    cfg = config_or_usage_error(ExperimentConfig, args)
     if args.quick:
         cfg = quick_config(cfg)
     log = stderr_log if args.json else print
@@ -90,8 +80,7 @@ def _yardstick(args: argparse.Namespace) -> int:
     from fleet.experiments.paper import stderr_log
     from fleet.experiments.yardstick import YardstickConfig, markdown, run_yardstick
 
-    extra = {"envs": tuple(args.envs) if args.envs else None, "methods": tuple(args.methods) if args.methods else None}
-    cfg = config_or_usage_error(YardstickConfig, args, extra)
+    cfg = config_or_usage_error(YardstickConfig, args)
     if args.combine:
         # lazy: loads numpy; a command loads only what it runs
         from fleet.experiments.yardstick import combine_runs
@@ -121,7 +110,7 @@ def _anchored_prior(args: argparse.Namespace) -> int:
     from fleet.experiments.anchored_prior import AnchoredPriorConfig, run_anchored_prior
     from fleet.experiments.paper import stderr_log
 
-    cfg = config_or_usage_error(AnchoredPriorConfig, args, {"targets": tuple(args.targets) if args.targets else None})
+    cfg = config_or_usage_error(AnchoredPriorConfig, args)
     torch.set_num_threads(1)  # the figures do not depend on it; 1 thread keeps a shared machine usable
     try:
         doc = run_anchored_prior(cfg, stderr_log if args.json else print)

@@ -29,10 +29,7 @@ def register(parser: argparse.ArgumentParser) -> None:
 
     verbs = parser.add_subparsers(dest="verb", metavar="VERB")
     p = verbs.add_parser("pretrain", help="leave-one-out TaskNets -> BFNet segmentation -> R2SNet (resumable)")
-    add_config_flags(p, PretrainConfig, skip=("segments", "image_size", "only", "loo_folds"))
-    p.add_argument("--segments", nargs="+", default=None, help="general segments (default: fleet.sim GENERAL_SEGMENTS)")
-    p.add_argument("--only", nargs="+", default=None, choices=["loo", "bfnet", "features", "r2snet"], help="run only these stages")
-    p.add_argument("--loo-folds", nargs="+", type=int, default=None, help="run only these leave-out folds (0-based), e.g. split between two processes")
+    add_config_flags(p, PretrainConfig)
     p.set_defaults(func=_pretrain)
 
     a = verbs.add_parser("adapt", help="adapt R2SNet to a labelled COCO / VOC / YOLO folder, write an adapter file")
@@ -62,9 +59,7 @@ def _pretrain(args: argparse.Namespace) -> int:
     # lazy: loads numpy; a command loads only what it runs
     from fleet.pipelines.r2snet_pretrain import PretrainConfig, command_line, run_pretrain
 
-    cfg = config_or_usage_error(PretrainConfig, args, {"segments": tuple(args.segments) if args.segments else None,
-                                                       "only": tuple(args.only) if args.only else None,
-                                                       "loo_folds": tuple(args.loo_folds) if args.loo_folds else None})
+    cfg = config_or_usage_error(PretrainConfig, args)
     try:
         run_pretrain(cfg, command=command_line())
     except (FileNotFoundError, ValueError) as e:

@@ -52,7 +52,7 @@ class AnchoredPriorConfig:
     lr: float = setting(1e-3, "learning rate")
     weight_decay: float = setting(0.01, "weight decay")
     batch_size: int = setting(16, "images per training batch")
-    targets: tuple[str, ...] = setting(("binary", "soft", "iou", "keeper"), "door targets compared (r2snet.anchored.door_targets)")
+    targets: tuple[str, ...] = setting(("binary", "soft", "iou", "keeper"), "door targets compared (r2snet.anchored.door_targets)", choices=DOOR_TARGETS)
     k: int = setting(30, "TaskNet proposals per image")
     seed: int = setting(0, "rendering, training and bootstrap seed")
     n_boot: int = setting(1000, "bootstrap resamples of the held-out frames (the intervals)")

@@ -54,8 +54,8 @@ DECODINGS = ("expected", "soft")  # alternative decodings of the same R2SNet out
 
 @dataclass
 class ExperimentConfig:
-    envs: tuple[str, ...] = setting((), "environment names or JSON paths; empty: TARGET_ENVIRONMENTS")
-    env_files: tuple[str, ...] = setting((), "extra environments given as files")
+    envs: tuple[str, ...] = setting((), "environment names or JSON files (empty: the 4 target environments)")
+    env_files: tuple[str, ...] = setting((), "an extra environment given as a JSON file", flag="--env-file", repeatable=True)
     n_per_env: int = setting(400, "frames rendered per environment")
     test_share: float = setting(0.25, "share of each environment's frames held out for the test")
     seed: int = setting(0, "rendering, split and training seed")

@@ -62,7 +62,7 @@ DEFAULT_METHODS = tuple(m for m in METHODS if m != "ceiling_ft")  # the ceiling 
 
 @dataclass
 class YardstickConfig:
-    envs: tuple[str, ...] = setting((), "names or JSON files; empty: the four target environments")
+    envs: tuple[str, ...] = setting((), "environment names or JSON files (empty: the 4 target environments)")
     n_pool: int = setting(300, "frames per environment the methods adapt on")
     n_test: int = setting(300, "held-out frames per environment every method is scored on")
     small_fraction: float = setting(1 / 3, "anchored_small: this share of the pool (25 % vs 75 % of the data)")
@@ -71,7 +71,7 @@ class YardstickConfig:
     n_boot: int = setting(1000, "bootstrap resamples of the test frames (the intervals)")
     tasknet: str = setting("weights/tasknet_general.safetensors", "TaskNet weights")
     pretrained: str | None = setting(None, "pre-trained R2SNet weights (none: weights/r2snet_pretrained.safetensors)")
-    methods: tuple[str, ...] = setting(DEFAULT_METHODS, "methods to run")
+    methods: tuple[str, ...] = setting(DEFAULT_METHODS, "methods to run (default: all but ceiling_ft)", choices=METHODS)
     ceiling_frames: int = setting(2000, "extra frames of the environment the ceiling fine-tune trains on")
     ceiling_seconds: float = setting(300.0, "training time of the ceiling fine-tune")
     r2snet_epochs: int = setting(60, "R2SNet adaptation epochs")

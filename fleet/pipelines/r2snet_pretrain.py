@@ -52,6 +52,9 @@ from perception_common.metrics import proposal_metrics
 from perception_common.runtime.malloc import tune_malloc
 
 
+STAGES = ("loo", "bfnet", "features", "r2snet")
+
+
 @dataclass
 class PretrainConfig:
     run_dir: str = setting("runs/r2snet_pretrain_v2", "folder of the stages' outputs (a rerun resumes from it)")
@@ -86,7 +89,7 @@ class PretrainConfig:
     pooling: str = setting("mean", 'masked pooling over a box: "mean" (reference) or "max" (paper)')
     image_size: tuple[int, int] = setting((120, 160), "BFNet input (see r2snet.model.R2SNetConfig)")
 
-    only: tuple[str, ...] = setting((), 'run only these stages ("loo", "bfnet", "features", "r2snet"), e.g. side by side')
+    only: tuple[str, ...] = setting((), "run only these stages, e.g. side by side (empty: all)", choices=STAGES)
     loo_folds: tuple[int, ...] = setting((), "run only these leave-out folds (0-based), e.g. two processes side by side")
 
     def __post_init__(self) -> None:
@@ -99,6 +102,9 @@ class PretrainConfig:
                      "bfnet_batch_size", "k", "r2s_epochs", "r2s_batch_size"):
             require(self, name, getattr(self, name) >= 1, "must be >= 1")
         require(self, "folds", self.folds >= 0, "must be >= 0")
+        require(self, "segments", len(self.segments) != 1, "must name at least 2 segments (leave-one-out)")
+        require(self, "only", set(self.only) <= set(STAGES), f"must be among {', '.join(STAGES)}")
+        require(self, "image_size", len(self.image_size) == 2 and min(self.image_size) >= 1, "must be (height, width)")
         require(self, "rescore_loss", self.rescore_loss in ("l1", "over"), "must be l1 or over")
         require(self, "suppress_rule", self.suppress_rule in ("paper", "cover"), "must be paper or cover")
         require(self, "pooling", self.pooling in ("mean", "max"), "must be mean or max")
@@ -226,13 +232,8 @@ def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> di
     run_dir = Path(cfg.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     stages = Stages(run_dir, log)
-    known = {"loo", "bfnet", "features", "r2snet"}
-    stages_to_run = set(cfg.only) or known
-    if stages_to_run - known:
-        raise ValueError(f"only: unknown stage(s) {sorted(stages_to_run - known)}; known: {', '.join(sorted(known))}")
+    stages_to_run = set(cfg.only) or set(STAGES)
     segments = tuple(cfg.segments) or tuple(GENERAL_SEGMENTS)
-    if len(segments) < 2:
-        raise ValueError("leave-one-out needs at least 2 general segments")
     folds = make_folds(segments, cfg.folds)
     bad = [i for i in cfg.loo_folds if not 0 <= i < len(folds)]
     if bad:

@@ -167,3 +167,9 @@ def test_one_default_registry(monkeypatch) -> None:
     monkeypatch.delenv("FLEET_ARTIFACT_ROOT", raising=False)
     assert WorkerConfig().registry_url == OrchestratorConfig().registry_url == default_url() == DEFAULT_URL
     assert default_artifact_root(DEFAULT_URL) == Path(WorkerConfig().artifact_root) == Path(OrchestratorConfig().artifact_root)
+
+
+def test_the_shipped_config_files_load() -> None:
+    """configs/ (README: `fleet r2snet pretrain --config configs/r2snet_pretrain.json`)."""
+    root = Path(__file__).resolve().parents[1] / "configs"
+    assert load_config(PretrainConfig, root / "r2snet_pretrain.json").image_size == (120, 160)

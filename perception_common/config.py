@@ -184,7 +184,7 @@ def _tuple_items(hint: Any) -> tuple[type, int | str] | None:
 def add_config_flags(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = ()) -> None:
     """``--config FILE`` and one flag per field of ``cls`` not in ``skip`` (argparse default
     None: a flag not given leaves the file's value or the field's default)."""
-    parser.add_argument("--config", dest="config_file", help=f"{cls.__name__} file (.json or .toml); flags override it")
+    parser.add_argument("--config", dest="config_file", metavar="FILE", help=f"{cls.__name__} file (.json or .toml); flags override it")
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
         if f.name in skip:
@@ -196,11 +196,11 @@ def add_config_flags(parser: argparse.ArgumentParser, cls: type, skip: tuple[str
             common["choices"] = f.metadata[CHOICES]
         if t is bool:
             parser.add_argument(flag_name(f), action=argparse.BooleanOptionalAction, **common)
-        elif items is not None:  # a tuple: several values after the flag, or the flag repeated
-            many = {"action": "append"} if f.metadata.get(REPEATABLE) else {"nargs": items[1]}
-            parser.add_argument(flag_name(f), type=items[0], **many, **common)
-        elif f.metadata.get(REPEATABLE):
-            parser.add_argument(flag_name(f), action="append", **{**common, "help": f"{text}; repeatable"})
+        elif items is not None and not f.metadata.get(REPEATABLE):  # a tuple: several values after the flag
+            parser.add_argument(flag_name(f), type=items[0], nargs=items[1], **common)
+        elif f.metadata.get(REPEATABLE):  # one value each time; a tuple collects them
+            parser.add_argument(flag_name(f), action="append", type=items[0] if items else str,
+                                **{**common, "help": f"{text}; repeatable"})
         else:
             parser.add_argument(flag_name(f), type=_parser_for(t), **common)
 

@@ -77,7 +77,7 @@ class WorkerConfig:
     router: str = setting(DEFAULT_ROUTER_ENDPOINT, "Zenoh router endpoint(s), comma-separated: failover order", repeatable=True)
     registry_url: str = setting(DEFAULT_URL, "registry database URL (sqlite:///PATH or postgresql://...)")
     artifact_root: str = setting("fleet-data/artifacts", 'a folder, or "registry" / a database URL: blobs in the database (no shared folder)')
-    worker_id: str = setting("", 'this worker\'s id in the registry\'s leases; "" = <hostname>-<pid>')
+    worker_id: str = setting("", "this worker's id in the registry's leases (empty: <hostname>-<pid>)")
     lease_seconds: float = setting(60.0, "a claimed job whose heartbeat stops this long is another worker's to retry")
     heartbeat_s: float = setting(5.0, "renew the lease and write progress this often")
     poll_s: float = setting(1.0, "wait between claims when the queue is empty")

@@ -16,7 +16,8 @@ import json
 import sys
 from pathlib import Path
 
-from fleet.cli.config_flags import add_config_flags, config_from_args, config_or_usage_error
+from fleet.cli.config_flags import config_or_usage_error
+from perception_common.config import add_config_flags, config_from_args
 from perception_common.runtime.malloc import tune_malloc
 from perception_common.weights_path import resolve_weights
 
@@ -28,10 +29,7 @@ def register(parser: argparse.ArgumentParser) -> None:
 
     verbs = parser.add_subparsers(dest="verb", metavar="VERB")
     p = verbs.add_parser("pretrain", help="leave-one-out TaskNets -> BFNet segmentation -> R2SNet (resumable)")
-    add_config_flags(p, PretrainConfig, skip=("segments", "image_size", "only", "loo_folds"))
-    p.add_argument("--segments", nargs="+", default=None, help="general segments (default: fleet.sim GENERAL_SEGMENTS)")
-    p.add_argument("--only", nargs="+", default=None, choices=["loo", "bfnet", "features", "r2snet"], help="run only these stages")
-    p.add_argument("--loo-folds", nargs="+", type=int, default=None, help="run only these leave-out folds (0-based), e.g. split between two processes")
+    add_config_flags(p, PretrainConfig)
     p.set_defaults(func=_pretrain)
 
     a = verbs.add_parser("adapt", help="adapt R2SNet to a labelled COCO / VOC / YOLO folder, write an adapter file")
@@ -61,9 +59,7 @@ def _pretrain(args: argparse.Namespace) -> int:
     # lazy: loads numpy; a command loads only what it runs
     from fleet.pipelines.r2snet_pretrain import PretrainConfig, command_line, run_pretrain
 
-    cfg = config_or_usage_error(PretrainConfig, args, {"segments": tuple(args.segments) if args.segments else None,
-                                                       "only": tuple(args.only) if args.only else None,
-                                                       "loo_folds": tuple(args.loo_folds) if args.loo_folds else None})
+    cfg = config_or_usage_error(PretrainConfig, args)
     try:
         run_pretrain(cfg, command=command_line())
     except (FileNotFoundError, ValueError) as e:

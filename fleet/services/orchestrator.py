@@ -30,15 +30,17 @@ import threading
 import time
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from adapter_registry import DEFAULT_URL
 from fleet.security.signatures import open_signature_store
 from fleet.services.adapter_listing import answer_versions
 from fleet.services.staging import clean_staging
 from fleet.services.upload_blobs import store_upload
-from fleet.services.uploads import UploadError, UploadStore
+from fleet.services.uploads import UploadRefused, UploadStore
+from perception_common.config import check_types, require, setting
 from perception_common.images import ImageLimits
 from perception_common.runtime import metrics
 from perception_common.runtime.signals import stop_on_signals
@@ -55,22 +57,33 @@ INTERNAL_MESSAGE = "the orchestrator failed on this request; nothing was registe
 
 @dataclass
 class OrchestratorConfig:
-    router: str = DEFAULT_ROUTER_ENDPOINT
-    registry_url: str = "sqlite:///fleet-data/registry.db"
-    artifact_root: str = "fleet-data/artifacts"  # a folder, or "registry" / a database URL: blobs in the database (no shared folder)
-    upload_root: str = "fleet-data/uploads"
-    max_upload_mb: float = 512.0  # total bytes of one upload
-    max_image_mb: float = 8.0  # bytes of one image file (refused at begin, from the manifest)
-    max_image_pixels: int = 4096 * 4096  # pixels of one image (from its header, before decoding)
-    min_samples: int = 10  # fewer labelled samples are refused
-    max_open_uploads: int = 16
-    busy_retry_after_s: float = 1.0  # told to a robot refused "busy" (every upload slot taken): retry after this
-    upload_idle_timeout_s: float = 300.0  # an upload with no chunk for this long is dropped
-    job_max_attempts: int = 3  # a job whose worker dies is retried until this many attempts
-    status_poll_s: float = 1.0  # how often the registry is read for job changes to publish
-    adaptation: dict = field(default_factory=dict)  # AdaptationConfig overrides put in each job
-    connect_timeout_ms: int = 10_000
-    credentials: str = ""  # identity folder (fleet credentials issue orchestrator main): mutual TLS; "" = plain TCP (tests only)
+    router: str = setting(DEFAULT_ROUTER_ENDPOINT, "Zenoh router endpoint(s), comma-separated: failover order", repeatable=True)
+    registry_url: str = setting(DEFAULT_URL, "registry database URL (sqlite:///PATH or postgresql://...)")
+    artifact_root: str = setting("fleet-data/artifacts", 'a folder, or "registry" / a database URL: blobs in the database (no shared folder)')
+    upload_root: str = setting("fleet-data/uploads", "folder of the uploads in progress (staging)")
+    max_upload_mb: float = setting(512.0, "MiB of one upload in all")
+    max_image_mb: float = setting(8.0, "MiB of one image file (refused at begin, from the manifest)")
+    max_image_pixels: int = setting(4096 * 4096, "pixels of one image (from its header, before decoding)")
+    min_samples: int = setting(10, "fewer labelled samples are refused")
+    max_open_uploads: int = setting(16, "uploads in progress at once; more are refused busy")
+    busy_retry_after_s: float = setting(1.0, 'told to a robot refused "busy" (every upload slot taken): retry after this')
+    upload_idle_timeout_s: float = setting(300.0, "an upload with no chunk for this long is dropped")
+    job_max_attempts: int = setting(3, "a job whose worker dies is retried until this many attempts")
+    status_poll_s: float = setting(1.0, "how often the registry is read for job changes to publish")
+    adaptation: dict = setting(factory=dict, help_text="AdaptationConfig overrides put in each job")
+    connect_timeout_ms: int = setting(10_000, "how long to wait for the router at start")
+    credentials: str = setting("", 'identity folder (fleet credentials issue orchestrator main): mutual TLS; "" = plain TCP (tests only)')
+
+    def __post_init__(self) -> None:
+        check_types(self)
+        for name in ("max_upload_mb", "max_image_mb", "upload_idle_timeout_s", "status_poll_s"):
+            require(self, name, getattr(self, name) > 0, "must be > 0")
+        for name in ("max_image_pixels", "min_samples", "max_open_uploads", "job_max_attempts"):
+            require(self, name, getattr(self, name) >= 1, "must be >= 1")
+        for name in ("busy_retry_after_s", "connect_timeout_ms"):
+            require(self, name, getattr(self, name) >= 0, "must be >= 0")
+        for name in ("registry_url", "artifact_root", "upload_root"):
+            require(self, name, bool(getattr(self, name)), "must not be empty")
 
 
 def open_registry(url: str, artifact_root: str):
@@ -225,12 +238,12 @@ class Orchestrator:
             return
         try:
             if msg.robot_id != robot:
-                raise UploadError("bad_request", f"message for robot {msg.robot_id!r} sent on {robot!r}'s key")
+                raise UploadRefused("bad_request", f"message for robot {msg.robot_id!r} sent on {robot!r}'s key")
             if isinstance(msg, wire.OnboardBegin):
                 try:
                     manifest = Manifest.from_json(json.dumps(msg.manifest))
                 except BundleError as e:
-                    raise UploadError("bad_manifest", str(e)) from None
+                    raise UploadRefused("bad_manifest", str(e)) from None
                 if msg.environment:
                     manifest.meta.setdefault("environment", msg.environment)
                 upload_id = self.uploads.begin(robot, manifest)
@@ -245,7 +258,7 @@ class Orchestrator:
             else:
                 self.uploads.abort(robot, msg.upload_id)
                 _reply(query, wire.UploadAck(msg.upload_id, 0, 0))
-        except UploadError as e:
+        except UploadRefused as e:
             self.stats["uploads_refused"] += e.code not in ("busy",)
             log.warning("upload refused (%s): %s", e.code, str(e))
             retry_after = self.config.busy_retry_after_s if e.code == "busy" else None
@@ -255,7 +268,7 @@ class Orchestrator:
             _reply_err(query, wire.UploadError("internal", INTERNAL_MESSAGE, upload_id))
 
     def _commit(self, robot: str, upload_id: str) -> wire.OnboardAccepted:
-        acc = self.uploads.commit(robot, upload_id)  # raises UploadError; nothing kept then
+        acc = self.uploads.commit(robot, upload_id)  # raises UploadRefused; nothing kept then
         try:
             env = acc.meta.get("environment")
             self.store.ensure_robot(robot, environment=env)
@@ -266,7 +279,7 @@ class Orchestrator:
         except Exception:
             log.exception("registering upload %s failed", upload_id)
             self.uploads.remove_accepted(acc)
-            raise UploadError("internal", INTERNAL_MESSAGE) from None
+            raise UploadRefused("internal", INTERNAL_MESSAGE) from None
         self.uploads.remove_accepted(acc)  # the job reads the artifact store's copy: no local folder is kept
         self.stats["uploads_accepted"] += 1
         metrics.JOBS.labels("queued").inc()

@@ -36,7 +36,7 @@ from fleet.sim.dataset import load_or_render
 from fleet.sim.environment import TARGET_ENVIRONMENTS, load_environment
 from perception_common.metrics import detection_metrics
 from perception_common.runtime.malloc import tune_malloc
-from r2snet.adaptation import load_pretrained
+from r2snet.model import load_pretrained
 from r2snet.refine import _softmax, RefineConfig, decode_heads, postprocess, tasknet_baseline
 from r2snet.training import R2STrainConfig, build_data, compute_features, predict_outputs, train_r2snet
 

@@ -18,7 +18,7 @@
    interval, TP / FP / BFD at its operating point, and the adapter's paired difference to the
    recalibrated TaskNet.
 
-The result's ``state_dict`` is the adapter (its kind in ``adapter.kind``, r2snet/adapters.py;
+The result's ``state_dict`` is the adapter (its kind in ``adapter.kind``, r2snet/adapter_kinds.py;
 an anchored adapter also carries its robot's recalibration, so the robot can report all three
 detectors); ``recalibrated_state`` is the recalibrated TaskNet as an adapter of its own.
 
@@ -27,7 +27,6 @@ Imports: torch and the adapter kinds load inside the functions that train, becau
 """
 from __future__ import annotations
 
-import copy
 import json
 import threading
 import time
@@ -134,19 +133,6 @@ def collect_proposals(images: Sequence[np.ndarray], proposals_fn: ProposalsFn, b
     return out
 
 
-def load_pretrained(pretrained: Any = None):
-    """An R2SNet from a model (copied), a path, or None (weights/r2snet_pretrained.safetensors)."""
-    # lazy: loads safetensors and torch, which importing this module does not
-    from r2snet.model import R2SNet, default_pretrained_path, load_weights
-
-    if isinstance(pretrained, R2SNet):
-        return copy.deepcopy(pretrained)
-    path = Path(pretrained) if pretrained is not None else default_pretrained_path()
-    if not path.is_file():
-        raise FileNotFoundError(f"pre-trained R2SNet not found at {path}; run `fleet r2snet pretrain` first")
-    return load_weights(path)
-
-
 def adapter_state(model, config: AdaptationConfig) -> dict:
     """What adaptation changed (+ ``adapter.k``): MLPs and heads, or everything."""
     # lazy: loads torch, which importing this module does not
@@ -215,6 +201,7 @@ def adapt_split(train_samples: Sequence[Sample], train_proposals: Sequence[np.nd
     """Adapt on a given train / test split whose proposals are already known (the experiments
     use this directly; ``adapt`` splits and asks the TaskNet first)."""
     # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
+    from r2snet.model import load_pretrained
     from r2snet.training import TrainingCancelled, build_data
 
     t0 = time.monotonic()

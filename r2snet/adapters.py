@@ -1,13 +1,6 @@
-"""Adapter files of every kind, and the one loader the robot agent and the gate use.
-
-An adapter is a safetensors file whose ``adapter.kind`` tensor (int64 [1]) says what it holds;
-a file without it is a plain R2SNet adapter (the paper's heads, ``r2snet.refine.Refiner``):
-
-| kind | code | holds | runs as |
-|---|---|---|---|
-| ``r2snet`` | 0 | R2SNet MLPs + heads (or the whole model) | ``r2snet.refine.Refiner`` |
-| ``recalibrated_tasknet`` | 1 | threshold, class bias, k | ``r2snet.recalibrated.RecalibratedTaskNet`` |
-| ``r2snet_anchored`` | 2 | the residual head + its threshold | ``r2snet.anchored.AnchoredRefiner`` (pre-trained R2SNet base) |
+"""The one loader of adapter files of every kind, which the robot agent, the gate and adaptation
+use: an adapter is a safetensors file whose ``adapter.kind`` tensor says what it holds (the
+kinds and what each runs as: r2snet/adapter_kinds.py).
 
 Every loaded refiner has ``refine(image, proposals)``, ``refine_batch``, ``detect``, a ``kind``
 name, an ``operating_threshold`` (None: the caller's) and ``recalibration`` (the robot's
@@ -15,17 +8,7 @@ recalibrated TaskNet when the file carries one, else None).
 """
 from __future__ import annotations
 
-KIND_R2SNET, KIND_RECALIBRATED, KIND_ANCHORED = 0, 1, 2
-KIND_NAMES = {KIND_R2SNET: "r2snet", KIND_RECALIBRATED: "recalibrated_tasknet", KIND_ANCHORED: "r2snet_anchored"}
-
-
-def adapter_kind(state: dict) -> str:
-    """The kind name of an adapter state dict ("r2snet" when it carries no ``adapter.kind``)."""
-    t = state.get("adapter.kind")
-    code = int(t.reshape(-1)[0]) if t is not None else KIND_R2SNET
-    if code not in KIND_NAMES:
-        raise ValueError(f"unknown adapter kind {code}")
-    return KIND_NAMES[code]
+from r2snet.adapter_kinds import adapter_kind
 
 
 def state_from_bytes(data: bytes) -> dict:

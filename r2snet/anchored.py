@@ -44,9 +44,9 @@ import torch.nn.functional as F
 from perception_common.boxes import cxcywh_norm_to_xyxy, pairwise_iou
 from perception_common.runtime.rng import restores_torch_rng
 from perception_common.yardstick import Scored
+from r2snet.adapter_kinds import KIND_ANCHORED
 from r2snet.anchored_decode import CONF_EPS, DECODINGS, decode_anchored  # noqa: F401 (decode_anchored: numpy, shared with the onnx refiner)
-from r2snet.adaptation import load_pretrained
-from r2snet.adapters import KIND_ANCHORED
+from r2snet.model import load_pretrained
 from r2snet.refine import Detections, Refiner, RefineConfig
 
 N_FEATURES = 3 + 10 + 2 + 2 + 4

@@ -1,7 +1,7 @@
 """Held-out evaluation of per-robot detectors on the yardstick (perception_common/yardstick.py),
 shared by adaptation (what a version records), the fleet's gate and the experiments.
 
-- ``detections(refiner, samples, proposals)``: any refiner kind (r2snet/adapters.py) over
+- ``detections(refiner, samples, proposals)``: any refiner kind (r2snet/adapter_kinds.py) over
   frames -> per-image (boxes, scores, labels) after NMS, nothing thresholded.
 - ``summary(scored, threshold, weights, reference)``: the figures of one detector on one image
   set: full-curve mAP with its bootstrap interval, the paper's thresholded mAP, TP / FP / BFD at

@@ -34,8 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-from r2snet.adaptation import load_pretrained
-from r2snet.adapters import adapter_kind, state_from_bytes
+from r2snet.adapter_kinds import adapter_kind
+from r2snet.adapters import state_from_bytes
 from r2snet.recalibrated import Recalibration
 
 MAX_K = 4096  # upper bound of the dynamic k axis
@@ -100,8 +100,9 @@ def _graphs(state: dict, base):
 
         return kind, R2SNetGraph().eval(), R2SNET_OUTPUTS, model.config.image_size, {"k": int(settings.get("k", 30))}
     if kind == "r2snet_anchored":
-        # lazy: loads torch, which importing this module does not
+        # lazy: loads safetensors and torch, which importing this module does not
         from r2snet.anchored import anchor_features, head_from_state
+        from r2snet.model import load_pretrained
 
         head, settings = head_from_state(state)
         model = load_pretrained(base).eval()

@@ -419,6 +419,16 @@ def default_pretrained_path() -> Path:
     return Path(env) if env else resolve_weights("weights/r2snet_pretrained.safetensors")
 
 
+def load_pretrained(pretrained: "R2SNet | str | Path | None" = None):
+    """An R2SNet from a model (copied), a path, or None (weights/r2snet_pretrained.safetensors)."""
+    if isinstance(pretrained, R2SNet):
+        return copy.deepcopy(pretrained)
+    path = Path(pretrained) if pretrained is not None else default_pretrained_path()
+    if not path.is_file():
+        raise FileNotFoundError(f"pre-trained R2SNet not found at {path}; run `fleet r2snet pretrain` first")
+    return load_weights(path)
+
+
 def model_from_adapter_state(state: dict[str, torch.Tensor], base: "R2SNet | str | Path | None" = None) -> tuple["R2SNet", dict[str, float]]:
     """An adapter state dict -> (R2SNet in eval mode, adapter settings such as {"k": 30}).
 

@@ -20,7 +20,7 @@ from typing import Sequence
 import numpy as np
 
 from perception_common.yardstick import Scored
-from r2snet.adapters import KIND_NAMES, KIND_RECALIBRATED
+from r2snet.adapter_kinds import KIND_NAMES, KIND_RECALIBRATED
 from r2snet.refine import Detections, tasknet_baseline
 
 CLASS_BIAS_GRID = tuple(np.round(np.arange(-2.0, 2.01, 0.25), 2))

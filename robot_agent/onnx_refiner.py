@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from perception_common.runtime.malloc import release_free_memory
-from r2snet.adapters import adapter_kind
+from r2snet.adapter_kinds import adapter_kind
 from r2snet.anchored_decode import DECODINGS, decode_anchored
 from r2snet.preprocess import preprocess_array
 from r2snet.recalibrated import RecalibratedTaskNet, Recalibration

@@ -15,7 +15,8 @@ from perception_common.yardstick import Scored
 from r2snet.adaptation import (AdaptationCancelled, AdaptationConfig, adapt, load_adapter, save_adapter,
                               split_indices)
 from r2snet.adaptation import adapter_state
-from r2snet.adapters import adapter_kind, load_refiner
+from r2snet.adapter_kinds import adapter_kind
+from r2snet.adapters import load_refiner
 from r2snet.anchored import AnchoredHead, head_state
 from r2snet.recalibrated import Recalibration, fit_recalibration, recalibrated_detections
 from r2snet.refine import tasknet_baseline

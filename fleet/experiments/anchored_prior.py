@@ -33,10 +33,10 @@ from cloud_tasknet.inference import ProposalModel
 from fleet.sim.dataset import render_samples
 from fleet.sim.randomise import random_environment
 from perception_common.yardstick import Scored, bootstrap_weights, interval, paired_difference
-from r2snet.adaptation import load_pretrained
 from r2snet.anchored import (DOOR_TARGETS, AnchoredData, AnchoredHead, AnchoredTrainConfig, build_anchored_data,
                              door_keepers, door_targets, fit_standardisation, head_loss, predict, train_head)
 from r2snet.evaluation import TP_GRID
+from r2snet.model import load_pretrained
 from r2snet.training import build_data, compute_features
 
 Log = Callable[[str], None]

@@ -43,7 +43,7 @@ from fleet.sim.environment import TARGET_ENVIRONMENTS, load_environment
 from perception_common.metrics import detection_metrics
 from perception_common.runtime.malloc import tune_malloc
 from perception_common.weights_path import resolve_weights
-from r2snet.adaptation import load_pretrained, split_indices
+from r2snet.adaptation import split_indices
 from r2snet.refine import RefineConfig, tasknet_baseline
 
 Log = Callable[[str], None]
@@ -364,6 +364,9 @@ def run_experiments(cfg: ExperimentConfig, log: Log = print) -> dict:
     envs = list(cfg.envs or (() if cfg.env_files else TARGET_ENVIRONMENTS)) + list(cfg.env_files)
     if not resolve_weights(cfg.tasknet).is_file():
         raise FileNotFoundError(f"TaskNet weights not found: {cfg.tasknet}")
+    # lazy: loads safetensors and torch, which importing this module does not
+    from r2snet.model import load_pretrained
+
     tasknet = ProposalModel.from_weights(cfg.tasknet, top_k=max([*cfg.ks, cfg.table_k, cfg.ablation_k]))
     pretrained = load_pretrained(cfg.pretrained)
     log(f"experiments on {len(envs)} environments: {envs}")
@@ -398,9 +401,10 @@ def run_experiments(cfg: ExperimentConfig, log: Log = print) -> dict:
 
 def _env_worker(args: tuple[str, dict]) -> dict:
     """One environment in a worker process (spawned: loads its own models)."""
-    # lazy: loads torch, which importing this module does not
+    # lazy: loads safetensors and torch, which importing this module does not
     import torch
 
+    from r2snet.model import load_pretrained
 
     name, cfg_dict = args
     cfg = ExperimentConfig(**cfg_dict)

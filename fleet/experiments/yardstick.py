@@ -48,7 +48,6 @@ from fleet.sim.dataset import load_or_render
 from fleet.sim.environment import TARGET_ENVIRONMENTS, load_environment
 from perception_common.boxes import cxcywh_norm_to_xyxy, nms, pairwise_iou
 from perception_common.yardstick import Scored, bootstrap_weights, mean_interval
-from r2snet.adaptation import load_pretrained
 from r2snet.evaluation import summary
 from r2snet.recalibrated import fit_recalibration, recalibrated_detections
 from r2snet.refine import RefineConfig, tasknet_baseline
@@ -291,6 +290,9 @@ def run_yardstick(cfg: YardstickConfig, log: Log = print) -> dict:
     """Every environment -> the JSON document (also written to ``cfg.out``/yardstick.json)."""
     t0 = time.monotonic()
     envs = list(cfg.envs or TARGET_ENVIRONMENTS)
+    # lazy: loads safetensors and torch, which importing this module does not
+    from r2snet.model import load_pretrained
+
     tasknet = ProposalModel.from_weights(cfg.tasknet, top_k=cfg.k)
     pretrained = load_pretrained(cfg.pretrained)
     per_env, boots = {}, {}

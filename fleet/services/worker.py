@@ -62,7 +62,8 @@ from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT, op
 from perception_common.yardstick import Scored, bootstrap_weights
 from r2snet import adaptation
 from r2snet.adaptation import split_indices
-from r2snet.adapters import adapter_kind, load_refiner
+from r2snet.adapter_kinds import adapter_kind
+from r2snet.adapters import load_refiner
 from r2snet.evaluation import detections
 from r2snet.refine import check_proposals
 

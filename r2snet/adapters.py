@@ -9,6 +9,8 @@ recalibrated TaskNet when the file carries one, else None).
 from __future__ import annotations
 
 from r2snet.adapter_kinds import adapter_kind
+from r2snet.recalibrated import Recalibration, RecalibratedTaskNet
+from r2snet.refine import Refiner
 
 
 def state_from_bytes(data: bytes) -> dict:
@@ -26,22 +28,17 @@ def load_refiner(data: bytes | dict, base=None, **overrides):
     """Adapter bytes or state dict -> a refiner of its kind. ``base``: the pre-trained R2SNet
     (model or path; None: the default weights) for the kinds that need one; ``overrides``:
     RefineConfig fields (``nms_iou``, ``precision``, ...), ignored where a kind has no such field."""
-    # lazy: r2snet.recalibrated imports this module (an import cycle)
-    from r2snet.recalibrated import Recalibration, RecalibratedTaskNet
-
     state = state_from_bytes(data) if isinstance(data, (bytes, bytearray, memoryview)) else data
     kind = adapter_kind(state)
     if kind == "recalibrated_tasknet":
         refiner = RecalibratedTaskNet.from_state(state, **overrides)
     elif kind == "r2snet_anchored":
-        # lazy: loads numpy and torch, which importing this module does not
+        # lazy: loads torch, which importing this module does not (the robot's torch-free
+        # agent imports it, robot_agent/detection.py)
         from r2snet.anchored import AnchoredRefiner
 
         refiner = AnchoredRefiner.from_state(state, base, **overrides)
     else:
-        # lazy: loads numpy, which importing this module does not
-        from r2snet.refine import Refiner
-
         refiner = Refiner.from_state(state, base, **overrides)
     # every kind may carry the robot's recalibrated TaskNet, so the robot can report all three
     refiner.recalibration = Recalibration.from_state(state) if "recalibration.threshold" in state else None

@@ -26,7 +26,7 @@ from fleet.sim.render import render_frame
 from perception_common.metrics import detection_metrics
 from perception_common.runtime.malloc import tune_malloc
 from r2snet.model import R2SNet, fuse_for_inference, load_weights, parameter_summary, preprocess
-from r2snet.refine import RefineConfig, Refiner, native_bfloat16, pad_proposals
+from r2snet.refine import R2SNetRefiner, RefineConfig, native_bfloat16, pad_proposals
 
 
 def timeit(fn, repeats: int) -> tuple[float, float]:
@@ -86,9 +86,9 @@ def main() -> None:
         fused_bf.bfnet.to(memory_format=torch.channels_last).to(torch.bfloat16)
         x_bf = x_cl.to(torch.bfloat16)
         bfl_wall, bfl_cpu = timeit(lambda: fused_bf.bfnet(x_bf), args.repeats)
-        packed = {}  # what the Refiner runs: the above with every convolution prepacked
+        packed = {}  # what the R2SNetRefiner runs: the above with every convolution prepacked
         for precision, xin in (("float32", x_cl), ("bfloat16", x_bf)):
-            r = Refiner(model, RefineConfig(precision=precision))
+            r = R2SNetRefiner(model, RefineConfig(precision=precision))
             packed[precision] = (*timeit(lambda: r.model.bfnet(xin), args.repeats), r.packed_layers)
     print(f"preprocess (resize, normalise):    {pre_wall:7.1f} ms wall  {pre_cpu:7.1f} ms CPU")
     print(f"BFNet only (IF 8x32x32):           {bf_wall:7.1f} ms wall  {bf_cpu:7.1f} ms CPU")
@@ -97,7 +97,7 @@ def main() -> None:
     print(f"BFNet, BN folded, channels-last, bfloat16: {bfl_wall:5.1f} ms wall  {bfl_cpu:7.1f} ms CPU   "
           f"(native bfloat16 on this CPU: {native_bfloat16()})")
     for precision, (w, c, n) in packed.items():
-        print(f"BFNet as the Refiner runs it, {precision:<8} ({n} convolutions prepacked): {w:5.1f} ms wall  {c:7.1f} ms CPU   "
+        print(f"BFNet as the R2SNetRefiner runs it, {precision:<8} ({n} convolutions prepacked): {w:5.1f} ms wall  {c:7.1f} ms CPU   "
               f"({cl_wall / w:.2f}x the channels-last float32 BFNet)")
     for k in (30, 100):
         p, _ = pad_proposals(proposals, k)
@@ -106,7 +106,7 @@ def main() -> None:
             h_wall, h_cpu = timeit(lambda: fused.forward_features(feats, pt), args.repeats)
         print(f"k={k:<3} heads only:                  {h_wall:7.1f} ms wall  {h_cpu:7.1f} ms CPU")
         for precision in ("float32", "bfloat16"):
-            r = Refiner(model, RefineConfig(k=k, precision=precision))
+            r = R2SNetRefiner(model, RefineConfig(k=k, precision=precision))
             wall, cpu = timeit(lambda: r.refine(image, proposals), args.repeats)
             print(f"k={k:<3} full refine (BFNet+R2SNet+NMS), {precision:<8}: {wall:7.1f} ms wall  {cpu:7.1f} ms CPU   "
                   f"= {wall / t_wall:.2f}x the TaskNet's wall time (target <= 20 ms at k=100: "
@@ -121,7 +121,7 @@ def agreement(model, tasknet, frames) -> None:
     props = [tasknet.propose_topk([f.image], 100)[0] for f in frames]
     dets = {}
     for precision in ("float32", "bfloat16"):
-        r = Refiner(model, RefineConfig(k=30, precision=precision, confidence="expected"))
+        r = R2SNetRefiner(model, RefineConfig(k=30, precision=precision, confidence="expected"))
         dets[precision] = [r.detect(f.image, p) for f, p in zip(frames, props)]
     same, worst = 0, 0.0
     for a, b in zip(dets["float32"], dets["bfloat16"]):

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from r2snet.adapter_kinds import adapter_kind
 from r2snet.recalibrated import Recalibration, RecalibratedTaskNet
-from r2snet.refine import Refiner
+from r2snet.refine import R2SNetRefiner
 
 
 def state_from_bytes(data: bytes) -> dict:
@@ -39,7 +39,7 @@ def load_refiner(data: bytes | dict, base=None, **overrides):
 
         refiner = AnchoredRefiner.from_state(state, base, **overrides)
     else:
-        refiner = Refiner.from_state(state, base, **overrides)
+        refiner = R2SNetRefiner.from_state(state, base, **overrides)
     # every kind may carry the robot's recalibrated TaskNet, so the robot can report all three
     refiner.recalibration = Recalibration.from_state(state) if "recalibration.threshold" in state else None
     return refiner

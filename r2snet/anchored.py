@@ -47,7 +47,7 @@ from perception_common.yardstick import Scored
 from r2snet.adapter_kinds import KIND_ANCHORED
 from r2snet.anchored_decode import CONF_EPS, DECODINGS, decode_anchored  # noqa: F401 (decode_anchored: numpy, shared with the onnx refiner)
 from r2snet.model import load_pretrained
-from r2snet.refine import Detections, Refiner, RefineConfig
+from r2snet.refine import Detections, R2SNetRefiner, RefineConfig
 
 N_FEATURES = 3 + 10 + 2 + 2 + 4
 DOOR_TARGETS = ("keeper", "binary", "soft", "iou")  # see door_targets
@@ -343,8 +343,8 @@ def fit_anchored(data: AnchoredData, cfg: AnchoredTrainConfig) -> tuple[Anchored
     return head, info
 
 
-class AnchoredRefiner(Refiner):
-    """The pre-trained R2SNet trunk (fused and prepacked, as ``Refiner``) + the anchored head."""
+class AnchoredRefiner(R2SNetRefiner):
+    """The pre-trained R2SNet trunk (fused and prepacked, as ``R2SNetRefiner``) + the anchored head."""
 
     kind = "r2snet_anchored"
 

@@ -1,4 +1,4 @@
-"""Prepacked oneDNN convolutions for CPU inference (the Refiner's own BN-folded BFNet copy).
+"""Prepacked oneDNN convolutions for CPU inference (the R2SNetRefiner's own BN-folded BFNet copy).
 
 PyTorch's eager ``nn.Conv2d`` on the CPU hands oneDNN a plain weight tensor, and oneDNN
 reorders it into its blocked layout on *every* call. For BFNet's weight-heavy convolutions on

@@ -9,8 +9,9 @@ TaskNet baseline: the same top-k raw proposals -> class-agnostic NMS 0.5 -> conf
 Ablations: ``heads`` lists the heads in use. Without "relabel" a box keeps the TaskNet's label;
 without "rescore" it keeps the TaskNet's confidence; without "suppress" nothing is suppressed.
 
-Imports: torch loads inside the functions and the ``Refiner`` that need it, because the robot agent
-imports this module for its settings (``PRECISIONS``) and stays torch-free until its first adapter.
+Imports: torch loads inside the functions and the ``R2SNetRefiner`` that need it, because the
+robot agent imports this module for its settings (``PRECISIONS``) and stays torch-free until its
+first adapter.
 """
 from __future__ import annotations
 
@@ -211,7 +212,7 @@ def tasknet_baseline(proposals: np.ndarray, width: int, height: int, k: int = 30
     return postprocess(p[:, :4], labels, p[:, 4], width, height, nms_iou, conf_threshold)
 
 
-class Refiner:
+class R2SNetRefiner:
     """Runs R2SNet on frames: ``refine(image, proposals) -> Detections``.
 
     ``model`` is a ``r2snet.model.R2SNet``; with ``fuse`` (default) the refiner runs a
@@ -249,8 +250,8 @@ class Refiner:
             self.packed_layers = prepack_convolutions(self.model.bfnet, example)
 
     @classmethod
-    def from_state(cls, state: dict, base=None, **overrides) -> "Refiner":
-        """An adapter state dict (see ``r2snet.model.model_from_adapter_state``) -> Refiner;
+    def from_state(cls, state: dict, base=None, **overrides) -> "R2SNetRefiner":
+        """An adapter state dict (see ``r2snet.model.model_from_adapter_state``) -> R2SNetRefiner;
         the adapter's own ``k`` is used unless ``overrides`` sets it."""
         # lazy: loads safetensors and torch, which importing this module does not
         from r2snet.model import model_from_adapter_state
@@ -261,8 +262,8 @@ class Refiner:
         return cls(model, RefineConfig(**overrides), own=True)
 
     @classmethod
-    def from_bytes(cls, data: bytes, base=None, **overrides) -> "Refiner":
-        """safetensors bytes of an adapter -> Refiner (``nms_iou`` etc. as keyword overrides)."""
+    def from_bytes(cls, data: bytes, base=None, **overrides) -> "R2SNetRefiner":
+        """safetensors bytes of an adapter -> R2SNetRefiner (``nms_iou`` etc. as keyword overrides)."""
         # lazy: loads safetensors, which importing this module does not
         from safetensors.torch import load
 

@@ -21,7 +21,7 @@ from r2snet.adapters import state_from_bytes
 from r2snet.anchored import AnchoredHead, AnchoredRefiner, head_state
 from r2snet.export import TOLERANCE, ExportError, ExportReport, example_proposals, export_adapter
 from r2snet.recalibrated import RecalibratedTaskNet, Recalibration
-from r2snet.refine import Refiner
+from r2snet.refine import R2SNetRefiner
 from robot_agent.agent_config import AgentConfig
 from robot_agent.onnx_refiner import load_onnx_refiner
 
@@ -98,7 +98,7 @@ def test_onnx_refiner_gives_the_torch_detections(plain_export, tmp_path):
     shutil.copy(report.path, onnx_dir / f"{report.adapter_sha256}.onnx")  # as the agent caches it
     image, proposals = _frame()
     got = load_onnx_refiner(data, onnx_dir).detect(image, proposals)
-    want = Refiner.from_bytes(data, precision="float32").detect(image, proposals)
+    want = R2SNetRefiner.from_bytes(data, precision="float32").detect(image, proposals)
     _same_detections(got, want)
 
 

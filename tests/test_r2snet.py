@@ -13,7 +13,7 @@ from r2snet.model import (R2SNet, R2SNetConfig, box_grid_corners, box_masks, loa
 from r2snet.model import fuse_for_inference
 from r2snet import packed_conv
 from r2snet.packed_conv import PackedConv2d, prepack_convolutions
-from r2snet.refine import Detections, RefineConfig, Refiner, decode_heads, pad_proposals, refine_outputs, tasknet_baseline
+from r2snet.refine import Detections, R2SNetRefiner, RefineConfig, decode_heads, pad_proposals, refine_outputs, tasknet_baseline
 from r2snet.refine import native_bfloat16, resolve_precision
 
 
@@ -223,7 +223,7 @@ def test_tasknet_baseline_and_padding():
 def test_refiner_end_to_end(model):
     img = np.random.default_rng(0).integers(0, 255, (240, 320, 3), dtype=np.uint8)
     props = np.random.default_rng(1).uniform(0.1, 0.5, (50, 7)).astype(np.float32)
-    r = Refiner(model, RefineConfig(k=30, conf_threshold=0.0))
+    r = R2SNetRefiner(model, RefineConfig(k=30, conf_threshold=0.0))
     d = r.refine(img, props)
     assert d.boxes.shape[1] == 4 and d.boxes.dtype == np.float32 and d.labels.dtype == np.int64
     assert set(d.labels.tolist()) <= {0, 1} and (np.diff(d.scores) <= 1e-6).all()
@@ -264,8 +264,8 @@ def test_refiner_bfloat16_close_to_float32(model):
     m = copy_with_random_bn(model)
     img = np.random.default_rng(0).integers(0, 255, (240, 320, 3), dtype=np.uint8)
     props = np.random.default_rng(1).uniform(0.1, 0.5, (50, 7)).astype(np.float32)
-    r32 = Refiner(m, RefineConfig(k=30, conf_threshold=0.0))
-    r16 = Refiner(m, RefineConfig(k=30, conf_threshold=0.0, precision="bfloat16"))
+    r32 = R2SNetRefiner(m, RefineConfig(k=30, conf_threshold=0.0))
+    r16 = R2SNetRefiner(m, RefineConfig(k=30, conf_threshold=0.0, precision="bfloat16"))
     assert all(p.dtype == torch.float32 for p in m.parameters())
     assert r16.model.bfnet.stem[0].weight.dtype == torch.bfloat16
     x = preprocess([img], m.config).contiguous(memory_format=torch.channels_last)
@@ -280,12 +280,12 @@ def test_refiner_bfloat16_close_to_float32(model):
     with pytest.raises(ValueError, match="precision"):
         RefineConfig(precision="fp8")
     with pytest.raises(ValueError, match="fuse"):
-        Refiner(m, RefineConfig(precision="bfloat16"), fuse=False)
+        R2SNetRefiner(m, RefineConfig(precision="bfloat16"), fuse=False)
 
 
 @pytest.mark.skipif(not __import__("r2snet.packed_conv").packed_conv.packing_available(), reason="torch built without oneDNN")
 def test_prepacked_convolutions_match_plain_ones(model):
-    """The Refiner's BFNet with every convolution prepacked (and the ReLU after a conv inside
+    """The R2SNetRefiner's BFNet with every convolution prepacked (and the ReLU after a conv inside
     a Sequential fused into it) gives the plain fused BFNet's features, for the packed batch
     size and another one; the caller's model keeps its plain layers."""
     plain = fuse_for_inference(copy_with_random_bn(model))
@@ -301,7 +301,7 @@ def test_prepacked_convolutions_match_plain_ones(model):
     with torch.inference_mode():
         for batch in (x[:1], x):
             torch.testing.assert_close(packed.bfnet(batch), plain.bfnet(batch), atol=1e-4, rtol=1e-4)
-    r = Refiner(model, RefineConfig(k=30))
+    r = R2SNetRefiner(model, RefineConfig(k=30))
     assert r.packed_layers == n_conv
     assert not any(isinstance(m, PackedConv2d) for m in model.modules())
 

@@ -9,7 +9,8 @@ recalibrated TaskNet when the file carries one, else None).
 from __future__ import annotations
 
 from r2snet.adapter_kinds import adapter_kind
-from r2snet.recalibrated import Recalibration, RecalibratedTaskNet
+from r2snet.recalibrated import RecalibratedTaskNet
+from r2snet.recalibration import Recalibration
 from r2snet.refine import R2SNetRefiner
 
 

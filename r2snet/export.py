@@ -36,7 +36,7 @@ import numpy as np
 
 from r2snet.adapter_kinds import adapter_kind
 from r2snet.adapters import state_from_bytes
-from r2snet.recalibrated import Recalibration
+from r2snet.recalibration import Recalibration
 
 MAX_K = 4096  # upper bound of the dynamic k axis
 CHECK_K = (1, 30, 100)  # k values the export is checked at against torch

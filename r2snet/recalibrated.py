@@ -8,52 +8,23 @@ with that bias. A threshold does not change the full-curve mAP; the bias can, th
 labels.
 
 Detections: top-k proposals -> labels with the bias -> class-agnostic NMS -> conf >= threshold.
-As an adapter it is a tiny safetensors file (``to_state`` / ``from_state``) with
-``adapter.kind`` = RECALIBRATED, so it travels, is signed and cached like any adapter.
+As an adapter it is a tiny safetensors file (``Recalibration.to_state`` / ``from_state`` in
+r2snet/recalibration.py) with ``adapter.kind`` = RECALIBRATED, so it travels, is signed and
+cached like any adapter.
 """
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
 
 from perception_common.yardstick import Scored
 from r2snet.adapter_kinds import KIND_NAMES, KIND_RECALIBRATED
+from r2snet.recalibration import Recalibration
 from r2snet.refine import Detections, tasknet_baseline
 
 CLASS_BIAS_GRID = tuple(np.round(np.arange(-2.0, 2.01, 0.25), 2))
-
-
-@dataclass
-class Recalibration:
-    threshold: float = 0.75
-    class_bias: float = 0.0
-    k: int = 30
-    nms_iou: float = 0.5
-
-    def to_state(self) -> dict:
-        # lazy: loads torch, which importing this module does not
-        import torch
-
-        return {"adapter.kind": torch.tensor([KIND_RECALIBRATED], dtype=torch.int64),
-                "adapter.k": torch.tensor([self.k], dtype=torch.int64),
-                "recalibration.threshold": torch.tensor([self.threshold], dtype=torch.float64),
-                "recalibration.class_bias": torch.tensor([self.class_bias], dtype=torch.float64),
-                "recalibration.nms_iou": torch.tensor([self.nms_iou], dtype=torch.float64)}
-
-    @classmethod
-    def from_state(cls, state: dict) -> "Recalibration":
-        try:
-            value = lambda name: float(state[name].reshape(-1)[0])  # noqa: E731
-            r = cls(value("recalibration.threshold"), value("recalibration.class_bias"), int(value("adapter.k")),
-                    value("recalibration.nms_iou"))
-        except KeyError as e:
-            raise ValueError(f"recalibrated TaskNet adapter lacks {e.args[0]}") from None
-        if not (np.isfinite([r.threshold, r.class_bias, r.nms_iou]).all() and r.k >= 1):
-            raise ValueError("recalibrated TaskNet adapter holds a non-finite or invalid setting")
-        return r
 
 
 def recalibrated_detections(proposals: Sequence[np.ndarray], sizes: Sequence[tuple[int, int]], k: int, nms_iou: float,

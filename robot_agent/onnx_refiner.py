@@ -36,7 +36,8 @@ from perception_common.runtime.malloc import release_free_memory
 from r2snet.adapter_kinds import adapter_kind
 from r2snet.anchored_decode import DECODINGS, decode_anchored
 from r2snet.preprocess import preprocess_array
-from r2snet.recalibrated import RecalibratedTaskNet, Recalibration
+from r2snet.recalibrated import RecalibratedTaskNet
+from r2snet.recalibration import Recalibration
 from r2snet.refine import Detections, RefineConfig, pad_proposals, refine_outputs
 
 log = logging.getLogger("robot_agent.onnx_refiner")

@@ -20,7 +20,8 @@ from fleet.sim.render import render_frame
 from r2snet.adapters import state_from_bytes
 from r2snet.anchored import AnchoredHead, AnchoredRefiner, head_state
 from r2snet.export import TOLERANCE, ExportError, ExportReport, example_proposals, export_adapter
-from r2snet.recalibrated import RecalibratedTaskNet, Recalibration
+from r2snet.recalibrated import RecalibratedTaskNet
+from r2snet.recalibration import Recalibration
 from r2snet.refine import R2SNetRefiner
 from robot_agent.agent_config import AgentConfig
 from robot_agent.onnx_refiner import load_onnx_refiner

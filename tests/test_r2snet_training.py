@@ -18,7 +18,8 @@ from r2snet.adaptation import adapter_state
 from r2snet.adapter_kinds import adapter_kind
 from r2snet.adapters import load_refiner
 from r2snet.anchored import AnchoredHead, head_state
-from r2snet.recalibrated import Recalibration, fit_recalibration, recalibrated_detections
+from r2snet.recalibrated import fit_recalibration, recalibrated_detections
+from r2snet.recalibration import Recalibration
 from r2snet.refine import tasknet_baseline
 from r2snet.training import (R2STrainConfig, SegTrainConfig, build_data, compute_features, proposal_targets,
                                 r2s_losses, rescore_target, segmentation_target, train_bfnet_segmentation,

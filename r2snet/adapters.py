@@ -2,16 +2,15 @@
 use: an adapter is a safetensors file whose ``adapter.kind`` tensor says what it holds (the
 kinds and what each runs as: r2snet/adapter_kinds.py).
 
-Every loaded refiner has ``refine(image, proposals)``, ``refine_batch``, ``detect``, a ``kind``
-name, an ``operating_threshold`` (None: the caller's) and ``recalibration`` (the robot's
-recalibrated TaskNet when the file carries one, else None).
+Every loaded refiner is a ``r2snet.refiner_protocol.Refiner``, built complete by its kind's
+``from_state`` (the recalibration the file carries included).
 """
 from __future__ import annotations
 
 from r2snet.adapter_kinds import adapter_kind
 from r2snet.recalibrated import RecalibratedTaskNet
-from r2snet.recalibration import Recalibration
 from r2snet.refine import R2SNetRefiner
+from r2snet.refiner_protocol import Refiner
 
 
 def state_from_bytes(data: bytes) -> dict:
@@ -25,22 +24,18 @@ def state_from_bytes(data: bytes) -> dict:
         raise ValueError(f"not a safetensors adapter ({len(data)} bytes): {e}") from None
 
 
-def load_refiner(data: bytes | dict, base=None, **overrides):
+def load_refiner(data: bytes | dict, base=None, **overrides) -> Refiner:
     """Adapter bytes or state dict -> a refiner of its kind. ``base``: the pre-trained R2SNet
     (model or path; None: the default weights) for the kinds that need one; ``overrides``:
     RefineConfig fields (``nms_iou``, ``precision``, ...), ignored where a kind has no such field."""
     state = state_from_bytes(data) if isinstance(data, (bytes, bytearray, memoryview)) else data
     kind = adapter_kind(state)
     if kind == "recalibrated_tasknet":
-        refiner = RecalibratedTaskNet.from_state(state, **overrides)
-    elif kind == "r2snet_anchored":
+        return RecalibratedTaskNet.from_state(state, **overrides)
+    if kind == "r2snet_anchored":
         # lazy: loads torch, which importing this module does not (the robot's torch-free
         # agent imports it, robot_agent/detection.py)
         from r2snet.anchored import AnchoredRefiner
 
-        refiner = AnchoredRefiner.from_state(state, base, **overrides)
-    else:
-        refiner = R2SNetRefiner.from_state(state, base, **overrides)
-    # every kind may carry the robot's recalibrated TaskNet, so the robot can report all three
-    refiner.recalibration = Recalibration.from_state(state) if "recalibration.threshold" in state else None
-    return refiner
+        return AnchoredRefiner.from_state(state, base, **overrides)
+    return R2SNetRefiner.from_state(state, base, **overrides)

@@ -47,6 +47,7 @@ from perception_common.yardstick import Scored
 from r2snet.adapter_kinds import KIND_ANCHORED
 from r2snet.anchored_decode import CONF_EPS, DECODINGS, decode_anchored  # noqa: F401 (decode_anchored: numpy, shared with the onnx refiner)
 from r2snet.model import load_pretrained
+from r2snet.recalibration import Recalibration, carried_recalibration
 from r2snet.refine import Detections, R2SNetRefiner, RefineConfig
 
 N_FEATURES = 3 + 10 + 2 + 2 + 4
@@ -354,8 +355,8 @@ class AnchoredRefiner(R2SNetRefiner):
         return self._operating_threshold
 
     def __init__(self, model, head: AnchoredHead, config: RefineConfig | None = None, fuse: bool = True,
-                 decoding: str = "dual", own: bool = False):
-        super().__init__(model, config, fuse, own)
+                 decoding: str = "dual", own: bool = False, recalibration: Recalibration | None = None):
+        super().__init__(model, config, fuse, own, recalibration)
         self.head = head.eval()
         self.decoding = decoding
         self._operating_threshold = self.config.conf_threshold  # detect() thresholds nothing, refine() at this
@@ -367,7 +368,8 @@ class AnchoredRefiner(R2SNetRefiner):
         cfg = {"k": settings["k"], "nms_iou": settings["nms_iou"], "conf_threshold": settings["threshold"],
                **{k: v for k, v in overrides.items() if k in known}}
         # load_pretrained gives a new model (a copy of a given base): fused in place
-        return cls(load_pretrained(base), head, RefineConfig(**cfg), decoding=settings["decoding"], own=True)
+        return cls(load_pretrained(base), head, RefineConfig(**cfg), decoding=settings["decoding"], own=True,
+                   recalibration=carried_recalibration(state))
 
     def outputs(self, feats, proposals) -> dict:
         return {"residual": self.head(anchor_features(self.model, feats, proposals))}

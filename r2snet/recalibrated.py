@@ -54,8 +54,8 @@ def fit_recalibration(proposals: Sequence[np.ndarray], samples: Sequence, k: int
 
 
 class RecalibratedTaskNet:
-    """The recalibrated TaskNet behind the refiner interface the agent uses
-    (``refine`` / ``refine_batch`` / ``detect``); it needs no image."""
+    """The recalibrated TaskNet as a ``r2snet.refiner_protocol.Refiner`` (it needs no image); its
+    ``recalibration`` is its own."""
 
     kind = KIND_NAMES[KIND_RECALIBRATED]
 

@@ -42,3 +42,8 @@ class Recalibration:
         if not (np.isfinite([r.threshold, r.class_bias, r.nms_iou]).all() and r.k >= 1):
             raise ValueError("recalibrated TaskNet adapter holds a non-finite or invalid setting")
         return r
+
+
+def carried_recalibration(state: dict) -> Recalibration | None:
+    """The robot's recalibration an adapter state dict (tensors or numpy arrays) carries, else None."""
+    return Recalibration.from_state(state) if "recalibration.threshold" in state else None

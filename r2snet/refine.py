@@ -22,6 +22,7 @@ import numpy as np
 
 from perception_common.boxes import cxcywh_norm_to_xyxy, nms
 from perception_common.transport.wire import proposal_rows_problem
+from r2snet.recalibration import Recalibration, carried_recalibration
 
 ALL_HEADS = ("relabel", "rescore", "suppress")
 PRECISIONS = ("float32", "bfloat16", "auto")
@@ -220,18 +221,21 @@ class R2SNetRefiner:
     oneDNN (same outputs up to float rounding, faster). With ``config.precision`` bfloat16 that
     copy's BFNet is cast to bfloat16 (needs ``fuse``: the caller's model is never changed).
     ``own``: the model was made for this refiner alone (``from_state``), so it is fused in place
-    instead of copied."""
+    instead of copied. ``recalibration``: the robot's recalibrated TaskNet when the adapter
+    carries one (``from_state`` reads it), so the robot can report it beside the adapter."""
 
     kind = "r2snet"
     operating_threshold = None  # the agent applies its r2snet_threshold (paper rho_c)
 
-    def __init__(self, model, config: RefineConfig | None = None, fuse: bool = True, own: bool = False):
+    def __init__(self, model, config: RefineConfig | None = None, fuse: bool = True, own: bool = False,
+                 recalibration: Recalibration | None = None):
         # lazy: loads safetensors and torch, which importing this module does not
         from r2snet.model import fuse_for_inference
 
         import torch
 
         self.config = config or RefineConfig()
+        self.recalibration = recalibration
         self.precision = resolve_precision(self.config.precision)
         if self.precision == "bfloat16" and not fuse:
             raise ValueError("precision bfloat16 needs fuse=True (it casts the refiner's own copy)")
@@ -252,14 +256,15 @@ class R2SNetRefiner:
     @classmethod
     def from_state(cls, state: dict, base=None, **overrides) -> "R2SNetRefiner":
         """An adapter state dict (see ``r2snet.model.model_from_adapter_state``) -> R2SNetRefiner;
-        the adapter's own ``k`` is used unless ``overrides`` sets it."""
+        the adapter's own ``k`` is used unless ``overrides`` sets it, and the recalibration it
+        carries is the refiner's."""
         # lazy: loads safetensors and torch, which importing this module does not
         from r2snet.model import model_from_adapter_state
 
         model, settings = model_from_adapter_state(state, base)  # a new model (a copy of a given base)
         if "k" in settings:
             overrides.setdefault("k", int(settings["k"]))
-        return cls(model, RefineConfig(**overrides), own=True)
+        return cls(model, RefineConfig(**overrides), own=True, recalibration=carried_recalibration(state))
 
     @classmethod
     def from_bytes(cls, data: bytes, base=None, **overrides) -> "R2SNetRefiner":

@@ -17,6 +17,7 @@ from perception_common.metrics import detections_from_proposals
 from perception_common.yardstick import bootstrap_weights
 from r2snet.adapters import load_refiner
 from r2snet.evaluation import summary
+from r2snet.refiner_protocol import Refiner
 
 
 def tasknet_detections(proposals: np.ndarray, width: int, height: int, nms_iou: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -33,10 +34,10 @@ def threshold(det: tuple[np.ndarray, np.ndarray, np.ndarray], conf: float) -> np
     return np.concatenate([boxes[m], scores[m, None], labels[m, None].astype(np.float32)], axis=1).astype(np.float32).reshape(-1, 6)
 
 
-def default_refiner_loader(data: bytes, nms_iou: float = 0.5, precision: str = "float32") -> Any:
-    """safetensors bytes of an adapter of any kind (r2snet/adapters.py) -> an object with
-    ``detect(image, proposals) -> (xyxy, conf, label)`` (refinement + NMS, before the confidence
-    threshold) and ``operating_threshold`` (None: use AgentConfig.r2snet_threshold)."""
+def default_refiner_loader(data: bytes, nms_iou: float = 0.5, precision: str = "float32") -> Refiner:
+    """safetensors bytes of an adapter of any kind (r2snet/adapters.py) -> its torch refiner
+    (``detect``: refinement + NMS, before the confidence threshold; ``operating_threshold``
+    None: use AgentConfig.r2snet_threshold)."""
     return load_refiner(data, nms_iou=nms_iou, precision=precision)
 
 

@@ -37,8 +37,9 @@ from r2snet.adapter_kinds import adapter_kind
 from r2snet.anchored_decode import DECODINGS, decode_anchored
 from r2snet.preprocess import preprocess_array
 from r2snet.recalibrated import RecalibratedTaskNet
-from r2snet.recalibration import Recalibration
+from r2snet.recalibration import Recalibration, carried_recalibration
 from r2snet.refine import Detections, RefineConfig, pad_proposals, refine_outputs
+from r2snet.refiner_protocol import Refiner
 
 log = logging.getLogger("robot_agent.onnx_refiner")
 EXPORT_TIMEOUT_S = 600.0
@@ -67,14 +68,13 @@ def _first(state: dict, name: str) -> float:
 
 
 class OnnxRefiner:
-    """An exported adapter on onnxruntime behind the agent's refiner interface
-    (``refine`` / ``refine_batch`` / ``detect``, ``kind``)."""
+    """An exported adapter on onnxruntime, a ``r2snet.refiner_protocol.Refiner``."""
 
     precision = "float32"
     packed_layers = 0
 
     def __init__(self, onnx_path: str | Path, kind: str, config: RefineConfig, decoding: str = "dual",
-                 threads: int | None = 1):
+                 threads: int | None = 1, recalibration: Recalibration | None = None):
         # lazy: loads onnxruntime, which importing this module does not
         import onnxruntime as ort
 
@@ -92,7 +92,7 @@ class OnnxRefiner:
         self.kind, self.config, self.decoding = kind, config, decoding
         # the anchored kind's own operating point (chosen on the robot's pool); None: the agent's
         self.operating_threshold = config.conf_threshold if kind == "r2snet_anchored" else None
-        self.recalibration = None  # the robot's recalibrated TaskNet, when the adapter carries one
+        self.recalibration = recalibration  # the robot's recalibrated TaskNet, when the adapter carries one
         self.outputs = [o.name for o in self.session.get_outputs()]
         self.sha256 = meta.get("door_fleet.adapter_sha256", "")
         self._frames_since_trim = 0
@@ -150,7 +150,7 @@ def export_in_child(data: bytes, onnx_path: Path, pretrained: str | None = None,
 
 
 def load_onnx_refiner(data: bytes, onnx_dir: str | Path, nms_iou: float = 0.5, threads: int | None = 1,
-                      pretrained: str | None = None):
+                      pretrained: str | None = None) -> Refiner:
     """Adapter safetensors bytes -> a torch-free refiner of its kind (exporting it once when
     ``<onnx_dir>/<sha256>.onnx`` is missing). ValueError for a malformed adapter,
     OnnxRefinerError when the export fails."""
@@ -175,19 +175,18 @@ def load_onnx_refiner(data: bytes, onnx_dir: str | Path, nms_iou: float = 0.5, t
     except KeyError as e:
         raise ValueError(f"malformed {kind} adapter: lacks {e.args[0]}") from None
 
-    recalibration = Recalibration.from_state(state) if "recalibration.threshold" in state else None
+    recalibration = carried_recalibration(state)
     del state  # the weights live in the ONNX session from here on (RSS: docs/results.md)
     if not onnx_path.is_file():
         export_in_child(data, onnx_path, pretrained)
-    refiner = OnnxRefiner(onnx_path, kind, cfg, decoding, threads)
-    refiner.recalibration = recalibration
-    return refiner
+    return OnnxRefiner(onnx_path, kind, cfg, decoding, threads, recalibration)
+
 
 def onnx_available() -> bool:
     return importlib.util.find_spec("onnxruntime") is not None
 
 
-def agent_onnx_refiner(data: bytes, onnx_dir: str | Path, config):
+def agent_onnx_refiner(data: bytes, onnx_dir: str | Path, config) -> Refiner | None:
     """The agent's choice (``AgentConfig.refiner``): the onnxruntime refiner, or None where the
     agent should use torch ("auto" without onnxruntime, or when loading it failed; logged).
     With "onnx" a failure raises."""

@@ -41,7 +41,7 @@ from perception_common.yardstick import bootstrap_weights
 from r2snet.adapters import load_refiner
 from r2snet.evaluation import detections, summary
 from r2snet.recalibrated import RecalibratedTaskNet, fit_recalibration
-from r2snet.refine import R2SNetRefiner, check_proposals, tasknet_baseline
+from r2snet.refine import check_proposals, tasknet_baseline
 
 ProgressFn = Callable[[float, str], None]
 ProposalsFn = Callable[[list[np.ndarray]], list[np.ndarray]]
@@ -313,24 +313,6 @@ def save_adapter(state_dict: dict, path: str | Path, metadata: dict | None = Non
     tmp_json.write_text(json.dumps(metadata or {}, indent=2, default=str))
     tmp_json.replace(side)
     return path
-
-
-def load_adapter(path: str | Path, pretrained: Any = None, **refine_overrides):
-    """Adapter file -> (``r2snet.refine.R2SNetRefiner``, metadata dict)."""
-    # lazy: loads safetensors, which importing this module does not
-    from safetensors import safe_open
-    from safetensors.torch import load_file
-
-
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"adapter not found: {path}")
-    with safe_open(str(path), framework="pt") as f:
-        meta = dict(f.metadata() or {})
-    base = pretrained if pretrained is not None else None
-    if base is not None and not hasattr(base, "bfnet"):
-        base = Path(base)
-    return R2SNetRefiner.from_state(load_file(str(path)), base, **refine_overrides), meta
 
 
 def result_summary(res: AdaptationResult) -> dict:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import threading
 
@@ -12,7 +13,7 @@ import torch
 import fleet.pipelines.r2snet_pretrain as pretrain
 from cloud_tasknet.model import TaskNet
 from perception_common.yardstick import Scored
-from r2snet.adaptation import (AdaptationCancelled, AdaptationConfig, adapt, load_adapter, save_adapter,
+from r2snet.adaptation import (AdaptationCancelled, AdaptationConfig, adapt, save_adapter,
                               split_indices)
 from r2snet.adaptation import adapter_state
 from r2snet.adapter_kinds import adapter_kind
@@ -178,8 +179,8 @@ def test_adaptation_lowers_loss_and_changes_predictions(tiny_world, pretrained, 
     x = torch.randn(2, 3, 48, 64)
     p = torch.from_numpy(np.stack(fn([samples[0].image, samples[1].image]))[:, :16].copy())
     path = save_adapter(res.state_dict, tmp_path / "a.safetensors", {"robot": "r1", "metrics": res.metrics})
-    refiner, meta = load_adapter(path, pretrained=pretrained)
-    assert refiner.config.k == 16 and meta["robot"] == "r1"
+    refiner = load_refiner(path.read_bytes(), pretrained)
+    assert refiner.config.k == 16 and json.loads(path.with_suffix(".json").read_text())["robot"] == "r1"
     with torch.no_grad():
         before = pretrained.eval()(x, p)["relabel"]
         after = refiner.model(x, p)["relabel"]

@@ -56,10 +56,6 @@ def _log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-def _calibration_subset(calib, max_frames: int):
-    return calib[:max_frames]
-
-
 def train_on_segments(segments, minutes: float = 13.0, seed: int = 0, n_per_segment: int = 1000,
                       calib_per_segment: int = 100, threads: int = 2, cache_dir: str | None = None,
                       workers: int = 2, config=None, progress=None, show_bar: bool = True, calibrate: bool = True):

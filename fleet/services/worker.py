@@ -281,7 +281,7 @@ class Worker:
         return result
 
     # ------------------------------------------------------------------ one job
-    def _proposals_fn(self, k_max: int, progress: Callable[[float, str], None]):
+    def _proposals_fn(self, k_max: int):
         """Proposals for images over Zenoh: images [H, W, 3] -> float32 [n, 7] each."""
         def fn(images: list[np.ndarray], k: int | None = None) -> list[np.ndarray]:
             out = []
@@ -319,7 +319,7 @@ class Worker:
         if hasattr(self.tasknet, "wait_for_responders"):
             self.tasknet.wait_for_responders(1, timeout_s=self.config.tasknet_wait_s)
         self._proposals: list[np.ndarray] = []
-        proposals_fn = self._proposals_fn(int(getattr(cfg, "k", 30)), progress)
+        proposals_fn = self._proposals_fn(int(getattr(cfg, "k", 30)))
         adapt = self._adapt_fn or adaptation.adapt
         res = adapt(samples, proposals_fn, cfg, progress, hb.cancel)
         if hb.cancel.is_set():

@@ -4,8 +4,6 @@ here (unit test); test_fleet_e2e.py runs the real one."""
 from __future__ import annotations
 
 import threading
-from types import SimpleNamespace
-
 import numpy as np
 import pytest
 import torch
@@ -18,6 +16,7 @@ from fleet.services.orchestrator import open_registry
 from fleet.services.upload_blobs import store_upload
 from fleet.services.worker import Worker, WorkerConfig
 from perception_common.samples import Sample, write_coco
+from r2snet.adaptation import AdaptationResult
 from registry_fixtures import FakeClock
 
 N_SAMPLES = 40  # 10 held out: enough for the gate's bootstrap to tell a clear winner
@@ -25,6 +24,9 @@ DOOR = [[2, 2, 20, 30]]
 
 
 class _FakeTaskNet:
+    def wait_for_responders(self, n=1, timeout_s=None):
+        return [f"fake-{i}" for i in range(n)]
+
     def propose(self, image, k):
         return np.zeros((0, 7), np.float32), None
 
@@ -66,10 +68,9 @@ def _fake_adapt(adapter_quality, recal_quality=BAD, extra=None):
         progress(0.5, "half way")
         if adapter_quality is None:
             raise ValueError("no doors could be learnt")
-        return SimpleNamespace(state_dict=_state(adapter_quality, "r2snet_anchored"),
-                               recalibrated_state=_state(recal_quality, "recalibrated_tasknet"),
-                               config={"epochs": cfg.epochs}, seconds=0.1,
-                               metrics={"tasknet": {"map": 10.0, **(extra or {})}, "adapted": {"map": 20.0, **(extra or {})}})
+        return AdaptationResult(state_dict=_state(adapter_quality, "r2snet_anchored"),
+                                metrics={"tasknet": {"map": 10.0, **(extra or {})}, "adapted": {"map": 20.0, **(extra or {})}},
+                                config=cfg, seconds=0.1, recalibrated_state=_state(recal_quality, "recalibrated_tasknet"))
     return adapt
 
 

@@ -316,10 +316,9 @@ class Worker:
             hb.update(fraction, message)
             self._status(job, "running", fraction, message)
 
-        if hasattr(self.tasknet, "wait_for_responders"):
-            self.tasknet.wait_for_responders(1, timeout_s=self.config.tasknet_wait_s)
+        self.tasknet.wait_for_responders(1, timeout_s=self.config.tasknet_wait_s)
         self._proposals: list[np.ndarray] = []
-        proposals_fn = self._proposals_fn(int(getattr(cfg, "k", 30)))
+        proposals_fn = self._proposals_fn(cfg.k)
         adapt = self._adapt_fn or adaptation.adapt
         res = adapt(samples, proposals_fn, cfg, progress, hb.cancel)
         if hb.cancel.is_set():
@@ -337,7 +336,7 @@ class Worker:
         kind = adapter_kind(state)
         meta = {"robot_id": job.robot_id, "job_id": job.id, "format": "r2snet-adapter-v1", "kind": kind}
         artifact = state_dict_bytes(state, meta)
-        cfg_dict = {**_jsonable(getattr(res, "config", None) or overrides), "kind": kind}
+        cfg_dict = {**_jsonable(res.config), "kind": kind}
         # undefined figures (the AP of a class with no door in a small held-out share is NaN)
         # are stored as null: the registry only takes plain JSON
         metrics = finite_or_none({**res.metrics, "kind": kind, "gate": decision.to_dict()})
@@ -354,7 +353,7 @@ class Worker:
         return {"version": ver.version, "kind": kind, "outcome": "champion" if decision.promote else "kept",
                 "reason": decision.reason, "metrics": metrics, "announced": announced,
                 "champion_before": None if champion is None else champion.version,
-                "seconds": float(getattr(res, "seconds", 0.0)), "n_samples": len(samples), "worker_id": self.worker_id}
+                "seconds": float(res.seconds), "n_samples": len(samples), "worker_id": self.worker_id}
 
     def _load(self, data: Any, cfg: Any) -> Any:
         if self._refiner_loader is not None:
@@ -377,7 +376,7 @@ class Worker:
 
         def scored(name: str, state: dict) -> Contender:
             # adapt() scored both on this same share (same split, same proposals): reuse them
-            done = (getattr(res, "heldout", None) or {}).get(name)
+            done = res.heldout.get(name)
             return Contender(*done) if done is not None else contender(self._load(state, cfg))
 
         adapter, recal = scored("adapted", res.state_dict), scored("recalibrated", res.recalibrated_state)

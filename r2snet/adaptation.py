@@ -43,6 +43,10 @@ from r2snet.evaluation import detections, summary
 from r2snet.recalibrated import RecalibratedTaskNet, fit_recalibration
 from r2snet.refine import check_proposals, tasknet_baseline
 
+__all__ = ["ProgressFn", "ProposalsFn", "AdaptationCancelled", "METHODS", "AdaptationConfig", "AdaptationResult",
+           "split_indices", "collect_proposals", "adapter_state", "evaluate_split", "adapt_split", "adapt",
+           "save_adapter", "result_summary"]
+
 ProgressFn = Callable[[float, str], None]
 ProposalsFn = Callable[[list[np.ndarray]], list[np.ndarray]]
 

@@ -12,6 +12,8 @@ the codes from here.
 """
 from __future__ import annotations
 
+__all__ = ["KIND_R2SNET", "KIND_RECALIBRATED", "KIND_ANCHORED", "KIND_NAMES", "adapter_kind"]
+
 KIND_R2SNET, KIND_RECALIBRATED, KIND_ANCHORED = 0, 1, 2
 KIND_NAMES = {KIND_R2SNET: "r2snet", KIND_RECALIBRATED: "recalibrated_tasknet", KIND_ANCHORED: "r2snet_anchored"}
 

@@ -12,6 +12,8 @@ from r2snet.recalibrated import RecalibratedTaskNet
 from r2snet.refine import R2SNetRefiner
 from r2snet.refiner_protocol import Refiner
 
+__all__ = ["state_from_bytes", "load_refiner"]
+
 
 def state_from_bytes(data: bytes) -> dict:
     """safetensors bytes -> tensors (never pickle); ValueError if they are not safetensors."""

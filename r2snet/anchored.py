@@ -50,6 +50,11 @@ from r2snet.model import load_pretrained
 from r2snet.recalibration import Recalibration, carried_recalibration
 from r2snet.refine import Detections, R2SNetRefiner, RefineConfig
 
+__all__ = ["N_FEATURES", "DOOR_TARGETS", "AnchoredHead", "anchor_features", "anchored_logits", "AnchoredTrainConfig",
+           "AnchoredData", "door_keepers", "door_targets", "head_loss", "fit_standardisation", "train_head",
+           "predict", "cross_validate", "build_anchored_data", "SETTINGS", "head_state", "head_from_state",
+           "fit_anchored", "AnchoredRefiner"]
+
 N_FEATURES = 3 + 10 + 2 + 2 + 4
 DOOR_TARGETS = ("keeper", "binary", "soft", "iou")  # see door_targets
 

@@ -38,6 +38,9 @@ from r2snet.adapter_kinds import adapter_kind
 from r2snet.adapters import state_from_bytes
 from r2snet.recalibration import Recalibration
 
+__all__ = ["MAX_K", "CHECK_K", "TOLERANCE", "R2SNET_OUTPUTS", "ANCHORED_OUTPUTS", "ONNX_INPUTS", "ExportError",
+           "ExportReport", "example_proposals", "export_adapter", "main"]
+
 MAX_K = 4096  # upper bound of the dynamic k axis
 CHECK_K = (1, 30, 100)  # k values the export is checked at against torch
 TOLERANCE = 1e-3  # largest absolute difference of any output logit accepted

@@ -43,6 +43,12 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
 from perception_common.weights_path import resolve_weights
 from r2snet.preprocess import IMAGENET_MEAN, IMAGENET_STD, preprocess_array  # noqa: F401 (IMAGENET_*: re-exported)
 
+__all__ = ["GRID", "NUM_LABELS", "NUM_BINS", "PROPOSAL_DIM", "IF_CHANNELS", "R2SNetConfig", "BasicBlock", "stage",
+           "MC", "BFNet", "box_grid_corners", "box_masks", "masked_pool", "SharedMLP", "head", "DescriptorNet",
+           "R2SNet", "preprocess", "count_parameters", "parameter_summary", "fuse_for_inference", "save_weights",
+           "read_metadata", "load_weights", "ADAPTER_PREFIX", "default_pretrained_path", "load_pretrained",
+           "model_from_adapter_state", "IMAGENET_MEAN", "IMAGENET_STD"]
+
 GRID = 32  # W = H = 32 cells of the image-feature grid
 NUM_LABELS = 3  # relabel head: 0 background, 1 closed, 2 open (CLASS_NAMES shifted by one)
 NUM_BINS = 10  # rescore head: confidence bins of width 0.1

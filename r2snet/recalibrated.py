@@ -24,6 +24,8 @@ from r2snet.adapter_kinds import KIND_NAMES, KIND_RECALIBRATED
 from r2snet.recalibration import Recalibration
 from r2snet.refine import Detections, tasknet_baseline
 
+__all__ = ["CLASS_BIAS_GRID", "recalibrated_detections", "fit_recalibration", "RecalibratedTaskNet"]
+
 CLASS_BIAS_GRID = tuple(np.round(np.arange(-2.0, 2.01, 0.25), 2))
 
 

@@ -13,6 +13,8 @@ import numpy as np
 
 from r2snet.adapter_kinds import KIND_RECALIBRATED
 
+__all__ = ["Recalibration", "carried_recalibration"]
+
 
 @dataclass
 class Recalibration:

@@ -24,6 +24,10 @@ from perception_common.boxes import cxcywh_norm_to_xyxy, nms
 from perception_common.transport.wire import proposal_rows_problem
 from r2snet.recalibration import Recalibration, carried_recalibration
 
+__all__ = ["ALL_HEADS", "PRECISIONS", "native_bfloat16", "resolve_precision", "RefineConfig", "Detections",
+           "check_proposals", "topk_proposals", "pad_proposals", "decode_heads", "postprocess", "refine_outputs",
+           "tasknet_labels", "tasknet_baseline", "R2SNetRefiner"]
+
 ALL_HEADS = ("relabel", "rescore", "suppress")
 PRECISIONS = ("float32", "bfloat16", "auto")
 

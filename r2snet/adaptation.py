@@ -22,7 +22,7 @@ The result's ``state_dict`` is the adapter (its kind in ``adapter.kind``, r2snet
 an anchored adapter also carries its robot's recalibration, so the robot can report all three
 detectors); ``recalibrated_state`` is the recalibrated TaskNet as an adapter of its own.
 
-Imports: torch and the adapter kinds load inside the functions that train, because
+Imports: torch, the model and the anchored head load inside the functions that train, because
 ``AdaptationConfig`` is read without them (`fleet r2snet`'s flag parser).
 """
 from __future__ import annotations

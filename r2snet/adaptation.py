@@ -18,16 +18,15 @@
    interval, TP / FP / BFD at its operating point, and the adapter's paired difference to the
    recalibrated TaskNet.
 
-The result's ``state_dict`` is the adapter (its kind in ``adapter.kind``, r2snet/adapters.py;
+The result's ``state_dict`` is the adapter (its kind in ``adapter.kind``, r2snet/adapter_kinds.py;
 an anchored adapter also carries its robot's recalibration, so the robot can report all three
 detectors); ``recalibrated_state`` is the recalibrated TaskNet as an adapter of its own.
 
-Imports: torch and the adapter kinds load inside the functions that train, because
+Imports: torch, the model and the anchored head load inside the functions that train, because
 ``AdaptationConfig`` is read without them (`fleet r2snet`'s flag parser).
 """
 from __future__ import annotations
 
-import copy
 import json
 import threading
 import time
@@ -42,7 +41,11 @@ from perception_common.yardstick import bootstrap_weights
 from r2snet.adapters import load_refiner
 from r2snet.evaluation import detections, summary
 from r2snet.recalibrated import RecalibratedTaskNet, fit_recalibration
-from r2snet.refine import Refiner, check_proposals, tasknet_baseline
+from r2snet.refine import check_proposals, tasknet_baseline
+
+__all__ = ["ProgressFn", "ProposalsFn", "AdaptationCancelled", "METHODS", "AdaptationConfig", "AdaptationResult",
+           "split_indices", "collect_proposals", "adapter_state", "evaluate_split", "adapt_split", "adapt",
+           "save_adapter", "result_summary"]
 
 ProgressFn = Callable[[float, str], None]
 ProposalsFn = Callable[[list[np.ndarray]], list[np.ndarray]]
@@ -134,19 +137,6 @@ def collect_proposals(images: Sequence[np.ndarray], proposals_fn: ProposalsFn, b
     return out
 
 
-def load_pretrained(pretrained: Any = None):
-    """An R2SNet from a model (copied), a path, or None (weights/r2snet_pretrained.safetensors)."""
-    # lazy: loads safetensors and torch, which importing this module does not
-    from r2snet.model import R2SNet, default_pretrained_path, load_weights
-
-    if isinstance(pretrained, R2SNet):
-        return copy.deepcopy(pretrained)
-    path = Path(pretrained) if pretrained is not None else default_pretrained_path()
-    if not path.is_file():
-        raise FileNotFoundError(f"pre-trained R2SNet not found at {path}; run `fleet r2snet pretrain` first")
-    return load_weights(path)
-
-
 def adapter_state(model, config: AdaptationConfig) -> dict:
     """What adaptation changed (+ ``adapter.k``): MLPs and heads, or everything."""
     # lazy: loads torch, which importing this module does not
@@ -215,6 +205,7 @@ def adapt_split(train_samples: Sequence[Sample], train_proposals: Sequence[np.nd
     """Adapt on a given train / test split whose proposals are already known (the experiments
     use this directly; ``adapt`` splits and asks the TaskNet first)."""
     # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
+    from r2snet.model import load_pretrained
     from r2snet.training import TrainingCancelled, build_data
 
     t0 = time.monotonic()
@@ -326,24 +317,6 @@ def save_adapter(state_dict: dict, path: str | Path, metadata: dict | None = Non
     tmp_json.write_text(json.dumps(metadata or {}, indent=2, default=str))
     tmp_json.replace(side)
     return path
-
-
-def load_adapter(path: str | Path, pretrained: Any = None, **refine_overrides):
-    """Adapter file -> (``r2snet.refine.Refiner``, metadata dict)."""
-    # lazy: loads safetensors, which importing this module does not
-    from safetensors import safe_open
-    from safetensors.torch import load_file
-
-
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"adapter not found: {path}")
-    with safe_open(str(path), framework="pt") as f:
-        meta = dict(f.metadata() or {})
-    base = pretrained if pretrained is not None else None
-    if base is not None and not hasattr(base, "bfnet"):
-        base = Path(base)
-    return Refiner.from_state(load_file(str(path)), base, **refine_overrides), meta
 
 
 def result_summary(res: AdaptationResult) -> dict:

@@ -44,10 +44,16 @@ import torch.nn.functional as F
 from perception_common.boxes import cxcywh_norm_to_xyxy, pairwise_iou
 from perception_common.runtime.rng import restores_torch_rng
 from perception_common.yardstick import Scored
+from r2snet.adapter_kinds import KIND_ANCHORED
 from r2snet.anchored_decode import CONF_EPS, DECODINGS, decode_anchored  # noqa: F401 (decode_anchored: numpy, shared with the onnx refiner)
-from r2snet.adaptation import load_pretrained
-from r2snet.adapters import KIND_ANCHORED
-from r2snet.refine import Detections, Refiner, RefineConfig
+from r2snet.model import load_pretrained
+from r2snet.recalibration import Recalibration, carried_recalibration
+from r2snet.refine import Detections, R2SNetRefiner, RefineConfig
+
+__all__ = ["N_FEATURES", "DOOR_TARGETS", "AnchoredHead", "anchor_features", "anchored_logits", "AnchoredTrainConfig",
+           "AnchoredData", "door_keepers", "door_targets", "head_loss", "fit_standardisation", "train_head",
+           "predict", "cross_validate", "build_anchored_data", "SETTINGS", "head_state", "head_from_state",
+           "fit_anchored", "AnchoredRefiner"]
 
 N_FEATURES = 3 + 10 + 2 + 2 + 4
 DOOR_TARGETS = ("keeper", "binary", "soft", "iou")  # see door_targets
@@ -343,8 +349,8 @@ def fit_anchored(data: AnchoredData, cfg: AnchoredTrainConfig) -> tuple[Anchored
     return head, info
 
 
-class AnchoredRefiner(Refiner):
-    """The pre-trained R2SNet trunk (fused and prepacked, as ``Refiner``) + the anchored head."""
+class AnchoredRefiner(R2SNetRefiner):
+    """The pre-trained R2SNet trunk (fused and prepacked, as ``R2SNetRefiner``) + the anchored head."""
 
     kind = "r2snet_anchored"
 
@@ -354,8 +360,8 @@ class AnchoredRefiner(Refiner):
         return self._operating_threshold
 
     def __init__(self, model, head: AnchoredHead, config: RefineConfig | None = None, fuse: bool = True,
-                 decoding: str = "dual", own: bool = False):
-        super().__init__(model, config, fuse, own)
+                 decoding: str = "dual", own: bool = False, recalibration: Recalibration | None = None):
+        super().__init__(model, config, fuse, own, recalibration)
         self.head = head.eval()
         self.decoding = decoding
         self._operating_threshold = self.config.conf_threshold  # detect() thresholds nothing, refine() at this
@@ -367,7 +373,8 @@ class AnchoredRefiner(Refiner):
         cfg = {"k": settings["k"], "nms_iou": settings["nms_iou"], "conf_threshold": settings["threshold"],
                **{k: v for k, v in overrides.items() if k in known}}
         # load_pretrained gives a new model (a copy of a given base): fused in place
-        return cls(load_pretrained(base), head, RefineConfig(**cfg), decoding=settings["decoding"], own=True)
+        return cls(load_pretrained(base), head, RefineConfig(**cfg), decoding=settings["decoding"], own=True,
+                   recalibration=carried_recalibration(state))
 
     def outputs(self, feats, proposals) -> dict:
         return {"residual": self.head(anchor_features(self.model, feats, proposals))}

@@ -9,8 +9,9 @@ TaskNet baseline: the same top-k raw proposals -> class-agnostic NMS 0.5 -> conf
 Ablations: ``heads`` lists the heads in use. Without "relabel" a box keeps the TaskNet's label;
 without "rescore" it keeps the TaskNet's confidence; without "suppress" nothing is suppressed.
 
-Imports: torch loads inside the functions and the ``Refiner`` that need it, because the robot agent
-imports this module for its settings (``PRECISIONS``) and stays torch-free until its first adapter.
+Imports: torch loads inside the functions and the ``R2SNetRefiner`` that need it, because the
+robot agent imports this module for its settings (``PRECISIONS``) and stays torch-free until its
+first adapter.
 """
 from __future__ import annotations
 
@@ -21,6 +22,11 @@ import numpy as np
 
 from perception_common.boxes import cxcywh_norm_to_xyxy, nms
 from perception_common.transport.wire import proposal_rows_problem
+from r2snet.recalibration import Recalibration, carried_recalibration
+
+__all__ = ["ALL_HEADS", "PRECISIONS", "native_bfloat16", "resolve_precision", "RefineConfig", "Detections",
+           "check_proposals", "topk_proposals", "pad_proposals", "decode_heads", "postprocess", "refine_outputs",
+           "tasknet_labels", "tasknet_baseline", "R2SNetRefiner"]
 
 ALL_HEADS = ("relabel", "rescore", "suppress")
 PRECISIONS = ("float32", "bfloat16", "auto")
@@ -211,7 +217,7 @@ def tasknet_baseline(proposals: np.ndarray, width: int, height: int, k: int = 30
     return postprocess(p[:, :4], labels, p[:, 4], width, height, nms_iou, conf_threshold)
 
 
-class Refiner:
+class R2SNetRefiner:
     """Runs R2SNet on frames: ``refine(image, proposals) -> Detections``.
 
     ``model`` is a ``r2snet.model.R2SNet``; with ``fuse`` (default) the refiner runs a
@@ -219,18 +225,21 @@ class Refiner:
     oneDNN (same outputs up to float rounding, faster). With ``config.precision`` bfloat16 that
     copy's BFNet is cast to bfloat16 (needs ``fuse``: the caller's model is never changed).
     ``own``: the model was made for this refiner alone (``from_state``), so it is fused in place
-    instead of copied."""
+    instead of copied. ``recalibration``: the robot's recalibrated TaskNet when the adapter
+    carries one (``from_state`` reads it), so the robot can report it beside the adapter."""
 
     kind = "r2snet"
     operating_threshold = None  # the agent applies its r2snet_threshold (paper rho_c)
 
-    def __init__(self, model, config: RefineConfig | None = None, fuse: bool = True, own: bool = False):
+    def __init__(self, model, config: RefineConfig | None = None, fuse: bool = True, own: bool = False,
+                 recalibration: Recalibration | None = None):
         # lazy: loads safetensors and torch, which importing this module does not
         from r2snet.model import fuse_for_inference
 
         import torch
 
         self.config = config or RefineConfig()
+        self.recalibration = recalibration
         self.precision = resolve_precision(self.config.precision)
         if self.precision == "bfloat16" and not fuse:
             raise ValueError("precision bfloat16 needs fuse=True (it casts the refiner's own copy)")
@@ -249,20 +258,21 @@ class Refiner:
             self.packed_layers = prepack_convolutions(self.model.bfnet, example)
 
     @classmethod
-    def from_state(cls, state: dict, base=None, **overrides) -> "Refiner":
-        """An adapter state dict (see ``r2snet.model.model_from_adapter_state``) -> Refiner;
-        the adapter's own ``k`` is used unless ``overrides`` sets it."""
+    def from_state(cls, state: dict, base=None, **overrides) -> "R2SNetRefiner":
+        """An adapter state dict (see ``r2snet.model.model_from_adapter_state``) -> R2SNetRefiner;
+        the adapter's own ``k`` is used unless ``overrides`` sets it, and the recalibration it
+        carries is the refiner's."""
         # lazy: loads safetensors and torch, which importing this module does not
         from r2snet.model import model_from_adapter_state
 
         model, settings = model_from_adapter_state(state, base)  # a new model (a copy of a given base)
         if "k" in settings:
             overrides.setdefault("k", int(settings["k"]))
-        return cls(model, RefineConfig(**overrides), own=True)
+        return cls(model, RefineConfig(**overrides), own=True, recalibration=carried_recalibration(state))
 
     @classmethod
-    def from_bytes(cls, data: bytes, base=None, **overrides) -> "Refiner":
-        """safetensors bytes of an adapter -> Refiner (``nms_iou`` etc. as keyword overrides)."""
+    def from_bytes(cls, data: bytes, base=None, **overrides) -> "R2SNetRefiner":
+        """safetensors bytes of an adapter -> R2SNetRefiner (``nms_iou`` etc. as keyword overrides)."""
         # lazy: loads safetensors, which importing this module does not
         from safetensors.torch import load
 

@@ -18,6 +18,20 @@ whole precision-recall curve, on enough frames to tell the methods apart.
   kept detections; recall: TP over GT doors; TP needs the right class) on the robot's own data.
 - ``Scored.indicators(threshold)``: TP / FP / BFD in % of GT doors at a threshold, and
   ``Scored.bfd_at_tp(tp)``: the lowest BFD this detector reaches with at least that TP rate.
+- The operating curve, the primary figure for a robot (it acts on the detections above its
+  threshold): ``Scored.operating_curve()`` sweeps the confidence threshold and gives at every
+  cut TP (right class, IoU >= 0.5, the indicators' greedy matching) and BFD (detections on
+  background, "phantom doors"), both in % of GT doors. ``Scored.tp_at_bfd_summary(weights)``:
+  **TP@BFD**, the mean over the BFD budgets ``BFD_BUDGETS`` of the best TP rate reached with
+  BFD <= the budget (the FROC "competition performance metric" of medical detection, LUNA16:
+  mean sensitivity at fixed false-positive budgets), for the set itself or per bootstrap row;
+  ``paired_tp_at_bfd`` its paired difference. A detection's outcome does not depend on the
+  threshold, so one matching pass serves every threshold and every resample.
+- ``door_scored``: the same detections class-agnostic, one per box (the copies of a box that
+  the dual decoding emits once per class collapse to the best-scored one): its ``map_full`` is
+  the door AP, how well the detector ranks doors against background whatever the label.
+- ``Scored.class_accuracy()``: % of the doors found (a detection at IoU >= 0.5, whatever its
+  score) whose first-ranked detection carries the right class.
 
 Predictions are per image ``(boxes, scores, labels)`` after NMS (pixel xyxy), ground truth as
 in ``perception_common.metrics``; images without GT doors are dropped, as there.
@@ -25,7 +39,7 @@ in ``perception_common.metrics``; images without GT doors are dropped, as there.
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
@@ -36,6 +50,8 @@ from perception_common.metrics import (IOU_THRESHOLD, ClassFlags, IndicatorFlags
 
 N_BOOT = 1000
 CI_LEVEL = 0.95
+BFD_BUDGETS = (0.5, 1.0, 2.0, 4.0, 8.0)  # % of GT doors: the budgets TP@BFD averages over
+ROW_CHUNK = 128  # bootstrap rows per cumulative-sum pass (bounds the memory to chunk x detections)
 
 
 def bootstrap_weights(n_images: int, n_boot: int = N_BOOT, seed: int = 0) -> np.ndarray:
@@ -71,12 +87,22 @@ class Scored:
     classes: list[ClassFlags]
     indicator: IndicatorFlags
     n_images: int
+    # the prepared detections and GT, kept for ``door()`` (class-agnostic matching on demand)
+    prepared: tuple | None = field(default=None, repr=False, compare=False)
 
     @classmethod
     def of(cls, predictions: Sequence, ground_truth: Sequence, iou_threshold: float = IOU_THRESHOLD) -> "Scored":
         dets, gts = prepare(predictions, ground_truth, drop_images_without_gt=True)
         return cls([class_match_flags(dets, gts, c, iou_threshold) for c in range(NUM_CLASSES)],
-                   indicator_flags(dets, gts, iou_threshold), len(gts))
+                   indicator_flags(dets, gts, iou_threshold), len(gts), (dets, gts, iou_threshold))
+
+    def door(self) -> "Scored":
+        """These detections class-agnostic, one per box (``door_scored``), on the same images;
+        ``.door().map_full()`` is the door AP."""
+        if self.prepared is None:
+            raise ValueError("door(): this Scored was built without its detections (use Scored.of)")
+        dets, gts, iou = self.prepared
+        return door_scored([(d.boxes, d.scores, d.labels) for d in dets], [(g.boxes, g.labels, g.difficult) for g in gts], iou)
 
     def map_full(self, weights: np.ndarray | None = None) -> np.ndarray | float:
         """mAP x100 over the whole curve: a float for the image set itself (``weights`` None), or
@@ -138,6 +164,57 @@ class Scored:
             return float("nan")
         ok = 100.0 * bfd / n <= bfd_percent + 1e-9
         return float(100.0 * tp[ok].max() / n) if ok.any() else 0.0
+
+    def _ranked(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Counted detections in descending score -> (scores, is TP, is BFD, image), and the
+        mask of the last detection of every tie (a threshold keeps all of a tie or none)."""
+        flags = self.indicator
+        counted = flags.kind != 4  # ignored (difficult) detections count nowhere
+        order = np.argsort(-flags.scores[counted], kind="stable")
+        s, k, img = flags.scores[counted][order], flags.kind[counted][order], flags.image[counted][order]
+        last = np.r_[s[1:] != s[:-1], True] if len(s) else np.zeros(0, bool)
+        return s, k == 0, k == 2, img, last
+
+    def operating_curve(self) -> dict[str, np.ndarray]:
+        """The curve over every distinct threshold, highest first, starting from "keep nothing"
+        (threshold +inf, TP 0, BFD 0): {"threshold", "tp", "bfd"} (TP and BFD in % of GT doors)."""
+        thr, tp, bfd, _ = self._cuts()
+        n = max(self.indicator.n_gt, 1)
+        return {"threshold": np.r_[np.inf, thr], "tp": 100.0 * np.r_[0, tp] / n, "bfd": 100.0 * np.r_[0, bfd] / n}
+
+    def tp_at_bfd_rows(self, budgets: Sequence[float] = BFD_BUDGETS, weights: np.ndarray | None = None,
+                       chunk: int = ROW_CHUNK) -> np.ndarray:
+        """The best TP rate (% of GT doors) reached with BFD <= each budget (% of GT doors):
+        [len(budgets)] for the set itself (``weights`` None), [B, len(budgets)] per weight row.
+        Both counts only grow as the threshold falls, so the best TP under a budget is the TP
+        of the last cut still within it. NaN for a row without GT doors."""
+        _, is_tp, is_bfd, img, last = self._ranked()
+        w_all = np.ones((1, self.n_images)) if weights is None else np.asarray(weights, np.float64)
+        budgets = np.asarray(budgets, np.float64)
+        n_gt = w_all @ self.indicator.n_gt_per_image.astype(np.float64)  # [B]
+        out = np.full((len(w_all), len(budgets)), np.nan)
+        for a in range(0, len(w_all), chunk):
+            w = w_all[a:a + chunk][:, img]  # [b, d]
+            ctp, cbfd = np.cumsum(w * is_tp, 1)[:, last], np.cumsum(w * is_bfd, 1)[:, last]  # [b, cuts]
+            n = np.maximum(n_gt[a:a + chunk], 1e-12)[:, None]
+            bfd_pct, tp_pct = 100.0 * cbfd / n, 100.0 * ctp / n
+            # cuts within each budget: a prefix, since BFD never falls as the threshold does
+            within = (bfd_pct[:, None, :] <= budgets[None, :, None] + 1e-9).sum(2)  # [b, budgets]
+            best = np.take_along_axis(np.c_[np.zeros(len(w)), tp_pct], within, 1)
+            out[a:a + chunk] = np.where(n_gt[a:a + chunk, None] > 0, best, np.nan)
+        return out[0] if weights is None else out
+
+    def tp_at_bfd_summary(self, weights: np.ndarray | None = None, budgets: Sequence[float] = BFD_BUDGETS):
+        """TP@BFD: the mean over ``budgets`` of the best TP rate at BFD <= the budget: a float
+        for the set itself, [B] per weight row."""
+        rows = self.tp_at_bfd_rows(budgets, weights)
+        return float(rows.mean()) if weights is None else rows.mean(1)
+
+    def class_accuracy(self) -> float:
+        """% of the doors found (first detection at IoU >= 0.5, any score) with the right class."""
+        c = self.indicator.counts()
+        found = c["tp"] + c["fp"]
+        return 100.0 * c["tp"] / found if found else float("nan")
 
     def bfd_no_worse_than(self, other: "Scored", threshold: float, weights: np.ndarray | None = None) -> tuple[bool, dict]:
         """This detector's BFD at ``threshold`` against ``other`` at the same TP rate.
@@ -210,11 +287,51 @@ def paired_difference(a: Scored, b: Scored, weights: np.ndarray) -> dict[str, fl
     return {"diff": a.map_full() - b.map_full(), "lo": lo, "hi": hi}
 
 
+def paired_tp_at_bfd(a: Scored, b: Scored, weights: np.ndarray) -> dict[str, float]:
+    """TP@BFD(a) - TP@BFD(b) on the set itself and its paired bootstrap interval ({"diff",
+    "lo", "hi"}); ``a`` and ``b`` scored on the same images."""
+    if a.n_images != b.n_images:
+        raise ValueError(f"paired comparison needs the same images ({a.n_images} vs {b.n_images})")
+    lo, hi = interval(a.tp_at_bfd_summary(weights) - b.tp_at_bfd_summary(weights))
+    return {"diff": a.tp_at_bfd_summary() - b.tp_at_bfd_summary(), "lo": lo, "hi": hi}
+
+
+def tp_at_bfd_with_interval(scored: Scored, weights: np.ndarray) -> dict[str, float]:
+    """{"tp_at_bfd", "lo", "hi"}: TP@BFD on the set itself and its bootstrap interval."""
+    lo, hi = interval(scored.tp_at_bfd_summary(weights))
+    return {"tp_at_bfd": scored.tp_at_bfd_summary(), "lo": lo, "hi": hi}
+
+
+def _one_per_box(boxes: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Identical boxes (a box emitted once per class) -> each box once, with its best score."""
+    boxes, scores = np.asarray(boxes, np.float32).reshape(-1, 4), np.asarray(scores, np.float32).reshape(-1)
+    if not len(boxes):
+        return boxes, scores
+    uniq, inverse = np.unique(boxes, axis=0, return_inverse=True)
+    best = np.full(len(uniq), -np.inf, np.float32)
+    np.maximum.at(best, inverse.reshape(-1), scores)
+    return uniq, best
+
+
+def door_scored(predictions: Sequence, ground_truth: Sequence, iou_threshold: float = IOU_THRESHOLD) -> Scored:
+    """The detections class-agnostic, one per box (see the module docstring): every label, of
+    the detections and of the GT, set to one class. ``.map_full()`` is the door AP."""
+    preds = []
+    for p in predictions:
+        boxes, scores = _one_per_box(p[0], p[1])
+        preds.append((boxes, scores, np.zeros(len(boxes), np.int64)))
+    gts = []
+    for g in ground_truth:
+        boxes, difficult = (g.boxes, getattr(g, "difficult", None)) if hasattr(g, "boxes") else (g[0], (*g[2:3], None)[0])
+        gts.append((boxes, np.zeros(len(np.asarray(boxes).reshape(-1, 4)), np.int64), difficult))
+    return Scored.of(preds, gts, iou_threshold)
+
+
 def mean_interval(per_env_samples: Sequence[np.ndarray], level: float = CI_LEVEL) -> tuple[float, float]:
     """Interval of the mean over environments: each environment resampled on its own, row b of
     the mean = the mean of the environments' rows b."""
     return interval(np.nanmean(np.stack([np.asarray(s, np.float64) for s in per_env_samples]), axis=0), level)
 
 
-__all__ = ["N_BOOT", "CI_LEVEL", "Scored", "bootstrap_weights", "interval", "map_with_interval", "paired_difference",
-           "mean_interval"]
+__all__ = ["N_BOOT", "CI_LEVEL", "BFD_BUDGETS", "Scored", "bootstrap_weights", "interval", "map_with_interval",
+           "paired_difference", "paired_tp_at_bfd", "tp_at_bfd_with_interval", "door_scored", "mean_interval"]

@@ -238,6 +238,22 @@ def _print_detectors(v: Any) -> None:
         print(f"{'gate':20} {gate.get('reason')} (registered: {gate.get('register')}, champion: {gate.get('promote')})")
         for r in gate.get("reasons") or []:
             print(f"{'':20} - {r}")
+        _print_gate_curve(gate)
+
+
+def _print_gate_curve(gate: dict) -> None:
+    """The operating-curve figures the gate recorded (fleet/services/gate.py), where it did."""
+    figures = gate.get("figures") or {}
+    f = lambda v, sign="": "-" if not isinstance(v, (int, float)) else f"{v:{sign}.1f}"  # noqa: E731
+    for side in ("adapter", "fallback", "champion"):
+        m = figures.get(side)
+        if isinstance(m, dict) and "tp_at_bfd" in m:
+            label = figures.get("fallback_name") if side == "fallback" else side
+            print(f"{'curve':20} {label}: TP@BFD {f(m.get('tp_at_bfd'))} [{f(m.get('tp_at_bfd_lo'))}, "
+                  f"{f(m.get('tp_at_bfd_hi'))}], door AP {f(m.get('door_ap'))}, full-curve mAP {f(m.get('map_full'))}")
+    d = (figures.get("adapter_vs_fallback") or {}).get("tp_at_bfd")
+    if isinstance(d, dict):
+        print(f"{'curve':20} adapter - fallback: TP@BFD {f(d.get('diff'), '+')} [{f(d.get('lo'), '+')}, {f(d.get('hi'), '+')}]")
 
 
 # -- verbs ------------------------------------------------------------------------------------
@@ -285,6 +301,7 @@ def _show(store: Any, args: argparse.Namespace) -> int:
         gate = champion.metrics.get("gate")
         if isinstance(gate, dict):
             print(f"{'why':20} {gate.get('reason')}")
+            _print_gate_curve(gate)
     return 0
 
 

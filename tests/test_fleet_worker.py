@@ -132,6 +132,24 @@ def test_registry_show_tells_why(store, tmp_path, zenoh_session, capsys):
     assert main(["registry", "show", "r1/1", "--db", f"sqlite:///{tmp_path / 'reg.db'}", "--artifacts", str(tmp_path / "art")]) == 0
     out = capsys.readouterr().out
     assert "recalibrated_tasknet" in out and "within the noise or worse" in out
+    # the operating-curve figures the gate recorded: the fallback finds every door, the adapter none
+    assert "recalibrated TaskNet: TP@BFD 100.0 [100.0, 100.0], door AP 100.0" in out
+    assert "adapter: TP@BFD 0.0 [0.0, 0.0], door AP 100.0, full-curve mAP 0.0" in out
+    assert "adapter - fallback: TP@BFD -100.0 [-100.0, -100.0]" in out
+
+
+def test_the_gate_records_the_operating_curve_figures(store, tmp_path, zenoh_session):
+    _job(store, tmp_path)
+    _worker(store, zenoh_session, GOOD).run(threading.Event())
+    figures = store.get_alias("r1", "champion").metrics["gate"]["figures"]
+    adapter, fallback = figures["adapter"], figures["fallback"]
+    assert adapter["tp_at_bfd"] == 100.0 and adapter["tp_at_bfd_lo"] == 100.0 and fallback["tp_at_bfd"] == 0.0
+    assert adapter["door_ap"] == fallback["door_ap"] == 100.0  # the bad one finds the doors, with the wrong class
+    assert adapter["map_full"] == 100.0 and fallback["class_accuracy"] == 0.0
+    assert set(adapter["tp_at_budget"]) == {"0.5", "1.0", "2.0", "4.0", "8.0"}
+    assert figures["adapter_vs_fallback"]["tp_at_bfd"] == {"diff": 100.0, "lo": 100.0, "hi": 100.0}
+    # the stand-in recalibrated TaskNet carries no settings to re-decode: the single label it is
+    assert figures["fallback_choice"]["name"] == "recalibrated" and figures["fallback_name"] == "recalibrated TaskNet"
 
 
 def test_undefined_metrics_are_stored_as_null(store, tmp_path, zenoh_session):

@@ -1,5 +1,6 @@
 """The gate's rules on hand-built detections (fleet/services/gate.py)."""
 import numpy as np
+import pytest
 
 from fleet.services.gate import ADAPTER, RECALIBRATED, Contender, decide
 from perception_common.metrics import evaluate
@@ -30,39 +31,73 @@ SURE_OF_HALF = _dets([[(DOOR, 0.9, 0)]] * (N // 2) + [[]] * (N // 2))
 PERFECT = _dets([[(DOOR, 0.9, 0)]] * N)
 
 
-def test_gate_refuses_a_threshold_winner_that_loses_over_the_full_curve():
+def _recal(rows=RECAL, gt=GT):
+    return Contender(Scored.of(rows, gt), 0.6, "recalibrated_tasknet")
+
+
+def test_gate_refuses_a_threshold_winner_whose_full_curve_is_worse_beyond_the_noise():
     # under the paper's thresholds (TaskNet 0.75, adapter 0.5) the adapter wins 50 to 0 ...
     assert evaluate(SURE_OF_HALF, GT, 0.5)["map"] == 50.0 and evaluate(RECAL, GT, 0.75)["map"] == 0.0
-    # ... over the full curve it loses 50 to 80
+    # ... and on the curve (TP@BFD 50 against 0: every door of the recalibrated TaskNet comes
+    # after a phantom door in a quarter of the frames), but over the full curve it loses 50 to 80
     adapter, recal = Scored.of(SURE_OF_HALF, GT), Scored.of(RECAL, GT)
     assert adapter.map_full() == 50.0 and recal.map_full() == 80.0
-    d = decide(Contender(adapter, 0.5, "r2snet"), Contender(recal, 0.6, "recalibrated_tasknet"), None,
-               bootstrap_weights(N, 200))
+    assert adapter.tp_at_bfd_summary() == 50.0 and recal.tp_at_bfd_summary() == 0.0
+    d = decide(Contender(adapter, 0.5, "r2snet"), _recal(), None, bootstrap_weights(N, 200))
     assert d.register == RECALIBRATED and d.promote
-    assert "recalibrated TaskNet" in d.reason and any("within the noise or worse" in r for r in d.reasons)
-    assert d.figures["adapter"]["vs_recal"]["diff"] == -30.0
+    assert "no adapter beats the recalibrated TaskNet" in d.reason and "full-curve mAP worse beyond the noise" in d.reason
+    assert d.figures["adapter_vs_fallback"]["map_full"]["diff"] == -30.0
+    assert d.figures["adapter_vs_fallback"]["tp_at_bfd"]["diff"] == 50.0
 
 
-def test_gate_promotes_a_clear_full_curve_winner_and_checks_phantom_doors():
-    perfect = Scored.of(PERFECT, GT)
-    recal = Contender(Scored.of(RECAL, GT), 0.6, "recalibrated_tasknet")
-    w = bootstrap_weights(N, 200)
-    d = decide(Contender(perfect, 0.5, "r2snet_anchored"), recal, None, w)
-    assert d.register == ADAPTER and d.promote
-    # the same ranking with a phantom door above every true one: beats the floor over the
-    # curve on no resample, and at its threshold it adds BFD the recalibrated TaskNet avoids
-    phantom = Scored.of(_dets([[(DOOR, 0.8, 0), (BG, 0.95, 0)]] * N), GT)
-    d = decide(Contender(phantom, 0.5, "r2snet_anchored"), recal, None, w)
-    assert d.register == RECALIBRATED and any("too many phantom doors" in r for r in d.reasons)
+# 40 frames, one door each; the fallback finds half the doors first with the right class, the
+# other half with the wrong one (TP@BFD 50, mAP 50)
+N2 = 40
+GT2 = [(DOOR, np.array([0])) for _ in range(N2)]
+HALF_RIGHT = _dets([[(DOOR, 0.9, 0)]] * (N2 // 2) + [[(DOOR, 0.8, 1)]] * (N2 // 2))
+# every door with the right class, but a phantom door above them in a quarter of the frames:
+# mAP 80 (10 false before 40 true), while no threshold keeps a door with BFD <= 8 %: TP@BFD 0
+PHANTOM_FIRST = _dets([[(DOOR, 0.9, 0), (BG, 0.95, 0)]] * (N2 // 4) + [[(DOOR, 0.9, 0)]] * (N2 - N2 // 4))
+
+
+def test_gate_refuses_a_full_curve_winner_that_loses_on_the_operating_curve_and_says_why():
+    adapter, fallback = Scored.of(PHANTOM_FIRST, GT2), Scored.of(HALF_RIGHT, GT2)
+    assert adapter.map_full() == pytest.approx(80.0) and fallback.map_full() == pytest.approx(50.0)
+    assert adapter.tp_at_bfd_summary() == 0.0 and fallback.tp_at_bfd_summary() == 50.0
+    d = decide(Contender(adapter, 0.5, "r2snet_anchored"), _recal(HALF_RIGHT, GT2), None, bootstrap_weights(N2, 300))
+    assert d.register == RECALIBRATED and d.promote
+    paired = d.figures["adapter_vs_fallback"]
+    assert paired["map_full"]["lo"] > 0 and paired["tp_at_bfd"]["hi"] < 0  # wins over the curve, loses at the threshold
+    assert "TP@BFD within the noise or worse" in d.reason and "full-curve mAP higher" in d.reason
+    assert "TP@BFD 0.0 vs 50.0" in d.reason
+
+
+def test_gate_promotes_an_operating_curve_winner_and_records_its_figures():
+    adapter = Scored.of(_dets([[(DOOR, 0.9, 0)]] * N2), GT2)  # every door, right class, no phantom door
+    d = decide(Contender(adapter, 0.5, "r2snet_anchored"), _recal(HALF_RIGHT, GT2), None, bootstrap_weights(N2, 300))
+    assert d.register == ADAPTER and d.promote and "at the operating curve (TP@BFD)" in d.reason
+    a, f = d.figures["adapter"], d.figures["fallback"]
+    assert a["tp_at_bfd"] == 100.0 and a["tp_at_bfd_lo"] == 100.0 and f["tp_at_bfd"] == 50.0
+    assert f["tp_at_bfd_lo"] < 50.0 < f["tp_at_bfd_hi"]
+    assert a["tp_at_budget"] == {"0.5": 100.0, "1.0": 100.0, "2.0": 100.0, "4.0": 100.0, "8.0": 100.0}
+    assert a["door_ap"] == 100.0 and f["door_ap"] == 100.0  # class-agnostic, the fallback finds every door too
+    assert f["map_full"] == pytest.approx(50.0) and f["class_accuracy"] == 50.0
+    assert d.figures["adapter_vs_fallback"]["tp_at_bfd"]["lo"] > 0
 
 
 def test_gate_keeps_a_champion_that_still_clears_the_bar():
     perfect = Contender(Scored.of(PERFECT, GT), 0.5, "r2snet_anchored", version=1)
-    recal = Contender(Scored.of(RECAL, GT), 0.6, "recalibrated_tasknet")
     w = bootstrap_weights(N, 200)
     same = Contender(Scored.of(PERFECT, GT), 0.5, "r2snet_anchored")
-    d = decide(same, recal, perfect, w)  # as good as the champion: not better, so the champion stays
+    d = decide(same, _recal(), perfect, w)  # as good as the champion: not better, so the champion stays
     assert d.register == ADAPTER and not d.promote and "champion v1 stays" in d.reason
-    worse = Contender(Scored.of(SURE_OF_HALF, GT), 0.5, "r2snet_anchored")
-    d = decide(worse, recal, perfect, w)
-    assert d.register == ADAPTER and not d.promote and "still beats" in d.reason
+    assert d.figures["champion"]["version"] == 1 and d.figures["champion_vs_fallback"]["wins"]
+    worse = Contender(Scored.of(_dets([[(DOOR, 0.9, 0), (BG, 0.95, 0)]] * N), GT), 0.5, "r2snet_anchored")
+    d = decide(worse, _recal(), perfect, w)
+    assert d.register == ADAPTER and not d.promote and "still beats" in d.reason and "adapter refused" in d.reason
+
+
+def test_decide_leaves_the_callers_contenders_unchanged():
+    adapter = Contender(Scored.of(PERFECT, GT), 0.5, "r2snet_anchored")
+    decide(adapter, _recal(), None, bootstrap_weights(N, 50))
+    assert adapter.label == ""

@@ -1,30 +1,35 @@
 """The gate: which detector a robot runs after an onboarding job, and why.
 
-All detectors are scored on the job's held-out share with the same TaskNet proposals and the
-same bootstrap resamples (perception_common/yardstick.py). The new adapter becomes champion
-only if:
+The robot acts on the detections above its threshold, so what it feels is the operating
+curve: correct-class TP against BFD (phantom doors), summarised as TP@BFD
+(perception_common/yardstick.py). All detectors are scored on the job's held-out share with
+the same TaskNet proposals and the same bootstrap resamples. The **fallback** is the best
+nothing-learnt detector chosen on the pool (fleet/services/fallback.py): the recalibrated
+TaskNet, with the dual decoding when that wins there. The new adapter becomes champion only if:
 
-1. its full-curve mAP beats the recalibrated TaskNet's by more than the share's bootstrap
-   noise (the lower end of the paired 95 % interval of the difference is above 0);
-2. it beats the current champion the same way (when there is one);
-3. its BFD at its operating point is no higher than the recalibrated TaskNet's at the same TP
-   rate (or its TP rate is higher at the same BFD), beyond the noise: refused when, over the
-   same resamples, its BFD excess at the same TP count is above 0 (the interval's lower end).
+1. its TP@BFD beats the fallback's by more than the share's bootstrap noise (the lower end of
+   the paired 95 % interval of the difference is above 0);
+2. its full-curve mAP is not worse than the fallback's beyond the noise (the upper end of the
+   paired interval is not below 0);
+3. against the current champion, when that is an adapter, rules 1 and 2 hold the same way.
 
-Otherwise the robot runs the recalibrated TaskNet, unless its current champion is an adapter
-that still passes rules 1 and 3 on this share: then that champion stays and the new adapter is
-kept as a plain version. Exactly one version is registered per job: the adapter, or (when the
-robot is to run it) the recalibrated TaskNet.
+Otherwise the robot runs the fallback, unless its current champion is an adapter that still
+passes rules 1 and 2 on this share: then that champion stays and the new adapter is kept as a
+plain version. Exactly one version is registered per job: the adapter, or (when the robot is to
+run it) the fallback. ``GateDecision.figures`` holds every detector's curve figures (TP@BFD with
+its interval, the TP at each BFD budget, door AP, full-curve mAP, class accuracy) and the paired
+comparisons; the worker stores them in the version's ``metrics.gate``.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
-from perception_common.yardstick import Scored, paired_difference
+from perception_common.yardstick import (BFD_BUDGETS, Scored, interval, paired_difference, paired_tp_at_bfd,
+                                         tp_at_bfd_with_interval)
 
-ADAPTER, RECALIBRATED = "adapter", "recalibrated"
+ADAPTER, RECALIBRATED = "adapter", "recalibrated"  # RECALIBRATED: the fallback is registered
 
 
 @dataclass
@@ -35,6 +40,11 @@ class Contender:
     threshold: float
     kind: str = ""
     version: int | None = None
+    label: str = ""  # how the reasons name it ("" : from its kind)
+
+    @property
+    def name(self) -> str:
+        return self.label or {"recalibrated_tasknet": "recalibrated TaskNet"}.get(self.kind, self.kind or "detector")
 
 
 @dataclass
@@ -49,41 +59,68 @@ class GateDecision:
         return asdict(self)
 
 
-def _beats(a: Contender, b: Contender, weights: np.ndarray) -> tuple[bool, dict]:
-    d = paired_difference(a.scored, b.scored, weights)
-    return bool(d["lo"] > 0), d
+def curve_figures(c: Contender, weights: np.ndarray) -> dict:
+    """One detector's figures on the share: TP@BFD with its interval, the best TP at each BFD
+    budget, door AP, full-curve mAP with its interval, class accuracy, its operating point."""
+    s = c.scored
+    t = tp_at_bfd_with_interval(s, weights)
+    lo, hi = interval(s.map_full(weights))
+    figs = {"kind": c.kind, "threshold": c.threshold, "tp_at_bfd": t["tp_at_bfd"], "tp_at_bfd_lo": t["lo"],
+            "tp_at_bfd_hi": t["hi"], "tp_at_budget": dict(zip((str(b) for b in BFD_BUDGETS), s.tp_at_bfd_rows().tolist())),
+            "map_full": s.map_full(), "map_full_lo": lo, "map_full_hi": hi, "class_accuracy": s.class_accuracy(),
+            "operating_point": s.indicators(c.threshold)}
+    if s.prepared is not None:
+        figs["door_ap"] = s.door().map_full()
+    if c.version is not None:
+        figs["version"] = c.version
+    return figs
 
 
-def _passes_floor(c: Contender, recal: Contender, weights: np.ndarray, name: str) -> tuple[bool, list[str], dict]:
-    beats, d = _beats(c, recal, weights)
-    bfd_ok, bfd = c.scored.bfd_no_worse_than(recal.scored, c.threshold, weights)
-    reasons = [f"{name} full-curve mAP {c.scored.map_full():.1f} vs recalibrated TaskNet {recal.scored.map_full():.1f}: "
-               f"{d['diff']:+.1f} [{d['lo']:+.1f}, {d['hi']:+.1f}] -> {'beats' if beats else 'within the noise or worse'}",
-               f"{name} BFD {bfd['bfd']:.1f} at TP {bfd['tp']:.1f} (recalibrated at that TP: BFD {bfd['other_bfd_at_tp']:.1f}, "
-               f"at that BFD: TP {bfd['other_tp_at_bfd']:.1f}; excess [{bfd['bfd_excess_lo']:+.1f}, "
-               f"{bfd['bfd_excess_hi']:+.1f}]) -> {'ok' if bfd_ok else 'too many phantom doors'}"]
-    return beats and bfd_ok, reasons, {"vs_recal": d, "bfd": bfd}
+def compare(a: Contender, b: Contender, weights: np.ndarray) -> tuple[bool, str, dict]:
+    """Rules 1 and 2 for ``a`` against ``b`` -> (a wins, one reason line, the paired figures)."""
+    tp, mp = paired_tp_at_bfd(a.scored, b.scored, weights), paired_difference(a.scored, b.scored, weights)
+    tp_wins, map_worse = bool(tp["lo"] > 0), bool(mp["hi"] < 0)
+    if tp_wins and not map_worse:
+        verdict = "beats it"
+    elif not tp_wins:
+        verdict = ("TP@BFD within the noise or worse" + (" (full-curve mAP higher, but the robot acts at its threshold)"
+                                                         if mp["lo"] > 0 else ""))
+    else:
+        verdict = "full-curve mAP worse beyond the noise"
+    line = (f"{a.name} vs {b.name}: TP@BFD {a.scored.tp_at_bfd_summary():.1f} vs {b.scored.tp_at_bfd_summary():.1f}, "
+            f"{tp['diff']:+.1f} [{tp['lo']:+.1f}, {tp['hi']:+.1f}]; full-curve mAP {mp['diff']:+.1f} "
+            f"[{mp['lo']:+.1f}, {mp['hi']:+.1f}] -> {verdict}")
+    return tp_wins and not map_worse, line, {"tp_at_bfd": tp, "map_full": mp, "wins": tp_wins and not map_worse}
 
 
-def decide(adapter: Contender, recal: Contender, champion: Contender | None, weights: np.ndarray) -> GateDecision:
+def decide(adapter: Contender, fallback: Contender, champion: Contender | None, weights: np.ndarray) -> GateDecision:
     """Apply the rules of the module docstring. ``weights``: bootstrap rows [B, n_images] of
     the held-out share (the same images every contender was scored on)."""
-    adapter_ok, reasons, fig = _passes_floor(adapter, recal, weights, "adapter")
-    figures = {"adapter": fig}
+    adapter = replace(adapter, label=adapter.label or "adapter")
+    adapter_ok, line, paired = compare(adapter, fallback, weights)
+    reasons = [line]
+    figures = {"adapter": curve_figures(adapter, weights), "fallback": curve_figures(fallback, weights),
+               "adapter_vs_fallback": paired, "fallback_name": fallback.name}
     champ_ok = beats_champion = False
     if champion is not None:
-        beats_champion, d = _beats(adapter, champion, weights)
-        figures["vs_champion"] = d
-        reasons.append(f"adapter vs champion v{champion.version} ({champion.kind}): {d['diff']:+.1f} "
-                       f"[{d['lo']:+.1f}, {d['hi']:+.1f}] -> {'beats' if beats_champion else 'within the noise or worse'}")
+        champion = replace(champion, label=champion.label or f"champion v{champion.version} ({champion.kind})")
+        beats_champion, line, figures["adapter_vs_champion"] = compare(adapter, champion, weights)
+        reasons.append(line)
         if champion.kind != "recalibrated_tasknet":  # an adapter champion must still clear the floor to stay
-            champ_ok, more, figures["champion"] = _passes_floor(champion, recal, weights, f"champion v{champion.version}")
-            reasons += more
+            champ_ok, line, figures["champion_vs_fallback"] = compare(champion, fallback, weights)
+            figures["champion"] = curve_figures(champion, weights)
+            reasons.append(line)
     if adapter_ok and (champion is None or not champ_ok or beats_champion):
-        return GateDecision(ADAPTER, True, "adapter beats the recalibrated TaskNet over the full curve"
+        return GateDecision(ADAPTER, True, f"adapter beats the {fallback.name} at the operating curve (TP@BFD)"
                             + (" and the champion" if champ_ok else ""), reasons, figures)
     if champ_ok:
         return GateDecision(ADAPTER, False, f"champion v{champion.version} stays: the adapter does not beat it"
-                            if adapter_ok else f"adapter refused; champion v{champion.version} still beats the "
-                            "recalibrated TaskNet", reasons, figures)
-    return GateDecision(RECALIBRATED, True, "no adapter beats the recalibrated TaskNet: the robot runs it", reasons, figures)
+                            if adapter_ok else f"adapter refused ({_why(reasons[0])}); champion v{champion.version} "
+                            f"still beats the {fallback.name}", reasons, figures)
+    return GateDecision(RECALIBRATED, True, f"no adapter beats the {fallback.name}: the robot runs it (adapter: "
+                        f"{_why(reasons[0])})", reasons, figures)
+
+
+def _why(line: str) -> str:
+    """The comparison figures and verdict of a reason line, without the names."""
+    return line.split(": ", 1)[1] if ": " in line else line

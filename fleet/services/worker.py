@@ -13,10 +13,11 @@ adapters: no shared folder, fleet/services/upload_blobs.py), may run at once:
 4. The gate (fleet/services/gate.py): the adapter, the recalibrated TaskNet fitted on the
    same pool and the current champion are scored on this job's held-out share with the same
    proposals and bootstrap resamples. The adapter becomes champion only if it beats the
-   recalibrated TaskNet and the champion over the full curve by more than the bootstrap noise,
-   with no more phantom doors at the same TP rate; otherwise the robot runs the recalibrated
-   TaskNet (registered as this job's version, kind ``recalibrated_tasknet``) unless its champion
-   still clears that bar. The decision and every rule's outcome are stored in the version's
+   fallback (the best nothing-learnt detector chosen on the pool: the recalibrated TaskNet,
+   with the dual decoding when that wins there; fleet/services/fallback.py) and the champion
+   on the operating curve (TP@BFD) by more than the bootstrap noise, its full-curve mAP not
+   worse beyond the noise; otherwise the robot runs the fallback (registered as this job's
+   version) unless its champion still clears that bar. The decision and every rule's outcome are stored in the version's
    metrics (``gate``) and the alias history. A new champion is announced on
    ``keys.adapter_champion(robot)``. Every registered version is signed first with the fleet
    key (``fleet.security.signatures``; robots install only signed adapters), the signature
@@ -50,6 +51,7 @@ from adapter_registry.errors import LeaseLost, NotFound
 from cloud_tasknet.client import RETRYABLE, TaskNetClient, TaskNetError
 from fleet.security.signatures import signer_from_settings
 from fleet.services import fault_points
+from fleet.services.fallback import Fallback, choose_fallback
 from fleet.services.gate import ADAPTER, Contender, decide
 from fleet.services.orchestrator import open_registry
 from fleet.services.upload_blobs import read_upload
@@ -328,11 +330,11 @@ class Worker:
             champion = self.store.get_alias(job.robot_id, "champion")
         except NotFound:
             champion = None
-        decision = self._decide(samples, cfg, res, champion)
+        decision, fallback = self._decide(samples, cfg, res, champion)
         if self.config.gate == "always":
             decision = dataclasses.replace(decision, register=ADAPTER, promote=True,
                                            reason=f"gate disabled (gate=always); the yardstick said: {decision.reason}")
-        state = res.state_dict if decision.register == ADAPTER else res.recalibrated_state
+        state = res.state_dict if decision.register == ADAPTER else fallback.state(res.recalibrated_state)
         kind = adapter_kind(state)
         meta = {"robot_id": job.robot_id, "job_id": job.id, "format": "r2snet-adapter-v1", "kind": kind}
         artifact = state_dict_bytes(state, meta)
@@ -361,12 +363,13 @@ class Worker:
 
         return load_refiner(data, nms_iou=cfg.nms_iou)
 
-    def _decide(self, samples: list, cfg: Any, res: Any, champion: Any) -> Any:
-        """Score the adapter, the recalibrated TaskNet and the champion on this job's held-out
-        share (same split as the adaptation, same TaskNet proposals) -> GateDecision."""
+    def _decide(self, samples: list, cfg: Any, res: Any, champion: Any) -> tuple[Any, Fallback]:
+        """Score the adapter, the fallback (chosen on the pool, fleet/services/fallback.py) and
+        the champion on this job's held-out share (same split as the adaptation, same TaskNet
+        proposals) -> (GateDecision, the fallback)."""
         if len(self._proposals) != len(samples):
             raise RuntimeError(f"{len(self._proposals)} proposal sets for {len(samples)} samples")
-        _, test_idx = split_indices(len(samples), cfg.holdout, cfg.split_seed)
+        train_idx, test_idx = split_indices(len(samples), cfg.holdout, cfg.split_seed)
         test, props = [samples[i] for i in test_idx], [self._proposals[i] for i in test_idx]
         weights = bootstrap_weights(sum(1 for s in test if len(s.boxes)), cfg.n_boot, cfg.split_seed)
 
@@ -379,14 +382,19 @@ class Worker:
             done = (getattr(res, "heldout", None) or {}).get(name)
             return Contender(*done) if done is not None else contender(self._load(state, cfg))
 
-        adapter, recal = scored("adapted", res.state_dict), scored("recalibrated", res.recalibrated_state)
+        adapter = scored("adapted", res.state_dict)
+        fallback = choose_fallback(self._load(res.recalibrated_state, cfg), [samples[i] for i in train_idx],
+                                   [self._proposals[i] for i in train_idx], test, props,
+                                   scored("recalibrated", res.recalibrated_state))
         champ = None
         if champion is not None:
             try:
                 champ = contender(self._load(self.store.read_artifact(champion), cfg), champion.version)
             except Exception as e:  # noqa: BLE001 - an old adapter that no longer loads, a corrupt artifact
                 log.warning("could not evaluate champion v%s on this share (%s): judged without it", champion.version, e)
-        return decide(adapter, recal, champ, weights)
+        decision = decide(adapter, fallback.contender, champ, weights)
+        decision.figures["fallback_choice"] = fallback.describe()
+        return decision, fallback
 
     def _gate_registered(self, job: Any, ver: Any) -> dict:
         """Finish a job whose earlier attempt registered ``ver`` and died: the gate again on the

@@ -37,7 +37,7 @@ import copy
 import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -129,106 +129,169 @@ def _score(preds, test, threshold: float, recal: Scored | None, weights: np.ndar
 
 
 # ------------------------------------------------------------------------- one environment
-def run_environment(env_name: str, cfg: YardstickConfig, tasknet, pretrained, log: Log = print) -> tuple[dict, dict]:
-    """-> ({method: metrics} + "info", {method: bootstrap mAP samples [B]})."""
-    # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
-    from cloud_tasknet.head_finetune import finetune_tasknet_head
-    from cloud_tasknet.training import finetune_tasknet
-    from r2snet.anchored import AnchoredTrainConfig, build_anchored_data, fit_anchored, predict
-    from r2snet.training import (R2STrainConfig, build_data, compute_features, detections_from_outputs,
-                                 predict_outputs, train_r2snet)
+@dataclass
+class _EnvRun:
+    """One environment's frames and TaskNet proposals, and every method recorded on them."""
 
-    t_env = time.monotonic()
+    cfg: YardstickConfig
+    env: object
+    pool: list
+    test: list
+    pool_props: list
+    test_props: list
+    weights: np.ndarray
+    log: Log
+    res: dict = field(default_factory=dict)
+    boots: dict = field(default_factory=dict)
+    timing: dict = field(default_factory=dict)
+    recal: Scored | None = None  # the reference every comparison is paired against
+    recal_info: dict = field(default_factory=dict)
+    started: float = field(default_factory=time.monotonic)
+
+    def record(self, name: str, preds, threshold: float, seconds: float, recal_scored=None, **extra) -> Scored:
+        m, scored, boot = _score(preds, self.test, threshold, recal_scored, self.weights)
+        m.update(seconds=round(seconds, 1), **extra)
+        self.res[name], self.boots[name] = m, boot
+        self.log(f"    {name:<15} full {m['map_full']:5.1f} [{m['map_full_lo']:5.1f}, {m['map_full_hi']:5.1f}]"
+                 + (f"  vs recal {m['vs_recal']:+5.1f} [{m['vs_recal_lo']:+5.1f}, {m['vs_recal_hi']:+5.1f}]" if "vs_recal" in m else "")
+                 + f"  @thr {threshold:.2f}: mAP {m['map']:5.1f} TP {m['tp']:5.1f} FP {m['fp']:4.1f} BFD {m['bfd']:5.1f}"
+                 + (f" (recal at that TP: BFD {m['bfd_recal_at_tp']:4.1f}; at that BFD: TP {m['tp_recal_at_bfd']:4.1f})"
+                    if "bfd_recal_at_tp" in m else "") + f"  [{seconds:.0f} s]")
+        return scored
+
+
+def _prepare(env_name: str, cfg: YardstickConfig, tasknet, log: Log) -> _EnvRun:
+    """Render (or load) the frames, split them into pool and test, and ask the TaskNet."""
     env = load_environment(env_name)
     samples = load_or_render(env, cfg.n_pool + cfg.n_test, cfg.seed, cfg.cache_dir, cfg.workers)
     order = np.random.default_rng(cfg.seed).permutation(len(samples))
     pool = [samples[i] for i in order[:cfg.n_pool]]
     test = [samples[i] for i in order[cfg.n_pool:]]
     props = tasknet.propose_topk([s.image for s in pool + test], cfg.k)
-    pool_props, test_props = props[:cfg.n_pool], props[cfg.n_pool:]
     weights = bootstrap_weights(sum(1 for s in test if len(s.boxes)), cfg.n_boot, cfg.seed)
-    res, boots, timing = {}, {}, {}
+    return _EnvRun(cfg, env, pool, test, props[:cfg.n_pool], props[cfg.n_pool:], weights, log)
 
-    def record(name: str, preds, threshold: float, seconds: float, recal_scored=None, **extra) -> Scored:
-        m, scored, boot = _score(preds, test, threshold, recal_scored, weights)
-        m.update(seconds=round(seconds, 1), **extra)
-        res[name], boots[name] = m, boot
-        log(f"    {name:<15} full {m['map_full']:5.1f} [{m['map_full_lo']:5.1f}, {m['map_full_hi']:5.1f}]"
-            + (f"  vs recal {m['vs_recal']:+5.1f} [{m['vs_recal_lo']:+5.1f}, {m['vs_recal_hi']:+5.1f}]" if "vs_recal" in m else "")
-            + f"  @thr {threshold:.2f}: mAP {m['map']:5.1f} TP {m['tp']:5.1f} FP {m['fp']:4.1f} BFD {m['bfd']:5.1f}"
-            + (f" (recal at that TP: BFD {m['bfd_recal_at_tp']:4.1f}; at that BFD: TP {m['tp_recal_at_bfd']:4.1f})"
-               if "bfd_recal_at_tp" in m else "") + f"  [{seconds:.0f} s]")
-        return scored
 
-    # the floor: recalibrated TaskNet (always computed: every comparison is paired against it)
+def _run_recalibrated(run: _EnvRun) -> None:
+    """The floor: the recalibrated TaskNet (always computed: every comparison is paired
+    against it), and the paper's TaskNet at 0.75."""
+    cfg = run.cfg
     t = time.monotonic()
-    recal, recal_info = fit_recalibration(pool_props, pool, cfg.k)
-    recal_preds = recalibrated_detections(test_props, [(s.width, s.height) for s in test], cfg.k, 0.5, recal.class_bias)
-    recal_scored = record("recalibrated", recal_preds, recal.threshold, time.monotonic() - t,
-                          threshold_fitted=recal.threshold, class_bias=recal.class_bias)
+    recal, run.recal_info = fit_recalibration(run.pool_props, run.pool, cfg.k)
+    recal_preds = recalibrated_detections(run.test_props, [(s.width, s.height) for s in run.test], cfg.k, 0.5, recal.class_bias)
+    run.recal = run.record("recalibrated", recal_preds, recal.threshold, time.monotonic() - t,
+                           threshold_fitted=recal.threshold, class_bias=recal.class_bias)
     if "tasknet_075" in cfg.methods:
-        base = _as_preds([tasknet_baseline(p, s.width, s.height, cfg.k, 0.5, 0.0) for p, s in zip(test_props, test)])
-        record("tasknet_075", base, 0.75, 0.0, recal_scored)
+        base = _as_preds([tasknet_baseline(p, s.width, s.height, cfg.k, 0.5, 0.0) for p, s in zip(run.test_props, run.test)])
+        run.record("tasknet_075", base, 0.75, 0.0, run.recal)
 
-    needs_r2s = {"tasknet_dual", "anchored", "anchored_small", "r2snet"} & set(cfg.methods)
-    if needs_r2s:
-        t = time.monotonic()
-        mcfg = pretrained.config
-        pool_data, test_data = build_data(pool, pool_props, cfg.k, mcfg), build_data(test, test_props, cfg.k, mcfg)
-        f_pool = compute_features(pretrained.bfnet, pool_data.images)
-        f_pool_flip = compute_features(pretrained.bfnet, pool_data.images, flip=True)
-        f_test = compute_features(pretrained.bfnet, test_data.images)
-        timing["features"] = time.monotonic() - t
-        a_pool = build_anchored_data(pretrained, pool_data, f_pool, f_pool_flip)
-        a_test = build_anchored_data(pretrained, test_data, f_test)
-    if "tasknet_dual" in cfg.methods:
-        # lazy: loads torch, which importing this module does not
-        from r2snet.anchored import AnchoredHead
 
-        untrained = AnchoredHead()
-        thr = Scored.of(predict(untrained, a_pool), pool).f1_threshold()
-        record("tasknet_dual", predict(untrained, a_test, operating_threshold=thr), thr, 0.0, recal_scored)
+def _r2snet_inputs(run: _EnvRun, pretrained) -> dict:
+    """BFNet features and the anchored head's inputs of the pool and the test frames."""
+    # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
+    from r2snet.anchored import build_anchored_data
+    from r2snet.training import build_data, compute_features
+
+    t = time.monotonic()
+    mcfg = pretrained.config
+    pool_data, test_data = build_data(run.pool, run.pool_props, run.cfg.k, mcfg), build_data(run.test, run.test_props, run.cfg.k, mcfg)
+    f_pool = compute_features(pretrained.bfnet, pool_data.images)
+    f_pool_flip = compute_features(pretrained.bfnet, pool_data.images, flip=True)
+    f_test = compute_features(pretrained.bfnet, test_data.images)
+    run.timing["features"] = time.monotonic() - t
+    return {"pool_data": pool_data, "test_data": test_data, "f_pool": f_pool, "f_pool_flip": f_pool_flip, "f_test": f_test,
+            "a_pool": build_anchored_data(pretrained, pool_data, f_pool, f_pool_flip),
+            "a_test": build_anchored_data(pretrained, test_data, f_test)}
+
+
+def _run_tasknet_dual(run: _EnvRun, x: dict) -> None:
+    """The TaskNet's proposals with the dual decoding and an untrained head (nothing learnt)."""
+    # lazy: loads torch, which importing this module does not
+    from r2snet.anchored import AnchoredHead, predict
+
+    untrained = AnchoredHead()
+    thr = Scored.of(predict(untrained, x["a_pool"]), run.pool).f1_threshold()
+    run.record("tasknet_dual", predict(untrained, x["a_test"], operating_threshold=thr), thr, 0.0, run.recal)
+
+
+def _run_anchored(run: _EnvRun, x: dict) -> None:
+    """The shipped adapter on all of the pool and on a third of it."""
+    # lazy: loads torch, which importing this module does not
+    from r2snet.anchored import AnchoredTrainConfig, fit_anchored, predict
+
+    cfg = run.cfg
     for name, n in (("anchored", cfg.n_pool), ("anchored_small", int(round(cfg.small_fraction * cfg.n_pool)))):
         if name not in cfg.methods:
             continue
         t = time.monotonic()
-        acfg = AnchoredTrainConfig(seed=cfg.seed)
-        head, info = fit_anchored(a_pool.subset(range(n)), acfg)
-        record(name, predict(head, a_test, operating_threshold=info["threshold"]), info["threshold"], time.monotonic() - t,
-               recal_scored, n_train=n,
-               epochs=info["epochs"], cv_map_full=info.get("cv_map_full"))
-    if "r2snet" in cfg.methods:
-        t = time.monotonic()
-        model = copy.deepcopy(pretrained)
-        hist = train_r2snet(model, pool_data, R2STrainConfig(epochs=cfg.r2snet_epochs, batch_size=16, seed=cfg.seed),
-                            features=(f_pool, f_pool_flip))
-        dets = detections_from_outputs(test_data, predict_outputs(model, test_data, f_test), RefineConfig(k=cfg.k, conf_threshold=0.0))
-        record("r2snet", _as_preds(dets), 0.5, time.monotonic() - t, recal_scored, train_loss=[hist[0], hist[-1]])
+        head, info = fit_anchored(x["a_pool"].subset(range(n)), AnchoredTrainConfig(seed=cfg.seed))
+        run.record(name, predict(head, x["a_test"], operating_threshold=info["threshold"]), info["threshold"],
+                   time.monotonic() - t, run.recal, n_train=n, epochs=info["epochs"], cv_map_full=info.get("cv_map_full"))
+
+
+def _run_r2snet(run: _EnvRun, pretrained, x: dict) -> None:
+    """The paper's R2SNet adaptation on all of the pool (argmax decoding, rho_c 0.5)."""
+    # lazy: loads torch, which importing this module does not
+    from r2snet.training import R2STrainConfig, detections_from_outputs, predict_outputs, train_r2snet
+
+    cfg = run.cfg
+    t = time.monotonic()
+    model = copy.deepcopy(pretrained)
+    hist = train_r2snet(model, x["pool_data"], R2STrainConfig(epochs=cfg.r2snet_epochs, batch_size=16, seed=cfg.seed),
+                        features=(x["f_pool"], x["f_pool_flip"]))
+    dets = detections_from_outputs(x["test_data"], predict_outputs(model, x["test_data"], x["f_test"]),
+                                   RefineConfig(k=cfg.k, conf_threshold=0.0))
+    run.record("r2snet", _as_preds(dets), 0.5, time.monotonic() - t, run.recal, train_loss=[hist[0], hist[-1]])
+
+
+def _run_finetuned(run: _EnvRun, tasknet) -> None:
+    """TaskNets fine-tuned on the pool (head only; whole, about an adapter's budget) and the
+    longer ceiling, each recalibrated on the pool."""
+    # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
+    from cloud_tasknet.head_finetune import finetune_tasknet_head
+    from cloud_tasknet.training import finetune_tasknet
+
+    cfg = run.cfg
     for name in ("head_ft", "full_ft", "ceiling_ft"):
         if name not in cfg.methods:
             continue
         t = time.monotonic()
         if name == "head_ft":
-            model = finetune_tasknet_head(tasknet.model, pool, cfg.head_ft_epochs, seed=cfg.seed)
+            model = finetune_tasknet_head(tasknet.model, run.pool, cfg.head_ft_epochs, seed=cfg.seed)
         elif name == "full_ft":
-            model = finetune_tasknet(cfg.tasknet, pool, cfg.full_ft_seconds, cfg.seed)
+            model = finetune_tasknet(cfg.tasknet, run.pool, cfg.full_ft_seconds, cfg.seed)
         else:
-            extra = load_or_render(env, cfg.ceiling_frames, cfg.seed + 7919, cfg.cache_dir, cfg.workers)
-            model = finetune_tasknet(cfg.tasknet, pool + extra, cfg.ceiling_seconds, cfg.seed)
-
+            extra = load_or_render(run.env, cfg.ceiling_frames, cfg.seed + 7919, cfg.cache_dir, cfg.workers)
+            model = finetune_tasknet(cfg.tasknet, run.pool + extra, cfg.ceiling_seconds, cfg.seed)
         ft = ProposalModel(model, top_k=cfg.k)
-        ft_pool, ft_test = ft.propose_topk([s.image for s in pool], cfg.k), ft.propose_topk([s.image for s in test], cfg.k)
-        ft_recal, _ = fit_recalibration(ft_pool, pool, cfg.k)
-        preds = recalibrated_detections(ft_test, [(s.width, s.height) for s in test], cfg.k, 0.5, ft_recal.class_bias)
-        record(name, preds, ft_recal.threshold, time.monotonic() - t, recal_scored)
+        ft_pool, ft_test = ft.propose_topk([s.image for s in run.pool], cfg.k), ft.propose_topk([s.image for s in run.test], cfg.k)
+        ft_recal, _ = fit_recalibration(ft_pool, run.pool, cfg.k)
+        preds = recalibrated_detections(ft_test, [(s.width, s.height) for s in run.test], cfg.k, 0.5, ft_recal.class_bias)
+        run.record(name, preds, ft_recal.threshold, time.monotonic() - t, run.recal)
+
+
+def run_environment(env_name: str, cfg: YardstickConfig, tasknet, pretrained, log: Log = print) -> tuple[dict, dict]:
+    """-> ({method: metrics} + "info", {method: bootstrap mAP samples [B]})."""
+    run = _prepare(env_name, cfg, tasknet, log)
+    _run_recalibrated(run)
+    if {"tasknet_dual", "anchored", "anchored_small", "r2snet"} & set(cfg.methods):
+        x = _r2snet_inputs(run, pretrained)
+        if "tasknet_dual" in cfg.methods:
+            _run_tasknet_dual(run, x)
+        _run_anchored(run, x)
+        if "r2snet" in cfg.methods:
+            _run_r2snet(run, pretrained, x)
+    _run_finetuned(run, tasknet)
     if "oracle" in cfg.methods:
-        record("oracle", oracle_predictions(test_props, test, cfg.k), 0.5, 0.0, recal_scored)
-    res["info"] = {"n_pool": len(pool), "n_test": len(test), "n_test_with_doors": int(weights.shape[1]),
-                   "topk_recall": topk_recall(test_props, test, cfg.k), "recal_pool_map_full": recal_info["pool_map_full"],
-                   "seconds": round(time.monotonic() - t_env, 1), "timing": {k: round(v, 1) for k, v in timing.items()},
-                   "environment_file": str(getattr(env, "source", "") or env_name)}
-    log(f"    top-{cfg.k} recall ceiling {res['info']['topk_recall']:.1f} %  [{res['info']['seconds']:.0f} s]")
-    return res, boots
+        run.record("oracle", oracle_predictions(run.test_props, run.test, cfg.k), 0.5, 0.0, run.recal)
+    run.res["info"] = {"n_pool": len(run.pool), "n_test": len(run.test), "n_test_with_doors": int(run.weights.shape[1]),
+                       "topk_recall": topk_recall(run.test_props, run.test, cfg.k),
+                       "recal_pool_map_full": run.recal_info["pool_map_full"],
+                       "seconds": round(time.monotonic() - run.started, 1),
+                       "timing": {k: round(v, 1) for k, v in run.timing.items()},
+                       "environment_file": str(getattr(run.env, "source", "") or env_name)}
+    log(f"    top-{cfg.k} recall ceiling {run.res['info']['topk_recall']:.1f} %  [{run.res['info']['seconds']:.0f} s]")
+    return run.res, run.boots
 
 
 # ---------------------------------------------------------------------------- all of it

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from perception_common.boxes import cxcywh_norm_to_xyxy, nms
-from r2snet.refine import Detections, postprocess
+from r2snet.refine import Detections, postprocess, topk_proposals
 
 DECODINGS = ("argmax", "dual")
 CONF_EPS = 1e-4
@@ -58,3 +58,14 @@ def decode_anchored(proposals: np.ndarray, residual: np.ndarray, valid: np.ndarr
     order = order[scores[order] >= conf_threshold - 1e-6]
     return Detections(np.concatenate([boxes[keep], boxes[keep]])[order].astype(np.float32),
                       np.concatenate([np.zeros(n, np.int64), np.ones(n, np.int64)])[order], scores[order])
+
+
+def decode_tasknet_dual(proposals: np.ndarray, width: int, height: int, k: int, nms_iou: float, class_bias: float = 0.0,
+                        operating_threshold: float | None = None) -> Detections:
+    """The TaskNet's own top-k proposals, dual-decoded with nothing learnt: ``decode_anchored``
+    with a residual of (0, ``class_bias``) (a recalibration's bias; 0: the plain TaskNet), so
+    P(door) is the TaskNet's confidence. Nothing thresholded."""
+    p = topk_proposals(proposals, k)
+    residual = np.zeros((len(p), 2), np.float32)
+    residual[:, 1] = class_bias
+    return decode_anchored(p, residual, np.ones(len(p), bool), width, height, nms_iou, 0.0, "dual", operating_threshold)

@@ -65,3 +65,83 @@ def test_combine_runs_overrides_methods_and_keeps_others_out_of_the_mean(tmp_pat
     assert doc["environments"]["e1_dark_corridor"]["anchored"]["map_full"] == 50.0  # run2 overrides
     assert doc["environments"]["e1_dark_corridor"]["oracle"]["map_full"] == 90.0  # kept from run1
     assert (tmp_path / "out" / "yardstick.md").read_text().count("x9_never_seen (not in the mean)") == 1
+
+
+def _curve(row: dict, tp: float, door: float = 70.0, acc: float = 75.0) -> dict:
+    return {**row, "tp_at_bfd": tp, "tp_at_bfd_lo": tp - 4, "tp_at_bfd_hi": tp + 4, "door_ap": door, "class_accuracy": acc,
+            "curve": {"bfd": [0.5, 8.0], "tp": [tp - 5, tp + 5]}}
+
+
+def _curve_doc():
+    """Two target environments with the operating-curve figures and their bootstrap rows."""
+    per_env, boots = _doc()
+    tp = {"recalibrated": 40.0, "tasknet_075": 42.0, "tasknet_dual": 41.0, "anchored": 39.0, "anchored_small": 38.0,
+          "oracle": 90.0}
+    rng = np.random.default_rng(0)
+    for e in per_env:
+        noise = rng.normal(0, 1, 50)  # shared by every method: the pairing cancels it
+        for m, v in tp.items():
+            per_env[e][m] = _curve(per_env[e][m], v, door=72.0 if m == "tasknet_075" else 70.0)
+            boots[e][f"{m}/tp_at_bfd"] = v + noise
+    return per_env, boots
+
+
+def test_summary_reports_the_operating_curve_and_its_floors():
+    per_env, boots = _curve_doc()
+    s = summarise(per_env, boots)
+    a = s["mean"]["anchored"]
+    assert a["tp_at_bfd"] == 39.0 and a["vs_recal_tp_at_bfd"] == pytest.approx(-1.0)
+    assert a["vs_recal_tp_at_bfd_lo"] == pytest.approx(-1.0) and a["vs_recal_tp_at_bfd_hi"] == pytest.approx(-1.0)
+    assert a["tp_at_bfd_lo"] < 39.0 < a["tp_at_bfd_hi"] and a["curve"] == {"bfd": [0.5, 8.0], "tp": [34.0, 44.0]}
+    # the floor per metric: the best nothing-learnt detector on that metric
+    assert s["floors"]["tp_at_bfd"] == {"method": "tasknet_075", "value": 42.0}
+    assert s["floors"]["map_full"]["method"] == "tasknet_dual" and s["floors"]["door_ap"]["method"] == "tasknet_075"
+    t = s["targets"]
+    assert not t["mean TP@BFD >= recalibrated + 5, paired interval above 0"]["met"]
+    # 3 points below the plain TaskNet on every resample of both environments
+    assert t["TP@BFD not below the floor (outside the paired interval) on any environment"]["below_on"] == ["a", "b"]
+    assert not t["door AP no lower than the TaskNet's"]["met"]
+    assert not t["class accuracy on found doors >= 85 % on the mean"]["met"]
+    md = markdown({"environments": per_env, **s})
+    assert "| anchored | 39.0 | 39.0 | 39.0 [" in md and "-1.0 [-1.0, -1.0] | 70.0 | 75.0 |" in md
+    assert "| anchored | 34.0 | 44.0 |" in md  # the mean curve
+    assert "tp_at_bfd 42.0 (tasknet_075)" in md
+    assert "| anchored | 49.0 | 59.0 | 54.0 [54.0, 54.0]" in md  # and the full-curve table
+
+
+def test_combine_keeps_the_curve_figures_and_older_runs_without_them(tmp_path):
+    per_env, boots = _curve_doc()
+    old_env, old_boots = _doc()
+    for name, envs, b in (("old", old_env, old_boots), ("new", per_env, boots)):
+        d = tmp_path / name
+        d.mkdir()
+        keep = ("oracle", "recalibrated") if name == "old" else tuple(per_env["a"])
+        (d / "yardstick.json").write_text(json.dumps({"config": {}, "environments": {
+            e: {m: v for m, v in r.items() if m in keep} for e, r in envs.items()}}))
+        np.savez_compressed(d / "yardstick_boot.npz", **{f"{e}/{m}": v for e, r in b.items() for m, v in r.items()
+                                                         if m.split("/")[0] in keep})
+    # the older run's oracle has no curve figures; the newer one's override it
+    doc = combine_runs([tmp_path / "old", tmp_path / "new"], tmp_path / "out")
+    assert doc["mean"]["anchored"]["vs_recal_tp_at_bfd_lo"] == pytest.approx(-1.0)
+    doc = combine_runs([tmp_path / "old"], tmp_path / "out_old")
+    assert "tp_at_bfd" not in doc["mean"]["oracle"] and "TP@BFD" not in (tmp_path / "out_old" / "yardstick.md").read_text()
+
+
+@pytest.mark.parametrize("methods", [("recalibrated", "recalibrated_dual", "tasknet_075", "tasknet_dual", "oracle")])
+def test_run_environment_on_a_few_frames(tmp_path, methods):
+    """The cheap methods end to end on 6 + 6 rendered frames: every figure is there."""
+    from cloud_tasknet.inference import ProposalModel
+    from fleet.experiments.yardstick import YardstickConfig, run_environment
+
+    cfg = YardstickConfig(n_pool=6, n_test=6, n_boot=50, methods=methods, cache_dir=str(tmp_path), workers=1,
+                          out=str(tmp_path / "out"))
+    tasknet = ProposalModel.from_weights(cfg.tasknet, top_k=cfg.k)
+    res, boots = run_environment("e2_wood_apartment", cfg, tasknet, None, log=lambda _: None)
+    assert set(methods) <= set(res) and res["info"]["fallback"]["chosen"] in ("recalibrated", "recalibrated_dual")
+    for m in methods:
+        r = res[m]
+        assert 0 <= r["tp_at_bfd"] <= 100 and r["tp_at_bfd_lo"] <= r["tp_at_bfd"] + 1e-9 <= r["tp_at_bfd_hi"] + 2e-9
+        assert len(r["curve"]["tp"]) == len(r["curve"]["bfd"]) and np.all(np.diff(r["curve"]["tp"]) >= 0)
+        assert 0 <= r["door_ap"] <= 100 and boots[f"{m}/tp_at_bfd"].shape == (50,)
+        assert ("vs_recal_tp_at_bfd" in r) == (m != "recalibrated")
+    assert res["oracle"]["class_accuracy"] == 100.0

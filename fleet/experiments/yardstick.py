@@ -4,15 +4,17 @@ Per environment: ``n_pool`` labelled pool frames (what a robot uploads, ~300) an
 unseen test frames (>= 300), rendered with one seed; every method is fitted on the pool only
 and scored on the test frames:
 
-- ``tasknet_075``: the paper's baseline, the TaskNet at confidence 0.75;
+- ``tasknet_075``: the paper's baseline, the TaskNet at confidence 0.75 (single label), and
+  ``tasknet_dual``: the same proposals with the anchored adapter's dual decoding and nothing
+  learnt (``r2snet.anchored_decode.decode_tasknet_dual``), threshold chosen on the pool;
 - ``recalibrated``: the TaskNet with a per-robot class bias and F1 threshold fitted on the pool
-  (``r2snet.recalibrated``); its full curve is the TaskNet's unless the bias relabels boxes;
-- ``tasknet_dual``: the TaskNet's own proposals with the anchored adapter's dual decoding and
-  nothing learnt (an untrained head), threshold chosen on the pool: how much of the adapter's
-  gain the decoding alone gives;
-- ``anchored``: the shipped adapter, residual logits on the TaskNet (``r2snet.anchored``),
-  with all of the pool and with a third of it (``anchored_small``: the paper's 25 % of the
-  data against its 75 %);
+  (``r2snet.recalibrated``), and ``recalibrated_dual``: the same bias with the dual decoding.
+  These four are the nothing-learnt detectors: the floor of each metric is the best of them on
+  it (``floors``); the gate's fallback is whichever recalibrated one wins on the pool's TP@BFD
+  (``info.fallback``);
+- ``anchored``: the shipped adapter, residual logits on the TaskNet (``r2snet.anchored``, dual
+  decoding), ``anchored_argmax``: the same head with the single label, and ``anchored_small``:
+  a third of the pool (the paper's 25 % of the data against its 75 %);
 - ``r2snet``: the paper's R2SNet adaptation (argmax decoding, rho_c 0.5) on all of the pool;
 - ``head_ft``: the TaskNet's detection head fine-tuned on the pool (recalibrated after);
 - ``full_ft``: the whole TaskNet fine-tuned on the pool for ``full_ft_seconds`` of CPU time,
@@ -20,16 +22,23 @@ and scored on the test frames:
 - ``ceiling_ft`` (opt-in, minutes per environment): the whole TaskNet fine-tuned on the pool
   plus ``ceiling_frames`` more frames of the environment for ``ceiling_seconds``: a TaskNet
   that has seen plenty of the environment (a shortened form of training on general + target
-  frames with the same recipe);
+  frames with the same recipe); each fine-tuned TaskNet also with the dual decoding
+  (``head_ft_dual``, ``full_ft_dual``, ``ceiling_ft_dual``; trained once for both);
 - ceilings: ``topk_recall`` (% of GT doors that some top-k proposal covers at IoU >= 0.5: no
   rescoring of the proposals can recall more) and ``oracle`` (the proposals rescored by their
   true IoU and labelled with the true class: the best a rescoring could reach over the curve).
 
-Every method reports ``map_full`` (primary) with a bootstrap 95 % interval over the test
-frames and its paired difference to ``recalibrated``; an operating point chosen on the pool
-(the F1 threshold; 0.75 for ``tasknet_075``, rho_c 0.5 for ``r2snet``) with TP / FP / BFD there
-and ``map`` truncated at it (the paper's thresholded mAP); and ``bfd_recal_at_tp``: the lowest
-BFD the recalibrated TaskNet reaches on the test frames with at least the method's TP rate.
+Every method reports, on the test frames, the operating curve first (docs/adaptation.md):
+``tp_at_bfd`` (TP@BFD, the mean best TP rate at BFD <= 0.5 / 1 / 2 / 4 / 8 % of GT doors) with
+its bootstrap 95 % interval and its paired difference to ``recalibrated``, ``curve`` (the best
+TP at each BFD of ``BFD_GRID``), ``door_ap`` (class-agnostic) and ``class_accuracy`` (on found
+doors); then ``map_full`` with its interval and paired difference; an operating point chosen
+on the pool (the F1 threshold; 0.75 for ``tasknet_075``, rho_c 0.5 for ``r2snet``) with TP /
+FP / BFD there and ``map`` truncated at it (the paper's thresholded mAP); and
+``bfd_recal_at_tp``: the lowest BFD the recalibrated TaskNet reaches on the test frames with
+at least the method's TP rate. The bootstrap samples (``yardstick_boot.npz``) hold
+``ENV/METHOD`` (full-curve mAP) and ``ENV/METHOD/tp_at_bfd``; documents older than the curve
+figures combine as before, without them.
 """
 from __future__ import annotations
 
@@ -47,16 +56,23 @@ from cloud_tasknet.inference import ProposalModel
 from fleet.sim.dataset import load_or_render
 from fleet.sim.environment import TARGET_ENVIRONMENTS, load_environment
 from perception_common.boxes import cxcywh_norm_to_xyxy, nms, pairwise_iou
-from perception_common.yardstick import Scored, bootstrap_weights, mean_interval
+from perception_common.yardstick import BFD_BUDGETS, Scored, bootstrap_weights, interval, mean_interval
 from r2snet.adaptation import load_pretrained
+from r2snet.anchored_decode import decode_tasknet_dual
 from r2snet.evaluation import summary
 from r2snet.recalibrated import fit_recalibration, recalibrated_detections
 from r2snet.refine import RefineConfig, tasknet_baseline
 
 Log = Callable[[str], None]
-METHODS = ("tasknet_075", "recalibrated", "tasknet_dual", "anchored", "anchored_small", "r2snet", "head_ft", "full_ft",
-           "ceiling_ft", "oracle")
-DEFAULT_METHODS = tuple(m for m in METHODS if m != "ceiling_ft")  # the ceiling trains for minutes per environment
+METHODS = ("tasknet_075", "tasknet_dual", "recalibrated", "recalibrated_dual", "anchored_argmax", "anchored", "anchored_small",
+           "r2snet", "head_ft", "head_ft_dual", "full_ft", "full_ft_dual", "ceiling_ft", "ceiling_ft_dual", "oracle")
+# the ceiling trains for minutes per environment
+DEFAULT_METHODS = tuple(m for m in METHODS if not m.startswith("ceiling_ft"))
+# detectors with nothing learnt beyond a class bias and a threshold: the floor of every metric
+# is the best of them on that metric
+NOTHING_LEARNT = ("tasknet_075", "tasknet_dual", "recalibrated", "recalibrated_dual")
+BFD_GRID = (0.0, *BFD_BUDGETS, 12.0, 16.0, 24.0, 32.0)  # % of GT doors: where the curve is reported
+CURVE_METRICS = ("tp_at_bfd", "door_ap", "class_accuracy")
 
 
 @dataclass
@@ -123,11 +139,6 @@ def topk_recall(proposals, samples, k: int) -> float:
     return 100.0 * hit / max(total, 1)
 
 
-def _score(preds, test, threshold: float, recal: Scored | None, weights: np.ndarray) -> tuple[dict, Scored, np.ndarray]:
-    m, scored = summary(preds, test, threshold, weights, recal)
-    return m, scored, scored.map_full(weights)
-
-
 # ------------------------------------------------------------------------- one environment
 @dataclass
 class _EnvRun:
@@ -145,19 +156,75 @@ class _EnvRun:
     boots: dict = field(default_factory=dict)
     timing: dict = field(default_factory=dict)
     recal: Scored | None = None  # the reference every comparison is paired against
-    recal_info: dict = field(default_factory=dict)
+    recal_tp: tuple[float, np.ndarray] | None = None  # its TP@BFD, on the frames and per bootstrap row
+    recalibration: tuple | None = None  # (Recalibration, fit info) of the TaskNet on the pool
     started: float = field(default_factory=time.monotonic)
 
-    def record(self, name: str, preds, threshold: float, seconds: float, recal_scored=None, **extra) -> Scored:
-        m, scored, boot = _score(preds, self.test, threshold, recal_scored, self.weights)
-        m.update(seconds=round(seconds, 1), **extra)
-        self.res[name], self.boots[name] = m, boot
-        self.log(f"    {name:<15} full {m['map_full']:5.1f} [{m['map_full_lo']:5.1f}, {m['map_full_hi']:5.1f}]"
-                 + (f"  vs recal {m['vs_recal']:+5.1f} [{m['vs_recal_lo']:+5.1f}, {m['vs_recal_hi']:+5.1f}]" if "vs_recal" in m else "")
-                 + f"  @thr {threshold:.2f}: mAP {m['map']:5.1f} TP {m['tp']:5.1f} FP {m['fp']:4.1f} BFD {m['bfd']:5.1f}"
-                 + (f" (recal at that TP: BFD {m['bfd_recal_at_tp']:4.1f}; at that BFD: TP {m['tp_recal_at_bfd']:4.1f})"
-                    if "bfd_recal_at_tp" in m else "") + f"  [{seconds:.0f} s]")
+    def sizes(self, samples) -> list[tuple[int, int]]:
+        return [(s.width, s.height) for s in samples]
+
+    def record(self, name: str, preds, threshold: float, seconds: float, **extra) -> Scored:
+        """Score ``preds`` on the test frames: the full-curve figures (``summary``), the
+        operating curve's (``curve_figures``), both paired against the recalibrated TaskNet."""
+        m, scored = summary(preds, self.test, threshold, self.weights, self.recal)
+        curve, tp_rows = curve_figures(scored, self.weights, self.recal_tp)
+        m.update(curve, seconds=round(seconds, 1), **extra)
+        self.res[name], self.boots[name], self.boots[f"{name}/tp_at_bfd"] = m, scored.map_full(self.weights), tp_rows
+        self.log(_method_line(name, m, threshold, seconds))
         return scored
+
+
+def curve_figures(scored: Scored, weights: np.ndarray,
+                  reference: tuple[float, np.ndarray] | None = None) -> tuple[dict, np.ndarray]:
+    """The operating-curve figures of one method on the test frames -> (figures, its TP@BFD per
+    bootstrap row [B]): TP@BFD with its interval (and, with ``reference`` = the reference's
+    TP@BFD on the frames and per row, the paired difference to it), the best TP at each BFD of
+    ``BFD_GRID``, door AP, class accuracy."""
+    rows = scored.tp_at_bfd_summary(weights)
+    lo, hi = interval(rows)
+    m = {"tp_at_bfd": scored.tp_at_bfd_summary(), "tp_at_bfd_lo": lo, "tp_at_bfd_hi": hi,
+         "curve": {"bfd": list(BFD_GRID), "tp": scored.tp_at_bfd_rows(BFD_GRID).tolist()},
+         "door_ap": scored.door().map_full(), "class_accuracy": scored.class_accuracy()}
+    if reference is not None:
+        d_lo, d_hi = interval(rows - reference[1])
+        m.update(vs_recal_tp_at_bfd=m["tp_at_bfd"] - reference[0], vs_recal_tp_at_bfd_lo=d_lo, vs_recal_tp_at_bfd_hi=d_hi)
+    return m, rows
+
+
+def _method_line(name: str, m: dict, threshold: float, seconds: float) -> str:
+    vs = lambda key: (f" vs recal {m[key]:+5.1f} [{m[key + '_lo']:+5.1f}, {m[key + '_hi']:+5.1f}]" if key in m else "")  # noqa: E731
+    return (f"    {name:<17} TP@BFD {m['tp_at_bfd']:5.1f} [{m['tp_at_bfd_lo']:5.1f}, {m['tp_at_bfd_hi']:5.1f}]"
+            + vs("vs_recal_tp_at_bfd") + f"  full {m['map_full']:5.1f}" + vs("vs_recal")
+            + f"  door AP {m['door_ap']:5.1f}  class {m['class_accuracy']:5.1f} %"
+            + f"  @thr {threshold:.2f}: TP {m['tp']:5.1f} BFD {m['bfd']:5.1f}  [{seconds:.0f} s]")
+
+
+def _dual(props, samples, k: int, class_bias: float, threshold: float | None = None) -> list[tuple]:
+    """The TaskNet's (or a fine-tuned TaskNet's) proposals, dual-decoded with nothing learnt."""
+    out = []
+    for p, s in zip(props, samples):
+        d = decode_tasknet_dual(p, s.width, s.height, k, 0.5, class_bias, threshold)
+        out.append((d.boxes, d.scores, d.labels))
+    return out
+
+
+def _record_both_decodings(run: _EnvRun, name: str, pool_props, test_props, seconds: float, **extra) -> tuple:
+    """A TaskNet's proposals with a class bias fitted on the pool: the single label as ``name``
+    (threshold: the pool's F1) and the dual decoding as ``name``_dual (its own F1 threshold on
+    the pool), where each is asked for -> (Recalibration, its fit info)."""
+    cfg = run.cfg
+    recal, info = fit_recalibration(pool_props, run.pool, cfg.k)
+    if name in cfg.methods or name == "recalibrated":
+        preds = recalibrated_detections(test_props, run.sizes(run.test), cfg.k, 0.5, recal.class_bias)
+        scored = run.record(name, preds, recal.threshold, seconds, threshold_fitted=recal.threshold,
+                            class_bias=recal.class_bias, **extra)
+        if name == "recalibrated":
+            run.recal, run.recal_tp = scored, (run.res[name]["tp_at_bfd"], run.boots[f"{name}/tp_at_bfd"])
+    if f"{name}_dual" in cfg.methods:
+        thr = Scored.of(_dual(pool_props, run.pool, cfg.k, recal.class_bias), run.pool).f1_threshold()
+        run.record(f"{name}_dual", _dual(test_props, run.test, cfg.k, recal.class_bias, thr), thr, seconds,
+                   class_bias=recal.class_bias, **extra)
+    return recal, info
 
 
 def _prepare(env_name: str, cfg: YardstickConfig, tasknet, log: Log) -> _EnvRun:
@@ -172,18 +239,20 @@ def _prepare(env_name: str, cfg: YardstickConfig, tasknet, log: Log) -> _EnvRun:
     return _EnvRun(cfg, env, pool, test, props[:cfg.n_pool], props[cfg.n_pool:], weights, log)
 
 
-def _run_recalibrated(run: _EnvRun) -> None:
-    """The floor: the recalibrated TaskNet (always computed: every comparison is paired
-    against it), and the paper's TaskNet at 0.75."""
+def _run_nothing_learnt(run: _EnvRun) -> None:
+    """The recalibrated TaskNet (always: every comparison is paired against it) and the
+    TaskNet itself, each with both decodings; which of the recalibrated ones wins on the pool's
+    TP@BFD is the gate's fallback (fleet/services/fallback.py)."""
     cfg = run.cfg
     t = time.monotonic()
-    recal, run.recal_info = fit_recalibration(run.pool_props, run.pool, cfg.k)
-    recal_preds = recalibrated_detections(run.test_props, [(s.width, s.height) for s in run.test], cfg.k, 0.5, recal.class_bias)
-    run.recal = run.record("recalibrated", recal_preds, recal.threshold, time.monotonic() - t,
-                           threshold_fitted=recal.threshold, class_bias=recal.class_bias)
+    run.recalibration = _record_both_decodings(run, "recalibrated", run.pool_props, run.test_props, time.monotonic() - t)
     if "tasknet_075" in cfg.methods:
         base = _as_preds([tasknet_baseline(p, s.width, s.height, cfg.k, 0.5, 0.0) for p, s in zip(run.test_props, run.test)])
-        run.record("tasknet_075", base, 0.75, 0.0, run.recal)
+        run.record("tasknet_075", base, 0.75, 0.0)
+    if "tasknet_dual" in cfg.methods:
+        # the untrained anchored head: P(door) is the TaskNet's confidence, no class bias
+        thr = Scored.of(_dual(run.pool_props, run.pool, cfg.k, 0.0), run.pool).f1_threshold()
+        run.record("tasknet_dual", _dual(run.test_props, run.test, cfg.k, 0.0, thr), thr, 0.0)
 
 
 def _r2snet_inputs(run: _EnvRun, pretrained) -> dict:
@@ -204,29 +273,30 @@ def _r2snet_inputs(run: _EnvRun, pretrained) -> dict:
             "a_test": build_anchored_data(pretrained, test_data, f_test)}
 
 
-def _run_tasknet_dual(run: _EnvRun, x: dict) -> None:
-    """The TaskNet's proposals with the dual decoding and an untrained head (nothing learnt)."""
-    # lazy: loads torch, which importing this module does not
-    from r2snet.anchored import AnchoredHead, predict
-
-    untrained = AnchoredHead()
-    thr = Scored.of(predict(untrained, x["a_pool"]), run.pool).f1_threshold()
-    run.record("tasknet_dual", predict(untrained, x["a_test"], operating_threshold=thr), thr, 0.0, run.recal)
-
-
 def _run_anchored(run: _EnvRun, x: dict) -> None:
-    """The shipped adapter on all of the pool and on a third of it."""
+    """The shipped adapter (dual decoding) on all of the pool, its single-label decoding, and
+    the same on a third of the pool."""
     # lazy: loads torch, which importing this module does not
     from r2snet.anchored import AnchoredTrainConfig, fit_anchored, predict
 
     cfg = run.cfg
-    for name, n in (("anchored", cfg.n_pool), ("anchored_small", int(round(cfg.small_fraction * cfg.n_pool)))):
-        if name not in cfg.methods:
+    small = int(round(cfg.small_fraction * cfg.n_pool))
+    for name, n, decodings in (("anchored", cfg.n_pool, (("anchored", "dual"), ("anchored_argmax", "argmax"))),
+                               ("anchored_small", small, (("anchored_small", "dual"),))):
+        wanted = [(m, d) for m, d in decodings if m in cfg.methods]
+        if not wanted:
             continue
         t = time.monotonic()
-        head, info = fit_anchored(x["a_pool"].subset(range(n)), AnchoredTrainConfig(seed=cfg.seed))
-        run.record(name, predict(head, x["a_test"], operating_threshold=info["threshold"]), info["threshold"],
-                   time.monotonic() - t, run.recal, n_train=n, epochs=info["epochs"], cv_map_full=info.get("cv_map_full"))
+        train = x["a_pool"].subset(range(n))
+        head, info = fit_anchored(train, AnchoredTrainConfig(seed=cfg.seed))
+        for method, decoding in wanted:
+            # the dual threshold is chosen on the cross-validation's out-of-fold predictions,
+            # the single label's on the training predictions (fit_anchored keeps only the first)
+            thr = info["threshold"] if decoding == "dual" else Scored.of(
+                predict(head, train, decoding="argmax"), train.samples).f1_threshold()
+            preds = predict(head, x["a_test"], decoding=decoding, operating_threshold=thr if decoding == "dual" else None)
+            run.record(method, preds, thr, time.monotonic() - t, n_train=n, epochs=info["epochs"],
+                       cv_map_full=info.get("cv_map_full"))
 
 
 def _run_r2snet(run: _EnvRun, pretrained, x: dict) -> None:
@@ -241,19 +311,19 @@ def _run_r2snet(run: _EnvRun, pretrained, x: dict) -> None:
                         features=(x["f_pool"], x["f_pool_flip"]))
     dets = detections_from_outputs(x["test_data"], predict_outputs(model, x["test_data"], x["f_test"]),
                                    RefineConfig(k=cfg.k, conf_threshold=0.0))
-    run.record("r2snet", _as_preds(dets), 0.5, time.monotonic() - t, run.recal, train_loss=[hist[0], hist[-1]])
+    run.record("r2snet", _as_preds(dets), 0.5, time.monotonic() - t, train_loss=[hist[0], hist[-1]])
 
 
 def _run_finetuned(run: _EnvRun, tasknet) -> None:
     """TaskNets fine-tuned on the pool (head only; whole, about an adapter's budget) and the
-    longer ceiling, each recalibrated on the pool."""
+    longer ceiling, each recalibrated on the pool, with both decodings."""
     # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
     from cloud_tasknet.head_finetune import finetune_tasknet_head
     from cloud_tasknet.training import finetune_tasknet
 
     cfg = run.cfg
     for name in ("head_ft", "full_ft", "ceiling_ft"):
-        if name not in cfg.methods:
+        if name not in cfg.methods and f"{name}_dual" not in cfg.methods:
             continue
         t = time.monotonic()
         if name == "head_ft":
@@ -265,32 +335,41 @@ def _run_finetuned(run: _EnvRun, tasknet) -> None:
             model = finetune_tasknet(cfg.tasknet, run.pool + extra, cfg.ceiling_seconds, cfg.seed)
         ft = ProposalModel(model, top_k=cfg.k)
         ft_pool, ft_test = ft.propose_topk([s.image for s in run.pool], cfg.k), ft.propose_topk([s.image for s in run.test], cfg.k)
-        ft_recal, _ = fit_recalibration(ft_pool, run.pool, cfg.k)
-        preds = recalibrated_detections(ft_test, [(s.width, s.height) for s in run.test], cfg.k, 0.5, ft_recal.class_bias)
-        run.record(name, preds, ft_recal.threshold, time.monotonic() - t, run.recal)
+        _record_both_decodings(run, name, ft_pool, ft_test, time.monotonic() - t)
+
+
+def _fallback_choice(run: _EnvRun) -> dict:
+    """Which recalibrated decoding the gate would fall back to: the better pool TP@BFD."""
+    recal = run.recalibration[0]
+    single = Scored.of(recalibrated_detections(run.pool_props, run.sizes(run.pool), run.cfg.k, 0.5, recal.class_bias), run.pool)
+    thr = Scored.of(_dual(run.pool_props, run.pool, run.cfg.k, recal.class_bias), run.pool).f1_threshold()
+    dual = Scored.of(_dual(run.pool_props, run.pool, run.cfg.k, recal.class_bias, thr), run.pool)
+    figs = {"recalibrated": single.tp_at_bfd_summary(), "recalibrated_dual": dual.tp_at_bfd_summary()}
+    return {"pool_tp_at_bfd": figs, "chosen": "recalibrated_dual" if figs["recalibrated_dual"] > figs["recalibrated"]
+            else "recalibrated"}
 
 
 def run_environment(env_name: str, cfg: YardstickConfig, tasknet, pretrained, log: Log = print) -> tuple[dict, dict]:
-    """-> ({method: metrics} + "info", {method: bootstrap mAP samples [B]})."""
+    """-> ({method: metrics} + "info", {method: bootstrap mAP samples [B], method/tp_at_bfd:
+    bootstrap TP@BFD samples [B]})."""
     run = _prepare(env_name, cfg, tasknet, log)
-    _run_recalibrated(run)
-    if {"tasknet_dual", "anchored", "anchored_small", "r2snet"} & set(cfg.methods):
+    _run_nothing_learnt(run)
+    if {"anchored", "anchored_argmax", "anchored_small", "r2snet"} & set(cfg.methods):
         x = _r2snet_inputs(run, pretrained)
-        if "tasknet_dual" in cfg.methods:
-            _run_tasknet_dual(run, x)
         _run_anchored(run, x)
         if "r2snet" in cfg.methods:
             _run_r2snet(run, pretrained, x)
     _run_finetuned(run, tasknet)
     if "oracle" in cfg.methods:
-        run.record("oracle", oracle_predictions(run.test_props, run.test, cfg.k), 0.5, 0.0, run.recal)
+        run.record("oracle", oracle_predictions(run.test_props, run.test, cfg.k), 0.5, 0.0)
     run.res["info"] = {"n_pool": len(run.pool), "n_test": len(run.test), "n_test_with_doors": int(run.weights.shape[1]),
-                       "topk_recall": topk_recall(run.test_props, run.test, cfg.k),
-                       "recal_pool_map_full": run.recal_info["pool_map_full"],
+                       "topk_recall": topk_recall(run.test_props, run.test, cfg.k), "fallback": _fallback_choice(run),
+                       "recal_pool_map_full": run.recalibration[1]["pool_map_full"],
                        "seconds": round(time.monotonic() - run.started, 1),
                        "timing": {k: round(v, 1) for k, v in run.timing.items()},
                        "environment_file": str(getattr(run.env, "source", "") or env_name)}
-    log(f"    top-{cfg.k} recall ceiling {run.res['info']['topk_recall']:.1f} %  [{run.res['info']['seconds']:.0f} s]")
+    log(f"    top-{cfg.k} recall ceiling {run.res['info']['topk_recall']:.1f} %; fallback on the pool: "
+        f"{run.res['info']['fallback']['chosen']}  [{run.res['info']['seconds']:.0f} s]")
     return run.res, run.boots
 
 
@@ -306,24 +385,89 @@ def summarise(per_env: dict, boots: dict) -> dict:
     return out
 
 
+def _mean_entry(m: str, per_env: dict, boots: dict) -> dict:
+    """One method's means over ``per_env`` with their bootstrap intervals; the operating-curve
+    figures only where every environment has them (a run older than them has none)."""
+    rows = [per_env[e][m] for e in per_env]
+    entry = {k: float(np.nanmean([r[k] for r in rows])) for k in ("map_full", "map", "tp", "fp", "bfd")}
+    entry["map_full_lo"], entry["map_full_hi"] = mean_interval([boots[e][m] for e in per_env])
+    if "vs_recal" in rows[0]:
+        entry["vs_recal"] = float(np.nanmean([r["vs_recal"] for r in rows]))
+        entry["vs_recal_lo"], entry["vs_recal_hi"] = mean_interval([boots[e][m] - boots[e]["recalibrated"] for e in per_env])
+        with np.errstate(all="ignore"):
+            entry["bfd_recal_at_tp"] = float(np.nanmean([r["bfd_recal_at_tp"] for r in rows])) if any(
+                np.isfinite(r.get("bfd_recal_at_tp", np.nan)) for r in rows) else float("nan")
+    if all("tp_at_bfd" in r for r in rows):
+        for k in CURVE_METRICS:
+            entry[k] = float(np.nanmean([r[k] for r in rows]))
+        entry["curve"] = {"bfd": rows[0]["curve"]["bfd"], "tp": np.mean([r["curve"]["tp"] for r in rows], 0).tolist()}
+        tp_boots = [boots[e].get(f"{m}/tp_at_bfd") for e in per_env]
+        if all(b is not None for b in tp_boots):
+            entry["tp_at_bfd_lo"], entry["tp_at_bfd_hi"] = mean_interval(tp_boots)
+            ref = [boots[e].get("recalibrated/tp_at_bfd") for e in per_env]
+            if m != "recalibrated" and all(r is not None for r in ref):
+                entry["vs_recal_tp_at_bfd"] = entry["tp_at_bfd"] - float(np.mean([per_env[e]["recalibrated"]["tp_at_bfd"]
+                                                                                 for e in per_env]))
+                entry["vs_recal_tp_at_bfd_lo"], entry["vs_recal_tp_at_bfd_hi"] = mean_interval(
+                    [t - r for t, r in zip(tp_boots, ref)])
+    return entry
+
+
+def floors(mean: dict) -> dict:
+    """Per metric, the best nothing-learnt detector on it: {metric: {"method", "value"}}."""
+    out = {}
+    for k in ("map_full", *CURVE_METRICS):
+        cands = {m: mean[m][k] for m in NOTHING_LEARNT if m in mean and np.isfinite(mean[m].get(k, np.nan))}
+        if cands:
+            best = max(cands, key=cands.get)
+            out[k] = {"method": best, "value": cands[best]}
+    return out
+
+
+def _below_floor(method: str, per_env: dict, boots: dict) -> list[str]:
+    """Environments where ``method``'s TP@BFD is below that environment's floor (the best
+    nothing-learnt TP@BFD there) beyond the noise: the upper end of the paired interval < 0."""
+    below = []
+    for e, rr in per_env.items():
+        cands = [m for m in NOTHING_LEARNT if m in rr and "tp_at_bfd" in rr[m]]
+        if method not in rr or "tp_at_bfd" not in rr[method] or not cands:
+            continue
+        floor = max(cands, key=lambda m: rr[m]["tp_at_bfd"])
+        mine, ref = boots.get(e, {}).get(f"{method}/tp_at_bfd"), boots.get(e, {}).get(f"{floor}/tp_at_bfd")
+        if mine is not None and ref is not None and interval(mine - ref)[1] < 0:
+            below.append(e)
+    return below
+
+
+def _curve_targets(mean: dict, per_env: dict, boots: dict) -> dict:
+    """The issue's operating-curve targets for the shipped adapter (``anchored``)."""
+    a, r = mean["anchored"], mean["recalibrated"]
+    if "tp_at_bfd" not in a or "tp_at_bfd" not in r:
+        return {}
+    t = {"mean TP@BFD >= recalibrated + 5, paired interval above 0": {
+        "value": a["tp_at_bfd"], "recalibrated": r["tp_at_bfd"], "gain": a.get("vs_recal_tp_at_bfd"),
+        "gain_lo": a.get("vs_recal_tp_at_bfd_lo"),
+        "met": bool(a["tp_at_bfd"] >= r["tp_at_bfd"] + 5 and a.get("vs_recal_tp_at_bfd_lo", -1.0) > 0)}}
+    ft = [mean[m]["tp_at_bfd"] for m in ("full_ft", "full_ft_dual") if m in mean and "tp_at_bfd" in mean[m]]
+    if ft:
+        t["TP@BFD >= the whole TaskNet fine-tuned on the pool"] = {"value": a["tp_at_bfd"], "full_ft": max(ft),
+                                                                 "met": a["tp_at_bfd"] >= max(ft)}
+    below = _below_floor("anchored", per_env, boots)
+    t["TP@BFD not below the floor (outside the paired interval) on any environment"] = {"below_on": below, "met": not below}
+    t["class accuracy on found doors >= 85 % on the mean"] = {"value": a["class_accuracy"], "met": a["class_accuracy"] >= 85}
+    if "tasknet_075" in mean:
+        t["door AP no lower than the TaskNet's"] = {"value": a["door_ap"], "tasknet": mean["tasknet_075"]["door_ap"],
+                                                    "met": a["door_ap"] >= mean["tasknet_075"]["door_ap"]}
+    return t
+
+
 def _summarise(per_env: dict, boots: dict) -> dict:
     names = [m for m in METHODS if all(m in r for r in per_env.values())]
-    mean = {}
-    for m in names:
-        rows = [per_env[e][m] for e in per_env]
-        entry = {k: float(np.nanmean([r[k] for r in rows])) for k in ("map_full", "map", "tp", "fp", "bfd")}
-        entry["map_full_lo"], entry["map_full_hi"] = mean_interval([boots[e][m] for e in per_env])
-        if "vs_recal" in rows[0]:
-            entry["vs_recal"] = float(np.nanmean([r["vs_recal"] for r in rows]))
-            diffs = [boots[e][m] - boots[e]["recalibrated"] for e in per_env]
-            entry["vs_recal_lo"], entry["vs_recal_hi"] = mean_interval(diffs)
-            with np.errstate(all="ignore"):
-                entry["bfd_recal_at_tp"] = float(np.nanmean([r["bfd_recal_at_tp"] for r in rows])) if any(
-                    np.isfinite(r["bfd_recal_at_tp"]) for r in rows) else float("nan")
-        mean[m] = entry
+    mean = {m: _mean_entry(m, per_env, boots) for m in names}
     targets = {}
     if "anchored" in mean:
         a, r = mean["anchored"], mean["recalibrated"]
+        targets.update(_curve_targets(mean, per_env, boots))
         # the floor is the better of the recalibrated and the plain TaskNet over the full curve:
         # a class bias fitted on the pool can lower the full curve on unseen frames
         floor = max(r["map_full"], mean.get("tasknet_075", r)["map_full"])
@@ -347,7 +491,7 @@ def _summarise(per_env: dict, boots: dict) -> dict:
             targets["gap to the oracle ceiling"] = {"oracle": mean["oracle"]["map_full"], "gap": mean["oracle"]["map_full"] - a["map_full"]}
         if "tasknet_dual" in mean:
             targets["of which the decoding alone (tasknet_dual - floor)"] = {"gain": mean["tasknet_dual"]["map_full"] - floor}
-    return {"mean": mean, "targets": targets}
+    return {"mean": mean, "floors": floors(mean), "targets": targets}
 
 
 def run_yardstick(cfg: YardstickConfig, log: Log = print) -> dict:
@@ -422,18 +566,51 @@ def _json_default(v):
     return str(v)
 
 
+def _fmt(v, sign: str = "") -> str:
+    return "-" if not isinstance(v, (int, float)) or not math.isfinite(v) else f"{v:{sign}.1f}"
+
+
+def _ci(row: dict, key: str, sign: str = "") -> str:
+    return (f"{_fmt(row.get(key), sign)} [{_fmt(row.get(key + '_lo'), sign)}, {_fmt(row.get(key + '_hi'), sign)}]"
+            if key in row else "-")
+
+
 def markdown(doc: dict) -> str:
-    """The per-environment and mean table of a yardstick document."""
+    """The tables of a yardstick document: the operating curve (TP@BFD per environment, its
+    mean and paired difference to the recalibrated TaskNet, door AP and class accuracy; the
+    mean curve at each BFD), the floors, and full-curve mAP."""
     envs = list(doc.get("mean_over") or doc["environments"])
     others = [e for e in doc["environments"] if e not in envs]
-    lines = ["| method | " + " | ".join(envs) + " | mean [95 % CI] | mean vs recalibrated [95 % CI] | TP / FP / BFD (mean) |"
-             + "".join(f" {e} (not in the mean) |" for e in others),
-             "|---|" + "---|" * (len(envs) + 3 + len(others))]
-    cell = lambda e, m: f"{doc['environments'][e][m]['map_full']:.1f}" if m in doc["environments"][e] else "-"  # noqa: E731
+    cell = lambda e, m, k: _fmt(doc["environments"][e].get(m, {}).get(k))  # noqa: E731
+    lines = [] if not any("tp_at_bfd" in row for row in doc["mean"].values()) else _curve_tables(doc, envs, others, cell)
+    if doc.get("floors"):
+        lines += ["", "Floors (the best nothing-learnt detector per metric): " + "; ".join(
+            f"{k} {_fmt(f['value'])} ({f['method']})" for k, f in doc["floors"].items()) + "."]
+    lines += ["", "Full-curve mAP:", "",
+              "| method | " + " | ".join(envs) + " | mean [95 % CI] | mean vs recalibrated [95 % CI] | TP / FP / BFD (mean) |"
+              + "".join(f" {e} (not in the mean) |" for e in others),
+              "|---|" + "---|" * (len(envs) + 3 + len(others))]
     for m, row in doc["mean"].items():
-        cells = [cell(e, m) for e in envs]
-        vs = (f"{row['vs_recal']:+.1f} [{row['vs_recal_lo']:+.1f}, {row['vs_recal_hi']:+.1f}]" if "vs_recal" in row and m != "recalibrated"
-              else "-")
-        lines.append(f"| {m} | " + " | ".join(cells) + f" | {row['map_full']:.1f} [{row['map_full_lo']:.1f}, {row['map_full_hi']:.1f}] | {vs} | "
-                     f"{row['tp']:.1f} / {row['fp']:.1f} / {row['bfd']:.1f} |" + "".join(f" {cell(e, m)} |" for e in others))
-    return "\n".join(lines)
+        vs = _ci(row, "vs_recal", "+") if m != "recalibrated" else "-"
+        lines.append(f"| {m} | " + " | ".join(cell(e, m, "map_full") for e in envs) + f" | {_ci(row, 'map_full')} | {vs} | "
+                     f"{row['tp']:.1f} / {row['fp']:.1f} / {row['bfd']:.1f} |" + "".join(f" {cell(e, m, 'map_full')} |" for e in others))
+    return "\n".join(lines).lstrip("\n")
+
+
+def _curve_tables(doc: dict, envs: list, others: list, cell) -> list[str]:
+    lines = ["TP@BFD: the mean over BFD <= 0.5 / 1 / 2 / 4 / 8 % of the best TP rate (correct class, % of GT doors).", "",
+             "| method | " + " | ".join(envs) + " | mean [95 % CI] | mean vs recalibrated [paired 95 % CI] | door AP | "
+             "class accuracy | " + "".join(f" {e} (not in the mean) |" for e in others),
+             "|---|" + "---|" * (len(envs) + 4 + len(others))]
+    for m, row in doc["mean"].items():
+        lines.append(f"| {m} | " + " | ".join(cell(e, m, "tp_at_bfd") for e in envs)
+                     + f" | {_ci(row, 'tp_at_bfd')} | {_ci(row, 'vs_recal_tp_at_bfd', '+') if m != 'recalibrated' else '-'} | "
+                     f"{_fmt(row.get('door_ap'))} | {_fmt(row.get('class_accuracy'))} |"
+                     + "".join(f" {cell(e, m, 'tp_at_bfd')} |" for e in others))
+    grid = next((row["curve"]["bfd"] for row in doc["mean"].values() if "curve" in row), None)
+    if grid:
+        lines += ["", "The operating curve (mean): the best TP rate at BFD <= x % of GT doors.", "",
+                  "| method | " + " | ".join(f"BFD <= {_fmt(b)}" for b in grid) + " |", "|---|" + "---|" * len(grid)]
+        lines += [f"| {m} | " + " | ".join(_fmt(v) for v in row["curve"]["tp"]) + " |"
+                  for m, row in doc["mean"].items() if "curve" in row]
+    return lines

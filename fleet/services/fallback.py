@@ -21,10 +21,9 @@ import numpy as np
 
 from fleet.services.gate import Contender
 from perception_common.yardstick import Scored
-from r2snet.anchored_decode import decode_anchored
+from r2snet.anchored_decode import decode_tasknet_dual
 from r2snet.evaluation import detections
 from r2snet.recalibrated import Recalibration
-from r2snet.refine import topk_proposals
 
 SINGLE, DUAL = "recalibrated", "recalibrated_dual"
 LABELS = {SINGLE: "recalibrated TaskNet", DUAL: "recalibrated TaskNet (dual decoding)"}
@@ -33,15 +32,10 @@ LABELS = {SINGLE: "recalibrated TaskNet", DUAL: "recalibrated TaskNet (dual deco
 def dual_detections(proposals: Sequence[np.ndarray], samples: Sequence, recal: Recalibration,
                     operating_threshold: float | None = None) -> list[tuple]:
     """The TaskNet's top-k proposals, dual-decoded with the recalibration's class bias, nothing
-    thresholded: (boxes, scores, labels) per frame (``decode_anchored`` with a residual of
-    (0, class bias); ``operating_threshold`` as there)."""
+    thresholded: (boxes, scores, labels) per frame (``decode_tasknet_dual``)."""
     out = []
     for p, s in zip(proposals, samples):
-        p = topk_proposals(p, recal.k)
-        residual = np.zeros((len(p), 2), np.float32)
-        residual[:, 1] = recal.class_bias
-        d = decode_anchored(p, residual, np.ones(len(p), bool), s.width, s.height, recal.nms_iou, 0.0, "dual",
-                            operating_threshold)
+        d = decode_tasknet_dual(p, s.width, s.height, recal.k, recal.nms_iou, recal.class_bias, operating_threshold)
         out.append((d.boxes, d.scores, d.labels))
     return out
 

@@ -51,6 +51,7 @@ from perception_common.metrics import (IOU_THRESHOLD, ClassFlags, IndicatorFlags
 N_BOOT = 1000
 CI_LEVEL = 0.95
 BFD_BUDGETS = (0.5, 1.0, 2.0, 4.0, 8.0)  # % of GT doors: the budgets TP@BFD averages over
+CURVE_BFD_GRID = (0.0, *BFD_BUDGETS, 12.0, 16.0, 24.0, 32.0)  # % of GT doors: where a curve is reported
 ROW_CHUNK = 128  # bootstrap rows per cumulative-sum pass (bounds the memory to chunk x detections)
 
 
@@ -302,6 +303,19 @@ def tp_at_bfd_with_interval(scored: Scored, weights: np.ndarray) -> dict[str, fl
     return {"tp_at_bfd": scored.tp_at_bfd_summary(), "lo": lo, "hi": hi}
 
 
+def curve_summary(scored: Scored, weights: np.ndarray, grid: Sequence[float] = CURVE_BFD_GRID) -> tuple[dict, np.ndarray]:
+    """One detector's operating-curve figures -> ({"tp_at_bfd", "tp_at_bfd_lo", "tp_at_bfd_hi",
+    "curve": {"bfd": grid, "tp": best TP at BFD <= each}, "door_ap", "class_accuracy"}, its TP@BFD
+    per bootstrap row [B]) (the rows let a caller pair it with another detector)."""
+    rows = scored.tp_at_bfd_summary(weights)
+    lo, hi = interval(rows)
+    figs = {"tp_at_bfd": scored.tp_at_bfd_summary(), "tp_at_bfd_lo": lo, "tp_at_bfd_hi": hi,
+            "curve": {"bfd": [float(b) for b in grid], "tp": scored.tp_at_bfd_rows(grid).tolist()},
+            "door_ap": scored.door().map_full() if scored.prepared is not None else float("nan"),
+            "class_accuracy": scored.class_accuracy()}
+    return figs, rows
+
+
 def _one_per_box(boxes: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Identical boxes (a box emitted once per class) -> each box once, with its best score."""
     boxes, scores = np.asarray(boxes, np.float32).reshape(-1, 4), np.asarray(scores, np.float32).reshape(-1)
@@ -333,5 +347,5 @@ def mean_interval(per_env_samples: Sequence[np.ndarray], level: float = CI_LEVEL
     return interval(np.nanmean(np.stack([np.asarray(s, np.float64) for s in per_env_samples]), axis=0), level)
 
 
-__all__ = ["N_BOOT", "CI_LEVEL", "BFD_BUDGETS", "Scored", "bootstrap_weights", "interval", "map_with_interval",
+__all__ = ["N_BOOT", "CI_LEVEL", "BFD_BUDGETS", "CURVE_BFD_GRID", "Scored", "curve_summary", "bootstrap_weights", "interval", "map_with_interval",
            "paired_difference", "paired_tp_at_bfd", "tp_at_bfd_with_interval", "door_scored", "mean_interval"]

@@ -14,7 +14,7 @@ import numpy as np
 
 from perception_common.boxes import nms
 from perception_common.metrics import detections_from_proposals
-from perception_common.yardstick import bootstrap_weights
+from perception_common.yardstick import bootstrap_weights, curve_summary
 from r2snet.adapters import load_refiner
 from r2snet.evaluation import summary
 
@@ -62,14 +62,20 @@ class DetectorEvaluation:
 
     def metrics(self, tasknet_conf: float, adapted_conf: float) -> dict | None:
         """{"frames", "tasknet", "adapted"?, "recalibrated"?}: full-curve mAP with its interval,
-        and mAP / TP / FP / BFD at each detector's operating threshold (the TaskNet's is
-        ``tasknet_conf``, the paper's 0.75)."""
+        mAP / TP / FP / BFD at each detector's operating threshold (the TaskNet's is
+        ``tasknet_conf``, the paper's 0.75), and the operating curve (TP@BFD with its interval,
+        the curve, door AP, class accuracy; perception_common.yardstick.curve_summary)."""
         if not self.truth:
             return None
         w = bootstrap_weights(sum(1 for s in self.truth if len(s.boxes)), self.N_BOOT)
-        out = {"frames": len(self.truth), "tasknet": summary(self.tasknet, self.truth, tasknet_conf, w)[0]}
+
+        def figures(preds: list, thr: float) -> dict:
+            m, scored = summary(preds, self.truth, thr, w)
+            return {**m, **curve_summary(scored, w)[0]}
+
+        out = {"frames": len(self.truth), "tasknet": figures(self.tasknet, tasknet_conf)}
         if len(self.recalibrated) == len(self.truth):
-            out["recalibrated"] = summary(self.recalibrated, self.truth, self.thresholds["recalibrated"], w)[0]
+            out["recalibrated"] = figures(self.recalibrated, self.thresholds["recalibrated"])
         if len(self.adapted) == len(self.truth):
-            out["adapted"] = summary(self.adapted, self.truth, self.thresholds.get("adapted", adapted_conf), w)[0]
+            out["adapted"] = figures(self.adapted, self.thresholds.get("adapted", adapted_conf))
         return out

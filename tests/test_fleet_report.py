@@ -21,7 +21,9 @@ def _results(tmp_path):
                            "recalibrated": {"map": 28.0, "map_full": 31.0, "map_full_lo": 25.0, "map_full_hi": 37.0,
                                             "tp": 35.0, "fp": 5.0, "bfd": 12.0},
                            "adapted": {"map": 35.0, "map_full": 45.0, "map_full_lo": 39.5, "map_full_hi": 50.0,
-                                       "tp": 40.0, "fp": 4.0, "bfd": 10.0}},
+                                       "tp": 40.0, "fp": 4.0, "bfd": 10.0, "tp_at_bfd": 38.5, "tp_at_bfd_lo": 30.0,
+                                       "tp_at_bfd_hi": 46.0, "curve": {"bfd": [0, 0.5, 1, 2, 4, 8, 16],
+                                                                       "tp": [20, 30, 35, 38, 42, 47, 50]}}},
                "examples": [{"image": str(tmp_path / "f.png"), "truth": [[5, 5, 20, 50, 0]],
                              "tasknet": [[6, 6, 21, 50, 0.8, 1]], "adapted": [[5, 5, 20, 50, 0.9, 0]], "adapter_version": 2}]}
     r = robot_result(summary, {"outcome": "champion", "message": "adapter beats the recalibrated TaskNet over the full curve",
@@ -40,9 +42,20 @@ def test_robot_result_and_report(tmp_path, capsys):
     text = path.read_text()
     assert "robot1" in text and "45.0 [39.5, 50.0]" in text and "robot1_example0.png" in text
     assert "recalibrated TaskNet" in text and "adapter full-curve mAP 45.0 vs 31.0" in text
-    for name in ("robot1_chart.png", "fleet_map.png", "robot1_example0.png"):
+    assert "38.5 [30.0, 46.0]" in text and "robot1_curve.png" in text  # TP@BFD and the operating curve
+    for name in ("robot1_chart.png", "robot1_curve.png", "fleet_map.png", "robot1_example0.png"):
         assert (tmp_path / "report" / name).stat().st_size > 1000
     assert json.loads((tmp_path / "report" / "results.json").read_text())["wall_s"] == 120.0
     print_table(res)
     out = capsys.readouterr().out
     assert "e1_dark_corridor" in out and "r2snet_anchored" in out and "why: adapter beats" in out
+    assert "TP@BFD: TaskNet @0.75 -, recalibrated TaskNet -, adapted 38.5" in out
+
+
+def test_the_report_without_curve_figures(tmp_path):
+    """Results of an agent older than the operating curve: no curve chart, the rest as before."""
+    res = _results(tmp_path)
+    for key in ("tp_at_bfd", "tp_at_bfd_lo", "tp_at_bfd_hi", "curve"):
+        res["robots"][0]["adapted"][key] = None
+    text = write_report(res, tmp_path / "report").read_text()
+    assert "robot1_curve.png" not in text and "45.0 [39.5, 50.0]" in text

@@ -1,7 +1,9 @@
 """The demo's HTML report: a results table of the three detectors per robot (TaskNet at 0.75,
-recalibrated TaskNet, adapter: full-curve mAP with its interval, TP / FP / BFD at each one's
-operating point), which one each robot runs and why, per-robot charts and example frames with
-TaskNet+NMS boxes next to the adapter's (like the paper's Fig. 2). Plain HTML with PNG images beside it; no network resources.
+recalibrated TaskNet, adapter: TP@BFD and full-curve mAP with their intervals, TP / FP / BFD at
+each one's operating point), which one each robot runs and why, per-robot charts (the operating
+curve: TP against BFD for the three; the operating-point bars) and example frames with
+TaskNet+NMS boxes next to the adapter's (like the paper's Fig. 2). Plain HTML with PNG images
+beside it; no network resources.
 
 Imports: cv2 and matplotlib load inside the functions that draw, only when a report is written.
 """
@@ -83,6 +85,41 @@ def robot_chart(robot: dict, path: Path) -> Path | None:
     return path
 
 
+def curve_chart(robot: dict, path: Path) -> Path | None:
+    """The operating curve of each detector on the robot's unseen frames: the best TP rate
+    (right class) reached with BFD <= x, both in % of ground-truth doors."""
+    series = [(key, label, color, (robot.get(key) or {}).get("curve")) for key, label, color in _SERIES]
+    series = [s for s in series if s[3] and s[3].get("bfd")]
+    if not series:
+        return None
+    # lazy: loads matplotlib, which importing this module does not
+    import matplotlib
+
+    matplotlib.use("Agg")
+    # lazy: loads matplotlib, which importing this module does not
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(4.6, 2.8), dpi=100)
+    for key, label, color, curve in series:
+        tp_at_bfd = (robot.get(key) or {}).get("tp_at_bfd")
+        text = label if tp_at_bfd is None else f"{label} (TP@BFD {tp_at_bfd:.1f})"
+        ax.step(curve["bfd"], curve["tp"], where="post", label=text, color=color, linewidth=2 if key == "adapted" else 1.3)
+    ax.axvspan(0.5, 8.0, color="#2b7bba", alpha=0.06, lw=0)  # the budgets TP@BFD averages over
+    ax.set_xscale("symlog", linthresh=1.0)
+    ticks = [b for b in (0, 0.5, 1, 2, 4, 8, 16, 32) if b <= max(max(c["bfd"]) for *_, c in series)]
+    ax.set_xticks(ticks, [f"{b:g}" for b in ticks])
+    ax.set_xlabel("BFD (phantom doors), % of doors", fontsize=8)
+    ax.set_ylabel("TP (right class), % of doors", fontsize=8)
+    ax.set_ylim(0, 100)
+    ax.set_title(f"{robot['robot_id']}: operating curve", fontsize=9)
+    ax.legend(fontsize=6.5, loc="upper left")
+    ax.tick_params(labelsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def fleet_chart(results: dict, path: Path) -> Path | None:
     # lazy: loads matplotlib, which importing this module does not
     import matplotlib
@@ -111,10 +148,10 @@ def _fmt(d: dict | None, k: str) -> str:
     return "-" if not d or d.get(k) is None else f"{d[k]:.1f}"
 
 
-def _ci(d: dict | None) -> str:
-    if not d or d.get("map_full") is None:
+def _ci(d: dict | None, key: str = "map_full") -> str:
+    if not d or d.get(key) is None:
         return "-"
-    return f"{d['map_full']:.1f} [{_fmt(d, 'map_full_lo')}, {_fmt(d, 'map_full_hi')}]"
+    return f"{d[key]:.1f} [{_fmt(d, key + '_lo')}, {_fmt(d, key + '_hi')}]"
 
 
 def write_report(results: dict, folder: str | Path) -> Path:
@@ -131,11 +168,13 @@ def write_report(results: dict, folder: str | Path) -> Path:
              "img{margin:4px}</style></head><body>",
              f"<h1>Fleet demo: {len(results['robots'])} robots, {results['wall_s']:.0f} s</h1>",
              "<p>Three detectors on frames each robot never uploaded: the TaskNet at the paper's 0.75, the "
-             "robot's recalibrated TaskNet and its adapter. Full-curve mAP: VOC AP@0.5 x100 after NMS, with a "
+             "robot's recalibrated TaskNet and its adapter. TP@BFD, the figure a robot feels at its threshold: "
+             "the mean over BFD (phantom doors) budgets of 0.5, 1, 2, 4 and 8 % of ground-truth doors of the best "
+             "right-class TP rate reached within the budget. Full-curve mAP: VOC AP@0.5 x100 after NMS. Both with a "
              "bootstrap 95 % interval over the frames; TP / FP / BFD as % of ground-truth doors at each "
              "detector's operating threshold (chosen on the robot's own pool).</p>",
              "<table><tr><th>robot</th><th>environment</th><th>version</th><th>runs</th><th>frames</th>"
-             + "".join(f"<th>{label} full mAP</th><th>TP</th><th>FP</th><th>BFD</th>" for _, label, _ in _SERIES)
+             + "".join(f"<th>{label} TP@BFD</th><th>full mAP</th><th>TP</th><th>FP</th><th>BFD</th>" for _, label, _ in _SERIES)
              + "<th>adaptation s</th><th>onboarding to champion s</th></tr>"]
     for r in results["robots"]:
         tm = r.get("timings", {})
@@ -143,8 +182,8 @@ def write_report(results: dict, folder: str | Path) -> Path:
             f"<tr><td>{html.escape(r['robot_id'])}</td><td>{html.escape(str(r.get('environment')))}</td>"
             f"<td>{r.get('adapter_version') or '-'}</td><td>{html.escape(str(r.get('runs') or '-'))}</td>"
             f"<td>{r.get('eval_frames')}</td>"
-            + "".join(f"<td>{_ci(r.get(key))}</td>" + "".join(f"<td>{_fmt(r.get(key), k)}</td>" for k in ("tp", "fp", "bfd"))
-                      for key, _, _ in _SERIES)
+            + "".join(f"<td>{_ci(r.get(key), 'tp_at_bfd')}</td><td>{_ci(r.get(key))}</td>"
+                      + "".join(f"<td>{_fmt(r.get(key), k)}</td>" for k in ("tp", "fp", "bfd")) for key, _, _ in _SERIES)
             + f"<td>{_fmt(tm, 'adaptation_s')}</td><td>{_fmt(tm, 'onboarding_to_champion_s')}</td></tr>")
     parts.append("</table>")
     chart = fleet_chart(results, folder / "fleet_map.png")
@@ -156,9 +195,9 @@ def write_report(results: dict, folder: str | Path) -> Path:
             parts.append(f"<p>runs {html.escape(str(r.get('runs') or '-'))}: {html.escape(str(r['gate_reason']))}</p>")
         if r.get("gate_reasons"):
             parts.append("<ul>" + "".join(f"<li>{html.escape(str(x))}</li>" for x in r["gate_reasons"]) + "</ul>")
-        c = robot_chart(r, folder / f"{r['robot_id']}_chart.png")
-        if c:
-            parts.append(f"<img src='{c.name}'><br>")
+        charts = [curve_chart(r, folder / f"{r['robot_id']}_curve.png"), robot_chart(r, folder / f"{r['robot_id']}_chart.png")]
+        if any(charts):
+            parts.append("".join(f"<img src='{c.name}'>" for c in charts if c) + "<br>")
         for i, ex in enumerate(r.get("examples", [])):
             try:
                 img = side_by_side(ex)

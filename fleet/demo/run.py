@@ -103,7 +103,8 @@ def _wait_presence(session: Any, key: str, timeout_s: float, sup, watch: set[str
 
 
 DETECTORS = (("tasknet", "TaskNet @0.75"), ("recalibrated", "recalibrated TaskNet"), ("adapted", "adapted"))
-FIGURES = ("map_full", "map_full_lo", "map_full_hi", "map", "tp", "fp", "bfd", "threshold")
+FIGURES = ("map_full", "map_full_lo", "map_full_hi", "map", "tp", "fp", "bfd", "threshold", "tp_at_bfd", "tp_at_bfd_lo",
+           "tp_at_bfd_hi", "curve", "door_ap", "class_accuracy")
 
 
 def robot_result(summary: dict, job: dict | None) -> dict:
@@ -151,6 +152,8 @@ def print_table(results: dict) -> None:
                         for n, _ in DETECTORS)
         print(f"{r['robot_id']:10} {str(r['environment']):20} {str(r['adapter_version'] or '-'):>3} {str(r.get('runs') or '-'):22}"
               f"{cells} | {r['eval_frames']:>6} {(r['timings']['adaptation_s'] or 0):7.1f}")
+        if any((r.get(n) or {}).get("tp_at_bfd") is not None for n, _ in DETECTORS):
+            print(f"{'':10} TP@BFD: " + ", ".join(f"{label} {f(r.get(n), 'tp_at_bfd')}" for n, label in DETECTORS))
         if r.get("gate_reason"):
             print(f"{'':10} why: {r['gate_reason']}")
     print("Full-curve mAP (VOC AP@0.5 x100 after NMS) on frames each robot never uploaded; TP / FP / BFD in % of "

@@ -56,7 +56,7 @@ from cloud_tasknet.inference import ProposalModel
 from fleet.sim.dataset import load_or_render
 from fleet.sim.environment import TARGET_ENVIRONMENTS, load_environment
 from perception_common.boxes import cxcywh_norm_to_xyxy, nms, pairwise_iou
-from perception_common.yardstick import BFD_BUDGETS, Scored, bootstrap_weights, interval, mean_interval
+from perception_common.yardstick import CURVE_BFD_GRID, Scored, bootstrap_weights, curve_summary, interval, mean_interval
 from r2snet.adaptation import load_pretrained
 from r2snet.anchored_decode import decode_tasknet_dual
 from r2snet.evaluation import summary
@@ -71,7 +71,7 @@ DEFAULT_METHODS = tuple(m for m in METHODS if not m.startswith("ceiling_ft"))
 # detectors with nothing learnt beyond a class bias and a threshold: the floor of every metric
 # is the best of them on that metric
 NOTHING_LEARNT = ("tasknet_075", "tasknet_dual", "recalibrated", "recalibrated_dual")
-BFD_GRID = (0.0, *BFD_BUDGETS, 12.0, 16.0, 24.0, 32.0)  # % of GT doors: where the curve is reported
+BFD_GRID = CURVE_BFD_GRID  # % of GT doors: where the curve is reported
 CURVE_METRICS = ("tp_at_bfd", "door_ap", "class_accuracy")
 
 
@@ -176,15 +176,10 @@ class _EnvRun:
 
 def curve_figures(scored: Scored, weights: np.ndarray,
                   reference: tuple[float, np.ndarray] | None = None) -> tuple[dict, np.ndarray]:
-    """The operating-curve figures of one method on the test frames -> (figures, its TP@BFD per
-    bootstrap row [B]): TP@BFD with its interval (and, with ``reference`` = the reference's
-    TP@BFD on the frames and per row, the paired difference to it), the best TP at each BFD of
-    ``BFD_GRID``, door AP, class accuracy."""
-    rows = scored.tp_at_bfd_summary(weights)
-    lo, hi = interval(rows)
-    m = {"tp_at_bfd": scored.tp_at_bfd_summary(), "tp_at_bfd_lo": lo, "tp_at_bfd_hi": hi,
-         "curve": {"bfd": list(BFD_GRID), "tp": scored.tp_at_bfd_rows(BFD_GRID).tolist()},
-         "door_ap": scored.door().map_full(), "class_accuracy": scored.class_accuracy()}
+    """The operating-curve figures of one method on the test frames (``curve_summary``) ->
+    (figures, its TP@BFD per bootstrap row [B]); with ``reference`` (the reference's TP@BFD on
+    the frames and per row) also the paired difference to it."""
+    m, rows = curve_summary(scored, weights, BFD_GRID)
     if reference is not None:
         d_lo, d_hi = interval(rows - reference[1])
         m.update(vs_recal_tp_at_bfd=m["tp_at_bfd"] - reference[0], vs_recal_tp_at_bfd_lo=d_lo, vs_recal_tp_at_bfd_hi=d_hi)

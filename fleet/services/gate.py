@@ -26,8 +26,7 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
-from perception_common.yardstick import (BFD_BUDGETS, Scored, interval, paired_difference, paired_tp_at_bfd,
-                                         tp_at_bfd_with_interval)
+from perception_common.yardstick import BFD_BUDGETS, Scored, curve_summary, interval, paired_difference, paired_tp_at_bfd
 
 ADAPTER, RECALIBRATED = "adapter", "recalibrated"  # RECALIBRATED: the fallback is registered
 
@@ -61,16 +60,14 @@ class GateDecision:
 
 def curve_figures(c: Contender, weights: np.ndarray) -> dict:
     """One detector's figures on the share: TP@BFD with its interval, the best TP at each BFD
-    budget, door AP, full-curve mAP with its interval, class accuracy, its operating point."""
+    budget, the curve, door AP, full-curve mAP with its interval, class accuracy, its operating
+    point."""
     s = c.scored
-    t = tp_at_bfd_with_interval(s, weights)
+    figs, _ = curve_summary(s, weights)
     lo, hi = interval(s.map_full(weights))
-    figs = {"kind": c.kind, "threshold": c.threshold, "tp_at_bfd": t["tp_at_bfd"], "tp_at_bfd_lo": t["lo"],
-            "tp_at_bfd_hi": t["hi"], "tp_at_budget": dict(zip((str(b) for b in BFD_BUDGETS), s.tp_at_bfd_rows().tolist())),
-            "map_full": s.map_full(), "map_full_lo": lo, "map_full_hi": hi, "class_accuracy": s.class_accuracy(),
-            "operating_point": s.indicators(c.threshold)}
-    if s.prepared is not None:
-        figs["door_ap"] = s.door().map_full()
+    figs.update(kind=c.kind, threshold=c.threshold, map_full=s.map_full(), map_full_lo=lo, map_full_hi=hi,
+                tp_at_budget=dict(zip((str(b) for b in BFD_BUDGETS), s.tp_at_bfd_rows().tolist())),
+                operating_point=s.indicators(c.threshold))
     if c.version is not None:
         figs["version"] = c.version
     return figs

@@ -124,13 +124,8 @@ class Scored:
 
     def _cuts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Every distinct threshold (descending) -> (thresholds, TP, BFD, kept) cumulative counts."""
-        flags = self.indicator
-        counted = flags.kind != 4  # ignored (difficult) detections count nowhere
-        s, k = flags.scores[counted], flags.kind[counted]
-        order = np.argsort(-s, kind="stable")
-        s, k = s[order], k[order]
-        tp, bfd, kept = np.cumsum(k == 0), np.cumsum(k == 2), np.arange(1, len(k) + 1)
-        last = np.r_[s[1:] != s[:-1], True] if len(s) else np.zeros(0, bool)  # a cut keeps all ties
+        s, is_tp, is_bfd, _, last = self._ranked()
+        tp, bfd, kept = np.cumsum(is_tp), np.cumsum(is_bfd), np.arange(1, len(s) + 1)
         return s[last], tp[last], bfd[last], kept[last]
 
     def f1_threshold(self) -> float:

@@ -10,15 +10,15 @@ adapters: no shared folder, fleet/services/upload_blobs.py), may run at once:
    lost (another worker took over, or the job was cancelled) the adaptation is cancelled.
 3. TaskNet proposals for the robot's samples come over Zenoh (``TaskNetClient``, which picks a
    responder and retries another), then ``r2snet.adaptation.adapt`` trains the adapter.
-4. The gate (fleet/services/gate.py): the adapter, the recalibrated TaskNet fitted on the
-   same pool and the current champion are scored on this job's held-out share with the same
-   proposals and bootstrap resamples. The adapter becomes champion only if it beats the
-   fallback (the best nothing-learnt detector chosen on the pool: the recalibrated TaskNet,
-   with the dual decoding when that wins there; fleet/services/fallback.py) and the champion
-   on the operating curve (TP@BFD) by more than the bootstrap noise, its full-curve mAP not
-   worse beyond the noise; otherwise the robot runs the fallback (registered as this job's
-   version) unless its champion still clears that bar. The decision and every rule's outcome are stored in the version's
-   metrics (``gate``) and the alias history. A new champion is announced on
+4. The gate (fleet/services/gate.py): the adapter, the fallback (the best nothing-learnt
+   detector chosen on the pool: the recalibrated TaskNet, with the dual decoding when that
+   wins there; fleet/services/fallback.py) and the current champion are scored on this job's
+   held-out share with the same proposals and bootstrap resamples. The adapter becomes
+   champion only if it beats the fallback and the champion on the operating curve (TP@BFD) by
+   more than the bootstrap noise, its full-curve mAP not worse beyond the noise; otherwise the
+   robot runs the fallback (registered as this job's version) unless its champion still
+   clears that bar. The decision, every rule's outcome and the curve figures are stored in
+   the version's metrics (``gate``) and the alias history. A new champion is announced on
    ``keys.adapter_champion(robot)``. Every registered version is signed first with the fleet
    key (``fleet.security.signatures``; robots install only signed adapters), the signature
    going out with the announcement.

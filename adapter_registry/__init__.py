@@ -7,9 +7,13 @@ __all__ = ["open_store", "SqlAlchemyAdapterStore"]
 
 
 def __getattr__(name: str):  # noqa: ANN202 - lazy, so `import adapter_registry.cli` stays light
-    if name in __all__:
-        # lazy: adapter_registry imports this module (an import cycle)
+    # lazy: the store loads SQLAlchemy, which importing the package does not
+    if name == "open_store":
+        from adapter_registry import opening
+
+        return opening.open_store
+    if name == "SqlAlchemyAdapterStore":
         from adapter_registry import sqlalchemy_store
 
-        return getattr(sqlalchemy_store, name)
+        return sqlalchemy_store.SqlAlchemyAdapterStore
     raise AttributeError(f"module 'adapter_registry' has no attribute {name!r}")

@@ -2,7 +2,8 @@
 
 ``ArtifactStore`` is the interface (five methods); ``DatabaseArtifactStore``
 (adapter_registry/db_artifacts.py) keeps blobs in the registry database, so hosts share them
-with no shared folder (``open_artifact_store`` picks one from a setting); ``LocalArtifactStore``
+with no shared folder (``adapter_registry.opening.open_artifact_store`` picks one from a
+setting); ``LocalArtifactStore``
 is a content-addressed directory:
 ``ROOT/sha256/ab/abcdef....safetensors``. Writes are atomic (temporary file in the same
 filesystem, fsync, rename, fsync of the directory), so a crash leaves either the whole file or
@@ -172,30 +173,3 @@ def _fsync_dir(path: Path) -> None:
         pass
     finally:
         os.close(fd)
-
-
-# ``artifact_root`` values that name a database instead of a folder (open_artifact_store).
-REGISTRY_DATABASE = "registry"
-_DATABASE_PREFIXES = ("sqlite:///", "postgresql://", "postgres://", "postgresql+psycopg://")
-
-
-def is_database_spec(spec: str | os.PathLike[str]) -> bool:
-    """Whether an ``artifact_root`` setting names a database ("registry" or a URL)."""
-    return isinstance(spec, str) and (spec == REGISTRY_DATABASE or spec.startswith(_DATABASE_PREFIXES))
-
-
-def database_url(spec: str, registry_url: str) -> str:
-    """The database URL an ``artifact_root`` database setting names ("registry": the registry's)."""
-    return registry_url if spec == REGISTRY_DATABASE else spec
-
-
-def open_artifact_store(spec: str | os.PathLike[str], registry_url: str) -> ArtifactStore:
-    """The artifact store an ``artifact_root`` setting names: ``"registry"`` (blobs in the
-    registry database itself), a database URL (``sqlite:///...``, ``postgresql://...``), or a
-    folder (``LocalArtifactStore``; shared only by processes that see that folder)."""
-    if is_database_spec(spec):
-        # lazy: adapter_registry.db_artifacts imports this module (an import cycle)
-        from adapter_registry.db_artifacts import DatabaseArtifactStore
-
-        return DatabaseArtifactStore(database_url(str(spec), registry_url))
-    return LocalArtifactStore(spec)

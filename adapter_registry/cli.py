@@ -133,7 +133,7 @@ def _run(args: argparse.Namespace, func: Callable[..., int]) -> int:
 
     try:
         # lazy: loads SQLAlchemy; a command loads only what it runs
-        from adapter_registry.sqlalchemy_store import open_store
+        from adapter_registry.opening import open_store
 
         store = open_store(args.db, args.artifacts)
     except (RegistryError, SQLAlchemyError, ValueError, OSError) as exc:

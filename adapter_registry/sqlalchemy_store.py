@@ -26,7 +26,7 @@ from sqlalchemy import Connection, and_, bindparam, func, select, update
 from sqlalchemy.orm import Session
 
 from adapter_registry import db
-from adapter_registry.artifacts import ArtifactStore, check_safetensors, open_artifact_store
+from adapter_registry.artifacts import ArtifactStore, check_safetensors
 from adapter_registry.entities import (BASE_MODEL_KINDS, CHAMPION, R2SNET, TASKNET, AdapterVersion, AliasEvent,
                                        BaseModel, GcReport, Job, Page, Robot, VersionDiff)
 from adapter_registry.errors import (ChecksumMismatch, InvalidInput, NothingToRollback, UnknownAlias,
@@ -459,27 +459,3 @@ class SqlAlchemyAdapterStore(AdapterStore):
     # -- maintenance ---------------------------------------------------------------------------
     def database_size_bytes(self) -> int:
         return db.database_size_bytes(self.engine)
-
-
-def default_url() -> str:
-    return os.environ.get("FLEET_REGISTRY_URL") or db.DEFAULT_URL
-
-
-def default_artifact_root(url: str) -> Path:
-    env = os.environ.get("FLEET_ARTIFACT_ROOT")
-    if env:
-        return Path(env)
-    path = db.sqlite_path(url)
-    return path.parent / "artifacts" if path is not None else Path(".fleet/artifacts")
-
-
-def open_store(url: str | None = None, artifact_root: str | os.PathLike[str] | None = None, *,
-               artifact_store: ArtifactStore | None = None, **kwargs: Any) -> SqlAlchemyAdapterStore:
-    """Open (creating or upgrading the schema to the newest migration) the registry at ``url``
-    (default: $FLEET_REGISTRY_URL, else sqlite:///.fleet/registry.db) with artifacts under
-    ``artifact_root`` (default: $FLEET_ARTIFACT_ROOT, else ``artifacts/`` beside a SQLite file,
-    else .fleet/artifacts)."""
-    url = db.normalize_url(url or default_url())
-    if artifact_store is None:  # a folder, or "registry" / a database URL (adapter_registry/db_artifacts.py)
-        artifact_store = open_artifact_store(artifact_root if artifact_root is not None else default_artifact_root(url), url)
-    return SqlAlchemyAdapterStore(url, artifact_store, **kwargs)

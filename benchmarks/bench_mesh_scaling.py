@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 
 import _zenoh_procs as procs
-from adapter_registry.sqlalchemy_store import open_store
+from adapter_registry.opening import open_store
 from cloud_tasknet.client import TaskNetClient, open_session
 from fleet.services.supervisor import Supervisor
 from fleet.services.upload_blobs import store_upload

@@ -26,7 +26,7 @@ from pathlib import Path
 import zenoh
 
 from _zenoh_procs import weights_spec
-from adapter_registry.sqlalchemy_store import open_store
+from adapter_registry.opening import open_store
 from fleet.services.supervisor import Supervisor
 from fleet.sim.dataset import render_samples
 from perception_common.transport import keys

@@ -31,7 +31,7 @@ from pathlib import Path
 from sqlalchemy import insert
 
 from adapter_registry.models import AdapterVersionRow, AliasHistoryRow, AliasRow, RobotRow
-from adapter_registry.sqlalchemy_store import open_store
+from adapter_registry.opening import open_store
 
 
 CHUNK = 5000

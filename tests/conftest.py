@@ -46,7 +46,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from adapter_registry.sqlalchemy_store import open_store
+from adapter_registry.opening import open_store
 from conditions import wait_for
 from fleet.security.access_control import access_control_for_root
 from fleet.security.credentials import identity_folder, init_fleet, issue

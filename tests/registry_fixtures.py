@@ -19,7 +19,7 @@ from sqlalchemy import create_engine, text
 from sqlalchemy.engine import make_url
 
 from adapter_registry.db import normalize_url, sqlite_path
-from adapter_registry.sqlalchemy_store import open_store
+from adapter_registry.opening import open_store
 
 PG_ENV = "FLEET_TEST_POSTGRES_URL"
 BACKENDS = ["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)]

@@ -8,7 +8,7 @@ import os
 import struct
 
 import adapter_registry.sqlalchemy_store  # noqa: F401
-from adapter_registry.sqlalchemy_store import open_store
+from adapter_registry.opening import open_store
 
 
 BARRIER_TIMEOUT_S = 60.0

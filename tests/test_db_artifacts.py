@@ -16,7 +16,7 @@ from sqlalchemy import inspect, text
 from adapter_registry import db
 from adapter_registry.db_artifacts import DatabaseArtifactStore
 from adapter_registry.errors import ArtifactCorruptError, ArtifactMissingError, InvalidInput
-from adapter_registry.sqlalchemy_store import open_store
+from adapter_registry.opening import open_store
 from fleet.security.signatures import DatabaseSignatureStore, open_signature_store
 from fleet.services.orchestrator import open_registry
 from fleet.services.upload_blobs import UploadBlobError, read_upload, store_upload

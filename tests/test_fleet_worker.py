@@ -12,7 +12,7 @@ import torch
 from safetensors.torch import load
 
 from adapter_registry.errors import NotFound
-from adapter_registry.sqlalchemy_store import open_store
+from adapter_registry.opening import open_store
 from fleet.cli.main import main
 from fleet.services.orchestrator import open_registry
 from fleet.services.upload_blobs import store_upload

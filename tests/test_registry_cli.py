@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from adapter_registry.sqlalchemy_store import open_store
+from adapter_registry.opening import open_store
 from fleet.cli.main import main
 
 try:

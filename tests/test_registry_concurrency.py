@@ -11,7 +11,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from adapter_registry.sqlalchemy_store import open_store
+from adapter_registry.opening import open_store
 
 try:
     from registry_fixtures import register, registry_url  # noqa: F401

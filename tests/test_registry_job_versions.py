@@ -10,7 +10,7 @@ import pytest
 from sqlalchemy import inspect, text
 
 from adapter_registry import db, errors
-from adapter_registry.sqlalchemy_store import open_store
+from adapter_registry.opening import open_store
 
 try:
     from registry_fixtures import clock, make_artifact, make_metrics, register, registry_url, store  # noqa: F401

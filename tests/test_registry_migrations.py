@@ -10,7 +10,7 @@ from sqlalchemy import inspect, text
 
 from adapter_registry import db
 from adapter_registry.models import Base
-from adapter_registry.sqlalchemy_store import open_store
+from adapter_registry.opening import open_store
 
 try:
     from registry_fixtures import register, registry_url  # noqa: F401

@@ -25,7 +25,7 @@ import zenoh
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from safetensors.numpy import save
 
-from adapter_registry.sqlalchemy_store import open_store
+from adapter_registry.opening import open_store
 from cloud_tasknet.client import TaskNetClient
 from fleet.security.credentials import init_fleet, issue
 from fleet.security.signatures import signer_from_settings

@@ -13,7 +13,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from cryptography.x509.oid import NameOID
 from safetensors.numpy import save
 
-from adapter_registry.sqlalchemy_store import open_store
+from adapter_registry.opening import open_store
 from fleet.cli.main import main
 from fleet.security import credentials as creds
 from fleet.security.access_control import access_control

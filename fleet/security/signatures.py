@@ -21,7 +21,6 @@ import os
 from pathlib import Path
 from typing import Any
 
-from adapter_registry.artifacts import database_url, is_database_spec
 from perception_common.transport import keys
 from perception_common.transport.adapter_signature import load_private_key, sign_adapter
 from perception_common.transport.security import SIGNING_PRIVATE_FILE
@@ -92,6 +91,9 @@ class DatabaseSignatureStore:
 
 def open_signature_store(artifact_root: str | Path, registry_url: str = "") -> SignatureStore | DatabaseSignatureStore:
     """The signature store that goes with the artifact store ``artifact_root`` names."""
+    # lazy: loads SQLAlchemy, which importing this module does not
+    from adapter_registry.opening import database_url, is_database_spec
+
     if is_database_spec(artifact_root):
         return DatabaseSignatureStore(database_url(str(artifact_root), registry_url))
     return SignatureStore(artifact_root)

@@ -14,7 +14,7 @@ from typing import Any, Callable
 
 import zenoh
 from conditions import wait_for
-from adapter_registry.sqlalchemy_store import open_store
+from adapter_registry.opening import open_store
 from fleet.services.supervisor import ROOT, Child, Supervisor
 from fleet.sim.dataset import render_samples
 from perception_common.transport.zenoh_config import client_config, free_loopback_port

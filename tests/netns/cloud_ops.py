@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import sys
 
-from adapter_registry.sqlalchemy_store import open_store
+from adapter_registry.opening import open_store
 
 
 def main() -> int:

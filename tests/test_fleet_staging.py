@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from fleet.services.orchestrator import Orchestrator, OrchestratorConfig, open_registry
+from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
+from fleet.services.registry_access import open_registry
 from fleet.services.staging import clean_staging
 from fleet.services.uploads import UploadStore
 from perception_common.samples import Sample, read_coco

@@ -14,7 +14,7 @@ from safetensors.torch import load
 from adapter_registry.errors import NotFound
 from adapter_registry.opening import open_store
 from fleet.cli.main import main
-from fleet.services.orchestrator import open_registry
+from fleet.services.registry_access import open_registry
 from fleet.services.upload_blobs import store_upload
 from fleet.services.worker import Worker, WorkerConfig
 from perception_common.samples import Sample, write_coco

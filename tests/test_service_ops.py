@@ -19,7 +19,8 @@ from cloud_tasknet.client import TaskNetClient, TaskNetError
 from cloud_tasknet.responder import Responder, ResponderConfig
 from conftest import wait_until
 from fleet.cli.main import build_parser
-from fleet.services.orchestrator import Orchestrator, OrchestratorConfig, open_registry
+from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
+from fleet.services.registry_access import open_registry
 from fleet.services.supervisor import ROOT
 from perception_common.runtime import metrics
 from perception_common.runtime.logs import configure_logging

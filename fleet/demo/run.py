@@ -335,7 +335,7 @@ def _fill_job_seconds(results: dict, registry_url: str, artifact_root: str) -> N
     """Adaptation seconds come from the job results stored in the registry."""
     try:
         # lazy: loads numpy, which importing this module does not
-        from fleet.services.orchestrator import open_registry
+        from fleet.services.registry_access import open_registry
 
         store = open_registry(registry_url, artifact_root)
     except Exception:

@@ -36,6 +36,7 @@ from typing import Any
 
 from fleet.security.signatures import open_signature_store
 from fleet.services.adapter_listing import answer_versions
+from fleet.services.registry_access import open_registry
 from fleet.services.staging import clean_staging
 from fleet.services.upload_blobs import store_upload
 from fleet.services.uploads import UploadError, UploadStore
@@ -71,13 +72,6 @@ class OrchestratorConfig:
     adaptation: dict = field(default_factory=dict)  # AdaptationConfig overrides put in each job
     connect_timeout_ms: int = 10_000
     credentials: str = ""  # identity folder (fleet credentials issue orchestrator main): mutual TLS; "" = plain TCP (tests only)
-
-
-def open_registry(url: str, artifact_root: str):
-    # lazy: loads SQLAlchemy, which importing this module does not
-    from adapter_registry import open_store
-
-    return open_store(url, artifact_root)
 
 
 def job_status_message(job: Any) -> wire.JobStatus:

@@ -51,7 +51,7 @@ from cloud_tasknet.client import RETRYABLE, TaskNetClient, TaskNetError
 from fleet.security.signatures import signer_from_settings
 from fleet.services import fault_points
 from fleet.services.gate import ADAPTER, Contender, decide
-from fleet.services.orchestrator import open_registry
+from fleet.services.registry_access import open_registry
 from fleet.services.upload_blobs import read_upload
 from perception_common.config import load_config
 from perception_common.runtime import metrics

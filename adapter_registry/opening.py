@@ -1,5 +1,5 @@
 """Opening the registry from settings: the registry URL and an ``artifact_root`` become an
-adapter store with its artifact store.
+adapter store with its artifact store, and the signature store that goes with them.
 
 The openers live here, not beside the stores they open, so the stores never import their own
 factory (``db_artifacts`` imports ``artifacts``; this module imports both).
@@ -13,6 +13,8 @@ from typing import Any
 from adapter_registry import db
 from adapter_registry.artifacts import ArtifactStore, LocalArtifactStore
 from adapter_registry.db_artifacts import DatabaseArtifactStore
+from adapter_registry.db_signatures import DatabaseSignatureStore
+from adapter_registry.signatures import SignatureStore
 from adapter_registry.sqlalchemy_store import SqlAlchemyAdapterStore
 
 # ``artifact_root`` values that name a database instead of a folder (open_artifact_store).
@@ -37,6 +39,13 @@ def open_artifact_store(spec: str | os.PathLike[str], registry_url: str) -> Arti
     if is_database_spec(spec):
         return DatabaseArtifactStore(database_url(str(spec), registry_url))
     return LocalArtifactStore(spec)
+
+
+def open_signature_store(artifact_root: str | Path, registry_url: str = "") -> SignatureStore | DatabaseSignatureStore:
+    """The signature store that goes with the artifact store ``artifact_root`` names."""
+    if is_database_spec(artifact_root):
+        return DatabaseSignatureStore(database_url(str(artifact_root), registry_url))
+    return SignatureStore(artifact_root)
 
 
 def default_url() -> str:

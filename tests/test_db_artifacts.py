@@ -15,9 +15,9 @@ from sqlalchemy import inspect, text
 
 from adapter_registry import db
 from adapter_registry.db_artifacts import DatabaseArtifactStore
+from adapter_registry.db_signatures import DatabaseSignatureStore
 from adapter_registry.errors import ArtifactCorruptError, ArtifactMissingError, InvalidInput
-from adapter_registry.opening import open_store
-from fleet.security.signatures import DatabaseSignatureStore, open_signature_store
+from adapter_registry.opening import open_signature_store, open_store
 from fleet.services.registry_access import open_registry
 from fleet.services.upload_blobs import UploadBlobError, read_upload, store_upload
 from fleet.services.worker import Worker, WorkerConfig

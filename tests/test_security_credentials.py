@@ -14,11 +14,11 @@ from cryptography.x509.oid import NameOID
 from safetensors.numpy import save
 
 from adapter_registry.opening import open_store
+from adapter_registry.signatures import SignatureStore
 from fleet.cli.main import main
 from fleet.security import credentials as creds
 from fleet.security.access_control import access_control
 from fleet.security.credentials import IdentityRef
-from fleet.security.signatures import SignatureStore
 from perception_common.transport import zenoh_config
 from perception_common.transport.adapter_signature import (SignatureError, load_private_key, load_public_key,
                                                            sign_adapter, verify_adapter)

@@ -34,9 +34,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from fleet.security.signatures import open_signature_store
 from fleet.services.adapter_listing import answer_versions
-from fleet.services.registry_access import open_registry
+from fleet.services.registry_access import open_registry, open_signatures
 from fleet.services.staging import clean_staging
 from fleet.services.upload_blobs import store_upload
 from fleet.services.uploads import UploadError, UploadStore
@@ -111,7 +110,7 @@ class Orchestrator:
         self._publishers: dict[str, Any] = {}
         self._pub_lock = threading.Lock()
         self._artifacts: OrderedDict[tuple[str, int], tuple[bytes, Any]] = OrderedDict()
-        self.signatures = open_signature_store(config.artifact_root, config.registry_url)
+        self.signatures = open_signatures(config.artifact_root, config.registry_url)
         self._art_lock = threading.Lock()
         self._stop = threading.Event()
         self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="commit")

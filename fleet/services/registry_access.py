@@ -10,3 +10,10 @@ def open_registry(url: str, artifact_root: str) -> Any:
     from adapter_registry import open_store
 
     return open_store(url, artifact_root)
+
+
+def open_signatures(artifact_root: str, registry_url: str) -> Any:
+    # lazy: loads SQLAlchemy, which importing this module does not
+    from adapter_registry.opening import open_signature_store
+
+    return open_signature_store(artifact_root, registry_url)

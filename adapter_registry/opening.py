@@ -14,7 +14,7 @@ from adapter_registry import db
 from adapter_registry.artifacts import ArtifactStore, LocalArtifactStore
 from adapter_registry.db_artifacts import DatabaseArtifactStore
 from adapter_registry.db_signatures import DatabaseSignatureStore
-from adapter_registry.signatures import SignatureStore
+from adapter_registry.signatures import LocalSignatureStore
 from adapter_registry.sqlalchemy_store import SqlAlchemyAdapterStore
 
 # ``artifact_root`` values that name a database instead of a folder (open_artifact_store).
@@ -41,11 +41,11 @@ def open_artifact_store(spec: str | os.PathLike[str], registry_url: str) -> Arti
     return LocalArtifactStore(spec)
 
 
-def open_signature_store(artifact_root: str | Path, registry_url: str = "") -> SignatureStore | DatabaseSignatureStore:
+def open_signature_store(artifact_root: str | Path, registry_url: str = "") -> LocalSignatureStore | DatabaseSignatureStore:
     """The signature store that goes with the artifact store ``artifact_root`` names."""
     if is_database_spec(artifact_root):
         return DatabaseSignatureStore(database_url(str(artifact_root), registry_url))
-    return SignatureStore(artifact_root)
+    return LocalSignatureStore(artifact_root)
 
 
 def default_url() -> str:

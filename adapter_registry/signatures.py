@@ -23,7 +23,10 @@ from pathlib import Path
 from adapter_registry.store import check_robot_id
 
 
-class SignatureStore:
+class LocalSignatureStore:
+    """Signatures as files under ``<artifact_root>/signatures`` (the folder artifact store's
+    counterpart, adapter_registry/artifacts.py)."""
+
     def __init__(self, artifact_root: str | Path):
         self.root = Path(artifact_root) / "signatures"
 
@@ -46,3 +49,6 @@ class SignatureStore:
         if not isinstance(doc, dict) or doc.get("sha256") != sha256 or not isinstance(doc.get("signature"), str):
             return None
         return doc["signature"]
+
+    def close(self) -> None:
+        """Nothing to release (the same hook as the database store's)."""

@@ -26,6 +26,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from safetensors.numpy import save
 
 from adapter_registry.opening import open_store
+from adapter_registry.signatures import LocalSignatureStore
 from cloud_tasknet.client import TaskNetClient
 from fleet.security.credentials import init_fleet, issue
 from fleet.security.signatures import signer_from_settings
@@ -85,7 +86,7 @@ def _register_signed(fleet, orch, robot: str, data: bytes):
     """A version registered and signed as a worker does (fleet/services/worker.py)."""
     orch.store.ensure_robot(robot)
     ver = orch.store.register_version(robot, data, metrics={"adapted": {"map": 1.0}})
-    signer = signer_from_settings("", fleet.identity("worker", "w1"), orch.config.artifact_root)
+    signer = signer_from_settings("", fleet.identity("worker", "w1"), orch.signatures)
     return ver, signer.sign_version(ver)
 
 
@@ -192,7 +193,7 @@ def test_compromised_router_cannot_install_a_foreign_adapter(secure_fleet, secur
     rogue = secure_session("robot", "x", endpoint=ep)
     data = _adapter_bytes("foreign")
     sha = hashlib.sha256(data).hexdigest()
-    fleet_signer = signer_from_settings("", secure_fleet.identity("worker", "w1"), tmp_path / "art")
+    fleet_signer = signer_from_settings("", secure_fleet.identity("worker", "w1"), LocalSignatureStore(tmp_path / "art"))
     offers = {
         1: None,  # unsigned
         2: sign_adapter(Ed25519PrivateKey.generate(), "victim", 2, sha),  # another key

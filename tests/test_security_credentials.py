@@ -14,7 +14,7 @@ from cryptography.x509.oid import NameOID
 from safetensors.numpy import save
 
 from adapter_registry.opening import open_store
-from adapter_registry.signatures import SignatureStore
+from adapter_registry.signatures import LocalSignatureStore
 from fleet.cli.main import main
 from fleet.security import credentials as creds
 from fleet.security.access_control import access_control
@@ -162,9 +162,9 @@ def test_sign_a_version_registered_by_hand(tmp_path):
         ver = store.register_version("r1", save({"w": np.zeros(4, np.float32)}), metrics={})
     finally:
         store.close()
-    assert SignatureStore(art).get("r1", 1, ver.artifact_sha256) is None
+    assert LocalSignatureStore(art).get("r1", 1, ver.artifact_sha256) is None
     assert main(["credentials", "sign", "r1", "1", *args]) == 0
-    sig = SignatureStore(art).get("r1", 1, ver.artifact_sha256)
+    sig = LocalSignatureStore(art).get("r1", 1, ver.artifact_sha256)
     verify_adapter(load_public_key(tmp_path / "c" / "ca" / "fleet-signing.pub"), "r1", 1, ver.artifact_sha256, sig)
-    assert SignatureStore(art).get("r1", 1, "0" * 64) is None  # a signature is only handed out for its own bytes
+    assert LocalSignatureStore(art).get("r1", 1, "0" * 64) is None  # a signature is only handed out for its own bytes
     assert main(["credentials", "sign", "r1", "7", *args]) == 3

@@ -96,7 +96,7 @@ def _acl(args: argparse.Namespace) -> int:
 @_guard
 def _sign(args: argparse.Namespace) -> int:
     # lazy: loads numpy; a command loads only what it runs
-    from fleet.services.registry_access import open_registry
+    from fleet.services.registry_access import open_registry, open_signatures
 
     key = Path(args.root) / "ca" / SIGNING_PRIVATE_FILE
     if not key.is_file():
@@ -109,7 +109,11 @@ def _sign(args: argparse.Namespace) -> int:
         except LookupError as e:
             print(f"error: {e}", file=sys.stderr)
             return 3
-        AdapterSigner(key, args.artifact_root, args.registry_url).sign_version(version)
+        signatures = open_signatures(args.artifact_root, args.registry_url)
+        try:
+            AdapterSigner(key, signatures).sign_version(version)
+        finally:
+            signatures.close()
     finally:
         store.close()
     print(f"signed {args.robot} v{args.version} (sha256 {version.artifact_sha256[:12]})")

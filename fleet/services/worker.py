@@ -51,7 +51,7 @@ from cloud_tasknet.client import RETRYABLE, TaskNetClient, TaskNetError
 from fleet.security.signatures import signer_from_settings
 from fleet.services import fault_points
 from fleet.services.gate import ADAPTER, Contender, decide
-from fleet.services.registry_access import open_registry
+from fleet.services.registry_access import open_registry, open_signatures
 from fleet.services.upload_blobs import read_upload
 from perception_common.config import load_config
 from perception_common.runtime import metrics
@@ -152,8 +152,8 @@ class Worker:
         self.tasknet = tasknet
         self._adapt_fn = adapt_fn
         self._refiner_loader = refiner_loader  # None: r2snet.adapters.load_refiner
-        self.signer = signer_from_settings(config.signing_key, config.credentials, config.artifact_root,
-                                           config.registry_url)
+        self.signatures = open_signatures(config.artifact_root, config.registry_url)
+        self.signer = signer_from_settings(config.signing_key, config.credentials, self.signatures)
         self._publishers: dict[str, Any] = {}
         self.jobs_done = 0
         # Presence as the other services have it (docs/wire-format.md, section 2): observers see
@@ -186,6 +186,7 @@ class Worker:
             except Exception:
                 pass
         self._publishers.clear()
+        self.signatures.close()
 
     # ------------------------------------------------------------------ main loop
     def run(self, stop: threading.Event) -> int:

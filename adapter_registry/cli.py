@@ -384,14 +384,14 @@ def _register(store: Any, args: argparse.Namespace) -> int:
 
 
 def _jobs_list(store: Any, args: argparse.Namespace) -> int:
-    page = store.list_jobs(args.robot, args.state, args.page, args.page_size)
+    page = store.jobs.list(args.robot, args.state, args.page, args.page_size)
     return _print_page(args, page, "jobs", ["JOB", "ROBOT", "STATE", "ATTEMPTS", "PROGRESS", "WORKER", "MESSAGE", "ERROR"],
                        lambda j: [j.id, j.robot_id, j.state, j.attempts, f"{j.progress:.2f}", j.worker_id, j.message,
                                   j.error])
 
 
 def _jobs_show(store: Any, args: argparse.Namespace) -> int:
-    j = store.get_job(args.job_id)
+    j = store.jobs.get(args.job_id)
     if args.json:
         _emit(j.to_dict())
     else:
@@ -401,7 +401,7 @@ def _jobs_show(store: Any, args: argparse.Namespace) -> int:
 
 
 def _jobs_cancel(store: Any, args: argparse.Namespace) -> int:
-    j = store.cancel_job(args.job_id, args.reason)
+    j = store.jobs.cancel(args.job_id, args.reason)
     _emit(j.to_dict()) if args.json else _log(f"job {j.id}: {j.state}")
     return 0
 

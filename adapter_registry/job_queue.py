@@ -19,11 +19,11 @@ from sqlalchemy.orm import Session
 from adapter_registry.entities import CANCELLED, FAILED, JOB_STATES, QUEUED, RUNNING, SUCCEEDED, Job, Page
 from adapter_registry.errors import InvalidInput, JobCancelled, JobStateError, LeaseLost, UnknownJob
 from adapter_registry.models import JobRow
-from adapter_registry.store import check_page, check_robot_id
+from adapter_registry.store import JobQueue, check_page, check_robot_id
 from adapter_registry.transactions import Retry, Transactions, check_json, require_robot
 
 
-class SqlJobQueue:
+class SqlJobQueue(JobQueue):
     """The job queue on ``transactions``' database; ``clock() -> aware UTC datetime``."""
 
     def __init__(self, transactions: Transactions, clock: Callable[[], datetime]):
@@ -152,7 +152,7 @@ class SqlJobQueue:
         return self._tx.read_entity(JobRow, job_id, UnknownJob(job_id))
 
     def list(self, robot_id: str | None = None, state: str | None = None,
-                  page: int = 1, page_size: int = 50) -> Page[Job]:
+             page: int = 1, page_size: int = 50) -> Page[Job]:
         check_page(page, page_size)
         if state is not None and state not in JOB_STATES:
             raise InvalidInput(f"job state must be one of {', '.join(JOB_STATES)}, got {state!r}")

@@ -11,8 +11,8 @@ Concurrency design
   lock), so concurrent registrations for one robot get distinct increasing numbers; the
   (robot_id, version) unique constraint backs this up.
 - Alias moves lock the robot row too, so the history's from -> to chain has no gaps.
-- Adaptation jobs live beside the store in the same database (``adapter_registry/job_queue.py``,
-  ``self.jobs``); the store's job methods are that queue's.
+- Adaptation jobs live beside the store in the same database and engine
+  (``adapter_registry/job_queue.py``, ``self.jobs``).
 """
 from __future__ import annotations
 
@@ -28,7 +28,7 @@ from sqlalchemy.orm import Session
 from adapter_registry import db
 from adapter_registry.artifacts import ArtifactStore, check_safetensors
 from adapter_registry.entities import (BASE_MODEL_KINDS, CHAMPION, R2SNET, TASKNET, AdapterVersion, AliasEvent,
-                                       BaseModel, GcReport, Job, Page, Robot, VersionDiff)
+                                       BaseModel, GcReport, Page, Robot, VersionDiff)
 from adapter_registry.errors import (ChecksumMismatch, InvalidInput, NothingToRollback, UnknownAlias,
                                      UnknownBaseModel, UnknownRobot, UnknownVersion)
 from adapter_registry.job_queue import SqlJobQueue
@@ -428,33 +428,6 @@ class SqlAlchemyAdapterStore(AdapterStore):
             return report
         n, freed = sweep_blobs(self.artifacts, self._read(referenced_blobs), artifact_grace_s)
         return GcReport(keep_last, dry_run, report.deleted_versions, kept, n, freed)
-
-    # -- jobs (the queue beside the store: adapter_registry/job_queue.py) ------------------------
-    def enqueue_job(self, robot_id: str, payload: dict[str, Any], max_attempts: int = 3) -> Job:
-        return self.jobs.enqueue(robot_id, payload, max_attempts)
-
-    def claim_job(self, worker_id: str, lease_seconds: float = 60.0) -> Job | None:
-        return self.jobs.claim(worker_id, lease_seconds)
-
-    def heartbeat(self, job_id: int, worker_id: str, progress: float | None = None,
-                  message: str | None = None, lease_seconds: float = 60.0) -> Job:
-        return self.jobs.heartbeat(job_id, worker_id, progress, message, lease_seconds)
-
-    def complete_job(self, job_id: int, worker_id: str, result: dict[str, Any]) -> Job:
-        return self.jobs.complete(job_id, worker_id, result)
-
-    def fail_job(self, job_id: int, worker_id: str, error: str, retry: bool = False) -> Job:
-        return self.jobs.fail(job_id, worker_id, error, retry)
-
-    def cancel_job(self, job_id: int, reason: str = "") -> Job:
-        return self.jobs.cancel(job_id, reason)
-
-    def get_job(self, job_id: int) -> Job:
-        return self.jobs.get(job_id)
-
-    def list_jobs(self, robot_id: str | None = None, state: str | None = None,
-                  page: int = 1, page_size: int = 50) -> Page[Job]:
-        return self.jobs.list(robot_id, state, page, page_size)
 
     # -- maintenance ---------------------------------------------------------------------------
     def database_size_bytes(self) -> int:

@@ -15,6 +15,7 @@ from typing import Any
 
 from adapter_registry.entities import (CHAMPION, AdapterVersion, AliasEvent, BaseModel, GcReport, Job, Page,
                                        Robot, VersionDiff)
+from adapter_registry.artifacts import ArtifactStore
 from adapter_registry.errors import InvalidInput
 
 ROBOT_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._:-]{0,127}$")
@@ -69,8 +70,46 @@ def parse_ref(ref: str) -> Ref:
     return Ref(check_robot_id(ref), alias=CHAMPION)
 
 
+class JobQueue(ABC):
+    """Adaptation jobs with leases: enqueue, claim, heartbeat, then complete, fail or cancel."""
+
+    @abstractmethod
+    def enqueue(self, robot_id: str, payload: dict[str, Any], max_attempts: int = 3) -> Job: ...
+
+    @abstractmethod
+    def claim(self, worker_id: str, lease_seconds: float = 60.0) -> Job | None:
+        """Atomically take the oldest queued job (or a running job whose lease expired)."""
+
+    @abstractmethod
+    def heartbeat(self, job_id: int, worker_id: str, progress: float | None = None,
+                  message: str | None = None, lease_seconds: float = 60.0) -> Job:
+        """Extend the lease and record progress; LeaseLost / JobCancelled: the worker must stop."""
+
+    @abstractmethod
+    def complete(self, job_id: int, worker_id: str, result: dict[str, Any]) -> Job: ...
+
+    @abstractmethod
+    def fail(self, job_id: int, worker_id: str, error: str, retry: bool = False) -> Job:
+        """``retry=True`` re-queues the job while attempts remain (transient failures)."""
+
+    @abstractmethod
+    def cancel(self, job_id: int, reason: str = "") -> Job: ...
+
+    @abstractmethod
+    def get(self, job_id: int) -> Job: ...
+
+    @abstractmethod
+    def list(self, robot_id: str | None = None, state: str | None = None,
+             page: int = 1, page_size: int = 50) -> Page[Job]:
+        """Newest first."""
+
+
 class AdapterStore(ABC):
-    """Robots, their adapter versions, aliases with history, and adaptation jobs."""
+    """Robots, their adapter versions, and aliases with history; the versions' weights are in
+    ``artifacts`` and the adaptation jobs in ``jobs`` (the queue beside the store)."""
+
+    artifacts: ArtifactStore
+    jobs: JobQueue
 
     # -- robots and base models ---------------------------------------------------------------
     @abstractmethod
@@ -152,34 +191,6 @@ class AdapterStore(ABC):
     def gc(self, keep_last: int = 5, dry_run: bool = False) -> GcReport:
         """Delete versions beyond the newest ``keep_last`` of each robot, except any version an
         alias points at or a rollback would return to, then unreferenced artifacts."""
-
-    # -- jobs ----------------------------------------------------------------------------------
-    @abstractmethod
-    def enqueue_job(self, robot_id: str, payload: dict[str, Any], max_attempts: int = 3) -> Job: ...
-
-    @abstractmethod
-    def claim_job(self, worker_id: str, lease_seconds: float = 60.0) -> Job | None:
-        """Atomically take the oldest queued job (or a running job whose lease expired)."""
-
-    @abstractmethod
-    def heartbeat(self, job_id: int, worker_id: str, progress: float | None = None,
-                  message: str | None = None, lease_seconds: float = 60.0) -> Job: ...
-
-    @abstractmethod
-    def complete_job(self, job_id: int, worker_id: str, result: dict[str, Any]) -> Job: ...
-
-    @abstractmethod
-    def fail_job(self, job_id: int, worker_id: str, error: str, retry: bool = False) -> Job: ...
-
-    @abstractmethod
-    def cancel_job(self, job_id: int, reason: str = "") -> Job: ...
-
-    @abstractmethod
-    def get_job(self, job_id: int) -> Job: ...
-
-    @abstractmethod
-    def list_jobs(self, robot_id: str | None = None, state: str | None = None,
-                  page: int = 1, page_size: int = 50) -> Page[Job]: ...
 
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release connections."""

@@ -97,12 +97,12 @@ def bench_jobs(n_workers: int, n_jobs: int, n_samples: int, registry_url: str | 
         for j in range(n_jobs):
             robot = f"bench{j}"
             store.ensure_robot(robot)
-            ids.append(store.enqueue_job(robot, payload).id)
+            ids.append(store.jobs.enqueue(robot, payload).id)
         t0 = time.monotonic()
         jiffies0 = machine_jiffies()
         deadline = t0 + 1800
         while True:
-            jobs = [store.get_job(i) for i in ids]
+            jobs = [store.jobs.get(i) for i in ids]
             if all(j.state in ("succeeded", "failed", "cancelled") for j in jobs):
                 break
             if time.monotonic() > deadline or sup.dead({c.name for c in procs}):

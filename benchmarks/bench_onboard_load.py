@@ -107,7 +107,7 @@ def main() -> int:
             try:
                 ended: dict = {}
                 while len(ended) < len(accepted) and time.monotonic() < deadline:
-                    for job in store.list_jobs(page_size=1000).items:
+                    for job in store.jobs.list(page_size=1000).items:
                         if job.state in ("succeeded", "failed", "cancelled"):
                             ended[job.id] = job
                     dead = sup.dead({"tasknet", "orchestrator", *[w.name for w in workers]})
@@ -115,7 +115,7 @@ def main() -> int:
                         raise RuntimeError(f"{dead[0].name} exited:\n{dead[0].tail()}")
                     time.sleep(1.0)
                 t_jobs = time.monotonic() - t0
-                per_robot = {rb: (store.list_jobs(robot_id=rb).items, store.list_versions(rb).items) for rb in accepted}
+                per_robot = {rb: (store.jobs.list(robot_id=rb).items, store.list_versions(rb).items) for rb in accepted}
             finally:
                 store.close()
         finally:

@@ -52,8 +52,8 @@ def claim_proc(url: str, artifact_root: str, worker_id: str, start) -> tuple[int
     _wait_until(start)
     done = []
     with open_store(url, artifact_root) as s:
-        while (job := s.claim_job(worker_id, lease_seconds=60)) is not None:
-            s.heartbeat(job.id, worker_id, progress=0.5, message="halfway")
-            s.complete_job(job.id, worker_id, {"worker": worker_id})
+        while (job := s.jobs.claim(worker_id, lease_seconds=60)) is not None:
+            s.jobs.heartbeat(job.id, worker_id, progress=0.5, message="halfway")
+            s.jobs.complete(job.id, worker_id, {"worker": worker_id})
             done.append(job.id)
     return os.getpid(), worker_id, done

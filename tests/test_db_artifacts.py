@@ -73,7 +73,7 @@ def test_registry_with_artifacts_in_its_own_database(registry_url, tmp_path):
         assert not any(tmp_path.rglob("*.safetensors"))  # nothing on disk
         # a job's listed blobs survive gc; an unlisted, old one does not
         kept, dropped = s.artifacts.put(b"sample bytes"), s.artifacts.put(b"orphan")
-        s.enqueue_job("r1", {"upload_sha256": kept.sha256, "blobs": [kept.sha256]})
+        s.jobs.enqueue("r1", {"upload_sha256": kept.sha256, "blobs": [kept.sha256]})
         report = s.gc(keep_last=1, artifact_grace_s=0.0)
         assert s.artifacts.exists(kept.sha256) and not s.artifacts.exists(dropped.sha256)
         assert report.deleted_artifacts == 1 and s.artifacts.exists(v.artifact_sha256)
@@ -117,7 +117,7 @@ def test_worker_on_another_host_adapts_from_the_store_alone(registry_url, tmp_pa
         folder = tmp_path / "orchestrator-host" / "up"
         write_coco(_samples(), folder)
         cloud.ensure_robot("r1")
-        job = cloud.enqueue_job("r1", {**store_upload(cloud.artifacts, folder).payload(), "adaptation": {"epochs": 1}})
+        job = cloud.jobs.enqueue("r1", {**store_upload(cloud.artifacts, folder).payload(), "adaptation": {"epochs": 1}})
     shutil.rmtree(tmp_path / "orchestrator-host")
     cfg = WorkerConfig(worker_id="w-remote", registry_url=registry_url, artifact_root="registry", lease_seconds=5.0,
                        heartbeat_s=0.2, poll_s=0.1, max_jobs=1)
@@ -125,7 +125,7 @@ def test_worker_on_another_host_adapts_from_the_store_alone(registry_url, tmp_pa
     try:
         w = Worker(cfg, zenoh_session, store=store, tasknet=_FakeTaskNet(), adapt_fn=_fake_adapt(GOOD), refiner_loader=fake_loader)
         w.run(threading.Event())
-        done = store.get_job(job.id)
+        done = store.jobs.get(job.id)
         assert done.state == "succeeded", done.error
         assert done.result["n_samples"] == 5
         champ = store.get_alias("r1", "champion")

@@ -139,7 +139,7 @@ def _assert_onboarded(fleet, rid, agent):
         assert {"map", "map_full", "tp", "fp", "bfd"} <= set(m[side])
     ev = [e["event"] for e in s["events"]]
     assert ev.index("adapter_ready") < ev.index("adapter_installed")
-    job = store.get_job(agent.job_id)
+    job = store.jobs.get(agent.job_id)
     assert job.state == "succeeded" and job.result["outcome"] == "champion"
     assert job.result["metrics"]["adapted"]["map_full"] > job.result["metrics"]["tasknet"]["map_full"]
     assert (fleet.cache / rid / "current.json").is_file()
@@ -152,7 +152,7 @@ def test_bad_upload_is_refused_and_nothing_registered(fleet):
     with pytest.raises(OnboardingError) as e:
         OnboardingClient(fleet.session("robot", "rbad"), "rbad").upload_samples(bad)
     assert e.value.code == "bad_samples" and "outside the 320x240 image" in e.value.message
-    assert fleet.orch.store.list_robots().total == 0 and fleet.orch.store.list_jobs().total == 0
+    assert fleet.orch.store.list_robots().total == 0 and fleet.orch.store.jobs.list().total == 0
 
 
 def test_two_robots_onboard_at_once(fleet):
@@ -189,7 +189,7 @@ def test_second_onboarding_registers_version_2(fleet):
     again = _robot(fleet, "r1", fleet.second)
     assert any(e["event"] == "cached_adapter" and e["version"] == 1 for e in again.events)
     assert sorted(v.version for v in store.list_versions("r1").items) == [1, 2]
-    job2 = store.get_job(again.job_id)
+    job2 = store.jobs.get(again.job_id)
     assert job2.state == "succeeded" and job2.result["version"] == 2
     champ = store.get_alias("r1", "champion").version
     assert champ == (2 if job2.result["outcome"] == "champion" else 1)

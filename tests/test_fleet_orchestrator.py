@@ -53,7 +53,7 @@ def test_upload_registers_robot_and_enqueues_job(orch):
     wait_for_subscriber(o.session, keys.job_status("r1"))  # the orchestrator's side sees it
     res = OnboardingClient(client, "r1").upload_samples(_samples(), environment="e1_dark_corridor", chunk_size=8192)
     assert res.n_samples == 6 and res.job_id >= 1
-    job = o.store.get_job(res.job_id)
+    job = o.store.jobs.get(res.job_id)
     assert job.state == "queued" and job.payload["n_samples"] == 6 and job.payload["adaptation"] == {"epochs": 1}
     # the samples are in the artifact store (where any worker reads them), not in a folder
     assert len(read_upload(o.store.artifacts, job.payload)) == 6 and "upload" not in job.payload
@@ -83,7 +83,7 @@ def test_bad_uploads_are_refused_and_nothing_registered(orch):
         OnboardingClient(client, "bad3").upload_samples(big)
     assert e.value.code == "too_large" and "exceeds the limit of 2.0 MiB" in e.value.message
     assert o.store.list_robots().total == 0
-    assert o.store.list_jobs().total == 0
+    assert o.store.jobs.list().total == 0
     assert not any((tmp / "up").glob("bad*"))
 
 

@@ -87,7 +87,7 @@ def _job(store, tmp_path, robot="r1"):
     write_coco(samples, folder)
     store.ensure_robot(robot)
     stored = store_upload(store.artifacts, folder)  # as the orchestrator does: workers read the store
-    return store.enqueue_job(robot, {**stored.payload(), "adaptation": {"epochs": 1}}, max_attempts=2)
+    return store.jobs.enqueue(robot, {**stored.payload(), "adaptation": {"epochs": 1}}, max_attempts=2)
 
 
 def _worker(store, session, quality, wid="w1", extra=None, recal=BAD):
@@ -104,7 +104,7 @@ def test_gate_moves_champion_only_when_better(store, tmp_path, zenoh_session):
     _job(store, tmp_path)
     _worker(store, zenoh_session, GOOD).run(threading.Event())  # as good as the champion: not better
     assert store.get_alias("r1", "champion").version == 1
-    [j2, j1] = store.list_jobs("r1").items
+    [j2, j1] = store.jobs.list("r1").items
     assert j2.result["version"] == 2 and j2.result["outcome"] == "kept" and "champion v1 stays" in j2.result["reason"]
     assert j1.result["outcome"] == "champion"
     assert store.read_artifact(store.get_version("r1", 2))[:8]  # the artifact is stored either way
@@ -141,7 +141,7 @@ def test_undefined_metrics_are_stored_as_null(store, tmp_path, zenoh_session):
     _worker(store, zenoh_session, GOOD, extra={"ap_open": float("nan"), "bfd": float("inf")}).run(threading.Event())
     v = store.get_alias("r1", "champion")
     assert v.version == 1 and v.metrics["adapted"]["ap_open"] is None and v.metrics["tasknet"]["bfd"] is None
-    assert store.list_jobs("r1").items[0].state == "succeeded"
+    assert store.jobs.list("r1").items[0].state == "succeeded"
 
 
 def test_failed_announcement_keeps_the_promotion(store, tmp_path, zenoh_session):
@@ -157,7 +157,7 @@ def test_failed_announcement_keeps_the_promotion(store, tmp_path, zenoh_session)
     real_pub = w._pub
     w._pub = lambda key: _BrokenPublisher() if key.endswith("champion") else real_pub(key)
     w.run(threading.Event())
-    [job] = store.list_jobs("r1").items
+    [job] = store.jobs.list("r1").items
     assert job.state == "succeeded" and job.attempts == 1
     assert job.result["outcome"] == "champion" and job.result["announced"] is False
     assert store.get_alias("r1", "champion").version == 1
@@ -167,7 +167,7 @@ def test_failed_announcement_keeps_the_promotion(store, tmp_path, zenoh_session)
 def test_failure_is_recorded(store, tmp_path, zenoh_session):
     job = _job(store, tmp_path)
     _worker(store, zenoh_session, None).run(threading.Event())
-    j = store.get_job(job.id)
+    j = store.jobs.get(job.id)
     assert j.state == "failed" and "no doors could be learnt" in j.error
     with pytest.raises(NotFound):
         store.get_alias("r1", "champion")
@@ -177,14 +177,14 @@ def test_dead_workers_job_is_retried_after_its_lease(tmp_path, zenoh_session):
     clock = FakeClock()  # the lease runs out on the store's clock, without waiting for it
     store = open_store(f"sqlite:///{tmp_path / 'reg.db'}", tmp_path / "art", clock=clock)
     job = _job(store, tmp_path)
-    claimed = store.claim_job("dead-worker", lease_seconds=0.5)  # claims, then never heartbeats
+    claimed = store.jobs.claim("dead-worker", lease_seconds=0.5)  # claims, then never heartbeats
     assert claimed.id == job.id
-    assert store.claim_job("w2", lease_seconds=5) is None  # still leased
+    assert store.jobs.claim("w2", lease_seconds=5) is None  # still leased
     clock.advance(0.8)
     try:
         _worker(store, zenoh_session, GOOD, wid="w2").run(threading.Event())
     finally:
         store.close()
-    j = store.get_job(job.id)
+    j = store.jobs.get(job.id)
     assert j.state == "succeeded" and j.attempts == 2 and j.worker_id == "w2"
     assert store.get_alias("r1", "champion").version == 1

@@ -38,7 +38,7 @@ def _die_after_registering(store, clock, job, promote: bool, decided: bool = Tru
     """What a worker SIGKILLed between registering and completing leaves: a running job with
     an expiring lease and a version registered under the job's id, with the gate's decision
     (``decided``) in its metrics (champion moved or not)."""
-    claimed = store.claim_job("dead-worker", lease_seconds=5)
+    claimed = store.jobs.claim("dead-worker", lease_seconds=5)
     assert claimed.id == job.id
     metrics = {**make_metrics(10.0, 40.0), "gate": {"promote": decided, "reason": "adapter beats the recalibrated TaskNet"}}
     ver = store.register_version(job.robot_id, make_artifact(1), metrics=metrics, job_id=job.id)
@@ -54,7 +54,7 @@ def test_rerun_completes_the_version_the_dead_attempt_registered(store, clock, t
     ver = _die_after_registering(store, clock, job, promoted)
     calls: list = []
     _run_worker(store, zenoh_session, calls)
-    j = store.get_job(job.id)
+    j = store.jobs.get(job.id)
     assert j.state == "succeeded" and j.attempts == 2 and j.worker_id == "w2"
     assert j.result["version"] == ver.version and j.result["resumed"] is True
     assert j.result["outcome"] == "champion"
@@ -70,7 +70,7 @@ def test_rerun_gates_the_registered_version_against_the_champion(store, clock, t
     job = _job(store, tmp_path)
     ver = _die_after_registering(store, clock, job, promote=False, decided=False)  # the gate kept the champion
     _run_worker(store, zenoh_session, [])
-    j = store.get_job(job.id)
+    j = store.jobs.get(job.id)
     assert j.state == "succeeded" and j.result["version"] == ver.version and j.result["outcome"] == "kept"
     assert store.get_alias("r1", "champion").version == champ.version
     assert store.list_versions("r1").total == 2
@@ -80,6 +80,6 @@ def test_a_normal_run_registers_under_its_job_id(store, tmp_path, zenoh_session)
     job = _job(store, tmp_path)
     calls: list = []
     _run_worker(store, zenoh_session, calls, wid="w1")
-    j = store.get_job(job.id)
+    j = store.jobs.get(job.id)
     assert j.state == "succeeded" and len(calls) == 1 and "resumed" not in j.result
     assert store.version_for_job(job.id).version == j.result["version"] == 1

@@ -88,7 +88,7 @@ def test_refused_robots_wait_and_all_onboard_once_slots_free(orch):
     assert sorted(results) == ["r0", "r1", "r2"]
     assert all(not isinstance(r, Exception) for r in results.values()), results
     for rid, res in results.items():
-        [job] = o.store.list_jobs(robot_id=rid).items
+        [job] = o.store.jobs.list(robot_id=rid).items
         assert job.id == res.job_id  # exactly one job each
 
 
@@ -99,7 +99,7 @@ def test_client_gives_up_when_its_wait_budget_runs_out(orch):
     with pytest.raises(OnboardingError) as e:
         c.upload_samples(_samples(), chunk_size=8192)
     assert e.value.code == "busy" and "gave up" in e.value.message and c.busy_refusals >= 1
-    assert all(j.robot_id != "r1" for j in o.store.list_jobs().items)  # nothing queued for it
+    assert all(j.robot_id != "r1" for j in o.store.jobs.list().items)  # nothing queued for it
     _release(client, held)
 
 

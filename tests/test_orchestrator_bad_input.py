@@ -59,7 +59,7 @@ def test_wrong_coco_types_and_non_utf8_labels_are_bad_samples(orch):  # noqa: F8
         OnboardingClient(client, "r1").upload_bundle(*bundle_from_files(files, "yolo"))
     assert e.value.code == "bad_samples" and "labels/0.txt: not UTF-8" in e.value.message
     assert str(tmp) not in e.value.message
-    assert o.store.list_robots().total == 0 and o.store.list_jobs().total == 0
+    assert o.store.list_robots().total == 0 and o.store.jobs.list().total == 0
 
 
 def test_job_query_for_an_unknown_robot_is_not_found(orch):  # noqa: F811

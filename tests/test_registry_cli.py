@@ -150,7 +150,7 @@ def test_register_and_jobs_commands(cli, tmp_path):
     assert cli("register", "robot-7", str(path), "--metrics", "[1]", "--json")[0] == 2
 
     with open_store(*cli.store_args) as s:
-        job = s.enqueue_job("robot-7", {"samples": 3})
+        job = s.jobs.enqueue("robot-7", {"samples": 3})
     code, data, _ = cli("jobs", "list", "--robot", "robot-7", "--json")
     assert code == 0 and data["items"][0]["state"] == "queued"
     code, data, _ = cli("jobs", "cancel", str(job.id), "--json")

@@ -67,16 +67,16 @@ def test_two_workers_never_claim_the_same_job(pool, registry_url, tmp_path):
     art = str(tmp_path / "artifacts")
     with open_store(registry_url, art) as s:
         s.ensure_robot("r1")
-        ids = [s.enqueue_job("r1", {"i": i}).id for i in range(24)]
+        ids = [s.jobs.enqueue("r1", {"i": i}).id for i in range(24)]
     results = _together(pool, claim_proc, [(registry_url, art, "worker-a"), (registry_url, art, "worker-b")])
     done = [(worker, jobs) for _, worker, jobs in results]
     ran = [j for _, per_worker in done for j in per_worker]
     assert sorted(ran) == sorted(ids)  # every job ran exactly once
     with open_store(registry_url, art) as s:
-        jobs = s.list_jobs("r1", page_size=100).items
+        jobs = s.jobs.list("r1", page_size=100).items
         assert {j.state for j in jobs} == {"succeeded"} and {j.attempts for j in jobs} == {1}
         for worker, mine in done:
-            assert all(s.get_job(j).result == {"worker": worker} for j in mine)
+            assert all(s.jobs.get(j).result == {"worker": worker} for j in mine)
 
 
 def test_concurrent_alias_moves_keep_a_gapless_history(registry_url, tmp_path):
@@ -140,7 +140,7 @@ def test_lease_expires_on_the_real_clock(registry_url, tmp_path):
     """The default (wall) clock, not FakeClock: a 1 us lease has run out by the next claim."""
     with open_store(registry_url, tmp_path / "artifacts") as s:
         s.ensure_robot("r1")
-        job = s.enqueue_job("r1", {})
-        assert s.claim_job("w1", lease_seconds=1e-6).id == job.id
-        again = s.claim_job("w2", lease_seconds=30)
+        job = s.jobs.enqueue("r1", {})
+        assert s.jobs.claim("w1", lease_seconds=1e-6).id == job.id
+        again = s.jobs.claim("w2", lease_seconds=30)
         assert (again.id, again.worker_id, again.attempts) == (job.id, "w2", 2)

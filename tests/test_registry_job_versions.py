@@ -20,7 +20,7 @@ except ImportError:  # tests/ imported as a package
 
 def test_registering_a_job_twice_returns_its_first_version(store):
     store.ensure_robot("r1")
-    job = store.enqueue_job("r1", {"upload": "/nowhere"})
+    job = store.jobs.enqueue("r1", {"upload": "/nowhere"})
     assert store.version_for_job(job.id) is None
     first = register(store, "r1", 1, job_id=job.id)
     store.set_alias("r1", "champion", first.version)

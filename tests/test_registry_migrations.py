@@ -69,7 +69,7 @@ def test_database_from_previous_migration_is_upgraded_with_its_data(engine, regi
         assert s.resolve("old-robot").version == 3
         assert s.resolve("old-robot/1").metrics == {"adapted": {"map": 0.5}}
         assert register(s, "old-robot", 7).version == 4
-        assert s.claim_job("w1").robot_id == "old-robot"
+        assert s.jobs.claim("w1").robot_id == "old-robot"
     assert "ix_jobs_state_lease_expiry" in {i["name"] for i in inspect(engine).get_indexes("jobs")}
 
 

@@ -294,82 +294,82 @@ def test_local_artifact_store_writes_atomically(tmp_path):
 def test_job_lifecycle_claim_heartbeat_complete(store, clock):
     store.ensure_robot("r1")
     with pytest.raises(errors.UnknownRobot):
-        store.enqueue_job("ghost", {})
-    j1 = store.enqueue_job("r1", {"samples": 40})
-    j2 = store.enqueue_job("r1", {"samples": 80})
+        store.jobs.enqueue("ghost", {})
+    j1 = store.jobs.enqueue("r1", {"samples": 40})
+    j2 = store.jobs.enqueue("r1", {"samples": 80})
     assert (j1.state, j1.attempts, j1.progress) == ("queued", 0, 0.0)
-    c = store.claim_job("w1", lease_seconds=30)
+    c = store.jobs.claim("w1", lease_seconds=30)
     assert (c.id, c.state, c.worker_id, c.attempts) == (j1.id, "running", "w1", 1)
-    assert store.claim_job("w2").id == j2.id
-    assert store.claim_job("w3") is None
+    assert store.jobs.claim("w2").id == j2.id
+    assert store.jobs.claim("w3") is None
     clock.advance(5)
-    hb = store.heartbeat(j1.id, "w1", progress=0.4, message="epoch 4/10", lease_seconds=30)
+    hb = store.jobs.heartbeat(j1.id, "w1", progress=0.4, message="epoch 4/10", lease_seconds=30)
     assert (hb.progress, hb.message) == (0.4, "epoch 4/10")
     assert (hb.lease_expiry - c.lease_expiry).total_seconds() == pytest.approx(5)
     with pytest.raises(errors.LeaseLost):
-        store.heartbeat(j1.id, "w2", progress=0.5)
+        store.jobs.heartbeat(j1.id, "w2", progress=0.5)
     with pytest.raises(errors.InvalidInput):
-        store.heartbeat(j1.id, "w1", progress=float("nan"))
-    assert store.heartbeat(j1.id, "w1", progress=1.0000001).progress == 1.0  # clamped, lease still extended
-    done = store.complete_job(j1.id, "w1", {"version": 1})
+        store.jobs.heartbeat(j1.id, "w1", progress=float("nan"))
+    assert store.jobs.heartbeat(j1.id, "w1", progress=1.0000001).progress == 1.0  # clamped, lease still extended
+    done = store.jobs.complete(j1.id, "w1", {"version": 1})
     assert (done.state, done.result, done.progress, done.finished is not None) == ("succeeded", {"version": 1}, 1.0, True)
     with pytest.raises(errors.LeaseLost):
-        store.complete_job(j1.id, "w1", {"version": 1})
-    failed = store.fail_job(j2.id, "w2", "CUDA out of memory")
+        store.jobs.complete(j1.id, "w1", {"version": 1})
+    failed = store.jobs.fail(j2.id, "w2", "CUDA out of memory")
     assert (failed.state, failed.error) == ("failed", "CUDA out of memory")
-    assert [j.id for j in store.list_jobs("r1").items] == [j2.id, j1.id]
-    assert store.list_jobs(state="succeeded").total == 1
+    assert [j.id for j in store.jobs.list("r1").items] == [j2.id, j1.id]
+    assert store.jobs.list(state="succeeded").total == 1
     with pytest.raises(errors.UnknownJob):
-        store.get_job(12345)
+        store.jobs.get(12345)
 
 
 def test_expired_lease_is_retried_by_another_worker_until_max_attempts(store, clock):
     store.ensure_robot("r1")
-    job = store.enqueue_job("r1", {}, max_attempts=2)
-    a = store.claim_job("worker-a", lease_seconds=10)
-    assert store.claim_job("worker-b", lease_seconds=10) is None  # lease still valid
+    job = store.jobs.enqueue("r1", {}, max_attempts=2)
+    a = store.jobs.claim("worker-a", lease_seconds=10)
+    assert store.jobs.claim("worker-b", lease_seconds=10) is None  # lease still valid
     clock.advance(5)
-    store.heartbeat(job.id, "worker-a", progress=0.2, lease_seconds=10)  # extends the lease to t=15
+    store.jobs.heartbeat(job.id, "worker-a", progress=0.2, lease_seconds=10)  # extends the lease to t=15
     clock.advance(9)
-    assert store.claim_job("worker-b", lease_seconds=10) is None
+    assert store.jobs.claim("worker-b", lease_seconds=10) is None
     clock.advance(2)  # worker-a died: its lease ran out at t=15
-    b = store.claim_job("worker-b", lease_seconds=10)
+    b = store.jobs.claim("worker-b", lease_seconds=10)
     assert (b.id, b.worker_id, b.attempts) == (a.id, "worker-b", 2)
     with pytest.raises(errors.LeaseLost):
-        store.heartbeat(job.id, "worker-a", progress=0.3)  # the dead worker came back: too late
+        store.jobs.heartbeat(job.id, "worker-a", progress=0.3)  # the dead worker came back: too late
     with pytest.raises(errors.LeaseLost):
-        store.complete_job(job.id, "worker-a", {})
+        store.jobs.complete(job.id, "worker-a", {})
     clock.advance(11)  # worker-b died too, and that was the last attempt
-    assert store.claim_job("worker-c") is None
-    final = store.get_job(job.id)
+    assert store.jobs.claim("worker-c") is None
+    final = store.jobs.get(job.id)
     assert final.state == "failed" and "lease expired" in final.error and final.attempts == 2
 
 
 def test_fail_with_retry_requeues_while_attempts_remain(store):
     store.ensure_robot("r1")
-    job = store.enqueue_job("r1", {}, max_attempts=2)
-    store.claim_job("w1")
-    again = store.fail_job(job.id, "w1", "TaskNet unreachable", retry=True)
+    job = store.jobs.enqueue("r1", {}, max_attempts=2)
+    store.jobs.claim("w1")
+    again = store.jobs.fail(job.id, "w1", "TaskNet unreachable", retry=True)
     assert (again.state, again.worker_id, again.error) == ("queued", None, "TaskNet unreachable")
-    assert store.claim_job("w2").attempts == 2
-    assert store.fail_job(job.id, "w2", "TaskNet unreachable", retry=True).state == "failed"
+    assert store.jobs.claim("w2").attempts == 2
+    assert store.jobs.fail(job.id, "w2", "TaskNet unreachable", retry=True).state == "failed"
 
 
 def test_cancel_stops_the_worker(store):
     store.ensure_robot("r1")
-    queued = store.enqueue_job("r1", {})
-    running = store.enqueue_job("r1", {})
-    assert store.cancel_job(queued.id, "robot retired").state == "cancelled"
-    claimed = store.claim_job("w1")
+    queued = store.jobs.enqueue("r1", {})
+    running = store.jobs.enqueue("r1", {})
+    assert store.jobs.cancel(queued.id, "robot retired").state == "cancelled"
+    claimed = store.jobs.claim("w1")
     assert claimed.id == running.id  # a cancelled job is never claimed
-    store.cancel_job(running.id)
+    store.jobs.cancel(running.id)
     with pytest.raises(errors.JobCancelled):
-        store.heartbeat(running.id, "w1", progress=0.9)
+        store.jobs.heartbeat(running.id, "w1", progress=0.9)
     with pytest.raises(errors.JobCancelled):
-        store.complete_job(running.id, "w1", {})
-    assert store.cancel_job(running.id).state == "cancelled"  # idempotent
-    done = store.enqueue_job("r1", {})
-    store.claim_job("w1")
-    store.complete_job(done.id, "w1", {})
+        store.jobs.complete(running.id, "w1", {})
+    assert store.jobs.cancel(running.id).state == "cancelled"  # idempotent
+    done = store.jobs.enqueue("r1", {})
+    store.jobs.claim("w1")
+    store.jobs.complete(done.id, "w1", {})
     with pytest.raises(errors.JobStateError):
-        store.cancel_job(done.id)
+        store.jobs.cancel(done.id)

@@ -277,7 +277,7 @@ def test_upload_as_another_robot_is_refused(secure_fleet, secure_session, orches
             client.upload_samples(samples, "hall")
         assert e.value.code == "unreachable"  # the router drops the query: no orchestrator sees it
     store = orchestrator.store
-    assert store.list_robots().total == 0 and store.list_jobs().total == 0
+    assert store.list_robots().total == 0 and store.jobs.list().total == 0
     assert orchestrator.stats["uploads_accepted"] == 0 and orchestrator.stats["chunks"] == 0
     # on its own key, x cannot claim to be y either (the orchestrator checks the message)
     bad = OnboardingClient(x, "x")
@@ -287,7 +287,7 @@ def test_upload_as_another_robot_is_refused(secure_fleet, secure_session, orches
     assert e.value.code == "bad_request"
     # y itself uploads fine
     res = OnboardingClient(secure_session("robot", "y"), "y").upload_samples(samples, "hall")
-    assert store.get_job(res.job_id).robot_id == "y" and store.list_robots().total == 1
+    assert store.jobs.get(res.job_id).robot_id == "y" and store.list_robots().total == 1
 
 
 # ------------------------------------------------------------------------------ attack 3
@@ -322,7 +322,7 @@ def test_hijacking_another_robots_upload_is_refused(secure_fleet, secure_session
     router_round_trip(x, keys.ORCHESTRATOR_PRESENCE)  # the router has handled (refused) x's queryables
     res = OnboardingClient(secure_session("robot", "w"), "w").upload_samples(_samples(), "hall")
     assert answered == []
-    assert res.job_id != 4242 and orchestrator.store.get_job(res.job_id).robot_id == "w"
+    assert res.job_id != 4242 and orchestrator.store.jobs.get(res.job_id).robot_id == "w"
     assert orchestrator.stats["uploads_accepted"] == 1
 
 

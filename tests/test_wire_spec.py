@@ -199,7 +199,7 @@ def test_spec_client_queries_the_orchestrator(tmp_path, open_session, spec_sessi
         how, type_id, header, _body = answer
         assert (how, type_id, header["code"]) == ("err", spec_client.ERROR_REPLY, "not_found"), answer
         orch.store.ensure_robot("spec-bot")
-        job = orch.store.enqueue_job("spec-bot", {"upload": "nowhere"})
+        job = orch.store.jobs.enqueue("spec-bot", {"upload": "nowhere"})
         how, type_id, header, body = spec_client.query(spec_session, "fleet/robot/spec-bot/jobs", frame, 5.0)
         assert (how, type_id, body) == ("ok", spec_client.JOB_LIST, b"")
         assert header["robot_id"] == "spec-bot"

@@ -343,7 +343,7 @@ def _fill_job_seconds(results: dict, registry_url: str, artifact_root: str) -> N
     try:
         for r in results["robots"]:
             try:
-                jobs = store.list_jobs(robot_id=r["robot_id"], page_size=10).items
+                jobs = store.jobs.list(robot_id=r["robot_id"], page_size=10).items
             except LookupError:  # a robot that never onboarded is not in the registry
                 continue
             done = [j for j in jobs if j.state == "succeeded"]

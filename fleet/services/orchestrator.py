@@ -173,7 +173,7 @@ class Orchestrator:
         """Publish every job change the registry shows (workers write progress there)."""
         while not self._stop.wait(self.config.status_poll_s):
             try:
-                jobs = self.store.list_jobs(page_size=200).items
+                jobs = self.store.jobs.list(page_size=200).items
             except Exception as e:  # registry briefly locked or down: try again next tick
                 log.warning("job poll failed: %s", e)
                 continue
@@ -255,7 +255,7 @@ class Orchestrator:
             stored = store_upload(self.store.artifacts, acc.folder)  # where every worker reads it
             payload = {**stored.payload(), "upload_id": upload_id, "n_samples": acc.n_samples,
                        "environment": env, "adaptation": dict(self.config.adaptation)}
-            job = self.store.enqueue_job(robot, payload, max_attempts=self.config.job_max_attempts)
+            job = self.store.jobs.enqueue(robot, payload, max_attempts=self.config.job_max_attempts)
         except Exception:
             log.exception("registering upload %s failed", upload_id)
             self.uploads.remove_accepted(acc)
@@ -278,7 +278,7 @@ class Orchestrator:
 
     def _jobs(self, robot: str, payload: bytes) -> wire.JobList:
         msg = wire.decode(payload, wire.JobStatusQuery)
-        jobs = self.store.list_jobs(robot_id=robot, page_size=200).items
+        jobs = self.store.jobs.list(robot_id=robot, page_size=200).items
         if msg.job_id is not None:
             jobs = [j for j in jobs if j.id == msg.job_id]
             if not jobs:

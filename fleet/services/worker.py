@@ -4,7 +4,7 @@ Any number of workers, on any machines sharing the registry URL and the artifact
 ``artifact_root = "registry"`` the registry database itself holds the accepted uploads and the
 adapters: no shared folder, fleet/services/upload_blobs.py), may run at once:
 
-1. ``claim_job(worker_id, lease)`` takes one queued job atomically (or a running one whose
+1. ``store.jobs.claim(worker_id, lease)`` takes one queued job atomically (or a running one whose
    worker stopped heart-beating: its lease expired, so it is retried).
 2. A heartbeat thread renews the lease and writes progress; if the registry says the lease is
    lost (another worker took over, or the job was cancelled) the adaptation is cancelled.
@@ -124,7 +124,7 @@ class _Heartbeat(threading.Thread):
         cfg = self.worker.config
         while not self.stop_event.wait(cfg.heartbeat_s):
             try:
-                self.worker.store.heartbeat(self.job.id, self.worker.worker_id, self.progress, self.message,
+                self.worker.store.jobs.heartbeat(self.job.id, self.worker.worker_id, self.progress, self.message,
                                             lease_seconds=cfg.lease_seconds)
             except LeaseLost as e:
                 self.lost = str(e)
@@ -195,7 +195,7 @@ class Worker:
             if self.config.max_jobs is not None and self.jobs_done >= self.config.max_jobs:
                 return 0
             try:
-                job = self.store.claim_job(self.worker_id, self.config.lease_seconds)
+                job = self.store.jobs.claim(self.worker_id, self.config.lease_seconds)
             except Exception as e:
                 log.warning("claim failed: %s", e)
                 job = None
@@ -253,7 +253,7 @@ class Worker:
                         extra={"event": "job_failed", "job_id": job.id, "requeued": retry})
             metrics.JOBS.labels("requeued" if retry else "failed").inc()
             try:
-                self.store.fail_job(job.id, self.worker_id, f"{err}\n{detail}"[:8000], retry=retry)
+                self.store.jobs.fail(job.id, self.worker_id, f"{err}\n{detail}"[:8000], retry=retry)
             except Exception as e2:
                 log.warning("could not record the failure of job %s: %s", job.id, e2)
             self._status(job, "queued" if retry else "failed", hb.progress, "requeued" if retry else "failed",
@@ -264,7 +264,7 @@ class Worker:
         result["seconds_total"] = round(time.monotonic() - t0, 3)
 
         try:
-            self.store.complete_job(job.id, self.worker_id, result)
+            self.store.jobs.complete(job.id, self.worker_id, result)
         except LeaseLost as e:
             log.warning("worker %s: job %s finished after its lease was lost: %s", self.worker_id, job.id, e,
                         extra={"event": "job_lease_lost", "job_id": job.id})

@@ -114,7 +114,7 @@ class Fleet:
 
     def jobs(self, robot: str) -> list:
         try:
-            return self.store.list_jobs(robot_id=robot).items
+            return self.store.jobs.list(robot_id=robot).items
         except LookupError:
             return []
 

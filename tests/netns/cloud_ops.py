@@ -14,8 +14,8 @@ def main() -> int:
         print(f"unknown verb {verb!r}", file=sys.stderr)
         return 2
     with open_store(url, "registry") as store:
-        [last] = store.list_jobs(robot_id=robot, page_size=1).items
-        print(store.enqueue_job(robot, dict(last.payload)).id, flush=True)
+        [last] = store.jobs.list(robot_id=robot, page_size=1).items
+        print(store.jobs.enqueue(robot, dict(last.payload)).id, flush=True)
     return 0
 
 

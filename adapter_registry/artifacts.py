@@ -80,6 +80,9 @@ class ArtifactStore(ABC):
     def iter_blobs(self) -> Iterator[tuple[str, int, float]]:
         """Every stored blob as (sha256, size, age in seconds), for garbage collection."""
 
+    def close(self) -> None:  # noqa: B027 - optional hook
+        """Release connections (a folder has none)."""
+
 
 def _check_digest(sha256: str) -> str:
     if len(sha256) != 64 or any(c not in "0123456789abcdef" for c in sha256):

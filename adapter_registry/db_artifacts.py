@@ -20,7 +20,7 @@ from datetime import datetime, timezone
 from sqlalchemy import delete, select, update
 from sqlalchemy.exc import IntegrityError
 
-from adapter_registry import db
+from adapter_registry import db, engines
 from adapter_registry.artifacts import ArtifactInfo, ArtifactStore, _check_digest
 from adapter_registry.errors import ArtifactCorruptError, ArtifactMissingError
 from adapter_registry.models import ArtifactBlobRow
@@ -34,17 +34,17 @@ def _now() -> datetime:
 
 class DatabaseArtifactStore(ArtifactStore):
     """Blobs in the database at ``url`` (the registry's own URL, typically), whose schema is
-    migrated to head on open like the registry's."""
+    migrated to head on open like the registry's; on the process's engine for that URL
+    (adapter_registry/engines.py), which the registry's store shares."""
 
     def __init__(self, url: str, *, migrate: bool = True):
         self.url = db.normalize_url(url)
-        self.engine = db.make_engine(self.url)
+        self._engine_lease = engines.lease(self.url, migrate=migrate)
+        self.engine = self._engine_lease.engine
         self._write_engine = db.write_engine(self.engine)
-        if migrate:
-            db.upgrade(self.engine)
 
     def close(self) -> None:
-        self.engine.dispose()
+        self._engine_lease.release()
 
     def put(self, data: bytes) -> ArtifactInfo:
         data = bytes(data)

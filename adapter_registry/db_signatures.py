@@ -4,18 +4,19 @@ from __future__ import annotations
 
 from sqlalchemy import delete, select
 
-from adapter_registry import db
+from adapter_registry import db, engines
 from adapter_registry.models import ArtifactSignatureRow as Row
 from adapter_registry.store import check_robot_id
 
 
 class DatabaseSignatureStore:
-    """The same two methods on the ``artifact_signatures`` table (registry migration 0004)."""
+    """The same two methods on the ``artifact_signatures`` table (registry migration 0004), on
+    the process's engine for ``url`` (adapter_registry/engines.py), shared with the registry."""
 
     def __init__(self, url: str):
-        self.engine = db.make_engine(db.normalize_url(url))
+        self._engine_lease = engines.lease(url)
+        self.engine = self._engine_lease.engine
         self._write_engine = db.write_engine(self.engine)
-        db.upgrade(self.engine)
 
     def put(self, robot_id: str, version: int, sha256: str, signature: str) -> None:
         check_robot_id(robot_id)
@@ -31,4 +32,4 @@ class DatabaseSignatureStore:
         return None if row is None or row.sha256 != sha256 else row.signature
 
     def close(self) -> None:
-        self.engine.dispose()
+        self._engine_lease.release()

@@ -25,7 +25,7 @@ from typing import Any, TypeVar
 from sqlalchemy import Connection, and_, bindparam, func, select, update
 from sqlalchemy.orm import Session
 
-from adapter_registry import db
+from adapter_registry import db, engines
 from adapter_registry.artifacts import ArtifactStore, check_safetensors
 from adapter_registry.entities import (BASE_MODEL_KINDS, CHAMPION, R2SNET, TASKNET, AdapterVersion, AliasEvent,
                                        BaseModel, GcReport, Page, Robot, VersionDiff)
@@ -64,9 +64,11 @@ MAX_ARTIFACT_BYTES = 2 * 1024**3
 
 class SqlAlchemyAdapterStore(AdapterStore):
     def __init__(self, url: str, artifact_store: ArtifactStore, *, clock: Callable[[], datetime] | None = None,
-                 sqlite_synchronous: str = "FULL", migrate: bool = True):
+                 sqlite_synchronous: str | None = None, migrate: bool = True):
         self.url = db.normalize_url(url)
-        self.engine = db.make_engine(self.url, synchronous=sqlite_synchronous)
+        # the process's one engine for this URL, shared with a database artifact / signature store
+        self._engine_lease = engines.lease(self.url, migrate=migrate, sqlite_synchronous=sqlite_synchronous)
+        self.engine = self._engine_lease.engine
         self.transactions = Transactions(self.engine)
         self._read, self._read_core, self._write = (self.transactions.read, self.transactions.read_core,
                                                     self.transactions.write)
@@ -74,14 +76,10 @@ class SqlAlchemyAdapterStore(AdapterStore):
         self.artifacts = artifact_store
         self._now = clock or utcnow
         self.jobs = SqlJobQueue(self.transactions, self._now)
-        if migrate:
-            db.upgrade(self.engine)
 
     def close(self) -> None:
-        self.engine.dispose()
-        close_artifacts = getattr(self.artifacts, "close", None)  # a database artifact store's engine
-        if close_artifacts is not None:
-            close_artifacts()
+        self._engine_lease.release()
+        self.artifacts.close()
 
     def _lock_robot(self, s: Session, robot_id: str) -> RobotRow:
         q = select(RobotRow).where(RobotRow.id == robot_id)

@@ -13,11 +13,12 @@ import numpy as np
 import pytest
 from sqlalchemy import inspect, text
 
-from adapter_registry import db
+from adapter_registry import db, engines
 from adapter_registry.db_artifacts import DatabaseArtifactStore
 from adapter_registry.db_signatures import DatabaseSignatureStore
 from adapter_registry.errors import ArtifactCorruptError, ArtifactMissingError, InvalidInput
 from adapter_registry.opening import open_signature_store, open_store
+from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
 from fleet.services.registry_access import open_registry
 from fleet.services.upload_blobs import UploadBlobError, read_upload, store_upload
 from fleet.services.worker import Worker, WorkerConfig
@@ -125,6 +126,7 @@ def test_worker_on_another_host_adapts_from_the_store_alone(registry_url, tmp_pa
     try:
         w = Worker(cfg, zenoh_session, store=store, tasknet=_FakeTaskNet(), adapt_fn=_fake_adapt(GOOD), refiner_loader=fake_loader)
         w.run(threading.Event())
+        w.close()
         done = store.jobs.get(job.id)
         assert done.state == "succeeded", done.error
         assert done.result["n_samples"] == 5
@@ -150,3 +152,21 @@ def test_migration_0004_up_and_down_keeps_the_registry(registry_url, tmp_path):
         assert db.current_revision(engine) == "0004"
     finally:
         engine.dispose()
+
+
+def test_services_share_one_engine_and_close_it_when_they_stop(registry_url, tmp_path, zenoh_session):
+    """The orchestrator and a worker in one process, artifacts in the registry database: one
+    engine for the store, the blobs and the signatures of both; gone once both have stopped."""
+    url = db.normalize_url(registry_url)
+    orch = Orchestrator(OrchestratorConfig(registry_url=registry_url, artifact_root="registry",
+                                           upload_root=str(tmp_path / "up")), session=None)
+    worker = Worker(WorkerConfig(worker_id="w-engine", registry_url=registry_url, artifact_root="registry"),
+                    zenoh_session, tasknet=_FakeTaskNet())
+    try:
+        assert orch.store.engine is orch.store.artifacts.engine is orch.signatures.engine is worker.signatures.engine
+        assert worker.store.engine is orch.store.engine
+    finally:
+        orch.stop()
+        assert url in engines.shared_urls()  # the worker still holds it
+        worker.close()
+    assert url not in engines.shared_urls()

@@ -103,8 +103,6 @@ def fleet(tmp_path_factory, secure_fleet, module_secure_sessions, base_r2snet, m
             worker.tasknet.close()
             orch.stop()
             responder.stop()
-            worker.store.close()
-            orch.store.close()
 
 
 def _robot(fleet, rid, upload, wait_s=120.0, onboard=True):

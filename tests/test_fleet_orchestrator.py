@@ -37,7 +37,6 @@ def orch(tmp_path, open_session, migrated_registry):
     wait_for_token(client, keys.ORCHESTRATOR_PRESENCE)
     yield o, client, tmp_path
     o.stop()
-    o.store.close()
 
 
 def test_upload_registers_robot_and_enqueues_job(orch):

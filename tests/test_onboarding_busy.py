@@ -33,7 +33,6 @@ def orch(tmp_path, open_session, migrated_registry):
     wait_for_token(client, keys.ORCHESTRATOR_PRESENCE)
     yield o, client
     o.stop()
-    o.store.close()
 
 
 def _hold_slots(client, n: int) -> list[tuple[str, str]]:

@@ -79,7 +79,6 @@ def orchestrator(tmp_path, secure_fleet, secure_session, migrated_registry):
         yield orch
     finally:
         orch.stop()
-        orch.store.close()
 
 
 def _register_signed(fleet, orch, robot: str, data: bytes):

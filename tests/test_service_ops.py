@@ -214,7 +214,6 @@ def test_orchestrator_metrics(endpoint, tmp_path, open_session, migrated_registr
         wait_until(counted, what="the jobs query counted in the metrics")
     finally:
         orch.stop()
-        orch.store.close()
     assert ("fleet_queue_depth", frozenset({("queue", "open_uploads")})) in after
 
 

@@ -206,4 +206,3 @@ def test_spec_client_queries_the_orchestrator(tmp_path, open_session, spec_sessi
         assert [(j["job_id"], j["state"]) for j in header["jobs"]] == [(job.id, "queued")]
     finally:
         orch.stop()
-        orch.store.close()

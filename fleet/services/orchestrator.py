@@ -98,6 +98,7 @@ class Orchestrator:
     def __init__(self, config: OrchestratorConfig, session: Any, store: Any | None = None):
         self.config = config
         self.session = session
+        self._owns_store = store is None  # then stop() closes it
         self.store = store or open_registry(config.registry_url, config.artifact_root)
         cleaned = clean_staging(config.upload_root)  # a previous orchestrator's abandoned uploads
         if cleaned.entries:
@@ -149,6 +150,11 @@ class Orchestrator:
                 pass
         self._publishers.clear()
         self.uploads.close()
+        # the registry's connections: one engine per database URL per process
+        # (adapter_registry/engines.py), disposed when its last store closes
+        self.signatures.close()
+        if self._owns_store:
+            self.store.close()
 
     def __enter__(self) -> "Orchestrator":
         return self.start()
@@ -356,7 +362,5 @@ def run(config: OrchestratorConfig, stop: threading.Event | None = None) -> int:
                     pass
                 log.info("orchestrator stopping: %s", orch.stats, extra={"event": "stopping", "stats": dict(orch.stats)})
     finally:
-        close = getattr(store, "close", None)
-        if close:
-            close()
+        store.close()
     return 0

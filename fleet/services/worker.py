@@ -143,6 +143,7 @@ class Worker:
         self.session = session
         self.worker_id = config.worker_id or default_worker_id()
         keys.check_id(self.worker_id, "worker id")
+        self._owns_store = store is None  # then close() closes it
         if store is None:
             store = open_registry(config.registry_url, config.artifact_root)
         self.store = store
@@ -187,6 +188,8 @@ class Worker:
                 pass
         self._publishers.clear()
         self.signatures.close()
+        if self._owns_store:
+            self.store.close()
 
     # ------------------------------------------------------------------ main loop
     def run(self, stop: threading.Event) -> int:
@@ -460,4 +463,3 @@ def run(config: WorkerConfig, stop: threading.Event | None = None) -> int:
         finally:
             worker.close()
             worker.tasknet.close()
-            worker.store.close()

@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from fleet.services.adapter_listing import answer_versions
+from fleet.services.counters import Counters
 from fleet.services.registry_access import open_registry, open_signatures
 from fleet.services.staging import clean_staging
 from fleet.services.upload_blobs import store_upload
@@ -117,7 +118,8 @@ class Orchestrator:
         self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="commit")
         self._seen: dict[int, tuple] = {}
         self._poller: threading.Thread | None = None
-        self.stats = {"uploads_accepted": 0, "uploads_refused": 0, "chunks": 0, "adapter_chunks": 0}
+        # bumped by the onboarding and fetch callbacks and the commit pool: threads of their own
+        self.stats = Counters("uploads_accepted", "uploads_refused", "chunks", "adapter_chunks")
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "Orchestrator":
@@ -237,7 +239,7 @@ class Orchestrator:
                 _reply(query, wire.UploadAck(upload_id, 0, manifest.n_chunks))
             elif isinstance(msg, wire.OnboardChunk):
                 received, n_chunks = self.uploads.chunk(robot, msg.upload_id, msg.index, msg.data)
-                self.stats["chunks"] += 1
+                self.stats.add("chunks")
                 _reply(query, wire.UploadAck(msg.upload_id, received, n_chunks))
             elif isinstance(msg, wire.OnboardCommit):
                 _reply(query, self._commit(robot, msg.upload_id))
@@ -245,7 +247,7 @@ class Orchestrator:
                 self.uploads.abort(robot, msg.upload_id)
                 _reply(query, wire.UploadAck(msg.upload_id, 0, 0))
         except UploadError as e:
-            self.stats["uploads_refused"] += e.code not in ("busy",)
+            self.stats.add("uploads_refused", e.code not in ("busy",))
             log.warning("upload refused (%s): %s", e.code, str(e))
             retry_after = self.config.busy_retry_after_s if e.code == "busy" else None
             _reply_err(query, wire.UploadError(e.code, str(e), upload_id, retry_after))
@@ -267,7 +269,7 @@ class Orchestrator:
             self.uploads.remove_accepted(acc)
             raise UploadError("internal", INTERNAL_MESSAGE) from None
         self.uploads.remove_accepted(acc)  # the job reads the artifact store's copy: no local folder is kept
-        self.stats["uploads_accepted"] += 1
+        self.stats.add("uploads_accepted")
         metrics.JOBS.labels("queued").inc()
         log.info("upload %s from %s accepted: %d samples, job %s", upload_id, robot, acc.n_samples, job.id)
         try:
@@ -329,7 +331,7 @@ class Orchestrator:
         if msg.index >= n:
             raise wire.WireError(f"chunk {msg.index} outside 0..{n - 1}")
         part = data[msg.index * msg.chunk_size:(msg.index + 1) * msg.chunk_size]
-        self.stats["adapter_chunks"] += 1
+        self.stats.add("adapter_chunks")
         signature = self.signatures.get(robot, int(version), ver.artifact_sha256) if msg.index == 0 else None
         return wire.AdapterChunk(robot, int(version), ver.artifact_sha256, len(data), msg.index, n, msg.chunk_size,
                                  ver.metrics if msg.index == 0 else None, part, signature)
@@ -360,7 +362,8 @@ def run(config: OrchestratorConfig, stop: threading.Event | None = None) -> int:
                          extra={"event": "ready"})
                 while not stop.wait(0.5):
                     pass
-                log.info("orchestrator stopping: %s", orch.stats, extra={"event": "stopping", "stats": dict(orch.stats)})
+                stats = orch.stats.snapshot()
+                log.info("orchestrator stopping: %s", stats, extra={"event": "stopping", "stats": stats})
     finally:
         store.close()
     return 0

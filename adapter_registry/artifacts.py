@@ -24,6 +24,9 @@ from pathlib import Path
 
 from adapter_registry.errors import ArtifactCorruptError, ArtifactMissingError, InvalidArtifact, InvalidInput
 
+__all__ = ["ArtifactInfo", "ArtifactStore", "LocalArtifactStore", "check_digest", "check_safetensors",
+           "MAX_SAFETENSORS_HEADER"]
+
 MAX_SAFETENSORS_HEADER = 100 * 1024 * 1024  # the safetensors format's own limit
 
 
@@ -84,7 +87,7 @@ class ArtifactStore(ABC):
         """Release connections (a folder has none)."""
 
 
-def _check_digest(sha256: str) -> str:
+def check_digest(sha256: str) -> str:
     if len(sha256) != 64 or any(c not in "0123456789abcdef" for c in sha256):
         raise InvalidInput(f"not a sha256 hex digest: {sha256!r}")
     return sha256
@@ -99,7 +102,7 @@ class LocalArtifactStore(ArtifactStore):
         self._tmp = self.root / "tmp"
 
     def path(self, sha256: str) -> Path:
-        _check_digest(sha256)
+        check_digest(sha256)
         return self._blobs / sha256[:2] / f"{sha256}{self.SUFFIX}"
 
     def put(self, data: bytes) -> ArtifactInfo:

@@ -18,6 +18,8 @@ from typing import Any, Callable
 from adapter_registry.errors import EXIT_FAILURE, InvalidInput, RegistryError, UnknownAlias, UnknownRobot
 from adapter_registry.store import parse_ref
 
+__all__ = ["register", "main"]
+
 EXAMPLES = """examples:
   fleet registry robots list --page 2 --page-size 100 --json
   fleet registry versions list robot-7

@@ -16,6 +16,10 @@ from pathlib import Path
 from sqlalchemy import Engine, create_engine, event, inspect, text
 from sqlalchemy.engine import make_url
 
+__all__ = ["normalize_url", "sqlite_path", "make_engine", "write_engine", "current_revision", "upgrade",
+           "downgrade", "database_size_bytes", "MIGRATIONS_DIR", "HEAD_REVISION", "DEFAULT_URL",
+           "SQLITE_BUSY_TIMEOUT_S"]
+
 MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
 HEAD_REVISION = "0004"
 DEFAULT_URL = "sqlite:///.fleet/registry.db"

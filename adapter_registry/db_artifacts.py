@@ -21,9 +21,11 @@ from sqlalchemy import delete, select, update
 from sqlalchemy.exc import IntegrityError
 
 from adapter_registry import db, engines
-from adapter_registry.artifacts import ArtifactInfo, ArtifactStore, _check_digest
+from adapter_registry.artifacts import ArtifactInfo, ArtifactStore, check_digest
 from adapter_registry.errors import ArtifactCorruptError, ArtifactMissingError
 from adapter_registry.models import ArtifactBlobRow
+
+__all__ = ["DatabaseArtifactStore", "URI_PREFIX"]
 
 URI_PREFIX = "db:sha256:"
 
@@ -70,7 +72,7 @@ class DatabaseArtifactStore(ArtifactStore):
         raise AssertionError("unreachable")
 
     def get(self, sha256: str) -> bytes:
-        _check_digest(sha256)
+        check_digest(sha256)
         with self.engine.connect() as conn:
             stored = conn.execute(select(ArtifactBlobRow.data).where(ArtifactBlobRow.sha256 == sha256)).scalar()
         if stored is None:
@@ -82,12 +84,12 @@ class DatabaseArtifactStore(ArtifactStore):
         return data
 
     def exists(self, sha256: str) -> bool:
-        _check_digest(sha256)
+        check_digest(sha256)
         with self.engine.connect() as conn:
             return conn.execute(select(ArtifactBlobRow.sha256).where(ArtifactBlobRow.sha256 == sha256)).first() is not None
 
     def delete(self, sha256: str) -> int:
-        _check_digest(sha256)
+        check_digest(sha256)
         with self._write_engine.begin() as conn:
             size = conn.execute(select(ArtifactBlobRow.size).where(ArtifactBlobRow.sha256 == sha256)).scalar()
             if size is None:

@@ -8,6 +8,8 @@ from adapter_registry import db, engines
 from adapter_registry.models import ArtifactSignatureRow as Row
 from adapter_registry.store import check_robot_id
 
+__all__ = ["DatabaseSignatureStore"]
+
 
 class DatabaseSignatureStore:
     """The same two methods on the ``artifact_signatures`` table (registry migration 0004), on

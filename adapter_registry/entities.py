@@ -8,6 +8,10 @@ from dataclasses import dataclass, field
 from datetime import datetime
 from typing import Any, Generic, TypeVar
 
+__all__ = ["Robot", "BaseModel", "AdapterVersion", "AliasEvent", "Job", "Page", "MetricDelta", "VersionDiff",
+           "GcReport", "QUEUED", "RUNNING", "SUCCEEDED", "FAILED", "CANCELLED", "JOB_STATES",
+           "TERMINAL_JOB_STATES", "TASKNET", "R2SNET", "BASE_MODEL_KINDS", "CHAMPION"]
+
 T = TypeVar("T")
 
 # Job states. Terminal states never change again.

@@ -3,6 +3,12 @@ guess: 1 runtime failure, 2 bad input, 3 not found, 4 corrupt or missing artifac
 (the request is valid but the current state does not allow it)."""
 from __future__ import annotations
 
+__all__ = ["RegistryError", "RegistryBusy", "InvalidInput", "InvalidArtifact", "NotFound", "UnknownRobot",
+           "UnknownVersion", "UnknownAlias", "UnknownBaseModel", "UnknownJob", "Conflict",
+           "NothingToRollback", "ChecksumMismatch", "JobStateError", "LeaseLost", "JobCancelled",
+           "ArtifactCorruptError", "ArtifactMissingError", "EXIT_OK", "EXIT_FAILURE", "EXIT_USAGE",
+           "EXIT_NOT_FOUND", "EXIT_CORRUPT", "EXIT_CONFLICT"]
+
 EXIT_OK = 0
 EXIT_FAILURE = 1
 EXIT_USAGE = 2

@@ -22,6 +22,8 @@ from adapter_registry.models import JobRow
 from adapter_registry.store import JobQueue, check_page, check_robot_id
 from adapter_registry.transactions import Retry, Transactions, check_json, require_robot
 
+__all__ = ["SqlJobQueue"]
+
 
 class SqlJobQueue(JobQueue):
     """The job queue on ``transactions``' database; ``clock() -> aware UTC datetime``."""

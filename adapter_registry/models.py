@@ -22,6 +22,9 @@ from sqlalchemy.types import TypeDecorator
 
 from adapter_registry.entities import AdapterVersion, AliasEvent, BaseModel, Job, Robot
 
+__all__ = ["Base", "RobotRow", "BaseModelRow", "AdapterVersionRow", "AliasRow", "AliasHistoryRow", "JobRow",
+           "ArtifactBlobRow", "ArtifactSignatureRow", "UTCDateTime", "JSONType", "NAMING"]
+
 # Stable constraint names, so migrations can refer to them on every backend.
 NAMING = {
     "ix": "ix_%(table_name)s_%(column_0_N_name)s",

@@ -17,6 +17,9 @@ from adapter_registry.db_signatures import DatabaseSignatureStore
 from adapter_registry.signatures import LocalSignatureStore
 from adapter_registry.sqlalchemy_store import SqlAlchemyAdapterStore
 
+__all__ = ["open_store", "open_artifact_store", "open_signature_store", "default_url",
+           "default_artifact_root", "is_database_spec", "database_url", "REGISTRY_DATABASE"]
+
 # ``artifact_root`` values that name a database instead of a folder (open_artifact_store).
 REGISTRY_DATABASE = "registry"
 _DATABASE_PREFIXES = ("sqlite:///", "postgresql://", "postgres://", "postgresql+psycopg://")

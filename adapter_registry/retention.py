@@ -12,6 +12,9 @@ from sqlalchemy.orm import Session
 
 from adapter_registry.models import AdapterVersionRow, AliasHistoryRow, AliasRow, JobRow
 
+__all__ = ["live_versions", "rollback_target", "prune_versions", "referenced_blobs", "sweep_blobs",
+           "ARTIFACT_GRACE_S"]
+
 ARTIFACT_GRACE_S = 3600.0  # gc leaves unreferenced blobs younger than this (a registration may be mid-flight)
 
 

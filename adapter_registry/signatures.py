@@ -22,6 +22,8 @@ from pathlib import Path
 
 from adapter_registry.store import check_robot_id
 
+__all__ = ["LocalSignatureStore"]
+
 
 class LocalSignatureStore:
     """Signatures as files under ``<artifact_root>/signatures`` (the folder artifact store's

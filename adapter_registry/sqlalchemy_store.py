@@ -38,6 +38,8 @@ from adapter_registry.retention import (ARTIFACT_GRACE_S, live_versions, prune_v
 from adapter_registry.store import AdapterStore, check_alias, check_page, check_robot_id, parse_ref
 from adapter_registry.transactions import Transactions, check_json, require_robot, utcnow
 
+__all__ = ["SqlAlchemyAdapterStore", "MAX_ARTIFACT_BYTES"]
+
 T = TypeVar("T")
 
 # Hot read paths (champion lookup, get version, version pages) use Core statements built once:

@@ -13,10 +13,13 @@ from dataclasses import dataclass
 from os import PathLike
 from typing import Any
 
+from adapter_registry.artifacts import ArtifactStore
 from adapter_registry.entities import (CHAMPION, AdapterVersion, AliasEvent, BaseModel, GcReport, Job, Page,
                                        Robot, VersionDiff)
-from adapter_registry.artifacts import ArtifactStore
 from adapter_registry.errors import InvalidInput
+
+__all__ = ["AdapterStore", "JobQueue", "Ref", "parse_ref", "check_robot_id", "check_alias", "check_page",
+           "ROBOT_ID_RE", "ALIAS_RE", "MAX_PAGE_SIZE"]
 
 ROBOT_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._:-]{0,127}$")
 ALIAS_RE = re.compile(r"^[a-z][a-z0-9_-]{0,63}$")

@@ -24,6 +24,8 @@ from adapter_registry import db
 from adapter_registry.errors import InvalidInput, RegistryBusy, UnknownRobot
 from adapter_registry.models import RobotRow
 
+__all__ = ["Transactions", "Retry", "check_json", "require_robot", "is_transient", "utcnow", "WRITE_ATTEMPTS"]
+
 T = TypeVar("T")
 WRITE_ATTEMPTS = 10
 

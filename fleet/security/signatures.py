@@ -28,6 +28,9 @@ class SignatureStore(Protocol):
     def get(self, robot_id: str, version: int, sha256: str) -> str | None:
         """The stored signature of this version if it is for these bytes, else None."""
 
+    def close(self) -> None:
+        """Release what the store holds (a database connection pool)."""
+
 
 class AdapterSigner:
     """The worker side: sign (robot, version, sha256) with the fleet's key and store it."""

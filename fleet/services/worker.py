@@ -125,7 +125,7 @@ class _Heartbeat(threading.Thread):
         while not self.stop_event.wait(cfg.heartbeat_s):
             try:
                 self.worker.store.jobs.heartbeat(self.job.id, self.worker.worker_id, self.progress, self.message,
-                                            lease_seconds=cfg.lease_seconds)
+                                                 lease_seconds=cfg.lease_seconds)
             except LeaseLost as e:
                 self.lost = str(e)
                 self.cancel.set()

@@ -39,9 +39,9 @@ class DatabaseArtifactStore(ArtifactStore):
     migrated to head on open like the registry's; on the process's engine for that URL
     (adapter_registry/engines.py), which the registry's store shares."""
 
-    def __init__(self, url: str, *, migrate: bool = True):
+    def __init__(self, url: str, *, migrate: bool = True, sqlite_synchronous: str | None = None):
         self.url = db.normalize_url(url)
-        self._engine_lease = engines.lease(self.url, migrate=migrate)
+        self._engine_lease = engines.lease(self.url, migrate=migrate, sqlite_synchronous=sqlite_synchronous)
         self.engine = self._engine_lease.engine
         self._write_engine = db.write_engine(self.engine)
 

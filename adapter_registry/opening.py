@@ -35,12 +35,14 @@ def database_url(spec: str, registry_url: str) -> str:
     return registry_url if spec == REGISTRY_DATABASE else spec
 
 
-def open_artifact_store(spec: str | os.PathLike[str], registry_url: str) -> ArtifactStore:
+def open_artifact_store(spec: str | os.PathLike[str], registry_url: str, *,
+                        sqlite_synchronous: str | None = None) -> ArtifactStore:
     """The artifact store an ``artifact_root`` setting names: ``"registry"`` (blobs in the
     registry database itself), a database URL (``sqlite:///...``, ``postgresql://...``), or a
-    folder (``LocalArtifactStore``; shared only by processes that see that folder)."""
+    folder (``LocalArtifactStore``; shared only by processes that see that folder).
+    ``sqlite_synchronous``: as the registry's (adapter_registry/engines.py)."""
     if is_database_spec(spec):
-        return DatabaseArtifactStore(database_url(str(spec), registry_url))
+        return DatabaseArtifactStore(database_url(str(spec), registry_url), sqlite_synchronous=sqlite_synchronous)
     return LocalArtifactStore(spec)
 
 
@@ -70,6 +72,14 @@ def open_store(url: str | None = None, artifact_root: str | os.PathLike[str] | N
     ``artifact_root`` (default: $FLEET_ARTIFACT_ROOT, else ``artifacts/`` beside a SQLite file,
     else .fleet/artifacts)."""
     url = db.normalize_url(url or default_url())
-    if artifact_store is None:  # a folder, or "registry" / a database URL (adapter_registry/db_artifacts.py)
-        artifact_store = open_artifact_store(artifact_root if artifact_root is not None else default_artifact_root(url), url)
-    return SqlAlchemyAdapterStore(url, artifact_store, **kwargs)
+    if artifact_store is not None:
+        return SqlAlchemyAdapterStore(url, artifact_store, **kwargs)
+    # a folder, or "registry" / a database URL (adapter_registry/db_artifacts.py)
+    # the same SQLite mode: with the blobs in the registry database both stores share one engine
+    artifacts = open_artifact_store(artifact_root if artifact_root is not None else default_artifact_root(url), url,
+                                    sqlite_synchronous=kwargs.get("sqlite_synchronous"))
+    try:
+        return SqlAlchemyAdapterStore(url, artifacts, **kwargs)
+    except BaseException:
+        artifacts.close()  # its lease on the engine, when the blobs are in the database
+        raise

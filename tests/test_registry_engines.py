@@ -111,12 +111,16 @@ def test_threads_opening_one_url_at_once_share_one_engine_and_one_upgrade(regist
     assert not _shared(registry_url)
 
 
-def test_an_engine_open_with_another_sqlite_mode_is_refused(tmp_path):
+def test_one_engine_one_sqlite_mode(tmp_path):
     url = f"sqlite:///{tmp_path}/registry.db"
-    with open_store(url, tmp_path / "artifacts"):
-        with pytest.raises(ValueError, match="synchronous=FULL, not NORMAL"):
-            open_store(url, tmp_path / "artifacts", sqlite_synchronous="NORMAL")
-        assert _shared(url)  # the refused open took no lease: closing the first one below releases it
+    with open_store(url, "registry", sqlite_synchronous="NORMAL") as s:
+        assert s.engine is s.artifacts.engine
+        with s.engine.connect() as conn:
+            assert conn.exec_driver_sql("PRAGMA synchronous").scalar() == 1  # NORMAL
+        blobs_url = f"sqlite:///{tmp_path}/blobs.db"  # artifacts in a database of their own
+        with pytest.raises(ValueError, match="synchronous=NORMAL, not FULL"):
+            open_store(url, blobs_url, sqlite_synchronous="FULL")
+        assert _shared(url) and not _shared(blobs_url)  # the refused open gave its artifact store's lease back
     assert not _shared(url)
 
 

@@ -19,6 +19,8 @@ from adapter_registry import DEFAULT_URL
 from adapter_registry.errors import EXIT_FAILURE, InvalidInput, RegistryError, UnknownAlias, UnknownRobot
 from adapter_registry.store import parse_ref
 
+__all__ = ["register", "main"]
+
 EXAMPLES = """examples:
   fleet registry robots list --page 2 --page-size 100 --json
   fleet registry versions list robot-7
@@ -134,7 +136,7 @@ def _run(args: argparse.Namespace, func: Callable[..., int]) -> int:
 
     try:
         # lazy: loads SQLAlchemy; a command loads only what it runs
-        from adapter_registry.sqlalchemy_store import open_store
+        from adapter_registry.opening import open_store
 
         store = open_store(args.db, args.artifacts)
     except (RegistryError, SQLAlchemyError, ValueError, OSError) as exc:
@@ -402,14 +404,14 @@ def _register(store: Any, args: argparse.Namespace) -> int:
 
 
 def _jobs_list(store: Any, args: argparse.Namespace) -> int:
-    page = store.list_jobs(args.robot, args.state, args.page, args.page_size)
+    page = store.jobs.list(args.robot, args.state, args.page, args.page_size)
     return _print_page(args, page, "jobs", ["JOB", "ROBOT", "STATE", "ATTEMPTS", "PROGRESS", "WORKER", "MESSAGE", "ERROR"],
                        lambda j: [j.id, j.robot_id, j.state, j.attempts, f"{j.progress:.2f}", j.worker_id, j.message,
                                   j.error])
 
 
 def _jobs_show(store: Any, args: argparse.Namespace) -> int:
-    j = store.get_job(args.job_id)
+    j = store.jobs.get(args.job_id)
     if args.json:
         _emit(j.to_dict())
     else:
@@ -419,7 +421,7 @@ def _jobs_show(store: Any, args: argparse.Namespace) -> int:
 
 
 def _jobs_cancel(store: Any, args: argparse.Namespace) -> int:
-    j = store.cancel_job(args.job_id, args.reason)
+    j = store.jobs.cancel(args.job_id, args.reason)
     _emit(j.to_dict()) if args.json else _log(f"job {j.id}: {j.state}")
     return 0
 

@@ -20,10 +20,12 @@ from datetime import datetime, timezone
 from sqlalchemy import delete, select, update
 from sqlalchemy.exc import IntegrityError
 
-from adapter_registry import db
-from adapter_registry.artifacts import ArtifactInfo, ArtifactStore, _check_digest
+from adapter_registry import db, engines
+from adapter_registry.artifacts import ArtifactInfo, ArtifactStore, check_digest
 from adapter_registry.errors import ArtifactCorruptError, ArtifactMissingError
 from adapter_registry.models import ArtifactBlobRow
+
+__all__ = ["DatabaseArtifactStore", "URI_PREFIX"]
 
 URI_PREFIX = "db:sha256:"
 
@@ -34,17 +36,17 @@ def _now() -> datetime:
 
 class DatabaseArtifactStore(ArtifactStore):
     """Blobs in the database at ``url`` (the registry's own URL, typically), whose schema is
-    migrated to head on open like the registry's."""
+    migrated to head on open like the registry's; on the process's engine for that URL
+    (adapter_registry/engines.py), which the registry's store shares."""
 
-    def __init__(self, url: str, *, migrate: bool = True):
+    def __init__(self, url: str, *, migrate: bool = True, sqlite_synchronous: str | None = None):
         self.url = db.normalize_url(url)
-        self.engine = db.make_engine(self.url)
+        self._engine_lease = engines.lease(self.url, migrate=migrate, sqlite_synchronous=sqlite_synchronous)
+        self.engine = self._engine_lease.engine
         self._write_engine = db.write_engine(self.engine)
-        if migrate:
-            db.upgrade(self.engine)
 
     def close(self) -> None:
-        self.engine.dispose()
+        self._engine_lease.release()
 
     def put(self, data: bytes) -> ArtifactInfo:
         data = bytes(data)
@@ -70,7 +72,7 @@ class DatabaseArtifactStore(ArtifactStore):
         raise AssertionError("unreachable")
 
     def get(self, sha256: str) -> bytes:
-        _check_digest(sha256)
+        check_digest(sha256)
         with self.engine.connect() as conn:
             stored = conn.execute(select(ArtifactBlobRow.data).where(ArtifactBlobRow.sha256 == sha256)).scalar()
         if stored is None:
@@ -82,12 +84,12 @@ class DatabaseArtifactStore(ArtifactStore):
         return data
 
     def exists(self, sha256: str) -> bool:
-        _check_digest(sha256)
+        check_digest(sha256)
         with self.engine.connect() as conn:
             return conn.execute(select(ArtifactBlobRow.sha256).where(ArtifactBlobRow.sha256 == sha256)).first() is not None
 
     def delete(self, sha256: str) -> int:
-        _check_digest(sha256)
+        check_digest(sha256)
         with self._write_engine.begin() as conn:
             size = conn.execute(select(ArtifactBlobRow.size).where(ArtifactBlobRow.sha256 == sha256)).scalar()
             if size is None:

@@ -11,8 +11,8 @@ Concurrency design
   lock), so concurrent registrations for one robot get distinct increasing numbers; the
   (robot_id, version) unique constraint backs this up.
 - Alias moves lock the robot row too, so the history's from -> to chain has no gaps.
-- Adaptation jobs live beside the store in the same database (``adapter_registry/job_queue.py``,
-  ``self.jobs``); the store's job methods are that queue's.
+- Adaptation jobs live beside the store in the same database and engine
+  (``adapter_registry/job_queue.py``, ``self.jobs``).
 """
 from __future__ import annotations
 
@@ -25,10 +25,10 @@ from typing import Any, TypeVar
 from sqlalchemy import Connection, and_, bindparam, func, select, update
 from sqlalchemy.orm import Session
 
-from adapter_registry import DEFAULT_URL, db
-from adapter_registry.artifacts import ArtifactStore, check_safetensors, open_artifact_store
+from adapter_registry import db, engines
+from adapter_registry.artifacts import ArtifactStore, check_safetensors
 from adapter_registry.entities import (BASE_MODEL_KINDS, CHAMPION, R2SNET, TASKNET, AdapterVersion, AliasEvent,
-                                       BaseModel, GcReport, Job, Page, Robot, VersionDiff)
+                                       BaseModel, GcReport, Page, Robot, VersionDiff)
 from adapter_registry.errors import (ChecksumMismatch, InvalidInput, NothingToRollback, UnknownAlias,
                                      UnknownBaseModel, UnknownRobot, UnknownVersion)
 from adapter_registry.job_queue import SqlJobQueue
@@ -37,6 +37,8 @@ from adapter_registry.retention import (ARTIFACT_GRACE_S, live_versions, prune_v
                                         rollback_target, sweep_blobs)
 from adapter_registry.store import AdapterStore, check_alias, check_page, check_robot_id, parse_ref
 from adapter_registry.transactions import Transactions, check_json, require_robot, utcnow
+
+__all__ = ["SqlAlchemyAdapterStore", "MAX_ARTIFACT_BYTES"]
 
 T = TypeVar("T")
 
@@ -64,9 +66,11 @@ MAX_ARTIFACT_BYTES = 2 * 1024**3
 
 class SqlAlchemyAdapterStore(AdapterStore):
     def __init__(self, url: str, artifact_store: ArtifactStore, *, clock: Callable[[], datetime] | None = None,
-                 sqlite_synchronous: str = "FULL", migrate: bool = True):
+                 sqlite_synchronous: str | None = None, migrate: bool = True):
         self.url = db.normalize_url(url)
-        self.engine = db.make_engine(self.url, synchronous=sqlite_synchronous)
+        # the process's one engine for this URL, shared with a database artifact / signature store
+        self._engine_lease = engines.lease(self.url, migrate=migrate, sqlite_synchronous=sqlite_synchronous)
+        self.engine = self._engine_lease.engine
         self.transactions = Transactions(self.engine)
         self._read, self._read_core, self._write = (self.transactions.read, self.transactions.read_core,
                                                     self.transactions.write)
@@ -74,14 +78,10 @@ class SqlAlchemyAdapterStore(AdapterStore):
         self.artifacts = artifact_store
         self._now = clock or utcnow
         self.jobs = SqlJobQueue(self.transactions, self._now)
-        if migrate:
-            db.upgrade(self.engine)
 
     def close(self) -> None:
-        self.engine.dispose()
-        close_artifacts = getattr(self.artifacts, "close", None)  # a database artifact store's engine
-        if close_artifacts is not None:
-            close_artifacts()
+        self._engine_lease.release()
+        self.artifacts.close()
 
     def _lock_robot(self, s: Session, robot_id: str) -> RobotRow:
         q = select(RobotRow).where(RobotRow.id == robot_id)
@@ -429,57 +429,6 @@ class SqlAlchemyAdapterStore(AdapterStore):
         n, freed = sweep_blobs(self.artifacts, self._read(referenced_blobs), artifact_grace_s)
         return GcReport(keep_last, dry_run, report.deleted_versions, kept, n, freed)
 
-    # -- jobs (the queue beside the store: adapter_registry/job_queue.py) ------------------------
-    def enqueue_job(self, robot_id: str, payload: dict[str, Any], max_attempts: int = 3) -> Job:
-        return self.jobs.enqueue(robot_id, payload, max_attempts)
-
-    def claim_job(self, worker_id: str, lease_seconds: float = 60.0) -> Job | None:
-        return self.jobs.claim(worker_id, lease_seconds)
-
-    def heartbeat(self, job_id: int, worker_id: str, progress: float | None = None,
-                  message: str | None = None, lease_seconds: float = 60.0) -> Job:
-        return self.jobs.heartbeat(job_id, worker_id, progress, message, lease_seconds)
-
-    def complete_job(self, job_id: int, worker_id: str, result: dict[str, Any]) -> Job:
-        return self.jobs.complete(job_id, worker_id, result)
-
-    def fail_job(self, job_id: int, worker_id: str, error: str, retry: bool = False) -> Job:
-        return self.jobs.fail(job_id, worker_id, error, retry)
-
-    def cancel_job(self, job_id: int, reason: str = "") -> Job:
-        return self.jobs.cancel(job_id, reason)
-
-    def get_job(self, job_id: int) -> Job:
-        return self.jobs.get(job_id)
-
-    def list_jobs(self, robot_id: str | None = None, state: str | None = None,
-                  page: int = 1, page_size: int = 50) -> Page[Job]:
-        return self.jobs.list(robot_id, state, page, page_size)
-
     # -- maintenance ---------------------------------------------------------------------------
     def database_size_bytes(self) -> int:
         return db.database_size_bytes(self.engine)
-
-
-def default_url() -> str:
-    return os.environ.get("FLEET_REGISTRY_URL") or DEFAULT_URL
-
-
-def default_artifact_root(url: str) -> Path:
-    env = os.environ.get("FLEET_ARTIFACT_ROOT")
-    if env:
-        return Path(env)
-    path = db.sqlite_path(url)
-    return path.parent / "artifacts" if path is not None else Path(".fleet/artifacts")
-
-
-def open_store(url: str | None = None, artifact_root: str | os.PathLike[str] | None = None, *,
-               artifact_store: ArtifactStore | None = None, **kwargs: Any) -> SqlAlchemyAdapterStore:
-    """Open (creating or upgrading the schema to the newest migration) the registry at ``url``
-    (default: $FLEET_REGISTRY_URL, else ``DEFAULT_URL``, sqlite:///fleet-data/registry.db) with artifacts under
-    ``artifact_root`` (default: $FLEET_ARTIFACT_ROOT, else ``artifacts/`` beside a SQLite file,
-    else .fleet/artifacts)."""
-    url = db.normalize_url(url or default_url())
-    if artifact_store is None:  # a folder, or "registry" / a database URL (adapter_registry/db_artifacts.py)
-        artifact_store = open_artifact_store(artifact_root if artifact_root is not None else default_artifact_root(url), url)
-    return SqlAlchemyAdapterStore(url, artifact_store, **kwargs)

@@ -161,7 +161,7 @@ def test_one_default_registry(monkeypatch) -> None:
     same artifacts unless told otherwise."""
     # lazy: loads SQLAlchemy, as `fleet registry` does
     from adapter_registry import DEFAULT_URL
-    from adapter_registry.sqlalchemy_store import default_artifact_root, default_url
+    from adapter_registry.opening import default_artifact_root, default_url
 
     monkeypatch.delenv("FLEET_REGISTRY_URL", raising=False)
     monkeypatch.delenv("FLEET_ARTIFACT_ROOT", raising=False)

@@ -13,12 +13,13 @@ import numpy as np
 import pytest
 from sqlalchemy import inspect, text
 
-from adapter_registry import db
+from adapter_registry import db, engines
 from adapter_registry.db_artifacts import DatabaseArtifactStore
+from adapter_registry.db_signatures import DatabaseSignatureStore
 from adapter_registry.errors import ArtifactCorruptError, ArtifactMissingError, InvalidInput
-from adapter_registry.sqlalchemy_store import open_store
-from fleet.security.signatures import DatabaseSignatureStore, open_signature_store
-from fleet.services.orchestrator import open_registry
+from adapter_registry.opening import open_signature_store, open_store
+from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
+from fleet.services.registry_access import open_registry
 from fleet.services.upload_blobs import UploadBlobError, read_upload, store_upload
 from fleet.services.worker import Worker, WorkerConfig
 from perception_common.samples import Sample, write_coco
@@ -73,7 +74,7 @@ def test_registry_with_artifacts_in_its_own_database(registry_url, tmp_path):
         assert not any(tmp_path.rglob("*.safetensors"))  # nothing on disk
         # a job's listed blobs survive gc; an unlisted, old one does not
         kept, dropped = s.artifacts.put(b"sample bytes"), s.artifacts.put(b"orphan")
-        s.enqueue_job("r1", {"upload_sha256": kept.sha256, "blobs": [kept.sha256]})
+        s.jobs.enqueue("r1", {"upload_sha256": kept.sha256, "blobs": [kept.sha256]})
         report = s.gc(keep_last=1, artifact_grace_s=0.0)
         assert s.artifacts.exists(kept.sha256) and not s.artifacts.exists(dropped.sha256)
         assert report.deleted_artifacts == 1 and s.artifacts.exists(v.artifact_sha256)
@@ -117,7 +118,7 @@ def test_worker_on_another_host_adapts_from_the_store_alone(registry_url, tmp_pa
         folder = tmp_path / "orchestrator-host" / "up"
         write_coco(_samples(), folder)
         cloud.ensure_robot("r1")
-        job = cloud.enqueue_job("r1", {**store_upload(cloud.artifacts, folder).payload(), "adaptation": {"epochs": 1}})
+        job = cloud.jobs.enqueue("r1", {**store_upload(cloud.artifacts, folder).payload(), "adaptation": {"epochs": 1}})
     shutil.rmtree(tmp_path / "orchestrator-host")
     cfg = WorkerConfig(worker_id="w-remote", registry_url=registry_url, artifact_root="registry", lease_seconds=5.0,
                        heartbeat_s=0.2, poll_s=0.1, max_jobs=1)
@@ -125,7 +126,8 @@ def test_worker_on_another_host_adapts_from_the_store_alone(registry_url, tmp_pa
     try:
         w = Worker(cfg, zenoh_session, store=store, tasknet=_FakeTaskNet(), adapt_fn=_fake_adapt(GOOD), refiner_loader=fake_loader)
         w.run(threading.Event())
-        done = store.get_job(job.id)
+        w.close()
+        done = store.jobs.get(job.id)
         assert done.state == "succeeded", done.error
         assert done.result["n_samples"] == 5
         champ = store.get_alias("r1", "champion")
@@ -150,3 +152,21 @@ def test_migration_0004_up_and_down_keeps_the_registry(registry_url, tmp_path):
         assert db.current_revision(engine) == "0004"
     finally:
         engine.dispose()
+
+
+def test_services_share_one_engine_and_close_it_when_they_stop(registry_url, tmp_path, zenoh_session):
+    """The orchestrator and a worker in one process, artifacts in the registry database: one
+    engine for the store, the blobs and the signatures of both; gone once both have stopped."""
+    url = db.normalize_url(registry_url)
+    orch = Orchestrator(OrchestratorConfig(registry_url=registry_url, artifact_root="registry",
+                                           upload_root=str(tmp_path / "up")), session=None)
+    worker = Worker(WorkerConfig(worker_id="w-engine", registry_url=registry_url, artifact_root="registry"),
+                    zenoh_session, tasknet=_FakeTaskNet())
+    try:
+        assert orch.store.engine is orch.store.artifacts.engine is orch.signatures.engine is worker.signatures.engine
+        assert worker.store.engine is orch.store.engine
+    finally:
+        orch.stop()
+        assert url in engines.shared_urls()  # the worker still holds it
+        worker.close()
+    assert url not in engines.shared_urls()

@@ -25,7 +25,8 @@ import zenoh
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from safetensors.numpy import save
 
-from adapter_registry.sqlalchemy_store import open_store
+from adapter_registry.opening import open_store
+from adapter_registry.signatures import LocalSignatureStore
 from cloud_tasknet.client import TaskNetClient
 from fleet.security.credentials import init_fleet, issue
 from fleet.security.signatures import signer_from_settings
@@ -78,14 +79,13 @@ def orchestrator(tmp_path, secure_fleet, secure_session, migrated_registry):
         yield orch
     finally:
         orch.stop()
-        orch.store.close()
 
 
 def _register_signed(fleet, orch, robot: str, data: bytes):
     """A version registered and signed as a worker does (fleet/services/worker.py)."""
     orch.store.ensure_robot(robot)
     ver = orch.store.register_version(robot, data, metrics={"adapted": {"map": 1.0}})
-    signer = signer_from_settings("", fleet.identity("worker", "w1"), orch.config.artifact_root)
+    signer = signer_from_settings("", fleet.identity("worker", "w1"), orch.signatures)
     return ver, signer.sign_version(ver)
 
 
@@ -192,7 +192,7 @@ def test_compromised_router_cannot_install_a_foreign_adapter(secure_fleet, secur
     rogue = secure_session("robot", "x", endpoint=ep)
     data = _adapter_bytes("foreign")
     sha = hashlib.sha256(data).hexdigest()
-    fleet_signer = signer_from_settings("", secure_fleet.identity("worker", "w1"), tmp_path / "art")
+    fleet_signer = signer_from_settings("", secure_fleet.identity("worker", "w1"), LocalSignatureStore(tmp_path / "art"))
     offers = {
         1: None,  # unsigned
         2: sign_adapter(Ed25519PrivateKey.generate(), "victim", 2, sha),  # another key
@@ -276,7 +276,7 @@ def test_upload_as_another_robot_is_refused(secure_fleet, secure_session, orches
             client.upload_samples(samples, "hall")
         assert e.value.code == "unreachable"  # the router drops the query: no orchestrator sees it
     store = orchestrator.store
-    assert store.list_robots().total == 0 and store.list_jobs().total == 0
+    assert store.list_robots().total == 0 and store.jobs.list().total == 0
     assert orchestrator.stats["uploads_accepted"] == 0 and orchestrator.stats["chunks"] == 0
     # on its own key, x cannot claim to be y either (the orchestrator checks the message)
     bad = OnboardingClient(x, "x")
@@ -286,7 +286,7 @@ def test_upload_as_another_robot_is_refused(secure_fleet, secure_session, orches
     assert e.value.code == "bad_request"
     # y itself uploads fine
     res = OnboardingClient(secure_session("robot", "y"), "y").upload_samples(samples, "hall")
-    assert store.get_job(res.job_id).robot_id == "y" and store.list_robots().total == 1
+    assert store.jobs.get(res.job_id).robot_id == "y" and store.list_robots().total == 1
 
 
 # ------------------------------------------------------------------------------ attack 3
@@ -321,7 +321,7 @@ def test_hijacking_another_robots_upload_is_refused(secure_fleet, secure_session
     router_round_trip(x, keys.ORCHESTRATOR_PRESENCE)  # the router has handled (refused) x's queryables
     res = OnboardingClient(secure_session("robot", "w"), "w").upload_samples(_samples(), "hall")
     assert answered == []
-    assert res.job_id != 4242 and orchestrator.store.get_job(res.job_id).robot_id == "w"
+    assert res.job_id != 4242 and orchestrator.store.jobs.get(res.job_id).robot_id == "w"
     assert orchestrator.stats["uploads_accepted"] == 1
 
 

@@ -35,8 +35,9 @@ from pathlib import Path
 from typing import Any
 
 from adapter_registry import DEFAULT_URL
-from fleet.security.signatures import open_signature_store
 from fleet.services.adapter_listing import answer_versions
+from fleet.services.counters import Counters
+from fleet.services.registry_access import open_registry, open_signatures
 from fleet.services.staging import clean_staging
 from fleet.services.upload_blobs import store_upload
 from fleet.services.uploads import UploadRefused, UploadStore
@@ -86,13 +87,6 @@ class OrchestratorConfig:
             require(self, name, bool(getattr(self, name)), "must not be empty")
 
 
-def open_registry(url: str, artifact_root: str):
-    # lazy: loads SQLAlchemy, which importing this module does not
-    from adapter_registry import open_store
-
-    return open_store(url, artifact_root)
-
-
 def job_status_message(job: Any) -> wire.JobStatus:
     """A registry Job -> the JobStatus published for it."""
     result = job.result or {}
@@ -118,6 +112,7 @@ class Orchestrator:
     def __init__(self, config: OrchestratorConfig, session: Any, store: Any | None = None):
         self.config = config
         self.session = session
+        self._owns_store = store is None  # then stop() closes it
         self.store = store or open_registry(config.registry_url, config.artifact_root)
         cleaned = clean_staging(config.upload_root)  # a previous orchestrator's abandoned uploads
         if cleaned.entries:
@@ -130,13 +125,14 @@ class Orchestrator:
         self._publishers: dict[str, Any] = {}
         self._pub_lock = threading.Lock()
         self._artifacts: OrderedDict[tuple[str, int], tuple[bytes, Any]] = OrderedDict()
-        self.signatures = open_signature_store(config.artifact_root, config.registry_url)
+        self.signatures = open_signatures(config.artifact_root, config.registry_url)
         self._art_lock = threading.Lock()
         self._stop = threading.Event()
         self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="commit")
         self._seen: dict[int, tuple] = {}
         self._poller: threading.Thread | None = None
-        self.stats = {"uploads_accepted": 0, "uploads_refused": 0, "chunks": 0, "adapter_chunks": 0}
+        # bumped by the onboarding and fetch callbacks and the commit pool: threads of their own
+        self.stats = Counters("uploads_accepted", "uploads_refused", "chunks", "adapter_chunks")
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "Orchestrator":
@@ -169,6 +165,11 @@ class Orchestrator:
                 pass
         self._publishers.clear()
         self.uploads.close()
+        # the registry's connections: one engine per database URL per process
+        # (adapter_registry/engines.py), disposed when its last store closes
+        self.signatures.close()
+        if self._owns_store:
+            self.store.close()
 
     def __enter__(self) -> "Orchestrator":
         return self.start()
@@ -193,7 +194,7 @@ class Orchestrator:
         """Publish every job change the registry shows (workers write progress there)."""
         while not self._stop.wait(self.config.status_poll_s):
             try:
-                jobs = self.store.list_jobs(page_size=200).items
+                jobs = self.store.jobs.list(page_size=200).items
             except Exception as e:  # registry briefly locked or down: try again next tick
                 log.warning("job poll failed: %s", e)
                 continue
@@ -251,7 +252,7 @@ class Orchestrator:
                 _reply(query, wire.UploadAck(upload_id, 0, manifest.n_chunks))
             elif isinstance(msg, wire.OnboardChunk):
                 received, n_chunks = self.uploads.chunk(robot, msg.upload_id, msg.index, msg.data)
-                self.stats["chunks"] += 1
+                self.stats.add("chunks")
                 _reply(query, wire.UploadAck(msg.upload_id, received, n_chunks))
             elif isinstance(msg, wire.OnboardCommit):
                 _reply(query, self._commit(robot, msg.upload_id))
@@ -259,7 +260,7 @@ class Orchestrator:
                 self.uploads.abort(robot, msg.upload_id)
                 _reply(query, wire.UploadAck(msg.upload_id, 0, 0))
         except UploadRefused as e:
-            self.stats["uploads_refused"] += e.code not in ("busy",)
+            self.stats.add("uploads_refused", e.code not in ("busy",))
             log.warning("upload refused (%s): %s", e.code, str(e))
             retry_after = self.config.busy_retry_after_s if e.code == "busy" else None
             _reply_err(query, wire.UploadError(e.code, str(e), upload_id, retry_after))
@@ -275,13 +276,13 @@ class Orchestrator:
             stored = store_upload(self.store.artifacts, acc.folder)  # where every worker reads it
             payload = {**stored.payload(), "upload_id": upload_id, "n_samples": acc.n_samples,
                        "environment": env, "adaptation": dict(self.config.adaptation)}
-            job = self.store.enqueue_job(robot, payload, max_attempts=self.config.job_max_attempts)
+            job = self.store.jobs.enqueue(robot, payload, max_attempts=self.config.job_max_attempts)
         except Exception:
             log.exception("registering upload %s failed", upload_id)
             self.uploads.remove_accepted(acc)
             raise UploadRefused("internal", INTERNAL_MESSAGE) from None
         self.uploads.remove_accepted(acc)  # the job reads the artifact store's copy: no local folder is kept
-        self.stats["uploads_accepted"] += 1
+        self.stats.add("uploads_accepted")
         metrics.JOBS.labels("queued").inc()
         log.info("upload %s from %s accepted: %d samples, job %s", upload_id, robot, acc.n_samples, job.id)
         try:
@@ -298,7 +299,7 @@ class Orchestrator:
 
     def _jobs(self, robot: str, payload: bytes) -> wire.JobList:
         msg = wire.decode(payload, wire.JobStatusQuery)
-        jobs = self.store.list_jobs(robot_id=robot, page_size=200).items
+        jobs = self.store.jobs.list(robot_id=robot, page_size=200).items
         if msg.job_id is not None:
             jobs = [j for j in jobs if j.id == msg.job_id]
             if not jobs:
@@ -343,7 +344,7 @@ class Orchestrator:
         if msg.index >= n:
             raise wire.WireError(f"chunk {msg.index} outside 0..{n - 1}")
         part = data[msg.index * msg.chunk_size:(msg.index + 1) * msg.chunk_size]
-        self.stats["adapter_chunks"] += 1
+        self.stats.add("adapter_chunks")
         signature = self.signatures.get(robot, int(version), ver.artifact_sha256) if msg.index == 0 else None
         return wire.AdapterChunk(robot, int(version), ver.artifact_sha256, len(data), msg.index, n, msg.chunk_size,
                                  ver.metrics if msg.index == 0 else None, part, signature)
@@ -374,9 +375,8 @@ def run(config: OrchestratorConfig, stop: threading.Event | None = None) -> int:
                          extra={"event": "ready"})
                 while not stop.wait(0.5):
                     pass
-                log.info("orchestrator stopping: %s", orch.stats, extra={"event": "stopping", "stats": dict(orch.stats)})
+                stats = orch.stats.snapshot()
+                log.info("orchestrator stopping: %s", stats, extra={"event": "stopping", "stats": stats})
     finally:
-        close = getattr(store, "close", None)
-        if close:
-            close()
+        store.close()
     return 0

@@ -4,7 +4,7 @@ Any number of workers, on any machines sharing the registry URL and the artifact
 ``artifact_root = "registry"`` the registry database itself holds the accepted uploads and the
 adapters: no shared folder, fleet/services/upload_blobs.py), may run at once:
 
-1. ``claim_job(worker_id, lease)`` takes one queued job atomically (or a running one whose
+1. ``store.jobs.claim(worker_id, lease)`` takes one queued job atomically (or a running one whose
    worker stopped heart-beating: its lease expired, so it is retried).
 2. A heartbeat thread renews the lease and writes progress; if the registry says the lease is
    lost (another worker took over, or the job was cancelled) the adaptation is cancelled.
@@ -54,7 +54,7 @@ from fleet.security.signatures import signer_from_settings
 from fleet.services import fault_points
 from fleet.services.fallback import Fallback, choose_fallback
 from fleet.services.gate import ADAPTER, Contender, decide
-from fleet.services.orchestrator import open_registry
+from fleet.services.registry_access import open_registry, open_signatures
 from fleet.services.upload_blobs import read_upload
 from perception_common.config import check_types, load_config, require, require_valid, setting
 from perception_common.runtime import metrics
@@ -144,8 +144,8 @@ class _Heartbeat(threading.Thread):
         cfg = self.worker.config
         while not self.stop_event.wait(cfg.heartbeat_s):
             try:
-                self.worker.store.heartbeat(self.job.id, self.worker.worker_id, self.progress, self.message,
-                                            lease_seconds=cfg.lease_seconds)
+                self.worker.store.jobs.heartbeat(self.job.id, self.worker.worker_id, self.progress, self.message,
+                                                 lease_seconds=cfg.lease_seconds)
             except LeaseLost as e:
                 self.lost = str(e)
                 self.cancel.set()
@@ -161,6 +161,7 @@ class Worker:
         self.session = session
         self.worker_id = config.worker_id or default_worker_id()
         keys.check_id(self.worker_id, "worker id")
+        self._owns_store = store is None  # then close() closes it
         if store is None:
             store = open_registry(config.registry_url, config.artifact_root)
         self.store = store
@@ -170,8 +171,8 @@ class Worker:
         self.tasknet = tasknet
         self._adapt_fn = adapt_fn
         self._refiner_loader = refiner_loader  # None: r2snet.adapters.load_refiner
-        self.signer = signer_from_settings(config.signing_key, config.credentials, config.artifact_root,
-                                           config.registry_url)
+        self.signatures = open_signatures(config.artifact_root, config.registry_url)
+        self.signer = signer_from_settings(config.signing_key, config.credentials, self.signatures)
         self._publishers: dict[str, Any] = {}
         self.jobs_done = 0
         # Presence as the other services have it (docs/wire-format.md, section 2): observers see
@@ -204,6 +205,9 @@ class Worker:
             except Exception:
                 pass
         self._publishers.clear()
+        self.signatures.close()
+        if self._owns_store:
+            self.store.close()
 
     # ------------------------------------------------------------------ main loop
     def run(self, stop: threading.Event) -> int:
@@ -212,7 +216,7 @@ class Worker:
             if self.config.max_jobs is not None and self.jobs_done >= self.config.max_jobs:
                 return 0
             try:
-                job = self.store.claim_job(self.worker_id, self.config.lease_seconds)
+                job = self.store.jobs.claim(self.worker_id, self.config.lease_seconds)
             except Exception as e:
                 log.warning("claim failed: %s", e)
                 job = None
@@ -270,7 +274,7 @@ class Worker:
                         extra={"event": "job_failed", "job_id": job.id, "requeued": retry})
             metrics.JOBS.labels("requeued" if retry else "failed").inc()
             try:
-                self.store.fail_job(job.id, self.worker_id, f"{err}\n{detail}"[:8000], retry=retry)
+                self.store.jobs.fail(job.id, self.worker_id, f"{err}\n{detail}"[:8000], retry=retry)
             except Exception as e2:
                 log.warning("could not record the failure of job %s: %s", job.id, e2)
             self._status(job, "queued" if retry else "failed", hb.progress, "requeued" if retry else "failed",
@@ -281,7 +285,7 @@ class Worker:
         result["seconds_total"] = round(time.monotonic() - t0, 3)
 
         try:
-            self.store.complete_job(job.id, self.worker_id, result)
+            self.store.jobs.complete(job.id, self.worker_id, result)
         except LeaseLost as e:
             log.warning("worker %s: job %s finished after its lease was lost: %s", self.worker_id, job.id, e,
                         extra={"event": "job_lease_lost", "job_id": job.id})
@@ -482,4 +486,3 @@ def run(config: WorkerConfig, stop: threading.Event | None = None) -> int:
         finally:
             worker.close()
             worker.tasknet.close()
-            worker.store.close()

@@ -138,4 +138,4 @@ def database_size_bytes(engine: Engine) -> int:
         assert path is not None
         return sum(os.path.getsize(p) for p in (path, Path(f"{path}-wal")) if p.exists())
     with engine.connect() as conn:
-        return int(conn.execute(text("SELECT pg_database_size(current_database())")).scalar())
+        return int(conn.execute(text("SELECT pg_database_size(current_database())")).scalar_one())

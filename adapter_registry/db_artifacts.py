@@ -16,8 +16,9 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Iterator
 from datetime import datetime, timezone
+from typing import cast
 
-from sqlalchemy import delete, select, update
+from sqlalchemy import Table, delete, select, update
 from sqlalchemy.exc import IntegrityError
 
 from adapter_registry import db, engines
@@ -58,7 +59,7 @@ class DatabaseArtifactStore(ArtifactStore):
                     stored = conn.execute(select(ArtifactBlobRow.data).where(ArtifactBlobRow.sha256 == digest)).scalar()
                     now = _now()
                     if stored is None:
-                        conn.execute(ArtifactBlobRow.__table__.insert().values(
+                        conn.execute(cast(Table, ArtifactBlobRow.__table__).insert().values(
                             sha256=digest, size=len(data), data=data, created=now, touched=now))
                     elif hashlib.sha256(bytes(stored)).hexdigest() != digest:  # a damaged row: repair it
                         conn.execute(update(ArtifactBlobRow).where(ArtifactBlobRow.sha256 == digest)

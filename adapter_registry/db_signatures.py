@@ -2,7 +2,9 @@
 0004): the store ``adapter_registry/signatures.py`` describes, for artifacts kept in a database."""
 from __future__ import annotations
 
-from sqlalchemy import delete, select
+from typing import cast
+
+from sqlalchemy import Table, delete, select
 
 from adapter_registry import db, engines
 from adapter_registry.models import ArtifactSignatureRow as Row
@@ -24,7 +26,7 @@ class DatabaseSignatureStore:
         check_robot_id(robot_id)
         with self._write_engine.begin() as conn:  # replace: signing again is deterministic
             conn.execute(delete(Row).where(Row.robot_id == robot_id, Row.version == int(version)))
-            conn.execute(Row.__table__.insert().values(robot_id=robot_id, version=int(version), sha256=sha256,
+            conn.execute(cast(Table, Row.__table__).insert().values(robot_id=robot_id, version=int(version), sha256=sha256,
                                                        signature=signature))
 
     def get(self, robot_id: str, version: int, sha256: str) -> str | None:

@@ -11,9 +11,9 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from datetime import datetime, timedelta
-from typing import Any
+from typing import Any, cast
 
-from sqlalchemy import and_, func, or_, select, update
+from sqlalchemy import CursorResult, Table, and_, func, or_, select, update
 from sqlalchemy.orm import Session
 
 from adapter_registry.entities import CANCELLED, FAILED, JOB_STATES, QUEUED, RUNNING, SUCCEEDED, Job, Page
@@ -54,7 +54,7 @@ class SqlJobQueue(JobQueue):
             raise InvalidInput("worker id must be a non-empty string of at most 128 characters")
         if not lease_seconds > 0:
             raise InvalidInput(f"lease must be positive, got {lease_seconds!r}")
-        t = JobRow.__table__
+        t = cast(Table, JobRow.__table__)
 
         def txn(s: Session) -> Job | None:
             now = self._now()
@@ -69,9 +69,9 @@ class SqlJobQueue(JobQueue):
             job_id = s.execute(pick.with_for_update(skip_locked=True) if self._tx.postgres else pick).scalar()
             if job_id is None:
                 return None
-            res = s.execute(update(t).where(t.c.id == job_id, claimable).values(
+            res = cast(CursorResult, s.execute(update(t).where(t.c.id == job_id, claimable).values(
                 state=RUNNING, worker_id=worker_id, attempts=t.c.attempts + 1, updated=now,
-                lease_expiry=now + timedelta(seconds=lease_seconds)))
+                lease_expiry=now + timedelta(seconds=lease_seconds))))
             if res.rowcount != 1:
                 raise Retry()  # another worker took it between our SELECT and UPDATE
             return s.get(JobRow, job_id, populate_existing=True).to_entity()  # type: ignore[union-attr]

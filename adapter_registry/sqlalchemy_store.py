@@ -20,9 +20,9 @@ import os
 from collections.abc import Callable
 from datetime import datetime
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, TypeVar, cast
 
-from sqlalchemy import Connection, and_, bindparam, func, select, update
+from sqlalchemy import Connection, Table, and_, bindparam, func, select, update
 from sqlalchemy.orm import Session
 
 from adapter_registry import db, engines
@@ -205,7 +205,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
                         raise InvalidInput(f"job {job_id} registered a version of robot {existing.robot_id!r}, "
                                            f"not of {robot_id!r}")
                     return existing
-            table = RobotRow.__table__
+            table = cast(Table, RobotRow.__table__)
             n = s.execute(update(table).where(table.c.id == robot_id)
                           .values(last_version=table.c.last_version + 1)
                           .returning(table.c.last_version)).scalar_one_or_none()

@@ -191,7 +191,7 @@ def add_config_flags(parser: argparse.ArgumentParser, cls: type, skip: tuple[str
             continue
         t, items = _flag_type(hints[f.name]), _tuple_items(hints[f.name])
         text = f"{field_help(f)} (default {_default(f)!r})".strip().replace("%", "%%")
-        common = {"dest": f.name, "default": None, "help": text}
+        common: dict[str, Any] = {"dest": f.name, "default": None, "help": text}
         if f.metadata.get(CHOICES):
             common["choices"] = f.metadata[CHOICES]
         if t is bool:

@@ -112,7 +112,7 @@ def parse_voc_xml(text: str | bytes, where: str) -> tuple[str, tuple[int, int] |
     size = None
     if root.find("size") is not None:
         try:
-            size = (int(float(root.findtext("size/width"))), int(float(root.findtext("size/height"))))
+            size = (int(float(root.findtext("size/width") or "")), int(float(root.findtext("size/height") or "")))
         except (TypeError, ValueError, OverflowError):
             raise SampleError(f"{where}: <size> needs numeric <width> and <height>") from None
     boxes, labels, difficult = [], [], []
@@ -122,7 +122,7 @@ def parse_voc_xml(text: str | bytes, where: str) -> tuple[str, tuple[int, int] |
         if bb is None:
             raise SampleError(f"{where} object {i}: no <bndbox>")
         try:
-            box = [float(bb.findtext(t)) for t in ("xmin", "ymin", "xmax", "ymax")]
+            box = [float(bb.findtext(t) or "") for t in ("xmin", "ymin", "xmax", "ymax")]
         except (TypeError, ValueError):
             raise SampleError(f"{where} object {i}: <bndbox> needs numeric xmin ymin xmax ymax") from None
         boxes.append(box)

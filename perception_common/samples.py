@@ -39,7 +39,8 @@ class Sample:
     boxes: np.ndarray  # float32 [n, 4] pixel xyxy
     labels: np.ndarray  # int64 [n], 0 closed / 1 open
     image_id: str = ""
-    difficult: np.ndarray | None = None  # bool [n]; VOC-style "difficult" (ignored in mAP)
+    # bool [n]; VOC-style "difficult" (ignored in mAP). None: none is (an array after __post_init__)
+    difficult: np.ndarray = None  # type: ignore[assignment]
     meta: dict = field(default_factory=dict)
 
     @property
@@ -186,7 +187,7 @@ COCO_SPLITS = ("train", "valid", "val", "test")
 
 def _coco_entries(img_id: int, name: str, s: Sample, ann_id: int) -> tuple[dict, list[dict]]:
     image = {"id": img_id, "file_name": name, "width": s.width, "height": s.height}
-    annotations = []
+    annotations: list[dict] = []
     for box, label, diff in zip(s.boxes, s.labels, s.difficult):
         x0, y0, x1, y1 = (float(v) for v in box)
         annotations.append({
@@ -203,7 +204,8 @@ def _coco_categories() -> list[dict]:
 
 def coco_document(samples: Iterable[Sample], file_names: list[str]) -> dict:
     """COCO detection JSON for ``samples`` whose images are stored as ``file_names``."""
-    images, annotations = [], []
+    images: list[dict] = []
+    annotations: list[dict] = []
     for img_id, (s, name) in enumerate(zip(samples, file_names), start=1):
         image, anns = _coco_entries(img_id, name, s, len(annotations) + 1)
         images.append(image)

@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Sequence, overload
 
 import numpy as np
 
@@ -104,6 +104,12 @@ class Scored:
             raise ValueError("door(): this Scored was built without its detections (use Scored.of)")
         dets, gts, iou = self.prepared
         return door_scored([(d.boxes, d.scores, d.labels) for d in dets], [(g.boxes, g.labels, g.difficult) for g in gts], iou)
+
+    @overload
+    def map_full(self, weights: None = None) -> float: ...
+
+    @overload
+    def map_full(self, weights: np.ndarray) -> np.ndarray: ...
 
     def map_full(self, weights: np.ndarray | None = None) -> np.ndarray | float:
         """mAP x100 over the whole curve: a float for the image set itself (``weights`` None), or
@@ -186,16 +192,16 @@ class Scored:
         of the last cut still within it. NaN for a row without GT doors."""
         _, is_tp, is_bfd, img, last = self._ranked()
         w_all = np.ones((1, self.n_images)) if weights is None else np.asarray(weights, np.float64)
-        budgets = np.asarray(budgets, np.float64)
+        grid = np.asarray(budgets, np.float64)
         n_gt = w_all @ self.indicator.n_gt_per_image.astype(np.float64)  # [B]
-        out = np.full((len(w_all), len(budgets)), np.nan)
+        out = np.full((len(w_all), len(grid)), np.nan)
         for a in range(0, len(w_all), chunk):
             w = w_all[a:a + chunk][:, img]  # [b, d]
             ctp, cbfd = np.cumsum(w * is_tp, 1)[:, last], np.cumsum(w * is_bfd, 1)[:, last]  # [b, cuts]
             n = np.maximum(n_gt[a:a + chunk], 1e-12)[:, None]
             bfd_pct, tp_pct = 100.0 * cbfd / n, 100.0 * ctp / n
             # cuts within each budget: a prefix, since BFD never falls as the threshold does
-            within = (bfd_pct[:, None, :] <= budgets[None, :, None] + 1e-9).sum(2)  # [b, budgets]
+            within = (bfd_pct[:, None, :] <= grid[None, :, None] + 1e-9).sum(2)  # [b, budgets]
             best = np.take_along_axis(np.c_[np.zeros(len(w)), tp_pct], within, 1)
             out[a:a + chunk] = np.where(n_gt[a:a + chunk, None] > 0, best, np.nan)
         return out[0] if weights is None else out

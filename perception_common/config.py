@@ -165,7 +165,7 @@ def _parser_for(t: type) -> Callable[[str], Any]:
 def _default(f: dataclasses.Field) -> Any:
     if f.default is not dataclasses.MISSING:
         return f.default
-    return f.default_factory() if f.default_factory is not dataclasses.MISSING else None  # type: ignore[misc]
+    return f.default_factory() if f.default_factory is not dataclasses.MISSING else None
 
 
 def flag_name(f: dataclasses.Field) -> str:

@@ -213,7 +213,7 @@ def encode(msg: Any) -> bytes:
     type_id = _BY_CLASS.get(cls)
     if type_id is None:
         raise TypeError(f"{cls.__name__} is not a registered wire message")
-    fields: dict = cls._wire_fields  # type: ignore[attr-defined]
+    fields: dict = cls._wire_fields
     body_name = getattr(cls, "BODY", None)
     header: dict[str, Any] = {}
     body = b""
@@ -356,7 +356,7 @@ def _from_parts(cls: type, header: dict, body: bytes) -> Any:
             continue
         if f.name in header:
             values[f.name] = _check_value(cls, f.name, fields[f.name], header[f.name])
-        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:  # type: ignore[misc]
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise WireError(f"{cls.__name__}: missing field {f.name!r}")
     try:
         msg = cls(**values)

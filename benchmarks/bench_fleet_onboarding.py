@@ -10,10 +10,11 @@ and the frame time with the adapter.
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
+
+from perception_common.runtime import child_processes
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -25,7 +26,7 @@ def main() -> int:
     cmd = [sys.executable, "-m", "fleet", "demo", "--robots", "1", "--eval-frames", "20", "--no-report",
            "--out-dir", "fleet-data/bench_onboarding", "--json", *extra]
     t = time.monotonic()
-    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    p = child_processes.run(cmd, cwd=ROOT, capture_output=True, text=True)
     wall = time.monotonic() - t
     if p.returncode != 0:
         print(p.stderr[-4000:])

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import tempfile
 import time
@@ -30,6 +29,7 @@ sys.path.insert(0, str(ROOT / "tests"))  # the bomb makers (tests/image_bombs.py
 
 from _zenoh_procs import start_responder, start_router, stop, supervisor, weights_spec  # noqa: E402
 from image_bombs import FORMATS, header_bomb, png_bomb  # noqa: E402
+from perception_common.runtime import child_processes  # noqa: E402
 from perception_common.transport import keys, wire  # noqa: E402
 from perception_common.transport.bundle import bundle_from_files  # noqa: E402
 from perception_common.transport.zenoh_config import client_config, free_loopback_port  # noqa: E402
@@ -74,7 +74,7 @@ def unguarded_peak(data: bytes) -> str:
     with tempfile.NamedTemporaryFile(suffix=".img") as f:
         f.write(data)
         f.flush()
-        out = subprocess.run([sys.executable, "-c", UNGUARDED, f.name], capture_output=True, text=True, timeout=300).stdout.split()
+        out = child_processes.run([sys.executable, "-c", UNGUARDED, f.name], capture_output=True, text=True, timeout=300).stdout.split()
     return f"{float(out[0]):.0f} MB" if out else "failed"
 
 

@@ -20,7 +20,6 @@ import argparse
 import hashlib
 import json
 import shutil
-import subprocess
 import sys
 import tempfile
 import time
@@ -31,6 +30,7 @@ import zenoh
 
 from cloud_tasknet.inference import ProposalModel
 from fleet.sim.environment import load_environment
+from perception_common.runtime import child_processes
 from perception_common.transport.router import open_router
 from perception_common.transport.zenoh_config import client_config, free_loopback_port
 from robot_agent.adapter_cache import AdapterCache, CachedAdapter
@@ -129,8 +129,8 @@ def main() -> int:
             work = Path(tmp)
             np.savez(work / "frame.npz", image=sample.image, proposals=proposals)
             t = time.monotonic()
-            res = subprocess.run([sys.executable, "-m", "r2snet.export", str(PRETRAINED), str(work / "adapter.onnx")],
-                                 capture_output=True, text=True, cwd=ROOT)
+            res = child_processes.run([sys.executable, "-m", "r2snet.export", str(PRETRAINED), str(work / "adapter.onnx")],
+                                      capture_output=True, text=True, cwd=ROOT)
             if res.returncode != 0:
                 print(res.stderr[-2000:], file=sys.stderr)
                 return 1
@@ -140,9 +140,9 @@ def main() -> int:
             print(f"frame {sample.image.shape[1]}x{sample.image.shape[0]}, k={args.k}, {args.frames} frames per path "
                   f"after {args.warmup} warm-up, 1 thread")
             for path in ("torch", "onnx"):
-                run = subprocess.run([sys.executable, __file__, "--child", path, "--dir", tmp, "--router", router_ep,
-                                      "--frames", str(args.frames), "--warmup", str(args.warmup), "--k", str(args.k)],
-                                     capture_output=True, text=True, cwd=ROOT, timeout=600)
+                run = child_processes.run([sys.executable, __file__, "--child", path, "--dir", tmp, "--router", router_ep,
+                                           "--frames", str(args.frames), "--warmup", str(args.warmup), "--k", str(args.k)],
+                                          capture_output=True, text=True, cwd=ROOT, timeout=600)
                 if run.returncode != 0:
                     print(run.stderr[-2000:], file=sys.stderr)
                     return 1

@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from perception_common.runtime import child_processes
 from perception_common.runtime.malloc import release_free_memory
 from r2snet.adapter_kinds import adapter_kind
 from r2snet.anchored_decode import DECODINGS, decode_anchored
@@ -138,7 +139,7 @@ def export_in_child(data: bytes, onnx_path: Path, pretrained: str | None = None,
     if pretrained:
         cmd += ["--pretrained", str(pretrained)]
     try:
-        res = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
+        res = child_processes.run(cmd, capture_output=True, text=True, timeout=timeout_s)
     except subprocess.TimeoutExpired:
         raise OnnxRefinerError(f"ONNX export took longer than {timeout_s:.0f}s") from None
     finally:

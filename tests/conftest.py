@@ -51,6 +51,7 @@ from conditions import wait_for
 from fleet.security.access_control import access_control_for_root
 from fleet.security.credentials import identity_folder, init_fleet, issue
 from fleet.services.supervisor import Supervisor
+from perception_common.runtime.child_processes import die_with_parent
 from perception_common.transport import keys, wire
 from perception_common.transport.router import open_router
 from perception_common.transport.zenoh_config import client_config, free_loopback_port
@@ -141,6 +142,11 @@ def pytest_configure(config) -> None:
     # shared 2-core machines intra-op threads mostly spin-wait on each other (see
     # AdaptationConfig.threads); child processes get the same from the supervisor.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    if hasattr(config, "workerinput"):
+        # An xdist worker goes with its controller (a killed `make test`): otherwise execnet only
+        # interrupts it, which a test stuck in a Zenoh call outlives. The processes a worker
+        # started go with it (perception_common/runtime/child_processes.py).
+        die_with_parent(os.getppid())
 
 
 def pytest_collection_modifyitems(session, config, items) -> None:

@@ -26,6 +26,8 @@ import time
 from pathlib import Path
 from typing import Callable
 
+from perception_common.runtime.child_processes import spawn
+
 ArgvBuilder = Callable[[Path], list[str]]
 
 _lock = threading.Lock()
@@ -69,7 +71,7 @@ def _launch(name: str, builder: ArgvBuilder) -> None:
     argv = builder(out_dir)
     # output to files, not pipes: nobody reads a queued command's pipes until its test runs
     with open(root / f"{name}.stdout", "wb") as out, open(root / f"{name}.stderr", "wb") as err:
-        proc = subprocess.Popen(argv, stdout=out, stderr=err)
+        proc = spawn(argv, stdout=out, stderr=err)  # goes with this process if the run is killed
     _running[name] = (proc, out_dir)
 
 

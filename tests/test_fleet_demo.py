@@ -6,13 +6,13 @@ adaptation, gate, fetch, evaluation, report, shutdown."""
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 import torch
 
+from perception_common.runtime import child_processes
 from r2snet.model import R2SNet, default_pretrained_path, save_weights
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -31,7 +31,7 @@ def test_demo_json(tmp_path):
            "--tasknet-weights", str(tasknet) if tasknet.is_file() else "random:0", "--r2snet-weights", str(r2s),
            "--adaptation", '{"epochs": 2, "flip": false}', "--min-samples", "8", "--out-dir", str(tmp_path / "demo"),
            "--timeout-s", "500", "--json"]
-    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=580)
+    p = child_processes.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=580)
     assert p.returncode == 0, p.stderr[-3000:]
     res = json.loads(p.stdout)
     assert res["secure"] is True and res["router"].startswith("tls/")  # the shipped default: mTLS + access control
@@ -46,5 +46,5 @@ def test_demo_json(tmp_path):
     assert html.is_file() and "TaskNet" in html.read_text()
     assert not list((tmp_path / "demo" / "logs").glob("*.log")) == []
     # every process it started is gone
-    ps = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
+    ps = child_processes.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
     assert str(tmp_path / "demo") not in ps

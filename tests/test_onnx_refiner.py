@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 
@@ -17,6 +16,7 @@ from safetensors.torch import save
 from early_commands import early_result
 from fleet.sim.environment import load_environment
 from fleet.sim.render import render_frame
+from perception_common.runtime import child_processes
 from r2snet.adapters import state_from_bytes
 from r2snet.anchored import AnchoredHead, AnchoredRefiner, head_state
 from r2snet.export import TOLERANCE, ExportError, ExportReport, example_proposals, export_adapter
@@ -126,7 +126,7 @@ f = np.load({str(tmp_path / 'frame.npz')!r})
 boxes, scores, labels = r.detect(f["image"], f["proposals"])
 print(len(scores), "torch" in sys.modules)
 """
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    res = child_processes.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr[-2000:]
     n, torch_loaded = res.stdout.split()
     assert int(n) > 0 and torch_loaded == "False"

@@ -6,7 +6,6 @@ tests use SQLite, and one end-to-end CLI flow runs on SQLite and PostgreSQL."""
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -14,6 +13,7 @@ import pytest
 
 from adapter_registry.sqlalchemy_store import open_store
 from fleet.cli.main import main
+from perception_common.runtime import child_processes
 
 try:
     from registry_fixtures import make_artifact, make_metrics, register, registry_url  # noqa: F401
@@ -164,7 +164,7 @@ def test_register_and_jobs_commands(cli, tmp_path):
 def test_json_stdout_is_pure_data_in_a_real_process(tmp_path):
     """Through the console entry point: stdout parses as JSON, messages go to stderr."""
     url = f"sqlite:///{tmp_path}/r.db"
-    proc = subprocess.run([sys.executable, "-m", "fleet", "registry", "robots", "list", "--json", "--db", url],
-                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    proc = child_processes.run([sys.executable, "-m", "fleet", "registry", "robots", "list", "--json", "--db", url],
+                               cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["total"] == 0 and "page 1/1" in proc.stderr

@@ -4,14 +4,17 @@ robot's creation, and atomic job claiming by two workers."""
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import sqlite3
 import threading
 from concurrent.futures import ProcessPoolExecutor
+from multiprocessing.managers import SyncManager
 from types import SimpleNamespace
 
 import pytest
 
 from adapter_registry.sqlalchemy_store import open_store
+from perception_common.runtime.child_processes import die_with_parent
 
 try:
     from registry_fixtures import register, registry_url  # noqa: F401
@@ -29,7 +32,11 @@ def pool():
     that start them together): starting Python and importing SQLAlchemy is the slow part of a
     child, so it is paid once, not per test."""
     ctx = mp.get_context("spawn")
-    with ctx.Manager() as manager, ProcessPoolExecutor(max_workers=WRITERS, mp_context=ctx) as ex:
+    # every child goes with this process if the run is killed (perception_common/runtime/child_processes.py)
+    parent = (os.getpid(),)
+    manager = SyncManager(ctx=ctx)
+    manager.start(die_with_parent, parent)
+    with manager, ProcessPoolExecutor(max_workers=WRITERS, mp_context=ctx, initializer=die_with_parent, initargs=parent) as ex:
         ready = manager.Barrier(WRITERS)
         pids = {f.result(timeout=120) for f in [ex.submit(warm, ready) for _ in range(WRITERS)]}
         assert len(pids) == WRITERS

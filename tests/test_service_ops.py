@@ -21,7 +21,7 @@ from conftest import wait_until
 from fleet.cli.main import build_parser
 from fleet.services.orchestrator import Orchestrator, OrchestratorConfig, open_registry
 from fleet.services.supervisor import ROOT
-from perception_common.runtime import metrics
+from perception_common.runtime import child_processes, metrics
 from perception_common.runtime.logs import configure_logging
 from perception_common.transport import keys, wire
 from perception_common.transport.zenoh_config import free_loopback_port
@@ -109,7 +109,7 @@ def test_agent_process_keeps_stdout_for_its_summary(router_endpoint, tmp_path) -
     cmd = [sys.executable, "-m", "fleet", "agent", "--robot", "ops-bot", "--router", router_endpoint, "--source", "sim",
            "--environment", "house1", "--frames", "3", "--tasknet-startup-wait-s", "0", "--tasknet-timeout-s", "1",
            "--cache-dir", str(tmp_path / "cache"), "--log-format", "json"]
-    p = subprocess.run(cmd, cwd=ROOT, env=_ENV, capture_output=True, text=True, timeout=120)
+    p = child_processes.run(cmd, cwd=ROOT, env=_ENV, capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr[-2000:]
     assert p.stdout.splitlines() == [line for line in p.stdout.splitlines() if line.startswith("agent ops-bot: 3 frames")]
     assert len(p.stdout.splitlines()) == 1
@@ -119,9 +119,9 @@ def test_agent_process_keeps_stdout_for_its_summary(router_endpoint, tmp_path) -
 
 def test_router_process_logs_json_and_serves_metrics_on_loopback() -> None:
     port, metrics_port = free_loopback_port(), free_loopback_port()
-    proc = subprocess.Popen([sys.executable, "-m", "fleet", "router", "--listen", f"tcp/127.0.0.1:{port}", "--log-format", "json",
-                             "--metrics-port", str(metrics_port)], cwd=ROOT, env=_ENV,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = child_processes.spawn([sys.executable, "-m", "fleet", "router", "--listen", f"tcp/127.0.0.1:{port}", "--log-format", "json",
+                                  "--metrics-port", str(metrics_port)], cwd=ROOT, env=_ENV,
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         events = []
         for _ in range(50):  # bounded: the router logs two events before it is ready
@@ -150,7 +150,7 @@ def test_metrics_cost_nothing_unless_served() -> None:
             "metrics.JOB_SECONDS.observe(1.0); metrics.watch_queue('q', lambda: 1)\n"
             "with metrics.REQUEST_SECONDS.labels('x').time(): pass\n"
             "print('prometheus_client' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=_ENV, capture_output=True, text=True, timeout=120)
+    out = child_processes.run([sys.executable, "-c", code], cwd=ROOT, env=_ENV, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and out.stdout.strip() == "False", out
 
 

@@ -12,12 +12,12 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import subprocess
 import sys
 import sysconfig
 import zipfile
 from pathlib import Path
 
+from perception_common.runtime import child_processes
 from perception_common import weights_path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -27,8 +27,8 @@ WEIGHTS_ENV = ("PYTHONPATH", weights_path.ENV_DIR, "R2SNET_PRETRAINED")
 
 def source_copy(dest: Path) -> Path:
     """The files git would commit (tracked and new, not ignored): no build/ leftovers."""
-    listed = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"], cwd=ROOT,
-                            capture_output=True, check=True).stdout.decode().split("\0")
+    listed = child_processes.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"], cwd=ROOT,
+                                       capture_output=True, check=True).stdout.decode().split("\0")
     for rel in filter(None, listed):
         src = ROOT / rel
         if src.is_file():
@@ -44,7 +44,7 @@ def clean_env() -> dict:
 
 
 def _run(argv: list, **kwargs) -> dict:
-    p = subprocess.run([str(a) for a in argv], capture_output=True, text=True, env=clean_env(), timeout=300, **kwargs)
+    p = child_processes.run([str(a) for a in argv], capture_output=True, text=True, env=clean_env(), timeout=300, **kwargs)
     return {"returncode": p.returncode, "stdout": p.stdout, "stderr": p.stderr[-4000:]}
 
 
@@ -64,7 +64,7 @@ def check(out: Path) -> dict:
     report["wheel"] = {"name": wheel.name, "bytes": wheel.stat().st_size, "files": sorted(zipfile.ZipFile(wheel).namelist())}
 
     venv = out / "venv"
-    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, env=clean_env(), timeout=120)
+    child_processes.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, env=clean_env(), timeout=120)
     python = venv / "bin" / "python"
     site = Path(_run([python, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"])["stdout"].strip())
     (site / "project_deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")

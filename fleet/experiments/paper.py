@@ -28,6 +28,7 @@ import copy
 import json
 import math
 import multiprocessing as mp
+import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -42,6 +43,7 @@ from fleet.sim.dataset import load_or_render
 from fleet.sim.environment import TARGET_ENVIRONMENTS, load_environment
 from perception_common.config import check_types, require, setting
 from perception_common.metrics import detection_metrics
+from perception_common.runtime.child_processes import die_with_parent
 from perception_common.runtime.malloc import tune_malloc
 from perception_common.weights_path import resolve_weights
 from r2snet.adaptation import split_indices
@@ -380,7 +382,9 @@ def run_experiments(cfg: ExperimentConfig, log: Log = print) -> dict:
         load_environment(name)
     per_env = {}
     if cfg.env_workers > 1 and len(envs) > 1:
-        with ProcessPoolExecutor(min(cfg.env_workers, len(envs)), mp_context=mp.get_context("spawn")) as pool:
+        # the workers go with this process if it is killed (perception_common/runtime/child_processes.py)
+        with ProcessPoolExecutor(min(cfg.env_workers, len(envs)), mp_context=mp.get_context("spawn"),
+                                 initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
             done = list(pool.map(_env_worker, [(name, asdict(cfg)) for name in envs]))
         for name, res in zip(envs, done):
             per_env[Path(name).stem if name.endswith(".json") else name] = res

@@ -1,11 +1,12 @@
 """Start and stop the fleet's processes (`python -m fleet ...`) for the demo, tests and
 benchmarks.
 
-Every child is started with ``subprocess.Popen`` (fork + exec, never a bare fork after
-``zenoh.open``: docs/zenoh.md#no-fork-after-open) into one process group of its own, its output in a log
-file. ``stop_all`` sends SIGTERM to the whole group (each fleet process closes its Zenoh
-session and exits), waits, then SIGKILLs whatever is left. Use it as a context manager so the
-processes are stopped on error and on Ctrl-C too.
+Every child is started with ``perception_common.runtime.child_processes.spawn`` (fork + exec,
+never a bare fork after ``zenoh.open``: docs/zenoh.md#no-fork-after-open; the child is SIGKILLed
+when the process that started it dies, even by SIGKILL) into one process group of its own, its
+output in a log file. ``stop_all`` sends SIGTERM to the whole group (each fleet process closes
+its Zenoh session and exits), waits, then SIGKILLs whatever is left. Use it as a context manager
+so the processes are stopped on error and on Ctrl-C too.
 """
 from __future__ import annotations
 
@@ -16,6 +17,8 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+
+from perception_common.runtime.child_processes import spawn
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -59,7 +62,7 @@ class Supervisor:
         group = self._live_group()
         f = open(log, "w")
         try:
-            proc = subprocess.Popen(
+            proc = spawn(
                 argv, cwd=ROOT, env={**self.env, **(env or {})},
                 stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, process_group=group)
         finally:

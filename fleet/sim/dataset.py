@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from fleet.sim.environment import GENERAL_SEGMENTS, Environment, load_environment
+from perception_common.runtime.child_processes import die_with_parent
 from perception_common.samples import Sample
 
 
@@ -58,7 +59,9 @@ def render_samples(env: Environment | str, n: int, seed: int, workers: int = 1) 
         return _render_chunk((env.to_dict(), seed, list(range(n))))
     chunk = max(1, min(64, n // (workers * 4)))
     jobs = [(env.to_dict(), seed, list(range(a, min(n, a + chunk)))) for a in range(0, n, chunk)]
-    with mp.get_context("spawn").Pool(workers) as pool:
+    # the workers go with this process if it is killed (perception_common/runtime/child_processes.py);
+    # the pool lives within this call, so the thread that forks them outlives them
+    with mp.get_context("spawn").Pool(workers, initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
         parts = pool.map(_render_chunk, jobs)
     return [s for part in parts for s in part]
 

@@ -21,13 +21,13 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import subprocess
 import tempfile
 import time
 from pathlib import Path
 
 from fleet.security.credentials import identity_folder, init_fleet, issue
 from fleet.services.supervisor import ROOT, Child, Supervisor
+from perception_common.runtime import child_processes
 
 LINKS = {"b1": 1, "b2": 2, "workers": 3}  # namespace -> third octet of its link to the cloud
 PORT = 7447
@@ -53,10 +53,10 @@ def unavailable() -> str | None:
     if shutil.which("ip") is None:
         return "no `ip` command (iproute2)"
     probe = f"fmprobe{os.getpid()}"
-    r = subprocess.run(["ip", "netns", "add", probe], capture_output=True, text=True)
+    r = child_processes.run(["ip", "netns", "add", probe], capture_output=True, text=True)
     if r.returncode != 0:
         return f"`ip netns add` failed: {r.stderr.strip()}"
-    subprocess.run(["ip", "netns", "del", probe], capture_output=True)
+    child_processes.run(["ip", "netns", "del", probe], capture_output=True)
     if pg_bin() is None:
         return "no PostgreSQL server binaries (/usr/lib/postgresql/*/bin; .ci/postgres.sh installs them)"
     return None
@@ -72,7 +72,7 @@ def pg_bin() -> Path | None:
 
 
 def _ip(*args: str) -> None:
-    subprocess.run(["ip", *args], check=True, capture_output=True, text=True, timeout=20)
+    child_processes.run(["ip", *args], check=True, capture_output=True, text=True, timeout=20)
 
 
 class Mesh:
@@ -102,8 +102,8 @@ class Mesh:
             _ip("-n", self.ns[name], "link", "set", peer_end, "up")
 
     def routes(self, name: str) -> str:
-        return subprocess.run(["ip", "-n", self.ns[name], "route", "show"], capture_output=True, text=True,
-                              timeout=10).stdout
+        return child_processes.run(["ip", "-n", self.ns[name], "route", "show"], capture_output=True, text=True,
+                                   timeout=10).stdout
 
     def set_link(self, name: str, up: bool) -> None:
         """The building end of ``name``'s link to the cloud, down or up (`ip link set`)."""
@@ -134,23 +134,23 @@ class Mesh:
         bin_dir = pg_bin()
         assert bin_dir is not None
         self.pg_dir = Path(tempfile.mkdtemp(prefix="fleet-netns-pg-"))
-        subprocess.run(["chown", "postgres", str(self.pg_dir)], check=True)
+        child_processes.run(["chown", "postgres", str(self.pg_dir)], check=True)
         (self.pg_dir / "pw").write_text(PG_PASSWORD + "\n")
-        subprocess.run(["chown", "postgres", str(self.pg_dir / "pw")], check=True)
+        child_processes.run(["chown", "postgres", str(self.pg_dir / "pw")], check=True)
         as_pg = ["runuser", "-u", "postgres", "--"]
-        subprocess.run([*as_pg, str(bin_dir / "initdb"), "-D", str(self.pg_dir / "data"), "-U", "postgres",
-                        f"--pwfile={self.pg_dir / 'pw'}", "-A", "scram-sha-256", "-E", "UTF8", "--no-locale"],
-                       check=True, capture_output=True, timeout=120)
+        child_processes.run([*as_pg, str(bin_dir / "initdb"), "-D", str(self.pg_dir / "data"), "-U", "postgres",
+                             f"--pwfile={self.pg_dir / 'pw'}", "-A", "scram-sha-256", "-E", "UTF8", "--no-locale"],
+                            check=True, capture_output=True, timeout=120)
         with open(self.pg_dir / "data" / "pg_hba.conf", "a") as f:
             f.write(f"host all all {peer_ip('workers')}/32 scram-sha-256\n")
         opts = (f"-c listen_addresses=127.0.0.1,{cloud_ip('workers')} -p {PG_PORT} -k {self.pg_dir} "
                 "-c fsync=off -c max_connections=100")
-        subprocess.run([*self.exec_prefix("cloud"), *as_pg, str(bin_dir / "pg_ctl"), "-D", str(self.pg_dir / "data"),
-                        "-l", str(self.pg_dir / "server.log"), "-w", "-t", "60", "-o", opts, "start"],
-                       check=True, capture_output=True, timeout=90)
-        subprocess.run([*self.exec_prefix("cloud"), str(bin_dir / "psql"), "-h", "127.0.0.1", "-p", str(PG_PORT),
-                        "-U", "postgres", "-d", "postgres", "-qc", "CREATE DATABASE fleet"],
-                       check=True, capture_output=True, timeout=30, env={**os.environ, "PGPASSWORD": PG_PASSWORD})
+        child_processes.run([*self.exec_prefix("cloud"), *as_pg, str(bin_dir / "pg_ctl"), "-D", str(self.pg_dir / "data"),
+                             "-l", str(self.pg_dir / "server.log"), "-w", "-t", "60", "-o", opts, "start"],
+                            check=True, capture_output=True, timeout=90)
+        child_processes.run([*self.exec_prefix("cloud"), str(bin_dir / "psql"), "-h", "127.0.0.1", "-p", str(PG_PORT),
+                             "-U", "postgres", "-d", "postgres", "-qc", "CREATE DATABASE fleet"],
+                            check=True, capture_output=True, timeout=30, env={**os.environ, "PGPASSWORD": PG_PASSWORD})
 
     def pg_url(self, host: str) -> str:
         return f"postgresql://postgres@{host}:{PG_PORT}/fleet"  # the password comes from PGPASSWORD
@@ -159,8 +159,8 @@ class Mesh:
         bin_dir = pg_bin()
         if self.pg_dir is None or bin_dir is None:
             return
-        subprocess.run(["runuser", "-u", "postgres", "--", str(bin_dir / "pg_ctl"), "-D", str(self.pg_dir / "data"),
-                        "-m", "immediate", "-w", "-t", "30", "stop"], capture_output=True, timeout=60)
+        child_processes.run(["runuser", "-u", "postgres", "--", str(bin_dir / "pg_ctl"), "-D", str(self.pg_dir / "data"),
+                             "-m", "immediate", "-w", "-t", "30", "stop"], capture_output=True, timeout=60)
         shutil.rmtree(self.pg_dir, ignore_errors=True)
         self.pg_dir = None
 
@@ -214,8 +214,8 @@ class Mesh:
                                      "--credentials", self.identity("robot", robot)], "running on", 240)
 
     def cloud_ops(self, *args: str) -> str:
-        r = subprocess.run([*self.exec_prefix("cloud"), os.sys.executable, "-m", "tests.netns.cloud_ops", *args],
-                           cwd=ROOT, env=self.sup.env, capture_output=True, text=True, timeout=60)
+        r = child_processes.run([*self.exec_prefix("cloud"), os.sys.executable, "-m", "tests.netns.cloud_ops", *args],
+                                cwd=ROOT, env=self.sup.env, capture_output=True, text=True, timeout=60)
         if r.returncode != 0:
             raise RuntimeError(f"cloud_ops {args} failed: {r.stderr[-2000:]}")
         return r.stdout.strip()
@@ -244,7 +244,7 @@ class Mesh:
                 self.stop_postgres()
             finally:
                 for name in reversed(self._created):
-                    subprocess.run(["ip", "netns", "del", name], capture_output=True, timeout=20)
+                    child_processes.run(["ip", "netns", "del", name], capture_output=True, timeout=20)
                 self._created.clear()
 
 

@@ -42,6 +42,7 @@ import socket
 import threading
 import time
 import traceback
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -73,6 +74,10 @@ from r2snet.refine import check_proposals
 log = logging.getLogger("fleet.services.worker")
 GATES = ("yardstick", "always")
 PROPOSAL_ATTEMPTS = 3  # tries per image before a job fails for want of TaskNet proposals
+# A job's TaskNet queries in flight at once: the responder batches concurrent queries into one
+# model call (cloud_tasknet/responder.py) and the worker encodes the next frames meanwhile; one
+# at a time left the job waiting on each round trip (the demo's first phase of every job).
+PROPOSALS_IN_FLIGHT = 4
 
 
 @dataclass
@@ -301,9 +306,8 @@ class Worker:
     def _proposals_fn(self, k_max: int):
         """Proposals for images over Zenoh: images [H, W, 3] -> float32 [n, 7] each."""
         def fn(images: list[np.ndarray], k: int | None = None) -> list[np.ndarray]:
-            out = []
-            for img in images:
-                out.append(self._propose(img, int(k or k_max)))
+            with ThreadPoolExecutor(PROPOSALS_IN_FLIGHT, thread_name_prefix="proposals") as pool:
+                out = list(pool.map(lambda img: self._propose(img, int(k or k_max)), images))  # in order
             self._proposals.extend(out)  # kept to evaluate the current champion on the same split
             return out
 

@@ -50,7 +50,8 @@ class DemoConfig:
     eval_frames: int = setting(40, "unseen frames each robot evaluates with its final adapter")
     tasknet_weights: str = setting("weights/tasknet_general.safetensors", "TaskNet safetensors the responder serves ('random:SEED' = untrained)")
     r2snet_weights: str = setting("", 'pre-trained R2SNet; "" = weights/r2snet_pretrained.safetensors ($R2SNET_PRETRAINED)')
-    workers: int = setting(1, "adaptation workers (`fleet worker` processes)")
+    # two: a job is single-threaded, and with one worker the jobs ran one after the other while a core idled
+    workers: int = setting(2, "adaptation workers (`fleet worker` processes)")
     worker_torch_threads: int = setting(1, "torch threads of each worker; see AdaptationConfig.threads")
     adaptation: dict = setting(factory=dict, help_text="AdaptationConfig overrides for every job ({}: the anchored adapter, r2snet/adaptation.py)")
     min_samples: int = setting(10, "the orchestrator refuses uploads with fewer labelled samples")

@@ -137,8 +137,12 @@ def run(argv: Sequence[str | os.PathLike], *, input: Any = None, timeout: float 
     """``subprocess.run`` through ``spawn``: the same arguments, result and exceptions (on a
     timeout the child is killed and ``subprocess.TimeoutExpired`` raised)."""
     if input is not None:
+        if "stdin" in popen_kwargs:
+            raise ValueError("stdin and input arguments may not both be used")
         popen_kwargs["stdin"] = subprocess.PIPE
     if capture_output:
+        if "stdout" in popen_kwargs or "stderr" in popen_kwargs:
+            raise ValueError("stdout and stderr arguments may not be used with capture_output")
         popen_kwargs["stdout"] = popen_kwargs["stderr"] = subprocess.PIPE
     with spawn(argv, **popen_kwargs) as proc:
         try:

@@ -34,8 +34,9 @@ from fleet.sim.environment import load_environment
 from perception_common.transport.router import open_router
 from perception_common.transport.zenoh_config import client_config, free_loopback_port
 from robot_agent.adapter_cache import AdapterCache, CachedAdapter
-from robot_agent.agent import Agent, rss_mb
+from robot_agent.agent import Agent
 from robot_agent.agent_config import AgentConfig
+from robot_agent.agent_report import rss_mb
 from robot_agent.sources import Frame, FrameSource
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -84,7 +85,7 @@ def child(args) -> int:
             refiner = agent.slot.for_frame().refiner
             rss_loaded = rss_mb()
             agent.run()
-            frame_ms = np.asarray(agent._frame_ms[args.warmup:])
+            frame_ms = np.asarray(agent.report.frame_ms[args.warmup:])
             t = time.perf_counter()
             for _ in range(args.frames):
                 refiner.detect(image, proposals[:args.k])

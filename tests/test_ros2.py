@@ -154,7 +154,7 @@ def test_agent_publishes_detection2darray_with_liveliness(tmp_path, open_session
         assert len(pub) == 1 and pub[0].split("/")[9:12] == ["%r1%doors", "vision_msgs::msg::dds_::Detection2DArray_",
                                                              rmw_zenoh.type_hash(DETECTION2D_ARRAY)]
         # the listener's subscription must have reached the agent's publisher through the router
-        assert wait_for(lambda: agent._ros_pub.ros._pub.matching_status.matching, timeout_s=10)
+        assert wait_for(lambda: agent.report._ros_pub.ros._pub.matching_status.matching, timeout_s=10)
         sent = [agent.process(f) for f in agent.source]
         assert wait_for(lambda: len(got) == 3, timeout_s=10)
     finally:

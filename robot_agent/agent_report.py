@@ -1,0 +1,188 @@
+"""What the robot agent reports about itself: the evaluation of its detectors on frames that
+carry ground truth (the simulator), health on keys.health(robot) about once a second,
+Prometheus metrics, the detections as ROS 2 Detection2DArray (robot_agent/rmw_zenoh.py), and
+the summary (``summary()``, ``write_report()``) with its example frames.
+
+Evaluation: the agent accumulates the TaskNet baseline and the adapted detections of every
+frame since the last swap, so it can report both metrics on frames it never uploaded.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from perception_common.runtime import metrics
+from perception_common.transport import keys, wire
+from r2snet.recalibrated import recalibrated_detections
+from robot_agent.adapter_cache import Installed
+from robot_agent.adapter_updater import AdapterUpdater
+from robot_agent.agent_config import AgentConfig
+from robot_agent.detection import DetectorEvaluation, adapted_threshold, threshold
+from robot_agent.rmw_zenoh import RosDetectionPublisher
+from robot_agent.sources import Frame
+from robot_agent.timeline import Timeline
+
+
+def rss_mb() -> float:
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return 0.0
+
+
+class AgentReport:
+    EVAL_MAX_FRAMES = 5000  # ground-truth frames kept for the metrics (memory stays bounded)
+
+    def __init__(self, config: AgentConfig, robot_id: str, adapters: AdapterUpdater, timeline: Timeline):
+        self.config = config
+        self.robot_id = robot_id
+        self.adapters = adapters
+        self.timeline = timeline
+        self.eval = DetectorEvaluation()
+        self.examples: list[dict] = []
+        self.frames = 0
+        self.adapted_frames = 0
+        self.tasknet_failures = 0
+        self.refine_failures = 0  # frames the adapter failed on (they got the TaskNet baseline)
+        self.frame_ms: list[float] = []
+        self._health_pub = None
+        self._ros_pub = None  # vision_msgs Detection2DArray on config.ros_topic (robot_agent/rmw_zenoh.py)
+        self._last_health = 0.0
+        self._fps_window: list[float] = []
+        self._current: Installed | None = None
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self, session: Any) -> None:
+        self._health_pub = session.declare_publisher(keys.health(self.robot_id))
+        if self.config.ros_topic:
+            self._ros_pub = RosDetectionPublisher(session, self.config.ros_topic, f"door_agent_{self.robot_id.replace('-', '_')}",
+                                                  self.config.ros_domain)
+
+    def stop(self) -> None:
+        self._publish_health("stopped")
+        if self._ros_pub is not None:
+            self._ros_pub.close()
+        try:
+            if self._health_pub is not None:
+                self._health_pub.undeclare()
+        except Exception:
+            pass
+
+    # ------------------------------------------------------------------ frames
+    def adapter_installed(self, adapter: Installed | None, frame_index: int) -> None:
+        self._current = adapter
+        self.eval.reset()
+        self.adapted_frames = 0
+        if adapter is not None:
+            self.timeline.record("adapter_installed", version=adapter.version, frame=frame_index)
+
+    def evaluate(self, frame: Frame, adapter: Installed | None, proposals: np.ndarray, base, refined) -> None:
+        h, w = frame.image.shape[:2]
+        # A frame the adapter failed on is left out of the metrics (the lists stay aligned).
+        if frame.truth is not None and len(self.eval.truth) < self.EVAL_MAX_FRAMES and (adapter is None or refined is not None):
+            self.eval.truth.append(frame.truth)
+            self.eval.tasknet.append(base)
+            if refined is not None:
+                self.eval.adapted.append(refined)
+                self.eval.thresholds["adapted"] = adapted_threshold(adapter.refiner, self.config.r2snet_threshold)
+                recal = getattr(adapter.refiner, "recalibration", None)
+                if recal is not None:
+                    self.eval.recalibrated.append(
+                        recalibrated_detections([proposals], [(w, h)], recal.k, recal.nms_iou, recal.class_bias)[0])
+                    self.eval.thresholds["recalibrated"] = recal.threshold
+            if adapter is not None and len(self.examples) < self.config.examples:
+                self._keep_example(frame, base, refined, adapter.version)
+
+    def frame_done(self, msg: wire.Detections, boxes: np.ndarray, frame: Frame, refine_failed: bool) -> None:
+        self.frame_ms.append(msg.latency_ms)
+        if self.config.publish_detections and self._ros_pub is not None:
+            self._ros_pub.publish(boxes, msg.stamp, frame.frame_id or self.config.ros_frame_id)
+        metrics.FRAMES.labels(msg.mode).inc()
+        metrics.REQUEST_SECONDS.labels("frame").observe(msg.latency_ms / 1000.0)
+        if msg.tasknet_error:
+            metrics.ERROR_REPLIES.labels("proposals", msg.tasknet_error).inc()
+            self.tasknet_failures += 1
+        if msg.mode == "adapted":
+            self.adapted_frames += 1
+        if refine_failed:
+            self.refine_failures += 1
+        self.frames += 1
+        now = time.monotonic()
+        self._fps_window = [x for x in self._fps_window if now - x < 5.0] + [now]
+        if now - self._last_health >= self.config.health_interval_s:
+            self._publish_health("running")
+
+    def _keep_example(self, frame: Frame, base, refined, version: int) -> None:
+        def rows(det, conf):
+            return threshold(det, conf).tolist() if det is not None else []
+
+        self.examples.append({"frame": frame.index, "source_id": frame.source_id, "image": frame.image,
+                              "truth": np.concatenate([frame.truth.boxes, frame.truth.labels[:, None]], 1).tolist(),
+                              "tasknet": rows(base, self.config.tasknet_threshold),
+                              "adapted": rows(refined, self.eval.thresholds.get("adapted", self.config.r2snet_threshold)),
+                              "adapter_version": version})
+
+    def fps(self) -> float:
+        w = self._fps_window
+        return 0.0 if len(w) < 2 else (len(w) - 1) / max(w[-1] - w[0], 1e-6)
+
+    def _publish_health(self, state: str) -> None:
+        self._last_health = time.monotonic()
+        if self._health_pub is None:
+            return
+        msg = wire.Health(self.robot_id, state, self.frames, round(self.fps(), 2), self.adapters.slot.version,
+                          self.tasknet_failures, round(rss_mb(), 1),
+                          {"adapted_frames": self.adapted_frames, "fetch_errors": len(self.adapters.fetch_errors)}, time.time())
+        try:
+            self._health_pub.put(wire.encode(msg))
+        except Exception:
+            pass
+
+    # ------------------------------------------------------------------ results
+    def _adapter_kind(self) -> str | None:
+        current = self._current
+        return None if current is None else getattr(current.refiner, "kind", None)
+
+    def summary(self, run_s: float) -> dict:
+        ft = np.asarray(self.frame_ms or [0.0])
+        return {
+            "robot_id": self.robot_id, "environment": self.config.environment or None,
+            "adapter_version": self.adapters.slot.version, "adapter_kind": self._adapter_kind(),
+            "frames": self.frames, "adapted_frames": self.adapted_frames,
+            "tasknet_failures": self.tasknet_failures, "refine_failures": self.refine_failures,
+            "fetch_errors": self.adapters.fetch_errors[-5:],
+            "run_s": round(run_s, 3),
+            "frame_ms_median": round(float(np.median(ft)), 2), "frame_ms_p95": round(float(np.percentile(ft, 95)), 2),
+            "rss_mb": round(rss_mb(), 1), "events": self.timeline.events,
+            "metrics": self.eval.metrics(self.config.tasknet_threshold, self.config.r2snet_threshold),
+        }
+
+    def write_report(self, path: str | Path, run_s: float) -> Path:
+        """summary() as JSON, and the example frames as PNG + JSON beside it."""
+        # lazy: loads OpenCV, which importing this module does not
+        import cv2
+
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        out = self.summary(run_s)
+        ex_dir = path.parent / f"{path.stem}_examples"
+        examples = []
+        for i, ex in enumerate(self.examples):
+            ex_dir.mkdir(exist_ok=True)
+            img_path = ex_dir / f"{i:02d}.png"
+            cv2.imwrite(str(img_path), ex["image"])
+            examples.append({k: v for k, v in ex.items() if k != "image"} | {"image": str(img_path)})
+        out["examples"] = examples
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(out, indent=1, default=float))
+        os.replace(tmp, path)
+        return path

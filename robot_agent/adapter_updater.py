@@ -11,6 +11,12 @@ restarts working with its last good adapter even while the orchestrator is unrea
 
 It also follows the robot's onboarding job (keys.job_status(robot)), so the frame loop can wait
 for the job's new adapter or for the job to end without one.
+
+Threads: ``load_cached`` runs on the caller's thread before ``start`` starts the fetch thread,
+which from then on is the only one to fetch, load, cache and offer; the announcement, job and
+rejoin callbacks run on Zenoh's threads and only queue work or record what they saw. What more
+than one thread touches is the slot (its own lock), the queue, the timeline (its own lock), and
+the fetch errors and the followed job (``_lock``).
 """
 from __future__ import annotations
 
@@ -47,11 +53,28 @@ class AdapterUpdater:
         self.trust = trust_from_credentials(config.credentials, robot_id)
         self.slot = AdapterSlot()
         self.job_done = threading.Event()  # our onboarding job ended without moving the champion
-        self.job_id: int | None = None  # set after onboarding, to follow its status
-        self.fetch_errors: list[str] = []
+        self._lock = threading.Lock()  # the fields below: the fetch thread, Zenoh's and the frame loop's
+        self._job_id: int | None = None  # set after onboarding, to follow its status
+        self._baseline_version: int | None = None  # the adapter version when the job was followed
+        self._fetch_errors: list[str] = []
         self._fetch_q: queue.Queue = queue.Queue()
         self._entities: list[Any] = []
-        self._threads: list[threading.Thread] = []
+        self._thread: threading.Thread | None = None
+
+    @property
+    def fetch_errors(self) -> list[str]:
+        """Why fetches failed or adapters were refused, oldest first (a copy)."""
+        with self._lock:
+            return list(self._fetch_errors)
+
+    @property
+    def job_id(self) -> int | None:
+        with self._lock:
+            return self._job_id
+
+    def _fetch_failed(self, reason: str) -> None:
+        with self._lock:
+            self._fetch_errors.append(reason)
 
     def _load_refiner(self, data: bytes) -> Any:
         if self.config.refiner != "torch":  # onnxruntime: this process never imports torch
@@ -84,9 +107,8 @@ class AdapterUpdater:
         s = self.session
         self._entities.append(s.declare_subscriber(keys.adapter_champion(self.robot_id), self._on_champion))
         self._entities.append(s.declare_subscriber(keys.job_status(self.robot_id), self._on_job_status))
-        t = threading.Thread(target=self._fetch_loop, name="adapter-fetch", daemon=True)
-        t.start()
-        self._threads.append(t)
+        self._thread = threading.Thread(target=self._fetch_loop, name="adapter-fetch", daemon=True)
+        self._thread.start()
         self._fetch_q.put(("champion", None))  # catch up on a champion announced while we were away
         self._entities.append(CloudRejoin(s, self._catch_up))  # ... and again whenever the cloud is back in view
 
@@ -95,9 +117,9 @@ class AdapterUpdater:
         self._fetch_q.put(("champion", None))
 
     def stop(self) -> None:
-        self._fetch_q.put(None)
-        for t in self._threads:
-            t.join(timeout=15)
+        self._fetch_q.put(None)  # the caller has set stop_event: a fetch under way is cancelled
+        if self._thread is not None:
+            self._thread.join(timeout=15)
         for e in reversed(self._entities):
             try:
                 e.undeclare()
@@ -119,24 +141,28 @@ class AdapterUpdater:
     def follow_job(self, job_id: int) -> None:
         """Wait (in ``run``) for this onboarding job: for an adapter newer than the current one,
         or for the job to end without a new champion."""
-        self._baseline_version = self.slot.version
-        self.job_id = job_id
+        with self._lock:
+            self._baseline_version = self.slot.version
+            self._job_id = job_id
 
     def wait_over(self, current: Installed | None) -> bool:
+        """Whether the frame loop, running ``current``, has waited enough: the followed job
+        ended without a new champion, or ``current`` is newer than the adapter at its start."""
         if self.job_done.is_set():
             return True
-        cur = current
-        if cur is None:
+        if current is None:
             return False
-        base = getattr(self, "_baseline_version", None)
-        return base is None or cur.version > base
+        with self._lock:
+            base = self._baseline_version
+        return base is None or current.version > base
 
     def _on_job_status(self, sample: Any) -> None:
         try:
             st = wire.decode(sample.payload.to_bytes(), wire.JobStatus)
         except wire.WireError:
             return
-        if self.job_id is not None and st.job_id == self.job_id and st.state in ("succeeded", "failed", "cancelled"):
+        job_id = self.job_id
+        if job_id is not None and st.job_id == job_id and st.state in ("succeeded", "failed", "cancelled"):
             self.timeline.record("job_" + st.state, job=st.job_id, outcome=st.outcome, version=st.version, error=st.error)
             if st.state != "succeeded" or st.outcome != "champion":
                 self.job_done.set()
@@ -167,13 +193,13 @@ class AdapterUpdater:
                     log.info("agent %s: adapter v%s fetched and verified (%.1f MiB, %.2fs)", self.robot_id, adapter.version,
                              len(adapter.data) / 2**20, time.monotonic() - t, extra={"event": "adapter_ready", "version": adapter.version})
             except UntrustedAdapter as e:  # not signed for us by the fleet, or not in the registry
-                self.fetch_errors.append(f"refused: {e}")
+                self._fetch_failed(f"refused: {e}")
                 self.timeline.record("adapter_refused", ref=ref, reason=e.code)
                 log.warning("adapter refused: %s", e)
             except AdapterFetchError as e:
                 if e.code != "not_found":
-                    self.fetch_errors.append(str(e))
+                    self._fetch_failed(str(e))
                     log.warning("adapter fetch failed: %s", e)
             except Exception as e:
-                self.fetch_errors.append(f"{type(e).__name__}: {e}")
+                self._fetch_failed(f"{type(e).__name__}: {e}")
                 log.warning("adapter load failed: %s", e)

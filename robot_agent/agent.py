@@ -11,6 +11,16 @@ Three collaborators, composed here:
 Around them: a liveliness token on keys.robot_presence(robot) while the agent runs, and the
 timeline of what happened (robot_agent/timeline.py).
 
+Threads: the caller's thread runs ``start``, ``run`` (every frame), ``stop`` and ``summary``;
+the frame loop and the report's evaluation, counters and health are touched only there. The
+fetch thread (AdapterUpdater) loads adapters and offers them to the ``AdapterSlot``; the frame
+loop takes the offered one at the start of a frame (``AdapterSlot.for_frame``, under the slot's
+lock), so a swap happens between two frames and a frame never sees half of one. Zenoh's
+callback threads only queue fetches, record events and mark the followed job done. What they
+share is locked where it lives: the slot, the timeline, the fetch errors and the followed job.
+``stop_event`` (set by ``stop`` or by the entry point's signal handler) ends the frame loop and
+cancels a fetch under way.
+
 robot_agent never imports fleet: the frame source (e.g. the simulated stream) is passed in.
 """
 from __future__ import annotations
@@ -107,4 +117,4 @@ class Agent:
     adapted_frames = property(lambda self: self.report.adapted_frames)
     tasknet_failures = property(lambda self: self.report.tasknet_failures)
     refine_failures = property(lambda self: self.report.refine_failures)
-    events = property(lambda self: self.timeline.events)
+    events = property(lambda self: self.timeline.events())

@@ -162,7 +162,7 @@ class AgentReport:
             "fetch_errors": self.adapters.fetch_errors[-5:],
             "run_s": round(run_s, 3),
             "frame_ms_median": round(float(np.median(ft)), 2), "frame_ms_p95": round(float(np.percentile(ft, 95)), 2),
-            "rss_mb": round(rss_mb(), 1), "events": self.timeline.events,
+            "rss_mb": round(rss_mb(), 1), "events": self.timeline.events(),
             "metrics": self.eval.metrics(self.config.tasknet_threshold, self.config.r2snet_threshold),
         }
 

@@ -77,10 +77,10 @@ def main() -> int:
                         tn.proc.kill()  # SIGKILL: an outage, not a clean stop
                         tn.proc.wait(10)
                     phase[0] = name
-                    agent.source = frames(start)
-                    before = agent.frames
+                    agent.frame_loop.source = frames(start)
+                    before = agent.report.frames
                     agent.run()
-                    rates[name] = (agent.frames - before) / agent.run_s
+                    rates[name] = (agent.report.frames - before) / agent.frame_loop.run_s
                 time.sleep(0.5)  # the last detections in flight
             finally:
                 agent.stop()

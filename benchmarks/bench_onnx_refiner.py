@@ -82,7 +82,7 @@ def child(args) -> int:
     with zenoh.open(client_config(args.router, 5000)) as session:
         agent = Agent(cfg, session, SameFrame(), tasknet=Replay()).start()
         try:
-            refiner = agent.slot.for_frame().refiner
+            refiner = agent.adapters.slot.for_frame().refiner
             rss_loaded = rss_mb()
             agent.run()
             frame_ms = np.asarray(agent.report.frame_ms[args.warmup:])
@@ -95,7 +95,7 @@ def child(args) -> int:
                    "frame_ms_p95": round(float(np.percentile(frame_ms, 95)), 2), "detect_ms_mean": round(detect_ms, 2),
                    "rss_imports_mb": round(rss_imports, 1), "rss_loaded_mb": round(rss_loaded, 1),
                    "rss_mb": round(rss_mb(), 1), "peak_rss_mb": round(_peak_rss_mb(), 1),
-                   "torch_loaded": "torch" in sys.modules, "adapted_frames": agent.adapted_frames}
+                   "torch_loaded": "torch" in sys.modules, "adapted_frames": agent.report.adapted_frames}
         finally:
             agent.stop()
     print(json.dumps(out), flush=True)

@@ -40,6 +40,10 @@ from robot_agent.timeline import Timeline
 
 
 class Agent:
+    """One robot: builds its frame loop, adapter updater and report, and starts and stops them
+    in order. ``frame_loop``, ``adapters``, ``report`` and ``timeline`` are public: the CLI and
+    the tests read the counters, the slot and the events there."""
+
     def __init__(self, config: AgentConfig, session: Any, source: FrameSource, tasknet: Any | None = None,
                  refiner_loader: Callable[[bytes], Any] | None = None):
         self.config = config
@@ -54,15 +58,12 @@ class Agent:
         self.adapters = AdapterUpdater(config, self.robot_id, session, self.timeline, self.stop_event, refiner_loader)
         self.report = AgentReport(config, self.robot_id, self.adapters, self.timeline)
         self.frame_loop = FrameLoop(config, self.robot_id, source, tasknet, owns_tasknet, self.adapters, self.report,
-                                    self.timeline, self.stop_event)
+                                    self.stop_event)
         self._presence = None
-
-    def _event(self, name: str, **extra: Any) -> None:
-        self.timeline.record(name, **extra)
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "Agent":
-        self._event("start")
+        self.timeline.record("start")
         self.adapters.load_cached()
         self.frame_loop.start(self.session)
         self.report.start(self.session)
@@ -90,6 +91,7 @@ class Agent:
         self.stop()
 
     def follow_job(self, job_id: int) -> None:
+        """``run`` waits for this onboarding job's adapter (AdapterUpdater.follow_job)."""
         self.adapters.follow_job(job_id)
 
     def process(self, frame: Frame) -> wire.Detections:
@@ -103,18 +105,3 @@ class Agent:
 
     def write_report(self, path: str | Path) -> Path:
         return self.report.write_report(path, self.frame_loop.run_s)
-
-    # ------------------------------------------------------------------ the collaborators' state, as before the split
-    source = property(lambda self: self.frame_loop.source, lambda self, s: setattr(self.frame_loop, "source", s))
-    tasknet = property(lambda self: self.frame_loop.tasknet)
-    run_s = property(lambda self: self.frame_loop.run_s)
-    slot = property(lambda self: self.adapters.slot)
-    cache = property(lambda self: self.adapters.cache)
-    load_refiner = property(lambda self: self.adapters.load_refiner)
-    fetch_errors = property(lambda self: self.adapters.fetch_errors)
-    job_id = property(lambda self: self.adapters.job_id)
-    frames = property(lambda self: self.report.frames)
-    adapted_frames = property(lambda self: self.report.adapted_frames)
-    tasknet_failures = property(lambda self: self.report.tasknet_failures)
-    refine_failures = property(lambda self: self.report.refine_failures)
-    events = property(lambda self: self.timeline.events())

@@ -85,6 +85,13 @@ class AgentReport:
         if adapter is not None:
             self.timeline.record("adapter_installed", version=adapter.version, frame=frame_index)
 
+    def evaluation_starts(self, adapter: Installed | None) -> None:
+        """The wait for an adapter is over: the frames from here on are the evaluated ones (with
+        no adapter, the TaskNet baseline's evaluation starts afresh)."""
+        self.timeline.record("evaluating", adapter=None if adapter is None else adapter.version)
+        if adapter is None:
+            self.eval.reset()
+
     def evaluate(self, frame: Frame, adapter: Installed | None, proposals: np.ndarray, base, refined) -> None:
         h, w = frame.image.shape[:2]
         # A frame the adapter failed on is left out of the metrics (the lists stay aligned).

@@ -31,14 +31,13 @@ from robot_agent.agent_config import AgentConfig
 from robot_agent.agent_report import AgentReport
 from robot_agent.detection import adapted_threshold, tasknet_detections, threshold
 from robot_agent.sources import Frame, FrameSource
-from robot_agent.timeline import Timeline
 
 log = logging.getLogger("robot_agent.agent")
 
 
 class FrameLoop:
     def __init__(self, config: AgentConfig, robot_id: str, source: FrameSource, tasknet: Any, owns_tasknet: bool,
-                 adapters: AdapterUpdater, report: AgentReport, timeline: Timeline, stop_event: threading.Event):
+                 adapters: AdapterUpdater, report: AgentReport, stop_event: threading.Event):
         self.config = config
         self.robot_id = robot_id
         self.source = source
@@ -46,7 +45,6 @@ class FrameLoop:
         self._owns_tasknet = owns_tasknet
         self.adapters = adapters
         self.report = report
-        self.timeline = timeline
         self.stop_event = stop_event
         self.run_s = 0.0
         self.current: Installed | None = None
@@ -162,9 +160,8 @@ class FrameLoop:
                         self.stop_event.wait(max(0.0, 1.0 / cfg.waiting_fps - (time.monotonic() - t)))
                     continue
                 waiting = False
-                self.timeline.record("evaluating", adapter=None if self.current is None else self.current.version)
-                if self.current is None:  # no adapter: evaluate the baseline from here on
-                    self.report.eval.reset()
+                self.report.evaluation_starts(self.current)
+                if self.current is None:  # the baseline's evaluation starts with the next frame
                     continue
             if self.current is not before:
                 counted = 0

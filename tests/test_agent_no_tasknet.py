@@ -56,18 +56,18 @@ def test_frames_keep_coming_marked_no_tasknet_without_a_responder(tmp_path, open
         agent.run()
         assert _until(lambda: len(got) == 12), len(got)
         assert all(d.mode == "none" and d.tasknet_error == "no_responder" for d in got), [(d.mode, d.tasknet_error) for d in got]
-        assert agent.frames == 12 and agent.tasknet_failures == 12
+        assert agent.report.frames == 12 and agent.report.tasknet_failures == 12
         # 2. a responder comes: the next frames use it
         responder = Responder(open_session(), TinyModel(), ResponderConfig(responder_id="tn-outage")).start()
-        agent.tasknet.wait_for_responders(1, timeout_s=10)
-        agent.source = _frames(6, start=100)
+        agent.frame_loop.tasknet.wait_for_responders(1, timeout_s=10)
+        agent.frame_loop.source = _frames(6, start=100)
         agent.run()
         assert _until(lambda: len(got) == 18)
         assert all(d.mode == "tasknet" and d.tasknet_error is None for d in got[12:])
         # 3. it goes again: frames keep coming, marked, none waits for it
         responder.stop()
-        assert _until(lambda: agent.tasknet.responders() == [])
-        agent.source = _frames(6, start=200)
+        assert _until(lambda: agent.frame_loop.tasknet.responders() == [])
+        agent.frame_loop.source = _frames(6, start=200)
         agent.run()
         assert _until(lambda: len(got) == 24)
         assert all(d.mode == "none" and d.tasknet_error == "no_responder" for d in got[18:])

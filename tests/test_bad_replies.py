@@ -104,8 +104,8 @@ def test_agent_survives_a_rogue_responder(tmp_path, open_session):
     try:
         client.wait_for_responders(1, 5)  # the rogue's token follows its queryable
         agent = _agent(tmp_path, open_session(), client)
-        modes = [agent.process(f).mode for f in agent.source]
-        assert modes == ["none"] * len(modes) and agent.tasknet_failures == len(modes)
+        modes = [agent.process(f).mode for f in agent.frame_loop.source]
+        assert modes == ["none"] * len(modes) and agent.report.tasknet_failures == len(modes)
     finally:
         client.close()
         rogue.close()
@@ -147,12 +147,12 @@ def test_agent_falls_back_per_frame_on_garbage_and_failing_adapters(tmp_path, ze
     answers = [GOOD, NAN_ROWS, np.zeros((3, 6), np.float32), [["a", "b"]], None, TaskNetError("bad_reply", "x"), GOOD,
                GOOD, GOOD, GOOD]
     agent = _agent(tmp_path, zenoh_session, _InProcessTaskNet(answers))
-    agent.source = _Frames(len(answers))
-    agent.slot.offer(Installed(1, "ab" * 32, _Refiner()))
-    modes = [agent.process(f).mode for f in agent.source]
+    agent.frame_loop.source = _Frames(len(answers))
+    agent.adapters.slot.offer(Installed(1, "ab" * 32, _Refiner()))
+    modes = [agent.process(f).mode for f in agent.frame_loop.source]
     # frame 0 adapted; 1-5 unusable TaskNet answers; 6 adapter raised, 7 adapter NaN -> baseline
     assert modes == ["adapted", "none", "none", "none", "none", "none", "tasknet", "tasknet", "adapted", "adapted"]
-    assert agent.tasknet_failures == 5 and agent.refine_failures == 2 and agent.frames == len(answers)
+    assert agent.report.tasknet_failures == 5 and agent.report.refine_failures == 2 and agent.report.frames == len(answers)
     assert "adapter v1 failed" in caplog.text and "no TaskNet answer (bad_reply)" in caplog.text
 
 

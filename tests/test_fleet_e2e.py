@@ -128,8 +128,8 @@ def _assert_onboarded(fleet, rid, agent):
     store = fleet.orch.store
     champ = store.get_alias(rid, "champion")
     assert champ.version == 1, f"{rid}: gate should have promoted v1 ({champ.metrics})"
-    assert agent.slot.version == champ.version  # the agent ended on the registered champion
-    assert agent.adapted_frames >= N_EVAL and agent.fetch_errors == []
+    assert agent.adapters.slot.version == champ.version  # the agent ended on the registered champion
+    assert agent.report.adapted_frames >= N_EVAL and agent.adapters.fetch_errors == []
     s = agent.summary()
     m = s["metrics"]
     assert m["frames"] >= N_EVAL and set(m) >= {"tasknet", "adapted"}
@@ -137,7 +137,7 @@ def _assert_onboarded(fleet, rid, agent):
         assert {"map", "map_full", "tp", "fp", "bfd"} <= set(m[side])
     ev = [e["event"] for e in s["events"]]
     assert ev.index("adapter_ready") < ev.index("adapter_installed")
-    job = store.jobs.get(agent.job_id)
+    job = store.jobs.get(agent.adapters.job_id)
     assert job.state == "succeeded" and job.result["outcome"] == "champion"
     assert job.result["metrics"]["adapted"]["map_full"] > job.result["metrics"]["tasknet"]["map_full"]
     assert (fleet.cache / rid / "current.json").is_file()
@@ -165,13 +165,13 @@ def test_two_robots_onboard_at_once(fleet):
     for t in threads:
         t.join(150)
     # the agent has published its last frame; the probe's copy may still be on its way
-    wait_until(lambda: len(seen) >= fleet.agents["r1"].frames, what="r1's last detections at the probe")
+    wait_until(lambda: len(seen) >= fleet.agents["r1"].report.frames, what="r1's last detections at the probe")
     det_sub.undeclare()
     for rid in ("r1", "r2"):
         _assert_onboarded(fleet, rid, fleet.agents[rid])
     # every frame published, in order, TaskNet baseline until the swap, adapted after it
     idx = [d.frame_index for d in seen]
-    assert idx == list(range(len(idx))) and len(idx) == fleet.agents["r1"].frames
+    assert idx == list(range(len(idx))) and len(idx) == fleet.agents["r1"].report.frames
     modes = [d.mode for d in seen]
     swap = modes.index("adapted")
     assert set(modes[:swap]) <= {"tasknet"} and set(modes[swap:]) == {"adapted"}
@@ -185,17 +185,17 @@ def test_late_robot_joins(fleet):
 def test_second_onboarding_registers_version_2(fleet):
     store = fleet.orch.store
     again = _robot(fleet, "r1", fleet.second)
-    assert any(e["event"] == "cached_adapter" and e["version"] == 1 for e in again.events)
+    assert any(e["event"] == "cached_adapter" and e["version"] == 1 for e in again.timeline.events())
     assert sorted(v.version for v in store.list_versions("r1").items) == [1, 2]
-    job2 = store.jobs.get(again.job_id)
+    job2 = store.jobs.get(again.adapters.job_id)
     assert job2.state == "succeeded" and job2.result["version"] == 2
     champ = store.get_alias("r1", "champion").version
     assert champ == (2 if job2.result["outcome"] == "champion" else 1)
-    assert again.slot.version == champ
+    assert again.adapters.slot.version == champ
     assert store.list_robots().total == 3  # still nothing registered for the bad upload
 
 
 def test_offline_robot_works_with_its_cached_adapter(fleet):
     fleet.orch.stop()  # the orchestrator is unreachable from here on
     offline = _robot(fleet, "r2", None, onboard=False)
-    assert offline.slot.version == 1 and offline.adapted_frames >= 1
+    assert offline.adapters.slot.version == 1 and offline.report.adapted_frames >= 1

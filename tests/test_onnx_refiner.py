@@ -120,7 +120,7 @@ from robot_agent.agent import Agent
 from robot_agent.agent_config import AgentConfig
 from robot_agent.sources import FrameSource
 agent = Agent(AgentConfig(robot_id="r1", cache_dir={str(tmp_path / 'cache')!r}), None, FrameSource(), tasknet=object())
-r = agent.load_refiner(open({str(tmp_path / 'adapter.safetensors')!r}, "rb").read())
+r = agent.adapters.load_refiner(open({str(tmp_path / 'adapter.safetensors')!r}, "rb").read())
 assert type(r).__name__ == "OnnxRefiner", type(r)
 f = np.load({str(tmp_path / 'frame.npz')!r})
 boxes, scores, labels = r.detect(f["image"], f["proposals"])

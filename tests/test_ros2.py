@@ -155,7 +155,7 @@ def test_agent_publishes_detection2darray_with_liveliness(tmp_path, open_session
                                                              rmw_zenoh.type_hash(DETECTION2D_ARRAY)]
         # the listener's subscription must have reached the agent's publisher through the router
         assert wait_for(lambda: agent.report._ros_pub.ros._pub.matching_status.matching, timeout_s=10)
-        sent = [agent.process(f) for f in agent.source]
+        sent = [agent.process(f) for f in agent.frame_loop.source]
         assert wait_for(lambda: len(got) == 3, timeout_s=10)
     finally:
         agent.stop()

@@ -162,11 +162,11 @@ def test_rogue_announcement_and_fetch_queryable_install_nothing(secure_fleet, se
         ver, sig = _register_signed(secure_fleet, orchestrator, "victim", good)
         worker.put(keys.adapter_champion("victim"), wire.encode(
             wire.ChampionAnnouncement("victim", ver.version, ver.artifact_sha256, ver.artifact_size, None, time.time(), sig)))
-        assert _wait(lambda: agent.slot.version == ver.version), agent.fetch_errors
-        announced = [e["version"] for e in agent.events if e["event"] == "champion_announced"]
+        assert _wait(lambda: agent.adapters.slot.version == ver.version), agent.adapters.fetch_errors
+        announced = [e["version"] for e in agent.timeline.events() if e["event"] == "champion_announced"]
         assert announced == [ver.version]  # the rogue announcement never reached the robot
         assert served == [] and loads == [good]
-        assert agent.cache.load().sha256 == ver.artifact_sha256
+        assert agent.adapters.cache.load().sha256 == ver.artifact_sha256
     finally:
         agent.stop()
 
@@ -219,10 +219,10 @@ def test_compromised_router_cannot_install_a_foreign_adapter(secure_fleet, secur
         wait_for_subscriber(rogue, keys.adapter_champion("victim"))
         for v in (1, 2, 3):
             current["version"] = v
-            n = len(agent.fetch_errors)
+            n = len(agent.adapters.fetch_errors)
             rogue.put(keys.adapter_champion("victim"), wire.encode(_rogue_adapter("victim", v, data, offers[v])[1]))
-            assert _wait(lambda: len(agent.fetch_errors) > n), f"v{v}: the agent never finished the fetch"
-            assert "signature" in agent.fetch_errors[-1]
+            assert _wait(lambda: len(agent.adapters.fetch_errors) > n), f"v{v}: the agent never finished the fetch"
+            assert "signature" in agent.adapters.fetch_errors[-1]
         # a genuine fleet signature (a leaked worker key) for a version the registry does not list
 
         store = open_store(f"sqlite:///{tmp_path / 'registry.db'}", str(tmp_path / "art"))
@@ -232,13 +232,13 @@ def test_compromised_router_cannot_install_a_foreign_adapter(secure_fleet, secur
             rogue.declare_queryable(keys.adapter_versions("victim"), lambda q: answer_versions(store, q), complete=True)
             current["version"] = 4
             offers[4] = sign_adapter(fleet_signer.key, "victim", 4, sha)
-            n = len(agent.fetch_errors)
+            n = len(agent.adapters.fetch_errors)
             rogue.put(keys.adapter_champion("victim"), wire.encode(_rogue_adapter("victim", 4, data, offers[4])[1]))
-            assert _wait(lambda: len(agent.fetch_errors) > n)
-            assert "not_listed" in agent.fetch_errors[-1]
+            assert _wait(lambda: len(agent.adapters.fetch_errors) > n)
+            assert "not_listed" in agent.adapters.fetch_errors[-1]
         finally:
             store.close()
-        assert loads == [] and agent.slot.version is None and agent.cache.load() is None
+        assert loads == [] and agent.adapters.slot.version is None and agent.adapters.cache.load() is None
     finally:
         agent.stop()
 
@@ -253,14 +253,14 @@ def test_compromised_router_cannot_install_a_foreign_adapter(secure_fleet, secur
         again.config.router = ep
         again.start()
         again.stop()
-        assert loads == [] and not any(e["event"] == "cached_adapter" for e in again.events)
+        assert loads == [] and not any(e["event"] == "cached_adapter" for e in again.timeline.events())
     # ... and one with the fleet's signature for this robot is used
     AdapterCache(tmp_path / "cache" / "victim").store(
         CachedAdapter(5, sha, data, {"signature": sign_adapter(fleet_signer.key, "victim", 5, sha)}))
     ok = _agent(secure_fleet, secure_session("robot", "victim"), "victim", tmp_path / "cache", loads).start()
     ok.stop()
     no_champion.undeclare()
-    assert loads == [data] and any(e["event"] == "cached_adapter" and e["version"] == 5 for e in ok.events)
+    assert loads == [data] and any(e["event"] == "cached_adapter" and e["version"] == 5 for e in ok.timeline.events())
 
 
 # ------------------------------------------------------------------------------ attack 2

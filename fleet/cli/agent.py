@@ -172,8 +172,8 @@ def _run_agent(args: argparse.Namespace) -> int:
                         return 2 if e.code in _BAD_INPUT_CODES else 1
                     agent.follow_job(res.job_id)
                     onboard = what = None  # the uploaded samples are not needed any more (memory)
-                    agent._event("onboarded", job=res.job_id, samples=res.n_samples, bytes=res.bytes_sent,
-                                 upload_s=round(res.seconds, 3))
+                    agent.timeline.record("onboarded", job=res.job_id, samples=res.n_samples, bytes=res.bytes_sent,
+                                          upload_s=round(res.seconds, 3))
                     log.info("agent %s: onboarded %d samples (%.1f MiB in %.2fs), job %s", config.robot_id, res.n_samples,
                              res.bytes_sent / 2**20, res.seconds, res.job_id, extra={"event": "onboarded", "job_id": res.job_id})
                 log.info("agent %s: running on %s", config.robot_id, config.source, extra={"event": "running"})

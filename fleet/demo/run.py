@@ -23,7 +23,9 @@ adapter and robots install only signed, registry-listed ones (docs/security.md).
 """
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import shutil
 import signal
 import sys
@@ -174,52 +176,111 @@ def print_table(results: dict) -> None:
         print(f"report: {results['report']}")
 
 
-def run_demo(config: DemoConfig, as_json: bool = False) -> int:
-    """Exit code: 0 every robot finished with results, 1 a failure, 2 bad configuration."""
-    # lazy: loads numpy and zenoh, which importing this module does not
-    import zenoh
+class _BadConfig(Exception):
+    """A demo setting that cannot work (exit code 2); the message says which and why."""
 
-    from perception_common.transport import keys, wire
 
-    t_start = time.monotonic()
+def _check_inputs(config: DemoConfig) -> tuple[list[str], Path]:
+    """(the environments, the pre-trained R2SNet) of ``config``, or _BadConfig."""
     envs = list(config.environments) or list(TARGET_ENVIRONMENTS)
     try:
         for e in envs:
             load_environment(e)
     except Exception as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        raise _BadConfig(str(e)) from e
     weights = config.tasknet_weights
     if not weights.startswith("random") and not resolve_weights(weights).is_file():
-        print(f"error: TaskNet weights not found: {weights} (train them with `fleet tasknet train`, "
-              f"or pass --tasknet-weights)", file=sys.stderr)
-        return 2
+        raise _BadConfig(f"TaskNet weights not found: {weights} (train them with `fleet tasknet train`, "
+                         f"or pass --tasknet-weights)")
     # lazy: loads numpy, safetensors and torch, which importing this module does not
     from r2snet.model import default_pretrained_path
 
     r2s = Path(config.r2snet_weights) if config.r2snet_weights else default_pretrained_path()
     if not r2s.is_file():
-        print(f"error: pre-trained R2SNet not found: {r2s} (run `fleet r2snet pretrain`, or pass --r2snet-weights)",
-              file=sys.stderr)
-        return 2
-    out = Path(config.out_dir).resolve()
-    _fresh(out)
-    registry = f"sqlite:///{out / 'registry.db'}"
-    robots = [(f"{config.robot_prefix}{i + 1}", envs[i % len(envs)]) for i in range(config.robots)]
-    router = f"{'tls' if config.secure else 'tcp'}/127.0.0.1:{free_loopback_port()}"
-    creds = demo_credentials(out / "credentials", [r for r, _ in robots], config.workers) if config.secure else {}
+        raise _BadConfig(f"pre-trained R2SNet not found: {r2s} (run `fleet r2snet pretrain`, or pass --r2snet-weights)")
+    return envs, r2s
 
-    def cred(name: str) -> list[str]:
-        return ["--credentials", creds[name]] if creds else []
 
-    common = ["--router", router]
-    store_args = ["--registry-url", registry, "--artifact-root", str(out / "artifacts")]
-    jobs: dict[str, dict] = {}
-    phases: dict[str, float] = {}
-    timed_out = False
-    last_print: dict[str, float] = {}
+@dataclass
+class _Plan:
+    """One demo run: what it starts, with which flags, where it writes, and when it began."""
+    config: DemoConfig
+    as_json: bool
+    t_start: float
+    r2s: Path
+    out: Path
+    robots: list[tuple[str, str]]  # (robot id, environment)
+    router: str
+    creds: dict[str, str]  # process name -> identity folder ({}: plain TCP)
 
-    # SIGTERM ends the demo like Ctrl-C does: through the finally-blocks below.
+    @classmethod
+    def fresh(cls, config: DemoConfig, as_json: bool, t_start: float, envs: list[str], r2s: Path) -> "_Plan":
+        """A plan on a fresh ``out_dir`` (the demo's own data removed), with new credentials."""
+        out = Path(config.out_dir).resolve()
+        _fresh(out)
+        robots = [(f"{config.robot_prefix}{i + 1}", envs[i % len(envs)]) for i in range(config.robots)]
+        router = f"{'tls' if config.secure else 'tcp'}/127.0.0.1:{free_loopback_port()}"
+        creds = demo_credentials(out / "credentials", [r for r, _ in robots], config.workers) if config.secure else {}
+        return cls(config, as_json, t_start, r2s, out, robots, router, creds)
+
+    @property
+    def registry(self) -> str:
+        return f"sqlite:///{self.out / 'registry.db'}"
+
+    @property
+    def common(self) -> list[str]:
+        return ["--router", self.router]
+
+    @property
+    def store_args(self) -> list[str]:
+        return ["--registry-url", self.registry, "--artifact-root", str(self.out / "artifacts")]
+
+    def cred(self, name: str) -> list[str]:
+        return ["--credentials", self.creds[name]] if self.creds else []
+
+    def elapsed(self) -> float:
+        return time.monotonic() - self.t_start
+
+    def log(self, msg: str) -> None:
+        """``msg`` with the seconds since the demo began."""
+        _log(f"[{self.elapsed():6.1f}s] {msg}", self.as_json)
+
+
+class _JobWatch:
+    """The robots' job status as the demo's observer session receives it (on Zenoh's callback
+    thread): the latest state of each robot's job, and a progress line when it changes."""
+
+    def __init__(self, plan: _Plan):
+        self.plan = plan
+        self.jobs: dict[str, dict] = {}
+        self._last_print: dict[str, float] = {}
+
+    def on_status(self, sample: Any) -> None:
+        # lazy: loads numpy, which importing this module does not
+        from perception_common.transport import wire
+
+        try:
+            st = wire.decode(sample.payload.to_bytes(), wire.JobStatus)
+        except wire.WireError:
+            return
+        prev = self.jobs.get(st.robot_id, {})
+        if prev.get("state") in ("succeeded", "failed") and st.state != prev.get("state") and st.job_id == prev.get("job_id"):
+            return  # a late progress message after the end
+        d = asdict(st)
+        if st.state == "succeeded" and "seconds" not in d:
+            d["seconds"] = None
+        self.jobs[st.robot_id] = {**prev, **{k: v for k, v in d.items() if v is not None}}
+        now = time.monotonic()
+        if st.state != prev.get("state") or now - self._last_print.get(st.robot_id, 0) > 5:
+            self._last_print[st.robot_id] = now
+            extra = f" -> v{st.version} {st.outcome}" if st.state == "succeeded" else ""
+            extra += f" error: {st.error}" if st.error else ""
+            self.plan.log(f"job {st.job_id} {st.robot_id}: {st.state} {st.progress * 100:3.0f}% {st.message[:60]}{extra}")
+
+
+@contextlib.contextmanager
+def _signals_end_demo():
+    """SIGTERM ends the demo like Ctrl-C does: through run_demo's finally-blocks."""
     def _on_term(*_):
         raise KeyboardInterrupt
 
@@ -229,98 +290,106 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
         # ignored, and Python then never raises KeyboardInterrupt on Ctrl-C / kill -INT.
         for sig in (signal.SIGINT, signal.SIGTERM):
             prev[sig] = signal.signal(sig, _on_term)
-    sup = Supervisor(out / "logs", env={**__import__("os").environ, "R2SNET_PRETRAINED": str(r2s.resolve())})
     try:
-        with sup:
-            r = sup.start("router", ["router", "--listen", router, *cred("router")])
-            sup.wait_for_line(r, "listening", 30)
-            _log(f"[{time.monotonic() - t_start:6.1f}s] router on {router}", as_json)
-            # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
-            with zenoh.open(client_config(router, credentials=creds.get("demo"))) as session:
-                def on_status(sample):
-                    try:
-                        st = wire.decode(sample.payload.to_bytes(), wire.JobStatus)
-                    except wire.WireError:
-                        return
-                    prev = jobs.get(st.robot_id, {})
-                    if prev.get("state") in ("succeeded", "failed") and st.state != prev.get("state") and st.job_id == prev.get("job_id"):
-                        return  # a late progress message after the end
-                    d = asdict(st)
-                    if st.state == "succeeded" and "seconds" not in d:
-                        d["seconds"] = None
-                    jobs[st.robot_id] = {**prev, **{k: v for k, v in d.items() if v is not None}}
-                    now = time.monotonic()
-                    if st.state != prev.get("state") or now - last_print.get(st.robot_id, 0) > 5:
-                        last_print[st.robot_id] = now
-                        extra = f" -> v{st.version} {st.outcome}" if st.state == "succeeded" else ""
-                        extra += f" error: {st.error}" if st.error else ""
-                        _log(f"[{now - t_start:6.1f}s] job {st.job_id} {st.robot_id}: {st.state} "
-                             f"{st.progress * 100:3.0f}% {st.message[:60]}{extra}", as_json)
-
-                sub = session.declare_subscriber("fleet/robot/*/job/status", on_status)
-                # `python -m cloud_tasknet` is `fleet tasknet serve` without the training CLI's imports.
-                sup.start("tasknet", [*common, "--weights", weights, "--responder-id", "tasknet-0",
-                                      "--workers", "1", "--torch-threads", "1", *cred("tasknet")], module="cloud_tasknet")
-                orch_args = ["orchestrator", *common, *store_args, "--upload-root", str(out / "uploads"),
-                             "--min-samples", str(config.min_samples), *cred("orchestrator")]
-                if config.adaptation:
-                    orch_args += ["--adaptation", json.dumps(config.adaptation)]
-                sup.start("orchestrator", orch_args)
-                for w in range(config.workers):
-                    sup.start(f"worker{w + 1}", ["worker", *common, *store_args, "--worker-id", f"worker{w + 1}",
-                                                 "--torch-threads", str(config.worker_torch_threads),
-                                                 *cred(f"worker{w + 1}")])
-                infra = {"router", "tasknet", "orchestrator"} | {f"worker{w + 1}" for w in range(config.workers)}
-                _wait_presence(session, keys.TASKNET_PRESENCE_PATTERN, 120, sup, infra)
-                _wait_presence(session, keys.ORCHESTRATOR_PRESENCE, 60, sup, infra)
-                phases["infra_up_s"] = round(time.monotonic() - t_start, 2)
-                _log(f"[{time.monotonic() - t_start:6.1f}s] TaskNet responder, orchestrator and "
-                     f"{config.workers} worker(s) up", as_json)
-                agents = {}
-                for i, (rid, env) in enumerate(robots):
-                    agents[rid] = sup.start(rid, [
-                        "agent", "--robot", rid, *common, "--source", "sim", "--environment", env,
-                        "--seed", str(1_000_000 + 10_000 * i), "--onboard", f"sim:{config.onboard_samples}",
-                        "--onboard-seed", str(10_000 * i), "--frames", str(config.eval_frames),
-                        "--wait-champion-s", str(config.timeout_s), "--waiting-fps", str(config.waiting_fps),
-                        "--k", str(config.k),
-                        "--cache-dir", str(out / "agents"), "--report", str(out / "robots" / f"{rid}.json"),
-                        "--examples", str(config.examples), *cred(rid)])
-                    _log(f"[{time.monotonic() - t_start:6.1f}s] {rid} started ({env})", as_json)
-                deadline = t_start + config.timeout_s
-                while any(c.proc.poll() is None for c in agents.values()):
-                    dead = sup.dead(infra)
-                    if dead:
-                        raise RuntimeError(f"{dead[0].name} exited with {dead[0].proc.returncode}:\n{dead[0].tail()}")
-                    if time.monotonic() > deadline:
-                        # Stop the robots gracefully: each writes its report with what it has.
-                        timed_out = True
-                        _log(f"[{time.monotonic() - t_start:6.1f}s] timeout ({config.timeout_s:.0f}s): stopping the robots", as_json)
-                        for c in agents.values():
-                            sup.stop(c, 20.0)
-                        break
-                    time.sleep(0.5)
-                sub.undeclare()
-                phases["robots_done_s"] = round(time.monotonic() - t_start, 2)
-            failed = {rid: c for rid, c in agents.items() if c.proc.returncode not in (0, None) and not timed_out}
-            for rid, c in failed.items():
-                _log(f"{rid} exited with {c.proc.returncode}:\n{c.tail()}", as_json)
-    except KeyboardInterrupt:
-        print("\ninterrupted: stopping every demo process", file=sys.stderr)
-        return 130
-    except Exception as e:
-        print(f"error: demo failed: {type(e).__name__}: {e}\nlogs: {out / 'logs'}", file=sys.stderr)
-        return 1
+        yield
     finally:
         for sig, handler in prev.items():
             signal.signal(sig, handler)
 
-    phases["stopped_s"] = round(time.monotonic() - t_start, 2)
-    results = {"wall_s": round(time.monotonic() - t_start, 2), "timed_out": timed_out, "phases": phases, "router": router,
-               "secure": bool(creds), "config": asdict(config),
-               "robots": [], "logs": str(out / "logs"), "report": None}
-    for rid, env in robots:
-        path = out / "robots" / f"{rid}.json"
+
+def _start_services(plan: _Plan, sup: Supervisor) -> set[str]:
+    """The TaskNet responder, the orchestrator and the workers -> their process names."""
+    config = plan.config
+    # `python -m cloud_tasknet` is `fleet tasknet serve` without the training CLI's imports.
+    sup.start("tasknet", [*plan.common, "--weights", config.tasknet_weights, "--responder-id", "tasknet-0",
+                          "--workers", "1", "--torch-threads", "1", *plan.cred("tasknet")], module="cloud_tasknet")
+    orch_args = ["orchestrator", *plan.common, *plan.store_args, "--upload-root", str(plan.out / "uploads"),
+                 "--min-samples", str(config.min_samples), *plan.cred("orchestrator")]
+    if config.adaptation:
+        orch_args += ["--adaptation", json.dumps(config.adaptation)]
+    sup.start("orchestrator", orch_args)
+    for w in range(config.workers):
+        sup.start(f"worker{w + 1}", ["worker", *plan.common, *plan.store_args, "--worker-id", f"worker{w + 1}",
+                                     "--torch-threads", str(config.worker_torch_threads),
+                                     *plan.cred(f"worker{w + 1}")])
+    return {"router", "tasknet", "orchestrator"} | {f"worker{w + 1}" for w in range(config.workers)}
+
+
+def _start_robots(plan: _Plan, sup: Supervisor) -> dict:
+    """One `fleet agent` per robot: onboarding, waiting for its champion, then evaluating."""
+    config = plan.config
+    agents = {}
+    for i, (rid, env) in enumerate(plan.robots):
+        agents[rid] = sup.start(rid, [
+            "agent", "--robot", rid, *plan.common, "--source", "sim", "--environment", env,
+            "--seed", str(1_000_000 + 10_000 * i), "--onboard", f"sim:{config.onboard_samples}",
+            "--onboard-seed", str(10_000 * i), "--frames", str(config.eval_frames),
+            "--wait-champion-s", str(config.timeout_s), "--waiting-fps", str(config.waiting_fps),
+            "--k", str(config.k),
+            "--cache-dir", str(plan.out / "agents"), "--report", str(plan.out / "robots" / f"{rid}.json"),
+            "--examples", str(config.examples), *plan.cred(rid)])
+        plan.log(f"{rid} started ({env})")
+    return agents
+
+
+def _wait_for_robots(plan: _Plan, sup: Supervisor, agents: dict, infra: set[str]) -> bool:
+    """Until every robot has exited -> whether the demo's time ran out first (the robots are
+    then stopped). A service that dies on the way is an error."""
+    deadline = plan.t_start + plan.config.timeout_s
+    while any(c.proc.poll() is None for c in agents.values()):
+        dead = sup.dead(infra)
+        if dead:
+            raise RuntimeError(f"{dead[0].name} exited with {dead[0].proc.returncode}:\n{dead[0].tail()}")
+        if time.monotonic() > deadline:
+            # Stop the robots gracefully: each writes its report with what it has.
+            plan.log(f"timeout ({plan.config.timeout_s:.0f}s): stopping the robots")
+            for c in agents.values():
+                sup.stop(c, 20.0)
+            return True
+        time.sleep(0.5)
+    return False
+
+
+def _run_fleet(plan: _Plan, watch: _JobWatch, phases: dict) -> tuple[bool, dict]:
+    """Start the router, the services and the robots, wait for the robots, stop everything
+    -> (timed out, the robots that failed: {robot id: process})."""
+    # lazy: loads numpy and zenoh, which importing this module does not
+    import zenoh
+
+    from perception_common.transport import keys
+
+    sup = Supervisor(plan.out / "logs", env={**os.environ, "R2SNET_PRETRAINED": str(plan.r2s.resolve())})
+    with sup:
+        r = sup.start("router", ["router", "--listen", plan.router, *plan.cred("router")])
+        sup.wait_for_line(r, "listening", 30)
+        plan.log(f"router on {plan.router}")
+        # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
+        with zenoh.open(client_config(plan.router, credentials=plan.creds.get("demo"))) as session:
+            sub = session.declare_subscriber("fleet/robot/*/job/status", watch.on_status)
+            infra = _start_services(plan, sup)
+            _wait_presence(session, keys.TASKNET_PRESENCE_PATTERN, 120, sup, infra)
+            _wait_presence(session, keys.ORCHESTRATOR_PRESENCE, 60, sup, infra)
+            phases["infra_up_s"] = round(plan.elapsed(), 2)
+            plan.log(f"TaskNet responder, orchestrator and {plan.config.workers} worker(s) up")
+            agents = _start_robots(plan, sup)
+            timed_out = _wait_for_robots(plan, sup, agents, infra)
+            sub.undeclare()
+            phases["robots_done_s"] = round(plan.elapsed(), 2)
+        failed = {rid: c for rid, c in agents.items() if c.proc.returncode not in (0, None) and not timed_out}
+        for rid, c in failed.items():
+            _log(f"{rid} exited with {c.proc.returncode}:\n{c.tail()}", plan.as_json)
+    return timed_out, failed
+
+
+def _results(plan: _Plan, jobs: dict, phases: dict, timed_out: bool) -> dict:
+    """The demo's results: every robot's line (robot_result), the registry's job timings and,
+    with ``report``, the HTML report."""
+    phases["stopped_s"] = round(plan.elapsed(), 2)
+    results = {"wall_s": round(plan.elapsed(), 2), "timed_out": timed_out, "phases": phases, "router": plan.router,
+               "secure": bool(plan.creds), "config": asdict(plan.config),
+               "robots": [], "logs": str(plan.out / "logs"), "report": None}
+    for rid, env in plan.robots:
+        path = plan.out / "robots" / f"{rid}.json"
         summary = json.loads(path.read_text()) if path.is_file() else {"robot_id": rid, "environment": env}
         job = jobs.get(rid)
         if job is not None and job.get("state") == "succeeded":
@@ -328,13 +397,37 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
             job = {**job, "seconds": job.get("seconds")}
             job.setdefault("metrics", m)
         results["robots"].append(robot_result(summary, job))
-    _fill_job_seconds(results, registry, str(out / "artifacts"))
-    if config.report:
+    _fill_job_seconds(results, plan.registry, str(plan.out / "artifacts"))
+    if plan.config.report:
         # lazy: loads numpy, which importing this module does not
         from fleet.demo.report import write_report
 
-        results["report"] = str(write_report(results, out / "report"))
-    results["wall_s"] = round(time.monotonic() - t_start, 2)
+        results["report"] = str(write_report(results, plan.out / "report"))
+    results["wall_s"] = round(plan.elapsed(), 2)
+    return results
+
+
+def run_demo(config: DemoConfig, as_json: bool = False) -> int:
+    """Exit code: 0 every robot finished with results, 1 a failure, 2 bad configuration."""
+    t_start = time.monotonic()
+    try:
+        envs, r2s = _check_inputs(config)
+    except _BadConfig as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    plan = _Plan.fresh(config, as_json, t_start, envs, r2s)
+    watch = _JobWatch(plan)
+    phases: dict[str, float] = {}
+    with _signals_end_demo():
+        try:
+            timed_out, failed = _run_fleet(plan, watch, phases)
+        except KeyboardInterrupt:
+            print("\ninterrupted: stopping every demo process", file=sys.stderr)
+            return 130
+        except Exception as e:
+            print(f"error: demo failed: {type(e).__name__}: {e}\nlogs: {plan.out / 'logs'}", file=sys.stderr)
+            return 1
+    results = _results(plan, watch.jobs, phases, timed_out)
     if as_json:
         print(json.dumps(results, indent=1, default=float))
     else:

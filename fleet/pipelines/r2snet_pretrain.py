@@ -27,8 +27,8 @@ Deterministic for a given seed, except where a time budget stops a loop (the Tas
 ``tasknet_minutes`` / ``tasknet_cpu_minutes``, ``bfnet_max_minutes`` and ``r2s_max_minutes``
 when they are reached; the epochs actually run are recorded).
 
-Imports: torch and the training modules load inside ``run_pretrain``, because ``PretrainConfig``
-builds `fleet r2snet`'s flags without them.
+Imports: torch and the training modules load inside ``run_pretrain`` and its stages, because
+``PretrainConfig`` builds `fleet r2snet`'s flags without them.
 """
 from __future__ import annotations
 
@@ -218,17 +218,35 @@ def _train_loo_tasknet(segments: tuple[str, ...], cfg: PretrainConfig, seed: int
     return pm
 
 
-def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> dict:
-    """Run (or resume) the pipeline; returns the metadata written beside the weights."""
-    # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
-    import torch
+@dataclass
+class _Run:
+    """One invocation of the pipeline: its settings, the stages it runs and where they write."""
+    cfg: PretrainConfig
+    log: Log
+    run_dir: Path
+    stages: Stages
+    to_run: set[str]
+    segments: tuple[str, ...]
+    folds: list[tuple[str, ...]]
 
-    from r2snet.training import (R2STrainConfig, SegTrainConfig, build_data, compute_features,
-                                    train_bfnet_segmentation, train_r2snet)
-    from r2snet.model import R2SNet, R2SNetConfig, load_weights, parameter_summary, save_weights
+    @property
+    def bf_path(self) -> Path:
+        return self.run_dir / "bfnet.safetensors"
 
-    tune_malloc()
-    torch.set_num_threads(cfg.threads)
+    @property
+    def feat_path(self) -> Path:
+        return self.run_dir / "features.safetensors"
+
+    @property
+    def r2_path(self) -> Path:
+        return self.run_dir / "r2snet.safetensors"
+
+    def proposals_path(self, segment: str) -> Path:
+        return self.run_dir / f"proposals_{segment}.npz"
+
+
+def _open_run(cfg: PretrainConfig, log: Log) -> _Run:
+    """The run directory and the stages to run, checked; a full run records its config."""
     run_dir = Path(cfg.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     stages = Stages(run_dir, log)
@@ -240,126 +258,155 @@ def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> di
         raise ValueError(f"loo_folds {bad} out of range: there are {len(folds)} folds (0..{len(folds) - 1})")
     if not cfg.only:
         _save_json(run_dir / "config.json", asdict(cfg))
-    t_all = time.monotonic()
+    return _Run(cfg, log, run_dir, stages, stages_to_run, segments, folds)
 
+
+def _render_general(run: _Run) -> dict[str, list]:
+    """The general domain's frames -> {segment: its samples}."""
+    cfg = run.cfg
     t, c = time.monotonic(), _cpu_seconds()
-
     # the held-out segment's frames are the TaskNet training frames of that segment (same seed,
     # same render cache): frames the leave-one-out TaskNet never saw
-    samples = general_samples(cfg.n_per_segment, TRAIN_SEED, cfg.cache_dir, cfg.workers, segments)
-    by_seg = {seg: [s for s in samples if s.meta.get("segment") == seg] for seg in segments}
-    log(f"general domain: {len(samples)} frames in {len(segments)} segments ({time.monotonic() - t:.0f} s)")
-    if "render" not in stages.doc and not cfg.only:
-        stages.record("render", time.monotonic() - t, _cpu_seconds() - c, {"n_images": len(samples)})
+    samples = general_samples(cfg.n_per_segment, TRAIN_SEED, cfg.cache_dir, cfg.workers, run.segments)
+    by_seg = {seg: [s for s in samples if s.meta.get("segment") == seg] for seg in run.segments}
+    run.log(f"general domain: {len(samples)} frames in {len(run.segments)} segments ({time.monotonic() - t:.0f} s)")
+    if "render" not in run.stages.doc and not cfg.only:
+        run.stages.record("render", time.monotonic() - t, _cpu_seconds() - c, {"n_images": len(samples)})
+    return by_seg
 
-    # 1. leave-one-out TaskNets -> proposals of each held-out fold (a fold = one segment by default)
+
+def _loo_fold(run: _Run, i: int, fold: tuple[str, ...], by_seg: dict[str, list]) -> None:
+    """Stage 1 for one fold: a TaskNet trained without it -> the proposals of its segments."""
     # lazy: loads torch, which importing this module does not
     from cloud_tasknet.weights import save_tasknet
 
-    mcfg = R2SNetConfig(pooling=cfg.pooling, image_size=cfg.image_size)
-    for i, fold in enumerate(folds):
-        if "loo" not in stages_to_run:
-            break
-        if cfg.loo_folds and i not in cfg.loo_folds:
-            continue
-        name = "loo_" + "+".join(fold)
-        outs = [run_dir / f"proposals_{seg}.npz" for seg in fold]
-        if all(o.exists() for o in outs):
-            log(f"[skip] {name}: proposals exist")
-            continue
-        t, c = time.monotonic(), _cpu_seconds()
-        others = tuple(o for o in segments if o not in fold)
-        log(f"[{i + 1}/{len(folds)}] TaskNet without {'+'.join(fold)}: {len(others) * cfg.n_per_segment} frames, "
-            f"{cfg.tasknet_minutes} min wall / {cfg.tasknet_cpu_minutes} min CPU")
-        pm = _train_loo_tasknet(others, cfg, cfg.seed + 1 + i, log)
-        save_tasknet(pm.model, run_dir / f"tasknet_{name}.safetensors", {"model_id": f"tasknet-{name}", "held_out": list(fold)})
-        extra = {"train_info": pm.metadata.get("train", {}), "trained_on": list(others)}
-        for seg, out in zip(fold, outs):
-            held = by_seg[seg]
-            props = pm.propose_topk([s.image for s in held], cfg.proposals_top_k)
-            m = proposal_metrics(props, held)
-            log(f"    on held-out {seg}: mAP {m['map']:.1f} (conf >= 0.75), {m['map_full']:.1f} (full curve)")
-            save_proposals(out, [s.image_id for s in held], props)
-            extra[f"{seg}_map"], extra[f"{seg}_map_full"] = m["map"], m["map_full"]
-        stages.record(name, time.monotonic() - t, _cpu_seconds() - c, extra)
+    cfg, log = run.cfg, run.log
+    name = "loo_" + "+".join(fold)
+    outs = [run.proposals_path(seg) for seg in fold]
+    if all(o.exists() for o in outs):
+        log(f"[skip] {name}: proposals exist")
+        return
+    t, c = time.monotonic(), _cpu_seconds()
+    others = tuple(o for o in run.segments if o not in fold)
+    log(f"[{i + 1}/{len(run.folds)}] TaskNet without {'+'.join(fold)}: {len(others) * cfg.n_per_segment} frames, "
+        f"{cfg.tasknet_minutes} min wall / {cfg.tasknet_cpu_minutes} min CPU")
+    pm = _train_loo_tasknet(others, cfg, cfg.seed + 1 + i, log)
+    save_tasknet(pm.model, run.run_dir / f"tasknet_{name}.safetensors", {"model_id": f"tasknet-{name}", "held_out": list(fold)})
+    extra = {"train_info": pm.metadata.get("train", {}), "trained_on": list(others)}
+    for seg, out in zip(fold, outs):
+        held = by_seg[seg]
+        props = pm.propose_topk([s.image for s in held], cfg.proposals_top_k)
+        m = proposal_metrics(props, held)
+        log(f"    on held-out {seg}: mAP {m['map']:.1f} (conf >= 0.75), {m['map_full']:.1f} (full curve)")
+        save_proposals(out, [s.image_id for s in held], props)
+        extra[f"{seg}_map"], extra[f"{seg}_map_full"] = m["map"], m["map_full"]
+    run.stages.record(name, time.monotonic() - t, _cpu_seconds() - c, extra)
 
-    # 2. BFNet segmentation pre-training (needs only the images: can run beside stage 1)
-    ordered = [s for seg in segments for s in by_seg[seg]]
-    bf_path = run_dir / "bfnet.safetensors"
-    if "bfnet" in stages_to_run and not stages.done("bfnet", bf_path):
-        seg_data = build_data(ordered, [np.zeros((0, 7), np.float32)] * len(ordered), 1, mcfg)
-        t, c = time.monotonic(), _cpu_seconds()
-        torch.manual_seed(cfg.seed)
-        model = R2SNet(mcfg)
-        max_s = None if cfg.bfnet_max_minutes is None else cfg.bfnet_max_minutes * 60
-        hist = train_bfnet_segmentation(model.bfnet, seg_data, SegTrainConfig(epochs=cfg.bfnet_epochs, batch_size=cfg.bfnet_batch_size,
-                                                                                lr=cfg.bfnet_lr, seed=cfg.seed, max_seconds=max_s), show_bar=True)
-        log(f"    L_seg per epoch: {[round(h, 4) for h in hist]}")
-        save_weights(model, bf_path, {"stage": "bfnet"})
-        stages.record("bfnet", time.monotonic() - t, _cpu_seconds() - c, {"loss_per_epoch": hist})
-        del seg_data
-    # 2b. BFNet feature maps of every image (BFNet is frozen in stage 3): also runnable beside stage 1
-    feat_path = run_dir / "features.safetensors"
-    if "features" in stages_to_run and not cfg.r2s_train_bfnet and not stages.done("features", feat_path):
-        if not bf_path.exists():
-            raise RuntimeError(f"the features stage needs {bf_path}: run the bfnet stage first")
-        # lazy: loads safetensors, which importing this module does not
-        from safetensors.torch import save_file
 
-        t, c = time.monotonic(), _cpu_seconds()
-        img = build_data(ordered, [np.zeros((0, 7), np.float32)] * len(ordered), 1, mcfg).images
-        bf_model = load_weights(bf_path)
-        f = compute_features(bf_model.bfnet, img)
-        tensors = {"if": f.contiguous()}
-        if cfg.r2s_flip:
-            tensors["if_flip"] = compute_features(bf_model.bfnet, img, flip=True).contiguous()
-        tmp = feat_path.with_name(feat_path.name + ".tmp")
-        save_file(tensors, str(tmp), metadata={"ids": json.dumps([s.image_id for s in ordered]), "bfnet_sha": _sha(bf_path)})
-        os.replace(tmp, feat_path)
-        stages.record("features", time.monotonic() - t, _cpu_seconds() - c, {"n_images": len(ordered)})
-        del img
-    if "r2snet" not in stages_to_run:
-        log(f"stages {sorted(stages_to_run)} done")
-        return {}
-    missing = [seg for seg in segments if not (run_dir / f"proposals_{seg}.npz").exists()]
-    if missing or not bf_path.exists():
-        raise RuntimeError(f"R2SNet stage needs the proposals of {missing} and {bf_path}: run the other stages first")
+def _bfnet_stage(run: _Run, ordered: list, mcfg) -> None:
+    """Stage 2: BFNet's segmentation pre-training (needs only the images: can run beside stage 1)."""
+    # lazy: loads torch, which importing this module does not
+    import torch
 
+    from r2snet.model import R2SNet, save_weights
+    from r2snet.training import SegTrainConfig, build_data, train_bfnet_segmentation
+
+    cfg = run.cfg
+    seg_data = build_data(ordered, [np.zeros((0, 7), np.float32)] * len(ordered), 1, mcfg)
+    t, c = time.monotonic(), _cpu_seconds()
+    torch.manual_seed(cfg.seed)
+    model = R2SNet(mcfg)
+    max_s = None if cfg.bfnet_max_minutes is None else cfg.bfnet_max_minutes * 60
+    hist = train_bfnet_segmentation(model.bfnet, seg_data, SegTrainConfig(epochs=cfg.bfnet_epochs, batch_size=cfg.bfnet_batch_size,
+                                                                            lr=cfg.bfnet_lr, seed=cfg.seed, max_seconds=max_s), show_bar=True)
+    run.log(f"    L_seg per epoch: {[round(h, 4) for h in hist]}")
+    save_weights(model, run.bf_path, {"stage": "bfnet"})
+    run.stages.record("bfnet", time.monotonic() - t, _cpu_seconds() - c, {"loss_per_epoch": hist})
+
+
+def _features_stage(run: _Run, ordered: list, mcfg) -> None:
+    """Stage 2b: BFNet's feature maps of every image (BFNet is frozen in stage 3): also runnable
+    beside stage 1."""
+    if not run.bf_path.exists():
+        raise RuntimeError(f"the features stage needs {run.bf_path}: run the bfnet stage first")
+    # lazy: loads safetensors and torch, which importing this module does not
+    from safetensors.torch import save_file
+
+    from r2snet.model import load_weights
+    from r2snet.training import build_data, compute_features
+
+    t, c = time.monotonic(), _cpu_seconds()
+    img = build_data(ordered, [np.zeros((0, 7), np.float32)] * len(ordered), 1, mcfg).images
+    bf_model = load_weights(run.bf_path)
+    f = compute_features(bf_model.bfnet, img)
+    tensors = {"if": f.contiguous()}
+    if run.cfg.r2s_flip:
+        tensors["if_flip"] = compute_features(bf_model.bfnet, img, flip=True).contiguous()
+    feat_path = run.feat_path
+    tmp = feat_path.with_name(feat_path.name + ".tmp")
+    save_file(tensors, str(tmp), metadata={"ids": json.dumps([s.image_id for s in ordered]), "bfnet_sha": _sha(run.bf_path)})
+    os.replace(tmp, feat_path)
+    run.stages.record("features", time.monotonic() - t, _cpu_seconds() - c, {"n_images": len(ordered)})
+
+
+def _r2snet_data(run: _Run, by_seg: dict[str, list], ordered: list, mcfg):
+    """R2SNet's training data: every frame with its leave-one-out proposals at k."""
+    # lazy: loads torch, which importing this module does not
+    from r2snet.training import build_data
+
+    cfg = run.cfg
+    missing = [seg for seg in run.segments if not run.proposals_path(seg).exists()]
+    if missing or not run.bf_path.exists():
+        raise RuntimeError(f"R2SNet stage needs the proposals of {missing} and {run.bf_path}: run the other stages first")
     proposals: list[np.ndarray] = []
-    for seg in segments:
-        ids, props = load_proposals(run_dir / f"proposals_{seg}.npz")
+    for seg in run.segments:
+        ids, props = load_proposals(run.proposals_path(seg))
         if ids != [s.image_id for s in by_seg[seg]]:
-            raise RuntimeError(f"{run_dir}/proposals_{seg}.npz does not match the rendered frames; delete the run dir")
+            raise RuntimeError(f"{run.run_dir}/proposals_{seg}.npz does not match the rendered frames; delete the run dir")
         proposals += props
     data = build_data(ordered, proposals, cfg.k, mcfg, suppress_rule=cfg.suppress_rule)
-    log(f"R2SNet data: {len(data)} images, k={cfg.k}, {int(data.suppress.sum())} object / {int(data.valid.sum())} proposals")
+    run.log(f"R2SNet data: {len(data)} images, k={cfg.k}, {int(data.suppress.sum())} object / {int(data.valid.sum())} proposals")
+    return data
 
-    # 3. R2SNet pre-training on the combined leave-one-out proposals
-    r2_path = run_dir / "r2snet.safetensors"
-    if not stages.done("r2snet", r2_path):
-        t, c = time.monotonic(), _cpu_seconds()
-        model = load_weights(bf_path)
-        tcfg = R2STrainConfig(epochs=cfg.r2s_epochs, batch_size=cfg.r2s_batch_size, lr=cfg.r2s_lr, flip=cfg.r2s_flip,
-                              rescore_loss=cfg.rescore_loss, train_bfnet=cfg.r2s_train_bfnet, seed=cfg.seed,
-                              max_seconds=None if cfg.r2s_max_minutes is None else cfg.r2s_max_minutes * 60)
-        feats = None
-        if not cfg.r2s_train_bfnet:
-            feats = _cached_features(feat_path, ordered, bf_path, cfg.r2s_flip, log)
-            if feats is None:
-                log("    computing BFNet features")
-                f = compute_features(model.bfnet, data.images)
-                feats = (f, compute_features(model.bfnet, data.images, flip=True) if cfg.r2s_flip else None)
-        hist = train_r2snet(model, data, tcfg, features=feats, show_bar=True)
-        log(f"    L_R2S first / last epoch: {hist[0]:.4f} / {hist[-1]:.4f} ({len(hist)} epochs)")
-        save_weights(model, r2_path, {"stage": "r2snet"})
-        stages.record("r2snet", time.monotonic() - t, _cpu_seconds() - c, {"loss_first": hist[0], "loss_last": hist[-1],
+
+def _r2snet_stage(run: _Run, data, ordered: list) -> None:
+    """Stage 3: R2SNet's pre-training on the combined leave-one-out proposals."""
+    # lazy: loads torch, which importing this module does not
+    from r2snet.model import load_weights, save_weights
+    from r2snet.training import R2STrainConfig, compute_features, train_r2snet
+
+    cfg, log = run.cfg, run.log
+    t, c = time.monotonic(), _cpu_seconds()
+    model = load_weights(run.bf_path)
+    tcfg = R2STrainConfig(epochs=cfg.r2s_epochs, batch_size=cfg.r2s_batch_size, lr=cfg.r2s_lr, flip=cfg.r2s_flip,
+                          rescore_loss=cfg.rescore_loss, train_bfnet=cfg.r2s_train_bfnet, seed=cfg.seed,
+                          max_seconds=None if cfg.r2s_max_minutes is None else cfg.r2s_max_minutes * 60)
+    feats = None
+    if not cfg.r2s_train_bfnet:
+        feats = _cached_features(run.feat_path, ordered, run.bf_path, cfg.r2s_flip, log)
+        if feats is None:
+            log("    computing BFNet features")
+            f = compute_features(model.bfnet, data.images)
+            feats = (f, compute_features(model.bfnet, data.images, flip=True) if cfg.r2s_flip else None)
+    hist = train_r2snet(model, data, tcfg, features=feats, show_bar=True)
+    log(f"    L_R2S first / last epoch: {hist[0]:.4f} / {hist[-1]:.4f} ({len(hist)} epochs)")
+    save_weights(model, run.r2_path, {"stage": "r2snet"})
+    run.stages.record("r2snet", time.monotonic() - t, _cpu_seconds() - c, {"loss_first": hist[0], "loss_last": hist[-1],
                                                                              "epochs_run": len(hist), "loss_per_epoch": hist})
 
-    # 4. export
-    model = load_weights(r2_path)
+
+def _export(run: _Run, data, command: str, t_all: float) -> dict:
+    """Stage 4: the weights to ``out`` with their metadata beside them -> the metadata."""
+    # lazy: loads torch, which importing this module does not
+    import torch
+
+    from r2snet.model import load_weights, parameter_summary, save_weights
+
+    cfg, stages = run.cfg, run.stages
+    model = load_weights(run.r2_path)
     total_cpu = sum(v.get("cpu_s", 0) for v in stages.doc.values())
     total_wall = sum(v.get("wall_s", 0) for v in stages.doc.values())
-    meta = {"command": command, "seed": cfg.seed, "config": asdict(cfg), "segments": list(segments),
+    meta = {"command": command, "seed": cfg.seed, "config": asdict(cfg), "segments": list(run.segments),
             "n_images": len(data), "frames_seed": TRAIN_SEED, "parameters": parameter_summary(model), "stages": stages.doc,
             "cpu_seconds": round(total_cpu, 1), "wall_seconds": round(total_wall, 1),
             "machine": f"{os.cpu_count()} CPUs, torch {torch.__version__}, {torch.get_num_threads()} threads",
@@ -367,9 +414,43 @@ def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> di
     out = Path(cfg.out)
     save_weights(model, out, {"command": command, "seed": cfg.seed, "cpu_seconds": total_cpu}, half=True)
     _save_json(out.with_suffix(".json"), meta)
-    log(f"wrote {out} and {out.with_suffix('.json')} ({total_wall / 60:.1f} min wall, {total_cpu / 60:.1f} min CPU in all stages; "
-        f"this invocation {time.monotonic() - t_all:.0f} s)")
+    run.log(f"wrote {out} and {out.with_suffix('.json')} ({total_wall / 60:.1f} min wall, {total_cpu / 60:.1f} min CPU in all stages; "
+            f"this invocation {time.monotonic() - t_all:.0f} s)")
     return meta
+
+
+def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> dict:
+    """Run (or resume) the pipeline; returns the metadata written beside the weights."""
+    # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
+    import torch
+
+    from r2snet.model import R2SNetConfig
+
+    tune_malloc()
+    torch.set_num_threads(cfg.threads)
+    run = _open_run(cfg, log)
+    t_all = time.monotonic()
+    by_seg = _render_general(run)
+    mcfg = R2SNetConfig(pooling=cfg.pooling, image_size=cfg.image_size)
+    # 1. leave-one-out TaskNets -> proposals of each held-out fold (a fold = one segment by default)
+    if "loo" in run.to_run:
+        for i, fold in enumerate(run.folds):
+            if not cfg.loo_folds or i in cfg.loo_folds:
+                _loo_fold(run, i, fold, by_seg)
+    ordered = [s for seg in run.segments for s in by_seg[seg]]
+    # 2. BFNet, then its feature maps (both need only the images: they can run beside stage 1)
+    if "bfnet" in run.to_run and not run.stages.done("bfnet", run.bf_path):
+        _bfnet_stage(run, ordered, mcfg)
+    if "features" in run.to_run and not cfg.r2s_train_bfnet and not run.stages.done("features", run.feat_path):
+        _features_stage(run, ordered, mcfg)
+    if "r2snet" not in run.to_run:
+        log(f"stages {sorted(run.to_run)} done")
+        return {}
+    # 3. R2SNet on the combined leave-one-out proposals, 4. export
+    data = _r2snet_data(run, by_seg, ordered, mcfg)
+    if not run.stages.done("r2snet", run.r2_path):
+        _r2snet_stage(run, data, ordered)
+    return _export(run, data, command, t_all)
 
 
 def command_line() -> str:

@@ -206,13 +206,9 @@ def _lr_factor(progress: float, step: int, cfg: TaskNetTrainConfig) -> float:
 
 
 @restores_torch_rng
-def train_tasknet(samples: Sequence[Sample], config: TaskNetTrainConfig | None = None,
-                  progress: ProgressFn | None = None, show_bar: bool = True) -> TaskNet:
-    """Train a TaskNet on ``samples`` within ``config.minutes`` (or ``max_steps``).
-    Returns the EMA model in eval mode; ``model.train_info`` holds steps, seconds, final loss."""
-    cfg = config or TaskNetTrainConfig()
-    torch.manual_seed(cfg.seed)
-    gen = torch.Generator().manual_seed(cfg.seed)
+def _initial_model(cfg: TaskNetTrainConfig) -> TaskNet:
+    """The model training starts from: ``init_weights`` (the whole-TaskNet fine-tune) or a fresh
+    TaskNet of ``cfg.model``, with the focal loss's door prior when it is fresh."""
     if cfg.init_weights:
         if cfg.model:
             raise ValueError("init_weights takes the architecture from the weights file; leave 'model' empty")
@@ -222,73 +218,115 @@ def train_tasknet(samples: Sequence[Sample], config: TaskNetTrainConfig | None =
     if cfg.cls_loss == "focal" and not cfg.init_weights:
         with torch.no_grad():  # focal loss sees every anchor: start from a ~1 % door prior (RetinaNet)
             model.cls_out.bias.view(-1, 3)[:, 0] = 5.3
+    return model
+
+
+def _optimizer(model: TaskNet, cfg: TaskNetTrainConfig) -> torch.optim.Optimizer:
+    """AdamW with weight decay on the weights, none on biases and norms."""
+    decay, no_decay = [], []
+    for _name, p in model.named_parameters():
+        (no_decay if p.ndim <= 1 else decay).append(p)
+    return torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
+
+
+def _done_fraction(cfg: TaskNetTrainConfig, step: int, seconds: float, cpu_seconds: float, budget_s: float) -> float:
+    """How much of the training budget is spent: steps of ``max_steps``, else wall seconds of
+    ``minutes`` or CPU seconds of ``cpu_minutes``, whichever is further."""
+    if cfg.max_steps:
+        return step / cfg.max_steps
+    frac = seconds / max(budget_s, 1e-9)
+    if cfg.cpu_minutes:
+        frac = max(frac, cpu_seconds / (cfg.cpu_minutes * 60.0))
+    return frac
+
+
+def _train_step(model: TaskNet, ema: TaskNet, opt: torch.optim.Optimizer, data, idx: torch.Tensor, anchors: torch.Tensor,
+                gen: torch.Generator, cfg: TaskNetTrainConfig, frac: float, step: int) -> tuple[float, dict]:
+    """One optimiser step on the images ``idx`` (augmented), then the EMA update -> (loss, its parts)."""
+    mcfg = model.config
+    x, boxes = augment(data.images[idx], [data.boxes[i] for i in idx.tolist()], gen, cfg.flip_prob, cfg.photometric)
+    targets = [assign_targets(anchors, bx, data.labels[i], data.difficult[i], cfg.pos_iou, cfg.neg_iou, mcfg.box_weights)
+               for bx, i in zip(boxes, idx.tolist())]
+    cls_t = torch.stack([t[0] for t in targets])
+    box_t = torch.stack([t[1] for t in targets])
+    for g in opt.param_groups:
+        g["lr"] = cfg.lr * _lr_factor(frac, step, cfg)
+    logits, deltas, _ = model(x)
+    loss, parts = detection_loss(logits, deltas, cls_t, box_t, cfg.neg_ratio, cfg.min_neg, cfg.box_loss_weight,
+                                 cfg.cls_loss, cfg.focal_gamma)
+    if not torch.isfinite(loss):
+        raise FloatingPointError(f"TaskNet training diverged at step {step} (loss {float(loss)}); lower the learning rate")
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+    opt.step()
+    _ema_update(ema, model, min(cfg.ema_decay, (1 + step) / (10 + step)))
+    return float(loss.detach()), parts
+
+
+class _TrainBar:
+    """The training's progress bar, over steps (``max_steps``) or over the wall-clock budget."""
+
+    def __init__(self, cfg: TaskNetTrainConfig, budget_s: float):
+        self.by_steps = bool(cfg.max_steps)
+        self.budget = int(budget_s)
+        self.bar = tqdm(total=cfg.max_steps if cfg.max_steps else int(budget_s), unit="step" if cfg.max_steps else "s",
+                        desc="tasknet", leave=False)
+        self.last_tick = 0
+
+    def tick(self, step: int, seconds: float, loss_avg: float, parts: dict, epochs: float) -> None:
+        if self.by_steps:
+            self.bar.update(1)
+        else:
+            now = min(int(seconds), self.budget)
+            self.bar.update(now - self.last_tick)
+            self.last_tick = now
+        if step % 10 == 0:
+            self.bar.set_postfix(loss=f"{loss_avg:.3f}", cls=f"{parts['cls']:.3f}", box=f"{parts['box']:.3f}", epoch=f"{epochs:.1f}")
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def train_tasknet(samples: Sequence[Sample], config: TaskNetTrainConfig | None = None,
+                  progress: ProgressFn | None = None, show_bar: bool = True) -> TaskNet:
+    """Train a TaskNet on ``samples`` within ``config.minutes`` (or ``max_steps``).
+    Returns the EMA model in eval mode; ``model.train_info`` holds steps, seconds, final loss."""
+    cfg = config or TaskNetTrainConfig()
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    model = _initial_model(cfg)
     mcfg = model.config
     data = prepare_samples(samples, mcfg.input_width, mcfg.input_height)
     n = data.images.shape[0]
     bs = min(cfg.batch_size, n)
-    decay, no_decay = [], []
-    for name, p in model.named_parameters():
-        (no_decay if p.ndim <= 1 else decay).append(p)
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
+    opt = _optimizer(model, cfg)
     ema = copy.deepcopy(model).eval()
     for p in ema.parameters():
         p.requires_grad_(False)
     with torch.no_grad():
         _, _, anchors = model(torch.zeros(1, 3, mcfg.input_height, mcfg.input_width))
     budget = float(cfg.minutes) * 60.0
-    bar = None
-    if show_bar:
-        bar = tqdm(total=cfg.max_steps if cfg.max_steps else int(budget), unit="step" if cfg.max_steps else "s", desc="tasknet", leave=False)
+    bar = _TrainBar(cfg, budget) if show_bar else None
     model.train()
     step, seen, t0, cpu0 = 0, 0, time.monotonic(), time.process_time()
     perm = torch.randperm(n, generator=gen)
     cursor = 0
     loss_avg = None
-    last_tick = 0
     while True:
-        elapsed = time.monotonic() - t0
-        if cfg.max_steps:
-            frac = step / cfg.max_steps
-        else:
-            frac = elapsed / max(budget, 1e-9)
-            if cfg.cpu_minutes:
-                frac = max(frac, (time.process_time() - cpu0) / (cfg.cpu_minutes * 60.0))
+        frac = _done_fraction(cfg, step, time.monotonic() - t0, time.process_time() - cpu0, budget)
         if frac >= 1.0:
             break
         if cursor + bs > n:
             perm, cursor = torch.randperm(n, generator=gen), 0
         idx = perm[cursor:cursor + bs]
         cursor += bs
-        x, boxes = augment(data.images[idx], [data.boxes[i] for i in idx.tolist()], gen, cfg.flip_prob, cfg.photometric)
-        targets = [assign_targets(anchors, bx, data.labels[i], data.difficult[i], cfg.pos_iou, cfg.neg_iou, mcfg.box_weights)
-                   for bx, i in zip(boxes, idx.tolist())]
-        cls_t = torch.stack([t[0] for t in targets])
-        box_t = torch.stack([t[1] for t in targets])
-        for g in opt.param_groups:
-            g["lr"] = cfg.lr * _lr_factor(frac, step, cfg)
-        logits, deltas, _ = model(x)
-        loss, parts = detection_loss(logits, deltas, cls_t, box_t, cfg.neg_ratio, cfg.min_neg, cfg.box_loss_weight,
-                                     cfg.cls_loss, cfg.focal_gamma)
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"TaskNet training diverged at step {step} (loss {float(loss)}); lower the learning rate")
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
-        opt.step()
-        _ema_update(ema, model, min(cfg.ema_decay, (1 + step) / (10 + step)))
+        lv, parts = _train_step(model, ema, opt, data, idx, anchors, gen, cfg, frac, step)
         step += 1
         seen += bs
-        lv = float(loss.detach())
         loss_avg = lv if loss_avg is None else 0.98 * loss_avg + 0.02 * lv
         if bar is not None:
-            if cfg.max_steps:
-                bar.update(1)
-            else:
-                now = int(time.monotonic() - t0)
-                bar.update(min(now, int(budget)) - last_tick)
-                last_tick = min(now, int(budget))
-            if step % 10 == 0:
-                bar.set_postfix(loss=f"{loss_avg:.3f}", cls=f"{parts['cls']:.3f}", box=f"{parts['box']:.3f}", epoch=f"{seen / n:.1f}")
+            bar.tick(step, time.monotonic() - t0, loss_avg, parts, seen / n)
         if progress is not None and step % 20 == 0:
             progress(min(frac, 1.0), f"step {step} loss {loss_avg:.3f} epoch {seen / n:.2f}")
     if bar is not None:

@@ -118,89 +118,126 @@ def protocol_split(n: int, test_share: float, seed: int) -> tuple[list[int], lis
     return [pool_idx[i] for i in order], test_idx
 
 
-def run_environment(env_name: str, cfg: ExperimentConfig, tasknet, pretrained, log: Log = print) -> dict:
-    """All settings on one environment -> {setting: metrics} (+ "info")."""
-    # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
+@dataclass
+class _EnvData:
+    """One environment's frames, split, proposals and frozen BFNet features, shared by its settings."""
+    samples: list
+    pool_idx: list[int]
+    test: list
+    props: list  # every frame's top-kmax proposals
+    test_props: list
+    feats: object  # BFNet's IF of every frame
+    feats_flip: object  # mirrored IF of the pool frames (zeros elsewhere)
+    test_feats: object  # IF of the test frames
+    kmax: int
+
+
+def _settings(cfg: ExperimentConfig) -> list[tuple[str, int, float, tuple[str, ...]]]:
+    """The R2SNet settings of one environment: (name, k, training share, heads) for Table I,
+    Fig. 4 and the head ablation."""
+    all_heads = ("relabel", "rescore", "suppress")
+    settings = [(f"r2s_k{cfg.table_k}_{int(round(f * 100))}", cfg.table_k, f, all_heads) for f in cfg.fractions]
+    f_max = max(cfg.fractions)
+    for k in cfg.ks:
+        if k != cfg.table_k:
+            settings.append((f"r2s_k{k}_{int(round(f_max * 100))}", k, f_max, all_heads))
+    if cfg.ablation:
+        settings.append((f"ablation_relabel_k{cfg.ablation_k}", cfg.ablation_k, f_max, ("relabel",)))
+        settings.append((f"ablation_relabel_rescore_k{cfg.ablation_k}", cfg.ablation_k, f_max, ("relabel", "rescore")))
+        if cfg.ablation_k not in cfg.ks:
+            settings.append((f"r2s_k{cfg.ablation_k}_{int(round(f_max * 100))}", cfg.ablation_k, f_max, all_heads))
+    return settings
+
+
+def _env_data(env, cfg: ExperimentConfig, tasknet, pretrained, log: Log) -> _EnvData:
+    """Render (or load) the environment's frames, split them, and compute what every setting
+    reuses: the TaskNet's proposals and BFNet's features (BFNet is frozen: IF of every image
+    once, mirrored IF of the pool images once)."""
+    # lazy: loads torch, which importing this module does not
     import torch
 
-    from r2snet.training import R2STrainConfig, build_data, compute_features, detections_from_outputs, predict_outputs, train_r2snet
+    from r2snet.training import build_data, compute_features
 
-    t_env = time.monotonic()
-    env = load_environment(env_name)
     samples = load_or_render(env, cfg.n_per_env, cfg.seed, cfg.cache_dir, cfg.workers)
     pool_idx, test_idx = protocol_split(len(samples), cfg.test_share, cfg.seed)
     test = [samples[i] for i in test_idx]
     kmax = max([*cfg.ks, cfg.table_k, cfg.ablation_k])
     props = tasknet.propose_topk([s.image for s in samples], kmax)
     log(f"  {env.name}: {len(samples)} frames, {len(pool_idx)} pool / {len(test)} test")
-
-    # BFNet is frozen: IF of every image once, mirrored IF of the pool images once
-    mcfg = pretrained.config
-    all_data = build_data(samples, props, 1, mcfg)
+    all_data = build_data(samples, props, 1, pretrained.config)
     feats = compute_features(pretrained.bfnet, all_data.images)
     feats_flip = torch.zeros_like(feats)
     feats_flip[pool_idx] = compute_features(pretrained.bfnet, all_data.images[pool_idx], flip=True)
     del all_data
-    test_props = [props[i] for i in test_idx]
-    test_feats = feats[test_idx]
-    results: dict[str, dict] = {}
+    return _EnvData(samples, pool_idx, test, props, [props[i] for i in test_idx], feats, feats_flip, feats[test_idx], kmax)
 
-    settings = []  # (name, k, fraction, heads)
-    for f in cfg.fractions:
-        settings.append((f"r2s_k{cfg.table_k}_{int(round(f * 100))}", cfg.table_k, f, ("relabel", "rescore", "suppress")))
+
+def _run_setting(d: _EnvData, cfg: ExperimentConfig, pretrained, k: int, frac: float, heads: tuple[str, ...]) -> dict:
+    """R2SNet adapted from ``pretrained`` on the first ``frac`` of the pool at ``k`` with
+    ``heads`` -> its metrics on the test frames (each decoding), loss and seconds."""
+    # lazy: loads torch, which importing this module does not
+    from r2snet.training import R2STrainConfig, build_data, detections_from_outputs, predict_outputs, train_r2snet
+
+    t = time.monotonic()
+    mcfg = pretrained.config
+    n_train = max(2, int(round(frac * len(d.samples))))
+    tr_idx = d.pool_idx[:min(n_train, len(d.pool_idx))]
+    train = build_data([d.samples[i] for i in tr_idx], [d.props[i] for i in tr_idx], k, mcfg)
+    test_data = build_data(d.test, d.test_props, k, mcfg)
+    model = copy.deepcopy(pretrained)
+    bs = 8 if len(train) < 120 else 16
+    tcfg = R2STrainConfig(epochs=cfg.epochs, batch_size=bs, lr=cfg.lr, heads=heads, seed=cfg.seed)
+    hist = train_r2snet(model, train, tcfg, features=(d.feats[tr_idx], d.feats_flip[tr_idx]))
+    outputs = predict_outputs(model, test_data, d.test_feats)
+    entry = {"k": k, "fraction": frac, "n_train": len(train), "heads": list(heads)}
+    entry.update(_metrics_of(detections_from_outputs(test_data, outputs, RefineConfig(k=k, conf_threshold=0.0, heads=heads)), d.test, 0.5))
+    for variant in DECODINGS:
+        if variant == "expected" and "rescore" not in heads:
+            continue
+        entry[variant] = _metrics_of(detections_from_outputs(test_data, outputs, RefineConfig(k=k, conf_threshold=0.0, heads=heads,
+                                                                                              confidence=variant)), d.test, 0.5)
+    entry["train_loss"] = [round(hist[0], 4), round(hist[-1], 4)]
+    entry["seconds"] = round(time.monotonic() - t, 1)
+    return entry
+
+
+def _run_head_finetune(d: _EnvData, cfg: ExperimentConfig, tasknet) -> dict:
+    """The baseline of fine-tuning the TaskNet's head on the largest training share."""
+    # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
+    from cloud_tasknet.head_finetune import finetune_tasknet_head
+
+    t = time.monotonic()
     f_max = max(cfg.fractions)
-    for k in cfg.ks:
-        if k != cfg.table_k:
-            settings.append((f"r2s_k{k}_{int(round(f_max * 100))}", k, f_max, ("relabel", "rescore", "suppress")))
-    if cfg.ablation:
-        settings.append((f"ablation_relabel_k{cfg.ablation_k}", cfg.ablation_k, f_max, ("relabel",)))
-        settings.append((f"ablation_relabel_rescore_k{cfg.ablation_k}", cfg.ablation_k, f_max, ("relabel", "rescore")))
-        if cfg.ablation_k not in cfg.ks:
-            settings.append((f"r2s_k{cfg.ablation_k}_{int(round(f_max * 100))}", cfg.ablation_k, f_max, ("relabel", "rescore", "suppress")))
+    tr_idx = d.pool_idx[:min(int(round(f_max * len(d.samples))), len(d.pool_idx))]
+    ft = finetune_tasknet_head(tasknet.model, [d.samples[i] for i in tr_idx], cfg.head_ft_epochs, cfg.head_ft_lr, seed=cfg.seed)
+    ft_props = ProposalModel(ft, top_k=d.kmax).propose_topk([s.image for s in d.test], d.kmax)
+    entry = {"k": cfg.table_k, "fraction": f_max, "n_train": len(tr_idx)}
+    entry.update(_baseline_metrics(ft_props, d.test, cfg.table_k))
+    entry["seconds"] = round(time.monotonic() - t, 1)
+    return entry
 
+
+def run_environment(env_name: str, cfg: ExperimentConfig, tasknet, pretrained, log: Log = print) -> dict:
+    """All settings on one environment -> {setting: metrics} (+ "info")."""
+    t_env = time.monotonic()
+    env = load_environment(env_name)
+    d = _env_data(env, cfg, tasknet, pretrained, log)
+    results: dict[str, dict] = {}
     for k in sorted({cfg.table_k, *cfg.ks}):
-        results[f"tasknet_k{k}"] = _baseline_metrics(test_props, test, k)
-    for name, k, frac, heads in settings:
-        t = time.monotonic()
-        n_train = max(2, int(round(frac * len(samples))))
-        tr_idx = pool_idx[:min(n_train, len(pool_idx))]
-        train = build_data([samples[i] for i in tr_idx], [props[i] for i in tr_idx], k, mcfg)
-        test_data = build_data(test, test_props, k, mcfg)
-        model = copy.deepcopy(pretrained)
-        bs = 8 if len(train) < 120 else 16
-        tcfg = R2STrainConfig(epochs=cfg.epochs, batch_size=bs, lr=cfg.lr, heads=heads, seed=cfg.seed)
-        hist = train_r2snet(model, train, tcfg, features=(feats[tr_idx], feats_flip[tr_idx]))
-        outputs = predict_outputs(model, test_data, test_feats)
-        entry = {"k": k, "fraction": frac, "n_train": len(train), "heads": list(heads)}
-        entry.update(_metrics_of(detections_from_outputs(test_data, outputs, RefineConfig(k=k, conf_threshold=0.0, heads=heads)), test, 0.5))
-        for variant in DECODINGS:
-            if variant == "expected" and "rescore" not in heads:
-                continue
-            entry[variant] = _metrics_of(detections_from_outputs(test_data, outputs, RefineConfig(k=k, conf_threshold=0.0, heads=heads,
-                                                                                                  confidence=variant)), test, 0.5)
-        entry["train_loss"] = [round(hist[0], 4), round(hist[-1], 4)]
-        entry["seconds"] = round(time.monotonic() - t, 1)
-        results[name] = entry
+        results[f"tasknet_k{k}"] = _baseline_metrics(d.test_props, d.test, k)
+    for name, k, frac, heads in _settings(cfg):
+        entry = results[name] = _run_setting(d, cfg, pretrained, k, frac, heads)
         log(f"    {name:<34} mAP {entry['map']:5.1f} (full {entry['map_full']:5.1f})  TP {entry['tp']:5.1f}  FP {entry['fp']:4.1f}"
             f"  BFD {entry['bfd']:5.1f}   [{entry['seconds']:.0f} s]")
     if cfg.head_finetune:
-        # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
-        from cloud_tasknet.head_finetune import finetune_tasknet_head
-
-        t = time.monotonic()
-        tr_idx = pool_idx[:min(int(round(f_max * len(samples))), len(pool_idx))]
-        ft = finetune_tasknet_head(tasknet.model, [samples[i] for i in tr_idx], cfg.head_ft_epochs, cfg.head_ft_lr, seed=cfg.seed)
-        ft_props = ProposalModel(ft, top_k=kmax).propose_topk([s.image for s in test], kmax)
-        entry = {"k": cfg.table_k, "fraction": f_max, "n_train": len(tr_idx)}
-        entry.update(_baseline_metrics(ft_props, test, cfg.table_k))
-        entry["seconds"] = round(time.monotonic() - t, 1)
-        results[f"head_ft_k{cfg.table_k}_{int(round(f_max * 100))}"] = entry
+        entry = results[f"head_ft_k{cfg.table_k}_{int(round(max(cfg.fractions) * 100))}"] = _run_head_finetune(d, cfg, tasknet)
         log(f"    {'head fine-tune':<34} mAP {entry['map']:5.1f} (full {entry['map_full']:5.1f})  TP {entry['tp']:5.1f}"
             f"  FP {entry['fp']:4.1f}  BFD {entry['bfd']:5.1f}   [{entry['seconds']:.0f} s]")
     for k in sorted({cfg.table_k, *cfg.ks}):
         r = results[f"tasknet_k{k}"]
         log(f"    {'tasknet_k' + str(k):<34} mAP {r['map']:5.1f} (full {r['map_full']:5.1f})  TP {r['tp']:5.1f}  FP {r['fp']:4.1f}  BFD {r['bfd']:5.1f}")
-    results["info"] = {"n_frames": len(samples), "n_test": len(test), "n_pool": len(pool_idx), "seconds": round(time.monotonic() - t_env, 1),
+    results["info"] = {"n_frames": len(d.samples), "n_test": len(d.test), "n_pool": len(d.pool_idx),
+                       "seconds": round(time.monotonic() - t_env, 1),
                        "environment_file": str(getattr(env, "source", "") or env_name)}
     return results
 

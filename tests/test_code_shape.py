@@ -1,0 +1,85 @@
+"""The project's code stays in pieces a reader can hold: no class over 300 lines and no function
+over 80 (a function's lines run from its ``def`` to its last line, docstring and comments
+included; a class's include its methods).
+
+The renderer (fleet/sim/render.py) is left out: ``render_frame`` draws one frame in one pass
+and reads best that way.
+"""
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PACKAGES = ("perception_common", "r2snet", "cloud_tasknet", "robot_agent", "fleet", "adapter_registry")
+EXCLUDED_FILES = {"fleet/sim/render.py"}
+MAX_CLASS_LINES = 300
+MAX_FUNCTION_LINES = 80
+
+# Offenders in files other changes are rewriting at the same time; each entry is
+# "path:qualified name" with its length when it was listed. Remove an entry once its file is
+# split; the test fails on entries that no longer offend, so the list only shrinks.
+ALLOWED = {
+    "fleet/experiments/yardstick.py:run_environment",  # 100 lines
+    "adapter_registry/sqlalchemy_store.py:SqlAlchemyAdapterStore",  # 397 lines
+    "adapter_registry/migrations/versions/0001_initial_schema.py:upgrade",  # 93 lines
+}
+
+
+def _definitions(tree: ast.AST, prefix: str = ""):
+    """(qualified name, node) of every class and function, nested ones included."""
+    for node in ast.iter_child_nodes(tree):
+        if isinstance(node, (ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)):
+            name = f"{prefix}{node.name}"
+            yield name, node
+            yield from _definitions(node, name + ".")
+        else:
+            yield from _definitions(node, prefix)
+
+
+def offenders(root: Path = ROOT) -> dict[str, int]:
+    """{"path:qualified name": lines} of every class and function over its limit in the
+    packages under ``root``."""
+    found = {}
+    for package in PACKAGES:
+        for path in sorted((root / package).rglob("*.py")):
+            rel = path.relative_to(root).as_posix()
+            if rel in EXCLUDED_FILES:
+                continue
+            for name, node in _definitions(ast.parse(path.read_text(), filename=rel)):
+                lines = node.end_lineno - node.lineno + 1
+                limit = MAX_CLASS_LINES if isinstance(node, ast.ClassDef) else MAX_FUNCTION_LINES
+                if lines > limit:
+                    found[f"{rel}:{name}"] = lines
+    return found
+
+
+@pytest.fixture(scope="module")
+def found() -> dict[str, int]:
+    return offenders()
+
+
+def test_no_class_or_function_over_its_limit(found):
+    new = {k: v for k, v in found.items() if k not in ALLOWED}
+    assert not new, (f"over {MAX_CLASS_LINES} lines (class) or {MAX_FUNCTION_LINES} (function); split them: "
+                     + ", ".join(f"{k} ({v} lines)" for k, v in sorted(new.items())))
+
+
+def test_the_allow_list_only_holds_offenders(found):
+    stale = sorted(ALLOWED - set(found))
+    assert not stale, f"no longer over the limit, remove from ALLOWED: {stale}"
+
+
+def test_the_walk_finds_long_definitions_nested_or_not(tmp_path):
+    """A fake tree: a method over the limit inside a short class, a class over its limit, a short
+    function, and a long function in the renderer (left out)."""
+    long_body = "".join(f"        x{i} = {i}\n" for i in range(MAX_FUNCTION_LINES))
+    methods = "".join(f"    def m{i}(self):\n        return {i}\n\n" for i in range(MAX_CLASS_LINES // 3 + 1))
+    (tmp_path / "fleet" / "sim").mkdir(parents=True)
+    (tmp_path / "fleet" / "a.py").write_text(f"class Short:\n    def method(self):\n{long_body}\n\ndef short():\n    return 1\n\n\n"
+                                             f"class Long:\n{methods}")
+    (tmp_path / "fleet" / "sim" / "render.py").write_text(f"def render_frame():\n{long_body}")
+    assert offenders(tmp_path) == {"fleet/a.py:Short.method": MAX_FUNCTION_LINES + 1,
+                                   "fleet/a.py:Long": 1 + 3 * (MAX_CLASS_LINES // 3 + 1) - 1}

@@ -37,7 +37,7 @@ from robot_agent.detection import default_refiner_loader
 from robot_agent.onnx_refiner import agent_onnx_refiner
 from robot_agent.timeline import Timeline
 
-log = logging.getLogger("robot_agent.agent")
+log = logging.getLogger("robot_agent.agent")  # the agent's logger, as before the split (log filters keep working)
 
 
 class AdapterUpdater:

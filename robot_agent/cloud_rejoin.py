@@ -6,7 +6,7 @@ the building router never dropped, so nothing else tells it. The orchestrator's 
 token (keys.ORCHESTRATOR_PRESENCE) does: when the link goes, the robot's router drops the
 tokens it had learnt over it (the robot sees a DELETE); when the link is back, the token is
 declared to it again (a PUT). On every PUT the agent asks for its champion once
-(robot_agent/agent.py), which costs nothing when it already has it. The robot's role may watch
+(robot_agent/adapter_updater.py), which costs nothing when it already has it. The robot's role may watch
 this token (fleet/security/access_control.py).
 """
 from __future__ import annotations

@@ -41,6 +41,8 @@ log = logging.getLogger("robot_agent.agent")  # the agent's logger, as before th
 
 
 class AdapterUpdater:
+    """The adapter slot the frame loop reads, kept up to date by one fetch thread."""
+
     def __init__(self, config: AgentConfig, robot_id: str, session: Any, timeline: Timeline, stop_event: threading.Event,
                  refiner_loader: Callable[[bytes], Any] | None = None):
         self.config = config

@@ -40,6 +40,10 @@ def rss_mb() -> float:
 
 
 class AgentReport:
+    """Fed by the frame loop, on its thread: each frame's detections (``evaluate``,
+    ``frame_done``) and each swap (``adapter_installed``); reads the adapter updater's version
+    and fetch errors for health and the summary."""
+
     EVAL_MAX_FRAMES = 5000  # ground-truth frames kept for the metrics (memory stays bounded)
 
     def __init__(self, config: AgentConfig, robot_id: str, adapters: AdapterUpdater, timeline: Timeline):
@@ -58,7 +62,7 @@ class AgentReport:
         self._ros_pub = None  # vision_msgs Detection2DArray on config.ros_topic (robot_agent/rmw_zenoh.py)
         self._last_health = 0.0
         self._fps_window: list[float] = []
-        self._current: Installed | None = None
+        self._current: Installed | None = None  # the adapter in force, as the frame loop last installed it
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, session: Any) -> None:
@@ -79,6 +83,7 @@ class AgentReport:
 
     # ------------------------------------------------------------------ frames
     def adapter_installed(self, adapter: Installed | None, frame_index: int) -> None:
+        """A swap at frame ``frame_index``: the evaluation and the adapted count start afresh."""
         self._current = adapter
         self.eval.reset()
         self.adapted_frames = 0
@@ -93,6 +98,8 @@ class AgentReport:
             self.eval.reset()
 
     def evaluate(self, frame: Frame, adapter: Installed | None, proposals: np.ndarray, base, refined) -> None:
+        """One frame's TaskNet baseline and adapted detections (before their thresholds), kept
+        for the metrics when the frame carries ground truth, and as an example frame."""
         h, w = frame.image.shape[:2]
         # A frame the adapter failed on is left out of the metrics (the lists stay aligned).
         if frame.truth is not None and len(self.eval.truth) < self.EVAL_MAX_FRAMES and (adapter is None or refined is not None):
@@ -110,6 +117,7 @@ class AgentReport:
                 self._keep_example(frame, base, refined, adapter.version)
 
     def frame_done(self, msg: wire.Detections, boxes: np.ndarray, frame: Frame, refine_failed: bool) -> None:
+        """A frame published as ``msg``: ROS 2 output, metrics, counters, and health when due."""
         self.frame_ms.append(msg.latency_ms)
         if self.config.publish_detections and self._ros_pub is not None:
             self._ros_pub.publish(boxes, msg.stamp, frame.frame_id or self.config.ros_frame_id)

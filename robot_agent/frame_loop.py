@@ -36,6 +36,8 @@ log = logging.getLogger("robot_agent.agent")  # the agent's logger, as before th
 
 
 class FrameLoop:
+    """Runs on the caller's thread; ``current`` is the adapter in force for the frame under way."""
+
     def __init__(self, config: AgentConfig, robot_id: str, source: FrameSource, tasknet: Any, owns_tasknet: bool,
                  adapters: AdapterUpdater, report: AgentReport, stop_event: threading.Event):
         self.config = config

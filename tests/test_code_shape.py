@@ -22,8 +22,7 @@ MAX_FUNCTION_LINES = 80
 # "path:qualified name" with its length when it was listed. Remove an entry once its file is
 # split; the test fails on entries that no longer offend, so the list only shrinks.
 ALLOWED = {
-    "fleet/experiments/yardstick.py:run_environment",  # 100 lines
-    "adapter_registry/sqlalchemy_store.py:SqlAlchemyAdapterStore",  # 397 lines
+    "adapter_registry/sqlalchemy_store.py:SqlAlchemyAdapterStore",  # 368 lines
     "adapter_registry/migrations/versions/0001_initial_schema.py:upgrade",  # 93 lines
 }
 

@@ -34,8 +34,9 @@ from perception_common.runtime import child_processes
 from perception_common.transport.router import open_router
 from perception_common.transport.zenoh_config import client_config, free_loopback_port
 from robot_agent.adapter_cache import AdapterCache, CachedAdapter
-from robot_agent.agent import Agent, rss_mb
+from robot_agent.agent import Agent
 from robot_agent.agent_config import AgentConfig
+from robot_agent.agent_report import rss_mb
 from robot_agent.sources import Frame, FrameSource
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -81,10 +82,10 @@ def child(args) -> int:
     with zenoh.open(client_config(args.router, 5000)) as session:
         agent = Agent(cfg, session, SameFrame(), tasknet=Replay()).start()
         try:
-            refiner = agent.slot.for_frame().refiner
+            refiner = agent.adapters.slot.for_frame().refiner
             rss_loaded = rss_mb()
             agent.run()
-            frame_ms = np.asarray(agent._frame_ms[args.warmup:])
+            frame_ms = np.asarray(agent.report.frame_ms[args.warmup:])
             t = time.perf_counter()
             for _ in range(args.frames):
                 refiner.detect(image, proposals[:args.k])
@@ -94,7 +95,7 @@ def child(args) -> int:
                    "frame_ms_p95": round(float(np.percentile(frame_ms, 95)), 2), "detect_ms_mean": round(detect_ms, 2),
                    "rss_imports_mb": round(rss_imports, 1), "rss_loaded_mb": round(rss_loaded, 1),
                    "rss_mb": round(rss_mb(), 1), "peak_rss_mb": round(_peak_rss_mb(), 1),
-                   "torch_loaded": "torch" in sys.modules, "adapted_frames": agent.adapted_frames}
+                   "torch_loaded": "torch" in sys.modules, "adapted_frames": agent.report.adapted_frames}
         finally:
             agent.stop()
     print(json.dumps(out), flush=True)

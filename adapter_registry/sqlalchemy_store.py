@@ -10,7 +10,7 @@ Concurrency design
   the registering transaction. The robot row is the lock (PostgreSQL row lock, SQLite's write
   lock), so concurrent registrations for one robot get distinct increasing numbers; the
   (robot_id, version) unique constraint backs this up.
-- Alias moves lock the robot row too, so the history's from -> to chain has no gaps.
+- Alias moves lock the robot row too (``adapter_registry/aliases.py``, ``self.aliases``).
 - Adaptation jobs live beside the store in the same database and engine
   (``adapter_registry/job_queue.py``, ``self.jobs``).
 """
@@ -26,17 +26,39 @@ from sqlalchemy import Connection, Table, and_, bindparam, func, select, update
 from sqlalchemy.orm import Session
 
 from adapter_registry import db, engines
+from adapter_registry.aliases import SqlAliases
 from adapter_registry.artifacts import ArtifactStore, check_safetensors
-from adapter_registry.entities import (BASE_MODEL_KINDS, CHAMPION, R2SNET, TASKNET, AdapterVersion, AliasEvent,
-                                       BaseModel, GcReport, Page, Robot, VersionDiff)
-from adapter_registry.errors import (ChecksumMismatch, InvalidInput, NothingToRollback, UnknownAlias,
-                                     UnknownBaseModel, UnknownRobot, UnknownVersion)
+from adapter_registry.entities import (
+    BASE_MODEL_KINDS,
+    CHAMPION,
+    R2SNET,
+    TASKNET,
+    AdapterVersion,
+    AliasEvent,
+    BaseModel,
+    GcReport,
+    Page,
+    Robot,
+    VersionDiff,
+)
+from adapter_registry.errors import (
+    ChecksumMismatch,
+    InvalidInput,
+    UnknownAlias,
+    UnknownBaseModel,
+    UnknownRobot,
+    UnknownVersion,
+)
 from adapter_registry.job_queue import SqlJobQueue
-from adapter_registry.models import AdapterVersionRow, AliasHistoryRow, AliasRow, BaseModelRow, RobotRow
-from adapter_registry.retention import (ARTIFACT_GRACE_S, live_versions, prune_versions, referenced_blobs,
-                                        rollback_target, sweep_blobs)
+from adapter_registry.models import AdapterVersionRow, AliasRow, BaseModelRow, RobotRow
+from adapter_registry.retention import (
+    ARTIFACT_GRACE_S,
+    prune_versions,
+    referenced_blobs,
+    sweep_blobs,
+)
 from adapter_registry.store import AdapterStore, check_alias, check_page, check_robot_id, parse_ref
-from adapter_registry.transactions import Transactions, check_json, require_robot, utcnow
+from adapter_registry.transactions import Transactions, check_json, utcnow
 
 __all__ = ["SqlAlchemyAdapterStore", "MAX_ARTIFACT_BYTES"]
 
@@ -78,6 +100,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
         self.artifacts = artifact_store
         self._now = clock or utcnow
         self.jobs = SqlJobQueue(self.transactions, self._now)
+        self.aliases = SqlAliases(self.transactions, self._now)
 
     def close(self) -> None:
         self._engine_lease.release()
@@ -318,104 +341,21 @@ class SqlAlchemyAdapterStore(AdapterStore):
     def diff(self, a: str, b: str) -> VersionDiff:
         return VersionDiff.between(self.resolve(a), self.resolve(b))
 
-    # -- aliases -------------------------------------------------------------------------------
-    def _append_history(self, s: Session, robot_id: str, alias: str, from_v: int | None, to_v: int | None,
-                        action: str, reason: str) -> AliasEvent:
-        e = AliasHistoryRow(robot_id=robot_id, alias=alias, from_version=from_v, to_version=to_v, action=action,
-                            reason=reason or "", created=self._now())
-        s.add(e)
-        s.flush()
-        return e.to_entity()
-
-    def _move_alias(self, s: Session, robot_id: str, alias: str, version: int, action: str,
-                    reason: str) -> AliasEvent:
-        if s.execute(select(AdapterVersionRow.id).where(AdapterVersionRow.robot_id == robot_id,
-                                                        AdapterVersionRow.version == version)).first() is None:
-            raise UnknownVersion(robot_id, version)
-        cur = s.get(AliasRow, (robot_id, alias))
-        from_v = cur.version if cur is not None else None
-        if cur is None:
-            s.add(AliasRow(robot_id=robot_id, name=alias, version=version, updated=self._now()))
-        else:
-            cur.version, cur.updated = version, self._now()
-        return self._append_history(s, robot_id, alias, from_v, version, action, reason)
-
+    # -- aliases (adapter_registry/aliases.py) ------------------------------------------------
     def set_alias(self, robot_id: str, alias: str, version: int, reason: str = "") -> AliasEvent:
-        check_robot_id(robot_id)
-        check_alias(alias)
-        if not isinstance(version, int) or version < 1:
-            raise InvalidInput(f"version must be a positive integer, got {version!r}")
-
-        def txn(s: Session) -> AliasEvent:
-            self._lock_robot(s, robot_id)
-            cur = s.get(AliasRow, (robot_id, alias))
-            if cur is not None and cur.version == version:
-                # Already there: promoting twice is a no-op, not a second history entry.
-                last = s.execute(select(AliasHistoryRow).where(AliasHistoryRow.robot_id == robot_id,
-                                                                AliasHistoryRow.alias == alias)
-                                 .order_by(AliasHistoryRow.id.desc()).limit(1)).scalar_one()
-                return last.to_entity()
-            return self._move_alias(s, robot_id, alias, version, "set", reason)
-
-        return self._write(txn)
+        return self.aliases.set_alias(robot_id, alias, version, reason)
 
     def delete_alias(self, robot_id: str, alias: str, reason: str = "") -> AliasEvent:
-        check_robot_id(robot_id)
-        check_alias(alias)
-
-        def txn(s: Session) -> AliasEvent:
-            self._lock_robot(s, robot_id)
-            cur = s.get(AliasRow, (robot_id, alias))
-            if cur is None:
-                raise UnknownAlias(robot_id, alias)
-            from_v = cur.version
-            s.delete(cur)
-            return self._append_history(s, robot_id, alias, from_v, None, "delete", reason)
-
-        return self._write(txn)
+        return self.aliases.delete_alias(robot_id, alias, reason)
 
     def list_aliases(self, robot_id: str) -> dict[str, int]:
-        check_robot_id(robot_id)
-
-        def q(s: Session) -> dict[str, int]:
-            require_robot(s, robot_id)
-            return dict(s.execute(select(AliasRow.name, AliasRow.version).where(AliasRow.robot_id == robot_id)
-                                  .order_by(AliasRow.name)).all())
-
-        return self._read(q)
+        return self.aliases.list_aliases(robot_id)
 
     def alias_history(self, robot_id: str, alias: str | None = None) -> list[AliasEvent]:
-        check_robot_id(robot_id)
-        if alias is not None:
-            check_alias(alias)
-
-        def q(s: Session) -> list[AliasEvent]:
-            require_robot(s, robot_id)
-            where = [AliasHistoryRow.robot_id == robot_id] + ([] if alias is None else [AliasHistoryRow.alias == alias])
-            rows = s.execute(select(AliasHistoryRow).where(*where).order_by(AliasHistoryRow.id)).scalars()
-            return [e.to_entity() for e in rows]
-
-        return self._read(q)
+        return self.aliases.alias_history(robot_id, alias)
 
     def rollback(self, robot_id: str, alias: str = CHAMPION, reason: str = "") -> AliasEvent:
-        check_robot_id(robot_id)
-        check_alias(alias)
-
-        def txn(s: Session) -> AliasEvent:
-            self._lock_robot(s, robot_id)
-            if s.get(AliasRow, (robot_id, alias)) is None:
-                raise UnknownAlias(robot_id, alias)
-            events = s.execute(select(AliasHistoryRow).where(AliasHistoryRow.robot_id == robot_id,
-                                                             AliasHistoryRow.alias == alias)
-                               .order_by(AliasHistoryRow.id)).scalars().all()
-            existing = set(s.execute(select(AdapterVersionRow.version)
-                                     .where(AdapterVersionRow.robot_id == robot_id)).scalars())
-            target = rollback_target(live_versions(events), existing)
-            if target is None:
-                raise NothingToRollback(robot_id, alias)
-            return self._move_alias(s, robot_id, alias, target, "rollback", reason or "rollback")
-
-        return self._write(txn)
+        return self.aliases.rollback(robot_id, alias, reason)
 
     # -- retention -----------------------------------------------------------------------------
     def gc(self, keep_last: int = 5, dry_run: bool = False, artifact_grace_s: float = ARTIFACT_GRACE_S) -> GcReport:

@@ -15,17 +15,10 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("perception_common", "r2snet", "cloud_tasknet", "robot_agent", "fleet", "adapter_registry")
 EXCLUDED_FILES = {"fleet/sim/render.py"}
+# Alembic migrations are history: a migration, once released, is never edited.
+EXCLUDED_FOLDERS = ("adapter_registry/migrations/versions/",)
 MAX_CLASS_LINES = 300
 MAX_FUNCTION_LINES = 80
-
-# Offenders in files other changes are rewriting at the same time; each entry is
-# "path:qualified name" with its length when it was listed. Remove an entry once its file is
-# split; the test fails on entries that no longer offend, so the list only shrinks.
-ALLOWED = {
-    "adapter_registry/sqlalchemy_store.py:SqlAlchemyAdapterStore",  # 368 lines
-    "adapter_registry/migrations/versions/0001_initial_schema.py:upgrade",  # 93 lines
-}
-
 
 def _definitions(tree: ast.AST, prefix: str = ""):
     """(qualified name, node) of every class and function, nested ones included."""
@@ -45,7 +38,7 @@ def offenders(root: Path = ROOT) -> dict[str, int]:
     for package in PACKAGES:
         for path in sorted((root / package).rglob("*.py")):
             rel = path.relative_to(root).as_posix()
-            if rel in EXCLUDED_FILES:
+            if rel in EXCLUDED_FILES or rel.startswith(EXCLUDED_FOLDERS):
                 continue
             for name, node in _definitions(ast.parse(path.read_text(), filename=rel)):
                 lines = node.end_lineno - node.lineno + 1
@@ -61,14 +54,8 @@ def found() -> dict[str, int]:
 
 
 def test_no_class_or_function_over_its_limit(found):
-    new = {k: v for k, v in found.items() if k not in ALLOWED}
-    assert not new, (f"over {MAX_CLASS_LINES} lines (class) or {MAX_FUNCTION_LINES} (function); split them: "
-                     + ", ".join(f"{k} ({v} lines)" for k, v in sorted(new.items())))
-
-
-def test_the_allow_list_only_holds_offenders(found):
-    stale = sorted(ALLOWED - set(found))
-    assert not stale, f"no longer over the limit, remove from ALLOWED: {stale}"
+    assert not found, (f"over {MAX_CLASS_LINES} lines (class) or {MAX_FUNCTION_LINES} (function); split them: "
+                       + ", ".join(f"{k} ({v} lines)" for k, v in sorted(found.items())))
 
 
 def test_the_walk_finds_long_definitions_nested_or_not(tmp_path):

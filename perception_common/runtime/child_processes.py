@@ -154,7 +154,7 @@ def run(argv: Sequence[str | os.PathLike], *, input: Any = None, timeout: float 
         except BaseException:
             proc.kill()
             raise
-        returncode = proc.poll()
+        returncode = proc.wait()  # communicate() returned: it has exited
     if check and returncode:
         raise subprocess.CalledProcessError(returncode, proc.args, output=stdout, stderr=stderr)
     return subprocess.CompletedProcess(proc.args, returncode, stdout, stderr)

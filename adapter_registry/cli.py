@@ -12,8 +12,9 @@ import json
 import os
 import sys
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from adapter_registry import DEFAULT_URL
 from adapter_registry.errors import EXIT_FAILURE, InvalidInput, RegistryError, UnknownAlias, UnknownRobot
@@ -58,7 +59,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     common = _common()
     sub = parser.add_subparsers(dest="verb", metavar="VERB")
 
-    def verb(name: str, help_text: str, func: Callable[..., int], parent=sub) -> argparse.ArgumentParser:  # noqa: ANN001
+    def verb(name: str, help_text: str, func: Callable[..., int], parent=sub) -> argparse.ArgumentParser:
         p = parent.add_parser(name, help=help_text, description=help_text, parents=[common])
         p.set_defaults(func=lambda args: _run(args, func))
         return p
@@ -130,12 +131,10 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 # -- plumbing ---------------------------------------------------------------------------------
 def _run(args: argparse.Namespace, func: Callable[..., int]) -> int:
-    # lazy: loads SQLAlchemy; a command loads only what it runs
     from sqlalchemy.exc import SQLAlchemyError
 
 
     try:
-        # lazy: loads SQLAlchemy; a command loads only what it runs
         from adapter_registry.opening import open_store
 
         store = open_store(args.db, args.artifacts)
@@ -233,7 +232,7 @@ def _print_detectors(v: Any) -> None:
     for side, label in (("tasknet", "TaskNet @0.75"), ("recalibrated", "recalibrated"), ("adapted", "adapter")):
         m = v.metrics.get(side)
         if isinstance(m, dict) and "map_full" in m:
-            f = lambda k: "-" if m.get(k) is None else f"{m[k]:.1f}"  # noqa: E731
+            f = lambda k, m=m: "-" if m.get(k) is None else f"{m[k]:.1f}"  # noqa: E731
             print(f"{label:20} full mAP {f('map_full')} [{f('map_full_lo')}, {f('map_full_hi')}]  at {f('threshold')}: "
                   f"TP {f('tp')} FP {f('fp')} BFD {f('bfd')}")
     gate = v.metrics.get("gate")
@@ -427,7 +426,6 @@ def _jobs_cancel(store: Any, args: argparse.Namespace) -> int:
 
 
 def _migrate(store: Any, args: argparse.Namespace) -> int:
-    # lazy: loads SQLAlchemy; a command loads only what it runs
     from adapter_registry import db
 
     rev = db.current_revision(store.engine)  # open_store already upgraded to the newest revision

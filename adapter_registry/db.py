@@ -67,7 +67,7 @@ def _install_sqlite_hooks(engine: Engine, synchronous: str) -> None:
         raise ValueError(f"bad SQLite synchronous mode {synchronous!r}")
 
     @event.listens_for(engine, "connect")
-    def _on_connect(dbapi_conn, _record):  # noqa: ANN001
+    def _on_connect(dbapi_conn, _record):
         # Let SQLAlchemy's "begin" hook below emit BEGIN itself (pysqlite's own implicit
         # transaction handling would send a deferred BEGIN at the wrong moment).
         dbapi_conn.isolation_level = None
@@ -79,7 +79,7 @@ def _install_sqlite_hooks(engine: Engine, synchronous: str) -> None:
         cur.close()
 
     @event.listens_for(engine, "begin")
-    def _on_begin(conn):  # noqa: ANN001
+    def _on_begin(conn):
         mode = conn.get_execution_options().get("sqlite_begin", "DEFERRED")
         conn.exec_driver_sql(f"BEGIN {mode}")
 
@@ -96,8 +96,7 @@ def current_revision(engine: Engine) -> str | None:
         return conn.execute(text("SELECT version_num FROM alembic_version")).scalar()
 
 
-def _alembic_config(connection=None):  # noqa: ANN001, ANN202
-    # lazy: loads alembic, which importing this module does not
+def _alembic_config(connection=None):
     from alembic.config import Config
 
     cfg = Config()
@@ -112,7 +111,6 @@ def upgrade(engine: Engine, revision: str = "head") -> None:
     find nothing left to do."""
     if revision in ("head", HEAD_REVISION) and current_revision(engine) == HEAD_REVISION:
         return  # fast path: every open of the store comes here
-    # lazy: loads alembic, which importing this module does not
     from alembic import command
 
     with write_engine(engine).begin() as conn:
@@ -122,7 +120,6 @@ def upgrade(engine: Engine, revision: str = "head") -> None:
 
 
 def downgrade(engine: Engine, revision: str) -> None:
-    # lazy: loads alembic, which importing this module does not
     from alembic import command
 
     with write_engine(engine).begin() as conn:

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Iterator
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from typing import cast
 
 from sqlalchemy import Table, delete, select, update
@@ -32,7 +32,7 @@ URI_PREFIX = "db:sha256:"
 
 
 def _now() -> datetime:
-    return datetime.now(timezone.utc)
+    return datetime.now(UTC)
 
 
 class DatabaseArtifactStore(ArtifactStore):
@@ -104,5 +104,5 @@ class DatabaseArtifactStore(ArtifactStore):
                                 .order_by(ArtifactBlobRow.sha256)).all()
         now = _now()
         for digest, size, touched in rows:
-            touched = touched if touched.tzinfo else touched.replace(tzinfo=timezone.utc)
+            touched = touched if touched.tzinfo else touched.replace(tzinfo=UTC)
             yield digest, int(size), (now - touched).total_seconds()

@@ -152,7 +152,7 @@ class VersionDiff(_ToDict):
     same_base_models: bool
 
     @classmethod
-    def between(cls, va: AdapterVersion, vb: AdapterVersion) -> "VersionDiff":
+    def between(cls, va: AdapterVersion, vb: AdapterVersion) -> VersionDiff:
         """What changed from version ``va`` to ``vb``: every metric (with b - a where both are
         numbers), the config keys that differ, and whether artifact and base models are the same."""
         fa, fb = _flatten(va.metrics), _flatten(vb.metrics)

@@ -14,8 +14,17 @@ from os import PathLike
 from typing import Any
 
 from adapter_registry.artifacts import ArtifactStore
-from adapter_registry.entities import (CHAMPION, AdapterVersion, AliasEvent, BaseModel, GcReport, Job, Page,
-                                       Robot, VersionDiff)
+from adapter_registry.entities import (
+    CHAMPION,
+    AdapterVersion,
+    AliasEvent,
+    BaseModel,
+    GcReport,
+    Job,
+    Page,
+    Robot,
+    VersionDiff,
+)
 from adapter_registry.errors import InvalidInput
 
 __all__ = ["AdapterStore", "JobQueue", "Ref", "parse_ref", "check_robot_id", "check_alias", "check_page",
@@ -198,7 +207,7 @@ class AdapterStore(ABC):
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release connections."""
 
-    def __enter__(self) -> "AdapterStore":
+    def __enter__(self) -> AdapterStore:
         return self
 
     def __exit__(self, *exc: object) -> None:

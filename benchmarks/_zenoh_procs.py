@@ -57,7 +57,6 @@ endpoint, key, size = sys.argv[1], sys.argv[2], int(sys.argv[3])
 reply = bytes(size)
 stop = threading.Event()
 signal.signal(signal.SIGTERM, lambda *_: stop.set())
-# Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
 with zenoh.open(client_config(endpoint)) as s:
     def on_query(q):
         q.reply(key, reply)

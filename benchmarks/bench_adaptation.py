@@ -1,6 +1,6 @@
 """Adaptation time and gain: `r2snet.adaptation.adapt` on one simulated target environment with
 240 training images at k = 30 (plus a 25 % held-out share): the default anchored adapter, the
-paper's R2SNet adaptation with BFNet frozen (``fast``), and with ``--full`` the paper's full
+paper's R2SNet adaptation with BFNet frozen (``fast``), and with ``--full`` the R2SNet paper's full
 recipe (BFNet fine-tuned except stem and first stage; ~15 min on 2 cores).
 
     .venv/bin/python benchmarks/bench_adaptation.py [--env e1_dark_corridor] [--n 320]
@@ -28,7 +28,6 @@ from perception_common.runtime.malloc import tune_malloc
 from r2snet.adaptation import AdaptationConfig, adapt
 
 
-
 def cpu_s() -> float:
     r = resource.getrusage(resource.RUSAGE_SELF)
     return r.ru_utime + r.ru_stime
@@ -43,8 +42,8 @@ def main() -> None:
     ap.add_argument("--pretrained", default="weights/r2snet_pretrained.safetensors")
     ap.add_argument("--epochs", type=int, default=60)
     ap.add_argument("--full-epochs", type=int, default=60)
-    ap.add_argument("--full", action="store_true", help="also the paper's full recipe (slow)")
-    ap.add_argument("--skip-fast", action="store_true", help="skip the paper's frozen-BFNet adaptation")
+    ap.add_argument("--full", action="store_true", help="also the R2SNet paper's full recipe (slow)")
+    ap.add_argument("--skip-fast", action="store_true", help="skip the R2SNet paper's frozen-BFNet adaptation")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true")

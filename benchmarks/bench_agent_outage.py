@@ -17,8 +17,8 @@ import time
 from pathlib import Path
 
 import zenoh
-
 from _zenoh_procs import weights_spec
+
 from fleet.services.supervisor import Supervisor
 from fleet.sim.environment import load_environment
 from fleet.sim.render import render_frame
@@ -58,7 +58,6 @@ def main() -> int:
         tn = sup.start("tasknet", ["--router", router, "--weights", weights, "--responder-id", "tn-bench",
                                    "--workers", "1", "--torch-threads", "1"], module="cloud_tasknet")
         sup.wait_for_line(tn, "serving", 120)
-        # Loopback rule: client_config (perception_common/transport/zenoh_config.py) turns multicast scouting and gossip off and connects only to the given endpoint.
         with zenoh.open(client_config(router)) as session:
             sub = session.declare_subscriber(keys.detections("bench-bot"), on_det)
             cfg = AgentConfig(robot_id="bench-bot", router=router, environment=args.environment, k=30,

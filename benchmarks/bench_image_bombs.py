@@ -29,6 +29,7 @@ sys.path.insert(0, str(ROOT / "tests"))  # the bomb makers (tests/image_bombs.py
 
 from _zenoh_procs import start_responder, start_router, stop, supervisor, weights_spec  # noqa: E402
 from image_bombs import FORMATS, header_bomb, png_bomb  # noqa: E402
+
 from perception_common.runtime import child_processes  # noqa: E402
 from perception_common.transport import keys, wire  # noqa: E402
 from perception_common.transport.bundle import bundle_from_files  # noqa: E402
@@ -91,7 +92,6 @@ def responder_run(endpoint: str, inputs: dict[str, bytes], big: bytes, rounds: i
         return "ok" if isinstance(msg, wire.ProposalsReply) else msg.code
 
     try:
-        # Loopback rule: client_config (perception_common/transport/zenoh_config.py) turns multicast scouting and gossip off and connects only to the given endpoint.
         with zenoh.open(client_config(endpoint)) as s:
             time.sleep(0.5)
             for _ in range(5):
@@ -128,7 +128,6 @@ def orchestrator_run(endpoint: str, inputs: dict[str, bytes], big: bytes, rounds
             return e.code
 
     try:
-        # Loopback rule: client_config (perception_common/transport/zenoh_config.py) turns multicast scouting and gossip off and connects only to the given endpoint.
         with zenoh.open(client_config(endpoint)) as s:
             time.sleep(0.5)
             for i in range(3):

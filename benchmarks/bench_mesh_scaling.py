@@ -27,10 +27,10 @@ import threading
 import time
 from pathlib import Path
 
+import _zenoh_procs as procs
 import cv2
 import numpy as np
 
-import _zenoh_procs as procs
 from adapter_registry.opening import open_store
 from cloud_tasknet.client import TaskNetClient, open_session
 from fleet.services.supervisor import Supervisor

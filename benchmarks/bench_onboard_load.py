@@ -24,8 +24,8 @@ import time
 from pathlib import Path
 
 import zenoh
-
 from _zenoh_procs import weights_spec
+
 from adapter_registry.opening import open_store
 from fleet.services.supervisor import Supervisor
 from fleet.sim.dataset import render_samples
@@ -33,7 +33,6 @@ from perception_common.transport import keys
 from perception_common.transport.zenoh_config import client_config, free_loopback_port
 from r2snet.model import default_pretrained_path
 from robot_agent.onboarding import OnboardingClient
-
 
 FAST_ADAPTATION = {"epochs": 1, "flip": False, "threads": 1, "proposal_batch": 4}
 
@@ -75,7 +74,6 @@ def main() -> int:
                                                 "--torch-threads", "1"]) for w in range(args.workers)]
         for child, line in [(tn, "serving"), (orch, "orchestrator ready"), *[(w, "ready") for w in workers]]:
             sup.wait_for_line(child, line, 180)
-        # Loopback rule: client_config (perception_common/transport/zenoh_config.py) turns multicast scouting and gossip off and connects only to the given endpoint.
         sessions = [zenoh.open(client_config(router)) for _ in robots]  # one per robot, as on the robots
         try:
             until = time.monotonic() + 30

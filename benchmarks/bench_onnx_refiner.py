@@ -78,7 +78,6 @@ def child(args) -> int:
 
     cfg = AgentConfig(robot_id="bench", router=args.router, k=args.k, cache_dir=str(cache_dir), refiner=args.child,
                       precision="float32", tasknet_startup_wait_s=0, health_interval_s=1.0)
-    # Loopback rule: client_config (perception_common/transport/zenoh_config.py) turns multicast scouting and gossip off and connects only to the given endpoint.
     with zenoh.open(client_config(args.router, 5000)) as session:
         agent = Agent(cfg, session, SameFrame(), tasknet=Replay()).start()
         try:

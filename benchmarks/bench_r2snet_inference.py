@@ -56,7 +56,7 @@ def main() -> None:
         image = render_frame(load_environment("e1_dark_corridor"), 0).image
         frames = [render_frame(load_environment(e), 5000 + i) for e in
                   ("e1_dark_corridor", "e2_wood_apartment", "e3_glass_office", "e4_bright_hospital") for i in range(args.frames)]
-    except Exception:  # noqa: BLE001 - any frame will do
+    except Exception:
         image = np.random.default_rng(0).integers(0, 255, (240, 320, 3), dtype=np.uint8)
         frames = []
     model = load_weights(args.weights) if Path(args.weights).is_file() else R2SNet()
@@ -89,7 +89,7 @@ def main() -> None:
         packed = {}  # what the R2SNetRefiner runs: the above with every convolution prepacked
         for precision, xin in (("float32", x_cl), ("bfloat16", x_bf)):
             r = R2SNetRefiner(model, RefineConfig(precision=precision))
-            packed[precision] = (*timeit(lambda: r.model.bfnet(xin), args.repeats), r.packed_layers)
+            packed[precision] = (*timeit(lambda r=r, xin=xin: r.model.bfnet(xin), args.repeats), r.packed_layers)
     print(f"preprocess (resize, normalise):    {pre_wall:7.1f} ms wall  {pre_cpu:7.1f} ms CPU")
     print(f"BFNet only (IF 8x32x32):           {bf_wall:7.1f} ms wall  {bf_cpu:7.1f} ms CPU")
     print(f"BFNet, BN folded:                  {fbf_wall:7.1f} ms wall  {fbf_cpu:7.1f} ms CPU")
@@ -103,11 +103,11 @@ def main() -> None:
         p, _ = pad_proposals(proposals, k)
         pt = torch.from_numpy(p)[None]
         with torch.inference_mode():
-            h_wall, h_cpu = timeit(lambda: fused.forward_features(feats, pt), args.repeats)
+            h_wall, h_cpu = timeit(lambda pt=pt: fused.forward_features(feats, pt), args.repeats)
         print(f"k={k:<3} heads only:                  {h_wall:7.1f} ms wall  {h_cpu:7.1f} ms CPU")
         for precision in ("float32", "bfloat16"):
             r = R2SNetRefiner(model, RefineConfig(k=k, precision=precision))
-            wall, cpu = timeit(lambda: r.refine(image, proposals), args.repeats)
+            wall, cpu = timeit(lambda r=r: r.refine(image, proposals), args.repeats)
             print(f"k={k:<3} full refine (BFNet+R2SNet+NMS), {precision:<8}: {wall:7.1f} ms wall  {cpu:7.1f} ms CPU   "
                   f"= {wall / t_wall:.2f}x the TaskNet's wall time (target <= 20 ms at k=100: "
                   f"{'met' if k == 100 and wall <= 20 else ('NOT met' if k == 100 else '-')})")

@@ -25,14 +25,13 @@ import statistics
 import sys
 import tempfile
 import time
-from datetime import datetime, timedelta, timezone
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 from sqlalchemy import insert
 
 from adapter_registry.models import AdapterVersionRow, AliasHistoryRow, AliasRow, RobotRow
 from adapter_registry.opening import open_store
-
 
 CHUNK = 5000
 
@@ -104,7 +103,7 @@ def insert_in_chunks(conn, table, rows) -> None:
 # -- this registry --------------------------------------------------------------------------------------
 def fill_ours(store, robots: int, versions: int, champions: dict[str, int]) -> None:
     rng = random.Random(1)
-    t0 = datetime(2026, 1, 1, tzinfo=timezone.utc)
+    t0 = datetime(2026, 1, 1, tzinfo=UTC)
     tn = store.ensure_base_model("tasknet", "tasknet-builtin", "1", "0" * 64)
     r2 = store.ensure_base_model("r2snet", "r2snet-pretrained", "1", "1" * 64)
     with store.engine.begin() as conn:
@@ -164,11 +163,10 @@ def bench_ours(url: str, workdir: Path, robots: int, versions: int, lookups: int
 # -- MLflow -------------------------------------------------------------------------------------------
 def fill_mlflow(store, robots: int, versions: int, champions: dict[str, int]) -> None:
     # lazy: mlflow is the optional [bench] extra (main checks that it is installed)
-    from mlflow.store.model_registry.dbmodels.models import (SqlModelVersion, SqlRegisteredModel,
-                                                             SqlRegisteredModelAlias)
+    from mlflow.store.model_registry.dbmodels.models import SqlModelVersion, SqlRegisteredModel, SqlRegisteredModelAlias
 
     rng = random.Random(1)
-    t0 = int(datetime(2026, 1, 1, tzinfo=timezone.utc).timestamp() * 1000)
+    t0 = int(datetime(2026, 1, 1, tzinfo=UTC).timestamp() * 1000)
     names = list(champions)
     with store.engine.begin() as conn:
         for k in range(0, robots, CHUNK):
@@ -256,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
             results["mlflow"] = "skipped (--no-mlflow)"
         else:
             try:  # lazy: mlflow is the optional [bench] extra
-                import mlflow  # noqa: F401
+                import mlflow
 
                 results["mlflow_version"] = mlflow.__version__
             except ImportError:

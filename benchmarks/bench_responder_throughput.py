@@ -20,9 +20,9 @@ import re
 import threading
 import time
 
+import _zenoh_procs as procs  # this script's folder is on sys.path when it runs
 import cv2
 
-import _zenoh_procs as procs  # this script's folder is on sys.path when it runs
 from cloud_tasknet.client import TaskNetClient, open_session
 from perception_common.transport.zenoh_config import free_loopback_port
 
@@ -105,7 +105,7 @@ def main() -> int:
     try:
         # Both responders run side by side (the idle one costs nothing) and the cells are
         # interleaved, rounds times, so a change in machine load hits both settings alike.
-        for name, rid, flags in settings:
+        for _name, rid, flags in settings:
             if args.torch_threads:
                 flags = flags + ["--torch-threads", str(args.torch_threads)]
             responders[rid] = procs.start_responder(endpoint, rid, weights, *flags)

@@ -22,9 +22,9 @@ import tempfile
 import time
 from pathlib import Path
 
+import _zenoh_procs as procs  # this script's folder is on sys.path when it runs
 import zenoh
 
-import _zenoh_procs as procs  # this script's folder is on sys.path when it runs
 from fleet.security.credentials import identity_folder, init_fleet, issue
 from perception_common.transport import keys
 from perception_common.transport.zenoh_config import client_config, free_loopback_port
@@ -44,7 +44,6 @@ def measure(mode: str, root: Path | None, reps: int, restarts: int) -> dict:
         opens = []
         for role, ident in (("responder", "t1"), ("robot", "r1"), ("observer", "o")):
             t = time.perf_counter()
-            # Loopback rule: client_config (perception_common/transport/zenoh_config.py) turns multicast scouting and gossip off and connects only to the given endpoint.
             sessions.append(zenoh.open(client_config(endpoint, 5000, cred(role, ident))))
             opens.append((time.perf_counter() - t) * 1000)
         server, robot, observer = sessions

@@ -17,14 +17,14 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch is imported
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+import numpy as np
+import torch
 
-from cloud_tasknet.inference import ProposalModel  # noqa: E402
-from cloud_tasknet.model import TaskNet, count_parameters  # noqa: E402
-from fleet.sim.dataset import render_samples  # noqa: E402
-from perception_common.boxes import nms  # noqa: E402
-from perception_common.metrics import detections_from_proposals  # noqa: E402
+from cloud_tasknet.inference import ProposalModel
+from cloud_tasknet.model import TaskNet, count_parameters
+from fleet.sim.dataset import render_samples
+from perception_common.boxes import nms
+from perception_common.metrics import detections_from_proposals
 
 
 def _frames(n: int):

@@ -24,12 +24,12 @@ import os
 import tempfile
 import time
 
+import _zenoh_procs as procs  # this script's folder is on sys.path when it runs
 import cv2
 import numpy as np
 import torch
 import zenoh
 
-import _zenoh_procs as procs  # this script's folder is on sys.path when it runs
 from cloud_tasknet.client import TaskNetClient, open_session
 from cloud_tasknet.responder import load_model
 from perception_common.runtime.malloc import tune_malloc

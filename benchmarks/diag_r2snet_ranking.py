@@ -37,9 +37,8 @@ from fleet.sim.environment import TARGET_ENVIRONMENTS, load_environment
 from perception_common.metrics import detection_metrics
 from perception_common.runtime.malloc import tune_malloc
 from r2snet.model import load_pretrained
-from r2snet.refine import _softmax, RefineConfig, decode_heads, postprocess, tasknet_baseline
+from r2snet.refine import RefineConfig, _softmax, decode_heads, postprocess, tasknet_baseline
 from r2snet.training import R2STrainConfig, build_data, compute_features, predict_outputs, train_r2snet
-
 
 RANKINGS = ("soft", "no_sup", "p_class", "tn_label")
 
@@ -130,7 +129,7 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=400)
     ap.add_argument("--k", type=int, default=30)
     ap.add_argument("--epochs", type=int, default=60)
-    ap.add_argument("--lr", type=float, default=1e-3, help="adaptation learning rate (the paper's 1e-3)")
+    ap.add_argument("--lr", type=float, default=1e-3, help="adaptation learning rate (the R2SNet paper's 1e-3)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--tasknet", default="weights/tasknet_general.safetensors")
@@ -157,7 +156,7 @@ def main() -> None:
     for stage in ("pretrained_test", "adapted_test", "adapted_train"):
         label = {"pretrained_test": "R2SNet pre-trained (not adapted)", "adapted_test": "R2SNet adapted",
                  "adapted_train": "R2SNet adapted, its own training frames"}[stage]
-        print(f"  {label:<40} " + "  ".join(f"{k} {mean(lambda r: r[stage][k]):5.1f}" for k in RANKINGS))
+        print(f"  {label:<40} " + "  ".join(f"{k} {mean(lambda r, stage=stage, k=k: r[stage][k]):5.1f}" for k in RANKINGS))
     print(f"  TaskNet on the same training frames {mean(lambda r: r['tasknet_train']):5.1f}")
     print("label accuracy on door-overlapping proposals (IoU >= 0.5), test shares: TaskNet "
           f"{mean(lambda r: r['labels_adapted_test']['tasknet']):.1f} %, R2SNet pre-trained "

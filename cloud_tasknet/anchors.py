@@ -12,7 +12,7 @@ Anchor centres sit at ``((col + 0.5) * s, (row + 0.5) * s)`` in input pixels.
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 

@@ -25,9 +25,10 @@ import itertools
 import threading
 import time
 import uuid
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -43,7 +44,6 @@ def _unconsolidated() -> Any:
     """One responder sends one reply per query, so there is nothing to consolidate; Zenoh's
     default (latest per key) holds a reply back until the query's final message arrives, which
     costs ~0.1 ms per round trip here (measured)."""
-    # lazy: loads zenoh, which importing this module does not
     import zenoh
 
     return zenoh.ConsolidationMode.NONE
@@ -98,7 +98,6 @@ class TaskNetClient:
         responder_ids: list[str] | None = None,
         busy_wait_s: float = 0.0,
     ) -> None:
-        # lazy: loads zenoh, which importing this module does not
         import zenoh
 
         if image_format not in ("jpeg", "png"):
@@ -128,7 +127,6 @@ class TaskNetClient:
 
     # -- discovery -------------------------------------------------------------------------
     def _on_presence(self, sample: Any) -> None:
-        # lazy: loads zenoh, which importing this module does not
         import zenoh
 
         rid = keys.responder_from_presence(str(sample.key_expr))
@@ -194,7 +192,6 @@ class TaskNetClient:
         image_format="png") bytes; bytes pass through unchanged."""
         if isinstance(image, (bytes, bytearray, memoryview)):
             return bytes(image)
-        # lazy: loads OpenCV, which importing this module does not
         import cv2
 
         arr = np.asarray(image)
@@ -325,7 +322,7 @@ class TaskNetClient:
             except Exception:
                 pass
 
-    def __enter__(self) -> "TaskNetClient":
+    def __enter__(self) -> TaskNetClient:
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -336,7 +333,6 @@ def open_session(router_endpoint: str | None = None, connect_timeout_ms: int = 1
     """A Zenoh client session to the fleet's router (loopback config from zenoh_config);
     ``credentials``: an identity folder (mutual TLS, perception_common/transport/security.py).
     The caller must close it."""
-    # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
     return open_client(router_endpoint, connect_timeout_ms, credentials)
 
 

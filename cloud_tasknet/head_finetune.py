@@ -4,7 +4,7 @@ Beside it in ``training``: the whole TaskNet fine-tuned (``finetune_tasknet``)."
 from __future__ import annotations
 
 import copy
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 

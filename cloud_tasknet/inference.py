@@ -16,8 +16,9 @@ Imports: torch and cv2 load inside the methods, so that the ``ProposalSource`` i
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Protocol, Sequence
+from typing import Protocol
 
 import numpy as np
 
@@ -45,7 +46,6 @@ def check_image(img: np.ndarray, where: str = "image") -> None:
 
 def images_to_tensor(images: Sequence[np.ndarray], width: int, height: int):
     """BGR uint8 images of any sizes -> float32 tensor [B, 3, height, width] (0-255, BGR)."""
-    # lazy: loads OpenCV and torch, which importing this module does not
     import cv2
     import torch
 
@@ -91,9 +91,8 @@ class ProposalModel(TopKProposer):
         self.metadata = dict(metadata or {})
 
     @classmethod
-    def from_weights(cls, path: str | Path, **kwargs) -> "ProposalModel":
+    def from_weights(cls, path: str | Path, **kwargs) -> ProposalModel:
         """Load ``path`` (.safetensors + its JSON); WeightsError if it cannot be used."""
-        # lazy: loads safetensors and torch, which importing this module does not
         from cloud_tasknet.weights import load_tasknet
 
         model, meta = load_tasknet(path)
@@ -103,7 +102,6 @@ class ProposalModel(TopKProposer):
 
     def propose_topk(self, images: Sequence[np.ndarray], k: int) -> list[np.ndarray]:
         """As ``propose`` with the ``k`` most confident proposals per image."""
-        # lazy: loads torch, which importing this module does not
         import torch
 
         check_k(k)

@@ -70,7 +70,7 @@ class TaskNetConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "TaskNetConfig":
+    def from_dict(cls, d: dict) -> TaskNetConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:

@@ -158,8 +158,7 @@ class Responder:
         self._last_batch = 1  # size of the latest batch formed (drives the batching window)
 
     # -- lifecycle -------------------------------------------------------------------------
-    def start(self) -> "Responder":
-        # lazy: loads zenoh, which importing this module does not
+    def start(self) -> Responder:
         import zenoh
 
         self._accepting = True
@@ -208,7 +207,7 @@ class Responder:
                 return
             self._reply_error(job, "busy", "responder shutting down; try another responder")
 
-    def __enter__(self) -> "Responder":
+    def __enter__(self) -> Responder:
         return self.start()
 
     def __exit__(self, *exc: Any) -> None:
@@ -394,7 +393,6 @@ def load_model(weights: str) -> ProposalModelLike:
     """The TaskNet to serve. ``weights`` is a safetensors path, or ``random:<seed>`` for a
     randomly initialised model (benchmarks and tests only: its proposals are meaningless)."""
     if weights.startswith("random"):
-        # lazy: loads torch, which importing this module does not
         import torch
 
         from cloud_tasknet.model import TaskNet
@@ -413,13 +411,11 @@ def serve(config: ResponderConfig, stop: threading.Event | None = None, model: P
 
     tune_malloc()
     if config.torch_threads:
-        # lazy: loads torch, which importing this module does not
         import torch
 
         torch.set_num_threads(int(config.torch_threads))
     with stop_on_signals(stop):
         # Connect first: no router fails in milliseconds, before paying for the model.
-        # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
         with open_client(config.router, config.connect_timeout_ms, config.credentials or None) as session:
             if model is None:
                 model = load_model(config.weights)

@@ -1,4 +1,4 @@
-"""Optional TaskNet backend: any torchvision detection model (the paper's Faster R-CNN
+"""Optional TaskNet backend: any torchvision detection model (the R2SNet paper's Faster R-CNN
 ResNet-50 FPN by default) behind the same ``ProposalModel`` interface.
 
 torchvision is an optional extra (``pip install .[torchvision]``; it needs torch 2.14.1), so it
@@ -17,8 +17,8 @@ the image size and sorted by score descending (the built-in model's convention
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -27,14 +27,12 @@ from cloud_tasknet.inference import TopKProposer, check_image, check_k
 
 def load_state_dict_file(path: str | Path) -> dict:
     """A safetensors file or a torch state-dict file (weights_only) -> {name: tensor}."""
-    # lazy: loads torch, which importing this module does not
     import torch
 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such weights file")
     if path.suffix == ".safetensors":
-        # lazy: loads safetensors, which importing this module does not
         from safetensors.torch import load_file
 
         return load_file(str(path))
@@ -81,7 +79,6 @@ class TorchvisionProposalModel(TopKProposer):
         self.batch_size = int(batch_size)
 
     def propose_topk(self, images: Sequence[np.ndarray], k: int) -> list[np.ndarray]:
-        # lazy: loads torch, which importing this module does not
         import torch
 
         check_k(k)

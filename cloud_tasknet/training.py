@@ -23,8 +23,8 @@ from __future__ import annotations
 import copy
 import math
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
 
 import cv2
 import numpy as np
@@ -373,7 +373,7 @@ def evaluate_loss(model: TaskNet, samples: Sequence[Sample], config: TaskNetTrai
 
 # ------------------------------------------------------------------------ calibration
 def _match_correct(boxes: np.ndarray, labels: np.ndarray, gt: Sample, iou_threshold: float = 0.5) -> np.ndarray:
-    """Per detection (already in descending confidence): 1 = correct (TP in the paper's sense),
+    """Per detection (already in descending confidence): 1 = correct (TP in the R2SNet paper's sense),
     0 = wrong (FP / BFD / duplicate), -1 = on a difficult door (left out of the fit)."""
     out = np.zeros(len(boxes), np.int64)
     if len(gt.boxes) == 0 or len(boxes) == 0:

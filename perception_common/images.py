@@ -71,7 +71,6 @@ def probe_image(data: bytes) -> tuple[str, int, int]:
     if fmt is None:
         raise ImageError("bad_image", f"not a PNG, JPEG, WebP, BMP or TIFF image ({len(data)} bytes; "
                                       "other formats are refused because their size cannot be checked before decoding)")
-    # lazy: loads PIL, which importing this module does not
     from PIL import Image
 
     try:
@@ -81,7 +80,7 @@ def probe_image(data: bytes) -> tuple[str, int, int]:
             width, height = im.size
     except Image.DecompressionBombError:
         raise ImageError("bad_image", f"{fmt} image header announces far too many pixels (decompression bomb)") from None
-    except Exception as e:  # noqa: BLE001 - any header Pillow cannot parse is a bad image
+    except Exception as e:
         raise ImageError("bad_image", f"{fmt} image header does not parse ({type(e).__name__})") from None
     return fmt, int(width), int(height)
 
@@ -100,7 +99,6 @@ def check_image(data: bytes, limits: ImageLimits = ImageLimits()) -> tuple[str, 
 
 def decode_image(data: bytes | bytearray | memoryview, limits: ImageLimits = ImageLimits()) -> np.ndarray:
     """Encoded image bytes -> BGR uint8 [H, W, 3], after ``check_image``; ImageError otherwise."""
-    # lazy: loads OpenCV, which importing this module does not
     import cv2
 
     data = bytes(data)

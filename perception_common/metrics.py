@@ -4,13 +4,13 @@
   the mean over {closed, open} x 100. Difficult ground truth is ignored VOC-style: a detection
   whose best match is a difficult box is neither a true nor a false positive, and difficult
   boxes do not count in the recall denominator.
-- ``tp_fp_bfd``: the paper's indicators, as percent of all (non-difficult) ground-truth doors.
+- ``tp_fp_bfd``: the R2SNet paper's indicators, as percent of all (non-difficult) ground-truth doors.
   Predictions above the threshold, in descending confidence, each go to their highest-IoU GT
   in the image, class ignored. IoU >= 0.5 and GT unmatched: TP if the class agrees, FP (wrong
   label) otherwise, and the GT becomes matched; IoU >= 0.5 and GT already matched: duplicate,
   not reported; IoU < 0.5 (or no GT): BFD (background false detection).
 - ``evaluate``: both of the above on one set of detections.
-- ``detection_metrics``: the paper's protocol on detections or raw proposals: class-agnostic
+- ``detection_metrics``: the R2SNet paper's protocol on detections or raw proposals: class-agnostic
   NMS (``perception_common.boxes.nms``) then ``map_full`` over the whole curve and ``map`` /
   TP / FP / BFD on the detections with confidence >= the threshold (a truncated curve, as the
   reference evaluation does).
@@ -26,8 +26,9 @@ their detections become false positives in AP and BFD in the indicators.
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -36,7 +37,7 @@ from perception_common.boxes import cxcywh_norm_to_xyxy, nms, pairwise_iou
 
 IOU_THRESHOLD = 0.5
 NMS_IOU = 0.5
-TASKNET_CONF_THRESHOLD = 0.75  # the paper's rho_c for the TaskNet baseline
+TASKNET_CONF_THRESHOLD = 0.75  # the R2SNet paper's rho_c for the TaskNet baseline
 
 
 @dataclass
@@ -219,7 +220,7 @@ def _average_precision(dets: list[_Det], gts: list[_GT], iou_threshold: float) -
 # ------------------------------------------------------------------------ TP / FP / BFD
 def tp_fp_bfd(predictions: Sequence, ground_truth: Sequence, conf_threshold: float | None = None,
               iou_threshold: float = IOU_THRESHOLD, drop_images_without_gt: bool = True) -> dict[str, float]:
-    """The paper's TP / FP / BFD in percent of GT doors (see the module docstring).
+    """The R2SNet paper's TP / FP / BFD in percent of GT doors (see the module docstring).
     ``conf_threshold`` keeps predictions with score >= it (None keeps all). Predictions whose
     best GT (IoU >= threshold) is difficult are not counted, and difficult GT is not in n_gt.
     -> {"tp", "fp", "bfd", "duplicates", "n_gt"} (duplicates and n_gt are counts)."""
@@ -232,7 +233,7 @@ INDICATOR_KINDS = ("tp", "fp", "bfd", "duplicate", "ignored")
 
 @dataclass
 class IndicatorFlags:
-    """The paper's indicator outcome of every detection over a set of images: ``scores`` [d],
+    """The R2SNet paper's indicator outcome of every detection over a set of images: ``scores`` [d],
     ``kind`` [d] (index into INDICATOR_KINDS), ``image`` [d], ``n_gt`` (non-difficult GT doors).
     A detection's outcome does not depend on any threshold: thresholding only removes
     detections ranked after it in its image."""
@@ -321,7 +322,7 @@ def detections_from_proposals(proposals: np.ndarray, width: int, height: int) ->
 def detection_metrics(predictions: Sequence, ground_truth: Sequence, conf_threshold: float = TASKNET_CONF_THRESHOLD,
                       nms_iou: float | None = NMS_IOU, iou_threshold: float = IOU_THRESHOLD,
                       drop_images_without_gt: bool = True) -> dict[str, float]:
-    """The paper's protocol: class-agnostic NMS (skipped if ``nms_iou`` is None), then
+    """The R2SNet paper's protocol: class-agnostic NMS (skipped if ``nms_iou`` is None), then
     ``map_full`` on all remaining detections and ``map`` / ``tp`` / ``fp`` / ``bfd`` on those
     with score >= ``conf_threshold``.
     -> {"map", "map_full", "ap_closed", "ap_open", "ap_closed_full", "ap_open_full", "tp",

@@ -32,15 +32,26 @@ naming the file (relative to ``folder``) and the field.
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
 from perception_common import CLASS_NAMES
 from perception_common.images import ImageLimits
-from perception_common.samples import (Sample, SampleError, class_label, coco_files, iter_coco, member_path,
-                                       read_image_file, read_text_file, relative_name, validate_sample)
+from perception_common.samples import (
+    Sample,
+    SampleError,
+    class_label,
+    coco_files,
+    iter_coco,
+    member_path,
+    read_image_file,
+    read_text_file,
+    relative_name,
+    validate_sample,
+)
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff")
 FORMATS = ("coco", "voc", "yolo")
@@ -140,7 +151,7 @@ def iter_voc(folder: str | Path, validate: bool = True, limits: ImageLimits | No
     else:
         xmls = sorted([*folder.glob("*.xml"), *folder.glob("*/*.xml")])
     if not xmls:
-        raise SampleError(f"no VOC *.xml annotation files")
+        raise SampleError("no VOC *.xml annotation files")
     for xml_path in xmls:
         where = relative_name(folder, xml_path)
         member_path(folder, where, where)  # an XML reached through a link to outside is refused
@@ -159,7 +170,6 @@ def read_voc(folder: str | Path, validate: bool = True, limits: ImageLimits | No
 
 def write_voc(samples: list[Sample], folder: str | Path) -> Path:
     """Write ``folder/JPEGImages/*.png`` + ``folder/Annotations/*.xml`` (for exports and tests)."""
-    # lazy: loads OpenCV, which importing this module does not
     import cv2
 
     folder = _make_dirs(folder, "JPEGImages", "Annotations")
@@ -193,7 +203,6 @@ def _data_yaml(folder: Path) -> Path | None:
 
 def read_data_yaml(folder: Path, path: Path) -> tuple[list[Path], list[str] | None]:
     """An Ultralytics data.yaml -> (image folders of its splits, class names or None)."""
-    # lazy: loads yaml, which importing this module does not
     import yaml
 
     where = relative_name(folder, path)
@@ -324,7 +333,7 @@ def iter_yolo(folder: str | Path, validate: bool = True, limits: ImageLimits | N
     folder = Path(folder)
     images, names = _yolo_layout(folder)
     if not images:
-        raise SampleError(f"no images for the YOLO labels")
+        raise SampleError("no images for the YOLO labels")
     labels = {p: _label_path(folder, p) for p in images}
     expected = set(labels.values())
     label_dirs = {p.parent for p in expected}
@@ -350,7 +359,6 @@ def read_yolo(folder: str | Path, validate: bool = True, limits: ImageLimits | N
 
 def write_yolo(samples: list[Sample], folder: str | Path) -> Path:
     """Write ``folder/images/*.png`` + ``folder/labels/*.txt`` + ``folder/classes.txt``."""
-    # lazy: loads OpenCV, which importing this module does not
     import cv2
 
     folder = _make_dirs(folder, "images", "labels")

@@ -19,14 +19,16 @@ import json
 import math
 import os
 import re
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
-from typing import Any, Iterable, Iterator
+from typing import Any
 
 import numpy as np
 
 from perception_common import CLASS_NAMES
-from perception_common.images import ImageError, ImageLimits, decode_image as safe_decode
+from perception_common.images import ImageError, ImageLimits
+from perception_common.images import decode_image as safe_decode
 
 
 class SampleError(ValueError):
@@ -226,7 +228,6 @@ class CocoWriter:
         self.annotations: list[dict] = []
 
     def add(self, s: Sample) -> str:
-        # lazy: loads OpenCV, which importing this module does not
         import cv2
 
         name = f"images/{(s.image_id or f'{len(self.images):06d}')}{self.ext}"
@@ -334,8 +335,8 @@ def parse_coco(doc: Any, where: str = "annotations") -> list[tuple[dict, np.ndar
         entry[1].append([x, y, x + w, y + h])
         entry[2].append(cat_to_label[cid])
         entry[3].append(bool(a.get("ignore", 0) or a.get("iscrowd", 0)))
-    return [(im, np.asarray(b, np.float32).reshape(-1, 4), np.asarray(l, np.int64), np.asarray(d, bool))
-            for im, b, l, d in per_image.values()]
+    return [(im, np.asarray(b, np.float32).reshape(-1, 4), np.asarray(lab, np.int64), np.asarray(d, bool))
+            for im, b, lab, d in per_image.values()]
 
 
 def coco_files(folder_or_json: str | Path) -> tuple[Path, list[Path]]:

@@ -1,7 +1,7 @@
 """The honest yardstick for a robot's detector: full-curve mAP with a bootstrap interval, an
 operating point chosen on the robot's own data, and BFD compared at the same TP rate.
 
-Why: a fixed confidence threshold (the paper's TaskNet at 0.75) caps the TaskNet's recall
+Why: a fixed confidence threshold (the R2SNet paper's TaskNet at 0.75) caps the TaskNet's recall
 under domain shift, so any rescoring method looks better against it. The comparison that
 matters to a robot is against the TaskNet with its own per-robot operating point, over the
 whole precision-recall curve, on enough frames to tell the methods apart.
@@ -39,14 +39,21 @@ in ``perception_common.metrics``; images without GT doors are dropped, as there.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence, overload
+from typing import overload
 
 import numpy as np
 
 from perception_common import NUM_CLASSES
-from perception_common.metrics import (IOU_THRESHOLD, ClassFlags, IndicatorFlags, class_match_flags, indicator_flags,
-                                       prepare)
+from perception_common.metrics import (
+    IOU_THRESHOLD,
+    ClassFlags,
+    IndicatorFlags,
+    class_match_flags,
+    indicator_flags,
+    prepare,
+)
 
 N_BOOT = 1000
 CI_LEVEL = 0.95
@@ -92,12 +99,12 @@ class Scored:
     prepared: tuple | None = field(default=None, repr=False, compare=False)
 
     @classmethod
-    def of(cls, predictions: Sequence, ground_truth: Sequence, iou_threshold: float = IOU_THRESHOLD) -> "Scored":
+    def of(cls, predictions: Sequence, ground_truth: Sequence, iou_threshold: float = IOU_THRESHOLD) -> Scored:
         dets, gts = prepare(predictions, ground_truth, drop_images_without_gt=True)
         return cls([class_match_flags(dets, gts, c, iou_threshold) for c in range(NUM_CLASSES)],
                    indicator_flags(dets, gts, iou_threshold), len(gts), (dets, gts, iou_threshold))
 
-    def door(self) -> "Scored":
+    def door(self) -> Scored:
         """These detections class-agnostic, one per box (``door_scored``), on the same images;
         ``.door().map_full()`` is the door AP."""
         if self.prepared is None:
@@ -218,7 +225,7 @@ class Scored:
         found = c["tp"] + c["fp"]
         return 100.0 * c["tp"] / found if found else float("nan")
 
-    def bfd_no_worse_than(self, other: "Scored", threshold: float, weights: np.ndarray | None = None) -> tuple[bool, dict]:
+    def bfd_no_worse_than(self, other: Scored, threshold: float, weights: np.ndarray | None = None) -> tuple[bool, dict]:
         """This detector's BFD at ``threshold`` against ``other`` at the same TP rate.
 
         Without ``weights``: no higher than the lowest BFD ``other`` reaches with at least this
@@ -238,7 +245,7 @@ class Scored:
                      "bfd_excess_lo": lo, "bfd_excess_hi": hi})
         return bool(point_ok or not (lo > 0)), figs
 
-    def bfd_excess(self, other: "Scored", threshold: float, weights: np.ndarray, chunk: int = 100) -> np.ndarray:
+    def bfd_excess(self, other: Scored, threshold: float, weights: np.ndarray, chunk: int = 100) -> np.ndarray:
         """Per bootstrap row: this detector's BFD at ``threshold`` minus the lowest BFD ``other``
         reaches with at least the same TP count, in % of that row's GT doors (NaN where ``other``
         never reaches it) -> [B]."""

@@ -11,8 +11,8 @@
    - ``"anchored"`` (default): the anchored residual head on the frozen pre-trained R2SNet
      (``r2snet.anchored``), epochs chosen by cross-validation on the pool, dual decoding,
      operating threshold chosen on the pool's out-of-fold predictions; seconds of CPU;
-   - ``"r2snet"``: the paper's R2SNet adaptation with L_R2S from the pre-trained weights
-     (BFNet frozen and its IF cached by default; ``train_bfnet=True`` is the paper's recipe).
+   - ``"r2snet"``: the R2SNet paper's R2SNet adaptation with L_R2S from the pre-trained weights
+     (BFNet frozen and its IF cached by default; ``train_bfnet=True`` is the R2SNet paper's recipe).
 5. Evaluate on the held-out share with the yardstick (``r2snet.evaluation``): the TaskNet at
    0.75, the recalibrated TaskNet and the adapter, each with full-curve mAP and its bootstrap
    interval, TP / FP / BFD at its operating point, and the adapter's paired difference to the
@@ -30,9 +30,10 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -71,7 +72,7 @@ class AdaptationConfig:
     heads: tuple[str, ...] = ("relabel", "rescore", "suppress")
     rescore_loss: str = "l1"
     suppress_rule: str = "paper"
-    train_bfnet: bool = False  # True: the paper's full recipe (slow on a CPU)
+    train_bfnet: bool = False  # True: the R2SNet paper's full recipe (slow on a CPU)
     conf_threshold: float = 0.5  # R2SNet rho_c
     confidence: str = "argmax"  # or "expected"
     tasknet_conf_threshold: float = 0.75
@@ -139,7 +140,6 @@ def collect_proposals(images: Sequence[np.ndarray], proposals_fn: ProposalsFn, b
 
 def adapter_state(model, config: AdaptationConfig) -> dict:
     """What adaptation changed (+ ``adapter.k``): MLPs and heads, or everything."""
-    # lazy: loads torch, which importing this module does not
     import torch
 
     state = {k: v.detach().clone().contiguous() for k, v in model.state_dict().items()
@@ -179,7 +179,6 @@ def evaluate_split(test_samples: Sequence[Sample], test_proposals: Sequence[np.n
 
 def _adapt_anchored(model, train, config: AdaptationConfig, prog, cancel) -> tuple[dict, dict, list[float], dict]:
     """Anchored head on the frozen ``model`` -> (head state, info, history, timings)."""
-    # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
     from r2snet.anchored import AnchoredTrainConfig, build_anchored_data, fit_anchored, head_state
     from r2snet.training import compute_features
 
@@ -204,7 +203,6 @@ def adapt_split(train_samples: Sequence[Sample], train_proposals: Sequence[np.nd
                 pretrained: Any = None, span: tuple[float, float] = (0.0, 1.0)) -> AdaptationResult:
     """Adapt on a given train / test split whose proposals are already known (the experiments
     use this directly; ``adapt`` splits and asks the TaskNet first)."""
-    # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
     from r2snet.model import load_pretrained
     from r2snet.training import TrainingCancelled, build_data
 
@@ -250,8 +248,7 @@ def adapt_split(train_samples: Sequence[Sample], train_proposals: Sequence[np.nd
 
 
 def _adapt_r2snet(model, train, config: AdaptationConfig, prog, cancel) -> tuple[dict, list[float], dict]:
-    """The paper's R2SNet adaptation of ``model`` (in place) -> (adapter state, history, timings)."""
-    # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
+    """The R2SNet paper's R2SNet adaptation of ``model`` (in place) -> (adapter state, history, timings)."""
     from r2snet.training import R2STrainConfig, compute_features, train_r2snet
 
     timings = {}
@@ -302,7 +299,6 @@ def adapt(samples: list[Sample], proposals_fn: ProposalsFn, config: AdaptationCo
 def save_adapter(state_dict: dict, path: str | Path, metadata: dict | None = None) -> Path:
     """Adapter state dict -> ``path`` (safetensors, metadata in the header and in a JSON file
     beside it), written atomically."""
-    # lazy: loads safetensors, which importing this module does not
     from safetensors.torch import save_file
 
     path = Path(path)

@@ -17,7 +17,6 @@ __all__ = ["state_from_bytes", "load_refiner"]
 
 def state_from_bytes(data: bytes) -> dict:
     """safetensors bytes -> tensors (never pickle); ValueError if they are not safetensors."""
-    # lazy: loads safetensors, which importing this module does not
     from safetensors.torch import load
 
     try:

@@ -33,8 +33,8 @@ pre-trained ones, which the robot already has.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -45,7 +45,7 @@ from perception_common.boxes import cxcywh_norm_to_xyxy, pairwise_iou
 from perception_common.runtime.rng import restores_torch_rng
 from perception_common.yardstick import Scored
 from r2snet.adapter_kinds import KIND_ANCHORED
-from r2snet.anchored_decode import CONF_EPS, DECODINGS, decode_anchored  # noqa: F401 (decode_anchored: numpy, shared with the onnx refiner)
+from r2snet.anchored_decode import CONF_EPS, DECODINGS, decode_anchored
 from r2snet.model import load_pretrained
 from r2snet.recalibration import Recalibration, carried_recalibration
 from r2snet.refine import Detections, R2SNetRefiner, RefineConfig
@@ -132,7 +132,7 @@ class AnchoredData:
     def __len__(self) -> int:
         return int(self.x.shape[0])
 
-    def subset(self, idx: Sequence[int]) -> "AnchoredData":
+    def subset(self, idx: Sequence[int]) -> AnchoredData:
         ix = torch.as_tensor(list(idx), dtype=torch.long)
         return AnchoredData(self.x[ix], None if self.x_flip is None else self.x_flip[ix], self.proposals[ix],
                             self.valid[ix], self.relabel[ix], [self.samples[i] for i in ix.tolist()])
@@ -282,7 +282,6 @@ def build_anchored_data(model, r2s_data, feats: torch.Tensor, feats_flip: torch.
                         batch_size: int = 64) -> AnchoredData:
     """R2SData (``r2snet.training.build_data``) + its cached IF [N, 8, G, G] (and mirrored IF)
     -> AnchoredData, with the frozen R2SNet ``model`` giving the descriptors."""
-    # lazy: loads OpenCV, safetensors and tqdm, which importing this module does not
     from r2snet.training import flip_proposals
 
     model.eval()
@@ -367,7 +366,7 @@ class AnchoredRefiner(R2SNetRefiner):
         self._operating_threshold = self.config.conf_threshold  # detect() thresholds nothing, refine() at this
 
     @classmethod
-    def from_state(cls, state: dict, base=None, **overrides) -> "AnchoredRefiner":
+    def from_state(cls, state: dict, base=None, **overrides) -> AnchoredRefiner:
         head, settings = head_from_state(state)
         known = {f.name for f in dataclasses.fields(RefineConfig)}
         cfg = {"k": settings["k"], "nms_iou": settings["nms_iou"], "conf_threshold": settings["threshold"],

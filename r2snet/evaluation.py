@@ -4,14 +4,15 @@ shared by adaptation (what a version records), the fleet's gate and the experime
 - ``detections(refiner, samples, proposals)``: any refiner kind (r2snet/adapter_kinds.py) over
   frames -> per-image (boxes, scores, labels) after NMS, nothing thresholded.
 - ``summary(scored, threshold, weights, reference)``: the figures of one detector on one image
-  set: full-curve mAP with its bootstrap interval, the paper's thresholded mAP, TP / FP / BFD at
+  set: full-curve mAP with its bootstrap interval, the R2SNet paper's thresholded mAP, TP / FP / BFD at
   its operating threshold, and against ``reference`` (the recalibrated TaskNet) the paired
   full-curve difference and the BFD-at-the-same-TP rule; ``bfd_curve``: the lowest BFD the
   detector reaches at each TP rate of ``TP_GRID`` (how it ranks doors against background).
 """
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 

@@ -81,13 +81,11 @@ def example_proposals(k: int, seed: int = 0) -> np.ndarray:
 def _graphs(state: dict, base):
     """(kind, torch module (image, proposals) -> tuple of outputs, output names, image (h, w),
     settings for the metadata) of an adapter state dict."""
-    # lazy: loads torch, which importing this module does not
     import torch
 
 
     kind = adapter_kind(state)
     if kind == "r2snet":
-        # lazy: loads safetensors and torch, which importing this module does not
         from r2snet.model import model_from_adapter_state
 
         model, settings = model_from_adapter_state(state, base)
@@ -103,7 +101,6 @@ def _graphs(state: dict, base):
 
         return kind, R2SNetGraph().eval(), R2SNET_OUTPUTS, model.config.image_size, {"k": int(settings.get("k", 30))}
     if kind == "r2snet_anchored":
-        # lazy: loads safetensors and torch, which importing this module does not
         from r2snet.anchored import anchor_features, head_from_state
         from r2snet.model import load_pretrained
 
@@ -201,7 +198,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pretrained", default=None, help="pre-trained R2SNet weights (default: the package's)")
     ap.add_argument("--threads", type=int, default=1, help="torch / onnxruntime threads for the check")
     args = ap.parse_args(argv)
-    # lazy: loads torch, which importing this module does not
     import torch
 
     torch.set_num_threads(max(1, args.threads))

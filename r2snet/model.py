@@ -11,10 +11,10 @@ Data flow for a batch of B images with k proposals each:
     R2SNet heads(BD, ID) -> relabel [B, k, 3] (bg, closed, open), rescore [B, k, 10] (IoU bins),
                             suppress [B, k, 2] (bg, object); all logits (softmax at use).
 
-Design choices beyond the paper (each configurable in ``R2SNetConfig``):
+Design choices beyond the R2SNet paper (each configurable in ``R2SNetConfig``):
 - Masked pooling: ``pooling="mean"`` (default; the reference code's masked mean, which gives a
-  gradient to every cell of the box) or ``"max"`` (the paper's text).
-- BFNet's multi-scale pooling: ``multiscale_pool="avg"`` (default, the paper) or ``"max"`` (reference).
+  gradient to every cell of the box) or ``"max"`` (the R2SNet paper's text).
+- BFNet's multi-scale pooling: ``multiscale_pool="avg"`` (default, the R2SNet paper) or ``"max"`` (reference).
 - The image is resized to ``image_size`` (default 120 x 160, half the simulator's 240 x 320
   frame: the backbone then costs a quarter, and its stride-8 map (15 x 20) is still about as
   fine as the 32 x 32 feature grid it is pooled to) and NOT padded to a square: adaptive
@@ -35,13 +35,13 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from safetensors import safe_open
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
 
 from perception_common.weights_path import resolve_weights
-from r2snet.preprocess import IMAGENET_MEAN, IMAGENET_STD, preprocess_array  # noqa: F401 (IMAGENET_*: re-exported)
+from r2snet.preprocess import IMAGENET_MEAN, IMAGENET_STD, preprocess_array
 
 __all__ = ["GRID", "NUM_LABELS", "NUM_BINS", "PROPOSAL_DIM", "IF_CHANNELS", "R2SNetConfig", "BasicBlock", "stage",
            "MC", "BFNet", "box_grid_corners", "box_masks", "masked_pool", "SharedMLP", "head", "DescriptorNet",
@@ -191,7 +191,7 @@ def box_grid_corners(boxes: torch.Tensor, grid: int = GRID) -> torch.Tensor:
 def box_masks(boxes: torch.Tensor, grid: int = GRID) -> torch.Tensor:
     """Normalised cxcywh [B, k, 4] -> binary masks [B, k, grid(rows=y), grid(cols=x)], float.
 
-    The vectorised equivalent of the paper's four fixed step layers (eq. 5): compare every
+    The vectorised equivalent of the R2SNet paper's four fixed step layers (eq. 5): compare every
     column index with x0/x1 and every row index with y0/y1 and AND the four steps; no loop."""
     c = box_grid_corners(boxes, grid)
     idx = torch.arange(grid, device=boxes.device, dtype=c.dtype)
@@ -215,7 +215,7 @@ class SharedMLP(nn.Module):
     """Per-proposal MLP, the same weights for every proposal: [B, k, cin] -> [B, k, cout].
 
     Each layer is Linear -> BatchNorm1d -> ReLU, with the BN statistics taken over all B*k
-    proposals: exactly the paper's Conv1d(kernel 1) -> BN1d -> ReLU on [B, C, k], written with
+    proposals: exactly the R2SNet paper's Conv1d(kernel 1) -> BN1d -> ReLU on [B, C, k], written with
     Linear because it is 1.5-3x faster on the CPU. ``last_linear`` leaves the final layer as a
     plain Linear (head logits)."""
 
@@ -386,8 +386,12 @@ def save_weights(model: R2SNet, path: str | Path, metadata: dict | None = None, 
 
 
 def read_metadata(path: str | Path) -> dict[str, str]:
-    with safe_open(str(path), framework="pt") as f:
-        return dict(f.metadata() or {})
+    """The safetensors file's metadata; ValueError when the file is not safetensors."""
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return dict(f.metadata() or {})
+    except SafetensorError as e:
+        raise ValueError(f"{path}: not a safetensors file ({e})") from None
 
 
 def load_weights(path: str | Path, config: R2SNetConfig | None = None) -> R2SNet:
@@ -425,7 +429,7 @@ def default_pretrained_path() -> Path:
     return Path(env) if env else resolve_weights("weights/r2snet_pretrained.safetensors")
 
 
-def load_pretrained(pretrained: "R2SNet | str | Path | None" = None):
+def load_pretrained(pretrained: R2SNet | str | Path | None = None):
     """An R2SNet from a model (copied), a path, or None (weights/r2snet_pretrained.safetensors)."""
     if isinstance(pretrained, R2SNet):
         return copy.deepcopy(pretrained)
@@ -435,7 +439,7 @@ def load_pretrained(pretrained: "R2SNet | str | Path | None" = None):
     return load_weights(path)
 
 
-def model_from_adapter_state(state: dict[str, torch.Tensor], base: "R2SNet | str | Path | None" = None) -> tuple["R2SNet", dict[str, float]]:
+def model_from_adapter_state(state: dict[str, torch.Tensor], base: R2SNet | str | Path | None = None) -> tuple[R2SNet, dict[str, float]]:
     """An adapter state dict -> (R2SNet in eval mode, adapter settings such as {"k": 30}).
 
     An adapter holds what adaptation changed: either the full model, or (BFNet frozen) only the

@@ -17,7 +17,6 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 def preprocess_array(images: list[np.ndarray], image_size: tuple[int, int]) -> np.ndarray:
     """BGR uint8 [H, W, 3] images -> normalised RGB float32 [B, 3, h, w], (h, w) = ``image_size``."""
-    # lazy: loads OpenCV, which importing this module does not
     import cv2
 
     h, w = image_size

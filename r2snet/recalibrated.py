@@ -15,7 +15,7 @@ cached like any adapter.
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -71,7 +71,7 @@ class RecalibratedTaskNet:
         self.packed_layers = 0
 
     @classmethod
-    def from_state(cls, state: dict, **overrides) -> "RecalibratedTaskNet":
+    def from_state(cls, state: dict, **overrides) -> RecalibratedTaskNet:
         r = Recalibration.from_state(state)
         known = {f.name for f in dataclasses.fields(Recalibration)}
         return cls(dataclasses.replace(r, **{k: v for k, v in overrides.items() if k in known}))

@@ -24,7 +24,6 @@ class Recalibration:
     nms_iou: float = 0.5
 
     def to_state(self) -> dict:
-        # lazy: loads torch, which importing this module does not
         import torch
 
         return {"adapter.kind": torch.tensor([KIND_RECALIBRATED], dtype=torch.int64),
@@ -34,7 +33,7 @@ class Recalibration:
                 "recalibration.nms_iou": torch.tensor([self.nms_iou], dtype=torch.float64)}
 
     @classmethod
-    def from_state(cls, state: dict) -> "Recalibration":
+    def from_state(cls, state: dict) -> Recalibration:
         try:
             value = lambda name: float(state[name].reshape(-1)[0])  # noqa: E731
             r = cls(value("recalibration.threshold"), value("recalibration.class_bias"), int(value("adapter.k")),

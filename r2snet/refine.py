@@ -34,7 +34,6 @@ PRECISIONS = ("float32", "bfloat16", "auto")
 
 def native_bfloat16() -> bool:
     """True where this CPU has bfloat16 matrix instructions (AMX or AVX512-BF16) that oneDNN uses."""
-    # lazy: loads torch, which importing this module does not
     import torch
 
     try:
@@ -209,7 +208,7 @@ def tasknet_labels(proposals: np.ndarray, class_bias: float = 0.0) -> np.ndarray
 
 def tasknet_baseline(proposals: np.ndarray, width: int, height: int, k: int = 30,
                      nms_iou: float = 0.5, conf_threshold: float = 0.75, class_bias: float = 0.0) -> Detections:
-    """The paper's TaskNet post-processing: top-k raw proposals -> class-agnostic NMS 0.5 ->
+    """The R2SNet paper's TaskNet post-processing: top-k raw proposals -> class-agnostic NMS 0.5 ->
     confidence >= 0.75; the label is the argmax of the class scores (shifted by ``class_bias``,
     a per-robot recalibration, see ``r2snet.recalibrated``)."""
     p = topk_proposals(proposals, k)
@@ -233,10 +232,9 @@ class R2SNetRefiner:
 
     def __init__(self, model, config: RefineConfig | None = None, fuse: bool = True, own: bool = False,
                  recalibration: Recalibration | None = None):
-        # lazy: loads safetensors and torch, which importing this module does not
-        from r2snet.model import fuse_for_inference
-
         import torch
+
+        from r2snet.model import fuse_for_inference
 
         self.config = config or RefineConfig()
         self.recalibration = recalibration
@@ -258,11 +256,10 @@ class R2SNetRefiner:
             self.packed_layers = prepack_convolutions(self.model.bfnet, example)
 
     @classmethod
-    def from_state(cls, state: dict, base=None, **overrides) -> "R2SNetRefiner":
+    def from_state(cls, state: dict, base=None, **overrides) -> R2SNetRefiner:
         """An adapter state dict (see ``r2snet.model.model_from_adapter_state``) -> R2SNetRefiner;
         the adapter's own ``k`` is used unless ``overrides`` sets it, and the recalibration it
         carries is the refiner's."""
-        # lazy: loads safetensors and torch, which importing this module does not
         from r2snet.model import model_from_adapter_state
 
         model, settings = model_from_adapter_state(state, base)  # a new model (a copy of a given base)
@@ -271,9 +268,8 @@ class R2SNetRefiner:
         return cls(model, RefineConfig(**overrides), own=True, recalibration=carried_recalibration(state))
 
     @classmethod
-    def from_bytes(cls, data: bytes, base=None, **overrides) -> "R2SNetRefiner":
+    def from_bytes(cls, data: bytes, base=None, **overrides) -> R2SNetRefiner:
         """safetensors bytes of an adapter -> R2SNetRefiner (``nms_iou`` etc. as keyword overrides)."""
-        # lazy: loads safetensors, which importing this module does not
         from safetensors.torch import load
 
         try:
@@ -294,7 +290,6 @@ class R2SNetRefiner:
     def refine_batch(self, images: list[np.ndarray], proposals: list[np.ndarray],
                      conf_threshold: float | None = None) -> list[Detections]:
         """Batched ``refine``; ``conf_threshold`` overrides the config's (0 keeps all)."""
-        # lazy: loads safetensors and torch, which importing this module does not
         import torch
 
         from r2snet.model import preprocess

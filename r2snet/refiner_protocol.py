@@ -38,7 +38,7 @@ class Refiner(Protocol):
     @property
     def operating_threshold(self) -> float | None:
         """The confidence threshold chosen on the robot's pool at adaptation (anchored kind,
-        recalibrated TaskNet); None: the caller's (the paper's rho_c for the r2snet kind)."""
+        recalibrated TaskNet); None: the caller's (the R2SNet paper's rho_c for the r2snet kind)."""
 
     @property
     def recalibration(self) -> Recalibration | None:

@@ -6,7 +6,7 @@ Targets (spec "Targets", paper Sec. III-B), per proposal p with matched GT g = a
 - relabel: class(g) + 1 if IoU >= 0.5 else 0 (background)                      [k] int64
 - rescore: bins i = 0..9, t_i = exp(-(i - mu)^2 / 2) / sqrt(2 pi), mu = min(floor(IoU / 0.1), 9)
   (a sigma = 1 Gaussian, not renormalised)                                     [k, 10] float32
-- suppress: 1 (object) iff the relabel target is not background (the paper's rule; the
+- suppress: 1 (object) iff the relabel target is not background (the R2SNet paper's rule; the
   reference's "a GT covers >= 50 % of the proposal" is available as ``suppress_rule="cover"``)
                                                                                 [k] int64
 - segmentation (BFNet pre-training): grid cell = 1 where any GT box covers it  [32, 32] float32
@@ -29,8 +29,8 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
 
 import cv2
 import numpy as np
@@ -41,8 +41,7 @@ from tqdm import tqdm
 from perception_common.boxes import pairwise_iou
 from perception_common.runtime.rng import restores_torch_rng
 from perception_common.samples import Sample
-from r2snet.model import (GRID, IMAGENET_MEAN, IMAGENET_STD, NUM_BINS, BFNet, R2SNet, R2SNetConfig,
-                                box_masks)
+from r2snet.model import GRID, IMAGENET_MEAN, IMAGENET_STD, NUM_BINS, BFNet, R2SNet, R2SNetConfig, box_masks
 from r2snet.refine import ALL_HEADS, Detections, RefineConfig, pad_proposals, refine_outputs
 
 ProgressFn = Callable[[float, str], None]
@@ -177,7 +176,7 @@ class R2SData:
     def k(self) -> int:
         return int(self.proposals.shape[1])
 
-    def subset(self, idx: Sequence[int]) -> "R2SData":
+    def subset(self, idx: Sequence[int]) -> R2SData:
         ix = torch.as_tensor(list(idx), dtype=torch.long)
         return R2SData(self.images[ix], self.proposals[ix], self.valid[ix], self.relabel[ix], self.rescore[ix],
                        self.suppress[ix], self.seg[ix], [self.samples[i] for i in idx] if self.samples else [],
@@ -280,7 +279,7 @@ class R2STrainConfig:
     """R2SNet training (pre-training and adaptation).
 
     ``train_bfnet``: False freezes all of BFNet and trains the MLPs and heads on cached IF
-    (computed once per image, and once more mirrored if ``flip``); True is the paper's recipe
+    (computed once per image, and once more mirrored if ``flip``); True is the R2SNet paper's recipe
     (BFNet trained too, except the modules in ``freeze``)."""
 
     epochs: int = 60

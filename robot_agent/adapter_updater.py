@@ -24,8 +24,9 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from perception_common.transport import keys, wire
 from robot_agent.adapter_cache import AdapterCache, AdapterSlot, Installed

@@ -26,8 +26,9 @@ robot_agent never imports fleet: the frame source (e.g. the simulated stream) is
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from cloud_tasknet.client import TaskNetClient
 from perception_common.transport import keys, wire
@@ -62,7 +63,7 @@ class Agent:
         self._presence = None
 
     # ------------------------------------------------------------------ lifecycle
-    def start(self) -> "Agent":
+    def start(self) -> Agent:
         self.timeline.record("start")
         self.adapters.load_cached()
         self.frame_loop.start(self.session)
@@ -84,7 +85,7 @@ class Agent:
         self.report.stop()
         self.frame_loop.stop()
 
-    def __enter__(self) -> "Agent":
+    def __enter__(self) -> Agent:
         return self.start()
 
     def __exit__(self, *exc: Any) -> None:

@@ -55,7 +55,6 @@ class AgentConfig:
     ros_frame_id: str = setting("camera", "header.frame_id of the detections when the frame source gives none")
 
     def __post_init__(self) -> None:
-        # lazy: loads numpy, which importing this module does not
         from r2snet.refine import PRECISIONS
 
         check_types(self)

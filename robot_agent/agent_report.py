@@ -183,7 +183,6 @@ class AgentReport:
 
     def write_report(self, path: str | Path, run_s: float) -> Path:
         """summary() as JSON, and the example frames as PNG + JSON beside it."""
-        # lazy: loads OpenCV, which importing this module does not
         import cv2
 
         path = Path(path)

@@ -11,7 +11,8 @@ this token (fleet/security/access_control.py).
 """
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from perception_common.transport import keys
 
@@ -26,7 +27,6 @@ class CloudRejoin:
         self._sub = session.liveliness().declare_subscriber(keys.ORCHESTRATOR_PRESENCE, self._on_sample)
 
     def _on_sample(self, sample: Any) -> None:
-        # lazy: loads zenoh, which importing this module does not
         import zenoh
 
         if sample.kind == zenoh.SampleKind.PUT:

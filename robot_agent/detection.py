@@ -1,5 +1,5 @@
 """The robot's detection steps on one frame, and the evaluation of its detectors on the frames
-that come with ground truth: the TaskNet baseline (NMS, then the paper's threshold), an adapter
+that come with ground truth: the TaskNet baseline (NMS, then the R2SNet paper's threshold), an adapter
 of any kind (r2snet/adapters.py) and the robot's recalibrated TaskNet (r2snet/recalibrated.py).
 Rows are pixel xyxy boxes with a confidence and a label.
 
@@ -64,7 +64,7 @@ class DetectorEvaluation:
     def metrics(self, tasknet_conf: float, adapted_conf: float) -> dict | None:
         """{"frames", "tasknet", "adapted"?, "recalibrated"?}: full-curve mAP with its interval,
         mAP / TP / FP / BFD at each detector's operating threshold (the TaskNet's is
-        ``tasknet_conf``, the paper's 0.75), and the operating curve (TP@BFD with its interval,
+        ``tasknet_conf``, the R2SNet paper's 0.75), and the operating curve (TP@BFD with its interval,
         the curve, door AP, class accuracy; perception_common.yardstick.curve_summary)."""
         if not self.truth:
             return None

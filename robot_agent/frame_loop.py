@@ -116,7 +116,7 @@ class FrameLoop:
         try:
             proposals, _meta = self.tasknet.propose(frame.image, self.config.k)
             return check_proposals(proposals, "TaskNet reply"), None
-        except Exception as e:  # noqa: BLE001 - any bad answer costs this frame only
+        except Exception as e:
             code = str(getattr(e, "code", None) or ("bad_reply" if isinstance(e, ValueError) else "error"))[:64]
             self._warn_no_tasknet(frame.index, code, e)
             return None, code
@@ -129,7 +129,7 @@ class FrameLoop:
             if not (np.isfinite(boxes).all() and np.isfinite(scores).all()):
                 raise ValueError("non-finite detections")
             return boxes, scores, labels
-        except Exception as e:  # noqa: BLE001 - the frame loop goes on
+        except Exception as e:
             log.warning("frame %d: adapter v%s failed (%s); TaskNet baseline used", frame.index, adapter.version, e)
             return None
 

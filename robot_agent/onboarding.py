@@ -22,15 +22,21 @@ from __future__ import annotations
 import json
 import random
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
-from perception_common.transport import keys, wire
 from perception_common.sample_formats import detect_format, read_samples
 from perception_common.samples import Sample, coco_document
+from perception_common.transport import keys, wire
+from perception_common.transport.bundle import (
+    DEFAULT_CHUNK_SIZE,
+    Manifest,
+    bundle_from_files,
+    bundle_from_folder,
+    iter_chunks,
+)
 from perception_common.transport.request import request
-from perception_common.transport.bundle import DEFAULT_CHUNK_SIZE, Manifest, bundle_from_files, bundle_from_folder, iter_chunks
 
 
 class OnboardingError(wire.CodedError, RuntimeError):
@@ -54,7 +60,6 @@ class OnboardResult:
 def samples_bundle(samples: list[Sample], chunk_size: int = DEFAULT_CHUNK_SIZE, meta: dict | None = None,
                    ext: str = ".png") -> tuple[Manifest, bytes]:
     """Samples -> a COCO bundle (``annotations.json`` + ``images/NNNNNN.png``) in memory."""
-    # lazy: loads OpenCV, which importing this module does not
     import cv2
 
     files, names = {}, []

@@ -55,7 +55,6 @@ class OnnxRefinerError(RuntimeError):
 
 def numpy_state(data: bytes) -> dict[str, np.ndarray]:
     """safetensors bytes -> numpy arrays (never pickle); ValueError if they are not safetensors."""
-    # lazy: loads safetensors, which importing this module does not
     from safetensors.numpy import load
 
     try:
@@ -76,7 +75,6 @@ class OnnxRefiner:
 
     def __init__(self, onnx_path: str | Path, kind: str, config: RefineConfig, decoding: str = "dual",
                  threads: int | None = 1, recalibration: Recalibration | None = None):
-        # lazy: loads onnxruntime, which importing this module does not
         import onnxruntime as ort
 
         options = ort.SessionOptions()
@@ -195,7 +193,7 @@ def agent_onnx_refiner(data: bytes, onnx_dir: str | Path, config) -> Refiner | N
         return None
     try:
         refiner = load_onnx_refiner(data, onnx_dir, config.nms_iou, config.torch_threads)
-    except Exception as e:  # noqa: BLE001 - "auto" falls back to torch
+    except Exception as e:
         if config.refiner == "onnx":
             raise
         log.warning("onnxruntime refiner unavailable (%s); using torch", e)

@@ -56,7 +56,6 @@ def dds_type_name(typename: str) -> str:
 
 def type_hash(typename: str) -> str:
     """"RIHS01_<sha256 hex>" of a registered type (REP-2011), computed by rosbags."""
-    # lazy: loads numpy, which importing this module does not
     from robot_agent.ros2_messages import typestore
 
     return typestore().hash_rihs01(typename)
@@ -85,7 +84,6 @@ def endpoint_token(kind: str, domain: int, zid: str, node_id: int, entity_id: in
 
 def attachment(sequence: int, source_ns: int, gid: bytes) -> bytes:
     """rmw_zenoh's per-sample attachment, in Zenoh's serialization (zenoh.ext)."""
-    # lazy: loads zenoh, which importing this module does not
     from zenoh.ext import Int64, z_serialize
 
     if len(gid) != 16:
@@ -95,7 +93,6 @@ def attachment(sequence: int, source_ns: int, gid: bytes) -> bytes:
 
 def parse_attachment(data: bytes) -> tuple[int, int, bytes]:
     """The inverse of ``attachment`` -> (sequence, source timestamp ns, gid)."""
-    # lazy: loads zenoh, which importing this module does not
     from zenoh import ZBytes
     from zenoh.ext import Int64, z_deserialize
 
@@ -116,7 +113,6 @@ class RosPublisher:
 
     def __init__(self, session: Any, topic: str, typename: str, node: str, domain: int = 0,
                  qos: str = QOS_KEEP_LAST_10):
-        # lazy: loads zenoh, which importing this module does not
         import zenoh
 
         self.session, self.topic, self.typename = session, check_topic(topic), typename
@@ -153,14 +149,12 @@ class RosDetectionPublisher:
     """The agent's detections as vision_msgs/msg/Detection2DArray on a ROS 2 topic."""
 
     def __init__(self, session: Any, topic: str, node: str, domain: int = 0):
-        # lazy: loads numpy, which importing this module does not
         from robot_agent.ros2_messages import DETECTION2D_ARRAY
 
         self.ros = RosPublisher(session, topic, DETECTION2D_ARRAY, node, domain)
 
     def publish(self, boxes, stamp: float, frame_id: str) -> None:
         """``boxes`` float32 [n, 6] agent rows; ``stamp``: the frame's capture time (s)."""
-        # lazy: loads numpy, which importing this module does not
         from robot_agent.ros2_messages import detections_cdr
 
         self.ros.publish(detections_cdr(boxes, stamp, frame_id))

@@ -57,7 +57,6 @@ class RosMessageError(ValueError):
 @lru_cache(maxsize=1)
 def typestore():
     """rosbags' ROS 2 Jazzy type store with vision_msgs registered."""
-    # lazy: loads rosbags, which importing this module does not
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     store = get_typestore(Stores.ROS2_JAZZY)
@@ -144,7 +143,6 @@ def bgr_from_message(message: Any, typename: str, limits=None) -> np.ndarray:
     """A sensor_msgs Image or CompressedImage -> BGR uint8 [H, W, 3]; RosMessageError for an
     unsupported encoding, sizes that do not add up, too many pixels, or a corrupt image.
     ``limits``: perception_common.images.ImageLimits (default caps)."""
-    # lazy: loads OpenCV, which importing this module does not
     import cv2
 
 

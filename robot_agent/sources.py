@@ -20,16 +20,23 @@ import logging
 import queue as queue_mod
 import threading
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator
 
 import numpy as np
 
 from perception_common.samples import Sample, SampleError, decode_image
 from robot_agent import rmw_zenoh
-from robot_agent.ros2_messages import (COMPRESSED_IMAGE, IMAGE, IMAGE_TYPES, RosMessageError, bgr_from_message,
-                                       from_cdr, stamp_seconds)
+from robot_agent.ros2_messages import (
+    COMPRESSED_IMAGE,
+    IMAGE,
+    IMAGE_TYPES,
+    RosMessageError,
+    bgr_from_message,
+    from_cdr,
+    stamp_seconds,
+)
 
 log = logging.getLogger("robot_agent.sources")
 
@@ -116,7 +123,6 @@ class VideoSource(FrameSource):
     """A video file (path) or a camera (integer index, or a string of digits) via OpenCV."""
 
     def __init__(self, spec: str | int, limit: int | None = None):
-        # lazy: loads OpenCV, which importing this module does not
         import cv2
 
         self.spec = int(spec) if isinstance(spec, str) and spec.isdigit() else spec
@@ -153,7 +159,6 @@ class RosbagSource(FrameSource):
     Undecodable messages are skipped with a warning unless ``strict``; ``limit`` caps frames."""
 
     def __init__(self, path: str | Path, topic: str = "", limit: int | None = None, strict: bool = False):
-        # lazy: loads rosbags, which importing this module does not
         from rosbags.rosbag2 import Reader
 
 

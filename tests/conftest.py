@@ -45,9 +45,9 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from conditions import wait_for
 
 from adapter_registry.opening import open_store
-from conditions import wait_for
 from fleet.security.access_control import access_control_for_root
 from fleet.security.credentials import identity_folder, init_fleet, issue
 from fleet.services.supervisor import Supervisor
@@ -55,7 +55,6 @@ from perception_common.runtime.child_processes import die_with_parent
 from perception_common.transport import keys, wire
 from perception_common.transport.router import open_router
 from perception_common.transport.zenoh_config import client_config, free_loopback_port
-
 
 DECLARATION_TIMEOUT_S = 10.0
 
@@ -227,7 +226,6 @@ def _sessions(config_for):
     sessions: list = []
 
     def make(*args, **kwargs):
-        # Loopback rule: client_config (perception_common/transport/zenoh_config.py) turns multicast scouting and gossip off and connects only to the given endpoint.
         s = zenoh.open(config_for(*args, **kwargs))
         sessions.append(s)
         return s

@@ -23,8 +23,8 @@ import subprocess
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from perception_common.runtime.child_processes import spawn
 

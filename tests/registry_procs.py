@@ -10,7 +10,6 @@ import struct
 import adapter_registry.sqlalchemy_store  # noqa: F401
 from adapter_registry.opening import open_store
 
-
 BARRIER_TIMEOUT_S = 60.0
 
 

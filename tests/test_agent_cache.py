@@ -8,9 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
+from perception_common.samples import Sample
 from robot_agent.adapter_cache import AdapterCache, AdapterSlot, CachedAdapter, Installed
 from robot_agent.sources import FolderSource, SampleStream
-from perception_common.samples import Sample
 
 
 def _adapter(v, data=None):

@@ -8,9 +8,9 @@ from __future__ import annotations
 import threading
 
 import numpy as np
+from conditions import wait_for as _until
 
 from cloud_tasknet.responder import Responder, ResponderConfig
-from conditions import wait_for as _until
 from perception_common.samples import Sample
 from perception_common.transport import keys, wire
 from robot_agent.agent import Agent

@@ -8,15 +8,14 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
-
 from early_commands import early_result
+
 from fleet.cli.main import main
 from fleet.experiments.anchored_prior import AnchoredPriorConfig
-from r2snet.anchored import door_targets
 from fleet.sim.environment import Environment
 from fleet.sim.randomise import SEED_OFFSET, random_environment
 from fleet.sim.render import render_frame
-from r2snet.anchored import AnchoredData, AnchoredHead, door_keepers, head_loss
+from r2snet.anchored import AnchoredData, AnchoredHead, door_keepers, door_targets, head_loss
 
 
 def test_random_buildings_are_valid_reproducible_and_differ():

@@ -12,8 +12,8 @@ import threading
 from pathlib import Path
 
 import pytest
-
 from conditions import wait_for
+
 from perception_common.runtime import child_processes
 from perception_common.runtime.child_processes import run, spawn
 from perception_common.transport.zenoh_config import free_loopback_port

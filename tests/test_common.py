@@ -6,10 +6,9 @@ import numpy as np
 import pytest
 
 from perception_common import boxes
-
-from perception_common.transport import keys, zenoh_config
 from perception_common.config import load_config
 from perception_common.samples import Sample, SampleError, read_coco, validate_sample, write_coco
+from perception_common.transport import keys, zenoh_config
 
 
 def test_box_conversions_round_trip():

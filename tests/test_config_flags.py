@@ -21,8 +21,15 @@ from fleet.experiments.yardstick import YardstickConfig
 from fleet.pipelines.r2snet_pretrain import PretrainConfig
 from fleet.services.orchestrator import OrchestratorConfig
 from fleet.services.worker import WorkerConfig
-from perception_common.config import (ConfigError, add_config_flags, config_from_args, field_help, flag_name, load_config,
-                                      setting)
+from perception_common.config import (
+    ConfigError,
+    add_config_flags,
+    config_from_args,
+    field_help,
+    flag_name,
+    load_config,
+    setting,
+)
 from robot_agent.agent_config import AgentConfig
 
 # command words -> the config dataclass every one of whose fields is a flag of that command

@@ -12,6 +12,7 @@ import threading
 import numpy as np
 import pytest
 from sqlalchemy import inspect, text
+from test_fleet_worker import GOOD, _fake_adapt, _FakeTaskNet, fake_loader
 
 from adapter_registry import db, engines
 from adapter_registry.db_artifacts import DatabaseArtifactStore
@@ -23,10 +24,9 @@ from fleet.services.registry_access import open_registry
 from fleet.services.upload_blobs import UploadBlobError, read_upload, store_upload
 from fleet.services.worker import Worker, WorkerConfig
 from perception_common.samples import Sample, write_coco
-from test_fleet_worker import GOOD, _FakeTaskNet, _fake_adapt, fake_loader
 
 try:
-    from registry_fixtures import make_artifact, register, registry_url  # noqa: F401
+    from registry_fixtures import make_artifact, register, registry_url
 except ImportError:  # tests/ imported as a package
     from tests.registry_fixtures import make_artifact, register, registry_url  # noqa: F401
 

@@ -25,14 +25,14 @@ from types import SimpleNamespace
 
 import pytest
 import torch
+from conftest import wait_for_subscriber, wait_for_token, wait_until
+from fleet_oracle import OracleTaskNet
 
 from cloud_tasknet.responder import Responder, ResponderConfig
-from conftest import wait_for_subscriber, wait_for_token, wait_until
 from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
 from fleet.services.worker import Worker, WorkerConfig
 from fleet.sim.dataset import render_samples
 from fleet.sim.environment import TARGET_ENVIRONMENTS
-from fleet_oracle import OracleTaskNet
 from perception_common.transport import keys, wire
 from r2snet.model import R2SNet, R2SNetConfig, save_weights
 from robot_agent.agent import Agent

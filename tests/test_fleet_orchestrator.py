@@ -8,16 +8,15 @@ import threading
 import numpy as np
 import pytest
 import torch
+from conftest import wait_for_subscriber, wait_for_token
 from safetensors.torch import save
 
 from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
-from perception_common.transport import keys, wire
 from fleet.services.upload_blobs import read_upload
 from perception_common.samples import Sample
+from perception_common.transport import keys, wire
 from robot_agent.adapter_fetch import AdapterFetchError, fetch_adapter
 from robot_agent.onboarding import OnboardingClient, OnboardingError
-
-from conftest import wait_for_subscriber, wait_for_token
 
 
 def _samples(n=6):

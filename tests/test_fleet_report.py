@@ -6,8 +6,8 @@ import json
 import cv2
 import numpy as np
 
-from fleet.demo.run import print_table, robot_result
 from fleet.demo.report import write_report
+from fleet.demo.run import print_table, robot_result
 
 
 def _results(tmp_path):

@@ -9,7 +9,14 @@ import pytest
 from fleet.services.uploads import UploadRefused, UploadStore
 from perception_common.sample_formats import write_voc, write_yolo
 from perception_common.samples import Sample, read_coco
-from perception_common.transport.bundle import BundleError, Manifest, bundle_from_files, bundle_from_folder, iter_chunks, safe_name
+from perception_common.transport.bundle import (
+    BundleError,
+    Manifest,
+    bundle_from_files,
+    bundle_from_folder,
+    iter_chunks,
+    safe_name,
+)
 from robot_agent.onboarding import folder_bundle, samples_bundle
 
 

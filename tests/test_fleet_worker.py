@@ -4,9 +4,11 @@ here (unit test); test_fleet_e2e.py runs the real one."""
 from __future__ import annotations
 
 import threading
+
 import numpy as np
 import pytest
 import torch
+from registry_fixtures import FakeClock
 from safetensors.torch import load
 
 from adapter_registry.errors import NotFound
@@ -17,7 +19,6 @@ from fleet.services.upload_blobs import store_upload
 from fleet.services.worker import Worker, WorkerConfig
 from perception_common.samples import Sample, write_coco
 from r2snet.adaptation import AdaptationResult
-from registry_fixtures import FakeClock
 
 N_SAMPLES = 40  # 10 held out: enough for the gate's bootstrap to tell a clear winner
 DOOR = [[2, 2, 20, 30]]

@@ -12,11 +12,11 @@ import pytest
 from fleet.services.worker import Worker, WorkerConfig
 
 try:
-    from registry_fixtures import clock, make_artifact, make_metrics, registry_url, store  # noqa: F401
-    from test_fleet_worker import GOOD, _FakeTaskNet, _fake_adapt, _job, fake_loader
+    from registry_fixtures import clock, make_artifact, make_metrics, registry_url, store
+    from test_fleet_worker import GOOD, _fake_adapt, _FakeTaskNet, _job, fake_loader
 except ImportError:  # tests/ imported as a package
     from tests.registry_fixtures import clock, make_artifact, make_metrics, registry_url, store  # noqa: F401
-    from tests.test_fleet_worker import GOOD, _FakeTaskNet, _fake_adapt, _job, fake_loader
+    from tests.test_fleet_worker import GOOD, _fake_adapt, _FakeTaskNet, _job, fake_loader
 
 
 def _adapt(calls: list):

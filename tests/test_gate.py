@@ -36,7 +36,7 @@ def _recal(rows=RECAL, gt=GT):
 
 
 def test_gate_refuses_a_threshold_winner_whose_full_curve_is_worse_beyond_the_noise():
-    # under the paper's thresholds (TaskNet 0.75, adapter 0.5) the adapter wins 50 to 0 ...
+    # under the R2SNet paper's thresholds (TaskNet 0.75, adapter 0.5) the adapter wins 50 to 0 ...
     assert evaluate(SURE_OF_HALF, GT, 0.5)["map"] == 50.0 and evaluate(RECAL, GT, 0.75)["map"] == 0.0
     # ... and on the curve (TP@BFD 50 against 0: every door of the recalibrated TaskNet comes
     # after a phantom door in a quarter of the frames), but over the full curve it loses 50 to 80

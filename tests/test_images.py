@@ -6,8 +6,8 @@ import io
 import cv2
 import numpy as np
 import pytest
-from PIL import Image
 from image_bombs import FORMATS, header_bomb, png_bomb
+from PIL import Image
 
 from perception_common.images import ImageError, ImageLimits, decode_image, probe_image
 

@@ -4,7 +4,6 @@ through any chain (no cycle)."""
 from __future__ import annotations
 
 import ast
-from collections import defaultdict
 from pathlib import Path
 
 import pytest

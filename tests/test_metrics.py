@@ -1,4 +1,4 @@
-"""Metrics: VOC all-point AP against hand-computed cases and against pycocotools, the paper's
+"""Metrics: VOC all-point AP against hand-computed cases and against pycocotools, the R2SNet paper's
 TP / FP / BFD indicators on hand-built cases, NMS against hand cases and torchvision.
 
 Conventions that differ between VOC and COCO (and how the cross-check handles them):
@@ -35,8 +35,8 @@ def _pred(boxes, scores, labels):
 
 
 def _gt3(boxes, labels, difficult=None):
-    b, l, d = _gt(boxes, labels, difficult)
-    return (b, l) if d is None else (b, l, np.asarray(d, bool))
+    b, lab, d = _gt(boxes, labels, difficult)
+    return (b, lab) if d is None else (b, lab, np.asarray(d, bool))
 
 
 # ------------------------------------------------------------------------------ VOC AP
@@ -153,8 +153,8 @@ def test_nms_hand_cases():
 
 def test_apply_nms_keeps_labels_aligned():
     preds = [_pred([[0, 0, 10, 10], [1, 1, 11, 11], [20, 20, 30, 30]], [0.5, 0.9, 0.7], [0, 1, 0])]
-    (b, s, l), = metrics.apply_nms(preds)
-    assert s.tolist() == pytest.approx([0.9, 0.7]) and l.tolist() == [1, 0]
+    (b, s, lab), = metrics.apply_nms(preds)
+    assert s.tolist() == pytest.approx([0.9, 0.7]) and lab.tolist() == [1, 0]
 
 
 def test_nms_matches_torchvision():
@@ -203,13 +203,13 @@ def _random_case(rng, n_images=30, spaced=True):
         labels = rng.integers(0, 2, n_gt)
         gts.append((boxes, labels))
         pb, ps, pl = [], [], []
-        for b, l in zip(boxes, labels):
+        for b, lab in zip(boxes, labels):
             for _ in range(int(rng.integers(0, 4))):
                 w, h = b[2] - b[0], b[3] - b[1]
                 j = rng.normal(0, 0.2, 4) * np.array([w, h, w, h])
                 pb.append(b + j)
                 ps.append(rng.uniform())
-                pl.append(l if rng.uniform() < 0.8 else 1 - l)
+                pl.append(lab if rng.uniform() < 0.8 else 1 - lab)
         for _ in range(int(rng.integers(0, 6))):
             xy = rng.uniform(0, 300, 2)
             pb.append(np.concatenate([xy, xy + rng.uniform(5, 50, 2)]))
@@ -228,12 +228,12 @@ def _coco_ap50(preds, gts):
     images, anns, dets = [], [], []
     for i, ((gb, gl), (pb, ps, pl)) in enumerate(zip(gts, preds), start=1):
         images.append({"id": i, "width": 400, "height": 400})
-        for b, l in zip(gb, gl):
+        for b, lab in zip(gb, gl):
             w, h = float(b[2] - b[0]), float(b[3] - b[1])
-            anns.append({"id": len(anns) + 1, "image_id": i, "category_id": int(l) + 1,
+            anns.append({"id": len(anns) + 1, "image_id": i, "category_id": int(lab) + 1,
                          "bbox": [float(b[0]), float(b[1]), w, h], "area": w * h, "iscrowd": 0})
-        for b, s, l in zip(pb, ps, pl):
-            dets.append({"image_id": i, "category_id": int(l) + 1, "score": float(s),
+        for b, s, lab in zip(pb, ps, pl):
+            dets.append({"image_id": i, "category_id": int(lab) + 1, "score": float(s),
                          "bbox": [float(b[0]), float(b[1]), float(b[2] - b[0]), float(b[3] - b[1])]})
     with contextlib.redirect_stdout(io.StringIO()):
         coco = COCO()

@@ -8,9 +8,9 @@ import threading
 
 import numpy as np
 import pytest
-
 from conditions import wait_for
 from conftest import wait_for_token
+
 from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
 from perception_common.samples import Sample
 from perception_common.transport import keys, wire

@@ -11,9 +11,9 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 import torch
+from early_commands import early_result
 from safetensors.torch import save
 
-from early_commands import early_result
 from fleet.sim.environment import load_environment
 from fleet.sim.render import render_frame
 from perception_common.runtime import child_processes

@@ -3,8 +3,15 @@ answers, and their bootstrap rows (perception_common/yardstick.py)."""
 import numpy as np
 import pytest
 
-from perception_common.yardstick import (BFD_BUDGETS, Scored, bootstrap_weights, door_scored, interval,
-                                         paired_tp_at_bfd, tp_at_bfd_with_interval)
+from perception_common.yardstick import (
+    BFD_BUDGETS,
+    Scored,
+    bootstrap_weights,
+    door_scored,
+    interval,
+    paired_tp_at_bfd,
+    tp_at_bfd_with_interval,
+)
 
 N_DOORS = 100  # one closed door per image: one detection = 1 % of GT doors
 DOOR = np.array([10, 10, 30, 60], np.float32)

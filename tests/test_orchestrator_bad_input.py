@@ -21,7 +21,7 @@ def _ask(client, key: str, payload: bytes):
 
 
 def _raw_begin(robot: str, manifest_json: str) -> bytes:
-    head = ('{"robot_id":"%s","manifest":%s}' % (robot, manifest_json)).encode()
+    head = f'{{"robot_id":"{robot}","manifest":{manifest_json}}}'.encode()
     return struct.pack(">4sHHI", wire.MAGIC, 1, 100, len(head)) + head + struct.pack(">I", 0)
 
 
@@ -35,7 +35,7 @@ def test_malformed_manifests_are_not_internal(orch):  # noqa: F811
         json.dumps(dict(good, files=[{"name": "a.txt", "size": "3", "sha256": "0" * 64}])): "bad_manifest",
         json.dumps(dict(good, files="a.txt")): "bad_manifest",
         json.dumps(good).replace('"size": 3', '"size": 1e999'): "bad_request",  # overflows to inf
-        json.dumps(good).replace('"size": 3', '"size": %d' % 10**400): "bad_manifest",  # total_size no longer matches
+        json.dumps(good).replace('"size": 3', f'"size": {10**400}'): "bad_manifest",  # total_size no longer matches
     }
     for manifest, code in cases.items():
         err = _ask(client, keys.onboard("r1"), _raw_begin("r1", manifest))

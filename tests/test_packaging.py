@@ -12,8 +12,8 @@ from importlib.metadata import version
 from pathlib import Path
 
 import pytest
-
 from early_commands import early_result
+
 from fleet.cli.main import main
 from perception_common import weights_path
 from perception_common.weights_path import resolve_weights

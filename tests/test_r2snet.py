@@ -8,13 +8,32 @@ import numpy as np
 import pytest
 import torch
 
-from r2snet.model import (R2SNet, R2SNetConfig, box_grid_corners, box_masks, load_weights, masked_pool,
-                                model_from_adapter_state, parameter_summary, preprocess, save_weights)
-from r2snet.model import fuse_for_inference
 from r2snet import packed_conv
+from r2snet.model import (
+    R2SNet,
+    R2SNetConfig,
+    box_grid_corners,
+    box_masks,
+    fuse_for_inference,
+    load_weights,
+    masked_pool,
+    model_from_adapter_state,
+    parameter_summary,
+    preprocess,
+    save_weights,
+)
 from r2snet.packed_conv import PackedConv2d, prepack_convolutions
-from r2snet.refine import Detections, R2SNetRefiner, RefineConfig, decode_heads, pad_proposals, refine_outputs, tasknet_baseline
-from r2snet.refine import native_bfloat16, resolve_precision
+from r2snet.refine import (
+    Detections,
+    R2SNetRefiner,
+    RefineConfig,
+    decode_heads,
+    native_bfloat16,
+    pad_proposals,
+    refine_outputs,
+    resolve_precision,
+    tasknet_baseline,
+)
 
 
 @pytest.fixture(scope="module")
@@ -133,7 +152,7 @@ def test_weights_round_trip(tmp_path, model):
     for name in a:
         torch.testing.assert_close(a[name], b[name])
     (tmp_path / "bad.safetensors").write_bytes(b"not a file")
-    with pytest.raises(Exception):
+    with pytest.raises(ValueError, match="not a safetensors file"):
         load_weights(tmp_path / "bad.safetensors")
     with pytest.raises(FileNotFoundError):
         load_weights(tmp_path / "missing.safetensors")

@@ -2,9 +2,17 @@
 from __future__ import annotations
 
 import math
-
-from fleet.experiments.paper import ExperimentConfig, markdown_tables, mean_over_envs, plots, protocol_split, quick_config, summary
 from dataclasses import asdict
+
+from fleet.experiments.paper import (
+    ExperimentConfig,
+    markdown_tables,
+    mean_over_envs,
+    plots,
+    protocol_split,
+    quick_config,
+    summary,
+)
 
 
 def _row(m, bfd):

@@ -12,21 +12,28 @@ import torch
 
 import fleet.pipelines.r2snet_pretrain as pretrain
 from cloud_tasknet.model import TaskNet
+from perception_common.samples import Sample
 from perception_common.yardstick import Scored
-from r2snet.adaptation import (AdaptationCancelled, AdaptationConfig, adapt, save_adapter,
-                              split_indices)
-from r2snet.adaptation import adapter_state
+from r2snet.adaptation import AdaptationCancelled, AdaptationConfig, adapt, adapter_state, save_adapter, split_indices
 from r2snet.adapter_kinds import adapter_kind
 from r2snet.adapters import load_refiner
 from r2snet.anchored import AnchoredHead, head_state
+from r2snet.model import R2SNet, R2SNetConfig, model_from_adapter_state
 from r2snet.recalibrated import fit_recalibration, recalibrated_detections
 from r2snet.recalibration import Recalibration
 from r2snet.refine import tasknet_baseline
-from r2snet.training import (R2STrainConfig, SegTrainConfig, build_data, compute_features, proposal_targets,
-                                r2s_losses, rescore_target, segmentation_target, train_bfnet_segmentation,
-                                train_r2snet)
-from perception_common.samples import Sample
-from r2snet.model import R2SNet, R2SNetConfig, model_from_adapter_state
+from r2snet.training import (
+    R2STrainConfig,
+    SegTrainConfig,
+    build_data,
+    compute_features,
+    proposal_targets,
+    r2s_losses,
+    rescore_target,
+    segmentation_target,
+    train_bfnet_segmentation,
+    train_r2snet,
+)
 
 
 # ----------------------------------------------------------------------------- targets

@@ -21,7 +21,7 @@ from r2snet.refiner_protocol import Refiner
 from robot_agent.onnx_refiner import OnnxRefiner, load_onnx_refiner
 
 try:
-    from test_onnx_refiner import PRETRAINED, _frame, _plain_export_argv, plain_export  # noqa: F401 (plain_export: fixture)
+    from test_onnx_refiner import PRETRAINED, _frame, _plain_export_argv, plain_export
 except ImportError:  # tests/ imported as a package
     from tests.test_onnx_refiner import PRETRAINED, _frame, _plain_export_argv, plain_export  # noqa: F401
 

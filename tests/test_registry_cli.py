@@ -16,7 +16,7 @@ from fleet.cli.main import main
 from perception_common.runtime import child_processes
 
 try:
-    from registry_fixtures import make_artifact, make_metrics, register, registry_url  # noqa: F401
+    from registry_fixtures import make_artifact, make_metrics, register, registry_url
 except ImportError:  # tests/ imported as a package
     from tests.registry_fixtures import make_artifact, make_metrics, register, registry_url  # noqa: F401
 

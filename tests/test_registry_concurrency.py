@@ -17,7 +17,7 @@ from adapter_registry.opening import open_store
 from perception_common.runtime.child_processes import die_with_parent
 
 try:
-    from registry_fixtures import register, registry_url  # noqa: F401
+    from registry_fixtures import register, registry_url
     from registry_procs import claim_proc, register_proc, tiny_safetensors, warm
 except ImportError:  # tests/ imported as a package
     from tests.registry_fixtures import register, registry_url  # noqa: F401

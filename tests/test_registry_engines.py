@@ -16,7 +16,7 @@ from adapter_registry.db_signatures import DatabaseSignatureStore
 from adapter_registry.opening import open_signature_store, open_store
 
 try:
-    from registry_fixtures import register, registry_url  # noqa: F401
+    from registry_fixtures import register, registry_url
 except ImportError:  # tests/ imported as a package
     from tests.registry_fixtures import register, registry_url  # noqa: F401
 

@@ -13,7 +13,7 @@ from adapter_registry import db, errors
 from adapter_registry.opening import open_store
 
 try:
-    from registry_fixtures import clock, make_artifact, make_metrics, register, registry_url, store  # noqa: F401
+    from registry_fixtures import clock, make_artifact, make_metrics, register, registry_url, store
 except ImportError:  # tests/ imported as a package
     from tests.registry_fixtures import clock, make_artifact, make_metrics, register, registry_url, store  # noqa: F401
 

@@ -13,7 +13,7 @@ from adapter_registry.models import Base
 from adapter_registry.opening import open_store
 
 try:
-    from registry_fixtures import register, registry_url  # noqa: F401
+    from registry_fixtures import register, registry_url
 except ImportError:  # tests/ imported as a package
     from tests.registry_fixtures import register, registry_url  # noqa: F401
 

@@ -13,7 +13,7 @@ from adapter_registry.artifacts import LocalArtifactStore
 from adapter_registry.models import AdapterVersionRow
 
 try:
-    from registry_fixtures import clock, make_artifact, make_metrics, register, registry_url, store  # noqa: F401
+    from registry_fixtures import clock, make_artifact, make_metrics, register, registry_url, store
 except ImportError:  # tests/ imported as a package
     from tests.registry_fixtures import clock, make_artifact, make_metrics, register, registry_url, store  # noqa: F401
 

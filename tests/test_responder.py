@@ -15,17 +15,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from conftest import wait_for_token, wait_until
+from image_bombs import FORMATS, header_bomb
+from tasknet_fakes import FakeModel, ask_raw, jpeg, request, simulated_frame, synthetic_frame
 
 from cloud_tasknet.client import NoResponderError, TaskNetClient, TaskNetError
 from cloud_tasknet.responder import Responder, ResponderConfig, load_model, register_serve
 from fleet.cli import router
-from image_bombs import FORMATS, header_bomb
 from perception_common.config import config_from_args
 from perception_common.transport import keys, wire
-
-from conftest import wait_for_token, wait_until
 from perception_common.transport.zenoh_config import free_loopback_port
-from tasknet_fakes import FakeModel, ask_raw, jpeg, request, simulated_frame, synthetic_frame
 
 
 # -- helpers ---------------------------------------------------------------------------------
@@ -265,7 +264,7 @@ def test_micro_batching_keeps_replies_apart(serve, open_session) -> None:
             for t in threads:
                 t.join(20)
             assert len(out) == 6
-            for props, meta, mean in out.values():
+            for props, _meta, mean in out.values():
                 assert np.allclose(props[0, :3], mean, atol=1e-4), "a reply carried another request's proposals"
             out.clear()
     finally:

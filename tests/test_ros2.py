@@ -10,17 +10,28 @@ import time
 import cv2
 import numpy as np
 import pytest
+from conditions import wait_for
 from rosbags.rosbag2 import Writer
 
-from conditions import wait_for
 from fleet.cli.agent import build_source
 from perception_common.samples import SampleError
 from robot_agent import rmw_zenoh
 from robot_agent.agent import Agent
 from robot_agent.agent_config import AgentConfig
-from robot_agent.ros2_messages import (COMPRESSED_IMAGE, DETECTION2D_ARRAY, IMAGE, RosMessageError, bgr_from_message,
-                                       boxes_from_detection_array, compressed_image_message, detections_cdr, from_cdr,
-                                       image_message, to_cdr, typestore)
+from robot_agent.ros2_messages import (
+    COMPRESSED_IMAGE,
+    DETECTION2D_ARRAY,
+    IMAGE,
+    RosMessageError,
+    bgr_from_message,
+    boxes_from_detection_array,
+    compressed_image_message,
+    detections_cdr,
+    from_cdr,
+    image_message,
+    to_cdr,
+    typestore,
+)
 from robot_agent.sources import Frame, FrameSource, RosbagSource, RosTopicSource
 
 # Published type hash of std_msgs/msg/String (ROS 2 Jazzy), as it appears in rmw_zenoh's key

@@ -9,9 +9,9 @@ import shutil
 
 import pytest
 import zenoh
-
 from conditions import wait_for
 from conftest import router_round_trip
+
 from fleet.cli.main import build_parser
 from fleet.security.access_control import access_control_for_root
 from fleet.security.credentials import identity_folder, init_fleet, issue
@@ -169,7 +169,7 @@ def test_cloud_rejoin_fires_each_time_the_orchestrator_comes_into_view(open_sess
         router_round_trip(robot, "fleet/presence/barrier")
         for n in (1, 2):
             token = orchestrator.liveliness().declare_token("fleet/presence/orchestrator")
-            assert wait_for(lambda: len(calls) == n, 5.0)
+            assert wait_for(lambda n=n: len(calls) == n, 5.0)
             token.undeclare()
         assert watch.rejoins == 2
     finally:

@@ -5,8 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
-from perception_common.sample_formats import (detect_format, read_samples, read_voc, read_yolo, write_voc,
-                                              write_yolo)
+from perception_common.sample_formats import detect_format, read_samples, read_voc, read_yolo, write_voc, write_yolo
 from perception_common.samples import Sample, SampleError, write_coco
 
 

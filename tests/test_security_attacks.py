@@ -22,6 +22,8 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 import zenoh
+from conditions import wait_for
+from conftest import router_round_trip, wait_for_subscriber
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from safetensors.numpy import save
 
@@ -35,8 +37,6 @@ from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
 from fleet.sim.dataset import render_samples
 from fleet.sim.environment import TARGET_ENVIRONMENTS
 from perception_common.transport import keys, wire
-from conditions import wait_for
-from conftest import router_round_trip, wait_for_subscriber
 from perception_common.transport.adapter_signature import sign_adapter
 from perception_common.transport.router import open_router
 from perception_common.transport.zenoh_config import client_config, free_loopback_port
@@ -104,7 +104,6 @@ def _rogue_adapter(robot: str, version: int, data: bytes, signature: str | None 
 # ------------------------------------------------------------------------------ identities
 def test_sessions_without_a_fleet_certificate_cannot_connect(secure_fleet, tmp_path):
     # no client certificate at all (TLS to the router, trusting its CA)
-    # Loopback rule: client_config (perception_common/transport/zenoh_config.py) turns multicast scouting and gossip off and connects only to the given endpoint.
     no_cert = client_config(secure_fleet.endpoint, 750, secure_fleet.identity("robot", "x"))
     no_cert.insert_json5("transport/link/tls/enable_mtls", "false")
     no_cert.insert_json5("transport/link/tls/connect_certificate", "null")
@@ -221,7 +220,7 @@ def test_compromised_router_cannot_install_a_foreign_adapter(secure_fleet, secur
             current["version"] = v
             n = len(agent.adapters.fetch_errors)
             rogue.put(keys.adapter_champion("victim"), wire.encode(_rogue_adapter("victim", v, data, offers[v])[1]))
-            assert _wait(lambda: len(agent.adapters.fetch_errors) > n), f"v{v}: the agent never finished the fetch"
+            assert _wait(lambda n=n: len(agent.adapters.fetch_errors) > n), f"v{v}: the agent never finished the fetch"
             assert "signature" in agent.adapters.fetch_errors[-1]
         # a genuine fleet signature (a leaked worker key) for a version the registry does not list
 

@@ -20,8 +20,13 @@ from fleet.security import credentials as creds
 from fleet.security.access_control import access_control
 from fleet.security.credentials import IdentityRef
 from perception_common.transport import zenoh_config
-from perception_common.transport.adapter_signature import (SignatureError, load_private_key, load_public_key,
-                                                           sign_adapter, verify_adapter)
+from perception_common.transport.adapter_signature import (
+    SignatureError,
+    load_private_key,
+    load_public_key,
+    sign_adapter,
+    verify_adapter,
+)
 from perception_common.transport.security import IdentityError
 
 

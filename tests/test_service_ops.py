@@ -13,11 +13,14 @@ import threading
 import urllib.request
 
 import pytest
+from conftest import wait_until
 from prometheus_client.parser import text_string_to_metric_families
+from test_agent_no_tasknet import _frames
+from test_fleet_worker import GOOD, _job, _worker
+from test_responder import FakeModel, synthetic_frame
 
 from cloud_tasknet.client import TaskNetClient, TaskNetError
 from cloud_tasknet.responder import Responder, ResponderConfig
-from conftest import wait_until
 from fleet.cli.main import build_parser
 from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
 from fleet.services.registry_access import open_registry
@@ -28,9 +31,6 @@ from perception_common.transport import keys, wire
 from perception_common.transport.zenoh_config import free_loopback_port
 from robot_agent.agent import Agent
 from robot_agent.agent_config import AgentConfig
-from test_agent_no_tasknet import _frames
-from test_fleet_worker import GOOD, _job, _worker
-from test_responder import FakeModel, synthetic_frame
 
 _ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}  # the installed package: no PYTHONPATH needed
 

@@ -8,8 +8,14 @@ import pytest
 
 from fleet.cli.main import main
 from fleet.sim.dataset import frame_seed, general_samples, load_or_render, render_samples
-from fleet.sim.environment import (GENERAL_SEGMENTS, TARGET_ENVIRONMENTS, Environment, EnvironmentSpecError,
-                                   list_environments, load_environment)
+from fleet.sim.environment import (
+    GENERAL_SEGMENTS,
+    TARGET_ENVIRONMENTS,
+    Environment,
+    EnvironmentSpecError,
+    list_environments,
+    load_environment,
+)
 from fleet.sim.presets import PRESETS, build
 from fleet.sim.render import H, W, render_frame
 from perception_common.samples import read_coco, validate_sample, write_coco

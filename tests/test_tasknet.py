@@ -14,8 +14,16 @@ from cloud_tasknet.anchors import AnchorGenerator, anchor_shapes, box_iou, decod
 from cloud_tasknet.inference import ProposalModel
 from cloud_tasknet.model import TaskNet, TaskNetConfig, count_parameters
 from cloud_tasknet.torchvision_backend import TorchvisionProposalModel, detections_to_rows
-from cloud_tasknet.training import (TaskNetTrainConfig, assign_targets, augment, evaluate_loss, expected_calibration_error,
-                                    fit_platt, prepare_samples, train_tasknet)
+from cloud_tasknet.training import (
+    TaskNetTrainConfig,
+    assign_targets,
+    augment,
+    evaluate_loss,
+    expected_calibration_error,
+    fit_platt,
+    prepare_samples,
+    train_tasknet,
+)
 from cloud_tasknet.weights import WeightsError, load_tasknet, save_tasknet
 from fleet.cli.main import main
 from perception_common.samples import Sample

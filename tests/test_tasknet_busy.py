@@ -7,10 +7,10 @@ import threading
 
 import numpy as np
 import pytest
+from conditions import wait_for as _wait_for
 
 from cloud_tasknet.client import TaskNetClient, TaskNetError
 from cloud_tasknet.responder import Responder, ResponderConfig
-from conditions import wait_for as _wait_for
 
 
 class GatedModel:

@@ -8,9 +8,9 @@ import weakref
 import cv2
 import numpy as np
 import pytest
-import perception_common.samples as samples_mod
 from image_bombs import header_bomb
 
+import perception_common.samples as samples_mod
 from fleet.services.uploads import UploadRefused, UploadStore, read_accepted
 from perception_common.images import ImageLimits
 from perception_common.sample_formats import read_voc, write_voc
@@ -59,8 +59,8 @@ def test_coco_file_names_cannot_leave_the_upload(tmp_path):
 
 def test_voc_filename_cannot_leave_the_upload(tmp_path):
     (tmp_path / "secret.png").write_bytes(_png(1))
-    xml = ("<annotation><filename>../../secret.png</filename><object><name>open</name><bndbox><xmin>1</xmin>"
-           "<ymin>1</ymin><xmax>9</xmax><ymax>9</ymax></bndbox></object></annotation>").encode()
+    xml = (b"<annotation><filename>../../secret.png</filename><object><name>open</name><bndbox><xmin>1</xmin>"
+           b"<ymin>1</ymin><xmax>9</xmax><ymax>9</ymax></bndbox></object></annotation>")
     e = _commit(tmp_path, {"Annotations/a.xml": xml, "JPEGImages/a.png": _png()}, fmt="voc")
     assert e.code == "bad_samples" and "Annotations/a.xml: <filename>" in str(e) and "'..' are refused" in str(e)
 

@@ -41,7 +41,7 @@ def test_the_reported_frames_are_wire_errors() -> None:
         "float 10**400": dict(ok, inference_ms=10**400),
         "negative batch": dict(ok, batch_size=-1),
     }
-    for name, head in cases.items():
+    for _name, head in cases.items():
         with pytest.raises(wire.WireError, match="ProposalsReply"):
             wire.decode(frame(11, json.dumps(head), body))
     with pytest.raises(wire.WireError, match="non-finite"):

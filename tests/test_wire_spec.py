@@ -13,16 +13,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
 import spec_client
-from cloud_tasknet.client import TaskNetClient
-from cloud_tasknet.responder import load_model
 from conditions import wait_for
-from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
-from test_responder import serve, simulated_frame  # noqa: F401 - serve is a fixture
-from test_responder import FakeModel
+from test_responder import FakeModel, serve, simulated_frame  # noqa: F401 - serve is a fixture
 from wire_vectors import build_vectors, load_vectors
 
+from cloud_tasknet.client import TaskNetClient
+from cloud_tasknet.responder import load_model
+from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
 from perception_common.transport import wire
 
 VECTORS = load_vectors()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from conditions import wait_for
 from conftest import router_round_trip
+
 from fleet.security.access_control import role_rules
 from fleet.security.credentials import IdentityRef
 from fleet.services.worker import Worker, WorkerConfig

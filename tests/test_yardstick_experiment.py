@@ -1,6 +1,7 @@
 """The yardstick experiment's summary, targets and table on hand-built per-environment figures."""
 
 import json
+
 import numpy as np
 import pytest
 

@@ -17,8 +17,8 @@ import sysconfig
 import zipfile
 from pathlib import Path
 
-from perception_common.runtime import child_processes
 from perception_common import weights_path
+from perception_common.runtime import child_processes
 
 ROOT = Path(__file__).resolve().parents[1]
 # nothing in the environment may point back at the checkout

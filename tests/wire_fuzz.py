@@ -158,7 +158,7 @@ def run(frames_per_type: int, seed: int = 0) -> dict[str, FuzzStats]:
                 st.wire_errors += 1
                 st.safety_net += "malformed message (" in str(e)
                 continue
-            except Exception as e:  # noqa: BLE001 - what the fuzzer looks for
+            except Exception as e:
                 st.other[f"{type(e).__name__}"] += 1
                 if len(st.examples) < 3:
                     st.examples.append(bad.hex())
@@ -166,7 +166,7 @@ def run(frames_per_type: int, seed: int = 0) -> dict[str, FuzzStats]:
             st.accepted += 1
             try:
                 wire.encode(back)
-            except Exception as e:  # noqa: BLE001
+            except Exception as e:
                 st.invalid_accepted[f"{type(e).__name__}: {str(e)[:60]}"] += 1
                 if len(st.examples) < 3:
                     st.examples.append(bad.hex())

@@ -43,12 +43,10 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 def build_source(config, session=None):
     """The FrameSource for ``config.source`` (``ros:TOPIC`` needs the agent's open ``session``)."""
-    # lazy: loads numpy; a command loads only what it runs
     from robot_agent.sources import FolderSource, RosbagSource, RosTopicSource, SampleStream, VideoSource
 
     spec = config.source
     if spec == "sim":
-        # lazy: loads OpenCV and numpy; a command loads only what it runs
         from fleet.sim.render import render_frame
 
         if not config.environment:
@@ -88,7 +86,6 @@ def onboarding_samples(config):
     """``--onboard`` -> ('samples', list) or ('folder', path)."""
     spec = config.onboard
     if spec.startswith("sim:"):
-        # lazy: loads numpy; a command loads only what it runs
         from fleet.sim.dataset import render_samples
 
         if not config.environment:
@@ -139,14 +136,12 @@ def _run_agent(args: argparse.Namespace) -> int:
     if config.torch_threads:
         # torch reads this when the first adapter imports it (the agent imports torch lazily)
         os.environ["OMP_NUM_THREADS"] = str(int(config.torch_threads))
-    # lazy: loads numpy; a command loads only what it runs
     from robot_agent.agent import Agent
     from robot_agent.onboarding import OnboardingClient, OnboardingError
 
     stop = threading.Event()
     rc = 0
     try:
-        # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
         with stop_on_signals(stop), open_client(config.router, config.connect_timeout_ms, config.credentials or None) as session:
             if source is None:
                 source = build_source(config, session)

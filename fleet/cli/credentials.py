@@ -96,7 +96,6 @@ def _acl(args: argparse.Namespace) -> int:
 
 @_guard
 def _sign(args: argparse.Namespace) -> int:
-    # lazy: loads numpy; a command loads only what it runs
     from fleet.services.registry_access import open_registry, open_signatures
 
     key = Path(args.root) / "ca" / SIGNING_PRIVATE_FILE

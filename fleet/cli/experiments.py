@@ -1,6 +1,6 @@
 """`fleet experiments run|yardstick|anchored-prior`.
 
-- ``run``: the paper's Table I, Fig. 4 and head ablation on simulated target environments
+- ``run``: the R2SNet paper's Table I, Fig. 4 and head ablation on simulated target environments
   (fleet/experiments/paper.py). Markdown tables, PNG plots and results.json land in ``--out``.
 - ``yardstick``: every method against the recalibrated TaskNet over the full curve, with
   bootstrap intervals, operating points and ceilings (fleet/experiments/yardstick.py);
@@ -22,7 +22,6 @@ from perception_common.runtime.malloc import tune_malloc
 
 
 def register(parser: argparse.ArgumentParser) -> None:
-    # lazy: loads numpy; a command loads only what it runs
     from fleet.experiments.paper import ExperimentConfig
 
     verbs = parser.add_subparsers(dest="verb", metavar="VERB")
@@ -32,7 +31,6 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the results as one JSON document on stdout")
     p.set_defaults(func=_run)
 
-    # lazy: loads numpy; a command loads only what it runs
     from fleet.experiments.yardstick import YardstickConfig
 
     p = verbs.add_parser("yardstick", help="every method vs the recalibrated TaskNet over the full curve, with intervals")
@@ -53,14 +51,12 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    # lazy: loads numpy; a command loads only what it runs
     from fleet.experiments.paper import ExperimentConfig, quick_config, run_experiments, stderr_log
 
     cfg = config_or_usage_error(ExperimentConfig, args)
     if args.quick:
         cfg = quick_config(cfg)
     log = stderr_log if args.json else print
-    # lazy: loads torch; a command loads only what it runs
     import torch
 
     tune_malloc()
@@ -76,19 +72,16 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _yardstick(args: argparse.Namespace) -> int:
-    # lazy: loads numpy; a command loads only what it runs
     from fleet.experiments.paper import stderr_log
     from fleet.experiments.yardstick import YardstickConfig, markdown, run_yardstick
 
     cfg = config_or_usage_error(YardstickConfig, args)
     if args.combine:
-        # lazy: loads numpy; a command loads only what it runs
         from fleet.experiments.yardstick import combine_runs
 
         doc = combine_runs(args.combine, cfg.out)
         print(json.dumps(doc, indent=2, default=str) if args.json else markdown(doc))
         return 0
-    # lazy: loads torch; a command loads only what it runs
     import torch
 
     torch.set_num_threads(1)  # the figures do not depend on it; 1 thread keeps a shared machine usable
@@ -104,7 +97,6 @@ def _yardstick(args: argparse.Namespace) -> int:
 
 
 def _anchored_prior(args: argparse.Namespace) -> int:
-    # lazy: loads torch; a command loads only what it runs
     import torch
 
     from fleet.experiments.anchored_prior import AnchoredPriorConfig, run_anchored_prior

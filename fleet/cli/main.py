@@ -10,7 +10,8 @@ import argparse
 import importlib
 import os
 import sys
-from importlib.metadata import PackageNotFoundError, version as dist_version
+from importlib.metadata import PackageNotFoundError
+from importlib.metadata import version as dist_version
 
 from fleet.cli.config_flags import UsageError
 
@@ -23,7 +24,7 @@ NOUNS: dict[str, tuple[str, str]] = {
     "router": ("fleet.cli.router", "run a Zenoh router on loopback"),
     "credentials": ("fleet.cli.credentials", "fleet CA, per-process identities and the router's access rules"),
     "r2snet": ("fleet.cli.r2snet", "pre-train and adapt R2SNet"),
-    "experiments": ("fleet.cli.experiments", "the paper's experiments on simulated environments"),
+    "experiments": ("fleet.cli.experiments", "the R2SNet paper's experiments on simulated environments"),
     "registry": ("adapter_registry.cli", "query and manage the adapter registry"),
     "orchestrator": ("fleet.cli.orchestrator", "run the onboarding orchestrator"),
     "worker": ("fleet.cli.worker", "run an adaptation worker"),

@@ -8,7 +8,6 @@ from fleet.cli.config_flags import register_service
 
 
 def register(parser: argparse.ArgumentParser) -> None:
-    # lazy: loads numpy; a command loads only what it runs
     from fleet.services.orchestrator import OrchestratorConfig, run
 
     register_service(parser, OrchestratorConfig, run, "orchestrator")

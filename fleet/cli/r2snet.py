@@ -23,9 +23,8 @@ from perception_common.weights_path import resolve_weights
 
 
 def register(parser: argparse.ArgumentParser) -> None:
-    # lazy: loads numpy; a command loads only what it runs
-    from r2snet.adaptation import AdaptationConfig
     from fleet.pipelines.r2snet_pretrain import PretrainConfig
+    from r2snet.adaptation import AdaptationConfig
 
     verbs = parser.add_subparsers(dest="verb", metavar="VERB")
     p = verbs.add_parser("pretrain", help="leave-one-out TaskNets -> BFNet segmentation -> R2SNet (resumable)")
@@ -56,7 +55,6 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def _pretrain(args: argparse.Namespace) -> int:
-    # lazy: loads numpy; a command loads only what it runs
     from fleet.pipelines.r2snet_pretrain import PretrainConfig, command_line, run_pretrain
 
     cfg = config_or_usage_error(PretrainConfig, args)
@@ -69,11 +67,10 @@ def _pretrain(args: argparse.Namespace) -> int:
 
 
 def _adapt(args: argparse.Namespace) -> int:
-    # lazy: loads numpy; a command loads only what it runs
     from cloud_tasknet.inference import ProposalModel
-    from r2snet.adaptation import AdaptationConfig, adapt, result_summary, save_adapter
     from perception_common.sample_formats import read_samples
     from perception_common.samples import SampleError
+    from r2snet.adaptation import AdaptationConfig, adapt, result_summary, save_adapter
 
     try:
         cfg = config_from_args(AdaptationConfig, args, {"heads": tuple(args.heads) if args.heads else None})
@@ -87,12 +84,10 @@ def _adapt(args: argparse.Namespace) -> int:
     except (ValueError, OSError, SampleError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    # lazy: loads tqdm; a command loads only what it runs
     from tqdm import tqdm
 
     tune_malloc()
     if cfg.threads is not None:
-        # lazy: loads torch; a command loads only what it runs
         import torch
 
         torch.set_num_threads(int(cfg.threads))
@@ -117,7 +112,6 @@ def _adapt(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-    # lazy: loads numpy; a command loads only what it runs
     from r2snet.export import main
 
     if not Path(args.adapter).is_file():
@@ -128,13 +122,12 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _info(args: argparse.Namespace) -> int:
-    # lazy: loads numpy, safetensors and torch; a command loads only what it runs
     from r2snet.model import R2SNet, parameter_summary, read_metadata
 
     if args.path:
         try:
             meta = read_metadata(args.path)
-        except Exception as e:  # noqa: BLE001 - any unreadable file is a usage error here
+        except Exception as e:
             print(f"error: {args.path}: {e}", file=sys.stderr)
             return 2
         print(json.dumps(meta, indent=2))

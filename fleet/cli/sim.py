@@ -9,8 +9,13 @@ import argparse
 import functools
 import sys
 
-from fleet.sim.environment import (GENERAL_SEGMENTS, TARGET_ENVIRONMENTS, EnvironmentSpecError, list_environments,
-                                   load_environment)
+from fleet.sim.environment import (
+    GENERAL_SEGMENTS,
+    TARGET_ENVIRONMENTS,
+    EnvironmentSpecError,
+    list_environments,
+    load_environment,
+)
 
 
 def register(parser: argparse.ArgumentParser) -> None:
@@ -44,7 +49,7 @@ def _env_args(p: argparse.ArgumentParser, n: int) -> None:
     p.add_argument("--seed", type=int, default=0, help="set seed (default 0)")
 
 
-def _load(args) -> "object | None":
+def _load(args) -> object | None:
     if args.n < 0 or args.seed < 0:
         print("error: --n and --seed must be non-negative", file=sys.stderr)
         return None
@@ -75,7 +80,6 @@ def cmd_list(args) -> int:
 
 @_with_environment
 def cmd_render(args, env) -> int:
-    # lazy: loads numpy; a command loads only what it runs
     from fleet.sim.dataset import render_samples
     from perception_common.samples import write_coco
 
@@ -85,9 +89,8 @@ def cmd_render(args, env) -> int:
     return 0
 
 
-def draw_boxes(sample) -> "object":
+def draw_boxes(sample) -> object:
     """Copy of the image with GT boxes: green closed, red open, thin when difficult."""
-    # lazy: loads OpenCV; a command loads only what it runs
     import cv2
 
     img = sample.image.copy()
@@ -99,7 +102,6 @@ def draw_boxes(sample) -> "object":
 
 @_with_environment
 def cmd_preview(args, env) -> int:
-    # lazy: loads OpenCV and numpy; a command loads only what it runs
     import cv2
     import numpy as np
 
@@ -120,7 +122,6 @@ def cmd_preview(args, env) -> int:
 
 @_with_environment
 def cmd_stats(args, env) -> int:
-    # lazy: loads numpy; a command loads only what it runs
     from fleet.sim.dataset import render_samples
     from fleet.sim.stats import format_stats, set_stats
 

@@ -9,7 +9,6 @@ from fleet.cli.config_flags import register_service
 
 
 def register(parser: argparse.ArgumentParser) -> None:
-    # lazy: loads numpy; a command loads only what it runs
     from fleet.services.worker import WorkerConfig, run
 
     register_service(parser, WorkerConfig, run, "worker")

@@ -2,7 +2,7 @@
 recalibrated TaskNet, adapter: TP@BFD and full-curve mAP with their intervals, TP / FP / BFD at
 each one's operating point), which one each robot runs and why, per-robot charts (the operating
 curve: TP against BFD for the three; the operating-point bars) and example frames with
-TaskNet+NMS boxes next to the adapter's (like the paper's Fig. 2). Plain HTML with PNG images
+TaskNet+NMS boxes next to the adapter's (like the R2SNet paper's Fig. 2). Plain HTML with PNG images
 beside it; no network resources.
 
 Imports: cv2 and matplotlib load inside the functions that draw, only when a report is written.
@@ -25,7 +25,6 @@ _COLORS = {0: (60, 60, 230), 1: (60, 200, 60)}
 
 def draw_boxes(image: np.ndarray, rows: list, truth: list | None = None, title: str = "") -> np.ndarray:
     """``rows``: [x0, y0, x1, y1, score, label]; ``truth``: [x0, y0, x1, y1, label]."""
-    # lazy: loads OpenCV, which importing this module does not
     import cv2
 
     img = image.copy()
@@ -45,7 +44,6 @@ def draw_boxes(image: np.ndarray, rows: list, truth: list | None = None, title: 
 
 
 def side_by_side(example: dict) -> np.ndarray:
-    # lazy: loads OpenCV, which importing this module does not
     import cv2
 
     image = cv2.imread(example["image"], cv2.IMREAD_COLOR)
@@ -59,11 +57,9 @@ def side_by_side(example: dict) -> np.ndarray:
 
 
 def robot_chart(robot: dict, path: Path) -> Path | None:
-    # lazy: loads matplotlib, which importing this module does not
     import matplotlib
 
     matplotlib.use("Agg")
-    # lazy: loads matplotlib, which importing this module does not
     import matplotlib.pyplot as plt
 
     if not robot.get("tasknet"):
@@ -92,11 +88,9 @@ def curve_chart(robot: dict, path: Path) -> Path | None:
     series = [s for s in series if s[3] and s[3].get("bfd")]
     if not series:
         return None
-    # lazy: loads matplotlib, which importing this module does not
     import matplotlib
 
     matplotlib.use("Agg")
-    # lazy: loads matplotlib, which importing this module does not
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(4.6, 2.8), dpi=100)
@@ -121,11 +115,9 @@ def curve_chart(robot: dict, path: Path) -> Path | None:
 
 
 def fleet_chart(results: dict, path: Path) -> Path | None:
-    # lazy: loads matplotlib, which importing this module does not
     import matplotlib
 
     matplotlib.use("Agg")
-    # lazy: loads matplotlib, which importing this module does not
     import matplotlib.pyplot as plt
 
     robots = [r for r in results["robots"] if r.get("tasknet")]
@@ -156,7 +148,6 @@ def _ci(d: dict | None, key: str = "map_full") -> str:
 
 def write_report(results: dict, folder: str | Path) -> Path:
     """Write ``folder/index.html`` (+ PNGs, + results.json). Returns the HTML path."""
-    # lazy: loads OpenCV, which importing this module does not
     import cv2
 
     folder = Path(folder)
@@ -167,7 +158,7 @@ def write_report(results: dict, folder: str | Path) -> Path:
              "td,th{border:1px solid #ccc;padding:3px 7px;text-align:right}th{background:#eee}"
              "img{margin:4px}</style></head><body>",
              f"<h1>Fleet demo: {len(results['robots'])} robots, {results['wall_s']:.0f} s</h1>",
-             "<p>Three detectors on frames each robot never uploaded: the TaskNet at the paper's 0.75, the "
+             "<p>Three detectors on frames each robot never uploaded: the TaskNet at the R2SNet paper's 0.75, the "
              "robot's recalibrated TaskNet and its adapter. TP@BFD, the figure a robot feels at its threshold: "
              "the mean over BFD (phantom doors) budgets of 0.5, 1, 2, 4 and 8 % of ground-truth doors of the best "
              "right-class TP rate reached within the budget. Full-curve mAP: VOC AP@0.5 x100 after NMS. Both with a "

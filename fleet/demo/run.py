@@ -193,7 +193,6 @@ def _check_inputs(config: DemoConfig) -> tuple[list[str], Path]:
     if not weights.startswith("random") and not resolve_weights(weights).is_file():
         raise _BadConfig(f"TaskNet weights not found: {weights} (train them with `fleet tasknet train`, "
                          f"or pass --tasknet-weights)")
-    # lazy: loads numpy, safetensors and torch, which importing this module does not
     from r2snet.model import default_pretrained_path
 
     r2s = Path(config.r2snet_weights) if config.r2snet_weights else default_pretrained_path()
@@ -215,7 +214,7 @@ class _Plan:
     creds: dict[str, str]  # process name -> identity folder ({}: plain TCP)
 
     @classmethod
-    def fresh(cls, config: DemoConfig, as_json: bool, t_start: float, envs: list[str], r2s: Path) -> "_Plan":
+    def fresh(cls, config: DemoConfig, as_json: bool, t_start: float, envs: list[str], r2s: Path) -> _Plan:
         """A plan on a fresh ``out_dir`` (the demo's own data removed), with new credentials."""
         out = Path(config.out_dir).resolve()
         _fresh(out)
@@ -257,7 +256,6 @@ class _JobWatch:
         self._last_print: dict[str, float] = {}
 
     def on_status(self, sample: Any) -> None:
-        # lazy: loads numpy, which importing this module does not
         from perception_common.transport import wire
 
         try:
@@ -354,7 +352,6 @@ def _wait_for_robots(plan: _Plan, sup: Supervisor, agents: dict, infra: set[str]
 def _run_fleet(plan: _Plan, watch: _JobWatch, phases: dict) -> tuple[bool, dict]:
     """Start the router, the services and the robots, wait for the robots, stop everything
     -> (timed out, the robots that failed: {robot id: process})."""
-    # lazy: loads numpy and zenoh, which importing this module does not
     import zenoh
 
     from perception_common.transport import keys
@@ -364,7 +361,6 @@ def _run_fleet(plan: _Plan, watch: _JobWatch, phases: dict) -> tuple[bool, dict]
         r = sup.start("router", ["router", "--listen", plan.router, *plan.cred("router")])
         sup.wait_for_line(r, "listening", 30)
         plan.log(f"router on {plan.router}")
-        # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
         with zenoh.open(client_config(plan.router, credentials=plan.creds.get("demo"))) as session:
             sub = session.declare_subscriber("fleet/robot/*/job/status", watch.on_status)
             infra = _start_services(plan, sup)
@@ -400,7 +396,6 @@ def _results(plan: _Plan, jobs: dict, phases: dict, timed_out: bool) -> dict:
         results["robots"].append(robot_result(summary, job))
     _fill_job_seconds(results, plan.registry, str(plan.out / "artifacts"))
     if plan.config.report:
-        # lazy: loads numpy, which importing this module does not
         from fleet.demo.report import write_report
 
         results["report"] = str(write_report(results, plan.out / "report"))
@@ -440,7 +435,6 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
 def _fill_job_seconds(results: dict, registry_url: str, artifact_root: str) -> None:
     """Adaptation seconds come from the job results stored in the registry."""
     try:
-        # lazy: loads numpy, which importing this module does not
         from fleet.services.registry_access import open_registry
 
         store = open_registry(registry_url, artifact_root)

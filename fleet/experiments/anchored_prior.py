@@ -22,9 +22,9 @@ well the head separates doors from background, whatever their class.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from types import SimpleNamespace
-from typing import Callable
 
 import numpy as np
 import torch
@@ -34,8 +34,19 @@ from fleet.sim.dataset import render_samples
 from fleet.sim.randomise import random_environment
 from perception_common.config import check_types, require, setting
 from perception_common.yardstick import Scored, bootstrap_weights, interval, paired_difference
-from r2snet.anchored import (DOOR_TARGETS, AnchoredData, AnchoredHead, AnchoredTrainConfig, build_anchored_data,
-                             door_keepers, door_targets, fit_standardisation, head_loss, predict, train_head)
+from r2snet.anchored import (
+    DOOR_TARGETS,
+    AnchoredData,
+    AnchoredHead,
+    AnchoredTrainConfig,
+    build_anchored_data,
+    door_keepers,
+    door_targets,
+    fit_standardisation,
+    head_loss,
+    predict,
+    train_head,
+)
 from r2snet.evaluation import TP_GRID
 from r2snet.model import load_pretrained
 from r2snet.training import build_data, compute_features

@@ -1,4 +1,4 @@
-"""The paper's experiments on simulated target environments (`fleet experiments run`).
+"""The R2SNet paper's experiments on simulated target environments (`fleet experiments run`).
 
 Protocol (paper Sec. IV): per environment, a seeded 75 / 25 split; the 25 % test share is
 fixed, R2SNet is adapted from the pre-trained weights with 25, 50 or 75 % of the environment's
@@ -8,7 +8,7 @@ data (nested subsets of the 75 % pool) and compared with the general TaskNet on 
 - Fig. 4: R2S^k_75 for k in {10, 30, 50, 100} (with the TaskNet at the same k).
 - Head ablation at k = 100 (paper: 100), 75 %: relabel only, relabel + rescore, all three.
 - Second baseline: the TaskNet's head fine-tuned on the same 75 % (features frozen, cached).
-Every figure is reported with the paper's thresholds (``map``: TaskNet conf >= 0.75, R2SNet
+Every figure is reported with the R2SNet paper's thresholds (``map``: TaskNet conf >= 0.75, R2SNet
 rho_c = 0.5, after class-agnostic NMS 0.5; TP / FP / BFD at the same thresholds) and over the
 full curve (``map_full``); R2S settings also report the continuous expected-value confidence
 (``expected``) as an alternative decoding of the same network.
@@ -31,10 +31,10 @@ import multiprocessing as mp
 import os
 import sys
 import time
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -112,7 +112,7 @@ def _baseline_metrics(proposals, samples, k: int) -> dict:
 
 
 def protocol_split(n: int, test_share: float, seed: int) -> tuple[list[int], list[int]]:
-    """The paper's split of one environment's n frames -> (pool, test) indices: a seeded test
+    """The R2SNet paper's split of one environment's n frames -> (pool, test) indices: a seeded test
     share, and the pool shuffled once more so that the 25 / 50 / 75 % training sets are nested
     prefixes of it."""
     pool_idx, test_idx = split_indices(n, test_share, seed)
@@ -155,7 +155,6 @@ def _env_data(env, cfg: ExperimentConfig, tasknet, pretrained, log: Log) -> _Env
     """Render (or load) the environment's frames, split them, and compute what every setting
     reuses: the TaskNet's proposals and BFNet's features (BFNet is frozen: IF of every image
     once, mirrored IF of the pool images once)."""
-    # lazy: loads torch, which importing this module does not
     import torch
 
     from r2snet.training import build_data, compute_features
@@ -177,7 +176,6 @@ def _env_data(env, cfg: ExperimentConfig, tasknet, pretrained, log: Log) -> _Env
 def _run_setting(d: _EnvData, cfg: ExperimentConfig, pretrained, k: int, frac: float, heads: tuple[str, ...]) -> dict:
     """R2SNet adapted from ``pretrained`` on the first ``frac`` of the pool at ``k`` with
     ``heads`` -> its metrics on the test frames (each decoding), loss and seconds."""
-    # lazy: loads torch, which importing this module does not
     from r2snet.training import R2STrainConfig, build_data, detections_from_outputs, predict_outputs, train_r2snet
 
     t = time.monotonic()
@@ -205,7 +203,6 @@ def _run_setting(d: _EnvData, cfg: ExperimentConfig, pretrained, k: int, frac: f
 
 def _run_head_finetune(d: _EnvData, cfg: ExperimentConfig, tasknet) -> dict:
     """The baseline of fine-tuning the TaskNet's head on the largest training share."""
-    # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
     from cloud_tasknet.head_finetune import finetune_tasknet_head
 
     t = time.monotonic()
@@ -266,10 +263,10 @@ def markdown_tables(doc: dict) -> str:
     cols = envs + ["mean"]
     per = {**doc["environments"], "mean": doc["mean"]}
     cfg = doc["config"]
-    lines = [f"# R2SNet experiments on simulated environments", "",
+    lines = ["# R2SNet experiments on simulated environments", "",
              f"{cfg['n_per_env']} frames per environment, {int(cfg['test_share'] * 100)} % test share, {cfg['epochs']} epochs, "
              f"seed {cfg['seed']}. `map`: paper thresholds (TaskNet conf >= 0.75, R2SNet rho_c = 0.5, after NMS 0.5); "
-             f"`full`: whole precision-recall curve. TP / FP / BFD in % of GT doors, at the paper thresholds.", ""]
+             f"`full`: whole precision-recall curve. TP / FP / BFD in % of GT doors, at the R2SNet paper thresholds.", ""]
 
     def table(title: str, rows: list[tuple[str, str]]) -> None:
         lines.append(f"## {title}")
@@ -327,11 +324,9 @@ def markdown_tables(doc: dict) -> str:
 
 
 def plots(doc: dict, out: Path) -> list[Path]:
-    # lazy: loads matplotlib, which importing this module does not
     import matplotlib
 
     matplotlib.use("Agg")
-    # lazy: loads matplotlib, which importing this module does not
     import matplotlib.pyplot as plt
 
     cfg = doc["config"]
@@ -409,7 +404,6 @@ def run_experiments(cfg: ExperimentConfig, log: Log = print) -> dict:
     envs = list(cfg.envs or (() if cfg.env_files else TARGET_ENVIRONMENTS)) + list(cfg.env_files)
     if not resolve_weights(cfg.tasknet).is_file():
         raise FileNotFoundError(f"TaskNet weights not found: {cfg.tasknet}")
-    # lazy: loads safetensors and torch, which importing this module does not
     from r2snet.model import load_pretrained
 
     tasknet = ProposalModel.from_weights(cfg.tasknet, top_k=max([*cfg.ks, cfg.table_k, cfg.ablation_k]))
@@ -448,7 +442,6 @@ def run_experiments(cfg: ExperimentConfig, log: Log = print) -> dict:
 
 def _env_worker(args: tuple[str, dict]) -> dict:
     """One environment in a worker process (spawned: loads its own models)."""
-    # lazy: loads safetensors and torch, which importing this module does not
     import torch
 
     from r2snet.model import load_pretrained

@@ -4,7 +4,7 @@ Per environment: ``n_pool`` labelled pool frames (what a robot uploads, ~300) an
 unseen test frames (>= 300), rendered with one seed; every method is fitted on the pool only
 and scored on the test frames:
 
-- ``tasknet_075``: the paper's baseline, the TaskNet at confidence 0.75 (single label), and
+- ``tasknet_075``: the R2SNet paper's baseline, the TaskNet at confidence 0.75 (single label), and
   ``tasknet_dual``: the same proposals with the anchored adapter's dual decoding and nothing
   learnt (``r2snet.anchored_decode.decode_tasknet_dual``), threshold chosen on the pool;
 - ``recalibrated``: the TaskNet with a per-robot class bias and F1 threshold fitted on the pool
@@ -14,8 +14,8 @@ and scored on the test frames:
   (``info.fallback``);
 - ``anchored``: the shipped adapter, residual logits on the TaskNet (``r2snet.anchored``, dual
   decoding), ``anchored_argmax``: the same head with the single label, and ``anchored_small``:
-  a third of the pool (the paper's 25 % of the data against its 75 %);
-- ``r2snet``: the paper's R2SNet adaptation (argmax decoding, rho_c 0.5) on all of the pool;
+  a third of the pool (the R2SNet paper's 25 % of the data against its 75 %);
+- ``r2snet``: the R2SNet paper's R2SNet adaptation (argmax decoding, rho_c 0.5) on all of the pool;
 - ``head_ft``: the TaskNet's detection head fine-tuned on the pool (recalibrated after);
 - ``full_ft``: the whole TaskNet fine-tuned on the pool for ``full_ft_seconds`` of CPU time,
   about an adapter's budget;
@@ -34,7 +34,7 @@ its bootstrap 95 % interval and its paired difference to ``recalibrated``, ``cur
 TP at each BFD of ``BFD_GRID``), ``door_ap`` (class-agnostic) and ``class_accuracy`` (on found
 doors); then ``map_full`` with its interval and paired difference; an operating point chosen
 on the pool (the F1 threshold; 0.75 for ``tasknet_075``, rho_c 0.5 for ``r2snet``) with TP /
-FP / BFD there and ``map`` truncated at it (the paper's thresholded mAP); and
+FP / BFD there and ``map`` truncated at it (the R2SNet paper's thresholded mAP); and
 ``bfd_recal_at_tp``: the lowest BFD the recalibrated TaskNet reaches on the test frames with
 at least the method's TP rate. The bootstrap samples (``yardstick_boot.npz``) hold
 ``ENV/METHOD`` (full-curve mAP) and ``ENV/METHOD/tp_at_bfd``; documents older than the curve
@@ -46,9 +46,9 @@ import copy
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -57,7 +57,14 @@ from fleet.sim.dataset import load_or_render
 from fleet.sim.environment import TARGET_ENVIRONMENTS, load_environment
 from perception_common.boxes import cxcywh_norm_to_xyxy, nms, pairwise_iou
 from perception_common.config import check_types, require, setting
-from perception_common.yardstick import CURVE_BFD_GRID, Scored, bootstrap_weights, curve_summary, interval, mean_interval
+from perception_common.yardstick import (
+    CURVE_BFD_GRID,
+    Scored,
+    bootstrap_weights,
+    curve_summary,
+    interval,
+    mean_interval,
+)
 from r2snet.anchored_decode import decode_tasknet_dual
 from r2snet.evaluation import summary
 from r2snet.recalibrated import fit_recalibration, recalibrated_detections
@@ -254,7 +261,6 @@ def _run_nothing_learnt(run: _EnvRun) -> None:
 
 def _r2snet_inputs(run: _EnvRun, pretrained) -> dict:
     """BFNet features and the anchored head's inputs of the pool and the test frames."""
-    # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
     from r2snet.anchored import build_anchored_data
     from r2snet.training import build_data, compute_features
 
@@ -273,12 +279,11 @@ def _r2snet_inputs(run: _EnvRun, pretrained) -> dict:
 def _run_anchored(run: _EnvRun, x: dict) -> None:
     """The shipped adapter (dual decoding) on all of the pool, its single-label decoding, and
     the same on a third of the pool."""
-    # lazy: loads torch, which importing this module does not
     from r2snet.anchored import AnchoredTrainConfig, fit_anchored, predict
 
     cfg = run.cfg
     small = int(round(cfg.small_fraction * cfg.n_pool))
-    for name, n, decodings in (("anchored", cfg.n_pool, (("anchored", "dual"), ("anchored_argmax", "argmax"))),
+    for _name, n, decodings in (("anchored", cfg.n_pool, (("anchored", "dual"), ("anchored_argmax", "argmax"))),
                                ("anchored_small", small, (("anchored_small", "dual"),))):
         wanted = [(m, d) for m, d in decodings if m in cfg.methods]
         if not wanted:
@@ -297,8 +302,7 @@ def _run_anchored(run: _EnvRun, x: dict) -> None:
 
 
 def _run_r2snet(run: _EnvRun, pretrained, x: dict) -> None:
-    """The paper's R2SNet adaptation on all of the pool (argmax decoding, rho_c 0.5)."""
-    # lazy: loads torch, which importing this module does not
+    """The R2SNet paper's R2SNet adaptation on all of the pool (argmax decoding, rho_c 0.5)."""
     from r2snet.training import R2STrainConfig, detections_from_outputs, predict_outputs, train_r2snet
 
     cfg = run.cfg
@@ -314,7 +318,6 @@ def _run_r2snet(run: _EnvRun, pretrained, x: dict) -> None:
 def _run_finetuned(run: _EnvRun, tasknet) -> None:
     """TaskNets fine-tuned on the pool (head only; whole, about an adapter's budget) and the
     longer ceiling, each recalibrated on the pool, with both decodings."""
-    # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
     from cloud_tasknet.head_finetune import finetune_tasknet_head
     from cloud_tasknet.training import finetune_tasknet
 
@@ -495,7 +498,6 @@ def run_yardstick(cfg: YardstickConfig, log: Log = print) -> dict:
     """Every environment -> the JSON document (also written to ``cfg.out``/yardstick.json)."""
     t0 = time.monotonic()
     envs = list(cfg.envs or TARGET_ENVIRONMENTS)
-    # lazy: loads safetensors and torch, which importing this module does not
     from r2snet.model import load_pretrained
 
     tasknet = ProposalModel.from_weights(cfg.tasknet, top_k=cfg.k)

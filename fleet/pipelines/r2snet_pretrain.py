@@ -1,4 +1,4 @@
-"""R2SNet pre-training pipeline (`fleet r2snet pretrain`), the paper's Sec. IV-A on the
+"""R2SNet pre-training pipeline (`fleet r2snet pretrain`), the R2SNet paper's Sec. IV-A on the
 simulated general domain.
 
 Stages (each writes its output atomically into the run directory and is skipped when that
@@ -13,7 +13,7 @@ output exists, so an interrupted run resumes where it stopped):
 2. ``bfnet``: BFNet pre-trained on the low-resolution door segmentation (L_seg) of all general
    images -> ``bfnet.safetensors``.
 3. ``r2snet``: R2SNet trained with L_R2S on the combined proposals at k = 30 -> ``r2snet.safetensors``.
-   CPU budget: BFNet is frozen in this pass and its feature maps cached (the paper trains the
+   CPU budget: BFNet is frozen in this pass and its feature maps cached (the R2SNet paper trains the
    whole model again; ``r2s_train_bfnet = true`` does that).
 4. export: the weights to ``--out`` with a JSON beside them (command, seed, config, CPU and
    wall time of every stage).
@@ -38,9 +38,9 @@ import os
 import resource
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -50,7 +50,6 @@ from fleet.sim.environment import GENERAL_SEGMENTS
 from perception_common.config import check_types, require, setting
 from perception_common.metrics import proposal_metrics
 from perception_common.runtime.malloc import tune_malloc
-
 
 STAGES = ("loo", "bfnet", "features", "r2snet")
 
@@ -66,7 +65,7 @@ class PretrainConfig:
     cache_dir: str | None = setting(None, "sim render cache (none: the sim's default)")
     threads: int = setting(1, "torch threads; see AdaptationConfig.threads for why 1")
     # leave-one-out TaskNets
-    folds: int = setting(0, "0: one leave-out fold per segment (the paper); n: segments grouped round-robin into n folds")
+    folds: int = setting(0, "0: one leave-out fold per segment (the R2SNet paper); n: segments grouped round-robin into n folds")
     tasknet_minutes: float = setting(14.0, "wall-clock cap per leave-out TaskNet")
     tasknet_cpu_minutes: float | None = setting(11.0, "CPU-time budget per leave-out TaskNet (reached first on a loaded machine)")
     tasknet_calib_per_segment: int = setting(100, "held-out calibration frames per training segment")
@@ -178,7 +177,6 @@ def _cached_features(path: Path, ordered, bf_path: Path, flip: bool, log: Log):
     """(IF, mirrored IF or None) from the features stage, if it matches these frames and BFNet."""
     if not path.exists():
         return None
-    # lazy: loads safetensors, which importing this module does not
     from safetensors import safe_open
     from safetensors.torch import load_file
 
@@ -205,7 +203,6 @@ def _train_loo_tasknet(segments: tuple[str, ...], cfg: PretrainConfig, seed: int
     """A TaskNet trained on the general ``segments`` within ``tasknet_minutes`` and calibrated
     on held-out frames of them, by the project's TaskNet recipe
     (``fleet.pipelines.tasknet_train.train_on_segments``) -> ``ProposalModel``."""
-    # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
     from cloud_tasknet.training import TaskNetTrainConfig
 
     pm = train_on_segments(segments, minutes=cfg.tasknet_minutes, seed=seed, n_per_segment=cfg.n_per_segment,
@@ -277,7 +274,6 @@ def _render_general(run: _Run) -> dict[str, list]:
 
 def _loo_fold(run: _Run, i: int, fold: tuple[str, ...], by_seg: dict[str, list]) -> None:
     """Stage 1 for one fold: a TaskNet trained without it -> the proposals of its segments."""
-    # lazy: loads torch, which importing this module does not
     from cloud_tasknet.weights import save_tasknet
 
     cfg, log = run.cfg, run.log
@@ -305,7 +301,6 @@ def _loo_fold(run: _Run, i: int, fold: tuple[str, ...], by_seg: dict[str, list])
 
 def _bfnet_stage(run: _Run, ordered: list, mcfg) -> None:
     """Stage 2: BFNet's segmentation pre-training (needs only the images: can run beside stage 1)."""
-    # lazy: loads torch, which importing this module does not
     import torch
 
     from r2snet.model import R2SNet, save_weights
@@ -329,7 +324,6 @@ def _features_stage(run: _Run, ordered: list, mcfg) -> None:
     beside stage 1."""
     if not run.bf_path.exists():
         raise RuntimeError(f"the features stage needs {run.bf_path}: run the bfnet stage first")
-    # lazy: loads safetensors and torch, which importing this module does not
     from safetensors.torch import save_file
 
     from r2snet.model import load_weights
@@ -351,7 +345,6 @@ def _features_stage(run: _Run, ordered: list, mcfg) -> None:
 
 def _r2snet_data(run: _Run, by_seg: dict[str, list], ordered: list, mcfg):
     """R2SNet's training data: every frame with its leave-one-out proposals at k."""
-    # lazy: loads torch, which importing this module does not
     from r2snet.training import build_data
 
     cfg = run.cfg
@@ -371,7 +364,6 @@ def _r2snet_data(run: _Run, by_seg: dict[str, list], ordered: list, mcfg):
 
 def _r2snet_stage(run: _Run, data, ordered: list) -> None:
     """Stage 3: R2SNet's pre-training on the combined leave-one-out proposals."""
-    # lazy: loads torch, which importing this module does not
     from r2snet.model import load_weights, save_weights
     from r2snet.training import R2STrainConfig, compute_features, train_r2snet
 
@@ -397,7 +389,6 @@ def _r2snet_stage(run: _Run, data, ordered: list) -> None:
 
 def _export(run: _Run, data, command: str, t_all: float) -> dict:
     """Stage 4: the weights to ``out`` with their metadata beside them -> the metadata."""
-    # lazy: loads torch, which importing this module does not
     import torch
 
     from r2snet.model import load_weights, parameter_summary, save_weights
@@ -421,7 +412,6 @@ def _export(run: _Run, data, command: str, t_all: float) -> dict:
 
 def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> dict:
     """Run (or resume) the pipeline; returns the metadata written beside the weights."""
-    # lazy: loads OpenCV, safetensors, torch and tqdm, which importing this module does not
     import torch
 
     from r2snet.model import R2SNetConfig

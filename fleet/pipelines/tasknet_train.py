@@ -4,7 +4,7 @@
   given segments, train a TaskNet within a time budget, calibrate its confidence on held-out
   frames of the same segments. The R2SNet pre-training pipeline calls it for the
   leave-one-out TaskNets (all segments but one, a smaller budget).
-- ``evaluate_tasknet(model, envs, n)``: the paper's metrics on held-out general frames and on
+- ``evaluate_tasknet(model, envs, n)``: the R2SNet paper's metrics on held-out general frames and on
   each target environment.
 - ``fleet tasknet train`` / ``fleet tasknet eval``: the CLI verbs (``register_train`` /
   ``register_eval``).
@@ -65,9 +65,9 @@ def train_on_segments(segments, minutes: float = 13.0, seed: int = 0, n_per_segm
     arguments). ``progress(fraction, message)`` is called during training. The returned
     model's ``metadata`` holds ``train`` (steps, seconds, ...), ``calibration``, ``segments``,
     ``n_train``, ``seed``, ``train_config``."""
-    # lazy: loads OpenCV, numpy, safetensors, torch and tqdm, which importing this module does not
     from cloud_tasknet.inference import ProposalModel
-    from cloud_tasknet.training import TaskNetTrainConfig, calibrate as fit_calibration, train_tasknet
+    from cloud_tasknet.training import TaskNetTrainConfig, train_tasknet
+    from cloud_tasknet.training import calibrate as fit_calibration
     from fleet.sim.dataset import general_samples
 
     segments = tuple(segments)
@@ -95,7 +95,6 @@ def train_on_segments(segments, minutes: float = 13.0, seed: int = 0, n_per_segm
 def proposal_recall(proposals, samples, k: int) -> float:
     """Percent of non-difficult GT doors with some top-``k`` raw proposal at IoU >= 0.5
     (what a refinement stage can reach at most)."""
-    # lazy: loads numpy, which importing this module does not
     from perception_common.boxes import pairwise_iou
     from perception_common.metrics import detections_from_proposals
 
@@ -115,7 +114,6 @@ def evaluate_tasknet(model, envs, n: int = 500, cache_dir: str | None = None, wo
     means held-out frames of every general segment (n split evenly across them), any other
     name a fleet.sim environment. -> {env: {map, map_full, ap_*, tp, fp, bfd, n_gt, n_images,
     recall_top30, recall_top300, ms_per_image}}."""
-    # lazy: loads numpy, which importing this module does not
     from fleet.sim.dataset import general_samples, load_or_render
     from perception_common.metrics import proposal_metrics
 
@@ -151,7 +149,6 @@ def format_results(results: dict) -> str:
 # ------------------------------------------------------------------------------- CLI
 def _split_config(path: str | None) -> tuple[dict, dict]:
     """A config file -> (GeneralTrainingConfig values, TaskNetTrainConfig values)."""
-    # lazy: loads OpenCV, numpy, safetensors, torch and tqdm, which importing this module does not
     from cloud_tasknet.training import TaskNetTrainConfig
 
     if path is None:
@@ -196,7 +193,6 @@ def register_train(parser: argparse.ArgumentParser) -> None:
 def _cmd_train(args: argparse.Namespace) -> int:
     # passive OpenMP waits: on shared cores, spinning threads of a 2-thread pool slow each other badly
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    # lazy: loads OpenCV, numpy, safetensors, torch and tqdm, which importing this module does not
     from cloud_tasknet.training import TaskNetTrainConfig
     from cloud_tasknet.weights import save_tasknet
 
@@ -216,7 +212,6 @@ def _cmd_train(args: argparse.Namespace) -> int:
     except (ValueError, TypeError) as e:
         print(f"fleet tasknet train: {e}", file=sys.stderr)
         return 2
-    # lazy: loads torch, which importing this module does not
     import torch
 
     torch.set_num_threads(max(1, int(tcfg.threads)))
@@ -246,7 +241,7 @@ def register_eval(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weights", default=DEFAULT_WEIGHTS, help=f"TaskNet weights (default {DEFAULT_WEIGHTS})")
     parser.add_argument("--envs", nargs="+", help="environments (default: general and every target); 'general' = held-out general frames")
     parser.add_argument("--n", type=int, default=500, help="test frames per environment (default 500)")
-    parser.add_argument("--threshold", type=float, default=0.75, help="confidence threshold (default 0.75, the paper's)")
+    parser.add_argument("--threshold", type=float, default=0.75, help="confidence threshold (default 0.75, the R2SNet paper's)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--workers", type=int, default=2, help="rendering processes")
     parser.add_argument("--cache-dir", help="fleet.sim frame cache")
@@ -257,7 +252,6 @@ def register_eval(parser: argparse.ArgumentParser) -> None:
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    # lazy: loads numpy, safetensors and torch, which importing this module does not
     from cloud_tasknet.inference import ProposalModel
     from cloud_tasknet.weights import WeightsError, metadata_path, read_metadata
 
@@ -273,7 +267,6 @@ def _cmd_eval(args: argparse.Namespace) -> int:
                 print(f"fleet tasknet eval: {err}", file=sys.stderr)
                 return 2
     try:
-        # lazy: loads torch, which importing this module does not
         import torch
 
         torch.set_num_threads(args.threads)

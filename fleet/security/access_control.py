@@ -30,8 +30,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from perception_common.transport import keys
 from fleet.security.credentials import IdentityRef, list_identities
+from perception_common.transport import keys
 
 IN, OUT, BOTH = ["ingress"], ["egress"], ["ingress", "egress"]
 

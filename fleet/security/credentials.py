@@ -27,8 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from perception_common.transport import keys
-from perception_common.transport.security import (CA_FILE, CERT_FILE, KEY_FILE, SIGNING_PRIVATE_FILE,
-                                                  SIGNING_PUBLIC_FILE)
+from perception_common.transport.security import CA_FILE, CERT_FILE, KEY_FILE, SIGNING_PRIVATE_FILE, SIGNING_PUBLIC_FILE
 
 ROLES = ("router", "orchestrator", "worker", "responder", "robot", "observer")
 DEFAULT_DAYS = 365
@@ -86,27 +85,24 @@ def _mkdir_private(path: Path) -> None:
 
 
 def _pem_private(key) -> bytes:
-    # lazy: loads cryptography, which importing this module does not
     from cryptography.hazmat.primitives import serialization
 
     return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
 
 
 def _pem_cert(cert) -> bytes:
-    # lazy: loads cryptography, which importing this module does not
     from cryptography.hazmat.primitives import serialization
 
     return cert.public_bytes(serialization.Encoding.PEM)
 
 
 def _now() -> datetime.datetime:
-    return datetime.datetime.now(datetime.timezone.utc)
+    return datetime.datetime.now(datetime.UTC)
 
 
 def init_fleet(root: str | Path, name: str = "door-fleet", days: int = 10 * DEFAULT_DAYS, force: bool = False) -> Path:
     """Create the fleet CA and the adapter-signing key under ``root/ca``. Refuses to overwrite
     an existing CA unless ``force`` (which also removes every identity issued by the old one)."""
-    # lazy: loads cryptography, which importing this module does not
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
     from cryptography.hazmat.primitives.asymmetric import ec, ed25519
@@ -143,7 +139,6 @@ def init_fleet(root: str | Path, name: str = "door-fleet", days: int = 10 * DEFA
 
 
 def _load_ca(root: Path):
-    # lazy: loads cryptography, which importing this module does not
     from cryptography import x509
     from cryptography.hazmat.primitives.serialization import load_pem_private_key
 
@@ -161,7 +156,6 @@ def issue(root: str | Path, role: str, ident: str, days: int = DEFAULT_DAYS, hos
     """Issue the identity ``<role>.<ident>``: a key pair and a certificate signed by the fleet
     CA, in its own folder with the CA certificate and the fleet's signing public key (workers
     also get the signing private key). ``hosts``: extra names/IPs for a router certificate."""
-    # lazy: loads cryptography, which importing this module does not
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes
     from cryptography.hazmat.primitives.asymmetric import ec
@@ -211,7 +205,6 @@ def issue(root: str | Path, role: str, ident: str, days: int = DEFAULT_DAYS, hos
 def list_identities(root: str | Path) -> list[IdentityRef]:
     """The identities issued under ``root`` (read from their certificates' common names, and
     only those the fleet CA signed), sorted by common name."""
-    # lazy: loads cryptography, which importing this module does not
     from cryptography import x509
     from cryptography.exceptions import InvalidSignature
     from cryptography.x509.oid import NameOID

@@ -14,8 +14,9 @@ recalibration carried beside it as in every anchored adapter.
 """
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -42,7 +43,6 @@ def dual_detections(proposals: Sequence[np.ndarray], samples: Sequence, recal: R
 
 def dual_state(recal: Recalibration, threshold: float, recalibrated_state: dict) -> dict:
     """The dual-decoded fallback as an adapter file's tensors (see the module docstring)."""
-    # lazy: loads torch, which importing this module does not
     import torch
 
     from r2snet.anchored import AnchoredHead, head_state

@@ -26,7 +26,14 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
-from perception_common.yardstick import BFD_BUDGETS, Scored, curve_summary, interval, paired_difference, paired_tp_at_bfd
+from perception_common.yardstick import (
+    BFD_BUDGETS,
+    Scored,
+    curve_summary,
+    interval,
+    paired_difference,
+    paired_tp_at_bfd,
+)
 
 ADAPTER, RECALIBRATED = "adapter", "recalibrated"  # RECALIBRATED: the fallback is registered
 

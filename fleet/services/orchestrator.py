@@ -135,7 +135,7 @@ class Orchestrator:
         self.stats = Counters("uploads_accepted", "uploads_refused", "chunks", "adapter_chunks")
 
     # ------------------------------------------------------------------ lifecycle
-    def start(self) -> "Orchestrator":
+    def start(self) -> Orchestrator:
         s = self.session
         self._entities.append(s.declare_queryable(keys.ALL_ONBOARD, self._on_onboard))
         self._entities.append(s.declare_queryable(keys.ALL_JOBS, self._on_jobs))
@@ -171,7 +171,7 @@ class Orchestrator:
         if self._owns_store:
             self.store.close()
 
-    def __enter__(self) -> "Orchestrator":
+    def __enter__(self) -> Orchestrator:
         return self.start()
 
     def __exit__(self, *exc: Any) -> None:
@@ -183,7 +183,6 @@ class Orchestrator:
         with self._pub_lock:
             pub = self._publishers.get(key)
             if pub is None:
-                # lazy: loads zenoh, which importing this module does not
                 import zenoh
 
                 pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -368,7 +367,6 @@ def run(config: OrchestratorConfig, stop: threading.Event | None = None) -> int:
     Path(config.upload_root).mkdir(parents=True, exist_ok=True)
     store = open_registry(config.registry_url, config.artifact_root)
     try:
-        # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
         with stop_on_signals(stop), open_client(config.router, config.connect_timeout_ms, config.credentials or None) as session:
             with Orchestrator(config, session, store) as orch:
                 log.info("orchestrator ready: registry %s, uploads in %s", config.registry_url, config.upload_root,

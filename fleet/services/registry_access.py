@@ -15,7 +15,6 @@ __all__ = ["open_registry", "open_signatures"]
 
 def open_registry(url: str, artifact_root: str) -> AdapterStore:
     """The adapter store at ``url`` with the artifact store ``artifact_root`` names."""
-    # lazy: loads SQLAlchemy, which importing this module does not
     from adapter_registry.opening import open_store
 
     return open_store(url, artifact_root)
@@ -23,7 +22,6 @@ def open_registry(url: str, artifact_root: str) -> AdapterStore:
 
 def open_signatures(artifact_root: str, registry_url: str) -> SignatureStore:
     """The signature store that goes with that artifact store (a folder or the database)."""
-    # lazy: loads SQLAlchemy, which importing this module does not
     from adapter_registry.opening import open_signature_store
 
     return open_signature_store(artifact_root, registry_url)

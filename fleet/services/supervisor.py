@@ -141,7 +141,7 @@ class Supervisor:
             except subprocess.TimeoutExpired:
                 pass
 
-    def __enter__(self) -> "Supervisor":
+    def __enter__(self) -> Supervisor:
         return self
 
     def __exit__(self, *exc) -> None:

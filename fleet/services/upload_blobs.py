@@ -89,7 +89,6 @@ def fetch_upload(artifacts: Any, manifest_sha256: str, dest: str | Path) -> Path
 
 def read_upload(artifacts: Any, payload: dict) -> list:
     """The samples of the upload a job's ``payload`` names (``upload_sha256``)."""
-    # lazy: loads numpy, which importing this module does not
     from fleet.services.uploads import read_accepted
 
     sha = payload.get("upload_sha256")

@@ -28,10 +28,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from perception_common.images import ImageLimits
-from perception_common.transport import keys, wire
 from perception_common.sample_formats import FORMATS, IMAGE_EXTENSIONS, iter_samples
 from perception_common.samples import CocoWriter, Sample, SampleError, read_coco
-from perception_common.transport.bundle import BundleError, Manifest, check_manifest, expected_chunk_length, unpack_stream
+from perception_common.transport import keys, wire
+from perception_common.transport.bundle import (
+    BundleError,
+    Manifest,
+    check_manifest,
+    expected_chunk_length,
+    unpack_stream,
+)
 
 
 class UploadRefused(wire.CodedError, ValueError):

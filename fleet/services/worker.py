@@ -42,9 +42,10 @@ import socket
 import threading
 import time
 import traceback
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -126,7 +127,6 @@ def default_worker_id() -> str:
 
 def state_dict_bytes(state_dict: dict, metadata: dict | None = None) -> bytes:
     """Tensors -> safetensors bytes (never pickle)."""
-    # lazy: loads safetensors, which importing this module does not
     from safetensors.torch import save
 
     state = {k: v.detach().contiguous().cpu() for k, v in state_dict.items()}
@@ -134,7 +134,7 @@ def state_dict_bytes(state_dict: dict, metadata: dict | None = None) -> bytes:
 
 
 class _Heartbeat(threading.Thread):
-    def __init__(self, worker: "Worker", job: Any):
+    def __init__(self, worker: Worker, job: Any):
         super().__init__(name=f"heartbeat-{job.id}", daemon=True)
         self.worker, self.job = worker, job
         self.progress, self.message = 0.0, "starting"
@@ -188,7 +188,6 @@ class Worker:
     def _pub(self, key: str) -> Any:
         pub = self._publishers.get(key)
         if pub is None:
-            # lazy: loads zenoh, which importing this module does not
             import zenoh
 
             pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -413,7 +412,7 @@ class Worker:
         if champion is not None:
             try:
                 champ = contender(self._load(self.store.read_artifact(champion), cfg), champion.version)
-            except Exception as e:  # noqa: BLE001 - an old adapter that no longer loads, a corrupt artifact
+            except Exception as e:
                 log.warning("could not evaluate champion v%s on this share (%s): judged without it", champion.version, e)
         decision = decide(adapter, fallback.contender, champ, weights)
         decision.figures["fallback_choice"] = fallback.describe()
@@ -477,11 +476,9 @@ def run(config: WorkerConfig, stop: threading.Event | None = None) -> int:
     stop = stop or threading.Event()
     tune_malloc()
     if config.torch_threads:
-        # lazy: loads torch, which importing this module does not
         import torch
 
         torch.set_num_threads(int(config.torch_threads))
-    # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
     with stop_on_signals(stop), open_client(config.router, config.connect_timeout_ms, config.credentials or None) as session:
         worker = Worker(config, session)
         log.info("worker %s ready: registry %s", worker.worker_id, config.registry_url, extra={"event": "ready"})

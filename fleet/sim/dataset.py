@@ -33,7 +33,6 @@ def frame_seed(seed: int, i: int) -> int:
 
 def _render_chunk(args: tuple[dict, int, list[int]]) -> list[Sample]:
     env_dict, seed, indices = args
-    # lazy: loads OpenCV, which importing this module does not
     import cv2
 
     from fleet.sim.render import render_frame
@@ -72,7 +71,6 @@ def default_cache_dir() -> Path:
 
 
 def cache_path(env: Environment, n: int, seed: int, cache_dir: str | Path | None = None) -> Path:
-    # lazy: loads OpenCV, which importing this module does not
     from fleet.sim.render import RENDER_VERSION
 
     root = Path(cache_dir) if cache_dir is not None else default_cache_dir()

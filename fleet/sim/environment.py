@@ -126,7 +126,7 @@ class Environment:
 
     # ------------------------------------------------------------------ files
     @classmethod
-    def from_dict(cls, data: dict, where: str = "environment") -> "Environment":
+    def from_dict(cls, data: dict, where: str = "environment") -> Environment:
         """Build from a dict (missing fields take the defaults); EnvironmentSpecError if invalid."""
         if not isinstance(data, dict):
             raise EnvironmentSpecError(f"{where}: an environment must be a JSON object, got {type(data).__name__}")
@@ -139,7 +139,7 @@ class Environment:
         return env
 
     @classmethod
-    def from_json(cls, path: str | Path) -> "Environment":
+    def from_json(cls, path: str | Path) -> Environment:
         p = Path(path)
         try:
             data = json.loads(p.read_text())

@@ -220,7 +220,7 @@ class Rect3D:
         c[0], c[1], c[2], c[3] = O, O + U, O + U + V, O + V
         return c
 
-    def sub(self, a0: float, a1: float, b0: float, b1: float) -> "Rect3D":
+    def sub(self, a0: float, a1: float, b0: float, b1: float) -> Rect3D:
         """Sub-rectangle in fractions of U (a) and V (b)."""
         return Rect3D(self.O + a0 * self.U + b0 * self.V, (a1 - a0) * self.U, (b1 - b0) * self.V)
 

@@ -33,7 +33,8 @@ import signal
 import subprocess
 import sys
 import threading
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 PR_SET_PDEATHSIG = 1
 PR_GET_PDEATHSIG = 2

@@ -65,7 +65,6 @@ class _Family:
         self.real: Any = None
 
     def create(self) -> None:
-        # lazy: loads prometheus_client, which importing this module does not
         import prometheus_client
 
         cls = {"counter": prometheus_client.Counter, "gauge": prometheus_client.Gauge,
@@ -119,7 +118,6 @@ def count_frame(direction: str, message: str, size: int, error_code: str | None)
 def enable() -> None:
     """Create the families in prometheus-client's default registry and count every wire frame
     this process encodes or decodes (idempotent)."""
-    # lazy: loads numpy, which importing this module does not
     from perception_common.transport import wire
 
     with _lock:
@@ -149,7 +147,7 @@ class MetricsEndpoint:
             address_family = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0][0]
 
         class QuietHandler(WSGIRequestHandler):
-            def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - the base class's name
+            def log_message(self, format: str, *args: Any) -> None:
                 pass
 
         self._server = make_server(host, port, make_wsgi_app(REGISTRY), Server, handler_class=QuietHandler)

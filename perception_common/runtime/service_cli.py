@@ -17,7 +17,7 @@ import argparse
 import contextlib
 import logging
 import os
-from typing import Iterator
+from collections.abc import Iterator
 
 from perception_common.runtime.logs import FORMATS, configure_logging
 from perception_common.runtime.metrics import serve_metrics

@@ -37,7 +37,6 @@ def signed_bytes(robot_id: str, version: int, sha256: str) -> bytes:
 
 def load_private_key(path: str | Path) -> Any:
     """An Ed25519 private key from a PKCS#8 PEM file."""
-    # lazy: loads cryptography, which importing this module does not
     from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
     from cryptography.hazmat.primitives.serialization import load_pem_private_key
 
@@ -52,7 +51,6 @@ def load_private_key(path: str | Path) -> Any:
 
 def load_public_key(path: str | Path) -> Any:
     """An Ed25519 public key from a SubjectPublicKeyInfo PEM file."""
-    # lazy: loads cryptography, which importing this module does not
     from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
     from cryptography.hazmat.primitives.serialization import load_pem_public_key
 
@@ -72,7 +70,6 @@ def sign_adapter(private_key: Any, robot_id: str, version: int, sha256: str) -> 
 
 def verify_adapter(public_key: Any, robot_id: str, version: int, sha256: str, signature: str | None) -> None:
     """Raise SignatureError unless ``signature`` is the fleet's signature of this triple."""
-    # lazy: loads cryptography, which importing this module does not
     from cryptography.exceptions import InvalidSignature
 
     if not signature:

@@ -57,7 +57,7 @@ class Manifest:
         return json.dumps(d, sort_keys=True)
 
     @classmethod
-    def from_json(cls, text: str | bytes) -> "Manifest":
+    def from_json(cls, text: str | bytes) -> Manifest:
         """Parse a manifest strictly: every malformed field is a BundleError naming it (never a
         TypeError / OverflowError / ZeroDivisionError from the values)."""
         try:

@@ -25,10 +25,8 @@ def open_router(listen_endpoint: str | list[str] | None = None, credentials: str
     ``credentials``: the router's identity folder (mutual TLS on tls/ or quic/ endpoints);
     ``access_control``: Zenoh's rules (fleet/security/access_control.py); ``lease_ms``: see
     zenoh_config.router_config_json. The caller must close it."""
-    # lazy: loads zenoh, which importing this module does not
     import zenoh
 
-    # Loopback rule: the config comes from perception_common.transport.zenoh_config (multicast scouting and gossip off, explicit tcp/127.0.0.1 endpoints).
     return zenoh.open(router_config(listen_endpoint, credentials, access_control, connect, lease_ms))
 
 

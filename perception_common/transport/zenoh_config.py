@@ -134,7 +134,6 @@ def router_config_json(listen_endpoint: str | list[str] | None = None, credentia
 
 def client_config(router_endpoint: str | list[str] | None = None, connect_timeout_ms: int = 10_000,
                   credentials: str | None = None):
-    # lazy: loads zenoh, which importing this module does not
     import zenoh
 
     return zenoh.Config.from_json5(client_config_json(router_endpoint, connect_timeout_ms, credentials))
@@ -145,7 +144,6 @@ def open_client(router_endpoint: str | list[str] | None = None, connect_timeout_
     """An open client session (the caller closes it). With one endpoint Zenoh itself waits up to
     ``connect_timeout_ms`` for the router; with several, each is tried once in order per
     attempt, and attempts repeat every ``retry_s`` until ``connect_timeout_ms`` has passed."""
-    # lazy: loads zenoh, which importing this module does not
     import zenoh
 
     config_json = client_config_json(router_endpoint, connect_timeout_ms, credentials)
@@ -163,7 +161,6 @@ def open_client(router_endpoint: str | list[str] | None = None, connect_timeout_
 
 def router_config(listen_endpoint: str | list[str] | None = None, credentials: str | None = None,
                   access_control: dict | None = None, connect: list[str] | None = None, lease_ms: int | None = None):
-    # lazy: loads zenoh, which importing this module does not
     import zenoh
 
     return zenoh.Config.from_json5(router_config_json(listen_endpoint, credentials, access_control, connect, lease_ms))

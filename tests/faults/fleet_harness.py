@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import zenoh
 from conditions import wait_for
+
 from adapter_registry.opening import open_store
 from fleet.services.supervisor import ROOT, Child, Supervisor
 from fleet.sim.dataset import render_samples
@@ -94,7 +96,6 @@ class Fleet:
 
     # -- clients ------------------------------------------------------------------------------
     def session(self) -> Any:
-        # Loopback rule: client_config (perception_common/transport/zenoh_config.py) turns multicast scouting and gossip off and connects only to the given endpoint.
         s = zenoh.open(client_config(self.router, connect_timeout_ms=10_000))
         self._sessions.append(s)
         return s

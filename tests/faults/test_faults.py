@@ -10,8 +10,8 @@ from __future__ import annotations
 import threading
 
 import pytest
-
 from fleet_harness import R2SNET_WEIGHTS, Fleet, until
+
 from perception_common.transport import keys, wire
 from robot_agent.onboarding import OnboardingError
 

@@ -18,8 +18,7 @@ import os
 import time
 
 import pytest
-
-from mesh import Mesh, cloud_ip, peer_ip, unavailable, wait
+from mesh import Mesh, unavailable, wait
 
 pytestmark = [pytest.mark.netns, pytest.mark.timeout(900)]
 
@@ -107,7 +106,7 @@ def test_four_robots_two_buildings_survive_a_30s_link_outage(mesh):
         return ok and min(d["t"] for d in ok) - t_up
 
     for r in ROBOTS["b1"]:
-        figures[f"{r}_detections_back_after_s"] = round(wait(lambda: resumed(r), 120, f"{r}'s detections after the link"), 2)
+        figures[f"{r}_detections_back_after_s"] = round(wait(lambda r=r: resumed(r), 120, f"{r}'s detections after the link"), 2)
     def caught_up():
         new = [d for d in _dets(mesh, "b1", "r1", t_up) if (d["adapter_version"] or 0) > v_before and d["mode"] == "adapted"]
         return new and min(d["t"] for d in new) - t_up

@@ -66,7 +66,7 @@ class CodedError(Exception):
         self.message = message
         self.retry_after_s = retry_after_s
 
-    def to_reply(self, request_id: str | None = None) -> "ErrorReply":
+    def to_reply(self, request_id: str | None = None) -> ErrorReply:
         code = self.code if self.code in ERROR_CODES else "internal"
         return ErrorReply(code=code, message=self.message[:4000], request_id=request_id,
                           retry_after_s=self.retry_after_s)
@@ -316,7 +316,7 @@ def _decode(data: bytes | bytearray | memoryview, expect: type | tuple[type, ...
         return _from_parts(cls, header, body)
     except WireError:
         raise
-    except Exception as e:  # noqa: BLE001 - a safety net: decode raises WireError only
+    except Exception as e:
         raise WireError(f"{cls.__name__}: malformed message ({type(e).__name__})") from None
 
 

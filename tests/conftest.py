@@ -148,6 +148,18 @@ def pytest_configure(config) -> None:
         die_with_parent(os.getppid())
 
 
+@pytest.fixture(autouse=True)
+def _torch_threads_restored():
+    """Tests that run a CLI verb in-process get its torch.set_num_threads (an entry point's
+    setting); put back the suite's one thread after each, so a later training in the same worker
+    does not spin-wait on a second thread (under load, a 3 s training test ran past its 180 s
+    timeout after `fleet tasknet train`'s CLI test had left 2 threads in its worker)."""
+    yield
+    torch = sys.modules.get("torch")
+    if torch is not None and torch.get_num_threads() != 1:
+        torch.set_num_threads(1)
+
+
 def pytest_collection_modifyitems(session, config, items) -> None:
     """Modules with ``EARLY_COMMANDS`` run last (otherwise in file order), so that their
     commands have the rest of the suite to finish on the other core."""

@@ -16,6 +16,9 @@ from collections.abc import Sequence
 
 import torch
 
+__all__ = ["BOX_CODER_WEIGHTS", "anchor_shapes", "grid_anchors", "AnchorGenerator", "encode", "decode",
+           "box_iou"]
+
 # Weights of the (dx, dy, dw, dh) coding (Faster R-CNN's): regression targets of about unit scale.
 # Stored in TaskNetConfig.box_weights, so a weights file always decodes with its own coding.
 BOX_CODER_WEIGHTS = (10.0, 10.0, 5.0, 5.0)

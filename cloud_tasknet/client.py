@@ -36,6 +36,9 @@ from perception_common.transport import keys, wire
 from perception_common.transport.request import read_reply
 from perception_common.transport.zenoh_config import open_client
 
+__all__ = ["RETRYABLE", "BUSY_ROUNDS", "TaskNetError", "NoResponderError", "ProposalsMeta",
+           "TaskNetClient", "open_session", "connect"]
+
 RETRYABLE = frozenset({"busy", "internal", "timeout", "no_reply", "bad_reply"})
 BUSY_ROUNDS = 100  # at most this many waits on busy responders per request (besides busy_wait_s)
 

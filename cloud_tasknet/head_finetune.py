@@ -12,6 +12,8 @@ from cloud_tasknet.model import TaskNet
 from cloud_tasknet.training import TaskNetTrainConfig, assign_targets, calibrate, detection_loss, prepare_samples
 from perception_common.samples import Sample
 
+__all__ = ["finetune_tasknet_head"]
+
 
 def finetune_tasknet_head(tasknet: TaskNet, samples: Sequence[Sample], epochs: int = 30, lr: float = 1e-3,
                           batch_size: int = 16, seed: int = 0, flip: bool = True, recalibrate: bool = True) -> TaskNet:

@@ -24,6 +24,8 @@ import numpy as np
 
 from perception_common.metrics import detections_from_proposals
 
+__all__ = ["ProposalSource", "check_image", "images_to_tensor", "TopKProposer", "check_k", "ProposalModel"]
+
 
 class ProposalSource(Protocol):
     """What every TaskNet backend offers (the built-in one and the torchvision wrapper)."""

@@ -34,6 +34,8 @@ from torch import nn
 
 from cloud_tasknet.anchors import BOX_CODER_WEIGHTS, AnchorGenerator, decode
 
+__all__ = ["NUM_OUTPUTS", "TaskNetConfig", "BasicBlock", "TaskNet", "count_parameters"]
+
 NUM_OUTPUTS = 3  # background, closed, open (background first, the perception_common labels + 1)
 # ImageNet statistics in BGR order (the images are OpenCV BGR); only a fixed normalisation.
 _MEAN_BGR = (0.406 * 255, 0.456 * 255, 0.485 * 255)

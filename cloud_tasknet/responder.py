@@ -47,6 +47,9 @@ from perception_common.transport import keys, wire
 from perception_common.transport.zenoh_config import open_client
 from perception_common.weights_path import resolve_weights
 
+__all__ = ["ResponderConfig", "ProposalModelLike", "MIN_IMAGE_SIDE", "ResponderStats", "Responder",
+           "load_model", "serve", "register_serve", "main"]
+
 log = logging.getLogger("cloud_tasknet.responder")
 
 

@@ -24,6 +24,8 @@ import numpy as np
 
 from cloud_tasknet.inference import TopKProposer, check_image, check_k
 
+__all__ = ["load_state_dict_file", "TorchvisionProposalModel", "detections_to_rows"]
+
 
 def load_state_dict_file(path: str | Path) -> dict:
     """A safetensors file or a torch state-dict file (weights_only) -> {name: tensor}."""

@@ -41,6 +41,10 @@ from perception_common.metrics import detections_from_proposals
 from perception_common.runtime.rng import restores_torch_rng
 from perception_common.samples import Sample
 
+__all__ = ["TaskNetTrainConfig", "prepare_samples", "augment", "assign_targets", "detection_loss",
+           "train_tasknet", "evaluate_loss", "calibration_data", "fit_platt", "expected_calibration_error",
+           "calibrate", "finetune_tasknet"]
+
 ProgressFn = Callable[[float, str], None]
 
 

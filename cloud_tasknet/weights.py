@@ -21,6 +21,8 @@ from safetensors.torch import load_file, save_file
 from cloud_tasknet.model import TaskNet, TaskNetConfig
 from perception_common.weights_path import resolve_weights
 
+__all__ = ["WeightsError", "metadata_path", "save_tasknet", "read_metadata", "load_tasknet"]
+
 
 class WeightsError(ValueError):
     """A weights file that cannot be used; the message says which and why."""

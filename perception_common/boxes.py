@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+__all__ = ["xyxy_to_cxcywh_norm", "cxcywh_norm_to_xyxy", "box_area", "pairwise_iou", "nms"]
+
 
 def xyxy_to_cxcywh_norm(boxes: np.ndarray, width: int, height: int) -> np.ndarray:
     """[n, 4] pixel xyxy -> [n, 4] normalised cxcywh."""

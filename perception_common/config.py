@@ -33,6 +33,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
+__all__ = ["T", "HELP", "REPEATABLE", "FLAG", "CHOICES", "ConfigError", "setting", "field_help",
+           "check_types", "require", "require_valid", "read_config_file", "build_config", "load_config",
+           "flag_name", "add_config_flags", "config_from_args"]
+
 T = TypeVar("T")
 HELP = "help"
 REPEATABLE = "repeatable"

@@ -24,6 +24,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+__all__ = ["DEFAULT_MAX_IMAGE_BYTES", "DEFAULT_MAX_IMAGE_PIXELS", "PROBED_FORMATS", "ImageLimits",
+           "ImageError", "sniff_format", "probe_image", "check_image", "decode_image"]
+
 DEFAULT_MAX_IMAGE_BYTES = 8 * 2**20  # 8 MiB: a 4096x4096 JPEG at high quality fits
 DEFAULT_MAX_IMAGE_PIXELS = 4096 * 4096
 # Pillow format name for each magic-byte signature cv2 would also recognise.

@@ -53,6 +53,10 @@ from perception_common.samples import (
     validate_sample,
 )
 
+__all__ = ["IMAGE_EXTENSIONS", "FORMATS", "DATA_YAML_NAMES", "YOLO_SPLIT_KEYS", "detect_format",
+           "parse_voc_xml", "iter_voc", "read_voc", "write_voc", "read_data_yaml", "parse_yolo_txt",
+           "iter_yolo", "read_yolo", "write_yolo", "iter_samples", "read_samples"]
+
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff")
 FORMATS = ("coco", "voc", "yolo")
 DATA_YAML_NAMES = ("data.yaml", "data.yml", "dataset.yaml")

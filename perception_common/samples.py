@@ -30,6 +30,11 @@ from perception_common import CLASS_NAMES
 from perception_common.images import ImageError, ImageLimits
 from perception_common.images import decode_image as safe_decode
 
+__all__ = ["SampleError", "Sample", "validate_sample", "CLASS_ALIASES", "class_label", "member_path",
+           "relative_name", "decode_image", "read_image_file", "read_text_file", "COCO_FILE_NAMES",
+           "COCO_SPLITS", "coco_document", "CocoWriter", "write_coco", "parse_coco", "coco_files",
+           "iter_coco", "read_coco"]
+
 
 class SampleError(ValueError):
     """A sample or a sample file that cannot be used; the message says what and where."""

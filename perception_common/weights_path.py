@@ -19,6 +19,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+__all__ = ["ENV_DIR", "DEFAULT_FOLDER", "BUNDLED_DIR", "SOURCE_TREE_DIR", "weights_dirs", "resolve_weights"]
+
 ENV_DIR = "FLEET_WEIGHTS_DIR"
 DEFAULT_FOLDER = "weights"
 BUNDLED_DIR = Path(__file__).resolve().parent / "bundled_weights"

@@ -12,6 +12,8 @@ import numpy as np
 from perception_common.boxes import cxcywh_norm_to_xyxy, nms
 from r2snet.refine import Detections, postprocess, topk_proposals
 
+__all__ = ["DECODINGS", "CONF_EPS", "anchored_logits_np", "decode_anchored", "decode_tasknet_dual"]
+
 DECODINGS = ("argmax", "dual")
 CONF_EPS = 1e-4
 

@@ -19,6 +19,8 @@ import numpy as np
 from perception_common.metrics import evaluate
 from perception_common.yardstick import Scored, interval, paired_difference
 
+__all__ = ["TP_GRID", "detections", "summary"]
+
 TP_GRID = (30, 40, 50)  # % of GT doors
 
 

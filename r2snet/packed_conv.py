@@ -18,6 +18,8 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
+__all__ = ["packing_available", "PackedConv2d", "prepack_convolutions"]
+
 
 def packing_available() -> bool:
     """True where this torch build has oneDNN and its fused convolution ops."""

@@ -44,6 +44,12 @@ from perception_common.samples import Sample
 from r2snet.model import GRID, IMAGENET_MEAN, IMAGENET_STD, NUM_BINS, BFNet, R2SNet, R2SNetConfig, box_masks
 from r2snet.refine import ALL_HEADS, Detections, RefineConfig, pad_proposals, refine_outputs
 
+__all__ = ["TrainingCancelled", "rescore_target", "cxcywh_to_xyxy", "proposal_targets", "normalised_gt",
+           "segmentation_target", "r2s_losses", "seg_loss", "R2SData", "resize_images", "normalise",
+           "build_data", "flip_proposals", "compute_features", "SegTrainConfig", "R2STrainConfig",
+           "make_adam", "train_bfnet_segmentation", "train_r2snet", "predict_outputs",
+           "detections_from_outputs"]
+
 ProgressFn = Callable[[float, str], None]
 
 

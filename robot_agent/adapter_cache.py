@@ -24,6 +24,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+__all__ = ["CachedAdapter", "AdapterCache", "Installed", "AdapterSlot"]
+
 
 @dataclass
 class CachedAdapter:

@@ -11,6 +11,8 @@ from perception_common.transport import keys, wire
 from perception_common.transport.request import request
 from robot_agent.adapter_cache import CachedAdapter
 
+__all__ = ["AdapterFetchError", "fetch_adapter"]
+
 
 class AdapterFetchError(wire.CodedError, RuntimeError):
     """An adapter that could not be fetched or verified (the orchestrator's code, or

@@ -21,6 +21,8 @@ from perception_common.transport import keys, wire
 from perception_common.transport.adapter_signature import SignatureError, load_public_key, verify_adapter
 from perception_common.transport.security import SIGNING_PUBLIC_FILE
 
+__all__ = ["UntrustedAdapter", "AdapterTrust", "trust_from_credentials"]
+
 
 class UntrustedAdapter(RuntimeError):
     """An adapter that failed a trust check (``code``: 'signature' or 'not_listed')."""

@@ -38,6 +38,8 @@ from robot_agent.detection import default_refiner_loader
 from robot_agent.onnx_refiner import agent_onnx_refiner
 from robot_agent.timeline import Timeline
 
+__all__ = ["AdapterUpdater"]
+
 log = logging.getLogger("robot_agent.agent")  # the agent's logger, as before the split (log filters keep working)
 
 

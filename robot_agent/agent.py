@@ -39,6 +39,8 @@ from robot_agent.frame_loop import FrameLoop
 from robot_agent.sources import Frame, FrameSource
 from robot_agent.timeline import Timeline
 
+__all__ = ["Agent"]
+
 
 class Agent:
     """One robot: builds its frame loop, adapter updater and report, and starts and stops them

@@ -9,6 +9,8 @@ from perception_common.transport import keys
 from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
 from robot_agent.rmw_zenoh import check_topic
 
+__all__ = ["REFINERS", "AgentConfig"]
+
 REFINERS = ("auto", "onnx", "torch")
 
 

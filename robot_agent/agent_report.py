@@ -27,6 +27,8 @@ from robot_agent.rmw_zenoh import RosDetectionPublisher
 from robot_agent.sources import Frame
 from robot_agent.timeline import Timeline
 
+__all__ = ["rss_mb", "AgentReport"]
+
 
 def rss_mb() -> float:
     try:

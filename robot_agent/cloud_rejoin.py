@@ -16,6 +16,8 @@ from typing import Any
 
 from perception_common.transport import keys
 
+__all__ = ["CloudRejoin"]
+
 
 class CloudRejoin:
     """Calls ``on_rejoin()`` (on Zenoh's callback thread: keep it short) each time the

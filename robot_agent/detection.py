@@ -19,6 +19,9 @@ from r2snet.adapters import load_refiner
 from r2snet.evaluation import summary
 from r2snet.refiner_protocol import Refiner
 
+__all__ = ["tasknet_detections", "threshold", "default_refiner_loader", "adapted_threshold",
+           "DetectorEvaluation"]
+
 
 def tasknet_detections(proposals: np.ndarray, width: int, height: int, nms_iou: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """TaskNet baseline before the threshold: NMS over the raw proposals -> (xyxy, conf, label)."""

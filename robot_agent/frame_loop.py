@@ -32,6 +32,8 @@ from robot_agent.agent_report import AgentReport
 from robot_agent.detection import adapted_threshold, tasknet_detections, threshold
 from robot_agent.sources import Frame, FrameSource
 
+__all__ = ["FrameLoop"]
+
 log = logging.getLogger("robot_agent.agent")  # the agent's logger, as before the split (log filters keep working)
 
 

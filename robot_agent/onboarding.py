@@ -38,6 +38,8 @@ from perception_common.transport.bundle import (
 )
 from perception_common.transport.request import request
 
+__all__ = ["OnboardingError", "OnboardResult", "samples_bundle", "folder_bundle", "OnboardingClient"]
+
 
 class OnboardingError(wire.CodedError, RuntimeError):
     """An upload the orchestrator refused (its UploadError code, with its retry-after hint) or

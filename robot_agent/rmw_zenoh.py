@@ -23,6 +23,10 @@ import threading
 import time
 from typing import Any
 
+__all__ = ["LIVELINESS_ROOT", "QOS_KEEP_LAST_10", "next_entity_id", "check_topic", "mangle",
+           "dds_type_name", "type_hash", "topic_key", "node_token", "endpoint_token", "attachment",
+           "parse_attachment", "valid_node_name", "RosPublisher", "RosDetectionPublisher"]
+
 LIVELINESS_ROOT = "@ros2_lv"
 # Default QoS of an rclpy / rclcpp publisher created with depth 10: reliable, volatile,
 # keep-last 10. rmw_zenoh writes only what differs from its own defaults (keep-last 42,

@@ -22,6 +22,11 @@ from perception_common import CLASS_NAMES
 from perception_common.images import ImageLimits
 from perception_common.samples import SampleError, decode_image
 
+__all__ = ["DETECTION2D_ARRAY", "IMAGE", "COMPRESSED_IMAGE", "IMAGE_TYPES", "VISION_MSGS",
+           "RosMessageError", "typestore", "to_cdr", "from_cdr", "stamp_seconds", "detection_array",
+           "detections_cdr", "boxes_from_detection_array", "image_message", "compressed_image_message",
+           "bgr_from_message"]
+
 DETECTION2D_ARRAY = "vision_msgs/msg/Detection2DArray"
 IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"

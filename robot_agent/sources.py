@@ -38,6 +38,9 @@ from robot_agent.ros2_messages import (
     stamp_seconds,
 )
 
+__all__ = ["IMAGE_EXTENSIONS", "Frame", "FrameSource", "SampleStream", "FolderSource", "VideoSource",
+           "RosbagSource", "RosTopicSource"]
+
 log = logging.getLogger("robot_agent.sources")
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp")

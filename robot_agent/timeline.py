@@ -12,6 +12,8 @@ import threading
 import time
 from typing import Any
 
+__all__ = ["Timeline"]
+
 
 class Timeline:
     def __init__(self) -> None:

@@ -31,6 +31,8 @@ from perception_common.transport.zenoh_config import open_client
 from robot_agent.agent_config import AgentConfig
 from robot_agent.rmw_zenoh import check_topic
 
+__all__ = ["register", "build_source", "onboarding_samples", "wait_for_orchestrator"]
+
 _BAD_INPUT_CODES = {"bad_request", "bad_robot", "bad_manifest", "bad_format", "too_large", "bad_chunk",
                     "checksum", "bad_samples", "too_few_samples", "no_doors"}
 

@@ -9,6 +9,8 @@ from typing import Any
 from perception_common.config import add_config_flags, config_from_args
 from perception_common.runtime.service_cli import add_service_flags, service_runtime
 
+__all__ = ["UsageError", "config_or_usage_error", "register_service"]
+
 
 class UsageError(Exception):
     """Bad input on the command line: ``fleet.cli.main`` prints ``error: <message>`` and exits 2."""

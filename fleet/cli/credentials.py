@@ -27,6 +27,8 @@ from fleet.security.credentials import CredentialsError, init_fleet, issue, list
 from fleet.security.signatures import AdapterSigner
 from perception_common.transport.security import SIGNING_PRIVATE_FILE
 
+__all__ = ["DEFAULT_ROOT", "register"]
+
 DEFAULT_ROOT = "fleet-data/credentials"
 
 

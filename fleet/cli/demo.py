@@ -7,6 +7,8 @@ from fleet.cli.config_flags import config_or_usage_error
 from fleet.demo.run import DemoConfig, run_demo
 from perception_common.config import add_config_flags
 
+__all__ = ["register"]
+
 
 def register(parser: argparse.ArgumentParser) -> None:
     add_config_flags(parser, DemoConfig)

@@ -20,6 +20,8 @@ from fleet.cli.config_flags import config_or_usage_error
 from perception_common.config import add_config_flags
 from perception_common.runtime.malloc import tune_malloc
 
+__all__ = ["register"]
+
 
 def register(parser: argparse.ArgumentParser) -> None:
     from fleet.experiments.paper import ExperimentConfig

@@ -15,6 +15,8 @@ from importlib.metadata import version as dist_version
 
 from fleet.cli.config_flags import UsageError
 
+__all__ = ["DISTRIBUTION", "NOUNS", "version", "build_parser", "main"]
+
 DISTRIBUTION = "door-fleet"  # the name in pyproject.toml
 
 # noun -> (module defining register(parser), one-line help)

@@ -21,6 +21,8 @@ from perception_common.config import add_config_flags, config_from_args
 from perception_common.runtime.malloc import tune_malloc
 from perception_common.weights_path import resolve_weights
 
+__all__ = ["register"]
+
 
 def register(parser: argparse.ArgumentParser) -> None:
     from fleet.pipelines.r2snet_pretrain import PretrainConfig

@@ -24,6 +24,8 @@ from perception_common.transport.keys import check_id
 from perception_common.transport.router import run_router
 from perception_common.transport.zenoh_config import parse_endpoints
 
+__all__ = ["RouterConfig", "register"]
+
 
 @dataclass
 class RouterConfig:

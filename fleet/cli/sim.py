@@ -17,6 +17,8 @@ from fleet.sim.environment import (
     load_environment,
 )
 
+__all__ = ["register", "cmd_list", "cmd_render", "draw_boxes", "cmd_preview", "cmd_stats"]
+
 
 def register(parser: argparse.ArgumentParser) -> None:
     verbs = parser.add_subparsers(dest="verb", metavar="VERB")

@@ -5,6 +5,8 @@ import argparse
 
 from fleet.pipelines import tasknet_train as tasknet_training
 
+__all__ = ["register"]
+
 
 def register(parser: argparse.ArgumentParser) -> None:
     verbs = parser.add_subparsers(dest="verb", metavar="VERB")

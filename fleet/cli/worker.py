@@ -7,6 +7,8 @@ import argparse
 
 from fleet.cli.config_flags import register_service
 
+__all__ = ["register"]
+
 
 def register(parser: argparse.ArgumentParser) -> None:
     from fleet.services.worker import WorkerConfig, run

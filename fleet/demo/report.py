@@ -17,6 +17,8 @@ import numpy as np
 
 from perception_common import CLASS_NAMES
 
+__all__ = ["draw_boxes", "side_by_side", "robot_chart", "curve_chart", "fleet_chart", "write_report"]
+
 _SERIES = (("tasknet", "TaskNet @0.75", "#bbbbbb"), ("recalibrated", "recalibrated TaskNet", "#777777"),
            ("adapted", "adapted", "#2b7bba"))
 # BGR colours: closed doors red-ish, open doors green, ground truth thin white.

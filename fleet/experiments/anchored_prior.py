@@ -51,6 +51,8 @@ from r2snet.evaluation import TP_GRID
 from r2snet.model import load_pretrained
 from r2snet.training import build_data, compute_features
 
+__all__ = ["AnchoredPriorConfig", "build_buildings", "train_prior", "run_anchored_prior"]
+
 Log = Callable[[str], None]
 
 

@@ -49,6 +49,10 @@ from perception_common.weights_path import resolve_weights
 from r2snet.adaptation import split_indices
 from r2snet.refine import RefineConfig, tasknet_baseline
 
+__all__ = ["METRIC_KEYS", "DECODINGS", "ExperimentConfig", "quick_config", "protocol_split",
+           "run_environment", "mean_over_envs", "markdown_tables", "plots", "summary", "run_experiments",
+           "stderr_log"]
+
 Log = Callable[[str], None]
 METRIC_KEYS = ("map", "map_full", "tp", "fp", "bfd")
 DECODINGS = ("expected", "soft")  # alternative decodings of the same R2SNet outputs (RefineConfig.confidence)

@@ -51,6 +51,9 @@ from perception_common.config import check_types, require, setting
 from perception_common.metrics import proposal_metrics
 from perception_common.runtime.malloc import tune_malloc
 
+__all__ = ["STAGES", "PretrainConfig", "save_proposals", "load_proposals", "Stages", "make_folds",
+           "run_pretrain", "command_line"]
+
 STAGES = ("loo", "bfnet", "features", "r2snet")
 
 

@@ -32,6 +32,10 @@ from fleet.sim.environment import GENERAL_SEGMENTS, TARGET_ENVIRONMENTS, Environ
 from perception_common.config import load_config
 from perception_common.weights_path import resolve_weights
 
+__all__ = ["TRAIN_SEED", "CALIB_SEED", "TEST_SEED", "DEFAULT_WEIGHTS", "GeneralTrainingConfig",
+           "train_on_segments", "proposal_recall", "evaluate_tasknet", "format_results", "register_train",
+           "register_eval"]
+
 TRAIN_SEED = 1
 CALIB_SEED = 2
 TEST_SEED = 3

@@ -33,6 +33,9 @@ from pathlib import Path
 from fleet.security.credentials import IdentityRef, list_identities
 from perception_common.transport import keys
 
+__all__ = ["IN", "OUT", "BOTH", "ROUTER_LINK_MESSAGES", "role_rules", "access_control",
+           "access_control_for_root"]
+
 IN, OUT, BOTH = ["ingress"], ["egress"], ["ingress", "egress"]
 
 

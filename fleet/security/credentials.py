@@ -29,6 +29,9 @@ from pathlib import Path
 from perception_common.transport import keys
 from perception_common.transport.security import CA_FILE, CERT_FILE, KEY_FILE, SIGNING_PRIVATE_FILE, SIGNING_PUBLIC_FILE
 
+__all__ = ["ROLES", "DEFAULT_DAYS", "ROUTER_HOSTS", "CredentialsError", "IdentityRef", "parse_common_name",
+           "identity_folder", "init_fleet", "issue", "list_identities"]
+
 ROLES = ("router", "orchestrator", "worker", "responder", "robot", "observer")
 DEFAULT_DAYS = 365
 # Names the router's certificate is valid for (clients check it against the endpoint's host).

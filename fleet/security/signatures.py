@@ -18,6 +18,8 @@ from typing import Any, Protocol
 from perception_common.transport.adapter_signature import load_private_key, sign_adapter
 from perception_common.transport.security import SIGNING_PRIVATE_FILE
 
+__all__ = ["SignatureStore", "AdapterSigner", "signer_from_settings"]
+
 
 class SignatureStore(Protocol):
     """Where adapter signatures are kept, one per (robot, version)."""

@@ -12,6 +12,8 @@ from typing import Any
 
 from perception_common.transport import keys, wire
 
+__all__ = ["MAX_LISTED", "answer_versions"]
+
 log = logging.getLogger("fleet.services.adapter_listing")
 MAX_LISTED = 200  # newest versions listed (a robot only installs versions newer than its own)
 

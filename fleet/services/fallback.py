@@ -26,6 +26,8 @@ from r2snet.anchored_decode import decode_tasknet_dual
 from r2snet.evaluation import detections
 from r2snet.recalibrated import Recalibration
 
+__all__ = ["SINGLE", "DUAL", "LABELS", "dual_detections", "dual_state", "Fallback", "choose_fallback"]
+
 SINGLE, DUAL = "recalibrated", "recalibrated_dual"
 LABELS = {SINGLE: "recalibrated TaskNet", DUAL: "recalibrated TaskNet (dual decoding)"}
 

@@ -14,6 +14,8 @@ from __future__ import annotations
 import os
 import time
 
+__all__ = ["ENV", "HOLD_S", "reached"]
+
 ENV = "FLEET_FAULT_PAUSE"
 HOLD_S = 300.0  # long enough for any test to kill the process; bounded so nothing hangs for ever
 

@@ -35,6 +35,8 @@ from perception_common.yardstick import (
     paired_tp_at_bfd,
 )
 
+__all__ = ["ADAPTER", "RECALIBRATED", "Contender", "GateDecision", "curve_figures", "compare", "decide"]
+
 ADAPTER, RECALIBRATED = "adapter", "recalibrated"  # RECALIBRATED: the fallback is registered
 
 

@@ -50,6 +50,8 @@ from perception_common.transport.bundle import BundleError, Manifest
 from perception_common.transport.request import answer, query_payload
 from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT, open_client
 
+__all__ = ["INTERNAL_MESSAGE", "OrchestratorConfig", "job_status_message", "Orchestrator", "run"]
+
 log = logging.getLogger("fleet.services.orchestrator")
 # What a client is told when the orchestrator itself failed: details only in the log (they may
 # hold server paths).

@@ -15,6 +15,8 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+__all__ = ["STAGING", "StagingCleanup", "clean_staging"]
+
 log = logging.getLogger("fleet.services.staging")
 
 STAGING = ".staging"

@@ -20,6 +20,8 @@ from pathlib import Path
 
 from perception_common.runtime.child_processes import spawn
 
+__all__ = ["ROOT", "Child", "Supervisor"]
+
 ROOT = Path(__file__).resolve().parents[2]
 
 

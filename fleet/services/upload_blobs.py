@@ -22,6 +22,9 @@ from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any
 
+__all__ = ["FORMAT", "MAX_FILES", "UploadBlobError", "StoredUpload", "store_upload", "fetch_upload",
+           "read_upload"]
+
 FORMAT = "accepted-upload-v1"
 MAX_FILES = 100_000
 _NAME = re.compile(r"^[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)*$")

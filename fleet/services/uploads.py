@@ -39,6 +39,9 @@ from perception_common.transport.bundle import (
     unpack_stream,
 )
 
+__all__ = ["UploadRefused", "Accepted", "MAX_ANNOTATION_FILE_BYTES", "STORED_IMAGE_LIMITS",
+           "read_accepted", "UploadStore"]
+
 
 class UploadRefused(wire.CodedError, ValueError):
     """An upload refused; ``code`` is short and stable (for clients), the message is for people.

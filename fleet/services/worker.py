@@ -72,6 +72,9 @@ from r2snet.adapters import load_refiner
 from r2snet.evaluation import detections
 from r2snet.refine import check_proposals
 
+__all__ = ["GATES", "PROPOSAL_ATTEMPTS", "PROPOSALS_IN_FLIGHT", "WorkerConfig", "default_worker_id",
+           "state_dict_bytes", "Worker", "finite_or_none", "run"]
+
 log = logging.getLogger("fleet.services.worker")
 GATES = ("yardstick", "always")
 PROPOSAL_ATTEMPTS = 3  # tries per image before a job fails for want of TaskNet proposals

@@ -23,6 +23,9 @@ from fleet.sim.environment import GENERAL_SEGMENTS, Environment, load_environmen
 from perception_common.runtime.child_processes import die_with_parent
 from perception_common.samples import Sample
 
+__all__ = ["frame_seed", "render_samples", "default_cache_dir", "cache_path", "save_samples",
+           "load_samples", "load_or_render", "general_samples"]
+
 
 def frame_seed(seed: int, i: int) -> int:
     """Seed of frame ``i`` of a set rendered with ``seed`` (63-bit, deterministic)."""

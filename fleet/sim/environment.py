@@ -23,6 +23,9 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+__all__ = ["ENV_DIR", "GENERAL_SEGMENTS", "TARGET_ENVIRONMENTS", "CHOICES", "EnvironmentSpecError",
+           "Environment", "list_environments", "load_environment"]
+
 ENV_DIR = Path(__file__).resolve().parent / "environments"
 
 # The general domain (the analogue of DeepDoors2 + Gibson) and the shifted target buildings.

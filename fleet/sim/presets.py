@@ -15,6 +15,8 @@ from pathlib import Path
 
 from fleet.sim.environment import ENV_DIR, Environment
 
+__all__ = ["hsv", "WOOD", "WHITE", "PRESETS", "build", "write_all"]
+
 
 def hsv(h0, h1, s0, s1, v0, v1) -> list:
     return [[h0, h1], [s0, s1], [v0, v1]]

@@ -16,6 +16,8 @@ import numpy as np
 
 from fleet.sim.environment import CHOICES, Environment
 
+__all__ = ["SEED_OFFSET", "random_environment"]
+
 SEED_OFFSET = 1_000_000  # frame seeds of randomised buildings never meet the shipped ones' (< 1,000)
 
 

@@ -30,6 +30,10 @@ import numpy as np
 from fleet.sim.environment import Environment
 from perception_common.samples import Sample
 
+__all__ = ["RENDER_VERSION", "W", "H", "NEAR", "DIFFICULT_VISIBLE", "DIFFICULT_HEIGHT", "hsv_to_bgr",
+           "surface_texture", "Camera", "Rect3D", "Scene", "Wall", "door_leaf_texture", "frame_rng",
+           "render_frame"]
+
 # Bump when the rendered distribution changes: cached sets (fleet.sim.dataset) are keyed on it.
 RENDER_VERSION = 1
 

@@ -5,6 +5,8 @@ import numpy as np
 
 from perception_common.samples import Sample
 
+__all__ = ["set_stats", "format_stats"]
+
 
 def set_stats(samples: list[Sample]) -> dict:
     """Counts and box size percentiles of ``samples`` (JSON-serialisable dict)."""

@@ -36,6 +36,9 @@ import threading
 from collections.abc import Callable, Sequence
 from typing import Any
 
+__all__ = ["PR_SET_PDEATHSIG", "PR_GET_PDEATHSIG", "SUPPORTED", "die_with_parent", "parent_death_signal",
+           "spawn", "run"]
+
 PR_SET_PDEATHSIG = 1
 PR_GET_PDEATHSIG = 2
 SUPPORTED = sys.platform.startswith("linux")

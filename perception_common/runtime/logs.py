@@ -17,6 +17,8 @@ import sys
 from datetime import UTC, datetime
 from typing import TextIO
 
+__all__ = ["FORMATS", "TEXT_FORMAT", "JsonFormatter", "configure_logging"]
+
 FORMATS = ("text", "json")
 TEXT_FORMAT = "%(asctime)s %(name)s %(levelname)s %(message)s"
 # Attributes every LogRecord has; anything else on a record came in through ``extra``.

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import ctypes
 
+__all__ = ["tune_malloc", "release_free_memory"]
+
 
 def tune_malloc() -> None:
     """Keep freed memory in the process instead of returning it to the OS after every step.

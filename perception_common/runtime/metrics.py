@@ -31,6 +31,10 @@ import threading
 from typing import Any
 from wsgiref.simple_server import WSGIRequestHandler, make_server
 
+__all__ = ["LATENCY_BUCKETS", "JOB_BUCKETS", "WIRE_FRAMES", "WIRE_BYTES", "WIRE_ERRORS", "REQUEST_SECONDS",
+           "ERROR_REPLIES", "QUEUE_DEPTH", "FRAMES", "JOBS", "JOB_SECONDS", "GATE_OUTCOMES", "FAMILIES",
+           "count_frame", "enable", "watch_queue", "MetricsEndpoint", "serve_metrics"]
+
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
 JOB_BUCKETS = (1.0, 5.0, 15.0, 30.0, 60.0, 120.0, 300.0, 600.0, 1800.0, 3600.0)
 

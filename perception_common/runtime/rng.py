@@ -10,6 +10,8 @@ import functools
 from collections.abc import Callable
 from typing import TypeVar
 
+__all__ = ["F", "restores_torch_rng"]
+
 F = TypeVar("F", bound=Callable)
 
 

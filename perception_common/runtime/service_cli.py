@@ -22,6 +22,9 @@ from collections.abc import Iterator
 from perception_common.runtime.logs import FORMATS, configure_logging
 from perception_common.runtime.metrics import serve_metrics
 
+__all__ = ["LOG_FORMAT_ENV", "DEFAULT_METRICS_HOST", "add_service_flags", "configure_service_logging",
+           "service_runtime"]
+
 LOG_FORMAT_ENV = "FLEET_LOG_FORMAT"
 DEFAULT_METRICS_HOST = "127.0.0.1"
 

@@ -11,6 +11,8 @@ import signal
 import threading
 from collections.abc import Iterator
 
+__all__ = ["stop_on_signals"]
+
 
 @contextlib.contextmanager
 def stop_on_signals(stop: threading.Event) -> Iterator[threading.Event]:

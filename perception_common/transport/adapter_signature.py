@@ -23,6 +23,9 @@ import json
 from pathlib import Path
 from typing import Any
 
+__all__ = ["DOMAIN", "SignatureError", "signed_bytes", "load_private_key", "load_public_key",
+           "sign_adapter", "verify_adapter"]
+
 DOMAIN = b"door-fleet adapter signature v1\n"
 
 

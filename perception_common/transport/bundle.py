@@ -19,6 +19,10 @@ import posixpath
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+__all__ = ["DEFAULT_CHUNK_SIZE", "MAX_CHUNK_SIZE", "BundleError", "BundleFile", "Manifest", "safe_name",
+           "check_manifest", "bundle_from_files", "bundle_from_folder", "iter_chunks",
+           "expected_chunk_length", "unpack_stream"]
+
 DEFAULT_CHUNK_SIZE = 1 << 20  # 1 MiB
 MAX_CHUNK_SIZE = 4 << 20  # a receiver refuses larger chunks (the Zenoh cap is 16 MiB)
 

@@ -25,6 +25,12 @@ from __future__ import annotations
 
 import re
 
+__all__ = ["ROOT", "check_id", "tasknet_proposals", "tasknet_presence", "TASKNET_PRESENCE_PATTERN",
+           "responder_from_presence", "robot_presence", "ROBOT_PRESENCE_PATTERN", "ORCHESTRATOR_PRESENCE",
+           "worker_presence", "WORKER_PRESENCE_PATTERN", "robot_from_key", "ALL_ONBOARD", "ALL_JOBS",
+           "ALL_ADAPTER_FETCH", "ALL_ADAPTER_VERSIONS", "ALL_JOB_STATUS", "ALL_ADAPTER_CHAMPION",
+           "ALL_DETECTIONS", "ALL_HEALTH", "ALL_TASKNET_PROPOSALS", "ALL_PRESENCE"]
+
 ROOT = "fleet"
 _ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 

@@ -17,6 +17,8 @@ from typing import Any
 
 from perception_common.transport import wire
 
+__all__ = ["TRANSIENT_CODES", "read_reply", "first_reply", "request", "query_payload", "answer"]
+
 # Outcomes that another attempt may change: nothing answered, Zenoh's own error (a timeout),
 # an undecodable reply.
 TRANSIENT_CODES = frozenset({"no_reply", "timeout", "bad_reply"})

@@ -13,6 +13,8 @@ from typing import Any
 from perception_common.runtime.signals import stop_on_signals
 from perception_common.transport.zenoh_config import parse_endpoints, router_config
 
+__all__ = ["open_router", "run_router"]
+
 log = logging.getLogger("perception_common.transport.router")
 
 

@@ -23,6 +23,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+__all__ = ["CA_FILE", "CERT_FILE", "KEY_FILE", "SIGNING_PUBLIC_FILE", "SIGNING_PRIVATE_FILE",
+           "IdentityError", "Identity", "load_identity", "SECURE_PROTOCOLS", "check_endpoint_security",
+           "client_tls", "router_tls"]
+
 CA_FILE = "ca.pem"
 CERT_FILE = "cert.pem"
 KEY_FILE = "key.pem"

@@ -23,6 +23,10 @@ import time
 
 from perception_common.transport.security import check_endpoint_security, client_tls, load_identity, router_tls
 
+__all__ = ["DEFAULT_ROUTER_PORT", "DEFAULT_ROUTER_ENDPOINT", "MAX_MESSAGE_SIZE", "ROUTER_RETRY",
+           "PROTOCOLS", "router_endpoint_from_env", "parse_endpoints", "client_config_json",
+           "router_config_json", "client_config", "open_client", "router_config", "free_loopback_port"]
+
 DEFAULT_ROUTER_PORT = 7447
 DEFAULT_ROUTER_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_ROUTER_PORT}"
 # Messages over the cap are dropped silently by Zenoh (docs/zenoh.md#size-limit): set it explicitly, the same

@@ -17,6 +17,10 @@ import numpy as np
 
 from perception_common.transport.zenoh_config import MAX_MESSAGE_SIZE
 
+__all__ = ["MAGIC", "FORMAT_VERSION", "SUPPORTED_VERSIONS", "MAX_HEADER_BYTES", "MAX_FRAME_BYTES",
+           "MAX_BODY_BYTES", "ALLOWED_DTYPES", "ERROR_CODES", "FRAME_OBSERVERS", "CodedError", "WireError",
+           "M", "message", "registered_types", "encode", "decode", "ErrorReply", "MAX_RETRY_AFTER_S"]
+
 MAGIC = b"DFW\x00"
 FORMAT_VERSION = 1
 SUPPORTED_VERSIONS = frozenset({FORMAT_VERSION})

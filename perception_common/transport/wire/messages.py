@@ -18,6 +18,12 @@ from perception_common.transport.wire.framing import (
     message,
 )
 
+__all__ = ["ProposalsRequest", "MAX_IMAGE_SIDE", "proposal_rows_problem", "ProposalsReply",
+           "UPLOAD_ERROR_CODES", "OnboardBegin", "OnboardChunk", "OnboardCommit", "OnboardAbort",
+           "UploadAck", "UploadError", "OnboardAccepted", "JOB_STATES", "JobStatusQuery", "JobStatus",
+           "JobList", "ChampionAnnouncement", "AdapterFetchRequest", "AdapterChunk",
+           "AdapterVersionsQuery", "AdapterVersionList", "Detections", "Health"]
+
 
 # --------------------------------------------------------------------------------------------
 # TaskNet proposals (type ids 10-19): robot/fleet -> cloud_tasknet responder

@@ -11,6 +11,9 @@
    - ``"anchored"`` (default): the anchored residual head on the frozen pre-trained R2SNet
      (``r2snet.anchored``), epochs chosen by cross-validation on the pool, dual decoding,
      operating threshold chosen on the pool's out-of-fold predictions; seconds of CPU;
+   - ``"anchored_image"``: the same head plus its image branch (``r2snet.image_branch``), a
+     small CNN over each proposal's crop that corrects the class; its epochs and the decoding
+     (single / dual) chosen on the pool by cross-validated TP@BFD; about a CPU-minute;
    - ``"r2snet"``: the paper's R2SNet adaptation with L_R2S from the pre-trained weights
      (BFNet frozen and its IF cached by default; ``train_bfnet=True`` is the paper's recipe).
 5. Evaluate on the held-out share with the yardstick (``r2snet.evaluation``): the TaskNet at
@@ -55,7 +58,7 @@ class AdaptationCancelled(RuntimeError):
     """The ``cancel`` event was set; nothing was produced."""
 
 
-METHODS = ("anchored", "r2snet")
+METHODS = ("anchored", "anchored_image", "r2snet")
 
 
 @dataclass
@@ -86,6 +89,7 @@ class AdaptationConfig:
 
     n_boot: int = 1000  # bootstrap resamples of the held-out share (intervals, the gate's noise)
     anchored: dict = field(default_factory=dict)  # AnchoredTrainConfig overrides
+    image_branch: dict = field(default_factory=dict)  # ImageBranchTrainConfig overrides (method anchored_image)
 
     def __post_init__(self) -> None:
         self.heads = tuple(self.heads)
@@ -195,7 +199,20 @@ def _adapt_anchored(model, train, config: AdaptationConfig, prog, cancel) -> tup
     acfg = AnchoredTrainConfig(**{"nms_iou": config.nms_iou, "flip": config.flip, "seed": config.seed, **config.anchored})
     head, info = fit_anchored(data, acfg)
     timings["train"] = time.monotonic() - t
-    return head_state(head, config.k, info["threshold"], config.nms_iou, acfg.decoding), info, [], timings
+    if config.method != "anchored_image":
+        return head_state(head, config.k, info["threshold"], config.nms_iou, acfg.decoding), info, [], timings
+    # lazy: loads torch, which importing this module does not
+    from r2snet.image_branch import branch_state
+    from r2snet.image_branch_training import ImageBranchTrainConfig, build_branch_data, fit_branch
+
+    t = time.monotonic()
+    prog(0.75, "training the image branch (cross-validated epochs and decoding)")
+    bcfg = ImageBranchTrainConfig(**{"nms_iou": config.nms_iou, "flip": config.flip, "seed": config.seed, **config.image_branch})
+    branch, binfo = fit_branch(build_branch_data(data, train.images, head, bcfg.crop_hw, bcfg.context), bcfg)
+    timings["train_image_branch"] = time.monotonic() - t
+    info.update(threshold=binfo["threshold"], image_branch={k: binfo[k] for k in ("epochs", "decoding", "cv_tp_at_bfd") if k in binfo})
+    state = head_state(head, config.k, binfo["threshold"], config.nms_iou, binfo["decoding"])
+    return {**state, **branch_state(branch)}, info, binfo["history"], timings
 
 
 def adapt_split(train_samples: Sequence[Sample], train_proposals: Sequence[np.ndarray],
@@ -223,7 +240,7 @@ def adapt_split(train_samples: Sequence[Sample], train_proposals: Sequence[np.nd
     info: dict = {}
     try:
         train = build_data(train_samples, train_proposals, config.k, model.config, suppress_rule=config.suppress_rule)
-        if config.method == "anchored":
+        if config.method in ("anchored", "anchored_image"):
             state, info, history, more = _adapt_anchored(model, train, config, lambda f, m: prog(0.9 * f, m), cancel)
             timings.update(more)
         else:
@@ -232,7 +249,7 @@ def adapt_split(train_samples: Sequence[Sample], train_proposals: Sequence[np.nd
         state.update({k: v for k, v in recal.to_state().items() if k.startswith("recalibration.")})
         t = time.monotonic()
         prog(0.9, "evaluating on the held-out share")
-        base = model if config.method == "anchored" else pretrained  # r2snet: trained in place, the state holds it
+        base = model if config.method != "r2snet" else pretrained  # r2snet: trained in place, the state holds it
         refiners = {"recalibrated": RecalibratedTaskNet(recal), "adapted": load_refiner(state, base, nms_iou=config.nms_iou)}
         metrics, scored = evaluate_split(test_samples, test_proposals, refiners, config) if len(test_samples) else ({}, {})
         timings["evaluate"] = time.monotonic() - t
@@ -242,8 +259,8 @@ def adapt_split(train_samples: Sequence[Sample], train_proposals: Sequence[np.nd
                                 "pool_map_full": recal_info["pool_map_full"]}
     if info:
         metrics["anchored"] = {"epochs": info["epochs"], "threshold": info["threshold"],
-                               "cv_map_full": info.get("cv_map_full")}
-    metrics["kind"] = "r2snet_anchored" if config.method == "anchored" else "r2snet"
+                               "cv_map_full": info.get("cv_map_full"), **({"image_branch": info["image_branch"]} if "image_branch" in info else {})}
+    metrics["kind"] = "r2snet" if config.method == "r2snet" else "r2snet_anchored"
     metrics["n_train"], metrics["n_test"] = len(train), len(test_samples)
     prog(1.0, "done")
     return AdaptationResult(state, metrics, config, time.monotonic() - t0, history, timings, recal.to_state(), scored)

@@ -46,6 +46,7 @@ from perception_common.runtime.rng import restores_torch_rng
 from perception_common.yardstick import Scored
 from r2snet.adapter_kinds import KIND_ANCHORED
 from r2snet.anchored_decode import CONF_EPS, DECODINGS, decode_anchored  # noqa: F401 (decode_anchored: numpy, shared with the onnx refiner)
+from r2snet.image_branch import PREFIX as IMAGE_PREFIX, ClassImageBranch, branch_from_state
 from r2snet.model import load_pretrained
 from r2snet.recalibration import Recalibration, carried_recalibration
 from r2snet.refine import Detections, R2SNetRefiner, RefineConfig
@@ -53,7 +54,7 @@ from r2snet.refine import Detections, R2SNetRefiner, RefineConfig
 __all__ = ["N_FEATURES", "DOOR_TARGETS", "AnchoredHead", "anchor_features", "anchored_logits", "AnchoredTrainConfig",
            "AnchoredData", "door_keepers", "door_targets", "head_loss", "fit_standardisation", "train_head",
            "predict", "cross_validate", "build_anchored_data", "SETTINGS", "head_state", "head_from_state",
-           "fit_anchored", "AnchoredRefiner"]
+           "fit_anchored", "anchored_residual", "AnchoredRefiner"]
 
 N_FEATURES = 3 + 10 + 2 + 2 + 4
 DOOR_TARGETS = ("keeper", "binary", "soft", "iou")  # see door_targets
@@ -317,7 +318,7 @@ def head_from_state(state: dict) -> tuple[AnchoredHead, dict]:
     try:
         head = AnchoredHead(int(state["anchored.hidden"].reshape(-1)[0]))
         head.load_state_dict({k[len("anchored."):]: v for k, v in state.items()
-                              if k.startswith("anchored.") and k not in SETTINGS})
+                              if k.startswith("anchored.") and k not in SETTINGS and not k.startswith(IMAGE_PREFIX)})
         settings = {"k": int(state["adapter.k"].reshape(-1)[0]), "threshold": float(state["anchored.threshold"].reshape(-1)[0]),
                     "nms_iou": float(state["anchored.nms_iou"].reshape(-1)[0])}
         code = int(state["anchored.decoding"].reshape(-1)[0])
@@ -349,6 +350,18 @@ def fit_anchored(data: AnchoredData, cfg: AnchoredTrainConfig) -> tuple[Anchored
     return head, info
 
 
+def anchored_residual(model, head: AnchoredHead, branch: ClassImageBranch | None, image: torch.Tensor,
+                      feats: torch.Tensor, proposals: torch.Tensor) -> torch.Tensor:
+    """The adapter's residual logits [B, k, 2] (door, class): the head's on the frozen R2SNet
+    ``model``'s features, plus the image branch's on the class when the adapter has one
+    (r2snet/image_branch.py). image [B, 3, h, w] preprocessed, IF [B, 8, G, G], proposals [B, k, 7]."""
+    residual = head(anchor_features(model, feats, proposals))
+    if branch is None:
+        return residual
+    r_image = branch.residual(image.float(), proposals)
+    return residual + torch.stack([torch.zeros_like(r_image), r_image], dim=-1)
+
+
 class AnchoredRefiner(R2SNetRefiner):
     """The pre-trained R2SNet trunk (fused and prepacked, as ``R2SNetRefiner``) + the anchored head."""
 
@@ -360,9 +373,11 @@ class AnchoredRefiner(R2SNetRefiner):
         return self._operating_threshold
 
     def __init__(self, model, head: AnchoredHead, config: RefineConfig | None = None, fuse: bool = True,
-                 decoding: str = "dual", own: bool = False, recalibration: Recalibration | None = None):
+                 decoding: str = "dual", own: bool = False, recalibration: Recalibration | None = None,
+                 branch: ClassImageBranch | None = None):
         super().__init__(model, config, fuse, own, recalibration)
         self.head = head.eval()
+        self.branch = None if branch is None else branch.eval()
         self.decoding = decoding
         self._operating_threshold = self.config.conf_threshold  # detect() thresholds nothing, refine() at this
 
@@ -374,10 +389,10 @@ class AnchoredRefiner(R2SNetRefiner):
                **{k: v for k, v in overrides.items() if k in known}}
         # load_pretrained gives a new model (a copy of a given base): fused in place
         return cls(load_pretrained(base), head, RefineConfig(**cfg), decoding=settings["decoding"], own=True,
-                   recalibration=carried_recalibration(state))
+                   recalibration=carried_recalibration(state), branch=branch_from_state(state))
 
-    def outputs(self, feats, proposals) -> dict:
-        return {"residual": self.head(anchor_features(self.model, feats, proposals))}
+    def outputs(self, feats, proposals, image) -> dict:
+        return {"residual": anchored_residual(self.model, self.head, self.branch, image, feats, proposals)}
 
     def decode(self, proposals, outputs, valid, width, height, config) -> Detections:
         return decode_anchored(proposals, outputs["residual"], valid, width, height, config.nms_iou, config.conf_threshold,

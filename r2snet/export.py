@@ -6,7 +6,7 @@ What each adapter kind becomes (``export_adapter``):
 | kind | file | graph |
 |---|---|---|
 | ``r2snet`` | ``.onnx`` | BFNet + descriptor nets + the three heads: ``image`` [1, 3, h, w], ``proposals`` [1, k, 7] -> ``relabel`` [1, k, 3], ``rescore`` [1, k, 10], ``suppress`` [1, k, 2] |
-| ``r2snet_anchored`` | ``.onnx`` | BFNet + descriptor nets + heads of the pre-trained base, then the residual head: same inputs -> ``residual`` [1, k, 2] |
+| ``r2snet_anchored`` | ``.onnx`` | BFNet + descriptor nets + heads of the pre-trained base, then the residual head (and, when the adapter has one, the image branch: proposal crops of ``image`` cut in the graph with ``GridSample``, r2snet/image_branch.py): same inputs -> ``residual`` [1, k, 2] |
 | ``recalibrated_tasknet`` | ``.json`` | no network: its settings (threshold, class bias, k, NMS IoU) |
 
 ``image`` is the preprocessed frame (r2snet/preprocess.py: resize, RGB, ImageNet
@@ -104,7 +104,8 @@ def _graphs(state: dict, base):
         return kind, R2SNetGraph().eval(), R2SNET_OUTPUTS, model.config.image_size, {"k": int(settings.get("k", 30))}
     if kind == "r2snet_anchored":
         # lazy: loads safetensors and torch, which importing this module does not
-        from r2snet.anchored import anchor_features, head_from_state
+        from r2snet.anchored import anchored_residual, head_from_state
+        from r2snet.image_branch import branch_from_state
         from r2snet.model import load_pretrained
 
         head, settings = head_from_state(state)
@@ -113,10 +114,10 @@ def _graphs(state: dict, base):
         class AnchoredGraph(torch.nn.Module):
             def __init__(self) -> None:
                 super().__init__()
-                self.model, self.head = model, head
+                self.model, self.head, self.branch = model, head, branch_from_state(state)
 
             def forward(self, image, proposals):
-                return (self.head(anchor_features(self.model, self.model.bfnet(image), proposals)),)
+                return (anchored_residual(self.model, self.head, self.branch, image, self.model.bfnet(image), proposals),)
 
         return kind, AnchoredGraph().eval(), ANCHORED_OUTPUTS, model.config.image_size, settings
     raise ExportError(f"adapter kind {kind!r} has no network to export")

@@ -307,7 +307,7 @@ class R2SNetRefiner:
         with torch.inference_mode():
             x = preprocess(list(images), self.model.config).contiguous(memory_format=torch.channels_last)
             feats = self.model.bfnet(x.to(self._dtype)).float()  # IF [B, 8, G, G]
-            out = self.outputs(feats, torch.from_numpy(np.stack(padded)))
+            out = self.outputs(feats, torch.from_numpy(np.stack(padded)), x)
             out = {name: t.numpy() for name, t in out.items()}
         cfg = self.config if conf_threshold is None else dataclasses.replace(self.config, conf_threshold=conf_threshold)
         dets = []
@@ -316,8 +316,9 @@ class R2SNetRefiner:
             dets.append(self.decode(padded[i], per_image, valids[i], img.shape[1], img.shape[0], cfg))
         return dets
 
-    def outputs(self, feats, proposals) -> dict:
-        """IF [B, 8, G, G], padded proposals [B, k, 7] -> per-proposal outputs (tensors [B, k, ...])."""
+    def outputs(self, feats, proposals, image) -> dict:
+        """IF [B, 8, G, G], padded proposals [B, k, 7], the preprocessed frames [B, 3, h, w] (the
+        anchored kind's image branch crops them) -> per-proposal outputs (tensors [B, k, ...])."""
         return self.model.forward_features(feats, proposals)
 
     def decode(self, proposals: np.ndarray, outputs: dict[str, np.ndarray], valid: np.ndarray, width: int, height: int,

@@ -15,6 +15,9 @@ and scored on the test frames:
 - ``anchored``: the shipped adapter, residual logits on the TaskNet (``r2snet.anchored``, dual
   decoding), ``anchored_argmax``: the same head with the single label, and ``anchored_small``:
   a third of the pool (the paper's 25 % of the data against its 75 %);
+- ``anchored_image``: the anchored adapter with its image branch (r2snet/image_branch.py): a
+  small CNN over each proposal's crop corrects the class; epochs and decoding (single / dual)
+  chosen on the pool by cross-validated TP@BFD (r2snet/image_branch_training.py);
 - ``r2snet``: the paper's R2SNet adaptation (argmax decoding, rho_c 0.5) on all of the pool;
 - ``head_ft``: the TaskNet's detection head fine-tuned on the pool (recalibrated after);
 - ``full_ft``: the whole TaskNet fine-tuned on the pool for ``full_ft_seconds`` of CPU time,
@@ -65,7 +68,7 @@ from r2snet.refine import RefineConfig, tasknet_baseline
 
 Log = Callable[[str], None]
 METHODS = ("tasknet_075", "tasknet_dual", "recalibrated", "recalibrated_dual", "anchored_argmax", "anchored", "anchored_small",
-           "r2snet", "head_ft", "head_ft_dual", "full_ft", "full_ft_dual", "ceiling_ft", "ceiling_ft_dual", "oracle")
+           "anchored_image", "r2snet", "head_ft", "head_ft_dual", "full_ft", "full_ft_dual", "ceiling_ft", "ceiling_ft_dual", "oracle")
 # the ceiling trains for minutes per environment
 DEFAULT_METHODS = tuple(m for m in METHODS if not m.startswith("ceiling_ft"))
 # detectors with nothing learnt beyond a class bias and a threshold: the floor of every metric
@@ -272,12 +275,16 @@ def _r2snet_inputs(run: _EnvRun, pretrained) -> dict:
 
 def _run_anchored(run: _EnvRun, x: dict) -> None:
     """The shipped adapter (dual decoding) on all of the pool, its single-label decoding, and
-    the same on a third of the pool."""
+    the same on a third of the pool; the head fitted on all of the pool is kept in ``x["head"]``."""
     # lazy: loads torch, which importing this module does not
     from r2snet.anchored import AnchoredTrainConfig, fit_anchored, predict
 
     cfg = run.cfg
     small = int(round(cfg.small_fraction * cfg.n_pool))
+    if "anchored_image" in cfg.methods:
+        t = time.monotonic()
+        x["head"], x["head_info"] = fit_anchored(x["a_pool"], AnchoredTrainConfig(seed=cfg.seed))
+        x["head_seconds"] = time.monotonic() - t
     for name, n, decodings in (("anchored", cfg.n_pool, (("anchored", "dual"), ("anchored_argmax", "argmax"))),
                                ("anchored_small", small, (("anchored_small", "dual"),))):
         wanted = [(m, d) for m, d in decodings if m in cfg.methods]
@@ -285,7 +292,10 @@ def _run_anchored(run: _EnvRun, x: dict) -> None:
             continue
         t = time.monotonic()
         train = x["a_pool"].subset(range(n))
-        head, info = fit_anchored(train, AnchoredTrainConfig(seed=cfg.seed))
+        if "head" in x and n == cfg.n_pool:  # fitted once for anchored_image too
+            head, info = x["head"], x["head_info"]
+        else:
+            head, info = fit_anchored(train, AnchoredTrainConfig(seed=cfg.seed))
         for method, decoding in wanted:
             # the dual threshold is chosen on the cross-validation's out-of-fold predictions,
             # the single label's on the training predictions (fit_anchored keeps only the first)
@@ -294,6 +304,25 @@ def _run_anchored(run: _EnvRun, x: dict) -> None:
             preds = predict(head, x["a_test"], decoding=decoding, operating_threshold=thr if decoding == "dual" else None)
             run.record(method, preds, thr, time.monotonic() - t, n_train=n, epochs=info["epochs"],
                        cv_map_full=info.get("cv_map_full"))
+
+
+def _run_anchored_image(run: _EnvRun, x: dict) -> None:
+    """The anchored head of ``_run_anchored`` plus the image branch trained on the pool."""
+    # lazy: loads torch, which importing this module does not
+    from r2snet.image_branch_training import (ImageBranchTrainConfig, branch_residuals, build_branch_data, fit_branch,
+                                              predict_branch)
+
+    t = time.monotonic()
+    bcfg = ImageBranchTrainConfig(seed=run.cfg.seed)
+    pool = build_branch_data(x["a_pool"], x["pool_data"].images, x["head"], bcfg.crop_hw, bcfg.context)
+    branch, info = fit_branch(pool, bcfg)
+    test = build_branch_data(x["a_test"], x["test_data"].images, x["head"], bcfg.crop_hw, bcfg.context)
+    thr = info["threshold"]
+    preds = predict_branch(branch_residuals(branch, test), test, decoding=info["decoding"],
+                           operating_threshold=thr if info["decoding"] == "dual" else None)
+    run.record("anchored_image", preds, thr, time.monotonic() - t + x["head_seconds"], epochs=info["epochs"],
+               decoding=info["decoding"], head_epochs=x["head_info"]["epochs"], cv_tp_at_bfd=info.get("cv_tp_at_bfd"),
+               train_loss=info["history"][-1:] or None)
 
 
 def _run_r2snet(run: _EnvRun, pretrained, x: dict) -> None:
@@ -351,9 +380,11 @@ def run_environment(env_name: str, cfg: YardstickConfig, tasknet, pretrained, lo
     bootstrap TP@BFD samples [B]})."""
     run = _prepare(env_name, cfg, tasknet, log)
     _run_nothing_learnt(run)
-    if {"anchored", "anchored_argmax", "anchored_small", "r2snet"} & set(cfg.methods):
+    if {"anchored", "anchored_argmax", "anchored_small", "anchored_image", "r2snet"} & set(cfg.methods):
         x = _r2snet_inputs(run, pretrained)
         _run_anchored(run, x)
+        if "anchored_image" in cfg.methods:
+            _run_anchored_image(run, x)
         if "r2snet" in cfg.methods:
             _run_r2snet(run, pretrained, x)
     _run_finetuned(run, tasknet)

@@ -1,0 +1,221 @@
+"""Training the anchored adapter's image branch (r2snet/image_branch.py) on a robot's pool.
+
+The anchored head is fitted first, as for the plain anchored adapter (``fit_anchored``); its
+residual is then a fixed offset, and the branch learns the rest of the class logit:
+
+    class logit = log p_open - log p_closed + r_class(head) + r_image(crop, meta)
+
+- **Rows:** the pool's proposals that lie on a door (IoU >= 0.5 with a GT door), target open /
+  closed; background proposals carry no class. The crops of every proposal are cut once
+  (``build_branch_data``) and reused by every epoch and fold.
+- **Augmentation:** horizontal flips of the crop (with the box mirrored) and photometric
+  jitter (a contrast factor and a per-channel offset per crop).
+- **Epochs and decoding** (``fit_branch``): ``folds``-fold cross-validation over the pool's
+  images; each candidate (epochs in ``epoch_grid``, 0 included = no branch; decoding single /
+  dual) is scored by TP@BFD on the pooled out-of-fold detections, the robot's operating-curve
+  figure; the best wins (the fewest epochs, then the dual decoding, among ties). The head used
+  in the folds is the one fitted on all of the pool (it is tiny and pulled toward zero; the
+  branch is what is cross-validated). The operating threshold is the F1 threshold of the
+  out-of-fold detections at the choice.
+
+Decoupled weight decay (AdamW) pulls the zero-initialised last layer back toward zero, i.e.
+toward the TaskNet's label.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from perception_common.runtime.rng import restores_torch_rng
+from perception_common.yardstick import Scored
+from r2snet.anchored import AnchoredData, AnchoredHead, decode_anchored
+from r2snet.anchored_decode import DECODINGS
+from r2snet.image_branch import CONTEXT, CROP_HW, ClassImageBranch, branch_meta, proposal_crops
+
+__all__ = ["ImageBranchTrainConfig", "BranchData", "build_branch_data", "train_branch", "branch_residuals",
+           "predict_branch", "fit_branch"]
+
+
+@dataclass
+class ImageBranchTrainConfig:
+    epochs: int | None = None  # None: chosen by cross-validation among ``epoch_grid``
+    epoch_grid: tuple[int, ...] = (0, 5, 10, 15)
+    decodings: tuple[str, ...] = DECODINGS  # candidates, chosen on the pool with the epochs
+    decoding: str = "dual"  # used when ``epochs`` is given
+    folds: int = 3
+    lr: float = 2e-3
+    weight_decay: float = 0.05
+    batch_size: int = 64
+    channels: tuple[int, int, int] = (16, 32, 32)
+    hidden: int = 32
+    dropout: float = 0.1
+    crop_hw: tuple[int, int] = CROP_HW
+    context: float = CONTEXT
+    flip: bool = True
+    jitter: float = 0.2  # contrast factor in 1 +- jitter, per-channel offset in +- jitter (normalised units)
+    nms_iou: float = 0.5
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        self.epoch_grid, self.decodings = tuple(self.epoch_grid), tuple(self.decodings)
+        self.channels, self.crop_hw = tuple(self.channels), tuple(self.crop_hw)
+        if not set(self.decodings) <= set(DECODINGS) or self.decoding not in DECODINGS:
+            raise ValueError(f"decodings must be among {DECODINGS}")
+
+    def new_branch(self) -> ClassImageBranch:
+        return ClassImageBranch(self.channels, self.hidden, self.dropout, self.crop_hw, self.context)
+
+
+@dataclass
+class BranchData:
+    """Per image: crops [N, k, 3, Hc, Wc], meta [N, k, N_META], the anchored head's residual
+    [N, k, 2], proposals [N, k, 7], valid [N, k], relabel [N, k] (0 bg, 1 closed, 2 open), samples."""
+
+    crops: torch.Tensor
+    meta: torch.Tensor
+    head_residual: torch.Tensor
+    proposals: torch.Tensor
+    valid: torch.Tensor
+    relabel: torch.Tensor
+    samples: list = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return int(self.proposals.shape[0])
+
+    def subset(self, idx: Sequence[int]) -> "BranchData":
+        ix = torch.as_tensor(list(idx), dtype=torch.long)
+        return BranchData(self.crops[ix], self.meta[ix], self.head_residual[ix], self.proposals[ix], self.valid[ix],
+                          self.relabel[ix], [self.samples[i] for i in ix.tolist()])
+
+
+@torch.no_grad()
+def build_branch_data(data: AnchoredData, images_u8: torch.Tensor, head: AnchoredHead,
+                      crop_hw: tuple[int, int] = CROP_HW, context: float = CONTEXT, batch_size: int = 32) -> BranchData:
+    """AnchoredData + its images (uint8 RGB [N, h, w, 3] at BFNet's size, ``R2SData.images``)
+    + the fitted head -> BranchData."""
+    # lazy: loads OpenCV, safetensors and tqdm, which importing this module does not
+    from r2snet.training import normalise
+
+    head.eval()
+    crops = [proposal_crops(normalise(images_u8[a:a + batch_size]), data.proposals[a:a + batch_size], crop_hw, context)
+             for a in range(0, len(data), batch_size)]
+    empty = torch.zeros((0, data.proposals.shape[1], 3, *crop_hw))
+    return BranchData(torch.cat(crops) if crops else empty, branch_meta(data.proposals), head(data.x), data.proposals,
+                      data.valid, data.relabel, list(data.samples))
+
+
+def _class_base(data: BranchData) -> torch.Tensor:
+    """The class logit without the branch [N, k]: the TaskNet's log-ratio + the head's residual."""
+    ratio = torch.log(data.proposals[..., 6] + 1e-12) - torch.log(data.proposals[..., 5] + 1e-12)
+    return ratio + data.head_residual[..., 1]
+
+
+def _augment(crops: torch.Tensor, meta: torch.Tensor, cfg: ImageBranchTrainConfig,
+             gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rows' crops [M, 3, Hc, Wc] and meta [M, N_META] -> mirrored (half of them) and jittered."""
+    m = len(crops)
+    if cfg.flip:
+        mirror = torch.rand(m, generator=gen) < 0.5
+        crops = torch.where(mirror[:, None, None, None], crops.flip(-1), crops)
+        meta = meta.clone()
+        meta[:, 2] = torch.where(mirror, 1.0 - meta[:, 2], meta[:, 2])  # cx
+    if cfg.jitter > 0:
+        gain = 1.0 + (torch.rand(m, 1, 1, 1, generator=gen) * 2 - 1) * cfg.jitter
+        offset = (torch.rand(m, 3, 1, 1, generator=gen) * 2 - 1) * cfg.jitter
+        crops = crops * gain + offset
+    return crops, meta
+
+
+@restores_torch_rng
+def train_branch(data: BranchData, epochs: int, cfg: ImageBranchTrainConfig,
+                 checkpoints: Sequence[int] = ()) -> tuple[ClassImageBranch, dict[int, dict], list[float]]:
+    """Train a fresh branch for ``epochs`` on the door proposals of ``data`` -> (branch in eval
+    mode, {epoch: state_dict} at every epoch in ``checkpoints`` (0: the untrained branch),
+    mean loss per epoch)."""
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    branch = cfg.new_branch()
+    rows = data.valid & (data.relabel > 0)
+    crops, meta, base = data.crops[rows], data.meta[rows], _class_base(data)[rows]
+    target = (data.relabel[rows] == 2).float()
+    if len(meta) > 1:
+        branch.mean.copy_(meta.mean(0))
+        branch.std.copy_(meta.std(0).clamp_min(1e-3))
+    opt = torch.optim.AdamW(branch.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    saved = {0: {k: v.clone() for k, v in branch.state_dict().items()}} if 0 in checkpoints else {}
+    history = []
+    for epoch in range(1, epochs + 1):
+        branch.train()
+        losses = []
+        for idx in torch.randperm(len(target), generator=gen).split(cfg.batch_size):
+            c, m = _augment(crops[idx], meta[idx], cfg, gen)
+            loss = F.binary_cross_entropy_with_logits(base[idx] + branch(c, m), target[idx])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            losses.append(float(loss.detach()))
+        history.append(float(np.mean(losses)) if losses else 0.0)
+        if epoch in checkpoints:
+            saved[epoch] = {k: v.clone() for k, v in branch.state_dict().items()}
+    branch.eval()
+    return branch, saved, history
+
+
+@torch.no_grad()
+def branch_residuals(branch: ClassImageBranch, data: BranchData, batch_size: int = 64) -> torch.Tensor:
+    """The adapter's whole residual [N, k, 2]: the head's, plus the branch's on the class."""
+    branch.eval()
+    extra = torch.cat([branch(data.crops[a:a + batch_size], data.meta[a:a + batch_size])
+                       for a in range(0, len(data), batch_size)]) if len(data) else torch.zeros(data.valid.shape)
+    return data.head_residual + torch.stack([torch.zeros_like(extra), extra], dim=-1)
+
+
+def predict_branch(residual: torch.Tensor, data: BranchData, nms_iou: float = 0.5, decoding: str = "dual",
+                   operating_threshold: float | None = None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(boxes, scores, labels) of every image after NMS, from its residual [N, k, 2]."""
+    res = residual.numpy()
+    out = []
+    for i, s in enumerate(data.samples):
+        d = decode_anchored(data.proposals[i].numpy(), res[i], data.valid[i].numpy(), s.width, s.height, nms_iou, 0.0,
+                            decoding, operating_threshold)
+        out.append((d.boxes, d.scores, d.labels))
+    return out
+
+
+def fit_branch(data: BranchData, cfg: ImageBranchTrainConfig) -> tuple[ClassImageBranch, dict]:
+    """Cross-validate the epochs and the decoding (unless ``cfg.epochs`` is set), train on all
+    of ``data`` and choose the F1 threshold -> (branch, info: "epochs", "decoding",
+    "threshold", "cv_tp_at_bfd" {"E/decoding": pooled out-of-fold TP@BFD}, "history")."""
+    n = len(data)
+    info: dict = {}
+    if cfg.epochs is None:
+        folds = max(2, min(cfg.folds, n))
+        order = np.random.default_rng(cfg.seed).permutation(n)
+        parts = [order[i::folds].tolist() for i in range(folds)]
+        grid = sorted(set(int(e) for e in cfg.epoch_grid))
+        oof = {e: torch.zeros(data.head_residual.shape) for e in grid}
+        for held in parts:
+            held_set = set(held)
+            _, saved, _ = train_branch(data.subset([i for i in range(n) if i not in held_set]), max(grid), cfg, grid)
+            held_data = data.subset(held)
+            for e in grid:
+                branch = cfg.new_branch()
+                branch.load_state_dict(saved[e])
+                oof[e][torch.as_tensor(held)] = branch_residuals(branch, held_data)
+        cv = {(e, d): Scored.of(predict_branch(oof[e], data, cfg.nms_iou, d), data.samples).tp_at_bfd_summary()
+              for e in grid for d in cfg.decodings}
+        epochs, decoding = max(cv, key=lambda c: (round(cv[c], 6), -c[0], c[1] == "dual"))
+        info["cv_tp_at_bfd"] = {f"{e}/{d}": round(float(v), 3) for (e, d), v in cv.items()}
+        thr_residual = oof[epochs]
+    else:
+        epochs, decoding, thr_residual = int(cfg.epochs), cfg.decoding, None
+    branch, _, history = train_branch(data, epochs, cfg)
+    if thr_residual is None:
+        thr_residual = branch_residuals(branch, data)
+    info.update(epochs=epochs, decoding=decoding, history=history,
+                threshold=Scored.of(predict_branch(thr_residual, data, cfg.nms_iou, decoding), data.samples).f1_threshold())
+    return branch, info

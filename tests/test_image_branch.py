@@ -1,0 +1,175 @@
+"""The anchored adapter's image branch (r2snet/image_branch.py): its crops, an untrained branch
+adds nothing, its tensors round-trip through safetensors, it trains on door proposals, and its
+ONNX export matches torch on a real frame."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load, save
+
+from fleet.sim.environment import load_environment
+from fleet.sim.render import render_frame
+from perception_common.samples import Sample
+from r2snet.adapters import load_refiner, state_from_bytes
+from r2snet.anchored import AnchoredData, AnchoredHead, AnchoredRefiner, N_FEATURES, anchored_residual, head_state
+from r2snet.export import TOLERANCE, example_proposals, export_adapter
+from r2snet.image_branch import ClassImageBranch, branch_from_state, branch_meta, branch_state, proposal_crops
+from r2snet.image_branch_training import ImageBranchTrainConfig, build_branch_data, fit_branch, train_branch
+from robot_agent.onnx_refiner import load_onnx_refiner
+
+
+def _trained_looking(module: torch.nn.Module, std: float = 0.3) -> torch.nn.Module:
+    """An untrained last layer is 0: give it weights, as training would."""
+    torch.manual_seed(1)
+    torch.nn.init.normal_(module.out.weight, std=std)
+    torch.nn.init.normal_(module.out.bias, std=std)
+    return module.eval()
+
+
+def _frame():
+    """A simulated frame and TaskNet-like proposals around its doors (plus clutter) [60, 7]."""
+    s = render_frame(load_environment("house1"), 100_000)
+    h, w = s.image.shape[:2]
+    rows = []
+    for (x0, y0, x1, y1), label in zip(s.boxes, s.labels):
+        for j in range(5):
+            p_open = 0.7 if label == 1 else 0.2
+            rows.append([(x0 + x1) / 2 / w + 0.01 * j, (y0 + y1) / 2 / h, (x1 - x0) / w, (y1 - y0) / h, 0.9 - 0.1 * j,
+                         (1 - p_open) * 0.98, p_open * 0.98])
+    p = np.concatenate([np.asarray(rows, np.float32).reshape(-1, 7), example_proposals(60, seed=3)[0]])[:60]
+    return s.image, np.clip(p, 0.0, 1.0).astype(np.float32)
+
+
+def test_crops_cut_the_enlarged_box():
+    # a horizontal ramp image: a crop's columns sample the ramp where the enlarged box lies
+    w = 160
+    ramp = torch.arange(w, dtype=torch.float32).expand(1, 3, 120, w).contiguous()
+    p = torch.tensor([[[0.5, 0.5, 0.25, 0.5, 0.9, 0.5, 0.4]]])
+    crop = proposal_crops(ramp, p, (8, 4), context=1.0)  # [1, 1, 3, 8, 4]
+    assert crop.shape == (1, 1, 3, 8, 4)
+    # the box spans x in [60, 100) px: 4 cells of 10 px, centres at 65, 75, 85, 95 (minus the half pixel)
+    np.testing.assert_allclose(crop[0, 0, 0, 0].numpy(), [64.5, 74.5, 84.5, 94.5], atol=1e-3)
+    wide = proposal_crops(ramp, p, (8, 4), context=1.3)
+    assert wide[0, 0, 0, 0, 0] < crop[0, 0, 0, 0, 0] and wide[0, 0, 0, 0, -1] > crop[0, 0, 0, 0, -1]  # the ring
+    # outside the image: zeros (the normalised mean colour)
+    out = proposal_crops(ramp, torch.tensor([[[1.2, 0.5, 0.1, 0.1, 0.9, 0.5, 0.4]]]), (8, 4))
+    assert float(out.abs().max()) == 0.0
+    # the mirrored box on the mirrored image is the mirrored crop
+    img = torch.randn(2, 3, 120, 160)
+    q = torch.rand(2, 5, 7) * torch.tensor([1, 1, 0.4, 0.4, 1, 1, 1])
+    m = q.clone()
+    m[..., 0] = 1 - m[..., 0]
+    torch.testing.assert_close(proposal_crops(img.flip(-1), m), proposal_crops(img, q).flip(-1), atol=1e-4, rtol=0)
+
+
+def test_untrained_branch_reproduces_the_anchored_detections():
+    """A zero last layer adds nothing: the adapter with an untrained branch gives the anchored
+    adapter's detections (bit for bit), with a trained-looking head; and a trained branch changes
+    the class only (the same boxes, ranked by P(door) in the single-label decoding)."""
+    image, proposals = _frame()
+    head = _trained_looking(AnchoredHead())
+    for decoding in ("argmax", "dual"):
+        state = head_state(head, 30, 0.2, 0.5, decoding)
+        plain = load_refiner(state)
+        untrained = load_refiner({**state, **branch_state(ClassImageBranch())})
+        assert untrained.branch is not None and plain.branch is None
+        a, b = plain.detect(image, proposals), untrained.detect(image, proposals)
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(x, y)
+    state = head_state(head, 30, 0.2, 0.5, "argmax")
+    trained = load_refiner({**state, **branch_state(_trained_looking(ClassImageBranch(), 3.0))})
+    (pb, ps, pl), (tb, ts, tl) = load_refiner(state).detect(image, proposals), trained.detect(image, proposals)
+    np.testing.assert_array_equal(pb, tb)
+    np.testing.assert_array_equal(ps, ts)
+    assert (pl != tl).any()
+
+
+def test_branch_state_round_trips_through_safetensors():
+    branch = _trained_looking(ClassImageBranch((8, 16, 16), 24, crop_hw=(32, 16), context=1.5))
+    branch.mean.copy_(torch.arange(6.0))
+    state = {**head_state(AnchoredHead(), 30, 0.2, 0.5), **branch_state(branch)}
+    back = state_from_bytes(save(state))
+    got = branch_from_state(back)
+    assert got.crop_hw == (32, 16) and got.context == 1.5 and got.hidden.out_features == 24
+    for (name, want), have in zip(branch.state_dict().items(), got.state_dict().values()):
+        torch.testing.assert_close(have, want, rtol=0, atol=0, msg=name)
+    refiner = AnchoredRefiner.from_state(back)
+    assert refiner.branch is not None and refiner.kind == "r2snet_anchored"
+    assert branch_from_state(head_state(AnchoredHead(), 30, 0.2, 0.5)) is None  # the plain anchored kind
+    bad = dict(back)
+    del bad["anchored.image.out.weight"]
+    with pytest.raises(ValueError, match="malformed image branch"):
+        load_refiner(bad)
+    bad = dict(back)
+    bad["anchored.image.out.bias"] = torch.tensor([float("nan")])
+    with pytest.raises(ValueError, match="non-finite"):
+        load_refiner(bad)
+
+
+def _toy_pool(n: int = 24, k: int = 4):
+    """Images whose door proposals are bright (open) or dark (closed) in their box, and a TaskNet
+    that always says closed: only the pixels tell the class."""
+    rng = np.random.default_rng(0)
+    images = np.full((n, 40, 60, 3), 128, np.uint8)
+    props = np.zeros((n, k, 7), np.float32)
+    relabel = np.zeros((n, k), np.int64)
+    samples = []
+    for i in range(n):
+        label = i % 2
+        images[i, 10:30, 20:35] = 230 if label else 20
+        for j in range(k):
+            props[i, j] = [27.5 / 60 + rng.normal(0, 0.01), 0.5, 15 / 60, 0.5, 0.9 - 0.1 * j, 0.7, 0.25]
+        relabel[i] = 1 + label
+        samples.append(Sample(images[i][:, :, ::-1].copy(), np.array([[20, 10, 35, 30]], np.float32), np.array([label]), f"s{i}"))
+    data = AnchoredData(torch.zeros((n, k, N_FEATURES)), None, torch.from_numpy(props), torch.ones((n, k), dtype=torch.bool),
+                        torch.from_numpy(relabel), samples)
+    return data, torch.from_numpy(images)
+
+
+def test_branch_learns_the_class_from_the_pixels():
+    data, images = _toy_pool()
+    cfg = ImageBranchTrainConfig(crop_hw=(16, 8), epoch_grid=(0, 30), folds=2, lr=1e-2, jitter=0.1, batch_size=16)
+    bdata = build_branch_data(data, images, AnchoredHead(), cfg.crop_hw, cfg.context)
+    assert bdata.crops.shape == (24, 4, 3, 16, 8) and float(bdata.head_residual.abs().max()) == 0.0
+    branch, _, history = train_branch(bdata, 30, cfg)
+    assert history[-1] < history[0]
+    r = branch(bdata.crops, bdata.meta)
+    is_open = bdata.relabel == 2
+    ratio = torch.log(bdata.proposals[..., 6]) - torch.log(bdata.proposals[..., 5])
+    assert ((ratio + r > 0) == is_open).float().mean() == 1.0  # every label right; the TaskNet had half
+    branch, info = fit_branch(bdata, cfg)  # cross-validated: training must win over no branch
+    assert info["epochs"] == 30 and info["decoding"] in ("argmax", "dual")
+    assert set(info["cv_tp_at_bfd"]) == {f"{e}/{d}" for e in (0, 30) for d in ("argmax", "dual")}
+    assert info["cv_tp_at_bfd"][f"30/{info['decoding']}"] > info["cv_tp_at_bfd"]["0/dual"]
+
+
+@pytest.mark.slow  # a full export (~15-30 s on 2 cores)
+def test_image_branch_export_matches_torch_on_a_real_frame(tmp_path):
+    head = _trained_looking(AnchoredHead())
+    state = {**head_state(head, 30, 0.2, 0.5), **branch_state(_trained_looking(ClassImageBranch(), 1.0))}
+    data = save(state)
+    report = export_adapter(data, tmp_path / "onnx" / "ib.onnx")
+    assert report.kind == "r2snet_anchored" and report.max_abs_diff["residual"] <= TOLERANCE
+    (tmp_path / "onnx" / "ib.onnx").rename(tmp_path / "onnx" / f"{report.adapter_sha256}.onnx")
+    image, proposals = _frame()
+    onnx_refiner = load_onnx_refiner(data, tmp_path / "onnx")
+    torch_refiner = AnchoredRefiner.from_state(load(data), precision="float32", nms_iou=0.5)
+    # the residual itself, on the frame's own crops (the branch's part included)
+    from r2snet.preprocess import preprocess_array
+    from r2snet.refine import pad_proposals
+
+    padded, _ = pad_proposals(proposals, 30)
+    x = preprocess_array([image], onnx_refiner.image_size)
+    got = onnx_refiner.session.run(["residual"], {"image": x, "proposals": padded[None]})[0]
+    with torch.inference_mode():
+        xt, pt = torch.from_numpy(x), torch.from_numpy(padded[None])
+        feats = torch_refiner.model.bfnet(xt)
+        want = torch_refiner.outputs(feats, pt, xt)["residual"].numpy()
+        plain = anchored_residual(torch_refiner.model, torch_refiner.head, None, xt, feats, pt).numpy()
+    assert np.abs(want - plain)[..., 1].max() > 0.1 and np.abs(want - plain)[..., 0].max() == 0  # the branch: class only
+    np.testing.assert_allclose(got, want, atol=TOLERANCE)
+    (gb, gs, gl), (wb, ws, wl) = onnx_refiner.detect(image, proposals), torch_refiner.detect(image, proposals)
+    np.testing.assert_allclose(gb, wb, atol=1e-3)
+    np.testing.assert_allclose(gs, ws, atol=1e-3)
+    np.testing.assert_array_equal(gl, wl)

@@ -294,6 +294,7 @@ def _run_anchored(run: _EnvRun, x: dict) -> None:
         train = x["a_pool"].subset(range(n))
         if "head" in x and n == cfg.n_pool:  # fitted once for anchored_image too
             head, info = x["head"], x["head_info"]
+            t -= x["head_seconds"]
         else:
             head, info = fit_anchored(train, AnchoredTrainConfig(seed=cfg.seed))
         for method, decoding in wanted:

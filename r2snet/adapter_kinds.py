@@ -5,7 +5,7 @@ their names. A file without the tensor is a plain R2SNet adapter (kind ``r2snet`
 |---|---|---|---|
 | ``r2snet`` | 0 | R2SNet MLPs + heads (or the whole model) | ``r2snet.refine.R2SNetRefiner`` |
 | ``recalibrated_tasknet`` | 1 | threshold, class bias, k | ``r2snet.recalibrated.RecalibratedTaskNet`` |
-| ``r2snet_anchored`` | 2 | the residual head + its threshold | ``r2snet.anchored.AnchoredRefiner`` (pre-trained R2SNet base) |
+| ``r2snet_anchored`` | 2 | the residual head + its threshold (+ optionally the image branch, ``anchored.image.*``) | ``r2snet.anchored.AnchoredRefiner`` (pre-trained R2SNet base) |
 
 Imports nothing of ``r2snet``: every kind's module and the loader (``r2snet.adapters``) read
 the codes from here.

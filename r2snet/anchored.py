@@ -28,7 +28,10 @@ Decoding (``decoding``):
   the detections it publishes hold every box once, with its more likely class.
 
 Only the head is adapted (about 800 parameters); BFNet and the descriptor networks stay the
-pre-trained ones, which the robot already has.
+pre-trained ones, which the robot already has. An adapter may also hold an image branch
+(r2snet/image_branch.py, tensors ``anchored.image.*``): a small CNN over each proposal's crop
+whose residual is added to the class logit (``anchored_residual``); without one the residual
+is the head's alone.
 """
 from __future__ import annotations
 

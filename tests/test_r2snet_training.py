@@ -344,6 +344,27 @@ def test_anchored_adaptation_and_its_kinds(tiny_world, pretrained):
     assert (d.scores >= rec.operating_threshold - 1e-6).all()
 
 
+def test_anchored_image_adaptation_trains_the_branch_inside_adapt(tiny_world, pretrained):
+    """The fleet worker's path (``adapt``) with method anchored_image: the adapter holds the
+    head and the branch, its epochs and decoding come from the pool's cross-validation, and it
+    loads as an anchored refiner with its branch."""
+    samples, fn = tiny_world
+    cfg = AdaptationConfig(method="anchored_image", k=16, threads=None, n_boot=50,
+                           anchored={"epoch_grid": (0, 2), "folds": 2},
+                           image_branch={"epoch_grid": (0, 2), "folds": 2, "crop_hw": (16, 8)})
+    res = adapt(samples, fn, cfg, pretrained=pretrained)
+    assert adapter_kind(res.state_dict) == "r2snet_anchored" and res.metrics["kind"] == "r2snet_anchored"
+    assert "anchored.image.out.weight" in res.state_dict and "anchored.hidden.weight" in res.state_dict
+    chosen = res.metrics["anchored"]["image_branch"]
+    assert chosen["epochs"] in (0, 2) and chosen["decoding"] in ("argmax", "dual")
+    assert set(chosen["cv_tp_at_bfd"]) == {f"{e}/{d}" for e in (0, 2) for d in ("argmax", "dual")}
+    assert res.timings["train_image_branch"] > 0
+    refiner = load_refiner(res.state_dict, pretrained)
+    assert refiner.branch is not None and refiner.branch.crop_hw == (16, 8) and refiner.decoding == chosen["decoding"]
+    assert refiner.operating_threshold == pytest.approx(res.metrics["anchored"]["threshold"])
+    assert res.heldout["adapted"][1] == pytest.approx(res.metrics["anchored"]["threshold"])
+
+
 def test_malformed_adapters_are_refused(pretrained):
     state = head_state(AnchoredHead(), 16, 0.3, 0.5)
     state["anchored.threshold"] = torch.tensor([float("nan")], dtype=torch.float64)

@@ -12,7 +12,8 @@ Per frame (shapes for one image, k proposals):
     image uint8 BGR [H, W, 3] --r2snet/preprocess.py--> [1, 3, h, w]
     proposals [N, 7] --top-k, pad--> [1, k, 7] (+ valid [k])
     onnxruntime -> r2snet: relabel [1, k, 3], rescore [1, k, 10], suppress [1, k, 2]
-                   anchored: residual [1, k, 2]
+                   anchored: residual [1, k, 2] (an image branch's proposal crops are cut
+                   inside the graph from the same image input, r2snet/image_branch.py)
     numpy decoding (r2snet/refine.py, r2snet/anchored_decode.py) -> NMS -> Detections
 
 The recalibrated TaskNet kind has no network: it runs as ``RecalibratedTaskNet`` from the

@@ -1,11 +1,11 @@
 """Adaptation time and gain: `r2snet.adaptation.adapt` on one simulated target environment with
 240 training images at k = 30 (plus a 25 % held-out share): the default anchored adapter, the
-paper's R2SNet adaptation with BFNet frozen (``fast``), and with ``--full`` the paper's full
+same with its image branch (``image``, method anchored_image), the paper's R2SNet adaptation with BFNet frozen (``fast``), and with ``--full`` the paper's full
 recipe (BFNet fine-tuned except stem and first stage; ~15 min on 2 cores).
 
     .venv/bin/python benchmarks/bench_adaptation.py [--env e1_dark_corridor] [--n 320]
         [--tasknet weights/tasknet_general.safetensors] [--pretrained weights/r2snet_pretrained.safetensors]
-        [--full] [--full-epochs 60] [--threads 2] [--json]
+        [--full] [--full-epochs 60] [--skip-image] [--skip-fast] [--threads 2] [--json]
 
 Prints wall seconds (target <= 180 s on 2 cores), CPU seconds, the held-out full-curve mAP of
 the TaskNet, the recalibrated TaskNet and each adapter (with the adapter's paired difference
@@ -45,6 +45,7 @@ def main() -> None:
     ap.add_argument("--full-epochs", type=int, default=60)
     ap.add_argument("--full", action="store_true", help="also the paper's full recipe (slow)")
     ap.add_argument("--skip-fast", action="store_true", help="skip the paper's frozen-BFNet adaptation")
+    ap.add_argument("--skip-image", action="store_true", help="skip the anchored adapter with its image branch")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true")
@@ -58,6 +59,8 @@ def main() -> None:
     fn = lambda imgs: tasknet.propose_topk(imgs, max(100, args.k))  # noqa: E731
     runs = {}
     variants = [("anchored", AdaptationConfig(k=args.k, threads=args.threads, seed=args.seed))]
+    if not args.skip_image:
+        variants.append(("image", AdaptationConfig(method="anchored_image", k=args.k, threads=args.threads, seed=args.seed)))
     if not args.skip_fast:
         variants.append(("fast", AdaptationConfig(method="r2snet", k=args.k, epochs=args.epochs, threads=args.threads, seed=args.seed)))
     if args.full:

@@ -75,7 +75,8 @@ def main() -> None:
                       "epochs": cfg.epochs, "train_bfnet": cfg.train_bfnet, "n_train": m["n_train"], "n_test": m["n_test"],
                       **{side: {k: round(m[side][k], 2) for k in ("map", "map_full", "tp", "fp", "bfd")}
                          for side in ("tasknet", "recalibrated", "adapted")},
-                      "vs_recal": [round(m["adapted"][k], 2) for k in ("vs_recal", "vs_recal_lo", "vs_recal_hi")]}
+                      "vs_recal": [round(m["adapted"][k], 2) for k in ("vs_recal", "vs_recal_lo", "vs_recal_hi")],
+                      "tp_at_bfd": {side: round(float(res.heldout[side][0].tp_at_bfd_summary()), 2) for side in ("recalibrated", "adapted")}}
         r = runs[name]
         out = sys.stderr if args.json else sys.stdout
         print(f"{name:>8}: {r['wall_s']:7.1f} s wall {r['cpu_s']:7.1f} s CPU  ({r['n_train']} train / {r['n_test']} held out, "
@@ -83,7 +84,8 @@ def main() -> None:
         print(f"          full-curve mAP: TaskNet {r['tasknet']['map_full']:.1f}, recalibrated {r['recalibrated']['map_full']:.1f}, "
               f"adapted {r['adapted']['map_full']:.1f} (vs recalibrated {r['vs_recal'][0]:+.1f} "
               f"[{r['vs_recal'][1]:+.1f}, {r['vs_recal'][2]:+.1f}]); BFD at the operating point: recalibrated "
-              f"{r['recalibrated']['bfd']:.1f}, adapted {r['adapted']['bfd']:.1f}", file=out)
+              f"{r['recalibrated']['bfd']:.1f}, adapted {r['adapted']['bfd']:.1f}; TP@BFD: recalibrated "
+              f"{r['tp_at_bfd']['recalibrated']:.1f}, adapted {r['tp_at_bfd']['adapted']:.1f}", file=out)
     if "full" in runs and "fast" in runs:
         for key in ("map", "map_full"):
             g_fast = runs["fast"]["adapted"][key] - runs["fast"]["recalibrated"][key]

@@ -145,3 +145,20 @@ def test_run_environment_on_a_few_frames(tmp_path, methods):
         assert 0 <= r["door_ap"] <= 100 and boots[f"{m}/tp_at_bfd"].shape == (50,)
         assert ("vs_recal_tp_at_bfd" in r) == (m != "recalibrated")
     assert res["oracle"]["class_accuracy"] == 100.0
+
+
+def test_anchored_image_on_a_few_frames(tmp_path):
+    """The image-branch adapter end to end on 8 + 8 rendered frames: recorded with its choice
+    of epochs and decoding (from the pool's cross-validation) and every curve figure."""
+    from cloud_tasknet.inference import ProposalModel
+    from fleet.experiments.yardstick import YardstickConfig, run_environment
+    from r2snet.model import load_pretrained
+
+    cfg = YardstickConfig(n_pool=8, n_test=8, n_boot=50, methods=("recalibrated", "anchored_image"), cache_dir=str(tmp_path),
+                          workers=1, out=str(tmp_path / "out"))
+    tasknet = ProposalModel.from_weights(cfg.tasknet, top_k=cfg.k)
+    res, boots = run_environment("e2_wood_apartment", cfg, tasknet, load_pretrained(None), log=lambda _: None)
+    r = res["anchored_image"]
+    assert r["epochs"] in (0, 5, 10, 15) and r["decoding"] in ("argmax", "dual") and len(r["cv_tp_at_bfd"]) == 8
+    assert 0 <= r["tp_at_bfd"] <= 100 and 0 <= r["class_accuracy"] <= 100 and "vs_recal_tp_at_bfd" in r
+    assert boots["anchored_image/tp_at_bfd"].shape == (50,) and "anchored" not in res

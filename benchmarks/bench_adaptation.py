@@ -1,6 +1,6 @@
 """Adaptation time and gain: `r2snet.adaptation.adapt` on one simulated target environment with
-240 training images at k = 30 (plus a 25 % held-out share): the default anchored adapter, the
-same with its image branch (``image``, method anchored_image), the paper's R2SNet adaptation with BFNet frozen (``fast``), and with ``--full`` the paper's full
+240 training images at k = 30 (plus a 25 % held-out share): the anchored adapter, the same
+with its image branch (``image``, method anchored_image, the default), the paper's R2SNet adaptation with BFNet frozen (``fast``), and with ``--full`` the paper's full
 recipe (BFNet fine-tuned except stem and first stage; ~15 min on 2 cores).
 
     .venv/bin/python benchmarks/bench_adaptation.py [--env e1_dark_corridor] [--n 320]
@@ -58,7 +58,7 @@ def main() -> None:
     tasknet = ProposalModel.from_weights(args.tasknet, top_k=max(100, args.k))
     fn = lambda imgs: tasknet.propose_topk(imgs, max(100, args.k))  # noqa: E731
     runs = {}
-    variants = [("anchored", AdaptationConfig(k=args.k, threads=args.threads, seed=args.seed))]
+    variants = [("anchored", AdaptationConfig(method="anchored", k=args.k, threads=args.threads, seed=args.seed))]
     if not args.skip_image:
         variants.append(("image", AdaptationConfig(method="anchored_image", k=args.k, threads=args.threads, seed=args.seed)))
     if not args.skip_fast:

@@ -8,10 +8,10 @@
 3. Fit the recalibrated TaskNet on the pool (class bias + F1 threshold, ``r2snet.recalibrated``):
    the floor every adapter must beat, and the detector the robot runs when none does.
 4. Adapt, by ``method``:
-   - ``"anchored"`` (default): the anchored residual head on the frozen pre-trained R2SNet
+   - ``"anchored"``: the anchored residual head on the frozen pre-trained R2SNet
      (``r2snet.anchored``), epochs chosen by cross-validation on the pool, dual decoding,
      operating threshold chosen on the pool's out-of-fold predictions; seconds of CPU;
-   - ``"anchored_image"``: the same head plus its image branch (``r2snet.image_branch``), a
+   - ``"anchored_image"`` (default): the same head plus its image branch (``r2snet.image_branch``), a
      small CNN over each proposal's crop that corrects the class; its epochs and the decoding
      (single / dual) chosen on the pool by cross-validated TP@BFD; about a CPU-minute;
    - ``"r2snet"``: the paper's R2SNet adaptation with L_R2S from the pre-trained weights
@@ -63,7 +63,7 @@ METHODS = ("anchored", "anchored_image", "r2snet")
 
 @dataclass
 class AdaptationConfig:
-    method: str = "anchored"  # see the module docstring
+    method: str = "anchored_image"  # see the module docstring
     k: int = 30  # proposals per image
     holdout: float = 0.25  # share of the robot's samples held out for the metrics
     split_seed: int = 0

@@ -52,7 +52,7 @@ class DemoConfig:
     r2snet_weights: str = setting("", 'pre-trained R2SNet; "" = weights/r2snet_pretrained.safetensors ($R2SNET_PRETRAINED)')
     workers: int = setting(1, "adaptation workers (`fleet worker` processes)")
     worker_torch_threads: int = setting(1, "torch threads of each worker; see AdaptationConfig.threads")
-    adaptation: dict = setting(factory=dict, help_text="AdaptationConfig overrides for every job ({}: the anchored adapter, r2snet/adaptation.py)")
+    adaptation: dict = setting(factory=dict, help_text="AdaptationConfig overrides for every job ({}: the anchored adapter with its image branch, r2snet/adaptation.py)")
     min_samples: int = setting(10, "the orchestrator refuses uploads with fewer labelled samples")
     k: int = setting(30, "TaskNet proposals per frame")
     out_dir: str = setting("fleet-data/demo", "the demo's registry, artifacts, logs and report (emptied first)")

@@ -1,11 +1,11 @@
 """Adaptation time and gain: `r2snet.adaptation.adapt` on one simulated target environment with
-240 training images at k = 30 (plus a 25 % held-out share): the default anchored adapter, the
-paper's R2SNet adaptation with BFNet frozen (``fast``), and with ``--full`` the R2SNet paper's full
+240 training images at k = 30 (plus a 25 % held-out share): the anchored adapter, the same
+with its image branch (``image``, method anchored_image, the default), the R2SNet paper's R2SNet adaptation with BFNet frozen (``fast``), and with ``--full`` the R2SNet paper's full
 recipe (BFNet fine-tuned except stem and first stage; ~15 min on 2 cores).
 
     .venv/bin/python benchmarks/bench_adaptation.py [--env e1_dark_corridor] [--n 320]
         [--tasknet weights/tasknet_general.safetensors] [--pretrained weights/r2snet_pretrained.safetensors]
-        [--full] [--full-epochs 60] [--threads 2] [--json]
+        [--full] [--full-epochs 60] [--skip-image] [--skip-fast] [--threads 2] [--json]
 
 Prints wall seconds (target <= 180 s on 2 cores), CPU seconds, the held-out full-curve mAP of
 the TaskNet, the recalibrated TaskNet and each adapter (with the adapter's paired difference
@@ -44,6 +44,7 @@ def main() -> None:
     ap.add_argument("--full-epochs", type=int, default=60)
     ap.add_argument("--full", action="store_true", help="also the R2SNet paper's full recipe (slow)")
     ap.add_argument("--skip-fast", action="store_true", help="skip the R2SNet paper's frozen-BFNet adaptation")
+    ap.add_argument("--skip-image", action="store_true", help="skip the anchored adapter with its image branch")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true")
@@ -56,7 +57,9 @@ def main() -> None:
     tasknet = ProposalModel.from_weights(args.tasknet, top_k=max(100, args.k))
     fn = lambda imgs: tasknet.propose_topk(imgs, max(100, args.k))  # noqa: E731
     runs = {}
-    variants = [("anchored", AdaptationConfig(k=args.k, threads=args.threads, seed=args.seed))]
+    variants = [("anchored", AdaptationConfig(method="anchored", k=args.k, threads=args.threads, seed=args.seed))]
+    if not args.skip_image:
+        variants.append(("image", AdaptationConfig(method="anchored_image", k=args.k, threads=args.threads, seed=args.seed)))
     if not args.skip_fast:
         variants.append(("fast", AdaptationConfig(method="r2snet", k=args.k, epochs=args.epochs, threads=args.threads, seed=args.seed)))
     if args.full:
@@ -71,7 +74,8 @@ def main() -> None:
                       "epochs": cfg.epochs, "train_bfnet": cfg.train_bfnet, "n_train": m["n_train"], "n_test": m["n_test"],
                       **{side: {k: round(m[side][k], 2) for k in ("map", "map_full", "tp", "fp", "bfd")}
                          for side in ("tasknet", "recalibrated", "adapted")},
-                      "vs_recal": [round(m["adapted"][k], 2) for k in ("vs_recal", "vs_recal_lo", "vs_recal_hi")]}
+                      "vs_recal": [round(m["adapted"][k], 2) for k in ("vs_recal", "vs_recal_lo", "vs_recal_hi")],
+                      "tp_at_bfd": {side: round(float(res.heldout[side][0].tp_at_bfd_summary()), 2) for side in ("recalibrated", "adapted")}}
         r = runs[name]
         out = sys.stderr if args.json else sys.stdout
         print(f"{name:>8}: {r['wall_s']:7.1f} s wall {r['cpu_s']:7.1f} s CPU  ({r['n_train']} train / {r['n_test']} held out, "
@@ -79,7 +83,8 @@ def main() -> None:
         print(f"          full-curve mAP: TaskNet {r['tasknet']['map_full']:.1f}, recalibrated {r['recalibrated']['map_full']:.1f}, "
               f"adapted {r['adapted']['map_full']:.1f} (vs recalibrated {r['vs_recal'][0]:+.1f} "
               f"[{r['vs_recal'][1]:+.1f}, {r['vs_recal'][2]:+.1f}]); BFD at the operating point: recalibrated "
-              f"{r['recalibrated']['bfd']:.1f}, adapted {r['adapted']['bfd']:.1f}", file=out)
+              f"{r['recalibrated']['bfd']:.1f}, adapted {r['adapted']['bfd']:.1f}; TP@BFD: recalibrated "
+              f"{r['tp_at_bfd']['recalibrated']:.1f}, adapted {r['tp_at_bfd']['adapted']:.1f}", file=out)
     if "full" in runs and "fast" in runs:
         for key in ("map", "map_full"):
             g_fast = runs["fast"]["adapted"][key] - runs["fast"]["recalibrated"][key]

@@ -43,6 +43,9 @@ from perception_common.transport.keys import check_id
 from perception_common.transport.zenoh_config import client_config, free_loopback_port
 from perception_common.weights_path import resolve_weights
 
+__all__ = ["DemoConfig", "demo_credentials", "DETECTORS", "FIGURES", "robot_result", "print_table",
+           "run_demo"]
+
 
 @dataclass
 class DemoConfig:
@@ -55,7 +58,7 @@ class DemoConfig:
     # two: a job is single-threaded, and with one worker the jobs ran one after the other while a core idled
     workers: int = setting(2, "adaptation workers (`fleet worker` processes)")
     worker_torch_threads: int = setting(1, "torch threads of each worker; see AdaptationConfig.threads")
-    adaptation: dict = setting(factory=dict, help_text="AdaptationConfig overrides for every job ({}: the anchored adapter, r2snet/adaptation.py)")
+    adaptation: dict = setting(factory=dict, help_text="AdaptationConfig overrides for every job ({}: the anchored adapter with its image branch, r2snet/adaptation.py)")
     min_samples: int = setting(10, "the orchestrator refuses uploads with fewer labelled samples")
     k: int = setting(30, "TaskNet proposals per frame")
     out_dir: str = setting("fleet-data/demo", "the demo's registry, artifacts, logs and report (emptied first)")

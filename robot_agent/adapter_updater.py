@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from perception_common.transport import keys, wire
+from perception_common.transport.entities import undeclare_all
 from robot_agent.adapter_cache import AdapterCache, AdapterSlot, Installed
 from robot_agent.adapter_fetch import AdapterFetchError, fetch_adapter
 from robot_agent.adapter_trust import UntrustedAdapter, trust_from_credentials
@@ -125,11 +126,7 @@ class AdapterUpdater:
         self._fetch_q.put(None)  # the caller has set stop_event: a fetch under way is cancelled
         if self._thread is not None:
             self._thread.join(timeout=15)
-        for e in reversed(self._entities):
-            try:
-                e.undeclare()
-            except Exception:
-                pass
+        undeclare_all(reversed(self._entities))
         self._entities.clear()
 
     # ------------------------------------------------------------------ adapters

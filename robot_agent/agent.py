@@ -32,6 +32,7 @@ from typing import Any
 
 from cloud_tasknet.client import TaskNetClient
 from perception_common.transport import keys, wire
+from perception_common.transport.entities import undeclare_all
 from robot_agent.adapter_updater import AdapterUpdater
 from robot_agent.agent_config import AgentConfig
 from robot_agent.agent_report import AgentReport
@@ -78,11 +79,7 @@ class Agent:
     def stop(self) -> None:
         self.stop_event.set()
         self.adapters.stop()
-        try:
-            if self._presence is not None:
-                self._presence.undeclare()
-        except Exception:
-            pass
+        undeclare_all([self._presence])
         self._presence = None
         self.report.stop()
         self.frame_loop.stop()

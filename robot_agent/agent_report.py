@@ -18,6 +18,7 @@ import numpy as np
 
 from perception_common.runtime import metrics
 from perception_common.transport import keys, wire
+from perception_common.transport.entities import undeclare_all
 from r2snet.recalibrated import recalibrated_detections
 from robot_agent.adapter_cache import Installed
 from robot_agent.adapter_updater import AdapterUpdater
@@ -77,11 +78,7 @@ class AgentReport:
         self._publish_health("stopped")
         if self._ros_pub is not None:
             self._ros_pub.close()
-        try:
-            if self._health_pub is not None:
-                self._health_pub.undeclare()
-        except Exception:
-            pass
+        undeclare_all([self._health_pub])
 
     # ------------------------------------------------------------------ frames
     def adapter_installed(self, adapter: Installed | None, frame_index: int) -> None:

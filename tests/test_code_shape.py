@@ -69,3 +69,43 @@ def test_the_walk_finds_long_definitions_nested_or_not(tmp_path):
     (tmp_path / "fleet" / "sim" / "render.py").write_text(f"def render_frame():\n{long_body}")
     assert offenders(tmp_path) == {"fleet/a.py:Short.method": MAX_FUNCTION_LINES + 1,
                                    "fleet/a.py:Long": 1 + 3 * (MAX_CLASS_LINES // 3 + 1) - 1}
+
+
+def _bound_names(tree: ast.Module) -> set[str]:
+    """Names a module binds at its top level (definitions, assignments, imports)."""
+    names = set()
+    for node in tree.body:
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            names.add(node.name)
+        elif isinstance(node, (ast.Import, ast.ImportFrom)):
+            names.update((a.asname or a.name).split(".")[0] for a in node.names)
+        elif isinstance(node, (ast.Assign, ast.AnnAssign)):
+            for target in node.targets if isinstance(node, ast.Assign) else [node.target]:
+                names.update(n.id for n in ast.walk(target) if isinstance(n, ast.Name))
+    return names
+
+
+def _declared_all(tree: ast.Module) -> list[str] | None:
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and any(isinstance(t, ast.Name) and t.id == "__all__" for t in node.targets):
+            return [e.value for e in node.value.elts]  # type: ignore[attr-defined]
+    return None
+
+
+def test_every_module_says_what_it_exports():
+    """Each module (package __init__ and __main__ aside) declares ``__all__``, and every name in
+    it exists there."""
+    missing, unbound = [], []
+    for package in PACKAGES:
+        for path in sorted((ROOT / package).rglob("*.py")):
+            rel = path.relative_to(ROOT).as_posix()
+            if path.name in ("__init__.py", "__main__.py") or rel.startswith("adapter_registry/migrations/"):
+                continue
+            tree = ast.parse(path.read_text(), filename=rel)
+            declared = _declared_all(tree)
+            if declared is None:
+                missing.append(rel)
+            else:
+                unbound += [f"{rel}:{name}" for name in declared if name not in _bound_names(tree)]
+    assert not missing, f"no __all__ in: {', '.join(missing)}"
+    assert not unbound, f"__all__ names what the module does not define: {', '.join(unbound)}"

@@ -58,11 +58,25 @@ def side_by_side(example: dict) -> np.ndarray:
     return np.concatenate([left, gap, right], axis=1)
 
 
-def robot_chart(robot: dict, path: Path) -> Path | None:
+def _pyplot():
+    """matplotlib.pyplot on the Agg backend (no display)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _saved(plt, fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def robot_chart(robot: dict, path: Path) -> Path | None:
+    plt = _pyplot()
 
     if not robot.get("tasknet"):
         return None
@@ -77,10 +91,7 @@ def robot_chart(robot: dict, path: Path) -> Path | None:
     ax.set_title(f"{robot['robot_id']} ({robot.get('environment')})", fontsize=9)
     ax.legend(fontsize=7)
     ax.tick_params(labelsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _saved(plt, fig, path)
 
 
 def curve_chart(robot: dict, path: Path) -> Path | None:
@@ -90,10 +101,7 @@ def curve_chart(robot: dict, path: Path) -> Path | None:
     series = [s for s in series if s[3] and s[3].get("bfd")]
     if not series:
         return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     fig, ax = plt.subplots(figsize=(4.6, 2.8), dpi=100)
     for key, label, color, curve in series:
@@ -110,17 +118,11 @@ def curve_chart(robot: dict, path: Path) -> Path | None:
     ax.set_title(f"{robot['robot_id']}: operating curve", fontsize=9)
     ax.legend(fontsize=6.5, loc="upper left")
     ax.tick_params(labelsize=7)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _saved(plt, fig, path)
 
 
 def fleet_chart(results: dict, path: Path) -> Path | None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     robots = [r for r in results["robots"] if r.get("tasknet")]
     if not robots:
@@ -132,10 +134,7 @@ def fleet_chart(results: dict, path: Path) -> Path | None:
     ax.set_xticks(x, [f"{r['robot_id']}\n{r.get('environment')}" for r in robots], fontsize=7)
     ax.set_ylabel("full-curve mAP (unseen frames)", fontsize=8)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _saved(plt, fig, path)
 
 
 def _fmt(d: dict | None, k: str) -> str:

@@ -34,10 +34,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from adapter_registry import DEFAULT_URL
 from fleet.services.adapter_listing import answer_versions
 from fleet.services.counters import Counters
-from fleet.services.registry_access import open_registry, open_signatures
+from fleet.services.registry_access import RegistryServiceConfig, open_registry, open_signatures
 from fleet.services.staging import clean_staging
 from fleet.services.upload_blobs import store_upload
 from fleet.services.uploads import UploadRefused, UploadStore
@@ -47,8 +46,9 @@ from perception_common.runtime import metrics
 from perception_common.runtime.signals import stop_on_signals
 from perception_common.transport import keys, wire
 from perception_common.transport.bundle import BundleError, Manifest
+from perception_common.transport.entities import undeclare_all
 from perception_common.transport.request import answer, query_payload
-from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT, open_client
+from perception_common.transport.zenoh_config import open_client
 
 __all__ = ["INTERNAL_MESSAGE", "OrchestratorConfig", "job_status_message", "Orchestrator", "run"]
 
@@ -59,10 +59,7 @@ INTERNAL_MESSAGE = "the orchestrator failed on this request; nothing was registe
 
 
 @dataclass
-class OrchestratorConfig:
-    router: str = setting(DEFAULT_ROUTER_ENDPOINT, "Zenoh router endpoint(s), comma-separated: failover order", repeatable=True)
-    registry_url: str = setting(DEFAULT_URL, "registry database URL (sqlite:///PATH or postgresql://...)")
-    artifact_root: str = setting("fleet-data/artifacts", 'a folder, or "registry" / a database URL: blobs in the database (no shared folder)')
+class OrchestratorConfig(RegistryServiceConfig):
     upload_root: str = setting("fleet-data/uploads", "folder of the uploads in progress (staging)")
     max_upload_mb: float = setting(512.0, "MiB of one upload in all")
     max_image_mb: float = setting(8.0, "MiB of one image file (refused at begin, from the manifest)")
@@ -153,18 +150,10 @@ class Orchestrator:
         self._stop.set()
         if self._poller is not None:
             self._poller.join(timeout=5)
-        for e in reversed(self._entities):
-            try:
-                e.undeclare()
-            except Exception:  # already gone with the session
-                pass
+        undeclare_all(reversed(self._entities))
         self._entities.clear()
         self._pool.shutdown(wait=True)
-        for p in self._publishers.values():
-            try:
-                p.undeclare()
-            except Exception:
-                pass
+        undeclare_all(self._publishers.values())
         self._publishers.clear()
         self.uploads.close()
         # the registry's connections: one engine per database URL per process

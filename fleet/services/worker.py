@@ -49,21 +49,21 @@ from typing import Any
 
 import numpy as np
 
-from adapter_registry import DEFAULT_URL
 from adapter_registry.errors import LeaseLost, NotFound
 from cloud_tasknet.client import RETRYABLE, TaskNetClient, TaskNetError
 from fleet.security.signatures import signer_from_settings
 from fleet.services import fault_points
 from fleet.services.fallback import Fallback, choose_fallback
 from fleet.services.gate import ADAPTER, Contender, decide
-from fleet.services.registry_access import open_registry, open_signatures
+from fleet.services.registry_access import RegistryServiceConfig, open_registry, open_signatures
 from fleet.services.upload_blobs import read_upload
 from perception_common.config import check_types, load_config, require, require_valid, setting
 from perception_common.runtime import metrics
 from perception_common.runtime.malloc import tune_malloc
 from perception_common.runtime.signals import stop_on_signals
 from perception_common.transport import keys, wire
-from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT, open_client
+from perception_common.transport.entities import undeclare_all
+from perception_common.transport.zenoh_config import open_client
 from perception_common.yardstick import Scored, bootstrap_weights
 from r2snet import adaptation
 from r2snet.adaptation import split_indices
@@ -85,10 +85,7 @@ PROPOSALS_IN_FLIGHT = 4
 
 
 @dataclass
-class WorkerConfig:
-    router: str = setting(DEFAULT_ROUTER_ENDPOINT, "Zenoh router endpoint(s), comma-separated: failover order", repeatable=True)
-    registry_url: str = setting(DEFAULT_URL, "registry database URL (sqlite:///PATH or postgresql://...)")
-    artifact_root: str = setting("fleet-data/artifacts", 'a folder, or "registry" / a database URL: blobs in the database (no shared folder)')
+class WorkerConfig(RegistryServiceConfig):
     worker_id: str = setting("", "this worker's id in the registry's leases (empty: <hostname>-<pid>)")
     lease_seconds: float = setting(60.0, "a claimed job whose heartbeat stops this long is another worker's to retry")
     heartbeat_s: float = setting(5.0, "renew the lease and write progress this often")
@@ -206,11 +203,7 @@ class Worker:
             log.warning("status publish failed: %s", e)
 
     def close(self) -> None:
-        for p in [self._presence, *self._publishers.values()]:
-            try:
-                p.undeclare()
-            except Exception:
-                pass
+        undeclare_all([self._presence, *self._publishers.values()])
         self._publishers.clear()
         self.signatures.close()
         if self._owns_store:

@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from perception_common.config import check_types, require, setting
 from perception_common.samples import Sample, validate_sample
 from perception_common.yardstick import bootstrap_weights
 from r2snet.adapters import load_refiner
@@ -64,42 +65,44 @@ METHODS = ("anchored", "anchored_image", "r2snet")
 
 @dataclass
 class AdaptationConfig:
-    method: str = "anchored_image"  # see the module docstring
-    k: int = 30  # proposals per image
-    holdout: float = 0.25  # share of the robot's samples held out for the metrics
-    split_seed: int = 0
-    epochs: int = 60
-    batch_size: int | None = None  # None: the reference's 8 below 120 training images, else 16
-    lr: float = 1e-3
-    flip: bool = True
-    heads: tuple[str, ...] = ("relabel", "rescore", "suppress")
-    rescore_loss: str = "l1"
-    suppress_rule: str = "paper"
-    train_bfnet: bool = False  # True: the R2SNet paper's full recipe (slow on a CPU)
-    conf_threshold: float = 0.5  # R2SNet rho_c
-    confidence: str = "argmax"  # or "expected"
-    tasknet_conf_threshold: float = 0.75
-    nms_iou: float = 0.5
-    proposal_batch: int = 16  # images per proposals_fn call
-    seed: int = 0
-    # torch intra-op threads, set by the entry point that runs one adaptation (`fleet r2snet
-    # adapt`, the benchmarks; a worker uses its own --torch-threads). None leaves torch's
-    # setting. 1 by default: on the shared 2-core machines 2 threads measured 2-9x more CPU time
-    # per step under load (threads spin-waiting).
-    threads: int | None = 1
-
-    n_boot: int = 1000  # bootstrap resamples of the held-out share (intervals, the gate's noise)
-    anchored: dict = field(default_factory=dict)  # AnchoredTrainConfig overrides
-    image_branch: dict = field(default_factory=dict)  # ImageBranchTrainConfig overrides (method anchored_image)
+    method: str = setting("anchored_image", "what is fitted (the module docstring)", choices=METHODS)
+    k: int = setting(30, "TaskNet proposals per image")
+    holdout: float = setting(0.25, "share of the robot's samples held out for the metrics and the gate")
+    split_seed: int = setting(0, "seed of the held-out split")
+    epochs: int = setting(60, "R2SNet training epochs (method r2snet)")
+    batch_size: int | None = setting(None, "images per step (none: the reference's 8 below 120 training images, else 16)")
+    lr: float = setting(1e-3, "learning rate (method r2snet)")
+    flip: bool = setting(True, "mirrored copies of the training images")
+    heads: tuple[str, ...] = setting(("relabel", "rescore", "suppress"), "R2SNet heads trained (method r2snet)",
+                                     choices=("relabel", "rescore", "suppress"))
+    rescore_loss: str = setting("l1", "rescore head loss: l1, or over (the reference's over-prediction-only)",
+                                choices=("l1", "over"))
+    suppress_rule: str = setting("paper", 'suppress target: paper, or cover (a GT covers >= 50 % of the box)',
+                                 choices=("paper", "cover"))
+    train_bfnet: bool = setting(False, "also train BFNet: the R2SNet paper's full recipe (slow on a CPU)")
+    conf_threshold: float = setting(0.5, "R2SNet rho_c (method r2snet)")
+    confidence: str = setting("argmax", "R2SNet detection score: argmax or expected", choices=("argmax", "expected"))
+    tasknet_conf_threshold: float = setting(0.75, "the TaskNet baseline's threshold (the R2SNet paper's rho_c)")
+    nms_iou: float = setting(0.5, "IoU above which non-maximum suppression drops the lower-scored box")
+    proposal_batch: int = setting(16, "images per TaskNet proposals call")
+    seed: int = setting(0, "training seed")
+    # 1 by default: on the shared 2-core machines 2 threads measured 2-9x more CPU time per step
+    # under load (threads spin-waiting).
+    threads: int | None = setting(1, "torch threads, set by the entry point of one adaptation (`fleet r2snet adapt`, "
+                                     "the benchmarks; a worker uses its --torch-threads); none: torch's setting")
+    n_boot: int = setting(1000, "bootstrap resamples of the held-out share (intervals, the gate's noise)")
+    anchored: dict = setting(factory=dict, help_text="AnchoredTrainConfig overrides")
+    image_branch: dict = setting(factory=dict, help_text="ImageBranchTrainConfig overrides (method anchored_image)")
 
     def __post_init__(self) -> None:
+        check_types(self)
         self.heads = tuple(self.heads)
-        if self.method not in METHODS:
-            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
-        if not 0.0 < self.holdout < 1.0:
-            raise ValueError(f"holdout must be in (0, 1), got {self.holdout}")
-        if self.k < 1 or self.epochs < 1:
-            raise ValueError("k and epochs must be >= 1")
+        require(self, "method", self.method in METHODS, f"must be one of {', '.join(METHODS)}")
+        require(self, "holdout", 0.0 < self.holdout < 1.0, "must lie in (0, 1)")
+        for name in ("k", "epochs", "proposal_batch", "n_boot"):
+            require(self, name, getattr(self, name) >= 1, "must be >= 1")
+        require(self, "batch_size", self.batch_size is None or self.batch_size >= 1, "must be >= 1 or none")
+        require(self, "threads", self.threads is None or self.threads >= 1, "must be >= 1 or none")
 
 
 @dataclass

@@ -30,6 +30,7 @@ from perception_common.config import (
     load_config,
     setting,
 )
+from r2snet.adaptation import AdaptationConfig
 from robot_agent.agent_config import AgentConfig
 
 # command words -> the config dataclass every one of whose fields is a flag of that command
@@ -44,8 +45,11 @@ COMMANDS = [
     (("experiments", "yardstick"), YardstickConfig),
     (("experiments", "anchored-prior"), AnchoredPriorConfig),
     (("r2snet", "pretrain"), PretrainConfig),
+    (("r2snet", "adapt"), AdaptationConfig),
 ]
 COMMAND_IDS = [" ".join(words) for words, _ in COMMANDS]
+# what a command needs besides its config's flags
+REQUIRED_ARGS = {("r2snet", "adapt"): ["samples/", "--out", "adapter.safetensors"]}
 
 
 def command_parser(words: tuple[str, ...]) -> argparse.ArgumentParser:
@@ -75,7 +79,8 @@ def test_a_file_of_every_field_rebuilds_the_config(words, cls, tmp_path) -> None
     defaults = cls()
     f = tmp_path / "config.json"
     f.write_text(json.dumps(dataclasses.asdict(defaults)))
-    assert config_from_args(cls, command_parser(words).parse_args(["--config", str(f)])) == defaults
+    argv = ["--config", str(f), *REQUIRED_ARGS.get(words, [])]
+    assert config_from_args(cls, command_parser(words).parse_args(argv)) == defaults
 
 
 def test_file_then_flags_round_trip(tmp_path) -> None:

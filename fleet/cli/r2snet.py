@@ -41,8 +41,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     a.add_argument("--tasknet", default="weights/tasknet_general.safetensors", help="TaskNet weights (in-process)")
     a.add_argument("--pretrained", default=None, help="R2SNet weights (default weights/r2snet_pretrained.safetensors)")
     a.add_argument("--out", required=True, help="adapter file to write (.safetensors; a .json lands beside it)")
-    add_config_flags(a, AdaptationConfig, skip=("heads",))
-    a.add_argument("--heads", nargs="+", default=None, choices=["relabel", "rescore", "suppress"])
+    add_config_flags(a, AdaptationConfig)
     a.set_defaults(func=_adapt)
 
     e = verbs.add_parser("export", help="write an adapter as ONNX (dynamic k), checked against torch")
@@ -75,7 +74,7 @@ def _adapt(args: argparse.Namespace) -> int:
     from r2snet.adaptation import AdaptationConfig, adapt, result_summary, save_adapter
 
     try:
-        cfg = config_from_args(AdaptationConfig, args, {"heads": tuple(args.heads) if args.heads else None})
+        cfg = config_from_args(AdaptationConfig, args)
         try:
             samples = read_samples(args.data, args.data_format)
         except SampleError as e:  # messages name files relative to the folder: say which folder

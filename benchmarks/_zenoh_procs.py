@@ -52,12 +52,12 @@ def start_responder(endpoint: str, responder_id: str, weights: str, *flags: str)
 
 ECHO_SCRIPT = r"""
 import signal, sys, threading, zenoh
-from perception_common.transport.zenoh_config import client_config
+from perception_common.transport.zenoh_config import open_client
 endpoint, key, size = sys.argv[1], sys.argv[2], int(sys.argv[3])
 reply = bytes(size)
 stop = threading.Event()
 signal.signal(signal.SIGTERM, lambda *_: stop.set())
-with zenoh.open(client_config(endpoint)) as s:
+with open_client(endpoint) as s:
     def on_query(q):
         q.reply(key, reply)
         q.drop()

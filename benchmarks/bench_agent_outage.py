@@ -16,14 +16,13 @@ import tempfile
 import time
 from pathlib import Path
 
-import zenoh
 from _zenoh_procs import weights_spec
 
 from fleet.services.supervisor import Supervisor
 from fleet.sim.environment import load_environment
 from fleet.sim.render import render_frame
 from perception_common.transport import keys, wire
-from perception_common.transport.zenoh_config import client_config, free_loopback_port
+from perception_common.transport.zenoh_config import free_loopback_port, open_client
 from robot_agent.agent import Agent
 from robot_agent.agent_config import AgentConfig
 from robot_agent.sources import SampleStream
@@ -58,7 +57,7 @@ def main() -> int:
         tn = sup.start("tasknet", ["--router", router, "--weights", weights, "--responder-id", "tn-bench",
                                    "--workers", "1", "--torch-threads", "1"], module="cloud_tasknet")
         sup.wait_for_line(tn, "serving", 120)
-        with zenoh.open(client_config(router)) as session:
+        with open_client(router) as session:
             sub = session.declare_subscriber(keys.detections("bench-bot"), on_det)
             cfg = AgentConfig(robot_id="bench-bot", router=router, environment=args.environment, k=30,
                               cache_dir=str(out / "cache"), health_interval_s=1.0,

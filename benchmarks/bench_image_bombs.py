@@ -22,7 +22,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import zenoh
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))  # the bomb makers (tests/image_bombs.py)
@@ -33,7 +32,7 @@ from image_bombs import FORMATS, header_bomb, png_bomb  # noqa: E402
 from perception_common.runtime import child_processes  # noqa: E402
 from perception_common.transport import keys, wire  # noqa: E402
 from perception_common.transport.bundle import bundle_from_files  # noqa: E402
-from perception_common.transport.zenoh_config import client_config, free_loopback_port  # noqa: E402
+from perception_common.transport.zenoh_config import free_loopback_port, open_client  # noqa: E402
 from robot_agent.onboarding import OnboardingClient, OnboardingError  # noqa: E402
 
 
@@ -92,7 +91,7 @@ def responder_run(endpoint: str, inputs: dict[str, bytes], big: bytes, rounds: i
         return "ok" if isinstance(msg, wire.ProposalsReply) else msg.code
 
     try:
-        with zenoh.open(client_config(endpoint)) as s:
+        with open_client(endpoint) as s:
             time.sleep(0.5)
             for _ in range(5):
                 assert ask(s, good) == "ok"
@@ -128,7 +127,7 @@ def orchestrator_run(endpoint: str, inputs: dict[str, bytes], big: bytes, rounds
             return e.code
 
     try:
-        with zenoh.open(client_config(endpoint)) as s:
+        with open_client(endpoint) as s:
             time.sleep(0.5)
             for i in range(3):
                 assert upload(s, small, f"warm{i}") == "accepted"

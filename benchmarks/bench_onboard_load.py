@@ -23,14 +23,13 @@ import threading
 import time
 from pathlib import Path
 
-import zenoh
 from _zenoh_procs import weights_spec
 
 from adapter_registry.opening import open_store
 from fleet.services.supervisor import Supervisor
 from fleet.sim.dataset import render_samples
 from perception_common.transport import keys
-from perception_common.transport.zenoh_config import client_config, free_loopback_port
+from perception_common.transport.zenoh_config import free_loopback_port, open_client
 from r2snet.model import default_pretrained_path
 from robot_agent.onboarding import OnboardingClient
 
@@ -74,7 +73,7 @@ def main() -> int:
                                                 "--torch-threads", "1"]) for w in range(args.workers)]
         for child, line in [(tn, "serving"), (orch, "orchestrator ready"), *[(w, "ready") for w in workers]]:
             sup.wait_for_line(child, line, 180)
-        sessions = [zenoh.open(client_config(router)) for _ in robots]  # one per robot, as on the robots
+        sessions = [open_client(router) for _ in robots]  # one per robot, as on the robots
         try:
             until = time.monotonic() + 30
             while not list(sessions[0].liveliness().get(keys.ORCHESTRATOR_PRESENCE, timeout=2)):

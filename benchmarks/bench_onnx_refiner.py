@@ -26,13 +26,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-import zenoh
 
 from cloud_tasknet.inference import ProposalModel
 from fleet.sim.environment import load_environment
 from perception_common.runtime import child_processes
 from perception_common.transport.router import open_router
-from perception_common.transport.zenoh_config import client_config, free_loopback_port
+from perception_common.transport.zenoh_config import free_loopback_port, open_client
 from robot_agent.adapter_cache import AdapterCache, CachedAdapter
 from robot_agent.agent import Agent
 from robot_agent.agent_config import AgentConfig
@@ -78,7 +77,7 @@ def child(args) -> int:
 
     cfg = AgentConfig(robot_id="bench", router=args.router, k=args.k, cache_dir=str(cache_dir), refiner=args.child,
                       precision="float32", tasknet_startup_wait_s=0, health_interval_s=1.0)
-    with zenoh.open(client_config(args.router, 5000)) as session:
+    with open_client(args.router, 5000) as session:
         agent = Agent(cfg, session, SameFrame(), tasknet=Replay()).start()
         try:
             refiner = agent.adapters.slot.for_frame().refiner

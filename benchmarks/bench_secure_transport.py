@@ -23,11 +23,10 @@ import time
 from pathlib import Path
 
 import _zenoh_procs as procs  # this script's folder is on sys.path when it runs
-import zenoh
 
 from fleet.security.credentials import identity_folder, init_fleet, issue
 from perception_common.transport import keys
-from perception_common.transport.zenoh_config import client_config, free_loopback_port
+from perception_common.transport.zenoh_config import free_loopback_port, open_client
 
 
 def start_router(endpoint: str, credentials: str | None):
@@ -44,7 +43,7 @@ def measure(mode: str, root: Path | None, reps: int, restarts: int) -> dict:
         opens = []
         for role, ident in (("responder", "t1"), ("robot", "r1"), ("observer", "o")):
             t = time.perf_counter()
-            sessions.append(zenoh.open(client_config(endpoint, 5000, cred(role, ident))))
+            sessions.append(open_client(endpoint, 5000, cred(role, ident)))
             opens.append((time.perf_counter() - t) * 1000)
         server, robot, observer = sessions
         reply = b"r" * 4096

@@ -40,7 +40,7 @@ from fleet.services.supervisor import Supervisor
 from fleet.sim.environment import TARGET_ENVIRONMENTS, load_environment
 from perception_common.config import check_types, require, require_valid, setting
 from perception_common.transport.keys import check_id
-from perception_common.transport.zenoh_config import client_config, free_loopback_port
+from perception_common.transport.zenoh_config import free_loopback_port, open_client
 from perception_common.weights_path import resolve_weights
 
 __all__ = ["DemoConfig", "demo_credentials", "DETECTORS", "FIGURES", "robot_result", "print_table",
@@ -355,7 +355,6 @@ def _wait_for_robots(plan: _Plan, sup: Supervisor, agents: dict, infra: set[str]
 def _run_fleet(plan: _Plan, watch: _JobWatch, phases: dict) -> tuple[bool, dict]:
     """Start the router, the services and the robots, wait for the robots, stop everything
     -> (timed out, the robots that failed: {robot id: process})."""
-    import zenoh
 
     from perception_common.transport import keys
 
@@ -364,7 +363,7 @@ def _run_fleet(plan: _Plan, watch: _JobWatch, phases: dict) -> tuple[bool, dict]
         r = sup.start("router", ["router", "--listen", plan.router, *plan.cred("router")])
         sup.wait_for_line(r, "listening", 30)
         plan.log(f"router on {plan.router}")
-        with zenoh.open(client_config(plan.router, credentials=plan.creds.get("demo"))) as session:
+        with open_client(plan.router, credentials=plan.creds.get("demo")) as session:
             sub = session.declare_subscriber("fleet/robot/*/job/status", watch.on_status)
             infra = _start_services(plan, sup)
             _wait_presence(session, keys.TASKNET_PRESENCE_PATTERN, 120, sup, infra)

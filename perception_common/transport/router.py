@@ -29,6 +29,7 @@ def open_router(listen_endpoint: str | list[str] | None = None, credentials: str
     zenoh_config.router_config_json. The caller must close it."""
     import zenoh
 
+    # router_config: multicast scouting and gossip off, explicit endpoints (the loopback rule)
     return zenoh.open(router_config(listen_endpoint, credentials, access_control, connect, lease_ms))
 
 

@@ -68,7 +68,9 @@ def _as_det(p: Any, where: str) -> _Det:
     return d
 
 
-def _as_gt(g: Any, where: str) -> _GT:
+def as_ground_truth(g: Any, where: str) -> _GT:
+    """A Sample or (boxes, labels[, difficult]) -> checked arrays (boxes [n, 4], labels [n],
+    difficult [n]); ValueError naming ``where``."""
     if hasattr(g, "boxes") and hasattr(g, "labels"):
         boxes, labels, difficult = g.boxes, g.labels, getattr(g, "difficult", None)
     elif isinstance(g, (tuple, list)) and len(g) in (2, 3):
@@ -88,7 +90,7 @@ def prepare(predictions: Sequence, ground_truth: Sequence, drop_images_without_g
     if len(predictions) != len(ground_truth):
         raise ValueError(f"{len(predictions)} prediction entries but {len(ground_truth)} ground-truth images")
     dets = [_as_det(p, f"image {i}") for i, p in enumerate(predictions)]
-    gts = [_as_gt(g, f"image {i}") for i, g in enumerate(ground_truth)]
+    gts = [as_ground_truth(g, f"image {i}") for i, g in enumerate(ground_truth)]
     if drop_images_without_gt:
         keep = [i for i, g in enumerate(gts) if len(g.labels) > 0]
         dets, gts = [dets[i] for i in keep], [gts[i] for i in keep]
@@ -350,6 +352,6 @@ def proposal_metrics(proposals: Sequence[np.ndarray], samples: Sequence, conf_th
 __all__ = [
     "IOU_THRESHOLD", "NMS_IOU", "TASKNET_CONF_THRESHOLD", "NUM_CLASSES",
     "voc_ap_all_point", "coco_ap_101_point", "precision_recall_curve", "average_precision", "tp_fp_bfd", "evaluate",
-    "apply_nms", "detections_from_proposals", "detection_metrics", "proposal_metrics",
+    "as_ground_truth", "apply_nms", "detections_from_proposals", "detection_metrics", "proposal_metrics",
     "ClassFlags", "class_match_flags", "IndicatorFlags", "indicator_flags", "INDICATOR_KINDS", "prepare",
 ]

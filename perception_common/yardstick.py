@@ -50,6 +50,7 @@ from perception_common.metrics import (
     IOU_THRESHOLD,
     ClassFlags,
     IndicatorFlags,
+    as_ground_truth,
     class_match_flags,
     indicator_flags,
     prepare,
@@ -343,9 +344,9 @@ def door_scored(predictions: Sequence, ground_truth: Sequence, iou_threshold: fl
         boxes, scores = _one_per_box(p[0], p[1])
         preds.append((boxes, scores, np.zeros(len(boxes), np.int64)))
     gts = []
-    for g in ground_truth:
-        boxes, difficult = (g.boxes, getattr(g, "difficult", None)) if hasattr(g, "boxes") else (g[0], (*g[2:3], None)[0])
-        gts.append((boxes, np.zeros(len(np.asarray(boxes).reshape(-1, 4)), np.int64), difficult))
+    for i, g in enumerate(ground_truth):
+        gt = as_ground_truth(g, f"image {i}")
+        gts.append((gt.boxes, np.zeros(len(gt.boxes), np.int64), gt.difficult))
     return Scored.of(preds, gts, iou_threshold)
 
 

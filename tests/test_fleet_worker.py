@@ -44,6 +44,7 @@ KIND_CODE = {"r2snet_anchored": 2, "recalibrated_tasknet": 1}
 
 class _FakeRefiner:
     operating_threshold = 0.5
+    recalibration = None  # the Refiner protocol's: none carried
 
     def __init__(self, quality: int, kind: str):
         self.quality, self.kind = quality, kind

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any
 
 import numpy as np
 
@@ -25,6 +24,7 @@ from perception_common.yardstick import Scored
 from r2snet.anchored_decode import decode_tasknet_dual
 from r2snet.evaluation import detections
 from r2snet.recalibrated import Recalibration
+from r2snet.refiner_protocol import Refiner
 
 __all__ = ["SINGLE", "DUAL", "LABELS", "dual_detections", "dual_state", "Fallback", "choose_fallback"]
 
@@ -75,7 +75,7 @@ class Fallback:
         return {"name": self.name, "label": LABELS[self.name], "pool_tp_at_bfd": self.pool_tp_at_bfd}
 
 
-def choose_fallback(recal_refiner: Any, pool: Sequence, pool_props: Sequence[np.ndarray], test: Sequence,
+def choose_fallback(recal_refiner: Refiner, pool: Sequence, pool_props: Sequence[np.ndarray], test: Sequence,
                     test_props: Sequence[np.ndarray], single_heldout: Contender | None = None) -> Fallback:
     """The best nothing-learnt detector on the pool (see the module docstring) and its
     contender on the held-out share. ``recal_refiner``: the job's recalibrated TaskNet (its
@@ -86,8 +86,8 @@ def choose_fallback(recal_refiner: Any, pool: Sequence, pool_props: Sequence[np.
     single = single_heldout or Contender(Scored.of(detections(recal_refiner, test, test_props), test),
                                          float(recal_refiner.operating_threshold), recal_refiner.kind)
     single = replace(single, label=LABELS[SINGLE])
-    recal = getattr(recal_refiner, "recalibration", None)
-    if not isinstance(recal, Recalibration) or not len(pool):
+    recal = recal_refiner.recalibration
+    if recal is None or not len(pool):
         return Fallback(SINGLE, single, pool_figs)
     # as deployed: the second-class copies ranked just below the operating (F1) threshold
     thr = Scored.of(dual_detections(pool_props, pool, recal), pool).f1_threshold()

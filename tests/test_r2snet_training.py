@@ -128,6 +128,8 @@ def fake_tasknet(samples_by_id: dict, seed: int = 0):
                 for _ in range(6):
                     j = rng.normal(0, 2.0, 4)
                     x0, y0, x1, y1 = b + j
+                    x0, x1 = min(x0, x1), max(x0, x1, min(x0, x1) + 1.0)  # a jitter never flips a box
+                    y0, y1 = min(y0, y1), max(y0, y1, min(y0, y1) + 1.0)
                     conf = float(rng.uniform(0.3, 0.95))
                     wrong = rng.random() < 0.5
                     cls = 1 - lab if wrong else lab

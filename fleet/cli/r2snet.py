@@ -59,6 +59,12 @@ def _pretrain(args: argparse.Namespace) -> int:
     from fleet.pipelines.r2snet_pretrain import PretrainConfig, command_line, run_pretrain
 
     cfg = config_or_usage_error(PretrainConfig, args)
+    import torch
+
+    from perception_common.runtime.malloc import tune_malloc
+
+    tune_malloc()  # process-wide settings belong to the entry point, not to run_pretrain
+    torch.set_num_threads(cfg.threads)
     try:
         run_pretrain(cfg, command=command_line())
     except (FileNotFoundError, ValueError) as e:

@@ -49,7 +49,6 @@ from fleet.sim.dataset import general_samples
 from fleet.sim.environment import GENERAL_SEGMENTS
 from perception_common.config import check_types, require, setting
 from perception_common.metrics import proposal_metrics
-from perception_common.runtime.malloc import tune_malloc
 
 __all__ = ["STAGES", "PretrainConfig", "save_proposals", "load_proposals", "Stages", "make_folds",
            "run_pretrain", "command_line"]
@@ -414,13 +413,10 @@ def _export(run: _Run, data, command: str, t_all: float) -> dict:
 
 
 def run_pretrain(cfg: PretrainConfig, command: str = "", log: Log = print) -> dict:
-    """Run (or resume) the pipeline; returns the metadata written beside the weights."""
-    import torch
-
+    """Run (or resume) the pipeline; returns the metadata written beside the weights. Torch's
+    threads and the allocator are the caller's to set (fleet/cli/r2snet.py does)."""
     from r2snet.model import R2SNetConfig
 
-    tune_malloc()
-    torch.set_num_threads(cfg.threads)
     run = _open_run(cfg, log)
     t_all = time.monotonic()
     by_seg = _render_general(run)

@@ -21,6 +21,7 @@ ALLOWED: dict[str, set[str]] = {
     "robot_agent": {"perception_common", "r2snet", "cloud_tasknet.client"},
     "fleet.sim": {"perception_common"},
     "fleet.security": {"perception_common"},
+    "fleet.labelling": {"fleet.sim", "perception_common"},
     "fleet.pipelines": {"fleet.sim", "cloud_tasknet", "r2snet", "perception_common"},
     "fleet.experiments": {"fleet.sim", "cloud_tasknet", "r2snet", "perception_common"},
     "fleet.services": {"fleet.security", "adapter_registry", "cloud_tasknet.client", "r2snet", "perception_common"},

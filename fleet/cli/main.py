@@ -26,6 +26,7 @@ NOUNS: dict[str, tuple[str, str]] = {
     "router": ("fleet.cli.router", "run a Zenoh router on loopback"),
     "credentials": ("fleet.cli.credentials", "fleet CA, per-process identities and the router's access rules"),
     "r2snet": ("fleet.cli.r2snet", "pre-train and adapt R2SNet"),
+    "samples": ("fleet.cli.samples", "choose recorded frames to label, export them with pre-labels, import the labels"),
     "experiments": ("fleet.cli.experiments", "the R2SNet paper's experiments on simulated environments"),
     "registry": ("adapter_registry.cli", "query and manage the adapter registry"),
     "orchestrator": ("fleet.cli.orchestrator", "run the onboarding orchestrator"),

@@ -17,7 +17,11 @@ from fleet.cli.router import RouterConfig
 from fleet.demo.run import DemoConfig
 from fleet.experiments.anchored_prior import AnchoredPriorConfig
 from fleet.experiments.paper import ExperimentConfig
+from fleet.experiments.selection import SelectionExperimentConfig
 from fleet.experiments.yardstick import YardstickConfig
+from fleet.labelling.export import ExportConfig
+from fleet.labelling.importing import ImportConfig
+from fleet.labelling.selection import SelectionConfig
 from fleet.pipelines.r2snet_pretrain import PretrainConfig
 from fleet.services.orchestrator import OrchestratorConfig
 from fleet.services.worker import WorkerConfig
@@ -44,12 +48,17 @@ COMMANDS = [
     (("experiments", "run"), ExperimentConfig),
     (("experiments", "yardstick"), YardstickConfig),
     (("experiments", "anchored-prior"), AnchoredPriorConfig),
+    (("experiments", "selection"), SelectionExperimentConfig),
+    (("samples", "select"), SelectionConfig),
+    (("samples", "export"), ExportConfig),
+    (("samples", "import"), ImportConfig),
     (("r2snet", "pretrain"), PretrainConfig),
     (("r2snet", "adapt"), AdaptationConfig),
 ]
 COMMAND_IDS = [" ".join(words) for words, _ in COMMANDS]
 # what a command needs besides its config's flags
-REQUIRED_ARGS = {("r2snet", "adapt"): ["samples/", "--out", "adapter.safetensors"]}
+REQUIRED_ARGS = {("r2snet", "adapt"): ["samples/", "--out", "adapter.safetensors"], ("samples", "select"): ["recording/"],
+                 ("samples", "export"): ["recording/"], ("samples", "import"): ["annotations.xml"]}
 
 
 def command_parser(words: tuple[str, ...]) -> argparse.ArgumentParser:

@@ -23,9 +23,9 @@ ALLOWED: dict[str, set[str]] = {
     "fleet.security": {"perception_common"},
     "fleet.labelling": {"fleet.sim", "perception_common"},
     "fleet.pipelines": {"fleet.sim", "cloud_tasknet", "r2snet", "perception_common"},
-    "fleet.experiments": {"fleet.sim", "cloud_tasknet", "r2snet", "perception_common"},
+    "fleet.experiments": {"fleet.sim", "fleet.labelling", "cloud_tasknet", "r2snet", "perception_common"},
     "fleet.services": {"fleet.security", "adapter_registry", "cloud_tasknet.client", "r2snet", "perception_common"},
-    "fleet.demo": {"fleet.services", "fleet.security", "fleet.sim", "r2snet", "perception_common"},
+    "fleet.demo": {"fleet.services", "fleet.security", "fleet.sim", "fleet.labelling", "r2snet", "perception_common"},
     "fleet.cli": {"*"},
     "fleet": {"*"},  # fleet/__init__.py and fleet/__main__.py
 }

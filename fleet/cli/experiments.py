@@ -1,10 +1,13 @@
-"""`fleet experiments run|yardstick|anchored-prior`.
+"""`fleet experiments run|yardstick|selection|anchored-prior`.
 
 - ``run``: the R2SNet paper's Table I, Fig. 4 and head ablation on simulated target environments
   (fleet/experiments/paper.py). Markdown tables, PNG plots and results.json land in ``--out``.
 - ``yardstick``: every method against the recalibrated TaskNet over the full curve, with
   bootstrap intervals, operating points and ceilings (fleet/experiments/yardstick.py);
   yardstick.json and yardstick.md land in ``--out``.
+- ``selection``: a 100-frame pool plus 60 frames chosen by uncertainty against plus 120 random
+  ones, on TP@BFD and full-curve mAP with paired intervals, over the targets and 3 seeds
+  (fleet/experiments/selection.py); selection.json lands in ``--out``.
 - ``anchored-prior``: pre-trains the anchored head on many domain-randomised buildings and
   scores it on held-out ones against the untrained head (fleet/experiments/anchored_prior.py).
 
@@ -41,6 +44,14 @@ def register(parser: argparse.ArgumentParser) -> None:
                    help="run nothing: combine finished runs on the same frames (later ones override a method) into --out")
     p.add_argument("--json", action="store_true", help="print the results as one JSON document on stdout")
     p.set_defaults(func=_yardstick)
+
+    from fleet.experiments.selection import SelectionExperimentConfig
+
+    p = verbs.add_parser("selection", help="frames chosen by uncertainty vs twice as many random ones, added to a small pool")
+    add_config_flags(p, SelectionExperimentConfig)
+    p.add_argument("--quick", action="store_true", help="one environment and seed, small pool and test set (same structure)")
+    p.add_argument("--json", action="store_true", help="print the results as one JSON document on stdout")
+    p.set_defaults(func=_selection)
 
     # lazy: loads torch (only `fleet experiments` registers this)
     from fleet.experiments.anchored_prior import AnchoredPriorConfig
@@ -95,6 +106,31 @@ def _yardstick(args: argparse.Namespace) -> int:
     (Path(cfg.out) / "yardstick.md").write_text(markdown(doc) + "\n")
     if args.json:
         print(json.dumps(doc, indent=2, default=str))
+    return 0
+
+
+def _selection(args: argparse.Namespace) -> int:
+    from fleet.experiments.paper import stderr_log
+    from fleet.experiments.selection import (
+        SelectionExperimentConfig,
+        markdown,
+        quick_selection_config,
+        run_selection_experiment,
+    )
+
+    cfg = config_or_usage_error(SelectionExperimentConfig, args)
+    if args.quick:
+        cfg = quick_selection_config(cfg)
+    import torch
+
+    torch.set_num_threads(1)  # the figures do not depend on it; 1 thread keeps a shared machine usable
+    try:
+        doc = run_selection_experiment(cfg, stderr_log if args.json else print)
+    except (FileNotFoundError, ValueError) as e:  # missing weights, unknown or bad environment files
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    (Path(cfg.out) / "selection.md").write_text(markdown(doc) + "\n")
+    print(json.dumps(doc, indent=2, default=str) if args.json else markdown(doc))
     return 0
 
 

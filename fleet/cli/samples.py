@@ -19,10 +19,11 @@ from pathlib import Path
 
 from fleet.cli.config_flags import config_or_usage_error
 from fleet.labelling.errors import LabellingError
-from fleet.labelling.export import ExportConfig
-from fleet.labelling.importing import ImportConfig
-from fleet.labelling.selection import SELECTION_FILE, SelectionConfig
+from fleet.labelling.export import ExportConfig, export_task
+from fleet.labelling.importing import ImportConfig, import_task
+from fleet.labelling.selection import SELECTION_FILE, SelectionConfig, read_selection, select_recording
 from perception_common.config import add_config_flags
+from perception_common.recording import RecordingError, read_recording
 
 __all__ = ["register"]
 
@@ -53,8 +54,6 @@ def _bad(e: LabellingError) -> int:
 
 
 def _select(args: argparse.Namespace) -> int:
-    from fleet.labelling.selection import select_recording
-
     cfg = config_or_usage_error(SelectionConfig, args)
     try:
         doc = select_recording(args.recording, cfg)
@@ -70,10 +69,6 @@ def _select(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from fleet.labelling.export import export_task
-    from fleet.labelling.selection import read_selection
-    from perception_common.recording import RecordingError, read_recording
-
     cfg = config_or_usage_error(ExportConfig, args)
     try:
         try:
@@ -89,8 +84,6 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _import(args: argparse.Namespace) -> int:
-    from fleet.labelling.importing import import_task
-
     cfg = config_or_usage_error(ImportConfig, args)
     images = cfg.images or str(Path(args.file).parent / "images")
     try:

@@ -3,7 +3,10 @@ recalibrated TaskNet, adapter: TP@BFD and full-curve mAP with their intervals, T
 each one's operating point), which one each robot runs and why, per-robot charts (the operating
 curve: TP against BFD for the three; the operating-point bars) and example frames with
 TaskNet+NMS boxes next to the adapter's (like the R2SNet paper's Fig. 2). Plain HTML with PNG images
-beside it; no network resources.
+beside it; no network resources. With more than one round (``fleet demo --rounds 2``), a table of
+each robot's rounds: what it ran, its TP@BFD and full-curve mAP on the same unseen frames and the
+gain over the round before, and what the round's labelling did (frames selected, pre-labels
+corrected, frames uploaded).
 
 Imports: cv2 and matplotlib load inside the functions that draw, only when a report is written.
 """
@@ -17,7 +20,7 @@ import numpy as np
 
 from perception_common import CLASS_NAMES
 
-__all__ = ["draw_boxes", "side_by_side", "robot_chart", "curve_chart", "fleet_chart", "write_report"]
+__all__ = ["draw_boxes", "side_by_side", "robot_chart", "curve_chart", "fleet_chart", "rounds_table", "write_report"]
 
 _SERIES = (("tasknet", "TaskNet @0.75", "#bbbbbb"), ("recalibrated", "recalibrated TaskNet", "#777777"),
            ("adapted", "adapted", "#2b7bba"))
@@ -147,6 +150,31 @@ def _ci(d: dict | None, key: str = "map_full") -> str:
     return f"{d[key]:.1f} [{_fmt(d, key + '_lo')}, {_fmt(d, key + '_hi')}]"
 
 
+def _gain(v) -> str:
+    return "" if v is None else f" ({v:+.1f})"
+
+
+def rounds_table(gains: list[dict]) -> str:
+    """The HTML table of every robot's rounds (fleet/demo/rounds.py ``round_gains``)."""
+    if not gains:
+        return ""
+    rows = ["<h2>Rounds</h2><p>Each round on the same unseen frames: the detector each robot runs after it "
+            "(a later round's version runs only when the gate promoted it), TP@BFD and full-curve mAP with the gain "
+            "over the round before; a later round's frames were selected from the robot's recorded operation and "
+            "labelled by the simulated labeller (the simulator's truth correcting the robot's pre-labels).</p>",
+            "<table><tr><th>robot</th><th>round</th><th>version</th><th>runs</th><th>gate</th><th>TP@BFD (gain)</th>"
+            "<th>full mAP (gain)</th><th>recorded</th><th>selected</th><th>pre-labels corrected</th><th>uploaded</th></tr>"]
+    for g in sorted(gains, key=lambda g: (g["robot_id"], g["round"])):
+        lab = g.get("labelling") or {}
+        rows.append(f"<tr><td>{html.escape(g['robot_id'])}</td><td>{g['round']}</td><td>{g.get('version') or '-'}</td>"
+                    f"<td>{html.escape(str(g.get('runs') or '-'))}</td><td>{html.escape(str(g.get('gate') or '-'))}</td>"
+                    f"<td>{_fmt(g, 'tp_at_bfd')}{_gain(g.get('gain_tp_at_bfd'))}</td>"
+                    f"<td>{_fmt(g, 'map_full')}{_gain(g.get('gain_map_full'))}</td>"
+                    + "".join(f"<td>{lab.get(k, '-')}</td>" for k in ("recorded", "selected"))
+                    + f"<td>{lab.get('corrections', '-')} of {lab.get('prelabels', '-')}</td><td>{lab.get('uploaded', '-')}</td></tr>")
+    return "\n".join(rows) + "</table>"
+
+
 def write_report(results: dict, folder: str | Path) -> Path:
     """Write ``folder/index.html`` (+ PNGs, + results.json). Returns the HTML path."""
     import cv2
@@ -178,6 +206,7 @@ def write_report(results: dict, folder: str | Path) -> Path:
                       + "".join(f"<td>{_fmt(r.get(key), k)}</td>" for k in ("tp", "fp", "bfd")) for key, _, _ in _SERIES)
             + f"<td>{_fmt(tm, 'adaptation_s')}</td><td>{_fmt(tm, 'onboarding_to_champion_s')}</td></tr>")
     parts.append("</table>")
+    parts.append(rounds_table(results.get("round_gains", [])))
     chart = fleet_chart(results, folder / "fleet_map.png")
     if chart:
         parts.append(f"<h2>Fleet</h2><img src='{chart.name}'>")

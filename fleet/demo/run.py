@@ -13,6 +13,14 @@
    operating points, and the timings (``--json``: one JSON document on
    stdout, progress on stderr), and writes ``out_dir/report/index.html``.
 
+With ``rounds`` 2 or more, each later round (fleet/demo/rounds.py): every robot runs
+``record_frames`` frames of its operation with its champion and records them (``fleet agent
+--record DIR``); ``select_frames`` of them are chosen (``select_strategy``), exported with the
+robot's detections as pre-labels, labelled by the simulated labeller (the simulator's truth) and
+read back; the robot uploads them again (a second onboarding: a new job, a new version that
+must pass the gate) and evaluates the same unseen frames as in round 1, so the report shows
+each round's gain.
+
 Every process is stopped at the end, on error and on Ctrl-C (``fleet.services.supervisor``).
 
 Secure by default (``secure``): the demo creates a fresh fleet CA in ``out_dir/credentials``,
@@ -35,10 +43,13 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from fleet.demo.rounds import RoundPlan, label_round, round_gains
+from fleet.labelling.selection import STRATEGIES
 from fleet.security.credentials import identity_folder, init_fleet, issue
 from fleet.services.supervisor import Supervisor
 from fleet.sim.environment import TARGET_ENVIRONMENTS, load_environment
 from perception_common.config import check_types, require, require_valid, setting
+from perception_common.runtime import child_processes
 from perception_common.transport.keys import check_id
 from perception_common.transport.zenoh_config import free_loopback_port, open_client
 from perception_common.weights_path import resolve_weights
@@ -68,10 +79,16 @@ class DemoConfig:
     report: bool = setting(True, "write the HTML report under <out_dir>/report")
     robot_prefix: str = setting("robot", "robot ids are <robot_prefix>1, <robot_prefix>2, ...")
     secure: bool = setting(True, "mutual TLS + access control + signed adapters (--no-secure: plain TCP, for debugging)")
+    rounds: int = setting(1, "1: onboard and adapt once; 2+: then record, select, label (simulated) and upload again, per round")
+    record_frames: int = setting(150, "later rounds: frames of operation each robot records (what the frames are selected from)")
+    select_frames: int = setting(60, "later rounds: recorded frames selected, labelled and uploaded")
+    select_strategy: str = setting("uncertainty", "later rounds: how the frames are selected (fleet samples select)", choices=STRATEGIES)
+    upload_union: bool = setting(True, "later rounds upload the round-1 pool with the new frames (--no-upload-union: the new frames only)")
 
     def __post_init__(self) -> None:
         check_types(self)
-        for name in ("robots", "onboard_samples", "workers", "worker_torch_threads", "min_samples", "k"):
+        for name in ("robots", "onboard_samples", "workers", "worker_torch_threads", "min_samples", "k", "rounds",
+                     "record_frames", "select_frames"):
             require(self, name, getattr(self, name) >= 1, "must be >= 1")
         for name in ("eval_frames", "examples"):
             require(self, name, getattr(self, name) >= 0, "must be >= 0")
@@ -79,6 +96,8 @@ class DemoConfig:
             require(self, name, getattr(self, name) > 0, "must be > 0")
         require(self, "environments", all(isinstance(e, str) and e for e in self.environments), "must be a list of names or files")
         require_valid(self, "robot_prefix", lambda v: check_id(f"{v}1", "robot id"))
+        require(self, "select_strategy", self.select_strategy in STRATEGIES, f"must be one of {', '.join(STRATEGIES)}")
+        require(self, "select_frames", self.select_frames <= self.record_frames, "must be at most record_frames")
 
 
 def _log(msg: str, as_json: bool) -> None:
@@ -89,7 +108,7 @@ def _fresh(out: Path) -> None:
     """The demo's own data only (registry, artifacts, uploads, caches, logs, report)."""
     for name in ("registry.db", "registry.db-wal", "registry.db-shm"):
         (out / name).unlink(missing_ok=True)
-    for name in ("artifacts", "uploads", "agents", "logs", "robots", "report", "credentials"):
+    for name in ("artifacts", "uploads", "agents", "logs", "robots", "report", "credentials", "recordings", "labelling"):
         shutil.rmtree(out / name, ignore_errors=True)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -176,8 +195,22 @@ def print_table(results: dict) -> None:
             print(f"{'':10} why: {r['gate_reason']}")
     print("Full-curve mAP (VOC AP@0.5 x100 after NMS) on frames each robot never uploaded; TP / FP / BFD in % of "
           "ground-truth doors at each detector's operating threshold (TaskNet 0.75; the others chosen on the robot's pool).")
+    for line in _round_lines(results.get("round_gains", [])):
+        print(line)
     if results.get("report"):
         print(f"report: {results['report']}")
+
+
+def _round_lines(gains: list[dict]) -> list[str]:
+    """Each robot's rounds: what it runs and its TP@BFD and full-curve mAP, with the gain over the round before."""
+    num = lambda v: "-" if v is None else f"{v:.1f}"  # noqa: E731
+    gain = lambda v: "" if v is None else f" ({v:+.1f})"  # noqa: E731
+    lines = ["Per round (what each robot runs, on the same unseen frames):"] if gains else []
+    for g in gains:
+        lines.append(f"  round {g['round']} {g['robot_id']:10} v{g['version'] or '-'} {str(g['runs'] or '-'):22} "
+                     f"gate {str(g['gate'] or '-'):9} TP@BFD {num(g['tp_at_bfd'])}{gain(g['gain_tp_at_bfd'])}  "
+                     f"full mAP {num(g['map_full'])}{gain(g['gain_map_full'])}")
+    return lines
 
 
 class _BadConfig(Exception):
@@ -201,7 +234,16 @@ def _check_inputs(config: DemoConfig) -> tuple[list[str], Path]:
     r2s = Path(config.r2snet_weights) if config.r2snet_weights else default_pretrained_path()
     if not r2s.is_file():
         raise _BadConfig(f"pre-trained R2SNet not found: {r2s} (run `fleet r2snet pretrain`, or pass --r2snet-weights)")
+    if config.rounds > 1 and not agent_records():
+        raise _BadConfig("--rounds 2 records each robot's operation with `fleet agent --record DIR`, which this "
+                         "agent does not offer")
     return envs, r2s
+
+
+def agent_records() -> bool:
+    """Whether `fleet agent` takes ``--record DIR`` (the later rounds need it)."""
+    p = child_processes.run([sys.executable, "-m", "fleet", "agent", "--help"], capture_output=True, text=True, timeout=120)
+    return p.returncode == 0 and "--record " in p.stdout
 
 
 @dataclass
@@ -237,6 +279,10 @@ class _Plan:
     @property
     def store_args(self) -> list[str]:
         return ["--registry-url", self.registry, "--artifact-root", str(self.out / "artifacts")]
+
+    def report_path(self, robot: str, round_no: int) -> Path:
+        """The agent report of ``robot`` after round ``round_no`` (round 1: <robot>.json)."""
+        return self.out / "robots" / (f"{robot}.json" if round_no == 1 else f"{robot}.round{round_no}.json")
 
     def cred(self, name: str) -> list[str]:
         return ["--credentials", self.creds[name]] if self.creds else []
@@ -317,21 +363,67 @@ def _start_services(plan: _Plan, sup: Supervisor) -> set[str]:
     return {"router", "tasknet", "orchestrator"} | {f"worker{w + 1}" for w in range(config.workers)}
 
 
+def _agent(plan: _Plan, sup: Supervisor, name: str, rid: str, env: str, report: Path, args: list[str]):
+    """One `fleet agent` process for robot ``rid`` on its simulated camera, as ``name``."""
+    return sup.start(name, ["agent", "--robot", rid, *plan.common, "--source", "sim", "--environment", env,
+                            "--k", str(plan.config.k), "--cache-dir", str(plan.out / "agents"), "--report", str(report),
+                            *args, *plan.cred(rid)])
+
+
+def _eval_seed(i: int) -> int:
+    """The first frame seed of robot i's unseen evaluation frames (the same in every round)."""
+    return 1_000_000 + 10_000 * i
+
+
+def _evaluating(plan: _Plan, i: int, onboard: str) -> list[str]:
+    """An agent's flags for one round: upload ``onboard``, wait for the job's champion, evaluate."""
+    config = plan.config
+    return ["--seed", str(_eval_seed(i)), "--onboard", onboard, "--frames", str(config.eval_frames),
+            "--wait-champion-s", str(config.timeout_s), "--waiting-fps", str(config.waiting_fps),
+            "--examples", str(config.examples)]
+
+
 def _start_robots(plan: _Plan, sup: Supervisor) -> dict:
     """One `fleet agent` per robot: onboarding, waiting for its champion, then evaluating."""
-    config = plan.config
     agents = {}
     for i, (rid, env) in enumerate(plan.robots):
-        agents[rid] = sup.start(rid, [
-            "agent", "--robot", rid, *plan.common, "--source", "sim", "--environment", env,
-            "--seed", str(1_000_000 + 10_000 * i), "--onboard", f"sim:{config.onboard_samples}",
-            "--onboard-seed", str(10_000 * i), "--frames", str(config.eval_frames),
-            "--wait-champion-s", str(config.timeout_s), "--waiting-fps", str(config.waiting_fps),
-            "--k", str(config.k),
-            "--cache-dir", str(plan.out / "agents"), "--report", str(plan.out / "robots" / f"{rid}.json"),
-            "--examples", str(config.examples), *plan.cred(rid)])
+        agents[rid] = _agent(plan, sup, rid, rid, env, plan.report_path(rid, 1),
+                             [*_evaluating(plan, i, f"sim:{plan.config.onboard_samples}"), "--onboard-seed", str(10_000 * i)])
         plan.log(f"{rid} started ({env})")
     return agents
+
+
+def _failed(agents: dict) -> dict:
+    return {rid: c for rid, c in agents.items() if c.proc.returncode not in (0, None)}
+
+
+def _later_round(plan: _Plan, sup: Supervisor, infra: set[str], round_no: int) -> tuple[bool, dict, dict]:
+    """Round ``round_no`` >= 2: every robot records its operation with its champion, the frames
+    are selected and labelled (fleet/demo/rounds.py), and every robot uploads them and
+    evaluates again -> (timed out, {robot: what the labelling did}, the round's agents)."""
+    config = plan.config
+    recording = {rid: plan.out / "recordings" / f"{rid}.round{round_no}" for rid, _ in plan.robots}
+    recorders = {rid: _agent(plan, sup, f"{rid}-record{round_no}", rid, env, plan.out / "robots" / f"{rid}.record{round_no}.json",
+                             ["--seed", str(_eval_seed(i) + 1_000_000 * round_no), "--frames", str(config.record_frames),
+                              "--record", str(recording[rid])])
+                 for i, (rid, env) in enumerate(plan.robots)}
+    plan.log(f"round {round_no}: {len(recorders)} robots recording {config.record_frames} frames of operation each")
+    if _wait_for_robots(plan, sup, recorders, infra):
+        return True, {}, {}
+    for c in _failed(recorders).values():
+        raise RuntimeError(f"{c.name} exited with {c.proc.returncode}:\n{c.tail()}")
+    labelling, agents = {}, {}
+    for i, (rid, env) in enumerate(plan.robots):
+        done = label_round(recording[rid], plan.out / "labelling" / f"{rid}.round{round_no}",
+                           RoundPlan(env, config.select_frames, config.select_strategy, config.upload_union,
+                                     config.onboard_samples, 10_000 * i))
+        labelling[rid] = done
+        plan.log(f"{rid}: {done['selected']} of {done['recorded']} recorded frames selected ({done['strategy']}), "
+                 f"{done['corrections']} of the {done['prelabels']} pre-labels corrected by the simulated labeller; "
+                 f"uploading {done['uploaded']} frames")
+        agents[rid] = _agent(plan, sup, f"{rid}-round{round_no}", rid, env, plan.report_path(rid, round_no),
+                             _evaluating(plan, i, done["upload"]))
+    return _wait_for_robots(plan, sup, agents, infra), labelling, agents
 
 
 def _wait_for_robots(plan: _Plan, sup: Supervisor, agents: dict, infra: set[str]) -> bool:
@@ -352,9 +444,10 @@ def _wait_for_robots(plan: _Plan, sup: Supervisor, agents: dict, infra: set[str]
     return False
 
 
-def _run_fleet(plan: _Plan, watch: _JobWatch, phases: dict) -> tuple[bool, dict]:
-    """Start the router, the services and the robots, wait for the robots, stop everything
-    -> (timed out, the robots that failed: {robot id: process})."""
+def _run_fleet(plan: _Plan, watch: _JobWatch, phases: dict, rounds: list[dict]) -> tuple[bool, dict]:
+    """Start the router, the services and the robots, wait for the robots (every round: each
+    one's jobs and labelling appended to ``rounds``), stop everything -> (timed out, the robots
+    that failed: {robot id: process})."""
 
     from perception_common.transport import keys
 
@@ -372,31 +465,51 @@ def _run_fleet(plan: _Plan, watch: _JobWatch, phases: dict) -> tuple[bool, dict]
             plan.log(f"TaskNet responder, orchestrator and {plan.config.workers} worker(s) up")
             agents = _start_robots(plan, sup)
             timed_out = _wait_for_robots(plan, sup, agents, infra)
+            rounds.append({"round": 1, "jobs": dict(watch.jobs)})
+            for round_no in range(2, plan.config.rounds + 1):
+                if timed_out or _failed(agents):
+                    break
+                phases[f"round{round_no}_start_s"] = round(plan.elapsed(), 2)
+                timed_out, labelling, agents = _later_round(plan, sup, infra, round_no)
+                rounds.append({"round": round_no, "jobs": dict(watch.jobs), "labelling": labelling})
             sub.undeclare()
             phases["robots_done_s"] = round(plan.elapsed(), 2)
-        failed = {rid: c for rid, c in agents.items() if c.proc.returncode not in (0, None) and not timed_out}
+        failed = {} if timed_out else _failed(agents)
         for rid, c in failed.items():
             _log(f"{rid} exited with {c.proc.returncode}:\n{c.tail()}", plan.as_json)
     return timed_out, failed
 
 
-def _results(plan: _Plan, jobs: dict, phases: dict, timed_out: bool) -> dict:
-    """The demo's results: every robot's line (robot_result), the registry's job timings and,
-    with ``report``, the HTML report."""
-    phases["stopped_s"] = round(plan.elapsed(), 2)
-    results = {"wall_s": round(plan.elapsed(), 2), "timed_out": timed_out, "phases": phases, "router": plan.router,
-               "secure": bool(plan.creds), "config": asdict(plan.config),
-               "robots": [], "logs": str(plan.out / "logs"), "report": None}
+def _round_robots(plan: _Plan, round_no: int, jobs: dict) -> list[dict]:
+    """Every robot's line (robot_result) after round ``round_no``."""
+    out = []
     for rid, env in plan.robots:
-        path = plan.out / "robots" / f"{rid}.json"
+        path = plan.report_path(rid, round_no)
         summary = json.loads(path.read_text()) if path.is_file() else {"robot_id": rid, "environment": env}
         job = jobs.get(rid)
         if job is not None and job.get("state") == "succeeded":
             m = job.get("metrics") or {}
             job = {**job, "seconds": job.get("seconds")}
             job.setdefault("metrics", m)
-        results["robots"].append(robot_result(summary, job))
+        out.append(robot_result(summary, job))
+    return out
+
+
+def _results(plan: _Plan, rounds: list[dict], phases: dict, timed_out: bool) -> dict:
+    """The demo's results: every robot's line (robot_result) after the last round, the
+    registry's job timings, with more than one round each round's lines and gains, and, with
+    ``report``, the HTML report."""
+    phases["stopped_s"] = round(plan.elapsed(), 2)
+    results = {"wall_s": round(plan.elapsed(), 2), "timed_out": timed_out, "phases": phases, "router": plan.router,
+               "secure": bool(plan.creds), "config": asdict(plan.config),
+               "robots": [], "logs": str(plan.out / "logs"), "report": None}
+    per_round = [{"round": rd["round"], "robots": _round_robots(plan, rd["round"], rd["jobs"]),
+                  **({"labelling": rd["labelling"]} if "labelling" in rd else {})} for rd in rounds]
+    results["robots"] = per_round[-1]["robots"] if per_round else _round_robots(plan, 1, {})
     _fill_job_seconds(results, plan.registry, str(plan.out / "artifacts"))
+    if plan.config.rounds > 1:
+        results["rounds"] = per_round
+        results["round_gains"] = round_gains(per_round)
     if plan.config.report:
         from fleet.demo.report import write_report
 
@@ -416,21 +529,23 @@ def run_demo(config: DemoConfig, as_json: bool = False) -> int:
     plan = _Plan.fresh(config, as_json, t_start, envs, r2s)
     watch = _JobWatch(plan)
     phases: dict[str, float] = {}
+    rounds: list[dict] = []
     with _signals_end_demo():
         try:
-            timed_out, failed = _run_fleet(plan, watch, phases)
+            timed_out, failed = _run_fleet(plan, watch, phases, rounds)
         except KeyboardInterrupt:
             print("\ninterrupted: stopping every demo process", file=sys.stderr)
             return 130
         except Exception as e:
             print(f"error: demo failed: {type(e).__name__}: {e}\nlogs: {plan.out / 'logs'}", file=sys.stderr)
             return 1
-    results = _results(plan, watch.jobs, phases, timed_out)
+    results = _results(plan, rounds, phases, timed_out)
     if as_json:
         print(json.dumps(results, indent=1, default=float))
     else:
         print_table(results)
-    ok = not failed and not timed_out and all(r["eval_frames"] for r in results["robots"])
+    ok = (not failed and not timed_out and len(rounds) == config.rounds
+          and all(r["eval_frames"] for rd in results.get("rounds", [results]) for r in rd["robots"]))
     return 0 if ok else 1
 
 

@@ -29,6 +29,7 @@ import numpy as np
 
 from cloud_tasknet.inference import ProposalModel
 from fleet.experiments.yardstick import curve_figures
+from fleet.labelling.embeddings import embed_images
 from fleet.labelling.selection import STRATEGIES, SelectionConfig, frame_uncertainty, select_indices
 from fleet.sim.dataset import load_or_render
 from fleet.sim.environment import TARGET_ENVIRONMENTS, load_environment
@@ -127,8 +128,6 @@ def _choose(fr: _Frames, cfg: SelectionExperimentConfig, seed: int, head, thresh
                        for i, d in zip(cand, dets)])
     emb = None
     if cfg.strategy in ("diverse", "uncertainty+diverse"):
-        from fleet.labelling.embeddings import embed_images
-
         emb = embed_images(fr.train[i].image for i in cand)
     chosen, _ = select_indices(cfg.strategy, cfg.n_selected, scores, emb, seed)
     drawn, _ = select_indices("random", cfg.n_random, np.zeros(len(cand)), seed=seed)

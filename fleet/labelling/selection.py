@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fleet.labelling.embeddings import image_embedding
 from fleet.labelling.errors import LabellingError
 from perception_common.boxes import cxcywh_norm_to_xyxy, nms, pairwise_iou
 from perception_common.config import check_types, require, setting
@@ -168,8 +169,6 @@ def select_indices(strategy: str, n: int, scores: np.ndarray, embeddings: np.nda
 
 def _frame_scores(frames: list[RecordedFrame], cfg: SelectionConfig) -> tuple[list[FrameUncertainty], list[np.ndarray] | None]:
     """Every frame's uncertainty and, where the strategy needs them, the images' embeddings."""
-    from fleet.labelling.embeddings import image_embedding
-
     needs_images = cfg.strategy in ("diverse", "uncertainty+diverse")
     out, emb = [], []
     for f in frames:

@@ -74,14 +74,15 @@ def test_round_gains_report_and_table(tmp_path, capsys):
     rounds = [{"round": 1, "robots": [_robot("r1", 1, "r2snet_anchored", 40.0, 50.0), _robot("r2", 1, "r2snet_anchored", 30.0, 45.0)]},
               {"round": 2, "robots": [_robot("r1", 2, "r2snet_anchored", 46.5, 53.0),
                                       _robot("r2", 1, "r2snet_anchored", 30.0, 45.0, gate="kept")],
-               "labelling": {"r1": {"recorded": 150, "selected": 60, "corrections": 31, "prelabels": 80, "uploaded": 360}}}]
+               "labelling": {"r1": {"recorded": 150, "selected": 60, "corrections": 31, "prelabels": 80, "true_doors": 75,
+                                   "uploaded": 360}}}]
     gains = round_gains(rounds)
     r1 = [g for g in gains if g["robot_id"] == "r1"]
     assert r1[0]["gain_tp_at_bfd"] is None and r1[1]["gain_tp_at_bfd"] == 6.5 and r1[1]["gain_map_full"] == 3.0
     assert [g["gain_tp_at_bfd"] for g in gains if g["robot_id"] == "r2"] == [None, 0.0]
     results = {"robots": rounds[1]["robots"], "rounds": rounds, "round_gains": gains, "wall_s": 1.0, "router": "tcp/x"}
     html = write_report(results, tmp_path / "report").read_text()
-    assert "<h2>Rounds</h2>" in html and "46.5 (+6.5)" in html and "31 of 80" in html
+    assert "<h2>Rounds</h2>" in html and "46.5 (+6.5)" in html and "31 (80 / 75)" in html
     print_table(results)
     out = capsys.readouterr().out
     assert "round 2 r1" in out and "TP@BFD 46.5 (+6.5)" in out and "gate kept" in out

@@ -163,7 +163,8 @@ def rounds_table(gains: list[dict]) -> str:
             "over the round before; a later round's frames were selected from the robot's recorded operation and "
             "labelled by the simulated labeller (the simulator's truth correcting the robot's pre-labels).</p>",
             "<table><tr><th>robot</th><th>round</th><th>version</th><th>runs</th><th>gate</th><th>TP@BFD (gain)</th>"
-            "<th>full mAP (gain)</th><th>recorded</th><th>selected</th><th>pre-labels corrected</th><th>uploaded</th></tr>"]
+            "<th>full mAP (gain)</th><th>recorded</th><th>selected</th><th>boxes changed (pre-labels / true doors)</th>"
+            "<th>uploaded</th></tr>"]
     for g in sorted(gains, key=lambda g: (g["robot_id"], g["round"])):
         lab = g.get("labelling") or {}
         rows.append(f"<tr><td>{html.escape(g['robot_id'])}</td><td>{g['round']}</td><td>{g.get('version') or '-'}</td>"
@@ -171,7 +172,8 @@ def rounds_table(gains: list[dict]) -> str:
                     f"<td>{_fmt(g, 'tp_at_bfd')}{_gain(g.get('gain_tp_at_bfd'))}</td>"
                     f"<td>{_fmt(g, 'map_full')}{_gain(g.get('gain_map_full'))}</td>"
                     + "".join(f"<td>{lab.get(k, '-')}</td>" for k in ("recorded", "selected"))
-                    + f"<td>{lab.get('corrections', '-')} of {lab.get('prelabels', '-')}</td><td>{lab.get('uploaded', '-')}</td></tr>")
+                    + f"<td>{lab.get('corrections', '-')} ({lab.get('prelabels', '-')} / {lab.get('true_doors', '-')})</td>"
+                    f"<td>{lab.get('uploaded', '-')}</td></tr>")
     return "\n".join(rows) + "</table>"
 
 

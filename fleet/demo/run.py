@@ -419,7 +419,8 @@ def _later_round(plan: _Plan, sup: Supervisor, infra: set[str], round_no: int) -
                                      config.onboard_samples, 10_000 * i))
         labelling[rid] = done
         plan.log(f"{rid}: {done['selected']} of {done['recorded']} recorded frames selected ({done['strategy']}), "
-                 f"{done['corrections']} of the {done['prelabels']} pre-labels corrected by the simulated labeller; "
+                 f"the simulated labeller changed {done['corrections']} boxes ({done['prelabels']} pre-labels, "
+                 f"{done['true_doors']} true doors); "
                  f"uploading {done['uploaded']} frames")
         agents[rid] = _agent(plan, sup, f"{rid}-round{round_no}", rid, env, plan.report_path(rid, round_no),
                              _evaluating(plan, i, done["upload"]))

@@ -21,10 +21,11 @@ ALLOWED: dict[str, set[str]] = {
     "robot_agent": {"perception_common", "r2snet", "cloud_tasknet.client"},
     "fleet.sim": {"perception_common"},
     "fleet.security": {"perception_common"},
+    "fleet.labelling": {"fleet.sim", "perception_common"},
     "fleet.pipelines": {"fleet.sim", "cloud_tasknet", "r2snet", "perception_common"},
-    "fleet.experiments": {"fleet.sim", "cloud_tasknet", "r2snet", "perception_common"},
+    "fleet.experiments": {"fleet.sim", "fleet.labelling", "cloud_tasknet", "r2snet", "perception_common"},
     "fleet.services": {"fleet.security", "adapter_registry", "cloud_tasknet.client", "r2snet", "perception_common"},
-    "fleet.demo": {"fleet.services", "fleet.security", "fleet.sim", "r2snet", "perception_common"},
+    "fleet.demo": {"fleet.services", "fleet.security", "fleet.sim", "fleet.labelling", "r2snet", "perception_common"},
     "fleet.cli": {"*"},
     "fleet": {"*"},  # fleet/__init__.py and fleet/__main__.py
 }

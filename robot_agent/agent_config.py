@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from perception_common.config import check_types, require, require_valid, setting
 from perception_common.transport import keys
 from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
-from robot_agent.rmw_zenoh import check_topic
+from robot_agent.rmw_zenoh import ROS_DISTROS, check_topic
 
 __all__ = ["REFINERS", "AgentConfig"]
 
@@ -55,6 +55,8 @@ class AgentConfig:
     ros_topic: str = setting("", 'also publish vision_msgs/msg/Detection2DArray on this ROS 2 topic over rmw_zenoh keys ("" = off; docs/ros2.md)')
     ros_domain: int = setting(0, "ROS_DOMAIN_ID of the ROS 2 graph (ros_topic and the ros: source)")
     ros_frame_id: str = setting("camera", "header.frame_id of the detections when the frame source gives none")
+    ros_distro: str = setting("jazzy", "rmw_zenoh key and token formats of this ROS 2 distribution (jazzy: Jazzy and later; docs/ros2.md)",
+                              choices=ROS_DISTROS)
 
     def __post_init__(self) -> None:
         from r2snet.refine import PRECISIONS
@@ -78,6 +80,7 @@ class AgentConfig:
         require(self, "precision", self.precision in PRECISIONS, f"must be one of {', '.join(PRECISIONS)}")
         require(self, "refiner", self.refiner in REFINERS, f"must be one of {', '.join(REFINERS)}")
         require(self, "ros_domain", 0 <= self.ros_domain <= 232, "must lie in [0, 232] (ROS_DOMAIN_ID)")
+        require(self, "ros_distro", self.ros_distro in ROS_DISTROS, f"must be one of {', '.join(ROS_DISTROS)}")
         if self.ros_topic:
             require_valid(self, "ros_topic", check_topic)
 

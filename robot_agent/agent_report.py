@@ -72,7 +72,7 @@ class AgentReport:
         self._health_pub = session.declare_publisher(keys.health(self.robot_id))
         if self.config.ros_topic:
             self._ros_pub = RosDetectionPublisher(session, self.config.ros_topic, f"door_agent_{self.robot_id.replace('-', '_')}",
-                                                  self.config.ros_domain)
+                                                  self.config.ros_domain, self.config.ros_distro)
 
     def stop(self) -> None:
         self._publish_health("stopped")
@@ -119,7 +119,9 @@ class AgentReport:
         """A frame published as ``msg``: ROS 2 output, metrics, counters, and health when due."""
         self.frame_ms.append(msg.latency_ms)
         if self.config.publish_detections and self._ros_pub is not None:
-            self._ros_pub.publish(boxes, msg.stamp, frame.frame_id or self.config.ros_frame_id)
+            # the frame's exact stamp (a ROS header's, to the nanosecond); the wire's float for the others
+            stamp_ns = frame.stamp_ns or round(msg.stamp * 1e9)
+            self._ros_pub.publish(boxes, stamp_ns, frame.frame_id or self.config.ros_frame_id)
         metrics.FRAMES.labels(msg.mode).inc()
         metrics.REQUEST_SECONDS.labels("frame").observe(msg.latency_ms / 1000.0)
         if msg.tasknet_error:

@@ -1,5 +1,5 @@
 """ROS 2 topics over Zenoh as rmw_zenoh lays them out, so ROS 2 nodes (RMW_IMPLEMENTATION=
-rmw_zenoh_cpp, Jazzy and later) can subscribe to the agent's detections and publish it
+rmw_zenoh_cpp, Humble or Jazzy and later) can subscribe to the agent's detections and publish it
 frames, with no ROS install here. The format is described in docs/ros2.md.
 
     data key    <domain>/<topic without its leading slash>/<DDS type name>/<type hash>
@@ -9,25 +9,31 @@ frames, with no ROS install here. The format is described in docs/ros2.md.
                 names mangled: every "/" becomes "%" (so "/" alone, the root, is "%")
     attachment  int64 sequence number, int64 source timestamp (ns), the 16-byte GID, in
                 Zenoh's own serialization (little endian; the GID prefixed by its length)
+    GID         XXH3-128 of the entity's liveliness key: its low 64 bits then its high 64
+                bits, each little endian
     payload     the message in CDR (robot_agent/ros2_messages.py)
 
 The type hash (RIHS01, REP-2011) is rosbags' ``Typestore.hash_rihs01``; the test checks it
-against a hash that ROS 2 publishes (tests/test_ros2.py).
+against a hash that ROS 2 publishes (tests/test_ros2.py). Humble has no type hashes: its
+rmw_zenoh writes ``TypeHashNotSupported`` in both the data key and the endpoint token, so the
+distribution is a setting (``distro``) wherever a hash is written.
 """
 from __future__ import annotations
 
-import hashlib
 import itertools
 import re
 import threading
 import time
 from typing import Any
 
-__all__ = ["LIVELINESS_ROOT", "QOS_KEEP_LAST_10", "next_entity_id", "check_topic", "mangle",
-           "dds_type_name", "type_hash", "topic_key", "node_token", "endpoint_token", "attachment",
-           "parse_attachment", "valid_node_name", "RosPublisher", "RosDetectionPublisher"]
+__all__ = ["LIVELINESS_ROOT", "ROS_DISTROS", "HUMBLE_TYPE_HASH", "QOS_KEEP_LAST_10", "next_entity_id",
+           "check_topic", "check_distro", "mangle", "dds_type_name", "type_hash", "topic_key", "node_token",
+           "endpoint_token", "entity_gid", "attachment", "parse_attachment", "valid_node_name", "RosPublisher",
+           "RosDetectionPublisher"]
 
 LIVELINESS_ROOT = "@ros2_lv"
+ROS_DISTROS = ("humble", "jazzy")  # jazzy: Jazzy and every later distribution (RIHS01 type hashes)
+HUMBLE_TYPE_HASH = "TypeHashNotSupported"  # what Humble's rmw_zenoh writes where a type hash goes
 # Default QoS of an rclpy / rclcpp publisher created with depth 10: reliable, volatile,
 # keep-last 10. rmw_zenoh writes only what differs from its own defaults (keep-last 42,
 # reliable, volatile, infinite deadline / lifespan / lease, automatic liveliness).
@@ -47,6 +53,12 @@ def check_topic(topic: str) -> str:
     return topic
 
 
+def check_distro(distro: str) -> str:
+    if distro not in ROS_DISTROS:
+        raise ValueError(f"ROS 2 distribution {distro!r} not one of {', '.join(ROS_DISTROS)}")
+    return distro
+
+
 def mangle(name: str) -> str:
     """rmw_zenoh's name mangling inside liveliness keys: every "/" becomes "%"."""
     return name.replace("/", "%")
@@ -58,16 +70,20 @@ def dds_type_name(typename: str) -> str:
     return f"{pkg}::{kind}::dds_::{name}_"
 
 
-def type_hash(typename: str) -> str:
-    """"RIHS01_<sha256 hex>" of a registered type (REP-2011), computed by rosbags."""
+def type_hash(typename: str, distro: str = "jazzy") -> str:
+    """"RIHS01_<sha256 hex>" of a registered type (REP-2011), computed by rosbags; on Humble,
+    which has no type hashes, the placeholder its rmw_zenoh writes."""
     from robot_agent.ros2_messages import typestore
 
+    if check_distro(distro) == "humble":
+        return HUMBLE_TYPE_HASH
     return typestore().hash_rihs01(typename)
 
 
-def topic_key(domain: int, topic: str, typename: str, hash_: str | None = None) -> str:
+def topic_key(domain: int, topic: str, typename: str, hash_: str | None = None, distro: str = "jazzy") -> str:
     """The data key expression of ``topic`` carrying ``typename`` (``hash_="*"``: any hash)."""
-    return f"{int(domain)}/{check_topic(topic).strip('/')}/{dds_type_name(typename)}/{hash_ or type_hash(typename)}"
+    hash_ = hash_ or type_hash(typename, distro)
+    return f"{int(domain)}/{check_topic(topic).strip('/')}/{dds_type_name(typename)}/{hash_}"
 
 
 def node_token(domain: int, zid: str, node_id: int, node: str, namespace: str = "/", enclave: str = "/") -> str:
@@ -77,13 +93,22 @@ def node_token(domain: int, zid: str, node_id: int, node: str, namespace: str = 
 
 
 def endpoint_token(kind: str, domain: int, zid: str, node_id: int, entity_id: int, node: str, topic: str, typename: str,
-                   qos: str = QOS_KEEP_LAST_10, namespace: str = "/", enclave: str = "/") -> str:
+                   qos: str = QOS_KEEP_LAST_10, namespace: str = "/", enclave: str = "/", distro: str = "jazzy") -> str:
     """The liveliness key of a publisher ("MP") or subscription ("MS") of ``topic``."""
     if kind not in ("MP", "MS"):
         raise ValueError(f"endpoint kind must be MP or MS, got {kind!r}")
     return "/".join([LIVELINESS_ROOT, str(int(domain)), zid, str(node_id), str(entity_id), kind, mangle(enclave),
                      mangle(namespace), mangle(node), mangle(check_topic(topic)), dds_type_name(typename),
-                     type_hash(typename), qos])
+                     type_hash(typename, distro), qos])
+
+
+def entity_gid(token: str) -> bytes:
+    """The 16-byte GID rmw_zenoh gives the entity whose liveliness key is ``token`` (the same
+    on Humble and Jazzy): XXH3-128 of the key's bytes, low 64 bits first, each half little
+    endian, i.e. the canonical (big-endian) digest reversed."""
+    import xxhash
+
+    return xxhash.xxh3_128_intdigest(token.encode()).to_bytes(16, "little")
 
 
 def attachment(sequence: int, source_ns: int, gid: bytes) -> bytes:
@@ -116,17 +141,18 @@ class RosPublisher:
     list`` and ``ros2 node list`` show them) and publishes CDR payloads with the attachment."""
 
     def __init__(self, session: Any, topic: str, typename: str, node: str, domain: int = 0,
-                 qos: str = QOS_KEEP_LAST_10):
+                 qos: str = QOS_KEEP_LAST_10, distro: str = "jazzy"):
         import zenoh
 
         self.session, self.topic, self.typename = session, check_topic(topic), typename
         zid = str(session.info.zid())
         node_id, entity_id = next_entity_id(), next_entity_id()
-        self.key = topic_key(domain, topic, typename)
+        self.key = topic_key(domain, topic, typename, distro=distro)
         self.node_key = node_token(domain, zid, node_id, valid_node_name(node))
-        self.publisher_key = endpoint_token("MP", domain, zid, node_id, entity_id, node, topic, typename, qos)
-        # rmw_zenoh derives a GID from the entity's liveliness key; any 16 stable bytes serve
-        self.gid = hashlib.sha256(self.publisher_key.encode()).digest()[:16]
+        self.publisher_key = endpoint_token("MP", domain, zid, node_id, entity_id, node, topic, typename, qos,
+                                            distro=distro)
+        # the GID graph introspection (ros2 topic info -v) shows for this publisher
+        self.gid = entity_gid(self.publisher_key)
         self._seq = 0
         self._lock = threading.Lock()
         self._tokens = [session.liveliness().declare_token(self.node_key),
@@ -138,6 +164,7 @@ class RosPublisher:
         with self._lock:
             self._seq += 1
             seq = self._seq
+        # the source timestamp is the publication time, as rmw_zenoh's publishers write it
         self._pub.put(cdr, attachment=attachment(seq, time.time_ns(), self.gid))
 
     def close(self) -> None:
@@ -152,16 +179,17 @@ class RosPublisher:
 class RosDetectionPublisher:
     """The agent's detections as vision_msgs/msg/Detection2DArray on a ROS 2 topic."""
 
-    def __init__(self, session: Any, topic: str, node: str, domain: int = 0):
+    def __init__(self, session: Any, topic: str, node: str, domain: int = 0, distro: str = "jazzy"):
         from robot_agent.ros2_messages import DETECTION2D_ARRAY
 
-        self.ros = RosPublisher(session, topic, DETECTION2D_ARRAY, node, domain)
+        self.ros = RosPublisher(session, topic, DETECTION2D_ARRAY, node, domain, distro=distro)
 
-    def publish(self, boxes, stamp: float, frame_id: str) -> None:
-        """``boxes`` float32 [n, 6] agent rows; ``stamp``: the frame's capture time (s)."""
+    def publish(self, boxes, stamp_ns: int, frame_id: str) -> None:
+        """``boxes`` float32 [n, 6] agent rows; ``stamp_ns``: the frame's capture time (integer
+        ns since the epoch, carried exactly into header.stamp)."""
         from robot_agent.ros2_messages import detections_cdr
 
-        self.ros.publish(detections_cdr(boxes, stamp, frame_id))
+        self.ros.publish(detections_cdr(boxes, stamp_ns, frame_id))
 
     def close(self) -> None:
         self.ros.close()

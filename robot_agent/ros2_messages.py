@@ -9,7 +9,10 @@ type system and CDR codec; docs/ros2.md).
 
 Detections in a Detection2DArray: one ``Detection2D`` per box, ``bbox`` centre and size in
 pixels of the frame, one hypothesis with ``class_id`` "closed" / "open" (perception_common's
-CLASS_NAMES) and the score; the header's stamp is the frame's capture stamp.
+CLASS_NAMES) and the score, ``id`` empty (the agent does not track doors across frames); the
+header's stamp is the frame's capture stamp. Stamps are integer nanoseconds since the epoch
+everywhere here, so a stamp read from a header is written back to the nanosecond (a float of
+seconds keeps only about 0.2 us of a present-day stamp).
 """
 from __future__ import annotations
 
@@ -23,7 +26,7 @@ from perception_common.images import ImageLimits
 from perception_common.samples import SampleError, decode_image
 
 __all__ = ["DETECTION2D_ARRAY", "IMAGE", "COMPRESSED_IMAGE", "IMAGE_TYPES", "VISION_MSGS",
-           "RosMessageError", "typestore", "to_cdr", "from_cdr", "stamp_seconds", "detection_array",
+           "RosMessageError", "typestore", "to_cdr", "from_cdr", "stamp_ns", "detection_array",
            "detections_cdr", "boxes_from_detection_array", "image_message", "compressed_image_message",
            "bgr_from_message"]
 
@@ -85,39 +88,40 @@ def from_cdr(data: bytes, typename: str) -> Any:
         raise RosMessageError("bad_cdr", f"{typename}: {type(e).__name__}: {e}"[:300]) from None
 
 
-def _header(stamp: float, frame_id: str):
+def _header(stamp_ns: int, frame_id: str):
+    if isinstance(stamp_ns, bool) or not isinstance(stamp_ns, (int, np.integer)):
+        raise TypeError(f"a stamp is integer nanoseconds since the epoch, got {type(stamp_ns).__name__}")
     t = typestore().types
-    sec = int(stamp // 1)
-    nanosec = min(int(round((stamp - sec) * 1e9)), 999_999_999)
+    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
     return t["std_msgs/msg/Header"](stamp=t["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec), frame_id=frame_id)
 
 
-def stamp_seconds(header: Any) -> float:
-    """A std_msgs/Header -> its stamp in seconds since the epoch."""
-    return float(header.stamp.sec) + float(header.stamp.nanosec) * 1e-9
+def stamp_ns(header: Any) -> int:
+    """A std_msgs/Header -> its stamp in integer nanoseconds since the epoch (exact)."""
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
 
 
-def detection_array(boxes: np.ndarray, stamp: float, frame_id: str) -> Any:
+def detection_array(boxes: np.ndarray, stamp_ns: int, frame_id: str) -> Any:
     """Agent rows float32 [n, 6] ``[x0, y0, x1, y1, score, label]`` (pixels) -> a
     vision_msgs/msg/Detection2DArray message object."""
     t = typestore().types
-    header = _header(stamp, frame_id)
+    header = _header(stamp_ns, frame_id)
     identity = t["geometry_msgs/msg/Pose"](position=t["geometry_msgs/msg/Point"](x=0.0, y=0.0, z=0.0),
                                            orientation=t["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0))
     detections = []
-    for i, (x0, y0, x1, y1, score, label) in enumerate(np.asarray(boxes, np.float64).reshape(-1, 6)):
+    for x0, y0, x1, y1, score, label in np.asarray(boxes, np.float64).reshape(-1, 6):
         hypothesis = t["vision_msgs/msg/ObjectHypothesis"](class_id=CLASS_NAMES[int(label)], score=float(score))
         result = t["vision_msgs/msg/ObjectHypothesisWithPose"](
             hypothesis=hypothesis, pose=t["geometry_msgs/msg/PoseWithCovariance"](pose=identity, covariance=np.zeros(36)))
         center = t["vision_msgs/msg/Pose2D"](position=t["vision_msgs/msg/Point2D"](x=(x0 + x1) / 2, y=(y0 + y1) / 2), theta=0.0)
         bbox = t["vision_msgs/msg/BoundingBox2D"](center=center, size_x=float(x1 - x0), size_y=float(y1 - y0))
-        detections.append(t["vision_msgs/msg/Detection2D"](header=header, results=[result], bbox=bbox, id=str(i)))
+        detections.append(t["vision_msgs/msg/Detection2D"](header=header, results=[result], bbox=bbox, id=""))
     return t[DETECTION2D_ARRAY](header=header, detections=detections)
 
 
-def detections_cdr(boxes: np.ndarray, stamp: float, frame_id: str) -> bytes:
+def detections_cdr(boxes: np.ndarray, stamp_ns: int, frame_id: str) -> bytes:
     """Agent rows [n, 6] -> CDR bytes of a vision_msgs/msg/Detection2DArray."""
-    return to_cdr(detection_array(boxes, stamp, frame_id), DETECTION2D_ARRAY)
+    return to_cdr(detection_array(boxes, stamp_ns, frame_id), DETECTION2D_ARRAY)
 
 
 def boxes_from_detection_array(message: Any) -> np.ndarray:
@@ -131,16 +135,16 @@ def boxes_from_detection_array(message: Any) -> np.ndarray:
     return np.asarray(rows, np.float32).reshape(-1, 6)
 
 
-def image_message(image: np.ndarray, stamp: float, frame_id: str) -> Any:
+def image_message(image: np.ndarray, stamp_ns: int, frame_id: str) -> Any:
     """BGR uint8 [H, W, 3] -> a sensor_msgs/msg/Image (encoding bgr8)."""
     h, w = image.shape[:2]
-    return typestore().types[IMAGE](header=_header(stamp, frame_id), height=h, width=w, encoding="bgr8",
+    return typestore().types[IMAGE](header=_header(stamp_ns, frame_id), height=h, width=w, encoding="bgr8",
                                     is_bigendian=0, step=w * 3, data=np.ascontiguousarray(image, np.uint8).reshape(-1))
 
 
-def compressed_image_message(encoded: bytes, fmt: str, stamp: float, frame_id: str) -> Any:
+def compressed_image_message(encoded: bytes, fmt: str, stamp_ns: int, frame_id: str) -> Any:
     """Encoded image bytes (e.g. PNG or JPEG) -> a sensor_msgs/msg/CompressedImage."""
-    return typestore().types[COMPRESSED_IMAGE](header=_header(stamp, frame_id), format=fmt,
+    return typestore().types[COMPRESSED_IMAGE](header=_header(stamp_ns, frame_id), format=fmt,
                                                data=np.frombuffer(encoded, np.uint8))
 
 

@@ -35,7 +35,7 @@ from robot_agent.ros2_messages import (
     RosMessageError,
     bgr_from_message,
     from_cdr,
-    stamp_seconds,
+    stamp_ns,
 )
 
 __all__ = ["IMAGE_EXTENSIONS", "Frame", "FrameSource", "SampleStream", "FolderSource", "VideoSource",
@@ -54,6 +54,15 @@ class Frame:
     truth: Sample | None = None  # ground truth when the source knows it (simulation)
     stamp: float = 0.0  # capture time, s since the epoch (ROS header stamp; else when the frame was read)
     frame_id: str = ""  # the camera's ROS frame_id, when the source has one
+    # the same capture time in integer ns, exact (a ROS header's stamp to the nanosecond, which
+    # ``stamp`` cannot hold); 0: derived from ``stamp``
+    stamp_ns: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.stamp_ns and self.stamp:
+            self.stamp_ns = round(self.stamp * 1e9)
+        elif self.stamp_ns and not self.stamp:
+            self.stamp = self.stamp_ns / 1e9
 
 
 class FrameSource:
@@ -151,9 +160,9 @@ class VideoSource(FrameSource):
         self.cap.release()
 
 
-def _ros_frame(index: int, message, typename: str, source_id: str, fallback_stamp: float) -> Frame:
-    stamp = stamp_seconds(message.header) or fallback_stamp
-    return Frame(index, bgr_from_message(message, typename), source_id, None, stamp, str(message.header.frame_id))
+def _ros_frame(index: int, message, typename: str, source_id: str, fallback_ns: int) -> Frame:
+    ns = stamp_ns(message.header) or fallback_ns
+    return Frame(index, bgr_from_message(message, typename), source_id, None, ns / 1e9, str(message.header.frame_id), ns)
 
 
 class RosbagSource(FrameSource):
@@ -189,7 +198,7 @@ class RosbagSource(FrameSource):
                 return
             try:
                 msg = from_cdr(raw, conn.msgtype)
-                frame = _ros_frame(i, msg, conn.msgtype, f"rosbag:{self.topic}:{bag_ns}", bag_ns * 1e-9)
+                frame = _ros_frame(i, msg, conn.msgtype, f"rosbag:{self.topic}:{bag_ns}", int(bag_ns))
             except RosMessageError as e:
                 if self.strict:
                     raise
@@ -212,7 +221,7 @@ class RosTopicSource(FrameSource):
     in ``ros2 topic info``."""
 
     def __init__(self, session, topic: str, domain: int = 0, limit: int | None = None, idle_s: float | None = None,
-                 queue_size: int = 2, node: str = "door_agent_camera_in"):
+                 queue_size: int = 2, node: str = "door_agent_camera_in", distro: str = "jazzy"):
         self.topic = rmw_zenoh.check_topic(topic)
         self.limit, self.idle_s = limit, idle_s
         self._queue: queue_mod.Queue = queue_mod.Queue(maxsize=max(1, queue_size))
@@ -227,14 +236,14 @@ class RosTopicSource(FrameSource):
         self._entities = [
             session.liveliness().declare_token(rmw_zenoh.node_token(domain, zid, node_id, rmw_zenoh.valid_node_name(node))),
             session.liveliness().declare_token(rmw_zenoh.endpoint_token("MS", domain, zid, node_id, entity_id, node,
-                                                                        self.topic, self.typename)),
+                                                                        self.topic, self.typename, distro=distro)),
             session.declare_subscriber(self.key, self._on_sample),
         ]
 
     def _on_sample(self, sample) -> None:
         try:
             msg = from_cdr(sample.payload.to_bytes(), self.typename)
-            frame = _ros_frame(0, msg, self.typename, f"ros:{self.topic}", time.time())
+            frame = _ros_frame(0, msg, self.typename, f"ros:{self.topic}", time.time_ns())
         except RosMessageError as e:
             self.rejected += 1
             if self.rejected == 1 or self.rejected % 100 == 0:

@@ -32,12 +32,13 @@ from robot_agent.ros2_messages import (
     to_cdr,
     typestore,
 )
-from robot_agent.sources import Frame, FrameSource, RosbagSource, RosTopicSource
+from robot_agent.sources import Frame, FrameSource, RosbagSource, RosTopicSource, _ros_frame
 
 # Published type hash of std_msgs/msg/String (ROS 2 Jazzy), as it appears in rmw_zenoh's key
 # expressions for /chatter (docs/ros2.md names the sources).
 STD_STRING_RIHS01 = "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18"
 CHATTER_KEY = f"0/chatter/std_msgs::msg::dds_::String_/{STD_STRING_RIHS01}"
+S = 1_000_000_000  # ns per second: ROS stamps are integer ns here
 BOXES = np.array([[10, 20, 50, 120, 0.9, 1], [5.5, 5, 15, 25.25, 0.6, 0]], np.float32)
 
 
@@ -47,7 +48,7 @@ def _image(h: int = 24, w: int = 32, seed: int = 0) -> np.ndarray:
 
 # ------------------------------------------------------------------------------- CDR
 def test_detection2darray_cdr_round_trip():
-    stamp = 1_765_800_000.25
+    stamp = 1_765_800_000_250_000_000
     data = detections_cdr(BOXES, stamp, "front_camera")
     assert data[:4] == b"\x00\x01\x00\x00"  # CDR little-endian encapsulation header
     msg = from_cdr(data, DETECTION2D_ARRAY)
@@ -65,7 +66,7 @@ def test_detection2darray_cdr_round_trip():
 @pytest.mark.parametrize("encoding", ["bgr8", "rgb8", "mono8", "bgra8"])
 def test_image_cdr_round_trip(encoding):
     bgr = _image()
-    msg = image_message(bgr, 12.5, "cam")
+    msg = image_message(bgr, 12_500_000_000, "cam")
     if encoding != "bgr8":  # the same picture in another encoding (a ROS camera driver's choice)
         code = {"rgb8": cv2.COLOR_BGR2RGB, "mono8": cv2.COLOR_BGR2GRAY, "bgra8": cv2.COLOR_BGR2BGRA}[encoding]
         px = cv2.cvtColor(bgr, code)
@@ -79,25 +80,25 @@ def test_image_cdr_round_trip(encoding):
 def test_compressed_image_round_trip():
     bgr = _image(40, 50, seed=3)
     ok, png = cv2.imencode(".png", bgr)
-    msg = from_cdr(to_cdr(compressed_image_message(png.tobytes(), "png", 1.0, "cam"), COMPRESSED_IMAGE), COMPRESSED_IMAGE)
+    msg = from_cdr(to_cdr(compressed_image_message(png.tobytes(), "png", S, "cam"), COMPRESSED_IMAGE), COMPRESSED_IMAGE)
     np.testing.assert_array_equal(bgr_from_message(msg, COMPRESSED_IMAGE), bgr)
 
 
 def test_bad_image_messages_get_codes():
-    msg = image_message(_image(), 1.0, "cam")
+    msg = image_message(_image(), S, "cam")
     msg.data = msg.data[:-10]  # truncated pixels
     with pytest.raises(RosMessageError) as e:
         bgr_from_message(msg, IMAGE)
     assert e.value.code == "bad_image"
-    msg = image_message(_image(), 1.0, "cam")
+    msg = image_message(_image(), S, "cam")
     msg.encoding = "16UC1"
     with pytest.raises(RosMessageError) as e:
         bgr_from_message(msg, IMAGE)
     assert e.value.code == "bad_encoding"
     with pytest.raises(RosMessageError) as e:
-        from_cdr(to_cdr(image_message(_image(), 1.0, "cam"), IMAGE)[:40], IMAGE)
+        from_cdr(to_cdr(image_message(_image(), S, "cam"), IMAGE)[:40], IMAGE)
     assert e.value.code == "bad_cdr"
-    junk = compressed_image_message(b"\x89PNG\r\n\x1a\n" + b"\x00" * 40, "png", 1.0, "cam")
+    junk = compressed_image_message(b"\x89PNG\r\n\x1a\n" + b"\x00" * 40, "png", S, "cam")
     with pytest.raises(RosMessageError) as e:
         bgr_from_message(junk, COMPRESSED_IMAGE)
     assert e.value.code == "bad_image"
@@ -133,14 +134,65 @@ def test_attachment_layout():
     assert rmw_zenoh.parse_attachment(data) == (5, 1_765_800_000_123_456_789, gid)
 
 
+# Recorded examples (test vectors). Jazzy: the demo talker's /chatter publisher token and the
+# 16-byte GID that the attachments of its samples carried, captured from rmw_zenoh_cpp 0.2.x on
+# domains 0 and 87. Humble: the same talker's data key and token as rmw_zenoh_cpp 0.1.x writes
+# them, the type hash replaced by its placeholder (docs/ros2.md names the sources).
+JAZZY_TALKER = {
+    "@ros2_lv/0/6eeb7dddf6026d46786c8f11706568af/0/11/MP/%/%/talker/%chatter/std_msgs::msg::dds_::String_/"
+    f"{STD_STRING_RIHS01}/::,7:,:,:,,": "2aafd1f8dfece2288cb98d1f04ed0d66",
+    "@ros2_lv/87/78cf7f7f723020cd89f943acf3eb2710/0/11/MP/%/%/talker/%chatter/std_msgs::msg::dds_::String_/"
+    f"{STD_STRING_RIHS01}/::,7:,:,:,,": "31b1bb10e2fda68e3b7018e216540748",
+}
+HUMBLE_CHATTER_KEY = "0/chatter/std_msgs::msg::dds_::String_/TypeHashNotSupported"
+HUMBLE_TALKER_TOKEN = ("@ros2_lv/0/6eeb7dddf6026d46786c8f11706568af/0/11/MP/%/%/talker/%chatter/"
+                       "std_msgs::msg::dds_::String_/TypeHashNotSupported/::,7:,:,:,,")
+
+
+def test_gid_is_xxh3_128_of_the_token_as_rmw_zenoh_makes_it():
+    for token, gid in JAZZY_TALKER.items():
+        assert rmw_zenoh.entity_gid(token).hex() == gid
+
+
+@pytest.mark.parametrize("distro", ["humble", "jazzy"])
+def test_each_distribution_writes_its_own_keys_and_tokens(distro):
+    tokens = {"humble": [HUMBLE_TALKER_TOKEN], "jazzy": list(JAZZY_TALKER)}[distro]
+    keys = {"humble": HUMBLE_CHATTER_KEY, "jazzy": CHATTER_KEY}[distro]
+    assert rmw_zenoh.topic_key(0, "/chatter", "std_msgs/msg/String", distro=distro) == keys
+    for token in tokens:
+        parts = token.split("/")
+        ours = rmw_zenoh.endpoint_token("MP", int(parts[1]), parts[2], 0, 11, "talker", "/chatter",
+                                        "std_msgs/msg/String", "::,7:,:,:,,", distro=distro)
+        assert ours == token
+    with pytest.raises(ValueError, match="ROS 2 distribution"):
+        rmw_zenoh.topic_key(0, "/chatter", "std_msgs/msg/String", distro="iron")
+    with pytest.raises(ValueError, match="ros_distro"):
+        AgentConfig(robot_id="r1", ros_distro="foxy")
+
+
+def test_stamps_are_exact_to_the_nanosecond():
+    stamp_ns = 1_765_778_400_123_456_789  # a float of seconds would make it ...456717
+    msg = from_cdr(detections_cdr(BOXES, stamp_ns, "cam"), DETECTION2D_ARRAY)
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (1_765_778_400, 123_456_789)
+    assert [d.id for d in msg.detections] == ["", ""]  # no tracking: vision_msgs' "empty"
+    frame = _ros_frame(0, image_message(_image(), stamp_ns, "cam"), IMAGE, "ros:/cam", 1)
+    assert frame.stamp_ns == stamp_ns
+    with pytest.raises(TypeError, match="integer nanoseconds"):
+        detections_cdr(BOXES, 1_765_778_400.123456789, "cam")
+
+
 # ------------------------------------------------------------ the agent on a real router
+STAMP_NS = 1_765_778_400_123_456_789  # a camera's stamp, to the nanosecond
+
+
 class _StampedFrames(FrameSource):
     def __init__(self, n: int):
         self.n = n
 
     def __iter__(self):
         for i in range(self.n):
-            yield Frame(i, _image(60, 80, seed=i), f"test:{i}", None, 1_765_800_000.0 + i, "front_camera")
+            ns = STAMP_NS + i * S
+            yield Frame(i, _image(60, 80, seed=i), f"test:{i}", None, ns / 1e9, "front_camera", ns)
 
 
 class _TaskNet:
@@ -148,14 +200,16 @@ class _TaskNet:
         return np.tile(np.array([[0.5, 0.5, 0.2, 0.5, 0.9, 0.8, 0.1]], np.float32), (3, 1)), None
 
 
-def test_agent_publishes_detection2darray_with_liveliness(tmp_path, open_session, no_champion_yet):
+@pytest.mark.parametrize("distro", ["humble", "jazzy"])
+def test_agent_publishes_detection2darray_with_liveliness(tmp_path, open_session, no_champion_yet, distro):
     no_champion_yet("r1")
 
-    listener = open_session()
+    listener = open_session()  # subscribes as an rmw_zenoh node of that distribution does: its exact key
     got = []
-    key = rmw_zenoh.topic_key(0, "/r1/doors", DETECTION2D_ARRAY)
+    key = rmw_zenoh.topic_key(0, "/r1/doors", DETECTION2D_ARRAY, distro=distro)
     sub = listener.declare_subscriber(key, lambda s: got.append((s.payload.to_bytes(), s.attachment.to_bytes())))
-    cfg = AgentConfig(robot_id="r1", cache_dir=str(tmp_path / "cache"), ros_topic="/r1/doors", tasknet_startup_wait_s=0)
+    cfg = AgentConfig(robot_id="r1", cache_dir=str(tmp_path / "cache"), ros_topic="/r1/doors", tasknet_startup_wait_s=0,
+                      ros_distro=distro)
     agent = Agent(cfg, open_session(), _StampedFrames(3), tasknet=_TaskNet()).start()
     try:
         tokens = wait_for(lambda: [str(r.ok.key_expr) for r in listener.liveliness().get("@ros2_lv/0/**", timeout=2.0)
@@ -163,7 +217,7 @@ def test_agent_publishes_detection2darray_with_liveliness(tmp_path, open_session
         assert any(t.split("/")[5] == "NN" for t in tokens)  # the node, for `ros2 node list`
         pub = [t for t in tokens if t.split("/")[5] == "MP"]  # the publisher, for `ros2 topic list`
         assert len(pub) == 1 and pub[0].split("/")[9:12] == ["%r1%doors", "vision_msgs::msg::dds_::Detection2DArray_",
-                                                             rmw_zenoh.type_hash(DETECTION2D_ARRAY)]
+                                                             rmw_zenoh.type_hash(DETECTION2D_ARRAY, distro)]
         # the listener's subscription must have reached the agent's publisher through the router
         assert wait_for(lambda: agent.report._ros_pub.ros._pub.matching_status.matching, timeout_s=10)
         sent = [agent.process(f) for f in agent.frame_loop.source]
@@ -174,11 +228,13 @@ def test_agent_publishes_detection2darray_with_liveliness(tmp_path, open_session
     for i, (payload, att) in enumerate(got):
         msg = from_cdr(payload, DETECTION2D_ARRAY)
         assert msg.header.frame_id == "front_camera"
-        assert msg.header.stamp.sec == 1_765_800_000 + i  # the capture stamp, not the publication time
+        # the capture stamp to the nanosecond, not the publication time
+        assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == divmod(STAMP_NS + i * S, S)
         np.testing.assert_allclose(boxes_from_detection_array(msg), sent[i].boxes, atol=1e-3)
-        assert sent[i].stamp == 1_765_800_000.0 + i  # and the fleet's own Detections carry it too
+        assert sent[i].stamp == pytest.approx((STAMP_NS + i * S) / 1e9)  # the fleet's Detections (float s)
         seq, source_ns, gid = rmw_zenoh.parse_attachment(att)
-        assert seq == i + 1 and len(gid) == 16 and source_ns > 0
+        # rmw_zenoh's source timestamp is the publication time; the GID is the one graph introspection shows
+        assert seq == i + 1 and source_ns > STAMP_NS and gid == rmw_zenoh.entity_gid(pub[0])
     assert wait_for(lambda: not [r for r in listener.liveliness().get("@ros2_lv/0/**", timeout=2.0)
                                  if r.ok is not None and "door_agent_r1" in str(r.ok.key_expr)])
 
@@ -190,10 +246,10 @@ def test_ros_topic_source_takes_frames_from_a_ros_publisher(open_session):
         pub = camera.declare_publisher(rmw_zenoh.topic_key(0, "/cam/image_raw", IMAGE))
         assert wait_for(lambda: pub.matching_status.matching, timeout_s=10)  # the source's subscription is in place
         for i in range(2):
-            bad = image_message(_image(), 1.0, "cam")
+            bad = image_message(_image(), S, "cam")
             bad.encoding = "32FC1"  # refused with a warning, the source goes on
             pub.put(to_cdr(bad, IMAGE))
-            pub.put(to_cdr(image_message(_image(seed=i), 100.0 + i, "cam_optical"), IMAGE),
+            pub.put(to_cdr(image_message(_image(seed=i), (100 + i) * S, "cam_optical"), IMAGE),
                     attachment=rmw_zenoh.attachment(i + 1, time.time_ns(), bytes(16)))
         frames = list(source)  # limit 2 (or idle_s without a frame: then the asserts fail)
         assert [f.index for f in frames] == [0, 1]
@@ -218,12 +274,12 @@ def _write_bag(path, topics: dict[str, list]) -> None:
 
 def test_rosbag_source_reads_a_bag_written_here(tmp_path):
     images = [_image(seed=i) for i in range(3)]
-    raw = [(IMAGE, image_message(img, 50.0 + i, "cam")) for i, img in enumerate(images)]
-    broken = image_message(images[0], 60.0, "cam")
+    raw = [(IMAGE, image_message(img, (50 + i) * S, "cam")) for i, img in enumerate(images)]
+    broken = image_message(images[0], 60 * S, "cam")
     broken.encoding = "yuv422"
     raw.insert(1, (IMAGE, broken))
     ok, png = cv2.imencode(".png", images[2])
-    compressed = [(COMPRESSED_IMAGE, compressed_image_message(png.tobytes(), "png", 70.0, "cam2"))]
+    compressed = [(COMPRESSED_IMAGE, compressed_image_message(png.tobytes(), "png", 70 * S, "cam2"))]
     _write_bag(tmp_path / "bag", {"/cam/image_raw": raw, "/cam/image_raw/compressed": compressed})
 
     source = RosbagSource(tmp_path / "bag", "/cam/image_raw")
@@ -247,7 +303,7 @@ def test_rosbag_source_reads_a_bag_written_here(tmp_path):
 
 
 def test_cli_rosbag_source_spec(tmp_path):
-    _write_bag(tmp_path / "bag", {"/cam/image": [(IMAGE, image_message(_image(), 1.0, "cam"))]})
+    _write_bag(tmp_path / "bag", {"/cam/image": [(IMAGE, image_message(_image(), S, "cam"))]})
     for spec in (f"rosbag:{tmp_path / 'bag'}", f"rosbag:{tmp_path / 'bag'}:/cam/image"):
         source = build_source(AgentConfig(robot_id="r1", source=spec))
         assert source.topic == "/cam/image" and len(list(source)) == 1

@@ -60,7 +60,7 @@ def build_source(config, session=None):
     if kind == "ros":
         if session is None:
             raise ValueError("ros:TOPIC needs the agent's Zenoh session")
-        return RosTopicSource(session, rest, config.ros_domain)
+        return RosTopicSource(session, rest, config.ros_domain, distro=config.ros_distro)
     if kind == "rosbag":
         path, sep, topic = rest.rpartition(":/")  # rosbag:PATH[:TOPIC], TOPIC starting with /
         path, topic = (path, "/" + topic) if sep else (rest, "")

@@ -83,4 +83,7 @@ class AgentConfig:
         require(self, "ros_distro", self.ros_distro in ROS_DISTROS, f"must be one of {', '.join(ROS_DISTROS)}")
         if self.ros_topic:
             require_valid(self, "ros_topic", check_topic)
+        if self.ros_topic and self.credentials and self.robot_id:  # the router grants only these ROS keys
+            require(self, "ros_topic", keys.ros_name_of(self.robot_id) is not None and self.ros_topic.startswith(f"/{self.robot_id}/"),
+                    "in a secured fleet must lie in the robot's namespace /<robot>/..., the robot id being a ROS 2 name (docs/ros2.md)")
 

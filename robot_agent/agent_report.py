@@ -71,7 +71,7 @@ class AgentReport:
     def start(self, session: Any) -> None:
         self._health_pub = session.declare_publisher(keys.health(self.robot_id))
         if self.config.ros_topic:
-            self._ros_pub = RosDetectionPublisher(session, self.config.ros_topic, f"door_agent_{self.robot_id.replace('-', '_')}",
+            self._ros_pub = RosDetectionPublisher(session, self.config.ros_topic, keys.ros_node_name(self.robot_id),
                                                   self.config.ros_domain, self.config.ros_distro)
 
     def stop(self) -> None:

@@ -294,7 +294,8 @@ def supervisor(tmp_path):
 # Every identity the secured tests use; the router's access control is generated from them at
 # start, as `fleet router --credentials` does.
 SECURE_IDENTITIES = (
-    [("router", "main"), ("orchestrator", "main"), ("worker", "w1"), ("responder", "oracle-0"), ("observer", "probe")]
+    [("router", "main"), ("orchestrator", "main"), ("worker", "w1"), ("responder", "oracle-0"), ("observer", "probe"),
+     ("ros", "viewer")]
     + [("robot", r) for r in ("r1", "r2", "r3", "rbad", "x", "y", "w", "victim")]
 )
 

@@ -102,7 +102,11 @@ def test_access_control_scopes_each_role():
         return {k for r in by_role[cn] if message in r["messages"] and flow in r["flows"] for k in r["key_exprs"]}
 
     # a robot sends and asks only on its own keys (plus TaskNet queries and the orchestrator's presence)
-    assert all(k.startswith("fleet/robot/r1/") for k in allowed("robot.r1", "put", "ingress"))
+    # ... and its ROS 2 output: the topics of its namespace /r1/... on domain 0 (docs/ros2.md)
+    assert all(k.startswith("fleet/robot/r1/") for k in allowed("robot.r1", "put", "ingress") - {"0/r1/**"})
+    assert "0/r1/**" in allowed("robot.r1", "put", "ingress")
+    assert allowed("robot.r1", "liveliness_token", "ingress") == {
+        "fleet/presence/robot/r1", "@ros2_lv/0/*/*/*/*/*/*/door_agent_r1", "@ros2_lv/0/*/*/*/*/*/*/door_agent_r1/**"}
     assert allowed("robot.r1", "query", "ingress") == {"fleet/robot/r1/onboard", "fleet/robot/r1/jobs", "fleet/robot/r1/adapter/fetch",
                                                        "fleet/robot/r1/adapter/versions", "fleet/tasknet/*/proposals"}
     assert allowed("robot.r1", "declare_queryable", "ingress") == set()
@@ -173,3 +177,23 @@ def test_sign_a_version_registered_by_hand(tmp_path):
     verify_adapter(load_public_key(tmp_path / "c" / "ca" / "fleet-signing.pub"), "r1", 1, ver.artifact_sha256, sig)
     assert LocalSignatureStore(art).get("r1", 1, "0" * 64) is None  # a signature is only handed out for its own bytes
     assert main(["credentials", "sign", "r1", "7", *args]) == 3
+
+
+def test_ros_rules_cover_the_ros_domains_and_only_ros_named_robots():
+    ids = [IdentityRef("robot", "r1"), IdentityRef("robot", "r-2"), IdentityRef("ros", "viewer")]
+    acl = access_control(ids, ros_domains=(0, 7))
+    by_cn = {p["subjects"][0]: [r for r in acl["rules"] if r["id"] in p["rules"]] for p in acl["policies"]}
+
+    def allowed(cn, message, flow):
+        return {k for r in by_cn[cn] if message in r["messages"] and flow in r["flows"] for k in r["key_exprs"]}
+
+    assert {k for k in allowed("robot.r1", "put", "ingress") if not k.startswith("fleet/")} == {"0/r1/**", "7/r1/**"}
+    # "r-2" is no ROS 2 name: mapping it to one could collide with another robot's, so it gets none
+    assert all(k.startswith("fleet/") for k in allowed("robot.r-2", "put", "ingress") | allowed("robot.r-2", "liveliness_token", "ingress"))
+    # the ros role reads the robots' ROS topics and the graph, announces only nodes and subscriptions
+    assert allowed("ros.viewer", "declare_subscriber", "ingress") == {"0/r1/**", "7/r1/**"}
+    assert allowed("ros.viewer", "put", "ingress") == set()
+    assert allowed("ros.viewer", "declare_liveliness_subscriber", "ingress") == {"@ros2_lv/0/**", "@ros2_lv/7/**"}
+    assert allowed("ros.viewer", "liveliness_token", "ingress") == {
+        f"@ros2_lv/{d}/*/*/*/{kind}/**" for d in (0, 7) for kind in ("NN", "MS")}
+    assert not any(k.startswith("fleet/") for r in by_cn["ros.viewer"] for k in r["key_exprs"])

@@ -9,7 +9,7 @@
                                                            sign a version registered by hand (`fleet registry
                                                            register`): workers sign theirs themselves
 
-ROLE: router, orchestrator, worker, responder, robot, observer. Private keys are written 0600.
+ROLE: router, orchestrator, worker, responder, robot, observer, ros. Private keys are written 0600.
 The router reads DIR at start (`fleet router --credentials DIR`), so restart it after issuing
 a new robot. Exit codes: 0 ok, 2 bad input (unknown role, bad id, existing CA or identity, no
 fleet key), 3 unknown robot or version (sign).
@@ -39,7 +39,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--days", type=int, default=3650, help="CA validity in days (default 3650)")
     p.set_defaults(func=_init)
     p = verbs.add_parser("issue", help="issue an identity (certificate + key) for one process")
-    p.add_argument("role", help="router | orchestrator | worker | responder | robot | observer")
+    p.add_argument("role", help="router | orchestrator | worker | responder | robot | observer | ros")
     p.add_argument("id", help="the robot / worker / responder id (A-Z a-z 0-9 _ -); 'main' for the router and orchestrator")
     p.add_argument("--days", type=int, default=365, help="certificate validity in days (default 365)")
     p.add_argument("--host", action="append", default=[], help="router only: another host name or IP its certificate names")

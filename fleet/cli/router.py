@@ -8,7 +8,8 @@ link is re-dialled while the other router is unreachable.
 With ``--credentials ROOT`` (a credentials root from `fleet credentials init`), the router
 listens with mutual TLS as identity ``router.<--identity>`` and enforces the access-control
 rules generated from every identity issued under ROOT (fleet/security/access_control.py);
-the endpoint must then be ``tls/<host>:<port>``.
+the endpoint must then be ``tls/<host>:<port>``. ``--ros-domains`` names the ROS_DOMAIN_IDs on
+which those rules grant the robots' ROS 2 output and the ros role (docs/ros2.md).
 """
 from __future__ import annotations
 
@@ -37,6 +38,11 @@ class RouterConfig:
     lease_ms: int | None = setting(None, "close a link silent this long (none: Zenoh's 10000; 3000 for mesh routers: docs/deployment.md)")
     credentials: str | None = setting(None, "credentials root (fleet credentials init): mutual TLS + per-role access control")
     identity: str = setting("main", "router identity id under the root (router.<identity>)")
+    ros_domains: str = setting("0", 'ROS_DOMAIN_IDs (0-232) on which the access control grants ROS 2 keys, comma-separated ("" = none)',
+                               repeatable=True)
+
+    def ros_domain_ids(self) -> tuple[int, ...]:
+        return tuple(int(d) for d in self.ros_domains.split(",") if d.strip())
 
     def __post_init__(self) -> None:
         check_types(self)
@@ -45,6 +51,8 @@ class RouterConfig:
                 require_valid(self, name, parse_endpoints)
         require(self, "lease_ms", self.lease_ms is None or self.lease_ms >= 1, "must be >= 1 or none")
         require_valid(self, "identity", lambda v: check_id(v, "router identity"))
+        require(self, "ros_domains", all(d.strip().isdigit() and int(d) <= 232 for d in self.ros_domains.split(",") if d.strip()),
+                "must be comma-separated integers in [0, 232]")
 
 
 def register(parser: argparse.ArgumentParser) -> None:
@@ -59,7 +67,7 @@ def _run(args: argparse.Namespace) -> int:
         config = config_from_args(RouterConfig, args)
         if config.credentials:
             credentials = str(identity_folder(config.credentials, "router", config.identity))
-            access = access_control_for_root(config.credentials)
+            access = access_control_for_root(config.credentials, config.ros_domain_ids())
     except (OSError, ValueError) as e:  # a bad setting (ConfigError), missing credentials
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -16,7 +16,12 @@ put (a declared publisher also egress declare_subscriber)).
 | worker <w> | put job status and champion announcements of any robot; w's presence token; TaskNet client |
 | responder <x> | declare x's proposals queryable; x's presence token |
 | observer | subscribe to job status, detections, health, champions; watch presence |
+| ros <n> | a read-only ROS 2 node (rmw_zenoh): subscribe to every robot's ROS topics, watch the ROS graph, declare its own nodes and subscriptions there |
 | router <x> | everything under fleet/**, both ways: another router of the mesh (`fleet router --connect`) |
+
+On each ROS domain of ``ros_domains`` a robot whose id is a ROS 2 name (keys.ros_name_of) also
+puts the data keys of the topics in its namespace /<robot>/... and declares the liveliness
+tokens of its own ROS node door_agent_<robot> (docs/ros2.md).
 
 A router link carries the traffic of that router's own clients, which already passed their own
 per-role rules at that router's ingress (each router of the mesh enforces the same generated
@@ -33,10 +38,11 @@ from pathlib import Path
 from fleet.security.credentials import IdentityRef, list_identities
 from perception_common.transport import keys
 
-__all__ = ["IN", "OUT", "BOTH", "ROUTER_LINK_MESSAGES", "role_rules", "access_control",
+__all__ = ["IN", "OUT", "BOTH", "ROUTER_LINK_MESSAGES", "DEFAULT_ROS_DOMAINS", "role_rules", "access_control",
            "access_control_for_root"]
 
 IN, OUT, BOTH = ["ingress"], ["egress"], ["ingress", "egress"]
+DEFAULT_ROS_DOMAINS = (0,)  # ROS_DOMAIN_ID 0, the agent's and ROS 2's default
 
 
 def _rule(what: str, messages: list[str], flows: list[str], key_exprs: list[str]) -> dict:
@@ -107,16 +113,38 @@ def _tasknet_client() -> list[dict]:
         _presence_watcher([keys.TASKNET_PRESENCE_PATTERN])
 
 
-def role_rules(ref: IdentityRef) -> list[dict]:
+def _ros_robot(robot: str, domains: tuple[int, ...]) -> list[dict]:
+    """A robot's ROS 2 output: put on its own namespace's topics, its own node's tokens."""
+    if keys.ros_name_of(robot) is None or not domains:
+        return []
+    node = keys.ros_node_name(robot)
+    return [_rule("ros-put", ["put"], IN, [keys.ros_robot_topics(d, robot) for d in domains]),
+            _rule("ros-see-subscribers", ["declare_subscriber"], OUT, [keys.ros_robot_topics(d, robot) for d in domains]),
+            _rule("ros-token", ["liveliness_token"], IN, [t for d in domains for t in keys.ros_node_tokens(d, node)])]
+
+
+def _ros_listener(robots: list[str], domains: tuple[int, ...]) -> list[dict]:
+    """A read-only ROS 2 node: subscriptions to the robots' ROS topics, the ROS graph (rmw_zenoh
+    watches it from the start), tokens for its own nodes and subscriptions, never publishers."""
+    topics = [keys.ros_robot_topics(d, r) for d in domains for r in robots if keys.ros_name_of(r) is not None]
+    graph = [keys.ros_graph(d) for d in domains]
+    if not graph:
+        return []
+    return ((_subscriber(topics) if topics else []) + _presence_watcher(graph)
+            + _presence_token([t for d in domains for t in keys.ros_listener_tokens(d)]))
+
+
+def role_rules(ref: IdentityRef, robots: list[str] = (), ros_domains: tuple[int, ...] = DEFAULT_ROS_DOMAINS) -> list[dict]:
     """The rules of one identity; ids are "<common name>#<n>-<what>", unique in the section
-    (Zenoh refuses the whole section over a repeated id)."""
-    rules = _role_rules(ref)
+    (Zenoh refuses the whole section over a repeated id). ``robots``: every robot id issued
+    (a ROS node may read all their topics); ``ros_domains``: the ROS_DOMAIN_IDs granted."""
+    rules = _role_rules(ref, list(robots), tuple(ros_domains))
     for n, rule in enumerate(rules):
         rule["id"] = f"{ref.common_name}#{n}-{rule['id']}"
     return rules
 
 
-def _role_rules(ref: IdentityRef) -> list[dict]:
+def _role_rules(ref: IdentityRef, robots: list[str], ros_domains: tuple[int, ...]) -> list[dict]:
     r = ref.id
     if ref.role == "robot":
         return (_publisher([keys.detections(r), keys.health(r)])
@@ -124,7 +152,8 @@ def _role_rules(ref: IdentityRef) -> list[dict]:
                 + _querier([keys.onboard(r), keys.jobs(r), keys.adapter_fetch(r), keys.adapter_versions(r)])
                 + _presence_token([keys.robot_presence(r)])
                 + _presence_watcher([keys.ORCHESTRATOR_PRESENCE])  # wait for it before onboarding
-                + _tasknet_client())
+                + _tasknet_client()
+                + _ros_robot(r, ros_domains))
     if ref.role == "orchestrator":
         return (_queryable([keys.ALL_ONBOARD, keys.ALL_JOBS, keys.ALL_ADAPTER_FETCH, keys.ALL_ADAPTER_VERSIONS])
                 + _publisher([keys.ALL_JOB_STATUS])
@@ -138,16 +167,19 @@ def _role_rules(ref: IdentityRef) -> list[dict]:
     if ref.role == "observer":
         return (_subscriber([keys.ALL_JOB_STATUS, keys.ALL_DETECTIONS, keys.ALL_HEALTH, keys.ALL_ADAPTER_CHAMPION])
                 + _presence_watcher([keys.ALL_PRESENCE]))
+    if ref.role == "ros":
+        return _ros_listener(robots, ros_domains)
     if ref.role == "router":
         return _router_link()
     return []
 
 
-def access_control(identities: list[IdentityRef]) -> dict:
+def access_control(identities: list[IdentityRef], ros_domains: tuple[int, ...] = DEFAULT_ROS_DOMAINS) -> dict:
     """Zenoh's ``access_control`` section for these identities (default deny)."""
     rules, subjects, policies = [], [], []
+    robots = [ref.id for ref in identities if ref.role == "robot"]
     for ref in identities:
-        mine = role_rules(ref)
+        mine = role_rules(ref, robots, ros_domains)
         if not mine:
             continue
         rules += mine
@@ -156,6 +188,6 @@ def access_control(identities: list[IdentityRef]) -> dict:
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
-def access_control_for_root(root: str | Path) -> dict:
+def access_control_for_root(root: str | Path, ros_domains: tuple[int, ...] = DEFAULT_ROS_DOMAINS) -> dict:
     """``access_control`` for every identity issued under the credentials ``root``."""
-    return access_control(list_identities(root))
+    return access_control(list_identities(root), ros_domains)

@@ -15,7 +15,8 @@ folders with 0700. A certificate's common name is "<role>.<id>"; the router's ac
 ECDSA P-256 (rustls, which Zenoh uses, accepts it and Ed25519; docs/security.md).
 
 Roles: router, orchestrator, worker, responder, robot, observer (read-only: job status,
-detections, health, presence; the demo's own session).
+detections, health, presence; the demo's own session), ros (a read-only ROS 2 node on rmw_zenoh:
+the robots' ROS topics and the ROS graph; docs/ros2.md).
 """
 from __future__ import annotations
 
@@ -32,7 +33,7 @@ from perception_common.transport.security import CA_FILE, CERT_FILE, KEY_FILE, S
 __all__ = ["ROLES", "DEFAULT_DAYS", "ROUTER_HOSTS", "CredentialsError", "IdentityRef", "parse_common_name",
            "identity_folder", "init_fleet", "issue", "list_identities"]
 
-ROLES = ("router", "orchestrator", "worker", "responder", "robot", "observer")
+ROLES = ("router", "orchestrator", "worker", "responder", "robot", "observer", "ros")
 DEFAULT_DAYS = 365
 # Names the router's certificate is valid for (clients check it against the endpoint's host).
 ROUTER_HOSTS = ("127.0.0.1", "localhost")

@@ -20,6 +20,11 @@ restricted to ``[A-Za-z0-9_-]`` so they can never inject ``/``, ``*`` or ``$`` i
 | fleet/robot/<robot>/adapter/versions | queryable: versions the registry lists | orchestrator |
 | fleet/robot/<robot>/detections | publication: detections per frame | robot agent |
 | fleet/robot/<robot>/health | publication: agent health | robot agent |
+
+Beside them, the ROS 2 graph a robot joins (rmw_zenoh's layout, robot_agent/rmw_zenoh.py and
+docs/ros2.md): the data keys ``<domain>/<robot>/...`` of the topics in the robot's namespace
+``/<robot>/...``, and the liveliness tokens ``@ros2_lv/<domain>/...`` of its ROS node
+``door_agent_<robot>``. Only a robot whose id is also a ROS 2 name (``ros_name_of``) has them.
 """
 from __future__ import annotations
 
@@ -29,7 +34,8 @@ __all__ = ["ROOT", "check_id", "tasknet_proposals", "tasknet_presence", "TASKNET
            "responder_from_presence", "robot_presence", "ROBOT_PRESENCE_PATTERN", "ORCHESTRATOR_PRESENCE",
            "worker_presence", "WORKER_PRESENCE_PATTERN", "robot_from_key", "ALL_ONBOARD", "ALL_JOBS",
            "ALL_ADAPTER_FETCH", "ALL_ADAPTER_VERSIONS", "ALL_JOB_STATUS", "ALL_ADAPTER_CHAMPION",
-           "ALL_DETECTIONS", "ALL_HEALTH", "ALL_TASKNET_PROPOSALS", "ALL_PRESENCE"]
+           "ALL_DETECTIONS", "ALL_HEALTH", "ALL_TASKNET_PROPOSALS", "ALL_PRESENCE", "ROS_LIVELINESS_ROOT",
+           "ros_name_of", "ros_node_name", "ros_robot_topics", "ros_node_tokens", "ros_graph", "ros_listener_tokens"]
 
 ROOT = "fleet"
 _ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
@@ -119,3 +125,40 @@ ALL_DETECTIONS = f"{ROOT}/robot/*/detections"
 ALL_HEALTH = f"{ROOT}/robot/*/health"
 ALL_TASKNET_PROPOSALS = f"{ROOT}/tasknet/*/proposals"
 ALL_PRESENCE = f"{ROOT}/presence/**"
+
+
+# ROS 2 (rmw_zenoh's keys; what the access control grants a robot and the ros role)
+ROS_LIVELINESS_ROOT = "@ros2_lv"
+_ROS_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+
+
+def ros_name_of(robot: str) -> str | None:
+    """The robot id as a ROS 2 name (its namespace ``/<robot>``), or None when the id is not
+    one (a "-", a leading digit): such a robot gets no ROS keys in a secured fleet, since
+    mapping its id to a ROS name could make two robots' names collide."""
+    return robot if _ROS_NAME.match(check_id(robot, "robot id")) else None
+
+
+def ros_node_name(robot: str) -> str:
+    """The agent's ROS 2 node name."""
+    return f"door_agent_{check_id(robot, 'robot id').replace('-', '_')}"
+
+
+def ros_robot_topics(domain: int, robot: str) -> str:
+    """The data keys of every topic in the robot's namespace /<robot>/... on ``domain``."""
+    return f"{int(domain)}/{check_id(robot, 'robot id')}/**"
+
+
+def ros_node_tokens(domain: int, node: str) -> list[str]:
+    """The liveliness tokens of node ``node`` on ``domain``: the node's own and its endpoints'."""
+    return [f"{ROS_LIVELINESS_ROOT}/{int(domain)}/*/*/*/*/*/*/{node}", f"{ROS_LIVELINESS_ROOT}/{int(domain)}/*/*/*/*/*/*/{node}/**"]
+
+
+def ros_graph(domain: int) -> str:
+    """Every liveliness token of the ROS 2 graph on ``domain`` (what an rmw_zenoh session watches)."""
+    return f"{ROS_LIVELINESS_ROOT}/{int(domain)}/**"
+
+
+def ros_listener_tokens(domain: int) -> list[str]:
+    """The tokens of nodes (NN) and subscriptions (MS) of any node: a read-only ROS 2 node's."""
+    return [f"{ROS_LIVELINESS_ROOT}/{int(domain)}/*/*/*/{kind}/**" for kind in ("NN", "MS")]

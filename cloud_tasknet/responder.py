@@ -235,7 +235,8 @@ class Responder:
 
     def _reply_error(self, job: _Job, code: str, message: str, retry_after_s: float | None = None) -> None:
         self.stats.count_error(code)
-        request_id = job.request.request_id if job.request is not None else None
+        # a refused frame's id too, when its header can still be read (docs/wire-format.md, section 8)
+        request_id = job.request.request_id if job.request is not None else wire.readable_request_id(job.payload)
         try:
             job.query.reply_err(wire.encode(wire.CodedError(code, message, retry_after_s=retry_after_s).to_reply(request_id)))
         except Exception as e:

@@ -144,7 +144,7 @@ def test_bad_requests_get_error_replies_and_responder_survives(serve, zenoh_sess
         (nan_header, "bad_request"),
         (request(jpeg(synthetic_frame(1)), k=0), "bad_k"),
         (request(jpeg(synthetic_frame(1)), k=-3), "bad_k"),
-        (request(jpeg(synthetic_frame(1)), k=10**30), "bad_k"),
+        (request(jpeg(synthetic_frame(1)), k=2**53 - 1), "bad_k"),  # the largest wire integer (docs/wire-format.md 4.1)
         (request(jpeg(synthetic_frame(1)), k=101), "bad_k"),
         (request(b"definitely not an image"), "bad_image"),
         (request(jpeg(synthetic_frame(1))[:200]), "bad_image"),

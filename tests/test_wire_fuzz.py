@@ -2,7 +2,7 @@
 check rather than decode's safety net, and every frame that decodes is a valid message (it
 encodes again: no NaN, no field out of range). The default suite fuzzes 1,000 mutated frames per
 message type (under a second); the 10,000 per type run is marked slow and run by `.ci/run`
-(`-m slow tests/test_wire_fuzz.py`); benchmarks/bench_wire_fuzz.py runs 180,000 with another seed."""
+(`-m slow tests/test_wire_fuzz.py`); benchmarks/bench_wire_fuzz.py runs 200,000 with another seed."""
 from __future__ import annotations
 
 import json
@@ -24,6 +24,7 @@ def test_fuzzed_frames_raise_wire_error_only(frames_per_type: int) -> None:
         assert st.frames >= frames_per_type
         assert not st.other, f"{name}: non-WireError exceptions {dict(st.other)}, e.g. {st.examples[:1]}"
         assert not st.invalid_accepted, f"{name}: invalid messages accepted {dict(st.invalid_accepted)}"
+        assert not st.out_of_range, f"{name}: decoded with values out of range {dict(st.out_of_range)}"
         assert st.safety_net == 0, f"{name}: {st.safety_net} frames reached decode's catch-all"
         assert st.wire_errors > st.frames // 2 and st.accepted > 0  # the mutations bite, and some are benign
 

@@ -155,10 +155,13 @@ def test_spec_client_decodes_error_replies(serve, spec_session) -> None:  # noqa
         (spec_client.proposals_request(image, 0, "k0"), "bad_k", "k0"),
         (spec_client.proposals_request(image, 51, "k51"), "bad_k", "k51"),
         (spec_client.proposals_request(b"not an image", 5, "junk"), "bad_image", "junk"),
-        (spec_client.proposals_request(image, 5, "v2", version=2), "unsupported_version", None),
+        # a refused frame whose header is still readable: the error reply names its request (§8)
+        (spec_client.proposals_request(image, 5, "v2", version=2), "unsupported_version", "v2"),
         (spec_client.encode_frame(999, {}), "unknown_type", None),
         (spec_client.encode_frame(spec_client.PROPOSALS_REQUEST, {"k": 5, "request_id": "x", "extra": 1}, image),
-         "bad_request", None),
+         "bad_request", "x"),
+        (spec_client.encode_frame(spec_client.PROPOSALS_REQUEST, {"k": 2**53, "request_id": "huge"}, image), "bad_request", "huge"),
+        (spec_client.encode_frame(spec_client.PROPOSALS_REQUEST, {"k": 5, "request_id": ["x"]}, image), "bad_request", None),
     ]
     for frame, code, request_id in cases:
         answer = None

@@ -1,5 +1,5 @@
 """A seeded fuzzer of the wire decoder, shared by tests/test_wire_fuzz.py (the default suite)
-and benchmarks/bench_wire_fuzz.py (180,000 frames).
+and benchmarks/bench_wire_fuzz.py (200,000 frames).
 
 For each registered message type it starts from a valid example frame and applies one random
 mutation: structure-aware ones on the header (a field replaced by a hostile value: a list, a
@@ -9,10 +9,13 @@ arrays holding NaN/inf, and raw byte flips, truncations and insertions. Lengths 
 are rewritten to match for the structured mutations, so they reach the field checks.
 
 The property: ``wire.decode`` raises ``WireError`` or returns a message that ``wire.encode``
-accepts again (so nothing invalid gets through: no NaN, no field out of its range).
+accepts again (so nothing invalid gets through: no NaN, no field out of its range), and that an
+independent reading of docs/wire-format.md's ranges (``out_of_range``: by field name, so a field
+added later is covered too) finds nothing out of range in it.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import random
 import struct
@@ -51,7 +54,7 @@ def examples() -> list:
         wire.OnboardAccepted("r1", "u1", 4, 12),
         wire.JobStatusQuery("r1", 3),
         wire.JobStatus("r1", 3, "running", 0.5, "training", "w1", 2, "champion", {"adapted": {"map": 0.5}}, None, 1.0),
-        wire.JobList("r1", [{"job_id": 3, "state": "queued"}]),
+        wire.JobList("r1", [{"robot_id": "r1", "job_id": 3, "state": "queued"}]),
         wire.ChampionAnnouncement("r1", 2, SHA, 1000, {"map": 0.4}, 1.0, "c2lnbmF0dXJl"),
         wire.AdapterFetchRequest("r1", "champion", 0, 4096, 2),
         wire.AdapterChunk("r1", 2, SHA, 5000, 1, 2, 4096, None, b"x" * 904),
@@ -129,6 +132,45 @@ def mutate(rng: random.Random, frame: bytes, parts: tuple[int, dict, bytes] | No
     return bytes(out)
 
 
+MAX_INT = 2**53 - 1  # docs/wire-format.md section 4.1: every integer in a header
+# Lower bounds by field name (section 6): ids and versions count from 1, indices, sizes and
+# counts from 0. Names, not types, so that a field another change adds is judged too.
+FROM_ONE = ("job_id", "version", "adapter_version", "batch_size", "chunk_size")
+FROM_ZERO = ("index", "received", "n_chunks", "total_size", "size", "n_samples", "frame_index", "frames",
+             "tasknet_failures", "width", "height")
+
+
+def out_of_range(msg) -> list[str]:
+    """What in a decoded message lies outside the spec's ranges, read independently of the
+    wire module: any integer (nested ones too) beyond +-(2**53 - 1); an id, version, index,
+    size or count below its lower bound."""
+    bad = []
+
+    def walk(where: str, value) -> None:
+        if isinstance(value, bool):
+            return
+        if isinstance(value, int) and not -MAX_INT <= value <= MAX_INT:
+            bad.append(f"{where}={value}")
+        elif isinstance(value, dict):
+            for k, v in value.items():
+                walk(f"{where}.{k}", v)
+        elif isinstance(value, list):
+            for v in value:
+                walk(where, v)
+
+    for f in dataclasses.fields(msg):
+        value = getattr(msg, f.name)
+        walk(f.name, value)
+        if isinstance(value, int) and not isinstance(value, bool):
+            if (f.name in FROM_ONE and value < 1) or (f.name in FROM_ZERO and value < 0):
+                bad.append(f"{f.name}={value}")
+    for i, job in enumerate(getattr(msg, "jobs", None) or []):  # nested JobStatus objects
+        for name in ("job_id", "version"):
+            if isinstance(job, dict) and isinstance(job.get(name), int) and job[name] < 1:
+                bad.append(f"jobs[{i}].{name}={job[name]}")
+    return bad
+
+
 @dataclass
 class FuzzStats:
     frames: int = 0
@@ -137,6 +179,7 @@ class FuzzStats:
     accepted: int = 0
     other: Counter = field(default_factory=Counter)  # "TypeError in ProposalsReply" -> count
     invalid_accepted: Counter = field(default_factory=Counter)  # decoded but not re-encodable
+    out_of_range: Counter = field(default_factory=Counter)  # decoded with a value out_of_range finds
     examples: list = field(default_factory=list)  # a few failing frames (hex) to reproduce
 
 
@@ -164,6 +207,8 @@ def run(frames_per_type: int, seed: int = 0) -> dict[str, FuzzStats]:
                     st.examples.append(bad.hex())
                 continue
             st.accepted += 1
+            for what in out_of_range(back):
+                st.out_of_range[f"{name}.{what.split('=')[0]}"] += 1
             try:
                 wire.encode(back)
             except Exception as e:

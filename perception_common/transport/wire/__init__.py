@@ -55,14 +55,17 @@ from perception_common.transport.wire.framing import (
     MAX_FRAME_BYTES,
     MAX_HEADER_BYTES,
     MAX_RETRY_AFTER_S,
+    MAX_WIRE_INT,
     SUPPORTED_VERSIONS,
     CodedError,
     ErrorReply,
     M,
     WireError,
     decode,
+    decode_fields,
     encode,
     message,
+    readable_request_id,
     registered_types,
 )
 from perception_common.transport.wire.messages import (
@@ -93,8 +96,9 @@ from perception_common.transport.wire.messages import (
 
 __all__ = [
     "ALLOWED_DTYPES", "ERROR_CODES", "FORMAT_VERSION", "FRAME_OBSERVERS", "MAGIC", "MAX_BODY_BYTES",
-    "MAX_FRAME_BYTES", "MAX_HEADER_BYTES", "MAX_RETRY_AFTER_S", "SUPPORTED_VERSIONS", "CodedError",
-    "ErrorReply", "M", "WireError", "decode", "encode", "message", "registered_types",
+    "MAX_FRAME_BYTES", "MAX_HEADER_BYTES", "MAX_RETRY_AFTER_S", "MAX_WIRE_INT", "SUPPORTED_VERSIONS", "CodedError",
+    "ErrorReply", "M", "WireError", "decode", "decode_fields", "encode", "message", "readable_request_id",
+    "registered_types",
     "JOB_STATES", "MAX_IMAGE_SIDE", "UPLOAD_ERROR_CODES", "AdapterChunk", "AdapterFetchRequest",
     "AdapterVersionList", "AdapterVersionsQuery", "ChampionAnnouncement", "Detections", "Health",
     "JobList", "JobStatus", "JobStatusQuery", "OnboardAbort", "OnboardAccepted", "OnboardBegin",

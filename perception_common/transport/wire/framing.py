@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 import struct
 import types
 import typing
@@ -18,8 +19,9 @@ import numpy as np
 from perception_common.transport.zenoh_config import MAX_MESSAGE_SIZE
 
 __all__ = ["MAGIC", "FORMAT_VERSION", "SUPPORTED_VERSIONS", "MAX_HEADER_BYTES", "MAX_FRAME_BYTES",
-           "MAX_BODY_BYTES", "ALLOWED_DTYPES", "ERROR_CODES", "FRAME_OBSERVERS", "CodedError", "WireError",
-           "M", "message", "registered_types", "encode", "decode", "ErrorReply", "MAX_RETRY_AFTER_S"]
+           "MAX_BODY_BYTES", "MAX_WIRE_INT", "ALLOWED_DTYPES", "ERROR_CODES", "FRAME_OBSERVERS", "CodedError",
+           "WireError", "M", "message", "registered_types", "encode", "decode", "decode_fields",
+           "readable_request_id", "ErrorReply", "MAX_RETRY_AFTER_S"]
 
 MAGIC = b"DFW\x00"
 FORMAT_VERSION = 1
@@ -28,6 +30,11 @@ MAX_HEADER_BYTES = 64 * 1024
 # A frame must fit in one Zenoh message (larger ones vanish silently, docs/zenoh.md#size-limit).
 MAX_FRAME_BYTES = MAX_MESSAGE_SIZE
 MAX_BODY_BYTES = MAX_FRAME_BYTES - 16 - MAX_HEADER_BYTES
+# Every integer in a header, nested ones included, lies within +-(2**53 - 1): the integers a
+# double holds exactly, so a JSON reader in any language gets the same number. Ids, indices,
+# sizes and versions have their own lower bounds on top (messages.py).
+MAX_WIRE_INT = 2**53 - 1
+_SURROGATE = re.compile("[\ud800-\udfff]")
 
 _PREFIX = struct.Struct(">4sHHI")  # magic, version, type, header length
 _U32 = struct.Struct(">I")
@@ -156,6 +163,8 @@ def _check_value(cls: type, name: str, kind: tuple, value: Any) -> Any:
         if bool in accepted:
             return value
     elif isinstance(value, int) and int in accepted:
+        if not -MAX_WIRE_INT <= value <= MAX_WIRE_INT:
+            raise WireError(f"{cls.__name__}.{name} = {_short(value)} outside the wire's integers +-(2**53 - 1)")
         return value
     elif isinstance(value, (int, float)) and float in accepted:
         try:
@@ -189,6 +198,42 @@ def _finite_float(text: str) -> float:
     if not math.isfinite(value):  # e.g. 1e999, which json would read as inf
         raise WireError(f"header holds non-finite number {text[:40]}")
     return value
+
+
+def _check_json(value: Any, where: str, depth: int = 0) -> None:
+    """WireError unless ``value`` (a header, or a dict / list field) holds only what the wire
+    allows at any depth: integers within +-MAX_WIRE_INT, finite floats, strings without lone
+    surrogates (they have no UTF-8 form; JSON can smuggle them in as \\ud800 escapes)."""
+    if depth > 64:
+        raise WireError(f"{where}: nested deeper than 64 levels")
+    if isinstance(value, bool) or value is None:
+        return
+    if isinstance(value, int):
+        if not -MAX_WIRE_INT <= value <= MAX_WIRE_INT:
+            raise WireError(f"{where}: integer {_short(value)} outside the wire's integers +-(2**53 - 1)")
+    elif isinstance(value, float):
+        if not math.isfinite(value):
+            raise WireError(f"{where}: non-finite number {value!r}")
+    elif isinstance(value, str):
+        if _SURROGATE.search(value):
+            raise WireError(f"{where}: string holds a lone surrogate (not Unicode text)")
+    elif isinstance(value, dict):
+        for k, v in value.items():
+            _check_json(k, where, depth + 1)
+            _check_json(v, f"{where}.{k}" if len(where) < 200 else where, depth + 1)
+    elif isinstance(value, list):
+        for v in value:
+            _check_json(v, where, depth + 1)
+
+
+def _no_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict:
+    """A JSON object that names no key twice (json would keep the last one silently)."""
+    seen: set[str] = set()
+    for key, _ in pairs:
+        if key in seen:
+            raise WireError(f"header repeats the key {_short(key)}")
+        seen.add(key)
+    return dict(pairs)
 
 
 def _check_ranges(msg: Any, **bounds: float | tuple) -> None:
@@ -240,6 +285,7 @@ def encode(msg: Any) -> bytes:
                 body = arr.tobytes()
         else:
             header[name] = _check_value(cls, name, kind, value)
+    _check_json(header, cls.__name__)
     _validate(msg)
     try:
         head = json.dumps(header, separators=(",", ":"), allow_nan=False, ensure_ascii=False).encode("utf-8")
@@ -309,19 +355,57 @@ def _decode(data: bytes | bytearray | memoryview, expect: type | tuple[type, ...
         raise WireError(f"truncated {cls.__name__} frame: body of {body_len} bytes, only {n - pos} present")
     body = data[pos:]
     try:
-        header = json.loads(head.decode("utf-8"), parse_constant=_reject_constant, parse_float=_finite_float)
+        header = json.loads(head.decode("utf-8"), parse_constant=_reject_constant, parse_float=_finite_float,
+                            object_pairs_hook=_no_duplicate_keys)
     except WireError:
         raise
     except (UnicodeDecodeError, ValueError, RecursionError) as e:
         raise WireError(f"{cls.__name__}: header is not UTF-8 JSON ({e})") from None
     if not isinstance(header, dict):
         raise WireError(f"{cls.__name__}: header must be a JSON object, got {type(header).__name__}")
+    _check_json(header, cls.__name__)
     try:
         return _from_parts(cls, header, body)
     except WireError:
         raise
     except Exception as e:
         raise WireError(f"{cls.__name__}: malformed message ({type(e).__name__})") from None
+
+
+def decode_fields(cls: type, fields: Any, where: str) -> Any:
+    """A message object nested in another's header (e.g. JobList.jobs[i], a JobStatus) ->
+    ``cls``, checked as if it had come in its own frame; WireError naming ``where``."""
+    if getattr(cls, "BODY", None) is not None:
+        raise TypeError(f"{cls.__name__} has a body: it cannot be nested in a header")
+    if not isinstance(fields, dict):
+        raise WireError(f"{where} must be a {cls.__name__} object, got {type(fields).__name__}")
+    try:
+        return _from_parts(cls, dict(fields), b"")
+    except WireError as e:
+        raise WireError(f"{where}: {e}") from None
+    except Exception as e:
+        raise WireError(f"{where}: not a {cls.__name__} ({type(e).__name__})") from None
+
+
+def readable_request_id(data: bytes | bytearray | memoryview) -> str | None:
+    """The ``request_id`` in the header of a frame that was refused, when it can still be read
+    (the prefix and a JSON object header parse, and the id is a string of at most 128
+    characters), so that the error reply names the request; else None. The prefix and the
+    header's place are the same in every format version (docs/wire-format.md, section 9)."""
+    data = bytes(data[: MAX_HEADER_BYTES + _PREFIX.size])
+    if len(data) < _PREFIX.size:
+        return None
+    magic, _version, _type_id, head_len = _PREFIX.unpack_from(data, 0)
+    if magic != MAGIC or head_len > MAX_HEADER_BYTES or _PREFIX.size + head_len > len(data):
+        return None
+    try:
+        header = json.loads(data[_PREFIX.size:_PREFIX.size + head_len].decode("utf-8"))
+    except (UnicodeDecodeError, ValueError, RecursionError):
+        return None
+    rid = header.get("request_id") if isinstance(header, dict) else None
+    if isinstance(rid, str) and len(rid) <= 128 and not _SURROGATE.search(rid):
+        return rid
+    return None
 
 
 def _from_parts(cls: type, header: dict, body: bytes) -> Any:

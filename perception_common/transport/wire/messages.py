@@ -15,6 +15,7 @@ from perception_common.transport.wire.framing import (
     _check_refusal,
     _check_sha256,
     _check_texts,
+    decode_fields,
     message,
 )
 
@@ -262,10 +263,17 @@ class JobStatus:
 @message(122)
 @dataclass
 class JobList:
-    """Answer to JobStatusQuery: ``jobs`` a list of JobStatus-shaped objects, newest first."""
+    """Answer to JobStatusQuery: ``jobs`` a list of JobStatus objects (each checked as a
+    JobStatus frame's header would be, and of the list's robot), newest first."""
 
     robot_id: str
     jobs: list
+
+    def validate(self) -> None:
+        for i, job in enumerate(self.jobs):
+            status = decode_fields(JobStatus, job, f"JobList.jobs[{i}]")
+            if status.robot_id != self.robot_id:
+                raise WireError(f"JobList.jobs[{i}] is robot {status.robot_id!r}'s job, not {self.robot_id!r}'s")
 
 
 # ---- adapters (130-139): champion announcements and chunked fetch --------------------------
@@ -353,9 +361,13 @@ class AdapterVersionList:
     versions: list
 
     def validate(self) -> None:
-        for v in self.versions:
-            if not (isinstance(v, dict) and isinstance(v.get("version"), int) and isinstance(v.get("sha256"), str)):
-                raise WireError("AdapterVersionList.versions must hold {version: int, sha256: str} objects")
+        for i, v in enumerate(self.versions):
+            if not (isinstance(v, dict) and set(v) == {"version", "sha256"} and isinstance(v["version"], int)
+                    and not isinstance(v["version"], bool) and isinstance(v["sha256"], str)):
+                raise WireError(f"AdapterVersionList.versions[{i}] must be a {{version: int, sha256: str}} object")
+            if v["version"] < 1:
+                raise WireError(f"AdapterVersionList.versions[{i}].version = {v['version']} outside [1, inf]")
+            _check_sha256("AdapterVersionList", f"versions[{i}].sha256", v["sha256"])
 
 
 # ---- robot outputs (140-149) --------------------------------------------------------------

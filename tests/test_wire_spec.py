@@ -16,14 +16,15 @@ import pytest
 import spec_client
 from conditions import wait_for
 from test_responder import FakeModel, serve, simulated_frame  # noqa: F401 - serve is a fixture
-from wire_vectors import build_vectors, load_vectors
+from wire_vectors import build_refusals, build_vectors, load_refusals, load_vectors
 
 from cloud_tasknet.client import TaskNetClient
-from cloud_tasknet.responder import load_model
+from cloud_tasknet.responder import Responder, ResponderConfig, load_model
 from fleet.services.orchestrator import Orchestrator, OrchestratorConfig
 from perception_common.transport import wire
 
 VECTORS = load_vectors()
+REFUSALS = load_refusals()
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -79,6 +80,33 @@ def test_vectors_cover_every_message_type_and_match_the_generator() -> None:
     # the stored file is what the generator makes from today's wire module (a changed encoder
     # shows up here as well as in the bit-for-bit test above)
     assert build_vectors() == VECTORS
+    assert build_refusals() == REFUSALS
+
+
+@pytest.mark.parametrize("vector", VECTORS, ids=lambda v: v["name"])
+def test_spec_client_decodes_every_vector(vector) -> None:
+    """The client's own decoder (§3-§6, written from the page) reads every vector's fields."""
+    type_id, fields, body = spec_client.decode_message(bytes.fromhex(vector["hex"]))
+    assert type_id == vector["type_id"]
+    for name, want in vector["fields"].items():
+        if isinstance(want, dict) and set(want) == {"hex"}:
+            assert body == bytes.fromhex(want["hex"]), name
+        elif isinstance(want, dict) and set(want) == {"dtype", "shape", "values"}:
+            assert body == (want["shape"], want["values"]), name
+        elif name in fields:
+            assert fields[name] == want and type(fields[name]) is type(want), name
+        else:  # an optional field left out takes its §6 default; the reference encoder writes all of them
+            pytest.fail(f"{name} missing from the header")
+
+
+@pytest.mark.parametrize("refusal", REFUSALS, ids=lambda r: r["name"])
+def test_refusals_are_refused_by_both_decoders_with_the_same_code(refusal) -> None:
+    frame = bytes.fromhex(refusal["hex"])
+    with pytest.raises(wire.WireError) as ours:
+        wire.decode(frame)
+    with pytest.raises(spec_client.SpecError) as theirs:
+        spec_client.decode_message(frame)
+    assert ours.value.code == theirs.value.code == refusal["code"], refusal["why"]
 
 
 def test_spec_documents_every_type_id_and_error_code() -> None:
@@ -207,3 +235,30 @@ def test_spec_client_queries_the_orchestrator(tmp_path, open_session, spec_sessi
         assert [(j["job_id"], j["state"]) for j in header["jobs"]] == [(job.id, "queued")]
     finally:
         orch.stop()
+
+
+# -- the spec client in a secured fleet (§1.1), as a robot -----------------------------------
+def test_spec_client_works_in_a_secured_fleet(secure_fleet, secure_session) -> None:
+    """With a robot identity folder and the TLS settings of §1.1 only: it finds the responder,
+    gets proposals and a bad_k that names its request, and a query its role may not make gets
+    no reply at all, exactly like a key nobody serves (§8, case 4)."""
+    responder = Responder(secure_session("responder", "oracle-0"), FakeModel(), ResponderConfig(responder_id="oracle-0")).start()
+    session = spec_client.open_session(secure_fleet.endpoint, secure_fleet.identity("robot", "x"))
+    observer = spec_client.open_session(secure_fleet.endpoint, secure_fleet.identity("observer", "probe"))
+    try:
+        assert wait_for(lambda: "oracle-0" in spec_client.discover_responders(session, 1.0), 15.0)
+        answer = spec_client.ask(session, "oracle-0", spec_client.proposals_request(_jpeg(2), 5, "tls-1", "x"))
+        assert answer["ok"] and answer["header"]["request_id"] == "tls-1" and 1 <= len(answer["proposals"]) <= 5
+        refused = spec_client.ask(session, "oracle-0", spec_client.proposals_request(_jpeg(2), 0, "tls-2"))
+        assert (refused["code"], refused["request_id"]) == ("bad_k", "tls-2")
+        # an observer may not query a responder: the router drops its query, and it sees what a
+        # query of a key nobody serves sees
+        frame = spec_client.proposals_request(_jpeg(2), 5, "tls-3")
+        denied = spec_client.query(observer, "fleet/tasknet/oracle-0/proposals", frame, 2.0)
+        nobody = spec_client.query(session, "fleet/tasknet/nobody/proposals", frame, 2.0)
+        assert denied == nobody == ("no_reply", 0, {}, b"")
+        assert spec_client.ask(session, "oracle-0", frame)["ok"]  # the same frame, from a robot
+    finally:
+        session.close()
+        observer.close()
+        responder.stop()

@@ -37,6 +37,7 @@ from perception_common.runtime import child_processes
 from perception_common.runtime.malloc import release_free_memory
 from r2snet.adapter_kinds import adapter_kind
 from r2snet.anchored_decode import DECODINGS, decode_anchored
+from r2snet.export import MAX_K
 from r2snet.preprocess import preprocess_array
 from r2snet.recalibrated import RecalibratedTaskNet
 from r2snet.recalibration import Recalibration, carried_recalibration
@@ -81,6 +82,9 @@ class OnnxRefiner:
                  threads: int | None = 1, recalibration: Recalibration | None = None):
         import onnxruntime as ort
 
+        # the graph's dynamic k axis is exported as 1..MAX_K, bounds onnxruntime does not enforce
+        if not 1 <= config.k <= MAX_K:
+            raise OnnxRefinerError(f"adapter k = {config.k} outside the ONNX graph's range 1..{MAX_K}")
         options = ort.SessionOptions()
         if threads:
             options.intra_op_num_threads = int(threads)

@@ -7,6 +7,7 @@ import shutil
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import onnxruntime as ort
 import pytest
@@ -19,12 +20,13 @@ from fleet.sim.render import render_frame
 from perception_common.runtime import child_processes
 from r2snet.adapters import state_from_bytes
 from r2snet.anchored import AnchoredHead, AnchoredRefiner, head_state
-from r2snet.export import TOLERANCE, ExportError, ExportReport, example_proposals, export_adapter
+from r2snet.export import MAX_K, TOLERANCE, ExportError, ExportReport, example_proposals, export_adapter
+from r2snet.preprocess import preprocess_array
 from r2snet.recalibrated import RecalibratedTaskNet
 from r2snet.recalibration import Recalibration
-from r2snet.refine import R2SNetRefiner
+from r2snet.refine import R2SNetRefiner, RefineConfig, pad_proposals
 from robot_agent.agent_config import AgentConfig
-from robot_agent.onnx_refiner import load_onnx_refiner
+from robot_agent.onnx_refiner import OnnxRefiner, OnnxRefinerError, load_onnx_refiner
 
 PRETRAINED = Path(__file__).resolve().parent.parent / "weights" / "r2snet_pretrained.safetensors"
 
@@ -176,3 +178,47 @@ def test_bad_adapters_get_clear_errors(tmp_path):
     with pytest.raises(ValueError, match="refiner must be one of"):
         AgentConfig(robot_id="r1", refiner="tensorrt")
     assert issubclass(ExportError, ValueError)
+
+
+def _strangers_inputs(session, frame: np.ndarray, rows: np.ndarray) -> dict[str, np.ndarray]:
+    """The graph's inputs as docs/onnx.md ("The metadata", "The inputs, exactly") describes
+    them, written from that page alone: OpenCV, numpy, the file's metadata."""
+    import cv2
+
+    meta = session.get_modelmeta().custom_metadata_map
+    h, w = json.loads(meta["door_fleet.image_size"])
+    k = json.loads(meta["door_fleet.settings"])["k"]
+    img = frame if frame.shape[:2] == (h, w) else cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA)
+    x = img[:, :, ::-1].astype(np.float32) / np.float32(255)
+    x = (x - np.array([0.485, 0.456, 0.406], np.float32)) / np.array([0.229, 0.224, 0.225], np.float32)
+    top = rows[np.argsort(-rows[:, 4], kind="stable")][:k]
+    pad = np.repeat(top[-1:] if len(top) else np.zeros((1, 7), np.float32), k - len(top), axis=0)
+    return {"image": np.ascontiguousarray(x.transpose(2, 0, 1)[None]),
+            "proposals": np.concatenate([top, pad]).astype(np.float32)[None]}
+
+
+def test_a_strangers_preprocessing_from_the_doc_feeds_the_graph_as_the_refiner_does(plain_export, tmp_path):
+    data, report = plain_export
+    onnx_dir = tmp_path / "onnx"
+    onnx_dir.mkdir()
+    shutil.copy(report.path, onnx_dir / f"{report.adapter_sha256}.onnx")
+    refiner = load_onnx_refiner(data, onnx_dir)
+    image, proposals = _frame()
+    frame = cv2.resize(image, (400, 300), interpolation=cv2.INTER_LINEAR)  # not the model's size: the resize counts
+    session = ort.InferenceSession(report.path, providers=["CPUExecutionProvider"])
+    theirs = _strangers_inputs(session, frame, proposals[:20])  # fewer rows than k: the padding counts
+    ours = {"image": preprocess_array([frame], refiner.image_size),
+            "proposals": pad_proposals(proposals[:20], refiner.config.k)[0][None]}
+    np.testing.assert_allclose(theirs["image"], ours["image"], atol=1e-6)
+    np.testing.assert_array_equal(theirs["proposals"], ours["proposals"])
+    for a, b in zip(session.run(refiner.outputs, theirs), refiner.session.run(refiner.outputs, ours)):
+        np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+def test_the_loader_enforces_the_k_range(plain_export):
+    _data, report = plain_export
+    with pytest.raises(OnnxRefinerError, match=f"k = {MAX_K + 1} outside the ONNX graph's range 1..{MAX_K}"):
+        OnnxRefiner(report.path, "r2snet", RefineConfig(k=MAX_K + 1))  # the graph itself would run it
+    with pytest.raises(ValueError, match="k must be >= 1"):
+        RefineConfig(k=0)
+    assert OnnxRefiner(report.path, "r2snet", RefineConfig(k=MAX_K)).config.k == MAX_K

@@ -35,7 +35,9 @@ def test_malformed_manifests_are_not_internal(orch):  # noqa: F811
         json.dumps(dict(good, files=[{"name": "a.txt", "size": "3", "sha256": "0" * 64}])): "bad_manifest",
         json.dumps(dict(good, files="a.txt")): "bad_manifest",
         json.dumps(good).replace('"size": 3', '"size": 1e999'): "bad_request",  # overflows to inf
-        json.dumps(good).replace('"size": 3', f'"size": {10**400}'): "bad_manifest",  # total_size no longer matches
+        # beyond the wire's integers (docs/wire-format.md 4.1, at every depth): the frame is refused
+        json.dumps(good).replace('"size": 3', f'"size": {10**400}'): "bad_request",
+        json.dumps(good).replace('"size": 3', f'"size": {2**53 - 1}'): "bad_manifest",  # total_size no longer matches
     }
     for manifest, code in cases.items():
         err = _ask(client, keys.onboard("r1"), _raw_begin("r1", manifest))

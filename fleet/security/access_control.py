@@ -33,6 +33,7 @@ when a robot is issued: `fleet router --credentials ROOT` does this at every sta
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 from fleet.security.credentials import IdentityRef, list_identities
@@ -134,7 +135,7 @@ def _ros_listener(robots: list[str], domains: tuple[int, ...]) -> list[dict]:
             + _presence_token([t for d in domains for t in keys.ros_listener_tokens(d)]))
 
 
-def role_rules(ref: IdentityRef, robots: list[str] = (), ros_domains: tuple[int, ...] = DEFAULT_ROS_DOMAINS) -> list[dict]:
+def role_rules(ref: IdentityRef, robots: Sequence[str] = (), ros_domains: Sequence[int] = DEFAULT_ROS_DOMAINS) -> list[dict]:
     """The rules of one identity; ids are "<common name>#<n>-<what>", unique in the section
     (Zenoh refuses the whole section over a repeated id). ``robots``: every robot id issued
     (a ROS node may read all their topics); ``ros_domains``: the ROS_DOMAIN_IDs granted."""

@@ -80,7 +80,8 @@ def test_a_ros_node_gets_every_detection_through_the_secured_router(secure_fleet
         assert wait_for(lambda: publisher._pub.matching_status.matching, timeout_s=10)
         assert wait_for(lambda: publisher.publisher_key in node.graph, timeout_s=10)  # `ros2 topic info` sees it
         assert publisher.node_key in node.graph
-        sent = [agent.process(f) for f in agent.frame_loop.source]
+        agent.run()  # the agent's own frame loop, to the source's end
+        assert agent.report.frames == FRAMES
         assert wait_for(lambda: len(node.samples) == FRAMES, timeout_s=15)  # 100 % of the frames
     finally:
         agent.stop()
@@ -88,7 +89,7 @@ def test_a_ros_node_gets_every_detection_through_the_secured_router(secure_fleet
     for i, (payload, att) in enumerate(node.samples):
         msg = from_cdr(payload, DETECTION2D_ARRAY)
         assert msg.header.stamp.sec * S + msg.header.stamp.nanosec == STAMP_NS + i * S // 10  # to the nanosecond
-        assert len(msg.detections) == len(sent[i].boxes)
+        assert len(msg.detections) == 1  # the stand-in TaskNet's one door (after NMS)
         assert rmw_zenoh.parse_attachment(att)[::2] == (i + 1, rmw_zenoh.entity_gid(publisher.publisher_key))
 
 

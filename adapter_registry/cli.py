@@ -258,6 +258,18 @@ def _print_gate_curve(gate: dict) -> None:
         print(f"{'curve':20} adapter - fallback: TP@BFD {f(d.get('diff'), '+')} [{f(d.get('lo'), '+')}, {f(d.get('hi'), '+')}]")
 
 
+def _print_datasets(datasets: list[Any]) -> None:
+    """The datasets a version was trained on (adapter_registry/datasets.py), oldest first."""
+    for d in datasets:
+        boxes = ", ".join(f"{k} {v}" for k, v in sorted(d.boxes_per_class.items())) or "no boxes"
+        trust = f", trusted since v{d.trusted_version}" if d.trusted_version is not None else ""
+        parent = f"parent {d.parent_id}" if d.parent_id is not None else "first"
+        print(f"{'dataset':20} {d.id} ({parent}): {d.fingerprint[:12]}, {d.n_images} images ({boxes}), "
+              f"{d.n_heldout} held out{trust}, {d.created.isoformat()}")
+    if not datasets:
+        print(f"{'dataset':20} - (none recorded)")
+
+
 # -- verbs ------------------------------------------------------------------------------------
 def _robots_list(store: Any, args: argparse.Namespace) -> int:
     page = store.list_robots(args.page, args.page_size, environment=args.environment)
@@ -276,7 +288,12 @@ def _versions_list(store: Any, args: argparse.Namespace) -> int:
 def _show(store: Any, args: argparse.Namespace) -> int:
     if "/" in args.ref or "@" in args.ref:
         v = store.resolve(args.ref)
-        _emit(v.to_dict()) if args.json else _print_version(v)
+        datasets = store.datasets.of_version(v.robot_id, v.version)
+        if args.json:
+            _emit({**v.to_dict(), "datasets": [d.to_dict() for d in datasets]})
+        else:
+            _print_version(v)
+            _print_datasets(datasets)
         return 0
     robot = store.get_robot(parse_ref(args.ref).robot_id)
     aliases = store.list_aliases(robot.id)
@@ -304,6 +321,10 @@ def _show(store: Any, args: argparse.Namespace) -> int:
         if isinstance(gate, dict):
             print(f"{'why':20} {gate.get('reason')}")
             _print_gate_curve(gate)
+    latest = versions.items[0] if versions.items else None
+    refused = (latest.metrics.get("gate") or {}) if latest is not None and "champion" not in latest.aliases else {}
+    if isinstance(refused, dict) and refused.get("promote") is False:  # the newest job's version was refused
+        print(f"{'latest':20} {latest.ref} not promoted: {refused.get('reason')}")
     return 0
 
 

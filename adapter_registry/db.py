@@ -21,7 +21,7 @@ __all__ = ["normalize_url", "sqlite_path", "make_engine", "write_engine", "curre
            "SQLITE_BUSY_TIMEOUT_S"]
 
 MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
-HEAD_REVISION = "0004"
+HEAD_REVISION = "0005"
 SQLITE_BUSY_TIMEOUT_S = 30.0
 # Any 64-bit constant: the advisory lock that serializes concurrent migrations on PostgreSQL.
 _PG_MIGRATION_LOCK = 0x666C656574726567

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from datetime import datetime
 from typing import Any, Generic, TypeVar
 
-__all__ = ["Robot", "BaseModel", "AdapterVersion", "AliasEvent", "Job", "Page", "MetricDelta", "VersionDiff",
+__all__ = ["Robot", "BaseModel", "AdapterVersion", "AliasEvent", "Job", "Dataset", "Page", "MetricDelta", "VersionDiff",
            "GcReport", "QUEUED", "RUNNING", "SUCCEEDED", "FAILED", "CANCELLED", "JOB_STATES",
            "TERMINAL_JOB_STATES", "TASKNET", "R2SNET", "BASE_MODEL_KINDS", "CHAMPION"]
 
@@ -116,6 +116,28 @@ class Job(_ToDict):
     created: datetime
     updated: datetime
     finished: datetime | None
+
+
+@dataclass(frozen=True)
+class Dataset(_ToDict):
+    """One labelled upload of a robot, as a dataset version (migration 0005): the lineage of
+    the adapters trained on it (adapter_registry/datasets.py)."""
+
+    id: int
+    robot_id: str
+    fingerprint: str  # content hash: the accepted upload's manifest sha256 (fleet/services/upload_blobs.py)
+    parent_id: int | None  # the robot's previous dataset (None: its first)
+    n_images: int
+    boxes_per_class: dict[str, int]
+    heldout: list[int]  # indices of the frames held out for the gate, fixed when first recorded
+    blobs: list[str]  # the manifest and files (gc keeps them while the dataset exists)
+    job_id: int | None  # the job that recorded it
+    trusted_version: int | None  # the champion whose promotion made its held-out share trusted
+    created: datetime
+
+    @property
+    def n_heldout(self) -> int:
+        return len(self.heldout)
 
 
 @dataclass(frozen=True)

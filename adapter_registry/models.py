@@ -2,7 +2,7 @@
 migrations in ``migrations/versions`` build exactly this, a test checks they agree).
 
 Tables: robots, base_models, adapter_versions, aliases, alias_history, jobs, artifact_blobs,
-artifact_signatures. Each row class converts itself to the plain entity the store returns
+artifact_signatures, datasets, version_datasets. Each row class converts itself to the plain entity the store returns
 (``to_entity``, as MLflow's ``to_mlflow_entity``), so a column is mapped to an entity field in
 one place. Timestamps are
 stored as naive UTC (the same on SQLite and PostgreSQL, so lease comparisons are plain
@@ -33,10 +33,10 @@ from sqlalchemy.dialects.postgresql import JSONB
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 from sqlalchemy.types import TypeDecorator
 
-from adapter_registry.entities import AdapterVersion, AliasEvent, BaseModel, Job, Robot
+from adapter_registry.entities import AdapterVersion, AliasEvent, BaseModel, Dataset, Job, Robot
 
 __all__ = ["Base", "RobotRow", "BaseModelRow", "AdapterVersionRow", "AliasRow", "AliasHistoryRow", "JobRow",
-           "ArtifactBlobRow", "ArtifactSignatureRow", "UTCDateTime", "JSONType", "NAMING"]
+           "ArtifactBlobRow", "ArtifactSignatureRow", "DatasetRow", "VersionDatasetRow", "UTCDateTime", "JSONType", "NAMING"]
 
 # Stable constraint names, so migrations can refer to them on every backend.
 NAMING = {
@@ -241,3 +241,39 @@ class ArtifactSignatureRow(Base):
     version: Mapped[int] = mapped_column(Integer, primary_key=True)
     sha256: Mapped[str] = mapped_column(String(64), nullable=False)
     signature: Mapped[str] = mapped_column(Text, nullable=False)
+
+
+class DatasetRow(Base):
+    """Migration 0005: one labelled upload of a robot (``Dataset``); one row per content hash."""
+
+    __tablename__ = "datasets"
+    __table_args__ = (UniqueConstraint("robot_id", "fingerprint"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    robot_id: Mapped[str] = mapped_column(String(128), ForeignKey("robots.id"), nullable=False, index=True)
+    fingerprint: Mapped[str] = mapped_column(String(64), nullable=False)
+    parent_id: Mapped[int | None] = mapped_column(Integer, ForeignKey("datasets.id"))
+    n_images: Mapped[int] = mapped_column(Integer, nullable=False)
+    boxes_per_class: Mapped[dict] = mapped_column(JSONType, nullable=False)
+    heldout: Mapped[list] = mapped_column(JSONType, nullable=False)
+    blobs: Mapped[list] = mapped_column(JSONType, nullable=False)
+    job_id: Mapped[int | None] = mapped_column(Integer)
+    trusted_version: Mapped[int | None] = mapped_column(Integer)
+    created: Mapped[datetime] = mapped_column(UTCDateTime(), nullable=False)
+
+    def to_entity(self) -> Dataset:
+        return Dataset(id=self.id, robot_id=self.robot_id, fingerprint=self.fingerprint, parent_id=self.parent_id,
+                       n_images=self.n_images, boxes_per_class=dict(self.boxes_per_class or {}),
+                       heldout=list(self.heldout or []), blobs=list(self.blobs or []), job_id=self.job_id,
+                       trusted_version=self.trusted_version, created=self.created)
+
+
+class VersionDatasetRow(Base):
+    """Migration 0005: the datasets a version was trained on. No foreign key to the version:
+    gc may delete a version, and its lineage rows are then harmless leftovers."""
+
+    __tablename__ = "version_datasets"
+
+    robot_id: Mapped[str] = mapped_column(String(128), primary_key=True)
+    version: Mapped[int] = mapped_column(Integer, primary_key=True)
+    dataset_id: Mapped[int] = mapped_column(Integer, ForeignKey("datasets.id"), primary_key=True)

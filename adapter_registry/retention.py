@@ -10,7 +10,7 @@ from typing import Any
 from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
-from adapter_registry.models import AdapterVersionRow, AliasHistoryRow, AliasRow, JobRow
+from adapter_registry.models import AdapterVersionRow, AliasHistoryRow, AliasRow, DatasetRow, JobRow
 
 __all__ = ["live_versions", "rollback_target", "prune_versions", "referenced_blobs", "sweep_blobs",
            "ARTIFACT_GRACE_S"]
@@ -92,8 +92,11 @@ def prune_versions(s: Session, keep_last: int, dry_run: bool) -> tuple[list[tupl
 def referenced_blobs(s: Session) -> set[str]:
     """The blobs something still needs: every version's artifact, and the blobs the jobs'
     payloads list under "blobs" (fleet/services/upload_blobs.py puts an accepted upload's files
-    and manifest there, so they stay as long as its job)."""
+    and manifest there, so they stay as long as its job), and every dataset's (a later job
+    trains on the robot's earlier uploads, adapter_registry/datasets.py)."""
     out = set(s.execute(select(AdapterVersionRow.artifact_sha256).distinct()).scalars())
+    for blobs in s.execute(select(DatasetRow.blobs)).scalars():
+        out.update(b for b in blobs or () if isinstance(b, str))
     for payload in s.execute(select(JobRow.payload)).scalars():
         blobs = payload.get("blobs") if isinstance(payload, dict) else None
         if isinstance(blobs, list):

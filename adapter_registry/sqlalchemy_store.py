@@ -12,7 +12,8 @@ Concurrency design
   (robot_id, version) unique constraint backs this up.
 - Alias moves lock the robot row too (``adapter_registry/aliases.py``, ``self.aliases``).
 - Adaptation jobs live beside the store in the same database and engine
-  (``adapter_registry/job_queue.py``, ``self.jobs``).
+  (``adapter_registry/job_queue.py``, ``self.jobs``), and so do the robots' dataset versions
+  (``adapter_registry/datasets.py``, ``self.datasets``).
 """
 from __future__ import annotations
 
@@ -28,6 +29,7 @@ from sqlalchemy.orm import Session
 from adapter_registry import db, engines
 from adapter_registry.aliases import SqlAliases
 from adapter_registry.artifacts import ArtifactStore, check_safetensors
+from adapter_registry.datasets import SqlDatasets
 from adapter_registry.entities import (
     BASE_MODEL_KINDS,
     CHAMPION,
@@ -101,6 +103,7 @@ class SqlAlchemyAdapterStore(AdapterStore):
         self._now = clock or utcnow
         self.jobs = SqlJobQueue(self.transactions, self._now)
         self.aliases = SqlAliases(self.transactions, self._now)
+        self.datasets = SqlDatasets(self.transactions, self._now)
 
     def close(self) -> None:
         self._engine_lease.release()

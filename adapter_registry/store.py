@@ -19,6 +19,7 @@ from adapter_registry.entities import (
     AdapterVersion,
     AliasEvent,
     BaseModel,
+    Dataset,
     GcReport,
     Job,
     Page,
@@ -27,7 +28,7 @@ from adapter_registry.entities import (
 )
 from adapter_registry.errors import InvalidInput
 
-__all__ = ["AdapterStore", "JobQueue", "Ref", "parse_ref", "check_robot_id", "check_alias", "check_page",
+__all__ = ["AdapterStore", "DatasetLog", "JobQueue", "Ref", "parse_ref", "check_robot_id", "check_alias", "check_page",
            "ROBOT_ID_RE", "ALIAS_RE", "MAX_PAGE_SIZE"]
 
 ROBOT_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._:-]{0,127}$")
@@ -116,12 +117,42 @@ class JobQueue(ABC):
         """Newest first."""
 
 
+class DatasetLog(ABC):
+    """A robot's labelled uploads as dataset versions, and which ones each adapter version was
+    trained on (adapter_registry/datasets.py)."""
+
+    @abstractmethod
+    def record(self, robot_id: str, fingerprint: str, *, n_images: int, boxes_per_class: dict[str, int],
+               heldout: list[int], blobs: list[str], job_id: int | None = None) -> Dataset:
+        """Record an upload (its parent: the robot's newest dataset so far); idempotent on
+        (robot, fingerprint): the same frames again return the dataset already recorded."""
+
+    @abstractmethod
+    def list(self, robot_id: str) -> list[Dataset]:
+        """Oldest first."""
+
+    @abstractmethod
+    def mark_trusted(self, robot_id: str, dataset_id: int, version: int) -> Dataset:
+        """Its held-out frames are trusted from now on: champion ``version`` was promoted on them
+        (the first such version is kept)."""
+
+    @abstractmethod
+    def link_version(self, robot_id: str, version: int, dataset_ids: Any) -> None:
+        """Version ``version`` was trained on these datasets (idempotent)."""
+
+    @abstractmethod
+    def of_version(self, robot_id: str, version: int) -> list[Dataset]:
+        """The datasets version ``version`` was trained on, oldest first."""
+
+
 class AdapterStore(ABC):
     """Robots, their adapter versions, and aliases with history; the versions' weights are in
-    ``artifacts`` and the adaptation jobs in ``jobs`` (the queue beside the store)."""
+    ``artifacts``, the adaptation jobs in ``jobs`` (the queue beside the store) and the robots'
+    labelled uploads in ``datasets``."""
 
     artifacts: ArtifactStore
     jobs: JobQueue
+    datasets: DatasetLog
 
     # -- robots and base models ---------------------------------------------------------------
     @abstractmethod

@@ -86,3 +86,24 @@ def test_downgrade_and_upgrade_again(engine, registry_url, tmp_path):
         assert register(s, "r1", 2).version == 2
     db.downgrade(engine, "base")
     assert set(inspect(engine).get_table_names()) <= {"alembic_version"}
+
+
+def test_database_at_0004_gains_dataset_lineage(engine, registry_url, tmp_path):
+    db.upgrade(engine, "0004")
+    assert "datasets" not in set(inspect(engine).get_table_names())
+    now = "2026-12-01 12:00:00"
+    with engine.begin() as conn:  # a robot with a champion, as revision 0004's code wrote them
+        conn.execute(text("INSERT INTO robots (id, environment, tags, created, last_version) VALUES "
+                          "('old-robot', 'lab', '{}', :t, 1)"), {"t": now})
+        conn.execute(text("INSERT INTO adapter_versions (robot_id, version, config, metrics, artifact_sha256, "
+                          "artifact_size, artifact_uri, created) VALUES ('old-robot', 1, '{}', '{}', :sha, 10, "
+                          "'file:///gone', :t)"), {"sha": "1" * 64, "t": now})
+    with open_store(registry_url, tmp_path / "artifacts") as s:
+        assert db.current_revision(s.engine) == db.HEAD_REVISION
+        assert s.datasets.list("old-robot") == []  # the versions before lineage have none
+        assert s.datasets.of_version("old-robot", 1) == []
+        d = s.datasets.record("old-robot", "c" * 64, n_images=4, boxes_per_class={"closed": 4}, heldout=[2], blobs=[])
+        s.datasets.link_version("old-robot", 1, [d.id])
+        assert s.datasets.of_version("old-robot", 1) == [d]
+    db.downgrade(engine, "0004")
+    assert not {"datasets", "version_datasets"} & set(inspect(engine).get_table_names())

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from fleet.services.gate import ADAPTER, RECALIBRATED, Contender, decide
+from fleet.services.gate import ADAPTER, RECALIBRATED, Contender, Trusted, decide, floor_failure
 from perception_common.metrics import evaluate
 from perception_common.yardstick import Scored, bootstrap_weights
 
@@ -101,3 +101,75 @@ def test_decide_leaves_the_callers_contenders_unchanged():
     adapter = Contender(Scored.of(PERFECT, GT), 0.5, "r2snet_anchored")
     decide(adapter, _recal(), None, bootstrap_weights(N, 50))
     assert adapter.label == ""
+
+
+# issue #21: a garbage upload (its "doors" on the background) made the old champion look
+# worthless on its own held-out share; the detectors fitted on it kept nothing
+GARBAGE_GT = [(BG, np.array([0])) for _ in range(N)]
+ON_BG = _dets([[(BG, 0.9, 0)]] * N)  # what an adapter learns from the garbage
+KEEPS_NOTHING = float(np.nextafter(1.0, 2.0))  # Scored.f1_threshold() with no true positive
+
+
+def _champion(rows=PERFECT, gt=GT):
+    return Contender(Scored.of(rows, gt), 0.5, "r2snet_anchored", version=1)
+
+
+def _trusted(adapter_rows, fallback_rows=RECAL, fallback_threshold=0.6):
+    """The contenders on the robot's trusted frames (the real doors of its first upload)."""
+    return Trusted(Contender(Scored.of(adapter_rows, GT), 0.5, "r2snet_anchored"),
+                   Contender(Scored.of(fallback_rows, GT), fallback_threshold, "recalibrated_tasknet"),
+                   _champion(), bootstrap_weights(N, 200, 1))
+
+
+def test_the_quality_floor_refuses_a_detector_that_keeps_nothing():
+    assert floor_failure(_recal()) is None
+    assert "keeps no detection" in floor_failure(Contender(Scored.of(RECAL, GT), KEEPS_NOTHING, "recalibrated_tasknet"))
+    assert "keeps no detection" in floor_failure(Contender(Scored.of(RECAL, GT), 0.95, "recalibrated_tasknet"))
+    assert "no correct door" in floor_failure(Contender(Scored.of(ON_BG, GT), 0.5, "r2snet_anchored"))
+    # TP@BFD 0 alone is not below the floor: every door found, a phantom door in a quarter of the frames
+    assert Scored.of(RECAL, GT).tp_at_bfd_summary() == 0.0 and floor_failure(_recal()) is None
+
+
+def test_a_fallback_that_keeps_nothing_never_replaces_the_champion():
+    w = bootstrap_weights(N, 200)
+    blind = Contender(Scored.of(RECAL, GARBAGE_GT), KEEPS_NOTHING, "recalibrated_tasknet")
+    adapter = Contender(Scored.of(ON_BG, GARBAGE_GT), KEEPS_NOTHING, "r2snet_anchored")
+    d = decide(adapter, blind, _champion(PERFECT, GARBAGE_GT), w)  # no trusted frames: the floor alone
+    assert not d.promote and d.register == ADAPTER and "champion v1 stays" in d.reason
+    assert "keeps no detection" in d.figures["floor"][RECALIBRATED] and "keeps no detection" in d.figures["floor"][ADAPTER]
+    d = decide(adapter, blind, None, w)  # nothing to keep: nothing is promoted
+    assert not d.promote and "no detector clears the quality floor" in d.reason
+
+
+def test_a_garbage_upload_does_not_replace_a_better_champion():
+    # on the garbage share the adapter that learnt the background "beats" everything ...
+    w = bootstrap_weights(N, 200)
+    adapter = Contender(Scored.of(ON_BG, GARBAGE_GT), 0.5, "r2snet_anchored")
+    fallback = Contender(Scored.of(RECAL, GARBAGE_GT), 0.6, "recalibrated_tasknet")
+    champion = _champion(PERFECT, GARBAGE_GT)
+    assert decide(adapter, fallback, champion, w).promote  # judged on the new share alone: promoted
+    # ... but on the trusted frames it finds no door: the champion stays
+    d = decide(adapter, fallback, champion, w, _trusted(ON_BG))
+    assert not d.promote and "champion v1 stays" in d.reason
+    assert d.figures["trusted"]["n_images"] == N and not d.figures["trusted"]["adapter_vs_champion"]["holds"]
+    assert any("trusted frames" in r and "below the quality floor" in r for r in d.reasons)
+
+
+def test_the_gate_keeps_a_better_champion_against_a_worse_second_round():
+    # the second round's adapter wins on its own share, but on the trusted frames it is
+    # sure of only half the doors the champion finds: worse beyond the noise
+    w = bootstrap_weights(N, 200)
+    adapter = Contender(Scored.of(PERFECT, GT), 0.5, "r2snet_anchored")
+    champion = _champion(SURE_OF_HALF, GT)  # how the champion looks on the new share
+    assert decide(adapter, _recal(), champion, w).promote
+    d = decide(adapter, _recal(), champion, w, _trusted(SURE_OF_HALF))
+    assert not d.promote and "champion v1 stays" in d.reason
+    assert d.figures["trusted"]["adapter_vs_champion"]["tp_at_bfd"]["hi"] < 0
+
+
+def test_a_candidate_that_holds_on_the_trusted_frames_is_promoted():
+    w = bootstrap_weights(N, 200)
+    d = decide(Contender(Scored.of(PERFECT, GT), 0.5, "r2snet_anchored"), _recal(), _champion(SURE_OF_HALF, GT), w,
+               _trusted(PERFECT))
+    assert d.promote and d.register == ADAPTER and "holds on the trusted frames" in d.reason
+    assert d.figures["trusted"]["adapter_vs_champion"]["holds"]

@@ -66,6 +66,14 @@ class Fallback:
     contender: Contender
     pool_tp_at_bfd: dict[str, float] = field(default_factory=dict)
     make_state: Callable[[dict], dict] = field(default=lambda recalibrated_state: recalibrated_state, repr=False)
+    # (samples, their proposals) -> its detections: to score it on other frames (the trusted ones)
+    predict: Callable[[Sequence, Sequence[np.ndarray]], list] | None = field(default=None, repr=False)
+
+    def contender_on(self, samples: Sequence, proposals: Sequence[np.ndarray]) -> Contender:
+        """The same detector, at the same threshold, scored on other frames."""
+        if self.predict is None:
+            raise ValueError(f"fallback {self.name} cannot detect on other frames")
+        return replace(self.contender, scored=Scored.of(self.predict(samples, proposals), samples))
 
     def state(self, recalibrated_state: dict) -> dict:
         """The fallback's adapter tensors, from the job's recalibrated TaskNet file."""
@@ -87,13 +95,15 @@ def choose_fallback(recal_refiner: Refiner, pool: Sequence, pool_props: Sequence
                                          float(recal_refiner.operating_threshold), recal_refiner.kind)
     single = replace(single, label=LABELS[SINGLE])
     recal = recal_refiner.recalibration
+    single_predict = lambda samples, props: detections(recal_refiner, samples, props)  # noqa: E731
     if recal is None or not len(pool):
-        return Fallback(SINGLE, single, pool_figs)
+        return Fallback(SINGLE, single, pool_figs, predict=single_predict)
     # as deployed: the second-class copies ranked just below the operating (F1) threshold
     thr = Scored.of(dual_detections(pool_props, pool, recal), pool).f1_threshold()
     pool_figs[DUAL] = Scored.of(dual_detections(pool_props, pool, recal, operating_threshold=thr), pool).tp_at_bfd_summary()
     if not pool_figs[DUAL] > pool_figs[SINGLE]:  # a tie keeps the simpler detector
-        return Fallback(SINGLE, single, pool_figs)
+        return Fallback(SINGLE, single, pool_figs, predict=single_predict)
     dual = Contender(Scored.of(dual_detections(test_props, test, recal, operating_threshold=thr), test), thr,
                      "r2snet_anchored", label=LABELS[DUAL])
-    return Fallback(DUAL, dual, pool_figs, lambda recalibrated_state: dual_state(recal, thr, recalibrated_state))
+    return Fallback(DUAL, dual, pool_figs, lambda recalibrated_state: dual_state(recal, thr, recalibrated_state),
+                    lambda samples, props: dual_detections(props, samples, recal, operating_threshold=thr))

@@ -16,12 +16,35 @@ TaskNet, with the dual decoding when that wins there. The new adapter becomes ch
 Otherwise the robot runs the fallback, unless its current champion is an adapter that still
 passes rules 1 and 2 on this share: then that champion stays and the new adapter is kept as a
 plain version. Exactly one version is registered per job: the adapter, or (when the robot is to
-run it) the fallback. ``GateDecision.figures`` holds every detector's curve figures (TP@BFD with
+run it) the fallback.
+
+Two guards stop an upload from blinding its robot (the share is the uploader's own labels: a
+garbage upload made the old champion look worthless on it and put a detector that keeps
+nothing in its place):
+
+- **the quality floor** (``floor_failure``): no detector becomes the robot's that finds
+  nothing: an operating threshold >= 1 (or not finite), no detection kept at it on the share,
+  or no correct door kept at it while the share has doors. (TP@BFD 0 alone is not below the
+  floor: a detector that finds every door with phantom doors in over 8 % of the frames has
+  TP@BFD 0 and is still the robot's best nothing-learnt detector; an adapter with TP@BFD 0
+  never passes rule 1 anyway.)
+- **the trusted frames** (``Trusted``): the held-out frames of the robot's earlier uploads that
+  produced a promoted champion (adapter_registry/datasets.py). Those labels have already
+  shaped what the robot runs, and a new upload cannot change them. A new version replaces the
+  champion only if, on those frames too, it clears the floor and is not worse than the
+  champion beyond the noise (the upper ends of the paired intervals of TP@BFD and full-curve
+  mAP are not below 0). So a worse candidate never replaces a better champion, whatever the
+  new share says.
+
+When neither the adapter nor the fallback may replace the champion, the champion stays and
+the adapter is kept as a plain version; with no champion and nothing above the floor, nothing
+is promoted (the robot keeps its TaskNet). ``GateDecision.figures`` holds every detector's curve figures (TP@BFD with
 its interval, the TP at each BFD budget, door AP, full-curve mAP, class accuracy) and the paired
 comparisons; the worker stores them in the version's ``metrics.gate``.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
@@ -35,7 +58,8 @@ from perception_common.yardstick import (
     paired_tp_at_bfd,
 )
 
-__all__ = ["ADAPTER", "RECALIBRATED", "Contender", "GateDecision", "curve_figures", "compare", "decide"]
+__all__ = ["ADAPTER", "RECALIBRATED", "Contender", "Trusted", "GateDecision", "curve_figures", "compare",
+           "floor_failure", "decide"]
 
 ADAPTER, RECALIBRATED = "adapter", "recalibrated"  # RECALIBRATED: the fallback is registered
 
@@ -53,6 +77,17 @@ class Contender:
     @property
     def name(self) -> str:
         return self.label or {"recalibrated_tasknet": "recalibrated TaskNet"}.get(self.kind, self.kind or "detector")
+
+
+@dataclass
+class Trusted:
+    """The job's adapter and fallback and the current champion on the robot's trusted frames
+    (see the module docstring), with those frames' bootstrap rows."""
+
+    adapter: Contender
+    fallback: Contender
+    champion: Contender
+    weights: np.ndarray
 
 
 @dataclass
@@ -99,15 +134,35 @@ def compare(a: Contender, b: Contender, weights: np.ndarray) -> tuple[bool, str,
     return tp_wins and not map_worse, line, {"tp_at_bfd": tp, "map_full": mp, "wins": tp_wins and not map_worse}
 
 
-def decide(adapter: Contender, fallback: Contender, champion: Contender | None, weights: np.ndarray) -> GateDecision:
+def floor_failure(c: Contender) -> str | None:
+    """Why ``c`` finds nothing on its image set (the quality floor), or None when it does."""
+    if not math.isfinite(c.threshold) or c.threshold >= 1.0:
+        return f"its operating threshold {c.threshold:.17g} keeps no detection"
+    counts = c.scored.indicator.counts(c.threshold)
+    if not sum(v for k, v in counts.items() if k != "ignored"):
+        return f"it keeps no detection at its threshold {c.threshold:.3g}"
+    if c.scored.indicator.n_gt and not counts["tp"]:
+        return f"it keeps no correct door at its threshold {c.threshold:.3g}"
+    return None
+
+
+def decide(adapter: Contender, fallback: Contender, champion: Contender | None, weights: np.ndarray,
+           trusted: Trusted | None = None) -> GateDecision:
     """Apply the rules of the module docstring. ``weights``: bootstrap rows [B, n_images] of
-    the held-out share (the same images every contender was scored on)."""
+    the held-out share (the same images every contender was scored on); ``trusted``: the
+    contenders on the robot's trusted frames (None: it has none yet)."""
     adapter = replace(adapter, label=adapter.label or "adapter")
     adapter_ok, line, paired = compare(adapter, fallback, weights)
     reasons = [line]
     figures = {"adapter": curve_figures(adapter, weights), "fallback": curve_figures(fallback, weights),
                "adapter_vs_fallback": paired, "fallback_name": fallback.name}
+    floor = {ADAPTER: floor_failure(adapter), RECALIBRATED: floor_failure(fallback)}
+    figures["floor"] = floor
+    reasons += [f"quality floor: {c.name} refused: {floor[k]}" for k, c in ((ADAPTER, adapter), (RECALIBRATED, fallback))
+                if floor[k]]
+    adapter_ok = adapter_ok and floor[ADAPTER] is None
     champ_ok = beats_champion = False
+    holds = {ADAPTER: True, RECALIBRATED: True}
     if champion is not None:
         champion = replace(champion, label=champion.label or f"champion v{champion.version} ({champion.kind})")
         beats_champion, line, figures["adapter_vs_champion"] = compare(adapter, champion, weights)
@@ -116,15 +171,52 @@ def decide(adapter: Contender, fallback: Contender, champion: Contender | None, 
             champ_ok, line, figures["champion_vs_fallback"] = compare(champion, fallback, weights)
             figures["champion"] = curve_figures(champion, weights)
             reasons.append(line)
-    if adapter_ok and (champion is None or not champ_ok or beats_champion):
+        if trusted is not None:
+            holds = _on_trusted(trusted, champion.label, reasons, figures)
+    if adapter_ok and (champion is None or not champ_ok or beats_champion) and holds[ADAPTER]:
         return GateDecision(ADAPTER, True, f"adapter beats the {fallback.name} at the operating curve (TP@BFD)"
-                            + (" and the champion" if champ_ok else ""), reasons, figures)
+                            + (" and the champion" if champ_ok else "")
+                            + (" and holds on the trusted frames" if trusted is not None and champion is not None else ""),
+                            reasons, figures)
     if champ_ok:
-        return GateDecision(ADAPTER, False, f"champion v{champion.version} stays: the adapter does not beat it"
-                            if adapter_ok else f"adapter refused ({_why(reasons[0])}); champion v{champion.version} "
+        why = ("the adapter is worse on the trusted frames" if adapter_ok and beats_champion
+               else "the adapter does not beat it")
+        return GateDecision(ADAPTER, False, f"champion v{champion.version} stays: {why}"  # type: ignore[union-attr]
+                            if adapter_ok else f"adapter refused ({_why(reasons[0])}); champion v{champion.version} "  # type: ignore[union-attr]
                             f"still beats the {fallback.name}", reasons, figures)
-    return GateDecision(RECALIBRATED, True, f"no adapter beats the {fallback.name}: the robot runs it (adapter: "
-                        f"{_why(reasons[0])})", reasons, figures)
+    if floor[RECALIBRATED] is None and holds[RECALIBRATED]:
+        return GateDecision(RECALIBRATED, True, f"no adapter beats the {fallback.name}: the robot runs it (adapter: "
+                            f"{_why(reasons[0])})", reasons, figures)
+    refused = "; ".join(f"{name}: {why}" for name, why in (
+        ("adapter", floor[ADAPTER] or (None if adapter_ok else _why(reasons[0])) or "worse on the trusted frames"),
+        (fallback.name, floor[RECALIBRATED] or "worse on the trusted frames")))
+    if champion is not None:
+        return GateDecision(ADAPTER, False, f"champion v{champion.version} stays: no better detector ({refused})",
+                            reasons, figures)
+    return GateDecision(ADAPTER, False, f"nothing promoted: no detector clears the quality floor ({refused})",
+                        reasons, figures)
+
+
+def _on_trusted(trusted: Trusted, champion_label: str, reasons: list[str], figures: dict) -> dict[str, bool]:
+    """Whether the adapter and the fallback may replace the champion as far as the trusted
+    frames go: above the floor there and not worse than the champion beyond the noise."""
+    w, champ = trusted.weights, replace(trusted.champion, label=champion_label)
+    figs: dict = {"n_images": int(w.shape[1]), "champion": curve_figures(champ, w)}
+    holds = {}
+    for key, c in ((ADAPTER, replace(trusted.adapter, label=trusted.adapter.label or "adapter")),
+                   (RECALIBRATED, trusted.fallback)):
+        tp, mp = paired_tp_at_bfd(c.scored, champ.scored, w), paired_difference(c.scored, champ.scored, w)
+        below = floor_failure(c)
+        worse = bool(tp["hi"] < 0 or mp["hi"] < 0)
+        holds[key] = below is None and not worse
+        verdict = f"below the quality floor ({below})" if below else ("worse beyond the noise" if worse else "holds")
+        reasons.append(f"on the {w.shape[1]} trusted frames: {c.name} vs {champ.name}: TP@BFD "
+                       f"{c.scored.tp_at_bfd_summary():.1f} vs {champ.scored.tp_at_bfd_summary():.1f}, {tp['diff']:+.1f} "
+                       f"[{tp['lo']:+.1f}, {tp['hi']:+.1f}]; full-curve mAP {mp['diff']:+.1f} [{mp['lo']:+.1f}, "
+                       f"{mp['hi']:+.1f}] -> {verdict}")
+        figs[f"{key}_vs_champion"] = {"tp_at_bfd": tp, "map_full": mp, "floor": below, "holds": holds[key]}
+    figures["trusted"] = figs
+    return holds
 
 
 def _why(line: str) -> str:

@@ -323,7 +323,7 @@ def _show(store: Any, args: argparse.Namespace) -> int:
             _print_gate_curve(gate)
     latest = versions.items[0] if versions.items else None
     refused = (latest.metrics.get("gate") or {}) if latest is not None and "champion" not in latest.aliases else {}
-    if isinstance(refused, dict) and refused.get("promote") is False:  # the newest job's version was refused
+    if latest is not None and isinstance(refused, dict) and refused.get("promote") is False:  # refused
         print(f"{'latest':20} {latest.ref} not promoted: {refused.get('reason')}")
     return 0
 

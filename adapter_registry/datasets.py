@@ -79,7 +79,7 @@ class SqlDatasets(DatasetLog):
 
         return self._write(txn, retry_integrity=True)
 
-    def list(self, robot_id: str) -> list[Dataset]:
+    def of_robot(self, robot_id: str) -> list[Dataset]:
         check_robot_id(robot_id)
 
         def q(s: Session) -> list[Dataset]:

@@ -128,7 +128,7 @@ class DatasetLog(ABC):
         (robot, fingerprint): the same frames again return the dataset already recorded."""
 
     @abstractmethod
-    def list(self, robot_id: str) -> list[Dataset]:
+    def of_robot(self, robot_id: str) -> list[Dataset]:
         """Oldest first."""
 
     @abstractmethod

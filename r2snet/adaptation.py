@@ -290,10 +290,11 @@ def _adapt_r2snet(model, train, config: AdaptationConfig, prog, cancel) -> tuple
 
 def adapt(samples: list[Sample], proposals_fn: ProposalsFn, config: AdaptationConfig | None = None,
           progress: ProgressFn | None = None, cancel: threading.Event | None = None,
-          pretrained: Any = None) -> AdaptationResult:
+          pretrained: Any = None, split: tuple[list[int], list[int]] | None = None) -> AdaptationResult:
     """Adapt R2SNet to ``samples`` (see the module docstring). ``pretrained``: an R2SNet, a
-    weights path, or None for weights/r2snet_pretrained.safetensors. Raises
-    AdaptationCancelled when ``cancel`` is set, ValueError on unusable input."""
+    weights path, or None for weights/r2snet_pretrained.safetensors; ``split``: (train, held-out)
+    indices into ``samples`` (None: ``split_indices``; samples in neither are proposed, not
+    used). Raises AdaptationCancelled when ``cancel`` is set, ValueError on unusable input."""
     cfg = config or AdaptationConfig()
     t0 = time.monotonic()
     samples = list(samples)
@@ -301,7 +302,9 @@ def adapt(samples: list[Sample], proposals_fn: ProposalsFn, config: AdaptationCo
         raise ValueError(f"adaptation needs at least 2 labelled samples, got {len(samples)}")
     for i, s in enumerate(samples):
         validate_sample(s, f"sample {i}")
-    train_idx, test_idx = split_indices(len(samples), cfg.holdout, cfg.split_seed)
+    train_idx, test_idx = split or split_indices(len(samples), cfg.holdout, cfg.split_seed)
+    if not train_idx or (split is not None and set(train_idx) & set(test_idx)):
+        raise ValueError(f"adaptation needs training samples apart from the held-out ones ({len(train_idx)} given)")
     if progress is not None:
         progress(0.0, f"{len(train_idx)} training / {len(test_idx)} held-out samples")
     proposals = collect_proposals([s.image for s in samples], proposals_fn, cfg.proposal_batch, progress, cancel, (0.0, 0.1))

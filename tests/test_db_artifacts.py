@@ -149,7 +149,7 @@ def test_migration_0004_up_and_down_keeps_the_registry(registry_url, tmp_path):
         with engine.connect() as conn:
             assert conn.execute(text("SELECT version FROM adapter_versions")).scalar() == 1  # the version row stays
         db.upgrade(engine)
-        assert db.current_revision(engine) == "0004"
+        assert db.current_revision(engine) == db.HEAD_REVISION
     finally:
         engine.dispose()
 

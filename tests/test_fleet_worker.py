@@ -65,7 +65,7 @@ def fake_loader(data):
 
 
 def _fake_adapt(adapter_quality, recal_quality=BAD, extra=None):
-    def adapt(samples, proposals_fn, cfg, progress, cancel):
+    def adapt(samples, proposals_fn, cfg, progress, cancel, split=None):
         proposals_fn([s.image for s in samples])
         progress(0.5, "half way")
         if adapter_quality is None:

@@ -22,7 +22,7 @@ except ImportError:  # tests/ imported as a package
 def _adapt(calls: list):
     inner = _fake_adapt(GOOD)
 
-    def adapt(samples, proposals_fn, cfg, progress, cancel):
+    def adapt(samples, proposals_fn, cfg, progress, cancel, split=None):
         calls.append(len(samples))
         return inner(samples, proposals_fn, cfg, progress, cancel)
     return adapt

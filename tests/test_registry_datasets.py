@@ -33,7 +33,7 @@ def test_second_upload_records_its_parent_and_the_same_frames_are_one_dataset(st
     assert (d1.parent_id, d2.parent_id) == (None, d1.id)
     assert d2.n_images == 4 and d2.n_heldout == 1 and d2.boxes_per_class == {"closed": 5, "open": 3}
     assert _record(store, A, job_id=3) == d1  # the same content again: the dataset already there
-    assert [d.id for d in store.datasets.list("r1")] == [d1.id, d2.id]
+    assert [d.id for d in store.datasets.of_robot("r1")] == [d1.id, d2.id]
     assert d1.to_dict()["fingerprint"] == A
 
 
@@ -75,7 +75,7 @@ def test_unknown_robot(store):
     with pytest.raises(UnknownRobot):
         _record(store, A, robot="nobody")
     with pytest.raises(UnknownRobot):
-        store.datasets.list("nobody")
+        store.datasets.of_robot("nobody")
 
 
 def test_gc_keeps_the_blobs_of_a_dataset(store):

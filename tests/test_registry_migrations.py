@@ -100,7 +100,7 @@ def test_database_at_0004_gains_dataset_lineage(engine, registry_url, tmp_path):
                           "'file:///gone', :t)"), {"sha": "1" * 64, "t": now})
     with open_store(registry_url, tmp_path / "artifacts") as s:
         assert db.current_revision(s.engine) == db.HEAD_REVISION
-        assert s.datasets.list("old-robot") == []  # the versions before lineage have none
+        assert s.datasets.of_robot("old-robot") == []  # the versions before lineage have none
         assert s.datasets.of_version("old-robot", 1) == []
         d = s.datasets.record("old-robot", "c" * 64, n_images=4, boxes_per_class={"closed": 4}, heldout=[2], blobs=[])
         s.datasets.link_version("old-robot", 1, [d.id])

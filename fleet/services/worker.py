@@ -54,7 +54,8 @@ from cloud_tasknet.client import RETRYABLE, TaskNetClient, TaskNetError
 from fleet.security.signatures import signer_from_settings
 from fleet.services import fault_points
 from fleet.services.fallback import Fallback, choose_fallback
-from fleet.services.gate import ADAPTER, Contender, decide
+from fleet.services.gate import ADAPTER, Contender, Trusted, decide
+from fleet.services.lineage import TRAIN_ON_HELP, JobFrames, check_train_on, gather, record_lineage
 from fleet.services.registry_access import RegistryServiceConfig, open_registry, open_signatures
 from fleet.services.upload_blobs import read_upload
 from perception_common.config import check_types, load_config, require, require_valid, setting
@@ -66,14 +67,13 @@ from perception_common.transport.entities import undeclare_all
 from perception_common.transport.zenoh_config import open_client
 from perception_common.yardstick import Scored, bootstrap_weights
 from r2snet import adaptation
-from r2snet.adaptation import split_indices
 from r2snet.adapter_kinds import adapter_kind
 from r2snet.adapters import load_refiner
 from r2snet.evaluation import detections
 from r2snet.refine import check_proposals
 
 __all__ = ["GATES", "PROPOSAL_ATTEMPTS", "PROPOSALS_IN_FLIGHT", "WorkerConfig", "default_worker_id",
-           "state_dict_bytes", "Worker", "finite_or_none", "run"]
+           "state_dict_bytes", "Worker", "scored_on", "on_trusted_frames", "finite_or_none", "run"]
 
 log = logging.getLogger("fleet.services.worker")
 GATES = ("yardstick", "always")
@@ -104,10 +104,12 @@ class WorkerConfig(RegistryServiceConfig):
         "",
         'identity folder (fleet credentials issue worker ID): mutual TLS + the fleet signing key; "" = plain TCP (tests only)')
     signing_key: str = setting("", 'fleet adapter-signing key (PEM); "" = the one in `credentials`, if any')
+    train_on: str = setting("all", TRAIN_ON_HELP)
 
     def __post_init__(self) -> None:
         check_types(self)
         require(self, "gate", self.gate in GATES, f"must be one of {', '.join(GATES)}")
+        require_valid(self, "train_on", check_train_on)
         if self.worker_id:  # "" = default_worker_id()
             require_valid(self, "worker_id", lambda v: keys.check_id(v, "worker id"))
         for name in ("lease_seconds", "heartbeat_s", "poll_s", "tasknet_timeout_s"):
@@ -328,9 +330,12 @@ class Worker:
 
     def _adapt_and_gate(self, job: Any, hb: _Heartbeat) -> dict:
         payload = job.payload or {}
-        samples = read_upload(self.store.artifacts, payload)  # from the artifact store, not a shared folder
+        upload = read_upload(self.store.artifacts, payload)  # from the artifact store, not a shared folder
         overrides = {**self.config.adaptation, **(payload.get("adaptation") or {})}
         cfg = load_config(adaptation.AdaptationConfig, None, overrides)
+        # the upload as a dataset version, and the union of the robot's datasets this job uses
+        frames = gather(self.store, job.robot_id, payload, upload, cfg.holdout, cfg.split_seed, self.config.train_on,
+                        int(job.id))
 
         def progress(fraction: float, message: str) -> None:
             hb.update(fraction, message)
@@ -340,7 +345,7 @@ class Worker:
         self._proposals: list[np.ndarray] = []
         proposals_fn = self._proposals_fn(cfg.k)
         adapt = self._adapt_fn or adaptation.adapt
-        res = adapt(samples, proposals_fn, cfg, progress, hb.cancel)
+        res = adapt(frames.samples, proposals_fn, cfg, progress, hb.cancel, split=(frames.train, frames.test))
         if hb.cancel.is_set():
             raise RuntimeError(hb.lost or "cancelled")
 
@@ -348,7 +353,7 @@ class Worker:
             champion = self.store.get_alias(job.robot_id, "champion")
         except NotFound:
             champion = None
-        decision, fallback = self._decide(samples, cfg, res, champion)
+        decision, fallback = self._decide(frames, cfg, res, champion)
         if self.config.gate == "always":
             decision = dataclasses.replace(decision, register=ADAPTER, promote=True,
                                            reason=f"gate disabled (gate=always); the yardstick said: {decision.reason}")
@@ -359,7 +364,7 @@ class Worker:
         cfg_dict = {**_jsonable(res.config), "kind": kind}
         # undefined figures (the AP of a class with no door in a small held-out share is NaN)
         # are stored as null: the registry only takes plain JSON
-        metrics = finite_or_none({**res.metrics, "kind": kind, "gate": decision.to_dict()})
+        metrics = finite_or_none({**res.metrics, "kind": kind, "gate": decision.to_dict(), "datasets": frames.describe()})
         ver = self.store.register_version(
             job.robot_id, artifact, metrics=metrics, config=cfg_dict,
             dataset_fingerprint=payload.get("upload_id"),
@@ -367,13 +372,14 @@ class Worker:
         signature = None if self.signer is None else self.signer.sign_version(ver)  # before any robot can see it
         fault_points.reached("worker.registered")
         announced = None
+        record_lineage(self.store, job.robot_id, ver.version, metrics["datasets"], promoted=decision.promote)
         if decision.promote:
             self.store.set_alias(job.robot_id, "champion", ver.version, reason=f"gate: {decision.reason}")
             announced = self._announce(job.robot_id, ver, metrics, signature)
         return {"version": ver.version, "kind": kind, "outcome": "champion" if decision.promote else "kept",
                 "reason": decision.reason, "metrics": metrics, "announced": announced,
                 "champion_before": None if champion is None else champion.version,
-                "seconds": float(res.seconds), "n_samples": len(samples), "worker_id": self.worker_id}
+                "seconds": float(res.seconds), "n_samples": len(upload), "worker_id": self.worker_id, "datasets": metrics["datasets"]}
 
     def _load(self, data: Any, cfg: Any) -> Any:
         if self._refiner_loader is not None:
@@ -381,19 +387,18 @@ class Worker:
 
         return load_refiner(data, nms_iou=cfg.nms_iou)
 
-    def _decide(self, samples: list, cfg: Any, res: Any, champion: Any) -> tuple[Any, Fallback]:
+    def _decide(self, frames: JobFrames, cfg: Any, res: Any, champion: Any) -> tuple[Any, Fallback]:
         """Score the adapter, the fallback (chosen on the pool, fleet/services/fallback.py) and
         the champion on this job's held-out share (same split as the adaptation, same TaskNet
-        proposals) -> (GateDecision, the fallback)."""
+        proposals), and on the robot's trusted frames -> (GateDecision, the fallback)."""
+        samples = frames.samples
         if len(self._proposals) != len(samples):
             raise RuntimeError(f"{len(self._proposals)} proposal sets for {len(samples)} samples")
-        train_idx, test_idx = split_indices(len(samples), cfg.holdout, cfg.split_seed)
-        test, props = [samples[i] for i in test_idx], [self._proposals[i] for i in test_idx]
+        test, props = [samples[i] for i in frames.test], [self._proposals[i] for i in frames.test]
         weights = bootstrap_weights(sum(1 for s in test if len(s.boxes)), cfg.n_boot, cfg.split_seed)
 
-        def contender(refiner: Any, version: int | None = None) -> Contender:
-            thr = refiner.operating_threshold if refiner.operating_threshold is not None else cfg.conf_threshold
-            return Contender(Scored.of(detections(refiner, test, props), test), float(thr), refiner.kind, version)
+        def contender(refiner: Any, version: int | None = None, on: tuple[list, list] = (test, props)) -> Contender:
+            return scored_on(refiner, on, cfg, version)
 
         def scored(name: str, state: dict) -> Contender:
             # adapt() scored both on this same share (same split, same proposals): reuse them
@@ -401,16 +406,19 @@ class Worker:
             return Contender(*done) if done is not None else contender(self._load(state, cfg))
 
         adapter = scored("adapted", res.state_dict)
-        fallback = choose_fallback(self._load(res.recalibrated_state, cfg), [samples[i] for i in train_idx],
-                                   [self._proposals[i] for i in train_idx], test, props,
+        fallback = choose_fallback(self._load(res.recalibrated_state, cfg), [samples[i] for i in frames.train],
+                                   [self._proposals[i] for i in frames.train], test, props,
                                    scored("recalibrated", res.recalibrated_state))
-        champ = None
+        champ = champ_refiner = None
         if champion is not None:
             try:
-                champ = contender(self._load(self.store.read_artifact(champion), cfg), champion.version)
+                champ_refiner = self._load(self.store.read_artifact(champion), cfg)
+                champ = contender(champ_refiner, champion.version)
             except Exception as e:
                 log.warning("could not evaluate champion v%s on this share (%s): judged without it", champion.version, e)
-        decision = decide(adapter, fallback.contender, champ, weights)
+        trusted = None if champ is None else on_trusted_frames(
+            frames, self._proposals, cfg, self._load(res.state_dict, cfg), fallback, champ_refiner, champion.version)
+        decision = decide(adapter, fallback.contender, champ, weights, trusted)
         decision.figures["fallback_choice"] = fallback.describe()
         return decision, fallback
 
@@ -430,6 +438,7 @@ class Worker:
             ok, reason = bool(decided.get("promote")), decided.get("reason") or "no gate decision recorded"
             if ok:
                 self.store.set_alias(job.robot_id, "champion", ver.version, reason=f"gate: {reason}")
+        record_lineage(self.store, job.robot_id, ver.version, (metrics or {}).get("datasets"), promoted=ok)
         signature = None if self.signer is None else self.signer.sign_version(ver)  # deterministic: signing again is harmless
         announced = self._announce(job.robot_id, ver, metrics, signature) if ok else None
         return {"version": ver.version, "outcome": "champion" if ok else "kept", "reason": reason, "metrics": metrics,
@@ -449,6 +458,24 @@ class Worker:
         except Exception as e:  # a closing session, an unencodable figure
             log.warning("champion v%s of %s registered but not announced: %s", ver.version, robot_id, e)
             return False
+
+
+def scored_on(refiner: Any, frames: tuple[list, list], cfg: Any, version: int | None = None) -> Contender:
+    """``refiner`` on (samples, their proposals), at its operating threshold."""
+    thr = refiner.operating_threshold if refiner.operating_threshold is not None else cfg.conf_threshold
+    return Contender(Scored.of(detections(refiner, *frames), frames[0]), float(thr), refiner.kind, version)
+
+
+def on_trusted_frames(frames: JobFrames, proposals: list, cfg: Any, adapter: Any, fallback: Fallback, champion: Any,
+                      champion_version: int) -> Trusted | None:
+    """The job's adapter and fallback and the champion on the robot's trusted frames (None:
+    it has none with a door yet)."""
+    on = ([frames.samples[i] for i in frames.trusted], [proposals[i] for i in frames.trusted])
+    n = sum(1 for s in on[0] if len(s.boxes))
+    if not n:
+        return None
+    return Trusted(scored_on(adapter, on, cfg), fallback.contender_on(*on), scored_on(champion, on, cfg, champion_version),
+                   bootstrap_weights(n, cfg.n_boot, cfg.split_seed))
 
 
 def finite_or_none(value: Any) -> Any:

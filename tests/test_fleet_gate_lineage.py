@@ -1,0 +1,180 @@
+"""A robot's uploads as dataset versions, and a gate its own uploads cannot poison (issues #20,
+#21), through the worker against a real SQLite registry. The adaptation is a stand-in (as in
+tests/test_fleet_worker.py): the detectors are keyed by a code in their adapter file, so the
+union of datasets, the gate, the trusted frames and the registry's lineage run for real."""
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load
+
+from fleet.cli.main import main
+from fleet.services.registry_access import open_registry
+from fleet.services.upload_blobs import store_upload
+from fleet.services.worker import Worker, WorkerConfig
+from perception_common.samples import Sample, write_coco
+from r2snet.adaptation import AdaptationResult
+
+DOOR, BG = [2, 2, 20, 30], [24, 4, 38, 36]  # where the doors are; where a garbage upload puts "doors"
+KEEPS_NOTHING = float(np.nextafter(1.0, 2.0))  # what Scored.f1_threshold() gives a detector fitted on garbage
+# the stand-in detectors: code -> (box, label, operating threshold)
+FINDS_DOORS, WRONG_CLASS, LEARNT_GARBAGE, BLIND = 1, 2, 3, 4
+DETECTORS = {FINDS_DOORS: (DOOR, 0, 0.5), WRONG_CLASS: (DOOR, 1, 0.5), LEARNT_GARBAGE: (BG, 0, 0.5),
+             BLIND: (DOOR, 0, KEEPS_NOTHING)}
+KINDS = {2: "r2snet_anchored", 1: "recalibrated_tasknet"}
+
+
+class _FakeTaskNet:
+    def wait_for_responders(self, n=1, timeout_s=None):
+        return ["fake"]
+
+    def propose(self, image, k):
+        return np.zeros((0, 7), np.float32), None
+
+    def close(self):
+        pass
+
+
+class _Detector:
+    recalibration = None
+
+    def __init__(self, code: int, kind: str):
+        self.box, self.label, self.operating_threshold = DETECTORS[code]
+        self.kind = kind
+
+    def detect(self, image, proposals):
+        return np.array([self.box], np.float32), np.array([0.9], np.float32), np.array([self.label])
+
+
+def _state(code: int, kind_code: int) -> dict:
+    return {"adapter.kind": torch.tensor([kind_code]), "detector": torch.tensor([code])}
+
+
+def _loader(data):
+    state = load(bytes(data)) if isinstance(data, (bytes, bytearray)) else data
+    return _Detector(int(state["detector"][0]), KINDS[int(state["adapter.kind"][0])])
+
+
+def _adapt(adapter: int, fallback: int, seen: list):
+    def adapt(samples, proposals_fn, cfg, progress, cancel, split=None):
+        proposals_fn([s.image for s in samples])
+        seen.append({"samples": samples, "split": split})
+        return AdaptationResult(state_dict=_state(adapter, 2), metrics={}, config=cfg, seconds=0.0,
+                                recalibrated_state=_state(fallback, 1))
+    return adapt
+
+
+@pytest.fixture
+def store(tmp_path, migrated_registry):
+    s = open_registry(migrated_registry(tmp_path / "reg.db"), str(tmp_path / "art"))
+    s.ensure_robot("r1")
+    yield s
+    s.close()
+
+
+def _upload(store, tmp_path, n: int, box=DOOR, seed=0):
+    """Enqueue a job for an upload of ``n`` frames with one labelled box each."""
+    rng = np.random.default_rng(seed)
+    samples = [Sample(rng.integers(0, 255, (40, 40, 3), dtype=np.uint8), [box], [0]) for _ in range(n)]
+    folder = tmp_path / f"up{seed}"
+    write_coco(samples, folder)
+    return store.jobs.enqueue("r1", {**store_upload(store.artifacts, folder).payload(), "adaptation": {"n_boot": 200}})
+
+
+def _run(store, session, adapter: int, fallback: int = WRONG_CLASS, train_on: str = "all", seen=None):
+    cfg = WorkerConfig(worker_id="w1", lease_seconds=5.0, heartbeat_s=0.2, poll_s=0.1, max_jobs=1, train_on=train_on)
+    Worker(cfg, session, store=store, tasknet=_FakeTaskNet(), adapt_fn=_adapt(adapter, fallback, [] if seen is None else seen),
+           refiner_loader=_loader).run(threading.Event())
+    return store.jobs.list("r1").items[0]
+
+
+@pytest.mark.parametrize("learnt", [LEARNT_GARBAGE, BLIND], ids=["adapter-learnt-the-garbage", "adapter-blind"])
+def test_a_garbage_second_upload_does_not_replace_the_champion(store, tmp_path, zenoh_session, learnt):
+    _upload(store, tmp_path, 40)
+    assert _run(store, zenoh_session, FINDS_DOORS).result["outcome"] == "champion"
+    [d1] = store.datasets.of_robot("r1")
+    assert d1.trusted_version == 1 and d1.n_heldout == 10
+    # the garbage: every "door" on the background; what is fitted on it keeps nothing
+    _upload(store, tmp_path, 40, box=BG, seed=1)
+    job = _run(store, zenoh_session, learnt, fallback=BLIND)
+    assert job.state == "succeeded" and job.result["outcome"] == "kept"
+    champion = store.get_alias("r1", "champion")
+    assert champion.version == 1 and champion.metrics["gate"]["figures"]["adapter"]["tp_at_bfd"] == 100.0
+    gate = store.get_version("r1", 2).metrics["gate"]
+    assert not gate["promote"] and "champion v1 stays" in gate["reason"]
+    assert "keeps no detection" in gate["figures"]["floor"]["recalibrated"]  # threshold 1.0000000000000002
+    assert gate["figures"]["trusted"]["n_images"] == 10
+    assert store.datasets.of_robot("r1")[1].trusted_version is None  # the garbage earns no trust
+    capsys_out = _show(store, tmp_path, "r1")
+    assert "latest               r1/2 not promoted: champion v1 stays" in capsys_out
+
+
+def test_a_blind_first_version_is_never_promoted(store, tmp_path, zenoh_session):
+    _upload(store, tmp_path, 40)
+    job = _run(store, zenoh_session, BLIND, fallback=BLIND)
+    assert job.result["outcome"] == "kept" and "no detector clears the quality floor" in job.result["reason"]
+    assert store.list_aliases("r1") == {}
+
+
+def test_a_second_upload_is_a_dataset_version_and_the_job_trains_on_both(store, tmp_path, zenoh_session):
+    _upload(store, tmp_path, 40)
+    _run(store, zenoh_session, FINDS_DOORS)
+    _upload(store, tmp_path, 20, seed=1)
+    seen: list = []
+    job = _run(store, zenoh_session, FINDS_DOORS, seen=seen)
+    d1, d2 = store.datasets.of_robot("r1")
+    assert d2.parent_id == d1.id and (d2.n_images, d2.n_heldout) == (20, 5) and d2.boxes_per_class == {"closed": 20, "open": 0}
+    assert d2.fingerprint == store.jobs.get(job.id).payload["upload_sha256"] and d2.job_id == job.id
+    [call] = seen
+    train, test = call["split"]
+    assert len(call["samples"]) == 60 and (len(train), len(test)) == (30 + 15, 10 + 5)
+    assert {i + 40 for i in d2.heldout} <= set(test) and {i for i in d1.heldout} <= set(test)  # both held-out shares
+    assert not set(train) & set(test)
+    assert job.result["datasets"] == {"new": d2.id, "trained_on": [d1.id, d2.id], "n_train": 45, "n_test": 15,
+                                      "n_trusted": 10, "skipped": []}
+    assert [d.id for d in store.datasets.of_version("r1", 2)] == [d1.id, d2.id]
+    out = _show(store, tmp_path, "r1/2")
+    assert f"dataset              {d1.id} (first): {d1.fingerprint[:12]}, 40 images (closed 40, open 0), 10 held out, " \
+           "trusted since v1" in out
+    assert f"dataset              {d2.id} (parent {d1.id}): {d2.fingerprint[:12]}, 20 images" in out
+
+
+def test_train_on_latest_trains_on_the_new_upload_and_still_judges_on_the_trusted_frames(store, tmp_path, zenoh_session):
+    _upload(store, tmp_path, 40)
+    _run(store, zenoh_session, FINDS_DOORS)
+    _upload(store, tmp_path, 20, seed=1)
+    seen: list = []
+    job = _run(store, zenoh_session, FINDS_DOORS, train_on="latest", seen=seen)
+    train, test = seen[0]["split"]
+    assert len(seen[0]["samples"]) == 20 + 10 and (len(train), len(test)) == (15, 5)  # + the trusted frames, unused
+    assert job.result["datasets"]["n_trusted"] == 10
+    assert [d.n_images for d in store.datasets.of_version("r1", 2)] == [20]
+
+
+def test_the_same_upload_twice_is_one_dataset(store, tmp_path, zenoh_session):
+    for _ in range(2):
+        _upload(store, tmp_path, 40)
+        _run(store, zenoh_session, FINDS_DOORS)
+    [d] = store.datasets.of_robot("r1")
+    assert [x.id for x in store.datasets.of_version("r1", 2)] == [d.id]
+
+
+def test_train_on_is_checked():
+    from perception_common.config import ConfigError
+
+    with pytest.raises(ConfigError, match="train_on"):
+        WorkerConfig(train_on="last-0")
+
+
+def _show(store, tmp_path, ref: str) -> str:
+    import contextlib
+    import io
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert main(["registry", "show", ref, "--db", f"sqlite:///{tmp_path / 'reg.db'}", "--artifacts",
+                     str(tmp_path / "art")]) == 0
+    return out.getvalue()

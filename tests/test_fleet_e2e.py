@@ -16,6 +16,10 @@ order on that one fleet (later ones build on the robots the earlier ones onboard
 - r1 onboards a second time: version 2 is registered (champion or not, as the gate decides)
   and the agent ends on whatever the registry's champion is;
 - with the orchestrator gone, a restarted agent works with its cached adapter.
+
+A scenario that builds on an earlier one's robot onboards it first where that has not happened
+(``_onboarded``): pytest-xdist's default ``--dist load`` (``-n 2`` without make's ``--dist
+loadfile``) hands this module's tests to different workers, each with its own fleet.
 """
 from __future__ import annotations
 
@@ -144,6 +148,15 @@ def _assert_onboarded(fleet, rid, agent):
     assert json.loads((fleet.cache / rid / "current.json").read_text())["meta"]["signature"]  # cached with its signature
 
 
+def _onboarded(fleet, rid):
+    """``rid``'s agent after its first onboarding, which runs here if no earlier scenario on
+    this worker's fleet ran it (see the module docstring)."""
+    if rid not in fleet.agents:
+        fleet.agents[rid] = _robot(fleet, rid, fleet.uploads[rid])
+        _assert_onboarded(fleet, rid, fleet.agents[rid])
+    return fleet.agents[rid]
+
+
 def test_bad_upload_is_refused_and_nothing_registered(fleet):
     bad = [type(s)(s.image, s.boxes.copy(), s.labels, s.image_id) for s in fleet.uploads["r1"]]
     bad[4].boxes[0] = [10, 10, 900, 60]
@@ -184,6 +197,7 @@ def test_late_robot_joins(fleet):
 
 def test_second_onboarding_registers_version_2(fleet):
     store = fleet.orch.store
+    _onboarded(fleet, "r1")
     again = _robot(fleet, "r1", fleet.second)
     assert any(e["event"] == "cached_adapter" and e["version"] == 1 for e in again.timeline.events())
     assert sorted(v.version for v in store.list_versions("r1").items) == [1, 2]
@@ -192,10 +206,17 @@ def test_second_onboarding_registers_version_2(fleet):
     champ = store.get_alias("r1", "champion").version
     assert champ == (2 if job2.result["outcome"] == "champion" else 1)
     assert again.adapters.slot.version == champ
-    assert store.list_robots().total == 3  # still nothing registered for the bad upload
+    # the second upload is a dataset version, child of the first; version 2 trained on both
+    first, second = store.datasets.of_robot("r1")
+    assert second.parent_id == first.id and (first.n_images, second.n_images) == (N_UPLOAD, N_UPLOAD)
+    assert store.datasets.of_version("r1", 2) == [first, second]
+    assert job2.result["datasets"]["n_train"] == 2 * (N_UPLOAD - first.n_heldout)
+    assert first.trusted_version == 1  # its champion made its held-out frames trusted
+    assert "rbad" not in {r.id for r in store.list_robots().items}  # still nothing registered for the bad upload
 
 
 def test_offline_robot_works_with_its_cached_adapter(fleet):
+    _onboarded(fleet, "r2")
     fleet.orch.stop()  # the orchestrator is unreachable from here on
     offline = _robot(fleet, "r2", None, onboard=False)
     assert offline.adapters.slot.version == 1 and offline.report.adapted_frames >= 1

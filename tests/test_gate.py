@@ -125,7 +125,9 @@ def test_the_quality_floor_refuses_a_detector_that_keeps_nothing():
     assert floor_failure(_recal()) is None
     assert "keeps no detection" in floor_failure(Contender(Scored.of(RECAL, GT), KEEPS_NOTHING, "recalibrated_tasknet"))
     assert "keeps no detection" in floor_failure(Contender(Scored.of(RECAL, GT), 0.95, "recalibrated_tasknet"))
-    assert "no correct door" in floor_failure(Contender(Scored.of(ON_BG, GT), 0.5, "r2snet_anchored"))
+    assert "keeps no door" in floor_failure(Contender(Scored.of(ON_BG, GT), 0.5, "r2snet_anchored"))
+    wrong_class = _dets([[(DOOR, 0.9, 1)]] * N)  # where the doors are, if not what they are
+    assert floor_failure(Contender(Scored.of(wrong_class, GT), 0.5, "recalibrated_tasknet")) is None
     # TP@BFD 0 alone is not below the floor: every door found, a phantom door in a quarter of the frames
     assert Scored.of(RECAL, GT).tp_at_bfd_summary() == 0.0 and floor_failure(_recal()) is None
 

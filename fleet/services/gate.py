@@ -24,10 +24,11 @@ nothing in its place):
 
 - **the quality floor** (``floor_failure``): no detector becomes the robot's that finds
   nothing: an operating threshold >= 1 (or not finite), no detection kept at it on the share,
-  or no correct door kept at it while the share has doors. (TP@BFD 0 alone is not below the
-  floor: a detector that finds every door with phantom doors in over 8 % of the frames has
-  TP@BFD 0 and is still the robot's best nothing-learnt detector; an adapter with TP@BFD 0
-  never passes rule 1 anyway.)
+  or, while the share has doors, none of the kept detections on a door (whatever its class).
+  TP@BFD 0 alone is not below the floor: a detector that finds every door but has phantom
+  doors in over 8 % of the frames has TP@BFD 0 and is still better than none, and one that
+  finds the doors with the wrong class still tells the robot where they are; an adapter with
+  TP@BFD 0 never passes rule 1 anyway.
 - **the trusted frames** (``Trusted``): the held-out frames of the robot's earlier uploads that
   produced a promoted champion (adapter_registry/datasets.py). Those labels have already
   shaped what the robot runs, and a new upload cannot change them. A new version replaces the
@@ -141,8 +142,8 @@ def floor_failure(c: Contender) -> str | None:
     counts = c.scored.indicator.counts(c.threshold)
     if not sum(v for k, v in counts.items() if k != "ignored"):
         return f"it keeps no detection at its threshold {c.threshold:.3g}"
-    if c.scored.indicator.n_gt and not counts["tp"]:
-        return f"it keeps no correct door at its threshold {c.threshold:.3g}"
+    if c.scored.indicator.n_gt and not counts["tp"] + counts["fp"]:  # every box it keeps is a phantom door
+        return f"it keeps no door at its threshold {c.threshold:.3g}, only background"
     return None
 
 

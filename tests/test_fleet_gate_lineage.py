@@ -20,10 +20,11 @@ from r2snet.adaptation import AdaptationResult
 
 DOOR, BG = [2, 2, 20, 30], [24, 4, 38, 36]  # where the doors are; where a garbage upload puts "doors"
 KEEPS_NOTHING = float(np.nextafter(1.0, 2.0))  # what Scored.f1_threshold() gives a detector fitted on garbage
-# the stand-in detectors: code -> (box, label, operating threshold)
-FINDS_DOORS, WRONG_CLASS, LEARNT_GARBAGE, BLIND = 1, 2, 3, 4
+# the stand-in detectors: code -> (box, label, operating threshold); HALF_GARBAGE: the door in
+# frames whose first pixel is even, the background in the others (``_half_garbage``)
+FINDS_DOORS, WRONG_CLASS, LEARNT_GARBAGE, BLIND, HALF_GARBAGE = 1, 2, 3, 4, 5
 DETECTORS = {FINDS_DOORS: (DOOR, 0, 0.5), WRONG_CLASS: (DOOR, 1, 0.5), LEARNT_GARBAGE: (BG, 0, 0.5),
-             BLIND: (DOOR, 0, KEEPS_NOTHING)}
+             BLIND: (DOOR, 0, KEEPS_NOTHING), HALF_GARBAGE: (None, 0, 0.5)}
 KINDS = {2: "r2snet_anchored", 1: "recalibrated_tasknet"}
 
 
@@ -46,7 +47,12 @@ class _Detector:
         self.kind = kind
 
     def detect(self, image, proposals):
-        return np.array([self.box], np.float32), np.array([0.9], np.float32), np.array([self.label])
+        box = self.box or _half_garbage(image)
+        return np.array([box], np.float32), np.array([0.9], np.float32), np.array([self.label])
+
+
+def _half_garbage(image):
+    return DOOR if int(image[0, 0, 0]) % 2 == 0 else BG
 
 
 def _state(code: int, kind_code: int) -> dict:
@@ -78,7 +84,8 @@ def store(tmp_path, migrated_registry):
 def _upload(store, tmp_path, n: int, box=DOOR, seed=0):
     """Enqueue a job for an upload of ``n`` frames with one labelled box each."""
     rng = np.random.default_rng(seed)
-    samples = [Sample(rng.integers(0, 255, (40, 40, 3), dtype=np.uint8), [box], [0]) for _ in range(n)]
+    images = [rng.integers(0, 255, (40, 40, 3), dtype=np.uint8) for _ in range(n)]
+    samples = [Sample(im, [box(im) if callable(box) else box], [0]) for im in images]
     folder = tmp_path / f"up{seed}"
     write_coco(samples, folder)
     return store.jobs.enqueue("r1", {**store_upload(store.artifacts, folder).payload(), "adaptation": {"n_boot": 200}})
@@ -110,6 +117,22 @@ def test_a_garbage_second_upload_does_not_replace_the_champion(store, tmp_path, 
     assert store.datasets.of_robot("r1")[1].trusted_version is None  # the garbage earns no trust
     capsys_out = _show(store, tmp_path, "r1")
     assert "latest               r1/2 not promoted: champion v1 stays" in capsys_out
+
+
+def test_the_gate_keeps_a_better_champion_against_a_worse_second_round(store, tmp_path, zenoh_session):
+    _upload(store, tmp_path, 40)
+    _run(store, zenoh_session, FINDS_DOORS)
+    # half of the second upload's "doors" are on the background, and the adapter fitted on it
+    # matches them: on its own share it beats the champion (which finds the real doors) ...
+    _upload(store, tmp_path, 40, box=_half_garbage, seed=1)
+    job = _run(store, zenoh_session, HALF_GARBAGE, train_on="latest")
+    gate = job.result["metrics"]["gate"]
+    assert gate["figures"]["adapter_vs_champion"]["wins"]
+    # ... but on the trusted frames it puts a phantom door in half of them: the champion stays
+    assert job.result["outcome"] == "kept" and store.get_alias("r1", "champion").version == 1
+    assert gate["figures"]["floor"]["adapter"] is None  # refused as worse, not as blind
+    trusted = gate["figures"]["trusted"]["adapter_vs_champion"]
+    assert not trusted["holds"] and trusted["tp_at_bfd"]["hi"] < 0 and trusted["floor"] is None
 
 
 def test_a_blind_first_version_is_never_promoted(store, tmp_path, zenoh_session):

@@ -201,3 +201,47 @@ def _show(store, tmp_path, ref: str) -> str:
         assert main(["registry", "show", ref, "--db", f"sqlite:///{tmp_path / 'reg.db'}", "--artifacts",
                      str(tmp_path / "art")]) == 0
     return out.getvalue()
+
+
+def test_train_on_chooses_the_newest_datasets_and_always_the_new_one():
+    from types import SimpleNamespace
+
+    from fleet.services.lineage import chosen
+
+    every = [SimpleNamespace(id=i) for i in (1, 2, 3, 4)]
+    ids = lambda ds: [d.id for d in ds]  # noqa: E731
+    assert ids(chosen(every, every[3], "all")) == [1, 2, 3, 4]
+    assert ids(chosen(every, every[3], "latest")) == [4]
+    assert ids(chosen(every, every[3], "last-2")) == [3, 4]
+    assert ids(chosen(every, every[3], "last-9")) == [1, 2, 3, 4]
+    assert ids(chosen(every, every[1], "last-2")) == [4, 2]  # the same frames again: the dataset recorded before
+
+
+def test_a_resumed_job_records_the_lineage_and_the_trust(tmp_path, zenoh_session):
+    from registry_fixtures import FakeClock
+
+    from adapter_registry.opening import open_store
+
+    clock = FakeClock()
+    store = open_store(f"sqlite:///{tmp_path / 'reg.db'}", tmp_path / "art", clock=clock)
+    store.ensure_robot("r1")
+    job = _upload(store, tmp_path, 8)
+    # what a worker killed between registering and linking leaves: the version, its metrics
+    claimed = store.jobs.claim("dead-worker", lease_seconds=5)
+    d = store.datasets.record("r1", claimed.payload["upload_sha256"], n_images=8, boxes_per_class={"closed": 8, "open": 0},
+                              heldout=[0, 5], blobs=[], job_id=job.id)
+    metrics = {"gate": {"promote": True, "reason": "adapter beats the recalibrated TaskNet"},
+               "datasets": {"new": d.id, "trained_on": [d.id]}}
+    store.register_version("r1", _adapter_bytes(), metrics=metrics, job_id=job.id)
+    clock.advance(10)
+    _run(store, zenoh_session, FINDS_DOORS)
+    assert store.jobs.get(job.id).result["resumed"] is True
+    assert store.datasets.of_version("r1", 1) == [store.datasets.of_robot("r1")[0]]
+    assert store.datasets.of_robot("r1")[0].trusted_version == 1
+    store.close()
+
+
+def _adapter_bytes() -> bytes:
+    from safetensors.torch import save
+
+    return save(_state(FINDS_DOORS, 2))

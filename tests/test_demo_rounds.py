@@ -38,13 +38,12 @@ def _sim_recording(tmp_path, seeds):
     return tmp_path / "rec"
 
 
-@pytest.mark.parametrize("union", [False, True])
-def test_label_round_turns_a_recording_into_the_next_upload(tmp_path, union):
+def test_label_round_turns_a_recording_into_the_next_upload(tmp_path):
     seeds = list(range(500, 512))
     rec = _sim_recording(tmp_path, seeds)
-    done = label_round(rec, tmp_path / "work", RoundPlan(ENV, 4, "uncertainty", union, pool_n=3, pool_seed=7))
+    done = label_round(rec, tmp_path / "work", RoundPlan(ENV, 4, "uncertainty"))
     uploaded = read_coco(done["upload"])
-    assert done["recorded"] == 12 and done["selected"] == 4 and done["uploaded"] == len(uploaded) == 4 + 3 * union
+    assert done["recorded"] == 12 and done["selected"] == 4 and done["uploaded"] == len(uploaded) == 4  # the new frames only: the worker trains on the union
     selection = json.loads((rec / "selection.json").read_text())["selected"]
     assert all(int(r["source_id"].rsplit(":", 1)[1]) % 2 == 0 for r in selection if r["label_flips"])
     # the new frames carry the truth, not the robot's flipped pre-labels

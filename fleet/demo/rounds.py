@@ -7,8 +7,8 @@ person with a labelling tool does (docs/labelling.md), with the simulator's trut
 choose the frames (fleet/labelling/selection.py), export them with the robot's detections as
 pre-labels (COCO), correct the pre-labels (fleet/labelling/sim_labeller.py writes the true
 boxes into the exported file), import the corrected file back and write the next upload. The
-upload holds the new frames and, with ``union``, the round-1 pool again (the registry trains a
-job on what it was sent).
+upload holds the new frames only: the worker trains the next job on the union of the robot's
+uploads (its dataset lineage, fleet/services/lineage.py).
 """
 from __future__ import annotations
 
@@ -22,7 +22,6 @@ from fleet.labelling.export import export_task
 from fleet.labelling.importing import read_labelled
 from fleet.labelling.selection import SELECTION_FILE, SelectionConfig, read_selection, select_recording
 from fleet.labelling.sim_labeller import SimLabeller
-from fleet.sim.dataset import render_samples
 from perception_common.boxes import pairwise_iou
 from perception_common.recording import read_recording
 from perception_common.samples import coco_document, write_coco
@@ -33,14 +32,10 @@ __all__ = ["RoundPlan", "corrections", "label_round", "round_gains"]
 @dataclass(frozen=True)
 class RoundPlan:
     """What one robot's next round uploads: ``n`` frames chosen by ``strategy`` from its
-    recording, with the round-1 pool (``pool_n`` frames of ``env`` rendered from ``pool_seed``)
-    when ``union``."""
+    recording of ``env``."""
     env: str
     n: int
     strategy: str
-    union: bool
-    pool_n: int
-    pool_seed: int
 
 
 def corrections(prelabels: np.ndarray, boxes: np.ndarray, labels: np.ndarray, iou: float = 0.5) -> int:
@@ -63,7 +58,7 @@ def label_round(recording: Path, work: Path, plan: RoundPlan) -> dict:
     # the person's corrections, saved into the exported file as a labelling tool would
     task.write_text(json.dumps(coco_document(truth, [f"images/{f.image_path.name}" for f in frames])))
     labelled, _ = read_labelled(task, "coco", work / "task" / "images")
-    upload = labelled + (render_samples(plan.env, plan.pool_n, plan.pool_seed) if plan.union else [])
+    upload = labelled
     write_coco(upload, work / "upload")
     return {"recorded": doc["pool"], "selected": len(frames), "strategy": plan.strategy,
             "mean_score": round(float(np.mean([r["score"] for r in doc["selected"]])), 3) if frames else 0.0,

@@ -83,7 +83,6 @@ class DemoConfig:
     record_frames: int = setting(150, "later rounds: frames of operation each robot records (what the frames are selected from)")
     select_frames: int = setting(60, "later rounds: recorded frames selected, labelled and uploaded")
     select_strategy: str = setting("uncertainty", "later rounds: how the frames are selected (fleet samples select)", choices=STRATEGIES)
-    upload_union: bool = setting(True, "later rounds upload the round-1 pool with the new frames (--no-upload-union: the new frames only)")
 
     def __post_init__(self) -> None:
         check_types(self)
@@ -415,8 +414,7 @@ def _later_round(plan: _Plan, sup: Supervisor, infra: set[str], round_no: int) -
     labelling, agents = {}, {}
     for i, (rid, env) in enumerate(plan.robots):
         done = label_round(recording[rid], plan.out / "labelling" / f"{rid}.round{round_no}",
-                           RoundPlan(env, config.select_frames, config.select_strategy, config.upload_union,
-                                     config.onboard_samples, 10_000 * i))
+                           RoundPlan(env, config.select_frames, config.select_strategy))
         labelling[rid] = done
         plan.log(f"{rid}: {done['selected']} of {done['recorded']} recorded frames selected ({done['strategy']}), "
                  f"the simulated labeller changed {done['corrections']} boxes ({done['prelabels']} pre-labels, "

@@ -113,6 +113,20 @@ class SqlAliases:
 
         return self._read(q)
 
+    def alias_events_after(self, event_id: int, limit: int = 200) -> list[AliasEvent]:
+        """Every robot's alias moves with an id above ``event_id``, oldest first, at most
+        ``limit`` (the history is append-only, so a reader that keeps the last id it saw
+        misses none)."""
+        if not isinstance(event_id, int) or event_id < 0 or not isinstance(limit, int) or not 1 <= limit <= 1000:
+            raise InvalidInput(f"event id must be >= 0 and limit in [1, 1000], got {event_id!r}, {limit!r}")
+
+        def q(s: Session) -> list[AliasEvent]:
+            rows = s.execute(select(AliasHistoryRow).where(AliasHistoryRow.id > event_id)
+                             .order_by(AliasHistoryRow.id).limit(limit)).scalars()
+            return [e.to_entity() for e in rows]
+
+        return self._read(q)
+
     def rollback(self, robot_id: str, alias: str = CHAMPION, reason: str = "") -> AliasEvent:
         check_robot_id(robot_id)
         check_alias(alias)

@@ -90,10 +90,15 @@ def prune_versions(s: Session, keep_last: int, dry_run: bool) -> tuple[list[tupl
 
 
 def referenced_blobs(s: Session) -> set[str]:
-    """The blobs something still needs: every version's artifact, and the blobs the jobs'
-    payloads list under "blobs" (fleet/services/upload_blobs.py puts an accepted upload's files
-    and manifest there, so they stay as long as its job)."""
+    """The blobs something still needs: every version's artifact and the ONNX its config names
+    (``config["onnx"]["sha256"]``, stored beside it by fleet/services/worker.py), and the blobs
+    the jobs' payloads list under "blobs" (fleet/services/upload_blobs.py puts an accepted
+    upload's files and manifest there, so they stay as long as its job)."""
     out = set(s.execute(select(AdapterVersionRow.artifact_sha256).distinct()).scalars())
+    for config in s.execute(select(AdapterVersionRow.config)).scalars():
+        onnx = config.get("onnx") if isinstance(config, dict) else None
+        if isinstance(onnx, dict) and isinstance(onnx.get("sha256"), str):
+            out.add(onnx["sha256"])
     for payload in s.execute(select(JobRow.payload)).scalars():
         blobs = payload.get("blobs") if isinstance(payload, dict) else None
         if isinstance(blobs, list):

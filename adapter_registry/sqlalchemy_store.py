@@ -354,6 +354,9 @@ class SqlAlchemyAdapterStore(AdapterStore):
     def alias_history(self, robot_id: str, alias: str | None = None) -> list[AliasEvent]:
         return self.aliases.alias_history(robot_id, alias)
 
+    def alias_events_after(self, event_id: int, limit: int = 200) -> list[AliasEvent]:
+        return self.aliases.alias_events_after(event_id, limit)
+
     def rollback(self, robot_id: str, alias: str = CHAMPION, reason: str = "") -> AliasEvent:
         return self.aliases.rollback(robot_id, alias, reason)
 

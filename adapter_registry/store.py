@@ -195,6 +195,11 @@ class AdapterStore(ABC):
         """Oldest first; ``alias=None``: every alias of the robot."""
 
     @abstractmethod
+    def alias_events_after(self, event_id: int, limit: int = 200) -> list[AliasEvent]:
+        """Every robot's alias moves with an id above ``event_id``, oldest first (at most
+        ``limit``): what a service that announces alias moves polls."""
+
+    @abstractmethod
     def rollback(self, robot_id: str, alias: str = CHAMPION, reason: str = "") -> AliasEvent:
         """Point the alias back at the version it had before its current one (walking back
         past earlier rollbacks and deleted versions); recorded in the history."""

@@ -57,6 +57,7 @@ def examples() -> list:
         wire.AdapterChunk("r1", 2, SHA, 5000, 1, 2, 4096, None, b"x" * 904),
         wire.AdapterVersionsQuery("r1"),
         wire.AdapterVersionList("r1", [{"version": 2, "sha256": SHA}]),
+        wire.AliasMoved("r1", "champion", "rollback", 5, 1, 2, SHA, "c2lnbmF0dXJl", "rollback", 1.0),
         wire.Detections("r1", 7, "cam0:7", "adapted", 320, 240, 30.0, 2, 1.0,
                         np.array([[1, 2, 30, 40, 0.9, 1]], np.float32)),
         wire.Health("r1", "running", 100, 4.0, 2, 0, 300.0, {"adapted_frames": 3}, 1.0),

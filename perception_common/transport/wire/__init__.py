@@ -66,6 +66,7 @@ from perception_common.transport.wire.framing import (
     registered_types,
 )
 from perception_common.transport.wire.messages import (
+    ALIAS_ACTIONS,
     JOB_STATES,
     MAX_IMAGE_SIDE,
     UPLOAD_ERROR_CODES,
@@ -73,6 +74,7 @@ from perception_common.transport.wire.messages import (
     AdapterFetchRequest,
     AdapterVersionList,
     AdapterVersionsQuery,
+    AliasMoved,
     ChampionAnnouncement,
     Detections,
     Health,
@@ -95,7 +97,7 @@ __all__ = [
     "ALLOWED_DTYPES", "ERROR_CODES", "FORMAT_VERSION", "FRAME_OBSERVERS", "MAGIC", "MAX_BODY_BYTES",
     "MAX_FRAME_BYTES", "MAX_HEADER_BYTES", "MAX_RETRY_AFTER_S", "SUPPORTED_VERSIONS", "CodedError",
     "ErrorReply", "M", "WireError", "decode", "encode", "message", "registered_types",
-    "JOB_STATES", "MAX_IMAGE_SIDE", "UPLOAD_ERROR_CODES", "AdapterChunk", "AdapterFetchRequest",
+    "ALIAS_ACTIONS", "AliasMoved", "JOB_STATES", "MAX_IMAGE_SIDE", "UPLOAD_ERROR_CODES", "AdapterChunk", "AdapterFetchRequest",
     "AdapterVersionList", "AdapterVersionsQuery", "ChampionAnnouncement", "Detections", "Health",
     "JobList", "JobStatus", "JobStatusQuery", "OnboardAbort", "OnboardAccepted", "OnboardBegin",
     "OnboardChunk", "OnboardCommit", "ProposalsReply", "ProposalsRequest", "UploadAck",

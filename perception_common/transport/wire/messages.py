@@ -22,7 +22,7 @@ __all__ = ["ProposalsRequest", "MAX_IMAGE_SIDE", "proposal_rows_problem", "Propo
            "UPLOAD_ERROR_CODES", "OnboardBegin", "OnboardChunk", "OnboardCommit", "OnboardAbort",
            "UploadAck", "UploadError", "OnboardAccepted", "JOB_STATES", "JobStatusQuery", "JobStatus",
            "JobList", "ChampionAnnouncement", "AdapterFetchRequest", "AdapterChunk",
-           "AdapterVersionsQuery", "AdapterVersionList", "Detections", "Health"]
+           "AdapterVersionsQuery", "AdapterVersionList", "ALIAS_ACTIONS", "AliasMoved", "Detections", "Health"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -356,6 +356,41 @@ class AdapterVersionList:
         for v in self.versions:
             if not (isinstance(v, dict) and isinstance(v.get("version"), int) and isinstance(v.get("sha256"), str)):
                 raise WireError("AdapterVersionList.versions must hold {version: int, sha256: str} objects")
+
+
+ALIAS_ACTIONS = frozenset({"set", "rollback", "delete"})
+
+
+@message(135)
+@dataclass
+class AliasMoved:
+    """Published on keys.adapter_champion(robot) when one of the robot's registry aliases moved:
+    ``alias`` names which (the robot acts on ``champion``), ``action`` how (``set`` by a
+    promotion, ``rollback`` by `fleet registry rollback`, ``delete``), ``version`` where it
+    points now (None after a delete) and ``previous`` where it pointed before. The orchestrator
+    announces every move it reads in the registry's alias history (``event_id``), whoever made
+    it (fleet/services/alias_announcer.py). The robot does not install what this says: it
+    fetches the alias, and checks what it gets (robot_agent/adapter_updater.py); ``sha256`` and
+    ``signature`` (of the version, as in ChampionAnnouncement) let an observer check the move."""
+
+    robot_id: str
+    alias: str
+    action: str
+    event_id: int
+    version: int | None = None
+    previous: int | None = None
+    sha256: str | None = None
+    signature: str | None = None
+    reason: str = ""
+    stamp: float = 0.0
+
+    def validate(self) -> None:
+        if self.action not in ALIAS_ACTIONS:
+            raise WireError(f"AliasMoved.action {self.action!r} not in {sorted(ALIAS_ACTIONS)}")
+        _check_ranges(self, event_id=1, version=1, previous=1, stamp=0.0)
+        _check_texts(self, robot_id=64, alias=64, reason=4096, signature=256)
+        if self.sha256 is not None:
+            _check_sha256("AliasMoved", "sha256", self.sha256)
 
 
 # ---- robot outputs (140-149) --------------------------------------------------------------

@@ -11,8 +11,8 @@ put (a declared publisher also egress declare_subscriber)).
 
 | role | may |
 |---|---|
-| robot <r> | put detections, health of r; subscribe to r's champion and job status; query r's onboard, jobs, adapter fetch and versions; liveliness token of r; see the orchestrator's presence; TaskNet client (query any responder's proposals, see responders' presence) |
-| orchestrator | declare the onboard, jobs, adapter fetch and versions queryables of all robots; put job status; its presence token |
+| robot <r> | put detections, health of r; subscribe to r's champion and job status; query r's onboard, jobs, adapter fetch, ONNX and versions; liveliness token of r; see the orchestrator's presence; TaskNet client (query any responder's proposals, see responders' presence) |
+| orchestrator | declare the onboard, jobs, adapter fetch, ONNX and versions queryables of all robots; put job status and alias moves (champion key); its presence token |
 | worker <w> | put job status and champion announcements of any robot; w's presence token; TaskNet client |
 | responder <x> | declare x's proposals queryable; x's presence token |
 | observer | subscribe to job status, detections, health, champions; watch presence |
@@ -121,13 +121,14 @@ def _role_rules(ref: IdentityRef) -> list[dict]:
     if ref.role == "robot":
         return (_publisher([keys.detections(r), keys.health(r)])
                 + _subscriber([keys.adapter_champion(r), keys.job_status(r)])
-                + _querier([keys.onboard(r), keys.jobs(r), keys.adapter_fetch(r), keys.adapter_versions(r)])
+                + _querier([keys.onboard(r), keys.jobs(r), keys.adapter_fetch(r), keys.adapter_onnx(r), keys.adapter_versions(r)])
                 + _presence_token([keys.robot_presence(r)])
                 + _presence_watcher([keys.ORCHESTRATOR_PRESENCE])  # wait for it before onboarding
                 + _tasknet_client())
     if ref.role == "orchestrator":
-        return (_queryable([keys.ALL_ONBOARD, keys.ALL_JOBS, keys.ALL_ADAPTER_FETCH, keys.ALL_ADAPTER_VERSIONS])
-                + _publisher([keys.ALL_JOB_STATUS])
+        return (_queryable([keys.ALL_ONBOARD, keys.ALL_JOBS, keys.ALL_ADAPTER_FETCH, keys.ALL_ADAPTER_ONNX,
+                            keys.ALL_ADAPTER_VERSIONS])
+                + _publisher([keys.ALL_JOB_STATUS, keys.ALL_ADAPTER_CHAMPION])  # alias moves (rollbacks)
                 + _presence_token([keys.ORCHESTRATOR_PRESENCE]))
     if ref.role == "worker":
         return (_publisher([keys.ALL_JOB_STATUS, keys.ALL_ADAPTER_CHAMPION])

@@ -18,7 +18,15 @@ from typing import Any, Protocol
 from perception_common.transport.adapter_signature import load_private_key, sign_adapter
 from perception_common.transport.security import SIGNING_PRIVATE_FILE
 
-__all__ = ["SignatureStore", "AdapterSigner", "signer_from_settings"]
+__all__ = ["SignatureStore", "AdapterSigner", "onnx_digest", "signer_from_settings"]
+
+
+def onnx_digest(version: Any) -> str | None:
+    """The sha256 of the ONNX stored beside a registry version (its config's ``onnx`` entry,
+    fleet/services/worker.py writes it), or None when the version has none."""
+    onnx = (getattr(version, "config", None) or {}).get("onnx")
+    sha = onnx.get("sha256") if isinstance(onnx, dict) else None
+    return sha if isinstance(sha, str) else None
 
 
 class SignatureStore(Protocol):
@@ -42,8 +50,9 @@ class AdapterSigner:
         self.store = store
 
     def sign_version(self, version: Any) -> str:
-        """``version``: a registry AdapterVersion -> its signature (stored for the orchestrator)."""
-        sig = sign_adapter(self.key, version.robot_id, version.version, version.artifact_sha256)
+        """``version``: a registry AdapterVersion -> its signature (stored for the orchestrator),
+        over its bytes and its ONNX (``onnx_digest``: the one the worker stored beside it)."""
+        sig = sign_adapter(self.key, version.robot_id, version.version, version.artifact_sha256, onnx_digest(version))
         self.store.put(version.robot_id, version.version, version.artifact_sha256, sig)
         return sig
 

@@ -8,8 +8,10 @@ Zenoh entities (keys in ``perception_common.transport.keys``):
 | fleet/robot/*/onboard | queryable | OnboardBegin / OnboardChunk / OnboardCommit / OnboardAbort (``fleet.services.uploads``) |
 | fleet/robot/*/jobs | queryable | JobStatusQuery -> JobList read from the registry |
 | fleet/robot/*/adapter/fetch | queryable | AdapterFetchRequest -> AdapterChunk (registry artifact, sha256-verified; chunk 0 carries the fleet signature) |
+| fleet/robot/*/adapter/onnx | queryable | AdapterFetchRequest -> AdapterChunk of the version's ONNX (stored beside it by the worker; chunk 0 carries the version's signature, which covers the ONNX digest) |
 | fleet/robot/*/adapter/versions | queryable | AdapterVersionsQuery -> AdapterVersionList (``fleet.services.adapter_listing``) |
 | fleet/robot/<robot>/job/status | publisher | JobStatus when a job is queued, and on every change seen in the registry |
+| fleet/robot/<robot>/adapter/champion | publisher | AliasMoved for every alias move in the registry's history (``fleet.services.alias_announcer``: rollbacks reach the robots) |
 | fleet/presence/orchestrator | liveliness | declared once everything above is ready |
 
 Each queryable's callback runs on its own thread (one at a time per queryable,
@@ -34,7 +36,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from fleet.security.signatures import onnx_digest
 from fleet.services.adapter_listing import answer_versions
+from fleet.services.alias_announcer import AliasAnnouncer
 from fleet.services.counters import Counters
 from fleet.services.registry_access import RegistryServiceConfig, open_registry, open_signatures
 from fleet.services.staging import clean_staging
@@ -50,12 +54,13 @@ from perception_common.transport.entities import undeclare_all
 from perception_common.transport.request import answer, query_payload
 from perception_common.transport.zenoh_config import open_client
 
-__all__ = ["INTERNAL_MESSAGE", "OrchestratorConfig", "job_status_message", "Orchestrator", "run"]
+__all__ = ["INTERNAL_MESSAGE", "ARTIFACT_CACHE_BYTES", "OrchestratorConfig", "job_status_message", "Orchestrator", "run"]
 
 log = logging.getLogger("fleet.services.orchestrator")
 # What a client is told when the orchestrator itself failed: details only in the log (they may
 # hold server paths).
 INTERNAL_MESSAGE = "the orchestrator failed on this request; nothing was registered (details in its log)"
+ARTIFACT_CACHE_BYTES = 128 << 20  # adapters and ONNX files kept in memory for the fetches in progress
 
 
 @dataclass
@@ -70,13 +75,14 @@ class OrchestratorConfig(RegistryServiceConfig):
     upload_idle_timeout_s: float = setting(300.0, "an upload with no chunk for this long is dropped")
     job_max_attempts: int = setting(3, "a job whose worker dies is retried until this many attempts")
     status_poll_s: float = setting(1.0, "how often the registry is read for job changes to publish")
+    alias_poll_s: float = setting(0.5, "how often the registry's alias history is read for moves to announce (rollbacks)")
     adaptation: dict = setting(factory=dict, help_text="AdaptationConfig overrides put in each job")
     connect_timeout_ms: int = setting(10_000, "how long to wait for the router at start")
     credentials: str = setting("", 'identity folder (fleet credentials issue orchestrator main): mutual TLS; "" = plain TCP (tests only)')
 
     def __post_init__(self) -> None:
         check_types(self)
-        for name in ("max_upload_mb", "max_image_mb", "upload_idle_timeout_s", "status_poll_s"):
+        for name in ("max_upload_mb", "max_image_mb", "upload_idle_timeout_s", "status_poll_s", "alias_poll_s"):
             require(self, name, getattr(self, name) > 0, "must be > 0")
         for name in ("max_image_pixels", "min_samples", "max_open_uploads", "job_max_attempts"):
             require(self, name, getattr(self, name) >= 1, "must be >= 1")
@@ -123,8 +129,9 @@ class Orchestrator:
         self._entities: list[Any] = []
         self._publishers: dict[str, Any] = {}
         self._pub_lock = threading.Lock()
-        self._artifacts: OrderedDict[tuple[str, int], tuple[bytes, Any]] = OrderedDict()
+        self._artifacts: OrderedDict[tuple[str, int, str], tuple[bytes, Any]] = OrderedDict()
         self.signatures = open_signatures(config.artifact_root, config.registry_url)
+        self.aliases = AliasAnnouncer(self.store, self.signatures, self.publish, config.alias_poll_s)
         self._art_lock = threading.Lock()
         self._stop = threading.Event()
         self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="commit")
@@ -140,9 +147,11 @@ class Orchestrator:
         self._entities.append(s.declare_queryable(keys.ALL_JOBS, self._on_jobs))
         self._entities.append(s.declare_queryable(keys.ALL_ADAPTER_FETCH, self._on_fetch))
         self._entities.append(s.declare_queryable(keys.ALL_ADAPTER_VERSIONS, self._on_versions))
+        self._entities.append(s.declare_queryable(keys.ALL_ADAPTER_ONNX, self._on_onnx))
         metrics.watch_queue("open_uploads", lambda: self.uploads.open_count)
         self._poller = threading.Thread(target=self._poll_jobs, name="job-status", daemon=True)
         self._poller.start()
+        self.aliases.start()
         self._entities.append(s.liveliness().declare_token(keys.ORCHESTRATOR_PRESENCE))
         return self
 
@@ -150,6 +159,7 @@ class Orchestrator:
         self._stop.set()
         if self._poller is not None:
             self._poller.join(timeout=5)
+        self.aliases.stop()
         undeclare_all(reversed(self._entities))
         self._entities.clear()
         self._pool.shutdown(wait=True)
@@ -170,7 +180,9 @@ class Orchestrator:
 
     # ------------------------------------------------------------------ publishing
     def publish_status(self, msg: wire.JobStatus) -> None:
-        key = keys.job_status(msg.robot_id)
+        self.publish(keys.job_status(msg.robot_id), wire.encode(msg))
+
+    def publish(self, key: str, frame: bytes) -> None:
         with self._pub_lock:
             pub = self._publishers.get(key)
             if pub is None:
@@ -178,7 +190,7 @@ class Orchestrator:
 
                 pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
                 self._publishers[key] = pub
-        pub.put(wire.encode(msg))
+        pub.put(frame)
 
     def _poll_jobs(self) -> None:
         """Publish every job change the registry shows (workers write progress there)."""
@@ -297,17 +309,26 @@ class Orchestrator:
         return wire.JobList(robot, [_status_dict(job_status_message(j)) for j in jobs])
 
     # ------------------------------------------------------------------ adapter fetch
-    def _artifact(self, robot: str, version: int) -> tuple[bytes, Any]:
-        key = (robot, version)
+    def _artifact(self, robot: str, version: int, what: str = "adapter") -> tuple[bytes, Any]:
+        """(bytes, registry version) of the version's adapter, or of its ONNX (``what`` "onnx")."""
+        key = (robot, version, what)
         with self._art_lock:
             if key in self._artifacts:
                 self._artifacts.move_to_end(key)
                 return self._artifacts[key]
         ver = self.store.get_version(robot, version)
-        data = self.store.read_artifact(ver)  # verified against its sha256 by the registry
+        if what == "onnx":
+            sha = onnx_digest(ver)
+            if sha is None:
+                raise wire.CodedError("not_found", f"adapter v{version} of robot {robot!r} has no ONNX")
+            data = self.store.artifacts.get(sha)  # verified against its sha256 by the artifact store
+        else:
+            data = self.store.read_artifact(ver)  # verified against its sha256 by the registry
         with self._art_lock:
             self._artifacts[key] = (data, ver)
-            while len(self._artifacts) > 8:  # a few adapters in memory while robots fetch them
+            # a few adapters and ONNX files (~16 MiB each) in memory while robots fetch them
+            while len(self._artifacts) > 8 or (len(self._artifacts) > 1 and
+                                               sum(len(d) for d, _ in self._artifacts.values()) > ARTIFACT_CACHE_BYTES):
                 self._artifacts.popitem(last=False)
         return data, ver
 
@@ -316,11 +337,16 @@ class Orchestrator:
             answer(query, lambda payload: self._fetch(keys.robot_from_key(str(query.key_expr)), payload), log,
                    "adapter fetch", send_err=_reply_err, internal_message=INTERNAL_MESSAGE)
 
+    def _on_onnx(self, query: Any) -> None:
+        with metrics.REQUEST_SECONDS.labels("adapter_onnx").time():
+            answer(query, lambda payload: self._fetch(keys.robot_from_key(str(query.key_expr)), payload, "onnx"), log,
+                   "ONNX fetch", send_err=_reply_err, internal_message=INTERNAL_MESSAGE)
+
     def _on_versions(self, query: Any) -> None:
         with metrics.REQUEST_SECONDS.labels("adapter_versions").time():
             answer_versions(self.store, query)
 
-    def _fetch(self, robot: str, payload: bytes) -> wire.AdapterChunk:
+    def _fetch(self, robot: str, payload: bytes, what: str = "adapter") -> wire.AdapterChunk:
         msg = wire.decode(payload, wire.AdapterFetchRequest)
         if msg.robot_id != robot:
             raise wire.WireError(f"request for robot {msg.robot_id!r} sent on {robot!r}'s key")
@@ -329,15 +355,16 @@ class Orchestrator:
             version = self._resolve(robot, msg.ref)
             if version is None:
                 raise wire.CodedError("not_found", f"robot {robot!r} has no adapter {msg.ref!r} yet")
-        data, ver = self._artifact(robot, int(version))
+        data, ver = self._artifact(robot, int(version), what)
         n = max(1, -(-len(data) // msg.chunk_size))
         if msg.index >= n:
             raise wire.WireError(f"chunk {msg.index} outside 0..{n - 1}")
         part = data[msg.index * msg.chunk_size:(msg.index + 1) * msg.chunk_size]
         self.stats.add("adapter_chunks")
         signature = self.signatures.get(robot, int(version), ver.artifact_sha256) if msg.index == 0 else None
-        return wire.AdapterChunk(robot, int(version), ver.artifact_sha256, len(data), msg.index, n, msg.chunk_size,
-                                 ver.metrics if msg.index == 0 else None, part, signature)
+        sha = ver.artifact_sha256 if what == "adapter" else onnx_digest(ver)
+        return wire.AdapterChunk(robot, int(version), sha, len(data), msg.index, n, msg.chunk_size,
+                                 ver.metrics if msg.index == 0 and what == "adapter" else None, part, signature)
 
     def _resolve(self, robot: str, ref: str) -> int | None:
         if ref.isdigit():

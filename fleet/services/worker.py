@@ -21,7 +21,9 @@ adapters: no shared folder, fleet/services/upload_blobs.py), may run at once:
    the version's metrics (``gate``) and the alias history. A new champion is announced on
    ``keys.adapter_champion(robot)``. Every registered version is signed first with the fleet
    key (``fleet.security.signatures``; robots install only signed adapters), the signature
-   going out with the announcement.
+   going out with the announcement. Before registering, the worker exports the version's ONNX
+   (r2snet/export.py) and stores it in the artifact store (its digest in the version's config,
+   ``onnx``); the signature covers it too, so robots run a signed ONNX and never export.
 5. The job is completed with ``{version, outcome, metrics, seconds}``, or failed with the error.
 
 Exactly one version per job: the version is registered under the job's id (idempotent in the
@@ -55,6 +57,7 @@ from fleet.security.signatures import signer_from_settings
 from fleet.services import fault_points
 from fleet.services.fallback import Fallback, choose_fallback
 from fleet.services.gate import ADAPTER, Contender, decide
+from fleet.services.onnx_artifact import export_onnx
 from fleet.services.registry_access import RegistryServiceConfig, open_registry, open_signatures
 from fleet.services.upload_blobs import read_upload
 from perception_common.config import check_types, load_config, require, require_valid, setting
@@ -104,6 +107,8 @@ class WorkerConfig(RegistryServiceConfig):
         "",
         'identity folder (fleet credentials issue worker ID): mutual TLS + the fleet signing key; "" = plain TCP (tests only)')
     signing_key: str = setting("", 'fleet adapter-signing key (PEM); "" = the one in `credentials`, if any')
+    export_onnx: bool = setting(True, "export each version's ONNX (r2snet/export.py) and store it beside the version, signed "
+                                      "with it: robots run it on onnxruntime without exporting (False: robots use torch)")
 
     def __post_init__(self) -> None:
         check_types(self)
@@ -357,6 +362,9 @@ class Worker:
         meta = {"robot_id": job.robot_id, "job_id": job.id, "format": "r2snet-adapter-v1", "kind": kind}
         artifact = state_dict_bytes(state, meta)
         cfg_dict = {**_jsonable(res.config), "kind": kind}
+        onnx = export_onnx(artifact, kind, self.store.artifacts) if self.config.export_onnx else None
+        if onnx is not None:
+            cfg_dict["onnx"] = onnx  # the signer signs its digest with the version (fleet/security/signatures.py)
         # undefined figures (the AP of a class with no door in a small held-out share is NaN)
         # are stored as null: the registry only takes plain JSON
         metrics = finite_or_none({**res.metrics, "kind": kind, "gate": decision.to_dict()})

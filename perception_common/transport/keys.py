@@ -15,8 +15,9 @@ restricted to ``[A-Za-z0-9_-]`` so they can never inject ``/``, ``*`` or ``$`` i
 | fleet/robot/<robot>/onboard | queryable: upload begin / chunk / commit | orchestrator |
 | fleet/robot/<robot>/jobs | queryable: job status query | orchestrator |
 | fleet/robot/<robot>/job/status | publication: job status and progress | orchestrator, workers |
-| fleet/robot/<robot>/adapter/champion | publication: new champion announced | workers (after the gate) |
+| fleet/robot/<robot>/adapter/champion | publication: new champion announced, alias moved | workers (after the gate), orchestrator (every alias move, rollbacks included) |
 | fleet/robot/<robot>/adapter/fetch | queryable: adapter bytes by chunk | orchestrator |
+| fleet/robot/<robot>/adapter/onnx | queryable: a version's signed ONNX by chunk | orchestrator |
 | fleet/robot/<robot>/adapter/versions | queryable: versions the registry lists | orchestrator |
 | fleet/robot/<robot>/detections | publication: detections per frame | robot agent |
 | fleet/robot/<robot>/health | publication: agent health | robot agent |
@@ -28,7 +29,7 @@ import re
 __all__ = ["ROOT", "check_id", "tasknet_proposals", "tasknet_presence", "TASKNET_PRESENCE_PATTERN",
            "responder_from_presence", "robot_presence", "ROBOT_PRESENCE_PATTERN", "ORCHESTRATOR_PRESENCE",
            "worker_presence", "WORKER_PRESENCE_PATTERN", "robot_from_key", "ALL_ONBOARD", "ALL_JOBS",
-           "ALL_ADAPTER_FETCH", "ALL_ADAPTER_VERSIONS", "ALL_JOB_STATUS", "ALL_ADAPTER_CHAMPION",
+           "ALL_ADAPTER_FETCH", "ALL_ADAPTER_ONNX", "ALL_ADAPTER_VERSIONS", "ALL_JOB_STATUS", "ALL_ADAPTER_CHAMPION",
            "ALL_DETECTIONS", "ALL_HEALTH", "ALL_TASKNET_PROPOSALS", "ALL_PRESENCE"]
 
 ROOT = "fleet"
@@ -92,6 +93,7 @@ jobs = _robot_key("jobs")
 job_status = _robot_key("job/status")
 adapter_champion = _robot_key("adapter/champion")
 adapter_fetch = _robot_key("adapter/fetch")
+adapter_onnx = _robot_key("adapter/onnx")
 adapter_versions = _robot_key("adapter/versions")
 detections = _robot_key("detections")
 health = _robot_key("health")
@@ -111,6 +113,7 @@ def robot_from_key(key: str) -> str:
 ALL_ONBOARD = f"{ROOT}/robot/*/onboard"
 ALL_JOBS = f"{ROOT}/robot/*/jobs"
 ALL_ADAPTER_FETCH = f"{ROOT}/robot/*/adapter/fetch"
+ALL_ADAPTER_ONNX = f"{ROOT}/robot/*/adapter/onnx"
 ALL_ADAPTER_VERSIONS = f"{ROOT}/robot/*/adapter/versions"
 # ... and the wildcards the access-control rules name for whole roles.
 ALL_JOB_STATUS = f"{ROOT}/robot/*/job/status"

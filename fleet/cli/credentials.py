@@ -1,4 +1,4 @@
-"""`fleet credentials init|issue|list|acl|sign`: the fleet CA, identities, the router's rules, signatures.
+"""`fleet credentials init|issue|list|acl|sign|revoke`: the fleet CA, identities, the router's rules, signatures.
 
     fleet credentials init   [--root DIR] [--force]        CA + adapter-signing key (DIR/ca)
     fleet credentials issue  ROLE ID [--root DIR] [--days N] [--host NAME] [--force]
@@ -8,6 +8,10 @@
     fleet credentials sign   ROBOT VERSION [--root DIR] [--registry-url URL] [--artifact-root DIR]
                                                            sign a version registered by hand (`fleet registry
                                                            register`): workers sign theirs themselves
+    fleet credentials revoke ROLE.ID | signing-key [--root DIR]
+                                                           deny an identity from the router's next start, or
+                                                           revoke the signing key (a new one replaces it);
+                                                           the list goes into every identity folder
 
 ROLE: router, orchestrator, worker, responder, robot, observer. Private keys are written 0600.
 The router reads DIR at start (`fleet router --credentials DIR`), so restart it after issuing
@@ -23,7 +27,15 @@ from pathlib import Path
 
 from adapter_registry import DEFAULT_URL
 from fleet.security.access_control import access_control_for_root
-from fleet.security.credentials import CredentialsError, init_fleet, issue, list_identities
+from fleet.security.credentials import (
+    SIGNING_KEY,
+    CredentialsError,
+    init_fleet,
+    issue,
+    list_identities,
+    revocations,
+    revoke,
+)
 from fleet.security.signatures import AdapterSigner
 from perception_common.transport.security import SIGNING_PRIVATE_FILE
 
@@ -55,6 +67,9 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--registry-url", default=DEFAULT_URL, help=f"registry (default {DEFAULT_URL})")
     p.add_argument("--artifact-root", default="fleet-data/artifacts", help="artifact store (default fleet-data/artifacts)")
     p.set_defaults(func=_sign)
+    p = verbs.add_parser("revoke", help="revoke an identity (ROLE.ID) or the fleet signing key (signing-key)")
+    p.add_argument("id", help=f"an identity's common name, e.g. robot.r1 or worker.w2, or {SIGNING_KEY!r}")
+    p.set_defaults(func=_revoke)
     for sub in verbs.choices.values():
         sub.add_argument("--root", default=DEFAULT_ROOT, help=f"credentials root (default {DEFAULT_ROOT})")
 
@@ -85,8 +100,20 @@ def _issue(args: argparse.Namespace) -> int:
 
 @_guard
 def _list(args: argparse.Namespace) -> int:
+    revoked = revocations(args.root).identities
     for ref in list_identities(args.root):
-        print(f"{ref.role:12} {ref.id}")
+        print(f"{ref.role:12} {ref.id}" + ("  (revoked)" if ref.common_name in revoked else ""))
+    return 0
+
+
+@_guard
+def _revoke(args: argparse.Namespace) -> int:
+    listed = revoke(args.root, args.id)
+    if args.id == SIGNING_KEY:
+        print(f"signing key revoked ({len(listed.signing_keys)} revoked in all); a new one is in {args.root}/ca and every "
+              "identity folder: robots refuse adapters signed with the old one (copy the folders to hosts elsewhere)")
+    else:
+        print(f"{args.id} revoked: denied from the router's next start (restart `fleet router --credentials {args.root}`)")
     return 0
 
 

@@ -24,13 +24,15 @@ section), so the link itself is trusted with the whole key space; a router ident
 only to routers (docs/deployment.md).
 
 Robot rules are per robot, so the router's rules are regenerated (and the router restarted)
-when a robot is issued: `fleet router --credentials ROOT` does this at every start.
+when a robot is issued: `fleet router --credentials ROOT` does this at every start. A revoked
+identity (`fleet credentials revoke ROLE.ID`, ROOT/revoked.json) gets no rules, so from the
+router's next start it is denied everything (its certificate still opens a TLS link).
 """
 from __future__ import annotations
 
 from pathlib import Path
 
-from fleet.security.credentials import IdentityRef, list_identities
+from fleet.security.credentials import IdentityRef, list_identities, revocations
 from perception_common.transport import keys
 
 __all__ = ["IN", "OUT", "BOTH", "ROUTER_LINK_MESSAGES", "role_rules", "access_control",
@@ -158,5 +160,7 @@ def access_control(identities: list[IdentityRef]) -> dict:
 
 
 def access_control_for_root(root: str | Path) -> dict:
-    """``access_control`` for every identity issued under the credentials ``root``."""
-    return access_control(list_identities(root))
+    """``access_control`` for every identity issued under the credentials ``root`` and not
+    revoked."""
+    revoked = revocations(root).identities
+    return access_control([ref for ref in list_identities(root) if ref.common_name not in revoked])

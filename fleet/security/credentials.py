@@ -6,8 +6,17 @@ Layout of a credentials root (`fleet credentials init ROOT`, `fleet credentials 
     ROOT/ca/ca.key                 its private key                                    0600
     ROOT/ca/fleet-signing.key      the fleet's Ed25519 adapter-signing key            0600
     ROOT/ca/fleet-signing.pub      its public key
+    ROOT/revoked.json              the revocation list (`fleet credentials revoke`), when anything is revoked
     ROOT/identities/<role>.<id>/   one identity folder (perception_common/transport/security.py):
         ca.pem cert.pem key.pem (0600) fleet-signing.pub [fleet-signing.key (0600), workers only]
+        [revoked.json: a copy of the root's, written into every folder at each revocation]
+
+Revocation (``revoke``, docs/security.md): an identity's common name goes on the list, and the
+router's generated access control leaves it out from its next start (default deny: it can
+connect, but do nothing). Revoking the signing key puts its fingerprint on the list and
+replaces it with a new one (copied into every identity folder, workers get the private key);
+robots refuse every adapter signed with a revoked key, cached ones included, as soon as their
+folder holds the list (robot_agent/adapter_trust.py reads it at every check).
 
 Every private key is written with mode 0600 (created so, never chmod-ed after the fact) and
 folders with 0700. A certificate's common name is "<role>.<id>"; the router's access control
@@ -27,10 +36,23 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from perception_common.transport import keys
-from perception_common.transport.security import CA_FILE, CERT_FILE, KEY_FILE, SIGNING_PRIVATE_FILE, SIGNING_PUBLIC_FILE
+from perception_common.transport.adapter_signature import key_fingerprint, load_public_key
+from perception_common.transport.security import (
+    CA_FILE,
+    CERT_FILE,
+    KEY_FILE,
+    REVOCATION_FILE,
+    SIGNING_PRIVATE_FILE,
+    SIGNING_PUBLIC_FILE,
+    IdentityError,
+    Revocations,
+    load_revocations,
+)
 
-__all__ = ["ROLES", "DEFAULT_DAYS", "ROUTER_HOSTS", "CredentialsError", "IdentityRef", "parse_common_name",
-           "identity_folder", "init_fleet", "issue", "list_identities"]
+__all__ = ["ROLES", "DEFAULT_DAYS", "ROUTER_HOSTS", "SIGNING_KEY", "CredentialsError", "IdentityRef", "parse_common_name",
+           "identity_folder", "init_fleet", "issue", "list_identities", "revocations", "revoke"]
+
+SIGNING_KEY = "signing-key"  # what `fleet credentials revoke` names the fleet's adapter-signing key by
 
 ROLES = ("router", "orchestrator", "worker", "responder", "robot", "observer")
 DEFAULT_DAYS = 365
@@ -107,8 +129,8 @@ def init_fleet(root: str | Path, name: str = "door-fleet", days: int = 10 * DEFA
     """Create the fleet CA and the adapter-signing key under ``root/ca``. Refuses to overwrite
     an existing CA unless ``force`` (which also removes every identity issued by the old one)."""
     from cryptography import x509
-    from cryptography.hazmat.primitives import hashes, serialization
-    from cryptography.hazmat.primitives.asymmetric import ec, ed25519
+    from cryptography.hazmat.primitives import hashes
+    from cryptography.hazmat.primitives.asymmetric import ec
     from cryptography.x509.oid import NameOID
 
     root = Path(root)
@@ -134,11 +156,60 @@ def init_fleet(root: str | Path, name: str = "door-fleet", days: int = 10 * DEFA
             .sign(key, hashes.SHA256()))
     _write_private(ca_dir / "ca.key", _pem_private(key))
     _write_public(ca_dir / CA_FILE, _pem_cert(cert))
+    _new_signing_key(ca_dir)
+    return ca_dir
+
+
+def _new_signing_key(ca_dir: Path) -> None:
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric import ed25519
+
     signing = ed25519.Ed25519PrivateKey.generate()
     _write_private(ca_dir / SIGNING_PRIVATE_FILE, _pem_private(signing))
     _write_public(ca_dir / SIGNING_PUBLIC_FILE, signing.public_key().public_bytes(
         serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo))
-    return ca_dir
+
+
+def revocations(root: str | Path) -> Revocations:
+    """The fleet's revocation list (empty when nothing was revoked)."""
+    try:
+        return load_revocations(Path(root) / REVOCATION_FILE)
+    except IdentityError as e:
+        raise CredentialsError(str(e)) from None
+
+
+def revoke(root: str | Path, what: str) -> Revocations:
+    """Revoke the identity ``what`` ("<role>.<id>", e.g. "robot.r1") or, with ``what`` =
+    SIGNING_KEY, the fleet's adapter-signing key (replaced by a new one). The list is written
+    to ``root`` and copied, with the signing key in force, into every identity folder under it."""
+    root = Path(root)
+    current = revocations(root)
+    if what == SIGNING_KEY:
+        pub = root / "ca" / SIGNING_PUBLIC_FILE
+        if not pub.is_file() or not (root / "ca" / SIGNING_PRIVATE_FILE).is_file():
+            raise CredentialsError(f"{root} holds no fleet signing key (the CA's host does: revoke it there)")
+        new = Revocations(current.identities, current.signing_keys | {key_fingerprint(load_public_key(pub))})
+        _new_signing_key(root / "ca")
+    else:
+        try:
+            ref = parse_common_name(what)
+        except ValueError as e:  # a bad id in the name
+            raise CredentialsError(f"{e} (name an identity as ROLE.ID, or {SIGNING_KEY!r})") from None
+        new = Revocations(current.identities | {ref.common_name}, current.signing_keys)
+    _write_public(root / REVOCATION_FILE, new.to_json().encode())
+    for folder in sorted((root / "identities").glob("*")):
+        if (folder / CERT_FILE).is_file():
+            _give_trust_bundle(root, folder, folder.name.startswith("worker."))
+    return new
+
+
+def _give_trust_bundle(root: Path, folder: Path, signs: bool) -> None:
+    """The fleet's signing key in force and its revocation list, into an identity folder."""
+    _write_public(folder / SIGNING_PUBLIC_FILE, (root / "ca" / SIGNING_PUBLIC_FILE).read_bytes())
+    if signs:
+        _write_private(folder / SIGNING_PRIVATE_FILE, (root / "ca" / SIGNING_PRIVATE_FILE).read_bytes())
+    if (root / REVOCATION_FILE).is_file():
+        _write_public(folder / REVOCATION_FILE, (root / REVOCATION_FILE).read_bytes())
 
 
 def _load_ca(root: Path):
@@ -199,9 +270,7 @@ def issue(root: str | Path, role: str, ident: str, days: int = DEFAULT_DAYS, hos
     _write_private(folder / KEY_FILE, _pem_private(key))
     _write_public(folder / CERT_FILE, _pem_cert(cert))
     _write_public(folder / CA_FILE, (root / "ca" / CA_FILE).read_bytes())
-    _write_public(folder / SIGNING_PUBLIC_FILE, (root / "ca" / SIGNING_PUBLIC_FILE).read_bytes())
-    if role == "worker":
-        _write_private(folder / SIGNING_PRIVATE_FILE, (root / "ca" / SIGNING_PRIVATE_FILE).read_bytes())
+    _give_trust_bundle(root, folder, role == "worker")
     return folder
 
 

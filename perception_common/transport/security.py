@@ -9,6 +9,8 @@ holds what one process needs to join the fleet::
     key.pem           this identity's private key (mode 0600)
     fleet-signing.pub the fleet's Ed25519 adapter-signing public key (every identity)
     fleet-signing.key the fleet's Ed25519 adapter-signing private key (workers only, mode 0600)
+    revoked.json      the fleet's revocation list, when anything was revoked (``Revocations``):
+                      revoked identities (common names) and signing keys (fingerprints)
 
 A process with an identity connects to a ``tls/127.0.0.1:<port>`` endpoint and presents its
 certificate (mutual TLS); the router refuses any session without a certificate from the fleet
@@ -20,11 +22,12 @@ exercise security. Every shipped default (demo, `fleet credentials` workflow) us
 """
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["CA_FILE", "CERT_FILE", "KEY_FILE", "SIGNING_PUBLIC_FILE", "SIGNING_PRIVATE_FILE",
-           "IdentityError", "Identity", "load_identity", "SECURE_PROTOCOLS", "check_endpoint_security",
+__all__ = ["CA_FILE", "CERT_FILE", "KEY_FILE", "SIGNING_PUBLIC_FILE", "SIGNING_PRIVATE_FILE", "REVOCATION_FILE",
+           "Revocations", "load_revocations", "IdentityError", "Identity", "load_identity", "SECURE_PROTOCOLS", "check_endpoint_security",
            "client_tls", "router_tls"]
 
 CA_FILE = "ca.pem"
@@ -32,10 +35,40 @@ CERT_FILE = "cert.pem"
 KEY_FILE = "key.pem"
 SIGNING_PUBLIC_FILE = "fleet-signing.pub"
 SIGNING_PRIVATE_FILE = "fleet-signing.key"
+REVOCATION_FILE = "revoked.json"
 
 
 class IdentityError(ValueError):
     """An identity folder that is missing a file or does not fit the endpoint."""
+
+
+@dataclass(frozen=True)
+class Revocations:
+    """What the fleet revoked (`fleet credentials revoke`, fleet/security/credentials.py):
+    identities by certificate common name ("robot.r1"), adapter-signing keys by fingerprint
+    (perception_common/transport/adapter_signature.py ``key_fingerprint``)."""
+
+    identities: frozenset[str] = frozenset()
+    signing_keys: frozenset[str] = frozenset()
+
+    def to_json(self) -> str:
+        return json.dumps({"identities": sorted(self.identities), "signing_keys": sorted(self.signing_keys)}, indent=1)
+
+
+def load_revocations(path: str | Path) -> Revocations:
+    """The revocation list at ``path`` (none revoked when there is no file). A file that is not
+    a revocation list raises IdentityError: a reader must fail closed, not read "nothing"."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        return Revocations()
+    except (OSError, ValueError) as e:
+        raise IdentityError(f"revocation list {path} unreadable: {e}") from None
+    lists = [doc.get(name) if isinstance(doc, dict) else None for name in ("identities", "signing_keys")]
+    if not all(isinstance(x, list) and all(isinstance(v, str) for v in x) for x in lists):
+        raise IdentityError(f"revocation list {path} must hold lists 'identities' and 'signing_keys' of strings")
+    return Revocations(frozenset(lists[0]), frozenset(lists[1]))
 
 
 @dataclass(frozen=True)

@@ -56,8 +56,7 @@ def main() -> int:
         for name, state in adapters.items():
             data = save(state)
             report = export_adapter(data, Path(tmp) / "x.onnx")
-            (Path(tmp) / "x.onnx").rename(Path(tmp) / f"{report.adapter_sha256}.onnx")  # as the agent caches it
-            refiners[name] = load_onnx_refiner(data, tmp, threads=1)
+            refiners[name] = load_onnx_refiner(data, Path(report.path).read_bytes(), threads=1)
         ms = {name: [] for name in refiners}
         for i in range(args.warmup + args.frames):
             for name, r in refiners.items():

@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import shutil
 import sys
 import tempfile
 import time
@@ -60,10 +59,9 @@ def child(args) -> int:
     data = PRETRAINED.read_bytes()
     sha = hashlib.sha256(data).hexdigest()
     cache_dir = work / f"cache-{args.child}"
-    AdapterCache(cache_dir / "bench").store(CachedAdapter(1, sha, data))
-    if args.child == "onnx":
-        (cache_dir / "bench" / "onnx").mkdir(parents=True, exist_ok=True)
-        shutil.copy(work / "adapter.onnx", cache_dir / "bench" / "onnx" / f"{sha}.onnx")
+    onnx = (work / "adapter.onnx").read_bytes() if args.child == "onnx" else None  # as the worker exported it
+    meta = {"onnx_sha256": None if onnx is None else hashlib.sha256(onnx).hexdigest()}
+    AdapterCache(cache_dir / "bench").store(CachedAdapter(1, sha, data, meta, onnx))
     del data  # the agent reads its adapter from the cache, as after a restart
 
     class SameFrame(FrameSource):
@@ -83,7 +81,7 @@ def child(args) -> int:
             refiner = agent.adapters.slot.for_frame().refiner
             rss_loaded = rss_mb()
             agent.run()
-            frame_ms = np.asarray(agent.report.frame_ms[args.warmup:])
+            frame_ms = np.asarray(list(agent.report.frame_ms)[args.warmup:])
             t = time.perf_counter()
             for _ in range(args.frames):
                 refiner.detect(image, proposals[:args.k])

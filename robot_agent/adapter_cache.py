@@ -3,13 +3,17 @@
 Disk layout under ``folder`` (one robot's cache):
 
     adapter-v<version>-<sha8>.safetensors   the adapter bytes, as fetched and verified
+    onnx/<onnx_sha256>.onnx                 the version's ONNX as fetched (meta "onnx_sha256", signed
+                                            with the version: checked again before every load,
+                                            robot_agent/adapter_updater.py)
     current.json                            {"version", "sha256", "file", "robot", "meta"}
 
 ``current.json`` is replaced atomically after the adapter file is complete, so a crash at any
 moment leaves either the old or the new adapter in force, never half of one; the file's sha256
 is checked again when it is loaded at start-up (a corrupt cache is ignored, not trusted).
 
-In memory, ``AdapterSlot`` holds the refiner the frame loop uses. A new adapter is fetched and
+In memory, ``AdapterSlot`` holds the refiner the frame loop uses (the registry's champion, newer
+or older than the one before it). A new adapter is fetched and
 loaded in a background thread and then *offered*; the frame loop calls ``for_frame()`` at the
 start of every frame, which swaps in the offered one. So a swap happens exactly between two
 frames, no frame waits for a download, and none is dropped.
@@ -32,7 +36,8 @@ class CachedAdapter:
     version: int
     sha256: str
     data: bytes  # safetensors bytes
-    meta: dict = field(default_factory=dict)
+    meta: dict = field(default_factory=dict)  # "signature", "metrics", "onnx_sha256" (None: the version has no ONNX)
+    onnx: bytes | None = None  # the ONNX bytes (from the cache: as on disk, not yet checked against onnx_sha256)
 
 
 class AdapterCache:
@@ -49,7 +54,25 @@ class AdapterCache:
             return None
         if hashlib.sha256(data).hexdigest() != info.get("sha256"):
             return None
-        return CachedAdapter(int(info["version"]), info["sha256"], data, dict(info.get("meta") or {}))
+        meta = dict(info.get("meta") or {})
+        return CachedAdapter(int(info["version"]), info["sha256"], data, meta, self._read_onnx(meta.get("onnx_sha256")))
+
+    def onnx_path(self, onnx_sha256: str) -> Path:
+        if len(onnx_sha256) != 64 or any(c not in "0123456789abcdef" for c in onnx_sha256):
+            raise ValueError(f"not a sha256 digest: {onnx_sha256!r}")
+        return self.folder / "onnx" / f"{onnx_sha256}.onnx"
+
+    def _read_onnx(self, onnx_sha256: object) -> bytes | None:
+        if not isinstance(onnx_sha256, str):
+            return None
+        try:
+            return self.onnx_path(onnx_sha256).read_bytes()
+        except (OSError, ValueError):
+            return None
+
+    def drop_onnx(self, onnx_sha256: str) -> None:
+        """Remove a cached ONNX file that failed its digest (it is fetched again)."""
+        self.onnx_path(onnx_sha256).unlink(missing_ok=True)
 
     def store(self, adapter: CachedAdapter) -> Path:
         """Write ``adapter`` and make it current; older adapter files are removed afterwards."""
@@ -63,12 +86,24 @@ class AdapterCache:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, self.folder / name)
+        onnx_sha = adapter.meta.get("onnx_sha256")
+        if adapter.onnx is not None and isinstance(onnx_sha, str):
+            if hashlib.sha256(adapter.onnx).hexdigest() != onnx_sha:
+                raise ValueError("ONNX bytes do not match their sha256; not caching")
+            onnx_file = self.onnx_path(onnx_sha)
+            onnx_file.parent.mkdir(exist_ok=True)
+            tmp_onnx = onnx_file.with_name(onnx_file.name + ".tmp")
+            tmp_onnx.write_bytes(adapter.onnx)
+            os.replace(tmp_onnx, onnx_file)
         info = {"version": adapter.version, "sha256": adapter.sha256, "file": name, "meta": adapter.meta}
         tmp_cur = self.folder / "current.json.tmp"
         tmp_cur.write_text(json.dumps(info))
         os.replace(tmp_cur, self.folder / "current.json")
         for p in self.folder.glob("adapter-v*.safetensors"):
             if p.name != name:
+                p.unlink(missing_ok=True)
+        for p in self.folder.glob("onnx/*.onnx"):
+            if p.name != f"{onnx_sha}.onnx":
                 p.unlink(missing_ok=True)
         return self.folder / name
 
@@ -90,10 +125,11 @@ class AdapterSlot:
         self.swaps = 0
 
     def offer(self, adapter: Installed) -> bool:
-        """Offer a loaded adapter; ignored (False) unless newer than the current/offered one."""
+        """Offer a loaded adapter; ignored (False) when it is the current/offered one. An older
+        version is taken too: the registry's champion is what runs, and a rollback goes down."""
         with self._lock:
             newest = self._offered or self._current
-            if newest is not None and adapter.version <= newest.version:
+            if newest is not None and adapter.version == newest.version:
                 return False
             self._offered = adapter
             return True

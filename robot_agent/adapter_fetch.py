@@ -1,6 +1,8 @@
 """Fetching a robot's adapter from the orchestrator: chunked requests on
 ``keys.adapter_fetch(robot)`` through the one request helper, the bytes verified against the
-announced sha256 (the fleet signature is checked by the agent's trust, robot_agent/adapter_trust.py)."""
+announced sha256 (the fleet signature is checked by the agent's trust, robot_agent/adapter_trust.py);
+and the version's ONNX the same way on ``keys.adapter_onnx(robot)`` (``fetch_onnx``: exported
+and stored by the worker; its digest is in the version's signature)."""
 from __future__ import annotations
 
 import hashlib
@@ -11,7 +13,7 @@ from perception_common.transport import keys, wire
 from perception_common.transport.request import request
 from robot_agent.adapter_cache import CachedAdapter
 
-__all__ = ["AdapterFetchError", "fetch_adapter"]
+__all__ = ["AdapterFetchError", "fetch_adapter", "fetch_onnx"]
 
 
 class AdapterFetchError(wire.CodedError, RuntimeError):
@@ -26,14 +28,46 @@ def fetch_adapter(session: Any, robot_id: str, ref: str = "champion", chunk_size
                   timeout_s: float = 10.0, retries: int = 3, cancel: threading.Event | None = None) -> CachedAdapter:
     """Fetch an adapter from the orchestrator in chunks and verify its sha256; no retry starts
     once ``cancel`` is set. Raises AdapterFetchError ('not_found', 'unreachable', 'checksum', ...)."""
-    key = keys.adapter_fetch(robot_id)
+    first, data = _fetch_chunks(session, keys.adapter_fetch(robot_id), robot_id, ref, chunk_size, timeout_s, retries, cancel)
+    return CachedAdapter(first.version, first.sha256, data, {"metrics": first.metrics or {}, "signature": first.signature})
+
+
+def fetch_onnx(session: Any, robot_id: str, version: int, chunk_size: int = 1 << 20, timeout_s: float = 10.0,
+               retries: int = 3, cancel: threading.Event | None = None, digest_only: bool = False) -> tuple[str, bytes] | None:
+    """(sha256, bytes) of version ``version``'s ONNX, verified against that sha256; None when the
+    version has none (the orchestrator's 'not_found'). ``digest_only``: ask for one byte of it,
+    for the digest alone (b"" then; the torch path still needs it to check the signature).
+    Raises AdapterFetchError."""
+    try:
+        if digest_only:
+            first = _ask(session, keys.adapter_onnx(robot_id), robot_id, str(version), 0, 1, version, timeout_s, retries, cancel)
+            return first.sha256, b""
+        first, data = _fetch_chunks(session, keys.adapter_onnx(robot_id), robot_id, str(version), chunk_size, timeout_s,
+                                    retries, cancel, pinned=version)
+    except AdapterFetchError as e:
+        if e.code == "not_found":
+            return None
+        raise
+    return first.sha256, data
+
+
+def _ask(session: Any, key: str, robot_id: str, ref: str, index: int, chunk_size: int, version: int | None,
+         timeout_s: float, retries: int, cancel: threading.Event | None) -> wire.AdapterChunk:
+    return request(session, key, wire.AdapterFetchRequest(robot_id, ref, index, chunk_size, version),
+                   wire.AdapterChunk, timeout_s=timeout_s, attempts=retries, retry_codes=("busy", "internal"),
+                   error_type=AdapterFetchError, unreachable=f"no orchestrator answers on {key}", cancel=cancel)
+
+
+def _fetch_chunks(session: Any, key: str, robot_id: str, ref: str, chunk_size: int, timeout_s: float, retries: int,
+                  cancel: threading.Event | None, pinned: int | None = None) -> tuple[wire.AdapterChunk, bytes]:
+    """(chunk 0, the whole file verified against chunk 0's sha256)."""
 
     def ask(index: int, version: int | None) -> wire.AdapterChunk:
-        return request(session, key, wire.AdapterFetchRequest(robot_id, ref, index, chunk_size, version),
-                       wire.AdapterChunk, timeout_s=timeout_s, attempts=retries, retry_codes=("busy", "internal"),
-                       error_type=AdapterFetchError, unreachable=f"no orchestrator answers on {key}", cancel=cancel)
+        return _ask(session, key, robot_id, ref, index, chunk_size, version, timeout_s, retries, cancel)
 
-    first = ask(0, None)
+    first = ask(0, pinned)
+    if first.robot_id != robot_id or (pinned is not None and first.version != pinned):
+        raise AdapterFetchError("conflict", f"asked for {ref!r} of {robot_id!r}, got v{first.version} of {first.robot_id!r}")
     parts = [first.data]
     for i in range(1, first.n_chunks):
         c = ask(i, first.version)
@@ -43,4 +77,4 @@ def fetch_adapter(session: Any, robot_id: str, ref: str = "champion", chunk_size
     data = b"".join(parts)
     if len(data) != first.total_size or hashlib.sha256(data).hexdigest() != first.sha256:
         raise AdapterFetchError("checksum", f"adapter v{first.version}: fetched bytes do not match sha256 {first.sha256[:12]}")
-    return CachedAdapter(first.version, first.sha256, data, {"metrics": first.metrics or {}, "signature": first.signature})
+    return first, data

@@ -1,13 +1,23 @@
 """The robot's adapter updates: fetch, trust check, cache, hot swap.
 
-On a ChampionAnnouncement (keys.adapter_champion(robot)), once at start and whenever the cloud
-is back in view (robot_agent/cloud_rejoin.py), a background thread fetches the adapter in
-chunks from the orchestrator (robot_agent/adapter_fetch.py), verifies its sha256 and, with
-credentials, its fleet signature and registry listing (robot_agent/adapter_trust.py), loads it,
-stores it as the last good adapter on disk (``AdapterCache``) and offers it to the
-``AdapterSlot``; the frame loop (robot_agent/frame_loop.py) swaps it in between two frames, so
-no frame waits and none is lost. At start the cached adapter is loaded first, so a robot
-restarts working with its last good adapter even while the orchestrator is unreachable.
+The registry's ``champion`` alias is what runs, whichever way it moved (a promotion goes up, a
+rollback down). On a ChampionAnnouncement or an AliasMoved of the champion
+(keys.adapter_champion(robot)), once at start and whenever the cloud is back in view
+(robot_agent/cloud_rejoin.py), a background thread resolves the alias (chunk 0 of the
+champion names its version; adapters are mostly one chunk) and, when that is not the version
+running, fetches the rest and its ONNX in chunks from the orchestrator (robot_agent/adapter_fetch.py),
+verifies their sha256 and, with credentials, the fleet signature over both and the registry
+listing (robot_agent/adapter_trust.py), loads it, stores it as the last good adapter on disk
+(``AdapterCache``) and offers it to the ``AdapterSlot``; the frame loop
+(robot_agent/frame_loop.py) swaps it in between two frames, so no frame waits and none is lost.
+
+At start (``load_cached``) the alias is resolved first (``champion_resolve_s``): the cached
+adapter is loaded only if it is exactly the champion, or when the champion cannot be had (no
+orchestrator answers, or the registry names no champion): a robot restarts working with its
+last good adapter while the cloud is unreachable. A cache holding another version is not
+loaded; the fetch thread installs the champion. Before every load, from the cache
+too, the ONNX bytes are checked against the signed digest: an edited ONNX file is refused,
+removed and fetched again.
 
 It also follows the robot's onboarding job (keys.job_status(robot)), so the frame loop can wait
 for the job's new adapter or for the job to end without one.
@@ -16,22 +26,24 @@ Threads: ``load_cached`` runs on the caller's thread before ``start`` starts the
 which from then on is the only one to fetch, load, cache and offer; the announcement, job and
 rejoin callbacks run on Zenoh's threads and only queue work or record what they saw. What more
 than one thread touches is the slot (its own lock), the queue, the timeline (its own lock), and
-the fetch errors and the followed job (``_lock``).
+the fetch errors (the last ``MAX_FETCH_ERRORS``, with their total) and the followed job (``_lock``).
 """
 from __future__ import annotations
 
+import hashlib
 import logging
 import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from perception_common.transport import keys, wire
 from perception_common.transport.entities import undeclare_all
-from robot_agent.adapter_cache import AdapterCache, AdapterSlot, Installed
-from robot_agent.adapter_fetch import AdapterFetchError, fetch_adapter
+from robot_agent.adapter_cache import AdapterCache, AdapterSlot, CachedAdapter, Installed
+from robot_agent.adapter_fetch import AdapterFetchError, fetch_adapter, fetch_onnx
 from robot_agent.adapter_trust import UntrustedAdapter, trust_from_credentials
 from robot_agent.agent_config import AgentConfig
 from robot_agent.cloud_rejoin import CloudRejoin
@@ -39,13 +51,15 @@ from robot_agent.detection import default_refiner_loader
 from robot_agent.onnx_refiner import agent_onnx_refiner
 from robot_agent.timeline import Timeline
 
-__all__ = ["AdapterUpdater"]
+__all__ = ["MAX_FETCH_ERRORS", "FETCH_CHUNK", "AdapterUpdater"]
 
 log = logging.getLogger("robot_agent.agent")  # the agent's logger, as before the split (log filters keep working)
+MAX_FETCH_ERRORS = 100  # the last ones kept (an agent that runs for months with the cloud away stays bounded)
+FETCH_CHUNK = 4 << 20  # the largest chunk the wire allows: an R2SNet adapter is ~16 MiB, its ONNX ~32 MiB
 
 
 class AdapterUpdater:
-    """The adapter slot the frame loop reads, kept up to date by one fetch thread."""
+    """The adapter slot the frame loop reads, kept on the registry's champion by one fetch thread."""
 
     def __init__(self, config: AgentConfig, robot_id: str, session: Any, timeline: Timeline, stop_event: threading.Event,
                  refiner_loader: Callable[[bytes], Any] | None = None):
@@ -54,7 +68,7 @@ class AdapterUpdater:
         self.session = session
         self.timeline = timeline
         self.stop_event = stop_event
-        self.load_refiner = refiner_loader or self._load_refiner
+        self._custom_loader = refiner_loader  # a test's stand-in: gets the adapter bytes only
         self.cache = AdapterCache(Path(config.cache_dir) / robot_id)
         self.trust = trust_from_credentials(config.credentials, robot_id)
         self.slot = AdapterSlot()
@@ -62,16 +76,27 @@ class AdapterUpdater:
         self._lock = threading.Lock()  # the fields below: the fetch thread, Zenoh's and the frame loop's
         self._job_id: int | None = None  # set after onboarding, to follow its status
         self._baseline_version: int | None = None  # the adapter version when the job was followed
-        self._fetch_errors: list[str] = []
+        self._fetch_errors: deque[str] = deque(maxlen=MAX_FETCH_ERRORS)
+        self._fetch_error_count = 0
         self._fetch_q: queue.Queue = queue.Queue()
+        # The fetch thread's own: the adapter it offered last and the one before it, kept loaded
+        # so that a rollback to it swaps back at the next frame without loading it again.
+        self._offered_last: Installed | None = None
+        self._previous: Installed | None = None
         self._entities: list[Any] = []
         self._thread: threading.Thread | None = None
 
     @property
     def fetch_errors(self) -> list[str]:
-        """Why fetches failed or adapters were refused, oldest first (a copy)."""
+        """Why the last fetches failed or adapters were refused, oldest first (a copy)."""
         with self._lock:
             return list(self._fetch_errors)
+
+    @property
+    def fetch_error_count(self) -> int:
+        """Every fetch failure and refusal since the start (``fetch_errors`` keeps the last ones)."""
+        with self._lock:
+            return self._fetch_error_count
 
     @property
     def job_id(self) -> int | None:
@@ -81,11 +106,16 @@ class AdapterUpdater:
     def _fetch_failed(self, reason: str) -> None:
         with self._lock:
             self._fetch_errors.append(reason)
+            self._fetch_error_count += 1
 
-    def _load_refiner(self, data: bytes) -> Any:
+    def load_refiner(self, data: bytes, onnx: bytes | None = None) -> Any:
+        """The refiner of adapter ``data`` with its ONNX ``onnx`` (already checked against its
+        signed digest, ``_check``)."""
+        if self._custom_loader is not None:
+            return self._custom_loader(data)
         if self.config.refiner != "torch":  # onnxruntime: this process never imports torch
-            refiner = agent_onnx_refiner(data, self.cache.folder / "onnx", self.config)
-            if refiner is not None:  # None: "auto" without onnxruntime, or its load failed (logged)
+            refiner = agent_onnx_refiner(data, onnx, self.config)
+            if refiner is not None:  # None: "auto" without onnxruntime or an ONNX, or its load failed (logged)
                 return refiner
         # torch is imported only once there is an adapter: a robot on the TaskNet baseline
         # stays small (see benchmarks/bench_fleet_throughput.py for its RSS). Its thread count
@@ -95,19 +125,57 @@ class AdapterUpdater:
                  getattr(refiner, "packed_layers", "?"))
         return refiner
 
+    def _check(self, adapter: CachedAdapter, listed: bool) -> None:
+        """Everything checked before ``adapter`` is loaded: its ONNX bytes against the digest
+        the signature covers (a missing or edited ONNX file is dropped from the cache so that
+        it is fetched again), then with credentials the signature and (``listed``) the
+        registry's listing. Raises UntrustedAdapter."""
+        onnx_sha = adapter.meta.get("onnx_sha256")
+        if self.config.refiner != "torch" and isinstance(onnx_sha, str):
+            if adapter.onnx is None or hashlib.sha256(adapter.onnx).hexdigest() != onnx_sha:
+                self.cache.drop_onnx(onnx_sha)
+                raise UntrustedAdapter("onnx_digest", f"adapter v{adapter.version}: the ONNX is missing or does not "
+                                                      f"match its signed sha256 {onnx_sha[:12]}")
+        if self.trust is None:
+            return
+        signature = adapter.meta.get("signature")
+        if listed:
+            self.trust.check(self.session, adapter.version, adapter.sha256, signature, onnx_sha)
+        else:
+            self.trust.check_signature(adapter.version, adapter.sha256, signature, onnx_sha)
+
     # ------------------------------------------------------------------ lifecycle
     def load_cached(self) -> None:
+        """Start on the cached adapter if it is the registry's champion, or if the champion
+        cannot be resolved (no orchestrator answers): the robot works while the cloud is away."""
         cached = self.cache.load()
-        if cached is not None:
-            try:
-                if self.trust is not None:  # re-verified at every start (adapter_trust.py)
-                    self.trust.check_signature(cached.version, cached.sha256, cached.meta.get("signature"))
-                self.slot.offer(Installed(cached.version, cached.sha256, self.load_refiner(cached.data)))
-                self.timeline.record("cached_adapter", version=cached.version)
-                log.info("agent %s: loaded cached adapter v%s", self.robot_id, cached.version,
-                         extra={"event": "cached_adapter", "version": cached.version})
-            except Exception as e:  # a cache that no longer loads is ignored, not fatal
-                log.warning("cached adapter unusable: %s", e)
+        if cached is None:
+            return
+        why, champion = "champion", None
+        try:
+            head = fetch_adapter(self.session, self.robot_id, "champion", timeout_s=self.config.champion_resolve_s,
+                                 retries=1, cancel=self.stop_event)
+            champion = (head.version, head.sha256)
+        except AdapterFetchError as e:  # unreachable, or no champion: the cache is all there is
+            why = f"champion unresolved ({e.code})"
+        if champion is not None and champion != (cached.version, cached.sha256):
+            self.timeline.record("cached_adapter_stale", version=cached.version, champion=champion[0])
+            log.info("agent %s: cached adapter v%s is not the champion (v%s): not loaded", self.robot_id, cached.version,
+                     champion[0], extra={"event": "cached_adapter_stale", "version": cached.version})
+            return
+        try:
+            self._check(cached, listed=False)  # re-verified at every start (adapter_trust.py)
+            self._offered_last = Installed(cached.version, cached.sha256, self.load_refiner(cached.data, cached.onnx))
+            self.slot.offer(self._offered_last)
+            self.timeline.record("cached_adapter", version=cached.version, why=why)
+            log.info("agent %s: loaded cached adapter v%s (%s)", self.robot_id, cached.version, why,
+                     extra={"event": "cached_adapter", "version": cached.version})
+        except UntrustedAdapter as e:
+            self._fetch_failed(f"cached adapter refused: {e}")
+            self.timeline.record("adapter_refused", ref="cache", reason=e.code)
+            log.warning("cached adapter refused: %s", e)
+        except Exception as e:  # a cache that no longer loads is ignored, not fatal
+            log.warning("cached adapter unusable: %s", e)
 
     def start(self) -> None:
         s = self.session
@@ -132,16 +200,18 @@ class AdapterUpdater:
     # ------------------------------------------------------------------ adapters
     def _on_champion(self, sample: Any) -> None:
         try:
-            ann = wire.decode(sample.payload.to_bytes(), wire.ChampionAnnouncement)
+            ann = wire.decode(sample.payload.to_bytes(), (wire.ChampionAnnouncement, wire.AliasMoved))
         except wire.WireError as e:
             log.warning("bad champion announcement: %s", e)
             return
-        self.timeline.record("champion_announced", version=ann.version)
-        if ann.robot_id == self.robot_id:
-            self._fetch_q.put((str(ann.version), ann.sha256))
+        alias = getattr(ann, "alias", "champion")
+        self.timeline.record("champion_announced" if alias == "champion" else "alias_announced", version=ann.version,
+                             **({} if isinstance(ann, wire.ChampionAnnouncement) else {"alias": alias, "action": ann.action}))
+        if ann.robot_id == self.robot_id and alias == "champion":
+            self._fetch_q.put(("champion", ann.version))
 
     def follow_job(self, job_id: int) -> None:
-        """Wait (in ``run``) for this onboarding job: for an adapter newer than the current one,
+        """Wait (in ``run``) for this onboarding job: for an adapter other than the current one,
         or for the job to end without a new champion."""
         with self._lock:
             self._baseline_version = self.slot.version
@@ -149,14 +219,14 @@ class AdapterUpdater:
 
     def wait_over(self, current: Installed | None) -> bool:
         """Whether the frame loop, running ``current``, has waited enough: the followed job
-        ended without a new champion, or ``current`` is newer than the adapter at its start."""
+        ended without a new champion, or ``current`` is not the adapter of its start."""
         if self.job_done.is_set():
             return True
         if current is None:
             return False
         with self._lock:
             base = self._baseline_version
-        return base is None or current.version > base
+        return base is None or current.version != base
 
     def _on_job_status(self, sample: Any) -> None:
         try:
@@ -174,34 +244,62 @@ class AdapterUpdater:
             item = self._fetch_q.get()
             if item is None or self.stop_event.is_set():
                 return
-            ref, sha = item
-            current = self.slot.version
-            if ref.isdigit() and current is not None and int(ref) <= current:
-                continue
+            _ref, announced = item
+            if announced is not None and announced == self.slot.version:
+                continue  # announced what already runs (a worker's announcement and the alias move's)
             try:
-                t = time.monotonic()
-                adapter = fetch_adapter(self.session, self.robot_id, ref, cancel=self.stop_event)
-                if sha is not None and adapter.sha256 != sha:
-                    raise AdapterFetchError("checksum", "fetched adapter differs from the announced one")
-                if current is not None and adapter.version <= current:
-                    continue
-                if self.trust is not None:
-                    self.trust.check(self.session, adapter.version, adapter.sha256, adapter.meta.get("signature"))
-                refiner = self.load_refiner(adapter.data)
-                self.cache.store(adapter)  # the last good adapter survives a restart
-                if self.slot.offer(Installed(adapter.version, adapter.sha256, refiner)):
-                    self.timeline.record("adapter_ready", version=adapter.version, fetch_s=round(time.monotonic() - t, 3),
-                                         bytes=len(adapter.data))
-                    log.info("agent %s: adapter v%s fetched and verified (%.1f MiB, %.2fs)", self.robot_id, adapter.version,
-                             len(adapter.data) / 2**20, time.monotonic() - t, extra={"event": "adapter_ready", "version": adapter.version})
-            except UntrustedAdapter as e:  # not signed for us by the fleet, or not in the registry
+                self._install_champion()
+            except UntrustedAdapter as e:  # not signed for us by the fleet, revoked, or not in the registry
                 self._fetch_failed(f"refused: {e}")
-                self.timeline.record("adapter_refused", ref=ref, reason=e.code)
+                self.timeline.record("adapter_refused", ref="champion", reason=e.code)
                 log.warning("adapter refused: %s", e)
             except AdapterFetchError as e:
-                if e.code != "not_found":
+                if e.code != "not_found":  # no champion yet: the robot keeps what it runs
                     self._fetch_failed(str(e))
                     log.warning("adapter fetch failed: %s", e)
             except Exception as e:
                 self._fetch_failed(f"{type(e).__name__}: {e}")
                 log.warning("adapter load failed: %s", e)
+
+    def _install_champion(self) -> None:
+        """Resolve the champion; when it is not what runs, fetch it with its ONNX, check, load,
+        cache and offer it. Raises AdapterFetchError / UntrustedAdapter / the loader's errors."""
+        t = time.monotonic()
+        adapter = fetch_adapter(self.session, self.robot_id, "champion", chunk_size=FETCH_CHUNK, cancel=self.stop_event)
+        if adapter.version == self.slot.version:
+            return
+        unreachable = None
+        try:
+            # one try: the orchestrator that just served the adapter serves its ONNX too
+            onnx = fetch_onnx(self.session, self.robot_id, adapter.version, chunk_size=FETCH_CHUNK, retries=1,
+                              cancel=self.stop_event, digest_only=self.config.refiner == "torch")
+        except AdapterFetchError as e:  # signed, the signature decides: it names the ONNX of a version that has one
+            if e.code != "unreachable" or self.trust is None:
+                raise
+            onnx, unreachable = None, e
+        adapter.meta["onnx_sha256"] = None if onnx is None else onnx[0]
+        adapter.onnx = None if onnx is None or not onnx[1] else onnx[1]
+        try:
+            self._check(adapter, listed=True)
+        except UntrustedAdapter as e:
+            if unreachable is None:
+                raise
+            raise UntrustedAdapter(e.code, f"{e.message} (its ONNX could not be fetched: {unreachable})") from None
+        fetched = time.monotonic()
+        kept = self._previous
+        if kept is not None and (kept.version, kept.sha256) == (adapter.version, adapter.sha256):
+            refiner = kept.refiner  # a rollback to the adapter before: loaded already (from the same checked bytes)
+        else:
+            refiner = self.load_refiner(adapter.data, adapter.onnx)
+        loaded = time.monotonic()
+        self._previous = self._offered_last
+        self._offered_last = Installed(adapter.version, adapter.sha256, refiner)
+        offered = self.slot.offer(self._offered_last)
+        if offered:
+            self.timeline.record("adapter_ready", version=adapter.version, fetch_s=round(fetched - t, 3),
+                                 load_s=round(loaded - fetched, 3), bytes=len(adapter.data), onnx_bytes=len(adapter.onnx or b""))
+            log.info("agent %s: adapter v%s fetched and verified (%.1f MiB, %.2fs)", self.robot_id, adapter.version,
+                     len(adapter.data) / 2**20, loaded - t, extra={"event": "adapter_ready", "version": adapter.version})
+        # the last good adapter survives a restart; written after the offer, so the swap does not
+        # wait for the disk (a crash in between leaves the one before, and a restart asks for the champion)
+        self.cache.store(adapter)

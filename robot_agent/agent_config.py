@@ -26,6 +26,8 @@ class AgentConfig:
     fps: float | None = setting(None, "pace of the source (None: as fast as processed)")
     k: int = setting(30, "TaskNet proposals per frame (the adapter was trained with this k)")
     cache_dir: str = setting("fleet-data/agents", "last good adapter: <cache_dir>/<robot>/")
+    champion_resolve_s: float = setting(3.0, "at start: wait this long for the registry's champion; the cached adapter runs "
+                                             "only if it is the champion or none can be had (robot_agent/adapter_updater.py)")
     tasknet_timeout_s: float = setting(5.0, "per frame: wait this long for the TaskNet's proposals")
     tasknet_startup_wait_s: float = setting(2.0, "once, at start: wait this long for a first TaskNet responder")
     tasknet_discovery_wait_s: float = setting(0.0, 'per frame, with no responder announced (0: mark it "no TaskNet" at once)')
@@ -66,6 +68,7 @@ class AgentConfig:
         for name in ("tasknet_threshold", "r2snet_threshold", "nms_iou"):
             require(self, name, 0.0 <= getattr(self, name) <= 1.0, "must lie in [0, 1]")
         require(self, "tasknet_timeout_s", self.tasknet_timeout_s > 0, "must be > 0")
+        require(self, "champion_resolve_s", self.champion_resolve_s > 0, "must be > 0")
         for name in ("tasknet_startup_wait_s", "tasknet_discovery_wait_s", "wait_champion_s",
                      "connect_timeout_ms", "examples", "onboard_seed"):
             require(self, name, getattr(self, name) >= 0, "must be >= 0")

@@ -1,11 +1,11 @@
 """The robot's refiner on onnxruntime + numpy: no torch in the agent process.
 
-How an adapter's ONNX reaches the robot (docs/onnx.md): the robot receives the same signed
-safetensors adapter as before (fetched, verified, cached); ``load_onnx_refiner`` looks for
-``<onnx_dir>/<sha256>.onnx`` and, when it is missing, writes it once with
-``python -m r2snet.export`` in a *child process* (the package depends on torch, so it is on
-disk; it is just never loaded into the agent). The file is named by the adapter's sha256, so
-a cached export can never be applied to another adapter, and the ONNX metadata repeats it.
+How an adapter's ONNX reaches the robot (docs/onnx.md): the worker exports it once per version
+(r2snet/export.py) and stores it beside the version; the fleet signature covers its digest
+(perception_common/transport/adapter_signature.py). The agent fetches it with the adapter and
+checks that digest before every load, cached files included (robot_agent/adapter_updater.py);
+``load_onnx_refiner`` gets the checked bytes, never a path, so nothing can change the file
+between the check and the load. The robot never exports.
 
 Per frame (shapes for one image, k proposals):
 
@@ -22,18 +22,13 @@ adapter tensors read with safetensors' numpy loader.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import importlib.util
 import json
 import logging
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 
-from perception_common.runtime import child_processes
 from perception_common.runtime.malloc import release_free_memory
 from r2snet.adapter_kinds import adapter_kind
 from r2snet.anchored_decode import DECODINGS, decode_anchored
@@ -43,18 +38,17 @@ from r2snet.recalibration import Recalibration, carried_recalibration
 from r2snet.refine import Detections, RefineConfig, pad_proposals, refine_outputs
 from r2snet.refiner_protocol import Refiner
 
-__all__ = ["EXPORT_TIMEOUT_S", "TRIM_EVERY_FRAMES", "OnnxRefinerError", "numpy_state", "OnnxRefiner",
-           "export_in_child", "load_onnx_refiner", "onnx_available", "agent_onnx_refiner"]
+__all__ = ["TRIM_EVERY_FRAMES", "OnnxRefinerError", "numpy_state", "OnnxRefiner", "load_onnx_refiner",
+           "onnx_available", "agent_onnx_refiner"]
 
 log = logging.getLogger("robot_agent.onnx_refiner")
-EXPORT_TIMEOUT_S = 600.0
 # Every this many frames the freed heap goes back to the OS: per-frame numpy / onnxruntime
 # scratch otherwise leaves ~20 MB of free pages counted in the RSS (measured, docs/results.md).
 TRIM_EVERY_FRAMES = 32
 
 
 class OnnxRefinerError(RuntimeError):
-    """The adapter could not be exported or loaded for onnxruntime."""
+    """The adapter has no ONNX, or its ONNX could not be loaded for onnxruntime."""
 
 
 def numpy_state(data: bytes) -> dict[str, np.ndarray]:
@@ -77,7 +71,7 @@ class OnnxRefiner:
     precision = "float32"
     packed_layers = 0
 
-    def __init__(self, onnx_path: str | Path, kind: str, config: RefineConfig, decoding: str = "dual",
+    def __init__(self, onnx: bytes | str | Path, kind: str, config: RefineConfig, decoding: str = "dual",
                  threads: int | None = 1, recalibration: Recalibration | None = None):
         import onnxruntime as ort
 
@@ -86,11 +80,15 @@ class OnnxRefiner:
             options.intra_op_num_threads = int(threads)
             options.inter_op_num_threads = 1
         options.log_severity_level = 3  # errors only: its graph-optimisation notes are not the robot's concern
-        self.session = ort.InferenceSession(str(onnx_path), options, providers=["CPUExecutionProvider"])
+        model = onnx if isinstance(onnx, bytes) else str(onnx)
+        try:
+            self.session = ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime's own error types: bytes that are no model
+            raise OnnxRefinerError(f"onnxruntime cannot load the ONNX: {str(e)[:300]}") from None
         release_free_memory()  # building the session peaks ~40 MB above what it keeps (docs/results.md)
         meta = self.session.get_modelmeta().custom_metadata_map
         if meta.get("door_fleet.kind") != kind:
-            raise OnnxRefinerError(f"{onnx_path}: ONNX holds kind {meta.get('door_fleet.kind')!r}, adapter is {kind!r}")
+            raise OnnxRefinerError(f"the ONNX holds kind {meta.get('door_fleet.kind')!r}, the adapter is {kind!r}")
         self.image_size = tuple(json.loads(meta["door_fleet.image_size"]))
         self.kind, self.config, self.decoding = kind, config, decoding
         # the anchored kind's own operating point (chosen on the robot's pool); None: the agent's
@@ -131,38 +129,17 @@ class OnnxRefiner:
         return d.boxes, d.scores, d.labels
 
 
-def export_in_child(data: bytes, onnx_path: Path, pretrained: str | None = None, timeout_s: float = EXPORT_TIMEOUT_S) -> None:
-    """Write ``onnx_path`` for adapter ``data`` with ``python -m r2snet.export`` in a child
-    process (torch is loaded there, never here). OnnxRefinerError with the child's message."""
-    onnx_path.parent.mkdir(parents=True, exist_ok=True)
-    adapter = onnx_path.with_suffix(f".adapter{os.getpid()}.safetensors")
-    adapter.write_bytes(data)
-    cmd = [sys.executable, "-m", "r2snet.export", str(adapter), str(onnx_path), "--threads", "1"]
-    if pretrained:
-        cmd += ["--pretrained", str(pretrained)]
-    try:
-        res = child_processes.run(cmd, capture_output=True, text=True, timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        raise OnnxRefinerError(f"ONNX export took longer than {timeout_s:.0f}s") from None
-    finally:
-        adapter.unlink(missing_ok=True)
-    if res.returncode != 0 or not onnx_path.is_file():
-        tail = (res.stderr.strip().splitlines() or ["no message"])[-1]
-        raise OnnxRefinerError(f"ONNX export failed (exit {res.returncode}): {tail[:300]}")
-    log.info("adapter exported to %s", onnx_path)
-
-
-def load_onnx_refiner(data: bytes, onnx_dir: str | Path, nms_iou: float = 0.5, threads: int | None = 1,
-                      pretrained: str | None = None) -> Refiner:
-    """Adapter safetensors bytes -> a torch-free refiner of its kind (exporting it once when
-    ``<onnx_dir>/<sha256>.onnx`` is missing). ValueError for a malformed adapter,
-    OnnxRefinerError when the export fails."""
+def load_onnx_refiner(data: bytes, onnx: bytes | None, nms_iou: float = 0.5, threads: int | None = 1) -> Refiner:
+    """Adapter safetensors bytes and its ONNX (checked by the caller; None: the version has
+    none) -> a torch-free refiner of its kind. ValueError for a malformed adapter,
+    OnnxRefinerError when a kind with a network comes without an ONNX, or it does not load."""
     state = numpy_state(data)
     kind = adapter_kind(state)
     if kind == "recalibrated_tasknet":
         return RecalibratedTaskNet.from_state(state, nms_iou=nms_iou)
-    sha = hashlib.sha256(bytes(data)).hexdigest()
-    onnx_path = Path(onnx_dir) / f"{sha}.onnx"
+    if onnx is None:
+        raise OnnxRefinerError(f"this {kind} adapter comes without an ONNX (the worker stores one beside each version "
+                               "it exports; the robot does not export)")
     try:
         if kind == "r2snet_anchored":
             code = int(_first(state, "anchored.decoding"))
@@ -180,23 +157,21 @@ def load_onnx_refiner(data: bytes, onnx_dir: str | Path, nms_iou: float = 0.5, t
 
     recalibration = carried_recalibration(state)
     del state  # the weights live in the ONNX session from here on (RSS: docs/results.md)
-    if not onnx_path.is_file():
-        export_in_child(data, onnx_path, pretrained)
-    return OnnxRefiner(onnx_path, kind, cfg, decoding, threads, recalibration)
+    return OnnxRefiner(onnx, kind, cfg, decoding, threads, recalibration)
 
 
 def onnx_available() -> bool:
     return importlib.util.find_spec("onnxruntime") is not None
 
 
-def agent_onnx_refiner(data: bytes, onnx_dir: str | Path, config) -> Refiner | None:
+def agent_onnx_refiner(data: bytes, onnx: bytes | None, config) -> Refiner | None:
     """The agent's choice (``AgentConfig.refiner``): the onnxruntime refiner, or None where the
-    agent should use torch ("auto" without onnxruntime, or when loading it failed; logged).
-    With "onnx" a failure raises."""
+    agent should use torch ("auto" without onnxruntime, without an ONNX for this version, or
+    when loading it failed; logged). With "onnx" a failure raises."""
     if config.refiner == "auto" and not onnx_available():
         return None
     try:
-        refiner = load_onnx_refiner(data, onnx_dir, config.nms_iou, config.torch_threads)
+        refiner = load_onnx_refiner(data, onnx, config.nms_iou, config.torch_threads)
     except Exception as e:
         if config.refiner == "onnx":
             raise

@@ -3,6 +3,8 @@ adds nothing, its tensors round-trip through safetensors, it trains on door prop
 ONNX export matches torch on a real frame."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -151,9 +153,8 @@ def test_image_branch_export_matches_torch_on_a_real_frame(tmp_path):
     data = save(state)
     report = export_adapter(data, tmp_path / "onnx" / "ib.onnx")
     assert report.kind == "r2snet_anchored" and report.max_abs_diff["residual"] <= TOLERANCE
-    (tmp_path / "onnx" / "ib.onnx").rename(tmp_path / "onnx" / f"{report.adapter_sha256}.onnx")
     image, proposals = _frame()
-    onnx_refiner = load_onnx_refiner(data, tmp_path / "onnx")
+    onnx_refiner = load_onnx_refiner(data, Path(report.path).read_bytes())
     torch_refiner = AnchoredRefiner.from_state(load(data), precision="float32", nms_iou=0.5)
     # the residual itself, on the frame's own crops (the branch's part included)
     from r2snet.preprocess import preprocess_array

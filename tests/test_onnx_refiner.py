@@ -3,7 +3,6 @@ the torch refiner's detections, and its import chain never loads torch."""
 from __future__ import annotations
 
 import json
-import shutil
 import sys
 from pathlib import Path
 
@@ -94,11 +93,8 @@ def test_export_matches_torch_and_names_itself(plain_export):
 
 def test_onnx_refiner_gives_the_torch_detections(plain_export, tmp_path):
     data, report = plain_export
-    onnx_dir = tmp_path / "onnx"
-    onnx_dir.mkdir()
-    shutil.copy(report.path, onnx_dir / f"{report.adapter_sha256}.onnx")  # as the agent caches it
     image, proposals = _frame()
-    got = load_onnx_refiner(data, onnx_dir).detect(image, proposals)
+    got = load_onnx_refiner(data, Path(report.path).read_bytes()).detect(image, proposals)
     want = R2SNetRefiner.from_bytes(data, precision="float32").detect(image, proposals)
     _same_detections(got, want)
 
@@ -107,9 +103,6 @@ def test_onnx_path_never_imports_torch(plain_export, tmp_path):
     """The agent's import chain, its default refiner choice ("auto") and a refinement on
     onnxruntime, in a fresh interpreter."""
     data, report = plain_export
-    onnx_dir = tmp_path / "cache" / "r1" / "onnx"  # where the agent of robot r1 keeps its exports
-    onnx_dir.mkdir(parents=True)
-    shutil.copy(report.path, onnx_dir / f"{report.adapter_sha256}.onnx")
     (tmp_path / "adapter.safetensors").write_bytes(data)
     image, proposals = _frame()
     np.savez(tmp_path / "frame.npz", image=image, proposals=proposals)
@@ -120,7 +113,7 @@ from robot_agent.agent import Agent
 from robot_agent.agent_config import AgentConfig
 from robot_agent.sources import FrameSource
 agent = Agent(AgentConfig(robot_id="r1", cache_dir={str(tmp_path / 'cache')!r}), None, FrameSource(), tasknet=object())
-r = agent.adapters.load_refiner(open({str(tmp_path / 'adapter.safetensors')!r}, "rb").read())
+r = agent.adapters.load_refiner(open({str(tmp_path / 'adapter.safetensors')!r}, "rb").read(), open({report.path!r}, "rb").read())
 assert type(r).__name__ == "OnnxRefiner", type(r)
 f = np.load({str(tmp_path / 'frame.npz')!r})
 boxes, scores, labels = r.detect(f["image"], f["proposals"])
@@ -145,9 +138,8 @@ def test_anchored_export_and_refiner(tmp_path):
     report = export_adapter(data, tmp_path / "onnx" / "anchored.onnx")
     assert report.kind == "r2snet_anchored" and report.outputs == ("residual",)
     assert report.max_abs_diff["residual"] <= TOLERANCE
-    (tmp_path / "onnx" / "anchored.onnx").rename(tmp_path / "onnx" / f"{report.adapter_sha256}.onnx")
     image, proposals = _frame()
-    onnx_refiner = load_onnx_refiner(data, tmp_path / "onnx")
+    onnx_refiner = load_onnx_refiner(data, Path(report.path).read_bytes())
     got = onnx_refiner.detect(image, proposals)
     want = AnchoredRefiner.from_state(state_from_bytes(data), precision="float32", nms_iou=0.5).detect(image, proposals)
     _same_detections(got, want)
@@ -161,15 +153,15 @@ def test_recalibrated_kind_needs_no_network(tmp_path):
     report = export_adapter(data, tmp_path / "r.onnx")
     assert report.path.endswith("r.json") and report.kind == "recalibrated_tasknet"
     assert json.loads(Path(report.path).read_text())["class_bias"] == 0.25
-    refiner = load_onnx_refiner(data, tmp_path / "none")  # nothing exported, nothing needed
-    assert isinstance(refiner, RecalibratedTaskNet) and not (tmp_path / "none").exists()
+    refiner = load_onnx_refiner(data, None)  # nothing exported, nothing needed
+    assert isinstance(refiner, RecalibratedTaskNet)
 
 
 def test_bad_adapters_get_clear_errors(tmp_path):
     with pytest.raises(ValueError, match="not a safetensors adapter"):
         export_adapter(b"garbage", tmp_path / "x.onnx")
     with pytest.raises(ValueError, match="not a safetensors adapter"):
-        load_onnx_refiner(b"garbage", tmp_path)
+        load_onnx_refiner(b"garbage", None)
     returncode, _out, stderr, out_dir = early_result("bad_onnx_export", _bad_export_argv)  # `fleet r2snet export` on it
     assert returncode == 2 and "not a safetensors adapter" in stderr and "Traceback" not in stderr
     assert not (out_dir / "x.onnx").exists()

@@ -3,9 +3,8 @@ complete: the recalibration its adapter file carries is set by its constructor (
 ``from_state``), never attached afterwards."""
 from __future__ import annotations
 
-import hashlib
 import inspect
-import shutil
+from pathlib import Path
 
 import pytest
 import torch
@@ -92,10 +91,7 @@ def test_recalibrated_tasknet_is_a_refiner_whose_recalibration_is_its_own():
 def test_onnx_refiner_is_a_refiner_with_its_recalibration(plain_export, tmp_path):
     data, report = plain_export
     carrying = save(_carrying(load_file(str(PRETRAINED))))  # same network, so the same ONNX graph
-    onnx_dir = tmp_path / "onnx"
-    onnx_dir.mkdir()
-    shutil.copy(report.path, onnx_dir / f"{hashlib.sha256(carrying).hexdigest()}.onnx")  # as the agent caches it
-    refiner = load_onnx_refiner(carrying, onnx_dir)
+    refiner = load_onnx_refiner(carrying, Path(report.path).read_bytes())
     assert isinstance(refiner, OnnxRefiner)
     _assert_is_a_refiner(refiner)
     assert refiner.kind == "r2snet" and refiner.recalibration == CARRIED

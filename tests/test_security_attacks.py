@@ -82,11 +82,13 @@ def orchestrator(tmp_path, secure_fleet, secure_session, migrated_registry):
 
 
 def _register_signed(fleet, orch, robot: str, data: bytes):
-    """A version registered and signed as a worker does (fleet/services/worker.py)."""
+    """A version registered, signed and promoted as a worker does (fleet/services/worker.py)."""
     orch.store.ensure_robot(robot)
     ver = orch.store.register_version(robot, data, metrics={"adapted": {"map": 1.0}})
     signer = signer_from_settings("", fleet.identity("worker", "w1"), orch.signatures)
-    return ver, signer.sign_version(ver)
+    signature = signer.sign_version(ver)
+    orch.store.set_alias(robot, "champion", ver.version)  # robots run the registry's champion
+    return ver, signature
 
 
 def _adapter_bytes(tag: str, n: int = 256) -> bytes:
@@ -163,7 +165,9 @@ def test_rogue_announcement_and_fetch_queryable_install_nothing(secure_fleet, se
             wire.ChampionAnnouncement("victim", ver.version, ver.artifact_sha256, ver.artifact_size, None, time.time(), sig)))
         assert _wait(lambda: agent.adapters.slot.version == ver.version), agent.adapters.fetch_errors
         announced = [e["version"] for e in agent.timeline.events() if e["event"] == "champion_announced"]
-        assert announced == [ver.version]  # the rogue announcement never reached the robot
+        # the rogue announcement never reached the robot (the worker's and, a poll later, the
+        # orchestrator's announcement of the alias move may both have)
+        assert announced and set(announced) == {ver.version}
         assert served == [] and loads == [good]
         assert agent.adapters.cache.load().sha256 == ver.artifact_sha256
     finally:
@@ -358,9 +362,10 @@ def test_only_responders_serve_proposals(secure_fleet, secure_session):
         client.close()
 
 
-def test_only_workers_announce_champions(secure_fleet, secure_session):
+def test_only_workers_and_the_orchestrator_announce_champions(secure_fleet, secure_session):
     """Each role announces a champion for robot y from its own session (a session's own
-    subscribers get its puts locally); only the worker's reaches the observer. Before the worker
+    subscribers get its puts locally); only the worker's (a promotion) and the orchestrator's
+    (an alias move such as a rollback, fleet/services/alias_announcer.py) reach the observer. Before the worker
     announces, each refused sender shows that the router has handled its announcement: robots
     and the orchestrator with an allowed put to the same observer, the responder by answering a
     query, the observer with a liveliness round trip."""
@@ -399,8 +404,8 @@ def test_only_workers_announce_champions(secure_fleet, secure_session):
         router_round_trip(s, keys.ALL_PRESENCE)
         wait_for_subscriber(worker, keys.adapter_champion("y"))
         announce(worker, 6)
-        assert _wait(lambda: 6 in got)
-        assert got == [6]
+        assert _wait(lambda: 6 in got and 3 in got)
+        assert sorted(got) == [3, 6]
     finally:
         token.undeclare()
 

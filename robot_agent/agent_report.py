@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +49,7 @@ class AgentReport:
     and fetch errors for health and the summary."""
 
     EVAL_MAX_FRAMES = 5000  # ground-truth frames kept for the metrics (memory stays bounded)
+    FRAME_MS_WINDOW = 10_000  # the frame latencies the median and p95 are taken over (the newest)
 
     def __init__(self, config: AgentConfig, robot_id: str, adapters: AdapterUpdater, timeline: Timeline):
         self.config = config
@@ -60,7 +62,8 @@ class AgentReport:
         self.adapted_frames = 0
         self.tasknet_failures = 0
         self.refine_failures = 0  # frames the adapter failed on (they got the TaskNet baseline)
-        self.frame_ms: list[float] = []
+        self.frame_ms: deque[float] = deque(maxlen=self.FRAME_MS_WINDOW)
+        self._frame_ms_sum = 0.0  # over every frame: the mean stays exact past the window
         self._health_pub = None
         self._ros_pub = None  # vision_msgs Detection2DArray on config.ros_topic (robot_agent/rmw_zenoh.py)
         self._last_health = 0.0
@@ -118,6 +121,7 @@ class AgentReport:
     def frame_done(self, msg: wire.Detections, boxes: np.ndarray, frame: Frame, refine_failed: bool) -> None:
         """A frame published as ``msg``: ROS 2 output, metrics, counters, and health when due."""
         self.frame_ms.append(msg.latency_ms)
+        self._frame_ms_sum += msg.latency_ms
         if self.config.publish_detections and self._ros_pub is not None:
             self._ros_pub.publish(boxes, msg.stamp, frame.frame_id or self.config.ros_frame_id)
         metrics.FRAMES.labels(msg.mode).inc()
@@ -155,7 +159,7 @@ class AgentReport:
             return
         msg = wire.Health(self.robot_id, state, self.frames, round(self.fps(), 2), self.adapters.slot.version,
                           self.tasknet_failures, round(rss_mb(), 1),
-                          {"adapted_frames": self.adapted_frames, "fetch_errors": len(self.adapters.fetch_errors)}, time.time())
+                          {"adapted_frames": self.adapted_frames, "fetch_errors": self.adapters.fetch_error_count}, time.time())
         try:
             self._health_pub.put(wire.encode(msg))
         except Exception:
@@ -167,15 +171,16 @@ class AgentReport:
         return None if current is None else getattr(current.refiner, "kind", None)
 
     def summary(self, run_s: float) -> dict:
-        ft = np.asarray(self.frame_ms or [0.0])
+        ft = np.asarray(self.frame_ms or [0.0])  # the newest FRAME_MS_WINDOW frames
         return {
             "robot_id": self.robot_id, "environment": self.config.environment or None,
             "adapter_version": self.adapters.slot.version, "adapter_kind": self._adapter_kind(),
             "frames": self.frames, "adapted_frames": self.adapted_frames,
             "tasknet_failures": self.tasknet_failures, "refine_failures": self.refine_failures,
-            "fetch_errors": self.adapters.fetch_errors[-5:],
+            "fetch_errors": self.adapters.fetch_errors[-5:], "fetch_error_count": self.adapters.fetch_error_count,
             "run_s": round(run_s, 3),
             "frame_ms_median": round(float(np.median(ft)), 2), "frame_ms_p95": round(float(np.percentile(ft, 95)), 2),
+            "frame_ms_mean": round(self._frame_ms_sum / max(self.frames, 1), 2), "frame_ms_window": len(self.frame_ms),
             "rss_mb": round(rss_mb(), 1), "events": self.timeline.events(),
             "metrics": self.eval.metrics(self.config.tasknet_threshold, self.config.r2snet_threshold),
         }

@@ -1,13 +1,17 @@
 """Fault injection on a real fleet (tests/faults/fleet_harness.py: every component a real
 process on loopback, one SQLite registry): SIGKILL a worker in both windows of a job, the TaskNet
-responder, the router and the orchestrator, and a robot agent, and check that the fleet recovers.
+responder, the router and the orchestrator, and a robot agent, and check that the fleet recovers;
+and roll a champion back under a running agent (`fleet registry rollback`), then restart it.
 
 Behind the ``faults`` marker, out of the default suite: ``make faults`` (a few minutes on 2
 cores). No wall-clock asserts: every wait is a condition polled up to a generous bound.
 """
 from __future__ import annotations
 
+import subprocess
+import sys
 import threading
+import time
 
 import pytest
 from fleet_harness import R2SNET_WEIGHTS, Fleet, until
@@ -175,3 +179,46 @@ def test_restarted_agent_comes_back_on_its_cached_adapter(fleet):
     assert f"loaded cached adapter v{champion.version}" in fleet.log(second)
     until(lambda: sum(d.mode == "adapted" and d.adapter_version == champion.version for d in det.since(0)) >= 3, 120,
           "frames refined by the cached adapter")
+
+
+# -- rollback ---------------------------------------------------------------------------------
+def _weights_tagged(tag: str) -> bytes:
+    """The pre-trained R2SNet as an adapter, made distinct per ``tag`` (its metadata)."""
+    from safetensors.numpy import load, save
+
+    return save(load(R2SNET_WEIGHTS.read_bytes()), metadata={"tag": tag})
+
+
+def test_a_rollback_reaches_the_running_agent_and_survives_its_restart(fleet):
+    """Promote v2 over v1 under a running agent, roll back with `fleet registry rollback` (which
+    moves the alias in the database only; the orchestrator announces the move): the agent runs
+    v1 again, and after a SIGKILL and a restart it still runs v1."""
+    fleet.start_router()
+    fleet.start_responder()
+    fleet.start_orchestrator()
+    fleet.store.ensure_robot("bot-rb")
+    v1, v2 = (fleet.store.register_version("bot-rb", _weights_tagged(t), metrics={}) for t in ("one", "two"))
+    fleet.store.set_alias("bot-rb", "champion", v1.version)
+    det = Detections(fleet.session(), "bot-rb")
+
+    def running(version: int, since: int) -> bool:
+        return sum(d.mode == "adapted" and d.adapter_version == version for d in det.since(since)) >= 2
+
+    agent = fleet.start_agent("bot-rb-1", robot="bot-rb", fps=8.0)
+    until(lambda: running(v1.version, 0), 120, "frames refined by v1")
+    fleet.store.set_alias("bot-rb", "champion", v2.version, reason="promoted by hand")
+    until(lambda: running(v2.version, 0), 120, "frames refined by v2")
+    n = det.count()
+    t0 = time.monotonic()
+    subprocess.run([sys.executable, "-m", "fleet", "registry", "rollback", "bot-rb", "--reason", "fault test",
+                    "--db", fleet.registry_url, "--artifacts", fleet.artifact_root], check=True, capture_output=True)
+    # the target is 5 s; the bound is generous (no wall-clock asserts), the figure is printed
+    until(lambda: det.since(n) and running(v1.version, n), 60, "frames refined by v1 after the rollback")
+    print(f"rollback -> frames refined by v1 on the robot: {time.monotonic() - t0:.2f}s")
+    assert f"adapter v{v1.version} fetched and verified" in fleet.log(agent)
+    fleet.kill(agent)
+    m = det.count()
+    again = fleet.start_agent("bot-rb-2", robot="bot-rb", fps=8.0)
+    until(lambda: running(v1.version, m), 120, "frames refined by v1 after the restart")
+    assert not any(d.adapter_version == v2.version for d in det.since(m))
+    assert f"loaded cached adapter v{v1.version} (champion)" in fleet.log(again)

@@ -65,9 +65,12 @@ def load_revocations(path: str | Path) -> Revocations:
         return Revocations()
     except (OSError, ValueError) as e:
         raise IdentityError(f"revocation list {path} unreadable: {e}") from None
-    lists = [doc.get(name) if isinstance(doc, dict) else None for name in ("identities", "signing_keys")]
-    if not all(isinstance(x, list) and all(isinstance(v, str) for v in x) for x in lists):
-        raise IdentityError(f"revocation list {path} must hold lists 'identities' and 'signing_keys' of strings")
+    lists: list[list[str]] = []
+    for name in ("identities", "signing_keys"):
+        value = doc.get(name) if isinstance(doc, dict) else None
+        if not (isinstance(value, list) and all(isinstance(v, str) for v in value)):
+            raise IdentityError(f"revocation list {path} must hold lists 'identities' and 'signing_keys' of strings")
+        lists.append(value)
     return Revocations(frozenset(lists[0]), frozenset(lists[1]))
 
 

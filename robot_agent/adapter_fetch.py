@@ -13,7 +13,7 @@ from perception_common.transport import keys, wire
 from perception_common.transport.request import request
 from robot_agent.adapter_cache import CachedAdapter
 
-__all__ = ["AdapterFetchError", "fetch_adapter", "fetch_onnx"]
+__all__ = ["AdapterFetchError", "fetch_adapter", "fetch_onnx", "resolve"]
 
 
 class AdapterFetchError(wire.CodedError, RuntimeError):
@@ -30,6 +30,16 @@ def fetch_adapter(session: Any, robot_id: str, ref: str = "champion", chunk_size
     once ``cancel`` is set. Raises AdapterFetchError ('not_found', 'unreachable', 'checksum', ...)."""
     first, data = _fetch_chunks(session, keys.adapter_fetch(robot_id), robot_id, ref, chunk_size, timeout_s, retries, cancel)
     return CachedAdapter(first.version, first.sha256, data, {"metrics": first.metrics or {}, "signature": first.signature})
+
+
+def resolve(session: Any, robot_id: str, ref: str = "champion", timeout_s: float = 10.0, retries: int = 3,
+            cancel: threading.Event | None = None) -> tuple[int, str]:
+    """(version, sha256) that ``ref`` names now: chunk 0 of it, one byte long. Raises
+    AdapterFetchError ('not_found' when there is no such alias yet)."""
+    first = _ask(session, keys.adapter_fetch(robot_id), robot_id, ref, 0, 1, None, timeout_s, retries, cancel)
+    if first.robot_id != robot_id:
+        raise AdapterFetchError("conflict", f"asked for {ref!r} of {robot_id!r}, got {first.robot_id!r}'s")
+    return first.version, first.sha256
 
 
 def fetch_onnx(session: Any, robot_id: str, version: int, chunk_size: int = 1 << 20, timeout_s: float = 10.0,

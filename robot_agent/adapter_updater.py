@@ -43,7 +43,7 @@ from typing import Any
 from perception_common.transport import keys, wire
 from perception_common.transport.entities import undeclare_all
 from robot_agent.adapter_cache import AdapterCache, AdapterSlot, CachedAdapter, Installed
-from robot_agent.adapter_fetch import AdapterFetchError, fetch_adapter, fetch_onnx
+from robot_agent.adapter_fetch import AdapterFetchError, fetch_adapter, fetch_onnx, resolve
 from robot_agent.adapter_trust import UntrustedAdapter, trust_from_credentials
 from robot_agent.agent_config import AgentConfig
 from robot_agent.cloud_rejoin import CloudRejoin
@@ -153,9 +153,8 @@ class AdapterUpdater:
             return
         why, champion = "champion", None
         try:
-            head = fetch_adapter(self.session, self.robot_id, "champion", timeout_s=self.config.champion_resolve_s,
-                                 retries=1, cancel=self.stop_event)
-            champion = (head.version, head.sha256)
+            champion = resolve(self.session, self.robot_id, "champion", timeout_s=self.config.champion_resolve_s, retries=1,
+                               cancel=self.stop_event)
         except AdapterFetchError as e:  # unreachable, or no champion: the cache is all there is
             why = f"champion unresolved ({e.code})"
         if champion is not None and champion != (cached.version, cached.sha256):

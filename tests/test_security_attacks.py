@@ -169,7 +169,8 @@ def test_rogue_announcement_and_fetch_queryable_install_nothing(secure_fleet, se
         # orchestrator's announcement of the alias move may both have)
         assert announced and set(announced) == {ver.version}
         assert served == [] and loads == [good]
-        assert agent.adapters.cache.load().sha256 == ver.artifact_sha256
+        # cached right after the offer (robot_agent/adapter_updater.py writes it once the swap is due)
+        assert _wait(lambda: (agent.adapters.cache.load() or types.SimpleNamespace(sha256=None)).sha256 == ver.artifact_sha256)
     finally:
         agent.stop()
 

@@ -297,8 +297,10 @@ class AdapterUpdater:
         if offered:
             self.timeline.record("adapter_ready", version=adapter.version, fetch_s=round(fetched - t, 3),
                                  load_s=round(loaded - fetched, 3), bytes=len(adapter.data), onnx_bytes=len(adapter.onnx or b""))
-            log.info("agent %s: adapter v%s fetched and verified (%.1f MiB, %.2fs)", self.robot_id, adapter.version,
-                     len(adapter.data) / 2**20, loaded - t, extra={"event": "adapter_ready", "version": adapter.version})
         # the last good adapter survives a restart; written after the offer, so the swap does not
         # wait for the disk (a crash in between leaves the one before, and a restart asks for the champion)
         self.cache.store(adapter)
+        if offered:  # logged once cached: a process killed after this line restarts on this adapter
+            log.info("agent %s: adapter v%s fetched and verified, cached (%.1f MiB, %.2fs to the swap)", self.robot_id,
+                     adapter.version, len(adapter.data) / 2**20, loaded - t,
+                     extra={"event": "adapter_ready", "version": adapter.version})

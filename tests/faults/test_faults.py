@@ -212,9 +212,12 @@ def test_a_rollback_reaches_the_running_agent_and_survives_its_restart(fleet):
     t0 = time.monotonic()
     subprocess.run([sys.executable, "-m", "fleet", "registry", "rollback", "bot-rb", "--reason", "fault test",
                     "--db", fleet.registry_url, "--artifacts", fleet.artifact_root], check=True, capture_output=True)
-    # the target is 5 s; the bound is generous (no wall-clock asserts), the figure is printed
-    until(lambda: det.since(n) and running(v1.version, n), 60, "frames refined by v1 after the rollback")
-    print(f"rollback -> frames refined by v1 on the robot: {time.monotonic() - t0:.2f}s")
+    t1 = time.monotonic()
+    # the target is 5 s; the bound is generous (no wall-clock asserts), the figures are printed
+    until(lambda: any(d.adapter_version == v1.version for d in det.since(n)), 60, "a frame refined by v1 after the rollback")
+    print(f"rollback -> first frame refined by v1: {time.monotonic() - t0:.2f}s from the CLI's start, "
+          f"{time.monotonic() - t1:.2f}s from its exit")
+    until(lambda: running(v1.version, n), 60, "frames refined by v1 after the rollback")
     assert f"adapter v{v1.version} fetched and verified" in fleet.log(agent)
     fleet.kill(agent)
     m = det.count()

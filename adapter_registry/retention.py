@@ -90,11 +90,16 @@ def prune_versions(s: Session, keep_last: int, dry_run: bool) -> tuple[list[tupl
 
 
 def referenced_blobs(s: Session) -> set[str]:
-    """The blobs something still needs: every version's artifact, and the blobs the jobs'
-    payloads list under "blobs" (fleet/services/upload_blobs.py puts an accepted upload's files
-    and manifest there, so they stay as long as its job), and every dataset's (a later job
+    """The blobs something still needs: every version's artifact and the ONNX its config names
+    (``config["onnx"]["sha256"]``, stored beside it by fleet/services/worker.py), the blobs the
+    jobs' payloads list under "blobs" (fleet/services/upload_blobs.py puts an accepted upload's
+    files and manifest there, so they stay as long as its job), and every dataset's (a later job
     trains on the robot's earlier uploads, adapter_registry/datasets.py)."""
     out = set(s.execute(select(AdapterVersionRow.artifact_sha256).distinct()).scalars())
+    for config in s.execute(select(AdapterVersionRow.config)).scalars():
+        onnx = config.get("onnx") if isinstance(config, dict) else None
+        if isinstance(onnx, dict) and isinstance(onnx.get("sha256"), str):
+            out.add(onnx["sha256"])
     for blobs in s.execute(select(DatasetRow.blobs)).scalars():
         out.update(b for b in blobs or () if isinstance(b, str))
     for payload in s.execute(select(JobRow.payload)).scalars():

@@ -11,8 +11,8 @@ put (a declared publisher also egress declare_subscriber)).
 
 | role | may |
 |---|---|
-| robot <r> | put detections, health of r; subscribe to r's champion and job status; query r's onboard, jobs, adapter fetch and versions; liveliness token of r; see the orchestrator's presence; TaskNet client (query any responder's proposals, see responders' presence) |
-| orchestrator | declare the onboard, jobs, adapter fetch and versions queryables of all robots; put job status; its presence token |
+| robot <r> | put detections, health of r; subscribe to r's champion and job status; query r's onboard, jobs, adapter fetch, ONNX and versions; liveliness token of r; see the orchestrator's presence; TaskNet client (query any responder's proposals, see responders' presence) |
+| orchestrator | declare the onboard, jobs, adapter fetch, ONNX and versions queryables of all robots; put job status and alias moves (champion key); its presence token |
 | worker <w> | put job status and champion announcements of any robot; w's presence token; TaskNet client |
 | responder <x> | declare x's proposals queryable; x's presence token |
 | observer | subscribe to job status, detections, health, champions; watch presence |
@@ -29,14 +29,16 @@ section), so the link itself is trusted with the whole key space; a router ident
 only to routers (docs/deployment.md).
 
 Robot rules are per robot, so the router's rules are regenerated (and the router restarted)
-when a robot is issued: `fleet router --credentials ROOT` does this at every start.
+when a robot is issued: `fleet router --credentials ROOT` does this at every start. A revoked
+identity (`fleet credentials revoke ROLE.ID`, ROOT/revoked.json) gets no rules, so from the
+router's next start it is denied everything (its certificate still opens a TLS link).
 """
 from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
 
-from fleet.security.credentials import IdentityRef, list_identities
+from fleet.security.credentials import IdentityRef, list_identities, revocations
 from perception_common.transport import keys
 
 __all__ = ["IN", "OUT", "BOTH", "ROUTER_LINK_MESSAGES", "DEFAULT_ROS_DOMAINS", "role_rules", "access_control",
@@ -150,14 +152,15 @@ def _role_rules(ref: IdentityRef, robots: list[str], ros_domains: tuple[int, ...
     if ref.role == "robot":
         return (_publisher([keys.detections(r), keys.health(r)])
                 + _subscriber([keys.adapter_champion(r), keys.job_status(r)])
-                + _querier([keys.onboard(r), keys.jobs(r), keys.adapter_fetch(r), keys.adapter_versions(r)])
+                + _querier([keys.onboard(r), keys.jobs(r), keys.adapter_fetch(r), keys.adapter_onnx(r), keys.adapter_versions(r)])
                 + _presence_token([keys.robot_presence(r)])
                 + _presence_watcher([keys.ORCHESTRATOR_PRESENCE])  # wait for it before onboarding
                 + _tasknet_client()
                 + _ros_robot(r, ros_domains))
     if ref.role == "orchestrator":
-        return (_queryable([keys.ALL_ONBOARD, keys.ALL_JOBS, keys.ALL_ADAPTER_FETCH, keys.ALL_ADAPTER_VERSIONS])
-                + _publisher([keys.ALL_JOB_STATUS])
+        return (_queryable([keys.ALL_ONBOARD, keys.ALL_JOBS, keys.ALL_ADAPTER_FETCH, keys.ALL_ADAPTER_ONNX,
+                            keys.ALL_ADAPTER_VERSIONS])
+                + _publisher([keys.ALL_JOB_STATUS, keys.ALL_ADAPTER_CHAMPION])  # alias moves (rollbacks)
                 + _presence_token([keys.ORCHESTRATOR_PRESENCE]))
     if ref.role == "worker":
         return (_publisher([keys.ALL_JOB_STATUS, keys.ALL_ADAPTER_CHAMPION])
@@ -190,5 +193,7 @@ def access_control(identities: list[IdentityRef], ros_domains: tuple[int, ...] =
 
 
 def access_control_for_root(root: str | Path, ros_domains: tuple[int, ...] = DEFAULT_ROS_DOMAINS) -> dict:
-    """``access_control`` for every identity issued under the credentials ``root``."""
-    return access_control(list_identities(root), ros_domains)
+    """``access_control`` for every identity issued under the credentials ``root`` and not
+    revoked."""
+    revoked = revocations(root).identities
+    return access_control([ref for ref in list_identities(root) if ref.common_name not in revoked], ros_domains)

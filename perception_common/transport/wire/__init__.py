@@ -69,6 +69,7 @@ from perception_common.transport.wire.framing import (
     registered_types,
 )
 from perception_common.transport.wire.messages import (
+    ALIAS_ACTIONS,
     JOB_STATES,
     MAX_IMAGE_SIDE,
     UPLOAD_ERROR_CODES,
@@ -76,6 +77,7 @@ from perception_common.transport.wire.messages import (
     AdapterFetchRequest,
     AdapterVersionList,
     AdapterVersionsQuery,
+    AliasMoved,
     ChampionAnnouncement,
     Detections,
     Health,
@@ -99,7 +101,7 @@ __all__ = [
     "MAX_FRAME_BYTES", "MAX_HEADER_BYTES", "MAX_RETRY_AFTER_S", "MAX_WIRE_INT", "SUPPORTED_VERSIONS", "CodedError",
     "ErrorReply", "M", "WireError", "decode", "decode_fields", "encode", "message", "readable_request_id",
     "registered_types",
-    "JOB_STATES", "MAX_IMAGE_SIDE", "UPLOAD_ERROR_CODES", "AdapterChunk", "AdapterFetchRequest",
+    "ALIAS_ACTIONS", "AliasMoved", "JOB_STATES", "MAX_IMAGE_SIDE", "UPLOAD_ERROR_CODES", "AdapterChunk", "AdapterFetchRequest",
     "AdapterVersionList", "AdapterVersionsQuery", "ChampionAnnouncement", "Detections", "Health",
     "JobList", "JobStatus", "JobStatusQuery", "OnboardAbort", "OnboardAccepted", "OnboardBegin",
     "OnboardChunk", "OnboardCommit", "ProposalsReply", "ProposalsRequest", "UploadAck",

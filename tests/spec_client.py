@@ -24,7 +24,7 @@ PRESENCE_PATTERN = "fleet/presence/tasknet/*"  # §2
 
 
 MAX_INT = 2**53 - 1  # §4.1
-KNOWN_TYPES = {1, 10, 11, 100, 101, 102, 103, 104, 105, 106, 120, 121, 122, 130, 131, 132, 133, 134, 140, 141}  # §5
+KNOWN_TYPES = {1, 10, 11, 100, 101, 102, 103, 104, 105, 106, 120, 121, 122, 130, 131, 132, 133, 134, 135, 140, 141}  # §5
 
 
 class SpecError(ValueError):
@@ -157,6 +157,9 @@ MESSAGES = {
           "signature": (S, 0, 1, None)},
     133: {"robot_id": (S, 1, 0, None)},
     134: {"robot_id": (S, 1, 0, None), "versions": (L, 1, 0, None)},
+    135: {"robot_id": (S, 1, 0, None), "alias": (S, 1, 0, None), "action": (S, 1, 0, None), "event_id": (Z, 1, 0, 1),
+          "version": (Z, 0, 1, 1), "previous": (Z, 0, 1, 1), "sha256": (S, 0, 1, None), "signature": (S, 0, 1, None),
+          "reason": (S, 0, 0, None), "stamp": (F, 0, 0, 0)},
     140: {"robot_id": (S, 1, 0, None), "frame_index": (Z, 1, 0, 0), "source_id": (S, 1, 0, None), "mode": (S, 1, 0, None),
           "width": (Z, 1, 0, 0), "height": (Z, 1, 0, 0), "latency_ms": (F, 1, 0, 0), "adapter_version": (Z, 0, 1, 1),
           "stamp": (F, 0, 0, 0), "tasknet_error": (S, 0, 1, None)},
@@ -198,6 +201,8 @@ def check_fields(type_id: int, fields: dict, where: str = "header") -> None:
         for v in fields["versions"]:
             if not isinstance(v, dict) or set(v) != {"version", "sha256"} or not isinstance(v["version"], int) or v["version"] < 1:
                 raise SpecError("versions holds a bad entry")
+    if type_id == 135 and fields["action"] not in ("set", "rollback", "delete"):  # §6 AliasMoved
+        raise SpecError("action is not set, rollback or delete")
 
 
 def decode_message(data: bytes) -> tuple[int, dict, object]:

@@ -191,10 +191,7 @@ def _strangers_inputs(session, frame: np.ndarray, rows: np.ndarray) -> dict[str,
 
 def test_a_strangers_preprocessing_from_the_doc_feeds_the_graph_as_the_refiner_does(plain_export, tmp_path):
     data, report = plain_export
-    onnx_dir = tmp_path / "onnx"
-    onnx_dir.mkdir()
-    shutil.copy(report.path, onnx_dir / f"{report.adapter_sha256}.onnx")
-    refiner = load_onnx_refiner(data, onnx_dir)
+    refiner = load_onnx_refiner(data, Path(report.path).read_bytes())
     image, proposals = _frame()
     frame = cv2.resize(image, (400, 300), interpolation=cv2.INTER_LINEAR)  # not the model's size: the resize counts
     session = ort.InferenceSession(report.path, providers=["CPUExecutionProvider"])

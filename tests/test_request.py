@@ -113,17 +113,38 @@ class _Query:
         self.ended = True
 
 
+class _Missing(LookupError):
+    """Stands in for the registry's NotFound: a refusal its server names in ``known``."""
+
+
 def test_answer_replies_once_and_maps_errors_to_codes():
     q = _Query(b"ping")
     answer(q, lambda payload: ACK if payload == b"ping" else None, logging.getLogger("test"), "echo")
     assert wire.decode(q.ok) == ACK and q.err is None and q.ended
-    for exc, code in [(wire.CodedError("busy", "full"), "busy"), (LookupError("no robot r9"), "not_found"),
-                      (ValueError("bad id"), "bad_request"), (RuntimeError("boom"), "internal")]:
+    for exc, code in [(wire.CodedError("busy", "full"), "busy"), (wire.WireError("bad frame"), "bad_request"),
+                      (_Missing("no robot r9"), "not_found"), (RuntimeError("boom"), "internal")]:
         q = _Query()
 
         def fail(payload, exc=exc):
             raise exc
 
-        answer(q, fail, logging.getLogger("test"), "failing handler")
+        answer(q, fail, logging.getLogger("test"), "failing handler", known={_Missing: "not_found"})
         reply = wire.decode(q.err, wire.ErrorReply)
         assert q.ok is None and q.ended and reply.code == code and reply.message
+
+
+@pytest.mark.parametrize("exc", [KeyError("robot_id"), LookupError("stray"), ValueError("a bug's value")])
+def test_answer_takes_an_unexpected_builtin_error_for_a_fault_and_logs_it(exc, caplog):
+    """A KeyError from a bug is not the client's ``not_found`` (nor a ValueError its
+    ``bad_request``): it is answered ``internal`` and logged with its traceback."""
+    q = _Query()
+
+    def fail(payload):
+        raise exc
+
+    with caplog.at_level(logging.ERROR, logger="test"):
+        answer(q, fail, logging.getLogger("test"), "buggy handler")
+    reply = wire.decode(q.err, wire.ErrorReply)
+    assert reply.code == "internal" and q.ended
+    [record] = [r for r in caplog.records if r.name == "test"]
+    assert "buggy handler failed" in record.getMessage() and record.exc_info and record.exc_info[1] is exc

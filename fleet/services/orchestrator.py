@@ -34,6 +34,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from adapter_registry.errors import InvalidInput, NotFound
 from fleet.services.adapter_listing import answer_versions
 from fleet.services.counters import Counters
 from fleet.services.registry_access import RegistryServiceConfig, open_registry, open_signatures
@@ -56,6 +57,8 @@ log = logging.getLogger("fleet.services.orchestrator")
 # What a client is told when the orchestrator itself failed: details only in the log (they may
 # hold server paths).
 INTERNAL_MESSAGE = "the orchestrator failed on this request; nothing was registered (details in its log)"
+# The registry's refusals a query may meet, and their codes; any other exception is a fault.
+REGISTRY_REFUSALS = {NotFound: "not_found", InvalidInput: "bad_request"}
 
 
 @dataclass
@@ -285,7 +288,7 @@ class Orchestrator:
     def _on_jobs(self, query: Any) -> None:
         with metrics.REQUEST_SECONDS.labels("jobs").time():
             answer(query, lambda payload: self._jobs(keys.robot_from_key(str(query.key_expr)), payload), log,
-                   "job query", send_err=_reply_err, internal_message=INTERNAL_MESSAGE)
+                   "job query", send_err=_reply_err, internal_message=INTERNAL_MESSAGE, known=REGISTRY_REFUSALS)
 
     def _jobs(self, robot: str, payload: bytes) -> wire.JobList:
         msg = wire.decode(payload, wire.JobStatusQuery)
@@ -314,7 +317,7 @@ class Orchestrator:
     def _on_fetch(self, query: Any) -> None:
         with metrics.REQUEST_SECONDS.labels("adapter_fetch").time():
             answer(query, lambda payload: self._fetch(keys.robot_from_key(str(query.key_expr)), payload), log,
-                   "adapter fetch", send_err=_reply_err, internal_message=INTERNAL_MESSAGE)
+                   "adapter fetch", send_err=_reply_err, internal_message=INTERNAL_MESSAGE, known=REGISTRY_REFUSALS)
 
     def _on_versions(self, query: Any) -> None:
         with metrics.REQUEST_SECONDS.labels("adapter_versions").time():

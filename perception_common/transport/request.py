@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
 from perception_common.transport import wire
@@ -101,27 +101,30 @@ def query_payload(query: Any) -> bytes:
 
 def answer(query: Any, handle: Callable[[bytes], Any], log: logging.Logger, what: str, *,
            send_err: Callable[[Any, wire.ErrorReply], None] | None = None,
-           internal_message: str | None = None) -> None:
+           internal_message: str | None = None,
+           known: Mapping[type[BaseException], str] | None = None) -> None:
     """Serve one query: ``handle(payload)`` -> the reply message. Errors become an
-    ``ErrorReply``: a ``wire.CodedError`` its own code, a ``LookupError`` (unknown robot, version)
-    ``not_found``, another ``ValueError`` ``bad_request``, anything else ``internal`` (logged as
-    ``what``; the reply says ``internal_message`` when given, so no server detail leaves). The
-    reply is sent by ``send_err(query, reply)`` when given (a server counting its error replies).
-    The query ends as soon as it is answered: a reference kept elsewhere (a logged traceback)
-    would otherwise hold the client until its timeout."""
+    ``ErrorReply``: a ``wire.CodedError`` its own code, an exception of a type in ``known`` the
+    code it maps to (e.g. the registry's ``NotFound``: ``not_found``; the first matching entry
+    wins), anything else ``internal``, logged with its traceback as ``what`` (the reply says
+    ``internal_message`` when given, so no server detail leaves). Nothing is guessed from a
+    built-in type: a ``KeyError`` or ``ValueError`` from a bug is a server fault, not the
+    client's. The reply is sent by ``send_err(query, reply)`` when given (a server counting its
+    error replies). The query ends as soon as it is answered: a reference kept elsewhere (a
+    logged traceback) would otherwise hold the client until its timeout."""
     with query:
         try:
             query.reply(query.key_expr, wire.encode(handle(query_payload(query))))
             return
         except wire.CodedError as e:
             reply = e.to_reply()
-        except LookupError as e:  # the registry's NotFound family
-            reply = wire.ErrorReply("not_found", str(e)[:4000])
-        except ValueError as e:
-            reply = wire.ErrorReply("bad_request", str(e)[:4000])
         except Exception as e:
-            log.exception("%s failed", what)
-            reply = wire.ErrorReply("internal", internal_message or f"{type(e).__name__}: {e}"[:4000])
+            code = next((c for t, c in (known or {}).items() if isinstance(e, t)), None)
+            if code is not None:
+                reply = wire.CodedError(code, str(e)).to_reply()
+            else:
+                log.exception("%s failed", what)
+                reply = wire.ErrorReply("internal", internal_message or f"{type(e).__name__}: {e}"[:4000])
         if send_err is not None:
             send_err(query, reply)
         else:

@@ -7,6 +7,7 @@ import io
 import json
 import logging
 import os
+import socket
 import subprocess
 import sys
 import threading
@@ -160,6 +161,32 @@ def test_endpoint_binds_loopback_and_port_zero_serves_nothing(endpoint) -> None:
     assert metrics.serve_metrics(0) is None
     with pytest.raises(ValueError):
         metrics.serve_metrics(70000)
+
+
+def _scrapes(endpoint) -> bool:
+    try:
+        return bool(scrape(endpoint))
+    except OSError:  # refused while the endpoint's threads are all taken
+        return False
+
+
+def test_half_open_connections_hold_a_bounded_number_of_threads(endpoint) -> None:
+    """200 connections that send nothing: the endpoint keeps its fixed pool of threads (it
+    used to start one per connection: 216 threads), and serves scrapes again once they time out."""
+    before = threading.active_count()
+    conns = [socket.create_connection((endpoint.host, endpoint.port), timeout=10) for _ in range(200)]
+    try:
+        # a scrape answered means the server has accepted (and dealt with) the 200 before it
+        wait_until(lambda: _scrapes(endpoint), 60, "a scrape answered")
+        assert threading.active_count() - before <= 5, threading.active_count() - before
+    finally:
+        for c in conns:
+            c.close()
+
+
+def test_a_connection_that_sends_nothing_is_closed_by_the_endpoint(endpoint) -> None:
+    with socket.create_connection((endpoint.host, endpoint.port), timeout=60) as c:
+        assert c.recv(1) == b""  # the server hung up (its socket timeout), not our 60 s timeout
 
 
 def test_responder_metrics(endpoint, open_session) -> None:

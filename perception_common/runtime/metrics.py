@@ -11,6 +11,8 @@ which service it is. Families (every service fills those that concern it):
 | fleet_request_seconds | histogram | operation | responder (proposals), orchestrator (onboard, jobs, adapter_fetch, adapter_versions), agent (frame) |
 | fleet_error_replies_total | counter | operation, code | error replies sent (responder: proposals; orchestrator: onboard, jobs, adapter_fetch), TaskNet failures seen (agent: proposals) |
 | fleet_queue_depth | gauge | queue | responder (tasknet_requests), orchestrator (open_uploads; queued_jobs among the 200 newest jobs) |
+| fleet_queued_bytes | gauge | queue | responder (tasknet_requests): encoded bytes waiting |
+| fleet_admission_refusals_total | counter | operation, reason | responder (proposals): requests refused busy by its per-caller share or its bounds (cloud_tasknet/admission.py) |
 | fleet_frames_total | counter | mode (adapted, tasknet, none) | agent: camera frames processed |
 | fleet_jobs_total | counter | outcome (queued, succeeded, failed, requeued, lease_lost) | orchestrator (queued), workers |
 | fleet_job_seconds | histogram | | workers: claim to completion |
@@ -32,7 +34,7 @@ from typing import Any
 from wsgiref.simple_server import WSGIRequestHandler, make_server
 
 __all__ = ["LATENCY_BUCKETS", "JOB_BUCKETS", "WIRE_FRAMES", "WIRE_BYTES", "WIRE_ERRORS", "REQUEST_SECONDS",
-           "ERROR_REPLIES", "QUEUE_DEPTH", "FRAMES", "JOBS", "JOB_SECONDS", "GATE_OUTCOMES", "FAMILIES",
+           "ERROR_REPLIES", "QUEUE_DEPTH", "QUEUED_BYTES", "ADMISSION_REFUSALS", "FRAMES", "JOBS", "JOB_SECONDS", "GATE_OUTCOMES", "FAMILIES",
            "count_frame", "enable", "watch_queue", "MetricsEndpoint", "serve_metrics"]
 
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
@@ -100,12 +102,15 @@ REQUEST_SECONDS = _Family("histogram", "fleet_request_seconds", "Time to answer 
 ERROR_REPLIES = _Family("counter", "fleet_error_replies_total", "Error replies sent, or TaskNet failures seen by an agent",
                         ("operation", "code"))
 QUEUE_DEPTH = _Family("gauge", "fleet_queue_depth", "Items waiting in a service's queue", ("queue",))
+QUEUED_BYTES = _Family("gauge", "fleet_queued_bytes", "Encoded bytes waiting in a service's queue", ("queue",))
+ADMISSION_REFUSALS = _Family("counter", "fleet_admission_refusals_total",
+                             "Requests refused busy by a caller's share or the queue's bounds", ("operation", "reason"))
 FRAMES = _Family("counter", "fleet_frames_total", "Camera frames processed by an agent, by detection mode", ("mode",))
 JOBS = _Family("counter", "fleet_jobs_total", "Adaptation jobs by outcome", ("outcome",))
 JOB_SECONDS = _Family("histogram", "fleet_job_seconds", "Adaptation job duration, claim to completion", (), JOB_BUCKETS)
 GATE_OUTCOMES = _Family("counter", "fleet_gate_outcomes_total", "Gate decisions on new adapter versions", ("outcome",))
-FAMILIES = (WIRE_FRAMES, WIRE_BYTES, WIRE_ERRORS, REQUEST_SECONDS, ERROR_REPLIES, QUEUE_DEPTH, FRAMES, JOBS, JOB_SECONDS,
-            GATE_OUTCOMES)
+FAMILIES = (WIRE_FRAMES, WIRE_BYTES, WIRE_ERRORS, REQUEST_SECONDS, ERROR_REPLIES, QUEUE_DEPTH, QUEUED_BYTES,
+            ADMISSION_REFUSALS, FRAMES, JOBS, JOB_SECONDS, GATE_OUTCOMES)
 
 _lock = threading.Lock()
 
@@ -132,28 +137,62 @@ def enable() -> None:
             wire.FRAME_OBSERVERS.append(count_frame)
 
 
-def watch_queue(queue: str, size_fn: Any) -> None:
-    """``fleet_queue_depth{queue}`` reads ``size_fn()`` at every scrape (once metrics are served)."""
+def watch_queue(queue: str, size_fn: Any, bytes_fn: Any = None) -> None:
+    """``fleet_queue_depth{queue}`` reads ``size_fn()`` at every scrape (once metrics are served),
+    and ``fleet_queued_bytes{queue}`` ``bytes_fn()`` when given."""
     QUEUE_DEPTH.labels(queue).set_function(lambda: float(size_fn()))
+    if bytes_fn is not None:
+        QUEUED_BYTES.labels(queue).set_function(lambda: float(bytes_fn()))
 
 
 class MetricsEndpoint:
-    """A running ``/metrics`` HTTP server; ``close()`` stops it."""
+    """A running ``/metrics`` HTTP server; ``close()`` stops it.
 
-    def __init__(self, host: str, port: int) -> None:
+    Connections are served by a fixed pool of ``threads``; one that arrives while every thread
+    is busy is closed at once (a scraper retries at its next interval), and a connection that
+    sends nothing is dropped after ``timeout_s``, so idle or half-open connections hold neither
+    threads nor sockets for long (prometheus-client's own server starts a thread per connection)."""
+
+    def __init__(self, host: str, port: int, threads: int = 4, timeout_s: float = 5.0) -> None:
         # lazy: loads prometheus_client, which importing this module does not.
-        # prometheus_client's start_http_server, except that its serve loop polls for close()
-        # every 50 ms instead of every 0.5 s (a service's stop waited up to that long)
-        from prometheus_client import REGISTRY, make_wsgi_app
-        from prometheus_client.exposition import ThreadingWSGIServer
+        from concurrent.futures import ThreadPoolExecutor
+        from wsgiref.simple_server import WSGIServer
 
-        class Server(ThreadingWSGIServer):
+        from prometheus_client import REGISTRY, make_wsgi_app
+
+        pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="metrics-conn")
+        slots = threading.BoundedSemaphore(threads)
+
+        class Server(WSGIServer):
             address_family = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0][0]
 
+            def process_request(self, request: Any, client_address: Any) -> None:
+                if not slots.acquire(blocking=False):
+                    self.shutdown_request(request)
+                    return
+                pool.submit(self._serve_one, request, client_address)
+
+            def _serve_one(self, request: Any, client_address: Any) -> None:
+                try:
+                    self.finish_request(request, client_address)
+                except Exception:
+                    self.handle_error(request, client_address)
+                finally:
+                    self.shutdown_request(request)
+                    slots.release()
+
+            def handle_error(self, request: Any, client_address: Any) -> None:
+                pass  # a client that timed out or hung up: nothing to report, nothing to keep
+
         class QuietHandler(WSGIRequestHandler):
+            timeout = timeout_s  # socketserver sets it on each connection
+
             def log_message(self, format: str, *args: Any) -> None:
                 pass
 
+        self._pool = pool
+        # the serve loop polls for close() every 50 ms instead of socketserver's 0.5 s (a
+        # service's stop waited up to that long)
         self._server = make_server(host, port, make_wsgi_app(REGISTRY), Server, handler_class=QuietHandler)
         self._thread = threading.Thread(target=self._server.serve_forever, kwargs={"poll_interval": 0.05},
                                         name="metrics-endpoint", daemon=True)
@@ -168,6 +207,7 @@ class MetricsEndpoint:
         self._server.shutdown()
         self._server.server_close()
         self._thread.join(timeout=5)
+        self._pool.shutdown(wait=False, cancel_futures=True)
 
 
 def serve_metrics(port: int, host: str = "127.0.0.1") -> MetricsEndpoint | None:

@@ -181,9 +181,14 @@ class TaskNetClient:
         with self._lock:
             q = self._queriers.get(rid)
             if q is None:
-                q = self.session.declare_querier(keys.tasknet_proposals(rid), timeout=self.timeout_s, consolidation=_unconsolidated())
+                q = self.session.declare_querier(self._key(rid), timeout=self.timeout_s, consolidation=_unconsolidated())
                 self._queriers[rid] = q
             return q
+
+    def _key(self, rid: str) -> str:
+        """The client's own key under responder ``rid`` (the responder's fair share is per caller;
+        secured, the router admits only the caller's own, fleet/security/access_control.py)."""
+        return keys.tasknet_proposals(rid, self.client_id)
 
     def _cool(self, rid: str, seconds: float | None = None) -> None:
         with self._lock:
@@ -295,7 +300,7 @@ class TaskNetClient:
             if timeout_s is None:
                 replies = self._querier(rid).get(payload=frame)
             else:
-                replies = self.session.get(keys.tasknet_proposals(rid), payload=frame, timeout=float(timeout_s),
+                replies = self.session.get(self._key(rid), payload=frame, timeout=float(timeout_s),
                                            consolidation=_unconsolidated())
             reply = next(iter(replies), None)
         except Exception as e:  # ZError: querier undeclared as its responder left, session closing

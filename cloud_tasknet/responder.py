@@ -3,12 +3,14 @@ model's k most confident raw proposals (`fleet tasknet serve`, `python -m cloud_
 
 Data flow::
 
-    zenoh callback thread      bounded queue         `workers` dispatcher threads
-    query -> read payload ---> (query, bytes, t) ---> take what is queued (up to max_batch), and
-                                                      under concurrency wait batch_window_ms for more
-             full? reply busy                         decode + validate each (errors answered now)
-                                                      one batched model.propose_topk(images, k_max)
-                                                      reply each query with its own top-k
+    zenoh callback thread      fair queue            `workers` dispatcher threads
+    query -> read payload ---> one queue per caller -> take what is queued (up to max_batch, the
+             caller over its      round-robin          callers in turn), and under concurrency wait
+             share, or queue                           batch_window_ms for more
+             full? reply busy                          validate each (errors answered now)
+                                                       decode and run at most max_batch_pixels per
+                                                       batched model.propose_topk(images, k_max)
+                                                       reply each query with its own top-k
 
 Why this shape (docs/zenoh.md):
 - Callbacks of one queryable run one at a time (#one-callback-at-a-time), so the callback only enqueues;
@@ -19,6 +21,12 @@ Why this shape (docs/zenoh.md):
   token is declared only once the queryable and the workers are ready (#declarations-propagate).
 - Micro-batching: concurrent queries that arrive within a few ms share one model call, which
   raises aggregate throughput (benchmarks/bench_responder_throughput.py).
+- Fair share per caller (cloud_tasknet/admission.py): the caller is the id in the query's key,
+  which the router's access control binds to the caller's certificate when secured
+  (perception_common/transport/keys.py: ``tasknet_caller``). A flooding caller gets ``busy``
+  beyond its share; the others keep being served by the next batch. Memory stays bounded: the
+  waiting requests by count and bytes, the decoded images by ``max_batch_pixels``, and the heap's
+  free pages go back to the OS once the queue is idle after a large intake.
 
 Errors always travel as a wire ``ErrorReply`` in ``query.reply_err``; a successful answer is a
 ``ProposalsReply`` in ``query.reply``. Nothing a client sends can stop the responder.
@@ -27,7 +35,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import queue
 import sys
 import threading
 import time
@@ -36,18 +43,19 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from cloud_tasknet.admission import CLOSED, CallerShare, FairQueue, FloodLog
 from cloud_tasknet.inference import ProposalModel
 from perception_common.config import add_config_flags, check_types, config_from_args, require, require_valid, setting
-from perception_common.images import ImageError, ImageLimits, decode_image
+from perception_common.images import ImageError, ImageLimits, check_image, decode_image
 from perception_common.runtime import metrics
-from perception_common.runtime.malloc import tune_malloc
+from perception_common.runtime.malloc import release_free_memory, tune_malloc
 from perception_common.runtime.service_cli import add_service_flags, service_runtime
 from perception_common.runtime.signals import stop_on_signals
 from perception_common.transport import keys, wire
 from perception_common.transport.zenoh_config import open_client
 from perception_common.weights_path import resolve_weights
 
-__all__ = ["ResponderConfig", "ProposalModelLike", "MIN_IMAGE_SIDE", "ResponderStats", "Responder",
+__all__ = ["ResponderConfig", "ProposalModelLike", "MIN_IMAGE_SIDE", "ANONYMOUS", "TRIM_AFTER_BYTES", "ResponderStats", "Responder",
            "load_model", "serve", "register_serve", "main"]
 
 log = logging.getLogger("cloud_tasknet.responder")
@@ -69,6 +77,9 @@ class ResponderConfig:
     max_image_bytes: int = setting(8 * 1024 * 1024, "encoded image bytes above this get too_large")
     max_image_pixels: int = setting(4096 * 4096, "images whose header announces more get bad_image, before decoding (perception_common.images)")
     queue_size: int = setting(64, "waiting requests above this get busy")
+    max_queued_bytes: int = setting(64 * 1024 * 1024, "encoded bytes waiting above this get busy")
+    caller_share: float = setting(0.25, "most of queue_size and max_queued_bytes one caller may hold; over it that caller gets busy, the others keep the rest")
+    max_batch_pixels: int = setting(4 * 1024 * 1024, "decoded pixels in one model call at most (a larger image is a call of its own)")
     busy_retry_after_s: float = setting(0.5, "retry-after told with a queue-full busy (the client skips this responder that long)")
     max_queue_wait_ms: float = setting(10_000.0, "a request queued longer gets busy (its client has given up)")
     torch_threads: int | None = setting(None, "torch.set_num_threads; none leaves torch's default")
@@ -78,11 +89,13 @@ class ResponderConfig:
     def __post_init__(self) -> None:
         check_types(self)
         require_valid(self, "responder_id", lambda v: keys.check_id(v, "responder id"))
-        for name in ("workers", "max_batch", "max_k", "max_image_bytes", "max_image_pixels", "queue_size"):
+        for name in ("workers", "max_batch", "max_k", "max_image_bytes", "max_image_pixels", "queue_size",
+                     "max_queued_bytes", "max_batch_pixels"):
             require(self, name, getattr(self, name) >= 1, "must be >= 1")
         for name in ("batch_window_ms", "busy_retry_after_s", "connect_timeout_ms"):
             require(self, name, getattr(self, name) >= 0, "must be >= 0")
         require(self, "max_queue_wait_ms", self.max_queue_wait_ms > 0, "must be > 0")
+        require(self, "caller_share", 0 < self.caller_share <= 1, "must lie in (0, 1]")
         require(self, "torch_threads", self.torch_threads is None or self.torch_threads >= 1, "must be >= 1 or none")
 
 
@@ -102,12 +115,15 @@ class _Job:
     query: Any
     payload: bytes
     received: float
+    caller: str = ""
     request: wire.ProposalsRequest | None = None
+    pixels: int = 0  # as the image's header announces them
     image: np.ndarray | None = None
 
 
-_STOP = object()
 MIN_IMAGE_SIDE = 8  # the TaskNet's own minimum (cloud_tasknet.inference.check_image)
+ANONYMOUS = "(anonymous)"  # the one share of the queries whose key names no caller (plain mode only)
+TRIM_AFTER_BYTES = 32 * 1024 * 1024  # requests and decoded images handled since the last malloc_trim
 
 
 class ResponderStats:
@@ -119,11 +135,16 @@ class ResponderStats:
         self.errors: dict[str, int] = {}
         self.batches = 0
         self.batched_requests = 0
+        self.refused: dict[str, int] = {}  # busy by admission, per reason (cloud_tasknet/admission.py)
 
     def count_error(self, code: str) -> None:
         metrics.ERROR_REPLIES.labels("proposals", code).inc()
         with self._lock:
             self.errors[code] = self.errors.get(code, 0) + 1
+
+    def count_refusal(self, reason: str) -> None:
+        with self._lock:
+            self.refused[reason] = self.refused.get(reason, 0) + 1
 
     def count_batch(self, size: int) -> None:
         with self._lock:
@@ -137,7 +158,8 @@ class ResponderStats:
 
     def as_dict(self) -> dict:
         with self._lock:
-            return {"served": self.served, "errors": dict(self.errors), "batches": self.batches, "mean_batch": self.mean_batch}
+            return {"served": self.served, "errors": dict(self.errors), "batches": self.batches, "mean_batch": self.mean_batch,
+                    "refused": dict(self.refused)}
 
 
 class Responder:
@@ -153,7 +175,12 @@ class Responder:
         self.config = config
         self.key = keys.tasknet_proposals(config.responder_id)
         self.stats = ResponderStats()
-        self._queue: queue.Queue = queue.Queue(maxsize=config.queue_size)
+        share = config.caller_share
+        self._queue = FairQueue(CallerShare(config.queue_size, config.max_queued_bytes, max(1, int(config.queue_size * share)),
+                                            max(1, int(config.max_queued_bytes * share))))
+        self._floods = FloodLog(log, f"responder {config.responder_id}")
+        self._handled_lock = threading.Lock()
+        self._handled_bytes = 0  # since the last malloc_trim
         self._threads: list[threading.Thread] = []
         self._queryable = None
         self._token = None
@@ -169,9 +196,10 @@ class Responder:
             t = threading.Thread(target=self._dispatch_loop, name=f"tasknet-dispatch-{i}", daemon=True)
             t.start()
             self._threads.append(t)
-        self._queryable = self.session.declare_queryable(self.key, zenoh.handlers.Callback(self._on_query), complete=True)
+        self._queryable = self.session.declare_queryable(keys.tasknet_proposals_queryable(self.config.responder_id),
+                                                         zenoh.handlers.Callback(self._on_query), complete=True)
         self._token = self.session.liveliness().declare_token(keys.tasknet_presence(self.config.responder_id))
-        metrics.watch_queue("tasknet_requests", self._queue.qsize)
+        metrics.watch_queue("tasknet_requests", self._queue.qsize, self._queue.queued_bytes)
         log.info("responder %s ready on %s (%d workers, batch <= %d)", self.config.responder_id, self.key, self.config.workers, self.config.max_batch)
         return self
 
@@ -184,31 +212,13 @@ class Responder:
                 except Exception as e:  # the session may already be closed
                     log.debug("undeclare failed: %s", e)
         self._token = self._queryable = None
-        # What is still queued gets a clear answer now (not a timeout), which also makes room
-        # for the stop sentinels; the batches being computed finish and are answered.
-        self._drain_busy()
-        for _ in self._threads:
-            while True:
-                try:
-                    self._queue.put(_STOP, timeout=0.5)
-                    break
-                except queue.Full:  # a callback raced the undeclare
-                    self._drain_busy()
+        # What is still queued gets a clear answer now (not a timeout); a callback racing the
+        # undeclare is refused by the closed queue; the batches being computed finish and are answered.
+        for job in self._queue.close():
+            self._reply_error(job, "busy", "responder shutting down; try another responder")
         for t in self._threads:
             t.join(timeout=30)
         self._threads.clear()
-        self._drain_busy()
-
-    def _drain_busy(self) -> None:
-        while True:
-            try:
-                job = self._queue.get_nowait()
-            except queue.Empty:
-                return
-            if job is _STOP:  # keep sentinels for the dispatchers
-                self._queue.put_nowait(job)
-                return
-            self._reply_error(job, "busy", "responder shutting down; try another responder")
 
     def __enter__(self) -> Responder:
         return self.start()
@@ -221,17 +231,32 @@ class Responder:
         """Runs on Zenoh's callback thread: enqueue only, never compute (docs/zenoh.md#one-callback-at-a-time)."""
         try:
             payload = query.payload.to_bytes() if query.payload is not None else b""
-            job = _Job(query, payload, time.perf_counter())
+            job = _Job(query, payload, time.perf_counter(), keys.tasknet_caller(str(query.key_expr)) or ANONYMOUS)
             if not self._accepting:
                 self._reply_error(job, "busy", "responder shutting down; try another responder")
                 return
-            try:
-                self._queue.put_nowait(job)
-            except queue.Full:
-                self._reply_error(job, "busy", f"responder {self.config.responder_id} queue full ({self.config.queue_size} waiting)",
-                                  retry_after_s=self.config.busy_retry_after_s)
+            if len(payload) > _max_frame_bytes(self.config):  # refused before it takes any room
+                self._reply_error(job, "too_large", f"request of {len(payload)} bytes exceeds this responder's cap of "
+                                                    f"{self.config.max_image_bytes} image bytes")
+                return
+            refused = self._queue.offer(job.caller, job, len(payload))
+            if refused == "closed":
+                self._reply_error(job, "busy", "responder shutting down; try another responder")
+            elif refused is not None:
+                self._refuse(job, refused)
         except Exception:  # never let one query break the callback thread
             log.exception("query intake failed")
+
+    def _refuse(self, job: _Job, reason: str) -> None:
+        """Busy with retry-after for a caller over its share, or for a full queue; counted and logged (rate-limited)."""
+        s = self._queue.share
+        why = {"caller_requests": f"caller {job.caller} has its share of {s.caller_requests} requests waiting",
+               "caller_bytes": f"caller {job.caller} has its share of {s.caller_bytes} bytes waiting",
+               "queue_full": f"queue full ({self._queue.qsize()} waiting)",
+               "queue_bytes": f"queue full ({self._queue.queued_bytes()} bytes waiting)"}.get(reason, reason)
+        self.stats.count_refusal(reason)
+        self._floods.refused(job.caller, reason, why)
+        self._reply_error(job, "busy", f"responder {self.config.responder_id}: {why}", retry_after_s=self.config.busy_retry_after_s)
 
     def _reply_error(self, job: _Job, code: str, message: str, retry_after_s: float | None = None) -> None:
         self.stats.count_error(code)
@@ -246,8 +271,8 @@ class Responder:
     # -- dispatchers -----------------------------------------------------------------------
     def _dispatch_loop(self) -> None:
         while True:
-            first = self._queue.get()
-            if first is _STOP:
+            first = self._queue.take()
+            if first is CLOSED:
                 return
             batch = [first]
             stop_after = self._fill_batch(batch)
@@ -258,25 +283,42 @@ class Responder:
                 for job in batch:
                     if job.query is not None:
                         self._reply_error(job, "internal", f"{type(e).__name__}: {e}")
+            self._count_handled(batch)
+            del batch, first
+            self._trim_when_idle()
             if stop_after:
                 return
+
+    def _count_handled(self, batch: list[_Job]) -> None:
+        n = sum(len(job.payload) + job.pixels * 3 for job in batch)
+        with self._handled_lock:
+            self._handled_bytes += n
+
+    def _trim_when_idle(self) -> None:
+        """After a large intake and once nothing waits, hand the heap's free pages back to the OS:
+        the entry point keeps freed memory in the process (tune_malloc), so without this a flood
+        of large images would leave the responder at its peak RSS."""
+        with self._handled_lock:
+            if self._handled_bytes < TRIM_AFTER_BYTES or self._queue.qsize():
+                return
+            self._handled_bytes = 0
+        release_free_memory()
 
     def _fill_batch(self, batch: list) -> bool:
         """Drain up to max_batch - 1 more jobs. True if a stop sentinel was met (the dispatcher
         finishes this batch, then exits).
 
-        Jobs already queued are always taken. Waiting up to batch_window_ms for more happens
+        Jobs already queued are always taken, the callers in turn. Waiting up to batch_window_ms for more happens
         only when the previous batch held several requests (evidence of concurrent clients):
         a lone client pays no batching delay, concurrent ones fill batches."""
         window = self.config.batch_window_ms / 1000.0 if self._last_batch > 1 else 0.0
         deadline = time.perf_counter() + window
         while len(batch) < self.config.max_batch:
             remaining = deadline - time.perf_counter()
-            try:
-                job = self._queue.get_nowait() if remaining <= 0 else self._queue.get(timeout=remaining)
-            except queue.Empty:
+            job = self._queue.take(timeout=max(0.0, remaining))
+            if job is None:
                 break
-            if job is _STOP:
+            if job is CLOSED:
                 self._last_batch = len(batch)
                 return True
             batch.append(job)
@@ -284,7 +326,9 @@ class Responder:
         return False
 
     def _serve_batch(self, batch: list[_Job]) -> None:
-        ready: list[_Job] = []
+        """Validate the batch's requests, then decode and run them in model calls of at most
+        max_batch_pixels (a larger image alone), each call's images freed once answered."""
+        valid: list[_Job] = []
         now = time.perf_counter()
         for job in batch:
             if (now - job.received) * 1000.0 > self.config.max_queue_wait_ms:
@@ -292,11 +336,36 @@ class Responder:
                 job.query = None
                 continue
             try:
-                self._prepare(job)
+                _parse(job, self.config)
+                valid.append(job)
+            except _BadInput as e:
+                self._reply_error(job, e.code, str(e))
+                job.query = None
+        call: list[_Job] = []
+        for job in valid:
+            if call and sum(j.pixels for j in call) + job.pixels > self.config.max_batch_pixels:
+                self._decode_and_run(call)
+                call = []
+            call.append(job)
+        if call:
+            self._decode_and_run(call)
+
+    def _decode_and_run(self, jobs: list[_Job]) -> None:
+        ready: list[_Job] = []
+        for job in jobs:
+            try:
+                _decode(job, self.config)
                 ready.append(job)
             except _BadInput as e:
                 self._reply_error(job, e.code, str(e))
                 job.query = None
+        try:
+            self._run_ready(ready)
+        finally:
+            for job in jobs:
+                job.image = None
+
+    def _run_ready(self, ready: list[_Job]) -> None:
         if not ready:
             return
         t0 = time.perf_counter()
@@ -304,7 +373,10 @@ class Responder:
             outputs = self._run_model(ready)
         except Exception as e:
             if len(ready) == 1:
-                raise
+                log.exception("request failed")
+                self._reply_error(ready[0], "internal", f"{type(e).__name__}: {e}")
+                ready[0].query = None
+                return
             # One bad input must not fail its batch-mates: answer each on its own.
             log.warning("batch of %d failed (%s); retrying one by one", len(ready), e)
             for job in ready:
@@ -351,35 +423,51 @@ class Responder:
             )
             metrics.REQUEST_SECONDS.labels("proposals").observe(reply.server_ms / 1000.0)
             try:
-                job.query.reply(self.key, wire.encode(reply))
+                # the query's own key: the caller's under this responder (or the bare one)
+                job.query.reply(job.query.key_expr, wire.encode(reply))
             except Exception as e:
                 log.warning("reply to %s failed: %s", req.request_id, e)
             finally:
                 _drop(job.query)
                 job.query = None
 
-    def _prepare(self, job: _Job) -> None:
-        """Frame -> validated request and decoded image, or _BadInput with a clear message."""
-        cfg = self.config
-        if len(job.payload) > cfg.max_image_bytes + wire.MAX_HEADER_BYTES + 16:
-            raise _BadInput("too_large", f"request of {len(job.payload)} bytes exceeds this responder's cap of {cfg.max_image_bytes} image bytes")
-        try:
-            req = wire.decode(job.payload, expect=wire.ProposalsRequest)
-        except wire.WireError as e:
-            raise _BadInput(e.code, f"bad request frame: {e}") from None
-        job.request = req
-        if not 1 <= req.k <= cfg.max_k:
-            raise _BadInput("bad_k", f"k must be in [1, {cfg.max_k}], got {req.k}")
-        if len(req.image) > cfg.max_image_bytes:
-            raise _BadInput("too_large", f"image of {len(req.image)} bytes exceeds this responder's cap of {cfg.max_image_bytes}")
-        # The one safe decoder: byte cap, format and pixel cap from the header before decoding.
-        try:
-            image = decode_image(req.image, ImageLimits(cfg.max_image_bytes, cfg.max_image_pixels))
-        except ImageError as e:
-            raise _BadInput(e.code, f"request image: {e}") from None
-        if image.shape[0] < MIN_IMAGE_SIDE or image.shape[1] < MIN_IMAGE_SIDE:
-            raise _BadInput("bad_image", f"image of {image.shape[1]}x{image.shape[0]} pixels is smaller than {MIN_IMAGE_SIDE}x{MIN_IMAGE_SIDE}")
-        job.image = image
+
+def _parse(job: _Job, cfg: ResponderConfig) -> None:
+    """Frame -> validated request and the pixels its image's header announces (nothing
+    decoded yet), or _BadInput with a clear message."""
+    if len(job.payload) > _max_frame_bytes(cfg):
+        raise _BadInput("too_large", f"request of {len(job.payload)} bytes exceeds this responder's cap of {cfg.max_image_bytes} image bytes")
+    try:
+        req = wire.decode(job.payload, expect=wire.ProposalsRequest)
+    except wire.WireError as e:
+        raise _BadInput(e.code, f"bad request frame: {e}") from None
+    job.request = req
+    if not 1 <= req.k <= cfg.max_k:
+        raise _BadInput("bad_k", f"k must be in [1, {cfg.max_k}], got {req.k}")
+    if len(req.image) > cfg.max_image_bytes:
+        raise _BadInput("too_large", f"image of {len(req.image)} bytes exceeds this responder's cap of {cfg.max_image_bytes}")
+    try:
+        _fmt, width, height = check_image(req.image, ImageLimits(cfg.max_image_bytes, cfg.max_image_pixels))
+    except ImageError as e:
+        raise _BadInput(e.code, f"request image: {e}") from None
+    if min(width, height) < MIN_IMAGE_SIDE:
+        raise _BadInput("bad_image", f"image of {width}x{height} pixels is smaller than {MIN_IMAGE_SIDE}x{MIN_IMAGE_SIDE}")
+    job.pixels = width * height
+
+
+def _decode(job: _Job, cfg: ResponderConfig) -> None:
+    """The request's image, decoded, or _BadInput with a clear message."""
+    assert job.request is not None
+    # The one safe decoder: byte cap, format and pixel cap from the header before decoding.
+    try:
+        image = decode_image(job.request.image, ImageLimits(cfg.max_image_bytes, cfg.max_image_pixels))
+    except ImageError as e:
+        raise _BadInput(e.code, f"request image: {e}") from None
+    job.image = image
+
+
+def _max_frame_bytes(cfg: ResponderConfig) -> int:
+    return cfg.max_image_bytes + wire.MAX_HEADER_BYTES + 16
 
 
 def _drop(query: Any) -> None:

@@ -50,14 +50,14 @@ class Rogue:
 
     def __init__(self, session, rid: str = "a-rogue", replies=BAD_REPLIES):
         self.asked, self.replies = 0, replies
-        self.key = keys.tasknet_proposals(rid)
-        self.qa = session.declare_queryable(self.key, zenoh.handlers.Callback(self._on_query), complete=True)
+        self.qa = session.declare_queryable(keys.tasknet_proposals_queryable(rid), zenoh.handlers.Callback(self._on_query),
+                                            complete=True)
         self.token = session.liveliness().declare_token(keys.tasknet_presence(rid))
 
     def _on_query(self, q) -> None:
         try:
             req = wire.decode(q.payload.to_bytes(), wire.ProposalsRequest)
-            q.reply(self.key, self.replies[self.asked % len(self.replies)](req.request_id))
+            q.reply(q.key_expr, self.replies[self.asked % len(self.replies)](req.request_id))
             self.asked += 1
         finally:
             q.drop()
@@ -117,7 +117,7 @@ class _InProcessTaskNet:
     def __init__(self, answers):
         self.answers, self.i = answers, 0
 
-    def propose(self, image, k):
+    def propose(self, image, k, deadline_s=None):
         a = self.answers[self.i % len(self.answers)]
         self.i += 1
         if isinstance(a, Exception):

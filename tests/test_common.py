@@ -84,6 +84,11 @@ def test_validate_sample_rejects(boxes_, labels, msg):
 
 def test_keys_reject_injection_and_parse_back():
     assert keys.tasknet_proposals("r1") == "fleet/tasknet/r1/proposals"
+    assert keys.tasknet_proposals("r1", "bot-7") == "fleet/tasknet/r1/proposals/bot-7"
+    assert keys.tasknet_proposals_queryable("r1") == "fleet/tasknet/r1/proposals/**"
+    assert keys.tasknet_caller("fleet/tasknet/r1/proposals/bot-7") == "bot-7"
+    assert [keys.tasknet_caller(k) for k in ("fleet/tasknet/r1/proposals", "fleet/tasknet/r1/proposals/*",
+                                             "fleet/robot/r1/proposals/x", "fleet/tasknet/r1/proposals/a/b")] == [None] * 4
     assert keys.robot_from_key(keys.detections("robot_7")) == "robot_7"
     assert keys.robot_from_key(keys.robot_presence("robot_7")) == "robot_7"
     for bad in ["a/b", "*", "$x", "", "@admin", "x" * 65]:

@@ -327,16 +327,19 @@ def test_hijacking_another_robots_upload_is_refused(secure_fleet, secure_session
 # ------------------------------------------------------------------------------ attack 5
 def test_only_responders_serve_proposals(secure_fleet, secure_session):
     """A robot cannot declare a proposals queryable or a TaskNet presence token; a responder
-    only its own."""
+    only its own. A robot queries a responder only on its own caller key (the responder's fair
+    share is per caller): not as another robot, not anonymously."""
     asked = []
     x = secure_session("robot", "x")
-    x.declare_queryable(keys.tasknet_proposals("evil"), lambda q: asked.append(1) or q.reply(q.key_expr, b"nan"), complete=True)
-    x.declare_queryable(keys.ALL_TASKNET_PROPOSALS, lambda q: asked.append(1) or q.reply(q.key_expr, b"nan"), complete=True)
+    x.declare_queryable(keys.tasknet_proposals_queryable("evil"), lambda q: asked.append(1) or q.reply(q.key_expr, b"nan"), complete=True)
+    x.declare_queryable(keys.ALL_TASKNET_QUERYABLES, lambda q: asked.append(1) or q.reply(q.key_expr, b"nan"), complete=True)
     tokens = [x.liveliness().declare_token(keys.tasknet_presence("evil"))]
     resp = secure_session("responder", "oracle-0")
-    resp.declare_queryable(keys.tasknet_proposals("impostor"), lambda q: asked.append(2), complete=True)
+    resp.declare_queryable(keys.tasknet_proposals_queryable("impostor"), lambda q: asked.append(2), complete=True)
     tokens.append(resp.liveliness().declare_token(keys.tasknet_presence("impostor")))
-    resp.declare_queryable(keys.tasknet_proposals("oracle-0"), lambda q: q.reply(q.key_expr, b"real"), complete=True)
+    callers = []
+    resp.declare_queryable(keys.tasknet_proposals_queryable("oracle-0"),
+                           lambda q: callers.append(keys.tasknet_caller(str(q.key_expr))) or q.reply(q.key_expr, b"real"), complete=True)
     tokens.append(resp.liveliness().declare_token(keys.tasknet_presence("oracle-0")))
     y = secure_session("robot", "y")
     router_round_trip(x, keys.TASKNET_PRESENCE_PATTERN)  # the router has handled x's declarations
@@ -348,9 +351,11 @@ def test_only_responders_serve_proposals(secure_fleet, secure_session):
     # once oracle-0's token is seen, the router has also handled what the responder declared before it
     assert wait_for(responders_once_oracle_seen, 10.0) == {"oracle-0"}
     for rid in ("evil", "impostor"):
-        assert list(y.get(keys.tasknet_proposals(rid), payload=b"img", timeout=2.0)) == []
-    assert [r.ok.payload.to_bytes() for r in y.get(keys.tasknet_proposals("oracle-0"), payload=b"img", timeout=2.0)] == [b"real"]
-    assert asked == []
+        assert list(y.get(keys.tasknet_proposals(rid, "y"), payload=b"img", timeout=2.0)) == []
+    assert [r.ok.payload.to_bytes() for r in y.get(keys.tasknet_proposals("oracle-0", "y"), payload=b"img", timeout=2.0)] == [b"real"]
+    for posing in (keys.tasknet_proposals("oracle-0", "x"), keys.tasknet_proposals("oracle-0"), keys.ALL_TASKNET_QUERYABLES):
+        assert list(y.get(posing, payload=b"img", timeout=2.0)) == [], posing
+    assert asked == [] and callers == ["y"]
     client = TaskNetClient(y, timeout_s=2.0, client_id="y")
     try:
         assert _wait(lambda: client.responders() == ["oracle-0"], 5.0), client.responders()
@@ -370,7 +375,7 @@ def test_only_workers_announce_champions(secure_fleet, secure_session):
     for key in (keys.ALL_DETECTIONS, keys.ALL_JOB_STATUS):
         obs.declare_subscriber(key, lambda s: controls.append(str(s.key_expr)))
     resp = secure_session("responder", "oracle-0")
-    resp.declare_queryable(keys.tasknet_proposals("oracle-0"), lambda q: q.reply(q.key_expr, b"ok"), complete=True)
+    resp.declare_queryable(keys.tasknet_proposals_queryable("oracle-0"), lambda q: q.reply(q.key_expr, b"ok"), complete=True)
     token = resp.liveliness().declare_token(keys.tasknet_presence("oracle-0"))
     worker = secure_session("worker", "w1")
     router_round_trip(obs, keys.ALL_PRESENCE)  # the observer's subscriptions are at the router
@@ -393,7 +398,7 @@ def test_only_workers_announce_champions(secure_fleet, secure_session):
         announce(s, 3)
         put_control(s, keys.job_status("y"), wire.encode(wire.JobStatus("y", 1, "queued")))
         announce(resp, 4)
-        assert _wait(lambda: [r for r in worker.get(keys.tasknet_proposals("oracle-0"), payload=b"img", timeout=2.0) if r.ok])
+        assert _wait(lambda: [r for r in worker.get(keys.tasknet_proposals("oracle-0", "w1"), payload=b"img", timeout=2.0) if r.ok])
         s = secure_session("observer", "probe")
         announce(s, 5)
         router_round_trip(s, keys.ALL_PRESENCE)

@@ -11,9 +11,9 @@ put (a declared publisher also egress declare_subscriber)).
 
 | role | may |
 |---|---|
-| robot <r> | put detections, health of r; subscribe to r's champion and job status; query r's onboard, jobs, adapter fetch and versions; liveliness token of r; see the orchestrator's presence; TaskNet client (query any responder's proposals, see responders' presence) |
+| robot <r> | put detections, health of r; subscribe to r's champion and job status; query r's onboard, jobs, adapter fetch and versions; liveliness token of r; see the orchestrator's presence; TaskNet client (query any responder's proposals on r's own key, see responders' presence) |
 | orchestrator | declare the onboard, jobs, adapter fetch and versions queryables of all robots; put job status; its presence token |
-| worker <w> | put job status and champion announcements of any robot; w's presence token; TaskNet client |
+| worker <w> | put job status and champion announcements of any robot; w's presence token; TaskNet client (on w's own key) |
 | responder <x> | declare x's proposals queryable; x's presence token |
 | observer | subscribe to job status, detections, health, champions; watch presence |
 | router <x> | everything under fleet/**, both ways: another router of the mesh (`fleet router --connect`) |
@@ -102,8 +102,13 @@ def _router_link() -> list[dict]:
     return [_rule("mesh", ROUTER_LINK_MESSAGES, BOTH, [f"{keys.ROOT}/**"])]
 
 
-def _tasknet_client() -> list[dict]:
-    return _querier([keys.ALL_TASKNET_PROPOSALS]) + \
+def _tasknet_client(caller: str) -> list[dict]:
+    """Query any responder, but only on the caller's own key under it (the responder shares its
+    work out per caller by that key, so one identity cannot pose as another); see the
+    responders' queryables (declared on ``.../proposals/**``) and their presence."""
+    own = [f"{keys.ROOT}/tasknet/*/proposals/{keys.check_id(caller, 'caller id')}"]
+    return [_rule("query", ["query"], IN, own), _rule("reply", ["reply"], OUT, own),
+            _rule("see-queryables", ["declare_queryable"], OUT, [keys.ALL_TASKNET_QUERYABLES])] + \
         _presence_watcher([keys.TASKNET_PRESENCE_PATTERN])
 
 
@@ -124,7 +129,7 @@ def _role_rules(ref: IdentityRef) -> list[dict]:
                 + _querier([keys.onboard(r), keys.jobs(r), keys.adapter_fetch(r), keys.adapter_versions(r)])
                 + _presence_token([keys.robot_presence(r)])
                 + _presence_watcher([keys.ORCHESTRATOR_PRESENCE])  # wait for it before onboarding
-                + _tasknet_client())
+                + _tasknet_client(r))
     if ref.role == "orchestrator":
         return (_queryable([keys.ALL_ONBOARD, keys.ALL_JOBS, keys.ALL_ADAPTER_FETCH, keys.ALL_ADAPTER_VERSIONS])
                 + _publisher([keys.ALL_JOB_STATUS])
@@ -132,9 +137,9 @@ def _role_rules(ref: IdentityRef) -> list[dict]:
     if ref.role == "worker":
         return (_publisher([keys.ALL_JOB_STATUS, keys.ALL_ADAPTER_CHAMPION])
                 + _presence_token([keys.worker_presence(r)])
-                + _tasknet_client())
+                + _tasknet_client(r))
     if ref.role == "responder":
-        return _queryable([keys.tasknet_proposals(r)]) + _presence_token([keys.tasknet_presence(r)])
+        return _queryable([keys.tasknet_proposals_queryable(r)]) + _presence_token([keys.tasknet_presence(r)])
     if ref.role == "observer":
         return (_subscriber([keys.ALL_JOB_STATUS, keys.ALL_DETECTIONS, keys.ALL_HEALTH, keys.ALL_ADAPTER_CHAMPION])
                 + _presence_watcher([keys.ALL_PRESENCE]))

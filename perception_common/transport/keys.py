@@ -7,7 +7,7 @@ restricted to ``[A-Za-z0-9_-]`` so they can never inject ``/``, ``*`` or ``$`` i
 
 | key | kind | who declares it |
 |---|---|---|
-| fleet/tasknet/<responder>/proposals | queryable: encoded image + k -> proposals | cloud_tasknet responder |
+| fleet/tasknet/<responder>/proposals/<caller> | queryable: encoded image + k -> proposals (declared as .../proposals/**) | cloud_tasknet responder |
 | fleet/presence/tasknet/<responder> | liveliness token | cloud_tasknet responder |
 | fleet/presence/robot/<robot> | liveliness token | robot agent |
 | fleet/presence/orchestrator | liveliness token | orchestrator |
@@ -25,11 +25,11 @@ from __future__ import annotations
 
 import re
 
-__all__ = ["ROOT", "check_id", "tasknet_proposals", "tasknet_presence", "TASKNET_PRESENCE_PATTERN",
+__all__ = ["ROOT", "check_id", "tasknet_proposals", "tasknet_proposals_queryable", "tasknet_caller", "tasknet_presence", "TASKNET_PRESENCE_PATTERN",
            "responder_from_presence", "robot_presence", "ROBOT_PRESENCE_PATTERN", "ORCHESTRATOR_PRESENCE",
            "worker_presence", "WORKER_PRESENCE_PATTERN", "robot_from_key", "ALL_ONBOARD", "ALL_JOBS",
            "ALL_ADAPTER_FETCH", "ALL_ADAPTER_VERSIONS", "ALL_JOB_STATUS", "ALL_ADAPTER_CHAMPION",
-           "ALL_DETECTIONS", "ALL_HEALTH", "ALL_TASKNET_PROPOSALS", "ALL_PRESENCE"]
+           "ALL_DETECTIONS", "ALL_HEALTH", "ALL_TASKNET_QUERYABLES", "ALL_PRESENCE"]
 
 ROOT = "fleet"
 _ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
@@ -42,8 +42,25 @@ def check_id(value: str, what: str = "id") -> str:
 
 
 # TaskNet responders
-def tasknet_proposals(responder: str) -> str:
-    return f"{ROOT}/tasknet/{check_id(responder, 'responder id')}/proposals"
+def tasknet_proposals(responder: str, caller: str | None = None) -> str:
+    """A responder's proposals key; with ``caller`` (a robot or worker id), that caller's own key
+    under it. The router lets each identity query only its own (fleet/security/access_control.py),
+    so in secured mode the key tells the responder who is asking (its fair share per caller)."""
+    key = f"{ROOT}/tasknet/{check_id(responder, 'responder id')}/proposals"
+    return key if caller is None else f"{key}/{check_id(caller, 'caller id')}"
+
+
+def tasknet_proposals_queryable(responder: str) -> str:
+    """What a responder declares: its proposals key and every caller's under it."""
+    return f"{tasknet_proposals(responder)}/**"
+
+
+def tasknet_caller(key: str) -> str | None:
+    """The caller id a proposals key names, or None (a bare key, a wildcard, anything else)."""
+    parts = key.split("/")
+    if len(parts) == 5 and parts[0] == ROOT and parts[1] == "tasknet" and parts[3] == "proposals" and _ID.match(parts[4]):
+        return parts[4]
+    return None
 
 
 def tasknet_presence(responder: str) -> str:
@@ -117,5 +134,5 @@ ALL_JOB_STATUS = f"{ROOT}/robot/*/job/status"
 ALL_ADAPTER_CHAMPION = f"{ROOT}/robot/*/adapter/champion"
 ALL_DETECTIONS = f"{ROOT}/robot/*/detections"
 ALL_HEALTH = f"{ROOT}/robot/*/health"
-ALL_TASKNET_PROPOSALS = f"{ROOT}/tasknet/*/proposals"
+ALL_TASKNET_QUERYABLES = f"{ROOT}/tasknet/*/proposals/**"
 ALL_PRESENCE = f"{ROOT}/presence/**"

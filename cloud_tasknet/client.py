@@ -54,7 +54,8 @@ def _unconsolidated() -> Any:
 
 class TaskNetError(wire.CodedError, RuntimeError):
     """A proposals request that failed. ``code``: the responder's ErrorReply code, or
-    ``timeout`` / ``no_reply`` / ``bad_reply`` / ``no_responder`` on the client side."""
+    ``timeout`` / ``no_reply`` / ``bad_reply`` / ``no_responder`` / ``deadline`` (the caller's
+    deadline passed first) on the client side."""
 
     def __init__(self, code: str, message: str, responder_id: str | None = None,
                  retry_after_s: float | None = None) -> None:
@@ -213,44 +214,61 @@ class TaskNetClient:
             raise ValueError(f"could not {self.image_format}-encode the image")
         return buf.tobytes()
 
-    def propose(self, image: np.ndarray | bytes, k: int, timeout_s: float | None = None) -> tuple[np.ndarray, ProposalsMeta]:
+    def propose(self, image: np.ndarray | bytes, k: int, timeout_s: float | None = None,
+                deadline_s: float | None = None) -> tuple[np.ndarray, ProposalsMeta]:
         """The k most confident proposals of one image from some live responder.
 
-        image: BGR uint8 [H, W, 3] or encoded JPEG/PNG bytes. Returns (float32 [n, 7] with
-        n = min(k, the model's proposals), ProposalsMeta). Raises NoResponderError if none is
-        announced, TaskNetError (``.code``) if the request is refused or every responder tried
-        failed."""
+        image: BGR uint8 [H, W, 3] or encoded JPEG/PNG bytes. ``timeout_s``: each responder's
+        (None: the client's). ``deadline_s``: the whole call, every responder tried and busy
+        wait included, ends within it (a robot's frame that cannot wait longer), else
+        TaskNetError ``deadline``. Returns (float32 [n, 7] with n = min(k, the model's
+        proposals), ProposalsMeta). Raises NoResponderError if none is announced, TaskNetError
+        (``.code``) if the request is refused or every responder tried failed."""
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
             raise ValueError(f"k must be a positive int, got {k!r}")
+        end = None if deadline_s is None else time.monotonic() + float(deadline_s)
         request_id = uuid.uuid4().hex[:16]
         try:
             frame = wire.encode(wire.ProposalsRequest(image=self.encode_image(image), k=int(k), request_id=request_id, client_id=self.client_id))
         except wire.WireError as e:  # e.g. an image over one Zenoh message: it would vanish silently
             raise TaskNetError(e.code, str(e)) from None
-        deadline = time.monotonic() + self.busy_wait_s
+        busy_until = time.monotonic() + self.busy_wait_s
+        if end is not None:
+            busy_until = min(busy_until, end)
         for _ in range(BUSY_ROUNDS):
             try:
-                return self._propose_once(frame, request_id, timeout_s)
+                return self._propose_once(frame, request_id, timeout_s, end)
             except TaskNetError as e:
                 wait = e.retry_after_s
-                if e.code != "busy" or wait is None or time.monotonic() + wait > deadline:
+                if e.code != "busy" or wait is None or time.monotonic() + wait > busy_until:
                     raise
                 time.sleep(wait)
         raise TaskNetError("busy", f"every responder still busy after {BUSY_ROUNDS} waits")
 
-    def _propose_once(self, frame: bytes, request_id: str, timeout_s: float | None) -> tuple[np.ndarray, ProposalsMeta]:
-        """One pass over the candidate responders. A TaskNetError ``busy`` raised when every one
-        tried refused busy carries the shortest retry-after they gave."""
+    def _propose_once(self, frame: bytes, request_id: str, timeout_s: float | None,
+                      end: float | None = None) -> tuple[np.ndarray, ProposalsMeta]:
+        """One pass over the candidate responders, each asked within what is left before ``end``
+        (monotonic; None: no deadline). A TaskNetError ``busy`` raised when every one tried
+        refused busy carries the shortest retry-after they gave."""
         candidates = self._candidates()
         if self.max_attempts is not None:
             candidates = candidates[: max(1, self.max_attempts)]
         failures: list[str] = []
         last_code = "no_reply"
         busy_after: list[float | None] = []
+        cut_short = False  # the last responder asked had only what was left before the deadline
         for attempt, rid in enumerate(candidates, start=1):
+            ask_timeout = timeout_s
+            if end is not None:
+                left = end - time.monotonic()
+                if left <= 0:
+                    raise TaskNetError("deadline", f"no answer before the deadline ({attempt - 1} responder(s) tried): "
+                                       + "; ".join(failures))
+                cut_short = timeout_s is None or left <= timeout_s
+                ask_timeout = left if cut_short else timeout_s
             t0 = time.perf_counter()
             try:
-                result = self._ask(rid, frame, timeout_s)
+                result = self._ask(rid, frame, ask_timeout)
             except TaskNetError as e:
                 if e.code not in RETRYABLE:
                     raise
@@ -279,6 +297,9 @@ class TaskNetClient:
                 attempts=attempt,
             )
             return result.proposals, meta
+        # the last try timed out (Zenoh's own error reply) on the time the deadline had left it
+        if cut_short and end is not None and (last_code == "timeout" or (last_code == "no_reply" and time.monotonic() >= end - 0.01)):
+            raise TaskNetError("deadline", f"no answer before the deadline ({len(candidates)} tried): " + "; ".join(failures))
         all_busy = len(busy_after) == len(candidates) and None not in busy_after
         raise TaskNetError("busy" if all_busy else last_code,
                            f"no responder answered ({len(candidates)} tried): " + "; ".join(failures),

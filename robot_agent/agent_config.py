@@ -27,6 +27,9 @@ class AgentConfig:
     k: int = setting(30, "TaskNet proposals per frame (the adapter was trained with this k)")
     cache_dir: str = setting("fleet-data/agents", "last good adapter: <cache_dir>/<robot>/")
     tasknet_timeout_s: float = setting(5.0, "per frame: wait this long for the TaskNet's proposals")
+    tasknet_deadline_s: float | None = setting(
+        None, "per frame: an answer not in by then and the frame goes out no-TaskNet (\"deadline\"); "
+              "none: 3/4 of the frame period (1/fps), at least 0.1 s, else tasknet_timeout_s; never above tasknet_timeout_s")
     tasknet_startup_wait_s: float = setting(2.0, "once, at start: wait this long for a first TaskNet responder")
     tasknet_discovery_wait_s: float = setting(0.0, 'per frame, with no responder announced (0: mark it "no TaskNet" at once)')
     tasknet_threshold: float = setting(0.75, "paper's rho_c for the TaskNet baseline")
@@ -66,6 +69,7 @@ class AgentConfig:
         for name in ("tasknet_threshold", "r2snet_threshold", "nms_iou"):
             require(self, name, 0.0 <= getattr(self, name) <= 1.0, "must lie in [0, 1]")
         require(self, "tasknet_timeout_s", self.tasknet_timeout_s > 0, "must be > 0")
+        require(self, "tasknet_deadline_s", self.tasknet_deadline_s is None or self.tasknet_deadline_s > 0, "must be > 0 or none")
         for name in ("tasknet_startup_wait_s", "tasknet_discovery_wait_s", "wait_champion_s",
                      "connect_timeout_ms", "examples", "onboard_seed"):
             require(self, name, getattr(self, name) >= 0, "must be >= 0")
@@ -81,3 +85,12 @@ class AgentConfig:
         if self.ros_topic:
             require_valid(self, "ros_topic", check_topic)
 
+    def tasknet_deadline(self) -> float:
+        """Seconds a frame waits for the TaskNet at most. Tied to the frame period, with room
+        left in it for refining and publishing, so a cloud that answers late (or not at all: a
+        link down, a flooded responder) costs frames their TaskNet answer, never the frame rate."""
+        if self.tasknet_deadline_s is not None:
+            return min(self.tasknet_deadline_s, self.tasknet_timeout_s)
+        if self.fps:
+            return min(max(0.75 / self.fps, 0.1), self.tasknet_timeout_s)
+        return self.tasknet_timeout_s

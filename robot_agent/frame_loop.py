@@ -54,6 +54,7 @@ class FrameLoop:
         self.current: Installed | None = None
         self._det_pub = None
         self._last_tasknet_error: str | None = None  # the running outage's cause (logged once)
+        self._tasknet_deadline_s = config.tasknet_deadline()
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, session: Any) -> None:
@@ -114,9 +115,11 @@ class FrameLoop:
     def _tasknet_proposals(self, frame: Frame) -> tuple[np.ndarray | None, str | None]:
         """(the TaskNet's proposals float32 [n, 7], None) for this frame, or (None, a short code)
         when there is no answer or it is unusable (wrong shape, NaN, out of range: a rogue
-        responder); an outage is logged once, not per frame."""
+        responder); an outage is logged once, not per frame. The query is the frame's own and
+        ends at its deadline (``deadline`` when the answer is late): one query in flight at most,
+        none left waiting behind the frame."""
         try:
-            proposals, _meta = self.tasknet.propose(frame.image, self.config.k)
+            proposals, _meta = self.tasknet.propose(frame.image, self.config.k, deadline_s=self._tasknet_deadline_s)
             return check_proposals(proposals, "TaskNet reply"), None
         except Exception as e:
             code = str(getattr(e, "code", None) or ("bad_reply" if isinstance(e, ValueError) else "error"))[:64]

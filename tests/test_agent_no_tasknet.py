@@ -77,6 +77,48 @@ def test_frames_keep_coming_marked_no_tasknet_without_a_responder(tmp_path, open
         sub.undeclare()
 
 
+class StalledResponder:
+    """Announces itself and takes every query, answering none (a responder behind a link that
+    went down, or one lost in a flood): each query it got is held until ``close``."""
+
+    def __init__(self, session, rid: str = "stalled"):
+        self.held: list = []
+        # the responder's key and every caller's under it (keys.tasknet_proposals_queryable)
+        self.qa = session.declare_queryable(f"{keys.tasknet_proposals(rid)}/**", self.held.append, complete=True)
+        self.token = session.liveliness().declare_token(keys.tasknet_presence(rid))
+
+    def close(self) -> None:
+        self.token.undeclare()
+        self.qa.undeclare()
+        for q in self.held:
+            q.drop()
+
+
+def test_a_frame_goes_out_at_its_deadline_when_the_cloud_does_not_answer(tmp_path, open_session, no_champion_yet):
+    """The frames' TaskNet deadline is tied to the frame rate (3/4 of a 5 fps period here), not
+    to the 5 s TaskNet timeout: with a responder that never answers, each frame goes out no-TaskNet,
+    marked "deadline", after one query of its own (none retried, none left piling up)."""
+    no_champion_yet("stall-bot")
+    stalled = StalledResponder(open_session())
+    got: list[wire.Detections] = []
+    watcher = open_session()
+    sub = watcher.declare_subscriber(keys.detections("stall-bot"), lambda s: got.append(wire.decode(s.payload.to_bytes(), wire.Detections)))
+    cfg = AgentConfig(robot_id="stall-bot", k=5, cache_dir=str(tmp_path / "cache"), tasknet_timeout_s=5.0, fps=5.0,
+                      tasknet_startup_wait_s=5.0, health_interval_s=0.5)
+    source = _frames(4)
+    source.fps = cfg.fps
+    agent = Agent(cfg, open_session(), source).start()
+    try:
+        agent.run()
+        assert _until(lambda: len(got) == 4), len(got)
+        assert all(d.mode == "none" and d.tasknet_error == "deadline" for d in got), [(d.mode, d.tasknet_error) for d in got]
+        assert len(stalled.held) == 4  # one query per frame
+    finally:
+        agent.stop()
+        sub.undeclare()
+        stalled.close()
+
+
 def test_detections_carry_the_no_tasknet_mark_on_the_wire():
     d = wire.Detections("r1", 3, "sim:3", "none", 80, 60, 1.5, tasknet_error="no_responder")
     assert wire.decode(wire.encode(d)).tasknet_error == "no_responder"

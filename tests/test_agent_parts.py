@@ -32,7 +32,7 @@ class _TaskNet:
     def __init__(self, slot, offer_at: int):
         self.slot, self.offer_at, self.calls = slot, offer_at, 0
 
-    def propose(self, image, k):
+    def propose(self, image, k, deadline_s=None):
         if self.calls == self.offer_at:
             assert self.slot.offer(Installed(1, "ab" * 32, _Refiner()))
         self.calls += 1

@@ -53,7 +53,7 @@ def _wait(cond, timeout_s: float = 15.0) -> bool:
 
 
 class _NoTaskNet:
-    def propose(self, image, k):
+    def propose(self, image, k, deadline_s=None):
         raise RuntimeError("no TaskNet in this test")
 
     def close(self):

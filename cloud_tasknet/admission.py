@@ -1,9 +1,9 @@
 """The TaskNet responder's waiting requests, shared out per caller (cloud_tasknet/responder.py).
 
 One queue per caller identity (the caller named in the proposals key,
-perception_common/transport/keys.py: ``tasknet_caller``), taken round-robin, so a request of a
-robot that asks once per frame is served by the next batch however many requests a flooding
-caller has waiting. What one caller may hold is bounded (``CallerShare``: requests and encoded
+perception_common/transport/keys.py: ``tasknet_caller``), taken round-robin, and one caller fills at most its share of a batch, so a request of a robot that
+asks once per frame is served by the next (small) batch however many requests a flooding caller
+has waiting. What one caller may hold is bounded (``CallerShare``: requests and encoded
 bytes); over it the caller gets ``busy``, the others do not. The whole queue is bounded too,
 except that a caller with nothing waiting is still admitted up to twice the bounds, so that
 several floods together cannot refuse a well-behaved robot while memory stays bounded.
@@ -107,18 +107,21 @@ class FairQueue:
             self._cond.notify()
             return None
 
-    def take(self, timeout: float | None = None) -> Any:
-        """The next item; None after ``timeout`` s (0: do not wait) with nothing waiting;
+    def take(self, timeout: float | None = None, skip: frozenset[str] | set[str] = frozenset()) -> Any:
+        """The next item of a caller not in ``skip`` (e.g. those that have their share of the
+        batch being formed); None after ``timeout`` s (0: do not wait) with nothing such waiting;
         ``CLOSED`` once closed and empty."""
         with self._cond:
-            if not self._cond.wait_for(lambda: self._count or self._closed, timeout=timeout):
+            if not self._cond.wait_for(lambda: self._closed or any(c not in skip for c in self._queues), timeout=timeout):
                 return None
             if not self._count:
                 return CLOSED
-            return self._pop()
+            caller = next((c for c in self._queues if c not in skip), None)
+            return None if caller is None else self._pop(caller)[1]
 
-    def _pop(self) -> Any:
-        caller, mine = next(iter(self._queues.items()))
+    def _pop(self, caller: str | None = None) -> tuple[str, Any]:
+        caller = next(iter(self._queues)) if caller is None else caller
+        mine = self._queues[caller]
         item, size = mine.popleft()
         self._count -= 1
         self._total_bytes -= size
@@ -127,7 +130,7 @@ class FairQueue:
             self._queues.move_to_end(caller)  # the next caller's turn
         else:
             del self._queues[caller], self._bytes[caller]
-        return item
+        return caller, item
 
     def close(self) -> list:
         """Refuse every later offer, wake the takers; -> the items still waiting (to be answered)."""
@@ -135,7 +138,7 @@ class FairQueue:
             self._closed = True
             left = []
             while self._count:
-                left.append(self._pop())
+                left.append(self._pop()[1])
             self._cond.notify_all()
             return left
 

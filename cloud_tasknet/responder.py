@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 import threading
 import time
@@ -179,6 +180,7 @@ class Responder:
         self._queue = FairQueue(CallerShare(config.queue_size, config.max_queued_bytes, max(1, int(config.queue_size * share)),
                                             max(1, int(config.max_queued_bytes * share))))
         self._floods = FloodLog(log, f"responder {config.responder_id}")
+        self._batch_share = max(1, math.ceil(config.max_batch * share))  # one caller's most in one batch
         self._handled_lock = threading.Lock()
         self._handled_bytes = 0  # since the last malloc_trim
         self._threads: list[threading.Thread] = []
@@ -308,20 +310,27 @@ class Responder:
         """Drain up to max_batch - 1 more jobs. True if a stop sentinel was met (the dispatcher
         finishes this batch, then exits).
 
-        Jobs already queued are always taken, the callers in turn. Waiting up to batch_window_ms for more happens
+        Jobs already queued are always taken, the callers in turn, each caller at most its
+        share of the batch (a flood's batches stay small, so another robot's request waits
+        little for the one under way). Waiting up to batch_window_ms for more happens
         only when the previous batch held several requests (evidence of concurrent clients):
         a lone client pays no batching delay, concurrent ones fill batches."""
         window = self.config.batch_window_ms / 1000.0 if self._last_batch > 1 else 0.0
         deadline = time.perf_counter() + window
+        per_caller: dict[str, int] = {batch[0].caller: 1}
+        full: set[str] = set() if self._batch_share > 1 else {batch[0].caller}
         while len(batch) < self.config.max_batch:
             remaining = deadline - time.perf_counter()
-            job = self._queue.take(timeout=max(0.0, remaining))
+            job = self._queue.take(timeout=max(0.0, remaining), skip=full)
             if job is None:
                 break
             if job is CLOSED:
                 self._last_batch = len(batch)
                 return True
             batch.append(job)
+            per_caller[job.caller] = n = per_caller.get(job.caller, 0) + 1
+            if n >= self._batch_share:
+                full.add(job.caller)
         self._last_batch = len(batch)
         return False
 

@@ -31,6 +31,15 @@ def test_callers_are_taken_in_turn_whatever_one_of_them_has_waiting():
     assert q.qsize() == 2 and q.queued_bytes() == 20 and q.callers() == {"flood": 2}
 
 
+def test_a_batch_skips_the_callers_that_have_their_share_of_it():
+    q = FairQueue(CallerShare(capacity=100, max_bytes=10_000, caller_requests=50, caller_bytes=5_000))
+    for i in range(3):
+        q.offer("flood", f"f{i}", 10)
+    assert q.take(0, skip={"flood"}) is None
+    q.offer("calm", "c0", 10)
+    assert q.take(0, skip={"flood"}) == "c0" and q.take(0) == "f0"
+
+
 def test_a_caller_over_its_share_is_refused_and_the_others_are_not():
     q = FairQueue(CallerShare(capacity=8, max_bytes=1_000, caller_requests=2, caller_bytes=300))
     assert [q.offer("flood", i, 100) for i in range(4)] == [None, None, "caller_requests", "caller_requests"]

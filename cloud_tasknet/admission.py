@@ -1,9 +1,10 @@
 """The TaskNet responder's waiting requests, shared out per caller (cloud_tasknet/responder.py).
 
 One queue per caller identity (the caller named in the proposals key,
-perception_common/transport/keys.py: ``tasknet_caller``), taken round-robin, and one caller fills at most its share of a batch, so a request of a robot that
-asks once per frame is served by the next (small) batch however many requests a flooding caller
-has waiting. What one caller may hold is bounded (``CallerShare``: requests and encoded
+perception_common/transport/keys.py: ``tasknet_caller``), taken round-robin; one caller fills at most its share of a batch and of the batches under way (with
+two dispatchers: one), so a request of a robot that asks once per frame is served by the next
+(small) batch, or by a dispatcher the flood does not hold, however many requests a flooding
+caller has waiting. What one caller may hold is bounded (``CallerShare``: requests and encoded
 bytes); over it the caller gets ``busy``, the others do not. The whole queue is bounded too,
 except that a caller with nothing waiting is still admitted up to twice the bounds, so that
 several floods together cannot refuse a well-behaved robot while memory stays bounded.
@@ -36,6 +37,7 @@ class CallerShare:
     max_bytes: int
     caller_requests: int
     caller_bytes: int
+    caller_batches: int = 1 << 30  # batches under way at once that may hold one caller's requests
 
 
 class FloodLog:
@@ -77,6 +79,7 @@ class FairQueue:
         self._count = 0
         self._total_bytes = 0
         self._closed = False
+        self._under_way: dict[str, int] = {}  # caller -> batches being computed that hold its requests
 
     def offer(self, caller: str, item: Any, size: int) -> str | None:
         """Queue ``item`` (``size`` encoded bytes) for ``caller``: None, or why it was refused
@@ -107,17 +110,38 @@ class FairQueue:
             self._cond.notify()
             return None
 
-    def take(self, timeout: float | None = None, skip: frozenset[str] | set[str] = frozenset()) -> Any:
-        """The next item of a caller not in ``skip`` (e.g. those that have their share of the
-        batch being formed); None after ``timeout`` s (0: do not wait) with nothing such waiting;
-        ``CLOSED`` once closed and empty."""
+    def take(self, batch: set[str], timeout: float | None = None, skip: frozenset[str] | set[str] = frozenset()) -> Any:
+        """The next item for the batch being formed, whose callers are ``batch`` (the caller
+        taken from is added): from a caller not in ``skip`` (e.g. those that have their share of
+        this batch) and, if new to the batch, not already in ``caller_batches`` other batches
+        under way. None after ``timeout`` s (0: do not wait) with no such item; ``CLOSED`` once
+        closed and empty. ``finished(batch)`` once the batch is answered."""
+        cap = self.share.caller_batches
+
+        def eligible() -> str | None:
+            return next((c for c in self._queues if c not in skip and (c in batch or self._under_way.get(c, 0) < cap)), None)
+
         with self._cond:
-            if not self._cond.wait_for(lambda: self._closed or any(c not in skip for c in self._queues), timeout=timeout):
+            if not self._cond.wait_for(lambda: self._closed or eligible() is not None, timeout=timeout):
                 return None
             if not self._count:
                 return CLOSED
-            caller = next((c for c in self._queues if c not in skip), None)
-            return None if caller is None else self._pop(caller)[1]
+            caller = eligible()
+            if caller is None:
+                return None
+            if caller not in batch:
+                batch.add(caller)
+                self._under_way[caller] = self._under_way.get(caller, 0) + 1
+            return self._pop(caller)[1]
+
+    def finished(self, batch: set[str]) -> None:
+        """The batch of these callers is answered: their requests may join other batches again."""
+        with self._cond:
+            for caller in batch:
+                n = self._under_way.pop(caller, 0) - 1
+                if n > 0:
+                    self._under_way[caller] = n
+            self._cond.notify_all()
 
     def _pop(self, caller: str | None = None) -> tuple[str, Any]:
         caller = next(iter(self._queues)) if caller is None else caller

@@ -178,7 +178,7 @@ class Responder:
         self.stats = ResponderStats()
         share = config.caller_share
         self._queue = FairQueue(CallerShare(config.queue_size, config.max_queued_bytes, max(1, int(config.queue_size * share)),
-                                            max(1, int(config.max_queued_bytes * share))))
+                                            max(1, int(config.max_queued_bytes * share)), max(1, math.ceil(config.workers * share))))
         self._floods = FloodLog(log, f"responder {config.responder_id}")
         self._batch_share = max(1, math.ceil(config.max_batch * share))  # one caller's most in one batch
         self._handled_lock = threading.Lock()
@@ -273,11 +273,12 @@ class Responder:
     # -- dispatchers -----------------------------------------------------------------------
     def _dispatch_loop(self) -> None:
         while True:
-            first = self._queue.take()
+            callers: set[str] = set()
+            first = self._queue.take(callers)
             if first is CLOSED:
                 return
             batch = [first]
-            stop_after = self._fill_batch(batch)
+            stop_after = self._fill_batch(batch, callers)
             try:
                 self._serve_batch(batch)
             except Exception as e:  # a bug or model failure: answer, keep serving
@@ -285,6 +286,7 @@ class Responder:
                 for job in batch:
                     if job.query is not None:
                         self._reply_error(job, "internal", f"{type(e).__name__}: {e}")
+            self._queue.finished(callers)
             self._count_handled(batch)
             del batch, first
             self._trim_when_idle()
@@ -306,7 +308,7 @@ class Responder:
             self._handled_bytes = 0
         release_free_memory()
 
-    def _fill_batch(self, batch: list) -> bool:
+    def _fill_batch(self, batch: list, callers: set[str]) -> bool:
         """Drain up to max_batch - 1 more jobs. True if a stop sentinel was met (the dispatcher
         finishes this batch, then exits).
 
@@ -321,7 +323,7 @@ class Responder:
         full: set[str] = set() if self._batch_share > 1 else {batch[0].caller}
         while len(batch) < self.config.max_batch:
             remaining = deadline - time.perf_counter()
-            job = self._queue.take(timeout=max(0.0, remaining), skip=full)
+            job = self._queue.take(callers, timeout=max(0.0, remaining), skip=full)
             if job is None:
                 break
             if job is CLOSED:

@@ -27,7 +27,7 @@ def test_callers_are_taken_in_turn_whatever_one_of_them_has_waiting():
     for i in range(5):
         assert q.offer("flood", f"f{i}", 10) is None
     assert q.offer("calm", "c0", 10) is None
-    assert [q.take(0) for _ in range(4)] == ["f0", "c0", "f1", "f2"]
+    assert [q.take(set(), 0) for _ in range(4)] == ["f0", "c0", "f1", "f2"]
     assert q.qsize() == 2 and q.queued_bytes() == 20 and q.callers() == {"flood": 2}
 
 
@@ -35,9 +35,23 @@ def test_a_batch_skips_the_callers_that_have_their_share_of_it():
     q = FairQueue(CallerShare(capacity=100, max_bytes=10_000, caller_requests=50, caller_bytes=5_000))
     for i in range(3):
         q.offer("flood", f"f{i}", 10)
-    assert q.take(0, skip={"flood"}) is None
+    assert q.take(set(), 0, skip={"flood"}) is None
     q.offer("calm", "c0", 10)
-    assert q.take(0, skip={"flood"}) == "c0" and q.take(0) == "f0"
+    assert q.take(set(), 0, skip={"flood"}) == "c0" and q.take(set(), 0) == "f0"
+
+
+def test_a_caller_joins_no_more_batches_under_way_than_its_share():
+    q = FairQueue(CallerShare(capacity=100, max_bytes=10_000, caller_requests=50, caller_bytes=5_000, caller_batches=1))
+    for i in range(4):
+        q.offer("flood", f"f{i}", 10)
+    first: set[str] = set()
+    assert q.take(first, 0) == "f0" and q.take(first, 0) == "f1"  # the same batch may take more
+    second: set[str] = set()
+    assert q.take(second, 0) is None  # another dispatcher's batch may not, while the first is under way
+    q.offer("calm", "c0", 10)
+    assert q.take(second, 0) == "c0"
+    q.finished(first)
+    assert q.take(second, 0) == "f2"
 
 
 def test_a_caller_over_its_share_is_refused_and_the_others_are_not():
@@ -59,7 +73,7 @@ def test_a_caller_with_nothing_waiting_is_admitted_up_to_twice_the_shared_bounds
 def test_closing_hands_back_what_waits_and_refuses_later_offers():
     q = FairQueue(CallerShare(capacity=4, max_bytes=100, caller_requests=4, caller_bytes=100))
     q.offer("a", "x", 1)
-    assert q.close() == ["x"] and q.take(0) is CLOSED and q.offer("a", "y", 1) == "closed"
+    assert q.close() == ["x"] and q.take(set(), 0) is CLOSED and q.offer("a", "y", 1) == "closed"
 
 
 def test_a_flood_is_logged_once_per_interval_with_its_count(caplog):

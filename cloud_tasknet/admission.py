@@ -107,7 +107,9 @@ class FairQueue:
             self._bytes[caller] += size
             self._count += 1
             self._total_bytes += size
-            self._cond.notify()
+            # all: a taker that may not take this caller's item (its batch has their share) must
+            # not swallow the wake-up another one needs
+            self._cond.notify_all()
             return None
 
     def take(self, batch: set[str], timeout: float | None = None, skip: frozenset[str] | set[str] = frozenset()) -> Any:

@@ -56,7 +56,7 @@ from perception_common.transport import keys, wire
 from perception_common.transport.zenoh_config import open_client
 from perception_common.weights_path import resolve_weights
 
-__all__ = ["ResponderConfig", "ProposalModelLike", "MIN_IMAGE_SIDE", "ANONYMOUS", "TRIM_AFTER_BYTES", "ResponderStats", "Responder",
+__all__ = ["ResponderConfig", "ProposalModelLike", "MIN_IMAGE_SIDE", "ANONYMOUS", "TRIM_AFTER_BYTES", "RESPONDER_ARENAS", "ResponderStats", "Responder",
            "load_model", "serve", "register_serve", "main"]
 
 log = logging.getLogger("cloud_tasknet.responder")
@@ -125,6 +125,7 @@ class _Job:
 MIN_IMAGE_SIDE = 8  # the TaskNet's own minimum (cloud_tasknet.inference.check_image)
 ANONYMOUS = "(anonymous)"  # the one share of the queries whose key names no caller (plain mode only)
 TRIM_AFTER_BYTES = 32 * 1024 * 1024  # requests and decoded images handled since the last malloc_trim
+RESPONDER_ARENAS = 1  # one malloc arena, so that malloc_trim can return what a flood left (perception_common/runtime/malloc.py)
 
 
 class ResponderStats:
@@ -511,7 +512,7 @@ def serve(config: ResponderConfig, stop: threading.Event | None = None, model: P
     """Run a responder until ``stop`` is set or SIGINT/SIGTERM (main thread only). Exit code."""
     stop = stop or threading.Event()
 
-    tune_malloc()
+    tune_malloc(arenas=RESPONDER_ARENAS)
     if config.torch_threads:
         import torch
 
@@ -540,6 +541,7 @@ def register_serve(parser: argparse.ArgumentParser) -> None:
 
 
 def _serve_command(args: argparse.Namespace) -> int:
+    tune_malloc(arenas=RESPONDER_ARENAS)  # before the service's first thread (serve() repeats it)
     try:
         config = config_from_args(ResponderConfig, args)
     except (OSError, ValueError) as e:  # ConfigError is a ValueError

@@ -56,7 +56,7 @@ from perception_common.transport import keys, wire
 from perception_common.transport.zenoh_config import open_client
 from perception_common.weights_path import resolve_weights
 
-__all__ = ["ResponderConfig", "ProposalModelLike", "MIN_IMAGE_SIDE", "ANONYMOUS", "TRIM_AFTER_BYTES", "RESPONDER_ARENAS", "ResponderStats", "Responder",
+__all__ = ["ResponderConfig", "ProposalModelLike", "MIN_IMAGE_SIDE", "ANONYMOUS", "TRIM_AFTER_BYTES", "TRIM_IDLE_S", "RESPONDER_ARENAS", "ResponderStats", "Responder",
            "load_model", "serve", "register_serve", "main"]
 
 log = logging.getLogger("cloud_tasknet.responder")
@@ -125,6 +125,7 @@ class _Job:
 MIN_IMAGE_SIDE = 8  # the TaskNet's own minimum (cloud_tasknet.inference.check_image)
 ANONYMOUS = "(anonymous)"  # the one share of the queries whose key names no caller (plain mode only)
 TRIM_AFTER_BYTES = 32 * 1024 * 1024  # requests and decoded images handled since the last malloc_trim
+TRIM_IDLE_S = 0.25  # the queue idle this long, a dispatcher trims (a robot at 2 fps leaves gaps of ~0.4 s)
 RESPONDER_ARENAS = 1  # one malloc arena, so that malloc_trim can return what a flood left (perception_common/runtime/malloc.py)
 
 
@@ -253,10 +254,12 @@ class Responder:
     def _refuse(self, job: _Job, reason: str) -> None:
         """Busy with retry-after for a caller over its share, or for a full queue; counted and logged (rate-limited)."""
         s = self._queue.share
-        why = {"caller_requests": f"caller {job.caller} has its share of {s.caller_requests} requests waiting",
-               "caller_bytes": f"caller {job.caller} has its share of {s.caller_bytes} bytes waiting",
-               "queue_full": f"queue full ({self._queue.qsize()} waiting)",
-               "queue_bytes": f"queue full ({self._queue.queued_bytes()} bytes waiting)"}.get(reason, reason)
+        if reason == "caller_requests":
+            why = f"caller {job.caller} has its share of {s.caller_requests} requests waiting"
+        elif reason == "caller_bytes":
+            why = f"caller {job.caller} has its share of {s.caller_bytes} bytes waiting"
+        else:  # queue_full, queue_bytes
+            why = f"queue full ({self._queue.qsize()} requests, {self._queue.queued_bytes()} bytes waiting)"
         self.stats.count_refusal(reason)
         self._floods.refused(job.caller, reason, why)
         self._reply_error(job, "busy", f"responder {self.config.responder_id}: {why}", retry_after_s=self.config.busy_retry_after_s)
@@ -275,7 +278,10 @@ class Responder:
     def _dispatch_loop(self) -> None:
         while True:
             callers: set[str] = set()
-            first = self._queue.take(callers)
+            first = self._queue.take(callers, timeout=TRIM_IDLE_S)
+            if first is None:  # nothing for a while: the moment to give memory back, not mid-flood
+                self._trim_if_due()
+                first = self._queue.take(callers)
             if first is CLOSED:
                 return
             batch = [first]
@@ -290,7 +296,6 @@ class Responder:
             self._queue.finished(callers)
             self._count_handled(batch)
             del batch, first
-            self._trim_when_idle()
             if stop_after:
                 return
 
@@ -299,12 +304,13 @@ class Responder:
         with self._handled_lock:
             self._handled_bytes += n
 
-    def _trim_when_idle(self) -> None:
-        """After a large intake and once nothing waits, hand the heap's free pages back to the OS:
-        the entry point keeps freed memory in the process (tune_malloc), so without this a flood
-        of large images would leave the responder at its peak RSS."""
+    def _trim_if_due(self) -> None:
+        """After a large intake, once the queue has been idle a while, hand the heap's free pages
+        back to the OS: the entry point keeps freed memory in the process (tune_malloc), so
+        without this a flood of large images would leave the responder at its peak RSS. (A trim
+        holds the allocator while it runs: never during a flood.)"""
         with self._handled_lock:
-            if self._handled_bytes < TRIM_AFTER_BYTES or self._queue.qsize():
+            if self._handled_bytes < TRIM_AFTER_BYTES:
                 return
             self._handled_bytes = 0
         release_free_memory()

@@ -178,18 +178,19 @@ def test_one_model_call_decodes_at_most_max_batch_pixels(open_session):
     assert model.batches == [1, 2, 2, 2]
 
 
-@pytest.mark.parametrize("trim_after, trims", [(1, True), (1 << 40, False)])
-def test_the_heap_is_trimmed_once_idle_after_a_large_intake(open_session, monkeypatch, trim_after, trims):
+def test_the_heap_is_trimmed_once_idle_after_a_large_intake(open_session, monkeypatch):
     calls: list[int] = []
     monkeypatch.setattr(responder_module, "release_free_memory", lambda: calls.append(1))
-    monkeypatch.setattr(responder_module, "TRIM_AFTER_BYTES", trim_after)
+    monkeypatch.setattr(responder_module, "TRIM_AFTER_BYTES", 3 * 320 * 240 * 3)  # three frames' pixels
     responder = Responder(open_session(), FakeModel(n=3), ResponderConfig(responder_id="trim0", workers=1)).start()
     client = TaskNetClient(open_session(), timeout_s=10.0, client_id="cam")
     try:
         client.wait_for_responders(1, 5)
+        client.propose(synthetic_frame(0), 3)
+        assert calls == []  # under the threshold: nothing to give back
         for i in range(3):
             client.propose(synthetic_frame(i), 3)
+        wait_until(lambda: calls, 10, "a trim once the queue was idle")
     finally:
         client.close()
         responder.stop()
-    assert bool(calls) is trims

@@ -59,9 +59,9 @@ class Fleet:
     def start_router(self, name: str = "router") -> Child:
         return self._start(name, ["router", "--listen", self.router], "listening", 30)
 
-    def start_responder(self, name: str = "tasknet") -> Child:
+    def start_responder(self, name: str = "tasknet", workers: int = 1) -> Child:
         return self._start(name, ["--router", self.router, "--weights", str(TASKNET_WEIGHTS), "--responder-id", name,
-                                  "--workers", "1", "--torch-threads", "1"], "serving", module="cloud_tasknet")
+                                  "--workers", str(workers), "--torch-threads", "1"], "serving", module="cloud_tasknet")
 
     def start_orchestrator(self, name: str = "orchestrator") -> Child:
         return self._start(name, ["orchestrator", "--router", self.router, "--registry-url", self.registry_url,

@@ -1,6 +1,7 @@
 """Fault injection on a real fleet (tests/faults/fleet_harness.py: every component a real
 process on loopback, one SQLite registry): SIGKILL a worker in both windows of a job, the TaskNet
-responder, the router and the orchestrator, and a robot agent, and check that the fleet recovers.
+responder, the router and the orchestrator, and a robot agent, and check that the fleet recovers;
+and one robot flooding the TaskNet responder while another keeps its frames.
 
 Behind the ``faults`` marker, out of the default suite: ``make faults`` (a few minutes on 2
 cores). No wall-clock asserts: every wait is a condition polled up to a generous bound.
@@ -8,9 +9,12 @@ cores). No wall-clock asserts: every wait is a condition polled up to a generous
 from __future__ import annotations
 
 import threading
+import time
 
 import pytest
 from fleet_harness import R2SNET_WEIGHTS, Fleet, until
+from flood_load import Flooder, large_png_request, rss_mb, small_frame_request
+from tasknet_fakes import simulated_frame
 
 from perception_common.transport import keys, wire
 from robot_agent.onboarding import OnboardingError
@@ -99,12 +103,51 @@ def test_responder_killed_agent_keeps_its_frames_and_recovers(fleet):
     n = det.count()
     # frames keep coming during the outage, each marked no-TaskNet (the one in flight may time out)
     until(lambda: sum(d.tasknet_error == "no_responder" for d in det.since(n)) >= 10, 60, "marked outage frames")
-    assert all(d.mode == "none" and d.tasknet_error in ("no_responder", "timeout", "no_reply") for d in det.since(n))
+    assert all(d.mode == "none" and d.tasknet_error in ("no_responder", "timeout", "no_reply", "deadline") for d in det.since(n))
     fleet.start_responder("tasknet2")
     m = det.count()
     until(lambda: sum(d.tasknet_error is None and d.mode == "tasknet" for d in det.since(m)) >= 3, 60,
           "frames with the new responder")
     assert agent.proc.poll() is None
+
+
+# -- one robot floods the TaskNet ---------------------------------------------------------------
+FLOOD_PHASE_S = 15.0  # small frames, then the largest images the caps accept: 30 s in all
+CALM_FPS = 2.0
+
+
+def test_a_flooding_robot_gets_busy_another_keeps_its_frames_and_memory_comes_back(fleet):
+    """bot-flood asks as fast as the responder answers (32 small queries out at once, then 48
+    4096x4096 PNGs at k=1000), bounded in time and count; bot-calm, a real agent at 2 fps, gets
+    at least 99 % of its frames answered within their deadline at its normal rate; the flood is
+    refused busy and logged; the responder's RSS comes back within 10 % of its pre-flood value.
+    The responder runs its default two dispatchers (one torch thread each)."""
+    fleet.start_router()
+    tn = fleet.start_responder("tasknet", workers=2)
+    det = Detections(fleet.session(), "bot-calm")
+    fleet.start_agent("bot-calm", fps=CALM_FPS)
+    until(lambda: sum(d.tasknet_error is None for d in det.since(0)) >= 6, 120, "bot-calm's frames with TaskNet")
+    before = rss_mb(tn.proc.pid)
+    session = fleet.session()
+    n0, t0, wall0 = det.count(), time.monotonic(), time.time()
+    frame = simulated_frame(7)
+    small = Flooder(session, "tasknet", "bot-flood", small_frame_request(frame), outstanding=32).run(FLOOD_PHASE_S, 20_000)
+    large_from = time.monotonic() - t0
+    large = Flooder(session, "tasknet", "bot-flood", large_png_request(frame), outstanding=48).run(FLOOD_PHASE_S, 8_000)
+    window_s, frames = time.monotonic() - t0, det.since(n0)
+    peak = rss_mb(tn.proc.pid, "VmHWM")
+    answered = sum(d.tasknet_error is None for d in frames)
+    figures = {"small": small.as_dict(), "large": large.as_dict(), "calm_frames": len(frames), "calm_answered": answered,
+               "calm_errors": sorted({d.tasknet_error for d in frames if d.tasknet_error}), "rss_before_mb": round(before),
+               "rss_peak_mb": round(peak), "large_from_s": round(large_from, 1),
+               "calm_missed_at_s": [round(d.stamp - wall0, 1) for d in frames if d.tasknet_error]}
+    print("flood figures:", figures)
+    assert small.busy > 0 and large.busy > 0 and small.answered > 0 and large.answered > 0, figures
+    assert answered >= 0.99 * len(frames), figures
+    assert len(frames) >= 0.9 * CALM_FPS * window_s, figures  # its normal rate, all the while
+    assert "caller bot-flood refused busy" in fleet.log(tn)
+    until(lambda: rss_mb(tn.proc.pid) <= 1.1 * before, 60, f"the responder's RSS back within 10 % of {before:.0f} MB")
+    print("flood figures: rss_after_mb", round(rss_mb(tn.proc.pid)))
 
 
 # -- router -----------------------------------------------------------------------------------

@@ -29,7 +29,8 @@ from perception_common.transport.zenoh_config import free_loopback_port
 
 def run_clients(endpoint: str, responder_id: str, data: bytes, n_clients: int, seconds: float, k: int) -> dict:
     sessions = [open_session(endpoint) for _ in range(n_clients)]
-    clients = [TaskNetClient(s, timeout_s=30, responder_ids=[responder_id]) for s in sessions]
+    # one caller id each, as robots have: the responder's fair share is per caller (a shared id would be one caller)
+    clients = [TaskNetClient(s, timeout_s=30, responder_ids=[responder_id], client_id=f"bench-{i}") for i, s in enumerate(sessions)]
     try:
         for c in clients:
             c.wait_for_responders(1, 10)

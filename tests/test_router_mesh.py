@@ -85,7 +85,7 @@ def test_open_client_with_no_router_up_gives_up_within_its_timeout():
 
 
 def _proposals_reachable(robot) -> bool:
-    replies = [r.ok.payload.to_bytes() for r in robot.get("fleet/tasknet/t1/proposals", timeout=2.0) if r.ok]
+    replies = [r.ok.payload.to_bytes() for r in robot.get("fleet/tasknet/t1/proposals/r1", timeout=2.0) if r.ok]
     return replies == [b"proposals"]
 
 
@@ -114,7 +114,7 @@ def test_mesh_with_mutual_tls_and_access_control_reconnects(tmp_path):
         sessions += [responder, orchestrator, robot]
 
         def serve():
-            queryable = responder.declare_queryable("fleet/tasknet/t1/proposals", lambda q: q.reply(q.key_expr, b"proposals"))
+            queryable = responder.declare_queryable("fleet/tasknet/t1/proposals/**", lambda q: q.reply(q.key_expr, b"proposals"))
             token = orchestrator.liveliness().declare_token("fleet/presence/orchestrator")
             return queryable, token
 
@@ -211,8 +211,8 @@ def test_quic_endpoint_with_mutual_tls_carries_queries(secure_fleet):
         responder = open_client(endpoint, 5000, secure_fleet.identity("responder", "oracle-0"))
         robot = open_client(endpoint, 5000, secure_fleet.identity("robot", "r1"))
         sessions += [responder, robot]
-        q = responder.declare_queryable("fleet/tasknet/oracle-0/proposals", lambda q: q.reply(q.key_expr, b"proposals"))
-        key = "fleet/tasknet/oracle-0/proposals"
+        q = responder.declare_queryable("fleet/tasknet/oracle-0/proposals/**", lambda q: q.reply(q.key_expr, b"proposals"))
+        key = "fleet/tasknet/oracle-0/proposals/r1"  # the robot's own caller key
         assert wait_for(lambda: [r.ok.payload.to_bytes() for r in robot.get(key, timeout=2.0) if r.ok] == [b"proposals"],
                         10.0, poll_s=0.2)
         q.undeclare()

@@ -2,19 +2,22 @@
 a cloud (router, TaskNet responder, orchestrator, PostgreSQL), two buildings (a router meshed
 to the cloud's over mutual TLS, two robots each) and a workers host (two workers reaching the
 registry over the network; no folder is shared). All four robots onboard end to end; then one
-building's link goes down for 30 s: its robots keep their frame loop, each frame marked
-no-TaskNet; a champion is promoted for one of them meanwhile; after the link is back they get
+building's link goes down for 30 s, with a CPU-bound process running beside the fleet: its robots
+keep their frame loop at 90 % of their frame rate or more (each TaskNet query ends at the frame's
+deadline, not at the TaskNet timeout), each frame marked no-TaskNet; a champion is promoted for
+one of them meanwhile; after the link is back they get
 detections again and catch up with that champion. Nothing is lost in the cloud.
 
 Marked ``netns`` (excluded from the default suite): ``make netns``. Skipped, with the reason,
 where namespaces cannot be made (not root, no iproute2) or PostgreSQL is not installed. Every
 wait is bounded; measured times (e.g. detections' return after the link) are printed and
-recorded, not asserted (no wall-clock asserts).
+recorded, not asserted, except the frame rate during the outage that this test is about.
 """
 from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 
 import pytest
@@ -25,6 +28,8 @@ pytestmark = [pytest.mark.netns, pytest.mark.timeout(900)]
 ROBOTS = {"b1": ["r1", "r2"], "b2": ["r3", "r4"]}
 OUTAGE_S = 30.0
 FPS = 2.0
+# a CPU-bound process beside the fleet for the outage (and a little longer), then it ends by itself
+CPU_HOG = "import sys, time\nend = time.monotonic() + float(sys.argv[1])\nwhile time.monotonic() < end:\n    pass\n"
 
 
 @pytest.fixture
@@ -76,6 +81,7 @@ def test_four_robots_two_buildings_survive_a_30s_link_outage(mesh):
     v_before = max(d["adapter_version"] for d in _dets(mesh, "b1", "r1") if d["adapter_version"])
 
     # 2. building b1's link goes down for 30 s; a new champion for r1 is made meanwhile
+    hog = mesh.sup.start_command("cpu-hog", [sys.executable, "-c", CPU_HOG, str(OUTAGE_S + 10)])
     t_down = time.time()
     mesh.set_link("b1", up=False)
     job_id = int(mesh.cloud_ops("requeue", mesh.pg_url("127.0.0.1"), "r1"))
@@ -95,6 +101,8 @@ def test_four_robots_two_buildings_survive_a_30s_link_outage(mesh):
         first_marked = min(d["t"] for d in marked) - t_down
         figures[f"{r}_first_marked_after_s"] = round(first_marked, 2)
         assert len(marked) >= 10, (r, len(during), len(marked))
+        # the frame rate held: no frame waited out a TaskNet timeout
+        assert len(during) >= 0.9 * FPS * OUTAGE_S, (r, len(during), sorted({d["tasknet_error"] for d in marked}))
         # after the first marked frame every frame of the outage is marked (none answered)
         assert all(d["mode"] == "none" for d in during if d["t"] >= t_down + first_marked), r
     # b2 was not affected
@@ -118,7 +126,9 @@ def test_four_robots_two_buildings_survive_a_30s_link_outage(mesh):
     for j in mesh.rows("b2", "job"):
         final[j["job_id"]] = j
     assert final[job_id]["state"] == "succeeded" and all(j["state"] != "failed" for j in final.values())
-    assert not mesh.sup.dead(), [(c.name, c.tail()) for c in mesh.sup.dead()]
+    mesh.sup.stop(hog)  # it ends by itself; it is no fleet process
+    dead = [c for c in mesh.sup.dead() if c is not hog]
+    assert not dead, [(c.name, c.tail()) for c in dead]
     figures["total_s"] = round(time.monotonic() - t0, 1)
     print("netns figures:", json.dumps(figures))
     report = os.environ.get("FLEET_NETNS_REPORT")

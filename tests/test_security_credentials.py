@@ -101,10 +101,12 @@ def test_access_control_scopes_each_role():
     def allowed(cn, message, flow):
         return {k for r in by_role[cn] if message in r["messages"] and flow in r["flows"] for k in r["key_exprs"]}
 
-    # a robot sends and asks only on its own keys (plus TaskNet queries and the orchestrator's presence)
+    # a robot sends and asks only on its own keys (plus TaskNet queries on its own caller key and
+    # the orchestrator's presence)
     assert all(k.startswith("fleet/robot/r1/") for k in allowed("robot.r1", "put", "ingress"))
     assert allowed("robot.r1", "query", "ingress") == {"fleet/robot/r1/onboard", "fleet/robot/r1/jobs", "fleet/robot/r1/adapter/fetch",
-                                                       "fleet/robot/r1/adapter/versions", "fleet/tasknet/*/proposals"}
+                                                       "fleet/robot/r1/adapter/versions", "fleet/tasknet/*/proposals/r1"}
+    assert allowed("worker.w1", "query", "ingress") == {"fleet/tasknet/*/proposals/w1"}
     assert allowed("robot.r1", "declare_queryable", "ingress") == set()
     assert "fleet/robot/r1/adapter/champion" not in allowed("robot.r1", "put", "ingress")
     assert "fleet/robot/r1/adapter/champion" in allowed("robot.r1", "put", "egress")
@@ -112,7 +114,7 @@ def test_access_control_scopes_each_role():
     # only responders declare proposals queryables
     declaring = {cn for cn in by_role for k in allowed(cn, "declare_queryable", "ingress") if not cn.startswith("router.")}
     assert declaring == {"orchestrator.main", "responder.t1"}
-    assert allowed("responder.t1", "declare_queryable", "ingress") == {"fleet/tasknet/t1/proposals"}
+    assert allowed("responder.t1", "declare_queryable", "ingress") == {"fleet/tasknet/t1/proposals/**"}
     assert {cn for cn in by_role if "fleet/robot/*/adapter/champion" in allowed(cn, "put", "ingress")} == {"worker.w1"}
     # another router of the mesh: the whole key space both ways, and only that (docs/deployment.md)
     assert allowed("router.main", "declare_queryable", "ingress") == allowed("router.main", "put", "egress") == {"fleet/**"}

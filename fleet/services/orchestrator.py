@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from fleet.security.signatures import onnx_digest
+from adapter_registry.errors import InvalidInput, NotFound
 from fleet.services.adapter_listing import answer_versions
 from fleet.services.alias_announcer import AliasAnnouncer
 from fleet.services.counters import Counters
@@ -61,6 +62,8 @@ log = logging.getLogger("fleet.services.orchestrator")
 # hold server paths).
 INTERNAL_MESSAGE = "the orchestrator failed on this request; nothing was registered (details in its log)"
 ARTIFACT_CACHE_BYTES = 128 << 20  # adapters and ONNX files kept in memory for the fetches in progress
+# The registry's refusals a query may meet, and their codes; any other exception is a fault.
+REGISTRY_REFUSALS = {NotFound: "not_found", InvalidInput: "bad_request"}
 
 
 @dataclass
@@ -297,7 +300,7 @@ class Orchestrator:
     def _on_jobs(self, query: Any) -> None:
         with metrics.REQUEST_SECONDS.labels("jobs").time():
             answer(query, lambda payload: self._jobs(keys.robot_from_key(str(query.key_expr)), payload), log,
-                   "job query", send_err=_reply_err, internal_message=INTERNAL_MESSAGE)
+                   "job query", send_err=_reply_err, internal_message=INTERNAL_MESSAGE, known=REGISTRY_REFUSALS)
 
     def _jobs(self, robot: str, payload: bytes) -> wire.JobList:
         msg = wire.decode(payload, wire.JobStatusQuery)
@@ -335,7 +338,7 @@ class Orchestrator:
     def _on_fetch(self, query: Any) -> None:
         with metrics.REQUEST_SECONDS.labels("adapter_fetch").time():
             answer(query, lambda payload: self._fetch(keys.robot_from_key(str(query.key_expr)), payload), log,
-                   "adapter fetch", send_err=_reply_err, internal_message=INTERNAL_MESSAGE)
+                   "adapter fetch", send_err=_reply_err, internal_message=INTERNAL_MESSAGE, known=REGISTRY_REFUSALS)
 
     def _on_onnx(self, query: Any) -> None:
         with metrics.REQUEST_SECONDS.labels("adapter_onnx").time():

@@ -278,12 +278,13 @@ def query(session, key: str, frame: bytes, timeout_s: float = 10.0) -> tuple[str
     return "err", type_id, header, body
 
 
-def ask(session, responder_id: str, frame: bytes, timeout_s: float = 10.0) -> dict:
-    """One query on the responder's key (§2). -> a dict:
+def ask(session, responder_id: str, frame: bytes, caller: str = "spec-client", timeout_s: float = 10.0) -> dict:
+    """One query on the responder's key for ``caller`` (§2: a client asks on its own id; in a
+    secured fleet, the id of its identity). -> a dict:
     ``{"ok": True, "header": ..., "proposals": [[7 floats], ...]}`` for a ProposalsReply,
     ``{"ok": False, "code": ..., "message": ..., "retry_after_s": ..., "request_id": ...}`` for
     an ErrorReply, or ``{"ok": False, "code": "timeout" | "no_reply"}`` (§8, cases 3 and 4)."""
-    how, type_id, header, body = query(session, f"fleet/tasknet/{responder_id}/proposals", frame, timeout_s)
+    how, type_id, header, body = query(session, f"fleet/tasknet/{responder_id}/proposals/{caller}", frame, timeout_s)
     if how in ("no_reply", "timeout"):
         return {"ok": False, "code": how, "message": header.get("message", "no queryable answered")}
     if how == "ok":

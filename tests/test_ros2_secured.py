@@ -37,7 +37,7 @@ class _StampedFrames(FrameSource):
 
 
 class _TaskNet:
-    def propose(self, image, k):
+    def propose(self, image, k, deadline_s=None):
         return np.tile(np.array([[0.5, 0.5, 0.2, 0.5, 0.9, 0.8, 0.1]], np.float32), (3, 1)), None
 
     def close(self):

@@ -247,17 +247,19 @@ def test_spec_client_works_in_a_secured_fleet(secure_fleet, secure_session) -> N
     observer = spec_client.open_session(secure_fleet.endpoint, secure_fleet.identity("observer", "probe"))
     try:
         assert wait_for(lambda: "oracle-0" in spec_client.discover_responders(session, 1.0), 15.0)
-        answer = spec_client.ask(session, "oracle-0", spec_client.proposals_request(_jpeg(2), 5, "tls-1", "x"))
+        answer = spec_client.ask(session, "oracle-0", spec_client.proposals_request(_jpeg(2), 5, "tls-1", "x"), "x")
         assert answer["ok"] and answer["header"]["request_id"] == "tls-1" and 1 <= len(answer["proposals"]) <= 5
-        refused = spec_client.ask(session, "oracle-0", spec_client.proposals_request(_jpeg(2), 0, "tls-2"))
+        refused = spec_client.ask(session, "oracle-0", spec_client.proposals_request(_jpeg(2), 0, "tls-2"), "x")
         assert (refused["code"], refused["request_id"]) == ("bad_k", "tls-2")
         # an observer may not query a responder: the router drops its query, and it sees what a
         # query of a key nobody serves sees
         frame = spec_client.proposals_request(_jpeg(2), 5, "tls-3")
-        denied = spec_client.query(observer, "fleet/tasknet/oracle-0/proposals", frame, 2.0)
-        nobody = spec_client.query(session, "fleet/tasknet/nobody/proposals", frame, 2.0)
+        denied = spec_client.query(observer, "fleet/tasknet/oracle-0/proposals/probe", frame, 2.0)
+        nobody = spec_client.query(session, "fleet/tasknet/nobody/proposals/x", frame, 2.0)
         assert denied == nobody == ("no_reply", 0, {}, b"")
-        assert spec_client.ask(session, "oracle-0", frame)["ok"]  # the same frame, from a robot
+        assert spec_client.ask(session, "oracle-0", frame, "x")["ok"]  # the same frame, from a robot
+        # a robot may ask only on its own id: another robot's caller key is dropped like the observer's
+        assert spec_client.ask(session, "oracle-0", frame, "y", timeout_s=2.0)["code"] == "no_reply"
     finally:
         session.close()
         observer.close()

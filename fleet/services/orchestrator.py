@@ -36,8 +36,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from fleet.security.signatures import onnx_digest
 from adapter_registry.errors import InvalidInput, NotFound
+from fleet.security.signatures import onnx_digest
 from fleet.services.adapter_listing import answer_versions
 from fleet.services.alias_announcer import AliasAnnouncer
 from fleet.services.counters import Counters

@@ -15,6 +15,9 @@ which service it is. Families (every service fills those that concern it):
 | fleet_jobs_total | counter | outcome (queued, succeeded, failed, requeued, lease_lost) | orchestrator (queued), workers |
 | fleet_job_seconds | histogram | | workers: claim to completion |
 | fleet_gate_outcomes_total | counter | outcome (champion, kept) | workers |
+| fleet_recording_frames_total | counter | outcome (recorded, dropped, evicted) | agent: frames of its recording (robot_agent/recorder.py) |
+| fleet_recording_bytes | gauge | | agent: bytes its recording holds on disk |
+| fleet_drift_score | gauge | | agent: drift of the TaskNet's proposals from its onboarding pool (robot_agent/drift.py; NaN until known) |
 
 plus prometheus-client's process metrics (CPU, RSS, open files). The endpoint binds to
 127.0.0.1 unless told otherwise; port 0 means no endpoint.
@@ -32,7 +35,8 @@ from typing import Any
 from wsgiref.simple_server import WSGIRequestHandler, make_server
 
 __all__ = ["LATENCY_BUCKETS", "JOB_BUCKETS", "WIRE_FRAMES", "WIRE_BYTES", "WIRE_ERRORS", "REQUEST_SECONDS",
-           "ERROR_REPLIES", "QUEUE_DEPTH", "FRAMES", "JOBS", "JOB_SECONDS", "GATE_OUTCOMES", "FAMILIES",
+           "ERROR_REPLIES", "QUEUE_DEPTH", "FRAMES", "JOBS", "JOB_SECONDS", "GATE_OUTCOMES", "RECORDING_FRAMES",
+           "RECORDING_BYTES", "DRIFT_SCORE", "FAMILIES",
            "count_frame", "enable", "watch_queue", "MetricsEndpoint", "serve_metrics"]
 
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
@@ -91,6 +95,10 @@ class _Family:
     def time(self) -> contextlib.AbstractContextManager:
         return self._target().time()
 
+    def set_function(self, fn: Any) -> None:
+        """An unlabelled gauge reads ``fn()`` at every scrape."""
+        self._target().set_function(fn)
+
 
 WIRE_FRAMES = _Family("counter", "fleet_wire_frames_total", "Wire frames encoded or decoded", ("direction", "message"))
 WIRE_BYTES = _Family("counter", "fleet_wire_bytes_total", "Bytes of the wire frames encoded or decoded", ("direction",))
@@ -104,8 +112,13 @@ FRAMES = _Family("counter", "fleet_frames_total", "Camera frames processed by an
 JOBS = _Family("counter", "fleet_jobs_total", "Adaptation jobs by outcome", ("outcome",))
 JOB_SECONDS = _Family("histogram", "fleet_job_seconds", "Adaptation job duration, claim to completion", (), JOB_BUCKETS)
 GATE_OUTCOMES = _Family("counter", "fleet_gate_outcomes_total", "Gate decisions on new adapter versions", ("outcome",))
+RECORDING_FRAMES = _Family("counter", "fleet_recording_frames_total",
+                           "Frames of an agent's recording: recorded, dropped (writer busy), evicted (caps)", ("outcome",))
+RECORDING_BYTES = _Family("gauge", "fleet_recording_bytes", "Bytes an agent's recording holds on disk")
+DRIFT_SCORE = _Family("gauge", "fleet_drift_score",
+                      "Drift of an agent's TaskNet proposals from its onboarding pool (largest PSI; NaN until known)")
 FAMILIES = (WIRE_FRAMES, WIRE_BYTES, WIRE_ERRORS, REQUEST_SECONDS, ERROR_REPLIES, QUEUE_DEPTH, FRAMES, JOBS, JOB_SECONDS,
-            GATE_OUTCOMES)
+            GATE_OUTCOMES, RECORDING_FRAMES, RECORDING_BYTES, DRIFT_SCORE)
 
 _lock = threading.Lock()
 

@@ -8,8 +8,11 @@ Three collaborators, composed here:
 - ``AgentReport`` (robot_agent/agent_report.py): evaluation on frames with ground truth, health
   on keys.health(robot) about once a second, Prometheus metrics, ROS 2 output, the summary.
 
-Around them: a liveliness token on keys.robot_presence(robot) while the agent runs, and the
-timeline of what happened (robot_agent/timeline.py).
+Around them: a liveliness token on keys.robot_presence(robot) while the agent runs, the
+timeline of what happened (robot_agent/timeline.py), and, after each published frame, the drift
+signal (``DriftMonitor``, robot_agent/drift.py: the TaskNet's proposals against those of the
+onboarding pool) and, with ``--record DIR``, the recording (``FrameRecorder``,
+robot_agent/recorder.py: a bounded store, written on its own thread).
 
 Threads: the caller's thread runs ``start``, ``run`` (every frame), ``stop`` and ``summary``;
 the frame loop and the report's evaluation, counters and health are touched only there. The
@@ -25,10 +28,13 @@ robot_agent never imports fleet: the frame source (e.g. the simulated stream) is
 """
 from __future__ import annotations
 
+import logging
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from cloud_tasknet.client import TaskNetClient
 from perception_common.transport import keys, wire
@@ -36,17 +42,24 @@ from perception_common.transport.entities import undeclare_all
 from robot_agent.adapter_updater import AdapterUpdater
 from robot_agent.agent_config import AgentConfig
 from robot_agent.agent_report import AgentReport
+from robot_agent.drift import DriftMonitor, DriftReference, pool_reference
 from robot_agent.frame_loop import FrameLoop
+from robot_agent.recorder import FrameRecorder, RecordingStore
 from robot_agent.sources import Frame, FrameSource
 from robot_agent.timeline import Timeline
 
-__all__ = ["Agent"]
+__all__ = ["DRIFT_REFERENCE", "Agent"]
+
+log = logging.getLogger("robot_agent.agent")
+
+DRIFT_REFERENCE = "drift_reference.json"  # beside the adapter cache: <cache_dir>/<robot>/
 
 
 class Agent:
     """One robot: builds its frame loop, adapter updater and report, and starts and stops them
-    in order. ``frame_loop``, ``adapters``, ``report`` and ``timeline`` are public: the CLI and
-    the tests read the counters, the slot and the events there."""
+    in order. ``frame_loop``, ``adapters``, ``report``, ``timeline``, ``drift`` and ``recorder``
+    (None without ``record``) are public: the CLI and the tests read the counters, the slot and
+    the events there."""
 
     def __init__(self, config: AgentConfig, session: Any, source: FrameSource, tasknet: Any | None = None,
                  refiner_loader: Callable[[bytes], Any] | None = None):
@@ -60,14 +73,21 @@ class Agent:
             tasknet = TaskNetClient(session, timeout_s=config.tasknet_timeout_s, client_id=self.robot_id,
                                     discovery_wait_s=config.tasknet_discovery_wait_s)
         self.adapters = AdapterUpdater(config, self.robot_id, session, self.timeline, self.stop_event, refiner_loader)
-        self.report = AgentReport(config, self.robot_id, self.adapters, self.timeline)
+        self._drift_path = Path(config.cache_dir) / self.robot_id / DRIFT_REFERENCE
+        self.drift = DriftMonitor(DriftReference.load(self._drift_path), config.drift_window, config.drift_threshold)
+        self.recorder = None if not config.record else FrameRecorder(
+            RecordingStore(config.record, config.record_max_frames, config.record_max_bytes), config.record_every,
+            config.record_queue, armed=not config.record_on_drift)
+        self.report = AgentReport(config, self.robot_id, self.adapters, self.timeline, self.drift, self.recorder)
         self.frame_loop = FrameLoop(config, self.robot_id, source, tasknet, owns_tasknet, self.adapters, self.report,
-                                    self.stop_event)
+                                    self.stop_event, self._published)
         self._presence = None
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> Agent:
         self.timeline.record("start")
+        if self.recorder is not None:
+            self.recorder.start()
         self.adapters.load_cached()
         self.frame_loop.start(self.session)
         self.report.start(self.session)
@@ -83,6 +103,8 @@ class Agent:
         self._presence = None
         self.report.stop()
         self.frame_loop.stop()
+        if self.recorder is not None:
+            self.recorder.stop()
 
     def __enter__(self) -> Agent:
         return self.start()
@@ -93,6 +115,33 @@ class Agent:
     def follow_job(self, job_id: int) -> None:
         """``run`` waits for this onboarding job's adapter (AdapterUpdater.follow_job)."""
         self.adapters.follow_job(job_id)
+
+    def learn_drift_reference(self, images: Iterable[np.ndarray]) -> bool:
+        """The drift signal's reference from the onboarding pool's ``images`` (up to
+        ``drift_pool_frames`` of them, asked of the TaskNet as live frames are), kept beside the
+        adapter cache for the next start; False when there is none (no TaskNet answer, or off)."""
+        if self.config.drift_pool_frames <= 0:
+            return False
+        ref = pool_reference(self.frame_loop.tasknet, images, self.config.k, self.config.tasknet_threshold,
+                             self.config.drift_pool_frames)
+        if ref is None:
+            return False
+        try:
+            ref.save(self._drift_path)
+        except OSError as e:  # the signal still runs; only a restart loses it
+            log.warning("drift reference not saved (%s)", e)
+        self.drift.set_reference(ref)
+        self.timeline.record("drift_reference", frames=ref.frames)
+        return True
+
+    def _published(self, frame: Frame, proposals: np.ndarray | None, msg: wire.Detections) -> None:
+        """After each published frame (the frame loop's thread): the drift signal, then the recording."""
+        if proposals is not None and self.drift.observe(proposals):  # True once: the threshold was just reached
+            self.report.drift_recommended(frame.index)
+            if self.recorder is not None:
+                self.recorder.arm()
+        if self.recorder is not None:
+            self.recorder.offer(frame, proposals, msg)
 
     def process(self, frame: Frame) -> wire.Detections:
         return self.frame_loop.process(frame)

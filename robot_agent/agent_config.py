@@ -55,6 +55,16 @@ class AgentConfig:
     ros_topic: str = setting("", 'also publish vision_msgs/msg/Detection2DArray on this ROS 2 topic over rmw_zenoh keys ("" = off; docs/ros2.md)')
     ros_domain: int = setting(0, "ROS_DOMAIN_ID of the ROS 2 graph (ros_topic and the ros: source)")
     ros_frame_id: str = setting("camera", "header.frame_id of the detections when the frame source gives none")
+    record: str = setting("", 'keep a bounded recording of the frames (image, TaskNet proposals, detections) in this folder, '
+                              'for labelling ("" = off; perception_common/recording.py, docs/operations.md)')
+    record_max_frames: int = setting(2000, "the recording holds at most this many frames (the oldest leave first)")
+    record_max_bytes: int = setting(512 * 2**20, "the recording holds at most this many bytes (the oldest frames leave first)")
+    record_every: int = setting(1, "record every N-th frame")
+    record_queue: int = setting(16, "frames waiting for the recording's writer; more are dropped from the recording, never waited for")
+    record_on_drift: bool = setting(False, "with --record: start recording only once the drift signal recommends re-adaptation")
+    drift_window: int = setting(200, "frames in the drift score's sliding window (robot_agent/drift.py)")
+    drift_threshold: float = setting(0.25, 'drift score (largest PSI) from which "re-adaptation recommended" is reported')
+    drift_pool_frames: int = setting(200, "onboarding frames whose TaskNet proposals are the drift reference (0: no drift signal)")
 
     def __post_init__(self) -> None:
         from r2snet.refine import PRECISIONS
@@ -80,4 +90,9 @@ class AgentConfig:
         require(self, "ros_domain", 0 <= self.ros_domain <= 232, "must lie in [0, 232] (ROS_DOMAIN_ID)")
         if self.ros_topic:
             require_valid(self, "ros_topic", check_topic)
+        for name in ("record_max_frames", "record_max_bytes", "record_every", "record_queue", "drift_window"):
+            require(self, name, getattr(self, name) >= 1, "must be >= 1")
+        require(self, "drift_pool_frames", self.drift_pool_frames >= 0, "must be >= 0")
+        require(self, "drift_threshold", self.drift_threshold > 0, "must be > 0")
+        require(self, "record_on_drift", not self.record_on_drift or bool(self.record), "needs record (a folder)")
 

@@ -3,12 +3,17 @@ carry ground truth (the simulator), health on keys.health(robot) about once a se
 Prometheus metrics, the detections as ROS 2 Detection2DArray (robot_agent/rmw_zenoh.py), and
 the summary (``summary()``, ``write_report()``) with its example frames.
 
+Health and the summary also carry the drift signal (robot_agent/drift.py) and the recording's
+counters (robot_agent/recorder.py) when the agent has them.
+
 Evaluation: the agent accumulates the TaskNet baseline and the adapted detections of every
 frame since the last swap, so it can report both metrics on frames it never uploaded.
 """
 from __future__ import annotations
 
 import json
+import logging
+import math
 import os
 import time
 from pathlib import Path
@@ -24,11 +29,15 @@ from robot_agent.adapter_cache import Installed
 from robot_agent.adapter_updater import AdapterUpdater
 from robot_agent.agent_config import AgentConfig
 from robot_agent.detection import DetectorEvaluation, adapted_threshold, threshold
+from robot_agent.drift import DriftMonitor
+from robot_agent.recorder import FrameRecorder
 from robot_agent.rmw_zenoh import RosDetectionPublisher
 from robot_agent.sources import Frame
 from robot_agent.timeline import Timeline
 
 __all__ = ["rss_mb", "AgentReport"]
+
+log = logging.getLogger("robot_agent.agent")
 
 
 def rss_mb() -> float:
@@ -49,8 +58,10 @@ class AgentReport:
 
     EVAL_MAX_FRAMES = 5000  # ground-truth frames kept for the metrics (memory stays bounded)
 
-    def __init__(self, config: AgentConfig, robot_id: str, adapters: AdapterUpdater, timeline: Timeline):
+    def __init__(self, config: AgentConfig, robot_id: str, adapters: AdapterUpdater, timeline: Timeline,
+                 drift: DriftMonitor | None = None, recorder: FrameRecorder | None = None):
         self.config = config
+        self.drift, self.recorder = drift, recorder
         self.robot_id = robot_id
         self.adapters = adapters
         self.timeline = timeline
@@ -64,6 +75,7 @@ class AgentReport:
         self._health_pub = None
         self._ros_pub = None  # vision_msgs Detection2DArray on config.ros_topic (robot_agent/rmw_zenoh.py)
         self._last_health = 0.0
+        self.last_health: wire.Health | None = None  # the latest health message built
         self._fps_window: list[float] = []
         self._current: Installed | None = None  # the adapter in force, as the frame loop last installed it
 
@@ -73,6 +85,11 @@ class AgentReport:
         if self.config.ros_topic:
             self._ros_pub = RosDetectionPublisher(session, self.config.ros_topic, f"door_agent_{self.robot_id.replace('-', '_')}",
                                                   self.config.ros_domain)
+        drift, recorder = self.drift, self.recorder
+        if drift is not None:
+            metrics.DRIFT_SCORE.set_function(lambda: math.nan if drift.score is None else drift.score)
+        if recorder is not None:
+            metrics.RECORDING_BYTES.set_function(lambda: float(recorder.store.bytes))
 
     def stop(self) -> None:
         self._publish_health("stopped")
@@ -135,6 +152,17 @@ class AgentReport:
         if now - self._last_health >= self.config.health_interval_s:
             self._publish_health("running")
 
+    def drift_recommended(self, frame_index: int) -> None:
+        """The drift score just reached its threshold: said once, in the log, the timeline and
+        the next health message (which carries it from then on)."""
+        status = self.drift.status() if self.drift is not None else {}
+        self.timeline.record("drift", frame=frame_index, score=status.get("score"), psi=status.get("psi"))
+        log.warning("agent %s: re-adaptation recommended: drift %.3f >= %.3f at frame %d (psi %s)%s", self.robot_id,
+                    status.get("score") or 0.0, status.get("threshold") or 0.0, frame_index, status.get("psi"),
+                    "; recording starts" if self.recorder is not None and not self.recorder.armed else "",
+                    extra={"event": "drift"})
+        self._last_health = 0.0  # published with the next frame
+
     def _keep_example(self, frame: Frame, base, refined, version: int) -> None:
         def rows(det, conf):
             return threshold(det, conf).tolist() if det is not None else []
@@ -153,9 +181,14 @@ class AgentReport:
         self._last_health = time.monotonic()
         if self._health_pub is None:
             return
+        detail = {"adapted_frames": self.adapted_frames, "fetch_errors": len(self.adapters.fetch_errors)}
+        if self.drift is not None:
+            detail |= {"drift": self.drift.score, "drift_recommended": self.drift.recommended}
+        if self.recorder is not None:
+            detail |= {"recorded": self.recorder.recorded, "record_dropped": self.recorder.dropped}
         msg = wire.Health(self.robot_id, state, self.frames, round(self.fps(), 2), self.adapters.slot.version,
-                          self.tasknet_failures, round(rss_mb(), 1),
-                          {"adapted_frames": self.adapted_frames, "fetch_errors": len(self.adapters.fetch_errors)}, time.time())
+                          self.tasknet_failures, round(rss_mb(), 1), detail, time.time())
+        self.last_health = msg
         try:
             self._health_pub.put(wire.encode(msg))
         except Exception:
@@ -178,6 +211,8 @@ class AgentReport:
             "frame_ms_median": round(float(np.median(ft)), 2), "frame_ms_p95": round(float(np.percentile(ft, 95)), 2),
             "rss_mb": round(rss_mb(), 1), "events": self.timeline.events(),
             "metrics": self.eval.metrics(self.config.tasknet_threshold, self.config.r2snet_threshold),
+            "drift": None if self.drift is None else self.drift.status(),
+            "recording": None if self.recorder is None else self.recorder.counters(),
         }
 
     def write_report(self, path: str | Path, run_s: float) -> Path:

@@ -19,6 +19,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -41,7 +42,8 @@ class FrameLoop:
     """Runs on the caller's thread; ``current`` is the adapter in force for the frame under way."""
 
     def __init__(self, config: AgentConfig, robot_id: str, source: FrameSource, tasknet: Any, owns_tasknet: bool,
-                 adapters: AdapterUpdater, report: AgentReport, stop_event: threading.Event):
+                 adapters: AdapterUpdater, report: AgentReport, stop_event: threading.Event,
+                 on_published: Callable[[Frame, np.ndarray | None, wire.Detections], None] | None = None):
         self.config = config
         self.robot_id = robot_id
         self.source = source
@@ -50,6 +52,7 @@ class FrameLoop:
         self.adapters = adapters
         self.report = report
         self.stop_event = stop_event
+        self.on_published = on_published  # after each frame: the drift signal and the recording (robot_agent/agent.py)
         self.run_s = 0.0
         self.current: Installed | None = None
         self._det_pub = None
@@ -109,6 +112,8 @@ class FrameLoop:
         if self.config.publish_detections:
             self._det_pub.put(wire.encode(msg))
         self.report.frame_done(msg, boxes, frame, refine_failed)
+        if self.on_published is not None:
+            self.on_published(frame, proposals, msg)
         return msg
 
     def _tasknet_proposals(self, frame: Frame) -> tuple[np.ndarray | None, str | None]:

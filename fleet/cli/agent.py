@@ -7,7 +7,9 @@ a ROS 2 bag), ``ros:TOPIC`` (a live ROS 2 topic over rmw_zenoh; docs/ros2.md), o
 (a folder or a video file). ``--ros-topic /robot/doors`` also publishes the detections as
 vision_msgs/msg/Detection2DArray for ROS 2 nodes.
 ``--onboard SAMPLES`` uploads labelled samples first: a COCO / Pascal VOC / YOLO folder, or
-``sim:N`` (N frames rendered from the environment with ``--onboard-seed``).
+``sim:N`` (N frames rendered from the environment with ``--onboard-seed``); the agent then
+keeps the TaskNet's proposals on that pool as its drift reference (robot_agent/drift.py).
+``--record DIR`` keeps a bounded recording of the frames for labelling (robot_agent/recorder.py).
 
 Exit codes: 0 ok, 1 runtime failure (no router, orchestrator unreachable), 2 bad input
 (bad flags, samples refused by the orchestrator), 3 unknown environment or missing source.
@@ -26,12 +28,13 @@ from fleet.sim.environment import load_environment
 from perception_common.config import add_config_flags, config_from_args
 from perception_common.runtime.service_cli import add_service_flags, service_runtime
 from perception_common.runtime.signals import stop_on_signals
+from perception_common.sample_formats import iter_samples
 from perception_common.transport import keys
 from perception_common.transport.zenoh_config import open_client
 from robot_agent.agent_config import AgentConfig
 from robot_agent.rmw_zenoh import check_topic
 
-__all__ = ["register", "build_source", "onboarding_samples", "wait_for_orchestrator"]
+__all__ = ["register", "build_source", "onboarding_samples", "learn_drift_reference", "wait_for_orchestrator"]
 
 _BAD_INPUT_CODES = {"bad_request", "bad_robot", "bad_manifest", "bad_format", "too_large", "bad_chunk",
                     "checksum", "bad_samples", "too_few_samples", "no_doors"}
@@ -94,6 +97,16 @@ def onboarding_samples(config):
             raise ValueError("--onboard sim:N needs --environment NAME")
         return "samples", render_samples(config.environment, int(spec[4:]), config.onboard_seed)
     return "folder", spec
+
+
+def learn_drift_reference(agent, kind: str, what) -> None:
+    """The agent's drift reference from the pool it just uploaded (``onboarding_samples``'s
+    result): its images, read lazily from a folder (the upload already checked them)."""
+    images = (s.image for s in (what if kind == "samples" else iter_samples(what)))
+    try:
+        agent.learn_drift_reference(images)
+    except (OSError, ValueError) as e:  # SampleError is a ValueError
+        logging.getLogger("fleet.cli.agent").warning("no drift reference from the onboarding pool: %s", e)
 
 
 def wait_for_orchestrator(session, timeout_s: float) -> bool:
@@ -168,6 +181,7 @@ def _run_agent(args: argparse.Namespace) -> int:
                         print(f"error: onboarding refused: {e}", file=sys.stderr)
                         return 2 if e.code in _BAD_INPUT_CODES else 1
                     agent.follow_job(res.job_id)
+                    learn_drift_reference(agent, kind, what)
                     onboard = what = None  # the uploaded samples are not needed any more (memory)
                     agent.timeline.record("onboarded", job=res.job_id, samples=res.n_samples, bytes=res.bytes_sent,
                                           upload_s=round(res.seconds, 3))

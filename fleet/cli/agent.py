@@ -109,6 +109,17 @@ def learn_drift_reference(agent, kind: str, what) -> None:
         logging.getLogger("fleet.cli.agent").warning("no drift reference from the onboarding pool: %s", e)
 
 
+def _drift_and_recording(summary: dict) -> str:
+    """The summary line's tail: the drift recommendation and the recording, when there are any."""
+    out = ""
+    drift, rec = summary.get("drift") or {}, summary.get("recording")
+    if drift.get("recommended"):
+        out += f", re-adaptation recommended (drift {drift['score']:.2f})"
+    if rec is not None:
+        out += f", recorded {rec['recorded']} frames ({rec['dropped']} dropped, {rec['frames']} kept) in {rec['dir']}"
+    return out
+
+
 def wait_for_orchestrator(session, timeout_s: float) -> bool:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -195,7 +206,7 @@ def _run_agent(args: argparse.Namespace) -> int:
                     agent.write_report(config.report)
                 s = agent.summary()
                 print(f"agent {config.robot_id}: {s['frames']} frames, adapter v{s['adapter_version']}, "
-                      f"median {s['frame_ms_median']} ms/frame, rss {s['rss_mb']} MB", flush=True)
+                      f"median {s['frame_ms_median']} ms/frame, rss {s['rss_mb']} MB{_drift_and_recording(s)}", flush=True)
     except Exception as e:
         print(f"error: agent failed: {type(e).__name__}: {e}", file=sys.stderr)
         return 1

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from perception_common.config import check_types, require, require_valid, setting
 from perception_common.transport import keys
 from perception_common.transport.zenoh_config import DEFAULT_ROUTER_ENDPOINT
-from robot_agent.rmw_zenoh import check_topic
+from robot_agent.rmw_zenoh import ROS_DISTROS, check_topic
 
 __all__ = ["REFINERS", "AgentConfig"]
 
@@ -26,6 +26,8 @@ class AgentConfig:
     fps: float | None = setting(None, "pace of the source (None: as fast as processed)")
     k: int = setting(30, "TaskNet proposals per frame (the adapter was trained with this k)")
     cache_dir: str = setting("fleet-data/agents", "last good adapter: <cache_dir>/<robot>/")
+    champion_resolve_s: float = setting(3.0, "at start: wait this long for the registry's champion; the cached adapter runs "
+                                             "only if it is the champion or none can be had (robot_agent/adapter_updater.py)")
     tasknet_timeout_s: float = setting(5.0, "per frame: wait this long for the TaskNet's proposals")
     tasknet_startup_wait_s: float = setting(2.0, "once, at start: wait this long for a first TaskNet responder")
     tasknet_discovery_wait_s: float = setting(0.0, 'per frame, with no responder announced (0: mark it "no TaskNet" at once)')
@@ -55,6 +57,8 @@ class AgentConfig:
     ros_topic: str = setting("", 'also publish vision_msgs/msg/Detection2DArray on this ROS 2 topic over rmw_zenoh keys ("" = off; docs/ros2.md)')
     ros_domain: int = setting(0, "ROS_DOMAIN_ID of the ROS 2 graph (ros_topic and the ros: source)")
     ros_frame_id: str = setting("camera", "header.frame_id of the detections when the frame source gives none")
+    ros_distro: str = setting("jazzy", "rmw_zenoh key and token formats of this ROS 2 distribution (jazzy: Jazzy and later; docs/ros2.md)",
+                              choices=ROS_DISTROS)
     record: str = setting("", 'keep a bounded recording of the frames (image, TaskNet proposals, detections) in this folder, '
                               'for labelling ("" = off; perception_common/recording.py, docs/operations.md)')
     record_max_frames: int = setting(2000, "the recording holds at most this many frames (the oldest leave first)")
@@ -76,6 +80,7 @@ class AgentConfig:
         for name in ("tasknet_threshold", "r2snet_threshold", "nms_iou"):
             require(self, name, 0.0 <= getattr(self, name) <= 1.0, "must lie in [0, 1]")
         require(self, "tasknet_timeout_s", self.tasknet_timeout_s > 0, "must be > 0")
+        require(self, "champion_resolve_s", self.champion_resolve_s > 0, "must be > 0")
         for name in ("tasknet_startup_wait_s", "tasknet_discovery_wait_s", "wait_champion_s",
                      "connect_timeout_ms", "examples", "onboard_seed"):
             require(self, name, getattr(self, name) >= 0, "must be >= 0")
@@ -88,8 +93,12 @@ class AgentConfig:
         require(self, "precision", self.precision in PRECISIONS, f"must be one of {', '.join(PRECISIONS)}")
         require(self, "refiner", self.refiner in REFINERS, f"must be one of {', '.join(REFINERS)}")
         require(self, "ros_domain", 0 <= self.ros_domain <= 232, "must lie in [0, 232] (ROS_DOMAIN_ID)")
+        require(self, "ros_distro", self.ros_distro in ROS_DISTROS, f"must be one of {', '.join(ROS_DISTROS)}")
         if self.ros_topic:
             require_valid(self, "ros_topic", check_topic)
+        if self.ros_topic and self.credentials and self.robot_id:  # the router grants only these ROS keys
+            require(self, "ros_topic", keys.ros_name_of(self.robot_id) is not None and self.ros_topic.startswith(f"/{self.robot_id}/"),
+                    "in a secured fleet must lie in the robot's namespace /<robot>/..., the robot id being a ROS 2 name (docs/ros2.md)")
         for name in ("record_max_frames", "record_max_bytes", "record_every", "record_queue", "drift_window"):
             require(self, name, getattr(self, name) >= 1, "must be >= 1")
         require(self, "drift_pool_frames", self.drift_pool_frames >= 0, "must be >= 0")

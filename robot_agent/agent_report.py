@@ -16,6 +16,7 @@ import logging
 import math
 import os
 import time
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -57,6 +58,7 @@ class AgentReport:
     and fetch errors for health and the summary."""
 
     EVAL_MAX_FRAMES = 5000  # ground-truth frames kept for the metrics (memory stays bounded)
+    FRAME_MS_WINDOW = 10_000  # the frame latencies the median and p95 are taken over (the newest)
 
     def __init__(self, config: AgentConfig, robot_id: str, adapters: AdapterUpdater, timeline: Timeline,
                  drift: DriftMonitor | None = None, recorder: FrameRecorder | None = None):
@@ -71,7 +73,8 @@ class AgentReport:
         self.adapted_frames = 0
         self.tasknet_failures = 0
         self.refine_failures = 0  # frames the adapter failed on (they got the TaskNet baseline)
-        self.frame_ms: list[float] = []
+        self.frame_ms: deque[float] = deque(maxlen=self.FRAME_MS_WINDOW)
+        self._frame_ms_sum = 0.0  # over every frame: the mean stays exact past the window
         self._health_pub = None
         self._ros_pub = None  # vision_msgs Detection2DArray on config.ros_topic (robot_agent/rmw_zenoh.py)
         self._last_health = 0.0
@@ -83,8 +86,8 @@ class AgentReport:
     def start(self, session: Any) -> None:
         self._health_pub = session.declare_publisher(keys.health(self.robot_id))
         if self.config.ros_topic:
-            self._ros_pub = RosDetectionPublisher(session, self.config.ros_topic, f"door_agent_{self.robot_id.replace('-', '_')}",
-                                                  self.config.ros_domain)
+            self._ros_pub = RosDetectionPublisher(session, self.config.ros_topic, keys.ros_node_name(self.robot_id),
+                                                  self.config.ros_domain, self.config.ros_distro)
         drift, recorder = self.drift, self.recorder
         if drift is not None:
             metrics.DRIFT_SCORE.set_function(lambda: math.nan if drift.score is None else drift.score)
@@ -135,8 +138,11 @@ class AgentReport:
     def frame_done(self, msg: wire.Detections, boxes: np.ndarray, frame: Frame, refine_failed: bool) -> None:
         """A frame published as ``msg``: ROS 2 output, metrics, counters, and health when due."""
         self.frame_ms.append(msg.latency_ms)
+        self._frame_ms_sum += msg.latency_ms
         if self.config.publish_detections and self._ros_pub is not None:
-            self._ros_pub.publish(boxes, msg.stamp, frame.frame_id or self.config.ros_frame_id)
+            # the frame's exact stamp (a ROS header's, to the nanosecond); the wire's float for the others
+            stamp_ns = frame.stamp_ns or round(msg.stamp * 1e9)
+            self._ros_pub.publish(boxes, stamp_ns, frame.frame_id or self.config.ros_frame_id)
         metrics.FRAMES.labels(msg.mode).inc()
         metrics.REQUEST_SECONDS.labels("frame").observe(msg.latency_ms / 1000.0)
         if msg.tasknet_error:
@@ -181,7 +187,7 @@ class AgentReport:
         self._last_health = time.monotonic()
         if self._health_pub is None:
             return
-        detail = {"adapted_frames": self.adapted_frames, "fetch_errors": len(self.adapters.fetch_errors)}
+        detail = {"adapted_frames": self.adapted_frames, "fetch_errors": self.adapters.fetch_error_count}
         if self.drift is not None:
             detail |= {"drift": self.drift.score, "drift_recommended": self.drift.recommended}
         if self.recorder is not None:
@@ -200,15 +206,16 @@ class AgentReport:
         return None if current is None else getattr(current.refiner, "kind", None)
 
     def summary(self, run_s: float) -> dict:
-        ft = np.asarray(self.frame_ms or [0.0])
+        ft = np.asarray(self.frame_ms or [0.0])  # the newest FRAME_MS_WINDOW frames
         return {
             "robot_id": self.robot_id, "environment": self.config.environment or None,
             "adapter_version": self.adapters.slot.version, "adapter_kind": self._adapter_kind(),
             "frames": self.frames, "adapted_frames": self.adapted_frames,
             "tasknet_failures": self.tasknet_failures, "refine_failures": self.refine_failures,
-            "fetch_errors": self.adapters.fetch_errors[-5:],
+            "fetch_errors": self.adapters.fetch_errors[-5:], "fetch_error_count": self.adapters.fetch_error_count,
             "run_s": round(run_s, 3),
             "frame_ms_median": round(float(np.median(ft)), 2), "frame_ms_p95": round(float(np.percentile(ft, 95)), 2),
+            "frame_ms_mean": round(self._frame_ms_sum / max(self.frames, 1), 2), "frame_ms_window": len(self.frame_ms),
             "rss_mb": round(rss_mb(), 1), "events": self.timeline.events(),
             "metrics": self.eval.metrics(self.config.tasknet_threshold, self.config.r2snet_threshold),
             "drift": None if self.drift is None else self.drift.status(),

@@ -40,7 +40,8 @@ _STOP = object()
 
 
 def stamp_ns(stamp: float) -> int:
-    """A capture stamp in float seconds since the epoch -> int nanoseconds (now, when unknown)."""
+    """A capture stamp in float seconds since the epoch -> int nanoseconds (now, when unknown);
+    for a frame without its exact ``Frame.stamp_ns``."""
     return int(round(stamp * 1e9)) if stamp > 0 else time.time_ns()
 
 
@@ -159,7 +160,7 @@ class FrameRecorder:
         if (self.offered - 1) % self.every:
             return False
         item = (frame.image, np.zeros((0, 7), np.float32) if proposals is None else proposals, msg.boxes,
-                {"source_id": msg.source_id, "stamp_ns": stamp_ns(msg.stamp), "mode": msg.mode,
+                {"source_id": msg.source_id, "stamp_ns": frame.stamp_ns or stamp_ns(msg.stamp), "mode": msg.mode,
                  "adapter_version": msg.adapter_version, "frame": msg.frame_index})
         try:
             self._queue.put_nowait(item)

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import sys
 import tempfile
 import threading
 import time
@@ -39,6 +40,7 @@ from fleet.services.supervisor import Supervisor
 from fleet.sim.environment import load_environment
 from fleet.sim.render import render_frame
 from perception_common.recording import FRAMES_DIR
+from perception_common.runtime import child_processes
 from perception_common.transport.zenoh_config import free_loopback_port, open_client
 from robot_agent.adapter_cache import AdapterCache, CachedAdapter
 from robot_agent.agent import Agent
@@ -89,6 +91,18 @@ class RssSampler(threading.Thread):
         return max(peak, self.peak)
 
 
+def exported_onnx(cache_dir: Path) -> bytes:
+    """The pre-trained R2SNet's ONNX export, made once per cache folder (``python -m r2snet.export``)."""
+    path = cache_dir / "r2snet_pretrained.onnx"
+    if not path.is_file():
+        cache_dir.mkdir(parents=True, exist_ok=True)
+        res = child_processes.run([sys.executable, "-m", "r2snet.export", str(PRETRAINED), str(path)],
+                                  capture_output=True, text=True, cwd=ROOT)
+        if res.returncode != 0:
+            raise SystemExit(f"ONNX export failed:\n{res.stderr[-2000:]}")
+    return path.read_bytes()
+
+
 def disk(folder: Path) -> tuple[int, int]:
     """(complete frames, bytes of every file) in the recording, while its writer may be at work."""
     frames, size = 0, 0
@@ -126,7 +140,9 @@ def main() -> int:
     cache_dir = Path(args.cache_dir or out / "cache")
     if not args.no_adapter:
         data = PRETRAINED.read_bytes()
-        AdapterCache(cache_dir / "bench-bot").store(CachedAdapter(1, hashlib.sha256(data).hexdigest(), data))
+        onnx = exported_onnx(cache_dir)  # as the worker exports it (robot_agent/onnx_refiner.py loads it)
+        AdapterCache(cache_dir / "bench-bot").store(CachedAdapter(1, hashlib.sha256(data).hexdigest(), data,
+                                                                  {"onnx_sha256": hashlib.sha256(onnx).hexdigest()}, onnx))
     replay = Replay(weights, images) if args.tasknet == "replay" else None
     rec_dir = out / "recording"
     cfg = AgentConfig(robot_id="bench-bot", router=router, k=30, cache_dir=str(cache_dir), health_interval_s=1.0,
@@ -149,7 +165,7 @@ def main() -> int:
             recorder = agent.recorder
             agent.recorder = None  # the warm-up is not recorded
             try:
-                print(f"agent started ({time.monotonic() - t0:.0f} s: the adapter's ONNX export included)", flush=True)
+                print(f"agent started ({time.monotonic() - t0:.0f} s)", flush=True)
                 agent.learn_drift_reference(images)
                 agent.run()  # warm-up: the adapter's first frames, caches
                 print(f"warm-up done: {args.warmup} frames in {agent.frame_loop.run_s:.1f} s", flush=True)

@@ -62,6 +62,16 @@ class AgentConfig:
     ros_frame_id: str = setting("camera", "header.frame_id of the detections when the frame source gives none")
     ros_distro: str = setting("jazzy", "rmw_zenoh key and token formats of this ROS 2 distribution (jazzy: Jazzy and later; docs/ros2.md)",
                               choices=ROS_DISTROS)
+    record: str = setting("", 'keep a bounded recording of the frames (image, TaskNet proposals, detections) in this folder, '
+                              'for labelling ("" = off; perception_common/recording.py, docs/operations.md)')
+    record_max_frames: int = setting(2000, "the recording holds at most this many frames (the oldest leave first)")
+    record_max_bytes: int = setting(512 * 2**20, "the recording holds at most this many bytes (the oldest frames leave first)")
+    record_every: int = setting(1, "record every N-th frame")
+    record_queue: int = setting(16, "frames waiting for the recording's writer; more are dropped from the recording, never waited for")
+    record_on_drift: bool = setting(False, "with --record: start recording only once the drift signal recommends re-adaptation")
+    drift_window: int = setting(200, "frames in the drift score's sliding window (robot_agent/drift.py)")
+    drift_threshold: float = setting(0.25, 'drift score (largest PSI) from which "re-adaptation recommended" is reported')
+    drift_pool_frames: int = setting(200, "onboarding frames whose TaskNet proposals are the drift reference (0: no drift signal)")
 
     def __post_init__(self) -> None:
         from r2snet.refine import PRECISIONS
@@ -93,6 +103,11 @@ class AgentConfig:
         if self.ros_topic and self.credentials and self.robot_id:  # the router grants only these ROS keys
             require(self, "ros_topic", keys.ros_name_of(self.robot_id) is not None and self.ros_topic.startswith(f"/{self.robot_id}/"),
                     "in a secured fleet must lie in the robot's namespace /<robot>/..., the robot id being a ROS 2 name (docs/ros2.md)")
+        for name in ("record_max_frames", "record_max_bytes", "record_every", "record_queue", "drift_window"):
+            require(self, name, getattr(self, name) >= 1, "must be >= 1")
+        require(self, "drift_pool_frames", self.drift_pool_frames >= 0, "must be >= 0")
+        require(self, "drift_threshold", self.drift_threshold > 0, "must be > 0")
+        require(self, "record_on_drift", not self.record_on_drift or bool(self.record), "needs record (a folder)")
 
     def tasknet_deadline(self) -> float:
         """Seconds a frame waits for the TaskNet at most. Tied to the frame period, with room

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from adapter_registry.errors import ArtifactCorruptError, ArtifactMissingError, InvalidArtifact, InvalidInput
+from perception_common.private_files import private_dir
 
 __all__ = ["ArtifactInfo", "ArtifactStore", "LocalArtifactStore", "check_digest", "check_safetensors",
            "MAX_SAFETENSORS_HEADER"]
@@ -116,8 +117,8 @@ class LocalArtifactStore(ArtifactStore):
                 return info
             except ArtifactCorruptError:
                 pass  # a damaged copy: overwrite it with the good bytes below
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp.mkdir(parents=True, exist_ok=True)
+        private_dir(dest.parent)  # robots' uploads and adapters: 0700 folders, 0600 files (mkstemp's mode)
+        private_dir(self._tmp)
         fd, tmp_name = tempfile.mkstemp(dir=self._tmp, prefix=digest[:12], suffix=".part")
         try:
             with os.fdopen(fd, "wb") as f:

@@ -16,6 +16,8 @@ from pathlib import Path
 from sqlalchemy import Engine, create_engine, event, inspect, text
 from sqlalchemy.engine import make_url
 
+from perception_common.private_files import private_dir, private_file
+
 __all__ = ["normalize_url", "sqlite_path", "make_engine", "write_engine", "current_revision", "upgrade",
            "downgrade", "database_size_bytes", "MIGRATIONS_DIR", "HEAD_REVISION",
            "SQLITE_BUSY_TIMEOUT_S"]
@@ -52,7 +54,9 @@ def make_engine(url: str, *, synchronous: str = "FULL", echo: bool = False) -> E
         path = sqlite_path(url)
         if path is None:
             raise ValueError("in-memory SQLite is not supported: the registry is shared between processes")
-        path.parent.mkdir(parents=True, exist_ok=True)
+        # SQLite creates the WAL and SHM files with the database file's mode (its unix VFS), so
+        # a database made 0600 first keeps all three private, whatever the umask.
+        private_file(private_dir(path.parent, own_existing=False) / path.name)
         engine = create_engine(url, echo=echo, connect_args={"timeout": SQLITE_BUSY_TIMEOUT_S})
         _install_sqlite_hooks(engine, synchronous)
         return engine

@@ -17,10 +17,10 @@ with the fleet's public key, so a forged or stale file only makes the robot refu
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 from adapter_registry.store import check_robot_id
+from perception_common.private_files import private_dir, write_private
 
 __all__ = ["LocalSignatureStore"]
 
@@ -37,10 +37,8 @@ class LocalSignatureStore:
 
     def put(self, robot_id: str, version: int, sha256: str, signature: str) -> None:
         path = self._path(robot_id, version)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
-        tmp.write_text(json.dumps({"robot": robot_id, "version": int(version), "sha256": sha256, "signature": signature}))
-        os.replace(tmp, path)
+        private_dir(path.parent)
+        write_private(path, json.dumps({"robot": robot_id, "version": int(version), "sha256": sha256, "signature": signature}))
 
     def get(self, robot_id: str, version: int, sha256: str) -> str | None:
         """The stored signature of this version if it is for these bytes, else None."""

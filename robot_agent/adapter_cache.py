@@ -18,11 +18,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from perception_common.private_files import private_dir, write_private
 
 __all__ = ["CachedAdapter", "AdapterCache", "Installed", "AdapterSlot"]
 
@@ -55,18 +56,11 @@ class AdapterCache:
         """Write ``adapter`` and make it current; older adapter files are removed afterwards."""
         if hashlib.sha256(adapter.data).hexdigest() != adapter.sha256:
             raise ValueError("adapter bytes do not match their sha256; not caching")
-        self.folder.mkdir(parents=True, exist_ok=True)
+        private_dir(self.folder)  # the robot's own: 0700, its files 0600, whatever the umask
         name = f"adapter-v{adapter.version}-{adapter.sha256[:8]}.safetensors"
-        tmp = self.folder / (name + ".tmp")
-        with open(tmp, "wb") as f:
-            f.write(adapter.data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.folder / name)
+        write_private(self.folder / name, adapter.data)
         info = {"version": adapter.version, "sha256": adapter.sha256, "file": name, "meta": adapter.meta}
-        tmp_cur = self.folder / "current.json.tmp"
-        tmp_cur.write_text(json.dumps(info))
-        os.replace(tmp_cur, self.folder / "current.json")
+        write_private(self.folder / "current.json", json.dumps(info))
         for p in self.folder.glob("adapter-v*.safetensors"):
             if p.name != name:
                 p.unlink(missing_ok=True)

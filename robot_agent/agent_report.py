@@ -9,13 +9,13 @@ frame since the last swap, so it can report both metrics on frames it never uplo
 from __future__ import annotations
 
 import json
-import os
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from perception_common.private_files import private_dir, write_private
 from perception_common.runtime import metrics
 from perception_common.transport import keys, wire
 from perception_common.transport.entities import undeclare_all
@@ -185,17 +185,13 @@ class AgentReport:
         import cv2
 
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        private_dir(path.parent, own_existing=False)  # the robot's camera frames: 0700 / 0600
         out = self.summary(run_s)
         ex_dir = path.parent / f"{path.stem}_examples"
         examples = []
         for i, ex in enumerate(self.examples):
-            ex_dir.mkdir(exist_ok=True)
-            img_path = ex_dir / f"{i:02d}.png"
-            cv2.imwrite(str(img_path), ex["image"])
+            img_path = private_dir(ex_dir) / f"{i:02d}.png"
+            write_private(img_path, cv2.imencode(".png", ex["image"])[1].tobytes(), fsync=False)
             examples.append({k: v for k, v in ex.items() if k != "image"} | {"image": str(img_path)})
         out["examples"] = examples
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(out, indent=1, default=float))
-        os.replace(tmp, path)
-        return path
+        return write_private(path, json.dumps(out, indent=1, default=float))

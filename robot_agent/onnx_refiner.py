@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from perception_common.private_files import FILE_MODE, private_dir, write_private
 from perception_common.runtime import child_processes
 from perception_common.runtime.malloc import release_free_memory
 from r2snet.adapter_kinds import adapter_kind
@@ -134,9 +135,8 @@ class OnnxRefiner:
 def export_in_child(data: bytes, onnx_path: Path, pretrained: str | None = None, timeout_s: float = EXPORT_TIMEOUT_S) -> None:
     """Write ``onnx_path`` for adapter ``data`` with ``python -m r2snet.export`` in a child
     process (torch is loaded there, never here). OnnxRefinerError with the child's message."""
-    onnx_path.parent.mkdir(parents=True, exist_ok=True)
-    adapter = onnx_path.with_suffix(f".adapter{os.getpid()}.safetensors")
-    adapter.write_bytes(data)
+    private_dir(onnx_path.parent, own_existing=False)
+    adapter = write_private(onnx_path.with_suffix(f".adapter{os.getpid()}.safetensors"), data, fsync=False)
     cmd = [sys.executable, "-m", "r2snet.export", str(adapter), str(onnx_path), "--threads", "1"]
     if pretrained:
         cmd += ["--pretrained", str(pretrained)]
@@ -149,6 +149,7 @@ def export_in_child(data: bytes, onnx_path: Path, pretrained: str | None = None,
     if res.returncode != 0 or not onnx_path.is_file():
         tail = (res.stderr.strip().splitlines() or ["no message"])[-1]
         raise OnnxRefinerError(f"ONNX export failed (exit {res.returncode}): {tail[:300]}")
+    os.chmod(onnx_path, FILE_MODE)  # written by the child with the umask's mode
     log.info("adapter exported to %s", onnx_path)
 
 

@@ -15,7 +15,7 @@ PACKAGES = ("perception_common", "r2snet", "cloud_tasknet", "robot_agent", "adap
 # is a top-level package, or a sub-package of fleet; a dotted entry allows that module only.
 ALLOWED: dict[str, set[str]] = {
     "perception_common": set(),
-    "adapter_registry": set(),
+    "adapter_registry": {"perception_common.private_files", "perception_common.safe_text"},
     "r2snet": {"perception_common"},
     "cloud_tasknet": {"perception_common"},
     "robot_agent": {"perception_common", "r2snet", "cloud_tasknet.client"},

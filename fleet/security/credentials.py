@@ -9,8 +9,8 @@ Layout of a credentials root (`fleet credentials init ROOT`, `fleet credentials 
     ROOT/identities/<role>.<id>/   one identity folder (perception_common/transport/security.py):
         ca.pem cert.pem key.pem (0600) fleet-signing.pub [fleet-signing.key (0600), workers only]
 
-Every private key is written with mode 0600 (created so, never chmod-ed after the fact) and
-folders with 0700. A certificate's common name is "<role>.<id>"; the router's access control
+Every file is written with mode 0600 and every folder (``identities/`` and the root included)
+with 0700, whatever the umask (perception_common/private_files.py). A certificate's common name is "<role>.<id>"; the router's access control
 (fleet/security/access_control.py) gives that name its role's rules. TLS certificates are
 ECDSA P-256 (rustls, which Zenoh uses, accepts it and Ed25519; docs/security.md).
 
@@ -21,11 +21,11 @@ from __future__ import annotations
 
 import datetime
 import ipaddress
-import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+from perception_common.private_files import private_dir, write_private
 from perception_common.transport import keys
 from perception_common.transport.security import CA_FILE, CERT_FILE, KEY_FILE, SIGNING_PRIVATE_FILE, SIGNING_PUBLIC_FILE
 
@@ -65,26 +65,17 @@ def identity_folder(root: str | Path, role: str, ident: str) -> Path:
 
 def _write_private(path: Path, data: bytes) -> None:
     """Create ``path`` with mode 0600 (atomically: a temporary file renamed into place)."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.unlink(missing_ok=True)
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    write_private(path, data)
 
 
 def _write_public(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
+    # Certificates and public keys are no secret, but an identity folder is one robot's or
+    # service's own: 0600 like the rest (perception_common/private_files.py), whatever the umask.
+    write_private(path, data)
 
 
 def _mkdir_private(path: Path) -> None:
-    path.mkdir(parents=True, exist_ok=True, mode=0o700)
-    os.chmod(path, 0o700)
+    private_dir(path)
 
 
 def _pem_private(key) -> bytes:
@@ -176,6 +167,7 @@ def issue(root: str | Path, role: str, ident: str, days: int = DEFAULT_DAYS, hos
     folder = identity_folder(root, role, ident)
     if (folder / CERT_FILE).exists() and not force:
         raise CredentialsError(f"identity {ref.common_name} exists already in {folder} (use --force to re-issue it)")
+    _mkdir_private(folder.parent)  # identities/: 0700 even if an older issue made it with the umask's mode
     _mkdir_private(folder)
     key = ec.generate_private_key(ec.SECP256R1())
     now = _now()

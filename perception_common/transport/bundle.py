@@ -19,6 +19,8 @@ import posixpath
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from perception_common.private_files import open_private, private_dir
+
 __all__ = ["DEFAULT_CHUNK_SIZE", "MAX_CHUNK_SIZE", "BundleError", "BundleFile", "Manifest", "safe_name",
            "check_manifest", "bundle_from_files", "bundle_from_folder", "iter_chunks",
            "expected_chunk_length", "unpack_stream"]
@@ -187,9 +189,9 @@ def unpack_stream(m: Manifest, stream_path: Path, out_dir: Path, block: int = 1 
     with open(stream_path, "rb") as src:
         for f in m.files:
             path = out_dir / safe_name(f.name)
-            path.parent.mkdir(parents=True, exist_ok=True)
+            private_dir(path.parent, own_existing=False)
             digest = hashlib.sha256()
-            with open(path, "wb") as dst:
+            with open_private(path, "wb") as dst:
                 left = f.size
                 while left:
                     part = src.read(min(block, left))

@@ -45,6 +45,7 @@ from perception_common.runtime.service_cli import add_service_flags, service_run
 from perception_common.runtime.signals import stop_on_signals
 from perception_common.transport import keys, wire
 from perception_common.transport.zenoh_config import open_client
+from perception_common.upload_caps import DEFAULT_MAX_IMAGE_BYTES, DEFAULT_MAX_IMAGE_PIXELS
 from perception_common.weights_path import resolve_weights
 
 __all__ = ["ResponderConfig", "ProposalModelLike", "MIN_IMAGE_SIDE", "ResponderStats", "Responder",
@@ -66,8 +67,10 @@ class ResponderConfig:
     max_batch: int = setting(8, "most requests in one model call (1 = no micro-batching)")
     batch_window_ms: float = setting(2.0, "wait to fill a batch, used only while requests arrive concurrently")
     max_k: int = setting(1000, "k above this gets bad_k")
-    max_image_bytes: int = setting(8 * 1024 * 1024, "encoded image bytes above this get too_large")
-    max_image_pixels: int = setting(4096 * 4096, "images whose header announces more get bad_image, before decoding (perception_common.images)")
+    # the orchestrator's per-image caps are the same defaults (perception_common/upload_caps.py): a worker
+    # sends each uploaded file as it is, so an accepted upload is never refused here
+    max_image_bytes: int = setting(DEFAULT_MAX_IMAGE_BYTES, "encoded image bytes above this get too_large")
+    max_image_pixels: int = setting(DEFAULT_MAX_IMAGE_PIXELS, "images whose header announces more get bad_image, before decoding (perception_common.images)")
     queue_size: int = setting(64, "waiting requests above this get busy")
     busy_retry_after_s: float = setting(0.5, "retry-after told with a queue-full busy (the client skips this responder that long)")
     max_queue_wait_ms: float = setting(10_000.0, "a request queued longer gets busy (its client has given up)")

@@ -41,6 +41,7 @@ import numpy as np
 from perception_common import CLASS_NAMES
 from perception_common.images import ImageLimits
 from perception_common.samples import (
+    FILE_META,
     Sample,
     SampleError,
     class_label,
@@ -165,7 +166,7 @@ def iter_voc(folder: str | Path, validate: bool = True, limits: ImageLimits | No
         if size is not None and size != (image.shape[1], image.shape[0]):
             raise SampleError(f"{where}: <size> says {size[0]}x{size[1]} but {img_path.name} is {image.shape[1]}x{image.shape[0]}")
         stem = img_path.stem if xml_path.parent in (folder, folder / "Annotations") else f"{xml_path.parent.name}_{img_path.stem}"
-        yield _checked(Sample(image, boxes, labels, stem, diff), where, validate)
+        yield _checked(Sample(image, boxes, labels, stem, diff, {FILE_META: relative_name(folder, img_path)}), where, validate)
 
 
 def read_voc(folder: str | Path, validate: bool = True, limits: ImageLimits | None = None) -> list[Sample]:
@@ -354,7 +355,7 @@ def iter_yolo(folder: str | Path, validate: bool = True, limits: ImageLimits | N
         boxes, lab = parse_yolo_txt(text, image.shape[1], image.shape[0], where, names)
         rel = img_path.relative_to(folder).with_suffix("")
         stem = img_path.stem if len(rel.parts) <= 2 else "_".join(p for p in rel.parts if p not in ("images",))
-        yield _checked(Sample(image, boxes, lab, stem), where, validate)
+        yield _checked(Sample(image, boxes, lab, stem, meta={FILE_META: relative_name(folder, img_path)}), where, validate)
 
 
 def read_yolo(folder: str | Path, validate: bool = True, limits: ImageLimits | None = None) -> list[Sample]:

@@ -30,10 +30,15 @@ from perception_common import CLASS_NAMES
 from perception_common.images import ImageError, ImageLimits
 from perception_common.images import decode_image as safe_decode
 
-__all__ = ["SampleError", "Sample", "validate_sample", "CLASS_ALIASES", "class_label", "member_path",
+__all__ = ["FILE_META", "SampleError", "Sample", "validate_sample", "CLASS_ALIASES", "class_label", "member_path",
            "relative_name", "decode_image", "read_image_file", "read_text_file", "COCO_FILE_NAMES",
            "COCO_SPLITS", "coco_document", "CocoWriter", "write_coco", "parse_coco", "coco_files",
            "iter_coco", "read_coco"]
+
+
+# Sample.meta key of a sample read from a dataset folder: its image file, relative to the folder
+# (the orchestrator stores the file as uploaded, fleet/services/uploads.py).
+FILE_META = "file"
 
 
 class SampleError(ValueError):
@@ -244,6 +249,14 @@ class CocoWriter:
         self.annotations += anns
         return name
 
+    def add_file(self, s: Sample, name: str) -> str:
+        """Record ``s`` whose image is stored already, as ``folder/<name>`` (e.g. as uploaded,
+        not re-encoded; several samples may name one file) -> ``name``."""
+        image, anns = _coco_entries(len(self.images) + 1, name, s, len(self.annotations) + 1)
+        self.images.append(image)
+        self.annotations += anns
+        return name
+
     def close(self) -> Path:
         doc = {"images": self.images, "annotations": self.annotations, "categories": _coco_categories()}
         path = self.folder / "annotations.json"
@@ -376,7 +389,7 @@ def iter_coco(folder_or_json: str | Path, validate: bool = True, limits: ImageLi
             img_path = member_path(root, im["file_name"], f"{where}: images[{i}].file_name", base=path.parent)
             img_where = relative_name(root, img_path)
             s = Sample(read_image_file(img_path, img_where, limits), boxes, labels,
-                       prefix + Path(im["file_name"]).stem, diff)
+                       prefix + Path(im["file_name"]).stem, diff, {FILE_META: img_where})
             if validate:
                 validate_sample(s, img_where)
             yield s

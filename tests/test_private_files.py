@@ -14,7 +14,9 @@ from registry_fixtures import make_artifact
 from adapter_registry.opening import open_store
 from adapter_registry.signatures import LocalSignatureStore
 from fleet.security import credentials as creds
+from fleet.services.uploads import UploadStore
 from perception_common.private_files import open_private, private_dir, private_file, write_private
+from perception_common.transport.bundle import bundle_from_files
 from robot_agent.adapter_cache import AdapterCache, CachedAdapter
 
 
@@ -85,3 +87,23 @@ def test_the_agent_cache_is_private(tmp_path, umask_000):
     data = b"adapter" * 100
     AdapterCache(tmp_path / "agents" / "r1").store(CachedAdapter(1, hashlib.sha256(data).hexdigest(), data))
     assert _all_private(tmp_path / "agents") == []
+
+
+def test_upload_staging_is_private(tmp_path, umask_000):
+    import json
+
+    import cv2
+    import numpy as np
+
+    png = cv2.imencode(".png", np.full((40, 48, 3), 90, np.uint8))[1].tobytes()
+    doc = {"images": [{"id": 1, "file_name": "a.png"}], "annotations": [{"id": 1, "image_id": 1, "category_id": 1,
+                                                                        "bbox": [2, 2, 20, 30]}],
+           "categories": [{"id": 1, "name": "closed"}, {"id": 2, "name": "open"}]}
+    store = UploadStore(tmp_path / "up", 64 << 20, 1)
+    m, stream = bundle_from_files({"annotations.json": json.dumps(doc).encode(), "a.png": png}, "coco")
+    uid = store.begin("r1", m)
+    store.chunk("r1", uid, 0, stream)
+    assert _all_private(tmp_path / "up") == []  # the staging folder and the stream while receiving
+    acc = store.commit("r1", uid)
+    assert _all_private(tmp_path / "up") == []  # the accepted folder, its images and annotations
+    assert (acc.folder / "images" / "000000.png").read_bytes() == png

@@ -159,19 +159,19 @@ def test_non_utf8_yolo_label_is_a_bad_sample_file(tmp_path):
 def test_accepted_upload_is_streamed_one_sample_at_a_time(tmp_path, monkeypatch):
     """The commit never holds all decoded images: each is written before the next is read."""
     decoded, alive_at_add = [], []
-    real_decode, real_add = samples_mod.decode_image, samples_mod.CocoWriter.add
+    real_decode, real_add = samples_mod.decode_image, samples_mod.CocoWriter.add_file
 
     def decode(*a, **k):
         img = real_decode(*a, **k)
         decoded.append(weakref.ref(img))
         return img
 
-    def add(self, s):
+    def add(self, s, name):
         alive_at_add.append(sum(r() is not None for r in decoded))
-        return real_add(self, s)
+        return real_add(self, s, name)
 
     monkeypatch.setattr(samples_mod, "decode_image", decode)
-    monkeypatch.setattr(samples_mod.CocoWriter, "add", add)
+    monkeypatch.setattr(samples_mod.CocoWriter, "add_file", add)
     names = [f"images/{i}.png" for i in range(6)]
     files = {"annotations.json": _coco(names), **{n: _png(i) for i, n in enumerate(names)}}
     store = UploadStore(tmp_path / "up", 64 << 20, 1)
@@ -183,7 +183,9 @@ def test_accepted_upload_is_streamed_one_sample_at_a_time(tmp_path, monkeypatch)
     assert acc.n_samples == 6 and len(read_coco(acc.folder)) == 6
 
 
-def test_a_worker_reads_back_an_image_whose_png_exceeds_the_upload_byte_cap(tmp_path):
+def test_an_accepted_image_is_stored_as_uploaded_within_the_upload_caps(tmp_path):
+    """Finding (issue #21): a 4.5 MB JPEG was stored as a 50 MB PNG, over the responder's cap.
+    The stored file is the uploaded one, byte for byte, so it still fits the caps it passed."""
     noise = np.random.default_rng(0).integers(0, 255, (300, 400, 3), dtype=np.uint8)
     jpg = cv2.imencode(".jpg", noise, [cv2.IMWRITE_JPEG_QUALITY, 40])[1].tobytes()
     cap = 2 * len(jpg)
@@ -192,9 +194,9 @@ def test_a_worker_reads_back_an_image_whose_png_exceeds_the_upload_byte_cap(tmp_
     uid = store.begin("r1", m)
     store.chunk("r1", uid, 0, stream)
     acc = store.commit("r1", uid)
-    assert (acc.folder / "images" / "000000.png").stat().st_size > cap  # stored lossless: larger
-    with pytest.raises(SampleError, match="exceeds the cap"):  # what reading it with the upload's caps would do
-        read_coco(acc.folder, limits=ImageLimits(max_bytes=cap))
+    assert (acc.folder / "images" / "000000.jpg").read_bytes() == jpg
+    [s] = read_coco(acc.folder, limits=ImageLimits(max_bytes=cap))  # the upload's caps (the responder's) still hold
+    assert s.image.shape == (300, 400, 3)
     [s] = read_accepted(acc.folder)  # the worker's way
     assert s.image.shape == (300, 400, 3)
 

@@ -31,7 +31,6 @@ import time
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 from fleet.services.adapter_listing import answer_versions
@@ -39,9 +38,11 @@ from fleet.services.counters import Counters
 from fleet.services.registry_access import RegistryServiceConfig, open_registry, open_signatures
 from fleet.services.staging import clean_staging
 from fleet.services.upload_blobs import store_upload
+from fleet.services.upload_slots import SlotPolicy, UploadSlots
 from fleet.services.uploads import UploadRefused, UploadStore
 from perception_common.config import check_types, require, setting
 from perception_common.images import ImageLimits
+from perception_common.private_files import private_dir
 from perception_common.runtime import metrics
 from perception_common.runtime.signals import stop_on_signals
 from perception_common.transport import keys, wire
@@ -49,6 +50,13 @@ from perception_common.transport.bundle import BundleError, Manifest
 from perception_common.transport.entities import undeclare_all
 from perception_common.transport.request import answer, query_payload
 from perception_common.transport.zenoh_config import open_client
+from perception_common.upload_caps import (
+    DEFAULT_MAX_IMAGE_BYTES,
+    DEFAULT_MAX_IMAGE_PIXELS,
+    DEFAULT_MAX_UPLOAD_BYTES,
+    DEFAULT_MAX_UPLOAD_PIXELS,
+    DEFAULT_MAX_UPLOAD_SAMPLES,
+)
 
 __all__ = ["INTERNAL_MESSAGE", "OrchestratorConfig", "job_status_message", "Orchestrator", "run"]
 
@@ -61,11 +69,18 @@ INTERNAL_MESSAGE = "the orchestrator failed on this request; nothing was registe
 @dataclass
 class OrchestratorConfig(RegistryServiceConfig):
     upload_root: str = setting("fleet-data/uploads", "folder of the uploads in progress (staging)")
-    max_upload_mb: float = setting(512.0, "MiB of one upload in all")
-    max_image_mb: float = setting(8.0, "MiB of one image file (refused at begin, from the manifest)")
-    max_image_pixels: int = setting(4096 * 4096, "pixels of one image (from its header, before decoding)")
+    # caps' defaults: perception_common/upload_caps.py (the TaskNet responder's per-image caps are the same)
+    max_upload_mb: float = setting(DEFAULT_MAX_UPLOAD_BYTES / 2**20, "MiB of one upload in all")
+    max_image_mb: float = setting(DEFAULT_MAX_IMAGE_BYTES / 2**20, "MiB of one image file (refused at begin, from the manifest)")
+    max_image_pixels: int = setting(DEFAULT_MAX_IMAGE_PIXELS, "pixels of one image (from its header, before decoding)")
+    max_upload_pixels: int = setting(DEFAULT_MAX_UPLOAD_PIXELS, "decoded pixels of one upload in all, each reference to a file counted")
+    max_upload_samples: int = setting(DEFAULT_MAX_UPLOAD_SAMPLES, "labelled samples (image references) of one upload")
     min_samples: int = setting(10, "fewer labelled samples are refused")
     max_open_uploads: int = setting(16, "uploads in progress at once; more are refused busy")
+    max_open_uploads_per_robot: int = setting(2, "uploads one robot may have in progress (at most max_open_uploads - 1, "
+                                                 "so that no robot can hold every slot)")
+    max_upload_s: float = setting(1800.0, "an upload not committed this long after it began is dropped, chunks or not")
+    robot_quota_mb: float = setting(1024.0, "MiB of uploads in progress one robot may hold (over_quota beyond)")
     busy_retry_after_s: float = setting(1.0, 'told to a robot refused "busy" (every upload slot taken): retry after this')
     upload_idle_timeout_s: float = setting(300.0, "an upload with no chunk for this long is dropped")
     job_max_attempts: int = setting(3, "a job whose worker dies is retried until this many attempts")
@@ -76,9 +91,10 @@ class OrchestratorConfig(RegistryServiceConfig):
 
     def __post_init__(self) -> None:
         check_types(self)
-        for name in ("max_upload_mb", "max_image_mb", "upload_idle_timeout_s", "status_poll_s"):
+        for name in ("max_upload_mb", "max_image_mb", "upload_idle_timeout_s", "status_poll_s", "max_upload_s", "robot_quota_mb"):
             require(self, name, getattr(self, name) > 0, "must be > 0")
-        for name in ("max_image_pixels", "min_samples", "max_open_uploads", "job_max_attempts"):
+        for name in ("max_image_pixels", "max_upload_pixels", "max_upload_samples", "min_samples", "max_open_uploads",
+                     "max_open_uploads_per_robot", "job_max_attempts"):
             require(self, name, getattr(self, name) >= 1, "must be >= 1")
         for name in ("busy_retry_after_s", "connect_timeout_ms"):
             require(self, name, getattr(self, name) >= 0, "must be >= 0")
@@ -117,9 +133,12 @@ class Orchestrator:
         if cleaned.entries:
             log.info("removed stale staging data of %d upload(s): %d files, %.1f MiB", cleaned.entries, cleaned.files,
                      cleaned.bytes / 2**20, extra={"event": "staging_cleaned", "uploads": cleaned.entries})
+        per_robot = max(1, min(config.max_open_uploads_per_robot, config.max_open_uploads - 1))
+        slots = UploadSlots(SlotPolicy(config.max_open_uploads, per_robot, config.upload_idle_timeout_s, config.max_upload_s,
+                                       int(config.robot_quota_mb * 2**20)))
         self.uploads = UploadStore(config.upload_root, int(config.max_upload_mb * 2**20), config.min_samples,
-                                   config.max_open_uploads, config.upload_idle_timeout_s,
-                                   ImageLimits(int(config.max_image_mb * 2**20), config.max_image_pixels))
+                                   image_limits=ImageLimits(int(config.max_image_mb * 2**20), config.max_image_pixels),
+                                   max_pixels=config.max_upload_pixels, max_samples=config.max_upload_samples, slots=slots)
         self._entities: list[Any] = []
         self._publishers: dict[str, Any] = {}
         self._pub_lock = threading.Lock()
@@ -355,7 +374,7 @@ def _status_dict(msg: wire.JobStatus) -> dict:
 def run(config: OrchestratorConfig, stop: threading.Event | None = None) -> int:
     """Run until ``stop`` is set or SIGINT/SIGTERM (main thread). Exit code."""
     stop = stop or threading.Event()
-    Path(config.upload_root).mkdir(parents=True, exist_ok=True)
+    private_dir(config.upload_root)  # robots' images: 0700 (perception_common/private_files.py)
     store = open_registry(config.registry_url, config.artifact_root)
     try:
         with stop_on_signals(stop), open_client(config.router, config.connect_timeout_ms, config.credentials or None) as session:

@@ -12,6 +12,14 @@ every file: the registry's gc keeps what a job lists). A worker fetches the mani
 files, each re-hashed by the store, into a private temporary folder, reads the samples and
 removes the folder. The manifest is checked before anything is written: names are relative
 paths inside the upload (no ``..``, no absolute path), sizes and digests well formed.
+
+A job's worker reads it as a ``WorkingUpload``: the files stay in the private temporary folder
+for the job's length, the samples are decoded one at a time and each is kept as a working copy
+whose longer side is at most ``WORKING_MAX_SIDE`` (boxes scaled with it; R2SNet resizes every
+image to a smaller size anyway), and the TaskNet is sent each image's stored file as uploaded
+(``encoded``): within the responder's caps, since they are the upload's
+(perception_common/upload_caps.py). So the worker's memory is bounded by the number of samples,
+not by their size or by how many of them name one large file.
 """
 from __future__ import annotations
 
@@ -22,8 +30,15 @@ from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any
 
+import numpy as np
+
+from fleet.services.uploads import STORED_IMAGE_LIMITS
+from perception_common.private_files import write_private
+from perception_common.samples import FILE_META, Sample, iter_coco
+from perception_common.upload_caps import WORKING_MAX_SIDE
+
 __all__ = ["FORMAT", "MAX_FILES", "UploadBlobError", "StoredUpload", "store_upload", "fetch_upload",
-           "read_upload"]
+           "working_copy", "WorkingUpload", "read_upload"]
 
 FORMAT = "accepted-upload-v1"
 MAX_FILES = 100_000
@@ -84,18 +99,66 @@ def fetch_upload(artifacts: Any, manifest_sha256: str, dest: str | Path) -> Path
         data = artifacts.get(f["sha256"])  # re-hashed by the store
         if len(data) != f["size"]:
             raise UploadBlobError(f"upload file {f['name']!r} has {len(data)} bytes, the manifest says {f['size']}")
-        path = dest / f["name"]
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_bytes(data)
+        write_private(dest / f["name"], data, fsync=False)
     return dest
 
 
-def read_upload(artifacts: Any, payload: dict) -> list:
-    """The samples of the upload a job's ``payload`` names (``upload_sha256``)."""
-    from fleet.services.uploads import read_accepted
+def working_copy(s: Sample, max_side: int = WORKING_MAX_SIDE) -> Sample:
+    """``s`` with its image shrunk (area interpolation) so that its longer side is at most
+    ``max_side``, and its boxes scaled to match; ``s`` itself when it is that small already."""
+    import cv2
 
-    sha = payload.get("upload_sha256")
-    if not isinstance(sha, str) or not _DIGEST.match(sha):
-        raise UploadBlobError("job payload names no stored upload ('upload_sha256')")
-    with tempfile.TemporaryDirectory(prefix="fleet-upload-") as tmp:
-        return read_accepted(fetch_upload(artifacts, sha, tmp))
+    h, w = s.image.shape[:2]
+    if max(h, w) <= max_side:
+        return s
+    scale = max_side / max(h, w)
+    nw, nh = max(1, round(w * scale)), max(1, round(h * scale))
+    image = cv2.resize(s.image, (nw, nh), interpolation=cv2.INTER_AREA)
+    boxes = s.boxes * np.array([nw / w, nh / h, nw / w, nh / h], np.float32)
+    return Sample(image, boxes, s.labels, s.image_id, s.difficult, dict(s.meta))
+
+
+class WorkingUpload:
+    """The upload a job's ``payload`` names, on this host for the job's length (see the module
+    docstring); ``close()`` removes its files."""
+
+    def __init__(self, artifacts: Any, payload: dict):
+        sha = payload.get("upload_sha256")
+        if not isinstance(sha, str) or not _DIGEST.match(sha):
+            raise UploadBlobError("job payload names no stored upload ('upload_sha256')")
+        self._tmp = tempfile.TemporaryDirectory(prefix="fleet-upload-")
+        # id of a working copy's image -> its stored file: adapt() hands the TaskNet query the
+        # very image objects of these samples, and the TaskNet is sent the file, not a re-encode
+        self._files: dict[int, Path] = {}
+        self.samples: list[Sample] = []
+        try:
+            folder = fetch_upload(artifacts, sha, self._tmp.name)
+            for s in iter_coco(folder, limits=STORED_IMAGE_LIMITS):  # one full-size image at a time
+                w = working_copy(s)
+                self._files[id(w.image)] = folder / s.meta[FILE_META]
+                self.samples.append(w)
+        except BaseException:
+            self.close()
+            raise
+
+    def encoded(self, image: Any) -> Any:
+        """The stored file (bytes, as uploaded) of one of ``samples``' images; ``image`` itself
+        for any other image."""
+        path = self._files.get(id(image))
+        return image if path is None else path.read_bytes()
+
+    def close(self) -> None:
+        self._files.clear()
+        self._tmp.cleanup()
+
+    def __enter__(self) -> WorkingUpload:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def read_upload(artifacts: Any, payload: dict) -> list[Sample]:
+    """The samples of the upload a job's ``payload`` names (``upload_sha256``), as working copies."""
+    with WorkingUpload(artifacts, payload) as upload:
+        return upload.samples

@@ -12,24 +12,32 @@ folder, so nobody sees half an upload, and a rejected upload leaves nothing ther
 orchestrator then copies it into the artifact store, where workers read it
 (fleet/services/upload_blobs.py), and removes the folder.
 
-Limits: the whole upload (``max_upload_bytes``), each image file (``image_limits.max_bytes``,
-refused at ``begin`` from the manifest, before a byte is sent) and each image's pixel count
-(``image_limits.max_pixels``, read from its header at commit, before it is decoded). The
-commit reads, checks and re-writes one sample at a time, so its memory does not grow with the
-number of images. Error messages name files relative to the upload, never a server path.
+Limits (perception_common/upload_caps.py, the same numbers as the TaskNet responder's): the
+whole upload (``max_upload_bytes``), each image file (``image_limits.max_bytes``, refused at
+``begin`` from the manifest, before a byte is sent), each image's pixel count
+(``image_limits.max_pixels``, read from its header at commit, before it is decoded), and the
+upload's decoded pixels and samples in all, each reference to a file counted
+(``max_pixels``, ``max_samples``). Who may begin, for how long and with how much disk:
+fleet/services/upload_slots.py. The commit reads and checks one sample at a time, so its memory
+does not grow with the number of images, and stores each image file as uploaded (once, however
+many samples name it): never a re-encoded copy, which may be ten times larger and over the
+responder's cap. Everything here is 0700 / 0600 (perception_common/private_files.py). Error
+messages name files relative to the upload, never a server path.
 """
 from __future__ import annotations
 
+import os
 import shutil
 import threading
-import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from perception_common.images import ImageLimits
+from fleet.services.upload_slots import SlotPolicy, UploadSlots
+from perception_common.images import ImageLimits, sniff_format
+from perception_common.private_files import FILE_MODE, open_private, private_dir
 from perception_common.sample_formats import FORMATS, IMAGE_EXTENSIONS, iter_samples
-from perception_common.samples import CocoWriter, Sample, SampleError, read_coco
+from perception_common.samples import FILE_META, CocoWriter, Sample, SampleError, read_coco
 from perception_common.transport import keys, wire
 from perception_common.transport.bundle import (
     BundleError,
@@ -38,6 +46,7 @@ from perception_common.transport.bundle import (
     expected_chunk_length,
     unpack_stream,
 )
+from perception_common.upload_caps import DEFAULT_MAX_UPLOAD_PIXELS, DEFAULT_MAX_UPLOAD_SAMPLES
 
 __all__ = ["UploadRefused", "Accepted", "MAX_ANNOTATION_FILE_BYTES", "STORED_IMAGE_LIMITS",
            "read_accepted", "UploadStore"]
@@ -60,7 +69,6 @@ class _Open:
     manifest: Manifest
     folder: Path
     received: set = field(default_factory=set)
-    touched: float = field(default_factory=time.monotonic)
 
 
 @dataclass
@@ -74,10 +82,12 @@ class Accepted:
 
 # Annotation files (COCO JSON, VOC XML, YOLO txt, data.yaml) above this are refused at begin.
 MAX_ANNOTATION_FILE_BYTES = 16 * 2**20
-# An accepted upload holds the orchestrator's own PNGs of images already checked against the
-# upload's caps; a lossless PNG of the largest accepted image may be far larger than the JPEG
-# it came from, so the byte cap of an upload does not apply when a worker reads it back.
+# An accepted upload holds its image files as uploaded, each checked against the caps the
+# orchestrator had then; a worker reads them back with these (an orchestrator configured with
+# larger per-image caps than the defaults still has its uploads read).
 STORED_IMAGE_LIMITS = ImageLimits(max_bytes=2**31, max_pixels=2**31)
+# The file name of a stored image, from its format (sniffed, never the uploaded name).
+_EXTENSIONS = {"PNG": ".png", "JPEG": ".jpg", "WEBP": ".webp", "BMP": ".bmp", "TIFF": ".tiff"}
 
 
 def read_accepted(folder: str | Path) -> list[Sample]:
@@ -87,16 +97,19 @@ def read_accepted(folder: str | Path) -> list[Sample]:
 
 class UploadStore:
     def __init__(self, root: str | Path, max_upload_bytes: int, min_samples: int,
-                 max_open: int = 16, idle_timeout_s: float = 300.0, image_limits: ImageLimits = ImageLimits()):
+                 max_open: int = 16, idle_timeout_s: float = 300.0, image_limits: ImageLimits = ImageLimits(), *,
+                 max_pixels: int = DEFAULT_MAX_UPLOAD_PIXELS, max_samples: int = DEFAULT_MAX_UPLOAD_SAMPLES,
+                 slots: UploadSlots | None = None):
         self.root = Path(root)
         self.image_limits = image_limits
         self.max_upload_bytes = max_upload_bytes
+        self.max_pixels, self.max_samples = int(max_pixels), int(max_samples)
         self.min_samples = min_samples
-        self.max_open = max_open
-        self.idle_timeout_s = idle_timeout_s
+        self.slots = slots or UploadSlots(SlotPolicy(max_open=max_open, per_robot=min(2, max_open),
+                                                     idle_timeout_s=idle_timeout_s))
         self._open: dict[str, _Open] = {}
         self._lock = threading.Lock()
-        (self.root / ".staging").mkdir(parents=True, exist_ok=True)
+        private_dir(self.root / ".staging")
 
     # -- protocol steps
     def begin(self, robot: str, manifest: Manifest) -> str:
@@ -113,14 +126,18 @@ class UploadStore:
             raise UploadRefused(code, str(e)) from None
         self._check_file_sizes(manifest)
         self.expire_idle()
-        with self._lock:
-            if len(self._open) >= self.max_open:
-                raise UploadRefused("busy", f"{len(self._open)} uploads already in progress; try again later")
-            upload_id = uuid.uuid4().hex[:16]
-            folder = self.root / ".staging" / upload_id
-            folder.mkdir(parents=True)
-            with open(folder / "stream", "wb") as f:
+        upload_id = uuid.uuid4().hex[:16]
+        refused = self.slots.admit(robot, upload_id, manifest.total_size)
+        if refused is not None:
+            raise UploadRefused(refused.code, refused.message)
+        try:
+            folder = private_dir(self.root / ".staging" / upload_id)
+            with open_private(folder / "stream", "wb") as f:
                 f.truncate(manifest.total_size)
+        except BaseException:
+            self.slots.release(upload_id)
+            raise
+        with self._lock:
             self._open[upload_id] = _Open(upload_id, robot, manifest, folder)
         return upload_id
 
@@ -139,7 +156,10 @@ class UploadStore:
             up = self._open.get(upload_id)
         if up is None or up.robot != robot:
             raise UploadRefused("unknown_upload", f"no upload {upload_id!r} in progress for robot {robot!r} (expired or never begun)")
-        up.touched = time.monotonic()
+        if not self.slots.touch(upload_id):
+            self._discard(upload_id)
+            raise UploadRefused("expired", f"upload {upload_id!r} ran past its idle timeout or its maximum duration of "
+                                           f"{self.slots.policy.max_duration_s:.0f} s; it was dropped (begin again)")
         return up
 
     def chunk(self, robot: str, upload_id: str, index: int, data: bytes) -> tuple[int, int]:
@@ -151,7 +171,7 @@ class UploadStore:
             raise UploadRefused("bad_chunk", str(e)) from None
         if len(data) != want:
             raise UploadRefused("bad_chunk", f"chunk {index} has {len(data)} bytes, expected {want}")
-        with open(up.folder / "stream", "r+b") as f:
+        with open_private(up.folder / "stream", "r+b") as f:
             f.seek(index * up.manifest.chunk_size)
             f.write(data)
         up.received.add(index)
@@ -170,29 +190,57 @@ class UploadStore:
             except BundleError as e:
                 raise UploadRefused("checksum", str(e)) from None
             # Always store COCO, whatever was uploaded, so workers read one format; one sample
-            # in memory at a time.
-            out = up.folder / "coco"
-            writer = CocoWriter(out)
-            n_samples = n_boxes = 0
-            try:
-                for s in iter_samples(files, up.manifest.format, validate=True, limits=self.image_limits):
-                    s.image_id = f"{n_samples:06d}"
-                    writer.add(s)
-                    n_samples += 1
-                    n_boxes += len(s.boxes)
-            except SampleError as e:
-                raise UploadRefused("bad_samples", _scrub(str(e), files, up.folder, self.root)) from None
-            if n_samples < self.min_samples:
-                raise UploadRefused("too_few_samples", f"{n_samples} sample(s) uploaded; at least {self.min_samples} are needed")
-            if n_boxes == 0:
-                raise UploadRefused("no_doors", "no sample has a door box: nothing to adapt to")
-            writer.close()
+            # in memory at a time, each image file stored as uploaded.
+            out, n_samples = self._store_samples(files, up)
             final = self.root / robot / upload_id
-            final.parent.mkdir(parents=True, exist_ok=True)
+            private_dir(final.parent)
             out.replace(final)
             return Accepted(upload_id, robot, final, n_samples, dict(up.manifest.meta))
         finally:
             self._discard(upload_id)
+
+    def _store_samples(self, files: Path, up: _Open) -> tuple[Path, int]:
+        """Check every sample of the unpacked upload (caps included) and write the accepted COCO
+        folder -> (its path, samples); UploadRefused otherwise."""
+        out = private_dir(up.folder / "coco")
+        private_dir(out / "images")
+        writer = CocoWriter(out)
+        stored: dict[str, str] = {}  # uploaded file -> its stored name: one copy however many samples name it
+        n_samples = n_boxes = pixels = 0
+        try:
+            for s in iter_samples(files, up.manifest.format, validate=True, limits=self.image_limits):
+                n_samples += 1
+                pixels += s.width * s.height
+                if n_samples > self.max_samples:
+                    raise UploadRefused("too_large", f"more than {self.max_samples} samples (image references) in one upload")
+                if pixels > self.max_pixels:
+                    raise UploadRefused("too_large", f"the upload's images decode to more than {self.max_pixels} pixels "
+                                                     f"in all (each reference to a file counted); upload fewer or smaller images")
+                source = s.meta[FILE_META]
+                if source not in stored:
+                    stored[source] = self._store_file(files / source, out, len(stored))
+                s.image_id = f"{n_samples - 1:06d}"
+                writer.add_file(s, stored[source])
+                n_boxes += len(s.boxes)
+        except SampleError as e:
+            raise UploadRefused("bad_samples", _scrub(str(e), files, up.folder, self.root)) from None
+        if n_samples < self.min_samples:
+            raise UploadRefused("too_few_samples", f"{n_samples} sample(s) uploaded; at least {self.min_samples} are needed")
+        if n_boxes == 0:
+            raise UploadRefused("no_doors", "no sample has a door box: nothing to adapt to")
+        os.chmod(writer.close(), FILE_MODE)
+        return out, n_samples
+
+    @staticmethod
+    def _store_file(source: Path, out: Path, index: int) -> str:
+        """Copy one uploaded image file into ``out/images`` (0600) -> its name there."""
+        with open(source, "rb") as src:
+            fmt = sniff_format(src.read(16))
+            src.seek(0)
+            name = f"images/{index:06d}{_EXTENSIONS.get(fmt or '', '.img')}"
+            with open_private(out / name, "wb") as dst:
+                shutil.copyfileobj(src, dst)
+        return name
 
     def abort(self, robot: str, upload_id: str) -> None:
         self._get(robot, upload_id)
@@ -206,6 +254,7 @@ class UploadStore:
     def _discard(self, upload_id: str) -> None:
         with self._lock:
             up = self._open.pop(upload_id, None)
+        self.slots.release(upload_id)
         if up is not None:
             shutil.rmtree(up.folder, ignore_errors=True)
 
@@ -215,10 +264,8 @@ class UploadStore:
         return len(self._open)
 
     def expire_idle(self) -> None:
-        now = time.monotonic()
-        with self._lock:
-            stale = [u for u, up in self._open.items() if now - up.touched > self.idle_timeout_s]
-        for u in stale:
+        """Drop the uploads past their idle timeout or maximum duration (fleet/services/upload_slots.py)."""
+        for u in self.slots.expired():
             self._discard(u)
 
     def close(self) -> None:

@@ -56,7 +56,7 @@ from fleet.services import fault_points
 from fleet.services.fallback import Fallback, choose_fallback
 from fleet.services.gate import ADAPTER, Contender, decide
 from fleet.services.registry_access import RegistryServiceConfig, open_registry, open_signatures
-from fleet.services.upload_blobs import read_upload
+from fleet.services.upload_blobs import WorkingUpload
 from perception_common.config import check_types, load_config, require, require_valid, setting
 from perception_common.runtime import metrics
 from perception_common.runtime.malloc import tune_malloc
@@ -179,6 +179,7 @@ class Worker:
         self.signatures = open_signatures(config.artifact_root, config.registry_url)
         self.signer = signer_from_settings(config.signing_key, config.credentials, self.signatures)
         self._publishers: dict[str, Any] = {}
+        self._upload: WorkingUpload | None = None  # the running job's upload
         self.jobs_done = 0
         # Presence as the other services have it (docs/wire-format.md, section 2): observers see
         # which workers are up; withdrawn by close(), or by Zenoh when the process dies.
@@ -282,6 +283,9 @@ class Worker:
             return None
         finally:
             hb.stop_event.set()
+            if self._upload is not None:
+                self._upload.close()
+                self._upload = None
         result["seconds_total"] = round(time.monotonic() - t0, 3)
 
         try:
@@ -317,7 +321,7 @@ class Worker:
         client tries another responder first), so one rogue reply does not fail the job."""
         for attempt in range(1, PROPOSAL_ATTEMPTS + 1):
             try:
-                props, _meta = self.tasknet.propose(image, k)
+                props, _meta = self.tasknet.propose(self._upload.encoded(image) if self._upload else image, k)
                 return check_proposals(props, "TaskNet reply")
             except (TaskNetError, ValueError) as e:
                 retryable = not isinstance(e, TaskNetError) or e.code in RETRYABLE
@@ -328,7 +332,10 @@ class Worker:
 
     def _adapt_and_gate(self, job: Any, hb: _Heartbeat) -> dict:
         payload = job.payload or {}
-        samples = read_upload(self.store.artifacts, payload)  # from the artifact store, not a shared folder
+        # from the artifact store, not a shared folder; working copies, decoded one at a time
+        # (fleet/services/upload_blobs.py), the files kept for the TaskNet until the job ends
+        self._upload = WorkingUpload(self.store.artifacts, payload)
+        samples = self._upload.samples
         overrides = {**self.config.adaptation, **(payload.get("adaptation") or {})}
         cfg = load_config(adaptation.AdaptationConfig, None, overrides)
 

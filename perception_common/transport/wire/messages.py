@@ -115,7 +115,9 @@ UPLOAD_ERROR_CODES = frozenset(
         "bad_manifest",  # file list, names, sizes or sha256 entries are malformed
         "bad_format",  # sample format not coco / voc / yolo
         "too_large",  # the upload exceeds the orchestrator's size limit
-        "busy",  # too many uploads in progress
+        "busy",  # too many uploads in progress (all robots', or this robot's own)
+        "over_quota",  # this robot's uploads in progress would exceed its disk quota
+        "expired",  # the upload ran past its idle timeout or maximum duration and was dropped
         "unknown_upload",  # no such upload in progress (expired, committed or never begun)
         "bad_chunk",  # chunk index or length does not fit the manifest
         "incomplete",  # commit before every chunk arrived

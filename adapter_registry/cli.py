@@ -19,6 +19,7 @@ from typing import Any
 from adapter_registry import DEFAULT_URL
 from adapter_registry.errors import EXIT_FAILURE, InvalidInput, RegistryError, UnknownAlias, UnknownRobot
 from adapter_registry.store import parse_ref
+from perception_common.safe_text import printable
 
 __all__ = ["register", "main"]
 
@@ -152,7 +153,7 @@ def _run(args: argparse.Namespace, func: Callable[..., int]) -> int:
 
 def _error(args: argparse.Namespace, exc: BaseException, code: int) -> int:
     msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-    print(f"fleet registry: error: {msg}", file=sys.stderr)
+    _say(f"fleet registry: error: {msg}", file=sys.stderr)
     if getattr(args, "json", False):
         _emit({"error": {"type": type(exc).__name__, "message": msg, "exit_code": code}})
     return code
@@ -163,15 +164,22 @@ def _emit(data: Any) -> None:
     sys.stdout.write("\n")
 
 
+def _say(text: Any = "", file: Any = None) -> None:
+    """``print`` for every line shown to people: robot-chosen strings (an environment, tags, a
+    job's error) are escaped, so they cannot drive the operator's terminal
+    (perception_common/safe_text.py). JSON output (``_emit``) escapes them itself."""
+    print(printable(text), file=file or sys.stdout)
+
+
 def _log(msg: str) -> None:
-    print(msg, file=sys.stderr)
+    _say(msg, file=sys.stderr)
 
 
 def _table(rows: list[list[Any]], header: list[str]) -> None:
-    cells = [header] + [["-" if c is None else str(c) for c in r] for r in rows]
+    cells = [header] + [["-" if c is None else printable(c) for c in r] for r in rows]  # escaped before aligned
     widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
     for r in cells:
-        print("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip())
+        _say("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip())
 
 
 def _json_arg(text: str, what: str) -> dict:
@@ -216,15 +224,15 @@ def _print_version(v: Any) -> None:
     d = v.to_dict()
     for k in ("robot_id", "version", "aliases", "parent_version", "created", "dataset_fingerprint",
               "artifact_sha256", "artifact_size", "artifact_uri"):
-        print(f"{k:20} {d[k] if d[k] not in (None, []) else '-'}")
+        _say(f"{k:20} {d[k] if d[k] not in (None, []) else '-'}")
     for kind in ("tasknet", "r2snet"):
         b = d[kind]
         text = "-" if b is None else "{} {} (id {}, sha256 {})".format(b["name"], b["version"], b["id"], b["sha256"] or "-")
-        print(f"{kind:20} {text}")
-    print(f"{'kind':20} {(d['config'] or {}).get('kind') or '-'}")
+        _say(f"{kind:20} {text}")
+    _say(f"{'kind':20} {(d['config'] or {}).get('kind') or '-'}")
     _print_detectors(v)
-    print(f"{'metrics':20} {json.dumps(d['metrics'], sort_keys=True)}")
-    print(f"{'config':20} {json.dumps(d['config'], sort_keys=True)}")
+    _say(f"{'metrics':20} {json.dumps(d['metrics'], sort_keys=True)}")
+    _say(f"{'config':20} {json.dumps(d['config'], sort_keys=True)}")
 
 
 def _print_detectors(v: Any) -> None:
@@ -233,13 +241,13 @@ def _print_detectors(v: Any) -> None:
         m = v.metrics.get(side)
         if isinstance(m, dict) and "map_full" in m:
             f = lambda k, m=m: "-" if m.get(k) is None else f"{m[k]:.1f}"  # noqa: E731
-            print(f"{label:20} full mAP {f('map_full')} [{f('map_full_lo')}, {f('map_full_hi')}]  at {f('threshold')}: "
+            _say(f"{label:20} full mAP {f('map_full')} [{f('map_full_lo')}, {f('map_full_hi')}]  at {f('threshold')}: "
                   f"TP {f('tp')} FP {f('fp')} BFD {f('bfd')}")
     gate = v.metrics.get("gate")
     if isinstance(gate, dict):
-        print(f"{'gate':20} {gate.get('reason')} (registered: {gate.get('register')}, champion: {gate.get('promote')})")
+        _say(f"{'gate':20} {gate.get('reason')} (registered: {gate.get('register')}, champion: {gate.get('promote')})")
         for r in gate.get("reasons") or []:
-            print(f"{'':20} - {r}")
+            _say(f"{'':20} - {r}")
         _print_gate_curve(gate)
 
 
@@ -251,11 +259,11 @@ def _print_gate_curve(gate: dict) -> None:
         m = figures.get(side)
         if isinstance(m, dict) and "tp_at_bfd" in m:
             label = figures.get("fallback_name") if side == "fallback" else side
-            print(f"{'curve':20} {label}: TP@BFD {f(m.get('tp_at_bfd'))} [{f(m.get('tp_at_bfd_lo'))}, "
+            _say(f"{'curve':20} {label}: TP@BFD {f(m.get('tp_at_bfd'))} [{f(m.get('tp_at_bfd_lo'))}, "
                   f"{f(m.get('tp_at_bfd_hi'))}], door AP {f(m.get('door_ap'))}, full-curve mAP {f(m.get('map_full'))}")
     d = (figures.get("adapter_vs_fallback") or {}).get("tp_at_bfd")
     if isinstance(d, dict):
-        print(f"{'curve':20} adapter - fallback: TP@BFD {f(d.get('diff'), '+')} [{f(d.get('lo'), '+')}, {f(d.get('hi'), '+')}]")
+        _say(f"{'curve':20} adapter - fallback: TP@BFD {f(d.get('diff'), '+')} [{f(d.get('lo'), '+')}, {f(d.get('hi'), '+')}]")
 
 
 # -- verbs ------------------------------------------------------------------------------------
@@ -290,19 +298,19 @@ def _show(store: Any, args: argparse.Namespace) -> int:
                "latest_version": versions.items[0].version if versions.items else None,
                "champion": champion.to_dict() if champion else None})
         return 0
-    print(f"{'robot':20} {robot.id}")
-    print(f"{'environment':20} {robot.environment or '-'}")
-    print(f"{'tags':20} {json.dumps(robot.tags, sort_keys=True)}")
-    print(f"{'created':20} {robot.created.isoformat()}")
-    print(f"{'versions':20} {versions.total} stored, latest {versions.items[0].version if versions.items else '-'}")
-    print(f"{'aliases':20} {', '.join(f'{k}={v}' for k, v in aliases.items()) or '-'}")
+    _say(f"{'robot':20} {robot.id}")
+    _say(f"{'environment':20} {robot.environment or '-'}")
+    _say(f"{'tags':20} {json.dumps(robot.tags, sort_keys=True)}")
+    _say(f"{'created':20} {robot.created.isoformat()}")
+    _say(f"{'versions':20} {versions.total} stored, latest {versions.items[0].version if versions.items else '-'}")
+    _say(f"{'aliases':20} {', '.join(f'{k}={v}' for k, v in aliases.items()) or '-'}")
     if champion:
-        print(f"{'champion':20} {champion.ref} ({(champion.config or {}).get('kind') or 'r2snet'}): full-curve mAP "
+        _say(f"{'champion':20} {champion.ref} ({(champion.config or {}).get('kind') or 'r2snet'}): full-curve mAP "
               f"adapter {_metric(champion, 'adapted', 'map_full')}, recalibrated TaskNet "
               f"{_metric(champion, 'recalibrated', 'map_full')}, TaskNet {_metric(champion, 'tasknet', 'map_full')}")
         gate = champion.metrics.get("gate")
         if isinstance(gate, dict):
-            print(f"{'why':20} {gate.get('reason')}")
+            _say(f"{'why':20} {gate.get('reason')}")
             _print_gate_curve(gate)
     return 0
 
@@ -343,7 +351,7 @@ def _diff(store: Any, args: argparse.Namespace) -> int:
     if args.json:
         _emit(d.to_dict())
         return 0
-    print(f"A = {d.a}, B = {d.b}; same artifact: {d.same_artifact}; same base models: {d.same_base_models}")
+    _say(f"A = {d.a}, B = {d.b}; same artifact: {d.same_artifact}; same base models: {d.same_base_models}")
 
     def fmt(x: Any) -> str:
         return f"{x:.4f}" if isinstance(x, float) else ("-" if x is None else str(x))
@@ -351,7 +359,7 @@ def _diff(store: Any, args: argparse.Namespace) -> int:
     _table([[m.name, fmt(m.a), fmt(m.b), "-" if m.delta is None else f"{m.delta:+.4f}"] for m in d.metrics],
            ["METRIC", "A", "B", "B-A"])
     if d.config_changes:
-        print("config changes:")
+        _say("config changes:")
         _table([[k, json.dumps(a), json.dumps(b)] for k, (a, b) in d.config_changes.items()], ["KEY", "A", "B"])
     return 0
 
@@ -365,7 +373,7 @@ def _gc(store: Any, args: argparse.Namespace) -> int:
         _log(f"{verb} {len(report.deleted_versions)} versions; kept {report.kept_aliased} older versions that "
              f"aliases or rollbacks need; {report.deleted_artifacts} artifacts ({report.freed_bytes} bytes) freed")
         for ref in report.deleted_versions:
-            print(ref)
+            _say(ref)
     return 0
 
 
@@ -415,7 +423,7 @@ def _jobs_show(store: Any, args: argparse.Namespace) -> int:
         _emit(j.to_dict())
     else:
         for k, v in j.to_dict().items():
-            print(f"{k:14} {json.dumps(v) if isinstance(v, (dict, list)) else ('-' if v is None else v)}")
+            _say(f"{k:14} {json.dumps(v) if isinstance(v, (dict, list)) else ('-' if v is None else v)}")
     return 0
 
 

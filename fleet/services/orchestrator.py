@@ -35,6 +35,7 @@ from typing import Any
 
 from fleet.services.adapter_listing import answer_versions
 from fleet.services.counters import Counters
+from fleet.services.job_errors import for_robot
 from fleet.services.registry_access import RegistryServiceConfig, open_registry, open_signatures
 from fleet.services.staging import clean_staging
 from fleet.services.upload_blobs import store_upload
@@ -45,6 +46,7 @@ from perception_common.images import ImageLimits
 from perception_common.private_files import private_dir
 from perception_common.runtime import metrics
 from perception_common.runtime.signals import stop_on_signals
+from perception_common.safe_text import TextError, check_text
 from perception_common.transport import keys, wire
 from perception_common.transport.bundle import BundleError, Manifest
 from perception_common.transport.entities import undeclare_all
@@ -103,12 +105,13 @@ class OrchestratorConfig(RegistryServiceConfig):
 
 
 def job_status_message(job: Any) -> wire.JobStatus:
-    """A registry Job -> the JobStatus published for it."""
+    """A registry Job -> the JobStatus published for it (its error as a code and one line, never
+    the traceback the registry keeps: fleet/services/job_errors.py)."""
     result = job.result or {}
     return wire.JobStatus(
         robot_id=job.robot_id, job_id=int(job.id), state=job.state, progress=float(job.progress or 0.0),
         message=job.message or "", worker_id=job.worker_id, version=result.get("version"),
-        outcome=result.get("outcome"), metrics=result.get("metrics"), error=job.error, stamp=time.time())
+        outcome=result.get("outcome"), metrics=result.get("metrics"), error=for_robot(job.error), stamp=time.time())
 
 
 def _reply(query: Any, msg: Any) -> None:
@@ -255,6 +258,10 @@ class Orchestrator:
                 except BundleError as e:
                     raise UploadRefused("bad_manifest", str(e)) from None
                 if msg.environment:
+                    try:  # robot-chosen: printed by `fleet registry show` (perception_common/safe_text.py)
+                        check_text(msg.environment, "environment")
+                    except TextError as e:
+                        raise UploadRefused(e.code, str(e)) from None
                     manifest.meta.setdefault("environment", msg.environment)
                 upload_id = self.uploads.begin(robot, manifest)
                 log.info("upload %s from %s: %d files, %.1f MiB", upload_id, robot, len(manifest.files), manifest.total_size / 2**20)

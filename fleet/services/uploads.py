@@ -36,6 +36,7 @@ from pathlib import Path
 from fleet.services.upload_slots import SlotPolicy, UploadSlots
 from perception_common.images import ImageLimits, sniff_format
 from perception_common.private_files import FILE_MODE, open_private, private_dir
+from perception_common.safe_text import TextError, check_meta
 from perception_common.sample_formats import FORMATS, IMAGE_EXTENSIONS, iter_samples
 from perception_common.samples import FILE_META, CocoWriter, Sample, SampleError, read_coco
 from perception_common.transport import keys, wire
@@ -119,6 +120,10 @@ class UploadStore:
             raise UploadRefused("bad_robot", str(e)) from None
         if manifest.format not in FORMATS:
             raise UploadRefused("bad_format", f"unknown sample format {manifest.format!r}; known: {', '.join(FORMATS)}")
+        try:
+            check_meta(manifest.meta, "manifest meta")
+        except TextError as e:
+            raise UploadRefused(e.code, str(e)) from None
         try:
             check_manifest(manifest, self.max_upload_bytes)
         except BundleError as e:

@@ -55,6 +55,7 @@ from fleet.security.signatures import signer_from_settings
 from fleet.services import fault_points
 from fleet.services.fallback import Fallback, choose_fallback
 from fleet.services.gate import ADAPTER, Contender, decide
+from fleet.services.job_errors import job_error, registry_error
 from fleet.services.registry_access import RegistryServiceConfig, open_registry, open_signatures
 from fleet.services.upload_blobs import WorkingUpload
 from perception_common.config import check_types, load_config, require, require_valid, setting
@@ -269,17 +270,19 @@ class Worker:
             err = f"{type(e).__name__}: {e}"
             detail = traceback.format_exc(limit=6)
             retry = stop is not None and stop.is_set()  # this worker is stopping: give the job back
+            code, reason = job_error(e)  # what the robot is told: a code and one line (fleet/services/job_errors.py)
             if retry:
                 err = f"worker {self.worker_id} stopped during the job ({err}); queued again"
+                code, reason = "worker_stopped", "the worker stopped during the job; queued again"
             log.warning("worker %s: job %s failed: %s", self.worker_id, job.id, err,
                         extra={"event": "job_failed", "job_id": job.id, "requeued": retry})
             metrics.JOBS.labels("requeued" if retry else "failed").inc()
             try:
-                self.store.jobs.fail(job.id, self.worker_id, f"{err}\n{detail}"[:8000], retry=retry)
+                self.store.jobs.fail(job.id, self.worker_id, registry_error(code, reason, f"{err}\n{detail}"), retry=retry)
             except Exception as e2:
                 log.warning("could not record the failure of job %s: %s", job.id, e2)
             self._status(job, "queued" if retry else "failed", hb.progress, "requeued" if retry else "failed",
-                         error=err[:8000])
+                         error=f"{code}: {reason}")
             return None
         finally:
             hb.stop_event.set()

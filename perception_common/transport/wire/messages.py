@@ -118,6 +118,7 @@ UPLOAD_ERROR_CODES = frozenset(
         "busy",  # too many uploads in progress (all robots', or this robot's own)
         "over_quota",  # this robot's uploads in progress would exceed its disk quota
         "expired",  # the upload ran past its idle timeout or maximum duration and was dropped
+        "bad_text",  # a robot-chosen string (environment, manifest meta) is too long or not printable
         "unknown_upload",  # no such upload in progress (expired, committed or never begun)
         "bad_chunk",  # chunk index or length does not fit the manifest
         "incomplete",  # commit before every chunk arrived

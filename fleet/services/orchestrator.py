@@ -60,12 +60,13 @@ from perception_common.upload_caps import (
     DEFAULT_MAX_UPLOAD_SAMPLES,
 )
 
-__all__ = ["INTERNAL_MESSAGE", "OrchestratorConfig", "job_status_message", "Orchestrator", "run"]
+__all__ = ["INTERNAL_MESSAGE", "JOB_POLL_PAGE", "OrchestratorConfig", "job_status_message", "Orchestrator", "run"]
 
 log = logging.getLogger("fleet.services.orchestrator")
 # What a client is told when the orchestrator itself failed: details only in the log (they may
 # hold server paths).
 INTERNAL_MESSAGE = "the orchestrator failed on this request; nothing was registered (details in its log)"
+JOB_POLL_PAGE = 200  # jobs per registry read of the status poll (it reads every page)
 
 
 @dataclass
@@ -206,19 +207,47 @@ class Orchestrator:
         """Publish every job change the registry shows (workers write progress there)."""
         while not self._stop.wait(self.config.status_poll_s):
             try:
-                jobs = self.store.jobs.list(page_size=200).items
+                self.poll_jobs_once()
             except Exception as e:  # registry briefly locked or down: try again next tick
                 log.warning("job poll failed: %s", e)
-                continue
-            metrics.QUEUE_DEPTH.labels("queued_jobs").set(sum(job.state == "queued" for job in jobs))
-            for job in jobs:
-                sig = (job.state, round(float(job.progress or 0), 3), job.message, job.error, job.attempts)
-                if self._seen.get(job.id) != sig:
-                    self._seen[job.id] = sig
-                    try:
-                        self.publish_status(job_status_message(job))
-                    except Exception as e:
-                        log.warning("status publish failed: %s", e)
+
+    def _active_jobs(self) -> tuple[list[Any], int]:
+        """Every queued and running job, page by page (however many there are) -> (jobs, queued)."""
+        jobs, queued = [], 0
+        for state in ("queued", "running"):
+            page_no = 1
+            while True:
+                page = self.store.jobs.list(state=state, page=page_no, page_size=JOB_POLL_PAGE)
+                jobs += page.items
+                queued += page.total if state == "queued" and page_no == 1 else 0
+                if page_no >= page.pages:
+                    break
+                page_no += 1
+        return jobs, queued
+
+    def poll_jobs_once(self) -> None:
+        """One poll: publish each queued or running job that changed, and the final state of each
+        job that left them since; ``_seen`` keeps only the jobs still queued or running."""
+        jobs, queued = self._active_jobs()
+        metrics.QUEUE_DEPTH.labels("queued_jobs").set(queued)
+        active = {job.id: job for job in jobs}
+        changed = []
+        for job_id in [j for j in self._seen if j not in active]:  # finished (or cancelled) since the last poll
+            try:
+                changed.append(self.store.jobs.get(job_id))
+            except Exception as e:
+                log.warning("job %s vanished from the registry: %s", job_id, e)
+            del self._seen[job_id]
+        for job in active.values():
+            sig = (job.state, round(float(job.progress or 0), 3), job.message, job.error, job.attempts)
+            if self._seen.get(job.id) != sig:
+                self._seen[job.id] = sig
+                changed.append(job)
+        for job in changed:
+            try:
+                self.publish_status(job_status_message(job))
+            except Exception as e:
+                log.warning("status publish failed: %s", e)
 
     # ------------------------------------------------------------------ onboarding
     def _on_onboard(self, query: Any) -> None:

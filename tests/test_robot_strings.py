@@ -57,6 +57,10 @@ def test_an_upload_whose_manifest_meta_holds_escapes_is_refused(tmp_path):
         UploadStore(tmp_path / "up", 64 << 20, 1).begin("r1", m)
     assert e.value.code == "bad_text"
     assert wire.decode(wire.encode(wire.UploadError(e.value.code, str(e.value)))).code == "bad_text"
+    m, _ = bundle_from_files({"annotations.json": b"{}", "img\x1b[31m.png": b"x"}, "coco")
+    with pytest.raises(UploadRefused) as e:
+        UploadStore(tmp_path / "up2", 64 << 20, 1).begin("r1", m)
+    assert e.value.code == "bad_text" and "file name" in str(e.value)
 
 
 def test_registry_cli_escapes_robot_chosen_strings(tmp_path, capsys):

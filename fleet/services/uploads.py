@@ -36,7 +36,7 @@ from pathlib import Path
 from fleet.services.upload_slots import SlotPolicy, UploadSlots
 from perception_common.images import ImageLimits, sniff_format
 from perception_common.private_files import FILE_MODE, open_private, private_dir
-from perception_common.safe_text import TextError, check_meta
+from perception_common.safe_text import TextError, check_meta, check_text
 from perception_common.sample_formats import FORMATS, IMAGE_EXTENSIONS, iter_samples
 from perception_common.samples import FILE_META, CocoWriter, Sample, SampleError, read_coco
 from perception_common.transport import keys, wire
@@ -81,6 +81,7 @@ class Accepted:
     meta: dict
 
 
+MAX_FILE_NAME_CHARS = 255
 # Annotation files (COCO JSON, VOC XML, YOLO txt, data.yaml) above this are refused at begin.
 MAX_ANNOTATION_FILE_BYTES = 16 * 2**20
 # An accepted upload holds its image files as uploaded, each checked against the caps the
@@ -120,8 +121,10 @@ class UploadStore:
             raise UploadRefused("bad_robot", str(e)) from None
         if manifest.format not in FORMATS:
             raise UploadRefused("bad_format", f"unknown sample format {manifest.format!r}; known: {', '.join(FORMATS)}")
-        try:
+        try:  # robot-chosen strings: they reach logs and, through the registry, operators' terminals
             check_meta(manifest.meta, "manifest meta")
+            for f in manifest.files:
+                check_text(f.name, "manifest file name", MAX_FILE_NAME_CHARS)
         except TextError as e:
             raise UploadRefused(e.code, str(e)) from None
         try:

@@ -15,10 +15,11 @@ from cloud_tasknet.responder import ResponderConfig
 from fleet.services.orchestrator import OrchestratorConfig
 from fleet.services.upload_blobs import WorkingUpload, store_upload, working_copy
 from fleet.services.uploads import UploadRefused, UploadStore
+from perception_common import upload_caps
 from perception_common.images import ImageLimits
 from perception_common.samples import Sample
 from perception_common.transport.bundle import bundle_from_files, iter_chunks
-from perception_common.upload_caps import WORKING_MAX_SIDE, UploadCaps
+from perception_common.upload_caps import WORKING_MAX_SIDE
 
 
 def _coco(names: list[str], box=(4, 4, 200, 300)) -> bytes:
@@ -62,11 +63,11 @@ def test_the_sample_count_is_capped(tmp_path):
 
 def test_the_caps_are_one_set_of_numbers():
     """An upload the orchestrator accepts has every image within the responder's caps."""
-    caps, orch, resp = UploadCaps(), OrchestratorConfig(), ResponderConfig()
-    assert int(orch.max_image_mb * 2**20) == resp.max_image_bytes == caps.image.max_bytes
-    assert orch.max_image_pixels == resp.max_image_pixels == caps.image.max_pixels
-    assert int(orch.max_upload_mb * 2**20) == caps.max_upload_bytes
-    assert orch.max_upload_pixels == caps.max_pixels and orch.max_upload_samples == caps.max_samples
+    caps, orch, resp = upload_caps, OrchestratorConfig(), ResponderConfig()
+    assert int(orch.max_image_mb * 2**20) == resp.max_image_bytes == caps.DEFAULT_MAX_IMAGE_BYTES == ImageLimits().max_bytes
+    assert orch.max_image_pixels == resp.max_image_pixels == caps.DEFAULT_MAX_IMAGE_PIXELS == ImageLimits().max_pixels
+    assert int(orch.max_upload_mb * 2**20) == caps.DEFAULT_MAX_UPLOAD_BYTES
+    assert orch.max_upload_pixels == caps.DEFAULT_MAX_UPLOAD_PIXELS and orch.max_upload_samples == caps.DEFAULT_MAX_UPLOAD_SAMPLES
 
 
 def test_the_worker_keeps_working_copies_and_sends_the_uploaded_files(tmp_path, migrated_registry):

@@ -41,6 +41,7 @@ from fleet.sim.environment import TARGET_ENVIRONMENTS, load_environment
 from perception_common.config import check_types, require, require_valid, setting
 from perception_common.transport.keys import check_id
 from perception_common.transport.zenoh_config import free_loopback_port, open_client
+from perception_common.upload_caps import DEFAULT_MAX_UPLOAD_SAMPLES
 from perception_common.weights_path import resolve_weights
 
 __all__ = ["DemoConfig", "demo_credentials", "DETECTORS", "FIGURES", "robot_result", "print_table",
@@ -307,6 +308,8 @@ def _start_services(plan: _Plan, sup: Supervisor) -> set[str]:
                           "--workers", "1", "--torch-threads", "1", *plan.cred("tasknet")], module="cloud_tasknet")
     orch_args = ["orchestrator", *plan.common, *plan.store_args, "--upload-root", str(plan.out / "uploads"),
                  "--min-samples", str(config.min_samples), *plan.cred("orchestrator")]
+    if config.onboard_samples > DEFAULT_MAX_UPLOAD_SAMPLES:  # the demo's own robots: let their uploads in
+        orch_args += ["--max-upload-samples", str(config.onboard_samples)]
     if config.adaptation:
         orch_args += ["--adaptation", json.dumps(config.adaptation)]
     sup.start("orchestrator", orch_args)

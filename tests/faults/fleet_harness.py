@@ -69,11 +69,11 @@ class Fleet:
                                   "--min-samples", str(self.min_samples), "--status-poll-s", "0.5",
                                   "--adaptation", json.dumps(FAST_ADAPTATION)], "orchestrator ready")
 
-    def start_worker(self, name: str, pause_at: str | None = None, lease_s: float = 4.0) -> Child:
+    def start_worker(self, name: str, pause_at: str | None = None, lease_s: float = 4.0, *flags: str) -> Child:
         env = {"FLEET_FAULT_PAUSE": pause_at} if pause_at else {"FLEET_FAULT_PAUSE": ""}
         return self._start(name, ["worker", "--router", self.router, "--registry-url", self.registry_url,
                                   "--artifact-root", self.artifact_root, "--worker-id", name, "--lease-seconds",
-                                  str(lease_s), "--heartbeat-s", "1", "--poll-s", "0.3", "--torch-threads", "1"],
+                                  str(lease_s), "--heartbeat-s", "1", "--poll-s", "0.3", "--torch-threads", "1", *flags],
                            "ready", env=env)
 
     def start_agent(self, name: str, robot: str | None = None, fps: float = 4.0, ready: str = "running on") -> Child:

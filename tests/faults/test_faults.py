@@ -8,12 +8,15 @@ cores). No wall-clock asserts: every wait is a condition polled up to a generous
 from __future__ import annotations
 
 import threading
+from pathlib import Path
 
 import pytest
 from fleet_harness import R2SNET_WEIGHTS, Fleet, until
+from upload_tricks import coco_files, flat_png, noise_jpeg
 
 from perception_common.transport import keys, wire
-from robot_agent.onboarding import OnboardingError
+from perception_common.transport.bundle import bundle_from_files
+from robot_agent.onboarding import OnboardingClient, OnboardingError
 
 pytestmark = [pytest.mark.faults, pytest.mark.timeout(600)]
 
@@ -154,6 +157,38 @@ def test_orchestrator_killed_mid_upload_registers_nothing_and_its_restart_cleans
     until(lambda: fleet.presence(s, keys.ORCHESTRATOR_PRESENCE), 30, "the new orchestrator")
     res = fleet.onboard(s, "bot-u", samples, chunk_size=32 * 1024)
     assert [j.id for j in fleet.jobs("bot-u")] == [res.job_id]  # exactly one job, the new upload's
+
+
+# -- uploads ----------------------------------------------------------------------------------
+def _peak_rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    raise AssertionError(f"no VmHWM for {pid}")
+
+
+def test_upload_amplification_is_refused_and_the_largest_images_still_adapt(fleet):
+    """Upload amplification (issue #21): 61 COCO entries naming one 60 KB PNG of 4096 x 4096 (1 G
+    pixels to decode) are refused at the commit; an upload of the largest images the caps accept,
+    each named several times (a 6.5 MiB JPEG whose re-encoded copy would be over the responder's
+    cap, and the flat PNG), with ordinary frames, is stored as uploaded and its job runs to the
+    end on a worker whose peak RSS stays under 1 GB."""
+    fleet.start_router()
+    fleet.start_responder()
+    fleet.start_orchestrator()
+    worker = fleet.start_worker("w1", None, 4.0, "--tasknet-timeout-s", "120")  # 4096 x 4096 decodes on a loaded machine
+    s = fleet.session()
+    png = flat_png()
+    with pytest.raises(OnboardingError) as e:
+        OnboardingClient(s, "bot-amp", timeout_s=300).upload_bundle(*bundle_from_files(coco_files({"flat.png": (png, 61)}), "coco"))
+    assert e.value.code == "too_large" and "each reference to a file counted" in e.value.message
+    assert fleet.jobs("bot-amp") == []
+    files = coco_files({"flat.png": (png, 4), "noise.jpg": (noise_jpeg(), 4)}, samples=fleet.samples(12))
+    res = OnboardingClient(s, "bot-amp", timeout_s=300).upload_bundle(*bundle_from_files(files, "coco"))
+    assert res.n_samples == 20
+    job = fleet.wait_job_done("bot-amp", 400)
+    assert job.state == "succeeded", job.error
+    assert _peak_rss_mb(worker.proc.pid) < 1024
 
 
 # -- robot agent ------------------------------------------------------------------------------

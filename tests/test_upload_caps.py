@@ -109,3 +109,48 @@ def test_a_header_announcing_more_than_the_image_cap_is_refused_before_decoding(
     with pytest.raises(UploadRefused) as e:
         _upload(store, {"annotations.json": _coco(["a.png"]), "a.png": _flat_png(1000, 1000)})
     assert e.value.code == "bad_samples" and "exceeds the cap" in str(e.value)
+
+
+class _RecordingTaskNet:
+    def __init__(self) -> None:
+        self.sent: list = []
+
+    def wait_for_responders(self, n, timeout_s):
+        pass
+
+    def propose(self, image, k):
+        self.sent.append(image)
+        return np.zeros((0, 7), np.float32), None
+
+    def close(self):
+        pass
+
+
+def test_the_worker_sends_the_tasknet_each_uploaded_file(tmp_path, migrated_registry, zenoh_session):
+    """The finding's failing step: the job's TaskNet requests carry the uploaded bytes."""
+    import threading
+
+    from fleet.services.registry_access import open_registry
+    from fleet.services.worker import Worker, WorkerConfig
+
+    jpg = cv2.imencode(".jpg", np.full((600, 800, 3), 120, np.uint8))[1].tobytes()
+    small = _flat_png(320, 320)
+    acc = _upload(UploadStore(tmp_path / "up", 64 << 20, 1),
+                  {"annotations.json": _coco(["a.jpg", "b.png", "a.jpg"]), "a.jpg": jpg, "b.png": small})
+    store = open_registry(migrated_registry(tmp_path / "reg.db"), str(tmp_path / "art"))
+    try:
+        store.ensure_robot("r1")
+        store.jobs.enqueue("r1", store_upload(store.artifacts, acc.folder).payload(), max_attempts=1)
+
+        def adapt(samples, proposals_fn, cfg, progress, cancel):
+            proposals_fn([s.image for s in samples])
+            raise ValueError("stop here: the requests are what this test is about")
+
+        tasknet = _RecordingTaskNet()
+        worker = Worker(WorkerConfig(worker_id="w1", poll_s=0.1, max_jobs=1), zenoh_session, store=store,
+                        tasknet=tasknet, adapt_fn=adapt)
+        worker.run(threading.Event())
+        worker.close()
+        assert tasknet.sent == [jpg, small, jpg]
+    finally:
+        store.close()

@@ -313,18 +313,21 @@ class Worker:
         """Proposals for images over Zenoh: images [H, W, 3] -> float32 [n, 7] each."""
         def fn(images: list[np.ndarray], k: int | None = None) -> list[np.ndarray]:
             with ThreadPoolExecutor(PROPOSALS_IN_FLIGHT, thread_name_prefix="proposals") as pool:
-                out = list(pool.map(lambda img: self._propose(img, int(k or k_max)), images))  # in order
+                # each upload image sent as its stored file, read only when its turn comes
+                # (fleet/services/upload_blobs.py)
+                out = list(pool.map(lambda img: self._propose(self._upload.encoded(img) if self._upload else img,
+                                                              int(k or k_max)), images))  # in order
             self._proposals.extend(out)  # kept to evaluate the current champion on the same split
             return out
 
         return fn
 
-    def _propose(self, image: np.ndarray, k: int) -> np.ndarray:
+    def _propose(self, image: np.ndarray | bytes, k: int) -> np.ndarray:
         """One image's proposals float32 [n, 7]. A failed or malformed reply is retried (the
         client tries another responder first), so one rogue reply does not fail the job."""
         for attempt in range(1, PROPOSAL_ATTEMPTS + 1):
             try:
-                props, _meta = self.tasknet.propose(self._upload.encoded(image) if self._upload else image, k)
+                props, _meta = self.tasknet.propose(image, k)
                 return check_proposals(props, "TaskNet reply")
             except (TaskNetError, ValueError) as e:
                 retryable = not isinstance(e, TaskNetError) or e.code in RETRYABLE

@@ -151,6 +151,6 @@ def test_the_worker_sends_the_tasknet_each_uploaded_file(tmp_path, migrated_regi
                         tasknet=tasknet, adapt_fn=adapt)
         worker.run(threading.Event())
         worker.close()
-        assert tasknet.sent == [jpg, small, jpg]
+        assert sorted(tasknet.sent) == sorted([jpg, small, jpg])  # 4 requests in flight: any order
     finally:
         store.close()

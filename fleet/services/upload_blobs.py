@@ -148,6 +148,7 @@ class WorkingUpload:
         return image if path is None else path.read_bytes()
 
     def close(self) -> None:
+        """Remove the files (idempotent); ``encoded`` passes every image through afterwards."""
         self._files.clear()
         self._tmp.cleanup()
 

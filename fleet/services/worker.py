@@ -287,8 +287,7 @@ class Worker:
         finally:
             hb.stop_event.set()
             if self._upload is not None:
-                self._upload.close()
-                self._upload = None
+                self._upload.close()  # its files removed; a closed upload passes images through
         result["seconds_total"] = round(time.monotonic() - t0, 3)
 
         try:
@@ -313,8 +312,7 @@ class Worker:
         """Proposals for images over Zenoh: images [H, W, 3] -> float32 [n, 7] each."""
         def fn(images: list[np.ndarray], k: int | None = None) -> list[np.ndarray]:
             with ThreadPoolExecutor(PROPOSALS_IN_FLIGHT, thread_name_prefix="proposals") as pool:
-                # each upload image sent as its stored file, read only when its turn comes
-                # (fleet/services/upload_blobs.py)
+                # each upload image sent as its stored file, read when its turn comes (upload_blobs.py)
                 out = list(pool.map(lambda img: self._propose(self._upload.encoded(img) if self._upload else img,
                                                               int(k or k_max)), images))  # in order
             self._proposals.extend(out)  # kept to evaluate the current champion on the same split
@@ -338,8 +336,7 @@ class Worker:
 
     def _adapt_and_gate(self, job: Any, hb: _Heartbeat) -> dict:
         payload = job.payload or {}
-        # from the artifact store, not a shared folder; working copies, decoded one at a time
-        # (fleet/services/upload_blobs.py), the files kept for the TaskNet until the job ends
+        # from the artifact store: working copies, the files kept for the TaskNet until the job ends
         self._upload = WorkingUpload(self.store.artifacts, payload)
         samples = self._upload.samples
         overrides = {**self.config.adaptation, **(payload.get("adaptation") or {})}

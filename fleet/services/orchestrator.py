@@ -33,7 +33,6 @@ import time
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 from adapter_registry.errors import InvalidInput, NotFound
@@ -41,21 +40,33 @@ from fleet.security.signatures import onnx_digest
 from fleet.services.adapter_listing import answer_versions
 from fleet.services.alias_announcer import AliasAnnouncer
 from fleet.services.counters import Counters
+from fleet.services.job_errors import for_robot
 from fleet.services.registry_access import RegistryServiceConfig, open_registry, open_signatures
 from fleet.services.staging import clean_staging
 from fleet.services.upload_blobs import store_upload
+from fleet.services.upload_slots import SlotPolicy, UploadSlots
 from fleet.services.uploads import UploadRefused, UploadStore
 from perception_common.config import check_types, require, setting
 from perception_common.images import ImageLimits
+from perception_common.private_files import private_dir
 from perception_common.runtime import metrics
 from perception_common.runtime.signals import stop_on_signals
+from perception_common.safe_text import TextError, check_text
 from perception_common.transport import keys, wire
 from perception_common.transport.bundle import BundleError, Manifest
 from perception_common.transport.entities import undeclare_all
 from perception_common.transport.request import answer, query_payload
 from perception_common.transport.zenoh_config import open_client
+from perception_common.upload_caps import (
+    DEFAULT_MAX_IMAGE_BYTES,
+    DEFAULT_MAX_IMAGE_PIXELS,
+    DEFAULT_MAX_UPLOAD_BYTES,
+    DEFAULT_MAX_UPLOAD_PIXELS,
+    DEFAULT_MAX_UPLOAD_SAMPLES,
+)
 
-__all__ = ["INTERNAL_MESSAGE", "ARTIFACT_CACHE_BYTES", "OrchestratorConfig", "job_status_message", "Orchestrator", "run"]
+__all__ = ["INTERNAL_MESSAGE", "ARTIFACT_CACHE_BYTES", "JOB_POLL_PAGE", "OrchestratorConfig", "job_status_message",
+           "Orchestrator", "run"]
 
 log = logging.getLogger("fleet.services.orchestrator")
 # What a client is told when the orchestrator itself failed: details only in the log (they may
@@ -64,16 +75,24 @@ INTERNAL_MESSAGE = "the orchestrator failed on this request; nothing was registe
 ARTIFACT_CACHE_BYTES = 128 << 20  # adapters and ONNX files kept in memory for the fetches in progress
 # The registry's refusals a query may meet, and their codes; any other exception is a fault.
 REGISTRY_REFUSALS = {NotFound: "not_found", InvalidInput: "bad_request"}
+JOB_POLL_PAGE = 200  # jobs per registry read of the status poll (it reads every page)
 
 
 @dataclass
 class OrchestratorConfig(RegistryServiceConfig):
     upload_root: str = setting("fleet-data/uploads", "folder of the uploads in progress (staging)")
-    max_upload_mb: float = setting(512.0, "MiB of one upload in all")
-    max_image_mb: float = setting(8.0, "MiB of one image file (refused at begin, from the manifest)")
-    max_image_pixels: int = setting(4096 * 4096, "pixels of one image (from its header, before decoding)")
+    # caps' defaults: perception_common/upload_caps.py (the TaskNet responder's per-image caps are the same)
+    max_upload_mb: float = setting(DEFAULT_MAX_UPLOAD_BYTES / 2**20, "MiB of one upload in all")
+    max_image_mb: float = setting(DEFAULT_MAX_IMAGE_BYTES / 2**20, "MiB of one image file (refused at begin, from the manifest)")
+    max_image_pixels: int = setting(DEFAULT_MAX_IMAGE_PIXELS, "pixels of one image (from its header, before decoding)")
+    max_upload_pixels: int = setting(DEFAULT_MAX_UPLOAD_PIXELS, "decoded pixels of one upload in all, each reference to a file counted")
+    max_upload_samples: int = setting(DEFAULT_MAX_UPLOAD_SAMPLES, "labelled samples (image references) of one upload")
     min_samples: int = setting(10, "fewer labelled samples are refused")
     max_open_uploads: int = setting(16, "uploads in progress at once; more are refused busy")
+    max_open_uploads_per_robot: int = setting(2, "uploads one robot may have in progress (at most max_open_uploads - 1, "
+                                                 "so that no robot can hold every slot)")
+    max_upload_s: float = setting(1800.0, "an upload not committed this long after it began is dropped, chunks or not")
+    robot_quota_mb: float = setting(1024.0, "MiB of uploads in progress one robot may hold (over_quota beyond)")
     busy_retry_after_s: float = setting(1.0, 'told to a robot refused "busy" (every upload slot taken): retry after this')
     upload_idle_timeout_s: float = setting(300.0, "an upload with no chunk for this long is dropped")
     job_max_attempts: int = setting(3, "a job whose worker dies is retried until this many attempts")
@@ -85,9 +104,11 @@ class OrchestratorConfig(RegistryServiceConfig):
 
     def __post_init__(self) -> None:
         check_types(self)
-        for name in ("max_upload_mb", "max_image_mb", "upload_idle_timeout_s", "status_poll_s", "alias_poll_s"):
+        for name in ("max_upload_mb", "max_image_mb", "upload_idle_timeout_s", "status_poll_s", "alias_poll_s", "max_upload_s",
+                     "robot_quota_mb"):
             require(self, name, getattr(self, name) > 0, "must be > 0")
-        for name in ("max_image_pixels", "min_samples", "max_open_uploads", "job_max_attempts"):
+        for name in ("max_image_pixels", "max_upload_pixels", "max_upload_samples", "min_samples", "max_open_uploads",
+                     "max_open_uploads_per_robot", "job_max_attempts"):
             require(self, name, getattr(self, name) >= 1, "must be >= 1")
         for name in ("busy_retry_after_s", "connect_timeout_ms"):
             require(self, name, getattr(self, name) >= 0, "must be >= 0")
@@ -96,12 +117,13 @@ class OrchestratorConfig(RegistryServiceConfig):
 
 
 def job_status_message(job: Any) -> wire.JobStatus:
-    """A registry Job -> the JobStatus published for it."""
+    """A registry Job -> the JobStatus published for it (its error as a code and one line, never
+    the traceback the registry keeps: fleet/services/job_errors.py)."""
     result = job.result or {}
     return wire.JobStatus(
         robot_id=job.robot_id, job_id=int(job.id), state=job.state, progress=float(job.progress or 0.0),
         message=job.message or "", worker_id=job.worker_id, version=result.get("version"),
-        outcome=result.get("outcome"), metrics=result.get("metrics"), error=job.error, stamp=time.time())
+        outcome=result.get("outcome"), metrics=result.get("metrics"), error=for_robot(job.error), stamp=time.time())
 
 
 def _reply(query: Any, msg: Any) -> None:
@@ -126,9 +148,12 @@ class Orchestrator:
         if cleaned.entries:
             log.info("removed stale staging data of %d upload(s): %d files, %.1f MiB", cleaned.entries, cleaned.files,
                      cleaned.bytes / 2**20, extra={"event": "staging_cleaned", "uploads": cleaned.entries})
+        per_robot = max(1, min(config.max_open_uploads_per_robot, config.max_open_uploads - 1))
+        slots = UploadSlots(SlotPolicy(config.max_open_uploads, per_robot, config.upload_idle_timeout_s, config.max_upload_s,
+                                       int(config.robot_quota_mb * 2**20)))
         self.uploads = UploadStore(config.upload_root, int(config.max_upload_mb * 2**20), config.min_samples,
-                                   config.max_open_uploads, config.upload_idle_timeout_s,
-                                   ImageLimits(int(config.max_image_mb * 2**20), config.max_image_pixels))
+                                   image_limits=ImageLimits(int(config.max_image_mb * 2**20), config.max_image_pixels),
+                                   max_pixels=config.max_upload_pixels, max_samples=config.max_upload_samples, slots=slots)
         self._entities: list[Any] = []
         self._publishers: dict[str, Any] = {}
         self._pub_lock = threading.Lock()
@@ -199,19 +224,47 @@ class Orchestrator:
         """Publish every job change the registry shows (workers write progress there)."""
         while not self._stop.wait(self.config.status_poll_s):
             try:
-                jobs = self.store.jobs.list(page_size=200).items
+                self.poll_jobs_once()
             except Exception as e:  # registry briefly locked or down: try again next tick
                 log.warning("job poll failed: %s", e)
-                continue
-            metrics.QUEUE_DEPTH.labels("queued_jobs").set(sum(job.state == "queued" for job in jobs))
-            for job in jobs:
-                sig = (job.state, round(float(job.progress or 0), 3), job.message, job.error, job.attempts)
-                if self._seen.get(job.id) != sig:
-                    self._seen[job.id] = sig
-                    try:
-                        self.publish_status(job_status_message(job))
-                    except Exception as e:
-                        log.warning("status publish failed: %s", e)
+
+    def _active_jobs(self) -> tuple[list[Any], int]:
+        """Every queued and running job, page by page (however many there are) -> (jobs, queued)."""
+        jobs, queued = [], 0
+        for state in ("queued", "running"):
+            page_no = 1
+            while True:
+                page = self.store.jobs.list(state=state, page=page_no, page_size=JOB_POLL_PAGE)
+                jobs += page.items
+                queued += page.total if state == "queued" and page_no == 1 else 0
+                if page_no >= page.pages:
+                    break
+                page_no += 1
+        return jobs, queued
+
+    def poll_jobs_once(self) -> None:
+        """One poll: publish each queued or running job that changed, and the final state of each
+        job that left them since; ``_seen`` keeps only the jobs still queued or running."""
+        jobs, queued = self._active_jobs()
+        metrics.QUEUE_DEPTH.labels("queued_jobs").set(queued)
+        active = {job.id: job for job in jobs}
+        changed = []
+        for job_id in [j for j in self._seen if j not in active]:  # finished (or cancelled) since the last poll
+            try:
+                changed.append(self.store.jobs.get(job_id))
+            except Exception as e:
+                log.warning("job %s vanished from the registry: %s", job_id, e)
+            del self._seen[job_id]
+        for job in active.values():
+            sig = (job.state, round(float(job.progress or 0), 3), job.message, job.error, job.attempts)
+            if self._seen.get(job.id) != sig:
+                self._seen[job.id] = sig
+                changed.append(job)
+        for job in changed:
+            try:
+                self.publish_status(job_status_message(job))
+            except Exception as e:
+                log.warning("status publish failed: %s", e)
 
     # ------------------------------------------------------------------ onboarding
     def _on_onboard(self, query: Any) -> None:
@@ -251,6 +304,10 @@ class Orchestrator:
                 except BundleError as e:
                     raise UploadRefused("bad_manifest", str(e)) from None
                 if msg.environment:
+                    try:  # robot-chosen: printed by `fleet registry show` (perception_common/safe_text.py)
+                        check_text(msg.environment, "environment")
+                    except TextError as e:
+                        raise UploadRefused(e.code, str(e)) from None
                     manifest.meta.setdefault("environment", msg.environment)
                 upload_id = self.uploads.begin(robot, manifest)
                 log.info("upload %s from %s: %d files, %.1f MiB", upload_id, robot, len(manifest.files), manifest.total_size / 2**20)
@@ -385,7 +442,7 @@ def _status_dict(msg: wire.JobStatus) -> dict:
 def run(config: OrchestratorConfig, stop: threading.Event | None = None) -> int:
     """Run until ``stop`` is set or SIGINT/SIGTERM (main thread). Exit code."""
     stop = stop or threading.Event()
-    Path(config.upload_root).mkdir(parents=True, exist_ok=True)
+    private_dir(config.upload_root)  # robots' images: 0700 (perception_common/private_files.py)
     store = open_registry(config.registry_url, config.artifact_root)
     try:
         with stop_on_signals(stop), open_client(config.router, config.connect_timeout_ms, config.credentials or None) as session:

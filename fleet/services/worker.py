@@ -57,10 +57,11 @@ from fleet.security.signatures import signer_from_settings
 from fleet.services import fault_points
 from fleet.services.fallback import Fallback, choose_fallback
 from fleet.services.gate import ADAPTER, Contender, Trusted, decide
+from fleet.services.job_errors import job_error, registry_error
 from fleet.services.lineage import TRAIN_ON_HELP, JobFrames, check_train_on, gather, record_lineage
 from fleet.services.onnx_artifact import export_onnx
 from fleet.services.registry_access import RegistryServiceConfig, open_registry, open_signatures
-from fleet.services.upload_blobs import read_upload
+from fleet.services.upload_blobs import WorkingUpload
 from perception_common.config import check_types, load_config, require, require_valid, setting
 from perception_common.runtime import metrics
 from perception_common.runtime.malloc import tune_malloc
@@ -186,6 +187,7 @@ class Worker:
         self.signatures = open_signatures(config.artifact_root, config.registry_url)
         self.signer = signer_from_settings(config.signing_key, config.credentials, self.signatures)
         self._publishers: dict[str, Any] = {}
+        self._upload: WorkingUpload | None = None  # the running job's upload
         self.jobs_done = 0
         # Presence as the other services have it (docs/wire-format.md, section 2): observers see
         # which workers are up; withdrawn by close(), or by Zenoh when the process dies.
@@ -275,20 +277,24 @@ class Worker:
             err = f"{type(e).__name__}: {e}"
             detail = traceback.format_exc(limit=6)
             retry = stop is not None and stop.is_set()  # this worker is stopping: give the job back
+            code, reason = job_error(e)  # what the robot is told: a code and one line (fleet/services/job_errors.py)
             if retry:
                 err = f"worker {self.worker_id} stopped during the job ({err}); queued again"
+                code, reason = "worker_stopped", "the worker stopped during the job; queued again"
             log.warning("worker %s: job %s failed: %s", self.worker_id, job.id, err,
                         extra={"event": "job_failed", "job_id": job.id, "requeued": retry})
             metrics.JOBS.labels("requeued" if retry else "failed").inc()
             try:
-                self.store.jobs.fail(job.id, self.worker_id, f"{err}\n{detail}"[:8000], retry=retry)
+                self.store.jobs.fail(job.id, self.worker_id, registry_error(code, reason, f"{err}\n{detail}"), retry=retry)
             except Exception as e2:
                 log.warning("could not record the failure of job %s: %s", job.id, e2)
             self._status(job, "queued" if retry else "failed", hb.progress, "requeued" if retry else "failed",
-                         error=err[:8000])
+                         error=f"{code}: {reason}")
             return None
         finally:
             hb.stop_event.set()
+            if self._upload is not None:
+                self._upload.close()  # its files removed; a closed upload passes images through
         result["seconds_total"] = round(time.monotonic() - t0, 3)
 
         try:
@@ -313,13 +319,15 @@ class Worker:
         """Proposals for images over Zenoh: images [H, W, 3] -> float32 [n, 7] each."""
         def fn(images: list[np.ndarray], k: int | None = None) -> list[np.ndarray]:
             with ThreadPoolExecutor(PROPOSALS_IN_FLIGHT, thread_name_prefix="proposals") as pool:
-                out = list(pool.map(lambda img: self._propose(img, int(k or k_max)), images))  # in order
+                # each upload image sent as its stored file, read when its turn comes (upload_blobs.py)
+                out = list(pool.map(lambda img: self._propose(self._upload.encoded(img) if self._upload else img,
+                                                              int(k or k_max)), images))  # in order
             self._proposals.extend(out)  # kept to evaluate the current champion on the same split
             return out
 
         return fn
 
-    def _propose(self, image: np.ndarray, k: int) -> np.ndarray:
+    def _propose(self, image: np.ndarray | bytes, k: int) -> np.ndarray:
         """One image's proposals float32 [n, 7]. A failed or malformed reply is retried (the
         client tries another responder first), so one rogue reply does not fail the job."""
         for attempt in range(1, PROPOSAL_ATTEMPTS + 1):
@@ -335,7 +343,9 @@ class Worker:
 
     def _adapt_and_gate(self, job: Any, hb: _Heartbeat) -> dict:
         payload = job.payload or {}
-        upload = read_upload(self.store.artifacts, payload)  # from the artifact store, not a shared folder
+        # from the artifact store: working copies, the files kept for the TaskNet until the job ends
+        self._upload = WorkingUpload(self.store.artifacts, payload)
+        upload = self._upload.samples
         overrides = {**self.config.adaptation, **(payload.get("adaptation") or {})}
         cfg = load_config(adaptation.AdaptationConfig, None, overrides)
         # the upload as a dataset version, and the union of the robot's datasets this job uses

@@ -12,20 +12,21 @@ so the layout is written once::
                                        frame (the agent's frame index)
 
 A frame is complete when its ``.npz`` exists: the image is written first and the ``.npz`` is
-renamed into place last, so a reader never sees half a frame (a crash leaves at most an orphan
+renamed into place last (each file written beside and renamed, 0600 in 0700 folders), so a reader never sees half a frame (a crash leaves at most an orphan
 ``.png``, which ``read_recording`` ignores). ``.npz`` files are read with ``allow_pickle=False``.
 """
 from __future__ import annotations
 
 import io
 import json
-import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from perception_common.private_files import write_private
 
 __all__ = ["RecordingError", "RecordedFrame", "FRAMES_DIR", "frame_stem", "encode_frame", "write_frame",
            "read_recording"]
@@ -82,12 +83,11 @@ def encode_frame(image: np.ndarray, proposals: np.ndarray, detections: np.ndarra
 def write_frame(folder: str | Path, seq: int, png: bytes, npz: bytes) -> int:
     """Write one encoded frame into ``folder``'s frames/ (created); returns the bytes written."""
     frames = Path(folder) / FRAMES_DIR
-    frames.mkdir(parents=True, exist_ok=True)
     stem = frame_stem(seq)
-    (frames / f"{stem}.png").write_bytes(png)
-    tmp = frames / f".{stem}.npz.tmp"
-    tmp.write_bytes(npz)
-    os.replace(tmp, frames / f"{stem}.npz")  # last: the frame is complete from here on
+    # the robot's camera frames are private (0600 in a 0700 folder, whatever the umask); no
+    # fsync: a frame lost in a power cut is one frame of a recording, not a stored fact
+    write_private(frames / f"{stem}.png", png, fsync=False)
+    write_private(frames / f"{stem}.npz", npz, fsync=False)  # last: the frame is complete from here on
     return len(png) + len(npz)
 
 

@@ -32,7 +32,7 @@ ROBOT = "champ-bot"
 
 
 class _NoTaskNet:
-    def propose(self, image, k):
+    def propose(self, image, k, deadline_s=None):
         raise RuntimeError("no TaskNet in this test")
 
     def close(self):

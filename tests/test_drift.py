@@ -95,7 +95,7 @@ class _Replay:
     def __init__(self, proposals: list[np.ndarray]):
         self.proposals, self.calls = proposals, 0
 
-    def propose(self, image, k):
+    def propose(self, image, k, deadline_s=None):
         p = self.proposals[self.calls % len(self.proposals)]
         self.calls += 1
         return p, None
@@ -171,7 +171,7 @@ class _InProcessTaskNet:
     def __init__(self, model):
         self.model = model
 
-    def propose(self, image, k):
+    def propose(self, image, k, deadline_s=None):
         return self.model.propose_topk([image], k)[0], None
 
 

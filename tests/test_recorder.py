@@ -132,7 +132,7 @@ class _TaskNet:
     def __init__(self) -> None:
         self.calls = 0
 
-    def propose(self, image, k):
+    def propose(self, image, k, deadline_s=None):
         self.calls += 1
         p = np.tile(np.array([[0.5, 0.5, 0.2, 0.5, 0.9, 0.8, 0.1]], np.float32), (4, 1))
         p[:, 4] = [0.9, 0.6, 0.3 + 0.01 * self.calls, 0.1]

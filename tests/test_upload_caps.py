@@ -142,7 +142,7 @@ def test_the_worker_sends_the_tasknet_each_uploaded_file(tmp_path, migrated_regi
         store.ensure_robot("r1")
         store.jobs.enqueue("r1", store_upload(store.artifacts, acc.folder).payload(), max_attempts=1)
 
-        def adapt(samples, proposals_fn, cfg, progress, cancel):
+        def adapt(samples, proposals_fn, cfg, progress, cancel, split=None):
             proposals_fn([s.image for s in samples])
             raise ValueError("stop here: the requests are what this test is about")
 

@@ -77,7 +77,7 @@ from r2snet.evaluation import detections
 from r2snet.refine import check_proposals
 
 __all__ = ["GATES", "PROPOSAL_ATTEMPTS", "PROPOSALS_IN_FLIGHT", "WorkerConfig", "default_worker_id",
-           "state_dict_bytes", "Worker", "scored_on", "on_trusted_frames", "finite_or_none", "run"]
+           "state_dict_bytes", "Worker", "judge", "scored_on", "on_trusted_frames", "finite_or_none", "run"]
 
 log = logging.getLogger("fleet.services.worker")
 GATES = ("yardstick", "always")
@@ -406,39 +406,8 @@ class Worker:
         return load_refiner(data, nms_iou=cfg.nms_iou)
 
     def _decide(self, frames: JobFrames, cfg: Any, res: Any, champion: Any) -> tuple[Any, Fallback]:
-        """Score the adapter, the fallback (chosen on the pool, fleet/services/fallback.py) and
-        the champion on this job's held-out share (same split as the adaptation, same TaskNet
-        proposals), and on the robot's trusted frames -> (GateDecision, the fallback)."""
-        samples = frames.samples
-        if len(self._proposals) != len(samples):
-            raise RuntimeError(f"{len(self._proposals)} proposal sets for {len(samples)} samples")
-        test, props = [samples[i] for i in frames.test], [self._proposals[i] for i in frames.test]
-        weights = bootstrap_weights(sum(1 for s in test if len(s.boxes)), cfg.n_boot, cfg.split_seed)
-
-        def contender(refiner: Any, version: int | None = None, on: tuple[list, list] = (test, props)) -> Contender:
-            return scored_on(refiner, on, cfg, version)
-
-        def scored(name: str, state: dict) -> Contender:
-            # adapt() scored both on this same share (same split, same proposals): reuse them
-            done = res.heldout.get(name)
-            return Contender(*done) if done is not None else contender(self._load(state, cfg))
-
-        adapter = scored("adapted", res.state_dict)
-        fallback = choose_fallback(self._load(res.recalibrated_state, cfg), [samples[i] for i in frames.train],
-                                   [self._proposals[i] for i in frames.train], test, props,
-                                   scored("recalibrated", res.recalibrated_state))
-        champ = champ_refiner = None
-        if champion is not None:
-            try:
-                champ_refiner = self._load(self.store.read_artifact(champion), cfg)
-                champ = contender(champ_refiner, champion.version)
-            except Exception as e:
-                log.warning("could not evaluate champion v%s on this share (%s): judged without it", champion.version, e)
-        trusted = None if champ is None else on_trusted_frames(
-            frames, self._proposals, cfg, self._load(res.state_dict, cfg), fallback, champ_refiner, champion.version)
-        decision = decide(adapter, fallback.contender, champ, weights, trusted)
-        decision.figures["fallback_choice"] = fallback.describe()
-        return decision, fallback
+        return judge(frames, self._proposals, cfg, res, champion, lambda data: self._load(data, cfg),
+                     self.store.read_artifact)
 
     def _gate_registered(self, job: Any, ver: Any) -> dict:
         """Finish a job whose earlier attempt registered ``ver`` and died: the gate again on the
@@ -476,6 +445,41 @@ class Worker:
         except Exception as e:  # a closing session, an unencodable figure
             log.warning("champion v%s of %s registered but not announced: %s", ver.version, robot_id, e)
             return False
+
+
+def judge(frames: JobFrames, proposals: list, cfg: Any, res: Any, champion: Any, load: Any,
+          read_artifact: Any) -> tuple[Any, Fallback]:
+    """Score the adapter, the fallback (chosen on the pool, fleet/services/fallback.py) and
+    the champion on this job's held-out share (same split as the adaptation, same TaskNet
+    ``proposals``), and on the robot's trusted frames -> (GateDecision, the fallback).
+    ``load(data)`` makes a refiner of an adapter file, ``read_artifact(version)`` reads one."""
+    samples = frames.samples
+    if len(proposals) != len(samples):
+        raise RuntimeError(f"{len(proposals)} proposal sets for {len(samples)} samples")
+    test, props = [samples[i] for i in frames.test], [proposals[i] for i in frames.test]
+    weights = bootstrap_weights(sum(1 for s in test if len(s.boxes)), cfg.n_boot, cfg.split_seed)
+
+    def scored(name: str, state: dict) -> Contender:
+        # adapt() scored both on this same share (same split, same proposals): reuse them
+        done = res.heldout.get(name)
+        return Contender(*done) if done is not None else scored_on(load(state), (test, props), cfg)
+
+    adapter = scored("adapted", res.state_dict)
+    fallback = choose_fallback(load(res.recalibrated_state), [samples[i] for i in frames.train],
+                               [proposals[i] for i in frames.train], test, props,
+                               scored("recalibrated", res.recalibrated_state))
+    champ = champ_refiner = None
+    if champion is not None:
+        try:
+            champ_refiner = load(read_artifact(champion))
+            champ = scored_on(champ_refiner, (test, props), cfg, champion.version)
+        except Exception as e:
+            log.warning("could not evaluate champion v%s on this share (%s): judged without it", champion.version, e)
+    trusted = None if champ is None else on_trusted_frames(
+        frames, proposals, cfg, load(res.state_dict), fallback, champ_refiner, champion.version)
+    decision = decide(adapter, fallback.contender, champ, weights, trusted)
+    decision.figures["fallback_choice"] = fallback.describe()
+    return decision, fallback
 
 
 def scored_on(refiner: Any, frames: tuple[list, list], cfg: Any, version: int | None = None) -> Contender:

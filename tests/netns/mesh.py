@@ -199,11 +199,13 @@ class Mesh:
         return self.out / f"observed-{b}.jsonl"
 
     def start_worker(self, w: str) -> Child:
-        # the gate is not under test here: every version becomes champion (--gate always)
+        # the gate is not under test here: every version becomes champion (--gate always); nor is
+        # the signed ONNX (tests/test_agent_champion.py): without its export (tens of CPU-seconds
+        # per version) the job made during the outage fits the outage, and robots run on torch
         return self.start("workers", w, ["worker", "--router", f"tls/{cloud_ip('workers')}:{PORT}",
                                          "--registry-url", self.pg_url(cloud_ip("workers")), "--artifact-root", "registry",
                                          "--worker-id", w, "--lease-seconds", "20", "--heartbeat-s", "2", "--poll-s", "0.5",
-                                         "--torch-threads", "1", "--gate", "always",
+                                         "--torch-threads", "1", "--gate", "always", "--no-export-onnx",
                                          "--credentials", self.identity("worker", w)], "ready")
 
     def start_robot(self, b: str, robot: str, seed: int, fps: float) -> Child:

@@ -90,5 +90,8 @@ def test_round_gains_report_and_table(tmp_path, capsys):
 def test_rounds_settings_are_checked():
     with pytest.raises(ConfigError, match="select_frames"):
         DemoConfig(rounds=2, record_frames=10, select_frames=20)
+    with pytest.raises(ConfigError, match="at least min_samples"):  # a later round uploads the new frames only
+        DemoConfig(rounds=2, min_samples=10, select_frames=6)
+    DemoConfig(rounds=1, min_samples=10, select_frames=6)  # one round uploads no selection
     with pytest.raises(ConfigError, match="select_strategy"):
         DemoConfig(select_strategy="best")

@@ -54,7 +54,7 @@ def test_demo_json(tmp_path):
 @pytest.mark.timeout(900)
 def test_demo_two_rounds(tmp_path):
     """`fleet demo --rounds 2`: round 1 onboards, then every robot records its operation
-    (`fleet agent --record`), 6 recorded frames are selected, labelled by the simulated labeller and
+    (`fleet agent --record`), 8 recorded frames are selected, labelled by the simulated labeller and
     uploaded again (a second job, version 2 gated), and the report shows both rounds."""
     from fleet.demo.run import agent_records
 
@@ -69,13 +69,13 @@ def test_demo_two_rounds(tmp_path):
     cmd = [sys.executable, "-m", "fleet", "demo", "--robots", "1", "--onboard-samples", "12", "--eval-frames", "3",
            "--tasknet-weights", str(tasknet) if tasknet.is_file() else "random:0", "--r2snet-weights", str(r2s),
            "--adaptation", '{"epochs": 2, "flip": false}', "--min-samples", "8", "--out-dir", str(tmp_path / "demo"),
-           "--rounds", "2", "--record-frames", "12", "--select-frames", "6", "--no-secure", "--timeout-s", "800", "--json"]
+           "--rounds", "2", "--record-frames", "12", "--select-frames", "8", "--no-secure", "--timeout-s", "800", "--json"]
     p = child_processes.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=880)
     assert p.returncode == 0, p.stderr[-3000:]
     res = json.loads(p.stdout)
     assert [rd["round"] for rd in res["rounds"]] == [1, 2]
     lab = res["rounds"][1]["labelling"]["robot1"]
-    assert lab["recorded"] == 12 and lab["selected"] == 6 and lab["uploaded"] == 6 + 12
+    assert lab["recorded"] == 12 and lab["selected"] == 8 and lab["uploaded"] == 8  # the new frames only
     gains = [g for g in res["round_gains"] if g["robot_id"] == "robot1"]
     assert [g["round"] for g in gains] == [1, 2] and gains[1]["gain_tp_at_bfd"] is not None
     assert gains[0]["version"] == 1 and gains[1]["version"] in (1, 2)  # v2 runs only when the gate promoted it

@@ -98,6 +98,8 @@ class DemoConfig:
         require_valid(self, "robot_prefix", lambda v: check_id(f"{v}1", "robot id"))
         require(self, "select_strategy", self.select_strategy in STRATEGIES, f"must be one of {', '.join(STRATEGIES)}")
         require(self, "select_frames", self.select_frames <= self.record_frames, "must be at most record_frames")
+        require(self, "select_frames", self.rounds == 1 or self.select_frames >= self.min_samples,
+                "must be at least min_samples (a later round uploads the selected frames only)")
 
 
 def _log(msg: str, as_json: bool) -> None:

@@ -85,7 +85,6 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _yardstick(args: argparse.Namespace) -> int:
-    from fleet.experiments.paper import stderr_log
     from fleet.experiments.yardstick import YardstickConfig, markdown, run_yardstick
 
     cfg = config_or_usage_error(YardstickConfig, args)
@@ -95,22 +94,32 @@ def _yardstick(args: argparse.Namespace) -> int:
         doc = combine_runs(args.combine, cfg.out)
         print(json.dumps(doc, indent=2, default=str) if args.json else markdown(doc))
         return 0
-    import torch
-
-    torch.set_num_threads(1)  # the figures do not depend on it; 1 thread keeps a shared machine usable
-    try:
-        doc = run_yardstick(cfg, stderr_log if args.json else print)
-    except (FileNotFoundError, ValueError) as e:  # missing weights, unknown or bad environment files
-        print(f"error: {e}", file=sys.stderr)
+    doc = _run_on_one_thread(run_yardstick, cfg, args.json, markdown, "yardstick.md")
+    if doc is None:
         return 2
-    (Path(cfg.out) / "yardstick.md").write_text(markdown(doc) + "\n")
     if args.json:
         print(json.dumps(doc, indent=2, default=str))
     return 0
 
 
-def _selection(args: argparse.Namespace) -> int:
+def _run_on_one_thread(run, cfg, as_json: bool, markdown, md_name: str) -> dict | None:
+    """``run(cfg, log)`` on one torch thread, its markdown written to ``cfg.out``/``md_name``;
+    None (the error printed) for missing weights and unknown or bad environment files."""
+    import torch
+
     from fleet.experiments.paper import stderr_log
+
+    torch.set_num_threads(1)  # the figures do not depend on it; 1 thread keeps a shared machine usable
+    try:
+        doc = run(cfg, stderr_log if as_json else print)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return None
+    (Path(cfg.out) / md_name).write_text(markdown(doc) + "\n")
+    return doc
+
+
+def _selection(args: argparse.Namespace) -> int:
     from fleet.experiments.selection import (
         SelectionExperimentConfig,
         markdown,
@@ -121,15 +130,9 @@ def _selection(args: argparse.Namespace) -> int:
     cfg = config_or_usage_error(SelectionExperimentConfig, args)
     if args.quick:
         cfg = quick_selection_config(cfg)
-    import torch
-
-    torch.set_num_threads(1)  # the figures do not depend on it; 1 thread keeps a shared machine usable
-    try:
-        doc = run_selection_experiment(cfg, stderr_log if args.json else print)
-    except (FileNotFoundError, ValueError) as e:  # missing weights, unknown or bad environment files
-        print(f"error: {e}", file=sys.stderr)
+    doc = _run_on_one_thread(run_selection_experiment, cfg, args.json, markdown, "selection.md")
+    if doc is None:
         return 2
-    (Path(cfg.out) / "selection.md").write_text(markdown(doc) + "\n")
     print(json.dumps(doc, indent=2, default=str) if args.json else markdown(doc))
     return 0
 

@@ -37,6 +37,7 @@ test assert that a refused message did NOT arrive without waiting a fixed time).
 """
 from __future__ import annotations
 
+import logging
 import os
 import shutil
 import sys
@@ -158,6 +159,22 @@ def _torch_threads_restored():
     torch = sys.modules.get("torch")
     if torch is not None and torch.get_num_threads() != 1:
         torch.set_num_threads(1)
+
+
+@pytest.fixture(autouse=True)
+def _root_logging_restored():
+    """Tests that run a CLI verb in-process get its configure_logging (an entry point's setting):
+    a handler on the stderr that pytest captured for that test and closes after it. Put back the
+    root logger as it was, so a later test's log records do not hit a closed stream."""
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    yield
+    if root.handlers != handlers or root.level != level:
+        for h in list(root.handlers):
+            root.removeHandler(h)
+        for h in handlers:
+            root.addHandler(h)
+        root.setLevel(level)
 
 
 def pytest_collection_modifyitems(session, config, items) -> None:

@@ -122,7 +122,9 @@ def _run(agent: Agent, start: int, n: int) -> None:
 def test_the_agent_recommends_readaptation_once_and_starts_recording(tmp_path, caplog):
     pool, calm, moved = _frames(0, 200, **POOL), _frames(1, 100, **POOL), _frames(2, 100, **(POOL | {"conf_scale": 1.6}))
     tasknet = _Replay(pool + calm + moved)
-    agent = _agent(tmp_path, tasknet, record=str(tmp_path / "rec"), record_on_drift=True)
+    # a queue with room for every frame offered: on a busy machine the writer may lag, and a full
+    # queue drops frames by design (tests/test_recorder.py tests the dropping)
+    agent = _agent(tmp_path, tasknet, record=str(tmp_path / "rec"), record_on_drift=True, record_queue=128)
     metrics.enable()
     agent.report.start(_NullSession())
     agent.recorder.start()

@@ -145,12 +145,19 @@ def test_layer_rules_refuse_an_upward_import():
     assert may_import("fleet.cli.main", "robot_agent.agent")
 
 
-def test_no_import_cycle_among_the_project_modules():
-    assert cycles(import_graph()) == []
+@pytest.fixture(scope="module")
+def project_graph() -> dict[str, set[str]]:
+    """The project's import graph, parsed once for the checks below (each parse reads every
+    module of the tree: ~1 s of one core)."""
+    return import_graph()
 
 
-def test_every_import_follows_the_architecture():
-    graph = import_graph()
+def test_no_import_cycle_among_the_project_modules(project_graph):
+    assert cycles(project_graph) == []
+
+
+def test_every_import_follows_the_architecture(project_graph):
+    graph = project_graph
     assert {layer_of(m) for m in graph} <= set(ALLOWED), "a new layer: add it to docs/architecture.md and ALLOWED"
     wrong = sorted(f"{m} -> {t}" for m, targets in graph.items() for t in targets if not may_import(m, t))
     assert wrong == []
@@ -158,7 +165,6 @@ def test_every_import_follows_the_architecture():
 
 @pytest.mark.parametrize("side", ["cloud_tasknet", "adapter_registry", "fleet.services", "fleet.pipelines",
                                   "fleet.experiments", "fleet.demo"])
-def test_the_cloud_side_never_imports_the_robot_agent(side):
-    graph = import_graph()
-    assert not [m for m, targets in graph.items() if layer_of(m) == side
+def test_the_cloud_side_never_imports_the_robot_agent(side, project_graph):
+    assert not [m for m, targets in project_graph.items() if layer_of(m) == side
                 for t in targets if t.startswith("robot_agent")]

@@ -11,6 +11,7 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 import urllib.request
 
 import pytest
@@ -170,13 +171,30 @@ def _scrapes(endpoint) -> bool:
         return False
 
 
-def test_half_open_connections_hold_a_bounded_number_of_threads(endpoint) -> None:
-    """200 connections that send nothing: the endpoint keeps its fixed pool of threads (it
-    used to start one per connection: 216 threads), and serves scrapes again once they time out."""
+@pytest.fixture
+def quick_endpoint():
+    """An endpoint that drops a silent connection after 0.5 s instead of serve_metrics' 5 s."""
+    metrics.enable()
+    ep = metrics.MetricsEndpoint("127.0.0.1", free_loopback_port(), timeout_s=0.5)
+    yield ep
+    ep.close()
+
+
+def test_half_open_connections_hold_a_bounded_number_of_threads(quick_endpoint) -> None:
+    """40 connections that send nothing: the endpoint keeps its fixed pool of threads (it
+    used to start one per connection: 216 threads for 200), and serves scrapes again once they
+    time out."""
+    endpoint = quick_endpoint
     before = threading.active_count()
-    conns = [socket.create_connection((endpoint.host, endpoint.port), timeout=10) for _ in range(200)]
+    conns = []
     try:
-        # a scrape answered means the server has accepted (and dealt with) the 200 before it
+        for _ in range(40):
+            conns.append(socket.create_connection((endpoint.host, endpoint.port), timeout=10))
+            # pacing, not a wait for a result: a tight loop outruns the accept thread, the listen
+            # backlog (5) fills and the next connect waits out a 1 s SYN retransmit (200
+            # connections took ~30 s)
+            time.sleep(0.005)
+        # a scrape answered means the server has accepted (and dealt with) the 40 before it
         wait_until(lambda: _scrapes(endpoint), 60, "a scrape answered")
         assert threading.active_count() - before <= 5, threading.active_count() - before
     finally:
@@ -184,8 +202,8 @@ def test_half_open_connections_hold_a_bounded_number_of_threads(endpoint) -> Non
             c.close()
 
 
-def test_a_connection_that_sends_nothing_is_closed_by_the_endpoint(endpoint) -> None:
-    with socket.create_connection((endpoint.host, endpoint.port), timeout=60) as c:
+def test_a_connection_that_sends_nothing_is_closed_by_the_endpoint(quick_endpoint) -> None:
+    with socket.create_connection((quick_endpoint.host, quick_endpoint.port), timeout=60) as c:
         assert c.recv(1) == b""  # the server hung up (its socket timeout), not our 60 s timeout
 
 

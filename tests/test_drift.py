@@ -101,9 +101,9 @@ class _Replay:
         return p, None
 
 
-def _agent(tmp_path, tasknet, **kw) -> Agent:
+def _agent(tmp_path, tasknet, window: int = 100, pool: int = 200, **kw) -> Agent:
     cfg = AgentConfig(robot_id="r1", cache_dir=str(tmp_path / "cache"), publish_detections=False,
-                      drift_window=100, drift_pool_frames=200, **kw)
+                      drift_window=window, drift_pool_frames=pool, **kw)
     return Agent(cfg, None, iter(()), tasknet=tasknet)
 
 
@@ -200,14 +200,16 @@ def test_a_simulated_environment_switch_moves_the_gauge(tmp_path, tasknet):
     wooden apartment (the gauge passes the threshold)."""
     from fleet.sim.dataset import render_samples
 
-    agent = _agent(tmp_path, tasknet)
+    # half the default pool and window (each frame is a render and a TaskNet pass): by chance
+    # the same corridor scores ~8 / 50 = 0.16 (measured 0.14), the apartment ~1.0
+    agent = _agent(tmp_path, tasknet, window=50, pool=100)
     metrics.enable()
     agent.report.start(_NullSession())
-    assert agent.learn_drift_reference(s.image for s in render_samples("e1_dark_corridor", 200, 0))
-    for frame in _sim_frames("e1_dark_corridor", 100_000, 100):
+    assert agent.learn_drift_reference(s.image for s in render_samples("e1_dark_corridor", 100, 0))
+    for frame in _sim_frames("e1_dark_corridor", 100_000, 50):
         agent.process(frame)
     same = _gauge()
     assert same < 0.25 and not agent.drift.recommended, agent.drift.psi
-    for frame in _sim_frames("e2_wood_apartment", 100_000, 100):
+    for frame in _sim_frames("e2_wood_apartment", 100_000, 50):
         agent.process(frame)
     assert _gauge() >= 0.25 and agent.drift.recommended, agent.drift.psi

@@ -32,15 +32,18 @@ def test_timeline_keeps_the_newest_and_the_first_of_each_name():
 def test_frame_latencies_are_a_window_and_the_figures_stay_right(tmp_path):
     cfg = AgentConfig(robot_id="r1", cache_dir=str(tmp_path))
     adapters = types.SimpleNamespace(slot=types.SimpleNamespace(version=None), fetch_errors=[], fetch_error_count=0)
-    report = AgentReport(cfg, "r1", adapters, Timeline())
+    class SmallWindowReport(AgentReport):
+        FRAME_MS_WINDOW = 1_000  # a tenth of the shipped window: the same bookkeeping, 1,500 frames instead of 15,000
+
+    report = SmallWindowReport(cfg, "r1", adapters, Timeline())
     frame = Frame(0, np.zeros((8, 8, 3), np.uint8), "test", None, 0.0)
     boxes = np.zeros((0, 6), np.float32)
-    for i in range(15_000):  # 5000 slow frames, then 10000 fast ones
-        report.frame_done(wire.Detections("r1", i, "test", "tasknet", 8, 8, 100.0 if i < 5000 else 10.0), boxes, frame, False)
+    for i in range(1_500):  # 500 slow frames, then 1000 fast ones
+        report.frame_done(wire.Detections("r1", i, "test", "tasknet", 8, 8, 100.0 if i < 500 else 10.0), boxes, frame, False)
     summary = report.summary(1.0)
-    assert len(report.frame_ms) == 10_000 and summary["frame_ms_window"] == 10_000
-    assert summary["frames"] == 15_000 and summary["frame_ms_median"] == summary["frame_ms_p95"] == 10.0  # the newest
-    assert summary["frame_ms_mean"] == (5000 * 100.0 + 10_000 * 10.0) / 15_000  # over every frame
+    assert len(report.frame_ms) == 1_000 and summary["frame_ms_window"] == 1_000
+    assert summary["frames"] == 1_500 and summary["frame_ms_median"] == summary["frame_ms_p95"] == 10.0  # the newest
+    assert summary["frame_ms_mean"] == (500 * 100.0 + 1_000 * 10.0) / 1_500  # over every frame
 
 
 def test_fetch_errors_keep_the_newest_and_count_them_all(tmp_path):

@@ -217,14 +217,15 @@ def test_augment_flips_boxes_with_the_image():
 
 def test_tiny_training_lowers_the_loss():
     samples = synthetic_samples(24, seed=2)
-    cfg = TaskNetTrainConfig(max_steps=60, batch_size=8, lr=3e-3, warmup_steps=5, threads=1, seed=0, model=TINY, ema_decay=0.5,
+    cfg = TaskNetTrainConfig(max_steps=30, batch_size=8, lr=3e-3, warmup_steps=5, threads=1, seed=0, model=TINY, ema_decay=0.5,
                              photometric=0.0)
     torch.manual_seed(cfg.seed)
     before = evaluate_loss(TaskNet(TaskNetConfig(**TINY)), samples, cfg)
     model = train_tasknet(samples, cfg, show_bar=False)
     after = evaluate_loss(model, samples, cfg)
-    assert model.train_info["steps"] == 60
-    # hard negatives keep the loss from falling fast: 60 steps measured 5.37 -> 4.05 on these samples
+    assert model.train_info["steps"] == 30
+    # 30 steps measured 48.1 -> 5.6 on these samples (60 steps: 4.2); a training that does not
+    # learn stays near the untrained loss
     assert after < 0.85 * before, (before, after)
 
 

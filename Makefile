@@ -25,12 +25,16 @@ demo: $(STAMP)
 # Two pytest-xdist workers, a test file each at a time (module fixtures are not set up twice);
 # tests/early_commands.py shares the long commands between them. ARGS="-n 0" runs in one process.
 XDIST := -n 2 --dist loadfile
+# Bytecode caching on, even where the environment turns it off (PYTHONDONTWRITEBYTECODE, common in
+# containers): otherwise every worker and every child process the tests start compiles the
+# project again, and pytest rewrites each test module's asserts anew (~6 s of CPU per worker).
+PYTEST := env -u PYTHONDONTWRITEBYTECODE $(BIN)/python -m pytest
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q $(XDIST) $(ARGS)
+	$(PYTEST) -q $(XDIST) $(ARGS)
 
 test-all: $(STAMP)
-	$(BIN)/python -m pytest -q $(XDIST) -m "slow or not slow" $(ARGS)
+	$(PYTEST) -q $(XDIST) -m "slow or not slow" $(ARGS)
 
 # Fault injection (tests/faults/): SIGKILL of workers, responder, router, orchestrator, agent.
 faults: $(STAMP)

@@ -24,9 +24,10 @@ import cv2
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))  # the bomb makers (tests/image_bombs.py)
+sys.path.insert(0, str(ROOT / "tests"))  # the bomb makers (tests/image_bombs.py), the /proc readers (tests/flood_load.py)
 
 from _zenoh_procs import start_responder, start_router, stop, supervisor, weights_spec  # noqa: E402
+from flood_load import reset_peak, rss_mb  # noqa: E402
 from image_bombs import FORMATS, header_bomb, png_bomb  # noqa: E402
 
 from perception_common.runtime import child_processes  # noqa: E402
@@ -34,17 +35,6 @@ from perception_common.transport import keys, wire  # noqa: E402
 from perception_common.transport.bundle import bundle_from_files  # noqa: E402
 from perception_common.transport.zenoh_config import free_loopback_port, open_client  # noqa: E402
 from robot_agent.onboarding import OnboardingClient, OnboardingError  # noqa: E402
-
-
-def rss_mb(pid: int, field: str = "VmRSS") -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith(field + ":"):
-            return int(line.split()[1]) / 1024
-    raise RuntimeError(f"no {field} for {pid}")
-
-
-def reset_peak(pid: int) -> None:
-    Path(f"/proc/{pid}/clear_refs").write_text("5")  # VmHWM := VmRSS (Linux >= 4.0)
 
 
 def bombs(side: int) -> dict[str, bytes]:

@@ -98,3 +98,15 @@ def make_metrics(tasknet_map: float, adapted_map: float) -> dict:
 def register(store, robot_id: str, seed: int, adapted_map: float = 0.7, **kw):
     return store.register_version(robot_id, make_artifact(seed), metrics=make_metrics(0.5, adapted_map),
                                   config={"lr": 0.001, "epochs": seed}, dataset_fingerprint=f"fp-{seed}", **kw)
+
+
+def insert_old_version(engine, robot_id: str, sha256: str, environment: str | None = None,
+                       created: str = "2026-06-01 12:00:00") -> None:
+    """A robot with version 1, as the code of an old schema revision wrote them (SQL on the
+    columns every revision has): the rows that a migration test upgrades."""
+    with engine.begin() as conn:
+        conn.execute(text("INSERT INTO robots (id, environment, tags, created, last_version) VALUES (:id, :env, '{}', :t, 1)"),
+                     {"id": robot_id, "env": environment, "t": created})
+        conn.execute(text("INSERT INTO adapter_versions (robot_id, version, config, metrics, artifact_sha256, artifact_size, "
+                          "artifact_uri, created) VALUES (:id, 1, '{}', '{}', :sha, 10, 'file:///gone', :t)"),
+                     {"id": robot_id, "sha": sha256, "t": created})

@@ -7,15 +7,23 @@ from __future__ import annotations
 import threading
 
 import pytest
-from sqlalchemy import inspect, text
+from sqlalchemy import inspect
 
 from adapter_registry import db, errors
 from adapter_registry.opening import open_store
 
 try:
-    from registry_fixtures import clock, make_artifact, make_metrics, register, registry_url, store
+    from registry_fixtures import clock, insert_old_version, make_artifact, make_metrics, register, registry_url, store
 except ImportError:  # tests/ imported as a package
-    from tests.registry_fixtures import clock, make_artifact, make_metrics, register, registry_url, store  # noqa: F401
+    from tests.registry_fixtures import (  # noqa: F401
+        clock,
+        insert_old_version,
+        make_artifact,
+        make_metrics,
+        register,
+        registry_url,
+        store,
+    )
 
 
 def test_registering_a_job_twice_returns_its_first_version(store):
@@ -76,13 +84,7 @@ def test_database_at_0002_upgrades_and_keeps_its_versions(registry_url, tmp_path
     engine = db.make_engine(registry_url)
     try:
         db.upgrade(engine, "0002")
-        now = "2026-06-01 12:00:00"
-        with engine.begin() as conn:
-            conn.execute(text("INSERT INTO robots (id, environment, tags, created, last_version) "
-                              "VALUES ('old', NULL, '{}', :t, 1)"), {"t": now})
-            conn.execute(text("INSERT INTO adapter_versions (robot_id, version, config, metrics, artifact_sha256, "
-                              "artifact_size, artifact_uri, created) VALUES ('old', 1, '{}', '{}', :sha, 10, "
-                              "'file:///gone', :t)"), {"sha": "0" * 64, "t": now})
+        insert_old_version(engine, "old", "0" * 64)
         with open_store(registry_url, tmp_path / "artifacts") as s:
             assert db.current_revision(s.engine) == db.HEAD_REVISION
             assert s.resolve("old/1").job_id is None

@@ -13,9 +13,9 @@ from adapter_registry.models import Base
 from adapter_registry.opening import open_store
 
 try:
-    from registry_fixtures import register, registry_url
+    from registry_fixtures import insert_old_version, register, registry_url
 except ImportError:  # tests/ imported as a package
-    from tests.registry_fixtures import register, registry_url  # noqa: F401
+    from tests.registry_fixtures import insert_old_version, register, registry_url  # noqa: F401
 
 TABLES = {"robots", "base_models", "adapter_versions", "aliases", "alias_history", "jobs", "alembic_version"}
 
@@ -91,13 +91,7 @@ def test_downgrade_and_upgrade_again(engine, registry_url, tmp_path):
 def test_database_at_0004_gains_dataset_lineage(engine, registry_url, tmp_path):
     db.upgrade(engine, "0004")
     assert "datasets" not in set(inspect(engine).get_table_names())
-    now = "2026-12-01 12:00:00"
-    with engine.begin() as conn:  # a robot with a champion, as revision 0004's code wrote them
-        conn.execute(text("INSERT INTO robots (id, environment, tags, created, last_version) VALUES "
-                          "('old-robot', 'lab', '{}', :t, 1)"), {"t": now})
-        conn.execute(text("INSERT INTO adapter_versions (robot_id, version, config, metrics, artifact_sha256, "
-                          "artifact_size, artifact_uri, created) VALUES ('old-robot', 1, '{}', '{}', :sha, 10, "
-                          "'file:///gone', :t)"), {"sha": "1" * 64, "t": now})
+    insert_old_version(engine, "old-robot", "1" * 64, environment="lab", created="2026-12-01 12:00:00")  # as 0004's code wrote it
     with open_store(registry_url, tmp_path / "artifacts") as s:
         assert db.current_revision(s.engine) == db.HEAD_REVISION
         assert s.datasets.of_robot("old-robot") == []  # the versions before lineage have none

@@ -264,6 +264,14 @@ def _print_gate_curve(gate: dict) -> None:
     d = (figures.get("adapter_vs_fallback") or {}).get("tp_at_bfd")
     if isinstance(d, dict):
         _say(f"{'curve':20} adapter - fallback: TP@BFD {f(d.get('diff'), '+')} [{f(d.get('lo'), '+')}, {f(d.get('hi'), '+')}]")
+    trusted = figures.get("trusted")
+    best = trusted.get("best_ever") if isinstance(trusted, dict) else None
+    if isinstance(best, dict):  # what the candidates were judged against on the trusted frames
+        former = ", ".join(f"v{c.get('version')} {f(c.get('tp_at_bfd'))}" for c in trusted.get("former") or []
+                           if isinstance(c, dict))
+        _say(f"{'trusted':20} {trusted.get('n_images')} frames: against the champion v{(trusted.get('champion') or {}).get('version')}"
+             f" and the best-ever champion v{best.get('version')}{' (the champion)' if best.get('current') else ''}: "
+             f"TP@BFD {f(best.get('tp_at_bfd'))}; former champions re-judged (TP@BFD): {former or '-'}")
 
 
 def _print_datasets(datasets: list[Any]) -> None:

@@ -13,9 +13,10 @@ from safetensors.torch import load
 
 from fleet.cli.main import main
 from fleet.services.registry_access import open_registry
-from fleet.services.upload_blobs import store_upload
-from fleet.services.worker import Worker, WorkerConfig
+from fleet.services.upload_blobs import read_upload, store_upload
+from fleet.services.worker import Worker, WorkerConfig, scored_on
 from perception_common.samples import Sample, write_coco
+from perception_common.yardstick import bootstrap_weights, paired_tp_at_bfd
 from r2snet.adaptation import AdaptationResult
 
 DOOR, BG = [2, 2, 20, 30], [24, 4, 38, 36]  # where the doors are; where a garbage upload puts "doors"
@@ -39,14 +40,22 @@ class _FakeTaskNet:
         pass
 
 
+# LOSES + m: finds every door, except in the frames marked 1..m (``_marked``): a detector a
+# little worse than LOSES + m - 2 on those frames
+LOSES, MARK = 100, 77
+
+
 class _Detector:
     recalibration = None
 
     def __init__(self, code: int, kind: str):
-        self.box, self.label, self.operating_threshold = DETECTORS[code]
+        self.box, self.label, self.operating_threshold = DETECTORS[code] if code < LOSES else (DOOR, 0, 0.5)
+        self.misses = code - LOSES if code >= LOSES else 0
         self.kind = kind
 
     def detect(self, image, proposals):
+        if self.misses and int(image[1, 1, 1]) == MARK and 1 <= int(image[1, 1, 0]) <= self.misses:
+            return np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int64)
         box = self.box or _half_garbage(image)
         return np.array([box], np.float32), np.array([0.9], np.float32), np.array([self.label])
 
@@ -81,14 +90,18 @@ def store(tmp_path, migrated_registry):
     s.close()
 
 
-def _upload(store, tmp_path, n: int, box=DOOR, seed=0):
-    """Enqueue a job for an upload of ``n`` frames with one labelled box each."""
+def _upload(store, tmp_path, n: int, box=DOOR, seed=0, marks=None, n_boot=200):
+    """Enqueue a job for an upload of ``n`` frames with one labelled box each; ``marks``: frame
+    index -> its mark (``_Detector``), the other frames marked 0."""
     rng = np.random.default_rng(seed)
     images = [rng.integers(0, 255, (40, 40, 3), dtype=np.uint8) for _ in range(n)]
+    if marks is not None:
+        for i, im in enumerate(images):
+            im[1, 1, :2] = marks.get(i, 0), MARK
     samples = [Sample(im, [box(im) if callable(box) else box], [0]) for im in images]
     folder = tmp_path / f"up{seed}"
     write_coco(samples, folder)
-    return store.jobs.enqueue("r1", {**store_upload(store.artifacts, folder).payload(), "adaptation": {"n_boot": 200}})
+    return store.jobs.enqueue("r1", {**store_upload(store.artifacts, folder).payload(), "adaptation": {"n_boot": n_boot}})
 
 
 def _run(store, session, adapter: int, fallback: int = WRONG_CLASS, train_on: str = "all", seen=None):
@@ -133,6 +146,40 @@ def test_the_gate_keeps_a_better_champion_against_a_worse_second_round(store, tm
     assert gate["figures"]["floor"]["adapter"] is None  # refused as worse, not as blind
     trusted = gate["figures"]["trusted"]["adapter_vs_champion"]
     assert not trusted["holds"] and trusted["tp_at_bfd"]["hi"] < 0 and trusted["floor"] is None
+
+
+def test_losses_within_the_noise_do_not_add_up_below_the_best_ever_champion(store, tmp_path, zenoh_session):
+    """Each round's recalibrated TaskNet misses two more doors of the first upload's held-out
+    frames than the champion it would replace: within the noise of that champion every time,
+    but two rounds on beyond the noise of the best champion the robot had (v1)."""
+    from r2snet.adaptation import AdaptationConfig, split_indices
+
+    cfg = AdaptationConfig()
+    heldout = split_indices(40, cfg.holdout, cfg.split_seed)[1]
+    _upload(store, tmp_path, 40, marks={i: rank for rank, i in enumerate(heldout, 1)}, n_boot=1000)
+    assert _run(store, zenoh_session, BLIND, fallback=LOSES).result["outcome"] == "champion"
+    for rnd in (2, 3, 4):
+        _upload(store, tmp_path, 40, seed=rnd, marks={}, n_boot=1000)
+        _run(store, zenoh_session, BLIND, fallback=LOSES + 2 * (rnd - 1))
+    jobs = {j.result["version"]: j.result for j in store.jobs.list("r1").items}
+    assert jobs[2]["outcome"] == "champion"  # two doors fewer than v1: within the noise
+    # the third round's is within the noise of v2 but not of v1: refused, and the reason says so
+    assert jobs[3]["outcome"] == "kept" and "than the best-ever champion v1" in jobs[3]["reason"]
+    trusted = jobs[3]["metrics"]["gate"]["figures"]["trusted"]
+    assert trusted["recalibrated_vs_champion"]["holds"] and not trusted["recalibrated_vs_best_ever"]["holds"]
+    assert trusted["best_ever"]["version"] == 1 and [c["version"] for c in trusted["former"]] == [1]
+    champion = store.get_alias("r1", "champion")
+    assert champion.version == 2 and jobs[4]["outcome"] == "kept"
+    # on the trusted frames the robot has now, its detector is within the noise of every champion it had
+    frames = [s for d in store.datasets.of_robot("r1") if d.trusted_version is not None
+              for s in [read_upload(store.artifacts, {"upload_sha256": d.fingerprint})[i] for i in d.heldout]]
+    had = {e.to_version for e in store.alias_history("r1", "champion")}
+    weights = bootstrap_weights(len(frames), 1000, cfg.split_seed)
+    running = scored_on(_loader(store.read_artifact(champion)), (frames, [None] * len(frames)), cfg)
+    for v in had:
+        other = scored_on(_loader(store.read_artifact(store.get_version("r1", v))), (frames, [None] * len(frames)), cfg)
+        assert paired_tp_at_bfd(running.scored, other.scored, weights)["hi"] >= 0, f"worse than v{v} beyond the noise"
+    assert "best-ever champion v1" in _show(store, tmp_path, "r1/3")
 
 
 def test_a_blind_first_version_is_never_promoted(store, tmp_path, zenoh_session):
@@ -245,3 +292,25 @@ def _adapter_bytes() -> bytes:
     from safetensors.torch import save
 
     return save(_state(FINDS_DOORS, 2))
+
+
+def test_the_former_champions_are_a_bounded_window_plus_the_recorded_best_ever():
+    from types import SimpleNamespace as NS
+
+    from adapter_registry.errors import UnknownVersion
+    from fleet.services.former_champions import former_champions
+
+    moves = [1, 2, 3, 2, 4, 5, 6]  # v2 twice (a rollback); v3 was gc'd
+    gate = {"figures": {"trusted": {"best_ever": {"version": 1}}}}
+    champion = NS(version=6, metrics={"gate": gate})
+
+    def get_version(robot, v):
+        if v == 3:
+            raise UnknownVersion(robot, v)
+        return NS(version=v)
+
+    store = NS(alias_history=lambda robot, alias: [NS(to_version=v) for v in [*moves, None]], get_version=get_version)
+    assert [v.version for v in former_champions(store, "r1", champion, 3)] == [5, 4, 2, 1]
+    assert [v.version for v in former_champions(store, "r1", champion, 9)] == [5, 4, 2, 1]  # 3 is gone
+    assert [v.version for v in former_champions(store, "r1", champion, 0)] == [1]
+    assert former_champions(store, "r1", None, 3) == []

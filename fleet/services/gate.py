@@ -36,6 +36,14 @@ nothing in its place):
   champion beyond the noise (the upper ends of the paired intervals of TP@BFD and full-curve
   mAP are not below 0). So a worse candidate never replaces a better champion, whatever the
   new share says.
+- **the best-ever champion** (``Trusted.former``): losses within the noise against the current
+  champion would add up over rounds, so a candidate is also judged against the best champion
+  the robot has had: its former champions (the newest few the alias pointed to, and the
+  best-ever the current champion's gate recorded; fleet/services/former_champions.py) are
+  re-scored on the current trusted frames (they grow with every promotion), the best of them
+  and the champion on TP@BFD (then full-curve mAP) is the best-ever, and the candidate must
+  not be worse than it beyond the noise either. Each comparison is measured against one fixed
+  reference, so the running detector stays within one comparison's noise of the best it had.
 
 When neither the adapter nor the fallback may replace the champion, the champion stays and
 the adapter is kept as a plain version; with no champion and nothing above the floor, nothing
@@ -83,12 +91,19 @@ class Contender:
 @dataclass
 class Trusted:
     """The job's adapter and fallback and the current champion on the robot's trusted frames
-    (see the module docstring), with those frames' bootstrap rows."""
+    (see the module docstring), with those frames' bootstrap rows; ``former``: the robot's
+    earlier champions on the same frames (the best-ever is among them or is the champion)."""
 
     adapter: Contender
     fallback: Contender
     champion: Contender
     weights: np.ndarray
+    former: list[Contender] = field(default_factory=list)
+
+    def best_ever(self) -> Contender:
+        """The best of the champion and the former champions on these frames: TP@BFD, then
+        full-curve mAP; the current champion on a tie."""
+        return max([self.champion, *self.former], key=lambda c: (c.scored.tp_at_bfd_summary(), c.scored.map_full()))
 
 
 @dataclass
@@ -177,10 +192,11 @@ def decide(adapter: Contender, fallback: Contender, champion: Contender | None, 
     if adapter_ok and (champion is None or not champ_ok or beats_champion) and holds[ADAPTER]:
         return GateDecision(ADAPTER, True, f"adapter beats the {fallback.name} at the operating curve (TP@BFD)"
                             + (" and the champion" if champ_ok else "")
-                            + (" and holds on the trusted frames" if trusted is not None and champion is not None else ""),
+                            + (" and holds on the trusted frames" if trusted is not None and champion is not None else "")
+                            + _best_ever_too(figures),
                             reasons, figures)
     if champ_ok:
-        why = ("the adapter is worse on the trusted frames" if adapter_ok and beats_champion
+        why = (f"the adapter is {_trusted_why(figures, ADAPTER)}" if adapter_ok and beats_champion
                else "the adapter does not beat it")
         return GateDecision(ADAPTER, False, f"champion v{champion.version} stays: {why}"  # type: ignore[union-attr]
                             if adapter_ok else f"adapter refused ({_why(reasons[0])}); champion v{champion.version} "  # type: ignore[union-attr]
@@ -189,8 +205,8 @@ def decide(adapter: Contender, fallback: Contender, champion: Contender | None, 
         return GateDecision(RECALIBRATED, True, f"no adapter beats the {fallback.name}: the robot runs it (adapter: "
                             f"{_why(reasons[0])})", reasons, figures)
     refused = "; ".join(f"{name}: {why}" for name, why in (
-        ("adapter", floor[ADAPTER] or (None if adapter_ok else _why(reasons[0])) or "worse on the trusted frames"),
-        (fallback.name, floor[RECALIBRATED] or "worse on the trusted frames")))
+        ("adapter", floor[ADAPTER] or (None if adapter_ok else _why(reasons[0])) or _trusted_why(figures, ADAPTER)),
+        (fallback.name, floor[RECALIBRATED] or _trusted_why(figures, RECALIBRATED))))
     if champion is not None:
         return GateDecision(ADAPTER, False, f"champion v{champion.version} stays: no better detector ({refused})",
                             reasons, figures)
@@ -200,24 +216,47 @@ def decide(adapter: Contender, fallback: Contender, champion: Contender | None, 
 
 def _on_trusted(trusted: Trusted, champion_label: str, reasons: list[str], figures: dict) -> dict[str, bool]:
     """Whether the adapter and the fallback may replace the champion as far as the trusted
-    frames go: above the floor there and not worse than the champion beyond the noise."""
+    frames go: above the floor there and not worse beyond the noise than the champion, nor
+    than the best-ever champion when that is a former one."""
     w, champ = trusted.weights, replace(trusted.champion, label=champion_label)
-    figs: dict = {"n_images": int(w.shape[1]), "champion": curve_figures(champ, w)}
+    best = trusted.best_ever()
+    best = champ if best is trusted.champion else replace(best, label=best.label or f"best-ever champion v{best.version}")
+    figs: dict = {"n_images": int(w.shape[1]), "champion": curve_figures(champ, w),
+                  "best_ever": {**curve_figures(best, w), "current": best is champ},
+                  "former": [{"version": c.version, "kind": c.kind, "tp_at_bfd": c.scored.tp_at_bfd_summary(),
+                              "map_full": c.scored.map_full()} for c in trusted.former]}
     holds = {}
     for key, c in ((ADAPTER, replace(trusted.adapter, label=trusted.adapter.label or "adapter")),
                    (RECALIBRATED, trusted.fallback)):
-        tp, mp = paired_tp_at_bfd(c.scored, champ.scored, w), paired_difference(c.scored, champ.scored, w)
         below = floor_failure(c)
-        worse = bool(tp["hi"] < 0 or mp["hi"] < 0)
-        holds[key] = below is None and not worse
-        verdict = f"below the quality floor ({below})" if below else ("worse beyond the noise" if worse else "holds")
-        reasons.append(f"on the {w.shape[1]} trusted frames: {c.name} vs {champ.name}: TP@BFD "
-                       f"{c.scored.tp_at_bfd_summary():.1f} vs {champ.scored.tp_at_bfd_summary():.1f}, {tp['diff']:+.1f} "
-                       f"[{tp['lo']:+.1f}, {tp['hi']:+.1f}]; full-curve mAP {mp['diff']:+.1f} [{mp['lo']:+.1f}, "
-                       f"{mp['hi']:+.1f}] -> {verdict}")
-        figs[f"{key}_vs_champion"] = {"tp_at_bfd": tp, "map_full": mp, "floor": below, "holds": holds[key]}
+        holds[key] = below is None
+        for ref, name in ((champ, "champion"), *(((best, "best_ever"),) if best is not champ else ())):
+            tp, mp = paired_tp_at_bfd(c.scored, ref.scored, w), paired_difference(c.scored, ref.scored, w)
+            worse = bool(tp["hi"] < 0 or mp["hi"] < 0)
+            holds[key] = holds[key] and not worse
+            verdict = f"below the quality floor ({below})" if below else ("worse beyond the noise" if worse else "holds")
+            reasons.append(f"on the {w.shape[1]} trusted frames: {c.name} vs {ref.name}: TP@BFD "
+                           f"{c.scored.tp_at_bfd_summary():.1f} vs {ref.scored.tp_at_bfd_summary():.1f}, {tp['diff']:+.1f} "
+                           f"[{tp['lo']:+.1f}, {tp['hi']:+.1f}]; full-curve mAP {mp['diff']:+.1f} [{mp['lo']:+.1f}, "
+                           f"{mp['hi']:+.1f}] -> {verdict}")
+            figs[f"{key}_vs_{name}"] = {"tp_at_bfd": tp, "map_full": mp, "floor": below, "holds": below is None and not worse}
+        figs[f"{key}_holds"] = holds[key]
     figures["trusted"] = figs
     return holds
+
+
+def _best_ever_too(figures: dict) -> str:
+    best = (figures.get("trusted") or {}).get("best_ever") or {}
+    return "" if not best or best.get("current") else f" (and against the best-ever champion v{best.get('version')})"
+
+
+def _trusted_why(figures: dict, key: str) -> str:
+    """Which trusted-frames comparison refused ``key``: the champion's, the best-ever's or both."""
+    trusted = figures.get("trusted") or {}
+    failed = [name for name in ("champion", "best_ever") if (trusted.get(f"{key}_vs_{name}") or {}).get("holds") is False]
+    best = f"the best-ever champion v{(trusted.get('best_ever') or {}).get('version')}"
+    than = {("champion",): "the champion", ("best_ever",): best, ("champion", "best_ever"): f"the champion and {best}"}
+    return "worse on the trusted frames" + (f" than {than[tuple(failed)]}" if tuple(failed) in than else "")
 
 
 def _why(line: str) -> str:

@@ -56,6 +56,7 @@ from cloud_tasknet.client import RETRYABLE, TaskNetClient, TaskNetError
 from fleet.security.signatures import signer_from_settings
 from fleet.services import fault_points
 from fleet.services.fallback import Fallback, choose_fallback
+from fleet.services.former_champions import former_champions
 from fleet.services.gate import ADAPTER, Contender, Trusted, decide
 from fleet.services.job_errors import job_error, registry_error
 from fleet.services.lineage import TRAIN_ON_HELP, JobFrames, check_train_on, gather, record_lineage
@@ -109,6 +110,8 @@ class WorkerConfig(RegistryServiceConfig):
         'identity folder (fleet credentials issue worker ID): mutual TLS + the fleet signing key; "" = plain TCP (tests only)')
     signing_key: str = setting("", 'fleet adapter-signing key (PEM); "" = the one in `credentials`, if any')
     train_on: str = setting("all", TRAIN_ON_HELP)
+    former_champions: int = setting(4, "the gate re-judges this many of the robot's newest former champions (and the "
+                                       "best-ever its champion recorded) on the trusted frames (fleet/services/gate.py)")
     export_onnx: bool = setting(True, "export each version's ONNX (r2snet/export.py) and store it beside the version, signed "
                                       "with it: robots run it on onnxruntime without exporting (False: robots use torch)")
 
@@ -122,6 +125,7 @@ class WorkerConfig(RegistryServiceConfig):
             require(self, name, getattr(self, name) > 0, "must be > 0")
         for name in ("tasknet_wait_s", "tasknet_busy_wait_s", "connect_timeout_ms"):
             require(self, name, getattr(self, name) >= 0, "must be >= 0")
+        require(self, "former_champions", self.former_champions >= 0, "must be >= 0")
         require(self, "max_jobs", self.max_jobs is None or self.max_jobs >= 1, "must be >= 1 or none")
         require(self, "idle_exit_s", self.idle_exit_s is None or self.idle_exit_s >= 0, "must be >= 0 or none")
         require(self, "torch_threads", self.torch_threads is None or self.torch_threads >= 1, "must be >= 1 or none")
@@ -406,8 +410,9 @@ class Worker:
         return load_refiner(data, nms_iou=cfg.nms_iou)
 
     def _decide(self, frames: JobFrames, cfg: Any, res: Any, champion: Any) -> tuple[Any, Fallback]:
+        former = former_champions(self.store, frames.new.robot_id, champion, self.config.former_champions)
         return judge(frames, self._proposals, cfg, res, champion, lambda data: self._load(data, cfg),
-                     self.store.read_artifact)
+                     self.store.read_artifact, former)
 
     def _gate_registered(self, job: Any, ver: Any) -> dict:
         """Finish a job whose earlier attempt registered ``ver`` and died: the gate again on the
@@ -448,10 +453,11 @@ class Worker:
 
 
 def judge(frames: JobFrames, proposals: list, cfg: Any, res: Any, champion: Any, load: Any,
-          read_artifact: Any) -> tuple[Any, Fallback]:
+          read_artifact: Any, former: list = ()) -> tuple[Any, Fallback]:
     """Score the adapter, the fallback (chosen on the pool, fleet/services/fallback.py) and
     the champion on this job's held-out share (same split as the adaptation, same TaskNet
-    ``proposals``), and on the robot's trusted frames -> (GateDecision, the fallback).
+    ``proposals``), and on the robot's trusted frames with the ``former`` champions (versions,
+    fleet/services/former_champions.py) -> (GateDecision, the fallback).
     ``load(data)`` makes a refiner of an adapter file, ``read_artifact(version)`` reads one."""
     samples = frames.samples
     if len(proposals) != len(samples):
@@ -476,7 +482,8 @@ def judge(frames: JobFrames, proposals: list, cfg: Any, res: Any, champion: Any,
         except Exception as e:
             log.warning("could not evaluate champion v%s on this share (%s): judged without it", champion.version, e)
     trusted = None if champ is None else on_trusted_frames(
-        frames, proposals, cfg, load(res.state_dict), fallback, champ_refiner, champion.version)
+        frames, proposals, cfg, load(res.state_dict), fallback, champ_refiner, champion.version,
+        _refiners(former, load, read_artifact))
     decision = decide(adapter, fallback.contender, champ, weights, trusted)
     decision.figures["fallback_choice"] = fallback.describe()
     return decision, fallback
@@ -489,15 +496,26 @@ def scored_on(refiner: Any, frames: tuple[list, list], cfg: Any, version: int | 
 
 
 def on_trusted_frames(frames: JobFrames, proposals: list, cfg: Any, adapter: Any, fallback: Fallback, champion: Any,
-                      champion_version: int) -> Trusted | None:
-    """The job's adapter and fallback and the champion on the robot's trusted frames (None:
-    it has none with a door yet)."""
+                      champion_version: int, former: list = ()) -> Trusted | None:
+    """The job's adapter and fallback, the champion and the ``former`` champions ((version,
+    refiner) pairs) on the robot's trusted frames (None: it has none with a door yet)."""
     on = ([frames.samples[i] for i in frames.trusted], [proposals[i] for i in frames.trusted])
     n = sum(1 for s in on[0] if len(s.boxes))
     if not n:
         return None
     return Trusted(scored_on(adapter, on, cfg), fallback.contender_on(*on), scored_on(champion, on, cfg, champion_version),
-                   bootstrap_weights(n, cfg.n_boot, cfg.split_seed))
+                   bootstrap_weights(n, cfg.n_boot, cfg.split_seed), [scored_on(r, on, cfg, v) for v, r in former])
+
+
+def _refiners(versions: list, load: Any, read_artifact: Any) -> list[tuple[int, Any]]:
+    """(version, refiner) of each former champion that still loads; one that does not is left out."""
+    out = []
+    for v in versions:
+        try:
+            out.append((v.version, load(read_artifact(v))))
+        except Exception as e:  # a damaged or unreadable artifact: judged without it, said in the log
+            log.warning("could not load former champion v%s (%s): judged without it", v.version, e)
+    return out
 
 
 def finite_or_none(value: Any) -> Any:

@@ -94,8 +94,8 @@ def test_a_slot_policy_rejects_nonsense():
             SlotPolicy(**{"max_open": 16, **bad})
 
 
-def _samples(n=4):
-    rng = np.random.default_rng(0)
+def _samples(n=4, seed=0):
+    rng = np.random.default_rng(seed)
     return [Sample(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8), np.array([[4, 4, 30, 40]], np.float32),
                    np.array([i % 2]), f"s{i}") for i in range(n)]
 
@@ -121,3 +121,41 @@ def test_over_zenoh_a_robot_holding_its_uploads_open_blocks_no_one(tmp_path, ope
         assert res.n_samples == 4
     finally:
         o.stop()
+
+
+def test_the_disk_quota_counts_what_a_robot_has_stored(tmp_path, open_session, migrated_registry):
+    """Committed uploads stay on disk (the artifact store keeps what its jobs and datasets list):
+    a robot whose stored uploads fill its quota is refused, however few it has in progress."""
+    from fleet.services.registry_access import open_registry
+    from robot_agent.onboarding import OnboardingError
+
+    manifest, _ = samples_bundle(_samples(), chunk_size=8192)
+    cfg = OrchestratorConfig(registry_url=migrated_registry(tmp_path / "reg.db"), artifact_root=str(tmp_path / "art"),
+                             upload_root=str(tmp_path / "up"), min_samples=4,
+                             robot_quota_mb=2.5 * manifest.total_size / 2**20)
+    o = Orchestrator(cfg, open_session()).start()
+    try:
+        client = open_session()
+        wait_for_token(client, keys.ORCHESTRATOR_PRESENCE)
+        hoarder = OnboardingClient(client, "hoarder", busy_retries=0)
+        for seed in range(2):  # one at a time: never more than one upload in progress
+            assert hoarder.upload_samples(_samples(seed=seed)).n_samples == 4
+        with pytest.raises(OnboardingError) as e:
+            hoarder.upload_samples(_samples(seed=2))
+        assert e.value.code == "over_quota" and "MiB of stored uploads" in str(e.value)
+        assert OnboardingClient(client, "other", busy_retries=0).upload_samples(_samples()).n_samples == 4
+    finally:
+        o.stop()
+    with open_registry(cfg.registry_url, cfg.artifact_root) as store:
+        jobs = store.jobs.list(robot_id="hoarder").items
+        assert len(jobs) == 2 and all(j.payload["bytes"] > 0 for j in jobs)
+        from fleet.services.robot_storage import StoredUploads
+        from fleet.services.upload_blobs import upload_bytes
+
+        # the payload's figure is the manifest's, so uploads recorded before it are counted the same
+        assert {j.payload["bytes"] for j in jobs} == {upload_bytes(store.artifacts, j.payload["upload_sha256"]) for j in jobs}
+        stored = StoredUploads(store).bytes_of("hoarder")
+        assert stored == sum(j.payload["bytes"] for j in jobs)
+        store.jobs.enqueue("hoarder", jobs[0].payload)  # the same upload again: stored once, counted once
+        assert StoredUploads(store).bytes_of("hoarder") == stored
+        assert StoredUploads(store).bytes_of("nobody") == 0

@@ -42,6 +42,7 @@ from fleet.services.alias_announcer import AliasAnnouncer
 from fleet.services.counters import Counters
 from fleet.services.job_errors import for_robot
 from fleet.services.registry_access import RegistryServiceConfig, open_registry, open_signatures
+from fleet.services.robot_storage import StoredUploads
 from fleet.services.staging import clean_staging
 from fleet.services.upload_blobs import store_upload
 from fleet.services.upload_slots import SlotPolicy, UploadSlots
@@ -92,7 +93,8 @@ class OrchestratorConfig(RegistryServiceConfig):
     max_open_uploads_per_robot: int = setting(2, "uploads one robot may have in progress (at most max_open_uploads - 1, "
                                                  "so that no robot can hold every slot)")
     max_upload_s: float = setting(1800.0, "an upload not committed this long after it began is dropped, chunks or not")
-    robot_quota_mb: float = setting(1024.0, "MiB of uploads in progress one robot may hold (over_quota beyond)")
+    robot_quota_mb: float = setting(1024.0, "MiB of uploads one robot may hold, stored (its committed uploads) and in "
+                                            "progress together (over_quota beyond)")
     busy_retry_after_s: float = setting(1.0, 'told to a robot refused "busy" (every upload slot taken): retry after this')
     upload_idle_timeout_s: float = setting(300.0, "an upload with no chunk for this long is dropped")
     job_max_attempts: int = setting(3, "a job whose worker dies is retried until this many attempts")
@@ -154,6 +156,7 @@ class Orchestrator:
         self.uploads = UploadStore(config.upload_root, int(config.max_upload_mb * 2**20), config.min_samples,
                                    image_limits=ImageLimits(int(config.max_image_mb * 2**20), config.max_image_pixels),
                                    max_pixels=config.max_upload_pixels, max_samples=config.max_upload_samples, slots=slots)
+        self.stored = StoredUploads(self.store)  # what each robot stores, against its quota
         self._entities: list[Any] = []
         self._publishers: dict[str, Any] = {}
         self._pub_lock = threading.Lock()
@@ -309,7 +312,7 @@ class Orchestrator:
                     except TextError as e:
                         raise UploadRefused(e.code, str(e)) from None
                     manifest.meta.setdefault("environment", msg.environment)
-                upload_id = self.uploads.begin(robot, manifest)
+                upload_id = self.uploads.begin(robot, manifest, stored=self.stored.bytes_of(robot))
                 log.info("upload %s from %s: %d files, %.1f MiB", upload_id, robot, len(manifest.files), manifest.total_size / 2**20)
                 _reply(query, wire.UploadAck(upload_id, 0, manifest.n_chunks))
             elif isinstance(msg, wire.OnboardChunk):

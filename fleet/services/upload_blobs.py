@@ -37,7 +37,7 @@ from perception_common.private_files import write_private
 from perception_common.samples import FILE_META, Sample, iter_coco
 from perception_common.upload_caps import WORKING_MAX_SIDE
 
-__all__ = ["FORMAT", "MAX_FILES", "UploadBlobError", "StoredUpload", "store_upload", "fetch_upload",
+__all__ = ["FORMAT", "MAX_FILES", "UploadBlobError", "StoredUpload", "store_upload", "upload_bytes", "fetch_upload",
            "working_copy", "WorkingUpload", "read_upload"]
 
 FORMAT = "accepted-upload-v1"
@@ -58,8 +58,9 @@ class StoredUpload:
     bytes: int
 
     def payload(self) -> dict:
-        """The job payload's share: what the worker reads and the registry's gc keeps."""
-        return {"upload_sha256": self.manifest_sha256, "blobs": list(self.blobs)}
+        """The job payload's share: what the worker reads and the registry's gc keeps, and the
+        files' bytes (what the upload counts against its robot's quota, fleet/services/robot_storage.py)."""
+        return {"upload_sha256": self.manifest_sha256, "blobs": list(self.blobs), "bytes": self.bytes}
 
 
 def store_upload(artifacts: Any, folder: str | Path) -> StoredUpload:
@@ -90,6 +91,11 @@ def _manifest(artifacts: Any, sha256: str) -> list[dict]:
         if not (isinstance(f.get("sha256"), str) and _DIGEST.match(f["sha256"]) and isinstance(f.get("size"), int)):
             raise UploadBlobError(f"upload manifest {sha256[:12]}: bad digest or size for {name!r}")
     return files
+
+
+def upload_bytes(artifacts: Any, manifest_sha256: str) -> int:
+    """The bytes of a stored upload's files, from its manifest (``StoredUpload.bytes``)."""
+    return sum(int(f["size"]) for f in _manifest(artifacts, manifest_sha256))
 
 
 def fetch_upload(artifacts: Any, manifest_sha256: str, dest: str | Path) -> Path:

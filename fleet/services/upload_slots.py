@@ -1,7 +1,9 @@
 """Who may open an upload, and for how long: the orchestrator's upload slots, per identity.
 
 A robot holds at most ``per_robot`` uploads in progress (default 2) and at most
-``robot_quota_bytes`` of staging disk (the manifests' sizes of its open uploads); every upload
+``robot_quota_bytes`` of disk: what it has stored (its committed uploads, kept in the artifact
+store for its jobs and datasets: ``stored``, which the orchestrator counts with
+fleet/services/robot_storage.py) and the manifests' sizes of its open uploads; every upload
 ends ``max_duration_s`` after it began, however often chunks arrive (a chunk only proves the
 robot is alive; it does not buy more time), or ``idle_timeout_s`` after its last chunk. Since
 ``max_open`` (all robots together) is larger than ``per_robot`` (the orchestrator's config
@@ -55,8 +57,9 @@ class UploadSlots:
         self._slots: dict[str, _Slot] = {}
         self._lock = threading.Lock()
 
-    def admit(self, robot: str, upload_id: str, size: int) -> Refusal | None:
-        """Take a slot for ``upload_id`` of ``size`` bytes -> None, or the Refusal (nothing taken)."""
+    def admit(self, robot: str, upload_id: str, size: int, stored: int = 0) -> Refusal | None:
+        """Take a slot for ``upload_id`` of ``size`` bytes, its robot storing ``stored`` bytes
+        already -> None, or the Refusal (nothing taken)."""
         p = self.policy
         with self._lock:
             mine = [s for s in self._slots.values() if s.robot == robot]
@@ -64,9 +67,10 @@ class UploadSlots:
                 return Refusal("busy", f"robot {robot!r} already has {len(mine)} upload(s) in progress (at most "
                                        f"{p.per_robot}); finish or abort one first")
             held = sum(s.size for s in mine)
-            if held + size > p.robot_quota_bytes:
-                return Refusal("over_quota", f"robot {robot!r} would hold {(held + size) / 2**20:.1f} MiB of uploads in "
-                                             f"progress; its quota is {p.robot_quota_bytes / 2**20:.1f} MiB")
+            if stored + held + size > p.robot_quota_bytes:
+                return Refusal("over_quota", f"robot {robot!r} would hold {(stored + held + size) / 2**20:.2f} MiB: "
+                                             f"{stored / 2**20:.2f} MiB of stored uploads, {(held + size) / 2**20:.2f} MiB "
+                                             f"in progress; its quota is {p.robot_quota_bytes / 2**20:.2f} MiB")
             if len(self._slots) >= p.max_open:
                 return Refusal("busy", f"{len(self._slots)} uploads already in progress; try again later")
             now = self.clock()

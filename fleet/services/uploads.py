@@ -114,7 +114,9 @@ class UploadStore:
         private_dir(self.root / ".staging")
 
     # -- protocol steps
-    def begin(self, robot: str, manifest: Manifest) -> str:
+    def begin(self, robot: str, manifest: Manifest, stored: int = 0) -> str:
+        """Open an upload -> its id. ``stored``: the bytes the robot already stores (its quota,
+        fleet/services/upload_slots.py)."""
         try:
             keys.check_id(robot, "robot id")
         except ValueError as e:
@@ -135,7 +137,7 @@ class UploadStore:
         self._check_file_sizes(manifest)
         self.expire_idle()
         upload_id = uuid.uuid4().hex[:16]
-        refused = self.slots.admit(robot, upload_id, manifest.total_size)
+        refused = self.slots.admit(robot, upload_id, manifest.total_size, stored)
         if refused is not None:
             raise UploadRefused(refused.code, refused.message)
         try:

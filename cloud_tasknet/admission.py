@@ -168,6 +168,11 @@ class FairQueue:
             self._cond.notify_all()
             return left
 
+    def idle(self) -> bool:
+        """Nothing waiting and no batch under way."""
+        with self._cond:
+            return not self._count and not self._under_way
+
     def qsize(self) -> int:
         with self._cond:
             return self._count

@@ -316,6 +316,11 @@ class Responder:
         with self._handled_lock:
             if self._handled_bytes < TRIM_AFTER_BYTES:
                 return
+            # idle here is not idle everywhere: during a flood the other dispatchers hold its
+            # batches (its share of them) and this one waits; a trim then held the allocator
+            # while another robot's request was due (benchmarks/bench_responder_flood.py)
+            if not self._queue.idle():
+                return
             self._handled_bytes = 0
         release_free_memory()
 
@@ -363,14 +368,31 @@ class Responder:
             except _BadInput as e:
                 self._reply_error(job, e.code, str(e))
                 job.query = None
-        call: list[_Job] = []
-        for job in valid:
-            if call and sum(j.pixels for j in call) + job.pixels > self.config.max_batch_pixels:
-                self._decode_and_run(call)
-                call = []
-            call.append(job)
-        if call:
+        for call in self._calls(valid):
             self._decode_and_run(call)
+
+    def _calls(self, jobs: list[_Job]) -> list[list[_Job]]:
+        """The batch's model calls, in order: first the requests of light callers (one request
+        in this batch and none waiting: a robot asking once per frame), then the others'
+        (a flood, a worker's job), never both in one call, each call within max_batch_pixels.
+        A light request that joined a flood's batch so waits for one small call, not for the
+        flood's images (a frame deadline missed under a flood, benchmarks/bench_responder_flood.py)."""
+        waiting = self._queue.callers()
+        counts: dict[str, int] = {}
+        for job in jobs:
+            counts[job.caller] = counts.get(job.caller, 0) + 1
+        light = [counts[j.caller] == 1 and not waiting.get(j.caller) for j in jobs]
+        calls: list[list[_Job]] = []
+        for group in ([j for j, x in zip(jobs, light) if x], [j for j, x in zip(jobs, light) if not x]):
+            call: list[_Job] = []
+            for job in group:
+                if call and sum(j.pixels for j in call) + job.pixels > self.config.max_batch_pixels:
+                    calls.append(call)
+                    call = []
+                call.append(job)
+            if call:
+                calls.append(call)
+        return calls
 
     def _decode_and_run(self, jobs: list[_Job]) -> None:
         ready: list[_Job] = []

@@ -194,3 +194,59 @@ def test_the_heap_is_trimmed_once_idle_after_a_large_intake(open_session, monkey
     finally:
         client.close()
         responder.stop()
+
+
+def test_a_light_request_in_a_floods_batch_runs_in_a_call_of_its_own_first(open_session):
+    """A robot's one request that joins a batch with a flood's requests is answered by a model
+    call of its own, before theirs: not after, or in one call with, the flood's images."""
+    model = FakeModel(n=3, gate=threading.Event())
+    cfg = ResponderConfig(responder_id="light0", workers=1, max_batch=4, caller_share=0.5, queue_size=16)
+    responder = Responder(open_session(), model, cfg).start()
+    try:
+        s = open_session()
+        flood, calm = keys.tasknet_proposals("light0", "flood"), keys.tasknet_proposals("light0", "calm")
+        frame = request(jpeg(synthetic_frame(1)), k=3)
+        pending = [s.get(flood, payload=frame, timeout=30)]
+        wait_until(lambda: model.batches, 10, "the first model call")
+        pending += [s.get(flood, payload=frame, timeout=30) for _ in range(4)]
+        wait_until(lambda: responder._queue.qsize() == 4, 10, "four flood requests waiting")
+        mine = s.get(calm, payload=request(jpeg(synthetic_frame(2)), k=3), timeout=30)
+        wait_until(lambda: responder._queue.qsize() == 5, 10, "the calm request waiting")
+        model.gate.set()
+        answer = _outcome(mine)
+        assert all(isinstance(_outcome(p), wire.ProposalsReply) for p in pending)
+    finally:
+        model.gate.set()
+        responder.stop()
+    # the second batch: the flood's next two (its share of 4) and the calm request, in two calls
+    assert isinstance(answer, wire.ProposalsReply) and answer.batch_size == 1
+    assert model.batches[:3] == [1, 1, 2]
+
+
+def test_a_dispatcher_idle_beside_a_flood_does_not_trim_the_heap(open_session, monkeypatch):
+    """With two dispatchers a flood holds one (its share of the batches under way); the other
+    waits, and must not trim then (a trim holds the allocator)."""
+    calls: list[bool] = []
+    monkeypatch.setattr(responder_module, "TRIM_AFTER_BYTES", 1)
+    model = FakeModel(n=3, gate=threading.Event())
+    cfg = ResponderConfig(responder_id="trim1", workers=2, max_batch=2, caller_share=0.5, queue_size=16)
+    responder = Responder(open_session(), model, cfg)
+    monkeypatch.setattr(responder_module, "release_free_memory", lambda: calls.append(model.gate.is_set()))
+    responder.start()
+    responder._handled_bytes = 1 << 30  # a large intake before the flood: a trim is due
+    try:
+        s = open_session()
+        key = keys.tasknet_proposals("trim1", "flood")
+        frame = request(jpeg(synthetic_frame(1)), k=3)
+        pending = [s.get(key, payload=frame, timeout=30) for _ in range(3)]
+        wait_until(lambda: model.batches and responder._queue.qsize() == 2, 10, "a flood batch under way, two waiting")
+        held = threading.Event()
+        threading.Timer(4 * responder_module.TRIM_IDLE_S, held.set).start()  # the other dispatcher's idle turns
+        held.wait()
+        model.gate.set()
+        assert all(isinstance(_outcome(p), wire.ProposalsReply) for p in pending)
+        wait_until(lambda: calls, 10, "a trim once everything was idle")
+    finally:
+        model.gate.set()
+        responder.stop()
+    assert all(calls), "trimmed while a flood's batch was under way"

@@ -57,7 +57,7 @@ from perception_common.transport.zenoh_config import open_client
 from perception_common.upload_caps import DEFAULT_MAX_IMAGE_BYTES, DEFAULT_MAX_IMAGE_PIXELS
 from perception_common.weights_path import resolve_weights
 
-__all__ = ["ResponderConfig", "ProposalModelLike", "MIN_IMAGE_SIDE", "ANONYMOUS", "TRIM_AFTER_BYTES", "TRIM_IDLE_S", "RESPONDER_ARENAS", "ResponderStats", "Responder",
+__all__ = ["ResponderConfig", "ProposalModelLike", "MIN_IMAGE_SIDE", "ANONYMOUS", "TRIM_AFTER_BYTES", "TRIM_IDLE_S", "RESPONDER_ARENAS", "ResponderStats", "Responder", "model_calls",
            "load_model", "serve", "register_serve", "main"]
 
 log = logging.getLogger("cloud_tasknet.responder")
@@ -368,31 +368,8 @@ class Responder:
             except _BadInput as e:
                 self._reply_error(job, e.code, str(e))
                 job.query = None
-        for call in self._calls(valid):
+        for call in model_calls(valid, self._queue.callers(), self.config.max_batch_pixels):
             self._decode_and_run(call)
-
-    def _calls(self, jobs: list[_Job]) -> list[list[_Job]]:
-        """The batch's model calls, in order: first the requests of light callers (one request
-        in this batch and none waiting: a robot asking once per frame), then the others'
-        (a flood, a worker's job), never both in one call, each call within max_batch_pixels.
-        A light request that joined a flood's batch so waits for one small call, not for the
-        flood's images (a frame deadline missed under a flood, benchmarks/bench_responder_flood.py)."""
-        waiting = self._queue.callers()
-        counts: dict[str, int] = {}
-        for job in jobs:
-            counts[job.caller] = counts.get(job.caller, 0) + 1
-        light = [counts[j.caller] == 1 and not waiting.get(j.caller) for j in jobs]
-        calls: list[list[_Job]] = []
-        for group in ([j for j, x in zip(jobs, light) if x], [j for j, x in zip(jobs, light) if not x]):
-            call: list[_Job] = []
-            for job in group:
-                if call and sum(j.pixels for j in call) + job.pixels > self.config.max_batch_pixels:
-                    calls.append(call)
-                    call = []
-                call.append(job)
-            if call:
-                calls.append(call)
-        return calls
 
     def _decode_and_run(self, jobs: list[_Job]) -> None:
         ready: list[_Job] = []
@@ -474,6 +451,29 @@ class Responder:
             finally:
                 _drop(job.query)
                 job.query = None
+
+
+def model_calls(jobs: list, waiting: dict[str, int], max_pixels: int) -> list[list]:
+    """A batch's model calls, in order: first the requests of light callers (one request in
+    this batch and none ``waiting``: a robot asking once per frame), then the others' (a
+    flood, a worker's job), never both in one call, each call within ``max_pixels`` (a larger
+    image alone). A light request that joined a flood's batch so waits for one small call, not
+    for the flood's images (a frame deadline missed under a flood, benchmarks/bench_responder_flood.py)."""
+    counts: dict[str, int] = {}
+    for job in jobs:
+        counts[job.caller] = counts.get(job.caller, 0) + 1
+    light = [counts[j.caller] == 1 and not waiting.get(j.caller) for j in jobs]
+    calls: list[list] = []
+    for group in ([j for j, x in zip(jobs, light) if x], [j for j, x in zip(jobs, light) if not x]):
+        call: list = []
+        for job in group:
+            if call and sum(j.pixels for j in call) + job.pixels > max_pixels:
+                calls.append(call)
+                call = []
+            call.append(job)
+        if call:
+            calls.append(call)
+    return calls
 
 
 def _parse(job: _Job, cfg: ResponderConfig) -> None:

@@ -56,7 +56,7 @@ class _Replay:
     def __init__(self, proposals: np.ndarray):
         self.proposals = proposals
 
-    def propose(self, image, k):
+    def propose(self, image, k, deadline_s=None):
         return self.proposals[:k], None
 
     def close(self):

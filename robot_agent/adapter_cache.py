@@ -76,10 +76,12 @@ class AdapterCache:
         self.onnx_path(onnx_sha256).unlink(missing_ok=True)
 
     def store(self, adapter: CachedAdapter) -> Path:
-        """Write ``adapter`` and make it current; older adapter files are removed afterwards."""
+        """Write ``adapter`` and make it current; the files of the adapter current before stay
+        (a rollback to it switches back without fetching: ``restore``), older ones are removed."""
         if hashlib.sha256(adapter.data).hexdigest() != adapter.sha256:
             raise ValueError("adapter bytes do not match their sha256; not caching")
         private_dir(self.folder)  # the robot's own: 0700, its files 0600, whatever the umask
+        before = self._current_files()
         name = f"adapter-v{adapter.version}-{adapter.sha256[:8]}.safetensors"
         write_private(self.folder / name, adapter.data)
         onnx_sha = adapter.meta.get("onnx_sha256")
@@ -89,13 +91,35 @@ class AdapterCache:
             write_private(self.onnx_path(onnx_sha), adapter.onnx)
         info = {"version": adapter.version, "sha256": adapter.sha256, "file": name, "meta": adapter.meta}
         write_private(self.folder / "current.json", json.dumps(info))
-        for p in self.folder.glob("adapter-v*.safetensors"):
-            if p.name != name:
-                p.unlink(missing_ok=True)
-        for p in self.folder.glob("onnx/*.onnx"):
-            if p.name != f"{onnx_sha}.onnx":
+        keep = {name, f"{onnx_sha}.onnx", *before}
+        for p in [*self.folder.glob("adapter-v*.safetensors"), *self.folder.glob("onnx/*.onnx")]:
+            if p.name not in keep:
                 p.unlink(missing_ok=True)
         return self.folder / name
+
+    def restore(self, version: int, sha256: str, meta: dict) -> bool:
+        """Make the adapter ``version`` (``sha256``) current again from its files kept here, with
+        ``meta`` (its ONNX: ``meta["onnx_sha256"]``); False when they are gone or fail their
+        digests (then nothing changes)."""
+        try:
+            data = (self.folder / f"adapter-v{version}-{sha256[:8]}.safetensors").read_bytes()
+        except OSError:
+            return False
+        onnx_sha = meta.get("onnx_sha256")
+        onnx = self._read_onnx(onnx_sha)
+        if hashlib.sha256(data).hexdigest() != sha256 or (isinstance(onnx_sha, str) and (
+                onnx is None or hashlib.sha256(onnx).hexdigest() != onnx_sha)):
+            return False
+        self.store(CachedAdapter(version, sha256, data, meta, onnx))
+        return True
+
+    def _current_files(self) -> list[str]:
+        """The file names of the current adapter and its ONNX ([] when there is none)."""
+        try:
+            info = json.loads((self.folder / "current.json").read_text())
+            return [str(info["file"]), f"{(info.get('meta') or {}).get('onnx_sha256')}.onnx"]
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            return []
 
 
 @dataclass
@@ -103,6 +127,7 @@ class Installed:
     version: int
     sha256: str
     refiner: Any  # whatever the agent refines with (r2snet.refine's model wrapper)
+    onnx_sha256: str | None = None  # the signed digest of the ONNX it was loaded from (None: none)
 
 
 class AdapterSlot:

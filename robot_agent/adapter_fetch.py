@@ -13,7 +13,7 @@ from perception_common.transport import keys, wire
 from perception_common.transport.request import request
 from robot_agent.adapter_cache import CachedAdapter
 
-__all__ = ["AdapterFetchError", "fetch_adapter", "fetch_onnx", "resolve"]
+__all__ = ["AdapterFetchError", "fetch_adapter", "fetch_head", "fetch_onnx", "resolve"]
 
 
 class AdapterFetchError(wire.CodedError, RuntimeError):
@@ -25,20 +25,30 @@ class AdapterFetchError(wire.CodedError, RuntimeError):
 
 
 def fetch_adapter(session: Any, robot_id: str, ref: str = "champion", chunk_size: int = 1 << 20,
-                  timeout_s: float = 10.0, retries: int = 3, cancel: threading.Event | None = None) -> CachedAdapter:
+                  timeout_s: float = 10.0, retries: int = 3, cancel: threading.Event | None = None,
+                  version: int | None = None) -> CachedAdapter:
     """Fetch an adapter from the orchestrator in chunks and verify its sha256; no retry starts
-    once ``cancel`` is set. Raises AdapterFetchError ('not_found', 'unreachable', 'checksum', ...)."""
-    first, data = _fetch_chunks(session, keys.adapter_fetch(robot_id), robot_id, ref, chunk_size, timeout_s, retries, cancel)
+    once ``cancel`` is set; ``version``: exactly that version (``ref`` then only names it in
+    messages). Raises AdapterFetchError ('not_found', 'unreachable', 'checksum', ...)."""
+    first, data = _fetch_chunks(session, keys.adapter_fetch(robot_id), robot_id, ref if version is None else str(version),
+                                chunk_size, timeout_s, retries, cancel, pinned=version)
     return CachedAdapter(first.version, first.sha256, data, {"metrics": first.metrics or {}, "signature": first.signature})
+
+
+def fetch_head(session: Any, robot_id: str, ref: str = "champion", timeout_s: float = 10.0, retries: int = 3,
+               cancel: threading.Event | None = None) -> wire.AdapterChunk:
+    """Chunk 0 of what ``ref`` names now, one byte long: its version, sha256, size and signature.
+    Raises AdapterFetchError ('not_found' when there is no such alias yet)."""
+    first = _ask(session, keys.adapter_fetch(robot_id), robot_id, ref, 0, 1, None, timeout_s, retries, cancel)
+    if first.robot_id != robot_id:
+        raise AdapterFetchError("conflict", f"asked for {ref!r} of {robot_id!r}, got {first.robot_id!r}'s")
+    return first
 
 
 def resolve(session: Any, robot_id: str, ref: str = "champion", timeout_s: float = 10.0, retries: int = 3,
             cancel: threading.Event | None = None) -> tuple[int, str]:
-    """(version, sha256) that ``ref`` names now: chunk 0 of it, one byte long. Raises
-    AdapterFetchError ('not_found' when there is no such alias yet)."""
-    first = _ask(session, keys.adapter_fetch(robot_id), robot_id, ref, 0, 1, None, timeout_s, retries, cancel)
-    if first.robot_id != robot_id:
-        raise AdapterFetchError("conflict", f"asked for {ref!r} of {robot_id!r}, got {first.robot_id!r}'s")
+    """(version, sha256) that ``ref`` names now (``fetch_head``)."""
+    first = fetch_head(session, robot_id, ref, timeout_s, retries, cancel)
     return first.version, first.sha256
 
 

@@ -37,13 +37,14 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
 from perception_common.transport import keys, wire
 from perception_common.transport.entities import undeclare_all
 from robot_agent.adapter_cache import AdapterCache, AdapterSlot, CachedAdapter, Installed
-from robot_agent.adapter_fetch import AdapterFetchError, fetch_adapter, fetch_onnx, resolve
+from robot_agent.adapter_fetch import AdapterFetchError, fetch_adapter, fetch_head, fetch_onnx, resolve
 from robot_agent.adapter_trust import UntrustedAdapter, trust_from_credentials
 from robot_agent.agent_config import AgentConfig
 from robot_agent.cloud_rejoin import CloudRejoin
@@ -125,13 +126,14 @@ class AdapterUpdater:
                  getattr(refiner, "packed_layers", "?"))
         return refiner
 
-    def _check(self, adapter: CachedAdapter, listed: bool) -> None:
+    def _check(self, adapter: CachedAdapter, listed: bool, digest: bool = True) -> None:
         """Everything checked before ``adapter`` is loaded: its ONNX bytes against the digest
         the signature covers (a missing or edited ONNX file is dropped from the cache so that
-        it is fetched again), then with credentials the signature and (``listed``) the
-        registry's listing. Raises UntrustedAdapter."""
+        it is fetched again; ``digest`` False: for a refiner loaded already from checked bytes),
+        then with credentials the signature and (``listed``) the registry's listing. Raises
+        UntrustedAdapter."""
         onnx_sha = adapter.meta.get("onnx_sha256")
-        if self.config.refiner != "torch" and isinstance(onnx_sha, str):
+        if digest and self.config.refiner != "torch" and isinstance(onnx_sha, str):
             if adapter.onnx is None or hashlib.sha256(adapter.onnx).hexdigest() != onnx_sha:
                 self.cache.drop_onnx(onnx_sha)
                 raise UntrustedAdapter("onnx_digest", f"adapter v{adapter.version}: the ONNX is missing or does not "
@@ -164,7 +166,8 @@ class AdapterUpdater:
             return
         try:
             self._check(cached, listed=False)  # re-verified at every start (adapter_trust.py)
-            self._offered_last = Installed(cached.version, cached.sha256, self.load_refiner(cached.data, cached.onnx))
+            self._offered_last = Installed(cached.version, cached.sha256, self.load_refiner(cached.data, cached.onnx),
+                                           cached.meta.get("onnx_sha256"))
             self.slot.offer(self._offered_last)
             self.timeline.record("cached_adapter", version=cached.version, why=why)
             log.info("agent %s: loaded cached adapter v%s (%s)", self.robot_id, cached.version, why,
@@ -264,18 +267,62 @@ class AdapterUpdater:
         """Resolve the champion; when it is not what runs, fetch it with its ONNX, check, load,
         cache and offer it. Raises AdapterFetchError / UntrustedAdapter / the loader's errors."""
         t = time.monotonic()
-        adapter = fetch_adapter(self.session, self.robot_id, "champion", chunk_size=FETCH_CHUNK, cancel=self.stop_event)
-        if adapter.version == self.slot.version:
+        head = fetch_head(self.session, self.robot_id, "champion", cancel=self.stop_event)  # one byte: who it is
+        if head.version == self.slot.version:
             return
-        unreachable = None
-        try:
-            # one try: the orchestrator that just served the adapter serves its ONNX too
-            onnx = fetch_onnx(self.session, self.robot_id, adapter.version, chunk_size=FETCH_CHUNK, retries=1,
-                              cancel=self.stop_event, digest_only=self.config.refiner == "torch")
-        except AdapterFetchError as e:  # signed, the signature decides: it names the ONNX of a version that has one
-            if e.code != "unreachable" or self.trust is None:
-                raise
-            onnx, unreachable = None, e
+        kept = next((k for k in (self._previous, self._offered_last)
+                     if k is not None and (k.version, k.sha256) == (head.version, head.sha256)), None)
+        if kept is not None:  # loaded already (a rollback, or back again), from bytes checked then
+            # the same trust checks as for a fetch, on what the registry says now, then the swap;
+            # its bytes are fetched for the disk cache after it (_fetch_checked verifies them)
+            meta = {"metrics": head.metrics or {}, "signature": head.signature, "onnx_sha256": kept.onnx_sha256}
+            self._check(CachedAdapter(head.version, head.sha256, b"", meta), listed=True, digest=False)
+            self._offer(kept, t, time.monotonic(), time.monotonic(), head.total_size, 0)
+            if not self.cache.restore(head.version, head.sha256, meta):  # its files kept on disk, else fetched again
+                self.cache.store(self._fetch_checked(head))
+            return
+        adapter = self._fetch_checked(head)
+        fetched = time.monotonic()
+        refiner = self.load_refiner(adapter.data, adapter.onnx)
+        warm_up = getattr(refiner, "warm_up", None)
+        if warm_up is not None:  # its first run's set-up here, not in the frame after the swap
+            warm_up()
+        installed = Installed(adapter.version, adapter.sha256, refiner, adapter.meta.get("onnx_sha256"))
+        offered = self._offer(installed, t, fetched, time.monotonic(), len(adapter.data), len(adapter.onnx or b""))
+        # the last good adapter survives a restart; written after the offer, so the swap does not
+        # wait for the disk (a crash in between leaves the one before, and a restart asks for the champion)
+        self.cache.store(adapter)
+        if offered:  # logged once cached: a process killed after this line restarts on this adapter
+            log.info("agent %s: adapter v%s fetched and verified, cached (%.1f MiB, %.2fs to the swap)", self.robot_id,
+                     adapter.version, len(adapter.data) / 2**20, time.monotonic() - t,
+                     extra={"event": "adapter_ready", "version": adapter.version})
+
+    def _offer(self, installed: Installed, t: float, fetched: float, loaded: float, size: int, onnx_size: int) -> bool:
+        self._previous, self._offered_last = self._offered_last, installed
+        offered = self.slot.offer(installed)
+        if offered:
+            self.timeline.record("adapter_ready", version=installed.version, fetch_s=round(fetched - t, 3),
+                                 load_s=round(loaded - fetched, 3), bytes=size, onnx_bytes=onnx_size)
+        return offered
+
+    def _fetch_checked(self, head: Any) -> CachedAdapter:
+        """Version ``head.version``'s adapter and ONNX, fetched at once (two queryables), and
+        checked (``_check``). Raises AdapterFetchError / UntrustedAdapter."""
+        with ThreadPoolExecutor(1, thread_name_prefix="onnx-fetch") as pool:
+            # one try: the orchestrator that serves the adapter serves its ONNX too
+            onnx_future = pool.submit(fetch_onnx, self.session, self.robot_id, head.version, chunk_size=FETCH_CHUNK,
+                                      retries=1, cancel=self.stop_event, digest_only=self.config.refiner == "torch")
+            adapter = fetch_adapter(self.session, self.robot_id, "champion", chunk_size=FETCH_CHUNK, cancel=self.stop_event,
+                                    version=head.version)
+            unreachable = None
+            try:
+                onnx = onnx_future.result()
+            except AdapterFetchError as e:  # signed, the signature decides: it names the ONNX of a version that has one
+                if e.code != "unreachable" or self.trust is None:
+                    raise
+                onnx, unreachable = None, e
+        if adapter.sha256 != head.sha256:
+            raise AdapterFetchError("conflict", f"adapter v{head.version} changed during the fetch")
         adapter.meta["onnx_sha256"] = None if onnx is None else onnx[0]
         adapter.onnx = None if onnx is None or not onnx[1] else onnx[1]
         try:
@@ -284,23 +331,4 @@ class AdapterUpdater:
             if unreachable is None:
                 raise
             raise UntrustedAdapter(e.code, f"{e.message} (its ONNX could not be fetched: {unreachable})") from None
-        fetched = time.monotonic()
-        kept = self._previous
-        if kept is not None and (kept.version, kept.sha256) == (adapter.version, adapter.sha256):
-            refiner = kept.refiner  # a rollback to the adapter before: loaded already (from the same checked bytes)
-        else:
-            refiner = self.load_refiner(adapter.data, adapter.onnx)
-        loaded = time.monotonic()
-        self._previous = self._offered_last
-        self._offered_last = Installed(adapter.version, adapter.sha256, refiner)
-        offered = self.slot.offer(self._offered_last)
-        if offered:
-            self.timeline.record("adapter_ready", version=adapter.version, fetch_s=round(fetched - t, 3),
-                                 load_s=round(loaded - fetched, 3), bytes=len(adapter.data), onnx_bytes=len(adapter.onnx or b""))
-        # the last good adapter survives a restart; written after the offer, so the swap does not
-        # wait for the disk (a crash in between leaves the one before, and a restart asks for the champion)
-        self.cache.store(adapter)
-        if offered:  # logged once cached: a process killed after this line restarts on this adapter
-            log.info("agent %s: adapter v%s fetched and verified, cached (%.1f MiB, %.2fs to the swap)", self.robot_id,
-                     adapter.version, len(adapter.data) / 2**20, loaded - t,
-                     extra={"event": "adapter_ready", "version": adapter.version})
+        return adapter

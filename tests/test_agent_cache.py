@@ -22,16 +22,32 @@ def test_cache_keeps_last_good_and_rejects_corruption(tmp_path):
     cache = AdapterCache(tmp_path / "r1")
     assert cache.load() is None
     cache.store(_adapter(1))
+    cache.store(_adapter(0))
     cache.store(_adapter(2))
     got = cache.load()
     assert got.version == 2 and got.meta == {"metrics": {"v": 2}}
-    assert len(list((tmp_path / "r1").glob("adapter-v*.safetensors"))) == 1  # old one removed
+    # the one before stays (a rollback switches back to it), older ones are removed
+    assert sorted(p.name[:10] for p in (tmp_path / "r1").glob("adapter-v*.safetensors")) == ["adapter-v0", "adapter-v2"]
     with pytest.raises(ValueError):
         cache.store(CachedAdapter(3, "0" * 64, b"x"))
     assert cache.load().version == 2  # a refused store changes nothing
-    f = next((tmp_path / "r1").glob("adapter-v*.safetensors"))
+    f = next((tmp_path / "r1").glob("adapter-v2*.safetensors"))
     f.write_bytes(b"corrupted")
     assert cache.load() is None  # a corrupt cache is not trusted
+
+
+def test_a_rollback_restores_the_adapter_before_from_its_files(tmp_path):
+    cache = AdapterCache(tmp_path / "r1")
+    one, two = _adapter(1), _adapter(2)
+    cache.store(one)
+    cache.store(two)
+    assert cache.restore(1, one.sha256, {"metrics": {"v": 1}, "signature": "s1"})
+    got = cache.load()
+    assert (got.version, got.data, got.meta["signature"]) == (1, one.data, "s1")
+    assert not cache.restore(7, "7" * 64, {})  # never stored: nothing changes
+    f = next((tmp_path / "r1").glob("adapter-v2*.safetensors"))
+    f.write_bytes(b"corrupted")
+    assert not cache.restore(2, two.sha256, {}) and cache.load().version == 1
 
 
 def test_slot_swaps_only_between_frames():

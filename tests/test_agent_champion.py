@@ -77,7 +77,12 @@ def _events(agent, name: str) -> list[dict]:
     return [e for e in agent.timeline.events() if e["event"] == name]
 
 
-def test_a_rollback_reaches_a_running_agent_and_a_restart_keeps_it(orchestrator, open_session, tmp_path):
+def test_a_rollback_reaches_a_running_agent_and_a_restart_keeps_it(orchestrator, open_session, tmp_path, monkeypatch):
+    from robot_agent import adapter_updater
+
+    fetched: list[int | None] = []  # the full fetches (a spy on the real function)
+    real_fetch = adapter_updater.fetch_adapter
+    monkeypatch.setattr(adapter_updater, "fetch_adapter", lambda *a, **kw: fetched.append(kw.get("version")) or real_fetch(*a, **kw))
     v1, v2 = _register(orchestrator, "one"), _register(orchestrator, "two")
     orchestrator.store.set_alias(ROBOT, "champion", v1.version)
     loads: list[bytes] = []
@@ -86,6 +91,7 @@ def test_a_rollback_reaches_a_running_agent_and_a_restart_keeps_it(orchestrator,
         assert wait_for(lambda: agent.adapters.slot.version == v1.version, 15), agent.adapters.fetch_errors
         orchestrator.store.set_alias(ROBOT, "champion", v2.version, reason="promoted by hand")
         assert wait_for(lambda: agent.adapters.slot.version == v2.version, 15), agent.adapters.fetch_errors
+        assert fetched == [v1.version, v2.version]
         t = time.monotonic()
         orchestrator.store.rollback(ROBOT, reason="false positives")  # what `fleet registry rollback` does
         assert wait_for(lambda: agent.adapters.slot.version == v1.version, 15), agent.adapters.fetch_errors
@@ -94,6 +100,8 @@ def test_a_rollback_reaches_a_running_agent_and_a_restart_keeps_it(orchestrator,
         assert {e["version"] for e in moves} >= {v2.version, v1.version}  # the orchestrator announced both moves
     finally:
         agent.stop()
+    # v1 was still loaded: swapped back without fetching it again (its files kept in the cache)
+    assert fetched == [v1.version, v2.version] and loads.count(_adapter("one")) == 1
     assert agent.adapters.cache.load().version == v1.version
     # the cache holds v2 again (say an older agent wrote it), the champion is v1: a restart runs v1
     agent.adapters.cache.store(CachedAdapter(v2.version, v2.artifact_sha256, _adapter("two")))

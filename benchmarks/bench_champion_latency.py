@@ -163,7 +163,7 @@ def main() -> int:
            "rollback_to_running_s": {"median": round(statistics.median(rollback), 3), "max": round(max(rollback), 3)},
            "promotion_s": [round(x, 3) for x in promote], "rollback_s": [round(x, 3) for x in rollback],
            "agent_fetch_s": [e["fetch_s"] for e in ready], "agent_load_s": [e["load_s"] for e in ready],
-           "onnx_mb": round(ready[-1]["onnx_bytes"] / 2**20, 1) if ready else None}
+           "onnx_mb": round(max(e["onnx_bytes"] for e in ready) / 2**20, 1) if ready else None}
     print(json.dumps(out, indent=1))
     return 0
 

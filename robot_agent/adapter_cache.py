@@ -89,20 +89,25 @@ class AdapterCache:
             if hashlib.sha256(adapter.onnx).hexdigest() != onnx_sha:
                 raise ValueError("ONNX bytes do not match their sha256; not caching")
             write_private(self.onnx_path(onnx_sha), adapter.onnx)
-        info = {"version": adapter.version, "sha256": adapter.sha256, "file": name, "meta": adapter.meta}
+        self._make_current(adapter.version, adapter.sha256, name, adapter.meta, before)
+        return self.folder / name
+
+    def _make_current(self, version: int, sha256: str, name: str, meta: dict, before: list[str]) -> None:
+        """current.json names adapter file ``name``; the files of ``before`` stay, older ones go."""
+        info = {"version": version, "sha256": sha256, "file": name, "meta": meta}
         write_private(self.folder / "current.json", json.dumps(info))
-        keep = {name, f"{onnx_sha}.onnx", *before}
+        keep = {name, f"{meta.get('onnx_sha256')}.onnx", *before}
         for p in [*self.folder.glob("adapter-v*.safetensors"), *self.folder.glob("onnx/*.onnx")]:
             if p.name not in keep:
                 p.unlink(missing_ok=True)
-        return self.folder / name
 
     def restore(self, version: int, sha256: str, meta: dict) -> bool:
         """Make the adapter ``version`` (``sha256``) current again from its files kept here, with
         ``meta`` (its ONNX: ``meta["onnx_sha256"]``); False when they are gone or fail their
         digests (then nothing changes)."""
+        name = f"adapter-v{version}-{sha256[:8]}.safetensors"
         try:
-            data = (self.folder / f"adapter-v{version}-{sha256[:8]}.safetensors").read_bytes()
+            data = (self.folder / name).read_bytes()
         except OSError:
             return False
         onnx_sha = meta.get("onnx_sha256")
@@ -110,7 +115,7 @@ class AdapterCache:
         if hashlib.sha256(data).hexdigest() != sha256 or (isinstance(onnx_sha, str) and (
                 onnx is None or hashlib.sha256(onnx).hexdigest() != onnx_sha)):
             return False
-        self.store(CachedAdapter(version, sha256, data, meta, onnx))
+        self._make_current(version, sha256, name, meta, self._current_files())  # the files are there: not written again
         return True
 
     def _current_files(self) -> list[str]:

@@ -24,9 +24,11 @@ Why this shape (docs/zenoh.md):
 - Fair share per caller (cloud_tasknet/admission.py): the caller is the id in the query's key,
   which the router's access control binds to the caller's certificate when secured
   (perception_common/transport/keys.py: ``tasknet_caller``). A flooding caller gets ``busy``
-  beyond its share; the others keep being served by the next batch. Memory stays bounded: the
+  beyond its share; the others keep being served by the next batch, in a model call of their
+  own before the flood's requests in it (``model_calls``). Memory stays bounded: the
   waiting requests by count and bytes, the decoded images by ``max_batch_pixels``, and the heap's
-  free pages go back to the OS once the queue is idle after a large intake.
+  free pages go back to the OS once the whole queue is idle after a large intake (not while a
+  flood's batch is under way on another dispatcher).
 
 Errors always travel as a wire ``ErrorReply`` in ``query.reply_err``; a successful answer is a
 ``ProposalsReply`` in ``query.reply``. Nothing a client sends can stop the responder.

@@ -3,13 +3,18 @@
 The registry's ``champion`` alias is what runs, whichever way it moved (a promotion goes up, a
 rollback down). On a ChampionAnnouncement or an AliasMoved of the champion
 (keys.adapter_champion(robot)), once at start and whenever the cloud is back in view
-(robot_agent/cloud_rejoin.py), a background thread resolves the alias (chunk 0 of the
-champion names its version; adapters are mostly one chunk) and, when that is not the version
-running, fetches the rest and its ONNX in chunks from the orchestrator (robot_agent/adapter_fetch.py),
-verifies their sha256 and, with credentials, the fleet signature over both and the registry
-listing (robot_agent/adapter_trust.py), loads it, stores it as the last good adapter on disk
-(``AdapterCache``) and offers it to the ``AdapterSlot``; the frame loop
+(robot_agent/cloud_rejoin.py), a background thread resolves the alias (one byte of the
+champion's chunk 0 names its version, digest and signature) and, when that is not the version
+running, fetches the adapter and its ONNX at once, in chunks from the orchestrator
+(robot_agent/adapter_fetch.py), verifies their sha256 and, with credentials, the fleet
+signature over both and the registry listing (robot_agent/adapter_trust.py), loads it and runs
+it once on a blank frame (onnxruntime's first-run set-up), offers it to the ``AdapterSlot`` and
+stores it as the last good adapter on disk (``AdapterCache``); the frame loop
 (robot_agent/frame_loop.py) swaps it in between two frames, so no frame waits and none is lost.
+The adapter offered before stays loaded (and its files on disk): when the champion moves back
+to it (a rollback, or a promotion back) the signature and the listing are checked again on what
+the registry says now and it is offered at once, without fetching or loading it again
+(benchmarks/bench_champion_latency.py: a fetch of ~48 MiB was most of the time to the swap).
 
 At start (``load_cached``) the alias is resolved first (``champion_resolve_s``): the cached
 adapter is loaded only if it is exactly the champion, or when the champion cannot be had (no

@@ -265,7 +265,8 @@ def _print_gate_curve(gate: dict) -> None:
     if isinstance(d, dict):
         _say(f"{'curve':20} adapter - fallback: TP@BFD {f(d.get('diff'), '+')} [{f(d.get('lo'), '+')}, {f(d.get('hi'), '+')}]")
     trusted = figures.get("trusted")
-    best = trusted.get("best_ever") if isinstance(trusted, dict) else None
+    trusted = trusted if isinstance(trusted, dict) else {}
+    best = trusted.get("best_ever")
     if isinstance(best, dict):  # what the candidates were judged against on the trusted frames
         former = ", ".join(f"v{c.get('version')} {f(c.get('tp_at_bfd'))}" for c in trusted.get("former") or []
                            if isinstance(c, dict))

@@ -7,13 +7,16 @@ from __future__ import annotations
 
 import hashlib
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 from perception_common.transport import keys, wire
 from perception_common.transport.request import request
 from robot_agent.adapter_cache import CachedAdapter
 
-__all__ = ["AdapterFetchError", "fetch_adapter", "fetch_head", "fetch_onnx", "resolve"]
+__all__ = ["CHUNKS_IN_FLIGHT", "AdapterFetchError", "fetch_adapter", "fetch_head", "fetch_onnx", "resolve"]
+
+CHUNKS_IN_FLIGHT = 2  # chunk requests of one file out at once
 
 
 class AdapterFetchError(wire.CodedError, RuntimeError):
@@ -89,11 +92,14 @@ def _fetch_chunks(session: Any, key: str, robot_id: str, ref: str, chunk_size: i
     if first.robot_id != robot_id or (pinned is not None and first.version != pinned):
         raise AdapterFetchError("conflict", f"asked for {ref!r} of {robot_id!r}, got v{first.version} of {first.robot_id!r}")
     parts = [first.data]
-    for i in range(1, first.n_chunks):
-        c = ask(i, first.version)
-        if c.version != first.version or c.sha256 != first.sha256:
-            raise AdapterFetchError("conflict", "adapter changed during the fetch")
-        parts.append(c.data)
+    if first.n_chunks > 1:
+        # a few chunks in flight: one travels while the orchestrator reads the next (its
+        # callbacks run one at a time, so more would only queue there)
+        with ThreadPoolExecutor(CHUNKS_IN_FLIGHT, thread_name_prefix="adapter-chunks") as pool:
+            for c in pool.map(lambda i: ask(i, first.version), range(1, first.n_chunks)):
+                if c.version != first.version or c.sha256 != first.sha256:
+                    raise AdapterFetchError("conflict", "adapter changed during the fetch")
+                parts.append(c.data)
     data = b"".join(parts)
     if len(data) != first.total_size or hashlib.sha256(data).hexdigest() != first.sha256:
         raise AdapterFetchError("checksum", f"adapter v{first.version}: fetched bytes do not match sha256 {first.sha256[:12]}")

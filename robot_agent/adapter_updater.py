@@ -7,9 +7,8 @@ rollback down). On a ChampionAnnouncement or an AliasMoved of the champion
 champion's chunk 0 names its version, digest and signature) and, when that is not the version
 running, fetches the adapter and its ONNX at once, in chunks from the orchestrator
 (robot_agent/adapter_fetch.py), verifies their sha256 and, with credentials, the fleet
-signature over both and the registry listing (robot_agent/adapter_trust.py), loads it and runs
-it once on a blank frame (onnxruntime's first-run set-up), offers it to the ``AdapterSlot`` and
-stores it as the last good adapter on disk (``AdapterCache``); the frame loop
+signature over both and the registry listing (robot_agent/adapter_trust.py), loads it, offers
+it to the ``AdapterSlot`` and stores it as the last good adapter on disk (``AdapterCache``); the frame loop
 (robot_agent/frame_loop.py) swaps it in between two frames, so no frame waits and none is lost.
 The adapter offered before stays loaded (and its files on disk): when the champion moves back
 to it (a rollback, or a promotion back) the signature and the listing are checked again on what
@@ -289,9 +288,6 @@ class AdapterUpdater:
         adapter = self._fetch_checked(head)
         fetched = time.monotonic()
         refiner = self.load_refiner(adapter.data, adapter.onnx)
-        warm_up = getattr(refiner, "warm_up", None)
-        if warm_up is not None:  # its first run's set-up here, not in the frame after the swap
-            warm_up()
         installed = Installed(adapter.version, adapter.sha256, refiner, adapter.meta.get("onnx_sha256"))
         offered = self._offer(installed, t, fetched, time.monotonic(), len(adapter.data), len(adapter.onnx or b""))
         # the last good adapter survives a restart; written after the offer, so the swap does not

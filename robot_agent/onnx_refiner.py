@@ -102,13 +102,6 @@ class OnnxRefiner:
         self.sha256 = meta.get("door_fleet.adapter_sha256", "")
         self._frames_since_trim = 0
 
-    def warm_up(self) -> None:
-        """One run on a blank frame: onnxruntime's first-run set-up (allocations, kernel choice)
-        happens here, on the caller's thread (the agent's fetch thread), not in the first frame
-        after the swap."""
-        padded, _valid = pad_proposals(np.zeros((0, 7), np.float32), self.config.k)
-        self.session.run(self.outputs, {"image": np.zeros((1, 3, *self.image_size), np.float32), "proposals": padded[None]})
-
     def refine_batch(self, images: list[np.ndarray], proposals: list[np.ndarray],
                      conf_threshold: float | None = None) -> list[Detections]:
         if len(images) != len(proposals):

@@ -11,10 +11,13 @@ what each robot spent exporting on its own before the export moved to the worker
 
 Each round: a promotion as a worker makes it (alias moved, ``ChampionAnnouncement`` put) and
 a rollback as `fleet registry rollback` makes it (alias moved in the database only; the
-orchestrator's alias poll announces it). Measured: from the announcement (or the rollback's
+orchestrator's alias poll announces it). From the second round on both versions are still
+loaded on the robot (robot_agent/adapter_updater.py swaps them without a fetch), so the
+promotions to versions it never ran come after (``--new-versions``: new adapter bytes, v2's
+ONNX): each a whole fetch, check and load. Measured: from the announcement (or the rollback's
 commit) to the first published frame refined by the new champion (``Detections.adapter_version``).
 
-    .venv/bin/python benchmarks/bench_champion_latency.py [--rounds 5] [--fps 10]
+    .venv/bin/python benchmarks/bench_champion_latency.py [--rounds 5] [--new-versions 4] [--fps 10]
 """
 from __future__ import annotations
 
@@ -79,6 +82,8 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--rounds", type=int, default=5, help="promotions and rollbacks measured (each)")
     p.add_argument("--fps", type=float, default=10.0, help="the camera's frame rate (a frame boundary is where a swap happens)")
+    p.add_argument("--new-versions", type=int, default=4,
+                   help="then promotions to this many versions the robot never ran (sharing v2's ONNX): a fetch and load each")
     p.add_argument("--k", type=int, default=30)
     args = p.parse_args()
     import torch
@@ -141,7 +146,7 @@ def main() -> int:
                 loop.start()
                 try:
                     running(v1.version)
-                    promote, rollback = [], []
+                    promote, rollback, fresh = [], [], []
                     for _ in range(args.rounds):
                         store.set_alias(ROBOT, "champion", v2.version, reason="bench: promote")
                         t0 = time.monotonic()
@@ -151,6 +156,13 @@ def main() -> int:
                         t0 = time.monotonic()
                         store.rollback(ROBOT, reason="bench: rollback")  # what `fleet registry rollback` runs
                         rollback.append(running(v1.version, t0))
+                    for i in range(args.new_versions):  # never loaded before: the whole fetch and load
+                        ver = store.register_version(ROBOT, _adapter(f"new-{i}"), metrics={}, config=v2.config)
+                        store.set_alias(ROBOT, "champion", ver.version, reason="bench: a new version")
+                        t0 = time.monotonic()
+                        worker_pub.put(wire.encode(wire.ChampionAnnouncement(ROBOT, ver.version, ver.artifact_sha256,
+                                                                             ver.artifact_size, None, time.time())))
+                        fresh.append(running(ver.version, t0))
                     ready = [e for e in agent.timeline.events() if e["event"] == "adapter_ready"]
                 finally:
                     stop.set()
@@ -161,7 +173,10 @@ def main() -> int:
     out = {"worker_onnx_export_s": export_s, "fps": args.fps, "rounds": args.rounds,
            "promotion_to_running_s": {"median": round(statistics.median(promote), 3), "max": round(max(promote), 3)},
            "rollback_to_running_s": {"median": round(statistics.median(rollback), 3), "max": round(max(rollback), 3)},
+           "new_version_to_running_s": {"median": round(statistics.median(fresh), 3), "max": round(max(fresh), 3)}
+           if fresh else None,
            "promotion_s": [round(x, 3) for x in promote], "rollback_s": [round(x, 3) for x in rollback],
+           "new_version_s": [round(x, 3) for x in fresh],
            "agent_fetch_s": [e["fetch_s"] for e in ready], "agent_load_s": [e["load_s"] for e in ready],
            "onnx_mb": round(max(e["onnx_bytes"] for e in ready) / 2**20, 1) if ready else None}
     print(json.dumps(out, indent=1))

@@ -24,9 +24,11 @@ Why this shape (docs/zenoh.md):
 - Fair share per caller (cloud_tasknet/admission.py): the caller is the id in the query's key,
   which the router's access control binds to the caller's certificate when secured
   (perception_common/transport/keys.py: ``tasknet_caller``). A flooding caller gets ``busy``
-  beyond its share; the others keep being served by the next batch. Memory stays bounded: the
+  beyond its share; the others keep being served by the next batch, in a model call of their
+  own before the flood's requests in it (``model_calls``). Memory stays bounded: the
   waiting requests by count and bytes, the decoded images by ``max_batch_pixels``, and the heap's
-  free pages go back to the OS once the queue is idle after a large intake.
+  free pages go back to the OS once the whole queue is idle after a large intake (not while a
+  flood's batch is under way on another dispatcher).
 
 Errors always travel as a wire ``ErrorReply`` in ``query.reply_err``; a successful answer is a
 ``ProposalsReply`` in ``query.reply``. Nothing a client sends can stop the responder.
@@ -57,7 +59,7 @@ from perception_common.transport.zenoh_config import open_client
 from perception_common.upload_caps import DEFAULT_MAX_IMAGE_BYTES, DEFAULT_MAX_IMAGE_PIXELS
 from perception_common.weights_path import resolve_weights
 
-__all__ = ["ResponderConfig", "ProposalModelLike", "MIN_IMAGE_SIDE", "ANONYMOUS", "TRIM_AFTER_BYTES", "TRIM_IDLE_S", "RESPONDER_ARENAS", "ResponderStats", "Responder",
+__all__ = ["ResponderConfig", "ProposalModelLike", "MIN_IMAGE_SIDE", "ANONYMOUS", "TRIM_AFTER_BYTES", "TRIM_IDLE_S", "RESPONDER_ARENAS", "ResponderStats", "Responder", "model_calls",
            "load_model", "serve", "register_serve", "main"]
 
 log = logging.getLogger("cloud_tasknet.responder")
@@ -316,6 +318,11 @@ class Responder:
         with self._handled_lock:
             if self._handled_bytes < TRIM_AFTER_BYTES:
                 return
+            # idle here is not idle everywhere: during a flood the other dispatchers hold its
+            # batches (its share of them) and this one waits; a trim then held the allocator
+            # while another robot's request was due (benchmarks/bench_responder_flood.py)
+            if not self._queue.idle():
+                return
             self._handled_bytes = 0
         release_free_memory()
 
@@ -363,13 +370,7 @@ class Responder:
             except _BadInput as e:
                 self._reply_error(job, e.code, str(e))
                 job.query = None
-        call: list[_Job] = []
-        for job in valid:
-            if call and sum(j.pixels for j in call) + job.pixels > self.config.max_batch_pixels:
-                self._decode_and_run(call)
-                call = []
-            call.append(job)
-        if call:
+        for call in model_calls(valid, self._queue.callers(), self.config.max_batch_pixels):
             self._decode_and_run(call)
 
     def _decode_and_run(self, jobs: list[_Job]) -> None:
@@ -452,6 +453,29 @@ class Responder:
             finally:
                 _drop(job.query)
                 job.query = None
+
+
+def model_calls(jobs: list, waiting: dict[str, int], max_pixels: int) -> list[list]:
+    """A batch's model calls, in order: first the requests of light callers (one request in
+    this batch and none ``waiting``: a robot asking once per frame), then the others' (a
+    flood, a worker's job), never both in one call, each call within ``max_pixels`` (a larger
+    image alone). A light request that joined a flood's batch so waits for one small call, not
+    for the flood's images (a frame deadline missed under a flood, benchmarks/bench_responder_flood.py)."""
+    counts: dict[str, int] = {}
+    for job in jobs:
+        counts[job.caller] = counts.get(job.caller, 0) + 1
+    light = [counts[j.caller] == 1 and not waiting.get(j.caller) for j in jobs]
+    calls: list[list] = []
+    for group in ([j for j, x in zip(jobs, light) if x], [j for j, x in zip(jobs, light) if not x]):
+        call: list = []
+        for job in group:
+            if call and sum(j.pixels for j in call) + job.pixels > max_pixels:
+                calls.append(call)
+                call = []
+            call.append(job)
+        if call:
+            calls.append(call)
+    return calls
 
 
 def _parse(job: _Job, cfg: ResponderConfig) -> None:

@@ -36,6 +36,7 @@ __all__ = ["RecordingStore", "FrameRecorder", "stamp_ns"]
 log = logging.getLogger("robot_agent.recorder")
 
 _FILE = re.compile(r"^(\d{10})\.(png|npz)$")
+_PARTIAL = re.compile(r"^\.\d{10}\.(png|npz)\..*\.tmp$")  # write_private's temporary file, left by a crash
 _STOP = object()
 
 
@@ -69,7 +70,7 @@ class RecordingStore:
             m = _FILE.match(p.name)
             if m:
                 files.setdefault(int(m.group(1)), {})[m.group(2)] = p
-            elif p.name.endswith(".npz.tmp"):
+            elif _PARTIAL.match(p.name):
                 p.unlink(missing_ok=True)
         for seq in sorted(files):
             parts = files[seq]

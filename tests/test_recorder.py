@@ -4,6 +4,7 @@ full queue drops frames instead of blocking the frame loop, and an agent's recor
 with perception_common.recording.read_recording."""
 from __future__ import annotations
 
+import tempfile
 import threading
 from pathlib import Path
 from types import SimpleNamespace
@@ -57,10 +58,12 @@ def test_a_restart_numbers_on_and_counts_what_is_there(tmp_path):
     for i in range(4):
         first.add(*_encoded(i))
     (tmp_path / "frames" / "0000000004.png").write_bytes(b"x" * 100)  # a crash between the image and the .npz
-    (tmp_path / "frames" / ".0000000004.npz.tmp").write_bytes(b"half")
+    # a crash while writing: write_private's temporary files, named as perception_common/private_files.py names them
+    partial = [Path(tempfile.mkstemp(dir=tmp_path / "frames", prefix=f".000000000{i}.{ext}.", suffix=".tmp")[1])
+               for i, ext in ((4, "npz"), (5, "png"))]
     again = RecordingStore(tmp_path, max_frames=10, max_bytes=1 << 30)
     assert again.next_seq == 5 and again.frames == 4 and again.bytes == first.bytes == _disk_bytes(tmp_path)
-    assert not (tmp_path / "frames" / ".0000000004.npz.tmp").exists()
+    assert not any(p.exists() for p in partial)
     assert not (tmp_path / "frames" / "0000000004.png").exists()
     assert again.add(*_encoded(9)) == 5
     assert [f.seq for f in read_recording(tmp_path)] == [0, 1, 2, 3, 5] and again.bytes == _disk_bytes(tmp_path)

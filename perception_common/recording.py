@@ -5,7 +5,7 @@ frames worth a person's time and to export them for labelling. Both sides share 
 so the layout is written once::
 
     DIR/
-      frames/<seq>.png     the image as the robot saw it (BGR, lossless), seq = 10 digits
+      frames/<seq>.png     the image as the robot saw it (BGR, lossless; compressed or not), seq = 10 digits
       frames/<seq>.npz     proposals   float32 [N, 7]  the TaskNet's raw rows (docs/architecture.md)
                            detections  float32 [M, 6]  published: pixel x1, y1, x2, y2, score, label
                            meta        a JSON string: source_id, stamp_ns, mode, adapter_version,
@@ -28,7 +28,7 @@ import numpy as np
 
 from perception_common.private_files import write_private
 
-__all__ = ["RecordingError", "RecordedFrame", "FRAMES_DIR", "frame_stem", "encode_frame", "write_frame",
+__all__ = ["RecordingError", "RecordedFrame", "FRAMES_DIR", "frame_stem", "png_params", "encode_frame", "write_frame",
            "read_recording"]
 
 FRAMES_DIR = "frames"
@@ -65,11 +65,23 @@ def frame_stem(seq: int) -> str:
     return f"{seq:010d}"
 
 
+def png_params(compress: bool) -> list[int]:
+    """cv2.imencode's parameters for a recorded frame's PNG. Uncompressed (stored deflate
+    blocks, rows unfiltered): about 0.4 ms of CPU for a 320x240 frame, against about 5 ms for
+    OpenCV's default compression (run-length deflate of sub-filtered rows, which a noisy camera
+    frame shrinks to only about 55 %); the recorder's thread competes with the frame loop for
+    the robot's CPU (benchmarks/bench_recording.py). Both read back the same pixels."""
+    if compress:
+        return [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]  # OpenCV's default: stated, not implied
+    return [cv2.IMWRITE_PNG_COMPRESSION, 0, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
+
+
 def encode_frame(image: np.ndarray, proposals: np.ndarray, detections: np.ndarray, *, source_id: str = "",
                  stamp_ns: int = 0, mode: str = "", adapter_version: int | None = None,
-                 frame: int = 0) -> tuple[bytes, bytes]:
-    """(PNG bytes, NPZ bytes) of one frame: the encoding work, done off the frame loop's thread."""
-    ok, png = cv2.imencode(".png", image)
+                 frame: int = 0, compress: bool = False) -> tuple[bytes, bytes]:
+    """(PNG bytes, NPZ bytes) of one frame: the encoding work, done off the frame loop's thread;
+    the PNG compressed or not as ``png_params`` says."""
+    ok, png = cv2.imencode(".png", image, png_params(compress))
     if not ok:
         raise RecordingError("the image could not be encoded")
     meta = {"source_id": str(source_id), "stamp_ns": int(stamp_ns), "mode": str(mode),

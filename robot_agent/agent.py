@@ -77,7 +77,8 @@ class Agent:
         self.drift = DriftMonitor(DriftReference.load(self._drift_path), config.drift_window, config.drift_threshold)
         self.recorder = None if not config.record else FrameRecorder(
             RecordingStore(config.record, config.record_max_frames, config.record_max_bytes), config.record_every,
-            config.record_queue, armed=not config.record_on_drift)
+            config.record_queue, armed=not config.record_on_drift, compress=config.record_compress,
+            nice=config.record_nice)
         self.report = AgentReport(config, self.robot_id, self.adapters, self.timeline, self.drift, self.recorder)
         self.frame_loop = FrameLoop(config, self.robot_id, source, tasknet, owns_tasknet, self.adapters, self.report,
                                     self.stop_event, self._published)

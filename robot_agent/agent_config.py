@@ -68,6 +68,8 @@ class AgentConfig:
     record_max_bytes: int = setting(512 * 2**20, "the recording holds at most this many bytes (the oldest frames leave first)")
     record_every: int = setting(1, "record every N-th frame")
     record_queue: int = setting(16, "frames waiting for the recording's writer; more are dropped from the recording, never waited for")
+    record_compress: bool = setting(False, "compress the recorded PNGs (OpenCV's default: about 5 ms of CPU a 320x240 frame, against 0.4 ms uncompressed, for about half the bytes)")
+    record_nice: int = setting(10, "the recording's writer thread runs this many nice steps below the agent (Linux; 0: at the agent's priority)")
     record_on_drift: bool = setting(False, "with --record: start recording only once the drift signal recommends re-adaptation")
     drift_window: int = setting(200, "frames in the drift score's sliding window (robot_agent/drift.py)")
     drift_threshold: float = setting(0.25, 'drift score (largest PSI) from which "re-adaptation recommended" is reported')
@@ -107,6 +109,7 @@ class AgentConfig:
             require(self, name, getattr(self, name) >= 1, "must be >= 1")
         require(self, "drift_pool_frames", self.drift_pool_frames >= 0, "must be >= 0")
         require(self, "drift_threshold", self.drift_threshold > 0, "must be > 0")
+        require(self, "record_nice", 0 <= self.record_nice <= 19, "must lie in [0, 19]")
         require(self, "record_on_drift", not self.record_on_drift or bool(self.record), "needs record (a folder)")
 
     def tasknet_deadline(self) -> float:

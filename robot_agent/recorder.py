@@ -9,7 +9,10 @@ perception_common/recording.py (which the cloud reads to choose and export frame
 - ``FrameRecorder``: what the frame loop hands each frame to, after publishing it. Encoding and
   writing run on one background thread behind a bounded queue; when the queue is full the frame
   is dropped from the recording (counted), never waited for, so the recording never slows the
-  frame loop (benchmarks/bench_recording.py measures it).
+  frame loop (benchmarks/bench_recording.py measures it). That thread still takes CPU from the
+  frame loop on a busy robot, so it encodes the PNG uncompressed by default (about a tenth of
+  the CPU of OpenCV's compression) and, on Linux, lowers its own priority (``nice``): a writer
+  that falls behind drops frames from the recording, not frames from the loop.
 
 Threads: ``offer`` runs on the frame loop's thread; the writer thread alone touches the store.
 The counters are plain ints each written by one thread (offer: ``offered``, ``dropped``; the
@@ -18,8 +21,10 @@ writer: the rest), read by the report for health, metrics and the summary.
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import re
+import sys
 import threading
 import time
 from collections import deque
@@ -113,12 +118,16 @@ class RecordingStore:
 
 class FrameRecorder:
     """Records every ``every``-th frame offered while armed (``armed=False``: only once ``arm()``
-    is called, e.g. on drift) into ``store``, on a writer thread behind a queue of ``queue_size``."""
+    is called, e.g. on drift) into ``store``, on a writer thread behind a queue of ``queue_size``
+    that encodes PNGs compressed or not (``compress``, perception_common/recording.py's
+    ``png_params``) and runs ``nice`` steps below the agent's priority (0: at it)."""
 
-    def __init__(self, store: RecordingStore, every: int = 1, queue_size: int = 16, armed: bool = True):
-        if every < 1 or queue_size < 1:
-            raise ValueError("every and queue_size must be >= 1")
+    def __init__(self, store: RecordingStore, every: int = 1, queue_size: int = 16, armed: bool = True,
+                 compress: bool = False, nice: int = 0):
+        if every < 1 or queue_size < 1 or not 0 <= nice <= 19:
+            raise ValueError("every and queue_size must be >= 1, nice in 0..19")
         self.store, self.every = store, int(every)
+        self.compress, self.nice = bool(compress), int(nice)
         self.armed = armed
         self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
         self._thread: threading.Thread | None = None
@@ -174,14 +183,26 @@ class FrameRecorder:
     def queued(self) -> int:
         return self._queue.qsize()
 
+    def _lower_priority(self) -> None:
+        """This thread's nice value ``nice`` above the agent's, on Linux, where a nice value
+        belongs to one thread (setpriority(2), "Notes"); elsewhere it would be the process's."""
+        if not self.nice or not sys.platform.startswith("linux"):
+            return
+        tid = threading.get_native_id()
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + self.nice))
+        except OSError as e:  # a sandbox without setpriority: the writer runs at the agent's priority
+            self._log_once("nice", "recorder: the writer's priority stays the agent's (%s)", e)
+
     def _write_loop(self) -> None:
+        self._lower_priority()
         while True:
             item = self._queue.get()
             if item is _STOP:
                 return
             image, proposals, boxes, meta = item
             try:
-                png, npz = encode_frame(image, proposals, boxes, **meta)
+                png, npz = encode_frame(image, proposals, boxes, compress=self.compress, **meta)
                 seq = self.store.add(png, npz)
             except (OSError, RecordingError, ValueError) as e:
                 self.errors += 1

@@ -4,6 +4,8 @@ full queue drops frames instead of blocking the frame loop, and an agent's recor
 with perception_common.recording.read_recording."""
 from __future__ import annotations
 
+import os
+import sys
 import tempfile
 import threading
 from pathlib import Path
@@ -122,6 +124,28 @@ def test_every_nth_frame_and_arming(tmp_path):
     assert [f.frame for f in read_recording(tmp_path)] == [4, 7, 10]
 
 
+class _PriorityProbe(RecordingStore):
+    """A store that notes the nice value of the thread that writes into it."""
+
+    def add(self, png: bytes, npz: bytes) -> int | None:
+        self.writer_nice = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+        return super().add(png, npz)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="a nice value per thread is Linux's")
+@pytest.mark.parametrize("nice", [0, 7])
+def test_the_writer_thread_alone_runs_at_a_lower_priority(tmp_path, nice):
+    own = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    store = _PriorityProbe(tmp_path, 10, 1 << 30)
+    rec = FrameRecorder(store, nice=nice).start()
+    try:
+        assert rec.offer(*_published(0))
+    finally:
+        rec.stop()
+    assert rec.recorded == 1 and store.writer_nice == min(19, own + nice)
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == own  # the frame loop's thread: unchanged
+
+
 def test_bad_caps_are_refused(tmp_path):
     with pytest.raises(ValueError, match="at least one frame"):
         RecordingStore(tmp_path, 0, 100)
@@ -129,6 +153,10 @@ def test_bad_caps_are_refused(tmp_path):
         AgentConfig(robot_id="r1", record=str(tmp_path), record_max_frames=0)
     with pytest.raises(ValueError, match="record_on_drift"):
         AgentConfig(robot_id="r1", record_on_drift=True)
+    with pytest.raises(ValueError, match="record_nice"):
+        AgentConfig(robot_id="r1", record=str(tmp_path), record_nice=20)
+    with pytest.raises(ValueError, match="nice"):
+        FrameRecorder(RecordingStore(tmp_path, 1, 100), nice=-1)
 
 
 class _TaskNet:
@@ -142,10 +170,12 @@ class _TaskNet:
         return p, None
 
 
-def test_an_agent_records_what_it_published(tmp_path):
+@pytest.mark.parametrize("compress", [False, True])
+def test_an_agent_records_what_it_published(tmp_path, compress):
     cfg = AgentConfig(robot_id="r1", cache_dir=str(tmp_path / "cache"), publish_detections=False,
-                      record=str(tmp_path / "rec"), record_max_frames=3)
+                      record=str(tmp_path / "rec"), record_max_frames=3, record_compress=compress, record_nice=3)
     agent = Agent(cfg, None, iter(()), tasknet=_TaskNet())
+    assert (agent.recorder.compress, agent.recorder.nice) == (compress, 3)
     agent.recorder.start()
     image = np.full((240, 320, 3), 90, np.uint8)
     truth = Sample(image, np.zeros((0, 4), np.float32), np.zeros(0, np.int64))
@@ -159,5 +189,7 @@ def test_an_agent_records_what_it_published(tmp_path):
         assert (f.source_id, f.mode, f.adapter_version, f.stamp_ns) == (
             f"test:{f.frame}", "tasknet", None, stamp_ns(1765778400.25 + f.frame))
         assert np.array_equal(f.load_image(), image)
+        stored = f.image_path.stat().st_size >= image.size  # a flat image: compressed, a few hundred bytes
+        assert stored != compress
     s = agent.summary()["recording"]
     assert (s["recorded"], s["evicted"], s["frames"], s["dropped"], s["next_seq"]) == (5, 2, 3, 0, 5)

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from perception_common.recording import RecordingError, encode_frame, read_recording, write_frame
+from perception_common.recording import RecordingError, encode_frame, png_params, read_recording, write_frame
 
 
 def _frame(seed: int):
@@ -47,3 +47,41 @@ def test_empty_or_missing_recording_is_refused(tmp_path):
     (tmp_path / "frames").mkdir()
     with pytest.raises(RecordingError, match="no complete frame"):
         read_recording(tmp_path)
+
+
+def _smooth_image() -> np.ndarray:
+    """A gradient with a little noise: compressible, as a camera frame is (to ~55 %)."""
+    rng = np.random.default_rng(7)
+    ramp = np.linspace(0, 200, 64, dtype=np.float32)[None, :, None] + rng.integers(0, 4, (48, 64, 3))
+    return ramp.astype(np.uint8)
+
+
+def test_stored_and_compressed_pngs_read_back_the_same_pixels(tmp_path):
+    image, props, dets = _smooth_image(), *_frame(0)[1:]
+    stored = encode_frame(image, props, dets, frame=0)  # the default: the recorder's cheap encoding
+    packed = encode_frame(image, props, dets, frame=1, compress=True)
+    write_frame(tmp_path, 0, *stored)
+    write_frame(tmp_path, 1, *packed)
+    assert len(packed[0]) < 0.8 * len(stored[0])
+    assert len(stored[0]) >= image.size  # stored deflate blocks: every pixel byte is there
+    for f in read_recording(tmp_path):
+        assert np.array_equal(f.load_image(), image)
+
+
+def test_compressed_is_opencvs_default_png_and_stored_is_unfiltered():
+    import zlib
+
+    import cv2
+
+    image = _smooth_image()
+    assert png_params(True) and cv2.imencode(".png", image, png_params(True))[1].tobytes() == \
+        cv2.imencode(".png", image)[1].tobytes()  # what the recording wrote before it had a choice
+    png = cv2.imencode(".png", image, png_params(False))[1].tobytes()
+    data, at = b"", 8  # the chunks after the signature: length, type, data, CRC
+    while at < len(png):
+        size, kind = int.from_bytes(png[at:at + 4], "big"), png[at + 4:at + 8]
+        data += png[at + 8:at + 8 + size] if kind == b"IDAT" else b""
+        at += 12 + size
+    rows = zlib.decompress(data)
+    stride = image.shape[1] * 3 + 1
+    assert {rows[i] for i in range(0, len(rows), stride)} == {0}  # each row's filter byte: none

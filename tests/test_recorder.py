@@ -4,6 +4,9 @@ full queue drops frames instead of blocking the frame loop, and an agent's recor
 with perception_common.recording.read_recording."""
 from __future__ import annotations
 
+import os
+import sys
+import tempfile
 import threading
 from pathlib import Path
 from types import SimpleNamespace
@@ -57,10 +60,12 @@ def test_a_restart_numbers_on_and_counts_what_is_there(tmp_path):
     for i in range(4):
         first.add(*_encoded(i))
     (tmp_path / "frames" / "0000000004.png").write_bytes(b"x" * 100)  # a crash between the image and the .npz
-    (tmp_path / "frames" / ".0000000004.npz.tmp").write_bytes(b"half")
+    # a crash while writing: write_private's temporary files, named as perception_common/private_files.py names them
+    partial = [Path(tempfile.mkstemp(dir=tmp_path / "frames", prefix=f".000000000{i}.{ext}.", suffix=".tmp")[1])
+               for i, ext in ((4, "npz"), (5, "png"))]
     again = RecordingStore(tmp_path, max_frames=10, max_bytes=1 << 30)
     assert again.next_seq == 5 and again.frames == 4 and again.bytes == first.bytes == _disk_bytes(tmp_path)
-    assert not (tmp_path / "frames" / ".0000000004.npz.tmp").exists()
+    assert not any(p.exists() for p in partial)
     assert not (tmp_path / "frames" / "0000000004.png").exists()
     assert again.add(*_encoded(9)) == 5
     assert [f.seq for f in read_recording(tmp_path)] == [0, 1, 2, 3, 5] and again.bytes == _disk_bytes(tmp_path)
@@ -119,6 +124,28 @@ def test_every_nth_frame_and_arming(tmp_path):
     assert [f.frame for f in read_recording(tmp_path)] == [4, 7, 10]
 
 
+class _PriorityProbe(RecordingStore):
+    """A store that notes the nice value of the thread that writes into it."""
+
+    def add(self, png: bytes, npz: bytes) -> int | None:
+        self.writer_nice = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+        return super().add(png, npz)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="a nice value per thread is Linux's")
+@pytest.mark.parametrize("nice", [0, 7])
+def test_the_writer_thread_alone_runs_at_a_lower_priority(tmp_path, nice):
+    own = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    store = _PriorityProbe(tmp_path, 10, 1 << 30)
+    rec = FrameRecorder(store, nice=nice).start()
+    try:
+        assert rec.offer(*_published(0))
+    finally:
+        rec.stop()
+    assert rec.recorded == 1 and store.writer_nice == min(19, own + nice)
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == own  # the frame loop's thread: unchanged
+
+
 def test_bad_caps_are_refused(tmp_path):
     with pytest.raises(ValueError, match="at least one frame"):
         RecordingStore(tmp_path, 0, 100)
@@ -126,6 +153,10 @@ def test_bad_caps_are_refused(tmp_path):
         AgentConfig(robot_id="r1", record=str(tmp_path), record_max_frames=0)
     with pytest.raises(ValueError, match="record_on_drift"):
         AgentConfig(robot_id="r1", record_on_drift=True)
+    with pytest.raises(ValueError, match="record_nice"):
+        AgentConfig(robot_id="r1", record=str(tmp_path), record_nice=20)
+    with pytest.raises(ValueError, match="nice"):
+        FrameRecorder(RecordingStore(tmp_path, 1, 100), nice=-1)
 
 
 class _TaskNet:
@@ -139,10 +170,12 @@ class _TaskNet:
         return p, None
 
 
-def test_an_agent_records_what_it_published(tmp_path):
+@pytest.mark.parametrize("compress", [False, True])
+def test_an_agent_records_what_it_published(tmp_path, compress):
     cfg = AgentConfig(robot_id="r1", cache_dir=str(tmp_path / "cache"), publish_detections=False,
-                      record=str(tmp_path / "rec"), record_max_frames=3)
+                      record=str(tmp_path / "rec"), record_max_frames=3, record_compress=compress, record_nice=3)
     agent = Agent(cfg, None, iter(()), tasknet=_TaskNet())
+    assert (agent.recorder.compress, agent.recorder.nice) == (compress, 3)
     agent.recorder.start()
     image = np.full((240, 320, 3), 90, np.uint8)
     truth = Sample(image, np.zeros((0, 4), np.float32), np.zeros(0, np.int64))
@@ -156,5 +189,7 @@ def test_an_agent_records_what_it_published(tmp_path):
         assert (f.source_id, f.mode, f.adapter_version, f.stamp_ns) == (
             f"test:{f.frame}", "tasknet", None, stamp_ns(1765778400.25 + f.frame))
         assert np.array_equal(f.load_image(), image)
+        stored = f.image_path.stat().st_size >= image.size  # a flat image: compressed, a few hundred bytes
+        assert stored != compress
     s = agent.summary()["recording"]
     assert (s["recorded"], s["evicted"], s["frames"], s["dropped"], s["next_seq"]) == (5, 2, 3, 0, 5)

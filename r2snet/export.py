@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import logging
 import os
 import sys
 import time
@@ -39,7 +40,7 @@ from r2snet.adapters import state_from_bytes
 from r2snet.recalibration import Recalibration
 
 __all__ = ["MAX_K", "CHECK_K", "TOLERANCE", "R2SNET_OUTPUTS", "ANCHORED_OUTPUTS", "ONNX_INPUTS", "ExportError",
-           "ExportReport", "example_proposals", "export_adapter", "main"]
+           "ExportReport", "ExportTemplates", "example_proposals", "export_adapter", "main"]
 
 MAX_K = 4096  # upper bound of the dynamic k axis
 CHECK_K = (1, 30, 100)  # k values the export is checked at against torch
@@ -47,6 +48,9 @@ TOLERANCE = 1e-3  # largest absolute difference of any output logit accepted
 R2SNET_OUTPUTS = ("relabel", "rescore", "suppress")
 ANCHORED_OUTPUTS = ("residual",)
 ONNX_INPUTS = ("image", "proposals")
+
+
+log = logging.getLogger("r2snet.export")
 
 
 class ExportError(ValueError):
@@ -63,6 +67,7 @@ class ExportReport:
     checked_k: tuple[int, ...] = ()
     seconds: float = 0.0
     settings: dict = field(default_factory=dict)
+    from_template: bool = False  # the graph of an earlier export with this adapter's weights (ExportTemplates)
 
 
 def example_proposals(k: int, seed: int = 0) -> np.ndarray:
@@ -135,60 +140,174 @@ def _write_atomic(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
+class ExportTemplates:
+    """Exported graphs by architecture, for adapters that differ from one exported before only in
+    their weights.
+
+    Why: torch.onnx's (dynamo) export costs about 15 CPU-s, and a worker's anchored adapters
+    share their graph (the pre-trained base, the head, the image branch): only the head's and
+    the branch's weights change from job to job. The first adapter of an architecture is
+    traced unoptimised (every module tensor stays an initializer under its own name) and kept;
+    a later one gets a copy of that graph with its tensors put in; each file is then optimised
+    as torch.onnx would (``_optimised``). The check against torch at ``check_k`` still decides:
+    a copy that does not reproduce its torch model is exported afresh."""
+
+    def __init__(self, max_entries: int = 4):
+        self.max_entries = max_entries
+        self._graphs: dict[tuple, bytes] = {}  # architecture -> serialised ModelProto, no metadata
+        self.reused = 0  # exports that came from a template (tests, reports)
+
+    @staticmethod
+    def key(kind: str, state: dict, graph) -> tuple:
+        """What a graph's structure depends on: the kind, every module tensor's name, shape and
+        dtype, and the adapter's settings tensors (int64 / float64: k, channels, crop size,
+        context), which the trace bakes in as constants."""
+        settings = tuple(sorted((k, tuple(v.reshape(-1).tolist())) for k, v in state.items()
+                                if str(v.dtype) in ("torch.int64", "torch.float64")))
+        shapes = tuple((k, tuple(v.shape), str(v.dtype)) for k, v in graph.state_dict().items())
+        return kind, settings, shapes
+
+    def get(self, key: tuple):
+        """A fresh copy of the template graph for ``key``, or None."""
+        import onnx
+
+        blob = self._graphs.get(key)
+        return None if blob is None else onnx.ModelProto.FromString(blob)
+
+    def put(self, key: tuple, model) -> None:
+        if key not in self._graphs and len(self._graphs) >= self.max_entries:
+            self._graphs.pop(next(iter(self._graphs)))
+        self._graphs[key] = model.SerializeToString()
+
+    def drop(self, key: tuple) -> None:
+        self._graphs.pop(key, None)
+
+
+def _trace(graph, image, outputs: tuple[str, ...], tmp: Path):
+    """torch.onnx's export of ``graph`` (dynamic k, unoptimised: see ExportTemplates) -> ModelProto."""
+    import onnx
+    import torch
+
+    k_dim = torch.export.Dim("k", min=1, max=MAX_K)
+    torch.onnx.export(graph, (image, torch.from_numpy(example_proposals(30))), str(tmp), input_names=list(ONNX_INPUTS),
+                      output_names=list(outputs), dynamic_shapes={"image": None, "proposals": {1: k_dim}},
+                      dynamo=True, external_data=False, verbose=False, optimize=False)
+    return onnx.load(str(tmp))
+
+
+def _optimised(model):
+    """The graph optimisation torch.onnx's export does by default (onnxscript's optimizer: constant
+    folding, transposed weights, no CastLike nodes left for onnxruntime to warn about), done here so
+    a template keeps its tensors' names (ExportTemplates)."""
+    from onnxscript import optimizer
+
+    return optimizer.optimize(model)
+
+
+def _with_weights(model, graph):
+    """``model`` (a template) with every initializer named after a tensor of ``graph`` set to
+    that tensor; ExportError if one does not fit (then the template is not this graph's)."""
+    from onnx import numpy_helper
+
+    tensors = graph.state_dict()
+    for init in model.graph.initializer:
+        if init.name in tensors:
+            value = tensors[init.name].detach().cpu().numpy()
+            if tuple(init.dims) != value.shape:
+                raise ExportError(f"template initializer {init.name}: shape {tuple(init.dims)} != {value.shape}")
+            init.CopyFrom(numpy_helper.from_array(value, init.name))
+    return model
+
+
+def _write_checked(model, tmp: Path, meta: dict, graph, image, outputs: tuple[str, ...], check_k: tuple[int, ...],
+                   threads: int) -> dict[str, float]:
+    """``model`` optimised, with ``meta`` in its metadata, written to ``tmp`` -> its largest
+    differences to the torch ``graph`` (``_max_abs_diff``)."""
+    import onnx
+
+    model = _optimised(model)
+    for name, value in meta.items():
+        entry = model.metadata_props.add()
+        entry.key, entry.value = name, value
+    onnx.save(model, str(tmp))
+    return _max_abs_diff(tmp, graph, image, outputs, check_k, threads)
+
+
+def _max_abs_diff(path: Path, graph, image, outputs: tuple[str, ...], check_k: tuple[int, ...],
+                  threads: int) -> dict[str, float]:
+    """The ONNX file at ``path`` against the torch ``graph`` at every k of ``check_k``: the largest
+    absolute difference per output (ExportError on a shape mismatch)."""
+    import onnxruntime as ort
+    import torch
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    worst = {name: 0.0 for name in outputs}
+    for k in check_k:
+        p = example_proposals(k, seed=k)
+        with torch.no_grad():
+            want = graph(image, torch.from_numpy(p))
+        got = session.run(list(outputs), {"image": image.numpy(), "proposals": p})
+        for name, a, b in zip(outputs, got, want):
+            if a.shape != tuple(b.shape):
+                raise ExportError(f"{name}: ONNX shape {a.shape} != torch {tuple(b.shape)} at k={k}")
+            worst[name] = max(worst[name], float(np.abs(a - b.numpy()).max()))
+    return worst
+
+
 def export_adapter(data: bytes, out: str | Path, base=None, check_k: tuple[int, ...] = CHECK_K,
-                   tolerance: float = TOLERANCE, threads: int = 1) -> ExportReport:
+                   tolerance: float = TOLERANCE, threads: int = 1,
+                   templates: ExportTemplates | None = None) -> ExportReport:
     """Adapter safetensors bytes -> ``out`` (.onnx; a .json beside it for the recalibrated kind).
     ``base``: the pre-trained R2SNet (model or path; None: the default weights) for kinds that
-    need it. Raises ExportError if the graph differs from torch by more than ``tolerance``."""
+    need it; ``templates``: graphs exported before, reused when only the weights differ
+    (ExportTemplates). Raises ExportError if the graph differs from torch by more than ``tolerance``."""
     t0 = time.monotonic()
     out = Path(out)
     sha = hashlib.sha256(bytes(data)).hexdigest()
     state = state_from_bytes(data)
     if adapter_kind(state) == "recalibrated_tasknet":
         return _recalibration_json(state, out, sha)
-    # lazy: loads onnx, onnxruntime and torch, which importing this module, a malformed adapter
-    # and the kind without a network do not need
-    import onnx
-    import onnxruntime as ort
+    # lazy: loads torch (and, below, onnx and onnxruntime), which importing this module, a
+    # malformed adapter and the kind without a network do not need
     import torch
 
     kind, graph, outputs, (h, w), settings = _graphs(state, base)
     image = torch.from_numpy(np.random.default_rng(1).standard_normal((1, 3, h, w)).astype(np.float32))
     tmp = out.with_name(out.name + f".tmp{os.getpid()}")
     out.parent.mkdir(parents=True, exist_ok=True)
-    k_dim = torch.export.Dim("k", min=1, max=MAX_K)
+    key = None if templates is None else ExportTemplates.key(kind, state, graph)
+    meta = {"door_fleet.kind": kind, "door_fleet.adapter_sha256": sha, "door_fleet.image_size": json.dumps([h, w]),
+            "door_fleet.settings": json.dumps(settings)}
     try:
-        torch.onnx.export(graph, (image, torch.from_numpy(example_proposals(30))), str(tmp), input_names=list(ONNX_INPUTS),
-                          output_names=list(outputs), dynamic_shapes={"image": None, "proposals": {1: k_dim}},
-                          dynamo=True, external_data=False, verbose=False)
-        model = onnx.load(str(tmp))
-        meta = {"door_fleet.kind": kind, "door_fleet.adapter_sha256": sha, "door_fleet.image_size": json.dumps([h, w]),
-                "door_fleet.settings": json.dumps(settings)}
-        for key, value in meta.items():
-            entry = model.metadata_props.add()
-            entry.key, entry.value = key, value
-        onnx.save(model, str(tmp))
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = threads
-        session = ort.InferenceSession(str(tmp), options, providers=["CPUExecutionProvider"])
-        worst = {name: 0.0 for name in outputs}
-        for k in check_k:
-            p = example_proposals(k, seed=k)
-            with torch.no_grad():
-                want = graph(image, torch.from_numpy(p))
-            got = session.run(list(outputs), {"image": image.numpy(), "proposals": p})
-            for name, a, b in zip(outputs, got, want):
-                if a.shape != tuple(b.shape):
-                    raise ExportError(f"{name}: ONNX shape {a.shape} != torch {tuple(b.shape)} at k={k}")
-                worst[name] = max(worst[name], float(np.abs(a - b.numpy()).max()))
+        template = None if templates is None else templates.get(key)
+        worst, from_template = None, template is not None
+        if template is not None:
+            try:
+                worst = _write_checked(_with_weights(template, graph), tmp, meta, graph, image, outputs, check_k, threads)
+            except Exception as e:  # a stale template of any kind: the trace below decides
+                worst = None
+                log.info("ONNX template not usable for adapter %s (%s): tracing it", sha[:12], e)
+            if worst is None or not all(d <= tolerance for d in worst.values()):
+                templates.drop(key)  # type: ignore[union-attr]
+                worst, from_template = None, False
+        if worst is None:
+            model = _trace(graph, image, outputs, tmp)
+            if templates is not None:
+                templates.put(key, model)
+            worst = _write_checked(model, tmp, meta, graph, image, outputs, check_k, threads)
         bad = {n: d for n, d in worst.items() if not d <= tolerance}
         if bad:
             raise ExportError(f"ONNX differs from torch by more than {tolerance}: {bad}")
+        if from_template:
+            templates.reused += 1  # type: ignore[union-attr]
         os.replace(tmp, out)
     finally:
         tmp.unlink(missing_ok=True)
         tmp.with_name(tmp.name + ".data").unlink(missing_ok=True)  # in case an exporter wrote weights apart
-    return ExportReport(kind, str(out), sha, tuple(outputs), worst, tuple(check_k), round(time.monotonic() - t0, 2), settings)
+    return ExportReport(kind, str(out), sha, tuple(outputs), worst, tuple(check_k), round(time.monotonic() - t0, 2), settings,
+                        from_template)
 
 
 def main(argv: list[str] | None = None) -> int:

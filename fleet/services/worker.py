@@ -74,6 +74,7 @@ from r2snet import adaptation
 from r2snet.adapter_kinds import adapter_kind
 from r2snet.adapters import load_refiner
 from r2snet.evaluation import detections
+from r2snet.export import ExportTemplates
 from r2snet.refine import check_proposals
 
 __all__ = ["GATES", "PROPOSAL_ATTEMPTS", "PROPOSALS_IN_FLIGHT", "WorkerConfig", "default_worker_id",
@@ -188,6 +189,7 @@ class Worker:
         self.signer = signer_from_settings(config.signing_key, config.credentials, self.signatures)
         self._publishers: dict[str, Any] = {}
         self._upload: WorkingUpload | None = None  # the running job's upload
+        self._onnx_templates = ExportTemplates()  # this worker's exported graphs: later jobs reuse them
         self.jobs_done = 0
         # Presence as the other services have it (docs/wire-format.md, section 2): observers see
         # which workers are up; withdrawn by close(), or by Zenoh when the process dies.
@@ -377,7 +379,7 @@ class Worker:
         meta = {"robot_id": job.robot_id, "job_id": job.id, "format": "r2snet-adapter-v1", "kind": kind}
         artifact = state_dict_bytes(state, meta)
         cfg_dict = {**_jsonable(res.config), "kind": kind}
-        onnx = export_onnx(artifact, kind, self.store.artifacts) if self.config.export_onnx else None
+        onnx = export_onnx(artifact, kind, self.store.artifacts, self._onnx_templates) if self.config.export_onnx else None
         if onnx is not None:
             cfg_dict["onnx"] = onnx  # the signer signs its digest with the version (fleet/security/signatures.py)
         # undefined figures (the AP of a class with no door in a small held-out share is NaN)

@@ -76,7 +76,9 @@ class DemoConfig:
     out_dir: str = setting("fleet-data/demo", "the demo's registry, artifacts, logs and report (emptied first)")
     timeout_s: float = setting(900.0, "the whole demo; processes are stopped when it runs out")
     examples: int = setting(3, "example frames per robot in the report")
-    waiting_fps: float = setting(0.5, "camera pace of a robot waiting for its adapter (CPU left to the worker)")
+    # 0.2: a waiting frame costs ~40 ms of CPU (render, JPEG, TaskNet) and is never evaluated;
+    # at 0.5 fps four robots took ~4 % of the two cores from the workers
+    waiting_fps: float = setting(0.2, "camera pace of a robot waiting for its adapter (CPU left to the worker)")
     report: bool = setting(True, "write the HTML report under <out_dir>/report")
     robot_prefix: str = setting("robot", "robot ids are <robot_prefix>1, <robot_prefix>2, ...")
     secure: bool = setting(True, "mutual TLS + access control + signed adapters (--no-secure: plain TCP, for debugging)")

@@ -110,6 +110,25 @@ def test_summary_reports_the_operating_curve_and_its_floors():
     assert "| anchored | 49.0 | 59.0 | 54.0 [54.0, 54.0]" in md  # and the full-curve table
 
 
+def test_curve_targets_judge_the_image_branch_adapter_and_its_third_of_the_pool():
+    """With ``anchored_image`` in the run, the operating-curve targets are its own (not the
+    plain head's), and ``anchored_image_small`` is held to 70 % of its TP@BFD gain."""
+    per_env, boots = _curve_doc()
+    for e in per_env:
+        noise = boots[e]["recalibrated/tp_at_bfd"] - 40.0
+        for m, tp, acc in (("anchored_image", 48.0, 86.0), ("anchored_image_small", 45.0, 80.0),
+                           ("full_ft_dual", 47.0, 75.0)):
+            per_env[e][m] = {**_curve(_m(60.0, 11.0), tp, door=73.0, acc=acc)}
+            boots[e][m], boots[e][f"{m}/tp_at_bfd"] = np.full(50, 60.0), tp + noise
+    t = summarise(per_env, boots)["targets"]
+    assert t["mean TP@BFD >= recalibrated + 5, paired interval above 0"]["met"]  # 48 vs 40; the plain head has 39
+    assert t["class accuracy on found doors >= 85 % on the mean"]["value"] == 86.0
+    assert t["TP@BFD >= the whole TaskNet fine-tuned on the pool"] == {"value": 48.0, "full_ft": 47.0, "met": True}
+    small = t["a third of the pool keeps >= 70 % of the TP@BFD gain"]
+    assert small["gain"] == pytest.approx(8.0) and small["share"] == pytest.approx(5 / 8) and not small["met"]
+    assert t["door AP no lower than the TaskNet's"]["met"]  # 73 against 72
+
+
 def test_combine_keeps_the_curve_figures_and_older_runs_without_them(tmp_path):
     per_env, boots = _curve_doc()
     old_env, old_boots = _doc()
@@ -155,11 +174,13 @@ def test_anchored_image_on_a_few_frames(tmp_path):
     from fleet.experiments.yardstick import YardstickConfig, run_environment
     from r2snet.model import load_pretrained
 
-    cfg = YardstickConfig(n_pool=8, n_test=8, n_boot=50, methods=("recalibrated", "anchored_image"), cache_dir=str(tmp_path),
-                          workers=1, out=str(tmp_path / "out"))
+    cfg = YardstickConfig(n_pool=8, n_test=8, n_boot=50, methods=("recalibrated", "anchored_image", "anchored_image_small"),
+                          small_fraction=0.5, cache_dir=str(tmp_path), workers=1, out=str(tmp_path / "out"))
     tasknet = ProposalModel.from_weights(cfg.tasknet, top_k=cfg.k)
     res, boots = run_environment("e2_wood_apartment", cfg, tasknet, load_pretrained(None), log=lambda _: None)
-    r = res["anchored_image"]
-    assert r["epochs"] in (0, 5, 10, 15) and r["decoding"] in ("argmax", "dual") and len(r["cv_tp_at_bfd"]) == 8
-    assert 0 <= r["tp_at_bfd"] <= 100 and 0 <= r["class_accuracy"] <= 100 and "vs_recal_tp_at_bfd" in r
-    assert boots["anchored_image/tp_at_bfd"].shape == (50,) and "anchored" not in res
+    for m, n_train in (("anchored_image", 8), ("anchored_image_small", 4)):
+        r = res[m]
+        assert r["epochs"] in (0, 5, 10, 15) and r["decoding"] in ("argmax", "dual") and len(r["cv_tp_at_bfd"]) == 8
+        assert 0 <= r["tp_at_bfd"] <= 100 and 0 <= r["class_accuracy"] <= 100 and "vs_recal_tp_at_bfd" in r
+        assert r["n_train"] == n_train and boots[f"{m}/tp_at_bfd"].shape == (50,)
+    assert "anchored" not in res

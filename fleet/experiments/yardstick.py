@@ -17,7 +17,8 @@ and scored on the test frames:
   a third of the pool (the R2SNet paper's 25 % of the data against its 75 %);
 - ``anchored_image``: the anchored adapter with its image branch (r2snet/image_branch.py): a
   small CNN over each proposal's crop corrects the class; epochs and decoding (single / dual)
-  chosen on the pool by cross-validated TP@BFD (r2snet/image_branch_training.py);
+  chosen on the pool by cross-validated TP@BFD (r2snet/image_branch_training.py), and
+  ``anchored_image_small``: the same adapter (head and branch) on ``small_fraction`` of the pool;
 - ``r2snet``: the R2SNet paper's R2SNet adaptation (argmax decoding, rho_c 0.5) on all of the pool;
 - ``head_ft``: the TaskNet's detection head fine-tuned on the pool (recalibrated after);
 - ``full_ft``: the whole TaskNet fine-tuned on the pool for ``full_ft_seconds`` of CPU time,
@@ -79,7 +80,7 @@ __all__ = ["METHODS", "DEFAULT_METHODS", "NOTHING_LEARNT", "BFD_GRID", "CURVE_ME
 
 Log = Callable[[str], None]
 METHODS = ("tasknet_075", "tasknet_dual", "recalibrated", "recalibrated_dual", "anchored_argmax", "anchored", "anchored_small",
-           "anchored_image", "r2snet", "head_ft", "head_ft_dual", "full_ft", "full_ft_dual", "ceiling_ft", "ceiling_ft_dual", "oracle")
+           "anchored_image", "anchored_image_small", "r2snet", "head_ft", "head_ft_dual", "full_ft", "full_ft_dual", "ceiling_ft", "ceiling_ft_dual", "oracle")
 # the ceiling trains for minutes per environment
 DEFAULT_METHODS = tuple(m for m in METHODS if not m.startswith("ceiling_ft"))
 # detectors with nothing learnt beyond a class bias and a threshold: the floor of every metric
@@ -94,7 +95,7 @@ class YardstickConfig:
     envs: tuple[str, ...] = setting((), "environment names or JSON files (empty: the 4 target environments)")
     n_pool: int = setting(300, "frames per environment the methods adapt on")
     n_test: int = setting(300, "held-out frames per environment every method is scored on")
-    small_fraction: float = setting(1 / 3, "anchored_small: this share of the pool (25 % vs 75 % of the data)")
+    small_fraction: float = setting(1 / 3, "anchored_small, anchored_image_small: this share of the pool (25 % vs 75 % of the data)")
     k: int = setting(30, "TaskNet proposals per image")
     seed: int = setting(0, "rendering, split, training and bootstrap seed")
     n_boot: int = setting(1000, "bootstrap resamples of the test frames (the intervals)")
@@ -316,8 +317,11 @@ def _run_anchored(run: _EnvRun, x: dict) -> None:
                        cv_map_full=info.get("cv_map_full"))
 
 
-def _run_anchored_image(run: _EnvRun, x: dict) -> None:
-    """The anchored head of ``_run_anchored`` plus the image branch trained on the pool."""
+def _run_anchored_image(run: _EnvRun, x: dict, method: str = "anchored_image") -> None:
+    """The anchored head of ``_run_anchored`` plus the image branch trained on the pool
+    (``anchored_image``), or both fitted on the first ``small_fraction`` of it
+    (``anchored_image_small``; the pool is in random order)."""
+    from r2snet.anchored import AnchoredTrainConfig, fit_anchored
     from r2snet.image_branch_training import (
         ImageBranchTrainConfig,
         branch_residuals,
@@ -328,14 +332,21 @@ def _run_anchored_image(run: _EnvRun, x: dict) -> None:
 
     t = time.monotonic()
     bcfg = ImageBranchTrainConfig(seed=run.cfg.seed)
-    pool = build_branch_data(x["a_pool"], x["pool_data"].images, x["head"], bcfg.crop_hw, bcfg.context)
+    if method == "anchored_image":
+        n, a_pool, images, head, head_info = run.cfg.n_pool, x["a_pool"], x["pool_data"].images, x["head"], x["head_info"]
+        t -= x["head_seconds"]
+    else:
+        n = int(round(run.cfg.small_fraction * run.cfg.n_pool))
+        a_pool, images = x["a_pool"].subset(range(n)), x["pool_data"].images[:n]
+        head, head_info = fit_anchored(a_pool, AnchoredTrainConfig(seed=run.cfg.seed))
+    pool = build_branch_data(a_pool, images, head, bcfg.crop_hw, bcfg.context)
     branch, info = fit_branch(pool, bcfg)
-    test = build_branch_data(x["a_test"], x["test_data"].images, x["head"], bcfg.crop_hw, bcfg.context)
+    test = build_branch_data(x["a_test"], x["test_data"].images, head, bcfg.crop_hw, bcfg.context)
     thr = info["threshold"]
     preds = predict_branch(branch_residuals(branch, test), test, decoding=info["decoding"],
                            operating_threshold=thr if info["decoding"] == "dual" else None)
-    run.record("anchored_image", preds, thr, time.monotonic() - t + x["head_seconds"], epochs=info["epochs"],
-               decoding=info["decoding"], head_epochs=x["head_info"]["epochs"], cv_tp_at_bfd=info.get("cv_tp_at_bfd"),
+    run.record(method, preds, thr, time.monotonic() - t, n_train=n, epochs=info["epochs"],
+               decoding=info["decoding"], head_epochs=head_info["epochs"], cv_tp_at_bfd=info.get("cv_tp_at_bfd"),
                train_loss=info["history"][-1:] or None)
 
 
@@ -392,11 +403,12 @@ def run_environment(env_name: str, cfg: YardstickConfig, tasknet, pretrained, lo
     bootstrap TP@BFD samples [B]})."""
     run = _prepare(env_name, cfg, tasknet, log)
     _run_nothing_learnt(run)
-    if {"anchored", "anchored_argmax", "anchored_small", "anchored_image", "r2snet"} & set(cfg.methods):
+    if {"anchored", "anchored_argmax", "anchored_small", "anchored_image", "anchored_image_small", "r2snet"} & set(cfg.methods):
         x = _r2snet_inputs(run, pretrained)
         _run_anchored(run, x)
-        if "anchored_image" in cfg.methods:
-            _run_anchored_image(run, x)
+        for method in ("anchored_image", "anchored_image_small"):
+            if method in cfg.methods:
+                _run_anchored_image(run, x, method)
         if "r2snet" in cfg.methods:
             _run_r2snet(run, pretrained, x)
     _run_finetuned(run, tasknet)
@@ -479,9 +491,10 @@ def _below_floor(method: str, per_env: dict, boots: dict) -> list[str]:
     return below
 
 
-def _curve_targets(mean: dict, per_env: dict, boots: dict) -> dict:
-    """The issue's operating-curve targets for the shipped adapter (``anchored``)."""
-    a, r = mean["anchored"], mean["recalibrated"]
+def _curve_targets(mean: dict, per_env: dict, boots: dict, adapter: str) -> dict:
+    """The issue's operating-curve targets for the shipped adapter (``anchored_image`` where it
+    ran, else ``anchored``); with ``{adapter}_small``, the gain kept on a third of the pool."""
+    a, r = mean[adapter], mean["recalibrated"]
     if "tp_at_bfd" not in a or "tp_at_bfd" not in r:
         return {}
     t = {"mean TP@BFD >= recalibrated + 5, paired interval above 0": {
@@ -492,7 +505,13 @@ def _curve_targets(mean: dict, per_env: dict, boots: dict) -> dict:
     if ft:
         t["TP@BFD >= the whole TaskNet fine-tuned on the pool"] = {"value": a["tp_at_bfd"], "full_ft": max(ft),
                                                                  "met": a["tp_at_bfd"] >= max(ft)}
-    below = _below_floor("anchored", per_env, boots)
+    small = mean.get(f"{adapter}_small", {})
+    if "tp_at_bfd" in small:
+        gain, gain_small = a["tp_at_bfd"] - r["tp_at_bfd"], small["tp_at_bfd"] - r["tp_at_bfd"]
+        t["a third of the pool keeps >= 70 % of the TP@BFD gain"] = {
+            "gain": gain, "gain_small": gain_small, "share": gain_small / gain if gain > 0 else math.nan,
+            "met": bool(gain > 0 and gain_small >= 0.7 * gain)}
+    below = _below_floor(adapter, per_env, boots)
     t["TP@BFD not below the floor (outside the paired interval) on any environment"] = {"below_on": below, "met": not below}
     t["class accuracy on found doors >= 85 % on the mean"] = {"value": a["class_accuracy"], "met": a["class_accuracy"] >= 85}
     if "tasknet_075" in mean:
@@ -505,9 +524,11 @@ def _summarise(per_env: dict, boots: dict) -> dict:
     names = [m for m in METHODS if all(m in r for r in per_env.values())]
     mean = {m: _mean_entry(m, per_env, boots) for m in names}
     targets = {}
+    adapter = next((m for m in ("anchored_image", "anchored") if m in mean), None)
+    if adapter is not None:
+        targets.update(_curve_targets(mean, per_env, boots, adapter))
     if "anchored" in mean:
         a, r = mean["anchored"], mean["recalibrated"]
-        targets.update(_curve_targets(mean, per_env, boots))
         # the floor is the better of the recalibrated and the plain TaskNet over the full curve:
         # a class bias fitted on the pool can lower the full curve on unseen frames
         floor = max(r["map_full"], mean.get("tasknet_075", r)["map_full"])

@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from r2snet.anchored_decode import CONF_EPS
 
 __all__ = ["N_META", "CROP_HW", "CONTEXT", "PREFIX", "proposal_crops", "branch_meta", "ClassImageBranch", "branch_state",
-           "branch_from_state"]
+           "branch_from_state", "load_branch_prior"]
 
 N_META = 6
 CROP_HW = (48, 24)  # (height, width): doors are portrait
@@ -129,3 +129,14 @@ def branch_from_state(state: dict) -> ClassImageBranch | None:
     if not all(torch.isfinite(p).all() for p in branch.state_dict().values()):
         raise ValueError("the anchored adapter's image branch holds non-finite values")
     return branch.eval()
+
+
+def load_branch_prior(path: str) -> dict:
+    """A pre-trained branch file (``fleet experiments image-branch-prior``) -> its state dict,
+    the start of ``ImageBranchTrainConfig.prior``; ValueError if it holds no valid branch."""
+    from safetensors.torch import load_file
+
+    branch = branch_from_state(load_file(path))
+    if branch is None:
+        raise ValueError(f"{path} holds no image branch")
+    return branch.state_dict()

@@ -36,7 +36,7 @@ from r2snet.anchored import AnchoredData, AnchoredHead, decode_anchored
 from r2snet.anchored_decode import DECODINGS
 from r2snet.image_branch import CONTEXT, CROP_HW, ClassImageBranch, branch_meta, proposal_crops
 
-__all__ = ["ImageBranchTrainConfig", "BranchData", "build_branch_data", "train_branch", "branch_residuals",
+__all__ = ["ImageBranchTrainConfig", "BranchData", "build_branch_data", "train_branch", "train_rows", "branch_residuals",
            "predict_branch", "fit_branch"]
 
 
@@ -59,6 +59,11 @@ class ImageBranchTrainConfig:
     jitter: float = 0.2  # contrast factor in 1 +- jitter, per-channel offset in +- jitter (normalised units)
     nms_iou: float = 0.5
     seed: int = 0
+    # a branch pre-trained elsewhere (state dict, ``pretrain_rows``): its convolutions and hidden
+    # layer start there and are pulled back toward it (L2-SP, strength ``l2sp``); the last layer
+    # still starts at zero, so an untrained branch still adds nothing
+    prior: dict | None = None
+    l2sp: float = 0.0
 
     def __post_init__(self) -> None:
         self.epoch_grid, self.decodings = tuple(self.epoch_grid), tuple(self.decodings)
@@ -67,7 +72,11 @@ class ImageBranchTrainConfig:
             raise ValueError(f"decodings must be among {DECODINGS}")
 
     def new_branch(self) -> ClassImageBranch:
-        return ClassImageBranch(self.channels, self.hidden, self.dropout, self.crop_hw, self.context)
+        """A fresh branch: the prior's features where there is one, the last layer at zero."""
+        branch = ClassImageBranch(self.channels, self.hidden, self.dropout, self.crop_hw, self.context)
+        if self.prior is not None:
+            branch.load_state_dict({k: v for k, v in self.prior.items() if not k.startswith("out.")}, strict=False)
+        return branch
 
 
 @dataclass
@@ -135,24 +144,37 @@ def train_branch(data: BranchData, epochs: int, cfg: ImageBranchTrainConfig,
     """Train a fresh branch for ``epochs`` on the door proposals of ``data`` -> (branch in eval
     mode, {epoch: state_dict} at every epoch in ``checkpoints`` (0: the untrained branch),
     mean loss per epoch)."""
+    rows = data.valid & (data.relabel > 0)
+    return train_rows(data.crops[rows], data.meta[rows], _class_base(data)[rows], (data.relabel[rows] == 2).float(),
+                      epochs, cfg, checkpoints)
+
+
+@restores_torch_rng
+def train_rows(crops: torch.Tensor, meta: torch.Tensor, base: torch.Tensor, target: torch.Tensor, epochs: int,
+               cfg: ImageBranchTrainConfig, checkpoints: Sequence[int] = ()) -> tuple[ClassImageBranch, dict[int, dict], list[float]]:
+    """``train_branch`` on door rows: crops [M, 3, Hc, Wc], meta [M, N_META], the class logit
+    without the branch [M], target [M] (1 open). With ``cfg.prior``, the meta statistics are the
+    prior's and every prior-initialised weight decays toward its prior value instead of zero."""
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     branch = cfg.new_branch()
-    rows = data.valid & (data.relabel > 0)
-    crops, meta, base = data.crops[rows], data.meta[rows], _class_base(data)[rows]
-    target = (data.relabel[rows] == 2).float()
-    if len(meta) > 1:
+    if cfg.prior is None and len(meta) > 1:
         branch.mean.copy_(meta.mean(0))
         branch.std.copy_(meta.std(0).clamp_min(1e-3))
-    opt = torch.optim.AdamW(branch.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    anchored = {n: p.detach().clone() for n, p in branch.named_parameters() if cfg.prior is not None and not n.startswith("out.")}
+    groups = [{"params": [p for n, p in branch.named_parameters() if n not in anchored], "weight_decay": cfg.weight_decay},
+              {"params": [p for n, p in branch.named_parameters() if n in anchored], "weight_decay": 0.0}]
+    opt = torch.optim.AdamW([g for g in groups if g["params"]], lr=cfg.lr)
     saved = {0: {k: v.clone() for k, v in branch.state_dict().items()}} if 0 in checkpoints else {}
     history = []
     for epoch in range(1, epochs + 1):
         branch.train()
         losses = []
         for idx in torch.randperm(len(target), generator=gen).split(cfg.batch_size):
-            c, m = _augment(crops[idx], meta[idx], cfg, gen)
+            c, m = _augment(crops[idx].float(), meta[idx], cfg, gen)
             loss = F.binary_cross_entropy_with_logits(base[idx] + branch(c, m), target[idx])
+            if anchored and cfg.l2sp > 0:
+                loss = loss + cfg.l2sp * sum(((p - anchored[n]) ** 2).sum() for n, p in branch.named_parameters() if n in anchored)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

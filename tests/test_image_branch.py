@@ -16,7 +16,7 @@ from perception_common.samples import Sample
 from r2snet.adapters import load_refiner, state_from_bytes
 from r2snet.anchored import N_FEATURES, AnchoredData, AnchoredHead, AnchoredRefiner, anchored_residual, head_state
 from r2snet.export import TOLERANCE, example_proposals, export_adapter
-from r2snet.image_branch import ClassImageBranch, branch_from_state, branch_state, proposal_crops
+from r2snet.image_branch import ClassImageBranch, branch_from_state, branch_state, load_branch_prior, proposal_crops
 from r2snet.image_branch_training import ImageBranchTrainConfig, build_branch_data, fit_branch, train_branch
 from robot_agent.onnx_refiner import load_onnx_refiner
 
@@ -144,6 +144,35 @@ def test_branch_learns_the_class_from_the_pixels():
     assert info["epochs"] == 30 and info["decoding"] in ("argmax", "dual")
     assert set(info["cv_tp_at_bfd"]) == {f"{e}/{d}" for e in (0, 30) for d in ("argmax", "dual")}
     assert info["cv_tp_at_bfd"][f"30/{info['decoding']}"] > info["cv_tp_at_bfd"]["0/dual"]
+
+
+def test_a_prior_branch_starts_the_features_adds_nothing_untrained_and_l2sp_holds_it(tmp_path):
+    """A pre-trained branch (fleet/experiments/image_branch_prior.py) gives the convolutions,
+    hidden layer and meta statistics; the last layer still starts at zero (an untrained adapter
+    is the TaskNet), and L2-SP keeps the features near the prior's."""
+    from safetensors.torch import save_file
+
+    prior = _trained_looking(ClassImageBranch(crop_hw=(16, 8)))
+    prior.mean.fill_(0.3)
+    path = tmp_path / "prior.safetensors"
+    save_file(branch_state(prior), str(path))
+    state = load_branch_prior(str(path))
+    data, images = _toy_pool()
+    cfg = ImageBranchTrainConfig(crop_hw=(16, 8), lr=1e-2, batch_size=16, prior=state)
+    bdata = build_branch_data(data, images, AnchoredHead(), cfg.crop_hw, cfg.context)
+    fresh = cfg.new_branch().eval()
+    assert torch.equal(fresh.conv[0].weight, prior.conv[0].weight) and torch.equal(fresh.hidden.weight, prior.hidden.weight)
+    assert float(fresh(bdata.crops, bdata.meta).abs().max()) == 0.0 and float(prior.out.weight.abs().sum()) > 0
+    drift = {}
+    for l2sp in (0.0, 100.0):
+        cfg.l2sp = l2sp
+        branch, _, _ = train_branch(bdata, 20, cfg)
+        assert torch.equal(branch.mean, prior.mean)  # the prior's statistics, not the pool's
+        drift[l2sp] = float((branch.conv[0].weight - prior.conv[0].weight).detach().abs().sum())
+    assert 0 < drift[100.0] < 0.5 * drift[0.0]
+    save_file({"anchored.w1": torch.zeros(2)}, str(tmp_path / "none.safetensors"))
+    with pytest.raises(ValueError, match="no image branch"):
+        load_branch_prior(str(tmp_path / "none.safetensors"))
 
 
 @pytest.mark.slow  # a full export (~15-30 s on 2 cores)

@@ -1,4 +1,4 @@
-"""`fleet experiments run|yardstick|selection|anchored-prior`.
+"""`fleet experiments run|yardstick|selection|anchored-prior|image-branch-prior`.
 
 - ``run``: the R2SNet paper's Table I, Fig. 4 and head ablation on simulated target environments
   (fleet/experiments/paper.py). Markdown tables, PNG plots and results.json land in ``--out``.
@@ -10,6 +10,9 @@
   (fleet/experiments/selection.py); selection.json lands in ``--out``.
 - ``anchored-prior``: pre-trains the anchored head on many domain-randomised buildings and
   scores it on held-out ones against the untrained head (fleet/experiments/anchored_prior.py).
+- ``image-branch-prior``: pre-trains the anchored adapter's image branch on many
+  domain-randomised buildings and writes its weights, the adapter's starting point
+  (fleet/experiments/image_branch_prior.py).
 
 ``--json`` prints the figures as one JSON document on stdout (progress goes to stderr)."""
 from __future__ import annotations
@@ -61,6 +64,13 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default=None, help="also write the JSON document to this file")
     p.add_argument("--json", action="store_true", help="print the results as one JSON document on stdout")
     p.set_defaults(func=_anchored_prior)
+
+    from fleet.experiments.image_branch_prior import ImageBranchPriorConfig
+
+    p = verbs.add_parser("image-branch-prior", help="pre-train the image branch on randomised buildings, write its weights")
+    add_config_flags(p, ImageBranchPriorConfig)
+    p.add_argument("--json", action="store_true", help="print the results as one JSON document on stdout")
+    p.set_defaults(func=_image_branch_prior)
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -156,4 +166,22 @@ def _anchored_prior(args: argparse.Namespace) -> int:
         Path(args.out).write_text(text + "\n")
     if args.json:
         print(text)
+    return 0
+
+
+def _image_branch_prior(args: argparse.Namespace) -> int:
+    import torch
+
+    from fleet.experiments.image_branch_prior import ImageBranchPriorConfig, run_image_branch_prior
+    from fleet.experiments.paper import stderr_log
+
+    cfg = config_or_usage_error(ImageBranchPriorConfig, args)
+    torch.set_num_threads(1)  # the figures do not depend on it; 1 thread keeps a shared machine usable
+    try:
+        doc = run_image_branch_prior(cfg, stderr_log if args.json else print)
+    except (FileNotFoundError, ValueError) as e:  # missing weights
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(doc, indent=2, default=str))
     return 0

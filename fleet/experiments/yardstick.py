@@ -107,6 +107,8 @@ class YardstickConfig:
     r2snet_epochs: int = setting(60, "R2SNet adaptation epochs")
     head_ft_epochs: int = setting(30, "epochs of the head fine-tune baseline")
     full_ft_seconds: float = setting(90.0, "training time of the whole-TaskNet fine-tune on the pool")
+    image_branch_prior: str | None = setting(None, "anchored_image: the pre-trained image branch it starts from "
+                                                   "(`fleet experiments image-branch-prior`; none: a fresh branch)")
     out: str = setting("runs/yardstick", "folder of the results")
     cache_dir: str | None = setting(None, "sim render cache (none: the sim's default)")
     workers: int = setting(2, "render processes")
@@ -322,6 +324,7 @@ def _run_anchored_image(run: _EnvRun, x: dict, method: str = "anchored_image") -
     (``anchored_image``), or both fitted on the first ``small_fraction`` of it
     (``anchored_image_small``; the pool is in random order)."""
     from r2snet.anchored import AnchoredTrainConfig, fit_anchored
+    from r2snet.image_branch import load_branch_prior
     from r2snet.image_branch_training import (
         ImageBranchTrainConfig,
         branch_residuals,
@@ -332,6 +335,8 @@ def _run_anchored_image(run: _EnvRun, x: dict, method: str = "anchored_image") -
 
     t = time.monotonic()
     bcfg = ImageBranchTrainConfig(seed=run.cfg.seed)
+    if run.cfg.image_branch_prior:
+        bcfg.prior = load_branch_prior(run.cfg.image_branch_prior)
     if method == "anchored_image":
         n, a_pool, images, head, head_info = run.cfg.n_pool, x["a_pool"], x["pool_data"].images, x["head"], x["head_info"]
         t -= x["head_seconds"]

@@ -12,7 +12,8 @@
      (``r2snet.anchored``), epochs chosen by cross-validation on the pool, dual decoding,
      operating threshold chosen on the pool's out-of-fold predictions; seconds of CPU;
    - ``"anchored_image"`` (default): the same head plus its image branch (``r2snet.image_branch``), a
-     small CNN over each proposal's crop that corrects the class; its epochs and the decoding
+     small CNN over each proposal's crop that corrects the class, starting from the branch
+     pre-trained on randomised buildings (``image_branch_prior``); its epochs and the decoding
      (single / dual) chosen on the pool by cross-validated TP@BFD; about a CPU-minute;
    - ``"r2snet"``: the R2SNet paper's R2SNet adaptation with L_R2S from the pre-trained weights
      (BFNet frozen and its IF cached by default; ``train_bfnet=True`` is the R2SNet paper's recipe).
@@ -93,7 +94,7 @@ class AdaptationConfig:
     n_boot: int = setting(1000, "bootstrap resamples of the held-out share (intervals, the gate's noise)")
     anchored: dict = setting(factory=dict, help_text="AnchoredTrainConfig overrides")
     image_branch: dict = setting(factory=dict, help_text="ImageBranchTrainConfig overrides (method anchored_image)")
-    image_branch_prior: str | None = setting(None, "the pre-trained image branch the adapter starts from "
+    image_branch_prior: str | None = setting("weights/image_branch_prior.safetensors", "the pre-trained image branch the adapter starts from "
                                                    "(`fleet experiments image-branch-prior`; none: a fresh branch)")
 
     def __post_init__(self) -> None:

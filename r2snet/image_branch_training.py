@@ -20,6 +20,14 @@ residual is then a fixed offset, and the branch learns the rest of the class log
 
 Decoupled weight decay (AdamW) pulls the zero-initialised last layer back toward zero, i.e.
 toward the TaskNet's label.
+
+- **Prior** (``prior``, shipped: weights/image_branch_prior.safetensors, made by
+  ``fleet experiments image-branch-prior`` on domain-randomised buildings): the convolutions,
+  hidden layer and meta statistics start from a branch pre-trained on the TaskNet's door
+  proposals of many buildings, and L2-SP (``l2sp`` times the squared distance to those
+  weights) replaces their weight decay; the last layer still starts at zero. Cross-validated
+  on the e1 and e2 pools (docs/experiments/yardstick_round3/README.md), it raised the out-of-fold
+  class accuracy and TP@BFD on e1 and TP@BFD on e2.
 """
 from __future__ import annotations
 
@@ -63,7 +71,7 @@ class ImageBranchTrainConfig:
     # layer start there and are pulled back toward it (L2-SP, strength ``l2sp``); the last layer
     # still starts at zero, so an untrained branch still adds nothing
     prior: dict | None = None
-    l2sp: float = 0.0
+    l2sp: float = 1e-3  # chosen by cross-validation on the e1 and e2 pools (0 and 1e-3 tried)
 
     def __post_init__(self) -> None:
         self.epoch_grid, self.decodings = tuple(self.epoch_grid), tuple(self.decodings)
@@ -75,7 +83,10 @@ class ImageBranchTrainConfig:
         """A fresh branch: the prior's features where there is one, the last layer at zero."""
         branch = ClassImageBranch(self.channels, self.hidden, self.dropout, self.crop_hw, self.context)
         if self.prior is not None:
-            branch.load_state_dict({k: v for k, v in self.prior.items() if not k.startswith("out.")}, strict=False)
+            try:
+                branch.load_state_dict({k: v for k, v in self.prior.items() if not k.startswith("out.")}, strict=False)
+            except RuntimeError as e:
+                raise ValueError(f"the image branch prior does not fit channels {self.channels}, hidden {self.hidden}: {e}") from None
         return branch
 
 

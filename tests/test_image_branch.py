@@ -162,7 +162,7 @@ def test_a_prior_branch_starts_the_features_adds_nothing_untrained_and_l2sp_hold
     bdata = build_branch_data(data, images, AnchoredHead(), cfg.crop_hw, cfg.context)
     fresh = cfg.new_branch().eval()
     assert torch.equal(fresh.conv[0].weight, prior.conv[0].weight) and torch.equal(fresh.hidden.weight, prior.hidden.weight)
-    assert float(fresh(bdata.crops, bdata.meta).abs().max()) == 0.0 and float(prior.out.weight.abs().sum()) > 0
+    assert float(fresh(bdata.crops, bdata.meta).detach().abs().max()) == 0.0 and float(prior.out.weight.detach().abs().sum()) > 0
     drift = {}
     for l2sp in (0.0, 100.0):
         cfg.l2sp = l2sp
@@ -170,6 +170,8 @@ def test_a_prior_branch_starts_the_features_adds_nothing_untrained_and_l2sp_hold
         assert torch.equal(branch.mean, prior.mean)  # the prior's statistics, not the pool's
         drift[l2sp] = float((branch.conv[0].weight - prior.conv[0].weight).detach().abs().sum())
     assert 0 < drift[100.0] < 0.5 * drift[0.0]
+    with pytest.raises(ValueError, match="does not fit channels"):
+        ImageBranchTrainConfig(channels=(8, 8, 8), prior=state).new_branch()
     save_file({"anchored.w1": torch.zeros(2)}, str(tmp_path / "none.safetensors"))
     with pytest.raises(ValueError, match="no image branch"):
         load_branch_prior(str(tmp_path / "none.safetensors"))

@@ -17,7 +17,8 @@ and scored on the test frames:
   a third of the pool (the R2SNet paper's 25 % of the data against its 75 %);
 - ``anchored_image``: the anchored adapter with its image branch (r2snet/image_branch.py): a
   small CNN over each proposal's crop corrects the class; epochs and decoding (single / dual)
-  chosen on the pool by cross-validated TP@BFD (r2snet/image_branch_training.py), and
+  chosen on the pool by cross-validated TP@BFD (r2snet/image_branch_training.py), the branch
+  starting from ``image_branch_prior`` (pre-trained on randomised buildings), and
   ``anchored_image_small``: the same adapter (head and branch) on ``small_fraction`` of the pool;
 - ``r2snet``: the R2SNet paper's R2SNet adaptation (argmax decoding, rho_c 0.5) on all of the pool;
 - ``head_ft``: the TaskNet's detection head fine-tuned on the pool (recalibrated after);
@@ -107,7 +108,7 @@ class YardstickConfig:
     r2snet_epochs: int = setting(60, "R2SNet adaptation epochs")
     head_ft_epochs: int = setting(30, "epochs of the head fine-tune baseline")
     full_ft_seconds: float = setting(90.0, "training time of the whole-TaskNet fine-tune on the pool")
-    image_branch_prior: str | None = setting(None, "anchored_image: the pre-trained image branch it starts from "
+    image_branch_prior: str | None = setting("weights/image_branch_prior.safetensors", "anchored_image: the pre-trained image branch it starts from "
                                                    "(`fleet experiments image-branch-prior`; none: a fresh branch)")
     out: str = setting("runs/yardstick", "folder of the results")
     cache_dir: str | None = setting(None, "sim render cache (none: the sim's default)")

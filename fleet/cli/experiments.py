@@ -112,9 +112,10 @@ def _yardstick(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_on_one_thread(run, cfg, as_json: bool, markdown, md_name: str) -> dict | None:
-    """``run(cfg, log)`` on one torch thread, its markdown written to ``cfg.out``/``md_name``;
-    None (the error printed) for missing weights and unknown or bad environment files."""
+def _run_on_one_thread(run, cfg, as_json: bool, markdown=None, md_name: str = "") -> dict | None:
+    """``run(cfg, log)`` on one torch thread, its markdown (when given) written to
+    ``cfg.out``/``md_name``; None (the error printed) for missing weights and unknown or bad
+    environment files."""
     import torch
 
     from fleet.experiments.paper import stderr_log
@@ -125,7 +126,8 @@ def _run_on_one_thread(run, cfg, as_json: bool, markdown, md_name: str) -> dict 
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return None
-    (Path(cfg.out) / md_name).write_text(markdown(doc) + "\n")
+    if markdown is not None:
+        (Path(cfg.out) / md_name).write_text(markdown(doc) + "\n")
     return doc
 
 
@@ -148,17 +150,10 @@ def _selection(args: argparse.Namespace) -> int:
 
 
 def _anchored_prior(args: argparse.Namespace) -> int:
-    import torch
-
     from fleet.experiments.anchored_prior import AnchoredPriorConfig, run_anchored_prior
-    from fleet.experiments.paper import stderr_log
 
-    cfg = config_or_usage_error(AnchoredPriorConfig, args)
-    torch.set_num_threads(1)  # the figures do not depend on it; 1 thread keeps a shared machine usable
-    try:
-        doc = run_anchored_prior(cfg, stderr_log if args.json else print)
-    except (FileNotFoundError, ValueError) as e:  # missing weights
-        print(f"error: {e}", file=sys.stderr)
+    doc = _run_on_one_thread(run_anchored_prior, config_or_usage_error(AnchoredPriorConfig, args), args.json)
+    if doc is None:
         return 2
     text = json.dumps(doc, indent=2, default=str)
     if args.out:
@@ -170,17 +165,10 @@ def _anchored_prior(args: argparse.Namespace) -> int:
 
 
 def _image_branch_prior(args: argparse.Namespace) -> int:
-    import torch
-
     from fleet.experiments.image_branch_prior import ImageBranchPriorConfig, run_image_branch_prior
-    from fleet.experiments.paper import stderr_log
 
-    cfg = config_or_usage_error(ImageBranchPriorConfig, args)
-    torch.set_num_threads(1)  # the figures do not depend on it; 1 thread keeps a shared machine usable
-    try:
-        doc = run_image_branch_prior(cfg, stderr_log if args.json else print)
-    except (FileNotFoundError, ValueError) as e:  # missing weights
-        print(f"error: {e}", file=sys.stderr)
+    doc = _run_on_one_thread(run_image_branch_prior, config_or_usage_error(ImageBranchPriorConfig, args), args.json)
+    if doc is None:
         return 2
     if args.json:
         print(json.dumps(doc, indent=2, default=str))

@@ -17,7 +17,7 @@ def test_prior_on_a_few_frames_writes_a_branch_the_adapter_starts_from(tmp_path)
     assert doc["rows"]["train"] > 0 and doc["rows"]["held_out"] > 0 and set(doc["held_out_accuracy"]) == {1, 2}
     assert json.loads(out.with_suffix(".json").read_text())["reproduce"].startswith("fleet experiments image-branch-prior")
     branch = ImageBranchTrainConfig(prior=load_branch_prior(str(out))).new_branch()
-    assert float(branch.out.weight.abs().sum()) == 0.0 and float(branch.conv[0].weight.abs().sum()) > 0
+    assert float(branch.out.weight.detach().abs().sum()) == 0.0 and float(branch.conv[0].weight.detach().abs().sum()) > 0
 
 
 def test_prior_config_refuses_holding_out_every_building():

@@ -178,6 +178,10 @@ class MetricsEndpoint:
 
         class Server(WSGIServer):
             address_family = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0][0]
+            # socketserver's listen backlog is 5: under a burst of connects, the rest (a scraper's
+            # among them) wait out SYN retransmits of a second or more; accepting is cheap here,
+            # since a connection beyond the pool is closed at once
+            request_queue_size = 128
 
             def process_request(self, request: Any, client_address: Any) -> None:
                 if not slots.acquire(blocking=False):

@@ -76,8 +76,9 @@ def _allowed_types(hint: Any) -> tuple[tuple[type, ...], bool]:
 
 
 def check_types(cfg: Any) -> None:
-    """Every field of the dataclass ``cfg`` holds a value of its annotated type, else ConfigError
-    naming the field: a file's ``workers = "3"`` fails at load, not at the first request."""
+    """Every field of the dataclass ``cfg`` holds a value of its annotated type (and one of its
+    ``choices``, where declared), else ConfigError naming the field: a file's ``workers = "3"``
+    fails at load, not at the first request."""
     hints = typing.get_type_hints(type(cfg))
     for f in dataclasses.fields(cfg):
         value = getattr(cfg, f.name)
@@ -87,6 +88,18 @@ def check_types(cfg: Any) -> None:
         if isinstance(value, bool) and bool not in allowed or not isinstance(value, allowed):
             names = " or ".join(t.__name__ for t in allowed if t is not int or float not in allowed) + (" or None" if optional else "")
             raise ConfigError(f"{type(cfg).__name__}.{f.name} must be {names}, got {value!r}")
+        _check_choices(cfg, f, value)
+
+
+def _check_choices(cfg: Any, f: dataclasses.Field, value: Any) -> None:
+    """A field declared with ``choices`` holds one of them (each element, for a tuple field): a
+    config file's typo fails at load like a flag's, not deep inside the component."""
+    choices = f.metadata.get(CHOICES, ())
+    if not choices or value is None:
+        return
+    bad = [v for v in (value if isinstance(value, (tuple, list)) else (value,)) if v not in choices]
+    if bad:
+        raise ConfigError(f"{type(cfg).__name__}.{f.name} must be among {', '.join(map(str, choices))}, got {bad[0]!r}")
 
 
 def require(cfg: Any, name: str, ok: bool, rule: str) -> None:

@@ -194,3 +194,18 @@ def test_the_shipped_config_files_load() -> None:
     """configs/ (README: `fleet r2snet pretrain --config configs/r2snet_pretrain.json`)."""
     root = Path(__file__).resolve().parents[1] / "configs"
     assert load_config(PretrainConfig, root / "r2snet_pretrain.json").image_size == (120, 160)
+
+
+
+@pytest.mark.parametrize("words, cls", COMMANDS, ids=COMMAND_IDS)
+def test_a_value_outside_a_fields_choices_is_refused_at_load(words, cls, tmp_path) -> None:
+    """A file (or code) that sets a field declared with ``choices`` to another value fails at load,
+    naming the field, as the flag would; the defaults are among the choices."""
+    for f in dataclasses.fields(cls):
+        if not f.metadata.get("choices"):
+            continue
+        bad = ["not-a-choice"] if str(f.type).startswith("tuple") else "not-a-choice"  # annotations are strings here
+        conf = tmp_path / f"{f.name}.json"
+        conf.write_text(json.dumps({f.name: bad}))
+        with pytest.raises(ConfigError, match=f"{cls.__name__}.{f.name} must be"):
+            load_config(cls, conf)

@@ -41,6 +41,7 @@ import math
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -357,33 +358,32 @@ class Responder:
     def _serve_batch(self, batch: list[_Job]) -> None:
         """Validate the batch's requests, then decode and run them in model calls of at most
         max_batch_pixels (a larger image alone), each call's images freed once answered."""
-        valid: list[_Job] = []
+        fresh: list[_Job] = []
         now = time.perf_counter()
         for job in batch:
             if (now - job.received) * 1000.0 > self.config.max_queue_wait_ms:
                 self._reply_error(job, "busy", f"request waited over {self.config.max_queue_wait_ms:.0f} ms in the queue")
                 job.query = None
-                continue
-            try:
-                _parse(job, self.config)
-                valid.append(job)
-            except _BadInput as e:
-                self._reply_error(job, e.code, str(e))
-                job.query = None
-        for call in model_calls(valid, self._queue.callers(), self.config.max_batch_pixels):
+            else:
+                fresh.append(job)
+        for call in model_calls(self._passing(fresh, _parse), self._queue.callers(), self.config.max_batch_pixels):
             self._decode_and_run(call)
 
-    def _decode_and_run(self, jobs: list[_Job]) -> None:
-        ready: list[_Job] = []
+    def _passing(self, jobs: list[_Job], check: Callable[[_Job, ResponderConfig], None]) -> list[_Job]:
+        """The ``jobs`` that ``check`` passes; each one it refuses (_BadInput) is answered with its error."""
+        passed: list[_Job] = []
         for job in jobs:
             try:
-                _decode(job, self.config)
-                ready.append(job)
+                check(job, self.config)
+                passed.append(job)
             except _BadInput as e:
                 self._reply_error(job, e.code, str(e))
                 job.query = None
+        return passed
+
+    def _decode_and_run(self, jobs: list[_Job]) -> None:
         try:
-            self._run_ready(ready)
+            self._run_ready(self._passing(jobs, _decode))
         finally:
             for job in jobs:
                 job.image = None

@@ -1,15 +1,18 @@
 """Test doubles and helpers of the TaskNet responder / client tests: a fake model whose
 proposals encode the image's mean colour (a reply mixed up with another request's is
-detected), frames, and raw queries."""
+detected), one held at a gate (and a responder serving it), frames, and raw queries."""
 from __future__ import annotations
 
 import threading
 import time
 import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import cv2
 import numpy as np
 
+from cloud_tasknet.responder import Responder, ResponderConfig
 from perception_common.transport import keys, wire
 
 
@@ -41,6 +44,32 @@ class FakeModel:
             p[:, 4] = np.linspace(1.0, 0.01, self.n)
             out.append(p)
         return out
+
+
+class GatedModel(FakeModel):
+    """FakeModel (5 proposals per image) whose calls wait for ``gate``; ``entered`` is set once
+    the first call waits."""
+
+    def __init__(self) -> None:
+        super().__init__(n=5, gate=threading.Event())
+        self.entered = threading.Event()
+
+    def propose(self, images):
+        self.entered.set()
+        return super().propose(images)
+
+
+@contextmanager
+def gated_responder(session, cfg: ResponderConfig) -> Iterator[tuple[GatedModel, Responder]]:
+    """A responder with ``cfg`` serving a GatedModel on ``session`` -> (model, responder); the
+    gate opened and the responder stopped on the way out."""
+    model = GatedModel()
+    responder = Responder(session, model, cfg).start()
+    try:
+        yield model, responder
+    finally:
+        model.gate.set()
+        responder.stop()
 
 
 def synthetic_frame(seed: int, w: int = 320, h: int = 240) -> np.ndarray:

@@ -12,7 +12,7 @@ import threading
 import numpy as np
 import pytest
 from conftest import wait_until
-from tasknet_fakes import FakeModel, jpeg, request, synthetic_frame
+from tasknet_fakes import FakeModel, gated_responder, jpeg, request, synthetic_frame
 
 from cloud_tasknet import responder as responder_module
 from cloud_tasknet.admission import CLOSED, CallerShare, FairQueue, FloodLog
@@ -87,26 +87,11 @@ def test_a_flood_is_logged_once_per_interval_with_its_count(caplog):
 
 
 # -- over a router --------------------------------------------------------------------------------
-class GatedModel(FakeModel):
-    """FakeModel whose calls wait for ``gate``; ``entered`` is set once the first call waits."""
-
-    def __init__(self) -> None:
-        super().__init__(n=5, gate=threading.Event())
-        self.entered = threading.Event()
-
-    def propose(self, images):
-        self.entered.set()
-        return super().propose(images)
-
-
 @pytest.fixture
 def gated(open_session):
-    model = GatedModel()
     cfg = ResponderConfig(responder_id="fair0", workers=1, max_batch=4, queue_size=16, busy_retry_after_s=0.3)
-    responder = Responder(open_session(), model, cfg).start()
-    yield model, responder
-    model.gate.set()
-    responder.stop()
+    with gated_responder(open_session(), cfg) as model_and_responder:
+        yield model_and_responder
 
 
 def _outcome(replies):

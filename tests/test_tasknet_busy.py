@@ -8,39 +8,17 @@ import threading
 import numpy as np
 import pytest
 from conditions import wait_for as _wait_for
+from tasknet_fakes import GatedModel, gated_responder
 
 from cloud_tasknet.client import TaskNetClient, TaskNetError
-from cloud_tasknet.responder import Responder, ResponderConfig
-
-
-class GatedModel:
-    """Holds every model call until ``gate`` is set (``entered`` is set once the first call is
-    held); [3, 7] proposals per image."""
-
-    model_id = "gated"
-    model_version = "0"
-
-    def __init__(self) -> None:
-        self.gate = threading.Event()
-        self.entered = threading.Event()
-
-    def propose(self, images):
-        self.entered.set()
-        self.gate.wait(30)
-        p = np.zeros((3, 7), np.float32)
-        p[:, 2:4] = 0.1
-        p[:, 4] = [0.9, 0.5, 0.1]
-        return [p.copy() for _ in images]
+from cloud_tasknet.responder import ResponderConfig
 
 
 @pytest.fixture
 def gated(open_session):
-    model = GatedModel()
     cfg = ResponderConfig(responder_id="busy0", workers=1, max_batch=1, queue_size=1, busy_retry_after_s=0.2)
-    responder = Responder(open_session(), model, cfg).start()
-    yield model, responder
-    model.gate.set()
-    responder.stop()
+    with gated_responder(open_session(), cfg) as model_and_responder:
+        yield model_and_responder
 
 
 def _image(seed: int) -> np.ndarray:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from fleet.cli.config_flags import config_or_usage_error
@@ -33,44 +34,42 @@ def register(parser: argparse.ArgumentParser) -> None:
     from fleet.experiments.paper import ExperimentConfig
 
     verbs = parser.add_subparsers(dest="verb", metavar="VERB")
-    p = verbs.add_parser("run", help="run the experiments, write tables and plots")
-    add_config_flags(p, ExperimentConfig)
+    p = _verb(verbs, "run", "run the experiments, write tables and plots", ExperimentConfig, _run)
     p.add_argument("--quick", action="store_true", help="fewer frames, epochs and settings (same structure)")
-    p.add_argument("--json", action="store_true", help="print the results as one JSON document on stdout")
-    p.set_defaults(func=_run)
 
     from fleet.experiments.yardstick import YardstickConfig
 
-    p = verbs.add_parser("yardstick", help="every method vs the recalibrated TaskNet over the full curve, with intervals")
-    add_config_flags(p, YardstickConfig)
+    p = _verb(verbs, "yardstick", "every method vs the recalibrated TaskNet over the full curve, with intervals",
+              YardstickConfig, _yardstick)
     p.add_argument("--combine", nargs="+", default=None, metavar="RUN_DIR",
                    help="run nothing: combine finished runs on the same frames (later ones override a method) into --out")
-    p.add_argument("--json", action="store_true", help="print the results as one JSON document on stdout")
-    p.set_defaults(func=_yardstick)
 
     from fleet.experiments.selection import SelectionExperimentConfig
 
-    p = verbs.add_parser("selection", help="frames chosen by uncertainty vs twice as many random ones, added to a small pool")
-    add_config_flags(p, SelectionExperimentConfig)
+    p = _verb(verbs, "selection", "frames chosen by uncertainty vs twice as many random ones, added to a small pool",
+              SelectionExperimentConfig, _selection)
     p.add_argument("--quick", action="store_true", help="one environment and seed, small pool and test set (same structure)")
-    p.add_argument("--json", action="store_true", help="print the results as one JSON document on stdout")
-    p.set_defaults(func=_selection)
 
     # lazy: loads torch (only `fleet experiments` registers this)
     from fleet.experiments.anchored_prior import AnchoredPriorConfig
 
-    p = verbs.add_parser("anchored-prior", help="pre-train the anchored head on randomised buildings, score it on held-out ones")
-    add_config_flags(p, AnchoredPriorConfig)
+    p = _verb(verbs, "anchored-prior", "pre-train the anchored head on randomised buildings, score it on held-out ones",
+              AnchoredPriorConfig, _anchored_prior)
     p.add_argument("--out", default=None, help="also write the JSON document to this file")
-    p.add_argument("--json", action="store_true", help="print the results as one JSON document on stdout")
-    p.set_defaults(func=_anchored_prior)
 
     from fleet.experiments.image_branch_prior import ImageBranchPriorConfig
 
-    p = verbs.add_parser("image-branch-prior", help="pre-train the image branch on randomised buildings, write its weights")
-    add_config_flags(p, ImageBranchPriorConfig)
+    _verb(verbs, "image-branch-prior", "pre-train the image branch on randomised buildings, write its weights",
+          ImageBranchPriorConfig, _image_branch_prior)
+
+
+def _verb(verbs, name: str, help_text: str, config: type, func: Callable[[argparse.Namespace], int]) -> argparse.ArgumentParser:
+    """The verb ``name``: a flag per ``config`` field, ``--json``, and ``func`` to run it."""
+    p = verbs.add_parser(name, help=help_text)
+    add_config_flags(p, config)
     p.add_argument("--json", action="store_true", help="print the results as one JSON document on stdout")
-    p.set_defaults(func=_image_branch_prior)
+    p.set_defaults(func=func)
+    return p
 
 
 def _run(args: argparse.Namespace) -> int:

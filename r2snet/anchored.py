@@ -38,6 +38,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any, Self
 
 import numpy as np
 import torch
@@ -55,7 +56,7 @@ from r2snet.model import load_pretrained
 from r2snet.recalibration import Recalibration, carried_recalibration
 from r2snet.refine import Detections, R2SNetRefiner, RefineConfig
 
-__all__ = ["N_FEATURES", "DOOR_TARGETS", "AnchoredHead", "anchor_features", "anchored_logits", "AnchoredTrainConfig",
+__all__ = ["N_FEATURES", "DOOR_TARGETS", "ImageRows", "AnchoredHead", "anchor_features", "anchored_logits", "AnchoredTrainConfig",
            "AnchoredData", "door_keepers", "door_targets", "head_loss", "fit_standardisation", "train_head",
            "predict", "cross_validate", "build_anchored_data", "SETTINGS", "head_state", "head_from_state",
            "fit_anchored", "anchored_residual", "AnchoredRefiner"]
@@ -122,8 +123,31 @@ class AnchoredTrainConfig:
             raise ValueError(f"door_target must be one of {DOOR_TARGETS}, got {self.door_target!r}")
 
 
+class ImageRows:
+    """A dataclass of per-image rows: every field a tensor whose first axis is the image (or
+    None), or the list of samples; ``subset`` picks images in all of them alike, so a field
+    added later cannot be left out."""
+
+    proposals: torch.Tensor
+    samples: list
+
+    def __len__(self) -> int:
+        return int(self.proposals.shape[0])
+
+    def subset(self, idx: Sequence[int]) -> Self:
+        ix = torch.as_tensor(list(idx), dtype=torch.long)
+        picked = ix.tolist()
+
+        def pick(value: Any) -> Any:
+            if value is None:
+                return None
+            return [value[i] for i in picked] if isinstance(value, list) else value[ix]
+
+        return dataclasses.replace(self, **{f.name: pick(getattr(self, f.name)) for f in dataclasses.fields(self)})
+
+
 @dataclass
-class AnchoredData:
+class AnchoredData(ImageRows):
     """Per-image tensors for the head: x [N, k, F] (and mirrored x, or None), proposals
     [N, k, 7], valid [N, k], relabel targets [N, k] (0 bg, 1 closed, 2 open), samples (GT)."""
 
@@ -133,14 +157,6 @@ class AnchoredData:
     valid: torch.Tensor
     relabel: torch.Tensor
     samples: list = field(default_factory=list)
-
-    def __len__(self) -> int:
-        return int(self.x.shape[0])
-
-    def subset(self, idx: Sequence[int]) -> AnchoredData:
-        ix = torch.as_tensor(list(idx), dtype=torch.long)
-        return AnchoredData(self.x[ix], None if self.x_flip is None else self.x_flip[ix], self.proposals[ix],
-                            self.valid[ix], self.relabel[ix], [self.samples[i] for i in ix.tolist()])
 
 
 def door_keepers(data: AnchoredData) -> tuple[torch.Tensor, torch.Tensor]:

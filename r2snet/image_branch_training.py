@@ -40,7 +40,7 @@ import torch.nn.functional as F
 
 from perception_common.runtime.rng import restores_torch_rng
 from perception_common.yardstick import Scored
-from r2snet.anchored import AnchoredData, AnchoredHead, decode_anchored
+from r2snet.anchored import AnchoredData, AnchoredHead, ImageRows, decode_anchored
 from r2snet.anchored_decode import DECODINGS
 from r2snet.image_branch import CONTEXT, CROP_HW, ClassImageBranch, branch_meta, proposal_crops
 
@@ -91,7 +91,7 @@ class ImageBranchTrainConfig:
 
 
 @dataclass
-class BranchData:
+class BranchData(ImageRows):
     """Per image: crops [N, k, 3, Hc, Wc], meta [N, k, N_META], the anchored head's residual
     [N, k, 2], proposals [N, k, 7], valid [N, k], relabel [N, k] (0 bg, 1 closed, 2 open), samples."""
 
@@ -102,14 +102,6 @@ class BranchData:
     valid: torch.Tensor
     relabel: torch.Tensor
     samples: list = field(default_factory=list)
-
-    def __len__(self) -> int:
-        return int(self.proposals.shape[0])
-
-    def subset(self, idx: Sequence[int]) -> BranchData:
-        ix = torch.as_tensor(list(idx), dtype=torch.long)
-        return BranchData(self.crops[ix], self.meta[ix], self.head_residual[ix], self.proposals[ix], self.valid[ix],
-                          self.relabel[ix], [self.samples[i] for i in ix.tolist()])
 
 
 @torch.no_grad()

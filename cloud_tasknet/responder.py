@@ -51,6 +51,7 @@ from cloud_tasknet.admission import CLOSED, CallerShare, FairQueue, FloodLog
 from cloud_tasknet.inference import ProposalModel
 from perception_common.config import add_config_flags, check_types, config_from_args, require, require_valid, setting
 from perception_common.images import ImageError, ImageLimits, check_image, decode_image
+from perception_common.lifecycle import Service
 from perception_common.runtime import metrics
 from perception_common.runtime.malloc import release_free_memory, tune_malloc
 from perception_common.runtime.service_cli import add_service_flags, service_runtime
@@ -171,7 +172,7 @@ class ResponderStats:
                     "refused": dict(self.refused)}
 
 
-class Responder:
+class Responder(Service):
     """Serves one model on ``keys.tasknet_proposals(config.responder_id)`` over an open session.
 
     ``start()`` declares the queryable, starts the dispatchers, then the liveliness token;
@@ -229,12 +230,6 @@ class Responder:
         for t in self._threads:
             t.join(timeout=30)
         self._threads.clear()
-
-    def __enter__(self) -> Responder:
-        return self.start()
-
-    def __exit__(self, *exc: Any) -> None:
-        self.stop()
 
     # -- zenoh side ------------------------------------------------------------------------
     def _on_query(self, query: Any) -> None:

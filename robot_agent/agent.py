@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from cloud_tasknet.client import TaskNetClient
+from perception_common.lifecycle import Service
 from perception_common.transport import keys, wire
 from perception_common.transport.entities import undeclare_all
 from robot_agent.adapter_updater import AdapterUpdater
@@ -55,7 +56,7 @@ log = logging.getLogger("robot_agent.agent")
 DRIFT_REFERENCE = "drift_reference.json"  # beside the adapter cache: <cache_dir>/<robot>/
 
 
-class Agent:
+class Agent(Service):
     """One robot: builds its frame loop, adapter updater and report, and starts and stops them
     in order. ``frame_loop``, ``adapters``, ``report``, ``timeline``, ``drift`` and ``recorder``
     (None without ``record``) are public: the CLI and the tests read the counters, the slot and
@@ -106,12 +107,6 @@ class Agent:
         self.frame_loop.stop()
         if self.recorder is not None:
             self.recorder.stop()
-
-    def __enter__(self) -> Agent:
-        return self.start()
-
-    def __exit__(self, *exc: Any) -> None:
-        self.stop()
 
     def follow_job(self, job_id: int) -> None:
         """``run`` waits for this onboarding job's adapter (AdapterUpdater.follow_job)."""

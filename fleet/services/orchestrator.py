@@ -49,6 +49,7 @@ from fleet.services.upload_slots import SlotPolicy, UploadSlots
 from fleet.services.uploads import UploadRefused, UploadStore
 from perception_common.config import check_types, require, setting
 from perception_common.images import ImageLimits
+from perception_common.lifecycle import Service
 from perception_common.private_files import private_dir
 from perception_common.runtime import metrics
 from perception_common.runtime.signals import stop_on_signals
@@ -140,7 +141,7 @@ def _reply_err(query: Any, msg: Any) -> None:
 def _operation(query: Any) -> str:
     """fleet/robot/<robot>/adapter/fetch -> "adapter_fetch" (the metrics' operation label)."""
     return str(query.key_expr).split("/", 3)[-1].replace("/", "_")
-class Orchestrator:
+class Orchestrator(Service):
     def __init__(self, config: OrchestratorConfig, session: Any, store: Any | None = None):
         self.config = config
         self.session = session
@@ -202,12 +203,6 @@ class Orchestrator:
         self.signatures.close()
         if self._owns_store:
             self.store.close()
-
-    def __enter__(self) -> Orchestrator:
-        return self.start()
-
-    def __exit__(self, *exc: Any) -> None:
-        self.stop()
 
     # ------------------------------------------------------------------ publishing
     def publish_status(self, msg: wire.JobStatus) -> None:

@@ -53,7 +53,8 @@ def setting(default: Any = dataclasses.MISSING, help_text: str = "", *, factory:
     """A dataclass field with the help text of its flag (``factory`` for a mutable default;
     ``repeatable``: the flag may be given several times, its values joined with commas (a tuple
     field: collected); ``flag``: the flag's spelling when it is not ``--field-name``;
-    ``choices``: the values the flag accepts, each one for a tuple field)."""
+    ``choices``: the values allowed, each one for a tuple field: its flag's choices, and checked
+    by ``check_types``)."""
     metadata = {HELP: help_text, REPEATABLE: repeatable, FLAG: flag, CHOICES: choices}
     if factory is not dataclasses.MISSING:
         return dataclasses.field(default_factory=factory, metadata=metadata)
@@ -76,8 +77,10 @@ def _allowed_types(hint: Any) -> tuple[tuple[type, ...], bool]:
 
 
 def check_types(cfg: Any) -> None:
-    """Every field of the dataclass ``cfg`` holds a value of its annotated type, else ConfigError
-    naming the field: a file's ``workers = "3"`` fails at load, not at the first request."""
+    """Every field of the dataclass ``cfg`` holds a value of its annotated type, and one of its
+    ``choices`` where it declares them (each item, for a tuple), else ConfigError naming the
+    field: a file's ``workers = "3"`` fails at load, not at the first request, and a file's
+    value is held to the choices its flag is."""
     hints = typing.get_type_hints(type(cfg))
     for f in dataclasses.fields(cfg):
         value = getattr(cfg, f.name)
@@ -87,6 +90,11 @@ def check_types(cfg: Any) -> None:
         if isinstance(value, bool) and bool not in allowed or not isinstance(value, allowed):
             names = " or ".join(t.__name__ for t in allowed if t is not int or float not in allowed) + (" or None" if optional else "")
             raise ConfigError(f"{type(cfg).__name__}.{f.name} must be {names}, got {value!r}")
+        choices = f.metadata.get(CHOICES)
+        if choices and isinstance(value, tuple | list):
+            require(cfg, f.name, all(v in choices for v in value), f"must be among {', '.join(choices)}")
+        elif choices:
+            require(cfg, f.name, value in choices, f"must be one of {', '.join(choices)}")
 
 
 def require(cfg: Any, name: str, ok: bool, rule: str) -> None:

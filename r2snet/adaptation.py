@@ -100,7 +100,6 @@ class AdaptationConfig:
     def __post_init__(self) -> None:
         check_types(self)
         self.heads = tuple(self.heads)
-        require(self, "method", self.method in METHODS, f"must be one of {', '.join(METHODS)}")
         require(self, "holdout", 0.0 < self.holdout < 1.0, "must lie in (0, 1)")
         for name in ("k", "epochs", "proposal_batch", "n_boot"):
             require(self, name, getattr(self, name) >= 1, "must be >= 1")

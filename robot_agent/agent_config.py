@@ -99,7 +99,6 @@ class AgentConfig:
         require(self, "precision", self.precision in PRECISIONS, f"must be one of {', '.join(PRECISIONS)}")
         require(self, "refiner", self.refiner in REFINERS, f"must be one of {', '.join(REFINERS)}")
         require(self, "ros_domain", 0 <= self.ros_domain <= 232, "must lie in [0, 232] (ROS_DOMAIN_ID)")
-        require(self, "ros_distro", self.ros_distro in ROS_DISTROS, f"must be one of {', '.join(ROS_DISTROS)}")
         if self.ros_topic:
             require_valid(self, "ros_topic", check_topic)
         if self.ros_topic and self.credentials and self.robot_id:  # the router grants only these ROS keys

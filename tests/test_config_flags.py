@@ -26,6 +26,7 @@ from fleet.pipelines.r2snet_pretrain import PretrainConfig
 from fleet.services.orchestrator import OrchestratorConfig
 from fleet.services.worker import WorkerConfig
 from perception_common.config import (
+    CHOICES,
     ConfigError,
     add_config_flags,
     config_from_args,
@@ -161,6 +162,17 @@ def test_a_config_built_in_code_is_checked_the_same_way() -> None:
         ResponderConfig(queue_size=0)
     with pytest.raises(ConfigError, match="unknown ResponderConfig setting"):
         load_config(ResponderConfig, None, {"queue": 3})
+
+
+CHOICE_FIELDS = [(cls, f.name) for _, cls in COMMANDS for f in dataclasses.fields(cls) if f.metadata.get(CHOICES)]
+
+
+@pytest.mark.parametrize("cls, name", CHOICE_FIELDS, ids=[f"{c.__name__}.{n}" for c, n in CHOICE_FIELDS])
+def test_a_file_value_outside_a_fields_choices_is_refused(cls, name) -> None:
+    """The choices a field declares hold for a file's value as for its flag (check_types)."""
+    tuple_field = isinstance(getattr(cls(), name), tuple)
+    with pytest.raises(ConfigError, match=f"{cls.__name__}.{name} must be {'among' if tuple_field else 'one of'} "):
+        load_config(cls, None, {name: ["not-a-choice"] if tuple_field else "not-a-choice"})
 
 
 @dataclasses.dataclass

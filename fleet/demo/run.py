@@ -98,7 +98,6 @@ class DemoConfig:
             require(self, name, getattr(self, name) > 0, "must be > 0")
         require(self, "environments", all(isinstance(e, str) and e for e in self.environments), "must be a list of names or files")
         require_valid(self, "robot_prefix", lambda v: check_id(f"{v}1", "robot id"))
-        require(self, "select_strategy", self.select_strategy in STRATEGIES, f"must be one of {', '.join(STRATEGIES)}")
         require(self, "select_frames", self.select_frames <= self.record_frames, "must be at most record_frames")
         require(self, "select_frames", self.rounds == 1 or self.select_frames >= self.min_samples,
                 "must be at least min_samples (a later round uploads the selected frames only)")

@@ -75,7 +75,6 @@ class AnchoredPriorConfig:
     def __post_init__(self) -> None:
         check_types(self)
         self.targets = tuple(self.targets)
-        require(self, "targets", set(self.targets) <= set(DOOR_TARGETS), f"must be among {', '.join(DOOR_TARGETS)}")
         require(self, "val_buildings", 0 < self.val_buildings < self.n_buildings, f"must lie in 1..n_buildings-1 ({self.n_buildings - 1})")
         for name in ("frames_per_building", "epochs", "batch_size", "k", "n_boot"):
             require(self, name, getattr(self, name) >= 1, "must be >= 1")

@@ -52,7 +52,6 @@ class ExportConfig:
 
     def __post_init__(self) -> None:
         check_types(self)
-        require(self, "format", self.format in EXPORT_FORMATS, f"must be one of {', '.join(EXPORT_FORMATS)}")
         require(self, "out", bool(self.out), "must name a folder")
 
 

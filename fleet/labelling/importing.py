@@ -35,7 +35,6 @@ class ImportConfig:
 
     def __post_init__(self) -> None:
         check_types(self)
-        require(self, "format", self.format in IMPORT_FORMATS, f"must be one of {', '.join(IMPORT_FORMATS)}")
         require(self, "out", bool(self.out), "must name a folder")
 
 

@@ -60,7 +60,6 @@ class SelectionConfig:
     def __post_init__(self) -> None:
         check_types(self)
         require(self, "n", self.n >= 1, "must be >= 1")
-        require(self, "strategy", self.strategy in STRATEGIES, f"must be one of {', '.join(STRATEGIES)}")
         for name in ("tasknet_threshold", "adapter_threshold", "match_iou", "nms_iou"):
             require(self, name, 0.0 <= getattr(self, name) <= 1.0, "must lie in [0, 1]")
         require(self, "band", 0.0 < self.band <= 1.0, "must lie in (0, 1]")

@@ -104,7 +104,6 @@ class PretrainConfig:
             require(self, name, getattr(self, name) >= 1, "must be >= 1")
         require(self, "folds", self.folds >= 0, "must be >= 0")
         require(self, "segments", len(self.segments) != 1, "must name at least 2 segments (leave-one-out)")
-        require(self, "only", set(self.only) <= set(STAGES), f"must be among {', '.join(STAGES)}")
         require(self, "image_size", len(self.image_size) == 2 and min(self.image_size) >= 1, "must be (height, width)")
         require(self, "rescore_loss", self.rescore_loss in ("l1", "over"), "must be l1 or over")
         require(self, "suppress_rule", self.suppress_rule in ("paper", "cover"), "must be paper or cover")

@@ -22,7 +22,6 @@ well the head separates doors from background, whatever their class.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from types import SimpleNamespace
 
@@ -30,9 +29,8 @@ import numpy as np
 import torch
 
 from cloud_tasknet.inference import ProposalModel
-from fleet.sim.dataset import render_samples
-from fleet.sim.randomise import random_environment
-from perception_common.config import check_types, require, setting
+from fleet.experiments.buildings import BuildingsConfig, Log, render_buildings
+from perception_common.config import require, setting
 from perception_common.yardstick import Scored, bootstrap_weights, interval, paired_difference
 from r2snet.anchored import (
     DOOR_TARGETS,
@@ -49,34 +47,28 @@ from r2snet.anchored import (
 )
 from r2snet.evaluation import TP_GRID
 from r2snet.model import load_pretrained
-from r2snet.training import build_data, compute_features
+from r2snet.training import compute_features
 
 __all__ = ["AnchoredPriorConfig", "build_buildings", "train_prior", "run_anchored_prior"]
 
-Log = Callable[[str], None]
-
 
 @dataclass
-class AnchoredPriorConfig:
+class AnchoredPriorConfig(BuildingsConfig):
     n_buildings: int = setting(160, "domain-randomised buildings rendered")
-    frames_per_building: int = setting(16, "frames rendered per building")
     val_buildings: int = setting(30, "buildings held out for scoring, the last ones: held out by building, not by frame")
     epochs: int = setting(6, "training epochs of the anchored head")
     lr: float = setting(1e-3, "learning rate")
     weight_decay: float = setting(0.01, "weight decay")
     batch_size: int = setting(16, "images per training batch")
     targets: tuple[str, ...] = setting(("binary", "soft", "iou", "keeper"), "door targets compared (r2snet.anchored.door_targets)", choices=DOOR_TARGETS)
-    k: int = setting(30, "TaskNet proposals per image")
-    seed: int = setting(0, "rendering, training and bootstrap seed")
     n_boot: int = setting(1000, "bootstrap resamples of the held-out frames (the intervals)")
-    tasknet: str = setting("weights/tasknet_general.safetensors", "TaskNet weights")
     pretrained: str | None = setting(None, "pre-trained R2SNet weights (none: weights/r2snet_pretrained.safetensors)")
 
     def __post_init__(self) -> None:
-        check_types(self)
+        super().__post_init__()
         self.targets = tuple(self.targets)
         require(self, "val_buildings", 0 < self.val_buildings < self.n_buildings, f"must lie in 1..n_buildings-1 ({self.n_buildings - 1})")
-        for name in ("frames_per_building", "epochs", "batch_size", "k", "n_boot"):
+        for name in ("epochs", "batch_size", "n_boot"):
             require(self, name, getattr(self, name) >= 1, "must be >= 1")
 
 
@@ -86,17 +78,12 @@ def build_buildings(cfg: AnchoredPriorConfig, tasknet, pretrained, log: Log = pr
 
     parts, building = [], []
     for a in range(0, cfg.n_buildings, 10):  # ten buildings at a time bound the memory of the images
-        samples = []
-        for b in range(a, min(cfg.n_buildings, a + 10)):
-            frames = render_samples(random_environment(b), cfg.frames_per_building, cfg.seed)
-            samples += frames
-            building += [b] * len(frames)
-        props = tasknet.propose_topk([s.image for s in samples], cfg.k)
-        data = build_data(samples, props, cfg.k, pretrained.config)
+        data, of_frame = render_buildings(cfg, range(a, min(cfg.n_buildings, a + 10)), tasknet, pretrained.config)
+        building += of_frame
         feats = compute_features(pretrained.bfnet, data.images)
         feats_flip = compute_features(pretrained.bfnet, data.images, flip=True)
         parts.append(build_anchored_data(pretrained, data, feats, feats_flip))
-        log(f"  buildings {a}..{min(cfg.n_buildings, a + 10) - 1}: {len(samples)} frames")
+        log(f"  buildings {a}..{min(cfg.n_buildings, a + 10) - 1}: {len(of_frame)} frames")
     cat = lambda name: torch.cat([getattr(p, name) for p in parts])  # noqa: E731
     return (AnchoredData(cat("x"), cat("x_flip"), cat("proposals"), cat("valid"), cat("relabel"),
                          [s for p in parts for s in p.samples]), np.asarray(building))

@@ -17,42 +17,32 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
 
 from cloud_tasknet.inference import ProposalModel
-from fleet.sim.dataset import render_samples
-from fleet.sim.randomise import random_environment
-from perception_common.config import check_types, require, setting
+from fleet.experiments.buildings import BuildingsConfig, Log, render_buildings
+from perception_common.config import require, setting
 from r2snet.image_branch import CONTEXT, CROP_HW, branch_meta, branch_state, proposal_crops
 from r2snet.image_branch_training import ImageBranchTrainConfig, train_rows
 from r2snet.model import load_pretrained
-from r2snet.training import build_data, normalise
+from r2snet.training import normalise
 
 __all__ = ["ImageBranchPriorConfig", "door_rows", "run_image_branch_prior"]
 
-Log = Callable[[str], None]
-
 
 @dataclass
-class ImageBranchPriorConfig:
-    n_buildings: int = setting(150, "domain-randomised buildings rendered")
-    frames_per_building: int = setting(16, "frames rendered per building")
+class ImageBranchPriorConfig(BuildingsConfig):
     val_every: int = setting(10, "every val_every-th building (numbers val_every-1, 2*val_every-1, ...) is held out for the class accuracy")
     epochs: int = setting(8, "training epochs")
-    k: int = setting(30, "TaskNet proposals per image")
-    seed: int = setting(0, "rendering and training seed")
-    tasknet: str = setting("weights/tasknet_general.safetensors", "TaskNet weights")
     out: str = setting("weights/image_branch_prior.safetensors", "where the branch's weights are written")
 
     def __post_init__(self) -> None:
-        check_types(self)
+        super().__post_init__()
         require(self, "val_every", 2 <= self.val_every <= self.n_buildings, f"must lie in 2..n_buildings ({self.n_buildings})")
-        for name in ("frames_per_building", "epochs", "k"):
-            require(self, name, getattr(self, name) >= 1, "must be >= 1")
+        require(self, "epochs", self.epochs >= 1, "must be >= 1")
 
 
 def door_rows(cfg: ImageBranchPriorConfig, tasknet, log: Log = print) -> dict[str, torch.Tensor]:
@@ -62,8 +52,7 @@ def door_rows(cfg: ImageBranchPriorConfig, tasknet, log: Log = print) -> dict[st
     image_size = load_pretrained(None).config
     rows: dict[str, list] = {k: [] for k in ("crops", "meta", "ratio", "target", "building")}
     for b in range(cfg.n_buildings):
-        samples = render_samples(random_environment(b), cfg.frames_per_building, cfg.seed)
-        data = build_data(samples, tasknet.propose_topk([s.image for s in samples], cfg.k), cfg.k, image_size)
+        data, _ = render_buildings(cfg, [b], tasknet, image_size)
         on_door = data.valid & (data.relabel > 0)
         p = data.proposals[on_door]
         rows["crops"].append(proposal_crops(normalise(data.images), data.proposals, CROP_HW, CONTEXT)[on_door].half())

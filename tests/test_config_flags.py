@@ -26,6 +26,7 @@ from fleet.pipelines.r2snet_pretrain import PretrainConfig
 from fleet.services.orchestrator import OrchestratorConfig
 from fleet.services.worker import WorkerConfig
 from perception_common.config import (
+    CHOICES,
     ConfigError,
     add_config_flags,
     config_from_args,
@@ -163,6 +164,17 @@ def test_a_config_built_in_code_is_checked_the_same_way() -> None:
         load_config(ResponderConfig, None, {"queue": 3})
 
 
+CHOICE_FIELDS = [(cls, f.name) for _, cls in COMMANDS for f in dataclasses.fields(cls) if f.metadata.get(CHOICES)]
+
+
+@pytest.mark.parametrize("cls, name", CHOICE_FIELDS, ids=[f"{c.__name__}.{n}" for c, n in CHOICE_FIELDS])
+def test_a_file_value_outside_a_fields_choices_is_refused(cls, name) -> None:
+    """The choices a field declares hold for a file's value as for its flag (check_types)."""
+    tuple_field = isinstance(getattr(cls(), name), tuple)
+    with pytest.raises(ConfigError, match=f"{cls.__name__}.{name} must be {'among' if tuple_field else 'one of'} "):
+        load_config(cls, None, {name: ["not-a-choice"] if tuple_field else "not-a-choice"})
+
+
 @dataclasses.dataclass
 class _Endpoints:
     router: str | None = setting(None, "endpoints", repeatable=True)
@@ -194,18 +206,3 @@ def test_the_shipped_config_files_load() -> None:
     """configs/ (README: `fleet r2snet pretrain --config configs/r2snet_pretrain.json`)."""
     root = Path(__file__).resolve().parents[1] / "configs"
     assert load_config(PretrainConfig, root / "r2snet_pretrain.json").image_size == (120, 160)
-
-
-
-@pytest.mark.parametrize("words, cls", COMMANDS, ids=COMMAND_IDS)
-def test_a_value_outside_a_fields_choices_is_refused_at_load(words, cls, tmp_path) -> None:
-    """A file (or code) that sets a field declared with ``choices`` to another value fails at load,
-    naming the field, as the flag would; the defaults are among the choices."""
-    for f in dataclasses.fields(cls):
-        if not f.metadata.get("choices"):
-            continue
-        bad = ["not-a-choice"] if str(f.type).startswith("tuple") else "not-a-choice"  # annotations are strings here
-        conf = tmp_path / f"{f.name}.json"
-        conf.write_text(json.dumps({f.name: bad}))
-        with pytest.raises(ConfigError, match=f"{cls.__name__}.{f.name} must be"):
-            load_config(cls, conf)

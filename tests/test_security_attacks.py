@@ -225,8 +225,8 @@ def test_compromised_router_cannot_install_a_foreign_adapter(secure_fleet, secur
             current["version"] = v
             n = len(agent.adapters.fetch_errors)
             rogue.put(keys.adapter_champion("victim"), wire.encode(_rogue_adapter("victim", v, data, offers[v])[1]))
-            assert _wait(lambda n=n: len(agent.adapters.fetch_errors) > n), f"v{v}: the agent never finished the fetch"
-            assert "signature" in agent.adapters.fetch_errors[-1]
+            assert _wait(lambda n=n: any("signature" in e for e in agent.adapters.fetch_errors[n:])), \
+                f"v{v}: no signature refusal: {agent.adapters.fetch_errors[n:]}"
         # a genuine fleet signature (a leaked worker key) for a version the registry does not list
 
         store = open_store(f"sqlite:///{tmp_path / 'registry.db'}", str(tmp_path / "art"))
@@ -238,8 +238,9 @@ def test_compromised_router_cannot_install_a_foreign_adapter(secure_fleet, secur
             offers[4] = sign_adapter(fleet_signer.key, "victim", 4, sha)
             n = len(agent.adapters.fetch_errors)
             rogue.put(keys.adapter_champion("victim"), wire.encode(_rogue_adapter("victim", 4, data, offers[4])[1]))
-            assert _wait(lambda: len(agent.adapters.fetch_errors) > n)
-            assert "not_listed" in agent.adapters.fetch_errors[-1]
+            # wait for this refusal itself: an earlier version's (or the start's catch-up fetch's)
+            # "signature" refusal may still land after n was read
+            assert _wait(lambda: any("not_listed" in e for e in agent.adapters.fetch_errors[n:])), agent.adapters.fetch_errors[n:]
         finally:
             store.close()
         assert loads == [] and agent.adapters.slot.version is None and agent.adapters.cache.load() is None

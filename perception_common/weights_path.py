@@ -19,7 +19,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["ENV_DIR", "DEFAULT_FOLDER", "BUNDLED_DIR", "SOURCE_TREE_DIR", "weights_dirs", "resolve_weights"]
+__all__ = ["ENV_DIR", "DEFAULT_FOLDER", "BUNDLED_DIR", "SOURCE_TREE_DIR", "weights_dirs", "resolve_weights", "default_pretrained_path"]
 
 ENV_DIR = "FLEET_WEIGHTS_DIR"
 DEFAULT_FOLDER = "weights"
@@ -43,3 +43,10 @@ def resolve_weights(path: str | Path) -> Path:
         if candidate.is_file():
             return candidate
     return p
+
+
+def default_pretrained_path() -> Path:
+    """weights/r2snet_pretrained.safetensors, found as the module docstring says (checkout,
+    $FLEET_WEIGHTS_DIR or the installed wheel); env R2SNET_PRETRAINED overrides."""
+    env = os.environ.get("R2SNET_PRETRAINED")
+    return Path(env) if env else resolve_weights("weights/r2snet_pretrained.safetensors")

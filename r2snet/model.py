@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import copy
 import json
-import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -40,7 +39,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
 
-from perception_common.weights_path import resolve_weights
+from perception_common.weights_path import default_pretrained_path
 from r2snet.preprocess import IMAGENET_MEAN, IMAGENET_STD, preprocess_array
 
 __all__ = ["GRID", "NUM_LABELS", "NUM_BINS", "PROPOSAL_DIM", "IF_CHANNELS", "R2SNetConfig", "BasicBlock", "stage",
@@ -420,13 +419,6 @@ def load_weights(path: str | Path, config: R2SNetConfig | None = None) -> R2SNet
 
 # ------------------------------------------------------------------------------- adapters
 ADAPTER_PREFIX = "adapter."  # non-weight entries of an adapter state dict (e.g. adapter.k)
-
-
-def default_pretrained_path() -> Path:
-    """weights/r2snet_pretrained.safetensors, found as perception_common/weights_path.py says
-    (checkout, $FLEET_WEIGHTS_DIR or the installed wheel); env R2SNET_PRETRAINED overrides."""
-    env = os.environ.get("R2SNET_PRETRAINED")
-    return Path(env) if env else resolve_weights("weights/r2snet_pretrained.safetensors")
 
 
 def load_pretrained(pretrained: R2SNet | str | Path | None = None):

@@ -140,6 +140,16 @@ def _write_atomic(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
+# Settings tensors no graph reads: an anchored adapter's threshold, NMS IoU and decoding apply after
+# the graph (numpy, r2snet/anchored_decode.py), and the recalibration is the robot's other
+# detector. Every robot's differ, so a key holding them would never match another adapter's.
+_AFTER_THE_GRAPH = ("anchored.threshold", "anchored.nms_iou", "anchored.decoding")
+
+
+def _baked_in(name: str) -> bool:
+    return name not in _AFTER_THE_GRAPH and not name.startswith("recalibration.")
+
+
 class ExportTemplates:
     """Exported graphs by architecture, for adapters that differ from one exported before only in
     their weights.
@@ -161,9 +171,10 @@ class ExportTemplates:
     def key(kind: str, state: dict, graph) -> tuple:
         """What a graph's structure depends on: the kind, every module tensor's name, shape and
         dtype, and the adapter's settings tensors (int64 / float64: k, channels, crop size,
-        context), which the trace bakes in as constants."""
+        context), which the trace bakes in as constants; not those applied after the graph
+        (threshold, NMS IoU, decoding, the recalibration), which differ from robot to robot."""
         settings = tuple(sorted((k, tuple(v.reshape(-1).tolist())) for k, v in state.items()
-                                if str(v.dtype) in ("torch.int64", "torch.float64")))
+                                if str(v.dtype) in ("torch.int64", "torch.float64") and _baked_in(k)))
         shapes = tuple((k, tuple(v.shape), str(v.dtype)) for k, v in graph.state_dict().items())
         return kind, settings, shapes
 

@@ -16,12 +16,14 @@ from r2snet.adapters import state_from_bytes
 from r2snet.anchored import AnchoredHead, head_state
 from r2snet.export import TOLERANCE, ExportTemplates, _graphs, example_proposals, export_adapter
 from r2snet.image_branch import ClassImageBranch, branch_state
+from r2snet.recalibration import Recalibration
 
 
-def _adapter(seed: int, context: float = 1.3) -> bytes:
+def _adapter(seed: int, context: float = 1.3, threshold: float = 0.2, recalibration: Recalibration | None = None) -> bytes:
     """An anchored adapter with its image branch, every weight random (nothing zero, as trained)."""
     torch.manual_seed(seed)
-    state = {**head_state(AnchoredHead(), 30, 0.2, 0.5), **branch_state(ClassImageBranch(context=context))}
+    state = {**head_state(AnchoredHead(), 30, threshold, 0.5), **branch_state(ClassImageBranch(context=context)),
+             **{k: v for k, v in (recalibration.to_state() if recalibration else {}).items() if k.startswith("recalibration.")}}
     for v in state.values():
         if v.dtype == torch.float32:
             v.add_(torch.randn_like(v) * 0.3)
@@ -47,6 +49,9 @@ def test_the_key_tells_architectures_apart():
         return ExportTemplates.key(kind, state, graph)
 
     assert key(_adapter(0)) == key(_adapter(1))  # the weights alone differ
+    # nor does what applies after the graph, which differs from robot to robot
+    assert key(_adapter(0, threshold=0.2, recalibration=Recalibration(0.6, 0.0, 30, 0.5))) == \
+        key(_adapter(1, threshold=0.35, recalibration=Recalibration(0.7, -0.5, 30, 0.5)))
     assert key(_adapter(0)) != key(_adapter(0, context=1.5))  # a setting the trace bakes in
     torch.manual_seed(0)
     no_branch = save(head_state(AnchoredHead(), 30, 0.2, 0.5))

@@ -53,7 +53,7 @@ from perception_common.runtime import child_processes
 from perception_common.transport.keys import check_id
 from perception_common.transport.zenoh_config import free_loopback_port, open_client
 from perception_common.upload_caps import DEFAULT_MAX_UPLOAD_SAMPLES
-from perception_common.weights_path import resolve_weights
+from perception_common.weights_path import default_pretrained_path, resolve_weights
 
 __all__ = ["DemoConfig", "demo_credentials", "DETECTORS", "FIGURES", "robot_result", "print_table",
            "run_demo"]
@@ -63,7 +63,13 @@ __all__ = ["DemoConfig", "demo_credentials", "DETECTORS", "FIGURES", "robot_resu
 class DemoConfig:
     robots: int = setting(4, "simulated robots, each a `fleet agent` process")
     environments: list = setting(factory=list, help_text="environment names or JSON files, one per robot, cycled ([]: the target environments)")
-    onboard_samples: int = setting(300, "labelled frames each robot uploads (75 % train, 25 % held out for the gate)")
+    # 175 at 0.43: the gate judges 75 held-out frames, as 300 at the adaptation's 0.25 did, and the
+    # adapter trains on a pool of 100, the size the yardstick measured to keep the full pool's
+    # TP@BFD gain (docs/results.md, the image branch from randomised buildings): each job about
+    # half the CPU of a pool of 225
+    onboard_samples: int = setting(175, "labelled frames each robot uploads (holdout of them held out for the gate, the rest its pool)")
+    holdout: float = setting(0.43, "share of each upload held out for the gate (the jobs' AdaptationConfig.holdout, "
+                                   "unless adaptation sets it); the rest is the pool the adapter trains on")
     eval_frames: int = setting(40, "unseen frames each robot evaluates with its final adapter")
     tasknet_weights: str = setting("weights/tasknet_general.safetensors", "TaskNet safetensors the responder serves ('random:SEED' = untrained)")
     r2snet_weights: str = setting("", 'pre-trained R2SNet; "" = weights/r2snet_pretrained.safetensors ($R2SNET_PRETRAINED)')
@@ -79,6 +85,10 @@ class DemoConfig:
     # 0.2: a waiting frame costs ~40 ms of CPU (render, JPEG, TaskNet) and is never evaluated;
     # at 0.5 fps four robots took ~4 % of the two cores from the workers
     waiting_fps: float = setting(0.2, "camera pace of a robot waiting for its adapter (CPU left to the worker)")
+    # 0: the demo shows no drift signal, and the reference's TaskNet queries (one per onboarding
+    # frame, ~20 ms of the responder's CPU each) came when the first jobs ask for their proposals
+    drift_pool_frames: int = setting(0, "onboarding frames each robot asks the TaskNet for, as its drift reference "
+                                        "(fleet agent --drift-pool-frames; 0: no drift signal)")
     report: bool = setting(True, "write the HTML report under <out_dir>/report")
     robot_prefix: str = setting("robot", "robot ids are <robot_prefix>1, <robot_prefix>2, ...")
     secure: bool = setting(True, "mutual TLS + access control + signed adapters (--no-secure: plain TCP, for debugging)")
@@ -92,10 +102,11 @@ class DemoConfig:
         for name in ("robots", "onboard_samples", "workers", "worker_torch_threads", "min_samples", "k", "rounds",
                      "record_frames", "select_frames"):
             require(self, name, getattr(self, name) >= 1, "must be >= 1")
-        for name in ("eval_frames", "examples"):
+        for name in ("eval_frames", "examples", "drift_pool_frames"):
             require(self, name, getattr(self, name) >= 0, "must be >= 0")
         for name in ("timeout_s", "waiting_fps"):
             require(self, name, getattr(self, name) > 0, "must be > 0")
+        require(self, "holdout", 0.0 < self.holdout < 1.0, "must lie in (0, 1)")
         require(self, "environments", all(isinstance(e, str) and e for e in self.environments), "must be a list of names or files")
         require_valid(self, "robot_prefix", lambda v: check_id(f"{v}1", "robot id"))
         require(self, "select_strategy", self.select_strategy in STRATEGIES, f"must be one of {', '.join(STRATEGIES)}")
@@ -233,8 +244,7 @@ def _check_inputs(config: DemoConfig) -> tuple[list[str], Path]:
     if not weights.startswith("random") and not resolve_weights(weights).is_file():
         raise _BadConfig(f"TaskNet weights not found: {weights} (train them with `fleet tasknet train`, "
                          f"or pass --tasknet-weights)")
-    from r2snet.model import default_pretrained_path
-
+    # found, not loaded: the demo process itself never imports torch (~3 CPU-s, tests/test_demo_config.py)
     r2s = Path(config.r2snet_weights) if config.r2snet_weights else default_pretrained_path()
     if not r2s.is_file():
         raise _BadConfig(f"pre-trained R2SNet not found: {r2s} (run `fleet r2snet pretrain`, or pass --r2snet-weights)")
@@ -359,8 +369,7 @@ def _start_services(plan: _Plan, sup: Supervisor) -> set[str]:
                  "--min-samples", str(config.min_samples), *plan.cred("orchestrator")]
     if config.onboard_samples > DEFAULT_MAX_UPLOAD_SAMPLES:  # the demo's own robots: let their uploads in
         orch_args += ["--max-upload-samples", str(config.onboard_samples)]
-    if config.adaptation:
-        orch_args += ["--adaptation", json.dumps(config.adaptation)]
+    orch_args += ["--adaptation", json.dumps({"holdout": config.holdout, **config.adaptation})]
     sup.start("orchestrator", orch_args)
     for w in range(config.workers):
         sup.start(f"worker{w + 1}", ["worker", *plan.common, *plan.store_args, "--worker-id", f"worker{w + 1}",
@@ -386,7 +395,7 @@ def _evaluating(plan: _Plan, i: int, onboard: str) -> list[str]:
     config = plan.config
     return ["--seed", str(_eval_seed(i)), "--onboard", onboard, "--frames", str(config.eval_frames),
             "--wait-champion-s", str(config.timeout_s), "--waiting-fps", str(config.waiting_fps),
-            "--examples", str(config.examples)]
+            "--examples", str(config.examples), "--drift-pool-frames", str(config.drift_pool_frames)]
 
 
 def _start_robots(plan: _Plan, sup: Supervisor) -> dict:

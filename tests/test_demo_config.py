@@ -1,0 +1,64 @@
+"""What `fleet demo` asks of its processes (fleet/demo/run.py), without starting them: the
+onboarding split the jobs adapt and are gated on, the agents' flags, and a demo process that
+never imports torch."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from fleet.demo.run import DemoConfig, _evaluating, _Plan, _start_services
+from perception_common.config import load_config
+from perception_common.runtime import child_processes
+from r2snet.adaptation import AdaptationConfig, split_indices
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class _RecordingSupervisor:
+    """Records what would be started (a unit-test stand-in for fleet.services.supervisor.Supervisor)."""
+
+    def __init__(self) -> None:
+        self.started: dict[str, list[str]] = {}
+
+    def start(self, name: str, args: list[str], **_kw) -> None:
+        self.started[name] = list(args)
+
+
+def _plan(config: DemoConfig, tmp_path: Path) -> _Plan:
+    return _Plan(config, True, 0.0, tmp_path / "r2s.safetensors", tmp_path, [("robot1", "e1_dark_corridor")],
+                 "tcp/127.0.0.1:7447", {})
+
+
+def _job_adaptation(config: DemoConfig, tmp_path: Path) -> AdaptationConfig:
+    """The AdaptationConfig a job of this demo runs with (the orchestrator's --adaptation)."""
+    sup = _RecordingSupervisor()
+    _start_services(_plan(config, tmp_path), sup)
+    args = sup.started["orchestrator"]
+    return load_config(AdaptationConfig, None, json.loads(args[args.index("--adaptation") + 1]))
+
+
+def test_the_gate_judges_75_held_out_frames_and_the_pool_is_100(tmp_path):
+    config = DemoConfig()
+    cfg = _job_adaptation(config, tmp_path)
+    train, test = split_indices(config.onboard_samples, cfg.holdout, cfg.split_seed)
+    assert (len(train), len(test)) == (100, 75)
+
+
+def test_an_adaptation_override_of_the_holdout_wins(tmp_path):
+    cfg = _job_adaptation(DemoConfig(adaptation={"holdout": 0.25, "epochs": 3}), tmp_path)
+    assert cfg.holdout == 0.25 and cfg.epochs == 3
+
+
+def test_the_agents_drift_reference_follows_the_config(tmp_path):
+    for frames in (0, 50):
+        flags = _evaluating(_plan(DemoConfig(drift_pool_frames=frames), tmp_path), 0, "sim:175")
+        assert flags[flags.index("--drift-pool-frames") + 1] == str(frames)
+
+
+def test_checking_the_inputs_imports_no_torch():
+    code = ("import sys; from fleet.demo.run import DemoConfig, _check_inputs; _check_inputs(DemoConfig()); "
+            "print('torch' in sys.modules)")
+    out = child_processes.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "False"

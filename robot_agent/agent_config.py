@@ -45,6 +45,7 @@ class AgentConfig:
     onboard: str | None = setting(None, 'upload these samples first: a COCO/VOC/YOLO folder, or "sim:N"')
     onboard_seed: int = setting(0, 'seed of "sim:N" onboarding samples')
     onboard_convert: bool = setting(True, "convert VOC/YOLO to COCO here (False: the orchestrator does)")
+    orchestrator_wait_s: float = setting(30.0, "with --onboard: wait this long for an orchestrator on the network, then give up")
     wait_champion_s: float = setting(0.0, "> 0: wait up to this long for the onboarding job's new adapter (or its end), then count `frames`")
     waiting_fps: float | None = setting(2.0, "pace while waiting for the adapter (leaves CPU to the worker)")
     report: str | None = setting(None, "write summary() as JSON here at exit")
@@ -85,7 +86,8 @@ class AgentConfig:
         for name in ("tasknet_threshold", "r2snet_threshold", "nms_iou"):
             require(self, name, 0.0 <= getattr(self, name) <= 1.0, "must lie in [0, 1]")
         require(self, "tasknet_timeout_s", self.tasknet_timeout_s > 0, "must be > 0")
-        require(self, "champion_resolve_s", self.champion_resolve_s > 0, "must be > 0")
+        for name in ("champion_resolve_s", "orchestrator_wait_s"):
+            require(self, name, getattr(self, name) > 0, "must be > 0")
         require(self, "tasknet_deadline_s", self.tasknet_deadline_s is None or self.tasknet_deadline_s > 0, "must be > 0 or none")
         for name in ("tasknet_startup_wait_s", "tasknet_discovery_wait_s", "wait_champion_s",
                      "connect_timeout_ms", "examples", "onboard_seed"):

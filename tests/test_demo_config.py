@@ -56,6 +56,11 @@ def test_the_agents_drift_reference_follows_the_config(tmp_path):
         assert flags[flags.index("--drift-pool-frames") + 1] == str(frames)
 
 
+def test_robots_started_with_the_services_wait_for_the_orchestrator_as_long_as_the_demo(tmp_path):
+    flags = _evaluating(_plan(DemoConfig(timeout_s=321.0), tmp_path), 0, "sim:175")
+    assert float(flags[flags.index("--orchestrator-wait-s") + 1]) == 321.0
+
+
 def test_checking_the_inputs_imports_no_torch():
     code = ("import sys; from fleet.demo.run import DemoConfig, _check_inputs; _check_inputs(DemoConfig()); "
             "print('torch' in sys.modules)")

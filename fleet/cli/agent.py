@@ -177,7 +177,7 @@ def _run_agent(args: argparse.Namespace) -> int:
             agent.start()
             try:
                 if onboard is not None:
-                    if not wait_for_orchestrator(session, 30.0):
+                    if not wait_for_orchestrator(session, config.orchestrator_wait_s):
                         print("error: no orchestrator on the network (fleet/presence/orchestrator); cannot onboard", file=sys.stderr)
                         return 1
                     client = OnboardingClient(session, config.robot_id)

@@ -395,7 +395,8 @@ def _evaluating(plan: _Plan, i: int, onboard: str) -> list[str]:
     config = plan.config
     return ["--seed", str(_eval_seed(i)), "--onboard", onboard, "--frames", str(config.eval_frames),
             "--wait-champion-s", str(config.timeout_s), "--waiting-fps", str(config.waiting_fps),
-            "--examples", str(config.examples), "--drift-pool-frames", str(config.drift_pool_frames)]
+            "--examples", str(config.examples), "--drift-pool-frames", str(config.drift_pool_frames),
+            "--orchestrator-wait-s", str(config.timeout_s)]  # started with the services (_run_fleet)
 
 
 def _start_robots(plan: _Plan, sup: Supervisor) -> dict:
@@ -474,11 +475,13 @@ def _run_fleet(plan: _Plan, watch: _JobWatch, phases: dict, rounds: list[dict]) 
         with open_client(plan.router, credentials=plan.creds.get("demo")) as session:
             sub = session.declare_subscriber("fleet/robot/*/job/status", watch.on_status)
             infra = _start_services(plan, sup)
+            # the robots at once: they render their onboarding frames while the services import
+            # torch, and each waits for the orchestrator before it uploads (--orchestrator-wait-s)
+            agents = _start_robots(plan, sup)
             _wait_presence(session, keys.TASKNET_PRESENCE_PATTERN, 120, sup, infra)
             _wait_presence(session, keys.ORCHESTRATOR_PRESENCE, 60, sup, infra)
             phases["infra_up_s"] = round(plan.elapsed(), 2)
             plan.log(f"TaskNet responder, orchestrator and {plan.config.workers} worker(s) up")
-            agents = _start_robots(plan, sup)
             timed_out = _wait_for_robots(plan, sup, agents, infra)
             rounds.append({"round": 1, "jobs": dict(watch.jobs)})
             for round_no in range(2, plan.config.rounds + 1):

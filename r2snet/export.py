@@ -160,12 +160,22 @@ class ExportTemplates:
     traced unoptimised (every module tensor stays an initializer under its own name) and kept;
     a later one gets a copy of that graph with its tensors put in; each file is then optimised
     as torch.onnx would (``_optimised``). The check against torch at ``check_k`` still decides:
-    a copy that does not reproduce its torch model is exported afresh."""
+    a copy that does not reproduce its torch model is exported afresh.
 
-    def __init__(self, max_entries: int = 4):
+    ``folder``: templates are also kept there, one file each, so the other processes using the
+    folder (a machine's workers) reuse a graph one of them traced."""
+
+    def __init__(self, max_entries: int = 4, folder: str | Path | None = None):
         self.max_entries = max_entries
         self._graphs: dict[tuple, bytes] = {}  # architecture -> serialised ModelProto, no metadata
         self.reused = 0  # exports that came from a template (tests, reports)
+        self.folder = Path(folder) if folder else None
+
+    def _file(self, key: tuple) -> Path:
+        import torch
+
+        digest = hashlib.sha256(repr((torch.__version__, key)).encode()).hexdigest()[:32]
+        return self.folder / f"template-{digest}.onnx"  # type: ignore[operator]
 
     @staticmethod
     def key(kind: str, state: dict, graph) -> tuple:
@@ -183,15 +193,26 @@ class ExportTemplates:
         import onnx
 
         blob = self._graphs.get(key)
-        return None if blob is None else onnx.ModelProto.FromString(blob)
+        if blob is not None:
+            return onnx.ModelProto.FromString(blob)
+        if self.folder is None:
+            return None
+        try:
+            return onnx.ModelProto.FromString(self._file(key).read_bytes())
+        except Exception:  # none there, or a damaged file: traced afresh, and put back
+            return None
 
     def put(self, key: tuple, model) -> None:
         if key not in self._graphs and len(self._graphs) >= self.max_entries:
             self._graphs.pop(next(iter(self._graphs)))
         self._graphs[key] = model.SerializeToString()
+        if self.folder is not None:
+            _write_atomic(self._file(key), self._graphs[key])
 
     def drop(self, key: tuple) -> None:
         self._graphs.pop(key, None)
+        if self.folder is not None:
+            self._file(key).unlink(missing_ok=True)
 
 
 def _trace(graph, image, outputs: tuple[str, ...], tmp: Path):

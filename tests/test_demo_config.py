@@ -67,3 +67,10 @@ def test_checking_the_inputs_imports_no_torch():
     out = child_processes.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip() == "False"
+
+
+def test_the_workers_share_one_folder_of_onnx_templates(tmp_path):
+    sup = _RecordingSupervisor()
+    _start_services(_plan(DemoConfig(workers=2), tmp_path), sup)
+    folders = {a[a.index("--onnx-templates") + 1] for name, a in sup.started.items() if name.startswith("worker")}
+    assert folders == {str(tmp_path / "onnx-templates")}

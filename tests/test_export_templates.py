@@ -66,6 +66,21 @@ def test_templates_keep_the_newest_few():
     assert templates.get(("a",)) is None and templates.get(("b",)) is not None and templates.get(("c",)) is not None
 
 
+def test_a_folder_shares_templates_between_processes(tmp_path):
+    """What one worker traced, another (its own ExportTemplates on the same folder) finds; a
+    damaged file is no template, and a dropped one is gone for both."""
+    model = onnx.ModelProto(producer_name="traced by worker1")
+    ExportTemplates(folder=tmp_path).put(("a",), model)
+    other = ExportTemplates(folder=tmp_path)
+    assert other.get(("a",)).producer_name == "traced by worker1"
+    assert other.get(("b",)) is None and ExportTemplates().get(("a",)) is None  # no folder: memory only
+    (file,) = tmp_path.glob("template-*.onnx")
+    file.write_bytes(b"\xff not a model")
+    assert ExportTemplates(folder=tmp_path).get(("a",)) is None
+    other.drop(("a",))
+    assert not file.exists() and other.get(("a",)) is None
+
+
 @pytest.mark.slow  # two traces (~15-30 s each on 2 cores) and three checks
 @pytest.mark.timeout(900)
 def test_a_template_carries_the_new_adapters_weights(tmp_path):

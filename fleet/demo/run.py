@@ -123,7 +123,8 @@ def _fresh(out: Path) -> None:
     """The demo's own data only (registry, artifacts, uploads, caches, logs, report)."""
     for name in ("registry.db", "registry.db-wal", "registry.db-shm"):
         (out / name).unlink(missing_ok=True)
-    for name in ("artifacts", "uploads", "agents", "logs", "robots", "report", "credentials", "recordings", "labelling"):
+    for name in ("artifacts", "uploads", "agents", "logs", "robots", "report", "credentials", "recordings", "labelling",
+                 "onnx-templates"):
         shutil.rmtree(out / name, ignore_errors=True)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -374,6 +375,8 @@ def _start_services(plan: _Plan, sup: Supervisor) -> set[str]:
     for w in range(config.workers):
         sup.start(f"worker{w + 1}", ["worker", *plan.common, *plan.store_args, "--worker-id", f"worker{w + 1}",
                                      "--torch-threads", str(config.worker_torch_threads),
+                                     # one trace of the adapters' graph for the demo, not one per worker
+                                     "--onnx-templates", str(plan.out / "onnx-templates"),
                                      *plan.cred(f"worker{w + 1}")])
     return {"router", "tasknet", "orchestrator"} | {f"worker{w + 1}" for w in range(config.workers)}
 

@@ -113,6 +113,8 @@ class WorkerConfig(RegistryServiceConfig):
     train_on: str = setting("all", TRAIN_ON_HELP)
     former_champions: int = setting(4, "the gate re-judges this many of the robot's newest former champions (and the "
                                        "best-ever its champion recorded) on the trusted frames (fleet/services/gate.py)")
+    onnx_templates: str = setting("", "folder of ONNX templates shared with the other workers of this machine (r2snet/export.py, "
+                                      "ExportTemplates: a graph one traced, the others reuse); \"\" = this worker's memory only")
     export_onnx: bool = setting(True, "export each version's ONNX (r2snet/export.py) and store it beside the version, signed "
                                       "with it: robots run it on onnxruntime without exporting (False: robots use torch)")
 
@@ -193,7 +195,7 @@ class Worker:
         self.signer = signer_from_settings(config.signing_key, config.credentials, self.signatures)
         self._publishers: dict[str, Any] = {}
         self._upload: WorkingUpload | None = None  # the running job's upload
-        self._onnx_templates = ExportTemplates()  # this worker's exported graphs: later jobs reuse them
+        self._onnx_templates = ExportTemplates(folder=config.onnx_templates)  # exported graphs: later jobs reuse them
         self.jobs_done = 0
         # Presence as the other services have it (docs/wire-format.md, section 2): observers see
         # which workers are up; withdrawn by close(), or by Zenoh when the process dies.

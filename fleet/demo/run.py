@@ -3,9 +3,10 @@
 1. starts (each `python -m fleet ...`, one process group, logs in ``out_dir/logs``): a Zenoh
    router on a free port, a TaskNet responder, the orchestrator and ``workers`` adaptation
    workers, sharing a fresh SQLite registry in ``out_dir``;
-2. starts ``robots`` robot agents (default 4, one per target environment), each onboarding
-   with ``onboard_samples`` frames rendered from its environment, then running its simulated
-   camera; the worker adapts each robot, the gate decides (fleet/services/gate.py), the robot
+2. starts, at once with the services, ``robots`` robot agents (default 4, one per target
+   environment), each onboarding with ``onboard_samples`` frames rendered from its environment
+   (``holdout`` of them held out for the gate) as soon as the orchestrator is up, then running
+   its simulated camera; the worker adapts each robot, the gate decides (fleet/services/gate.py), the robot
    fetches and hot-swaps its champion, then evaluates ``eval_frames`` frames it never
    uploaded with the TaskNet at 0.75, its recalibrated TaskNet and its adapter;
 3. prints progress (job status from Zenoh), then per robot: environment, version, which

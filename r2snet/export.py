@@ -140,6 +140,16 @@ def _write_atomic(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
+# Settings tensors no graph reads: an anchored adapter's threshold, NMS IoU and decoding apply after
+# the graph (numpy, r2snet/anchored_decode.py), and the recalibration is the robot's other
+# detector. Every robot's differ, so a key holding them would never match another adapter's.
+_AFTER_THE_GRAPH = ("anchored.threshold", "anchored.nms_iou", "anchored.decoding")
+
+
+def _baked_in(name: str) -> bool:
+    return name not in _AFTER_THE_GRAPH and not name.startswith("recalibration.")
+
+
 class ExportTemplates:
     """Exported graphs by architecture, for adapters that differ from one exported before only in
     their weights.
@@ -150,20 +160,31 @@ class ExportTemplates:
     traced unoptimised (every module tensor stays an initializer under its own name) and kept;
     a later one gets a copy of that graph with its tensors put in; each file is then optimised
     as torch.onnx would (``_optimised``). The check against torch at ``check_k`` still decides:
-    a copy that does not reproduce its torch model is exported afresh."""
+    a copy that does not reproduce its torch model is exported afresh.
 
-    def __init__(self, max_entries: int = 4):
+    ``folder``: templates are also kept there, one file each, so the other processes using the
+    folder (a machine's workers) reuse a graph one of them traced."""
+
+    def __init__(self, max_entries: int = 4, folder: str | Path | None = None):
         self.max_entries = max_entries
         self._graphs: dict[tuple, bytes] = {}  # architecture -> serialised ModelProto, no metadata
         self.reused = 0  # exports that came from a template (tests, reports)
+        self.folder = Path(folder) if folder else None
+
+    def _file(self, key: tuple) -> Path:
+        import torch
+
+        digest = hashlib.sha256(repr((torch.__version__, key)).encode()).hexdigest()[:32]
+        return self.folder / f"template-{digest}.onnx"  # type: ignore[operator]
 
     @staticmethod
     def key(kind: str, state: dict, graph) -> tuple:
         """What a graph's structure depends on: the kind, every module tensor's name, shape and
         dtype, and the adapter's settings tensors (int64 / float64: k, channels, crop size,
-        context), which the trace bakes in as constants."""
+        context), which the trace bakes in as constants; not those applied after the graph
+        (threshold, NMS IoU, decoding, the recalibration), which differ from robot to robot."""
         settings = tuple(sorted((k, tuple(v.reshape(-1).tolist())) for k, v in state.items()
-                                if str(v.dtype) in ("torch.int64", "torch.float64")))
+                                if str(v.dtype) in ("torch.int64", "torch.float64") and _baked_in(k)))
         shapes = tuple((k, tuple(v.shape), str(v.dtype)) for k, v in graph.state_dict().items())
         return kind, settings, shapes
 
@@ -172,15 +193,26 @@ class ExportTemplates:
         import onnx
 
         blob = self._graphs.get(key)
-        return None if blob is None else onnx.ModelProto.FromString(blob)
+        if blob is not None:
+            return onnx.ModelProto.FromString(blob)
+        if self.folder is None:
+            return None
+        try:
+            return onnx.ModelProto.FromString(self._file(key).read_bytes())
+        except Exception:  # none there, or a damaged file: traced afresh, and put back
+            return None
 
     def put(self, key: tuple, model) -> None:
         if key not in self._graphs and len(self._graphs) >= self.max_entries:
             self._graphs.pop(next(iter(self._graphs)))
         self._graphs[key] = model.SerializeToString()
+        if self.folder is not None:
+            _write_atomic(self._file(key), self._graphs[key])
 
     def drop(self, key: tuple) -> None:
         self._graphs.pop(key, None)
+        if self.folder is not None:
+            self._file(key).unlink(missing_ok=True)
 
 
 def _trace(graph, image, outputs: tuple[str, ...], tmp: Path):

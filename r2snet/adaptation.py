@@ -206,15 +206,14 @@ def _adapt_anchored(model, train, config: AdaptationConfig, prog, cancel) -> tup
     timings["train"] = time.monotonic() - t
     if config.method != "anchored_image":
         return head_state(head, config.k, info["threshold"], config.nms_iou, acfg.decoding), info, [], timings
-    from r2snet.image_branch import branch_state, load_branch_prior
-    from r2snet.image_branch_training import ImageBranchTrainConfig, build_branch_data, fit_branch
+    from r2snet.image_branch import branch_state
+    from r2snet.image_branch_training import branch_config, fit_image_adapter
 
     t = time.monotonic()
     prog(0.75, "training the image branch (cross-validated epochs and decoding)")
-    bcfg = ImageBranchTrainConfig(**{"nms_iou": config.nms_iou, "flip": config.flip, "seed": config.seed, **config.image_branch})
-    if config.image_branch_prior:
-        bcfg.prior = load_branch_prior(config.image_branch_prior)
-    branch, binfo = fit_branch(build_branch_data(data, train.images, head, bcfg.crop_hw, bcfg.context), bcfg)
+    bcfg = branch_config(config.image_branch_prior,
+                         **{"nms_iou": config.nms_iou, "flip": config.flip, "seed": config.seed, **config.image_branch})
+    branch, binfo = fit_image_adapter(data, train.images, head, bcfg)
     timings["train_image_branch"] = time.monotonic() - t
     info.update(threshold=binfo["threshold"], image_branch={k: binfo[k] for k in ("epochs", "decoding", "cv_tp_at_bfd") if k in binfo})
     state = head_state(head, config.k, binfo["threshold"], config.nms_iou, binfo["decoding"])

@@ -42,10 +42,10 @@ from perception_common.runtime.rng import restores_torch_rng
 from perception_common.yardstick import Scored
 from r2snet.anchored import AnchoredData, AnchoredHead, decode_anchored
 from r2snet.anchored_decode import DECODINGS
-from r2snet.image_branch import CONTEXT, CROP_HW, ClassImageBranch, branch_meta, proposal_crops
+from r2snet.image_branch import CONTEXT, CROP_HW, ClassImageBranch, branch_meta, load_branch_prior, proposal_crops
 
 __all__ = ["ImageBranchTrainConfig", "BranchData", "build_branch_data", "train_branch", "train_rows", "branch_residuals",
-           "predict_branch", "fit_branch"]
+           "predict_branch", "fit_branch", "branch_config", "fit_image_adapter", "predict_image_adapter"]
 
 
 @dataclass
@@ -251,3 +251,33 @@ def fit_branch(data: BranchData, cfg: ImageBranchTrainConfig) -> tuple[ClassImag
     info.update(epochs=epochs, decoding=decoding, history=history,
                 threshold=Scored.of(predict_branch(thr_residual, data, cfg.nms_iou, decoding), data.samples).f1_threshold())
     return branch, info
+
+
+# ----------------------------------------------------------------------------- the adapter's one path
+# The worker (r2snet/adaptation.py), the yardstick and the selection experiment
+# (fleet/experiments/) fit and run the anchored_image adapter through these three, so the
+# experiments measure the adapter the robots get.
+
+def branch_config(prior: str | None, **fields) -> ImageBranchTrainConfig:
+    """An ``ImageBranchTrainConfig`` of ``fields`` starting from the branch file ``prior``
+    (none: a fresh branch)."""
+    cfg = ImageBranchTrainConfig(**fields)
+    if prior:
+        cfg.prior = load_branch_prior(prior)
+    return cfg
+
+
+def fit_image_adapter(data: AnchoredData, images_u8: torch.Tensor, head: AnchoredHead,
+                      cfg: ImageBranchTrainConfig) -> tuple[ClassImageBranch, dict]:
+    """The image branch of the anchored_image adapter on a pool whose anchored head is fitted
+    (``fit_anchored``) -> ``fit_branch``'s (branch, info)."""
+    return fit_branch(build_branch_data(data, images_u8, head, cfg.crop_hw, cfg.context), cfg)
+
+
+def predict_image_adapter(head: AnchoredHead, branch: ClassImageBranch, info: dict, data: AnchoredData,
+                          images_u8: torch.Tensor, cfg: ImageBranchTrainConfig) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """The anchored_image adapter's detections (boxes, scores, labels) on ``data`` and its images,
+    at its chosen decoding and operating threshold (``fit_image_adapter``'s info)."""
+    bd = build_branch_data(data, images_u8, head, cfg.crop_hw, cfg.context)
+    dual = info["decoding"] == "dual"
+    return predict_branch(branch_residuals(branch, bd), bd, cfg.nms_iou, info["decoding"], info["threshold"] if dual else None)

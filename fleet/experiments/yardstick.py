@@ -325,19 +325,10 @@ def _run_anchored_image(run: _EnvRun, x: dict, method: str = "anchored_image") -
     (``anchored_image``), or both fitted on the first ``small_fraction`` of it
     (``anchored_image_small``; the pool is in random order)."""
     from r2snet.anchored import AnchoredTrainConfig, fit_anchored
-    from r2snet.image_branch import load_branch_prior
-    from r2snet.image_branch_training import (
-        ImageBranchTrainConfig,
-        branch_residuals,
-        build_branch_data,
-        fit_branch,
-        predict_branch,
-    )
+    from r2snet.image_branch_training import branch_config, fit_image_adapter, predict_image_adapter
 
     t = time.monotonic()
-    bcfg = ImageBranchTrainConfig(seed=run.cfg.seed)
-    if run.cfg.image_branch_prior:
-        bcfg.prior = load_branch_prior(run.cfg.image_branch_prior)
+    bcfg = branch_config(run.cfg.image_branch_prior, seed=run.cfg.seed)
     if method == "anchored_image":
         n, a_pool, images, head, head_info = run.cfg.n_pool, x["a_pool"], x["pool_data"].images, x["head"], x["head_info"]
         t -= x["head_seconds"]
@@ -345,12 +336,9 @@ def _run_anchored_image(run: _EnvRun, x: dict, method: str = "anchored_image") -
         n = int(round(run.cfg.small_fraction * run.cfg.n_pool))
         a_pool, images = x["a_pool"].subset(range(n)), x["pool_data"].images[:n]
         head, head_info = fit_anchored(a_pool, AnchoredTrainConfig(seed=run.cfg.seed))
-    pool = build_branch_data(a_pool, images, head, bcfg.crop_hw, bcfg.context)
-    branch, info = fit_branch(pool, bcfg)
-    test = build_branch_data(x["a_test"], x["test_data"].images, head, bcfg.crop_hw, bcfg.context)
+    branch, info = fit_image_adapter(a_pool, images, head, bcfg)
     thr = info["threshold"]
-    preds = predict_branch(branch_residuals(branch, test), test, decoding=info["decoding"],
-                           operating_threshold=thr if info["decoding"] == "dual" else None)
+    preds = predict_image_adapter(head, branch, info, x["a_test"], x["test_data"].images, bcfg)
     run.record(method, preds, thr, time.monotonic() - t, n_train=n, epochs=info["epochs"],
                decoding=info["decoding"], head_epochs=head_info["epochs"], cv_tp_at_bfd=info.get("cv_tp_at_bfd"),
                train_loss=info["history"][-1:] or None)

@@ -3,9 +3,11 @@
 
 Per target environment and seed: ``n_pool`` labelled frames (the robot's first upload), then
 ``n_candidates`` unlabelled frames of its operation, and ``n_test`` unseen frames every adapter
-is scored on. The round-1 adapter (the anchored head, r2snet/anchored.py) is fitted on the pool;
-its detections on the candidates are what the robot would have published, and the TaskNet's
-proposals what it would have recorded (perception_common/recording.py). Then:
+is scored on. The round-1 adapter (``method``: the shipped ``anchored_image``, the anchored head
+with its image branch, or the plain ``anchored`` head; fitted by the worker's own functions,
+r2snet/anchored.py and r2snet/image_branch_training.py) is fitted on the pool; its detections on
+the candidates are what the robot would have published, and the TaskNet's proposals what it
+would have recorded (perception_common/recording.py). Then:
 
 - ``selected``: ``n_selected`` candidates chosen by ``strategy`` (fleet/labelling/selection.py),
   labelled by the simulator's truth, added to the pool, a new adapter fitted;
@@ -16,6 +18,9 @@ Each is scored on the test frames on the yardstick's operating curve (TP@BFD) an
 mAP, with bootstrap intervals (perception_common/yardstick.py); the comparisons are paired (the
 same bootstrap rows of the same test frames). The means over the environments and seeds come
 with the interval of the mean (each run resampled on its own, ``mean_interval``).
+
+Each finished (environment, seed) run is written to ``out``/runs/ at once; a later call with the
+same settings reads it back instead of running it again, so a stopped run resumes.
 """
 from __future__ import annotations
 
@@ -24,6 +29,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -37,12 +43,15 @@ from perception_common.config import check_types, require, setting
 from perception_common.yardstick import bootstrap_weights, mean_interval
 from r2snet.evaluation import summary
 
-__all__ = ["ARMS", "SelectionExperimentConfig", "quick_selection_config", "run_one", "summarise_selection",
-           "run_selection_experiment", "markdown"]
+__all__ = ["ARMS", "ADAPTERS", "SelectionExperimentConfig", "quick_selection_config", "run_one", "summarise_selection",
+           "run_selection_experiment", "store_run", "load_stored_run", "markdown"]
 
 Log = Callable[[str], None]
 ARMS = ("pool", "selected", "random")
 METRICS = ("tp_at_bfd", "map_full")
+ADAPTERS = ("anchored", "anchored_image")  # r2snet/adaptation.py's methods this experiment fits
+# settings that do not change a run's figures: a stored run with the others equal is reused
+_NOT_IN_RUN = ("envs", "seeds", "out", "cache_dir", "workers")
 
 
 @dataclass
@@ -55,6 +64,9 @@ class SelectionExperimentConfig:
     n_random: int = setting(120, "frames drawn at random, the comparison")
     n_test: int = setting(300, "unseen frames every adapter is scored on")
     strategy: str = setting("uncertainty", "the selection strategy (fleet samples select --strategy)", choices=STRATEGIES)
+    method: str = setting("anchored_image", "the adapter each arm fits (the worker's default: anchored_image)", choices=ADAPTERS)
+    image_branch_prior: str | None = setting("weights/image_branch_prior.safetensors", "method anchored_image: the pre-trained "
+                                             "image branch it starts from (none: a fresh branch)")
     k: int = setting(30, "TaskNet proposals per image")
     n_boot: int = setting(1000, "bootstrap resamples of the test frames")
     tasknet: str = setting("weights/tasknet_general.safetensors", "TaskNet weights")
@@ -67,6 +79,7 @@ class SelectionExperimentConfig:
         check_types(self)
         self.envs, self.seeds = tuple(self.envs), tuple(self.seeds)
         require(self, "strategy", self.strategy in STRATEGIES, f"must be one of {', '.join(STRATEGIES)}")
+        require(self, "method", self.method in ADAPTERS, f"must be one of {', '.join(ADAPTERS)}")
         for name in ("n_pool", "n_selected", "n_random", "n_test", "k", "n_boot", "workers"):
             require(self, name, getattr(self, name) >= 1, "must be >= 1")
         require(self, "n_candidates", self.n_candidates >= max(self.n_selected, self.n_random),
@@ -82,12 +95,14 @@ def quick_selection_config(cfg: SelectionExperimentConfig) -> SelectionExperimen
 
 @dataclass
 class _Frames:
-    """One run's frames, their proposals and the anchored head's inputs."""
+    """One run's frames, their proposals, the anchored head's inputs and the images at BFNet's size."""
     train: list  # the pool, then the candidates
     test: list
     train_props: list
     a_train: object
     a_test: object
+    train_images: Any  # uint8 [N, h, w, 3] (R2SData.images): the image branch's crops
+    test_images: Any
 
 
 def _prepare(env_name: str, seed: int, cfg: SelectionExperimentConfig, tasknet, pretrained) -> _Frames:
@@ -105,7 +120,39 @@ def _prepare(env_name: str, seed: int, cfg: SelectionExperimentConfig, tasknet, 
     f_flip = compute_features(pretrained.bfnet, train_data.images, flip=True)
     a_train = build_anchored_data(pretrained, train_data, f_train, f_flip)
     a_test = build_anchored_data(pretrained, test_data, compute_features(pretrained.bfnet, test_data.images))
-    return _Frames(train, test, props[:n_train], a_train, a_test)
+    return _Frames(train, test, props[:n_train], a_train, a_test, train_data.images, test_data.images)
+
+
+@dataclass
+class _Adapter:
+    """A fitted adapter of ``method``: the anchored head, and its image branch (None for ``anchored``)."""
+    head: object
+    branch: object
+    info: dict  # "threshold", "epochs" (the head's); the branch's "decoding" and "branch_epochs"
+
+
+def _fit(fr: _Frames, idx: list[int], cfg: SelectionExperimentConfig, seed: int, bcfg) -> _Adapter:
+    """The worker's fit (r2snet/adaptation.py) of ``cfg.method`` on the frames ``idx`` of fr.train."""
+    from r2snet.anchored import AnchoredTrainConfig, fit_anchored
+    from r2snet.image_branch_training import fit_image_adapter
+
+    data = fr.a_train.subset(idx)
+    head, info = fit_anchored(data, AnchoredTrainConfig(seed=seed))
+    if cfg.method == "anchored":
+        return _Adapter(head, None, {"threshold": info["threshold"], "epochs": info["epochs"], "decoding": "dual"})
+    branch, binfo = fit_image_adapter(data, fr.train_images[idx], head, bcfg)
+    return _Adapter(head, branch, {"threshold": binfo["threshold"], "epochs": info["epochs"], "decoding": binfo["decoding"],
+                                   "branch_epochs": binfo["epochs"]})
+
+
+def _predict(adapter: _Adapter, data, images, bcfg) -> list:
+    """The adapter's detections (boxes, scores, labels) at its operating point's decoding."""
+    from r2snet.anchored import predict
+    from r2snet.image_branch_training import predict_image_adapter
+
+    if adapter.branch is None:
+        return predict(adapter.head, data, decoding="dual", operating_threshold=adapter.info["threshold"])
+    return predict_image_adapter(adapter.head, adapter.branch, adapter.info, data, images, bcfg)
 
 
 def _published(preds: list, threshold: float) -> list[np.ndarray]:
@@ -117,12 +164,12 @@ def _published(preds: list, threshold: float) -> list[np.ndarray]:
     return out
 
 
-def _choose(fr: _Frames, cfg: SelectionExperimentConfig, seed: int, head, threshold: float) -> dict[str, list[int]]:
-    """The candidates (indices into fr.train) each arm adds to the pool."""
-    from r2snet.anchored import predict
-
+def _choose(fr: _Frames, cfg: SelectionExperimentConfig, seed: int, round1: _Adapter, bcfg) -> dict[str, list[int]]:
+    """The candidates (indices into fr.train) each arm adds to the pool, scored by what the
+    round-1 adapter would have published on them."""
     cand = list(range(cfg.n_pool, len(fr.train)))
-    dets = _published(predict(head, fr.a_train.subset(cand), decoding="dual", operating_threshold=threshold), threshold)
+    threshold = round1.info["threshold"]
+    dets = _published(_predict(round1, fr.a_train.subset(cand), fr.train_images[cand], bcfg), threshold)
     scfg = SelectionConfig(n=cfg.n_selected, strategy=cfg.strategy, adapter_threshold=min(max(threshold, 0.0), 1.0))
     scores = np.array([frame_uncertainty(fr.train_props[i], d, fr.train[i].width, fr.train[i].height, scfg).score
                        for i, d in zip(cand, dets)])
@@ -137,29 +184,30 @@ def _choose(fr: _Frames, cfg: SelectionExperimentConfig, seed: int, head, thresh
 def run_one(env_name: str, seed: int, cfg: SelectionExperimentConfig, tasknet, pretrained,
             log: Log = print) -> tuple[dict, dict]:
     """One environment and seed -> ({arm: figures} + "info", {arm/metric: bootstrap rows [B]})."""
-    from r2snet.anchored import AnchoredTrainConfig, fit_anchored, predict
+    from r2snet.image_branch_training import branch_config
 
     t0 = time.monotonic()
     fr = _prepare(env_name, seed, cfg, tasknet, pretrained)
+    bcfg = branch_config(cfg.image_branch_prior if cfg.method == "anchored_image" else None, seed=seed)
     weights = bootstrap_weights(sum(1 for s in fr.test if len(s.boxes)), cfg.n_boot, seed)
     pool = list(range(cfg.n_pool))
-    head0, info0 = fit_anchored(fr.a_train.subset(pool), AnchoredTrainConfig(seed=seed))
-    adds = _choose(fr, cfg, seed, head0, info0["threshold"])
+    round1 = _fit(fr, pool, cfg, seed, bcfg)
+    adds = _choose(fr, cfg, seed, round1, bcfg)
     res: dict = {}
     boots: dict = {}
     ref = None
     for arm in ARMS:
-        head, info = (head0, info0) if arm == "pool" else fit_anchored(fr.a_train.subset(pool + adds[arm]), AnchoredTrainConfig(seed=seed))
-        preds = predict(head, fr.a_test, decoding="dual", operating_threshold=info["threshold"])
-        m, scored = summary(preds, fr.test, info["threshold"], weights, ref)
+        adapter = round1 if arm == "pool" else _fit(fr, pool + adds[arm], cfg, seed, bcfg)
+        preds = _predict(adapter, fr.a_test, fr.test_images, bcfg)
+        m, scored = summary(preds, fr.test, adapter.info["threshold"], weights, ref)
         curve, tp_rows = curve_figures(scored, weights)
         res[arm] = {**{k: m[k] for k in ("map_full", "map_full_lo", "map_full_hi", "tp", "fp", "bfd")}, **curve,
-                    "n_train": len(pool) + len(adds[arm]), "threshold": info["threshold"], "epochs": info["epochs"]}
+                    "n_train": len(pool) + len(adds[arm]), **adapter.info}
         boots[f"{arm}/map_full"], boots[f"{arm}/tp_at_bfd"] = scored.map_full(weights), tp_rows
         ref = scored if ref is None else ref
         log(f"    {arm:<9} +{len(adds[arm]):>3} frames: TP@BFD {curve['tp_at_bfd']:5.1f} [{curve['tp_at_bfd_lo']:5.1f}, "
             f"{curve['tp_at_bfd_hi']:5.1f}]  full mAP {m['map_full']:5.1f} [{m['map_full_lo']:5.1f}, {m['map_full_hi']:5.1f}]")
-    res["info"] = {"env": env_name, "seed": seed, "n_test_with_doors": int(weights.shape[1]),
+    res["info"] = {"env": env_name, "seed": seed, "method": cfg.method, "n_test_with_doors": int(weights.shape[1]),
                    "selected_with_doors": sum(1 for i in adds["selected"] if len(fr.train[i].boxes)),
                    "random_with_doors": sum(1 for i in adds["random"] if len(fr.train[i].boxes)),
                    "seconds": round(time.monotonic() - t0, 1)}
@@ -199,21 +247,58 @@ def run_selection_experiment(cfg: SelectionExperimentConfig, log: Log = print) -
     t0 = time.monotonic()
     tasknet = ProposalModel.from_weights(cfg.tasknet, top_k=cfg.k)
     pretrained = load_pretrained(cfg.pretrained)
-    runs, run_boots = [], []
+    out = Path(cfg.out)
+    (out / "runs").mkdir(parents=True, exist_ok=True)
+    runs, run_boots, reused = [], [], 0
     for env in cfg.envs or TARGET_ENVIRONMENTS:
         for seed in cfg.seeds:
             log(f"  {env} seed {seed}:")
-            res, boots = run_one(env, seed, cfg, tasknet, pretrained, log)
+            stored = load_stored_run(out, env, seed, cfg)
+            if stored is not None:
+                log(f"    read back from {_run_path(out, env, seed).name} ({stored[0]['info']['seconds']} s when it ran)")
+                reused += 1
+            res, boots = stored or run_one(env, seed, cfg, tasknet, pretrained, log)
+            if stored is None:
+                store_run(out, env, seed, cfg, res, boots)
             runs.append(res)
             run_boots.append(boots)
     doc = {"config": asdict(cfg), "runs": runs, **summarise_selection(runs, run_boots),
-           "seconds": round(time.monotonic() - t0, 1)}
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+           "seconds": round(time.monotonic() - t0, 1), "runs_read_back": reused,
+           "run_seconds": round(sum(r["info"]["seconds"] for r in runs), 1)}
     (out / "selection.json").write_text(json.dumps(doc, indent=1, default=_json_default))
     for name, t in doc["targets"].items():
         log(f"  target: {name}: {t}")
     return doc
+
+
+def _run_key(cfg: SelectionExperimentConfig) -> dict:
+    """The settings a run's figures depend on (a stored run is reused only when they match)."""
+    return {k: v for k, v in json.loads(json.dumps(asdict(cfg), default=_json_default)).items() if k not in _NOT_IN_RUN}
+
+
+def _run_path(out: Path, env: str, seed: int) -> Path:
+    return out / "runs" / f"{Path(env).stem if env.endswith('.json') else env}_seed{seed}.json"
+
+
+def store_run(out: Path, env: str, seed: int, cfg: SelectionExperimentConfig, res: dict, boots: dict) -> None:
+    """One finished run: its figures and settings (json) and its bootstrap rows (npz, beside it)."""
+    path = _run_path(out, env, seed)
+    np.savez_compressed(path.with_suffix(".npz"), **boots)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps({"settings": _run_key(cfg), "run": res}, indent=1, default=_json_default))
+    tmp.replace(path)  # the json last: a run counts as stored only once both files are whole
+
+
+def load_stored_run(out: Path, env: str, seed: int, cfg: SelectionExperimentConfig) -> tuple[dict, dict] | None:
+    """The stored run of ``env`` and ``seed`` made with the same settings, or None."""
+    path = _run_path(out, env, seed)
+    if not path.is_file() or not path.with_suffix(".npz").is_file():
+        return None
+    doc = json.loads(path.read_text())
+    if doc.get("settings") != _run_key(cfg):
+        return None
+    with np.load(path.with_suffix(".npz")) as z:
+        return doc["run"], {k: z[k] for k in z.files}
 
 
 def _json_default(v):
@@ -235,5 +320,6 @@ def markdown(doc: dict) -> str:
                      f"{pair(g['tp_at_bfd']) if g else '-'} | {pair(g['map_full']) if g else '-'} |")
     v = doc["selected_vs_random"]
     lines += ["", f"{c['strategy']} {c['n_selected']} vs random {c['n_random']}: TP@BFD {pair(v['tp_at_bfd'])}, "
-              f"full-curve mAP {pair(v['map_full'])} (paired, mean over {len(doc['runs'])} runs)"]
+              f"full-curve mAP {pair(v['map_full'])} (paired, mean over {len(doc['runs'])} runs; adapter "
+              f"{c.get('method', 'anchored')})"]
     return "\n".join(lines)

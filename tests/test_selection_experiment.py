@@ -73,6 +73,13 @@ def test_the_method_setting_names_the_worker_adapters():
         SelectionExperimentConfig(method="r2snet")
 
 
+def test_quick_keeps_the_comparison_and_the_adapter():
+    for method in selection.ADAPTERS:
+        q = selection.quick_selection_config(SelectionExperimentConfig(method=method, strategy="uncertainty+diverse"))
+        assert (q.method, q.strategy, len(q.envs), len(q.seeds)) == (method, "uncertainty+diverse", 1, 1)
+        assert q.n_random == 2 * q.n_selected and q.n_candidates >= q.n_random
+
+
 _TINY = ["experiments", "selection", "--envs", "e2_wood_apartment", "--seeds", "0", "--n-pool", "8",
          "--n-candidates", "10", "--n-selected", "3", "--n-random", "6", "--n-test", "8", "--n-boot", "30", "--workers", "1"]
 

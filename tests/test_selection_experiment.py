@@ -97,6 +97,13 @@ def test_the_default_adapter_runs_and_a_stopped_run_resumes(tmp_path, capsys):
     again = json.loads(capsys.readouterr().out)
     assert again["runs_read_back"] == 1 and again["runs"] == doc["runs"]
     assert again["selected_vs_random"] == doc["selected_vs_random"]
+    # --stored-only summarises what is stored and names what is not
+    assert main([*_TINY[:3], "e2_wood_apartment", "e1_dark_corridor", *_TINY[4:], "--cache-dir", cache, "--out", str(out),
+                 "--stored-only", "--json"]) == 0
+    partial = json.loads(capsys.readouterr().out)
+    assert partial["runs"] == doc["runs"] and partial["missing"] == ["e1_dark_corridor seed 0"]
+    assert "not run: e1_dark_corridor seed 0" in (out / "selection.md").read_text()
+    assert main([*_TINY, "--n-test", "9", "--out", str(out), "--stored-only"]) == 2  # nothing stored with these
     # other settings: the stored run is not theirs
     cfg = SelectionExperimentConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in doc["config"].items()})
     assert selection.load_stored_run(out, "e2_wood_apartment", 0, cfg) is not None

@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 from pathlib import Path
@@ -53,6 +54,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     p = verbs.add_parser("selection", help="frames chosen by uncertainty vs twice as many random ones, added to a small pool")
     add_config_flags(p, SelectionExperimentConfig)
     p.add_argument("--quick", action="store_true", help="one environment and seed, small pool and test set (same structure)")
+    p.add_argument("--stored-only", action="store_true",
+                   help="run nothing: summarise the (environment, seed) runs already stored in --out with these settings")
     p.add_argument("--json", action="store_true", help="print the results as one JSON document on stdout")
     p.set_defaults(func=_selection)
 
@@ -142,7 +145,8 @@ def _selection(args: argparse.Namespace) -> int:
     cfg = config_or_usage_error(SelectionExperimentConfig, args)
     if args.quick:
         cfg = quick_selection_config(cfg)
-    doc = _run_on_one_thread(run_selection_experiment, cfg, args.json, markdown, "selection.md")
+    run = functools.partial(run_selection_experiment, stored_only=args.stored_only)
+    doc = _run_on_one_thread(run, cfg, args.json, markdown, "selection.md")
     if doc is None:
         return 2
     print(json.dumps(doc, indent=2, default=str) if args.json else markdown(doc))

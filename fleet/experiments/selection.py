@@ -240,16 +240,15 @@ def summarise_selection(runs: list[dict], run_boots: list[dict]) -> dict:
     return {"mean": mean, "gains_over_pool": gains, "selected_vs_random": versus, "targets": target}
 
 
-def run_selection_experiment(cfg: SelectionExperimentConfig, log: Log = print) -> dict:
-    """Every environment and seed -> the JSON document (also ``cfg.out``/selection.json)."""
-    from r2snet.model import load_pretrained
-
+def run_selection_experiment(cfg: SelectionExperimentConfig, log: Log = print, stored_only: bool = False) -> dict:
+    """Every environment and seed -> the JSON document (also ``cfg.out``/selection.json).
+    ``stored_only``: run nothing, summarise the runs already stored with these settings (a
+    partial run lists the others under "missing")."""
     t0 = time.monotonic()
-    tasknet = ProposalModel.from_weights(cfg.tasknet, top_k=cfg.k)
-    pretrained = load_pretrained(cfg.pretrained)
     out = Path(cfg.out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
-    runs, run_boots, reused = [], [], 0
+    models: tuple = ()
+    runs, run_boots, missing, reused = [], [], [], 0
     for env in cfg.envs or TARGET_ENVIRONMENTS:
         for seed in cfg.seeds:
             log(f"  {env} seed {seed}:")
@@ -257,18 +256,31 @@ def run_selection_experiment(cfg: SelectionExperimentConfig, log: Log = print) -
             if stored is not None:
                 log(f"    read back from {_run_path(out, env, seed).name} ({stored[0]['info']['seconds']} s when it ran)")
                 reused += 1
-            res, boots = stored or run_one(env, seed, cfg, tasknet, pretrained, log)
-            if stored is None:
-                store_run(out, env, seed, cfg, res, boots)
-            runs.append(res)
-            run_boots.append(boots)
+            elif stored_only:
+                missing.append(f"{env} seed {seed}")
+                continue
+            else:
+                models = models or _load_models(cfg)
+                stored = run_one(env, seed, cfg, *models, log)
+                store_run(out, env, seed, cfg, *stored)
+            runs.append(stored[0])
+            run_boots.append(stored[1])
+    if not runs:
+        raise ValueError(f"no run stored in {out.name}/runs with these settings")
     doc = {"config": asdict(cfg), "runs": runs, **summarise_selection(runs, run_boots),
            "seconds": round(time.monotonic() - t0, 1), "runs_read_back": reused,
-           "run_seconds": round(sum(r["info"]["seconds"] for r in runs), 1)}
+           "run_seconds": round(sum(r["info"]["seconds"] for r in runs), 1), **({"missing": missing} if missing else {})}
     (out / "selection.json").write_text(json.dumps(doc, indent=1, default=_json_default))
     for name, t in doc["targets"].items():
         log(f"  target: {name}: {t}")
     return doc
+
+
+def _load_models(cfg: SelectionExperimentConfig) -> tuple:
+    """(TaskNet, pre-trained R2SNet), loaded once the first run has to be made."""
+    from r2snet.model import load_pretrained
+
+    return ProposalModel.from_weights(cfg.tasknet, top_k=cfg.k), load_pretrained(cfg.pretrained)
 
 
 def _run_key(cfg: SelectionExperimentConfig) -> dict:
@@ -319,6 +331,8 @@ def markdown(doc: dict) -> str:
         lines.append(f"| {arm} (+{added}) | {fmt(doc['mean'][arm], 'tp_at_bfd')} | {fmt(doc['mean'][arm], 'map_full')} | "
                      f"{pair(g['tp_at_bfd']) if g else '-'} | {pair(g['map_full']) if g else '-'} |")
     v = doc["selected_vs_random"]
+    if doc.get("missing"):
+        lines += ["", f"partial: {len(doc['runs'])} runs; not run: {', '.join(doc['missing'])}"]
     lines += ["", f"{c['strategy']} {c['n_selected']} vs random {c['n_random']}: TP@BFD {pair(v['tp_at_bfd'])}, "
               f"full-curve mAP {pair(v['map_full'])} (paired, mean over {len(doc['runs'])} runs; adapter "
               f"{c.get('method', 'anchored')})"]

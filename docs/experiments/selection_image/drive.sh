@@ -1,6 +1,6 @@
 #!/bin/bash
 # phases: one seed over the 4 targets at a time (a stop leaves every target covered)
-cd /work/wt/selection2
+cd "$(dirname "$0")/../../.."  # the repository root
 export OMP_NUM_THREADS=1
 for s in 0 1 2; do
   echo "=== seed $s start $(date -u +%T) load $(cut -d' ' -f1-3 /proc/loadavg)"

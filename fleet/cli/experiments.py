@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 from collections.abc import Callable
@@ -49,6 +50,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     p = _verb(verbs, "selection", "frames chosen by uncertainty vs twice as many random ones, added to a small pool",
               SelectionExperimentConfig, _selection)
     p.add_argument("--quick", action="store_true", help="one environment and seed, small pool and test set (same structure)")
+    p.add_argument("--stored-only", action="store_true",
+                   help="run nothing: summarise the (environment, seed) runs already stored in --out with these settings")
 
     # lazy: loads torch (only `fleet experiments` registers this)
     from fleet.experiments.anchored_prior import AnchoredPriorConfig
@@ -141,7 +144,8 @@ def _selection(args: argparse.Namespace) -> int:
     cfg = config_or_usage_error(SelectionExperimentConfig, args)
     if args.quick:
         cfg = quick_selection_config(cfg)
-    doc = _run_on_one_thread(run_selection_experiment, cfg, args.json, markdown, "selection.md")
+    run = functools.partial(run_selection_experiment, stored_only=args.stored_only)
+    doc = _run_on_one_thread(run, cfg, args.json, markdown, "selection.md")
     if doc is None:
         return 2
     print(json.dumps(doc, indent=2, default=str) if args.json else markdown(doc))

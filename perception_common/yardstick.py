@@ -25,8 +25,9 @@ whole precision-recall curve, on enough frames to tell the methods apart.
   **TP@BFD**, the mean over the BFD budgets ``BFD_BUDGETS`` of the best TP rate reached with
   BFD <= the budget (the FROC "competition performance metric" of medical detection, LUNA16:
   mean sensitivity at fixed false-positive budgets), for the set itself or per bootstrap row;
-  ``paired_tp_at_bfd`` its paired difference. A detection's outcome does not depend on the
-  threshold, so one matching pass serves every threshold and every resample.
+  ``paired_tp_at_bfd`` its paired difference (``paired_door_ap``: that of the door AP). A
+  detection's outcome does not depend on the threshold, so one matching pass serves every
+  threshold and every resample.
 - ``door_scored``: the same detections class-agnostic, one per box (the copies of a box that
   the dual decoding emits once per class collapse to the best-scored one): its ``map_full`` is
   the door AP, how well the detector ranks doors against background whatever the label.
@@ -306,6 +307,16 @@ def paired_tp_at_bfd(a: Scored, b: Scored, weights: np.ndarray) -> dict[str, flo
     return {"diff": a.tp_at_bfd_summary() - b.tp_at_bfd_summary(), "lo": lo, "hi": hi}
 
 
+def paired_door_ap(a: Scored, b: Scored, weights: np.ndarray) -> dict[str, float]:
+    """Door AP(a) - door AP(b) (class-agnostic, ``Scored.door``) on the set itself and its
+    paired bootstrap interval ({"diff", "lo", "hi"}); ``a`` and ``b`` scored on the same images."""
+    if a.n_images != b.n_images:
+        raise ValueError(f"paired comparison needs the same images ({a.n_images} vs {b.n_images})")
+    da, db = a.door(), b.door()
+    lo, hi = interval(da.map_full(weights) - db.map_full(weights))
+    return {"diff": da.map_full() - db.map_full(), "lo": lo, "hi": hi}
+
+
 def tp_at_bfd_with_interval(scored: Scored, weights: np.ndarray) -> dict[str, float]:
     """{"tp_at_bfd", "lo", "hi"}: TP@BFD on the set itself and its bootstrap interval."""
     lo, hi = interval(scored.tp_at_bfd_summary(weights))
@@ -357,4 +368,4 @@ def mean_interval(per_env_samples: Sequence[np.ndarray], level: float = CI_LEVEL
 
 
 __all__ = ["N_BOOT", "CI_LEVEL", "BFD_BUDGETS", "CURVE_BFD_GRID", "Scored", "curve_summary", "bootstrap_weights", "interval", "map_with_interval",
-           "paired_difference", "paired_tp_at_bfd", "tp_at_bfd_with_interval", "door_scored", "mean_interval"]
+           "paired_difference", "paired_tp_at_bfd", "paired_door_ap", "tp_at_bfd_with_interval", "door_scored", "mean_interval"]

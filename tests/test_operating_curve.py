@@ -9,6 +9,7 @@ from perception_common.yardstick import (
     bootstrap_weights,
     door_scored,
     interval,
+    paired_door_ap,
     paired_tp_at_bfd,
     tp_at_bfd_with_interval,
 )
@@ -133,10 +134,32 @@ def test_paired_tp_at_bfd():
     assert lo_b < hi_a
 
 
-def test_paired_needs_the_same_images():
+def test_paired_door_ap_known_answers():
+    """Door AP ignores the label; a detector that finds only the doors of images 0-49 (no
+    phantom) has door AP = the share of the drawn doors that lie there, on every resample."""
+    gts = [(DOOR[None], np.array([0])) for _ in range(N_DOORS)]
+    every = [(DOOR[None], np.array([1.0 - 0.001 * i], np.float32), np.array([0])) for i in range(N_DOORS)]
+    half = [p if i < 50 else (np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int64))
+            for i, p in enumerate(every)]
+    a, b = Scored.of(every, gts), Scored.of(half, gts)
+    w = bootstrap_weights(N_DOORS, 300, seed=4)
+    d = paired_door_ap(a, b, w)
+    # per resample: 100 - 100 x (draws of images 0-49) / (all draws)
+    expected = 100.0 * w[:, 50:].sum(1) / w.sum(1)
+    assert d["diff"] == pytest.approx(50.0)
+    assert (d["lo"], d["hi"]) == pytest.approx(interval(expected))
+    assert 0 < d["lo"] < 50.0 < d["hi"] < 100.0
+    # the wrong class on every door: TP@BFD falls to 0, the door AP does not move on any resample
+    relabelled = Scored.of([(p[0], p[1], 1 - p[2]) for p in every], gts)
+    assert paired_door_ap(relabelled, a, w) == {"diff": 0.0, "lo": 0.0, "hi": 0.0}
+    assert paired_tp_at_bfd(relabelled, a, w)["hi"] < 0
+
+
+@pytest.mark.parametrize("paired", [paired_tp_at_bfd, paired_door_ap])
+def test_paired_needs_the_same_images(paired):
     preds, gts = _hand_built()
     with pytest.raises(ValueError, match="same images"):
-        paired_tp_at_bfd(Scored.of(preds, gts), Scored.of(preds[:50], gts[:50]), bootstrap_weights(50, 10))
+        paired(Scored.of(preds, gts), Scored.of(preds[:50], gts[:50]), bootstrap_weights(50, 10))
 
 
 def test_many_resamples_over_300_frames_stay_within_memory_bounds():

@@ -80,10 +80,11 @@ def _curve_doc():
           "oracle": 90.0}
     rng = np.random.default_rng(0)
     for e in per_env:
-        noise = rng.normal(0, 1, 50)  # shared by every method: the pairing cancels it
+        noise, door_noise = rng.normal(0, 1, 50), rng.normal(0, 2, 50)  # shared by every method: the pairing cancels it
         for m, v in tp.items():
-            per_env[e][m] = _curve(per_env[e][m], v, door=72.0 if m == "tasknet_075" else 70.0)
-            boots[e][f"{m}/tp_at_bfd"] = v + noise
+            door = 72.0 if m == "tasknet_075" else 70.0
+            per_env[e][m] = _curve(per_env[e][m], v, door=door)
+            boots[e][f"{m}/tp_at_bfd"], boots[e][f"{m}/door_ap"] = v + noise, door + door_noise
     return per_env, boots
 
 
@@ -101,10 +102,14 @@ def test_summary_reports_the_operating_curve_and_its_floors():
     assert not t["mean TP@BFD >= recalibrated + 5, paired interval above 0"]["met"]
     # 3 points below the plain TaskNet on every resample of both environments
     assert t["TP@BFD not below the floor (outside the paired interval) on any environment"]["below_on"] == ["a", "b"]
-    assert not t["door AP no lower than the TaskNet's"]["met"]
+    door = t["door AP no lower than the TaskNet's"]
+    assert not door["met"]
+    # 2 points below the TaskNet's door AP on every resample: the paired interval is that point
+    assert (door["vs_tasknet_075_door_ap"], door["vs_tasknet_075_door_ap_lo"], door["vs_tasknet_075_door_ap_hi"]) == pytest.approx((-2, -2, -2))
+    assert (a["vs_recal_door_ap"], a["vs_recal_door_ap_lo"], a["vs_recal_door_ap_hi"]) == pytest.approx((0, 0, 0))
     assert not t["class accuracy on found doors >= 85 % on the mean"]["met"]
     md = markdown({"environments": per_env, **s})
-    assert "| anchored | 39.0 | 39.0 | 39.0 [" in md and "-1.0 [-1.0, -1.0] | 70.0 | 75.0 |" in md
+    assert "| anchored | 39.0 | 39.0 | 39.0 [" in md and "-1.0 [-1.0, -1.0] | 70.0 | +0.0 [+0.0, +0.0] | 75.0 |" in md
     assert "| anchored | 34.0 | 44.0 |" in md  # the mean curve
     assert "tp_at_bfd 42.0 (tasknet_075)" in md
     assert "| anchored | 49.0 | 59.0 | 54.0 [54.0, 54.0]" in md  # and the full-curve table

@@ -189,7 +189,13 @@ class _EnvRun:
         m, scored = summary(preds, self.test, threshold, self.weights, self.recal)
         curve, tp_rows = curve_figures(scored, self.weights, self.recal_tp)
         m.update(curve, seconds=round(seconds, 1), **extra)
+        door_rows = scored.door().map_full(self.weights)
+        reference = self.boots.get("recalibrated/door_ap")
+        if name != "recalibrated" and reference is not None:
+            lo, hi = interval(door_rows - reference)
+            m.update(vs_recal_door_ap=m["door_ap"] - self.res["recalibrated"]["door_ap"], vs_recal_door_ap_lo=lo, vs_recal_door_ap_hi=hi)
         self.res[name], self.boots[name], self.boots[f"{name}/tp_at_bfd"] = m, scored.map_full(self.weights), tp_rows
+        self.boots[f"{name}/door_ap"] = door_rows
         self.log(_method_line(name, m, threshold, seconds))
         return scored
 
@@ -381,16 +387,23 @@ def _run_finetuned(run: _EnvRun, tasknet) -> None:
         if name not in cfg.methods and f"{name}_dual" not in cfg.methods:
             continue
         t = time.monotonic()
+        figs: dict = {}
         if name == "head_ft":
             model = finetune_tasknet_head(tasknet.model, run.pool, cfg.head_ft_epochs, seed=cfg.seed)
         elif name == "full_ft":
             model = finetune_tasknet(cfg.tasknet, run.pool, cfg.full_ft_seconds, cfg.seed)
         else:
             extra = load_or_render(run.env, cfg.ceiling_frames, cfg.seed + 7919, cfg.cache_dir, cfg.workers)
+            figs["render_seconds"] = round(time.monotonic() - t, 1)
             model = finetune_tasknet(cfg.tasknet, run.pool + extra, cfg.ceiling_seconds, cfg.seed)
+        # the budget ends at whichever of wall and CPU time runs out first: under load the
+        # training got fewer CPU-seconds than its budget, so record what it did get
+        trained = getattr(model, "train_info", None) or {}
+        figs["train"] = {k: round(float(trained[k]), 2) for k in ("steps", "epochs", "train_seconds", "train_cpu_seconds", "n_train")
+                         if k in trained} or None
         ft = ProposalModel(model, top_k=cfg.k)
         ft_pool, ft_test = ft.propose_topk([s.image for s in run.pool], cfg.k), ft.propose_topk([s.image for s in run.test], cfg.k)
-        _record_both_decodings(run, name, ft_pool, ft_test, time.monotonic() - t)
+        _record_both_decodings(run, name, ft_pool, ft_test, time.monotonic() - t, **figs)
 
 
 def _fallback_choice(run: _EnvRun) -> dict:
@@ -462,13 +475,22 @@ def _mean_entry(m: str, per_env: dict, boots: dict) -> dict:
         tp_boots = [boots[e].get(f"{m}/tp_at_bfd") for e in per_env]
         if all(b is not None for b in tp_boots):
             entry["tp_at_bfd_lo"], entry["tp_at_bfd_hi"] = mean_interval(tp_boots)
-            ref = [boots[e].get("recalibrated/tp_at_bfd") for e in per_env]
-            if m != "recalibrated" and all(r is not None for r in ref):
-                entry["vs_recal_tp_at_bfd"] = entry["tp_at_bfd"] - float(np.mean([per_env[e]["recalibrated"]["tp_at_bfd"]
-                                                                                 for e in per_env]))
-                entry["vs_recal_tp_at_bfd_lo"], entry["vs_recal_tp_at_bfd_hi"] = mean_interval(
-                    [t - r for t, r in zip(tp_boots, ref)])
+        for k in ("tp_at_bfd", "door_ap"):
+            entry.update(_paired_mean(m, "recalibrated", k, per_env, boots) if m != "recalibrated" else {})
     return entry
+
+
+def _paired_mean(m: str, ref: str, key: str, per_env: dict, boots: dict) -> dict:
+    """``m``'s mean over ``per_env`` of ``key`` minus ``ref``'s, with the interval of the mean of
+    the paired bootstrap rows (``ENV/METHOD/key``): {"vs_recal_KEY", "_lo", "_hi"} against the
+    recalibrated TaskNet, {"vs_REF_KEY", ...} otherwise; {} where a run has no rows for it."""
+    mine, theirs = [boots[e].get(f"{m}/{key}") for e in per_env], [boots[e].get(f"{ref}/{key}") for e in per_env]
+    if any(b is None for b in mine + theirs) or any(ref not in per_env[e] for e in per_env):
+        return {}
+    name = f"vs_{'recal' if ref == 'recalibrated' else ref}_{key}"
+    diff = float(np.nanmean([per_env[e][m][key] for e in per_env]) - np.nanmean([per_env[e][ref][key] for e in per_env]))
+    lo, hi = mean_interval([a - b for a, b in zip(mine, theirs)])
+    return {name: diff, f"{name}_lo": lo, f"{name}_hi": hi}
 
 
 def floors(mean: dict) -> dict:
@@ -522,7 +544,8 @@ def _curve_targets(mean: dict, per_env: dict, boots: dict, adapter: str) -> dict
     t["class accuracy on found doors >= 85 % on the mean"] = {"value": a["class_accuracy"], "met": a["class_accuracy"] >= 85}
     if "tasknet_075" in mean:
         t["door AP no lower than the TaskNet's"] = {"value": a["door_ap"], "tasknet": mean["tasknet_075"]["door_ap"],
-                                                    "met": a["door_ap"] >= mean["tasknet_075"]["door_ap"]}
+                                                    "met": a["door_ap"] >= mean["tasknet_075"]["door_ap"],
+                                                    **_paired_mean(adapter, "tasknet_075", "door_ap", per_env, boots)}
     return t
 
 
@@ -669,12 +692,13 @@ def markdown(doc: dict) -> str:
 def _curve_tables(doc: dict, envs: list, others: list, cell) -> list[str]:
     lines = ["TP@BFD: the mean over BFD <= 0.5 / 1 / 2 / 4 / 8 % of the best TP rate (correct class, % of GT doors).", "",
              "| method | " + " | ".join(envs) + " | mean [95 % CI] | mean vs recalibrated [paired 95 % CI] | door AP | "
-             "class accuracy | " + "".join(f" {e} (not in the mean) |" for e in others),
-             "|---|" + "---|" * (len(envs) + 4 + len(others))]
+             "door AP vs recalibrated [paired 95 % CI] | class accuracy | " + "".join(f" {e} (not in the mean) |" for e in others),
+             "|---|" + "---|" * (len(envs) + 5 + len(others))]
     for m, row in doc["mean"].items():
         lines.append(f"| {m} | " + " | ".join(cell(e, m, "tp_at_bfd") for e in envs)
                      + f" | {_ci(row, 'tp_at_bfd')} | {_ci(row, 'vs_recal_tp_at_bfd', '+') if m != 'recalibrated' else '-'} | "
-                     f"{_fmt(row.get('door_ap'))} | {_fmt(row.get('class_accuracy'))} |"
+                     f"{_fmt(row.get('door_ap'))} | {_ci(row, 'vs_recal_door_ap', '+') if m != 'recalibrated' else '-'} | "
+                     f"{_fmt(row.get('class_accuracy'))} |"
                      + "".join(f" {cell(e, m, 'tp_at_bfd')} |" for e in others))
     grid = next((row["curve"]["bfd"] for row in doc["mean"].values() if "curve" in row), None)
     if grid:

@@ -57,6 +57,7 @@ def main() -> None:
     tasknet = ProposalModel.from_weights(args.tasknet, top_k=max(100, args.k))
     fn = lambda imgs: tasknet.propose_topk(imgs, max(100, args.k))  # noqa: E731
     runs = {}
+    # ``image`` is the shipped default: AdaptationConfig's method and image-branch prior
     variants = [("anchored", AdaptationConfig(method="anchored", k=args.k, threads=args.threads, seed=args.seed))]
     if not args.skip_image:
         variants.append(("image", AdaptationConfig(method="anchored_image", k=args.k, threads=args.threads, seed=args.seed)))
@@ -71,7 +72,8 @@ def main() -> None:
         wall, cpu = time.perf_counter() - w0, cpu_s() - c0
         m = res.metrics
         runs[name] = {"wall_s": round(wall, 1), "cpu_s": round(cpu, 1), "timings": {k: round(v, 1) for k, v in res.timings.items()},
-                      "epochs": cfg.epochs, "train_bfnet": cfg.train_bfnet, "n_train": m["n_train"], "n_test": m["n_test"],
+                      "epochs": cfg.epochs, "train_bfnet": cfg.train_bfnet,
+                      "image_branch_prior": cfg.image_branch_prior if cfg.method == "anchored_image" else None, "n_train": m["n_train"], "n_test": m["n_test"],
                       **{side: {k: round(m[side][k], 2) for k in ("map", "map_full", "tp", "fp", "bfd")}
                          for side in ("tasknet", "recalibrated", "adapted")},
                       "vs_recal": [round(m["adapted"][k], 2) for k in ("vs_recal", "vs_recal_lo", "vs_recal_hi")],

@@ -148,6 +148,9 @@ def test_combine_keeps_the_curve_figures_and_older_runs_without_them(tmp_path):
     # the older run's oracle has no curve figures; the newer one's override it
     doc = combine_runs([tmp_path / "old", tmp_path / "new"], tmp_path / "out")
     assert doc["mean"]["anchored"]["vs_recal_tp_at_bfd_lo"] == pytest.approx(-1.0)
+    # a combined folder combines again, to the same figures
+    again = combine_runs([tmp_path / "out"], tmp_path / "out_again")
+    assert json.dumps(again["mean"], sort_keys=True) == json.dumps(doc["mean"], sort_keys=True)
     doc = combine_runs([tmp_path / "old"], tmp_path / "out_old")
     assert "tp_at_bfd" not in doc["mean"]["oracle"] and "TP@BFD" not in (tmp_path / "out_old" / "yardstick.md").read_text()
 

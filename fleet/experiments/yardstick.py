@@ -624,7 +624,8 @@ def load_run(folder: str | Path) -> tuple[dict, dict, dict]:
 
 def combine_runs(folders: list[str | Path], out: str | Path) -> dict:
     """Per-environment figures of several runs on the same frames (later runs override a
-    method they also ran) -> one summarised document in ``out``/yardstick.json."""
+    method they also ran) -> one summarised document in ``out``/yardstick.json (and .md, and
+    the bootstrap samples in yardstick_boot.npz)."""
     per_env: dict = {}
     boots: dict = {}
     configs = []
@@ -641,6 +642,8 @@ def combine_runs(folders: list[str | Path], out: str | Path) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     _write(out / "yardstick.json", doc)
     (out / "yardstick.md").write_text(markdown(doc) + "\n")
+    # the combined samples too, so a combined folder can itself be combined again (load_run)
+    np.savez_compressed(out / "yardstick_boot.npz", **{f"{e}/{m}": v for e, r in boots.items() for m, v in r.items()})
     return doc
 
 

@@ -34,12 +34,13 @@ from typing import Any
 import numpy as np
 
 from cloud_tasknet.inference import ProposalModel
+from fleet.experiments.environment_runs import EnvironmentRunConfig
 from fleet.experiments.yardstick import curve_figures
 from fleet.labelling.embeddings import embed_images
 from fleet.labelling.selection import STRATEGIES, SelectionConfig, frame_uncertainty, select_indices
 from fleet.sim.dataset import load_or_render
 from fleet.sim.environment import TARGET_ENVIRONMENTS, load_environment
-from perception_common.config import check_types, require, setting
+from perception_common.config import require, setting
 from perception_common.yardstick import bootstrap_weights, mean_interval
 from r2snet.evaluation import summary
 
@@ -55,7 +56,7 @@ _NOT_IN_RUN = ("envs", "seeds", "out", "cache_dir", "workers")
 
 
 @dataclass
-class SelectionExperimentConfig:
+class SelectionExperimentConfig(EnvironmentRunConfig):
     envs: tuple[str, ...] = setting((), "environment names or JSON files (empty: the 4 target environments)")
     seeds: tuple[int, ...] = setting((0, 1, 2), "one run per seed and environment (rendering, split, training, bootstrap)")
     n_pool: int = setting(100, "labelled frames of the first upload")
@@ -67,20 +68,12 @@ class SelectionExperimentConfig:
     method: str = setting("anchored_image", "the adapter each arm fits (the worker's default: anchored_image)", choices=ADAPTERS)
     image_branch_prior: str | None = setting("weights/image_branch_prior.safetensors", "method anchored_image: the pre-trained "
                                              "image branch it starts from (none: a fresh branch)")
-    k: int = setting(30, "TaskNet proposals per image")
-    n_boot: int = setting(1000, "bootstrap resamples of the test frames")
-    tasknet: str = setting("weights/tasknet_general.safetensors", "TaskNet weights")
-    pretrained: str | None = setting(None, "pre-trained R2SNet weights (none: weights/r2snet_pretrained.safetensors)")
     out: str = setting("runs/selection", "folder of selection.json")
-    cache_dir: str | None = setting(None, "sim render cache (none: the sim's default)")
-    workers: int = setting(2, "render processes")
 
     def __post_init__(self) -> None:
-        check_types(self)
+        super().__post_init__()
         self.envs, self.seeds = tuple(self.envs), tuple(self.seeds)
-        require(self, "strategy", self.strategy in STRATEGIES, f"must be one of {', '.join(STRATEGIES)}")
-        require(self, "method", self.method in ADAPTERS, f"must be one of {', '.join(ADAPTERS)}")
-        for name in ("n_pool", "n_selected", "n_random", "n_test", "k", "n_boot", "workers"):
+        for name in ("n_pool", "n_selected", "n_random", "n_test"):
             require(self, name, getattr(self, name) >= 1, "must be >= 1")
         require(self, "n_candidates", self.n_candidates >= max(self.n_selected, self.n_random),
                 "must be at least n_selected and n_random")

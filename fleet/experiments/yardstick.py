@@ -58,10 +58,11 @@ from pathlib import Path
 import numpy as np
 
 from cloud_tasknet.inference import ProposalModel
+from fleet.experiments.environment_runs import EnvironmentRunConfig
 from fleet.sim.dataset import load_or_render
 from fleet.sim.environment import TARGET_ENVIRONMENTS, load_environment
 from perception_common.boxes import cxcywh_norm_to_xyxy, nms, pairwise_iou
-from perception_common.config import check_types, require, setting
+from perception_common.config import require, setting
 from perception_common.yardstick import (
     CURVE_BFD_GRID,
     Scored,
@@ -92,16 +93,12 @@ CURVE_METRICS = ("tp_at_bfd", "door_ap", "class_accuracy")
 
 
 @dataclass
-class YardstickConfig:
+class YardstickConfig(EnvironmentRunConfig):
     envs: tuple[str, ...] = setting((), "environment names or JSON files (empty: the 4 target environments)")
     n_pool: int = setting(300, "frames per environment the methods adapt on")
     n_test: int = setting(300, "held-out frames per environment every method is scored on")
     small_fraction: float = setting(1 / 3, "anchored_small, anchored_image_small: this share of the pool (25 % vs 75 % of the data)")
-    k: int = setting(30, "TaskNet proposals per image")
     seed: int = setting(0, "rendering, split, training and bootstrap seed")
-    n_boot: int = setting(1000, "bootstrap resamples of the test frames (the intervals)")
-    tasknet: str = setting("weights/tasknet_general.safetensors", "TaskNet weights")
-    pretrained: str | None = setting(None, "pre-trained R2SNet weights (none: weights/r2snet_pretrained.safetensors)")
     methods: tuple[str, ...] = setting(DEFAULT_METHODS, "methods to run (default: all but ceiling_ft)", choices=METHODS)
     ceiling_frames: int = setting(2000, "extra frames of the environment the ceiling fine-tune trains on")
     ceiling_seconds: float = setting(300.0, "training time of the ceiling fine-tune")
@@ -111,15 +108,12 @@ class YardstickConfig:
     image_branch_prior: str | None = setting("weights/image_branch_prior.safetensors", "anchored_image: the pre-trained image branch it starts from "
                                                    "(`fleet experiments image-branch-prior`; none: a fresh branch)")
     out: str = setting("runs/yardstick", "folder of the results")
-    cache_dir: str | None = setting(None, "sim render cache (none: the sim's default)")
-    workers: int = setting(2, "render processes")
 
     def __post_init__(self) -> None:
-        check_types(self)
+        super().__post_init__()
         self.envs, self.methods = tuple(self.envs), tuple(self.methods)
-        require(self, "methods", set(self.methods) <= set(METHODS), f"must be among {', '.join(METHODS)}")
         require(self, "small_fraction", 0 < self.small_fraction <= 1, "must lie in (0, 1]")
-        for name in ("n_pool", "n_test", "k", "n_boot", "r2snet_epochs", "head_ft_epochs", "workers"):
+        for name in ("n_pool", "n_test", "r2snet_epochs", "head_ft_epochs"):
             require(self, name, getattr(self, name) >= 1, "must be >= 1")
 
 

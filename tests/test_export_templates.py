@@ -6,7 +6,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import onnx
 import onnxruntime as ort
 import pytest
 import torch
@@ -54,6 +53,10 @@ def test_the_key_tells_architectures_apart():
 
 
 def test_templates_keep_the_newest_few():
+    # lazy: the onnx package costs ~1.5 CPU-s to import, which every xdist worker would pay at
+    # collection; only the worker that runs a test that needs it pays it here
+    import onnx
+
     templates = ExportTemplates(max_entries=2)
     model = onnx.ModelProto()
     for k in ("a", "b", "c"):
@@ -64,6 +67,8 @@ def test_templates_keep_the_newest_few():
 @pytest.mark.slow  # two traces (~15-30 s each on 2 cores) and three checks
 @pytest.mark.timeout(900)
 def test_a_template_carries_the_new_adapters_weights(tmp_path):
+    import onnx  # lazy: see test_templates_keep_the_newest_few
+
     templates = ExportTemplates()
     first = export_adapter(_adapter(0), tmp_path / "a.onnx", templates=templates)
     second_data = _adapter(1)

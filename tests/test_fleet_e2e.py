@@ -46,6 +46,11 @@ from robot_agent.sources import SampleStream
 
 N_UPLOAD = 12  # per robot: 9 training + 3 held-out samples
 N_EVAL = 4  # unseen frames each robot evaluates
+# The plumbing is under test, not the adapter's quality: smaller cross-validation grids and fewer
+# bootstrap resamples than the defaults (~1 CPU-s less per job; on these uploads every job's
+# held-out figures and so the gate's choices came out the same as with the defaults).
+ADAPTATION = {"epochs": 4, "flip": False, "threads": 1, "n_boot": 200,
+              "anchored": {"epoch_grid": (0, 2, 5), "folds": 2}, "image_branch": {"epoch_grid": (0, 2), "folds": 2}}
 
 
 @pytest.fixture(scope="module")
@@ -83,7 +88,7 @@ def fleet(tmp_path_factory, secure_fleet, module_secure_sessions, base_r2snet, m
                               ResponderConfig(responder_id="oracle-0", workers=1)).start()
         orch = Orchestrator(OrchestratorConfig(router=secure_fleet.endpoint, registry_url=registry, artifact_root=art,
                                                upload_root=str(tmp / "uploads"), min_samples=8, status_poll_s=0.5,
-                                               adaptation={"epochs": 4, "flip": False, "threads": 1},
+                                               adaptation=ADAPTATION,
                                                credentials=secure_fleet.identity("orchestrator", "main")),
                             session("orchestrator", "main")).start()
         stop = threading.Event()

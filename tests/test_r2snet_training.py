@@ -223,6 +223,7 @@ def test_pretrain_pipeline_resumes(tmp_path, monkeypatch, tiny_world):
     """The pipeline's stages write their outputs and are skipped when re-run (TaskNet training
     and rendering replaced by the synthetic world: this checks the pipeline, not the TaskNet)."""
     samples, fn = tiny_world
+    samples = samples[:10]  # one batch per epoch: the stages and their resuming are under test, not the fit
     segs = ("segA", "segB")
     for i, s in enumerate(samples):
         s.meta["segment"] = segs[i % 2]

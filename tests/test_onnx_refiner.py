@@ -14,6 +14,7 @@ import torch
 from early_commands import early_result
 from safetensors.torch import save
 
+from fleet.cli.main import main
 from fleet.sim.environment import load_environment
 from fleet.sim.render import render_frame
 from perception_common.runtime import child_processes
@@ -51,14 +52,9 @@ def _plain_export_argv(out_dir: Path) -> list[str]:
     return [sys.executable, "-m", "fleet", "r2snet", "export", str(PRETRAINED), "--out", str(out_dir / "plain.onnx")]
 
 
-def _bad_export_argv(out_dir: Path) -> list[str]:
-    (out_dir / "bad.safetensors").write_bytes(b"garbage")
-    return [sys.executable, "-m", "fleet", "r2snet", "export", str(out_dir / "bad.safetensors"), "--out", str(out_dir / "x.onnx")]
-
-
-# the export takes ~12 s of one core, each CLI start ~2 s: conftest starts both when collection
-# ends, beside the rest of the suite
-EARLY_COMMANDS = {"plain_onnx_export": _plain_export_argv, "bad_onnx_export": _bad_export_argv}
+# the export takes ~30 CPU-s of one core: conftest starts it when collection ends, beside the
+# rest of the suite
+EARLY_COMMANDS = {"plain_onnx_export": _plain_export_argv}
 
 
 @pytest.fixture(scope="module")
@@ -159,14 +155,19 @@ def test_recalibrated_kind_needs_no_network(tmp_path):
     assert isinstance(refiner, RecalibratedTaskNet)
 
 
-def test_bad_adapters_get_clear_errors(tmp_path):
+def test_bad_adapters_get_clear_errors(tmp_path, capsys):
     with pytest.raises(ValueError, match="not a safetensors adapter"):
         export_adapter(b"garbage", tmp_path / "x.onnx")
     with pytest.raises(ValueError, match="not a safetensors adapter"):
         load_onnx_refiner(b"garbage", None)
-    returncode, _out, stderr, out_dir = early_result("bad_onnx_export", _bad_export_argv)  # `fleet r2snet export` on it
+    # `fleet r2snet export` on it, in this process (a process of its own cost ~3 CPU-s, torch
+    # imported again, to print one line): an uncaught exception would fail the test here
+    (tmp_path / "bad.safetensors").write_bytes(b"garbage")
+    capsys.readouterr()
+    returncode = main(["r2snet", "export", str(tmp_path / "bad.safetensors"), "--out", str(tmp_path / "x.onnx")])
+    stderr = capsys.readouterr().err
     assert returncode == 2 and "not a safetensors adapter" in stderr and "Traceback" not in stderr
-    assert not (out_dir / "x.onnx").exists()
+    assert not (tmp_path / "x.onnx").exists()
     with pytest.raises(ValueError, match="refiner must be one of"):
         AgentConfig(robot_id="r1", refiner="tensorrt")
     assert issubclass(ExportError, ValueError)

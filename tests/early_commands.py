@@ -82,7 +82,8 @@ def _finish(name: str, timeout_s: float | None = None) -> int:
     rc = proc.wait(timeout=timeout_s)
     status = _folder() / f"{name}.rc"
     if not status.exists():
-        tmp = status.with_name(f"{name}.rc.tmp{os.getpid()}")
+        # per thread too: the queue's thread and stop_all may finish the same command at once
+        tmp = status.with_name(f"{name}.rc.tmp{os.getpid()}.{threading.get_ident()}")
         tmp.write_text(str(rc))
         os.replace(tmp, status)
     return rc

@@ -23,6 +23,7 @@ from perception_common.runtime import child_processes
 ROOT = Path(__file__).resolve().parents[1]
 # nothing in the environment may point back at the checkout
 WEIGHTS_ENV = ("PYTHONPATH", weights_path.ENV_DIR, "R2SNET_PRETRAINED")
+WHERE_END = "-- end of where --"
 
 
 def source_copy(dest: Path) -> Path:
@@ -75,11 +76,22 @@ def check(out: Path) -> dict:
     elsewhere.mkdir()
     report["elsewhere"] = str(elsewhere)
     report["version"] = _run([venv / "bin" / "fleet", "--version"], cwd=elsewhere)
-    report["where"] = _run([python, "-c", "import fleet, r2snet.model as m; print(fleet.__file__); print(m.default_pretrained_path())"],
-                           cwd=elsewhere)
-    report["eval"] = _run([venv / "bin" / "fleet", "tasknet", "eval", "--n", "5", "--workers", "1", "--threads", "1",
-                           "--cache-dir", out / "cache"], cwd=elsewhere)
+    report["where"], report["eval"] = _where_then_eval(python, venv / "bin" / "fleet", out / "cache", elsewhere)
     return report
+
+
+def _where_then_eval(python: Path, script: Path, cache: Path, cwd: Path) -> tuple[dict, dict]:
+    """(where fleet and the R2SNet weights resolve, `fleet tasknet eval`'s run): one interpreter
+    for both, since each imports torch (~3 CPU-s); the eval runs the installed console script
+    itself (runpy), whose own start `fleet --version` checks."""
+    argv = [str(script), "tasknet", "eval", "--n", "5", "--workers", "1", "--threads", "1", "--cache-dir", str(cache)]
+    code = (f"import runpy, sys\nimport fleet, r2snet.model as m\nprint(fleet.__file__)\nprint(m.default_pretrained_path())\n"
+            f"print({WHERE_END!r}, flush=True)\nsys.argv = {argv!r}\nrunpy.run_path({str(script)!r}, run_name='__main__')\n")
+    both = _run([python, "-c", code], cwd=cwd)
+    where_out, found, eval_out = both["stdout"].partition(WHERE_END + "\n")
+    if not found:  # the imports failed: the error is the "where" step's
+        return both, {**both, "returncode": both["returncode"] or 1}
+    return {**both, "returncode": 0, "stdout": where_out}, {**both, "stdout": eval_out}
 
 
 if __name__ == "__main__":

@@ -80,10 +80,6 @@ def test_untrained_branch_reproduces_the_anchored_detections():
         for x, y in zip(a, b):
             np.testing.assert_array_equal(x, y)
     state = head_state(head, 30, 0.2, 0.5, "argmax")
-    # the branch's convolutions come from torch's global generator: seeded, so that the check does
-    # not depend on what ran before in this process (150 seeds: 2 gave a branch that changes no
-    # label on this frame; seed 0 changes 5 of 23)
-    torch.manual_seed(0)
     trained = load_refiner({**state, **branch_state(_trained_looking(ClassImageBranch(), 3.0))})
     (pb, ps, pl), (tb, ts, tl) = load_refiner(state).detect(image, proposals), trained.detect(image, proposals)
     np.testing.assert_array_equal(pb, tb)

@@ -1,11 +1,14 @@
 """Domain-randomised buildings and the anchored-prior experiment (fleet/experiments/anchored_prior.py)."""
 import json
 import math
+import sys
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
+from early_commands import early_result
 
 from fleet.cli.main import main
 from fleet.experiments.anchored_prior import AnchoredPriorConfig
@@ -57,15 +60,21 @@ def test_config_refuses_bad_targets_and_splits():
         AnchoredPriorConfig(n_buildings=4, val_buildings=4)
 
 
-def test_tiny_run_from_the_cli_reports_every_target(tmp_path, capsys):
-    # in this process: a `python -m fleet` of its own cost ~5 CPU-s more (the interpreter, torch
-    # and the project imported again) for the same verb; real CLI processes: tests/test_service_ops.py
-    rc = main(["experiments", "anchored-prior", "--n-buildings", "3", "--frames-per-building", "3", "--val-buildings", "1",
-               "--epochs", "1", "--n-boot", "20", "--out", str(tmp_path / "prior.json"), "--json"])
-    stdout, stderr = capsys.readouterr()
+def _tiny_run_argv(out_dir: Path) -> list[str]:
+    return [sys.executable, "-m", "fleet", "experiments", "anchored-prior", "--n-buildings", "3", "--frames-per-building", "3",
+            "--val-buildings", "1", "--epochs", "1", "--n-boot", "20", "--out", str(out_dir / "prior.json"), "--json"]
+
+
+# the tiny run trains four heads (~2.5 s of one core): conftest starts it when collection ends,
+# beside the rest of the suite
+EARLY_COMMANDS = {"anchored_prior_tiny_run": _tiny_run_argv}
+
+
+def test_tiny_run_from_the_cli_reports_every_target():
+    rc, stdout, stderr, out_dir = early_result("anchored_prior_tiny_run", _tiny_run_argv)
     assert rc == 0, stderr[-2000:]
     doc = json.loads(stdout)
-    assert json.loads((tmp_path / "prior.json").read_text()) == doc
+    assert json.loads((out_dir / "prior.json").read_text()) == doc
     assert doc["n_train_frames"] == 6 and doc["n_val_frames"] == 3
     assert set(doc["targets"]) == {"binary", "soft", "iou", "keeper"}
     for hist in doc["targets"].values():

@@ -72,6 +72,8 @@ def test_templates_keep_the_newest_few():
 def test_a_folder_shares_templates_between_processes(tmp_path):
     """What one worker traced, another (its own ExportTemplates on the same folder) finds; a
     damaged file is no template, and a dropped one is gone for both."""
+    import onnx  # lazy: see test_templates_keep_the_newest_few
+
     model = onnx.ModelProto(producer_name="traced by worker1")
     ExportTemplates(folder=tmp_path).put(("a",), model)
     other = ExportTemplates(folder=tmp_path)

@@ -2,6 +2,7 @@
 calibration maths and a tiny training run on synthetic samples (all fast, CPU)."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -224,9 +225,12 @@ def test_tiny_training_lowers_the_loss():
     model = train_tasknet(samples, cfg, show_bar=False)
     after = evaluate_loss(model, samples, cfg)
     assert model.train_info["steps"] == 30
-    # 30 steps measured 48.1 -> 5.6 on these samples (60 steps: 4.2); a training that does not
-    # learn stays near the untrained loss
-    assert after < 0.85 * before, (before, after)
+    # The same run at lr 0 lowers the loss too (measured 48.1 -> 9.8: the BatchNorm running
+    # statistics settle in train mode), so the untrained loss is no reference: the optimiser
+    # must beat the lr-0 run (measured 5.6 against 9.8)
+    torch.manual_seed(cfg.seed)
+    frozen = evaluate_loss(train_tasknet(samples, dataclasses.replace(cfg, lr=0.0), show_bar=False), samples, cfg)
+    assert after < 0.8 * frozen < 0.8 * before, (before, frozen, after)
 
 
 def test_training_can_continue_from_saved_weights(tmp_path):

@@ -12,7 +12,7 @@ import struct
 import types
 import typing
 from dataclasses import dataclass
-from typing import Any, TypeVar, Union
+from typing import Any, ClassVar, TypeVar, Union
 
 import numpy as np
 
@@ -21,7 +21,7 @@ from perception_common.transport.zenoh_config import MAX_MESSAGE_SIZE
 __all__ = ["MAGIC", "FORMAT_VERSION", "SUPPORTED_VERSIONS", "MAX_HEADER_BYTES", "MAX_FRAME_BYTES",
            "MAX_BODY_BYTES", "MAX_WIRE_INT", "ALLOWED_DTYPES", "ERROR_CODES", "FRAME_OBSERVERS", "CodedError",
            "WireError", "M", "message", "registered_types", "encode", "decode", "decode_fields",
-           "readable_request_id", "ErrorReply", "MAX_RETRY_AFTER_S"]
+           "readable_request_id", "Refusal", "ErrorReply", "MAX_RETRY_AFTER_S"]
 
 MAGIC = b"DFW\x00"
 FORMAT_VERSION = 1
@@ -471,20 +471,34 @@ def _check_texts(msg: Any, **max_lens: int) -> None:
 # --------------------------------------------------------------------------------------------
 # Shared replies (type ids 1-9)
 # --------------------------------------------------------------------------------------------
+@dataclass
+class Refusal:
+    """A server's refusal of a request (ErrorReply, UploadError): ``code``, one of the refusal's
+    ``CODES``, for programs, ``message`` for people. Each refusal declares after these the id
+    of what it refuses, then ``retry_after_s``: a header keeps its fields' order, so those two
+    cannot stand here, ahead of the id."""
+
+    CODES: ClassVar[frozenset] = frozenset()
+    code: str
+    message: str
+
+    def validate(self) -> None:
+        _check_refusal(self, self.CODES)
+
+
 @message(1)
 @dataclass
-class ErrorReply:
+class ErrorReply(Refusal):
     """Any server's answer to a request it cannot serve. ``code`` is one of ERROR_CODES.
     ``retry_after_s``: with ``busy``, how long the client should wait before asking this server
     again (None: no hint)."""
 
-    code: str
-    message: str
+    CODES: ClassVar[frozenset] = ERROR_CODES
     request_id: str | None = None
     retry_after_s: float | None = None
 
     def validate(self) -> None:
-        _check_refusal(self, ERROR_CODES)
+        super().validate()
         _check_texts(self, request_id=128)
 
 
@@ -492,8 +506,8 @@ MAX_RETRY_AFTER_S = 600.0
 
 
 def _check_refusal(msg: Any, codes: frozenset) -> None:
-    """The checks ErrorReply and UploadError share: ``code`` one of ``codes``, ``message`` at
-    most 4096 characters, ``retry_after_s`` within [0, MAX_RETRY_AFTER_S] or None."""
+    """A Refusal's checks: ``code`` one of ``codes``, ``message`` at most 4096 characters,
+    ``retry_after_s`` within [0, MAX_RETRY_AFTER_S] or None."""
     name = type(msg).__name__
     if msg.code not in codes:
         raise WireError(f"{name}.code {msg.code!r} not in {sorted(codes)}")

@@ -10,9 +10,9 @@ from typing import ClassVar
 import numpy as np
 
 from perception_common.transport.wire.framing import (
+    Refusal,
     WireError,
     _check_ranges,
-    _check_refusal,
     _check_sha256,
     _check_texts,
     decode_fields,
@@ -194,17 +194,13 @@ class UploadAck:
 
 @message(105)
 @dataclass
-class UploadError:
+class UploadError(Refusal):
     """An upload refused. ``code`` is one of UPLOAD_ERROR_CODES; ``message`` says what to fix.
     ``retry_after_s``: with ``busy``, when to try again (the client waits that long, then retries)."""
 
-    code: str
-    message: str
+    CODES: ClassVar[frozenset] = UPLOAD_ERROR_CODES
     upload_id: str | None = None
     retry_after_s: float | None = None
-
-    def validate(self) -> None:
-        _check_refusal(self, UPLOAD_ERROR_CODES)
 
 
 @message(106)

@@ -57,7 +57,6 @@ _NOT_IN_RUN = ("envs", "seeds", "out", "cache_dir", "workers")
 
 @dataclass
 class SelectionExperimentConfig(EnvironmentRunConfig):
-    envs: tuple[str, ...] = setting((), "environment names or JSON files (empty: the 4 target environments)")
     seeds: tuple[int, ...] = setting((0, 1, 2), "one run per seed and environment (rendering, split, training, bootstrap)")
     n_pool: int = setting(100, "labelled frames of the first upload")
     n_candidates: int = setting(400, "unlabelled frames of recorded operation the frames are chosen from")
@@ -66,13 +65,11 @@ class SelectionExperimentConfig(EnvironmentRunConfig):
     n_test: int = setting(300, "unseen frames every adapter is scored on")
     strategy: str = setting("uncertainty", "the selection strategy (fleet samples select --strategy)", choices=STRATEGIES)
     method: str = setting("anchored_image", "the adapter each arm fits (the worker's default: anchored_image)", choices=ADAPTERS)
-    image_branch_prior: str | None = setting("weights/image_branch_prior.safetensors", "method anchored_image: the pre-trained "
-                                             "image branch it starts from (none: a fresh branch)")
     out: str = setting("runs/selection", "folder of selection.json")
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        self.envs, self.seeds = tuple(self.envs), tuple(self.seeds)
+        self.seeds = tuple(self.seeds)
         for name in ("n_pool", "n_selected", "n_random", "n_test"):
             require(self, name, getattr(self, name) >= 1, "must be >= 1")
         require(self, "n_candidates", self.n_candidates >= max(self.n_selected, self.n_random),
@@ -242,7 +239,7 @@ def run_selection_experiment(cfg: SelectionExperimentConfig, log: Log = print, s
     (out / "runs").mkdir(parents=True, exist_ok=True)
     models: tuple = ()
     runs, run_boots, missing, reused = [], [], [], 0
-    for env in cfg.envs or TARGET_ENVIRONMENTS:
+    for env in cfg.environments():
         for seed in cfg.seeds:
             log(f"  {env} seed {seed}:")
             stored = load_stored_run(out, env, seed, cfg)

@@ -94,7 +94,6 @@ CURVE_METRICS = ("tp_at_bfd", "door_ap", "class_accuracy")
 
 @dataclass
 class YardstickConfig(EnvironmentRunConfig):
-    envs: tuple[str, ...] = setting((), "environment names or JSON files (empty: the 4 target environments)")
     n_pool: int = setting(300, "frames per environment the methods adapt on")
     n_test: int = setting(300, "held-out frames per environment every method is scored on")
     small_fraction: float = setting(1 / 3, "anchored_small, anchored_image_small: this share of the pool (25 % vs 75 % of the data)")
@@ -105,13 +104,11 @@ class YardstickConfig(EnvironmentRunConfig):
     r2snet_epochs: int = setting(60, "R2SNet adaptation epochs")
     head_ft_epochs: int = setting(30, "epochs of the head fine-tune baseline")
     full_ft_seconds: float = setting(90.0, "training time of the whole-TaskNet fine-tune on the pool")
-    image_branch_prior: str | None = setting("weights/image_branch_prior.safetensors", "anchored_image: the pre-trained image branch it starts from "
-                                                   "(`fleet experiments image-branch-prior`; none: a fresh branch)")
     out: str = setting("runs/yardstick", "folder of the results")
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        self.envs, self.methods = tuple(self.envs), tuple(self.methods)
+        self.methods = tuple(self.methods)
         require(self, "small_fraction", 0 < self.small_fraction <= 1, "must lie in (0, 1]")
         for name in ("n_pool", "n_test", "r2snet_epochs", "head_ft_epochs"):
             require(self, name, getattr(self, name) >= 1, "must be >= 1")
@@ -569,7 +566,7 @@ def _summarise(per_env: dict, boots: dict) -> dict:
 def run_yardstick(cfg: YardstickConfig, log: Log = print) -> dict:
     """Every environment -> the JSON document (also written to ``cfg.out``/yardstick.json)."""
     t0 = time.monotonic()
-    envs = list(cfg.envs or TARGET_ENVIRONMENTS)
+    envs = list(cfg.environments())
     from r2snet.model import load_pretrained
 
     tasknet = ProposalModel.from_weights(cfg.tasknet, top_k=cfg.k)

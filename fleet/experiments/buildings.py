@@ -6,9 +6,10 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+from fleet.experiments.proposal_settings import ProposalSettings
 from fleet.sim.dataset import render_samples
 from fleet.sim.randomise import random_environment
-from perception_common.config import check_types, require, setting
+from perception_common.config import require, setting
 from r2snet.model import R2SNetConfig
 from r2snet.training import R2SData, build_data
 
@@ -18,19 +19,16 @@ Log = Callable[[str], None]
 
 
 @dataclass
-class BuildingsConfig:
+class BuildingsConfig(ProposalSettings):
     """The settings every experiment on the randomised buildings has; each one adds its own."""
 
     n_buildings: int = setting(150, "domain-randomised buildings rendered")
     frames_per_building: int = setting(16, "frames rendered per building")
-    k: int = setting(30, "TaskNet proposals per image")
     seed: int = setting(0, "seed of the rendering, the training and any bootstrap")
-    tasknet: str = setting("weights/tasknet_general.safetensors", "TaskNet weights")
 
     def __post_init__(self) -> None:
-        check_types(self)
-        for name in ("frames_per_building", "k"):
-            require(self, name, getattr(self, name) >= 1, "must be >= 1")
+        super().__post_init__()
+        require(self, "frames_per_building", self.frames_per_building >= 1, "must be >= 1")
 
 
 def render_buildings(cfg: BuildingsConfig, buildings: Sequence[int], tasknet, image_size: R2SNetConfig) -> tuple[R2SData, list[int]]:

@@ -13,13 +13,13 @@ load change on a shared machine hits both alike; the ratio of their medians is p
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from _figures import print_figures
 from safetensors.torch import load_file, save
 
 from cloud_tasknet.inference import ProposalModel
@@ -74,13 +74,9 @@ def main() -> int:
     out = {"k": args.k, "frames": args.frames, "prior": args.prior if branch is not None else None, "ms_median": {n: round(v, 2) for n, v in med.items()},
            "ms_p95": {n: round(float(np.percentile(v, 95)), 2) for n, v in ms.items()},
            "ratio": round(med["anchored_image"] / med["anchored"], 3)}
-    if args.json:
-        print(json.dumps(out))
-    else:
-        print(f"k={args.k}, {args.frames} frames each, alternating, onnxruntime 1 thread: "
-              f"anchored {med['anchored']:.2f} ms, anchored + image branch {med['anchored_image']:.2f} ms "
-              f"(median), ratio {out['ratio']:.2f} (target <= 1.5)")
-    return 0
+    return print_figures(out, f"k={args.k}, {args.frames} frames each, alternating, onnxruntime 1 thread: "
+                         f"anchored {med['anchored']:.2f} ms, anchored + image branch {med['anchored_image']:.2f} ms "
+                         f"(median), ratio {out['ratio']:.2f} (target <= 1.5)", args.json)
 
 
 if __name__ == "__main__":

@@ -15,7 +15,6 @@ warm-up), its peak (VmHWM, reset at the flood's start) and after (once it settle
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import threading
@@ -25,6 +24,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))  # the flooder (tests/flood_load.py)
 
+from _figures import print_figures  # noqa: E402
 from _zenoh_procs import bench_frame, percentile, start_responder, start_router, stop, supervisor, weights_spec  # noqa: E402
 from flood_load import Flooder, large_png_request, reset_peak, rss_mb, small_frame_request  # noqa: E402
 
@@ -122,11 +122,7 @@ def main() -> None:
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
     figures = run(args)
-    if args.json:
-        print(json.dumps(figures, indent=1))
-        return
-    for k, v in figures.items():
-        print(f"{k:>26}: {v}")
+    print_figures(figures, "\n".join(f"{k:>26}: {v}" for k, v in figures.items()), args.json)
 
 
 if __name__ == "__main__":

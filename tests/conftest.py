@@ -177,14 +177,23 @@ def _root_logging_restored():
         root.setLevel(level)
 
 
+def _needs_early_commands(item) -> bool:
+    """Whether ``item`` is an integration test of a module with ``EARLY_COMMANDS``: the long
+    commands are theirs (a real export, the wheel, a training run), so a module's fast tests
+    alone (`make test`) start none of them."""
+    module = getattr(item, "module", None)
+    return bool(getattr(module, "EARLY_COMMANDS", None)) and item.get_closest_marker("integration") is not None
+
+
 def pytest_collection_modifyitems(session, config, items) -> None:
-    """Modules with ``EARLY_COMMANDS`` run last (otherwise in file order), so that their
+    """The tests that need ``EARLY_COMMANDS`` run last (otherwise in file order), so that their
     commands have the rest of the suite to finish on the other core."""
-    items.sort(key=lambda item: bool(getattr(getattr(item, "module", None), "EARLY_COMMANDS", None)))
+    items.sort(key=_needs_early_commands)
 
 
 def pytest_collection_finish(session) -> None:
-    """Queue the ``EARLY_COMMANDS`` of the modules with a selected test (tests/early_commands.py)."""
+    """Queue the ``EARLY_COMMANDS`` of the modules with a selected test that needs them
+    (tests/early_commands.py)."""
     if session.config.option.collectonly:
         return
     # lazy: pytest_sessionfinish stops early commands only where this import made them possible
@@ -192,7 +201,7 @@ def pytest_collection_finish(session) -> None:
 
     # a pytest-xdist worker shares them with the other workers; one process keeps its own
     early_commands.configure(_shared_early_folder(session.config) if hasattr(session.config, "workerinput") else None)
-    modules = {item.module for item in session.items if getattr(item, "module", None) is not None}
+    modules = {item.module for item in session.items if _needs_early_commands(item)}
     for module in sorted(modules, key=lambda m: m.__name__):
         for name, builder in getattr(module, "EARLY_COMMANDS", {}).items():
             early_commands.start(name, builder)

@@ -4,7 +4,8 @@ on 2 cores; the command itself is unchanged and runs in full every time).
 
 A test module lists them in ``EARLY_COMMANDS = {name: argv_builder}``; ``argv_builder(out_dir)``
 -> the argv of a process that writes what it makes under ``out_dir``. conftest queues the
-commands of every module that has a selected test; a test process runs them one at a time, in
+commands of every module that has a selected test marked ``integration`` (the tests that
+need them); a test process runs them one at a time, in
 that order, so that together they take one core at most. The module's fixture calls
 ``early_result(name)`` -> ``(returncode, stdout, stderr, out_dir)``, which waits for the process
 (started at once if it is still queued, or was never queued).

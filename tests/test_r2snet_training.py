@@ -155,6 +155,14 @@ def tiny_world():
 
 
 @pytest.fixture(scope="module")
+def untrained():
+    """A seeded, untrained R2SNet on the small input: the base of the tests that check
+    mechanics (features, refusals, an untrained head), not what pre-training learnt."""
+    torch.manual_seed(0)
+    return R2SNet(SMALL).eval()
+
+
+@pytest.fixture(scope="module")
 def pretrained(tiny_world):
     samples, fn = tiny_world
     model = R2SNet(SMALL)
@@ -172,6 +180,7 @@ def test_split_is_seeded_and_disjoint():
     assert split_indices(240, 0.25, 0) == (a, b) and split_indices(240, 0.25, 1) != (a, b)
 
 
+@pytest.mark.integration  # pre-training and an adaptation: real trainings
 def test_adaptation_lowers_loss_and_changes_predictions(tiny_world, pretrained, tmp_path):
     samples, fn = tiny_world
     seen = []
@@ -198,24 +207,24 @@ def test_adaptation_lowers_loss_and_changes_predictions(tiny_world, pretrained, 
     assert d.boxes.shape[1] == 4
 
 
-def test_adaptation_cancel_and_bad_input(tiny_world, pretrained):
+def test_adaptation_cancel_and_bad_input(tiny_world, untrained):
     samples, fn = tiny_world
     cancel = threading.Event()
     cancel.set()
     with pytest.raises(AdaptationCancelled):
-        adapt(samples, fn, AdaptationConfig(k=16, epochs=1, threads=None), cancel=cancel, pretrained=pretrained)
+        adapt(samples, fn, AdaptationConfig(k=16, epochs=1, threads=None), cancel=cancel, pretrained=untrained)
     with pytest.raises(ValueError):
-        adapt(samples[:1], fn, AdaptationConfig(k=16, epochs=1, threads=None), pretrained=pretrained)
+        adapt(samples[:1], fn, AdaptationConfig(k=16, epochs=1, threads=None), pretrained=untrained)
     with pytest.raises(ValueError):
         adapt(samples, lambda imgs: [np.zeros((3, 5))] * len(imgs), AdaptationConfig(k=16, epochs=1, threads=None),
-              pretrained=pretrained)
+              pretrained=untrained)
 
 
-def test_flipped_features_are_mirrored_inputs(pretrained, tiny_world):
+def test_flipped_features_are_mirrored_inputs(untrained, tiny_world):
     samples, fn = tiny_world
-    data = build_data(samples[:2], fn([s.image for s in samples[:2]]), 8, pretrained.config)
-    a = compute_features(pretrained.bfnet, data.images, flip=True)
-    b = compute_features(pretrained.bfnet, data.images.flip(2))
+    data = build_data(samples[:2], fn([s.image for s in samples[:2]]), 8, untrained.config)
+    a = compute_features(untrained.bfnet, data.images, flip=True)
+    b = compute_features(untrained.bfnet, data.images.flip(2))
     torch.testing.assert_close(a, b)
 
 
@@ -277,11 +286,11 @@ def _tasknet_dets(props, s, k):
     return d.boxes, d.scores, d.labels
 
 
-def test_untrained_anchored_adapter_reproduces_the_tasknet(tiny_world, pretrained):
+def test_untrained_anchored_adapter_reproduces_the_tasknet(tiny_world, untrained):
     samples, fn = tiny_world
     head = AnchoredHead()
     for decoding in ("argmax", "dual"):
-        refiner = load_refiner(head_state(head, 16, 0.3, 0.5, decoding), pretrained)
+        refiner = load_refiner(head_state(head, 16, 0.3, 0.5, decoding), untrained)
         assert refiner.kind == "r2snet_anchored" and refiner.operating_threshold == pytest.approx(0.3)
         for s in samples[:6]:
             props = fn([s.image])[0]
@@ -330,6 +339,7 @@ def test_recalibration_fit_on_hand_built_scores():
     assert Scored.of(dets, samples).map_full() == pytest.approx(100.0)
 
 
+@pytest.mark.integration  # pre-training and an anchored adaptation: real trainings
 def test_anchored_adaptation_and_its_kinds(tiny_world, pretrained):
     samples, fn = tiny_world
     cfg = AdaptationConfig(k=16, threads=None, n_boot=50, anchored={"epoch_grid": (0, 2), "folds": 2})
@@ -354,6 +364,7 @@ def test_anchored_adaptation_and_its_kinds(tiny_world, pretrained):
     assert (d.scores >= rec.operating_threshold - 1e-6).all()
 
 
+@pytest.mark.integration  # pre-training and an image-branch adaptation: real trainings
 def test_anchored_image_adaptation_trains_the_branch_inside_adapt(tiny_world, pretrained):
     """The fleet worker's path (``adapt``) with method anchored_image: the adapter holds the
     head and the branch, its epochs and decoding come from the pool's cross-validation, and it
@@ -375,11 +386,11 @@ def test_anchored_image_adaptation_trains_the_branch_inside_adapt(tiny_world, pr
     assert res.heldout["adapted"][1] == pytest.approx(res.metrics["anchored"]["threshold"])
 
 
-def test_malformed_adapters_are_refused(pretrained):
+def test_malformed_adapters_are_refused(untrained):
     state = head_state(AnchoredHead(), 16, 0.3, 0.5)
     state["anchored.threshold"] = torch.tensor([float("nan")], dtype=torch.float64)
     with pytest.raises(ValueError, match="non-finite"):
-        load_refiner(state, pretrained)
+        load_refiner(state, untrained)
     bad = Recalibration().to_state()
     del bad["recalibration.class_bias"]
     with pytest.raises(ValueError, match="lacks"):

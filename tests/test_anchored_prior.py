@@ -70,6 +70,7 @@ def _tiny_run_argv(out_dir: Path) -> list[str]:
 EARLY_COMMANDS = {"anchored_prior_tiny_run": _tiny_run_argv}
 
 
+@pytest.mark.integration  # a training run in a process of its own (~7 CPU-s)
 def test_tiny_run_from_the_cli_reports_every_target():
     rc, stdout, stderr, out_dir = early_result("anchored_prior_tiny_run", _tiny_run_argv)
     assert rc == 0, stderr[-2000:]

@@ -195,6 +195,7 @@ def _sim_frames(env_name: str, start: int, n: int):
     return (Frame(i, render_frame(env, seed).image, f"sim:{seed}") for i, seed in enumerate(range(start, start + n), start))
 
 
+@pytest.mark.integration  # 250 renders and TaskNet passes (~10 CPU-s)
 def test_a_simulated_environment_switch_moves_the_gauge(tmp_path, tasknet):
     """Onboarded in a dark corridor, the robot sees more of it (the gauge stays low), then a
     wooden apartment (the gauge passes the threshold)."""

@@ -44,6 +44,10 @@ from robot_agent.agent_config import AgentConfig
 from robot_agent.onboarding import OnboardingClient, OnboardingError
 from robot_agent.sources import SampleStream
 
+# the services, three robots and four adaptation jobs end to end (~17 CPU-s); the parts have fast tests
+# (tests/test_fleet_worker.py, tests/test_fleet_orchestrator.py, tests/test_agent_*.py)
+pytestmark = pytest.mark.integration
+
 N_UPLOAD = 12  # per robot: 9 training + 3 held-out samples
 N_EVAL = 4  # unseen frames each robot evaluates
 # The plumbing is under test, not the adapter's quality: smaller cross-validation grids and fewer

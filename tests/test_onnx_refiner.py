@@ -78,6 +78,7 @@ def _same_detections(a, b, atol=1e-3):
     np.testing.assert_array_equal(la, lb)
 
 
+@pytest.mark.integration  # the pre-trained R2SNet's ONNX export (~30 CPU-s, one for the module)
 def test_export_matches_torch_and_names_itself(plain_export):
     data, report = plain_export
     assert report.kind == "r2snet" and report.outputs == ("relabel", "rescore", "suppress")
@@ -89,6 +90,7 @@ def test_export_matches_torch_and_names_itself(plain_export):
     assert not list(Path(report.path).parent.glob("*.tmp*"))  # nothing half-written left beside it
 
 
+@pytest.mark.integration  # the pre-trained R2SNet's ONNX export (~30 CPU-s, one for the module)
 def test_onnx_refiner_gives_the_torch_detections(plain_export, tmp_path):
     data, report = plain_export
     image, proposals = _frame()
@@ -97,6 +99,7 @@ def test_onnx_refiner_gives_the_torch_detections(plain_export, tmp_path):
     _same_detections(got, want)
 
 
+@pytest.mark.integration  # the pre-trained R2SNet's ONNX export (~30 CPU-s, one for the module)
 def test_onnx_path_never_imports_torch(plain_export, tmp_path):
     """The agent's import chain, its default refiner choice ("auto") and a refinement on
     onnxruntime, in a fresh interpreter."""
@@ -190,6 +193,7 @@ def _strangers_inputs(session, frame: np.ndarray, rows: np.ndarray) -> dict[str,
             "proposals": np.concatenate([top, pad]).astype(np.float32)[None]}
 
 
+@pytest.mark.integration  # the pre-trained R2SNet's ONNX export (~30 CPU-s, one for the module)
 def test_a_strangers_preprocessing_from_the_doc_feeds_the_graph_as_the_refiner_does(plain_export, tmp_path):
     data, report = plain_export
     refiner = load_onnx_refiner(data, Path(report.path).read_bytes())
@@ -205,6 +209,7 @@ def test_a_strangers_preprocessing_from_the_doc_feeds_the_graph_as_the_refiner_d
         np.testing.assert_allclose(a, b, atol=1e-5)
 
 
+@pytest.mark.integration  # the pre-trained R2SNet's ONNX export (~30 CPU-s, one for the module)
 def test_the_loader_enforces_the_k_range(plain_export):
     _data, report = plain_export
     with pytest.raises(OnnxRefinerError, match=f"k = {MAX_K + 1} outside the ONNX graph's range 1..{MAX_K}"):

@@ -70,6 +70,7 @@ def _project_version() -> str:
     return tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
 
 
+@pytest.mark.integration  # builds, installs and runs the wheel (~11 CPU-s)
 def test_wheel_installs_and_runs_outside_the_checkout() -> None:
     returncode, _out, stderr, out_dir = early_result("wheel_check", _wheel_check_argv)
     assert returncode == 0, stderr[-2000:]

@@ -88,6 +88,7 @@ def test_recalibrated_tasknet_is_a_refiner_whose_recalibration_is_its_own():
     assert load_refiner(save(state), nms_iou=0.4).recalibration == refiner.recalibration
 
 
+@pytest.mark.integration  # tests/test_onnx_refiner.py's ONNX export (~30 CPU-s)
 def test_onnx_refiner_is_a_refiner_with_its_recalibration(plain_export, tmp_path):
     data, report = plain_export
     carrying = save(_carrying(load_file(str(PRETRAINED))))  # same network, so the same ONNX graph

@@ -385,6 +385,7 @@ def test_real_model_end_to_end(serve, client, real_model) -> None:
         assert meta.model_id == str(real_model.model_id) and meta.model_version == str(real_model.model_version)
 
 
+@pytest.mark.integration  # a router and two responder processes (~8 CPU-s)
 def test_serve_cli_processes(supervisor, open_session) -> None:
     """`fleet router` and `python -m cloud_tasknet` as real processes: SIGKILL one responder,
     the client fails over to the other; SIGTERM the other, it exits 0 and withdraws itself."""

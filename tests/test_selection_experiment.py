@@ -84,6 +84,7 @@ _TINY = ["experiments", "selection", "--envs", "e2_wood_apartment", "--seeds", "
          "--n-candidates", "10", "--n-selected", "3", "--n-random", "6", "--n-test", "8", "--n-boot", "30", "--workers", "1"]
 
 
+@pytest.mark.integration  # the experiment's trainings (~15 / ~6 CPU-s)
 def test_the_default_adapter_runs_and_a_stopped_run_resumes(tmp_path, capsys):
     out, cache = tmp_path / "run", str(tmp_path / "cache")
     assert main([*_TINY, "--cache-dir", cache, "--out", str(out), "--json"]) == 0
@@ -111,6 +112,7 @@ def test_the_default_adapter_runs_and_a_stopped_run_resumes(tmp_path, capsys):
     assert selection.load_stored_run(out, "e2_wood_apartment", 0, replace(cfg, n_selected=4)) is None
 
 
+@pytest.mark.integration  # the experiment's trainings (~15 / ~6 CPU-s)
 def test_selection_experiment_command_at_a_tiny_scale(tmp_path, capsys):
     out = tmp_path / "run"
     rc = main([*_TINY, "--method", "anchored", "--cache-dir", str(tmp_path / "cache"), "--out", str(out), "--json"])

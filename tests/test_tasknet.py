@@ -216,6 +216,7 @@ def test_augment_flips_boxes_with_the_image():
     assert x[0, :, :, 30:].min() == 255 and x[0, :, :, :30].max() == 0
 
 
+@pytest.mark.integration  # two TaskNet trainings (~8 CPU-s)
 def test_tiny_training_lowers_the_loss():
     samples = synthetic_samples(24, seed=2)
     cfg = TaskNetTrainConfig(max_steps=30, batch_size=8, lr=3e-3, warmup_steps=5, threads=1, seed=0, model=TINY, ema_decay=0.5,

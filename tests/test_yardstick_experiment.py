@@ -175,6 +175,7 @@ def test_run_environment_on_a_few_frames(tmp_path, methods):
     assert res["oracle"]["class_accuracy"] == 100.0
 
 
+@pytest.mark.integration  # the image-branch adapter's trainings (~8 CPU-s)
 def test_anchored_image_on_a_few_frames(tmp_path):
     """The image-branch adapter end to end on 8 + 8 rendered frames: recorded with its choice
     of epochs and decoding (from the pool's cross-validation) and every curve figure."""

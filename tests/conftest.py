@@ -177,6 +177,42 @@ def _root_logging_restored():
         root.setLevel(level)
 
 
+@pytest.hookimpl(tryfirst=True)
+def pytest_sessionstart(session) -> None:
+    """Under pytest-xdist, the controller rewrites the test modules' asserts once, into the cache
+    pytest reads them from (tests/__pycache__), before it starts the workers: on a fresh
+    checkout each worker would otherwise rewrite every module itself (~4.5 CPU-s each)."""
+    config = session.config
+    if not hasattr(config, "workerinput") and config.pluginmanager.hasplugin("dsession") and not sys.dont_write_bytecode:
+        _rewrite_test_modules(config)
+
+
+def _rewrite_test_modules(config) -> None:
+    """What pytest's import hook does for each test module it imports, without importing it."""
+    from _pytest.assertion import rewrite
+
+    try:
+        state = config.stash[rewrite.assertstate_key]
+        for fn in _collected_files(config):
+            cache_dir = rewrite.get_cache_dir(fn)
+            pyc = cache_dir / (fn.name[:-3] + rewrite.PYC_TAIL)
+            if rewrite._read_pyc(fn, pyc) is None and rewrite.try_makedirs(cache_dir):
+                source_hash, code = rewrite._rewrite_test(fn, config)
+                rewrite._write_pyc(state, code, source_hash, pyc)
+    except Exception:  # pytest's internals moved (private API): the workers rewrite the modules, as before
+        return
+
+
+def _collected_files(config) -> list[Path]:
+    """The test modules (pytest's python_files) and conftest files under the run's arguments."""
+    files: set[Path] = set()
+    for arg in config.args:
+        path = Path(config.invocation_params.dir, arg.split("::")[0])
+        found = path.rglob("*.py") if path.is_dir() else [path]
+        files.update(fn.resolve() for fn in found if fn.name.startswith("test_") or fn.name == "conftest.py")
+    return sorted(f for f in files if f.is_file())
+
+
 def _needs_early_commands(item) -> bool:
     """Whether ``item`` is an integration test of a module with ``EARLY_COMMANDS``: the long
     commands are theirs (a real export, the wheel, a training run), so a module's fast tests

@@ -15,6 +15,7 @@ from r2snet.adapters import state_from_bytes
 from r2snet.anchored import AnchoredHead, head_state
 from r2snet.export import TOLERANCE, ExportTemplates, _graphs, example_proposals, export_adapter
 from r2snet.image_branch import ClassImageBranch, branch_state
+from r2snet.model import load_pretrained
 from r2snet.recalibration import Recalibration
 
 
@@ -42,9 +43,11 @@ def _residuals(path: str, data: bytes, seed: int = 3) -> tuple[np.ndarray, np.nd
 
 
 def test_the_key_tells_architectures_apart():
+    base = load_pretrained(None)  # read once: each graph below is built on a copy of it
+
     def key(data: bytes) -> tuple:
         state = state_from_bytes(data)
-        kind, graph, *_ = _graphs(state, None)
+        kind, graph, *_ = _graphs(state, base)
         return ExportTemplates.key(kind, state, graph)
 
     assert key(_adapter(0)) == key(_adapter(1))  # the weights alone differ

@@ -129,6 +129,7 @@ def _toy_pool(n: int = 24, k: int = 4):
     return data, torch.from_numpy(images)
 
 
+@pytest.mark.integration  # a real training (30 epochs) and a cross-validated fit
 def test_branch_learns_the_class_from_the_pixels():
     data, images = _toy_pool()
     cfg = ImageBranchTrainConfig(crop_hw=(16, 8), epoch_grid=(0, 30), folds=2, lr=1e-2, jitter=0.1, batch_size=16)

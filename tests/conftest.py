@@ -177,14 +177,59 @@ def _root_logging_restored():
         root.setLevel(level)
 
 
+@pytest.hookimpl(tryfirst=True)
+def pytest_sessionstart(session) -> None:
+    """Under pytest-xdist, the controller rewrites the test modules' asserts once, into the cache
+    pytest reads them from (tests/__pycache__), before it starts the workers: on a fresh
+    checkout each worker would otherwise rewrite every module itself (~4.5 CPU-s each)."""
+    config = session.config
+    if not hasattr(config, "workerinput") and config.pluginmanager.hasplugin("dsession") and not sys.dont_write_bytecode:
+        _rewrite_test_modules(config)
+
+
+def _rewrite_test_modules(config) -> None:
+    """What pytest's import hook does for each test module it imports, without importing it."""
+    from _pytest.assertion import rewrite
+
+    try:
+        state = config.stash[rewrite.assertstate_key]
+        for fn in _collected_files(config):
+            cache_dir = rewrite.get_cache_dir(fn)
+            pyc = cache_dir / (fn.name[:-3] + rewrite.PYC_TAIL)
+            if rewrite._read_pyc(fn, pyc) is None and rewrite.try_makedirs(cache_dir):
+                source_hash, code = rewrite._rewrite_test(fn, config)
+                rewrite._write_pyc(state, code, source_hash, pyc)
+    except Exception:  # pytest's internals moved (private API): the workers rewrite the modules, as before
+        return
+
+
+def _collected_files(config) -> list[Path]:
+    """The test modules (pytest's python_files) and conftest files under the run's arguments."""
+    files: set[Path] = set()
+    for arg in config.args:
+        path = Path(config.invocation_params.dir, arg.split("::")[0])
+        found = path.rglob("*.py") if path.is_dir() else [path]
+        files.update(fn.resolve() for fn in found if fn.name.startswith("test_") or fn.name == "conftest.py")
+    return sorted(f for f in files if f.is_file())
+
+
+def _needs_early_commands(item) -> bool:
+    """Whether ``item`` is an integration test of a module with ``EARLY_COMMANDS``: the long
+    commands are theirs (a real export, the wheel, a training run), so a module's fast tests
+    alone (`make test`) start none of them."""
+    module = getattr(item, "module", None)
+    return bool(getattr(module, "EARLY_COMMANDS", None)) and item.get_closest_marker("integration") is not None
+
+
 def pytest_collection_modifyitems(session, config, items) -> None:
-    """Modules with ``EARLY_COMMANDS`` run last (otherwise in file order), so that their
+    """The tests that need ``EARLY_COMMANDS`` run last (otherwise in file order), so that their
     commands have the rest of the suite to finish on the other core."""
-    items.sort(key=lambda item: bool(getattr(getattr(item, "module", None), "EARLY_COMMANDS", None)))
+    items.sort(key=_needs_early_commands)
 
 
 def pytest_collection_finish(session) -> None:
-    """Queue the ``EARLY_COMMANDS`` of the modules with a selected test (tests/early_commands.py)."""
+    """Queue the ``EARLY_COMMANDS`` of the modules with a selected test that needs them
+    (tests/early_commands.py)."""
     if session.config.option.collectonly:
         return
     # lazy: pytest_sessionfinish stops early commands only where this import made them possible
@@ -192,7 +237,7 @@ def pytest_collection_finish(session) -> None:
 
     # a pytest-xdist worker shares them with the other workers; one process keeps its own
     early_commands.configure(_shared_early_folder(session.config) if hasattr(session.config, "workerinput") else None)
-    modules = {item.module for item in session.items if getattr(item, "module", None) is not None}
+    modules = {item.module for item in session.items if _needs_early_commands(item)}
     for module in sorted(modules, key=lambda m: m.__name__):
         for name, builder in getattr(module, "EARLY_COMMANDS", {}).items():
             early_commands.start(name, builder)

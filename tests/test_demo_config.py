@@ -50,6 +50,17 @@ def test_an_adaptation_override_of_the_holdout_wins(tmp_path):
     assert cfg.holdout == 0.25 and cfg.epochs == 3
 
 
+def test_the_jobs_cross_validate_the_image_branch_over_2_folds_and_epochs_up_to_10(tmp_path):
+    # the image branch's cross-validation was most of a job's CPU (3 folds over 0 / 5 / 10 / 15)
+    branch = _job_adaptation(DemoConfig(), tmp_path).image_branch
+    assert (branch["folds"], branch["epoch_grid"]) == (2, [0, 5, 10])
+
+
+def test_an_adaptation_override_of_the_image_branch_wins(tmp_path):
+    cfg = _job_adaptation(DemoConfig(adaptation={"image_branch": {"epochs": 4}}), tmp_path)
+    assert cfg.image_branch == {"epochs": 4}
+
+
 def test_the_agents_drift_reference_follows_the_config(tmp_path):
     for frames in (0, 50):
         flags = _evaluating(_plan(DemoConfig(drift_pool_frames=frames), tmp_path), 0, "sim:175")

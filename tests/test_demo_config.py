@@ -56,6 +56,12 @@ def test_the_jobs_cross_validate_the_image_branch_over_2_folds_and_epochs_up_to_
     assert (branch["folds"], branch["epoch_grid"]) == (2, [0, 5, 10])
 
 
+def test_the_jobs_mirror_the_branch_crops_but_not_the_pool_images(tmp_path):
+    # the mirrored BFNet pass over the pool was ~8 CPU-s of every job
+    cfg = _job_adaptation(DemoConfig(), tmp_path)
+    assert not cfg.flip and cfg.image_branch["flip"] is True
+
+
 def test_an_adaptation_override_of_the_image_branch_wins(tmp_path):
     cfg = _job_adaptation(DemoConfig(adaptation={"image_branch": {"epochs": 4}}), tmp_path)
     assert cfg.image_branch == {"epochs": 4}
@@ -85,3 +91,4 @@ def test_the_workers_share_one_folder_of_onnx_templates(tmp_path):
     _start_services(_plan(DemoConfig(workers=2), tmp_path), sup)
     folders = {a[a.index("--onnx-templates") + 1] for name, a in sup.started.items() if name.startswith("worker")}
     assert folders == {str(tmp_path / "onnx-templates")}
+

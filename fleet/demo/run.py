@@ -81,7 +81,11 @@ class DemoConfig:
     # 2 folds over epochs 0 / 5 / 10, not 3 over 0 / 5 / 10 / 15: the branch's cross-validation was
     # most of a job's CPU, and this cut each job from ~54 to ~35 CPU-s; the gate still judges every
     # adapter on the robot's held-out frames, so a weaker choice shows as a fallback, not a false gain
-    image_branch: dict = setting(factory=lambda: {"folds": 2, "epoch_grid": [0, 5, 10]},
+    # False: the mirrored pass over the pool's images was ~8 of a job's ~35 CPU-s (BFNet features
+    # and the anchored head's rows); the image branch still mirrors its crops (image_branch's flip)
+    flip_features: bool = setting(False, "mirrored copies of the pool's images for the anchored head (AdaptationConfig.flip, "
+                                         "unless adaptation sets it)")
+    image_branch: dict = setting(factory=lambda: {"folds": 2, "epoch_grid": [0, 5, 10], "flip": True},
                                  help_text="ImageBranchTrainConfig overrides for every job (AdaptationConfig.image_branch, "
                                            "unless adaptation sets it; {}: the adaptation's own cross-validation)")
     min_samples: int = setting(10, "the orchestrator refuses uploads with fewer labelled samples")
@@ -376,7 +380,8 @@ def _start_services(plan: _Plan, sup: Supervisor) -> set[str]:
                  "--min-samples", str(config.min_samples), *plan.cred("orchestrator")]
     if config.onboard_samples > DEFAULT_MAX_UPLOAD_SAMPLES:  # the demo's own robots: let their uploads in
         orch_args += ["--max-upload-samples", str(config.onboard_samples)]
-    orch_args += ["--adaptation", json.dumps({"holdout": config.holdout, "image_branch": config.image_branch, **config.adaptation})]
+    orch_args += ["--adaptation", json.dumps({"holdout": config.holdout, "flip": config.flip_features,
+                                               "image_branch": config.image_branch, **config.adaptation})]
     sup.start("orchestrator", orch_args)
     for w in range(config.workers):
         sup.start(f"worker{w + 1}", ["worker", *plan.common, *plan.store_args, "--worker-id", f"worker{w + 1}",

@@ -92,3 +92,10 @@ def test_the_workers_share_one_folder_of_onnx_templates(tmp_path):
     folders = {a[a.index("--onnx-templates") + 1] for name, a in sup.started.items() if name.startswith("worker")}
     assert folders == {str(tmp_path / "onnx-templates")}
 
+
+def test_the_responder_answers_the_two_workers_first_jobs_on_two_threads(tmp_path):
+    # with one dispatcher the first jobs' proposals (2 x 175 frames) came while a core idled
+    sup = _RecordingSupervisor()
+    _start_services(_plan(DemoConfig(), tmp_path), sup)
+    args = sup.started["tasknet"]
+    assert args[args.index("--workers") + 1] == "2"

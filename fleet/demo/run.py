@@ -375,7 +375,8 @@ def _start_services(plan: _Plan, sup: Supervisor) -> set[str]:
     config = plan.config
     # `python -m cloud_tasknet` is `fleet tasknet serve` without the training CLI's imports.
     sup.start("tasknet", [*plan.common, "--weights", config.tasknet_weights, "--responder-id", "tasknet-0",
-                          "--workers", "1", "--torch-threads", "1", *plan.cred("tasknet")], module="cloud_tasknet")
+                          # two dispatchers: the first jobs' proposals (2 x 175 frames) came while a core idled
+                          "--workers", "2", "--torch-threads", "1", *plan.cred("tasknet")], module="cloud_tasknet")
     orch_args = ["orchestrator", *plan.common, *plan.store_args, "--upload-root", str(plan.out / "uploads"),
                  "--min-samples", str(config.min_samples), *plan.cred("orchestrator")]
     if config.onboard_samples > DEFAULT_MAX_UPLOAD_SAMPLES:  # the demo's own robots: let their uploads in

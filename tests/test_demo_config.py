@@ -50,6 +50,23 @@ def test_an_adaptation_override_of_the_holdout_wins(tmp_path):
     assert cfg.holdout == 0.25 and cfg.epochs == 3
 
 
+def test_the_jobs_cross_validate_the_image_branch_over_2_folds_and_epochs_up_to_10(tmp_path):
+    # the image branch's cross-validation was most of a job's CPU (3 folds over 0 / 5 / 10 / 15)
+    branch = _job_adaptation(DemoConfig(), tmp_path).image_branch
+    assert (branch["folds"], branch["epoch_grid"]) == (2, [0, 5, 10])
+
+
+def test_the_jobs_mirror_the_branch_crops_but_not_the_pool_images(tmp_path):
+    # the mirrored BFNet pass over the pool was ~8 CPU-s of every job
+    cfg = _job_adaptation(DemoConfig(), tmp_path)
+    assert not cfg.flip and cfg.image_branch["flip"] is True
+
+
+def test_an_adaptation_override_of_the_image_branch_wins(tmp_path):
+    cfg = _job_adaptation(DemoConfig(adaptation={"image_branch": {"epochs": 4}}), tmp_path)
+    assert cfg.image_branch == {"epochs": 4}
+
+
 def test_the_agents_drift_reference_follows_the_config(tmp_path):
     for frames in (0, 50):
         flags = _evaluating(_plan(DemoConfig(drift_pool_frames=frames), tmp_path), 0, "sim:175")
@@ -74,3 +91,11 @@ def test_the_workers_share_one_folder_of_onnx_templates(tmp_path):
     _start_services(_plan(DemoConfig(workers=2), tmp_path), sup)
     folders = {a[a.index("--onnx-templates") + 1] for name, a in sup.started.items() if name.startswith("worker")}
     assert folders == {str(tmp_path / "onnx-templates")}
+
+
+def test_the_responder_answers_the_two_workers_first_jobs_on_two_threads(tmp_path):
+    # with one dispatcher the first jobs' proposals (2 x 175 frames) came while a core idled
+    sup = _RecordingSupervisor()
+    _start_services(_plan(DemoConfig(), tmp_path), sup)
+    args = sup.started["tasknet"]
+    assert args[args.index("--workers") + 1] == "2"

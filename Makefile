@@ -19,8 +19,9 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
+# Bytecode caching on for the demo's dozen processes too (see PYTEST below): ~0.35 CPU-s each.
 demo: $(STAMP)
-	@$(BIN)/fleet demo $(ARGS)
+	@env -u PYTHONDONTWRITEBYTECODE $(BIN)/fleet demo $(ARGS)
 
 # Two pytest-xdist workers, a test file each at a time (module fixtures are not set up twice);
 # tests/early_commands.py shares the long commands between them. ARGS="-n 0" runs in one process.

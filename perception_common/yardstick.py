@@ -32,7 +32,8 @@ whole precision-recall curve, on enough frames to tell the methods apart.
   the dual decoding emits once per class collapse to the best-scored one): its ``map_full`` is
   the door AP, how well the detector ranks doors against background whatever the label.
 - ``Scored.class_accuracy()``: % of the doors found (a detection at IoU >= 0.5, whatever its
-  score) whose first-ranked detection carries the right class.
+  score) whose first-ranked detection carries the right class; ``class_accuracy_rows(weights)``
+  the same per bootstrap row (its interval: ``curve_summary``'s ``class_accuracy_lo`` / ``_hi``).
 
 Predictions are per image ``(boxes, scores, labels)`` after NMS (pixel xyxy), ground truth as
 in ``perception_common.metrics``; images without GT doors are dropped, as there.
@@ -227,6 +228,17 @@ class Scored:
         found = c["tp"] + c["fp"]
         return 100.0 * c["tp"] / found if found else float("nan")
 
+    def class_accuracy_rows(self, weights: np.ndarray) -> np.ndarray:
+        """``class_accuracy`` per bootstrap row [B] of weight rows [B, n_images]: each image's
+        found doors and right labels counted as often as the row draws it (NaN: none found)."""
+        flags = self.indicator
+        per_image = lambda kind: np.bincount(flags.image[flags.kind == kind], minlength=self.n_images).astype(np.float64)  # noqa: E731
+        right, wrong = per_image(0), per_image(1)
+        w = np.asarray(weights, np.float64)
+        found = w @ (right + wrong)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(found > 0, 100.0 * (w @ right) / found, np.nan)
+
     def bfd_no_worse_than(self, other: Scored, threshold: float, weights: np.ndarray | None = None) -> tuple[bool, dict]:
         """This detector's BFD at ``threshold`` against ``other`` at the same TP rate.
 
@@ -329,10 +341,11 @@ def curve_summary(scored: Scored, weights: np.ndarray, grid: Sequence[float] = C
     per bootstrap row [B]) (the rows let a caller pair it with another detector)."""
     rows = scored.tp_at_bfd_summary(weights)
     lo, hi = interval(rows)
+    c_lo, c_hi = interval(scored.class_accuracy_rows(weights))
     figs = {"tp_at_bfd": scored.tp_at_bfd_summary(), "tp_at_bfd_lo": lo, "tp_at_bfd_hi": hi,
             "curve": {"bfd": [float(b) for b in grid], "tp": scored.tp_at_bfd_rows(grid).tolist()},
             "door_ap": scored.door().map_full() if scored.prepared is not None else float("nan"),
-            "class_accuracy": scored.class_accuracy()}
+            "class_accuracy": scored.class_accuracy(), "class_accuracy_lo": c_lo, "class_accuracy_hi": c_hi}
     return figs, rows
 
 

@@ -7,6 +7,7 @@ from perception_common.yardstick import (
     BFD_BUDGETS,
     Scored,
     bootstrap_weights,
+    curve_summary,
     door_scored,
     interval,
     paired_door_ap,
@@ -84,6 +85,24 @@ def test_class_accuracy_and_door_ap_hand_built():
     # class-agnostic, the wrong-class doors are found too: 90 doors; the duplicate is an FP
     assert door.indicator.counts()["tp"] == 90 and door.class_accuracy() == 100.0
     assert 80.0 < door.map_full() < 90.0
+
+
+def test_class_accuracy_rows_hand_built():
+    """Per bootstrap row, each image's found doors and right labels counted as often as the
+    row draws it: images 0-49 and 60-89 have the right class, 50-59 the wrong one, 90-99 no
+    door found."""
+    s = Scored.of(*_hand_built())
+    w = np.zeros((5, N_DOORS))
+    w[0] = 1.0  # the set itself: 80 of 90
+    w[1, 0:10] = w[1, 50:60] = 1.0  # 10 right, 10 wrong: 50 %
+    w[2, 0], w[2, 50] = 3.0, 1.0  # a right one drawn three times: 75 %
+    w[3, 90:] = 1.0  # only images where no door is found: no accuracy
+    w[4, 55] = 2.0  # only a wrong one: 0 %
+    got = s.class_accuracy_rows(w)
+    assert got[[0, 1, 2, 4]] == pytest.approx([100.0 * 80 / 90, 50.0, 75.0, 0.0]) and np.isnan(got[3])
+    assert got[0] == pytest.approx(s.class_accuracy())
+    figs, _ = curve_summary(s, bootstrap_weights(N_DOORS, 200, seed=0))
+    assert figs["class_accuracy_lo"] < figs["class_accuracy"] < figs["class_accuracy_hi"]
 
 
 def test_door_ap_counts_a_box_emitted_once_per_class_once():

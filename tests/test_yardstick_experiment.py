@@ -115,6 +115,24 @@ def test_summary_reports_the_operating_curve_and_its_floors():
     assert "| anchored | 49.0 | 59.0 | 54.0 [54.0, 54.0]" in md  # and the full-curve table
 
 
+def test_class_accuracy_interval_per_environment_and_on_the_mean():
+    """The mean's interval comes from the environments' bootstrap rows, row by row: rows
+    spread evenly over 60..80 in one environment and 70..90 in the other give a mean spread
+    over 65..85, whose 95 % interval is [65.5, 84.5]; the table and the target show it."""
+    per_env, boots = _curve_doc()
+    for e, (lo, acc) in zip(per_env, ((60.0, 70.0), (70.0, 80.0))):
+        per_env[e]["anchored"] = {**per_env[e]["anchored"], "class_accuracy": acc}
+        boots[e]["anchored/class_accuracy"] = np.linspace(lo, lo + 20.0, 1001)
+    s = summarise(per_env, boots)
+    a = s["mean"]["anchored"]
+    assert (a["class_accuracy"], a["class_accuracy_lo"], a["class_accuracy_hi"]) == pytest.approx((75.0, 65.5, 84.5))
+    assert "class_accuracy_lo" not in s["mean"]["recalibrated"]  # no rows recorded for it: no interval
+    md = markdown({"environments": per_env, **s})
+    assert "| 75.0 [65.5, 84.5] |" in md and "| recalibrated |" in md
+    t = s["targets"]["class accuracy on found doors >= 85 % on the mean"]
+    assert (t["value"], t["lo"], t["hi"]) == pytest.approx((75.0, 65.5, 84.5)) and not t["met"]
+
+
 def test_curve_targets_judge_the_image_branch_adapter_and_its_third_of_the_pool():
     """With ``anchored_image`` in the run, the operating-curve targets are its own (not the
     plain head's), and ``anchored_image_small`` is held to 70 % of its TP@BFD gain."""
@@ -172,6 +190,8 @@ def test_run_environment_on_a_few_frames(tmp_path, methods):
         assert len(r["curve"]["tp"]) == len(r["curve"]["bfd"]) and np.all(np.diff(r["curve"]["tp"]) >= 0)
         assert 0 <= r["door_ap"] <= 100 and boots[f"{m}/tp_at_bfd"].shape == (50,)
         assert ("vs_recal_tp_at_bfd" in r) == (m != "recalibrated")
+        assert boots[f"{m}/class_accuracy"].shape == (50,)
+        assert r["class_accuracy_lo"] <= r["class_accuracy"] + 1e-9 <= r["class_accuracy_hi"] + 2e-9
     assert res["oracle"]["class_accuracy"] == 100.0
 
 
@@ -188,7 +208,8 @@ def test_anchored_image_on_a_few_frames(tmp_path):
     res, boots = run_environment("e2_wood_apartment", cfg, tasknet, load_pretrained(None), log=lambda _: None)
     for m, n_train in (("anchored_image", 8), ("anchored_image_small", 4)):
         r = res[m]
-        assert r["epochs"] in (0, 5, 10, 15) and r["decoding"] in ("argmax", "dual") and len(r["cv_tp_at_bfd"]) == 8
+        assert r["epochs"] in (0, 5, 10, 15) and r["decoding"] in ("argmax", "dual") and len(r["cv_tp_at_bfd"]) == 12
+        assert r["door_epochs"] in (0, r["epochs"])  # the door output's candidates: 5 and 10 epochs, or none
         assert 0 <= r["tp_at_bfd"] <= 100 and 0 <= r["class_accuracy"] <= 100 and "vs_recal_tp_at_bfd" in r
         assert r["n_train"] == n_train and boots[f"{m}/tp_at_bfd"].shape == (50,)
     assert "anchored" not in res

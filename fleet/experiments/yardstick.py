@@ -16,7 +16,8 @@ and scored on the test frames:
   decoding), ``anchored_argmax``: the same head with the single label, and ``anchored_small``:
   a third of the pool (the R2SNet paper's 25 % of the data against its 75 %);
 - ``anchored_image``: the anchored adapter with its image branch (r2snet/image_branch.py): a
-  small CNN over each proposal's crop corrects the class; epochs and decoding (single / dual)
+  small CNN over each proposal's crop corrects the class (and, where the pool's cross-validation
+  picks it, the door score: ``door_epochs``); epochs and decoding (single / dual)
   chosen on the pool by cross-validated TP@BFD (r2snet/image_branch_training.py), the branch
   starting from ``image_branch_prior`` (pre-trained on randomised buildings), and
   ``anchored_image_small``: the same adapter (head and branch) on ``small_fraction`` of the pool;
@@ -42,7 +43,8 @@ on the pool (the F1 threshold; 0.75 for ``tasknet_075``, rho_c 0.5 for ``r2snet`
 FP / BFD there and ``map`` truncated at it (the R2SNet paper's thresholded mAP); and
 ``bfd_recal_at_tp``: the lowest BFD the recalibrated TaskNet reaches on the test frames with
 at least the method's TP rate. The bootstrap samples (``yardstick_boot.npz``) hold
-``ENV/METHOD`` (full-curve mAP) and ``ENV/METHOD/tp_at_bfd``; documents older than the curve
+``ENV/METHOD`` (full-curve mAP), ``ENV/METHOD/tp_at_bfd``, ``ENV/METHOD/door_ap`` and
+``ENV/METHOD/class_accuracy`` (its interval, per environment and on the mean); documents older than the curve
 figures combine as before, without them.
 """
 from __future__ import annotations
@@ -190,6 +192,7 @@ class _EnvRun:
             m.update(vs_recal_door_ap=m["door_ap"] - self.res["recalibrated"]["door_ap"], vs_recal_door_ap_lo=lo, vs_recal_door_ap_hi=hi)
         self.res[name], self.boots[name], self.boots[f"{name}/tp_at_bfd"] = m, scored.map_full(self.weights), tp_rows
         self.boots[f"{name}/door_ap"] = door_rows
+        self.boots[f"{name}/class_accuracy"] = scored.class_accuracy_rows(self.weights)
         self.log(_method_line(name, m, threshold, seconds))
         return scored
 
@@ -211,6 +214,7 @@ def _method_line(name: str, m: dict, threshold: float, seconds: float) -> str:
     return (f"    {name:<17} TP@BFD {m['tp_at_bfd']:5.1f} [{m['tp_at_bfd_lo']:5.1f}, {m['tp_at_bfd_hi']:5.1f}]"
             + vs("vs_recal_tp_at_bfd") + f"  full {m['map_full']:5.1f}" + vs("vs_recal")
             + f"  door AP {m['door_ap']:5.1f}  class {m['class_accuracy']:5.1f} %"
+            + (f" [{m['class_accuracy_lo']:5.1f}, {m['class_accuracy_hi']:5.1f}]" if "class_accuracy_lo" in m else "")
             + f"  @thr {threshold:.2f}: TP {m['tp']:5.1f} BFD {m['bfd']:5.1f}  [{seconds:.0f} s]")
 
 
@@ -339,7 +343,7 @@ def _run_anchored_image(run: _EnvRun, x: dict, method: str = "anchored_image") -
     branch, info = fit_image_adapter(a_pool, images, head, bcfg)
     thr = info["threshold"]
     preds = predict_image_adapter(head, branch, info, x["a_test"], x["test_data"].images, bcfg)
-    run.record(method, preds, thr, time.monotonic() - t, n_train=n, epochs=info["epochs"],
+    run.record(method, preds, thr, time.monotonic() - t, n_train=n, epochs=info["epochs"], door_epochs=info.get("door_epochs"),
                decoding=info["decoding"], head_epochs=head_info["epochs"], cv_tp_at_bfd=info.get("cv_tp_at_bfd"),
                train_loss=info["history"][-1:] or None)
 
@@ -457,6 +461,9 @@ def _mean_entry(m: str, per_env: dict, boots: dict) -> dict:
         tp_boots = [boots[e].get(f"{m}/tp_at_bfd") for e in per_env]
         if all(b is not None for b in tp_boots):
             entry["tp_at_bfd_lo"], entry["tp_at_bfd_hi"] = mean_interval(tp_boots)
+        class_boots = [boots[e].get(f"{m}/class_accuracy") for e in per_env]
+        if all(b is not None for b in class_boots):  # runs older than the class-accuracy rows have none
+            entry["class_accuracy_lo"], entry["class_accuracy_hi"] = mean_interval(class_boots)
         for k in ("tp_at_bfd", "door_ap"):
             entry.update(_paired_mean(m, "recalibrated", k, per_env, boots) if m != "recalibrated" else {})
     return entry
@@ -523,7 +530,8 @@ def _curve_targets(mean: dict, per_env: dict, boots: dict, adapter: str) -> dict
             "met": bool(gain > 0 and gain_small >= 0.7 * gain)}
     below = _below_floor(adapter, per_env, boots)
     t["TP@BFD not below the floor (outside the paired interval) on any environment"] = {"below_on": below, "met": not below}
-    t["class accuracy on found doors >= 85 % on the mean"] = {"value": a["class_accuracy"], "met": a["class_accuracy"] >= 85}
+    t["class accuracy on found doors >= 85 % on the mean"] = {"value": a["class_accuracy"], "lo": a.get("class_accuracy_lo"),
+                                                           "hi": a.get("class_accuracy_hi"), "met": a["class_accuracy"] >= 85}
     if "tasknet_075" in mean:
         t["door AP no lower than the TaskNet's"] = {"value": a["door_ap"], "tasknet": mean["tasknet_075"]["door_ap"],
                                                     "met": a["door_ap"] >= mean["tasknet_075"]["door_ap"],
@@ -677,13 +685,13 @@ def markdown(doc: dict) -> str:
 def _curve_tables(doc: dict, envs: list, others: list, cell) -> list[str]:
     lines = ["TP@BFD: the mean over BFD <= 0.5 / 1 / 2 / 4 / 8 % of the best TP rate (correct class, % of GT doors).", "",
              "| method | " + " | ".join(envs) + " | mean [95 % CI] | mean vs recalibrated [paired 95 % CI] | door AP | "
-             "door AP vs recalibrated [paired 95 % CI] | class accuracy | " + "".join(f" {e} (not in the mean) |" for e in others),
+             "door AP vs recalibrated [paired 95 % CI] | class accuracy [95 % CI] | " + "".join(f" {e} (not in the mean) |" for e in others),
              "|---|" + "---|" * (len(envs) + 5 + len(others))]
     for m, row in doc["mean"].items():
         lines.append(f"| {m} | " + " | ".join(cell(e, m, "tp_at_bfd") for e in envs)
                      + f" | {_ci(row, 'tp_at_bfd')} | {_ci(row, 'vs_recal_tp_at_bfd', '+') if m != 'recalibrated' else '-'} | "
                      f"{_fmt(row.get('door_ap'))} | {_ci(row, 'vs_recal_door_ap', '+') if m != 'recalibrated' else '-'} | "
-                     f"{_fmt(row.get('class_accuracy'))} |"
+                     f"{_ci(row, 'class_accuracy') if 'class_accuracy_lo' in row else _fmt(row.get('class_accuracy'))} |"
                      + "".join(f" {cell(e, m, 'tp_at_bfd')} |" for e in others))
     grid = next((row["curve"]["bfd"] for row in doc["mean"].values() if "curve" in row), None)
     if grid:

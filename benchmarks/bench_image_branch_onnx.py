@@ -3,7 +3,7 @@ against the plain anchored adapter, in one run on the same frame (target: at mos
 
 Both adapters are built here with trained-looking weights (the timing does not depend on the
 values; the image branch is the shipped default's start, the prior of
-``AdaptationConfig.image_branch_prior``, with its zero last layer given trained-looking values), exported with ``r2snet.export`` and run by the robot's ``OnnxRefiner`` (1 thread) on
+``AdaptationConfig.image_branch_prior``, with its zero last layers (class and door) given trained-looking values), exported with ``r2snet.export`` and run by the robot's ``OnnxRefiner`` (1 thread) on
 one simulated frame with its TaskNet proposals. The two refiners alternate frame by frame, so a
 load change on a shared machine hits both alike; the ratio of their medians is printed.
 
@@ -36,8 +36,10 @@ TASKNET = ROOT / "weights" / "tasknet_general.safetensors"
 
 
 def _trained_looking(module: torch.nn.Module) -> torch.nn.Module:
-    torch.nn.init.normal_(module.out.weight, std=0.3)
-    torch.nn.init.normal_(module.out.bias, std=0.3)
+    for layer in (module.out, getattr(module, "door_out", None)):  # the head has no door output
+        if layer is not None:
+            torch.nn.init.normal_(layer.weight, std=0.3)
+            torch.nn.init.normal_(layer.bias, std=0.3)
     return module.eval()
 
 

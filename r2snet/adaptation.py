@@ -214,7 +214,7 @@ def _adapt_anchored(model, train, config: AdaptationConfig, prog, cancel) -> tup
                          **{"nms_iou": config.nms_iou, "flip": config.flip, "seed": config.seed, **config.image_branch})
     branch, binfo = fit_image_adapter(data, train.images, head, bcfg)
     timings["train_image_branch"] = time.monotonic() - t
-    info.update(threshold=binfo["threshold"], image_branch={k: binfo[k] for k in ("epochs", "decoding", "cv_tp_at_bfd") if k in binfo})
+    info.update(threshold=binfo["threshold"], image_branch={k: binfo[k] for k in ("epochs", "door_epochs", "decoding", "cv_tp_at_bfd") if k in binfo})
     state = head_state(head, config.k, binfo["threshold"], config.nms_iou, binfo["decoding"])
     return {**state, **branch_state(branch)}, info, binfo["history"], timings
 

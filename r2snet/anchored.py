@@ -30,8 +30,8 @@ Decoding (``decoding``):
 Only the head is adapted (about 800 parameters); BFNet and the descriptor networks stay the
 pre-trained ones, which the robot already has. An adapter may also hold an image branch
 (r2snet/image_branch.py, tensors ``anchored.image.*``): a small CNN over each proposal's crop
-whose residual is added to the class logit (``anchored_residual``); without one the residual
-is the head's alone.
+whose residual is added to the class logit, and from a second output to the door logit
+(``anchored_residual``); without one the residual is the head's alone.
 """
 from __future__ import annotations
 
@@ -372,13 +372,12 @@ def fit_anchored(data: AnchoredData, cfg: AnchoredTrainConfig) -> tuple[Anchored
 def anchored_residual(model, head: AnchoredHead, branch: ClassImageBranch | None, image: torch.Tensor,
                       feats: torch.Tensor, proposals: torch.Tensor) -> torch.Tensor:
     """The adapter's residual logits [B, k, 2] (door, class): the head's on the frozen R2SNet
-    ``model``'s features, plus the image branch's on the class when the adapter has one
+    ``model``'s features, plus the image branch's (door and class) when the adapter has one
     (r2snet/image_branch.py). image [B, 3, h, w] preprocessed, IF [B, 8, G, G], proposals [B, k, 7]."""
     residual = head(anchor_features(model, feats, proposals))
     if branch is None:
         return residual
-    r_image = branch.residual(image.float(), proposals)
-    return residual + torch.stack([torch.zeros_like(r_image), r_image], dim=-1)
+    return residual + branch.residual(image.float(), proposals)
 
 
 class AnchoredRefiner(R2SNetRefiner):

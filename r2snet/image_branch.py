@@ -4,9 +4,15 @@ ring of context) and corrects the TaskNet's open / closed label.
 Why: the anchored head (r2snet/anchored.py) sees only frozen features, and on the target
 environments the TaskNet's label is right for only ~71-78 % of the proposals on a door
 (issue #24); the robot's pool holds the pixels that tell open from closed. The branch adds a
-residual to the class logit only:
+residual to the class logit and, from a second last layer on the same hidden features, to the
+door logit:
 
     class logit = log p_open - log p_closed + r_class(head) + r_image(crop, meta)
+    door logit  = logit(conf) + r_door(head) + r_image_door(crop, meta)
+
+The door output exists because the head's door residual reads only frozen features, so the
+class branch alone cannot raise the door AP (docs/experiments/yardstick_ceiling/README.md);
+whether it is trained is chosen on the robot's pool (r2snet/image_branch_training.py).
 
 Per proposal (shapes for B images, k proposals):
 
@@ -14,7 +20,9 @@ Per proposal (shapes for B images, k proposals):
       --proposal_crops (bilinear grid_sample, the box enlarged by ``context``)--> [B, k, 3, Hc, Wc]
     crop --3 conv layers (stride 2) + global mean--> [B, k, C]
     meta [B, k, 6] (logit(conf), class log-ratio, cx, cy, w, h), standardised
-    [C + 6] --MLP--> r_image [B, k] (last layer zero-initialised: an untrained branch adds 0)
+    [C + 6] --MLP--> hidden --out--> r_image [B, k], --door_out--> r_image_door [B, k]
+    (both last layers zero-initialised: an untrained branch adds 0; an adapter file without
+    ``door_out`` tensors, older than it, loads with it at zero: class only)
 
 The crop is an op of the graph (``grid_sample``), so the ONNX export computes it from the same
 ``image`` input as torch, and the robot's refiner needs nothing new. Training is in
@@ -65,9 +73,9 @@ def branch_meta(proposals: torch.Tensor) -> torch.Tensor:
 
 
 class ClassImageBranch(nn.Module):
-    """crops [..., 3, Hc, Wc] + meta [..., N_META] -> class residual [...]. ``mean`` / ``std``
-    standardise the meta (the training rows' statistics, stored in the adapter); the last
-    layer starts at zero."""
+    """crops [..., 3, Hc, Wc] + meta [..., N_META] -> class residual [...] (``forward``), or
+    (door, class) residuals [..., 2] (``pair``). ``mean`` / ``std`` standardise the meta (the
+    training rows' statistics, stored in the adapter); both last layers start at zero."""
 
     def __init__(self, channels: tuple[int, int, int] = (16, 32, 32), hidden: int = 32, dropout: float = 0.1,
                  crop_hw: tuple[int, int] = CROP_HW, context: float = CONTEXT):
@@ -83,19 +91,28 @@ class ClassImageBranch(nn.Module):
         self.drop = nn.Dropout(dropout)
         self.hidden = nn.Linear(c_in + N_META, hidden)
         self.out = nn.Linear(hidden, 1)
-        nn.init.zeros_(self.out.weight)
-        nn.init.zeros_(self.out.bias)
+        self.door_out = nn.Linear(hidden, 1)
+        for layer in (self.out, self.door_out):
+            nn.init.zeros_(layer.weight)
+            nn.init.zeros_(layer.bias)
 
-    def forward(self, crops: torch.Tensor, meta: torch.Tensor) -> torch.Tensor:
-        lead = crops.shape[:-3]
+    def features(self, crops: torch.Tensor, meta: torch.Tensor) -> torch.Tensor:
+        """The hidden features both last layers read: [M, hidden] for the M = prod(lead) rows."""
         f = self.conv(crops.reshape(-1, *crops.shape[-3:])).mean(dim=(2, 3))  # [M, C]
         z = ((meta - self.mean) / self.std).reshape(-1, meta.shape[-1])
-        h = F.relu(self.hidden(self.drop(torch.cat([f, z], dim=-1))))
-        return self.out(h)[:, 0].reshape(lead)
+        return F.relu(self.hidden(self.drop(torch.cat([f, z], dim=-1))))
+
+    def forward(self, crops: torch.Tensor, meta: torch.Tensor) -> torch.Tensor:
+        return self.out(self.features(crops, meta))[:, 0].reshape(crops.shape[:-3])
+
+    def pair(self, crops: torch.Tensor, meta: torch.Tensor) -> torch.Tensor:
+        """-> (door, class) residuals [..., 2], the order of the anchored head's residual."""
+        h = self.features(crops, meta)
+        return torch.cat([self.door_out(h), self.out(h)], dim=-1).reshape(*crops.shape[:-3], 2)
 
     def residual(self, image: torch.Tensor, proposals: torch.Tensor) -> torch.Tensor:
-        """image [B, 3, h, w], proposals [B, k, 7] -> class residual [B, k]."""
-        return self(proposal_crops(image, proposals, self.crop_hw, self.context), branch_meta(proposals))
+        """image [B, 3, h, w], proposals [B, k, 7] -> (door, class) residuals [B, k, 2]."""
+        return self.pair(proposal_crops(image, proposals, self.crop_hw, self.context), branch_meta(proposals))
 
 
 def branch_state(branch: ClassImageBranch) -> dict:
@@ -122,8 +139,10 @@ def branch_from_state(state: dict) -> ClassImageBranch | None:
         if len(channels) != 3 or len(crop_hw) != 2 or min(channels + crop_hw) < 1 or not 0 < context < 10:
             raise ValueError(f"channels {channels}, crop {crop_hw}, context {context}")
         branch = ClassImageBranch(channels, int(state[PREFIX + "hidden"].reshape(-1)[0]), crop_hw=crop_hw, context=context)
-        branch.load_state_dict({k[len(PREFIX):]: v for k, v in state.items()
-                                if k.startswith(PREFIX) and k[len(PREFIX):] not in _SETTINGS})
+        tensors = {k[len(PREFIX):]: v for k, v in state.items() if k.startswith(PREFIX) and k[len(PREFIX):] not in _SETTINGS}
+        # a file older than the door output has none: it stays at zero (the class residual alone)
+        tensors = {**{f"door_out.{n}": p.detach().clone() for n, p in branch.door_out.named_parameters()}, **tensors}
+        branch.load_state_dict(tensors)
     except (KeyError, RuntimeError, ValueError) as e:
         raise ValueError(f"malformed image branch in an anchored adapter: {e}") from None
     if not all(torch.isfinite(p).all() for p in branch.state_dict().values()):

@@ -1,6 +1,7 @@
 """The anchored adapter's image branch (r2snet/image_branch.py): its crops, an untrained branch
-adds nothing, its tensors round-trip through safetensors, it trains on door proposals, and its
-ONNX export matches torch on a real frame."""
+adds nothing, its tensors round-trip through safetensors (an adapter older than the door output
+too), it trains on door proposals (the door output on the keepers), and its ONNX export matches
+torch on a real frame."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -21,11 +22,13 @@ from r2snet.image_branch_training import ImageBranchTrainConfig, build_branch_da
 from robot_agent.onnx_refiner import load_onnx_refiner
 
 
-def _trained_looking(module: torch.nn.Module, std: float = 0.3) -> torch.nn.Module:
-    """An untrained last layer is 0: give it weights, as training would."""
+def _trained_looking(module: torch.nn.Module, std: float = 0.3, door: bool = False) -> torch.nn.Module:
+    """An untrained last layer is 0: give it weights, as training would (with ``door``, the
+    image branch's door output too)."""
     torch.manual_seed(1)
-    torch.nn.init.normal_(module.out.weight, std=std)
-    torch.nn.init.normal_(module.out.bias, std=std)
+    for layer in (module.out, module.door_out) if door else (module.out,):
+        torch.nn.init.normal_(layer.weight, std=std)
+        torch.nn.init.normal_(layer.bias, std=std)
     return module.eval()
 
 
@@ -85,6 +88,25 @@ def test_untrained_branch_reproduces_the_anchored_detections():
     np.testing.assert_array_equal(pb, tb)
     np.testing.assert_array_equal(ps, ts)
     assert (pl != tl).any()
+    # with a trained door output, P(door) moves too
+    rescored = load_refiner({**state, **branch_state(_trained_looking(ClassImageBranch(), 3.0, door=True))})
+    assert not np.array_equal(np.sort(rescored.detect(image, proposals)[1]), np.sort(ps))
+
+
+def test_an_adapter_file_older_than_the_door_output_loads_class_only():
+    """Adapters written before the branch had a door output have no ``door_out`` tensors: they
+    load with it at zero, and give the detections they gave (the class residual alone)."""
+    image, proposals = _frame()
+    state = {**head_state(_trained_looking(AnchoredHead()), 30, 0.2, 0.5), **branch_state(_trained_looking(ClassImageBranch(), 3.0))}
+    old = {k: v for k, v in state.items() if not k.startswith("anchored.image.door_out.")}
+    assert len(old) == len(state) - 2
+    branch = branch_from_state(old)
+    assert float(branch.door_out.weight.detach().abs().sum() + branch.door_out.bias.detach().abs().sum()) == 0.0
+    for x, y in zip(load_refiner(old).detect(image, proposals), load_refiner(state).detect(image, proposals)):
+        np.testing.assert_array_equal(x, y)
+    crops, meta = torch.randn(5, 3, 48, 24), torch.randn(5, 6)
+    pair = branch.pair(crops, meta)
+    assert float(pair[:, 0].abs().max()) == 0.0 and torch.equal(pair[:, 1], branch(crops, meta))
 
 
 def test_branch_state_round_trips_through_safetensors():
@@ -142,8 +164,55 @@ def test_branch_learns_the_class_from_the_pixels():
     assert ((ratio + r > 0) == is_open).float().mean() == 1.0  # every label right; the TaskNet had half
     branch, info = fit_branch(bdata, cfg)  # cross-validated: training must win over no branch
     assert info["epochs"] == 30 and info["decoding"] in ("argmax", "dual")
-    assert set(info["cv_tp_at_bfd"]) == {f"{e}/{d}" for e in (0, 30) for d in ("argmax", "dual")}
+    assert info["door_epochs"] in (0, 5, 10)
+    assert set(info["cv_tp_at_bfd"]) == ({f"{e}/{d}" for e in (0, 30) for d in ("argmax", "dual")}
+                                         | {f"{e}+door/{d}" for e in (5, 10) for d in ("argmax", "dual")})
     assert info["cv_tp_at_bfd"][f"30/{info['decoding']}"] > info["cv_tp_at_bfd"]["0/dual"]
+
+
+def _door_pool(n: int = 24, k: int = 6):
+    """Images with one door (bright) and grey wall; per image 3 proposals on the door and 3 on
+    the wall, all with the same TaskNet confidence and label: only the pixels tell a door box
+    from a wall box."""
+    rng = np.random.default_rng(1)
+    images = np.full((n, 40, 60, 3), 128, np.uint8)
+    props = np.zeros((n, k, 7), np.float32)
+    relabel = np.zeros((n, k), np.int64)
+    samples = []
+    for i in range(n):
+        x0 = 5 + 40 * (i % 2)  # the door left or right, the wall boxes on the other side
+        images[i, 10:30, x0:x0 + 12] = 230
+        wall = 65 - x0 - 12
+        for j in range(k):
+            cx = (x0 + 6 if j < 3 else wall + 6) / 60 + rng.normal(0, 0.004)
+            props[i, j] = [cx, 0.5 + rng.normal(0, 0.004), 12 / 60, 0.5, 0.6, 0.5, 0.45]
+        relabel[i, :3] = 2
+        samples.append(Sample(images[i][:, :, ::-1].copy(), np.array([[x0, 10, x0 + 12, 30]], np.float32), np.array([1]), f"d{i}"))
+    data = AnchoredData(torch.zeros((n, k, N_FEATURES)), None, torch.from_numpy(props), torch.ones((n, k), dtype=torch.bool),
+                        torch.from_numpy(relabel), samples)
+    return data, torch.from_numpy(images)
+
+
+def test_door_output_learns_doors_from_the_pixels_and_is_chosen_where_it_helps():
+    """The door output, trained on the keepers (each door's best box positive, the wall boxes
+    negative), ranks the door above the wall where the TaskNet's confidence cannot; the class-only
+    branch leaves the door logit alone; and the cross-validation picks the door output here."""
+    data, images = _door_pool()
+    cfg = ImageBranchTrainConfig(crop_hw=(16, 8), epoch_grid=(0, 10), door_epoch_grid=(0, 20), folds=2, lr=1e-2,
+                                 jitter=0.1, batch_size=16)
+    bdata = build_branch_data(data, images, AnchoredHead(), cfg.crop_hw, cfg.context)
+    assert int(bdata.door_target.sum()) == 24 and torch.equal(bdata.door_weight[:, 3:], torch.ones(24, 3))
+    class_only, _, _ = train_branch(bdata, 10, cfg)
+    assert float(class_only.pair(bdata.crops, bdata.meta)[..., 0].detach().abs().max()) == 0.0
+    branch, _, history = train_branch(bdata, 20, cfg, door=True)
+    assert history[-1] < history[0]
+    r_door = branch.pair(bdata.crops, bdata.meta)[..., 0].detach()
+    keeper = bdata.door_target > 0
+    assert (r_door[keeper].min() > r_door[:, 3:].max())  # every door's best box above every wall box
+    _, info = fit_branch(bdata, cfg)
+    assert info["door_epochs"] == 20 and info["epochs"] == 20
+    assert info["cv_tp_at_bfd"][f"20+door/{info['decoding']}"] > max(info["cv_tp_at_bfd"][f"{e}/{d}"]
+                                                                     for e in (0, 10) for d in ("argmax", "dual"))
 
 
 def test_a_prior_branch_starts_the_features_adds_nothing_untrained_and_l2sp_holds_it(tmp_path):
@@ -180,7 +249,7 @@ def test_a_prior_branch_starts_the_features_adds_nothing_untrained_and_l2sp_hold
 @pytest.mark.slow  # a full export (~15-30 s on 2 cores)
 def test_image_branch_export_matches_torch_on_a_real_frame(tmp_path):
     head = _trained_looking(AnchoredHead())
-    state = {**head_state(head, 30, 0.2, 0.5), **branch_state(_trained_looking(ClassImageBranch(), 1.0))}
+    state = {**head_state(head, 30, 0.2, 0.5), **branch_state(_trained_looking(ClassImageBranch(), 1.0, door=True))}
     data = save(state)
     report = export_adapter(data, tmp_path / "onnx" / "ib.onnx")
     assert report.kind == "r2snet_anchored" and report.max_abs_diff["residual"] <= TOLERANCE
@@ -199,7 +268,7 @@ def test_image_branch_export_matches_torch_on_a_real_frame(tmp_path):
         feats = torch_refiner.model.bfnet(xt)
         want = torch_refiner.outputs(feats, pt, xt)["residual"].numpy()
         plain = anchored_residual(torch_refiner.model, torch_refiner.head, None, xt, feats, pt).numpy()
-    assert np.abs(want - plain)[..., 1].max() > 0.1 and np.abs(want - plain)[..., 0].max() == 0  # the branch: class only
+    assert np.abs(want - plain)[..., 1].max() > 0.1 and np.abs(want - plain)[..., 0].max() > 0.1  # the branch: class and door
     np.testing.assert_allclose(got, want, atol=TOLERANCE)
     (gb, gs, gl), (wb, ws, wl) = onnx_refiner.detect(image, proposals), torch_refiner.detect(image, proposals)
     np.testing.assert_allclose(gb, wb, atol=1e-3)

@@ -91,7 +91,11 @@ class ClassImageBranch(nn.Module):
         self.drop = nn.Dropout(dropout)
         self.hidden = nn.Linear(c_in + N_META, hidden)
         self.out = nn.Linear(hidden, 1)
-        self.door_out = nn.Linear(hidden, 1)
+        # drawn outside the global RNG stream: a branch built before the door output existed
+        # consumed no draws for it, so the dropout masks of its training (seeded before the
+        # branch is built, r2snet/image_branch_training.py) stay those of a class-only branch
+        with torch.random.fork_rng(devices=[]):
+            self.door_out = nn.Linear(hidden, 1)
         for layer in (self.out, self.door_out):
             nn.init.zeros_(layer.weight)
             nn.init.zeros_(layer.bias)

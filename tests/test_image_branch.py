@@ -170,6 +170,23 @@ def test_branch_learns_the_class_from_the_pixels():
     assert info["cv_tp_at_bfd"][f"30/{info['decoding']}"] > info["cv_tp_at_bfd"]["0/dual"]
 
 
+def test_building_a_branch_draws_no_random_numbers_for_its_door_output():
+    """The door output is drawn outside the global RNG stream, so a class-only branch trains
+    with the dropout masks it had before the door output existed (the same seed, the same
+    adapter): after building a branch the stream is where the layers of a class-only branch
+    leave it."""
+    torch.manual_seed(0)
+    ClassImageBranch((8, 16, 16), 24)
+    after_branch = torch.rand(4)
+    torch.manual_seed(0)
+    c_in = 3
+    for c in (8, 16, 16):
+        torch.nn.Conv2d(c_in, c, 3, stride=2, padding=1)
+        c_in = c
+    torch.nn.Linear(c_in + 6, 24), torch.nn.Linear(24, 1)
+    torch.testing.assert_close(after_branch, torch.rand(4), rtol=0, atol=0)
+
+
 def _door_pool(n: int = 24, k: int = 6):
     """Images with one door (bright) and grey wall; per image 3 proposals on the door and 3 on
     the wall, all with the same TaskNet confidence and label: only the pixels tell a door box

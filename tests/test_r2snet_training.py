@@ -361,13 +361,15 @@ def test_anchored_image_adaptation_trains_the_branch_inside_adapt(tiny_world, pr
     samples, fn = tiny_world
     cfg = AdaptationConfig(method="anchored_image", k=16, threads=None, n_boot=50,
                            anchored={"epoch_grid": (0, 2), "folds": 2},
-                           image_branch={"epoch_grid": (0, 2), "folds": 2, "crop_hw": (16, 8)})
+                           image_branch={"epoch_grid": (0, 2), "door_epoch_grid": (0, 2), "folds": 2, "crop_hw": (16, 8)})
     res = adapt(samples, fn, cfg, pretrained=pretrained)
     assert adapter_kind(res.state_dict) == "r2snet_anchored" and res.metrics["kind"] == "r2snet_anchored"
-    assert "anchored.image.out.weight" in res.state_dict and "anchored.hidden.weight" in res.state_dict
+    assert "anchored.image.out.weight" in res.state_dict and "anchored.image.door_out.weight" in res.state_dict
+    assert "anchored.hidden.weight" in res.state_dict
     chosen = res.metrics["anchored"]["image_branch"]
-    assert chosen["epochs"] in (0, 2) and chosen["decoding"] in ("argmax", "dual")
-    assert set(chosen["cv_tp_at_bfd"]) == {f"{e}/{d}" for e in (0, 2) for d in ("argmax", "dual")}
+    assert chosen["epochs"] in (0, 2) and chosen["decoding"] in ("argmax", "dual") and chosen["door_epochs"] in (0, chosen["epochs"])
+    assert set(chosen["cv_tp_at_bfd"]) == ({f"{e}/{d}" for e in (0, 2) for d in ("argmax", "dual")}
+                                           | {f"2+door/{d}" for d in ("argmax", "dual")})
     assert res.timings["train_image_branch"] > 0
     refiner = load_refiner(res.state_dict, pretrained)
     assert refiner.branch is not None and refiner.branch.crop_hw == (16, 8) and refiner.decoding == chosen["decoding"]

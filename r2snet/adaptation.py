@@ -15,7 +15,8 @@
      small CNN over each proposal's crop that corrects the class (and, where the pool's
      cross-validation picks it, the door score), starting from the branch pre-trained on
      randomised buildings (``image_branch_prior``); its epochs, the door output's and the
-     decoding (single / dual) chosen on the pool by cross-validated TP@BFD; a few CPU-minutes;
+     decoding (single / dual) chosen on the pool by cross-validated TP@BFD; its candidates about
+     double the branch's cross-validation (docs/experiments/yardstick_round5/README.md);
    - ``"r2snet"``: the R2SNet paper's R2SNet adaptation with L_R2S from the pre-trained weights
      (BFNet frozen and its IF cached by default; ``train_bfnet=True`` is the R2SNet paper's recipe).
 5. Evaluate on the held-out share with the yardstick (``r2snet.evaluation``): the TaskNet at

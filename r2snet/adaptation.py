@@ -12,9 +12,11 @@
      (``r2snet.anchored``), epochs chosen by cross-validation on the pool, dual decoding,
      operating threshold chosen on the pool's out-of-fold predictions; seconds of CPU;
    - ``"anchored_image"`` (default): the same head plus its image branch (``r2snet.image_branch``), a
-     small CNN over each proposal's crop that corrects the class, starting from the branch
-     pre-trained on randomised buildings (``image_branch_prior``); its epochs and the decoding
-     (single / dual) chosen on the pool by cross-validated TP@BFD; about a CPU-minute;
+     small CNN over each proposal's crop that corrects the class (and, where the pool's
+     cross-validation picks it, the door score), starting from the branch pre-trained on
+     randomised buildings (``image_branch_prior``); its epochs, the door output's and the
+     decoding (single / dual) chosen on the pool by cross-validated TP@BFD; its candidates about
+     double the branch's cross-validation (docs/experiments/yardstick_round5/README.md);
    - ``"r2snet"``: the R2SNet paper's R2SNet adaptation with L_R2S from the pre-trained weights
      (BFNet frozen and its IF cached by default; ``train_bfnet=True`` is the R2SNet paper's recipe).
 5. Evaluate on the held-out share with the yardstick (``r2snet.evaluation``): the TaskNet at
@@ -214,7 +216,7 @@ def _adapt_anchored(model, train, config: AdaptationConfig, prog, cancel) -> tup
                          **{"nms_iou": config.nms_iou, "flip": config.flip, "seed": config.seed, **config.image_branch})
     branch, binfo = fit_image_adapter(data, train.images, head, bcfg)
     timings["train_image_branch"] = time.monotonic() - t
-    info.update(threshold=binfo["threshold"], image_branch={k: binfo[k] for k in ("epochs", "decoding", "cv_tp_at_bfd") if k in binfo})
+    info.update(threshold=binfo["threshold"], image_branch={k: binfo[k] for k in ("epochs", "door_epochs", "decoding", "cv_tp_at_bfd") if k in binfo})
     state = head_state(head, config.k, binfo["threshold"], config.nms_iou, binfo["decoding"])
     return {**state, **branch_state(branch)}, info, binfo["history"], timings
 

@@ -105,8 +105,9 @@ def test_an_adapter_file_older_than_the_door_output_loads_class_only():
     for x, y in zip(load_refiner(old).detect(image, proposals), load_refiner(state).detect(image, proposals)):
         np.testing.assert_array_equal(x, y)
     crops, meta = torch.randn(5, 3, 48, 24), torch.randn(5, 6)
-    pair = branch.pair(crops, meta)
-    assert float(pair[:, 0].abs().max()) == 0.0 and torch.equal(pair[:, 1], branch(crops, meta))
+    with torch.no_grad():
+        pair = branch.pair(crops, meta)
+        assert float(pair[:, 0].abs().max()) == 0.0 and torch.equal(pair[:, 1], branch(crops, meta))
 
 
 def test_branch_state_round_trips_through_safetensors():
@@ -211,6 +212,7 @@ def _door_pool(n: int = 24, k: int = 6):
     return data, torch.from_numpy(images)
 
 
+@pytest.mark.integration  # real trainings and a cross-validated fit
 def test_door_output_learns_doors_from_the_pixels_and_is_chosen_where_it_helps():
     """The door output, trained on the keepers (each door's best box positive, the wall boxes
     negative), ranks the door above the wall where the TaskNet's confidence cannot; the class-only

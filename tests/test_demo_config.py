@@ -51,9 +51,10 @@ def test_an_adaptation_override_of_the_holdout_wins(tmp_path):
 
 
 def test_the_jobs_cross_validate_the_image_branch_over_2_folds_and_epochs_up_to_10(tmp_path):
-    # the image branch's cross-validation was most of a job's CPU (3 folds over 0 / 5 / 10 / 15)
+    # the image branch's cross-validation was most of a job's CPU (3 folds over 0 / 5 / 10 / 15,
+    # then a class-only and a door training per fold)
     branch = _job_adaptation(DemoConfig(), tmp_path).image_branch
-    assert (branch["folds"], branch["epoch_grid"]) == (2, [0, 5, 10])
+    assert (branch["folds"], branch["epoch_grid"], branch["door_epoch_grid"]) == (2, [0], [0, 5, 10])
 
 
 def test_the_jobs_mirror_the_branch_crops_but_not_the_pool_images(tmp_path):

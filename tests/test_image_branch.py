@@ -132,14 +132,23 @@ def test_branch_state_round_trips_through_safetensors():
         load_refiner(bad)
 
 
+def _blank_pool(n: int, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
+    """Grey images [n, 40, 60, 3], proposals [n, k, 7], relabels [n, k] and samples, to fill in."""
+    return np.full((n, 40, 60, 3), 128, np.uint8), np.zeros((n, k, 7), np.float32), np.zeros((n, k), np.int64), []
+
+
+def _as_pool(images: np.ndarray, props: np.ndarray, relabel: np.ndarray, samples: list) -> tuple[AnchoredData, torch.Tensor]:
+    n, k = relabel.shape
+    data = AnchoredData(torch.zeros((n, k, N_FEATURES)), None, torch.from_numpy(props), torch.ones((n, k), dtype=torch.bool),
+                        torch.from_numpy(relabel), samples)
+    return data, torch.from_numpy(images)
+
+
 def _toy_pool(n: int = 24, k: int = 4):
     """Images whose door proposals are bright (open) or dark (closed) in their box, and a TaskNet
     that always says closed: only the pixels tell the class."""
     rng = np.random.default_rng(0)
-    images = np.full((n, 40, 60, 3), 128, np.uint8)
-    props = np.zeros((n, k, 7), np.float32)
-    relabel = np.zeros((n, k), np.int64)
-    samples = []
+    images, props, relabel, samples = _blank_pool(n, k)
     for i in range(n):
         label = i % 2
         images[i, 10:30, 20:35] = 230 if label else 20
@@ -147,9 +156,7 @@ def _toy_pool(n: int = 24, k: int = 4):
             props[i, j] = [27.5 / 60 + rng.normal(0, 0.01), 0.5, 15 / 60, 0.5, 0.9 - 0.1 * j, 0.7, 0.25]
         relabel[i] = 1 + label
         samples.append(Sample(images[i][:, :, ::-1].copy(), np.array([[20, 10, 35, 30]], np.float32), np.array([label]), f"s{i}"))
-    data = AnchoredData(torch.zeros((n, k, N_FEATURES)), None, torch.from_numpy(props), torch.ones((n, k), dtype=torch.bool),
-                        torch.from_numpy(relabel), samples)
-    return data, torch.from_numpy(images)
+    return _as_pool(images, props, relabel, samples)
 
 
 @pytest.mark.integration  # a real training (30 epochs) and a cross-validated fit
@@ -194,10 +201,7 @@ def _door_pool(n: int = 24, k: int = 6):
     the wall, all with the same TaskNet confidence and label: only the pixels tell a door box
     from a wall box."""
     rng = np.random.default_rng(1)
-    images = np.full((n, 40, 60, 3), 128, np.uint8)
-    props = np.zeros((n, k, 7), np.float32)
-    relabel = np.zeros((n, k), np.int64)
-    samples = []
+    images, props, relabel, samples = _blank_pool(n, k)
     for i in range(n):
         x0 = 5 + 40 * (i % 2)  # the door left or right, the wall boxes on the other side
         images[i, 10:30, x0:x0 + 12] = 230
@@ -207,9 +211,7 @@ def _door_pool(n: int = 24, k: int = 6):
             props[i, j] = [cx, 0.5 + rng.normal(0, 0.004), 12 / 60, 0.5, 0.6, 0.5, 0.45]
         relabel[i, :3] = 2
         samples.append(Sample(images[i][:, :, ::-1].copy(), np.array([[x0, 10, x0 + 12, 30]], np.float32), np.array([1]), f"d{i}"))
-    data = AnchoredData(torch.zeros((n, k, N_FEATURES)), None, torch.from_numpy(props), torch.ones((n, k), dtype=torch.bool),
-                        torch.from_numpy(relabel), samples)
-    return data, torch.from_numpy(images)
+    return _as_pool(images, props, relabel, samples)
 
 
 @pytest.mark.integration  # real trainings and a cross-validated fit

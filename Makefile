@@ -23,11 +23,9 @@ venv: $(STAMP)
 demo: $(STAMP)
 	@env -u PYTHONDONTWRITEBYTECODE $(BIN)/fleet demo $(ARGS)
 
-# Four pytest-xdist workers, a test file each at a time (module fixtures are not set up twice);
-# tests/early_commands.py shares the long commands between them. Four on 2 cores because the
-# fast tier mostly waits (Zenoh sessions, child processes, polls): with two workers the cores
-# sat half idle (measured in docs/results.md). ARGS="-n 0" runs in one process.
-XDIST := -n 4 --dist loadfile
+# Two pytest-xdist workers, a test file each at a time (module fixtures are not set up twice);
+# tests/early_commands.py shares the long commands between them. ARGS="-n 0" runs in one process.
+XDIST := -n 2 --dist loadfile
 # Bytecode caching on, even where the environment turns it off (PYTHONDONTWRITEBYTECODE, common in
 # containers): otherwise every worker and every child process the tests start compiles the
 # project again, and pytest rewrites each test module's asserts anew (~6 s of CPU per worker).

@@ -10,6 +10,7 @@ from r2snet.image_branch import load_branch_prior
 from r2snet.image_branch_training import ImageBranchTrainConfig
 
 
+@pytest.mark.integration  # a real (tiny) pre-training of the branch over rendered buildings
 def test_prior_on_a_few_frames_writes_a_branch_the_adapter_starts_from(tmp_path):
     out = tmp_path / "prior.safetensors"
     cfg = ImageBranchPriorConfig(n_buildings=3, frames_per_building=3, val_every=3, epochs=2, out=str(out))

@@ -228,6 +228,7 @@ def test_flipped_features_are_mirrored_inputs(untrained, tiny_world):
     torch.testing.assert_close(a, b)
 
 
+@pytest.mark.integration  # a real pre-training, stopped and resumed
 def test_pretrain_pipeline_resumes(tmp_path, monkeypatch, tiny_world):
     """The pipeline's stages write their outputs and are skipped when re-run (TaskNet training
     and rendering replaced by the synthetic world: this checks the pipeline, not the TaskNet)."""

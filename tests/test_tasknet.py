@@ -234,6 +234,7 @@ def test_tiny_training_lowers_the_loss():
     assert after < 0.8 * frozen < 0.8 * before, (before, frozen, after)
 
 
+@pytest.mark.integration  # two real trainings of the TaskNet
 def test_training_can_continue_from_saved_weights(tmp_path):
     torch.manual_seed(3)
     start = TaskNet(TaskNetConfig(**TINY))

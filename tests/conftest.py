@@ -204,7 +204,7 @@ def _rewrite_test_modules(config) -> None:
 
 
 def _collected_files(config) -> list[Path]:
-    """The test modules (pytest's python_files) and conftest files under the run's arguments."""
+    """The test modules (test_*.py, the project's naming) and conftest files under the run's arguments."""
     files: set[Path] = set()
     for arg in config.args:
         path = Path(config.invocation_params.dir, arg.split("::")[0])

@@ -78,16 +78,16 @@ class DemoConfig:
     workers: int = setting(2, "adaptation workers (`fleet worker` processes)")
     worker_torch_threads: int = setting(1, "torch threads of each worker; see AdaptationConfig.threads")
     adaptation: dict = setting(factory=dict, help_text="AdaptationConfig overrides for every job ({}: the anchored adapter with its image branch, r2snet/adaptation.py)")
+    # False: the mirrored pass over the pool's images was ~8 of a job's ~35 CPU-s (BFNet features
+    # and the anchored head's rows); the image branch still mirrors its crops (image_branch's flip)
+    flip_features: bool = setting(False, "mirrored copies of the pool's images for the anchored head (AdaptationConfig.flip, "
+                                         "unless adaptation sets it)")
     # 2 folds over epochs 0 / 5 / 10, not 3 over 0 / 5 / 10 / 15: the branch's cross-validation was
     # most of a job's CPU, and this cut each job from ~54 to ~35 CPU-s; the gate still judges every
     # adapter on the robot's held-out frames, so a weaker choice shows as a fallback, not a false gain.
     # Only the branch with its door output is a candidate (besides none): the class-only candidates
     # were a second training per fold, and on the demo's four pools the door output won the
-    # cross-validation every time (docs/results.md, the demo round five)
-    # False: the mirrored pass over the pool's images was ~8 of a job's ~35 CPU-s (BFNet features
-    # and the anchored head's rows); the image branch still mirrors its crops (image_branch's flip)
-    flip_features: bool = setting(False, "mirrored copies of the pool's images for the anchored head (AdaptationConfig.flip, "
-                                         "unless adaptation sets it)")
+    # cross-validation every time (docs/results.md, "The fast tier, the demo and duplicates, round five")
     image_branch: dict = setting(factory=lambda: {"folds": 2, "epoch_grid": [0], "door_epoch_grid": [0, 5, 10], "flip": True},
                                  help_text="ImageBranchTrainConfig overrides for every job (AdaptationConfig.image_branch, "
                                            "unless adaptation sets it; {}: the adaptation's own cross-validation)")
